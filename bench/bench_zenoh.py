@@ -226,7 +226,7 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
     from handover.up import UpConfig, run_up
 
     need = int(args.duration_s / CONTROL_PERIOD_S)
-    lateness, compute, rtt = [], [], []
+    lateness, compute, rtt, overhead = [], [], [], []
     runs, misses, completed = 0, 0, 0
     with tempfile.TemporaryDirectory(prefix="bench-rig-") as tmp:
         while sum(a.size for a in lateness) < need:
@@ -236,10 +236,17 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
             completed += bool(summary.get("completed"))
             misses += int(summary.get("deadline_misses", 0))
             with np.load(out / "controller_record.npz") as f:
-                lateness.append(f["timing_lateness_us"].copy())
-                compute.append(f["timing_compute_us"].copy())
+                run = f["timing_tick"] > 0  # period 0 is released while the plant waits for it (start-up)
+                ticks_k = f["timing_tick"][run]
+                lateness.append(f["timing_lateness_us"][run])
+                compute.append(f["timing_compute_us"][run])
             with np.load(out / "plant_eval.npz") as f:
-                rtt.append(f["rtt_us"][np.isfinite(f["rtt_us"])])
+                rtt_k = f["rtt_us"]
+            rtt.append(rtt_k[np.isfinite(rtt_k)])
+            # the round trip without the controller's own compute of that period: transport + wake-ups
+            inside = ticks_k < rtt_k.size
+            o = rtt_k[ticks_k[inside]] - compute[-1][inside]
+            overhead.append(o[np.isfinite(o)])
             print(f"  rig run {runs}: completed={summary.get('completed')} ticks={lateness[-1].size} "
                   f"misses={summary.get('deadline_misses')}", file=sys.stderr)
     lat = np.concatenate(lateness)
@@ -253,6 +260,7 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
         "lateness_us": rt.percentiles(lat).as_dict(),
         "compute_us": rt.percentiles(np.concatenate(compute)).as_dict(),
         "rtt_us": rt.percentiles(np.concatenate(rtt)).as_dict(),
+        "rtt_minus_compute_us": rt.percentiles(np.concatenate(overhead)).as_dict(),
     }
 
 
@@ -260,7 +268,7 @@ def print_rig(res: dict[str, Any]) -> None:
     print(f"\n## rig: controller service in handover up (real time), {res['runs']} hand-overs "
           f"({res['completed']} completed), {res['ticks']} ticks")
     print(f"{'figure':22} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  (us)")
-    for name in ("lateness_us", "compute_us", "rtt_us"):
+    for name in ("lateness_us", "compute_us", "rtt_us", "rtt_minus_compute_us"):
         r = res[name]
         print(f"{name:22} {r['p50']:8.1f} {r['p99']:8.1f} {r['p99.9']:8.1f} {r['max']:8.1f}")
     print(f"deadline misses: {res['deadline_misses']} ({res['misses_per_10k_ticks']:.2f} per 10,000 ticks)")
@@ -280,6 +288,7 @@ def compare(results: dict[str, Any]) -> dict[str, Any]:
         "misses_target": 1.0,
         "rtt_p50_ratio": rig["rtt_us"]["p50"] / raw["p50"],
         "rtt_p50_target": 1.3,
+        "rtt_minus_compute_p50_ratio": rig["rtt_minus_compute_us"]["p50"] / raw["p50"],
     }
 
 
@@ -290,7 +299,9 @@ def print_compare(res: dict[str, Any]) -> None:
     for name, target in (("lateness_p99_ratio", "lateness_p99_target"), ("misses_per_10k_ticks", "misses_target"),
                          ("rtt_p50_ratio", "rtt_p50_target")):
         verdict = "met" if res[name] <= res[target] else "NOT met"
-        print(f"{name:22} {res[name]:8.2f}   target <= {res[target]:.2f}: {verdict}")
+        print(f"{name:28} {res[name]:8.2f}   target <= {res[target]:.2f}: {verdict}")
+    print(f"{'rtt_minus_compute_p50_ratio':28} {res['rtt_minus_compute_p50_ratio']:8.2f}   "
+          "(the round trip without the controller's compute, against the same raw ping-pong)")
 
 
 # -------------------------------------------------------------------------------- messages

@@ -343,6 +343,7 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
                 summary["end"] = reason
                 summary["rejected"] = {n: s.get("rejected_total") for n, s in statuses.items()}
                 summary["plant_watchdog_events"] = statuses.get("plant", {}).get("watchdog_events")
+                summary["plant_slipped_steps"] = statuses.get("plant", {}).get("slipped_steps")
                 if cfg.out_dir is not None and arrays is not None:
                     from handover.sim import write_run
 

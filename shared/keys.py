@@ -40,6 +40,11 @@ TOOLS: tuple[str, ...] = ("harness", "recorder", "bench")
 
 from shared.paper import CONTROL_PERIOD_S  # noqa: E402  (paper §4.3: "every 3 msec")
 
+PHYSICS_STEP_S = 0.001
+"""The plant's physics step and encoder sample period (1 kHz; the rig model's timestep)."""
+STEPS_PER_PERIOD = round(CONTROL_PERIOD_S / PHYSICS_STEP_S)
+"""Physics steps (encoder samples) per control period: 3."""
+
 PHYSICS_DT_S = 0.001
 """Plant integration step; joint states are published once per step (a 1 kHz encoder)."""
 
@@ -76,8 +81,9 @@ class KeyRow:
 WIRING: tuple[KeyRow, ...] = (
     KeyRow(
         "joint_state", "handover/{rig}/plant/{arm}/joint_state", "JointState",
-        "plant", ("controller",), 1.0 / CONTROL_PERIOD_S,
-        "333 Hz: once per control period (3 physics steps of 1 ms); carries period index k", per_arm=True,
+        "plant", ("controller",), 1.0 / PHYSICS_STEP_S,
+        "1 kHz: every 1 ms physics step; carries period index k (3 samples per period, the first at t_k)",
+        per_arm=True,
     ),
     KeyRow(
         "torque_cmd", "handover/{rig}/controller/{arm}/torque_cmd", "TorqueCommand",

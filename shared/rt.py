@@ -84,6 +84,28 @@ def try_realtime(priority: int | None = 80, cpu: int | None = None) -> RealtimeR
     return RealtimeReport(priority, cpu, fifo, granted_priority, affinity, _current_cpus(), tuple(errors))
 
 
+def threads_to_fifo(priority: int) -> tuple[int, int]:
+    """Put every thread of this process (``/proc/self/task``) under SCHED_FIFO ``priority``.
+
+    For a service whose Zenoh threads (where the subscriber callbacks run) were started
+    before the main thread asked for SCHED_FIFO: without this they stay SCHED_OTHER and a
+    busy core delays every message the loop is waiting for. Returns ``(changed, refused)``;
+    never raises (Linux only: elsewhere ``(0, 0)``).
+    """
+    changed = refused = 0
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return 0, 0
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(priority)))
+            changed += 1
+        except (AttributeError, OSError, ValueError, OverflowError):
+            refused += 1
+    return changed, refused
+
+
 def reset_scheduling(cpus: tuple[int, ...] | None = None) -> None:
     """Back to SCHED_OTHER (and to ``cpus`` if given); errors are ignored like in try_realtime."""
     try:

@@ -129,6 +129,31 @@ def test_encoder_quantisation_and_difference_velocity(plant):
         PlantConfig(velocity_mode="magic")
 
 
+def test_1ms_steps_report_at_each_period_start_what_3ms_steps_report():
+    """The service steps 1 ms at a time (1 kHz readings), the in-process loop 3 ms: with the 3 ms
+    velocity window both report the same readings, bit for bit, at every period start."""
+    a, b = Plant(PlantConfig()), Plant(PlantConfig())
+    tau1, tau2 = static_holding_torques(a.model, a.data)
+    rng = np.random.default_rng(3)
+    for k in range(40):
+        u1, u2 = tau1 + rng.normal(0.0, 2.0, 6), tau2 + rng.normal(0.0, 2.0, 6)
+        sa = a.step(u1, u2, 0.003)
+        for _ in range(3):
+            sb = b.step(u1, u2, 0.001)
+        for x, y in zip(sa, sb):
+            assert x.t_s == y.t_s
+            np.testing.assert_array_equal(x.q, y.q)
+            np.testing.assert_array_equal(x.qd, y.qd)
+    # in between, the 1 ms readings' velocity is still the 3 ms difference, not the 1 ms one
+    q_hist = []
+    for _ in range(4):
+        q_hist.append(b.step(u1, u2, 0.001)[1].q)
+    last = b.step(u1, u2, 0.001)[1]
+    np.testing.assert_allclose(last.qd, (last.q - q_hist[-3]) / 0.003, rtol=1e-12)
+    with pytest.raises(ConfigError):
+        PlantConfig(velocity_window_s=0.0)
+
+
 def test_weld_holds_base_one_arm_and_force_balances_weight(plant):
     """Arm 1 alone, static holding torques: the base stays put and hand 1 carries (M + m) g."""
     _hold(plant, 500)

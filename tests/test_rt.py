@@ -5,6 +5,7 @@ from __future__ import annotations
 import gc
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -139,6 +140,35 @@ def test_try_realtime_affinity_granted_and_restored():
     finally:
         rt.reset_scheduling(cpus)
     assert tuple(sorted(os.sched_getaffinity(0))) == cpus
+
+
+def test_threads_to_fifo_reaches_threads_started_before(tmp_path):
+    """Threads that exist before the call (Zenoh's, where callbacks run) are put under SCHED_FIFO
+    too; refusals are counted, never raised. In a child process: the test runner stays as it is."""
+    import subprocess
+    import sys
+    code = (
+        "import os, threading, time\n"
+        "from shared import rt\n"
+        "ev = threading.Event(); ids = []\n"
+        "t = threading.Thread(target=lambda: (ids.append(threading.get_native_id()), ev.wait(10))); t.start()\n"
+        "while not ids: time.sleep(0.001)\n"
+        "print(*rt.threads_to_fifo(5000))\n"
+        "changed, refused = rt.threads_to_fifo(10)\n"
+        "print(changed, refused, os.sched_getscheduler(ids[0]) == os.SCHED_FIFO)\n"
+        "ev.set(); t.join()\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root,
+                         env={**os.environ, "PYTHONPATH": str(root)}, timeout=60)
+    assert out.returncode == 0, out.stderr
+    bad, ok = out.stdout.splitlines()
+    assert bad.split()[0] == "0" and int(bad.split()[1]) >= 2  # an invalid priority: every thread refused
+    changed, refused, helper_fifo = ok.split()
+    assert int(changed) + int(refused) >= 2
+    if int(changed) == 0:
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert helper_fifo == "True"
 
 
 def test_freeze_gc_moves_objects_to_permanent_generation():

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 import zenoh
 
@@ -24,7 +25,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
 from shared import keys  # noqa: E402
-from shared.messages import ControllerState, PlantStatus  # noqa: E402
+from shared.messages import ControllerState, JointState, PlantStatus  # noqa: E402
 from shared.service import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
 import logging  # noqa: E402
 
@@ -158,6 +159,48 @@ def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
         watcher.undeclare()
         assert procs.stop("plant") == 0
         assert procs.stop("vision") == 0
+
+
+def test_plant_publishes_each_arm_at_1khz_paced_to_the_wall_clock(tmp_path):
+    """Every 1 ms physics step's reading, per arm, tagged with its period; sim time follows the wall clock."""
+    base, rig = free_port_block(3), unique_rig()
+    rejects = RejectCounter(logging.getLogger("test"))
+    states: queue.SimpleQueue = queue.SimpleQueue()
+    got: dict[str, list] = {a: [] for a in keys.ARMS}
+
+    def keep(msg: JointState) -> None:
+        got[msg.arm].append((msg.t_sim_s, msg.k, time.monotonic_ns()))
+
+    with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
+        subs = [Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig))]
+        subs += [Inbox(JointState, rejects, on_message=keep).subscribe(session, keys.key("joint_state", rig, a))
+                 for a in keys.ARMS]
+        watcher = AliveWatcher(session, rig)
+        _start_all(procs, base, rig)
+        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        first = _wait(states, lambda m: m.k > 30, START_TIMEOUT_S, "the controller controlling")
+        _wait(states, lambda m: m.k > first.k + 700, EVENT_TIMEOUT_S, "2 s of control")
+        plant_status = query_status(session, "plant", rig)
+        for s in subs:
+            s.undeclare()
+        watcher.undeclare()
+        for name in ("controller", "vision", "plant"):
+            procs.stop(name)
+    assert rejects.total == 0
+    for arm, samples in got.items():
+        a = np.array(samples)
+        a = a[a[:, 0] >= first.t_sim_s]  # the running part (before it, t_0 is re-published while waiting)
+        assert a.shape[0] > 1500, (arm, a.shape)
+        steps = np.round(a[:, 0] / keys.PHYSICS_STEP_S).astype(int)
+        # every step, in order, none lost or repeated, 1 ms of sim time apart
+        np.testing.assert_array_equal(np.diff(steps), 1, err_msg=arm)
+        np.testing.assert_allclose(np.diff(a[:, 0]), keys.PHYSICS_STEP_S, atol=1e-9, err_msg=arm)
+        # period index: three samples per 3 ms period, the first at its start
+        np.testing.assert_array_equal(a[:, 1].astype(int), steps // keys.STEPS_PER_PERIOD, err_msg=arm)
+        # paced to the wall clock: sim time over wall time. Never faster; slower only by the steps
+        # that wake-ups later than a step slipped (one full-suite run on this VM measured 0.77)
+        rtf = (a[-1, 0] - a[0, 0]) / ((a[-1, 2] - a[0, 2]) * 1e-9)
+        assert 0.5 < rtf < 1.02, (arm, rtf, plant_status["slipped_steps"], plant_status["overruns"])
 
 
 @pytest.mark.parametrize("service,bad", [("plant", ["--scenario", "nowhere"]), ("controller", ["--switching", "x"]),

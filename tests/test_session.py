@@ -212,3 +212,9 @@ def test_status_queryable_answers_in_process():
                 assert status["phase"] == "hold" and status["ticks"] == 17
                 assert status["schema"] == 1 and status["rig"] == rig
             assert watcher.wait_gone("controller", WAIT_S)
+
+
+def test_readme_shows_the_wiring_table_of_the_code():
+    """The README's wiring table is ``keys.wiring_markdown()`` verbatim (regenerate it when a row changes)."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert keys.wiring_markdown().strip() in readme

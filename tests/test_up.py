@@ -3,9 +3,9 @@
 Lockstep must reproduce ``handover simulate`` (the in-process loop) for the same scenario:
 the same messages carry the same float64 values in the same order, so the tolerance is
 1e-9 (float64 round trip through msgpack is exact; the margin only guards against
-summation-order noise), and the phase times must be equal. Real time on this 2-core VM
-is reported honestly: the test asserts completion and the internal-force bound of the
-lockstep runs, which the timing of a loaded machine may break (see the README).
+summation-order noise), and the phase times must be equal. Real time asserts completion
+and the paper's internal-force bound (4 N); its timing figures are a benchmark's business
+(see the README), not asserted here.
 """
 
 from __future__ import annotations
@@ -86,7 +86,5 @@ def test_realtime_handover_completes(realtime_run):
     assert got["max_abs_theta_rad"] < REALTIME_THETA_BOUND_RAD
 
 
-@pytest.mark.xfail(strict=False, reason="real time on this 2-core VM: the grasp-closing transient exceeded 4 N in "
-                   "about a third of the runs measured (1.8-4.8 N; lockstep and simulate: 1.6 N); see the README")
 def test_realtime_internal_force_within_the_papers_bound(realtime_run):
     assert realtime_run["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N

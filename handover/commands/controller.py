@@ -18,7 +18,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="compute period k when JointState(k) and the due tip estimates are in (deterministic)")
     p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
                    help="ask for SCHED_FIFO and freeze the gc (default on; degrades gracefully)")
-    p.add_argument("--spin-us", type=float, default=0.0, help="hybrid wait: spin this long before each deadline")
     p.add_argument("--joint-stale-ms", type=float, default=50.0, help="safe state beyond this joint-state age")
     p.add_argument("--tip-stale-ms", type=float, default=200.0, help="safe state beyond this tip-estimate age")
     p.add_argument("--record", default=None, metavar="FILE.npz",
@@ -30,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = ControllerServiceConfig(rig=args.rig, scenario=args.scenario, switching=args.switching,
                                   design=args.design, seed=args.seed, lockstep=args.lockstep,
-                                  realtime=args.realtime, spin_us=args.spin_us,
+                                  realtime=args.realtime,
                                   joint_stale_ms=args.joint_stale_ms, tip_stale_ms=args.tip_stale_ms,
                                   record_path=args.record)
     return run_service("controller", args, cfg, main)

@@ -8,15 +8,24 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
 (every 3rd tick and on every phase change) and :class:`~shared.messages.ControllerTiming`
 (batches of :data:`~shared.keys.TIMING_BATCH_TICKS` ticks). Never ground truth.
 
-* real time (default): a :class:`~shared.rt.DeadlineClock` on absolute 3 ms deadlines,
-  SCHED_FIFO when the kernel grants it (reported in the status), gc frozen after
-  start-up. Each tick takes the newest joint states (both of the same period ``k``),
-  the tip estimate if a new one arrived, the newest grip status, steps the controller
-  and publishes the torques. A tick whose joint states are not newer than the last
-  one's re-publishes the last torques (the estimator assumes one period per step).
-  Per tick the :class:`~shared.rt.TimingLog` records lateness (wake-up minus deadline),
-  compute time (wake-up to last publication), the age of the newest joint state and
-  tip estimate, and overruns. **Stale inputs**: joint states older than
+* real time (default): the plant's 1 kHz readings set the pace. Period ``k`` is
+  *released* when the first readings of period ``k`` (those of ``t_k``) of both arms
+  are in, as a fieldbus sync releases a drive controller: the loop thread wakes on
+  that release, takes the tip estimate if a new one arrived and the newest grip
+  status, steps the controller and publishes the torques at once. The plant paces
+  its steps on absolute deadlines, so the ticks cannot drift; each tick's absolute
+  deadline is when the next period's readings are due, the plant's send time of
+  period ``k``'s readings (``JointState.t_mono_ns``, the same host's monotonic clock on
+  this rig) plus 3 ms. A tick that ends after it is an overrun;
+  when the loop falls behind it computes only the newest released period and counts
+  the skipped ones. Waking on the data instead of on a timer of its own saves the
+  phase between the two clocks (up to a period) from every round trip; the
+  measurement is in the README. SCHED_FIFO when the kernel grants it (reported in
+  the status), gc frozen after start-up. Per tick the
+  :class:`~shared.rt.TimingLog` records lateness (wake-up minus release: the
+  scheduling delay of the loop thread), compute time (wake-up to last publication),
+  the age of the newest joint state (wake-up minus the plant's send time, same host)
+  and tip estimate, and overruns. **Stale inputs**: joint states older than
   ``joint_stale_ms`` (50 ms) or, once one has been seen, a tip estimate older than
   ``tip_stale_ms`` (200 ms) put the controller in its safe state: torques are no
   longer published (the plant's watchdog then holds the arms) and
@@ -62,7 +71,7 @@ from shared.messages import (
     TipEstimate,
     TorqueCommand,
 )
-from shared.rt import DeadlineClock, TimingLog, freeze_gc, shorten_gil_switch_interval, try_realtime
+from shared.rt import TimingLog, freeze_gc, shorten_gil_switch_interval, threads_to_fifo, try_realtime
 from shared.scenario import scenario as named_scenario
 from shared.service import Inbox, Presence, RejectCounter, declare_publisher
 
@@ -95,12 +104,8 @@ class ControllerServiceConfig:
     lockstep: bool = False
     realtime: bool = True
     rt_priority: int = 80
-    spin_us: float = 0.0
     tip_latency_s: float = 0.020
     joint_stale_ms: float = 50.0
-    phase_offset_ms: float = 0.5
-    """Real time: the loop wakes this long after the plant's joint states arrive (margin for the
-    plant's own jitter), so a tick computes on the newest period's readings."""
     tip_stale_ms: float = 200.0
     record_path: str | None = None
 
@@ -111,10 +116,6 @@ class ControllerServiceConfig:
             raise ConfigError(f"tip_latency_s must be >= 0, got {self.tip_latency_s}")
         if not (self.joint_stale_ms > 0.0 and self.tip_stale_ms > 0.0):
             raise ConfigError("joint_stale_ms and tip_stale_ms must be > 0")
-        if not 0.0 <= self.phase_offset_ms < 3.0:
-            raise ConfigError(f"phase_offset_ms must be in [0, 3), got {self.phase_offset_ms}")
-        if self.spin_us < 0.0:
-            raise ConfigError(f"spin_us must be >= 0, got {self.spin_us}")
 
     def controller_config(self) -> ControllerConfig:
         return ControllerConfig(switching=self.switching, design=self.design)
@@ -166,6 +167,30 @@ class _Record:
         tmp.replace(path)
 
 
+class _PeriodRelease:
+    """``on_message`` of both joint-state inboxes (Zenoh threads): when the first readings of a
+    new period ``k`` of both arms are in, ``(js_arm1, js_arm2, t_release_ns)`` goes to ``queue``
+    (one wake-up of the loop per period; the other 1 kHz samples only update ``latest``)."""
+
+    def __init__(self, queue_: queue.SimpleQueue) -> None:
+        self.queue = queue_
+        self._lock = threading.Lock()
+        self._first: list[JointState | None] = [None, None]
+        self._released = -1
+
+    def __call__(self, msg: JointState) -> None:
+        i = 0 if msg.arm == keys.ARMS[0] else 1
+        with self._lock:
+            first = self._first[i]
+            if first is not None and msg.k <= first.k:
+                return
+            self._first[i] = msg
+            other = self._first[1 - i]
+            if other is not None and other.k == msg.k and msg.k > self._released:
+                self._released = msg.k
+                self.queue.put((self._first[0], self._first[1], time.monotonic_ns()))
+
+
 class _ControllerNode:
     def __init__(self, session: zenoh.Session, cfg: ControllerServiceConfig) -> None:
         self.cfg = cfg
@@ -174,7 +199,10 @@ class _ControllerNode:
         self.tip_q: queue.SimpleQueue = queue.SimpleQueue()
         self.grip_q: queue.SimpleQueue = queue.SimpleQueue()
         lock = cfg.lockstep
-        self.js_inbox = [Inbox(JointState, self.rejects, self.js_q if lock else None) for _ in keys.ARMS]
+        self.release_q: queue.SimpleQueue = queue.SimpleQueue()
+        release = None if lock else _PeriodRelease(self.release_q)
+        self.js_inbox = [Inbox(JointState, self.rejects, self.js_q if lock else None, on_message=release)
+                         for _ in keys.ARMS]
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None)
         self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in keys.ARMS]
         self.plant_inbox = Inbox(PlantStatus, self.rejects)
@@ -201,7 +229,10 @@ class _ControllerNode:
         self.timing = TimingLog(capacity=int(RECORD_CAPACITY_S / keys.CONTROL_PERIOD_S))
         self.record = _Record(int(RECORD_CAPACITY_S / keys.CONTROL_PERIOD_S))
         self.record_written = False
-        self.clock: DeadlineClock | None = None
+        self.overruns = 0
+        """Real time: ticks that ended after their deadline (the next period's readings due)."""
+        self.skipped = 0
+        """Real time: released periods not computed because the loop was behind."""
         self.controller = None
         self.seq = {"tau": 0, "state": 0, "timing": 0, "grip": 0}
         self._last_phase = ""
@@ -269,8 +300,8 @@ class _ControllerNode:
             "phase_times": c.phase_times, "tip_updates": c.estimator.tip_updates, "fault": self.fault,
             "last_fault": self.last_fault, "safe_state_events": self.safe_state_events,
             "mode": "lockstep" if self.cfg.lockstep else "realtime", "ticks": self.ticks,
-            "overruns": self.clock.overruns if self.clock else 0,
-            "skipped": self.clock.skipped if self.clock else 0,
+            "overruns": self.overruns,
+            "skipped": self.skipped,
             "realtime": self.rt_report.summary() if self.rt_report else "not requested",
             "scenario": self.cfg.scenario, "switching": self.cfg.switching, "design": self.cfg.design,
             "seed": self.cfg.seed,
@@ -302,8 +333,8 @@ class _ControllerNode:
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             "tip_updates": c.estimator.tip_updates if c is not None else 0,
-            "overruns": self.clock.overruns if self.clock else 0,
-            "skipped_periods": self.clock.skipped if self.clock else 0,
+            "overruns": self.overruns,
+            "skipped_periods": self.skipped,
             "plant_watchdog": bool(self.plant_inbox.latest()[0].watchdog_engaged) if self.plant_inbox.latest()[0] else None,
             "realtime": self.rt_report.summary() if self.rt_report else "not requested",
             "gc_frozen_objects": self.gc_report.frozen_objects if self.gc_report else 0,
@@ -347,8 +378,11 @@ def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
             msg = _get(node.js_q, stop)
             if msg is None:
                 return 0
-            if msg.k >= k:
-                joint.setdefault(msg.k, [None, None])[keys.ARMS.index(msg.arm)] = msg
+            if msg.k >= k:  # the first reading of period k is that of t_k; the 1 kHz rest is skipped
+                slot = joint.setdefault(msg.k, [None, None])
+                i = keys.ARMS.index(msg.arm)
+                if slot[i] is None:
+                    slot[i] = msg
         js = joint.pop(k)
         t = js[0].t_sim_s
         if k % cam_every == 0:
@@ -410,36 +444,38 @@ def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
 def _run_realtime(node: _ControllerNode, stop: threading.Event) -> int:
     cfg = node.cfg
     c = node.controller
+    period_ns = int(round(keys.CONTROL_PERIOD_S * 1e9))
     q2 = np.zeros((2, rig.N_ARM_JOINTS))
     qd2 = np.zeros((2, rig.N_ARM_JOINTS))
     joint_stale_ns = int(cfg.joint_stale_ms * 1e6)
     tip_stale_ns = int(cfg.tip_stale_ms * 1e6)
+    poll_s = keys.CONTROL_PERIOD_S
     if cfg.realtime:
         node.gc_report = freeze_gc()
-    clock = DeadlineClock(keys.CONTROL_PERIOD_S, spin_us=cfg.spin_us)
-    node.clock = clock
-    clock.start()
     node.phase = "running"
-    last_t = -1.0
+    last_k = -1
     last_tip_seq = -1
     plant_running = False  # the plant re-publishes t_0 slowly until our first torques arrive
     k = 0
     t = 0.0
     out = None
+    release_q = node.release_q
     while not stop.is_set():
-        lateness_ns = clock.wait()
+        try:
+            item = release_q.get(timeout=poll_s)
+        except queue.Empty:
+            item = None
         wake_ns = time.monotonic_ns()
-        overran = clock.overruns
-        (js1, r1), (js2, r2) = node.js_inbox[0].latest(), node.js_inbox[1].latest()
+        while item is not None:  # behind: compute only the newest released period
+            try:
+                item = release_q.get_nowait()
+            except queue.Empty:
+                break
+        (js_a, r_a), (_, r_b) = node.js_inbox[0].latest(), node.js_inbox[1].latest()
+        joint_age_ns = wake_ns - min(r_a, r_b)  # the newest 1 kHz reading of the staler arm
         tip, r_tip = node.tip_inbox.latest()
-        joint_age_ns = wake_ns - min(r1, r2)
         tip_age_ns = wake_ns - r_tip if tip is not None else -1
-        if not plant_running and js1.k > 0 and js2.k == js1.k:
-            # Phase-lock the deadlines to the plant's: wake PHASE_OFFSET after each period's joint
-            # states arrive, not at a random phase of the period (which adds up to 3 ms of delay).
-            # Both clocks run on CLOCK_MONOTONIC with the same period, so the lock holds.
-            clock.start(max(r1, r2) + clock.period_ns + int(cfg.phase_offset_ms * 1e6))
-        plant_running = plant_running or js1.k > 0
+        plant_running = plant_running or js_a.k > 0
         if plant_running and joint_age_ns > joint_stale_ns:
             fault = f"joint state stale: {joint_age_ns * 1e-6:.1f} ms old (limit {cfg.joint_stale_ms:g} ms)"
         elif tip is not None and tip_age_ns > tip_stale_ns:
@@ -458,40 +494,46 @@ def _run_realtime(node: _ControllerNode, stop: threading.Event) -> int:
             log.warning("inputs fresh again, leaving the safe state (was: %s)", node.fault)
             node.fault = ""
             node.phase = DONE if out is not None and out.phase == DONE else "running"
-        if not node.fault:
-            if js1.k == js2.k and js1.t_sim_s > last_t:
-                k, t = js1.k, js1.t_sim_s
-                last_t = t
-                tip_t = tip_xy = None
-                if tip is not None and tip.seq != last_tip_seq:
-                    last_tip_seq = tip.seq
-                    if tip.found:
-                        tip_t, tip_xy = tip.t_capture_s, tip.p_W_tip_xy
-                for i, ib in enumerate(node.grip_inbox):
-                    node.grip_closed[i] = ib.latest()[0].closed
-                q2[0] = js1.q
-                q2[1] = js2.q
-                qd2[0] = js1.qd
-                qd2[1] = js2.qd
-                out = c.step(ControllerInputs(t, q2, qd2, (node.grip_closed[0], node.grip_closed[1]), tip_t, tip_xy))
-                if out.grip_request is not None:
-                    node.publish_grip(out.grip_request[0], out.grip_request[1], t)
-                node.publish_torques(k, t, out.tau)
-                node.k = k
-                node.ticks += 1
-                node.record.append(k, t, out, (node.grip_closed[0], node.grip_closed[1]))
-                if out.phase == DONE and node.phase != DONE:
-                    node.phase = DONE
-                    node.write_record()
-                    node.publish_state(k, t, out)
-                    log.info("real time: hand-over done at t=%.3f s (k=%d)", t, k)
-            elif out is not None:
-                node.publish_torques(k, t, out.tau)  # no new reading: hold the last command
-        compute_ns = time.monotonic_ns() - wake_ns
-        node.timing.record(clock.k, lateness_ns * 1e-3, compute_ns * 1e-3, joint_age_ns * 1e-6,
-                           tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0, clock.overruns > overran)
-        if out is not None:
-            node.telemetry(k, t, out)
+        if item is None or node.fault:
+            continue
+        js1, js2, r_ns = item
+        if js1.k <= last_k:
+            continue
+        if last_k >= 0:
+            node.skipped += js1.k - last_k - 1
+        k, t = js1.k, js1.t_sim_s
+        last_k = k
+        tip_t = tip_xy = None
+        if tip is not None and tip.seq != last_tip_seq:
+            last_tip_seq = tip.seq
+            if tip.found:
+                tip_t, tip_xy = tip.t_capture_s, tip.p_W_tip_xy
+        for i, ib in enumerate(node.grip_inbox):
+            node.grip_closed[i] = ib.latest()[0].closed
+        q2[0] = js1.q
+        q2[1] = js2.q
+        qd2[0] = js1.qd
+        qd2[1] = js2.qd
+        out = c.step(ControllerInputs(t, q2, qd2, (node.grip_closed[0], node.grip_closed[1]), tip_t, tip_xy))
+        if out.grip_request is not None:
+            node.publish_grip(out.grip_request[0], out.grip_request[1], t)
+        node.publish_torques(k, t, out.tau)
+        end_ns = time.monotonic_ns()
+        overran = end_ns > js1.t_mono_ns + period_ns
+        node.overruns += overran
+        node.k = k
+        node.ticks += 1
+        # joint age from the plant's send time of the released readings (same host's monotonic clock)
+        node.timing.record(k, (wake_ns - r_ns) * 1e-3, (end_ns - wake_ns) * 1e-3,
+                           (wake_ns - js1.t_mono_ns) * 1e-6, tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0,
+                           overran)
+        node.record.append(k, t, out, (node.grip_closed[0], node.grip_closed[1]))
+        if out.phase == DONE and node.phase != DONE:
+            node.phase = DONE
+            node.write_record()
+            node.publish_state(k, t, out)
+            log.info("real time: hand-over done at t=%.3f s (k=%d)", t, k)
+        node.telemetry(k, t, out)
     return 0
 
 
@@ -510,6 +552,9 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
                 node.build(np.array([first[0].q, first[1].q]))
                 if cfg.realtime:
                     node.rt_report = try_realtime(cfg.rt_priority)
+                    if node.rt_report.fifo_granted:
+                        log.info("Zenoh threads to SCHED_FIFO %d: %d changed, %d refused", cfg.rt_priority,
+                                 *threads_to_fifo(cfg.rt_priority))
                     shorten_gil_switch_interval()
                     log.info("scheduling: %s", node.rt_report.summary())
                 code = _run_lockstep(node, stop) if cfg.lockstep else _run_realtime(node, stop)

@@ -14,6 +14,7 @@ handle's grasp point.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import mujoco
@@ -32,8 +33,9 @@ class PlantConfig:
     ``encoder_resolution_rad``: joint-side quantum (6,) of every arm's encoders; ``None``
     takes the Puma 560's (2 pi / (1000 counts x |gear ratio|), 0.6e-4 to 1.2e-4 rad).
     ``quantise_encoders``: round the reported angles to that quantum.
-    ``velocity_mode``: ``"difference"`` (reported ``qd`` = difference of successive
-    quantised readings over the step duration, as a real drive computes it) or
+    ``velocity_mode``: ``"difference"`` (reported ``qd`` = difference of quantised
+    readings over the drive's velocity window ``velocity_window_s``, as a real drive
+    computes it) or
     ``"true_noisy"`` (simulator velocity plus white noise of ``velocity_noise_std_radps``).
     ``initial_grip``: which arms hold the base after :meth:`Plant.reset`.
     """
@@ -43,6 +45,12 @@ class PlantConfig:
     quantise_encoders: bool = True
     velocity_mode: str = "difference"
     velocity_noise_std_radps: float = 0.0
+    velocity_window_s: float = 0.003
+    """Difference velocity: ``qd = (q(t) - q(t - window)) / window`` over the readings returned so
+    far (the oldest one until the window is filled). 3 ms, the control period: a plant stepped
+    1 ms at a time (the service's 1 kHz readings) reports at each period start exactly what a
+    plant stepped 3 ms at a time (the in-process loop) reports, and quantisation noise stays
+    ``resolution / window`` instead of tripling at 1 ms."""
     grip_tolerance_m: float = 0.010
     grip_tolerance_rad: float = 0.10
     initial_grip: tuple[bool, bool] = (True, False)
@@ -64,6 +72,8 @@ class PlantConfig:
             res = np.asarray(self.encoder_resolution_rad, dtype=float)
             if res.shape != (rig.N_ARM_JOINTS,) or not np.all(np.isfinite(res)) or np.any(res <= 0):
                 raise ConfigError(f"encoder_resolution_rad must be 6 positive numbers, got {self.encoder_resolution_rad!r}")
+        if not (self.velocity_window_s > 0.0):
+            raise ConfigError(f"velocity_window_s must be > 0, got {self.velocity_window_s!r}")
         if not (self.velocity_noise_std_radps >= 0.0):
             raise ConfigError(f"velocity_noise_std_radps must be >= 0, got {self.velocity_noise_std_radps!r}")
         if not (self.grip_close_time_s >= 0.0 and self.grip_soft_timeconst_s > 0.0):
@@ -191,7 +201,7 @@ class Plant:
         self._closing_left_s = np.zeros(2)  # remaining closing time of each hand
         self._res = config.resolution_rad()
         self._rng = np.random.default_rng(config.seed)
-        self._q_prev = [np.zeros(rig.N_ARM_JOINTS) for _ in rig.ARMS]
+        self._history: deque = deque()  # (t_s, (q_arm1, q_arm2)) of the readings within the velocity window
         self._tau_applied = np.zeros((2, rig.N_ARM_JOINTS))
         self.reset(config.seed)
 
@@ -231,9 +241,10 @@ class Plant:
                     raise ConfigError(f"initial grip of arm {arm} refused: {result.reason}")
         mujoco.mj_forward(m, d)
         self._tau_applied[:] = 0.0
-        for k in range(2):
-            self._q_prev[k] = self._quantise(d.qpos[self._qadr[k]])
-        return tuple(JointState(float(d.time), _readonly(self._q_prev[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2))
+        q0 = tuple(self._quantise(d.qpos[self._qadr[k]]) for k in range(2))
+        self._history.clear()
+        self._history.append((float(d.time), q0))
+        return tuple(JointState(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2))
 
     def _quantise(self, q: np.ndarray) -> np.ndarray:
         if not self._config.quantise_encoders:
@@ -267,15 +278,21 @@ class Plant:
                 mujoco.mj_step(m, d)
         else:
             mujoco.mj_step(m, d, nstep=n_sub)
+        t = float(d.time)
+        q_meas = tuple(self._quantise(d.qpos[self._qadr[k]]) for k in range(2))
+        hist = self._history
+        window = self._config.velocity_window_s
+        while len(hist) > 1 and hist[1][0] <= t - window + 1e-9:
+            hist.popleft()  # keep the newest reading at least one window old (or the oldest one)
+        t_then, q_then = hist[0]
         states = []
         for k in range(2):
-            q_meas = self._quantise(d.qpos[self._qadr[k]])
             if self._config.velocity_mode == "difference":
-                qd_meas = (q_meas - self._q_prev[k]) / duration_s
+                qd_meas = (q_meas[k] - q_then[k]) / (t - t_then)
             else:
                 qd_meas = d.qvel[self._dadr[k]] + self._config.velocity_noise_std_radps * self._rng.standard_normal(rig.N_ARM_JOINTS)
-            self._q_prev[k] = q_meas
-            states.append(JointState(float(d.time), _readonly(q_meas), _readonly(qd_meas)))
+            states.append(JointState(t, _readonly(q_meas[k]), _readonly(qd_meas)))
+        hist.append((t, q_meas))
         return states[0], states[1]
 
     def _advance_closing(self, dt: float) -> None:

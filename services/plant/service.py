@@ -8,16 +8,30 @@ and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It liste
 for :class:`~shared.messages.TorqueCommand` (zero-order hold of the latest per arm)
 and :class:`~shared.messages.GripCommand`.
 
-Two pacing modes, one order of operations per control period ``k`` (``T`` = 3 ms,
-three 1 ms physics steps), the same as :func:`handover.sim.run`:
+The physics runs in 1 ms steps (:data:`~shared.keys.PHYSICS_STEP_S`) and every step's
+encoder reading is published (1 kHz, tagged with its control period ``k``; the first
+sample of period ``k`` is at its start ``t_k``). The torques are held over a step
+(zero-order hold) and change only as a *pair*: both arms' commands of one period ``k``
+are switched in together once both have arrived, so the two hands never act on
+commands from different controller ticks. Per period ``k`` (``T`` = 3 ms) the order of
+operations is the one of :func:`handover.sim.run`:
 
 1. the encoder readings of ``t_k`` are published (and, in a camera period, the scene);
 2. grip commands that arrived are executed and answered;
-3. the ground truth of ``t_k`` is published;
-4. the physics advances ``T`` under the torques.
+3. the ground truth of ``t_k`` is published (after the control path);
+4. the physics advances ``T`` in three steps, publishing the readings of ``t_k + 1 ms``
+   and ``t_k + 2 ms`` on the way.
 
-* real time (default): a :class:`~shared.rt.DeadlineClock` paces the periods to the
-  wall clock; the latest command of each arm is applied. The clock starts when the
+* real time (default): a :class:`~shared.rt.DeadlineClock` paces the 1 ms steps to the
+  wall clock; at each step the newest complete command pair is applied. A step's
+  physics is computed at its start, so the pair of period ``k`` takes effect from the
+  first step after it arrives (~1.5 ms after the readings of ``t_k`` left, see
+  ``joint_to_torque_rtt_us`` of ``handover up``): in real time the readings reach the
+  torques with a transport and compute delay, as on hardware. A wake-up later than a
+  step (the VM's host stalls, up to ~40 ms) is not caught up with a burst of steps,
+  which measured here overloaded the controller into a spiral: the physics steps once
+  per wake-up and sim time slips behind the wall clock (``slipped_steps`` in the status).
+  The clock starts when the
   first torque commands of both arms are in (until then the readings of ``t_0`` are
   re-published every :data:`WAIT_REPUBLISH_S`), so the pendulum does not fall while
   the controller starts. **Watchdog**: when an arm's newest torque command is older
@@ -30,8 +44,9 @@ three 1 ms physics steps), the same as :func:`handover.sim.run`:
 * lockstep (``--lockstep``): period ``k`` advances only when ``TorqueCommand(k)`` of both
   arms has arrived; grip commands decided at period ``k`` arrive (and are answered)
   before those torques, so they are executed before the plant steps period ``k``.
-  The scene is published every camera period (``k % cam_every == 0``, the 60 Hz
-  camera of the wiring table over the 3 ms period, as in the in-process loop). The
+  The pair of period ``k`` is applied over all three steps of period ``k``, as in the
+  in-process loop. The scene is published every camera period (``k % cam_every == 0``,
+  the 60 Hz camera of the wiring table over the 3 ms period, as in the in-process loop). The
   first period starts once the controller's and vision's subscribers are matched
   (and the harness's ground-truth subscriber with ``await_harness``), so nothing
   of period 0 is lost. No watchdog: without commands the physics does not advance.
@@ -61,14 +76,17 @@ from shared.messages import (
     SceneState,
     TorqueCommand,
 )
-from shared.rt import DeadlineClock, freeze_gc, shorten_gil_switch_interval, try_realtime
+from shared.rt import DeadlineClock, freeze_gc, shorten_gil_switch_interval, threads_to_fifo, try_realtime
 from shared.scenario import scenario as named_scenario
 from shared.service import Inbox, Presence, RejectCounter, declare_publisher
 
 log = logging.getLogger("handover.plant")
 
 PERIOD_S = keys.CONTROL_PERIOD_S
-"""Control period (s): the plant advances this much per loop turn (3 physics steps)."""
+"""Control period (s): 3 physics steps; commands and ground truth are per period."""
+STEP_S = keys.PHYSICS_STEP_S
+"""Physics step (s): the real-time loop's period and the joint states' sample period."""
+STEPS = keys.STEPS_PER_PERIOD
 
 CAMERA_PERIOD_S = 1.0 / keys.row("camera_frame").rate_hz
 """Camera frame period (s) of the wiring table; lockstep publishes the scene at this rate."""
@@ -131,8 +149,13 @@ class _PlantNode:
         self.plant = Plant(PlantConfig(rig_params=rig.DEFAULT_RIG, seed=cfg.seed,
                                        p_W_base_offset_m=sc.p_W_offset_start_m,
                                        initial_theta_rad=cfg.initial_theta_rad))
+        if abs(self.plant.model.opt.timestep - STEP_S) > 1e-12:
+            raise ConfigError(f"the rig's physics timestep is {self.plant.model.opt.timestep} s; the plant service "
+                              f"publishes a reading per step and needs {STEP_S} s (shared.keys.PHYSICS_STEP_S)")
         self.states = self.plant.reset(cfg.seed)  # the in-process loop resets once more, so do we
         self.cam_every = max(1, round(CAMERA_PERIOD_S / PERIOD_S))
+        self.n = 0
+        """Physics steps taken; the current sample's period is ``k = n // STEPS``."""
         self.k = 0
         self.phase = "waiting"
         self.watchdog_engaged = False
@@ -143,6 +166,8 @@ class _PlantNode:
         """Largest |q - q_hold| per arm (rad) since the watchdog last engaged."""
         self.rt_report = None
         self.overruns = 0
+        self.slipped_steps = 0
+        """Real time: physics steps the wall clock asked for but a stall made the plant skip."""
         self.grip_requests = 0
         self.last_request_id = [-1, -1]
         self.last_grip = [(True, ""), (True, "")]
@@ -183,8 +208,15 @@ class _PlantNode:
 
     # ----- publication --------------------------------------------------------------------------
 
+    def advance(self, tau1: np.ndarray, tau2: np.ndarray) -> None:
+        """One physics step under the pair (tau1, tau2), then its readings out."""
+        self.states = self.plant.step(tau1, tau2, STEP_S)
+        self.n += 1
+        self.k = self.n // STEPS
+        self.publish_joint_states()
+
     def publish_joint_states(self) -> None:
-        if self.k < self.js_pub_ns.shape[0]:
+        if self.n % STEPS == 0 and self.k < self.js_pub_ns.shape[0]:
             self.js_pub_ns[self.k] = time.monotonic_ns()
         for i, (arm, s) in enumerate(zip(keys.ARMS, self.states)):
             msg = JointState(seq=self.seq["js"], t_sim_s=s.t_s, arm=arm, k=self.k, q=s.q, qd=s.qd)
@@ -291,7 +323,7 @@ class _PlantNode:
             "t_sim_s": float(self.plant.data.time),
             "scenario": self.cfg.scenario,
             "seed": self.cfg.seed,
-            "rates_hz": {"joint_state": 1.0 / PERIOD_S, "scene_state": (1.0 / CAMERA_PERIOD_S if self.cfg.lockstep
+            "rates_hz": {"joint_state": 1.0 / STEP_S, "scene_state": (1.0 / CAMERA_PERIOD_S if self.cfg.lockstep
                                                                        else 1.0 / SCENE_PERIOD_S),
                          "ground_truth": 1.0 / PERIOD_S},
             "published": dict(self.counts),
@@ -307,6 +339,7 @@ class _PlantNode:
             "hold_drift_rad": self.hold_drift_rad.tolist(),
             "fault": self.watchdog_reason,
             "overruns": self.overruns,
+            "slipped_steps": self.slipped_steps,
             "realtime": self.rt_report.summary() if self.rt_report is not None else "not requested",
         }
 
@@ -372,8 +405,12 @@ def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
             elif msg.k > node.k:
                 log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
         node.publish_ground_truth()
-        node.states = node.plant.step(tau[0], tau[1], PERIOD_S)
-        node.k += 1
+        for sub in range(STEPS):
+            node.states = node.plant.step(tau[0], tau[1], STEP_S)
+            node.n += 1
+            node.k = node.n // STEPS
+            if sub < STEPS - 1:  # the period's last reading is the next period's first: published above
+                node.publish_joint_states()
         node.heartbeats(time.monotonic())
     return 0
 
@@ -399,12 +436,15 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     node.phase = "running"
     log.info("real time: torque commands of both arms in, physics starts")
     watchdog_ns = int(cfg.watchdog_s * 1e9)
-    clock = DeadlineClock(PERIOD_S)
+    clock = DeadlineClock(STEP_S)
     clock.start()
     t_next_scene = 0.0
+    pair = (cmds := [inbox.latest()[0] for inbox in node.torque_inbox])[0].tau, cmds[1].tau
+    k_pair = -1
     while not stop.is_set():
         clock.wait()
         node.overruns = clock.overruns
+        node.slipped_steps = clock.skipped  # no catch-up burst after a stall: sim time slips instead
         while True:
             try:
                 msg = node.q.get_nowait()
@@ -412,27 +452,27 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
                 break
             node.execute_grip(msg)
         now_ns = time.monotonic_ns()
-        cmds = [inbox.latest() for inbox in node.torque_inbox]
-        stale = [arm for arm, (_, t_recv) in zip(keys.ARMS, cmds) if now_ns - t_recv > watchdog_ns]
+        (c1, r1), (c2, r2) = node.torque_inbox[0].latest(), node.torque_inbox[1].latest()
+        stale = [arm for arm, t_recv in zip(keys.ARMS, (r1, r2)) if now_ns - t_recv > watchdog_ns]
         if stale and not node.watchdog_engaged:
             node.engage_watchdog(f"no torque command from {', '.join(stale)} for more than "
                                  f"{cfg.watchdog_s * 1e3:.0f} ms")
         elif not stale and node.watchdog_engaged:
             node.release_watchdog()
-        if node.watchdog_engaged:
-            tau1, tau2 = node.hold_torques()
-        else:
-            tau1, tau2 = cmds[0][0].tau, cmds[1][0].tau
+        if c1.k == c2.k and c1.k != k_pair:
+            # a complete pair of a new period: both hands switch to it together
+            pair, k_pair = (c1.tau, c2.tau), c1.k
             node.counts["torque_cmd"] += 1
-            k_cmd = cmds[0][0].k
-            if k_cmd == cmds[1][0].k and 0 <= k_cmd < node.rtt_us.shape[0] and np.isnan(node.rtt_us[k_cmd]):
-                node.rtt_us[k_cmd] = (max(cmds[0][1], cmds[1][1]) - node.js_pub_ns[k_cmd]) * 1e-3
-        node.states = node.plant.step(tau1, tau2, PERIOD_S)
-        node.k += 1
-        node.publish_joint_states()
-        # Evaluation after the control path: the ground truth's forward pass and the weld forces
-        # (~1 ms here) must not delay the joint states the controller waits for.
-        node.publish_ground_truth()
+            if 0 <= k_pair < node.rtt_us.shape[0] and node.js_pub_ns[k_pair] > 0:
+                node.rtt_us[k_pair] = (max(r1, r2) - node.js_pub_ns[k_pair]) * 1e-3
+        if node.watchdog_engaged:
+            node.advance(*node.hold_torques())
+        else:
+            node.advance(*pair)
+        if node.n % STEPS == 0:
+            # Evaluation after the control path: the ground truth's forward pass and the weld forces
+            # must not delay the joint states the controller waits for.
+            node.publish_ground_truth()
         if node.plant.data.time >= t_next_scene - 1e-9:
             node.publish_scene()
             t_next_scene += SCENE_PERIOD_S
@@ -449,6 +489,9 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
         try:
             if cfg.realtime:
                 node.rt_report = try_realtime(cfg.rt_priority)
+                if node.rt_report.fifo_granted:
+                    log.info("Zenoh threads to SCHED_FIFO %d: %d changed, %d refused", cfg.rt_priority,
+                             *threads_to_fifo(cfg.rt_priority))
                 shorten_gil_switch_interval()
                 freeze_gc()
                 log.info("scheduling: %s", node.rt_report.summary())
@@ -459,5 +502,6 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
             presence.undeclare()
             node.undeclare()
             node.write_eval_record()
-    log.info("plant stopped at k=%d, t=%.3f s", node.k, node.plant.data.time)
+    log.info("plant stopped at k=%d, t=%.3f s (%d steps slipped behind the wall clock)", node.k,
+             node.plant.data.time, node.slipped_steps)
     return code
