@@ -171,7 +171,10 @@ class _PlantNode:
         self.grip_requests = 0
         self.last_request_id = [-1, -1]
         self.last_grip = [(True, ""), (True, "")]
-        self.counts = {"joint_state": 0, "scene_state": 0, "ground_truth": 0, "torque_cmd": 0, "grip_cmd": 0}
+        self.counts = {"joint_state": 0, "scene_state": 0, "ground_truth": 0}
+        """Messages published, per key."""
+        self.pairs_applied = 0
+        """Torque command pairs (both arms, one period) switched in."""
         self.rejects = RejectCounter(log)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.torque_inbox = [Inbox(TorqueCommand, self.rejects, self.q if cfg.lockstep else None) for _ in keys.ARMS]
@@ -329,6 +332,7 @@ class _PlantNode:
             "published": dict(self.counts),
             "received": {"torque_cmd": sum(i.received for i in self.torque_inbox),
                          "grip_cmd": self.grip_inbox.received},
+            "torque_pairs_applied": self.pairs_applied,
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             "grip_closed": list(gs),
@@ -401,7 +405,7 @@ def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
                 node.execute_grip(msg)
             elif msg.k == node.k:
                 tau[keys.ARMS.index(msg.arm)] = msg.tau
-                node.counts["torque_cmd"] += 1
+                node.pairs_applied += 1
             elif msg.k > node.k:
                 log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
         node.publish_ground_truth()
@@ -462,7 +466,7 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
         if c1.k == c2.k and c1.k != k_pair:
             # a complete pair of a new period: both hands switch to it together
             pair, k_pair = (c1.tau, c2.tau), c1.k
-            node.counts["torque_cmd"] += 1
+            node.pairs_applied += 1
             if 0 <= k_pair < node.rtt_us.shape[0] and node.js_pub_ns[k_pair] > 0:
                 node.rtt_us[k_pair] = (max(r1, r2) - node.js_pub_ns[k_pair]) * 1e-3
         if node.watchdog_engaged:
