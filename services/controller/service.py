@@ -167,10 +167,12 @@ class _Record:
         tmp.replace(path)
 
 
-class _PeriodRelease:
+class PeriodRelease:
     """``on_message`` of both joint-state inboxes (Zenoh threads): when the first readings of a
     new period ``k`` of both arms are in, ``(js_arm1, js_arm2, t_release_ns)`` goes to ``queue``
-    (one wake-up of the loop per period; the other 1 kHz samples only update ``latest``)."""
+    (one wake-up of the loop per period; the other 1 kHz samples only update ``latest``). A period
+    whose first reading of one arm arrives after the other arm's reading of a later period (a stall
+    of a whole period) is not released: the loop would compute only the newest period anyway."""
 
     def __init__(self, queue_: queue.SimpleQueue) -> None:
         self.queue = queue_
@@ -200,7 +202,7 @@ class _ControllerNode:
         self.grip_q: queue.SimpleQueue = queue.SimpleQueue()
         lock = cfg.lockstep
         self.release_q: queue.SimpleQueue = queue.SimpleQueue()
-        release = None if lock else _PeriodRelease(self.release_q)
+        release = None if lock else PeriodRelease(self.release_q)
         self.js_inbox = [Inbox(JointState, self.rejects, self.js_q if lock else None, on_message=release)
                          for _ in keys.ARMS]
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None)

@@ -139,6 +139,28 @@ class PlantServiceConfig:
             raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
 
 
+class TorquePair:
+    """The torques the real-time plant holds: both arms' commands of one control period.
+
+    ``offer(cmd_arm1, cmd_arm2)`` switches to the two newest commands only when they are of
+    the same period and that period is newer than the held one (True when it switched), so
+    the hands never act on commands of different controller ticks, e.g. when arm 1's
+    command of period ``k`` has arrived and arm 2's is still on the way.
+    """
+
+    def __init__(self, cmd_arm1: TorqueCommand, cmd_arm2: TorqueCommand) -> None:
+        self.tau = (cmd_arm1.tau, cmd_arm2.tau)
+        self.k = -1
+        """The held pair's period (-1: the start-up pair, whatever its periods)."""
+
+    def offer(self, cmd_arm1: TorqueCommand, cmd_arm2: TorqueCommand) -> bool:
+        if cmd_arm1.k != cmd_arm2.k or cmd_arm1.k <= self.k:
+            return False
+        self.tau = (cmd_arm1.tau, cmd_arm2.tau)
+        self.k = cmd_arm1.k
+        return True
+
+
 class _PlantNode:
     """State shared by the loop and the status callback (the loop writes, the callback reads)."""
 
@@ -443,8 +465,7 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     clock = DeadlineClock(STEP_S)
     clock.start()
     t_next_scene = 0.0
-    pair = (cmds := [inbox.latest()[0] for inbox in node.torque_inbox])[0].tau, cmds[1].tau
-    k_pair = -1
+    pair = TorquePair(node.torque_inbox[0].latest()[0], node.torque_inbox[1].latest()[0])
     while not stop.is_set():
         clock.wait()
         node.overruns = clock.overruns
@@ -463,16 +484,14 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
                                  f"{cfg.watchdog_s * 1e3:.0f} ms")
         elif not stale and node.watchdog_engaged:
             node.release_watchdog()
-        if c1.k == c2.k and c1.k != k_pair:
-            # a complete pair of a new period: both hands switch to it together
-            pair, k_pair = (c1.tau, c2.tau), c1.k
+        if pair.offer(c1, c2):
             node.pairs_applied += 1
-            if 0 <= k_pair < node.rtt_us.shape[0] and node.js_pub_ns[k_pair] > 0:
-                node.rtt_us[k_pair] = (max(r1, r2) - node.js_pub_ns[k_pair]) * 1e-3
+            if 0 <= pair.k < node.rtt_us.shape[0] and node.js_pub_ns[pair.k] > 0:
+                node.rtt_us[pair.k] = (max(r1, r2) - node.js_pub_ns[pair.k]) * 1e-3
         if node.watchdog_engaged:
             node.advance(*node.hold_torques())
         else:
-            node.advance(*pair)
+            node.advance(*pair.tau)
         if node.n % STEPS == 0:
             # Evaluation after the control path: the ground truth's forward pass and the weld forces
             # must not delay the joint states the controller waits for.
