@@ -5,8 +5,8 @@ arm's encoder reading (:class:`~shared.messages.JointState`), the grippers' stat
 (:class:`~shared.messages.GripStatus`, request id echoed), the scene for the camera
 (:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus`)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
-for :class:`~shared.messages.TorqueCommand` (zero-order hold of the latest per arm)
-and :class:`~shared.messages.GripCommand`.
+for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
+arms, :class:`TorquePair`) and :class:`~shared.messages.GripCommand`.
 
 The physics runs in 1 ms steps (:data:`~shared.keys.PHYSICS_STEP_S`) and every step's
 encoder reading is published (1 kHz, tagged with its control period ``k``; the first
@@ -28,9 +28,11 @@ operations is the one of :func:`handover.sim.run`:
   first step after it arrives (~1.5 ms after the readings of ``t_k`` left, see
   ``joint_to_torque_rtt_us`` of ``handover up``): in real time the readings reach the
   torques with a transport and compute delay, as on hardware. A wake-up later than a
-  step (the VM's host stalls, up to ~40 ms) is not caught up with a burst of steps,
-  which measured here overloaded the controller into a spiral: the physics steps once
-  per wake-up and sim time slips behind the wall clock (``slipped_steps`` in the status).
+  step (the VM's host stalls, up to ~40 ms) is not caught up: the physics steps once per
+  wake-up and sim time slips behind the wall clock (``slipped_steps`` in the status).
+  Catching up (up to 50 steps in a burst) was tried and both runs measured failed: a
+  burst runs tens of ms of physics under one held torque pair, open loop, while a slip
+  only pauses the world.
   The clock starts when the
   first torque commands of both arms are in (until then the readings of ``t_0`` are
   re-published every :data:`WAIT_REPUBLISH_S`), so the pendulum does not fall while
@@ -427,9 +429,9 @@ def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
                 node.execute_grip(msg)
             elif msg.k == node.k:
                 tau[keys.ARMS.index(msg.arm)] = msg.tau
-                node.pairs_applied += 1
             elif msg.k > node.k:
                 log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
+        node.pairs_applied += 1
         node.publish_ground_truth()
         for sub in range(STEPS):
             node.states = node.plant.step(tau[0], tau[1], STEP_S)
@@ -486,7 +488,8 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
             node.release_watchdog()
         if pair.offer(c1, c2):
             node.pairs_applied += 1
-            if 0 <= pair.k < node.rtt_us.shape[0] and node.js_pub_ns[pair.k] > 0:
+            # period 0's readings are re-published while the plant waits: no round trip to time
+            if 0 < pair.k < node.rtt_us.shape[0] and node.js_pub_ns[pair.k] > 0:
                 node.rtt_us[pair.k] = (max(r1, r2) - node.js_pub_ns[pair.k]) * 1e-3
         if node.watchdog_engaged:
             node.advance(*node.hold_torques())
