@@ -46,7 +46,7 @@ if str(ROOT) not in sys.path:
 
 from shared import messages as m  # noqa: E402
 from shared import rt  # noqa: E402
-from shared.keys import CONTROL_PERIOD_S  # noqa: E402
+from shared.keys import CONTROL_PERIOD_S, STEPS_PER_PERIOD  # noqa: E402
 
 RT_PRIORITY = 80
 """SCHED_FIFO priority of the controller loop (baselines: 80, pinned)."""
@@ -227,7 +227,7 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
 
     need = int(args.duration_s / CONTROL_PERIOD_S)
     lateness, compute, rtt, overhead = [], [], [], []
-    runs, misses, completed = 0, 0, 0
+    runs, misses, completed, slipped = 0, 0, 0, 0
     with tempfile.TemporaryDirectory(prefix="bench-rig-") as tmp:
         while sum(a.size for a in lateness) < need:
             out = Path(tmp) / f"run{runs}"
@@ -235,6 +235,7 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
             runs += 1
             completed += bool(summary.get("completed"))
             misses += int(summary.get("deadline_misses", 0))
+            slipped += int(summary.get("plant_slipped_steps") or 0)
             with np.load(out / "controller_record.npz") as f:
                 run = f["timing_tick"] > 0  # period 0 is released while the plant waits for it (start-up)
                 ticks_k = f["timing_tick"][run]
@@ -257,6 +258,8 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
         "ticks": ticks,
         "deadline_misses": misses,
         "misses_per_10k_ticks": 1e4 * misses / max(ticks, 1),
+        "plant_slipped_steps": slipped,
+        "plant_slipped_fraction": slipped / max(slipped + ticks * STEPS_PER_PERIOD, 1),
         "lateness_us": rt.percentiles(lat).as_dict(),
         "compute_us": rt.percentiles(np.concatenate(compute)).as_dict(),
         "rtt_us": rt.percentiles(np.concatenate(rtt)).as_dict(),
@@ -272,6 +275,8 @@ def print_rig(res: dict[str, Any]) -> None:
         r = res[name]
         print(f"{name:22} {r['p50']:8.1f} {r['p99']:8.1f} {r['p99.9']:8.1f} {r['max']:8.1f}")
     print(f"deadline misses: {res['deadline_misses']} ({res['misses_per_10k_ticks']:.2f} per 10,000 ticks)")
+    print(f"plant steps slipped behind the wall clock: {res['plant_slipped_steps']} "
+          f"({100 * res['plant_slipped_fraction']:.1f} % of its 1 ms steps)")
 
 
 def compare(results: dict[str, Any]) -> dict[str, Any]:
