@@ -45,9 +45,6 @@ PHYSICS_STEP_S = 0.001
 STEPS_PER_PERIOD = round(CONTROL_PERIOD_S / PHYSICS_STEP_S)
 """Physics steps (encoder samples) per control period: 3."""
 
-PHYSICS_DT_S = 0.001
-"""Plant integration step; joint states are published once per step (a 1 kHz encoder)."""
-
 TIMING_BATCH_TICKS = 30
 """Controller ticks per :class:`~shared.messages.ControllerTiming` batch (one message per 90 ms)."""
 
