@@ -1,9 +1,11 @@
 """Real-time loop support: scheduling requests that degrade gracefully, gc freezing, an absolute
 deadline clock and a preallocated per-tick timing log.
 
-The 3 ms loop (paper §4.3, "every 3 msec") sleeps to absolute monotonic deadlines
-``deadline_k = t0 + k * period`` so it never drifts (a relative ``sleep(period)``
-drifts by the work time plus the wake-up cost, measured 8% on this machine). When
+The periodic loops (the plant's 1 ms physics steps, which set the pace of the 3 ms
+control periods of paper §4.3; the camera's 60 Hz; the benchmark's bare loop) sleep to
+absolute monotonic deadlines ``deadline_k = t0 + k * period`` so they never drift (a
+relative ``sleep(period)`` drifts by the work time plus the wake-up cost, measured 8%
+on this machine). When
 a tick's work overruns the next deadline, the clock skips to the first deadline
 still in the future and counts the skipped periods instead of running a burst of
 late ticks.
