@@ -56,6 +56,25 @@ def test_release_once_per_period_on_the_first_readings_of_both_arms():
     assert _drain(q) == []
 
 
+def test_a_period_index_going_back_is_reported_as_a_plant_restart():
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    release = PeriodRelease(q)
+    arm1, arm2 = keys.ARMS
+    for step in range(30):
+        release(_js(arm1, step))
+        release(_js(arm2, step))
+    assert release.restarted == "" and len(_drain(q)) == 10
+    release(_js(arm1, 0))  # a new plant re-publishing its t_0 while it waits for torques
+    assert "plant restarted" in release.restarted and "from 9 to 0" in release.restarted
+    assert "restart the controller" in release.restarted
+    release(_js(arm2, 0))
+    for step in range(1, 9):
+        release(_js(arm1, step))
+        release(_js(arm2, step))
+    assert _drain(q) == []  # nothing of the new run is released to the old controller
+    assert "from 9 to 0" in release.restarted  # the first report stays
+
+
 def test_interleaved_arms_release_every_period_exactly_once():
     q: queue.SimpleQueue = queue.SimpleQueue()
     release = PeriodRelease(q)

@@ -30,7 +30,10 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
   ``tip_stale_ms`` (200 ms) put the controller in its safe state: torques are no
   longer published (the plant's watchdog then holds the arms) and
   ``ControllerState.fault`` and the status say why; when fresh inputs return, the
-  controller resumes (``safe_state_events`` counts the episodes).
+  controller resumes (``safe_state_events`` counts the episodes). A plant restarted
+  under a running controller (a period index that goes back) is a safe state for good,
+  with a fault that says to restart the controller: its estimator and hand-over
+  sequence belong to the old run.
 * lockstep (``--lockstep``): period ``k`` is computed when ``JointState(k)`` of both
   arms is in and every tip estimate due by ``t_k`` (captured at a camera period
   ``t_j``, ``k - j`` a multiple of ``cam_every``, with ``t_j + tip_latency_s <= t_k``)
@@ -179,11 +182,16 @@ class PeriodRelease:
         self._lock = threading.Lock()
         self._first: list[JointState | None] = [None, None]
         self._released = -1
+        self.restarted: str = ""
+        """Set (for good) when an arm's period index goes back: the plant was restarted under us."""
 
     def __call__(self, msg: JointState) -> None:
         i = 0 if msg.arm == keys.ARMS[0] else 1
         with self._lock:
             first = self._first[i]
+            if first is not None and msg.k < first.k and not self.restarted:
+                self.restarted = (f"plant restarted: {msg.arm}'s period index went back from {first.k} to "
+                                  f"{msg.k}; restart the controller")
             if first is not None and msg.k <= first.k:
                 return
             self._first[i] = msg
@@ -202,7 +210,8 @@ class _ControllerNode:
         self.grip_q: queue.SimpleQueue = queue.SimpleQueue()
         lock = cfg.lockstep
         self.release_q: queue.SimpleQueue = queue.SimpleQueue()
-        release = None if lock else PeriodRelease(self.release_q)
+        self.release = None if lock else PeriodRelease(self.release_q)
+        release = self.release
         self.js_inbox = [Inbox(JointState, self.rejects, self.js_q if lock else None, on_message=release)
                          for _ in keys.ARMS]
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None)
@@ -478,7 +487,9 @@ def _run_realtime(node: _ControllerNode, stop: threading.Event) -> int:
         tip, r_tip = node.tip_inbox.latest()
         tip_age_ns = wake_ns - r_tip if tip is not None else -1
         plant_running = plant_running or js_a.k > 0
-        if plant_running and joint_age_ns > joint_stale_ns:
+        if node.release.restarted:  # the estimator and the sequence belong to the old run: for good
+            fault = node.release.restarted
+        elif plant_running and joint_age_ns > joint_stale_ns:
             fault = f"joint state stale: {joint_age_ns * 1e-6:.1f} ms old (limit {cfg.joint_stale_ms:g} ms)"
         elif tip is not None and tip_age_ns > tip_stale_ns:
             fault = f"tip estimate stale: {tip_age_ns * 1e-6:.1f} ms old (limit {cfg.tip_stale_ms:g} ms)"
@@ -490,6 +501,11 @@ def _run_realtime(node: _ControllerNode, stop: threading.Event) -> int:
             node.safe_state_events += 1
             node.phase = "safe_state"
             log.error("safe state: %s; torques no longer published (the plant's watchdog holds)", fault)
+            if out is not None:
+                node.publish_state(k, t, out)
+        elif fault and node.release.restarted and node.fault != fault:  # e.g. stale while the plant restarted
+            node.fault = node.last_fault = fault
+            log.error("safe state: %s", fault)
             if out is not None:
                 node.publish_state(k, t, out)
         elif not fault and node.fault:
