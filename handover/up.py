@@ -20,7 +20,10 @@ accelerations the summary needs); the harness joins each tick with the ground tr
 of its period (``k = round(t / T)``) into a :class:`~handover.metrics.RunRecord` and
 calls :func:`~handover.metrics.summarise`, exactly what ``handover simulate`` prints,
 plus the timing figures of the controller's loop: ``deadline_misses`` (overruns),
-``lateness_us`` and ``compute_us`` ({p50, p99, p999, max}), ``tip_age_ms`` ({p50, p99}).
+``lateness_us`` and ``compute_us`` ({p50, p99, p999, max}, period 0 left out: it is
+released while the plant waits for it), ``tip_age_ms`` ({p50, p99}), the plant's
+``plant_step_lateness_us`` and ``plant_step_work_us`` ({p50, p99, max} over its 1 ms
+steps) and ``plant_slipped_steps``.
 In lockstep there are no deadlines: lateness is recorded as 0 and ``deadline_misses``
 is 0; ``compute_us`` there includes the wait for the grip reply.
 """
@@ -247,10 +250,13 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: _Harness, 
         rec = {name: f[name] for name in f.files}
     qacc = None
     rtt_us = np.zeros(0)
+    step_lateness_us = step_work_us = np.zeros(0)
     if eval_path is not None and eval_path.exists():
         with np.load(eval_path) as f:
             qacc = f["qacc_meas"]
             rtt_us = f["rtt_us"][np.isfinite(f["rtt_us"])] if "rtt_us" in f.files else rtt_us
+            if "step_work_us" in f.files:
+                step_lateness_us, step_work_us = f["step_lateness_us"], f["step_work_us"]
     meta = json.loads(str(rec["meta_json"]))
     out_names = [n[4:] for n in rec if n.startswith("out_")]
     n = int(rec["t_s"].size)
@@ -270,9 +276,10 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: _Harness, 
     holding_end = tuple(bool(x) for x in rec["holding"][-1]) if n else (True, False)
     completed = (not fallen) and last_phase == "done" and holding_end == (False, True)
     summary = summarise(arrays, meta["phase_times"], completed) if run.n else {"completed": False}
-    lateness = rec["timing_lateness_us"]
-    compute = rec["timing_compute_us"]
-    tip_age = rec["timing_tip_age_ms"]
+    running = rec["timing_tick"] > 0  # period 0 is released while the plant waits for it: start-up, not loop
+    lateness = rec["timing_lateness_us"][running]
+    compute = rec["timing_compute_us"][running]
+    tip_age = rec["timing_tip_age_ms"][running]
     summary.update({
         "scenario": meta["scenario"], "switching": meta["switching"], "design": meta["design"],
         "seed": meta["seed"], "fallen": fallen, "tip_updates": meta["tip_updates"],
@@ -284,6 +291,8 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: _Harness, 
         "compute_us": _stats(compute, ("p50", "p99", "p999", "max")),
         "tip_age_ms": _stats(tip_age[tip_age >= 0.0], ("p50", "p99")),
         "joint_to_torque_rtt_us": _stats(rtt_us, ("p50", "p99", "p999", "max")),
+        "plant_step_lateness_us": _stats(step_lateness_us, ("p50", "p99", "max")),
+        "plant_step_work_us": _stats(step_work_us, ("p50", "p99", "max")),
         "scheduling": meta["realtime"],
         "fault": meta["fault"],
         "safe_state_events": meta["safe_state_events"],

@@ -154,14 +154,21 @@ class DeadlineClock:
     the next deadline has already passed when ``wait`` is called, the clock skips to the
     first future deadline: ``overruns`` counts such events, ``skipped`` the periods lost.
     ``spin_us`` > 0 selects the hybrid wait (sleep, then spin the last ``spin_us``).
+    ``late_ok_s`` > 0: a deadline that passed less than this long ago is still served
+    (the tick runs late, at once) instead of skipped; only deadlines further behind are
+    skipped. The plant uses one period, so a step that ends a little after the next
+    step's deadline costs lateness, not a step of sim time.
     """
 
     def __init__(self, period_s: float, spin_us: float = 0.0,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] = time.sleep, late_ok_s: float = 0.0) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s}")
+        if not late_ok_s >= 0:
+            raise ValueError(f"late_ok_s must be >= 0, got {late_ok_s}")
         self.period_ns = int(round(period_s * 1e9))
+        self.late_ok_ns = int(round(late_ok_s * 1e9))
         self.spin_ns = int(spin_us * 1e3)
         self._clock_ns = clock_ns
         self._sleep = sleep
@@ -185,11 +192,13 @@ class DeadlineClock:
         deadline = self.t0_ns + k * period
         now = self._clock_ns()
         if now > deadline:
-            missed = (now - deadline) // period + 1
-            k += missed
-            deadline += missed * period
             self.overruns += 1
-            self.skipped += missed
+            if now - deadline >= self.late_ok_ns:
+                # skip to the first deadline that is in the future, or less than late_ok behind
+                missed = (now - deadline - self.late_ok_ns) // period + 1
+                k += missed
+                deadline += missed * period
+                self.skipped += missed
         remaining = deadline - now - self.spin_ns
         if remaining > 0:
             self._sleep(remaining * 1e-9)

@@ -55,6 +55,25 @@ def test_overrun_skips_to_next_future_deadline_and_counts():
     assert clock.k == 4 and clock.overruns == 1
 
 
+def test_late_ok_serves_a_deadline_passed_less_than_that_ago():
+    ft = FakeTime()
+    clock = rt.DeadlineClock(0.001, clock_ns=ft.clock_ns, sleep=ft.sleep, late_ok_s=0.001)
+    clock.start(t0_ns=ft.now)
+    clock.wait()  # k = 0
+    ft.now += 1_300_000  # the step's work ran 0.3 ms into deadline 1
+    lateness = clock.wait()
+    assert clock.k == 1 and lateness == 300_000  # served late, not skipped
+    assert clock.overruns == 1 and clock.skipped == 0
+    ft.now += 200_000
+    assert clock.wait() == 0 and clock.k == 2  # back on the grid: deadline 2 at 2 ms
+    ft.now += 3_500_000  # a stall: now 5.5 ms, deadlines 3 and 4 are more than 1 ms behind
+    lateness = clock.wait()
+    assert clock.k == 5 and lateness == 500_000
+    assert clock.overruns == 2 and clock.skipped == 2
+    with pytest.raises(ValueError):
+        rt.DeadlineClock(0.001, late_ok_s=-1.0)
+
+
 def test_spin_wait_wakes_at_the_deadline_with_fake_clock():
     ft = FakeTime()
     calls = []

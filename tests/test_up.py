@@ -84,6 +84,9 @@ def test_realtime_handover_completes(realtime_run):
     assert got["lateness_us"]["max"] >= got["lateness_us"]["p50"] >= 0.0
     assert got["completed"] is True, got
     assert got["max_abs_theta_rad"] < REALTIME_THETA_BOUND_RAD
+    # the plant's own timing reaches the summary: 1 ms steps, each with its work measured
+    assert got["plant_step_work_us"]["max"] >= got["plant_step_work_us"]["p50"] > 0.0
+    assert isinstance(got["plant_slipped_steps"], int) and got["plant_slipped_steps"] >= 0
 
 
 def test_realtime_internal_force_within_the_papers_bound(realtime_run):

@@ -27,9 +27,10 @@ operations is the one of :func:`handover.sim.run`:
   physics is computed at its start, so the pair of period ``k`` takes effect from the
   first step after it arrives (~1.5 ms after the readings of ``t_k`` left, see
   ``joint_to_torque_rtt_us`` of ``handover up``): in real time the readings reach the
-  torques with a transport and compute delay, as on hardware. A wake-up later than a
-  step (the VM's host stalls, up to ~40 ms) is not caught up: the physics steps once per
-  wake-up and sim time slips behind the wall clock (``slipped_steps`` in the status).
+  torques with a transport and compute delay, as on hardware. A step whose deadline
+  passed less than a step ago runs late, at once; a wake-up further behind (the VM's
+  host stalls, up to ~40 ms) is not caught up: the physics steps once per wake-up and
+  sim time slips behind the wall clock (``slipped_steps`` in the status).
   Catching up (up to 50 steps in a burst) was tried and both runs measured failed: a
   burst runs tens of ms of physics under one held torque pair, open loop, while a slip
   only pauses the world.
@@ -78,7 +79,7 @@ from shared.messages import (
     SceneState,
     TorqueCommand,
 )
-from shared.rt import DeadlineClock, freeze_gc, shorten_gil_switch_interval, threads_to_fifo, try_realtime
+from shared.rt import DeadlineClock, TimingLog, freeze_gc, shorten_gil_switch_interval, threads_to_fifo, try_realtime
 from shared.scenario import scenario as named_scenario
 from shared.service import Inbox, Presence, RejectCounter, declare_publisher
 
@@ -232,6 +233,8 @@ class _PlantNode:
         self.rtt_us = np.full(n_eval, np.nan)
         """Joint state -> torque round trip through the controller, by k: JointState(k) published
         to TorqueCommand(k) of both arms received (us); NaN where a period got no command."""
+        self.step_timing = TimingLog(capacity=n_eval * STEPS)
+        """Real time, per physics step: wake-up lateness and the step's work (us)."""
 
     # ----- publication --------------------------------------------------------------------------
 
@@ -375,7 +378,9 @@ class _PlantNode:
         if self.cfg.eval_record_path is None:
             return
         n = min(self.k + 1, self.eval_qacc.shape[0])
-        np.savez(self.cfg.eval_record_path, qacc_meas=self.eval_qacc[:n], rtt_us=self.rtt_us[:n])
+        np.savez(self.cfg.eval_record_path, qacc_meas=self.eval_qacc[:n], rtt_us=self.rtt_us[:n],
+                 step_tick=self.step_timing.values("tick"), step_lateness_us=self.step_timing.values("lateness_us"),
+                 step_work_us=self.step_timing.values("compute_us"))
         log.info("evaluation record of %d periods written to %s", n, self.cfg.eval_record_path)
 
     def undeclare(self) -> None:
@@ -464,12 +469,13 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     node.phase = "running"
     log.info("real time: torque commands of both arms in, physics starts")
     watchdog_ns = int(cfg.watchdog_s * 1e9)
-    clock = DeadlineClock(STEP_S)
+    clock = DeadlineClock(STEP_S, late_ok_s=STEP_S)  # a step up to 1 ms late runs late; further behind slips
     clock.start()
     t_next_scene = 0.0
     pair = TorquePair(node.torque_inbox[0].latest()[0], node.torque_inbox[1].latest()[0])
     while not stop.is_set():
-        clock.wait()
+        lateness_ns = clock.wait()
+        wake_ns = time.monotonic_ns()
         node.overruns = clock.overruns
         node.slipped_steps = clock.skipped  # no catch-up burst after a stall: sim time slips instead
         while True:
@@ -503,6 +509,7 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
             node.publish_scene()
             t_next_scene += SCENE_PERIOD_S
         node.heartbeats(time.monotonic())
+        node.step_timing.record(clock.k, lateness_ns * 1e-3, (time.monotonic_ns() - wake_ns) * 1e-3)
     return 0
 
 
