@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-from shared.errors import ConfigError
+from shared.errors import ConfigError, SimulationDiverged
 
 # name -> (module under handover.commands, one-line help). Add a subcommand by adding a row.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"handover {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except SimulationDiverged as exc:
+        print(f"handover {args.command}: error: {exc}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         return 130
 

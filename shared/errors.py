@@ -11,3 +11,8 @@ class DesignError(ValueError):
 
 class MessageError(ValueError):
     """A message that failed to decode or validate (wrong type, shape, schema or non-finite)."""
+
+
+class SimulationDiverged(RuntimeError):
+    """MuJoCo found the physics unstable (NaN, Inf or huge positions, velocities or accelerations)
+    and reset it: the run cannot go on. The message says when and where."""

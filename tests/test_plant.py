@@ -9,7 +9,7 @@ import pytest
 
 from services.plant.plant import GroundTruth, Plant, PlantConfig, static_holding_torques
 from shared import rig
-from shared.errors import ConfigError
+from shared.errors import ConfigError, SimulationDiverged
 
 G = 9.81
 PEND = rig.DEFAULT_PENDULUM
@@ -152,6 +152,17 @@ def test_1ms_steps_report_at_each_period_start_what_3ms_steps_report():
     np.testing.assert_allclose(last.qd, (last.q - q_hist[-3]) / 0.003, rtol=1e-12)
     with pytest.raises(ConfigError):
         PlantConfig(velocity_window_s=0.0)
+
+
+def test_unstable_physics_raises_instead_of_reporting_a_reset_world(plant):
+    """MuJoCo resets the data when a step goes unstable; the plant must not pass that world off as
+    the next reading (the velocity difference would even divide by a zero time step later)."""
+    tau1, tau2 = static_holding_torques(plant.model, plant.data)
+    for _ in range(5):
+        plant.step(tau1, tau2, 0.001)
+    plant.data.qvel[2] = 1e200  # arm 1's elbow
+    with pytest.raises(SimulationDiverged, match=r"t=0\.0050 s .*arm1/j3"):
+        plant.step(tau1, tau2, 0.001)
 
 
 def test_weld_holds_base_one_arm_and_force_balances_weight(plant):

@@ -21,7 +21,11 @@ import mujoco
 import numpy as np
 
 from shared import rig
-from shared.errors import ConfigError
+from shared.errors import ConfigError, SimulationDiverged
+
+_DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                        mujoco.mjtWarning.mjWARN_BADQACC)
+"""MuJoCo's instability checks; each one resets the simulation data (auto-reset) when it fires."""
 
 VELOCITY_MODES = ("difference", "true_noisy")
 
@@ -257,7 +261,9 @@ class Plant:
         Torques are clamped to the motors' ``ctrlrange`` (Puma 560 peak torques) and held
         constant (zero-order hold). Returns each arm's encoder reading at the end.
         Raises :class:`ConfigError` for wrong shapes, non-finite torques or a duration
-        that is not a positive multiple of the physics timestep.
+        that is not a positive multiple of the physics timestep, and
+        :class:`~shared.errors.SimulationDiverged` when MuJoCo found the step unstable
+        (it resets the data then: the readings would belong to another world).
         """
         m, d = self._model, self._data
         taus = []
@@ -272,12 +278,21 @@ class Plant:
         for k in range(2):
             self._tau_applied[k] = np.clip(taus[k], -self._tau_max[k], self._tau_max[k])
             d.ctrl[self._act[k]] = self._tau_applied[k]
+        t_before = float(d.time)
+        warnings_before = self._divergence_warnings()
         if np.any(self._closing_left_s > 0.0):
             for _ in range(n_sub):
                 self._advance_closing(m.opt.timestep)
                 mujoco.mj_step(m, d)
         else:
             mujoco.mj_step(m, d, nstep=n_sub)
+        if self._divergence_warnings() != warnings_before:
+            fired = [w.name for w in _DIVERGENCE_WARNINGS if d.warning[int(w)].number]
+            dof = max(int(d.warning[int(w)].lastinfo) for w in _DIVERGENCE_WARNINGS)
+            raise SimulationDiverged(
+                f"the physics diverged in the step from t={t_before:.4f} s ({', '.join(fired)} at DOF {dof}, "
+                f"joint {m.joint(int(m.dof_jntid[dof])).name if 0 <= dof < m.nv else '?'}); MuJoCo reset the "
+                f"simulation, so this run cannot go on")
         t = float(d.time)
         q_meas = tuple(self._quantise(d.qpos[self._qadr[k]]) for k in range(2))
         hist = self._history
@@ -294,6 +309,10 @@ class Plant:
             states.append(JointState(t, _readonly(q_meas[k]), _readonly(qd_meas)))
         hist.append((t, q_meas))
         return states[0], states[1]
+
+    def _divergence_warnings(self) -> int:
+        d = self._data
+        return sum(int(d.warning[int(w)].number) for w in _DIVERGENCE_WARNINGS)
 
     def _advance_closing(self, dt: float) -> None:
         """Stiffen the welds of closing hands: time constant geometric from soft to nominal."""

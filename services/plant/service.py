@@ -44,6 +44,9 @@ operations is the one of :func:`handover.sim.run`:
   torques of the plant's own model, :func:`~services.plant.plant.static_holding_torques`:
   this plant is also the drive electronics); ``PlantStatus.watchdog_engaged`` and
   the status answer say so; when fresh commands of both arms return, the hold ends.
+  **Divergence**: when MuJoCo finds a step unstable it resets the world
+  (:class:`~shared.errors.SimulationDiverged`); the plant publishes the fault on
+  ``plant/fault`` and exits with :data:`EXIT_DIVERGED` instead of reporting a reset world.
 * lockstep (``--lockstep``): period ``k`` advances only when ``TorqueCommand(k)`` of both
   arms has arrived; grip commands decided at period ``k`` arrive (and are answered)
   before those torques, so they are executed before the plant steps period ``k``.
@@ -69,7 +72,7 @@ import zenoh
 
 from services.plant.plant import Plant, PlantConfig, static_holding_torques
 from shared import keys, rig
-from shared.errors import ConfigError
+from shared.errors import ConfigError, SimulationDiverged
 from shared.messages import (
     GripCommand,
     GripStatus,
@@ -99,6 +102,9 @@ SCENE_PERIOD_S = 1.0 / keys.row("scene_state").rate_hz
 
 GRIP_HEARTBEAT_S = 1.0 / keys.row("grip_status").rate_hz
 STATUS_HEARTBEAT_S = 1.0 / keys.row("plant_status").rate_hz
+
+EXIT_DIVERGED = 3
+"""Exit code of the plant when MuJoCo found the physics unstable (:class:`~shared.errors.SimulationDiverged`)."""
 
 WAIT_REPUBLISH_S = 0.05
 """While waiting to start (real time), the readings of t_0 are re-published at this interval."""
@@ -530,7 +536,15 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
                 log.info("scheduling: %s", node.rt_report.summary())
             log.info("plant up (%s, scenario %s, seed %d, rig %s)", "lockstep" if cfg.lockstep else "real time",
                      cfg.scenario, cfg.seed, cfg.rig)
-            code = _run_lockstep(node, stop) if cfg.lockstep else _run_realtime(node, stop)
+            try:
+                code = _run_lockstep(node, stop) if cfg.lockstep else _run_realtime(node, stop)
+            except SimulationDiverged as exc:
+                # the drive electronics' equivalent of a fault stop: say why, then power down
+                node.watchdog_engaged, node.watchdog_reason = True, f"physics diverged: {exc}"
+                node.phase = "diverged"
+                node.publish_status()
+                log.error("%s; the plant stops (exit %d)", exc, EXIT_DIVERGED)
+                code = EXIT_DIVERGED
         finally:
             presence.undeclare()
             node.undeclare()
