@@ -161,7 +161,7 @@ def test_unstable_physics_raises_instead_of_reporting_a_reset_world(plant):
     for _ in range(5):
         plant.step(tau1, tau2, 0.001)
     plant.data.qvel[2] = 1e200  # arm 1's elbow
-    with pytest.raises(SimulationDiverged, match=r"t=0\.0050 s .*arm1/j3"):
+    with pytest.raises(SimulationDiverged, match=r"by the step from t=0\.0050 s .*arm1/j3"):
         plant.step(tau1, tau2, 0.001)
 
 

@@ -246,6 +246,7 @@ class Plant:
         mujoco.mj_forward(m, d)
         self._tau_applied[:] = 0.0
         q0 = tuple(self._quantise(d.qpos[self._qadr[k]]) for k in range(2))
+        self._warnings_seen = self._divergence_warnings()
         self._history.clear()
         self._history.append((float(d.time), q0))
         return tuple(JointState(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2))
@@ -279,18 +280,17 @@ class Plant:
             self._tau_applied[k] = np.clip(taus[k], -self._tau_max[k], self._tau_max[k])
             d.ctrl[self._act[k]] = self._tau_applied[k]
         t_before = float(d.time)
-        warnings_before = self._divergence_warnings()
         if np.any(self._closing_left_s > 0.0):
             for _ in range(n_sub):
                 self._advance_closing(m.opt.timestep)
                 mujoco.mj_step(m, d)
         else:
             mujoco.mj_step(m, d, nstep=n_sub)
-        if self._divergence_warnings() != warnings_before:
+        if self._divergence_warnings() != self._warnings_seen:  # in this step, or in an mj_forward since
             fired = [w.name for w in _DIVERGENCE_WARNINGS if d.warning[int(w)].number]
             dof = max(int(d.warning[int(w)].lastinfo) for w in _DIVERGENCE_WARNINGS)
             raise SimulationDiverged(
-                f"the physics diverged in the step from t={t_before:.4f} s ({', '.join(fired)} at DOF {dof}, "
+                f"the physics diverged by the step from t={t_before:.4f} s ({', '.join(fired)} at DOF {dof}, "
                 f"joint {m.joint(int(m.dof_jntid[dof])).name if 0 <= dof < m.nv else '?'}); MuJoCo reset the "
                 f"simulation, so this run cannot go on")
         t = float(d.time)
