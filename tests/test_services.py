@@ -179,8 +179,9 @@ def test_plant_publishes_each_arm_at_1khz_paced_to_the_wall_clock(tmp_path):
         _start_all(procs, base, rig)
         assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
         first = _wait(states, lambda m: m.k > 30, START_TIMEOUT_S, "the controller controlling")
+        st0, wall0 = _timed_status(session, rig)
         _wait(states, lambda m: m.k > first.k + 700, EVENT_TIMEOUT_S, "2 s of control")
-        plant_status = query_status(session, "plant", rig)
+        st1, wall1 = _timed_status(session, rig)
         for s in subs:
             s.undeclare()
         watcher.undeclare()
@@ -197,10 +198,24 @@ def test_plant_publishes_each_arm_at_1khz_paced_to_the_wall_clock(tmp_path):
         np.testing.assert_allclose(np.diff(a[:, 0]), keys.PHYSICS_STEP_S, atol=1e-9, err_msg=arm)
         # period index: three samples per 3 ms period, the first at its start
         np.testing.assert_array_equal(a[:, 1].astype(int), steps // keys.STEPS_PER_PERIOD, err_msg=arm)
-        # paced to the wall clock: sim time over wall time. Never faster; slower only by the steps
-        # that wake-ups later than a step slipped (one full-suite run on this VM measured 0.77)
+        # paced to the wall clock: never faster (a loaded host makes it slower, by slipped steps)
         rtf = (a[-1, 0] - a[0, 0]) / ((a[-1, 2] - a[0, 2]) * 1e-9)
-        assert 0.5 < rtf < 1.02, (arm, rtf, plant_status["slipped_steps"], plant_status["overruns"])
+        assert 0.1 < rtf < 1.02, (arm, rtf)
+    # and every millisecond of wall time is accounted for: stepped, or counted as slipped (full-suite
+    # runs on this VM measured real-time factors from 1.0 down to 0.46, the slips making up the rest)
+    # each status is a snapshot taken somewhere inside its query's round trip: bound the wall time by those
+    d_sim = st1["t_sim_s"] - st0["t_sim_s"]
+    d_slip = (st1["slipped_steps"] - st0["slipped_steps"]) * keys.PHYSICS_STEP_S
+    wall_min, wall_max = wall1[0] - wall0[1], wall1[1] - wall0[0]
+    margin = 3 * keys.PHYSICS_STEP_S  # a step may run up to 1 ms late; the two snapshots' steps in flight
+    assert wall_min - margin <= d_sim + d_slip <= wall_max + margin, (d_sim, d_slip, wall_min, wall_max)
+
+
+def _timed_status(session, rig: str) -> tuple[dict, tuple[float, float]]:
+    """The plant's status and the wall-time interval (monotonic s) of the query that fetched it."""
+    t0 = time.monotonic()
+    st = query_status(session, "plant", rig)
+    return st, (t0, time.monotonic())
 
 
 @pytest.mark.parametrize("service,bad", [("plant", ["--scenario", "nowhere"]), ("controller", ["--switching", "x"]),
