@@ -20,6 +20,7 @@ CPU every period; on a 2-core machine that CPU belongs to the other services. Se
 from __future__ import annotations
 
 import gc
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -106,6 +107,18 @@ def threads_to_fifo(priority: int) -> tuple[int, int]:
         except (AttributeError, OSError, ValueError, OverflowError):
             refused += 1
     return changed, refused
+
+
+def enter_realtime(priority: int, log: logging.Logger) -> RealtimeReport:
+    """A service's real-time start: SCHED_FIFO ``priority`` for the calling thread and, when
+    granted, for the process's Zenoh threads too (:func:`threads_to_fifo`), the shorter GIL
+    switch interval (:func:`shorten_gil_switch_interval`); logs what was granted. Never raises."""
+    report = try_realtime(priority)
+    if report.fifo_granted:
+        log.info("Zenoh threads to SCHED_FIFO %d: %d changed, %d refused", priority, *threads_to_fifo(priority))
+    shorten_gil_switch_interval()
+    log.info("scheduling: %s", report.summary())
+    return report
 
 
 def reset_scheduling(cpus: tuple[int, ...] | None = None) -> None:

@@ -74,7 +74,7 @@ from shared.messages import (
     TipEstimate,
     TorqueCommand,
 )
-from shared.rt import TimingLog, freeze_gc, shorten_gil_switch_interval, threads_to_fifo, try_realtime
+from shared.rt import TimingLog, enter_realtime, freeze_gc
 from shared.scenario import scenario as named_scenario
 from shared.service import Inbox, Presence, RejectCounter, declare_publisher
 
@@ -514,9 +514,7 @@ def _run_realtime(node: _ControllerNode, stop: threading.Event) -> int:
             node.phase = DONE if out is not None and out.phase == DONE else "running"
         if item is None or node.fault:
             continue
-        js1, js2, r_ns = item
-        if js1.k <= last_k:
-            continue
+        js1, js2, r_ns = item  # PeriodRelease releases each period once, in increasing order
         if last_k >= 0:
             node.skipped += js1.k - last_k - 1
         k, t = js1.k, js1.t_sim_s
@@ -569,12 +567,7 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
             if first is not None:
                 node.build(np.array([first[0].q, first[1].q]))
                 if cfg.realtime:
-                    node.rt_report = try_realtime(cfg.rt_priority)
-                    if node.rt_report.fifo_granted:
-                        log.info("Zenoh threads to SCHED_FIFO %d: %d changed, %d refused", cfg.rt_priority,
-                                 *threads_to_fifo(cfg.rt_priority))
-                    shorten_gil_switch_interval()
-                    log.info("scheduling: %s", node.rt_report.summary())
+                    node.rt_report = enter_realtime(cfg.rt_priority, log)
                 code = _run_lockstep(node, stop) if cfg.lockstep else _run_realtime(node, stop)
         finally:
             if node.controller is not None and node.phase != DONE:

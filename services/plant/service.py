@@ -82,7 +82,7 @@ from shared.messages import (
     SceneState,
     TorqueCommand,
 )
-from shared.rt import DeadlineClock, TimingLog, freeze_gc, shorten_gil_switch_interval, threads_to_fifo, try_realtime
+from shared.rt import DeadlineClock, TimingLog, enter_realtime, freeze_gc
 from shared.scenario import scenario as named_scenario
 from shared.service import Inbox, Presence, RejectCounter, declare_publisher
 
@@ -196,9 +196,8 @@ class _PlantNode:
         self.hold_drift_rad = np.zeros(2)
         """Largest |q - q_hold| per arm (rad) since the watchdog last engaged."""
         self.rt_report = None
-        self.overruns = 0
-        self.slipped_steps = 0
-        """Real time: physics steps the wall clock asked for but a stall made the plant skip."""
+        self.clock: DeadlineClock | None = None
+        """Real time: the 1 ms step clock; its overruns and skipped deadlines are the status's figures."""
         self.grip_requests = 0
         self.last_request_id = [-1, -1]
         self.last_grip = [(True, ""), (True, "")]
@@ -243,6 +242,16 @@ class _PlantNode:
         """Real time, per physics step: wake-up lateness and the step's work (us)."""
 
     # ----- publication --------------------------------------------------------------------------
+
+    @property
+    def overruns(self) -> int:
+        """Real time: steps that started after their deadline."""
+        return self.clock.overruns if self.clock is not None else 0
+
+    @property
+    def slipped_steps(self) -> int:
+        """Real time: physics steps the wall clock asked for but a stall made the plant skip."""
+        return self.clock.skipped if self.clock is not None else 0
 
     def advance(self, tau1: np.ndarray, tau2: np.ndarray) -> None:
         """One physics step under the pair (tau1, tau2), then its readings out."""
@@ -475,15 +484,14 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     node.phase = "running"
     log.info("real time: torque commands of both arms in, physics starts")
     watchdog_ns = int(cfg.watchdog_s * 1e9)
-    clock = DeadlineClock(STEP_S, late_ok_s=STEP_S)  # a step up to 1 ms late runs late; further behind slips
+    # a step up to 1 ms late runs late; further behind, no catch-up burst: sim time slips (counted)
+    clock = node.clock = DeadlineClock(STEP_S, late_ok_s=STEP_S)
     clock.start()
     t_next_scene = 0.0
     pair = TorquePair(node.torque_inbox[0].latest()[0], node.torque_inbox[1].latest()[0])
     while not stop.is_set():
         lateness_ns = clock.wait()
         wake_ns = time.monotonic_ns()
-        node.overruns = clock.overruns
-        node.slipped_steps = clock.skipped  # no catch-up burst after a stall: sim time slips instead
         while True:
             try:
                 msg = node.q.get_nowait()
@@ -527,13 +535,8 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
         presence = Presence(session, "plant", cfg.rig, node.status, log)
         try:
             if cfg.realtime:
-                node.rt_report = try_realtime(cfg.rt_priority)
-                if node.rt_report.fifo_granted:
-                    log.info("Zenoh threads to SCHED_FIFO %d: %d changed, %d refused", cfg.rt_priority,
-                             *threads_to_fifo(cfg.rt_priority))
-                shorten_gil_switch_interval()
+                node.rt_report = enter_realtime(cfg.rt_priority, log)
                 freeze_gc()
-                log.info("scheduling: %s", node.rt_report.summary())
             log.info("plant up (%s, scenario %s, seed %d, rig %s)", "lockstep" if cfg.lockstep else "real time",
                      cfg.scenario, cfg.seed, cfg.rig)
             try:
