@@ -35,6 +35,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -46,7 +47,7 @@ if str(ROOT) not in sys.path:
 
 from shared import messages as m  # noqa: E402
 from shared import rt  # noqa: E402
-from shared.keys import CONTROL_PERIOD_S, STEPS_PER_PERIOD  # noqa: E402
+from shared.config import DEFAULTS  # noqa: E402
 
 RT_PRIORITY = 80
 """SCHED_FIFO priority of the controller loop (baselines: 80, pinned)."""
@@ -77,10 +78,10 @@ def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
     rt.freeze_gc()
     out: dict[str, Any] = {"scheduling": report.summary(), "work_us": WORK_US, "variants": {}}
     try:
-        n = max(1, int(args.duration_s / CONTROL_PERIOD_S))
+        n = max(1, int(args.duration_s / DEFAULTS.period_s))
         for spin_us in args.spin_us:
             log = rt.TimingLog(capacity=n)
-            clock = rt.DeadlineClock(CONTROL_PERIOD_S, spin_us=spin_us)
+            clock = rt.DeadlineClock(DEFAULTS.period_s, spin_us=spin_us)
             cpu0 = time.process_time()
             clock.start()
             for _ in range(n):
@@ -94,7 +95,7 @@ def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
                 "lateness_us": log.stats("lateness_us").as_dict(),
                 "overruns": clock.overruns,
                 "skipped": clock.skipped,
-                "cpu_fraction": cpu_s / (n * CONTROL_PERIOD_S),
+                "cpu_fraction": cpu_s / (n * DEFAULTS.period_s),
             }
     finally:
         rt.unfreeze_gc()
@@ -166,11 +167,11 @@ def _pingpong_once(duration_s: float, lowlatency: bool) -> dict[str, Any]:
             if not (pub.matching_status.matching or matched.wait(30.0)):
                 raise RuntimeError("pong subscriber never matched")
             payload = m.JointState(seq=0, t_sim_s=0.0, arm="arm1", k=0, q=np.zeros(6), qd=np.zeros(6)).encode()
-            n = max(1, int(duration_s / CONTROL_PERIOD_S))
+            n = max(1, int(duration_s / DEFAULTS.period_s))
             rtt_us = np.empty(n)
             lost = 0
             warmup = 50
-            clock = rt.DeadlineClock(CONTROL_PERIOD_S)
+            clock = rt.DeadlineClock(DEFAULTS.period_s)
             clock.start()
             i = 0
             while i < n + warmup:
@@ -225,13 +226,13 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
 
     from handover.up import UpConfig, run_up
 
-    need = int(args.duration_s / CONTROL_PERIOD_S)
+    need = int(args.duration_s / DEFAULTS.period_s)
     lateness, compute, rtt, overhead = [], [], [], []
     runs, misses, completed, slipped = 0, 0, 0, 0
     with tempfile.TemporaryDirectory(prefix="bench-rig-") as tmp:
         while sum(a.size for a in lateness) < need:
             out = Path(tmp) / f"run{runs}"
-            summary = run_up(UpConfig(scenario="stopped", seed=runs, out_dir=out))
+            summary = run_up(UpConfig(replace(DEFAULTS, seed=runs), out_dir=out))
             runs += 1
             completed += bool(summary.get("completed"))
             misses += int(summary.get("deadline_misses", 0))
@@ -259,7 +260,7 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
         "deadline_misses": misses,
         "misses_per_10k_ticks": 1e4 * misses / max(ticks, 1),
         "plant_slipped_steps": slipped,
-        "plant_slipped_fraction": slipped / max(slipped + ticks * STEPS_PER_PERIOD, 1),
+        "plant_slipped_fraction": slipped / max(slipped + ticks * DEFAULTS.steps_per_period, 1),
         "lateness_us": rt.percentiles(lat).as_dict(),
         "compute_us": rt.percentiles(np.concatenate(compute)).as_dict(),
         "rtt_us": rt.percentiles(np.concatenate(rtt)).as_dict(),
@@ -383,7 +384,7 @@ def _array_codec_choice() -> dict[str, float]:
 def bench_messages(args: argparse.Namespace) -> dict[str, Any]:
     """Encode + decode per message type: hot (best of 3 tight loops) and paced at 3 ms (p50/p99)."""
     out: dict[str, Any] = {"types": {}, "array_codec": _array_codec_choice()}
-    paced_n = max(20, int(args.paced_s / CONTROL_PERIOD_S / len(sample_messages())))
+    paced_n = max(20, int(args.paced_s / DEFAULTS.period_s / len(sample_messages())))
     for name, msg in sample_messages().items():
         cls = type(msg)
         data = msg.encode()
@@ -399,7 +400,7 @@ def bench_messages(args: argparse.Namespace) -> dict[str, Any]:
                 cls.decode(data)
             best_dec = min(best_dec, (time.perf_counter_ns() - t) / hot_n * 1e-3)
         paced = np.empty(paced_n)
-        clock = rt.DeadlineClock(CONTROL_PERIOD_S)
+        clock = rt.DeadlineClock(DEFAULTS.period_s)
         clock.start()
         for i in range(paced_n):
             clock.wait()

@@ -18,68 +18,77 @@ this loop.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections import deque
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
 from handover.metrics import RunRecord, summarise
 from services.controller.controller import DONE, ControllerConfig, ControllerInputs
-from services.controller.setup import build_controller
+from services.controller.setup import build_controller, controller_config
 from services.plant.plant import Plant, PlantConfig
-from services.vision.camera import CameraConfig
+from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
 from shared import rig
-from shared.errors import ConfigError
-from shared.scenario import Scenario
+from shared.config import DEFAULTS, RunConfig
 
 log = logging.getLogger(__name__)
 
 THETA_FALLEN_RAD = 0.5
 """A tilt beyond which the pendulum is counted as fallen and the run stops."""
 
+PROGRESS_EVERY_PERIODS = 1000
+"""``progress`` is called every this many control periods (3 s of sim time at 3 ms)."""
+
 
 @dataclass(frozen=True)
 class SimConfig:
-    """One in-process run: the scenario, the three step functions' configurations, the seed."""
+    """One in-process run: the run settings, and optionally the step functions' own tuning.
 
-    scenario: Scenario
+    ``controller`` and ``camera`` default to their dataclass defaults; the run's settings
+    (period, switching, design, camera period, seed) are applied on top, so a run setting has
+    one value whichever way it is given.
+    """
+
+    run: RunConfig = DEFAULTS
     controller: ControllerConfig = field(default_factory=ControllerConfig)
-    camera: CameraConfig = field(default_factory=CameraConfig)
-    tip_latency_s: float = 0.020
-    """Frame capture to tip estimate at the controller (s)."""
-    initial_theta_rad: tuple[float, float] = (0.02, 0.0)
-    """Initial tilt of the pendulum (rad), a disturbance for the first arm to reject."""
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.tip_latency_s < 0.0:
-            raise ConfigError(f"tip_latency_s must be >= 0, got {self.tip_latency_s}")
+    camera: CameraConfig | None = None
+    """None: :func:`services.vision.camera.camera_config` of the run."""
 
 
-def run(config: SimConfig, out_dir: Path | None = None, progress=None) -> dict:
-    """Run the hand-over; return the JSON summary and write the run's data to ``out_dir``."""
-    params = rig.DEFAULT_RIG
+@dataclass(frozen=True)
+class SimResult:
+    """What a run computed: the JSON summary and the per-tick arrays (:meth:`RunRecord.arrays`)."""
+
+    summary: dict
+    arrays: dict[str, np.ndarray]
+
+
+def run(config: SimConfig, progress: Callable[[float, str], None] | None = None) -> SimResult:
+    """Run the hand-over in one process; the caller writes the files (:func:`handover.tools.record.write_run`)."""
+    params = rig.DEFAULT_PARAMS
+    run_cfg = config.run
+    sc = run_cfg.scenario_spec
     plant = Plant(
         PlantConfig(
             rig_params=params,
-            seed=config.seed,
-            p_W_base_offset_m=config.scenario.p_W_offset_start_m,
-            initial_theta_rad=config.initial_theta_rad,
+            seed=run_cfg.seed,
+            p_W_base_offset_m=sc.p_W_offset_start_m,
+            initial_theta_rad=run_cfg.initial_theta_rad,
         )
     )
-    states = plant.reset(config.seed)
+    states = plant.reset(run_cfg.seed)
     home_q = np.array([s.q for s in states])
-    controller = build_controller(params, config.scenario, config.controller, home_q)
-    T = config.controller.period_s
-    cam_every = max(1, round(config.camera.period_s / T))
-    vision = VisionPipeline(params, replace(config.camera, seed=config.seed))
+    ctrl_cfg = controller_config(run_cfg, config.controller)
+    controller = build_controller(params, sc, ctrl_cfg, home_q)
+    T = run_cfg.period_s
+    cam_every = run_cfg.camera_every_periods
+    vision = VisionPipeline(params, config.camera or camera_config(run_cfg))
     arm_dofs = np.array([rig.arm_dof_adr(plant.model, arm) for arm in rig.ARMS])
     in_flight: deque = deque()
-    n_max = int(config.scenario.max_duration_s / T) + 1
+    n_max = int(sc.max_duration_s / T) + 1
     record = RunRecord(n_max)
     fallen = False
     out = None
@@ -89,7 +98,7 @@ def run(config: SimConfig, out_dir: Path | None = None, progress=None) -> dict:
             if k % cam_every == 0:
                 meas = vision.step(plant.data.qpos).tip
                 if meas.found:
-                    in_flight.append((t + config.tip_latency_s, t, meas.p_W_tip_xy))
+                    in_flight.append((t + run_cfg.tip_latency_s, t, meas.p_W_tip_xy))
             tip_t = tip_xy = None
             while in_flight and in_flight[0][0] <= t + 1e-9:
                 _, tip_t, tip_xy = in_flight.popleft()
@@ -109,35 +118,22 @@ def run(config: SimConfig, out_dir: Path | None = None, progress=None) -> dict:
             if out.phase == DONE:
                 break
             states = plant.step(out.tau[0], out.tau[1], T)
-            if progress is not None and k % 1000 == 0:
+            if progress is not None and k % PROGRESS_EVERY_PERIODS == 0:
                 progress(t, out.phase)
     finally:
         vision.close()
     grip = plant.grip_status()
     completed = (not fallen) and out is not None and out.phase == DONE and grip == (False, True)
-    summary = summarise(record.arrays(), controller.phase_times, completed)
+    arrays = record.arrays()
+    summary = summarise(arrays, controller.phase_times, completed)
     summary.update(
         {
-            "scenario": config.scenario.name,
-            "switching": config.controller.switching,
-            "design": config.controller.design,
-            "seed": config.seed,
+            "scenario": run_cfg.scenario,
+            "switching": run_cfg.switching,
+            "design": run_cfg.design,
+            "seed": run_cfg.seed,
             "fallen": fallen,
             "tip_updates": controller.estimator.tip_updates,
         }
     )
-    if out_dir is not None:
-        write_run(out_dir, record.arrays(), summary)
-    return summary
-
-
-def write_run(out_dir: Path, arrays: dict[str, np.ndarray], summary: dict, timing: dict | None = None) -> None:
-    """``DIR/run.npz`` (per-tick arrays, see the README), ``DIR/run.mcap`` (the same as MCAP
-    channels, for Foxglove, PlotJuggler and ``handover report``; with a distributed run's
-    controller ``timing`` too) and ``DIR/summary.json``."""
-    from handover.tools.record import write_sim_mcap
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out_dir / "run.npz", **arrays)
-    write_sim_mcap(out_dir / "run.mcap", arrays, summary, timing=timing)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return SimResult(summary, arrays)

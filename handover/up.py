@@ -51,10 +51,10 @@ import zenoh
 
 from handover.metrics import RunRecord, summarise
 from shared import keys
+from shared.config import DEFAULTS, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 from shared.messages import ControllerState, ControllerTiming, GroundTruth, PlantStatus
 from shared.rt import percentiles
-from shared.scenario import scenario as named_scenario
 from shared.service import AliveWatcher, Inbox, RejectCounter, query_status, setup_logging, stop_on_signals
 from shared.session import config_from_args, free_port_block, make_config
 
@@ -76,8 +76,6 @@ def run_service(service: str, args: argparse.Namespace, cfg: Any,
                 main: Callable[[zenoh.Config, Any, threading.Event], int]) -> int:
     """Entry of ``handover plant|vision|controller``: session config from ``args``, logging, and
     ``main(conf, cfg, stop)`` with ``stop`` set by SIGTERM/SIGINT. Raises ConfigError for bad flags."""
-    if getattr(args, "seed", 0) < 0:
-        raise ConfigError(f"--seed must be >= 0, got {args.seed}")
     conf = config_from_args(args, service)
     setup_logging(service)
     zenoh.init_log_from_env_or("error")  # zenoh's own errors (link failures) go to the service log
@@ -87,24 +85,14 @@ def run_service(service: str, args: argparse.Namespace, cfg: Any,
 
 @dataclass(frozen=True)
 class UpConfig:
-    """One distributed run: scenario, switching, mode, ports, where to write the run."""
+    """One distributed run: the run settings (handed to every service), ports, where to write the run."""
 
-    scenario: str = "stopped"
-    switching: str = "dbf"
-    design: str = "paper"
-    seed: int = 0
-    lockstep: bool = False
-    realtime: bool = True
+    run: RunConfig = DEFAULTS
     port_base: int | None = None
     """None: a free block of loopback ports."""
     rig: str | None = None
     """None: a unique rig name, so parallel runs never hear each other."""
     out_dir: Path | None = None
-
-    def __post_init__(self) -> None:
-        named_scenario(self.scenario)
-        if self.seed < 0:
-            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
 
 
 class _Proc:
@@ -154,27 +142,24 @@ def _die_with_parent() -> None:
         pass
 
 
-def service_commands(cfg: UpConfig, port_base: int, rig: str, record_path: Path,
+def service_commands(run_config_path: Path, port_base: int, rig: str, record_path: Path,
                      eval_path: Path) -> dict[str, list[str]]:
-    """The command line of each service for this run."""
+    """The command line of each service for this run: every run setting comes from the one file
+    ``run_config_path`` (:meth:`RunConfig.write`), so none is re-listed here."""
     base = [sys.executable, "-m", "handover.cli"]
-    session = ["--port-base", str(port_base), "--rig", rig]
-    mode = ["--lockstep"] if cfg.lockstep else []
-    rt = ["--realtime" if cfg.realtime else "--no-realtime"]
+    common = ["--port-base", str(port_base), "--rig", rig, "--run-config", str(run_config_path)]
     return {
-        "plant": base + ["plant", *session, "--scenario", cfg.scenario, "--seed", str(cfg.seed), *mode, *rt,
-                         "--await-harness", "--eval-record", str(eval_path)],
-        "vision": base + ["vision", *session, "--seed", str(cfg.seed), *mode],
-        "controller": base + ["controller", *session, "--scenario", cfg.scenario, "--switching", cfg.switching,
-                              "--design", cfg.design, "--seed", str(cfg.seed), *mode, *rt,
-                              "--record", str(record_path)],
+        "plant": base + ["plant", *common, "--await-harness", "--eval-record", str(eval_path)],
+        "vision": base + ["vision", *common],
+        "controller": base + ["controller", *common, "--record", str(record_path)],
     }
 
 
 class _Harness:
     """Subscribers of the harness: ground truth by period, controller state, timing batches, plant status."""
 
-    def __init__(self, session: zenoh.Session, rig: str) -> None:
+    def __init__(self, session: zenoh.Session, rig: str, period_s: float) -> None:
+        self.period_s = period_s
         self.rejects = RejectCounter(log)
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.gt: dict[int, GroundTruth] = {}
@@ -195,7 +180,7 @@ class _Harness:
         ]
 
     def _on_gt(self, msg: GroundTruth) -> None:
-        k = int(round(msg.t_sim_s / keys.CONTROL_PERIOD_S))
+        k = int(round(msg.t_sim_s / self.period_s))
         with self._lock:
             self.gt[k] = msg
         theta = float(np.abs(msg.theta).max())
@@ -281,8 +266,7 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: _Harness, 
     compute = rec["timing_compute_us"][running]
     tip_age = rec["timing_tip_age_ms"][running]
     summary.update({
-        "scenario": meta["scenario"], "switching": meta["switching"], "design": meta["design"],
-        "seed": meta["seed"], "fallen": fallen, "tip_updates": meta["tip_updates"],
+        **{name: meta["run"][name] for name in ("scenario", "switching", "design", "seed")}, "fallen": fallen, "tip_updates": meta["tip_updates"],
         "mode": meta["mode"],
         "controller_ticks": int(rec["timing_tick"].size),
         "deadline_misses": int(meta["overruns"]),
@@ -309,7 +293,7 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
     stop = stop or threading.Event()
     port_base = cfg.port_base if cfg.port_base is not None else free_port_block()
     rig = cfg.rig or f"up{os.getpid()}x{time.monotonic_ns() % 10**9}"
-    sc = named_scenario(cfg.scenario)
+    sc = cfg.run.scenario_spec
     tmp = tempfile.TemporaryDirectory(prefix="handover-up-")
     work = Path(cfg.out_dir) if cfg.out_dir is not None else Path(tmp.name)
     work.mkdir(parents=True, exist_ok=True)
@@ -318,14 +302,15 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
     for p in (record_path, eval_path):
         if p.exists():
             p.unlink()
+    run_config_path = cfg.run.write(work / "run_config.json")
     procs: dict[str, _Proc] = {}
     summary: dict = {}
     try:
         with zenoh.open(make_config(None, port_base=port_base)) as session:
-            harness = _Harness(session, rig)
+            harness = _Harness(session, rig, cfg.run.period_s)
             watcher = AliveWatcher(session, rig)
             try:
-                for name, cmd in service_commands(cfg, port_base, rig, record_path, eval_path).items():
+                for name, cmd in service_commands(run_config_path, port_base, rig, record_path, eval_path).items():
                     procs[name] = _Proc(name, cmd, work / f"{name}.log")
                 t_start = time.monotonic()
                 while not watcher.wait_alive(SERVICES, 0.2):
@@ -354,7 +339,7 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
                 summary["plant_watchdog_events"] = statuses.get("plant", {}).get("watchdog_events")
                 summary["plant_slipped_steps"] = statuses.get("plant", {}).get("slipped_steps")
                 if cfg.out_dir is not None and arrays is not None:
-                    from handover.sim import write_run
+                    from handover.tools.record import write_run
 
                     with np.load(record_path) as f:
                         timing = {name[len("timing_"):]: f[name] for name in f.files if name.startswith("timing_")}
@@ -386,7 +371,7 @@ def _stop_all(procs: dict[str, _Proc], only: str | None = None) -> None:
 def _wait_end(cfg: UpConfig, harness: _Harness, procs: dict[str, _Proc], watcher: AliveWatcher,
               stop: threading.Event, max_sim_s: float) -> tuple[bool, str]:
     """Block until done / fallen / fault / timeout; returns (fallen, reason)."""
-    wall_limit = time.monotonic() + max(60.0, WALL_BUDGET_FACTOR * max_sim_s) if cfg.lockstep else \
+    wall_limit = time.monotonic() + max(60.0, WALL_BUDGET_FACTOR * max_sim_s) if cfg.run.lockstep else \
         time.monotonic() + max_sim_s * 1.5 + 30.0
     done_k = None
     while True:
@@ -415,13 +400,7 @@ def _wait_end(cfg: UpConfig, harness: _Harness, procs: dict[str, _Proc], watcher
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="stopped", help="stopped | moving (base at 3 cm/s)")
-    p.add_argument("--switching", default="dbf", help="dbf (the paper) | hard | reliable")
-    p.add_argument("--design", default="paper", help="paper | redesign")
-    p.add_argument("--seed", type=int, default=0, help="seed of every noise source (default 0)")
-    p.add_argument("--lockstep", action="store_true", help="deterministic: same result as `handover simulate`")
-    p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
-                   help="services ask for SCHED_FIFO and freeze the gc (default on)")
+    add_run_arguments(p)
     p.add_argument("--out", type=Path, default=None, help="write run.npz, summary.json and the service logs to DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON only")
     p.add_argument("--port-base", type=int, default=None, help="loopback port of the plant (default: a free block)")
@@ -433,12 +412,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {args.out} exists and is not a directory")
     if args.port_base is not None and not 1024 <= args.port_base <= 65533:
         raise ConfigError(f"--port-base {args.port_base} out of range 1024..65533")
-    from services.controller.controller import ControllerConfig
-
-    ControllerConfig(switching=args.switching, design=args.design)  # validates both names
-    cfg = UpConfig(scenario=args.scenario, switching=args.switching, design=args.design, seed=args.seed,
-                   lockstep=args.lockstep, realtime=args.realtime, port_base=args.port_base, rig=args.rig,
-                   out_dir=args.out)
+    cfg = UpConfig(run=run_config_from_args(args), port_base=args.port_base, rig=args.rig, out_dir=args.out)
     logging.basicConfig(level=logging.WARNING if args.json else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     with stop_on_signals() as stop:

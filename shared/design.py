@@ -39,7 +39,7 @@ _N_POSITIONS = 2  # r, theta: measured (through C); velocities r_dot, theta_dot 
 
 
 @dataclass(frozen=True)
-class Controller:
+class LinearController:
     """A sampled dynamic output-feedback controller ``[AK BK; CK DK]`` at period ``T_s`` (s).
 
     Shapes: ``AK`` (nk, nk), ``BK`` (nk, ny), ``CK`` (nu, nk), ``DK`` (nu, ny).
@@ -76,14 +76,14 @@ class Controller:
         """The controller as a discrete-time python-control ``StateSpace`` with ``dt = T_s``."""
         return ct.ss(self.AK, self.BK, self.CK, self.DK, self.T_s)
 
-    def scaled(self, gain: float) -> Controller:
+    def scaled(self, gain: float) -> LinearController:
         """The same controller with its output multiplied by ``gain`` (``CK``, ``DK`` scaled)."""
-        return Controller(self.AK, self.BK, gain * self.CK, gain * self.DK, self.T_s)
+        return LinearController(self.AK, self.BK, gain * self.CK, gain * self.DK, self.T_s)
 
 
-def paper_controller(T_s: float = paper.CONTROL_PERIOD_S) -> Controller:
+def paper_controller(T_s: float = paper.CONTROL_PERIOD_S) -> LinearController:
     """K1 = K2 as printed in §4.2, read as a discrete-time controller at ``T_s`` (default 3 ms)."""
-    return Controller(paper.AK_PRINTED, paper.BK_PRINTED, paper.CK_PRINTED, paper.DK_PRINTED, T_s)
+    return LinearController(paper.AK_PRINTED, paper.BK_PRINTED, paper.CK_PRINTED, paper.DK_PRINTED, T_s)
 
 
 def discretise(plant: LinearPlant, T_s: float) -> ct.StateSpace:
@@ -167,7 +167,7 @@ def observer_controller(
 
 
 def closed_loop(
-    plant: LinearPlant, controller: Controller, rho: Sequence[float] | None = None
+    plant: LinearPlant, controller: LinearController, rho: Sequence[float] | None = None
 ) -> np.ndarray:
     """Sampled closed loop ``A_cl`` (n + nk square) of the plant (ZOH at ``controller.T_s``) and K.
 
@@ -206,7 +206,7 @@ def redesign_controller(
     observer_pole: float = paper.OBSERVER_POLE,
     input_column: int = 0,
     verify_plant: LinearPlant | None = None,
-) -> Controller:
+) -> LinearController:
     """The §4.2 recipe re-run: dlqr on ``c2d(plant, T_s)`` + reduced observer with poles at z = 0.8.
 
     ``plant`` (design model) defaults to the printed Sigma; the closed loop is checked
@@ -221,7 +221,7 @@ def redesign_controller(
         raise DesignError(f"observer pole z = {observer_pole} is not inside the unit circle")
     K = lqr_gain(plant, T_s, state_weights, input_weight, input_column)
     AK, BK, CK, DK = observer_controller(plant, K, T_s, observer_pole, input_column)
-    controller = Controller(AK, BK, CK, DK, T_s)
+    controller = LinearController(AK, BK, CK, DK, T_s)
     rho = np.zeros(plant.B.shape[1])
     rho[input_column] = 1.0
     radius = spectral_radius(closed_loop(verify_plant, controller, rho))
@@ -238,7 +238,7 @@ def frequency_grid(T_s: float, n_points: int = 200, w_min_rad_s: float = 0.01) -
     return np.logspace(np.log10(w_min_rad_s), np.log10(0.999 * np.pi / T_s), n_points)
 
 
-def frequency_response_difference(a: Controller, b: Controller, n_points: int = 200) -> np.ndarray:
+def frequency_response_difference(a: LinearController, b: LinearController, n_points: int = 200) -> np.ndarray:
     """Max over a log grid of ``| |K_a(e^{jwT})| - |K_b(e^{jwT})| | / |K_b(e^{jwT})|`` per channel.
 
     Returns shape (nu, ny). Both controllers must share ``T_s``.

@@ -20,14 +20,16 @@ the controller runs on its own 3 ms deadline clock.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
+from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError
 
 ROOT = "handover"
 """First chunk of every key expression."""
 
-DEFAULT_RIG = "rig0"
-"""Rig name used when none is configured."""
+DEFAULT_RIG_NAME = "rig0"
+"""Rig name (the key chunk after ``handover/``) used when none is configured."""
 
 ARMS: tuple[str, ...] = ("arm1", "arm2")
 """Arm names, in the order of the paper's hand forces ``f1, f2``."""
@@ -35,28 +37,37 @@ ARMS: tuple[str, ...] = ("arm1", "arm2")
 SERVICES: tuple[str, ...] = ("plant", "vision", "controller")
 """The three processes of the rig; each declares ``<service>/alive`` and ``<service>/status``."""
 
-TOOLS: tuple[str, ...] = ("harness", "recorder", "bench")
-"""Processes outside the control loop (tests, recordings, benchmarks); they may read ``eval/``."""
-
-from shared.paper import CONTROL_PERIOD_S  # noqa: E402  (paper §4.3: "every 3 msec")
-
-PHYSICS_STEP_S = 0.001
-"""The plant's physics step and encoder sample period (1 kHz; the rig model's timestep)."""
-STEPS_PER_PERIOD = round(CONTROL_PERIOD_S / PHYSICS_STEP_S)
-"""Physics steps (encoder samples) per control period: 3."""
+TOOLS: tuple[str, ...] = ("harness", "recorder", "bench", "viewer")
+"""Processes outside the control loop (the ``handover up`` harness, recordings, benchmarks, viewers);
+they may read ``eval/``."""
 
 TIMING_BATCH_TICKS = 30
 """Controller ticks per :class:`~shared.messages.ControllerTiming` batch (one message per 90 ms)."""
+STATE_EVERY_TICKS = 3
+"""Controller ticks per :class:`~shared.messages.ControllerState` (111 Hz at 3 ms), and on every phase change."""
+SCENE_EVERY_STEPS = 8
+"""Physics steps per real-time :class:`~shared.messages.SceneState` (125 Hz at 1 ms)."""
+GRIP_HEARTBEAT_HZ = 10.0
+PLANT_STATUS_HEARTBEAT_HZ = 1.0
+
+_T = DEFAULTS.period_s
+
+
+def _hz(x: float) -> str:
+    return f"{x:.0f} Hz"
 
 
 @dataclass(frozen=True)
 class KeyRow:
     """One row of the wiring table.
 
-    ``pattern`` holds ``{rig}`` and, for per-arm keys, ``{arm}``. ``rate_hz`` is the
-    nominal publication rate, ``None`` for purely event-driven keys; ``rate_text``
-    says how the rate comes about. ``kind`` is ``"pub"`` (put/subscribe),
-    ``"queryable"`` (get/reply) or ``"liveliness"`` (token).
+    ``pattern`` holds ``{rig}`` and, for per-arm keys, ``{arm}``. ``rate`` gives the
+    nominal publication rate of a run (:meth:`rate_hz`), ``None`` for purely
+    event-driven keys; ``rate_text`` says how the rate comes about (at the defaults).
+    ``kind`` is ``"pub"`` (put/subscribe of a typed message), ``"raw"`` (put/subscribe of
+    untyped bytes: the benchmark's baseline), ``"queryable"`` (get/reply) or ``"liveliness"`` (token). ``subscribers`` lists every process that subscribes,
+    the tools included: the services declare their subscriptions from this tuple
+    (:class:`shared.service.Ports` refuses any other).
     """
 
     name: str
@@ -64,78 +75,108 @@ class KeyRow:
     message: str
     publisher: str
     subscribers: tuple[str, ...]
-    rate_hz: float | None
+    rate: Callable[[RunConfig], float] | None
     rate_text: str
     kind: str = "pub"
     per_arm: bool = False
     per_service: bool = False
 
+    def rate_hz(self, cfg: RunConfig = DEFAULTS) -> float | None:
+        """Nominal rate of this key in run ``cfg`` (Hz); None for event-driven keys."""
+        return None if self.rate is None else self.rate(cfg)
+
+    def period_s(self, cfg: RunConfig = DEFAULTS) -> float | None:
+        """Nominal publication period in run ``cfg`` (s); None for event-driven keys."""
+        r = self.rate_hz(cfg)
+        return None if r is None else 1.0 / r
+
     @property
     def subscriber_text(self) -> str:
         return ", ".join(self.subscribers)
+
+    @property
+    def topic(self) -> str:
+        """The key below ``handover/<rig>``, as recordings name their channels (``/plant/{arm}/joint_state``)."""
+        return self.pattern[len(ROOT + "/{rig}"):]
 
 
 WIRING: tuple[KeyRow, ...] = (
     KeyRow(
         "joint_state", "handover/{rig}/plant/{arm}/joint_state", "JointState",
-        "plant", ("controller",), 1.0 / PHYSICS_STEP_S,
-        "1 kHz: every 1 ms physics step; carries period index k (3 samples per period, the first at t_k)",
+        "plant", ("controller", "recorder"), lambda c: 1.0 / PHYSICS_STEP_S,
+        f"{_hz(1.0 / PHYSICS_STEP_S)}: every {PHYSICS_STEP_S * 1e3:g} ms physics step; carries period index k "
+        f"({DEFAULTS.steps_per_period} samples per period, the first at t_k)",
         per_arm=True,
     ),
     KeyRow(
         "torque_cmd", "handover/{rig}/controller/{arm}/torque_cmd", "TorqueCommand",
-        "controller", ("plant",), 1.0 / CONTROL_PERIOD_S,
-        "333 Hz: once per 3 ms tick, tagged with period index k", per_arm=True,
+        "controller", ("plant", "recorder"), lambda c: 1.0 / c.period_s,
+        f"{_hz(1.0 / _T)}: once per {_T * 1e3:g} ms tick, tagged with period index k", per_arm=True,
     ),
     KeyRow(
         "grip_cmd", "handover/{rig}/controller/{arm}/grip_cmd", "GripCommand",
-        "controller", ("plant",), None, "on event (grasp / release)", per_arm=True,
+        "controller", ("plant", "recorder"), None, "on event (grasp / release)", per_arm=True,
     ),
     KeyRow(
         "grip_status", "handover/{rig}/plant/{arm}/grip_status", "GripStatus",
-        "plant", ("controller",), 10.0, "on change + 10 Hz heartbeat", per_arm=True,
+        "plant", ("controller", "recorder"), lambda c: GRIP_HEARTBEAT_HZ,
+        f"on change + {_hz(GRIP_HEARTBEAT_HZ)} heartbeat", per_arm=True,
     ),
     KeyRow(
         "scene_state", "handover/{rig}/plant/scene_state", "SceneState",
-        "plant", ("vision",), 125.0,
-        "125 Hz: every 8th physics step, so vision renders from a copy without delaying physics",
+        "plant", ("vision", "recorder"), lambda c: 1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S),
+        f"{_hz(1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S))}: every {SCENE_EVERY_STEPS}th physics step, so vision "
+        f"renders from a copy without delaying physics (lockstep: one per camera period)",
     ),
     KeyRow(
         "plant_status", "handover/{rig}/plant/fault", "PlantStatus",
-        "plant", ("controller", "recorder"), 1.0, "on change + 1 Hz heartbeat",
+        "plant", ("controller", "harness", "recorder"), lambda c: PLANT_STATUS_HEARTBEAT_HZ,
+        f"on change + {_hz(PLANT_STATUS_HEARTBEAT_HZ)} heartbeat",
     ),
     KeyRow(
         "camera_frame", "handover/{rig}/vision/camera/frame", "CameraFrame",
-        "vision", ("recorder", "viewer"), 60.0, "60 Hz overhead camera, raw rgb8",
+        "vision", ("recorder",), lambda c: c.camera_rate_hz,
+        f"{_hz(DEFAULTS.camera_rate_hz)} overhead camera, raw rgb8",
     ),
     KeyRow(
         "tip_estimate", "handover/{rig}/vision/tip_estimate", "TipEstimate",
-        "vision", ("controller",), 60.0, "60 Hz, one per camera frame, stamped with capture sim time",
+        "vision", ("controller", "recorder"), lambda c: c.camera_rate_hz,
+        f"{_hz(DEFAULTS.camera_rate_hz)}, one per camera frame, stamped with capture sim time",
     ),
     KeyRow(
         "controller_timing", "handover/{rig}/controller/timing", "ControllerTiming",
-        "controller", ("bench", "recorder"), 1.0 / (CONTROL_PERIOD_S * TIMING_BATCH_TICKS),
-        f"11 Hz: per-tick records batched every {TIMING_BATCH_TICKS} ticks",
+        "controller", ("harness", "bench", "recorder"), lambda c: 1.0 / (c.period_s * TIMING_BATCH_TICKS),
+        f"{_hz(1.0 / (_T * TIMING_BATCH_TICKS))}: per-tick records batched every {TIMING_BATCH_TICKS} ticks",
     ),
     KeyRow(
         "controller_state", "handover/{rig}/controller/state", "ControllerState",
-        "controller", ("recorder", "harness"), 1.0 / (3 * CONTROL_PERIOD_S),
-        "111 Hz: every 3rd tick (phase, rho, forces, estimates)",
+        "controller", ("harness", "recorder"), lambda c: 1.0 / (STATE_EVERY_TICKS * c.period_s),
+        f"{_hz(1.0 / (STATE_EVERY_TICKS * _T))}: every {STATE_EVERY_TICKS}rd tick and on every phase change "
+        f"(phase, rho, forces, estimates, fault)",
     ),
     KeyRow(
         "ground_truth", "handover/{rig}/eval/ground_truth", "GroundTruth",
-        "plant", ("harness", "recorder"), 1.0 / CONTROL_PERIOD_S,
-        "333 Hz: once per control period; evaluation only, the controller never subscribes",
+        "plant", ("harness", "recorder"), lambda c: 1.0 / c.period_s,
+        f"{_hz(1.0 / _T)}: once per control period; evaluation only, the controller never subscribes",
+    ),
+    KeyRow(
+        "bench_ping", "handover/{rig}/bench/ping", "raw bytes",
+        "bench", ("bench",), None, "benchmark only: raw Zenoh ping-pong baseline (bench/bench_zenoh.py)",
+        kind="raw",
+    ),
+    KeyRow(
+        "bench_pong", "handover/{rig}/bench/pong", "raw bytes",
+        "bench", ("bench",), None, "benchmark only: the echo of bench_ping", kind="raw",
     ),
     KeyRow(
         "status", "handover/{rig}/{service}/status", "status dict (JSON)",
         "each service", ("harness", "handover CLI"), None,
-        "queryable: answers get() with version, rig, rates, counters, phase/fault",
+        "queryable: answers get() with version, rig, rates, counters, declared keys, phase/fault",
         kind="queryable", per_service=True,
     ),
     KeyRow(
         "alive", "handover/{rig}/{service}/alive", "liveliness token",
-        "each service", ("harness", "handover CLI", "other services"), None,
+        "each service", ("harness", "handover CLI"), None,
         "declared last, once the service is ready; DELETE when it dies",
         kind="liveliness", per_service=True,
     ),
@@ -162,7 +203,7 @@ def _check_chunk(what: str, value: str) -> str:
     return value
 
 
-def key(name: str, rig: str = DEFAULT_RIG, arm: str | None = None, service: str | None = None) -> str:
+def key(name: str, rig: str = DEFAULT_RIG_NAME, arm: str | None = None, service: str | None = None) -> str:
     """The key expression of row ``name`` for ``rig`` (and ``arm`` for per-arm rows, ``service`` for
     per-service rows). Raises ConfigError for a missing or unexpected arm/service."""
     r = row(name)
@@ -183,7 +224,7 @@ def key(name: str, rig: str = DEFAULT_RIG, arm: str | None = None, service: str 
     return r.pattern.format(**fields)
 
 
-def key_all_arms(name: str, rig: str = DEFAULT_RIG) -> str:
+def key_all_arms(name: str, rig: str = DEFAULT_RIG_NAME) -> str:
     """Wildcard key expression matching row ``name`` of both arms (``.../*/joint_state``)."""
     r = row(name)
     if not r.per_arm:
@@ -191,17 +232,17 @@ def key_all_arms(name: str, rig: str = DEFAULT_RIG) -> str:
     return r.pattern.format(rig=_check_chunk("rig", rig), arm="*")
 
 
-def alive_key(service: str, rig: str = DEFAULT_RIG) -> str:
+def alive_key(service: str, rig: str = DEFAULT_RIG_NAME) -> str:
     """Liveliness token key of ``service`` (``handover/<rig>/<service>/alive``)."""
     return key("alive", rig, service=service)
 
 
-def alive_key_all(rig: str = DEFAULT_RIG) -> str:
+def alive_key_all(rig: str = DEFAULT_RIG_NAME) -> str:
     """Liveliness key expression matching every service of ``rig``."""
     return _BY_NAME["alive"].pattern.format(rig=_check_chunk("rig", rig), service="*")
 
 
-def status_key(service: str, rig: str = DEFAULT_RIG) -> str:
+def status_key(service: str, rig: str = DEFAULT_RIG_NAME) -> str:
     """Status queryable key of ``service`` (``handover/<rig>/<service>/status``)."""
     return key("status", rig, service=service)
 
@@ -214,7 +255,7 @@ def arm_from_key(key_expr: str) -> str:
     return parts[3]
 
 
-def is_eval_key(key_expr: str, rig: str = DEFAULT_RIG) -> bool:
+def is_eval_key(key_expr: str, rig: str = DEFAULT_RIG_NAME) -> bool:
     """True if ``key_expr`` is an evaluation-only key (ground truth)."""
     return str(key_expr).startswith(EVAL_PREFIX.format(rig=rig))
 
@@ -234,3 +275,48 @@ def wiring_markdown(rig: str = "<rig>") -> str:
         pattern = r.pattern.replace("{rig}", rig).replace("{arm}", "<arm>").replace("{service}", "<service>")
         lines.append(f"| `{pattern}` | {r.message} | {r.publisher} | {r.subscriber_text} | {r.rate_text} |")
     return "\n".join(lines)
+
+
+def prefix(rig: str = DEFAULT_RIG_NAME) -> str:
+    """``handover/<rig>/``: what every key of ``rig`` starts with."""
+    return f"{ROOT}/{_check_chunk('rig', rig)}/"
+
+
+def everything(rig: str = DEFAULT_RIG_NAME) -> str:
+    """Key expression matching every key of ``rig`` (``handover/<rig>/**``)."""
+    return prefix(rig) + "**"
+
+
+def under_rig(key_expr: str, rig: str = DEFAULT_RIG_NAME) -> str:
+    """A key expression relative to the rig (``plant/*/joint_state``) put under ``handover/<rig>/``;
+    absolute ones (``handover/...``, admin space ``@/...``) unchanged."""
+    key_expr = str(key_expr)
+    if key_expr.startswith(f"{ROOT}/") or key_expr.startswith("@"):
+        return key_expr
+    return prefix(rig) + key_expr.lstrip("/")
+
+
+def topic(name: str, arm: str | None = None, service: str | None = None) -> str:
+    """The recording channel of row ``name``: its key below ``handover/<rig>`` (``/eval/ground_truth``)."""
+    return key(name, "RIG", arm=arm, service=service)[len(f"{ROOT}/RIG"):]
+
+
+def topic_for_key(key_expr: str, rig: str) -> str:
+    """``handover/<rig>/plant/arm1/joint_state`` -> ``/plant/arm1/joint_state``; ConfigError otherwise."""
+    p = prefix(rig)
+    key_expr = str(key_expr)
+    if not key_expr.startswith(p) or len(key_expr) == len(p):
+        raise ConfigError(f"key {key_expr!r} is not under {p}")
+    return "/" + key_expr[len(p):]
+
+
+def key_for_topic(topic_: str, rig: str) -> str:
+    """``/plant/arm1/joint_state`` -> ``handover/<rig>/plant/arm1/joint_state``."""
+    if not topic_.startswith("/") or len(topic_) < 2:
+        raise ConfigError(f"topic {topic_!r} does not start with '/'")
+    return prefix(rig) + topic_[1:]
+
+
+def publications_of(process: str) -> tuple[KeyRow, ...]:
+    """Rows that ``process`` publishes (puts) on."""
+    return tuple(r for r in WIRING if r.kind in ("pub", "raw") and r.publisher == process)

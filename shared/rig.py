@@ -119,7 +119,7 @@ class RigParams:
     home_retract_m: float = 0.20
 
 
-DEFAULT_RIG = RigParams()
+DEFAULT_PARAMS = RigParams()
 
 # Hand frame when grasping handle K, in the arm's mount frame (x forward toward the base,
 # z up): hand z = forward, hand x = down, hand y = z cross x (= mount +y). With x down
@@ -149,7 +149,7 @@ def _rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def mount_pose(arm: int, params: RigParams = DEFAULT_RIG) -> tuple[np.ndarray, np.ndarray]:
+def mount_pose(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """World pose ``(p_W_mount (3,), R_W_mount (3, 3))`` of arm ``arm``'s DH frame 0."""
     arm_prefix(arm)
     sign = -1.0 if arm == 1 else 1.0
@@ -190,7 +190,7 @@ def _visual(geom: mujoco.MjsGeom, rgba) -> None:
     geom.rgba = np.asarray(rgba, dtype=float)
 
 
-def build_arm_spec(params: RigParams = DEFAULT_RIG) -> mujoco.MjSpec:
+def build_arm_spec(params: RigParams = DEFAULT_PARAMS) -> mujoco.MjSpec:
     """One Puma 560 arm in its own spec, DH frame 0 at the spec's world origin.
 
     Body ``link{i}`` has the frame ``i-1`` of the standard DH convention rotated by
@@ -291,14 +291,14 @@ def _attach_arm(spec: mujoco.MjSpec, arm_spec: mujoco.MjSpec, arm: int, params: 
     spec.attach(arm_spec, prefix=arm_prefix(arm), frame=frame)
 
 
-def handle_pose_B(arm: int, params: RigParams = DEFAULT_RIG) -> tuple[np.ndarray, np.ndarray]:
+def handle_pose_B(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """Pose ``(p_B_handle (3,), R_B_handle (3, 3))`` of handle ``arm`` in the base frame ``B``."""
     _, R_W_mount = mount_pose(arm, params)
     sign = -1.0 if arm == 1 else 1.0
     return np.array([sign * params.handle_offset_m, 0.0, 0.0]), R_W_mount @ _R_MOUNT_GRASP
 
 
-def build_rig(params: RigParams = DEFAULT_RIG) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
+def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
     """The full rig: floor, light, overhead camera, two arms, floating base and pendulum.
 
     Returns the spec (kept so callers can inspect or recompile) and the compiled model.
@@ -405,7 +405,7 @@ def set_weld_relpose(
     row[10] = 1.0
 
 
-def build_single_arm_model(arm: int, params: RigParams = DEFAULT_RIG) -> mujoco.MjModel:
+def build_single_arm_model(arm: int, params: RigParams = DEFAULT_PARAMS) -> mujoco.MjModel:
     """The controller's model of arm ``arm`` alone: fixed mount at the rig's mount pose.
 
     Same joints, inertias, armature, damping, motors and hand site as in the rig, with
@@ -492,14 +492,14 @@ def solve_arm_ik(
     return sol.x
 
 
-def nominal_handle_pose_W(arm: int, params: RigParams = DEFAULT_RIG) -> tuple[np.ndarray, np.ndarray]:
+def nominal_handle_pose_W(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """World pose of handle ``arm`` with the base at its nominal pose (identity orientation)."""
     p_B, R_B = handle_pose_B(arm, params)
     return p_B + np.array([0.0, 0.0, params.base_height_m]), R_B
 
 
 def initial_state(
-    params: RigParams = DEFAULT_RIG,
+    params: RigParams = DEFAULT_PARAMS,
     model: mujoco.MjModel | None = None,
     p_W_base_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
     theta_rad: tuple[float, float] = (0.0, 0.0),

@@ -27,7 +27,7 @@ import numpy as np
 import zenoh
 
 from shared import keys
-from shared.errors import MessageError
+from shared.errors import ConfigError, MessageError
 from shared.messages import SCHEMA_VERSION, Message
 
 M = TypeVar("M", bound=Message)
@@ -255,6 +255,64 @@ def declare_publisher(session: zenoh.Session, key_expr: str, *, express: bool = 
         return session.declare_publisher(key_expr, express=express,
                                          congestion_control=zenoh.CongestionControl.BLOCK)
     return session.declare_publisher(key_expr, express=express)
+
+
+class Ports:
+    """A process's publishers and subscribers, declared from its rows of the wiring table.
+
+    ``publisher(name, arm=)`` and ``subscribe(name, inbox, arm=)`` refuse (ConfigError) a key
+    whose row does not name ``process`` as its publisher or among its subscribers, so the table
+    in :mod:`shared.keys` is what the code does, not a description of it. ``declared()`` lists
+    what was declared (the services report it in their status, and a test holds it against the
+    table). ``undeclare()`` withdraws everything.
+    """
+
+    def __init__(self, session: zenoh.Session, process: str, rig: str) -> None:
+        self.session = session
+        self.process = process
+        self.rig = rig
+        self._pubs: list[tuple[str, str, zenoh.Publisher]] = []
+        self._subs: list[tuple[str, str, zenoh.Subscriber]] = []
+
+    def _row(self, name: str, role: str) -> keys.KeyRow:
+        row = keys.row(name)
+        ok = row.publisher == self.process if role == "publisher" else self.process in row.subscribers
+        if not ok:
+            raise ConfigError(f"{self.process} is not a {role} of {name!r} in the wiring table (shared/keys.py): "
+                              f"publisher {row.publisher}, subscribers {row.subscriber_text}")
+        return row
+
+    def publisher(self, name: str, arm: str | None = None, *, express: bool = True,
+                  block: bool = False) -> zenoh.Publisher:
+        """Declare the publisher of row ``name`` (see :func:`declare_publisher` for the QoS flags)."""
+        self._row(name, "publisher")
+        key_expr = keys.key(name, self.rig, arm=arm)
+        pub = declare_publisher(self.session, key_expr, express=express, block=block)
+        self._pubs.append((name, key_expr, pub))
+        return pub
+
+    def subscribe(self, name: str, callback: Callable[[zenoh.Sample], None], arm: str | None = None,
+                  all_arms: bool = False) -> zenoh.Subscriber:
+        """Subscribe ``callback`` (e.g. an :class:`Inbox`) to row ``name`` (one arm, or both with
+        ``all_arms``)."""
+        self._row(name, "subscriber")
+        key_expr = keys.key_all_arms(name, self.rig) if all_arms else keys.key(name, self.rig, arm=arm)
+        sub = self.session.declare_subscriber(key_expr, callback)
+        self._subs.append((name, key_expr, sub))
+        return sub
+
+    def declared(self) -> dict[str, list[str]]:
+        """``{"publishes": [row names], "subscribes": [row names]}``, each sorted, without repeats."""
+        return {"publishes": sorted({n for n, _, _ in self._pubs}),
+                "subscribes": sorted({n for n, _, _ in self._subs})}
+
+    def undeclare(self) -> None:
+        for _, _, s in self._subs:
+            s.undeclare()
+        for _, _, p in self._pubs:
+            p.undeclare()
+        self._subs.clear()
+        self._pubs.clear()
 
 
 @contextlib.contextmanager

@@ -40,7 +40,7 @@ from pathlib import Path
 import zenoh
 
 from shared.errors import ConfigError
-from shared.keys import DEFAULT_RIG
+from shared.keys import DEFAULT_RIG_NAME
 
 DEFAULT_PORT_BASE = 7447
 """Loopback port of the plant; vision and controller use the next two."""
@@ -98,8 +98,8 @@ def add_session_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--lowlatency", action=argparse.BooleanOptionalAction, default=None,
                    help="low-latency unicast transport, QoS off, no fragmentation (default: on for plant "
                         "and controller, off otherwise)")
-    g.add_argument("--rig", default=DEFAULT_RIG,
-                   help=f"rig name, the second key chunk handover/<rig>/... (default {DEFAULT_RIG})")
+    g.add_argument("--rig", default=DEFAULT_RIG_NAME,
+                   help=f"rig name, the second key chunk handover/<rig>/... (default {DEFAULT_RIG_NAME})")
     g.add_argument("--port-base", type=int, default=DEFAULT_PORT_BASE,
                    help=f"loopback port of the plant in the embedded default; vision +1, controller +2 "
                         f"(default {DEFAULT_PORT_BASE})")

@@ -1,6 +1,6 @@
 """Stability certificate of the blended closed loop (eq. 7, Definition 3, Lemma 2) in sampled form.
 
-Every controller here is sampled (``shared.design.Controller``), so quadratic stability
+Every controller here is sampled (``shared.design.LinearController``), so quadratic stability
 (Definition 3, stated in the paper for continuous time) becomes its discrete-time
 counterpart: a common ``P = P^T > 0`` with
 
@@ -34,7 +34,7 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
-from shared.design import Controller, closed_loop, discretise, spectral_radius
+from shared.design import LinearController, closed_loop, discretise, spectral_radius
 from shared.errors import DesignError
 from shared.pendulum import LinearPlant
 
@@ -58,7 +58,7 @@ class LyapunovCertificate:
     solver_status: str
 
 
-def blended_closed_loop(plant: LinearPlant, controllers: Sequence[Controller], rho: Sequence[float]) -> np.ndarray:
+def blended_closed_loop(plant: LinearPlant, controllers: Sequence[LinearController], rho: Sequence[float]) -> np.ndarray:
     """``A_cl(rho)`` (module docstring) for ``n`` controllers with separate states, shape (nx + sum nk,)*2."""
     rho_v = np.asarray(rho, dtype=float)
     n = len(controllers)
@@ -132,7 +132,7 @@ def _verify(
 
 
 def certify_identical(
-    plant: LinearPlant, controller: Controller, grid_points: int = 21, Q: np.ndarray | None = None
+    plant: LinearPlant, controller: LinearController, grid_points: int = 21, Q: np.ndarray | None = None
 ) -> LyapunovCertificate:
     """Lemma 2 for ``n = 2`` identical controllers: ``P`` from ``A^T P A - P = -Q`` (default ``Q = I``).
 
@@ -157,7 +157,7 @@ def certify_identical(
 
 def certify_blend(
     plant: LinearPlant,
-    controllers: Sequence[Controller],
+    controllers: Sequence[LinearController],
     decay_margin: float = 1e-4,
     grid_points: int = 21,
     solver: str = "CLARABEL",

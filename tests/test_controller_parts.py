@@ -24,7 +24,7 @@ def arm1():
 @pytest.fixture(scope="module")
 def q_grasp():
     _, model = rig.build_rig()
-    qpos = rig.initial_state(rig.DEFAULT_RIG, model)
+    qpos = rig.initial_state(rig.DEFAULT_PARAMS, model)
     return qpos[rig.arm_qpos_adr(model, 1)]
 
 

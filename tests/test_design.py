@@ -9,7 +9,7 @@ from numpy.testing import assert_allclose
 
 from shared import paper
 from shared.design import (
-    Controller,
+    LinearController,
     best_sample_period,
     closed_loop,
     comparison_table,
@@ -124,9 +124,9 @@ def test_controller_statespace_and_validation():
     assert sys.dt == T and sys.ninputs == 2 and sys.noutputs == 1 and sys.nstates == 2
     assert_allclose(sys.D, paper.DK_PRINTED)
     with pytest.raises(DesignError, match="shapes"):
-        Controller(np.eye(2), np.eye(3), np.ones((1, 2)), np.ones((1, 2)), T)
+        LinearController(np.eye(2), np.eye(3), np.ones((1, 2)), np.ones((1, 2)), T)
     with pytest.raises(DesignError, match="sample period"):
-        Controller(np.eye(2), np.eye(2), np.ones((1, 2)), np.ones((1, 2)), 0.0)
+        LinearController(np.eye(2), np.eye(2), np.ones((1, 2)), np.ones((1, 2)), 0.0)
 
 
 def test_redesign_refuses_unstable_closed_loop():

@@ -12,9 +12,9 @@ import pytest
 
 from handover.metrics import internal_force
 from handover.sim import SimConfig, run
-from services.controller.controller import ControllerConfig
+from handover.tools.record import write_run
 from shared import paper
-from shared.scenario import scenario
+from shared.config import DEFAULTS, RunConfig
 
 THETA_BOUND_RAD = 0.1
 """The pendulum never leaves +-0.1 rad (5.7 deg); the initial disturbance is 0.02 rad."""
@@ -22,7 +22,9 @@ THETA_BOUND_RAD = 0.1
 
 def _run(tmp_path_factory, scenario_name: str, switching: str) -> tuple[dict, dict]:
     out = tmp_path_factory.mktemp(f"{scenario_name}-{switching}")
-    summary = run(SimConfig(scenario(scenario_name), ControllerConfig(switching=switching)), out)
+    result = run(SimConfig(RunConfig(scenario=scenario_name, switching=switching)))
+    write_run(out, result.arrays, result.summary)
+    summary = result.summary
     arrays = dict(np.load(out / "run.npz"))
     return summary, arrays
 
@@ -118,9 +120,9 @@ def test_reliable_design_applies_twice_the_input_and_squeezes_the_base(dbf_stopp
 
 
 def test_runs_are_deterministic_for_a_seed():
-    short = replace(scenario("stopped"), max_duration_s=0.6)
-    a = run(SimConfig(short, seed=5))
-    b = run(SimConfig(short, seed=5))
-    c = run(SimConfig(short, seed=6))
+    short = replace(DEFAULTS, max_duration_s=0.6)
+    a = run(SimConfig(replace(short, seed=5))).summary
+    b = run(SimConfig(replace(short, seed=5))).summary
+    c = run(SimConfig(replace(short, seed=6))).summary
     assert a == b
     assert a["max_abs_theta_rad"] != c["max_abs_theta_rad"]

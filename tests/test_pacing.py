@@ -11,12 +11,13 @@ import numpy as np
 
 from services.controller.service import PeriodRelease
 from services.plant.service import TorquePair
+from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared import keys
 from shared.messages import JointState, TorqueCommand
 
 
 def _js(arm: str, step: int) -> JointState:
-    return JointState(seq=step, t_sim_s=step * keys.PHYSICS_STEP_S, arm=arm, k=step // keys.STEPS_PER_PERIOD,
+    return JointState(seq=step, t_sim_s=step * PHYSICS_STEP_S, arm=arm, k=step // DEFAULTS.steps_per_period,
                       q=np.full(6, float(step)), qd=np.zeros(6))
 
 
@@ -48,7 +49,7 @@ def test_release_once_per_period_on_the_first_readings_of_both_arms():
     release(_js(arm2, 4))
     release(_js(arm1, 3))
     (second,) = _drain(q)
-    assert (second[0].t_sim_s, second[1].t_sim_s) == (3 * keys.PHYSICS_STEP_S, 3 * keys.PHYSICS_STEP_S)
+    assert (second[0].t_sim_s, second[1].t_sim_s) == (3 * PHYSICS_STEP_S, 3 * PHYSICS_STEP_S)
     assert second[2] >= first[2]  # release times, monotonic ns
     # an old period re-sent (the plant re-publishes t_0 while it waits) never releases again
     release(_js(arm1, 0))
@@ -79,7 +80,7 @@ def test_interleaved_arms_release_every_period_exactly_once():
     q: queue.SimpleQueue = queue.SimpleQueue()
     release = PeriodRelease(q)
     n_periods = 500
-    for step in range(keys.STEPS_PER_PERIOD * n_periods):
+    for step in range(DEFAULTS.steps_per_period * n_periods):
         order = keys.ARMS if step % 2 else keys.ARMS[::-1]
         for arm in order:
             release(_js(arm, step))
@@ -92,7 +93,7 @@ def test_release_from_two_threads_never_doubles_and_ends_on_the_last_period():
     compute only the newest anyway); none is released twice or out of order."""
     q: queue.SimpleQueue = queue.SimpleQueue()
     release = PeriodRelease(q)
-    n_steps = keys.STEPS_PER_PERIOD * 2000
+    n_steps = DEFAULTS.steps_per_period * 2000
 
     def feed(arm: str) -> None:
         for step in range(n_steps):
@@ -106,12 +107,12 @@ def test_release_from_two_threads_never_doubles_and_ends_on_the_last_period():
     items = _drain(q)
     released = [item[0].k for item in items]
     assert released == sorted(set(released))
-    assert released[-1] == n_steps // keys.STEPS_PER_PERIOD - 1
+    assert released[-1] == n_steps // DEFAULTS.steps_per_period - 1
     assert all(a.k == b.k for a, b, _ in items)
 
 
 def _cmd(arm: str, k: int, value: float) -> TorqueCommand:
-    return TorqueCommand(seq=k, t_sim_s=k * keys.CONTROL_PERIOD_S, arm=arm, k=k, tau=np.full(6, value))
+    return TorqueCommand(seq=k, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, tau=np.full(6, value))
 
 
 def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():

@@ -170,7 +170,7 @@ def test_weld_holds_base_one_arm_and_force_balances_weight(plant):
     _hold(plant, 500)
     gt = plant.ground_truth()
     assert isinstance(gt, GroundTruth)
-    np.testing.assert_allclose(gt.p_W_base, [0, 0, rig.DEFAULT_RIG.base_height_m], atol=5e-4)
+    np.testing.assert_allclose(gt.p_W_base, [0, 0, rig.DEFAULT_PARAMS.base_height_m], atol=5e-4)
     np.testing.assert_allclose(gt.f_W_hand_on_base_N[0], [0, 0, WEIGHT_N], atol=0.02 * WEIGHT_N)
     np.testing.assert_allclose(gt.f_W_hand_on_base_N[1], 0.0, atol=0)
     # Torque about the base COM balances the pendulum's (near-zero) moment: small.

@@ -86,12 +86,12 @@ def test_hand_reaches_handles_and_home(built):
     np.testing.assert_allclose(d.site("arm1/hand").xmat.reshape(3, 3)[:, 2], [1, 0, 0], atol=1e-5)
     h2 = d.site("handle2")
     offset = d.site("arm2/hand").xpos - h2.xpos
-    assert np.linalg.norm(offset) == pytest.approx(rig.DEFAULT_RIG.home_retract_m, abs=1e-6)
+    assert np.linalg.norm(offset) == pytest.approx(rig.DEFAULT_PARAMS.home_retract_m, abs=1e-6)
     assert offset[0] > 0.19  # retracted toward arm 2
     for arm in rig.ARMS:
         q = q0[rig.arm_qpos_adr(m, arm)]
         assert abs(q[4]) > 0.5  # wrist far from the q5 = 0 singularity
-        assert d.body(f"arm{arm}/link3").xpos[2] > rig.DEFAULT_RIG.shoulder_height_m + 0.1  # elbow up
+        assert d.body(f"arm{arm}/link3").xpos[2] > rig.DEFAULT_PARAMS.shoulder_height_m + 0.1  # elbow up
         J = np.zeros((6, m.nv))
         mujoco.mj_jacSite(m, d, J[:3], J[3:], m.site(rig.hand_name(arm)).id)
         sv = np.linalg.svd(J[:, rig.arm_dof_adr(m, arm)], compute_uv=False)
@@ -159,5 +159,5 @@ def test_overhead_camera_sees_tip(built):
     cam = d.camera("overhead")
     np.testing.assert_allclose(cam.xmat.reshape(3, 3)[:, 2], [0, 0, 1], atol=1e-12)  # looks along -z
     tip_z = d.site("tip").xpos[2]
-    half_width = (rig.DEFAULT_RIG.camera_height_m - tip_z) * np.tan(np.deg2rad(rig.DEFAULT_RIG.camera_fovy_deg) / 2)
+    half_width = (rig.DEFAULT_PARAMS.camera_height_m - tip_z) * np.tan(np.deg2rad(rig.DEFAULT_PARAMS.camera_fovy_deg) / 2)
     assert half_width > 0.35  # +-0.3 m workspace plus the marker stays in view

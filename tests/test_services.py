@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
+from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared import keys  # noqa: E402
 from shared.messages import ControllerState, JointState, PlantStatus  # noqa: E402
 from shared.service import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
@@ -192,12 +193,12 @@ def test_plant_publishes_each_arm_at_1khz_paced_to_the_wall_clock(tmp_path):
         a = np.array(samples)
         a = a[a[:, 0] >= first.t_sim_s]  # the running part (before it, t_0 is re-published while waiting)
         assert a.shape[0] > 1500, (arm, a.shape)
-        steps = np.round(a[:, 0] / keys.PHYSICS_STEP_S).astype(int)
+        steps = np.round(a[:, 0] / PHYSICS_STEP_S).astype(int)
         # every step, in order, none lost or repeated, 1 ms of sim time apart
         np.testing.assert_array_equal(np.diff(steps), 1, err_msg=arm)
-        np.testing.assert_allclose(np.diff(a[:, 0]), keys.PHYSICS_STEP_S, atol=1e-9, err_msg=arm)
+        np.testing.assert_allclose(np.diff(a[:, 0]), PHYSICS_STEP_S, atol=1e-9, err_msg=arm)
         # period index: three samples per 3 ms period, the first at its start
-        np.testing.assert_array_equal(a[:, 1].astype(int), steps // keys.STEPS_PER_PERIOD, err_msg=arm)
+        np.testing.assert_array_equal(a[:, 1].astype(int), steps // DEFAULTS.steps_per_period, err_msg=arm)
         # paced to the wall clock: never faster (a loaded host makes it slower, by slipped steps)
         rtf = (a[-1, 0] - a[0, 0]) / ((a[-1, 2] - a[0, 2]) * 1e-9)
         assert 0.1 < rtf < 1.02, (arm, rtf)
@@ -205,9 +206,9 @@ def test_plant_publishes_each_arm_at_1khz_paced_to_the_wall_clock(tmp_path):
     # runs on this VM measured real-time factors from 1.0 down to 0.46, the slips making up the rest)
     # each status is a snapshot taken somewhere inside its query's round trip: bound the wall time by those
     d_sim = st1["t_sim_s"] - st0["t_sim_s"]
-    d_slip = (st1["slipped_steps"] - st0["slipped_steps"]) * keys.PHYSICS_STEP_S
+    d_slip = (st1["slipped_steps"] - st0["slipped_steps"]) * PHYSICS_STEP_S
     wall_min, wall_max = wall1[0] - wall0[1], wall1[1] - wall0[0]
-    margin = 3 * keys.PHYSICS_STEP_S  # a step may run up to 1 ms late; the two snapshots' steps in flight
+    margin = 3 * PHYSICS_STEP_S  # a step may run up to 1 ms late; the two snapshots' steps in flight
     assert wall_min - margin <= d_sim + d_slip <= wall_max + margin, (d_sim, d_slip, wall_min, wall_max)
 
 

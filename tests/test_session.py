@@ -143,7 +143,7 @@ def test_wiring_markdown_has_one_line_per_row():
     md = keys.wiring_markdown()
     lines = md.splitlines()
     assert len(lines) == 2 + len(keys.WIRING)
-    assert "`handover/<rig>/plant/<arm>/joint_state` | JointState | plant | controller |" in md
+    assert "`handover/<rig>/plant/<arm>/joint_state` | JointState | plant | controller, recorder |" in md
 
 
 # ------------------------------------------------------------------ reject counter

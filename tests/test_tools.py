@@ -94,11 +94,11 @@ def _summary_of(path):
 def sim_run(tmp_path_factory):
     """A short in-process run (0.4 s of sim time) and its MCAP."""
     from handover.sim import SimConfig, run
-    from shared.scenario import scenario
+    from shared.config import DEFAULTS
 
     out = tmp_path_factory.mktemp("sim")
-    summary = run(SimConfig(scenario=replace(scenario("stopped"), max_duration_s=0.4)), out)
-    arrays = dict(np.load(out / "run.npz"))
+    result = run(SimConfig(replace(DEFAULTS, max_duration_s=0.4)))
+    arrays, summary = result.arrays, result.summary
     counts = write_sim_mcap(out / "run.mcap", arrays, summary)
     return out / "run.mcap", arrays, summary, counts
 
@@ -326,7 +326,7 @@ def test_keys_lists_live_keys_with_type_publisher_and_rate(live, capsys):
     out = json.loads(capsys.readouterr().out)
     by_key = {k["key_expr"]: k for k in out["keys"]}
     js = by_key[keys.key("joint_state", rig, arm="arm1")]
-    assert (js["message_type"], js["publisher"], js["nominal_hz"]) == ("JointState", "plant", keys.row("joint_state").rate_hz)
+    assert (js["message_type"], js["publisher"], js["nominal_hz"]) == ("JointState", "plant", keys.row("joint_state").rate_hz())
     assert_allclose(js["rate_hz"], JS_HZ, rtol=0.3)
     cam = by_key[keys.key("camera_frame", rig)]
     assert (cam["message_type"], cam["publisher"]) == ("CameraFrame", "vision")

@@ -24,8 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from handover import sim  # noqa: E402
 from handover import up  # noqa: E402
 from handover.sim import SimConfig  # noqa: E402
-from services.controller.controller import ControllerConfig  # noqa: E402
-from shared.scenario import scenario  # noqa: E402
+from shared.config import RunConfig  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import free_port_block, unique_rig  # noqa: E402
@@ -43,8 +42,8 @@ def test_fallen_threshold_is_the_simulations():
 
 @pytest.mark.parametrize("name", ["stopped", "moving"])
 def test_lockstep_reproduces_simulate(name, tmp_path):
-    expected = sim.run(SimConfig(scenario=scenario(name), controller=ControllerConfig()))
-    got = up.run_up(up.UpConfig(scenario=name, lockstep=True, port_base=free_port_block(3), rig=unique_rig(),
+    expected = sim.run(SimConfig(RunConfig(scenario=name))).summary
+    got = up.run_up(up.UpConfig(RunConfig(scenario=name, lockstep=True), port_base=free_port_block(3), rig=unique_rig(),
                                 out_dir=tmp_path / "run"))
     assert got["end"] == "done", got
     assert got["completed"] is True and expected["completed"] is True
@@ -69,7 +68,7 @@ REALTIME_THETA_BOUND_RAD = 0.1
 
 @pytest.fixture(scope="module", params=["stopped", "moving"])
 def realtime_run(request, tmp_path_factory):
-    got = up.run_up(up.UpConfig(scenario=request.param, lockstep=False, port_base=free_port_block(3),
+    got = up.run_up(up.UpConfig(RunConfig(scenario=request.param), port_base=free_port_block(3),
                                 rig=unique_rig(), out_dir=tmp_path_factory.mktemp(f"rt-{request.param}")))
     print({k: got.get(k) for k in ("end", "completed", "max_internal_force_N", "max_abs_theta_rad",
                                    "deadline_misses", "lateness_us", "compute_us", "tip_age_ms",

@@ -5,21 +5,13 @@ from __future__ import annotations
 import argparse
 
 from handover.up import run_service
+from shared.config import add_run_arguments, run_config_from_args
 from shared.session import add_session_arguments
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p)
-    p.add_argument("--scenario", default="stopped", help="stopped | moving (base reference)")
-    p.add_argument("--switching", default="dbf", help="dbf (the paper) | hard | reliable (baselines)")
-    p.add_argument("--design", default="paper", help="paper (printed K) | redesign")
-    p.add_argument("--seed", type=int, default=0, help="seed (recorded; the controller draws no noise)")
-    p.add_argument("--lockstep", action="store_true",
-                   help="compute period k when JointState(k) and the due tip estimates are in (deterministic)")
-    p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
-                   help="ask for SCHED_FIFO and freeze the gc (default on; degrades gracefully)")
-    p.add_argument("--joint-stale-ms", type=float, default=50.0, help="safe state beyond this joint-state age")
-    p.add_argument("--tip-stale-ms", type=float, default=200.0, help="safe state beyond this tip-estimate age")
+    add_run_arguments(p, "controller")
     p.add_argument("--record", default=None, metavar="FILE.npz",
                    help="write the per-tick record here when the hand-over is done (and on exit)")
 
@@ -27,9 +19,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from services.controller.service import ControllerServiceConfig, main
 
-    cfg = ControllerServiceConfig(rig=args.rig, scenario=args.scenario, switching=args.switching,
-                                  design=args.design, seed=args.seed, lockstep=args.lockstep,
-                                  realtime=args.realtime,
-                                  joint_stale_ms=args.joint_stale_ms, tip_stale_ms=args.tip_stale_ms,
-                                  record_path=args.record)
+    cfg = ControllerServiceConfig(run=run_config_from_args(args), rig=args.rig, record_path=args.record)
     return run_service("controller", args, cfg, main)

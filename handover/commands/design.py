@@ -11,7 +11,7 @@ import numpy as np
 from shared import paper
 from shared.dbf import DEFAULT_THRESHOLDS, omega_matrix, switch_time_s, t_rho1_below
 from shared.design import (
-    Controller,
+    LinearController,
     closed_loop,
     comparison_table,
     paper_controller,
@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _controller_json(k: Controller) -> dict:
+def _controller_json(k: LinearController) -> dict:
     return {
         "AK": k.AK.tolist(),
         "BK": k.BK.tolist(),

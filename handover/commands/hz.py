@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     stats = []
     for k in sorted(snap):
         r = wiring_row_of(k, args.rig)
-        stats.append(rate_stats(k, snap[k].arrivals_ns, snap[k].seqs, r.rate_hz if r else None))
+        stats.append(rate_stats(k, snap[k].arrivals_ns, snap[k].seqs, r.rate_hz() if r else None))
     if args.json:
         print(json.dumps({"key_expr": key_expr, "window_s": args.window, "keys": [s.as_dict() for s in stats]},
                          indent=2))

@@ -8,31 +8,27 @@ import logging
 import sys
 from pathlib import Path
 
+from shared.config import add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="stopped", help="stopped | moving (base at 3 cm/s, paper Fig. 5)")
-    p.add_argument("--switching", default="dbf", help="dbf (the paper) | hard | reliable (baselines)")
-    p.add_argument("--design", default="paper", help="paper (printed K) | redesign")
-    p.add_argument("--seed", type=int, default=0, help="seed of every noise source (default 0)")
-    p.add_argument("--out", type=Path, default=None, help="write run.npz and summary.json to DIR")
+    add_run_arguments(p, "simulate")
+    p.add_argument("--out", type=Path, default=None, help="write run.npz, run.mcap and summary.json to DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON only")
 
 
 def run(args: argparse.Namespace) -> int:
+    from services.vision.service import ensure_egl
+
+    ensure_egl()  # before MuJoCo's GL is loaded: the camera renders offscreen
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
-    from services.controller.controller import ControllerConfig
-    from shared.scenario import scenario
+    from handover.tools.record import write_run
 
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} exists and is not a directory")
-    config = SimConfig(
-        scenario=scenario(args.scenario),
-        controller=ControllerConfig(switching=args.switching, design=args.design),
-        seed=args.seed,
-    )
+    config = SimConfig(run=run_config_from_args(args))
     if not args.json:
         logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
 
@@ -40,11 +36,8 @@ def run(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"  t = {t:5.1f} s  {phase}", file=sys.stderr)
 
-    summary = run_sim(config, args.out, progress)
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(json.dumps(summary, indent=2))
-    return 0 if summary["completed"] else 1
-
-
+    result = run_sim(config, progress)
+    if args.out is not None:
+        write_run(args.out, result.arrays, result.summary)
+    print(json.dumps(result.summary) if args.json else json.dumps(result.summary, indent=2))
+    return 0 if result.summary["completed"] else 1

@@ -5,14 +5,13 @@ from __future__ import annotations
 import argparse
 
 from handover.up import run_service
+from shared.config import add_run_arguments, run_config_from_args
 from shared.session import add_session_arguments
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p)
-    p.add_argument("--seed", type=int, default=0, help="seed of the camera's pixel noise (default 0)")
-    p.add_argument("--lockstep", action="store_true",
-                   help="render every scene state in order (deterministic) instead of the newest at 60 Hz")
+    add_run_arguments(p, "vision")
     p.add_argument("--frames", action=argparse.BooleanOptionalAction, default=True,
                    help="publish the raw camera frames besides the tip estimates (default on)")
 
@@ -21,5 +20,5 @@ def run(args: argparse.Namespace) -> int:
     from services.vision.service import VisionServiceConfig, ensure_egl, main
 
     ensure_egl()
-    cfg = VisionServiceConfig(rig=args.rig, seed=args.seed, lockstep=args.lockstep, publish_frames=args.frames)
+    cfg = VisionServiceConfig(run=run_config_from_args(args), rig=args.rig, publish_frames=args.frames)
     return run_service("vision", args, cfg, main)

@@ -239,7 +239,7 @@ def survey_keys(session: zenoh.Session, rig: str, window_s: float,
         r = wiring_row_of(k, rig)
         stats = rate_stats(k, tr.arrivals_ns)
         live.append(LiveKey(k, ",".join(sorted(tr.types)), r.publisher if r else "?",
-                            stats.rate_hz, r.rate_hz if r else None, tr.count, tr.bytes / max(elapsed_s, 1e-9)))
+                            stats.rate_hz, r.rate_hz() if r else None, tr.count, tr.bytes / max(elapsed_s, 1e-9)))
     return {"rig": rig, "window_s": window_s, "alive": alive, "peers": connected_peers(session),
             "queryables": [keys.status_key(s, rig) for s in alive], "keys": live}
 

@@ -42,6 +42,7 @@ from mcap.records import Message as McapMessage
 from mcap.writer import CompressionType, Writer
 
 from shared import keys
+from shared.config import DEFAULTS
 from shared.errors import ConfigError, MessageError
 from shared.messages import MESSAGE_TYPES, CameraFrame, Message
 
@@ -379,7 +380,7 @@ SIM_TOPICS = {"state": "/controller/state", "ground_truth": "/eval/ground_truth"
               "timing": "/controller/timing"}
 
 
-def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dict, rig: str = keys.DEFAULT_RIG,
+def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dict, rig: str = keys.DEFAULT_RIG_NAME,
                    progress=None, timing: dict[str, np.ndarray] | None = None) -> dict[str, int]:
     """Write the per-tick record of an in-process run (``RunRecord.arrays()``) and its summary as MCAP.
 
@@ -429,7 +430,7 @@ def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dic
             ticks = np.asarray(timing["tick"], dtype=np.int64)
             for b, i0 in enumerate(range(0, ticks.size, keys.TIMING_BATCH_TICKS)):
                 sl = slice(i0, i0 + keys.TIMING_BATCH_TICKS)
-                t_ns = int(round(float(ticks[sl][-1]) * keys.CONTROL_PERIOD_S * 1e9))
+                t_ns = int(round(float(ticks[sl][-1]) * DEFAULTS.period_s * 1e9))
                 batch = ControllerTiming(
                     seq=b, t_sim_s=t_ns * 1e-9, t_mono_ns=t_ns, tick=ticks[sl],
                     lateness_us=np.asarray(timing["lateness_us"][sl], dtype=float),
@@ -524,3 +525,14 @@ def topic_counts(path: str | Path) -> dict[str, int]:
     if summary is None or summary.statistics is None:
         raise ConfigError(f"{path}: no summary section (recording not closed?)")
     return {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+
+
+def write_run(out_dir: Path, arrays: dict[str, np.ndarray], summary: dict, timing: dict | None = None) -> None:
+    """``DIR/run.npz`` (per-tick arrays, see the README), ``DIR/run.mcap`` (the same as MCAP
+    channels, for Foxglove, PlotJuggler and ``handover report``; with a distributed run's
+    controller ``timing`` too) and ``DIR/summary.json``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out_dir / "run.npz", **arrays)
+    write_sim_mcap(out_dir / "run.mcap", arrays, summary, timing=timing)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

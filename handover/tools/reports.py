@@ -24,7 +24,7 @@ import numpy as np
 from handover.metrics import internal_force
 from handover.tools.record import COMPRESSED_IMAGE, RAW_IMAGE, Recorded, iter_recorded, read_metadata
 from shared.errors import ConfigError
-from shared.paper import CONTROL_PERIOD_S
+from shared.config import DEFAULTS
 from shared.rt import percentiles
 
 Progress = Callable[[str], None]
@@ -67,7 +67,7 @@ class TimingThresholds:
     Input ages: p99 of the age of the freshest joint state / tip estimate at the tick.
     """
 
-    period_s: float = CONTROL_PERIOD_S
+    period_s: float = DEFAULTS.period_s
     lateness_p99_warn_us: float = 750.0
     lateness_p99_error_us: float = 1500.0
     compute_p99_warn_us: float = 1500.0

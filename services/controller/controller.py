@@ -31,14 +31,14 @@ from services.controller.arm_model import ArmModel
 from services.controller.estimator import EstimatorConfig, TipDelayEstimator
 from shared import paper
 from shared.dbf import DoubleBracketFlow, omega_matrix
-from shared.design import Controller as LinearController
+from shared.design import LinearController
 from shared.design import paper_controller, redesign_controller
+from shared.config import DEFAULTS, check_design_period
+from shared.config import SWITCHING_MODES as SWITCHING_MODES
 from shared.errors import ConfigError
 from shared.pendulum import printed_plant
 from shared.rig import rotation_error
 from shared.scenario import Scenario
-
-SWITCHING_MODES = ("dbf", "hard", "reliable")
 
 # Phases of the hand-over (§4.3), in order.
 STABILISE_1 = "stabilise_1"  # (i) arm 1 alone; arm 2 waits at home
@@ -55,12 +55,17 @@ PHASES = (STABILISE_1, APPROACH_2, TRACK_2, GRIP_2, SWITCH, RELEASE_1, RETREAT_1
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Typed configuration of the controller; defaults reproduce the paper's experiment."""
+    """Typed configuration of the controller; defaults reproduce the paper's experiment.
 
-    period_s: float = paper.CONTROL_PERIOD_S
-    switching: str = "dbf"
+    ``period_s``, ``switching`` and ``design`` are run settings: their defaults are the run
+    configuration's (:data:`shared.config.DEFAULTS`), and a run builds this from its
+    :class:`~shared.config.RunConfig` (:func:`services.controller.setup.controller_config`).
+    """
+
+    period_s: float = DEFAULTS.period_s
+    switching: str = DEFAULTS.switching
     """``dbf`` (the paper), ``hard`` (discontinuous switch), ``reliable`` (both apply full output)."""
-    design: str = "paper"
+    design: str = DEFAULTS.design
     """``paper`` (printed K) or ``redesign`` (K re-designed from the recipe of §4.2)."""
     dbf_omega: float = float(paper.DBF_OMEGA[0, 1])
     release_rho: float = 0.01
@@ -105,14 +110,11 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         if self.switching not in SWITCHING_MODES:
             raise ConfigError(f"switching must be one of {SWITCHING_MODES}, got {self.switching!r}")
-        if self.design not in ("paper", "redesign"):
-            raise ConfigError(f"design must be 'paper' or 'redesign', got {self.design!r}")
         if not 0.0 < self.release_rho < 0.5:
             raise ConfigError(f"release_rho must be in (0, 0.5), got {self.release_rho}")
         if self.qd_filter_s < 0.0:
             raise ConfigError(f"qd_filter_s must be >= 0, got {self.qd_filter_s}")
-        if not self.period_s > 0.0:
-            raise ConfigError(f"period_s must be > 0, got {self.period_s}")
+        check_design_period(self.design, self.period_s)
         if self.dbf_omega == 0.0:
             raise ConfigError("dbf_omega must be non-zero: with Omega = 0 the flow never leaves H0")
 

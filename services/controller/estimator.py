@@ -27,6 +27,8 @@ import control
 import numpy as np
 import scipy.linalg
 
+from shared.config import DEFAULTS
+
 H_Z1 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 
 
@@ -43,7 +45,8 @@ class EstimatorConfig:
     """Unmodelled pendulum acceleration (process noise on theta_dot)."""
     buffer_len: int = 64
     """Ticks kept for re-filtering: 64 x 3 ms = 192 ms of camera latency at most."""
-    camera_period_s: float = 1.0 / 60.0
+    camera_period_s: float = DEFAULTS.camera_period_s
+    """Camera frame period (s): a run setting (``camera_rate_hz`` of :class:`~shared.config.RunConfig`)."""
 
 
 def _posterior_gain(P_prior: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:

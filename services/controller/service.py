@@ -60,10 +60,10 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from services.controller.controller import DONE, ControllerConfig, ControllerInputs, ControllerOutputs
-from services.controller.setup import build_controller
+from services.controller.controller import DONE, ControllerInputs, ControllerOutputs
+from services.controller.setup import build_controller, controller_config
 from shared import keys, rig
-from shared.errors import ConfigError
+from shared.config import DEFAULTS, RunConfig
 from shared.messages import (
     ControllerState,
     ControllerTiming,
@@ -76,13 +76,10 @@ from shared.messages import (
 )
 from shared.rt import TimingLog, enter_realtime, freeze_gc
 from shared.scenario import scenario as named_scenario
-from shared.service import Inbox, Presence, RejectCounter, declare_publisher
+from shared.service import Inbox, Ports, Presence, RejectCounter
 
 log = logging.getLogger("handover.controller")
 
-CAMERA_PERIOD_S = 1.0 / keys.row("camera_frame").rate_hz
-STATE_EVERY_TICKS = 3
-"""ControllerState every 3rd tick (111 Hz, wiring table)."""
 WAIT_POLL_S = 0.1
 """Blocking waits wake up this often to look at the stop flag."""
 RECORD_CAPACITY_S = 120.0
@@ -91,37 +88,17 @@ RECORD_CAPACITY_S = 120.0
 
 @dataclass(frozen=True)
 class ControllerServiceConfig:
-    """Typed configuration of the controller service.
-
-    ``tip_latency_s`` (lockstep only): the camera's modelled capture-to-controller delay,
-    the same as :class:`handover.sim.SimConfig`'s. ``joint_stale_ms``/``tip_stale_ms``:
-    real-time input age limits. ``record_path``: where to write the per-tick record at
-    ``done`` (None: not written).
+    """Typed configuration of the controller service: the run (:class:`~shared.config.RunConfig`:
+    scenario, switching, design, period, camera rate, ``tip_latency_s`` (lockstep), the real-time
+    input age limits ``joint_stale_s``/``tip_stale_s``, lockstep, real time) and what only the
+    controller needs. ``record_path``: where to write the per-tick record at ``done`` (None: not
+    written).
     """
 
-    rig: str = keys.DEFAULT_RIG
-    scenario: str = "stopped"
-    switching: str = "dbf"
-    design: str = "paper"
-    seed: int = 0
-    lockstep: bool = False
-    realtime: bool = True
+    run: RunConfig = DEFAULTS
+    rig: str = keys.DEFAULT_RIG_NAME
     rt_priority: int = 80
-    tip_latency_s: float = 0.020
-    joint_stale_ms: float = 50.0
-    tip_stale_ms: float = 200.0
     record_path: str | None = None
-
-    def __post_init__(self) -> None:
-        named_scenario(self.scenario)
-        ControllerConfig(switching=self.switching, design=self.design)  # validates both
-        if self.tip_latency_s < 0.0:
-            raise ConfigError(f"tip_latency_s must be >= 0, got {self.tip_latency_s}")
-        if not (self.joint_stale_ms > 0.0 and self.tip_stale_ms > 0.0):
-            raise ConfigError("joint_stale_ms and tip_stale_ms must be > 0")
-
-    def controller_config(self) -> ControllerConfig:
-        return ControllerConfig(switching=self.switching, design=self.design)
 
 
 _RECORDED_OUTPUTS = tuple(f.name for f in fields(ControllerOutputs) if f.name not in ("grip_request", "phase"))
@@ -208,7 +185,7 @@ class _ControllerNode:
         self.js_q: queue.SimpleQueue = queue.SimpleQueue()
         self.tip_q: queue.SimpleQueue = queue.SimpleQueue()
         self.grip_q: queue.SimpleQueue = queue.SimpleQueue()
-        lock = cfg.lockstep
+        lock = cfg.run.lockstep
         self.release_q: queue.SimpleQueue = queue.SimpleQueue()
         self.release = None if lock else PeriodRelease(self.release_q)
         release = self.release
@@ -217,16 +194,17 @@ class _ControllerNode:
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None)
         self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in keys.ARMS]
         self.plant_inbox = Inbox(PlantStatus, self.rejects)
-        r = cfg.rig
-        self.subs = [ib.subscribe(session, keys.key("joint_state", r, arm)) for ib, arm in zip(self.js_inbox, keys.ARMS)]
-        self.subs += [ib.subscribe(session, keys.key("grip_status", r, arm)) for ib, arm in zip(self.grip_inbox, keys.ARMS)]
-        self.subs.append(self.tip_inbox.subscribe(session, keys.key("tip_estimate", r)))
-        self.subs.append(self.plant_inbox.subscribe(session, keys.key("plant_status", r)))
+        self.ports = ports = Ports(session, "controller", cfg.rig)
+        for arm, js_ib, grip_ib in zip(keys.ARMS, self.js_inbox, self.grip_inbox):
+            ports.subscribe("joint_state", js_ib, arm)
+            ports.subscribe("grip_status", grip_ib, arm)
+        ports.subscribe("tip_estimate", self.tip_inbox)
+        ports.subscribe("plant_status", self.plant_inbox)
         # congestion control BLOCK on every control key (see the plant service: DROP lost messages for seconds)
-        self.pub_tau = [declare_publisher(session, keys.key("torque_cmd", r, arm), block=True) for arm in keys.ARMS]
-        self.pub_grip = [declare_publisher(session, keys.key("grip_cmd", r, arm), block=True) for arm in keys.ARMS]
-        self.pub_state = declare_publisher(session, keys.key("controller_state", r), block=True)
-        self.pub_timing = declare_publisher(session, keys.key("controller_timing", r), express=False, block=True)
+        self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in keys.ARMS]
+        self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in keys.ARMS]
+        self.pub_state = ports.publisher("controller_state", block=True)
+        self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
         self.phase = "starting"
         self.fault = ""
         self.last_fault = ""
@@ -237,8 +215,8 @@ class _ControllerNode:
         self.grip_closed = [False, False]
         self.rt_report = None
         self.gc_report = None
-        self.timing = TimingLog(capacity=int(RECORD_CAPACITY_S / keys.CONTROL_PERIOD_S))
-        self.record = _Record(int(RECORD_CAPACITY_S / keys.CONTROL_PERIOD_S))
+        self.timing = TimingLog(capacity=int(RECORD_CAPACITY_S / cfg.run.period_s))
+        self.record = _Record(int(RECORD_CAPACITY_S / cfg.run.period_s))
         self.record_written = False
         self.overruns = 0
         """Real time: ticks that ended after their deadline (the next period's readings due)."""
@@ -252,8 +230,9 @@ class _ControllerNode:
 
     def build(self, home_q: np.ndarray) -> None:
         """Load the controller's arm models (start-up only)."""
-        self.controller = build_controller(rig.DEFAULT_RIG, named_scenario(self.cfg.scenario),
-                                           self.cfg.controller_config(), home_q)
+        run = self.cfg.run
+        self.controller = build_controller(rig.DEFAULT_PARAMS, named_scenario(run.scenario), controller_config(run),
+                                           home_q)
 
     def wait_start(self, stop: threading.Event) -> tuple[JointState, JointState] | None:
         """Block until both grip statuses and joint states of both arms of one period are in."""
@@ -298,7 +277,7 @@ class _ControllerNode:
             self.seq["timing"] += 1
 
     def telemetry(self, k: int, t_s: float, out) -> None:
-        if out.phase != self._last_phase or self.ticks % STATE_EVERY_TICKS == 0:
+        if out.phase != self._last_phase or self.ticks % keys.STATE_EVERY_TICKS == 0:
             self._last_phase = out.phase
             self.publish_state(k, t_s, out)
         self.publish_timing(t_s)
@@ -310,12 +289,11 @@ class _ControllerNode:
         meta = {
             "phase_times": c.phase_times, "tip_updates": c.estimator.tip_updates, "fault": self.fault,
             "last_fault": self.last_fault, "safe_state_events": self.safe_state_events,
-            "mode": "lockstep" if self.cfg.lockstep else "realtime", "ticks": self.ticks,
+            "mode": "lockstep" if self.cfg.run.lockstep else "realtime", "ticks": self.ticks,
             "overruns": self.overruns,
             "skipped": self.skipped,
             "realtime": self.rt_report.summary() if self.rt_report else "not requested",
-            "scenario": self.cfg.scenario, "switching": self.cfg.switching, "design": self.cfg.design,
-            "seed": self.cfg.seed,
+            "run": self.cfg.run.as_dict(),
         }
         self.record.save(Path(self.cfg.record_path), meta, self.timing)
         self.record_written = True
@@ -323,20 +301,19 @@ class _ControllerNode:
 
     def status(self) -> dict:
         c = self.controller
+        run = self.cfg.run
         return {
-            "mode": "lockstep" if self.cfg.lockstep else "realtime",
+            "mode": "lockstep" if run.lockstep else "realtime",
             "phase": self.phase,
             "fault": self.fault,
             "last_fault": self.last_fault,
             "safe_state_events": self.safe_state_events,
             "k": self.k,
             "ticks": self.ticks,
-            "scenario": self.cfg.scenario,
-            "switching": self.cfg.switching,
-            "design": self.cfg.design,
-            "seed": self.cfg.seed,
-            "rates_hz": {"torque_cmd": 1.0 / keys.CONTROL_PERIOD_S,
-                         "controller_state": 1.0 / (STATE_EVERY_TICKS * keys.CONTROL_PERIOD_S)},
+            "run": run.as_dict(),
+            "declared": self.ports.declared(),
+            "rates_hz": {"torque_cmd": keys.row("torque_cmd").rate_hz(run),
+                         "controller_state": keys.row("controller_state").rate_hz(run)},
             "received": {"joint_state": sum(ib.received for ib in self.js_inbox),
                          "tip_estimate": self.tip_inbox.received,
                          "grip_status": sum(ib.received for ib in self.grip_inbox),
@@ -353,10 +330,7 @@ class _ControllerNode:
         }
 
     def undeclare(self) -> None:
-        for s in self.subs:
-            s.undeclare()
-        for p in (*self.pub_tau, *self.pub_grip, self.pub_state, self.pub_timing):
-            p.undeclare()
+        self.ports.undeclare()
 
 
 # ----- lockstep -----------------------------------------------------------------------------------
@@ -373,9 +347,8 @@ def _get(q: queue.SimpleQueue, stop: threading.Event):
 
 
 def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
-    cfg = node.cfg
-    T = keys.CONTROL_PERIOD_S
-    cam_every = max(1, round(CAMERA_PERIOD_S / T))
+    run = node.cfg.run
+    cam_every = run.camera_every_periods
     joint: dict[int, list] = {}
     tips: dict[float, TipEstimate] = {}
     captures: deque = deque()  # sim times of camera periods whose estimate is still to be used
@@ -399,7 +372,7 @@ def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
         if k % cam_every == 0:
             captures.append(t)
         tip_t = tip_xy = None
-        while captures and captures[0] + cfg.tip_latency_s <= t + 1e-9:
+        while captures and captures[0] + run.tip_latency_s <= t + 1e-9:
             t_c = captures.popleft()
             while t_c not in tips:
                 est = _get(node.tip_q, stop)
@@ -453,15 +426,15 @@ def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
 
 
 def _run_realtime(node: _ControllerNode, stop: threading.Event) -> int:
-    cfg = node.cfg
+    run = node.cfg.run
     c = node.controller
-    period_ns = int(round(keys.CONTROL_PERIOD_S * 1e9))
+    period_ns = int(round(run.period_s * 1e9))
     q2 = np.zeros((2, rig.N_ARM_JOINTS))
     qd2 = np.zeros((2, rig.N_ARM_JOINTS))
-    joint_stale_ns = int(cfg.joint_stale_ms * 1e6)
-    tip_stale_ns = int(cfg.tip_stale_ms * 1e6)
-    poll_s = keys.CONTROL_PERIOD_S
-    if cfg.realtime:
+    joint_stale_ns = int(run.joint_stale_s * 1e9)
+    tip_stale_ns = int(run.tip_stale_s * 1e9)
+    poll_s = run.period_s
+    if run.realtime:
         node.gc_report = freeze_gc()
     node.phase = "running"
     last_k = -1
@@ -490,9 +463,9 @@ def _run_realtime(node: _ControllerNode, stop: threading.Event) -> int:
         if node.release.restarted:  # the estimator and the sequence belong to the old run: for good
             fault = node.release.restarted
         elif plant_running and joint_age_ns > joint_stale_ns:
-            fault = f"joint state stale: {joint_age_ns * 1e-6:.1f} ms old (limit {cfg.joint_stale_ms:g} ms)"
+            fault = f"joint state stale: {joint_age_ns * 1e-6:.1f} ms old (limit {run.joint_stale_s * 1e3:g} ms)"
         elif tip is not None and tip_age_ns > tip_stale_ns:
-            fault = f"tip estimate stale: {tip_age_ns * 1e-6:.1f} ms old (limit {cfg.tip_stale_ms:g} ms)"
+            fault = f"tip estimate stale: {tip_age_ns * 1e-6:.1f} ms old (limit {run.tip_stale_s * 1e3:g} ms)"
         else:
             fault = ""
         if fault and not node.fault:
@@ -562,13 +535,13 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
         code = 0
         try:
             log.info("controller up (%s, scenario %s, switching %s, rig %s); waiting for the plant",
-                     "lockstep" if cfg.lockstep else "real time", cfg.scenario, cfg.switching, cfg.rig)
+                     "lockstep" if cfg.run.lockstep else "real time", cfg.run.scenario, cfg.run.switching, cfg.rig)
             first = node.wait_start(stop)
             if first is not None:
                 node.build(np.array([first[0].q, first[1].q]))
-                if cfg.realtime:
+                if cfg.run.realtime:
                     node.rt_report = enter_realtime(cfg.rt_priority, log)
-                code = _run_lockstep(node, stop) if cfg.lockstep else _run_realtime(node, stop)
+                code = _run_lockstep(node, stop) if cfg.run.lockstep else _run_realtime(node, stop)
         finally:
             if node.controller is not None and node.phase != DONE:
                 node.write_record()

@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from services.controller.arm_model import ArmModel
 from services.controller.controller import Controller, ControllerConfig, RigGeometry
 from shared import rig
+from shared.config import RunConfig
 from shared.scenario import Scenario
+
+
+def controller_config(run: RunConfig, base: ControllerConfig | None = None) -> ControllerConfig:
+    """The controller of run ``run``: ``base`` (default: the ControllerConfig defaults) with the run's
+    period, switching, design and camera period."""
+    base = base or ControllerConfig()
+    return replace(base, period_s=run.period_s, switching=run.switching, design=run.design,
+                   estimator=replace(base.estimator, camera_period_s=run.camera_period_s))
 
 
 def rig_geometry(params: rig.RigParams) -> RigGeometry:

@@ -44,7 +44,7 @@ class PlantConfig:
     ``initial_grip``: which arms hold the base after :meth:`Plant.reset`.
     """
 
-    rig_params: rig.RigParams = rig.DEFAULT_RIG
+    rig_params: rig.RigParams = rig.DEFAULT_PARAMS
     encoder_resolution_rad: tuple[float, ...] | None = None
     quantise_encoders: bool = True
     velocity_mode: str = "difference"

@@ -8,7 +8,7 @@ and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It liste
 for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
 arms, :class:`TorquePair`) and :class:`~shared.messages.GripCommand`.
 
-The physics runs in 1 ms steps (:data:`~shared.keys.PHYSICS_STEP_S`) and every step's
+The physics runs in 1 ms steps (:data:`~shared.config.PHYSICS_STEP_S`) and every step's
 encoder reading is published (1 kHz, tagged with its control period ``k``; the first
 sample of period ``k`` is at its start ``t_k``). The torques are held over a step
 (zero-order hold) and change only as a *pair*: both arms' commands of one period ``k``
@@ -72,6 +72,7 @@ import zenoh
 
 from services.plant.plant import Plant, PlantConfig, static_holding_torques
 from shared import keys, rig
+from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 from shared.messages import (
     GripCommand,
@@ -84,24 +85,18 @@ from shared.messages import (
 )
 from shared.rt import DeadlineClock, TimingLog, enter_realtime, freeze_gc
 from shared.scenario import scenario as named_scenario
-from shared.service import Inbox, Presence, RejectCounter, declare_publisher
+from shared.service import Inbox, Ports, Presence, RejectCounter
 
 log = logging.getLogger("handover.plant")
 
-PERIOD_S = keys.CONTROL_PERIOD_S
-"""Control period (s): 3 physics steps; commands and ground truth are per period."""
-STEP_S = keys.PHYSICS_STEP_S
+STEP_S = PHYSICS_STEP_S
 """Physics step (s): the real-time loop's period and the joint states' sample period."""
-STEPS = keys.STEPS_PER_PERIOD
 
-CAMERA_PERIOD_S = 1.0 / keys.row("camera_frame").rate_hz
-"""Camera frame period (s) of the wiring table; lockstep publishes the scene at this rate."""
+SCENE_PERIOD_S = keys.row("scene_state").period_s()
+"""Real-time scene publication period (s), 8 ms (wiring table)."""
 
-SCENE_PERIOD_S = 1.0 / keys.row("scene_state").rate_hz
-"""Real-time scene publication period (s), 8 ms."""
-
-GRIP_HEARTBEAT_S = 1.0 / keys.row("grip_status").rate_hz
-STATUS_HEARTBEAT_S = 1.0 / keys.row("plant_status").rate_hz
+GRIP_HEARTBEAT_S = keys.row("grip_status").period_s()
+STATUS_HEARTBEAT_S = keys.row("plant_status").period_s()
 
 EXIT_DIVERGED = 3
 """Exit code of the plant when MuJoCo found the physics unstable (:class:`~shared.errors.SimulationDiverged`)."""
@@ -117,22 +112,14 @@ HOLD_KD_PER_S = 40.0
 
 @dataclass(frozen=True)
 class PlantServiceConfig:
-    """Typed configuration of the plant service.
-
-    ``scenario`` sets the base's start offset (as in :func:`handover.sim.run`);
-    ``initial_theta_rad`` the pendulum's initial tilt. ``watchdog_s``: torque commands
-    older than this engage the hold (real time only). ``realtime``: ask for SCHED_FIFO
-    and freeze the gc (degrades gracefully when refused). ``await_harness``: do not start
-    before a ground-truth subscriber (the evaluation harness) is matched.
+    """Typed configuration of the plant service: the run (:class:`~shared.config.RunConfig`: the
+    scenario's start offset, the initial tilt, seed, period, camera rate, lockstep, real time,
+    ``watchdog_s``) and what only the plant needs. ``await_harness``: do not start before a
+    ground-truth subscriber (the evaluation harness) is matched.
     """
 
-    rig: str = keys.DEFAULT_RIG
-    scenario: str = "stopped"
-    seed: int = 0
-    lockstep: bool = False
-    realtime: bool = True
-    watchdog_s: float = 0.100
-    initial_theta_rad: tuple[float, float] = (0.02, 0.0)
+    run: RunConfig = DEFAULTS
+    rig: str = keys.DEFAULT_RIG_NAME
     await_harness: bool = False
     rt_priority: int = 70
     eval_record_path: str | None = None
@@ -141,9 +128,6 @@ class PlantServiceConfig:
     """Give up (exit 1) when the run has not started after this long; None: wait forever."""
 
     def __post_init__(self) -> None:
-        named_scenario(self.scenario)  # raises ConfigError for unknown names
-        if not 0.0 < self.watchdog_s < 10.0:
-            raise ConfigError(f"watchdog_s must be in (0, 10) s, got {self.watchdog_s}")
         if self.start_timeout_s is not None and not self.start_timeout_s > 0:
             raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
 
@@ -176,17 +160,20 @@ class _PlantNode:
     def __init__(self, session: zenoh.Session, cfg: PlantServiceConfig) -> None:
         self.session = session
         self.cfg = cfg
-        sc = named_scenario(cfg.scenario)
-        self.plant = Plant(PlantConfig(rig_params=rig.DEFAULT_RIG, seed=cfg.seed,
+        run = cfg.run
+        sc = named_scenario(run.scenario)
+        self.plant = Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run.seed,
                                        p_W_base_offset_m=sc.p_W_offset_start_m,
-                                       initial_theta_rad=cfg.initial_theta_rad))
+                                       initial_theta_rad=run.initial_theta_rad))
         if abs(self.plant.model.opt.timestep - STEP_S) > 1e-12:
             raise ConfigError(f"the rig's physics timestep is {self.plant.model.opt.timestep} s; the plant service "
-                              f"publishes a reading per step and needs {STEP_S} s (shared.keys.PHYSICS_STEP_S)")
-        self.states = self.plant.reset(cfg.seed)  # the in-process loop resets once more, so do we
-        self.cam_every = max(1, round(CAMERA_PERIOD_S / PERIOD_S))
+                              f"publishes a reading per step and needs {STEP_S} s (shared.config.PHYSICS_STEP_S)")
+        self.states = self.plant.reset(run.seed)  # the in-process loop resets once more, so do we
+        self.cam_every = run.camera_every_periods
+        self.steps = run.steps_per_period
+        """Physics steps per control period (3 at the defaults)."""
         self.n = 0
-        """Physics steps taken; the current sample's period is ``k = n // STEPS``."""
+        """Physics steps taken; the current sample's period is ``k = n // steps``."""
         self.k = 0
         self.phase = "waiting"
         self.watchdog_engaged = False
@@ -207,20 +194,19 @@ class _PlantNode:
         """Torque command pairs (both arms, one period) switched in."""
         self.rejects = RejectCounter(log)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
-        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, self.q if cfg.lockstep else None) for _ in keys.ARMS]
+        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, self.q if run.lockstep else None) for _ in keys.ARMS]
         self.grip_inbox = Inbox(GripCommand, self.rejects, self.q)
-        rid = cfg.rig
+        self.ports = ports = Ports(session, "plant", cfg.rig)
         # congestion control BLOCK on every control key: measured here, DROP publishers to a normal (not
         # low-latency) link stopped delivering for seconds under load (tip estimates 13 s old, lost ground truth)
-        self.pub_js = [declare_publisher(session, keys.key("joint_state", rid, arm), block=True) for arm in keys.ARMS]
-        self.pub_grip = [declare_publisher(session, keys.key("grip_status", rid, arm), block=True)
-                         for arm in keys.ARMS]
-        self.pub_scene = declare_publisher(session, keys.key("scene_state", rid), express=False, block=True)
-        self.pub_gt = declare_publisher(session, keys.key("ground_truth", rid), block=True)
-        self.pub_status = declare_publisher(session, keys.key("plant_status", rid), block=True)
-        self.subs = [inbox.subscribe(session, keys.key("torque_cmd", rid, arm))
-                     for inbox, arm in zip(self.torque_inbox, keys.ARMS)]
-        self.subs.append(self.grip_inbox.subscribe(session, keys.key_all_arms("grip_cmd", rid)))
+        self.pub_js = [ports.publisher("joint_state", arm, block=True) for arm in keys.ARMS]
+        self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in keys.ARMS]
+        self.pub_scene = ports.publisher("scene_state", express=False, block=True)
+        self.pub_gt = ports.publisher("ground_truth", block=True)
+        self.pub_status = ports.publisher("plant_status", block=True)
+        for inbox, arm in zip(self.torque_inbox, keys.ARMS):
+            ports.subscribe("torque_cmd", inbox, arm)
+        ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
         self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "status": 0}
         self._t_grip_beat = 0.0
         self._t_status_beat = 0.0
@@ -230,7 +216,7 @@ class _PlantNode:
         self._dadr = [rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS]
         self._qadr = [rig.arm_qpos_adr(self.plant.model, arm) for arm in rig.ARMS]
         self._arm_dofs = np.array(self._dadr)
-        n_eval = int(named_scenario(cfg.scenario).max_duration_s * 1.5 / PERIOD_S) + 1
+        n_eval = int(sc.max_duration_s * 1.5 / run.period_s) + 1
         self.eval_qacc = np.zeros((n_eval, 2, rig.N_ARM_JOINTS))
         """True joint accelerations (rad/s^2) at the ground-truth instant of each period, by k."""
         self.js_pub_ns = np.zeros(n_eval, dtype=np.int64)
@@ -238,7 +224,7 @@ class _PlantNode:
         self.rtt_us = np.full(n_eval, np.nan)
         """Joint state -> torque round trip through the controller, by k: JointState(k) published
         to TorqueCommand(k) of both arms received (us); NaN where a period got no command."""
-        self.step_timing = TimingLog(capacity=n_eval * STEPS)
+        self.step_timing = TimingLog(capacity=n_eval * self.steps)
         """Real time, per physics step: wake-up lateness and the step's work (us)."""
 
     # ----- publication --------------------------------------------------------------------------
@@ -257,11 +243,11 @@ class _PlantNode:
         """One physics step under the pair (tau1, tau2), then its readings out."""
         self.states = self.plant.step(tau1, tau2, STEP_S)
         self.n += 1
-        self.k = self.n // STEPS
+        self.k = self.n // self.steps
         self.publish_joint_states()
 
     def publish_joint_states(self) -> None:
-        if self.n % STEPS == 0 and self.k < self.js_pub_ns.shape[0]:
+        if self.n % self.steps == 0 and self.k < self.js_pub_ns.shape[0]:
             self.js_pub_ns[self.k] = time.monotonic_ns()
         for i, (arm, s) in enumerate(zip(keys.ARMS, self.states)):
             msg = JointState(seq=self.seq["js"], t_sim_s=s.t_s, arm=arm, k=self.k, q=s.q, qd=s.qd)
@@ -298,7 +284,7 @@ class _PlantNode:
 
     def publish_status(self) -> None:
         msg = PlantStatus(seq=self.seq["status"], t_sim_s=float(self.plant.data.time),
-                          watchdog_engaged=self.watchdog_engaged, lockstep=self.cfg.lockstep,
+                          watchdog_engaged=self.watchdog_engaged, lockstep=self.cfg.run.lockstep,
                           reason=self.watchdog_reason)
         self.pub_status.put(msg.encode())
         self.seq["status"] += 1
@@ -361,16 +347,18 @@ class _PlantNode:
 
     def status(self) -> dict:
         gs = self.plant.grip_status()
+        run = self.cfg.run
         return {
-            "mode": "lockstep" if self.cfg.lockstep else "realtime",
+            "mode": "lockstep" if run.lockstep else "realtime",
             "phase": self.phase,
             "k": self.k,
             "t_sim_s": float(self.plant.data.time),
-            "scenario": self.cfg.scenario,
-            "seed": self.cfg.seed,
-            "rates_hz": {"joint_state": 1.0 / STEP_S, "scene_state": (1.0 / CAMERA_PERIOD_S if self.cfg.lockstep
-                                                                       else 1.0 / SCENE_PERIOD_S),
-                         "ground_truth": 1.0 / PERIOD_S},
+            "run": run.as_dict(),
+            "declared": self.ports.declared(),
+            "rates_hz": {"joint_state": keys.row("joint_state").rate_hz(run),
+                         "scene_state": (1.0 / (self.cam_every * run.period_s) if run.lockstep
+                                         else keys.row("scene_state").rate_hz(run)),
+                         "ground_truth": keys.row("ground_truth").rate_hz(run)},
             "published": dict(self.counts),
             "received": {"torque_cmd": sum(i.received for i in self.torque_inbox),
                          "grip_cmd": self.grip_inbox.received},
@@ -378,7 +366,7 @@ class _PlantNode:
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             "grip_closed": list(gs),
-            "watchdog_s": self.cfg.watchdog_s,
+            "watchdog_s": run.watchdog_s,
             "watchdog_engaged": self.watchdog_engaged,
             "watchdog_events": self.watchdog_events,
             "watchdog_k_engaged": self.k_engaged,
@@ -399,10 +387,7 @@ class _PlantNode:
         log.info("evaluation record of %d periods written to %s", n, self.cfg.eval_record_path)
 
     def undeclare(self) -> None:
-        for s in self.subs:
-            s.undeclare()
-        for p in (*self.pub_js, *self.pub_grip, self.pub_scene, self.pub_gt, self.pub_status):
-            p.undeclare()
+        self.ports.undeclare()
 
 
 def _matched(publishers: list[zenoh.Publisher]) -> bool:
@@ -453,11 +438,11 @@ def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
                 log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
         node.pairs_applied += 1
         node.publish_ground_truth()
-        for sub in range(STEPS):
+        for sub in range(node.steps):
             node.states = node.plant.step(tau[0], tau[1], STEP_S)
             node.n += 1
-            node.k = node.n // STEPS
-            if sub < STEPS - 1:  # the period's last reading is the next period's first: published above
+            node.k = node.n // node.steps
+            if sub < node.steps - 1:  # the period's last reading is the next period's first: published above
                 node.publish_joint_states()
         node.heartbeats(time.monotonic())
     return 0
@@ -483,7 +468,7 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
         return 0
     node.phase = "running"
     log.info("real time: torque commands of both arms in, physics starts")
-    watchdog_ns = int(cfg.watchdog_s * 1e9)
+    watchdog_ns = int(cfg.run.watchdog_s * 1e9)
     # a step up to 1 ms late runs late; further behind, no catch-up burst: sim time slips (counted)
     clock = node.clock = DeadlineClock(STEP_S, late_ok_s=STEP_S)
     clock.start()
@@ -503,7 +488,7 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
         stale = [arm for arm, t_recv in zip(keys.ARMS, (r1, r2)) if now_ns - t_recv > watchdog_ns]
         if stale and not node.watchdog_engaged:
             node.engage_watchdog(f"no torque command from {', '.join(stale)} for more than "
-                                 f"{cfg.watchdog_s * 1e3:.0f} ms")
+                                 f"{cfg.run.watchdog_s * 1e3:.0f} ms")
         elif not stale and node.watchdog_engaged:
             node.release_watchdog()
         if pair.offer(c1, c2):
@@ -515,7 +500,7 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
             node.advance(*node.hold_torques())
         else:
             node.advance(*pair.tau)
-        if node.n % STEPS == 0:
+        if node.n % node.steps == 0:
             # Evaluation after the control path: the ground truth's forward pass and the weld forces
             # must not delay the joint states the controller waits for.
             node.publish_ground_truth()
@@ -534,13 +519,13 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
         node = _PlantNode(session, cfg)
         presence = Presence(session, "plant", cfg.rig, node.status, log)
         try:
-            if cfg.realtime:
+            if cfg.run.realtime:
                 node.rt_report = enter_realtime(cfg.rt_priority, log)
                 freeze_gc()
-            log.info("plant up (%s, scenario %s, seed %d, rig %s)", "lockstep" if cfg.lockstep else "real time",
-                     cfg.scenario, cfg.seed, cfg.rig)
+            log.info("plant up (%s, scenario %s, seed %d, rig %s)", "lockstep" if cfg.run.lockstep else "real time",
+                     cfg.run.scenario, cfg.run.seed, cfg.rig)
             try:
-                code = _run_lockstep(node, stop) if cfg.lockstep else _run_realtime(node, stop)
+                code = _run_lockstep(node, stop) if cfg.run.lockstep else _run_realtime(node, stop)
             except SimulationDiverged as exc:
                 # the drive electronics' equivalent of a fault stop: say why, then power down
                 node.watchdog_engaged, node.watchdog_reason = True, f"physics diverged: {exc}"

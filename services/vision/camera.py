@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 from scipy.special import ndtri
 
+from shared.config import RunConfig
 from shared.errors import ConfigError
 
 _LOG = logging.getLogger(__name__)
@@ -41,8 +42,8 @@ R_MJCAM_CVCAM = np.diag([1.0, -1.0, -1.0])
 class CameraConfig:
     """Camera settings; imperfections are on by default.
 
-    ``rate_hz`` is the frame rate the vision service runs the camera at (a 60 Hz
-    video camera); ``capture`` itself is untimed. ``noise_sigma_grey`` is the
+    ``capture`` itself is untimed: the frame rate is the run's ``camera_rate_hz``
+    (:class:`~shared.config.RunConfig`). ``noise_sigma_grey`` is the
     standard deviation of zero-mean Gaussian pixel noise in grey levels (0..255),
     independent per pixel and channel; ``blur_sigma_px`` is the standard deviation
     of a Gaussian defocus blur in pixels (0 turns it off). ``msaa_samples`` is the
@@ -58,7 +59,6 @@ class CameraConfig:
     camera_name: str = "overhead"
     width_px: int = 320
     height_px: int = 240
-    rate_hz: float = 60.0
     noise_sigma_grey: float = 2.5
     blur_sigma_px: float = 0.6
     msaa_samples: int = 0
@@ -67,8 +67,6 @@ class CameraConfig:
     def __post_init__(self) -> None:
         if self.width_px <= 0 or self.height_px <= 0:
             raise ConfigError(f"camera size must be positive, got {self.width_px}x{self.height_px}")
-        if not self.rate_hz > 0.0:
-            raise ConfigError(f"rate_hz must be positive, got {self.rate_hz}")
         if not self.noise_sigma_grey >= 0.0:
             raise ConfigError(f"noise_sigma_grey must be >= 0, got {self.noise_sigma_grey}")
         if not self.blur_sigma_px >= 0.0:
@@ -76,10 +74,10 @@ class CameraConfig:
         if not 0 <= self.msaa_samples <= 16:
             raise ConfigError(f"msaa_samples must be in 0..16, got {self.msaa_samples}")
 
-    @property
-    def period_s(self) -> float:
-        """Frame period (s)."""
-        return 1.0 / self.rate_hz
+
+def camera_config(run: RunConfig, **overrides) -> CameraConfig:
+    """The camera of run ``run``: the CameraConfig defaults, seeded with the run's seed."""
+    return CameraConfig(**{"seed": run.seed, **overrides})
 
 
 def camera_matrix_from_fovy(fovy_deg: float, width_px: int, height_px: int) -> np.ndarray:

@@ -27,36 +27,29 @@ import os
 import queue
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
 from shared import keys, rig
-from shared.errors import ConfigError
+from shared.config import DEFAULTS, RunConfig
 from shared.messages import CameraFrame, SceneState, TipEstimate
 from shared.rt import DeadlineClock
-from shared.service import Inbox, Presence, RejectCounter, declare_publisher
+from shared.service import Inbox, Ports, Presence, RejectCounter
 
 log = logging.getLogger("handover.vision")
-
-CAMERA_RATE_HZ = keys.row("camera_frame").rate_hz
-"""Frame rate of the overhead camera (wiring table), 60 Hz."""
 
 
 @dataclass(frozen=True)
 class VisionServiceConfig:
-    """Typed configuration of the vision service (camera imperfections: the CameraConfig defaults)."""
+    """Typed configuration of the vision service: the run (:class:`~shared.config.RunConfig`: seed,
+    camera rate, lockstep) and what only vision needs (camera imperfections: the CameraConfig defaults)."""
 
-    rig: str = keys.DEFAULT_RIG
-    seed: int = 0
-    lockstep: bool = False
+    run: RunConfig = DEFAULTS
+    rig: str = keys.DEFAULT_RIG_NAME
     publish_frames: bool = True
     """Publish the raw camera frames (230 kB each at 320x240) besides the tip estimates."""
-
-    def __post_init__(self) -> None:
-        if self.seed < 0:
-            raise ConfigError(f"seed must be >= 0, got {self.seed}")
 
 
 def ensure_egl() -> None:
@@ -69,10 +62,11 @@ class _VisionNode:
         self.cfg = cfg
         self.rejects = RejectCounter(log)
         self.scenes: queue.SimpleQueue = queue.SimpleQueue()
-        self.scene_inbox = Inbox(SceneState, self.rejects, self.scenes if cfg.lockstep else None)
-        self.sub = self.scene_inbox.subscribe(session, keys.key("scene_state", cfg.rig))
-        self.pub_tip = declare_publisher(session, keys.key("tip_estimate", cfg.rig), block=True)
-        self.pub_frame = declare_publisher(session, keys.key("camera_frame", cfg.rig), express=False)
+        self.scene_inbox = Inbox(SceneState, self.rejects, self.scenes if cfg.run.lockstep else None)
+        self.ports = Ports(session, "vision", cfg.rig)
+        self.ports.subscribe("scene_state", self.scene_inbox)
+        self.pub_tip = self.ports.publisher("tip_estimate", block=True)
+        self.pub_frame = self.ports.publisher("camera_frame", express=False)
         self.frames = 0
         self.found = 0
         self.render_ms_last = float("nan")
@@ -84,10 +78,13 @@ class _VisionNode:
 
     def status(self) -> dict:
         return {
-            "mode": "lockstep" if self.cfg.lockstep else "realtime",
+            "mode": "lockstep" if self.cfg.run.lockstep else "realtime",
             "phase": self.phase,
             "fault": self.error,
-            "rates_hz": {"camera_frame": CAMERA_RATE_HZ, "tip_estimate": CAMERA_RATE_HZ},
+            "run": self.cfg.run.as_dict(),
+            "declared": self.ports.declared(),
+            "rates_hz": {"camera_frame": keys.row("camera_frame").rate_hz(self.cfg.run),
+                         "tip_estimate": keys.row("tip_estimate").rate_hz(self.cfg.run)},
             "frames": self.frames,
             "tips_found": self.found,
             "received": {"scene_state": self.scene_inbox.received},
@@ -119,11 +116,11 @@ class _VisionNode:
 
     def run(self, stop: threading.Event) -> None:
         """The rendering thread: create the pipeline (GL context) here, then render until ``stop``."""
-        from services.vision.camera import CameraConfig
+        from services.vision.camera import camera_config
         from services.vision.pipeline import VisionPipeline
 
         try:
-            pipeline = VisionPipeline(rig.DEFAULT_RIG, replace(CameraConfig(), seed=self.cfg.seed))
+            pipeline = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(self.cfg.run))
         except Exception as exc:  # no GL: report it as the service's fault instead of dying silently
             self.error = f"cannot create the camera: {type(exc).__name__}: {exc}"
             self.phase = "failed"
@@ -131,7 +128,7 @@ class _VisionNode:
             stop.set()
             return
         try:
-            if self.cfg.lockstep:
+            if self.cfg.run.lockstep:
                 self._run_lockstep(pipeline, stop)
             else:
                 self._run_realtime(pipeline, stop)
@@ -152,7 +149,7 @@ class _VisionNode:
 
     def _run_realtime(self, pipeline, stop: threading.Event) -> None:
         self.phase = "running"
-        clock = DeadlineClock(1.0 / CAMERA_RATE_HZ)
+        clock = DeadlineClock(self.cfg.run.camera_period_s)
         clock.start()
         last_seq = -1
         while not stop.is_set():
@@ -164,9 +161,7 @@ class _VisionNode:
             self.render(pipeline, scene)
 
     def undeclare(self) -> None:
-        self.sub.undeclare()
-        self.pub_tip.undeclare()
-        self.pub_frame.undeclare()
+        self.ports.undeclare()
 
 
 def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | None = None) -> int:
@@ -178,7 +173,7 @@ def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | N
         presence = Presence(session, "vision", cfg.rig, node.status, log)
         renderer = threading.Thread(target=node.run, args=(stop,), name="vision-render", daemon=True)
         try:
-            log.info("vision up (%s, seed %d, rig %s)", "lockstep" if cfg.lockstep else "real time", cfg.seed, cfg.rig)
+            log.info("vision up (%s, seed %d, rig %s)", "lockstep" if cfg.run.lockstep else "real time", cfg.run.seed, cfg.rig)
             renderer.start()
             while not stop.is_set():
                 stop.wait(0.2)

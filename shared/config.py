@@ -1,0 +1,288 @@
+"""The run configuration: every setting of a run of the rig, each default written once.
+
+One typed :class:`RunConfig` describes a run for every process that takes part in
+it: ``handover simulate``, ``handover up`` and each service. The services' own
+configurations hold a ``RunConfig`` plus what only that process needs (where to
+write a record, a real-time priority); every command line's run flags are derived
+from the fields below (:func:`add_run_arguments`), and ``handover up`` hands the
+services the configuration it resolved as a file, so no setting is re-listed.
+
+Loaded in layers, later wins, the way Drake's ``hardware_sim`` loads its scenarios:
+
+1. the defaults of :class:`RunConfig`;
+2. a file, ``--run-config FILE`` (``.toml`` or ``.json``; top-level keys are field names);
+3. the named scenario, ``--scenario NAME`` (:mod:`shared.scenario`: the base's motion and
+   the run's time budget);
+4. inline overrides: ``--set FIELD=VALUE`` (repeatable) and each field's own flag.
+
+Units are in the field names (``_s``, ``_hz``, ``_rad``). The control period is one
+value, honoured by the in-process runner and every service; the printed controller
+K of the paper is discrete-time at 3 ms, so ``design="paper"`` refuses any other period.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tomllib
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from shared import paper
+from shared.errors import ConfigError
+from shared.scenario import SCENARIOS, Scenario
+
+PHYSICS_STEP_S = 0.001
+"""The plant's physics step and encoder sample period (1 kHz): the rig model's timestep, not a
+run setting (the model is built with it, :mod:`shared.rig`)."""
+
+SWITCHING_MODES = ("dbf", "hard", "reliable")
+"""``dbf``: the paper's Double Bracket Flow; ``hard``: one-tick switch; ``reliable``: two
+independent controllers, each applying its full output (§1)."""
+
+DESIGNS = ("paper", "redesign")
+"""``paper``: the printed K (discrete, 3 ms); ``redesign``: K from the recipe of §4.2 at ``period_s``."""
+
+CONSUMERS = ("simulate", "plant", "vision", "controller")
+"""Who reads run settings: the in-process runner and the three services (``handover up`` passes
+every field on, so it offers them all)."""
+
+_ALL = CONSUMERS
+
+
+def check_design_period(design: str, period_s: float) -> None:
+    """Raise ConfigError for an unknown ``design`` or a period the design cannot run at: the
+    printed K (``paper``) is discrete-time at T = 3 ms (the README's reading of §4.2)."""
+    if design not in DESIGNS:
+        raise ConfigError(f"design must be one of {DESIGNS}, got {design!r}")
+    if not period_s > 0.0:
+        raise ConfigError(f"period_s must be > 0, got {period_s}")
+    if design == "paper" and abs(period_s - paper.CONTROL_PERIOD_S) > 1e-12:
+        raise ConfigError(f"design 'paper' is the printed K, discrete-time at T = {paper.CONTROL_PERIOD_S * 1e3:g} ms; "
+                          f"for period_s = {period_s} use design 'redesign'")
+
+
+def _setting(default: Any, help: str, used_by: tuple[str, ...]) -> Any:
+    return field(default=default, metadata={"help": help, "used_by": used_by})
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Every setting of one run; defaults reproduce the paper's stopped experiment (§4.3)."""
+
+    scenario: str = _setting("stopped", "stopped | moving (the base at 3 cm/s, paper Fig. 5)",
+                             ("simulate", "plant", "controller"))
+    switching: str = _setting("dbf", "dbf (the paper) | hard | reliable (the baselines)",
+                              ("simulate", "controller"))
+    design: str = _setting("paper", "paper (the printed K, 3 ms only) | redesign (K from §4.2 at period_s)",
+                           ("simulate", "controller"))
+    seed: int = _setting(0, "seed of every noise source (encoders, camera)", _ALL)
+    max_duration_s: float = _setting(0.0, "sim-time budget of the run (s); 0: the scenario's (40 s)",
+                                     ("simulate", "plant", "controller"))
+    initial_theta_rad: tuple[float, float] = _setting(
+        (0.02, 0.0), "initial tilt of the pendulum about x and y (rad): the disturbance arm 1 rejects",
+        ("simulate", "plant"))
+    period_s: float = _setting(paper.CONTROL_PERIOD_S, "control period (s); the paper's loop ran every 3 ms",
+                               _ALL)
+    camera_rate_hz: float = _setting(60.0, "overhead camera frame rate (Hz), a 60 Hz video camera", _ALL)
+    tip_latency_s: float = _setting(0.020, "modelled frame capture to tip estimate at the controller (s); "
+                                           "in-process and lockstep runs", ("simulate", "controller"))
+    lockstep: bool = _setting(False, "deterministic: period k advances when its inputs are in "
+                                     "(same result as `handover simulate`)", ("plant", "vision", "controller"))
+    realtime: bool = _setting(True, "ask for SCHED_FIFO and freeze the gc (degrades gracefully when refused)",
+                              ("plant", "controller"))
+    watchdog_s: float = _setting(0.100, "the plant holds the arms when torque commands are older than this (s); "
+                                        "real time", ("plant",))
+    joint_stale_s: float = _setting(0.050, "the controller goes safe beyond this joint-state age (s)",
+                                    ("controller",))
+    tip_stale_s: float = _setting(0.200, "the controller goes safe beyond this tip-estimate age (s)",
+                                  ("controller",))
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS:
+            raise ConfigError(f"unknown scenario {self.scenario!r}; choose one of {sorted(SCENARIOS)}")
+        if self.switching not in SWITCHING_MODES:
+            raise ConfigError(f"switching must be one of {SWITCHING_MODES}, got {self.switching!r}")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        steps = self.period_s / PHYSICS_STEP_S
+        if not (abs(steps - round(steps)) < 1e-9 and round(steps) >= 1):
+            raise ConfigError(f"period_s must be a positive whole number of {PHYSICS_STEP_S * 1e3:g} ms physics "
+                              f"steps, got {self.period_s}")
+        check_design_period(self.design, self.period_s)
+        if not 0.0 < self.camera_rate_hz <= 1.0 / self.period_s:
+            raise ConfigError(f"camera_rate_hz must be in (0, {1.0 / self.period_s:g}] (one frame per control "
+                              f"period at most), got {self.camera_rate_hz}")
+        if not self.tip_latency_s >= 0.0:
+            raise ConfigError(f"tip_latency_s must be >= 0, got {self.tip_latency_s}")
+        if not 0.0 < self.watchdog_s < 10.0:
+            raise ConfigError(f"watchdog_s must be in (0, 10) s, got {self.watchdog_s}")
+        if not (self.joint_stale_s > 0.0 and self.tip_stale_s > 0.0):
+            raise ConfigError("joint_stale_s and tip_stale_s must be > 0")
+        if not self.max_duration_s >= 0.0:
+            raise ConfigError(f"max_duration_s must be >= 0 (0: the scenario's budget), got {self.max_duration_s}")
+        if len(self.initial_theta_rad) != 2:
+            raise ConfigError(f"initial_theta_rad takes two angles (x, y), got {self.initial_theta_rad}")
+
+    @property
+    def scenario_spec(self) -> Scenario:
+        """The named scenario (base reference), with this run's time budget."""
+        sc = SCENARIOS[self.scenario]
+        return replace(sc, max_duration_s=self.max_duration_s) if self.max_duration_s > 0.0 else sc
+
+    @property
+    def steps_per_period(self) -> int:
+        """Physics steps (encoder samples) per control period (3 at the defaults)."""
+        return round(self.period_s / PHYSICS_STEP_S)
+
+    @property
+    def camera_period_s(self) -> float:
+        """Camera frame period (s)."""
+        return 1.0 / self.camera_rate_hz
+
+    @property
+    def camera_every_periods(self) -> int:
+        """Control periods per camera frame in the in-process and lockstep runs (6 at the defaults)."""
+        return max(1, round(self.camera_period_s / self.period_s))
+
+    def as_dict(self) -> dict[str, Any]:
+        """The fields as plain JSON values (tuples as lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    def write(self, path: Path) -> Path:
+        """Write the configuration as JSON (what :func:`load_file` reads back)."""
+        path = Path(path)
+        path.write_text(json.dumps(self.as_dict(), indent=2) + "\n")
+        return path
+
+
+DEFAULTS = RunConfig()
+"""The embedded default run (the paper's stopped experiment). Step-function configurations that
+need a run setting (the camera rate, the period) take it from here, not from a copy."""
+
+_FIELDS = {f.name: f for f in fields(RunConfig)}
+
+
+def field_names(consumer: str | None = None) -> tuple[str, ...]:
+    """Names of the fields ``consumer`` reads (all fields for None)."""
+    if consumer is not None and consumer not in CONSUMERS:
+        raise ConfigError(f"unknown consumer {consumer!r}; known: {CONSUMERS}")
+    return tuple(n for n, f in _FIELDS.items() if consumer is None or consumer in f.metadata["used_by"])
+
+
+def _coerce(name: str, value: Any, origin: str) -> Any:
+    """``value`` (from a file or a command line string) as the type of field ``name``."""
+    default = _FIELDS[name].default
+    assert default is not MISSING
+    try:
+        if isinstance(default, bool):
+            if isinstance(value, bool):
+                return value
+            text = str(value).strip().lower()
+            if text in ("1", "true", "yes", "on"):
+                return True
+            if text in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(f"expected true or false, got {value!r}")
+        if isinstance(default, tuple):
+            items = value.split(",") if isinstance(value, str) else list(value)
+            out = tuple(float(x) for x in items)
+            if len(out) != len(default):
+                raise ValueError(f"expected {len(default)} comma-separated numbers, got {value!r}")
+            return out
+        if isinstance(default, int):
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(f"expected an integer, got {value!r}")
+            return int(value)
+        if isinstance(default, float):
+            return float(value)
+        return str(value)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{origin}: {name}: {exc}") from None
+
+
+def override(base: RunConfig, values: Mapping[str, Any], origin: str) -> RunConfig:
+    """``base`` with the fields in ``values`` replaced; unknown names raise ConfigError naming ``origin``."""
+    unknown = sorted(set(values) - set(_FIELDS))
+    if unknown:
+        raise ConfigError(f"{origin}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(_FIELDS)}")
+    return replace(base, **{k: _coerce(k, v, origin) for k, v in values.items()})
+
+
+def load_file(path: str | Path) -> dict[str, Any]:
+    """The settings of a ``.toml`` or ``.json`` run configuration file (not yet validated)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read run configuration {path}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"run configuration {path} is not valid {path.suffix.lstrip('.') or 'json'}: "
+                          f"{exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"run configuration {path} must hold a table of settings, got {type(data).__name__}")
+    return data
+
+
+def parse_assignments(items: Iterable[str]) -> dict[str, str]:
+    """``["seed=3", "design=redesign"]`` -> ``{"seed": "3", "design": "redesign"}``."""
+    out: dict[str, str] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE, e.g. --set seed=3")
+        out[name.strip().replace("-", "_")] = value.strip()
+    return out
+
+
+def load(path: str | Path | None = None, scenario: str | None = None,
+         overrides: Mapping[str, Any] | None = None) -> RunConfig:
+    """The run configuration from its layers: defaults, ``path``, ``scenario``, ``overrides``."""
+    cfg = DEFAULTS
+    if path is not None:
+        cfg = override(cfg, load_file(path), str(path))
+    if scenario is not None:
+        cfg = override(cfg, {"scenario": scenario}, "--scenario")
+    if overrides:
+        cfg = override(cfg, overrides, "overrides")
+    return cfg
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, consumer: str | None = None) -> None:
+    """``--run-config FILE``, ``--set FIELD=VALUE`` and one flag per field ``consumer`` reads
+    (every field for None), each with the field's help and default."""
+    g = parser.add_argument_group("run configuration (defaults < --run-config FILE < flags and --set)")
+    g.add_argument("--run-config", metavar="FILE", default=None,
+                   help="a .toml or .json file of settings (field names as keys)")
+    g.add_argument("--set", dest="run_set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override one setting, e.g. --set tip_latency_s=0.03 (repeatable)")
+    for name in field_names(consumer):
+        f = _FIELDS[name]
+        default = f.default
+        text = f"{f.metadata['help']} (default {default})"
+        if isinstance(default, bool):
+            g.add_argument(_flag(name), dest=f"run_{name}", action=argparse.BooleanOptionalAction,
+                           default=None, help=text)
+        elif isinstance(default, tuple):
+            g.add_argument(_flag(name), dest=f"run_{name}", type=float, nargs=len(default), default=None,
+                           metavar=("X", "Y"), help=text)
+        else:
+            g.add_argument(_flag(name), dest=f"run_{name}", type=type(default), default=None,
+                           metavar=name.rsplit("_", 1)[-1].upper(), help=text)
+
+
+def run_config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The layered run configuration of a command line built by :func:`add_run_arguments`."""
+    flags = {name: getattr(args, f"run_{name}") for name in _FIELDS
+             if getattr(args, f"run_{name}", None) is not None}
+    scenario = flags.pop("scenario", None)
+    inline = parse_assignments(args.run_set)
+    inline.update(flags)
+    return load(args.run_config, scenario, inline)
