@@ -24,8 +24,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
-from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared import keys  # noqa: E402
+from shared.config import DEFAULTS, PHYSICS_STEP_S  # noqa: E402
 from shared.messages import ControllerState, JointState, PlantStatus  # noqa: E402
 from shared.service import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
 import logging  # noqa: E402

@@ -1,0 +1,89 @@
+"""The wiring table drives the code: what each running service declares is what shared/keys.py says.
+
+Two independent checks on the three services running as processes (real time, loopback,
+scouting off): each service's own report of the keys it declared (its status answer, filled by
+:class:`shared.service.Ports`) equals its rows of the table; and, through Zenoh itself, a tool's
+publisher on each key of the table matches a subscriber exactly when the table names a running
+service among its subscribers. The second check sees a subscription declared behind the table's
+back (``session.declare_subscriber`` on the ground truth in the controller would fail it).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
+from shared import keys  # noqa: E402
+from shared.errors import ConfigError  # noqa: E402
+from shared.service import AliveWatcher, Ports, query_status  # noqa: E402
+
+ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+START_TIMEOUT_S = 90.0
+SETTLE_S = 1.0
+"""How long a key without a subscriber is watched before it is taken as having none."""
+
+
+def _keys_of(row: keys.KeyRow, rig: str) -> list[str]:
+    return [keys.key(row.name, rig, arm=a) for a in keys.ARMS] if row.per_arm else [keys.key(row.name, rig)]
+
+
+def _has_subscriber(pub: zenoh.Publisher) -> bool:
+    """True as soon as ``pub`` matches a subscriber; False if it has not within SETTLE_S. The services
+    declare their subscribers before their liveliness token, so a match arrives within milliseconds."""
+    deadline = time.monotonic() + SETTLE_S
+    while time.monotonic() < deadline:
+        if pub.matching_status.matching:
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_running_services_declare_exactly_their_rows(tmp_path):
+    base, rig = free_port_block(3), unique_rig()
+    with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
+        watcher = AliveWatcher(session, rig)
+        for service in keys.SERVICES:
+            procs.start(service, [sys.executable, "-m", "handover.cli", service, *session_args(base, rig)], ENV)
+        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        # 1. each service's own account of what it declared
+        for service in keys.SERVICES:
+            declared = query_status(session, service, rig)["declared"]
+            assert declared["subscribes"] == sorted(r.name for r in keys.subscriptions_of(service)), service
+            assert declared["publishes"] == sorted(r.name for r in keys.publications_of(service)), service
+        # 2. Zenoh's account: a key has a subscriber iff the table names a running service for it
+        for row in keys.WIRING:
+            if row.kind != "pub":
+                continue
+            want = any(s in keys.SERVICES for s in row.subscribers)
+            for key_expr in _keys_of(row, rig):
+                pub = session.declare_publisher(key_expr)
+                try:
+                    assert _has_subscriber(pub) == want, (f"{key_expr}: expected {'a' if want else 'no'} subscriber among "
+                                                  f"the services (table: {row.subscriber_text})")
+                finally:
+                    pub.undeclare()
+        watcher.undeclare()
+
+
+def test_ports_refuse_a_key_the_table_does_not_give_the_process(tmp_path):
+    base, rig = free_port_block(3), unique_rig()
+    with zenoh.open(tool_config(base)) as session:
+        ports = Ports(session, "controller", rig)
+        with pytest.raises(ConfigError, match="not a subscriber of 'ground_truth'"):
+            ports.subscribe("ground_truth", lambda sample: None)
+        with pytest.raises(ConfigError, match="not a publisher of 'joint_state'"):
+            ports.publisher("joint_state", "arm1")
+        assert ports.declared() == {"publishes": [], "subscribes": []}
+        ports.subscribe("tip_estimate", lambda sample: None)
+        assert ports.declared() == {"publishes": [], "subscribes": ["tip_estimate"]}
+        ports.undeclare()
