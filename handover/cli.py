@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from shared.errors import ConfigError, SimulationDiverged
@@ -44,6 +45,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    # Offscreen rendering (the camera) through EGL unless the caller chose a backend: MuJoCo picks its
+    # GL backend when it is first imported, so this must come before any command module is loaded.
+    os.environ.setdefault("MUJOCO_GL", "egl")
     parser, sub = build_parser()
     # Register every subcommand with its help; only the chosen one's module is imported.
     chosen = next((a for a in argv if not a.startswith("-")), None)

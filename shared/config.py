@@ -286,3 +286,12 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     inline = parse_assignments(args.run_set)
     inline.update(flags)
     return load(args.run_config, scenario, inline)
+
+
+def markdown_table() -> str:
+    """The settings as a markdown table for the README: field, default, who reads it, meaning."""
+    lines = ["| field | default | read by | meaning |", "|---|---|---|---|"]
+    for name, f in _FIELDS.items():
+        default = list(f.default) if isinstance(f.default, tuple) else f.default
+        lines.append(f"| `{name}` | `{json.dumps(default)}` | {', '.join(f.metadata['used_by'])} | {f.metadata['help']} |")
+    return "\n".join(lines)

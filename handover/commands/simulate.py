@@ -19,9 +19,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.vision.service import ensure_egl
-
-    ensure_egl()  # before MuJoCo's GL is loaded: the camera renders offscreen
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
     from handover.tools.record import write_run
