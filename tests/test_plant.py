@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from services.plant.plant import GroundTruth, Plant, PlantConfig, static_holding_torques
+from services.plant.plant import Plant, PlantConfig, PlantTruth, static_holding_torques
 from shared import rig
 from shared.errors import ConfigError, SimulationDiverged
 
@@ -169,7 +169,7 @@ def test_weld_holds_base_one_arm_and_force_balances_weight(plant):
     """Arm 1 alone, static holding torques: the base stays put and hand 1 carries (M + m) g."""
     _hold(plant, 500)
     gt = plant.ground_truth()
-    assert isinstance(gt, GroundTruth)
+    assert isinstance(gt, PlantTruth)
     np.testing.assert_allclose(gt.p_W_base, [0, 0, rig.DEFAULT_PARAMS.base_height_m], atol=5e-4)
     np.testing.assert_allclose(gt.f_W_hand_on_base_N[0], [0, 0, WEIGHT_N], atol=0.02 * WEIGHT_N)
     np.testing.assert_allclose(gt.f_W_hand_on_base_N[1], 0.0, atol=0)

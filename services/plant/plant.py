@@ -101,7 +101,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class JointState:
+class EncoderReading:
     """One arm's encoder reading: sim time ``t_s`` (s), ``q`` (6,) rad, ``qd`` (6,) rad/s."""
 
     t_s: float
@@ -118,7 +118,7 @@ class GripResult:
 
 
 @dataclass(frozen=True)
-class GroundTruth:
+class PlantTruth:
     """Evaluation-only truth, world frame ``W``.
 
     ``p_W_base`` (3,) m and ``quat_W_base`` (4,) (w, x, y, z); ``theta_rad`` (2,)
@@ -228,7 +228,7 @@ class Plant:
         """Torques (2, 6) N m applied during the last step, after clamping."""
         return self._tau_applied.copy()
 
-    def reset(self, seed: int | None = None) -> tuple[JointState, JointState]:
+    def reset(self, seed: int | None = None) -> tuple[EncoderReading, EncoderReading]:
         """Back to :func:`shared.rig.initial_state`, welds per ``initial_grip``; returns the readings."""
         m, d = self._model, self._data
         mujoco.mj_resetData(m, d)
@@ -249,14 +249,14 @@ class Plant:
         self._warnings_seen = self._divergence_warnings()
         self._history.clear()
         self._history.append((float(d.time), q0))
-        return tuple(JointState(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2))
+        return tuple(EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2))
 
     def _quantise(self, q: np.ndarray) -> np.ndarray:
         if not self._config.quantise_encoders:
             return np.array(q, dtype=float)
         return np.round(q / self._res) * self._res
 
-    def step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float) -> tuple[JointState, JointState]:
+    def step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float) -> tuple[EncoderReading, EncoderReading]:
         """Apply joint torques (6,), (6,) N m for ``duration_s`` s (a whole number of physics steps).
 
         Torques are clamped to the motors' ``ctrlrange`` (Puma 560 peak torques) and held
@@ -306,7 +306,7 @@ class Plant:
                 qd_meas = (q_meas[k] - q_then[k]) / (t - t_then)
             else:
                 qd_meas = d.qvel[self._dadr[k]] + self._config.velocity_noise_std_radps * self._rng.standard_normal(rig.N_ARM_JOINTS)
-            states.append(JointState(t, _readonly(q_meas[k]), _readonly(qd_meas)))
+            states.append(EncoderReading(t, _readonly(q_meas[k]), _readonly(qd_meas)))
         hist.append((t, q_meas))
         return states[0], states[1]
 
@@ -376,7 +376,7 @@ class Plant:
         """Whether weld ``grasp1`` and weld ``grasp2`` are closed."""
         return bool(self._data.eq_active[self._eq[0]]), bool(self._data.eq_active[self._eq[1]])
 
-    def ground_truth(self) -> GroundTruth:
+    def ground_truth(self) -> PlantTruth:
         """Evaluation-only truth at the current state (runs ``mj_forward``; state unchanged)."""
         m, d = self._model, self._data
         mujoco.mj_forward(m, d)
@@ -388,7 +388,7 @@ class Plant:
         theta = np.array([d.qpos[m.jnt_qposadr[jx.id]], d.qpos[m.jnt_qposadr[jy.id]]])
         theta_dot = np.array([d.qvel[m.jnt_dofadr[jx.id]], d.qvel[m.jnt_dofadr[jy.id]]])
         base = d.body("base")
-        return GroundTruth(
+        return PlantTruth(
             t_s=float(d.time),
             p_W_base=_readonly(base.xpos),
             quat_W_base=_readonly(base.xquat),
