@@ -13,6 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+THETA_FALLEN_RAD = 0.5
+"""A tilt beyond which the pendulum is counted as fallen and the run stops (in-process and ``handover up``)."""
+
 
 @dataclass
 class RunRecord:
@@ -52,19 +55,25 @@ class RunRecord:
         self.holding = np.zeros((c, 2), dtype=bool)
         self.phase = []
 
-    def append(self, t_s, out, gt, holding, qacc_meas=None) -> None:
-        """Store one tick: controller outputs ``out``, plant ground truth ``gt``, grip status and
-        the arms' true joint accelerations (2, 6) (evaluation only; zeros when not known)."""
+    def append(self, t_s, out, theta_rad, p_W_base, f_W_hand_on_base_N, holding, qacc_meas=None) -> None:
+        """Store one tick at sim time ``t_s`` (s).
+
+        ``out``: the controller's outputs (``rho``, ``f_W_hand``, ``theta_hat``, ``p_W_base_hat``,
+        ``u_N``, ``qdd_cmd``, ``tau``, ``phase``). Ground truth, world frame: ``theta_rad`` (2,),
+        ``p_W_base`` (3,) m, ``f_W_hand_on_base_N`` (2, 3) (the force each hand exerts on the base);
+        plain arrays, so the in-process run (the plant's truth) and the harness (the wire message)
+        fill it alike. ``holding`` (2,) grip status; ``qacc_meas`` (2, 6) the arms' true joint
+        accelerations (evaluation only; zeros when None). Raises IndexError when full."""
         i = self.n
         if i >= self.capacity:
             raise IndexError("RunRecord is full")
         self.t_s[i] = t_s
         self.rho[i] = out.rho
         self.f_cmd_N[i] = out.f_W_hand
-        self.f_meas_N[i] = gt.f_W_hand_on_base_N
-        self.theta_rad[i] = gt.theta_rad
+        self.f_meas_N[i] = f_W_hand_on_base_N
+        self.theta_rad[i] = theta_rad
         self.theta_hat_rad[i] = out.theta_hat
-        self.p_base_m[i] = gt.p_W_base
+        self.p_base_m[i] = p_W_base
         self.p_base_hat_m[i] = out.p_W_base_hat
         self.u_N[i] = out.u_N
         self.qdd_cmd[i] = out.qdd_cmd

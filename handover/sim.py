@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from handover.metrics import RunRecord, summarise
+from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise
 from services.controller.controller import DONE, ControllerConfig, ControllerInputs
 from services.controller.setup import build_controller, controller_config
 from services.plant.plant import Plant, PlantConfig
@@ -35,9 +35,6 @@ from shared import rig
 from shared.config import DEFAULTS, RunConfig
 
 log = logging.getLogger(__name__)
-
-THETA_FALLEN_RAD = 0.5
-"""A tilt beyond which the pendulum is counted as fallen and the run stops."""
 
 PROGRESS_EVERY_PERIODS = 1000
 """``progress`` is called every this many control periods (3 s of sim time at 3 ms)."""
@@ -111,7 +108,8 @@ def run(config: SimConfig, progress: Callable[[float, str], None] | None = None)
                 result = plant.grip(arm_index + 1, close)
                 log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
             gt = plant.ground_truth()
-            record.append(t, out, gt, plant.grip_status(), plant.data.qacc[arm_dofs])
+            record.append(t, out, gt.theta_rad, gt.p_W_base, gt.f_W_hand_on_base_N, plant.grip_status(),
+                          plant.data.qacc[arm_dofs])
             if np.abs(gt.theta_rad).max() > THETA_FALLEN_RAD:
                 fallen = True
                 break

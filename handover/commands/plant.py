@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from handover.up import run_service
+from handover.commands._service import run_service
 from shared.config import add_run_arguments, run_config_from_args
 from shared.session import add_session_arguments
 

@@ -1,0 +1,24 @@
+"""The one entry shape of ``handover plant``, ``handover vision`` and ``handover controller``."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from typing import Any, Callable
+
+import zenoh
+
+from shared.service import setup_logging, stop_on_signals
+from shared.session import config_from_args
+
+
+def run_service(service: str, args: argparse.Namespace, cfg: Any,
+                main: Callable[[zenoh.Config, Any, threading.Event], int]) -> int:
+    """Entry of ``handover plant|vision|controller``: session config from ``args``, logging, and
+    ``main(conf, cfg, stop)`` with ``stop`` set by SIGTERM/SIGINT. Raises ConfigError for bad flags."""
+    conf = config_from_args(args, service)
+    setup_logging(service)
+    zenoh.init_log_from_env_or("error")  # zenoh's own errors (link failures) go to the service log
+    with stop_on_signals(signal.SIGTERM, signal.SIGINT) as stop:
+        return main(conf, cfg, stop)

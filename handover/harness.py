@@ -1,0 +1,213 @@
+"""The evaluation harness of ``handover up``: a Zenoh tool that listens to a running rig,
+says when the run has ended, and builds its summary.
+
+:class:`Harness` subscribes to ground truth (kept by control period ``k = round(t / T)``),
+controller state and timing, and the plant's status. :func:`wait_end` blocks until the
+controller's phase ``done`` (and the ground truth of that period), a fall
+(``|theta| > THETA_FALLEN_RAD``, as in :func:`handover.sim.run`), the scenario's time
+budget or the wall-clock budget. :func:`build_summary` joins the controller's record file
+(ControllerState carries neither ``u`` nor the joint accelerations the summary needs) with
+the ground truth of each tick's period into a :class:`~handover.metrics.RunRecord` and
+calls :func:`~handover.metrics.summarise`, exactly what ``handover simulate`` prints, plus
+the timing figures of the controller's loop: ``deadline_misses`` (overruns),
+``lateness_us`` and ``compute_us`` ({p50, p99, p999, max}, period 0 left out: it is
+released while the plant waits for it), ``tip_age_ms`` ({p50, p99}), the plant's
+``plant_step_lateness_us`` and ``plant_step_work_us`` ({p50, p99, max} over its 1 ms
+steps). In lockstep there are no deadlines: lateness is recorded as 0 and
+``deadline_misses`` is 0; ``compute_us`` there includes the wait for the grip reply.
+
+Only wire messages and record files are read here: nothing of ``services/`` is imported.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise
+from shared import keys
+from shared.messages import ControllerState, ControllerTiming, GroundTruth, PlantStatus
+from shared.rt import percentiles
+from shared.service import Inbox, RejectCounter
+
+log = logging.getLogger("handover.harness")
+
+WALL_BUDGET_FACTOR = 20.0
+"""A lockstep run is abandoned after this many times the scenario's sim-time budget of wall time."""
+GT_LOOKBACK_PERIODS = 50
+"""Real time: how many periods back :meth:`Harness.gt_for` looks for a received ground truth."""
+
+
+class Harness:
+    """Subscribers of the harness: ground truth by period, controller state, timing batches, plant status.
+
+    ``events`` receives every ControllerState, ``("fallen", t_sim_s)`` once the tilt exceeds
+    :data:`~handover.metrics.THETA_FALLEN_RAD` and ``("plant_fault", reason)`` when the plant's
+    watchdog engages. Declare it before the services start; :meth:`undeclare` when done.
+    """
+
+    def __init__(self, session: zenoh.Session, rig: str, period_s: float) -> None:
+        self.period_s = period_s
+        self.rejects = RejectCounter(log)
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self.gt: dict[int, GroundTruth] = {}
+        self.max_theta = 0.0
+        self.timing_batches = 0
+        self.plant_faults: list[str] = []
+        self.controller_faults: list[str] = []
+        self._lock = threading.Lock()
+        self.gt_inbox = Inbox(GroundTruth, self.rejects, on_message=self._on_gt)
+        self.state_inbox = Inbox(ControllerState, self.rejects, self.events)
+        self.timing_inbox = Inbox(ControllerTiming, self.rejects, on_message=self._on_timing)
+        self.plant_inbox = Inbox(PlantStatus, self.rejects, on_message=self._on_plant)
+        self.subs = [
+            self.gt_inbox.subscribe(session, keys.key("ground_truth", rig)),
+            self.state_inbox.subscribe(session, keys.key("controller_state", rig)),
+            self.timing_inbox.subscribe(session, keys.key("controller_timing", rig)),
+            self.plant_inbox.subscribe(session, keys.key("plant_status", rig)),
+        ]
+
+    def _on_gt(self, msg: GroundTruth) -> None:
+        k = int(round(msg.t_sim_s / self.period_s))
+        with self._lock:
+            self.gt[k] = msg
+        theta = float(np.abs(msg.theta).max())
+        if theta > self.max_theta:
+            self.max_theta = theta
+            if theta > THETA_FALLEN_RAD:
+                self.events.put(("fallen", msg.t_sim_s))
+
+    def _on_timing(self, msg: ControllerTiming) -> None:
+        self.timing_batches += 1
+
+    def _on_plant(self, msg: PlantStatus) -> None:
+        if msg.watchdog_engaged:
+            self.plant_faults.append(msg.reason)
+            self.events.put(("plant_fault", msg.reason))
+
+    def has_gt(self, k: int) -> bool:
+        with self._lock:
+            return k in self.gt
+
+    def gt_for(self, k: int) -> GroundTruth | None:
+        """Ground truth of period ``k`` (real time: the nearest earlier period that was received)."""
+        with self._lock:
+            for j in range(k, max(-1, k - GT_LOOKBACK_PERIODS), -1):
+                if j in self.gt:
+                    return self.gt[j]
+        return None
+
+    def undeclare(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+
+def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event, max_sim_s: float,
+             lockstep: bool) -> tuple[bool, str]:
+    """Block until done / fallen / timeout; returns (fallen, reason).
+
+    ``check`` is called whenever no event came for 0.2 s and raises if the run cannot go on (a
+    dead service); ``stop`` set raises KeyboardInterrupt. The wall-clock budget is
+    ``max(60, WALL_BUDGET_FACTOR * max_sim_s)`` s in lockstep, ``1.5 max_sim_s + 30`` s in real time.
+    """
+    wall_limit = time.monotonic() + (max(60.0, WALL_BUDGET_FACTOR * max_sim_s) if lockstep else
+                                     max_sim_s * 1.5 + 30.0)
+    done_k = None
+    while True:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        if done_k is not None and harness.has_gt(done_k):
+            return False, "done"
+        if time.monotonic() > wall_limit:
+            return False, "wall-clock budget exceeded"
+        try:
+            ev = harness.events.get(timeout=0.2)
+        except queue.Empty:
+            check()
+            continue
+        if isinstance(ev, ControllerState):
+            if ev.fault:
+                harness.controller_faults.append(ev.fault)
+            if ev.phase == "done" and done_k is None:
+                done_k = ev.k
+            if ev.t_sim_s > max_sim_s:
+                return False, "scenario time budget exceeded"
+        elif ev[0] == "fallen":
+            return True, f"pendulum fell at t={ev[1]:.3f} s"
+        elif ev[0] == "plant_fault":
+            log.warning("plant watchdog engaged: %s", ev[1])
+
+
+def _stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float | None]:
+    p = percentiles(values)
+    d = {"p50": p.p50, "p99": p.p99, "p999": p.p999, "max": p.max}
+    return {n: (None if not np.isfinite(d[n]) else round(float(d[n]), 3)) for n in names}
+
+
+def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, fallen: bool) -> tuple[dict, dict]:
+    """Join the controller's record with the ground truth into the simulate summary (+ timing);
+    returns (summary, the RunRecord's arrays). See the module doc for the fields."""
+    with np.load(record_path) as f:
+        rec = {name: f[name] for name in f.files}
+    qacc = None
+    rtt_us = np.zeros(0)
+    step_lateness_us = step_work_us = np.zeros(0)
+    if eval_path is not None and eval_path.exists():
+        with np.load(eval_path) as f:
+            qacc = f["qacc_meas"]
+            rtt_us = f["rtt_us"][np.isfinite(f["rtt_us"])] if "rtt_us" in f.files else rtt_us
+            if "step_work_us" in f.files:
+                step_lateness_us, step_work_us = f["step_lateness_us"], f["step_work_us"]
+    meta = json.loads(str(rec["meta_json"]))
+    out_names = [n[4:] for n in rec if n.startswith("out_")]
+    n = int(rec["t_s"].size)
+    run = RunRecord(max(n, 1))
+    missing_gt = 0
+    for i in range(n):
+        k = int(rec["k"][i])
+        gt = harness.gt_for(k)
+        if gt is None:
+            missing_gt += 1
+            continue
+        out = SimpleNamespace(phase=str(rec["phase"][i]), **{name: rec["out_" + name][i] for name in out_names})
+        qa = qacc[k] if qacc is not None and k < qacc.shape[0] else None
+        run.append(float(rec["t_s"][i]), out, gt.theta, gt.p_W_base, gt.f_W_hand, rec["holding"][i], qa)
+    arrays = run.arrays()
+    last_phase = str(rec["phase"][-1]) if n else ""
+    holding_end = tuple(bool(x) for x in rec["holding"][-1]) if n else (True, False)
+    completed = (not fallen) and last_phase == "done" and holding_end == (False, True)
+    summary = summarise(arrays, meta["phase_times"], completed) if run.n else {"completed": False}
+    running = rec["timing_tick"] > 0  # period 0 is released while the plant waits for it: start-up, not loop
+    lateness = rec["timing_lateness_us"][running]
+    compute = rec["timing_compute_us"][running]
+    tip_age = rec["timing_tip_age_ms"][running]
+    summary.update({
+        **{name: meta["run"][name] for name in ("scenario", "switching", "design", "seed")}, "fallen": fallen, "tip_updates": meta["tip_updates"],
+        "mode": meta["mode"],
+        "controller_ticks": int(rec["timing_tick"].size),
+        "deadline_misses": int(meta["overruns"]),
+        "skipped_periods": int(meta["skipped"]),
+        "lateness_us": _stats(lateness, ("p50", "p99", "p999", "max")),
+        "compute_us": _stats(compute, ("p50", "p99", "p999", "max")),
+        "tip_age_ms": _stats(tip_age[tip_age >= 0.0], ("p50", "p99")),
+        "joint_to_torque_rtt_us": _stats(rtt_us, ("p50", "p99", "p999", "max")),
+        "plant_step_lateness_us": _stats(step_lateness_us, ("p50", "p99", "max")),
+        "plant_step_work_us": _stats(step_work_us, ("p50", "p99", "max")),
+        "scheduling": meta["realtime"],
+        "fault": meta["fault"],
+        "safe_state_events": meta["safe_state_events"],
+        "last_fault": meta["last_fault"],
+        "missing_ground_truth": missing_gt,
+        "joint_acc_from_plant": qacc is not None,
+        "timing_batches_received": harness.timing_batches,
+    })
+    return summary, arrays

@@ -1,0 +1,115 @@
+"""Child processes that are started and always stopped: own process group, one log file each,
+ended with their parent.
+
+:class:`Supervisor` starts named commands (``start``), says whether one has died
+(``check``), and stops them all in a given order (``stop_all``: SIGTERM, then SIGKILL after
+:data:`STOP_TIMEOUT_S`). Use it as a context manager so every path, an exception or
+Ctrl-C included, stops what it started. Each child runs in its own process group (a
+Ctrl-C in the terminal reaches the supervising process only, which stops the children
+in order) and receives SIGTERM when the supervising process dies, even by SIGKILL
+(Linux ``PR_SET_PDEATHSIG``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+log = logging.getLogger("handover.supervisor")
+
+STOP_TIMEOUT_S = 10.0
+"""SIGTERM grace before SIGKILL."""
+
+_ROOT = Path(__file__).resolve().parents[1]
+"""The checkout: the children's working directory and first entry of their PYTHONPATH."""
+
+
+class ChildProcess:
+    """One started command; output to ``log_path``; :meth:`stop` always ends it."""
+
+    def __init__(self, name: str, cmd: list[str], log_path: Path) -> None:
+        self.name = name
+        self.log_path = log_path
+        self._log = open(log_path, "wb")
+        env = dict(os.environ)
+        env.setdefault("MUJOCO_GL", "egl")
+        env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=_ROOT,
+                                     start_new_session=True, preexec_fn=_die_with_parent)
+
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> int:
+        """SIGTERM, SIGKILL after :data:`STOP_TIMEOUT_S`; the exit code (negative: the signal)."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop within %.0f s; killing it", self.name, STOP_TIMEOUT_S)
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+    def tail(self, n: int = 30) -> str:
+        """The last ``n`` lines of the log ("" if it cannot be read)."""
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the parent dies, even by SIGKILL (Linux prctl)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+
+class Supervisor:
+    """The children of one run by name, logs in ``log_dir/<name>.log``, stopped in ``stop_order``.
+
+    ``stop_order`` lists names to stop first, in that order; any other child is stopped after
+    them, latest started first.
+    """
+
+    def __init__(self, log_dir: Path, stop_order: tuple[str, ...] = ()) -> None:
+        self.log_dir = Path(log_dir)
+        self.stop_order = stop_order
+        self.children: dict[str, ChildProcess] = {}
+
+    def start(self, name: str, cmd: list[str]) -> ChildProcess:
+        """Start ``cmd`` as child ``name``; raises ValueError if that name is already running."""
+        if name in self.children and self.children[name].running():
+            raise ValueError(f"{name} is already running")
+        child = ChildProcess(name, cmd, self.log_dir / f"{name}.log")
+        self.children[name] = child
+        return child
+
+    def check(self) -> None:
+        """Raise RuntimeError naming the first child that has exited, with its exit code and log tail."""
+        for c in self.children.values():
+            if not c.running():
+                raise RuntimeError(f"{c.name} exited with code {c.proc.returncode}:\n{c.tail()}")
+
+    def stop_all(self) -> None:
+        """Stop every child (see the class doc for the order); a non-zero exit code is logged."""
+        rest = [n for n in reversed(self.children) if n not in self.stop_order]
+        for name in [n for n in self.stop_order if n in self.children] + rest:
+            code = self.children[name].stop()
+            if code not in (0, None):
+                log.warning("%s exited with code %s", name, code)
+
+    def __enter__(self) -> Supervisor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
