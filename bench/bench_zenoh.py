@@ -45,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from shared import keys  # noqa: E402
 from shared import messages as m  # noqa: E402
 from shared import rt  # noqa: E402
 from shared.config import DEFAULTS  # noqa: E402
@@ -55,8 +56,12 @@ RT_PRIORITY = 80
 WORK_US = 90.0
 """Simulated work per tick in the bare loop (baselines: ~90 us)."""
 
-PONG_KEY = "handover/bench/pong"
-PING_KEY = "handover/bench/ping"
+PINGPONG_RIG = "pingpong"
+"""Rig name of the ping-pong baseline (its keys come from the wiring table like every other key)."""
+PING_KEY = keys.key("bench_ping", PINGPONG_RIG)
+PONG_KEY = keys.key("bench_pong", PINGPONG_RIG)
+PONG_ALIVE_KEY = keys.alive_key("pong", PINGPONG_RIG)
+"""Liveliness token of the pong process, declared once it echoes."""
 
 
 def _fmt(p: rt.Percentiles) -> str:
@@ -130,7 +135,7 @@ def pong_main(port: int, lowlatency: bool) -> int:
     with zenoh.open(conf) as session:
         pub = session.declare_publisher(PONG_KEY, express=True)
         sub = session.declare_subscriber(PING_KEY, lambda s: pub.put(s.payload))
-        token = session.liveliness().declare_token("handover/bench/pong/alive")
+        token = session.liveliness().declare_token(PONG_ALIVE_KEY)
         stop.wait()
         token.undeclare()
         sub.undeclare()
@@ -155,8 +160,7 @@ def _pingpong_once(duration_s: float, lowlatency: bool) -> dict[str, Any]:
         conf = _bench_config(["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{port}"], lowlatency)
         with zenoh.open(conf) as session:
             alive = threading.Event()
-            ls = session.liveliness().declare_subscriber("handover/bench/pong/alive", lambda s: alive.set(),
-                                                         history=True)
+            ls = session.liveliness().declare_subscriber(PONG_ALIVE_KEY, lambda s: alive.set(), history=True)
             replies: queue.SimpleQueue = queue.SimpleQueue()
             sub = session.declare_subscriber(PONG_KEY, lambda s: replies.put(time.monotonic_ns()))
             pub = session.declare_publisher(PING_KEY, express=True)

@@ -29,7 +29,7 @@ from helpers_zenoh import ProcessGroup, free_port_block, peer_config, tool_confi
 from handover.cli import main  # noqa: E402
 from handover.tools.record import (  # noqa: E402
     COMPRESSED_IMAGE, RAW_IMAGE, McapRecorder, frame_to_image_json, image_json_to_frame, iter_recorded,
-    message_schema, message_to_json, topic_counts, topic_for_key, write_sim_mcap,
+    message_schema, message_to_json, topic_counts, write_sim_mcap,
 )
 from shared import keys  # noqa: E402
 from shared.messages import (  # noqa: E402
@@ -234,11 +234,11 @@ def test_rate_stats_of_known_arrivals():
 
 
 def test_topics_and_keys():
-    assert topic_for_key("handover/rx/plant/arm1/joint_state", "rx") == "/plant/arm1/joint_state"
+    assert keys.topic_for_key("handover/rx/plant/arm1/joint_state", "rx") == "/plant/arm1/joint_state"
     from shared.errors import ConfigError
 
     with pytest.raises(ConfigError, match="not under handover/rx/"):
-        topic_for_key("handover/other/plant/arm1/joint_state", "rx")
+        keys.topic_for_key("handover/other/plant/arm1/joint_state", "rx")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -19,12 +19,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def absolute_key(key_expr: str, rig: str) -> str:
-    """``plant/*/joint_state`` -> ``handover/<rig>/plant/*/joint_state``; absolute ones unchanged."""
+    """A relative key expression put under the rig (:func:`shared.keys.under_rig`); absolute ones
+    unchanged. Raises ConfigError for an empty one."""
     from shared import keys
 
     if not key_expr:
         raise ConfigError("empty key expression")
-    return key_expr if key_expr.startswith(f"{keys.ROOT}/") or key_expr.startswith("@") else f"{keys.ROOT}/{rig}/{key_expr}"
+    return keys.under_rig(key_expr, rig)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -41,7 +41,8 @@ def _record(args: argparse.Namespace, done: threading.Event) -> int:
     import zenoh
 
     from handover.commands.echo import absolute_key
-    from handover.tools.record import McapRecorder, topic_for_key
+    from handover.tools.record import McapRecorder
+    from shared import keys
     from shared.errors import MessageError
     from shared.messages import decode_any
     from shared.service import Presence
@@ -54,7 +55,7 @@ def _record(args: argparse.Namespace, done: threading.Event) -> int:
     def on_sample(sample: zenoh.Sample) -> None:
         t_ns = time.time_ns()
         try:
-            topic = topic_for_key(str(sample.key_expr), args.rig)
+            topic = keys.topic_for_key(str(sample.key_expr), args.rig)
             msg = decode_any(sample.payload.to_bytes())
         except (ConfigError, MessageError):
             with lock:

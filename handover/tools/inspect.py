@@ -225,7 +225,7 @@ def survey_keys(session: zenoh.Session, rig: str, window_s: float,
     Returns ``{"rig", "window_s", "alive": [...], "peers": [...], "keys": [LiveKey...],
     "queryables": [status keys of alive services]}``.
     """
-    mon = TrafficMonitor(session, f"{keys.ROOT}/{rig}/**")
+    mon = TrafficMonitor(session, keys.everything(rig))
     try:
         wait(window_s)
         elapsed_s = (time.monotonic_ns() - mon.started_ns) * 1e-9

@@ -4,7 +4,7 @@ the ``mcap`` CLI.
 Layout of a recording:
 
 * one channel per key, topic = the key without its ``handover/<rig>`` prefix
-  (``/plant/arm1/joint_state``, ``/controller/timing``); channel metadata holds the
+  (:func:`shared.keys.topic_for_key`); channel metadata holds the
   original ``key_expr`` and the ``message_type`` (a name of
   :data:`shared.messages.MESSAGE_TYPES`, empty for channels that are not rig messages);
 * one JSON Schema per message type, generated from the message dataclass and its field
@@ -61,27 +61,6 @@ DEFAULT_CHUNK_BYTES = 1 << 20
 
 _JSON = "json"
 _JSONSCHEMA = "jsonschema"
-
-
-# ---------------------------------------------------------------------------------------------
-# topics and keys
-# ---------------------------------------------------------------------------------------------
-
-
-def topic_for_key(key_expr: str, rig: str) -> str:
-    """``handover/<rig>/plant/arm1/joint_state`` -> ``/plant/arm1/joint_state``; ConfigError otherwise."""
-    prefix = f"{keys.ROOT}/{rig}/"
-    key_expr = str(key_expr)
-    if not key_expr.startswith(prefix) or len(key_expr) == len(prefix):
-        raise ConfigError(f"key {key_expr!r} is not under {prefix}")
-    return "/" + key_expr[len(prefix):]
-
-
-def key_for_topic(topic: str, rig: str) -> str:
-    """``/plant/arm1/joint_state`` -> ``handover/<rig>/plant/arm1/joint_state``."""
-    if not topic.startswith("/") or len(topic) < 2:
-        raise ConfigError(f"topic {topic!r} does not start with '/'")
-    return f"{keys.ROOT}/{rig}{topic}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -289,7 +268,7 @@ class McapRecorder:
     def _channel_id(self, topic: str, schema_name: str, schema: dict[str, Any], message_type: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            meta = {"key_expr": key_for_topic(topic, self.rig), "message_type": message_type}
+            meta = {"key_expr": keys.key_for_topic(topic, self.rig), "message_type": message_type}
             cid = self._writer.register_channel(topic, _JSON, self._schema_id(schema_name, schema), meta)
             self._channels[topic] = cid
             self._sequence[topic] = 0
@@ -375,22 +354,24 @@ SUMMARY_SCHEMA: dict[str, Any] = {
 _SIM_REQUIRED = ("t_s", "rho", "f_cmd_N", "f_meas_N", "theta_rad", "theta_hat_rad", "p_base_m", "p_base_hat_m",
                  "holding", "phase")
 """Arrays of ``RunRecord.arrays()`` that write_sim_mcap maps to named fields; any other per-tick
-array (``u_N``, ``qdd_cmd``, ``tau_cmd_Nm``, ...) goes into ``/eval/ground_truth`` under its own name."""
-SIM_TOPICS = {"state": "/controller/state", "ground_truth": "/eval/ground_truth", "summary": "/summary",
-              "timing": "/controller/timing"}
+array (``u_N``, ``qdd_cmd``, ``tau_cmd_Nm``, ...) goes into the ground-truth channel under its own name."""
+SIM_TOPICS = {"state": keys.topic("controller_state"), "ground_truth": keys.topic("ground_truth"),
+              "summary": "/summary", "timing": keys.topic("controller_timing")}
+"""Channels of :func:`write_sim_mcap`: the wiring table's topics, and ``/summary`` (a recording-only
+channel, no key of the rig)."""
 
 
 def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dict, rig: str = keys.DEFAULT_RIG_NAME,
                    progress=None, timing: dict[str, np.ndarray] | None = None) -> dict[str, int]:
     """Write the per-tick record of an in-process run (``RunRecord.arrays()``) and its summary as MCAP.
 
-    Channels: ``/controller/state`` (ControllerState per tick: phase, rho, commanded hand
-    forces, estimates), ``/eval/ground_truth`` (SimGroundTruth per tick, see its schema; the
+    Channels (:data:`SIM_TOPICS`): the controller state topic (ControllerState per tick: phase,
+    rho, commanded hand forces, estimates), the ground-truth topic (SimGroundTruth per tick, see its schema; the
     array names not in ``_SIM_REQUIRED`` are passed through),
     ``/summary`` (one message at the last tick). ``log_time`` = sim time. ``t_mono_ns`` of the
     ControllerState messages is the sim time in ns (an in-process run has no sender clock).
     ``timing`` (a distributed run's per-tick controller figures: ``tick``, ``lateness_us``,
-    ``compute_us``, ``joint_age_ms``, ``tip_age_ms``, ``overrun``) adds ``/controller/timing``
+    ``compute_us``, ``joint_age_ms``, ``tip_age_ms``, ``overrun``) adds the controller timing topic
     in ControllerTiming batches, as the live controller publishes them, so ``handover report
     timing`` reads the file. Returns the message count per topic.
     """

@@ -19,7 +19,8 @@ from typing import Callable
 
 import zenoh
 
-from handover.tools.record import COMPRESSED_IMAGE, RAW_IMAGE, iter_recorded, key_for_topic
+from handover.tools.record import COMPRESSED_IMAGE, RAW_IMAGE, iter_recorded
+from shared import keys
 from shared.errors import ConfigError, MessageError
 from shared.messages import MESSAGE_TYPES
 
@@ -79,7 +80,7 @@ def replay(session: zenoh.Session, path: str | Path, rig: str, *, rate: float = 
                     delay_s = (due_ns - time.monotonic_ns()) * 1e-9
                     if delay_s > 0.0 and stop.wait(delay_s):
                         break
-                key_expr = key_for_topic(rec.topic, rig)
+                key_expr = keys.key_for_topic(rec.topic, rig)
                 pub = pubs.get(key_expr)
                 if pub is None:
                     pub = pubs[key_expr] = session.declare_publisher(key_expr)

@@ -23,6 +23,7 @@ import numpy as np
 
 from handover.metrics import internal_force
 from handover.tools.record import COMPRESSED_IMAGE, RAW_IMAGE, Recorded, iter_recorded, read_metadata
+from shared import keys
 from shared.errors import ConfigError
 from shared.config import DEFAULTS
 from shared.rt import percentiles
@@ -84,7 +85,7 @@ def load_timing(path: str | Path) -> dict[str, np.ndarray]:
     """All ControllerTiming batches of a recording concatenated in tick order: (n,) arrays."""
     batches = _topics_of_type(Path(path), "ControllerTiming")
     if not batches:
-        raise ConfigError(f"{path}: no ControllerTiming channel (record /controller/timing)")
+        raise ConfigError(f"{path}: no ControllerTiming channel (record {keys.topic('controller_timing')})")
     names = ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun")
     out = {n: np.concatenate([np.asarray(b.obj[n]) for b in batches]) for n in names}
     out["tick"] = out["tick"].astype(np.int64)
@@ -242,18 +243,18 @@ def load_run(path: str | Path) -> dict[str, Any]:
     ``t_s`` (n,), ``p_base_m`` (n, 3), ``theta_rad`` (n, 2), ``f_meas_N`` (n, 2, 3) (hand
     forces on the base, truth), ``rho`` (n, 2) and ``phase`` (n,) (the newest controller
     state at or before each truth sample), ``holding`` (n, 2), ``f_int_N`` (n, 2)
-    (:func:`handover.metrics.internal_force`). Needs ``/eval/ground_truth`` (GroundTruth or
-    the in-process SimGroundTruth) and ``/controller/state``.
+    (:func:`handover.metrics.internal_force`). Needs the ground-truth channel (GroundTruth or
+    the in-process SimGroundTruth) and the controller state channel.
     """
     path = Path(path)
     gt, st = [], []
     for r in iter_recorded(path):
-        if r.topic.endswith("/eval/ground_truth"):
+        if r.topic.endswith(keys.topic("ground_truth")):
             gt.append(r.obj)
         elif r.message_type == "ControllerState":
             st.append(r.obj)
     if not gt or not st:
-        raise ConfigError(f"{path}: needs /eval/ground_truth and /controller/state channels "
+        raise ConfigError(f"{path}: needs {keys.topic('ground_truth')} and {keys.topic('controller_state')} channels "
                           f"(found {len(gt)} and {len(st)} messages)")
     t = np.array([g["t_sim_s"] for g in gt])
     f_meas = np.array([g["f_W_hand"] for g in gt], dtype=np.float64)
@@ -438,7 +439,7 @@ def video_report(path: str | Path, out_file: str | Path, fps: float | None = Non
                 first = r.message()
                 size = (first.width, first.height)
     if size is None:
-        raise ConfigError(f"{path}: no camera frames (record /vision/camera/frame)")
+        raise ConfigError(f"{path}: no camera frames (record {keys.topic('camera_frame')})")
     if fps is None:
         d = np.diff(np.array(t_capture))
         d = d[d > 0]
