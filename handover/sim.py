@@ -14,6 +14,13 @@ calls them within one control period ``k`` (period ``T`` = 3 ms):
 
 ``handover up --lockstep`` runs the same sequence over Zenoh and must agree with
 this loop.
+
+The controller service's input guard (:class:`services.controller.guard.InputGuard`)
+judges every period on sim-time ages: the joint readings are those of ``t_k`` (age 0),
+the tip estimate's age is ``t_k`` minus the capture time of the newest estimate delivered
+(found or not, as the service sees them). The run does not stop or hold on a fault (the
+plant has no watchdog here); the summary reports the episodes (``safe_state_events``,
+``last_fault``).
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import numpy as np
 
 from handover.metrics import RunRecord, summarise
 from services.controller.controller import DONE, ControllerConfig, ControllerInputs
+from services.controller.guard import InputGuard, Transition
 from services.controller.setup import build_controller, controller_config
 from services.plant.plant import Plant, PlantConfig
 from services.vision.camera import CameraConfig, camera_config
@@ -87,7 +95,9 @@ def run(config: SimConfig, progress: Callable[[float, str], None] | None = None)
     cam_every = run_cfg.camera_every_periods
     vision = VisionPipeline(params, config.camera or camera_config(run_cfg))
     arm_dofs = np.array([rig.arm_dof_adr(plant.model, arm) for arm in rig.ARMS])
-    in_flight: deque = deque()
+    in_flight: deque = deque()  # (t due at the controller, t_capture, p_W_tip_xy or None if not found)
+    guard = InputGuard.from_run(run_cfg)
+    t_tip_delivered = None  # capture time of the newest estimate delivered
     n_max = int(sc.max_duration_s / T) + 1
     record = RunRecord(n_max)
     fallen = False
@@ -97,11 +107,17 @@ def run(config: SimConfig, progress: Callable[[float, str], None] | None = None)
             t = states[0].t_s
             if k % cam_every == 0:
                 meas = vision.step(plant.data.qpos).tip
-                if meas.found:
-                    in_flight.append((t + run_cfg.tip_latency_s, t, meas.p_W_tip_xy))
+                in_flight.append((t + run_cfg.tip_latency_s, t, meas.p_W_tip_xy if meas.found else None))
             tip_t = tip_xy = None
             while in_flight and in_flight[0][0] <= t + 1e-9:
-                _, tip_t, tip_xy = in_flight.popleft()
+                _, t_tip_delivered, xy = in_flight.popleft()
+                if xy is not None:
+                    tip_t, tip_xy = t_tip_delivered, xy
+            decision = guard.check(0.0, None if t_tip_delivered is None else t - t_tip_delivered, True)
+            if decision.transition is Transition.ENTERED:
+                log.warning("t=%.3f s the controller service would enter its safe state: %s", t, decision.fault)
+            elif decision.transition is Transition.LEFT:
+                log.warning("t=%.3f s the controller service would leave its safe state", t)
             grip = plant.grip_status()
             q = np.array([s.q for s in states])
             qd = np.array([s.qd for s in states])
@@ -134,6 +150,8 @@ def run(config: SimConfig, progress: Callable[[float, str], None] | None = None)
             "seed": run_cfg.seed,
             "fallen": fallen,
             "tip_updates": controller.estimator.tip_updates,
+            "safe_state_events": guard.safe_state_events,
+            "last_fault": guard.last_fault,
         }
     )
     return SimResult(summary, arrays)

@@ -9,7 +9,7 @@ import threading
 
 import numpy as np
 
-from services.controller.service import PeriodRelease
+from services.controller.release import PeriodRelease
 from services.plant.service import TorquePair
 from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared import keys

@@ -51,6 +51,8 @@ def test_lockstep_reproduces_simulate(name, tmp_path):
     assert got["phase_times"] == expected["phase_times"]
     assert got["ticks"] == expected["ticks"]
     assert got["tip_updates"] == expected["tip_updates"]
+    assert got["safe_state_events"] == expected["safe_state_events"] == 0
+    assert got["last_fault"] == expected["last_fault"] == ""
     for field in COMPARED:
         np.testing.assert_allclose(got[field], expected[field], rtol=0, atol=LOCKSTEP_TOL, err_msg=field)
     assert got["missing_ground_truth"] == 0

@@ -9,8 +9,9 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
 (batches of :data:`~shared.keys.TIMING_BATCH_TICKS` ticks). Never ground truth.
 
 * real time (default): the plant's 1 kHz readings set the pace. Period ``k`` is
-  *released* when the first readings of period ``k`` (those of ``t_k``) of both arms
-  are in, as a fieldbus sync releases a drive controller: the loop thread wakes on
+  *released* (:class:`~services.controller.release.PeriodRelease`) when the first readings
+  of period ``k`` (those of ``t_k``) of both arms are in, as a fieldbus sync releases a
+  drive controller: the loop thread wakes on
   that release, takes the tip estimate if a new one arrived and the newest grip
   status, steps the controller and publishes the torques at once. The plant paces
   its steps on absolute deadlines, so the ticks cannot drift; each tick's absolute
@@ -25,15 +26,17 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
   :class:`~shared.rt.TimingLog` records lateness (wake-up minus release: the
   scheduling delay of the loop thread), compute time (wake-up to last publication),
   the age of the newest joint state (wake-up minus the plant's send time, same host)
-  and tip estimate, and overruns. **Stale inputs**: joint states older than
-  ``joint_stale_ms`` (50 ms) or, once one has been seen, a tip estimate older than
-  ``tip_stale_ms`` (200 ms) put the controller in its safe state: torques are no
-  longer published (the plant's watchdog then holds the arms) and
+  and tip estimate, and overruns. **Stale inputs**, judged every wake-up by the pure
+  :class:`~services.controller.guard.InputGuard` on ages measured here: joint states
+  older than the run's ``joint_stale_s`` (50 ms) or, once one has been seen, a tip
+  estimate older than ``tip_stale_s`` (200 ms) put the controller in its safe state:
+  torques are no longer published (the plant's watchdog then holds the arms) and
   ``ControllerState.fault`` and the status say why; when fresh inputs return, the
   controller resumes (``safe_state_events`` counts the episodes). A plant restarted
   under a running controller (a period index that goes back) is a safe state for good,
   with a fault that says to restart the controller: its estimator and hand-over
-  sequence belong to the old run.
+  sequence belong to the old run. The shell logs and publishes on the guard's
+  transitions only.
 * lockstep (``--lockstep``): period ``k`` is computed when ``JointState(k)`` of both
   arms is in and every tip estimate due by ``t_k`` (captured at a camera period
   ``t_j``, ``k - j`` a multiple of ``cam_every``, with ``t_j + tip_latency_s <= t_k``)
@@ -41,26 +44,29 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
   awaited, then ``TorqueCommand(k)`` of both arms is published. This is the order of
   :func:`handover.sim.run`, so the run is the same, number for number.
 
-At phase ``done`` the controller writes its per-tick record (``record_path``, npz:
+At phase ``done`` the controller writes its per-tick record
+(:class:`~services.controller.record.TickRecord` at ``record_path``, npz:
 outputs, grip status after the tick, phase times, timing log) *before* publishing the
 ``done`` state, so a harness that sees ``done`` can read a complete file.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from services.controller.controller import DONE, ControllerInputs, ControllerOutputs
+from services.controller.guard import GuardDecision, InputGuard, Transition
+from services.controller.record import TickRecord
+from services.controller.release import PeriodRelease
 from services.controller.setup import build_controller, controller_config
 from shared import keys, rig
 from shared.config import DEFAULTS, RunConfig
@@ -101,83 +107,6 @@ class ControllerServiceConfig:
     record_path: str | None = None
 
 
-_RECORDED_OUTPUTS = tuple(f.name for f in fields(ControllerOutputs) if f.name not in ("grip_request", "phase"))
-"""Array fields of ControllerOutputs kept per tick (all of them: the harness rebuilds the outputs)."""
-
-
-class _Record:
-    """Per-tick controller outputs (every array field of ControllerOutputs), ``k``, ``t_s``, the grip
-    status after the tick (``holding``) and the phase: what :class:`handover.metrics.RunRecord`
-    needs besides ground truth. Preallocated on the first append."""
-
-    def __init__(self, capacity: int) -> None:
-        self.capacity = capacity
-        self.n = 0
-        self.k = np.zeros(capacity, dtype=np.int64)
-        self.t_s = np.zeros(capacity)
-        self.holding = np.zeros((capacity, 2), dtype=bool)
-        self.outputs: dict[str, np.ndarray] = {}
-        self.phase: list[str] = []
-
-    def append(self, k: int, t_s: float, out: ControllerOutputs, holding: tuple[bool, bool]) -> None:
-        i = self.n
-        if i >= self.capacity:
-            return
-        if not self.outputs:
-            self.outputs = {name: np.zeros((self.capacity, *np.shape(getattr(out, name))))
-                            for name in _RECORDED_OUTPUTS}
-        self.k[i] = k
-        self.t_s[i] = t_s
-        for name, a in self.outputs.items():
-            a[i] = getattr(out, name)
-        self.holding[i] = holding
-        self.phase.append(out.phase)
-        self.n = i + 1
-
-    def save(self, path: Path, meta: dict, timing: TimingLog) -> None:
-        n = self.n
-        arrays = {"k": self.k[:n], "t_s": self.t_s[:n], "holding": self.holding[:n], "phase": np.array(self.phase)}
-        arrays.update({f"out_{name}": a[:n] for name, a in self.outputs.items()})
-        for name in ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun"):
-            arrays[f"timing_{name}"] = timing.values(name)
-        arrays["meta_json"] = np.array(json.dumps(meta))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".part.npz")
-        np.savez(tmp, **arrays)
-        tmp.replace(path)
-
-
-class PeriodRelease:
-    """``on_message`` of both joint-state inboxes (Zenoh threads): when the first readings of a
-    new period ``k`` of both arms are in, ``(js_arm1, js_arm2, t_release_ns)`` goes to ``queue``
-    (one wake-up of the loop per period; the other 1 kHz samples only update ``latest``). A period
-    whose first reading of one arm arrives after the other arm's reading of a later period (a stall
-    of a whole period) is not released: the loop would compute only the newest period anyway."""
-
-    def __init__(self, queue_: queue.SimpleQueue) -> None:
-        self.queue = queue_
-        self._lock = threading.Lock()
-        self._first: list[JointState | None] = [None, None]
-        self._released = -1
-        self.restarted: str = ""
-        """Set (for good) when an arm's period index goes back: the plant was restarted under us."""
-
-    def __call__(self, msg: JointState) -> None:
-        i = 0 if msg.arm == keys.ARMS[0] else 1
-        with self._lock:
-            first = self._first[i]
-            if first is not None and msg.k < first.k and not self.restarted:
-                self.restarted = (f"plant restarted: {msg.arm}'s period index went back from {first.k} to "
-                                  f"{msg.k}; restart the controller")
-            if first is not None and msg.k <= first.k:
-                return
-            self._first[i] = msg
-            other = self._first[1 - i]
-            if other is not None and other.k == msg.k and msg.k > self._released:
-                self._released = msg.k
-                self.queue.put((self._first[0], self._first[1], time.monotonic_ns()))
-
-
 class _ControllerNode:
     def __init__(self, session: zenoh.Session, cfg: ControllerServiceConfig) -> None:
         self.cfg = cfg
@@ -206,9 +135,7 @@ class _ControllerNode:
         self.pub_state = ports.publisher("controller_state", block=True)
         self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
         self.phase = "starting"
-        self.fault = ""
-        self.last_fault = ""
-        self.safe_state_events = 0
+        self.guard = InputGuard.from_run(cfg.run)
         self.k = 0
         self.ticks = 0
         self.request_id = 0
@@ -216,13 +143,15 @@ class _ControllerNode:
         self.rt_report = None
         self.gc_report = None
         self.timing = TimingLog(capacity=int(RECORD_CAPACITY_S / cfg.run.period_s))
-        self.record = _Record(int(RECORD_CAPACITY_S / cfg.run.period_s))
+        self.record = TickRecord(int(RECORD_CAPACITY_S / cfg.run.period_s))
         self.record_written = False
         self.overruns = 0
         """Real time: ticks that ended after their deadline (the next period's readings due)."""
         self.skipped = 0
         """Real time: released periods not computed because the loop was behind."""
         self.controller = None
+        self.q2 = np.zeros((2, rig.N_ARM_JOINTS))
+        self.qd2 = np.zeros((2, rig.N_ARM_JOINTS))
         self.seq = {"tau": 0, "state": 0, "timing": 0, "grip": 0}
         self._last_phase = ""
 
@@ -246,6 +175,34 @@ class _ControllerNode:
             stop.wait(0.005)
         return None
 
+    # ----- one tick ---------------------------------------------------------------------------------
+
+    def step(self, t_s: float, js1: JointState, js2: JointState, tip_t: float | None,
+             tip_xy: np.ndarray | None) -> ControllerOutputs:
+        """:meth:`Controller.step` on both arms' readings (into the preallocated ``q2``/``qd2``), the
+        grip status ``grip_closed`` and the tip estimate to use this tick (None: none new)."""
+        q2, qd2 = self.q2, self.qd2
+        q2[0] = js1.q
+        q2[1] = js2.q
+        qd2[0] = js1.qd
+        qd2[1] = js2.qd
+        return self.controller.step(ControllerInputs(t_s, q2, qd2, (self.grip_closed[0], self.grip_closed[1]),
+                                                     tip_t, tip_xy))
+
+    def count_tick(self, k: int, t_s: float, out: ControllerOutputs) -> None:
+        """Book a computed tick: the per-tick record (grip status after the tick), ``k`` and ``ticks``."""
+        self.record.append(k, t_s, out, (self.grip_closed[0], self.grip_closed[1]))
+        self.k = k
+        self.ticks += 1
+
+    def finish(self, k: int, t_s: float, out: ControllerOutputs, mode: str) -> None:
+        """Phase ``done``: the record is written before the ``done`` state is published (a harness that
+        sees ``done`` reads a complete file)."""
+        self.phase = DONE
+        self.write_record()
+        self.publish_state(k, t_s, out)
+        log.info("%s: hand-over done at t=%.3f s (k=%d)", mode, t_s, k)
+
     # ----- publication ------------------------------------------------------------------------------
 
     def publish_torques(self, k: int, t_s: float, tau: np.ndarray) -> None:
@@ -265,7 +222,7 @@ class _ControllerNode:
     def publish_state(self, k: int, t_s: float, out) -> None:
         msg = ControllerState(seq=self.seq["state"], t_sim_s=t_s, k=k, phase=out.phase, rho=out.rho,
                               f_W_hand=out.f_W_hand, theta_hat=out.theta_hat, p_W_base_hat=out.p_W_base_hat,
-                              fault=self.fault)
+                              fault=self.guard.fault)
         self.pub_state.put(msg.encode())
         self.seq["state"] += 1
 
@@ -287,8 +244,8 @@ class _ControllerNode:
             return
         c = self.controller
         meta = {
-            "phase_times": c.phase_times, "tip_updates": c.estimator.tip_updates, "fault": self.fault,
-            "last_fault": self.last_fault, "safe_state_events": self.safe_state_events,
+            "phase_times": c.phase_times, "tip_updates": c.estimator.tip_updates, "fault": self.guard.fault,
+            "last_fault": self.guard.last_fault, "safe_state_events": self.guard.safe_state_events,
             "mode": "lockstep" if self.cfg.run.lockstep else "realtime", "ticks": self.ticks,
             "overruns": self.overruns,
             "skipped": self.skipped,
@@ -305,9 +262,9 @@ class _ControllerNode:
         return {
             "mode": "lockstep" if run.lockstep else "realtime",
             "phase": self.phase,
-            "fault": self.fault,
-            "last_fault": self.last_fault,
-            "safe_state_events": self.safe_state_events,
+            "fault": self.guard.fault,
+            "last_fault": self.guard.last_fault,
+            "safe_state_events": self.guard.safe_state_events,
             "k": self.k,
             "ticks": self.ticks,
             "run": run.as_dict(),
@@ -336,195 +293,218 @@ class _ControllerNode:
 # ----- lockstep -----------------------------------------------------------------------------------
 
 
+class _Stopped(Exception):
+    """The stop flag was set while a lockstep wait was blocked."""
+
+
 def _get(q: queue.SimpleQueue, stop: threading.Event):
-    """Next item of ``q``, or None once ``stop`` is set."""
+    """Next item of ``q``; raises :class:`_Stopped` once ``stop`` is set."""
     while not stop.is_set():
         try:
             return q.get(timeout=WAIT_POLL_S)
         except queue.Empty:
             continue
-    return None
+    raise _Stopped
 
 
-def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
-    run = node.cfg.run
-    cam_every = run.camera_every_periods
-    joint: dict[int, list] = {}
-    tips: dict[float, TipEstimate] = {}
-    captures: deque = deque()  # sim times of camera periods whose estimate is still to be used
-    c = node.controller
-    q2 = np.zeros((2, rig.N_ARM_JOINTS))
-    qd2 = np.zeros((2, rig.N_ARM_JOINTS))
-    node.phase = "running"
-    k = 0
-    while not stop.is_set():
+class _LockstepInputs:
+    """The inputs of period ``k`` in the order of :func:`handover.sim.run`: both arms' first readings
+    of ``t_k`` and every tip estimate due by ``t_k`` (captured at a camera period ``t_j`` with
+    ``t_j + tip_latency_s <= t_k``), waiting for each. Readings and estimates that arrive early are
+    kept until their period."""
+
+    def __init__(self, node: _ControllerNode, stop: threading.Event) -> None:
+        run = node.cfg.run
+        self.js_q, self.tip_q, self.stop = node.js_q, node.tip_q, stop
+        self.cam_every = run.camera_every_periods
+        self.tip_latency_s = run.tip_latency_s
+        self.joint: dict[int, list] = {}
+        self.tips: dict[float, TipEstimate] = {}
+        self.captures: deque = deque()  # sim times of camera periods whose estimate is still to be used
+
+    def joints(self, k: int) -> list[JointState]:
+        """``[arm1, arm2]`` readings of ``t_k``."""
+        joint = self.joint
         while not (k in joint and joint[k][0] is not None and joint[k][1] is not None):
-            msg = _get(node.js_q, stop)
-            if msg is None:
-                return 0
+            msg = _get(self.js_q, self.stop)
             if msg.k >= k:  # the first reading of period k is that of t_k; the 1 kHz rest is skipped
                 slot = joint.setdefault(msg.k, [None, None])
                 i = keys.ARMS.index(msg.arm)
                 if slot[i] is None:
                     slot[i] = msg
-        js = joint.pop(k)
-        t = js[0].t_sim_s
-        if k % cam_every == 0:
-            captures.append(t)
+        return joint.pop(k)
+
+    def tip(self, k: int, t_s: float) -> tuple[float | None, np.ndarray | None]:
+        """``(t_capture_s, p_W_tip_xy)`` of the newest found estimate due by ``t_k``, or ``(None, None)``."""
+        if k % self.cam_every == 0:
+            self.captures.append(t_s)
         tip_t = tip_xy = None
-        while captures and captures[0] + run.tip_latency_s <= t + 1e-9:
-            t_c = captures.popleft()
-            while t_c not in tips:
-                est = _get(node.tip_q, stop)
-                if est is None:
-                    return 0
-                tips[est.t_capture_s] = est
-            est = tips.pop(t_c)
+        while self.captures and self.captures[0] + self.tip_latency_s <= t_s + 1e-9:
+            t_c = self.captures.popleft()
+            while t_c not in self.tips:
+                est = _get(self.tip_q, self.stop)
+                self.tips[est.t_capture_s] = est
+            est = self.tips.pop(t_c)
             if est.found:
                 tip_t, tip_xy = t_c, est.p_W_tip_xy
-        t0_ns = time.monotonic_ns()  # inputs complete: compute time excludes the waits
-        for i in range(2):
-            q2[i] = js[i].q
-            qd2[i] = js[i].qd
-        out = c.step(ControllerInputs(t, q2, qd2, (node.grip_closed[0], node.grip_closed[1]), tip_t, tip_xy))
-        wait_ns = 0
-        if out.grip_request is not None:
-            t_w = time.monotonic_ns()
-            arm_index, close = out.grip_request
-            rid = node.publish_grip(arm_index, close, t)
-            while True:
-                st = _get(node.grip_q, stop)
-                if st is None:
-                    return 0
-                if st.arm == keys.ARMS[arm_index] and st.request_id == rid:
-                    node.grip_closed[arm_index] = st.closed
-                    break
-            wait_ns = time.monotonic_ns() - t_w
-        node.publish_torques(k, t, out.tau)
-        compute_us = (time.monotonic_ns() - t0_ns - wait_ns) * 1e-3
-        node.record.append(k, t, out, (node.grip_closed[0], node.grip_closed[1]))
-        node.timing.record(k, 0.0, compute_us, (time.monotonic_ns() - node.js_inbox[1].latest()[1]) * 1e-6,
-                           (time.monotonic_ns() - node.tip_inbox.latest()[1]) * 1e-6 if node.tip_inbox.received else -1.0,
-                           False)
-        node.k = k
-        node.ticks += 1
-        if out.phase == DONE:
-            node.phase = DONE
-            node.write_record()
-            node.publish_state(k, t, out)
-            node.publish_timing(t, force=True)
-            log.info("lockstep: hand-over done at t=%.3f s (k=%d)", t, k)
-            while not stop.wait(WAIT_POLL_S):
-                pass
-            return 0
-        node.telemetry(k, t, out)
-        k += 1
+        return tip_t, tip_xy
+
+
+def _lockstep_tick(node: _ControllerNode, k: int, t_s: float, js: list[JointState], tip_t: float | None,
+                   tip_xy: np.ndarray | None, stop: threading.Event) -> ControllerOutputs:
+    """Step, execute a grip request (await its GripStatus reply), publish ``TorqueCommand(k)``."""
+    t0_ns = time.monotonic_ns()  # inputs complete: compute time excludes the waits
+    out = node.step(t_s, js[0], js[1], tip_t, tip_xy)
+    wait_ns = 0
+    if out.grip_request is not None:
+        t_w = time.monotonic_ns()
+        arm_index, close = out.grip_request
+        rid = node.publish_grip(arm_index, close, t_s)
+        while True:
+            st = _get(node.grip_q, stop)
+            if st.arm == keys.ARMS[arm_index] and st.request_id == rid:
+                node.grip_closed[arm_index] = st.closed
+                break
+        wait_ns = time.monotonic_ns() - t_w
+    node.publish_torques(k, t_s, out.tau)
+    compute_us = (time.monotonic_ns() - t0_ns - wait_ns) * 1e-3
+    now_ns = time.monotonic_ns()
+    node.timing.record(k, 0.0, compute_us, (now_ns - node.js_inbox[1].latest()[1]) * 1e-6,
+                       (now_ns - node.tip_inbox.latest()[1]) * 1e-6 if node.tip_inbox.received else -1.0, False)
+    node.count_tick(k, t_s, out)
+    return out
+
+
+def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
+    """Compute period after period as its inputs come in, until ``stop``; stay up after ``done``."""
+    inputs = _LockstepInputs(node, stop)
+    node.phase = "running"
+    k = 0
+    try:
+        while not stop.is_set():
+            js = inputs.joints(k)
+            t = js[0].t_sim_s
+            tip_t, tip_xy = inputs.tip(k, t)
+            out = _lockstep_tick(node, k, t, js, tip_t, tip_xy, stop)
+            if out.phase == DONE:
+                node.finish(k, t, out, "lockstep")
+                node.publish_timing(t, force=True)
+                while not stop.wait(WAIT_POLL_S):
+                    pass
+                return 0
+            node.telemetry(k, t, out)
+            k += 1
+    except _Stopped:
+        pass
     return 0
 
 
 # ----- real time ----------------------------------------------------------------------------------
 
 
-def _run_realtime(node: _ControllerNode, stop: threading.Event) -> int:
-    run = node.cfg.run
-    c = node.controller
-    period_ns = int(round(run.period_s * 1e9))
-    q2 = np.zeros((2, rig.N_ARM_JOINTS))
-    qd2 = np.zeros((2, rig.N_ARM_JOINTS))
-    joint_stale_ns = int(run.joint_stale_s * 1e9)
-    tip_stale_ns = int(run.tip_stale_s * 1e9)
-    poll_s = run.period_s
-    if run.realtime:
-        node.gc_report = freeze_gc()
-    node.phase = "running"
-    last_k = -1
-    last_tip_seq = -1
-    plant_running = False  # the plant re-publishes t_0 slowly until our first torques arrive
-    k = 0
-    t = 0.0
-    out = None
-    release_q = node.release_q
-    while not stop.is_set():
+class _RealtimeLoop:
+    """The real-time loop (see the module docstring): wake on a period release, judge the inputs'
+    ages with the node's :class:`~services.controller.guard.InputGuard`, and, unless in the safe
+    state, compute the newest released period. State lives in attributes set up once, so a tick
+    allocates only what the controller step and the messages need."""
+
+    def __init__(self, node: _ControllerNode) -> None:
+        self.node = node
+        self.release_q = node.release_q
+        self.poll_s = node.cfg.run.period_s
+        self.period_ns = int(round(node.cfg.run.period_s * 1e9))
+        self.plant_running = False  # the plant re-publishes t_0 slowly until our first torques arrive
+        self.last_k = -1
+        self.last_tip_seq = -1
+        self.t_s = 0.0
+        self.out: ControllerOutputs | None = None
+        self.wake_ns = 0
+
+    def run(self, stop: threading.Event) -> int:
+        node = self.node
+        if node.cfg.run.realtime:
+            node.gc_report = freeze_gc()
+        node.phase = "running"
+        while not stop.is_set():
+            item = self.next_release()
+            tip, r_tip = node.tip_inbox.latest()
+            tip_age_ns = self.wake_ns - r_tip if tip is not None else -1
+            if self.guard_inputs(tip_age_ns).fault or item is None:
+                continue
+            self.tick(item, tip, tip_age_ns)
+        return 0
+
+    def next_release(self) -> tuple | None:
+        """The newest released period's ``(js1, js2, t_release_ns)`` (None after a poll period without
+        one); sets ``wake_ns``. Behind, the older releases are dropped (counted as skipped by the tick)."""
         try:
-            item = release_q.get(timeout=poll_s)
+            item = self.release_q.get(timeout=self.poll_s)
         except queue.Empty:
             item = None
-        wake_ns = time.monotonic_ns()
-        while item is not None:  # behind: compute only the newest released period
+        self.wake_ns = time.monotonic_ns()
+        while item is not None:
             try:
-                item = release_q.get_nowait()
+                item = self.release_q.get_nowait()
             except queue.Empty:
                 break
+        return item
+
+    def guard_inputs(self, tip_age_ns: int) -> GuardDecision:
+        """The guard's decision on this wake-up's input ages; logs and publishes its transitions."""
+        node = self.node
         (js_a, r_a), (_, r_b) = node.js_inbox[0].latest(), node.js_inbox[1].latest()
-        joint_age_ns = wake_ns - min(r_a, r_b)  # the newest 1 kHz reading of the staler arm
-        tip, r_tip = node.tip_inbox.latest()
-        tip_age_ns = wake_ns - r_tip if tip is not None else -1
-        plant_running = plant_running or js_a.k > 0
-        if node.release.restarted:  # the estimator and the sequence belong to the old run: for good
-            fault = node.release.restarted
-        elif plant_running and joint_age_ns > joint_stale_ns:
-            fault = f"joint state stale: {joint_age_ns * 1e-6:.1f} ms old (limit {run.joint_stale_s * 1e3:g} ms)"
-        elif tip is not None and tip_age_ns > tip_stale_ns:
-            fault = f"tip estimate stale: {tip_age_ns * 1e-6:.1f} ms old (limit {run.tip_stale_s * 1e3:g} ms)"
-        else:
-            fault = ""
-        if fault and not node.fault:
-            node.fault = fault
-            node.last_fault = fault
-            node.safe_state_events += 1
-            node.phase = "safe_state"
-            log.error("safe state: %s; torques no longer published (the plant's watchdog holds)", fault)
-            if out is not None:
-                node.publish_state(k, t, out)
-        elif fault and node.release.restarted and node.fault != fault:  # e.g. stale while the plant restarted
-            node.fault = node.last_fault = fault
-            log.error("safe state: %s", fault)
-            if out is not None:
-                node.publish_state(k, t, out)
-        elif not fault and node.fault:
-            log.warning("inputs fresh again, leaving the safe state (was: %s)", node.fault)
-            node.fault = ""
+        self.plant_running = self.plant_running or js_a.k > 0
+        joint_age_ns = self.wake_ns - min(r_a, r_b)  # the newest 1 kHz reading of the staler arm
+        decision = node.guard.check(joint_age_ns * 1e-9, tip_age_ns * 1e-9 if tip_age_ns >= 0 else None,
+                                    self.plant_running, node.release.restarted)
+        if decision.transition is not Transition.NONE:
+            self.on_transition(decision)
+        return decision
+
+    def on_transition(self, decision: GuardDecision) -> None:
+        node, out = self.node, self.out
+        if decision.transition is Transition.LEFT:
+            log.warning("inputs fresh again, leaving the safe state (was: %s)", node.guard.last_fault)
             node.phase = DONE if out is not None and out.phase == DONE else "running"
-        if item is None or node.fault:
-            continue
+            return
+        if decision.transition is Transition.ENTERED:
+            node.phase = "safe_state"
+            log.error("safe state: %s; torques no longer published (the plant's watchdog holds)", decision.fault)
+        else:  # changed, e.g. stale while the plant restarted
+            log.error("safe state: %s", decision.fault)
+        if out is not None:
+            node.publish_state(node.k, self.t_s, out)
+
+    def tick(self, item: tuple, tip: TipEstimate | None, tip_age_ns: int) -> None:
+        """Compute the released period: step, publish the torques at once, then the bookkeeping."""
+        node = self.node
         js1, js2, r_ns = item  # PeriodRelease releases each period once, in increasing order
-        if last_k >= 0:
-            node.skipped += js1.k - last_k - 1
+        if self.last_k >= 0:
+            node.skipped += js1.k - self.last_k - 1
         k, t = js1.k, js1.t_sim_s
-        last_k = k
+        self.last_k, self.t_s = k, t
         tip_t = tip_xy = None
-        if tip is not None and tip.seq != last_tip_seq:
-            last_tip_seq = tip.seq
+        if tip is not None and tip.seq != self.last_tip_seq:
+            self.last_tip_seq = tip.seq
             if tip.found:
                 tip_t, tip_xy = tip.t_capture_s, tip.p_W_tip_xy
         for i, ib in enumerate(node.grip_inbox):
             node.grip_closed[i] = ib.latest()[0].closed
-        q2[0] = js1.q
-        q2[1] = js2.q
-        qd2[0] = js1.qd
-        qd2[1] = js2.qd
-        out = c.step(ControllerInputs(t, q2, qd2, (node.grip_closed[0], node.grip_closed[1]), tip_t, tip_xy))
+        self.out = out = node.step(t, js1, js2, tip_t, tip_xy)
         if out.grip_request is not None:
             node.publish_grip(out.grip_request[0], out.grip_request[1], t)
         node.publish_torques(k, t, out.tau)
         end_ns = time.monotonic_ns()
-        overran = end_ns > js1.t_mono_ns + period_ns
+        wake_ns = self.wake_ns
+        overran = end_ns > js1.t_mono_ns + self.period_ns
         node.overruns += overran
-        node.k = k
-        node.ticks += 1
         # joint age from the plant's send time of the released readings (same host's monotonic clock)
-        node.timing.record(k, (wake_ns - r_ns) * 1e-3, (end_ns - wake_ns) * 1e-3,
-                           (wake_ns - js1.t_mono_ns) * 1e-6, tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0,
-                           overran)
-        node.record.append(k, t, out, (node.grip_closed[0], node.grip_closed[1]))
+        node.timing.record(k, (wake_ns - r_ns) * 1e-3, (end_ns - wake_ns) * 1e-3, (wake_ns - js1.t_mono_ns) * 1e-6,
+                           tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0, overran)
+        node.count_tick(k, t, out)
         if out.phase == DONE and node.phase != DONE:
-            node.phase = DONE
-            node.write_record()
-            node.publish_state(k, t, out)
-            log.info("real time: hand-over done at t=%.3f s (k=%d)", t, k)
+            node.finish(k, t, out, "real time")
         node.telemetry(k, t, out)
-    return 0
-
 
 def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event | None = None) -> int:
     """Run the controller service until ``stop`` is set; returns the exit code."""
@@ -541,7 +521,7 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
                 node.build(np.array([first[0].q, first[1].q]))
                 if cfg.run.realtime:
                     node.rt_report = enter_realtime(cfg.rt_priority, log)
-                code = _run_lockstep(node, stop) if cfg.run.lockstep else _run_realtime(node, stop)
+                code = _run_lockstep(node, stop) if cfg.run.lockstep else _RealtimeLoop(node).run(stop)
         finally:
             if node.controller is not None and node.phase != DONE:
                 node.write_record()

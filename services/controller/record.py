@@ -1,0 +1,59 @@
+"""The controller's per-tick record, written as npz when the hand-over is done."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from services.controller.controller import ControllerOutputs
+from shared.rt import TimingLog
+
+RECORDED_OUTPUTS = tuple(f.name for f in fields(ControllerOutputs) if f.name not in ("grip_request", "phase"))
+"""Array fields of ControllerOutputs kept per tick (all of them: the harness rebuilds the outputs)."""
+
+
+class TickRecord:
+    """Per-tick controller outputs (every array field of ControllerOutputs), ``k``, ``t_s``, the grip
+    status after the tick (``holding``) and the phase: what :class:`handover.metrics.RunRecord`
+    needs besides ground truth. ``capacity`` ticks, preallocated on the first append (appends beyond
+    it are dropped)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.n = 0
+        self.k = np.zeros(capacity, dtype=np.int64)
+        self.t_s = np.zeros(capacity)
+        self.holding = np.zeros((capacity, 2), dtype=bool)
+        self.outputs: dict[str, np.ndarray] = {}
+        self.phase: list[str] = []
+
+    def append(self, k: int, t_s: float, out: ControllerOutputs, holding: tuple[bool, bool]) -> None:
+        i = self.n
+        if i >= self.capacity:
+            return
+        if not self.outputs:
+            self.outputs = {name: np.zeros((self.capacity, *np.shape(getattr(out, name))))
+                            for name in RECORDED_OUTPUTS}
+        self.k[i] = k
+        self.t_s[i] = t_s
+        for name, a in self.outputs.items():
+            a[i] = getattr(out, name)
+        self.holding[i] = holding
+        self.phase.append(out.phase)
+        self.n = i + 1
+
+    def save(self, path: Path, meta: dict, timing: TimingLog) -> None:
+        """Write the ticks so far, the timing log and ``meta`` (as JSON) to ``path`` (npz), atomically."""
+        n = self.n
+        arrays = {"k": self.k[:n], "t_s": self.t_s[:n], "holding": self.holding[:n], "phase": np.array(self.phase)}
+        arrays.update({f"out_{name}": a[:n] for name, a in self.outputs.items()})
+        for name in ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun"):
+            arrays[f"timing_{name}"] = timing.values(name)
+        arrays["meta_json"] = np.array(json.dumps(meta))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".part.npz")
+        np.savez(tmp, **arrays)
+        tmp.replace(path)

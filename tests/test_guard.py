@@ -1,0 +1,111 @@
+"""The controller's input guard (services/controller/guard.py): when stale inputs or a restarted
+plant put the controller in its safe state, each transition, the precedence and the limits."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.controller.guard import InputGuard, Transition
+from shared.config import DEFAULTS, RunConfig
+
+RESTARTED = "plant restarted: arm1's period index went back from 40 to 0; restart the controller"
+
+
+def _guard() -> InputGuard:
+    return InputGuard(joint_stale_s=0.050, tip_stale_s=0.200)
+
+
+def test_fresh_inputs_are_fine_and_change_nothing():
+    guard = _guard()
+    for tip_age_s in (None, 0.0, 0.2):  # at the limit is not beyond it
+        d = guard.check(0.05, tip_age_s, True)
+        assert d.fault == "" and d.transition is Transition.NONE and not d.safe_state
+    assert (guard.fault, guard.last_fault, guard.safe_state_events) == ("", "", 0)
+
+
+def test_stale_joint_state_enters_then_fresh_inputs_leave():
+    guard = _guard()
+    d = guard.check(0.0613, 0.01, True)
+    assert d.transition is Transition.ENTERED and d.safe_state
+    assert d.fault == "joint state stale: 61.3 ms old (limit 50 ms)"
+    assert (guard.fault, guard.safe_state_events) == (d.fault, 1)
+    d = guard.check(0.0800, 0.01, True)
+    assert d.transition is Transition.NONE
+    assert d.fault == "joint state stale: 61.3 ms old (limit 50 ms)"  # the entry's text stays
+    d = guard.check(0.001, 0.01, True)
+    assert d.transition is Transition.LEFT and d.fault == "" and not d.safe_state
+    assert guard.fault == ""
+    assert guard.last_fault == "joint state stale: 61.3 ms old (limit 50 ms)"
+    assert guard.check(0.001, 0.01, True).transition is Transition.NONE
+
+
+def test_joint_age_ignored_until_the_plant_runs():
+    guard = _guard()
+    assert guard.check(5.0, None, False).fault == ""
+    assert guard.check(5.0, None, True).transition is Transition.ENTERED
+
+
+def test_stale_tip_estimate_only_once_one_was_seen():
+    guard = _guard()
+    assert guard.check(0.0, None, True).fault == ""
+    d = guard.check(0.0, 0.2504, True)
+    assert d.transition is Transition.ENTERED
+    assert d.fault == "tip estimate stale: 250.4 ms old (limit 200 ms)"
+
+
+def test_joint_staleness_takes_precedence_over_tip_staleness():
+    d = _guard().check(0.060, 0.300, True)
+    assert d.fault.startswith("joint state stale: 60.0 ms")
+
+
+def test_a_second_staleness_does_not_change_the_fault_or_count_an_episode():
+    guard = _guard()
+    guard.check(0.0, 0.300, True)
+    d = guard.check(0.060, 0.300, True)
+    assert d.transition is Transition.NONE
+    assert d.fault.startswith("tip estimate stale")
+    assert guard.safe_state_events == 1
+
+
+def test_restart_takes_precedence_and_is_for_good():
+    guard = _guard()
+    d = guard.check(0.060, 0.300, True, RESTARTED)
+    assert d.transition is Transition.ENTERED and d.fault == RESTARTED
+    d = guard.check(0.0, 0.0, True, RESTARTED)  # fresh inputs do not leave
+    assert d.transition is Transition.NONE and d.fault == RESTARTED
+    assert (guard.fault, guard.last_fault, guard.safe_state_events) == (RESTARTED, RESTARTED, 1)
+
+
+def test_restart_while_stale_changes_the_fault_within_the_episode():
+    guard = _guard()
+    guard.check(0.070, None, True)
+    d = guard.check(0.070, None, True, RESTARTED)
+    assert d.transition is Transition.CHANGED and d.fault == RESTARTED
+    assert (guard.fault, guard.last_fault, guard.safe_state_events) == (RESTARTED, RESTARTED, 1)
+    assert guard.check(0.070, None, True, RESTARTED).transition is Transition.NONE
+
+
+def test_episodes_are_counted():
+    guard = _guard()
+    for episode in (1, 2, 3):
+        assert guard.check(0.0, 0.5, True).transition is Transition.ENTERED
+        assert guard.check(0.0, 0.1, True).transition is Transition.LEFT
+        assert guard.safe_state_events == episode
+    assert guard.last_fault == "tip estimate stale: 500.0 ms old (limit 200 ms)"
+
+
+def test_limits_come_from_the_run_config():
+    run = RunConfig(joint_stale_s=0.010, tip_stale_s=0.030)
+    assert (run.joint_stale_s, run.tip_stale_s) != (DEFAULTS.joint_stale_s, DEFAULTS.tip_stale_s)
+    guard = InputGuard.from_run(run)
+    assert guard.check(0.020, None, True).fault == "joint state stale: 20.0 ms old (limit 10 ms)"
+    guard.check(0.0, None, True)
+    assert guard.check(0.0, 0.040, True).fault == "tip estimate stale: 40.0 ms old (limit 30 ms)"
+    default = InputGuard.from_run(DEFAULTS)
+    assert default.check(0.020, 0.040, True).fault == ""
+
+
+@pytest.mark.parametrize("joint_stale_s, tip_stale_s", [(0.0, 0.2), (0.05, -1.0)])
+def test_non_positive_limits_are_refused(joint_stale_s, tip_stale_s):
+    with pytest.raises(ValueError, match="age limits must be > 0"):
+        InputGuard(joint_stale_s, tip_stale_s)
