@@ -1,73 +1,15 @@
-"""The controller's parts against theory: eq. 12 vs MuJoCo's own dynamics, delay compensation."""
+"""The controller's parts against theory: delay compensation (eq. 12 is tests/test_eq12.py)."""
 
 from __future__ import annotations
 
 import control
-import mujoco
 import numpy as np
 import pytest
 
-from services.controller.arm_model import ArmModel
 from services.controller.estimator import EstimatorConfig, TipDelayEstimator
-from shared import rig
 from shared.pendulum import printed_plant
 
 T_S = 0.003
-
-
-@pytest.fixture(scope="module")
-def arm1():
-    model = rig.build_single_arm_model(1)
-    return ArmModel(model, rig.hand_name(1))
-
-
-@pytest.fixture(scope="module")
-def q_grasp():
-    _, model = rig.build_rig()
-    qpos = rig.initial_state(rig.DEFAULT_RIG, model)
-    return qpos[rig.arm_qpos_adr(model, 1)]
-
-
-def test_eq12_equals_mujoco_inverse_dynamics_plus_wrench(arm1, q_grasp):
-    """tau = M J^-1 (a - Jdot qd) + F + J^T w equals mj_inverse at qacc = J^-1 (a - Jdot qd), plus J^T w."""
-    rng = np.random.default_rng(1)
-    qd = rng.uniform(-0.5, 0.5, 6)
-    arm1.update(q_grasp, qd)
-    a_hand = np.array([0.3, -0.2, 0.5, 0.4, -0.1, 0.2])
-    w_hand = np.array([2.0, -1.0, 5.7, 0.1, 0.05, -0.2])
-    tau = arm1.torque(a_hand, w_hand)
-
-    m = arm1.model
-    d = mujoco.MjData(m)
-    d.qpos[:] = q_grasp
-    d.qvel[:] = qd
-    d.qacc[:] = arm1.joint_acceleration(a_hand)
-    mujoco.mj_inverse(m, d)
-    np.testing.assert_allclose(tau, d.qfrc_inverse + arm1.J.T @ w_hand, rtol=1e-9, atol=1e-9)
-
-
-def test_eq12_torques_produce_the_commanded_hand_acceleration_under_the_wrench(arm1, q_grasp):
-    """Forward dynamics with eq. 12's torques and the reaction -w on the hand gives a_hand."""
-    qd = np.array([0.2, -0.1, 0.3, 0.0, 0.4, -0.2])
-    arm1.update(q_grasp, qd)
-    a_hand = np.array([0.5, 0.1, -0.3, 0.0, 0.2, 0.1])
-    w_hand = np.array([-3.0, 1.0, 5.0, 0.2, 0.0, 0.1])
-    tau = arm1.torque(a_hand, w_hand)
-
-    m = arm1.model
-    d = mujoco.MjData(m)
-    d.qpos[:] = q_grasp
-    d.qvel[:] = qd
-    d.ctrl[:] = tau
-    site = m.site(rig.hand_name(1))
-    mujoco.mj_fwdPosition(m, d)  # the point Jacobian of mj_applyFT needs the COM quantities
-    # the object pushes back on the hand: -w at the hand point
-    mujoco.mj_applyFT(m, d, -w_hand[:3], -w_hand[3:], d.site_xpos[site.id].copy(), int(site.bodyid[0]), d.qfrc_applied)
-    mujoco.mj_forward(m, d)
-    J = np.zeros((6, 6))
-    mujoco.mj_jacSite(m, d, J[:3], J[3:], site.id)
-    a_measured = J @ d.qacc + arm1.Jdot_qd
-    np.testing.assert_allclose(a_measured, a_hand, atol=1e-6)
 
 
 def _simulate_axis(n_ticks: int, seed: int):

@@ -14,8 +14,11 @@ friction as the nominal design) and evaluates, from the encoder readings only:
 Eq. 12, ``tau_i = M_i J_i^-1 (a_hand - Jdot_i qd_i) + F_i - J_i^T f_i``, is
 :meth:`ArmModel.torque`, with the wrench written as the one the hand applies to
 the object, ``w_i = -f_i`` (eq. 11 defines ``f_i`` as the force on the hand).
-All arrays are preallocated; :meth:`update` and :meth:`torque` allocate only the
-small temporaries numpy's ``solve`` needs.
+Given ``qdd`` in place of ``a_hand`` the same law, ``M_i qdd + F_i + J_i^T w_i``, is
+:meth:`ArmModel.joint_space_torque`, which ``torque`` calls: the only place the law is
+written. The controller calls these two for every arm, holding or free.
+All arrays are preallocated; :meth:`update` and :meth:`torque` allocate only inside
+numpy's ``solve`` (its work copy and the solution it returns).
 """
 
 from __future__ import annotations
@@ -44,6 +47,8 @@ class ArmModel:
         self._Jdot = np.zeros((6, 6))
         self.bias = np.zeros(6)
         self.Jdot_qd = np.zeros(6)
+        self._a_rel = np.zeros(6)  # a_hand - Jdot qd
+        self._JT_w = np.zeros(6)
         self.p_W_hand = self.data.site_xpos[self._site]  # live views into MjData
         self.R_W_hand = self.data.site_xmat[self._site].reshape(3, 3)
         self.V_W_hand = np.zeros(6)
@@ -63,16 +68,40 @@ class ArmModel:
         # F_i: bias (Coriolis, centrifugal, gravity) minus passive forces (joint damping acts against motion).
         np.subtract(d.qfrc_bias, d.qfrc_passive, out=self.bias)
 
-    def joint_acceleration(self, a_hand: np.ndarray) -> np.ndarray:
-        """``qdd = J^-1 (a_hand - Jdot qd)`` for a hand spatial acceleration ``a_hand`` (6,), world frame."""
-        return np.linalg.solve(self.J, a_hand - self.Jdot_qd)
+    def torque(
+        self,
+        a_hand: np.ndarray,
+        w_hand: np.ndarray | None = None,
+        qdd_out: np.ndarray | None = None,
+        tau_out: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Eq. 12: joint torques (N m, (6,)) giving the hand the acceleration ``a_hand`` while it
+        applies ``w_hand`` to the object it holds, at the state of the last :meth:`update`.
 
-    def torque(self, a_hand: np.ndarray, w_hand: np.ndarray) -> np.ndarray:
-        """Eq. 12: joint torques (N m, (6,)) giving hand acceleration ``a_hand`` while the hand
-        applies the wrench ``w_hand`` = [force (N), torque (N m) about the hand point], world frame,
-        to the object it holds."""
-        return self.M @ self.joint_acceleration(a_hand) + self.bias + self.J.T @ w_hand
+        Args:
+            a_hand: (6,) hand spatial acceleration, world frame: [linear of the hand point (m/s^2);
+                angular (rad/s^2)], the time derivative of ``V_W_hand``.
+            w_hand: (6,) wrench the hand applies to the object, world frame: [force (N); torque
+                about the hand point (N m)]; ``None`` for a hand that holds nothing.
+            qdd_out: (6,) if given, receives ``qdd = J^-1 (a_hand - Jdot qd)`` (rad/s^2).
+            tau_out: (6,) if given, receives the torques and is returned.
+        """
+        np.subtract(a_hand, self.Jdot_qd, out=self._a_rel)
+        qdd = np.linalg.solve(self.J, self._a_rel)
+        if qdd_out is not None:
+            qdd_out[:] = qdd
+        return self.joint_space_torque(qdd, w_hand, tau_out)
 
-    def joint_space_torque(self, qdd: np.ndarray) -> np.ndarray:
-        """Computed torque for a free arm: ``M qdd + F`` (N m)."""
-        return self.M @ qdd + self.bias
+    def joint_space_torque(
+        self, qdd: np.ndarray, w_hand: np.ndarray | None = None, out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Eq. 12 at a given joint acceleration: ``tau = M qdd + F + J^T w`` (N m, (6,)).
+
+        ``qdd`` (6,) rad/s^2; ``w_hand`` (6,) as in :meth:`torque` (``None``: no wrench);
+        ``out`` (6,) if given, receives the torques and is returned.
+        """
+        tau = np.matmul(self.M, qdd, out=out)
+        tau += self.bias
+        if w_hand is not None:
+            tau += np.matmul(self.J.T, w_hand, out=self._JT_w)
+        return tau

@@ -245,6 +245,8 @@ class Controller:
         self._m_total = geometry.base_mass_kg + geometry.pendulum_mass_kg
         self.tau = np.zeros((2, 6))
         self.qdd_cmd = np.zeros((2, 6))
+        self._a_hand = np.zeros(6)  # eq. 12 inputs of the arm being evaluated
+        self._w_hand = np.zeros(6)
         self.rho = np.array([1.0, 0.0])
         self.f_W_hand = np.zeros((2, 3))
         self.p_W_base = np.zeros(3)
@@ -448,7 +450,7 @@ class Controller:
                 if self._holding[i] or (i == 1 and self.phase == GRIP_2):
                     self._hold_torque(i, self.rho[i], x, u, self.p_W_base, self.R_W_base, self.v_W_base, self.w_W_base, p_ref)
                 else:
-                    self.tau[i] = self._free_arm_torque(i, t - self._t0)
+                    self._free_arm_torque(i, t - self._t0)
         return ControllerOutputs(
             tau=self.tau,
             grip_request=grip_request,
@@ -462,7 +464,8 @@ class Controller:
         )
 
     def _hold_torque(self, i, share, x, u, p_base, R_base, v_base, w_base, p_ref) -> None:
-        """Eq. 12 for hand ``i`` applying ``share`` of the base's wrench (world frame).
+        """Eq. 12 for hand ``i`` applying ``share`` of the base's wrench (world frame): fills
+        ``tau[i]``, ``qdd_cmd[i]`` and ``f_W_hand[i]``.
 
         The base acceleration is the object model's prediction for the horizontal output ``u``
         (2,) (§4.1, the printed Sigma) and a PD law on height and attitude; the wrench is what
@@ -490,12 +493,14 @@ class Controller:
             e_p = p_base + r_lock - arm.p_W_hand
             e_v = v_base + cross(w_base, r_lock) - arm.V_W_hand[:3]
             a_lin += fade * (cfg.closing_kp * e_p + cfg.closing_kd * e_v)
-        self.qdd_cmd[i] = arm.joint_acceleration(np.concatenate([a_lin, alpha]))
-        self.tau[i] = arm.M @ self.qdd_cmd[i] + arm.bias + arm.J.T @ np.concatenate([F_i, T_i])
+        self._a_hand[:3], self._a_hand[3:] = a_lin, alpha
+        self._w_hand[:3], self._w_hand[3:] = F_i, T_i
+        arm.torque(self._a_hand, self._w_hand, qdd_out=self.qdd_cmd[i], tau_out=self.tau[i])
         self.f_W_hand[i] = F_i
 
-    def _free_arm_torque(self, i: int, t: float) -> np.ndarray:
-        """Computed-torque motion control of a hand that holds nothing."""
+    def _free_arm_torque(self, i: int, t: float) -> None:
+        """Computed-torque motion control (eq. 12 without a wrench) of a hand that holds nothing:
+        fills ``tau[i]`` and ``qdd_cmd[i]``."""
         cfg, arm = self.cfg, self.arms[i]
         tp = t - (self._t_phase - self._t0)
         v_t = np.zeros(3)
@@ -515,9 +520,9 @@ class Controller:
             # parked: joint-space PD to the home configuration
             qdd = cfg.free_kp_lin * 0.25 * (self.home_q[i] - arm.data.qpos) - cfg.free_kd_lin * 0.5 * arm.data.qvel
             self.qdd_cmd[i] = qdd
-            return arm.joint_space_torque(qdd)
+            arm.joint_space_torque(self.qdd_cmd[i], out=self.tau[i])
+            return
         a_lin = cfg.free_kp_lin * (p_t - arm.p_W_hand) + cfg.free_kd_lin * (v_t - arm.V_W_hand[:3])
         a_ang = cfg.free_kp_rot * rotation_error(R_t, arm.R_W_hand) - cfg.free_kd_rot * arm.V_W_hand[3:]
-        a_hand = np.concatenate([a_lin, a_ang])
-        self.qdd_cmd[i] = arm.joint_acceleration(a_hand)
-        return arm.joint_space_torque(self.qdd_cmd[i])
+        self._a_hand[:3], self._a_hand[3:] = a_lin, a_ang
+        arm.torque(self._a_hand, qdd_out=self.qdd_cmd[i], tau_out=self.tau[i])

@@ -31,7 +31,11 @@ def rig_geometry(params: rig.RigParams) -> RigGeometry:
     )
 
 
+def build_arm_models(params: rig.RigParams) -> tuple[ArmModel, ...]:
+    """The controller's own models of the arms, in the order of ``rig.ARMS``: each arm alone on its mount."""
+    return tuple(ArmModel(rig.build_single_arm_model(arm, params), rig.hand_name(arm)) for arm in rig.ARMS)
+
+
 def build_controller(params: rig.RigParams, scenario: Scenario, config: ControllerConfig, home_q: np.ndarray) -> Controller:
     """The controller with its own arm models; ``home_q`` (2, 6) are the arms' park configurations."""
-    arms = tuple(ArmModel(rig.build_single_arm_model(arm, params), rig.hand_name(arm)) for arm in rig.ARMS)
-    return Controller(arms, rig_geometry(params), scenario, home_q, config)
+    return Controller(build_arm_models(params), rig_geometry(params), scenario, home_q, config)
