@@ -39,14 +39,14 @@ differs (measured below 1e-14)."""
 
 @pytest.fixture(scope="module")
 def arms() -> dict[int, ArmModel]:
-    return dict(zip(rig.ARMS, build_arm_models(rig.DEFAULT_RIG)))
+    return dict(zip(rig.ARMS, build_arm_models(rig.DEFAULT_PARAMS)))
 
 
 @pytest.fixture(scope="module")
 def q_initial() -> dict[int, np.ndarray]:
     """The rig's initial joint positions (rad) per arm: arm 1 on its handle, arm 2 at home."""
     _, model = rig.build_rig()
-    qpos = rig.initial_state(rig.DEFAULT_RIG, model)
+    qpos = rig.initial_state(rig.DEFAULT_PARAMS, model)
     return {arm: qpos[rig.arm_qpos_adr(model, arm)] for arm in rig.ARMS}
 
 
