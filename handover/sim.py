@@ -28,7 +28,7 @@ import numpy as np
 from handover.metrics import RunRecord, summarise
 from services.controller.controller import DONE, ControllerConfig, ControllerInputs
 from services.controller.setup import build_controller, controller_config
-from services.plant.plant import Plant, PlantConfig
+from services.plant.plant import Plant, PlantConfig, Watchdog
 from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
 from shared import rig
@@ -80,6 +80,7 @@ def run(config: SimConfig, progress: Callable[[float, str], None] | None = None)
         )
     )
     states = plant.reset(run_cfg.seed)
+    watchdog = Watchdog(plant, run_cfg.watchdog_s)
     home_q = np.array([s.q for s in states])
     ctrl_cfg = controller_config(run_cfg, config.controller)
     controller = build_controller(params, sc, ctrl_cfg, home_q)
@@ -117,7 +118,10 @@ def run(config: SimConfig, progress: Callable[[float, str], None] | None = None)
                 break
             if out.phase == DONE:
                 break
-            states = plant.step(out.tau[0], out.tau[1], T)
+            # the service's watchdog path: here the commands are always of this period (age 0)
+            watchdog.update(0.0, 0.0, k)
+            tau = watchdog.torques() if watchdog.engaged else out.tau
+            states = plant.step(tau[0], tau[1], T)
             if progress is not None and k % PROGRESS_EVERY_PERIODS == 0:
                 progress(t, out.phase)
     finally:

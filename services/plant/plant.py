@@ -10,6 +10,10 @@ unless the hand site is within ``grip_tolerance_m`` and ``grip_tolerance_rad`` o
 handle site. On closing, the weld's relative pose is set to the CURRENT hand-to-base
 pose, so closing creates no jump in force or position; the weld point (anchor) is the
 handle's grasp point.
+
+Watchdog (:class:`Watchdog`): the drive electronics' hold when torque commands stop
+arriving, given the commands' ages by its caller; the plant service feeds it the ages on
+its clock, the in-process loop ages of zero.
 """
 
 from __future__ import annotations
@@ -398,3 +402,106 @@ class Plant:
             f_W_hand_on_base_N=_readonly(f),
             tau_W_hand_on_base_Nm=_readonly(tau),
         )
+
+
+HOLD_KP_PER_S2 = 400.0
+"""Watchdog hold: joint-space stiffness per unit of the joint's own inertia (1/s^2), ~3 Hz."""
+HOLD_KD_PER_S = 40.0
+"""Watchdog hold: damping per unit inertia (1/s), damping ratio 1."""
+
+
+@dataclass(frozen=True)
+class WatchdogEvent:
+    """A watchdog transition: ``engaged`` (True: the hold began, False: it ended) at sim time
+    ``t_s`` (s) and period ``k``; ``reason`` says which arms' commands were stale (on release:
+    the reason of the hold that ended)."""
+
+    engaged: bool
+    t_s: float
+    k: int
+    reason: str
+
+
+class Watchdog:
+    """The plant's drive-electronics watchdog: hold both arms where they are when commands stop.
+
+    The rule, per call of :meth:`update` with each arm's newest torque command's age (s, on
+    the receiver's clock): it engages when any arm's age exceeds ``limit_s``
+    (:attr:`shared.config.RunConfig.watchdog_s`) and releases when both are within it. At
+    engagement it remembers the arms' joint positions ``q_hold`` (true positions, rad);
+    while engaged, :meth:`torques` holds them with the static holding torques of the
+    plant's own model (:func:`static_holding_torques`) plus a joint-space PD scaled by
+    each joint's own inertia ``M_jj`` (diagonal of the joint-space inertia matrix):
+
+    .. math:: \\tau_j = \\tau_{static,j} + M_{jj} (K_p (q_{hold,j} - q_j) - K_d \\dot q_j)
+
+    with ``K_p`` = :data:`HOLD_KP_PER_S2`, ``K_d`` = :data:`HOLD_KD_PER_S` (critically damped,
+    ~3 Hz). Pure: no I/O, no clock; the caller supplies the ages and applies the torques.
+    """
+
+    def __init__(self, plant: Plant, limit_s: float) -> None:
+        if not limit_s > 0.0:
+            raise ConfigError(f"watchdog limit_s must be > 0, got {limit_s!r}")
+        self._plant = plant
+        self.limit_s = limit_s
+        self.engaged = False
+        self.reason = ""
+        """Why the hold is engaged ("" when not)."""
+        self.events = 0
+        """Engagements so far."""
+        self.k_engaged = -1
+        """Period of the latest engagement (-1: never engaged)."""
+        self.hold_drift_rad = np.zeros(2)
+        """Largest |q - q_hold| per arm (rad) since the watchdog last engaged (updated by :meth:`torques`)."""
+        m = plant.model
+        self.q_hold = np.zeros((2, rig.N_ARM_JOINTS))
+        self._M = np.zeros((m.nv, m.nv))
+        self._qadr = [rig.arm_qpos_adr(m, arm) for arm in rig.ARMS]
+        self._dadr = [rig.arm_dof_adr(m, arm) for arm in rig.ARMS]
+
+    def update(self, age_arm1_s: float, age_arm2_s: float, k: int) -> WatchdogEvent | None:
+        """Apply the rule to the newest commands' ages (s) at period ``k``; the transition, if any."""
+        stale1, stale2 = age_arm1_s > self.limit_s, age_arm2_s > self.limit_s
+        if (stale1 or stale2) and not self.engaged:
+            arms = [rig.arm_prefix(arm).rstrip("/") for arm, s in zip(rig.ARMS, (stale1, stale2)) if s]
+            return self._engage(f"no torque command from {', '.join(arms)} for more than "
+                                f"{self.limit_s * 1e3:.0f} ms", k)
+        if not (stale1 or stale2) and self.engaged:
+            return self._release(k)
+        return None
+
+    def _engage(self, reason: str, k: int) -> WatchdogEvent:
+        d = self._plant.data
+        for i in range(2):
+            self.q_hold[i] = d.qpos[self._qadr[i]]
+        self.engaged = True
+        self.reason = reason
+        self.k_engaged = k
+        self.hold_drift_rad[:] = 0.0
+        self.events += 1
+        return WatchdogEvent(True, float(d.time), k, reason)
+
+    def _release(self, k: int) -> WatchdogEvent:
+        event = WatchdogEvent(False, float(self._plant.data.time), k, self.reason)
+        self.engaged = False
+        self.reason = ""
+        return event
+
+    def torques(self) -> tuple[np.ndarray, np.ndarray]:
+        """The hold torques (6,), (6,) N m at the current state; also updates :attr:`hold_drift_rad`.
+
+        Runs ``mj_forward`` (through :func:`static_holding_torques`). Meaningful once engaged
+        (before, ``q_hold`` is zero).
+        """
+        m, d = self._plant.model, self._plant.data
+        tau_static = static_holding_torques(m, d)  # runs mj_forward: qM is current
+        mujoco.mj_fullM(m, d, self._M)
+        out = []
+        for i in range(2):
+            dofs = self._dadr[i]
+            m_diag = self._M[dofs, dofs]
+            q = d.qpos[self._qadr[i]]
+            qd = d.qvel[dofs]
+            out.append(tau_static[i] + m_diag * (HOLD_KP_PER_S2 * (self.q_hold[i] - q) - HOLD_KD_PER_S * qd))
+            self.hold_drift_rad[i] = max(self.hold_drift_rad[i], float(np.abs(self.q_hold[i] - q).max()))
+        return out[0], out[1]

@@ -40,10 +40,12 @@ operations is the one of :func:`handover.sim.run`:
   the controller starts. **Watchdog**: when an arm's newest torque command is older
   than ``watchdog_s`` (100 ms, ~33 missed periods; host stalls of up to ~50 ms
   occur on the 2-core VM, see docs/baselines), both arms hold their current joint
-  positions (joint-space PD about the position at engagement plus the static holding
-  torques of the plant's own model, :func:`~services.plant.plant.static_holding_torques`:
-  this plant is also the drive electronics); ``PlantStatus.watchdog_engaged`` and
-  the status answer say so; when fresh commands of both arms return, the hold ends.
+  positions (:class:`~services.plant.plant.Watchdog`, the pure rule and hold law: joint-space
+  PD about the position at engagement plus the static holding torques of the plant's own
+  model; this plant is also the drive electronics). The shell feeds it each arm's newest
+  command age on its monotonic clock every step, applies its torques while engaged, and
+  logs and publishes ``PlantStatus`` (``watchdog_engaged``) on each transition; when fresh
+  commands of both arms return, the hold ends.
   **Divergence**: when MuJoCo finds a step unstable it resets the world
   (:class:`~shared.errors.SimulationDiverged`); the plant publishes the fault on
   ``plant/fault`` and exits with :data:`EXIT_DIVERGED` instead of reporting a reset world.
@@ -66,11 +68,10 @@ import threading
 import time
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 import zenoh
 
-from services.plant.plant import Plant, PlantConfig, static_holding_torques
+from services.plant.plant import Plant, PlantConfig, Watchdog, WatchdogEvent
 from shared import keys, rig
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
@@ -103,12 +104,6 @@ EXIT_DIVERGED = 3
 
 WAIT_REPUBLISH_S = 0.05
 """While waiting to start (real time), the readings of t_0 are re-published at this interval."""
-
-HOLD_KP_PER_S2 = 400.0
-"""Watchdog hold: joint-space stiffness per unit of the joint's own inertia (1/s^2), ~3 Hz."""
-HOLD_KD_PER_S = 40.0
-"""Watchdog hold: damping per unit inertia (1/s), damping ratio 1."""
-
 
 @dataclass(frozen=True)
 class PlantServiceConfig:
@@ -154,6 +149,17 @@ class TorquePair:
         return True
 
 
+def _build_plant(run: RunConfig) -> Plant:
+    """The run's plant, reset once more as the in-process loop does; refuses a timestep other than 1 ms."""
+    sc = named_scenario(run.scenario)
+    plant = Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run.seed, p_W_base_offset_m=sc.p_W_offset_start_m,
+                              initial_theta_rad=run.initial_theta_rad))
+    if abs(plant.model.opt.timestep - STEP_S) > 1e-12:
+        raise ConfigError(f"the rig's physics timestep is {plant.model.opt.timestep} s; the plant service "
+                          f"publishes a reading per step and needs {STEP_S} s (shared.config.PHYSICS_STEP_S)")
+    return plant
+
+
 class _PlantNode:
     """State shared by the loop and the status callback (the loop writes, the callback reads)."""
 
@@ -161,14 +167,12 @@ class _PlantNode:
         self.session = session
         self.cfg = cfg
         run = cfg.run
-        sc = named_scenario(run.scenario)
-        self.plant = Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run.seed,
-                                       p_W_base_offset_m=sc.p_W_offset_start_m,
-                                       initial_theta_rad=run.initial_theta_rad))
-        if abs(self.plant.model.opt.timestep - STEP_S) > 1e-12:
-            raise ConfigError(f"the rig's physics timestep is {self.plant.model.opt.timestep} s; the plant service "
-                              f"publishes a reading per step and needs {STEP_S} s (shared.config.PHYSICS_STEP_S)")
+        self.plant = _build_plant(run)
         self.states = self.plant.reset(run.seed)  # the in-process loop resets once more, so do we
+        self.watchdog = Watchdog(self.plant, run.watchdog_s)
+        """Real time: the hold when torque commands stop (pure; this shell feeds it the commands' ages)."""
+        self.fault = ""
+        """Set when the physics diverged: reported as an engaged hold with this reason."""
         self.cam_every = run.camera_every_periods
         self.steps = run.steps_per_period
         """Physics steps per control period (3 at the defaults)."""
@@ -176,12 +180,6 @@ class _PlantNode:
         """Physics steps taken; the current sample's period is ``k = n // steps``."""
         self.k = 0
         self.phase = "waiting"
-        self.watchdog_engaged = False
-        self.watchdog_reason = ""
-        self.watchdog_events = 0
-        self.k_engaged = -1
-        self.hold_drift_rad = np.zeros(2)
-        """Largest |q - q_hold| per arm (rad) since the watchdog last engaged."""
         self.rt_report = None
         self.clock: DeadlineClock | None = None
         """Real time: the 1 ms step clock; its overruns and skipped deadlines are the status's figures."""
@@ -192,11 +190,22 @@ class _PlantNode:
         """Messages published, per key."""
         self.pairs_applied = 0
         """Torque command pairs (both arms, one period) switched in."""
+        self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "status": 0}
+        self._t_grip_beat = 0.0
+        self._t_status_beat = 0.0
+        self._t_next_scene = 0.0
+        self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS])
+        self._declare_ports()
+        self._allocate_eval_record(int(named_scenario(run.scenario).max_duration_s * 1.5 / run.period_s) + 1)
+
+    def _declare_ports(self) -> None:
+        """The inboxes, publishers and subscribers of the wiring table's plant rows."""
         self.rejects = RejectCounter(log)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
-        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, self.q if run.lockstep else None) for _ in keys.ARMS]
+        lockstep_q = self.q if self.cfg.run.lockstep else None
+        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q) for _ in keys.ARMS]
         self.grip_inbox = Inbox(GripCommand, self.rejects, self.q)
-        self.ports = ports = Ports(session, "plant", cfg.rig)
+        self.ports = ports = Ports(self.session, "plant", self.cfg.rig)
         # congestion control BLOCK on every control key: measured here, DROP publishers to a normal (not
         # low-latency) link stopped delivering for seconds under load (tip estimates 13 s old, lost ground truth)
         self.pub_js = [ports.publisher("joint_state", arm, block=True) for arm in keys.ARMS]
@@ -207,16 +216,9 @@ class _PlantNode:
         for inbox, arm in zip(self.torque_inbox, keys.ARMS):
             ports.subscribe("torque_cmd", inbox, arm)
         ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
-        self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "status": 0}
-        self._t_grip_beat = 0.0
-        self._t_status_beat = 0.0
-        self._t_next_scene = 0.0
-        self._q_hold = np.zeros((2, rig.N_ARM_JOINTS))
-        self._M = np.zeros((self.plant.model.nv, self.plant.model.nv))
-        self._dadr = [rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS]
-        self._qadr = [rig.arm_qpos_adr(self.plant.model, arm) for arm in rig.ARMS]
-        self._arm_dofs = np.array(self._dadr)
-        n_eval = int(sc.max_duration_s * 1.5 / run.period_s) + 1
+
+    def _allocate_eval_record(self, n_eval: int) -> None:
+        """The evaluation arrays, by period k, for ``n_eval`` periods (1.5 x the scenario's budget)."""
         self.eval_qacc = np.zeros((n_eval, 2, rig.N_ARM_JOINTS))
         """True joint accelerations (rad/s^2) at the ground-truth instant of each period, by k."""
         self.js_pub_ns = np.zeros(n_eval, dtype=np.int64)
@@ -238,6 +240,13 @@ class _PlantNode:
     def slipped_steps(self) -> int:
         """Real time: physics steps the wall clock asked for but a stall made the plant skip."""
         return self.clock.skipped if self.clock is not None else 0
+
+    @property
+    def holding(self) -> tuple[bool, str]:
+        """(engaged, reason) as PlantStatus reports it: a divergence fault, else the watchdog's state."""
+        if self.fault:
+            return True, self.fault
+        return self.watchdog.engaged, self.watchdog.reason
 
     def advance(self, tau1: np.ndarray, tau2: np.ndarray) -> None:
         """One physics step under the pair (tau1, tau2), then its readings out."""
@@ -282,10 +291,20 @@ class _PlantNode:
         self.seq["gt"] += 1
         self.counts["ground_truth"] += 1
 
+    def publish_after_step(self) -> None:
+        """Real time, after a step: the ground truth at a period start, the scene when its period is due."""
+        if self.n % self.steps == 0:
+            # Evaluation after the control path: the ground truth's forward pass and the weld forces
+            # must not delay the joint states the controller waits for.
+            self.publish_ground_truth()
+        if self.plant.data.time >= self._t_next_scene - 1e-9:
+            self.publish_scene()
+            self._t_next_scene += SCENE_PERIOD_S
+
     def publish_status(self) -> None:
+        engaged, reason = self.holding
         msg = PlantStatus(seq=self.seq["status"], t_sim_s=float(self.plant.data.time),
-                          watchdog_engaged=self.watchdog_engaged, lockstep=self.cfg.run.lockstep,
-                          reason=self.watchdog_reason)
+                          watchdog_engaged=engaged, lockstep=self.cfg.run.lockstep, reason=reason)
         self.pub_status.put(msg.encode())
         self.seq["status"] += 1
 
@@ -311,42 +330,41 @@ class _PlantNode:
                  "close" if cmd.close else "open", cmd.request_id, result.reason)
         self.publish_grip_status(i)
 
-    def hold_torques(self) -> tuple[np.ndarray, np.ndarray]:
-        """Watchdog torques: static holding torques + joint PD about the positions at engagement."""
-        m, d = self.plant.model, self.plant.data
-        tau_static = static_holding_torques(m, d)  # runs mj_forward: qM is current
-        mujoco.mj_fullM(m, d, self._M)
-        out = []
-        for i in range(2):
-            dofs = self._dadr[i]
-            m_diag = self._M[dofs, dofs]
-            q = d.qpos[self._qadr[i]]
-            qd = d.qvel[dofs]
-            out.append(tau_static[i] + m_diag * (HOLD_KP_PER_S2 * (self._q_hold[i] - q) - HOLD_KD_PER_S * qd))
-            self.hold_drift_rad[i] = max(self.hold_drift_rad[i], float(np.abs(self._q_hold[i] - q).max()))
-        return out[0], out[1]
+    def execute_pending_grips(self) -> None:
+        """Real time: execute the grip commands that arrived since the last step."""
+        while True:
+            try:
+                msg = self.q.get_nowait()
+            except queue.Empty:
+                return
+            self.execute_grip(msg)
 
-    def engage_watchdog(self, reason: str) -> None:
-        d = self.plant.data
-        for i in range(2):
-            self._q_hold[i] = d.qpos[self._qadr[i]]
-        self.watchdog_engaged = True
-        self.watchdog_reason = reason
-        self.k_engaged = self.k
-        self.hold_drift_rad[:] = 0.0
-        self.watchdog_events += 1
-        log.warning("watchdog engaged at t=%.3f s: %s; arms hold position", d.time, reason)
+    def realtime_torques(self, pair: TorquePair) -> tuple[np.ndarray, np.ndarray]:
+        """Real time, per step: the watchdog fed the commands' ages, the newest pair offered; the torques to hold."""
+        now_ns = time.monotonic_ns()
+        (c1, r1), (c2, r2) = self.torque_inbox[0].latest(), self.torque_inbox[1].latest()
+        event = self.watchdog.update((now_ns - r1) * 1e-9, (now_ns - r2) * 1e-9, self.k)
+        if event is not None:
+            self.report_watchdog(event)
+        if pair.offer(c1, c2):
+            self.pairs_applied += 1
+            # period 0's readings are re-published while the plant waits: no round trip to time
+            if 0 < pair.k < self.rtt_us.shape[0] and self.js_pub_ns[pair.k] > 0:
+                self.rtt_us[pair.k] = (max(r1, r2) - self.js_pub_ns[pair.k]) * 1e-3
+        return self.watchdog.torques() if self.watchdog.engaged else pair.tau
+
+    def report_watchdog(self, event: WatchdogEvent) -> None:
+        """Log a watchdog transition and publish the PlantStatus that says so."""
+        if event.engaged:
+            log.warning("watchdog engaged at t=%.3f s: %s; arms hold position", event.t_s, event.reason)
+        else:
+            log.warning("watchdog released at t=%.3f s: torque commands of both arms are back (was: %s)",
+                        event.t_s, event.reason)
         self.publish_status()
 
-    def release_watchdog(self) -> None:
-        self.watchdog_engaged = False
-        log.warning("watchdog released at t=%.3f s: torque commands of both arms are back (was: %s)",
-                    self.plant.data.time, self.watchdog_reason)
-        self.watchdog_reason = ""
-        self.publish_status()
+    # ----- status -------------------------------------------------------------------------------
 
     def status(self) -> dict:
-        gs = self.plant.grip_status()
         run = self.cfg.run
         return {
             "mode": "lockstep" if run.lockstep else "realtime",
@@ -355,27 +373,33 @@ class _PlantNode:
             "t_sim_s": float(self.plant.data.time),
             "run": run.as_dict(),
             "declared": self.ports.declared(),
-            "rates_hz": {"joint_state": keys.row("joint_state").rate_hz(run),
-                         "scene_state": (1.0 / (self.cam_every * run.period_s) if run.lockstep
-                                         else keys.row("scene_state").rate_hz(run)),
-                         "ground_truth": keys.row("ground_truth").rate_hz(run)},
+            "rates_hz": self._rates_hz(),
             "published": dict(self.counts),
             "received": {"torque_cmd": sum(i.received for i in self.torque_inbox),
                          "grip_cmd": self.grip_inbox.received},
             "torque_pairs_applied": self.pairs_applied,
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
-            "grip_closed": list(gs),
-            "watchdog_s": run.watchdog_s,
-            "watchdog_engaged": self.watchdog_engaged,
-            "watchdog_events": self.watchdog_events,
-            "watchdog_k_engaged": self.k_engaged,
-            "hold_drift_rad": self.hold_drift_rad.tolist(),
-            "fault": self.watchdog_reason,
+            "grip_closed": list(self.plant.grip_status()),
+            **self._watchdog_status(),
             "overruns": self.overruns,
             "slipped_steps": self.slipped_steps,
             "realtime": self.rt_report.summary() if self.rt_report is not None else "not requested",
         }
+
+    def _rates_hz(self) -> dict:
+        """The publication rates (Hz): the wiring table's, the lockstep scene's per camera period."""
+        run = self.cfg.run
+        return {"joint_state": keys.row("joint_state").rate_hz(run),
+                "scene_state": (1.0 / (self.cam_every * run.period_s) if run.lockstep
+                                else keys.row("scene_state").rate_hz(run)),
+                "ground_truth": keys.row("ground_truth").rate_hz(run)}
+
+    def _watchdog_status(self) -> dict:
+        wd = self.watchdog
+        engaged, reason = self.holding
+        return {"watchdog_s": wd.limit_s, "watchdog_engaged": engaged, "watchdog_events": wd.events,
+                "watchdog_k_engaged": wd.k_engaged, "hold_drift_rad": wd.hold_drift_rad.tolist(), "fault": reason}
 
     def write_eval_record(self) -> None:
         if self.cfg.eval_record_path is None:
@@ -405,11 +429,44 @@ def _wait_matching(node: _PlantNode, pubs: list[zenoh.Publisher], stop: threadin
     return False
 
 
+def _start_deadline(cfg: PlantServiceConfig) -> float | None:
+    return None if cfg.start_timeout_s is None else time.monotonic() + cfg.start_timeout_s
+
+
+def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
+    """Lockstep: execute grip commands until TorqueCommand(k) of both arms is in ``tau``; False when stopped."""
+    tau[0] = tau[1] = None
+    while tau[0] is None or tau[1] is None:
+        try:
+            msg = node.q.get(timeout=GRIP_HEARTBEAT_S)
+        except queue.Empty:
+            if stop.is_set():
+                return False
+            node.heartbeats(time.monotonic())
+            continue
+        if type(msg) is GripCommand:
+            node.execute_grip(msg)
+        elif msg.k == node.k:
+            tau[keys.ARMS.index(msg.arm)] = msg.tau
+        elif msg.k > node.k:
+            log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
+    return True
+
+
+def _step_period(node: _PlantNode, tau: list) -> None:
+    """Lockstep: the pair over all steps of period k, the readings in between out."""
+    for sub in range(node.steps):
+        node.states = node.plant.step(tau[0], tau[1], STEP_S)
+        node.n += 1
+        node.k = node.n // node.steps
+        if sub < node.steps - 1:  # the period's last reading is the next period's first: published by the loop
+            node.publish_joint_states()
+
+
 def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
     cfg = node.cfg
-    deadline = None if cfg.start_timeout_s is None else time.monotonic() + cfg.start_timeout_s
     pubs = [*node.pub_js, node.pub_scene] + ([node.pub_gt] if cfg.await_harness else [])
-    if not _wait_matching(node, pubs, stop, deadline):
+    if not _wait_matching(node, pubs, stop, _start_deadline(cfg)):
         if stop.is_set():
             return 0
         log.error("lockstep: subscribers of joint states / scene not matched within %.1f s", cfg.start_timeout_s)
@@ -421,42 +478,25 @@ def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
         node.publish_joint_states()
         if node.k % node.cam_every == 0:
             node.publish_scene()
-        tau[0] = tau[1] = None
-        while tau[0] is None or tau[1] is None:
-            try:
-                msg = node.q.get(timeout=GRIP_HEARTBEAT_S)
-            except queue.Empty:
-                if stop.is_set():
-                    return 0
-                node.heartbeats(time.monotonic())
-                continue
-            if type(msg) is GripCommand:
-                node.execute_grip(msg)
-            elif msg.k == node.k:
-                tau[keys.ARMS.index(msg.arm)] = msg.tau
-            elif msg.k > node.k:
-                log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
+        if not _collect_pair(node, stop, tau):
+            return 0
         node.pairs_applied += 1
         node.publish_ground_truth()
-        for sub in range(node.steps):
-            node.states = node.plant.step(tau[0], tau[1], STEP_S)
-            node.n += 1
-            node.k = node.n // node.steps
-            if sub < node.steps - 1:  # the period's last reading is the next period's first: published above
-                node.publish_joint_states()
+        _step_period(node, tau)
         node.heartbeats(time.monotonic())
     return 0
 
 
-def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
+def _await_realtime_start(node: _PlantNode, stop: threading.Event) -> int | None:
+    """Real time: wait for the harness (if asked) and the first torque commands of both arms,
+    re-publishing the readings of t_0; None when the run may start, else the exit code."""
     cfg = node.cfg
-    deadline = None if cfg.start_timeout_s is None else time.monotonic() + cfg.start_timeout_s
+    deadline = _start_deadline(cfg)
     if cfg.await_harness and not _wait_matching(node, [node.pub_gt], stop, deadline):
         return 0 if stop.is_set() else 1
-    # wait for the controller: the first torque commands of both arms
     while not stop.is_set():
         if all(inbox.latest()[0] is not None for inbox in node.torque_inbox):
-            break
+            return None
         if deadline is not None and time.monotonic() > deadline:
             log.error("real time: no torque commands of both arms within %.1f s", cfg.start_timeout_s)
             return 1
@@ -464,49 +504,25 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
         node.publish_scene()
         node.heartbeats(time.monotonic())
         stop.wait(WAIT_REPUBLISH_S)
-    if stop.is_set():
-        return 0
+    return 0
+
+
+def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
+    code = _await_realtime_start(node, stop)
+    if code is not None:
+        return code
     node.phase = "running"
     log.info("real time: torque commands of both arms in, physics starts")
-    watchdog_ns = int(cfg.run.watchdog_s * 1e9)
     # a step up to 1 ms late runs late; further behind, no catch-up burst: sim time slips (counted)
     clock = node.clock = DeadlineClock(STEP_S, late_ok_s=STEP_S)
     clock.start()
-    t_next_scene = 0.0
     pair = TorquePair(node.torque_inbox[0].latest()[0], node.torque_inbox[1].latest()[0])
     while not stop.is_set():
         lateness_ns = clock.wait()
         wake_ns = time.monotonic_ns()
-        while True:
-            try:
-                msg = node.q.get_nowait()
-            except queue.Empty:
-                break
-            node.execute_grip(msg)
-        now_ns = time.monotonic_ns()
-        (c1, r1), (c2, r2) = node.torque_inbox[0].latest(), node.torque_inbox[1].latest()
-        stale = [arm for arm, t_recv in zip(keys.ARMS, (r1, r2)) if now_ns - t_recv > watchdog_ns]
-        if stale and not node.watchdog_engaged:
-            node.engage_watchdog(f"no torque command from {', '.join(stale)} for more than "
-                                 f"{cfg.run.watchdog_s * 1e3:.0f} ms")
-        elif not stale and node.watchdog_engaged:
-            node.release_watchdog()
-        if pair.offer(c1, c2):
-            node.pairs_applied += 1
-            # period 0's readings are re-published while the plant waits: no round trip to time
-            if 0 < pair.k < node.rtt_us.shape[0] and node.js_pub_ns[pair.k] > 0:
-                node.rtt_us[pair.k] = (max(r1, r2) - node.js_pub_ns[pair.k]) * 1e-3
-        if node.watchdog_engaged:
-            node.advance(*node.hold_torques())
-        else:
-            node.advance(*pair.tau)
-        if node.n % node.steps == 0:
-            # Evaluation after the control path: the ground truth's forward pass and the weld forces
-            # must not delay the joint states the controller waits for.
-            node.publish_ground_truth()
-        if node.plant.data.time >= t_next_scene - 1e-9:
-            node.publish_scene()
-            t_next_scene += SCENE_PERIOD_S
+        node.execute_pending_grips()
+        node.advance(*node.realtime_torques(pair))
+        node.publish_after_step()
         node.heartbeats(time.monotonic())
         node.step_timing.record(clock.k, lateness_ns * 1e-3, (time.monotonic_ns() - wake_ns) * 1e-3)
     return 0
@@ -528,7 +544,7 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
                 code = _run_lockstep(node, stop) if cfg.run.lockstep else _run_realtime(node, stop)
             except SimulationDiverged as exc:
                 # the drive electronics' equivalent of a fault stop: say why, then power down
-                node.watchdog_engaged, node.watchdog_reason = True, f"physics diverged: {exc}"
+                node.fault = f"physics diverged: {exc}"
                 node.phase = "diverged"
                 node.publish_status()
                 log.error("%s; the plant stops (exit %d)", exc, EXIT_DIVERGED)
