@@ -11,7 +11,11 @@ only once the harness hears the ground truth.
 The run ends at the controller's phase ``done`` (success if the pendulum never
 fell), when the pendulum falls (``|theta| > THETA_FALLEN_RAD``, as in
 :func:`handover.sim.run`), when a service dies or reports a fault, or at the
-scenario's time budget. Every started process is stopped (SIGTERM, then SIGKILL)
+scenario's time budget. A service that exits, before or during the run (e.g. the
+controller's start-up fault when an input never came), ends the run with ``end`` =
+"<service> exited with code <n>: <reason>", the reason being the controller's
+published fault or else the last error line of the service's log; the reason and the
+log's tail also go to stderr. Every started process is stopped (SIGTERM, then SIGKILL)
 on every path, Ctrl-C included.
 
 Summary: the controller writes its per-tick outputs to a record file before it
@@ -137,6 +141,19 @@ class _Proc:
         self._log.close()
         return self.proc.returncode
 
+    def last_error(self) -> str:
+        """The message of the service's last ERROR/CRITICAL log line ("" when there is none); Zenoh's
+        own lines (link errors while peers come and go) are not the service's reason."""
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        for ln in reversed(lines):
+            for level in (" ERROR handover.", " CRITICAL handover."):
+                if level in ln:
+                    return ln.split(level, 1)[1].split(": ", 1)[-1].strip()
+        return ""
+
     def tail(self, n: int = 30) -> str:
         try:
             return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
@@ -227,6 +244,14 @@ class _Harness:
     def undeclare(self) -> None:
         for s in self.subs:
             s.undeclare()
+
+
+class ServiceExited(RuntimeError):
+    """A service process ended before the run did; ``reason`` is the one-line why."""
+
+    def __init__(self, name: str, code: int, reason: str, tail: str) -> None:
+        self.reason = f"{name} exited with code {code}: {reason}"
+        super().__init__(f"{self.reason}\n{tail}")
 
 
 def _stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float | None]:
@@ -328,16 +353,20 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
                 for name, cmd in service_commands(cfg, port_base, rig, record_path, eval_path).items():
                     procs[name] = _Proc(name, cmd, work / f"{name}.log")
                 t_start = time.monotonic()
-                while not watcher.wait_alive(SERVICES, 0.2):
-                    _check_procs(procs)
-                    if stop.is_set():
-                        raise KeyboardInterrupt
-                    if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
-                        raise RuntimeError(f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
-                                           f"missing {sorted(set(SERVICES) - watcher.alive())}")
-                log.info("all services alive after %.2f s (rig %s, ports %d..%d)", time.monotonic() - t_start,
-                         rig, port_base, port_base + 2)
-                fallen, reason = _wait_end(cfg, harness, procs, watcher, stop, sc.max_duration_s)
+                try:
+                    while not watcher.wait_alive(SERVICES, 0.2):
+                        _check_procs(procs, harness)
+                        if stop.is_set():
+                            raise KeyboardInterrupt
+                        if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
+                            raise RuntimeError(f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
+                                               f"missing {sorted(set(SERVICES) - watcher.alive())}")
+                    log.info("all services alive after %.2f s (rig %s, ports %d..%d)", time.monotonic() - t_start,
+                             rig, port_base, port_base + 2)
+                    fallen, reason = _wait_end(cfg, harness, procs, watcher, stop, sc.max_duration_s)
+                except ServiceExited as exc:  # the run ends with the why, in the summary and on stderr
+                    log.error("%s", exc)
+                    fallen, reason = False, exc.reason
                 statuses = {}
                 for name in SERVICES:
                     try:
@@ -368,10 +397,15 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
     return summary
 
 
-def _check_procs(procs: dict[str, _Proc]) -> None:
+def _check_procs(procs: dict[str, _Proc], harness: _Harness) -> None:
+    """Raise :class:`ServiceExited` for the first service that is no longer running."""
     for p in procs.values():
         if not p.running():
-            raise RuntimeError(f"{p.name} exited with code {p.proc.returncode}:\n{p.tail()}")
+            state = harness.state_inbox.latest()[0]
+            # the controller publishes its fault before it exits; the log says it too, and is complete now
+            published = state.fault if p.name == "controller" and state is not None else ""
+            reason = published or p.last_error() or "no error logged (see the log's tail)"
+            raise ServiceExited(p.name, p.proc.returncode, reason, p.tail())
 
 
 def _stop_all(procs: dict[str, _Proc], only: str | None = None) -> None:
@@ -399,7 +433,7 @@ def _wait_end(cfg: UpConfig, harness: _Harness, procs: dict[str, _Proc], watcher
         try:
             ev = harness.events.get(timeout=0.2)
         except queue.Empty:
-            _check_procs(procs)
+            _check_procs(procs, harness)
             continue
         if isinstance(ev, ControllerState):
             if ev.fault:

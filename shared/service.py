@@ -2,7 +2,9 @@
 decode and count rejects, waiting for peers, logging.
 
 A service declares its status queryable first and its liveliness token last
-(:class:`Presence`), so "alive" means "ready to answer". Subscriber callbacks run
+(:class:`Presence`), so "alive" means "ready to answer"; a service that needs more
+than that to do its job (vision: a first frame rendered) declares the token itself once
+it can, so "alive" means "producing". Subscriber callbacks run
 on Zenoh's threads (one per subscriber); an :class:`Inbox` decodes a sample with
 its message class, keeps the latest good message with its arrival time and
 optionally pushes it into a ``queue.SimpleQueue`` (measured faster than a
@@ -151,10 +153,13 @@ class Presence:
 
     ``status_fn()`` returns the service's own dict (rates, counters, phase/fault); the
     reply adds ``service``, ``rig``, ``version``, ``schema`` and ``pid``. Replies are JSON.
+    With ``announce=False`` only the queryable is declared (the status answers, e.g. phase
+    "starting"); :meth:`announce` declares the token when the service is ready.
     """
 
     def __init__(self, session: zenoh.Session, service: str, rig: str,
-                 status_fn: Callable[[], dict[str, Any]], logger: logging.Logger | None = None) -> None:
+                 status_fn: Callable[[], dict[str, Any]], logger: logging.Logger | None = None,
+                 announce: bool = True) -> None:
         self.service = service
         self.rig = rig
         self._status_fn = status_fn
@@ -163,8 +168,20 @@ class Presence:
                       "schema": SCHEMA_VERSION, "pid": os.getpid()}
         self.status_key = keys.status_key(service, rig)
         self.queries = 0
+        self._session = session
         self._queryable = session.declare_queryable(self.status_key, self._answer)
-        self._token = session.liveliness().declare_token(keys.alive_key(service, rig))
+        self._token: zenoh.LivelinessToken | None = None
+        if announce:
+            self.announce()
+
+    def announce(self) -> None:
+        """Declare the liveliness token (peers see the service alive); a no-op when already declared."""
+        if self._token is None:
+            self._token = self._session.liveliness().declare_token(keys.alive_key(self.service, self.rig))
+
+    @property
+    def announced(self) -> bool:
+        return self._token is not None
 
     def status(self) -> dict[str, Any]:
         """The status dict a query receives."""
@@ -182,7 +199,9 @@ class Presence:
 
     def undeclare(self) -> None:
         """Withdraw the token first (peers see the service gone), then the queryable."""
-        self._token.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
         self._queryable.undeclare()
 
     def __enter__(self) -> Presence:

@@ -1,6 +1,8 @@
 """The three services as separate processes on loopback Zenoh (real time): malformed payloads on
 every subscribed key are rejected and counted while control goes on; killing the controller
-engages the plant's watchdog, which holds the arms.
+engages the plant's watchdog, which holds the arms; a vision service slow to come up (the
+``--start-delay-s`` fault-injection knob) holds the start of physics until its first frame, or,
+later than the controller's ``--start-timeout``, is a start-up fault naming the missing input.
 
 Hermetic: ports and rig chosen here, multicast scouting off, waits on liveliness and on first
 messages (bounded by generous deadlines that only fire on failure), every process stopped.
@@ -8,11 +10,15 @@ messages (bounded by generous deadlines that only fire on failure), every proces
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import sys
+import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Iterator
 
 import msgpack
 import numpy as np
@@ -26,7 +32,9 @@ sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
 from shared import keys  # noqa: E402
 from shared.messages import ControllerState, JointState, PlantStatus  # noqa: E402
+from shared.errors import MessageError  # noqa: E402
 from shared.service import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
+from services.controller.service import EXIT_START_FAULT  # noqa: E402
 import logging  # noqa: E402
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -225,3 +233,101 @@ def test_bad_options_exit_2(service, bad, tmp_path):
         p = procs.start(service, _cmd(service, free_port_block(3), unique_rig(), *bad), ENV)
         assert p.proc.wait(60) == 2
         assert "error" in p.log()
+
+
+TIP_MISSING = "tip estimate (vision)"
+"""How the controller names the missing tip estimate (missing_start_inputs)."""
+
+
+def _assert_plant_not_started(session, rig: str) -> dict:
+    st = query_status(session, "plant", rig)
+    assert st["phase"] == "waiting", st
+    assert st["t_sim_s"] == 0.0 and st["k"] == 0, st
+    assert st["received"]["torque_cmd"] == 0 and st["torque_pairs_applied"] == 0, st
+    return st
+
+
+def _vision_status_before_alive(session, rig: str, timeout_s: float) -> dict:
+    """Vision's first status answer: once its scene subscriber (declared just before its status
+    queryable) is matched by a publisher of ours, its session is up; no answer yet: ask again."""
+    pub = session.declare_publisher(keys.key("scene_state", rig))
+    matched = threading.Event()
+    listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
+    try:
+        assert pub.matching_status.matching or matched.wait(timeout_s), "vision's scene subscriber never matched"
+    finally:
+        listener.undeclare()
+        pub.undeclare()
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return query_status(session, "vision", rig)
+        except MessageError:
+            if time.monotonic() > deadline:
+                raise
+
+
+@contextlib.contextmanager
+def _rig(tmp_path) -> Iterator[SimpleNamespace]:
+    """Own ports and rig, a process group, and a session that queues the controller's states and
+    watches liveliness; everything undeclared and stopped on exit."""
+    base, rig = free_port_block(3), unique_rig()
+    states: queue.SimpleQueue = queue.SimpleQueue()
+    with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
+        sub = Inbox(ControllerState, RejectCounter(logging.getLogger("test")), states).subscribe(
+            session, keys.key("controller_state", rig))
+        watcher = AliveWatcher(session, rig)
+        try:
+            yield SimpleNamespace(base=base, rig=rig, procs=procs, session=session, states=states, watcher=watcher)
+        finally:
+            sub.undeclare()
+            watcher.undeclare()
+
+
+def test_slow_vision_holds_the_start_until_its_first_frame(tmp_path):
+    """Plant and controller up, vision not yet: the controller waits for a found tip estimate, so no
+    torques go out and the plant does not start physics; vision, started with a 2 s delay, answers
+    its status ("starting") before it is alive; once alive, the hand-over runs from tip estimates."""
+    with _rig(tmp_path) as r:
+        r.procs.start("plant", _cmd("plant", r.base, r.rig), ENV)
+        r.procs.start("controller", _cmd("controller", r.base, r.rig, "--start-timeout", str(START_TIMEOUT_S)), ENV)
+        assert r.watcher.wait_alive(["plant", "controller"], START_TIMEOUT_S), r.watcher.alive()
+        # everything but the tip estimate is in: the controller holds its first torques back
+        _wait_status(r.session, "controller", r.rig, lambda s: s["waiting_for"] == [TIP_MISSING], START_TIMEOUT_S,
+                     "the controller waiting for the tip estimate only")
+        _assert_plant_not_started(r.session, r.rig)
+        r.procs.start("vision", _cmd("vision", r.base, r.rig, "--start-delay-s", "2"), ENV)
+        st = _vision_status_before_alive(r.session, r.rig, START_TIMEOUT_S)
+        assert st["phase"] == "starting" and st["frames"] == 0, st  # answering, not yet alive
+        assert "vision" not in r.watcher.alive()
+        _assert_plant_not_started(r.session, r.rig)
+        assert query_status(r.session, "controller", r.rig)["phase"] == "starting"
+        assert r.watcher.wait_alive(["vision"], START_TIMEOUT_S), r.procs.procs["vision"].log()
+        first = _wait(r.states, lambda m: True, EVENT_TIMEOUT_S, "the controller's first state")
+        assert first.fault == "" and first.k < 30, first
+        _wait(r.states, lambda m: m.k > 100, EVENT_TIMEOUT_S, "0.3 s of control")
+        ctl = query_status(r.session, "controller", r.rig)
+        assert ctl["waiting_for"] == [] and ctl["tip_updates"] > 0, ctl
+        assert query_status(r.session, "plant", r.rig)["phase"] == "running"
+        for name in ("controller", "vision", "plant"):
+            assert r.procs.stop(name) == 0, f"{name} did not exit cleanly on SIGTERM"
+
+
+def test_vision_later_than_the_start_timeout_is_a_start_up_fault(tmp_path):
+    """Vision delayed beyond the controller's 3 s start timeout: the controller publishes a start-up
+    fault naming the tip estimate and exits with EXIT_START_FAULT; the plant never started."""
+    with _rig(tmp_path) as r:
+        r.procs.start("plant", _cmd("plant", r.base, r.rig), ENV)
+        assert r.watcher.wait_alive(["plant"], START_TIMEOUT_S), r.watcher.alive()
+        r.procs.start("vision", _cmd("vision", r.base, r.rig, "--start-delay-s", "600"), ENV)
+        controller = r.procs.start("controller", _cmd("controller", r.base, r.rig, "--start-timeout", "3"), ENV)
+        failed = _wait(r.states, lambda m: m.phase == "failed", START_TIMEOUT_S, "the start-up fault")
+        assert failed.fault.startswith("start-up fault: after 3 s still missing "), failed.fault
+        assert failed.fault.endswith(TIP_MISSING), failed.fault  # the plant's inputs were all in
+        assert controller.proc.wait(EVENT_TIMEOUT_S) == EXIT_START_FAULT
+        assert failed.fault in controller.log()
+        _assert_plant_not_started(r.session, r.rig)
+        assert query_status(r.session, "vision", r.rig)["phase"] == "starting"
+        assert "vision" not in r.watcher.alive()
+        for name in ("vision", "plant"):
+            assert r.procs.stop(name) == 0, f"{name} did not exit cleanly on SIGTERM"

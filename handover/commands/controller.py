@@ -20,6 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ask for SCHED_FIFO and freeze the gc (default on; degrades gracefully)")
     p.add_argument("--joint-stale-ms", type=float, default=50.0, help="safe state beyond this joint-state age")
     p.add_argument("--tip-stale-ms", type=float, default=200.0, help="safe state beyond this tip-estimate age")
+    p.add_argument("--start-timeout", type=float, default=30.0, metavar="S",
+                   help="start-up fault (exit 1) if an input of the first tick (joint states, grip status, the "
+                        "plant's torque subscriber; real time: a found tip estimate) is missing after S s (default 30)")
     p.add_argument("--record", default=None, metavar="FILE.npz",
                    help="write the per-tick record here when the hand-over is done (and on exit)")
 
@@ -31,5 +34,5 @@ def run(args: argparse.Namespace) -> int:
                                   design=args.design, seed=args.seed, lockstep=args.lockstep,
                                   realtime=args.realtime,
                                   joint_stale_ms=args.joint_stale_ms, tip_stale_ms=args.tip_stale_ms,
-                                  record_path=args.record)
+                                  record_path=args.record, start_timeout_s=args.start_timeout)
     return run_service("controller", args, cfg, main)

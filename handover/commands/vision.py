@@ -15,11 +15,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="render every scene state in order (deterministic) instead of the newest at 60 Hz")
     p.add_argument("--frames", action=argparse.BooleanOptionalAction, default=True,
                    help="publish the raw camera frames besides the tip estimates (default on)")
+    p.add_argument("--start-delay-s", type=float, default=0.0, metavar="S",
+                   help="fault injection for tests: wait S seconds before building the camera (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
     from services.vision.service import VisionServiceConfig, ensure_egl, main
 
     ensure_egl()
-    cfg = VisionServiceConfig(rig=args.rig, seed=args.seed, lockstep=args.lockstep, publish_frames=args.frames)
+    cfg = VisionServiceConfig(rig=args.rig, seed=args.seed, lockstep=args.lockstep, publish_frames=args.frames,
+                              start_delay_s=args.start_delay_s)
     return run_service("vision", args, cfg, main)

@@ -41,6 +41,16 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
   awaited, then ``TorqueCommand(k)`` of both arms is published. This is the order of
   :func:`handover.sim.run`, so the run is the same, number for number.
 
+**Start-up**: the first torques (and with them the plant's physics, which waits for them)
+are sent only when every input the first tick needs is in (:func:`missing_start_inputs`):
+joint states of both arms of one period, both grip statuses, the plant's torque
+subscribers and, in real time, a tip estimate with ``found`` (vision declares itself
+alive only after its first frame, but the controller does not rely on that). An input
+still missing after ``start_timeout_s`` is a start-up fault: logged, published as
+``ControllerState.fault`` (phase ``failed``) and in the status, and the controller exits
+with :data:`EXIT_START_FAULT`. In real time a tip estimate has thus been seen at the
+first tick, and the tip staleness limit covers the whole run.
+
 At phase ``done`` the controller writes its per-tick record (``record_path``, npz:
 outputs, grip status after the tick, phase times, timing log) *before* publishing the
 ``done`` state, so a harness that sees ``done`` can read a complete file.
@@ -87,6 +97,10 @@ WAIT_POLL_S = 0.1
 """Blocking waits wake up this often to look at the stop flag."""
 RECORD_CAPACITY_S = 120.0
 """Per-tick record capacity (s of run); the scenarios' budget is 40 s."""
+EXIT_START_FAULT = 1
+"""Exit code when an input of the first tick did not arrive within ``start_timeout_s``."""
+START_PHASE_FAILED = "failed"
+"""Controller phase (status, ControllerState) after a start-up fault."""
 
 
 @dataclass(frozen=True)
@@ -95,8 +109,9 @@ class ControllerServiceConfig:
 
     ``tip_latency_s`` (lockstep only): the camera's modelled capture-to-controller delay,
     the same as :class:`handover.sim.SimConfig`'s. ``joint_stale_ms``/``tip_stale_ms``:
-    real-time input age limits. ``record_path``: where to write the per-tick record at
-    ``done`` (None: not written).
+    real-time input age limits. ``start_timeout_s``: every input of the first tick must be in
+    within this long of start-up, else a start-up fault (exit :data:`EXIT_START_FAULT`).
+    ``record_path``: where to write the per-tick record at ``done`` (None: not written).
     """
 
     rig: str = keys.DEFAULT_RIG
@@ -111,6 +126,7 @@ class ControllerServiceConfig:
     joint_stale_ms: float = 50.0
     tip_stale_ms: float = 200.0
     record_path: str | None = None
+    start_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
         named_scenario(self.scenario)
@@ -119,6 +135,8 @@ class ControllerServiceConfig:
             raise ConfigError(f"tip_latency_s must be >= 0, got {self.tip_latency_s}")
         if not (self.joint_stale_ms > 0.0 and self.tip_stale_ms > 0.0):
             raise ConfigError("joint_stale_ms and tip_stale_ms must be > 0")
+        if not self.start_timeout_s > 0.0:
+            raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
 
     def controller_config(self) -> ControllerConfig:
         return ControllerConfig(switching=self.switching, design=self.design)
@@ -201,6 +219,28 @@ class PeriodRelease:
                 self.queue.put((self._first[0], self._first[1], time.monotonic_ns()))
 
 
+def missing_start_inputs(js: list[JointState | None], gs: list[GripStatus | None], tip: TipEstimate | None,
+                         tau_matched: bool, need_tip: bool) -> list[str]:
+    """What the first tick still lacks ([] when it can run), each naming its source.
+
+    ``js``/``gs``: the newest joint state / grip status per arm (None before the first);
+    ``tip``: the newest tip estimate; ``tau_matched``: the torque publishers have subscribers
+    (the plant); ``need_tip``: a tip estimate with ``found`` is required (real time).
+    """
+    missing = [f"joint state of {arm} (plant)" for arm, m in zip(keys.ARMS, js) if m is None]
+    if not missing and js[0].k != js[1].k:
+        missing.append(f"joint states of both arms of one period (plant: k={js[0].k}, {js[1].k})")
+    missing += [f"grip status of {arm} (plant)" for arm, m in zip(keys.ARMS, gs) if m is None]
+    if not tau_matched:
+        missing.append("a subscriber of the torque commands (plant)")
+    if need_tip and tip is None:
+        missing.append("tip estimate (vision)")
+    elif need_tip and not tip.found:
+        missing.append(f"tip estimate with the tip found (vision: the newest, of t={tip.t_capture_s:.3f} s, "
+                       "did not find it)")
+    return missing
+
+
 class _ControllerNode:
     def __init__(self, session: zenoh.Session, cfg: ControllerServiceConfig) -> None:
         self.cfg = cfg
@@ -228,6 +268,8 @@ class _ControllerNode:
         self.pub_state = declare_publisher(session, keys.key("controller_state", r), block=True)
         self.pub_timing = declare_publisher(session, keys.key("controller_timing", r), express=False, block=True)
         self.phase = "starting"
+        self.waiting_for: list[str] = []
+        """Start-up: what the first tick still lacks (:func:`missing_start_inputs`)."""
         self.fault = ""
         self.last_fault = ""
         self.safe_state_events = 0
@@ -256,16 +298,36 @@ class _ControllerNode:
                                            self.cfg.controller_config(), home_q)
 
     def wait_start(self, stop: threading.Event) -> tuple[JointState, JointState] | None:
-        """Block until both grip statuses and joint states of both arms of one period are in."""
+        """Block until every input of the first tick is in (:func:`missing_start_inputs`; a found tip
+        estimate in real time only: in lockstep the plant publishes the first scene only when period 0
+        starts, and the loop waits for every estimate due). Returns both arms' readings of one period;
+        None when ``stop`` is set, or after ``start_timeout_s`` (then :meth:`start_fault` has run)."""
+        deadline = time.monotonic() + self.cfg.start_timeout_s
         while not stop.is_set():
             js = [ib.latest()[0] for ib in self.js_inbox]
             gs = [ib.latest()[0] for ib in self.grip_inbox]
             pubs_ok = all(p.matching_status.matching for p in self.pub_tau)
-            if all(m is not None for m in js + gs) and pubs_ok and js[0].k == js[1].k:
+            self.waiting_for = missing_start_inputs(js, gs, self.tip_inbox.latest()[0], pubs_ok,
+                                                    need_tip=not self.cfg.lockstep)
+            if not self.waiting_for:
                 self.grip_closed = [g.closed for g in gs]
                 return js[0], js[1]
+            if time.monotonic() > deadline:
+                self.start_fault(self.waiting_for)
+                return None
             stop.wait(0.005)
         return None
+
+    def start_fault(self, missing: list[str]) -> None:
+        """Report inputs that never came: log, status, and a ControllerState carrying the fault."""
+        self.fault = self.last_fault = (f"start-up fault: after {self.cfg.start_timeout_s:g} s still missing "
+                                        f"{'; '.join(missing)}")
+        self.phase = START_PHASE_FAILED
+        log.error("%s; no torques were sent (the plant has not started)", self.fault)
+        self.pub_state.put(ControllerState(seq=self.seq["state"], t_sim_s=0.0, k=0, phase=self.phase,
+                                           rho=np.zeros(2), f_W_hand=np.zeros((2, 3)), theta_hat=np.zeros(2),
+                                           p_W_base_hat=np.zeros(3), fault=self.fault).encode())
+        self.seq["state"] += 1
 
     # ----- publication ------------------------------------------------------------------------------
 
@@ -326,6 +388,7 @@ class _ControllerNode:
         return {
             "mode": "lockstep" if self.cfg.lockstep else "realtime",
             "phase": self.phase,
+            "waiting_for": self.waiting_for,
             "fault": self.fault,
             "last_fault": self.last_fault,
             "safe_state_events": self.safe_state_events,
@@ -561,14 +624,17 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
         presence = Presence(session, "controller", cfg.rig, node.status, log)
         code = 0
         try:
-            log.info("controller up (%s, scenario %s, switching %s, rig %s); waiting for the plant",
-                     "lockstep" if cfg.lockstep else "real time", cfg.scenario, cfg.switching, cfg.rig)
+            log.info("controller up (%s, scenario %s, switching %s, rig %s); waiting up to %g s for the first "
+                     "inputs", "lockstep" if cfg.lockstep else "real time", cfg.scenario, cfg.switching, cfg.rig,
+                     cfg.start_timeout_s)
             first = node.wait_start(stop)
             if first is not None:
                 node.build(np.array([first[0].q, first[1].q]))
                 if cfg.realtime:
                     node.rt_report = enter_realtime(cfg.rt_priority, log)
                 code = _run_lockstep(node, stop) if cfg.lockstep else _run_realtime(node, stop)
+            elif node.phase == START_PHASE_FAILED:
+                code = EXIT_START_FAULT
         finally:
             if node.controller is not None and node.phase != DONE:
                 node.write_record()

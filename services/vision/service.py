@@ -16,6 +16,16 @@ every scene (lockstep), so the plant is never blocked by rendering.
   frames are those of :func:`handover.sim.run`. Publication starts once the
   controller's tip-estimate subscriber is matched (scenes are queued meanwhile).
 
+**Alive means producing.** The status queryable answers from the start (phase
+``starting``, then ``waiting``), but the liveliness token is declared only once vision
+can do its job: real time, when the pipeline is built and a first frame has been
+rendered and tracked (the plant re-publishes the scene of ``t_0`` while it waits for the
+controller, so that frame exists before physics starts); lockstep, when the pipeline is
+built (the plant publishes the first scene only when period 0 starts, and lockstep's
+ordering makes the controller wait for every estimate due, so nothing runs ahead of
+vision). A camera that cannot be created is the service's fault (exit 1, never alive).
+``start_delay_s`` is a fault-injection knob for tests: a camera slow to come up.
+
 ``TipEstimate.found`` is False when the tracker saw no tip; its positions then repeat
 the last good estimate (zeros before the first), as the message contract says.
 """
@@ -53,10 +63,15 @@ class VisionServiceConfig:
     lockstep: bool = False
     publish_frames: bool = True
     """Publish the raw camera frames (230 kB each at 320x240) besides the tip estimates."""
+    start_delay_s: float = 0.0
+    """Fault injection (tests only): sleep this long before building the pipeline, as a camera
+    that is slow to come up would; 0 in every real run."""
 
     def __post_init__(self) -> None:
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if not self.start_delay_s >= 0.0:
+            raise ConfigError(f"start_delay_s must be >= 0, got {self.start_delay_s}")
 
 
 def ensure_egl() -> None:
@@ -79,6 +94,8 @@ class _VisionNode:
         self.render_ms_max = 0.0
         self.phase = "starting"
         self.error = ""
+        self.ready = threading.Event()
+        """Set by the rendering thread once vision can do its job (see the module doc)."""
         self._last_xy = np.zeros(2)
         self._last_px = np.zeros(2)
 
@@ -118,10 +135,15 @@ class _VisionNode:
         self.render_ms_max = max(self.render_ms_max, self.render_ms_last)
 
     def run(self, stop: threading.Event) -> None:
-        """The rendering thread: create the pipeline (GL context) here, then render until ``stop``."""
+        """The rendering thread: create the pipeline (GL context) here, then render until ``stop``;
+        sets ``ready`` once vision can do its job (lockstep: pipeline built; real time: first frame)."""
         from services.vision.camera import CameraConfig
         from services.vision.pipeline import VisionPipeline
 
+        if self.cfg.start_delay_s > 0.0:
+            log.warning("fault injection: camera start-up delayed by %.2f s (start_delay_s)", self.cfg.start_delay_s)
+            if stop.wait(self.cfg.start_delay_s):
+                return
         try:
             pipeline = VisionPipeline(rig.DEFAULT_RIG, replace(CameraConfig(), seed=self.cfg.seed))
         except Exception as exc:  # no GL: report it as the service's fault instead of dying silently
@@ -140,6 +162,7 @@ class _VisionNode:
 
     def _run_lockstep(self, pipeline, stop: threading.Event) -> None:
         self.phase = "waiting"
+        self.ready.set()  # the first scene comes only when period 0 starts: see the module doc
         while not stop.is_set() and not self.pub_tip.matching_status.matching:
             stop.wait(0.01)
         self.phase = "running"
@@ -151,7 +174,7 @@ class _VisionNode:
             self.render(pipeline, scene)
 
     def _run_realtime(self, pipeline, stop: threading.Event) -> None:
-        self.phase = "running"
+        self.phase = "waiting"  # for a first scene: the plant re-publishes that of t_0 while it waits
         clock = DeadlineClock(1.0 / CAMERA_RATE_HZ)
         clock.start()
         last_seq = -1
@@ -162,6 +185,11 @@ class _VisionNode:
                 continue
             last_seq = scene.seq
             self.render(pipeline, scene)
+            if not self.ready.is_set():
+                if not self.found:
+                    log.warning("first frame (t=%.3f s): the tracker did not find the tip", scene.t_sim_s)
+                self.phase = "running"
+                self.ready.set()
 
     def undeclare(self) -> None:
         self.sub.undeclare()
@@ -170,18 +198,28 @@ class _VisionNode:
 
 
 def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | None = None) -> int:
-    """Run the vision service until ``stop`` is set; returns the exit code (1 if the camera failed)."""
+    """Run the vision service until ``stop`` is set; returns the exit code (1 if the camera failed).
+
+    The status queryable is declared at once, the liveliness token when the rendering thread is
+    ready (module doc): "alive" means producing tip estimates."""
     ensure_egl()
     stop = stop or threading.Event()
     with zenoh.open(conf) as session:
         node = _VisionNode(session, cfg)
-        presence = Presence(session, "vision", cfg.rig, node.status, log)
+        presence = Presence(session, "vision", cfg.rig, node.status, log, announce=False)
         renderer = threading.Thread(target=node.run, args=(stop,), name="vision-render", daemon=True)
         try:
-            log.info("vision up (%s, seed %d, rig %s)", "lockstep" if cfg.lockstep else "real time", cfg.seed, cfg.rig)
+            log.info("vision starting (%s, seed %d, rig %s)", "lockstep" if cfg.lockstep else "real time",
+                     cfg.seed, cfg.rig)
+            t0 = time.monotonic()
             renderer.start()
             while not stop.is_set():
-                stop.wait(0.2)
+                if presence.announced:
+                    stop.wait(0.2)
+                elif node.ready.wait(0.02):
+                    presence.announce()
+                    log.info("vision alive after %.2f s (%d frames rendered, %d with the tip found)",
+                             time.monotonic() - t0, node.frames, node.found)
         finally:
             stop.set()
             renderer.join(5.0)

@@ -1,0 +1,110 @@
+"""Start-up ordering, the in-process parts: what the controller's first tick waits for, a presence
+that announces itself only when ready, and the reason ``handover up`` gives for a service that exited.
+
+The multi-process behaviour (a slow vision holds the start of physics; later than the controller's
+start timeout it is a start-up fault) is in tests/test_services.py.
+"""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import zenoh
+
+from helpers_zenoh import free_port_block, tool_config, unique_rig
+from handover import up
+from services.controller.service import missing_start_inputs
+from shared import keys
+from shared.messages import GripStatus, JointState, TipEstimate
+from shared.service import AliveWatcher, Presence, query_status
+from shared.session import make_config
+
+WAIT_S = 30.0
+"""Upper bound for waits on liveliness; they return as soon as the event happens."""
+TAU_OK = True
+
+
+def _js(arm: str, k: int) -> JointState:
+    return JointState(seq=0, t_sim_s=k * keys.CONTROL_PERIOD_S, arm=arm, k=k, q=np.zeros(6), qd=np.zeros(6))
+
+
+def _gs(arm: str) -> GripStatus:
+    return GripStatus(seq=0, t_sim_s=0.0, arm=arm, closed=arm == keys.ARMS[0], accepted=True, reason="",
+                      request_id=-1)
+
+
+def _tip(found: bool) -> TipEstimate:
+    return TipEstimate(seq=0, t_sim_s=0.0, p_W_tip_xy=np.zeros(2), t_capture_s=0.0, pixel=np.zeros(2),
+                       found=found, quality=1.0 if found else 0.0)
+
+
+JS = [_js(a, 0) for a in keys.ARMS]
+GS = [_gs(a) for a in keys.ARMS]
+
+
+def test_first_tick_in_real_time_needs_a_found_tip_estimate():
+    assert missing_start_inputs(JS, GS, _tip(True), TAU_OK, need_tip=True) == []
+    assert missing_start_inputs(JS, GS, None, TAU_OK, need_tip=True) == ["tip estimate (vision)"]
+    (missing,) = missing_start_inputs(JS, GS, _tip(False), TAU_OK, need_tip=True)
+    assert missing.startswith("tip estimate with the tip found (vision:"), missing
+
+
+def test_first_tick_in_lockstep_does_not_wait_for_the_camera():
+    # the lockstep plant publishes the first scene only when period 0 starts: waiting would deadlock
+    assert missing_start_inputs(JS, GS, None, TAU_OK, need_tip=False) == []
+
+
+def test_every_missing_plant_input_is_named():
+    assert missing_start_inputs([JS[0], None], [None, None], None, False, need_tip=True) == [
+        "joint state of arm2 (plant)", "grip status of arm1 (plant)", "grip status of arm2 (plant)",
+        "a subscriber of the torque commands (plant)", "tip estimate (vision)"]
+    assert missing_start_inputs([JS[0], _js(keys.ARMS[1], 1)], GS, _tip(True), TAU_OK, need_tip=True) == [
+        "joint states of both arms of one period (plant: k=0, 1)"]
+
+
+def test_presence_answers_its_status_before_it_announces_itself():
+    base, rig = free_port_block(3), unique_rig()
+    with zenoh.open(tool_config(base)) as a, zenoh.open(make_config("vision", port_base=base)) as b:
+        with AliveWatcher(a, rig) as watcher:
+            presence = Presence(b, "vision", rig, lambda: {"phase": "starting"}, announce=False)
+            try:
+                # a second, announced presence on b: once it is alive, the two sessions are connected
+                with Presence(b, "plant", rig, dict):
+                    assert watcher.wait_alive(["plant"], WAIT_S)
+                assert query_status(a, "vision", rig)["phase"] == "starting"
+                assert not presence.announced and "vision" not in watcher.alive()
+                presence.announce()
+                presence.announce()  # idempotent: one token
+                assert watcher.wait_alive(["vision"], WAIT_S)
+            finally:
+                presence.undeclare()
+            assert watcher.wait_gone("vision", WAIT_S)
+
+
+def test_up_names_the_reason_a_service_exited(tmp_path):
+    """The reason is the service's last error line (Zenoh's own error lines skipped), then the log's tail."""
+    fault = "start-up fault: after 3 s still missing tip estimate (vision)"
+    script = textwrap.dedent(f"""
+        import sys
+        from shared.service import setup_logging
+        setup_logging("controller").error({fault!r})
+        print("2026-01-01T00:00:00Z \\x1b[31mERROR\\x1b[0m net-0 zenoh_transport: link closed", file=sys.stderr)
+        sys.exit(1)
+    """)
+    proc = up._Proc("controller", [sys.executable, "-c", script], tmp_path / "controller.log")
+    try:
+        assert proc.proc.wait(WAIT_S) == 1
+        with zenoh.open(tool_config(free_port_block(3))) as session:
+            harness = up._Harness(session, unique_rig())
+            try:
+                with pytest.raises(up.ServiceExited) as exc:
+                    up._check_procs({"controller": proc}, harness)
+            finally:
+                harness.undeclare()
+    finally:
+        proc.stop()
+    assert exc.value.reason == f"controller exited with code 1: {fault}"
+    assert "zenoh_transport: link closed" in str(exc.value)  # the tail follows the reason
