@@ -106,6 +106,12 @@ class Harness:
                     return self.gt[j]
         return None
 
+    def published_fault(self, service: str) -> str:
+        """The fault ``service`` published before it exited ("" if none): the controller's
+        ControllerState carries it (e.g. a start-up fault); the other services only log theirs."""
+        state = self.state_inbox.latest()[0]
+        return state.fault if service == "controller" and state is not None else ""
+
     def undeclare(self) -> None:
         for s in self.subs:
             s.undeclare()

@@ -17,6 +17,7 @@ import os
 import signal
 import subprocess
 from pathlib import Path
+from typing import Callable
 
 log = logging.getLogger("handover.supervisor")
 
@@ -56,6 +57,19 @@ class ChildProcess:
         self._log.close()
         return self.proc.returncode
 
+    def last_error(self) -> str:
+        """The message of the child's last ERROR/CRITICAL line of the project's loggers ("" when there is
+        none); Zenoh's own lines (link errors while peers come and go) are not the child's reason."""
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        for ln in reversed(lines):
+            for level in (" ERROR handover.", " CRITICAL handover."):
+                if level in ln:
+                    return ln.split(level, 1)[1].split(": ", 1)[-1].strip()
+        return ""
+
     def tail(self, n: int = 30) -> str:
         """The last ``n`` lines of the log ("" if it cannot be read)."""
         try:
@@ -72,6 +86,14 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
     except (OSError, AttributeError):
         pass
+
+
+class ChildExited(RuntimeError):
+    """A child ended before the run did; ``reason`` is the one-line why, the message adds the log's tail."""
+
+    def __init__(self, name: str, code: int, reason: str, tail: str) -> None:
+        self.reason = f"{name} exited with code {code}: {reason}"
+        super().__init__(f"{self.reason}\n{tail}")
 
 
 class Supervisor:
@@ -94,11 +116,15 @@ class Supervisor:
         self.children[name] = child
         return child
 
-    def check(self) -> None:
-        """Raise RuntimeError naming the first child that has exited, with its exit code and log tail."""
+    def check(self, published: Callable[[str], str] | None = None) -> None:
+        """Raise :class:`ChildExited` for the first child that has exited: the reason is what
+        ``published(name)`` returns (e.g. a fault the child published before it exited), else its
+        log's last error line."""
         for c in self.children.values():
             if not c.running():
-                raise RuntimeError(f"{c.name} exited with code {c.proc.returncode}:\n{c.tail()}")
+                reason = (published(c.name) if published else "") or c.last_error() or \
+                    "no error logged (see the log's tail)"
+                raise ChildExited(c.name, c.proc.returncode, reason, c.tail())
 
     def stop_all(self) -> None:
         """Stop every child (see the class doc for the order); a non-zero exit code is logged."""

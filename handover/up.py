@@ -12,8 +12,12 @@ harness hears the ground truth.
 The run ends at the controller's phase ``done`` (success if the pendulum never
 fell), when the pendulum falls (``|theta| > THETA_FALLEN_RAD``, as in
 :func:`handover.sim.run`), when a service dies, or at the scenario's time budget
-(:func:`handover.harness.wait_end`). Every started process is stopped (SIGTERM, then
-SIGKILL) on every path, Ctrl-C included.
+(:func:`handover.harness.wait_end`). A service that exits, before or during the run (e.g.
+the controller's start-up fault when an input never came), ends the run with ``end`` =
+"<service> exited with code <n>: <reason>", the reason being the controller's published
+fault or else the last error line of the service's log (:class:`~handover.supervisor.ChildExited`);
+the reason and the log's tail also go to stderr. Every started process is stopped (SIGTERM,
+then SIGKILL) on every path, Ctrl-C included.
 
 Summary: the controller writes its per-tick outputs to a record file before it
 publishes ``done``; :func:`handover.harness.build_summary` joins it with the ground
@@ -40,7 +44,7 @@ import zenoh
 
 from handover.harness import Harness, build_summary, wait_end
 from handover.metrics import THETA_FALLEN_RAD
-from handover.supervisor import Supervisor
+from handover.supervisor import ChildExited, Supervisor
 from shared import keys
 from shared.config import DEFAULTS, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
@@ -108,16 +112,24 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
                 for name, cmd in service_commands(run_config_path, port_base, rig, record_path, eval_path).items():
                     procs.start(name, cmd)
                 t_start = time.monotonic()
-                while not watcher.wait_alive(SERVICES, 0.2):
-                    procs.check()
-                    if stop.is_set():
-                        raise KeyboardInterrupt
-                    if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
-                        raise RuntimeError(f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
-                                           f"missing {sorted(set(SERVICES) - watcher.alive())}")
-                log.info("all services alive after %.2f s (rig %s, ports %d..%d)", time.monotonic() - t_start,
-                         rig, port_base, port_base + 2)
-                fallen, reason = wait_end(harness, procs.check, stop, sc.max_duration_s, cfg.run.lockstep)
+
+                def check() -> None:
+                    procs.check(harness.published_fault)
+
+                try:
+                    while not watcher.wait_alive(SERVICES, 0.2):
+                        check()
+                        if stop.is_set():
+                            raise KeyboardInterrupt
+                        if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
+                            raise RuntimeError(f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
+                                               f"missing {sorted(set(SERVICES) - watcher.alive())}")
+                    log.info("all services alive after %.2f s (rig %s, ports %d..%d)", time.monotonic() - t_start,
+                             rig, port_base, port_base + 2)
+                    fallen, reason = wait_end(harness, check, stop, sc.max_duration_s, cfg.run.lockstep)
+                except ChildExited as exc:  # the run ends with the why, in the summary and on stderr
+                    log.error("%s", exc)
+                    fallen, reason = False, exc.reason
                 statuses = {}
                 for name in SERVICES:
                     try:

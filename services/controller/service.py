@@ -44,6 +44,16 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
   awaited, then ``TorqueCommand(k)`` of both arms is published. This is the order of
   :func:`handover.sim.run`, so the run is the same, number for number.
 
+**Start-up**: the first torques (and with them the plant's physics, which waits for them)
+are sent only when every input the first tick needs is in (:func:`missing_start_inputs`):
+joint states of both arms of one period, both grip statuses, the plant's torque
+subscribers and, in real time, a tip estimate with ``found`` (vision declares itself
+alive only after its first frame, but the controller does not rely on that). An input
+still missing after ``start_timeout_s`` is a start-up fault: logged, published as
+``ControllerState.fault`` (phase ``failed``) and in the status, and the controller exits
+with :data:`EXIT_START_FAULT`. In real time a tip estimate has thus been seen at the
+first tick, and the tip staleness limit covers the whole run.
+
 At phase ``done`` the controller writes its per-tick record
 (:class:`~services.controller.record.TickRecord` at ``record_path``, npz:
 outputs, grip status after the tick, phase times, timing log) *before* publishing the
@@ -70,6 +80,7 @@ from services.controller.release import PeriodRelease
 from services.controller.setup import build_controller, controller_config
 from shared import keys, rig
 from shared.config import DEFAULTS, RunConfig
+from shared.errors import ConfigError
 from shared.messages import (
     ControllerState,
     ControllerTiming,
@@ -90,6 +101,10 @@ WAIT_POLL_S = 0.1
 """Blocking waits wake up this often to look at the stop flag."""
 RECORD_CAPACITY_S = 120.0
 """Per-tick record capacity (s of run); the scenarios' budget is 40 s."""
+EXIT_START_FAULT = 1
+"""Exit code when an input of the first tick did not arrive within ``start_timeout_s``."""
+START_PHASE_FAILED = "failed"
+"""Controller phase (status, ControllerState) after a start-up fault."""
 
 
 @dataclass(frozen=True)
@@ -97,14 +112,43 @@ class ControllerServiceConfig:
     """Typed configuration of the controller service: the run (:class:`~shared.config.RunConfig`:
     scenario, switching, design, period, camera rate, ``tip_latency_s`` (lockstep), the real-time
     input age limits ``joint_stale_s``/``tip_stale_s``, lockstep, real time) and what only the
-    controller needs. ``record_path``: where to write the per-tick record at ``done`` (None: not
-    written).
+    controller needs. ``start_timeout_s``: every input of the first tick must be in within this
+    long of start-up, else a start-up fault (exit :data:`EXIT_START_FAULT`). ``record_path``: where
+    to write the per-tick record at ``done`` (None: not written).
     """
 
     run: RunConfig = DEFAULTS
     rig: str = keys.DEFAULT_RIG_NAME
     rt_priority: int = 80
     record_path: str | None = None
+    start_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if not self.start_timeout_s > 0.0:
+            raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
+
+
+
+def missing_start_inputs(js: list[JointState | None], gs: list[GripStatus | None], tip: TipEstimate | None,
+                         tau_matched: bool, need_tip: bool) -> list[str]:
+    """What the first tick still lacks ([] when it can run), each naming its source.
+
+    ``js``/``gs``: the newest joint state / grip status per arm (None before the first);
+    ``tip``: the newest tip estimate; ``tau_matched``: the torque publishers have subscribers
+    (the plant); ``need_tip``: a tip estimate with ``found`` is required (real time).
+    """
+    missing = [f"joint state of {arm} (plant)" for arm, m in zip(keys.ARMS, js) if m is None]
+    if not missing and js[0].k != js[1].k:
+        missing.append(f"joint states of both arms of one period (plant: k={js[0].k}, {js[1].k})")
+    missing += [f"grip status of {arm} (plant)" for arm, m in zip(keys.ARMS, gs) if m is None]
+    if not tau_matched:
+        missing.append("a subscriber of the torque commands (plant)")
+    if need_tip and tip is None:
+        missing.append("tip estimate (vision)")
+    elif need_tip and not tip.found:
+        missing.append(f"tip estimate with the tip found (vision: the newest, of t={tip.t_capture_s:.3f} s, "
+                       "did not find it)")
+    return missing
 
 
 class _ControllerNode:
@@ -136,6 +180,10 @@ class _ControllerNode:
         self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
         self.phase = "starting"
         self.guard = InputGuard.from_run(cfg.run)
+        self.waiting_for: list[str] = []
+        """Start-up: what the first tick still lacks (:func:`missing_start_inputs`)."""
+        self.start_fault_text = ""
+        """Set (for good) when an input of the first tick did not come within ``start_timeout_s``."""
         self.k = 0
         self.ticks = 0
         self.request_id = 0
@@ -164,14 +212,23 @@ class _ControllerNode:
                                            home_q)
 
     def wait_start(self, stop: threading.Event) -> tuple[JointState, JointState] | None:
-        """Block until both grip statuses and joint states of both arms of one period are in."""
+        """Block until every input of the first tick is in (:func:`missing_start_inputs`; a found tip
+        estimate in real time only: in lockstep the plant publishes the first scene only when period 0
+        starts, and the loop waits for every estimate due). Returns both arms' readings of one period;
+        None when ``stop`` is set, or after ``start_timeout_s`` (then :meth:`start_fault` has run)."""
+        deadline = time.monotonic() + self.cfg.start_timeout_s
         while not stop.is_set():
             js = [ib.latest()[0] for ib in self.js_inbox]
             gs = [ib.latest()[0] for ib in self.grip_inbox]
             pubs_ok = all(p.matching_status.matching for p in self.pub_tau)
-            if all(m is not None for m in js + gs) and pubs_ok and js[0].k == js[1].k:
+            self.waiting_for = missing_start_inputs(js, gs, self.tip_inbox.latest()[0], pubs_ok,
+                                                    need_tip=not self.cfg.run.lockstep)
+            if not self.waiting_for:
                 self.grip_closed = [g.closed for g in gs]
                 return js[0], js[1]
+            if time.monotonic() > deadline:
+                self.start_fault(self.waiting_for)
+                return None
             stop.wait(0.005)
         return None
 
@@ -202,6 +259,16 @@ class _ControllerNode:
         self.write_record()
         self.publish_state(k, t_s, out)
         log.info("%s: hand-over done at t=%.3f s (k=%d)", mode, t_s, k)
+    def start_fault(self, missing: list[str]) -> None:
+        """Report inputs that never came: log, status, and a ControllerState carrying the fault."""
+        self.start_fault_text = (f"start-up fault: after {self.cfg.start_timeout_s:g} s still missing "
+                                 f"{'; '.join(missing)}")
+        self.phase = START_PHASE_FAILED
+        log.error("%s; no torques were sent (the plant has not started)", self.start_fault_text)
+        self.pub_state.put(ControllerState(seq=self.seq["state"], t_sim_s=0.0, k=0, phase=self.phase,
+                                           rho=np.zeros(2), f_W_hand=np.zeros((2, 3)), theta_hat=np.zeros(2),
+                                           p_W_base_hat=np.zeros(3), fault=self.start_fault_text).encode())
+        self.seq["state"] += 1
 
     # ----- publication ------------------------------------------------------------------------------
 
@@ -262,8 +329,9 @@ class _ControllerNode:
         return {
             "mode": "lockstep" if run.lockstep else "realtime",
             "phase": self.phase,
-            "fault": self.guard.fault,
-            "last_fault": self.guard.last_fault,
+            "waiting_for": self.waiting_for,
+            "fault": self.guard.fault or self.start_fault_text,
+            "last_fault": self.guard.last_fault or self.start_fault_text,
             "safe_state_events": self.guard.safe_state_events,
             "k": self.k,
             "ticks": self.ticks,
@@ -514,14 +582,17 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
         presence = Presence(session, "controller", cfg.rig, node.status, log)
         code = 0
         try:
-            log.info("controller up (%s, scenario %s, switching %s, rig %s); waiting for the plant",
-                     "lockstep" if cfg.run.lockstep else "real time", cfg.run.scenario, cfg.run.switching, cfg.rig)
+            log.info("controller up (%s, scenario %s, switching %s, rig %s); waiting up to %g s for the first "
+                     "inputs", "lockstep" if cfg.run.lockstep else "real time", cfg.run.scenario, cfg.run.switching,
+                     cfg.rig, cfg.start_timeout_s)
             first = node.wait_start(stop)
             if first is not None:
                 node.build(np.array([first[0].q, first[1].q]))
                 if cfg.run.realtime:
                     node.rt_report = enter_realtime(cfg.rt_priority, log)
                 code = _run_lockstep(node, stop) if cfg.run.lockstep else _RealtimeLoop(node).run(stop)
+            elif node.phase == START_PHASE_FAILED:
+                code = EXIT_START_FAULT
         finally:
             if node.controller is not None and node.phase != DONE:
                 node.write_record()
