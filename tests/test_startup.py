@@ -30,7 +30,7 @@ TAU_OK = True
 
 
 def _js(arm: str, k: int) -> JointState:
-    return JointState(seq=0, t_sim_s=k * keys.CONTROL_PERIOD_S, arm=arm, k=k, q=np.zeros(6), qd=np.zeros(6))
+    return JointState(seq=0, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, q=np.zeros(6), qd=np.zeros(6))
 
 
 def _gs(arm: str) -> GripStatus:
