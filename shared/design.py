@@ -27,13 +27,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control as ct
 import numpy as np
 
 from shared import paper
 from shared.errors import DesignError
 from shared.pendulum import LinearPlant, printed_plant
+
+if TYPE_CHECKING:  # imported where used: the controller service runs the printed K without python-control
+    import control as ct
 
 _N_POSITIONS = 2  # r, theta: measured (through C); velocities r_dot, theta_dot are observed.
 
@@ -74,6 +77,8 @@ class LinearController:
 
     def as_statespace(self) -> ct.StateSpace:
         """The controller as a discrete-time python-control ``StateSpace`` with ``dt = T_s``."""
+        import control as ct
+
         return ct.ss(self.AK, self.BK, self.CK, self.DK, self.T_s)
 
     def scaled(self, gain: float) -> LinearController:
@@ -88,6 +93,8 @@ def paper_controller(T_s: float = paper.CONTROL_PERIOD_S) -> LinearController:
 
 def discretise(plant: LinearPlant, T_s: float) -> ct.StateSpace:
     """ZOH discretisation of the plant at ``T_s`` (s) with ``control.c2d``."""
+    import control as ct
+
     if not T_s > 0.0:
         raise DesignError(f"sample period must be > 0 s, got {T_s}")
     return ct.c2d(plant.as_statespace(), T_s, method="zoh")
@@ -105,6 +112,8 @@ def lqr_gain(
     ``T_s`` None: continuous ``control.lqr``; otherwise ``control.dlqr`` on ``c2d(plant, T_s)``
     with the cost ``sum_k x'Qx + u'Ru`` (Q, R used per sample as printed).
     """
+    import control as ct
+
     Q = np.diag(np.asarray(state_weights, dtype=float))
     R = np.array([[float(input_weight)]])
     b = plant.B[:, [input_column]]
@@ -153,6 +162,8 @@ def observer_controller(
     A11, A12, A21, A22 = Ad[:n, :n], Ad[:n, n:], Ad[n:, :n], Ad[n:, n:]
     B1, B2 = Bd[:n], Bd[n:]
     n_v = A22.shape[0]
+    import control as ct
+
     # place() (scipy place_poles) accepts a pole repeated up to rank(A12) = 2 times.
     L = np.asarray(ct.place(A22.T, A12.T, [observer_pole] * n_v), dtype=float).T
     F = A22 - L @ A12

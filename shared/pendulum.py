@@ -29,13 +29,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
-import control as ct
 import numpy as np
 import scipy.optimize
 
 from shared import paper
 from shared.paper import G_MPS2, PendulumParams
+
+if TYPE_CHECKING:  # python-control (with matplotlib) costs ~1.5 s to import: only its users pay it
+    import control as ct
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,8 @@ class LinearPlant:
 
     def as_statespace(self) -> ct.StateSpace:
         """The plant as a continuous-time python-control ``StateSpace`` (D = 0)."""
+        import control as ct
+
         return ct.ss(self.A, self.B, self.C, np.zeros((self.C.shape[0], self.B.shape[1])))
 
 

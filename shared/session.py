@@ -14,8 +14,9 @@ every service listens on a well-known loopback port ``port_base + offset``
 (plant +0, vision +1, controller +2) and connects to the ports of the others; a
 tool (test harness, recorder, bench) listens on an ephemeral port and connects to
 all three. Connections to a service that is not up yet are retried in the
-background, so the services can start in any order. Tests pick a free block of
-ports and pass ``--port-base``.
+background (every 0.1 s, backing off to 0.5 s), so the services can start in any
+order; a service's session opens without waiting for them (``await_peers``), a
+tool's waits up to 500 ms. Tests pick a free block of ports and pass ``--port-base``.
 
 Low-latency transport (``transport/unicast/lowlatency``) needs QoS off and does
 not fragment: a message larger than one batch (64 KiB) is dropped silently, so a
@@ -54,6 +55,10 @@ LOWLATENCY_SERVICES: frozenset[str] = frozenset({"plant", "controller"})
 """Services whose embedded default asks for the low-latency transport (see module docstring)."""
 
 MODES = ("peer", "client", "router")
+CONNECT_RETRY_JSON5 = "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}"
+"""Embedded default: retry a connection to a process that is not up yet every 0.1 s, backing off
+to 0.5 s (zenoh's default is 1 s to 4 s, so a harness started before the services heard them up
+to ~2 s after they were up; a refused loopback connect costs microseconds)."""
 
 
 @dataclass(frozen=True)
@@ -137,8 +142,14 @@ def make_config(
     cfg: list[str] | tuple[str, ...] = (),
     multicast_scouting: bool = False,
     lowlatency: bool | None = None,
+    await_peers: bool | None = None,
 ) -> zenoh.Config:
-    """Build a zenoh.Config by the layering in the module docstring. Raises ConfigError."""
+    """Build a zenoh.Config by the layering in the module docstring. Raises ConfigError.
+
+    ``await_peers`` (embedded default only): ``zenoh.open`` waits up to zenoh's scouting delay
+    (500 ms) for the connections to the other processes. None: yes for a tool (it queries a live
+    rig right away), no for a service (it waits on matching or liveliness anyway, and at start-up
+    its peers are not up yet, so the wait is always the full 500 ms)."""
     if config_file is not None:
         path = Path(config_file)
         if not path.is_file():
@@ -153,8 +164,11 @@ def make_config(
         _insert(conf, "mode", '"peer"', "embedded default")
         _insert(conf, "listen/endpoints", json.dumps(list(ends.listen)), "embedded default")
         _insert(conf, "connect/endpoints", json.dumps(list(ends.connect)), "embedded default")
+        _insert(conf, "connect/retry", CONNECT_RETRY_JSON5, "embedded default")
         if lowlatency is None:
             lowlatency = service in LOWLATENCY_SERVICES
+        if not (service is None if await_peers is None else await_peers):
+            _insert(conf, "scouting/delay", "0", "embedded default")
     if mode is not None:
         if mode not in MODES:
             raise ConfigError(f"--mode {mode!r}: expected one of {MODES}")

@@ -6,7 +6,7 @@ import control
 import numpy as np
 import pytest
 
-from services.controller.estimator import EstimatorConfig, TipDelayEstimator
+from services.controller.estimator import EstimatorConfig, TipDelayEstimator, zoh
 from shared.pendulum import printed_plant
 
 T_S = 0.003
@@ -27,6 +27,14 @@ def _simulate_axis(n_ticks: int, seed: int):
         us.append(u)
         x = sysd.A @ x + sysd.B[:, 0] * u
     return plant, np.array(xs), np.array(us)
+
+
+def test_zoh_is_python_controls_c2d_bit_for_bit():
+    plant = printed_plant()
+    A, B = np.asarray(plant.A), np.asarray(plant.B)[:, :1]
+    sysd = control.c2d(control.ss(A, B, np.asarray(plant.C), np.zeros((2, 1))), T_S, method="zoh")
+    Ad, Bd = zoh(A, B, T_S)
+    assert np.array_equal(Ad, sysd.A) and np.array_equal(Bd, sysd.B)
 
 
 @pytest.mark.parametrize("latency_ticks", [5, 8])

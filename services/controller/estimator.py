@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
 import scipy.linalg
 
@@ -54,6 +53,19 @@ def _posterior_gain(P_prior: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.nda
     return scipy.linalg.solve(S, H @ P_prior, assume_a="pos").T
 
 
+def zoh(A: np.ndarray, B: np.ndarray, T_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation ``(Ad, Bd)`` of ``x' = A x + B u`` at period ``T_s`` (s).
+
+    ``expm(T_s [[A, B], [0, 0]]) = [[Ad, Bd], [0, I]]``: the computation of
+    ``control.c2d(..., method="zoh")`` (``scipy.signal.cont2discrete``), done here so the
+    controller service does not import python-control (~1.5 s at start-up). Shapes as A, B.
+    """
+    n, m = B.shape
+    em = np.vstack((np.hstack((A, B)), np.zeros((m, n + m))))
+    ms = scipy.linalg.expm(T_s * em)[:n, :]
+    return ms[:, :n], ms[:, n:]
+
+
 class TipDelayEstimator:
     """Steady-state Kalman filter for both horizontal axes with out-of-sequence tip updates.
 
@@ -64,9 +76,7 @@ class TipDelayEstimator:
     """
 
     def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, T_s: float, config: EstimatorConfig):
-        sysd = control.c2d(control.ss(A, B, C, np.zeros((C.shape[0], B.shape[1]))), T_s, method="zoh")
-        self.Ad = np.asarray(sysd.A)
-        self.Bd = np.asarray(sysd.B)
+        self.Ad, self.Bd = zoh(A, B, T_s)
         self.H_tip = np.asarray(C[1:2])  # r + 2 l theta
         self.T_s = T_s
         self.config = config
