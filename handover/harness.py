@@ -5,7 +5,8 @@ says when the run has ended, and builds its summary.
 controller state and timing, and the plant's status. :func:`wait_end` blocks until the
 controller's phase ``done`` (and the ground truth of that period), a fall
 (``|theta| > THETA_FALLEN_RAD``, as in :func:`handover.sim.run`), the scenario's time
-budget or the wall-clock budget. :func:`build_summary` joins the controller's record file
+budget or the wall-clock budget, and tells ``on_phase`` of every phase change with the worst
+internal force so far (:class:`InternalForceWatch`). :func:`build_summary` joins the controller's record file
 (ControllerState carries neither ``u`` nor the joint accelerations the summary needs) with
 the ground truth of each tick's period into a :class:`~handover.metrics.RunRecord` and
 calls :func:`~handover.metrics.summarise`, exactly what ``handover simulate`` prints, plus
@@ -33,7 +34,7 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise
+from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise, two_hand_internal_force_N
 from shared import keys
 from shared.messages import ControllerState, ControllerTiming, GroundTruth, PlantStatus
 from shared.rt import percentiles
@@ -111,14 +112,62 @@ class Harness:
             s.undeclare()
 
 
+class InternalForceWatch:
+    """The worst internal force so far of a live run, for progress lines (the summary's figure comes
+    from :func:`build_summary`), over the periods whose ControllerState was published (every
+    :data:`~shared.keys.STATE_EVERY_TICKS` ticks and at each phase change), so never above the summary's.
+
+    :meth:`add` keeps each ControllerState's period and ``rho`` (called by :func:`wait_end` on the
+    thread that drains ``Harness.events``, not on a Zenoh thread); :meth:`worst_N` joins the
+    periods not yet evaluated with their ground truth (:meth:`Harness.gt_for`) and takes
+    :func:`~handover.metrics.two_hand_internal_force_N` over them, vectorised. The ground truth
+    does not say which hands hold: a hand holds here when it exerts a force on the base (an open
+    hand's weld force is exactly zero, so this agrees with the plant's grip status).
+    """
+
+    def __init__(self, harness: Harness) -> None:
+        self._harness = harness
+        self._pending: list[tuple[int, np.ndarray]] = []
+        self.worst: float | None = None
+        """Worst ``|f_int|`` (N) so far; None before the two-hand phase."""
+
+    def add(self, state: ControllerState) -> None:
+        self._pending.append((state.k, state.rho))
+
+    def worst_N(self) -> float | None:
+        """Worst ``|f_int|`` (N) over the periods added so far whose ground truth has arrived (None
+        before the two-hand phase). A period without it stays for the next call until it is
+        :data:`GT_LOOKBACK_PERIODS` behind the newest; then the nearest earlier one stands in."""
+        newest = self._pending[-1][0] if self._pending else 0
+        rows, keep = [], []
+        for k, rho in self._pending:
+            if not self._harness.has_gt(k) and newest - k < GT_LOOKBACK_PERIODS:
+                keep.append((k, rho))
+            elif (gt := self._harness.gt_for(k)) is not None:
+                rows.append((gt.f_W_hand, rho))
+        self._pending = keep
+        if rows:
+            f = np.array([r[0] for r in rows])
+            holding = np.linalg.norm(f, axis=2) > 0.0
+            f_int = two_hand_internal_force_N(f, np.array([r[1] for r in rows]), holding)
+            if f_int.size:
+                self.worst = max(float(f_int.max()), self.worst or 0.0)
+        return self.worst
+
+
 def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event, max_sim_s: float,
-             lockstep: bool) -> tuple[bool, str]:
+             lockstep: bool,
+             on_phase: Callable[[ControllerState, float | None], None] | None = None) -> tuple[bool, str]:
     """Block until done / fallen / timeout; returns (fallen, reason).
 
     ``check`` is called whenever no event came for 0.2 s and raises if the run cannot go on (a
     dead service); ``stop`` set raises KeyboardInterrupt. The wall-clock budget is
     ``max(60, WALL_BUDGET_FACTOR * max_sim_s)`` s in lockstep, ``1.5 max_sim_s + 30`` s in real time.
+    ``on_phase(state, worst_f_int_N)`` is called with the first ControllerState and with each one
+    whose phase differs from the previous one's (:class:`InternalForceWatch` gives the force).
     """
+    watch = InternalForceWatch(harness) if on_phase is not None else None
+    phase = None
     wall_limit = time.monotonic() + (max(60.0, WALL_BUDGET_FACTOR * max_sim_s) if lockstep else
                                      max_sim_s * 1.5 + 30.0)
     done_k = None
@@ -135,6 +184,11 @@ def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event,
             check()
             continue
         if isinstance(ev, ControllerState):
+            if watch is not None:
+                watch.add(ev)
+                if ev.phase != phase:
+                    phase = ev.phase
+                    on_phase(ev, watch.worst_N())
             if ev.fault:
                 harness.controller_faults.append(ev.fault)
             if ev.phase == "done" and done_k is None:

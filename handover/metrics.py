@@ -112,12 +112,18 @@ def internal_force(f_meas_N: np.ndarray, rho: np.ndarray) -> np.ndarray:
     return f1 - rho[:, :1] * (f1 + f2)
 
 
+def two_hand_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, holding: np.ndarray) -> np.ndarray:
+    """``|f_int|`` (N) of the ticks where both hands hold, (m,): what ``max_internal_force_N`` and
+    ``rms_internal_force_N`` are taken over. ``f_meas_N`` (n, 2, 3), ``rho`` (n, 2), ``holding`` (n, 2) bool."""
+    both = holding.all(axis=1)
+    return np.linalg.norm(internal_force(f_meas_N[both], rho[both]), axis=1)
+
+
 def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed: bool) -> dict:
     """The run's JSON summary (see the README for every field)."""
     t = a["t_s"]
     both = a["holding"].all(axis=1)
-    f_int = internal_force(a["f_meas_N"], a["rho"])
-    f_int_norm = np.linalg.norm(f_int, axis=1)
+    f_int_both = two_hand_internal_force_N(a["f_meas_N"], a["rho"], a["holding"])
     switch_start = _switch_start(a["rho"], t)
     below = np.nonzero((a["rho"][:, 0] < 0.1) & (t >= (switch_start if switch_start is not None else np.inf)))[0]
     # jumps from one control tick to the next, over the two-hand phase and its edges
@@ -130,8 +136,8 @@ def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed
     return {
         "completed": bool(completed),
         "max_abs_theta_rad": float(np.abs(a["theta_rad"]).max()),
-        "max_internal_force_N": float(f_int_norm[both].max()) if both.any() else None,
-        "rms_internal_force_N": float(np.sqrt(np.mean(f_int_norm[both] ** 2))) if both.any() else None,
+        "max_internal_force_N": float(f_int_both.max()) if both.any() else None,
+        "rms_internal_force_N": float(np.sqrt(np.mean(f_int_both ** 2))) if both.any() else None,
         "max_commanded_excess_N": float(excess[both].max()) if both.any() else None,
         "max_force_jump_N": float(df[window].max()) if window.any() else None,
         "max_torque_jump_Nm": float(dtau[window].max()) if window.any() else None,

@@ -26,13 +26,14 @@ plant has no watchdog here); the summary reports the episodes (``safe_state_even
 from __future__ import annotations
 
 import logging
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise
+from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise, two_hand_internal_force_N
 from services.controller.controller import DONE, ControllerConfig, ControllerInputs
 from services.controller.guard import InputGuard, Transition
 from services.controller.setup import build_controller, controller_config
@@ -43,10 +44,6 @@ from shared import rig
 from shared.config import DEFAULTS, RunConfig
 
 log = logging.getLogger(__name__)
-
-PROGRESS_EVERY_PERIODS = 1000
-"""``progress`` is called every this many control periods (3 s of sim time at 3 ms)."""
-
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -65,14 +62,20 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class SimResult:
-    """What a run computed: the JSON summary and the per-tick arrays (:meth:`RunRecord.arrays`)."""
+    """What a run computed: the JSON summary, the per-tick arrays (:meth:`RunRecord.arrays`) and the
+    wall time of the control loop (s; model building and the summary excluded)."""
 
     summary: dict
     arrays: dict[str, np.ndarray]
+    loop_wall_s: float
 
 
-def run(config: SimConfig, progress: Callable[[float, str], None] | None = None) -> SimResult:
-    """Run the hand-over in one process; the caller writes the files (:func:`handover.tools.record.write_run`)."""
+def run(config: SimConfig, progress: Callable[[float, str, float, float | None], None] | None = None) -> SimResult:
+    """Run the hand-over in one process; the caller writes the files (:func:`handover.tools.record.write_run`).
+
+    ``progress(t_s, phase, rho1, worst_f_int_N)`` is called at the first tick and at every phase
+    change, with the worst internal force so far of the record
+    (:func:`~handover.metrics.two_hand_internal_force_N`; None before the two-hand phase)."""
     params = rig.DEFAULT_PARAMS
     run_cfg = config.run
     sc = run_cfg.scenario_spec
@@ -99,6 +102,10 @@ def run(config: SimConfig, progress: Callable[[float, str], None] | None = None)
     record = RunRecord(n_max)
     fallen = False
     out = None
+    phase = None
+    worst_f_int = None
+    i_checked = 0  # record ticks already in worst_f_int
+    t_loop = time.perf_counter()
     try:
         for k in range(n_max):
             t = states[0].t_s
@@ -126,16 +133,23 @@ def run(config: SimConfig, progress: Callable[[float, str], None] | None = None)
             gt = plant.ground_truth()
             record.append(t, out, gt.theta_rad, gt.p_W_base, gt.f_W_hand_on_base_N, plant.grip_status(),
                           plant.data.qacc[arm_dofs])
+            if progress is not None and out.phase != phase:
+                phase = out.phase
+                f_int = two_hand_internal_force_N(record.f_meas_N[i_checked:record.n], record.rho[i_checked:record.n],
+                                                  record.holding[i_checked:record.n])
+                i_checked = record.n
+                if f_int.size:
+                    worst_f_int = max(float(f_int.max()), worst_f_int or 0.0)
+                progress(t, phase, float(out.rho[0]), worst_f_int)
             if np.abs(gt.theta_rad).max() > THETA_FALLEN_RAD:
                 fallen = True
                 break
             if out.phase == DONE:
                 break
             states = plant.step(out.tau[0], out.tau[1], T)
-            if progress is not None and k % PROGRESS_EVERY_PERIODS == 0:
-                progress(t, out.phase)
     finally:
         vision.close()
+    loop_wall_s = time.perf_counter() - t_loop
     grip = plant.grip_status()
     completed = (not fallen) and out is not None and out.phase == DONE and grip == (False, True)
     arrays = record.arrays()
@@ -152,4 +166,4 @@ def run(config: SimConfig, progress: Callable[[float, str], None] | None = None)
             "last_fault": guard.last_fault,
         }
     )
-    return SimResult(summary, arrays)
+    return SimResult(summary, arrays, loop_wall_s)

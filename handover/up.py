@@ -19,7 +19,14 @@ Summary: the controller writes its per-tick outputs to a record file before it
 publishes ``done``; :func:`handover.harness.build_summary` joins it with the ground
 truth (the fields are listed there), and this module adds the services' status
 figures: ``end`` (why the run ended), ``rejected`` (per service),
-``plant_watchdog_events`` and ``plant_slipped_steps``.
+``plant_watchdog_events`` and ``plant_slipped_steps``, ``camera_fps`` (frames vision rendered
+per second of sim time, from the vision and plant statuses) and ``cpu_cores``: CPU seconds per
+wall second of ``plant``, ``vision``, ``controller``, ``harness`` (this process) and their
+``total``, from all services alive to the end of the hand-over (:mod:`handover.cpu`), before
+anything is stopped.
+
+Progress (:class:`~handover.progress.Progress`, on stderr unless ``--quiet``): the services
+started, all alive after X s, one line per controller phase change, the end.
 """
 
 from __future__ import annotations
@@ -38,8 +45,10 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from handover import cpu
 from handover.harness import Harness, build_summary, wait_end
 from handover.metrics import THETA_FALLEN_RAD
+from handover.progress import Progress
 from handover.supervisor import Supervisor
 from shared import keys
 from shared.config import DEFAULTS, RunConfig, add_run_arguments, run_config_from_args
@@ -83,9 +92,11 @@ def service_commands(run_config_path: Path, port_base: int, rig: str, record_pat
     }
 
 
-def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
-    """Start the services, run the hand-over, stop everything; return the summary (see module doc)."""
+def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progress | None = None) -> dict:
+    """Start the services, run the hand-over, stop everything; return the summary (see module doc).
+    ``progress`` None: no progress lines."""
     stop = stop or threading.Event()
+    progress = progress or Progress("handover up", enabled=False)
     port_base = cfg.port_base if cfg.port_base is not None else free_port_block()
     rig = cfg.rig or f"up{os.getpid()}x{time.monotonic_ns() % 10**9}"
     sc = cfg.run.scenario_spec
@@ -101,12 +112,13 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
     procs = Supervisor(work, STOP_ORDER)
     summary: dict = {}
     try:
-        with zenoh.open(make_config(None, port_base=port_base)) as session:
+        with zenoh.open(make_config(None, port_base=port_base, await_peers=False)) as session:
             harness = Harness(session, rig, cfg.run.period_s)
             watcher = AliveWatcher(session, rig)
             try:
                 for name, cmd in service_commands(run_config_path, port_base, rig, record_path, eval_path).items():
                     procs.start(name, cmd)
+                progress.say(f"started {', '.join(SERVICES)} (rig {rig}, ports {port_base}..{port_base + 2})")
                 t_start = time.monotonic()
                 while not watcher.wait_alive(SERVICES, 0.2):
                     procs.check()
@@ -115,9 +127,13 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
                     if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
                         raise RuntimeError(f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
                                            f"missing {sorted(set(SERVICES) - watcher.alive())}")
-                log.info("all services alive after %.2f s (rig %s, ports %d..%d)", time.monotonic() - t_start,
-                         rig, port_base, port_base + 2)
-                fallen, reason = wait_end(harness, procs.check, stop, sc.max_duration_s, cfg.run.lockstep)
+                progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
+                pids = {name: procs.children[name].proc.pid for name in SERVICES} | {"harness": None}
+                cpu_start = cpu.sample(pids)
+                fallen, reason = wait_end(harness, procs.check, stop, sc.max_duration_s, cfg.run.lockstep,
+                                          lambda st, worst: progress.phase(st.t_sim_s, st.phase, float(st.rho[0]), worst))
+                cpu_end = cpu.sample(pids)
+                progress.say(f"run ended ({reason}) after {cpu_end.t_s - cpu_start.t_s:.1f} s; stopping the services")
                 statuses = {}
                 for name in SERVICES:
                     try:
@@ -133,6 +149,8 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
                 summary["rejected"] = {n: s.get("rejected_total") for n, s in statuses.items()}
                 summary["plant_watchdog_events"] = statuses.get("plant", {}).get("watchdog_events")
                 summary["plant_slipped_steps"] = statuses.get("plant", {}).get("slipped_steps")
+                summary["camera_fps"] = camera_fps(statuses)
+                summary["cpu_cores"] = cpu.cpu_cores(cpu_start, cpu_end)
                 if cfg.out_dir is not None and arrays is not None:
                     from handover.tools.record import write_run
 
@@ -148,10 +166,21 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None) -> dict:
     return summary
 
 
+def camera_fps(statuses: dict[str, dict]) -> float | None:
+    """Frames vision rendered per second of sim time (vision's ``frames`` over the plant's
+    ``t_sim_s``); None when either status is missing."""
+    frames = statuses.get("vision", {}).get("frames")
+    t_sim_s = statuses.get("plant", {}).get("t_sim_s")
+    if frames is None or not t_sim_s:
+        return None
+    return round(frames / t_sim_s, 2)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p)
     p.add_argument("--out", type=Path, default=None, help="write run.npz, summary.json and the service logs to DIR")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON only")
+    p.add_argument("--json", action="store_true", help="print the summary as one line of JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--port-base", type=int, default=None, help="loopback port of the plant (default: a free block)")
     p.add_argument("--rig", default=None, help="rig name (default: unique per run)")
 
@@ -166,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     with stop_on_signals() as stop:
         try:
-            summary = run_up(cfg, stop)
+            summary = run_up(cfg, stop, Progress("handover up", enabled=not args.quiet))
         except RuntimeError as exc:
             print(f"handover up: {exc}", file=sys.stderr)
             return 1

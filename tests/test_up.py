@@ -10,9 +10,13 @@ and the paper's internal-force bound (4 N); its timing figures are a benchmark's
 
 from __future__ import annotations
 
+import io
+import json
 import os
+import re
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -21,16 +25,21 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from handover import sim  # noqa: E402
+from handover import cli, sim  # noqa: E402
 from handover import up  # noqa: E402
+from handover.harness import InternalForceWatch  # noqa: E402
+from handover.progress import Progress, phase_line  # noqa: E402
 from handover.sim import SimConfig  # noqa: E402
 from shared.config import RunConfig  # noqa: E402
+from shared.keys import SERVICES  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import free_port_block, unique_rig  # noqa: E402
 
 INTERNAL_FORCE_BOUND_N = 4.0
 LOCKSTEP_TOL = 1e-9
+CPU_CORES_MAX = 2.5
+"""No process of a run can use more than the machine's cores (2 here), with a margin for tick rounding."""
 COMPARED = ("max_abs_theta_rad", "max_internal_force_N", "rms_internal_force_N", "max_force_jump_N",
             "max_torque_jump_Nm", "max_joint_acc_jump_radps2", "two_hand_duration_s", "switch_start_s",
             "t_rho1_below_0.1_s", "duration_s")
@@ -40,11 +49,72 @@ def test_fallen_threshold_is_the_simulations():
     assert up.THETA_FALLEN_RAD == sim.THETA_FALLEN_RAD
 
 
+def assert_run_figures(got: dict) -> None:
+    """cpu_cores of every process and their total, and the camera's frame rate, in a summary."""
+    cores = got["cpu_cores"]
+    assert set(cores) == {*SERVICES, "harness", "total"}, cores
+    for name, value in cores.items():
+        assert 0.0 < value < CPU_CORES_MAX, (name, cores)
+    assert cores["total"] == pytest.approx(sum(v for n, v in cores.items() if n != "total"), abs=2e-3)
+    assert got["camera_fps"] > 0.0
+
+
+def assert_progress(text: str, got: dict) -> None:
+    """Start-up and one line per phase change, the last one ``done``, its worst internal force that
+    of the published states: positive and never above the summary's (taken over every tick)."""
+    assert "all services alive after" in text
+    phases = re.findall(r"t=\s*[\d.]+ s  (\S+)\s+rho1=([\d.]+)  worst \|f_int\|=(\S+)", text)
+    assert [p[0] for p in phases][0] == "stabilise_1" and phases[-1][0] == "done", text
+    assert float(phases[0][1]) == 1.0 and float(phases[-1][1]) == 0.0
+    assert 0.0 < float(phases[-1][2]) <= got["max_internal_force_N"] + 0.005, text  # printed to 0.01 N
+
+
+def test_phase_line_says_time_phase_rho_and_worst_force():
+    assert phase_line(4.113, "switch", 0.5, 1.234) == "t=  4.113 s  switch        rho1=0.500  worst |f_int|=1.23 N"
+    assert phase_line(0.0, "stabilise_1", 1.0, None).endswith("worst |f_int|=-")
+
+
+def test_quiet_progress_writes_nothing():
+    loud, quiet = io.StringIO(), io.StringIO()
+    Progress("x", stream=loud).phase(1.0, "track_2", 1.0, None)
+    Progress("x", enabled=False, stream=quiet).phase(1.0, "track_2", 1.0, None)
+    assert loud.getvalue() == "x: " + phase_line(1.0, "track_2", 1.0, None) + "\n"
+    assert quiet.getvalue() == ""
+
+
+def test_internal_force_watch_waits_for_the_ground_truth_of_a_period():
+    """f_int = f_1 - rho_1 (f_1 + f_2) of the period's own ground truth, both hands pushing only."""
+    gt = {}
+    harness = SimpleNamespace(has_gt=lambda k: k in gt, gt_for=lambda k: gt.get(k))
+    watch = InternalForceWatch(harness)
+    both = np.array([[3.0, 0.0, 9.0], [-1.0, 0.0, 9.0]])  # f_int_x = 3 - 0.5 * 2 = 2
+    one = np.array([[5.0, 0.0, 9.0], [0.0, 0.0, 0.0]])  # one hand: not counted
+    watch.add(SimpleNamespace(k=0, rho=np.array([1.0, 0.0])))
+    watch.add(SimpleNamespace(k=1, rho=np.array([0.5, 0.5])))
+    gt[0] = SimpleNamespace(f_W_hand=one)
+    assert watch.worst_N() is None  # period 1 has no ground truth yet: kept, not paired with period 0's
+    gt[1] = SimpleNamespace(f_W_hand=both)
+    assert watch.worst_N() == pytest.approx(2.0, abs=1e-12)
+
+
+def test_simulate_prints_progress_and_loop_speed_unless_quiet(capsys):
+    args = ["simulate", "--json", "--set", "max_duration_s=0.3"]
+    assert cli.main(args) == 1  # 0.3 s of sim time: not completed
+    out, err = capsys.readouterr()
+    summary = json.loads(out)
+    assert summary["wall_s"] > 0.0 and summary["realtime_factor"] > 0.0
+    assert summary["realtime_factor"] == pytest.approx(summary["duration_s"] / summary["wall_s"], rel=1e-2)
+    assert "handover simulate: " + phase_line(0.0, "stabilise_1", 1.0, None) in err
+    assert cli.main(args + ["--quiet"]) == 1
+    assert capsys.readouterr().err == ""
+
+
 @pytest.mark.parametrize("name", ["stopped", "moving"])
 def test_lockstep_reproduces_simulate(name, tmp_path):
     expected = sim.run(SimConfig(RunConfig(scenario=name))).summary
+    progress = io.StringIO()
     got = up.run_up(up.UpConfig(RunConfig(scenario=name, lockstep=True), port_base=free_port_block(3), rig=unique_rig(),
-                                out_dir=tmp_path / "run"))
+                                out_dir=tmp_path / "run"), progress=Progress("handover up", stream=progress))
     assert got["end"] == "done", got
     assert got["completed"] is True and expected["completed"] is True
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
@@ -63,6 +133,8 @@ def test_lockstep_reproduces_simulate(name, tmp_path):
     assert got["compute_us"]["p50"] > 0.0
     assert (tmp_path / "run" / "summary.json").is_file()
     assert (tmp_path / "run" / "run.npz").is_file()
+    assert_run_figures(got)
+    assert_progress(progress.getvalue(), got)
 
 
 REALTIME_THETA_BOUND_RAD = 0.1
@@ -70,17 +142,19 @@ REALTIME_THETA_BOUND_RAD = 0.1
 
 @pytest.fixture(scope="module", params=["stopped", "moving"])
 def realtime_run(request, tmp_path_factory):
+    progress = io.StringIO()
     got = up.run_up(up.UpConfig(RunConfig(scenario=request.param), port_base=free_port_block(3),
-                                rig=unique_rig(), out_dir=tmp_path_factory.mktemp(f"rt-{request.param}")))
+                                rig=unique_rig(), out_dir=tmp_path_factory.mktemp(f"rt-{request.param}")),
+                    progress=Progress("handover up", stream=progress))
     print({k: got.get(k) for k in ("end", "completed", "max_internal_force_N", "max_abs_theta_rad",
                                    "deadline_misses", "lateness_us", "compute_us", "tip_age_ms",
                                    "joint_to_torque_rtt_us", "safe_state_events", "plant_watchdog_events",
-                                   "missing_ground_truth")})
-    return got
+                                   "missing_ground_truth", "cpu_cores", "camera_fps")})
+    return got, progress.getvalue()
 
 
 def test_realtime_handover_completes(realtime_run):
-    got = realtime_run
+    got, _ = realtime_run
     assert got["controller_ticks"] > 0
     assert got["lateness_us"]["max"] >= got["lateness_us"]["p50"] >= 0.0
     assert got["completed"] is True, got
@@ -90,5 +164,12 @@ def test_realtime_handover_completes(realtime_run):
     assert isinstance(got["plant_slipped_steps"], int) and got["plant_slipped_steps"] >= 0
 
 
+def test_realtime_run_figures_and_progress(realtime_run):
+    got, progress = realtime_run
+    assert_run_figures(got)
+    assert_progress(progress, got)
+
+
 def test_realtime_internal_force_within_the_papers_bound(realtime_run):
-    assert realtime_run["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
+    got, _ = realtime_run
+    assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N

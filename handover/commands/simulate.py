@@ -1,4 +1,9 @@
-"""``handover simulate``: the whole hand-over in one process, deterministic for a seed."""
+"""``handover simulate``: the whole hand-over in one process, deterministic for a seed.
+
+Prints the summary of :func:`handover.sim.run` plus ``wall_s`` (wall time of the control loop,
+model building excluded) and ``realtime_factor`` (sim seconds per wall second of that loop);
+progress lines (one per phase change, :mod:`handover.progress`) go to stderr unless ``--quiet``.
+"""
 
 from __future__ import annotations
 
@@ -15,10 +20,12 @@ from shared.errors import ConfigError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p, "simulate")
     p.add_argument("--out", type=Path, default=None, help="write run.npz, run.mcap and summary.json to DIR")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON only")
+    p.add_argument("--json", action="store_true", help="print the summary as one line of JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
 
 def run(args: argparse.Namespace) -> int:
+    from handover.progress import Progress
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
     from handover.tools.record import write_run
@@ -26,15 +33,14 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} exists and is not a directory")
     config = SimConfig(run=run_config_from_args(args))
-    if not args.json:
-        logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
-
-    def progress(t: float, phase: str) -> None:
-        if not args.json:
-            print(f"  t = {t:5.1f} s  {phase}", file=sys.stderr)
-
-    result = run_sim(config, progress)
+    logging.basicConfig(level=logging.WARNING if args.json or args.quiet else logging.INFO, format="%(message)s",
+                        stream=sys.stderr)
+    progress = Progress("handover simulate", enabled=not args.quiet)
+    result = run_sim(config, progress.phase if progress.enabled else None)
+    wall_s = result.loop_wall_s
+    summary = {**result.summary, "wall_s": round(wall_s, 3),
+               "realtime_factor": round(result.summary["duration_s"] / wall_s, 3) if wall_s > 0 else None}
     if args.out is not None:
-        write_run(args.out, result.arrays, result.summary)
-    print(json.dumps(result.summary) if args.json else json.dumps(result.summary, indent=2))
-    return 0 if result.summary["completed"] else 1
+        write_run(args.out, result.arrays, summary)
+    print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))
+    return 0 if summary["completed"] else 1
