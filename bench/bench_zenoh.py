@@ -10,11 +10,21 @@ Parts (``--parts``, default all, in this order):
   the normal and the low-latency transport.
 * ``messages``: encode + decode of every message type, hot (tight loop) and paced
   (one round trip every 3 ms, as in the services: "cold" caches).
-* ``rig``: the controller service itself in ``handover up`` (real time), hand-over after
-  hand-over until ``--duration-s`` of ticks: lateness, compute, deadline misses, and the
-  joint-state -> torque round trip through the controller as the plant measures it.
-  With ``loop`` and ``pingpong`` in the same run, the issue's targets are printed as
-  ratios: lateness p99 vs the bare loop, round trip p50 vs raw Zenoh ping-pong.
+* ``rig``: the rig in ``handover up`` (real time), hand-over after hand-over until
+  ``--duration-s`` of ticks: lateness, compute, deadline misses, the joint-state -> torque
+  round trip through the controller as the plant measures it, tip-estimate age, CPU cores
+  per process (``cpu_cores``) and the camera's rate.
+* ``observed``: one such hand-over with ``handover record`` of every key (camera frames
+  included) and ``handover hz '**'`` running alongside.
+* ``speed``: ``handover simulate`` and ``handover up --lockstep`` wall time against the
+  hand-over's sim time (start-up excluded).
+
+The targets of issues 4 and 12 are printed at the end, each against the baseline measured in
+the same run (bare loop, raw ping-pong, simulate's tip updates): the rig's three services within
+one core, the camera at >= 57 fps with >= 95 % of simulate's tip updates, tip age p99 within the
+modelled latency + a camera period + 10 ms, compute p50 <= 0.8x and round trip p50 <= 2.0x the raw
+ping-pong, deadline misses within the bare loop's + 1 per 10,000, no safe-state episode while
+observed, lockstep >= 3x and simulate >= 4x real time.
 
 Each part is a function ``(args) -> dict`` registered in ``PARTS``; a new part (e.g.
 the controller-vs-bare comparison) is one more function and one more row. Results
@@ -44,6 +54,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MUJOCO_GL", "egl")  # the speed part renders the camera in process (as handover.cli)
 
 from shared import keys  # noqa: E402
 from shared import messages as m  # noqa: E402
@@ -222,96 +233,208 @@ def print_pingpong(res: dict[str, Any]) -> None:
 # -------------------------------------------------------------------------------- rig
 
 
-def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
-    """The real controller service in the real rig (``handover up``, real time, stopped scenario),
-    hand-over after hand-over until ``--duration-s`` of control ticks are in: lateness, compute,
-    deadline misses, and the joint-state -> torque round trip measured by the plant."""
-    import tempfile
+def _rig_run(cfg, out: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """One ``handover up`` run and the per-tick arrays the benchmark reads from its records."""
+    from handover.up import run_up
 
-    from handover.up import UpConfig, run_up
+    summary = run_up(cfg)
+    with np.load(out / "controller_record.npz") as f:
+        run = f["timing_tick"] > 0  # period 0 is released while the plant waits for it (start-up)
+        arrays = {"tick": f["timing_tick"][run], "lateness_us": f["timing_lateness_us"][run],
+                  "compute_us": f["timing_compute_us"][run], "tip_age_ms": f["timing_tip_age_ms"][run]}
+    with np.load(out / "plant_eval.npz") as f:
+        rtt_k = f["rtt_us"]
+    arrays["rtt_us"] = rtt_k[np.isfinite(rtt_k)]
+    # the round trip without the controller's own compute of that period: transport + wake-ups
+    inside = arrays["tick"] < rtt_k.size
+    o = rtt_k[arrays["tick"][inside]] - arrays["compute_us"][inside]
+    arrays["rtt_minus_compute_us"] = o[np.isfinite(o)]
+    return summary, arrays
 
-    need = int(args.duration_s / DEFAULTS.period_s)
-    lateness, compute, rtt, overhead = [], [], [], []
-    runs, misses, completed, slipped = 0, 0, 0, 0
-    with tempfile.TemporaryDirectory(prefix="bench-rig-") as tmp:
-        while sum(a.size for a in lateness) < need:
-            out = Path(tmp) / f"run{runs}"
-            summary = run_up(UpConfig(replace(DEFAULTS, seed=runs), out_dir=out))
-            runs += 1
-            completed += bool(summary.get("completed"))
-            misses += int(summary.get("deadline_misses", 0))
-            slipped += int(summary.get("plant_slipped_steps") or 0)
-            with np.load(out / "controller_record.npz") as f:
-                run = f["timing_tick"] > 0  # period 0 is released while the plant waits for it (start-up)
-                ticks_k = f["timing_tick"][run]
-                lateness.append(f["timing_lateness_us"][run])
-                compute.append(f["timing_compute_us"][run])
-            with np.load(out / "plant_eval.npz") as f:
-                rtt_k = f["rtt_us"]
-            rtt.append(rtt_k[np.isfinite(rtt_k)])
-            # the round trip without the controller's own compute of that period: transport + wake-ups
-            inside = ticks_k < rtt_k.size
-            o = rtt_k[ticks_k[inside]] - compute[-1][inside]
-            overhead.append(o[np.isfinite(o)])
-            print(f"  rig run {runs}: completed={summary.get('completed')} ticks={lateness[-1].size} "
-                  f"misses={summary.get('deadline_misses')}", file=sys.stderr)
-    lat = np.concatenate(lateness)
-    ticks = int(lat.size)
+
+def _rig_figures(runs: list[tuple[dict, dict[str, np.ndarray]]]) -> dict[str, Any]:
+    """Pooled timing percentiles and per-run headroom figures of several ``handover up`` runs."""
+    cat = {name: np.concatenate([a[name] for _, a in runs]) for name in runs[0][1]}
+    ticks = int(cat["lateness_us"].size)
+    misses = sum(int(s.get("deadline_misses", 0)) for s, _ in runs)
+    slipped = sum(int(s.get("plant_slipped_steps") or 0) for s, _ in runs)
+    cores = [s.get("cpu_cores") or {} for s, _ in runs]
+    services = [sum(c.get(n) or 0.0 for n in keys.SERVICES) for c in cores]
+    tip_age = cat["tip_age_ms"][cat["tip_age_ms"] >= 0.0]
     return {
-        "runs": runs,
-        "completed": completed,
+        "runs": len(runs),
+        "completed": sum(bool(s.get("completed")) for s, _ in runs),
         "ticks": ticks,
         "deadline_misses": misses,
         "misses_per_10k_ticks": 1e4 * misses / max(ticks, 1),
+        "safe_state_events": sum(int(s.get("safe_state_events") or 0) for s, _ in runs),
         "plant_slipped_steps": slipped,
         "plant_slipped_fraction": slipped / max(slipped + ticks * DEFAULTS.steps_per_period, 1),
-        "lateness_us": rt.percentiles(lat).as_dict(),
-        "compute_us": rt.percentiles(np.concatenate(compute)).as_dict(),
-        "rtt_us": rt.percentiles(np.concatenate(rtt)).as_dict(),
-        "rtt_minus_compute_us": rt.percentiles(np.concatenate(overhead)).as_dict(),
+        "lateness_us": rt.percentiles(cat["lateness_us"]).as_dict(),
+        "compute_us": rt.percentiles(cat["compute_us"]).as_dict(),
+        "rtt_us": rt.percentiles(cat["rtt_us"]).as_dict(),
+        "rtt_minus_compute_us": rt.percentiles(cat["rtt_minus_compute_us"]).as_dict(),
+        "tip_age_ms": rt.percentiles(tip_age).as_dict(),
+        "services_cores": services,
+        "cpu_cores": cores,
+        "camera_fps": [s.get("camera_fps") for s, _ in runs],
+        "tip_updates": [s.get("tip_updates") for s, _ in runs],
     }
 
 
-def print_rig(res: dict[str, Any]) -> None:
-    print(f"\n## rig: controller service in handover up (real time), {res['runs']} hand-overs "
-          f"({res['completed']} completed), {res['ticks']} ticks")
-    print(f"{'figure':22} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  (us)")
-    for name in ("lateness_us", "compute_us", "rtt_us", "rtt_minus_compute_us"):
+def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
+    """The real rig (``handover up``, real time, stopped scenario), hand-over after hand-over until
+    ``--duration-s`` of control ticks are in: lateness, compute, deadline misses, the joint-state ->
+    torque round trip measured by the plant, tip-estimate age, CPU cores per process, camera rate."""
+    import tempfile
+
+    from handover.up import UpConfig
+
+    need = int(args.duration_s / DEFAULTS.period_s)
+    runs: list[tuple[dict, dict[str, np.ndarray]]] = []
+    with tempfile.TemporaryDirectory(prefix="bench-rig-") as tmp:
+        while sum(a["lateness_us"].size for _, a in runs) < need:
+            out = Path(tmp) / f"run{len(runs)}"
+            runs.append(_rig_run(UpConfig(replace(DEFAULTS, seed=len(runs)), out_dir=out), out))
+            s = runs[-1][0]
+            print(f"  rig run {len(runs)}: completed={s.get('completed')} ticks={runs[-1][1]['lateness_us'].size} "
+                  f"misses={s.get('deadline_misses')} cores={s.get('cpu_cores')} fps={s.get('camera_fps')}",
+                  file=sys.stderr)
+    return _rig_figures(runs)
+
+
+OBSERVERS = (("record", ["record", "{out}/observed.mcap"]), ("hz", ["hz", "**", "--window", "5"]))
+"""What runs beside the observed rig: ``handover record`` of every key (camera frames included) and a
+second subscriber on ``handover/<rig>/**`` (``handover hz``), both tools on the rig's ports."""
+
+
+def bench_observed(args: argparse.Namespace) -> dict[str, Any]:
+    """One real-time hand-over with a recorder of every key and a second subscriber running alongside."""
+    import tempfile
+
+    from handover.supervisor import Supervisor
+    from handover.up import UpConfig
+    from shared.session import free_port_block
+
+    with tempfile.TemporaryDirectory(prefix="bench-observed-") as tmp:
+        out, base, rig = Path(tmp) / "run", free_port_block(), f"observed{os.getpid()}"
+        out.mkdir()
+        with Supervisor(Path(tmp)) as tools:
+            for name, argv in OBSERVERS:
+                cmd = [sys.executable, "-m", "handover.cli", *[a.format(out=tmp) for a in argv],
+                       "--port-base", str(base), "--rig", rig]
+                tools.start(name, cmd)
+            run = _rig_run(UpConfig(DEFAULTS, port_base=base, rig=rig, out_dir=out), out)
+            tools.check()  # both observers were still running at the end of the hand-over
+        recorded = Path(tmp, "observed.mcap").stat().st_size if Path(tmp, "observed.mcap").exists() else 0
+    res = _rig_figures([run])
+    res["recorded_bytes"] = recorded
+    return res
+
+
+def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
+    """Hand-over wall time against sim time: ``handover simulate`` (the loop alone) and ``handover up
+    --lockstep`` (all services alive to the end); start-up excluded in both."""
+    import tempfile
+
+    from handover.sim import SimConfig
+    from handover.sim import run as run_sim
+    from handover.up import UpConfig, run_up
+
+    sim = run_sim(SimConfig(DEFAULTS))
+    with tempfile.TemporaryDirectory(prefix="bench-speed-") as tmp:
+        lock = run_up(UpConfig(replace(DEFAULTS, lockstep=True), out_dir=Path(tmp)))
+    return {
+        "sim_s": sim.summary["duration_s"],
+        "simulate_wall_s": sim.loop_wall_s,
+        "simulate_speed": sim.summary["duration_s"] / sim.loop_wall_s,
+        "simulate_tip_updates": sim.summary["tip_updates"],
+        "lockstep_completed": bool(lock.get("completed")),
+        "lockstep_wall_s": lock.get("handover_wall_s"),
+        "lockstep_speed": lock["duration_s"] / lock["handover_wall_s"] if lock.get("handover_wall_s") else None,
+        "lockstep_equals_simulate": abs(lock.get("max_internal_force_N", np.nan)
+                                        - sim.summary["max_internal_force_N"]) < 1e-9,
+    }
+
+
+def print_rig(res: dict[str, Any], title: str = "rig: handover up (real time)") -> None:
+    print(f"\n## {title}, {res['runs']} hand-overs ({res['completed']} completed), {res['ticks']} ticks")
+    print(f"{'figure':22} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}")
+    for name in ("lateness_us", "compute_us", "rtt_us", "rtt_minus_compute_us", "tip_age_ms"):
         r = res[name]
         print(f"{name:22} {r['p50']:8.1f} {r['p99']:8.1f} {r['p99.9']:8.1f} {r['max']:8.1f}")
-    print(f"deadline misses: {res['deadline_misses']} ({res['misses_per_10k_ticks']:.2f} per 10,000 ticks)")
+    print(f"deadline misses: {res['deadline_misses']} ({res['misses_per_10k_ticks']:.2f} per 10,000 ticks); "
+          f"safe-state episodes: {res['safe_state_events']}")
     print(f"plant steps slipped behind the wall clock: {res['plant_slipped_steps']} "
           f"({100 * res['plant_slipped_fraction']:.1f} % of its 1 ms steps)")
+    for i, (cores, fps, tips) in enumerate(zip(res["cpu_cores"], res["camera_fps"], res["tip_updates"])):
+        print(f"run {i + 1}: cores {cores}, camera {fps} fps, {tips} tip updates")
+
+
+def print_observed(res: dict[str, Any]) -> None:
+    print_rig(res, "observed: handover up with `handover record` of every key and `handover hz '**'` alongside")
+    print(f"recorded {res['recorded_bytes'] / 1e6:.1f} MB")
+
+
+def print_speed(res: dict[str, Any]) -> None:
+    print(f"\n## speed: {res['sim_s']:.2f} s of hand-over (start-up excluded)")
+    print(f"simulate: {res['simulate_wall_s']:.2f} s wall, {res['simulate_speed']:.2f}x real time")
+    wall = "-" if res["lockstep_wall_s"] is None else f"{res['lockstep_wall_s']:.2f}"
+    speed = "-" if res["lockstep_speed"] is None else f"{res['lockstep_speed']:.2f}"
+    print(f"up --lockstep: {wall} s wall, {speed}x real time, completed {res['lockstep_completed']}, "
+          f"equals simulate {res['lockstep_equals_simulate']}")
+
+
+TIP_AGE_TARGET_MS = 20.0 + 1e3 / DEFAULTS.camera_rate_hz + 10.0
+"""Tip-estimate age p99 target: the modelled latency (20 ms) + one camera period + 10 ms (issue 12)."""
 
 
 def compare(results: dict[str, Any]) -> dict[str, Any]:
-    """The issue's targets as ratios against the baselines measured in the same run."""
+    """The targets of issues 4 and 12, each as (figure, target, rule), against the baselines measured in
+    the same run (a target whose inputs were not measured in this run is left out)."""
     rig, loop, ping = results.get("rig"), results.get("loop"), results.get("pingpong")
-    if rig is None or loop is None or ping is None:
-        return {}
-    bare = loop["variants"]["spin_0us"]["lateness_us"]
-    raw = ping["variants"]["lowlatency"]["rtt_us"]  # plant and controller talk over the low-latency transport
-    return {
-        "lateness_p99_ratio": rig["lateness_us"]["p99"] / bare["p99"],
-        "lateness_p99_target": 1.25,
-        "misses_per_10k_ticks": rig["misses_per_10k_ticks"],
-        "misses_target": 1.0,
-        "rtt_p50_ratio": rig["rtt_us"]["p50"] / raw["p50"],
-        "rtt_p50_target": 1.3,
-        "rtt_minus_compute_p50_ratio": rig["rtt_minus_compute_us"]["p50"] / raw["p50"],
-    }
+    obs, speed = results.get("observed"), results.get("speed")
+    rows: dict[str, tuple[float, float, str]] = {}
+    bare_misses = None
+    if loop is not None:
+        v = loop["variants"]["spin_0us"]
+        bare_misses = 1e4 * v["overruns"] / max(v["ticks"], 1)
+    if rig is not None:
+        if loop is not None:
+            bare = loop["variants"]["spin_0us"]["lateness_us"]
+            rows["lateness_p99_ratio_vs_bare_loop"] = (rig["lateness_us"]["p99"] / bare["p99"], 1.25, "<=")
+            rows["misses_per_10k_minus_bare_loop"] = (rig["misses_per_10k_ticks"] - bare_misses, 1.0, "<=")
+        if ping is not None:
+            raw = ping["variants"]["lowlatency"]["rtt_us"]["p50"]  # plant and controller: the low-latency link
+            rows["compute_p50_ratio_vs_raw_pingpong"] = (rig["compute_us"]["p50"] / raw, 0.8, "<=")
+            rows["rtt_p50_ratio_vs_raw_pingpong"] = (rig["rtt_us"]["p50"] / raw, 2.0, "<=")
+            rows["rtt_minus_compute_p50_ratio"] = (rig["rtt_minus_compute_us"]["p50"] / raw, float("nan"), "")
+        rows["services_cores_max"] = (max(rig["services_cores"]), 1.0, "<=")
+        rows["camera_fps_min"] = (min(f or 0.0 for f in rig["camera_fps"]), 57.0, ">=")
+        rows["tip_age_p99_ms"] = (rig["tip_age_ms"]["p99"], TIP_AGE_TARGET_MS, "<=")
+        if speed is not None:
+            rows["tip_updates_share_of_simulate_min"] = (
+                min(t or 0 for t in rig["tip_updates"]) / speed["simulate_tip_updates"], 0.95, ">=")
+    if obs is not None:
+        rows["observed_safe_state_events"] = (float(obs["safe_state_events"]), 0.0, "<=")
+        if bare_misses is not None:
+            rows["observed_misses_per_10k_minus_bare_loop"] = (obs["misses_per_10k_ticks"] - bare_misses, 1.0, "<=")
+    if speed is not None:
+        rows["lockstep_speed_x_realtime"] = (speed["lockstep_speed"] or 0.0, 3.0, ">=")
+        rows["simulate_speed_x_realtime"] = (speed["simulate_speed"], 4.0, ">=")
+    return {name: {"value": v, "target": t, "rule": r,
+                   "met": None if not r else bool(v <= t if r == "<=" else v >= t)}
+            for name, (v, t, r) in rows.items()}
 
 
 def print_compare(res: dict[str, Any]) -> None:
     if not res:
         return
     print("\n## targets (ratios against the baselines of this run)")
-    for name, target in (("lateness_p99_ratio", "lateness_p99_target"), ("misses_per_10k_ticks", "misses_target"),
-                         ("rtt_p50_ratio", "rtt_p50_target")):
-        verdict = "met" if res[name] <= res[target] else "NOT met"
-        print(f"{name:28} {res[name]:8.2f}   target <= {res[target]:.2f}: {verdict}")
-    print(f"{'rtt_minus_compute_p50_ratio':28} {res['rtt_minus_compute_p50_ratio']:8.2f}   "
-          "(the round trip without the controller's compute, against the same raw ping-pong)")
+    for name, row in res.items():
+        verdict = "" if row["met"] is None else ("met" if row["met"] else "NOT met")
+        target = "" if not row["rule"] else f"target {row['rule']} {row['target']:.2f}"
+        print(f"{name:42} {row['value']:9.2f}   {target:16} {verdict}")
 
 
 # -------------------------------------------------------------------------------- messages
@@ -435,6 +558,8 @@ PARTS: dict[str, tuple[Callable[[argparse.Namespace], dict[str, Any]], Callable[
     "pingpong": (bench_pingpong, print_pingpong),
     "messages": (bench_messages, print_messages),
     "rig": (bench_rig, print_rig),
+    "observed": (bench_observed, print_observed),
+    "speed": (bench_speed, print_speed),
 }
 """Part name -> (run(args) -> figures, print(figures)). Add a part by adding a row."""
 

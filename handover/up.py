@@ -165,6 +165,8 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                 summary["plant_slipped_steps"] = statuses.get("plant", {}).get("slipped_steps")
                 summary["camera_fps"] = camera_fps(statuses)
                 summary["cpu_cores"] = cpu.cpu_cores(cpu_start, cpu_end) if cpu_start is not None else None
+                # wall time of the hand-over itself (all services alive to its end): lockstep's speed
+                summary["handover_wall_s"] = round(cpu_end.t_s - cpu_start.t_s, 3) if cpu_start is not None else None
                 if cfg.out_dir is not None and arrays is not None:
                     from handover.tools.record import write_run
 
