@@ -7,7 +7,8 @@ overhead camera, a mocap occluder), so these tests do not depend on the rig mode
 
 What is measured: the tracker's world ``x, y`` at the assumed tip height against the
 ``tip`` site's ground truth, in mm, at 320x240 with the default camera
-imperfections (Gaussian noise sigma 2.5 grey levels, blur sigma 0.6 px, 4x MSAA).
+imperfections (Gaussian noise sigma 2.5 grey levels, blur sigma 0.6 px, no MSAA, mesh detail
+12/8).
 Run ``pytest -q -s -k timing tests/test_tracker.py`` to print render/track times.
 """
 
@@ -199,26 +200,52 @@ def test_camera_rejects_unknown_camera(scene: Scene) -> None:
         Camera(scene.model, CameraConfig(camera_name="nope"))
 
 
-def test_camera_leaves_model_multisampling_alone(scene: Scene) -> None:
-    before = int(scene.model.vis.quality.offsamples)
-    with Camera(scene.model, CameraConfig(msaa_samples=0)):
+def test_camera_leaves_model_quality_alone(scene: Scene) -> None:
+    """Multisampling and mesh detail are the camera's; the model (which the plant may share) keeps its own."""
+    quality = scene.model.vis.quality
+    before = (int(quality.offsamples), int(quality.numslices), int(quality.numstacks))
+    with Camera(scene.model, CameraConfig(msaa_samples=0, mesh_slices=5, mesh_stacks=3)):
         pass
-    assert int(scene.model.vis.quality.offsamples) == before
+    assert (int(quality.offsamples), int(quality.numslices), int(quality.numstacks)) == before
+
+
+def test_mesh_detail_reaches_the_renderer(scene: Scene) -> None:
+    """A 3-slice marker renders as a visibly different silhouette from the default detail's."""
+    scene.set(0.1, 0.1)
+    frames = []
+    for slices, stacks in [(12, 8), (3, 2)]:
+        with Camera(scene.model, CameraConfig(noise_sigma_grey=0.0, blur_sigma_px=0.0,
+                                              mesh_slices=slices, mesh_stacks=stacks)) as camera:
+            frames.append(camera.render_clean(scene.data).astype(np.int16))
+    assert np.count_nonzero(np.abs(frames[0] - frames[1]).max(axis=2) > 30) > 20
+
+
+def test_camera_config_rejects_degenerate_mesh_and_threads() -> None:
+    with pytest.raises(ConfigError, match="mesh detail"):
+        CameraConfig(mesh_slices=2)
+    with pytest.raises(ConfigError, match="renderer_threads"):
+        CameraConfig(renderer_threads=-1)
 
 
 # --- tracker ------------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
-    ("msaa_samples", "max_mm", "rms_mm"),
+    ("msaa_samples", "mesh_detail", "max_mm", "rms_mm"),
     [
-        (4, 1.0, 0.6),  # multisampled: measured 0.40 mm max, 0.30 mm rms (seed 0)
-        (0, 1.5, 0.9),  # the default (no multisampling, half the render time): measured 1.09 / 0.77 mm
+        # multisampled, with MuJoCo's default tessellation: measured 0.40 mm max, 0.30 mm rms (seed 0).
+        # At 12/8 the polygonal silhouette becomes the floor once aliasing is gone: 1.10 / 0.67 mm.
+        (4, (28, 16), 1.0, 0.6),
+        # the default (no multisampling, mesh 12/8): measured 1.21 / 0.71 mm (1.09 / 0.77 at 28/16)
+        (0, (12, 8), 1.5, 0.9),
     ],
 )
-def test_tracker_error_over_workspace_grid(scene: Scene, msaa_samples: int, max_mm: float, rms_mm: float) -> None:
+def test_tracker_error_over_workspace_grid(
+    scene: Scene, msaa_samples: int, mesh_detail: tuple[int, int], max_mm: float, rms_mm: float
+) -> None:
     """9 points within +-0.25 m, noise and blur on (1 px ~ 4.4 mm here)."""
-    with Camera(scene.model, CameraConfig(msaa_samples=msaa_samples)) as camera:
+    slices, stacks = mesh_detail
+    with Camera(scene.model, CameraConfig(msaa_samples=msaa_samples, mesh_slices=slices, mesh_stacks=stacks)) as camera:
         tracker = make_tracker(camera, scene)
         rng = camera.make_rng()
         errors_mm = []
@@ -282,7 +309,7 @@ def test_noise_gives_small_nonzero_jitter(scene: Scene, noisy_camera: Camera, cl
 
     clean_tracker = make_tracker(clean_camera, scene)
     clean_mm = np.array([clean_tracker.step(clean_camera.capture(scene.data, rng)).p_W_tip_xy for _ in range(3)])
-    assert np.all(clean_mm.std(axis=0) == 0.0)
+    assert np.all(clean_mm == clean_mm[0])  # identical, not merely a std that rounds to 0
 
 
 @pytest.mark.parametrize(
@@ -366,7 +393,7 @@ def test_timing_report(scene: Scene, noisy_camera: Camera) -> None:
         measurement = tracker.step(frame)
     t3 = time.perf_counter()
     render_ms, capture_ms, track_ms = ((t1 - t0) / n * 1e3, (t2 - t1) / n * 1e3, (t3 - t2) / n * 1e3)
-    print(f"\n320x240, 4x MSAA: render {render_ms:.2f} ms, capture (render+blur+noise) {capture_ms:.2f} ms, "
+    print(f"\n320x240, default camera: render {render_ms:.2f} ms, capture (render+blur+noise) {capture_ms:.2f} ms, "
           f"track {track_ms:.2f} ms per frame")
     assert measurement.found
     assert all(math.isfinite(v) and v > 0.0 for v in (render_ms, capture_ms, track_ms))
@@ -411,21 +438,49 @@ def test_real_rig_camera_and_single_blob(rig) -> None:
     assert n_labels == 2  # background + the tip marker: arms, base, handles and floor stay out
 
 
-def test_real_rig_tracker_error_against_ground_truth(rig) -> None:
-    """Base moved over +-0.2 m (kinematics only, arms where they are): error below 1.5 mm."""
-    _, model, data, qpos0, camera = rig
+RIG_GRID_M = [(float(dx), float(dy)) for dx in np.linspace(-0.2, 0.2, 5) for dy in np.linspace(-0.2, 0.2, 5)]
+"""25 base offsets (m) over the hand-over workspace, +-0.2 m around the initial base position."""
+
+
+def rig_tip_errors_mm(rig, camera: Camera) -> np.ndarray:
+    """Tracker error (mm) with ``camera`` at each of RIG_GRID_M (kinematics only, arms where they are)."""
+    _, model, data, qpos0, _ = rig
     tracker, _ = _rig_tracker(rig)
     rng = camera.make_rng()
     base_adr = model.jnt_qposadr[model.joint("base").id]
     tip_id = model.site("tip").id
-    for dx_m, dy_m in [(0.0, 0.0), (0.15, 0.0), (-0.15, 0.1), (0.0, -0.2), (0.2, 0.2), (-0.2, -0.2)]:
+    errors_mm = []
+    for dx_m, dy_m in RIG_GRID_M:
         data.qpos[:] = qpos0
         data.qpos[base_adr : base_adr + 2] += [dx_m, dy_m]
         mujoco.mj_forward(model, data)
         measurement = tracker.step(camera.capture(data, rng))
         assert measurement.found, (dx_m, dy_m)
-        error_mm = np.linalg.norm(measurement.p_W_tip_xy - data.site_xpos[tip_id][:2]) * 1e3
-        assert error_mm < 1.5, (dx_m, dy_m, error_mm)
+        errors_mm.append(np.linalg.norm(measurement.p_W_tip_xy - data.site_xpos[tip_id][:2]) * 1e3)
+    return np.array(errors_mm)
+
+
+RIG_RMS_MM = 0.95
+"""Bound on the rig's tip error rms over RIG_GRID_M (seed 0). Measured: 0.82 mm at the default
+mesh detail 12/8 (0.76 at 28/16, 0.61 at 8/4, 0.88 at worst over seeds 0-2); 1.07 mm at 4/2,
+which has to fail it (:func:`test_real_rig_accuracy_bound_rejects_coarse_mesh`)."""
+RIG_MAX_MM = 2.0
+"""Bound on the rig's largest tip error over RIG_GRID_M. Measured (seeds 0-2): 1.25-1.56 mm at
+12/8, 1.66-1.76 mm at 28/16 (the pixel grid and the noise, not the mesh), 1.79-2.36 mm at 4/2."""
+
+
+def test_real_rig_tracker_error_against_ground_truth(rig) -> None:
+    """At the camera's default mesh detail: below RIG_RMS_MM rms and RIG_MAX_MM max over RIG_GRID_M."""
+    errors_mm = rig_tip_errors_mm(rig, rig[4])
+    assert math.sqrt(np.mean(errors_mm**2)) < RIG_RMS_MM, errors_mm
+    assert errors_mm.max() < RIG_MAX_MM, errors_mm
+
+
+def test_real_rig_accuracy_bound_rejects_coarse_mesh(rig) -> None:
+    """The bounds above are tight enough to catch a mesh detail that breaks accuracy: 4/2 exceeds them."""
+    with Camera(rig[1], CameraConfig(mesh_slices=4, mesh_stacks=2)) as coarse:
+        errors_mm = rig_tip_errors_mm(rig, coarse)
+    assert math.sqrt(np.mean(errors_mm**2)) > RIG_RMS_MM, errors_mm
 
 
 @pytest.mark.parametrize(("joint", "angle_deg"), [("pend_x", 15.0), ("pend_x", -20.0), ("pend_y", 20.0)])

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import dataclass
 
 import cv2
@@ -54,6 +55,26 @@ class CameraConfig:
     the same (0.71 mm rms without, 0.75 mm with, 60 random base positions) and in the
     tracker test's closer scene it grows from 0.30 to 0.77 mm rms. ``seed`` seeds the generator from
     :meth:`Camera.make_rng`.
+
+    ``mesh_slices`` and ``mesh_stacks`` are the tessellation of the built-in geom
+    meshes (spheres, capsules, cylinders) in the camera's OpenGL context, MuJoCo's
+    ``vis.quality.numslices``/``numstacks`` (model default 28/16). They are visual
+    only and applied to the camera's renderer alone; the model is left as it was.
+    Tessellation is where the software renderer's time goes: 12/8 measured (rig model,
+    60 Hz paced, 3 runs of 300 frames, medians, ``bench/bench_camera.py``) render
+    3.2 ms instead of 5.3-6.7 ms and process CPU 5.8 ms instead of 7.9 ms per frame,
+    tip error unchanged (rig: 0.65 vs 0.64 mm rms on a 300-frame path, 0.82 vs
+    0.76 mm on the 25-point grid of the tests; closer test scene: 0.71 vs 0.77 mm).
+    8/4 saves another 0.3 ms CPU but biases the closer test scene's centroid (1.02 mm
+    rms, 1.50 mm max: an 8-gon silhouette), and 4/2 breaks the rig's accuracy
+    (1.07 mm rms on the grid). With multisampling on, aliasing no longer hides the
+    polygonal silhouette (test scene, 4x: 0.30 mm rms at 28/16, 0.67 mm at 12/8), so
+    raise the detail together with ``msaa_samples``.
+    ``renderer_threads`` is Mesa llvmpipe's rasteriser thread count, exported as
+    ``LP_NUM_THREADS`` before the GL context is made unless the caller exported it
+    (None: leave the environment alone). 0 rasterises in the calling thread: on the
+    rig's 2 cores the extra threads of the default (one per core) saved no CPU (12/8:
+    6.3 ms CPU with them, 5.8 ms with 0) and would compete with plant and controller.
     """
 
     camera_name: str = "overhead"
@@ -62,6 +83,9 @@ class CameraConfig:
     noise_sigma_grey: float = 2.5
     blur_sigma_px: float = 0.6
     msaa_samples: int = 0
+    mesh_slices: int = 12
+    mesh_stacks: int = 8
+    renderer_threads: int | None = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -73,6 +97,13 @@ class CameraConfig:
             raise ConfigError(f"blur_sigma_px must be >= 0, got {self.blur_sigma_px}")
         if not 0 <= self.msaa_samples <= 16:
             raise ConfigError(f"msaa_samples must be in 0..16, got {self.msaa_samples}")
+        # A sphere needs at least 3 slices and 2 stacks to enclose any volume.
+        if self.mesh_slices < 3 or self.mesh_stacks < 2:
+            raise ConfigError(
+                f"mesh detail must be at least 3 slices / 2 stacks, got {self.mesh_slices}/{self.mesh_stacks}"
+            )
+        if self.renderer_threads is not None and self.renderer_threads < 0:
+            raise ConfigError(f"renderer_threads must be >= 0 or None, got {self.renderer_threads}")
 
 
 def camera_config(run: RunConfig, **overrides) -> CameraConfig:
@@ -141,14 +172,25 @@ class Camera:
         self._K = camera_matrix_from_fovy(float(model.cam_fovy[cam_id]), config.width_px, config.height_px)
         self._K.setflags(write=False)
 
-        # The offscreen buffer's multisampling is read from the model when the GL
-        # context is made; set it for this camera only and leave the model as it was.
-        model_samples = int(model.vis.quality.offsamples)
-        model.vis.quality.offsamples = config.msaa_samples
+        if config.renderer_threads is not None:
+            # llvmpipe reads LP_NUM_THREADS once, when the process's first GL display is
+            # initialised, so it can only be set here, before the context exists, and
+            # only through the environment. A value the caller exported wins: it is
+            # how a benchmark or an operator overrides the default without a code change.
+            # Drivers other than Mesa llvmpipe ignore it.
+            os.environ.setdefault("LP_NUM_THREADS", str(config.renderer_threads))
+        # The offscreen buffer's multisampling and the built-in meshes' tessellation are
+        # read from the model when the GL context is made; set them for this camera only
+        # and leave the model as it was (the physics never reads them).
+        quality = model.vis.quality
+        saved = (int(quality.offsamples), int(quality.numslices), int(quality.numstacks))
+        quality.offsamples = config.msaa_samples
+        quality.numslices = config.mesh_slices
+        quality.numstacks = config.mesh_stacks
         try:
             self._renderer = mujoco.Renderer(model, height=config.height_px, width=config.width_px)
         finally:
-            model.vis.quality.offsamples = model_samples
+            quality.offsamples, quality.numslices, quality.numstacks = saved
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
@@ -211,9 +253,17 @@ class Camera:
         normal, independent per pixel and channel; since ``I`` is an integer this is
         ``I + rint(sigma z)``, drawn exactly from a 2^16-entry inverse-CDF table of
         ``rint(sigma z)`` indexed by 16 random bits from ``rng`` (3x faster than
-        ``rng.standard_normal``; tails cut at 4.3 sigma).
+        ``rng.standard_normal``; tails cut at 4.3 sigma). Blur + noise cost 1.0 ms CPU per
+        320x240 frame hot (median of 15x100; 1.5-1.8 ms paced at 60 Hz,
+        ``bench/bench_camera.py``): ``cv2.randn`` into the int16 buffer costs
+        1.25 ms (and draws from OpenCV's process-global generator), ``np.take(...,
+        mode="clip")`` 1.03 ms, and the blur alone (OpenCV's own 5x5 kernel at sigma
+        0.6) 0.1-0.25 ms, so nothing cheaper was found.
         """
-        clean = self.render_clean(data)
+        return self.degrade(self.render_clean(data), rng)
+
+    def degrade(self, clean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Blur and noise of :meth:`capture` applied to a clean frame (H, W, 3) uint8; a new array."""
         cfg = self._config
         if cfg.blur_sigma_px > 0.0:
             clean = cv2.GaussianBlur(clean, (0, 0), sigmaX=cfg.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)

@@ -1,0 +1,174 @@
+"""Cost and accuracy of the vision step per frame, by mesh detail and llvmpipe thread count.
+
+For every mesh detail (``--details``, MuJoCo ``numslices/numstacks``, applied through
+:class:`~services.vision.camera.CameraConfig`) and every ``LP_NUM_THREADS`` setting
+(``--threads``; ``unset`` removes it from the environment), a fresh worker process
+(llvmpipe reads ``LP_NUM_THREADS`` when the GL display is first initialised, so a
+setting needs a process of its own) builds the rig's :class:`VisionPipeline` and runs
+``--frames`` frames paced by a 60 Hz :class:`~shared.rt.DeadlineClock`, the camera
+rate of the rig. Paced, not hot: the VM halts idle vCPUs, so work after a sleep runs
+slower than in a tight loop, and the camera's work always follows a sleep.
+
+Per frame it times, in ms: ``render`` (kinematics, camera lights, scene update and
+offscreen render), ``noise`` (blur + pixel noise), ``track`` (tip tracker), ``wall``
+(the three) and ``cpu``, the process CPU time (all threads, llvmpipe's included)
+over the same interval; ``cpu/frame`` is the process CPU time of the whole paced run
+(sleeps included, i.e. anything llvmpipe's threads burn while the camera waits)
+divided by the frames. Medians and p90 are printed, and the ratio of each median to
+the first setting of the run (put the reference first).
+
+Accuracy: the base (free joint) follows a Lissajous path over +-``--span-m`` with the
+pendulum upright, the tracker's world xy is compared with the ``tip`` site's (ground
+truth); rms and max in mm over all frames, with the default camera imperfections.
+
+    MUJOCO_GL=egl .venv/bin/python bench/bench_camera.py
+    MUJOCO_GL=egl .venv/bin/python bench/bench_camera.py --details 12/8 4/2 --threads 1 --json -
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+CAMERA_RATE_HZ = 60.0
+"""The camera rate of the rig's wiring table: the benchmark paces frames at it."""
+
+DETAILS = ("28/16", "16/8", "12/8", "8/4")
+"""Mesh details ``numslices/numstacks`` measured by default; 28/16 is MuJoCo's default, the reference."""
+
+THREADS = ("unset", "0", "1")
+"""``LP_NUM_THREADS`` settings measured by default: llvmpipe's default (one thread per core), inline, one thread."""
+
+WARMUP_FRAMES = 20
+"""Frames run before measuring: the first frames pay for shader compilation and first-touch page faults."""
+
+TIMED = ("render", "noise", "track", "wall", "cpu")
+
+
+def _worker(slices: int, stacks: int, frames: int, span_m: float) -> dict:
+    """One setting in this process: timings (ms) per frame and tip error (mm); LP_NUM_THREADS from the environment."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import mujoco
+
+    from services.vision.camera import CameraConfig
+    from services.vision.pipeline import VisionPipeline
+    from shared import rig
+    from shared.rt import DeadlineClock
+
+    # renderer_threads=None: the parent process chose LP_NUM_THREADS for this worker.
+    camera_cfg = CameraConfig(mesh_slices=slices, mesh_stacks=stacks, renderer_threads=None)
+    pipeline = VisionPipeline(rig.DEFAULT_PARAMS, camera_cfg)
+    model, data, camera, tracker = pipeline.model, pipeline.data, pipeline.camera, pipeline.tracker
+    rng = camera.make_rng()
+    qpos0 = data.qpos.copy()
+    base_adr = model.jnt_qposadr[model.joint("base").id]
+    tip = data.site("tip")
+    times_ms = {name: np.empty(frames) for name in TIMED}
+    errors_mm = np.empty(frames)
+    clock = DeadlineClock(1.0 / CAMERA_RATE_HZ)
+    clock.start()
+    for k in range(-WARMUP_FRAMES, frames):
+        phase = 2.0 * math.pi * k / 150.0  # a closed path every 150 frames, different points on each lap
+        data.qpos[:] = qpos0
+        data.qpos[base_adr : base_adr + 2] += [span_m * math.sin(phase), span_m * math.sin(1.5 * phase + 0.3)]
+        if k == 0:
+            ru0 = resource.getrusage(resource.RUSAGE_SELF)
+        clock.wait()
+        t0, c0 = time.perf_counter(), time.process_time()
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_camlight(model, data)
+        clean = camera.render_clean(data)
+        t1 = time.perf_counter()
+        frame = camera.degrade(clean, rng)
+        t2 = time.perf_counter()
+        measurement = tracker.step(frame)
+        t3, c3 = time.perf_counter(), time.process_time()
+        if k < 0:
+            continue
+        for name, value in zip(TIMED, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, c3 - c0)):
+            times_ms[name][k] = value * 1e3
+        errors_mm[k] = np.linalg.norm(measurement.p_W_tip_xy - tip.xpos[:2]) * 1e3 if measurement.found else np.nan
+    ru1 = resource.getrusage(resource.RUSAGE_SELF)
+    pipeline.close()
+    run_cpu_s = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+    found = np.isfinite(errors_mm)
+    return {
+        **{f"{name}_p50": float(np.median(v)) for name, v in times_ms.items()},
+        **{f"{name}_p90": float(np.percentile(v, 90)) for name, v in times_ms.items()},
+        "cpu_per_frame": run_cpu_s / frames * 1e3,
+        "overruns": clock.overruns,
+        "found": int(found.sum()),
+        "frames": frames,
+        "err_rms_mm": float(np.sqrt(np.mean(errors_mm[found] ** 2))) if found.any() else math.nan,
+        "err_max_mm": float(errors_mm[found].max()) if found.any() else math.nan,
+    }
+
+
+def _run_setting(detail: str, threads: str, frames: int, span_m: float) -> dict:
+    slices, stacks = (int(v) for v in detail.split("/"))
+    env = dict(os.environ)
+    env.pop("LP_NUM_THREADS", None)
+    if threads != "unset":
+        env["LP_NUM_THREADS"] = threads
+    cmd = [sys.executable, __file__, "--worker", f"{slices}/{stacks}",
+           "--frames", str(frames), "--span-m", str(span_m)]
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+    return {"detail": detail, "lp_num_threads": threads, **json.loads(out.strip().splitlines()[-1])}
+
+
+def _table(rows: list[dict]) -> str:
+    ref = rows[0]
+    head = ["detail", "LP_NUM_THREADS", *(f"{n} p50/p90" for n in TIMED),
+            "cpu/frame", "x wall", "x cpu", "err rms/max mm", "found"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["detail"], r["lp_num_threads"]]
+        cells += [f"{r[n + '_p50']:.2f}/{r[n + '_p90']:.2f}" for n in TIMED]
+        cells += [f"{r['cpu_per_frame']:.2f}", f"{r['wall_p50'] / ref['wall_p50']:.2f}",
+                  f"{r['cpu_p50'] / ref['cpu_p50']:.2f}"]
+        cells += [f"{r['err_rms_mm']:.3f}/{r['err_max_mm']:.3f}", f"{r['found']}/{r['frames']}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--details", nargs="+", default=list(DETAILS), help="numslices/numstacks, reference first")
+    parser.add_argument("--threads", nargs="+", default=list(THREADS), help="LP_NUM_THREADS values or 'unset'")
+    parser.add_argument("--frames", type=int, default=300,
+                        help=f"measured frames per setting (after {WARMUP_FRAMES} warm-up)")
+    parser.add_argument("--span-m", type=float, default=0.2, help="half-range of the base's path in x and y (m)")
+    parser.add_argument("--json", metavar="FILE", help="write the rows as JSON ('-' for stdout)")
+    parser.add_argument("--worker", metavar="S/T", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        slices, stacks = (int(v) for v in args.worker.split("/"))
+        print(json.dumps(_worker(slices, stacks, args.frames, args.span_m)))
+        return
+    print(f"load average before: {os.getloadavg()}", file=sys.stderr)
+    rows = [_run_setting(d, t, args.frames, args.span_m) for d in args.details for t in args.threads]
+    print(f"load average after: {os.getloadavg()}", file=sys.stderr)
+    print(_table(rows))
+    if args.json:
+        text = json.dumps(rows, indent=1)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text)
+
+
+if __name__ == "__main__":
+    main()
