@@ -6,13 +6,14 @@ Parts (``--parts``, default all, in this order):
   (:func:`shared.rt.try_realtime`, :func:`shared.rt.freeze_gc`), for each ``--spin-us``
   value (0 = pure sleep; >0 = hybrid sleep then spin). Lateness = wake - deadline.
 * ``pingpong``: two processes on loopback, the ping side paced by a DeadlineClock at
-  3 ms, a JointState payload echoed by the pong process; round-trip percentiles, for
+  3 ms, a JointState payload (both arms, as on ``period_state``) echoed by the pong process; round-trip percentiles, for
   the normal and the low-latency transport.
 * ``messages``: encode + decode of every message type, hot (tight loop) and paced
   (one round trip every 3 ms, as in the services: "cold" caches).
 * ``rig``: the controller service itself in ``handover up`` (real time), hand-over after
   hand-over until ``--duration-s`` of ticks: lateness, compute, deadline misses, and the
-  joint-state -> torque round trip through the controller as the plant measures it.
+  period-state -> torque round trip through the controller as the plant measures it (from the
+  put of period ``k``'s JointState on ``period_state`` to the arrival of both TorqueCommand(k)).
   With ``loop`` and ``pingpong`` in the same run, the issue's targets are printed as
   ratios: lateness p99 vs the bare loop, round trip p50 vs raw Zenoh ping-pong.
 
@@ -170,7 +171,7 @@ def _pingpong_once(duration_s: float, lowlatency: bool) -> dict[str, Any]:
             ml = pub.declare_matching_listener(lambda st: st.matching and matched.set())
             if not (pub.matching_status.matching or matched.wait(30.0)):
                 raise RuntimeError("pong subscriber never matched")
-            payload = m.JointState(seq=0, t_sim_s=0.0, arm="arm1", k=0, q=np.zeros(6), qd=np.zeros(6)).encode()
+            payload = m.JointState(seq=0, t_sim_s=0.0, k=0, q=np.zeros((2, 6)), qd=np.zeros((2, 6))).encode()
             n = max(1, int(duration_s / DEFAULTS.period_s))
             rtt_us = np.empty(n)
             lost = 0
@@ -225,7 +226,7 @@ def print_pingpong(res: dict[str, Any]) -> None:
 def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
     """The real controller service in the real rig (``handover up``, real time, stopped scenario),
     hand-over after hand-over until ``--duration-s`` of control ticks are in: lateness, compute,
-    deadline misses, and the joint-state -> torque round trip measured by the plant."""
+    deadline misses, and the period-state -> torque round trip measured by the plant."""
     import tempfile
 
     from handover.up import UpConfig, run_up
@@ -323,7 +324,7 @@ def sample_messages() -> dict[str, m.Message]:
     h = dict(seq=1, t_sim_s=1.0)
     q = rng.normal(size=4)
     return {
-        "JointState": m.JointState(**h, arm="arm1", k=333, q=rng.normal(size=6), qd=rng.normal(size=6)),
+        "JointState": m.JointState(**h, k=333, q=rng.normal(size=(2, 6)), qd=rng.normal(size=(2, 6))),
         "TorqueCommand": m.TorqueCommand(**h, arm="arm1", k=333, tau=rng.normal(size=6)),
         "GripCommand": m.GripCommand(**h, arm="arm1", close=True, request_id=1),
         "GripStatus": m.GripStatus(**h, arm="arm1", closed=True, accepted=True, reason="", request_id=1),

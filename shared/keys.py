@@ -1,20 +1,31 @@
 """The wiring table: every Zenoh key expression of the rig, its message, publisher, subscribers and rate.
 
 This module is the only place a key string is spelled. Services build keys with
-:func:`key` (``key("joint_state", rig, arm="arm1")``) and subscribe to both arms
+:func:`key` (``key("torque_cmd", rig, arm="arm1")``) and subscribe to both arms
 with :func:`key_all_arms`. The README shows :func:`wiring_markdown`.
 
 All keys live under ``handover/<rig>/`` so that several rigs (or several test
 runs) can share one Zenoh network without hearing each other. Per-arm keys carry
 the arm name (``arm1``, ``arm2``, as in the paper's ``f1``, ``f2``).
 
+Encoder readings: one :class:`~shared.messages.JointState` per physics step carries
+both arms (rows in the order of :data:`ARMS`). The plant puts every step's message on
+``plant/joint_state`` (1 kHz, the full encoder stream, for recorders and tools) and
+the *same bytes* of the first step of each control period (the reading of ``t_k``)
+on ``plant/period_state`` too (333 Hz at 3 ms): the controller subscribes to that one
+only. Why: measured before the split, the controller used 62-74 % of a core, of which
+its 3 ms loop was only ~26 %; the rest was its Zenoh callbacks decoding 2,000 per-arm
+messages a second, two thirds of which the loop never used (it is released by the
+first reading of each period). A put costs the plant ~50 us with a live remote
+subscriber and ~0.6 us with none, so the 1 kHz key costs little unless someone records it.
+
 Lockstep (deterministic runs): every :class:`~shared.messages.JointState` carries
 the control period index ``k`` it belongs to and every
 :class:`~shared.messages.TorqueCommand` carries the ``k`` it was computed for. In
-lockstep the plant publishes the joint states opening period ``k`` and advances
-the physics over period ``k`` only when the torque commands of both arms tagged
-``k`` have arrived; in free-running mode the plant applies the latest command and
-the controller runs on its own 3 ms deadline clock.
+lockstep the plant publishes the joint state opening period ``k`` (on both keys) and
+advances the physics over period ``k`` only when the torque commands of both arms
+tagged ``k`` have arrived; in free-running mode the plant applies the latest command
+and the controller runs on its own 3 ms deadline clock.
 """
 
 from __future__ import annotations
@@ -96,17 +107,23 @@ class KeyRow:
 
     @property
     def topic(self) -> str:
-        """The key below ``handover/<rig>``, as recordings name their channels (``/plant/{arm}/joint_state``)."""
+        """The key below ``handover/<rig>``, as recordings name their channels (``/controller/{arm}/torque_cmd``)."""
         return self.pattern[len(ROOT + "/{rig}"):]
 
 
 WIRING: tuple[KeyRow, ...] = (
     KeyRow(
-        "joint_state", "handover/{rig}/plant/{arm}/joint_state", "JointState",
-        "plant", ("controller", "recorder"), lambda c: 1.0 / PHYSICS_STEP_S,
-        f"{_hz(1.0 / PHYSICS_STEP_S)}: every {PHYSICS_STEP_S * 1e3:g} ms physics step; carries period index k "
+        "joint_state", "handover/{rig}/plant/joint_state", "JointState",
+        "plant", ("recorder",), lambda c: 1.0 / PHYSICS_STEP_S,
+        f"{_hz(1.0 / PHYSICS_STEP_S)}: both arms' encoders every {PHYSICS_STEP_S * 1e3:g} ms physics step (the full "
+        f"stream; the controller reads period_state); carries period index k "
         f"({DEFAULTS.steps_per_period} samples per period, the first at t_k)",
-        per_arm=True,
+    ),
+    KeyRow(
+        "period_state", "handover/{rig}/plant/period_state", "JointState",
+        "plant", ("controller", "recorder"), lambda c: 1.0 / c.period_s,
+        f"{_hz(1.0 / _T)}: the joint_state message of the first step of each {_T * 1e3:g} ms control period "
+        f"(the reading of t_k, same bytes); releases the controller's period",
     ),
     KeyRow(
         "torque_cmd", "handover/{rig}/controller/{arm}/torque_cmd", "TorqueCommand",
@@ -225,7 +242,7 @@ def key(name: str, rig: str = DEFAULT_RIG_NAME, arm: str | None = None, service:
 
 
 def key_all_arms(name: str, rig: str = DEFAULT_RIG_NAME) -> str:
-    """Wildcard key expression matching row ``name`` of both arms (``.../*/joint_state``)."""
+    """Wildcard key expression matching row ``name`` of both arms (``.../*/torque_cmd``)."""
     r = row(name)
     if not r.per_arm:
         raise ConfigError(f"key {name!r} is not per arm")
@@ -248,7 +265,7 @@ def status_key(service: str, rig: str = DEFAULT_RIG_NAME) -> str:
 
 
 def arm_from_key(key_expr: str) -> str:
-    """The arm chunk of a per-arm key (``handover/rig0/plant/arm2/joint_state`` -> ``arm2``)."""
+    """The arm chunk of a per-arm key (``handover/rig0/controller/arm2/torque_cmd`` -> ``arm2``)."""
     parts = str(key_expr).split("/")
     if len(parts) < 5 or parts[3] not in ARMS:
         raise ConfigError(f"{key_expr!r} is not a per-arm key")
@@ -288,7 +305,7 @@ def everything(rig: str = DEFAULT_RIG_NAME) -> str:
 
 
 def under_rig(key_expr: str, rig: str = DEFAULT_RIG_NAME) -> str:
-    """A key expression relative to the rig (``plant/*/joint_state``) put under ``handover/<rig>/``;
+    """A key expression relative to the rig (``controller/*/torque_cmd``) put under ``handover/<rig>/``;
     absolute ones (``handover/...``, admin space ``@/...``) unchanged."""
     key_expr = str(key_expr)
     if key_expr.startswith(f"{ROOT}/") or key_expr.startswith("@"):
@@ -302,7 +319,7 @@ def topic(name: str, arm: str | None = None, service: str | None = None) -> str:
 
 
 def topic_for_key(key_expr: str, rig: str) -> str:
-    """``handover/<rig>/plant/arm1/joint_state`` -> ``/plant/arm1/joint_state``; ConfigError otherwise."""
+    """``handover/<rig>/plant/joint_state`` -> ``/plant/joint_state``; ConfigError otherwise."""
     p = prefix(rig)
     key_expr = str(key_expr)
     if not key_expr.startswith(p) or len(key_expr) == len(p):
@@ -311,7 +328,7 @@ def topic_for_key(key_expr: str, rig: str) -> str:
 
 
 def key_for_topic(topic_: str, rig: str) -> str:
-    """``/plant/arm1/joint_state`` -> ``handover/<rig>/plant/arm1/joint_state``."""
+    """``/plant/joint_state`` -> ``handover/<rig>/plant/joint_state``."""
     if not topic_.startswith("/") or len(topic_) < 2:
         raise ConfigError(f"topic {topic_!r} does not start with '/'")
     return prefix(rig) + topic_[1:]

@@ -8,7 +8,7 @@ msgpack map with the field names as keys plus ``type`` (the class name) and
 ``schema`` (:data:`SCHEMA_VERSION`).
 
 Encoding of arrays (measured with ``bench/bench_zenoh.py --messages`` and a
-micro-benchmark; see the README): small float vectors (6-vectors, 2x3 force
+micro-benchmark; see the README): small float vectors (6-vectors, 2x6 joint readings, 2x3 force
 matrices, timing batches) travel as msgpack lists of float64 in row-major
 order, which decodes faster than raw bytes for small sizes (a numpy call costs
 more than checking six floats in Python); camera frames travel as raw bytes
@@ -35,8 +35,8 @@ import numpy as np
 from shared.errors import MessageError
 from shared.keys import ARMS
 
-SCHEMA_VERSION = 1
-"""Wire schema version; bump on any incompatible field change."""
+SCHEMA_VERSION = 2
+"""Wire schema version; bump on any incompatible field change (2: JointState carries both arms)."""
 
 _HEADER = ("seq", "t_sim_s", "t_mono_ns")
 _packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack
@@ -312,6 +312,7 @@ _V6 = _f64_codec((6,))
 _V2 = _f64_codec((2,))
 _V3 = _f64_codec((3,))
 _M23 = _f64_codec((2, 3))
+_M26 = _f64_codec((2, 6))
 
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 MAX_FRAME_BYTES = 1920 * 1080 * 3
@@ -320,16 +321,19 @@ MAX_FRAME_BYTES = 1920 * 1080 * 3
 
 @message
 class JointState(Message):
-    """Encoder reading of one arm: ``q`` (6,) rad, ``qd`` (6,) rad/s, published every physics step.
+    """Encoder readings of both arms at one physics step: ``q`` (2, 6) rad, ``qd`` (2, 6) rad/s,
+    row i the arm ``keys.ARMS[i]`` (arm1, arm2).
 
     ``k`` is the control period index the sample belongs to (``floor(t_sim_s / 3 ms)``);
     in lockstep the plant waits at the start of period ``k`` for ``TorqueCommand(k)``.
+    Both arms in one message because both are sampled at the same step: one put per step
+    instead of two (a put costs the plant ~50 us with a live remote subscriber) and one decode
+    per period for the controller.
     """
 
-    arm: str = codec(_ARM)
     k: int = codec(_int_codec(minimum=0))
-    q: np.ndarray = codec(_V6)
-    qd: np.ndarray = codec(_V6)
+    q: np.ndarray = codec(_M26)
+    qd: np.ndarray = codec(_M26)
 
 
 @message

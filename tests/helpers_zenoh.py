@@ -138,7 +138,7 @@ def publish_main(conf: zenoh.Config, service: str, rig: str, n: int, garbage: in
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     published = {"good": 0, "garbage": 0}
     with zenoh.open(conf) as session:
-        key_expr = keys.key("joint_state", rig, arm="arm1")
+        key_expr = keys.key("joint_state", rig)
         pub = session.declare_publisher(key_expr, congestion_control=zenoh.CongestionControl.BLOCK)
         matched = threading.Event()
         listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
@@ -151,10 +151,10 @@ def publish_main(conf: zenoh.Config, service: str, rig: str, n: int, garbage: in
         for i in range(garbage):
             pub.put(b"\xc1not msgpack" if i % 2 == 0 else b"\x92\x01\x02")
             published["garbage"] += 1
-        q = np.linspace(-1.0, 1.0, 6)
+        q = np.linspace(-1.0, 1.0, 12).reshape(2, 6)
         # n messages, then one end marker with seq == n: once the marker is in, all n are too
         for i in range(n + 1):
-            msg = JointState(seq=i, t_sim_s=i * 1e-3, arm="arm1", k=i // 3, q=q + i, qd=-q)
+            msg = JointState(seq=i, t_sim_s=i * 1e-3, k=i // 3, q=q + i, qd=-q)
             pub.put(msg.encode())
             published["good"] += 1
         stop.wait()

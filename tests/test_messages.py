@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import msgpack
 import numpy as np
 import pytest
@@ -24,7 +22,7 @@ def samples() -> dict[str, m.Message]:
     img = RNG.integers(0, 255, size=(240, 320, 3), dtype=np.uint8)
     quat = _v(4)
     return {
-        "JointState": m.JointState(**h, arm="arm1", k=411, q=_v(6), qd=_v(6)),
+        "JointState": m.JointState(**h, k=411, q=_v(2, 6), qd=_v(2, 6)),
         "TorqueCommand": m.TorqueCommand(**h, arm="arm2", k=411, tau=_v(6)),
         "GripCommand": m.GripCommand(**h, arm="arm2", close=True, request_id=3),
         "GripStatus": m.GripStatus(**h, arm="arm1", closed=False, accepted=False, reason="base not in reach",
@@ -72,9 +70,48 @@ def test_round_trip(name):
 
 def test_decoded_arrays_are_read_only_float64():
     back = m.JointState.decode(samples()["JointState"].encode())
-    assert back.q.dtype == np.float64 and back.q.shape == (6,)
+    assert back.q.dtype == np.float64 and back.q.shape == (2, 6) and back.qd.shape == (2, 6)
     with pytest.raises(ValueError):
-        back.q[0] = 1.0
+        back.q[0, 0] = 1.0
+
+
+def test_joint_state_rows_are_the_arms_in_order():
+    q = np.arange(12.0).reshape(2, 6)
+    back = m.JointState.decode(m.JointState(seq=0, t_sim_s=0.0, k=0, q=q, qd=-q).encode())
+    np.testing.assert_array_equal(back.q[0], q[0])  # row 0: keys.ARMS[0] (arm1)
+    np.testing.assert_array_equal(back.qd[1], -q[1])
+
+
+@pytest.mark.parametrize("field", ["q", "qd"])
+@pytest.mark.parametrize("shape", [(6,), (2, 5), (1, 6), (3, 6)])
+def test_joint_state_of_one_arm_or_wrong_width_rejected(field, shape):
+    """A per-arm (6,) payload (schema 1's) or a (2, 5) one is refused, on decode and on encode."""
+    d = _raw("JointState")
+    d[field] = np.zeros(shape).ravel().tolist()
+    _reject(m.JointState, _pack(d), f"JointState.{field}", "expected 12 values")
+    good = samples()["JointState"]
+    kwargs = {"q": good.q, "qd": good.qd, field: np.zeros(shape)}
+    with pytest.raises(MessageError, match=f"JointState.{field}: expected shape"):
+        m.JointState(seq=0, t_sim_s=0.0, k=0, **kwargs).encode()
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_joint_state_non_finite_reading_rejected(bad):
+    d = _raw("JointState")
+    d["qd"][11] = bad  # arm 2's last joint
+    _reject(m.JointState, _pack(d), "JointState.qd", "non-finite")
+
+
+def test_joint_state_nested_rows_and_arm_field_rejected():
+    d = _raw("JointState")
+    d["q"] = [d["q"][:6], d["q"][6:]]  # rows as nested lists: not the flat row-major wire form
+    _reject(m.JointState, _pack(d), "JointState.q", "expected 12 values")
+    d = _raw("JointState")
+    d["q"] = [[x] for x in d["q"]]
+    _reject(m.JointState, _pack(d), "JointState.q", "non-numeric")
+    d = _raw("JointState")
+    d["arm"] = "arm1"  # schema 1's per-arm field
+    _reject(m.JointState, _pack(d), "JointState", "unexpected", "arm")
 
 
 def test_camera_frame_image_view():
@@ -148,9 +185,9 @@ def test_non_finite_scalar_rejected():
 
 def test_large_finite_values_whose_sum_overflows_are_accepted():
     d = _raw("JointState")
-    d["q"] = [1e308] * 6
+    d["q"] = [1e308] * 12
     back = m.JointState.decode(_pack(d))
-    assert math.isfinite(back.q[0])
+    assert np.isfinite(back.q).all()
 
 
 @pytest.mark.parametrize("name", sorted(m.MESSAGE_TYPES))
@@ -168,18 +205,24 @@ def test_unexpected_field_rejected():
 
 
 @pytest.mark.parametrize("field, value, fragment", [
-    ("arm", "arm3", "expected one of"),
-    ("arm", 1, "expected str"),
     ("seq", -1, ">= 0"),
     ("seq", 1.5, "expected int"),
     ("k", True, "expected int"),
     ("q", "abcdef", "expected a list"),
-    ("q", ["a", 1, 2, 3, 4, 5], "non-numeric"),
+    ("q", ["a"] + [1] * 11, "non-numeric"),
+    ("qd", b"\x00" * 96, "expected a list"),
 ])
 def test_wrong_field_types_rejected(field, value, fragment):
     d = _raw("JointState")
     d[field] = value
     _reject(m.JointState, _pack(d), f"JointState.{field}", fragment)
+
+
+@pytest.mark.parametrize("value, fragment", [("arm3", "expected one of"), (1, "expected str")])
+def test_wrong_arm_rejected(value, fragment):
+    d = _raw("TorqueCommand")
+    d["arm"] = value
+    _reject(m.TorqueCommand, _pack(d), "TorqueCommand.arm", fragment)
 
 
 def test_camera_frame_size_mismatch_rejected():

@@ -47,7 +47,7 @@ EVENT_TIMEOUT_S = 30.0
 SUBSCRIBED = {
     "plant": [keys.key("torque_cmd", "{rig}", a) for a in keys.ARMS] + [keys.key("grip_cmd", "{rig}", a) for a in keys.ARMS],
     "vision": [keys.key("scene_state", "{rig}")],
-    "controller": [keys.key("joint_state", "{rig}", a) for a in keys.ARMS]
+    "controller": [keys.key("period_state", "{rig}")]
     + [keys.key("grip_status", "{rig}", a) for a in keys.ARMS]
     + [keys.key("tip_estimate", "{rig}"), keys.key("plant_status", "{rig}")],
 }
@@ -170,20 +170,31 @@ def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
         assert procs.stop("vision") == 0
 
 
-def test_plant_publishes_each_arm_at_1khz_paced_to_the_wall_clock(tmp_path):
-    """Every 1 ms physics step's reading, per arm, tagged with its period; sim time follows the wall clock."""
+def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_key(tmp_path):
+    """Every 1 ms physics step's readings (both arms, one message) on ``joint_state``, tagged with
+    its period; sim time follows the wall clock. ``period_state`` carries exactly the bytes of the
+    ``joint_state`` message of each period's first step, one per period, none of the others."""
     base, rig = free_port_block(3), unique_rig()
     rejects = RejectCounter(logging.getLogger("test"))
     states: queue.SimpleQueue = queue.SimpleQueue()
-    got: dict[str, list] = {a: [] for a in keys.ARMS}
+    got: list = []
+    every_step: dict[int, bytes] = {}
+    periods: list[tuple[JointState, bytes]] = []
 
-    def keep(msg: JointState) -> None:
-        got[msg.arm].append((msg.t_sim_s, msg.k, time.monotonic_ns()))
+    def keep(sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        msg = JointState.decode(data)
+        every_step[msg.seq] = data
+        got.append((msg.t_sim_s, msg.k, time.monotonic_ns()))
+
+    def keep_period(sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        periods.append((JointState.decode(data), data))
 
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
-        subs = [Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig))]
-        subs += [Inbox(JointState, rejects, on_message=keep).subscribe(session, keys.key("joint_state", rig, a))
-                 for a in keys.ARMS]
+        subs = [Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig)),
+                session.declare_subscriber(keys.key("joint_state", rig), keep),
+                session.declare_subscriber(keys.key("period_state", rig), keep_period)]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
         assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
@@ -197,19 +208,26 @@ def test_plant_publishes_each_arm_at_1khz_paced_to_the_wall_clock(tmp_path):
         for name in ("controller", "vision", "plant"):
             procs.stop(name)
     assert rejects.total == 0
-    for arm, samples in got.items():
-        a = np.array(samples)
-        a = a[a[:, 0] >= first.t_sim_s]  # the running part (before it, t_0 is re-published while waiting)
-        assert a.shape[0] > 1500, (arm, a.shape)
-        steps = np.round(a[:, 0] / PHYSICS_STEP_S).astype(int)
-        # every step, in order, none lost or repeated, 1 ms of sim time apart
-        np.testing.assert_array_equal(np.diff(steps), 1, err_msg=arm)
-        np.testing.assert_allclose(np.diff(a[:, 0]), PHYSICS_STEP_S, atol=1e-9, err_msg=arm)
-        # period index: three samples per 3 ms period, the first at its start
-        np.testing.assert_array_equal(a[:, 1].astype(int), steps // DEFAULTS.steps_per_period, err_msg=arm)
-        # paced to the wall clock: never faster (a loaded host makes it slower, by slipped steps)
-        rtf = (a[-1, 0] - a[0, 0]) / ((a[-1, 2] - a[0, 2]) * 1e-9)
-        assert 0.1 < rtf < 1.02, (arm, rtf)
+    running = [(m, data) for m, data in periods if m.t_sim_s >= first.t_sim_s and m.seq in every_step]
+    assert len(running) > 500, len(running)
+    for m, data in running:
+        assert data == every_step[m.seq], m.seq  # the same encoded message, not a re-encoding
+        assert round(m.t_sim_s / PHYSICS_STEP_S) == m.k * DEFAULTS.steps_per_period  # the reading of t_k
+        assert m.q.shape == (2, 6) and m.qd.shape == (2, 6)
+    ks = [m.k for m, _ in running]
+    np.testing.assert_array_equal(np.diff(ks), 1)  # one per period, none lost or repeated
+    a = np.array(got)
+    a = a[a[:, 0] >= first.t_sim_s]  # the running part (before it, t_0 is re-published while waiting)
+    assert a.shape[0] > 1500, a.shape
+    steps = np.round(a[:, 0] / PHYSICS_STEP_S).astype(int)
+    # every step, in order, none lost or repeated, 1 ms of sim time apart
+    np.testing.assert_array_equal(np.diff(steps), 1)
+    np.testing.assert_allclose(np.diff(a[:, 0]), PHYSICS_STEP_S, atol=1e-9)
+    # period index: three samples per 3 ms period, the first at its start
+    np.testing.assert_array_equal(a[:, 1].astype(int), steps // DEFAULTS.steps_per_period)
+    # paced to the wall clock: never faster (a loaded host makes it slower, by slipped steps)
+    rtf = (a[-1, 0] - a[0, 0]) / ((a[-1, 2] - a[0, 2]) * 1e-9)
+    assert 0.1 < rtf < 1.02, rtf
     # and every millisecond of wall time is accounted for: stepped, or counted as slipped (full-suite
     # runs on this VM measured real-time factors from 1.0 down to 0.46, the slips making up the rest)
     # each status is a snapshot taken somewhere inside its query's round trip: bound the wall time by those

@@ -15,7 +15,7 @@ import zenoh
 from helpers_zenoh import ProcessGroup, free_port_block, tool_config, unique_rig
 from shared import keys
 from shared.errors import ConfigError
-from shared.messages import JointState
+from shared.messages import SCHEMA_VERSION, JointState
 from shared.service import AliveWatcher, Inbox, Presence, RejectCounter, query_status
 from shared.session import (
     DEFAULT_PORT_BASE,
@@ -103,18 +103,21 @@ def test_bad_json5_file_raises_config_error(tmp_path):
 
 
 def test_keys_are_built_from_the_table():
-    assert keys.key("joint_state", "rigA", arm="arm2") == "handover/rigA/plant/arm2/joint_state"
+    assert keys.key("joint_state", "rigA") == "handover/rigA/plant/joint_state"
+    assert keys.key("period_state", "rigA") == "handover/rigA/plant/period_state"
+    assert keys.key("torque_cmd", "rigA", arm="arm2") == "handover/rigA/controller/arm2/torque_cmd"
     assert keys.key_all_arms("torque_cmd") == "handover/rig0/controller/*/torque_cmd"
     assert keys.key("ground_truth", "rigA") == "handover/rigA/eval/ground_truth"
     assert keys.status_key("vision", "rigA") == "handover/rigA/vision/status"
     assert keys.alive_key_all("rigA") == "handover/rigA/*/alive"
-    assert keys.arm_from_key("handover/rigA/plant/arm2/joint_state") == "arm2"
+    assert keys.arm_from_key("handover/rigA/controller/arm2/torque_cmd") == "arm2"
     assert len({r.pattern for r in keys.WIRING}) == len(keys.WIRING)
 
 
 @pytest.mark.parametrize("call", [
-    lambda: keys.key("joint_state", "rig0"),
-    lambda: keys.key("joint_state", "rig0", arm="arm3"),
+    lambda: keys.key("torque_cmd", "rig0"),
+    lambda: keys.key("torque_cmd", "rig0", arm="arm3"),
+    lambda: keys.key("joint_state", "rig0", arm="arm1"),
     lambda: keys.key("scene_state", "rig0", arm="arm1"),
     lambda: keys.key("scene_state", "bad/rig"),
     lambda: keys.key("no_such_key"),
@@ -143,7 +146,8 @@ def test_wiring_markdown_has_one_line_per_row():
     md = keys.wiring_markdown()
     lines = md.splitlines()
     assert len(lines) == 2 + len(keys.WIRING)
-    assert "`handover/<rig>/plant/<arm>/joint_state` | JointState | plant | controller, recorder |" in md
+    assert "`handover/<rig>/plant/joint_state` | JointState | plant | recorder |" in md
+    assert "`handover/<rig>/plant/period_state` | JointState | plant | controller, recorder |" in md
 
 
 # ------------------------------------------------------------------ reject counter
@@ -171,7 +175,7 @@ def test_two_processes_exchange_exactly_n_messages(tmp_path):
     n, n_garbage = 300, 3
     base = free_port_block(3)
     rig = unique_rig()
-    key_expr = keys.key("joint_state", rig, arm="arm1")
+    key_expr = keys.key("joint_state", rig)
     rejects = RejectCounter(logging.getLogger("test.two_process"))
     received: queue.SimpleQueue = queue.SimpleQueue()
     inbox = Inbox(JointState, rejects, received)
@@ -210,7 +214,7 @@ def test_status_queryable_answers_in_process():
                 counter["ticks"] = 17
                 status = query_status(a, "controller", rig)
                 assert status["phase"] == "hold" and status["ticks"] == 17
-                assert status["schema"] == 1 and status["rig"] == rig
+                assert status["schema"] == SCHEMA_VERSION and status["rig"] == rig
             assert watcher.wait_gone("controller", WAIT_S)
 
 

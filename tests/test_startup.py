@@ -29,8 +29,8 @@ WAIT_S = 30.0
 TAU_OK = True
 
 
-def _js(arm: str, k: int) -> JointState:
-    return JointState(seq=0, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, q=np.zeros(6), qd=np.zeros(6))
+def _js(k: int) -> JointState:
+    return JointState(seq=0, t_sim_s=k * DEFAULTS.period_s, k=k, q=np.zeros((2, 6)), qd=np.zeros((2, 6)))
 
 
 def _gs(arm: str) -> GripStatus:
@@ -43,7 +43,7 @@ def _tip(found: bool) -> TipEstimate:
                        found=found, quality=1.0 if found else 0.0)
 
 
-JS = [_js(a, 0) for a in keys.ARMS]
+JS = _js(0)
 GS = [_gs(a) for a in keys.ARMS]
 
 
@@ -60,11 +60,11 @@ def test_first_tick_in_lockstep_does_not_wait_for_the_camera():
 
 
 def test_every_missing_plant_input_is_named():
-    assert missing_start_inputs([JS[0], None], [None, None], None, False, need_tip=True) == [
-        "joint state of arm2 (plant)", "grip status of arm1 (plant)", "grip status of arm2 (plant)",
-        "a subscriber of the torque commands (plant)", "tip estimate (vision)"]
-    assert missing_start_inputs([JS[0], _js(keys.ARMS[1], 1)], GS, _tip(True), TAU_OK, need_tip=True) == [
-        "joint states of both arms of one period (plant: k=0, 1)"]
+    assert missing_start_inputs(None, [None, None], None, False, need_tip=True) == [
+        "joint states of both arms (plant, period_state)", "grip status of arm1 (plant)",
+        "grip status of arm2 (plant)", "a subscriber of the torque commands (plant)", "tip estimate (vision)"]
+    assert missing_start_inputs(None, GS, _tip(True), TAU_OK, need_tip=True) == [
+        "joint states of both arms (plant, period_state)"]
 
 
 def test_presence_answers_its_status_before_it_announces_itself():

@@ -137,7 +137,7 @@ def test_sim_mcap_channels_schemas_and_counts(sim_run):
 
 def _samples() -> list:
     return [
-        JointState(seq=3, t_sim_s=0.01, arm="arm2", k=3, q=np.arange(6.0), qd=-np.arange(6.0)),
+        JointState(seq=3, t_sim_s=0.01, k=3, q=np.arange(12.0).reshape(2, 6), qd=-np.arange(12.0).reshape(2, 6)),
         ControllerTiming(seq=0, t_sim_s=0.1, tick=[1, 2], lateness_us=[1.0, 2.0], compute_us=[3.0, 4.0],
                          joint_age_ms=[0.5, -1.0], tip_age_ms=[-1.0, 20.0], overrun=[False, True]),
         ControllerState(seq=1, t_sim_s=0.2, k=5, phase="switch", rho=[0.3, 0.7], f_W_hand=np.ones((2, 3)),
@@ -154,7 +154,8 @@ def test_schemas_are_generated_from_the_dataclasses():
         assert sch["title"] == f"handover.{name}"
         assert sch["required"] == [n for n, *_ in cls._codecs]
     js = message_schema(JointState)["properties"]
-    assert js["q"]["minItems"] == js["q"]["maxItems"] == 6 and js["arm"]["enum"] == list(keys.ARMS)
+    assert js["q"]["minItems"] == js["q"]["maxItems"] == 2 and js["q"]["items"]["minItems"] == 6
+    assert "arm" not in js
     fh = message_schema(ControllerState)["properties"]["f_W_hand"]
     assert (fh["minItems"], fh["items"]["minItems"]) == (2, 3)
     q = message_schema(TipEstimate)["properties"]["quality"]
@@ -164,8 +165,8 @@ def test_schemas_are_generated_from_the_dataclasses():
         obj = message_to_json(msg)
         assert schema_errors(obj, message_schema(type(msg))) == []
     bad = message_to_json(_samples()[0])
-    bad["q"] = bad["q"][:5]
-    assert schema_errors(bad, message_schema(JointState)) == ["$.q: 5 items"]
+    bad["q"] = bad["q"][:1]
+    assert schema_errors(bad, message_schema(JointState)) == ["$.q: 1 items"]
 
 
 def test_messages_survive_the_json_round_trip(tmp_path):
@@ -207,8 +208,8 @@ def test_a_crash_loses_at_most_the_unflushed_chunk(tmp_path):
     for i in range(80):
         if i == 49:
             now[0] = 1.0  # the 50th write is the first one a full interval after the start: flush
-        rec.write("/plant/arm1/joint_state",
-                  JointState(seq=i, t_sim_s=i * 1e-3, arm="arm1", k=i // 3, q=np.zeros(6), qd=np.zeros(6)), i)
+        rec.write("/plant/joint_state",
+                  JointState(seq=i, t_sim_s=i * 1e-3, k=i // 3, q=np.zeros((2, 6)), qd=np.zeros((2, 6))), i)
     crashed = tmp_path / "crashed.mcap"
     shutil.copy(path, crashed)  # the file as a killed recorder leaves it: no summary, no footer
     got = [r.obj["seq"] for r in iter_recorded(crashed, tolerate_truncation=True)]
@@ -234,11 +235,11 @@ def test_rate_stats_of_known_arrivals():
 
 
 def test_topics_and_keys():
-    assert keys.topic_for_key("handover/rx/plant/arm1/joint_state", "rx") == "/plant/arm1/joint_state"
+    assert keys.topic_for_key("handover/rx/plant/joint_state", "rx") == "/plant/joint_state"
     from shared.errors import ConfigError
 
     with pytest.raises(ConfigError, match="not under handover/rx/"):
-        keys.topic_for_key("handover/other/plant/arm1/joint_state", "rx")
+        keys.topic_for_key("handover/other/plant/joint_state", "rx")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -257,9 +258,10 @@ def _source_recording(path: Path) -> dict[int, JointState]:
     with McapRecorder(path, "src") as rec:
         for i in range(int(DURATION_S * JS_HZ)):
             t = i / JS_HZ
-            js = JointState(seq=i, t_sim_s=t, arm="arm1", k=i, q=np.linspace(0, 1, 6) + i * 1e-3, qd=np.full(6, i))
+            js = JointState(seq=i, t_sim_s=t, k=i, q=np.linspace(0, 1, 12).reshape(2, 6) + i * 1e-3,
+                            qd=np.full((2, 6), i))
             joints[i] = js
-            rec.write("/plant/arm1/joint_state", js, int(t * 1e9))
+            rec.write("/plant/joint_state", js, int(t * 1e9))
             if i % int(JS_HZ / CAM_HZ) == 0:
                 img = np.full((CAM_H, CAM_W, 3), CAM_VALUE, dtype=np.uint8)
                 rec.write("/vision/camera/frame", CameraFrame.from_image(img, seq=i, t_sim_s=t, t_capture_s=t),
@@ -303,7 +305,7 @@ def test_replay_republishes_on_the_original_keys(live):
         if len(got) == len(joints) and frames:
             all_seen.set()
 
-    sub_j = session.declare_subscriber(keys.key("joint_state", rig, arm="arm1"), on_joint)
+    sub_j = session.declare_subscriber(keys.key("joint_state", rig), on_joint)
     sub_c = session.declare_subscriber(keys.key("camera_frame", rig),
                                        lambda s: frames.append(CameraFrame.decode(s.payload.to_bytes())))
     try:
@@ -317,7 +319,7 @@ def test_replay_republishes_on_the_original_keys(live):
     assert (f.width, f.height) == (CAM_W, CAM_H) and (f.image() == CAM_VALUE).all()
     status = query_status(session, "replay", rig)
     assert status["skipped_topics"]["/summary"] >= 1  # not a rig message: never published
-    assert status["published"][keys.key("joint_state", rig, arm="arm1")] >= len(joints)
+    assert status["published"][keys.key("joint_state", rig)] >= len(joints)
 
 
 def test_keys_lists_live_keys_with_type_publisher_and_rate(live, capsys):
@@ -325,7 +327,7 @@ def test_keys_lists_live_keys_with_type_publisher_and_rate(live, capsys):
     assert main(["keys", "--json", "--window", "1.5", *live["args"]]) == 0
     out = json.loads(capsys.readouterr().out)
     by_key = {k["key_expr"]: k for k in out["keys"]}
-    js = by_key[keys.key("joint_state", rig, arm="arm1")]
+    js = by_key[keys.key("joint_state", rig)]
     assert (js["message_type"], js["publisher"], js["nominal_hz"]) == ("JointState", "plant", keys.row("joint_state").rate_hz())
     assert_allclose(js["rate_hz"], JS_HZ, rtol=0.3)
     cam = by_key[keys.key("camera_frame", rig)]
@@ -340,15 +342,15 @@ def test_keys_lists_live_keys_with_type_publisher_and_rate(live, capsys):
     assert len(to_replay) == 1 and to_replay[0]["whatami"] == "peer"
     assert main(["keys", "--window", "0.5", *live["args"]]) == 0
     text = capsys.readouterr().out
-    assert "alive replay" in text and keys.key("joint_state", rig, arm="arm1") in text
+    assert "alive replay" in text and keys.key("joint_state", rig) in text
 
 
 def test_echo_prints_decoded_messages(live, capsys):
-    assert main(["echo", "plant/arm1/joint_state", "--count", "3", "--json", *live["args"]]) == 0
+    assert main(["echo", "plant/joint_state", "--count", "3", "--json", *live["args"]]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert len(lines) == 3
     for d in lines:
-        assert d["type"] == "JointState" and d["key"] == keys.key("joint_state", live["rig"], arm="arm1")
+        assert d["type"] == "JointState" and d["key"] == keys.key("joint_state", live["rig"])
         assert_allclose(d["q"], live["joints"][d["seq"]].q, atol=1e-6)
     assert main(["echo", "vision/camera/frame", "--count", "1", *live["args"]]) == 0
     text = capsys.readouterr().out
@@ -357,7 +359,7 @@ def test_echo_prints_decoded_messages(live, capsys):
 
 
 def test_hz_measures_rate_and_jitter(live, capsys):
-    assert main(["hz", "plant/arm1/joint_state", "--window", "1.5", "--json", *live["args"]]) == 0
+    assert main(["hz", "plant/joint_state", "--window", "1.5", "--json", *live["args"]]) == 0
     (s,) = json.loads(capsys.readouterr().out)["keys"]
     assert_allclose(s["rate_hz"], JS_HZ, rtol=0.3)
     assert_allclose(s["period_p50_ms"], 1e3 / JS_HZ, rtol=0.3)
@@ -383,10 +385,10 @@ def test_record_a_live_rig(live, capsys):
     assert main(["record", str(out), "plant/**", "--count", "60", *live["args"]]) == 0
     assert "recorded 60 messages" in capsys.readouterr().out
     rig = live["rig"]
-    assert topic_counts(out) == {"/plant/arm1/joint_state": 60}
+    assert topic_counts(out) == {"/plant/joint_state": 60}
     s = _summary_of(out)
     (ch,) = s.channels.values()
-    assert ch.metadata["key_expr"] == keys.key("joint_state", rig, arm="arm1")
+    assert ch.metadata["key_expr"] == keys.key("joint_state", rig)
     assert s.schemas[ch.schema_id].name == "handover.JointState"
     for r in iter_recorded(out):
         msg = r.message()
@@ -408,13 +410,15 @@ def test_tools_against_the_real_plant_service(tmp_path, capsys):
         st = json.loads(capsys.readouterr().out)
         assert st["plant"]["service"] == "plant" and st["plant"]["rig"] == rig and "error" not in st["plant"]
         assert "no reply" in st["controller"]["error"]
-        assert main(["echo", "plant/*/joint_state", "--count", "2", "--json", *args]) == 0
-        arms = {json.loads(x)["arm"] for x in capsys.readouterr().out.splitlines()}
-        assert arms <= set(keys.ARMS) and len(arms) >= 1
+        for name in ("joint_state", "period_state"):  # t_0 re-published on both while the plant waits
+            assert main(["echo", f"plant/{name}", "--count", "2", "--json", *args]) == 0
+            echoed = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+            assert [d["key"] for d in echoed] == [keys.key(name, rig)] * 2
+            assert all(np.shape(d["q"]) == (len(keys.ARMS), 6) and d["k"] == 0 for d in echoed)
         assert main(["keys", "--json", "--window", "0.5", *args]) == 0
         out = json.loads(capsys.readouterr().out)
         by_key = {k["key_expr"]: k for k in out["keys"]}
-        for arm in keys.ARMS:
-            k = by_key[keys.key("joint_state", rig, arm=arm)]
+        for name in ("joint_state", "period_state"):
+            k = by_key[keys.key(name, rig)]
             assert (k["message_type"], k["publisher"]) == ("JointState", "plant")
         assert out["alive"] == ["plant"]

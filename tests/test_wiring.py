@@ -82,7 +82,10 @@ def test_ports_refuse_a_key_the_table_does_not_give_the_process(tmp_path):
         with pytest.raises(ConfigError, match="not a subscriber of 'ground_truth'"):
             ports.subscribe("ground_truth", lambda sample: None)
         with pytest.raises(ConfigError, match="not a publisher of 'joint_state'"):
-            ports.publisher("joint_state", "arm1")
+            ports.publisher("joint_state")
+        # the controller reads the period key only, not the 1 kHz stream (issue 12: the decode cost)
+        with pytest.raises(ConfigError, match="not a subscriber of 'joint_state'"):
+            ports.subscribe("joint_state", lambda sample: None)
         assert ports.declared() == {"publishes": [], "subscribes": []}
         ports.subscribe("tip_estimate", lambda sample: None)
         assert ports.declared() == {"publishes": [], "subscribes": ["tip_estimate"]}

@@ -13,7 +13,7 @@ from shared.session import add_session_arguments, config_from_args
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p)
     p.add_argument("key_expr", metavar="KEY_EXPR",
-                   help="key expression; a relative one (plant/*/joint_state) is put under handover/<rig>/")
+                   help="key expression; a relative one (controller/*/torque_cmd) is put under handover/<rig>/")
     p.add_argument("--count", "-n", type=int, default=None, help="stop after N messages (default: until Ctrl-C)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
 

@@ -6,36 +6,31 @@ import queue
 import threading
 import time
 
-from shared import keys
 from shared.messages import JointState
 
 
 class PeriodRelease:
-    """``on_message`` of both joint-state inboxes (Zenoh threads): when the first readings of a
-    new period ``k`` of both arms are in, ``(js_arm1, js_arm2, t_release_ns)`` goes to ``queue``
-    (one wake-up of the loop per period; the other 1 kHz samples only update ``latest``). A period
-    whose first reading of one arm arrives after the other arm's reading of a later period (a stall
-    of a whole period) is not released: the loop would compute only the newest period anyway."""
+    """``on_message`` of the ``period_state`` inbox (a Zenoh thread): each period message (both arms'
+    readings of ``t_k``, one per control period) newer than the last released one puts
+    ``(js, t_release_ns)`` on ``queue``: one wake-up of the loop per period. A re-sent or older period
+    (the plant re-publishes ``t_0`` while it waits for the first torques) is not released again; a
+    period index that goes back is the plant restarted under us (:attr:`restarted`): one subscriber of
+    one publisher over a reliable link, so the messages arrive in the plant's order."""
 
     def __init__(self, queue_: queue.SimpleQueue) -> None:
         self.queue = queue_
         self._lock = threading.Lock()
-        self._first: list[JointState | None] = [None, None]
         self._released = -1
         self.restarted: str = ""
-        """Set (for good) when an arm's period index goes back: the plant was restarted under us."""
+        """Set (for good) when the period index goes back: the plant was restarted under us."""
 
     def __call__(self, msg: JointState) -> None:
-        i = 0 if msg.arm == keys.ARMS[0] else 1
         with self._lock:
-            first = self._first[i]
-            if first is not None and msg.k < first.k and not self.restarted:
-                self.restarted = (f"plant restarted: {msg.arm}'s period index went back from {first.k} to "
-                                  f"{msg.k}; restart the controller")
-            if first is not None and msg.k <= first.k:
+            released = self._released
+            if msg.k <= released:
+                if msg.k < released and not self.restarted:
+                    self.restarted = (f"plant restarted: the period index went back from {released} to "
+                                      f"{msg.k}; restart the controller")
                 return
-            self._first[i] = msg
-            other = self._first[1 - i]
-            if other is not None and other.k == msg.k and msg.k > self._released:
-                self._released = msg.k
-                self.queue.put((self._first[0], self._first[1], time.monotonic_ns()))
+            self._released = msg.k
+            self.queue.put((msg, time.monotonic_ns()))

@@ -1,6 +1,7 @@
 """The controller service: :meth:`Controller.step` every 3 ms on the rig's keys.
 
-Inputs: both arms' :class:`~shared.messages.JointState`, the camera's
+Inputs: both arms' :class:`~shared.messages.JointState` of each period's start ``t_k``
+(``plant/period_state``, 333 Hz; not the 1 kHz ``plant/joint_state``), the camera's
 :class:`~shared.messages.TipEstimate`, both grippers' :class:`~shared.messages.GripStatus`
 (and :class:`~shared.messages.PlantStatus`, reported). Outputs: per arm
 :class:`~shared.messages.TorqueCommand` (tagged with the period index ``k``) and, on
@@ -8,9 +9,14 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
 (every 3rd tick and on every phase change) and :class:`~shared.messages.ControllerTiming`
 (batches of :data:`~shared.keys.TIMING_BATCH_TICKS` ticks). Never ground truth.
 
-* real time (default): the plant's 1 kHz readings set the pace. Period ``k`` is
-  *released* (:class:`~services.controller.release.PeriodRelease`) when the first readings
-  of period ``k`` (those of ``t_k``) of both arms are in, as a fieldbus sync releases a
+Why the period key: the loop uses one reading per period, that of ``t_k``. Subscribed to the
+per-arm 1 kHz readings, the controller used 62-74 % of a core, of which the 3 ms loop was only
+~26 %: the rest was the Zenoh callbacks decoding 2,000 messages a second, two thirds of which
+the loop never used. Now it decodes one message (both arms) per period.
+
+* real time (default): the plant's period messages set the pace. Period ``k`` is
+  *released* (:class:`~services.controller.release.PeriodRelease`) when its period message
+  (both arms' readings of ``t_k``) arrives, as a fieldbus sync releases a
   drive controller: the loop thread wakes on
   that release, takes the tip estimate if a new one arrived and the newest grip
   status, steps the controller and publishes the torques at once. The plant paces
@@ -25,10 +31,11 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
   the status), gc frozen after start-up. Per tick the
   :class:`~shared.rt.TimingLog` records lateness (wake-up minus release: the
   scheduling delay of the loop thread), compute time (wake-up to last publication),
-  the age of the newest joint state (wake-up minus the plant's send time, same host)
+  the age of the released joint state (wake-up minus the plant's send time, same host)
   and tip estimate, and overruns. **Stale inputs**, judged every wake-up by the pure
-  :class:`~services.controller.guard.InputGuard` on ages measured here: joint states
-  older than the run's ``joint_stale_s`` (50 ms) or, once one has been seen, a tip
+  :class:`~services.controller.guard.InputGuard` on ages measured here: a newest period
+  message that arrived longer than the run's ``joint_stale_s`` (50 ms, ~17 periods) ago or,
+  once one has been seen, a tip
   estimate older than ``tip_stale_s`` (200 ms) put the controller in its safe state:
   torques are no longer published (the plant's watchdog then holds the arms) and
   ``ControllerState.fault`` and the status say why; when fresh inputs return, the
@@ -37,8 +44,8 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
   with a fault that says to restart the controller: its estimator and hand-over
   sequence belong to the old run. The shell logs and publishes on the guard's
   transitions only.
-* lockstep (``--lockstep``): period ``k`` is computed when ``JointState(k)`` of both
-  arms is in and every tip estimate due by ``t_k`` (captured at a camera period
+* lockstep (``--lockstep``): period ``k`` is computed when its period message ``JointState(k)``
+  is in (they come in order, one per period) and every tip estimate due by ``t_k`` (captured at a camera period
   ``t_j``, ``k - j`` a multiple of ``cam_every``, with ``t_j + tip_latency_s <= t_k``)
   has arrived; a grip request is sent and its GripStatus reply (same request id)
   awaited, then ``TorqueCommand(k)`` of both arms is published. This is the order of
@@ -46,7 +53,7 @@ events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.message
 
 **Start-up**: the first torques (and with them the plant's physics, which waits for them)
 are sent only when every input the first tick needs is in (:func:`missing_start_inputs`):
-joint states of both arms of one period, both grip statuses, the plant's torque
+a period message (both arms' joint states), both grip statuses, the plant's torque
 subscribers and, in real time, a tip estimate with ``found`` (vision declares itself
 alive only after its first frame, but the controller does not rely on that). An input
 still missing after ``start_timeout_s`` is a start-up fault: logged, published as
@@ -129,17 +136,16 @@ class ControllerServiceConfig:
 
 
 
-def missing_start_inputs(js: list[JointState | None], gs: list[GripStatus | None], tip: TipEstimate | None,
+def missing_start_inputs(js: JointState | None, gs: list[GripStatus | None], tip: TipEstimate | None,
                          tau_matched: bool, need_tip: bool) -> list[str]:
     """What the first tick still lacks ([] when it can run), each naming its source.
 
-    ``js``/``gs``: the newest joint state / grip status per arm (None before the first);
+    ``js``: the newest period message (both arms' joint states, None before the first);
+    ``gs``: the newest grip status per arm (None before the first);
     ``tip``: the newest tip estimate; ``tau_matched``: the torque publishers have subscribers
     (the plant); ``need_tip``: a tip estimate with ``found`` is required (real time).
     """
-    missing = [f"joint state of {arm} (plant)" for arm, m in zip(keys.ARMS, js) if m is None]
-    if not missing and js[0].k != js[1].k:
-        missing.append(f"joint states of both arms of one period (plant: k={js[0].k}, {js[1].k})")
+    missing = ["joint states of both arms (plant, period_state)"] if js is None else []
     missing += [f"grip status of {arm} (plant)" for arm, m in zip(keys.ARMS, gs) if m is None]
     if not tau_matched:
         missing.append("a subscriber of the torque commands (plant)")
@@ -162,14 +168,13 @@ class _ControllerNode:
         self.release_q: queue.SimpleQueue = queue.SimpleQueue()
         self.release = None if lock else PeriodRelease(self.release_q)
         release = self.release
-        self.js_inbox = [Inbox(JointState, self.rejects, self.js_q if lock else None, on_message=release)
-                         for _ in keys.ARMS]
+        self.js_inbox = Inbox(JointState, self.rejects, self.js_q if lock else None, on_message=release)
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None)
         self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in keys.ARMS]
         self.plant_inbox = Inbox(PlantStatus, self.rejects)
         self.ports = ports = Ports(session, "controller", cfg.rig)
-        for arm, js_ib, grip_ib in zip(keys.ARMS, self.js_inbox, self.grip_inbox):
-            ports.subscribe("joint_state", js_ib, arm)
+        ports.subscribe("period_state", self.js_inbox)
+        for arm, grip_ib in zip(keys.ARMS, self.grip_inbox):
             ports.subscribe("grip_status", grip_ib, arm)
         ports.subscribe("tip_estimate", self.tip_inbox)
         ports.subscribe("plant_status", self.plant_inbox)
@@ -211,21 +216,21 @@ class _ControllerNode:
         self.controller = build_controller(rig.DEFAULT_PARAMS, named_scenario(run.scenario), controller_config(run),
                                            home_q)
 
-    def wait_start(self, stop: threading.Event) -> tuple[JointState, JointState] | None:
+    def wait_start(self, stop: threading.Event) -> JointState | None:
         """Block until every input of the first tick is in (:func:`missing_start_inputs`; a found tip
         estimate in real time only: in lockstep the plant publishes the first scene only when period 0
-        starts, and the loop waits for every estimate due). Returns both arms' readings of one period;
+        starts, and the loop waits for every estimate due). Returns the newest period message;
         None when ``stop`` is set, or after ``start_timeout_s`` (then :meth:`start_fault` has run)."""
         deadline = time.monotonic() + self.cfg.start_timeout_s
         while not stop.is_set():
-            js = [ib.latest()[0] for ib in self.js_inbox]
+            js = self.js_inbox.latest()[0]
             gs = [ib.latest()[0] for ib in self.grip_inbox]
             pubs_ok = all(p.matching_status.matching for p in self.pub_tau)
             self.waiting_for = missing_start_inputs(js, gs, self.tip_inbox.latest()[0], pubs_ok,
                                                     need_tip=not self.cfg.run.lockstep)
             if not self.waiting_for:
                 self.grip_closed = [g.closed for g in gs]
-                return js[0], js[1]
+                return js
             if time.monotonic() > deadline:
                 self.start_fault(self.waiting_for)
                 return None
@@ -234,15 +239,14 @@ class _ControllerNode:
 
     # ----- one tick ---------------------------------------------------------------------------------
 
-    def step(self, t_s: float, js1: JointState, js2: JointState, tip_t: float | None,
+    def step(self, t_s: float, js: JointState, tip_t: float | None,
              tip_xy: np.ndarray | None) -> ControllerOutputs:
-        """:meth:`Controller.step` on both arms' readings (into the preallocated ``q2``/``qd2``), the
-        grip status ``grip_closed`` and the tip estimate to use this tick (None: none new)."""
+        """:meth:`Controller.step` on both arms' readings ``js`` (copied into the preallocated, writable
+        ``q2``/``qd2``), the grip status ``grip_closed`` and the tip estimate to use this tick (None:
+        none new)."""
         q2, qd2 = self.q2, self.qd2
-        q2[0] = js1.q
-        q2[1] = js2.q
-        qd2[0] = js1.qd
-        qd2[1] = js2.qd
+        q2[...] = js.q
+        qd2[...] = js.qd
         return self.controller.step(ControllerInputs(t_s, q2, qd2, (self.grip_closed[0], self.grip_closed[1]),
                                                      tip_t, tip_xy))
 
@@ -339,7 +343,7 @@ class _ControllerNode:
             "declared": self.ports.declared(),
             "rates_hz": {"torque_cmd": keys.row("torque_cmd").rate_hz(run),
                          "controller_state": keys.row("controller_state").rate_hz(run)},
-            "received": {"joint_state": sum(ib.received for ib in self.js_inbox),
+            "received": {"period_state": self.js_inbox.received,
                          "tip_estimate": self.tip_inbox.received,
                          "grip_status": sum(ib.received for ib in self.grip_inbox),
                          "plant_status": self.plant_inbox.received},
@@ -376,31 +380,28 @@ def _get(q: queue.SimpleQueue, stop: threading.Event):
 
 
 class _LockstepInputs:
-    """The inputs of period ``k`` in the order of :func:`handover.sim.run`: both arms' first readings
-    of ``t_k`` and every tip estimate due by ``t_k`` (captured at a camera period ``t_j`` with
-    ``t_j + tip_latency_s <= t_k``), waiting for each. Readings and estimates that arrive early are
-    kept until their period."""
+    """The inputs of period ``k`` in the order of :func:`handover.sim.run`: the period message (both
+    arms' readings of ``t_k``) and every tip estimate due by ``t_k`` (captured at a camera period ``t_j`` with
+    ``t_j + tip_latency_s <= t_k``), waiting for each. Estimates that arrive early are kept until
+    their period."""
 
     def __init__(self, node: _ControllerNode, stop: threading.Event) -> None:
         run = node.cfg.run
         self.js_q, self.tip_q, self.stop = node.js_q, node.tip_q, stop
         self.cam_every = run.camera_every_periods
         self.tip_latency_s = run.tip_latency_s
-        self.joint: dict[int, list] = {}
         self.tips: dict[float, TipEstimate] = {}
         self.captures: deque = deque()  # sim times of camera periods whose estimate is still to be used
 
-    def joints(self, k: int) -> list[JointState]:
-        """``[arm1, arm2]`` readings of ``t_k``."""
-        joint = self.joint
-        while not (k in joint and joint[k][0] is not None and joint[k][1] is not None):
+    def joints(self, k: int) -> JointState:
+        """Both arms' readings of ``t_k``: the period messages come in order (the plant publishes
+        period ``k + 1``'s only after ``TorqueCommand(k)``); an older one is skipped."""
+        while True:
             msg = _get(self.js_q, self.stop)
-            if msg.k >= k:  # the first reading of period k is that of t_k; the 1 kHz rest is skipped
-                slot = joint.setdefault(msg.k, [None, None])
-                i = keys.ARMS.index(msg.arm)
-                if slot[i] is None:
-                    slot[i] = msg
-        return joint.pop(k)
+            if msg.k == k:
+                return msg
+            if msg.k > k:
+                log.error("lockstep: period message %d while at period %d; ignored", msg.k, k)
 
     def tip(self, k: int, t_s: float) -> tuple[float | None, np.ndarray | None]:
         """``(t_capture_s, p_W_tip_xy)`` of the newest found estimate due by ``t_k``, or ``(None, None)``."""
@@ -418,11 +419,11 @@ class _LockstepInputs:
         return tip_t, tip_xy
 
 
-def _lockstep_tick(node: _ControllerNode, k: int, t_s: float, js: list[JointState], tip_t: float | None,
+def _lockstep_tick(node: _ControllerNode, k: int, t_s: float, js: JointState, tip_t: float | None,
                    tip_xy: np.ndarray | None, stop: threading.Event) -> ControllerOutputs:
     """Step, execute a grip request (await its GripStatus reply), publish ``TorqueCommand(k)``."""
     t0_ns = time.monotonic_ns()  # inputs complete: compute time excludes the waits
-    out = node.step(t_s, js[0], js[1], tip_t, tip_xy)
+    out = node.step(t_s, js, tip_t, tip_xy)
     wait_ns = 0
     if out.grip_request is not None:
         t_w = time.monotonic_ns()
@@ -437,7 +438,7 @@ def _lockstep_tick(node: _ControllerNode, k: int, t_s: float, js: list[JointStat
     node.publish_torques(k, t_s, out.tau)
     compute_us = (time.monotonic_ns() - t0_ns - wait_ns) * 1e-3
     now_ns = time.monotonic_ns()
-    node.timing.record(k, 0.0, compute_us, (now_ns - node.js_inbox[1].latest()[1]) * 1e-6,
+    node.timing.record(k, 0.0, compute_us, (now_ns - node.js_inbox.latest()[1]) * 1e-6,
                        (now_ns - node.tip_inbox.latest()[1]) * 1e-6 if node.tip_inbox.received else -1.0, False)
     node.count_tick(k, t_s, out)
     return out
@@ -451,7 +452,7 @@ def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
     try:
         while not stop.is_set():
             js = inputs.joints(k)
-            t = js[0].t_sim_s
+            t = js.t_sim_s
             tip_t, tip_xy = inputs.tip(k, t)
             out = _lockstep_tick(node, k, t, js, tip_t, tip_xy, stop)
             if out.phase == DONE:
@@ -503,7 +504,7 @@ class _RealtimeLoop:
         return 0
 
     def next_release(self) -> tuple | None:
-        """The newest released period's ``(js1, js2, t_release_ns)`` (None after a poll period without
+        """The newest released period's ``(js, t_release_ns)`` (None after a poll period without
         one); sets ``wake_ns``. Behind, the older releases are dropped (counted as skipped by the tick)."""
         try:
             item = self.release_q.get(timeout=self.poll_s)
@@ -520,9 +521,9 @@ class _RealtimeLoop:
     def guard_inputs(self, tip_age_ns: int) -> GuardDecision:
         """The guard's decision on this wake-up's input ages; logs and publishes its transitions."""
         node = self.node
-        (js_a, r_a), (_, r_b) = node.js_inbox[0].latest(), node.js_inbox[1].latest()
-        self.plant_running = self.plant_running or js_a.k > 0
-        joint_age_ns = self.wake_ns - min(r_a, r_b)  # the newest 1 kHz reading of the staler arm
+        js, r_js = node.js_inbox.latest()
+        self.plant_running = self.plant_running or js.k > 0
+        joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         decision = node.guard.check(joint_age_ns * 1e-9, tip_age_ns * 1e-9 if tip_age_ns >= 0 else None,
                                     self.plant_running, node.release.restarted)
         if decision.transition is not Transition.NONE:
@@ -546,10 +547,10 @@ class _RealtimeLoop:
     def tick(self, item: tuple, tip: TipEstimate | None, tip_age_ns: int) -> None:
         """Compute the released period: step, publish the torques at once, then the bookkeeping."""
         node = self.node
-        js1, js2, r_ns = item  # PeriodRelease releases each period once, in increasing order
+        js, r_ns = item  # PeriodRelease releases each period once, in increasing order
         if self.last_k >= 0:
-            node.skipped += js1.k - self.last_k - 1
-        k, t = js1.k, js1.t_sim_s
+            node.skipped += js.k - self.last_k - 1
+        k, t = js.k, js.t_sim_s
         self.last_k, self.t_s = k, t
         tip_t = tip_xy = None
         if tip is not None and tip.seq != self.last_tip_seq:
@@ -558,16 +559,16 @@ class _RealtimeLoop:
                 tip_t, tip_xy = tip.t_capture_s, tip.p_W_tip_xy
         for i, ib in enumerate(node.grip_inbox):
             node.grip_closed[i] = ib.latest()[0].closed
-        self.out = out = node.step(t, js1, js2, tip_t, tip_xy)
+        self.out = out = node.step(t, js, tip_t, tip_xy)
         if out.grip_request is not None:
             node.publish_grip(out.grip_request[0], out.grip_request[1], t)
         node.publish_torques(k, t, out.tau)
         end_ns = time.monotonic_ns()
         wake_ns = self.wake_ns
-        overran = end_ns > js1.t_mono_ns + self.period_ns
+        overran = end_ns > js.t_mono_ns + self.period_ns
         node.overruns += overran
         # joint age from the plant's send time of the released readings (same host's monotonic clock)
-        node.timing.record(k, (wake_ns - r_ns) * 1e-3, (end_ns - wake_ns) * 1e-3, (wake_ns - js1.t_mono_ns) * 1e-6,
+        node.timing.record(k, (wake_ns - r_ns) * 1e-3, (end_ns - wake_ns) * 1e-3, (wake_ns - js.t_mono_ns) * 1e-6,
                            tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0, overran)
         node.count_tick(k, t, out)
         if out.phase == DONE and node.phase != DONE:
@@ -587,7 +588,7 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
                      cfg.rig, cfg.start_timeout_s)
             first = node.wait_start(stop)
             if first is not None:
-                node.build(np.array([first[0].q, first[1].q]))
+                node.build(np.array(first.q))
                 if cfg.run.realtime:
                     node.rt_report = enter_realtime(cfg.rt_priority, log)
                 code = _run_lockstep(node, stop) if cfg.run.lockstep else _RealtimeLoop(node).run(stop)

@@ -1,7 +1,7 @@
 """The plant service: :class:`~services.plant.plant.Plant` behind the rig's Zenoh keys.
 
-Hardware-shaped (see :mod:`shared.keys` for every key and rate): it publishes each
-arm's encoder reading (:class:`~shared.messages.JointState`), the grippers' state
+Hardware-shaped (see :mod:`shared.keys` for every key and rate): it publishes both
+arms' encoder readings (:class:`~shared.messages.JointState`), the grippers' state
 (:class:`~shared.messages.GripStatus`, request id echoed), the scene for the camera
 (:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus`)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
@@ -9,14 +9,20 @@ for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair 
 arms, :class:`TorquePair`) and :class:`~shared.messages.GripCommand`.
 
 The physics runs in 1 ms steps (:data:`~shared.config.PHYSICS_STEP_S`) and every step's
-encoder reading is published (1 kHz, tagged with its control period ``k``; the first
-sample of period ``k`` is at its start ``t_k``). The torques are held over a step
+encoder readings of both arms are published as one message on ``plant/joint_state`` (1 kHz,
+tagged with its control period ``k``; the first sample of period ``k`` is at its start
+``t_k``); the message of a period's first step goes, as the same encoded bytes, on
+``plant/period_state`` too, the only joint-state key the controller reads. Why, measured:
+two per-arm puts cost the plant ~96 us per 1 ms step with a live remote subscriber (~50 us
+each, ~0.6 us without a subscriber), and the controller spent most of its 62-74 % of a core
+decoding 2,000 messages a second of which its loop used a third. The torques are held over a step
 (zero-order hold) and change only as a *pair*: both arms' commands of one period ``k``
 are switched in together once both have arrived, so the two hands never act on
 commands from different controller ticks. Per period ``k`` (``T`` = 3 ms) the order of
 operations is the one of :func:`handover.sim.run`:
 
-1. the encoder readings of ``t_k`` are published (and, in a camera period, the scene);
+1. the encoder readings of ``t_k`` are published (``joint_state`` and ``period_state``;
+   in a camera period, the scene);
 2. grip commands that arrived are executed and answered;
 3. the ground truth of ``t_k`` is published (after the control path);
 4. the physics advances ``T`` in three steps, publishing the readings of ``t_k + 1 ms``
@@ -186,7 +192,7 @@ class _PlantNode:
         self.grip_requests = 0
         self.last_request_id = [-1, -1]
         self.last_grip = [(True, ""), (True, "")]
-        self.counts = {"joint_state": 0, "scene_state": 0, "ground_truth": 0}
+        self.counts = {"joint_state": 0, "period_state": 0, "scene_state": 0, "ground_truth": 0}
         """Messages published, per key."""
         self.pairs_applied = 0
         """Torque command pairs (both arms, one period) switched in."""
@@ -195,6 +201,9 @@ class _PlantNode:
         self._t_status_beat = 0.0
         self._t_next_scene = 0.0
         self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS])
+        self._q2 = np.zeros((2, rig.N_ARM_JOINTS))
+        self._qd2 = np.zeros((2, rig.N_ARM_JOINTS))
+        """Both arms' readings of the step being published (reused: no per-step allocation)."""
         self._declare_ports()
         self._allocate_eval_record(int(named_scenario(run.scenario).max_duration_s * 1.5 / run.period_s) + 1)
 
@@ -208,7 +217,8 @@ class _PlantNode:
         self.ports = ports = Ports(self.session, "plant", self.cfg.rig)
         # congestion control BLOCK on every control key: measured here, DROP publishers to a normal (not
         # low-latency) link stopped delivering for seconds under load (tip estimates 13 s old, lost ground truth)
-        self.pub_js = [ports.publisher("joint_state", arm, block=True) for arm in keys.ARMS]
+        self.pub_js = ports.publisher("joint_state", block=True)
+        self.pub_period = ports.publisher("period_state", block=True)
         self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in keys.ARMS]
         self.pub_scene = ports.publisher("scene_state", express=False, block=True)
         self.pub_gt = ports.publisher("ground_truth", block=True)
@@ -256,11 +266,20 @@ class _PlantNode:
         self.publish_joint_states()
 
     def publish_joint_states(self) -> None:
-        if self.n % self.steps == 0 and self.k < self.js_pub_ns.shape[0]:
-            self.js_pub_ns[self.k] = time.monotonic_ns()
-        for i, (arm, s) in enumerate(zip(keys.ARMS, self.states)):
-            msg = JointState(seq=self.seq["js"], t_sim_s=s.t_s, arm=arm, k=self.k, q=s.q, qd=s.qd)
-            self.pub_js[i].put(msg.encode())
+        """This step's readings of both arms, encoded once: on ``joint_state``, and at a period's
+        first step the same bytes on ``period_state`` (the controller's key)."""
+        q2, qd2 = self._q2, self._qd2
+        for i, s in enumerate(self.states):
+            q2[i] = s.q
+            qd2[i] = s.qd
+        # the message only lives for its encode, so it may view the reused buffers
+        payload = JointState(seq=self.seq["js"], t_sim_s=self.states[0].t_s, k=self.k, q=q2, qd=qd2).encode()
+        if self.n % self.steps == 0:
+            if self.k < self.js_pub_ns.shape[0]:
+                self.js_pub_ns[self.k] = time.monotonic_ns()
+            self.pub_period.put(payload)
+            self.counts["period_state"] += 1
+        self.pub_js.put(payload)
         self.seq["js"] += 1
         self.counts["joint_state"] += 1
 
@@ -391,6 +410,7 @@ class _PlantNode:
         """The publication rates (Hz): the wiring table's, the lockstep scene's per camera period."""
         run = self.cfg.run
         return {"joint_state": keys.row("joint_state").rate_hz(run),
+                "period_state": keys.row("period_state").rate_hz(run),
                 "scene_state": (1.0 / (self.cam_every * run.period_s) if run.lockstep
                                 else keys.row("scene_state").rate_hz(run)),
                 "ground_truth": keys.row("ground_truth").rate_hz(run)}
@@ -465,11 +485,11 @@ def _step_period(node: _PlantNode, tau: list) -> None:
 
 def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
     cfg = node.cfg
-    pubs = [*node.pub_js, node.pub_scene] + ([node.pub_gt] if cfg.await_harness else [])
+    pubs = [node.pub_period, node.pub_scene] + ([node.pub_gt] if cfg.await_harness else [])
     if not _wait_matching(node, pubs, stop, _start_deadline(cfg)):
         if stop.is_set():
             return 0
-        log.error("lockstep: subscribers of joint states / scene not matched within %.1f s", cfg.start_timeout_s)
+        log.error("lockstep: subscribers of the period state / scene not matched within %.1f s", cfg.start_timeout_s)
         return 1
     node.phase = "running"
     log.info("lockstep: subscribers matched, period 0 starts")
