@@ -6,14 +6,15 @@ Parts (``--parts``, default all, in this order):
   (:func:`shared.rt.try_realtime`, :func:`shared.rt.freeze_gc`), for each ``--spin-us``
   value (0 = pure sleep; >0 = hybrid sleep then spin). Lateness = wake - deadline.
 * ``pingpong``: two processes on loopback, the ping side paced by a DeadlineClock at
-  3 ms, a JointState payload echoed by the pong process; round-trip percentiles, for
+  3 ms, a JointState payload (both arms, as on ``period_state``) echoed by the pong process; round-trip percentiles, for
   the normal and the low-latency transport.
 * ``messages``: encode + decode of every message type, hot (tight loop) and paced
   (one round trip every 3 ms, as in the services: "cold" caches).
 * ``rig``: the rig in ``handover up`` (real time), hand-over after hand-over until
-  ``--duration-s`` of ticks: lateness, compute, deadline misses, the joint-state -> torque
-  round trip through the controller as the plant measures it, tip-estimate age, CPU cores
-  per process (``cpu_cores``) and the camera's rate.
+  ``--duration-s`` of ticks: lateness, compute, deadline misses, the period-state -> torque
+  round trip through the controller as the plant measures it (from the put of period ``k``'s
+  JointState on ``period_state`` to the arrival of both TorqueCommand(k)), tip-estimate age,
+  CPU cores per process (``cpu_cores``) and the camera's rate.
 * ``observed``: one such hand-over with ``handover record`` of every key (camera frames
   included) and ``handover hz '**'`` running alongside.
 * ``speed``: ``handover simulate`` and ``handover up --lockstep`` wall time against the
@@ -181,7 +182,7 @@ def _pingpong_once(duration_s: float, lowlatency: bool) -> dict[str, Any]:
             ml = pub.declare_matching_listener(lambda st: st.matching and matched.set())
             if not (pub.matching_status.matching or matched.wait(30.0)):
                 raise RuntimeError("pong subscriber never matched")
-            payload = m.JointState(seq=0, t_sim_s=0.0, arm="arm1", k=0, q=np.zeros(6), qd=np.zeros(6)).encode()
+            payload = m.JointState(seq=0, t_sim_s=0.0, k=0, q=np.zeros((2, 6)), qd=np.zeros((2, 6))).encode()
             n = max(1, int(duration_s / DEFAULTS.period_s))
             rtt_us = np.empty(n)
             lost = 0
@@ -446,7 +447,7 @@ def sample_messages() -> dict[str, m.Message]:
     h = dict(seq=1, t_sim_s=1.0)
     q = rng.normal(size=4)
     return {
-        "JointState": m.JointState(**h, arm="arm1", k=333, q=rng.normal(size=6), qd=rng.normal(size=6)),
+        "JointState": m.JointState(**h, k=333, q=rng.normal(size=(2, 6)), qd=rng.normal(size=(2, 6))),
         "TorqueCommand": m.TorqueCommand(**h, arm="arm1", k=333, tau=rng.normal(size=6)),
         "GripCommand": m.GripCommand(**h, arm="arm1", close=True, request_id=1),
         "GripStatus": m.GripStatus(**h, arm="arm1", closed=True, accepted=True, reason="", request_id=1),
