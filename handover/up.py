@@ -25,9 +25,18 @@ truth (the fields are listed there), and this module adds the services' status
 figures: ``end`` (why the run ended), ``rejected`` (per service),
 ``plant_watchdog_events`` and ``plant_slipped_steps``, ``camera_fps`` (frames vision rendered
 per second of sim time, from the vision and plant statuses) and ``cpu_cores``: CPU seconds per
-wall second of ``plant``, ``vision``, ``controller``, ``harness`` (this process) and their
-``total``, from all services alive to the end of the hand-over (:mod:`handover.cpu`), before
-anything is stopped.
+wall second of ``plant``, ``vision``, ``controller``, ``router`` (secured runs only),
+``harness`` (this process) and their ``total``, from all services alive to the end of the
+hand-over (:mod:`handover.cpu`), before anything is stopped.
+
+Secured (``--secure``): the run's certificates are made in the work dir (or taken from
+``--certs DIR``), ``handover router`` (:mod:`handover.router`: mutual TLS, the wiring table's
+ACL) is started first, on ``tls/localhost:<port base>``, under the same supervisor (stopped
+last); the harness opens its session as a TLS client with the ``tool`` certificate (which
+waits for the router), then the services start as TLS clients with their own certificates
+(:func:`shared.security.client_args`). The summary gains ``security``: the router's own
+read-back of its config (``mtls``, ``acl``, ``default_permission``, ``acl_rules``, ``router``).
+Without ``--secure`` nothing of this happens and the summary has no ``security`` field.
 
 Progress (:class:`~handover.progress.Progress`, on stderr unless ``--quiet``): the services
 started, all alive after X s, one line per controller phase change, the end.
@@ -54,7 +63,7 @@ from handover.harness import Harness, build_summary, wait_end
 from handover.metrics import THETA_FALLEN_RAD
 from handover.progress import Progress
 from handover.supervisor import ChildExited, Supervisor
-from shared import keys
+from shared import keys, security
 from shared.config import DEFAULTS, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 from shared.service import AliveWatcher, query_status, stop_on_signals
@@ -67,6 +76,8 @@ log = logging.getLogger("handover.up")
 ALIVE_TIMEOUT_S = 60.0
 """How long the services may take to declare their liveliness (model building, EGL start-up)."""
 SERVICES = keys.SERVICES
+ROUTER_ATTEMPT_MS = 500
+"""A secured harness retries its connection to the router this often, checking the router still lives."""
 STOP_ORDER = ("controller", "vision", "plant")
 """The controller first (the plant's watchdog or lockstep then holds), vision, the plant last."""
 
@@ -81,19 +92,33 @@ class UpConfig:
     rig: str | None = None
     """None: a unique rig name, so parallel runs never hear each other."""
     out_dir: Path | None = None
+    secure: bool = False
+    """Behind ``handover router``: mutual TLS and the ACL (see the module docstring)."""
+    certs_dir: Path | None = None
+    """``secure`` only: certificates made by ``handover certs``; None: made in the work dir."""
+
+
+CLI = [sys.executable, "-m", "handover.cli"]
 
 
 def service_commands(run_config_path: Path, port_base: int, rig: str, record_path: Path,
-                     eval_path: Path) -> dict[str, list[str]]:
+                     eval_path: Path, session_args: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
     """The command line of each service for this run: every run setting comes from the one file
-    ``run_config_path`` (:meth:`RunConfig.write`), so none is re-listed here."""
-    base = [sys.executable, "-m", "handover.cli"]
+    ``run_config_path`` (:meth:`RunConfig.write`), so none is re-listed here. ``session_args``:
+    extra session flags per service (the TLS client flags of a secured run)."""
     common = ["--port-base", str(port_base), "--rig", rig, "--run-config", str(run_config_path)]
+    extra = session_args or {}
     return {
-        "plant": base + ["plant", *common, "--await-harness", "--eval-record", str(eval_path)],
-        "vision": base + ["vision", *common],
-        "controller": base + ["controller", *common, "--record", str(record_path)],
+        "plant": CLI + ["plant", *common, "--await-harness", "--eval-record", str(eval_path),
+                        *extra.get("plant", [])],
+        "vision": CLI + ["vision", *common, *extra.get("vision", [])],
+        "controller": CLI + ["controller", *common, "--record", str(record_path), *extra.get("controller", [])],
     }
+
+
+def router_command(certs: security.CertPaths, port: int, rig: str) -> list[str]:
+    """The command line of ``handover router`` for a secured run on ``tls/localhost:<port>``."""
+    return CLI + ["router", "--certs", str(certs.dir), "--port-base", str(port), "--rig", rig]
 
 
 def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progress | None = None) -> dict:
@@ -115,14 +140,27 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
     run_config_path = cfg.run.write(work / "run_config.json")
     procs = Supervisor(work, STOP_ORDER)
     summary: dict = {}
+    session_args: dict[str, list[str]] | None = None
     try:
-        with zenoh.open(make_config(None, port_base=port_base, await_peers=False)) as session:
+        if cfg.secure:
+            certs = security.CertPaths(cfg.certs_dir).check() if cfg.certs_dir is not None \
+                else security.make_certs(work / "certs", force=True)
+            endpoint = security.router_endpoint(port_base)
+            procs.start("router", router_command(certs, port_base, rig))
+            session_args = {name: security.client_args(certs, name, endpoint) for name in SERVICES}
+            opened = open_behind_router(security.client_config(certs, "tool", endpoint, ROUTER_ATTEMPT_MS), procs)
+            progress.say(f"router up on {endpoint}")
+        else:
+            opened = zenoh.open(make_config(None, port_base=port_base, await_peers=False))
+        with opened as session:
             harness = Harness(session, rig, cfg.run.period_s)
             watcher = AliveWatcher(session, rig)
             try:
-                for name, cmd in service_commands(run_config_path, port_base, rig, record_path, eval_path).items():
+                for name, cmd in service_commands(run_config_path, port_base, rig, record_path, eval_path,
+                                                  session_args).items():
                     procs.start(name, cmd)
-                progress.say(f"started {', '.join(SERVICES)} (rig {rig}, ports {port_base}..{port_base + 2})")
+                where = f"behind {endpoint}" if cfg.secure else f"ports {port_base}..{port_base + 2}"
+                progress.say(f"started {', '.join(SERVICES)} (rig {rig}, {where})")
                 t_start = time.monotonic()
 
                 def check() -> None:
@@ -137,7 +175,7 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                             raise RuntimeError(f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
                                                f"missing {sorted(set(SERVICES) - watcher.alive())}")
                     progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
-                    pids = {name: procs.children[name].proc.pid for name in SERVICES} | {"harness": None}
+                    pids = {name: c.proc.pid for name, c in procs.children.items()} | {"harness": None}
                     cpu_start = cpu.sample(pids)
                     fallen, reason = wait_end(harness, check, stop, sc.max_duration_s, cfg.run.lockstep,
                                               lambda st, worst: progress.phase(st.t_sim_s, st.phase, float(st.rho[0]),
@@ -149,6 +187,11 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                     cpu_start = cpu_end = None
                 progress.say(f"run ended ({reason}); stopping the services")
                 statuses = {}
+                if cfg.secure:
+                    try:
+                        summary_security = security_facts(query_status(session, "router", rig, timeout_s=2.0))
+                    except Exception as exc:  # a dead router has no status; say so in the summary
+                        summary_security = {"error": str(exc)}
                 for name in SERVICES:
                     try:
                         statuses[name] = query_status(session, name, rig, timeout_s=2.0)
@@ -167,6 +210,8 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                 summary["cpu_cores"] = cpu.cpu_cores(cpu_start, cpu_end) if cpu_start is not None else None
                 # wall time of the hand-over itself (all services alive to its end): lockstep's speed
                 summary["handover_wall_s"] = round(cpu_end.t_s - cpu_start.t_s, 3) if cpu_start is not None else None
+                if cfg.secure:
+                    summary["security"] = summary_security
                 if cfg.out_dir is not None and arrays is not None:
                     from handover.tools.record import write_run
 
@@ -180,6 +225,26 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
         procs.stop_all()
         tmp.cleanup()
     return summary
+
+
+def open_behind_router(conf: zenoh.Config, procs: Supervisor) -> zenoh.Session:
+    """Open a client session to the router that ``procs`` started, retrying while the router
+    lives, for up to :data:`ALIVE_TIMEOUT_S`; :class:`ChildExited` if the router dies first,
+    RuntimeError if it is alive but never accepts."""
+    t_end = time.monotonic() + ALIVE_TIMEOUT_S
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            procs.check()
+            if time.monotonic() > t_end:
+                raise RuntimeError(f"the router did not accept the harness within {ALIVE_TIMEOUT_S:.0f} s: "
+                                   f"{exc}") from None
+
+
+def security_facts(router_status: dict) -> dict:
+    """The summary's ``security`` field from the router's status answer (:mod:`handover.router`)."""
+    return {k: router_status.get(k) for k in ("mtls", "acl", "default_permission", "acl_rules", "router")}
 
 
 def camera_fps(statuses: dict[str, dict]) -> float | None:
@@ -199,6 +264,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--port-base", type=int, default=None, help="loopback port of the plant (default: a free block)")
     p.add_argument("--rig", default=None, help="rig name (default: unique per run)")
+    p.add_argument("--secure", action="store_true",
+                   help="run behind 'handover router': mutual TLS, one certificate per process, the wiring "
+                        "table's ACL (only a key's publisher may put on it)")
+    p.add_argument("--certs", type=Path, default=None, metavar="DIR",
+                   help="with --secure: certificates made by 'handover certs DIR' (default: made in the work dir)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -206,7 +276,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {args.out} exists and is not a directory")
     if args.port_base is not None and not 1024 <= args.port_base <= 65533:
         raise ConfigError(f"--port-base {args.port_base} out of range 1024..65533")
-    cfg = UpConfig(run=run_config_from_args(args), port_base=args.port_base, rig=args.rig, out_dir=args.out)
+    if args.certs is not None and not args.secure:
+        raise ConfigError("--certs DIR needs --secure")
+    if args.certs is not None:
+        security.CertPaths(args.certs).check()
+    cfg = UpConfig(run=run_config_from_args(args), port_base=args.port_base, rig=args.rig, out_dir=args.out,
+                   secure=args.secure, certs_dir=args.certs)
     logging.basicConfig(level=logging.WARNING if args.json else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     with stop_on_signals() as stop:

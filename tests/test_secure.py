@@ -1,0 +1,287 @@
+"""Access control and encryption: certificates, the ACL derived from the wiring table, and a
+secured router (``handover router``) refusing what it must.
+
+The router runs as its own process on a loopback port chosen here; the clients are sessions of
+this test process, each a separate Zenoh node that reaches the router only over TLS (client
+mode, no listener, multicast scouting off). Waiting is on a first message, never on a sleep:
+a session's puts travel in order over its one link, so once a marker put after a forbidden put
+has arrived, the forbidden one would have arrived before it. A session's own subscriber hears
+its own puts locally (the router never sees that delivery), so the forbidden puts of a session
+are checked at the subscriber of another session.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import stat
+import sys
+import threading
+import time
+from contextlib import redirect_stdout
+from pathlib import Path
+
+import pytest
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from cryptography import x509  # noqa: E402
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: E402
+
+from handover import cli  # noqa: E402
+from shared import keys, security  # noqa: E402
+from shared.errors import ConfigError  # noqa: E402
+from shared.service import query_status  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "tests"))
+from helpers_zenoh import ProcessGroup, free_port_block, unique_rig  # noqa: E402
+
+WAIT_S = 10.0
+"""Longest wait for a message that must arrive (the router's start-up included)."""
+REFUSED_TIMEOUT_MS = 1000
+"""How long a client without a certificate tries before its ``zenoh.open`` raises."""
+INTERNAL_FORCE_BOUND_N = 4.0
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> security.CertPaths:
+    return security.make_certs(tmp_path_factory.mktemp("certs") / "pki")
+
+
+def _load(path: Path) -> x509.Certificate:
+    return x509.load_pem_x509_certificate(path.read_bytes())
+
+
+# ------------------------------------------------------------------------------------------------
+# certificates
+
+
+def test_every_certificate_chains_to_the_ca_with_its_identity_as_cn(certs):
+    ca = _load(certs.ca)
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca is True
+    for identity in security.IDENTITIES:
+        cert = _load(certs.cert(identity))
+        cert.verify_directly_issued_by(ca)  # raises if the signature or issuer is wrong
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == identity
+        assert cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca is False
+        eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        assert ExtendedKeyUsageOID.CLIENT_AUTH in eku and ExtendedKeyUsageOID.SERVER_AUTH in eku
+
+
+def test_router_certificate_names_the_hosts_it_listens_on(certs):
+    san = _load(certs.cert("router")).extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert san.get_values_for_type(x509.DNSName) == ["localhost"]
+    assert [str(ip) for ip in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+    assert security.ROUTER_HOST in security.ROUTER_HOSTS
+    assert security.router_endpoint(7480) == "tls/localhost:7480"
+
+
+def test_keys_are_private_and_certificates_readable(certs):
+    for identity in security.IDENTITIES:
+        assert stat.S_IMODE(certs.key(identity).stat().st_mode) == 0o600
+        assert stat.S_IMODE(certs.cert(identity).stat().st_mode) == 0o644
+    assert stat.S_IMODE(certs.ca_key.stat().st_mode) == 0o600
+
+
+def test_make_certs_refuses_to_overwrite_unless_forced(tmp_path):
+    first = security.make_certs(tmp_path / "pki")
+    ca_before = first.ca.read_bytes()
+    with pytest.raises(ConfigError, match="--force"):
+        security.make_certs(tmp_path / "pki")
+    assert first.ca.read_bytes() == ca_before
+    assert security.make_certs(tmp_path / "pki", force=True).ca.read_bytes() != ca_before
+    with pytest.raises(ConfigError, match="handover certs"):
+        security.CertPaths(tmp_path / "nothing").check()
+
+
+def test_certs_command_exits_2_on_a_second_run(tmp_path, capsys):
+    assert cli.main(["certs", str(tmp_path / "pki")]) == 0
+    assert cli.main(["certs", str(tmp_path / "pki")]) == 2
+    assert "--force" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------------
+# the ACL from the wiring table
+
+
+def test_put_rights_follow_the_wiring_tables_publisher_column():
+    rig = "r0"
+    rights = security.put_rights(rig)
+    assert set(rights) == {"plant", "vision", "controller", "tool"}
+    p = keys.prefix(rig)
+    assert all(k.startswith(p + "controller/") for k in rights["controller"])
+    assert all(k.startswith((p + "plant/", p + "eval/")) for k in rights["plant"])
+    assert all(k.startswith(p + "vision/") for k in rights["vision"])
+    assert keys.key_all_arms("torque_cmd", rig) in rights["controller"]
+    assert keys.key_all_arms("grip_cmd", rig) in rights["controller"]
+    assert keys.key("ground_truth", rig) in rights["plant"]
+    # the tools put only the benchmark's raw keys, never a command
+    assert set(rights["tool"]) == {keys.key("bench_ping", rig), keys.key("bench_pong", rig)}
+    every_put = {k for kes in rights.values() for k in kes}
+    for r in keys.WIRING:
+        if r.kind in ("pub", "raw"):
+            ke = keys.key_all_arms(r.name, rig) if r.per_arm else keys.key(r.name, rig)
+            owners = [i for i, kes in rights.items() if ke in kes]
+            assert owners == [security.identity_of(r.publisher)], (r.name, owners)
+    assert len(every_put) == sum(1 for r in keys.WIRING if r.kind in ("pub", "raw"))
+
+
+def test_acl_denies_by_default_and_grants_puts_only_by_certificate():
+    acl = security.acl_json("r0")
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert "put" not in rules["everyone"]["messages"]
+    assert rules["deliver"]["flows"] == ["egress"]
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert "cert_common_names" not in subjects["anyone"]
+    for identity in ("plant", "vision", "controller", "tool"):
+        assert subjects[identity]["cert_common_names"] == [identity]
+        assert {"rules": [f"put-{identity}"], "subjects": [identity]} in acl["policies"]
+        assert rules[f"put-{identity}"]["flows"] == ["ingress"]
+    assert {"rules": ["everyone", "deliver"], "subjects": ["anyone"]} in acl["policies"]
+
+
+def test_identity_of_refuses_an_unknown_process():
+    assert security.identity_of("recorder") == "tool"
+    with pytest.raises(ConfigError, match="neither"):
+        security.identity_of("intruder")
+
+
+def test_router_refuses_a_plain_tcp_listener(capsys, certs):
+    assert cli.main(["router", "--certs", str(certs.dir), "--listen", "tcp/127.0.0.1:7999"]) == 2
+    assert "tls/" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------------
+# a secured router
+
+
+@pytest.fixture(scope="module")
+def router(certs, tmp_path_factory):
+    """``handover router`` on a free loopback port for one rig: (endpoint, rig); stopped after the module."""
+    port, rig = free_port_block(1), unique_rig("sec")
+    with ProcessGroup(tmp_path_factory.mktemp("router")) as procs:
+        procs.start("router", [sys.executable, "-m", "handover.cli", "router", "--certs", str(certs.dir),
+                               "--port-base", str(port), "--rig", rig])
+        yield security.router_endpoint(port), rig
+
+
+def _open(certs, identity, endpoint) -> zenoh.Session:
+    """A client session as ``identity``; retries while the router process starts (up to WAIT_S)."""
+    t_end = time.monotonic() + WAIT_S
+    while True:
+        try:
+            return zenoh.open(security.client_config(certs, identity, endpoint, REFUSED_TIMEOUT_MS))
+        except zenoh.ZError:
+            if time.monotonic() > t_end:
+                raise
+
+
+class Received:
+    """Payloads received per key, with a condition to wait on."""
+
+    def __init__(self) -> None:
+        self.payloads: dict[str, list[bytes]] = {}
+        self._cv = threading.Condition()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        with self._cv:
+            self.payloads.setdefault(str(sample.key_expr), []).append(sample.payload.to_bytes())
+            self._cv.notify_all()
+
+    def wait_for(self, key: str, payload: bytes, timeout_s: float = WAIT_S) -> bool:
+        with self._cv:
+            return self._cv.wait_for(lambda: payload in self.payloads.get(key, []), timeout_s)
+
+
+def test_router_reports_mtls_and_acl(router, certs):
+    endpoint, rig = router
+    with _open(certs, "tool", endpoint) as s:
+        t_end = time.monotonic() + WAIT_S
+        while True:  # the router declares its status queryable just after it listens
+            try:
+                status = query_status(s, "router", rig, timeout_s=1.0)
+                break
+            except Exception:
+                if time.monotonic() > t_end:
+                    raise
+    assert status["mtls"] is True and status["acl"] is True
+    assert status["default_permission"] == "deny" and status["router"] == endpoint
+    assert status["mode"] == "router"
+
+
+def test_client_without_certificate_cannot_open_a_session(router, certs):
+    endpoint, _ = router
+    with _open(certs, "plant", endpoint):  # the router is up and accepts a certified client ...
+        pass
+    t0 = time.monotonic()
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):  # ... but refuses one without a certificate
+        zenoh.open(security.client_config(certs, None, endpoint, REFUSED_TIMEOUT_MS))
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_tool_subscribes_but_its_command_puts_never_reach_the_plant(router, certs):
+    endpoint, rig = router
+    torque, grip = keys.key("torque_cmd", rig, arm="arm1"), keys.key("grip_cmd", rig, arm="arm1")
+    tool_marker = keys.key("bench_ping", rig)  # a put the tool may make
+    plant_marker = keys.key("plant_status", rig)  # a put the plant may make
+    at_plant, at_tool = Received(), Received()
+    with _open(certs, "plant", endpoint) as plant, _open(certs, "controller", endpoint) as controller, \
+            _open(certs, "tool", endpoint) as tool:
+        for k in (torque, grip, tool_marker):
+            plant.declare_subscriber(k, at_plant)
+        for k in (torque, plant_marker):
+            tool.declare_subscriber(k, at_tool)
+        # the controller's puts arrive (retried until the subscriptions have reached the router)
+        t_end = time.monotonic() + WAIT_S
+        while not (at_plant.wait_for(torque, b"controller", 0.05) and at_tool.wait_for(torque, b"controller", 0.0)):
+            assert time.monotonic() < t_end, at_plant.payloads
+            controller.put(torque, b"controller")
+        controller.put(grip, b"controller")
+        assert at_plant.wait_for(grip, b"controller")
+        # forged commands, each followed by a put its sender may make on the same link
+        tool.put(torque, b"tool")
+        tool.put(grip, b"tool")
+        tool.put(tool_marker, b"tool")
+        plant.put(torque, b"plant")  # the plant's own subscriber hears it locally; the tool must not
+        plant.put(plant_marker, b"plant")
+        assert at_plant.wait_for(tool_marker, b"tool"), at_plant.payloads
+        assert at_tool.wait_for(plant_marker, b"plant"), at_tool.payloads
+        # each session may also hear its own put (local delivery, not through the router): leave it out
+        assert set(at_plant.payloads[torque]) - {b"plant"} == {b"controller"}
+        assert set(at_plant.payloads[grip]) == {b"controller"}
+        assert set(at_tool.payloads[torque]) - {b"tool"} == {b"controller"}
+
+
+# ------------------------------------------------------------------------------------------------
+# the whole rig behind the router
+
+
+def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
+    out = io.StringIO()
+    with redirect_stdout(out):
+        code = cli.main(["up", "--secure", "--json", "--quiet", "--out", str(tmp_path / "run")])
+    got = json.loads(out.getvalue())
+    print({k: got.get(k) for k in ("end", "completed", "max_internal_force_N", "deadline_misses",
+                                   "joint_to_torque_rtt_us", "cpu_cores", "security")})
+    assert code == 0 and got["completed"] is True, got
+    assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
+    for field in ("end", "rejected", "deadline_misses", "joint_to_torque_rtt_us", "lateness_us", "camera_fps",
+                  "cpu_cores", "handover_wall_s", "phase_times", "max_abs_theta_rad"):
+        assert field in got, field
+    assert got["rejected"] == {"plant": 0, "vision": 0, "controller": 0}
+    assert set(got["cpu_cores"]) == {*keys.SERVICES, "router", "harness", "total"}
+    sec = got["security"]
+    assert sec["mtls"] is True and sec["acl"] is True and sec["default_permission"] == "deny"
+    assert sec["router"].startswith("tls/localhost:")
+    assert (tmp_path / "run" / "router.log").is_file()
+    assert (tmp_path / "run" / "certs" / "tool.pem").is_file()
+
+
+def test_up_certs_needs_secure(capsys, tmp_path):
+    assert cli.main(["up", "--certs", str(tmp_path)]) == 2
+    assert "--secure" in capsys.readouterr().err
