@@ -8,7 +8,7 @@ overhead camera, a mocap occluder), so these tests do not depend on the rig mode
 What is measured: the tracker's world ``x, y`` at the assumed tip height against the
 ``tip`` site's ground truth, in mm, at 320x240 with the default camera
 imperfections (Gaussian noise sigma 2.5 grey levels, blur sigma 0.6 px, no MSAA, mesh detail
-12/8).
+20/10).
 Run ``pytest -q -s -k timing tests/test_tracker.py`` to print render/track times.
 """
 
@@ -236,8 +236,9 @@ def test_camera_config_rejects_degenerate_mesh_and_threads() -> None:
         # multisampled, with MuJoCo's default tessellation: measured 0.40 mm max, 0.30 mm rms (seed 0).
         # At 12/8 the polygonal silhouette becomes the floor once aliasing is gone: 1.10 / 0.67 mm.
         (4, (28, 16), 1.0, 0.6),
-        # the default (no multisampling, mesh 12/8): measured 1.21 / 0.71 mm (1.09 / 0.77 at 28/16)
-        (0, (12, 8), 1.5, 0.9),
+        # the default (no multisampling, mesh 20/10): measured 1.07-1.09 / 0.77-0.80 mm over seeds 0-2
+        # (1.07-1.09 / 0.77-0.82 at 28/16; 16/8 reached 0.90 mm rms)
+        (0, (20, 10), 1.5, 0.9),
     ],
 )
 def test_tracker_error_over_workspace_grid(
@@ -461,12 +462,13 @@ def rig_tip_errors_mm(rig, camera: Camera) -> np.ndarray:
 
 
 RIG_RMS_MM = 0.95
-"""Bound on the rig's tip error rms over RIG_GRID_M (seed 0). Measured: 0.82 mm at the default
-mesh detail 12/8 (0.76 at 28/16, 0.61 at 8/4, 0.88 at worst over seeds 0-2); 1.07 mm at 4/2,
+"""Bound on the rig's tip error rms over RIG_GRID_M (seed 0). Measured: 0.73 mm at the default
+mesh detail 20/10 (0.73-0.81 over seeds 0-2; 0.73-0.84 at 28/16, 0.82 at 12/8); 1.07 mm at 4/2,
 which has to fail it (:func:`test_real_rig_accuracy_bound_rejects_coarse_mesh`)."""
 RIG_MAX_MM = 2.0
-"""Bound on the rig's largest tip error over RIG_GRID_M. Measured (seeds 0-2): 1.25-1.56 mm at
-12/8, 1.66-1.76 mm at 28/16 (the pixel grid and the noise, not the mesh), 1.79-2.36 mm at 4/2."""
+"""Bound on the rig's largest tip error over RIG_GRID_M. Measured (seeds 0-2): 1.66-1.91 mm at
+20/10, 1.66-1.76 mm at 28/16 (the pixel grid and the noise, not the mesh), 1.25-1.56 mm at 12/8,
+1.79-2.36 mm at 4/2. The test uses seed 0 (1.76 mm at 20/10 and at 28/16)."""
 
 
 def test_real_rig_tracker_error_against_ground_truth(rig) -> None:

@@ -60,20 +60,21 @@ class CameraConfig:
     meshes (spheres, capsules, cylinders) in the camera's OpenGL context, MuJoCo's
     ``vis.quality.numslices``/``numstacks`` (model default 28/16). They are visual
     only and applied to the camera's renderer alone; the model is left as it was.
-    Tessellation is where the software renderer's time goes: 12/8 measured (rig model,
-    60 Hz paced, 3 runs of 300 frames, medians, ``bench/bench_camera.py``) render
-    3.2 ms instead of 5.3-6.7 ms and process CPU 5.8 ms instead of 7.9 ms per frame,
-    tip error unchanged (rig: 0.65 vs 0.64 mm rms on a 300-frame path, 0.82 vs
-    0.76 mm on the 25-point grid of the tests; closer test scene: 0.71 vs 0.77 mm).
-    8/4 saves another 0.3 ms CPU but biases the closer test scene's centroid (1.02 mm
-    rms, 1.50 mm max: an 8-gon silhouette), and 4/2 breaks the rig's accuracy
-    (1.07 mm rms on the grid). With multisampling on, aliasing no longer hides the
-    polygonal silhouette (test scene, 4x: 0.30 mm rms at 28/16, 0.67 mm at 12/8), so
-    raise the detail together with ``msaa_samples``.
+    Tessellation is where the software renderer's time goes. 20/10 is the default, chosen by
+    ``bench/bench_camera.py`` (rig model, 60 Hz paced, LP_NUM_THREADS=0, 200 frames): process CPU
+    5.7 ms per frame against 6.8 ms at 28/16 (x0.84; render p50 3.5 vs 8.5 ms on a loaded host),
+    tip error on the rig's path 0.64 mm rms (0.65 at 28/16), closer test scene 0.77-0.80 mm rms
+    over seeds 0-2 (0.77-0.82 at 28/16). Coarser meshes cost less (12/8: 5.0 ms) but bias the
+    tip's centroid with the position of the polygonal silhouette on the pixel grid: at 12/8 the
+    moving hand-over's largest internal force rose to 3.30 and 2.55 N for seeds 0 and 1 (1.62
+    and 1.17 N at 28/16, 1.10 and 1.55 N at 20/10), at 16/8 the closer scene's rms reached 0.90 mm,
+    8/4 biases it to 1.02 mm, and 4/2 breaks the rig's accuracy (1.07 mm rms on the test grid).
+    With multisampling on, aliasing no longer hides the polygonal silhouette (test scene, 4x:
+    0.30 mm rms at 28/16, 0.67 mm at 12/8), so raise the detail together with ``msaa_samples``.
     ``renderer_threads`` is Mesa llvmpipe's rasteriser thread count, exported as
     ``LP_NUM_THREADS`` before the GL context is made unless the caller exported it
     (None: leave the environment alone). 0 rasterises in the calling thread: on the
-    rig's 2 cores the extra threads of the default (one per core) saved no CPU (12/8:
+    rig's 2 cores the extra threads of the default (one per core) saved no CPU (measured at 12/8:
     6.3 ms CPU with them, 5.8 ms with 0) and would compete with plant and controller.
     """
 
@@ -83,8 +84,8 @@ class CameraConfig:
     noise_sigma_grey: float = 2.5
     blur_sigma_px: float = 0.6
     msaa_samples: int = 0
-    mesh_slices: int = 12
-    mesh_stacks: int = 8
+    mesh_slices: int = 20
+    mesh_stacks: int = 10
     renderer_threads: int | None = 0
     seed: int = 0
 
