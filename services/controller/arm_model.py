@@ -17,14 +17,19 @@ the object, ``w_i = -f_i`` (eq. 11 defines ``f_i`` as the force on the hand).
 Given ``qdd`` in place of ``a_hand`` the same law, ``M_i qdd + F_i + J_i^T w_i``, is
 :meth:`ArmModel.joint_space_torque`, which ``torque`` calls: the only place the law is
 written. The controller calls these two for every arm, holding or free.
-All arrays are preallocated; :meth:`update` and :meth:`torque` allocate only inside
-numpy's ``solve`` (its work copy and the solution it returns).
+All arrays are preallocated; :meth:`update` allocates nothing, :meth:`torque` only inside
+LAPACK's ``dgesv`` wrapper (the factor, pivots and solution of the 6x6 solve).
 """
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
+from scipy.linalg.lapack import dgesv
+
+
+class SingularJacobianError(np.linalg.LinAlgError):
+    """The hand Jacobian is singular at the current joint configuration (eq. 12 has no ``J^-1``)."""
 
 
 class ArmModel:
@@ -52,21 +57,24 @@ class ArmModel:
         self.p_W_hand = self.data.site_xpos[self._site]  # live views into MjData
         self.R_W_hand = self.data.site_xmat[self._site].reshape(3, 3)
         self.V_W_hand = np.zeros(6)
+        # Cached views into MjData: every attribute access of the bindings builds a new view (~0.3 us).
+        self._qpos, self._qvel = self.data.qpos, self.data.qvel
+        self._qfrc_bias, self._qfrc_passive = self.data.qfrc_bias, self.data.qfrc_passive
 
     def update(self, q: np.ndarray, qd: np.ndarray) -> None:
         """Evaluate every eq. 12 term at joint positions ``q`` (rad) and velocities ``qd`` (rad/s)."""
         m, d = self.model, self.data
-        d.qpos[:] = q
-        d.qvel[:] = qd
+        self._qpos[:] = q
+        self._qvel[:] = qd
         mujoco.mj_fwdPosition(m, d)
         mujoco.mj_fwdVelocity(m, d)
         mujoco.mj_jacSite(m, d, self.J[:3], self.J[3:], self._site)
         mujoco.mj_fullM(m, d, self.M)
-        mujoco.mj_jacDot(m, d, self._Jdot[:3], self._Jdot[3:], d.site_xpos[self._site], self._body)
+        mujoco.mj_jacDot(m, d, self._Jdot[:3], self._Jdot[3:], self.p_W_hand, self._body)
         np.dot(self._Jdot, qd, out=self.Jdot_qd)
         np.dot(self.J, qd, out=self.V_W_hand)
         # F_i: bias (Coriolis, centrifugal, gravity) minus passive forces (joint damping acts against motion).
-        np.subtract(d.qfrc_bias, d.qfrc_passive, out=self.bias)
+        np.subtract(self._qfrc_bias, self._qfrc_passive, out=self.bias)
 
     def torque(
         self,
@@ -85,9 +93,15 @@ class ArmModel:
                 about the hand point (N m)]; ``None`` for a hand that holds nothing.
             qdd_out: (6,) if given, receives ``qdd = J^-1 (a_hand - Jdot qd)`` (rad/s^2).
             tau_out: (6,) if given, receives the torques and is returned.
+
+        Raises:
+            SingularJacobianError: ``J`` is singular (the arm is at a kinematic singularity).
         """
         np.subtract(a_hand, self.Jdot_qd, out=self._a_rel)
-        qdd = np.linalg.solve(self.J, self._a_rel)
+        # LAPACK's LU solve directly: numpy's solve wraps the same dgesv in ~15 us of checks.
+        _, _, qdd, info = dgesv(self.J, self._a_rel)
+        if info != 0:
+            raise SingularJacobianError(f"hand Jacobian is singular (dgesv info={info}) at q={self._qpos}")
         if qdd_out is not None:
             qdd_out[:] = qdd
         return self.joint_space_torque(qdd, w_hand, tau_out)

@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg.lapack import dgesdd
 
 from services.controller.arm_model import ArmModel
 from services.controller.estimator import EstimatorConfig, TipDelayEstimator
@@ -184,7 +185,16 @@ def min_jerk(s: float) -> float:
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a x b`` for 3-vectors; ``np.cross`` costs ~0.1 ms per call here, this ~1 us."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    return np.array(cross3(a, b))
+
+
+def cross3(a, b) -> list[float]:
+    """``a x b`` for 3-vectors given as sequences of floats, as a list of floats.
+
+    The eq. 12 wrench is built from 3-vectors in Python floats: at this size numpy's
+    per-call overhead (~1 us per operation and temporary) is most of the cost.
+    """
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
 class _LinearK:
@@ -245,6 +255,8 @@ class Controller:
             np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), config.period_s, config.estimator
         )
         self._m_total = geometry.base_mass_kg + geometry.pendulum_mass_kg
+        self._I_B_base = np.asarray(geometry.I_B_base, dtype=float).tolist()  # rows, for float arithmetic
+        self._y = np.zeros((2, 2))  # K's input [r; r + 2 l theta] per axis (columns)
         self.tau = np.zeros((2, 6))
         self.qdd_cmd = np.zeros((2, 6))
         self._a_hand = np.zeros(6)  # eq. 12 inputs of the arm being evaluated
@@ -289,29 +301,27 @@ class Controller:
         controller computes its estimate in :meth:`step`): the controllers share nothing.
         """
         if self.cfg.switching == "reliable" and self.phase == SWITCH and all(self._holding):
-            w = np.array([1.0, 0.0])
+            w = [1.0, 0.0]
         else:
-            w = np.array([self.rho[i] if self._holding[i] else 0.0 for i in range(2)])
-        if w.sum() <= 0.0:
-            w = np.array([1.0 if self._holding[i] else 0.0 for i in range(2)])
-        w = w / w.sum()
-        self.p_W_base[:] = 0.0
-        self.v_W_base[:] = 0.0
-        self.w_W_base[:] = 0.0
-        R_sum = np.zeros((3, 3))
-        for i in range(2):
-            if w[i] == 0.0:
-                continue
-            p, R, v, om = self._base_from_arm(i)
-            self.p_W_base += w[i] * p
-            self.v_W_base += w[i] * v
-            self.w_W_base += w[i] * om
-            R_sum += w[i] * R
-        if np.count_nonzero(w) == 1:
-            self.R_W_base[:] = R_sum
-        else:  # project the blend back onto SO(3)
-            U, _, Vt = np.linalg.svd(R_sum)
-            self.R_W_base[:] = U @ Vt
+            w = [float(self.rho[i]) if self._holding[i] else 0.0 for i in range(2)]
+        if w[0] + w[1] <= 0.0:
+            w = [1.0 if self._holding[i] else 0.0 for i in range(2)]
+        w_sum = w[0] + w[1]
+        w = [w[0] / w_sum, w[1] / w_sum]
+        if w[1] == 0.0 or w[0] == 0.0:  # one hand: its estimate as it is
+            p, R, v, om = self._base_from_arm(0 if w[1] == 0.0 else 1)
+            self.p_W_base[:], self.R_W_base[:], self.v_W_base[:], self.w_W_base[:] = p, R, v, om
+            return
+        (p0, R0, v0, om0), (p1, R1, v1, om1) = self._base_from_arm(0), self._base_from_arm(1)
+        np.add(w[0] * p0, w[1] * p1, out=self.p_W_base)
+        np.add(w[0] * v0, w[1] * v1, out=self.v_W_base)
+        np.add(w[0] * om0, w[1] * om1, out=self.w_W_base)
+        # Project the blend back onto SO(3) (its polar factor U Vt); LAPACK's dgesdd directly,
+        # the routine numpy's svd wraps in ~20 us of checks.
+        U, _, Vt, info = dgesdd(w[0] * R0 + w[1] * R1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"SVD of the blended base orientation did not converge (info={info})")
+        np.matmul(U, Vt, out=self.R_W_base)
 
     # ----- the sequence -------------------------------------------------------------------------
 
@@ -360,11 +370,10 @@ class Controller:
             self._enter(SWITCH, t)
             self._dbf = DoubleBracketFlow(paper.DBF_H0, paper.DBF_N, omega_matrix(cfg.dbf_omega))
         elif self.phase == SWITCH:
-            release = {
-                "dbf": self.rho[0] < cfg.release_rho,
-                "hard": tp >= cfg.settle_after_grip_s + cfg.two_hand_hold_s,
-                "reliable": tp >= cfg.settle_after_grip_s + cfg.two_hand_hold_s,
-            }[cfg.switching]
+            if cfg.switching == "dbf":
+                release = self.rho[0] < cfg.release_rho
+            else:  # hard, reliable
+                release = tp >= cfg.settle_after_grip_s + cfg.two_hand_hold_s
             if release:
                 self._enter(RELEASE_1, t)
                 return (0, False)
@@ -403,7 +412,7 @@ class Controller:
         """One control period: inputs of this tick -> torques for the next period (eq. 12)."""
         cfg, geom = self.cfg, self.geom
         t = inp.t_s
-        if self._t0 is None:
+        if self._t0 is None or self._qd_alpha == 0.0:  # first tick, or filter off: the readings as they are
             self._qd_f[:] = inp.qd
         else:
             self._qd_f *= self._qd_alpha
@@ -428,8 +437,9 @@ class Controller:
         # (3) the paper's K on each horizontal axis, in coordinates relative to the reference
         x = self.estimator.x
         r_rel = self.p_W_base[:2] - p_ref[:2]
-        y = np.stack([r_rel, r_rel + self._two_l * x[1]])
-        u = self._K.step(y) if self.tip_seen else np.zeros(2)
+        self._y[0] = r_rel
+        np.add(r_rel, self._two_l * x[1], out=self._y[1])
+        u = self._K.step(self._y) if self.tip_seen else np.zeros(2)
         self.estimator.set_input(u)
 
         # (4) eq. 12 for every hand on the base
@@ -475,28 +485,39 @@ class Controller:
         PD's torque plus the moment of the pendulum's pivot force.
         """
         cfg, geom, arm = self.cfg, self.geom, self.arms[i]
-        a_xy = self._A_row @ x + self._B_r * u
-        a_z = cfg.base_kp_lin * (p_ref[2] - p_base[2]) - cfg.base_kd_lin * v_base[2]
-        alpha = cfg.base_kp_rot * rotation_error(geom.R_W_base_nominal, R_base) - cfg.base_kd_rot * w_base
-        F_base = np.array([-u[0], -u[1], self._m_total * (paper.G_MPS2 + a_z)])
-        F_pivot_xy = geom.base_mass_kg * a_xy + u  # force the pendulum exerts on the base
+        # 3-vectors as Python floats from here on (see cross3)
+        a_x, a_y = (self._A_row @ x + self._B_r * u).tolist()
+        u_x, u_y = u.tolist()
+        p_b, v_b, w_b = p_base.tolist(), v_base.tolist(), w_base.tolist()
+        a_z = cfg.base_kp_lin * (float(p_ref[2]) - p_b[2]) - cfg.base_kd_lin * v_b[2]
+        e_R = rotation_error(geom.R_W_base_nominal, R_base).tolist()
+        alpha = [cfg.base_kp_rot * e_R[k] - cfg.base_kd_rot * w_b[k] for k in range(3)]
+        F_base = [-u_x, -u_y, self._m_total * (paper.G_MPS2 + a_z)]
+        Fp_x, Fp_y = geom.base_mass_kg * a_x + u_x, geom.base_mass_kg * a_y + u_y  # force the pendulum exerts on the base
         h = geom.pivot_height_m
-        T_base = geom.I_B_base @ alpha + np.array([-h * F_pivot_xy[1], h * F_pivot_xy[0], 0.0])
-        r_i = arm.p_W_hand - p_base
-        F_i = share * F_base
-        T_i = share * T_base - cross(r_i, F_i)
-        a_lin = np.array([a_xy[0], a_xy[1], a_z]) + cross(alpha, r_i) + cross(w_base, cross(w_base, r_i))
+        I_alpha = [I_k[0] * alpha[0] + I_k[1] * alpha[1] + I_k[2] * alpha[2] for I_k in self._I_B_base]
+        T_base = [I_alpha[0] - h * Fp_y, I_alpha[1] + h * Fp_x, I_alpha[2]]
+        p_hand = arm.p_W_hand.tolist()
+        r_i = [p_hand[k] - p_b[k] for k in range(3)]
+        F_i = [share * F_base[k] for k in range(3)]
+        r_x_F = cross3(r_i, F_i)
+        T_i = [share * T_base[k] - r_x_F[k] for k in range(3)]
+        al_x_r, w_x_w_x_r = cross3(alpha, r_i), cross3(w_b, cross3(w_b, r_i))
+        a_lin = [a_k + al_x_r[k] + w_x_w_x_r[k] for k, a_k in enumerate((a_x, a_y, a_z))]
         if i == 1 and self.phase in (GRIP_2, SWITCH):
             # While the fingers close, hold arm 2's hand still relative to the base at the pose the
             # weld locks: it damps the small hand-to-base velocity left from tracking, so the
             # stiffening weld has nothing to squeeze out. Fades out over the settling time.
             fade = 1.0 - min(1.0, (self._t_rel - self._t_phase) / cfg.settle_after_grip_s) if self.phase == SWITCH else 1.0
-            r_lock = R_base @ self._p_B_hand2
-            e_p = p_base + r_lock - arm.p_W_hand
-            e_v = v_base + cross(w_base, r_lock) - arm.V_W_hand[:3]
-            a_lin += fade * (cfg.closing_kp * e_p + cfg.closing_kd * e_v)
-        self._a_hand[:3], self._a_hand[3:] = a_lin, alpha
-        self._w_hand[:3], self._w_hand[3:] = F_i, T_i
+            r_lock = (R_base @ self._p_B_hand2).tolist()
+            w_x_r_lock = cross3(w_b, r_lock)
+            v_hand = arm.V_W_hand[:3].tolist()
+            for k in range(3):
+                e_p = p_b[k] + r_lock[k] - p_hand[k]
+                e_v = v_b[k] + w_x_r_lock[k] - v_hand[k]
+                a_lin[k] += fade * (cfg.closing_kp * e_p + cfg.closing_kd * e_v)
+        self._a_hand[:] = a_lin + alpha
+        self._w_hand[:] = F_i + T_i
         arm.torque(self._a_hand, self._w_hand, qdd_out=self.qdd_cmd[i], tau_out=self.tau[i])
         self.f_W_hand[i] = F_i
 

@@ -30,6 +30,8 @@ import scipy.linalg
 from shared.config import DEFAULTS
 
 H_Z1 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+_Z1_ROWS = slice(0, 4, 2)
+"""The rows of the state that ``H_Z1`` picks (r, r_dot)."""
 
 
 @dataclass(frozen=True)
@@ -122,11 +124,20 @@ class TipDelayEstimator:
     def step(self, t_s: float, r: np.ndarray, r_dot: np.ndarray) -> None:
         """One control tick: predict with the input of the last tick, correct with ``z1 = [r, r_dot]``."""
         u_prev = self._u[self._k % self.config.buffer_len]
-        self.x = self.Ad @ self.x + self.Bd @ u_prev[None, :]
         self._z1_now[0] = r
         self._z1_now[1] = r_dot
-        self.x += self.L1 @ (self._z1_now - H_Z1 @ self.x)
+        self.x = self._tick(self.x, u_prev, self._z1_now)
         self._store(t_s, r, r_dot, advance=True)
+
+    def _tick(self, x: np.ndarray, u: np.ndarray, z1: np.ndarray) -> np.ndarray:
+        """Posterior (4, 2) one tick after posterior ``x`` (4, 2): input ``u`` (2,) held over the
+        tick, then the correction with ``z1`` (2, 2) (rows r, r_dot; columns the axes)."""
+        x = self.Ad @ x + self.Bd @ u[None, :]
+        # H_Z1 @ x picks rows r and r_dot of x; slicing them is cheaper and gives the same bits.
+        # Folding (I - L1 H) into Ad and Bd would save two products more but changes the rounding,
+        # and the hand-over's figures amplify a 1e-14 relative change of the torques to 1e-4 (the
+        # closing grasp is that sensitive), so the filter keeps the textbook order.
+        return x + self.L1 @ (z1 - x[_Z1_ROWS])
 
     def set_input(self, u: np.ndarray) -> None:
         """Record the hand force ``u`` (2,) (N, per axis) applied from this tick to the next."""
@@ -149,8 +160,7 @@ class TipDelayEstimator:
         for _ in range(back):
             u = self._u[i]
             i = (i + 1) % n
-            x = self.Ad @ x + self.Bd @ u[None, :]
-            x = x + self.L1 @ (self._z1[i] - H_Z1 @ x)
+            x = self._tick(x, u, self._z1[i])
             self._x_post[i] = x
         self.x = x
         self.tip_updates += 1

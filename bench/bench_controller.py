@@ -1,0 +1,228 @@
+"""Timing of :meth:`Controller.step` alone, over the inputs of a recorded hand-over.
+
+The inputs of one in-process hand-over (:func:`handover.sim.run`, default run settings)
+are recorded once to an ``.npz`` file; every measurement then replays them through a
+fresh controller, so two versions of the controller see exactly the same ticks:
+
+* ``hot``: the steps back to back (``--hot-repeats`` passes over the whole run);
+* ``paced``: ``--pace-ms`` of sleep between steps, as in the 3 ms loop, where the vCPU
+  halts while idle and the code after the sleep runs on cold caches;
+* ``alloc``: with ``tracemalloc`` on, the peak of traced memory above the level before the
+  step (bytes; numpy's array buffers are traced), and the bytes still held after it.
+
+``--against REF`` also measures the controller of git revision ``REF`` (exported with
+``git archive`` into a temporary directory, run by a subprocess of this script on the same
+recorded inputs, one after the other in the same run) and prints new/old ratios of the
+medians and the largest torque difference between the two.
+
+    PYTHONPATH=. MUJOCO_GL=egl .venv/bin/python bench/bench_controller.py --against HEAD
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+INPUT_FIELDS = ("t_s", "q", "qd", "grip", "tip_t", "tip_xy", "has_tip")
+
+
+def _import_root(code_root: Path) -> None:
+    """Import the controller from ``code_root`` (this checkout or an exported revision)."""
+    sys.path.insert(0, str(code_root))
+
+
+def record_inputs(path: Path) -> None:
+    """Run the default hand-over in process and save every controller input to ``path`` (.npz)."""
+    from handover import sim
+    from services.controller import controller as ctl
+
+    rows: list[Any] = []
+    step = ctl.Controller.step
+
+    def recording_step(self, inp):
+        rows.append((inp.t_s, inp.q.copy(), inp.qd.copy(), inp.grip_closed, inp.tip_t_capture_s,
+                     None if inp.p_W_tip_xy is None else np.array(inp.p_W_tip_xy)))
+        return step(self, inp)
+
+    ctl.Controller.step = recording_step
+    try:
+        sim.run(sim.SimConfig())
+    finally:
+        ctl.Controller.step = step
+    has_tip = np.array([r[4] is not None and r[5] is not None for r in rows])
+    np.savez(
+        path,
+        t_s=np.array([r[0] for r in rows]),
+        q=np.array([r[1] for r in rows]),
+        qd=np.array([r[2] for r in rows]),
+        grip=np.array([r[3] for r in rows], dtype=bool),
+        tip_t=np.array([r[4] if h else np.nan for r, h in zip(rows, has_tip)]),
+        tip_xy=np.array([r[5] if h else (np.nan, np.nan) for r, h in zip(rows, has_tip)]),
+        has_tip=has_tip,
+    )
+
+
+def _inputs(path: Path) -> list:
+    """The recorded ticks as ControllerInputs (built before timing: building is not the step's cost)."""
+    from services.controller.controller import ControllerInputs
+
+    d = np.load(path)
+    return [
+        ControllerInputs(float(d["t_s"][k]), d["q"][k], d["qd"][k], (bool(d["grip"][k, 0]), bool(d["grip"][k, 1])),
+                         float(d["tip_t"][k]) if d["has_tip"][k] else None, d["tip_xy"][k] if d["has_tip"][k] else None)
+        for k in range(len(d["t_s"]))
+    ]
+
+
+def _controller(first):
+    """A fresh controller of the default run (the arms' home configuration: the first tick's q)."""
+    from handover.sim import SimConfig
+    from services.controller.setup import build_controller, controller_config
+    from shared import rig
+
+    cfg = SimConfig()
+    return build_controller(rig.DEFAULT_PARAMS, cfg.run.scenario_spec, controller_config(cfg.run, cfg.controller), first.q)
+
+
+def _pass(inputs: list, pace_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """One replay: per-step wall time (us) and the torques (n, 2, 6)."""
+    ctrl = _controller(inputs[0])
+    dt_us = np.empty(len(inputs))
+    tau = np.empty((len(inputs), 2, 6))
+    gc.collect()
+    gc.freeze()  # as the controller service does (shared.rt.freeze_gc)
+    clock = time.perf_counter_ns
+    for k, inp in enumerate(inputs):
+        if pace_s > 0.0:
+            time.sleep(pace_s)
+        t0 = clock()
+        out = ctrl.step(inp)
+        dt_us[k] = (clock() - t0) * 1e-3
+        tau[k] = out.tau
+    gc.unfreeze()
+    return dt_us, tau
+
+
+def _allocations(inputs: list) -> dict[str, float]:
+    """Per-step traced-memory peak above the pre-step level and bytes retained (tracemalloc)."""
+    ctrl = _controller(inputs[0])
+    peak, kept = np.empty(len(inputs)), np.empty(len(inputs))
+    tracemalloc.start()
+    for k, inp in enumerate(inputs):
+        before = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        ctrl.step(inp)
+        now, top = tracemalloc.get_traced_memory()
+        peak[k], kept[k] = top - before, now - before
+    tracemalloc.stop()
+    return {"peak_bytes_p50": float(np.median(peak)), "peak_bytes_max": float(peak.max()),
+            "kept_bytes_mean": float(kept[len(kept) // 2:].mean())}
+
+
+def _stats(dt_us: np.ndarray) -> dict[str, float]:
+    p50, p90, p99 = np.percentile(dt_us, [50, 90, 99])
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "n": int(dt_us.size)}
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    """Hot passes, one paced pass and the allocation pass of the controller under ``args.code_root``."""
+    inputs = _inputs(args.inputs)
+    hot = [_pass(inputs, 0.0) for _ in range(args.hot_repeats)]
+    paced_us, _ = _pass(inputs[: args.paced_steps], args.pace_ms * 1e-3)
+    hot_us = np.concatenate([h[0] for h in hot])
+    if args.tau_out:
+        np.save(args.tau_out, hot[0][1])
+    return {
+        "code_root": str(args.code_root),
+        "hot": _stats(hot_us),
+        "hot_pass_medians": [float(np.median(h[0])) for h in hot],
+        "paced": _stats(paced_us),
+        "alloc": _allocations(inputs),
+    }
+
+
+def _export(ref: str, into: Path) -> None:
+    """``git archive`` of revision ``ref`` of this checkout into directory ``into``."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+
+
+def _child(code_root: Path, args: argparse.Namespace, tau_out: Path) -> dict[str, Any]:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--code-root", str(code_root), "--inputs", str(args.inputs),
+           "--hot-repeats", str(args.hot_repeats), "--paced-steps", str(args.paced_steps),
+           "--pace-ms", str(args.pace_ms), "--tau-out", str(tau_out), "--child"]
+    env = dict(os.environ, PYTHONPATH=str(code_root))
+    return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout)
+
+
+def _row(name: str, r: dict[str, Any]) -> str:
+    h, p, a = r["hot"], r["paced"], r["alloc"]
+    return (f"{name:5s} hot p50/p90/p99 {h['p50']:6.1f} {h['p90']:6.1f} {h['p99']:6.1f} us | "
+            f"paced {p['p50']:6.1f} {p['p90']:6.1f} {p['p99']:6.1f} us | "
+            f"alloc peak p50 {a['peak_bytes_p50']:7.0f} B, kept {a['kept_bytes_mean']:5.1f} B/step")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--inputs", type=Path, default=Path(tempfile.gettempdir()) / "bench_controller_inputs.npz",
+                    help="recorded inputs (recorded by a default in-process run when the file is absent)")
+    ap.add_argument("--against", metavar="REF", help="also measure the controller of git revision REF")
+    ap.add_argument("--hot-repeats", type=int, default=3)
+    ap.add_argument("--paced-steps", type=int, default=4000, help="ticks of the paced pass (from the start)")
+    ap.add_argument("--pace-ms", type=float, default=2.5)
+    ap.add_argument("--code-root", type=Path, default=ROOT, help=argparse.SUPPRESS)
+    ap.add_argument("--tau-out", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--json", metavar="FILE", help="write the results as JSON (- for stdout)")
+    args = ap.parse_args()
+    _import_root(args.code_root)
+    if not args.inputs.exists():
+        record_inputs(args.inputs)
+    if args.child:  # a subprocess measuring one version: JSON on stdout
+        print(json.dumps(measure(args)))
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        results = {"uptime": os.getloadavg()}
+        if args.against:
+            old_root = Path(tmp) / "old"
+            old_root.mkdir()
+            _export(args.against, old_root)
+            results["old"] = _child(old_root, args, Path(tmp) / "tau_old.npy")
+        results["new"] = _child(ROOT, args, Path(tmp) / "tau_new.npy")
+        if args.against:
+            tau_old, tau_new = np.load(Path(tmp) / "tau_old.npy"), np.load(Path(tmp) / "tau_new.npy")
+            results["max_abs_tau_diff_Nm"] = float(np.abs(tau_new - tau_old).max())
+            results["ratio_new_over_old"] = {
+                m: results["new"][m]["p50"] / results["old"][m]["p50"] for m in ("hot", "paced")}
+    print(f"load average {results['uptime']}, {results['new']['hot']['n']} hot steps, "
+          f"{results['new']['paced']['n']} paced steps ({args.pace_ms} ms sleep)")
+    for name in ("old", "new"):
+        if name in results:
+            print(_row(name, results[name]))
+    if args.against:
+        r = results["ratio_new_over_old"]
+        print(f"new/old p50: hot {r['hot']:.2f}, paced {r['paced']:.2f}; "
+              f"max |tau_new - tau_old| {results['max_abs_tau_diff_Nm']:.2e} N m")
+    if args.json:
+        text = json.dumps(results, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text)
+
+
+if __name__ == "__main__":
+    main()
