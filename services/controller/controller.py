@@ -204,6 +204,7 @@ class _LinearK:
         self.AK, self.BK, self.CK, self.DK = (np.array(M) for M in (K.AK, K.BK, K.CK, K.DK))
         self.xc = np.zeros((self.AK.shape[0], 2))
         self.u = np.zeros(2)
+        self._y_held = np.zeros((2, 2))  # the last input, held over periods that were skipped
 
     def copy(self) -> _LinearK:
         """An independent controller in the same state (bumpless start of a second one)."""
@@ -211,13 +212,23 @@ class _LinearK:
         other.AK, other.BK, other.CK, other.DK = self.AK, self.BK, self.CK, self.DK
         other.xc = self.xc.copy()
         other.u = self.u.copy()
+        other._y_held = self._y_held.copy()
         return other
 
-    def step(self, y: np.ndarray) -> np.ndarray:
-        """``y`` (2 outputs, 2 axes) -> u (2,) and advance the state."""
+    def step(self, y: np.ndarray, n_periods: int = 1) -> np.ndarray:
+        """``y`` (2 outputs, 2 axes) -> u (2,) and advance the state, ``n_periods`` (>= 1)
+        periods after the last step.
+
+        ``K`` is a discrete controller designed at the period ``T``; over the ``n_periods - 1``
+        periods that were skipped its state advances at ``T`` under the last input, held
+        (zero-order hold, as a sample-and-hold would have given it), before this step's output.
+        """
+        for _ in range(n_periods - 1):
+            self.xc = self.AK @ self.xc + self.BK @ self._y_held
         np.dot(self.CK, self.xc, out=self.u[None, :])
         self.u += (self.DK @ y)[0]
         self.xc = self.AK @ self.xc + self.BK @ y
+        self._y_held[:] = y
         return self.u
 
 
@@ -272,6 +283,9 @@ class Controller:
         self.phase_times: dict[str, float] = {}
         self._t_phase = 0.0
         self._t0: float | None = None
+        self._t_prev: float | None = None  # time of the last computed tick (s)
+        self.skipped_periods = 0
+        """Control periods the caller did not compute (gaps in ``ControllerInputs.t_s``), in total."""
         self._dbf: DoubleBracketFlow | None = None
         self._K2: _LinearK | None = None  # arm 2's own controller in the reliable baseline
         self._p_B_hand2 = np.zeros(3)
@@ -338,8 +352,8 @@ class Controller:
         v = self.v_W_base + cross(self.w_W_base, r)
         return p, R, v
 
-    def _schedule(self, t: float, inp: ControllerInputs) -> tuple[int, bool] | None:
-        """Advance the hand-over sequence; return a grip request when one is due."""
+    def _schedule(self, t: float, inp: ControllerInputs, n_periods: int) -> tuple[int, bool] | None:
+        """Advance the hand-over sequence by ``n_periods`` periods; return a grip request when one is due."""
         cfg = self.cfg
         tp = t - self._t_phase
         if self.phase == STABILISE_1 and t >= cfg.t_approach_start_s:
@@ -356,7 +370,7 @@ class Controller:
                 np.linalg.norm(arm.p_W_hand - p) < cfg.grip_pos_tol_m
                 and np.linalg.norm(arm.V_W_hand[:3] - v) < cfg.grip_vel_tol_mps
             )
-            self._dwell = self._dwell + cfg.period_s if ok else 0.0
+            self._dwell = self._dwell + n_periods * cfg.period_s if ok else 0.0
             if self._dwell >= cfg.grip_dwell_s:
                 self._enter(GRIP_2, t)
                 # the hand-to-base pose the weld will lock (the plant closes where the hand is)
@@ -389,8 +403,8 @@ class Controller:
             self._enter(DONE, t)
         return None
 
-    def _update_rho(self, t: float) -> None:
-        """The sharing schedule during the two-hand phase."""
+    def _update_rho(self, t: float, n_periods: int) -> None:
+        """The sharing schedule during the two-hand phase, ``n_periods`` periods after the last tick."""
         if self.phase != SWITCH:
             return
         tp = t - self._t_phase
@@ -398,7 +412,13 @@ class Controller:
             return
         mode = self.cfg.switching
         if mode == "dbf":
-            self.rho[:] = self._dbf.step(self.cfg.period_s)
+            # One flow step of T per elapsed period from the settling on, not one step of n T: the
+            # Lie midpoint rule freezes the generator over a step, so a longer step is a different
+            # (less accurate) approximation of eq. 2, and the result would depend on the gaps.
+            T = self.cfg.period_s
+            for j in range(n_periods - 1, -1, -1):  # the elapsed periods' ticks, oldest first
+                if tp - j * T >= self.cfg.settle_after_grip_s:
+                    self.rho[:] = self._dbf.step(T)
             np.clip(self.rho, 0.0, 1.0, out=self.rho)
         elif mode == "hard":
             if tp >= self.cfg.settle_after_grip_s + self.cfg.hard_switch_delay_s:
@@ -409,14 +429,25 @@ class Controller:
     # ----- the step ------------------------------------------------------------------------------
 
     def step(self, inp: ControllerInputs) -> ControllerOutputs:
-        """One control period: inputs of this tick -> torques for the next period (eq. 12)."""
+        """One control period: inputs of this tick -> torques for the next period (eq. 12).
+
+        Ticks are ``period_s`` apart; when the caller skipped periods (a real-time loop that
+        computes only the newest released period), every per-period integrator advances by the
+        periods that elapsed, ``n = round((t_s - t_s_prev) / period_s)``, at least 1 (a tick at
+        the same or an earlier time counts as one period): the estimator predicts ``n`` periods,
+        the DBF takes ``n`` steps, ``K``'s state ``n`` updates (the skipped ones with the last
+        input held), the grip dwell adds ``n`` periods, the velocity filter decays ``n`` periods.
+        With no gap (``n = 1``) this is the one-period step, bit for bit.
+        """
         cfg, geom = self.cfg, self.geom
         t = inp.t_s
+        n = self._periods_elapsed(t)
         if self._t0 is None or self._qd_alpha == 0.0:  # first tick, or filter off: the readings as they are
             self._qd_f[:] = inp.qd
         else:
-            self._qd_f *= self._qd_alpha
-            self._qd_f += (1.0 - self._qd_alpha) * inp.qd
+            alpha = self._qd_alpha**n  # x**1 is x exactly
+            self._qd_f *= alpha
+            self._qd_f += (1.0 - alpha) * inp.qd
         for i, arm in enumerate(self.arms):
             arm.update(inp.q[i], self._qd_f[i])
         self._estimate_base()
@@ -427,19 +458,19 @@ class Controller:
             self._t_phase = t
             self.estimator.reset(t, self.p_W_base[:2], self.v_W_base[:2])
         else:
-            self.estimator.step(t, self.p_W_base[:2], self.v_W_base[:2])
+            self.estimator.step(t, self.p_W_base[:2], self.v_W_base[:2], n)
         if inp.tip_t_capture_s is not None and inp.p_W_tip_xy is not None:
             self.tip_seen = self.estimator.tip_update(inp.tip_t_capture_s, inp.p_W_tip_xy) or self.tip_seen
         self._t_rel = t - self._t0
-        grip_request = self._schedule(self._t_rel, inp)
-        self._update_rho(t - self._t0)
+        grip_request = self._schedule(self._t_rel, inp, n)
+        self._update_rho(t - self._t0, n)
 
         # (3) the paper's K on each horizontal axis, in coordinates relative to the reference
         x = self.estimator.x
         r_rel = self.p_W_base[:2] - p_ref[:2]
         self._y[0] = r_rel
         np.add(r_rel, self._two_l * x[1], out=self._y[1])
-        u = self._K.step(self._y) if self.tip_seen else np.zeros(2)
+        u = self._K.step(self._y, n) if self.tip_seen else np.zeros(2)
         self.estimator.set_input(u)
 
         # (4) eq. 12 for every hand on the base
@@ -453,7 +484,7 @@ class Controller:
             for i, K_i in ((0, self._K), (1, self._K2)):
                 p, R, v, om = self._base_from_arm(i)
                 r_rel_i = p[:2] - p_ref[:2]
-                u_i = u if i == 0 else K_i.step(np.stack([r_rel_i, r_rel_i + self._two_l * x[1]]))
+                u_i = u if i == 0 else K_i.step(np.stack([r_rel_i, r_rel_i + self._two_l * x[1]]), n)
                 self._hold_torque(i, 1.0, x, u_i, p, R, v, om, p_ref)
         else:
             for i in range(2):
@@ -474,6 +505,13 @@ class Controller:
             p_W_base_hat=self.p_W_base,
             qdd_cmd=self.qdd_cmd,
         )
+
+    def _periods_elapsed(self, t: float) -> int:
+        """Control periods from the last computed tick to ``t`` (s): ``round(dt / period_s)``, >= 1."""
+        n = 1 if self._t_prev is None else max(1, round((t - self._t_prev) / self.cfg.period_s))
+        self._t_prev = t
+        self.skipped_periods += n - 1
+        return n
 
     def _hold_torque(self, i, share, x, u, p_base, R_base, v_base, w_base, p_ref) -> None:
         """Eq. 12 for hand ``i`` applying ``share`` of the base's wrench (world frame): fills

@@ -11,7 +11,8 @@ Kalman filter:
   stamped with the capture time of its frame, tens of milliseconds in the past.
 
 Delay compensation: the filter keeps a ring buffer of the last ``buffer_len``
-ticks (posterior state, input, ``z1``, time). A tip estimate captured at
+ticks (posterior state, input, ``z1``, time; one slot per control period, also for
+periods the controller skipped, whose slots hold the prediction and no ``z1``). A tip estimate captured at
 ``t_c`` is applied at the buffered tick nearest ``t_c`` and the state is
 re-propagated to the present through the stored inputs and ``z1`` readings, as
 if the measurement had arrived on time (the classic "re-filtering" scheme for
@@ -81,6 +82,7 @@ class TipDelayEstimator:
         self._x_post = np.zeros((n, 4, 2))
         self._u = np.zeros((n, 2))
         self._z1 = np.zeros((n, 2, 2))
+        self._has_z1 = np.zeros(n, dtype=bool)  # False: a skipped period, prediction only
         self._t = np.full(n, -np.inf)
         self._k = -1
         self.x = np.zeros((4, 2))
@@ -112,27 +114,54 @@ class TipDelayEstimator:
         self._store(t_s, r, r_dot, advance=True)
 
     def _store(self, t_s: float, r, r_dot, advance: bool) -> int:
+        """Write the posterior of tick ``t_s`` and its ``z1`` (``r = None``: a skipped period)."""
         if advance:
             self._k += 1
         i = self._k % self.config.buffer_len
         self._x_post[i] = self.x
-        self._z1[i, 0] = r
-        self._z1[i, 1] = r_dot
+        self._has_z1[i] = r is not None
+        if r is not None:
+            self._z1[i, 0] = r
+            self._z1[i, 1] = r_dot
         self._t[i] = t_s
         return i
 
-    def step(self, t_s: float, r: np.ndarray, r_dot: np.ndarray) -> None:
-        """One control tick: predict with the input of the last tick, correct with ``z1 = [r, r_dot]``."""
+    def step(self, t_s: float, r: np.ndarray, r_dot: np.ndarray, n_periods: int = 1) -> None:
+        """Advance to the tick at ``t_s``, ``n_periods`` (>= 1) control periods after the last one:
+        predict with the input of the last tick, held over all ``n_periods`` (zero-order hold: the
+        plant held the torques), then correct with this tick's ``z1 = [r, r_dot]`` (m, m/s; (2,)
+        each, per axis).
+
+        The ``n_periods - 1`` periods the controller skipped get buffer slots of their own, at
+        ``t_s - j T_s``, with the prediction, the held input and no ``z1``: a tip estimate captured
+        in a skipped period is applied there, and re-filtering steps through them with the
+        prediction only.
+        """
+        if n_periods < 1:
+            raise ValueError(f"n_periods must be >= 1, got {n_periods}")
         u_prev = self._u[self._k % self.config.buffer_len]
+        if n_periods > 1:
+            u_prev = u_prev.copy()  # the slots written below may wrap around onto this one
+        for j in range(n_periods - 1, 0, -1):
+            self.x = self._predict(self.x, u_prev)
+            i = self._store(t_s - j * self.T_s, None, None, advance=True)
+            self._u[i] = u_prev
         self._z1_now[0] = r
         self._z1_now[1] = r_dot
-        self.x = self._tick(self.x, u_prev, self._z1_now)
+        self.x = self._correct(self._predict(self.x, u_prev), self._z1_now)
         self._store(t_s, r, r_dot, advance=True)
 
-    def _tick(self, x: np.ndarray, u: np.ndarray, z1: np.ndarray) -> np.ndarray:
-        """Posterior (4, 2) one tick after posterior ``x`` (4, 2): input ``u`` (2,) held over the
-        tick, then the correction with ``z1`` (2, 2) (rows r, r_dot; columns the axes)."""
-        x = self.Ad @ x + self.Bd @ u[None, :]
+    @property
+    def t_s(self) -> float:
+        """Time of the newest tick the state ``x`` is for (s); ``-inf`` before :meth:`reset`."""
+        return float(self._t[self._k % self.config.buffer_len]) if self._k >= 0 else -np.inf
+
+    def _predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """State (4, 2) one period after ``x`` (4, 2) under the input ``u`` (2,) held over the period."""
+        return self.Ad @ x + self.Bd @ u[None, :]
+
+    def _correct(self, x: np.ndarray, z1: np.ndarray) -> np.ndarray:
+        """Posterior (4, 2) of the prior ``x`` (4, 2) after ``z1`` (2, 2) (rows r, r_dot; columns the axes)."""
         # H_Z1 @ x picks rows r and r_dot of x; slicing them is cheaper and gives the same bits.
         # Folding (I - L1 H) into Ad and Bd would save two products more but changes the rounding,
         # and the hand-over's figures amplify a 1e-14 relative change of the torques to 1e-4 (the
@@ -160,7 +189,9 @@ class TipDelayEstimator:
         for _ in range(back):
             u = self._u[i]
             i = (i + 1) % n
-            x = self._tick(x, u, self._z1[i])
+            x = self._predict(x, u)
+            if self._has_z1[i]:
+                x = self._correct(x, self._z1[i])
             self._x_post[i] = x
         self.x = x
         self.tip_updates += 1

@@ -1,0 +1,87 @@
+"""The controller over skipped periods: a real-time loop that computes only the newest released
+period hands :meth:`Controller.step` ticks more than one period apart; the DBF, the estimator and
+``K`` must advance by the periods that elapsed (issue 12, "Headroom").
+
+The inputs of one in-process hand-over (computed every period) are replayed through fresh
+controllers: ``every`` sees every tick, ``gap`` misses one tick in the DBF's switch, ``naive`` misses
+it too but is told that one period elapsed (the behaviour before the fix).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from handover import sim
+from services.controller import controller as ctl
+from services.controller.setup import build_controller, controller_config
+from shared import rig
+from shared.config import RunConfig
+
+RUN = sim.SimConfig(RunConfig(max_duration_s=9.6))
+"""Far enough into the switch: two hands from 4.11 s, the flow from 4.61 s, rho_1 from 0.9 to 0.1
+in the 5 s after (arm 1 lets go at 10.65 s)."""
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    """(inputs, torques, rho) of every tick of a closed-loop run computed every period."""
+    rows = []
+    step = ctl.Controller.step
+
+    def recording_step(self, inp):
+        out = step(self, inp)
+        rows.append((copy.deepcopy(inp), out.tau.copy(), out.rho.copy()))
+        return out
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ctl.Controller, "step", recording_step)
+        sim.run(RUN)
+    return rows
+
+
+def _controller(first_inputs):
+    return build_controller(rig.DEFAULT_PARAMS, RUN.run.scenario_spec, controller_config(RUN.run, RUN.controller), first_inputs.q)
+
+
+def test_a_skipped_period_advances_rho_estimator_and_K_by_the_elapsed_time(recorded):
+    rho = np.array([r[2] for r in recorded])
+    # The gap: a camera capture tick with no estimate delivered at it (its own estimate arrives a few
+    # ticks later and is applied in the skipped slot), where the flow moves rho fastest.
+    candidates = [k for k in range(1, len(recorded) - 300) if k % RUN.run.camera_every_periods == 0
+                  and recorded[k][0].tip_t_capture_s is None]
+    k_gap = max(candidates, key=lambda k: abs(rho[k + 1, 0] - rho[k, 0]))
+    t_gap = recorded[k_gap][0].t_s
+    assert any(r[0].tip_t_capture_s == t_gap for r in recorded[k_gap + 1:])
+    every, gap, naive = (_controller(recorded[0][0]) for _ in range(3))
+    naive._periods_elapsed = lambda t: 1  # what step did before: one period per computed tick
+    for k, (inp, tau, _) in enumerate(recorded):
+        out_every = every.step(inp)
+        assert np.array_equal(out_every.tau, tau), k  # no gap: the closed-loop run, bit for bit
+        if k == k_gap:
+            continue
+        out_gap, out_naive = gap.step(inp), naive.step(inp)
+        if k == k_gap + 1:
+            assert every.phase == ctl.SWITCH
+            assert (gap.skipped_periods, every.skipped_periods) == (1, 0)
+            # the DBF took both periods' steps: rho as if computed every period; the naive one lags
+            # one flow step (here 1.6e-3)
+            np.testing.assert_allclose(out_gap.rho, out_every.rho, rtol=0.0, atol=1e-15)
+            assert abs(out_naive.rho[0] - out_every.rho[0]) > 1e-4
+            # the estimator is at this tick's time, its state predicted over both periods: r and
+            # theta within the one missed z1 correction (7e-6 m, 1.4e-5 rad); naive: r off by 4.7e-5 m
+            assert gap.estimator.t_s == every.estimator.t_s == inp.t_s
+            dx = np.abs(gap.estimator.x - every.estimator.x).max(axis=1)
+            dx_naive = np.abs(naive.estimator.x - every.estimator.x).max(axis=1)
+            assert dx[0] < 2e-5 and dx[1] < 3e-5
+            assert dx_naive[0] > 3e-5
+    # ~1 s later (the tip captured in the skipped period applied in its own slot): the gapped run
+    # has converged onto the every-period one (4e-10 here), the naive one has not (rho off by 5.5e-4)
+    assert gap.estimator.tip_updates == every.estimator.tip_updates and gap.estimator.tip_rejected_stale == 0
+    np.testing.assert_allclose(gap.estimator.x, every.estimator.x, rtol=0.0, atol=1e-8)
+    np.testing.assert_allclose(out_gap.rho, out_every.rho, rtol=0.0, atol=1e-15)
+    np.testing.assert_allclose(out_gap.tau, out_every.tau, rtol=0.0, atol=1e-5)  # N m; 5e-7 here
+    assert np.abs(out_naive.rho - out_every.rho).max() > 1e-4
+    assert np.abs(out_naive.tau - out_every.tau).max() > 1e-3  # N m; 6e-3 here
