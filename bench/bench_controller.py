@@ -12,8 +12,10 @@ fresh controller, so two versions of the controller see exactly the same ticks:
 
 ``--against REF`` also measures the controller of git revision ``REF`` (exported with
 ``git archive`` into a temporary directory, run by a subprocess of this script on the same
-recorded inputs, one after the other in the same run) and prints new/old ratios of the
-medians and the largest torque difference between the two.
+recorded inputs) and prints new/old ratios of the medians and the largest torque difference
+between the two. Each version runs ``--rounds`` times, alternating old and new, so that the
+load of a shared machine weighs on both alike; a figure is the median over the rounds, with
+the range of the rounds' medians.
 
     PYTHONPATH=. MUJOCO_GL=egl .venv/bin/python bench/bench_controller.py --against HEAD
 """
@@ -168,11 +170,22 @@ def _child(code_root: Path, args: argparse.Namespace, tau_out: Path) -> dict[str
     return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout)
 
 
+def _over_rounds(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    """Median over the rounds of every figure, and the range of the p50s."""
+    out: dict[str, Any] = {"rounds": rounds}
+    for part in ("hot", "paced", "alloc"):
+        out[part] = {key: float(np.median([r[part][key] for r in rounds])) for key in rounds[0][part]}
+    for part in ("hot", "paced"):
+        out[part]["p50_range"] = [min(r[part]["p50"] for r in rounds), max(r[part]["p50"] for r in rounds)]
+    return out
+
+
 def _row(name: str, r: dict[str, Any]) -> str:
     h, p, a = r["hot"], r["paced"], r["alloc"]
-    return (f"{name:5s} hot p50/p90/p99 {h['p50']:6.1f} {h['p90']:6.1f} {h['p99']:6.1f} us | "
-            f"paced {p['p50']:6.1f} {p['p90']:6.1f} {p['p99']:6.1f} us | "
-            f"alloc peak p50 {a['peak_bytes_p50']:7.0f} B, kept {a['kept_bytes_mean']:5.1f} B/step")
+    return (f"{name:5s} hot p50/p90/p99 {h['p50']:6.1f} {h['p90']:6.1f} {h['p99']:6.1f} us "
+            f"(p50 {h['p50_range'][0]:.0f}-{h['p50_range'][1]:.0f}) | "
+            f"paced {p['p50']:6.1f} {p['p90']:6.1f} {p['p99']:6.1f} us (p50 {p['p50_range'][0]:.0f}-{p['p50_range'][1]:.0f}) | "
+            f"alloc peak p50 {a['peak_bytes_p50']:5.0f} B, kept {a['kept_bytes_mean']:4.1f} B/step")
 
 
 def main() -> None:
@@ -180,7 +193,8 @@ def main() -> None:
     ap.add_argument("--inputs", type=Path, default=Path(tempfile.gettempdir()) / "bench_controller_inputs.npz",
                     help="recorded inputs (recorded by a default in-process run when the file is absent)")
     ap.add_argument("--against", metavar="REF", help="also measure the controller of git revision REF")
-    ap.add_argument("--hot-repeats", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=2, help="runs of each version (alternating with --against)")
+    ap.add_argument("--hot-repeats", type=int, default=3, help="hot passes per run")
     ap.add_argument("--paced-steps", type=int, default=4000, help="ticks of the paced pass (from the start)")
     ap.add_argument("--pace-ms", type=float, default=2.5)
     ap.add_argument("--code-root", type=Path, default=ROOT, help=argparse.SUPPRESS)
@@ -195,20 +209,25 @@ def main() -> None:
         print(json.dumps(measure(args)))
         return
     with tempfile.TemporaryDirectory() as tmp:
-        results = {"uptime": os.getloadavg()}
+        results: dict[str, Any] = {"uptime": os.getloadavg()}
+        roots = {"new": ROOT}
         if args.against:
-            old_root = Path(tmp) / "old"
-            old_root.mkdir()
-            _export(args.against, old_root)
-            results["old"] = _child(old_root, args, Path(tmp) / "tau_old.npy")
-        results["new"] = _child(ROOT, args, Path(tmp) / "tau_new.npy")
+            roots = {"old": Path(tmp) / "old", "new": ROOT}
+            roots["old"].mkdir()
+            _export(args.against, roots["old"])
+        runs: dict[str, list] = {name: [] for name in roots}
+        for _ in range(args.rounds):
+            for name, root in roots.items():
+                runs[name].append(_child(root, args, Path(tmp) / f"tau_{name}.npy"))
+        for name in roots:
+            results[name] = _over_rounds(runs[name])
         if args.against:
             tau_old, tau_new = np.load(Path(tmp) / "tau_old.npy"), np.load(Path(tmp) / "tau_new.npy")
             results["max_abs_tau_diff_Nm"] = float(np.abs(tau_new - tau_old).max())
             results["ratio_new_over_old"] = {
                 m: results["new"][m]["p50"] / results["old"][m]["p50"] for m in ("hot", "paced")}
-    print(f"load average {results['uptime']}, {results['new']['hot']['n']} hot steps, "
-          f"{results['new']['paced']['n']} paced steps ({args.pace_ms} ms sleep)")
+    print(f"load average at the start {results['uptime']}; per run {results['new']['hot']['n']:.0f} hot steps, "
+          f"{results['new']['paced']['n']:.0f} paced steps ({args.pace_ms} ms sleep); {args.rounds} rounds")
     for name in ("old", "new"):
         if name in results:
             print(_row(name, results[name]))
