@@ -304,7 +304,7 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
     return _rig_figures(runs)
 
 
-OBSERVERS = (("record", ["record", "{out}/observed.mcap"]), ("hz", ["hz", "**", "--window", "5"]))
+OBSERVERS = (("record", ["record", "{out}/observed.mcap"]), ("hz", ["hz", "**", "--window", "3600"]))
 """What runs beside the observed rig: ``handover record`` of every key (camera frames included) and a
 second subscriber on ``handover/<rig>/**`` (``handover hz``), both tools on the rig's ports."""
 
