@@ -100,15 +100,21 @@ class Inbox(Generic[M]):
     ``latest()`` returns ``(message, t_recv_ns)`` (``(None, 0)`` before the first), read
     atomically. With ``queue`` given, every good message is also ``put`` there; with
     ``on_message`` given, it is called on the Zenoh thread after the update (keep it short).
+    With ``check`` given, a decoded message is also checked against the rig (the receiver's
+    own knowledge: its model's sizes, its period, the sender run it is bound to): ``check``
+    raises MessageError to refuse it, and the refusal is counted and logged like a payload
+    that did not decode; a refused message is never kept, queued or passed on.
     """
 
     def __init__(self, msg_cls: type[M], rejects: RejectCounter,
                  queue_: queue.SimpleQueue | None = None,
-                 on_message: Callable[[M], None] | None = None) -> None:
+                 on_message: Callable[[M], None] | None = None,
+                 check: Callable[[M], None] | None = None) -> None:
         self.msg_cls = msg_cls
         self.rejects = rejects
         self.queue = queue_
         self.on_message = on_message
+        self.check = check
         self.received = 0
         self._latest: tuple[M | None, int] = (None, 0)
         self._first = threading.Event()
@@ -116,6 +122,8 @@ class Inbox(Generic[M]):
     def __call__(self, sample: zenoh.Sample) -> None:
         try:
             msg = self.msg_cls.decode(sample.payload.to_bytes())
+            if self.check is not None:
+                self.check(msg)
         except MessageError as exc:
             self.rejects.reject(str(sample.key_expr), exc)
             return

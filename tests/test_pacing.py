@@ -1,17 +1,19 @@
 """How the real-time services pace each other, without processes: the controller's period release
-(one wake-up per period, on the period message: both arms' readings of t_k) and the plant's torque
-pair (both arms' commands of one period switched in together)."""
+(one wake-up per period, on the period message: both arms' readings of t_k), the plant's command
+gate (period window) and its torque pair (both arms' commands of one period switched in together)."""
 
 from __future__ import annotations
 
 import queue
 
 import numpy as np
+import pytest
 
 from services.controller.release import PeriodRelease
-from services.plant.service import TorquePair
+from services.plant.commands import CommandGate, TorquePair, lag_periods
 from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared import keys
+from shared.errors import MessageError
 from shared.messages import JointState, TorqueCommand
 
 
@@ -85,3 +87,39 @@ def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():
     assert pair.offer(_cmd(arm1, 1, 10.0), _cmd(arm2, 1, 20.0)) is False
     assert pair.offer(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is False
     assert pair.k == 1
+
+
+def test_the_command_window_is_the_plants_period_back_to_the_watchdog_limit():
+    assert lag_periods(0.1, 0.003) == 34  # 100 ms / 3 ms, rounded up
+    assert lag_periods(0.09, 0.003) == 30  # exact: not 31 by rounding noise
+    gate = CommandGate(lag=34)
+    arm1 = keys.ARMS[0]
+    plant_k = 1000
+    for k in (plant_k, plant_k - 1, plant_k - 34):  # on time, late by a stall, late up to the watchdog limit
+        assert gate.verdict(_cmd(arm1, k, 0.0), plant_k) == ""
+    assert gate.rejected_window == 0
+    assert "outside the plant's window [966, 1000]" in gate.verdict(_cmd(arm1, plant_k + 1, 0.0), plant_k)
+    assert gate.verdict(_cmd(arm1, plant_k - 35, 0.0), plant_k) != ""
+    assert gate.rejected_window == 2
+
+
+def test_a_forged_command_pair_is_refused_counted_and_never_held():
+    """The hostile tester's pair: 1e6 N m for period 2**62 (once held, it locked out the real
+    controller), and one far in the past; the real controller's next pair still switches in."""
+    arm1, arm2 = keys.ARMS
+    gate = CommandGate(lag=lag_periods(DEFAULTS.watchdog_s, DEFAULTS.period_s))
+    pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
+    plant_k = 500
+    held = []
+    for forged_k in (2**62, 3):
+        for arm in (arm1, arm2):
+            with pytest.raises(MessageError, match="outside the plant's window"):
+                gate.check(_cmd(arm, forged_k, 1e6), plant_k)
+    assert gate.rejected_window == 4
+    # only accepted commands are offered: the real controller's pair of the current period switches in
+    real = (_cmd(arm1, plant_k, 3.0), _cmd(arm2, plant_k, 4.0))
+    for c in real:
+        gate.check(c, plant_k)
+        held.append(c)
+    assert pair.offer(*held) is True and pair.k == plant_k and pair.tau[0][0] == 3.0
+    assert pair.offer(_cmd(arm1, plant_k + 1, 5.0), _cmd(arm2, plant_k + 1, 6.0)) is True  # and keeps control

@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
 from shared import keys  # noqa: E402
 from shared.config import DEFAULTS, PHYSICS_STEP_S  # noqa: E402
-from shared.messages import ControllerState, JointState, PlantStatus  # noqa: E402
+from shared.messages import ControllerState, JointState, PlantStatus, TorqueCommand  # noqa: E402
 from shared.errors import MessageError  # noqa: E402
 from shared.service import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
 from services.controller.service import EXIT_START_FAULT  # noqa: E402
@@ -122,6 +122,19 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         plant_after = _wait_status(session, "plant", rig, lambda s: s["received"]["torque_cmd"] > plant_before + 20,
                                    EVENT_TIMEOUT_S, "the plant to keep receiving torques")
         assert plant_after["rejected_total"] == 4 * len(GARBAGE)
+        # a forged pair of the hostile tester (1e6 N m for period 2**62), and one far in the past:
+        # refused and counted by the plant's window, never held; the real controller keeps control
+        for forged_k in (2**62, 0):
+            for arm in keys.ARMS:
+                session.put(keys.key("torque_cmd", rig, arm),
+                            TorqueCommand(seq=0, t_sim_s=0.0, arm=arm, k=forged_k, tau=np.full(6, 1e6)).encode())
+        pairs_before = plant_after["torque_pairs_applied"]
+        forged = _wait_status(session, "plant", rig, lambda s: s["rejected_window"] >= 4, EVENT_TIMEOUT_S,
+                              "the plant to refuse the forged commands")
+        assert forged["rejected_window"] == 4
+        _wait_status(session, "plant", rig, lambda s: s["torque_pairs_applied"] > pairs_before + 50,
+                     EVENT_TIMEOUT_S, "the real controller's pairs to go on switching in")
+        assert not query_status(session, "plant", rig)["watchdog_engaged"]
         for name in keys.SERVICES:
             assert procs.procs[name].running(), name
         state_sub.undeclare()

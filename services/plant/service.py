@@ -6,7 +6,13 @@ arms' encoder readings (:class:`~shared.messages.JointState`), the grippers' sta
 (:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus`)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
 for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
-arms, :class:`TorquePair`) and :class:`~shared.messages.GripCommand`.
+arms, :class:`~services.plant.commands.TorquePair`) and :class:`~shared.messages.GripCommand`.
+
+**Whom it obeys** (:class:`~services.plant.commands.CommandGate`, checked on arrival against the
+plant's own period index ``k``): a torque command is accepted only for a period in
+``[k - lag, k]`` (``lag``: the watchdog limit in periods, 34); anything else is refused and
+counted (``rejected_window`` and ``rejected`` in the status), never held, and
+does not count as an arrival for the watchdog.
 
 The physics runs in 1 ms steps (:data:`~shared.config.PHYSICS_STEP_S`) and every step's
 encoder readings of both arms are published as one message on ``plant/joint_state`` (1 kHz,
@@ -77,6 +83,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from services.plant.commands import CommandGate, TorquePair, lag_periods
 from services.plant.plant import Plant, PlantConfig, Watchdog, WatchdogEvent
 from shared import keys, rig
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
@@ -131,28 +138,6 @@ class PlantServiceConfig:
     def __post_init__(self) -> None:
         if self.start_timeout_s is not None and not self.start_timeout_s > 0:
             raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
-
-
-class TorquePair:
-    """The torques the real-time plant holds: both arms' commands of one control period.
-
-    ``offer(cmd_arm1, cmd_arm2)`` switches to the two newest commands only when they are of
-    the same period and that period is newer than the held one (True when it switched), so
-    the hands never act on commands of different controller ticks, e.g. when arm 1's
-    command of period ``k`` has arrived and arm 2's is still on the way.
-    """
-
-    def __init__(self, cmd_arm1: TorqueCommand, cmd_arm2: TorqueCommand) -> None:
-        self.tau = (cmd_arm1.tau, cmd_arm2.tau)
-        self.k = -1
-        """The held pair's period (-1: the start-up pair, whatever its periods)."""
-
-    def offer(self, cmd_arm1: TorqueCommand, cmd_arm2: TorqueCommand) -> bool:
-        if cmd_arm1.k != cmd_arm2.k or cmd_arm1.k <= self.k:
-            return False
-        self.tau = (cmd_arm1.tau, cmd_arm2.tau)
-        self.k = cmd_arm1.k
-        return True
 
 
 def _build_plant(run: RunConfig) -> Plant:
@@ -212,7 +197,11 @@ class _PlantNode:
         self.rejects = RejectCounter(log)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         lockstep_q = self.q if self.cfg.run.lockstep else None
-        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q) for _ in keys.ARMS]
+        run = self.cfg.run
+        self.gate = CommandGate(lag_periods(run.watchdog_s, run.period_s))
+        """Which torque commands are obeyed (window about ``self.k``), checked on arrival."""
+        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q, check=self._check_torque)
+                             for _ in keys.ARMS]
         self.grip_inbox = Inbox(GripCommand, self.rejects, self.q)
         self.ports = ports = Ports(self.session, "plant", self.cfg.rig)
         # congestion control BLOCK on every control key: measured here, DROP publishers to a normal (not
@@ -226,6 +215,10 @@ class _PlantNode:
         for inbox, arm in zip(self.torque_inbox, keys.ARMS):
             ports.subscribe("torque_cmd", inbox, arm)
         ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
+
+    def _check_torque(self, cmd: TorqueCommand) -> None:
+        """Inbox check (Zenoh threads): the gate's rule at the plant's current period."""
+        self.gate.check(cmd, self.k)
 
     def _allocate_eval_record(self, n_eval: int) -> None:
         """The evaluation arrays, by period k, for ``n_eval`` periods (1.5 x the scenario's budget)."""
@@ -397,6 +390,8 @@ class _PlantNode:
             "received": {"torque_cmd": sum(i.received for i in self.torque_inbox),
                          "grip_cmd": self.grip_inbox.received},
             "torque_pairs_applied": self.pairs_applied,
+            "rejected_window": self.gate.rejected_window,
+            "command_window_lag": self.gate.lag,
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             "grip_closed": list(self.plant.grip_status()),
