@@ -26,6 +26,15 @@ ordering makes the controller wait for every estimate due, so nothing runs ahead
 vision). A camera that cannot be created is the service's fault (exit 1, never alive).
 ``start_delay_s`` is a fault-injection knob for tests: a camera slow to come up.
 
+**Scenes are checked against the rig** (:class:`~services.vision.scene.SceneCheck`): a
+``SceneState`` whose ``qpos``/``qvel`` lengths are not the model's ``nq``/``nv`` is rejected,
+counted and logged like one that did not decode, and vision carries on with the next.
+**A rendering thread that dies takes the service down, loudly**: an exception escaping the
+loop sets phase ``failed`` with the reason (status ``fault``), logs it as an error (the reason
+``handover up`` gives), withdraws the liveliness token and the process exits 1; a camera that
+keeps its token but stopped producing is what it replaces. ``fail_after_frames`` is the
+fault-injection knob for tests: the loop raises once that many frames are rendered.
+
 ``TipEstimate.found`` is False when the tracker saw no tip; its positions then repeat
 the last good estimate (zeros before the first), as the message contract says.
 """
@@ -42,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from services.vision.scene import SceneCheck
 from shared import keys, rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
@@ -64,10 +74,15 @@ class VisionServiceConfig:
     start_delay_s: float = 0.0
     """Fault injection (tests only): sleep this long before building the pipeline, as a camera
     that is slow to come up would; 0 in every real run."""
+    fail_after_frames: int | None = None
+    """Fault injection (tests only): the rendering loop raises once this many frames are rendered
+    (0: before the first); None in every real run."""
 
     def __post_init__(self) -> None:
         if not self.start_delay_s >= 0.0:
             raise ConfigError(f"start_delay_s must be >= 0, got {self.start_delay_s}")
+        if self.fail_after_frames is not None and self.fail_after_frames < 0:
+            raise ConfigError(f"fail_after_frames must be >= 0 or None, got {self.fail_after_frames}")
 
 def ensure_egl() -> None:
     """Select MuJoCo's EGL backend for offscreen rendering unless the caller chose one."""
@@ -79,7 +94,10 @@ class _VisionNode:
         self.cfg = cfg
         self.rejects = RejectCounter(log)
         self.scenes: queue.SimpleQueue = queue.SimpleQueue()
-        self.scene_inbox = Inbox(SceneState, self.rejects, self.scenes if cfg.run.lockstep else None)
+        self.scene_check = SceneCheck.of_rig(rig.DEFAULT_PARAMS)
+        """The rig's sizes every scene must match (the model the pipeline renders is built from the same params)."""
+        self.scene_inbox = Inbox(SceneState, self.rejects, self.scenes if cfg.run.lockstep else None,
+                                 check=self.scene_check)
         self.ports = Ports(session, "vision", cfg.rig)
         self.ports.subscribe("scene_state", self.scene_inbox)
         self.pub_tip = self.ports.publisher("tip_estimate", block=True)
@@ -156,8 +174,25 @@ class _VisionNode:
                 self._run_lockstep(pipeline, stop)
             else:
                 self._run_realtime(pipeline, stop)
+        except Exception as exc:  # noqa: BLE001 - any death of the camera must take the service down
+            self.fail(f"rendering thread failed: {type(exc).__name__}: {exc}", stop)
         finally:
             pipeline.close()
+
+    def fail(self, reason: str, stop: threading.Event) -> None:
+        """The rendering thread died: phase ``failed`` with ``reason`` (status), an error log line
+        (the reason ``handover up`` reports), and ``stop`` so that the main thread withdraws the
+        token and the process exits 1."""
+        self.error = reason
+        self.phase = "failed"
+        log.exception("%s; vision stops", reason)
+        stop.set()
+
+    def _inject_fault(self) -> None:
+        """Fault injection (``fail_after_frames``): raise once that many frames are rendered."""
+        n = self.cfg.fail_after_frames
+        if n is not None and self.frames >= n:
+            raise RuntimeError(f"fault injection: fail_after_frames={n} reached")
 
     def _run_lockstep(self, pipeline, stop: threading.Event) -> None:
         self.phase = "waiting"
@@ -166,6 +201,7 @@ class _VisionNode:
             stop.wait(0.01)
         self.phase = "running"
         while not stop.is_set():
+            self._inject_fault()
             try:
                 scene = self.scenes.get(timeout=0.1)
             except queue.Empty:
@@ -178,6 +214,7 @@ class _VisionNode:
         clock.start()
         last_seq = -1
         while not stop.is_set():
+            self._inject_fault()
             clock.wait()
             scene, _ = self.scene_inbox.latest()
             if scene is None or scene.seq == last_seq:
