@@ -1,9 +1,12 @@
 """Typed messages of the rig: one frozen dataclass per message, msgpack on the wire.
 
 Every message carries a header: ``seq`` (sender's sequence number, from 0),
-``t_sim_s`` (simulation time the content refers to, s) and ``t_mono_ns`` (the
+``t_sim_s`` (simulation time the content refers to, s), ``t_mono_ns`` (the
 sender's ``time.monotonic_ns()`` when it was built; all services run on one
-machine, so receivers can compute ages from it). On the wire a message is a
+machine, so receivers can compute ages from it) and ``epoch`` (the sending
+process's run, :data:`PROCESS_EPOCH` by default: a random 64-bit id chosen when the
+process starts, so a receiver can tell a restarted sender, a new epoch, from a
+late or replayed message of the run it knows, an old period index of the same epoch). On the wire a message is a
 msgpack map with the field names as keys plus ``type`` (the class name) and
 ``schema`` (:data:`SCHEMA_VERSION`).
 
@@ -25,6 +28,7 @@ that must refuse to act on a NaN.
 from __future__ import annotations
 
 import math
+import secrets
 import time
 from dataclasses import dataclass, field, fields
 from typing import Any, Callable, ClassVar, Self
@@ -35,10 +39,16 @@ import numpy as np
 from shared.errors import MessageError
 from shared.keys import ARMS
 
-SCHEMA_VERSION = 2
-"""Wire schema version; bump on any incompatible field change (2: JointState carries both arms)."""
+SCHEMA_VERSION = 3
+"""Wire schema version; bump on any incompatible field change (2: JointState carries both arms;
+3: the header carries the sender's ``epoch``)."""
 
-_HEADER = ("seq", "t_sim_s", "t_mono_ns")
+EPOCH_MAX = 2**64 - 1
+PROCESS_EPOCH = secrets.randbits(64)
+"""This process's epoch: a random 64-bit id chosen at start (import), the default ``epoch`` of every
+message it builds. A sender restarted is a new epoch; a receiver binds to the epoch it starts with."""
+
+_HEADER = ("seq", "t_sim_s", "t_mono_ns", "epoch")
 _packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack
 _unpackb = msgpack.unpackb
 
@@ -55,12 +65,14 @@ def _fail(where: str, what: str) -> MessageError:
     return MessageError(f"{where}: {what}")
 
 
-def _int_codec(minimum: int | None = None) -> tuple[Encoder, Decoder]:
+def _int_codec(minimum: int | None = None, maximum: int | None = None) -> tuple[Encoder, Decoder]:
     def dec(v: Any, where: str) -> int:
         if type(v) is not int:
             raise _fail(where, f"expected int, got {type(v).__name__}")
         if minimum is not None and v < minimum:
             raise _fail(where, f"expected int >= {minimum}, got {v}")
+        if maximum is not None and v > maximum:
+            raise _fail(where, f"expected int <= {maximum}, got {v}")
         return v
 
     def enc(v: Any, where: str) -> int:
@@ -215,6 +227,7 @@ _HEADER_CODECS = {
     "seq": _int_codec(minimum=0),
     "t_sim_s": _float_codec(),
     "t_mono_ns": _int_codec(minimum=0),
+    "epoch": _int_codec(minimum=0, maximum=EPOCH_MAX),
 }
 
 MESSAGE_TYPES: dict[str, type[Message]] = {}
@@ -223,11 +236,13 @@ MESSAGE_TYPES: dict[str, type[Message]] = {}
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class Message:
-    """Header shared by every message: ``seq``, ``t_sim_s`` (s, sim time), ``t_mono_ns`` (sender clock)."""
+    """Header shared by every message: ``seq``, ``t_sim_s`` (s, sim time), ``t_mono_ns`` (sender clock),
+    ``epoch`` (the sender's run, :data:`PROCESS_EPOCH` unless given)."""
 
     seq: int
     t_sim_s: float
     t_mono_ns: int = field(default_factory=time.monotonic_ns)
+    epoch: int = PROCESS_EPOCH
 
     _codecs: ClassVar[tuple[tuple[str, str, Encoder, Decoder], ...]] = ()
     _tag: ClassVar[str] = ""

@@ -207,6 +207,8 @@ def test_unexpected_field_rejected():
 @pytest.mark.parametrize("field, value, fragment", [
     ("seq", -1, ">= 0"),
     ("seq", 1.5, "expected int"),
+    ("epoch", -1, ">= 0"),
+    ("epoch", 0.5, "expected int"),
     ("k", True, "expected int"),
     ("q", "abcdef", "expected a list"),
     ("q", ["a"] + [1] * 11, "non-numeric"),
@@ -271,3 +273,15 @@ def test_header_defaults_to_sender_monotonic_clock():
     msg = m.GripCommand(seq=0, t_sim_s=0.0, arm="arm1", close=False, request_id=0)
     after = time.monotonic_ns()
     assert before <= msg.t_mono_ns <= after
+
+
+def test_the_epoch_is_the_senders_run_by_default_and_round_trips():
+    """Every message carries its sender's epoch (a random 64-bit id per process) unless given."""
+    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm="arm1", k=0, tau=np.zeros(6))
+    assert msg.epoch == m.PROCESS_EPOCH and 0 <= m.PROCESS_EPOCH <= m.EPOCH_MAX
+    for epoch in (0, m.EPOCH_MAX):
+        js = m.JointState(seq=1, t_sim_s=0.0, k=0, q=np.zeros((2, 6)), qd=np.zeros((2, 6)), epoch=epoch)
+        assert m.JointState.decode(js.encode()).epoch == epoch
+    d = _raw("JointState")
+    del d["epoch"]
+    _reject(m.JointState, _pack(d), "JointState.epoch", "missing field")

@@ -1,6 +1,7 @@
 """How the real-time services pace each other, without processes: the controller's period release
-(one wake-up per period, on the period message: both arms' readings of t_k), the plant's command
-gate (period window) and its torque pair (both arms' commands of one period switched in together)."""
+(one wake-up per period, on the period message: both arms' readings of t_k; bound to the plant's
+epoch), the plant's command gate (period window, controller epoch) and its torque pair (both arms'
+commands of one period switched in together)."""
 
 from __future__ import annotations
 
@@ -14,14 +15,14 @@ from services.plant.commands import CommandGate, TorquePair, lag_periods
 from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared import keys
 from shared.errors import MessageError
-from shared.messages import JointState, TorqueCommand
+from shared.messages import PROCESS_EPOCH, JointState, TorqueCommand
 
 
-def _period(k: int) -> JointState:
-    """The period message of period ``k`` (the reading of its first step, both arms)."""
+def _period(k: int, epoch: int = PROCESS_EPOCH) -> JointState:
+    """The period message of period ``k`` (the reading of its first step, both arms) of plant run ``epoch``."""
     step = k * DEFAULTS.steps_per_period
     return JointState(seq=step, t_sim_s=step * PHYSICS_STEP_S, k=k, q=np.full((2, 6), float(step)),
-                      qd=np.zeros((2, 6)))
+                      qd=np.zeros((2, 6)), epoch=epoch)
 
 
 def _drain(q: queue.SimpleQueue) -> list:
@@ -55,22 +56,43 @@ def test_each_newer_period_message_releases_its_period_once():
     assert [item[0].k for item in _drain(q)] == [3]
 
 
-def test_a_period_index_going_back_is_reported_as_a_plant_restart():
+PLANT_EPOCH = 0x1111_2222_3333_4444
+NEW_PLANT_EPOCH = 0x5555_6666_7777_8888
+
+
+def test_a_period_going_back_in_the_plants_epoch_is_dropped_and_counted_not_a_restart():
     q: queue.SimpleQueue = queue.SimpleQueue()
     release = PeriodRelease(q)
     for k in range(10):
-        release(_period(k))
+        release(_period(k, PLANT_EPOCH))
+    assert release.epoch == PLANT_EPOCH and len(_drain(q)) == 10
+    # one genuine period message re-sent late (0.4 s: period 9 - 133), and a replay of period 0
+    release(_period(3, PLANT_EPOCH))
+    release(_period(0, PLANT_EPOCH))
+    assert _drain(q) == [] and release.stale == 2 and release.restarted == ""
+    release(_period(9, PLANT_EPOCH))  # the newest again: not released, not counted (the t_0 re-publish case)
+    assert release.stale == 2
+    release(_period(10, PLANT_EPOCH))  # the plant goes on: released as before
+    assert [item[0].k for item in _drain(q)] == [10] and release.restarted == ""
+
+
+def test_a_new_plant_epoch_is_reported_as_a_plant_restart():
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    release = PeriodRelease(q)
+    for k in range(10):
+        release(_period(k, PLANT_EPOCH))
     assert release.restarted == "" and len(_drain(q)) == 10
-    release(_period(0))  # a new plant re-publishing its t_0 while it waits for torques
-    assert release.restarted == "plant restarted: the period index went back from 9 to 0; restart the controller"
-    for k in range(1, 9):
-        release(_period(k))
-    assert _drain(q) == []  # nothing of the new run is released to the old controller
-    assert "from 9 to 0" in release.restarted  # the first report stays
+    release(_period(0, NEW_PLANT_EPOCH))  # a new plant re-publishing its t_0 while it waits for torques
+    assert release.restarted == ("plant restarted: new epoch 0x5555666677778888 (was 0x1111222233334444, "
+                                 "period 9); restart the controller")
+    for k in range(1, 20):
+        release(_period(k, NEW_PLANT_EPOCH))
+    assert _drain(q) == []  # nothing of the new run is released to the old controller, not even newer periods
+    assert "was 0x1111222233334444" in release.restarted and release.stale == 0  # the first report stays
 
 
-def _cmd(arm: str, k: int, value: float) -> TorqueCommand:
-    return TorqueCommand(seq=k, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, tau=np.full(6, value))
+def _cmd(arm: str, k: int, value: float, epoch: int = PROCESS_EPOCH) -> TorqueCommand:
+    return TorqueCommand(seq=k, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, tau=np.full(6, value), epoch=epoch)
 
 
 def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():
@@ -87,6 +109,12 @@ def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():
     assert pair.offer(_cmd(arm1, 1, 10.0), _cmd(arm2, 1, 20.0)) is False
     assert pair.offer(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is False
     assert pair.k == 1
+
+
+def test_torque_pair_does_not_mix_the_commands_of_two_epochs():
+    arm1, arm2 = keys.ARMS
+    pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
+    assert pair.offer(_cmd(arm1, 1, 1.0, epoch=1), _cmd(arm2, 1, 2.0, epoch=2)) is False and pair.k == -1
 
 
 def test_the_command_window_is_the_plants_period_back_to_the_watchdog_limit():
@@ -114,8 +142,8 @@ def test_a_forged_command_pair_is_refused_counted_and_never_held():
     for forged_k in (2**62, 3):
         for arm in (arm1, arm2):
             with pytest.raises(MessageError, match="outside the plant's window"):
-                gate.check(_cmd(arm, forged_k, 1e6), plant_k)
-    assert gate.rejected_window == 4
+                gate.check(_cmd(arm, forged_k, 1e6, epoch=0xBAD), plant_k)
+    assert gate.rejected_window == 4 and gate.rejected_epoch == 0
     # only accepted commands are offered: the real controller's pair of the current period switches in
     real = (_cmd(arm1, plant_k, 3.0), _cmd(arm2, plant_k, 4.0))
     for c in real:
@@ -123,3 +151,16 @@ def test_a_forged_command_pair_is_refused_counted_and_never_held():
         held.append(c)
     assert pair.offer(*held) is True and pair.k == plant_k and pair.tau[0][0] == 3.0
     assert pair.offer(_cmd(arm1, plant_k + 1, 5.0), _cmd(arm2, plant_k + 1, 6.0)) is True  # and keeps control
+
+
+def test_the_plant_obeys_only_the_controller_epoch_of_the_first_pair():
+    arm1 = keys.ARMS[0]
+    gate = CommandGate(lag=34)
+    assert gate.verdict(_cmd(arm1, 0, 0.0, epoch=7), 0) == ""  # before the binding: any epoch
+    gate.bind(7)
+    gate.bind(8)  # bound once, for good
+    assert gate.epoch == 7
+    assert gate.verdict(_cmd(arm1, 1, 0.0, epoch=7), 1) == ""
+    with pytest.raises(MessageError, match="TorqueCommand.epoch: 0x0000000000000008 is not the controller"):
+        gate.check(_cmd(arm1, 1, 0.0, epoch=8), 1)
+    assert (gate.rejected_epoch, gate.rejected_window) == (1, 0)

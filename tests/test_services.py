@@ -131,7 +131,7 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         pairs_before = plant_after["torque_pairs_applied"]
         forged = _wait_status(session, "plant", rig, lambda s: s["rejected_window"] >= 4, EVENT_TIMEOUT_S,
                               "the plant to refuse the forged commands")
-        assert forged["rejected_window"] == 4
+        assert forged["rejected_window"] == 4 and forged["rejected_epoch"] == 0
         _wait_status(session, "plant", rig, lambda s: s["torque_pairs_applied"] > pairs_before + 50,
                      EVENT_TIMEOUT_S, "the real controller's pairs to go on switching in")
         assert not query_status(session, "plant", rig)["watchdog_engaged"]

@@ -81,6 +81,8 @@ def _field_schema(dec: Any) -> dict[str, Any]:
         out: dict[str, Any] = {"type": "integer"}
         if v.get("minimum") is not None:
             out["minimum"] = v["minimum"]
+        if v.get("maximum") is not None:
+            out["maximum"] = v["maximum"]
         return out
     if kind == "_float_codec":
         out = {"type": "number"}

@@ -8,7 +8,7 @@ while the guard reports a fault (the plant's watchdog then holds the arms); the 
 
 The rule, in order of precedence:
 
-1. the plant was restarted under the controller (its period index went back): a fault for good,
+1. the plant was restarted under the controller (a period message of a new plant epoch): a fault for good,
    since the estimator and the hand-over sequence belong to the old run;
 2. once the plant runs, the joint states are older than ``joint_stale_s``;
 3. once a tip estimate has been seen, it is older than ``tip_stale_s``.

@@ -12,25 +12,43 @@ from shared.messages import JointState
 class PeriodRelease:
     """``on_message`` of the ``period_state`` inbox (a Zenoh thread): each period message (both arms'
     readings of ``t_k``, one per control period) newer than the last released one puts
-    ``(js, t_release_ns)`` on ``queue``: one wake-up of the loop per period. A re-sent or older period
-    (the plant re-publishes ``t_0`` while it waits for the first torques) is not released again; a
-    period index that goes back is the plant restarted under us (:attr:`restarted`): one subscriber of
-    one publisher over a reliable link, so the messages arrive in the plant's order."""
+    ``(js, t_release_ns)`` on ``queue``: one wake-up of the loop per period.
+
+    The rule, by the message's plant epoch (:attr:`~shared.messages.Message.epoch`, the plant run):
+
+    * the controller binds to the epoch of the first period message it sees (:attr:`epoch`);
+    * of that epoch, a period newer than the last released one is released; the same period again
+      (the plant re-publishes ``t_0`` while it waits for the first torques) is not released again;
+      an older one (a replay, a duplicate re-sent late) is dropped and counted (:attr:`stale`): the
+      plant's own run never goes back, so it is not a reason for a safe state;
+    * a message of another epoch is a plant restarted under us (:attr:`restarted`, for good, the
+      deliberate case: the estimator and hand-over sequence belong to the old run); nothing of it is
+      released.
+    """
 
     def __init__(self, queue_: queue.SimpleQueue) -> None:
         self.queue = queue_
         self._lock = threading.Lock()
         self._released = -1
+        self.epoch: int | None = None
+        """The plant epoch the controller is bound to (None before the first period message)."""
+        self.stale = 0
+        """Period messages of the bound epoch dropped because their period went back (replays, late duplicates)."""
         self.restarted: str = ""
-        """Set (for good) when the period index goes back: the plant was restarted under us."""
+        """Set (for good) when a period message of a new plant epoch arrives: the plant was restarted under us."""
 
     def __call__(self, msg: JointState) -> None:
         with self._lock:
+            if self.epoch is None:
+                self.epoch = msg.epoch
+            elif msg.epoch != self.epoch:
+                if not self.restarted:
+                    self.restarted = (f"plant restarted: new epoch {msg.epoch:#018x} (was {self.epoch:#018x}, "
+                                      f"period {self._released}); restart the controller")
+                return
             released = self._released
             if msg.k <= released:
-                if msg.k < released and not self.restarted:
-                    self.restarted = (f"plant restarted: the period index went back from {released} to "
-                                      f"{msg.k}; restart the controller")
+                self.stale += msg.k < released
                 return
             self._released = msg.k
             self.queue.put((msg, time.monotonic_ns()))

@@ -40,10 +40,11 @@ the loop never used. Now it decodes one message (both arms) per period.
   torques are no longer published (the plant's watchdog then holds the arms) and
   ``ControllerState.fault`` and the status say why; when fresh inputs return, the
   controller resumes (``safe_state_events`` counts the episodes). A plant restarted
-  under a running controller (a period index that goes back) is a safe state for good,
+  under a running controller (a period message of a new plant epoch) is a safe state for good,
   with a fault that says to restart the controller: its estimator and hand-over
-  sequence belong to the old run. The shell logs and publishes on the guard's
-  transitions only.
+  sequence belong to the old run. A period message of the plant's own epoch whose index goes
+  back (a replay, a late duplicate) is dropped and counted (``stale_period_messages``), never a
+  fault. The shell logs and publishes on the guard's transitions only.
 * lockstep (``--lockstep``): period ``k`` is computed when its period message ``JointState(k)``
   is in (they come in order, one per period) and every tip estimate due by ``t_k`` (captured at a camera period
   ``t_j``, ``k - j`` a multiple of ``cam_every``, with ``t_j + tip_latency_s <= t_k``)
@@ -352,6 +353,8 @@ class _ControllerNode:
             "tip_updates": c.estimator.tip_updates if c is not None else 0,
             "overruns": self.overruns,
             "skipped_periods": self.skipped,
+            "plant_epoch": self.release.epoch if self.release is not None else None,
+            "stale_period_messages": self.release.stale if self.release is not None else 0,
             "plant_watchdog": bool(self.plant_inbox.latest()[0].watchdog_engaged) if self.plant_inbox.latest()[0] else None,
             "realtime": self.rt_report.summary() if self.rt_report else "not requested",
             "gc_frozen_objects": self.gc_report.frozen_objects if self.gc_report else 0,

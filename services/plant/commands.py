@@ -1,4 +1,4 @@
-"""Which torque commands the plant obeys: the period window, and the held pair.
+"""Which torque commands the plant obeys: the period window, the controller epoch, the held pair.
 
 Pure (no I/O, no clock): the plant service's Zenoh threads ask :class:`CommandGate` about
 every decoded :class:`~shared.messages.TorqueCommand` with the plant's own period index, and
@@ -21,7 +21,7 @@ def lag_periods(watchdog_s: float, period_s: float) -> int:
 
 
 class CommandGate:
-    """The plant's acceptance rule for torque commands (the period window), with its counts.
+    """The plant's acceptance rule for torque commands (the window and the epoch), with its counts.
 
     **Window**: a command of period ``k`` is accepted while the plant is at period ``plant_k``
     only if ``plant_k - lag <= k <= plant_k``. Why these bounds: the controller stamps its
@@ -34,6 +34,11 @@ class CommandGate:
     from the future (a forged ``k = 2**62``, once held, locked the real controller out) or from
     the far past is refused and counted (``rejected_window``), never held.
 
+    **Epoch**: once :meth:`bind` is given the epoch of the first torque pair the plant accepts
+    (the controller's run), a command of any other epoch is refused and counted
+    (``rejected_epoch``): a second controller, a restarted one or a forger is not obeyed.
+    Before the binding every epoch is admitted (within the window).
+
     :meth:`check` is called from two Zenoh threads (one per arm), hence the lock on the counts.
     """
 
@@ -41,7 +46,10 @@ class CommandGate:
         if lag < 0:
             raise ValueError(f"lag must be >= 0 periods, got {lag}")
         self.lag = lag
+        self.epoch: int | None = None
+        """The controller epoch the plant obeys (None until the first pair is accepted)."""
         self.rejected_window = 0
+        self.rejected_epoch = 0
         self._lock = threading.Lock()
 
     def verdict(self, cmd: TorqueCommand, plant_k: int) -> str:
@@ -51,6 +59,11 @@ class CommandGate:
                 self.rejected_window += 1
             return (f"TorqueCommand.k: period {cmd.k} outside the plant's window [{plant_k - self.lag}, {plant_k}] "
                     f"({cmd.arm})")
+        if self.epoch is not None and cmd.epoch != self.epoch:
+            with self._lock:
+                self.rejected_epoch += 1
+            return (f"TorqueCommand.epoch: {cmd.epoch:#018x} is not the controller the plant obeys "
+                    f"({self.epoch:#018x}; {cmd.arm})")
         return ""
 
     def check(self, cmd: TorqueCommand, plant_k: int) -> None:
@@ -59,12 +72,17 @@ class CommandGate:
         if reason:
             raise MessageError(reason)
 
+    def bind(self, epoch: int) -> None:
+        """Obey only commands of ``epoch`` from now on (the first accepted pair's); a no-op once bound."""
+        if self.epoch is None:
+            self.epoch = epoch
+
 
 class TorquePair:
     """The torques the real-time plant holds: both arms' commands of one control period.
 
     ``offer(cmd_arm1, cmd_arm2)`` switches to the two newest commands only when they are of
-    the same period and that period is newer than the held one (True when it switched),
+    the same period and epoch and that period is newer than the held one (True when it switched),
     so the hands never act on commands of different controller ticks, e.g. when arm 1's
     command of period ``k`` has arrived and arm 2's is still on the way. Only commands the
     :class:`CommandGate` accepted are offered, so a forged period index is never held.
@@ -76,7 +94,7 @@ class TorquePair:
         """The held pair's period (-1: the start-up pair, whatever its periods)."""
 
     def offer(self, cmd_arm1: TorqueCommand, cmd_arm2: TorqueCommand) -> bool:
-        if cmd_arm1.k != cmd_arm2.k or cmd_arm1.k <= self.k:
+        if cmd_arm1.k != cmd_arm2.k or cmd_arm1.k <= self.k or cmd_arm1.epoch != cmd_arm2.epoch:
             return False
         self.tau = (cmd_arm1.tau, cmd_arm2.tau)
         self.k = cmd_arm1.k

@@ -10,8 +10,9 @@ arms, :class:`~services.plant.commands.TorquePair`) and :class:`~shared.messages
 
 **Whom it obeys** (:class:`~services.plant.commands.CommandGate`, checked on arrival against the
 plant's own period index ``k``): a torque command is accepted only for a period in
-``[k - lag, k]`` (``lag``: the watchdog limit in periods, 34); anything else is refused and
-counted (``rejected_window`` and ``rejected`` in the status), never held, and
+``[k - lag, k]`` (``lag``: the watchdog limit in periods, 34) and, once the first pair is
+accepted, only of that pair's controller epoch; anything else is refused and counted
+(``rejected_window``, ``rejected_epoch`` and ``rejected`` in the status), never held, and
 does not count as an arrival for the watchdog.
 
 The physics runs in 1 ms steps (:data:`~shared.config.PHYSICS_STEP_S`) and every step's
@@ -199,7 +200,7 @@ class _PlantNode:
         lockstep_q = self.q if self.cfg.run.lockstep else None
         run = self.cfg.run
         self.gate = CommandGate(lag_periods(run.watchdog_s, run.period_s))
-        """Which torque commands are obeyed (window about ``self.k``), checked on arrival."""
+        """Which torque commands are obeyed (window about ``self.k``, controller epoch), checked on arrival."""
         self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q, check=self._check_torque)
                              for _ in keys.ARMS]
         self.grip_inbox = Inbox(GripCommand, self.rejects, self.q)
@@ -391,7 +392,9 @@ class _PlantNode:
                          "grip_cmd": self.grip_inbox.received},
             "torque_pairs_applied": self.pairs_applied,
             "rejected_window": self.gate.rejected_window,
+            "rejected_epoch": self.gate.rejected_epoch,
             "command_window_lag": self.gate.lag,
+            "controller_epoch": self.gate.epoch,
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             "grip_closed": list(self.plant.grip_status()),
@@ -463,6 +466,7 @@ def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
             node.execute_grip(msg)
         elif msg.k == node.k:
             tau[keys.ARMS.index(msg.arm)] = msg.tau
+            node.gate.bind(msg.epoch)  # the first pair's controller (the gate admits no other once bound)
         elif msg.k > node.k:
             log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
     return True
@@ -510,7 +514,9 @@ def _await_realtime_start(node: _PlantNode, stop: threading.Event) -> int | None
     if cfg.await_harness and not _wait_matching(node, [node.pub_gt], stop, deadline):
         return 0 if stop.is_set() else 1
     while not stop.is_set():
-        if all(inbox.latest()[0] is not None for inbox in node.torque_inbox):
+        c1, c2 = node.torque_inbox[0].latest()[0], node.torque_inbox[1].latest()[0]
+        if c1 is not None and c2 is not None and c1.epoch == c2.epoch:
+            node.gate.bind(c1.epoch)  # the start-up pair's controller is the one the plant obeys
             return None
         if deadline is not None and time.monotonic() > deadline:
             log.error("real time: no torque commands of both arms within %.1f s", cfg.start_timeout_s)
