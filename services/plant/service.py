@@ -6,7 +6,14 @@ arms' encoder readings (:class:`~shared.messages.JointState`), the grippers' sta
 (:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus`)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
 for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
-arms, :class:`TorquePair`) and :class:`~shared.messages.GripCommand`.
+arms, :class:`~services.plant.commands.TorquePair`) and :class:`~shared.messages.GripCommand`.
+
+**Whom it obeys** (:class:`~services.plant.commands.CommandGate`, checked on arrival against the
+plant's own period index ``k``): a torque command is accepted only for a period in
+``[k - lag, k]`` (``lag``: the watchdog limit in periods, 34) and, once the first pair is
+accepted, only of that pair's controller epoch; anything else is refused and counted
+(``rejected_window``, ``rejected_epoch`` and ``rejected`` in the status), never held, and
+does not count as an arrival for the watchdog.
 
 The physics runs in 1 ms steps (:data:`~shared.config.PHYSICS_STEP_S`) and every step's
 encoder readings of both arms are published as one message on ``plant/joint_state`` (1 kHz,
@@ -77,6 +84,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from services.plant.commands import CommandGate, TorquePair, lag_periods
 from services.plant.plant import Plant, PlantConfig, Watchdog, WatchdogEvent
 from shared import keys, rig
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
@@ -131,28 +139,6 @@ class PlantServiceConfig:
     def __post_init__(self) -> None:
         if self.start_timeout_s is not None and not self.start_timeout_s > 0:
             raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
-
-
-class TorquePair:
-    """The torques the real-time plant holds: both arms' commands of one control period.
-
-    ``offer(cmd_arm1, cmd_arm2)`` switches to the two newest commands only when they are of
-    the same period and that period is newer than the held one (True when it switched), so
-    the hands never act on commands of different controller ticks, e.g. when arm 1's
-    command of period ``k`` has arrived and arm 2's is still on the way.
-    """
-
-    def __init__(self, cmd_arm1: TorqueCommand, cmd_arm2: TorqueCommand) -> None:
-        self.tau = (cmd_arm1.tau, cmd_arm2.tau)
-        self.k = -1
-        """The held pair's period (-1: the start-up pair, whatever its periods)."""
-
-    def offer(self, cmd_arm1: TorqueCommand, cmd_arm2: TorqueCommand) -> bool:
-        if cmd_arm1.k != cmd_arm2.k or cmd_arm1.k <= self.k:
-            return False
-        self.tau = (cmd_arm1.tau, cmd_arm2.tau)
-        self.k = cmd_arm1.k
-        return True
 
 
 def _build_plant(run: RunConfig) -> Plant:
@@ -212,7 +198,11 @@ class _PlantNode:
         self.rejects = RejectCounter(log)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         lockstep_q = self.q if self.cfg.run.lockstep else None
-        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q) for _ in keys.ARMS]
+        run = self.cfg.run
+        self.gate = CommandGate(lag_periods(run.watchdog_s, run.period_s))
+        """Which torque commands are obeyed (window about ``self.k``, controller epoch), checked on arrival."""
+        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q, check=self._check_torque)
+                             for _ in keys.ARMS]
         self.grip_inbox = Inbox(GripCommand, self.rejects, self.q)
         self.ports = ports = Ports(self.session, "plant", self.cfg.rig)
         # congestion control BLOCK on every control key: measured here, DROP publishers to a normal (not
@@ -226,6 +216,10 @@ class _PlantNode:
         for inbox, arm in zip(self.torque_inbox, keys.ARMS):
             ports.subscribe("torque_cmd", inbox, arm)
         ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
+
+    def _check_torque(self, cmd: TorqueCommand) -> None:
+        """Inbox check (Zenoh threads): the gate's rule at the plant's current period."""
+        self.gate.check(cmd, self.k)
 
     def _allocate_eval_record(self, n_eval: int) -> None:
         """The evaluation arrays, by period k, for ``n_eval`` periods (1.5 x the scenario's budget)."""
@@ -397,6 +391,10 @@ class _PlantNode:
             "received": {"torque_cmd": sum(i.received for i in self.torque_inbox),
                          "grip_cmd": self.grip_inbox.received},
             "torque_pairs_applied": self.pairs_applied,
+            "rejected_window": self.gate.rejected_window,
+            "rejected_epoch": self.gate.rejected_epoch,
+            "command_window_lag": self.gate.lag,
+            "controller_epoch": self.gate.epoch,
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             "grip_closed": list(self.plant.grip_status()),
@@ -468,6 +466,7 @@ def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
             node.execute_grip(msg)
         elif msg.k == node.k:
             tau[keys.ARMS.index(msg.arm)] = msg.tau
+            node.gate.bind(msg.epoch)  # the first pair's controller (the gate admits no other once bound)
         elif msg.k > node.k:
             log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
     return True
@@ -515,7 +514,9 @@ def _await_realtime_start(node: _PlantNode, stop: threading.Event) -> int | None
     if cfg.await_harness and not _wait_matching(node, [node.pub_gt], stop, deadline):
         return 0 if stop.is_set() else 1
     while not stop.is_set():
-        if all(inbox.latest()[0] is not None for inbox in node.torque_inbox):
+        c1, c2 = node.torque_inbox[0].latest()[0], node.torque_inbox[1].latest()[0]
+        if c1 is not None and c2 is not None and c1.epoch == c2.epoch:
+            node.gate.bind(c1.epoch)  # the start-up pair's controller is the one the plant obeys
             return None
         if deadline is not None and time.monotonic() > deadline:
             log.error("real time: no torque commands of both arms within %.1f s", cfg.start_timeout_s)
