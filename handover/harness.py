@@ -4,7 +4,8 @@ says when the run has ended, and builds its summary.
 :class:`Harness` subscribes to ground truth (kept by control period ``k = round(t / T)``),
 controller state and timing, and the plant's status. :func:`wait_end` blocks until the
 controller's phase ``done`` (and the ground truth of that period), a fall
-(``|theta| > THETA_FALLEN_RAD``, as in :func:`handover.sim.run`), the scenario's time
+(``|theta| > THETA_FALLEN_RAD``, as in :func:`handover.sim.run`, or the base leaving its
+:class:`BaseEnvelope`: a base dropped by both hands falls with its pendulum upright), the scenario's time
 budget or the wall-clock budget, and tells ``on_phase`` of every phase change with the worst
 internal force so far (:class:`InternalForceWatch`). :func:`build_summary` joins the controller's record file
 (ControllerState carries neither ``u`` nor the joint accelerations the summary needs) with
@@ -27,6 +28,7 @@ import logging
 import queue
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Callable
@@ -38,6 +40,8 @@ from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise, two_hand_in
 from shared import keys
 from shared.messages import ControllerState, ControllerTiming, GroundTruth, PlantStatus
 from shared.rt import percentiles
+from shared.rig import DEFAULT_PARAMS, RigParams
+from shared.scenario import Scenario
 from shared.service import Inbox, RejectCounter
 
 log = logging.getLogger("handover.harness")
@@ -48,16 +52,64 @@ GT_LOOKBACK_PERIODS = 50
 """Real time: how many periods back :meth:`Harness.gt_for` looks for a received ground truth."""
 
 
+BASE_DROP_LIMIT_M = 0.15
+"""How far the base may sink below its nominal height (m) before the run counts as fallen. A held
+base keeps its height within 0.1 mm (measured in-process, seed 0, both scenarios); a base no hand
+holds falls 0.15 m in 0.17 s (g t^2 / 2), so a drop ends the run at once."""
+BASE_HORIZONTAL_LIMIT_M = 0.25
+"""How far the base's centre may be from the scenario's reference horizontally (m) before the run
+counts as fallen. Measured in-process (seed 0, the whole run): a held base stays within
+0.031 m (stopped) and 0.032 m (moving) of it; 0.25 m, about eight times that (room for the real-time
+loop's extra delay, not measured here), is a base the hands no longer carry along the path, yet
+well inside the arms' reach (mounts 0.8 m either side of the nominal centre)."""
+
+
+@dataclass(frozen=True)
+class BaseEnvelope:
+    """Where a carried base may be: at most :data:`BASE_DROP_LIMIT_M` below the nominal height and at
+    most :data:`BASE_HORIZONTAL_LIMIT_M` horizontally from the scenario's reference
+    ``p_W_ref(t) = p_W_nominal + p_W_start + v_W t`` (world, m; ``t`` the run's sim time). Leaving it is a
+    fall whatever the pendulum's tilt: a base let go by both hands falls with its pendulum upright
+    (a forged release once dropped it 6.7 km by t = 39 s while the tilt check saw nothing)."""
+
+    scenario: Scenario
+    p_W_nominal: tuple[float, float, float]
+    drop_limit_m: float = BASE_DROP_LIMIT_M
+    horizontal_limit_m: float = BASE_HORIZONTAL_LIMIT_M
+
+    @classmethod
+    def for_scenario(cls, scenario: Scenario, params: RigParams = DEFAULT_PARAMS) -> BaseEnvelope:
+        """The envelope about the rig's nominal base centre ``(0, 0, base_height_m)``."""
+        return cls(scenario, (0.0, 0.0, params.base_height_m))
+
+    def breach(self, t_s: float, p_W_base: np.ndarray) -> str:
+        """Why the base at ``p_W_base`` (3,) (m, world) at sim time ``t_s`` is outside ("" when inside)."""
+        z = float(p_W_base[2])
+        if z < self.p_W_nominal[2] - self.drop_limit_m:
+            return (f"base left its envelope at t={t_s:.3f} s (z={z:.3f} m, more than {self.drop_limit_m:g} m "
+                    f"below its nominal {self.p_W_nominal[2]:g} m)")
+        p_ref, _ = self.scenario.reference(t_s, np.asarray(self.p_W_nominal))
+        d = float(np.hypot(p_W_base[0] - p_ref[0], p_W_base[1] - p_ref[1]))
+        if d > self.horizontal_limit_m:
+            return (f"base left its envelope at t={t_s:.3f} s (z={z:.3f} m, {d:.3f} m from its reference "
+                    f"horizontally, limit {self.horizontal_limit_m:g} m)")
+        return ""
+
+
 class Harness:
     """Subscribers of the harness: ground truth by period, controller state, timing batches, plant status.
 
     ``events`` receives every ControllerState, ``("fallen", t_sim_s)`` once the tilt exceeds
-    :data:`~handover.metrics.THETA_FALLEN_RAD` and ``("plant_fault", reason)`` when the plant's
+    :data:`~handover.metrics.THETA_FALLEN_RAD`, ``("left_envelope", reason)`` once the base leaves
+    ``envelope`` (:meth:`BaseEnvelope.breach`) and ``("plant_fault", reason)`` when the plant's
     watchdog engages. Declare it before the services start; :meth:`undeclare` when done.
     """
 
-    def __init__(self, session: zenoh.Session, rig: str, period_s: float) -> None:
+    def __init__(self, session: zenoh.Session, rig: str, period_s: float, envelope: BaseEnvelope) -> None:
         self.period_s = period_s
+        self.envelope = envelope
+        self.left_envelope = ""
+        """The first :meth:`BaseEnvelope.breach` seen in the ground truth ("" while inside)."""
         self.rejects = RejectCounter(log)
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.gt: dict[int, GroundTruth] = {}
@@ -86,6 +138,10 @@ class Harness:
             self.max_theta = theta
             if theta > THETA_FALLEN_RAD:
                 self.events.put(("fallen", msg.t_sim_s))
+        if not self.left_envelope:
+            self.left_envelope = self.envelope.breach(msg.t_sim_s, msg.p_W_base)
+            if self.left_envelope:
+                self.events.put(("left_envelope", self.left_envelope))
 
     def _on_timing(self, msg: ControllerTiming) -> None:
         self.timing_batches += 1
@@ -164,7 +220,7 @@ class InternalForceWatch:
 def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event, max_sim_s: float,
              lockstep: bool,
              on_phase: Callable[[ControllerState, float | None], None] | None = None) -> tuple[bool, str]:
-    """Block until done / fallen / timeout; returns (fallen, reason).
+    """Block until done / fallen (tilt or base envelope) / timeout; returns (fallen, reason).
 
     ``check`` is called whenever no event came for 0.2 s and raises if the run cannot go on (a
     dead service); ``stop`` set raises KeyboardInterrupt. The wall-clock budget is
@@ -203,6 +259,8 @@ def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event,
                 return False, "scenario time budget exceeded"
         elif ev[0] == "fallen":
             return True, f"pendulum fell at t={ev[1]:.3f} s"
+        elif ev[0] == "left_envelope":
+            return True, ev[1]
         elif ev[0] == "plant_fault":
             log.warning("plant watchdog engaged: %s", ev[1])
 

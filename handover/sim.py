@@ -118,12 +118,13 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                 _, t_tip_delivered, xy = in_flight.popleft()
                 if xy is not None:
                     tip_t, tip_xy = t_tip_delivered, xy
-            decision = guard.check(0.0, None if t_tip_delivered is None else t - t_tip_delivered, True)
+            grip = plant.grip_status()
+            decision = guard.check(0.0, None if t_tip_delivered is None else t - t_tip_delivered, True,
+                                   grip_fault=controller.grip_fault(grip))
             if decision.transition is Transition.ENTERED:
                 log.warning("t=%.3f s the controller service would enter its safe state: %s", t, decision.fault)
             elif decision.transition is Transition.LEFT:
                 log.warning("t=%.3f s the controller service would leave its safe state", t)
-            grip = plant.grip_status()
             q = np.array([s.q for s in states])
             qd = np.array([s.qd for s in states])
             out = controller.step(ControllerInputs(t, q, qd, grip, tip_t, tip_xy))

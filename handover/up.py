@@ -11,7 +11,9 @@ harness hears the ground truth.
 
 The run ends at the controller's phase ``done`` (success if the pendulum never
 fell), when the pendulum falls (``|theta| > THETA_FALLEN_RAD``, as in
-:func:`handover.sim.run`), when a service dies, or at the scenario's time budget
+:func:`handover.sim.run`) or the base leaves its envelope (:class:`~handover.harness.BaseEnvelope`:
+``end`` = "base left its envelope at t=... s (z=... m ...)", ``fallen`` true), when a service
+dies, or at the scenario's time budget
 (:func:`handover.harness.wait_end`). A service that exits, before or during the run (e.g.
 the controller's start-up fault when an input never came), ends the run with ``end`` =
 "<service> exited with code <n>: <reason>", the reason being the controller's published
@@ -59,7 +61,7 @@ import numpy as np
 import zenoh
 
 from handover import cpu
-from handover.harness import Harness, build_summary, wait_end
+from handover.harness import BaseEnvelope, Harness, build_summary, wait_end
 from handover.metrics import THETA_FALLEN_RAD
 from handover.progress import Progress
 from handover.supervisor import ChildExited, Supervisor
@@ -153,7 +155,7 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
         else:
             opened = zenoh.open(make_config(None, port_base=port_base, await_peers=False))
         with opened as session:
-            harness = Harness(session, rig, cfg.run.period_s)
+            harness = Harness(session, rig, cfg.run.period_s, BaseEnvelope.for_scenario(sc))
             watcher = AliveWatcher(session, rig)
             try:
                 for name, cmd in service_commands(run_config_path, port_base, rig, record_path, eval_path,

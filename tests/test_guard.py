@@ -1,14 +1,23 @@
-"""The controller's input guard (services/controller/guard.py): when stale inputs or a restarted
-plant put the controller in its safe state, each transition, the precedence and the limits."""
+"""The controller's input guard (services/controller/guard.py): when stale inputs, a restarted
+plant or a grip change nobody asked for put the controller in its safe state, each transition, the
+precedence and the limits."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.controller.guard import InputGuard, Transition
+import numpy as np
+
+from services.controller import controller as ctl
+from services.controller.guard import InputGuard, Transition, unexpected_grip
+from services.controller.setup import build_controller, controller_config
+from shared import rig
 from shared.config import DEFAULTS, RunConfig
 
 RESTARTED = "plant restarted: arm1's period index went back from 40 to 0; restart the controller"
+
+
+OPENED = "grip of arm1 opened without a release request"
 
 
 def _guard() -> InputGuard:
@@ -109,3 +118,74 @@ def test_limits_come_from_the_run_config():
 def test_non_positive_limits_are_refused(joint_stale_s, tip_stale_s):
     with pytest.raises(ValueError, match="age limits must be > 0"):
         InputGuard(joint_stale_s, tip_stale_s)
+
+
+# ----- a grip change the controller did not ask for --------------------------------------------
+
+
+@pytest.mark.parametrize("closed, holding, pending, fault", [
+    ((True, False), (True, False), (False, False), ""),  # the start: arm 1 holds
+    ((False, False), (True, False), (False, False), OPENED),  # the forged release
+    ((True, True), (True, False), (False, False), "grip of arm2 closed without a grasp request"),
+    ((True, True), (True, False), (False, True), ""),  # arm 2's grasp requested: closing is expected
+    ((True, False), (True, False), (False, True), ""),  # ... and not yet closed too
+    ((False, True), (True, True), (True, False), ""),  # arm 1's release requested
+    ((False, True), (True, True), (False, False), OPENED),  # the switch, no release asked for
+    ((True, False), (True, True), (False, False), "grip of arm2 opened without a release request"),
+    ((False, True), (False, True), (False, False), ""),  # after the hand-over
+    ((False, False), (True, True), (False, False), OPENED),  # arm 1 is judged first
+])
+def test_a_grip_is_expected_only_where_the_controller_holds_or_asked(closed, holding, pending, fault):
+    assert unexpected_grip(closed, holding, pending) == fault
+
+
+def test_a_grip_fault_is_for_good_and_outranks_staleness():
+    guard = _guard()
+    d = guard.check(0.0, 0.0, True, grip_fault=OPENED)
+    assert d.transition is Transition.ENTERED and d.fault == OPENED
+    d = guard.check(0.0, 0.0, True)  # the grip closed again, inputs fresh: still faulted
+    assert d.transition is Transition.NONE and d.fault == OPENED
+    d = guard.check(0.070, 0.5, True)  # stale inputs do not replace it
+    assert d.fault == OPENED
+    assert (guard.fault, guard.last_fault, guard.grip_fault, guard.safe_state_events) == (OPENED, OPENED, OPENED, 1)
+
+
+def test_a_grip_fault_while_stale_changes_the_fault_and_a_restart_outranks_it():
+    guard = _guard()
+    assert guard.check(0.070, None, True).fault.startswith("joint state stale")
+    d = guard.check(0.070, None, True, grip_fault=OPENED)
+    assert d.transition is Transition.CHANGED and d.fault == OPENED
+    d = guard.check(0.0, None, True, RESTARTED, grip_fault=OPENED)
+    assert d.transition is Transition.CHANGED and d.fault == RESTARTED
+    assert guard.safe_state_events == 1
+
+
+def test_a_later_grip_fault_does_not_replace_the_first():
+    guard = _guard()
+    guard.check(0.0, None, True, grip_fault=OPENED)
+    d = guard.check(0.0, None, True, grip_fault="grip of arm2 closed without a grasp request")
+    assert d.transition is Transition.NONE and d.fault == OPENED
+
+
+@pytest.fixture(scope="module")
+def controller() -> ctl.Controller:
+    """A controller at the start of the hand-over (arm 1 holds, nothing requested)."""
+    _, model = rig.build_rig()
+    qpos = rig.initial_state(model=model)
+    home_q = np.array([qpos[rig.arm_qpos_adr(model, arm)] for arm in rig.ARMS])
+    return build_controller(rig.DEFAULT_PARAMS, DEFAULTS.scenario_spec, controller_config(DEFAULTS), home_q)
+
+
+def test_the_controller_knows_which_grips_it_holds_and_requested(controller):
+    assert controller.phase == ctl.STABILISE_1
+    assert controller.grip_fault((True, False)) == ""
+    assert controller.grip_fault((False, False)) == OPENED
+    assert controller.grip_fault((True, True)) == "grip of arm2 closed without a grasp request"
+    try:
+        controller.phase = ctl.GRIP_2  # arm 2's grasp requested: closing or not yet, both expected
+        assert controller.grip_fault((True, True)) == controller.grip_fault((True, False)) == ""
+        assert controller.grip_fault((False, True)) == OPENED
+        controller.phase = ctl.RELEASE_1  # (arm 2 would hold by now; arm 1's release requested)
+        assert controller.grip_fault((False, False)) == ""
+    finally:
+        controller.phase = ctl.STABILISE_1

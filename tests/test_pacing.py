@@ -15,7 +15,7 @@ from services.plant.commands import CommandGate, TorquePair, lag_periods
 from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared import keys
 from shared.errors import MessageError
-from shared.messages import PROCESS_EPOCH, JointState, TorqueCommand
+from shared.messages import PROCESS_EPOCH, GripCommand, JointState, TorqueCommand
 
 
 def _period(k: int, epoch: int = PROCESS_EPOCH) -> JointState:
@@ -164,3 +164,19 @@ def test_the_plant_obeys_only_the_controller_epoch_of_the_first_pair():
     with pytest.raises(MessageError, match="TorqueCommand.epoch: 0x0000000000000008 is not the controller"):
         gate.check(_cmd(arm1, 1, 0.0, epoch=8), 1)
     assert (gate.rejected_epoch, gate.rejected_window) == (1, 0)
+
+
+def _grip(close: bool, epoch: int, arm: str = keys.ARMS[0]) -> GripCommand:
+    return GripCommand(seq=0, t_sim_s=0.0, arm=arm, close=close, request_id=1, epoch=epoch)
+
+
+def test_the_plant_obeys_grips_only_of_the_bound_controller_epoch():
+    gate = CommandGate(lag=34)
+    assert gate.grip_verdict(_grip(True, epoch=9)) == ""  # lockstep, period 0, before the first pair: admitted
+    gate.bind(7)
+    assert gate.grip_verdict(_grip(False, epoch=7)) == ""  # the controller's release
+    assert gate.grip_verdict(_grip(False, epoch=8)) == (  # the hostile tester's release
+        "GripCommand.epoch: 0x0000000000000008 is not the controller the plant obeys "
+        "(0x0000000000000007; arm1 open, request 1)")
+    assert gate.grip_verdict(_grip(True, epoch=9, arm=keys.ARMS[1])).startswith("GripCommand.epoch: 0x0000000000000009")
+    assert (gate.rejected_grip_epoch, gate.rejected_epoch, gate.rejected_window) == (2, 0, 0)

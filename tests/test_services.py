@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
 from shared import keys  # noqa: E402
 from shared.config import DEFAULTS, PHYSICS_STEP_S  # noqa: E402
-from shared.messages import ControllerState, JointState, PlantStatus, TorqueCommand  # noqa: E402
+from shared.messages import ControllerState, GripCommand, JointState, PlantStatus, TorqueCommand  # noqa: E402
 from shared.errors import MessageError  # noqa: E402
 from shared.service import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
 from services.controller.service import EXIT_START_FAULT  # noqa: E402
@@ -135,6 +135,14 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         _wait_status(session, "plant", rig, lambda s: s["torque_pairs_applied"] > pairs_before + 50,
                      EVENT_TIMEOUT_S, "the real controller's pairs to go on switching in")
         assert not query_status(session, "plant", rig)["watchdog_engaged"]
+        # the hostile tester's release of arm 1, the hand that holds the base (issue 10): not of the
+        # controller epoch the plant is bound to, so refused and counted, never executed
+        session.put(keys.key("grip_cmd", rig, keys.ARMS[0]),
+                    GripCommand(seq=0, t_sim_s=0.0, arm=keys.ARMS[0], close=False, request_id=1).encode())
+        refused = _wait_status(session, "plant", rig, lambda s: s["rejected_grip_epoch"] >= 1, EVENT_TIMEOUT_S,
+                               "the plant to refuse the forged release")
+        assert refused["rejected_grip_epoch"] == 1 and refused["grip_closed"][0] is True
+        assert query_status(session, "controller", rig)["fault"] == ""
         for name in keys.SERVICES:
             assert procs.procs[name].running(), name
         state_sub.undeclare()

@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from helpers_zenoh import free_port_block, tool_config, unique_rig
-from handover.harness import Harness
+from handover.harness import BaseEnvelope, Harness
 from handover.supervisor import ChildExited, Supervisor
 from services.controller.service import missing_start_inputs
 from shared import keys
@@ -101,7 +101,8 @@ def test_up_names_the_reason_a_service_exited(tmp_path):
         proc = procs.start("controller", [sys.executable, "-c", script])
         assert proc.proc.wait(WAIT_S) == 1
         with zenoh.open(tool_config(free_port_block(3))) as session:
-            harness = Harness(session, unique_rig(), DEFAULTS.period_s)
+            harness = Harness(session, unique_rig(), DEFAULTS.period_s,
+                              BaseEnvelope.for_scenario(DEFAULTS.scenario_spec))
             try:
                 with pytest.raises(ChildExited) as exc:
                     procs.check(harness.published_fault)

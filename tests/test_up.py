@@ -15,11 +15,13 @@ import json
 import os
 import re
 import sys
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -27,14 +29,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from handover import cli, sim  # noqa: E402
 from handover import up  # noqa: E402
-from handover.harness import InternalForceWatch  # noqa: E402
+from handover.harness import (BASE_DROP_LIMIT_M, BASE_HORIZONTAL_LIMIT_M, BaseEnvelope, Harness,  # noqa: E402
+                              InternalForceWatch, wait_end)
 from handover.progress import Progress, phase_line  # noqa: E402
 from handover.sim import SimConfig  # noqa: E402
-from shared.config import RunConfig  # noqa: E402
+from shared.config import DEFAULTS, RunConfig  # noqa: E402
+from shared.messages import GroundTruth  # noqa: E402
+from shared.scenario import scenario as named_scenario  # noqa: E402
 from shared.keys import SERVICES  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "tests"))
-from helpers_zenoh import free_port_block, unique_rig  # noqa: E402
+from helpers_zenoh import free_port_block, tool_config, unique_rig  # noqa: E402
 
 INTERNAL_FORCE_BOUND_N = 4.0
 LOCKSTEP_TOL = 1e-9
@@ -95,6 +100,46 @@ def test_internal_force_watch_waits_for_the_ground_truth_of_a_period():
     assert watch.worst_N() is None  # period 1 has no ground truth yet: kept, not paired with period 0's
     gt[1] = SimpleNamespace(f_W_hand=both)
     assert watch.worst_N() == pytest.approx(2.0, abs=1e-12)
+
+
+def test_base_envelope_is_a_drop_below_nominal_or_a_distance_from_the_reference():
+    stopped = BaseEnvelope.for_scenario(named_scenario("stopped"))
+    z0 = stopped.p_W_nominal[2]
+    assert z0 == 0.5 and (BASE_DROP_LIMIT_M, BASE_HORIZONTAL_LIMIT_M) == (0.15, 0.25)
+    assert stopped.breach(3.0, np.array([0.03, -0.03, z0 - 0.149])) == ""
+    assert stopped.breach(39.0, np.array([0.0, 0.0, -6700.0])) == (
+        "base left its envelope at t=39.000 s (z=-6700.000 m, more than 0.15 m below its nominal 0.5 m)")
+    assert stopped.breach(2.0, np.array([0.0, 0.0, z0 - 0.151])).startswith(
+        "base left its envelope at t=2.000 s (z=0.349 m")
+    assert stopped.breach(2.0, np.array([0.2, 0.0, z0 + 0.3])) == ""  # lifted is not fallen
+    assert stopped.breach(2.0, np.array([0.2, 0.16, z0])) == (
+        "base left its envelope at t=2.000 s (z=0.500 m, 0.256 m from its reference horizontally, limit 0.25 m)")
+    # moving: the reference starts 0.2 m to -y and moves at 3 cm/s along +y
+    moving = BaseEnvelope.for_scenario(named_scenario("moving"))
+    assert moving.breach(0.0, np.array([0.0, -0.2, z0])) == ""
+    assert moving.breach(10.0, np.array([0.0, 0.1, z0])) == ""  # on the reference at t = 10 s
+    assert moving.breach(10.0, np.array([0.0, -0.2, z0])) != ""  # left behind at the start: 0.3 m off
+
+
+def test_the_harness_ends_the_run_fallen_when_the_base_leaves_its_envelope():
+    def gt(t_s: float, z_m: float) -> GroundTruth:  # pendulum upright: only the base says it fell
+        return GroundTruth(seq=0, t_sim_s=t_s, p_W_base=np.array([0.0, 0.0, z_m]),
+                           quat_W_base=np.array([1.0, 0.0, 0.0, 0.0]), theta=np.zeros(2), theta_dot=np.zeros(2),
+                           p_W_tip=np.array([0.0, 0.0, z_m + 0.5]), f_W_hand=np.zeros((2, 3)),
+                           tau_W_hand=np.zeros((2, 3)))
+
+    with zenoh.open(tool_config(free_port_block(3))) as session:
+        harness = Harness(session, unique_rig(), DEFAULTS.period_s, BaseEnvelope.for_scenario(DEFAULTS.scenario_spec))
+        try:
+            harness._on_gt(gt(1.0, 0.5))
+            harness._on_gt(gt(1.2, 0.3))
+            harness._on_gt(gt(1.3, 0.2))  # reported once
+            fallen, reason = wait_end(harness, lambda: None, threading.Event(), 40.0, lockstep=False)
+        finally:
+            harness.undeclare()
+    assert fallen is True
+    assert reason == "base left its envelope at t=1.200 s (z=0.300 m, more than 0.15 m below its nominal 0.5 m)"
+    assert harness.left_envelope == reason and harness.events.empty()
 
 
 def test_simulate_prints_progress_and_loop_speed_unless_quiet(capsys):

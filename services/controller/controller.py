@@ -30,6 +30,7 @@ from scipy.linalg.lapack import dgesdd
 
 from services.controller.arm_model import ArmModel
 from services.controller.estimator import EstimatorConfig, TipDelayEstimator
+from services.controller.guard import unexpected_grip
 from shared import paper
 from shared.dbf import DoubleBracketFlow, omega_matrix
 from shared.design import LinearController
@@ -425,6 +426,15 @@ class Controller:
                 self.rho[:] = (0.0, 1.0)
         else:  # reliable: each hand applies its controller's full output; the sharing is equal
             self.rho[:] = (0.5, 0.5)
+
+    def grip_fault(self, grip_closed: tuple[bool, bool]) -> str:
+        """The fault of a grip change this controller did not ask for, on the plant's grip status
+        ``grip_closed`` (:func:`~services.controller.guard.unexpected_grip`; "" when none): the hands it
+        holds with must be closed and the others open, except arm 2 while its grasp is requested
+        (:data:`GRIP_2`) and arm 1 while its release is (:data:`RELEASE_1`). Judged on the state of the
+        last tick, before the next one reads the status."""
+        return unexpected_grip(grip_closed, (self._holding[0], self._holding[1]),
+                               (self.phase == RELEASE_1, self.phase == GRIP_2))
 
     # ----- the step ------------------------------------------------------------------------------
 

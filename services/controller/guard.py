@@ -10,12 +10,16 @@ The rule, in order of precedence:
 
 1. the plant was restarted under the controller (a period message of a new plant epoch): a fault for good,
    since the estimator and the hand-over sequence belong to the old run;
-2. once the plant runs, the joint states are older than ``joint_stale_s``;
-3. once a tip estimate has been seen, it is older than ``tip_stale_s``.
+2. a grip changed that the controller did not ask for (:func:`unexpected_grip`: a hand it holds with
+   opened without a release request, or a free hand closed without a grasp request): a fault for good,
+   since the controller's laws assume the holds it knows (a forged release once let the base fall
+   freely while the controller went on); only a restart replaces it;
+3. once the plant runs, the joint states are older than ``joint_stale_s``;
+4. once a tip estimate has been seen, it is older than ``tip_stale_s``.
 
 Entering the safe state counts an episode (``safe_state_events``); the fault text stays that of
-the entry while the inputs stay stale (only a restart replaces it). Fresh inputs leave the safe
-state, except after a restart.
+the entry while the inputs stay stale (only a restart or a grip fault replaces it). Fresh inputs
+leave the safe state, except after a restart or a grip fault.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+from shared import keys
 from shared.config import RunConfig
 
 
@@ -54,6 +59,23 @@ class GuardDecision:
 _FINE = GuardDecision("", Transition.NONE)
 
 
+def unexpected_grip(closed: tuple[bool, bool], holding: tuple[bool, bool], pending: tuple[bool, bool]) -> str:
+    """The fault of a grip the controller did not ask for ("" when every grip is as expected).
+
+    ``closed``: the plant's newest GripStatus per arm; ``holding``: the arms the controller holds the
+    base with; ``pending``: the arms whose grip change it has requested and awaits. An arm without a
+    pending request must be closed exactly when it is held: held and open is a release nobody asked
+    for, free and closed a grasp nobody asked for. Arm 1 is judged first (it holds at the start).
+    """
+    for i in range(2):
+        if pending[i] or closed[i] == holding[i]:
+            continue
+        if holding[i]:
+            return f"grip of {keys.ARMS[i]} opened without a release request"
+        return f"grip of {keys.ARMS[i]} closed without a grasp request"
+    return ""
+
+
 class InputGuard:
     """Input-staleness and restart policy of the controller (see the module docstring).
 
@@ -72,6 +94,8 @@ class InputGuard:
         self.fault = ""
         self.last_fault = ""
         self.safe_state_events = 0
+        self.grip_fault = ""
+        """The first unexpected grip change given to :meth:`check` (kept for good)."""
         self._decision = _FINE
 
     @classmethod
@@ -82,6 +106,8 @@ class InputGuard:
     def _fault_of(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool, restarted: str) -> str:
         if restarted:
             return restarted
+        if self.grip_fault:
+            return self.grip_fault
         if plant_running and joint_age_s > self.joint_stale_s:
             return f"joint state stale: {joint_age_s * 1e3:.1f} ms old (limit {self.joint_stale_s * 1e3:g} ms)"
         if tip_age_s is not None and tip_age_s > self.tip_stale_s:
@@ -89,20 +115,23 @@ class InputGuard:
         return ""
 
     def check(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool,
-              restarted: str = "") -> GuardDecision:
+              restarted: str = "", grip_fault: str = "") -> GuardDecision:
         """Judge one tick's inputs.
 
         ``joint_age_s``: age (s) of the staler arm's newest joint state; ``tip_age_s``: age (s) of
         the newest tip estimate, None if none has been seen; ``plant_running``: the plant has left
         its initial period (before that it re-publishes ``t_0`` slowly, so joint ages say nothing);
-        ``restarted``: the fault text of a plant restart ("" if none), for good once given.
+        ``restarted``: the fault text of a plant restart ("" if none), for good once given;
+        ``grip_fault``: this tick's :func:`unexpected_grip` ("" if none), kept for good once given.
         """
+        if grip_fault and not self.grip_fault:
+            self.grip_fault = grip_fault
         fault = self._fault_of(joint_age_s, tip_age_s, plant_running, restarted)
         if fault and not self.fault:
             self.fault = self.last_fault = fault
             self.safe_state_events += 1
             self._decision = GuardDecision(fault, Transition.ENTERED)
-        elif fault and restarted and self.fault != fault:
+        elif fault and (restarted or self.grip_fault) and self.fault != fault:
             self.fault = self.last_fault = fault
             self._decision = GuardDecision(fault, Transition.CHANGED)
         elif not fault and self.fault:

@@ -42,8 +42,11 @@ the loop never used. Now it decodes one message (both arms) per period.
   controller resumes (``safe_state_events`` counts the episodes). A plant restarted
   under a running controller (a period message of a new plant epoch) is a safe state for good,
   with a fault that says to restart the controller: its estimator and hand-over
-  sequence belong to the old run. A period message of the plant's own epoch whose index goes
-  back (a replay, a late duplicate) is dropped and counted (``stale_period_messages``), never a
+  sequence belong to the old run. A **grip change it did not ask for** (the newest GripStatus says a
+  hand it holds with is open and no release was requested, or a free hand closed without a grasp
+  request: :meth:`~services.controller.controller.Controller.grip_fault`) is a safe state for good
+  too, e.g. "grip of arm1 opened without a release request". A period message of the plant's own
+  epoch whose index goes back (a replay, a late duplicate) is dropped and counted (``stale_period_messages``), never a
   fault. The shell logs and publishes on the guard's transitions only.
 * lockstep (``--lockstep``): period ``k`` is computed when its period message ``JointState(k)``
   is in (they come in order, one per period) and every tip estimate due by ``t_k`` (captured at a camera period
@@ -527,8 +530,11 @@ class _RealtimeLoop:
         js, r_js = node.js_inbox.latest()
         self.plant_running = self.plant_running or js.k > 0
         joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
+        for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
+            node.grip_closed[i] = ib.latest()[0].closed
+        grip_fault = node.controller.grip_fault((node.grip_closed[0], node.grip_closed[1]))
         decision = node.guard.check(joint_age_ns * 1e-9, tip_age_ns * 1e-9 if tip_age_ns >= 0 else None,
-                                    self.plant_running, node.release.restarted)
+                                    self.plant_running, node.release.restarted, grip_fault)
         if decision.transition is not Transition.NONE:
             self.on_transition(decision)
         return decision
@@ -560,8 +566,6 @@ class _RealtimeLoop:
             self.last_tip_seq = tip.seq
             if tip.found:
                 tip_t, tip_xy = tip.t_capture_s, tip.p_W_tip_xy
-        for i, ib in enumerate(node.grip_inbox):
-            node.grip_closed[i] = ib.latest()[0].closed
         self.out = out = node.step(t, js, tip_t, tip_xy)
         if out.grip_request is not None:
             node.publish_grip(out.grip_request[0], out.grip_request[1], t)

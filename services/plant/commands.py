@@ -11,7 +11,7 @@ import math
 import threading
 
 from shared.errors import MessageError
-from shared.messages import TorqueCommand
+from shared.messages import GripCommand, TorqueCommand
 
 
 def lag_periods(watchdog_s: float, period_s: float) -> int:
@@ -39,6 +39,14 @@ class CommandGate:
     (``rejected_epoch``): a second controller, a restarted one or a forger is not obeyed.
     Before the binding every epoch is admitted (within the window).
 
+    **Grips** (:meth:`grip_verdict`): a grip command is obeyed only from the bound controller
+    epoch too; any other is refused and counted (``rejected_grip_epoch``). Why: a forged
+    ``GripCommand(close=False)`` once opened the hand holding the base and the base fell freely. The
+    plant asks at execution, in its own loop: in real time grips are executed only after the start-up
+    pair bound the gate, so every grip is judged against the binding; in lockstep a grip of period 0
+    can come before the first torque pair (the controller awaits the grip's answer before it sends
+    its torques), so before the binding a grip is admitted, as a torque command is.
+
     :meth:`check` is called from two Zenoh threads (one per arm), hence the lock on the counts.
     """
 
@@ -50,7 +58,12 @@ class CommandGate:
         """The controller epoch the plant obeys (None until the first pair is accepted)."""
         self.rejected_window = 0
         self.rejected_epoch = 0
+        self.rejected_grip_epoch = 0
         self._lock = threading.Lock()
+
+    def obeys(self, epoch: int) -> bool:
+        """The epoch rule of torques and grips alike: ``epoch`` is the bound controller's, or none is bound yet."""
+        return self.epoch is None or epoch == self.epoch
 
     def verdict(self, cmd: TorqueCommand, plant_k: int) -> str:
         """Why ``cmd`` is refused at the plant's period ``plant_k`` ("" when accepted); counts a refusal."""
@@ -59,11 +72,20 @@ class CommandGate:
                 self.rejected_window += 1
             return (f"TorqueCommand.k: period {cmd.k} outside the plant's window [{plant_k - self.lag}, {plant_k}] "
                     f"({cmd.arm})")
-        if self.epoch is not None and cmd.epoch != self.epoch:
+        if not self.obeys(cmd.epoch):
             with self._lock:
                 self.rejected_epoch += 1
             return (f"TorqueCommand.epoch: {cmd.epoch:#018x} is not the controller the plant obeys "
                     f"({self.epoch:#018x}; {cmd.arm})")
+        return ""
+
+    def grip_verdict(self, cmd: GripCommand) -> str:
+        """Why the grip command ``cmd`` is refused ("" when obeyed): not of the bound epoch; counts a refusal."""
+        if not self.obeys(cmd.epoch):
+            with self._lock:
+                self.rejected_grip_epoch += 1
+            return (f"GripCommand.epoch: {cmd.epoch:#018x} is not the controller the plant obeys "
+                    f"({self.epoch:#018x}; {cmd.arm} {'close' if cmd.close else 'open'}, request {cmd.request_id})")
         return ""
 
     def check(self, cmd: TorqueCommand, plant_k: int) -> None:

@@ -13,7 +13,8 @@ plant's own period index ``k``): a torque command is accepted only for a period 
 ``[k - lag, k]`` (``lag``: the watchdog limit in periods, 34) and, once the first pair is
 accepted, only of that pair's controller epoch; anything else is refused and counted
 (``rejected_window``, ``rejected_epoch`` and ``rejected`` in the status), never held, and
-does not count as an arrival for the watchdog.
+does not count as an arrival for the watchdog. A grip command is executed only of that epoch
+too (judged when it is executed; ``rejected_grip_epoch``), so a forged release is not obeyed.
 
 The physics runs in 1 ms steps (:data:`~shared.config.PHYSICS_STEP_S`) and every step's
 encoder readings of both arms are published as one message on ``plant/joint_state`` (1 kHz,
@@ -88,7 +89,7 @@ from services.plant.commands import CommandGate, TorquePair, lag_periods
 from services.plant.plant import Plant, PlantConfig, Watchdog, WatchdogEvent
 from shared import keys, rig
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
-from shared.errors import ConfigError, SimulationDiverged
+from shared.errors import ConfigError, MessageError, SimulationDiverged
 from shared.messages import (
     GripCommand,
     GripStatus,
@@ -333,7 +334,13 @@ class _PlantNode:
     # ----- commands -------------------------------------------------------------------------------
 
     def execute_grip(self, cmd: GripCommand) -> None:
-        """Execute one grip command and answer with the arm's GripStatus (request id echoed)."""
+        """Execute one grip command and answer with the arm's GripStatus (request id echoed), if the
+        gate obeys its sender (:meth:`CommandGate.grip_verdict`); a refused one is counted and logged
+        (``rejected_grip_epoch``, ``rejected``), never executed nor answered: the forger gets no reply."""
+        reason = self.gate.grip_verdict(cmd)
+        if reason:
+            self.rejects.reject(keys.key("grip_cmd", self.cfg.rig, cmd.arm), MessageError(reason))
+            return
         i = keys.ARMS.index(cmd.arm)
         result = self.plant.grip(i + 1, cmd.close)
         self.grip_requests += 1
@@ -393,6 +400,7 @@ class _PlantNode:
             "torque_pairs_applied": self.pairs_applied,
             "rejected_window": self.gate.rejected_window,
             "rejected_epoch": self.gate.rejected_epoch,
+            "rejected_grip_epoch": self.gate.rejected_grip_epoch,
             "command_window_lag": self.gate.lag,
             "controller_epoch": self.gate.epoch,
             "rejected": self.rejects.counts(),
