@@ -18,9 +18,13 @@ this loop.
 The controller service's input guard (:class:`services.controller.guard.InputGuard`)
 judges every period on sim-time ages: the joint readings are those of ``t_k`` (age 0),
 the tip estimate's age is ``t_k`` minus the capture time of the newest estimate delivered
-(found or not, as the service sees them). The run does not stop or hold on a fault (the
-plant has no watchdog here); the summary reports the episodes (``safe_state_events``,
-``last_fault``).
+(found or not, as the service sees them), the estimator's predicted theta std and, in the safe
+state, the tilt of each new tip estimate. In the safe state the loop does what the service does:
+it computes nothing (the last torques stay applied, zero-order hold) and the plant's watchdog holds
+the arms once they are older than ``watchdog_s``; on leaving it the controller re-initialises its
+estimator from the newest tip estimate (:meth:`~services.controller.controller.Controller.resume`).
+The run does not stop on a fault; the summary reports the episodes (``safe_state_events``,
+``last_fault``). ``SimConfig.tip_gap_s`` drops the tip estimates of a window (a paused vision service).
 """
 
 from __future__ import annotations
@@ -58,6 +62,9 @@ class SimConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     camera: CameraConfig | None = None
     """None: :func:`services.vision.camera.camera_config` of the run."""
+    tip_gap_s: tuple[float, float] | None = None
+    """Sim-time window ``[t_start, t_end)`` (s) whose camera frames yield no tip estimate at all (a
+    paused or dead vision service: nothing is delivered, not even "not found"); None: no gap."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +105,8 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
     arm_dofs = np.array([rig.arm_dof_adr(plant.model, arm) for arm in rig.ARMS])
     in_flight: deque = deque()  # (t due at the controller, t_capture, p_W_tip_xy or None if not found)
     guard = InputGuard.from_run(run_cfg)
+    gap = config.tip_gap_s
+    t_cmd = 0.0  # sim time of the newest torques computed (the service's newest TorqueCommand)
     t_tip_delivered = None  # capture time of the newest estimate delivered
     n_max = int(sc.max_duration_s / T) + 1
     record = RunRecord(n_max)
@@ -110,7 +119,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
     try:
         for k in range(n_max):
             t = states[0].t_s
-            if k % cam_every == 0:
+            if k % cam_every == 0 and not (gap is not None and gap[0] <= t < gap[1]):
                 meas = vision.step(plant.data.qpos).tip
                 in_flight.append((t + run_cfg.tip_latency_s, t, meas.p_W_tip_xy if meas.found else None))
             tip_t = tip_xy = None
@@ -119,19 +128,26 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                 if xy is not None:
                     tip_t, tip_xy = t_tip_delivered, xy
             grip = plant.grip_status()
+            tip_theta = float(np.abs(controller.tip_theta(tip_xy)).max()) if guard.fault and tip_xy is not None else None
             decision = guard.check(0.0, None if t_tip_delivered is None else t - t_tip_delivered, True,
-                                   grip_fault=controller.grip_fault(grip))
+                                   grip_fault=controller.grip_fault(grip), theta_std_rad=controller.theta_std(),
+                                   tip_theta_rad=tip_theta)
             if decision.transition is Transition.ENTERED:
                 log.warning("t=%.3f s the controller service would enter its safe state: %s", t, decision.fault)
             elif decision.transition is Transition.LEFT:
                 log.warning("t=%.3f s the controller service would leave its safe state", t)
-            q = np.array([s.q for s in states])
-            qd = np.array([s.qd for s in states])
-            out = controller.step(ControllerInputs(t, q, qd, grip, tip_t, tip_xy))
-            if out.grip_request is not None:
-                arm_index, close = out.grip_request
-                result = plant.grip(arm_index + 1, close)
-                log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
+                controller.resume(tip_t, tip_xy)
+            elif decision.transition is Transition.CHANGED:
+                log.warning("t=%.3f s the controller service's safe state: %s", t, decision.fault)
+            if out is None or not decision.safe_state:  # the service computes nothing in its safe state
+                q = np.array([s.q for s in states])
+                qd = np.array([s.qd for s in states])
+                out = controller.step(ControllerInputs(t, q, qd, grip, tip_t, tip_xy))
+                t_cmd = t
+                if out.grip_request is not None:
+                    arm_index, close = out.grip_request
+                    result = plant.grip(arm_index + 1, close)
+                    log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
             gt = plant.ground_truth()
             record.append(t, out, gt.theta_rad, gt.p_W_base, gt.f_W_hand_on_base_N, plant.grip_status(),
                           plant.data.qacc[arm_dofs])
@@ -148,8 +164,9 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                 break
             if out.phase == DONE:
                 break
-            # the service's watchdog path: here the commands are always of this period (age 0)
-            watchdog.update(0.0, 0.0, k)
+            # the service's watchdog path: the newest torques are of this period (age 0) unless the
+            # controller is in its safe state, when they age until the watchdog holds
+            watchdog.update(t - t_cmd, t - t_cmd, k)
             tau = watchdog.torques() if watchdog.engaged else out.tau
             states = plant.step(tau[0], tau[1], T)
     finally:

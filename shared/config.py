@@ -96,7 +96,7 @@ class RunConfig:
                                         "real time", ("plant",))
     joint_stale_s: float = _setting(0.050, "the controller goes safe beyond this joint-state age (s)",
                                     ("controller",))
-    tip_stale_s: float = _setting(0.200, "the controller goes safe beyond this tip-estimate age (s)",
+    tip_stale_s: float = _setting(0.800, "the controller goes safe beyond this tip-estimate age (s), a cap on the guard's covariance bound",
                                   ("controller",))
 
     def __post_init__(self) -> None:

@@ -9,7 +9,8 @@ import pytest
 import numpy as np
 
 from services.controller import controller as ctl
-from services.controller.guard import InputGuard, Transition, unexpected_grip
+from services.controller.guard import (RESUME_TIPS, THETA_RESUME_MAX_RAD, THETA_STD_MAX_RAD, InputGuard, Transition,
+                                       unexpected_grip)
 from services.controller.setup import build_controller, controller_config
 from shared import rig
 from shared.config import DEFAULTS, RunConfig
@@ -41,9 +42,12 @@ def test_stale_joint_state_enters_then_fresh_inputs_leave():
     d = guard.check(0.0800, 0.01, True)
     assert d.transition is Transition.NONE
     assert d.fault == "joint state stale: 61.3 ms old (limit 50 ms)"  # the entry's text stays
-    d = guard.check(0.001, 0.01, True)
+    for _ in range(2):  # fresh inputs: still safe until three new tip estimates came
+        d = guard.check(0.001, 0.01, True, tip_theta_rad=0.01)
+        assert d.transition is Transition.NONE and d.safe_state and guard.recovering
+    d = guard.check(0.001, 0.01, True, tip_theta_rad=0.01)
     assert d.transition is Transition.LEFT and d.fault == "" and not d.safe_state
-    assert guard.fault == ""
+    assert guard.fault == "" and not guard.recovering
     assert guard.last_fault == "joint state stale: 61.3 ms old (limit 50 ms)"
     assert guard.check(0.001, 0.01, True).transition is Transition.NONE
 
@@ -98,7 +102,9 @@ def test_episodes_are_counted():
     guard = _guard()
     for episode in (1, 2, 3):
         assert guard.check(0.0, 0.5, True).transition is Transition.ENTERED
-        assert guard.check(0.0, 0.1, True).transition is Transition.LEFT
+        for _ in range(guard.resume_tips - 1):
+            assert guard.check(0.0, 0.1, True, tip_theta_rad=0.0).transition is Transition.NONE
+        assert guard.check(0.0, 0.1, True, tip_theta_rad=0.0).transition is Transition.LEFT
         assert guard.safe_state_events == episode
     assert guard.last_fault == "tip estimate stale: 500.0 ms old (limit 200 ms)"
 
@@ -108,10 +114,79 @@ def test_limits_come_from_the_run_config():
     assert (run.joint_stale_s, run.tip_stale_s) != (DEFAULTS.joint_stale_s, DEFAULTS.tip_stale_s)
     guard = InputGuard.from_run(run)
     assert guard.check(0.020, None, True).fault == "joint state stale: 20.0 ms old (limit 10 ms)"
-    guard.check(0.0, None, True)
+    guard = InputGuard.from_run(run)
     assert guard.check(0.0, 0.040, True).fault == "tip estimate stale: 40.0 ms old (limit 30 ms)"
     default = InputGuard.from_run(DEFAULTS)
     assert default.check(0.020, 0.040, True).fault == ""
+
+
+# ----- riding through a gap of tip estimates, and recovering from one ------------------------------
+
+
+def test_a_tip_gap_is_ridden_through_while_the_predicted_std_is_within_the_bound():
+    guard = _guard()
+    assert guard.theta_std_max_rad == THETA_STD_MAX_RAD == 0.025
+    d = guard.check(0.0, 0.150, True, theta_std_rad=0.025)  # at the bound is not beyond it
+    assert d.fault == "" and guard.safe_state_events == 0
+    d = guard.check(0.0, None, True, theta_std_rad=1.0)  # no tip seen yet: the rule does not apply
+    assert d.fault == ""
+    d = guard.check(0.0, 0.1805, True, theta_std_rad=0.0251)
+    assert d.transition is Transition.ENTERED
+    assert d.fault == "tip estimate stale: predicted theta std 0.025 rad (limit 0.025 rad) after 180.5 ms"
+
+
+def test_the_tip_age_caps_the_covariance_bound():
+    d = _guard().check(0.0, 0.2004, True, theta_std_rad=0.001)
+    assert d.fault == "tip estimate stale: 200.4 ms old (limit 200 ms)"
+
+
+def test_the_default_bounds_ride_through_600_ms_of_the_filters_prediction(controller):
+    """The defaults agree with the measurement in the guard's docstring: the estimator's predicted
+    std crosses the bound between 500 and 700 ms after the newest capture, within the 800 ms cap."""
+    std = controller.estimator.theta_std_rad
+    T = DEFAULTS.period_s
+    assert np.all(np.diff(std) > 0.0)
+    assert std[round(0.5 / T)] < THETA_STD_MAX_RAD < std[round(0.7 / T)]
+    assert DEFAULTS.tip_stale_s == 0.8
+    guard = InputGuard.from_run(DEFAULTS)
+    assert guard.check(0.0, 0.5, True, theta_std_rad=float(std[round(0.5 / T)])).fault == ""
+    assert guard.check(0.0, 0.7, True, theta_std_rad=float(std[round(0.7 / T)])).safe_state
+
+
+def test_recovery_waits_for_consecutive_new_tips_and_restarts_the_count_on_staleness():
+    guard = _guard()
+    guard.check(0.0, 0.3, True)
+    assert guard.check(0.0, 0.01, True, tip_theta_rad=0.02).safe_state  # 1 of 3
+    assert guard.check(0.0, 0.01, True).safe_state  # no new estimate: does not count
+    assert guard.fresh_tips == 1
+    assert guard.check(0.0, 0.3, True).safe_state  # stale again: the count starts over
+    assert guard.fresh_tips == 0 and guard.safe_state_events == 1
+    for _ in range(2):
+        assert guard.check(0.0, 0.01, True, tip_theta_rad=0.02).transition is Transition.NONE
+    d = guard.check(0.0, 0.01, True, tip_theta_rad=THETA_RESUME_MAX_RAD)  # at the limit is not beyond it
+    assert d.transition is Transition.LEFT and guard.recover_fault == ""
+
+
+def test_resuming_into_a_tilt_beyond_the_limit_aborts_for_good():
+    guard = _guard()
+    assert THETA_RESUME_MAX_RAD == 0.10 and RESUME_TIPS == 3
+    guard.check(0.0, 1.5, True)
+    guard.check(0.0, 0.02, True, tip_theta_rad=0.05)
+    d = guard.check(0.0, 0.02, True, tip_theta_rad=0.177)
+    assert d.transition is Transition.CHANGED
+    assert d.fault == ("cannot recover: theta 0.18 rad > 0.10 rad "
+                       "(after: tip estimate stale: 1500.0 ms old (limit 200 ms))")
+    for theta in (0.0, 0.0, 0.0, 0.0):  # fresh, upright estimates do not leave
+        d = guard.check(0.0, 0.01, True, tip_theta_rad=theta)
+        assert d.safe_state and d.transition is Transition.NONE
+    assert guard.check(0.0, 0.01, True, RESTARTED).fault == RESTARTED  # a restart still outranks it
+    assert guard.safe_state_events == 1
+
+
+def test_the_resume_tilt_is_measured_over_the_base(controller):
+    two_l = 2.0 * controller.geom.pendulum_half_length_m
+    theta = controller.tip_theta(controller.p_W_base[:2] + np.array([0.01, -0.02]))
+    np.testing.assert_allclose(theta, [0.01 / two_l, -0.02 / two_l], rtol=1e-12)
 
 
 @pytest.mark.parametrize("joint_stale_s, tip_stale_s", [(0.0, 0.2), (0.05, -1.0)])

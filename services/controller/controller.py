@@ -295,6 +295,7 @@ class Controller:
         self._p_start = np.zeros((2, 3))
         self._R_start = np.zeros((2, 3, 3))
         self.tip_seen = False
+        self._resume_tip: tuple[float, np.ndarray] | None = None  # set by resume()
         self._qd_alpha = float(np.exp(-config.period_s / config.qd_filter_s)) if config.qd_filter_s > 0.0 else 0.0
         self._qd_f = np.zeros((2, 6))
 
@@ -427,6 +428,23 @@ class Controller:
         else:  # reliable: each hand applies its controller's full output; the sharing is equal
             self.rho[:] = (0.5, 0.5)
 
+    def tip_theta(self, p_W_tip_xy: np.ndarray) -> np.ndarray:
+        """Tilt (rad, per axis, (2,)) a tip estimate shows over the base of the last computed tick:
+        ``(p_tip - r) / (2 l)``, the inverse of the estimator's tip output ``r + 2 l theta``. In the
+        safe state the last tick is old, but the plant's watchdog holds the base where it was."""
+        return (np.asarray(p_W_tip_xy) - self.p_W_base[:2]) / self._two_l
+
+    def theta_std(self) -> float:
+        """Predicted theta std (rad) at the newest tick (:meth:`TipDelayEstimator.theta_std`), for the
+        guard's ride-through rule; 0 before any tip estimate was applied (``K`` does not act before)."""
+        return self.estimator.theta_std(self.estimator.t_s) if self.tip_seen else 0.0
+
+    def resume(self, t_capture_s: float, p_W_tip_xy: np.ndarray) -> None:
+        """Leave a safe state: the next :meth:`step` re-initialises the estimator from the encoders
+        and this tip estimate (tilt :meth:`tip_theta`, at rest) instead of predicting over the periods
+        it did not compute (a stale estimate a second old let the pendulum fall, issue 10)."""
+        self._resume_tip = (t_capture_s, np.array(p_W_tip_xy, dtype=float))
+
     def grip_fault(self, grip_closed: tuple[bool, bool]) -> str:
         """The fault of a grip change this controller did not ask for, on the plant's grip status
         ``grip_closed`` (:func:`~services.controller.guard.unexpected_grip`; "" when none): the hands it
@@ -467,9 +485,15 @@ class Controller:
             self.phase_times[STABILISE_1] = t
             self._t_phase = t
             self.estimator.reset(t, self.p_W_base[:2], self.v_W_base[:2])
+        elif self._resume_tip is not None:
+            t_c, p_tip = self._resume_tip
+            self._resume_tip = None
+            self.estimator.reset(t, self.p_W_base[:2], self.v_W_base[:2], self.tip_theta(p_tip), t_c)
         else:
             self.estimator.step(t, self.p_W_base[:2], self.v_W_base[:2], n)
-        if inp.tip_t_capture_s is not None and inp.p_W_tip_xy is not None:
+        if self.estimator.t_tip_capture_s == inp.tip_t_capture_s:
+            pass  # the estimate the estimator was just re-initialised from
+        elif inp.tip_t_capture_s is not None and inp.p_W_tip_xy is not None:
             self.tip_seen = self.estimator.tip_update(inp.tip_t_capture_s, inp.p_W_tip_xy) or self.tip_seen
         self._t_rel = t - self._t0
         grip_request = self._schedule(self._t_rel, inp, n)

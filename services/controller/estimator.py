@@ -49,6 +49,8 @@ class EstimatorConfig:
     """Ticks kept for re-filtering: 64 x 3 ms = 192 ms of camera latency at most."""
     camera_period_s: float = DEFAULTS.camera_period_s
     """Camera frame period (s): a run setting (``camera_rate_hz`` of :class:`~shared.config.RunConfig`)."""
+    theta_std_ticks: int = 400
+    """Length of the table of theta's predicted standard deviation without tip updates (1.2 s at 3 ms)."""
 
 
 def _posterior_gain(P_prior: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -87,7 +89,10 @@ class TipDelayEstimator:
         Qn = G @ G.T + 1e-12 * np.eye(4)
         R1 = np.diag([config.sigma_r_m**2, config.sigma_rdot_mps**2])
         R2 = np.array([[config.sigma_tip_m**2]])
-        self.L1, self.L2 = self._periodic_gains(Qn, R1, R2, max(1, round(config.camera_period_s / T_s)))
+        self.L1, self.L2, P_tip = self._periodic_gains(Qn, R1, R2, max(1, round(config.camera_period_s / T_s)))
+        self.theta_std_rad = self._theta_std_without_tips(P_tip, Qn, R1, config.theta_std_ticks)
+        """Predicted standard deviation of theta (rad) ``j`` ticks after the capture of the newest tip
+        estimate applied, ``theta_std_rad[j]`` for ``j < theta_std_ticks`` (see :meth:`theta_std`)."""
         n = config.buffer_len
         self._x_post = np.zeros((n, 4, 2))
         self._u = np.zeros((n, 2))
@@ -99,28 +104,62 @@ class TipDelayEstimator:
         self._z1_now = np.zeros((2, 2))
         self.tip_updates = 0
         self.tip_rejected_stale = 0
+        self.t_tip_capture_s = -np.inf
+        """Capture time (s) of the newest tip estimate applied (-inf: none since the last reset)."""
 
-    def _periodic_gains(self, Qn, R1, R2, n_cam: int) -> tuple[np.ndarray, np.ndarray]:
-        """Gains of the periodic steady state: ``z1`` every tick, a tip estimate every ``n_cam`` ticks."""
+    def _periodic_gains(self, Qn, R1, R2, n_cam: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Gains of the periodic steady state: ``z1`` every tick, a tip estimate every ``n_cam`` ticks;
+        and the posterior covariance (4, 4) of one axis right after a tip update in that steady state."""
         Ad = self.Ad
         P = scipy.linalg.solve_discrete_are(Ad.T, H_Z1.T, Qn, R1)  # prior covariance, z1 only
-        L1 = L2 = None
+        L1 = L2 = P_tip = None
         for k in range(200 * n_cam):
             L1 = _posterior_gain(P, H_Z1, R1)
             P = (np.eye(4) - L1 @ H_Z1) @ P
             if k % n_cam == 0:
                 L2 = _posterior_gain(P, self.H_tip, R2)
                 P = (np.eye(4) - L2 @ self.H_tip) @ P
+                P_tip = P
             P = Ad @ P @ Ad.T + Qn
-        return L1, L2
+        return L1, L2, P_tip
 
-    def reset(self, t_s: float, r: np.ndarray, r_dot: np.ndarray) -> None:
-        """Start at rest upright at base position ``r`` (2,) and velocity ``r_dot`` (2,)."""
+    def _theta_std_without_tips(self, P_tip: np.ndarray, Qn, R1, n: int) -> np.ndarray:
+        """``sqrt(P_j[1, 1])`` for ``j = 0 .. n - 1`` ticks after a tip update without further tips:
+        ``P_0 = P_tip``, then per tick the prediction ``Ad P Ad' + Qn`` and the ``z1`` correction
+        with the filter's own (fixed) gain, Joseph form ``(I - L1 H) P (I - L1 H)' + L1 R1 L1'``."""
+        I_LH = np.eye(4) - self.L1 @ H_Z1
+        std = np.empty(n)
+        P = P_tip
+        for j in range(n):
+            std[j] = np.sqrt(P[1, 1])
+            P = self.Ad @ P @ self.Ad.T + Qn
+            P = I_LH @ P @ I_LH.T + self.L1 @ R1 @ self.L1.T
+        return std
+
+    def theta_std(self, t_s: float) -> float:
+        """Predicted standard deviation (rad) of theta at time ``t_s`` (s), from the filter's covariance
+        propagated without tip updates since the newest tip estimate applied (its capture time:
+        :attr:`t_tip_capture_s`): ``theta_std_rad[round((t_s - t_capture) / T_s)]``, the last entry
+        beyond the table, ``inf`` before any tip estimate. The filter is a periodic steady-state one,
+        so its covariance depends only on the ticks since the newest capture, and the table is it."""
+        j = (t_s - self.t_tip_capture_s) / self.T_s
+        if not j < len(self.theta_std_rad):
+            return float(self.theta_std_rad[-1]) if np.isfinite(j) else float("inf")
+        return float(self.theta_std_rad[max(0, round(j))])
+
+    def reset(self, t_s: float, r: np.ndarray, r_dot: np.ndarray, theta: np.ndarray | None = None,
+              t_tip_capture_s: float = -np.inf) -> None:
+        """Start at base position ``r`` (2,) and velocity ``r_dot`` (2,), upright at rest, or at the
+        tilt ``theta`` (2,, rad; at rest) measured from a tip estimate captured at ``t_tip_capture_s``
+        (its covariance then counts from that capture: :meth:`theta_std`). The buffer is emptied."""
         self._t[:] = -np.inf
         self._k = -1
+        self.t_tip_capture_s = t_tip_capture_s
         self.x[:] = 0.0
         self.x[0] = r
         self.x[2] = r_dot
+        if theta is not None:
+            self.x[1] = theta
         self._store(t_s, r, r_dot, advance=True)
 
     def _store(self, t_s: float, r, r_dot, advance: bool) -> int:
@@ -204,6 +243,7 @@ class TipDelayEstimator:
                 x = self._correct(x, self._z1[i])
             self._x_post[i] = x
         self.x = x
+        self.t_tip_capture_s = max(self.t_tip_capture_s, t_capture_s)
         self.tip_updates += 1
         return True
 

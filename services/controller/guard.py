@@ -15,11 +15,31 @@ The rule, in order of precedence:
    since the controller's laws assume the holds it knows (a forged release once let the base fall
    freely while the controller went on); only a restart replaces it;
 3. once the plant runs, the joint states are older than ``joint_stale_s``;
-4. once a tip estimate has been seen, it is older than ``tip_stale_s``.
+4. once a tip estimate has been seen, the estimator's predicted standard deviation of theta exceeds
+   ``theta_std_max_rad`` (it rides through a gap of tip estimates on its prediction while that holds),
+   or the tip estimate is older than ``tip_stale_s``, a cap that does not trust the model's
+   covariance without limit.
+
+The degrade bound, measured in-process (:func:`handover.sim.run` with the tip estimates of
+``[6.0 s, 6.0 s + gap)`` dropped in the two-hand phase, no safe state): gaps of 0.25, 0.4, 0.6, 0.8,
+1.0 s ended with a worst internal force of 0.34, 0.37, 0.35, 0.86, 2.0 N (true |theta| up to 0.005,
+0.008, 0.019, 0.044, 0.10 rad); a 1.5 s gap let the pendulum fall (854 N). The filter's predicted
+theta std (:meth:`~services.controller.estimator.TipDelayEstimator.theta_std`) is 0.025 rad 600 ms
+after the newest capture: :data:`THETA_STD_MAX_RAD` = 0.025 rad, a ride-through of ~600 ms, about
+half the longest gap survived under 4 N. The cap ``tip_stale_s`` (default 0.8 s, the longest gap
+measured under 1 N) rarely acts first.
 
 Entering the safe state counts an episode (``safe_state_events``); the fault text stays that of
-the entry while the inputs stay stale (only a restart or a grip fault replaces it). Fresh inputs
-leave the safe state, except after a restart or a grip fault.
+the entry while the inputs stay stale (only a restart, a grip fault or a failed recovery replaces it).
+
+Leaving it (never resume into a state the controller cannot stabilise): while in the safe state the
+controller computes nothing, so its estimate is stale. Once the inputs are fresh again the guard
+stays in the safe state until ``resume_tips`` consecutive new tip estimates have come (each check
+given ``tip_theta_rad``, the tilt measured from a new estimate); if one of them shows
+``|theta| > theta_resume_max_rad`` the fault is for good ("cannot recover: ..."), otherwise it
+leaves (``LEFT``) and the caller re-initialises the estimator from the newest tip estimate
+(:meth:`~services.controller.controller.Controller.resume`). A stale input during the recovery
+starts the count again.
 """
 
 from __future__ import annotations
@@ -58,6 +78,14 @@ class GuardDecision:
 
 _FINE = GuardDecision("", Transition.NONE)
 
+THETA_STD_MAX_RAD = 0.025
+"""Ride-through bound on the predicted theta std (rad); see the module docstring for the measurement."""
+RESUME_TIPS = 3
+"""Consecutive new tip estimates before resuming (50 ms at 60 Hz): one re-initialises, the others confirm."""
+THETA_RESUME_MAX_RAD = 0.10
+"""Largest tilt (rad) the controller resumes into; the 1.0 s ride-through above reached 0.10 rad at 2 N,
+the paused-vision runs of issue 10 resumed into 0.177 rad and the pendulum fell (1,057 N, 1,471 N)."""
+
 
 def unexpected_grip(closed: tuple[bool, bool], holding: tuple[bool, bool], pending: tuple[bool, bool]) -> str:
     """The fault of a grip the controller did not ask for ("" when every grip is as expected).
@@ -86,11 +114,22 @@ class InputGuard:
     returns the previous decision object: the per-tick path allocates nothing.
     """
 
-    def __init__(self, joint_stale_s: float, tip_stale_s: float) -> None:
+    def __init__(self, joint_stale_s: float, tip_stale_s: float, theta_std_max_rad: float = THETA_STD_MAX_RAD,
+                 resume_tips: int = RESUME_TIPS, theta_resume_max_rad: float = THETA_RESUME_MAX_RAD) -> None:
         if not (joint_stale_s > 0.0 and tip_stale_s > 0.0):
             raise ValueError(f"age limits must be > 0 s, got joint {joint_stale_s}, tip {tip_stale_s}")
+        if not (theta_std_max_rad > 0.0 and theta_resume_max_rad > 0.0 and resume_tips >= 1):
+            raise ValueError(f"theta limits must be > 0 rad and resume_tips >= 1, got {theta_std_max_rad}, "
+                             f"{theta_resume_max_rad}, {resume_tips}")
         self.joint_stale_s = joint_stale_s
         self.tip_stale_s = tip_stale_s
+        self.theta_std_max_rad = theta_std_max_rad
+        self.resume_tips = resume_tips
+        self.theta_resume_max_rad = theta_resume_max_rad
+        self.fresh_tips = 0
+        """New tip estimates counted since the inputs were last fresh in the safe state."""
+        self.recover_fault = ""
+        """A failed recovery (kept for good)."""
         self.fault = ""
         self.last_fault = ""
         self.safe_state_events = 0
@@ -103,35 +142,55 @@ class InputGuard:
         """The guard with the run's age limits."""
         return cls(run.joint_stale_s, run.tip_stale_s)
 
-    def _fault_of(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool, restarted: str) -> str:
+    @property
+    def recovering(self) -> bool:
+        """In the safe state with fresh inputs, counting new tip estimates before resuming."""
+        return self.fresh_tips > 0
+
+    def _fault_of(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool, restarted: str,
+                  theta_std_rad: float) -> str:
         if restarted:
             return restarted
         if self.grip_fault:
             return self.grip_fault
+        if self.recover_fault:
+            return self.recover_fault
         if plant_running and joint_age_s > self.joint_stale_s:
             return f"joint state stale: {joint_age_s * 1e3:.1f} ms old (limit {self.joint_stale_s * 1e3:g} ms)"
         if tip_age_s is not None and tip_age_s > self.tip_stale_s:
             return f"tip estimate stale: {tip_age_s * 1e3:.1f} ms old (limit {self.tip_stale_s * 1e3:g} ms)"
+        # in the safe state the estimate is frozen (nothing is computed) and is re-initialised on resuming
+        if tip_age_s is not None and theta_std_rad > self.theta_std_max_rad and not self.fault:
+            return (f"tip estimate stale: predicted theta std {theta_std_rad:.3f} rad "
+                    f"(limit {self.theta_std_max_rad:g} rad) after {tip_age_s * 1e3:.1f} ms")
         return ""
 
     def check(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool,
-              restarted: str = "", grip_fault: str = "") -> GuardDecision:
+              restarted: str = "", grip_fault: str = "", theta_std_rad: float = 0.0,
+              tip_theta_rad: float | None = None) -> GuardDecision:
         """Judge one tick's inputs.
 
         ``joint_age_s``: age (s) of the staler arm's newest joint state; ``tip_age_s``: age (s) of
         the newest tip estimate, None if none has been seen; ``plant_running``: the plant has left
         its initial period (before that it re-publishes ``t_0`` slowly, so joint ages say nothing);
         ``restarted``: the fault text of a plant restart ("" if none), for good once given;
-        ``grip_fault``: this tick's :func:`unexpected_grip` ("" if none), kept for good once given.
+        ``grip_fault``: this tick's :func:`unexpected_grip` ("" if none), kept for good once given;
+        ``theta_std_rad``: the estimator's predicted theta std (rad) at its newest tick;
+        ``tip_theta_rad``: the largest |theta| (rad, over the axes) measured from a tip estimate new
+        at this check, None when none is new.
         """
         if grip_fault and not self.grip_fault:
             self.grip_fault = grip_fault
-        fault = self._fault_of(joint_age_s, tip_age_s, plant_running, restarted)
+        fault = self._fault_of(joint_age_s, tip_age_s, plant_running, restarted, theta_std_rad)
+        if self.fault and not fault:  # fresh inputs in the safe state: recover, or not at all
+            fault = self._recover(tip_theta_rad)
+        else:
+            self.fresh_tips = 0
         if fault and not self.fault:
             self.fault = self.last_fault = fault
             self.safe_state_events += 1
             self._decision = GuardDecision(fault, Transition.ENTERED)
-        elif fault and (restarted or self.grip_fault) and self.fault != fault:
+        elif fault and (restarted or self.grip_fault or self.recover_fault) and self.fault != fault:
             self.fault = self.last_fault = fault
             self._decision = GuardDecision(fault, Transition.CHANGED)
         elif not fault and self.fault:
@@ -140,3 +199,19 @@ class InputGuard:
         elif self._decision.transition is not Transition.NONE:
             self._decision = GuardDecision(self.fault, Transition.NONE) if self.fault else _FINE
         return self._decision
+
+    def _recover(self, tip_theta_rad: float | None) -> str:
+        """The fault while recovering: the current one until ``resume_tips`` new tip estimates came,
+        "" then; a failed recovery (kept for good) if one of them is tilted beyond the limit."""
+        if tip_theta_rad is None:
+            return self.fault
+        if tip_theta_rad > self.theta_resume_max_rad:
+            self.recover_fault = (f"cannot recover: theta {tip_theta_rad:.2f} rad > {self.theta_resume_max_rad:.2f} rad "
+                                  f"(after: {self.fault})")
+            self.fresh_tips = 0
+            return self.recover_fault
+        self.fresh_tips += 1
+        if self.fresh_tips < self.resume_tips:
+            return self.fault
+        self.fresh_tips = 0
+        return ""

@@ -35,11 +35,14 @@ the loop never used. Now it decodes one message (both arms) per period.
   and tip estimate, and overruns. **Stale inputs**, judged every wake-up by the pure
   :class:`~services.controller.guard.InputGuard` on ages measured here: a newest period
   message that arrived longer than the run's ``joint_stale_s`` (50 ms, ~17 periods) ago or,
-  once one has been seen, a tip
-  estimate older than ``tip_stale_s`` (200 ms) put the controller in its safe state:
+  once one has been seen, tip estimates missing for longer than the estimator's prediction
+  can be trusted (predicted theta std beyond the guard's bound, ~600 ms; ``tip_stale_s``, 800 ms,
+  caps it) put the controller in its safe state:
   torques are no longer published (the plant's watchdog then holds the arms) and
   ``ControllerState.fault`` and the status say why; when fresh inputs return, the
-  controller resumes (``safe_state_events`` counts the episodes). A plant restarted
+  controller resumes after the guard's recovery rule (a few new tip estimates, none tilted beyond
+  its limit; the estimator re-initialised from the newest), or aborts for good ("cannot recover:
+  ...") (``safe_state_events`` counts the episodes). A plant restarted
   under a running controller (a period message of a new plant epoch) is a safe state for good,
   with a fault that says to restart the controller: its estimator and hand-over
   sequence belong to the old run. A **grip change it did not ask for** (the newest GripStatus says a
@@ -491,6 +494,7 @@ class _RealtimeLoop:
         self.plant_running = False  # the plant re-publishes t_0 slowly until our first torques arrive
         self.last_k = -1
         self.last_tip_seq = -1
+        self.guard_tip_seq = -1  # the newest tip estimate the guard has judged
         self.t_s = 0.0
         self.out: ControllerOutputs | None = None
         self.wake_ns = 0
@@ -504,7 +508,7 @@ class _RealtimeLoop:
             item = self.next_release()
             tip, r_tip = node.tip_inbox.latest()
             tip_age_ns = self.wake_ns - r_tip if tip is not None else -1
-            if self.guard_inputs(tip_age_ns).fault or item is None:
+            if self.guard_inputs(tip, tip_age_ns).fault or item is None:
                 continue
             self.tick(item, tip, tip_age_ns)
         return 0
@@ -524,9 +528,16 @@ class _RealtimeLoop:
                 break
         return item
 
-    def guard_inputs(self, tip_age_ns: int) -> GuardDecision:
-        """The guard's decision on this wake-up's input ages; logs and publishes its transitions."""
+    def guard_inputs(self, tip: TipEstimate | None, tip_age_ns: int) -> GuardDecision:
+        """The guard's decision on this wake-up's input ages, the estimator's predicted theta std and,
+        in the safe state, the tilt of a new tip estimate ``tip``; logs and publishes its transitions,
+        and on leaving the safe state has the controller re-initialise its estimator from ``tip``."""
         node = self.node
+        tip_theta = None
+        if tip is not None and tip.seq != self.guard_tip_seq:
+            self.guard_tip_seq = tip.seq
+            if node.guard.fault and tip.found:
+                tip_theta = float(np.abs(node.controller.tip_theta(tip.p_W_tip_xy)).max())
         js, r_js = node.js_inbox.latest()
         self.plant_running = self.plant_running or js.k > 0
         joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
@@ -534,7 +545,10 @@ class _RealtimeLoop:
             node.grip_closed[i] = ib.latest()[0].closed
         grip_fault = node.controller.grip_fault((node.grip_closed[0], node.grip_closed[1]))
         decision = node.guard.check(joint_age_ns * 1e-9, tip_age_ns * 1e-9 if tip_age_ns >= 0 else None,
-                                    self.plant_running, node.release.restarted, grip_fault)
+                                    self.plant_running, node.release.restarted, grip_fault,
+                                    node.controller.theta_std(), tip_theta)
+        if decision.transition is Transition.LEFT:
+            node.controller.resume(tip.t_capture_s, tip.p_W_tip_xy)  # LEFT comes with a new found estimate
         if decision.transition is not Transition.NONE:
             self.on_transition(decision)
         return decision
