@@ -38,9 +38,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-INPUT_FIELDS = ("t_s", "q", "qd", "grip", "tip_t", "tip_xy", "has_tip")
-
-
 def _import_root(code_root: Path) -> None:
     """Import the controller from ``code_root`` (this checkout or an exported revision)."""
     sys.path.insert(0, str(code_root))

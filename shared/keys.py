@@ -48,8 +48,8 @@ ARMS: tuple[str, ...] = ("arm1", "arm2")
 SERVICES: tuple[str, ...] = ("plant", "vision", "controller")
 """The three processes of the rig; each declares ``<service>/alive`` and ``<service>/status``."""
 
-TOOLS: tuple[str, ...] = ("harness", "recorder", "bench", "viewer")
-"""Processes outside the control loop (the ``handover up`` harness, recordings, benchmarks, viewers);
+TOOLS: tuple[str, ...] = ("harness", "recorder", "bench")
+"""Processes outside the control loop (the ``handover up`` harness, recordings, benchmarks);
 they may read ``eval/``."""
 
 TIMING_BATCH_TICKS = 30

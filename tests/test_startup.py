@@ -17,7 +17,7 @@ import zenoh
 from helpers_zenoh import free_port_block, tool_config, unique_rig
 from handover.harness import BaseEnvelope, Harness
 from handover.supervisor import ChildExited, Supervisor
-from services.controller.service import missing_start_inputs
+from services.controller.guard import missing_start_inputs
 from shared import keys
 from shared.config import DEFAULTS
 from shared.messages import GripStatus, JointState, TipEstimate

@@ -19,9 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.vision.service import VisionServiceConfig, ensure_egl, main
+    from services.vision.service import VisionServiceConfig, main
 
-    ensure_egl()
     cfg = VisionServiceConfig(run=run_config_from_args(args), rig=args.rig, publish_frames=args.frames,
                               start_delay_s=args.start_delay_s)
     return run_service("vision", args, cfg, main)

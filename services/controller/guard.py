@@ -49,6 +49,7 @@ from dataclasses import dataclass
 
 from shared import keys
 from shared.config import RunConfig
+from shared.messages import GripStatus, JointState, TipEstimate
 
 
 class Transition(enum.Enum):
@@ -215,3 +216,24 @@ class InputGuard:
             return self.fault
         self.fresh_tips = 0
         return ""
+
+
+def missing_start_inputs(js: JointState | None, gs: list[GripStatus | None], tip: TipEstimate | None,
+                         tau_matched: bool, need_tip: bool) -> list[str]:
+    """What the first tick still lacks ([] when it can run), each naming its source.
+
+    ``js``: the newest period message (both arms' joint states, None before the first);
+    ``gs``: the newest grip status per arm (None before the first);
+    ``tip``: the newest tip estimate; ``tau_matched``: the torque publishers have subscribers
+    (the plant); ``need_tip``: a tip estimate with ``found`` is required (real time).
+    """
+    missing = ["joint states of both arms (plant, period_state)"] if js is None else []
+    missing += [f"grip status of {arm} (plant)" for arm, m in zip(keys.ARMS, gs) if m is None]
+    if not tau_matched:
+        missing.append("a subscriber of the torque commands (plant)")
+    if need_tip and tip is None:
+        missing.append("tip estimate (vision)")
+    elif need_tip and not tip.found:
+        missing.append(f"tip estimate with the tip found (vision: the newest, of t={tip.t_capture_s:.3f} s, "
+                       "did not find it)")
+    return missing

@@ -59,7 +59,7 @@ the loop never used. Now it decodes one message (both arms) per period.
   :func:`handover.sim.run`, so the run is the same, number for number.
 
 **Start-up**: the first torques (and with them the plant's physics, which waits for them)
-are sent only when every input the first tick needs is in (:func:`missing_start_inputs`):
+are sent only when every input the first tick needs is in (:func:`~services.controller.guard.missing_start_inputs`):
 a period message (both arms' joint states), both grip statuses, the plant's torque
 subscribers and, in real time, a tip estimate with ``found`` (vision declares itself
 alive only after its first frame, but the controller does not rely on that). An input
@@ -88,7 +88,7 @@ import numpy as np
 import zenoh
 
 from services.controller.controller import DONE, ControllerInputs, ControllerOutputs
-from services.controller.guard import GuardDecision, InputGuard, Transition
+from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
 from services.controller.record import TickRecord
 from services.controller.release import PeriodRelease
 from services.controller.setup import build_controller, controller_config
@@ -143,27 +143,6 @@ class ControllerServiceConfig:
 
 
 
-def missing_start_inputs(js: JointState | None, gs: list[GripStatus | None], tip: TipEstimate | None,
-                         tau_matched: bool, need_tip: bool) -> list[str]:
-    """What the first tick still lacks ([] when it can run), each naming its source.
-
-    ``js``: the newest period message (both arms' joint states, None before the first);
-    ``gs``: the newest grip status per arm (None before the first);
-    ``tip``: the newest tip estimate; ``tau_matched``: the torque publishers have subscribers
-    (the plant); ``need_tip``: a tip estimate with ``found`` is required (real time).
-    """
-    missing = ["joint states of both arms (plant, period_state)"] if js is None else []
-    missing += [f"grip status of {arm} (plant)" for arm, m in zip(keys.ARMS, gs) if m is None]
-    if not tau_matched:
-        missing.append("a subscriber of the torque commands (plant)")
-    if need_tip and tip is None:
-        missing.append("tip estimate (vision)")
-    elif need_tip and not tip.found:
-        missing.append(f"tip estimate with the tip found (vision: the newest, of t={tip.t_capture_s:.3f} s, "
-                       "did not find it)")
-    return missing
-
-
 class _ControllerNode:
     def __init__(self, session: zenoh.Session, cfg: ControllerServiceConfig) -> None:
         self.cfg = cfg
@@ -193,7 +172,7 @@ class _ControllerNode:
         self.phase = "starting"
         self.guard = InputGuard.from_run(cfg.run)
         self.waiting_for: list[str] = []
-        """Start-up: what the first tick still lacks (:func:`missing_start_inputs`)."""
+        """Start-up: what the first tick still lacks (:func:`~services.controller.guard.missing_start_inputs`)."""
         self.start_fault_text = ""
         """Set (for good) when an input of the first tick did not come within ``start_timeout_s``."""
         self.k = 0
@@ -224,7 +203,7 @@ class _ControllerNode:
                                            home_q)
 
     def wait_start(self, stop: threading.Event) -> JointState | None:
-        """Block until every input of the first tick is in (:func:`missing_start_inputs`; a found tip
+        """Block until every input of the first tick is in (:func:`~services.controller.guard.missing_start_inputs`; a found tip
         estimate in real time only: in lockstep the plant publishes the first scene only when period 0
         starts, and the loop waits for every estimate due). Returns the newest period message;
         None when ``stop`` is set, or after ``start_timeout_s`` (then :meth:`start_fault` has run)."""

@@ -4,7 +4,9 @@ It subscribes to the plant's :class:`~shared.messages.SceneState` and publishes 
 :class:`~shared.messages.CameraFrame` and one :class:`~shared.messages.TipEstimate`
 per rendered frame, both stamped ``t_capture_s`` = the scene state's sim time.
 
-The pipeline (and with it the EGL context) is created in the rendering thread and
+MuJoCo picks its GL backend when it is first imported, so EGL is chosen by the entry point
+(:func:`handover.cli.main` sets ``MUJOCO_GL=egl`` unless the caller set it, and ``handover up``
+passes it to the services it starts), not here. The pipeline (and with it the EGL context) is created in the rendering thread and
 used only there; Zenoh callbacks only store the newest scene (real time) or queue
 every scene (lockstep), so the plant is never blocked by rendering.
 
@@ -42,7 +44,6 @@ the last good estimate (zeros before the first), as the message contract says.
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import time
@@ -83,11 +84,6 @@ class VisionServiceConfig:
             raise ConfigError(f"start_delay_s must be >= 0, got {self.start_delay_s}")
         if self.fail_after_frames is not None and self.fail_after_frames < 0:
             raise ConfigError(f"fail_after_frames must be >= 0 or None, got {self.fail_after_frames}")
-
-def ensure_egl() -> None:
-    """Select MuJoCo's EGL backend for offscreen rendering unless the caller chose one."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
 
 class _VisionNode:
     def __init__(self, session: zenoh.Session, cfg: VisionServiceConfig) -> None:
@@ -236,7 +232,6 @@ def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | N
 
     The status queryable is declared at once, the liveliness token when the rendering thread is
     ready (module doc): "alive" means producing tip estimates."""
-    ensure_egl()
     stop = stop or threading.Event()
     with zenoh.open(conf) as session:
         node = _VisionNode(session, cfg)
