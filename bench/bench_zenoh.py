@@ -154,18 +154,12 @@ def pong_main(port: int, lowlatency: bool) -> int:
     return 0
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _pingpong_once(duration_s: float, lowlatency: bool) -> dict[str, Any]:
     import zenoh
 
-    port = _free_port()
+    from shared.session import free_port_block
+
+    port = free_port_block(1)  # below the ephemeral range: see free_port_block
     proc = subprocess.Popen([sys.executable, __file__, "--pong-port", str(port)]
                             + (["--pong-lowlatency"] if lowlatency else []), cwd=ROOT)
     try:

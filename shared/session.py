@@ -213,11 +213,31 @@ def config_summary(conf: zenoh.Config) -> dict[str, object]:
     return {name: json.loads(conf.get_json(path)) for name, path in keys.items()}
 
 
+EPHEMERAL_RANGE_FILE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+"""Linux's range of ephemeral (outgoing source) ports."""
+LOWEST_CHOSEN_PORT = 20000
+
+
+def _ephemeral_low(default: int = 32768) -> int:
+    """The lowest ephemeral port of this kernel (``default`` where the file is not there)."""
+    try:
+        return int(EPHEMERAL_RANGE_FILE.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return default
+
+
 def free_port_block(n: int = len(SERVICE_PORT_OFFSET), host: str = "127.0.0.1", attempts: int = 200) -> int:
-    """A base port such that ``base .. base+n-1`` are free on ``host`` now."""
+    """A base port such that ``base .. base+n-1`` are free on ``host`` now, below the kernel's
+    ephemeral range. A listening port inside that range can be taken before its service binds it:
+    a peer that dials ``127.0.0.1:P`` while nothing listens there may get ``P`` itself as its
+    source port (a TCP self-connection), and the service then fails with "Address already in use"
+    (seen in CI: the plant dialled the controller's port first)."""
     rng = random.Random(os.getpid() ^ time.monotonic_ns())
+    high = min(60000, _ephemeral_low())
+    if high - n <= LOWEST_CHOSEN_PORT:
+        raise ConfigError(f"no room for {n} ports between {LOWEST_CHOSEN_PORT} and the ephemeral range at {high}")
     for _ in range(attempts):
-        base = rng.randrange(20000, 60000 - n)
+        base = rng.randrange(LOWEST_CHOSEN_PORT, high - n)
         socks = []
         try:
             for p in range(base, base + n):

@@ -222,3 +222,14 @@ def test_readme_shows_the_wiring_table_of_the_code():
     """The README's wiring table is ``keys.wiring_markdown()`` verbatim (regenerate it when a row changes)."""
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert keys.wiring_markdown().strip() in readme
+
+
+def test_free_port_blocks_lie_below_the_ephemeral_range():
+    """A listening port inside the ephemeral range can be taken by a TCP self-connection of a peer that
+    dials it first (seen in CI): blocks are chosen below the kernel's ephemeral range."""
+    from shared.session import LOWEST_CHOSEN_PORT, _ephemeral_low
+
+    low = _ephemeral_low()
+    for _ in range(50):
+        base = free_port_block(3)
+        assert LOWEST_CHOSEN_PORT <= base and base + 2 < low, (base, low)
