@@ -38,7 +38,7 @@ import zenoh
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise, two_hand_internal_force_N
 from shared import keys
-from shared.messages import ControllerState, ControllerTiming, GroundTruth, PlantStatus
+from shared.messages import ABORTED_PHASE, ControllerState, ControllerTiming, GroundTruth, PlantStatus
 from shared.rt import percentiles
 from shared.rig import DEFAULT_PARAMS, RigParams
 from shared.scenario import Scenario
@@ -114,6 +114,8 @@ class Harness:
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.gt: dict[int, GroundTruth] = {}
         self.max_theta = 0.0
+        self.t_sim_s = 0.0
+        """Sim time of the newest ground truth."""
         self.timing_batches = 0
         self.plant_faults: list[str] = []
         self.controller_faults: list[str] = []
@@ -131,6 +133,7 @@ class Harness:
 
     def _on_gt(self, msg: GroundTruth) -> None:
         k = int(round(msg.t_sim_s / self.period_s))
+        self.t_sim_s = msg.t_sim_s
         with self._lock:
             self.gt[k] = msg
         theta = float(np.abs(msg.theta).max())
@@ -220,7 +223,8 @@ class InternalForceWatch:
 def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event, max_sim_s: float,
              lockstep: bool,
              on_phase: Callable[[ControllerState, float | None], None] | None = None) -> tuple[bool, str]:
-    """Block until done / fallen (tilt or base envelope) / timeout; returns (fallen, reason).
+    """Block until done / fallen (tilt or base envelope) / the controller aborted / timeout; returns
+    (fallen, reason).
 
     ``check`` is called whenever no event came for 0.2 s and raises if the run cannot go on (a
     dead service); ``stop`` set raises KeyboardInterrupt. The wall-clock budget is
@@ -253,6 +257,8 @@ def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event,
                     on_phase(ev, watch.worst_N())
             if ev.fault:
                 harness.controller_faults.append(ev.fault)
+            if ev.phase == ABORTED_PHASE:
+                return False, f"controller aborted the run: {ev.fault}"
             if ev.phase == "done" and done_k is None:
                 done_k = ev.k
             if ev.t_sim_s > max_sim_s:
@@ -310,6 +316,7 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, f
     tip_age = rec["timing_tip_age_ms"][running]
     summary.update({
         **{name: meta["run"][name] for name in ("scenario", "switching", "design", "seed")}, "fallen": fallen, "tip_updates": meta["tip_updates"],
+        "tip_outliers": meta.get("tip_outliers", 0),
         "mode": meta["mode"],
         "controller_ticks": int(rec["timing_tick"].size),
         "deadline_misses": int(meta["overruns"]),

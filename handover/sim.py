@@ -184,6 +184,8 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
             "seed": run_cfg.seed,
             "fallen": fallen,
             "tip_updates": controller.estimator.tip_updates,
+            "tip_outliers": controller.estimator.tip_outliers,
+            "max_innovation_sigmas": round(controller.estimator.max_innovation_sigmas, 2),
             "safe_state_events": guard.safe_state_events,
             "last_fault": guard.last_fault,
         }

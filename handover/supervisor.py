@@ -15,7 +15,9 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import queue
 import subprocess
+import threading
 from pathlib import Path
 from typing import Callable
 
@@ -31,10 +33,11 @@ _ROOT = Path(__file__).resolve().parents[1]
 class ChildProcess:
     """One started command; output to ``log_path``; :meth:`stop` always ends it."""
 
-    def __init__(self, name: str, cmd: list[str], log_path: Path) -> None:
+    def __init__(self, name: str, cmd: list[str], log_path: Path, append: bool = False) -> None:
         self.name = name
+        self.cmd = cmd
         self.log_path = log_path
-        self._log = open(log_path, "wb")
+        self._log = open(log_path, "ab" if append else "wb")
         env = dict(os.environ)
         env.setdefault("MUJOCO_GL", "egl")
         env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
@@ -88,11 +91,44 @@ def _die_with_parent() -> None:
         pass
 
 
+class _Spawner:
+    """A thread that runs the calls given to :meth:`call` (starting children) until :meth:`close`."""
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="spawner", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while (item := self._q.get()) is not None:
+            fn, box, done = item
+            try:
+                box.append(fn())
+            except BaseException as exc:  # handed back to the caller
+                box.append(exc)
+            done.set()
+
+    def call(self, fn: Callable[[], object]):
+        box: list = []
+        done = threading.Event()
+        self._q.put((fn, box, done))
+        done.wait()
+        if isinstance(box[0], BaseException):
+            raise box[0]
+        return box[0]
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._thread.join()
+
+
 class ChildExited(RuntimeError):
     """A child ended before the run did; ``reason`` is the one-line why, the message adds the log's tail."""
 
     def __init__(self, name: str, code: int, reason: str, tail: str) -> None:
-        self.reason = f"{name} exited with code {code}: {reason}"
+        how = f"killed by {signal.Signals(-code).name}" if code < 0 and -code in signal.valid_signals() else \
+            f"exited with code {code}"
+        self.reason = f"{name} {how}: {reason}"
         super().__init__(f"{self.reason}\n{tail}")
 
 
@@ -107,6 +143,8 @@ class Supervisor:
         self.log_dir = Path(log_dir)
         self.stop_order = stop_order
         self.children: dict[str, ChildProcess] = {}
+        self._lock = threading.Lock()  # a restart (another thread) is never seen by check() as an exit
+        self._spawner: _Spawner | None = None
 
     def start(self, name: str, cmd: list[str]) -> ChildProcess:
         """Start ``cmd`` as child ``name``; raises ValueError if that name is already running."""
@@ -116,15 +154,31 @@ class Supervisor:
         self.children[name] = child
         return child
 
+    def restart(self, name: str) -> ChildProcess:
+        """SIGKILL child ``name`` and start its command again (a new run of that process; its log
+        goes on in the same file). Callable from any thread: the new child is started by a thread
+        that lives until :meth:`stop_all`, since Linux sends the death signal when the *thread* that
+        started a child ends (a child started by a short-lived thread got SIGTERM with it)."""
+        if self._spawner is None:
+            self._spawner = _Spawner()
+        with self._lock:
+            old = self.children[name]
+            old.proc.kill()
+            old.stop()
+            child = self._spawner.call(lambda: ChildProcess(name, old.cmd, old.log_path, append=True))
+            self.children[name] = child
+            return child
+
     def check(self, published: Callable[[str], str] | None = None) -> None:
         """Raise :class:`ChildExited` for the first child that has exited: the reason is what
         ``published(name)`` returns (e.g. a fault the child published before it exited), else its
         log's last error line."""
-        for c in self.children.values():
-            if not c.running():
-                reason = (published(c.name) if published else "") or c.last_error() or \
-                    "no error logged (see the log's tail)"
-                raise ChildExited(c.name, c.proc.returncode, reason, c.tail())
+        with self._lock:
+            exited = [c for c in self.children.values() if not c.running()]
+        for c in exited[:1]:
+            reason = (published(c.name) if published else "") or c.last_error() or \
+                "no error logged (see the log's tail)"
+            raise ChildExited(c.name, c.proc.returncode, reason, c.tail())
 
     def stop_all(self) -> None:
         """Stop every child (see the class doc for the order); a non-zero exit code is logged."""
@@ -133,6 +187,9 @@ class Supervisor:
             code = self.children[name].stop()
             if code not in (0, None):
                 log.warning("%s exited with code %s", name, code)
+        if self._spawner is not None:
+            self._spawner.close()
+            self._spawner = None
 
     def __enter__(self) -> Supervisor:
         return self

@@ -61,6 +61,7 @@ import numpy as np
 import zenoh
 
 from handover import cpu
+from handover.faults import Fault, FaultInjector
 from handover.harness import BaseEnvelope, Harness, build_summary, wait_end
 from handover.metrics import THETA_FALLEN_RAD
 from handover.progress import Progress
@@ -98,6 +99,8 @@ class UpConfig:
     """Behind ``handover router``: mutual TLS and the ACL (see the module docstring)."""
     certs_dir: Path | None = None
     """``secure`` only: certificates made by ``handover certs``; None: made in the work dir."""
+    faults: tuple[Fault, ...] = ()
+    """Faults injected at stated sim times (:mod:`handover.faults`); the summary's ``faults`` says what was done."""
 
 
 CLI = [sys.executable, "-m", "handover.cli"]
@@ -179,9 +182,10 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                     progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
                     pids = {name: c.proc.pid for name, c in procs.children.items()} | {"harness": None}
                     cpu_start = cpu.sample(pids)
-                    fallen, reason = wait_end(harness, check, stop, sc.max_duration_s, cfg.run.lockstep,
-                                              lambda st, worst: progress.phase(st.t_sim_s, st.phase, float(st.rho[0]),
-                                                                               worst))
+                    with FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s) as injector:
+                        fallen, reason = wait_end(harness, check, stop, sc.max_duration_s, cfg.run.lockstep,
+                                                  lambda st, worst: progress.phase(st.t_sim_s, st.phase,
+                                                                                   float(st.rho[0]), worst))
                     cpu_end = cpu.sample(pids)
                 except ChildExited as exc:  # the run ends with the why, in the summary and on stderr
                     log.error("%s", exc)
@@ -202,8 +206,9 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                 procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
                 if record_path.exists():
                     summary, arrays = build_summary(record_path, eval_path, harness, fallen)
-                else:
-                    summary, arrays = {"completed": False}, None
+                else:  # no controller record (a killed controller): what the harness saw itself
+                    summary, arrays = {"completed": False, "fallen": fallen or harness.max_theta > THETA_FALLEN_RAD,
+                                       "max_abs_theta_rad": harness.max_theta}, None
                 summary["end"] = reason
                 summary["rejected"] = {n: s.get("rejected_total") for n, s in statuses.items()}
                 summary["plant_watchdog_events"] = statuses.get("plant", {}).get("watchdog_events")
@@ -214,6 +219,9 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                 summary["handover_wall_s"] = round(cpu_end.t_s - cpu_start.t_s, 3) if cpu_start is not None else None
                 if cfg.secure:
                     summary["security"] = summary_security
+                if cfg.faults:
+                    summary["faults"] = injector.done
+                    summary["controller_fault"] = statuses.get("controller", {}).get("last_fault")
                 if cfg.out_dir is not None and arrays is not None:
                     from handover.tools.record import write_run
 
@@ -271,6 +279,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "table's ACL (only a key's publisher may put on it)")
     p.add_argument("--certs", type=Path, default=None, metavar="DIR",
                    help="with --secure: certificates made by 'handover certs DIR' (default: made in the work dir)")
+    p.add_argument("--fault", action="append", default=[], metavar="ACTION:SERVICE@T[+D]",
+                   help="inject a fault at sim time T s: pause:vision@6+0.15 (SIGSTOP for D s), kill:controller@6, "
+                        "restart:plant@6 (repeatable; see handover/faults.py)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -283,7 +294,7 @@ def run(args: argparse.Namespace) -> int:
     if args.certs is not None:
         security.CertPaths(args.certs).check()
     cfg = UpConfig(run=run_config_from_args(args), port_base=args.port_base, rig=args.rig, out_dir=args.out,
-                   secure=args.secure, certs_dir=args.certs)
+                   secure=args.secure, certs_dir=args.certs, faults=tuple(Fault.parse(f) for f in args.fault))
     logging.basicConfig(level=logging.WARNING if args.json else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     with stop_on_signals() as stop:

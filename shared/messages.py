@@ -468,9 +468,15 @@ class ControllerTiming(Message):
                 raise MessageError(f"ControllerTiming.{name}: length {len(getattr(self, name))}, tick has {n}")
 
 
+ABORTED_PHASE = "aborted"
+"""``ControllerState.phase`` once the controller has given the run up for good (a plant restart, an
+unexpected grip change, a state it cannot recover from; the reason in ``fault``): it sends no more
+torques, the plant's watchdog holds, and ``handover up`` ends the run."""
+
+
 @message
 class ControllerState(Message):
-    """Controller telemetry: ``phase``, DBF weights ``rho`` (2,), hand forces ``f_W_hand`` (2, 3) N
+    """Controller telemetry: ``phase`` (the hand-over phase, or :data:`ABORTED_PHASE`), DBF weights ``rho`` (2,), hand forces ``f_W_hand`` (2, 3) N
     (row i: arm i+1, world frame), pendulum angle estimate ``theta_hat`` (2,) rad (about x, y),
     base position estimate ``p_W_base_hat`` (3,) m, ``fault`` ("" when none), tick ``k``."""
 

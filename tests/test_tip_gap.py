@@ -16,8 +16,9 @@ from shared.config import RunConfig
 T_GAP_S = 6.0
 """Start of the gap: both hands hold from 4.10 s, arm 1 lets go at 10.64 s."""
 RIDE_THROUGH_F_MAX_N = 4.0
-RECOVERED_F_MAX_N = 25.0
-"""A resumed run's bound: 17.8 N measured after a 1.0 s gap (resumed at |theta| 0.09 rad)."""
+RECOVERED_F_MAX_N = 4.0
+"""A resumed run's bound, the paper's: 0.99 N measured after a 1.0 s gap with the 50 ms force ramp
+(``ControllerConfig.resume_ramp_s``; 17.8 N without it)."""
 
 
 def _gap_run(gap_s: float, max_duration_s: float) -> tuple[dict, float]:

@@ -89,6 +89,12 @@ class ControllerConfig:
     """Hand-to-base PD of arm 2 while its grasp closes (1/s^2, 1/s), faded out over the settling."""
     closing_kd: float = 20.0
     settle_after_grip_s: float = 0.5
+    resume_ramp_s: float = 0.05
+    """After a safe state, the stabilising force ``u`` is ramped back in over this time (min-jerk, s; 0:
+    a step). Measured in-process (``tests/test_tip_gap.py``, 1.0 s tip gap at 6.0 s): a step gave an
+    internal-force bump of 17.8 N, a 30, 50, 100, 200 ms ramp 0.80 (0.9 s gap), 0.99, 1.15, 1.34 N, the
+    pendulum's tilt peaking at 0.094, 0.104, 0.116, 0.138 rad: the shortest ramp that takes the bump,
+    since a longer one lets the tilt grow."""
     retreat_m: float = 0.15
     retreat_duration_s: float = 1.5
     hold_after_retreat_s: float = 2.0
@@ -296,6 +302,7 @@ class Controller:
         self._R_start = np.zeros((2, 3, 3))
         self.tip_seen = False
         self._resume_tip: tuple[float, np.ndarray] | None = None  # set by resume()
+        self._t_resumed: float | None = None  # time of the resume whose force ramp is running
         self._qd_alpha = float(np.exp(-config.period_s / config.qd_filter_s)) if config.qd_filter_s > 0.0 else 0.0
         self._qd_f = np.zeros((2, 6))
 
@@ -442,7 +449,8 @@ class Controller:
     def resume(self, t_capture_s: float, p_W_tip_xy: np.ndarray) -> None:
         """Leave a safe state: the next :meth:`step` re-initialises the estimator from the encoders
         and this tip estimate (tilt :meth:`tip_theta`, at rest) instead of predicting over the periods
-        it did not compute (a stale estimate a second old let the pendulum fall, issue 10)."""
+        it did not compute (a stale estimate a second old let the pendulum fall, issue 10), and ramps
+        the stabilising force back in over ``resume_ramp_s``."""
         self._resume_tip = (t_capture_s, np.array(p_W_tip_xy, dtype=float))
 
     def grip_fault(self, grip_closed: tuple[bool, bool]) -> str:
@@ -489,6 +497,7 @@ class Controller:
             t_c, p_tip = self._resume_tip
             self._resume_tip = None
             self.estimator.reset(t, self.p_W_base[:2], self.v_W_base[:2], self.tip_theta(p_tip), t_c)
+            self._t_resumed = t
         else:
             self.estimator.step(t, self.p_W_base[:2], self.v_W_base[:2], n)
         if self.estimator.t_tip_capture_s == inp.tip_t_capture_s:
@@ -505,6 +514,12 @@ class Controller:
         self._y[0] = r_rel
         np.add(r_rel, self._two_l * x[1], out=self._y[1])
         u = self._K.step(self._y, n) if self.tip_seen else np.zeros(2)
+        if self._t_resumed is not None:  # ramp the stabilising force back in after a safe state
+            s_r = (t - self._t_resumed) / cfg.resume_ramp_s if cfg.resume_ramp_s > 0.0 else 1.0
+            if s_r >= 1.0:
+                self._t_resumed = None
+            else:
+                u = u * min_jerk(s_r)
         self.estimator.set_input(u)
 
         # (4) eq. 12 for every hand on the base

@@ -51,6 +51,15 @@ class EstimatorConfig:
     """Camera frame period (s): a run setting (``camera_rate_hz`` of :class:`~shared.config.RunConfig`)."""
     theta_std_ticks: int = 400
     """Length of the table of theta's predicted standard deviation without tip updates (1.2 s at 3 ms)."""
+    tip_gate_sigmas: float = 8.0
+    """A tip estimate whose innovation exceeds this many of its predicted standard deviations (on
+    either axis) is an outlier: refused and counted (``tip_outliers``), never applied. Measured
+    (``handover simulate``, both scenarios, the three switchings, the re-design, seeds 0 and 3): after
+    the filter's first tip estimates, the largest innovation was 2.4 standard deviations (p99 1.8);
+    the first ones after a reset reach 6.2-6.6 (the filter starts upright and at rest, not in its
+    steady state), hence :attr:`tip_gate_after`."""
+    tip_gate_after: int = 10
+    """Tip estimates applied after a reset before the gate acts (170 ms at 60 Hz): the filter converges."""
 
 
 def _posterior_gain(P_prior: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -90,9 +99,10 @@ class TipDelayEstimator:
         R1 = np.diag([config.sigma_r_m**2, config.sigma_rdot_mps**2])
         R2 = np.array([[config.sigma_tip_m**2]])
         self.L1, self.L2, P_tip = self._periodic_gains(Qn, R1, R2, max(1, round(config.camera_period_s / T_s)))
-        self.theta_std_rad = self._theta_std_without_tips(P_tip, Qn, R1, config.theta_std_ticks)
+        self.theta_std_rad, self.innovation_std_m = self._std_without_tips(P_tip, Qn, R1, R2, config.theta_std_ticks)
         """Predicted standard deviation of theta (rad) ``j`` ticks after the capture of the newest tip
-        estimate applied, ``theta_std_rad[j]`` for ``j < theta_std_ticks`` (see :meth:`theta_std`)."""
+        estimate applied, ``theta_std_rad[j]`` for ``j < theta_std_ticks`` (see :meth:`theta_std`),
+        and of a tip estimate's innovation (m) captured then, ``innovation_std_m[j]`` (the gate)."""
         n = config.buffer_len
         self._x_post = np.zeros((n, 4, 2))
         self._u = np.zeros((n, 2))
@@ -104,6 +114,10 @@ class TipDelayEstimator:
         self._z1_now = np.zeros((2, 2))
         self.tip_updates = 0
         self.tip_rejected_stale = 0
+        self.tip_outliers = 0
+        self._tips_since_reset = 0
+        self.max_innovation_sigmas = 0.0
+        """The largest innovation of an applied tip estimate, in its predicted standard deviations."""
         self.t_tip_capture_s = -np.inf
         """Capture time (s) of the newest tip estimate applied (-inf: none since the last reset)."""
 
@@ -123,18 +137,20 @@ class TipDelayEstimator:
             P = Ad @ P @ Ad.T + Qn
         return L1, L2, P_tip
 
-    def _theta_std_without_tips(self, P_tip: np.ndarray, Qn, R1, n: int) -> np.ndarray:
-        """``sqrt(P_j[1, 1])`` for ``j = 0 .. n - 1`` ticks after a tip update without further tips:
-        ``P_0 = P_tip``, then per tick the prediction ``Ad P Ad' + Qn`` and the ``z1`` correction
-        with the filter's own (fixed) gain, Joseph form ``(I - L1 H) P (I - L1 H)' + L1 R1 L1'``."""
+    def _std_without_tips(self, P_tip: np.ndarray, Qn, R1, R2, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``sqrt(P_j[1, 1])`` and the tip innovation's ``sqrt(H_tip P_j H_tip' + R2)`` for
+        ``j = 0 .. n - 1`` ticks after a tip update without further tips: ``P_0 = P_tip``, then per
+        tick the prediction ``Ad P Ad' + Qn`` and the ``z1`` correction with the filter's own (fixed)
+        gain, Joseph form ``(I - L1 H) P (I - L1 H)' + L1 R1 L1'``."""
         I_LH = np.eye(4) - self.L1 @ H_Z1
-        std = np.empty(n)
+        std, innov = np.empty(n), np.empty(n)
         P = P_tip
         for j in range(n):
             std[j] = np.sqrt(P[1, 1])
+            innov[j] = np.sqrt((self.H_tip @ P @ self.H_tip.T + R2)[0, 0])
             P = self.Ad @ P @ self.Ad.T + Qn
             P = I_LH @ P @ I_LH.T + self.L1 @ R1 @ self.L1.T
-        return std
+        return std, innov
 
     def theta_std(self, t_s: float) -> float:
         """Predicted standard deviation (rad) of theta at time ``t_s`` (s), from the filter's covariance
@@ -154,6 +170,7 @@ class TipDelayEstimator:
         (its covariance then counts from that capture: :meth:`theta_std`). The buffer is emptied."""
         self._t[:] = -np.inf
         self._k = -1
+        self._tips_since_reset = 0
         self.t_tip_capture_s = t_tip_capture_s
         self.x[:] = 0.0
         self.x[0] = r
@@ -224,7 +241,12 @@ class TipDelayEstimator:
     def tip_update(self, t_capture_s: float, p_tip_xy: np.ndarray) -> bool:
         """Apply a tip estimate captured at ``t_capture_s`` and re-propagate to the present.
 
-        Returns False (and counts it) when the capture time is older than the buffer.
+        Returns False (and counts it) when the capture time is older than the buffer
+        (``tip_rejected_stale``), or when, :attr:`~EstimatorConfig.tip_gate_after` tip estimates after
+        the last reset, its innovation on either axis exceeds ``tip_gate_sigmas`` standard deviations
+        predicted for a capture that long after the newest one applied (``tip_outliers``): a forged or
+        mistracked tip is not applied, and if real ones stop passing, the covariance grows until the
+        guard goes safe (whose resume re-initialises the filter).
         """
         n = self.config.buffer_len
         oldest = self._t[(self._k + 1) % n] if self._k + 1 >= n else self._t[0]
@@ -233,7 +255,16 @@ class TipDelayEstimator:
             return False
         i = int(np.argmin(np.abs(self._t - t_capture_s)))  # slot nearest the capture time
         back = (self._k - i) % n  # ticks from that slot to the present one
-        x = self._x_post[i] + self.L2 @ (p_tip_xy[None, :] - self.H_tip @ self._x_post[i])
+        innovation = p_tip_xy[None, :] - self.H_tip @ self._x_post[i]
+        if self._tips_since_reset >= self.config.tip_gate_after:
+            j = (t_capture_s - self.t_tip_capture_s) / self.T_s
+            std = self.innovation_std_m[min(max(0, round(j)), len(self.innovation_std_m) - 1)]
+            sigmas = float(np.abs(innovation).max()) / std
+            if not sigmas <= self.config.tip_gate_sigmas:
+                self.tip_outliers += 1
+                return False
+            self.max_innovation_sigmas = max(self.max_innovation_sigmas, sigmas)
+        x = self._x_post[i] + self.L2 @ innovation
         self._x_post[i] = x
         for _ in range(back):
             u = self._u[i]
@@ -245,6 +276,7 @@ class TipDelayEstimator:
         self.x = x
         self.t_tip_capture_s = max(self.t_tip_capture_s, t_capture_s)
         self.tip_updates += 1
+        self._tips_since_reset += 1
         return True
 
     @property

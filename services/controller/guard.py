@@ -136,12 +136,20 @@ class InputGuard:
         self.safe_state_events = 0
         self.grip_fault = ""
         """The first unexpected grip change given to :meth:`check` (kept for good)."""
+        self.restart_fault = ""
+        """The plant restart given to :meth:`check` (kept for good)."""
         self._decision = _FINE
 
     @classmethod
     def from_run(cls, run: RunConfig) -> InputGuard:
         """The guard with the run's age limits."""
         return cls(run.joint_stale_s, run.tip_stale_s)
+
+    @property
+    def for_good(self) -> str:
+        """The fault that ends the run ("" while the safe state may still be left): a plant restart, an
+        unexpected grip change or a failed recovery. The service then aborts (phase ``aborted``)."""
+        return self.restart_fault or self.grip_fault or self.recover_fault
 
     @property
     def recovering(self) -> bool:
@@ -182,6 +190,8 @@ class InputGuard:
         """
         if grip_fault and not self.grip_fault:
             self.grip_fault = grip_fault
+        if restarted and not self.restart_fault:
+            self.restart_fault = restarted
         fault = self._fault_of(joint_age_s, tip_age_s, plant_running, restarted, theta_std_rad)
         if self.fault and not fault:  # fresh inputs in the safe state: recover, or not at all
             fault = self._recover(tip_theta_rad)

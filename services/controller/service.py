@@ -91,11 +91,13 @@ from services.controller.controller import DONE, ControllerInputs, ControllerOut
 from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
 from services.controller.record import TickRecord
 from services.controller.release import PeriodRelease
+from services.controller.tips import TipGate
 from services.controller.setup import build_controller, controller_config
 from shared import keys, rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import (
+    ABORTED_PHASE,
     ControllerState,
     ControllerTiming,
     GripCommand,
@@ -155,7 +157,8 @@ class _ControllerNode:
         self.release = None if lock else PeriodRelease(self.release_q)
         release = self.release
         self.js_inbox = Inbox(JointState, self.rejects, self.js_q if lock else None, on_message=release)
-        self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None)
+        self.tip_gate = TipGate(cfg.run.tip_stale_s)
+        self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None, check=self._check_tip)
         self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in keys.ARMS]
         self.plant_inbox = Inbox(PlantStatus, self.rejects)
         self.ports = ports = Ports(session, "controller", cfg.rig)
@@ -277,7 +280,8 @@ class _ControllerNode:
         return self.request_id
 
     def publish_state(self, k: int, t_s: float, out) -> None:
-        msg = ControllerState(seq=self.seq["state"], t_sim_s=t_s, k=k, phase=out.phase, rho=out.rho,
+        phase = ABORTED_PHASE if self.guard.for_good else out.phase
+        msg = ControllerState(seq=self.seq["state"], t_sim_s=t_s, k=k, phase=phase, rho=out.rho,
                               f_W_hand=out.f_W_hand, theta_hat=out.theta_hat, p_W_base_hat=out.p_W_base_hat,
                               fault=self.guard.fault)
         self.pub_state.put(msg.encode())
@@ -296,12 +300,18 @@ class _ControllerNode:
             self.publish_state(k, t_s, out)
         self.publish_timing(t_s)
 
+    def _check_tip(self, msg: TipEstimate) -> None:
+        """The tip inbox's check (a Zenoh thread): :class:`TipGate` against the newest period's time."""
+        js = self.js_inbox.latest()[0]
+        self.tip_gate.check(msg, time.monotonic_ns(), js.t_sim_s if js is not None else float("inf"))
+
     def write_record(self) -> None:
         if self.cfg.record_path is None or self.record_written:
             return
         c = self.controller
         meta = {
             "phase_times": c.phase_times, "tip_updates": c.estimator.tip_updates, "fault": self.guard.fault,
+            "tip_outliers": c.estimator.tip_outliers, **self.tip_gate.counts(),
             "last_fault": self.guard.last_fault, "safe_state_events": self.guard.safe_state_events,
             "mode": "lockstep" if self.cfg.run.lockstep else "realtime", "ticks": self.ticks,
             "overruns": self.overruns,
@@ -336,6 +346,9 @@ class _ControllerNode:
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             "tip_updates": c.estimator.tip_updates if c is not None else 0,
+            "tip_outliers": c.estimator.tip_outliers if c is not None else 0,
+            "tip_rejected_stale": c.estimator.tip_rejected_stale if c is not None else 0,
+            **self.tip_gate.counts(),
             "overruns": self.overruns,
             "skipped_periods": self.skipped,
             "plant_epoch": self.release.epoch if self.release is not None else None,
@@ -543,6 +556,9 @@ class _RealtimeLoop:
             log.error("safe state: %s; torques no longer published (the plant's watchdog holds)", decision.fault)
         else:  # changed, e.g. stale while the plant restarted
             log.error("safe state: %s", decision.fault)
+        if node.guard.for_good:
+            node.phase = ABORTED_PHASE
+            log.error("run aborted: %s", node.guard.for_good)
         if out is not None:
             node.publish_state(node.k, self.t_s, out)
 

@@ -1,0 +1,130 @@
+"""Faults injected into a running rig at a stated sim time: ``handover up --fault SPEC``.
+
+A hardware-in-the-loop rig is where people find out what a stalled camera or a crashed
+controller does before the hardware meets it, so the faults of issue 10 can be asked for on the
+command line and each run reports what was done when. A spec is ``ACTION:SERVICE@T[+D]``:
+
+* ``pause:vision@6+0.15``: SIGSTOP the service at sim time 6 s, SIGCONT it 0.15 s (wall) later
+  (a stalled process: its sockets stay open, nothing is sent or read);
+* ``kill:controller@6``: SIGKILL (a crash; ``handover up`` then ends the run with the exit);
+* ``restart:plant@6``: SIGKILL and start the same command again (a new epoch of that service).
+
+Sim time is the newest ground truth's (the plant's clock of the physics), so a fault lands in the
+same phase of the hand-over however fast the host is. :class:`FaultInjector` runs the schedule
+on a thread of its own and, on leaving, resumes anything it paused (a stopped child could not
+obey the SIGTERM that stops it).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from shared import keys
+from shared.errors import ConfigError
+
+log = logging.getLogger("handover.faults")
+
+ACTIONS = ("pause", "kill", "restart")
+POLL_S = 0.002
+"""How often the injector looks at the sim time (the plant's physics step is 1 ms)."""
+
+_SPEC = re.compile(r"^(?P<action>[a-z]+):(?P<service>[a-z]+)@(?P<at>[0-9.]+)(?:\+(?P<for>[0-9.]+))?$")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault: ``action`` on ``service`` at sim time ``at_s``; ``for_s`` the pause's length (s)."""
+
+    action: str
+    service: str
+    at_s: float
+    for_s: float = 0.0
+
+    @property
+    def spec(self) -> str:
+        return f"{self.action}:{self.service}@{self.at_s:g}" + (f"+{self.for_s:g}" if self.action == "pause" else "")
+
+    @classmethod
+    def parse(cls, spec: str) -> Fault:
+        """``ACTION:SERVICE@T[+D]`` (see the module doc); ConfigError saying what to fix otherwise."""
+        m = _SPEC.match(spec.strip())
+        if m is None:
+            raise ConfigError(f"--fault {spec!r}: expected ACTION:SERVICE@T[+D], e.g. pause:vision@6+0.15")
+        action, service = m["action"], m["service"]
+        if action not in ACTIONS:
+            raise ConfigError(f"--fault {spec!r}: unknown action {action!r}; known: {', '.join(ACTIONS)}")
+        if service not in keys.SERVICES:
+            raise ConfigError(f"--fault {spec!r}: unknown service {service!r}; known: {', '.join(keys.SERVICES)}")
+        try:
+            at_s, for_s = float(m["at"]), float(m["for"] or 0.0)
+        except ValueError:
+            raise ConfigError(f"--fault {spec!r}: T and D must be numbers of seconds") from None
+        if action == "pause" and not for_s > 0.0:
+            raise ConfigError(f"--fault {spec!r}: a pause needs its length, e.g. pause:{service}@{at_s:g}+0.15")
+        if action != "pause" and m["for"] is not None:
+            raise ConfigError(f"--fault {spec!r}: only a pause has a length (+D)")
+        return cls(action, service, at_s, for_s)
+
+
+class FaultInjector:
+    """Runs ``faults`` against the children of ``procs`` (a :class:`~handover.supervisor.Supervisor`)
+    when ``sim_time()`` reaches each one's time; ``done`` lists what was done, for the summary."""
+
+    def __init__(self, faults: tuple[Fault, ...], procs, sim_time: Callable[[], float]) -> None:
+        self.pending = sorted(faults, key=lambda f: f.at_s)
+        self.procs = procs
+        self.sim_time = sim_time
+        self.done: list[dict] = []
+        self._paused: dict[str, threading.Timer] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="faults", daemon=True)
+
+    def __enter__(self) -> FaultInjector:
+        if self.pending:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        for name, timer in list(self._paused.items()):
+            timer.cancel()
+            self._resume(name)
+
+    def _run(self) -> None:
+        while self.pending and not self._stop.wait(POLL_S):
+            t = self.sim_time()
+            while self.pending and t >= self.pending[0].at_s:
+                self._inject(self.pending.pop(0), t)
+
+    def _inject(self, f: Fault, t_sim_s: float) -> None:
+        child = self.procs.children.get(f.service)
+        if child is None or not child.running():
+            log.warning("fault %s: %s is not running; skipped", f.spec, f.service)
+            self.done.append({"fault": f.spec, "t_sim_s": round(t_sim_s, 4), "done": False})
+            return
+        log.warning("fault %s at t=%.3f s", f.spec, t_sim_s)
+        if f.action == "pause":
+            child.proc.send_signal(signal.SIGSTOP)
+            timer = threading.Timer(f.for_s, self._resume, (f.service,))
+            self._paused[f.service] = timer
+            timer.start()
+        elif f.action == "kill":
+            child.proc.kill()
+        else:
+            self.procs.restart(f.service)
+        self.done.append({"fault": f.spec, "t_sim_s": round(t_sim_s, 4), "done": True,
+                          "t_wall": round(time.time(), 3)})
+
+    def _resume(self, name: str) -> None:
+        self._paused.pop(name, None)
+        child = self.procs.children.get(name)
+        if child is not None and child.running():
+            child.proc.send_signal(signal.SIGCONT)
