@@ -10,6 +10,7 @@ messages (bounded by generous deadlines that only fire on failure), every proces
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import queue
@@ -32,7 +33,10 @@ sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
 from shared import keys  # noqa: E402
 from shared.config import DEFAULTS, PHYSICS_STEP_S  # noqa: E402
-from shared.messages import ControllerState, GripCommand, JointState, PlantStatus, TorqueCommand  # noqa: E402
+from shared.messages import (PROCESS_EPOCH, ControllerState, GripCommand, JointState, PlantStatus,  # noqa: E402
+                             SceneState, TipEstimate, TorqueCommand)
+from shared.rig import DEFAULT_PARAMS  # noqa: E402
+from services.vision.scene import SceneCheck  # noqa: E402
 from shared.errors import MessageError  # noqa: E402
 from shared.service import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
 from services.controller.service import EXIT_START_FAULT  # noqa: E402
@@ -97,6 +101,9 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
     states: queue.SimpleQueue = queue.SimpleQueue()
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
         state_sub = Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig))
+        sniffed = _Sniffed(rejects)
+        sniffers = [sniffed.tip.subscribe(session, keys.key("tip_estimate", rig)),
+                    session.declare_subscriber(keys.key("period_state", rig), sniffed.on_period)]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
         assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
@@ -143,12 +150,70 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
                                "the plant to refuse the forged release")
         assert refused["rejected_grip_epoch"] == 1 and refused["grip_closed"][0] is True
         assert query_status(session, "controller", rig)["fault"] == ""
+        _forge_tips_replay_a_period_and_send_a_short_scene(session, rig, sniffed)
         for name in keys.SERVICES:
             assert procs.procs[name].running(), name
         state_sub.undeclare()
         watcher.undeclare()
+        for sub in sniffers:
+            sub.undeclare()
         for name in ("controller", "vision", "plant"):
             assert procs.stop(name) == 0, f"{name} did not exit cleanly on SIGTERM"
+
+
+class _Sniffed:
+    """What a hostile tester on the open rig overhears: the newest tip estimate (vision's run and
+    sequence) and the raw period messages of the last second, by arrival time."""
+
+    def __init__(self, rejects: RejectCounter) -> None:
+        self.tip = Inbox(TipEstimate, rejects, check=self._not_ours)
+        self.periods: collections.deque = collections.deque(maxlen=400)
+
+    @staticmethod
+    def _not_ours(msg: TipEstimate) -> None:
+        """A session hears its own puts: the forger's are not vision's."""
+        if msg.epoch == PROCESS_EPOCH:
+            raise MessageError("the test's own forged tip estimate")
+
+    def on_period(self, sample: zenoh.Sample) -> None:
+        self.periods.append((time.monotonic(), sample.payload.to_bytes()))
+
+    def period_sent_before(self, age_s: float) -> bytes:
+        t_now = time.monotonic()
+        return next(b for t, b in reversed(self.periods) if t_now - t >= age_s)
+
+
+def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffed: _Sniffed) -> None:
+    """Issue 10's remaining hostile inputs on the live rig, each refused and counted, no fault:
+    20 well-formed, plausible tip estimates of a run that is not vision's (the test's own epoch);
+    one with vision's sniffed epoch and a next sequence number, 5 cm off (the estimator's innovation
+    gate, or, had the real one of that number come first, the order rule); a genuine period message
+    re-sent 0.4 s late (dropped as stale, not a plant restart); a SceneState one qpos value short."""
+    ctl0 = query_status(session, "controller", rig)
+    real, _ = sniffed.tip.latest()
+    assert real is not None and real.found
+    for i in range(20):
+        session.put(keys.key("tip_estimate", rig),
+                    TipEstimate(seq=real.seq + i, t_sim_s=real.t_sim_s, p_W_tip_xy=real.p_W_tip_xy,
+                                t_capture_s=real.t_capture_s, pixel=real.pixel, found=True, quality=1.0).encode())
+    real, _ = sniffed.tip.latest()
+    session.put(keys.key("tip_estimate", rig),
+                TipEstimate(seq=real.seq + 2, t_sim_s=real.t_sim_s, epoch=real.epoch,
+                            p_W_tip_xy=real.p_W_tip_xy + np.array([0.05, 0.0]), t_capture_s=real.t_capture_s + 0.02,
+                            pixel=real.pixel, found=True, quality=1.0).encode())
+    session.put(keys.key("period_state", rig), sniffed.period_sent_before(0.4))
+    st = _wait_status(session, "controller", rig,
+                      lambda s: s["rejected_tip_epoch"] >= 20 and s["stale_period_messages"] > ctl0["stale_period_messages"]
+                      and s["tip_outliers"] + s["rejected_tip_order"] > 0, EVENT_TIMEOUT_S,
+                      "the controller to refuse the forged tips and the replayed period")
+    assert st["rejected_tip_epoch"] == 20 and st["vision_restarts"] == 0, st
+    assert st["fault"] == "" and st["safe_state_events"] == 0 and st["plant_epoch"] == ctl0["plant_epoch"], st
+    vis0 = query_status(session, "vision", rig)
+    nq = SceneCheck.of_rig(DEFAULT_PARAMS).nq
+    session.put(keys.key("scene_state", rig), SceneState(seq=0, t_sim_s=0.0, qpos=np.zeros(nq - 1)).encode())
+    vis = _wait_status(session, "vision", rig, lambda s: s["rejected_total"] > vis0["rejected_total"]
+                       and s["frames"] > vis0["frames"] + 30, EVENT_TIMEOUT_S, "vision to refuse the short scene")
+    assert vis["rejected_total"] == vis0["rejected_total"] + 1 and vis["phase"] == "running", vis
 
 
 def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):

@@ -57,7 +57,7 @@ from shared import keys, rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import CameraFrame, SceneState, TipEstimate
-from shared.rt import DeadlineClock
+from shared.rt import DeadlineClock, enter_realtime
 from shared.service import Inbox, Ports, Presence, RejectCounter
 
 log = logging.getLogger("handover.vision")
@@ -72,6 +72,10 @@ class VisionServiceConfig:
     rig: str = keys.DEFAULT_RIG_NAME
     publish_frames: bool = True
     """Publish the raw camera frames (230 kB each at 320x240) besides the tip estimates."""
+    rt_priority: int = 60
+    """SCHED_FIFO priority of the rendering thread and the Zenoh threads in real time, below the
+    plant's (70) and the controller's (80): at normal priority, a busy host starved the camera (tip
+    estimates 100-230 ms apart under a load average of 3-6) until the controller went safe."""
     start_delay_s: float = 0.0
     """Fault injection (tests only): sleep this long before building the pipeline, as a camera
     that is slow to come up would; 0 in every real run."""
@@ -90,6 +94,7 @@ class _VisionNode:
         self.cfg = cfg
         self.rejects = RejectCounter(log)
         self.scenes: queue.SimpleQueue = queue.SimpleQueue()
+        self.rt_report = None
         self.scene_check = SceneCheck.of_rig(rig.DEFAULT_PARAMS)
         """The rig's sizes every scene must match (the model the pipeline renders is built from the same params)."""
         self.scene_inbox = Inbox(SceneState, self.rejects, self.scenes if cfg.run.lockstep else None,
@@ -120,6 +125,7 @@ class _VisionNode:
                          "tip_estimate": keys.row("tip_estimate").rate_hz(self.cfg.run)},
             "frames": self.frames,
             "tips_found": self.found,
+            "realtime": self.rt_report.summary() if self.rt_report else "not requested",
             "received": {"scene_state": self.scene_inbox.received},
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
@@ -206,6 +212,8 @@ class _VisionNode:
 
     def _run_realtime(self, pipeline, stop: threading.Event) -> None:
         self.phase = "waiting"  # for a first scene: the plant re-publishes that of t_0 while it waits
+        if self.cfg.run.realtime:
+            self.rt_report = enter_realtime(self.cfg.rt_priority, log)
         clock = DeadlineClock(self.cfg.run.camera_period_s)
         clock.start()
         last_seq = -1
