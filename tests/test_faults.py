@@ -177,9 +177,14 @@ def test_vision_paused_150_ms_is_ridden_through(tmp_path):
 
 
 def test_vision_paused_1500_ms_goes_safe_and_aborts_without_a_push(tmp_path):
+    """Blind for 1.5 s, the held pendulum falls: either before vision is back (the run ends fallen
+    under the watchdog's hold) or, when vision's first estimates show the tilt, the controller
+    aborts. Which comes first is a race of ~0.1 s; in neither does the controller push."""
     got = _run(tmp_path, f"pause:vision@{T_FAULT_S:g}+1.5", 9.0)
-    assert got["end"].startswith("controller aborted the run: cannot recover: theta"), got["end"]
-    assert "tip estimate stale: predicted theta std" in got["end"]  # the ride-through ended on the covariance
+    aborted = got["end"].startswith("controller aborted the run: cannot recover: theta")
+    assert aborted or (got["fallen"] and got["end"].startswith("pendulum fell")), got["end"]
+    # the ride-through ended on the covariance bound, and the safe state was never left
+    assert "tip estimate stale: predicted theta std" in got["last_fault"], got["last_fault"]
     assert got["safe_state_events"] == 1 and got["plant_watchdog_events"] >= 1
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
 

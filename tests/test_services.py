@@ -210,7 +210,7 @@ def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffe
     assert st["fault"] == "" and st["safe_state_events"] == 0 and st["plant_epoch"] == ctl0["plant_epoch"], st
     vis0 = query_status(session, "vision", rig)
     nq = SceneCheck.of_rig(DEFAULT_PARAMS).nq
-    session.put(keys.key("scene_state", rig), SceneState(seq=0, t_sim_s=0.0, qpos=np.zeros(nq - 1)).encode())
+    session.put(keys.key("scene_state", rig), SceneState(seq=0, t_sim_s=0.0, qpos=np.zeros(nq - 1), qvel=None).encode())
     vis = _wait_status(session, "vision", rig, lambda s: s["rejected_total"] > vis0["rejected_total"]
                        and s["frames"] > vis0["frames"] + 30, EVENT_TIMEOUT_S, "vision to refuse the short scene")
     assert vis["rejected_total"] == vis0["rejected_total"] + 1 and vis["phase"] == "running", vis
