@@ -24,7 +24,9 @@ it computes nothing (the last torques stay applied, zero-order hold) and the pla
 the arms once they are older than ``watchdog_s``; on leaving it the controller re-initialises its
 estimator from the newest tip estimate (:meth:`~services.controller.controller.Controller.resume`).
 The run does not stop on a fault; the summary reports the episodes (``safe_state_events``,
-``last_fault``). ``SimConfig.tip_gap_s`` drops the tip estimates of a window (a paused vision service).
+``last_fault``). ``SimConfig.tip_gap_s`` drops the tip estimates of a window (a paused vision service);
+``SimConfig.torque_delay_periods`` delays the torque path by whole periods (fault injection for the
+latency margin, :mod:`handover.commands.margin`).
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
 from shared import rig
 from shared.config import DEFAULTS, RunConfig
+from shared.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +68,14 @@ class SimConfig:
     tip_gap_s: tuple[float, float] | None = None
     """Sim-time window ``[t_start, t_end)`` (s) whose camera frames yield no tip estimate at all (a
     paused or dead vision service: nothing is delivered, not even "not found"); None: no gap."""
+    torque_delay_periods: int = 0
+    """Whole control periods between a torque command's computation and the plant applying it (a
+    slow torque path; grip requests are not delayed). Until the first command is that old the plant
+    holds the first one; the watchdog sees the applied command's age. 0: the rig's loop."""
+
+    def __post_init__(self) -> None:
+        if self.torque_delay_periods < 0:
+            raise ConfigError(f"torque_delay_periods must be >= 0, got {self.torque_delay_periods}")
 
 
 @dataclass(frozen=True)
@@ -107,6 +118,8 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
     guard = InputGuard.from_run(run_cfg)
     gap = config.tip_gap_s
     t_cmd = 0.0  # sim time of the newest torques computed (the service's newest TorqueCommand)
+    delay = config.torque_delay_periods
+    torque_line: deque = deque(maxlen=delay + 1)  # (t computed, tau): line[0] is the one applied
     t_tip_delivered = None  # capture time of the newest estimate delivered
     n_max = int(sc.max_duration_s / T) + 1
     record = RunRecord(n_max)
@@ -166,8 +179,12 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                 break
             # the service's watchdog path: the newest torques are of this period (age 0) unless the
             # controller is in its safe state, when they age until the watchdog holds
-            watchdog.update(t - t_cmd, t - t_cmd, k)
-            tau = watchdog.torques() if watchdog.engaged else out.tau
+            tau_applied, t_applied = out.tau, t_cmd
+            if delay:
+                torque_line.append((t_cmd, out.tau.copy()))
+                t_applied, tau_applied = torque_line[0]
+            watchdog.update(t - t_applied, t - t_applied, k)
+            tau = watchdog.torques() if watchdog.engaged else tau_applied
             states = plant.step(tau[0], tau[1], T)
     finally:
         vision.close()
@@ -184,6 +201,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
             "seed": run_cfg.seed,
             "fallen": fallen,
             "tip_updates": controller.estimator.tip_updates,
+            "tip_rejected_stale": controller.estimator.tip_rejected_stale,
             "safe_state_events": guard.safe_state_events,
             "last_fault": guard.last_fault,
         }

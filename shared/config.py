@@ -120,6 +120,11 @@ class RunConfig:
             raise ConfigError(f"watchdog_s must be in (0, 10) s, got {self.watchdog_s}")
         if not (self.joint_stale_s > 0.0 and self.tip_stale_s > 0.0):
             raise ConfigError("joint_stale_s and tip_stale_s must be > 0")
+        if not self.tip_latency_s < self.tip_stale_s:
+            # every tip estimate would arrive stale: the guard would go safe at the first one
+            raise ConfigError(f"tip_latency_s ({self.tip_latency_s:g} s) must be below tip_stale_s "
+                              f"({self.tip_stale_s:g} s): every tip estimate would arrive stale; lower "
+                              f"tip_latency_s or raise tip_stale_s")
         if not self.max_duration_s >= 0.0:
             raise ConfigError(f"max_duration_s must be >= 0 (0: the scenario's budget), got {self.max_duration_s}")
         if len(self.initial_theta_rad) != 2:

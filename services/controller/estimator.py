@@ -22,6 +22,7 @@ of a (4, 2) state.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,18 @@ from shared.config import DEFAULTS
 H_Z1 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 _Z1_ROWS = slice(0, 4, 2)
 """The rows of the state that ``H_Z1`` picks (r, r_dot)."""
+
+
+def buffer_len_covering(max_age_s: float, T_s: float) -> int:
+    """Buffer slots that keep every tip estimate up to ``max_age_s`` (s) old at period ``T_s`` (s).
+
+    The oldest of ``n`` slots is ``(n - 1) T_s`` back and a capture is matched to the nearest slot
+    (half a period either way), so ``ceil(max_age_s / T_s) + 1`` slots cover the age; one more is the
+    margin for a capture time a rounding error beyond it.
+    """
+    if not (max_age_s >= 0.0 and T_s > 0.0):
+        raise ValueError(f"need max_age_s >= 0 and T_s > 0, got {max_age_s}, {T_s}")
+    return math.ceil(max_age_s / T_s - 1e-9) + 2
 
 
 @dataclass(frozen=True)
@@ -45,8 +58,11 @@ class EstimatorConfig:
     """Unmodelled force on the base (process noise entering through B)."""
     sigma_theta_ddot_radps2: float = 0.5
     """Unmodelled pendulum acceleration (process noise on theta_dot)."""
-    buffer_len: int = 64
-    """Ticks kept for re-filtering: 64 x 3 ms = 192 ms of camera latency at most."""
+    buffer_len: int = buffer_len_covering(DEFAULTS.tip_stale_s, DEFAULTS.period_s)
+    """Ticks kept for re-filtering (269 at the defaults: 0.8 s at 3 ms). The controller sizes it from the
+    run (:func:`services.controller.setup.controller_config`) to cover ``tip_stale_s``, the oldest tip
+    estimate its guard accepts, so an estimate is dropped here only when the guard would call it stale
+    anyway; the drops are counted (:attr:`TipDelayEstimator.tip_rejected_stale`) and reported."""
     camera_period_s: float = DEFAULTS.camera_period_s
     """Camera frame period (s): a run setting (``camera_rate_hz`` of :class:`~shared.config.RunConfig`)."""
     theta_std_ticks: int = 400
@@ -104,6 +120,7 @@ class TipDelayEstimator:
         self._z1_now = np.zeros((2, 2))
         self.tip_updates = 0
         self.tip_rejected_stale = 0
+        """Tip estimates dropped because they were captured before the oldest buffered tick."""
         self.t_tip_capture_s = -np.inf
         """Capture time (s) of the newest tip estimate applied (-inf: none since the last reset)."""
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from services.controller.arm_model import ArmModel
 from services.controller.controller import Controller, ControllerConfig, RigGeometry
+from services.controller.estimator import buffer_len_covering
 from shared import rig
 from shared.config import RunConfig
 from shared.scenario import Scenario
@@ -15,10 +16,13 @@ from shared.scenario import Scenario
 
 def controller_config(run: RunConfig, base: ControllerConfig | None = None) -> ControllerConfig:
     """The controller of run ``run``: ``base`` (default: the ControllerConfig defaults) with the run's
-    period, switching, design and camera period."""
+    period, switching, design and camera period, and an estimator buffer that keeps every tip estimate
+    the guard accepts (``tip_stale_s`` old at most; :class:`~shared.config.RunConfig` refuses a
+    ``tip_latency_s`` beyond it), or ``base``'s if that is longer."""
     base = base or ControllerConfig()
+    buffer_len = max(base.estimator.buffer_len, buffer_len_covering(run.tip_stale_s, run.period_s))
     return replace(base, period_s=run.period_s, switching=run.switching, design=run.design,
-                   estimator=replace(base.estimator, camera_period_s=run.camera_period_s))
+                   estimator=replace(base.estimator, camera_period_s=run.camera_period_s, buffer_len=buffer_len))
 
 
 def rig_geometry(params: rig.RigParams) -> RigGeometry:
