@@ -310,6 +310,7 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, f
     tip_age = rec["timing_tip_age_ms"][running]
     summary.update({
         **{name: meta["run"][name] for name in ("scenario", "switching", "design", "seed")}, "fallen": fallen, "tip_updates": meta["tip_updates"],
+        "tip_rejected_stale": meta["tip_rejected_stale"],
         "mode": meta["mode"],
         "controller_ticks": int(rec["timing_tick"].size),
         "deadline_misses": int(meta["overruns"]),

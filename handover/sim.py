@@ -78,6 +78,19 @@ class SimConfig:
             raise ConfigError(f"torque_delay_periods must be >= 0, got {self.torque_delay_periods}")
 
 
+class TorqueDelayLine:
+    """The torque path ``delay`` whole periods long: :meth:`push` the newest command ``(t_s, tau)`` each
+    period and get the one the plant applies, ``delay`` periods older; until the first command is that
+    old, the first one (the plant holds the first command it got)."""
+
+    def __init__(self, delay: int) -> None:
+        self._line: deque = deque(maxlen=delay + 1)
+
+    def push(self, t_s: float, tau: np.ndarray) -> tuple[float, np.ndarray]:
+        self._line.append((t_s, tau.copy()))  # a copy: the controller fills its torques in place
+        return self._line[0]
+
+
 @dataclass(frozen=True)
 class SimResult:
     """What a run computed: the JSON summary, the per-tick arrays (:meth:`RunRecord.arrays`) and the
@@ -118,8 +131,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
     guard = InputGuard.from_run(run_cfg)
     gap = config.tip_gap_s
     t_cmd = 0.0  # sim time of the newest torques computed (the service's newest TorqueCommand)
-    delay = config.torque_delay_periods
-    torque_line: deque = deque(maxlen=delay + 1)  # (t computed, tau): line[0] is the one applied
+    torque_line = TorqueDelayLine(config.torque_delay_periods) if config.torque_delay_periods else None
     t_tip_delivered = None  # capture time of the newest estimate delivered
     n_max = int(sc.max_duration_s / T) + 1
     record = RunRecord(n_max)
@@ -180,9 +192,8 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
             # the service's watchdog path: the newest torques are of this period (age 0) unless the
             # controller is in its safe state, when they age until the watchdog holds
             tau_applied, t_applied = out.tau, t_cmd
-            if delay:
-                torque_line.append((t_cmd, out.tau.copy()))
-                t_applied, tau_applied = torque_line[0]
+            if torque_line is not None:
+                t_applied, tau_applied = torque_line.push(t_cmd, out.tau)
             watchdog.update(t - t_applied, t - t_applied, k)
             tau = watchdog.torques() if watchdog.engaged else tau_applied
             states = plant.step(tau[0], tau[1], T)

@@ -26,6 +26,11 @@ estimates still in flight: ``x_hat = x_ot + sum_pending w_c``, each ``w_c = -Phi
 on-time correction of capture ``c`` not yet applied, ``Phi = (I - L1 H1) Ad`` per tick since). That
 is the state used here; :func:`rig_tick` is tested against the estimator's own code to 1e-9.
 
+The torque path carries the arms' own loops too: eq. 12 also executes the free arm's task-space PD
+(approach, tracking before the grasp) and the base's height and attitude PD, each a double
+integrator under a PD gain once eq. 12 cancels the arm (:func:`pd_loop_radius`). A delay that
+leaves the pendulum's loop stable can leave one of these too lightly damped to settle.
+
 Consequence for the tip age, stated honestly: with no torque delay, the estimation error evolves on
 its own (the input is known, the model is the plant), so the rig loop's eigenvalues do not depend on
 the tip age at all while the buffer covers it (the separation principle, re-filtering being exact in
@@ -93,6 +98,22 @@ def paper_loop_radius(plant: LinearPlant, controller: LinearController, d: int) 
     G = discretise(plant, controller.T_s)
     delayed = ct.series(_delay_line(d, controller.T_s), G)
     loop = ct.feedback(ct.ss(delayed), controller.as_statespace(), sign=1)
+    return float(np.max(np.abs(loop.poles())))
+
+
+def pd_loop_radius(kp: float, kd: float, T_s: float, d: int) -> float:
+    """Spectral radius of a task-space PD loop through eq. 12 with ``d`` periods of torque delay.
+
+    Eq. 12 as the identity makes each Cartesian axis of a free hand a double integrator of the
+    commanded acceleration ``a = kp (p_ref - p) + kd (v_ref - v)`` (1/s^2, 1/s), sampled at ``T_s``
+    (ZOH, ``control.c2d``) with position and velocity measured: the loop of the free arm's approach and
+    tracking (``ControllerConfig.free_kp_lin``) and of the base's height and attitude PD.
+    """
+    import control as ct
+
+    G = ct.c2d(ct.ss([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]], np.eye(2), np.zeros((2, 1))), T_s, method="zoh")
+    gain = ct.ss(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), [[-kp, -kd]], T_s)
+    loop = ct.feedback(ct.ss(ct.series(_delay_line(d, T_s), G)), gain, sign=1)
     return float(np.max(np.abs(loop.poles())))
 
 

@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from handover import sim
 from services.controller.controller import ControllerConfig, _LinearK
 from services.controller.estimator import H_Z1, EstimatorConfig, TipDelayEstimator, buffer_len_covering
 from services.controller.guard import THETA_STD_MAX_RAD
@@ -200,3 +201,68 @@ def test_a_tip_latency_beyond_the_guards_age_limit_is_refused():
     with pytest.raises(ConfigError, match="tip_latency_s .* must be below tip_stale_s .*raise tip_stale_s"):
         RunConfig(tip_latency_s=0.8)
     assert RunConfig(tip_latency_s=0.79).tip_latency_s == 0.79
+
+
+def test_the_torque_delay_line_applies_the_command_of_d_periods_ago():
+    line = sim.TorqueDelayLine(2)
+    applied = [line.push(0.003 * k, np.full((2, 6), float(k))) for k in range(6)]
+    assert [t for t, _ in applied] == pytest.approx([0.0, 0.0, 0.0, 0.003, 0.006, 0.009])
+    assert [float(tau[0, 0]) for _, tau in applied] == [0.0, 0.0, 0.0, 1.0, 2.0, 3.0]
+    with pytest.raises(ConfigError, match="torque_delay_periods"):
+        sim.SimConfig(torque_delay_periods=-1)
+
+
+def test_the_issues_190_ms_tip_latency_is_applied_not_dropped():
+    """The issue's case: tip estimates 190 ms old were older than the 192 ms buffer (63 ticks back) and
+    all dropped, silently, and the pendulum fell within a second. Now they are applied, none dropped,
+    and the summary says so."""
+    summary = sim.run(sim.SimConfig(RunConfig(tip_latency_s=0.19, max_duration_s=1.5))).summary
+    assert summary["tip_updates"] > 60 and summary["tip_rejected_stale"] == 0
+    assert summary["fallen"] is False and summary["max_abs_theta_rad"] < 0.1
+
+
+def test_the_free_arms_pd_loop_has_the_continuous_delay_margin_roughly():
+    """The free arm's task-space PD (400 1/s^2, 40 1/s) through eq. 12 = I: a double integrator whose
+    continuous delay margin is PM / w_c = 76.4 deg / 41.2 rad/s = 32.4 ms = 10.8 periods; sampled with
+    a zero-order hold (about half a period more lag) the last stable delay is 10 periods."""
+    radii = [margin.pd_loop_radius(400.0, 40.0, T_S, d) for d in range(14)]
+    assert margin.largest_stable(lambda d: radii[d], 13) == 10
+    assert radii[0] < radii[5] < radii[10] < 1.0 < radii[11]
+
+
+def test_handover_margin_json_predicts_and_measures_with_a_stand_in_hand_over(monkeypatch, capsys):
+    """The command's wiring, cheaply: the prediction as computed above, and the measured searches
+    driven by a stand-in for handover.sim.run that passes up to 7 periods of torque delay and 300 ms
+    of tip latency (real runs cost seconds each; `handover margin` itself is the measurement)."""
+    import json
+
+    from handover import cli
+
+    calls = []
+
+    def stand_in(config, progress=None):
+        calls.append(config)
+        ok = config.torque_delay_periods <= 7 and config.run.tip_latency_s <= 0.300 + 1e-9
+        assert config.run.max_duration_s == 20.0 and config.run.design == "paper"
+        summary = {"completed": ok, "max_internal_force_N": 1.0 if ok else 5.0, "fallen": False,
+                   "phase_times": {"done": 14.0}, "last_fault": "", "tip_rejected_stale": 0}
+        return sim.SimResult(summary, {}, 0.0)
+
+    monkeypatch.setattr(sim, "run", stand_in)
+    assert cli.main(["margin", "--design", "paper", "--json", "--quiet", "--tip-step-ms", "30"]) == 0
+    out = json.loads(capsys.readouterr().out)["designs"]["paper"]
+    assert out["torque_delay_periods"] == {"predicted": 15, "measured": 7}
+    assert out["tip_age_ms"]["predicted"] == pytest.approx(585.0)
+    # 30 ms steps from the prediction: the largest passing latency found within one step of 300 ms
+    assert 270.0 <= out["tip_age_ms"]["measured"] <= 300.0
+    assert out["delay_margin"]["delay_periods"] == pytest.approx(15.81, abs=0.01)
+    assert out["prediction"]["torque_delay_pd_loops_periods"]["free_arm_pd"] == 10
+    assert len(calls) == len(out["measurement"]["trials"]["torque_delay_periods"]) + len(
+        out["measurement"]["trials"]["tip_age_ms"]) <= 14
+
+
+def test_handover_margin_refuses_an_unknown_design(capsys):
+    from handover import cli
+
+    assert cli.main(["margin", "--design", "other", "--no-measure"]) == 2
+    assert "--design must be one of" in capsys.readouterr().err

@@ -347,7 +347,7 @@ def test_slow_vision_holds_the_start_until_its_first_frame(tmp_path):
         assert first.fault == "" and first.k < 30, first
         _wait(r.states, lambda m: m.k > 100, EVENT_TIMEOUT_S, "0.3 s of control")
         ctl = query_status(r.session, "controller", r.rig)
-        assert ctl["waiting_for"] == [] and ctl["tip_updates"] > 0, ctl
+        assert ctl["waiting_for"] == [] and ctl["tip_updates"] > 0 and ctl["tip_rejected_stale"] == 0, ctl
         assert query_status(r.session, "plant", r.rig)["phase"] == "running"
         for name in ("controller", "vision", "plant"):
             assert r.procs.stop(name) == 0, f"{name} did not exit cleanly on SIGTERM"

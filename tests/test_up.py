@@ -166,6 +166,7 @@ def test_lockstep_reproduces_simulate(name, tmp_path):
     assert got["phase_times"] == expected["phase_times"]
     assert got["ticks"] == expected["ticks"]
     assert got["tip_updates"] == expected["tip_updates"]
+    assert got["tip_rejected_stale"] == expected["tip_rejected_stale"] == 0
     assert got["safe_state_events"] == expected["safe_state_events"] == 0
     assert got["last_fault"] == expected["last_fault"] == ""
     for field in COMPARED:

@@ -6,7 +6,8 @@ controller's own Kalman filter gains, eq. 12 as the identity):
 * ``torque_delay_periods``: the largest delay of the torque path, in whole periods, at which the
   rig's loop (K on ``[r, r + 2 l theta_hat]``, the filter predicting with the commanded force) has
   every eigenvalue of its monodromy matrix inside the unit circle; beside it the paper's loop (K on
-  the true ``y``) and its frequency-domain delay margin;
+  the true ``y``) and its frequency-domain delay margin, and the other loops the torque path
+  carries (the free arm's and the base's task-space PD through eq. 12, ``torque_delay_pd_loops_periods``);
 * ``tip_age_ms``: the largest tip latency at which the guard does not go safe (the filter's predicted
   theta std, ``tip_stale_s``); the linear loop's eigenvalues do not depend on the age at all while the
   buffer covers it (``separation``: the spectral radius at the nominal latency and at the limit).
@@ -14,9 +15,11 @@ controller's own Kalman filter gains, eq. 12 as the identity):
 Measured (:func:`handover.sim.run`, deterministic, the same sequence as ``handover up --lockstep``):
 the largest torque delay (``SimConfig.torque_delay_periods``) and the largest ``tip_latency_s`` (in
 whole periods) at which the hand-over completes within ``--max-duration-s`` (default
-:data:`MEASURED_BUDGET_S`) with the internal force below the paper's 4 N. Each search starts at the prediction and brackets from there
-(:func:`shared.margin.largest_passing`; a longer delay is assumed never to help), so it costs a
-few runs per design when the prediction is close. Prints the trials and the wall time.
+:data:`MEASURED_BUDGET_S`) with the internal force below the paper's 4 N. Each search starts at the
+prediction (for the torque delay the tightest of the predicted loops) and brackets from there
+(:func:`shared.margin.largest_passing`; a longer delay is assumed never to help, which the trials
+near the tip-age limit show is only roughly true), so it costs a few runs per design when the
+prediction is close. The trials and the wall time are in the result.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ MAX_TORQUE_DELAY_PERIODS = 40
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the result as one line of JSON")
+    p.add_argument("--quiet", action="store_true", help="no line per measured hand-over on stderr")
     p.add_argument("--measure", action=argparse.BooleanOptionalAction, default=True,
                    help="run the hand-overs for the measured margins (default on; about 10 s of CPU per run)")
     p.add_argument("--tip-step-ms", type=float, default=15.0, metavar="MS",
@@ -85,12 +89,19 @@ def predict(run, design: str) -> dict:
     one_axis = margin.one_input(plant)
     d_paper = margin.largest_stable(lambda d: margin.paper_loop_radius(one_axis, K, d), MAX_TORQUE_DELAY_PERIODS)
     dm = margin.delay_margin(one_axis, K)
+    ctl = controller_config(replace(run, design=design))
+    pd_loops = {"free_arm_pd": (ctl.free_kp_lin, ctl.free_kd_lin), "base_pd": (ctl.base_kp_lin, ctl.base_kd_lin)}
+    d_pd = {name: margin.largest_stable(lambda d, g=g: margin.pd_loop_radius(g[0], g[1], T, d), MAX_TORQUE_DELAY_PERIODS)
+            for name, g in pd_loops.items()}
     age_s = margin.tip_age_limit_s(est.theta_std_rad, THETA_STD_MAX_RAD, run.tip_stale_s, T, N)
     m_limit = round(age_s / T)
     buffer_ms = (est_cfg.buffer_len - 1) * T * 1e3
     return {
         "torque_delay_periods": d_rig,
         "torque_delay_paper_loop_periods": d_paper,
+        "torque_delay_pd_loops_periods": d_pd,
+        "free_arm_pd_radius_by_torque_delay": [round(margin.pd_loop_radius(*pd_loops["free_arm_pd"], T, d), 6)
+                                               for d in range(len(radii))],
         "spectral_radius_by_torque_delay": [round(r, 6) for r in radii],
         "delay_margin": {"phase_margin_deg": round(dm.phase_margin_deg, 3), "crossover_rad_s": round(dm.crossover_rad_s, 4),
                          "delay_ms": round(dm.delay_s * 1e3, 3), "delay_periods": round(dm.delay_periods, 3),
@@ -139,7 +150,8 @@ def measure(run, design: str, predicted: dict, tip_step_ticks: int, log_line) ->
 
     d_search = margin.largest_passing(
         lambda d: hand_over("torque_delay_periods", d, SimConfig(run=base, torque_delay_periods=d)),
-        start=predicted["torque_delay_periods"], lo=0, hi=MAX_TORQUE_DELAY_PERIODS)
+        start=min(predicted["torque_delay_periods"], *predicted["torque_delay_pd_loops_periods"].values()),
+        lo=0, hi=MAX_TORQUE_DELAY_PERIODS)
     m_hi = math.ceil(run.tip_stale_s / T) - 1  # RunConfig refuses a latency at or beyond tip_stale_s
     m_start = min(round(predicted["tip_age_ms"] * 1e-3 / T), m_hi)
     m_search = margin.largest_passing(
@@ -173,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
     tip_step_ticks = max(1, round(args.tip_step_ms * 1e-3 / run_cfg.period_s))
 
     def log_line(text: str) -> None:
-        if not args.json:
+        if not args.quiet:
             print(f"handover margin: {text}", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
@@ -248,9 +260,13 @@ def write_figure(path: Path, result: dict) -> None:
             ax.plot([], [], "o", color=c, label=f"{name}: pass")
             ax.plot([], [], "x", color=c, label=f"{name}: fail (not done or fallen: top)")
         axes[2].axvline(d["tip_age_ms"]["predicted"], color=c, ls=":", lw=1, label=f"{name}: predicted (guard)")
+    first = next(iter(result["designs"].values()))
+    pd = first["prediction"]["free_arm_pd_radius_by_torque_delay"]
+    axes[0].plot(range(len(pd)), pd, "s-", ms=3, color="tab:gray",
+                 label=f"free arm's PD through eq. 12: stable to {first['prediction']['torque_delay_pd_loops_periods']['free_arm_pd']}")
     axes[0].axhline(1.0, color="k", lw=0.8)
     axes[0].set(xlabel="torque-path delay (periods of 3 ms)", ylabel="spectral radius per tick",
-                title="predicted: rig loop (K, Kalman filter, eq. 12 = I)")
+                ylim=(0.975, 1.005), title="predicted: rig loop (K, Kalman filter, eq. 12 = I)")
     for ax, label in ((axes[1], "torque-path delay (periods)"), (axes[2], "tip latency (ms)")):
         ax.axhline(paper.INTERNAL_FORCE_BOUND_N, color="r", lw=0.8)
         ax.set(xlabel=label, ylabel="max internal force (N)", ylim=(0, 10), title="measured hand-overs")

@@ -302,6 +302,7 @@ class _ControllerNode:
         c = self.controller
         meta = {
             "phase_times": c.phase_times, "tip_updates": c.estimator.tip_updates, "fault": self.guard.fault,
+            "tip_rejected_stale": c.estimator.tip_rejected_stale,
             "last_fault": self.guard.last_fault, "safe_state_events": self.guard.safe_state_events,
             "mode": "lockstep" if self.cfg.run.lockstep else "realtime", "ticks": self.ticks,
             "overruns": self.overruns,
@@ -336,6 +337,7 @@ class _ControllerNode:
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             "tip_updates": c.estimator.tip_updates if c is not None else 0,
+            "tip_rejected_stale": c.estimator.tip_rejected_stale if c is not None else 0,
             "overruns": self.overruns,
             "skipped_periods": self.skipped,
             "plant_epoch": self.release.epoch if self.release is not None else None,
