@@ -8,7 +8,7 @@ between the controller's output and the plant's input, ``u_applied[k] = u[k - d]
 * **the paper's loop**: ``K`` on the true ``y = C x`` (the loop §4.2 designs). LTI, so besides its
   eigenvalues it has a frequency-domain delay margin: the loop broken at the plant input,
   ``L(z) = -K(z) G(z)`` (``u = K y`` is positive feedback), ``control.stability_margins`` with
-  ``returnall``, and the delay margin ``min_i PM_i / w_i`` over the gain crossovers (a pure delay
+  ``returnall`` (frd method), and the delay margin ``min_i PM_i / w_i`` over the gain crossovers (a pure delay
   ``tau`` turns the Nyquist plot by ``w tau`` at ``w``; it first reaches -1 at the smallest such
   ratio). In whole periods the loop with ``d`` periods of delay is stable for ``d T < tau``.
 * **the rig's loop** (:class:`RigLoop`): what the controller runs (``services/controller``):
@@ -31,11 +31,11 @@ The torque path carries the arms' own loops too: eq. 12 also executes the free a
 integrator under a PD gain once eq. 12 cancels the arm (:func:`pd_loop_radius`). A delay that
 leaves the pendulum's loop stable can leave one of these too lightly damped to settle.
 
-Consequence for the tip age, stated honestly: with no torque delay, the estimation error evolves on
+Consequence for the tip age: with no torque delay, the estimation error evolves on
 its own (the input is known, the model is the plant), so the rig loop's eigenvalues do not depend on
 the tip age at all while the buffer covers it (the separation principle, re-filtering being exact in
 the linear model). What limits the age is not the linear loop's stability but the buffer (older
-estimates are dropped; then only ``z1`` corrects the filter) and the guard, which goes safe when the
+estimates are dropped; then only ``z1`` corrects the filter, and that loop is unstable) and the guard, which goes safe when the
 filter's predicted theta std (tip estimates ``age`` old) exceeds its bound
 (:func:`tip_age_limit_s`).
 """
