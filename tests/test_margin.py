@@ -266,3 +266,18 @@ def test_handover_margin_refuses_an_unknown_design(capsys):
 
     assert cli.main(["margin", "--design", "other", "--no-measure"]) == 2
     assert "--design must be one of" in capsys.readouterr().err
+
+
+def test_handover_margin_predicts_the_redesign_at_another_period_and_refuses_the_paper_there(capsys):
+    import json
+
+    from handover import cli
+
+    assert cli.main(["margin", "--design", "redesign", "--period-s", "0.004", "--no-measure", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    got = out["designs"]["redesign"]
+    assert out["period_s"] == 0.004 and got["torque_delay_periods"]["measured"] is None
+    # at 4 ms the same ~49 ms of delay margin is fewer periods; the rig loop's count is its floor here too
+    assert got["torque_delay_periods"]["predicted"] == int(got["delay_margin"]["delay_periods"])
+    assert cli.main(["margin", "--period-s", "0.004", "--no-measure"]) == 2
+    assert "use design 'redesign'" in capsys.readouterr().err

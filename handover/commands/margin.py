@@ -171,14 +171,13 @@ def run(args: argparse.Namespace) -> int:
     choice = args.run_design or "both"
     if choice not in DESIGN_CHOICES:
         raise ConfigError(f"--design must be one of {DESIGN_CHOICES}, got {choice!r}")
-    args.run_design = None  # "both" is not a RunConfig design; each design is set per run below
+    # "both" is not a RunConfig design: validate with the printed K (it refuses a period other than
+    # 3 ms, as each run would); each design is set per run below
+    args.run_design = "redesign" if choice == "redesign" else "paper"
     run_cfg = run_config_from_args(args)
     if not args.tip_step_ms > 0.0:
         raise ConfigError(f"--tip-step-ms must be > 0, got {args.tip_step_ms}")
     designs = _designs(choice)
-    if run_cfg.period_s != paper.CONTROL_PERIOD_S and "paper" in designs:
-        raise ConfigError(f"design 'paper' is the printed K at {paper.CONTROL_PERIOD_S * 1e3:g} ms; "
-                          f"use --design redesign for period_s = {run_cfg.period_s}")
     logging.basicConfig(level=logging.ERROR, format="%(message)s", stream=sys.stderr)
     budget_s = run_cfg.max_duration_s or MEASURED_BUDGET_S
     measured_run = replace(run_cfg, max_duration_s=budget_s)
