@@ -150,10 +150,10 @@ def measure(run, design: str, predicted: dict, tip_step_ticks: int, log_line) ->
 
     d_search = margin.largest_passing(
         lambda d: hand_over("torque_delay_periods", d, SimConfig(run=base, torque_delay_periods=d)),
-        start=min(predicted["torque_delay_periods"], *predicted["torque_delay_pd_loops_periods"].values()),
+        start=max(0, min(predicted["torque_delay_periods"], *predicted["torque_delay_pd_loops_periods"].values())),
         lo=0, hi=MAX_TORQUE_DELAY_PERIODS)
-    m_hi = math.ceil(run.tip_stale_s / T) - 1  # RunConfig refuses a latency at or beyond tip_stale_s
-    m_start = min(round(predicted["tip_age_ms"] * 1e-3 / T), m_hi)
+    m_hi = math.ceil(run.tip_stale_s / T - 1e-9) - 1  # RunConfig refuses a latency at or beyond tip_stale_s
+    m_start = max(0, min(round(predicted["tip_age_ms"] * 1e-3 / T), m_hi))
     m_search = margin.largest_passing(
         lambda m: hand_over("tip_age_ms", round(m * T * 1e3, 3), SimConfig(run=replace(base, tip_latency_s=m * T))),
         start=m_start, lo=0, hi=m_hi, step=tip_step_ticks, resolution=tip_step_ticks)
