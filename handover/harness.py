@@ -317,6 +317,7 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, f
     summary.update({
         **{name: meta["run"][name] for name in ("scenario", "switching", "design", "seed")}, "fallen": fallen, "tip_updates": meta["tip_updates"],
         "tip_outliers": meta.get("tip_outliers", 0),
+        "tip_rejected_stale": meta["tip_rejected_stale"],
         "mode": meta["mode"],
         "controller_ticks": int(rec["timing_tick"].size),
         "deadline_misses": int(meta["overruns"]),

@@ -311,7 +311,8 @@ class _ControllerNode:
         c = self.controller
         meta = {
             "phase_times": c.phase_times, "tip_updates": c.estimator.tip_updates, "fault": self.guard.fault,
-            "tip_outliers": c.estimator.tip_outliers, **self.tip_gate.counts(),
+            "tip_outliers": c.estimator.tip_outliers, "tip_rejected_stale": c.estimator.tip_rejected_stale,
+            **self.tip_gate.counts(),
             "last_fault": self.guard.last_fault, "safe_state_events": self.guard.safe_state_events,
             "mode": "lockstep" if self.cfg.run.lockstep else "realtime", "ticks": self.ticks,
             "overruns": self.overruns,
