@@ -41,7 +41,7 @@ import numpy as np
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise, two_hand_internal_force_N
 from services.controller.controller import DONE, ControllerConfig, ControllerInputs
-from services.controller.guard import InputGuard, Transition
+from services.controller.guard import InputGuard, Transition, counts_for_resume
 from services.controller.setup import build_controller, controller_config
 from services.plant.plant import Plant, PlantConfig, Watchdog
 from services.vision.camera import CameraConfig, camera_config
@@ -153,7 +153,8 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                 if xy is not None:
                     tip_t, tip_xy = t_tip_delivered, xy
             grip = plant.grip_status()
-            tip_theta = float(np.abs(controller.tip_theta(tip_xy)).max()) if guard.fault and tip_xy is not None else None
+            tip_theta = float(np.abs(controller.tip_theta(tip_xy)).max()) \
+                if guard.fault and tip_xy is not None and counts_for_resume(t - tip_t) else None
             decision = guard.check(0.0, None if t_tip_delivered is None else t - t_tip_delivered, True,
                                    grip_fault=controller.grip_fault(grip), theta_std_rad=controller.theta_std(),
                                    tip_theta_rad=tip_theta)

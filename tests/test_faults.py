@@ -200,3 +200,4 @@ def test_plant_restarted_is_a_new_epoch_and_the_controller_aborts(tmp_path):
     got = _run(tmp_path, f"restart:plant@{T_FAULT_S:g}", 8.0)
     assert got["end"].startswith("controller aborted the run: plant restarted: new epoch"), got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
+

@@ -35,7 +35,8 @@ the entry while the inputs stay stale (only a restart, a grip fault or a failed 
 Leaving it (never resume into a state the controller cannot stabilise): while in the safe state the
 controller computes nothing, so its estimate is stale. Once the inputs are fresh again the guard
 stays in the safe state until ``resume_tips`` consecutive new tip estimates have come (each check
-given ``tip_theta_rad``, the tilt measured from a new estimate); if one of them shows
+given ``tip_theta_rad``, the tilt measured from a new estimate captured at most
+:data:`RESUME_CAPTURE_AGE_MAX_S` before the newest period); if one of them shows
 ``|theta| > theta_resume_max_rad`` the fault is for good ("cannot recover: ..."), otherwise it
 leaves (``LEFT``) and the caller re-initialises the estimator from the newest tip estimate
 (:meth:`~services.controller.controller.Controller.resume`). A stale input during the recovery
@@ -86,6 +87,20 @@ RESUME_TIPS = 3
 THETA_RESUME_MAX_RAD = 0.10
 """Largest tilt (rad) the controller resumes into; the 1.0 s ride-through above reached 0.10 rad at 2 N,
 the paused-vision runs of issue 10 resumed into 0.177 rad and the pendulum fell (1,057 N, 1,471 N)."""
+
+
+RESUME_CAPTURE_AGE_MAX_S = 0.1
+"""Oldest capture (s before the controller's newest period) of a tip estimate that counts towards
+resuming. Why: a camera paused with SIGSTOP sends, when it continues, the scene it had before (its
+inbox was paused too); three such estimates of the tilt before the gap once let the controller
+resume into the fallen state (3 safe-state episodes in a 1.5 s pause). The nominal age is the
+camera's latency, 20-40 ms."""
+
+
+def counts_for_resume(capture_age_s: float) -> bool:
+    """Whether a new tip estimate captured ``capture_age_s`` before the newest period is fresh enough
+    to count towards resuming (:data:`RESUME_CAPTURE_AGE_MAX_S`)."""
+    return capture_age_s <= RESUME_CAPTURE_AGE_MAX_S
 
 
 def unexpected_grip(closed: tuple[bool, bool], holding: tuple[bool, bool], pending: tuple[bool, bool]) -> str:

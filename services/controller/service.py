@@ -88,7 +88,7 @@ import numpy as np
 import zenoh
 
 from services.controller.controller import DONE, ControllerInputs, ControllerOutputs
-from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
+from services.controller.guard import GuardDecision, InputGuard, Transition, counts_for_resume, missing_start_inputs
 from services.controller.record import TickRecord
 from services.controller.release import PeriodRelease
 from services.controller.tips import TipGate
@@ -527,11 +527,11 @@ class _RealtimeLoop:
         and on leaving the safe state has the controller re-initialise its estimator from ``tip``."""
         node = self.node
         tip_theta = None
+        js, r_js = node.js_inbox.latest()
         if tip is not None and tip.seq != self.guard_tip_seq:
             self.guard_tip_seq = tip.seq
-            if node.guard.fault and tip.found:
+            if node.guard.fault and tip.found and counts_for_resume(js.t_sim_s - tip.t_capture_s):
                 tip_theta = float(np.abs(node.controller.tip_theta(tip.p_W_tip_xy)).max())
-        js, r_js = node.js_inbox.latest()
         self.plant_running = self.plant_running or js.k > 0
         joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
