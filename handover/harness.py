@@ -15,7 +15,11 @@ the timing figures of the controller's loop: ``deadline_misses`` (overruns),
 ``lateness_us`` and ``compute_us`` ({p50, p99, p999, max}, period 0 left out: it is
 released while the plant waits for it), ``tip_age_ms`` ({p50, p99}), the plant's
 ``plant_step_lateness_us`` and ``plant_step_work_us`` ({p50, p99, max} over its 1 ms
-steps). In lockstep there are no deadlines: lateness is recorded as 0 and
+steps) and the plant's view of the loop, on its clock alone (``joint_to_torque_rtt_us``,
+``torque_pairs_late`` of ``torque_pairs_timed``: switched in after their period,
+``controller_residence_us``, the one-way legs ``uplink_us``/``downlink_us`` and
+``clock_offset_ms`` (controller minus plant) within ``clock_offset_bound_us``, NTP-style,
+:mod:`shared.clocksync`). In lockstep there are no deadlines: lateness is recorded as 0 and
 ``deadline_misses`` is 0; ``compute_us`` there includes the wait for the grip reply.
 
 Only wire messages and record files are read here: nothing of ``services/`` is imported.
@@ -271,6 +275,24 @@ def _stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float | None
     return {n: (None if not np.isfinite(d[n]) else round(float(d[n]), 3)) for n in names}
 
 
+def _loop_summary(f) -> dict:
+    """The plant's view of the loop (its evaluation record, all on its clock; period 0 left out):
+    pairs late for their period, the controller's residence, the one-way legs and the clock offset."""
+    applied = f["applied_at"][1:]
+    timed = applied >= 0
+    finite = {n: f[n][np.isfinite(f[n])] for n in ("residence_us", "uplink_us", "downlink_us")}
+    offset = float(f["clock_offset_ms"])
+    return {
+        "torque_pairs_late": int((applied[timed] > np.nonzero(timed)[0] + 1).sum()),
+        "torque_pairs_timed": int(timed.sum()),
+        "controller_residence_us": _stats(finite["residence_us"], ("p50", "p99", "max")),
+        "uplink_us": _stats(finite["uplink_us"], ("p50", "p99", "max")),
+        "downlink_us": _stats(finite["downlink_us"], ("p50", "p99", "max")),
+        "clock_offset_ms": round(offset, 6) if np.isfinite(offset) else None,
+        "clock_offset_bound_us": round(float(f["clock_offset_bound_us"]), 3) if np.isfinite(offset) else None,
+    }
+
+
 def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, fallen: bool) -> tuple[dict, dict]:
     """Join the controller's record with the ground truth into the simulate summary (+ timing);
     returns (summary, the RunRecord's arrays). See the module doc for the fields."""
@@ -278,11 +300,14 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, f
         rec = {name: f[name] for name in f.files}
     qacc = None
     rtt_us = np.zeros(0)
+    loop: dict = {}
     step_lateness_us = step_work_us = np.zeros(0)
     if eval_path is not None and eval_path.exists():
         with np.load(eval_path) as f:
             qacc = f["qacc_meas"]
             rtt_us = f["rtt_us"][np.isfinite(f["rtt_us"])] if "rtt_us" in f.files else rtt_us
+            if "applied_at" in f.files:
+                loop = _loop_summary(f)
             if "step_work_us" in f.files:
                 step_lateness_us, step_work_us = f["step_lateness_us"], f["step_work_us"]
     meta = json.loads(str(rec["meta_json"]))
@@ -318,6 +343,7 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, f
         "compute_us": _stats(compute, ("p50", "p99", "p999", "max")),
         "tip_age_ms": _stats(tip_age[tip_age >= 0.0], ("p50", "p99")),
         "joint_to_torque_rtt_us": _stats(rtt_us, ("p50", "p99", "p999", "max")),
+        **loop,
         "plant_step_lateness_us": _stats(step_lateness_us, ("p50", "p99", "max")),
         "plant_step_work_us": _stats(step_work_us, ("p50", "p99", "max")),
         "scheduling": meta["realtime"],

@@ -2,8 +2,10 @@
 
 Every message carries a header: ``seq`` (sender's sequence number, from 0),
 ``t_sim_s`` (simulation time the content refers to, s), ``t_mono_ns`` (the
-sender's ``time.monotonic_ns()`` when it was built; all services run on one
-machine, so receivers can compute ages from it) and ``epoch`` (the sending
+sender's ``time.monotonic_ns()`` when it was built, on the *sender's* clock: another host's,
+or another time namespace's, so a receiver never subtracts it from its own clock; ages and
+deadlines are taken on the receiver's clock from receive times, and where a sender's time is
+needed it is one of the four timestamps of a round trip, :mod:`shared.clocksync`) and ``epoch`` (the sending
 process's run, :data:`PROCESS_EPOCH` by default: a random 64-bit id chosen when the
 process starts, so a receiver can tell a restarted sender, a new epoch, from a
 late or replayed message of the run it knows, an old period index of the same epoch). On the wire a message is a
@@ -39,9 +41,9 @@ import numpy as np
 from shared.errors import MessageError
 from shared.keys import ARMS
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Wire schema version; bump on any incompatible field change (2: JointState carries both arms;
-3: the header carries the sender's ``epoch``)."""
+3: the header carries the sender's ``epoch``; 4: TorqueCommand carries ``t_recv_ns``)."""
 
 EPOCH_MAX = 2**64 - 1
 PROCESS_EPOCH = secrets.randbits(64)
@@ -218,9 +220,14 @@ def _list_codec(elem: type, dtype: type) -> tuple[Encoder, Decoder]:
     return enc, dec
 
 
-def codec(kind: tuple[Encoder, Decoder]) -> Any:
-    """Dataclass field metadata carrying a field's (encoder, decoder)."""
-    return field(metadata={"codec": kind})
+_NO_DEFAULT = object()
+
+
+def codec(kind: tuple[Encoder, Decoder], default: Any = _NO_DEFAULT) -> Any:
+    """Dataclass field metadata carrying a field's (encoder, decoder), optionally with a default."""
+    if default is _NO_DEFAULT:
+        return field(metadata={"codec": kind})
+    return field(default=default, metadata={"codec": kind})
 
 
 _HEADER_CODECS = {
@@ -309,6 +316,50 @@ def message(cls: type) -> type:
     return cls
 
 
+MSGPACK_MIME = "application/msgpack"
+"""The MIME type of every rig message on the wire (the Zenoh encoding's prefix)."""
+ENCODING_NAMESPACE = "handover"
+
+
+def encoding_of(type_name: str) -> str:
+    """The Zenoh encoding every publisher of ``type_name`` declares:
+    ``application/msgpack;handover.<Type>/<schema version>``, e.g.
+    ``application/msgpack;handover.JointState/4``: the format, the message type and the schema
+    version in the encoding's schema string, so a generic subscriber (``z_sub``, a bridge, a
+    recorder that knows nothing of this rig) can tell what it receives. KeyError for a name that
+    is no message type (a programming error)."""
+    return f"{MSGPACK_MIME};{ENCODING_NAMESPACE}.{MESSAGE_TYPES[type_name]._tag}/{SCHEMA_VERSION}"
+
+
+def parse_encoding(encoding: str) -> tuple[str, int] | None:
+    """``(type name, schema version)`` of a rig encoding (:func:`encoding_of`), None for any other."""
+    mime, sep, schema = str(encoding).partition(";")
+    if mime != MSGPACK_MIME or not sep:
+        return None
+    name, slash, version = schema.partition("/")
+    prefix = ENCODING_NAMESPACE + "."
+    if not name.startswith(prefix) or not slash or not version.isdigit():
+        return None
+    return name[len(prefix):], int(version)
+
+
+def decode_declared(data: bytes, encoding: str) -> Message:
+    """Decode ``data`` by the encoding its publisher declared; MessageError naming the encoding
+    when it is not a rig encoding, names an unknown type or another schema version, or the payload
+    does not match it."""
+    parsed = parse_encoding(encoding)
+    if parsed is None:
+        raise MessageError(f"encoding {str(encoding)!r}: not a rig message encoding "
+                           f"({MSGPACK_MIME};{ENCODING_NAMESPACE}.<Type>/<schema>)")
+    name, version = parsed
+    cls = MESSAGE_TYPES.get(name)
+    if cls is None:
+        raise MessageError(f"encoding {str(encoding)!r}: unknown message type {name!r}")
+    if version != SCHEMA_VERSION:
+        raise MessageError(f"encoding {str(encoding)!r}: schema version {version}, this build reads {SCHEMA_VERSION}")
+    return cls.decode(data)
+
+
 def decode_any(data: bytes) -> Message:
     """Decode a message of any registered type (recorders, debugging); MessageError if unknown."""
     try:
@@ -353,11 +404,19 @@ class JointState(Message):
 
 @message
 class TorqueCommand(Message):
-    """Joint torques ``tau`` (6,) N m for one arm, computed for control period ``k``."""
+    """Joint torques ``tau`` (6,) N m for one arm, computed for control period ``k``.
+
+    ``t_recv_ns``: when the controller received period ``k``'s readings, on the controller's
+    monotonic clock (0: not given). With the header's ``t_mono_ns`` (built, same clock) these are
+    T2 and T3 of an NTP-style round trip whose T1 (readings sent) and T4 (command received) the
+    plant takes on its own clock (:class:`shared.clocksync.ClockOffset`): the plant gets the loop's
+    round trip, the controller's residence and the clock offset without comparing two clocks.
+    """
 
     arm: str = codec(_ARM)
     k: int = codec(_int_codec(minimum=0))
     tau: np.ndarray = codec(_V6)
+    t_recv_ns: int = codec(_int_codec(minimum=0), default=0)
 
 
 @message
@@ -449,9 +508,12 @@ _FLOATS = _f64_codec((-1,))
 class ControllerTiming(Message):
     """A batch of per-tick timing records (one entry per tick, all arrays the same length n).
 
-    ``tick`` (n,) tick indices; ``lateness_us`` wake-up minus deadline; ``compute_us``
-    wake-up to publication; ``joint_age_ms`` / ``tip_age_ms`` age of the freshest joint
-    state / tip estimate at the tick (-1 before the first one); ``overrun`` (n,) bool.
+    All on the controller's own monotonic clock: ``tick`` (n,) tick indices; ``lateness_us``
+    wake-up minus release (the period message's arrival); ``compute_us`` wake-up to publication;
+    ``joint_age_ms`` / ``tip_age_ms`` time since the freshest period message / tip estimate
+    *arrived*, at wake-up (-1 before the first one; the transport before arrival is the
+    plant's one-way estimate, not part of it); ``overrun`` (n,) bool: the torques went out
+    more than one period after the release (``lateness + compute > period``).
     """
 
     tick: np.ndarray = codec(_list_codec(int, np.int64))

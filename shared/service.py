@@ -30,7 +30,7 @@ import zenoh
 
 from shared import keys
 from shared.errors import ConfigError, MessageError
-from shared.messages import SCHEMA_VERSION, Message
+from shared.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, encoding_of
 
 M = TypeVar("M", bound=Message)
 
@@ -274,14 +274,23 @@ def query_status(session: zenoh.Session, service: str, rig: str, timeout_s: floa
     raise MessageError(f"status of {service}: no reply within {timeout_s} s")
 
 
+def row_encoding(row: keys.KeyRow) -> zenoh.Encoding:
+    """The Zenoh encoding a publisher of ``row`` declares: its message type and schema version
+    (:func:`~shared.messages.encoding_of`), or ``application/octet-stream`` for a raw row."""
+    if row.kind == "raw":
+        return zenoh.Encoding.APPLICATION_OCTET_STREAM
+    if row.message not in MESSAGE_TYPES:
+        raise ConfigError(f"wiring row {row.name!r}: message {row.message!r} is no message type of shared.messages")
+    return zenoh.Encoding(encoding_of(row.message))
+
+
 def declare_publisher(session: zenoh.Session, key_expr: str, *, express: bool = True,
-                      block: bool = False) -> zenoh.Publisher:
+                      block: bool = False, encoding: zenoh.Encoding | None = None) -> zenoh.Publisher:
     """A reliable publisher; ``express`` sends each put at once instead of batching (control keys);
-    ``block`` waits for queue space instead of dropping when the link is congested (lockstep, events)."""
-    if block:
-        return session.declare_publisher(key_expr, express=express,
-                                         congestion_control=zenoh.CongestionControl.BLOCK)
-    return session.declare_publisher(key_expr, express=express)
+    ``block`` waits for queue space instead of dropping when the link is congested (lockstep, events);
+    ``encoding`` is declared on every put (what a generic subscriber reads in ``sample.encoding``)."""
+    cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DEFAULT
+    return session.declare_publisher(key_expr, express=express, congestion_control=cc, encoding=encoding)
 
 
 class Ports:
@@ -311,10 +320,11 @@ class Ports:
 
     def publisher(self, name: str, arm: str | None = None, *, express: bool = True,
                   block: bool = False) -> zenoh.Publisher:
-        """Declare the publisher of row ``name`` (see :func:`declare_publisher` for the QoS flags)."""
-        self._row(name, "publisher")
+        """Declare the publisher of row ``name`` with the row's encoding (:func:`row_encoding`; see
+        :func:`declare_publisher` for the QoS flags)."""
+        row = self._row(name, "publisher")
         key_expr = keys.key(name, self.rig, arm=arm)
-        pub = declare_publisher(self.session, key_expr, express=express, block=block)
+        pub = declare_publisher(self.session, key_expr, express=express, block=block, encoding=row_encoding(row))
         self._pubs.append((name, key_expr, pub))
         return pub
 

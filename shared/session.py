@@ -24,7 +24,12 @@ not fragment: a message larger than one batch (64 KiB) is dropped silently, so a
 per link (both ends must ask), so the embedded default enables it for the plant
 and the controller only: their link (joint states, torques) is low-latency, every
 link to vision or a tool stays a normal transport. Measured by
-``bench/bench_zenoh.py --parts pingpong`` (see the README).
+``bench/bench_zenoh.py --parts pingpong`` (see the README). A process whose keys carry
+camera frames (vision publishes them, a recorder or any tool may subscribe to them) is
+refused at start-up when it asks for low-latency, by any route (``--lowlatency``,
+``--config``, ``--cfg``): :func:`check_frame_transport`. With both ends of every frame link
+refused, no frame link can be low-latency (a peer brokering frames for a tool connected only
+to it has that tool at the link's other end).
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from pathlib import Path
 
 import zenoh
 
+from shared import keys as _keys
 from shared.errors import ConfigError
 from shared.keys import DEFAULT_RIG_NAME
 
@@ -131,6 +137,41 @@ def set_lowlatency(conf: zenoh.Config, enabled: bool, origin: str = "--lowlatenc
     _insert(conf, "transport/unicast/qos/enabled", json.dumps(not enabled), origin)
 
 
+FRAME_MESSAGE = "CameraFrame"
+"""The message the low-latency transport cannot carry (230 kB at 320x240 rgb8, above one 64 KiB batch)."""
+
+
+def lowlatency_requested(conf: zenoh.Config) -> bool:
+    """Whether ``conf`` asks for the low-latency unicast transport (whatever set it)."""
+    return bool(json.loads(conf.get_json("transport/unicast/lowlatency")))
+
+
+def frame_rows_of(process: str) -> list[str]:
+    """The wiring rows carrying camera frames that ``process`` publishes or subscribes."""
+    return [r.name for r in _keys.WIRING
+            if r.message == FRAME_MESSAGE and (r.publisher == process or process in r.subscribers)]
+
+
+def check_frame_transport(conf: zenoh.Config, process: str | None, key_exprs: tuple[str, ...] | list[str] = ()) -> None:
+    """Refuse (ConfigError) a low-latency ``conf`` for a process whose traffic includes camera frames:
+    a service (or tool name) of the wiring table that publishes or subscribes a frame row, or a tool
+    whose ``key_exprs`` intersect a frame key of any rig. Low-latency links do not fragment, so a
+    frame is dropped silently: the subscriber would simply never see one."""
+    if not lowlatency_requested(conf):
+        return
+    carried = frame_rows_of(process) if process is not None else []
+    frame_keys = [r.pattern.format(rig="*") for r in _keys.WIRING if r.message == FRAME_MESSAGE]
+    for k in key_exprs:
+        carried += [f for f in frame_keys if zenoh.KeyExpr(str(k)).intersects(zenoh.KeyExpr(f))]
+    if carried:
+        raise ConfigError(
+            f"{process or 'this tool'} asks for the low-latency transport (--lowlatency, or "
+            f"transport/unicast/lowlatency in --config/--cfg), but its traffic includes camera frames "
+            f"({', '.join(dict.fromkeys(carried))}): low-latency links do not fragment and silently drop every "
+            f"message above one 64 KiB batch, and a 320x240 rgb8 frame is 230 kB. Use --no-lowlatency "
+            f"(the default for every process but the plant and the controller).")
+
+
 def make_config(
     service: str | None = None,
     *,
@@ -143,13 +184,17 @@ def make_config(
     multicast_scouting: bool = False,
     lowlatency: bool | None = None,
     await_peers: bool | None = None,
+    key_exprs: tuple[str, ...] | list[str] = (),
 ) -> zenoh.Config:
     """Build a zenoh.Config by the layering in the module docstring. Raises ConfigError.
 
     ``await_peers`` (embedded default only): ``zenoh.open`` waits up to zenoh's scouting delay
     (500 ms) for the connections to the other processes. None: yes for a tool (it queries a live
     rig right away), no for a service (it waits on matching or liveliness anyway, and at start-up
-    its peers are not up yet, so the wait is always the full 500 ms)."""
+    its peers are not up yet, so the wait is always the full 500 ms).
+
+    ``key_exprs``: what a tool subscribes to; with the service's own rows, what
+    :func:`check_frame_transport` holds against a low-latency request."""
     if config_file is not None:
         path = Path(config_file)
         if not path.is_file():
@@ -183,11 +228,14 @@ def make_config(
         key, value = parse_cfg_item(item)
         _insert(conf, key, value, f"--cfg {item!r}")
     _insert(conf, "scouting/multicast/enabled", json.dumps(bool(multicast_scouting)), "--multicast-scouting")
+    check_frame_transport(conf, service, key_exprs)
     return conf
 
 
-def config_from_args(args: argparse.Namespace, service: str | None = None) -> zenoh.Config:
-    """The zenoh.Config for parsed ``args`` (from :func:`add_session_arguments`) of ``service``."""
+def config_from_args(args: argparse.Namespace, service: str | None = None,
+                     key_exprs: tuple[str, ...] | list[str] = ()) -> zenoh.Config:
+    """The zenoh.Config for parsed ``args`` (from :func:`add_session_arguments`) of ``service`` (a
+    tool: None, with the ``key_exprs`` it subscribes to)."""
     return make_config(
         service,
         port_base=args.port_base,
@@ -198,6 +246,7 @@ def config_from_args(args: argparse.Namespace, service: str | None = None) -> ze
         cfg=args.cfg,
         multicast_scouting=args.multicast_scouting,
         lowlatency=args.lowlatency,
+        key_exprs=key_exprs,
     )
 
 

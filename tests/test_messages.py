@@ -23,7 +23,7 @@ def samples() -> dict[str, m.Message]:
     quat = _v(4)
     return {
         "JointState": m.JointState(**h, k=411, q=_v(2, 6), qd=_v(2, 6)),
-        "TorqueCommand": m.TorqueCommand(**h, arm="arm2", k=411, tau=_v(6)),
+        "TorqueCommand": m.TorqueCommand(**h, arm="arm2", k=411, tau=_v(6), t_recv_ns=987000000),
         "GripCommand": m.GripCommand(**h, arm="arm2", close=True, request_id=3),
         "GripStatus": m.GripStatus(**h, arm="arm1", closed=False, accepted=False, reason="base not in reach",
                                    request_id=-1),
@@ -285,3 +285,39 @@ def test_the_epoch_is_the_senders_run_by_default_and_round_trips():
     d = _raw("JointState")
     del d["epoch"]
     _reject(m.JointState, _pack(d), "JointState.epoch", "missing field")
+
+
+@pytest.mark.parametrize("name", list(samples()))
+def test_declared_encoding_names_type_and_schema_and_decodes(name):
+    """Every type's encoding (what its publishers declare) says msgpack, the type and the schema
+    version, and decoding by the encoding gives the message back."""
+    msg = samples()[name]
+    enc = m.encoding_of(name)
+    assert enc == f"application/msgpack;handover.{name}/{m.SCHEMA_VERSION}"
+    assert m.parse_encoding(enc) == (name, m.SCHEMA_VERSION)
+    assert_same(m.decode_declared(msg.encode(), enc), msg)
+
+
+@pytest.mark.parametrize("encoding, fragment", [
+    ("zenoh/bytes", "not a rig message encoding"),
+    ("application/json", "not a rig message encoding"),
+    ("application/msgpack", "not a rig message encoding"),
+    ("application/msgpack;other.JointState/4", "not a rig message encoding"),
+    ("application/msgpack;handover.Foo/4", "unknown message type 'Foo'"),
+    (f"application/msgpack;handover.JointState/{m.SCHEMA_VERSION - 1}", "this build reads"),
+])
+def test_unknown_or_foreign_encodings_are_reported(encoding, fragment):
+    payload = samples()["JointState"].encode()
+    with pytest.raises(MessageError, match=fragment):
+        m.decode_declared(payload, encoding)
+
+
+def test_a_payload_that_is_not_its_declared_type_is_refused():
+    with pytest.raises(MessageError, match="TorqueCommand.type"):
+        m.decode_declared(samples()["JointState"].encode(), m.encoding_of("TorqueCommand"))
+
+
+def test_torque_command_receive_time_defaults_to_not_given():
+    """``t_recv_ns`` (the controller's receive time of the readings, its clock) is 0 when not given."""
+    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm="arm1", k=0, tau=np.zeros(6))
+    assert msg.t_recv_ns == 0 and m.TorqueCommand.decode(msg.encode()).t_recv_ns == 0

@@ -96,6 +96,24 @@ def test_timing_verdict_error_above_error_threshold():
     assert s["verdict"] == "ERROR"
 
 
+def test_a_check_without_data_is_no_data_never_ok():
+    """Ages never seen (all -1) or no ticks at all: the check says NO DATA and so does the verdict,
+    where a NaN once read as OK (issue 11: the joint-age check of a run whose ages were dropped)."""
+    d = _timing_data()
+    d["joint_age_ms"] = np.full(d["tick"].size, -1.0)
+    d["overrun"][:] = False
+    d["lateness_us"] = np.minimum(d["lateness_us"], 100.0)
+    s = timing_summary(d)
+    levels = {c["check"]: c["level"] for c in s["checks"]}
+    assert levels["joint state age"] == "NO DATA" and s["joint_age_ms"]["n"] == 0
+    assert {lv for name, lv in levels.items() if name != "joint state age"} == {"OK"}
+    assert s["verdict"] == "NO DATA"
+    empty = timing_summary({n: v[:0] for n, v in d.items()})
+    assert {c["level"] for c in empty["checks"]} == {"NO DATA"} and empty["verdict"] == "NO DATA"
+    d["compute_us"] = d["compute_us"] + 2000.0  # a WARN elsewhere outranks the missing figure
+    assert timing_summary(d)["verdict"] in ("WARN", "ERROR")
+
+
 def _handover_arrays(n: int = 1500, f_int_amp: float = 2.0) -> dict[str, np.ndarray]:
     """A synthetic run: arm 1 alone, both hold while rho moves 1 -> 0, then arm 2 alone."""
     t = np.arange(n) * CONTROL_PERIOD_S

@@ -39,6 +39,30 @@ def _parse(argv: list[str]) -> argparse.Namespace:
 # ------------------------------------------------------------------ session options
 
 
+@pytest.mark.parametrize("service, argv, key_exprs", [
+    ("vision", ["--lowlatency"], ()),
+    ("vision", ["--cfg", "transport/unicast/lowlatency:true", "--cfg", "transport/unicast/qos/enabled:false"], ()),
+    (None, ["--lowlatency"], ("handover/rig0/**",)),
+    (None, ["--lowlatency"], ("handover/*/vision/camera/frame",)),
+])
+def test_lowlatency_is_refused_where_camera_frames_travel(service, argv, key_exprs):
+    """The low-latency transport drops messages above one batch (a frame is 230 kB): a process
+    that publishes or subscribes frames may not ask for it, by any route."""
+    with pytest.raises(ConfigError, match="camera frames.*--no-lowlatency"):
+        config_from_args(_parse(argv), service, key_exprs)
+
+
+@pytest.mark.parametrize("service, argv, key_exprs", [
+    ("plant", [], ()), ("controller", [], ()), ("vision", [], ()),  # the embedded defaults
+    ("plant", ["--lowlatency"], ()),
+    (None, ["--lowlatency"], ("handover/rig0/plant/**", "handover/rig0/controller/*/torque_cmd")),
+    (None, [], ("handover/rig0/**",)),
+])
+def test_lowlatency_is_allowed_where_no_frame_travels(service, argv, key_exprs):
+    conf = config_from_args(_parse(argv), service, key_exprs)
+    assert config_summary(conf)["lowlatency"] == (service in ("plant", "controller") or "--lowlatency" in argv)
+
+
 def test_embedded_default_is_loopback_without_multicast():
     conf = config_from_args(_parse([]), "controller")
     s = config_summary(conf)

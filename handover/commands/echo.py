@@ -37,12 +37,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--count must be >= 1, got {args.count}")
     key_expr = absolute_key(args.key_expr, args.rig)
     q: queue.SimpleQueue = queue.SimpleQueue()
-    with zenoh.open(config_from_args(args)) as session:
-        sub = session.declare_subscriber(key_expr, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
+    with zenoh.open(config_from_args(args, key_exprs=[key_expr])) as session:
+        sub = session.declare_subscriber(key_expr, lambda s: q.put((str(s.key_expr), s.payload.to_bytes(),
+                                                                     str(s.encoding))))
         n = 0
         while args.count is None or n < args.count:
-            k, payload = q.get()
-            d = decode_for_echo(payload)
+            k, payload, encoding = q.get()
+            d = decode_for_echo(payload, encoding)
             print(json.dumps({"key": k, **d}) if args.json else format_echo(k, d), flush=True)
             n += 1
         sub.undeclare()

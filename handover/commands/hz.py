@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.window > 0.0:
         raise ConfigError(f"--window must be > 0 s, got {args.window}")
     key_expr = absolute_key(args.key_expr, args.rig)
-    with zenoh.open(config_from_args(args)) as session:
+    with zenoh.open(config_from_args(args, key_exprs=[key_expr])) as session:
         mon = TrafficMonitor(session, key_expr)
         time.sleep(args.window)  # the measurement window itself, not a wait for something to happen
         snap = mon.snapshot()

@@ -20,10 +20,11 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from handover.tools.inspect import survey_keys
+    from shared import keys
 
     if not args.window > 0.0:
         raise ConfigError(f"--window must be > 0 s, got {args.window}")
-    with zenoh.open(config_from_args(args)) as session:
+    with zenoh.open(config_from_args(args, key_exprs=[keys.everything(args.rig)])) as session:
         survey = survey_keys(session, args.rig, args.window)
     if args.json:
         out = {**survey, "keys": [k.as_dict() for k in survey["keys"]]}

@@ -44,11 +44,12 @@ def _record(args: argparse.Namespace, done: threading.Event) -> int:
     from handover.tools.record import McapRecorder
     from shared import keys
     from shared.errors import MessageError
-    from shared.messages import decode_any
+    from shared.messages import decode_declared
     from shared.service import Presence
 
     key_expr = absolute_key(args.key_expr, args.rig)
     counters = {"recorded": 0, "rejected": 0}
+    skipped_by_encoding: dict[str, int] = {}
     lock = threading.Lock()
     rec = McapRecorder(args.file, args.rig, image_format=args.image_format, flush_interval_s=args.flush_interval)
 
@@ -56,10 +57,12 @@ def _record(args: argparse.Namespace, done: threading.Event) -> int:
         t_ns = time.time_ns()
         try:
             topic = keys.topic_for_key(str(sample.key_expr), args.rig)
-            msg = decode_any(sample.payload.to_bytes())
+            msg = decode_declared(sample.payload.to_bytes(), str(sample.encoding))
         except (ConfigError, MessageError):
             with lock:
                 counters["rejected"] += 1
+                enc = str(sample.encoding)
+                skipped_by_encoding[enc] = skipped_by_encoding.get(enc, 0) + 1
             return
         with lock:
             if done.is_set():
@@ -71,7 +74,7 @@ def _record(args: argparse.Namespace, done: threading.Event) -> int:
 
     t_start = time.monotonic()
     try:
-        with zenoh.open(config_from_args(args)) as session:
+        with zenoh.open(config_from_args(args, key_exprs=[key_expr])) as session:
             presence = Presence(session, "recorder", args.rig,
                                 lambda: {"file": str(args.file), **counters, "topics": dict(rec.counts)})
             sub = session.declare_subscriber(key_expr, on_sample)
@@ -93,6 +96,8 @@ def _record(args: argparse.Namespace, done: threading.Event) -> int:
             rec.close()
     print(f"recorded {counters['recorded']} messages on {len(rec.counts)} topics to {args.file} "
           f"({counters['rejected']} undecodable payloads skipped)")
+    for enc, n in sorted(skipped_by_encoding.items()):
+        print(f"  skipped {n} with encoding {enc!r}")
     for topic, n in sorted(rec.counts.items()):
         print(f"  {topic}: {n}")
     return 0

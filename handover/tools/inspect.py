@@ -20,7 +20,7 @@ import zenoh
 
 from shared import keys
 from shared.errors import MessageError
-from shared.messages import CameraFrame, Message, decode_any
+from shared.messages import CameraFrame, Message, decode_declared, parse_encoding
 from shared.rt import percentiles
 from shared.service import query_status
 
@@ -41,14 +41,11 @@ def wiring_row_of(key_expr: str, rig: str) -> keys.KeyRow | None:
     return None
 
 
-def peek_type(payload: bytes) -> str:
-    """The ``type`` tag of a rig message payload without validating it ("?" if not a rig message)."""
-    try:
-        d = msgpack.unpackb(payload)
-    except Exception:  # msgpack raises several unrelated types on garbage
-        return "?"
-    tag = d.get("type") if isinstance(d, dict) else None
-    return tag if isinstance(tag, str) else "?"
+def declared_type(encoding: str) -> str:
+    """The message type a sample's declared encoding names (:func:`~shared.messages.encoding_of`;
+    ``JointState``), or ``?(<encoding>)`` for an encoding that is no rig message's."""
+    parsed = parse_encoding(encoding)
+    return parsed[0] if parsed is not None else f"?({encoding})"
 
 
 @dataclass
@@ -86,14 +83,14 @@ class TrafficMonitor:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         t_ns = time.monotonic_ns()
         payload = sample.payload.to_bytes()
-        tag, seq = "?", None
-        try:
-            d = msgpack.unpackb(payload)
-            if isinstance(d, dict):
-                tag = d.get("type", "?") if isinstance(d.get("type"), str) else "?"
-                seq = d.get("seq") if type(d.get("seq")) is int else None
-        except Exception:  # not a rig message: counted with type "?"
-            pass
+        encoding = str(sample.encoding)
+        tag, seq = declared_type(encoding), None
+        if self._decode_seq and not tag.startswith("?"):  # a rig message by its encoding: msgpack with a seq
+            try:
+                d = msgpack.unpackb(payload)
+                seq = d.get("seq") if isinstance(d, dict) and type(d.get("seq")) is int else None
+            except Exception:  # msgpack raises several unrelated types on garbage: no seq, still counted
+                pass
         k = str(sample.key_expr)
         with self._lock:
             tr = self.traffic.get(k)
@@ -260,12 +257,14 @@ def summarise_message(msg: Message) -> dict[str, Any]:
     return out
 
 
-def decode_for_echo(payload: bytes) -> dict[str, Any]:
-    """Decoded and summarised payload; an undecodable one as ``{"type": "?", "error": ..., "bytes": n}``."""
+def decode_for_echo(payload: bytes, encoding: str) -> dict[str, Any]:
+    """Decoded (by the publisher's declared ``encoding``) and summarised payload; one with an
+    unknown encoding, or that does not match its encoding, as
+    ``{"type": "?", "encoding": ..., "error": ..., "bytes": n}``."""
     try:
-        return summarise_message(decode_any(payload))
+        return summarise_message(decode_declared(payload, encoding))
     except MessageError as exc:
-        return {"type": "?", "error": str(exc), "bytes": len(payload)}
+        return {"type": "?", "encoding": str(encoding), "error": str(exc), "bytes": len(payload)}
 
 
 def format_echo(key_expr: str, d: dict[str, Any]) -> str:

@@ -22,7 +22,7 @@ import zenoh
 from handover.tools.record import COMPRESSED_IMAGE, RAW_IMAGE, iter_recorded
 from shared import keys
 from shared.errors import ConfigError, MessageError
-from shared.messages import MESSAGE_TYPES
+from shared.messages import MESSAGE_TYPES, encoding_of
 
 
 @dataclass
@@ -69,7 +69,8 @@ def replay(session: zenoh.Session, path: str | Path, rig: str, *, rate: float = 
                     stats.skipped_topics[rec.topic] = stats.skipped_topics.get(rec.topic, 0) + 1
                     continue
                 try:
-                    payload = rec.message().encode()
+                    msg = rec.message()
+                    payload = msg.encode()
                 except MessageError:
                     stats.rejected += 1
                     continue
@@ -83,7 +84,9 @@ def replay(session: zenoh.Session, path: str | Path, rig: str, *, rate: float = 
                 key_expr = keys.key_for_topic(rec.topic, rig)
                 pub = pubs.get(key_expr)
                 if pub is None:
-                    pub = pubs[key_expr] = session.declare_publisher(key_expr)
+                    # the encoding the rig's own publisher declares (type and schema version)
+                    pub = pubs[key_expr] = session.declare_publisher(
+                        key_expr, encoding=zenoh.Encoding(encoding_of(type(msg).__name__)))
                 pub.put(payload)
                 stats.published[key_expr] = stats.published.get(key_expr, 0) + 1
                 n_this_loop += 1

@@ -30,8 +30,9 @@ from shared.rt import percentiles
 
 Progress = Callable[[str], None]
 
-OK, WARN, ERROR = "OK", "WARN", "ERROR"
-_LEVEL = {OK: 0, WARN: 1, ERROR: 2}
+OK, NO_DATA, WARN, ERROR = "OK", "NO DATA", "WARN", "ERROR"
+_LEVEL = {OK: 0, NO_DATA: 1, WARN: 2, ERROR: 3}
+"""A check without data is never OK: the verdict of a report with one is at least NO DATA."""
 MAX_LISTED_MISSES = 50
 
 
@@ -61,11 +62,14 @@ def _fmt(v: float, digits: int = 1) -> str:
 class TimingThresholds:
     """Warn/error levels of the timing verdict (period ``period_s``; µs, ms, fractions).
 
-    Periodicity (ros2_control: ``periodicity.mean_error`` / ``standard_deviation``): p99 of the
-    lateness (wake-up minus deadline). Execution time (``execution_time.mean_error``): p99
-    of the compute time. Deadline misses: fraction of ticks whose command went out after the
-    next deadline (``lateness + compute > period``) or that the controller flagged as overrun.
-    Input ages: p99 of the age of the freshest joint state / tip estimate at the tick.
+    Every figure is on the controller's own clock (:class:`~shared.messages.ControllerTiming`), so
+    the checks mean the same whichever host the plant runs on. Periodicity (ros2_control:
+    ``periodicity.mean_error`` / ``standard_deviation``): p99 of the lateness (wake-up minus
+    release). Execution time (``execution_time.mean_error``): p99 of the compute time. Deadline
+    misses: fraction of ticks whose command went out more than one period after the release
+    (``lateness + compute > period``) or that the controller flagged as overrun. Input ages: p99
+    of the time since the freshest joint state / tip estimate arrived, at the tick. A check whose
+    figure has no data (no ticks, no input seen) is ``NO DATA``, never OK.
     """
 
     period_s: float = DEFAULTS.period_s
@@ -97,8 +101,8 @@ def load_timing(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def _check(name: str, value: float, warn: float, error: float, unit: str) -> dict[str, Any]:
-    if not np.isfinite(value):
-        level = OK if name.endswith("age") else WARN
+    if value is None or not np.isfinite(value):
+        level = NO_DATA
     else:
         level = ERROR if value > error else WARN if value > warn else OK
     return {"check": name, "value": value, "warn": warn, "error": error, "unit": unit, "level": level}

@@ -20,19 +20,23 @@ the loop never used. Now it decodes one message (both arms) per period.
   drive controller: the loop thread wakes on
   that release, takes the tip estimate if a new one arrived and the newest grip
   status, steps the controller and publishes the torques at once. The plant paces
-  its steps on absolute deadlines, so the ticks cannot drift; each tick's absolute
-  deadline is when the next period's readings are due, the plant's send time of
-  period ``k``'s readings (``JointState.t_mono_ns``, the same host's monotonic clock on
-  this rig) plus 3 ms. A tick that ends after it is an overrun;
-  when the loop falls behind it computes only the newest released period and counts
-  the skipped ones. Waking on the data instead of on a timer of its own saves the
+  its steps on absolute deadlines, so the ticks cannot drift. **The controller's deadline
+  is its own, on its own clock**: a tick must have published its torques within one period
+  of the release (the arrival of period ``k``'s readings, ``end - release <= 3 ms``); later,
+  the next period's readings arrive before this one's torques left and the loop falls behind
+  (an overrun). Nothing here compares the plant's clock with this one: the plant may be on
+  another host or in another time namespace (a +-100 s offset once made every tick a miss, or
+  none). Whether the torques were in time *for the plant* (the loop's round trip, the network
+  included) the plant measures on its clock, with the receive time this tick carries back
+  (``TorqueCommand.t_recv_ns``, :mod:`shared.clocksync`). When the loop falls behind it
+  computes only the newest released period and counts the skipped ones. Waking on the data instead of on a timer of its own saves the
   phase between the two clocks (up to a period) from every round trip; the
   measurement is in the README. SCHED_FIFO when the kernel grants it (reported in
   the status), gc frozen after start-up. Per tick the
   :class:`~shared.rt.TimingLog` records lateness (wake-up minus release: the
   scheduling delay of the loop thread), compute time (wake-up to last publication),
-  the age of the released joint state (wake-up minus the plant's send time, same host)
-  and tip estimate, and overruns. **Stale inputs**, judged every wake-up by the pure
+  the time since the newest period message and tip estimate arrived (the ages the guard
+  judges), and overruns, all on this clock. **Stale inputs**, judged every wake-up by the pure
   :class:`~services.controller.guard.InputGuard` on ages measured here: a newest period
   message that arrived longer than the run's ``joint_stale_s`` (50 ms, ~17 periods) ago or,
   once one has been seen, tip estimates missing for longer than the estimator's prediction
@@ -262,10 +266,12 @@ class _ControllerNode:
 
     # ----- publication ------------------------------------------------------------------------------
 
-    def publish_torques(self, k: int, t_s: float, tau: np.ndarray) -> None:
+    def publish_torques(self, k: int, t_s: float, tau: np.ndarray, t_recv_ns: int) -> None:
+        """Both arms' TorqueCommand(k); ``t_recv_ns``: when period ``k``'s readings arrived (this clock)."""
         s = self.seq["tau"]
         for i, arm in enumerate(keys.ARMS):
-            self.pub_tau[i].put(TorqueCommand(seq=s, t_sim_s=t_s, arm=arm, k=k, tau=tau[i]).encode())
+            self.pub_tau[i].put(TorqueCommand(seq=s, t_sim_s=t_s, arm=arm, k=k, tau=tau[i],
+                                              t_recv_ns=t_recv_ns).encode())
         self.seq["tau"] = s + 1
 
     def publish_grip(self, arm_index: int, close: bool, t_s: float) -> int:
@@ -423,7 +429,7 @@ def _lockstep_tick(node: _ControllerNode, k: int, t_s: float, js: JointState, ti
                 node.grip_closed[arm_index] = st.closed
                 break
         wait_ns = time.monotonic_ns() - t_w
-    node.publish_torques(k, t_s, out.tau)
+    node.publish_torques(k, t_s, out.tau, node.js_inbox.latest()[1])
     compute_us = (time.monotonic_ns() - t0_ns - wait_ns) * 1e-3
     now_ns = time.monotonic_ns()
     node.timing.record(k, 0.0, compute_us, (now_ns - node.js_inbox.latest()[1]) * 1e-6,
@@ -477,6 +483,7 @@ class _RealtimeLoop:
         self.t_s = 0.0
         self.out: ControllerOutputs | None = None
         self.wake_ns = 0
+        self.joint_age_ns = 0  # at wake-up: since the newest period message arrived (the guard's figure)
 
     def run(self, stop: threading.Event) -> int:
         node = self.node
@@ -519,7 +526,7 @@ class _RealtimeLoop:
                 tip_theta = float(np.abs(node.controller.tip_theta(tip.p_W_tip_xy)).max())
         js, r_js = node.js_inbox.latest()
         self.plant_running = self.plant_running or js.k > 0
-        joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
+        self.joint_age_ns = joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
             node.grip_closed[i] = ib.latest()[0].closed
         grip_fault = node.controller.grip_fault((node.grip_closed[0], node.grip_closed[1]))
@@ -562,18 +569,24 @@ class _RealtimeLoop:
         self.out = out = node.step(t, js, tip_t, tip_xy)
         if out.grip_request is not None:
             node.publish_grip(out.grip_request[0], out.grip_request[1], t)
-        node.publish_torques(k, t, out.tau)
-        end_ns = time.monotonic_ns()
-        wake_ns = self.wake_ns
-        overran = end_ns > js.t_mono_ns + self.period_ns
-        node.overruns += overran
-        # joint age from the plant's send time of the released readings (same host's monotonic clock)
-        node.timing.record(k, (wake_ns - r_ns) * 1e-3, (end_ns - wake_ns) * 1e-3, (wake_ns - js.t_mono_ns) * 1e-6,
-                           tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0, overran)
+        node.publish_torques(k, t, out.tau, r_ns)
+        self.book(k, r_ns, time.monotonic_ns(), tip_age_ns)
         node.count_tick(k, t, out)
         if out.phase == DONE and node.phase != DONE:
             node.finish(k, t, out, "real time")
         node.telemetry(k, t, out)
+
+    def book(self, k: int, r_ns: int, end_ns: int, tip_age_ns: int) -> bool:
+        """The tick's timing, all on this process's clock: released (readings arrived) at ``r_ns``,
+        woken at ``wake_ns``, torques out at ``end_ns``; an overrun when they went out more than one
+        period after the release. Returns whether it overran."""
+        node, wake_ns = self.node, self.wake_ns
+        overran = end_ns - r_ns > self.period_ns
+        node.overruns += overran
+        node.timing.record(k, (wake_ns - r_ns) * 1e-3, (end_ns - wake_ns) * 1e-3,
+                           max(self.joint_age_ns, 0) * 1e-6,
+                           tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0, overran)
+        return overran
 
 def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event | None = None) -> int:
     """Run the controller service until ``stop`` is set; returns the exit code."""

@@ -41,7 +41,13 @@ operations is the one of :func:`handover.sim.run`:
   physics is computed at its start, so the pair of period ``k`` takes effect from the
   first step after it arrives (~1.5 ms after the readings of ``t_k`` left, see
   ``joint_to_torque_rtt_us`` of ``handover up``): in real time the readings reach the
-  torques with a transport and compute delay, as on hardware. A step whose deadline
+  torques with a transport and compute delay, as on hardware. **The loop's deadline is
+  the plant's**: the pair of period ``k`` is in time when it is switched in during period
+  ``k`` (before the step that starts ``k + 1``), judged and timed on this clock alone
+  (:class:`~services.plant.looptiming.LoopTiming`: round trip, the controller's residence from
+  the receive and send times its commands carry, the clock offset NTP-style and the one-way
+  legs; ``loop_timing`` in the status), so the figures mean the same with the controller on
+  another host. A step whose deadline
   passed less than a step ago runs late, at once; a wake-up further behind (the VM's
   host stalls, up to ~40 ms) is not caught up: the physics steps once per wake-up and
   sim time slips behind the wall clock (``slipped_steps`` in the status).
@@ -86,6 +92,7 @@ import numpy as np
 import zenoh
 
 from services.plant.commands import CommandGate, TorquePair, lag_periods
+from services.plant.looptiming import LoopTiming
 from services.plant.plant import Plant, PlantConfig, Watchdog, WatchdogEvent
 from shared import keys, rig
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
@@ -226,11 +233,10 @@ class _PlantNode:
         """The evaluation arrays, by period k, for ``n_eval`` periods (1.5 x the scenario's budget)."""
         self.eval_qacc = np.zeros((n_eval, 2, rig.N_ARM_JOINTS))
         """True joint accelerations (rad/s^2) at the ground-truth instant of each period, by k."""
-        self.js_pub_ns = np.zeros(n_eval, dtype=np.int64)
-        """When JointState(k) left the plant (monotonic ns), by k."""
-        self.rtt_us = np.full(n_eval, np.nan)
-        """Joint state -> torque round trip through the controller, by k: JointState(k) published
-        to TorqueCommand(k) of both arms received (us); NaN where a period got no command."""
+        self.loop = LoopTiming(n_eval, offset_window=round(1.0 / run.period_s))
+        """Real time, by k, on this clock: JointState(k) published to TorqueCommand(k) of both arms
+        received (the loop's round trip), the controller's residence, the clock offset from those
+        round trips and the one-way legs, and whether each pair came in time for its period."""
         self.step_timing = TimingLog(capacity=n_eval * self.steps)
         """Real time, per physics step: wake-up lateness and the step's work (us)."""
 
@@ -270,8 +276,7 @@ class _PlantNode:
         # the message only lives for its encode, so it may view the reused buffers
         payload = JointState(seq=self.seq["js"], t_sim_s=self.states[0].t_s, k=self.k, q=q2, qd=qd2).encode()
         if self.n % self.steps == 0:
-            if self.k < self.js_pub_ns.shape[0]:
-                self.js_pub_ns[self.k] = time.monotonic_ns()
+            self.loop.sent(self.k, time.monotonic_ns())
             self.pub_period.put(payload)
             self.counts["period_state"] += 1
         self.pub_js.put(payload)
@@ -368,9 +373,8 @@ class _PlantNode:
             self.report_watchdog(event)
         if pair.offer(c1, c2):
             self.pairs_applied += 1
-            # period 0's readings are re-published while the plant waits: no round trip to time
-            if 0 < pair.k < self.rtt_us.shape[0] and self.js_pub_ns[pair.k] > 0:
-                self.rtt_us[pair.k] = (max(r1, r2) - self.js_pub_ns[pair.k]) * 1e-3
+            # the pair's period against the plant's: the steps of period self.k use it from now on
+            self.loop.applied(pair.k, self.k, c1 if r1 >= r2 else c2, max(r1, r2))
         return self.watchdog.torques() if self.watchdog.engaged else pair.tau
 
     def report_watchdog(self, event: WatchdogEvent) -> None:
@@ -409,6 +413,7 @@ class _PlantNode:
             **self._watchdog_status(),
             "overruns": self.overruns,
             "slipped_steps": self.slipped_steps,
+            "loop_timing": self.loop.summary(),
             "realtime": self.rt_report.summary() if self.rt_report is not None else "not requested",
         }
 
@@ -431,7 +436,9 @@ class _PlantNode:
         if self.cfg.eval_record_path is None:
             return
         n = min(self.k + 1, self.eval_qacc.shape[0])
-        np.savez(self.cfg.eval_record_path, qacc_meas=self.eval_qacc[:n], rtt_us=self.rtt_us[:n],
+        np.savez(self.cfg.eval_record_path, qacc_meas=self.eval_qacc[:n], **self.loop.arrays(n),
+                 clock_offset_ms=np.nan if self.loop.clock.offset_ns is None else self.loop.clock.offset_ns * 1e-6,
+                 clock_offset_bound_us=np.nan if self.loop.clock.bound_ns is None else self.loop.clock.bound_ns * 1e-3,
                  step_tick=self.step_timing.values("tick"), step_lateness_us=self.step_timing.values("lateness_us"),
                  step_work_us=self.step_timing.values("compute_us"))
         log.info("evaluation record of %d periods written to %s", n, self.cfg.eval_record_path)

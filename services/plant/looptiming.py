@@ -1,0 +1,92 @@
+"""The control loop's timing as the plant sees it, on the plant's own clock.
+
+Per period ``k`` the plant knows when it sent the readings of ``t_k`` (``t1``) and when the
+second arm's ``TorqueCommand(k)`` completed the pair (``t4``), both on its clock; each command
+carries back when the controller received those readings (``t_recv_ns``, ``t2``) and when it
+built the command (its header ``t_mono_ns``, ``t3``), on the controller's clock. From these,
+with no assumption that the two clocks agree (:mod:`shared.clocksync`):
+
+* ``rtt_us``: the loop's round trip, readings out to the pair in (``t4 - t1``, plant clock);
+* ``residence_us``: the controller's time from receive to send (``t3 - t2``, its clock);
+* the clock offset (controller minus plant, least-delay sample of the last second) and, with
+  it, ``uplink_us`` (readings to the controller, the transport part of the joint-state age at
+  the controller) and ``downlink_us`` (command back), each within the offset's bound;
+* whether the pair was **in time for the plant**: the plant switches a pair in at the first
+  physics step after it is complete, and the pair of period ``k`` is meant for the steps of
+  period ``k`` (:mod:`services.plant.service`); a pair first applied at a later period, or
+  never (a newer pair overtook it), is late. This is the loop's own deadline, the network's
+  delay included, where the controller's deadline (publish within one period of receiving)
+  is only its part.
+
+Pure (no clock, no I/O): the service hands it the timestamps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.clocksync import ClockOffset
+from shared.messages import TorqueCommand
+from shared.rt import percentiles
+
+
+class LoopTiming:
+    """Per-period round-trip figures of ``n_periods`` periods (NaN / -1 where a period had no pair)."""
+
+    def __init__(self, n_periods: int, offset_window: int = 333) -> None:
+        self.sent_ns = np.zeros(n_periods, dtype=np.int64)
+        """When the readings of ``t_k`` left (plant clock), by k."""
+        self.rtt_us = np.full(n_periods, np.nan)
+        self.residence_us = np.full(n_periods, np.nan)
+        self.uplink_us = np.full(n_periods, np.nan)
+        self.downlink_us = np.full(n_periods, np.nan)
+        self.applied_at = np.full(n_periods, -1, dtype=np.int64)
+        """The plant period in which the pair of period k was switched in (-1: never)."""
+        self.clock = ClockOffset(offset_window)
+        self.in_time = 0
+        self.late = 0
+
+    def sent(self, k: int, t_ns: int) -> None:
+        """The readings of ``t_k`` left at ``t_ns`` (plant clock); the last send of a period counts."""
+        if 0 <= k < self.sent_ns.shape[0]:
+            self.sent_ns[k] = t_ns
+
+    def applied(self, k: int, plant_k: int, cmd: TorqueCommand, r_ns: int) -> None:
+        """The pair of period ``k`` was switched in at the plant's period ``plant_k``; ``cmd`` is the
+        command that completed it (received at ``r_ns``, plant clock). Period 0 is left out: its
+        readings are re-published while the plant waits for the first pair, so it has no round trip."""
+        if plant_k == k:
+            self.in_time += 1
+        else:
+            self.late += 1
+        if not 0 < k < self.sent_ns.shape[0] or self.sent_ns[k] == 0:
+            return
+        self.applied_at[k] = plant_k
+        t1 = int(self.sent_ns[k])
+        self.rtt_us[k] = (r_ns - t1) * 1e-3
+        if cmd.t_recv_ns == 0:  # a command that does not say when its readings arrived: no NTP sample
+            return
+        rt = self.clock.add(t1, cmd.t_recv_ns, cmd.t_mono_ns, r_ns)
+        if rt is None:
+            return
+        self.residence_us[k] = rt.residence * 1e-3
+        off = self.clock.offset_ns
+        self.uplink_us[k] = (cmd.t_recv_ns - t1 - off) * 1e-3
+        self.downlink_us[k] = (r_ns - cmd.t_mono_ns + off) * 1e-3
+
+    def summary(self) -> dict:
+        """JSON-ready: pairs in time and late, percentiles of each figure, the clock offset and its bound."""
+        off, bound = self.clock.offset_ns, self.clock.bound_ns
+        out: dict = {"pairs_in_time": self.in_time, "pairs_late": self.late,
+                     "clock_offset_ms": None if off is None else round(off * 1e-6, 6),
+                     "clock_offset_bound_us": None if bound is None else round(bound * 1e-3, 3),
+                     "round_trips": self.clock.samples, "round_trips_refused": self.clock.rejected}
+        for name in ("rtt_us", "residence_us", "uplink_us", "downlink_us"):
+            v = getattr(self, name)
+            out[name] = percentiles(v[np.isfinite(v)]).as_dict()
+        return out
+
+    def arrays(self, n: int) -> dict[str, np.ndarray]:
+        """The first ``n`` periods of every per-period figure (the plant's evaluation record)."""
+        return {"rtt_us": self.rtt_us[:n], "residence_us": self.residence_us[:n], "uplink_us": self.uplink_us[:n],
+                "downlink_us": self.downlink_us[:n], "applied_at": self.applied_at[:n]}

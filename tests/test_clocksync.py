@@ -1,0 +1,129 @@
+"""Round-trip timing across two clocks (issue 11): the NTP-style offset estimate and the plant's
+view of the loop, with the controller's clock offset by +-100 s (as another host, or a time
+namespace, would have it), and the controller's own deadline, which never reads the plant's clock.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services.controller.service import _RealtimeLoop  # noqa: E402
+from services.plant.looptiming import LoopTiming  # noqa: E402
+from shared.clocksync import ClockOffset, round_trip  # noqa: E402
+from shared.config import DEFAULTS  # noqa: E402
+from shared.messages import TorqueCommand  # noqa: E402
+from shared.rt import TimingLog  # noqa: E402
+
+OFFSETS_NS = (100_000_000_000, -100_000_000_000)
+"""The issue's experiment: the controller's CLOCK_MONOTONIC 100 s ahead of, or behind, the plant's."""
+
+
+def _trips(offset_ns: int, n: int, rng: np.random.Generator, up_us=(150.0, 900.0), down_us=(150.0, 900.0)):
+    """``n`` round trips: uplink and downlink delays drawn independently (queueing: a floor plus
+    an exponential tail), a controller residence of 0.3-1.2 ms; t2/t3 on the offset clock."""
+    t1 = 1_000_000_000 + np.arange(n, dtype=np.int64) * 3_000_000
+    up = (up_us[0] + rng.exponential(up_us[1] - up_us[0], n)) * 1e3
+    down = (down_us[0] + rng.exponential(down_us[1] - down_us[0], n)) * 1e3
+    res = rng.uniform(300e3, 1200e3, n)
+    t2 = t1 + up.astype(np.int64) + offset_ns
+    t3 = t2 + res.astype(np.int64)
+    t4 = t3 - offset_ns + down.astype(np.int64)
+    return t1, t2, t3, t4, up, down
+
+
+def test_one_round_trip_is_exact_for_symmetric_legs():
+    rt = round_trip(1_000, 101_000 + 7_000, 601_000 + 7_000, 701_000)  # legs 100 us each way, offset +7 us
+    assert rt.offset == 7_000 and rt.delay == 200_000 and rt.residence == 500_000 and rt.rtt == 700_000
+
+
+@pytest.mark.parametrize("offset_ns", OFFSETS_NS)
+def test_offset_estimate_within_its_bound_and_one_way_legs_recovered(offset_ns):
+    rng = np.random.default_rng(3)
+    clock = ClockOffset(window=333)
+    t1, t2, t3, t4, up, down = _trips(offset_ns, 2000, rng)
+    for a, b, c, d in zip(t1, t2, t3, t4):
+        clock.add(int(a), int(b), int(c), int(d))
+    err = clock.offset_ns - offset_ns
+    # the error of an NTP sample is half the asymmetry of its legs, never more than half its delay
+    assert abs(err) <= clock.bound_ns
+    assert clock.bound_ns < 400e3  # the least-delay sample of 333 is near the 2 x 150 us floor
+    up_est = np.array([clock.uplink_ns(int(a), int(b)) for a, b in zip(t1, t2)])
+    assert np.abs(up_est - up).max() <= clock.bound_ns + 1.0  # within the bound, +-100 s notwithstanding
+    assert abs(clock.downlink_ns(int(t3[-1]), int(t4[-1])) - down[-1]) <= clock.bound_ns + 1.0
+
+
+def test_asymmetric_legs_bias_the_offset_by_half_the_asymmetry_and_no_more():
+    """A 5 ms uplink and a 2 ms downlink (the issue's netem case the other way round): the offset is
+    off by (5 - 2) / 2 ms, which the bound (half the delay) covers."""
+    rng = np.random.default_rng(4)
+    clock = ClockOffset(window=333)
+    t1, t2, t3, t4, *_ = _trips(OFFSETS_NS[0], 500, rng, up_us=(5000.0, 5050.0), down_us=(2000.0, 2050.0))
+    for a, b, c, d in zip(t1, t2, t3, t4):
+        clock.add(int(a), int(b), int(c), int(d))
+    assert clock.offset_ns - OFFSETS_NS[0] == pytest.approx(1.5e6, abs=60e3)
+    assert abs(clock.offset_ns - OFFSETS_NS[0]) <= clock.bound_ns
+
+
+def test_window_follows_a_drifting_clock_and_refuses_non_causal_trips():
+    """A 20 ppm rate difference moves the offset 20 us per second: the 1 s window tracks it."""
+    rng = np.random.default_rng(5)
+    clock = ClockOffset(window=333)
+    t1, t2, t3, t4, *_ = _trips(0, 3330, rng)  # 10 s
+    drift = ((t2 - t1[0]) * 20e-6).astype(np.int64)
+    t2, t3 = t2 + drift, t3 + drift
+    for a, b, c, d in zip(t1, t2, t3, t4):
+        clock.add(int(a), int(b), int(c), int(d))
+    assert abs(clock.offset_ns - drift[-1]) <= clock.bound_ns + 25e3  # the window's own second of drift
+    assert abs(clock.offset_ns - drift[-1]) < 0.2 * drift[-1]
+    assert clock.add(10, 5, 4, 20) is None and clock.rejected == 1  # sent before it was received
+    assert clock.samples == 3330
+
+
+@pytest.mark.parametrize("offset_ns", OFFSETS_NS)
+def test_plant_loop_timing_on_its_own_clock(offset_ns):
+    """The plant's bookkeeping: round trip, residence, legs and in-time pairs do not see the offset."""
+    loop = LoopTiming(100, offset_window=333)
+    plant_ns = 5_000_000_000
+    for k in range(1, 60):
+        t1 = plant_ns + k * 3_000_000
+        loop.sent(k, t1)
+        t2 = t1 + 400_000 + offset_ns
+        cmd = TorqueCommand(seq=k, t_sim_s=k * 0.003, arm="arm1", k=k, tau=np.zeros(6), t_recv_ns=t2,
+                            t_mono_ns=t2 + 600_000)
+        t4 = t1 + 1_400_000 + (2_500_000 if k % 10 == 0 else 0)  # every tenth pair late for its period
+        loop.applied(k, k + 1 if k % 10 == 0 else k, cmd, t4)
+    s = loop.summary()
+    assert (s["pairs_in_time"], s["pairs_late"]) == (54, 5)
+    assert s["rtt_us"]["p50"] == pytest.approx(1400.0) and s["rtt_us"]["max"] == pytest.approx(3900.0)
+    assert s["residence_us"]["max"] == pytest.approx(600.0)
+    assert s["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)
+    assert s["uplink_us"]["p50"] == pytest.approx(400.0, abs=1.0)
+    assert s["downlink_us"]["p50"] == pytest.approx(400.0, abs=1.0)
+    arrays = loop.arrays(60)
+    assert arrays["applied_at"][10] == 11 and arrays["applied_at"][11] == 11 and arrays["applied_at"][0] == -1
+
+
+def test_controller_deadline_is_one_period_after_the_release_on_its_clock():
+    """The controller's tick bookkeeping reads only its own times (release, wake-up, end): a tick
+    whose torques leave within one period of the release is in time, one later is an overrun.
+    (With a real +-100 s clock offset: tests/test_rig_clocks.py.)"""
+    period_ns = int(round(DEFAULTS.period_s * 1e9))
+    node = SimpleNamespace(release_q=None, cfg=SimpleNamespace(run=DEFAULTS), overruns=0, timing=TimingLog(100))
+    loop = _RealtimeLoop(node)
+    here = 8_000_000_000_000  # the controller's clock
+    for k, (lateness, compute) in enumerate([(20_000, 600_000), (15_000, 2_900_000), (200_000, 2_900_000)]):
+        r_ns = here + k * period_ns
+        loop.wake_ns = r_ns + lateness
+        loop.joint_age_ns = lateness
+        loop.book(k, r_ns, loop.wake_ns + compute, -1)
+    assert node.overruns == 1 and node.timing.overrun[:3].tolist() == [False, False, True]
+    assert node.timing.joint_age_ms[:3].tolist() == pytest.approx([0.02, 0.015, 0.2])
+    assert node.timing.lateness_us[:3].tolist() == pytest.approx([20.0, 15.0, 200.0])
