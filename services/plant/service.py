@@ -233,7 +233,7 @@ class _PlantNode:
         """The evaluation arrays, by period k, for ``n_eval`` periods (1.5 x the scenario's budget)."""
         self.eval_qacc = np.zeros((n_eval, 2, rig.N_ARM_JOINTS))
         """True joint accelerations (rad/s^2) at the ground-truth instant of each period, by k."""
-        self.loop = LoopTiming(n_eval, offset_window=round(1.0 / run.period_s))
+        self.loop = LoopTiming(n_eval, offset_window=round(1.0 / self.cfg.run.period_s))
         """Real time, by k, on this clock: JointState(k) published to TorqueCommand(k) of both arms
         received (the loop's round trip), the controller's residence, the clock offset from those
         round trips and the one-way legs, and whether each pair came in time for its period."""
