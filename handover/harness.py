@@ -17,7 +17,8 @@ released while the plant waits for it), ``tip_age_ms`` ({p50, p99}), the plant's
 ``plant_step_lateness_us`` and ``plant_step_work_us`` ({p50, p99, max} over its 1 ms
 steps) and the plant's view of the loop, on its clock alone (``joint_to_torque_rtt_us``,
 ``torque_pairs_late`` of ``torque_pairs_timed``: switched in after their period,
-``controller_residence_us``, the one-way legs ``uplink_us``/``downlink_us`` and
+``controller_residence_us``, the one-way legs ``uplink_us``/``downlink_us``, the joint
+state's age at the controller's wake-up ``joint_age_ms`` (uplink + the controller's lateness) and
 ``clock_offset_ms`` (controller minus plant) within ``clock_offset_bound_us``, NTP-style,
 :mod:`shared.clocksync`). In lockstep there are no deadlines: lateness is recorded as 0 and
 ``deadline_misses`` is 0; ``compute_us`` there includes the wait for the grip reply.
@@ -275,12 +276,18 @@ def _stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float | None
     return {n: (None if not np.isfinite(d[n]) else round(float(d[n]), 3)) for n in names}
 
 
-def _loop_summary(f) -> dict:
-    """The plant's view of the loop (its evaluation record, all on its clock; period 0 left out):
-    pairs late for their period, the controller's residence, the one-way legs and the clock offset."""
+def loop_summary(f, ticks: np.ndarray, lateness_us: np.ndarray) -> dict:
+    """The plant's view of the loop (its evaluation record ``f``, all on its clock; period 0 left
+    out): pairs late for their period, the controller's residence, the one-way legs and the clock
+    offset; and ``joint_age_ms``, the readings' age at the controller's wake-up, estimated per tick
+    as the plant's uplink of that period plus the controller's lateness (release = arrival, its
+    clock). ``ticks``/``lateness_us``: the controller's timing record (its computed periods)."""
     applied = f["applied_at"][1:]
     timed = applied >= 0
     finite = {n: f[n][np.isfinite(f[n])] for n in ("residence_us", "uplink_us", "downlink_us")}
+    uplink = f["uplink_us"]
+    inside = (ticks > 0) & (ticks < uplink.size)
+    age_ms = (uplink[ticks[inside]] + lateness_us[inside]) * 1e-3
     offset = float(f["clock_offset_ms"])
     return {
         "torque_pairs_late": int((applied[timed] > np.nonzero(timed)[0] + 1).sum()),
@@ -288,6 +295,7 @@ def _loop_summary(f) -> dict:
         "controller_residence_us": _stats(finite["residence_us"], ("p50", "p99", "max")),
         "uplink_us": _stats(finite["uplink_us"], ("p50", "p99", "max")),
         "downlink_us": _stats(finite["downlink_us"], ("p50", "p99", "max")),
+        "joint_age_ms": _stats(age_ms[np.isfinite(age_ms)], ("p50", "p99", "max")),
         "clock_offset_ms": round(offset, 6) if np.isfinite(offset) else None,
         "clock_offset_bound_us": round(float(f["clock_offset_bound_us"]), 3) if np.isfinite(offset) else None,
     }
@@ -301,15 +309,17 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, f
     qacc = None
     rtt_us = np.zeros(0)
     loop: dict = {}
+    loop_record = None
     step_lateness_us = step_work_us = np.zeros(0)
     if eval_path is not None and eval_path.exists():
         with np.load(eval_path) as f:
             qacc = f["qacc_meas"]
             rtt_us = f["rtt_us"][np.isfinite(f["rtt_us"])] if "rtt_us" in f.files else rtt_us
-            if "applied_at" in f.files:
-                loop = _loop_summary(f)
+            loop_record = {n: f[n] for n in f.files if n != "qacc_meas"} if "applied_at" in f.files else None
             if "step_work_us" in f.files:
                 step_lateness_us, step_work_us = f["step_lateness_us"], f["step_work_us"]
+    if loop_record is not None:
+        loop = loop_summary(loop_record, rec["timing_tick"], rec["timing_lateness_us"])
     meta = json.loads(str(rec["meta_json"]))
     out_names = [n[4:] for n in rec if n.startswith("out_")]
     n = int(rec["t_s"].size)

@@ -15,6 +15,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from handover.harness import loop_summary  # noqa: E402
 from services.controller.service import _RealtimeLoop  # noqa: E402
 from services.plant.looptiming import LoopTiming  # noqa: E402
 from shared.clocksync import ClockOffset, round_trip  # noqa: E402
@@ -109,6 +110,13 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
     assert s["downlink_us"]["p50"] == pytest.approx(400.0, abs=1.0)
     arrays = loop.arrays(60)
     assert arrays["applied_at"][10] == 11 and arrays["applied_at"][11] == 11 and arrays["applied_at"][0] == -1
+    # the harness's summary of that record, with the controller's ticks (lateness 50 us each)
+    ticks = np.arange(0, 60)
+    got = loop_summary(arrays, ticks, np.full(60, 50.0))
+    assert (got["torque_pairs_late"], got["torque_pairs_timed"]) == (5, 59)
+    assert got["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)
+    assert got["joint_age_ms"]["p50"] == pytest.approx(0.45, abs=1e-3)  # uplink 400 us + lateness 50 us
+    assert got["uplink_us"]["max"] == pytest.approx(400.0, abs=1.0)
 
 
 def test_controller_deadline_is_one_period_after_the_release_on_its_clock():

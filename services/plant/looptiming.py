@@ -86,7 +86,11 @@ class LoopTiming:
             out[name] = percentiles(v[np.isfinite(v)]).as_dict()
         return out
 
-    def arrays(self, n: int) -> dict[str, np.ndarray]:
-        """The first ``n`` periods of every per-period figure (the plant's evaluation record)."""
+    def arrays(self, n: int) -> dict[str, np.ndarray | float]:
+        """The first ``n`` periods of every per-period figure and the final clock offset and its bound
+        (NaN before a round trip): the plant's evaluation record, read by the ``handover up`` harness."""
+        off, bound = self.clock.offset_ns, self.clock.bound_ns
         return {"rtt_us": self.rtt_us[:n], "residence_us": self.residence_us[:n], "uplink_us": self.uplink_us[:n],
-                "downlink_us": self.downlink_us[:n], "applied_at": self.applied_at[:n]}
+                "downlink_us": self.downlink_us[:n], "applied_at": self.applied_at[:n],
+                "clock_offset_ms": np.nan if off is None else off * 1e-6,
+                "clock_offset_bound_us": np.nan if bound is None else bound * 1e-3}

@@ -437,8 +437,6 @@ class _PlantNode:
             return
         n = min(self.k + 1, self.eval_qacc.shape[0])
         np.savez(self.cfg.eval_record_path, qacc_meas=self.eval_qacc[:n], **self.loop.arrays(n),
-                 clock_offset_ms=np.nan if self.loop.clock.offset_ns is None else self.loop.clock.offset_ns * 1e-6,
-                 clock_offset_bound_us=np.nan if self.loop.clock.bound_ns is None else self.loop.clock.bound_ns * 1e-3,
                  step_tick=self.step_timing.values("tick"), step_lateness_us=self.step_timing.values("lateness_us"),
                  step_work_us=self.step_timing.values("compute_us"))
         log.info("evaluation record of %d periods written to %s", n, self.cfg.eval_record_path)
