@@ -292,6 +292,8 @@ def loop_summary(f, ticks: np.ndarray, lateness_us: np.ndarray) -> dict:
     return {
         "torque_pairs_late": int((applied[timed] > np.nonzero(timed)[0] + 1).sum()),
         "torque_pairs_timed": int(timed.sum()),
+        # readings out, but their own pair never switched in (a newer one came first), up to the last timed one
+        "torque_pairs_overtaken": int((~timed[:np.nonzero(timed)[0][-1] + 1]).sum()) if timed.any() else 0,
         "controller_residence_us": _stats(finite["residence_us"], ("p50", "p99", "max")),
         "uplink_us": _stats(finite["uplink_us"], ("p50", "p99", "max")),
         "downlink_us": _stats(finite["downlink_us"], ("p50", "p99", "max")),

@@ -101,19 +101,24 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
                             t_mono_ns=t2 + 600_000)
         t4 = t1 + 1_400_000 + (2_500_000 if k % 10 == 0 else 0)  # every tenth pair late for its period
         loop.applied(k, k + 1 if k % 10 == 0 else k, cmd, t4)
+    loop.sent(60, plant_ns + 60 * 3_000_000)  # period 60's pair overtaken by 61's
+    loop.sent(61, plant_ns + 61 * 3_000_000)
+    loop.applied(61, 61, TorqueCommand(seq=61, t_sim_s=0.183, arm="arm2", k=61, tau=np.zeros(6), t_recv_ns=0),
+                 plant_ns + 61 * 3_000_000 + 1_400_000)  # no receive time given: timed, no NTP sample
     s = loop.summary()
-    assert (s["pairs_in_time"], s["pairs_late"]) == (54, 5)
+    assert (s["pairs_in_time"], s["pairs_late"], s["pairs_overtaken"]) == (55, 5, 1)
+    assert s["round_trips"] == 59 and s["rtt_us"]["n"] == 60
     assert s["rtt_us"]["p50"] == pytest.approx(1400.0) and s["rtt_us"]["max"] == pytest.approx(3900.0)
     assert s["residence_us"]["max"] == pytest.approx(600.0)
     assert s["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)
     assert s["uplink_us"]["p50"] == pytest.approx(400.0, abs=1.0)
     assert s["downlink_us"]["p50"] == pytest.approx(400.0, abs=1.0)
-    arrays = loop.arrays(60)
+    arrays = loop.arrays(62)
     assert arrays["applied_at"][10] == 11 and arrays["applied_at"][11] == 11 and arrays["applied_at"][0] == -1
     # the harness's summary of that record, with the controller's ticks (lateness 50 us each)
-    ticks = np.arange(0, 60)
-    got = loop_summary(arrays, ticks, np.full(60, 50.0))
-    assert (got["torque_pairs_late"], got["torque_pairs_timed"]) == (5, 59)
+    ticks = np.arange(0, 62)
+    got = loop_summary(arrays, ticks, np.full(62, 50.0))
+    assert (got["torque_pairs_late"], got["torque_pairs_timed"], got["torque_pairs_overtaken"]) == (5, 60, 1)
     assert got["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)
     assert got["joint_age_ms"]["p50"] == pytest.approx(0.45, abs=1e-3)  # uplink 400 us + lateness 50 us
     assert got["uplink_us"]["max"] == pytest.approx(400.0, abs=1.0)

@@ -422,3 +422,19 @@ def test_tools_against_the_real_plant_service(tmp_path, capsys):
             k = by_key[keys.key(name, rig)]
             assert (k["message_type"], k["publisher"]) == ("JointState", "plant")
         assert out["alive"] == ["plant"]
+
+
+def test_echo_and_traffic_go_by_the_declared_encoding():
+    """The tools decode by the publisher's declared encoding and name an unknown one, instead of
+    guessing from the payload: a rig payload under a foreign encoding is reported, not decoded."""
+    from handover.tools.inspect import declared_type, decode_for_echo
+    from shared.messages import encoding_of
+
+    msg = JointState(seq=5, t_sim_s=0.01, k=3, q=np.zeros((2, 6)), qd=np.ones((2, 6)))
+    d = decode_for_echo(msg.encode(), encoding_of("JointState"))
+    assert d["type"] == "JointState" and d["seq"] == 5 and d["qd"] == np.ones((2, 6)).tolist()
+    for enc in ("zenoh/bytes", "application/json", encoding_of("TorqueCommand")):
+        d = decode_for_echo(msg.encode(), enc)
+        assert d["type"] == "?" and d["encoding"] == enc and d["bytes"] == len(msg.encode()), d
+    assert declared_type(encoding_of("CameraFrame")) == "CameraFrame"
+    assert declared_type("zenoh/bytes") == "?(zenoh/bytes)"

@@ -45,6 +45,8 @@ class LoopTiming:
         self.clock = ClockOffset(offset_window)
         self.in_time = 0
         self.late = 0
+        self.last_k = 0
+        """The newest period whose pair was switched in."""
 
     def sent(self, k: int, t_ns: int) -> None:
         """The readings of ``t_k`` left at ``t_ns`` (plant clock); the last send of a period counts."""
@@ -59,6 +61,7 @@ class LoopTiming:
             self.in_time += 1
         else:
             self.late += 1
+        self.last_k = max(self.last_k, k)
         if not 0 < k < self.sent_ns.shape[0] or self.sent_ns[k] == 0:
             return
         self.applied_at[k] = plant_k
@@ -74,10 +77,17 @@ class LoopTiming:
         self.uplink_us[k] = (cmd.t_recv_ns - t1 - off) * 1e-3
         self.downlink_us[k] = (r_ns - cmd.t_mono_ns + off) * 1e-3
 
+    def overtaken(self) -> int:
+        """Periods up to the newest applied pair whose readings went out but whose own pair was never
+        switched in (a newer one came first): late too, never counted by :meth:`applied`."""
+        n = min(self.last_k, self.sent_ns.shape[0] - 1)
+        return int(((self.sent_ns[1:n + 1] > 0) & (self.applied_at[1:n + 1] < 0)).sum())
+
     def summary(self) -> dict:
-        """JSON-ready: pairs in time and late, percentiles of each figure, the clock offset and its bound."""
+        """JSON-ready: pairs in time, late and overtaken, percentiles of each figure, the clock offset
+        and its bound."""
         off, bound = self.clock.offset_ns, self.clock.bound_ns
-        out: dict = {"pairs_in_time": self.in_time, "pairs_late": self.late,
+        out: dict = {"pairs_in_time": self.in_time, "pairs_late": self.late, "pairs_overtaken": self.overtaken(),
                      "clock_offset_ms": None if off is None else round(off * 1e-6, 6),
                      "clock_offset_bound_us": None if bound is None else round(bound * 1e-3, 3),
                      "round_trips": self.clock.samples, "round_trips_refused": self.clock.rejected}
