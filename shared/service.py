@@ -298,7 +298,9 @@ class Ports:
 
     ``publisher(name, arm=)`` and ``subscribe(name, inbox, arm=)`` refuse (ConfigError) a key
     whose row does not name ``process`` as its publisher or among its subscribers, so the table
-    in :mod:`shared.keys` is what the code does, not a description of it. ``declared()`` lists
+    in :mod:`shared.keys` is what the code does, not a description of it. Every publisher declares
+    its row's encoding (:func:`row_encoding`: ``application/msgpack;handover.<Type>/<schema>``), so a
+    generic subscriber can tell what each key carries. ``declared()`` lists
     what was declared (the services report it in their status, and a test holds it against the
     table). ``undeclare()`` withdraws everything.
     """
