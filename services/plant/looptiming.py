@@ -92,7 +92,7 @@ class LoopTiming:
                      "clock_offset_bound_us": None if bound is None else round(bound * 1e-3, 3),
                      "round_trips": self.clock.samples, "round_trips_refused": self.clock.rejected}
         for name in ("rtt_us", "residence_us", "uplink_us", "downlink_us"):
-            v = getattr(self, name)
+            v = getattr(self, name)[:self.last_k + 1]  # the filled part: a status query holds the plant's GIL
             out[name] = percentiles(v[np.isfinite(v)]).as_dict()
         return out
 
