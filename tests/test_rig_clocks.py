@@ -10,7 +10,10 @@ and negative joint ages that the report dropped (its joint-age check NaN, read a
   encoding decodes every sample without an exception; camera frames (230 kB) arrive with the
   default session settings (low-latency only on the plant-controller link).
 
-One short run per offset (stopped once ~1,200 ticks are in: no hand-over needed). The offset runs
+One short run per offset (stopped once ~1,200 ticks are in: no hand-over needed). The generic
+subscriber listens to everything (frames and the 1 kHz stream included) only until it has heard
+every periodic key and some frames: observing everything costs the rig CPU (vision, on two loaded
+cores, then starves and the controller goes safe), as ``handover record`` of every key does. The offset runs
 need root and util-linux's ``unshare`` with time namespaces; without them the clock test is
 skipped (with the reason) and the others run on one clock.
 """
@@ -45,6 +48,8 @@ START_TIMEOUT_S = 90.0
 """Deadline for the services to come up and control (model building, EGL) on a loaded 2-core VM."""
 TIMING_BATCHES = 40
 """ControllerTiming batches to collect (30 ticks each: ~1,200 ticks, 3.6 s of control)."""
+FRAMES = 15
+"""Camera frames the generic subscriber waits for (60 Hz nominal; ~0.3 s)."""
 OFFSETS_S = (100, -100)
 
 
@@ -68,13 +73,14 @@ class _Generic:
     exception. Stock z_sub calls ``to_string()`` on everything, which raises on any binary payload
     whatever its encoding: that is why it needs the encoding to know better."""
 
-    def __init__(self) -> None:
+    def __init__(self, expected: set[str]) -> None:
         self.lock = threading.Lock()
+        self.expected = expected
         self.encodings: dict[str, set[str]] = {}
         self.errors: list[str] = []
         self.frames = 0
-        self.timing: list[ControllerTiming] = []
-        self.enough = threading.Event()
+        self.all_seen = threading.Event()
+        """Set once every expected key and :data:`FRAMES` frames were heard."""
 
     def __call__(self, sample: zenoh.Sample) -> None:
         k, enc = str(sample.key_expr), str(sample.encoding)
@@ -91,10 +97,6 @@ class _Generic:
                     frame = CameraFrame.decode(sample.payload.to_bytes())
                     assert frame.width * frame.height * 3 == len(frame.data) > 64 * 1024
                     self.frames += 1
-                elif name == "ControllerTiming":
-                    self.timing.append(ControllerTiming.decode(sample.payload.to_bytes()))
-                    if len(self.timing) >= TIMING_BATCHES:
-                        self.enough.set()
             else:
                 sample.payload.to_bytes()
         except Exception as exc:  # what would have been a traceback in z_sub
@@ -102,6 +104,20 @@ class _Generic:
                 self.errors.append(f"{k} ({enc}): {type(exc).__name__}: {exc}")
         with self.lock:
             self.encodings.setdefault(k, set()).add(enc)
+            if self.frames >= FRAMES and self.expected <= set(self.encodings):
+                self.all_seen.set()
+
+
+def _periodic_keys(rig: str) -> dict[str, str]:
+    """Every periodic key a service publishes, with the encoding its row declares (event keys, grip
+    commands, may not occur in a short run)."""
+    out = {}
+    for row in keys.WIRING:
+        if row.kind != "pub" or row.publisher not in keys.SERVICES or row.rate is None:
+            continue
+        for arm in (keys.ARMS if row.per_arm else (None,)):
+            out[keys.key(row.name, rig, arm=arm)] = f"application/msgpack;handover.{row.message}/{SCHEMA_VERSION}"
+    return out
 
 
 def _cmd(service: str, base: int, rig: str, offset_s: int | None = None) -> list[str]:
@@ -116,19 +132,30 @@ def rig_run(request, tmp_path_factory):
     offset_s = request.param if not NO_TIME_NS else None
     tmp = tmp_path_factory.mktemp(f"clocks{request.param:+d}")
     base, rig = free_port_block(3), unique_rig("clk")
-    generic = _Generic()
+    generic = _Generic(set(_periodic_keys(rig)))
+    timing: list[ControllerTiming] = []
+    enough = threading.Event()
+
+    def on_timing(sample: zenoh.Sample) -> None:
+        timing.append(ControllerTiming.decode(sample.payload.to_bytes()))
+        if len(timing) >= TIMING_BATCHES:
+            enough.set()
+
     with ProcessGroup(tmp) as procs, zenoh.open(tool_config(base)) as session:
+        sub_timing = session.declare_subscriber(keys.key("controller_timing", rig), on_timing)
         sub = session.declare_subscriber(keys.everything(rig), generic)
         watcher = AliveWatcher(session, rig)
         procs.start("plant", _cmd("plant", base, rig), ENV)
         procs.start("vision", _cmd("vision", base, rig), ENV)
         procs.start("controller", _cmd("controller", base, rig, offset_s), ENV)
         assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
-        assert generic.enough.wait(START_TIMEOUT_S), f"{len(generic.timing)} timing batches"
-        statuses = {s: query_status(session, s, rig, timeout_s=5.0) for s in ("plant", "controller")}
+        assert generic.all_seen.wait(START_TIMEOUT_S), (generic.frames, generic.expected - set(generic.encodings))
         sub.undeclare()
+        assert enough.wait(START_TIMEOUT_S), f"{len(timing)} timing batches"
+        statuses = {s: query_status(session, s, rig, timeout_s=5.0) for s in ("plant", "controller")}
+        sub_timing.undeclare()
         watcher.undeclare()
-    yield {"offset_s": offset_s, "rig": rig, "generic": generic, **statuses}
+    yield {"offset_s": offset_s, "rig": rig, "generic": generic, "timing": timing, **statuses}
 
 
 def test_timing_is_sane_with_the_controller_clock_100_s_off(rig_run):
@@ -140,7 +167,7 @@ def test_timing_is_sane_with_the_controller_clock_100_s_off(rig_run):
     # +100 s made every tick a miss: the controller's own deadline is missed rarely if at all
     assert ctl["overruns"] < 0.05 * timing["ticks"], ctl["overruns"]
     # -100 s gave negative joint ages (dropped: NaN): ages since arrival are never negative
-    t = {n: np.concatenate([getattr(b, n) for b in gen.timing]) for n in
+    t = {n: np.concatenate([getattr(b, n) for b in rig_run["timing"]]) for n in
          ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun")}
     assert (t["joint_age_ms"] >= 0.0).all() and np.percentile(t["joint_age_ms"], 99) < 50.0
     assert 0.0 <= timing["joint_age_ms"]["p50"] <= timing["joint_age_ms"]["p99"] < 50.0
@@ -163,12 +190,7 @@ def test_timing_is_sane_with_the_controller_clock_100_s_off(rig_run):
 def test_every_key_declares_its_encoding_and_a_generic_subscriber_never_raises(rig_run):
     gen, rig = rig_run["generic"], rig_run["rig"]
     assert gen.errors == []
-    expected = {}
-    for row in keys.WIRING:
-        if row.kind != "pub" or row.publisher not in keys.SERVICES or row.rate is None:
-            continue  # event keys (grip commands) may not occur in a short run
-        for arm in (keys.ARMS if row.per_arm else (None,)):
-            expected[keys.key(row.name, rig, arm=arm)] = f"application/msgpack;handover.{row.message}/{SCHEMA_VERSION}"
+    expected = _periodic_keys(rig)
     missing = set(expected) - set(gen.encodings)
     assert not missing, missing
     for k, encs in gen.encodings.items():
@@ -179,4 +201,4 @@ def test_every_key_declares_its_encoding_and_a_generic_subscriber_never_raises(r
 def test_camera_frames_arrive_with_the_default_transport(rig_run):
     """Vision's links are normal transports by default (low-latency would drop every 230 kB frame):
     a subscriber of the frames gets them at the camera's rate, give or take a loaded host."""
-    assert rig_run["generic"].frames >= 30  # 60 Hz over the ~4 s of control (and the start-up)
+    assert rig_run["generic"].frames >= FRAMES  # the fixture waited for them; none lost to a low-latency link
