@@ -145,7 +145,7 @@ def pong_main(port: int, lowlatency: bool) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     conf = _bench_config([f"tcp/127.0.0.1:{port}"], [], lowlatency)
     with zenoh.open(conf) as session:
-        pub = session.declare_publisher(PONG_KEY, express=True)
+        pub = session.declare_publisher(PONG_KEY, express=True, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
         sub = session.declare_subscriber(PING_KEY, lambda s: pub.put(s.payload))
         token = session.liveliness().declare_token(PONG_ALIVE_KEY)
         stop.wait()
@@ -169,7 +169,7 @@ def _pingpong_once(duration_s: float, lowlatency: bool) -> dict[str, Any]:
             ls = session.liveliness().declare_subscriber(PONG_ALIVE_KEY, lambda s: alive.set(), history=True)
             replies: queue.SimpleQueue = queue.SimpleQueue()
             sub = session.declare_subscriber(PONG_KEY, lambda s: replies.put(time.monotonic_ns()))
-            pub = session.declare_publisher(PING_KEY, express=True)
+            pub = session.declare_publisher(PING_KEY, express=True, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
             if not alive.wait(30.0):
                 raise RuntimeError("pong process did not come up")
             matched = threading.Event()
