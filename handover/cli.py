@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "vision": ("vision", "vision service: overhead camera and tip tracker"),
     "controller": ("controller", "controller service: the 3 ms hand-over controller"),
     "up": ("up", "start plant, vision and controller as processes and run the hand-over"),
+    "link": ("link", "TCP relays with one-way delay, jitter and a partition (handover up --hosts netns)"),
     "certs": ("certs", "make the CA and per-identity TLS certificates for the router"),
     "router": ("router", "the rig's Zenoh router: mutual TLS and the wiring table's ACL"),
     "keys": ("keys", "every live key of a rig: publisher, message type, measured rate"),

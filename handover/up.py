@@ -40,6 +40,17 @@ waits for the router), then the services start as TLS clients with their own cer
 read-back of its config (``mtls``, ``acl``, ``default_permission``, ``acl_rules``, ``router``).
 Without ``--secure`` nothing of this happens and the summary has no ``security`` field.
 
+Split across hosts (``--hosts netns``, :mod:`handover.netns`): the three services run each in a
+network namespace and a time namespace of its own, joined through the relays of
+:mod:`handover.link` (``handover link``, a child like the services, stopped after them), which
+emulate the link: ``--link-delay-ms`` and ``--link-jitter-ms`` one way on every inter-host path and
+direction, and a partition of ``--partition-for`` s (``--partition-mode hold|drop``) started when the
+harness first sees sim time ``--partition-at`` in the ground truth (the harness reaches the
+services directly, so its view is not delayed). The namespaces and links are made before anything
+starts and removed after everything stopped, on every path. The summary gains ``hosts``: the
+topology (namespaces, addresses, endpoints, clock offsets), the link settings, the partition as
+it happened (sim and wall time it started) and each relay's measured figures.
+
 Progress (:class:`~handover.progress.Progress`, on stderr unless ``--quiet``): the services
 started, all alive after X s, one line per controller phase change, the end.
 """
@@ -50,26 +61,28 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from handover import cpu
+from handover import cpu, netns
 from handover.harness import BaseEnvelope, Harness, build_summary, wait_end
 from handover.metrics import THETA_FALLEN_RAD
 from handover.progress import Progress
+from handover.link import LinkSpec
 from handover.supervisor import ChildExited, Supervisor
 from shared import keys, security
 from shared.config import DEFAULTS, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 from shared.service import AliveWatcher, query_status, stop_on_signals
-from shared.session import free_port_block, make_config
+from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config
 
 __all__ = ["THETA_FALLEN_RAD", "UpConfig", "add_arguments", "run", "run_up", "service_commands"]
 
@@ -98,6 +111,16 @@ class UpConfig:
     """Behind ``handover router``: mutual TLS and the ACL (see the module docstring)."""
     certs_dir: Path | None = None
     """``secure`` only: certificates made by ``handover certs``; None: made in the work dir."""
+    hosts: str = "loopback"
+    """``loopback``: one host; ``netns``: one network and time namespace per service (module doc)."""
+    netns_subnet: str = netns.DEFAULT_SUBNET
+    clock_offsets_s: dict[str, int] | None = None
+    """``netns`` only: CLOCK_MONOTONIC offset per service (s); None: :data:`handover.netns.DEFAULT_OFFSETS_S`;
+    all zero: no time namespaces."""
+    link: LinkSpec = LinkSpec()
+    """``netns`` only: the emulated link of every inter-host path."""
+    partition_at_s: float | None = None
+    """``netns`` only: sim time (s) at which the partition of ``link.partition_for_s`` starts; None: none."""
 
 
 CLI = [sys.executable, "-m", "handover.cli"]
@@ -123,12 +146,69 @@ def router_command(certs: security.CertPaths, port: int, rig: str) -> list[str]:
     return CLI + ["router", "--certs", str(certs.dir), "--port-base", str(port), "--rig", rig]
 
 
+def split_session_args(topo: netns.Topology) -> dict[str, list[str]]:
+    """Each service's session flags on its host: its namespace address, its peers' relays, no shared memory."""
+    return {s: ["--listen", h.listen(), *[a for e in topo.service_connect(s) for a in ("--connect", e)],
+                "--cfg", SHARED_MEMORY_OFF] for s, h in topo.hosts.items()}
+
+
+class PartitionTrigger:
+    """Starts the relays' partition (SIGUSR1 to ``handover link``) once the harness's ground truth
+    reaches sim time ``at_s``; polls every :data:`POLL_S` on a thread of its own."""
+
+    POLL_S = 0.001
+
+    def __init__(self, harness: Harness, at_s: float, pid: int) -> None:
+        self.at_s, self.pid = at_s, pid
+        self.stop = threading.Event()
+        self.harness = harness
+        self.started_sim_s: float | None = None
+        self.started_wall_s: float | None = None
+        self._t0 = time.monotonic()
+        self.thread = threading.Thread(target=self._run, name="partition trigger", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.wait(self.POLL_S):
+            gt = self.harness.gt_inbox.latest()[0]
+            if gt is not None and gt.t_sim_s >= self.at_s:
+                try:
+                    os.kill(self.pid, signal.SIGUSR1)
+                except ProcessLookupError:  # the relays died: the supervisor's check ends the run
+                    return
+                self.started_sim_s = round(gt.t_sim_s, 4)
+                self.started_wall_s = round(time.monotonic() - self._t0, 3)
+                return
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+
+    def facts(self) -> dict:
+        return {"at_sim_s": self.at_s, "started_at_sim_s": self.started_sim_s,
+                "started_wall_s_after_alive": self.started_wall_s}
+
+
 def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progress | None = None) -> dict:
     """Start the services, run the hand-over, stop everything; return the summary (see module doc).
     ``progress`` None: no progress lines."""
+    if cfg.hosts == "netns":
+        offsets = cfg.clock_offsets_s if cfg.clock_offsets_s is not None else netns.DEFAULT_OFFSETS_S
+        reason = netns.unavailable_reason(clock_offsets=any(offsets.values()))
+        if reason:
+            raise netns.NetnsUnavailable(f"--hosts netns {reason}")
+        netns.remove_stale()
+        port_base = cfg.port_base if cfg.port_base is not None else free_port_block()
+        topo = netns.plan(port_base, cfg.netns_subnet, offsets)
+        with netns.SplitHosts(topo):
+            return _run_up(cfg, stop, progress, port_base, topo)
+    return _run_up(cfg, stop, progress, cfg.port_base if cfg.port_base is not None else free_port_block())
+
+
+def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | None, port_base: int,
+            topo: netns.Topology | None = None) -> dict:
     stop = stop or threading.Event()
     progress = progress or Progress("handover up", enabled=False)
-    port_base = cfg.port_base if cfg.port_base is not None else free_port_block()
     rig = cfg.rig or f"up{os.getpid()}x{time.monotonic_ns() % 10**9}"
     sc = cfg.run.scenario_spec
     tmp = tempfile.TemporaryDirectory(prefix="handover-up-")
@@ -142,9 +222,22 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
     run_config_path = cfg.run.write(work / "run_config.json")
     procs = Supervisor(work, STOP_ORDER)
     summary: dict = {}
+    trigger: PartitionTrigger | None = None
     session_args: dict[str, list[str]] | None = None
+    prefixes: dict[str, list[str]] = {}
+    link_stats_path = work / "link_stats.json"
     try:
-        if cfg.secure:
+        if topo is not None:
+            spec = {"link": asdict(cfg.link), "relays": topo.relays(), "stats": str(link_stats_path)}
+            spec_path = work / "link_spec.json"
+            spec_path.write_text(json.dumps(spec, indent=1))
+            procs.start("links", CLI + ["link", "--spec", str(spec_path)])
+            session_args = split_session_args(topo)
+            clock_offsets = any(h.clock_offset_s for h in topo.hosts.values())
+            prefixes = {s: topo.command_prefix(s, clock_offsets) for s in SERVICES}
+            opened = zenoh.open(make_config(None, listen=["tcp/127.0.0.1:0"], connect=topo.tool_connect(),
+                                            cfg=[SHARED_MEMORY_OFF], await_peers=False))
+        elif cfg.secure:
             certs = security.CertPaths(cfg.certs_dir).check() if cfg.certs_dir is not None \
                 else security.make_certs(work / "certs", force=True)
             endpoint = security.router_endpoint(port_base)
@@ -160,8 +253,10 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
             try:
                 for name, cmd in service_commands(run_config_path, port_base, rig, record_path, eval_path,
                                                   session_args).items():
-                    procs.start(name, cmd)
+                    procs.start(name, prefixes.get(name, []) + cmd)
                 where = f"behind {endpoint}" if cfg.secure else f"ports {port_base}..{port_base + 2}"
+                if topo is not None:
+                    where = f"hosts {netns.NAME_PREFIX}{topo.run_id}-* on {topo.subnet}, {where}"
                 progress.say(f"started {', '.join(SERVICES)} (rig {rig}, {where})")
                 t_start = time.monotonic()
 
@@ -179,6 +274,8 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                     progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
                     pids = {name: c.proc.pid for name, c in procs.children.items()} | {"harness": None}
                     cpu_start = cpu.sample(pids)
+                    if topo is not None and cfg.partition_at_s is not None:
+                        trigger = PartitionTrigger(harness, cfg.partition_at_s, procs.children["links"].proc.pid)
                     fallen, reason = wait_end(harness, check, stop, sc.max_duration_s, cfg.run.lockstep,
                                               lambda st, worst: progress.phase(st.t_sim_s, st.phase, float(st.rho[0]),
                                                                                worst))
@@ -187,6 +284,8 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                     log.error("%s", exc)
                     fallen, reason = False, exc.reason
                     cpu_start = cpu_end = None
+                if trigger is not None:
+                    trigger.close()
                 progress.say(f"run ended ({reason}); stopping the services")
                 statuses = {}
                 if cfg.secure:
@@ -214,6 +313,8 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
                 summary["handover_wall_s"] = round(cpu_end.t_s - cpu_start.t_s, 3) if cpu_start is not None else None
                 if cfg.secure:
                     summary["security"] = summary_security
+                if topo is not None:
+                    summary["hosts"] = hosts_facts(topo, cfg, trigger, link_stats_path)
                 if cfg.out_dir is not None and arrays is not None:
                     from handover.tools.record import write_run
 
@@ -227,6 +328,20 @@ def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progres
         procs.stop_all()
         tmp.cleanup()
     return summary
+
+
+def hosts_facts(topo: netns.Topology, cfg: UpConfig, trigger: PartitionTrigger | None, stats_path: Path) -> dict:
+    """The summary's ``hosts`` field of a split rig (see the module doc)."""
+    try:
+        stats = json.loads(stats_path.read_text())
+    except (OSError, ValueError) as exc:
+        stats = {"error": f"no relay figures: {exc}"}
+    link = {"delay_ms": cfg.link.delay_ms, "jitter_ms": cfg.link.jitter_ms}
+    if cfg.partition_at_s is not None:
+        link["partition"] = {"for_s": cfg.link.partition_for_s, "mode": cfg.link.partition_mode,
+                             **(trigger.facts() if trigger is not None else {"at_sim_s": cfg.partition_at_s})}
+    return {"kind": "netns", **topo.as_dict(), "shared_memory": False, "link": link,
+            "relays": stats.get("relays", stats)}
 
 
 def open_behind_router(conf: zenoh.Config, procs: Supervisor) -> zenoh.Session:
@@ -271,6 +386,60 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "table's ACL (only a key's publisher may put on it)")
     p.add_argument("--certs", type=Path, default=None, metavar="DIR",
                    help="with --secure: certificates made by 'handover certs DIR' (default: made in the work dir)")
+    g = p.add_argument_group("split across hosts (--hosts netns: root and iproute2 needed)")
+    g.add_argument("--hosts", choices=("loopback", "netns"), default="loopback",
+                   help="loopback: one host; netns: each service in a network and time namespace of its own, "
+                        "every inter-host path through a relay that emulates the link (default loopback)")
+    g.add_argument("--netns-subnet", default=netns.DEFAULT_SUBNET, metavar="CIDR",
+                   help=f"the split rig takes a free /24 of it (default {netns.DEFAULT_SUBNET})")
+    g.add_argument("--clock-offsets", default=None, metavar="P,V,C",
+                   help="CLOCK_MONOTONIC offsets (s) of the plant's, vision's and controller's hosts "
+                        f"(default {','.join(str(v) for v in netns.DEFAULT_OFFSETS_S.values())}; 0,0,0: "
+                        "no time namespaces)")
+    g.add_argument("--link-delay-ms", type=float, default=0.0, metavar="MS",
+                   help="one-way delay of every inter-host path, each direction (default 0)")
+    g.add_argument("--link-jitter-ms", type=float, default=0.0, metavar="MS",
+                   help="each chunk's delay is drawn from delay +- jitter, never reordering (default 0)")
+    g.add_argument("--partition-at", type=float, default=None, metavar="S",
+                   help="start a partition of every inter-host path at this sim time (s)")
+    g.add_argument("--partition-for", type=float, default=0.2, metavar="S",
+                   help="with --partition-at: its length (s, default 0.2)")
+    g.add_argument("--partition-mode", choices=("hold", "drop"), default="hold",
+                   help="hold: bytes wait for the partition's end (TCP over a short partition); drop: "
+                        "connections reset, new ones refused until its end (default hold)")
+
+
+def split_settings(args: argparse.Namespace, seed: int) -> dict:
+    """The ``UpConfig`` fields of ``--hosts netns`` and its flags; ConfigError for a flag without it or a bad value."""
+    link_flags = {"--clock-offsets": args.clock_offsets is not None, "--link-delay-ms": args.link_delay_ms != 0.0,
+                  "--link-jitter-ms": args.link_jitter_ms != 0.0, "--partition-at": args.partition_at is not None,
+                  "--netns-subnet": args.netns_subnet != netns.DEFAULT_SUBNET}
+    if args.hosts != "netns":
+        given = [f for f, on in link_flags.items() if on]
+        if given:
+            raise ConfigError(f"{', '.join(given)} need --hosts netns")
+        return {}
+    if args.secure:
+        raise ConfigError("--secure with --hosts netns is not supported (the router would need a host of its own)")
+    offsets = None
+    if args.clock_offsets is not None:
+        try:
+            values = [int(v) for v in args.clock_offsets.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != 3 or min(values) < 0:
+            raise ConfigError(f"--clock-offsets {args.clock_offsets!r}: give three whole seconds >= 0, P,V,C")
+        offsets = dict(zip(netns.DEFAULT_OFFSETS_S, values))
+    if args.partition_at is not None and (args.partition_at < 0 or args.partition_for <= 0):
+        raise ConfigError("--partition-at must be >= 0 and --partition-for > 0")
+    try:
+        link = LinkSpec(delay_ms=args.link_delay_ms, jitter_ms=args.link_jitter_ms,
+                        partition_for_s=args.partition_for if args.partition_at is not None else 0.0,
+                        partition_mode=args.partition_mode, seed=seed)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return {"hosts": "netns", "netns_subnet": args.netns_subnet, "clock_offsets_s": offsets, "link": link,
+            "partition_at_s": args.partition_at}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -282,14 +451,15 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--certs DIR needs --secure")
     if args.certs is not None:
         security.CertPaths(args.certs).check()
-    cfg = UpConfig(run=run_config_from_args(args), port_base=args.port_base, rig=args.rig, out_dir=args.out,
-                   secure=args.secure, certs_dir=args.certs)
+    run_config = run_config_from_args(args)
+    cfg = UpConfig(run=run_config, port_base=args.port_base, rig=args.rig, out_dir=args.out,
+                   secure=args.secure, certs_dir=args.certs, **split_settings(args, run_config.seed))
     logging.basicConfig(level=logging.WARNING if args.json else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     with stop_on_signals() as stop:
         try:
             summary = run_up(cfg, stop, Progress("handover up", enabled=not args.quiet))
-        except RuntimeError as exc:
+        except RuntimeError as exc:  # NetnsUnavailable included: it says what is needed
             print(f"handover up: {exc}", file=sys.stderr)
             return 1
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))

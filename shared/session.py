@@ -54,6 +54,11 @@ SERVICE_PORT_OFFSET: dict[str, int] = {"plant": 0, "vision": 1, "controller": 2}
 LOWLATENCY_SERVICES: frozenset[str] = frozenset({"plant", "controller"})
 """Services whose embedded default asks for the low-latency transport (see module docstring)."""
 
+SHARED_MEMORY_OFF = "transport/shared_memory/enabled:false"
+"""A ``--cfg`` item: no shared memory. Zenoh passes large messages between processes of one host
+through ``/dev/shm``, which network namespaces share, so a rig split across namespaces
+(``handover up --hosts netns``) turns it off in every session to send every byte over its links."""
+
 MODES = ("peer", "client", "router")
 CONNECT_RETRY_JSON5 = "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}"
 """Embedded default: retry a connection to a process that is not up yet every 0.1 s, backing off
