@@ -302,6 +302,7 @@ def serve(spec_path: Path) -> int:
     def on_partition(*_: object) -> None:
         started.append(time.monotonic())
         partition.start(link.partition_for_s)
+        log.info("partition (%s) of %.3f s started", link.partition_mode, link.partition_for_s)
 
     previous = signal.signal(signal.SIGUSR1, on_partition)
     try:

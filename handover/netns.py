@@ -42,7 +42,7 @@ import shutil
 import subprocess
 from dataclasses import dataclass, field
 
-from shared.session import SERVICE_PORT_OFFSET
+from shared.session import SERVICE_PORT_OFFSET, SHARED_MEMORY_OFF
 
 log = logging.getLogger("handover.netns")
 
@@ -141,8 +141,15 @@ class Topology:
             prefix += ["unshare", "--time", "--monotonic", str(h.clock_offset_s)]
         return prefix
 
+    def tool_flags(self, namespace_of: str | None = None) -> str:
+        """The session flags of a tool (``handover keys|echo|hz|record|status``) run from the root
+        namespace (None) or, under ``ip netns exec``, from ``namespace_of``'s."""
+        return " ".join([*(f"--connect {e}" for e in self.tool_connect(namespace_of)),
+                         f"--cfg {SHARED_MEMORY_OFF}"])
+
     def as_dict(self) -> dict:
         return {"run_id": self.run_id, "subnet": self.subnet,
+                "tool_flags": {"root": self.tool_flags(), **{s: self.tool_flags(s) for s in self.hosts}},
                 "hosts": {s: {"namespace": h.namespace, "address": h.ns_addr, "root_side": h.root_addr,
                               "listen": h.listen(), "connect": self.service_connect(s),
                               "clock_offset_s": h.clock_offset_s} for s, h in self.hosts.items()}}

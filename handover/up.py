@@ -258,6 +258,8 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                 if topo is not None:
                     where = f"hosts {netns.NAME_PREFIX}{topo.run_id}-* on {topo.subnet}, {where}"
                 progress.say(f"started {', '.join(SERVICES)} (rig {rig}, {where})")
+                if topo is not None:
+                    progress.say(f"tools from the root namespace: --rig {rig} {topo.tool_flags()}")
                 t_start = time.monotonic()
 
                 def check() -> None:
