@@ -14,7 +14,8 @@ gossip tells it): every inter-host byte goes through the relays of :mod:`handove
 run in the root namespace. The relay for target ``j`` as seen from host ``i`` listens on host
 ``i``'s root-side address at ``j``'s port and forwards to ``j``'s namespace address. Each service
 listens on its namespace address (``port_base + offset``, as on loopback) and connects to the two
-relays of its peers. The harness of ``handover up`` stays in the root namespace and connects to
+relays of the peers before it (vision dials the plant, the controller both: one dialler per pair,
+see :meth:`Topology.service_connect`). The harness of ``handover up`` stays in the root namespace and connects to
 the three namespace addresses directly (evaluation only: its traffic is not delayed).
 
 Every session of the split rig has shared memory off (``/dev/shm`` is shared across network
@@ -115,6 +116,15 @@ class Topology:
         return f"tcp/{self.hosts[from_service].root_addr}:{self.hosts[to_service].port}"
 
     def service_connect(self, service: str) -> list[str]:
+        """The relays ``service`` dials: those of the services before it (plant, vision, controller
+        order). One dialler per pair: when both peers dial each other through a delayed link, their
+        handshakes cross and zenoh can refuse both, again at every retry (seen at 5 ms one way: the
+        plant and the controller never connected in 30 s, 59 attempts each)."""
+        order = list(self.hosts)
+        return [self.relay_endpoint(service, other) for other in order[:order.index(service)]]
+
+    def peer_connect(self, service: str) -> list[str]:
+        """Every other service, through ``service``'s host's relays (a tool in its namespace)."""
         return [self.relay_endpoint(service, other) for other in self.hosts if other != service]
 
     def tool_connect(self, namespace_of: str | None = None) -> list[str]:
@@ -122,7 +132,7 @@ class Topology:
         from ``namespace_of``'s namespace its own service directly and the others through the relays."""
         if namespace_of is None:
             return [h.listen() for h in self.hosts.values()]
-        return [self.hosts[namespace_of].listen(), *self.service_connect(namespace_of)]
+        return [self.hosts[namespace_of].listen(), *self.peer_connect(namespace_of)]
 
     def relays(self) -> list[dict]:
         """The relay specs of :func:`handover.link.serve`: one per ordered pair of hosts."""

@@ -147,8 +147,9 @@ def router_command(certs: security.CertPaths, port: int, rig: str) -> list[str]:
 
 
 def split_session_args(topo: netns.Topology) -> dict[str, list[str]]:
-    """Each service's session flags on its host: its namespace address, its peers' relays, no shared memory."""
-    return {s: ["--listen", h.listen(), *[a for e in topo.service_connect(s) for a in ("--connect", e)],
+    """Each service's session flags on its host: its namespace address, the relays it dials (the plant
+    none: an explicit empty list, not the embedded default's loopback peers), no shared memory."""
+    return {s: ["--listen", h.listen(), "--cfg", f"connect/endpoints:{json.dumps(topo.service_connect(s))}",
                 "--cfg", SHARED_MEMORY_OFF] for s, h in topo.hosts.items()}
 
 

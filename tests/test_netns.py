@@ -329,12 +329,15 @@ def assert_split_topology(got: dict) -> None:
     assert hosts["kind"] == "netns" and hosts["shared_memory"] is False
     h = hosts["hosts"]
     assert len({v["namespace"] for v in h.values()}) == len({v["address"] for v in h.values()}) == 3
-    for a in ("controller->plant", "plant->controller"):
-        assert hosts["relays"][a]["connections"] >= 1
-    # the control traffic crossed the relays in both directions, whichever side dialled
-    cp = [hosts["relays"][a][d]["bytes"] for a in ("controller->plant", "plant->controller")
-          for d in ("forward", "back")]
-    assert sum(cp) > 100_000
+    relays = hosts["relays"]
+    # one dialler per pair: the controller dials the plant and vision, vision the plant
+    for pair in ("controller->plant", "controller->vision", "vision->plant"):
+        assert relays[pair]["connections"] >= 1, pair
+    for pair in ("plant->controller", "vision->controller", "plant->vision"):
+        assert relays[pair]["connections"] == 0, pair
+    # the control traffic crossed the relay both ways: torques (~2 x 333 Hz), readings (333 Hz)
+    assert relays["controller->plant"]["forward"]["bytes"] > 100_000
+    assert relays["controller->plant"]["back"]["bytes"] > 100_000
 
 
 @needs_netns
