@@ -359,6 +359,13 @@ def test_five_ms_one_way_and_a_200_ms_partition(tmp_path):
     assert got["joint_to_torque_rtt_us"]["p50"] >= 2 * 5000.0  # through the relays, both ways
     part = got["hosts"]["link"]["partition"]
     assert part["mode"] == "hold" and part["started_at_sim_s"] == pytest.approx(8.0, abs=0.1)
+    held_ms = max(got["hosts"]["relays"]["controller->plant"][d]["delay_ms"]["max"] for d in ("forward", "back"))
+    assert held_ms >= 200.0 - 2.0  # the control link was held for the partition
+    # measured (README, Across hosts): the joint states stop for 200 ms, the controller goes safe
+    # after 50 ms of them (torques stop, the plant's watchdog holds), resumes when they are back,
+    # and the hand-over completes
+    assert got["safe_state_events"] >= 1 and "joint state stale" in got["last_fault"], got
+    assert got["plant_watchdog_events"] >= 1
     assert got["end"] == "done", got
     assert got["completed"] is True
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
