@@ -277,10 +277,16 @@ def test_split_hosts_are_removed_after_an_exception():
     with pytest.raises(RuntimeError, match="inside"):
         with netns.SplitHosts(topo):
             assert len(leftovers(topo)) == 6
-            h = topo.hosts["plant"]
-            ping = subprocess.run(["ip", "netns", "exec", h.namespace, "ping", "-c", "1", "-W", "1",
-                                   topo.hosts["controller"].ns_addr], capture_output=True, text=True)
-            assert ping.returncode != 0  # no route between namespaces: only through the relays
+            probe = ("import socket, sys\n"
+                     "try:\n"
+                     "    socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=2)\n"
+                     "except OSError as exc:\n"
+                     "    print(exc.strerror)\n")
+            for target in (topo.hosts["controller"].ns_addr, topo.hosts["controller"].root_addr):
+                done = subprocess.run(["ip", "netns", "exec", topo.hosts["plant"].namespace, sys.executable, "-c",
+                                       probe, target, "80"], capture_output=True, text=True, timeout=20)
+                # no route between namespaces, whatever address a peer gossips: only through the relays
+                assert done.stdout.strip() == "Network is unreachable", (target, done.stdout, done.stderr)
             raise RuntimeError("inside")
     assert leftovers(topo) == []
 
