@@ -11,7 +11,7 @@ bytes of each direction go through a :class:`Pipe`:
   is at least the previous one's): TCP delivers bytes in order, so jitter on a TCP path can
   only bunch chunks up, never reorder them;
 * **partition** (:class:`Partition`), for ``duration`` from the moment it is started:
-  ``hold`` (the default) writes nothing whose release time falls inside the window and
+  ``hold`` (the default: a stall) writes nothing whose release time falls inside the window and
   writes it all at the window's end, in order; nothing is lost. This is what a TCP
   connection does over a short partition, at best: its retransmissions deliver the held
   bytes once the path is back (a real stack adds its retransmission back-off, 200 ms
@@ -21,11 +21,11 @@ bytes of each direction go through a :class:`Pipe`:
 Chunks are what one ``recv`` returns (up to :data:`CHUNK_BYTES`); ``TCP_NODELAY`` is set on
 both sides, so the relay adds no Nagle delay of its own. Each direction counts its chunks
 and bytes and records every chunk's delay as measured (read to written), so a run can show
-the delay it really got (:meth:`Pipe.stats`).
+the delay it really got (:meth:`Relay.stats`).
 
 ``handover link --spec FILE`` (:func:`serve`) runs a set of relays as a process of its own,
-at SCHED_FIFO like the services (on the loaded 2-core host a relay at normal priority
-waits behind them): SIGUSR1 starts the partition given in the spec, SIGTERM stops it and
+at SCHED_FIFO 75 like ``handover router`` (at normal priority the router, another relay of the
+rig's traffic, starved behind the SCHED_FIFO services on this 2-core host: see the README): SIGUSR1 starts the partition given in the spec, SIGTERM stops it and
 writes the figures to the spec's ``stats`` file. Only sockets, threads and the clock are used,
 so the relays are tested on loopback without root (``tests/test_netns.py``).
 """

@@ -13,10 +13,11 @@ namespace's address (a connect fails at once with "network unreachable", whateve
 gossip tells it): every inter-host byte goes through the relays of :mod:`handover.link`, which
 run in the root namespace. The relay for target ``j`` as seen from host ``i`` listens on host
 ``i``'s root-side address at ``j``'s port and forwards to ``j``'s namespace address. Each service
-listens on its namespace address (``port_base + offset``, as on loopback) and connects to the two
-relays of the peers before it (vision dials the plant, the controller both: one dialler per pair,
-see :meth:`Topology.service_connect`). The harness of ``handover up`` stays in the root namespace and connects to
-the three namespace addresses directly (evaluation only: its traffic is not delayed).
+listens on its namespace address (``port_base + offset``, as on loopback) and dials the relays of
+the services before it (vision the plant's, the controller the plant's and vision's: one dialler
+per pair, see :meth:`Topology.service_connect`). The harness of ``handover up`` stays in the root
+namespace and connects to the three namespace addresses directly (evaluation only: its traffic is
+not delayed). A tool reaches the rig from any namespace (:meth:`Topology.tool_flags`).
 
 Every session of the split rig has shared memory off (``/dev/shm`` is shared across network
 namespaces, so Zenoh would otherwise pass large messages through it and past the relays) and
@@ -105,7 +106,8 @@ class Host:
 
 @dataclass(frozen=True)
 class Topology:
-    """The hosts of one split rig and how they reach each other (see the module doc)."""
+    """The hosts of one split rig and how they reach each other (see the module doc); ``hosts`` in
+    plant, vision, controller order."""
 
     run_id: str
     subnet: str
