@@ -25,8 +25,9 @@ the delay it really got (:meth:`Relay.stats`).
 
 ``handover link --spec FILE`` (:func:`serve`) runs a set of relays as a process of its own,
 at SCHED_FIFO 75 like ``handover router`` (at normal priority the router, another relay of the
-rig's traffic, starved behind the SCHED_FIFO services on this 2-core host: see the README): SIGUSR1 starts the partition given in the spec, SIGTERM stops it and
-writes the figures to the spec's ``stats`` file. Only sockets, threads and the clock are used,
+rig's traffic, starved behind the SCHED_FIFO services on this 2-core host: see the README).
+SIGUSR1 starts the partition given in the spec, SIGTERM stops it and writes the figures to the
+spec's ``stats`` file. Only sockets, threads and the clock are used,
 so the relays are tested on loopback without root (``tests/test_netns.py``).
 """
 
