@@ -311,14 +311,19 @@ class _ControllerNode:
         js = self.js_inbox.latest()[0]
         self.tip_gate.check(msg, time.monotonic_ns(), js.t_sim_s if js is not None else float("inf"))
 
+    def tip_counts(self) -> dict[str, int]:
+        """What became of the tip estimates: applied, refused by the estimator (outliers, older than
+        its buffer) and by the gate (:meth:`TipGate.counts`); for the status and the record."""
+        est = self.controller.estimator if self.controller is not None else None
+        return {"tip_updates": est.tip_updates if est else 0, "tip_outliers": est.tip_outliers if est else 0,
+                "tip_rejected_stale": est.tip_rejected_stale if est else 0, **self.tip_gate.counts()}
+
     def write_record(self) -> None:
         if self.cfg.record_path is None or self.record_written:
             return
         c = self.controller
         meta = {
-            "phase_times": c.phase_times, "tip_updates": c.estimator.tip_updates, "fault": self.guard.fault,
-            "tip_outliers": c.estimator.tip_outliers, "tip_rejected_stale": c.estimator.tip_rejected_stale,
-            **self.tip_gate.counts(),
+            "phase_times": c.phase_times, "fault": self.guard.fault, **self.tip_counts(),
             "last_fault": self.guard.last_fault, "safe_state_events": self.guard.safe_state_events,
             "mode": "lockstep" if self.cfg.run.lockstep else "realtime", "ticks": self.ticks,
             "overruns": self.overruns,
@@ -352,10 +357,7 @@ class _ControllerNode:
                          "plant_status": self.plant_inbox.received},
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
-            "tip_updates": c.estimator.tip_updates if c is not None else 0,
-            "tip_outliers": c.estimator.tip_outliers if c is not None else 0,
-            "tip_rejected_stale": c.estimator.tip_rejected_stale if c is not None else 0,
-            **self.tip_gate.counts(),
+            **self.tip_counts(),
             "overruns": self.overruns,
             "skipped_periods": self.skipped,
             "plant_epoch": self.release.epoch if self.release is not None else None,
