@@ -265,6 +265,7 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                 if topo is not None:
                     progress.say(f"tools from the root namespace: --rig {rig} {topo.tool_flags()}")
                 t_start = time.monotonic()
+                injector = FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s)  # started once all are alive
 
                 def check() -> None:
                     procs.check(harness.published_fault)
@@ -282,7 +283,7 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                     cpu_start = cpu.sample(pids)
                     if topo is not None and cfg.partition_at_s is not None:
                         trigger = PartitionTrigger(harness, cfg.partition_at_s, procs.children["links"].proc.pid)
-                    with FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s) as injector:
+                    with injector:
                         fallen, reason = wait_end(harness, check, stop, sc.max_duration_s, cfg.run.lockstep,
                                                   lambda st, worst: progress.phase(st.t_sim_s, st.phase,
                                                                                    float(st.rho[0]), worst))
@@ -294,17 +295,8 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                 if trigger is not None:
                     trigger.close()
                 progress.say(f"run ended ({reason}); stopping the services")
-                statuses = {}
-                if cfg.secure:
-                    try:
-                        summary_security = security_facts(query_status(session, "router", rig, timeout_s=2.0))
-                    except Exception as exc:  # a dead router has no status; say so in the summary
-                        summary_security = {"error": str(exc)}
-                for name in SERVICES:
-                    try:
-                        statuses[name] = query_status(session, name, rig, timeout_s=2.0)
-                    except Exception as exc:  # a dead service has no status; say so in the summary
-                        statuses[name] = {"error": str(exc)}
+                router = query_statuses(session, rig, ("router",))["router"] if cfg.secure else {}
+                statuses = query_statuses(session, rig, SERVICES)
                 procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
                 if record_path.exists():
                     summary, arrays = build_summary(record_path, eval_path, harness, fallen)
@@ -312,15 +304,12 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                     summary, arrays = {"completed": False, "fallen": fallen or harness.max_theta > THETA_FALLEN_RAD,
                                        "max_abs_theta_rad": harness.max_theta}, None
                 summary["end"] = reason
-                summary["rejected"] = {n: s.get("rejected_total") for n, s in statuses.items()}
-                summary["plant_watchdog_events"] = statuses.get("plant", {}).get("watchdog_events")
-                summary["plant_slipped_steps"] = statuses.get("plant", {}).get("slipped_steps")
-                summary["camera_fps"] = camera_fps(statuses)
+                summary.update(status_fields(statuses))
                 summary["cpu_cores"] = cpu.cpu_cores(cpu_start, cpu_end) if cpu_start is not None else None
                 # wall time of the hand-over itself (all services alive to its end): lockstep's speed
                 summary["handover_wall_s"] = round(cpu_end.t_s - cpu_start.t_s, 3) if cpu_start is not None else None
-                if cfg.secure:
-                    summary["security"] = summary_security
+                if cfg.secure:  # a dead router has no status: the error instead
+                    summary["security"] = router if "error" in router else security_facts(router)
                 if cfg.faults:
                     summary["faults"] = injector.done
                     summary["controller_fault"] = statuses.get("controller", {}).get("last_fault")
@@ -339,6 +328,26 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
         procs.stop_all()
         tmp.cleanup()
     return summary
+
+
+def query_statuses(session: zenoh.Session, rig: str, names: tuple[str, ...]) -> dict[str, dict]:
+    """Each process's status answer; ``{"error": ...}`` for one that does not answer (a dead process
+    has no status: the summary says so)."""
+    statuses = {}
+    for name in names:
+        try:
+            statuses[name] = query_status(session, name, rig, timeout_s=2.0)
+        except Exception as exc:
+            statuses[name] = {"error": str(exc)}
+    return statuses
+
+
+def status_fields(statuses: dict[str, dict]) -> dict:
+    """The summary's fields read from the services' statuses."""
+    plant = statuses.get("plant", {})
+    return {"rejected": {n: s.get("rejected_total") for n, s in statuses.items()},
+            "plant_watchdog_events": plant.get("watchdog_events"), "plant_slipped_steps": plant.get("slipped_steps"),
+            "camera_fps": camera_fps(statuses)}
 
 
 def hosts_facts(topo: netns.Topology, cfg: UpConfig, trigger: PartitionTrigger | None, stats_path: Path) -> dict:

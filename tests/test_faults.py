@@ -201,3 +201,21 @@ def test_plant_restarted_is_a_new_epoch_and_the_controller_aborts(tmp_path):
     assert got["end"].startswith("controller aborted the run: plant restarted: new epoch"), got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
 
+
+
+def test_a_service_dying_before_the_faults_start_ends_the_run_with_its_reason(tmp_path, monkeypatch):
+    """The injector starts once every service is alive; a controller that exits during start-up ends
+    the run with its exit, and the summary lists no fault done (it once raised UnboundLocalError instead)."""
+    real = up.service_commands
+
+    def commands(*args, **kwargs):
+        cmds = real(*args, **kwargs)
+        cmds["controller"] = [sys.executable, "-c", "import sys; sys.exit(4)"]
+        return cmds
+
+    monkeypatch.setattr(up, "service_commands", commands)
+    got = up.run_up(up.UpConfig(RunConfig(max_duration_s=2.0), port_base=free_port_block(3), rig=unique_rig(),
+                                out_dir=tmp_path, faults=(Fault.parse("kill:controller@1"),)),
+                    progress=Progress("handover up", stream=io.StringIO()))
+    assert got["end"].startswith("controller exited with code 4"), got["end"]
+    assert got["faults"] == [] and got["completed"] is False
