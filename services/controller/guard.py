@@ -171,10 +171,10 @@ class InputGuard:
         """In the safe state with fresh inputs, counting new tip estimates before resuming."""
         return self.fresh_tips > 0
 
-    def _fault_of(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool, restarted: str,
+    def _fault_of(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool,
                   theta_std_rad: float) -> str:
-        if restarted:
-            return restarted
+        if self.restart_fault:
+            return self.restart_fault
         if self.grip_fault:
             return self.grip_fault
         if self.recover_fault:
@@ -207,7 +207,7 @@ class InputGuard:
             self.grip_fault = grip_fault
         if restarted and not self.restart_fault:
             self.restart_fault = restarted
-        fault = self._fault_of(joint_age_s, tip_age_s, plant_running, restarted, theta_std_rad)
+        fault = self._fault_of(joint_age_s, tip_age_s, plant_running, theta_std_rad)
         if self.fault and not fault:  # fresh inputs in the safe state: recover, or not at all
             fault = self._recover(tip_theta_rad)
         else:
@@ -216,7 +216,7 @@ class InputGuard:
             self.fault = self.last_fault = fault
             self.safe_state_events += 1
             self._decision = GuardDecision(fault, Transition.ENTERED)
-        elif fault and (restarted or self.grip_fault or self.recover_fault) and self.fault != fault:
+        elif fault and self.for_good and self.fault != fault:
             self.fault = self.last_fault = fault
             self._decision = GuardDecision(fault, Transition.CHANGED)
         elif not fault and self.fault:
