@@ -25,6 +25,8 @@ log = logging.getLogger("handover.supervisor")
 
 STOP_TIMEOUT_S = 10.0
 """SIGTERM grace before SIGKILL."""
+STACK_DUMP_S = 1.0
+"""After the grace, SIGQUIT (a service's stack dump) this long before the SIGKILL."""
 
 _ROOT = Path(__file__).resolve().parents[1]
 """The checkout: the children's working directory and first entry of their PYTHONPATH."""
@@ -54,7 +56,13 @@ class ChildProcess:
             try:
                 self.proc.wait(STOP_TIMEOUT_S)
             except subprocess.TimeoutExpired:
-                log.warning("%s did not stop within %.0f s; killing it", self.name, STOP_TIMEOUT_S)
+                log.warning("%s did not stop within %.0f s; its stacks (SIGQUIT) are in %s; killing it",
+                            self.name, STOP_TIMEOUT_S, self.log_path)
+                self.proc.send_signal(signal.SIGQUIT)  # the services dump every thread's stack on it
+                try:
+                    self.proc.wait(STACK_DUMP_S)
+                except subprocess.TimeoutExpired:
+                    pass
                 self.proc.kill()
                 self.proc.wait()
         self._log.close()

@@ -219,3 +219,24 @@ def test_a_service_dying_before_the_faults_start_ends_the_run_with_its_reason(tm
                     progress=Progress("handover up", stream=io.StringIO()))
     assert got["end"].startswith("controller exited with code 4"), got["end"]
     assert got["faults"] == [] and got["completed"] is False
+
+
+def test_a_child_that_ignores_sigterm_leaves_its_stacks_then_is_killed(tmp_path, monkeypatch):
+    """A hung shutdown is diagnosable: after the grace the supervisor sends SIGQUIT (the services dump
+    every thread's stack on it, handover/commands/_service.py), then SIGKILL."""
+    import handover.supervisor as supervisor
+
+    monkeypatch.setattr(supervisor, "STOP_TIMEOUT_S", 0.5)
+    script = ("import faulthandler, signal, sys, time\n"
+              "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+              "faulthandler.register(signal.SIGQUIT, all_threads=True)\n"
+              "print('ready', flush=True)\n"
+              "def stuck_in_shutdown():\n    time.sleep(60)\n"
+              "stuck_in_shutdown()\n")
+    with Supervisor(tmp_path) as procs:
+        child = procs.start("stubborn", [sys.executable, "-c", script])
+        deadline = time.monotonic() + 10.0
+        while "ready" not in child.log_path.read_text() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert child.stop() == -9
+    assert "stuck_in_shutdown" in child.log_path.read_text()

@@ -569,6 +569,7 @@ class _RealtimeLoop:
         if node.guard.for_good:
             node.phase = ABORTED_PHASE
             log.error("run aborted: %s", node.guard.for_good)
+            node.write_record()  # the run is over: its record must not wait for a clean shutdown
         if out is not None:
             node.publish_state(node.k, self.t_s, out)
 
