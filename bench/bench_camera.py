@@ -23,6 +23,16 @@ truth); rms and max in mm over all frames, with the default camera imperfections
 
     MUJOCO_GL=egl .venv/bin/python bench/bench_camera.py
     MUJOCO_GL=egl .venv/bin/python bench/bench_camera.py --details 12/8 4/2 --threads 1 --json -
+
+``--against REV`` is an A/B run in one process instead: the camera and tracker modules of git
+revision REV (``git show REV:services/vision/...``) and of this tree, each with its own camera
+(GL context) on the same rig state, frame after frame along the same path, alternating which
+goes first. Per frame it takes the process CPU time (``time.process_time``) of ``render``
+(kinematics, camera lights, scene update, render), ``degrade`` (blur + noise) and ``track``
+(:meth:`TipTracker.step`) of each, and prints medians, p90 and the ratio new/old, and the tip
+error of each against ground truth:
+
+    MUJOCO_GL=egl .venv/bin/python bench/bench_camera.py --against 5143262 --frames 600
 """
 
 from __future__ import annotations
@@ -117,6 +127,108 @@ def _worker(slices: int, stacks: int, frames: int, span_m: float) -> dict:
     }
 
 
+STAGES = ("render", "degrade", "track")
+
+
+def _module_at(rev: str, path: str, name: str):
+    """The module of file ``path`` at git revision ``rev``, imported under ``name``."""
+    import importlib.util
+    import tempfile
+
+    source = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{path}"], check=True,
+                            capture_output=True, text=True).stdout
+    file = Path(tempfile.mkdtemp(prefix="bench_camera_")) / f"{name}.py"
+    file.write_text(source)
+    spec = importlib.util.spec_from_file_location(name, file)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _ab_worker(rev: str, frames: int, span_m: float) -> dict:
+    """Old (``rev``) and new camera + tracker on the same frames: CPU ms per stage and tip errors (mm)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import mujoco
+
+    from services.vision import camera as new_camera
+    from services.vision import tracker as new_tracker
+    from shared import rig
+    from shared.rt import DeadlineClock
+
+    old_camera = _module_at(rev, "services/vision/camera.py", "old_camera")
+    old_tracker = _module_at(rev, "services/vision/tracker.py", "old_tracker")
+    _, model = rig.build_rig(rig.DEFAULT_PARAMS)
+    data = mujoco.MjData(model)
+    qpos0 = rig.initial_state(rig.DEFAULT_PARAMS, model)
+    data.qpos[:] = qpos0
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_camlight(model, data)
+    z_tip = float(data.site("tip").xpos[2])
+    sides = {}
+    for label, cam_mod, trk_mod in (("old", old_camera, old_tracker), ("new", new_camera, new_tracker)):
+        camera = cam_mod.Camera(model, cam_mod.CameraConfig())
+        R, p = camera.extrinsics(data)
+        tracker = trk_mod.TipTracker(camera.camera_matrix, R, p, trk_mod.TrackerConfig(z_tip_m=z_tip))
+        sides[label] = (camera, tracker, camera.make_rng())
+    base_adr = model.jnt_qposadr[model.joint("base").id]
+    tip = data.site("tip")
+    cpu_ms = {f"{side}_{stage}": np.empty(frames) for side in sides for stage in STAGES}
+    err_mm = {side: np.full(frames, np.nan) for side in sides}
+    clock = DeadlineClock(1.0 / CAMERA_RATE_HZ)
+    clock.start()
+    for k in range(-WARMUP_FRAMES, frames):
+        phase = 2.0 * math.pi * k / 150.0
+        data.qpos[:] = qpos0
+        data.qpos[base_adr : base_adr + 2] += [span_m * math.sin(phase), span_m * math.sin(1.5 * phase + 0.3)]
+        clock.wait()
+        order = ("old", "new") if k % 2 == 0 else ("new", "old")
+        for side in order:
+            camera, tracker, rng = sides[side]
+            c0 = time.process_time()
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_camlight(model, data)
+            clean = camera.render_clean(data)
+            c1 = time.process_time()
+            frame = camera.degrade(clean, rng)
+            c2 = time.process_time()
+            measurement = tracker.step(frame)
+            c3 = time.process_time()
+            if k < 0:
+                continue
+            for stage, value in zip(STAGES, (c1 - c0, c2 - c1, c3 - c2)):
+                cpu_ms[f"{side}_{stage}"][k] = value * 1e3
+            if measurement.found:
+                err_mm[side][k] = np.linalg.norm(measurement.p_W_tip_xy - tip.xpos[:2]) * 1e3
+    for camera, _, _ in sides.values():
+        camera.close()
+    out = {"rev": rev, "frames": frames, "overruns": clock.overruns}
+    for name, v in cpu_ms.items():
+        out[f"{name}_p50"], out[f"{name}_p90"] = float(np.median(v)), float(np.percentile(v, 90))
+    for side, e in err_mm.items():
+        found = np.isfinite(e)
+        out[f"{side}_found"] = int(found.sum())
+        out[f"{side}_err_rms_mm"] = float(np.sqrt(np.mean(e[found] ** 2)))
+        out[f"{side}_err_max_mm"] = float(e[found].max())
+    total = {side: sum(cpu_ms[f"{side}_{s}"] for s in STAGES) for side in sides}
+    for side, v in total.items():
+        out[f"{side}_total_p50"], out[f"{side}_total_p90"] = float(np.median(v)), float(np.percentile(v, 90))
+    return out
+
+
+def _ab_table(r: dict) -> str:
+    lines = [f"A/B against {r['rev']}: {r['frames']} frames paced at {CAMERA_RATE_HZ:.0f} Hz "
+             f"({r['overruns']} overruns), process CPU ms per frame",
+             "| stage | old p50/p90 | new p50/p90 | new/old p50 |", "|---|---|---|---|"]
+    for stage in (*STAGES, "total"):
+        o50, o90, n50, n90 = (r[f"{side}_{stage}_{q}"] for side in ("old", "new") for q in ("p50", "p90"))
+        lines.append(f"| {stage} | {o50:.3f}/{o90:.3f} | {n50:.3f}/{n90:.3f} | {n50 / o50:.2f} |")
+    for side in ("old", "new"):
+        lines.append(f"tip error {side}: rms {r[side + '_err_rms_mm']:.3f} mm, max {r[side + '_err_max_mm']:.3f} mm, "
+                     f"found {r[side + '_found']}/{r['frames']}")
+    return "\n".join(lines)
+
+
 def _run_setting(detail: str, threads: str, frames: int, span_m: float) -> dict:
     slices, stacks = (int(v) for v in detail.split("/"))
     env = dict(os.environ)
@@ -152,8 +264,18 @@ def main() -> None:
                         help=f"measured frames per setting (after {WARMUP_FRAMES} warm-up)")
     parser.add_argument("--span-m", type=float, default=0.2, help="half-range of the base's path in x and y (m)")
     parser.add_argument("--json", metavar="FILE", help="write the rows as JSON ('-' for stdout)")
+    parser.add_argument("--against", metavar="REV", help="A/B in one process: REV's camera and tracker against this tree's")
     parser.add_argument("--worker", metavar="S/T", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.against:
+        print(f"load average before: {os.getloadavg()}", file=sys.stderr)
+        row = _ab_worker(args.against, args.frames, args.span_m)
+        print(f"load average after: {os.getloadavg()}", file=sys.stderr)
+        print(_ab_table(row))
+        if args.json:
+            text = json.dumps(row, indent=1)
+            print(text) if args.json == "-" else Path(args.json).write_text(text)
+        return
     if args.worker:
         slices, stacks = (int(v) for v in args.worker.split("/"))
         print(json.dumps(_worker(slices, stacks, args.frames, args.span_m)))

@@ -27,6 +27,7 @@ import pytest  # noqa: E402
 
 from services.vision.camera import Camera, CameraConfig, camera_matrix_from_fovy  # noqa: E402
 from services.vision.tracker import (  # noqa: E402
+    TipMeasurement,
     TipTracker,
     TrackerConfig,
     height_assumption_error_xy,
@@ -195,6 +196,32 @@ def test_pixel_noise_has_configured_sigma(scene: Scene) -> None:
     assert abs(residual.mean()) < 0.02
 
 
+def _noise_of(camera: Camera, clean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The noise ``degrade`` adds to the uint8 frame ``clean`` (float64, same shape)."""
+    return camera.degrade(clean, rng).astype(np.float64) - clean
+
+
+def test_noise_is_fresh_every_frame_and_deterministic_for_the_seed(scene: Scene) -> None:
+    """The noise bank's windows: consecutive frames uncorrelated (|r| < 0.05 over 10 pairs), each with
+    the configured sigma and zero mean; the same seed gives the same frames, another seed others."""
+    scene.set(0.0, 0.0)
+    config = CameraConfig(noise_sigma_grey=2.5, blur_sigma_px=0.0)
+    with Camera(scene.model, config) as camera, Camera(scene.model, CameraConfig(blur_sigma_px=0.0, seed=1)) as other:
+        clean = camera.render_clean(scene.data).copy()
+        unclipped = (clean > 20) & (clean < 235)
+        rng = camera.make_rng()
+        noise = [_noise_of(camera, clean, rng)[unclipped] for _ in range(11)]
+        for a, b in zip(noise, noise[1:]):
+            assert abs(np.corrcoef(a, b)[0, 1]) < 0.05
+        for n in noise:
+            assert n.std() == pytest.approx(math.sqrt(2.5**2 + 1.0 / 12.0), rel=0.02)
+            assert abs(n.mean()) < 0.03
+        again = camera.make_rng()
+        np.testing.assert_array_equal(_noise_of(camera, clean, again)[unclipped], noise[0])
+        np.testing.assert_array_equal(_noise_of(camera, clean, again)[unclipped], noise[1])
+        assert np.any(_noise_of(other, clean, other.make_rng())[unclipped] != noise[0])
+
+
 def test_camera_rejects_unknown_camera(scene: Scene) -> None:
     with pytest.raises(ConfigError, match="no camera named"):
         Camera(scene.model, CameraConfig(camera_name="nope"))
@@ -311,6 +338,51 @@ def test_noise_gives_small_nonzero_jitter(scene: Scene, noisy_camera: Camera, cl
     clean_tracker = make_tracker(clean_camera, scene)
     clean_mm = np.array([clean_tracker.step(clean_camera.capture(scene.data, rng)).p_W_tip_xy for _ in range(3)])
     assert np.all(clean_mm == clean_mm[0])  # identical, not merely a std that rounds to 0
+
+
+def test_windowed_tracking_equals_the_full_frame(scene: Scene, noisy_camera: Camera) -> None:
+    """Along a path of 1-3 mm per frame, every step answers from the window (after the first, which
+    acquires) and equals the full frame's answer on the same frame bit for bit."""
+    tracker = make_tracker(noisy_camera, scene)
+    rng = noisy_camera.make_rng()
+    for k in range(40):
+        scene.set(0.1 + 0.002 * k, -0.05 + 0.001 * k, math.radians(0.1 * k), 0.0)
+        frame = noisy_camera.capture(scene.data, rng)
+        windowed, full = tracker.step(frame), tracker.measure_full(frame)
+        assert windowed.found and full.found
+        np.testing.assert_array_equal(windowed.pixel, full.pixel)
+        np.testing.assert_array_equal(windowed.p_W_tip_xy, full.p_W_tip_xy)
+        assert (windowed.area_px, windowed.quality) == (full.area_px, full.quality)
+    assert (tracker.acquisitions, tracker.windowed) == (1, 39)
+
+
+def test_windowed_tracking_reacquires_a_lost_or_jumping_tip(scene: Scene, noisy_camera: Camera) -> None:
+    """A tip that jumps out of the window, leaves the view or is occluded is searched in the whole
+    frame: found again at once where it is, and the answer is the full frame's."""
+    tracker = make_tracker(noisy_camera, scene)
+    rng = noisy_camera.make_rng()
+
+    def step(*pose, **kw) -> tuple[TipMeasurement, TipMeasurement]:
+        """(tracked, full-frame) measurements of one frame at ``pose``."""
+        scene.set(*pose, **kw)
+        frame = noisy_camera.capture(scene.data, rng)
+        return tracker.step(frame), tracker.measure_full(frame)
+
+    assert step(0.1, 0.1)[0].found and step(0.1, 0.1)[0].found
+    assert tracker.windowed == 1
+    acquired = tracker.acquisitions
+    jumped, full = step(-0.2, 0.15)  # 0.3 m away: far outside the window
+    assert jumped.found and np.array_equal(jumped.pixel, full.pixel)
+    assert tracker.acquisitions == acquired + 1
+    assert not step(2.0, 0.0)[0].found  # out of view: lost
+    p_W_tip = scene.set(0.05, -0.1)
+    occluded, _ = step(0.05, -0.1, occluder_W=tuple(on_view_ray(p_W_tip, 1.6)))
+    assert not occluded.found
+    back, full = step(0.05, -0.1)
+    assert back.found and np.array_equal(back.pixel, full.pixel)
+    np.testing.assert_allclose(back.p_W_tip_xy, p_W_tip[:2], atol=1.5e-3)
+    assert tracker.acquisitions == acquired + 4
+    assert step(0.05, -0.1)[0].found and tracker.windowed == 2
 
 
 @pytest.mark.parametrize(

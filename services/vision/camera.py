@@ -28,7 +28,6 @@ from dataclasses import dataclass
 import cv2
 import mujoco
 import numpy as np
-from scipy.special import ndtri
 
 from shared.config import RunConfig
 from shared.errors import ConfigError
@@ -133,10 +132,22 @@ def camera_matrix_from_fovy(fovy_deg: float, width_px: int, height_px: int) -> n
     )
 
 
-def _rounded_gaussian_table(sigma_grey: float) -> np.ndarray:
-    """``rint(sigma * Phi^-1((k + 0.5) / 2^16))`` for ``k = 0 .. 2^16 - 1`` as int16 (65536,)."""
-    p = (np.arange(1 << 16, dtype=np.float64) + 0.5) / float(1 << 16)
-    return np.rint(sigma_grey * ndtri(p)).astype(np.int16)
+NOISE_BANK_FRAMES = 8
+"""Frames' worth of pixel noise drawn once per camera; each frame takes a window of it at a random offset."""
+
+
+def noise_bank(sigma_grey: float, n_values: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``rint(sigma z)`` for ``n_values`` standard normal ``z`` as two uint8 arrays (n_values,): the
+    positive part and the magnitude of the negative part (one of them is 0 for every value).
+
+    Drawn from ``default_rng((seed, 1))``: deterministic for ``seed`` and independent of the
+    per-frame offsets drawn from :meth:`Camera.make_rng`'s ``default_rng(seed)``. Split in two so
+    that the noisy pixel is two saturating uint8 operations, ``(I + pos) - neg``, which equals
+    ``clip(I + n, 0, 255)`` exactly because one of ``pos``, ``neg`` is 0.
+    """
+    z = np.random.default_rng((seed, 1)).standard_normal(n_values)
+    n = np.clip(np.rint(sigma_grey * z), -255, 255).astype(np.int16)
+    return np.maximum(n, 0).astype(np.uint8), np.maximum(-n, 0).astype(np.uint8)
 
 
 class Camera:
@@ -204,9 +215,11 @@ class Camera:
 
         shape = (config.height_px, config.width_px, 3)
         self._clean = np.empty(shape, dtype=np.uint8)
-        self._noise = np.empty(shape, dtype=np.int16)
-        self._work = np.empty(shape, dtype=np.int16)
-        self._noise_table = _rounded_gaussian_table(config.noise_sigma_grey)
+        self._blurred = np.empty(shape, dtype=np.uint8)
+        self._work = np.empty(shape, dtype=np.uint8)
+        size = int(np.prod(shape))
+        self._bank_pos, self._bank_neg = noise_bank(config.noise_sigma_grey, NOISE_BANK_FRAMES * size, config.seed)
+        self._bank_offsets = (NOISE_BANK_FRAMES - 1) * size + 1
         _LOG.debug("camera %r: K=%s", config.camera_name, self._K.tolist())
 
     @property
@@ -250,31 +263,35 @@ class Camera:
         """One camera frame of the current state of ``data``: (H, W, 3) uint8 RGB, a new array.
 
         Blur (if on) models defocus and is applied before the noise, which models the
-        sensor. The pixel value is ``clip(rint(I + sigma z), 0, 255)`` with ``z`` standard
-        normal, independent per pixel and channel; since ``I`` is an integer this is
-        ``I + rint(sigma z)``, drawn exactly from a 2^16-entry inverse-CDF table of
-        ``rint(sigma z)`` indexed by 16 random bits from ``rng`` (3x faster than
-        ``rng.standard_normal``; tails cut at 4.3 sigma). Blur + noise cost 1.0 ms CPU per
-        320x240 frame hot (median of 15x100; 1.5-1.8 ms paced at 60 Hz,
-        ``bench/bench_camera.py``): ``cv2.randn`` into the int16 buffer costs
-        1.25 ms (and draws from OpenCV's process-global generator), ``np.take(...,
-        mode="clip")`` 1.03 ms, and the blur alone (OpenCV's own 5x5 kernel at sigma
-        0.6) 0.1-0.25 ms, so nothing cheaper was found.
+        sensor: see :meth:`degrade`.
         """
         return self.degrade(self.render_clean(data), rng)
 
     def degrade(self, clean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Blur and noise of :meth:`capture` applied to a clean frame (H, W, 3) uint8; a new array."""
+        """Blur and noise applied to a clean frame (H, W, 3) uint8 of this camera's size; a new array.
+
+        The pixel value is ``clip(I + rint(sigma z), 0, 255)`` with ``z`` standard normal,
+        independent per pixel and channel within a frame. The ``rint(sigma z)`` are not drawn per
+        frame: :func:`noise_bank` drew ``NOISE_BANK_FRAMES`` frames' worth once, and each frame
+        takes the ``H W 3`` consecutive values at an offset drawn uniformly from ``rng`` (one
+        integer per frame), so consecutive frames' noise is a shifted, uncorrelated window of the
+        bank (the same offset twice has probability ``1 / (7 H W 3 + 1)``). Deterministic for the
+        camera's seed and the state of ``rng``. CPU per 320x240 frame, blur included: see
+        ``bench/bench_camera.py --ab`` (0.3 ms against 1.5 ms for the per-frame random table
+        lookup it replaced).
+        """
         cfg = self._config
+        if clean.shape != self._clean.shape or clean.dtype != np.uint8:
+            raise ConfigError(f"expected a {self._clean.shape} uint8 frame, got {clean.shape} {clean.dtype}")
         if cfg.blur_sigma_px > 0.0:
-            clean = cv2.GaussianBlur(clean, (0, 0), sigmaX=cfg.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
+            clean = cv2.GaussianBlur(clean, (0, 0), sigmaX=cfg.blur_sigma_px, dst=self._blurred,
+                                     borderType=cv2.BORDER_REPLICATE)
         if cfg.noise_sigma_grey == 0.0:
             return clean.copy()
-        index = np.frombuffer(rng.bytes(2 * clean.size), dtype=np.uint16).reshape(clean.shape)
-        np.take(self._noise_table, index, out=self._noise)
-        np.add(self._noise, clean, out=self._work)
-        np.clip(self._work, 0, 255, out=self._work)
-        return self._work.astype(np.uint8)
+        offset = int(rng.integers(self._bank_offsets))
+        window = slice(offset, offset + clean.size)
+        cv2.add(clean, self._bank_pos[window].reshape(clean.shape), dst=self._work)
+        return cv2.subtract(self._work, self._bank_neg[window].reshape(clean.shape))
 
     def close(self) -> None:
         """Release the OpenGL context."""

@@ -58,6 +58,10 @@ class TrackerConfig:
     ``quality`` is judged; a blob whose ``quality`` is below ``min_quality`` (e.g. a
     mostly occluded marker) or that touches the image border (its centroid would be
     biased) is reported as not found.
+    ``window_margin_px`` is how far (px) the tracking window reaches beyond the blob's
+    bounding box of the last frame, moved by its last motion (:meth:`TipTracker.step`);
+    at 60 Hz the rig's tip moves a few px per frame. 0 turns windowing off (every frame
+    is segmented whole).
     """
 
     z_tip_m: float
@@ -68,6 +72,7 @@ class TrackerConfig:
     open_kernel_px: int = 3
     marker_radius_m: float = 0.025
     min_quality: float = 0.25
+    window_margin_px: int = 12
 
     def __post_init__(self) -> None:
         lo, hi = self.hue_range
@@ -85,6 +90,8 @@ class TrackerConfig:
             raise ConfigError(f"marker_radius_m must be positive, got {self.marker_radius_m}")
         if not 0.0 <= self.min_quality <= 1.0:
             raise ConfigError(f"min_quality must lie in [0, 1], got {self.min_quality}")
+        if self.window_margin_px < 0:
+            raise ConfigError(f"window_margin_px must be >= 0, got {self.window_margin_px}")
 
 
 @dataclass(frozen=True)
@@ -128,14 +135,25 @@ def height_assumption_error_xy(p_W_tip: np.ndarray, p_W_cam: np.ndarray, z_tip_m
 _NAN2 = np.full(2, np.nan)
 _NAN2.setflags(write=False)
 
+Box = tuple[int, int, int, int]
+"""A pixel rectangle ``(x0, y0, w, h)``: columns ``x0 .. x0 + w - 1``, rows ``y0 .. y0 + h - 1``."""
+
 
 class TipTracker:
-    """Tracks the coloured tip marker in camera frames; :meth:`step` is a pure function of the frame.
+    """Tracks the coloured tip marker in camera frames, in a window around where it is expected.
 
     ``camera_matrix`` (3, 3) px: OpenCV intrinsics; ``R_W_cam`` (3, 3), ``p_W_cam``
     (3,) m: the OpenCV camera frame (z along the optical axis, y down in the image)
     in world, as :meth:`services.vision.camera.Camera.extrinsics` gives them.
     ``dist_coeffs`` are OpenCV distortion coefficients (default zero).
+
+    :meth:`step` segments only a window around the predicted blob once the tip has been
+    found (acquired), and the whole frame to acquire it or when the window does not give
+    a clean answer (re-acquire). Its result is that of :meth:`measure_full` on the same
+    frame whenever the tip blob is the largest in the frame (on the rig it is the only one):
+    the window's answer is kept only if it found the tip clear of the window's edge, where
+    segmentation and blob are then the full frame's pixel for pixel. A larger red blob
+    appearing elsewhere while the tip is tracked is not looked for.
     """
 
     def __init__(
@@ -167,6 +185,16 @@ class TipTracker:
         self._hue_bands = ((lo, hi),) if lo <= hi else ((lo, 179), (0, hi))
         k = config.open_kernel_px
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k > 1 else None
+        # Opening changes mask pixels up to k - 1 px from a window's edge (erosion, then
+        # dilation, each of half-width k // 2); a blob at least this far inside is exact.
+        self._edge_guard_px = max(k, 1)
+        self._track: tuple[Box, float, float] | None = None
+        """(blob bounding box, last motion du, dv px) of the last frame if the tip was found."""
+        self._last_pixel: np.ndarray | None = None
+        self.acquisitions = 0
+        """Frames segmented whole (acquire or re-acquire)."""
+        self.windowed = 0
+        """Frames whose answer came from the window."""
 
     @property
     def config(self) -> TrackerConfig:
@@ -194,34 +222,96 @@ class TipTracker:
         t = (self._config.z_tip_m - self._p_W_cam[2]) / d_W[2]
         return (self._p_W_cam + t * d_W)[:2]
 
+    def reset(self) -> None:
+        """Forget the tracked tip: the next :meth:`step` segments the whole frame."""
+        self._track = None
+        self._last_pixel = None
+
     def step(self, frame_rgb: np.ndarray) -> TipMeasurement:
-        """Measure the tip in one RGB frame (H, W, 3) uint8."""
+        """Measure the tip in one RGB frame (H, W, 3) uint8: in the predicted window if the tip
+        was found in the last frame and the window finds it clear of its edge, else in the whole
+        frame (see the class doc)."""
+        self._check_frame(frame_rgb)
+        window = self._predicted_window(frame_rgb.shape)
+        result = None
+        if window is not None:
+            result = self._measure(frame_rgb, window, self._edge_guard_px)
+            self.windowed += result is not None
+        if result is None:
+            self.acquisitions += 1
+            result = self._measure(frame_rgb, (0, 0, frame_rgb.shape[1], frame_rgb.shape[0]), 0)
+        measurement, box = result
+        self._remember(measurement, box)
+        return measurement
+
+    def measure_full(self, frame_rgb: np.ndarray) -> TipMeasurement:
+        """Measure the tip segmenting the whole frame (H, W, 3) uint8; no state read or changed."""
+        self._check_frame(frame_rgb)
+        return self._measure(frame_rgb, (0, 0, frame_rgb.shape[1], frame_rgb.shape[0]), 0)[0]
+
+    @staticmethod
+    def _check_frame(frame_rgb: np.ndarray) -> None:
         if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
             raise ConfigError(f"expected an (H, W, 3) uint8 RGB frame, got {frame_rgb.shape} {frame_rgb.dtype}")
+
+    def _predicted_window(self, shape: tuple[int, ...]) -> Box | None:
+        """The last blob's box moved by its last motion and grown by the margin, clipped to the
+        image; None when there is no track (or windowing is off)."""
+        margin = self._config.window_margin_px
+        if self._track is None or margin == 0:
+            return None
+        (x0, y0, w, h), du, dv = self._track
+        left, top = max(int(round(x0 + du)) - margin, 0), max(int(round(y0 + dv)) - margin, 0)
+        right = min(int(round(x0 + du)) + w + margin, shape[1])
+        bottom = min(int(round(y0 + dv)) + h + margin, shape[0])
+        if right - left <= 2 * self._edge_guard_px or bottom - top <= 2 * self._edge_guard_px:
+            return None
+        return left, top, right - left, bottom - top
+
+    def _remember(self, measurement: TipMeasurement, box: Box | None) -> None:
+        if not measurement.found:
+            self.reset()
+            return
+        du, dv = (0.0, 0.0) if self._last_pixel is None else measurement.pixel - self._last_pixel
+        self._track = (box, float(du), float(dv))
+        self._last_pixel = measurement.pixel
+
+    def _measure(self, frame_rgb: np.ndarray, window: Box, guard_px: int) -> tuple[TipMeasurement, Box | None] | None:
+        """Measure the tip in ``window`` of the frame: (measurement, blob box in the frame or None).
+
+        ``guard_px`` > 0 (a tracking window): None unless the tip is found at least that far
+        inside the window's edges. 0 (the whole frame): always an answer.
+        """
         cfg = self._config
-        mask = self.segment(frame_rgb)
+        wx, wy, ww, wh = window
+        mask = self.segment(frame_rgb[wy : wy + wh, wx : wx + ww])
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:
-            return TipMeasurement(False, _NAN2, _NAN2, 0.0, 0.0)
+            return None if guard_px else (TipMeasurement(False, _NAN2, _NAN2, 0.0, 0.0), None)
         k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
         x0, y0, w, h, area = (int(v) for v in stats[k])
+        lost = None if guard_px else (TipMeasurement(False, _NAN2, _NAN2, float(area), 0.0), None)
+        if guard_px and (x0 < guard_px or y0 < guard_px or x0 + w > ww - guard_px or y0 + h > wh - guard_px):
+            return None
         if area < cfg.min_area_px:
-            return TipMeasurement(False, _NAN2, _NAN2, float(area), 0.0)
-        height_px, width_px = mask.shape
-        if x0 == 0 or y0 == 0 or x0 + w == width_px or y0 + h == height_px:
-            return TipMeasurement(False, _NAN2, _NAN2, float(area), 0.0)
+            return lost
+        height_px, width_px = frame_rgb.shape[:2]
+        box = (wx + x0, wy + y0, w, h)
+        if box[0] == 0 or box[1] == 0 or box[0] + w == width_px or box[1] + h == height_px:
+            return lost
 
         roi = (labels[y0 : y0 + h, x0 : x0 + w] == k).astype(np.uint8)
         m = cv2.moments(roi, binaryImage=True)
-        pixel = np.array([x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]])
+        pixel = np.array([box[0] + m["m10"] / m["m00"], box[1] + m["m01"] / m["m00"]])
         p_W_tip_xy = self.pixel_to_world_xy(pixel)
         if not np.all(np.isfinite(p_W_tip_xy)):
-            return TipMeasurement(False, _NAN2, _NAN2, float(area), 0.0)
+            return lost
 
-        range_m = float(np.linalg.norm(np.append(p_W_tip_xy, cfg.z_tip_m) - self._p_W_cam))
+        c = self._p_W_cam
+        range_m = math.sqrt((p_W_tip_xy[0] - c[0]) ** 2 + (p_W_tip_xy[1] - c[1]) ** 2 + (cfg.z_tip_m - c[2]) ** 2)
         radius_px = self._f_px * cfg.marker_radius_m / range_m
         expected_px = math.pi * radius_px * radius_px
         quality = min(area / expected_px, expected_px / area)
         if quality < cfg.min_quality:
-            return TipMeasurement(False, _NAN2, _NAN2, float(area), quality)
-        return TipMeasurement(True, pixel, p_W_tip_xy, float(area), quality)
+            return None if guard_px else (TipMeasurement(False, _NAN2, _NAN2, float(area), quality), None)
+        return TipMeasurement(True, pixel, p_W_tip_xy, float(area), quality), box
