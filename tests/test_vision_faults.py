@@ -1,7 +1,8 @@
 """Vision against hostile or broken inputs, in-process (one Zenoh session per side, loopback, scouting
 off): a scene state that does not fit the rig is rejected and counted while vision keeps rendering,
-and a rendering thread that dies takes the service down (status ``failed`` with the reason, an
-error log line, token withdrawn, exit code 1)."""
+a rendering thread that dies takes the service down (status ``failed`` with the reason, an
+error log line, token withdrawn, exit code 1), and a host too slow for the camera rate costs
+frames (counted), not honest capture times."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from services.vision.scene import SceneCheck
 from services.vision.service import VisionServiceConfig, main
 from shared import keys, rig
 from shared.errors import MessageError
-from shared.messages import SceneState
+from shared.messages import SceneState, TipEstimate
 from shared.service import AliveWatcher, query_status
 from shared.session import make_config
 
@@ -99,3 +100,45 @@ def test_short_scene_is_rejected_vision_renders_on_and_a_dead_render_thread_ends
                for e in errors), errors
     rejected = [r.getMessage() for r in caplog.records if "rejected message" in r.getMessage()]
     assert len(rejected) == 1 and f"the rig has nq = {nq}" in rejected[0]
+
+
+def test_a_host_too_slow_for_the_camera_rate_drops_frames_with_honest_capture_times():
+    """Every frame 50 ms slower (3 camera periods at 60 Hz): vision drops the due frames it cannot
+    render instead of falling behind (``frames_dropped`` >= one per frame rendered), every tip
+    estimate is stamped with the sim time of a scene that was sent, in increasing order, and the
+    status answers while the rendering thread is busy."""
+    qpos, _, nv = _rig_sizes()
+    base, rig_name = free_port_block(3), unique_rig()
+    cfg = VisionServiceConfig(rig=rig_name, publish_frames=False, render_delay_s=0.05)
+    stop, result = threading.Event(), {}
+    vision = threading.Thread(target=lambda: result.setdefault("code", main(make_config("vision", port_base=base),
+                                                                           cfg, stop)))
+    sent_t: set[float] = set()
+    captured: list[float] = []
+    with zenoh.open(tool_config(base)) as session:
+        pub = session.declare_publisher(keys.key("scene_state", rig_name))
+        sub = session.declare_subscriber(keys.key("tip_estimate", rig_name), lambda sample: captured.append(
+            TipEstimate.decode(sample.payload.to_bytes()).t_capture_s))
+        seq = [0]
+
+        def put_and_check() -> bool:
+            t_s = seq[0] * SCENE_PERIOD_S
+            sent_t.add(t_s)
+            pub.put(SceneState(seq=seq[0], t_sim_s=t_s, qpos=qpos, qvel=np.zeros(nv)).encode())
+            seq[0] += 1
+            time.sleep(SCENE_PERIOD_S)
+            return len(captured) >= 12
+
+        vision.start()
+        try:
+            assert _wait(put_and_check), captured
+            status = query_status(session, "vision", rig_name)
+        finally:
+            stop.set()
+            vision.join(WAIT_S)
+            sub.undeclare()
+    assert result["code"] == 0
+    assert status["phase"] == "running" and status["frames"] >= 12
+    assert status["frames_dropped"] >= status["frames"], status
+    assert set(captured) <= sent_t
+    assert all(a < b for a, b in zip(captured, captured[1:])), captured

@@ -13,6 +13,13 @@ every scene (lockstep), so the plant is never blocked by rendering.
 * real time (default): the rendering thread runs on a 60 Hz :class:`~shared.rt.DeadlineClock`
   (the camera rate of the wiring table) and renders the newest scene state, if one
   arrived since the last frame (no frame otherwise).
+  **A host too slow for the camera rate costs frames, not lateness**: a frame whose due time
+  passed less than half a period ago is still rendered (late); one further behind is
+  dropped, and the clock skips to the next due frame time on its grid instead of falling
+  behind. ``frames_dropped`` in the status counts the due frames never rendered,
+  ``frames_late`` those rendered late. Every frame is still stamped with the sim time of
+  the scene it rendered, so capture times stay honest. ``render_delay_s`` is the
+  fault-injection knob for tests: a host that renders that much slower.
 * lockstep (``--lockstep``): every scene state is rendered, in order of arrival (the
   plant publishes one per camera period), so the camera's noise stream and the
   frames are those of :func:`handover.sim.run`. Publication starts once the
@@ -36,6 +43,10 @@ loop sets phase ``failed`` with the reason (status ``fault``), logs it as an err
 ``handover up`` gives), withdraws the liveliness token and the process exits 1; a camera that
 keeps its token but stopped producing is what it replaces. ``fail_after_frames`` is the
 fault-injection knob for tests: the loop raises once that many frames are rendered.
+
+**The status never waits on the rendering loop**: the queryable answers from a snapshot dict
+that the loop replaces at every wake-up (and at every phase change), never computing
+anything in the rendering thread's stead.
 
 ``TipEstimate.found`` is False when the tracker saw no tip; its positions then repeat
 the last good estimate (zeros before the first), as the message contract says.
@@ -82,12 +93,20 @@ class VisionServiceConfig:
     fail_after_frames: int | None = None
     """Fault injection (tests only): the rendering loop raises once this many frames are rendered
     (0: before the first); None in every real run."""
+    render_delay_s: float = 0.0
+    """Fault injection (tests only): every frame takes this much longer (s), as on a host too slow
+    for the camera rate; 0 in every real run."""
 
     def __post_init__(self) -> None:
         if not self.start_delay_s >= 0.0:
             raise ConfigError(f"start_delay_s must be >= 0, got {self.start_delay_s}")
         if self.fail_after_frames is not None and self.fail_after_frames < 0:
             raise ConfigError(f"fail_after_frames must be >= 0 or None, got {self.fail_after_frames}")
+        if not self.render_delay_s >= 0.0:
+            raise ConfigError(f"render_delay_s must be >= 0, got {self.render_delay_s}")
+
+LATE_OK_PERIODS = 0.5
+"""A due frame less than this many camera periods late is rendered late; one further behind is dropped."""
 
 class _VisionNode:
     def __init__(self, session: zenoh.Session, cfg: VisionServiceConfig) -> None:
@@ -105,6 +124,9 @@ class _VisionNode:
         self.pub_frame = self.ports.publisher("camera_frame", express=False)
         self.frames = 0
         self.found = 0
+        self.frames_dropped = 0
+        self.frames_late = 0
+        self.acquisitions = 0
         self.render_ms_last = float("nan")
         self.render_ms_max = 0.0
         self.phase = "starting"
@@ -113,18 +135,32 @@ class _VisionNode:
         """Set by the rendering thread once vision can do its job (see the module doc)."""
         self._last_xy = np.zeros(2)
         self._last_px = np.zeros(2)
+        self._fixed = {
+            "mode": "lockstep" if cfg.run.lockstep else "realtime",
+            "run": cfg.run.as_dict(),
+            "declared": self.ports.declared(),
+            "rates_hz": {"camera_frame": keys.row("camera_frame").rate_hz(cfg.run),
+                         "tip_estimate": keys.row("tip_estimate").rate_hz(cfg.run)},
+        }
+        self._snapshot: dict = {}
+        self.snapshot()
 
     def status(self) -> dict:
-        return {
-            "mode": "lockstep" if self.cfg.run.lockstep else "realtime",
+        """The newest snapshot (a dict no one changes after it is published): what the status
+        queryable answers, without waiting on the rendering thread."""
+        return self._snapshot
+
+    def snapshot(self) -> None:
+        """Publish the status as of now (called by the rendering thread; replacing the reference is atomic)."""
+        self._snapshot = {
+            **self._fixed,
             "phase": self.phase,
             "fault": self.error,
-            "run": self.cfg.run.as_dict(),
-            "declared": self.ports.declared(),
-            "rates_hz": {"camera_frame": keys.row("camera_frame").rate_hz(self.cfg.run),
-                         "tip_estimate": keys.row("tip_estimate").rate_hz(self.cfg.run)},
             "frames": self.frames,
             "tips_found": self.found,
+            "frames_dropped": self.frames_dropped,
+            "frames_late": self.frames_late,
+            "tracker_acquisitions": self.acquisitions,
             "realtime": self.rt_report.summary() if self.rt_report else "not requested",
             "received": {"scene_state": self.scene_inbox.received},
             "rejected": self.rejects.counts(),
@@ -135,6 +171,8 @@ class _VisionNode:
 
     def render(self, pipeline, scene: SceneState) -> None:
         t0 = time.perf_counter()
+        if self.cfg.render_delay_s > 0.0:
+            time.sleep(self.cfg.render_delay_s)
         result = pipeline.step(scene.qpos)
         tip = result.tip
         if tip.found:
@@ -150,6 +188,7 @@ class _VisionNode:
                                            t_capture_s=scene.t_sim_s)
             self.pub_frame.put(frame.encode())
         self.frames += 1
+        self.acquisitions = pipeline.tracker.acquisitions
         self.render_ms_last = (time.perf_counter() - t0) * 1e3
         self.render_ms_max = max(self.render_ms_max, self.render_ms_last)
 
@@ -168,6 +207,7 @@ class _VisionNode:
         except Exception as exc:  # no GL: report it as the service's fault instead of dying silently
             self.error = f"cannot create the camera: {type(exc).__name__}: {exc}"
             self.phase = "failed"
+            self.snapshot()
             log.exception("cannot create the camera")
             stop.set()
             return
@@ -187,6 +227,7 @@ class _VisionNode:
         token and the process exits 1."""
         self.error = reason
         self.phase = "failed"
+        self.snapshot()
         log.exception("%s; vision stops", reason)
         stop.set()
 
@@ -198,11 +239,13 @@ class _VisionNode:
 
     def _run_lockstep(self, pipeline, stop: threading.Event) -> None:
         self.phase = "waiting"
+        self.snapshot()
         self.ready.set()  # the first scene comes only when period 0 starts: see the module doc
         while not stop.is_set() and not self.pub_tip.matching_status.matching:
             stop.wait(0.01)
         self.phase = "running"
         while not stop.is_set():
+            self.snapshot()
             self._inject_fault()
             try:
                 scene = self.scenes.get(timeout=0.1)
@@ -214,12 +257,14 @@ class _VisionNode:
         self.phase = "waiting"  # for a first scene: the plant re-publishes that of t_0 while it waits
         if self.cfg.run.realtime:
             self.rt_report = enter_realtime(self.cfg.rt_priority, log)
-        clock = DeadlineClock(self.cfg.run.camera_period_s)
+        period_s = self.cfg.run.camera_period_s
+        clock = DeadlineClock(period_s, late_ok_s=LATE_OK_PERIODS * period_s)
         clock.start()
         last_seq = -1
         while not stop.is_set():
+            self.snapshot()
             self._inject_fault()
-            clock.wait()
+            self._wait_due(clock)
             scene, _ = self.scene_inbox.latest()
             if scene is None or scene.seq == last_seq:
                 continue
@@ -230,6 +275,14 @@ class _VisionNode:
                     log.warning("first frame (t=%.3f s): the tracker did not find the tip", scene.t_sim_s)
                 self.phase = "running"
                 self.ready.set()
+
+    def _wait_due(self, clock: DeadlineClock) -> None:
+        """Wait for the next due frame time; count the due frames dropped (skipped by the clock)
+        and served late (overran by less than LATE_OK_PERIODS)."""
+        overruns, skipped = clock.overruns, clock.skipped
+        clock.wait()
+        self.frames_dropped += clock.skipped - skipped
+        self.frames_late += clock.overruns > overruns and clock.skipped == skipped
 
     def undeclare(self) -> None:
         self.ports.undeclare()
