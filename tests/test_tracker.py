@@ -228,12 +228,18 @@ def test_camera_rejects_unknown_camera(scene: Scene) -> None:
 
 
 def test_camera_leaves_model_quality_alone(scene: Scene) -> None:
-    """Multisampling and mesh detail are the camera's; the model (which the plant may share) keeps its own."""
-    quality = scene.model.vis.quality
-    before = (int(quality.offsamples), int(quality.numslices), int(quality.numstacks))
-    with Camera(scene.model, CameraConfig(msaa_samples=0, mesh_slices=5, mesh_stacks=3)):
+    """Offscreen buffer size, multisampling and mesh detail are the camera's; the model (which the plant
+    may share) keeps its own."""
+    quality, offscreen = scene.model.vis.quality, scene.model.vis.global_
+
+    def settings() -> tuple[int, ...]:
+        return (int(quality.offsamples), int(quality.numslices), int(quality.numstacks),
+                int(offscreen.offwidth), int(offscreen.offheight))
+
+    before = settings()
+    with Camera(scene.model, CameraConfig(msaa_samples=0, mesh_slices=5, mesh_stacks=3, width_px=64, height_px=48)):
         pass
-    assert (int(quality.offsamples), int(quality.numslices), int(quality.numstacks)) == before
+    assert settings() == before
 
 
 def test_mesh_detail_reaches_the_renderer(scene: Scene) -> None:

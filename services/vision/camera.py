@@ -173,11 +173,6 @@ class Camera:
             raise ConfigError(
                 f"camera {config.camera_name!r} is defined by sensor intrinsics; only fovy cameras are supported"
             )
-        if config.width_px > model.vis.global_.offwidth or config.height_px > model.vis.global_.offheight:
-            raise ConfigError(
-                f"frame {config.width_px}x{config.height_px} exceeds the model's offscreen buffer "
-                f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}"
-            )
         self._model = model
         self._config = config
         self._cam_id = int(cam_id)
@@ -191,18 +186,23 @@ class Camera:
             # how a benchmark or an operator overrides the default without a code change.
             # Drivers other than Mesa llvmpipe ignore it.
             os.environ.setdefault("LP_NUM_THREADS", str(config.renderer_threads))
-        # The offscreen buffer's multisampling and the built-in meshes' tessellation are
-        # read from the model when the GL context is made; set them for this camera only
-        # and leave the model as it was (the physics never reads them).
-        quality = model.vis.quality
-        saved = (int(quality.offsamples), int(quality.numslices), int(quality.numstacks))
+        # The offscreen buffer's size and multisampling and the built-in meshes' tessellation
+        # are read from the model when the GL context is made; set them for this camera only
+        # and leave the model as it was (the physics never reads them). A buffer of the
+        # frame's size, not the model's (the rig's is 1280x960): the same pixels for 0.89x
+        # the render CPU (bench/bench_camera.py --against).
+        quality, offscreen = model.vis.quality, model.vis.global_
+        saved = (int(quality.offsamples), int(quality.numslices), int(quality.numstacks),
+                 int(offscreen.offwidth), int(offscreen.offheight))
         quality.offsamples = config.msaa_samples
         quality.numslices = config.mesh_slices
         quality.numstacks = config.mesh_stacks
+        offscreen.offwidth, offscreen.offheight = config.width_px, config.height_px
         try:
             self._renderer = mujoco.Renderer(model, height=config.height_px, width=config.width_px)
         finally:
-            quality.offsamples, quality.numslices, quality.numstacks = saved
+            (quality.offsamples, quality.numslices, quality.numstacks,
+             offscreen.offwidth, offscreen.offheight) = saved
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
