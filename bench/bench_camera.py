@@ -30,7 +30,9 @@ revision REV (``git show REV:services/vision/...``) and of this tree, each with 
 goes first. Per frame it takes the process CPU time (``time.process_time``) of ``render``
 (kinematics, camera lights, scene update, render), ``degrade`` (blur + noise) and ``track``
 (:meth:`TipTracker.step`) of each, and prints medians, p90 and the ratio new/old, and the tip
-error of each against ground truth:
+error of each against ground truth. A third side, ``window``, is this tree's pipeline without
+whole frames (:class:`VisionPipeline` with ``full_frames=False``: only the tracker's window is
+rendered and degraded while the tip is tracked), stage by stage:
 
     MUJOCO_GL=egl .venv/bin/python bench/bench_camera.py --against 5143262 --frames 600
 """
@@ -146,8 +148,12 @@ def _module_at(rev: str, path: str, name: str):
     return module
 
 
-def _ab_worker(rev: str, frames: int, span_m: float) -> dict:
-    """Old (``rev``) and new camera + tracker on the same frames: CPU ms per stage and tip errors (mm)."""
+AB_SIDES = ("old", "new", "window")
+
+
+def _ab_worker(rev: str, frames: int, span_m: float, only: tuple[str, ...] = AB_SIDES) -> dict:
+    """The ``only`` sides of old (``rev``) and new camera + tracker on the same frames: per-frame CPU
+    ms per stage (``cpu_ms[side_stage]``), tip errors (``err_mm[side]``, NaN if not found), overruns."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
 
@@ -166,13 +172,17 @@ def _ab_worker(rev: str, frames: int, span_m: float) -> dict:
     mujoco.mj_camlight(model, data)
     z_tip = float(data.site("tip").xpos[2])
     sides = {}
-    for label, cam_mod, trk_mod in (("old", old_camera, old_tracker), ("new", new_camera, new_tracker)):
+    for label, cam_mod, trk_mod in (("old", old_camera, old_tracker), ("new", new_camera, new_tracker),
+                                    ("window", new_camera, new_tracker)):
+        if label not in only:
+            continue
         camera = cam_mod.Camera(model, cam_mod.CameraConfig())
         R, p = camera.extrinsics(data)
         tracker = trk_mod.TipTracker(camera.camera_matrix, R, p, trk_mod.TrackerConfig(z_tip_m=z_tip))
         sides[label] = (camera, tracker, camera.make_rng())
     base_adr = model.jnt_qposadr[model.joint("base").id]
     tip = data.site("tip")
+    window_frame = np.zeros((240, 320, 3), dtype=np.uint8)
     cpu_ms = {f"{side}_{stage}": np.empty(frames) for side in sides for stage in STAGES}
     err_mm = {side: np.full(frames, np.nan) for side in sides}
     clock = DeadlineClock(1.0 / CAMERA_RATE_HZ)
@@ -182,18 +192,21 @@ def _ab_worker(rev: str, frames: int, span_m: float) -> dict:
         data.qpos[:] = qpos0
         data.qpos[base_adr : base_adr + 2] += [span_m * math.sin(phase), span_m * math.sin(1.5 * phase + 0.3)]
         clock.wait()
-        order = ("old", "new") if k % 2 == 0 else ("new", "old")
+        order = tuple(sides) if k % 2 == 0 else tuple(sides)[::-1]
         for side in order:
             camera, tracker, rng = sides[side]
             c0 = time.process_time()
             mujoco.mj_kinematics(model, data)
             mujoco.mj_camlight(model, data)
-            clean = camera.render_clean(data)
-            c1 = time.process_time()
-            frame = camera.degrade(clean, rng)
-            c2 = time.process_time()
-            measurement = tracker.step(frame)
-            c3 = time.process_time()
+            if side == "window":
+                c1, c2, c3, measurement = _window_frame(camera, tracker, rng, data, window_frame, c0)
+            else:
+                clean = camera.render_clean(data)
+                c1 = time.process_time()
+                frame = camera.degrade(clean, rng)
+                c2 = time.process_time()
+                measurement = tracker.step(frame)
+                c3 = time.process_time()
             if k < 0:
                 continue
             for stage, value in zip(STAGES, (c1 - c0, c2 - c1, c3 - c2)):
@@ -202,28 +215,86 @@ def _ab_worker(rev: str, frames: int, span_m: float) -> dict:
                 err_mm[side][k] = np.linalg.norm(measurement.p_W_tip_xy - tip.xpos[:2]) * 1e3
     for camera, _, _ in sides.values():
         camera.close()
-    out = {"rev": rev, "frames": frames, "overruns": clock.overruns}
+    return {"cpu_ms": {k: v.tolist() for k, v in cpu_ms.items()}, "err_mm": {k: v.tolist() for k, v in err_mm.items()},
+            "overruns": clock.overruns}
+
+
+def _ab_summary(rev: str, raw: dict) -> dict:
+    """Medians and p90 (ms) per side and stage, and tip error rms/max (mm), of :func:`_ab_worker`'s ``raw``."""
+    cpu_ms = {k: np.asarray(v) for k, v in raw["cpu_ms"].items()}
+    out = {"rev": rev, "frames": len(cpu_ms["old_render"]), "overruns": raw["overruns"]}
+    for side in AB_SIDES:
+        cpu_ms[f"{side}_total"] = sum(cpu_ms[f"{side}_{s}"] for s in STAGES)
     for name, v in cpu_ms.items():
         out[f"{name}_p50"], out[f"{name}_p90"] = float(np.median(v)), float(np.percentile(v, 90))
-    for side, e in err_mm.items():
+    for side, e in raw["err_mm"].items():
+        e = np.asarray(e)
         found = np.isfinite(e)
         out[f"{side}_found"] = int(found.sum())
         out[f"{side}_err_rms_mm"] = float(np.sqrt(np.mean(e[found] ** 2)))
         out[f"{side}_err_max_mm"] = float(e[found].max())
-    total = {side: sum(cpu_ms[f"{side}_{s}"] for s in STAGES) for side in sides}
-    for side, v in total.items():
-        out[f"{side}_total_p50"], out[f"{side}_total_p90"] = float(np.median(v)), float(np.percentile(v, 90))
     return out
+
+
+def _ab_alone(rev: str, frames: int, span_m: float) -> dict:
+    """Each side in a process of its own (one GL context, as in the services), twice, in the order
+    old, new, window, window, new, old; the raw figures of both runs of a side pooled."""
+    raw: dict = {"cpu_ms": {}, "err_mm": {}, "overruns": 0}
+    for side in (*AB_SIDES, *AB_SIDES[::-1]):
+        cmd = [sys.executable, __file__, "--against", rev, "--ab-side", side, "--frames", str(frames),
+               "--span-m", str(span_m)]
+        part = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1])
+        for group in ("cpu_ms", "err_mm"):
+            for k, v in part[group].items():
+                raw[group].setdefault(k, []).extend(v)
+        raw["overruns"] += part["overruns"]
+    return raw
+
+
+def _window_frame(camera, tracker, rng, data, frame: np.ndarray, c0: float):
+    """One frame of :class:`VisionPipeline` with ``full_frames=False``, timed by stage (the same steps
+    as its ``step``): (c1 render done, c2 degrade done, c3 track done, measurement); process times."""
+    height, width = frame.shape[:2]
+    offset = camera.noise_offset(rng)
+    window = tracker.predicted_window(frame.shape)
+    render_t = degrade_t = track_t = 0.0
+    measurement = None
+    if window is not None:
+        reach = camera.blur_reach_px
+        x0, y0 = max(window[0] - reach, 0), max(window[1] - reach, 0)
+        x1, y1 = min(window[0] + window[2] + reach, width), min(window[1] + window[3] + reach, height)
+        box = (x0, y0, x1 - x0, y1 - y0)
+        clean = camera.render_clean(data, box)
+        t1 = time.process_time()
+        frame[y0:y1, x0:x1] = camera.degrade_window(clean, offset, box)
+        t2 = time.process_time()
+        measurement = tracker.track_window(frame)
+        t3 = time.process_time()
+        render_t, degrade_t, track_t = t1 - c0, t2 - t1, t3 - t2
+    if measurement is None:
+        t0 = c0 if window is None else time.process_time()
+        clean = camera.render_clean(data)
+        t1 = time.process_time()
+        whole = camera.degrade_window(clean, offset, (0, 0, width, height))
+        t2 = time.process_time()
+        measurement = tracker.acquire(whole)
+        t3 = time.process_time()
+        render_t, degrade_t, track_t = render_t + t1 - t0, degrade_t + t2 - t1, track_t + t3 - t2
+    c1 = c0 + render_t  # cumulative stage ends from c0, as the other sides report them
+    return c1, c1 + degrade_t, c1 + degrade_t + track_t, measurement
 
 
 def _ab_table(r: dict) -> str:
     lines = [f"A/B against {r['rev']}: {r['frames']} frames paced at {CAMERA_RATE_HZ:.0f} Hz "
              f"({r['overruns']} overruns), process CPU ms per frame",
-             "| stage | old p50/p90 | new p50/p90 | new/old p50 |", "|---|---|---|---|"]
+             "| stage | old p50/p90 | new p50/p90 | new/old p50 | window p50/p90 | window/old p50 |",
+             "|---|---|---|---|---|---|"]
     for stage in (*STAGES, "total"):
-        o50, o90, n50, n90 = (r[f"{side}_{stage}_{q}"] for side in ("old", "new") for q in ("p50", "p90"))
-        lines.append(f"| {stage} | {o50:.3f}/{o90:.3f} | {n50:.3f}/{n90:.3f} | {n50 / o50:.2f} |")
-    for side in ("old", "new"):
+        o50, o90, n50, n90, w50, w90 = (r[f"{side}_{stage}_{q}"] for side in ("old", "new", "window")
+                                        for q in ("p50", "p90"))
+        lines.append(f"| {stage} | {o50:.3f}/{o90:.3f} | {n50:.3f}/{n90:.3f} | {n50 / o50:.2f} "
+                     f"| {w50:.3f}/{w90:.3f} | {w50 / o50:.2f} |")
+    for side in ("old", "new", "window"):
         lines.append(f"tip error {side}: rms {r[side + '_err_rms_mm']:.3f} mm, max {r[side + '_err_max_mm']:.3f} mm, "
                      f"found {r[side + '_found']}/{r['frames']}")
     return "\n".join(lines)
@@ -265,11 +336,18 @@ def main() -> None:
     parser.add_argument("--span-m", type=float, default=0.2, help="half-range of the base's path in x and y (m)")
     parser.add_argument("--json", metavar="FILE", help="write the rows as JSON ('-' for stdout)")
     parser.add_argument("--against", metavar="REV", help="A/B in one process: REV's camera and tracker against this tree's")
+    parser.add_argument("--alone", action="store_true",
+                        help="with --against: each side in a process of its own (twice, pooled) instead of all in one")
+    parser.add_argument("--ab-side", choices=AB_SIDES, help=argparse.SUPPRESS)
     parser.add_argument("--worker", metavar="S/T", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.against and args.ab_side:
+        print(json.dumps(_ab_worker(args.against, args.frames, args.span_m, only=(args.ab_side,))))
+        return
     if args.against:
         print(f"load average before: {os.getloadavg()}", file=sys.stderr)
-        row = _ab_worker(args.against, args.frames, args.span_m)
+        run = _ab_alone if args.alone else _ab_worker
+        row = _ab_summary(args.against, run(args.against, args.frames, args.span_m))
         print(f"load average after: {os.getloadavg()}", file=sys.stderr)
         print(_ab_table(row))
         if args.json:

@@ -37,6 +37,9 @@ _LOG = logging.getLogger(__name__)
 R_MJCAM_CVCAM = np.diag([1.0, -1.0, -1.0])
 """Rotation from the OpenCV camera frame to MuJoCo's camera frame (flip y and z)."""
 
+Box = tuple[int, int, int, int]
+"""A pixel rectangle ``(x0, y0, w, h)`` of the image: columns ``x0 .. x0 + w - 1``, rows ``y0 .. y0 + h - 1``."""
+
 
 @dataclass(frozen=True)
 class CameraConfig:
@@ -216,7 +219,7 @@ class Camera:
         shape = (config.height_px, config.width_px, 3)
         self._clean = np.empty(shape, dtype=np.uint8)
         self._blurred = np.empty(shape, dtype=np.uint8)
-        self._work = np.empty(shape, dtype=np.uint8)
+        self._frame_rect = mujoco.MjrRect(0, 0, config.width_px, config.height_px)
         size = int(np.prod(shape))
         self._bank_pos, self._bank_neg = noise_bank(config.noise_sigma_grey, NOISE_BANK_FRAMES * size, config.seed)
         self._bank_offsets = (NOISE_BANK_FRAMES - 1) * size + 1
@@ -251,13 +254,44 @@ class Camera:
         p_W_cam = data.cam_xpos[self._cam_id].copy()
         return R_W_cam, p_W_cam
 
-    def render_clean(self, data: mujoco.MjData) -> np.ndarray:
-        """The ideal rendered frame (H, W, 3) uint8 RGB, no noise or blur.
+    @property
+    def blur_reach_px(self) -> int:
+        """How far (px) the blur reaches: a pixel's blurred value depends on its neighbours up to
+        this far (OpenCV's kernel size for uint8 at ``blur_sigma_px``); 0 without blur."""
+        sigma = self._config.blur_sigma_px
+        return ((round(sigma * 6.0 + 1.0) | 1) // 2) if sigma > 0.0 else 0
+
+    def render_clean(self, data: mujoco.MjData, window: Box | None = None) -> np.ndarray:
+        """The ideal rendered frame (H, W, 3) uint8 RGB, no noise or blur; or only its ``window``
+        (h, w, 3), rendered alone (the same camera, its frustum cut to the window, a viewport of
+        the window's size: the same pixels as the whole frame's there, for a fraction of the cost).
 
         Returns an internal buffer that the next call overwrites.
         """
         self._renderer.update_scene(data, camera=self._mjv_camera, scene_option=self._option)
-        return self._renderer.render(out=self._clean)
+        if window is None:
+            return self._renderer.render(out=self._clean)
+        x0, y0, w, h = window
+        self._cut_frustum(window)
+        rect = mujoco.MjrRect(0, 0, w, h)
+        self._renderer._gl_context.make_current()
+        mujoco.mjr_render(rect, self._renderer.scene, self._renderer._mjr_context)
+        patch = np.empty((h, w, 3), dtype=np.uint8)
+        mujoco.mjr_readPixels(patch, None, rect, self._renderer._mjr_context)
+        return patch[::-1]
+
+    def _cut_frustum(self, window: Box) -> None:
+        """Narrow the updated scene's camera frustum to the pixels of ``window`` (OpenGL: rows from the bottom)."""
+        x0, y0, w, h = window
+        width, height = self._config.width_px, self._config.height_px
+        for cam in self._renderer.scene.camera:
+            bottom, top = cam.frustum_bottom, cam.frustum_top
+            half_w = cam.frustum_width if cam.frustum_width > 0.0 else 0.5 * (top - bottom) * width / height
+            left = cam.frustum_center - half_w
+            l, r = left + 2.0 * half_w * x0 / width, left + 2.0 * half_w * (x0 + w) / width
+            cam.frustum_center, cam.frustum_width = 0.5 * (l + r), 0.5 * (r - l)
+            cam.frustum_bottom = bottom + (top - bottom) * (height - y0 - h) / height
+            cam.frustum_top = bottom + (top - bottom) * (height - y0) / height
 
     def capture(self, data: mujoco.MjData, rng: np.random.Generator) -> np.ndarray:
         """One camera frame of the current state of ``data``: (H, W, 3) uint8 RGB, a new array.
@@ -288,10 +322,34 @@ class Camera:
                                      borderType=cv2.BORDER_REPLICATE)
         if cfg.noise_sigma_grey == 0.0:
             return clean.copy()
-        offset = int(rng.integers(self._bank_offsets))
-        window = slice(offset, offset + clean.size)
-        cv2.add(clean, self._bank_pos[window].reshape(clean.shape), dst=self._work)
-        return cv2.subtract(self._work, self._bank_neg[window].reshape(clean.shape))
+        return self._add_noise(clean, self.noise_offset(rng), (0, 0, clean.shape[1], clean.shape[0]))
+
+    def noise_offset(self, rng: np.random.Generator) -> int:
+        """Draw a frame's noise offset into the bank from ``rng`` (what :meth:`degrade` draws)."""
+        return int(rng.integers(self._bank_offsets))
+
+    def degrade_window(self, clean: np.ndarray, offset: int, window: Box) -> np.ndarray:
+        """:meth:`degrade` of the frame whose noise ``offset`` is given, for its ``window`` alone:
+        ``clean`` (h, w, 3) uint8 is the window's clean pixels; a new array. Equal to the whole
+        frame's degraded pixels except within :attr:`blur_reach_px` of a window edge that is not an
+        image edge (the blur there sees beyond the window)."""
+        x0, y0, w, h = window
+        if clean.shape != (h, w, 3) or clean.dtype != np.uint8:
+            raise ConfigError(f"expected a {(h, w, 3)} uint8 window, got {clean.shape} {clean.dtype}")
+        cfg = self._config
+        if cfg.blur_sigma_px > 0.0:
+            clean = cv2.GaussianBlur(clean, (0, 0), sigmaX=cfg.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
+        if cfg.noise_sigma_grey == 0.0:
+            return clean.copy()
+        return self._add_noise(clean, offset, window)
+
+    def _add_noise(self, image: np.ndarray, offset: int, window: Box) -> np.ndarray:
+        """``clip(image + noise)`` with the noise of ``window`` in the frame of noise ``offset``; a new array."""
+        x0, y0, w, h = window
+        bank = slice(offset, offset + self._clean.size)
+        pos = self._bank_pos[bank].reshape(self._clean.shape)[y0 : y0 + h, x0 : x0 + w]
+        neg = self._bank_neg[bank].reshape(self._clean.shape)[y0 : y0 + h, x0 : x0 + w]
+        return cv2.subtract(cv2.add(image, pos), neg)
 
     def close(self) -> None:
         """Release the OpenGL context."""

@@ -6,6 +6,13 @@ simulator's memory), computes kinematics, renders the overhead camera with its
 imperfections, and runs the tip tracker. The in-process simulation and the vision
 service both call :meth:`VisionPipeline.step`, in capture order, so the camera
 noise stream is the same in both.
+
+Once the tracker has the tip, a pipeline that need not produce whole frames
+(``full_frames=False``) renders and degrades only the tracker's window (grown by the
+blur's reach): the same pixels there as the whole frame's (the window is rendered
+with the camera's frustum cut to it; the noise is the whole frame's at those pixels),
+so the tip measurement is the same as with whole frames, for about a third of the
+render's CPU. The whole frame is rendered to acquire or re-acquire the tip.
 """
 
 from __future__ import annotations
@@ -22,9 +29,10 @@ from shared import rig
 
 @dataclass(frozen=True)
 class VisionResult:
-    """One captured frame (H, W, 3) uint8 (the camera's buffer) and its tip measurement."""
+    """One captured frame (H, W, 3) uint8 and its tip measurement; ``frame`` is None when only the
+    tracker's window was rendered (``full_frames=False``)."""
 
-    frame: np.ndarray
+    frame: np.ndarray | None
     tip: TipMeasurement
 
 
@@ -34,9 +42,11 @@ class VisionPipeline:
     Args:
         params: the rig's parameters (the scene to render).
         camera: camera configuration (resolution, rate, imperfections, seed).
+        full_frames: render the whole frame every time (a caller that publishes frames); False:
+            only the tracker's window while the tip is tracked (module doc).
     """
 
-    def __init__(self, params: rig.RigParams, camera: CameraConfig):
+    def __init__(self, params: rig.RigParams, camera: CameraConfig, full_frames: bool = False):
         _, self.model = rig.build_rig(params)
         self.data = mujoco.MjData(self.model)
         self.data.qpos[:] = rig.initial_state(params, self.model)
@@ -48,6 +58,9 @@ class VisionPipeline:
         z_tip = float(self.data.site("tip").xpos[2])
         R_W_cam, p_W_cam = self.camera.extrinsics(self.data)
         self.tracker = TipTracker(self.camera.camera_matrix, R_W_cam, p_W_cam, TrackerConfig(z_tip_m=z_tip))
+        self.full_frames = full_frames
+        self._frame = np.zeros((camera.height_px, camera.width_px, 3), dtype=np.uint8)
+        """The windows rendered (full_frames False): the tracker reads only the newest one's pixels."""
         self.frames = 0
 
     def step(self, qpos: np.ndarray) -> VisionResult:
@@ -55,9 +68,30 @@ class VisionPipeline:
         self.data.qpos[:] = qpos
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
-        frame = self.camera.capture(self.data, self._rng)
         self.frames += 1
-        return VisionResult(frame, self.tracker.step(frame))
+        offset = self.camera.noise_offset(self._rng)
+        if not self.full_frames:
+            tip = self._track_window(offset)
+            if tip is not None:
+                return VisionResult(None, tip)
+        height, width = self._frame.shape[:2]
+        frame = self.camera.degrade_window(self.camera.render_clean(self.data), offset, (0, 0, width, height))
+        return VisionResult(frame, self.tracker.step(frame) if self.full_frames else self.tracker.acquire(frame))
+
+    def _track_window(self, offset: int) -> TipMeasurement | None:
+        """Render and degrade the tracker's predicted window (grown by the blur's reach) and track
+        in it; None when there is no track or no clean answer there."""
+        height, width = self._frame.shape[:2]
+        window = self.tracker.predicted_window(self._frame.shape)
+        if window is None:
+            return None
+        reach = self.camera.blur_reach_px
+        x0, y0 = max(window[0] - reach, 0), max(window[1] - reach, 0)
+        x1, y1 = min(window[0] + window[2] + reach, width), min(window[1] + window[3] + reach, height)
+        render = (x0, y0, x1 - x0, y1 - y0)
+        clean = self.camera.render_clean(self.data, render)
+        self._frame[y0:y1, x0:x1] = self.camera.degrade_window(clean, offset, render)
+        return self.tracker.track_window(self._frame)
 
     def close(self) -> None:
         self.camera.close()

@@ -82,7 +82,9 @@ class VisionServiceConfig:
     run: RunConfig = DEFAULTS
     rig: str = keys.DEFAULT_RIG_NAME
     publish_frames: bool = True
-    """Publish the raw camera frames (230 kB each at 320x240) besides the tip estimates."""
+    """Publish the raw camera frames (230 kB each at 320x240) besides the tip estimates. Off, the
+    pipeline renders only the tracker's window while it tracks the tip (the same estimates, about
+    half the CPU per frame: :class:`~services.vision.pipeline.VisionPipeline`)."""
     rt_priority: int = 60
     """SCHED_FIFO priority of the rendering thread and the Zenoh threads in real time, below the
     plant's (70) and the controller's (80): at normal priority, a busy host starved the camera (tip
@@ -203,7 +205,8 @@ class _VisionNode:
             if stop.wait(self.cfg.start_delay_s):
                 return
         try:
-            pipeline = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(self.cfg.run))
+            pipeline = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(self.cfg.run),
+                                      full_frames=self.cfg.publish_frames)
         except Exception as exc:  # no GL: report it as the service's fault instead of dying silently
             self.error = f"cannot create the camera: {type(exc).__name__}: {exc}"
             self.phase = "failed"

@@ -231,16 +231,26 @@ class TipTracker:
         """Measure the tip in one RGB frame (H, W, 3) uint8: in the predicted window if the tip
         was found in the last frame and the window finds it clear of its edge, else in the whole
         frame (see the class doc)."""
+        measurement = self.track_window(frame_rgb)
+        return self.acquire(frame_rgb) if measurement is None else measurement
+
+    def track_window(self, frame_rgb: np.ndarray) -> TipMeasurement | None:
+        """The tip measured in the predicted window of the frame (H, W, 3) uint8 (only that window
+        of it is read), or None when there is no track or the window gives no clean answer (then
+        :meth:`acquire` on the whole frame). Updates the track on success."""
         self._check_frame(frame_rgb)
-        window = self._predicted_window(frame_rgb.shape)
-        result = None
-        if window is not None:
-            result = self._measure(frame_rgb, window, self._edge_guard_px)
-            self.windowed += result is not None
+        window = self.predicted_window(frame_rgb.shape)
+        result = None if window is None else self._measure(frame_rgb, window, self._edge_guard_px)
         if result is None:
-            self.acquisitions += 1
-            result = self._measure(frame_rgb, (0, 0, frame_rgb.shape[1], frame_rgb.shape[0]), 0)
-        measurement, box = result
+            return None
+        self.windowed += 1
+        self._remember(*result)
+        return result[0]
+
+    def acquire(self, frame_rgb: np.ndarray) -> TipMeasurement:
+        """The tip measured in the whole frame (H, W, 3) uint8; starts (or ends) the track."""
+        self.acquisitions += 1
+        measurement, box = self._measure(frame_rgb, (0, 0, frame_rgb.shape[1], frame_rgb.shape[0]), 0)
         self._remember(measurement, box)
         return measurement
 
@@ -254,9 +264,10 @@ class TipTracker:
         if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
             raise ConfigError(f"expected an (H, W, 3) uint8 RGB frame, got {frame_rgb.shape} {frame_rgb.dtype}")
 
-    def _predicted_window(self, shape: tuple[int, ...]) -> Box | None:
-        """The last blob's box moved by its last motion and grown by the margin, clipped to the
-        image; None when there is no track (or windowing is off)."""
+    def predicted_window(self, shape: tuple[int, ...]) -> Box | None:
+        """The window :meth:`track_window` reads in a frame of ``shape`` (H, W, 3): the last blob's
+        box moved by its last motion and grown by the margin, clipped to the image; None when there
+        is no track (or windowing is off)."""
         margin = self._config.window_margin_px
         if self._track is None or margin == 0:
             return None
