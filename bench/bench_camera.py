@@ -243,7 +243,8 @@ def _ab_alone(rev: str, frames: int, span_m: float) -> dict:
     for side in (*AB_SIDES, *AB_SIDES[::-1]):
         cmd = [sys.executable, __file__, "--against", rev, "--ab-side", side, "--frames", str(frames),
                "--span-m", str(span_m)]
-        part = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1])
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        part = json.loads(out.strip().splitlines()[-1])
         for group in ("cpu_ms", "err_mm"):
             for k, v in part[group].items():
                 raw[group].setdefault(k, []).extend(v)
@@ -335,7 +336,8 @@ def main() -> None:
                         help=f"measured frames per setting (after {WARMUP_FRAMES} warm-up)")
     parser.add_argument("--span-m", type=float, default=0.2, help="half-range of the base's path in x and y (m)")
     parser.add_argument("--json", metavar="FILE", help="write the rows as JSON ('-' for stdout)")
-    parser.add_argument("--against", metavar="REV", help="A/B in one process: REV's camera and tracker against this tree's")
+    parser.add_argument("--against", metavar="REV",
+                        help="A/B in one process: REV's camera and tracker against this tree's")
     parser.add_argument("--alone", action="store_true",
                         help="with --against: each side in a process of its own (twice, pooled) instead of all in one")
     parser.add_argument("--ab-side", choices=AB_SIDES, help=argparse.SUPPRESS)

@@ -161,6 +161,14 @@ class Camera:
     frame renders in ~1-2 ms with Mesa's software renderer instead of ~30 ms), and
     sites are hidden: a camera sees geoms only.
 
+    What the render costs (rig scene, one context, LP_NUM_THREADS=0, process CPU p50 of 300
+    frames on a loaded host): the whole frame 3.3 ms; nothing drawn 0.5 ms (clear, read-back,
+    per-call overhead); the floor alone 1.5 ms; every geom but the floor 2.1 ms. The floor is
+    not uniform (the lights' specular highlight), so it cannot become the clear colour; haze and
+    post-processing flags and the plane's grid spacing change neither pixels nor cost; face
+    culling off costs 1.37x. Kept: an offscreen buffer of the frame's size (0.90x) and the
+    window render of :meth:`render_clean` (a 38x38 window: 0.31-0.34x of the whole frame).
+
     Only perspective cameras defined by ``fovy`` are supported; a camera given by
     sensor intrinsics (``sensorsize``/``focal``) or an orthographic one raises
     :class:`ConfigError`.
@@ -192,7 +200,7 @@ class Camera:
         # The offscreen buffer's size and multisampling and the built-in meshes' tessellation
         # are read from the model when the GL context is made; set them for this camera only
         # and leave the model as it was (the physics never reads them). A buffer of the
-        # frame's size, not the model's (the rig's is 1280x960): the same pixels for 0.89x
+        # frame's size, not the model's (the rig's is 1280x960): the same pixels for 0.90x
         # the render CPU (bench/bench_camera.py --against).
         quality, offscreen = model.vis.quality, model.vis.global_
         saved = (int(quality.offsamples), int(quality.numslices), int(quality.numstacks),
@@ -271,14 +279,23 @@ class Camera:
         self._renderer.update_scene(data, camera=self._mjv_camera, scene_option=self._option)
         if window is None:
             return self._renderer.render(out=self._clean)
-        x0, y0, w, h = window
+        _, _, w, h = self._check_window(window)
         self._cut_frustum(window)
         rect = mujoco.MjrRect(0, 0, w, h)
+        # mujoco.Renderer has no call for a part of its viewport: its own context and GL
+        # context, as its render() uses them (MuJoCo 3.x-4.x).
         self._renderer._gl_context.make_current()
         mujoco.mjr_render(rect, self._renderer.scene, self._renderer._mjr_context)
         patch = np.empty((h, w, 3), dtype=np.uint8)
         mujoco.mjr_readPixels(patch, None, rect, self._renderer._mjr_context)
         return patch[::-1]
+
+    def _check_window(self, window: Box) -> Box:
+        x0, y0, w, h = window
+        if not (0 <= x0 and 0 <= y0 and w > 0 and h > 0 and x0 + w <= self._config.width_px
+                and y0 + h <= self._config.height_px):
+            raise ConfigError(f"window {window} is not inside the {self._config.width_px}x{self._config.height_px} image")
+        return window
 
     def _cut_frustum(self, window: Box) -> None:
         """Narrow the updated scene's camera frustum to the pixels of ``window`` (OpenGL: rows from the bottom)."""
@@ -310,9 +327,9 @@ class Camera:
         takes the ``H W 3`` consecutive values at an offset drawn uniformly from ``rng`` (one
         integer per frame), so consecutive frames' noise is a shifted, uncorrelated window of the
         bank (the same offset twice has probability ``1 / (7 H W 3 + 1)``). Deterministic for the
-        camera's seed and the state of ``rng``. CPU per 320x240 frame, blur included: see
-        ``bench/bench_camera.py --ab`` (0.3 ms against 1.5 ms for the per-frame random table
-        lookup it replaced).
+        camera's seed and the state of ``rng``. CPU per 320x240 frame, blur included
+        (``bench/bench_camera.py --against 5143262``): 0.38 ms p50 for a whole frame against 1.61 ms
+        for the per-frame 16-bit random table lookup it replaced, 0.14 ms for a tracking window).
         """
         cfg = self._config
         if clean.shape != self._clean.shape or clean.dtype != np.uint8:
@@ -333,7 +350,7 @@ class Camera:
         ``clean`` (h, w, 3) uint8 is the window's clean pixels; a new array. Equal to the whole
         frame's degraded pixels except within :attr:`blur_reach_px` of a window edge that is not an
         image edge (the blur there sees beyond the window)."""
-        x0, y0, w, h = window
+        _, _, w, h = self._check_window(window)
         if clean.shape != (h, w, 3) or clean.dtype != np.uint8:
             raise ConfigError(f"expected a {(h, w, 3)} uint8 window, got {clean.shape} {clean.dtype}")
         cfg = self._config
