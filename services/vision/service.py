@@ -83,8 +83,9 @@ class VisionServiceConfig:
     rig: str = keys.DEFAULT_RIG_NAME
     publish_frames: bool = True
     """Publish the raw camera frames (230 kB each at 320x240) besides the tip estimates. Off, the
-    pipeline renders only the tracker's window while it tracks the tip (the same estimates, about
-    half the CPU per frame: :class:`~services.vision.pipeline.VisionPipeline`)."""
+    pipeline renders only the tracker's window while it tracks the tip (the same estimates for 0.39x
+    the CPU per frame, 1.7 against 4.3 ms p50 in ``bench/bench_camera.py --against``:
+    :class:`~services.vision.pipeline.VisionPipeline`)."""
     rt_priority: int = 60
     """SCHED_FIFO priority of the rendering thread and the Zenoh threads in real time, below the
     plant's (70) and the controller's (80): at normal priority, a busy host starved the camera (tip
