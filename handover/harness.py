@@ -178,8 +178,10 @@ class Harness:
         return state.fault if service == "controller" and state is not None else ""
 
     def undeclare(self) -> None:
+        """Undeclare the subscribers (again: a no-op); what they received stays."""
         for s in self.subs:
             s.undeclare()
+        self.subs = []
 
 
 class InternalForceWatch:

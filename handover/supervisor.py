@@ -2,12 +2,21 @@
 ended with their parent.
 
 :class:`Supervisor` starts named commands (``start``), says whether one has died
-(``check``), and stops them all in a given order (``stop_all``: SIGTERM, then SIGKILL after
-:data:`STOP_TIMEOUT_S`). Use it as a context manager so every path, an exception or
-Ctrl-C included, stops what it started. Each child runs in its own process group (a
-Ctrl-C in the terminal reaches the supervising process only, which stops the children
-in order) and receives SIGTERM when the supervising process dies, even by SIGKILL
-(Linux ``PR_SET_PDEATHSIG``).
+(``check``), and stops them all in a given order (``stop_all``). Use it as a context manager so
+every path, an exception or Ctrl-C included, stops what it started. Each child runs in its own
+process group (a Ctrl-C in the terminal reaches the supervising process only, which stops the
+children in order) and receives SIGTERM when the supervising process dies, even by SIGKILL (Linux
+``PR_SET_PDEATHSIG``).
+
+Stopping is bounded on any host, however starved (issue 16: on one CPU a SCHED_FIFO plant kept
+``handover up`` from ever returning). Every wait has a deadline: SIGTERM (and SIGCONT, for a child
+paused by a fault), :data:`STOP_TIMEOUT_S` of grace, SIGQUIT (the services dump their stacks),
+:data:`STACK_DUMP_S`, SIGKILL, then at most :data:`KILL_WAIT_S` for the exit (a child still there
+then, in uninterruptible sleep, is logged, not waited for). The stopping path runs above the
+services (:class:`shared.rt.AboveServices`: SCHED_FIFO :data:`~shared.rt.STOP_PRIORITY`, the
+process's other threads one below, so a GIL holder is never preempted by a service), and without
+that priority (refused) it keeps its deadlines. :func:`stop_bound_s` is the longest ``stop_all``
+takes.
 """
 
 from __future__ import annotations
@@ -16,10 +25,13 @@ import logging
 import os
 import signal
 import queue
+import select
 import subprocess
 import threading
 from pathlib import Path
 from typing import Callable
+
+from shared.rt import AboveServices
 
 log = logging.getLogger("handover.supervisor")
 
@@ -27,6 +39,16 @@ STOP_TIMEOUT_S = 10.0
 """SIGTERM grace before SIGKILL."""
 STACK_DUMP_S = 1.0
 """After the grace, SIGQUIT (a service's stack dump) this long before the SIGKILL."""
+KILL_WAIT_S = 2.0
+"""After SIGKILL, the longest wait for the exit; a child still there is reported and left."""
+JOIN_S = 5.0
+"""The longest wait for a helper thread (the spawner) to end."""
+
+
+def stop_bound_s(n_children: int) -> float:
+    """The longest :meth:`Supervisor.stop_all` of ``n_children`` takes (s), every child needing its
+    whole grace and a SIGKILL: the sum of each one's deadlines."""
+    return n_children * (STOP_TIMEOUT_S + STACK_DUMP_S + KILL_WAIT_S) + JOIN_S
 
 _ROOT = Path(__file__).resolve().parents[1]
 """The checkout: the children's working directory and first entry of their PYTHONPATH."""
@@ -49,24 +71,53 @@ class ChildProcess:
     def running(self) -> bool:
         return self.proc.poll() is None
 
-    def stop(self) -> int:
-        """SIGTERM, SIGKILL after :data:`STOP_TIMEOUT_S`; the exit code (negative: the signal)."""
+    def stop(self) -> int | None:
+        """SIGTERM, SIGQUIT after :data:`STOP_TIMEOUT_S`, SIGKILL :data:`STACK_DUMP_S` later; the exit
+        code (negative: the signal), None if the child outlived :data:`KILL_WAIT_S` after its SIGKILL."""
         if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
+            self._signal(signal.SIGTERM)
+            self._signal(signal.SIGCONT)  # a child paused by a fault acts on its SIGTERM only once continued
+            if not self._exited_within(STOP_TIMEOUT_S):
                 log.warning("%s did not stop within %.0f s; its stacks (SIGQUIT) are in %s; killing it",
                             self.name, STOP_TIMEOUT_S, self.log_path)
-                self.proc.send_signal(signal.SIGQUIT)  # the services dump every thread's stack on it
-                try:
-                    self.proc.wait(STACK_DUMP_S)
-                except subprocess.TimeoutExpired:
-                    pass
-                self.proc.kill()
-                self.proc.wait()
+                self._signal(signal.SIGQUIT)  # the services dump every thread's stack on it
+                self._exited_within(STACK_DUMP_S)
+                self._signal(signal.SIGKILL)
+                if not self._exited_within(KILL_WAIT_S):
+                    log.error("%s (pid %d) still there %.0f s after SIGKILL; left to the kernel",
+                              self.name, self.proc.pid, KILL_WAIT_S)
         self._log.close()
         return self.proc.returncode
+
+    def _signal(self, signum: int) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.send_signal(signum)
+            except ProcessLookupError:
+                pass
+
+    def _exited_within(self, timeout_s: float) -> bool:
+        """Whether the child exited (and was reaped) within ``timeout_s``: one blocking ``poll`` on
+        its pidfd, so a starved waiter needs the GIL once, not at every step of a sleep loop."""
+        if self.proc.poll() is not None:
+            return True
+        try:
+            fd = os.pidfd_open(self.proc.pid)
+        except (AttributeError, OSError):  # no pidfd (not Linux >= 5.3): Popen's own sleep loop
+            fd = None
+        if fd is not None:
+            try:
+                p = select.poll()
+                p.register(fd, select.POLLIN)
+                p.poll(timeout_s * 1e3)
+            finally:
+                os.close(fd)
+            return self.proc.poll() is not None
+        try:
+            self.proc.wait(timeout_s)
+            return True
+        except subprocess.TimeoutExpired:
+            return False
 
     def last_error(self) -> str:
         """The message of the child's last ERROR/CRITICAL line of the project's loggers ("" when there is
@@ -127,7 +178,7 @@ class _Spawner:
 
     def close(self) -> None:
         self._q.put(None)
-        self._thread.join()
+        self._thread.join(JOIN_S)
 
 
 class ChildExited(RuntimeError):
@@ -189,15 +240,19 @@ class Supervisor:
             raise ChildExited(c.name, c.proc.returncode, reason, c.tail())
 
     def stop_all(self) -> None:
-        """Stop every child (see the class doc for the order); a non-zero exit code is logged."""
+        """Stop every child (see the class doc for the order), within :func:`stop_bound_s`, above the
+        services' priority (module doc); a non-zero exit code is logged."""
         rest = [n for n in reversed(self.children) if n not in self.stop_order]
-        for name in [n for n in self.stop_order if n in self.children] + rest:
-            code = self.children[name].stop()
-            if code not in (0, None):
-                log.warning("%s exited with code %s", name, code)
-        if self._spawner is not None:
-            self._spawner.close()
-            self._spawner = None
+        with AboveServices() as above:
+            if not above.granted and any(c.running() for c in self.children.values()):
+                log.info("stopping without a real-time priority (%s): deadlines only", above.refused)
+            for name in [n for n in self.stop_order if n in self.children] + rest:
+                code = self.children[name].stop()
+                if code not in (0, None):
+                    log.warning("%s exited with code %s", name, code)
+            if self._spawner is not None:
+                self._spawner.close()
+                self._spawner = None
 
     def __enter__(self) -> Supervisor:
         return self

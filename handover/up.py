@@ -18,8 +18,10 @@ dies, or at the scenario's time budget
 the controller's start-up fault when an input never came), ends the run with ``end`` =
 "<service> exited with code <n>: <reason>", the reason being the controller's published
 fault or else the last error line of the service's log (:class:`~handover.supervisor.ChildExited`);
-the reason and the log's tail also go to stderr. Every started process is stopped (SIGTERM,
-then SIGKILL) on every path, Ctrl-C included.
+the reason and the log's tail also go to stderr. Every started process is stopped on every path,
+Ctrl-C included, within a bound on any host (:mod:`handover.supervisor`: a deadline on every wait,
+the stopping thread above the services' priority), the harness's subscribers undeclared first so
+that nothing of this process decodes meanwhile.
 
 Summary: the controller writes its per-tick outputs to a record file before it
 publishes ``done``; :func:`handover.harness.build_summary` joins it with the ground
@@ -297,6 +299,8 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                 progress.say(f"run ended ({reason}); stopping the services")
                 router = query_statuses(session, rig, ("router",))["router"] if cfg.secure else {}
                 statuses = query_statuses(session, rig, SERVICES)
+                watcher.undeclare()  # nothing of ours decodes (takes the GIL) while the children are stopped
+                harness.undeclare()
                 procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
                 if record_path.exists():
                     summary, arrays = build_summary(record_path, eval_path, harness, fallen)

@@ -344,3 +344,48 @@ def shorten_gil_switch_interval(interval_s: float = GIL_SWITCH_INTERVAL_S) -> fl
     previous = sys.getswitchinterval()
     sys.setswitchinterval(interval_s)
     return previous
+
+
+STOP_PRIORITY = 90
+"""SCHED_FIFO priority of a supervisor's stopping path: above every service (vision 60, plant 70,
+controller 80), so a busy real-time child on a starved CPU can never keep its supervisor from
+stopping it (issue 16: ``handover up`` under ``taskset -c 0`` never returned)."""
+
+
+class AboveServices:
+    """A context that lifts the calling thread above the services (SCHED_FIFO ``priority``) for as
+    long as it lasts, its policy coming back on exit.
+
+    Only the calling thread: a thread of the process that kept running above the services (a
+    subscriber still decoding) would starve the very children being stopped, which need the CPU to
+    exit. The other side of that choice is a priority inversion on the GIL: a normal-priority thread
+    preempted by a service while it holds the GIL holds up the lifted thread too, so the caller first
+    ends every thread's Python work it can (undeclares its subscribers) and waits in blocking system
+    calls that take the GIL once per wake-up.
+
+    Never raises: a refusal (no permission) leaves the thread as it was and is kept in ``refused``;
+    ``granted`` says whether the priority was granted.
+    """
+
+    def __init__(self, priority: int = STOP_PRIORITY) -> None:
+        self.priority = int(priority)
+        self.granted = False
+        self.refused = ""
+        self._previous: tuple[int, int] | None = None  # (policy, priority) to restore
+
+    def __enter__(self) -> AboveServices:
+        try:
+            previous = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            self._previous, self.granted = previous, True
+        except (AttributeError, OSError, ValueError, OverflowError) as exc:
+            self.refused = f"SCHED_FIFO {self.priority}: {type(exc).__name__}: {exc}"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._previous is not None:
+            try:
+                os.sched_setscheduler(0, self._previous[0], os.sched_param(self._previous[1]))
+            except (AttributeError, OSError, ValueError, OverflowError):
+                pass
+            self._previous = None

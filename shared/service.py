@@ -253,7 +253,10 @@ class AliveWatcher:
             return self._lock.wait_for(lambda: service not in self._alive, timeout_s)
 
     def undeclare(self) -> None:
-        self._sub.undeclare()
+        """Undeclare the liveliness subscriber (again: a no-op)."""
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
 
     def __enter__(self) -> AliveWatcher:
         return self

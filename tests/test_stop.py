@@ -1,0 +1,136 @@
+"""The supervisor stops every child within its bound on a starved host (issue 16: ``taskset -c 0
+handover up`` never returned; the plant, SCHED_FIFO 70, held the one CPU while ``up``'s main thread
+waited behind a subscriber thread holding the GIL).
+
+One run, on CPU 0 only: a supervising process with a thread that keeps taking the GIL (the harness's
+decoding, ended first as ``handover up`` undeclares its subscribers before it stops anything) stops
+two children that ignore SIGTERM and SIGQUIT and spin, one of them at SCHED_FIFO 70 (the plant's
+priority; when refused it spins at normal priority, and the run says so). Every child must be gone,
+and ``stop_all`` must have returned within :func:`handover.supervisor.stop_bound_s` (the supervisor's
+own contract: the sum of its deadlines).
+
+``python tests/test_stop.py [ROOT]`` runs the same once against the tree at ROOT (default this one)
+and prints the figures (the before/after of issue 16).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+GRACE_S = 1.0
+"""SIGTERM grace of this run (the supervisor's is 10 s): the children ignore it anyway."""
+SPIN_FOR_S = 120.0
+"""A spinning child ends itself after this long, whatever happens to the run (never left hogging CPU 0)."""
+
+SPINNER = f"""
+import os, signal, sys, time
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+signal.signal(signal.SIGQUIT, signal.SIG_IGN)
+fifo = int(sys.argv[1])
+if fifo:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+    except OSError:
+        pass
+print("ready", os.sched_getscheduler(0) == getattr(os, "SCHED_FIFO", -1), flush=True)
+t_end = time.monotonic() + {SPIN_FOR_S}
+while time.monotonic() < t_end:
+    pass
+"""
+
+SUPERVISING = """
+import json, sys, threading, time
+from pathlib import Path
+root, out, grace = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])
+sys.path.insert(0, root)
+from handover import supervisor
+supervisor.STOP_TIMEOUT_S = grace
+spinner = sys.argv[4]
+
+decoding = threading.Event()
+decoding.set()
+
+def hog():  # what the harness's subscriber thread does: Python work that takes the GIL again and again
+    while decoding.is_set():
+        json.loads(json.dumps(list(range(2000))))
+
+hog_thread = threading.Thread(target=hog, daemon=True)
+hog_thread.start()
+procs = supervisor.Supervisor(out.parent)
+facts = {"pids": {}, "fifo": {}}
+for name, fifo in (("busy", 0), ("fifo70", 70)):
+    child = procs.start(name, [sys.executable, "-c", spinner, str(fifo)])
+    facts["pids"][name] = child.proc.pid
+    out.write_text(json.dumps(facts))
+    while "ready" not in child.log_path.read_text():
+        time.sleep(0.01)
+    facts["fifo"][name] = "True" in child.log_path.read_text()
+t0 = time.monotonic()
+decoding.clear()  # as handover up does: the harness's subscribers undeclared before it stops anything
+hog_thread.join(10.0)
+procs.stop_all()
+facts["stop_s"] = round(time.monotonic() - t0, 3)
+facts["codes"] = {n: c.proc.returncode for n, c in procs.children.items()}
+facts["bound_s"] = supervisor.stop_bound_s(len(procs.children)) if hasattr(supervisor, "stop_bound_s") else None
+out.write_text(json.dumps(facts))
+"""
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` still runs (a zombie has no ``State: R/S`` and counts as gone)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return "State:\tZ" not in status
+
+
+def starved_stop(root: Path, out: Path, timeout_s: float) -> dict:
+    """Run the supervising process on CPU 0 against the tree at ``root``; its facts (pids, whether
+    the FIFO child got SCHED_FIFO, ``stop_s``). Any child still alive afterwards is SIGKILLed."""
+    cmd = [sys.executable, "-c", SUPERVISING, str(root), str(out), str(GRACE_S), SPINNER]
+    if shutil.which("taskset"):
+        cmd = ["taskset", "-c", "0"] + cmd
+    facts: dict = {}
+    try:
+        subprocess.run(cmd, timeout=timeout_s, check=True, cwd=root)
+    finally:
+        if out.exists():
+            facts = json.loads(out.read_text())
+        facts["alive_after"] = [n for n, pid in facts.get("pids", {}).items() if _alive(pid)]
+        for pid in facts.get("pids", {}).values():
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    return facts
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux scheduling and /proc")
+def test_every_child_is_stopped_within_the_bound_on_one_starved_cpu(tmp_path):
+    from handover import supervisor
+
+    bound_s = 2 * (GRACE_S + supervisor.STACK_DUMP_S + supervisor.KILL_WAIT_S) + supervisor.JOIN_S
+    facts = starved_stop(ROOT, tmp_path / "facts.json", timeout_s=SPIN_FOR_S - 10.0)
+    print(facts)
+    assert facts["alive_after"] == [], facts
+    assert facts["codes"] == {"busy": -signal.SIGKILL, "fifo70": -signal.SIGKILL}, facts
+    assert facts["stop_s"] <= bound_s, facts
+
+
+if __name__ == "__main__":
+    import tempfile
+
+    tree = Path(sys.argv[1]).resolve() if len(sys.argv) > 1 else ROOT
+    with tempfile.TemporaryDirectory() as d:
+        try:
+            print(json.dumps(starved_stop(tree, Path(d) / "facts.json", timeout_s=SPIN_FOR_S - 10.0)))
+        except subprocess.TimeoutExpired as exc:
+            print(f"the supervising process did not end within {exc.timeout:.0f} s")
