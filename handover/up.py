@@ -28,7 +28,10 @@ publishes ``done``; :func:`handover.harness.build_summary` joins it with the gro
 truth (the fields are listed there), and this module adds the services' status
 figures: ``end`` (why the run ended), ``rejected`` (per service),
 ``plant_watchdog_events`` and ``plant_slipped_steps``, ``camera_fps`` (frames vision rendered
-per second of sim time, from the vision and plant statuses) and ``cpu_cores``: CPU seconds per
+per second of sim time, from the vision and plant statuses; each status query tried again for
+:data:`STATUS_DEADLINE_S`, the services answering from a snapshot, so a busy one still answers;
+a field no status gave is None with the why in ``unavailable``), ``host`` (``"ok"``, or plainly
+what the host could not keep up with, also on stderr: :func:`host_verdict`) and ``cpu_cores``: CPU seconds per
 wall second of ``plant``, ``vision``, ``controller``, ``router`` (secured runs only),
 ``harness`` (this process) and their ``total``, from all services alive to the end of the
 hand-over (:mod:`handover.cpu`), before anything is stopped.
@@ -82,7 +85,7 @@ from handover.progress import Progress
 from handover.link import LinkSpec
 from handover.supervisor import ChildExited, Supervisor
 from shared import keys, security
-from shared.config import DEFAULTS, RunConfig, add_run_arguments, run_config_from_args
+from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 from shared.service import AliveWatcher, query_status, stop_on_signals
 from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config
@@ -309,6 +312,7 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                                        "max_abs_theta_rad": harness.max_theta}, None
                 summary["end"] = reason
                 summary.update(status_fields(statuses))
+                summary["host"] = host_verdict(summary, cfg.run)
                 summary["cpu_cores"] = cpu.cpu_cores(cpu_start, cpu_end) if cpu_start is not None else None
                 # wall time of the hand-over itself (all services alive to its end): lockstep's speed
                 summary["handover_wall_s"] = round(cpu_end.t_s - cpu_start.t_s, 3) if cpu_start is not None else None
@@ -334,24 +338,84 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
     return summary
 
 
-def query_statuses(session: zenoh.Session, rig: str, names: tuple[str, ...]) -> dict[str, dict]:
-    """Each process's status answer; ``{"error": ...}`` for one that does not answer (a dead process
-    has no status: the summary says so)."""
+STATUS_DEADLINE_S = 6.0
+"""The summary's status query of each service is tried again (2 s a try) for up to this long."""
+STATUS_TRY_S = 2.0
+HOST_CAMERA_FPS_MIN = 0.95
+"""The host kept up when the camera rendered at least this share of its rate (57 of 60 fps) ..."""
+HOST_SLIPPED_MAX = 0.001
+"""... the plant slipped at most this share of its 1 ms steps behind the wall clock ..."""
+HOST_MISSES_MAX = 0.001
+"""... and the controller missed at most this share of its deadlines (1 per 1,000 ticks)."""
+
+
+def query_statuses(session: zenoh.Session, rig: str, names: tuple[str, ...],
+                   deadline_s: float = STATUS_DEADLINE_S) -> dict[str, dict]:
+    """Each process's status answer, each tried again until ``deadline_s``; ``{"error": ...}`` for one
+    that never answered (a dead process has no status: the summary says so)."""
     statuses = {}
     for name in names:
-        try:
-            statuses[name] = query_status(session, name, rig, timeout_s=2.0)
-        except Exception as exc:
-            statuses[name] = {"error": str(exc)}
+        t_end = time.monotonic() + deadline_s
+        while True:
+            try:
+                statuses[name] = query_status(session, name, rig, timeout_s=STATUS_TRY_S)
+                break
+            except Exception as exc:
+                if time.monotonic() + STATUS_TRY_S > t_end:
+                    statuses[name] = {"error": f"{exc} (tried for {deadline_s:g} s)"}
+                    break
     return statuses
 
 
+STATUS_SOURCES = {"plant_watchdog_events": ("plant",), "plant_slipped_steps": ("plant",),
+                  "camera_fps": ("vision", "plant")}
+"""The summary's status fields and the services whose statuses each is read from."""
+
+
 def status_fields(statuses: dict[str, dict]) -> dict:
-    """The summary's fields read from the services' statuses."""
+    """The summary's fields read from the services' statuses; every field is there, and one that no
+    status gave is None with the why in ``unavailable`` (field -> the failed queries' errors)."""
     plant = statuses.get("plant", {})
-    return {"rejected": {n: s.get("rejected_total") for n, s in statuses.items()},
-            "plant_watchdog_events": plant.get("watchdog_events"), "plant_slipped_steps": plant.get("slipped_steps"),
-            "camera_fps": camera_fps(statuses)}
+    fields = {"rejected": {n: s.get("rejected_total") for n, s in statuses.items()},
+              "plant_watchdog_events": plant.get("watchdog_events"), "plant_slipped_steps": plant.get("slipped_steps"),
+              "camera_fps": camera_fps(statuses)}
+    unavailable = {}
+    for field, names in STATUS_SOURCES.items():
+        if fields[field] is None:
+            unavailable[field] = "; ".join(statuses[n]["error"] for n in names if "error" in statuses.get(n, {})) \
+                or f"not in the status of {' and '.join(names)}"
+    for name, s in statuses.items():
+        if "error" in s:
+            unavailable[f"rejected.{name}"] = s["error"]
+    fields["unavailable"] = unavailable
+    return fields
+
+
+def host_verdict(summary: dict, run: RunConfig) -> str:
+    """``"ok"`` when the host kept up with the rig, else what fell short, e.g. ``"camera 17 fps of 60,
+    plant slipped 943 steps, 30 deadline misses"`` (the thresholds: :data:`HOST_CAMERA_FPS_MIN`,
+    :data:`HOST_SLIPPED_MAX`, :data:`HOST_MISSES_MAX`); a figure the summary lacks is named as such.
+    Lockstep has no deadlines: ``"lockstep: not judged"``."""
+    if run.lockstep:
+        return "lockstep: not judged"
+    rate = 1.0 / run.camera_period_s
+    fps, slipped = summary.get("camera_fps"), summary.get("plant_slipped_steps")
+    misses, ticks = summary.get("deadline_misses"), summary.get("controller_ticks") or 0
+    t_s = (ticks + (summary.get("skipped_periods") or 0)) * run.period_s  # the periods run, computed or not
+    short = []
+    if fps is None:
+        short.append("camera fps unavailable")
+    elif fps < HOST_CAMERA_FPS_MIN * rate:
+        short.append(f"camera {fps:.0f} fps of {rate:.0f}")
+    if slipped is None:
+        short.append("plant slipped steps unavailable")
+    elif slipped > HOST_SLIPPED_MAX * max(t_s / PHYSICS_STEP_S, 1.0):
+        short.append(f"plant slipped {slipped} steps")
+    if misses is None:
+        short.append("deadline misses unavailable")
+    elif misses > HOST_MISSES_MAX * max(ticks, 1):
+        short.append(f"{misses} deadline misses")
+    return ", ".join(short) or "ok"
 
 
 def hosts_facts(topo: netns.Topology, cfg: UpConfig, trigger: PartitionTrigger | None, stats_path: Path) -> dict:
@@ -490,5 +554,7 @@ def run(args: argparse.Namespace) -> int:
         except RuntimeError as exc:  # NetnsUnavailable included: it says what is needed
             print(f"handover up: {exc}", file=sys.stderr)
             return 1
+    if "host" in summary:
+        print(f"handover up: host: {summary['host']}", file=sys.stderr)
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))
     return 0 if summary.get("completed") else 1

@@ -156,13 +156,28 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"status value of type {type(obj).__name__} is not JSON serialisable")
 
 
+STATUS_FRESH_WAIT_S = 0.2
+"""How long a status query waits for a status computed after it came (s); past it, the query is
+answered with the last snapshot and its age (a busy or starved service still answers at once)."""
+FIRST_STATUS_WAIT_S = 5.0
+"""How long a query waits for the very first snapshot (s); past it, an error reply says so."""
+
+
 class Presence:
     """A service's presence: the status queryable, then the liveliness token (declared last).
 
     ``status_fn()`` returns the service's own dict (rates, counters, phase/fault); the
-    reply adds ``service``, ``rig``, ``version``, ``schema`` and ``pid``. Replies are JSON.
+    reply adds ``service``, ``rig``, ``version``, ``schema``, ``pid`` and ``status_age_s`` (s since
+    the answer was computed). Replies are JSON.
     With ``announce=False`` only the queryable is declared (the status answers, e.g. phase
     "starting"); :meth:`announce` declares the token when the service is ready.
+
+    Answered from a snapshot: the query callback never computes the status itself (on a starved
+    host the computation, under the GIL the service's busy loop holds, outlasted the querier's
+    timeout: ``error reply Timeout``, issue 16). A thread of its own computes a snapshot when a
+    query asks for one; the query waits at most :data:`STATUS_FRESH_WAIT_S` for it and is answered
+    with it, or with the last snapshot (``status_age_s`` says how old) when it is late. A query before
+    any snapshot was computed waits for the first (at most :data:`FIRST_STATUS_WAIT_S`).
     """
 
     def __init__(self, session: zenoh.Session, service: str, rig: str,
@@ -176,7 +191,15 @@ class Presence:
                       "schema": SCHEMA_VERSION, "pid": os.getpid()}
         self.status_key = keys.status_key(service, rig)
         self.queries = 0
+        self.late_answers = 0
+        """Queries answered with an older snapshot because the fresh one was late."""
         self._session = session
+        self._snapshot: tuple[str, str, float] | None = None  # (JSON or "", error or "", monotonic s it began)
+        self._computed = threading.Condition()
+        self._wanted = threading.Event()
+        self._closed = False
+        self._thread = threading.Thread(target=self._snapshots, name=f"{service} status", daemon=True)
+        self._thread.start()
         self._queryable = session.declare_queryable(self.status_key, self._answer)
         self._token: zenoh.LivelinessToken | None = None
         if announce:
@@ -195,22 +218,53 @@ class Presence:
         """The status dict a query receives."""
         return {**self._base, **self._status_fn()}
 
+    def _snapshots(self) -> None:
+        """The snapshot thread: compute the status whenever a query wants one, until undeclared."""
+        while True:
+            self._wanted.wait()
+            self._wanted.clear()
+            if self._closed:
+                return
+            t_s = time.monotonic()  # the snapshot is of no earlier than this
+            try:
+                snapshot = (json.dumps(self.status(), default=_json_default), "", t_s)
+            except Exception as exc:  # a broken status callback must not end the thread silently
+                self._logger.exception("status callback failed")
+                snapshot = ("", json.dumps({"error": f"{type(exc).__name__}: {exc}"}), t_s)
+            with self._computed:
+                self._snapshot = snapshot
+                self._computed.notify_all()
+
     def _answer(self, query: zenoh.Query) -> None:
         self.queries += 1
-        try:
-            payload = json.dumps(self.status(), default=_json_default)
-        except Exception as exc:  # a broken status callback must not kill the Zenoh thread silently
-            self._logger.exception("status callback failed")
-            query.reply_err(json.dumps({"error": f"{type(exc).__name__}: {exc}"}))
+        t_query = time.monotonic()
+        with self._computed:
+            self._wanted.set()
+            fresh = self._computed.wait_for(lambda: self._snapshot is not None and self._snapshot[2] >= t_query,
+                                            STATUS_FRESH_WAIT_S)
+            if self._snapshot is None:  # the first one: nothing older to answer with
+                self._computed.wait_for(lambda: self._snapshot is not None, FIRST_STATUS_WAIT_S)
+            snapshot = self._snapshot
+        if snapshot is None:
+            query.reply_err(json.dumps({"error": f"no status computed within {FIRST_STATUS_WAIT_S:g} s"}))
             return
-        query.reply(self.status_key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        payload, error, t_s = snapshot
+        if error:
+            query.reply_err(error)
+            return
+        self.late_answers += not fresh
+        age = f', "status_age_s": {time.monotonic() - t_s:.3f}}}'
+        query.reply(self.status_key, payload[:-1] + age, encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def undeclare(self) -> None:
-        """Withdraw the token first (peers see the service gone), then the queryable."""
+        """Withdraw the token first (peers see the service gone), then the queryable; the snapshot
+        thread ends."""
         if self._token is not None:
             self._token.undeclare()
             self._token = None
         self._queryable.undeclare()
+        self._closed = True
+        self._wanted.set()
 
     def __enter__(self) -> Presence:
         return self

@@ -9,8 +9,8 @@ import pytest
 import numpy as np
 
 from services.controller import controller as ctl
-from services.controller.guard import (RESUME_TIPS, THETA_RESUME_MAX_RAD, THETA_STD_MAX_RAD, InputGuard, Transition,
-                                       unexpected_grip)
+from services.controller.guard import (RESUME_DWELL_S, RESUME_INNOVATION_MAX_RAD, RESUME_TIPS, THETA_RESUME_MAX_RAD,
+                                       THETA_STD_MAX_RAD, InputGuard, Transition, unexpected_grip)
 from services.controller.setup import build_controller, controller_config
 from shared import rig
 from shared.config import DEFAULTS, RunConfig
@@ -161,10 +161,70 @@ def test_recovery_waits_for_consecutive_new_tips_and_restarts_the_count_on_stale
     assert guard.fresh_tips == 1
     assert guard.check(0.0, 0.3, True).safe_state  # stale again: the count starts over
     assert guard.fresh_tips == 0 and guard.safe_state_events == 1
-    for _ in range(2):
-        assert guard.check(0.0, 0.01, True, tip_theta_rad=0.02).transition is Transition.NONE
+    for theta in (THETA_RESUME_MAX_RAD - 0.01, THETA_RESUME_MAX_RAD - 0.005):  # a consistent line of tilts
+        assert guard.check(0.0, 0.01, True, tip_theta_rad=theta).transition is Transition.NONE
     d = guard.check(0.0, 0.01, True, tip_theta_rad=THETA_RESUME_MAX_RAD)  # at the limit is not beyond it
     assert d.transition is Transition.LEFT and guard.recover_fault == ""
+
+
+CAMERA_S = 1.0 / 60.0
+TICK_S = 0.003
+
+
+def _after_a_pause(guard: InputGuard, tilts, t0: float = 7.0, frozen_std: float = 0.03,
+                   resume_std: float = 0.004) -> list[Transition]:
+    """The service's checks after a camera pause that ended the ride-through: one check per 3 ms tick,
+    a new tip estimate (tilt from ``tilts``) every camera period; the std given is the frozen
+    estimate's (``frozen_std``) in the safe state and until the tick after a resume, then the resumed
+    one's. Returns every transition but NONE."""
+    assert guard.check(0.0, 0.606, True, theta_std_rad=frozen_std).transition is Transition.ENTERED
+    seen, std, t, i = [], frozen_std, t0, 0
+    next_tip = t0
+    while i < len(tilts):
+        new = t >= next_tip - 1e-9
+        d = guard.check(0.0, 0.002, True, theta_std_rad=std, tip_theta_rad=tilts[i] if new else None,
+                        tip_t_capture_s=next_tip if new else None, resume_theta_std_rad=resume_std if new else None)
+        if new:
+            i, next_tip = i + 1, next_tip + CAMERA_S
+        if d.transition is not Transition.NONE:
+            seen.append(d.transition)
+        elif seen and seen[-1] is Transition.LEFT and std == frozen_std:
+            std = resume_std  # this tick computed on the resumed estimate (not the first after the LEFT)
+        t += TICK_S
+    return seen
+
+
+def test_after_a_pause_the_guard_resumes_once_and_never_flaps_on_the_frozen_estimate():
+    """Issue 16: after a 1.5 s camera pause the service flapped five times in 0.4 s, the ride-through
+    judging the frozen estimate 2.7 ms after each resume. The tilts are those measured on resuming
+    after a 1.0 s gap in-process (0.039, 0.042, 0.046 rad), then the pendulum held upright."""
+    guard = _guard()
+    seen = _after_a_pause(guard, [0.039, 0.042, 0.046] + [0.046] * 20)
+    assert seen == [Transition.LEFT] and guard.safe_state_events == 1 and guard.fault == ""
+    # the ride-through rule judges the resumed estimate again: its std beyond the bound re-enters
+    assert guard.check(0.0, 0.61, True, theta_std_rad=THETA_STD_MAX_RAD + 1e-3).transition is Transition.ENTERED
+
+
+def test_inconsistent_tilts_start_the_count_again():
+    """A jump beyond the innovation bound (a mistracked or stale tip) is not counted with the ones before."""
+    guard = _guard()
+    jump = 0.02 + 2 * RESUME_INNOVATION_MAX_RAD
+    seen = _after_a_pause(guard, [0.02, 0.021, jump, jump + 0.001])
+    assert seen == [] and guard.fault and guard.fresh_tips == 2  # the jump and the one after it
+    assert _after_a_pause(_guard(), [0.02, 0.021, 0.022]) == [Transition.LEFT]
+
+
+def test_resuming_needs_the_dwell_and_the_ride_through_bound():
+    guard = _guard()
+    t = 7.0
+    guard.check(0.0, 0.606, True, theta_std_rad=0.03)
+    for j in range(RESUME_TIPS):  # three estimates 5 ms apart: shorter than the dwell
+        d = guard.check(0.0, 0.002, True, theta_std_rad=0.03, tip_theta_rad=0.02, tip_t_capture_s=t + 0.005 * j)
+        assert d.safe_state
+    d = guard.check(0.0, 0.002, True, theta_std_rad=0.03, tip_theta_rad=0.02, tip_t_capture_s=t + RESUME_DWELL_S)
+    assert d.transition is Transition.LEFT
+    stale = _guard()  # the estimate resumed on would be beyond the ride-through bound: stays safe
+    assert _after_a_pause(stale, [0.02] * 6, resume_std=THETA_STD_MAX_RAD + 1e-3) == [] and stale.fault
 
 
 def test_resuming_into_a_tilt_beyond_the_limit_aborts_for_good():

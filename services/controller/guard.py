@@ -32,15 +32,28 @@ measured under 1 N) rarely acts first.
 Entering the safe state counts an episode (``safe_state_events``); the fault text stays that of
 the entry while the inputs stay stale (only a restart, a grip fault or a failed recovery replaces it).
 
-Leaving it (never resume into a state the controller cannot stabilise): while in the safe state the
-controller computes nothing, so its estimate is stale. Once the inputs are fresh again the guard
-stays in the safe state until ``resume_tips`` consecutive new tip estimates have come (each check
-given ``tip_theta_rad``, the tilt measured from a new estimate captured at most
-:data:`RESUME_CAPTURE_AGE_MAX_S` before the newest period); if one of them shows
-``|theta| > theta_resume_max_rad`` the fault is for good ("cannot recover: ..."), otherwise it
-leaves (``LEFT``) and the caller re-initialises the estimator from the newest tip estimate
+Leaving it (never resume into a state the controller cannot stabilise, and never flap): while in the
+safe state the controller computes nothing, so its estimate is stale. Once the inputs are fresh again
+the guard stays in the safe state until ``resume_tips`` consecutive new tip estimates have come (each
+check given ``tip_theta_rad``, the tilt measured from a new estimate captured at most
+:data:`RESUME_CAPTURE_AGE_MAX_S` before the newest period, and its capture time) that are
+
+- *upright enough*: one showing ``|theta| > theta_resume_max_rad`` makes the fault for good
+  ("cannot recover: ...");
+- *consistent*: each tilt within :data:`RESUME_INNOVATION_MAX_RAD` of the straight line through the
+  two before it (of the one before it, for the second), else the count starts again with it;
+- *over a dwell*: the counted estimates' captures span at least :data:`RESUME_DWELL_S`;
+- *within the ride-through bound*: the estimate the controller resumes on (re-initialised from the
+  newest of them) has a predicted theta std ``resume_theta_std_rad`` at most ``theta_std_max_rad``,
+  the bound that ended the ride-through (not judged when the caller gives none).
+
+Then it leaves (``LEFT``) and the caller re-initialises the estimator from the newest tip estimate
 (:meth:`~services.controller.controller.Controller.resume`). A stale input during the recovery
-starts the count again.
+starts the count again. After leaving, the ride-through rule judges the re-initialised estimate:
+until a check gives a predicted std within the bound (the caller's first tick on the resumed
+estimate), the std it gives is that of the frozen pre-resume estimate and is not judged (issue 16:
+judging it re-entered the safe state 2.7 ms after each resume, five episodes in 0.4 s, then a
+resume into a 446 N squeeze); the age limits still are.
 """
 
 from __future__ import annotations
@@ -97,6 +110,16 @@ resume into the fallen state (3 safe-state episodes in a 1.5 s pause). The nomin
 camera's latency, 20-40 ms."""
 
 
+RESUME_INNOVATION_MAX_RAD = 0.01
+"""Largest difference (rad) between a counted tip estimate's tilt and the straight line through the two
+before it. Measured in-process (a tip gap of 0.8 and 1.0 s at 6.0 s, :func:`handover.sim.run`; both
+recovered): the tilts on resuming grew by 0.0013-0.0037 rad per camera period and left that line by
+0.0007 rad; 0.01 rad is the jump of a mistracked or stale tip, not a falling pendulum's tilt."""
+RESUME_DWELL_S = 0.03
+"""Shortest span (s) of the counted tip estimates' captures: two camera periods at 60 Hz, more
+estimates when frames are dropped (a slow host)."""
+
+
 def counts_for_resume(capture_age_s: float) -> bool:
     """Whether a new tip estimate captured ``capture_age_s`` before the newest period is fresh enough
     to count towards resuming (:data:`RESUME_CAPTURE_AGE_MAX_S`)."""
@@ -144,6 +167,8 @@ class InputGuard:
         self.theta_resume_max_rad = theta_resume_max_rad
         self.fresh_tips = 0
         """New tip estimates counted since the inputs were last fresh in the safe state."""
+        self._counted: list[tuple[float, float]] = []  # (capture s, tilt rad) of the counted estimates
+        self._resumed = False  # left the safe state; the given std is the frozen estimate's until within bound
         self.recover_fault = ""
         """A failed recovery (kept for good)."""
         self.fault = ""
@@ -183,15 +208,19 @@ class InputGuard:
             return f"joint state stale: {joint_age_s * 1e3:.1f} ms old (limit {self.joint_stale_s * 1e3:g} ms)"
         if tip_age_s is not None and tip_age_s > self.tip_stale_s:
             return f"tip estimate stale: {tip_age_s * 1e3:.1f} ms old (limit {self.tip_stale_s * 1e3:g} ms)"
-        # in the safe state the estimate is frozen (nothing is computed) and is re-initialised on resuming
-        if tip_age_s is not None and theta_std_rad > self.theta_std_max_rad and not self.fault:
+        # in the safe state the estimate is frozen (nothing is computed) and is re-initialised on resuming;
+        # after resuming, the std given is the frozen one's until the first tick on the resumed estimate
+        if self._resumed and theta_std_rad <= self.theta_std_max_rad:
+            self._resumed = False
+        if tip_age_s is not None and theta_std_rad > self.theta_std_max_rad and not self.fault and not self._resumed:
             return (f"tip estimate stale: predicted theta std {theta_std_rad:.3f} rad "
                     f"(limit {self.theta_std_max_rad:g} rad) after {tip_age_s * 1e3:.1f} ms")
         return ""
 
     def check(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool,
               restarted: str = "", grip_fault: str = "", theta_std_rad: float = 0.0,
-              tip_theta_rad: float | None = None) -> GuardDecision:
+              tip_theta_rad: float | None = None, tip_t_capture_s: float | None = None,
+              resume_theta_std_rad: float | None = None) -> GuardDecision:
         """Judge one tick's inputs.
 
         ``joint_age_s``: age (s) of the staler arm's newest joint state; ``tip_age_s``: age (s) of
@@ -201,7 +230,10 @@ class InputGuard:
         ``grip_fault``: this tick's :func:`unexpected_grip` ("" if none), kept for good once given;
         ``theta_std_rad``: the estimator's predicted theta std (rad) at its newest tick;
         ``tip_theta_rad``: the largest |theta| (rad, over the axes) measured from a tip estimate new
-        at this check, None when none is new.
+        at this check, None when none is new; ``tip_t_capture_s``: its capture time (s, sim; None:
+        the estimates are taken as evenly spaced and the dwell is not judged);
+        ``resume_theta_std_rad``: the predicted theta std (rad) of the estimate re-initialised from it
+        at the newest period (None: not judged).
         """
         if grip_fault and not self.grip_fault:
             self.grip_fault = grip_fault
@@ -209,9 +241,9 @@ class InputGuard:
             self.restart_fault = restarted
         fault = self._fault_of(joint_age_s, tip_age_s, plant_running, theta_std_rad)
         if self.fault and not fault:  # fresh inputs in the safe state: recover, or not at all
-            fault = self._recover(tip_theta_rad)
+            fault = self._recover(tip_theta_rad, tip_t_capture_s, resume_theta_std_rad)
         else:
-            self.fresh_tips = 0
+            self._count_again()
         if fault and not self.fault:
             self.fault = self.last_fault = fault
             self.safe_state_events += 1
@@ -221,26 +253,52 @@ class InputGuard:
             self._decision = GuardDecision(fault, Transition.CHANGED)
         elif not fault and self.fault:
             self.fault = ""
+            self._resumed = True
             self._decision = GuardDecision("", Transition.LEFT)
         elif self._decision.transition is not Transition.NONE:
             self._decision = GuardDecision(self.fault, Transition.NONE) if self.fault else _FINE
         return self._decision
 
-    def _recover(self, tip_theta_rad: float | None) -> str:
-        """The fault while recovering: the current one until ``resume_tips`` new tip estimates came,
-        "" then; a failed recovery (kept for good) if one of them is tilted beyond the limit."""
+    def _count_again(self, first: tuple[float, float] | None = None) -> None:
+        """Start the count of tip estimates towards resuming again (with ``first`` counted, if given)."""
+        self._counted = [first] if first is not None else []
+        self.fresh_tips = len(self._counted)
+
+    def _recover(self, tip_theta_rad: float | None, t_capture_s: float | None,
+                 resume_std_rad: float | None) -> str:
+        """The fault while recovering (the module doc's rule): the current one until ``resume_tips``
+        consistent new tip estimates came over the dwell within the ride-through bound, "" then; a
+        failed recovery (kept for good) if one of them is tilted beyond the limit."""
         if tip_theta_rad is None:
             return self.fault
         if tip_theta_rad > self.theta_resume_max_rad:
             self.recover_fault = (f"cannot recover: theta {tip_theta_rad:.2f} rad > {self.theta_resume_max_rad:.2f} rad "
                                   f"(after: {self.fault})")
-            self.fresh_tips = 0
+            self._count_again()
             return self.recover_fault
-        self.fresh_tips += 1
-        if self.fresh_tips < self.resume_tips:
+        t = t_capture_s if t_capture_s is not None else float(len(self._counted))  # evenly spaced
+        if not self._consistent(t, tip_theta_rad):
+            self._count_again((t, tip_theta_rad))
             return self.fault
-        self.fresh_tips = 0
+        self._counted.append((t, tip_theta_rad))
+        self.fresh_tips = len(self._counted)
+        dwell_ok = t_capture_s is None or t - self._counted[0][0] >= RESUME_DWELL_S - 1e-9
+        std_ok = resume_std_rad is None or resume_std_rad <= self.theta_std_max_rad
+        if self.fresh_tips < self.resume_tips or not (dwell_ok and std_ok):
+            return self.fault
+        self._count_again()
         return ""
+
+    def _consistent(self, t: float, theta: float) -> bool:
+        """Whether tilt ``theta`` at ``t`` lies within :data:`RESUME_INNOVATION_MAX_RAD` of the line
+        through the two counted estimates before it (of the one before it; any first one is)."""
+        if not self._counted:
+            return True
+        if len(self._counted) == 1:
+            return abs(theta - self._counted[0][1]) <= RESUME_INNOVATION_MAX_RAD
+        (t1, th1), (t2, th2) = self._counted[-2:]
+        predicted = th2 + (th2 - th1) * (t - t2) / (t2 - t1) if t2 > t1 else th2
+        return abs(theta - predicted) <= RESUME_INNOVATION_MAX_RAD
 
 
 def missing_start_inputs(js: JointState | None, gs: list[GripStatus | None], tip: TipEstimate | None,

@@ -535,12 +535,13 @@ class _RealtimeLoop:
         in the safe state, the tilt of a new tip estimate ``tip``; logs and publishes its transitions,
         and on leaving the safe state has the controller re-initialise its estimator from ``tip``."""
         node = self.node
-        tip_theta = None
+        tip_theta = resume_std = None
         js, r_js = node.js_inbox.latest()
         if tip is not None and tip.seq != self.guard_tip_seq:
             self.guard_tip_seq = tip.seq
             if node.guard.fault and tip.found and counts_for_resume(js.t_sim_s - tip.t_capture_s):
                 tip_theta = float(np.abs(node.controller.tip_theta(tip.p_W_tip_xy)).max())
+                resume_std = self.resumed_std(js.t_sim_s, tip.t_capture_s)
         self.plant_running = self.plant_running or js.k > 0
         self.joint_age_ns = joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
@@ -548,12 +549,20 @@ class _RealtimeLoop:
         grip_fault = node.controller.grip_fault((node.grip_closed[0], node.grip_closed[1]))
         decision = node.guard.check(joint_age_ns * 1e-9, tip_age_ns * 1e-9 if tip_age_ns >= 0 else None,
                                     self.plant_running, node.release.restarted, grip_fault,
-                                    node.controller.theta_std(), tip_theta)
+                                    node.controller.theta_std(), tip_theta,
+                                    tip.t_capture_s if tip_theta is not None else None, resume_std)
         if decision.transition is Transition.LEFT:
             node.controller.resume(tip.t_capture_s, tip.p_W_tip_xy)  # LEFT comes with a new found estimate
         if decision.transition is not Transition.NONE:
             self.on_transition(decision)
         return decision
+
+    def resumed_std(self, t_s: float, t_capture_s: float) -> float:
+        """Predicted theta std (rad) at ``t_s`` of the estimate re-initialised from a tip estimate
+        captured at ``t_capture_s``: the estimator's table at that capture's age (its ride-through figure)."""
+        est = self.node.controller.estimator
+        table = est.theta_std_rad
+        return float(table[min(max(0, round((t_s - t_capture_s) / est.T_s)), len(table) - 1)])
 
     def on_transition(self, decision: GuardDecision) -> None:
         node, out = self.node, self.out
