@@ -11,8 +11,13 @@ children in order) and receives SIGTERM when the supervising process dies, even 
 Stopping is bounded on any host, however starved (issue 16: on one CPU a SCHED_FIFO plant kept
 ``handover up`` from ever returning). Every wait has a deadline: SIGTERM (and SIGCONT, for a child
 paused by a fault), :data:`STOP_TIMEOUT_S` of grace, SIGQUIT (the services dump their stacks),
-:data:`STACK_DUMP_S`, SIGKILL, then at most :data:`KILL_WAIT_S` for the exit (a child still there
-then, in uninterruptible sleep, is logged, not waited for). The stopping path runs above the
+:data:`STACK_DUMP_S`, SIGKILL (and the child's threads lifted to SCHED_FIFO just below the
+stopping thread: a killed process runs no user code, yet must be scheduled to exit, which a busier
+real-time process would prevent), then at most :data:`KILL_WAIT_S` for the exit (a child still there
+then, e.g. its threads starved by a busier real-time child, is logged and the next one stopped; once
+all were, each one not yet gone gets :data:`KILL_WAIT_S` more). Reproduced on one CPU with a SCHED_FIFO 70
+spinner beside the rig: vision (60), SIGKILLed, could not run to exit and the old supervisor waited
+for it without end (``handover up`` returned only when the spinner ended, 60 s later). The stopping path runs above the
 services (:class:`shared.rt.AboveServices`: SCHED_FIFO :data:`~shared.rt.STOP_PRIORITY`, the
 process's other threads one below, so a GIL holder is never preempted by a service), and without
 that priority (refused) it keeps its deadlines. :func:`stop_bound_s` is the longest ``stop_all``
@@ -31,7 +36,7 @@ import threading
 from pathlib import Path
 from typing import Callable
 
-from shared.rt import AboveServices
+from shared.rt import AboveServices, lift_process
 
 log = logging.getLogger("handover.supervisor")
 
@@ -48,7 +53,7 @@ JOIN_S = 5.0
 def stop_bound_s(n_children: int) -> float:
     """The longest :meth:`Supervisor.stop_all` of ``n_children`` takes (s), every child needing its
     whole grace and a SIGKILL: the sum of each one's deadlines."""
-    return n_children * (STOP_TIMEOUT_S + STACK_DUMP_S + KILL_WAIT_S) + JOIN_S
+    return n_children * (STOP_TIMEOUT_S + STACK_DUMP_S + 2 * KILL_WAIT_S) + JOIN_S
 
 _ROOT = Path(__file__).resolve().parents[1]
 """The checkout: the children's working directory and first entry of their PYTHONPATH."""
@@ -65,6 +70,7 @@ class ChildProcess:
         env = dict(os.environ)
         env.setdefault("MUJOCO_GL", "egl")
         env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        self._killed = False
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=_ROOT,
                                      start_new_session=True, preexec_fn=_die_with_parent)
 
@@ -74,7 +80,9 @@ class ChildProcess:
     def stop(self) -> int | None:
         """SIGTERM, SIGQUIT after :data:`STOP_TIMEOUT_S`, SIGKILL :data:`STACK_DUMP_S` later; the exit
         code (negative: the signal), None if the child outlived :data:`KILL_WAIT_S` after its SIGKILL."""
-        if self.proc.poll() is None:
+        if self.proc.poll() is None and self._killed:  # stopped before: only its exit is waited for
+            self._exited_within(KILL_WAIT_S)
+        elif self.proc.poll() is None:
             self._signal(signal.SIGTERM)
             self._signal(signal.SIGCONT)  # a child paused by a fault acts on its SIGTERM only once continued
             if not self._exited_within(STOP_TIMEOUT_S):
@@ -83,6 +91,8 @@ class ChildProcess:
                 self._signal(signal.SIGQUIT)  # the services dump every thread's stack on it
                 self._exited_within(STACK_DUMP_S)
                 self._signal(signal.SIGKILL)
+                lift_process(self.proc.pid)  # to exit it must run: above any service that would starve it
+                self._killed = True
                 if not self._exited_within(KILL_WAIT_S):
                     log.error("%s (pid %d) still there %.0f s after SIGKILL; left to the kernel",
                               self.name, self.proc.pid, KILL_WAIT_S)
@@ -246,10 +256,15 @@ class Supervisor:
         with AboveServices() as above:
             if not above.granted and any(c.running() for c in self.children.values()):
                 log.info("stopping without a real-time priority (%s): deadlines only", above.refused)
-            for name in [n for n in self.stop_order if n in self.children] + rest:
+            order = [n for n in self.stop_order if n in self.children] + rest
+            for name in order:
                 code = self.children[name].stop()
                 if code not in (0, None):
                     log.warning("%s exited with code %s", name, code)
+            for name in order:  # a killed child a busier one starved may exit now the others are gone
+                child = self.children[name]
+                if child.proc.returncode is None and child._exited_within(KILL_WAIT_S):
+                    log.warning("%s exited with code %s once the others were stopped", name, child.proc.returncode)
             if self._spawner is not None:
                 self._spawner.close()
                 self._spawner = None

@@ -389,3 +389,21 @@ class AboveServices:
             except (AttributeError, OSError, ValueError, OverflowError):
                 pass
             self._previous = None
+
+
+def lift_process(pid: int, priority: int = STOP_PRIORITY - 1) -> int:
+    """Put every thread of process ``pid`` under SCHED_FIFO ``priority``; the threads changed (0 when
+    refused or gone). For a child already SIGKILLed: its threads run no user code any more, only the
+    kernel's exit, which a busier real-time process could otherwise starve without end."""
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return 0
+    changed = 0
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(priority)))
+            changed += 1
+        except (AttributeError, OSError, ValueError, OverflowError):
+            pass
+    return changed

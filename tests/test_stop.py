@@ -117,7 +117,7 @@ def starved_stop(root: Path, out: Path, timeout_s: float) -> dict:
 def test_every_child_is_stopped_within_the_bound_on_one_starved_cpu(tmp_path):
     from handover import supervisor
 
-    bound_s = 2 * (GRACE_S + supervisor.STACK_DUMP_S + supervisor.KILL_WAIT_S) + supervisor.JOIN_S
+    bound_s = 2 * (GRACE_S + supervisor.STACK_DUMP_S + 2 * supervisor.KILL_WAIT_S) + supervisor.JOIN_S
     facts = starved_stop(ROOT, tmp_path / "facts.json", timeout_s=SPIN_FOR_S - 10.0)
     print(facts)
     assert facts["alive_after"] == [], facts

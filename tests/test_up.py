@@ -74,6 +74,30 @@ def assert_progress(text: str, got: dict) -> None:
     assert 0.0 < float(phases[-1][2]) <= got["max_internal_force_N"] + 0.005, text  # printed to 0.01 N
 
 
+def test_a_status_that_never_came_is_unavailable_with_its_reason_not_none_silently():
+    statuses = {"plant": {"error": "status of plant: error reply Timeout (tried for 6 s)"},
+                "vision": {"frames": 600, "rejected_total": 0}, "controller": {"rejected_total": 2}}
+    f = up.status_fields(statuses)
+    assert f["plant_slipped_steps"] is None and f["camera_fps"] is None and f["rejected"]["controller"] == 2
+    assert set(f["unavailable"]) == {"plant_watchdog_events", "plant_slipped_steps", "camera_fps", "rejected.plant"}
+    assert all("error reply Timeout" in why for why in f["unavailable"].values())
+    ok = up.status_fields({"plant": {"watchdog_events": 0, "slipped_steps": 3, "t_sim_s": 10.0, "rejected_total": 0},
+                           "vision": {"frames": 600, "rejected_total": 0}})
+    assert ok["unavailable"] == {} and ok["camera_fps"] == 60.0
+
+
+def test_the_host_verdict_says_plainly_what_the_host_could_not_keep_up_with():
+    """The slow host of issue 16 against the thresholds (57 of 60 fps, 0.1 % of steps and of deadlines)."""
+    slow = {"camera_fps": 17.2, "plant_slipped_steps": 943, "deadline_misses": 30, "controller_ticks": 6000,
+            "skipped_periods": 0}
+    assert up.host_verdict(slow, DEFAULTS) == "camera 17 fps of 60, plant slipped 943 steps, 30 deadline misses"
+    kept_up = {"camera_fps": 57.0, "plant_slipped_steps": 18, "deadline_misses": 6, "controller_ticks": 6000}
+    assert up.host_verdict(kept_up, DEFAULTS) == "ok"  # 18 of 18,000 steps, 6 of 6,000 ticks: at the limits
+    assert up.host_verdict({"controller_ticks": 10}, DEFAULTS) == ("camera fps unavailable, plant slipped steps "
+                                                                   "unavailable, deadline misses unavailable")
+    assert up.host_verdict(slow, RunConfig(lockstep=True)) == "lockstep: not judged"
+
+
 def test_phase_line_says_time_phase_rho_and_worst_force():
     assert phase_line(4.113, "switch", 0.5, 1.234) == "t=  4.113 s  switch        rho1=0.500  worst |f_int|=1.23 N"
     assert phase_line(0.0, "stabilise_1", 1.0, None).endswith("worst |f_int|=-")
@@ -208,6 +232,9 @@ def test_realtime_handover_completes(realtime_run):
     # the plant's own timing reaches the summary: 1 ms steps, each with its work measured
     assert got["plant_step_work_us"]["max"] >= got["plant_step_work_us"]["p50"] > 0.0
     assert isinstance(got["plant_slipped_steps"], int) and got["plant_slipped_steps"] >= 0
+    # every status field is there; the host verdict says ok or what fell short
+    assert got["unavailable"] == {}, got["unavailable"]
+    assert got["host"] == up.host_verdict(got, DEFAULTS) and isinstance(got["host"], str) and got["host"]
 
 
 def test_realtime_run_figures_and_progress(realtime_run):
