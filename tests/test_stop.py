@@ -1,13 +1,15 @@
 """The supervisor stops every child within its bound on a starved host (issue 16: ``taskset -c 0
-handover up`` never returned; the plant, SCHED_FIFO 70, held the one CPU while ``up``'s main thread
-waited behind a subscriber thread holding the GIL).
+handover up`` never returned; the plant, SCHED_FIFO 70, held the one CPU, vision had been SIGKILLed,
+and ``up`` waited for it without end).
 
-One run, on CPU 0 only: a supervising process with a thread that keeps taking the GIL (the harness's
-decoding, ended first as ``handover up`` undeclares its subscribers before it stops anything) stops
-two children that ignore SIGTERM and SIGQUIT and spin, one of them at SCHED_FIFO 70 (the plant's
-priority; when refused it spins at normal priority, and the run says so). Every child must be gone,
-and ``stop_all`` must have returned within :func:`handover.supervisor.stop_bound_s` (the supervisor's
-own contract: the sum of its deadlines).
+One run, on CPU 0 only, a supervising process (with a thread that keeps taking the GIL, as the
+harness's decoding does, ended first as ``handover up`` undeclares its subscribers before it stops
+anything) and two children that ignore SIGTERM and SIGQUIT, stopped in this order: ``fifo60`` (vision's
+priority, sleeping in a loop) and ``fifo70`` (the plant's priority, spinning), so the first cannot run
+while the second spins, not even to exit once SIGKILLed. Every child must be gone, and ``stop_all``
+must have returned within :func:`handover.supervisor.stop_bound_s` (the supervisor's own contract:
+the sum of its deadlines). The old supervisor waited for the killed ``fifo60`` until the spinner
+ended itself (:data:`SPIN_FOR_S`). Needs SCHED_FIFO (root or CAP_SYS_NICE): skipped, saying so, without.
 
 ``python tests/test_stop.py [ROOT]`` runs the same once against the tree at ROOT (default this one)
 and prints the figures (the before/after of issue 16).
@@ -28,7 +30,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 GRACE_S = 1.0
 """SIGTERM grace of this run (the supervisor's is 10 s): the children ignore it anyway."""
-SPIN_FOR_S = 120.0
+SPIN_FOR_S = 40.0
 """A spinning child ends itself after this long, whatever happens to the run (never left hogging CPU 0)."""
 
 SPINNER = f"""
@@ -43,8 +45,10 @@ if fifo:
         pass
 print("ready", os.sched_getscheduler(0) == getattr(os, "SCHED_FIFO", -1), flush=True)
 t_end = time.monotonic() + {SPIN_FOR_S}
+spin = sys.argv[2] == "spin"
 while time.monotonic() < t_end:
-    pass
+    if not spin:
+        time.sleep(0.01)
 """
 
 SUPERVISING = """
@@ -65,10 +69,10 @@ def hog():  # what the harness's subscriber thread does: Python work that takes 
 
 hog_thread = threading.Thread(target=hog, daemon=True)
 hog_thread.start()
-procs = supervisor.Supervisor(out.parent)
+procs = supervisor.Supervisor(out.parent, stop_order=("fifo60", "fifo70"))
 facts = {"pids": {}, "fifo": {}}
-for name, fifo in (("busy", 0), ("fifo70", 70)):
-    child = procs.start(name, [sys.executable, "-c", spinner, str(fifo)])
+for name, fifo, how in (("fifo60", 60, "sleep"), ("fifo70", 70, "spin")):
+    child = procs.start(name, [sys.executable, "-c", spinner, str(fifo), how])
     facts["pids"][name] = child.proc.pid
     out.write_text(json.dumps(facts))
     while "ready" not in child.log_path.read_text():
@@ -113,15 +117,28 @@ def starved_stop(root: Path, out: Path, timeout_s: float) -> dict:
     return facts
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux scheduling and /proc")
+def _fifo_refused() -> str:
+    """Why SCHED_FIFO cannot be had here ("" when it can)."""
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, *before)
+        return ""
+    except (AttributeError, OSError) as exc:
+        return f"SCHED_FIFO refused: {exc}"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or bool(_fifo_refused()),
+                    reason=_fifo_refused() if sys.platform.startswith("linux") else "Linux scheduling and /proc")
 def test_every_child_is_stopped_within_the_bound_on_one_starved_cpu(tmp_path):
     from handover import supervisor
 
     bound_s = 2 * (GRACE_S + supervisor.STACK_DUMP_S + 2 * supervisor.KILL_WAIT_S) + supervisor.JOIN_S
     facts = starved_stop(ROOT, tmp_path / "facts.json", timeout_s=SPIN_FOR_S - 10.0)
     print(facts)
+    assert facts["fifo"] == {"fifo60": True, "fifo70": True}, facts
     assert facts["alive_after"] == [], facts
-    assert facts["codes"] == {"busy": -signal.SIGKILL, "fifo70": -signal.SIGKILL}, facts
+    assert facts["codes"] == {"fifo60": -signal.SIGKILL, "fifo70": -signal.SIGKILL}, facts
     assert facts["stop_s"] <= bound_s, facts
 
 
