@@ -8,20 +8,18 @@ process group (a Ctrl-C in the terminal reaches the supervising process only, wh
 children in order) and receives SIGTERM when the supervising process dies, even by SIGKILL (Linux
 ``PR_SET_PDEATHSIG``).
 
-Stopping is bounded on any host, however starved (issue 16: on one CPU a SCHED_FIFO plant kept
-``handover up`` from ever returning). Every wait has a deadline: SIGTERM (and SIGCONT, for a child
-paused by a fault), :data:`STOP_TIMEOUT_S` of grace, SIGQUIT (the services dump their stacks),
-:data:`STACK_DUMP_S`, SIGKILL (and the child's threads lifted to SCHED_FIFO just below the
-stopping thread: a killed process runs no user code, yet must be scheduled to exit, which a busier
-real-time process would prevent), then at most :data:`KILL_WAIT_S` for the exit (a child still there
-then, e.g. its threads starved by a busier real-time child, is logged and the next one stopped; once
-all were, each one not yet gone gets :data:`KILL_WAIT_S` more). Reproduced on one CPU with a SCHED_FIFO 70
-spinner beside the rig: vision (60), SIGKILLed, could not run to exit and the old supervisor waited
-for it without end (``handover up`` returned only when the spinner ended, 60 s later). The stopping path runs above the
-services (:class:`shared.rt.AboveServices`: SCHED_FIFO :data:`~shared.rt.STOP_PRIORITY`, the
-process's other threads one below, so a GIL holder is never preempted by a service), and without
-that priority (refused) it keeps its deadlines. :func:`stop_bound_s` is the longest ``stop_all``
-takes.
+Stopping is bounded on any host, however starved (issue 16: on one CPU ``handover up`` never
+returned). Every wait has a deadline: SIGTERM (and SIGCONT, for a child paused by a fault),
+:data:`STOP_TIMEOUT_S` of grace, SIGQUIT (the services dump their stacks), :data:`STACK_DUMP_S`,
+SIGKILL, then at most :data:`KILL_WAIT_S` for the exit; a child still there then is logged and the
+next one stopped, and once all were, each one not yet gone gets :data:`KILL_WAIT_S` more
+(:func:`stop_bound_s` is the longest ``stop_all`` takes). The stopping thread runs above the services
+(:class:`shared.rt.AboveServices`, SCHED_FIFO :data:`~shared.rt.STOP_PRIORITY`; refused, it keeps its
+deadlines) and waits in one blocking ``poll`` of the child's pidfd per deadline. A SIGKILLed child's
+threads are lifted just below it (:func:`shared.rt.lift_process`): a killed process runs no user code
+but must be scheduled to exit. Reproduced on one CPU with a SCHED_FIFO 70 spinner beside the rig
+(``tests/test_stop.py``): vision (60), SIGKILLed, could not run to exit, and the old supervisor waited
+for it without end.
 """
 
 from __future__ import annotations
@@ -81,19 +79,19 @@ class ChildProcess:
         """SIGTERM, SIGQUIT after :data:`STOP_TIMEOUT_S`, SIGKILL :data:`STACK_DUMP_S` later; the exit
         code (negative: the signal), None if the child outlived :data:`KILL_WAIT_S` after its SIGKILL."""
         if self.proc.poll() is None and self._killed:  # stopped before: only its exit is waited for
-            self._exited_within(KILL_WAIT_S)
+            self.exited_within(KILL_WAIT_S)
         elif self.proc.poll() is None:
             self._signal(signal.SIGTERM)
             self._signal(signal.SIGCONT)  # a child paused by a fault acts on its SIGTERM only once continued
-            if not self._exited_within(STOP_TIMEOUT_S):
+            if not self.exited_within(STOP_TIMEOUT_S):
                 log.warning("%s did not stop within %.0f s; its stacks (SIGQUIT) are in %s; killing it",
                             self.name, STOP_TIMEOUT_S, self.log_path)
                 self._signal(signal.SIGQUIT)  # the services dump every thread's stack on it
-                self._exited_within(STACK_DUMP_S)
+                self.exited_within(STACK_DUMP_S)
                 self._signal(signal.SIGKILL)
                 lift_process(self.proc.pid)  # to exit it must run: above any service that would starve it
                 self._killed = True
-                if not self._exited_within(KILL_WAIT_S):
+                if not self.exited_within(KILL_WAIT_S):
                     log.error("%s (pid %d) still there %.0f s after SIGKILL; left to the kernel",
                               self.name, self.proc.pid, KILL_WAIT_S)
         self._log.close()
@@ -106,7 +104,7 @@ class ChildProcess:
             except ProcessLookupError:
                 pass
 
-    def _exited_within(self, timeout_s: float) -> bool:
+    def exited_within(self, timeout_s: float) -> bool:
         """Whether the child exited (and was reaped) within ``timeout_s``: one blocking ``poll`` on
         its pidfd, so a starved waiter needs the GIL once, not at every step of a sleep loop."""
         if self.proc.poll() is not None:
@@ -263,7 +261,7 @@ class Supervisor:
                     log.warning("%s exited with code %s", name, code)
             for name in order:  # a killed child a busier one starved may exit now the others are gone
                 child = self.children[name]
-                if child.proc.returncode is None and child._exited_within(KILL_WAIT_S):
+                if child.proc.returncode is None and child.exited_within(KILL_WAIT_S):
                     log.warning("%s exited with code %s once the others were stopped", name, child.proc.returncode)
             if self._spawner is not None:
                 self._spawner.close()
