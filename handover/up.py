@@ -30,7 +30,8 @@ figures: ``end`` (why the run ended), ``rejected`` (per service),
 ``plant_watchdog_events`` and ``plant_slipped_steps``, ``camera_fps`` (frames vision rendered
 per second of sim time, from the vision and plant statuses; each status query tried again for
 :data:`STATUS_DEADLINE_S`, the services answering from a snapshot, so a busy one still answers;
-a field no status gave is None with the why in ``unavailable``), ``host`` (``"ok"``, or plainly
+a field no status gave is None with the why in ``unavailable``; ``camera_fps_source`` says whose
+status the camera's rate came from), ``host`` (``"ok"``, or plainly
 what the host could not keep up with, also on stderr: :func:`host_verdict`) and ``cpu_cores``: CPU seconds per
 wall second of ``plant``, ``vision``, ``controller``, ``router`` (secured runs only),
 ``harness`` (this process) and their ``total``, from all services alive to the end of the
@@ -368,7 +369,7 @@ def query_statuses(session: zenoh.Session, rig: str, names: tuple[str, ...],
 
 
 STATUS_SOURCES = {"plant_watchdog_events": ("plant",), "plant_slipped_steps": ("plant",),
-                  "camera_fps": ("vision", "plant")}
+                  "camera_fps": ("vision", "plant", "controller")}
 """The summary's status fields and the services whose statuses each is read from."""
 
 
@@ -378,7 +379,7 @@ def status_fields(statuses: dict[str, dict]) -> dict:
     plant = statuses.get("plant", {})
     fields = {"rejected": {n: s.get("rejected_total") for n, s in statuses.items()},
               "plant_watchdog_events": plant.get("watchdog_events"), "plant_slipped_steps": plant.get("slipped_steps"),
-              "camera_fps": camera_fps(statuses)}
+              "camera_fps": camera_fps(statuses), "camera_fps_source": camera_fps_source(statuses)}
     unavailable = {}
     for field, names in STATUS_SOURCES.items():
         if fields[field] is None:
@@ -387,6 +388,8 @@ def status_fields(statuses: dict[str, dict]) -> dict:
     for name, s in statuses.items():
         if "error" in s:
             unavailable[f"rejected.{name}"] = s["error"]
+    if fields["camera_fps_source"] == "controller":
+        unavailable["camera_fps.vision"] = statuses["vision"].get("error", "no frames in vision's status")
     fields["unavailable"] = unavailable
     return fields
 
@@ -453,13 +456,31 @@ def security_facts(router_status: dict) -> dict:
 
 
 def camera_fps(statuses: dict[str, dict]) -> float | None:
-    """Frames vision rendered per second of sim time (vision's ``frames`` over the plant's
-    ``t_sim_s``); None when either status is missing."""
-    frames = statuses.get("vision", {}).get("frames")
-    t_sim_s = statuses.get("plant", {}).get("t_sim_s")
-    if frames is None or not t_sim_s:
-        return None
-    return round(frames / t_sim_s, 2)
+    """Frames vision rendered per second of sim time: vision's ``frames`` over the plant's ``t_sim_s``;
+    when vision did not answer, the tip estimates (one a frame) the controller received over its
+    sim time instead (:func:`camera_fps_source` says which); None when neither can be had."""
+    frames, t_sim_s = _camera_figures(statuses)
+    return round(frames / t_sim_s, 2) if frames is not None and t_sim_s else None
+
+
+def camera_fps_source(statuses: dict[str, dict]) -> str:
+    """Where :func:`camera_fps` came from: ``"vision"``, ``"controller"`` (its received tip
+    estimates, vision having not answered) or ``""`` (nowhere)."""
+    if statuses.get("vision", {}).get("frames") is not None:
+        return "vision"
+    return "controller" if _camera_figures(statuses)[0] is not None else ""
+
+
+def _camera_figures(statuses: dict[str, dict]) -> tuple[int | None, float | None]:
+    """(frames, sim time s) from the statuses, each from the best status that has it."""
+    vision, plant, ctl = (statuses.get(n, {}) for n in ("vision", "plant", "controller"))
+    frames = vision.get("frames")
+    if frames is None:
+        frames = ctl.get("received", {}).get("tip_estimate")
+    t_sim_s = plant.get("t_sim_s")
+    if not t_sim_s and "k" in ctl and "period_s" in ctl.get("run", {}):
+        t_sim_s = ctl["k"] * ctl["run"]["period_s"]
+    return frames, t_sim_s
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -81,9 +81,15 @@ def test_a_status_that_never_came_is_unavailable_with_its_reason_not_none_silent
     assert f["plant_slipped_steps"] is None and f["camera_fps"] is None and f["rejected"]["controller"] == 2
     assert set(f["unavailable"]) == {"plant_watchdog_events", "plant_slipped_steps", "camera_fps", "rejected.plant"}
     assert all("error reply Timeout" in why for why in f["unavailable"].values())
+    # vision did not answer: the camera's rate from the tip estimates the controller received, saying so
+    f = up.status_fields({"vision": {"error": "status of vision: error reply Timeout (tried for 6 s)"},
+                          "plant": {"watchdog_events": 0, "slipped_steps": 3, "t_sim_s": 10.0, "rejected_total": 0},
+                          "controller": {"received": {"tip_estimate": 250}, "k": 3000, "run": {"period_s": 0.003}}})
+    assert f["camera_fps"] == 25.0 and f["camera_fps_source"] == "controller"
+    assert "error reply Timeout" in f["unavailable"]["camera_fps.vision"] and "camera_fps" not in f["unavailable"]
     ok = up.status_fields({"plant": {"watchdog_events": 0, "slipped_steps": 3, "t_sim_s": 10.0, "rejected_total": 0},
                            "vision": {"frames": 600, "rejected_total": 0}})
-    assert ok["unavailable"] == {} and ok["camera_fps"] == 60.0
+    assert ok["unavailable"] == {} and ok["camera_fps"] == 60.0 and ok["camera_fps_source"] == "vision"
 
 
 def test_the_host_verdict_says_plainly_what_the_host_could_not_keep_up_with():
