@@ -192,7 +192,7 @@ class PartitionTrigger:
 
     def close(self) -> None:
         self.stop.set()
-        self.thread.join()
+        self.thread.join(10 * self.POLL_S + 1.0)  # bounded: the stopping path never waits without end
 
     def facts(self) -> dict:
         return {"at_sim_s": self.at_s, "started_at_sim_s": self.started_sim_s,
