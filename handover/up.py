@@ -18,15 +18,21 @@ dies, or at the scenario's time budget
 the controller's start-up fault when an input never came), ends the run with ``end`` =
 "<service> exited with code <n>: <reason>", the reason being the controller's published
 fault or else the last error line of the service's log (:class:`~handover.supervisor.ChildExited`);
-the reason and the log's tail also go to stderr. Every started process is stopped (SIGTERM,
-then SIGKILL) on every path, Ctrl-C included.
+the reason and the log's tail also go to stderr. Every started process is stopped on every path,
+Ctrl-C included, within a bound on any host (:mod:`handover.supervisor`: a deadline on every wait,
+the stopping thread above the services' priority), the harness's subscribers undeclared first so
+that nothing of this process decodes meanwhile.
 
 Summary: the controller writes its per-tick outputs to a record file before it
 publishes ``done``; :func:`handover.harness.build_summary` joins it with the ground
 truth (the fields are listed there), and this module adds the services' status
 figures: ``end`` (why the run ended), ``rejected`` (per service),
 ``plant_watchdog_events`` and ``plant_slipped_steps``, ``camera_fps`` (frames vision rendered
-per second of sim time, from the vision and plant statuses) and ``cpu_cores``: CPU seconds per
+per second of sim time, from the vision and plant statuses; each status query tried again for
+:data:`STATUS_DEADLINE_S`, the services answering from a snapshot, so a busy one still answers;
+a field no status gave is None with the why in ``unavailable``; ``camera_fps_source`` says whose
+status the camera's rate came from), ``host`` (``"ok"``, or plainly
+what the host could not keep up with, also on stderr: :func:`host_verdict`) and ``cpu_cores``: CPU seconds per
 wall second of ``plant``, ``vision``, ``controller``, ``router`` (secured runs only),
 ``harness`` (this process) and their ``total``, from all services alive to the end of the
 hand-over (:mod:`handover.cpu`), before anything is stopped.
@@ -80,7 +86,7 @@ from handover.progress import Progress
 from handover.link import LinkSpec
 from handover.supervisor import ChildExited, Supervisor
 from shared import keys, security
-from shared.config import DEFAULTS, RunConfig, add_run_arguments, run_config_from_args
+from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 from shared.service import AliveWatcher, query_status, stop_on_signals
 from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config
@@ -186,7 +192,7 @@ class PartitionTrigger:
 
     def close(self) -> None:
         self.stop.set()
-        self.thread.join()
+        self.thread.join(10 * self.POLL_S + 1.0)  # bounded: the stopping path never waits without end
 
     def facts(self) -> dict:
         return {"at_sim_s": self.at_s, "started_at_sim_s": self.started_sim_s,
@@ -297,6 +303,8 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                 progress.say(f"run ended ({reason}); stopping the services")
                 router = query_statuses(session, rig, ("router",))["router"] if cfg.secure else {}
                 statuses = query_statuses(session, rig, SERVICES)
+                watcher.undeclare()  # nothing of ours decodes (takes the GIL) while the children are stopped
+                harness.undeclare()
                 procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
                 if record_path.exists():
                     summary, arrays = build_summary(record_path, eval_path, harness, fallen)
@@ -305,6 +313,7 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                                        "max_abs_theta_rad": harness.max_theta}, None
                 summary["end"] = reason
                 summary.update(status_fields(statuses))
+                summary["host"] = host_verdict(summary, cfg.run)
                 summary["cpu_cores"] = cpu.cpu_cores(cpu_start, cpu_end) if cpu_start is not None else None
                 # wall time of the hand-over itself (all services alive to its end): lockstep's speed
                 summary["handover_wall_s"] = round(cpu_end.t_s - cpu_start.t_s, 3) if cpu_start is not None else None
@@ -330,24 +339,86 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
     return summary
 
 
-def query_statuses(session: zenoh.Session, rig: str, names: tuple[str, ...]) -> dict[str, dict]:
-    """Each process's status answer; ``{"error": ...}`` for one that does not answer (a dead process
-    has no status: the summary says so)."""
+STATUS_DEADLINE_S = 6.0
+"""The summary's status query of each service is tried again (2 s a try) for up to this long."""
+STATUS_TRY_S = 2.0
+HOST_CAMERA_FPS_MIN = 0.95
+"""The host kept up when the camera rendered at least this share of its rate (57 of 60 fps) ..."""
+HOST_SLIPPED_MAX = 0.001
+"""... the plant slipped at most this share of its 1 ms steps behind the wall clock ..."""
+HOST_MISSES_MAX = 0.001
+"""... and the controller missed at most this share of its deadlines (1 per 1,000 ticks)."""
+
+
+def query_statuses(session: zenoh.Session, rig: str, names: tuple[str, ...],
+                   deadline_s: float = STATUS_DEADLINE_S) -> dict[str, dict]:
+    """Each process's status answer, each tried again until ``deadline_s``; ``{"error": ...}`` for one
+    that never answered (a dead process has no status: the summary says so)."""
     statuses = {}
     for name in names:
-        try:
-            statuses[name] = query_status(session, name, rig, timeout_s=2.0)
-        except Exception as exc:
-            statuses[name] = {"error": str(exc)}
+        t_end = time.monotonic() + deadline_s
+        while True:
+            try:
+                statuses[name] = query_status(session, name, rig, timeout_s=STATUS_TRY_S)
+                break
+            except Exception as exc:
+                if time.monotonic() + STATUS_TRY_S > t_end:
+                    statuses[name] = {"error": f"{exc} (tried for {deadline_s:g} s)"}
+                    break
     return statuses
 
 
+STATUS_SOURCES = {"plant_watchdog_events": ("plant",), "plant_slipped_steps": ("plant",),
+                  "camera_fps": ("vision", "plant", "controller")}
+"""The summary's status fields and the services whose statuses each is read from."""
+
+
 def status_fields(statuses: dict[str, dict]) -> dict:
-    """The summary's fields read from the services' statuses."""
+    """The summary's fields read from the services' statuses; every field is there, and one that no
+    status gave is None with the why in ``unavailable`` (field -> the failed queries' errors)."""
     plant = statuses.get("plant", {})
-    return {"rejected": {n: s.get("rejected_total") for n, s in statuses.items()},
-            "plant_watchdog_events": plant.get("watchdog_events"), "plant_slipped_steps": plant.get("slipped_steps"),
-            "camera_fps": camera_fps(statuses)}
+    fields = {"rejected": {n: s.get("rejected_total") for n, s in statuses.items()},
+              "plant_watchdog_events": plant.get("watchdog_events"), "plant_slipped_steps": plant.get("slipped_steps"),
+              "camera_fps": camera_fps(statuses), "camera_fps_source": camera_fps_source(statuses)}
+    unavailable = {}
+    for field, names in STATUS_SOURCES.items():
+        if fields[field] is None:
+            unavailable[field] = "; ".join(statuses[n]["error"] for n in names if "error" in statuses.get(n, {})) \
+                or f"not in the status of {' and '.join(names)}"
+    for name, s in statuses.items():
+        if "error" in s:
+            unavailable[f"rejected.{name}"] = s["error"]
+    if fields["camera_fps_source"] == "controller":
+        unavailable["camera_fps.vision"] = statuses["vision"].get("error", "no frames in vision's status")
+    fields["unavailable"] = unavailable
+    return fields
+
+
+def host_verdict(summary: dict, run: RunConfig) -> str:
+    """``"ok"`` when the host kept up with the rig, else what fell short, e.g. ``"camera 17 fps of 60,
+    plant slipped 943 steps, 30 deadline misses"`` (the thresholds: :data:`HOST_CAMERA_FPS_MIN`,
+    :data:`HOST_SLIPPED_MAX`, :data:`HOST_MISSES_MAX`); a figure the summary lacks is named as such.
+    Lockstep has no deadlines: ``"lockstep: not judged"``."""
+    if run.lockstep:
+        return "lockstep: not judged"
+    rate = 1.0 / run.camera_period_s
+    fps, slipped = summary.get("camera_fps"), summary.get("plant_slipped_steps")
+    misses, ticks = summary.get("deadline_misses"), summary.get("controller_ticks") or 0
+    t_s = (ticks + (summary.get("skipped_periods") or 0)) * run.period_s  # the periods run, computed or not
+    short = []
+    if fps is None:
+        short.append("camera fps unavailable")
+    elif fps < HOST_CAMERA_FPS_MIN * rate:
+        short.append(f"camera {fps:.0f} fps of {rate:.0f}")
+    if slipped is None:
+        short.append("plant slipped steps unavailable")
+    elif slipped > HOST_SLIPPED_MAX * max(t_s / PHYSICS_STEP_S, 1.0):
+        short.append(f"plant slipped {slipped} steps")
+    if misses is None:
+        short.append("deadline misses unavailable")
+    elif misses > HOST_MISSES_MAX * max(ticks, 1):
+        short.append(f"{misses} deadline misses")
+    return ", ".join(short) or "ok"
 
 
 def hosts_facts(topo: netns.Topology, cfg: UpConfig, trigger: PartitionTrigger | None, stats_path: Path) -> dict:
@@ -385,13 +456,31 @@ def security_facts(router_status: dict) -> dict:
 
 
 def camera_fps(statuses: dict[str, dict]) -> float | None:
-    """Frames vision rendered per second of sim time (vision's ``frames`` over the plant's
-    ``t_sim_s``); None when either status is missing."""
-    frames = statuses.get("vision", {}).get("frames")
-    t_sim_s = statuses.get("plant", {}).get("t_sim_s")
-    if frames is None or not t_sim_s:
-        return None
-    return round(frames / t_sim_s, 2)
+    """Frames vision rendered per second of sim time: vision's ``frames`` over the plant's ``t_sim_s``;
+    when vision did not answer, the tip estimates (one a frame) the controller received over its
+    sim time instead (:func:`camera_fps_source` says which); None when neither can be had."""
+    frames, t_sim_s = _camera_figures(statuses)
+    return round(frames / t_sim_s, 2) if frames is not None and t_sim_s else None
+
+
+def camera_fps_source(statuses: dict[str, dict]) -> str:
+    """Where :func:`camera_fps` came from: ``"vision"``, ``"controller"`` (its received tip
+    estimates, vision having not answered) or ``""`` (nowhere)."""
+    if statuses.get("vision", {}).get("frames") is not None:
+        return "vision"
+    return "controller" if _camera_figures(statuses)[0] is not None else ""
+
+
+def _camera_figures(statuses: dict[str, dict]) -> tuple[int | None, float | None]:
+    """(frames, sim time s) from the statuses, each from the best status that has it."""
+    vision, plant, ctl = (statuses.get(n, {}) for n in ("vision", "plant", "controller"))
+    frames = vision.get("frames")
+    if frames is None:
+        frames = ctl.get("received", {}).get("tip_estimate")
+    t_sim_s = plant.get("t_sim_s")
+    if not t_sim_s and "k" in ctl and "period_s" in ctl.get("run", {}):
+        t_sim_s = ctl["k"] * ctl["run"]["period_s"]
+    return frames, t_sim_s
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -486,5 +575,7 @@ def run(args: argparse.Namespace) -> int:
         except RuntimeError as exc:  # NetnsUnavailable included: it says what is needed
             print(f"handover up: {exc}", file=sys.stderr)
             return 1
+    if "host" in summary:
+        print(f"handover up: host: {summary['host']}", file=sys.stderr)
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))
     return 0 if summary.get("completed") else 1
