@@ -18,14 +18,27 @@ Parts (``--parts``, default all, in this order):
 * ``observed``: one such hand-over with ``handover record`` of every key (camera frames
   included) and ``handover hz '**'`` running alongside.
 * ``speed``: ``handover simulate`` and ``handover up --lockstep`` wall time against the
-  hand-over's sim time (start-up excluded).
+  hand-over's sim time (start-up excluded), and simulate's loop CPU per simulated second.
+* ``cpus0`` (``--cpus LIST``, default 0): the whole rig, harness included, on those CPUs
+  (``taskset -c LIST handover up --json`` as a child): completion, camera fps, safe-state episodes,
+  watchdog events, deadline misses per 1,000 ticks, tip age p99, whether ``handover up`` returned
+  within ``--up-timeout-s`` and whether any of its processes outlived it (they are stopped then).
+* ``busy2`` (``--busy N``, default 2): ``handover up`` beside N normal-priority busy loops
+  (``yes > /dev/null``) and the observers of ``observed``: completion, safe-state episodes, camera fps.
 
 The targets of issues 4 and 12 are printed at the end, each against the baseline measured in
 the same run (bare loop, raw ping-pong, simulate's tip updates): the rig's three services within
 one core, the camera at >= 57 fps with >= 95 % of simulate's tip updates, tip age p99 within the
 modelled latency + a camera period + 10 ms, compute p50 <= 0.8x and round trip p50 <= 2.0x the raw
 ping-pong, deadline misses within the bare loop's + 1 per 10,000, no safe-state episode while
-observed, lockstep >= 3x and simulate >= 4x real time.
+observed, lockstep >= 3x and simulate >= 4x real time. Then the targets of issue 16, each beside its
+figure (:data:`TARGETS_16`: simulate >= 8x and lockstep >= 3x real time; on one CPU camera >= 57 fps,
+0 safe-state episodes, 0 watchdog events, <= 1 deadline miss per 1,000 ticks, tip age p99 <= 47 ms;
+services <= 0.5 core on two CPUs (the ``rig`` part); a busy host: completes, 0 safe-state, camera >=
+57 fps). A host-speed figure (the hot ``mj_step`` of the rig model, and simulate's CPU per simulated
+second when ``speed`` ran; :func:`bench_speed.host_speed`) is printed beside every result.
+
+Every child a part starts is stopped on every path (an exception, Ctrl-C or SIGTERM included).
 
 Each part is a function ``(args) -> dict`` registered in ``PARTS``; a new part (e.g.
 the controller-vs-bare comparison) is one more function and one more row. Results
@@ -33,6 +46,7 @@ print as a table; ``--json FILE`` (or ``-``) writes them all.
 
     .venv/bin/python bench/bench_zenoh.py --duration-s 10
     .venv/bin/python bench/bench_zenoh.py --parts messages --json -
+    .venv/bin/python bench/bench_zenoh.py --cpus 0 --busy 2      # only the parts cpus0 and busy2
 """
 
 from __future__ import annotations
@@ -121,7 +135,7 @@ def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def print_loop(res: dict[str, Any]) -> None:
-    print(f"\n## loop: bare 3 ms deadline loop, {res['scheduling']}, work {res['work_us']} us")
+    print(f"\n## loop: bare 3 ms deadline loop, {res['scheduling']}, work {res['work_us']} us  {res.get('host', '')}")
     print(f"{'variant':14} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  overruns  cpu   (lateness, us)")
     for name, v in res["variants"].items():
         p = rt.Percentiles(**{k if k != "p99.9" else "p999": val for k, val in v["lateness_us"].items()})
@@ -217,7 +231,7 @@ def bench_pingpong(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def print_pingpong(res: dict[str, Any]) -> None:
-    print("\n## pingpong: round trip, two processes, paced at 3 ms, callback + SimpleQueue")
+    print(f"\n## pingpong: round trip, two processes, paced at 3 ms, callback + SimpleQueue  {res.get('host', '')}")
     print(f"{'variant':14} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  lost  (rtt, us)")
     for name, v in res["variants"].items():
         r = v["rtt_us"]
@@ -303,27 +317,33 @@ OBSERVERS = (("record", ["record", "{out}/observed.mcap"]), ("hz", ["hz", "**", 
 second subscriber on ``handover/<rig>/**`` (``handover hz``), both tools on the rig's ports."""
 
 
-def bench_observed(args: argparse.Namespace) -> dict[str, Any]:
-    """One real-time hand-over with a recorder of every key and a second subscriber running alongside."""
-    import tempfile
-
+def _observed_run(tmp: Path) -> dict[str, Any]:
+    """One real-time hand-over (this process its harness) with the :data:`OBSERVERS` alongside: the
+    rig figures (:func:`_rig_figures`), ``recorded_bytes`` and the hand-over's ``summary``."""
     from handover.supervisor import Supervisor
     from handover.up import UpConfig
     from shared.session import free_port_block
 
+    out, base, rig = tmp / "run", free_port_block(), f"observed{os.getpid()}"
+    out.mkdir()
+    with Supervisor(tmp) as tools:
+        for name, argv in OBSERVERS:
+            cmd = [sys.executable, "-m", "handover.cli", *[a.format(out=tmp) for a in argv],
+                   "--port-base", str(base), "--rig", rig]
+            tools.start(name, cmd)
+        run = _rig_run(UpConfig(DEFAULTS, port_base=base, rig=rig, out_dir=out), out)
+        tools.check()  # both observers were still running at the end of the hand-over
+    recorded = Path(tmp, "observed.mcap").stat().st_size if Path(tmp, "observed.mcap").exists() else 0
+    return {**_rig_figures([run]), "recorded_bytes": recorded, "summary": run[0]}
+
+
+def bench_observed(args: argparse.Namespace) -> dict[str, Any]:
+    """One real-time hand-over with a recorder of every key and a second subscriber running alongside."""
+    import tempfile
+
     with tempfile.TemporaryDirectory(prefix="bench-observed-") as tmp:
-        out, base, rig = Path(tmp) / "run", free_port_block(), f"observed{os.getpid()}"
-        out.mkdir()
-        with Supervisor(Path(tmp)) as tools:
-            for name, argv in OBSERVERS:
-                cmd = [sys.executable, "-m", "handover.cli", *[a.format(out=tmp) for a in argv],
-                       "--port-base", str(base), "--rig", rig]
-                tools.start(name, cmd)
-            run = _rig_run(UpConfig(DEFAULTS, port_base=base, rig=rig, out_dir=out), out)
-            tools.check()  # both observers were still running at the end of the hand-over
-        recorded = Path(tmp, "observed.mcap").stat().st_size if Path(tmp, "observed.mcap").exists() else 0
-    res = _rig_figures([run])
-    res["recorded_bytes"] = recorded
+        res = _observed_run(Path(tmp))
+    res.pop("summary")
     return res
 
 
@@ -336,7 +356,11 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
     from handover.sim import run as run_sim
     from handover.up import UpConfig, run_up
 
-    sim = run_sim(SimConfig(DEFAULTS))
+    from bench_speed import cpu_s
+
+    first: list[float] = []
+    sim = run_sim(SimConfig(DEFAULTS), lambda *_: first or first.append(cpu_s()))
+    loop_cpu_s = cpu_s() - first[0]
     with tempfile.TemporaryDirectory(prefix="bench-speed-") as tmp:
         lock = run_up(UpConfig(replace(DEFAULTS, lockstep=True), out_dir=Path(tmp)))
     return {
@@ -344,6 +368,7 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
         "simulate_wall_s": sim.loop_wall_s,
         "simulate_speed": sim.summary["duration_s"] / sim.loop_wall_s,
         "simulate_tip_updates": sim.summary["tip_updates"],
+        "simulate_cpu_per_sim_s": loop_cpu_s / sim.summary["duration_s"],
         "lockstep_completed": bool(lock.get("completed")),
         "lockstep_wall_s": lock.get("handover_wall_s"),
         "lockstep_speed": lock["duration_s"] / lock["handover_wall_s"] if lock.get("handover_wall_s") else None,
@@ -353,7 +378,8 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def print_rig(res: dict[str, Any], title: str = "rig: handover up (real time)") -> None:
-    print(f"\n## {title}, {res['runs']} hand-overs ({res['completed']} completed), {res['ticks']} ticks")
+    print(f"\n## {title}, {res['runs']} hand-overs ({res['completed']} completed), {res['ticks']} ticks  "
+          f"{res.get('host', '')}")
     print(f"{'figure':22} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}")
     for name in ("lateness_us", "compute_us", "rtt_us", "rtt_minus_compute_us", "tip_age_ms"):
         r = res[name]
@@ -372,8 +398,9 @@ def print_observed(res: dict[str, Any]) -> None:
 
 
 def print_speed(res: dict[str, Any]) -> None:
-    print(f"\n## speed: {res['sim_s']:.2f} s of hand-over (start-up excluded)")
-    print(f"simulate: {res['simulate_wall_s']:.2f} s wall, {res['simulate_speed']:.2f}x real time")
+    print(f"\n## speed: {res['sim_s']:.2f} s of hand-over (start-up excluded)  {res.get('host', '')}")
+    print(f"simulate: {res['simulate_wall_s']:.2f} s wall, {res['simulate_speed']:.2f}x real time, "
+          f"{res['simulate_cpu_per_sim_s']:.3f} CPU s per sim s (the loop, every thread)")
     wall = "-" if res["lockstep_wall_s"] is None else f"{res['lockstep_wall_s']:.2f}"
     speed = "-" if res["lockstep_speed"] is None else f"{res['lockstep_speed']:.2f}"
     print(f"up --lockstep: {wall} s wall, {speed}x real time, completed {res['lockstep_completed']}, "
@@ -430,6 +457,251 @@ def print_compare(res: dict[str, Any]) -> None:
         verdict = "" if row["met"] is None else ("met" if row["met"] else "NOT met")
         target = "" if not row["rule"] else f"target {row['rule']} {row['target']:.2f}"
         print(f"{name:42} {row['value']:9.2f}   {target:16} {verdict}")
+
+
+# ------------------------------------------------------------------------ cpus0, busy2 (issue 16)
+
+
+UP_TIMEOUT_S = 240.0
+"""How long a ``handover up`` child may run before it is stopped (a starved one never returned,
+issue 16); the hand-over itself is ~15 s of real time after a start-up of a few seconds."""
+
+STRAGGLER_GRACE_S = 10.0
+"""After ``handover up`` is stopped, how long its own children get to end before SIGKILL."""
+
+
+def proc_table() -> dict[int, tuple[int, int]]:
+    """pid -> (parent pid, start time in clock ticks) of every process now (``/proc/<pid>/stat``)."""
+    table = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                table[int(d.name)] = parse_stat((d / "stat").read_text())
+            except (OSError, ValueError, IndexError):
+                continue  # it ended meanwhile
+    return table
+
+
+def parse_stat(text: str) -> tuple[int, int]:
+    """(ppid, starttime) from the text of ``/proc/<pid>/stat`` (the command may hold spaces and ')')."""
+    fields = text[text.rindex(")") + 2:].split()
+    return int(fields[1]), int(fields[19])
+
+
+def descendants(table: dict[int, tuple[int, int]], root: int) -> set[tuple[int, int]]:
+    """Every (pid, start time) below ``root`` in ``table`` (:func:`proc_table`), ``root`` excluded."""
+    children: dict[int, list[int]] = {}
+    for pid, (ppid, _) in table.items():
+        children.setdefault(ppid, []).append(pid)
+    out, todo = set(), list(children.get(root, []))
+    while todo:
+        pid = todo.pop()
+        out.add((pid, table[pid][1]))
+        todo.extend(children.get(pid, []))
+    return out
+
+
+def _alive(pid: int, start: int) -> bool:
+    try:
+        return parse_stat(Path(f"/proc/{pid}/stat").read_text())[1] == start
+    except (OSError, ValueError, IndexError):
+        return False
+
+
+def stop_stragglers(seen: set[tuple[int, int]]) -> list[int]:
+    """SIGTERM every process of ``seen`` still alive (the same pid and start time), SIGKILL after
+    :data:`STRAGGLER_GRACE_S`; the pids that were still alive."""
+    alive = [(p, s) for p, s in seen if _alive(p, s)]
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for pid, start in alive:
+            if _alive(pid, start):
+                try:
+                    os.kill(pid, sig)
+                except ProcessLookupError:
+                    pass
+        t_end = time.monotonic() + STRAGGLER_GRACE_S
+        while sig == signal.SIGTERM and any(_alive(p, s) for p, s in alive) and time.monotonic() < t_end:
+            time.sleep(0.1)
+    return [p for p, _ in alive]
+
+
+def last_json_line(text: str) -> dict | None:
+    """The last line of ``text`` that parses as a JSON object (``handover up --json``'s summary)."""
+    for line in reversed(text.splitlines()):
+        if line.startswith("{"):
+            try:
+                return json.loads(line)
+            except ValueError:
+                continue
+    return None
+
+
+def up_child(prefix: list[str], tmp: Path, timeout_s: float) -> dict[str, Any]:
+    """``prefix + handover up --json`` as a child (its own harness); its summary and how it ended.
+
+    Watches the child's process tree while it runs and, once ``handover up`` returned or was stopped
+    (after ``timeout_s``: SIGTERM, SIGKILL after the supervisor's grace), stops any process of that
+    tree still alive. Returns ``summary`` (None if none was printed), ``returned`` (within the
+    timeout), ``wall_s``, ``stragglers`` (pids left alive after ``handover up`` ended) and
+    ``affinities`` (the CPU lists the tree's processes were allowed, sampled while it ran)."""
+    from handover.supervisor import Supervisor
+
+    out = tmp / "up"
+    cmd = [*prefix, sys.executable, "-m", "handover.cli", "up", "--json", "--quiet", "--out", str(out)]
+    seen: set[tuple[int, int]] = set()
+    affinities: set[str] = set()
+    t0 = time.monotonic()
+    returned = False
+    try:
+        with Supervisor(tmp) as sup:
+            child = sup.start("up", cmd)
+            while time.monotonic() - t0 < timeout_s:
+                new = descendants(proc_table(), child.proc.pid) - seen
+                seen |= new
+                affinities |= {_cpus_allowed(p) for p, _ in new} - {""}
+                if not child.running():
+                    returned = True
+                    break
+                time.sleep(0.5)
+            wall_s = time.monotonic() - t0
+            log_path = child.log_path
+    finally:
+        stragglers = stop_stragglers(seen)
+    return {"summary": last_json_line(log_path.read_text(errors="replace")), "returned": returned,
+            "wall_s": wall_s, "stragglers": stragglers, "affinities": sorted(affinities),
+            "cmd": " ".join(cmd)}
+
+
+def _cpus_allowed(pid: int) -> str:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("Cpus_allowed_list:"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+def up_figures(summary: dict | None) -> dict[str, Any]:
+    """The issue-16 figures of one ``handover up`` summary (None where the summary lacks them)."""
+    s = summary or {}
+    ticks = s.get("controller_ticks")
+    misses = s.get("deadline_misses")
+    tip_age = s.get("tip_age_ms") or {}
+    return {"completed": bool(s.get("completed")), "camera_fps": s.get("camera_fps"),
+            "safe_state_events": s.get("safe_state_events"), "watchdog_events": s.get("plant_watchdog_events"),
+            "deadline_misses": misses, "controller_ticks": ticks,
+            "misses_per_1k_ticks": None if not ticks or misses is None else 1e3 * misses / ticks,
+            "tip_age_p99_ms": tip_age.get("p99"), "plant_slipped_steps": s.get("plant_slipped_steps"),
+            "cpu_cores": s.get("cpu_cores"), "end": s.get("end"),
+            "max_internal_force_N": s.get("max_internal_force_N")}
+
+
+def bench_cpus0(args: argparse.Namespace) -> dict[str, Any]:
+    """The whole rig, harness included, on the CPUs ``--cpus`` (``taskset -c 0 handover up --json``)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="bench-cpus-") as tmp:
+        run = up_child(["taskset", "-c", args.cpus], Path(tmp), args.up_timeout_s)
+    return {"cpus": args.cpus, **{k: v for k, v in run.items() if k != "summary"}, **up_figures(run["summary"])}
+
+
+def print_up(res: dict[str, Any], title: str) -> None:
+    print(f"\n## {title}  {res.get('host', '')}")
+    for name in ("completed", "camera_fps", "safe_state_events", "watchdog_events", "deadline_misses",
+                 "controller_ticks", "misses_per_1k_ticks", "tip_age_p99_ms", "plant_slipped_steps",
+                 "max_internal_force_N", "cpu_cores", "end"):
+        if name in res:
+            v = res[name]
+            print(f"{name:22} {v:.2f}" if isinstance(v, float) else f"{name:22} {v}")
+    for name in ("returned", "wall_s", "stragglers", "affinities", "busy_loops", "recorded_bytes"):
+        if name in res:
+            print(f"{name:22} {res[name]:.1f}" if isinstance(res[name], float) else f"{name:22} {res[name]}")
+
+
+def print_cpus0(res: dict[str, Any]) -> None:
+    print_up(res, f"cpus0: the whole rig on CPU {res['cpus']} (taskset -c {res['cpus']} handover up --json, harness "
+                  f"included)")
+
+
+BUSY_LOOP = ["sh", "-c", "exec yes > /dev/null"]
+"""One normal-priority busy loop (issue 16's busy host: ``yes > /dev/null``)."""
+
+
+def bench_busy2(args: argparse.Namespace) -> dict[str, Any]:
+    """``handover up`` (this process its harness) beside ``--busy`` busy loops and the observers of
+    the observed part (``handover record`` of every key, ``handover hz '**'``)."""
+    import tempfile
+
+    from handover.supervisor import Supervisor
+
+    with tempfile.TemporaryDirectory(prefix="bench-busy-") as tmp:
+        with Supervisor(Path(tmp)) as loops:
+            for i in range(args.busy):
+                loops.start(f"busy{i}", BUSY_LOOP)
+            res = _observed_run(Path(tmp))
+    return {"busy_loops": args.busy, **res, **up_figures(res.pop("summary"))}
+
+
+def print_busy2(res: dict[str, Any]) -> None:
+    print_up(res, f"busy2: handover up beside {res['busy_loops']} busy loops (yes > /dev/null), handover record "
+                  f"of every key and handover hz '**'")
+
+
+TARGETS_16: tuple[tuple[str, str, str, float | bool, str], ...] = (
+    ("simulate >= 8x real time", "speed", "simulate_speed", 8.0, ">="),
+    ("lockstep >= 3x real time", "speed", "lockstep_speed", 3.0, ">="),
+    ("one CPU: completes", "cpus0", "completed", True, "=="),
+    ("one CPU: returned (stopped its children)", "cpus0", "returned", True, "=="),
+    ("one CPU: camera >= 57 fps", "cpus0", "camera_fps", 57.0, ">="),
+    ("one CPU: 0 safe-state episodes", "cpus0", "safe_state_events", 0.0, "<="),
+    ("one CPU: 0 watchdog events", "cpus0", "watchdog_events", 0.0, "<="),
+    ("one CPU: deadline misses <= 1 per 1,000 ticks", "cpus0", "misses_per_1k_ticks", 1.0, "<="),
+    ("one CPU: tip age p99 <= 47 ms", "cpus0", "tip_age_p99_ms", 47.0, "<="),
+    ("two CPUs: services <= 0.5 core", "rig", "services_cores_max", 0.5, "<="),
+    ("busy host: completes", "busy2", "completed", True, "=="),
+    ("busy host: 0 safe-state episodes", "busy2", "safe_state_events", 0.0, "<="),
+    ("busy host: camera >= 57 fps", "busy2", "camera_fps", 57.0, ">="),
+)
+"""Issue 16's targets: (label, part, figure of that part's results, target, rule)."""
+
+
+def judge(value: Any, target: Any, rule: str) -> bool | None:
+    """Whether ``value`` meets ``target`` by ``rule`` (``<=``, ``>=``, ``==``); None if not measured."""
+    if value is None:
+        return None
+    return {"<=": lambda: value <= target, ">=": lambda: value >= target, "==": lambda: value == target}[rule]()
+
+
+def targets_16(results: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Each target of issue 16 whose part ran, with its figure and verdict (see :data:`TARGETS_16`)."""
+    rows = {}
+    for label, part, name, target, rule in TARGETS_16:
+        res = results.get(part)
+        if res is None:
+            continue
+        value = max(res["services_cores"], default=None) if name == "services_cores_max" else res.get(name)
+        rows[label] = {"part": part, "value": value, "target": target, "rule": rule,
+                       "met": judge(value, target, rule)}
+    return rows
+
+
+def host_line(host: dict[str, Any]) -> str:
+    """The host-speed figure printed beside every result (see :func:`bench_speed.host_speed`)."""
+    sim = host.get("simulate_cpu_per_sim_s")
+    return (f"[host: mj_step {host['mj_step_us']:.1f} us" +
+            (f", simulate {sim:.3f} CPU s per sim s" if sim is not None else "") + "]")
+
+
+def print_targets_16(rows: dict[str, dict[str, Any]], host: str) -> None:
+    if not rows:
+        return
+    print(f"\n## targets of issue 16  {host}")
+    for label, r in rows.items():
+        verdict = "not measured" if r["met"] is None else ("met" if r["met"] else "NOT met")
+        v = r["value"]
+        shown = "-" if v is None else (f"{v:.2f}" if isinstance(v, float) else str(v))
+        print(f"{label:46} {shown:>10}   target {r['rule']} {r['target']!s:6} {verdict:12} {host}")
 
 
 # -------------------------------------------------------------------------------- messages
@@ -536,7 +808,8 @@ def bench_messages(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def print_messages(res: dict[str, Any]) -> None:
-    print("\n## messages: encode / decode cost (us); paced = encode+decode once per 3 ms (cold caches)")
+    print(f"\n## messages: encode / decode cost (us); paced = encode+decode once per 3 ms (cold caches)  "
+          f"{res.get('host', '')}")
     print(f"{'type':18} {'bytes':>7} {'enc hot':>8} {'dec hot':>8} {'paced p50':>10} {'paced p99':>10}")
     for name, v in res["types"].items():
         p = v["roundtrip_paced_us"]
@@ -555,36 +828,70 @@ PARTS: dict[str, tuple[Callable[[argparse.Namespace], dict[str, Any]], Callable[
     "rig": (bench_rig, print_rig),
     "observed": (bench_observed, print_observed),
     "speed": (bench_speed, print_speed),
+    "cpus0": (bench_cpus0, print_cpus0),
+    "busy2": (bench_busy2, print_busy2),
 }
 """Part name -> (run(args) -> figures, print(figures)). Add a part by adding a row."""
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--parts", nargs="+", choices=list(PARTS), default=list(PARTS))
+    p.add_argument("--parts", nargs="+", choices=list(PARTS), default=None,
+                   help="default: all, or only those of --cpus / --busy when either is given")
     p.add_argument("--messages", action="store_true", help="shorthand for --parts messages")
     p.add_argument("--duration-s", type=float, default=10.0, help="duration of the loop and of each ping-pong run")
     p.add_argument("--paced-s", type=float, default=6.0, help="total duration of the paced codec runs")
     p.add_argument("--spin-us", type=float, nargs="+", default=[0.0, 200.0], help="loop variants (0: pure sleep)")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU (default: no pinning)")
+    p.add_argument("--cpus", default=None, metavar="LIST",
+                   help="run the cpus0 part with the whole rig on these CPUs (taskset -c LIST; part default 0)")
+    p.add_argument("--busy", type=int, default=None, metavar="N",
+                   help="run the busy2 part with N busy loops beside the rig (part default 2)")
+    p.add_argument("--up-timeout-s", type=float, default=UP_TIMEOUT_S,
+                   help=f"stop a handover up child after this long (default {UP_TIMEOUT_S:.0f} s)")
     p.add_argument("--json", metavar="FILE", help="write all figures as JSON ('-' for stdout)")
     p.add_argument("--pong-port", type=int, help=argparse.SUPPRESS)
     p.add_argument("--pong-lowlatency", action="store_true", help=argparse.SUPPRESS)
     return p
 
 
+def select_parts(args: argparse.Namespace) -> list[str]:
+    """The parts to run, in :data:`PARTS` order: ``--messages``; else ``--parts``, plus ``cpus0`` for
+    ``--cpus`` and ``busy2`` for ``--busy``; else, with neither, all."""
+    if args.messages:
+        return ["messages"]
+    asked = set(args.parts or ()) | ({"cpus0"} if args.cpus is not None else set()) | \
+        ({"busy2"} if args.busy is not None else set())
+    return [p for p in PARTS if p in asked] if asked else list(PARTS)
+
+
+def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.pong_port is not None:
         return pong_main(args.pong_port, args.pong_lowlatency)
-    parts = ["messages"] if args.messages else args.parts
-    results: dict[str, Any] = {"machine": {"cpus": os.cpu_count(), "duration_s": args.duration_s}}
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)  # the parts' finally clauses stop their children
+    parts = select_parts(args)
+    args.cpus = "0" if args.cpus is None else args.cpus
+    args.busy = 2 if args.busy is None else args.busy
+    from bench_speed import host_speed
+
+    host = host_speed()
+    results: dict[str, Any] = {"machine": {"cpus": os.cpu_count(), "duration_s": args.duration_s}, "host": host}
     for name in parts:
         run, show = PARTS[name]
         results[name] = run(args)
+        if name == "speed":
+            host["simulate_cpu_per_sim_s"] = results[name]["simulate_cpu_per_sim_s"]
+        results[name]["host"] = host_line(host)
         show(results[name])
     results["targets"] = compare(results)
     print_compare(results["targets"])
+    results["targets_16"] = targets_16(results)
+    print_targets_16(results["targets_16"], host_line(host))
     if args.json == "-":
         json.dump(results, sys.stdout, indent=2)
         print()
