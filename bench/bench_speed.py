@@ -36,6 +36,7 @@ import argparse
 import json
 import os
 import resource
+import signal
 import subprocess
 import sys
 import tempfile
@@ -169,6 +170,8 @@ def _make_plant(run_cfg):
 
 def _run_simulate() -> dict[str, Any]:
     """One default in-process run: CPU of the loop and of the process, wall realtime factor, summary."""
+    import inspect
+
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
     from shared.config import DEFAULTS
@@ -179,11 +182,9 @@ def _run_simulate() -> dict[str, Any]:
         if not first:
             first.append((cpu_s(), time.perf_counter()))
 
+    has_progress = "progress" in inspect.signature(run_sim).parameters  # without it the loop is not separable
     cpu0 = cpu_s()
-    try:
-        res = run_sim(SimConfig(DEFAULTS), progress)
-    except TypeError:  # a run() without the progress callback: the loop is not separable
-        res = run_sim(SimConfig(DEFAULTS))
+    res = run_sim(SimConfig(DEFAULTS), progress) if has_progress else run_sim(SimConfig(DEFAULTS))
     cpu1, wall1 = cpu_s(), time.perf_counter()
     sim_s = float(res.summary["duration_s"])
     loop_cpu = cpu1 - first[0][0] if first else None
@@ -258,7 +259,10 @@ def _step_vision(rec, limit: int | None, tm: Timings) -> None:
     from shared import rig
     from shared.config import DEFAULTS
 
-    qpos = rec["vision_qpos"] if limit is None else rec["vision_qpos"][:limit]
+    qpos = rec["vision_qpos"]
+    if not len(qpos):  # that tree's simulate did not call VisionPipeline.step: the plant's states at the captures
+        qpos = rec["qpos_after"][DEFAULTS.camera_every_periods - 1::DEFAULTS.camera_every_periods]
+    qpos = qpos if limit is None else qpos[:limit]
     pipe = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(DEFAULTS))
     try:
         cam, tracker, data, rng = pipe.camera, pipe.tracker, pipe.data, pipe.camera.make_rng()
@@ -270,12 +274,13 @@ def _step_vision(rec, limit: int | None, tm: Timings) -> None:
             clean = tm.call("Camera.render_clean", lambda: cam.render_clean(data))
             if clean is None:
                 tm.skip("Camera.degrade", "no clean frame (Camera.render_clean skipped)")
-            frame = tm.call("Camera.degrade", lambda: cam.degrade(clean, rng))
+            frame = None if clean is None else tm.call("Camera.degrade", lambda: cam.degrade(clean, rng))
             if frame is None:
                 tm.skip("TipTracker.step", "no degraded frame (Camera.degrade skipped)")
+            else:
+                found += bool(getattr(tm.call("TipTracker.step", lambda: tracker.step(frame)), "found", False))
+            if clean is None:
                 break
-            tip = tm.call("TipTracker.step", lambda: tracker.step(frame))
-            found += bool(getattr(tip, "found", False))
         tm.checks["TipTracker.step"] = {"found_share": found / max(len(qpos), 1)}
     finally:
         pipe.close()
@@ -290,7 +295,10 @@ def _step_vision(rec, limit: int | None, tm: Timings) -> None:
 
 def _step_controller(rec, limit: int | None, tm: Timings) -> None:
     """Controller.step on a fresh controller (built as handover.sim.run builds it) fed the recorded
-    inputs in order; the check is the largest difference of its torques from the recorded ones."""
+    inputs in order (fields this tree's ControllerInputs lacks are dropped, and counted); the check is
+    the largest difference of its torques from the recorded ones."""
+    import dataclasses
+
     import numpy as np
 
     from services.controller.controller import ControllerConfig, ControllerInputs
@@ -303,14 +311,16 @@ def _step_controller(rec, limit: int | None, tm: Timings) -> None:
     ctrl = build_controller(rig.DEFAULT_PARAMS, DEFAULTS.scenario_spec, controller_config(DEFAULTS, ControllerConfig()),
                             home_q)
     inputs = rec["controller_inputs"] if limit is None else rec["controller_inputs"][:limit]
+    known = {f.name for f in dataclasses.fields(ControllerInputs)}
+    dropped = sorted(set(inputs[0][0]) - known) if inputs else []  # recorded by a tree with more inputs
     err = 0.0
     for fields, tau_rec in inputs:
-        ins = ControllerInputs(**fields)  # outside the timing: the service decodes into it
+        ins = ControllerInputs(**{k: v for k, v in fields.items() if k in known})  # untimed: the service decodes it
         out = tm.call("Controller.step", lambda: ctrl.step(ins))
         if out is None:
             return
         err = max(err, float(np.abs(np.asarray(out.tau) - tau_rec).max()))
-    tm.checks["Controller.step"] = {"replay_tau_error_Nm": err}
+    tm.checks["Controller.step"] = {"replay_tau_error_Nm": err, "inputs_dropped": len(dropped)}
 
 
 STEP_GROUPS = ((("Plant.step", "Plant.ground_truth"), _step_plant),
@@ -454,7 +464,8 @@ def run_child(mode: str, tree: Path, out_file: Path, extra: list[str]) -> dict[s
 
 
 def _head() -> str:
-    sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                         text=True).stdout.strip()
     dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
                            text=True).stdout.strip()
     return sha + (" + uncommitted changes" if dirty else "")
@@ -634,12 +645,17 @@ def _child_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.child_measure or args.child_record:
         return _child_main(args)
     if args.repeats < 1:
         build_parser().error("--repeats must be >= 1")
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)  # subprocess.run kills the running child on the way out
     res = measure(args)
     print_report(res)
     if args.json == "-":

@@ -7,7 +7,6 @@ from __future__ import annotations
 import importlib.util
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -73,7 +72,8 @@ def test_agreement_within_and_beyond_the_tolerance():
 
 def test_pooled_takes_one_side_and_says_why_it_is_missing():
     children = [
-        {"side": "old", "steps": {"Plant.step": {"cpu_ns": [1, 2]}, "Camera.degrade": {"skipped": "AttributeError: x"}}},
+        {"side": "old", "steps": {"Plant.step": {"cpu_ns": [1, 2]},
+                                  "Camera.degrade": {"skipped": "AttributeError: x"}}},
         {"side": "new", "steps": {"Plant.step": {"cpu_ns": [7]}}},
         {"side": "old", "steps": {"Plant.step": {"cpu_ns": [3]}, "Camera.degrade": {"skipped": "AttributeError: x"}}},
     ]
