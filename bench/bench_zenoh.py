@@ -358,9 +358,14 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
 
     from bench_speed import cpu_s
 
-    first: list[float] = []
-    sim = run_sim(SimConfig(DEFAULTS), lambda *_: first or first.append(cpu_s()))
-    loop_cpu_s = cpu_s() - first[0]
+    loop_start_cpu_s: list[float] = []
+
+    def at_first_tick(*_: object) -> None:  # called at tick 0 and at each phase change: the loop starts
+        if not loop_start_cpu_s:
+            loop_start_cpu_s.append(cpu_s())
+
+    sim = run_sim(SimConfig(DEFAULTS), at_first_tick)
+    loop_cpu_s = cpu_s() - loop_start_cpu_s[0]
     with tempfile.TemporaryDirectory(prefix="bench-speed-") as tmp:
         lock = run_up(UpConfig(replace(DEFAULTS, lockstep=True), out_dir=Path(tmp)))
     return {
@@ -674,15 +679,19 @@ def judge(value: Any, target: Any, rule: str) -> bool | None:
 
 
 def targets_16(results: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """Each target of issue 16 whose part ran, with its figure and verdict (see :data:`TARGETS_16`)."""
+    """Each target of issue 16 whose part ran, with its figure and verdict (see :data:`TARGETS_16`).
+
+    A figure the part's run did not produce (e.g. ``camera_fps`` None: a status query timed out, or
+    no lockstep time: it failed) is not met: issue 16 asks for every figure on every run."""
     rows = {}
     for label, part, name, target, rule in TARGETS_16:
         res = results.get(part)
         if res is None:
             continue
         value = max(res["services_cores"], default=None) if name == "services_cores_max" else res.get(name)
-        rows[label] = {"part": part, "value": value, "target": target, "rule": rule,
-                       "met": judge(value, target, rule)}
+        met = judge(value, target, rule)
+        rows[label] = {"part": part, "value": value, "target": target, "rule": rule, "met": bool(met),
+                       "missing": met is None}
     return rows
 
 
@@ -698,10 +707,10 @@ def print_targets_16(rows: dict[str, dict[str, Any]], host: str) -> None:
         return
     print(f"\n## targets of issue 16  {host}")
     for label, r in rows.items():
-        verdict = "not measured" if r["met"] is None else ("met" if r["met"] else "NOT met")
+        verdict = "NOT met (no figure)" if r["missing"] else ("met" if r["met"] else "NOT met")
         v = r["value"]
         shown = "-" if v is None else (f"{v:.2f}" if isinstance(v, float) else str(v))
-        print(f"{label:46} {shown:>10}   target {r['rule']} {r['target']!s:6} {verdict:12} {host}")
+        print(f"{label:46} {shown:>10}   target {r['rule']} {r['target']!s:6} {verdict:19} {host}")
 
 
 # -------------------------------------------------------------------------------- messages

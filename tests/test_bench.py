@@ -191,7 +191,8 @@ def test_targets_16_judge_each_figure_of_the_parts_that_ran():
     assert rows["one CPU: camera >= 57 fps"]["met"] is False
     assert rows["one CPU: 0 safe-state episodes"]["met"] is True
     assert rows["one CPU: deadline misses <= 1 per 1,000 ticks"]["met"] is False
-    assert rows["one CPU: tip age p99 <= 47 ms"]["met"] is None
+    assert rows["one CPU: tip age p99 <= 47 ms"]["met"] is False  # no figure: not met
+    assert rows["one CPU: tip age p99 <= 47 ms"]["missing"] and not rows["one CPU: completes"]["missing"]
     assert rows["two CPUs: services <= 0.5 core"]["value"] == 0.6
     assert rows["two CPUs: services <= 0.5 core"]["met"] is False
     assert bz.judge(False, True, "==") is False and bz.judge(8.0, 8.0, ">=") is True
