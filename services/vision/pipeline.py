@@ -63,20 +63,23 @@ class VisionPipeline:
         """The windows rendered (full_frames False): the tracker reads only the newest one's pixels."""
         self.frames = 0
 
-    def step(self, qpos: np.ndarray) -> VisionResult:
-        """Render the scene at joint positions ``qpos`` (nq,) and measure the tip."""
+    def step(self, qpos: np.ndarray, full_frame: bool | None = None) -> VisionResult:
+        """Render the scene at joint positions ``qpos`` (nq,) and measure the tip; ``full_frame``
+        (None: the pipeline's ``full_frames``) asks for the whole frame this time (a caller that
+        publishes frames only while someone subscribes). The tip measurement is the same either way."""
+        full = self.full_frames if full_frame is None else full_frame
         self.data.qpos[:] = qpos
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
         self.frames += 1
         offset = self.camera.noise_offset(self._rng)
-        if not self.full_frames:
+        if not full:
             tip = self._track_window(offset)
             if tip is not None:
                 return VisionResult(None, tip)
         height, width = self._frame.shape[:2]
         frame = self.camera.degrade_window(self.camera.render_clean(self.data), offset, (0, 0, width, height))
-        return VisionResult(frame, self.tracker.step(frame) if self.full_frames else self.tracker.acquire(frame))
+        return VisionResult(frame, self.tracker.step(frame) if full else self.tracker.acquire(frame))
 
     def _track_window(self, offset: int) -> TipMeasurement | None:
         """Render and degrade the tracker's predicted window (grown by the blur's reach) and track

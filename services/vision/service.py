@@ -2,7 +2,10 @@
 
 It subscribes to the plant's :class:`~shared.messages.SceneState` and publishes one
 :class:`~shared.messages.CameraFrame` and one :class:`~shared.messages.TipEstimate`
-per rendered frame, both stamped ``t_capture_s`` = the scene state's sim time.
+per rendered frame, both stamped ``t_capture_s`` = the scene state's sim time. A frame is
+rendered whole and published only while a subscriber matches the frame key (a recorder, a viewer);
+otherwise only the tracker's window is rendered (:class:`VisionPipeline`, the same tip measurement
+at 0.24x the CPU).
 
 MuJoCo picks its GL backend when it is first imported, so EGL is chosen by the entry point
 (:func:`handover.cli.main` sets ``MUJOCO_GL=egl`` unless the caller set it, and ``handover up``
@@ -82,9 +85,10 @@ class VisionServiceConfig:
     run: RunConfig = DEFAULTS
     rig: str = keys.DEFAULT_RIG_NAME
     publish_frames: bool = True
-    """Publish the raw camera frames (230 kB each at 320x240) besides the tip estimates. Off, the
-    pipeline renders only the tracker's window while it tracks the tip (the same estimates for 0.39x
-    the CPU per frame, 1.7 against 4.3 ms p50 in ``bench/bench_camera.py --against``:
+    """Publish the raw camera frames (230 kB each at 320x240) besides the tip estimates, while a
+    subscriber matches the frame key. Off, or with no subscriber, the pipeline renders only the
+    tracker's window while it tracks the tip (the same estimates for 0.39x the CPU per frame, 1.7
+    against 4.3 ms p50 in ``bench/bench_camera.py --against``:
     :class:`~services.vision.pipeline.VisionPipeline`)."""
     rt_priority: int = 60
     """SCHED_FIFO priority of the rendering thread and the Zenoh threads in real time, below the
@@ -176,7 +180,9 @@ class _VisionNode:
         t0 = time.perf_counter()
         if self.cfg.render_delay_s > 0.0:
             time.sleep(self.cfg.render_delay_s)
-        result = pipeline.step(scene.qpos)
+        # whole frames only while a subscriber takes them (a window costs 0.24x, module doc)
+        publish_frame = self.cfg.publish_frames and self.pub_frame.matching_status.matching
+        result = pipeline.step(scene.qpos, full_frame=publish_frame)
         tip = result.tip
         if tip.found:
             self._last_xy = np.asarray(tip.p_W_tip_xy, dtype=float)
@@ -186,7 +192,7 @@ class _VisionNode:
         msg = TipEstimate(seq=self.frames, t_sim_s=scene.t_sim_s, p_W_tip_xy=self._last_xy,
                           t_capture_s=scene.t_sim_s, pixel=self._last_px, found=bool(tip.found), quality=quality)
         self.pub_tip.put(msg.encode())
-        if self.cfg.publish_frames:
+        if publish_frame:
             frame = CameraFrame.from_image(result.frame, seq=self.frames, t_sim_s=scene.t_sim_s,
                                            t_capture_s=scene.t_sim_s)
             self.pub_frame.put(frame.encode())
@@ -206,8 +212,7 @@ class _VisionNode:
             if stop.wait(self.cfg.start_delay_s):
                 return
         try:
-            pipeline = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(self.cfg.run),
-                                      full_frames=self.cfg.publish_frames)
+            pipeline = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(self.cfg.run))
         except Exception as exc:  # no GL: report it as the service's fault instead of dying silently
             self.error = f"cannot create the camera: {type(exc).__name__}: {exc}"
             self.phase = "failed"
