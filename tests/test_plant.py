@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from services.plant.plant import Plant, PlantConfig, PlantTruth, static_holding_torques
+from services.plant.plant import Plant, PlantConfig, PlantTruth, static_holding_torques, weld_wrench_on_base
 from shared import rig
 from shared.errors import ConfigError, SimulationDiverged
 
@@ -220,3 +220,57 @@ def test_reset_is_deterministic(plant):
     plant.reset()
     b = [plant.step(tau, np.zeros(6), 0.003)[0].q for _ in range(20)]
     np.testing.assert_array_equal(np.array(a), np.array(b))
+
+
+def _reference_weld_wrench(model, data, arm):
+    """The formula of 5143262 (names looked up per call, all nv columns): the 1e-9 reference."""
+    eq_id = model.equality(rig.grasp_name(arm)).id
+    rows = np.flatnonzero((data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (data.efc_id == eq_id))
+    if rows.size == 0:
+        return np.zeros(3), np.zeros(3)
+    qfrc = data.efc_J.reshape(data.nefc, model.nv)[rows].T @ data.efc_force[rows]
+    b = model.jnt_dofadr[model.joint("base").id]
+    return qfrc[b : b + 3], data.body("base").xmat.reshape(3, 3) @ qfrc[b + 3 : b + 6]
+
+
+def test_ground_truth_wrenches_equal_the_full_jacobian_formula(plant):
+    """Both hands holding, then hand 1 released, torques off their statics: the ground truth's
+    wrenches (base columns of the weld rows only) equal J_eq^T f_eq over all dofs to 1e-9, and
+    weld_wrench_on_base does too; an open hand's wrench is exactly zero."""
+    _move_arm2_to_handle(plant)
+    assert plant.grip(2, True).accepted
+    rng = np.random.default_rng(3)
+    m, d = plant.model, plant.data
+    seen = np.zeros(2)
+    for i in range(120):
+        if i == 80:
+            assert plant.grip(1, False).accepted
+        t1, t2 = static_holding_torques(m, d)
+        plant.step(t1 + rng.normal(0, 2.0, 6), t2 + rng.normal(0, 2.0, 6), 0.001)
+        gt = plant.ground_truth()
+        for k, arm in enumerate(rig.ARMS):
+            f_ref, tau_ref = _reference_weld_wrench(m, d, arm)
+            np.testing.assert_allclose(gt.f_W_hand_on_base_N[k], f_ref, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(gt.tau_W_hand_on_base_Nm[k], tau_ref, rtol=0, atol=1e-9)
+            f_one, tau_one = weld_wrench_on_base(m, d, arm)
+            np.testing.assert_allclose(f_one, f_ref, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(tau_one, tau_ref, rtol=0, atol=1e-9)
+            seen[k] = max(seen[k], float(np.abs(f_ref).max()))
+    assert seen.min() > 1.0, seen  # both welds carried load at some point: the comparison is not of zeros
+    np.testing.assert_array_equal(gt.f_W_hand_on_base_N[0], 0.0)  # hand 1 open
+    np.testing.assert_array_equal(gt.tau_W_hand_on_base_Nm[0], 0.0)
+
+
+def test_refused_torques_change_nothing(plant):
+    """A wrong shape or a non-finite torque of either arm raises before anything is applied."""
+    t1, t2 = static_holding_torques(plant.model, plant.data)
+    plant.step(t1, t2, 0.001)
+    applied, t = plant.tau_applied, plant.data.time
+    bad = t2.copy()
+    bad[3] = np.nan
+    for args in ((t1, bad), (bad, t2), (t1, np.zeros(5)), ([0.0] * 7, t2), (t1, [np.inf] + [0.0] * 5)):
+        with pytest.raises(ConfigError, match="must be 6 finite torques"):
+            plant.step(*args, 0.001)
+    np.testing.assert_array_equal(plant.tau_applied, applied)
+    assert plant.data.time == t
+    plant.step(list(t1), tuple(t2), 0.001)  # sequences are accepted

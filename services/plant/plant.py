@@ -30,6 +30,8 @@ from shared.errors import ConfigError, SimulationDiverged
 _DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                         mujoco.mjtWarning.mjWARN_BADQACC)
 """MuJoCo's instability checks; each one resets the simulation data (auto-reset) when it fires."""
+_W_QPOS, _W_QVEL, _W_QACC = (int(w) for w in _DIVERGENCE_WARNINGS)
+"""Their indices in ``data.warning.number`` (the counters, read as three numbers per step)."""
 
 VELOCITY_MODES = ("difference", "true_noisy")
 
@@ -149,16 +151,39 @@ def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: int) ->
     projected on the base's free joint (translational dofs: world force; rotational dofs:
     torque about the body origin in the body frame, rotated here to world). Requires a
     forward pass at the current state (``mj_forward``); zero if the weld is inactive.
+    One-off form of :class:`WeldWrenches` (which looks the names up once).
     """
-    eq_id = model.equality(rig.grasp_name(arm)).id
-    rows = np.flatnonzero((data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (data.efc_id == eq_id))
-    if rows.size == 0:
-        return np.zeros(3), np.zeros(3)
-    J = data.efc_J.reshape(data.nefc, model.nv)[rows]
-    qfrc = J.T @ data.efc_force[rows]
-    b = model.jnt_dofadr[model.joint("base").id]
-    R_W_B = data.body("base").xmat.reshape(3, 3)
-    return qfrc[b : b + 3].copy(), R_W_B @ qfrc[b + 3 : b + 6]
+    f, tau = WeldWrenches(model).compute(data)
+    return f[arm - 1], tau[arm - 1]
+
+
+class WeldWrenches:
+    """Both welds' wrenches on the base, :func:`weld_wrench_on_base` with the lookups done once.
+
+    ``compute(data)`` -> (``f`` (2, 3) N, ``tau`` (2, 3) N m), world frame, row ``k`` = arm
+    ``k + 1``, new arrays. MuJoCo puts the equality rows first (``efc[:ne]``); both welds' wrenches
+    come from one product over them, ``(w * f_eq) @ J_eq[:, base]`` with ``w`` the 0/1 row weights of
+    each weld (a row of another weld adds an exact zero), reading only the base's six columns of
+    ``efc_J``. Requires a forward pass at the current state and a dense constraint Jacobian (the
+    rig's: ``nv`` < 60, ``mjJAC_AUTO``).
+    """
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        if mujoco.mj_isSparse(model):
+            raise ConfigError("WeldWrenches reads a dense efc_J; the model uses a sparse constraint Jacobian")
+        self._nv = model.nv
+        self._eq = np.array([[model.equality(rig.grasp_name(arm)).id] for arm in rig.ARMS])  # (2, 1)
+        b = int(model.jnt_dofadr[model.joint("base").id])
+        self._cols = slice(b, b + 6)
+        self._base = model.body("base").id
+
+    def compute(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        ne = data.ne
+        if ne == 0:
+            return np.zeros((2, 3)), np.zeros((2, 3))
+        weights = (data.efc_id[:ne] == self._eq) * data.efc_force[:ne]  # (2, ne)
+        qfrc = weights @ data.efc_J[:ne * self._nv].reshape(ne, self._nv)[:, self._cols]  # (2, 6)
+        return qfrc[:, :3], qfrc[:, 3:] @ data.xmat[self._base].reshape(3, 3).T
 
 
 def static_holding_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
@@ -210,7 +235,9 @@ class Plant:
         self._res = config.resolution_rad()
         self._rng = np.random.default_rng(config.seed)
         self._history: deque = deque()  # (t_s, (q_arm1, q_arm2)) of the readings within the velocity window
-        self._tau_applied = np.zeros((2, rig.N_ARM_JOINTS))
+        self._fast = _StepIndex(self._model, self._data, self._qadr, self._dadr, self._act, self._tau_max, self._res)
+        self._welds = WeldWrenches(self._model)
+        self._warn = self._data.warning.number  # a view: MuJoCo's warning counters
         self.reset(config.seed)
 
     @property
@@ -229,8 +256,8 @@ class Plant:
 
     @property
     def tau_applied(self) -> np.ndarray:
-        """Torques (2, 6) N m applied during the last step, after clamping."""
-        return self._tau_applied.copy()
+        """Torques (2, 6) N m applied during the last step, after clamping (a new array)."""
+        return np.clip(self._fast.ctrl, self._fast.tau_min, self._fast.tau_max)
 
     def reset(self, seed: int | None = None) -> tuple[EncoderReading, EncoderReading]:
         """Back to :func:`shared.rig.initial_state`, welds per ``initial_grip``; returns the readings."""
@@ -248,17 +275,12 @@ class Plant:
                 if not result.accepted:
                     raise ConfigError(f"initial grip of arm {arm} refused: {result.reason}")
         mujoco.mj_forward(m, d)
-        self._tau_applied[:] = 0.0
-        q0 = tuple(self._quantise(d.qpos[self._qadr[k]]) for k in range(2))
+        q0 = self._quantise_both(self._fast.qpos)
+        q0.setflags(write=False)
         self._warnings_seen = self._divergence_warnings()
         self._history.clear()
         self._history.append((float(d.time), q0))
         return tuple(EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2))
-
-    def _quantise(self, q: np.ndarray) -> np.ndarray:
-        if not self._config.quantise_encoders:
-            return np.array(q, dtype=float)
-        return np.round(q / self._res) * self._res
 
     def step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float) -> tuple[EncoderReading, EncoderReading]:
         """Apply joint torques (6,), (6,) N m for ``duration_s`` s (a whole number of physics steps).
@@ -270,53 +292,75 @@ class Plant:
         :class:`~shared.errors.SimulationDiverged` when MuJoCo found the step unstable
         (it resets the data then: the readings would belong to another world).
         """
-        m, d = self._model, self._data
-        taus = []
-        for name, tau in (("tau_arm1", tau_arm1), ("tau_arm2", tau_arm2)):
-            tau = np.asarray(tau, dtype=float)
-            if tau.shape != (rig.N_ARM_JOINTS,) or not np.all(np.isfinite(tau)):
-                raise ConfigError(f"{name} must be 6 finite torques (N m), got {tau!r}")
-            taus.append(tau)
-        n_sub = int(round(duration_s / m.opt.timestep))
-        if n_sub < 1 or abs(n_sub * m.opt.timestep - duration_s) > 1e-9:
-            raise ConfigError(f"duration_s={duration_s!r} is not a positive multiple of the timestep {m.opt.timestep} s")
-        for k in range(2):
-            self._tau_applied[k] = np.clip(taus[k], -self._tau_max[k], self._tau_max[k])
-            d.ctrl[self._act[k]] = self._tau_applied[k]
-        t_before = float(d.time)
-        if np.any(self._closing_left_s > 0.0):
+        m, d, ix = self._model, self._data, self._fast
+        tau = ix.tau_in
+        for k, t in enumerate((tau_arm1, tau_arm2)):
+            if type(t) is not np.ndarray or t.shape != (rig.N_ARM_JOINTS,):
+                t = np.asarray(t, dtype=float)
+                if t.shape != (rig.N_ARM_JOINTS,):
+                    self._refuse_torques(k, t)
+            tau[k] = t
+        if not np.isfinite(tau).all():
+            k = 0 if not np.isfinite(tau[0]).all() else 1
+            self._refuse_torques(k, tau[k].copy())
+        ix.ctrl[:] = tau  # unclamped: MuJoCo clamps to ctrlrange (every actuator ctrllimited), tau_applied says so
+        n_sub = ix.n_sub.get(duration_s) or ix.steps_of(duration_s)
+        t_before = d.time
+        closing = self._closing_left_s
+        if closing[0] > 0.0 or closing[1] > 0.0:
             for _ in range(n_sub):
                 self._advance_closing(m.opt.timestep)
                 mujoco.mj_step(m, d)
         else:
             mujoco.mj_step(m, d, nstep=n_sub)
-        if self._divergence_warnings() != self._warnings_seen:  # in this step, or in an mj_forward since
-            fired = [w.name for w in _DIVERGENCE_WARNINGS if d.warning[int(w)].number]
-            dof = max(int(d.warning[int(w)].lastinfo) for w in _DIVERGENCE_WARNINGS)
-            raise SimulationDiverged(
-                f"the physics diverged by the step from t={t_before:.4f} s ({', '.join(fired)} at DOF {dof}, "
-                f"joint {m.joint(int(m.dof_jntid[dof])).name if 0 <= dof < m.nv else '?'}); MuJoCo reset the "
-                f"simulation, so this run cannot go on")
-        t = float(d.time)
-        q_meas = tuple(self._quantise(d.qpos[self._qadr[k]]) for k in range(2))
+        w = self._warn
+        if w[_W_QPOS] + w[_W_QVEL] + w[_W_QACC] != self._warnings_seen:  # in this step, or in an mj_forward since
+            self._raise_diverged(t_before)
+        t = d.time
+        q_meas = self._quantise_both(ix.qpos)
         hist = self._history
         window = self._config.velocity_window_s
         while len(hist) > 1 and hist[1][0] <= t - window + 1e-9:
             hist.popleft()  # keep the newest reading at least one window old (or the oldest one)
         t_then, q_then = hist[0]
-        states = []
-        for k in range(2):
-            if self._config.velocity_mode == "difference":
-                qd_meas = (q_meas[k] - q_then[k]) / (t - t_then)
-            else:
-                qd_meas = d.qvel[self._dadr[k]] + self._config.velocity_noise_std_radps * self._rng.standard_normal(rig.N_ARM_JOINTS)
-            states.append(EncoderReading(t, _readonly(q_meas[k]), _readonly(qd_meas)))
+        if self._config.velocity_mode == "difference":
+            qd_meas = np.subtract(q_meas, q_then)
+            np.divide(qd_meas, t - t_then, out=qd_meas)
+        else:
+            qd_meas = ix.qvel.copy()
+            for k in range(2):
+                qd_meas[k] += self._config.velocity_noise_std_radps * self._rng.standard_normal(rig.N_ARM_JOINTS)
+        q_meas.setflags(write=False)
+        qd_meas.setflags(write=False)
         hist.append((t, q_meas))
-        return states[0], states[1]
+        return EncoderReading(t, q_meas[0], qd_meas[0]), EncoderReading(t, q_meas[1], qd_meas[1])
+
+    @staticmethod
+    def _refuse_torques(k: int, t: np.ndarray) -> None:
+        raise ConfigError(f"tau_arm{k + 1} must be 6 finite torques (N m), got {t!r}")
+
+    def _quantise_both(self, q: np.ndarray) -> np.ndarray:
+        """Both arms' quantised angles (2, 6), a new array, from ``q`` (2, 6)."""
+        if not self._config.quantise_encoders:
+            return q.copy()
+        r = self._fast.res2
+        out = np.divide(q, r)
+        np.rint(out, out=out)  # what np.round(x) does at 0 decimals
+        np.multiply(out, r, out=out)
+        return out
+
+    def _raise_diverged(self, t_before: float) -> None:
+        m, d = self._model, self._data
+        fired = [w.name for w in _DIVERGENCE_WARNINGS if d.warning[int(w)].number]
+        dof = max(int(d.warning[int(w)].lastinfo) for w in _DIVERGENCE_WARNINGS)
+        raise SimulationDiverged(
+            f"the physics diverged by the step from t={t_before:.4f} s ({', '.join(fired)} at DOF {dof}, "
+            f"joint {m.joint(int(m.dof_jntid[dof])).name if 0 <= dof < m.nv else '?'}); MuJoCo reset the "
+            f"simulation, so this run cannot go on")
 
     def _divergence_warnings(self) -> int:
-        d = self._data
-        return sum(int(d.warning[int(w)].number) for w in _DIVERGENCE_WARNINGS)
+        w = self._warn
+        return int(w[_W_QPOS] + w[_W_QVEL] + w[_W_QACC])
 
     def _advance_closing(self, dt: float) -> None:
         """Stiffen the welds of closing hands: time constant geometric from soft to nominal."""
@@ -382,26 +426,64 @@ class Plant:
 
     def ground_truth(self) -> PlantTruth:
         """Evaluation-only truth at the current state (runs ``mj_forward``; state unchanged)."""
-        m, d = self._model, self._data
+        m, d, ix = self._model, self._data, self._fast
         mujoco.mj_forward(m, d)
-        f = np.zeros((2, 3))
-        tau = np.zeros((2, 3))
-        for k, arm in enumerate(rig.ARMS):
-            f[k], tau[k] = weld_wrench_on_base(m, d, arm)
-        jx, jy = m.joint("pend_x"), m.joint("pend_y")
-        theta = np.array([d.qpos[m.jnt_qposadr[jx.id]], d.qpos[m.jnt_qposadr[jy.id]]])
-        theta_dot = np.array([d.qvel[m.jnt_dofadr[jx.id]], d.qvel[m.jnt_dofadr[jy.id]]])
-        base = d.body("base")
+        f, tau = self._welds.compute(d)
         return PlantTruth(
             t_s=float(d.time),
-            p_W_base=_readonly(base.xpos),
-            quat_W_base=_readonly(base.xquat),
-            theta_rad=_readonly(theta),
-            theta_dot_radps=_readonly(theta_dot),
-            p_W_tip=_readonly(d.site("tip").xpos),
+            p_W_base=_readonly(d.xpos[ix.base]),
+            quat_W_base=_readonly(d.xquat[ix.base]),
+            theta_rad=_readonly(d.qpos[ix.pend_q]),
+            theta_dot_radps=_readonly(d.qvel[ix.pend_v]),
+            p_W_tip=_readonly(d.site_xpos[ix.tip]),
             f_W_hand_on_base_N=_readonly(f),
             tau_W_hand_on_base_Nm=_readonly(tau),
         )
+
+
+def _as_slice(idx: np.ndarray) -> slice:
+    """The slice of consecutive indices ``idx``; ConfigError if they are not (the rig numbers each
+    arm's joints, dofs and actuators consecutively, arm 1 first)."""
+    lo = int(idx[0])
+    if not np.array_equal(idx, np.arange(lo, lo + len(idx))):
+        raise ConfigError(f"the plant expects both arms' indices consecutive, got {idx.tolist()}")
+    return slice(lo, lo + len(idx))
+
+
+class _StepIndex:
+    """What :meth:`Plant.step` and :meth:`Plant.ground_truth` look up once: both arms' qpos, dof and
+    actuator indices (12,), the torque limits and encoder quanta (2, 6), the physics steps of each
+    duration asked so far, and the ids of the base, the tip site and the pendulum hinges."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, qadr: list, dadr: list, act: list,
+                 tau_max: list, res: np.ndarray) -> None:
+        if not model.actuator_ctrllimited[np.concatenate(act)].all() or \
+                model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL:
+            raise ConfigError("the plant relies on MuJoCo clamping every arm actuator to its ctrlrange")
+        shape = (2, rig.N_ARM_JOINTS)
+        self.qpos = data.qpos[_as_slice(np.concatenate(qadr))].reshape(shape)
+        """Views of ``data`` (2, 6): both arms' joint angles, velocities and controls."""
+        self.qvel = data.qvel[_as_slice(np.concatenate(dadr))].reshape(shape)
+        self.ctrl = data.ctrl[_as_slice(np.concatenate(act))].reshape(shape)
+        self.tau_max = np.array(tau_max, dtype=float)
+        self.tau_min = -self.tau_max
+        self.tau_in = np.zeros((2, rig.N_ARM_JOINTS))
+        self.res2 = np.broadcast_to(np.asarray(res, dtype=float), (2, rig.N_ARM_JOINTS)).copy()
+        self.timestep = float(model.opt.timestep)
+        self.n_sub: dict[float, int] = {}
+        jx, jy = model.joint("pend_x").id, model.joint("pend_y").id
+        self.pend_q = np.array([model.jnt_qposadr[jx], model.jnt_qposadr[jy]])
+        self.pend_v = np.array([model.jnt_dofadr[jx], model.jnt_dofadr[jy]])
+        self.base = model.body("base").id
+        self.tip = model.site("tip").id
+
+    def steps_of(self, duration_s: float) -> int:
+        """Physics steps in ``duration_s`` (remembered); ConfigError unless a positive whole number."""
+        n_sub = int(round(duration_s / self.timestep))
+        if n_sub < 1 or abs(n_sub * self.timestep - duration_s) > 1e-9:
+            raise ConfigError(f"duration_s={duration_s!r} is not a positive multiple of the timestep {self.timestep} s")
+        self.n_sub[duration_s] = n_sub
+        return n_sub
 
 
 HOLD_KP_PER_S2 = 400.0
