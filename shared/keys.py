@@ -115,9 +115,10 @@ WIRING: tuple[KeyRow, ...] = (
     KeyRow(
         "joint_state", "handover/{rig}/plant/joint_state", "JointState",
         "plant", ("recorder",), lambda c: 1.0 / PHYSICS_STEP_S,
-        f"{_hz(1.0 / PHYSICS_STEP_S)}: both arms' encoders every {PHYSICS_STEP_S * 1e3:g} ms physics step (the full "
-        f"stream; the controller reads period_state); carries period index k "
-        f"({DEFAULTS.steps_per_period} samples per period, the first at t_k)",
+        f"{_hz(1.0 / PHYSICS_STEP_S)} of sim time: both arms' encoders every {PHYSICS_STEP_S * 1e3:g} ms physics step "
+        f"(the full stream; the controller reads period_state); carries period index k "
+        f"({DEFAULTS.steps_per_period} samples per period, the first at t_k); real time: a period's samples "
+        f"put together at its end, only while subscribed",
     ),
     KeyRow(
         "period_state", "handover/{rig}/plant/period_state", "JointState",
@@ -142,8 +143,9 @@ WIRING: tuple[KeyRow, ...] = (
     KeyRow(
         "scene_state", "handover/{rig}/plant/scene_state", "SceneState",
         "plant", ("vision", "recorder"), lambda c: 1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S),
-        f"{_hz(1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S))}: every {SCENE_EVERY_STEPS}th physics step, so vision "
-        f"renders from a copy without delaying physics (lockstep: one per camera period)",
+        f"{_hz(1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S))}: every {SCENE_EVERY_STEPS * PHYSICS_STEP_S * 1e3:g} ms of sim time (real time: at "
+        f"the first period end after it is due, that end's state), so vision renders from a copy without "
+        f"delaying physics (lockstep: one per camera period)",
     ),
     KeyRow(
         "plant_status", "handover/{rig}/plant/fault", "PlantStatus",

@@ -258,8 +258,9 @@ def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
 
 def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_key(tmp_path):
     """Every 1 ms physics step's readings (both arms, one message) on ``joint_state``, tagged with
-    its period; sim time follows the wall clock. ``period_state`` carries exactly the bytes of the
-    ``joint_state`` message of each period's first step, one per period, none of the others."""
+    its period (in real time a period's three put together at its end); sim time follows the wall
+    clock. ``period_state`` carries exactly the bytes of the ``joint_state`` message of each period's
+    first step, one per period, none of the others."""
     base, rig = free_port_block(3), unique_rig()
     rejects = RejectCounter(logging.getLogger("test"))
     states: queue.SimpleQueue = queue.SimpleQueue()
@@ -315,13 +316,18 @@ def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_
     rtf = (a[-1, 0] - a[0, 0]) / ((a[-1, 2] - a[0, 2]) * 1e-9)
     assert 0.1 < rtf < 1.02, rtf
     # and every millisecond of wall time is accounted for: stepped, or counted as slipped (full-suite
-    # runs on this VM measured real-time factors from 1.0 down to 0.46, the slips making up the rest)
-    # each status is a snapshot taken somewhere inside its query's round trip: bound the wall time by those
+    # runs on this VM measured real-time factors from 1.0 down to 0.46, the slips making up the rest).
+    # Each status is the loop's snapshot at the end of a period, with that period's deadline on the
+    # plant's monotonic clock (this host's): between two snapshots, sim time plus the slipped steps is
+    # exactly the time between their deadlines, and each deadline lies before its query answered and
+    # at most one snapshot interval (plus a host stall of up to 0.25 s) before it was sent
     d_sim = st1["t_sim_s"] - st0["t_sim_s"]
     d_slip = (st1["slipped_steps"] - st0["slipped_steps"]) * PHYSICS_STEP_S
-    wall_min, wall_max = wall1[0] - wall0[1], wall1[1] - wall0[0]
-    margin = 3 * PHYSICS_STEP_S  # a step may run up to 1 ms late; the two snapshots' steps in flight
-    assert wall_min - margin <= d_sim + d_slip <= wall_max + margin, (d_sim, d_slip, wall_min, wall_max)
+    d_deadline = st1["t_deadline_mono_s"] - st0["t_deadline_mono_s"]
+    assert d_sim + d_slip == pytest.approx(d_deadline, abs=1e-6), (d_sim, d_slip, d_deadline)
+    for st, (t_asked, t_answered) in ((st0, wall0), (st1, wall1)):
+        assert t_asked - st["status_interval_s"] - 0.25 <= st["t_deadline_mono_s"] <= t_answered, (st, t_asked)
+    assert d_deadline > 1.5, d_deadline  # the 2 s of control between the two queries
 
 
 def _timed_status(session, rig: str) -> tuple[dict, tuple[float, float]]:

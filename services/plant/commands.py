@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 
 from shared.errors import MessageError
 from shared.messages import GripCommand, TorqueCommand
@@ -121,3 +122,28 @@ class TorquePair:
         self.tau = (cmd_arm1.tau, cmd_arm2.tau)
         self.k = cmd_arm1.k
         return True
+
+
+class Arrivals:
+    """Commands in order of arrival with their receive times (ns, the plant's monotonic clock), for a
+    loop that wakes once per control period and replays what each of its physics steps would have seen.
+
+    ``add(t_ns, msg)`` is called on a Zenoh thread (one per subscriber: arrivals of one key come in
+    order), ``until(cut_ns)`` by the loop: it removes and returns, oldest first, every arrival received
+    at or before ``cut_ns``. A deque's append and popleft are atomic, so no lock is needed.
+    """
+
+    def __init__(self) -> None:
+        self._q: deque = deque()
+
+    def add(self, t_ns: int, msg: object) -> None:
+        self._q.append((t_ns, msg))
+
+    def until(self, cut_ns: int) -> list:
+        q, out = self._q, []
+        while q and q[0][0] <= cut_ns:
+            out.append(q.popleft())
+        return out
+
+    def __len__(self) -> int:
+        return len(self._q)

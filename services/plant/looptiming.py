@@ -83,16 +83,18 @@ class LoopTiming:
         n = min(self.last_k, self.sent_ns.shape[0] - 1)
         return int(((self.sent_ns[1:n + 1] > 0) & (self.applied_at[1:n + 1] < 0)).sum())
 
-    def summary(self) -> dict:
-        """JSON-ready: pairs in time, late and overtaken, percentiles of each figure, the clock offset
-        and its bound."""
+    def summary(self, last_periods: int | None = None) -> dict:
+        """JSON-ready: pairs in time, late and overtaken, percentiles of each figure (over the whole
+        run, or of the newest ``last_periods`` periods up to the newest applied pair), the clock
+        offset and its bound."""
         off, bound = self.clock.offset_ns, self.clock.bound_ns
         out: dict = {"pairs_in_time": self.in_time, "pairs_late": self.late, "pairs_overtaken": self.overtaken(),
                      "clock_offset_ms": None if off is None else round(off * 1e-6, 6),
                      "clock_offset_bound_us": None if bound is None else round(bound * 1e-3, 3),
                      "round_trips": self.clock.samples, "round_trips_refused": self.clock.rejected}
         for name in ("rtt_us", "residence_us", "uplink_us", "downlink_us"):
-            v = getattr(self, name)[:self.last_k + 1]  # the filled part: a status query holds the plant's GIL
+            lo = 0 if last_periods is None else max(0, self.last_k + 1 - last_periods)
+            v = getattr(self, name)[lo:self.last_k + 1]  # the filled part only
             out[name] = percentiles(v[np.isfinite(v)]).as_dict()
         return out
 

@@ -280,6 +280,11 @@ class Plant:
         self._warnings_seen = self._divergence_warnings()
         self._history.clear()
         self._history.append((float(d.time), q0))
+        self.last_q = q0
+        """Both arms' newest reading (2, 6), read-only, rad (rows: arm 1, arm 2; the readings' ``q`` are its rows)."""
+        self.last_qd = np.zeros((2, rig.N_ARM_JOINTS))
+        """Their velocities (2, 6), rad/s."""
+        self.last_qd.setflags(write=False)
         return tuple(EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2))
 
     def step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float) -> tuple[EncoderReading, EncoderReading]:
@@ -333,6 +338,7 @@ class Plant:
         q_meas.setflags(write=False)
         qd_meas.setflags(write=False)
         hist.append((t, q_meas))
+        self.last_q, self.last_qd = q_meas, qd_meas
         return EncoderReading(t, q_meas[0], qd_meas[0]), EncoderReading(t, q_meas[1], qd_meas[1])
 
     @staticmethod

@@ -17,10 +17,14 @@ does not count as an arrival for the watchdog. A grip command is executed only o
 too (judged when it is executed; ``rejected_grip_epoch``), so a forged release is not obeyed.
 
 The physics runs in 1 ms steps (:data:`~shared.config.PHYSICS_STEP_S`) and every step's
-encoder readings of both arms are published as one message on ``plant/joint_state`` (1 kHz,
+encoder readings of both arms are one message on ``plant/joint_state`` (1 kHz of sim time,
 tagged with its control period ``k``; the first sample of period ``k`` is at its start
 ``t_k``); the message of a period's first step goes, as the same encoded bytes, on
-``plant/period_state`` too, the only joint-state key the controller reads. Why, measured:
+``plant/period_state`` too, the only joint-state key the controller reads. In real time the
+plant wakes once per control period and ``joint_state`` carries the period's three readings
+together, right after the ``period_state`` put of its end (the readings of ``t_k + 1 ms`` and
+``t_k + 2 ms`` leave 2 and 1 ms after their sim time), and only while it has a subscriber (the
+sequence numbers count every reading). Why, measured:
 two per-arm puts cost the plant ~96 us per 1 ms step with a live remote subscriber (~50 us
 each, ~0.6 us without a subscriber), and the controller spent most of its 62-74 % of a core
 decoding 2,000 messages a second of which its loop used a third. The torques are held over a step
@@ -34,36 +38,44 @@ operations is the one of :func:`handover.sim.run`:
 2. grip commands that arrived are executed and answered;
 3. the ground truth of ``t_k`` is published (after the control path);
 4. the physics advances ``T`` in three steps, publishing the readings of ``t_k + 1 ms``
-   and ``t_k + 2 ms`` on the way.
+   and ``t_k + 2 ms`` on the way (real time: with the readings of ``t_{k+1}``).
 
-* real time (default): a :class:`~shared.rt.DeadlineClock` paces the 1 ms steps to the
-  wall clock; at each step the newest complete command pair is applied. A step's
-  physics is computed at its start, so the pair of period ``k`` takes effect from the
-  first step after it arrives (~1.5 ms after the readings of ``t_k`` left, see
+* real time (default): a :class:`~shared.rt.DeadlineClock` paces the control periods to the
+  wall clock, one wake-up at the end of each (at ``t_{k+1}``): the plant steps the period's
+  three 1 ms steps in one go, each under what a plant waking every 1 ms would have applied at
+  that step's own deadline: the grips and the newest complete command pair received by
+  ``t_k + 1 ms``, ``t_k + 2 ms`` and (the last step) the wake-up, by their receive times
+  (:class:`~services.plant.commands.Arrivals`). So the pair of period ``k`` still takes effect
+  from the first step after it arrives (~1.5 ms after the readings of ``t_k`` left, see
   ``joint_to_torque_rtt_us`` of ``handover up``): in real time the readings reach the
-  torques with a transport and compute delay, as on hardware. **The loop's deadline is
+  torques with a transport and compute delay, as on hardware. Why one wake-up per period:
+  on this VM every wake-up costs ~70-80 us and the code after it runs 2-4x slower (cold);
+  1,000 wake-ups a second were most of the plant's 0.55-0.9 core. Then the period's readings
+  are published, the scene when due (at the first period end after each 8 ms, the state of
+  that end: 125 Hz on average) and the ground truth of ``t_{k+1}``. **The loop's deadline is
   the plant's**: the pair of period ``k`` is in time when it is switched in during period
   ``k`` (before the step that starts ``k + 1``), judged and timed on this clock alone
   (:class:`~services.plant.looptiming.LoopTiming`: round trip, the controller's residence from
   the receive and send times its commands carry, the clock offset NTP-style and the one-way
   legs; ``loop_timing`` in the status), so the figures mean the same with the controller on
-  another host. A step whose deadline
-  passed less than a step ago runs late, at once; a wake-up further behind (the VM's
-  host stalls, up to ~40 ms) is not caught up: the physics steps once per wake-up and
-  sim time slips behind the wall clock (``slipped_steps`` in the status).
+  another host. A period whose deadline
+  passed less than a step (1 ms) ago runs late, at once; a wake-up further behind (the VM's
+  host stalls, up to ~40 ms) is not caught up: the physics steps one period per wake-up and
+  sim time slips behind the wall clock by whole periods (``slipped_steps`` in the status, a
+  multiple of 3; ``overruns`` counts late wake-ups, per period).
   Catching up (up to 50 steps in a burst) was tried and both runs measured failed: a
   burst runs tens of ms of physics under one held torque pair, open loop, while a slip
   only pauses the world.
   The clock starts when the
   first torque commands of both arms are in (until then the readings of ``t_0`` are
   re-published every :data:`WAIT_REPUBLISH_S`), so the pendulum does not fall while
-  the controller starts. **Watchdog**: when an arm's newest torque command is older
-  than ``watchdog_s`` (100 ms, ~33 missed periods; host stalls of up to ~50 ms
+  the controller starts. **Watchdog**: when an arm's newest torque command (at a step's
+  deadline, as above) is older than ``watchdog_s`` (100 ms, ~33 missed periods; host stalls of up to ~50 ms
   occur on the 2-core VM, see docs/baselines), both arms hold their current joint
   positions (:class:`~services.plant.plant.Watchdog`, the pure rule and hold law: joint-space
   PD about the position at engagement plus the static holding torques of the plant's own
   model; this plant is also the drive electronics). The shell feeds it each arm's newest
-  command age on its monotonic clock every step, applies its torques while engaged, and
+  command age on its monotonic clock every step, applies its torques (computed per step) while engaged, and
   logs and publishes ``PlantStatus`` (``watchdog_engaged``) on each transition; when fresh
   commands of both arms return, the hold ends.
   **Divergence**: when MuJoCo finds a step unstable it resets the world
@@ -78,6 +90,12 @@ operations is the one of :func:`handover.sim.run`:
   first period starts once the controller's and vision's subscribers are matched
   (and the harness's ground-truth subscriber with ``await_harness``), so nothing
   of period 0 is lost. No watchdog: without commands the physics does not advance.
+
+**Status**: a status query is answered from a snapshot the loop takes every
+:data:`STATUS_SNAPSHOT_S` and at every phase change and watchdog transition (its
+``loop_timing`` percentiles every :data:`LOOP_SUMMARY_S` over the newest
+:data:`LOOP_SUMMARY_PERIODS` periods), so a query never waits for the plant to compute and
+never holds the plant's GIL for more than the reply's JSON.
 """
 
 from __future__ import annotations
@@ -91,7 +109,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from services.plant.commands import CommandGate, TorquePair, lag_periods
+from services.plant.commands import Arrivals, CommandGate, TorquePair, lag_periods
 from services.plant.looptiming import LoopTiming
 from services.plant.plant import Plant, PlantConfig, Watchdog, WatchdogEvent
 from shared import keys, rig
@@ -126,6 +144,16 @@ EXIT_DIVERGED = 3
 
 WAIT_REPUBLISH_S = 0.05
 """While waiting to start (real time), the readings of t_0 are re-published at this interval."""
+
+STEP_NS = round(STEP_S * 1e9)
+
+STATUS_SNAPSHOT_S = 0.1
+"""The status a query receives is the loop's snapshot, refreshed at this interval (and at every phase
+change, watchdog transition and fault): a query never waits for the plant to compute."""
+LOOP_SUMMARY_S = 1.0
+"""The snapshot's ``loop_timing`` percentiles are recomputed at this interval ..."""
+LOOP_SUMMARY_PERIODS = 1000
+"""... over the newest this many periods (3 s at 3 ms; the whole run is in the evaluation record)."""
 
 @dataclass(frozen=True)
 class PlantServiceConfig:
@@ -195,11 +223,23 @@ class _PlantNode:
         self._t_status_beat = 0.0
         self._t_next_scene = 0.0
         self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS])
-        self._q2 = np.zeros((2, rig.N_ARM_JOINTS))
-        self._qd2 = np.zeros((2, rig.N_ARM_JOINTS))
-        """Both arms' readings of the step being published (reused: no per-step allocation)."""
+        self.cmd_arrivals = [Arrivals(), Arrivals()]
+        """Real time: each arm's accepted torque commands with their receive times, until the loop replays them."""
+        self.grip_arrivals = Arrivals()
+        self.latest_cmd: list = [(None, 0), (None, 0)]
+        """Real time: each arm's newest command (and its receive time) as of the physics step being computed."""
+        self._samples: list = []
+        """Real time: the readings (t, k, q (2, 6), qd (2, 6)) of the period being stepped, published at its end."""
+        self._js_matched = False
+        """Whether ``joint_state`` has a subscriber (its messages are encoded only then)."""
         self._declare_ports()
         self._allocate_eval_record(int(named_scenario(run.scenario).max_duration_s * 1.5 / run.period_s) + 1)
+        self._status_fixed = {"mode": "lockstep" if run.lockstep else "realtime", "run": run.as_dict(),
+                              "declared": self.ports.declared(), "rates_hz": self._rates_hz(),
+                              "command_window_lag": self.gate.lag}
+        self._loop_summary = self.loop.summary(LOOP_SUMMARY_PERIODS)
+        self._t_snapshot = self._t_loop_summary = 0.0
+        self.refresh_status()
 
     def _declare_ports(self) -> None:
         """The inboxes, publishers and subscribers of the wiring table's plant rows."""
@@ -209,13 +249,17 @@ class _PlantNode:
         run = self.cfg.run
         self.gate = CommandGate(lag_periods(run.watchdog_s, run.period_s))
         """Which torque commands are obeyed (window about ``self.k``, controller epoch), checked on arrival."""
-        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q, check=self._check_torque)
-                             for _ in keys.ARMS]
-        self.grip_inbox = Inbox(GripCommand, self.rejects, self.q)
+        realtime = lockstep_q is None
+        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q, check=self._check_torque,
+                                   on_message=self._on_torque(i) if realtime else None) for i in range(2)]
+        self.grip_inbox = Inbox(GripCommand, self.rejects, lockstep_q,
+                                on_message=self._on_grip if realtime else None)
         self.ports = ports = Ports(self.session, "plant", self.cfg.rig)
         # congestion control BLOCK on every control key: measured here, DROP publishers to a normal (not
         # low-latency) link stopped delivering for seconds under load (tip estimates 13 s old, lost ground truth)
         self.pub_js = ports.publisher("joint_state", block=True)
+        self._js_listener = self.pub_js.declare_matching_listener(self._on_js_matching)
+        self._js_matched = self.pub_js.matching_status.matching
         self.pub_period = ports.publisher("period_state", block=True)
         self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in keys.ARMS]
         self.pub_scene = ports.publisher("scene_state", express=False, block=True)
@@ -224,6 +268,17 @@ class _PlantNode:
         for inbox, arm in zip(self.torque_inbox, keys.ARMS):
             ports.subscribe("torque_cmd", inbox, arm)
         ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
+
+    def _on_torque(self, i: int):
+        """Real time, Zenoh thread: arm ``i``'s accepted command into its arrival log, with its receive time."""
+        log_ = self.cmd_arrivals[i]
+        return lambda cmd: log_.add(self.torque_inbox[i].latest()[1], cmd)
+
+    def _on_grip(self, cmd: GripCommand) -> None:
+        self.grip_arrivals.add(self.grip_inbox.latest()[1], cmd)
+
+    def _on_js_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._js_matched = status.matching
 
     def _check_torque(self, cmd: TorqueCommand) -> None:
         """Inbox check (Zenoh threads): the gate's rule at the plant's current period."""
@@ -237,20 +292,20 @@ class _PlantNode:
         """Real time, by k, on this clock: JointState(k) published to TorqueCommand(k) of both arms
         received (the loop's round trip), the controller's residence, the clock offset from those
         round trips and the one-way legs, and whether each pair came in time for its period."""
-        self.step_timing = TimingLog(capacity=n_eval * self.steps)
-        """Real time, per physics step: wake-up lateness and the step's work (us)."""
+        self.step_timing = TimingLog(capacity=n_eval)
+        """Real time, per period (one wake-up): wake-up lateness and the work of its steps and puts (us)."""
 
     # ----- publication --------------------------------------------------------------------------
 
     @property
     def overruns(self) -> int:
-        """Real time: steps that started after their deadline."""
+        """Real time: periods (wake-ups) that started after their deadline."""
         return self.clock.overruns if self.clock is not None else 0
 
     @property
     def slipped_steps(self) -> int:
-        """Real time: physics steps the wall clock asked for but a stall made the plant skip."""
-        return self.clock.skipped if self.clock is not None else 0
+        """Real time: physics steps the wall clock asked for but a stall made the plant skip (whole periods)."""
+        return self.clock.skipped * self.steps if self.clock is not None else 0
 
     @property
     def holding(self) -> tuple[bool, str]:
@@ -259,22 +314,51 @@ class _PlantNode:
             return True, self.fault
         return self.watchdog.engaged, self.watchdog.reason
 
-    def advance(self, tau1: np.ndarray, tau2: np.ndarray) -> None:
-        """One physics step under the pair (tau1, tau2), then its readings out."""
-        self.states = self.plant.step(tau1, tau2, STEP_S)
-        self.n += 1
-        self.k = self.n // self.steps
-        self.publish_joint_states()
+    def run_period(self, pair: TorquePair, deadline_ns: int, wake_ns: int) -> None:
+        """Real time, one wake-up at the end of period ``k`` (``deadline_ns``): its physics steps, each
+        under what it would have had computed at its own 1 ms deadline (the grips and the newest
+        command pair received by then; the last step: by the wake-up), then the period's readings out
+        (:meth:`publish_period`), the scene when due and the ground truth of ``t_{k+1}``."""
+        steps = self.steps
+        for j in range(steps):
+            cut = wake_ns if j == steps - 1 else min(wake_ns, deadline_ns - (steps - 1 - j) * STEP_NS)
+            for _, cmd in self.grip_arrivals.until(cut):
+                self.execute_grip(cmd)
+            tau1, tau2 = self.realtime_torques(pair, cut)
+            self.states = self.plant.step(tau1, tau2, STEP_S)
+            self.n += 1
+            self.k = self.n // steps
+            self._samples.append((self.states[0].t_s, self.k, self.plant.last_q, self.plant.last_qd))
+        self.publish_period()
+        if self.plant.data.time >= self._t_next_scene - 1e-9:
+            self.publish_scene()
+            self._t_next_scene += SCENE_PERIOD_S
+        # evaluation after the control path: the ground truth's forward pass must not delay the readings
+        self.publish_ground_truth()
+
+    def publish_period(self) -> None:
+        """Real time: the reading of ``t_k`` (the period's last step) on ``period_state`` first, then,
+        when ``joint_state`` has a subscriber, the period's readings in order on it (the last one as
+        the same bytes); the sequence numbers count every reading, published or not."""
+        samples, seq0 = self._samples, self.seq["js"]
+        t, k, q, qd = samples[-1]
+        payload = JointState(seq=seq0 + len(samples) - 1, t_sim_s=t, k=k, q=q, qd=qd).encode()
+        self.loop.sent(self.k, time.monotonic_ns())
+        self.pub_period.put(payload)
+        self.counts["period_state"] += 1
+        if self._js_matched:
+            for i, (t, k, q, qd) in enumerate(samples[:-1]):
+                self.pub_js.put(JointState(seq=seq0 + i, t_sim_s=t, k=k, q=q, qd=qd).encode())
+            self.pub_js.put(payload)
+            self.counts["joint_state"] += len(samples)
+        self.seq["js"] += len(samples)
+        samples.clear()
 
     def publish_joint_states(self) -> None:
-        """This step's readings of both arms, encoded once: on ``joint_state``, and at a period's
-        first step the same bytes on ``period_state`` (the controller's key)."""
-        q2, qd2 = self._q2, self._qd2
-        for i, s in enumerate(self.states):
-            q2[i] = s.q
-            qd2[i] = s.qd
-        # the message only lives for its encode, so it may view the reused buffers
-        payload = JointState(seq=self.seq["js"], t_sim_s=self.states[0].t_s, k=self.k, q=q2, qd=qd2).encode()
+        """Waiting and lockstep: this step's readings of both arms, encoded once: on ``joint_state``,
+        and at a period's first step the same bytes on ``period_state`` (the controller's key)."""
+        payload = JointState(seq=self.seq["js"], t_sim_s=self.states[0].t_s, k=self.k, q=self.plant.last_q,
+                             qd=self.plant.last_qd).encode()
         if self.n % self.steps == 0:
             self.loop.sent(self.k, time.monotonic_ns())
             self.pub_period.put(payload)
@@ -310,16 +394,6 @@ class _PlantNode:
         self.seq["gt"] += 1
         self.counts["ground_truth"] += 1
 
-    def publish_after_step(self) -> None:
-        """Real time, after a step: the ground truth at a period start, the scene when its period is due."""
-        if self.n % self.steps == 0:
-            # Evaluation after the control path: the ground truth's forward pass and the weld forces
-            # must not delay the joint states the controller waits for.
-            self.publish_ground_truth()
-        if self.plant.data.time >= self._t_next_scene - 1e-9:
-            self.publish_scene()
-            self._t_next_scene += SCENE_PERIOD_S
-
     def publish_status(self) -> None:
         engaged, reason = self.holding
         msg = PlantStatus(seq=self.seq["status"], t_sim_s=float(self.plant.data.time),
@@ -328,6 +402,12 @@ class _PlantNode:
         self.seq["status"] += 1
 
     def heartbeats(self, now_s: float) -> None:
+        """The grip and plant-status heartbeats and the status snapshot, each when its interval passed."""
+        if now_s - self._t_snapshot >= STATUS_SNAPSHOT_S:
+            if now_s - self._t_loop_summary >= LOOP_SUMMARY_S:
+                self._t_loop_summary = now_s
+                self._loop_summary = self.loop.summary(LOOP_SUMMARY_PERIODS)
+            self.refresh_status(now_s)
         if now_s - self._t_grip_beat >= GRIP_HEARTBEAT_S:
             self._t_grip_beat = now_s
             for i in range(2):
@@ -355,20 +435,21 @@ class _PlantNode:
                  "close" if cmd.close else "open", cmd.request_id, result.reason)
         self.publish_grip_status(i)
 
-    def execute_pending_grips(self) -> None:
-        """Real time: execute the grip commands that arrived since the last step."""
-        while True:
-            try:
-                msg = self.q.get_nowait()
-            except queue.Empty:
-                return
-            self.execute_grip(msg)
-
-    def realtime_torques(self, pair: TorquePair) -> tuple[np.ndarray, np.ndarray]:
-        """Real time, per step: the watchdog fed the commands' ages, the newest pair offered; the torques to hold."""
+    def start_commands(self) -> None:
+        """Real time, at the start of physics: the newest commands as of now; older arrivals dropped."""
         now_ns = time.monotonic_ns()
-        (c1, r1), (c2, r2) = self.torque_inbox[0].latest(), self.torque_inbox[1].latest()
-        event = self.watchdog.update((now_ns - r1) * 1e-9, (now_ns - r2) * 1e-9, self.k)
+        for i in range(2):
+            self.cmd_arrivals[i].until(now_ns)
+            self.latest_cmd[i] = self.torque_inbox[i].latest()
+
+    def realtime_torques(self, pair: TorquePair, cut_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """Real time, per step: the commands received by ``cut_ns`` (the step's deadline, or the wake-up)
+        taken in, the watchdog fed their ages at ``cut_ns``, the newest pair offered; the torques to hold."""
+        for i in range(2):
+            for r, cmd in self.cmd_arrivals[i].until(cut_ns):
+                self.latest_cmd[i] = (cmd, r)
+        (c1, r1), (c2, r2) = self.latest_cmd
+        event = self.watchdog.update((cut_ns - r1) * 1e-9, (cut_ns - r2) * 1e-9, self.k)
         if event is not None:
             self.report_watchdog(event)
         if pair.offer(c1, c2):
@@ -384,20 +465,33 @@ class _PlantNode:
         else:
             log.warning("watchdog released at t=%.3f s: torque commands of both arms are back (was: %s)",
                         event.t_s, event.reason)
+        self.refresh_status()
         self.publish_status()
 
     # ----- status -------------------------------------------------------------------------------
 
     def status(self) -> dict:
-        run = self.cfg.run
+        """The status a query receives (Zenoh thread): the loop's newest snapshot, computed nothing."""
+        return self._status
+
+    def set_phase(self, phase: str) -> None:
+        self.phase = phase
+        self.refresh_status()
+
+    def refresh_status(self, now_s: float | None = None) -> None:
+        """Take the status snapshot (the loop's thread): counters and states now, ``loop_timing`` as of
+        its last recomputation (:data:`LOOP_SUMMARY_S`)."""
+        self._t_snapshot = time.monotonic() if now_s is None else now_s
+        self._status = self._snapshot()
+
+    def _snapshot(self) -> dict:
         return {
-            "mode": "lockstep" if run.lockstep else "realtime",
+            **self._status_fixed,
             "phase": self.phase,
             "k": self.k,
             "t_sim_s": float(self.plant.data.time),
-            "run": run.as_dict(),
-            "declared": self.ports.declared(),
-            "rates_hz": self._rates_hz(),
+            "status_interval_s": STATUS_SNAPSHOT_S,
+            "t_deadline_mono_s": self.clock.deadline_ns * 1e-9 if self.clock is not None else None,
             "published": dict(self.counts),
             "received": {"torque_cmd": sum(i.received for i in self.torque_inbox),
                          "grip_cmd": self.grip_inbox.received},
@@ -405,7 +499,6 @@ class _PlantNode:
             "rejected_window": self.gate.rejected_window,
             "rejected_epoch": self.gate.rejected_epoch,
             "rejected_grip_epoch": self.gate.rejected_grip_epoch,
-            "command_window_lag": self.gate.lag,
             "controller_epoch": self.gate.epoch,
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
@@ -413,7 +506,7 @@ class _PlantNode:
             **self._watchdog_status(),
             "overruns": self.overruns,
             "slipped_steps": self.slipped_steps,
-            "loop_timing": self.loop.summary(),
+            "loop_timing": self._loop_summary,
             "realtime": self.rt_report.summary() if self.rt_report is not None else "not requested",
         }
 
@@ -442,6 +535,7 @@ class _PlantNode:
         log.info("evaluation record of %d periods written to %s", n, self.cfg.eval_record_path)
 
     def undeclare(self) -> None:
+        self._js_listener.undeclare()
         self.ports.undeclare()
 
 
@@ -503,7 +597,7 @@ def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
             return 0
         log.error("lockstep: subscribers of the period state / scene not matched within %.1f s", cfg.start_timeout_s)
         return 1
-    node.phase = "running"
+    node.set_phase("running")
     log.info("lockstep: subscribers matched, period 0 starts")
     tau = [None, None]
     while not stop.is_set():
@@ -545,18 +639,18 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     code = _await_realtime_start(node, stop)
     if code is not None:
         return code
-    node.phase = "running"
+    node.set_phase("running")
     log.info("real time: torque commands of both arms in, physics starts")
-    # a step up to 1 ms late runs late; further behind, no catch-up burst: sim time slips (counted)
-    clock = node.clock = DeadlineClock(STEP_S, late_ok_s=STEP_S)
+    # one wake-up per control period, at its end; a wake-up up to 1 ms late runs late; further behind,
+    # no catch-up burst: whole periods are skipped and sim time slips (counted)
+    clock = node.clock = DeadlineClock(node.cfg.run.period_s, late_ok_s=STEP_S)
+    node.start_commands()
     clock.start()
-    pair = TorquePair(node.torque_inbox[0].latest()[0], node.torque_inbox[1].latest()[0])
+    pair = TorquePair(node.latest_cmd[0][0], node.latest_cmd[1][0])
     while not stop.is_set():
         lateness_ns = clock.wait()
         wake_ns = time.monotonic_ns()
-        node.execute_pending_grips()
-        node.advance(*node.realtime_torques(pair))
-        node.publish_after_step()
+        node.run_period(pair, clock.deadline_ns, wake_ns)
         node.heartbeats(time.monotonic())
         node.step_timing.record(clock.k, lateness_ns * 1e-3, (time.monotonic_ns() - wake_ns) * 1e-3)
     return 0
@@ -579,7 +673,7 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
             except SimulationDiverged as exc:
                 # the drive electronics' equivalent of a fault stop: say why, then power down
                 node.fault = f"physics diverged: {exc}"
-                node.phase = "diverged"
+                node.set_phase("diverged")
                 node.publish_status()
                 log.error("%s; the plant stops (exit %d)", exc, EXIT_DIVERGED)
                 code = EXIT_DIVERGED
