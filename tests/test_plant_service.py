@@ -102,7 +102,8 @@ def test_the_watchdog_engages_at_the_step_whose_deadline_finds_the_commands_stal
     node.run_period(pair, D, D + 20_000)
     assert node.watchdog.engaged and node.watchdog.events == 1 and node.watchdog.k_engaged == 0
     assert node.applied[0] == (1.0, 2.0)
-    assert all(a != (1.0, 2.0) for a in node.applied[1:])  # the hold's torques, per step
+    assert all(a != (1.0, 2.0) for a in node.applied[1:])  # the hold's torques ...
+    assert node.applied[1] == node.applied[2]  # ... computed once, held over the period's remaining steps
     assert node.status()["watchdog_engaged"] is True  # the snapshot was taken at the transition
 
 

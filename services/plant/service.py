@@ -75,7 +75,8 @@ operations is the one of :func:`handover.sim.run`:
   positions (:class:`~services.plant.plant.Watchdog`, the pure rule and hold law: joint-space
   PD about the position at engagement plus the static holding torques of the plant's own
   model; this plant is also the drive electronics). The shell feeds it each arm's newest
-  command age on its monotonic clock every step, applies its torques (computed per step) while engaged, and
+  command age on its monotonic clock every step, applies its torques while engaged (computed once
+  per period at its first held step, as the in-process loop does, and held over the period), and
   logs and publishes ``PlantStatus`` (``watchdog_engaged``) on each transition; when fresh
   commands of both arms return, the hold ends.
   **Divergence**: when MuJoCo finds a step unstable it resets the world
@@ -230,6 +231,8 @@ class _PlantNode:
         """Real time: each arm's newest command (and its receive time) as of the physics step being computed."""
         self._samples: list = []
         """Real time: the readings (t, k, q (2, 6), qd (2, 6)) of the period being stepped, published at its end."""
+        self._hold = None
+        """Real time: the watchdog's hold torques of the period being stepped (None: not computed)."""
         self._js_matched = False
         """Whether ``joint_state`` has a subscriber (its messages are encoded only then)."""
         self._declare_ports()
@@ -320,6 +323,7 @@ class _PlantNode:
         command pair received by then; the last step: by the wake-up), then the period's readings out
         (:meth:`publish_period`), the scene when due and the ground truth of ``t_{k+1}``."""
         steps = self.steps
+        self._hold = None
         for j in range(steps):
             cut = wake_ns if j == steps - 1 else min(wake_ns, deadline_ns - (steps - 1 - j) * STEP_NS)
             for _, cmd in self.grip_arrivals.until(cut):
@@ -444,7 +448,9 @@ class _PlantNode:
 
     def realtime_torques(self, pair: TorquePair, cut_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """Real time, per step: the commands received by ``cut_ns`` (the step's deadline, or the wake-up)
-        taken in, the watchdog fed their ages at ``cut_ns``, the newest pair offered; the torques to hold."""
+        taken in, the watchdog fed their ages at ``cut_ns``, the newest pair offered; the torques to hold
+        (while the watchdog holds: its torques, computed at the first held step of the period and held
+        over the period's remaining steps, as the in-process loop holds them over a period)."""
         for i in range(2):
             for r, cmd in self.cmd_arrivals[i].until(cut_ns):
                 self.latest_cmd[i] = (cmd, r)
@@ -456,7 +462,11 @@ class _PlantNode:
             self.pairs_applied += 1
             # the pair's period against the plant's: the steps of period self.k use it from now on
             self.loop.applied(pair.k, self.k, c1 if r1 >= r2 else c2, max(r1, r2))
-        return self.watchdog.torques() if self.watchdog.engaged else pair.tau
+        if not self.watchdog.engaged:
+            return pair.tau
+        if self._hold is None:  # computed once per period and held over its remaining steps
+            self._hold = self.watchdog.torques()
+        return self._hold
 
     def report_watchdog(self, event: WatchdogEvent) -> None:
         """Log a watchdog transition and publish the PlantStatus that says so."""
