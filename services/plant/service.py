@@ -50,7 +50,8 @@ operations is the one of :func:`handover.sim.run`:
   ``joint_to_torque_rtt_us`` of ``handover up``): in real time the readings reach the
   torques with a transport and compute delay, as on hardware. Why one wake-up per period:
   on this VM every wake-up costs ~70-80 us and the code after it runs 2-4x slower (cold);
-  1,000 wake-ups a second were most of the plant's 0.55-0.9 core. Then the period's readings
+  measured (``handover up``, /proc, same session): the plant's main thread used 0.48-0.50 core
+  waking every 1 ms step, 0.32 waking once per period. Then the period's readings
   are published, the scene when due (at the first period end after each 8 ms, the state of
   that end: 125 Hz on average) and the ground truth of ``t_{k+1}``. **The loop's deadline is
   the plant's**: the pair of period ``k`` is in time when it is switched in during period
