@@ -312,8 +312,14 @@ def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_
     np.testing.assert_allclose(np.diff(a[:, 0]), PHYSICS_STEP_S, atol=1e-9)
     # period index: three samples per 3 ms period, the first at its start
     np.testing.assert_array_equal(a[:, 1].astype(int), steps // DEFAULTS.steps_per_period)
-    # paced to the wall clock: never faster (a loaded host makes it slower, by slipped steps)
-    rtf = (a[-1, 0] - a[0, 0]) / ((a[-1, 2] - a[0, 2]) * 1e-9)
+    # paced to the wall clock: never faster (a loaded host makes it slower, by slipped steps). Measured
+    # between the least-delayed arrival of the first quarter and that of the last quarter of the
+    # readings (a period's readings arrive together at its end, and this process, starved while the
+    # services start, may take a backlog late): the readings that left closest to their sim time
+    offset = a[:, 2] * 1e-9 - a[:, 0]
+    quarter = a.shape[0] // 4
+    i, j = int(np.argmin(offset[:quarter])), 3 * quarter + int(np.argmin(offset[3 * quarter:]))
+    rtf = (a[j, 0] - a[i, 0]) / ((a[j, 2] - a[i, 2]) * 1e-9)
     assert 0.1 < rtf < 1.02, rtf
     # and every millisecond of wall time is accounted for: stepped, or counted as slipped (full-suite
     # runs on this VM measured real-time factors from 1.0 down to 0.46, the slips making up the rest).
@@ -331,10 +337,14 @@ def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_
 
 
 def _timed_status(session, rig: str) -> tuple[dict, tuple[float, float]]:
-    """The plant's status and the wall-time interval (monotonic s) of the query that fetched it."""
-    t0 = time.monotonic()
-    st = query_status(session, "plant", rig)
-    return st, (t0, time.monotonic())
+    """The plant's first status snapshot taken at a period's end (it has that period's deadline,
+    ``t_deadline_mono_s``) and the wall-time interval (monotonic s) of the query that fetched it."""
+    deadline = time.monotonic() + EVENT_TIMEOUT_S
+    while True:
+        t0 = time.monotonic()
+        st = query_status(session, "plant", rig)
+        if st["t_deadline_mono_s"] is not None or time.monotonic() > deadline:
+            return st, (t0, time.monotonic())
 
 
 @pytest.mark.parametrize("service,bad", [("plant", ["--scenario", "nowhere"]), ("controller", ["--switching", "x"]),

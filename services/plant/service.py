@@ -502,7 +502,7 @@ class _PlantNode:
             "k": self.k,
             "t_sim_s": float(self.plant.data.time),
             "status_interval_s": STATUS_SNAPSHOT_S,
-            "t_deadline_mono_s": self.clock.deadline_ns * 1e-9 if self.clock is not None else None,
+            "t_deadline_mono_s": self.clock.deadline_ns * 1e-9 if self.clock is not None and self.clock.k >= 0 else None,
             "published": dict(self.counts),
             "received": {"torque_cmd": sum(i.received for i in self.torque_inbox),
                          "grip_cmd": self.grip_inbox.received},
