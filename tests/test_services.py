@@ -258,8 +258,9 @@ def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
 
 def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_key(tmp_path):
     """Every 1 ms physics step's readings (both arms, one message) on ``joint_state``, tagged with
-    its period; sim time follows the wall clock. ``period_state`` carries exactly the bytes of the
-    ``joint_state`` message of each period's first step, one per period, none of the others."""
+    its period (in real time a period's three put together at its end); sim time follows the wall
+    clock. ``period_state`` carries exactly the bytes of the ``joint_state`` message of each period's
+    first step, one per period, none of the others."""
     base, rig = free_port_block(3), unique_rig()
     rejects = RejectCounter(logging.getLogger("test"))
     states: queue.SimpleQueue = queue.SimpleQueue()
@@ -311,24 +312,39 @@ def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_
     np.testing.assert_allclose(np.diff(a[:, 0]), PHYSICS_STEP_S, atol=1e-9)
     # period index: three samples per 3 ms period, the first at its start
     np.testing.assert_array_equal(a[:, 1].astype(int), steps // DEFAULTS.steps_per_period)
-    # paced to the wall clock: never faster (a loaded host makes it slower, by slipped steps)
-    rtf = (a[-1, 0] - a[0, 0]) / ((a[-1, 2] - a[0, 2]) * 1e-9)
+    # paced to the wall clock: never faster (a loaded host makes it slower, by slipped steps). Measured
+    # between the least-delayed arrival of the first quarter and that of the last quarter of the
+    # readings (a period's readings arrive together at its end, and this process, starved while the
+    # services start, may take a backlog late): the readings that left closest to their sim time
+    offset = a[:, 2] * 1e-9 - a[:, 0]
+    quarter = a.shape[0] // 4
+    i, j = int(np.argmin(offset[:quarter])), 3 * quarter + int(np.argmin(offset[3 * quarter:]))
+    rtf = (a[j, 0] - a[i, 0]) / ((a[j, 2] - a[i, 2]) * 1e-9)
     assert 0.1 < rtf < 1.02, rtf
     # and every millisecond of wall time is accounted for: stepped, or counted as slipped (full-suite
-    # runs on this VM measured real-time factors from 1.0 down to 0.46, the slips making up the rest)
-    # each status is a snapshot taken somewhere inside its query's round trip: bound the wall time by those
+    # runs on this VM measured real-time factors from 1.0 down to 0.46, the slips making up the rest).
+    # Each status is the loop's snapshot at the end of a period, with that period's deadline on the
+    # plant's monotonic clock (this host's): between two snapshots, sim time plus the slipped steps is
+    # exactly the time between their deadlines, and each deadline lies before its query answered and
+    # at most one snapshot interval (plus a host stall of up to 0.25 s) before it was sent
     d_sim = st1["t_sim_s"] - st0["t_sim_s"]
     d_slip = (st1["slipped_steps"] - st0["slipped_steps"]) * PHYSICS_STEP_S
-    wall_min, wall_max = wall1[0] - wall0[1], wall1[1] - wall0[0]
-    margin = 3 * PHYSICS_STEP_S  # a step may run up to 1 ms late; the two snapshots' steps in flight
-    assert wall_min - margin <= d_sim + d_slip <= wall_max + margin, (d_sim, d_slip, wall_min, wall_max)
+    d_deadline = st1["t_deadline_mono_s"] - st0["t_deadline_mono_s"]
+    assert d_sim + d_slip == pytest.approx(d_deadline, abs=1e-6), (d_sim, d_slip, d_deadline)
+    for st, (t_asked, t_answered) in ((st0, wall0), (st1, wall1)):
+        assert t_asked - st["status_interval_s"] - 0.25 <= st["t_deadline_mono_s"] <= t_answered, (st, t_asked)
+    assert d_deadline > 1.5, d_deadline  # the 2 s of control between the two queries
 
 
 def _timed_status(session, rig: str) -> tuple[dict, tuple[float, float]]:
-    """The plant's status and the wall-time interval (monotonic s) of the query that fetched it."""
-    t0 = time.monotonic()
-    st = query_status(session, "plant", rig)
-    return st, (t0, time.monotonic())
+    """The plant's first status snapshot taken at a period's end (it has that period's deadline,
+    ``t_deadline_mono_s``) and the wall-time interval (monotonic s) of the query that fetched it."""
+    deadline = time.monotonic() + EVENT_TIMEOUT_S
+    while True:
+        t0 = time.monotonic()
+        st = query_status(session, "plant", rig)
+        if st["t_deadline_mono_s"] is not None or time.monotonic() > deadline:
+            return st, (t0, time.monotonic())
 
 
 @pytest.mark.parametrize("service,bad", [("plant", ["--scenario", "nowhere"]), ("controller", ["--switching", "x"]),
