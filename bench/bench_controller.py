@@ -4,6 +4,8 @@ The inputs of one in-process hand-over (:func:`handover.sim.run`, default run se
 are recorded once to an ``.npz`` file; every measurement then replays them through a
 fresh controller, so two versions of the controller see exactly the same ticks:
 
+Every step is timed in thread CPU time (the figure to compare on a shared host) and in wall time:
+
 * ``hot``: the steps back to back (``--hot-repeats`` passes over the whole run);
 * ``paced``: ``--pace-ms`` of sleep between steps, as in the 3 ms loop, where the vCPU
   halts while idle and the code after the sleep runs on cold caches;
@@ -96,23 +98,30 @@ def _controller(first):
     return build_controller(rig.DEFAULT_PARAMS, cfg.run.scenario_spec, controller_config(cfg.run, cfg.controller), first.q)
 
 
-def _pass(inputs: list, pace_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """One replay: per-step wall time (us) and the torques (n, 2, 6)."""
+def _pass(inputs: list, pace_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One replay: per-step wall time and thread CPU time (us) and the torques (n, 2, 6).
+
+    The CPU time (``CLOCK_THREAD_CPUTIME_ID``) is the figure to compare on a shared host: it leaves
+    out the time the thread was preempted, which the wall time of a loaded machine is full of.
+    """
     ctrl = _controller(inputs[0])
     dt_us = np.empty(len(inputs))
+    cpu_us = np.empty(len(inputs))
     tau = np.empty((len(inputs), 2, 6))
     gc.collect()
     gc.freeze()  # as the controller service does (shared.rt.freeze_gc)
-    clock = time.perf_counter_ns
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
     for k, inp in enumerate(inputs):
         if pace_s > 0.0:
             time.sleep(pace_s)
-        t0 = clock()
+        c0, t0 = cpu_clock(), clock()
         out = ctrl.step(inp)
-        dt_us[k] = (clock() - t0) * 1e-3
+        t1, c1 = clock(), cpu_clock()
+        dt_us[k] = (t1 - t0) * 1e-3
+        cpu_us[k] = (c1 - c0) * 1e-3
         tau[k] = out.tau
     gc.unfreeze()
-    return dt_us, tau
+    return dt_us, cpu_us, tau
 
 
 def _allocations(inputs: list) -> dict[str, float]:
@@ -140,15 +149,16 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     """Hot passes, one paced pass and the allocation pass of the controller under ``args.code_root``."""
     inputs = _inputs(args.inputs)
     hot = [_pass(inputs, 0.0) for _ in range(args.hot_repeats)]
-    paced_us, _ = _pass(inputs[: args.paced_steps], args.pace_ms * 1e-3)
-    hot_us = np.concatenate([h[0] for h in hot])
+    paced_us, paced_cpu_us, _ = _pass(inputs[: args.paced_steps], args.pace_ms * 1e-3)
     if args.tau_out:
-        np.save(args.tau_out, hot[0][1])
+        np.save(args.tau_out, hot[0][2])
     return {
         "code_root": str(args.code_root),
-        "hot": _stats(hot_us),
-        "hot_pass_medians": [float(np.median(h[0])) for h in hot],
+        "hot": _stats(np.concatenate([h[0] for h in hot])),
+        "hot_cpu": _stats(np.concatenate([h[1] for h in hot])),
+        "hot_pass_medians": [float(np.median(h[1])) for h in hot],
         "paced": _stats(paced_us),
+        "paced_cpu": _stats(paced_cpu_us),
         "alloc": _allocations(inputs),
     }
 
@@ -170,19 +180,22 @@ def _child(code_root: Path, args: argparse.Namespace, tau_out: Path) -> dict[str
 def _over_rounds(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     """Median over the rounds of every figure, and the range of the p50s."""
     out: dict[str, Any] = {"rounds": rounds}
-    for part in ("hot", "paced", "alloc"):
+    for part in ("hot", "hot_cpu", "paced", "paced_cpu", "alloc"):
         out[part] = {key: float(np.median([r[part][key] for r in rounds])) for key in rounds[0][part]}
-    for part in ("hot", "paced"):
+    for part in ("hot", "hot_cpu", "paced", "paced_cpu"):
         out[part]["p50_range"] = [min(r[part]["p50"] for r in rounds), max(r[part]["p50"] for r in rounds)]
     return out
 
 
 def _row(name: str, r: dict[str, Any]) -> str:
-    h, p, a = r["hot"], r["paced"], r["alloc"]
-    return (f"{name:5s} hot p50/p90/p99 {h['p50']:6.1f} {h['p90']:6.1f} {h['p99']:6.1f} us "
-            f"(p50 {h['p50_range'][0]:.0f}-{h['p50_range'][1]:.0f}) | "
-            f"paced {p['p50']:6.1f} {p['p90']:6.1f} {p['p99']:6.1f} us (p50 {p['p50_range'][0]:.0f}-{p['p50_range'][1]:.0f}) | "
-            f"alloc peak p50 {a['peak_bytes_p50']:5.0f} B, kept {a['kept_bytes_mean']:4.1f} B/step")
+    a = r["alloc"]
+    parts = []
+    for part in ("hot_cpu", "paced_cpu", "hot", "paced"):
+        p = r[part]
+        parts.append(f"{part:9s} p50/p90/p99 {p['p50']:6.1f} {p['p90']:6.1f} {p['p99']:7.1f} us "
+                     f"(p50 {p['p50_range'][0]:.0f}-{p['p50_range'][1]:.0f})")
+    return (f"{name:5s} " + "\n      ".join(parts) +
+            f"\n      alloc peak p50 {a['peak_bytes_p50']:5.0f} B, kept {a['kept_bytes_mean']:4.1f} B/step")
 
 
 def main() -> None:
@@ -222,7 +235,8 @@ def main() -> None:
             tau_old, tau_new = np.load(Path(tmp) / "tau_old.npy"), np.load(Path(tmp) / "tau_new.npy")
             results["max_abs_tau_diff_Nm"] = float(np.abs(tau_new - tau_old).max())
             results["ratio_new_over_old"] = {
-                m: results["new"][m]["p50"] / results["old"][m]["p50"] for m in ("hot", "paced")}
+                m: results["new"][m]["p50"] / results["old"][m]["p50"] for m in ("hot_cpu", "paced_cpu", "hot", "paced")}
+            results["max_rel_tau_diff"] = float(np.abs(tau_new - tau_old).max() / np.abs(tau_old).max())
     print(f"load average at the start {results['uptime']}; per run {results['new']['hot']['n']:.0f} hot steps, "
           f"{results['new']['paced']['n']:.0f} paced steps ({args.pace_ms} ms sleep); {args.rounds} rounds")
     for name in ("old", "new"):
@@ -230,8 +244,10 @@ def main() -> None:
             print(_row(name, results[name]))
     if args.against:
         r = results["ratio_new_over_old"]
-        print(f"new/old p50: hot {r['hot']:.2f}, paced {r['paced']:.2f}; "
-              f"max |tau_new - tau_old| {results['max_abs_tau_diff_Nm']:.2e} N m")
+        print(f"new/old p50: CPU time hot {r['hot_cpu']:.2f} (old/new {1 / r['hot_cpu']:.1f}x), paced "
+              f"{r['paced_cpu']:.2f} (old/new {1 / r['paced_cpu']:.1f}x); wall time hot {r['hot']:.2f}, paced "
+              f"{r['paced']:.2f}; max |tau_new - tau_old| {results['max_abs_tau_diff_Nm']:.2e} N m "
+              f"({results['max_rel_tau_diff']:.1e} of max |tau_old|)")
     if args.json:
         text = json.dumps(results, indent=2)
         if args.json == "-":

@@ -21,6 +21,7 @@ for the paper's ``N = diag(0, 1)`` it is ``diag(0, 1)``, i.e. ``rho -> [0, 1]``
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -72,7 +73,8 @@ class DoubleBracketFlow:
     ``step(dt)`` advances ``H`` by ``dt`` seconds and returns ``rho`` (n,), the diagonal
     of ``H``; the returned array is an internal buffer, overwritten by the next step
     (copy it to keep it). All work arrays are preallocated; for n = 2 a step does not
-    call ``expm``.
+    call ``expm`` and is done on Python floats (the closed-form rotation; at 2x2 numpy's
+    per-call overhead would be most of the cost).
     """
 
     def __init__(self, H0: np.ndarray, N: np.ndarray, Omega: np.ndarray) -> None:
@@ -86,6 +88,7 @@ class DoubleBracketFlow:
         self._tmp = np.empty((n, n))
         self._H_half = np.empty((n, n))
         self._rho = np.empty(n)
+        self._N_f, self._Omega_01 = N.tolist(), float(Omega[0, 1])  # for the n = 2 step on floats
         self.t_s = 0.0
         np.copyto(self._rho, np.diagonal(self._H))
 
@@ -114,6 +117,8 @@ class DoubleBracketFlow:
 
     def step(self, dt: float) -> np.ndarray:
         """Advance by ``dt`` (s) with the Lie midpoint rule; return ``rho`` (internal buffer)."""
+        if self._rho.shape[0] == 2:
+            return self._step_2(dt)
         self._generator_into(self._H)
         self._conjugate_into(self._H, 0.5 * dt, self._H_half)
         self._generator_into(self._H_half)
@@ -122,6 +127,30 @@ class DoubleBracketFlow:
         np.add(self._H_half, self._H_half.T, out=self._H)
         self._H *= 0.5
         np.copyto(self._rho, np.diagonal(self._H))
+        self.t_s += dt
+        return self._rho
+
+
+    def _step_2(self, dt: float) -> np.ndarray:
+        """:meth:`step` for n = 2 on floats: ``X``'s one free entry ``X_01`` gives the rotation
+        ``U = [[c, s], [-s, c]]`` (``c, s = cos, sin(X_01 h)``) and ``H <- U^T H U``."""
+        (n00, n01), (_, n11) = self._N_f
+        om01 = self._Omega_01
+        (h00, h01), (h10, h11) = self._H.tolist()
+
+        def x01(g00: float, g01: float, g11: float) -> float:  # [G, N]_01 + Omega_01: G's row 0 and column 1
+            return (g00 * n01 + g01 * n11) - (n00 * g01 + n01 * g11) + om01
+
+        def conjugate(a: float) -> tuple[float, float, float, float]:  # U^T H U, U = expm(X h) with X_01 h = a
+            c, s = math.cos(a), math.sin(a)
+            t00, t01, t10, t11 = h00 * c - h01 * s, h00 * s + h01 * c, h10 * c - h11 * s, h10 * s + h11 * c
+            return c * t00 - s * t10, c * t01 - s * t11, s * t00 + c * t10, s * t01 + c * t11
+
+        m00, m01, _, m11 = conjugate(x01(h00, h01, h11) * (0.5 * dt))
+        g00, g01, g10, g11 = conjugate(x01(m00, m01, m11) * dt)
+        off = 0.5 * (g01 + g10)  # re-symmetrise against rounding drift
+        self._H[:] = ((g00, off), (off, g11))
+        self._rho[:] = (g00, g11)
         self.t_s += dt
         return self._rho
 

@@ -17,8 +17,8 @@ the object, ``w_i = -f_i`` (eq. 11 defines ``f_i`` as the force on the hand).
 Given ``qdd`` in place of ``a_hand`` the same law, ``M_i qdd + F_i + J_i^T w_i``, is
 :meth:`ArmModel.joint_space_torque`, which ``torque`` calls: the only place the law is
 written. The controller calls these two for every arm, holding or free.
-All arrays are preallocated; :meth:`update` allocates nothing, :meth:`torque` only inside
-LAPACK's ``dgesv`` wrapper (the factor, pivots and solution of the 6x6 solve).
+All arrays are preallocated; :meth:`update` allocates nothing, :meth:`torque` only its right-hand
+side and inside LAPACK's ``dgesv`` wrapper (the factor, pivots and solution of the 6x6 solve).
 """
 
 from __future__ import annotations
@@ -47,32 +47,49 @@ class ArmModel:
         self.data = mujoco.MjData(model)
         self._site = model.site(hand_site).id
         self._body = int(model.site_bodyid[self._site])
-        self.M = np.zeros((6, 6))
-        self.J = np.zeros((6, 6))
-        self._Jdot = np.zeros((6, 6))
-        self.bias = np.zeros(6)
-        self.Jdot_qd = np.zeros(6)
-        self._a_rel = np.zeros(6)  # a_hand - Jdot qd
-        self._JT_w = np.zeros(6)
+        # One (19, 6) block [F^T; M; J; Jdot], so that ``J qd`` and ``Jdot qd`` are one product and
+        # ``F + M qdd + J^T w`` another (M is symmetric): at 6x6 numpy's per-call overhead is most
+        # of the cost.
+        self._FMJJd = np.zeros((19, 6))
+        self.bias = self._FMJJd[0]
+        self.M = self._FMJJd[1:7]
+        self.J = self._FMJJd[7:13]
+        self._Jdot = self._FMJJd[13:]
+        self._JJd = self._FMJJd[7:]
+        self._FMJ = self._FMJJd[:13]
+        self._FM = self._FMJJd[:7]
+        self._VJdqd = np.zeros(12)  # [V_W_hand; Jdot qd]
+        self.V_W_hand = self._VJdqd[:6]
+        self.Jdot_qd = self._VJdqd[6:]
+        self._1_qdd_w = np.zeros(13)  # [1; qdd; w_hand]: tau = [F^T; M; J]^T [1; qdd; w_hand]
+        self._1_qdd_w[0] = 1.0
+        self._1_qdd = self._1_qdd_w[:7]
+        self._qdd = self._1_qdd_w[1:7]
+        self._w = self._1_qdd_w[7:]
         self.p_W_hand = self.data.site_xpos[self._site]  # live views into MjData
         self.R_W_hand = self.data.site_xmat[self._site].reshape(3, 3)
-        self.V_W_hand = np.zeros(6)
         # Cached views into MjData: every attribute access of the bindings builds a new view (~0.3 us).
         self._qpos, self._qvel = self.data.qpos, self.data.qvel
         self._qfrc_bias, self._qfrc_passive = self.data.qfrc_bias, self.data.qfrc_passive
 
     def update(self, q: np.ndarray, qd: np.ndarray) -> None:
-        """Evaluate every eq. 12 term at joint positions ``q`` (rad) and velocities ``qd`` (rad/s)."""
+        """Evaluate every eq. 12 term at joint positions ``q`` (rad) and velocities ``qd`` (rad/s).
+
+        Only the stages of ``mj_forward`` the terms need (kinematics, com frames, the inertia
+        matrix; then velocities, passive and bias forces): ``mj_fwdPosition``'s collision and
+        constraint stages cost twice the rest and none of the terms depends on them.
+        """
         m, d = self.model, self.data
         self._qpos[:] = q
         self._qvel[:] = qd
-        mujoco.mj_fwdPosition(m, d)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_makeM(m, d)
         mujoco.mj_fwdVelocity(m, d)
         mujoco.mj_jacSite(m, d, self.J[:3], self.J[3:], self._site)
         mujoco.mj_fullM(m, d, self.M)
         mujoco.mj_jacDot(m, d, self._Jdot[:3], self._Jdot[3:], self.p_W_hand, self._body)
-        np.dot(self._Jdot, qd, out=self.Jdot_qd)
-        np.dot(self.J, qd, out=self.V_W_hand)
+        np.dot(self._JJd, qd, out=self._VJdqd)
         # F_i: bias (Coriolis, centrifugal, gravity) minus passive forces (joint damping acts against motion).
         np.subtract(self._qfrc_bias, self._qfrc_passive, out=self.bias)
 
@@ -97,9 +114,9 @@ class ArmModel:
         Raises:
             SingularJacobianError: ``J`` is singular (the arm is at a kinematic singularity).
         """
-        np.subtract(a_hand, self.Jdot_qd, out=self._a_rel)
+        jd = self.Jdot_qd.tolist()
         # LAPACK's LU solve directly: numpy's solve wraps the same dgesv in ~15 us of checks.
-        _, _, qdd, info = dgesv(self.J, self._a_rel)
+        _, _, qdd, info = dgesv(self.J, [a_hand[k] - jd[k] for k in range(6)])
         if info != 0:
             raise SingularJacobianError(f"hand Jacobian is singular (dgesv info={info}) at q={self._qpos}")
         if qdd_out is not None:
@@ -111,11 +128,11 @@ class ArmModel:
     ) -> np.ndarray:
         """Eq. 12 at a given joint acceleration: ``tau = M qdd + F + J^T w`` (N m, (6,)).
 
-        ``qdd`` (6,) rad/s^2; ``w_hand`` (6,) as in :meth:`torque` (``None``: no wrench);
-        ``out`` (6,) if given, receives the torques and is returned.
+        ``qdd`` (6,) rad/s^2; ``w_hand`` (6,) as in :meth:`torque` (``None``: no wrench), any
+        sequence of floats; ``out`` (6,) if given, receives the torques and is returned.
         """
-        tau = np.matmul(self.M, qdd, out=out)
-        tau += self.bias
-        if w_hand is not None:
-            tau += np.matmul(self.J.T, w_hand, out=self._JT_w)
-        return tau
+        self._qdd[:] = qdd
+        if w_hand is None:
+            return np.dot(self._1_qdd, self._FM, out=out)
+        self._w[:] = w_hand
+        return np.dot(self._1_qdd_w, self._FMJ, out=out)

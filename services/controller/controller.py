@@ -25,6 +25,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
+import mujoco
 import numpy as np
 from scipy.linalg.lapack import dgesdd
 
@@ -39,7 +42,6 @@ from shared.config import DEFAULTS, check_design_period
 from shared.config import SWITCHING_MODES as SWITCHING_MODES
 from shared.errors import ConfigError
 from shared.pendulum import printed_plant
-from shared.rig import rotation_error
 from shared.scenario import Scenario
 
 # Phases of the hand-over (§4.3), in order.
@@ -190,11 +192,6 @@ def min_jerk(s: float) -> float:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a x b`` for 3-vectors; ``np.cross`` costs ~0.1 ms per call here, this ~1 us."""
-    return np.array(cross3(a, b))
-
-
 def cross3(a, b) -> list[float]:
     """``a x b`` for 3-vectors given as sequences of floats, as a list of floats.
 
@@ -204,38 +201,67 @@ def cross3(a, b) -> list[float]:
     return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
+def _rows_times(G: list, z: list) -> list:
+    """``G z`` for ``G`` (m, n) and ``z`` (n, 2) given as lists of rows of floats: rows of 2 floats."""
+    out = []
+    for row in G:
+        a = b = 0.0
+        for g, (z0, z1) in zip(row, z):
+            a += g * z0
+            b += g * z1
+        out.append([a, b])
+    return out
+
+
 class _LinearK:
-    """Both horizontal axes of a sampled dynamic controller, states as columns."""
+    """Both horizontal axes of a sampled dynamic controller, states as columns.
+
+    The per-tick arithmetic is on Python floats, ``[u; xc_next] = [[CK, DK], [AK, BK]] [xc; y]``:
+    with ``nk = 2`` (the printed K) numpy's per-call overhead would be most of the cost.
+    """
 
     def __init__(self, K: LinearController):
         self.AK, self.BK, self.CK, self.DK = (np.array(M) for M in (K.AK, K.BK, K.CK, K.DK))
-        self.xc = np.zeros((self.AK.shape[0], 2))
+        self._G = np.block([[self.CK, self.DK], [self.AK, self.BK]]).tolist()
+        self._G_state = self._G[1:]  # the state update alone, for the periods that were skipped
+        self._xc = [[0.0, 0.0] for _ in range(self.AK.shape[0])]  # rows of the state, (x axis, y axis)
+        self._y_held = [[0.0, 0.0], [0.0, 0.0]]  # the last input, held over periods that were skipped
         self.u = np.zeros(2)
-        self._y_held = np.zeros((2, 2))  # the last input, held over periods that were skipped
+
+    @property
+    def xc(self) -> np.ndarray:
+        """The controller's state (nk, 2), a new array; the axes as columns."""
+        return np.array(self._xc)
 
     def copy(self) -> _LinearK:
         """An independent controller in the same state (bumpless start of a second one)."""
         other = object.__new__(_LinearK)
         other.AK, other.BK, other.CK, other.DK = self.AK, self.BK, self.CK, self.DK
-        other.xc = self.xc.copy()
+        other._G, other._G_state = self._G, self._G_state
+        other._xc = [list(r) for r in self._xc]
+        other._y_held = [list(r) for r in self._y_held]
         other.u = self.u.copy()
-        other._y_held = self._y_held.copy()
         return other
 
-    def step(self, y: np.ndarray, n_periods: int = 1) -> np.ndarray:
-        """``y`` (2 outputs, 2 axes) -> u (2,) and advance the state, ``n_periods`` (>= 1)
-        periods after the last step.
+    def step_floats(self, y, n_periods: int = 1) -> tuple[float, float]:
+        """``y`` (2 outputs, 2 axes: rows ``[y_1 per axis], [y_2 per axis]`` of floats) -> ``u`` per
+        axis (2 floats), and advance the state, ``n_periods`` (>= 1) periods after the last step.
 
         ``K`` is a discrete controller designed at the period ``T``; over the ``n_periods - 1``
         periods that were skipped its state advances at ``T`` under the last input, held
         (zero-order hold, as a sample-and-hold would have given it), before this step's output.
         """
         for _ in range(n_periods - 1):
-            self.xc = self.AK @ self.xc + self.BK @ self._y_held
-        np.dot(self.CK, self.xc, out=self.u[None, :])
-        self.u += (self.DK @ y)[0]
-        self.xc = self.AK @ self.xc + self.BK @ y
-        self._y_held[:] = y
+            self._xc = _rows_times(self._G_state, self._xc + self._y_held)
+        self._y_held = [[float(y[0][0]), float(y[0][1])], [float(y[1][0]), float(y[1][1])]]
+        out = _rows_times(self._G, self._xc + self._y_held)
+        self._xc = out[1:]
+        return out[0][0], out[0][1]
+
+    def step(self, y, n_periods: int = 1) -> np.ndarray:
+        """:meth:`step_floats` with ``y`` (2, 2) (outputs as rows, axes as columns); returns ``u``
+        (2,) in an internal buffer, overwritten by the next step."""
+        self.u[:] = self.step_floats(y, n_periods)
         return self.u
 
 
@@ -274,17 +300,12 @@ class Controller:
         )
         self._m_total = geometry.base_mass_kg + geometry.pendulum_mass_kg
         self._I_B_base = np.asarray(geometry.I_B_base, dtype=float).tolist()  # rows, for float arithmetic
-        self._y = np.zeros((2, 2))  # K's input [r; r + 2 l theta] per axis (columns)
         self.tau = np.zeros((2, 6))
         self.qdd_cmd = np.zeros((2, 6))
-        self._a_hand = np.zeros(6)  # eq. 12 inputs of the arm being evaluated
-        self._w_hand = np.zeros(6)
         self.rho = np.array([1.0, 0.0])
         self.f_W_hand = np.zeros((2, 3))
         self.p_W_base = np.zeros(3)
         self.R_W_base = np.eye(3)
-        self.v_W_base = np.zeros(3)
-        self.w_W_base = np.zeros(3)
         self._holding = [True, False]
         self.phase = STABILISE_1
         self.phase_times: dict[str, float] = {}
@@ -305,25 +326,60 @@ class Controller:
         self._t_resumed: float | None = None  # time of the resume whose force ramp is running
         self._qd_alpha = float(np.exp(-config.period_s / config.qd_filter_s)) if config.qd_filter_s > 0.0 else 0.0
         self._qd_f = np.zeros((2, 6))
+        # Per-tick work on Python floats and preallocated buffers (numpy's per-call overhead is most
+        # of the cost of a 3-vector operation): the constants as floats, once.
+        self._A_row_f = self._A_row.tolist()
+        self._R_B_handle_T = [np.ascontiguousarray(R.T) for R in np.asarray(geometry.R_B_handle, dtype=float)]
+        self._p_B_handle_f = np.asarray(geometry.p_B_handle, dtype=float).tolist()
+        self._R_arm = np.zeros((2, 3, 3))  # each hand's own base orientation (the blend, the reliable baseline)
+        p_nom = np.asarray(geometry.p_W_base_nominal, dtype=float).tolist()
+        # Scenario.reference in floats: (p_nominal + offset) + v t, the same operations in the same order
+        self._p_ref_0 = [p_nom[k] + float(scenario.p_W_offset_start_m[k]) for k in range(3)]
+        self._v_ref = [float(v) for v in scenario.v_W_base_mps]
+        self._pb, self._vb, self._wb = [0.0] * 3, [0.0] * 3, [0.0] * 3  # the base estimate as floats
+        self._R_target = np.zeros((3, 3))  # _handle_target's orientation
+        self._R_err = np.zeros((3, 3))  # rotation_error's work arrays
+        self._R_err_flat = self._R_err.reshape(9)
+        self._quat = np.zeros(4)
+        self._rotvec = np.zeros(3)
+        self._u_N = np.zeros(2)
+        self._theta_hat = np.zeros(2)
+        self._home_q_f = self.home_q.tolist()
 
     # ----- estimation -------------------------------------------------------------------------
 
-    def _base_from_arm(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Base pose and twist ``(p_W_base, R_W_base, v_W_base, w_W_base)`` from hand ``i``'s kinematics."""
+    def _rotation_error(self, R_target: np.ndarray, R: np.ndarray) -> list[float]:
+        """:func:`shared.rig.rotation_error` (world-frame rotation vector, rad, taking ``R`` to
+        ``R_target``) on preallocated arrays, as 3 floats."""
+        np.matmul(R_target, R.T, out=self._R_err)
+        mujoco.mju_mat2Quat(self._quat, self._R_err_flat)
+        mujoco.mju_quat2Vel(self._rotvec, self._quat, 1.0)
+        return self._rotvec.tolist()
+
+    def _base_from_arm(self, i: int, R_out: np.ndarray) -> tuple[list, np.ndarray, list, list]:
+        """Base pose and twist ``(p_W_base, R_W_base, v_W_base, w_W_base)`` from hand ``i``'s kinematics:
+        the vectors as 3 floats each, the orientation written into ``R_out`` (3, 3) and returned."""
         arm = self.arms[i]
-        R_W_base = arm.R_W_hand @ self.geom.R_B_handle[i].T
-        p_W_base = arm.p_W_hand - R_W_base @ self.geom.p_B_handle[i]
-        w = arm.V_W_hand[3:]
-        v = arm.V_W_hand[:3] + cross(w, p_W_base - arm.p_W_hand)
-        return p_W_base, R_W_base, v, w
+        R = np.matmul(arm.R_W_hand, self._R_B_handle_T[i], out=R_out)
+        (r0, r1, r2), (b0, b1, b2) = R.tolist(), self._p_B_handle_f[i]
+        R_p = (r0[0] * b0 + r0[1] * b1 + r0[2] * b2, r1[0] * b0 + r1[1] * b1 + r1[2] * b2,
+               r2[0] * b0 + r2[1] * b1 + r2[2] * b2)
+        p_hand, V = arm.p_W_hand.tolist(), arm.V_W_hand.tolist()
+        p = [p_hand[k] - R_p[k] for k in range(3)]
+        w = V[3:]
+        w_x_d = cross3(w, [p[k] - p_hand[k] for k in range(3)])
+        v = [V[k] + w_x_d[k] for k in range(3)]
+        return p, R, v, w
 
     def _estimate_base(self) -> None:
-        """Base pose and twist from the holding hands' forward kinematics, blended by rho.
+        """Base pose and twist from the holding hands' forward kinematics, blended by rho: the
+        floats ``_pb``, ``_vb``, ``_wb`` (position, velocity, angular velocity) and the arrays ``p_W_base``,
+        ``R_W_base``.
 
         In the reliable baseline's two-hand phase this is arm 1's own estimate (arm 2's own
         controller computes its estimate in :meth:`step`): the controllers share nothing.
         """
-        if self.cfg.switching == "reliable" and self.phase == SWITCH and all(self._holding):
+        if self.cfg.switching == "reliable" and self.phase == SWITCH and self._holding[0] and self._holding[1]:
             w = [1.0, 0.0]
         else:
             w = [float(self.rho[i]) if self._holding[i] else 0.0 for i in range(2)]
@@ -332,19 +388,21 @@ class Controller:
         w_sum = w[0] + w[1]
         w = [w[0] / w_sum, w[1] / w_sum]
         if w[1] == 0.0 or w[0] == 0.0:  # one hand: its estimate as it is
-            p, R, v, om = self._base_from_arm(0 if w[1] == 0.0 else 1)
-            self.p_W_base[:], self.R_W_base[:], self.v_W_base[:], self.w_W_base[:] = p, R, v, om
-            return
-        (p0, R0, v0, om0), (p1, R1, v1, om1) = self._base_from_arm(0), self._base_from_arm(1)
-        np.add(w[0] * p0, w[1] * p1, out=self.p_W_base)
-        np.add(w[0] * v0, w[1] * v1, out=self.v_W_base)
-        np.add(w[0] * om0, w[1] * om1, out=self.w_W_base)
-        # Project the blend back onto SO(3) (its polar factor U Vt); LAPACK's dgesdd directly,
-        # the routine numpy's svd wraps in ~20 us of checks.
-        U, _, Vt, info = dgesdd(w[0] * R0 + w[1] * R1)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"SVD of the blended base orientation did not converge (info={info})")
-        np.matmul(U, Vt, out=self.R_W_base)
+            p, _, v, om = self._base_from_arm(0 if w[1] == 0.0 else 1, self.R_W_base)
+        else:
+            (p0, R0, v0, om0), (p1, R1, v1, om1) = (self._base_from_arm(0, self._R_arm[0]),
+                                                    self._base_from_arm(1, self._R_arm[1]))
+            p = [w[0] * p0[k] + w[1] * p1[k] for k in range(3)]
+            v = [w[0] * v0[k] + w[1] * v1[k] for k in range(3)]
+            om = [w[0] * om0[k] + w[1] * om1[k] for k in range(3)]
+            # Project the blend back onto SO(3) (its polar factor U Vt); LAPACK's dgesdd directly,
+            # the routine numpy's svd wraps in ~20 us of checks.
+            U, _, Vt, info = dgesdd(w[0] * R0 + w[1] * R1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"SVD of the blended base orientation did not converge (info={info})")
+            np.matmul(U, Vt, out=self.R_W_base)
+        self._pb, self._vb, self._wb = p, v, om
+        self.p_W_base[:] = p
 
     # ----- the sequence -------------------------------------------------------------------------
 
@@ -353,12 +411,16 @@ class Controller:
         self._t_phase = t
         self.phase_times[phase] = t
 
-    def _handle_target(self, i: int, standoff_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Pose and velocity of hand ``i``'s grasp target on the (estimated) moving base."""
-        R = self.R_W_base @ self.geom.R_B_handle[i]
-        r = self.R_W_base @ self.geom.p_B_handle[i]
-        p = self.p_W_base + r - standoff_m * R[:, 2]
-        v = self.v_W_base + cross(self.w_W_base, r)
+    def _handle_target(self, i: int, standoff_m: float) -> tuple[list, np.ndarray, list]:
+        """Pose and velocity of hand ``i``'s grasp target on the (estimated) moving base: position and
+        velocity as 3 floats each, the orientation (3, 3) in a buffer valid until the next call."""
+        R = np.matmul(self.R_W_base, self.geom.R_B_handle[i], out=self._R_target)
+        b0, b1, b2 = self._p_B_handle_f[i]
+        r = [R_k[0] * b0 + R_k[1] * b1 + R_k[2] * b2 for R_k in self.R_W_base.tolist()]
+        z = R[:, 2].tolist()
+        p = [self._pb[k] + r[k] - standoff_m * z[k] for k in range(3)]
+        w_x_r = cross3(self._wb, r)
+        v = [self._vb[k] + w_x_r[k] for k in range(3)]
         return p, R, v
 
     def _schedule(self, t: float, inp: ControllerInputs, n_periods: int) -> tuple[int, bool] | None:
@@ -376,8 +438,8 @@ class Controller:
             p, _, v = self._handle_target(1, 0.0)
             arm = self.arms[1]
             ok = (
-                np.linalg.norm(arm.p_W_hand - p) < cfg.grip_pos_tol_m
-                and np.linalg.norm(arm.V_W_hand[:3] - v) < cfg.grip_vel_tol_mps
+                math.dist(arm.p_W_hand.tolist(), p) < cfg.grip_pos_tol_m
+                and math.dist(arm.V_W_hand[:3].tolist(), v) < cfg.grip_vel_tol_mps
             )
             self._dwell = self._dwell + n_periods * cfg.period_s if ok else 0.0
             if self._dwell >= cfg.grip_dwell_s:
@@ -478,28 +540,34 @@ class Controller:
         cfg, geom = self.cfg, self.geom
         t = inp.t_s
         n = self._periods_elapsed(t)
-        if self._t0 is None or self._qd_alpha == 0.0:  # first tick, or filter off: the readings as they are
-            self._qd_f[:] = inp.qd
+        if self._qd_alpha == 0.0:  # filter off: the readings as they are
+            qd = inp.qd
+        elif self._t0 is None:  # first tick: the filter starts at the readings
+            qd = self._qd_f
+            qd[:] = inp.qd
         else:
             alpha = self._qd_alpha**n  # x**1 is x exactly
-            self._qd_f *= alpha
-            self._qd_f += (1.0 - alpha) * inp.qd
+            qd = self._qd_f
+            qd *= alpha
+            qd += (1.0 - alpha) * inp.qd
         for i, arm in enumerate(self.arms):
-            arm.update(inp.q[i], self._qd_f[i])
+            arm.update(inp.q[i], qd[i])
         self._estimate_base()
-        p_ref, v_ref = self.scenario.reference(t if self._t0 is None else t - self._t0, geom.p_W_base_nominal)
+        t_ref = t if self._t0 is None else t - self._t0
+        p_ref = [self._p_ref_0[k] + self._v_ref[k] * t_ref for k in range(3)]  # Scenario.reference
+        pb, vb = self._pb, self._vb
         if self._t0 is None:
             self._t0 = t
             self.phase_times[STABILISE_1] = t
             self._t_phase = t
-            self.estimator.reset(t, self.p_W_base[:2], self.v_W_base[:2])
+            self.estimator.reset(t, pb, vb)
         elif self._resume_tip is not None:
             t_c, p_tip = self._resume_tip
             self._resume_tip = None
-            self.estimator.reset(t, self.p_W_base[:2], self.v_W_base[:2], self.tip_theta(p_tip), t_c)
+            self.estimator.reset(t, pb, vb, self.tip_theta(p_tip), t_c)
             self._t_resumed = t
         else:
-            self.estimator.step(t, self.p_W_base[:2], self.v_W_base[:2], n)
+            self.estimator.step(t, pb, vb, n)
         if self.estimator.t_tip_capture_s == inp.tip_t_capture_s:
             pass  # the estimate the estimator was just re-initialised from
         elif inp.tip_t_capture_s is not None and inp.p_W_tip_xy is not None:
@@ -509,38 +577,44 @@ class Controller:
         self._update_rho(t - self._t0, n)
 
         # (3) the paper's K on each horizontal axis, in coordinates relative to the reference
-        x = self.estimator.x
-        r_rel = self.p_W_base[:2] - p_ref[:2]
-        self._y[0] = r_rel
-        np.add(r_rel, self._two_l * x[1], out=self._y[1])
-        u = self._K.step(self._y, n) if self.tip_seen else np.zeros(2)
+        xf = self.estimator.xf
+        th_x, th_y = xf[1]
+        two_l = self._two_l
+        r_x, r_y = pb[0] - p_ref[0], pb[1] - p_ref[1]
+        u = self._K.step_floats(((r_x, r_y), (r_x + two_l * th_x, r_y + two_l * th_y)), n) if self.tip_seen else (0.0, 0.0)
         if self._t_resumed is not None:  # ramp the stabilising force back in after a safe state
             s_r = (t - self._t_resumed) / cfg.resume_ramp_s if cfg.resume_ramp_s > 0.0 else 1.0
             if s_r >= 1.0:
                 self._t_resumed = None
             else:
-                u = u * min_jerk(s_r)
+                s_r = min_jerk(s_r)
+                u = (u[0] * s_r, u[1] * s_r)
         self.estimator.set_input(u)
+        self._u_N[:] = u
+        self._theta_hat[:] = xf[1]
 
         # (4) eq. 12 for every hand on the base
         self.f_W_hand[:] = 0.0
-        reliable_both = cfg.switching == "reliable" and self.phase == SWITCH and all(self._holding)
+        reliable_both = cfg.switching == "reliable" and self.phase == SWITCH and self._holding[0] and self._holding[1]
         if reliable_both:
             # The reliable design (§1): two independent controllers, each regarding the other arm
             # as failed: its own base estimate (its own kinematics), its own K, the full output.
             if self._K2 is None:
                 self._K2 = self._K.copy()
             for i, K_i in ((0, self._K), (1, self._K2)):
-                p, R, v, om = self._base_from_arm(i)
-                r_rel_i = p[:2] - p_ref[:2]
-                u_i = u if i == 0 else K_i.step(np.stack([r_rel_i, r_rel_i + self._two_l * x[1]]), n)
-                self._hold_torque(i, 1.0, x, u_i, p, R, v, om, p_ref)
+                p, R, v, om = self._base_from_arm(i, self._R_arm[i])
+                rx_i, ry_i = p[0] - p_ref[0], p[1] - p_ref[1]
+                u_i = u if i == 0 else K_i.step_floats(((rx_i, ry_i), (rx_i + two_l * th_x, ry_i + two_l * th_y)), n)
+                self._hold_torque(i, 1.0, self._base_wrench(xf, u_i, p, R, v, om, p_ref[2]), p, R, v, om)
         else:
+            base = None
             for i in range(2):
                 # From the grip request on, arm 2 moves with the base (share 0), so that the weld's
                 # closing finds it already doing what a holding arm does.
                 if self._holding[i] or (i == 1 and self.phase == GRIP_2):
-                    self._hold_torque(i, self.rho[i], x, u, self.p_W_base, self.R_W_base, self.v_W_base, self.w_W_base, p_ref)
+                    if base is None:  # the same base wrench for every hand on it
+                        base = self._base_wrench(xf, u, pb, self.R_W_base, vb, self._wb, p_ref[2])
+                    self._hold_torque(i, float(self.rho[i]), base, pb, self.R_W_base, vb, self._wb)
                 else:
                     self._free_arm_torque(i, t - self._t0)
         return ControllerOutputs(
@@ -548,9 +622,9 @@ class Controller:
             grip_request=grip_request,
             phase=self.phase,
             rho=self.rho,
-            u_N=u,
+            u_N=self._u_N,
             f_W_hand=self.f_W_hand,
-            theta_hat=x[1],
+            theta_hat=self._theta_hat,
             p_W_base_hat=self.p_W_base,
             qdd_cmd=self.qdd_cmd,
         )
@@ -562,35 +636,47 @@ class Controller:
         self.skipped_periods += n - 1
         return n
 
-    def _hold_torque(self, i, share, x, u, p_base, R_base, v_base, w_base, p_ref) -> None:
-        """Eq. 12 for hand ``i`` applying ``share`` of the base's wrench (world frame): fills
-        ``tau[i]``, ``qdd_cmd[i]`` and ``f_W_hand[i]``.
+    def _base_wrench(self, xf: list, u, p_b: list, R_base: np.ndarray, v_b: list, w_b: list,
+                     p_ref_z: float) -> tuple[list, list, list, list]:
+        """The base's acceleration and the wrench that produces it, world frame, 3 floats each:
+        ``(a_lin, alpha, F_base, T_base)``; shared by the hands by :meth:`_hold_torque`.
 
-        The base acceleration is the object model's prediction for the horizontal output ``u``
-        (2,) (§4.1, the printed Sigma) and a PD law on height and attitude; the wrench is what
-        produces it: ``-u`` horizontally, the weight plus the PD's force vertically, and the
-        PD's torque plus the moment of the pendulum's pivot force.
+        The acceleration is the object model's prediction for the horizontal output ``u`` (2 floats)
+        on the estimate ``xf`` (§4.1, the printed Sigma) and a PD law on height and attitude; the
+        wrench is ``-u`` horizontally, the weight plus the PD's force vertically, and the PD's
+        torque plus the moment of the pendulum's pivot force.
         """
-        cfg, geom, arm = self.cfg, self.geom, self.arms[i]
-        # 3-vectors as Python floats from here on (see cross3)
-        a_x, a_y = (self._A_row @ x + self._B_r * u).tolist()
-        u_x, u_y = u.tolist()
-        p_b, v_b, w_b = p_base.tolist(), v_base.tolist(), w_base.tolist()
-        a_z = cfg.base_kp_lin * (float(p_ref[2]) - p_b[2]) - cfg.base_kd_lin * v_b[2]
-        e_R = rotation_error(geom.R_W_base_nominal, R_base).tolist()
+        cfg, geom = self.cfg, self.geom
+        A0, A1, A2, A3 = self._A_row_f
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = xf
+        u_x, u_y = u
+        a_x = (A0 * x0 + A1 * x1 + A2 * x2 + A3 * x3) + self._B_r * u_x
+        a_y = (A0 * y0 + A1 * y1 + A2 * y2 + A3 * y3) + self._B_r * u_y
+        a_z = cfg.base_kp_lin * (p_ref_z - p_b[2]) - cfg.base_kd_lin * v_b[2]
+        e_R = self._rotation_error(geom.R_W_base_nominal, R_base)
         alpha = [cfg.base_kp_rot * e_R[k] - cfg.base_kd_rot * w_b[k] for k in range(3)]
         F_base = [-u_x, -u_y, self._m_total * (paper.G_MPS2 + a_z)]
         Fp_x, Fp_y = geom.base_mass_kg * a_x + u_x, geom.base_mass_kg * a_y + u_y  # force the pendulum exerts on the base
         h = geom.pivot_height_m
         I_alpha = [I_k[0] * alpha[0] + I_k[1] * alpha[1] + I_k[2] * alpha[2] for I_k in self._I_B_base]
         T_base = [I_alpha[0] - h * Fp_y, I_alpha[1] + h * Fp_x, I_alpha[2]]
+        return [a_x, a_y, a_z], alpha, F_base, T_base
+
+    def _hold_torque(self, i: int, share: float, base: tuple, p_b: list, R_base: np.ndarray, v_b: list,
+                     w_b: list) -> None:
+        """Eq. 12 for hand ``i`` applying ``share`` of the base's wrench ``base`` (:meth:`_base_wrench`)
+        at the base pose and twist ``p_b``, ``R_base``, ``v_b``, ``w_b``: fills ``tau[i]``,
+        ``qdd_cmd[i]`` and ``f_W_hand[i]``."""
+        cfg, arm = self.cfg, self.arms[i]
+        a_base, alpha, F_base, T_base = base
+        # 3-vectors as Python floats (see cross3)
         p_hand = arm.p_W_hand.tolist()
         r_i = [p_hand[k] - p_b[k] for k in range(3)]
         F_i = [share * F_base[k] for k in range(3)]
         r_x_F = cross3(r_i, F_i)
         T_i = [share * T_base[k] - r_x_F[k] for k in range(3)]
         al_x_r, w_x_w_x_r = cross3(alpha, r_i), cross3(w_b, cross3(w_b, r_i))
-        a_lin = [a_k + al_x_r[k] + w_x_w_x_r[k] for k, a_k in enumerate((a_x, a_y, a_z))]
+        a_lin = [a_k + al_x_r[k] + w_x_w_x_r[k] for k, a_k in enumerate(a_base)]
         if i == 1 and self.phase in (GRIP_2, SWITCH):
             # While the fingers close, hold arm 2's hand still relative to the base at the pose the
             # weld locks: it damps the small hand-to-base velocity left from tracking, so the
@@ -603,9 +689,7 @@ class Controller:
                 e_p = p_b[k] + r_lock[k] - p_hand[k]
                 e_v = v_b[k] + w_x_r_lock[k] - v_hand[k]
                 a_lin[k] += fade * (cfg.closing_kp * e_p + cfg.closing_kd * e_v)
-        self._a_hand[:] = a_lin + alpha
-        self._w_hand[:] = F_i + T_i
-        arm.torque(self._a_hand, self._w_hand, qdd_out=self.qdd_cmd[i], tau_out=self.tau[i])
+        arm.torque(a_lin + alpha, F_i + T_i, qdd_out=self.qdd_cmd[i], tau_out=self.tau[i])
         self.f_W_hand[i] = F_i
 
     def _free_arm_torque(self, i: int, t: float) -> None:
@@ -613,26 +697,31 @@ class Controller:
         fills ``tau[i]`` and ``qdd_cmd[i]``."""
         cfg, arm = self.cfg, self.arms[i]
         tp = t - (self._t_phase - self._t0)
-        v_t = np.zeros(3)
+        v_t = [0.0, 0.0, 0.0]
         if i == 1 and self.phase == APPROACH_2:
-            p_pre, R_t, v_t = self._handle_target(1, cfg.standoff_m)
+            p_pre, R_t, v_pre = self._handle_target(1, cfg.standoff_m)
             s = min_jerk(tp / cfg.approach_duration_s)
-            p_t = (1.0 - s) * self._p_start[1] + s * p_pre
-            v_t = s * v_t
+            p_0 = self._p_start[1].tolist()
+            p_t = [(1.0 - s) * p_0[k] + s * p_pre[k] for k in range(3)]
+            v_t = [s * v_k for v_k in v_pre]
         elif i == 1 and self.phase in (TRACK_2, GRIP_2):
             s = min_jerk(tp / cfg.track_duration_s) if self.phase == TRACK_2 else 1.0
             p_t, R_t, v_t = self._handle_target(1, (1.0 - s) * cfg.standoff_m)
         elif i == 0 and self.phase in (RETREAT_1, STABILISE_2, DONE):
             s = min_jerk(tp / cfg.retreat_duration_s) if self.phase == RETREAT_1 else 1.0
             R_t = self._R_start[0]
-            p_t = self._p_start[0] - s * cfg.retreat_m * R_t[:, 2]
+            p_0, z = self._p_start[0].tolist(), R_t[:, 2].tolist()
+            d = s * cfg.retreat_m
+            p_t = [p_0[k] - d * z[k] for k in range(3)]
         else:
-            # parked: joint-space PD to the home configuration
-            qdd = cfg.free_kp_lin * 0.25 * (self.home_q[i] - arm.data.qpos) - cfg.free_kd_lin * 0.5 * arm.data.qvel
-            self.qdd_cmd[i] = qdd
+            # parked: joint-space PD to the home configuration (floats: 6 values)
+            kp, kd = cfg.free_kp_lin * 0.25, cfg.free_kd_lin * 0.5
+            self.qdd_cmd[i] = [kp * (h - q) - kd * qd for h, q, qd in
+                               zip(self._home_q_f[i], arm._qpos.tolist(), arm._qvel.tolist())]
             arm.joint_space_torque(self.qdd_cmd[i], out=self.tau[i])
             return
-        a_lin = cfg.free_kp_lin * (p_t - arm.p_W_hand) + cfg.free_kd_lin * (v_t - arm.V_W_hand[:3])
-        a_ang = cfg.free_kp_rot * rotation_error(R_t, arm.R_W_hand) - cfg.free_kd_rot * arm.V_W_hand[3:]
-        self._a_hand[:3], self._a_hand[3:] = a_lin, a_ang
-        arm.torque(self._a_hand, qdd_out=self.qdd_cmd[i], tau_out=self.tau[i])
+        p_h, V = arm.p_W_hand.tolist(), arm.V_W_hand.tolist()
+        e_R = self._rotation_error(R_t, arm.R_W_hand)
+        a_lin = [cfg.free_kp_lin * (p_t[k] - p_h[k]) + cfg.free_kd_lin * (v_t[k] - V[k]) for k in range(3)]
+        a_ang = [cfg.free_kp_rot * e_R[k] - cfg.free_kd_rot * V[3 + k] for k in range(3)]
+        arm.torque(a_lin + a_ang, qdd_out=self.qdd_cmd[i], tau_out=self.tau[i])

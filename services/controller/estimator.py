@@ -17,7 +17,8 @@ periods the controller skipped, whose slots hold the prediction and no ``z1``). 
 re-propagated to the present through the stored inputs and ``z1`` readings, as
 if the measurement had arrived on time (the classic "re-filtering" scheme for
 out-of-sequence measurements). Both axes are processed together as the columns
-of a (4, 2) state.
+of a (4, 2) state, held per tick as Python floats (numpy's per-call overhead is most of the
+cost at this size).
 """
 
 from __future__ import annotations
@@ -31,8 +32,6 @@ import scipy.linalg
 from shared.config import DEFAULTS
 
 H_Z1 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-_Z1_ROWS = slice(0, 4, 2)
-"""The rows of the state that ``H_Z1`` picks (r, r_dot)."""
 
 
 def buffer_len_covering(max_age_s: float, T_s: float) -> int:
@@ -119,15 +118,22 @@ class TipDelayEstimator:
         """Predicted standard deviation of theta (rad) ``j`` ticks after the capture of the newest tip
         estimate applied, ``theta_std_rad[j]`` for ``j < theta_std_ticks`` (see :meth:`theta_std`),
         and of a tip estimate's innovation (m) captured then, ``innovation_std_m[j]`` (the gate)."""
+        # The per-tick arithmetic is on Python floats (lists of the 4 state rows, 2 axes each): at
+        # (4, 2) numpy's per-call overhead is most of the cost. The buffer holds references to
+        # the rows' lists, which are never changed in place once stored.
+        self._Ad = self.Ad.tolist()
+        self._Bd = self.Bd[:, 0].tolist()
+        self._L1 = self.L1.tolist()
+        self._L2 = self.L2[:, 0].tolist()
+        self._H_tip = self.H_tip[0].tolist()
         n = config.buffer_len
-        self._x_post = np.zeros((n, 4, 2))
-        self._u = np.zeros((n, 2))
-        self._z1 = np.zeros((n, 2, 2))
-        self._has_z1 = np.zeros(n, dtype=bool)  # False: a skipped period, prediction only
+        self._x_post: list = [None] * n
+        self._u: list = [(0.0, 0.0)] * n
+        self._z1: list = [None] * n  # (r, r_dot) per slot, each (2,) floats; None: a skipped period
         self._t = np.full(n, -np.inf)
         self._k = -1
-        self.x = np.zeros((4, 2))
-        self._z1_now = np.zeros((2, 2))
+        self.xf: list[list[float]] = [[0.0, 0.0] for _ in range(4)]
+        """The state ``x`` as rows ``[r, theta, r_dot, theta_dot]`` of ``[x axis, y axis]`` floats."""
         self.tip_updates = 0
         self.tip_rejected_stale = 0
         """Tip estimates dropped because they were captured before the oldest buffered tick."""
@@ -189,31 +195,26 @@ class TipDelayEstimator:
         self._k = -1
         self._tips_since_reset = 0
         self.t_tip_capture_s = t_tip_capture_s
-        self.x[:] = 0.0
-        self.x[0] = r
-        self.x[2] = r_dot
-        if theta is not None:
-            self.x[1] = theta
-        self._store(t_s, r, r_dot, advance=True)
+        r, r_dot = (float(r[0]), float(r[1])), (float(r_dot[0]), float(r_dot[1]))
+        th = (0.0, 0.0) if theta is None else (float(theta[0]), float(theta[1]))
+        self.xf = [list(r), list(th), list(r_dot), [0.0, 0.0]]
+        self._store(t_s, (r, r_dot), advance=True)
 
-    def _store(self, t_s: float, r, r_dot, advance: bool) -> int:
-        """Write the posterior of tick ``t_s`` and its ``z1`` (``r = None``: a skipped period)."""
+    def _store(self, t_s: float, z1, advance: bool) -> int:
+        """Write the posterior of tick ``t_s`` and its ``z1 = (r, r_dot)`` (``None``: a skipped period)."""
         if advance:
             self._k += 1
         i = self._k % self.config.buffer_len
-        self._x_post[i] = self.x
-        self._has_z1[i] = r is not None
-        if r is not None:
-            self._z1[i, 0] = r
-            self._z1[i, 1] = r_dot
+        self._x_post[i] = self.xf
+        self._z1[i] = z1
         self._t[i] = t_s
         return i
 
-    def step(self, t_s: float, r: np.ndarray, r_dot: np.ndarray, n_periods: int = 1) -> None:
+    def step(self, t_s: float, r, r_dot, n_periods: int = 1) -> None:
         """Advance to the tick at ``t_s``, ``n_periods`` (>= 1) control periods after the last one:
         predict with the input of the last tick, held over all ``n_periods`` (zero-order hold: the
         plant held the torques), then correct with this tick's ``z1 = [r, r_dot]`` (m, m/s; (2,)
-        each, per axis).
+        each, per axis, any sequence of floats).
 
         The ``n_periods - 1`` periods the controller skipped get buffer slots of their own, at
         ``t_s - j T_s``, with the prediction, the held input and no ``z1``: a tip estimate captured
@@ -223,37 +224,42 @@ class TipDelayEstimator:
         if n_periods < 1:
             raise ValueError(f"n_periods must be >= 1, got {n_periods}")
         u_prev = self._u[self._k % self.config.buffer_len]
-        if n_periods > 1:
-            u_prev = u_prev.copy()  # the slots written below may wrap around onto this one
         for j in range(n_periods - 1, 0, -1):
-            self.x = self._predict(self.x, u_prev)
-            i = self._store(t_s - j * self.T_s, None, None, advance=True)
+            self.xf = self._predict(self.xf, u_prev)
+            i = self._store(t_s - j * self.T_s, None, advance=True)
             self._u[i] = u_prev
-        self._z1_now[0] = r
-        self._z1_now[1] = r_dot
-        self.x = self._correct(self._predict(self.x, u_prev), self._z1_now)
-        self._store(t_s, r, r_dot, advance=True)
+        z1 = ((float(r[0]), float(r[1])), (float(r_dot[0]), float(r_dot[1])))
+        self.xf = self._correct(self._predict(self.xf, u_prev), z1)
+        self._store(t_s, z1, advance=True)
 
     @property
     def t_s(self) -> float:
         """Time of the newest tick the state ``x`` is for (s); ``-inf`` before :meth:`reset`."""
         return float(self._t[self._k % self.config.buffer_len]) if self._k >= 0 else -np.inf
 
-    def _predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """State (4, 2) one period after ``x`` (4, 2) under the input ``u`` (2,) held over the period."""
-        return self.Ad @ x + self.Bd @ u[None, :]
+    def _predict(self, x: list, u) -> list:
+        """State one period after ``x`` (rows of 2 floats) under the input ``u`` (2 floats) held over
+        the period: ``Ad x + Bd u``."""
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = x
+        ux, uy = u
+        return [[a0 * x0 + a1 * x1 + a2 * x2 + a3 * x3 + b * ux, a0 * y0 + a1 * y1 + a2 * y2 + a3 * y3 + b * uy]
+                for (a0, a1, a2, a3), b in zip(self._Ad, self._Bd)]
 
-    def _correct(self, x: np.ndarray, z1: np.ndarray) -> np.ndarray:
-        """Posterior (4, 2) of the prior ``x`` (4, 2) after ``z1`` (2, 2) (rows r, r_dot; columns the axes)."""
-        # H_Z1 @ x picks rows r and r_dot of x; slicing them is cheaper and gives the same bits.
-        # Folding (I - L1 H) into Ad and Bd would save two products more but changes the rounding,
-        # and the hand-over's figures amplify a 1e-14 relative change of the torques to 1e-4 (the
-        # closing grasp is that sensitive), so the filter keeps the textbook order.
-        return x + self.L1 @ (z1 - x[_Z1_ROWS])
+    def _correct(self, x: list, z1) -> list:
+        """Posterior of the prior ``x`` (rows of 2 floats) after ``z1 = ((r_x, r_y), (rd_x, rd_y))``:
+        ``x + L1 (z1 - H_Z1 x)``."""
+        (rx, ry), (rdx, rdy) = z1
+        ex, ey, edx, edy = rx - x[0][0], ry - x[0][1], rdx - x[2][0], rdy - x[2][1]
+        return [[xk[0] + (l0 * ex + l1 * edx), xk[1] + (l0 * ey + l1 * edy)] for xk, (l0, l1) in zip(x, self._L1)]
 
-    def set_input(self, u: np.ndarray) -> None:
-        """Record the hand force ``u`` (2,) (N, per axis) applied from this tick to the next."""
-        self._u[self._k % self.config.buffer_len] = u
+    def set_input(self, u) -> None:
+        """Record the hand force ``u`` (2 floats: N, per axis) applied from this tick to the next."""
+        self._u[self._k % self.config.buffer_len] = (float(u[0]), float(u[1]))
+
+    @property
+    def x(self) -> np.ndarray:
+        """The state (4, 2) (a new array): rows ``[r, theta, r_dot, theta_dot]``, the axes as columns."""
+        return np.array(self.xf)
 
     def tip_update(self, t_capture_s: float, p_tip_xy: np.ndarray) -> bool:
         """Apply a tip estimate captured at ``t_capture_s`` and re-propagate to the present.
@@ -272,25 +278,28 @@ class TipDelayEstimator:
             return False
         i = int(np.argmin(np.abs(self._t - t_capture_s)))  # slot nearest the capture time
         back = (self._k - i) % n  # ticks from that slot to the present one
-        innovation = p_tip_xy[None, :] - self.H_tip @ self._x_post[i]
+        x = self._x_post[i]
+        h0, h1, h2, h3 = self._H_tip
+        innovation = [float(p_tip_xy[j]) - (h0 * x[0][j] + h1 * x[1][j] + h2 * x[2][j] + h3 * x[3][j]) for j in (0, 1)]
         if self._tips_since_reset >= self.config.tip_gate_after:
             j = (t_capture_s - self.t_tip_capture_s) / self.T_s
             std = self.innovation_std_m[min(max(0, round(j)), len(self.innovation_std_m) - 1)]
-            sigmas = float(np.abs(innovation).max()) / std
+            sigmas = max(abs(innovation[0]), abs(innovation[1])) / std
             if not sigmas <= self.config.tip_gate_sigmas:
                 self.tip_outliers += 1
                 return False
             self.max_innovation_sigmas = max(self.max_innovation_sigmas, sigmas)
-        x = self._x_post[i] + self.L2 @ innovation
+        e_x, e_y = innovation
+        x = [[xk[0] + l * e_x, xk[1] + l * e_y] for xk, l in zip(x, self._L2)]
         self._x_post[i] = x
         for _ in range(back):
             u = self._u[i]
             i = (i + 1) % n
             x = self._predict(x, u)
-            if self._has_z1[i]:
+            if self._z1[i] is not None:
                 x = self._correct(x, self._z1[i])
             self._x_post[i] = x
-        self.x = x
+        self.xf = x
         self.t_tip_capture_s = max(self.t_tip_capture_s, t_capture_s)
         self.tip_updates += 1
         self._tips_since_reset += 1
@@ -298,5 +307,5 @@ class TipDelayEstimator:
 
     @property
     def theta(self) -> np.ndarray:
-        """Estimated pendulum tilt per axis (rad), (2,)."""
-        return self.x[1]
+        """Estimated pendulum tilt per axis (rad), (2,) (a new array)."""
+        return np.array(self.xf[1])
