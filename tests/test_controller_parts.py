@@ -117,3 +117,60 @@ def test_estimator_predicts_over_skipped_periods():
     rms = _theta_rms_with_gaps(True)
     assert rms < 2e-5
     assert _theta_rms_with_gaps(False) > 10.0 * rms
+
+
+def test_torque_encoder_gives_the_generic_encode_bytes():
+    """The service's TorqueEncoder packs what TorqueCommand(...).encode() packs, byte for byte."""
+    from services.controller.service import TorqueEncoder
+    from shared.keys import ARMS
+    from shared.messages import TorqueCommand
+
+    tau = np.random.default_rng(1).normal(size=(2, 6)) * 30.0
+    for seq, t_s, k, t_recv in ((0, 0.0, 0, 0), (17, 0.051, 17, 123456789012)):
+        for arm, payload in zip(ARMS, TorqueEncoder().encode(seq, t_s, k, tau, t_recv)):
+            msg = TorqueCommand.decode(payload)
+            i = ARMS.index(arm)
+            assert (msg.arm, msg.seq, msg.k, msg.t_recv_ns) == (arm, seq, k, t_recv)
+            np.testing.assert_array_equal(msg.tau, tau[i])
+            same = TorqueCommand(seq=seq, t_sim_s=t_s, t_mono_ns=msg.t_mono_ns, arm=arm, k=k, tau=tau[i],
+                                 t_recv_ns=t_recv)
+            assert same.encode() == payload
+
+
+def test_float_K_and_estimator_steps_are_the_state_space_equations():
+    """The float arithmetic of the controller's K and of the estimator's predict/correct is the matrix
+    form ``u = CK xc + DK y, xc' = AK xc + BK y`` (skipped periods: the last y held) and
+    ``x' = Ad x + Bd u``, ``x'' = x' + L1 (z1 - H_Z1 x')``, to rounding (1e-12 relative)."""
+    from services.controller.controller import _LinearK
+    from services.controller.estimator import H_Z1
+    from shared import design
+
+    rng = np.random.default_rng(2)
+    K = design.paper_controller()
+    k_float = _LinearK(K)
+    xc = np.zeros((2, 2))
+    y_held = np.zeros((2, 2))
+    for j in range(50):
+        n = 1 + (j % 3 == 2)
+        y = rng.normal(size=(2, 2)) * 0.01
+        for _ in range(n - 1):
+            xc = K.AK @ xc + K.BK @ y_held
+        u = (K.CK @ xc + K.DK @ y)[0]
+        xc = K.AK @ xc + K.BK @ y
+        y_held = y
+        np.testing.assert_allclose(k_float.step(y, n), u, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(k_float.xc, xc, rtol=1e-12, atol=1e-15)
+
+    plant = printed_plant()
+    est = TipDelayEstimator(np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S,
+                            EstimatorConfig())
+    x = np.zeros((4, 2))
+    est.reset(0.0, x[0], x[2])
+    for j in range(1, 50):
+        u = rng.normal(size=2)
+        est.set_input(u)
+        z1 = rng.normal(size=(2, 2)) * 1e-3
+        x = est.Ad @ x + est.Bd @ u[None, :]
+        x = x + est.L1 @ (z1 - H_Z1 @ x)
+        est.step(j * T_S, z1[0], z1[1])
+        np.testing.assert_allclose(est.x, x, rtol=1e-12, atol=1e-15)

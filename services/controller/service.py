@@ -88,6 +88,7 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import zenoh
 
@@ -102,6 +103,8 @@ from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import (
     ABORTED_PHASE,
+    PROCESS_EPOCH,
+    SCHEMA_VERSION,
     ControllerState,
     ControllerTiming,
     GripCommand,
@@ -149,6 +152,34 @@ class ControllerServiceConfig:
 
 
 
+class TorqueEncoder:
+    """Both arms' :class:`~shared.messages.TorqueCommand` payloads of one tick, byte for byte what
+    ``TorqueCommand(...).encode()`` gives (``tests/test_controller_parts.py``), packed from two maps
+    kept for the purpose: the generic encode builds a dataclass and converts and checks every field
+    (11 us a message, measured, 1.7 us so), and every field here is the controller's own, of known
+    type: ``tau`` (2, 6) float64 from :meth:`Controller.step`."""
+
+    def __init__(self) -> None:
+        self._pack = msgpack.Packer(use_bin_type=True, autoreset=True).pack
+        fields_ = [c[0] for c in TorqueCommand._codecs]  # the wire order of the generic encode
+        self._maps = []
+        for arm in keys.ARMS:
+            m: dict = {"type": TorqueCommand._tag, "schema": SCHEMA_VERSION}
+            m.update({name: None for name in fields_})
+            m.update(epoch=PROCESS_EPOCH, arm=arm)
+            self._maps.append(m)
+
+    def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int) -> list[bytes]:
+        """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns)`` for both arms, in
+        the order of ``keys.ARMS``; ``t_mono_ns`` is taken at each one, as the dataclass would."""
+        out = []
+        for m, row in zip(self._maps, tau.tolist()):
+            m["seq"], m["t_sim_s"], m["t_mono_ns"] = seq, t_s, time.monotonic_ns()
+            m["k"], m["tau"], m["t_recv_ns"] = k, row, t_recv_ns
+            out.append(self._pack(m))
+        return out
+
+
 class _ControllerNode:
     def __init__(self, session: zenoh.Session, cfg: ControllerServiceConfig) -> None:
         self.cfg = cfg
@@ -173,6 +204,7 @@ class _ControllerNode:
         ports.subscribe("plant_status", self.plant_inbox)
         # congestion control BLOCK on every control key (see the plant service: DROP lost messages for seconds)
         self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in keys.ARMS]
+        self.torque_encoder = TorqueEncoder()
         self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in keys.ARMS]
         self.pub_state = ports.publisher("controller_state", block=True)
         self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
@@ -272,9 +304,8 @@ class _ControllerNode:
     def publish_torques(self, k: int, t_s: float, tau: np.ndarray, t_recv_ns: int) -> None:
         """Both arms' TorqueCommand(k); ``t_recv_ns``: when period ``k``'s readings arrived (this clock)."""
         s = self.seq["tau"]
-        for i, arm in enumerate(keys.ARMS):
-            self.pub_tau[i].put(TorqueCommand(seq=s, t_sim_s=t_s, arm=arm, k=k, tau=tau[i],
-                                              t_recv_ns=t_recv_ns).encode())
+        for pub, payload in zip(self.pub_tau, self.torque_encoder.encode(s, t_s, k, tau, t_recv_ns)):
+            pub.put(payload)
         self.seq["tau"] = s + 1
 
     def publish_grip(self, arm_index: int, close: bool, t_s: float) -> int:
