@@ -80,7 +80,8 @@ def _inputs(path: Path) -> list:
     """The recorded ticks as ControllerInputs (built before timing: building is not the step's cost)."""
     from services.controller.controller import ControllerInputs
 
-    d = np.load(path)
+    with np.load(path) as npz:  # every access of an NpzFile item reads the whole array again: once each
+        d = {name: npz[name] for name in npz.files}
     return [
         ControllerInputs(float(d["t_s"][k]), d["q"][k], d["qd"][k], (bool(d["grip"][k, 0]), bool(d["grip"][k, 1])),
                          float(d["tip_t"][k]) if d["has_tip"][k] else None, d["tip_xy"][k] if d["has_tip"][k] else None)
