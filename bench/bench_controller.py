@@ -9,6 +9,8 @@ Every step is timed in thread CPU time (the figure to compare on a shared host) 
 * ``hot``: the steps back to back (``--hot-repeats`` passes over the whole run);
 * ``paced``: ``--pace-ms`` of sleep between steps, as in the 3 ms loop, where the vCPU
   halts while idle and the code after the sleep runs on cold caches;
+* ``loop``: the controller service's own work around the step per tick, in thread CPU time
+  (decode of the period message, the torque publication, the bookkeeping);
 * ``alloc``: with ``tracemalloc`` on, the peak of traced memory above the level before the
   step (bytes; numpy's array buffers are traced), and the bytes still held after it.
 
@@ -141,6 +143,48 @@ def _allocations(inputs: list) -> dict[str, float]:
             "kept_bytes_mean": float(kept[len(kept) // 2:].mean())}
 
 
+def _loop_plumbing(inputs: list) -> dict[str, dict[str, float]]:
+    """Thread CPU time (us) per tick of the controller service's own work around the step, on a
+    real node (:class:`services.controller.service._ControllerNode`, a Zenoh peer with no remote
+    subscriber, so a put costs only its local part): ``decode`` the period message (the subscriber
+    thread's work), ``publish`` both TorqueCommands, ``book`` the tick (record, telemetry: a
+    ControllerState every third tick, the timing batches)."""
+    import zenoh
+
+    from services.controller import service as svc
+    from shared.messages import JointState
+
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    ctrl = _controller(inputs[0])
+    outs = []
+    for inp in inputs[:2000]:
+        out = ctrl.step(inp)
+        outs.append((out, out.tau.copy()))
+    payloads = [JointState(seq=k, t_sim_s=inp.t_s, k=k, q=inp.q, qd=inp.qd).encode() for k, inp in enumerate(inputs[:2000])]
+    cpu = time.thread_time_ns
+    figures = {name: np.empty(len(outs)) for name in ("decode", "publish", "book")}
+    with zenoh.open(conf) as session:
+        node = svc._ControllerNode(session, svc.ControllerServiceConfig())
+        gc.collect()
+        gc.freeze()
+        for k, ((out, tau), payload) in enumerate(zip(outs, payloads)):
+            c0 = cpu()
+            js = JointState.decode(payload)
+            c1 = cpu()
+            node.publish_torques(k, js.t_sim_s, tau, 1)
+            c2 = cpu()
+            node.timing.record(k, 1.0, 2.0, 3.0, 4.0, False)
+            node.count_tick(k, js.t_sim_s, out)
+            node.telemetry(k, js.t_sim_s, out)
+            c3 = cpu()
+            figures["decode"][k], figures["publish"][k], figures["book"][k] = (c1 - c0) * 1e-3, (c2 - c1) * 1e-3, (c3 - c2) * 1e-3
+        gc.unfreeze()
+        node.undeclare()
+    total = figures["decode"] + figures["publish"] + figures["book"]
+    return {name: {"p50": float(np.median(v)), "mean": float(v.mean())} for name, v in [*figures.items(), ("total", total)]}
+
+
 def _stats(dt_us: np.ndarray) -> dict[str, float]:
     p50, p90, p99 = np.percentile(dt_us, [50, 90, 99])
     return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "n": int(dt_us.size)}
@@ -161,6 +205,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "paced": _stats(paced_us),
         "paced_cpu": _stats(paced_cpu_us),
         "alloc": _allocations(inputs),
+        "loop": _loop_plumbing(inputs),
     }
 
 
@@ -183,6 +228,8 @@ def _over_rounds(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {"rounds": rounds}
     for part in ("hot", "hot_cpu", "paced", "paced_cpu", "alloc"):
         out[part] = {key: float(np.median([r[part][key] for r in rounds])) for key in rounds[0][part]}
+    out["loop"] = {name: {key: float(np.median([r["loop"][name][key] for r in rounds])) for key in ("p50", "mean")}
+                   for name in rounds[0]["loop"]}
     for part in ("hot", "hot_cpu", "paced", "paced_cpu"):
         out[part]["p50_range"] = [min(r[part]["p50"] for r in rounds), max(r[part]["p50"] for r in rounds)]
     return out
@@ -195,8 +242,10 @@ def _row(name: str, r: dict[str, Any]) -> str:
         p = r[part]
         parts.append(f"{part:9s} p50/p90/p99 {p['p50']:6.1f} {p['p90']:6.1f} {p['p99']:7.1f} us "
                      f"(p50 {p['p50_range'][0]:.0f}-{p['p50_range'][1]:.0f})")
+    loop = ", ".join(f"{k} {v['mean']:.1f}" for k, v in r["loop"].items())
     return (f"{name:5s} " + "\n      ".join(parts) +
-            f"\n      alloc peak p50 {a['peak_bytes_p50']:5.0f} B, kept {a['kept_bytes_mean']:4.1f} B/step")
+            f"\n      alloc peak p50 {a['peak_bytes_p50']:5.0f} B, kept {a['kept_bytes_mean']:4.1f} B/step"
+            f"\n      service plumbing per tick, CPU us (mean): {loop}")
 
 
 def main() -> None:

@@ -137,6 +137,21 @@ def test_torque_encoder_gives_the_generic_encode_bytes():
             assert same.encode() == payload
 
 
+def test_message_packer_gives_the_generic_encode_bytes_of_a_controller_state():
+    from services.controller.service import MessagePacker
+    from shared.messages import ControllerState
+
+    rng = np.random.default_rng(3)
+    fields = dict(seq=5, t_sim_s=0.123, k=41, phase="switch", rho=np.array([0.25, 0.75]),
+                  f_W_hand=rng.normal(size=(2, 3)), theta_hat=rng.normal(size=2) * 1e-2,
+                  p_W_base_hat=rng.normal(size=3), fault="")
+    packer = MessagePacker(ControllerState)
+    for fault in ("", "tip estimate stale"):
+        payload = packer.pack(**{**fields, "fault": fault})
+        msg = ControllerState.decode(payload)
+        assert ControllerState(**{**fields, "fault": fault}, t_mono_ns=msg.t_mono_ns).encode() == payload
+
+
 def test_float_K_and_estimator_steps_are_the_state_space_equations():
     """The float arithmetic of the controller's K and of the estimator's predict/correct is the matrix
     form ``u = CK xc + DK y, xc' = AK xc + BK y`` (skipped periods: the last y held) and

@@ -12,7 +12,10 @@ from services.controller.controller import ControllerOutputs
 from shared.rt import TimingLog
 
 RECORDED_OUTPUTS = tuple(f.name for f in fields(ControllerOutputs) if f.name not in ("grip_request", "phase"))
-"""Array fields of ControllerOutputs kept per tick (all of them: the harness rebuilds the outputs)."""
+"""Array fields of ControllerOutputs kept per tick (all of them: the harness rebuilds the outputs);
+:meth:`TickRecord.append` names them one by one (a loop over ``getattr`` cost twice as much)."""
+if set(RECORDED_OUTPUTS) != {"tau", "rho", "u_N", "f_W_hand", "theta_hat", "p_W_base_hat", "qdd_cmd"}:
+    raise RuntimeError(f"TickRecord.append does not record the outputs {RECORDED_OUTPUTS}: update it")
 
 
 class TickRecord:
@@ -39,8 +42,9 @@ class TickRecord:
                             for name in RECORDED_OUTPUTS}
         self.k[i] = k
         self.t_s[i] = t_s
-        for name, a in self.outputs.items():
-            a[i] = getattr(out, name)
+        o = self.outputs
+        o["tau"][i], o["rho"][i], o["u_N"][i], o["f_W_hand"][i] = out.tau, out.rho, out.u_N, out.f_W_hand
+        o["theta_hat"][i], o["p_W_base_hat"][i], o["qdd_cmd"][i] = out.theta_hat, out.p_W_base_hat, out.qdd_cmd
         self.holding[i] = holding
         self.phase.append(out.phase)
         self.n = i + 1

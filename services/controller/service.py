@@ -152,32 +152,41 @@ class ControllerServiceConfig:
 
 
 
+class MessagePacker:
+    """Payloads of one message type, byte for byte what ``msg_cls(...).encode()`` gives
+    (``tests/test_controller_parts.py``), packed from a map kept for the purpose: the generic encode
+    builds a frozen dataclass and converts and checks every field (a TorqueCommand 11 us, a
+    ControllerState 13 us, measured; 1.7 and ~4 us so). For the controller's own messages of every
+    tick, whose fields are of known type: Python ints, floats and strings, and float64 arrays (passed
+    as arrays, sent as their flat lists, as the generic encode does). ``constant`` fields are set once."""
+
+    def __init__(self, msg_cls: type, **constant) -> None:
+        self._pack = msgpack.Packer(use_bin_type=True, autoreset=True).pack
+        self._map: dict = {"type": msg_cls._tag, "schema": SCHEMA_VERSION}
+        self._map.update({c[0]: None for c in msg_cls._codecs})  # the wire order of the generic encode
+        self._map.update(epoch=PROCESS_EPOCH, **constant)
+
+    def pack(self, **fields) -> bytes:
+        """The payload with ``fields`` (every field not constant; ``t_mono_ns`` is taken now)."""
+        m = self._map
+        m.update(fields)
+        m["t_mono_ns"] = time.monotonic_ns()
+        for name, v in fields.items():
+            if type(v) is np.ndarray:
+                m[name] = v.ravel().tolist()
+        return self._pack(m)
+
+
 class TorqueEncoder:
-    """Both arms' :class:`~shared.messages.TorqueCommand` payloads of one tick, byte for byte what
-    ``TorqueCommand(...).encode()`` gives (``tests/test_controller_parts.py``), packed from two maps
-    kept for the purpose: the generic encode builds a dataclass and converts and checks every field
-    (11 us a message, measured, 1.7 us so), and every field here is the controller's own, of known
-    type: ``tau`` (2, 6) float64 from :meth:`Controller.step`."""
+    """Both arms' :class:`~shared.messages.TorqueCommand` payloads of one tick (:class:`MessagePacker`)."""
 
     def __init__(self) -> None:
-        self._pack = msgpack.Packer(use_bin_type=True, autoreset=True).pack
-        fields_ = [c[0] for c in TorqueCommand._codecs]  # the wire order of the generic encode
-        self._maps = []
-        for arm in keys.ARMS:
-            m: dict = {"type": TorqueCommand._tag, "schema": SCHEMA_VERSION}
-            m.update({name: None for name in fields_})
-            m.update(epoch=PROCESS_EPOCH, arm=arm)
-            self._maps.append(m)
+        self._packers = [MessagePacker(TorqueCommand, arm=arm) for arm in keys.ARMS]
 
     def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int) -> list[bytes]:
         """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns)`` for both arms, in
-        the order of ``keys.ARMS``; ``t_mono_ns`` is taken at each one, as the dataclass would."""
-        out = []
-        for m, row in zip(self._maps, tau.tolist()):
-            m["seq"], m["t_sim_s"], m["t_mono_ns"] = seq, t_s, time.monotonic_ns()
-            m["k"], m["tau"], m["t_recv_ns"] = k, row, t_recv_ns
-            out.append(self._pack(m))
-        return out
+        the order of ``keys.ARMS``; ``tau`` (2, 6) float64."""
+        return [p.pack(seq=seq, t_sim_s=t_s, k=k, tau=tau[i], t_recv_ns=t_recv_ns) for i, p in enumerate(self._packers)]
 
 
 class _ControllerNode:
@@ -205,6 +214,7 @@ class _ControllerNode:
         # congestion control BLOCK on every control key (see the plant service: DROP lost messages for seconds)
         self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in keys.ARMS]
         self.torque_encoder = TorqueEncoder()
+        self.state_packer = MessagePacker(ControllerState)
         self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in keys.ARMS]
         self.pub_state = ports.publisher("controller_state", block=True)
         self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
@@ -318,10 +328,9 @@ class _ControllerNode:
 
     def publish_state(self, k: int, t_s: float, out) -> None:
         phase = ABORTED_PHASE if self.guard.for_good else out.phase
-        msg = ControllerState(seq=self.seq["state"], t_sim_s=t_s, k=k, phase=phase, rho=out.rho,
-                              f_W_hand=out.f_W_hand, theta_hat=out.theta_hat, p_W_base_hat=out.p_W_base_hat,
-                              fault=self.guard.fault)
-        self.pub_state.put(msg.encode())
+        self.pub_state.put(self.state_packer.pack(seq=self.seq["state"], t_sim_s=t_s, k=k, phase=phase, rho=out.rho,
+                                                  f_W_hand=out.f_W_hand, theta_hat=out.theta_hat,
+                                                  p_W_base_hat=out.p_W_base_hat, fault=self.guard.fault))
         self.seq["state"] += 1
 
     def publish_timing(self, t_s: float, force: bool = False) -> None:
@@ -554,11 +563,8 @@ class _RealtimeLoop:
         except queue.Empty:
             item = None
         self.wake_ns = time.monotonic_ns()
-        while item is not None:
-            try:
-                item = self.release_q.get_nowait()
-            except queue.Empty:
-                break
+        while item is not None and not self.release_q.empty():  # no Empty raised and caught every tick
+            item = self.release_q.get_nowait()
         return item
 
     def guard_inputs(self, tip: TipEstimate | None, tip_age_ns: int) -> GuardDecision:
