@@ -286,6 +286,10 @@ def main() -> None:
             results["max_abs_tau_diff_Nm"] = float(np.abs(tau_new - tau_old).max())
             results["ratio_new_over_old"] = {
                 m: results["new"][m]["p50"] / results["old"][m]["p50"] for m in ("hot_cpu", "paced_cpu", "hot", "paced")}
+            # rounds alternate old and new: the ratio within each round is the least loaded by the
+            # changing load of a shared host
+            results["round_ratios"] = {m: [n[m]["p50"] / o[m]["p50"] for o, n in zip(runs["old"], runs["new"])]
+                                       for m in ("hot_cpu", "paced_cpu")}
             results["max_rel_tau_diff"] = float(np.abs(tau_new - tau_old).max() / np.abs(tau_old).max())
     print(f"load average at the start {results['uptime']}; per run {results['new']['hot']['n']:.0f} hot steps, "
           f"{results['new']['paced']['n']:.0f} paced steps ({args.pace_ms} ms sleep); {args.rounds} rounds")
@@ -298,6 +302,10 @@ def main() -> None:
               f"{r['paced_cpu']:.2f} (old/new {1 / r['paced_cpu']:.1f}x); wall time hot {r['hot']:.2f}, paced "
               f"{r['paced']:.2f}; max |tau_new - tau_old| {results['max_abs_tau_diff_Nm']:.2e} N m "
               f"({results['max_rel_tau_diff']:.1e} of max |tau_old|)")
+        rr = results["round_ratios"]
+        print("new/old per round (CPU p50): hot " + " ".join(f"{x:.2f}" for x in rr["hot_cpu"]) +
+              f" (median {np.median(rr['hot_cpu']):.2f}); paced " + " ".join(f"{x:.2f}" for x in rr["paced_cpu"]) +
+              f" (median {np.median(rr['paced_cpu']):.2f})")
     if args.json:
         text = json.dumps(results, indent=2)
         if args.json == "-":
