@@ -158,7 +158,8 @@ class MessagePacker:
     builds a frozen dataclass and converts and checks every field (a TorqueCommand 11 us, a
     ControllerState 13 us, measured; 1.7 and ~4 us so). For the controller's own messages of every
     tick, whose fields are of known type: Python ints, floats and strings, and float64 arrays (passed
-    as arrays, sent as their flat lists, as the generic encode does). ``constant`` fields are set once."""
+    as arrays or as flat lists of floats, sent as flat lists, as the generic encode does). ``constant``
+    fields are set once."""
 
     def __init__(self, msg_cls: type, **constant) -> None:
         self._pack = msgpack.Packer(use_bin_type=True, autoreset=True).pack
@@ -186,7 +187,8 @@ class TorqueEncoder:
     def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int) -> list[bytes]:
         """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns)`` for both arms, in
         the order of ``keys.ARMS``; ``tau`` (2, 6) float64."""
-        return [p.pack(seq=seq, t_sim_s=t_s, k=k, tau=tau[i], t_recv_ns=t_recv_ns) for i, p in enumerate(self._packers)]
+        return [p.pack(seq=seq, t_sim_s=t_s, k=k, tau=row, t_recv_ns=t_recv_ns)
+                for p, row in zip(self._packers, tau.tolist())]
 
 
 class _ControllerNode:
