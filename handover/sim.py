@@ -153,11 +153,12 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                 if xy is not None:
                     tip_t, tip_xy = t_tip_delivered, xy
             grip = plant.grip_status()
-            tip_theta = float(np.abs(controller.tip_theta(tip_xy)).max()) \
-                if guard.fault and tip_xy is not None and counts_for_resume(t - tip_t) else None
+            judge_resume = guard.fault and tip_xy is not None and counts_for_resume(t - tip_t)
+            tip_theta = float(np.abs(controller.tip_theta(tip_xy)).max()) if judge_resume else None
             decision = guard.check(0.0, None if t_tip_delivered is None else t - t_tip_delivered, True,
                                    grip_fault=controller.grip_fault(grip), theta_std_rad=controller.theta_std(),
-                                   tip_theta_rad=tip_theta)
+                                   tip_theta_rad=tip_theta, tip_t_capture_s=tip_t if judge_resume else None,
+                                   resume_theta_std_rad=controller.resumed_theta_std(t, tip_t) if judge_resume else None)
             if decision.transition is Transition.ENTERED:
                 log.warning("t=%.3f s the controller service would enter its safe state: %s", t, decision.fault)
             elif decision.transition is Transition.LEFT:

@@ -57,8 +57,15 @@ def test_a_skipped_period_advances_rho_estimator_and_K_by_the_elapsed_time(recor
     assert any(r[0].tip_t_capture_s == t_gap for r in recorded[k_gap + 1:])
     every, gap, naive = (_controller(recorded[0][0]) for _ in range(3))
     naive._periods_elapsed = lambda t: 1  # what step did before: one period per computed tick
+    missed = None  # the z1 correction the every-period estimator applies at the gap (4, 2)
     for k, (inp, tau, _) in enumerate(recorded):
+        if k == k_gap:
+            est = copy.deepcopy(every.estimator)
+            prior = est._predict(est.xf, est._u[est._k % est.config.buffer_len])
         out_every = every.step(inp)
+        if k == k_gap:  # the z1 of the gap tick is in the newest slot once every has stepped
+            z1 = every.estimator._z1[every.estimator._k % every.estimator.config.buffer_len]
+            missed = np.array(est._correct(prior, z1)) - np.array(prior)
         assert np.array_equal(out_every.tau, tau), k  # no gap: the closed-loop run, bit for bit
         if k == k_gap:
             continue
@@ -71,12 +78,14 @@ def test_a_skipped_period_advances_rho_estimator_and_K_by_the_elapsed_time(recor
             np.testing.assert_allclose(out_gap.rho, out_every.rho, rtol=0.0, atol=1e-15)
             assert abs(out_naive.rho[0] - out_every.rho[0]) > 1e-4
             # the estimator is at this tick's time, its state predicted over both periods: r and
-            # theta within the one missed z1 correction (7e-6 m, 1.4e-5 rad); naive: r off by 4.7e-5 m
+            # theta off by no more than the one z1 correction it missed at the gap, carried one period
+            # and corrected again, (I - L1 H) Ad c: 0.97 of the correction c here (2.9e-5 m, 5.8e-5 rad;
+            # its size depends on the run's noise). The naive estimator's r and theta can land as close
+            # by chance (r 2e-6 m here): the flow above and the torques below show its lag.
             assert gap.estimator.t_s == every.estimator.t_s == inp.t_s
             dx = np.abs(gap.estimator.x - every.estimator.x).max(axis=1)
-            dx_naive = np.abs(naive.estimator.x - every.estimator.x).max(axis=1)
-            assert dx[0] < 2e-5 and dx[1] < 3e-5
-            assert dx_naive[0] > 3e-5
+            bound = np.abs(missed).max(axis=1)
+            assert dx[0] <= 1.25 * bound[0] and dx[1] <= 1.25 * bound[1]
     # ~1 s later (the tip captured in the skipped period applied in its own slot): the gapped run
     # has converged onto the every-period one (4e-10 here), the naive one has not (rho off by 5.5e-4)
     assert gap.estimator.tip_updates == every.estimator.tip_updates and gap.estimator.tip_rejected_stale == 0

@@ -508,6 +508,14 @@ class Controller:
         guard's ride-through rule; 0 before any tip estimate was applied (``K`` does not act before)."""
         return self.estimator.theta_std(self.estimator.t_s) if self.tip_seen else 0.0
 
+    def resumed_theta_std(self, t_s: float, t_capture_s: float) -> float:
+        """Predicted theta std (rad) at ``t_s`` of the estimate :meth:`resume` would re-initialise from a
+        tip estimate captured at ``t_capture_s``: the estimator's table at that capture's age, the same
+        figure the guard's ride-through bound judges (:class:`~services.controller.guard.InputGuard`)."""
+        table = self.estimator.theta_std_rad
+        j = round((t_s - t_capture_s) / self.estimator.T_s)
+        return float(table[min(max(0, j), len(table) - 1)])
+
     def resume(self, t_capture_s: float, p_W_tip_xy: np.ndarray) -> None:
         """Leave a safe state: the next :meth:`step` re-initialises the estimator from the encoders
         and this tip estimate (tilt :meth:`tip_theta`, at rest) instead of predicting over the periods

@@ -580,7 +580,7 @@ class _RealtimeLoop:
             self.guard_tip_seq = tip.seq
             if node.guard.fault and tip.found and counts_for_resume(js.t_sim_s - tip.t_capture_s):
                 tip_theta = float(np.abs(node.controller.tip_theta(tip.p_W_tip_xy)).max())
-                resume_std = self.resumed_std(js.t_sim_s, tip.t_capture_s)
+                resume_std = node.controller.resumed_theta_std(js.t_sim_s, tip.t_capture_s)
         self.plant_running = self.plant_running or js.k > 0
         self.joint_age_ns = joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
@@ -595,13 +595,6 @@ class _RealtimeLoop:
         if decision.transition is not Transition.NONE:
             self.on_transition(decision)
         return decision
-
-    def resumed_std(self, t_s: float, t_capture_s: float) -> float:
-        """Predicted theta std (rad) at ``t_s`` of the estimate re-initialised from a tip estimate
-        captured at ``t_capture_s``: the estimator's table at that capture's age (its ride-through figure)."""
-        est = self.node.controller.estimator
-        table = est.theta_std_rad
-        return float(table[min(max(0, round((t_s - t_capture_s) / est.T_s)), len(table) - 1)])
 
     def on_transition(self, decision: GuardDecision) -> None:
         node, out = self.node, self.out
