@@ -176,12 +176,24 @@ class WeldWrenches:
         b = int(model.jnt_dofadr[model.joint("base").id])
         self._cols = slice(b, b + 6)
         self._base = model.body("base").id
+        self._masks: dict[tuple[int, int], np.ndarray] | None = {} if model.neq == 2 else None
+        """The row weights (2, ne) by ``(ne, efc_id[0])``, which fixes them when the two welds are the
+        model's only equalities (the rig's); None: computed from ``efc_id`` every call."""
 
     def compute(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         ne = data.ne
         if ne == 0:
             return np.zeros((2, 3)), np.zeros((2, 3))
-        weights = (data.efc_id[:ne] == self._eq) * data.efc_force[:ne]  # (2, ne)
+        ids = data.efc_id
+        masks = self._masks
+        if masks is None:
+            mask = (ids[:ne] == self._eq).astype(float)
+        else:
+            key = (ne, int(ids[0]))
+            mask = masks.get(key)
+            if mask is None:
+                mask = masks[key] = (ids[:ne] == self._eq).astype(float)
+        weights = mask * data.efc_force[:ne]  # (2, ne)
         qfrc = weights @ data.efc_J[:ne * self._nv].reshape(ne, self._nv)[:, self._cols]  # (2, 6)
         return qfrc[:, :3], qfrc[:, 3:] @ data.xmat[self._base].reshape(3, 3).T
 
@@ -238,6 +250,11 @@ class Plant:
         self._fast = _StepIndex(self._model, self._data, self._qadr, self._dadr, self._act, self._tau_max, self._res)
         self._welds = WeldWrenches(self._model)
         self._warn = self._data.warning.number  # a view: MuJoCo's warning counters
+        self._integrate = _single_step_integrator(self._model)
+        self._forward_done = False
+        """Whether ``data``'s position and velocity stages are those of the current state (a
+        :meth:`ground_truth` since the last step, grip or reset): the next step's first physics step
+        then skips them (:meth:`_step_after_forward`)."""
         self.reset(config.seed)
 
     @property
@@ -263,6 +280,7 @@ class Plant:
         """Back to :func:`shared.rig.initial_state`, welds per ``initial_grip``; returns the readings."""
         m, d = self._model, self._data
         mujoco.mj_resetData(m, d)
+        self._forward_done = False
         d.qpos[:] = self._qpos0
         d.eq_active[:] = 0
         self._closing_left_s[:] = 0.0
@@ -317,7 +335,12 @@ class Plant:
                 self._advance_closing(m.opt.timestep)
                 mujoco.mj_step(m, d)
         else:
-            mujoco.mj_step(m, d, nstep=n_sub)
+            if self._forward_done and self._integrate is not None:
+                self._step_after_forward()
+                n_sub -= 1
+            if n_sub:
+                mujoco.mj_step(m, d, nstep=n_sub)
+        self._forward_done = False
         w = self._warn
         if w[_W_QPOS] + w[_W_QVEL] + w[_W_QACC] != self._warnings_seen:  # in this step, or in an mj_forward since
             self._raise_diverged(t_before)
@@ -340,6 +363,18 @@ class Plant:
         hist.append((t, q_meas))
         self.last_q, self.last_qd = q_meas, qd_meas
         return EncoderReading(t, q_meas[0], qd_meas[0]), EncoderReading(t, q_meas[1], qd_meas[1])
+
+    def _step_after_forward(self) -> None:
+        """One ``mj_step`` whose forward pass starts at the actuation stage: MuJoCo's own sequence
+        (check position and velocity, forward, check acceleration, integrate) with the position and
+        velocity stages, computed by :meth:`ground_truth`'s ``mj_forward`` at this very state, not
+        recomputed (same inputs, so the same numbers, bit for bit). The new torques enter there."""
+        m, d = self._model, self._data
+        mujoco.mj_checkPos(m, d)
+        mujoco.mj_checkVel(m, d)
+        mujoco.mj_forwardSkip(m, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
+        mujoco.mj_checkAcc(m, d)
+        self._integrate(m, d)
 
     @staticmethod
     def _refuse_torques(k: int, t: np.ndarray) -> None:
@@ -395,6 +430,7 @@ class Plant:
         """
         rig.arm_prefix(arm)
         m, d = self._model, self._data
+        self._forward_done = False  # the welds' rows may change
         k = arm - 1
         if not close:
             was = bool(d.eq_active[self._eq[k]])
@@ -434,17 +470,36 @@ class Plant:
         """Evaluation-only truth at the current state (runs ``mj_forward``; state unchanged)."""
         m, d, ix = self._model, self._data, self._fast
         mujoco.mj_forward(m, d)
+        self._forward_done = True
         f, tau = self._welds.compute(d)
+        b = ix.base
+        buf = np.concatenate((d.xpos[b], d.xquat[b], d.qpos[ix.pend_q], d.qvel[ix.pend_v], d.site_xpos[ix.tip],
+                              f.ravel(), tau.ravel()))  # one copy; the fields are read-only views of it
+        buf.setflags(write=False)
         return PlantTruth(
             t_s=float(d.time),
-            p_W_base=_readonly(d.xpos[ix.base]),
-            quat_W_base=_readonly(d.xquat[ix.base]),
-            theta_rad=_readonly(d.qpos[ix.pend_q]),
-            theta_dot_radps=_readonly(d.qvel[ix.pend_v]),
-            p_W_tip=_readonly(d.site_xpos[ix.tip]),
-            f_W_hand_on_base_N=_readonly(f),
-            tau_W_hand_on_base_Nm=_readonly(tau),
+            p_W_base=buf[0:3],
+            quat_W_base=buf[3:7],
+            theta_rad=buf[7:9],
+            theta_dot_radps=buf[9:11],
+            p_W_tip=buf[11:14],
+            f_W_hand_on_base_N=buf[14:20].reshape(2, 3),
+            tau_W_hand_on_base_Nm=buf[20:26].reshape(2, 3),
         )
+
+
+def _single_step_integrator(model: mujoco.MjModel):
+    """The function ``mj_step`` integrates with after its forward pass and ``mj_checkAcc``
+    (``mj_Euler``; ``mj_implicit`` for implicit and implicitfast); None for the other integrators or
+    with ``mjENBL_FWDINV`` (``mj_step`` does more there), when :meth:`Plant.step` always calls ``mj_step``."""
+    if model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_FWDINV:
+        return None
+    integrator = model.opt.integrator
+    if integrator == mujoco.mjtIntegrator.mjINT_EULER:
+        return mujoco.mj_Euler
+    if integrator in (mujoco.mjtIntegrator.mjINT_IMPLICIT, mujoco.mjtIntegrator.mjINT_IMPLICITFAST):
+        return mujoco.mj_implicit
+    return None
 
 
 def _as_slice(idx: np.ndarray) -> slice:
@@ -454,6 +509,12 @@ def _as_slice(idx: np.ndarray) -> slice:
     if not np.array_equal(idx, np.arange(lo, lo + len(idx))):
         raise ConfigError(f"the plant expects both arms' indices consecutive, got {idx.tolist()}")
     return slice(lo, lo + len(idx))
+
+
+def _slice_if_consecutive(idx: np.ndarray) -> slice | np.ndarray:
+    """``idx`` as a slice when its indices are consecutive (a view, no fancy-indexing copy), else itself."""
+    lo = int(idx[0])
+    return slice(lo, lo + len(idx)) if np.array_equal(idx, np.arange(lo, lo + len(idx))) else idx
 
 
 class _StepIndex:
@@ -478,8 +539,8 @@ class _StepIndex:
         self.timestep = float(model.opt.timestep)
         self.n_sub: dict[float, int] = {}
         jx, jy = model.joint("pend_x").id, model.joint("pend_y").id
-        self.pend_q = np.array([model.jnt_qposadr[jx], model.jnt_qposadr[jy]])
-        self.pend_v = np.array([model.jnt_dofadr[jx], model.jnt_dofadr[jy]])
+        self.pend_q = _slice_if_consecutive(np.array([model.jnt_qposadr[jx], model.jnt_qposadr[jy]]))
+        self.pend_v = _slice_if_consecutive(np.array([model.jnt_dofadr[jx], model.jnt_dofadr[jy]]))
         self.base = model.body("base").id
         self.tip = model.site("tip").id
 
