@@ -101,6 +101,15 @@ class SimResult:
     loop_wall_s: float
 
 
+def _arms_view(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``a[idx]`` (2, 6) as a view of ``a`` (an array MuJoCo updates in place, read live by the
+    loop); ConfigError unless the arms' indices ``idx`` (2, 6) are consecutive (the rig's are)."""
+    lo = int(idx.flat[0])
+    if not np.array_equal(idx.ravel(), np.arange(lo, lo + idx.size)):
+        raise ConfigError(f"the arms' dofs must be consecutive, got {idx.tolist()}")
+    return a[lo:lo + idx.size].reshape(idx.shape)
+
+
 def run(config: SimConfig, progress: Callable[[float, str, float, float | None], None] | None = None) -> SimResult:
     """Run the hand-over in one process; the caller writes the files (:func:`handover.tools.record.write_run`).
 
@@ -126,7 +135,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
     T = run_cfg.period_s
     cam_every = run_cfg.camera_every_periods
     vision = VisionPipeline(params, config.camera or camera_config(run_cfg))
-    arm_dofs = np.array([rig.arm_dof_adr(plant.model, arm) for arm in rig.ARMS])
+    qacc_arms = _arms_view(plant.data.qacc, np.array([rig.arm_dof_adr(plant.model, arm) for arm in rig.ARMS]))
     in_flight: deque = deque()  # (t due at the controller, t_capture, p_W_tip_xy or None if not found)
     guard = InputGuard.from_run(run_cfg)
     gap = config.tip_gap_s
@@ -167,9 +176,8 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
             elif decision.transition is Transition.CHANGED:
                 log.warning("t=%.3f s the controller service's safe state: %s", t, decision.fault)
             if out is None or not decision.safe_state:  # the service computes nothing in its safe state
-                q = np.array([s.q for s in states])
-                qd = np.array([s.qd for s in states])
-                out = controller.step(ControllerInputs(t, q, qd, grip, tip_t, tip_xy))
+                # the readings of ``states`` as (2, 6) arrays (read-only, new each plant step)
+                out = controller.step(ControllerInputs(t, plant.last_q, plant.last_qd, grip, tip_t, tip_xy))
                 t_cmd = t
                 if out.grip_request is not None:
                     arm_index, close = out.grip_request
@@ -177,7 +185,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                     log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
             gt = plant.ground_truth()
             record.append(t, out, gt.theta_rad, gt.p_W_base, gt.f_W_hand_on_base_N, plant.grip_status(),
-                          plant.data.qacc[arm_dofs])
+                          qacc_arms)
             if progress is not None and out.phase != phase:
                 phase = out.phase
                 f_int = two_hand_internal_force_N(record.f_meas_N[i_checked:record.n], record.rho[i_checked:record.n],
@@ -186,7 +194,8 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                 if f_int.size:
                     worst_f_int = max(float(f_int.max()), worst_f_int or 0.0)
                 progress(t, phase, float(out.rho[0]), worst_f_int)
-            if np.abs(gt.theta_rad).max() > THETA_FALLEN_RAD:
+            theta_x, theta_y = gt.theta_rad
+            if abs(theta_x) > THETA_FALLEN_RAD or abs(theta_y) > THETA_FALLEN_RAD:
                 fallen = True
                 break
             if out.phase == DONE:

@@ -18,6 +18,7 @@ its clock, the in-process loop ages of zero.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -323,7 +324,8 @@ class Plant:
                 if t.shape != (rig.N_ARM_JOINTS,):
                     self._refuse_torques(k, t)
             tau[k] = t
-        if not np.isfinite(tau).all():
+        flat = ix.tau_flat  # a nan or inf makes the sum of squares non-finite (one C call); an overflow of
+        if not math.isfinite(flat.dot(flat)) and not np.isfinite(tau).all():  # finite torques goes on to the exact test
             k = 0 if not np.isfinite(tau[0]).all() else 1
             self._refuse_torques(k, tau[k].copy())
         ix.ctrl[:] = tau  # unclamped: MuJoCo clamps to ctrlrange (every actuator ctrllimited), tau_applied says so
@@ -535,6 +537,7 @@ class _StepIndex:
         self.tau_max = np.array(tau_max, dtype=float)
         self.tau_min = -self.tau_max
         self.tau_in = np.zeros((2, rig.N_ARM_JOINTS))
+        self.tau_flat = self.tau_in.reshape(-1)  # a view (12,)
         self.res2 = np.broadcast_to(np.asarray(res, dtype=float), (2, rig.N_ARM_JOINTS)).copy()
         self.timestep = float(model.opt.timestep)
         self.n_sub: dict[float, int] = {}
