@@ -194,7 +194,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                 if f_int.size:
                     worst_f_int = max(float(f_int.max()), worst_f_int or 0.0)
                 progress(t, phase, float(out.rho[0]), worst_f_int)
-            theta_x, theta_y = gt.theta_rad
+            theta_x, theta_y = gt.theta_rad.tolist()
             if abs(theta_x) > THETA_FALLEN_RAD or abs(theta_y) > THETA_FALLEN_RAD:
                 fallen = True
                 break

@@ -145,6 +145,15 @@ class PlantTruth:
     tau_W_hand_on_base_Nm: np.ndarray
 
 
+def _frozen(cls: type, fields: dict):
+    """An instance of the frozen dataclass ``cls`` with ``fields`` (every field, by name), made
+    without its generated ``__init__`` (whose ``object.__setattr__`` per field costs more than the
+    rest of building a reading); for the plant's per-step results, which need no checks."""
+    obj = object.__new__(cls)
+    obj.__dict__.update(fields)
+    return obj
+
+
 def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: int) -> tuple[np.ndarray, np.ndarray]:
     """Force (3,) N and torque (3,) N m, world frame, that weld ``graspK`` exerts on the base.
 
@@ -180,6 +189,9 @@ class WeldWrenches:
         self._masks: dict[tuple[int, int], np.ndarray] | None = {} if model.neq == 2 else None
         """The row weights (2, ne) by ``(ne, efc_id[0])``, which fixes them when the two welds are the
         model's only equalities (the rig's); None: computed from ``efc_id`` every call."""
+        self._data: mujoco.MjData | None = None
+        self._R_T = np.eye(3)
+        """The base's rotation matrix, transposed, as a view of ``self._data.xmat`` (the last data computed on)."""
 
     def compute(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         ne = data.ne
@@ -196,7 +208,9 @@ class WeldWrenches:
                 mask = masks[key] = (ids[:ne] == self._eq).astype(float)
         weights = mask * data.efc_force[:ne]  # (2, ne)
         qfrc = weights @ data.efc_J[:ne * self._nv].reshape(ne, self._nv)[:, self._cols]  # (2, 6)
-        return qfrc[:, :3], qfrc[:, 3:] @ data.xmat[self._base].reshape(3, 3).T
+        if data is not self._data:
+            self._data, self._R_T = data, data.xmat[self._base].reshape(3, 3).T  # a view: xmat is updated in place
+        return qfrc[:, :3], qfrc[:, 3:] @ self._R_T
 
 
 def static_holding_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
@@ -364,7 +378,8 @@ class Plant:
         qd_meas.setflags(write=False)
         hist.append((t, q_meas))
         self.last_q, self.last_qd = q_meas, qd_meas
-        return EncoderReading(t, q_meas[0], qd_meas[0]), EncoderReading(t, q_meas[1], qd_meas[1])
+        return (_frozen(EncoderReading, {"t_s": t, "q": q_meas[0], "qd": qd_meas[0]}),
+                _frozen(EncoderReading, {"t_s": t, "q": q_meas[1], "qd": qd_meas[1]}))
 
     def _step_after_forward(self) -> None:
         """One ``mj_step`` whose forward pass starts at the actuation stage: MuJoCo's own sequence
@@ -474,20 +489,18 @@ class Plant:
         mujoco.mj_forward(m, d)
         self._forward_done = True
         f, tau = self._welds.compute(d)
-        b = ix.base
-        buf = np.concatenate((d.xpos[b], d.xquat[b], d.qpos[ix.pend_q], d.qvel[ix.pend_v], d.site_xpos[ix.tip],
-                              f.ravel(), tau.ravel()))  # one copy; the fields are read-only views of it
+        buf = np.concatenate((*ix.truth, f, tau), axis=None)  # one copy; the fields are read-only views of it
         buf.setflags(write=False)
-        return PlantTruth(
-            t_s=float(d.time),
-            p_W_base=buf[0:3],
-            quat_W_base=buf[3:7],
-            theta_rad=buf[7:9],
-            theta_dot_radps=buf[9:11],
-            p_W_tip=buf[11:14],
-            f_W_hand_on_base_N=buf[14:20].reshape(2, 3),
-            tau_W_hand_on_base_Nm=buf[20:26].reshape(2, 3),
-        )
+        return _frozen(PlantTruth, {
+            "t_s": float(d.time),
+            "p_W_base": buf[0:3],
+            "quat_W_base": buf[3:7],
+            "theta_rad": buf[7:9],
+            "theta_dot_radps": buf[9:11],
+            "p_W_tip": buf[11:14],
+            "f_W_hand_on_base_N": buf[14:20].reshape(2, 3),
+            "tau_W_hand_on_base_Nm": buf[20:26].reshape(2, 3),
+        })
 
 
 def _single_step_integrator(model: mujoco.MjModel):
@@ -513,16 +526,10 @@ def _as_slice(idx: np.ndarray) -> slice:
     return slice(lo, lo + len(idx))
 
 
-def _slice_if_consecutive(idx: np.ndarray) -> slice | np.ndarray:
-    """``idx`` as a slice when its indices are consecutive (a view, no fancy-indexing copy), else itself."""
-    lo = int(idx[0])
-    return slice(lo, lo + len(idx)) if np.array_equal(idx, np.arange(lo, lo + len(idx))) else idx
-
-
 class _StepIndex:
     """What :meth:`Plant.step` and :meth:`Plant.ground_truth` look up once: both arms' qpos, dof and
     actuator indices (12,), the torque limits and encoder quanta (2, 6), the physics steps of each
-    duration asked so far, and the ids of the base, the tip site and the pendulum hinges."""
+    duration asked so far, and views of the ground truth's state fields (base, pendulum, tip)."""
 
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, qadr: list, dadr: list, act: list,
                  tau_max: list, res: np.ndarray) -> None:
@@ -542,10 +549,11 @@ class _StepIndex:
         self.timestep = float(model.opt.timestep)
         self.n_sub: dict[float, int] = {}
         jx, jy = model.joint("pend_x").id, model.joint("pend_y").id
-        self.pend_q = _slice_if_consecutive(np.array([model.jnt_qposadr[jx], model.jnt_qposadr[jy]]))
-        self.pend_v = _slice_if_consecutive(np.array([model.jnt_dofadr[jx], model.jnt_dofadr[jy]]))
-        self.base = model.body("base").id
-        self.tip = model.site("tip").id
+        base, tip = model.body("base").id, model.site("tip").id
+        self.truth = (data.xpos[base], data.xquat[base], data.qpos[_as_slice(np.array([model.jnt_qposadr[jx], model.jnt_qposadr[jy]]))],
+                      data.qvel[_as_slice(np.array([model.jnt_dofadr[jx], model.jnt_dofadr[jy]]))], data.site_xpos[tip])
+        """Views of ``data``: the base's position (3,) and quaternion (4,), [theta_x, theta_y] (2,), their
+        rates (2,) and the tip site's position (3,): :class:`PlantTruth`'s fields in its order."""
 
     def steps_of(self, duration_s: float) -> int:
         """Physics steps in ``duration_s`` (remembered); ConfigError unless a positive whole number."""
