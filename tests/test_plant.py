@@ -274,3 +274,23 @@ def test_refused_torques_change_nothing(plant):
     np.testing.assert_array_equal(plant.tau_applied, applied)
     assert plant.data.time == t
     plant.step(list(t1), tuple(t2), 0.001)  # sequences are accepted
+
+
+def test_step_after_ground_truth_equals_step_without_it_bit_for_bit():
+    """A step after ground_truth skips the position/velocity stages its mj_forward computed; the
+    physics must be the same numbers as a plant that never asked for the truth, through a grip that
+    opens, one that closes (the weld's rows and stiffness change) and torques changing each period."""
+    a, b = Plant(PlantConfig()), Plant(PlantConfig())
+    rng = np.random.default_rng(1)
+    for k in range(120):
+        a.ground_truth()  # before the grips: their changes must not be skipped
+        if k == 40:
+            assert a.grip(1, False).accepted and b.grip(1, False).accepted
+        if k == 42:  # re-close at once: accepted (the hand is still at the handle), then closing
+            assert a.grip(1, True).accepted and b.grip(1, True).accepted
+        t1, t2 = static_holding_torques(b.model, b.data)
+        t1, t2 = t1 + rng.normal(0.0, 0.5, 6), t2 + rng.normal(0.0, 0.5, 6)
+        ra, rb = a.step(t1, t2, 0.003), b.step(t1, t2, 0.003)
+        assert np.array_equal(a.data.qpos, b.data.qpos) and np.array_equal(a.data.qvel, b.data.qvel), k
+        assert np.array_equal(ra[0].q, rb[0].q) and np.array_equal(ra[1].qd, rb[1].qd), k
+    np.testing.assert_array_equal(a.ground_truth().f_W_hand_on_base_N, b.ground_truth().f_W_hand_on_base_N)
