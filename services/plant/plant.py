@@ -242,7 +242,8 @@ class Plant:
     ``reset`` -> initial readings; ``step(tau_arm1, tau_arm2, duration_s)`` -> readings
     after ``duration_s`` of zero-order-hold torques; ``grip``/``grip_status`` for the
     welds; ``ground_truth`` for evaluation. ``model``/``data`` are exposed for rendering
-    and evaluation and must be treated as read-only.
+    and evaluation and must be treated as read-only (a step after ``ground_truth`` reuses its
+    forward pass's position and velocity stages: a state written in between would be stepped wrong).
     """
 
     def __init__(self, config: PlantConfig = PlantConfig()) -> None:
