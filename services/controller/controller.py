@@ -329,7 +329,10 @@ class Controller:
         # Per-tick work on Python floats and preallocated buffers (numpy's per-call overhead is most
         # of the cost of a 3-vector operation): the constants as floats, once.
         self._A_row_f = self._A_row.tolist()
-        self._R_B_handle_T = [np.ascontiguousarray(R.T) for R in np.asarray(geometry.R_B_handle, dtype=float)]
+        R_B_handle = np.asarray(geometry.R_B_handle, dtype=float)
+        self._R_B_handle = [np.ascontiguousarray(R) for R in R_B_handle]  # contiguous, for mju_mulMatMat
+        self._R_B_handle_T = [np.ascontiguousarray(R.T) for R in R_B_handle]
+        self._R_W_base_nominal = np.ascontiguousarray(geometry.R_W_base_nominal, dtype=float)
         self._p_B_handle_f = np.asarray(geometry.p_B_handle, dtype=float).tolist()
         self._R_arm = np.zeros((2, 3, 3))  # each hand's own base orientation (the blend, the reliable baseline)
         p_nom = np.asarray(geometry.p_W_base_nominal, dtype=float).tolist()
@@ -345,13 +348,16 @@ class Controller:
         self._u_N = np.zeros(2)
         self._theta_hat = np.zeros(2)
         self._home_q_f = self.home_q.tolist()
+        # the outputs' rows per arm, as views made once (indexing an array builds a new view, ~0.2 us)
+        self._tau_rows, self._qdd_rows, self._f_rows = tuple(self.tau), tuple(self.qdd_cmd), tuple(self.f_W_hand)
 
     # ----- estimation -------------------------------------------------------------------------
 
     def _rotation_error(self, R_target: np.ndarray, R: np.ndarray) -> list[float]:
         """:func:`shared.rig.rotation_error` (world-frame rotation vector, rad, taking ``R`` to
-        ``R_target``) on preallocated arrays, as 3 floats."""
-        np.matmul(R_target, R.T, out=self._R_err)
+        ``R_target``) on preallocated arrays, as 3 floats. Both (3, 3) C-contiguous float arrays:
+        MuJoCo's own 3x3 product (``mju_mulMatMatT``, half the cost of numpy's matmul at this size)."""
+        mujoco.mju_mulMatMatT(self._R_err, R_target, R)
         mujoco.mju_mat2Quat(self._quat, self._R_err_flat)
         mujoco.mju_quat2Vel(self._rotvec, self._quat, 1.0)
         return self._rotvec.tolist()
@@ -360,16 +366,14 @@ class Controller:
         """Base pose and twist ``(p_W_base, R_W_base, v_W_base, w_W_base)`` from hand ``i``'s kinematics:
         the vectors as 3 floats each, the orientation written into ``R_out`` (3, 3) and returned."""
         arm = self.arms[i]
-        R = np.matmul(arm.R_W_hand, self._R_B_handle_T[i], out=R_out)
-        (r0, r1, r2), (b0, b1, b2) = R.tolist(), self._p_B_handle_f[i]
-        R_p = (r0[0] * b0 + r0[1] * b1 + r0[2] * b2, r1[0] * b0 + r1[1] * b1 + r1[2] * b2,
-               r2[0] * b0 + r2[1] * b1 + r2[2] * b2)
-        p_hand, V = arm.p_W_hand.tolist(), arm.V_W_hand.tolist()
-        p = [p_hand[k] - R_p[k] for k in range(3)]
-        w = V[3:]
-        w_x_d = cross3(w, [p[k] - p_hand[k] for k in range(3)])
-        v = [V[k] + w_x_d[k] for k in range(3)]
-        return p, R, v, w
+        mujoco.mju_mulMatMat(R_out, arm.R_W_hand, self._R_B_handle_T[i])
+        (r0, r1, r2), (b0, b1, b2) = R_out.tolist(), self._p_B_handle_f[i]
+        (h0, h1, h2), (v0, v1, v2, w0, w1, w2) = arm.p_W_hand.tolist(), arm.V_W_hand.tolist()
+        p = [h0 - (r0[0] * b0 + r0[1] * b1 + r0[2] * b2), h1 - (r1[0] * b0 + r1[1] * b1 + r1[2] * b2),
+             h2 - (r2[0] * b0 + r2[1] * b1 + r2[2] * b2)]
+        d0, d1, d2 = p[0] - h0, p[1] - h1, p[2] - h2  # hand to base (w x d: cross3 written out)
+        v = [v0 + (w1 * d2 - w2 * d1), v1 + (w2 * d0 - w0 * d2), v2 + (w0 * d1 - w1 * d0)]
+        return p, R_out, v, [w0, w1, w2]
 
     def _estimate_base(self) -> None:
         """Base pose and twist from the holding hands' forward kinematics, blended by rho: the
@@ -379,25 +383,27 @@ class Controller:
         In the reliable baseline's two-hand phase this is arm 1's own estimate (arm 2's own
         controller computes its estimate in :meth:`step`): the controllers share nothing.
         """
-        if self.cfg.switching == "reliable" and self.phase == SWITCH and self._holding[0] and self._holding[1]:
-            w = [1.0, 0.0]
+        hold_0, hold_1 = self._holding
+        if self.cfg.switching == "reliable" and self.phase == SWITCH and hold_0 and hold_1:
+            w0, w1 = 1.0, 0.0
         else:
-            w = [float(self.rho[i]) if self._holding[i] else 0.0 for i in range(2)]
-        if w[0] + w[1] <= 0.0:
-            w = [1.0 if self._holding[i] else 0.0 for i in range(2)]
-        w_sum = w[0] + w[1]
-        w = [w[0] / w_sum, w[1] / w_sum]
-        if w[1] == 0.0 or w[0] == 0.0:  # one hand: its estimate as it is
-            p, _, v, om = self._base_from_arm(0 if w[1] == 0.0 else 1, self.R_W_base)
+            rho_0, rho_1 = self.rho.tolist()
+            w0, w1 = rho_0 if hold_0 else 0.0, rho_1 if hold_1 else 0.0
+        if w0 + w1 <= 0.0:
+            w0, w1 = 1.0 if hold_0 else 0.0, 1.0 if hold_1 else 0.0
+        w_sum = w0 + w1
+        w0, w1 = w0 / w_sum, w1 / w_sum
+        if w1 == 0.0 or w0 == 0.0:  # one hand: its estimate as it is
+            p, _, v, om = self._base_from_arm(0 if w1 == 0.0 else 1, self.R_W_base)
         else:
             (p0, R0, v0, om0), (p1, R1, v1, om1) = (self._base_from_arm(0, self._R_arm[0]),
                                                     self._base_from_arm(1, self._R_arm[1]))
-            p = [w[0] * p0[k] + w[1] * p1[k] for k in range(3)]
-            v = [w[0] * v0[k] + w[1] * v1[k] for k in range(3)]
-            om = [w[0] * om0[k] + w[1] * om1[k] for k in range(3)]
+            p = [w0 * p0[0] + w1 * p1[0], w0 * p0[1] + w1 * p1[1], w0 * p0[2] + w1 * p1[2]]
+            v = [w0 * v0[0] + w1 * v1[0], w0 * v0[1] + w1 * v1[1], w0 * v0[2] + w1 * v1[2]]
+            om = [w0 * om0[0] + w1 * om1[0], w0 * om0[1] + w1 * om1[1], w0 * om0[2] + w1 * om1[2]]
             # Project the blend back onto SO(3) (its polar factor U Vt); LAPACK's dgesdd directly,
             # the routine numpy's svd wraps in ~20 us of checks.
-            U, _, Vt, info = dgesdd(w[0] * R0 + w[1] * R1)
+            U, _, Vt, info = dgesdd(w0 * R0 + w1 * R1)
             if info != 0:
                 raise np.linalg.LinAlgError(f"SVD of the blended base orientation did not converge (info={info})")
             np.matmul(U, Vt, out=self.R_W_base)
@@ -414,13 +420,14 @@ class Controller:
     def _handle_target(self, i: int, standoff_m: float) -> tuple[list, np.ndarray, list]:
         """Pose and velocity of hand ``i``'s grasp target on the (estimated) moving base: position and
         velocity as 3 floats each, the orientation (3, 3) in a buffer valid until the next call."""
-        R = np.matmul(self.R_W_base, self.geom.R_B_handle[i], out=self._R_target)
+        R = self._R_target
+        mujoco.mju_mulMatMat(R, self.R_W_base, self._R_B_handle[i])
         b0, b1, b2 = self._p_B_handle_f[i]
-        r = [R_k[0] * b0 + R_k[1] * b1 + R_k[2] * b2 for R_k in self.R_W_base.tolist()]
-        z = R[:, 2].tolist()
-        p = [self._pb[k] + r[k] - standoff_m * z[k] for k in range(3)]
-        w_x_r = cross3(self._wb, r)
-        v = [self._vb[k] + w_x_r[k] for k in range(3)]
+        r0, r1, r2 = [R_k[0] * b0 + R_k[1] * b1 + R_k[2] * b2 for R_k in self.R_W_base.tolist()]
+        (_, _, z0), (_, _, z1), (_, _, z2) = R.tolist()
+        (pb0, pb1, pb2), (vb0, vb1, vb2), (w0, w1, w2) = self._pb, self._vb, self._wb
+        p = [pb0 + r0 - standoff_m * z0, pb1 + r1 - standoff_m * z1, pb2 + r2 - standoff_m * z2]
+        v = [vb0 + (w1 * r2 - w2 * r1), vb1 + (w2 * r0 - w0 * r2), vb2 + (w0 * r1 - w1 * r0)]  # v + w x r
         return p, R, v
 
     def _schedule(self, t: float, inp: ControllerInputs, n_periods: int) -> tuple[int, bool] | None:
@@ -490,7 +497,8 @@ class Controller:
             for j in range(n_periods - 1, -1, -1):  # the elapsed periods' ticks, oldest first
                 if tp - j * T >= self.cfg.settle_after_grip_s:
                     self.rho[:] = self._dbf.step(T)
-            np.clip(self.rho, 0.0, 1.0, out=self.rho)
+            rho_0, rho_1 = self.rho.tolist()  # clipped to [0, 1] (floats: np.clip costs ~7 us at (2,))
+            self.rho[:] = (min(max(rho_0, 0.0), 1.0), min(max(rho_1, 0.0), 1.0))
         elif mode == "hard":
             if tp >= self.cfg.settle_after_grip_s + self.cfg.hard_switch_delay_s:
                 self.rho[:] = (0.0, 1.0)
@@ -661,14 +669,16 @@ class Controller:
         a_x = (A0 * x0 + A1 * x1 + A2 * x2 + A3 * x3) + self._B_r * u_x
         a_y = (A0 * y0 + A1 * y1 + A2 * y2 + A3 * y3) + self._B_r * u_y
         a_z = cfg.base_kp_lin * (p_ref_z - p_b[2]) - cfg.base_kd_lin * v_b[2]
-        e_R = self._rotation_error(geom.R_W_base_nominal, R_base)
-        alpha = [cfg.base_kp_rot * e_R[k] - cfg.base_kd_rot * w_b[k] for k in range(3)]
+        e0, e1, e2 = self._rotation_error(self._R_W_base_nominal, R_base)
+        kp, kd = cfg.base_kp_rot, cfg.base_kd_rot
+        al0, al1, al2 = kp * e0 - kd * w_b[0], kp * e1 - kd * w_b[1], kp * e2 - kd * w_b[2]
         F_base = [-u_x, -u_y, self._m_total * (paper.G_MPS2 + a_z)]
         Fp_x, Fp_y = geom.base_mass_kg * a_x + u_x, geom.base_mass_kg * a_y + u_y  # force the pendulum exerts on the base
         h = geom.pivot_height_m
-        I_alpha = [I_k[0] * alpha[0] + I_k[1] * alpha[1] + I_k[2] * alpha[2] for I_k in self._I_B_base]
-        T_base = [I_alpha[0] - h * Fp_y, I_alpha[1] + h * Fp_x, I_alpha[2]]
-        return [a_x, a_y, a_z], alpha, F_base, T_base
+        (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = self._I_B_base
+        T_base = [(i00 * al0 + i01 * al1 + i02 * al2) - h * Fp_y, (i10 * al0 + i11 * al1 + i12 * al2) + h * Fp_x,
+                  i20 * al0 + i21 * al1 + i22 * al2]
+        return [a_x, a_y, a_z], [al0, al1, al2], F_base, T_base
 
     def _hold_torque(self, i: int, share: float, base: tuple, p_b: list, R_base: np.ndarray, v_b: list,
                      w_b: list) -> None:
@@ -676,29 +686,30 @@ class Controller:
         at the base pose and twist ``p_b``, ``R_base``, ``v_b``, ``w_b``: fills ``tau[i]``,
         ``qdd_cmd[i]`` and ``f_W_hand[i]``."""
         cfg, arm = self.cfg, self.arms[i]
-        a_base, alpha, F_base, T_base = base
-        # 3-vectors as Python floats (see cross3)
+        (a0, a1, a2), alpha, (F0, F1, F2), (T0, T1, T2) = base
+        # 3-vectors as Python floats, written out (see cross3): a list comprehension costs 3x more
         p_hand = arm.p_W_hand.tolist()
-        r_i = [p_hand[k] - p_b[k] for k in range(3)]
-        F_i = [share * F_base[k] for k in range(3)]
-        r_x_F = cross3(r_i, F_i)
-        T_i = [share * T_base[k] - r_x_F[k] for k in range(3)]
-        al_x_r, w_x_w_x_r = cross3(alpha, r_i), cross3(w_b, cross3(w_b, r_i))
-        a_lin = [a_k + al_x_r[k] + w_x_w_x_r[k] for k, a_k in enumerate(a_base)]
+        r0, r1, r2 = p_hand[0] - p_b[0], p_hand[1] - p_b[1], p_hand[2] - p_b[2]
+        F_i = [share * F0, share * F1, share * F2]
+        x0, x1, x2 = cross3((r0, r1, r2), F_i)
+        T_i = [share * T0 - x0, share * T1 - x1, share * T2 - x2]
+        (l0, l1, l2), (c0, c1, c2) = cross3(alpha, (r0, r1, r2)), cross3(w_b, cross3(w_b, (r0, r1, r2)))
+        a_lin = [a0 + l0 + c0, a1 + l1 + c1, a2 + l2 + c2]
         if i == 1 and self.phase in (GRIP_2, SWITCH):
             # While the fingers close, hold arm 2's hand still relative to the base at the pose the
             # weld locks: it damps the small hand-to-base velocity left from tracking, so the
             # stiffening weld has nothing to squeeze out. Fades out over the settling time.
             fade = 1.0 - min(1.0, (self._t_rel - self._t_phase) / cfg.settle_after_grip_s) if self.phase == SWITCH else 1.0
-            r_lock = (R_base @ self._p_B_hand2).tolist()
+            b0, b1, b2 = self._p_B_hand2.tolist()
+            r_lock = [R_k[0] * b0 + R_k[1] * b1 + R_k[2] * b2 for R_k in R_base.tolist()]
             w_x_r_lock = cross3(w_b, r_lock)
             v_hand = arm.V_W_hand[:3].tolist()
             for k in range(3):
                 e_p = p_b[k] + r_lock[k] - p_hand[k]
                 e_v = v_b[k] + w_x_r_lock[k] - v_hand[k]
                 a_lin[k] += fade * (cfg.closing_kp * e_p + cfg.closing_kd * e_v)
-        arm.torque(a_lin + alpha, F_i + T_i, qdd_out=self.qdd_cmd[i], tau_out=self.tau[i])
-        self.f_W_hand[i] = F_i
+        arm.torque(a_lin + alpha, F_i + T_i, qdd_out=self._qdd_rows[i], tau_out=self._tau_rows[i])
+        self._f_rows[i][:] = F_i
 
     def _free_arm_torque(self, i: int, t: float) -> None:
         """Computed-torque motion control (eq. 12 without a wrench) of a hand that holds nothing:
@@ -709,27 +720,29 @@ class Controller:
         if i == 1 and self.phase == APPROACH_2:
             p_pre, R_t, v_pre = self._handle_target(1, cfg.standoff_m)
             s = min_jerk(tp / cfg.approach_duration_s)
-            p_0 = self._p_start[1].tolist()
-            p_t = [(1.0 - s) * p_0[k] + s * p_pre[k] for k in range(3)]
-            v_t = [s * v_k for v_k in v_pre]
+            p0, p1, p2 = self._p_start[1].tolist()
+            p_t = [(1.0 - s) * p0 + s * p_pre[0], (1.0 - s) * p1 + s * p_pre[1], (1.0 - s) * p2 + s * p_pre[2]]
+            v_t = [s * v_pre[0], s * v_pre[1], s * v_pre[2]]
         elif i == 1 and self.phase in (TRACK_2, GRIP_2):
             s = min_jerk(tp / cfg.track_duration_s) if self.phase == TRACK_2 else 1.0
             p_t, R_t, v_t = self._handle_target(1, (1.0 - s) * cfg.standoff_m)
         elif i == 0 and self.phase in (RETREAT_1, STABILISE_2, DONE):
             s = min_jerk(tp / cfg.retreat_duration_s) if self.phase == RETREAT_1 else 1.0
             R_t = self._R_start[0]
-            p_0, z = self._p_start[0].tolist(), R_t[:, 2].tolist()
+            (p0, p1, p2), (_, _, z0), (_, _, z1), (_, _, z2) = self._p_start[0].tolist(), *R_t.tolist()
             d = s * cfg.retreat_m
-            p_t = [p_0[k] - d * z[k] for k in range(3)]
+            p_t = [p0 - d * z0, p1 - d * z1, p2 - d * z2]
         else:
             # parked: joint-space PD to the home configuration (floats: 6 values)
             kp, kd = cfg.free_kp_lin * 0.25, cfg.free_kd_lin * 0.5
-            self.qdd_cmd[i] = [kp * (h - q) - kd * qd for h, q, qd in
-                               zip(self._home_q_f[i], arm._qpos.tolist(), arm._qvel.tolist())]
-            arm.joint_space_torque(self.qdd_cmd[i], out=self.tau[i])
+            qdd = [kp * (h - q) - kd * qd for h, q, qd in zip(self._home_q_f[i], arm._qpos.tolist(), arm._qvel.tolist())]
+            self._qdd_rows[i][:] = qdd
+            arm.joint_space_torque(qdd, out=self._tau_rows[i])
             return
-        p_h, V = arm.p_W_hand.tolist(), arm.V_W_hand.tolist()
-        e_R = self._rotation_error(R_t, arm.R_W_hand)
-        a_lin = [cfg.free_kp_lin * (p_t[k] - p_h[k]) + cfg.free_kd_lin * (v_t[k] - V[k]) for k in range(3)]
-        a_ang = [cfg.free_kp_rot * e_R[k] - cfg.free_kd_rot * V[3 + k] for k in range(3)]
-        arm.torque(a_lin + a_ang, qdd_out=self.qdd_cmd[i], tau_out=self.tau[i])
+        (h0, h1, h2), (V0, V1, V2, V3, V4, V5) = arm.p_W_hand.tolist(), arm.V_W_hand.tolist()
+        e0, e1, e2 = self._rotation_error(R_t, arm.R_W_hand)
+        kp, kd, kp_r, kd_r = cfg.free_kp_lin, cfg.free_kd_lin, cfg.free_kp_rot, cfg.free_kd_rot
+        a_hand = [kp * (p_t[0] - h0) + kd * (v_t[0] - V0), kp * (p_t[1] - h1) + kd * (v_t[1] - V1),
+                  kp * (p_t[2] - h2) + kd * (v_t[2] - V2), kp_r * e0 - kd_r * V3, kp_r * e1 - kd_r * V4,
+                  kp_r * e2 - kd_r * V5]
+        arm.torque(a_hand, qdd_out=self._qdd_rows[i], tau_out=self._tau_rows[i])
