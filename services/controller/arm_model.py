@@ -71,6 +71,8 @@ class ArmModel:
         # Cached views into MjData: every attribute access of the bindings builds a new view (~0.3 us).
         self._qpos, self._qvel = self.data.qpos, self.data.qvel
         self._qfrc_bias, self._qfrc_passive = self.data.qfrc_bias, self.data.qfrc_passive
+        # and the blocks' halves, for the same reason
+        self._Jp, self._Jr, self._Jdot_p, self._Jdot_r = self.J[:3], self.J[3:], self._Jdot[:3], self._Jdot[3:]
 
     def update(self, q: np.ndarray, qd: np.ndarray) -> None:
         """Evaluate every eq. 12 term at joint positions ``q`` (rad) and velocities ``qd`` (rad/s).
@@ -86,9 +88,9 @@ class ArmModel:
         mujoco.mj_comPos(m, d)
         mujoco.mj_makeM(m, d)
         mujoco.mj_fwdVelocity(m, d)
-        mujoco.mj_jacSite(m, d, self.J[:3], self.J[3:], self._site)
+        mujoco.mj_jacSite(m, d, self._Jp, self._Jr, self._site)
         mujoco.mj_fullM(m, d, self.M)
-        mujoco.mj_jacDot(m, d, self._Jdot[:3], self._Jdot[3:], self.p_W_hand, self._body)
+        mujoco.mj_jacDot(m, d, self._Jdot_p, self._Jdot_r, self.p_W_hand, self._body)
         np.dot(self._JJd, qd, out=self._VJdqd)
         # F_i: bias (Coriolis, centrifugal, gravity) minus passive forces (joint damping acts against motion).
         np.subtract(self._qfrc_bias, self._qfrc_passive, out=self.bias)
@@ -114,9 +116,10 @@ class ArmModel:
         Raises:
             SingularJacobianError: ``J`` is singular (the arm is at a kinematic singularity).
         """
-        jd = self.Jdot_qd.tolist()
+        j0, j1, j2, j3, j4, j5 = self.Jdot_qd.tolist()
+        a0, a1, a2, a3, a4, a5 = a_hand
         # LAPACK's LU solve directly: numpy's solve wraps the same dgesv in ~15 us of checks.
-        _, _, qdd, info = dgesv(self.J, [a_hand[k] - jd[k] for k in range(6)])
+        _, _, qdd, info = dgesv(self.J, [a0 - j0, a1 - j1, a2 - j2, a3 - j3, a4 - j4, a5 - j5])
         if info != 0:
             raise SingularJacobianError(f"hand Jacobian is singular (dgesv info={info}) at q={self._qpos}")
         if qdd_out is not None:

@@ -570,7 +570,8 @@ class Controller:
             arm.update(inp.q[i], qd[i])
         self._estimate_base()
         t_ref = t if self._t0 is None else t - self._t0
-        p_ref = [self._p_ref_0[k] + self._v_ref[k] * t_ref for k in range(3)]  # Scenario.reference
+        (p0, p1, p2), (v0, v1, v2) = self._p_ref_0, self._v_ref
+        p_ref = [p0 + v0 * t_ref, p1 + v1 * t_ref, p2 + v2 * t_ref]  # Scenario.reference
         pb, vb = self._pb, self._vb
         if self._t0 is None:
             self._t0 = t
@@ -690,11 +691,13 @@ class Controller:
         # 3-vectors as Python floats, written out (see cross3): a list comprehension costs 3x more
         p_hand = arm.p_W_hand.tolist()
         r0, r1, r2 = p_hand[0] - p_b[0], p_hand[1] - p_b[1], p_hand[2] - p_b[2]
-        F_i = [share * F0, share * F1, share * F2]
-        x0, x1, x2 = cross3((r0, r1, r2), F_i)
-        T_i = [share * T0 - x0, share * T1 - x1, share * T2 - x2]
-        (l0, l1, l2), (c0, c1, c2) = cross3(alpha, (r0, r1, r2)), cross3(w_b, cross3(w_b, (r0, r1, r2)))
-        a_lin = [a0 + l0 + c0, a1 + l1 + c1, a2 + l2 + c2]
+        f0, f1, f2 = share * F0, share * F1, share * F2
+        T_i = [share * T0 - (r1 * f2 - r2 * f1), share * T1 - (r2 * f0 - r0 * f2), share * T2 - (r0 * f1 - r1 * f0)]
+        (al0, al1, al2), (w0, w1, w2) = alpha, w_b
+        c0, c1, c2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0  # w x r, then w x (w x r)
+        a_lin = [a0 + (al1 * r2 - al2 * r1) + (w1 * c2 - w2 * c1), a1 + (al2 * r0 - al0 * r2) + (w2 * c0 - w0 * c2),
+                 a2 + (al0 * r1 - al1 * r0) + (w0 * c1 - w1 * c0)]
+        F_i = [f0, f1, f2]
         if i == 1 and self.phase in (GRIP_2, SWITCH):
             # While the fingers close, hold arm 2's hand still relative to the base at the pose the
             # weld locks: it damps the small hand-to-base velocity left from tracking, so the

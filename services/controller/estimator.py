@@ -126,7 +126,11 @@ class TipDelayEstimator:
         self._L1 = self.L1.tolist()
         self._L2 = self.L2[:, 0].tolist()
         self._H_tip = self.H_tip[0].tolist()
+        # the rows [Ad_k, Bd_k] and L1 as one flat tuple each: _predict and _correct unpack them at once
+        self._AdBd_flat = tuple(v for row, b in zip(self._Ad, self._Bd) for v in (*row, b))
+        self._L1_flat = tuple(v for row in self._L1 for v in row)
         n = config.buffer_len
+        self._n = n
         self._x_post: list = [None] * n
         self._u: list = [(0.0, 0.0)] * n
         self._z1: list = [None] * n  # (r, r_dot) per slot, each (2,) floats; None: a skipped period
@@ -204,7 +208,7 @@ class TipDelayEstimator:
         """Write the posterior of tick ``t_s`` and its ``z1 = (r, r_dot)`` (``None``: a skipped period)."""
         if advance:
             self._k += 1
-        i = self._k % self.config.buffer_len
+        i = self._k % self._n
         self._x_post[i] = self.xf
         self._z1[i] = z1
         self._t[i] = t_s
@@ -223,7 +227,7 @@ class TipDelayEstimator:
         """
         if n_periods < 1:
             raise ValueError(f"n_periods must be >= 1, got {n_periods}")
-        u_prev = self._u[self._k % self.config.buffer_len]
+        u_prev = self._u[self._k % self._n]
         for j in range(n_periods - 1, 0, -1):
             self.xf = self._predict(self.xf, u_prev)
             i = self._store(t_s - j * self.T_s, None, advance=True)
@@ -242,19 +246,28 @@ class TipDelayEstimator:
         the period: ``Ad x + Bd u``."""
         (x0, y0), (x1, y1), (x2, y2), (x3, y3) = x
         ux, uy = u
-        return [[a0 * x0 + a1 * x1 + a2 * x2 + a3 * x3 + b * ux, a0 * y0 + a1 * y1 + a2 * y2 + a3 * y3 + b * uy]
-                for (a0, a1, a2, a3), b in zip(self._Ad, self._Bd)]
+        a00, a01, a02, a03, b0, a10, a11, a12, a13, b1, a20, a21, a22, a23, b2, a30, a31, a32, a33, b3 = self._AdBd_flat
+        # written out row by row (a list comprehension over the rows costs twice as much)
+        return [[a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * ux, a00 * y0 + a01 * y1 + a02 * y2 + a03 * y3 + b0 * uy],
+                [a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * ux, a10 * y0 + a11 * y1 + a12 * y2 + a13 * y3 + b1 * uy],
+                [a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * ux, a20 * y0 + a21 * y1 + a22 * y2 + a23 * y3 + b2 * uy],
+                [a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * ux, a30 * y0 + a31 * y1 + a32 * y2 + a33 * y3 + b3 * uy]]
 
     def _correct(self, x: list, z1) -> list:
         """Posterior of the prior ``x`` (rows of 2 floats) after ``z1 = ((r_x, r_y), (rd_x, rd_y))``:
         ``x + L1 (z1 - H_Z1 x)``."""
         (rx, ry), (rdx, rdy) = z1
-        ex, ey, edx, edy = rx - x[0][0], ry - x[0][1], rdx - x[2][0], rdy - x[2][1]
-        return [[xk[0] + (l0 * ex + l1 * edx), xk[1] + (l0 * ey + l1 * edy)] for xk, (l0, l1) in zip(x, self._L1)]
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = x
+        ex, ey, edx, edy = rx - x0, ry - y0, rdx - x2, rdy - y2
+        l00, l01, l10, l11, l20, l21, l30, l31 = self._L1_flat
+        return [[x0 + (l00 * ex + l01 * edx), y0 + (l00 * ey + l01 * edy)],
+                [x1 + (l10 * ex + l11 * edx), y1 + (l10 * ey + l11 * edy)],
+                [x2 + (l20 * ex + l21 * edx), y2 + (l20 * ey + l21 * edy)],
+                [x3 + (l30 * ex + l31 * edx), y3 + (l30 * ey + l31 * edy)]]
 
     def set_input(self, u) -> None:
         """Record the hand force ``u`` (2 floats: N, per axis) applied from this tick to the next."""
-        self._u[self._k % self.config.buffer_len] = (float(u[0]), float(u[1]))
+        self._u[self._k % self._n] = (float(u[0]), float(u[1]))
 
     @property
     def x(self) -> np.ndarray:
