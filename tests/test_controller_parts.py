@@ -189,3 +189,24 @@ def test_float_K_and_estimator_steps_are_the_state_space_equations():
         x = x + est.L1 @ (z1 - H_Z1 @ x)
         est.step(j * T_S, z1[0], z1[1])
         np.testing.assert_allclose(est.x, x, rtol=1e-12, atol=1e-15)
+
+
+def test_rotation_blend_is_the_svd_polar_factor_of_the_weighted_sum():
+    """RotationBlend's closed form equals U Vt of the SVD of w0 R0 + w1 R1, from the two hands'
+    small disagreement (what the controller blends) to far-apart rotations; equal rotations give R0."""
+    from scipy.spatial.transform import Rotation
+
+    from services.controller.controller import RotationBlend
+
+    rng = np.random.default_rng(7)
+    blend, out = RotationBlend(), np.zeros((3, 3))
+    for spread in (1e-6, 1e-3, 0.1, 1.0, 2.5):
+        for _ in range(20):
+            R0 = Rotation.random(random_state=rng).as_matrix()
+            R1 = R0 @ Rotation.from_rotvec(rng.normal(size=3) * spread / np.sqrt(3.0)).as_matrix()
+            w0, w1 = rng.uniform(0.0, 1.0, size=2)
+            U, _, Vt = np.linalg.svd(w0 * R0 + w1 * R1)
+            assert blend.polar(np.ascontiguousarray(R0), np.ascontiguousarray(R1), w0, w1, out) is out
+            np.testing.assert_allclose(out, U @ Vt, rtol=0.0, atol=1e-12)
+    R0 = Rotation.random(random_state=rng).as_matrix()
+    np.testing.assert_array_equal(blend.polar(R0, R0.copy(), 0.3, 0.7, out), R0)

@@ -29,7 +29,6 @@ import math
 
 import mujoco
 import numpy as np
-from scipy.linalg.lapack import dgesdd
 
 from services.controller.arm_model import ArmModel
 from services.controller.estimator import EstimatorConfig, TipDelayEstimator
@@ -213,6 +212,44 @@ def _rows_times(G: list, z: list) -> list:
     return out
 
 
+class RotationBlend:
+    """The rotation nearest a weighted sum of two rotations, on preallocated work arrays."""
+
+    def __init__(self) -> None:
+        self._Q = np.zeros((3, 3))
+        self._P = np.zeros((3, 3))
+        self._quat = np.zeros(4)
+
+    def polar(self, R0: np.ndarray, R1: np.ndarray, w0: float, w1: float, out: np.ndarray) -> np.ndarray:
+        """The polar factor (the nearest rotation, what an SVD's ``U Vt`` gives) of ``w0 R0 + w1 R1``
+        for rotations ``R0``, ``R1`` ((3, 3) C-contiguous) and weights ``w0, w1 >= 0`` (not both 0),
+        written into ``out`` (3, 3) and returned.
+
+        Closed form: with ``R0' R1`` the rotation by ``phi`` (<= pi) about ``n``, ``w0 I + w1 R0' R1``
+        is a normal matrix, ``w0 + w1`` along ``n`` and a scaled rotation by
+        ``psi = atan2(w1 sin phi, w0 + w1 cos phi)`` across it, so its polar factor is the rotation by
+        ``psi`` about ``n``, and the blend's is ``R0`` times that. A quarter of the SVD's cost
+        (LAPACK's dgesdd alone is ~7 us at 3x3), equal to it to rounding.
+        """
+        Q, quat = self._Q, self._quat
+        mujoco.mju_mulMatTMat(Q, R0, R1)
+        mujoco.mju_mat2Quat(quat, Q.reshape(9))
+        qw, qx, qy, qz = quat.tolist()
+        if qw < 0.0:  # the same rotation, with phi <= pi
+            qw, qx, qy, qz = -qw, -qx, -qy, -qz
+        s = math.sqrt(qx * qx + qy * qy + qz * qz)  # sin(phi / 2)
+        if s == 0.0:
+            out[:] = R0
+            return out
+        phi = 2.0 * math.atan2(s, qw)
+        psi = math.atan2(w1 * math.sin(phi), w0 + w1 * math.cos(phi))
+        k = math.sin(0.5 * psi) / s
+        quat[:] = (math.cos(0.5 * psi), k * qx, k * qy, k * qz)
+        mujoco.mju_quat2Mat(self._P.reshape(9), quat)
+        mujoco.mju_mulMatMat(out, R0, self._P)
+        return out
+
+
 class _LinearK:
     """Both horizontal axes of a sampled dynamic controller, states as columns.
 
@@ -335,6 +372,7 @@ class Controller:
         self._R_W_base_nominal = np.ascontiguousarray(geometry.R_W_base_nominal, dtype=float)
         self._p_B_handle_f = np.asarray(geometry.p_B_handle, dtype=float).tolist()
         self._R_arm = np.zeros((2, 3, 3))  # each hand's own base orientation (the blend, the reliable baseline)
+        self._blend = RotationBlend()
         p_nom = np.asarray(geometry.p_W_base_nominal, dtype=float).tolist()
         # Scenario.reference in floats: (p_nominal + offset) + v t, the same operations in the same order
         self._p_ref_0 = [p_nom[k] + float(scenario.p_W_offset_start_m[k]) for k in range(3)]
@@ -401,12 +439,7 @@ class Controller:
             p = [w0 * p0[0] + w1 * p1[0], w0 * p0[1] + w1 * p1[1], w0 * p0[2] + w1 * p1[2]]
             v = [w0 * v0[0] + w1 * v1[0], w0 * v0[1] + w1 * v1[1], w0 * v0[2] + w1 * v1[2]]
             om = [w0 * om0[0] + w1 * om1[0], w0 * om0[1] + w1 * om1[1], w0 * om0[2] + w1 * om1[2]]
-            # Project the blend back onto SO(3) (its polar factor U Vt); LAPACK's dgesdd directly,
-            # the routine numpy's svd wraps in ~20 us of checks.
-            U, _, Vt, info = dgesdd(w0 * R0 + w1 * R1)
-            if info != 0:
-                raise np.linalg.LinAlgError(f"SVD of the blended base orientation did not converge (info={info})")
-            np.matmul(U, Vt, out=self.R_W_base)
+            self._blend.polar(R0, R1, w0, w1, self.R_W_base)  # the blend projected back onto SO(3)
         self._pb, self._vb, self._wb = p, v, om
         self.p_W_base[:] = p
 
