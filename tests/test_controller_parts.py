@@ -152,18 +152,25 @@ def test_message_packer_gives_the_generic_encode_bytes_of_a_controller_state():
         assert ControllerState(**{**fields, "fault": fault}, t_mono_ns=msg.t_mono_ns).encode() == payload
 
 
-def test_float_K_and_estimator_steps_are_the_state_space_equations():
+@pytest.mark.parametrize("nk", [2, 3])
+def test_float_K_and_estimator_steps_are_the_state_space_equations(nk):
     """The float arithmetic of the controller's K and of the estimator's predict/correct is the matrix
     form ``u = CK xc + DK y, xc' = AK xc + BK y`` (skipped periods: the last y held) and
-    ``x' = Ad x + Bd u``, ``x'' = x' + L1 (z1 - H_Z1 x')``, to rounding (1e-12 relative)."""
+    ``x' = Ad x + Bd u``, ``x'' = x' + L1 (z1 - H_Z1 x')``, to rounding (1e-12 relative). ``nk = 2``:
+    the printed K (the written-out step); ``nk = 3``: a stable random K (the general loops)."""
     from services.controller.controller import _LinearK
     from services.controller.estimator import H_Z1
     from shared import design
 
     rng = np.random.default_rng(2)
-    K = design.paper_controller()
+    if nk == 2:
+        K = design.paper_controller()
+    else:
+        K = design.LinearController(AK=0.3 * rng.normal(size=(nk, nk)), BK=rng.normal(size=(nk, 2)),
+                                    CK=rng.normal(size=(1, nk)), DK=rng.normal(size=(1, 2)), T_s=T_S)
     k_float = _LinearK(K)
-    xc = np.zeros((2, 2))
+    assert (k_float._G_flat is None) == (nk != 2)
+    xc = np.zeros((nk, 2))
     y_held = np.zeros((2, 2))
     for j in range(50):
         n = 1 + (j % 3 == 2)

@@ -261,6 +261,8 @@ class _LinearK:
         self.AK, self.BK, self.CK, self.DK = (np.array(M) for M in (K.AK, K.BK, K.CK, K.DK))
         self._G = np.block([[self.CK, self.DK], [self.AK, self.BK]]).tolist()
         self._G_state = self._G[1:]  # the state update alone, for the periods that were skipped
+        # nk = 2 (the printed K): G (3, 4) flat, for the step written out (a third of the loops' cost)
+        self._G_flat = tuple(g for row in self._G for g in row) if self.AK.shape == (2, 2) else None
         self._xc = [[0.0, 0.0] for _ in range(self.AK.shape[0])]  # rows of the state, (x axis, y axis)
         self._y_held = [[0.0, 0.0], [0.0, 0.0]]  # the last input, held over periods that were skipped
         self.u = np.zeros(2)
@@ -274,7 +276,7 @@ class _LinearK:
         """An independent controller in the same state (bumpless start of a second one)."""
         other = object.__new__(_LinearK)
         other.AK, other.BK, other.CK, other.DK = self.AK, self.BK, self.CK, self.DK
-        other._G, other._G_state = self._G, self._G_state
+        other._G, other._G_state, other._G_flat = self._G, self._G_state, self._G_flat
         other._xc = [list(r) for r in self._xc]
         other._y_held = [list(r) for r in self._y_held]
         other.u = self.u.copy()
@@ -290,10 +292,19 @@ class _LinearK:
         """
         for _ in range(n_periods - 1):
             self._xc = _rows_times(self._G_state, self._xc + self._y_held)
-        self._y_held = [[float(y[0][0]), float(y[0][1])], [float(y[1][0]), float(y[1][1])]]
-        out = _rows_times(self._G, self._xc + self._y_held)
-        self._xc = out[1:]
-        return out[0][0], out[0][1]
+        (y0x, y0y), (y1x, y1y) = y
+        y0x, y0y, y1x, y1y = float(y0x), float(y0y), float(y1x), float(y1y)
+        self._y_held = [[y0x, y0y], [y1x, y1y]]
+        if self._G_flat is None:
+            out = _rows_times(self._G, self._xc + self._y_held)
+            self._xc = out[1:]
+            return out[0][0], out[0][1]
+        # _rows_times for G (3, 4), the same products summed in the same order
+        c0, c1, d0, d1, a00, a01, b00, b01, a10, a11, b10, b11 = self._G_flat
+        (s0x, s0y), (s1x, s1y) = self._xc
+        self._xc = [[a00 * s0x + a01 * s1x + b00 * y0x + b01 * y1x, a00 * s0y + a01 * s1y + b00 * y0y + b01 * y1y],
+                    [a10 * s0x + a11 * s1x + b10 * y0x + b11 * y1x, a10 * s0y + a11 * s1y + b10 * y0y + b11 * y1y]]
+        return c0 * s0x + c1 * s1x + d0 * y0x + d1 * y1x, c0 * s0y + c1 * s1y + d0 * y0y + d1 * y1y
 
     def step(self, y, n_periods: int = 1) -> np.ndarray:
         """:meth:`step_floats` with ``y`` (2, 2) (outputs as rows, axes as columns); returns ``u``
@@ -527,10 +538,11 @@ class Controller:
             # Lie midpoint rule freezes the generator over a step, so a longer step is a different
             # (less accurate) approximation of eq. 2, and the result would depend on the gaps.
             T = self.cfg.period_s
+            rho = self.rho
             for j in range(n_periods - 1, -1, -1):  # the elapsed periods' ticks, oldest first
                 if tp - j * T >= self.cfg.settle_after_grip_s:
-                    self.rho[:] = self._dbf.step(T)
-            rho_0, rho_1 = self.rho.tolist()  # clipped to [0, 1] (floats: np.clip costs ~7 us at (2,))
+                    rho = self._dbf.step(T)
+            rho_0, rho_1 = rho.tolist()  # clipped to [0, 1] (floats: np.clip costs ~7 us at (2,))
             self.rho[:] = (min(max(rho_0, 0.0), 1.0), min(max(rho_1, 0.0), 1.0))
         elif mode == "hard":
             if tp >= self.cfg.settle_after_grip_s + self.cfg.hard_switch_delay_s:
