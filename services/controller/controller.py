@@ -656,7 +656,6 @@ class Controller:
         self._theta_hat[:] = xf[1]
 
         # (4) eq. 12 for every hand on the base
-        self.f_W_hand[:] = 0.0
         reliable_both = cfg.switching == "reliable" and self.phase == SWITCH and self._holding[0] and self._holding[1]
         if reliable_both:
             # The reliable design (§1): two independent controllers, each regarding the other arm
@@ -670,14 +669,16 @@ class Controller:
                 self._hold_torque(i, 1.0, self._base_wrench(xf, u_i, p, R, v, om, p_ref[2]), p, R, v, om)
         else:
             base = None
+            shares = self.rho.tolist()
             for i in range(2):
                 # From the grip request on, arm 2 moves with the base (share 0), so that the weld's
                 # closing finds it already doing what a holding arm does.
                 if self._holding[i] or (i == 1 and self.phase == GRIP_2):
                     if base is None:  # the same base wrench for every hand on it
                         base = self._base_wrench(xf, u, pb, self.R_W_base, vb, self._wb, p_ref[2])
-                    self._hold_torque(i, float(self.rho[i]), base, pb, self.R_W_base, vb, self._wb)
+                    self._hold_torque(i, shares[i], base, pb, self.R_W_base, vb, self._wb)
                 else:
+                    self._f_rows[i][:] = 0.0  # a free hand applies no force
                     self._free_arm_torque(i, t - self._t0)
         return ControllerOutputs(
             tau=self.tau,
