@@ -152,18 +152,25 @@ def test_message_packer_gives_the_generic_encode_bytes_of_a_controller_state():
         assert ControllerState(**{**fields, "fault": fault}, t_mono_ns=msg.t_mono_ns).encode() == payload
 
 
-def test_float_K_and_estimator_steps_are_the_state_space_equations():
+@pytest.mark.parametrize("nk", [2, 3])
+def test_float_K_and_estimator_steps_are_the_state_space_equations(nk):
     """The float arithmetic of the controller's K and of the estimator's predict/correct is the matrix
     form ``u = CK xc + DK y, xc' = AK xc + BK y`` (skipped periods: the last y held) and
-    ``x' = Ad x + Bd u``, ``x'' = x' + L1 (z1 - H_Z1 x')``, to rounding (1e-12 relative)."""
+    ``x' = Ad x + Bd u``, ``x'' = x' + L1 (z1 - H_Z1 x')``, to rounding (1e-12 relative). ``nk = 2``:
+    the printed K (the written-out step); ``nk = 3``: a stable random K (the general loops)."""
     from services.controller.controller import _LinearK
     from services.controller.estimator import H_Z1
     from shared import design
 
     rng = np.random.default_rng(2)
-    K = design.paper_controller()
+    if nk == 2:
+        K = design.paper_controller()
+    else:
+        K = design.LinearController(AK=0.3 * rng.normal(size=(nk, nk)), BK=rng.normal(size=(nk, 2)),
+                                    CK=rng.normal(size=(1, nk)), DK=rng.normal(size=(1, 2)), T_s=T_S)
     k_float = _LinearK(K)
-    xc = np.zeros((2, 2))
+    assert (k_float._G_flat is None) == (nk != 2)
+    xc = np.zeros((nk, 2))
     y_held = np.zeros((2, 2))
     for j in range(50):
         n = 1 + (j % 3 == 2)
@@ -189,3 +196,24 @@ def test_float_K_and_estimator_steps_are_the_state_space_equations():
         x = x + est.L1 @ (z1 - H_Z1 @ x)
         est.step(j * T_S, z1[0], z1[1])
         np.testing.assert_allclose(est.x, x, rtol=1e-12, atol=1e-15)
+
+
+def test_rotation_blend_is_the_svd_polar_factor_of_the_weighted_sum():
+    """RotationBlend's closed form equals U Vt of the SVD of w0 R0 + w1 R1, from the two hands'
+    small disagreement (what the controller blends) to far-apart rotations; equal rotations give R0."""
+    from scipy.spatial.transform import Rotation
+
+    from services.controller.controller import RotationBlend
+
+    rng = np.random.default_rng(7)
+    blend, out = RotationBlend(), np.zeros((3, 3))
+    for spread in (1e-6, 1e-3, 0.1, 1.0, 2.5):
+        for _ in range(20):
+            R0 = Rotation.random(random_state=rng).as_matrix()
+            R1 = R0 @ Rotation.from_rotvec(rng.normal(size=3) * spread / np.sqrt(3.0)).as_matrix()
+            w0, w1 = rng.uniform(0.0, 1.0, size=2)
+            U, _, Vt = np.linalg.svd(w0 * R0 + w1 * R1)
+            assert blend.polar(np.ascontiguousarray(R0), np.ascontiguousarray(R1), w0, w1, out) is out
+            np.testing.assert_allclose(out, U @ Vt, rtol=0.0, atol=1e-12)
+    R0 = Rotation.random(random_state=rng).as_matrix()
+    np.testing.assert_array_equal(blend.polar(R0, R0.copy(), 0.3, 0.7, out), R0)
