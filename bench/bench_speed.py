@@ -645,6 +645,15 @@ def _child_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def write_json(res: dict, dest: str | None) -> None:
+    """Write a benchmark's results as JSON to ``dest``: a file, ``-`` for stdout, None or "" for nowhere."""
+    if dest == "-":
+        json.dump(res, sys.stdout, indent=2)
+        print()
+    elif dest:
+        Path(dest).write_text(json.dumps(res, indent=2))
+
+
 def _exit_on_sigterm(signum: int, frame: Any) -> None:
     raise SystemExit(128 + signum)
 
@@ -658,11 +667,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _exit_on_sigterm)  # subprocess.run kills the running child on the way out
     res = measure(args)
     print_report(res)
-    if args.json == "-":
-        json.dump(res, sys.stdout, indent=2)
-        print()
-    elif args.json:
-        Path(args.json).write_text(json.dumps(res, indent=2))
+    write_json(res, args.json)
     return 0
 
 

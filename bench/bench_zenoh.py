@@ -886,7 +886,7 @@ def main(argv: list[str] | None = None) -> int:
     parts = select_parts(args)
     args.cpus = "0" if args.cpus is None else args.cpus
     args.busy = 2 if args.busy is None else args.busy
-    from bench_speed import host_speed
+    from bench_speed import host_speed, write_json
 
     host = host_speed()
     results: dict[str, Any] = {"machine": {"cpus": os.cpu_count(), "duration_s": args.duration_s}, "host": host}
@@ -901,11 +901,7 @@ def main(argv: list[str] | None = None) -> int:
     print_compare(results["targets"])
     results["targets_16"] = targets_16(results)
     print_targets_16(results["targets_16"], host_line(host))
-    if args.json == "-":
-        json.dump(results, sys.stdout, indent=2)
-        print()
-    elif args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+    write_json(results, args.json)
     return 0
 
 

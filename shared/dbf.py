@@ -55,16 +55,8 @@ def dbf_rhs(H: np.ndarray, N: np.ndarray, Omega: np.ndarray) -> np.ndarray:
 
 
 def _expm_skew_into(X: np.ndarray, h: float, out: np.ndarray) -> None:
-    """``out <- expm(X h)`` for skew ``X``; closed form (a rotation) for n = 2."""
-    if X.shape[0] == 2:
-        a = X[0, 1] * h
-        c, s = np.cos(a), np.sin(a)
-        out[0, 0] = c
-        out[0, 1] = s
-        out[1, 0] = -s
-        out[1, 1] = c
-    else:
-        out[...] = scipy.linalg.expm(X * h)
+    """``out <- expm(X h)`` for skew ``X`` (n > 2; n = 2 is :meth:`DoubleBracketFlow._step_2`'s closed form)."""
+    out[...] = scipy.linalg.expm(X * h)
 
 
 class DoubleBracketFlow:

@@ -233,7 +233,7 @@ class TipDelayEstimator:
             i = self._store(t_s - j * self.T_s, None, advance=True)
             self._u[i] = u_prev
         z1 = ((float(r[0]), float(r[1])), (float(r_dot[0]), float(r_dot[1])))
-        self.xf = self._predict_correct(self.xf, u_prev, z1)
+        self.xf = self._correct(self._predict(self.xf, u_prev), z1)
         self._store(t_s, z1, advance=True)
 
     @property
@@ -264,27 +264,6 @@ class TipDelayEstimator:
                 [x1 + (l10 * ex + l11 * edx), y1 + (l10 * ey + l11 * edy)],
                 [x2 + (l20 * ex + l21 * edx), y2 + (l20 * ey + l21 * edy)],
                 [x3 + (l30 * ex + l31 * edx), y3 + (l30 * ey + l31 * edy)]]
-
-    def _predict_correct(self, x: list, u, z1) -> list:
-        """``_correct(_predict(x, u), z1)`` in one call, the same arithmetic (the tick's usual pair)."""
-        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = x
-        ux, uy = u
-        a00, a01, a02, a03, b0, a10, a11, a12, a13, b1, a20, a21, a22, a23, b2, a30, a31, a32, a33, b3 = self._AdBd_flat
-        p0 = a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * ux
-        q0 = a00 * y0 + a01 * y1 + a02 * y2 + a03 * y3 + b0 * uy
-        p1 = a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * ux
-        q1 = a10 * y0 + a11 * y1 + a12 * y2 + a13 * y3 + b1 * uy
-        p2 = a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * ux
-        q2 = a20 * y0 + a21 * y1 + a22 * y2 + a23 * y3 + b2 * uy
-        p3 = a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * ux
-        q3 = a30 * y0 + a31 * y1 + a32 * y2 + a33 * y3 + b3 * uy
-        (rx, ry), (rdx, rdy) = z1
-        ex, ey, edx, edy = rx - p0, ry - q0, rdx - p2, rdy - q2
-        l00, l01, l10, l11, l20, l21, l30, l31 = self._L1_flat
-        return [[p0 + (l00 * ex + l01 * edx), q0 + (l00 * ey + l01 * edy)],
-                [p1 + (l10 * ex + l11 * edx), q1 + (l10 * ey + l11 * edy)],
-                [p2 + (l20 * ex + l21 * edx), q2 + (l20 * ey + l21 * edy)],
-                [p3 + (l30 * ex + l31 * edx), q3 + (l30 * ey + l31 * edy)]]
 
     def set_input(self, u) -> None:
         """Record the hand force ``u`` (2 floats: N, per axis) applied from this tick to the next."""
@@ -330,7 +309,7 @@ class TipDelayEstimator:
             u = self._u[i]
             i = (i + 1) % n
             z1 = self._z1[i]
-            x = self._predict(x, u) if z1 is None else self._predict_correct(x, u, z1)
+            x = self._predict(x, u) if z1 is None else self._correct(self._predict(x, u), z1)
             self._x_post[i] = x
         self.xf = x
         self.t_tip_capture_s = max(self.t_tip_capture_s, t_capture_s)
