@@ -68,6 +68,7 @@ def test_a_skipped_period_advances_rho_estimator_and_K_by_the_elapsed_time(recor
             missed = np.array(est._correct(prior, z1)) - np.array(prior)
         assert np.array_equal(out_every.tau, tau), k  # no gap: the closed-loop run, bit for bit
         if k == k_gap:
+            K_before = gap._K.copy()  # K's state and held input after tick k_gap - 1
             continue
         out_gap, out_naive = gap.step(inp), naive.step(inp)
         if k == k_gap + 1:
@@ -86,6 +87,16 @@ def test_a_skipped_period_advances_rho_estimator_and_K_by_the_elapsed_time(recor
             dx = np.abs(gap.estimator.x - every.estimator.x).max(axis=1)
             bound = np.abs(missed).max(axis=1)
             assert dx[0] <= 1.25 * bound[0] and dx[1] <= 1.25 * bound[1]
+            # K's state: one update over the skipped period under the input held from tick
+            # k_gap - 1 (zero-order hold), then this tick's; replayed on the state K had before the
+            # gap, with the input K took at this tick. The skipped update moves the state by 2.5e-3
+            # here; the rest is rounding.
+            K_ref = K_before.copy()
+            K_ref.step_floats(K_before._y_held)
+            assert np.abs(K_ref.xc - K_before.xc).max() > 1e-4
+            u_ref = K_ref.step_floats(gap._K._y_held)
+            np.testing.assert_allclose(gap._K.xc, K_ref.xc, rtol=0.0, atol=1e-12)
+            np.testing.assert_allclose(out_gap.u_N, u_ref, rtol=0.0, atol=1e-12)  # N
     # ~1 s later (the tip captured in the skipped period applied in its own slot): the gapped run
     # has converged onto the every-period one (4e-10 here), the naive one has not (rho off by 5.5e-4)
     assert gap.estimator.tip_updates == every.estimator.tip_updates and gap.estimator.tip_rejected_stale == 0
