@@ -40,6 +40,16 @@ def _trips(offset_ns: int, n: int, rng: np.random.Generator, up_us=(150.0, 900.0
     return t1, t2, t3, t4, up, down
 
 
+def _plant_trip(trips, i: int, offset_ns: int, up_ns: int, down_ns: int, residence_ns: int = 1_200_000):
+    """Make round trip ``i`` of ``_trips``'s arrays one with the legs given (ns), in place; its
+    NTP offset is off by exactly ``(up_ns - down_ns) / 2``, its delay ``up_ns + down_ns``."""
+    t1, t2, t3, t4, up, down = trips
+    t2[i] = t1[i] + up_ns + offset_ns
+    t3[i] = t2[i] + residence_ns
+    t4[i] = t3[i] - offset_ns + down_ns
+    up[i], down[i] = up_ns, down_ns
+
+
 def test_one_round_trip_is_exact_for_symmetric_legs():
     rt = round_trip(1_000, 101_000 + 7_000, 601_000 + 7_000, 701_000)  # legs 100 us each way, offset +7 us
     assert rt.offset == 7_000 and rt.delay == 200_000 and rt.residence == 500_000 and rt.rtt == 700_000
@@ -47,15 +57,22 @@ def test_one_round_trip_is_exact_for_symmetric_legs():
 
 @pytest.mark.parametrize("offset_ns", OFFSETS_NS)
 def test_offset_estimate_within_its_bound_and_one_way_legs_recovered(offset_ns):
+    """Every random trip has legs of 150 us or more; one in the last window has 110 us up and 170 us
+    down (and the longest residence, so the least round trip is another's): the estimate is that
+    sample's, off by exactly half its asymmetry, -30 us, and the bound is half its delay, 140 us. An
+    estimator taking another sample (the newest, the least round trip, a mean) is off by more."""
     rng = np.random.default_rng(3)
     clock = ClockOffset(window=333)
-    t1, t2, t3, t4, up, down = _trips(offset_ns, 2000, rng)
+    trips = _trips(offset_ns, 2000, rng)
+    _plant_trip(trips, 1900, offset_ns, 110_000, 170_000)
+    t1, t2, t3, t4, up, down = trips
+    assert np.argmin(t4 - t1) != 1900  # the least round trip is not the least delay
     for a, b, c, d in zip(t1, t2, t3, t4):
         clock.add(int(a), int(b), int(c), int(d))
     err = clock.offset_ns - offset_ns
     # the error of an NTP sample is half the asymmetry of its legs, never more than half its delay
+    assert err == -30_000 and clock.bound_ns == 140_000
     assert abs(err) <= clock.bound_ns
-    assert clock.bound_ns < 400e3  # the least-delay sample of 333 is near the 2 x 150 us floor
     up_est = np.array([clock.uplink_ns(int(a), int(b)) for a, b in zip(t1, t2)])
     assert np.abs(up_est - up).max() <= clock.bound_ns + 1.0  # within the bound, +-100 s notwithstanding
     assert abs(clock.downlink_ns(int(t3[-1]), int(t4[-1])) - down[-1]) <= clock.bound_ns + 1.0
@@ -74,16 +91,25 @@ def test_asymmetric_legs_bias_the_offset_by_half_the_asymmetry_and_no_more():
 
 
 def test_window_follows_a_drifting_clock_and_refuses_non_causal_trips():
-    """A 20 ppm rate difference moves the offset 20 us per second: the 1 s window tracks it."""
+    """A 20 ppm rate difference moves the offset 20 us per second: the 1 s window tracks it. The
+    least-delay trip of the whole run is early (t = 0.03 s, symmetric 100 us legs), and the least of
+    the last window (symmetric 120 us legs) is 0.3 s from the end: the estimate is the latter's offset,
+    the drift then (194 us), exactly; the whole history's would be the drift at 0.03 s (0.6 us)."""
     rng = np.random.default_rng(5)
     clock = ClockOffset(window=333)
-    t1, t2, t3, t4, *_ = _trips(0, 3330, rng)  # 10 s
+    trips = _trips(0, 3330, rng)  # 10 s
+    early, late = 10, 3230
+    _plant_trip(trips, early, 0, 100_000, 100_000)
+    _plant_trip(trips, late, 0, 120_000, 120_000)
+    t1, t2, t3, t4, *_ = trips
     drift = ((t2 - t1[0]) * 20e-6).astype(np.int64)
     t2, t3 = t2 + drift, t3 + drift
-    for a, b, c, d in zip(t1, t2, t3, t4):
+    for k, (a, b, c, d) in enumerate(zip(t1, t2, t3, t4)):
         clock.add(int(a), int(b), int(c), int(d))
-    assert abs(clock.offset_ns - drift[-1]) <= clock.bound_ns + 25e3  # the window's own second of drift
-    assert abs(clock.offset_ns - drift[-1]) < 0.2 * drift[-1]
+        if k == early + 332:  # the early trip's last sample in the window
+            assert clock.offset_ns == drift[early] and clock.bound_ns == 100_000
+    assert clock.offset_ns == drift[late] and clock.bound_ns == 120_000
+    assert drift[late] - drift[early] > 150e3  # what a whole-history least delay would be off by
     assert clock.add(10, 5, 4, 20) is None and clock.rejected == 1  # sent before it was received
     assert clock.samples == 3330
 
