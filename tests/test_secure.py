@@ -145,6 +145,61 @@ def test_acl_denies_by_default_and_grants_puts_only_by_certificate():
     assert {"rules": ["everyone", "deliver"], "subjects": ["anyone"]} in acl["policies"]
 
 
+def _may_put(acl: dict, identity: str, key_expr: str) -> bool:
+    """Whether the router holding ``acl`` takes a put on the concrete key ``key_expr`` from a client
+    whose certificate's CN is ``identity``: some allow rule of a policy whose subject is that client
+    (the ``anyone`` subject, no certificate constraint, or one naming the CN) lets ``put`` in on a
+    key expression that includes the key; otherwise the default."""
+    subjects = {s["id"] for s in acl["subjects"] if identity in s.get("cert_common_names", [identity])}
+    rules = {r["id"]: r for r in acl["rules"]}
+    for policy in acl["policies"]:
+        if not subjects.intersection(policy["subjects"]):
+            continue
+        for r in (rules[i] for i in policy["rules"]):
+            assert r["permission"] == "allow"  # no deny rule, so the first match decides
+            if "ingress" in r["flows"] and "put" in r["messages"] and any(
+                    zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key_expr)) for ke in r["key_exprs"]):
+                return True
+    return acl["default_permission"] == "allow"
+
+
+def _concrete_keys(rig: str) -> dict[str, str]:
+    """Every concrete key of the wiring table for ``rig`` (each arm, each service) -> its row's name."""
+    out = {}
+    for r in keys.WIRING:
+        for arm in keys.ARMS if r.per_arm else (None,):
+            for service in keys.SERVICES if r.per_service else (None,):
+                out[keys.key(r.name, rig, arm=arm, service=service)] = r.name
+    return out
+
+
+def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_publishes():
+    """The generated ACL evaluated for every identity on every key of the table (and keys outside
+    it), against the table read directly: a put rule wider than its publisher's rows (``handover/<rig>/**``)
+    or naming another process's key fails here, with no router."""
+    rig = "r0"
+    acl = security.acl_json(rig)
+    puts = [r for r in keys.WIRING if r.kind in ("pub", "raw")]
+    assert all(r.publisher in keys.SERVICES + keys.TOOLS for r in puts)
+    publisher = {r.name: r.publisher if r.publisher in keys.SERVICES else "tool" for r in puts}  # tools share one
+    table = _concrete_keys(rig)
+    strangers = ["handover/r0/controller/arm1/anything", "handover/r0/vision/tip_estimate/x", "handover/r0/x",
+                 keys.key("torque_cmd", "r1", arm="arm1"), keys.key("tip_estimate", "r1")]
+    for identity in ("plant", "vision", "controller", "tool", "router", "nobody"):
+        got = {k for k in list(table) + strangers if _may_put(acl, identity, k)}
+        want = {k for k, name in table.items() if publisher.get(name) == identity}
+        assert got == want, (identity, sorted(got ^ want))
+    # the cases the ACL exists for, spelled out
+    for arm in keys.ARMS:
+        for cmd in ("torque_cmd", "grip_cmd"):
+            assert _may_put(acl, "controller", keys.key(cmd, rig, arm=arm))
+            assert not any(_may_put(acl, who, keys.key(cmd, rig, arm=arm)) for who in ("vision", "plant", "tool"))
+    assert not _may_put(acl, "vision", keys.key("period_state", rig))
+    assert not _may_put(acl, "controller", keys.key("tip_estimate", rig))
+    assert _may_put(acl, "plant", keys.key("ground_truth", rig))
+    assert _may_put(acl, "tool", keys.key("bench_ping", rig))
+
+
 def test_identity_of_refuses_an_unknown_process():
     assert security.identity_of("recorder") == "tool"
     with pytest.raises(ConfigError, match="neither"):
