@@ -32,6 +32,22 @@ def test_layers_defaults_file_scenario_inline_later_wins(tmp_path: Path):
     assert _parse(["--set", "seed=1", "--seed", "2"]).seed == 2
 
 
+def test_an_inline_override_beats_the_scenario_which_beats_the_file(tmp_path: Path):
+    """The layers of :func:`config.load` on one field, ``scenario``, set in every layer: the file's
+    value loses to ``--scenario``'s, which loses to ``--set scenario=...``; the scenario's time budget
+    loses to an inline ``max_duration_s``."""
+    f = tmp_path / "run.json"
+    f.write_text(json.dumps({"scenario": "moving", "seed": 4}))
+    assert config.load(f).scenario == "moving"
+    assert config.load(f, "stopped").scenario == "stopped"
+    assert config.load(f, "stopped", {"scenario": "moving"}).scenario == "moving"
+    assert config.load(None, "moving", {"scenario": "stopped"}).scenario == "stopped"
+    assert _parse(["--run-config", str(f), "--scenario", "stopped", "--set", "scenario=moving"]).scenario == "moving"
+    assert _parse(["--set", "scenario=stopped", "--scenario", "moving"]).scenario == "stopped"
+    budget = config.load(None, "moving").scenario_spec.max_duration_s
+    assert budget > 5.0 and config.load(None, "moving", {"max_duration_s": 5.0}).scenario_spec.max_duration_s == 5.0
+
+
 def test_written_file_reads_back_equal(tmp_path: Path):
     cfg = replace(DEFAULTS, seed=3, lockstep=True, initial_theta_rad=(0.0, 0.01), design="redesign", period_s=0.004)
     path = cfg.write(tmp_path / "run.json")

@@ -121,6 +121,21 @@ def test_tip_gate_binds_a_vision_run_and_refuses_intruders_replays_and_the_futur
         gate.check(_tip(3, 1.01, epoch=7), 910 * ms, 1.01)
 
 
+def test_tip_gate_refuses_a_capture_time_that_went_back_and_takes_an_equal_one():
+    """Of the bound run, a next ``seq`` whose capture time is before the newest one's is a replay
+    (refused, counted in ``rejected_tip_order``, and the newest kept); one captured at the same time is
+    not (vision's clock can give two frames one capture time)."""
+    gate = TipGate(restart_silence_s=0.8)
+    ms = 1_000_000
+    gate.check(_tip(0, 0.100), 0, 0.1)
+    with pytest.raises(MessageError, match="before the newest one's t=0.100"):
+        gate.check(_tip(1, 0.083), ms, 0.1)
+    assert gate.counts()["rejected_tip_order"] == 1 and (gate.seq, gate.t_capture_s) == (0, 0.100)
+    gate.check(_tip(1, 0.100), 2 * ms, 0.1)  # the same capture time, the next seq: taken
+    gate.check(_tip(2, 0.117), 3 * ms, 0.12)
+    assert gate.counts()["rejected_tip_order"] == 1 and (gate.seq, gate.t_capture_s) == (2, 0.117)
+
+
 def test_estimator_gate_refuses_a_tip_far_from_its_prediction_once_converged():
     from shared.rig import DEFAULT_PARAMS
     from shared.scenario import scenario
