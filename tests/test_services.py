@@ -33,8 +33,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
 from shared import keys  # noqa: E402
 from shared.config import DEFAULTS, PHYSICS_STEP_S  # noqa: E402
-from shared.messages import (PROCESS_EPOCH, ControllerState, GripCommand, JointState, PlantStatus,  # noqa: E402
-                             SceneState, TipEstimate, TorqueCommand)
+from shared.messages import (PROCESS_EPOCH, ControllerState, GripCommand, GroundTruth, JointState,  # noqa: E402
+                             PlantStatus, SceneState, TipEstimate, TorqueCommand)
 from shared.rig import DEFAULT_PARAMS  # noqa: E402
 from services.vision.scene import SceneCheck  # noqa: E402
 from shared.errors import MessageError  # noqa: E402
@@ -183,12 +183,80 @@ class _Sniffed:
         return next(b for t, b in reversed(self.periods) if t_now - t >= age_s)
 
 
+FORGED_OUTLIERS = 5
+"""Tip estimates of vision's own run, 5 cm off, that the estimator's innovation gate must refuse."""
+TILT_ERROR_BOUND_RAD = 0.01
+"""Largest error of the controller's tilt estimate while the outliers are forged: 3e-3 rad measured
+(2e-3 rad after the first second of ``handover simulate``); 7e-2 rad with the innovation gate off."""
+
+
+class _TiltError:
+    """The controller's tilt estimate (``ControllerState.theta_hat``) against the plant's ground
+    truth (``GroundTruth.theta``), matched by control period, over what is heard while open."""
+
+    def __init__(self, session, rig: str) -> None:
+        self.hat: dict[int, np.ndarray] = {}
+        self.truth: dict[int, np.ndarray] = {}
+        self._subs = [session.declare_subscriber(keys.key("controller_state", rig), self._on_state),
+                      session.declare_subscriber(keys.key("ground_truth", rig), self._on_truth)]
+
+    @staticmethod
+    def _k(t_sim_s: float) -> int:
+        return round(t_sim_s / DEFAULTS.period_s)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        msg = ControllerState.decode(sample.payload.to_bytes())
+        self.hat[self._k(msg.t_sim_s)] = msg.theta_hat
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        msg = GroundTruth.decode(sample.payload.to_bytes())
+        self.truth[self._k(msg.t_sim_s)] = msg.theta
+
+    def close(self) -> tuple[int, float]:
+        """Stop listening; (periods matched, the largest error on either axis, rad)."""
+        for sub in self._subs:
+            sub.undeclare()
+        both = self.hat.keys() & self.truth.keys()
+        return len(both), max((float(np.abs(self.hat[k] - self.truth[k]).max()) for k in both), default=float("nan"))
+
+
+def _next_real_tip(sniffed: _Sniffed, after_seq: int) -> TipEstimate:
+    """The first tip estimate of vision heard with ``seq`` above ``after_seq``, polled every 0.5 ms
+    (so found within that of its arrival; the next real one is a camera period, 17 ms, later)."""
+    deadline = time.monotonic() + EVENT_TIMEOUT_S
+    while time.monotonic() < deadline:
+        msg, _ = sniffed.tip.latest()
+        if msg is not None and msg.seq > after_seq:
+            return msg
+        time.sleep(0.0005)
+    raise AssertionError(f"timed out waiting for a tip estimate after seq {after_seq}")
+
+
+def _forge_outliers(session, rig: str, sniffed: _Sniffed, n: int) -> None:
+    """``n`` tip estimates with vision's sniffed epoch, each put as soon as a real one (seq ``s``)
+    is heard: seq ``s + 3``, captured 45 ms after it, 5 cm off. The real estimate of seq ``s + 3``
+    (captured 50 ms after ``s``) is a camera period behind, so the TipGate takes the forgery (in
+    order, in time, of the bound run) and the estimator's innovation gate is what must refuse it; one
+    that lost the race to the real ``s + 3`` is refused by the order rule instead. A session hears
+    its own puts: the next real one is the first heard above the forged seq. Returns once the real
+    one after the last forgery is heard."""
+    seq = sniffed.tip.latest()[0].seq
+    for _ in range(n):
+        real = _next_real_tip(sniffed, seq)
+        seq = real.seq + 3
+        session.put(keys.key("tip_estimate", rig),
+                    TipEstimate(seq=seq, t_sim_s=real.t_sim_s, epoch=real.epoch,
+                                p_W_tip_xy=real.p_W_tip_xy + np.array([0.05, 0.0]), t_capture_s=real.t_capture_s + 0.045,
+                                pixel=real.pixel, found=True, quality=1.0).encode())
+    _next_real_tip(sniffed, seq)  # the last forgery has been the controller's newest for 4 camera periods
+
+
 def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffed: _Sniffed) -> None:
     """Issue 10's remaining hostile inputs on the live rig, each refused and counted, no fault:
     20 well-formed, plausible tip estimates of a run that is not vision's (the test's own epoch);
-    one with vision's sniffed epoch and a next sequence number, 5 cm off (the estimator's innovation
-    gate, or, had the real one of that number come first, the order rule); a genuine period message
-    re-sent 0.4 s late (dropped as stale, not a plant restart); a SceneState one qpos value short."""
+    :data:`FORGED_OUTLIERS` of vision's own run, in order, 5 cm off (:func:`_forge_outliers`: the
+    estimator's innovation gate); a genuine period message re-sent 0.4 s late (dropped as stale, not a
+    plant restart); a SceneState one qpos value short."""
     ctl0 = query_status(session, "controller", rig)
     real, _ = sniffed.tip.latest()
     assert real is not None and real.found
@@ -196,17 +264,23 @@ def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffe
         session.put(keys.key("tip_estimate", rig),
                     TipEstimate(seq=real.seq + i, t_sim_s=real.t_sim_s, p_W_tip_xy=real.p_W_tip_xy,
                                 t_capture_s=real.t_capture_s, pixel=real.pixel, found=True, quality=1.0).encode())
-    real, _ = sniffed.tip.latest()
-    session.put(keys.key("tip_estimate", rig),
-                TipEstimate(seq=real.seq + 2, t_sim_s=real.t_sim_s, epoch=real.epoch,
-                            p_W_tip_xy=real.p_W_tip_xy + np.array([0.05, 0.0]), t_capture_s=real.t_capture_s + 0.02,
-                            pixel=real.pixel, found=True, quality=1.0).encode())
+    tilt = _TiltError(session, rig)
+    _forge_outliers(session, rig, sniffed, FORGED_OUTLIERS)
     session.put(keys.key("period_state", rig), sniffed.period_sent_before(0.4))
     st = _wait_status(session, "controller", rig,
-                      lambda s: s["rejected_tip_epoch"] >= 20 and s["stale_period_messages"] > ctl0["stale_period_messages"]
-                      and s["tip_outliers"] + s["rejected_tip_order"] > 0, EVENT_TIMEOUT_S,
-                      "the controller to refuse the forged tips and the replayed period")
+                      lambda s: s["rejected_tip_epoch"] >= 20 and s["stale_period_messages"] > ctl0["stale_period_messages"],
+                      EVENT_TIMEOUT_S, "the controller to refuse the forged tips and the replayed period")
     assert st["rejected_tip_epoch"] == 20 and st["vision_restarts"] == 0, st
+    # the innovation gate refused every forgery the TipGate took (all but at most one that lost its
+    # race), and no real estimate; each one taken displaced at least the real one of its seq; the real
+    # ones go on being applied, and the tilt estimate stays as good as without forgeries
+    outliers = st["tip_outliers"] - ctl0["tip_outliers"]
+    tips = {k: st[k] - ctl0[k] for k in ("tip_updates", "tip_outliers", "tip_rejected_stale", "rejected_tip_order")}
+    matched, err_rad = tilt.close()
+    assert FORGED_OUTLIERS - 1 <= outliers <= FORGED_OUTLIERS, \
+        f"the innovation gate refused {outliers} of {FORGED_OUTLIERS} forged outliers; tip counts {tips}"
+    assert tips["rejected_tip_order"] >= outliers and tips["tip_updates"] > 0, tips
+    assert matched > 20 and err_rad < TILT_ERROR_BOUND_RAD, f"tilt estimate off by {err_rad:.3g} rad over {matched} periods"
     assert st["fault"] == "" and st["safe_state_events"] == 0 and st["plant_epoch"] == ctl0["plant_epoch"], st
     vis0 = query_status(session, "vision", rig)
     nq = SceneCheck.of_rig(DEFAULT_PARAMS).nq
