@@ -246,8 +246,9 @@ def _forge_outliers(session, rig: str, sniffed: _Sniffed, n: int) -> None:
         seq = real.seq + 3
         session.put(keys.key("tip_estimate", rig),
                     TipEstimate(seq=seq, t_sim_s=real.t_sim_s, epoch=real.epoch,
-                                p_W_tip_xy=real.p_W_tip_xy + np.array([0.05, 0.0]), t_capture_s=real.t_capture_s + 0.045,
-                                pixel=real.pixel, found=True, quality=1.0).encode())
+                                p_W_tip_xy=real.p_W_tip_xy + np.array([0.05, 0.0]),
+                                t_capture_s=real.t_capture_s + 0.045, pixel=real.pixel, found=True,
+                                quality=1.0).encode())
     _next_real_tip(sniffed, seq)  # the last forgery has been the controller's newest for 4 camera periods
 
 
@@ -280,7 +281,8 @@ def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffe
     assert FORGED_OUTLIERS - 1 <= outliers <= FORGED_OUTLIERS, \
         f"the innovation gate refused {outliers} of {FORGED_OUTLIERS} forged outliers; tip counts {tips}"
     assert tips["rejected_tip_order"] >= outliers and tips["tip_updates"] > 0, tips
-    assert matched > 20 and err_rad < TILT_ERROR_BOUND_RAD, f"tilt estimate off by {err_rad:.3g} rad over {matched} periods"
+    assert matched > 20 and err_rad < TILT_ERROR_BOUND_RAD, \
+        f"tilt estimate off by {err_rad:.3g} rad over {matched} periods"
     assert st["fault"] == "" and st["safe_state_events"] == 0 and st["plant_epoch"] == ctl0["plant_epoch"], st
     vis0 = query_status(session, "vision", rig)
     nq = SceneCheck.of_rig(DEFAULT_PARAMS).nq
