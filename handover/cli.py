@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("status", "every service's status queryable, side by side"),
     "record": ("record", "record a live rig to MCAP (Foxglove, PlotJuggler, mcap CLI)"),
     "replay": ("replay", "republish an MCAP recording on Zenoh on the original keys"),
+    "view": ("view", "the rig in the browser, live or from a recording (needs the [view] extra)"),
     "report": ("report", "reports from a recording: timing jitter, Figures 4/5, camera video"),
 }
 

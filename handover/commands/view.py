@@ -1,0 +1,111 @@
+"""``handover view``: the rig in the browser (Rerun's web viewer, served from this machine).
+
+``handover view`` attaches to a running rig (the session flags of every tool: ``--rig``, ``--port-base``,
+``--connect``, a ``--secure`` rig's client flags); ``handover view FILE.mcap`` replays a recording into
+the same view; ``handover up --view [PORT]`` starts it with the rig. Prints the page's URL on stdout.
+Needs the ``[view]`` extra (``pip install -e '.[view]'``). See :mod:`handover.view`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+from shared.config import DEFAULTS
+from shared.errors import ConfigError
+from shared.service import stop_on_signals
+from shared.session import add_session_arguments, config_from_args
+
+STATS_EVERY_S = 1.0
+"""``--stats FILE`` is rewritten this often (and at the end)."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_session_arguments(p)
+    p.add_argument("file", type=Path, nargs="?", default=None, metavar="FILE.mcap",
+                   help="replay this recording instead of attaching to a running rig")
+    p.add_argument("--web-port", type=int, default=None, help="the page's port (default 9090)")
+    p.add_argument("--grpc-port", type=int, default=None, help="the viewer's data port (default 9876)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="stop after S seconds (default: until Ctrl-C or SIGTERM)")
+    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
+                   help="write what arrived, was dropped and was drawn per stream to FILE (JSON), every second")
+
+
+def _import_view():  # noqa: ANN202  the modules that need the [view] extra
+    try:
+        from handover.view import draw, server
+    except ImportError as exc:
+        raise ConfigError(f"handover view needs the [view] extra (pip install -e '.[view]'): {exc}") from None
+    return draw, server
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.duration is not None and not args.duration > 0.0:
+        raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
+    if args.file is not None and not args.file.is_file():
+        raise ConfigError(f"{args.file}: no such recording")
+    draw, server = _import_view()
+    served = server.serve(args.web_port or server.DEFAULT_WEB_PORT, args.grpc_port or server.DEFAULT_GRPC_PORT)
+    drawer = draw.Drawer(served.rec, DEFAULTS.period_s)
+    drawer.setup()
+    print(f"handover view: {served.url}", flush=True)
+    with stop_on_signals() as done:
+        if args.file is not None:
+            return _replay(args, drawer, done)
+        return _live(args, drawer, done)
+
+
+def _replay(args: argparse.Namespace, drawer, done: threading.Event) -> int:  # noqa: ANN001
+    from handover.view.replay import replay
+
+    drawn = replay(args.file, drawer)
+    stats = {"source": str(args.file), "drawn_by_topic": drawn, "logged": dict(drawer.counts)}
+    _write_stats(args.stats, stats)
+    print(f"handover view: replayed {sum(drawn.values())} messages of {args.file}; serving until Ctrl-C",
+          file=sys.stderr, flush=True)
+    _wait(args.duration, done, lambda: None)
+    return 0
+
+
+def _live(args: argparse.Namespace, drawer, done: threading.Event) -> int:  # noqa: ANN001
+    import zenoh
+
+    from handover.view.live import STREAMS, LiveFeed
+    from shared import keys
+    from shared.service import Presence
+
+    key_exprs = [keys.key(s.row, args.rig) if not keys.row(s.row).per_arm else keys.key_all_arms(s.row, args.rig)
+                 for s in STREAMS]
+    with zenoh.open(config_from_args(args, key_exprs=key_exprs)) as session:
+        with LiveFeed(session, args.rig, drawer.draw) as feed:
+            stats = lambda: {"rig": args.rig, "streams": feed.counts(), "logged": dict(drawer.counts)}  # noqa: E731
+            presence = Presence(session, "viewer", args.rig, stats)
+            try:
+                _wait(args.duration, done, lambda: _write_stats(args.stats, stats()))
+            finally:
+                presence.undeclare()
+        _write_stats(args.stats, stats())
+    return 0
+
+
+def _wait(duration_s: float | None, done: threading.Event, tick) -> None:  # noqa: ANN001
+    """Until ``done`` (a signal) or ``duration_s``, calling ``tick()`` every :data:`STATS_EVERY_S`."""
+    t_end = None if duration_s is None else time.monotonic() + duration_s
+    try:
+        while not done.is_set() and (t_end is None or time.monotonic() < t_end):
+            done.wait(STATS_EVERY_S if t_end is None else max(0.0, min(STATS_EVERY_S, t_end - time.monotonic())))
+            tick()
+    except KeyboardInterrupt:
+        pass
+
+
+def _write_stats(path: Path | None, stats: dict) -> None:
+    if path is not None:
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(stats, indent=1) + "\n")
+        tmp.replace(path)

@@ -1,0 +1,242 @@
+"""What each rig message becomes in the viewer: entity paths, the blueprint, and :class:`Drawer`.
+
+Every entity is on the ``sim_time`` timeline (s of sim time, the rig's one clock), so a live rig and a
+replayed recording look the same. Entity paths (:data:`PATHS`):
+
+* ``world/<body>``: each body's pose (``Transform3D`` from the plant's ``SceneState.qpos``, or a
+  simulate recording's per-tick ``qpos``), its geoms below it as static shapes built from the MuJoCo
+  model (:mod:`handover.view.geoms`);
+* ``camera/image``: vision's frames (JPEG-compressed for the browser); ``camera/image/tip``: the
+  tracker's estimate (``TipEstimate.pixel``); ``camera/image/predicted``: where the tracker expected
+  it, the constant-velocity step its window follows (:meth:`services.vision.tracker.TipTracker.predicted_window`),
+  recomputed from the two estimates before;
+* ``plots/rho/*``: rho1, rho2; ``plots/force/*``: |f_int| of the commanded hand forces
+  (``f_1 - rho_1 (f_1 + f_2)``, horizontal) and the paper's 4 N bound; ``plots/theta/*``: the
+  controller's tilt estimate (deg); ``plots/timing/*``: deadline lateness and compute per tick (us),
+  ``plots/tip_age/ms``: tip age per tick (ms);
+* ``events``: phase changes, safe states and faults, the plant's watchdog, grip changes (the swap of hands).
+
+``rerun`` is imported here: this module is loaded only by ``handover view`` (the ``[view]`` extra).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from handover.view.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
+from shared.messages import (CameraFrame, ControllerState, ControllerTiming, GripStatus, Message, PlantStatus,
+                             SceneState, TipEstimate)
+from shared.paper import INTERNAL_FORCE_BOUND_N
+
+TIMELINE = "sim_time"
+PATHS: dict[str, str] = {
+    "world": "world", "image": "camera/image", "tip": "camera/image/tip", "predicted": "camera/image/predicted",
+    "rho1": "plots/rho/rho1", "rho2": "plots/rho/rho2", "f_int": "plots/force/f_int_N",
+    "f_bound": "plots/force/paper_bound_4N", "theta_x": "plots/theta/x_deg", "theta_y": "plots/theta/y_deg",
+    "lateness": "plots/timing/lateness_us", "compute": "plots/timing/compute_us", "tip_age": "plots/tip_age/ms",
+    "events": "events",
+}
+"""Every entity the view logs (see the module docstring)."""
+JPEG_QUALITY = 80
+
+
+def blueprint() -> rrb.Blueprint:
+    """The layout: the 3D scene and the camera on the left, the plots and the event log on the right."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.Spatial3DView(origin="world", name="rig"),
+                         rrb.Spatial2DView(origin="camera", name="camera"), row_shares=[3, 2]),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="plots/rho", name="rho1, rho2"),
+                rrb.TimeSeriesView(origin="plots/force", name="internal force (N)"),
+                rrb.TimeSeriesView(origin="plots/theta", name="theta estimate (deg)"),
+                rrb.TimeSeriesView(origin="plots/timing", name="lateness, compute (us)"),
+                rrb.TimeSeriesView(origin="plots/tip_age", name="tip age (ms)"),
+                rrb.TextLogView(origin="events", name="events"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def _xyzw(quat_wxyz: np.ndarray) -> rr.Quaternion:
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    return rr.Quaternion(xyzw=[x, y, z, w])
+
+
+def shape_archetype(s: GeomShape) -> rr.AsComponents:
+    """The rerun archetype of one geom, centred on its own frame (MuJoCo sizes, see :mod:`geoms`)."""
+    color = [np.clip(s.rgba, 0.0, 1.0).tolist()]
+    sx, sy, sz = (float(v) for v in s.size)
+    if s.kind == "box":
+        return rr.Boxes3D(half_sizes=[[sx, sy, sz]], colors=color, fill_mode="solid")
+    if s.kind == "plane":
+        return rr.Boxes3D(half_sizes=[[sx, sy, 1e-3]], centers=[[0.0, 0.0, -1e-3]], colors=color, fill_mode="solid")
+    if s.kind == "sphere":
+        return rr.Ellipsoids3D(half_sizes=[[sx, sx, sx]], colors=color, fill_mode="solid")
+    if s.kind == "ellipsoid":
+        return rr.Ellipsoids3D(half_sizes=[[sx, sy, sz]], colors=color, fill_mode="solid")
+    if s.kind == "capsule":  # rerun's capsule runs from its origin along +z: start it at -half length
+        return rr.Capsules3D(lengths=[2 * sy], radii=[sx], translations=[[0.0, 0.0, -sy]], colors=color)
+    if s.kind == "cylinder":
+        return rr.Cylinders3D(lengths=[2 * sy], radii=[sx], colors=color, fill_mode="solid")
+    return rr.Mesh3D(vertex_positions=s.vertices, triangle_indices=s.faces, albedo_factor=color[0])
+
+
+def internal_force_N(state: ControllerState) -> float:
+    """|f_int| (N) of the commanded hand forces: ``f_1 - rho_1 (f_1 + f_2)``, horizontal part
+    (as :func:`handover.metrics.internal_force`)."""
+    f1, f2 = state.f_W_hand[0, :2], state.f_W_hand[1, :2]
+    return float(np.linalg.norm(f1 - state.rho[0] * (f1 + f2)))
+
+
+class Drawer:
+    """Logs rig messages to one recording stream ``rec`` (see the module docstring for the paths).
+
+    Call :meth:`setup` once (the static geometry and the plot styles), then the message methods in
+    any order; each sets the ``sim_time`` of what it logs. ``counts`` says what was logged per kind.
+    Keeps the little state the events need (last phase, fault, watchdog, grips) and the two last tip
+    pixels for the prediction.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, period_s: float) -> None:
+        self.rec = rec
+        self.period_s = period_s
+        model = rig_model()
+        self.shapes = geom_shapes(model)
+        self.poser = BodyPoser(model, tuple(b for b in posed_bodies(self.shapes) if b != "world"))
+        self.counts: dict[str, int] = {}
+        self._phase: str | None = None
+        self._fault = ""
+        self._watchdog: bool | None = None
+        self._grips: dict[str, bool] = {}
+        self._pixels: list[np.ndarray] = []
+
+    def _count(self, kind: str, n: int = 1) -> None:
+        self.counts[kind] = self.counts.get(kind, 0) + n
+
+    def _at(self, t_s: float) -> None:
+        self.rec.set_time(TIMELINE, duration=float(t_s))
+
+    def setup(self) -> None:
+        """Static content: every geom under its body (pose in the body), the series' names and colours."""
+        rec = self.rec
+        rec.log(PATHS["world"], rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        for i, s in enumerate(self.shapes):
+            path = f"{PATHS['world']}/{frame_name(s.body)}/{i:02d}_{frame_name(s.name)}"
+            rec.log(path, rr.Transform3D(translation=s.pos_B, quaternion=_xyzw(s.quat_B)), static=True)
+            rec.log(path, shape_archetype(s), static=True)
+        styles = {"rho1": ([0, 114, 178], "rho1"), "rho2": ([213, 94, 0], "rho2"),
+                  "f_int": ([0, 158, 115], "|f_int|"), "f_bound": ([200, 0, 0], "paper bound 4 N"),
+                  "theta_x": ([0, 114, 178], "theta x"), "theta_y": ([213, 94, 0], "theta y"),
+                  "lateness": ([204, 121, 167], "lateness"), "compute": ([86, 180, 233], "compute"),
+                  "tip_age": ([230, 159, 0], "tip age")}
+        for name, (color, label) in styles.items():
+            rec.log(PATHS[name], rr.SeriesLines(colors=[color], names=[label]), static=True)
+
+    def scene(self, t_s: float, qpos: np.ndarray) -> None:
+        """Move every body to its pose for ``qpos`` (nq,) at sim time ``t_s``."""
+        p_W, q_W = self.poser(qpos)
+        self._at(t_s)
+        for body, p, q in zip(self.poser.bodies, p_W, q_W):
+            self.rec.log(f"{PATHS['world']}/{frame_name(body)}", rr.Transform3D(translation=p, quaternion=_xyzw(q)))
+        self._count("scene")
+
+    def frame(self, msg: CameraFrame) -> None:
+        """One camera frame at its capture time (JPEG for the browser; mono8 as is)."""
+        self._at(msg.t_capture_s)
+        img = msg.image()
+        if msg.encoding == "bgr8":
+            img = img[:, :, ::-1]
+        image = rr.Image(img, color_model="L" if msg.encoding == "mono8" else "RGB")
+        self.rec.log(PATHS["image"], image.compress(jpeg_quality=JPEG_QUALITY))
+        self._count("frame")
+
+    def tip(self, msg: TipEstimate) -> None:
+        """The estimate (green) and the position predicted from the two before it (yellow), at capture time."""
+        self._at(msg.t_capture_s)
+        if len(self._pixels) == 2:
+            predicted = 2.0 * self._pixels[1] - self._pixels[0]
+            self.rec.log(PATHS["predicted"], rr.Points2D([predicted], radii=6.0, colors=[[255, 210, 0]]))
+        if msg.found:
+            self.rec.log(PATHS["tip"], rr.Points2D([msg.pixel], radii=4.0, colors=[[0, 220, 90]]))
+            self._pixels = (self._pixels + [np.array(msg.pixel)])[-2:]
+        else:
+            self.rec.log(PATHS["tip"], rr.Clear(recursive=False))
+            self._pixels = []
+        self._count("tip")
+
+    def state(self, msg: ControllerState) -> None:
+        """rho, internal force and its bound, theta estimate; phase and fault changes as events."""
+        self._at(msg.t_sim_s)
+        log = self.rec.log
+        log(PATHS["rho1"], rr.Scalars(float(msg.rho[0])))
+        log(PATHS["rho2"], rr.Scalars(float(msg.rho[1])))
+        log(PATHS["f_int"], rr.Scalars(internal_force_N(msg)))
+        log(PATHS["f_bound"], rr.Scalars(INTERNAL_FORCE_BOUND_N))
+        log(PATHS["theta_x"], rr.Scalars(float(np.degrees(msg.theta_hat[0]))))
+        log(PATHS["theta_y"], rr.Scalars(float(np.degrees(msg.theta_hat[1]))))
+        if msg.phase != self._phase:
+            self.event(f"phase {msg.phase} (rho1 {msg.rho[0]:.3f})", "INFO")
+            self._phase = msg.phase
+        if msg.fault != self._fault:
+            self.event(f"safe state: {msg.fault}" if msg.fault else "safe state left", "WARN" if msg.fault else "INFO")
+            self._fault = msg.fault
+        self._count("state")
+
+    def timing(self, msg: ControllerTiming) -> None:
+        """One batch of per-tick timing, as columns on the ticks' sim times (tick x period)."""
+        times = rr.TimeColumn(TIMELINE, duration=np.asarray(msg.tick, dtype=np.float64) * self.period_s)
+        for name, values in (("lateness", msg.lateness_us), ("compute", msg.compute_us), ("tip_age", msg.tip_age_ms)):
+            self.rec.send_columns(PATHS[name], indexes=[times], columns=rr.Scalars.columns(scalars=values))
+        overruns = int(np.count_nonzero(msg.overrun))
+        if overruns:
+            self._at(msg.t_sim_s)
+            self.event(f"{overruns} deadline overrun(s) in ticks {int(msg.tick[0])}..{int(msg.tick[-1])}", "WARN")
+        self._count("timing")
+
+    def plant_status(self, msg: PlantStatus) -> None:
+        """The plant's watchdog engaging or releasing, as an event."""
+        if msg.watchdog_engaged != self._watchdog:
+            if self._watchdog is not None or msg.watchdog_engaged:
+                self._at(msg.t_sim_s)
+                self.event(f"plant watchdog {'engaged' if msg.watchdog_engaged else 'released'}: {msg.reason}",
+                           "WARN" if msg.watchdog_engaged else "INFO")
+            self._watchdog = msg.watchdog_engaged
+        self._count("plant_status")
+
+    def grip(self, msg: GripStatus) -> None:
+        """A gripper closing or opening (the swap of hands), or a refused request, as an event."""
+        if self._grips.get(msg.arm) != msg.closed:
+            self._at(msg.t_sim_s)
+            self.event(f"{msg.arm} gripper {'closed' if msg.closed else 'open'}"
+                       + ("" if msg.accepted else f" (refused: {msg.reason})"), "INFO")
+            self._grips[msg.arm] = msg.closed
+        self._count("grip")
+
+    def event(self, text: str, level: str) -> None:
+        """One line of the event log at the current time."""
+        self.rec.log(PATHS["events"], rr.TextLog(text, level=level))
+        self._count("event")
+
+    def draw(self, row: str, msg: Message) -> None:
+        """Draw one decoded message by its type (``row``, the wiring row it came on, unused but logged)."""
+        if isinstance(msg, SceneState):
+            self.scene(msg.t_sim_s, msg.qpos)
+        elif isinstance(msg, CameraFrame):
+            self.frame(msg)
+        elif isinstance(msg, TipEstimate):
+            self.tip(msg)
+        elif isinstance(msg, ControllerState):
+            self.state(msg)
+        elif isinstance(msg, ControllerTiming):
+            self.timing(msg)
+        elif isinstance(msg, PlantStatus):
+            self.plant_status(msg)
+        elif isinstance(msg, GripStatus):
+            self.grip(msg)
+        else:
+            self._count(f"ignored:{row}")
