@@ -36,6 +36,9 @@ class RunRecord:
     qacc_meas: np.ndarray = field(init=False)
     holding: np.ndarray = field(init=False)
     phase: list = field(init=False)
+    qpos: list = field(init=False)
+    """The MuJoCo ``qpos`` (nq,) of each tick, when the loop gives it (the in-process run: the view and
+    the recording's Foxglove scene pose the rig from it); empty otherwise."""
     n: int = 0
 
     def __post_init__(self) -> None:
@@ -54,8 +57,9 @@ class RunRecord:
         self.qacc_meas = np.zeros((c, 2, 6))
         self.holding = np.zeros((c, 2), dtype=bool)
         self.phase = []
+        self.qpos = []
 
-    def append(self, t_s, out, theta_rad, p_W_base, f_W_hand_on_base_N, holding, qacc_meas=None) -> None:
+    def append(self, t_s, out, theta_rad, p_W_base, f_W_hand_on_base_N, holding, qacc_meas=None, qpos=None) -> None:
         """Store one tick at sim time ``t_s`` (s).
 
         ``out``: the controller's outputs (``rho``, ``f_W_hand``, ``theta_hat``, ``p_W_base_hat``,
@@ -63,7 +67,8 @@ class RunRecord:
         ``p_W_base`` (3,) m, ``f_W_hand_on_base_N`` (2, 3) (the force each hand exerts on the base);
         plain arrays, so the in-process run (the plant's truth) and the harness (the wire message)
         fill it alike. ``holding`` (2,) grip status; ``qacc_meas`` (2, 6) the arms' true joint
-        accelerations (evaluation only; zeros when None). Raises IndexError when full."""
+        accelerations (evaluation only; zeros when None); ``qpos`` (nq,) the whole MuJoCo state (copied;
+        give it every tick or never). Raises IndexError when full."""
         i = self.n
         if i >= self.capacity:
             raise IndexError("RunRecord is full")
@@ -82,6 +87,8 @@ class RunRecord:
             self.qacc_meas[i] = qacc_meas
         self.holding[i] = holding
         self.phase.append(out.phase)
+        if qpos is not None:
+            self.qpos.append(np.array(qpos, dtype=np.float64))
         self.n = i + 1
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -102,7 +109,7 @@ class RunRecord:
             "qacc_meas": self.qacc_meas[:n],
             "holding": self.holding[:n],
             "phase": np.array(self.phase),
-        }
+        } | ({"qpos": np.array(self.qpos)} if self.qpos else {})
 
 
 def internal_force(f_meas_N: np.ndarray, rho: np.ndarray) -> np.ndarray:

@@ -185,7 +185,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
                     log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
             gt = plant.ground_truth()
             record.append(t, out, gt.theta_rad, gt.p_W_base, gt.f_W_hand_on_base_N, plant.grip_status(),
-                          qacc_arms)
+                          qacc_arms, plant.data.qpos)
             if progress is not None and out.phase != phase:
                 phase = out.phase
                 f_int = two_hand_internal_force_N(record.f_meas_N[i_checked:record.n], record.rho[i_checked:record.n],

@@ -1,10 +1,33 @@
 """``handover up``: plant, vision and controller as separate processes on loopback, run to ``done``.
 
-See :mod:`handover.up` for the orchestration and the summary.
+See :mod:`handover.up` for the orchestration and the summary; ``--view [PORT]``: the browser view
+beside the rig (:mod:`handover.view.launch`).
 """
 
 from __future__ import annotations
 
-from handover.up import add_arguments, run
+import argparse
 
-__all__ = ["add_arguments", "run"]
+from handover import up
+from shared.errors import ConfigError
+from handover.view.launch import DEFAULT_WEB_PORT
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    up.add_arguments(p)
+    p.add_argument("--view", nargs="?", type=int, const=DEFAULT_WEB_PORT, default=None, metavar="PORT",
+                   help="also start 'handover view' on the rig and print its URL (page on PORT, default %(const)s; "
+                        "needs the [view] extra)")
+    p.add_argument("--view-hold", type=float, default=None, metavar="S",
+                   help="with --view: keep the view up S s after the run (default: until Ctrl-C in a terminal, "
+                        "else not)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.view is None:
+        if args.view_hold is not None:
+            raise ConfigError("--view-hold needs --view")
+        return up.run(args)
+    from handover.view.launch import run_with_view
+
+    return run_with_view(args, up.run)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -83,7 +84,8 @@ def _live(args: argparse.Namespace, drawer, done: threading.Event) -> int:  # no
                  for s in STREAMS]
     with zenoh.open(config_from_args(args, key_exprs=key_exprs)) as session:
         with LiveFeed(session, args.rig, drawer.draw) as feed:
-            stats = lambda: {"rig": args.rig, "streams": feed.counts(), "logged": dict(drawer.counts)}  # noqa: E731
+            stats = lambda: {"rig": args.rig, "pid": os.getpid(), "streams": feed.counts(),  # noqa: E731
+                             "logged": dict(drawer.counts)}
             presence = Presence(session, "viewer", args.rig, stats)
             try:
                 _wait(args.duration, done, lambda: _write_stats(args.stats, stats()))

@@ -44,7 +44,7 @@ from mcap.writer import CompressionType, Writer
 from shared import keys
 from shared.config import DEFAULTS
 from shared.errors import ConfigError, MessageError
-from shared.messages import MESSAGE_TYPES, CameraFrame, Message
+from shared.messages import MESSAGE_TYPES, CameraFrame, Message, SceneState
 
 SCHEMA_PREFIX = "handover."
 """Schema names of rig messages are ``handover.<MessageType>``."""
@@ -256,6 +256,8 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
         self._last_flush_s = clock_s()
+        self._scene: Any = None
+        """The Foxglove scene builder, made on the first scene (:meth:`write_scene`)."""
         self.counts: dict[str, int] = {}
         """Messages written per topic."""
         self.closed = False
@@ -285,16 +287,49 @@ class McapRecorder:
             if self.closed:
                 return
             cid = self._channel_id(topic, schema_name, schema, message_type)
-            seq = self._sequence[topic]
-            self._writer.add_message(cid, log_time=int(log_time_ns), data=data,
-                                     publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
-                                     sequence=seq)
-            self._sequence[topic] = seq + 1
-            self.counts[topic] += 1
-            now = self._clock_s()
-            if now - self._last_flush_s >= self._flush_interval_s:
-                self._writer.flush()
-                self._last_flush_s = now
+            self._add(topic, cid, data, log_time_ns, publish_time_ns)
+
+    def write_encoded(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                      message_encoding: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """Record one message already encoded (``message_encoding``, e.g. protobuf) on a recording-only
+        ``topic`` (no key of the rig); schema and channel registered on first use."""
+        with self._lock:
+            if self.closed:
+                return
+            cid = self._channels.get(topic)
+            if cid is None:
+                sid = self._schemas.get(schema_name)
+                if sid is None:
+                    sid = self._schemas[schema_name] = self._writer.register_schema(schema_name, schema_encoding,
+                                                                                    schema_data)
+                cid = self._channels[topic] = self._writer.register_channel(topic, message_encoding, sid,
+                                                                            {"message_type": ""})
+                self._sequence[topic] = 0
+                self.counts[topic] = 0
+            self._add(topic, cid, data, log_time_ns, publish_time_ns)
+
+    def write_scene(self, t_s: float, qpos: np.ndarray, log_time_ns: int) -> None:
+        """The Foxglove scene channels of MuJoCo state ``qpos`` at sim time ``t_s``
+        (:mod:`handover.tools.foxglove`); a ``qpos`` that does not fit the rig writes nothing."""
+        from handover.tools.foxglove import FoxgloveScene, write_scene
+
+        if self._scene is None:
+            self._scene = FoxgloveScene()
+        if np.shape(qpos) == (self._scene.poser.model.nq,):
+            write_scene(self, self._scene, t_s, qpos, log_time_ns)
+
+    def _add(self, topic: str, cid: int, data: bytes, log_time_ns: int, publish_time_ns: int | None) -> None:
+        """Append one message to channel ``cid`` (the caller holds the lock); flush when due."""
+        seq = self._sequence[topic]
+        self._writer.add_message(cid, log_time=int(log_time_ns), data=data,
+                                 publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+                                 sequence=seq)
+        self._sequence[topic] = seq + 1
+        self.counts[topic] += 1
+        now = self._clock_s()
+        if now - self._last_flush_s >= self._flush_interval_s:
+            self._writer.flush()
+            self._last_flush_s = now
 
     def write(self, topic: str, msg: Message, log_time_ns: int) -> None:
         """Record rig message ``msg`` on ``topic`` (camera frames as foxglove images)."""
@@ -306,6 +341,8 @@ class McapRecorder:
         else:
             self.write_json(topic, SCHEMA_PREFIX + name, message_schema(type(msg)), message_to_json(msg),
                             log_time_ns, publish_ns, name)
+        if isinstance(msg, SceneState):
+            self.write_scene(msg.t_sim_s, msg.qpos, log_time_ns)
 
     def close(self) -> None:
         with self._lock:
@@ -361,6 +398,8 @@ SIM_TOPICS = {"state": keys.topic("controller_state"), "ground_truth": keys.topi
               "summary": "/summary", "timing": keys.topic("controller_timing")}
 """Channels of :func:`write_sim_mcap`: the wiring table's topics, and ``/summary`` (a recording-only
 channel, no key of the rig)."""
+SIM_SCENE_EVERY_TICKS = 3
+"""With a per-tick ``qpos``, the Foxglove scene of every 3rd tick (111 Hz at 3 ms, the live scene's ~125 Hz)."""
 
 
 def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dict, rig: str = keys.DEFAULT_RIG_NAME,
@@ -405,6 +444,8 @@ def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dic
                 gt[name] = arrays[name][i].tolist()
             rec.write_json(SIM_TOPICS["ground_truth"], SIM_GROUND_TRUTH_SCHEMA["title"], SIM_GROUND_TRUTH_SCHEMA,
                            gt, t_ns)
+            if "qpos" in arrays and i % SIM_SCENE_EVERY_TICKS == 0:
+                rec.write_scene(float(t[i]), arrays["qpos"][i], t_ns)
             if progress is not None and i % 2000 == 0:
                 progress(i, n)
         if timing is not None:
@@ -498,7 +539,7 @@ def iter_recorded(path: str | Path, topics: list[str] | None = None,
 
 def _recorded(schema_name: str, channel: Any, m: McapMessage) -> Recorded:
     return Recorded(channel.topic, schema_name, channel.metadata.get("message_type", ""), m.log_time,
-                    m.publish_time, m.sequence, json.loads(m.data))
+                    m.publish_time, m.sequence, json.loads(m.data) if channel.message_encoding == _JSON else {})
 
 
 def topic_counts(path: str | Path) -> dict[str, int]:

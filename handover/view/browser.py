@@ -4,7 +4,7 @@ receives on its own connection to the viewer's gRPC server, take a screenshot.
 For the browser test and the bench (a browser attached to the view); needs ``chromium`` (Debian's
 package) and ``websocket-client`` (the ``test`` extra). :func:`find_chromium` says why not when either
 is missing. The page's data arrives as gRPC-web ``fetch`` responses from the gRPC server: the
-``Network`` domain's events count those responses and their bytes (:attr:`Page.received`).
+``Network`` domain's events count their bytes per URL (:attr:`Page.bytes_by_url`).
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--use-angle=swiftshader", "--en
                   "--disable-gpu-sandbox", "--no-first-run", "--mute-audio")
 """Software WebGL (SwiftShader): the machine has no GPU; ``--no-sandbox``: CI runs as root."""
 DEVTOOLS_WAIT_S = 20.0
+CALL_TIMEOUT_S = 120.0
+"""The longest wait for one CDP answer (a screenshot waits for the page's next frame)."""
 
 
 def find_chromium() -> tuple[str | None, str]:
@@ -41,7 +43,7 @@ def find_chromium() -> tuple[str | None, str]:
 
 class Page:
     """One headless Chromium with one tab, on DevTools port ``port``; a context manager that always
-    ends the browser. ``received``: per URL substring watched, responses and bytes seen."""
+    ends the browser."""
 
     def __init__(self, chromium: str, port: int, width: int = 1600, height: int = 1000) -> None:
         import websocket
@@ -51,10 +53,12 @@ class Page:
                                       f"--user-data-dir={self._profile.name}", f"--window-size={width},{height}",
                                       "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         target = self._page_target(port)
-        self._ws = websocket.create_connection(target["webSocketDebuggerUrl"], suppress_origin=True, timeout=30)
+        self._ws = websocket.create_connection(target["webSocketDebuggerUrl"], suppress_origin=True,
+                                                 timeout=CALL_TIMEOUT_S)
         self._id = 0
         self._requests: dict[str, str] = {}
-        self.received = {"responses": 0, "bytes": 0, "urls": set()}
+        self.bytes_by_url: dict[str, int] = {}
+        """Bytes received per URL (without its query), responses still streaming included."""
         self.console: list[str] = []
         for method in ("Page.enable", "Runtime.enable", "Network.enable"):
             self.call(method)
@@ -79,10 +83,8 @@ class Page:
         if method == "Network.responseReceived":
             self._requests[p["requestId"]] = p["response"]["url"]
         elif method == "Network.dataReceived" and p.get("requestId") in self._requests:
-            self.received["bytes"] += int(p.get("dataLength", 0))
-        elif method == "Network.loadingFinished" and p.get("requestId") in self._requests:
-            self.received["responses"] += 1
-            self.received["urls"].add(self._requests[p["requestId"]].split("?")[0])
+            url = self._requests[p["requestId"]].split("?")[0]
+            self.bytes_by_url[url] = self.bytes_by_url.get(url, 0) + int(p.get("dataLength", 0))
         elif method == "Runtime.consoleAPICalled":
             self.console.append(" ".join(str(a.get("value", "")) for a in p.get("args", [])))
 
@@ -99,15 +101,22 @@ class Page:
             self._event(m)
 
     def pump(self, seconds: float) -> None:
-        """Handle the browser's events for ``seconds`` (the page loads and streams meanwhile)."""
+        """Handle the browser's events for ``seconds`` (the page loads and streams meanwhile); never
+        waits on the page's own thread, which a software renderer keeps busy."""
+        import websocket
+
         t_end = time.monotonic() + seconds
-        while time.monotonic() < t_end:
-            self.call("Runtime.evaluate", expression="1")
-            time.sleep(0.2)
+        while (left := t_end - time.monotonic()) > 0:
+            self._ws.settimeout(max(0.05, left))
+            try:
+                self._event(json.loads(self._ws.recv()))
+            except websocket.WebSocketTimeoutException:
+                break
+        self._ws.settimeout(CALL_TIMEOUT_S)
 
     def bytes_from(self, url_part: str) -> int:
         """Bytes received so far on responses whose URL contains ``url_part``."""
-        return self.received["bytes"] if any(url_part in u for u in self._requests.values()) else 0
+        return sum(n for url, n in self.bytes_by_url.items() if url_part in url)
 
     def evaluate(self, expression: str) -> Any:
         return self.call("Runtime.evaluate", expression=expression, returnByValue=True).get("result", {}).get("value")

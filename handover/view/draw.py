@@ -58,6 +58,7 @@ def blueprint() -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(timeline=TIMELINE),
         collapse_panels=True,
     )
 

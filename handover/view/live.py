@@ -56,14 +56,15 @@ STREAMS: tuple[Stream, ...] = (
 class _Mailbox:
     """Bounded FIFO of (payload, encoding) filled by a Zenoh callback; counts what it drops."""
 
-    def __init__(self, stream: Stream) -> None:
+    def __init__(self, stream: Stream, clock_s: Callable[[], float] = time.monotonic) -> None:
         self.stream = stream
+        self._clock_s = clock_s
         self.items: deque[tuple[bytes, str]] = deque(maxlen=stream.mailbox)
         self.last_kept_s = -1e9
         self.counts = {"received": 0, "decimated": 0, "overflowed": 0, "rejected": 0, "drawn": 0}
 
     def offer(self, sample: zenoh.Sample) -> None:
-        now = time.monotonic()
+        now = self._clock_s()
         self.counts["received"] += 1
         if now - self.last_kept_s < self.stream.min_interval_s:
             self.counts["decimated"] += 1

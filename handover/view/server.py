@@ -13,9 +13,8 @@ from urllib.parse import quote
 import rerun as rr
 
 from handover.view.draw import blueprint
+from handover.view.launch import DEFAULT_WEB_PORT
 
-DEFAULT_WEB_PORT = 9090
-"""``handover view --web-port`` (and ``handover up --view`` without a port)."""
 DEFAULT_GRPC_PORT = 9876
 SERVER_MEMORY_LIMIT = "512MiB"
 """What the gRPC server keeps for late viewers; past it the oldest data goes first."""
