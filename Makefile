@@ -4,6 +4,7 @@
 PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
+VIEW_STAMP := $(VENV)/.installed-view
 
 .PHONY: run test setup clean
 
@@ -13,12 +14,17 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# make test also installs the [view] extra (Rerun's viewer) for the browser tests; make run never needs it
+$(VIEW_STAMP): $(STAMP)
+	$(VENV)/bin/pip install --quiet -e '.[test,view]'
+	touch $(VIEW_STAMP)
+
 setup: $(STAMP)
 
 run: $(STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/handover up
 
-test: $(STAMP)
+test: $(VIEW_STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/pytest -q
 
 clean:

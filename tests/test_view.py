@@ -294,7 +294,10 @@ def _small_recording(path: Path) -> None:
                 f_W_hand=np.ones((2, 3)), theta_hat=np.array([0.01, -0.01]), p_W_base_hat=np.zeros(3), fault=""),
                 int(t * 1e9))
             if k % 6 == 0:
-                img = np.full((240, 320, 3), (k // 3) % 255, dtype=np.uint8)
+                img = np.zeros((240, 320, 3), dtype=np.uint8)
+                img[:, :, 0] = np.arange(320) * 255 // 320  # a gradient, moving right frame by frame
+                img[:, :, 1] = (np.arange(240) * 255 // 240)[:, None]
+                img[:, :, 2] = (k * 3) % 255
                 rec.write(keys.topic("camera_frame"), CameraFrame.from_image(img, seq=k, t_sim_s=t, t_capture_s=t),
                           int(t * 1e9))
                 rec.write(keys.topic("tip_estimate"), TipEstimate(

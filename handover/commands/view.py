@@ -83,7 +83,7 @@ def _live(args: argparse.Namespace, drawer, done: threading.Event) -> int:  # no
     key_exprs = [keys.key(s.row, args.rig) if not keys.row(s.row).per_arm else keys.key_all_arms(s.row, args.rig)
                  for s in STREAMS]
     with zenoh.open(config_from_args(args, key_exprs=key_exprs)) as session:
-        with LiveFeed(session, args.rig, drawer.draw) as feed:
+        with LiveFeed(session, args.rig, drawer.draw, drawer.flush) as feed:
             stats = lambda: {"rig": args.rig, "pid": os.getpid(), "streams": feed.counts(),  # noqa: E731
                              "logged": dict(drawer.counts)}
             presence = Presence(session, "viewer", args.rig, stats)

@@ -48,7 +48,7 @@ class Page:
     def __init__(self, chromium: str, port: int, width: int = 1600, height: int = 1000) -> None:
         import websocket
 
-        self._profile = tempfile.TemporaryDirectory(prefix="handover-chromium-")
+        self._profile = tempfile.TemporaryDirectory(prefix="handover-chromium-", ignore_cleanup_errors=True)
         self.proc = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--remote-debugging-port={port}",
                                       f"--user-data-dir={self._profile.name}", f"--window-size={width},{height}",
                                       "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -120,6 +120,16 @@ class Page:
 
     def evaluate(self, expression: str) -> Any:
         return self.call("Runtime.evaluate", expression=expression, returnByValue=True).get("result", {}).get("value")
+
+    def click(self, x: float, y: float) -> None:
+        """A left click at page pixel (x, y)."""
+        for kind in ("mousePressed", "mouseReleased"):
+            self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
+
+    def key(self, key: str, code: str, key_code: int) -> None:
+        """One key press (``key``/``code`` as in a DOM KeyboardEvent, ``key_code`` its virtual key code)."""
+        for kind in ("rawKeyDown", "keyUp"):
+            self.call("Input.dispatchKeyEvent", type=kind, key=key, code=code, windowsVirtualKeyCode=key_code)
 
     def screenshot(self, path: Path) -> Path:
         data = self.call("Page.captureScreenshot", format="png")["data"]

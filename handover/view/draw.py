@@ -40,6 +40,8 @@ PATHS: dict[str, str] = {
 }
 """Every entity the view logs (see the module docstring)."""
 JPEG_QUALITY = 80
+TIP_DRAW_INTERVAL_S = 1.0 / 20.0
+"""Tip overlays drawn at most at 20 Hz of sim time (the camera's frames are drawn at 10 Hz)."""
 
 
 def blueprint() -> rrb.Blueprint:
@@ -115,9 +117,35 @@ class Drawer:
         self._watchdog: bool | None = None
         self._grips: dict[str, bool] = {}
         self._pixels: list[np.ndarray] = []
+        self._series: dict[str, tuple[list[float], list[float]]] = {}
+        self._scene_t: list[float] = []
+        self._scene_p: list[np.ndarray] = []
+        self._scene_q: list[np.ndarray] = []
+        self._last_tip_drawn_s = -1e9
 
     def _count(self, kind: str, n: int = 1) -> None:
         self.counts[kind] = self.counts.get(kind, 0) + n
+
+    def _scalar(self, name: str, t_s: float, value: float) -> None:
+        times, values = self._series.setdefault(PATHS[name], ([], []))
+        times.append(t_s)
+        values.append(value)
+
+    def flush(self) -> None:
+        """Send the buffered time series and body poses, one column batch per entity (far cheaper for
+        the viewer to take in than one row per sample); the feed calls it once per drawing step."""
+        for path, (times, values) in self._series.items():
+            if times:
+                self.rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(times))],
+                                      columns=rr.Scalars.columns(scalars=np.asarray(values)))
+        self._series = {}
+        if self._scene_t:
+            times = [rr.TimeColumn(TIMELINE, duration=np.asarray(self._scene_t))]
+            p, q = np.stack(self._scene_p), np.stack(self._scene_q)  # (n, bodies, 3), (n, bodies, 4)
+            for i, body in enumerate(self.poser.bodies):
+                self.rec.send_columns(f"{PATHS['world']}/{frame_name(body)}", indexes=times,
+                                      columns=rr.Transform3D.columns(translation=p[:, i], quaternion=q[:, i]))
+            self._scene_t, self._scene_p, self._scene_q = [], [], []
 
     def _at(self, t_s: float) -> None:
         self.rec.set_time(TIMELINE, duration=float(t_s))
@@ -139,11 +167,11 @@ class Drawer:
             rec.log(PATHS[name], rr.SeriesLines(colors=[color], names=[label]), static=True)
 
     def scene(self, t_s: float, qpos: np.ndarray) -> None:
-        """Move every body to its pose for ``qpos`` (nq,) at sim time ``t_s``."""
+        """Every body's pose for ``qpos`` (nq,) at sim time ``t_s``, buffered (:meth:`flush`)."""
         p_W, q_W = self.poser(qpos)
-        self._at(t_s)
-        for body, p, q in zip(self.poser.bodies, p_W, q_W):
-            self.rec.log(f"{PATHS['world']}/{frame_name(body)}", rr.Transform3D(translation=p, quaternion=_xyzw(q)))
+        self._scene_t.append(t_s)
+        self._scene_p.append(p_W)
+        self._scene_q.append(q_W[:, [1, 2, 3, 0]])  # (w, x, y, z) -> rerun's (x, y, z, w)
         self._count("scene")
 
     def frame(self, msg: CameraFrame) -> None:
@@ -157,29 +185,33 @@ class Drawer:
         self._count("frame")
 
     def tip(self, msg: TipEstimate) -> None:
-        """The estimate (green) and the position predicted from the two before it (yellow), at capture time."""
+        """The estimate (green) and the position predicted from the two before it (yellow), at capture
+        time; drawn at most every :data:`TIP_DRAW_INTERVAL_S` (the prediction follows every estimate)."""
+        predicted = 2.0 * self._pixels[1] - self._pixels[0] if len(self._pixels) == 2 else None
+        self._pixels = (self._pixels + [np.array(msg.pixel)])[-2:] if msg.found else []
+        if msg.t_capture_s - self._last_tip_drawn_s < TIP_DRAW_INTERVAL_S and msg.t_capture_s >= self._last_tip_drawn_s:
+            return
+        self._last_tip_drawn_s = msg.t_capture_s
         self._at(msg.t_capture_s)
-        if len(self._pixels) == 2:
-            predicted = 2.0 * self._pixels[1] - self._pixels[0]
+        if predicted is not None:
             self.rec.log(PATHS["predicted"], rr.Points2D([predicted], radii=6.0, colors=[[255, 210, 0]]))
         if msg.found:
             self.rec.log(PATHS["tip"], rr.Points2D([msg.pixel], radii=4.0, colors=[[0, 220, 90]]))
-            self._pixels = (self._pixels + [np.array(msg.pixel)])[-2:]
         else:
             self.rec.log(PATHS["tip"], rr.Clear(recursive=False))
-            self._pixels = []
         self._count("tip")
 
     def state(self, msg: ControllerState) -> None:
-        """rho, internal force and its bound, theta estimate; phase and fault changes as events."""
-        self._at(msg.t_sim_s)
-        log = self.rec.log
-        log(PATHS["rho1"], rr.Scalars(float(msg.rho[0])))
-        log(PATHS["rho2"], rr.Scalars(float(msg.rho[1])))
-        log(PATHS["f_int"], rr.Scalars(internal_force_N(msg)))
-        log(PATHS["f_bound"], rr.Scalars(INTERNAL_FORCE_BOUND_N))
-        log(PATHS["theta_x"], rr.Scalars(float(np.degrees(msg.theta_hat[0]))))
-        log(PATHS["theta_y"], rr.Scalars(float(np.degrees(msg.theta_hat[1]))))
+        """rho, internal force and its bound, theta estimate (buffered, :meth:`flush`); phase and fault
+        changes as events."""
+        t = msg.t_sim_s
+        self._scalar("rho1", t, float(msg.rho[0]))
+        self._scalar("rho2", t, float(msg.rho[1]))
+        self._scalar("f_int", t, internal_force_N(msg))
+        self._scalar("f_bound", t, INTERNAL_FORCE_BOUND_N)
+        self._scalar("theta_x", t, float(np.degrees(msg.theta_hat[0])))
+        self._scalar("theta_y", t, float(np.degrees(msg.theta_hat[1])))
+        self._at(t)
         if msg.phase != self._phase:
             self.event(f"phase {msg.phase} (rho1 {msg.rho[0]:.3f})", "INFO")
             self._phase = msg.phase
@@ -189,10 +221,12 @@ class Drawer:
         self._count("state")
 
     def timing(self, msg: ControllerTiming) -> None:
-        """One batch of per-tick timing, as columns on the ticks' sim times (tick x period)."""
-        times = rr.TimeColumn(TIMELINE, duration=np.asarray(msg.tick, dtype=np.float64) * self.period_s)
+        """One batch of per-tick timing on the ticks' sim times (tick x period), buffered (:meth:`flush`)."""
+        times = (np.asarray(msg.tick, dtype=np.float64) * self.period_s).tolist()
         for name, values in (("lateness", msg.lateness_us), ("compute", msg.compute_us), ("tip_age", msg.tip_age_ms)):
-            self.rec.send_columns(PATHS[name], indexes=[times], columns=rr.Scalars.columns(scalars=values))
+            buf_t, buf_v = self._series.setdefault(PATHS[name], ([], []))
+            buf_t.extend(times)
+            buf_v.extend(np.asarray(values, dtype=np.float64).tolist())
         overruns = int(np.count_nonzero(msg.overrun))
         if overruns:
             self._at(msg.t_sim_s)

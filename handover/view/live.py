@@ -87,13 +87,16 @@ class _Mailbox:
 
 class LiveFeed:
     """Subscribes ``session`` to the :data:`STREAMS` of ``rig`` and hands the messages to ``draw``
-    (``draw(row_name, message)``) from one thread of its own, every :data:`DRAW_INTERVAL_S`.
+    (``draw(row_name, message)``) from one thread of its own, every :data:`DRAW_INTERVAL_S`, then calls
+    ``flush()`` (the drawer sends what it batched).
 
     Use as a context manager; :meth:`close` undeclares the subscribers first, then stops the thread.
     """
 
-    def __init__(self, session: zenoh.Session, rig: str, draw: Callable[[str, Message], None]) -> None:
+    def __init__(self, session: zenoh.Session, rig: str, draw: Callable[[str, Message], None],
+                 flush: Callable[[], None] = lambda: None) -> None:
         self._draw = draw
+        self._flush = flush
         self._boxes = {s.row: _Mailbox(s) for s in STREAMS}
         self._subs = [self._subscribe(session, rig, s.row) for s in STREAMS]
         self._stop = threading.Event()
@@ -116,6 +119,7 @@ class LiveFeed:
             for msg in box.take():
                 self._draw(row, msg)
                 box.counts["drawn"] += 1
+        self._flush()
 
     def counts(self) -> dict[str, dict[str, int]]:
         """Per stream: received, decimated, overflowed, rejected, drawn (see the module docstring)."""

@@ -22,6 +22,8 @@ from shared.errors import MessageError
 
 _INTERVAL_S = {keys.topic(s.row): s.min_interval_s for s in STREAMS if not keys.row(s.row).per_arm}
 SIM_GROUND_TRUTH = "handover.SimGroundTruth"
+FLUSH_EVERY = 1000
+"""Messages drawn between two sends of the batched time series."""
 
 
 def replay(path: Path, drawer: Drawer) -> dict[str, int]:
@@ -46,4 +48,7 @@ def replay(path: Path, drawer: Drawer) -> dict[str, int]:
             continue
         last_s[rec.topic] = t_s
         drawn[rec.topic] = drawn.get(rec.topic, 0) + 1
+        if sum(drawn.values()) % FLUSH_EVERY == 0:
+            drawer.flush()
+    drawer.flush()
     return drawn
