@@ -7,9 +7,9 @@ as the URL is printed, so the browser streams and renders (software WebGL) throu
 per figure: the run without, with, and the ratio with / without (safe-state episodes, deadline misses,
 lateness and compute per tick, tip age, the plant's slipped steps and watchdog, the camera's rate, the
 rig's CPU), the view's own counts (drawn, decimated, dropped), the CPU of the view and of the browser,
-and a host-speed figure (:func:`bench_speed.host_speed`). ``--screenshots DIR``: the page at the end of
-the last B run (``view_live.png``) and a ``handover simulate --out`` recording replayed into the view
-(``view_replay.png``), for the README.
+and a host-speed figure (:func:`bench_speed.host_speed`). ``--screenshots DIR``: the page of the last B
+run, reloaded after the run (``view_live.png``: the whole run, as a late visitor sees it), and a hand-over
+recorded by ``handover record`` replayed into the view (``view_replay.png``), for the README.
 
     python bench/bench_view.py [--repeats 2] [--screenshots docs] [--json]
 """
@@ -68,6 +68,23 @@ def _cpu_s(pid: int) -> float | None:
     return sum(int(v) for v in fields[11:15]) / os.sysconf("SC_CLK_TCK")
 
 
+def _tree_cpu_s(pid: int) -> float:
+    """CPU (s) of process ``pid`` and every live descendant (Chromium's renderer and GPU processes)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(ppid, []).append(int(stat.parent.name))
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += _cpu_s(p) or 0.0
+        todo.extend(children.get(p, []))
+    return total
+
+
 def _lines(stream, q: queue.Queue) -> None:
     for line in stream:
         q.put(line)
@@ -94,17 +111,18 @@ def run_with(work: Path, chromium: str, screenshot: Path | None) -> dict:
         url = _wait_line(q, "view at ", t_end)
         with Page(chromium, free_port()) as page:
             page.call("Page.navigate", url=url + "&renderer=webgl")
-            browser_cpu0 = _cpu_s(page.proc.pid) or 0.0
+            browser_cpu0 = _tree_cpu_s(page.proc.pid)
             while not _has_line(q, "the view stays up"):
                 if time.monotonic() > t_end:
                     raise RuntimeError("the run did not end")
                 page.pump(1.0)
             stats = json.loads((work / "view_stats.json").read_text())
             view_cpu = _cpu_s(stats["pid"])
-            browser_cpu = (_cpu_s(page.proc.pid) or 0.0) - browser_cpu0
+            browser_cpu = _tree_cpu_s(page.proc.pid) - browser_cpu0
             page_bytes = page.bytes_from("ReadMessages")
-            if screenshot is not None:
-                _shoot(page, screenshot)
+            if screenshot is not None:  # reloaded after the run: the whole run at once, as a late visitor sees it
+                page.call("Page.navigate", url=url + "&renderer=webgl")
+                _shoot(page, screenshot, settle_s=60.0)
     finally:
         proc.send_signal(signal.SIGTERM)
         stdout, _ = proc.communicate(timeout=120)
@@ -151,11 +169,26 @@ def _shoot(page: Page, path: Path, settle_s: float = 20.0) -> None:
     page.screenshot(path)
 
 
+def record_run(path: Path) -> None:
+    """One hand-over recorded whole by ``handover record`` (camera as JPEG) to ``path``."""
+    from shared.session import free_port_block
+
+    rig, port_base = f"bv{os.getpid()}", str(free_port_block())
+    session = ["--rig", rig, "--port-base", port_base]
+    rec = subprocess.Popen(CLI + ["record", str(path), "--image-format", "jpeg", *session], cwd=ROOT, env=ENV,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        subprocess.run(CLI + ["up", "--json", "--quiet", *session], cwd=ROOT, env=ENV, capture_output=True,
+                       timeout=RUN_TIMEOUT_S)
+    finally:
+        rec.send_signal(signal.SIGTERM)
+        rec.wait(120)
+
+
 def replay_screenshot(chromium: str, path: Path) -> None:
-    """``handover simulate --out`` replayed into the view, screenshot to ``path``."""
+    """A recorded hand-over (:func:`record_run`) replayed into the view, screenshot to ``path``."""
     with tempfile.TemporaryDirectory(prefix="bench-view-") as tmp:
-        subprocess.run(CLI + ["simulate", "--quiet", "--json", "--out", tmp], cwd=ROOT, env=ENV, check=True,
-                       capture_output=True, timeout=RUN_TIMEOUT_S)
+        record_run(Path(tmp) / "run.mcap")
         proc = subprocess.Popen(CLI + ["view", f"{tmp}/run.mcap", "--web-port", str(free_port()), "--grpc-port",
                                        str(free_port())], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
                                 stderr=subprocess.DEVNULL, text=True)
@@ -163,7 +196,7 @@ def replay_screenshot(chromium: str, path: Path) -> None:
             url = proc.stdout.readline().split("handover view: ", 1)[1].strip()
             with Page(chromium, free_port()) as page:
                 page.call("Page.navigate", url=url + "&renderer=webgl")
-                _shoot(page, path, settle_s=40.0)
+                _shoot(page, path, settle_s=60.0)
         finally:
             proc.send_signal(signal.SIGTERM)
             proc.communicate(timeout=60)
@@ -171,7 +204,10 @@ def replay_screenshot(chromium: str, path: Path) -> None:
 
 def _median(values: list) -> float | None:
     vals = sorted(v for v in values if v is not None)
-    return None if not vals else vals[len(vals) // 2] if len(vals) % 2 else 0.5 * (vals[len(vals) // 2 - 1] + vals[len(vals) // 2])
+    if not vals:
+        return None
+    mid = len(vals) // 2
+    return vals[mid] if len(vals) % 2 else 0.5 * (vals[mid - 1] + vals[mid])
 
 
 def report(without: list[dict], with_: list[dict], host: dict) -> dict:
@@ -179,13 +215,16 @@ def report(without: list[dict], with_: list[dict], host: dict) -> dict:
     for path, label in FIGURES:
         a = _median([_get(s, path) for s in without])
         b = _median([_get(r["summary"], path) for r in with_])
-        rows[label] = {"without": a, "with": b, "ratio": (b / a) if a not in (None, 0) and b is not None else None}
+        rows[label] = {"without": a, "with": b, "ratio": (b / a) if a not in (None, 0) and b is not None else None,
+                       "runs_without": [_get(s, path) for s in without],
+                       "runs_with": [_get(r["summary"], path) for r in with_]}
     extra = {"view CPU (s per run)": _median([r["view_cpu_s"] for r in with_]),
              "browser CPU (s per run)": _median([r["browser_cpu_s"] for r in with_]),
              "page bytes received": _median([r["page_bytes"] for r in with_])}
     counts = with_[-1]["view"]["streams"]
     return {"rows": rows, "extra": extra, "view_streams": counts, "host": host, "repeats": len(without),
-            "hosts_ok": {"without": [s.get("host") for s in without], "with": [r["summary"].get("host") for r in with_]}}
+            "hosts_ok": {"without": [s.get("host") for s in without],
+                         "with": [r["summary"].get("host") for r in with_]}}
 
 
 def print_report(res: dict) -> None:
@@ -195,7 +234,8 @@ def print_report(res: dict) -> None:
     for label, r in res["rows"].items():
         def f(x):  # noqa: ANN001, ANN202
             return f"{'-':>13s}" if x is None else f"{x:13.3f}" if isinstance(x, float) else f"{x:13d}"
-        print(f"{label:28s} {f(r['without'])} {f(r['with']):>18s} {f(r['ratio'])}")
+        print(f"{label:28s} {f(r['without'])} {f(r['with']):>18s} {f(r['ratio'])}   "
+              f"runs: {r['runs_without']} / {r['runs_with']}")
     for label, v in res["extra"].items():
         print(f"{label:28s} {'':13s} {v if v is None else round(v, 2)!s:>18s}")
     print("view streams (last run): " + ", ".join(

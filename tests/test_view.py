@@ -26,7 +26,7 @@ from google.protobuf.descriptor_pb2 import FileDescriptorSet
 from mcap.reader import make_reader
 from numpy.testing import assert_allclose
 
-from handover.tools.foxglove import SCENE_TOPIC, TF_TOPIC, FoxgloveScene
+from handover.tools.foxglove import SCENE_TOPIC, TF_TOPIC
 from handover.tools.record import McapRecorder, iter_recorded
 from handover.view.geoms import BodyPoser, frame_name, geom_shapes, posed_bodies, rig_model
 from handover.view.live import Stream, _Mailbox
@@ -250,8 +250,8 @@ def test_up_view_in_headless_chromium(tmp_path):
     out = tmp_path / "run"
     web = free_port()
     proc = subprocess.Popen(CLI + ["up", "--view", str(web), "--port-base", str(free_port_block()), "--out", str(out),
-                                   "--view-hold", "600", "--json", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "MUJOCO_GL": "egl"})
+                                   "--view-hold", "600", "--json", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "MUJOCO_GL": "egl"})
     try:
         url = _read_until(proc.stderr, "view at ", proc)
         assert url.startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp")

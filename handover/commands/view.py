@@ -15,11 +15,15 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
 
 from shared.config import DEFAULTS
 from shared.errors import ConfigError
 from shared.service import stop_on_signals
 from shared.session import add_session_arguments, config_from_args
+
+if TYPE_CHECKING:
+    from handover.view.draw import Drawer
 
 STATS_EVERY_S = 1.0
 """``--stats FILE`` is rewritten this often (and at the end)."""
@@ -37,7 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write what arrived, was dropped and was drawn per stream to FILE (JSON), every second")
 
 
-def _import_view():  # noqa: ANN202  the modules that need the [view] extra
+def _import_view() -> tuple[Any, Any]:
+    """The modules that need the [view] extra (rerun-sdk); ConfigError saying how to install it."""
     try:
         from handover.view import draw, server
     except ImportError as exc:
@@ -61,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         return _live(args, drawer, done)
 
 
-def _replay(args: argparse.Namespace, drawer, done: threading.Event) -> int:  # noqa: ANN001
+def _replay(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> int:
     from handover.view.replay import replay
 
     drawn = replay(args.file, drawer)
@@ -73,19 +78,18 @@ def _replay(args: argparse.Namespace, drawer, done: threading.Event) -> int:  # 
     return 0
 
 
-def _live(args: argparse.Namespace, drawer, done: threading.Event) -> int:  # noqa: ANN001
+def _live(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> int:
     import zenoh
 
-    from handover.view.live import STREAMS, LiveFeed
-    from shared import keys
+    from handover.view.live import STREAMS, LiveFeed, stream_key
     from shared.service import Presence
 
-    key_exprs = [keys.key(s.row, args.rig) if not keys.row(s.row).per_arm else keys.key_all_arms(s.row, args.rig)
-                 for s in STREAMS]
+    key_exprs = [stream_key(s.row, args.rig) for s in STREAMS]
     with zenoh.open(config_from_args(args, key_exprs=key_exprs)) as session:
         with LiveFeed(session, args.rig, drawer.draw, drawer.flush) as feed:
-            stats = lambda: {"rig": args.rig, "pid": os.getpid(), "streams": feed.counts(),  # noqa: E731
-                             "logged": dict(drawer.counts)}
+            def stats() -> dict:
+                return {"rig": args.rig, "pid": os.getpid(), "streams": feed.counts(), "logged": dict(drawer.counts)}
+
             presence = Presence(session, "viewer", args.rig, stats)
             try:
                 _wait(args.duration, done, lambda: _write_stats(args.stats, stats()))
@@ -95,7 +99,7 @@ def _live(args: argparse.Namespace, drawer, done: threading.Event) -> int:  # no
     return 0
 
 
-def _wait(duration_s: float | None, done: threading.Event, tick) -> None:  # noqa: ANN001
+def _wait(duration_s: float | None, done: threading.Event, tick: Callable[[], None]) -> None:
     """Until ``done`` (a signal) or ``duration_s``, calling ``tick()`` every :data:`STATS_EVERY_S`."""
     t_end = None if duration_s is None else time.monotonic() + duration_s
     try:

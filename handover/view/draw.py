@@ -10,8 +10,10 @@ replayed recording look the same. Entity paths (:data:`PATHS`):
   tracker's estimate (``TipEstimate.pixel``); ``camera/image/predicted``: where the tracker expected
   it, the constant-velocity step its window follows (:meth:`services.vision.tracker.TipTracker.predicted_window`),
   recomputed from the two estimates before;
-* ``plots/rho/*``: rho1, rho2; ``plots/force/*``: |f_int| of the commanded hand forces
-  (``f_1 - rho_1 (f_1 + f_2)``, horizontal) and the paper's 4 N bound; ``plots/theta/*``: the
+* ``plots/rho/*``: rho1, rho2; ``plots/force/*``: |f_int| (``f_1 - rho_1 (f_1 + f_2)``, horizontal) of the
+  measured hand forces (the plant's ``eval/ground_truth``, a tool may read it; a simulate recording's
+  ``f_int_xy``) and of the commanded ones (``controller/state``: ~0 by the DBF's construction), and the
+  paper's 4 N bound; ``plots/theta/*``: the
   controller's tilt estimate (deg); ``plots/timing/*``: deadline lateness and compute per tick (us),
   ``plots/tip_age/ms``: tip age per tick (ms);
 * ``events``: phase changes, safe states and faults, the plant's watchdog, grip changes (the swap of hands).
@@ -26,14 +28,16 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from handover.view.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
-from shared.messages import (CameraFrame, ControllerState, ControllerTiming, GripStatus, Message, PlantStatus,
-                             SceneState, TipEstimate)
+from shared.messages import (CameraFrame, ControllerState, ControllerTiming, GripStatus, GroundTruth, Message,
+                             PlantStatus, SceneState, TipEstimate)
+from shared.keys import ARMS
 from shared.paper import INTERNAL_FORCE_BOUND_N
 
 TIMELINE = "sim_time"
 PATHS: dict[str, str] = {
     "world": "world", "image": "camera/image", "tip": "camera/image/tip", "predicted": "camera/image/predicted",
     "rho1": "plots/rho/rho1", "rho2": "plots/rho/rho2", "f_int": "plots/force/f_int_N",
+    "f_int_cmd": "plots/force/f_int_commanded_N",
     "f_bound": "plots/force/paper_bound_4N", "theta_x": "plots/theta/x_deg", "theta_y": "plots/theta/y_deg",
     "lateness": "plots/timing/lateness_us", "compute": "plots/timing/compute_us", "tip_age": "plots/tip_age/ms",
     "events": "events",
@@ -89,11 +93,11 @@ def shape_archetype(s: GeomShape) -> rr.AsComponents:
     return rr.Mesh3D(vertex_positions=s.vertices, triangle_indices=s.faces, albedo_factor=color[0])
 
 
-def internal_force_N(state: ControllerState) -> float:
-    """|f_int| (N) of the commanded hand forces: ``f_1 - rho_1 (f_1 + f_2)``, horizontal part
-    (as :func:`handover.metrics.internal_force`)."""
-    f1, f2 = state.f_W_hand[0, :2], state.f_W_hand[1, :2]
-    return float(np.linalg.norm(f1 - state.rho[0] * (f1 + f2)))
+def internal_force_N(f_W_hand: np.ndarray, rho: np.ndarray) -> float:
+    """|f_int| (N) of hand forces ``f_W_hand`` (2, 3) N with weights ``rho`` (2,): ``f_1 - rho_1 (f_1 + f_2)``,
+    horizontal part (as :func:`handover.metrics.internal_force`)."""
+    f1, f2 = f_W_hand[0, :2], f_W_hand[1, :2]
+    return float(np.linalg.norm(f1 - rho[0] * (f1 + f2)))
 
 
 class Drawer:
@@ -117,6 +121,7 @@ class Drawer:
         self._watchdog: bool | None = None
         self._grips: dict[str, bool] = {}
         self._pixels: list[np.ndarray] = []
+        self._rho: np.ndarray | None = None
         self._series: dict[str, tuple[list[float], list[float]]] = {}
         self._scene_t: list[float] = []
         self._scene_p: list[np.ndarray] = []
@@ -159,7 +164,8 @@ class Drawer:
             rec.log(path, rr.Transform3D(translation=s.pos_B, quaternion=_xyzw(s.quat_B)), static=True)
             rec.log(path, shape_archetype(s), static=True)
         styles = {"rho1": ([0, 114, 178], "rho1"), "rho2": ([213, 94, 0], "rho2"),
-                  "f_int": ([0, 158, 115], "|f_int|"), "f_bound": ([200, 0, 0], "paper bound 4 N"),
+                  "f_int": ([0, 158, 115], "|f_int| measured"), "f_int_cmd": ([150, 150, 150], "|f_int| commanded"),
+                  "f_bound": ([200, 0, 0], "paper bound 4 N"),
                   "theta_x": ([0, 114, 178], "theta x"), "theta_y": ([213, 94, 0], "theta y"),
                   "lateness": ([204, 121, 167], "lateness"), "compute": ([86, 180, 233], "compute"),
                   "tip_age": ([230, 159, 0], "tip age")}
@@ -207,7 +213,8 @@ class Drawer:
         t = msg.t_sim_s
         self._scalar("rho1", t, float(msg.rho[0]))
         self._scalar("rho2", t, float(msg.rho[1]))
-        self._scalar("f_int", t, internal_force_N(msg))
+        self._scalar("f_int_cmd", t, internal_force_N(msg.f_W_hand, msg.rho))
+        self._rho = msg.rho
         self._scalar("f_bound", t, INTERNAL_FORCE_BOUND_N)
         self._scalar("theta_x", t, float(np.degrees(msg.theta_hat[0])))
         self._scalar("theta_y", t, float(np.degrees(msg.theta_hat[1])))
@@ -219,6 +226,17 @@ class Drawer:
             self.event(f"safe state: {msg.fault}" if msg.fault else "safe state left", "WARN" if msg.fault else "INFO")
             self._fault = msg.fault
         self._count("state")
+
+    def ground_truth(self, msg: GroundTruth) -> None:
+        """The measured internal force: the plant's hand forces on the base (evaluation key) with the
+        controller's latest rho, while both grippers are closed (as the paper measures it)."""
+        if self._rho is not None and all(self._grips.get(arm) for arm in ARMS):
+            self.internal_force(msg.t_sim_s, internal_force_N(msg.f_W_hand, self._rho))
+
+    def internal_force(self, t_s: float, f_int_N: float) -> None:
+        """One measured |f_int| (N) at sim time ``t_s`` (buffered, :meth:`flush`)."""
+        self._scalar("f_int", t_s, f_int_N)
+        self._count("f_int")
 
     def timing(self, msg: ControllerTiming) -> None:
         """One batch of per-tick timing on the ticks' sim times (tick x period), buffered (:meth:`flush`)."""
@@ -269,6 +287,8 @@ class Drawer:
             self.state(msg)
         elif isinstance(msg, ControllerTiming):
             self.timing(msg)
+        elif isinstance(msg, GroundTruth):
+            self.ground_truth(msg)
         elif isinstance(msg, PlantStatus):
             self.plant_status(msg)
         elif isinstance(msg, GripStatus):

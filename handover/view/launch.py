@@ -89,7 +89,8 @@ def hold_view(child: ChildProcess, url: str, hold_s: float | None) -> None:
 def run_with_view(args: argparse.Namespace, run_up: Callable[[argparse.Namespace], int]) -> int:
     """Start the view, run ``run_up(args)``, stop the view (after Ctrl-C in a terminal)."""
     if args.hosts != "loopback":
-        raise ConfigError("--view with --hosts netns is not supported (attach 'handover view' with the tool flags it prints)")
+        raise ConfigError("--view with --hosts netns is not supported "
+                          "(attach 'handover view' with the tool flags it prints)")
     if args.secure and args.certs is None:
         raise ConfigError("--view with --secure needs --certs DIR (the view connects with its 'tool' certificate)")
     if not 1024 <= args.view <= 65535:

@@ -48,9 +48,15 @@ STREAMS: tuple[Stream, ...] = (
     Stream("tip_estimate", 0.0, 64),            # 60 Hz, small: all kept (the prediction needs consecutive ones)
     Stream("controller_state", 0.0, 256),       # 111 Hz, small: all kept (no phase change missed)
     Stream("controller_timing", 0.0, 64),       # 11 Hz batches of 30 ticks
+    Stream("ground_truth", 0.0, 512),           # 333 Hz, small: the measured hand forces (internal force)
     Stream("plant_status", 0.0, 16),
     Stream("grip_status", 0.0, 16),
 )
+
+
+def stream_key(row: str, rig: str) -> str:
+    """The key expression the view subscribes to for wiring row ``row`` (both arms for a per-arm row)."""
+    return keys.key_all_arms(row, rig) if keys.row(row).per_arm else keys.key(row, rig)
 
 
 class _Mailbox:
@@ -105,9 +111,7 @@ class LiveFeed:
         self._thread.start()
 
     def _subscribe(self, session: zenoh.Session, rig: str, row: str) -> Any:
-        r = keys.row(row)
-        key = keys.key_all_arms(row, rig) if r.per_arm else keys.key(row, rig)
-        return session.declare_subscriber(key, self._boxes[row].offer)
+        return session.declare_subscriber(stream_key(row, rig), self._boxes[row].offer)
 
     def _run(self) -> None:
         while not self._stop.wait(DRAW_INTERVAL_S):

@@ -35,9 +35,12 @@ def replay(path: Path, drawer: Drawer) -> dict[str, int]:
         if t_s - last_s.get(rec.topic, -1e9) < _INTERVAL_S.get(rec.topic, 0.0):
             continue
         if rec.schema_name == SIM_GROUND_TRUTH and rec.topic == SIM_TOPICS["ground_truth"]:
+            t_sim = float(rec.obj["t_sim_s"])
+            if all(rec.obj.get("holding", ())):  # the paper's internal force: while both hands hold
+                drawer.internal_force(t_sim, float(np.linalg.norm(rec.obj["f_int_xy"])))
             if "qpos" not in rec.obj:
                 continue
-            drawer.scene(float(rec.obj["t_sim_s"]), np.asarray(rec.obj["qpos"], dtype=np.float64))
+            drawer.scene(t_sim, np.asarray(rec.obj["qpos"], dtype=np.float64))
         elif rec.message_type or rec.schema_name in (RAW_IMAGE, COMPRESSED_IMAGE):
             try:
                 msg = rec.message()

@@ -35,7 +35,8 @@ def page_url(web_port: int, grpc_uri: str, host: str = "127.0.0.1") -> str:
     return f"http://{host}:{web_port}/?url={quote(grpc_uri, safe='')}"
 
 
-def serve(web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT, recording_id: str | None = None) -> Served:
+def serve(web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT,
+          recording_id: str | None = None) -> Served:
     """Start the gRPC server and the web viewer (no browser is opened), send the layout; the servers
     live as long as this process."""
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
