@@ -107,17 +107,21 @@ def test_sim_mcap_channels_schemas_and_counts(sim_run):
     path, arrays, summary, counts = sim_run
     n = arrays["t_s"].size
     assert n == summary["ticks"] > 100
-    assert counts == {"/controller/state": n, "/eval/ground_truth": n, "/summary": 1}
+    # the Foxglove scene (tests/test_view.py): the geometry once (0.4 s < 1 s), the poses every 3rd tick
+    assert counts == {"/controller/state": n, "/eval/ground_truth": n, "/summary": 1,
+                      "/foxglove/scene": 1, "/foxglove/tf": -(-n // 3)}
     assert topic_counts(path) == counts
     s = _summary_of(path)
-    assert {c.message_encoding for c in s.channels.values()} == {"json"}
-    assert {sc.encoding for sc in s.schemas.values()} == {"jsonschema"}
     by_topic = {c.topic: c for c in s.channels.values()}
+    foxglove = {"/foxglove/scene", "/foxglove/tf"}
+    assert {c.message_encoding for t, c in by_topic.items() if t not in foxglove} == {"json"}
+    assert {c.message_encoding for t, c in by_topic.items() if t in foxglove} == {"protobuf"}
+    assert {sc.encoding for sc in s.schemas.values()} == {"jsonschema", "protobuf"}
     assert s.schemas[by_topic["/controller/state"].schema_id].name == "handover.ControllerState"
     assert by_topic["/controller/state"].metadata == {"key_expr": "handover/rig0/controller/state",
                                                       "message_type": "ControllerState"}
-    schemas = {sc.id: json.loads(sc.data) for sc in s.schemas.values()}
-    recs = list(iter_recorded(path))
+    schemas = {sc.id: json.loads(sc.data) for sc in s.schemas.values() if sc.encoding == "jsonschema"}
+    recs = [r for r in iter_recorded(path) if r.topic not in foxglove]
     assert len(recs) == 2 * n + 1
     for r in recs[:: max(1, n // 50)]:
         schema = schemas[by_topic[r.topic].schema_id]
