@@ -334,7 +334,7 @@ def test_replay_into_the_view_in_headless_chromium(tmp_path):
         # decimated as live: scenes at <= 30 Hz of sim time, frames at <= 10 Hz; the rest whole
         assert 55 <= drawn[keys.topic("scene_state")] <= 61 and 19 <= drawn[keys.topic("camera_frame")] <= 21
         assert drawn[keys.topic("controller_state")] == 223 and drawn[keys.topic("tip_estimate")] == 112
-        assert drawn[keys.topic("controller_timing")] == 8
+        assert drawn[keys.topic("controller_timing")] == 8  # batches read (ticks < 30 not plotted)
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=60)

@@ -44,6 +44,9 @@ PATHS: dict[str, str] = {
 }
 """Every entity the view logs (see the module docstring)."""
 JPEG_QUALITY = 80
+START_UP_TICKS = 30
+"""Timing of the first batch of ticks is not plotted: the controller's start-up (its first tick's compute
+is ~200 ms) would flatten the plot; ``handover report timing`` has every tick."""
 TIP_DRAW_INTERVAL_S = 1.0 / 20.0
 """Tip overlays drawn at most at 20 Hz of sim time (the camera's frames are drawn at 10 Hz)."""
 
@@ -240,11 +243,12 @@ class Drawer:
 
     def timing(self, msg: ControllerTiming) -> None:
         """One batch of per-tick timing on the ticks' sim times (tick x period), buffered (:meth:`flush`)."""
-        times = (np.asarray(msg.tick, dtype=np.float64) * self.period_s).tolist()
+        keep = np.asarray(msg.tick) >= START_UP_TICKS
+        times = (np.asarray(msg.tick, dtype=np.float64)[keep] * self.period_s).tolist()
         for name, values in (("lateness", msg.lateness_us), ("compute", msg.compute_us), ("tip_age", msg.tip_age_ms)):
             buf_t, buf_v = self._series.setdefault(PATHS[name], ([], []))
             buf_t.extend(times)
-            buf_v.extend(np.asarray(values, dtype=np.float64).tolist())
+            buf_v.extend(np.asarray(values, dtype=np.float64)[keep].tolist())
         overruns = int(np.count_nonzero(msg.overrun))
         if overruns:
             self._at(msg.t_sim_s)
