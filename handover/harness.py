@@ -7,10 +7,11 @@ controller's phase ``done`` (and the ground truth of that period), a fall
 (``|theta| > THETA_FALLEN_RAD``, as in :func:`handover.sim.run`, or the base leaving its
 :class:`BaseEnvelope`: a base dropped by both hands falls with its pendulum upright), the scenario's time
 budget or the wall-clock budget, and tells ``on_phase`` of every phase change with the worst
-internal force so far (:class:`InternalForceWatch`). :func:`build_summary` joins the controller's record file
-(ControllerState carries neither ``u`` nor the joint accelerations the summary needs) with
-the ground truth of each tick's period into a :class:`~handover.metrics.RunRecord` and
-calls :func:`~handover.metrics.summarise`, exactly what ``handover simulate`` prints, plus
+internal force so far (:class:`InternalForceWatch`). :func:`build_summary` joins the controller's record
+(:class:`~shared.records.ControllerRecord`; ControllerState carries neither ``u`` nor the joint
+accelerations the summary needs) with the ground truth of each tick's period into a
+:class:`~handover.metrics.RunRecord` and calls :func:`~handover.summary.run_summary`, the builder
+of ``handover simulate``'s summary (so it has every field of it), plus
 the timing figures of the controller's loop: ``deadline_misses`` (overruns),
 ``lateness_us`` and ``compute_us`` ({p50, p99, p999, max}, period 0 left out: it is
 released while the plant waits for it), ``tip_age_ms`` ({p50, p99}), the plant's
@@ -23,12 +24,12 @@ state's age at the controller's wake-up ``joint_age_ms`` (uplink + the controlle
 :mod:`shared.clocksync`). In lockstep there are no deadlines: lateness is recorded as 0 and
 ``deadline_misses`` is 0; ``compute_us`` there includes the wait for the grip reply.
 
-Only wire messages and record files are read here: nothing of ``services/`` is imported.
+Only wire messages and the typed record files of :mod:`shared.records` (the plant's is
+:class:`~shared.records.PlantEvalRecord`) are read here: nothing of ``services/`` is imported.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import threading
@@ -41,9 +42,11 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise, two_hand_internal_force_N
+from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
+from handover.summary import DONE_PHASE, run_summary
 from shared import keys
 from shared.messages import ABORTED_PHASE, ControllerState, ControllerTiming, GroundTruth, PlantStatus
+from shared.records import ControllerRecord, PlantEvalRecord
 from shared.rt import percentiles
 from shared.rig import DEFAULT_PARAMS, RigParams
 from shared.scenario import Scenario
@@ -266,7 +269,7 @@ def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event,
                 harness.controller_faults.append(ev.fault)
             if ev.phase == ABORTED_PHASE:
                 return False, f"controller aborted the run: {ev.fault}"
-            if ev.phase == "done" and done_k is None:
+            if ev.phase == DONE_PHASE and done_k is None:
                 done_k = ev.k
             if ev.t_sim_s > max_sim_s:
                 return False, "scenario time budget exceeded"
@@ -284,96 +287,100 @@ def _stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float | None
     return {n: (None if not np.isfinite(d[n]) else round(float(d[n]), 3)) for n in names}
 
 
-def loop_summary(f, ticks: np.ndarray, lateness_us: np.ndarray) -> dict:
+def loop_summary(f: PlantEvalRecord, ticks: np.ndarray, lateness_us: np.ndarray) -> dict:
     """The plant's view of the loop (its evaluation record ``f``, all on its clock; period 0 left
     out): pairs late for their period, the controller's residence, the one-way legs and the clock
     offset; and ``joint_age_ms``, the readings' age at the controller's wake-up, estimated per tick
     as the plant's uplink of that period plus the controller's lateness (release = arrival, its
     clock). ``ticks``/``lateness_us``: the controller's timing record (its computed periods)."""
-    applied = f["applied_at"][1:]
+    applied = f.applied_at[1:]
     timed = applied >= 0
-    finite = {n: f[n][np.isfinite(f[n])] for n in ("residence_us", "uplink_us", "downlink_us")}
-    uplink = f["uplink_us"]
+    uplink = f.uplink_us
     inside = (ticks > 0) & (ticks < uplink.size)
     age_ms = (uplink[ticks[inside]] + lateness_us[inside]) * 1e-3
-    offset = float(f["clock_offset_ms"])
+    offset = float(f.clock_offset_ms)
     return {
         "torque_pairs_late": int((applied[timed] > np.nonzero(timed)[0] + 1).sum()),
         "torque_pairs_timed": int(timed.sum()),
         # readings out, but their own pair never switched in (a newer one came first), up to the last timed one
         "torque_pairs_overtaken": int((~timed[:np.nonzero(timed)[0][-1] + 1]).sum()) if timed.any() else 0,
-        "controller_residence_us": _stats(finite["residence_us"], ("p50", "p99", "max")),
-        "uplink_us": _stats(finite["uplink_us"], ("p50", "p99", "max")),
-        "downlink_us": _stats(finite["downlink_us"], ("p50", "p99", "max")),
-        "joint_age_ms": _stats(age_ms[np.isfinite(age_ms)], ("p50", "p99", "max")),
+        "controller_residence_us": _stats(_finite(f.residence_us), ("p50", "p99", "max")),
+        "uplink_us": _stats(_finite(uplink), ("p50", "p99", "max")),
+        "downlink_us": _stats(_finite(f.downlink_us), ("p50", "p99", "max")),
+        "joint_age_ms": _stats(_finite(age_ms), ("p50", "p99", "max")),
         "clock_offset_ms": round(offset, 6) if np.isfinite(offset) else None,
-        "clock_offset_bound_us": round(float(f["clock_offset_bound_us"]), 3) if np.isfinite(offset) else None,
+        "clock_offset_bound_us": round(float(f.clock_offset_bound_us), 3) if np.isfinite(offset) else None,
     }
 
 
-def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, fallen: bool) -> tuple[dict, dict]:
-    """Join the controller's record with the ground truth into the simulate summary (+ timing);
-    returns (summary, the RunRecord's arrays). See the module doc for the fields."""
-    with np.load(record_path) as f:
-        rec = {name: f[name] for name in f.files}
-    qacc = None
-    rtt_us = np.zeros(0)
-    loop: dict = {}
-    loop_record = None
-    step_lateness_us = step_work_us = np.zeros(0)
-    if eval_path is not None and eval_path.exists():
-        with np.load(eval_path) as f:
-            qacc = f["qacc_meas"]
-            rtt_us = f["rtt_us"][np.isfinite(f["rtt_us"])] if "rtt_us" in f.files else rtt_us
-            loop_record = {n: f[n] for n in f.files if n != "qacc_meas"} if "applied_at" in f.files else None
-            if "step_work_us" in f.files:
-                step_lateness_us, step_work_us = f["step_lateness_us"], f["step_work_us"]
-    if loop_record is not None:
-        loop = loop_summary(loop_record, rec["timing_tick"], rec["timing_lateness_us"])
-    meta = json.loads(str(rec["meta_json"]))
-    out_names = [n[4:] for n in rec if n.startswith("out_")]
-    n = int(rec["t_s"].size)
-    run = RunRecord(max(n, 1))
+def _finite(a: np.ndarray) -> np.ndarray:
+    return a[np.isfinite(a)]
+
+
+def _outputs_of(rec: ControllerRecord, i: int) -> SimpleNamespace:
+    """Tick ``i``'s recorded controller outputs, as :meth:`~handover.metrics.RunRecord.append` reads them."""
+    return SimpleNamespace(phase=str(rec.phase[i]), tau=rec.tau[i], rho=rec.rho[i], u_N=rec.u_N[i],
+                           f_W_hand=rec.f_W_hand[i], theta_hat=rec.theta_hat[i],
+                           p_W_base_hat=rec.p_W_base_hat[i], qdd_cmd=rec.qdd_cmd[i])
+
+
+def join_ground_truth(rec: ControllerRecord, ev: PlantEvalRecord | None, harness: Harness) -> tuple[RunRecord, int]:
+    """The controller's ticks joined with the ground truth of their periods (and the plant's joint
+    accelerations, when its evaluation record ``ev`` is there) into a RunRecord; returns it and the
+    number of ticks left out for want of ground truth."""
+    run = RunRecord(max(rec.n, 1))
     missing_gt = 0
-    for i in range(n):
-        k = int(rec["k"][i])
+    for i in range(rec.n):
+        k = int(rec.k[i])
         gt = harness.gt_for(k)
         if gt is None:
             missing_gt += 1
             continue
-        out = SimpleNamespace(phase=str(rec["phase"][i]), **{name: rec["out_" + name][i] for name in out_names})
-        qa = qacc[k] if qacc is not None and k < qacc.shape[0] else None
-        run.append(float(rec["t_s"][i]), out, gt.theta, gt.p_W_base, gt.f_W_hand, rec["holding"][i], qa)
-    arrays = run.arrays()
-    last_phase = str(rec["phase"][-1]) if n else ""
-    holding_end = tuple(bool(x) for x in rec["holding"][-1]) if n else (True, False)
-    completed = (not fallen) and last_phase == "done" and holding_end == (False, True)
-    summary = summarise(arrays, meta["phase_times"], completed) if run.n else {"completed": False}
-    running = rec["timing_tick"] > 0  # period 0 is released while the plant waits for it: start-up, not loop
-    lateness = rec["timing_lateness_us"][running]
-    compute = rec["timing_compute_us"][running]
-    tip_age = rec["timing_tip_age_ms"][running]
-    summary.update({
-        **{name: meta["run"][name] for name in ("scenario", "switching", "design", "seed")}, "fallen": fallen, "tip_updates": meta["tip_updates"],
-        "tip_outliers": meta.get("tip_outliers", 0),
-        "tip_rejected_stale": meta["tip_rejected_stale"],
-        "mode": meta["mode"],
-        "controller_ticks": int(rec["timing_tick"].size),
-        "deadline_misses": int(meta["overruns"]),
-        "skipped_periods": int(meta["skipped"]),
-        "lateness_us": _stats(lateness, ("p50", "p99", "p999", "max")),
-        "compute_us": _stats(compute, ("p50", "p99", "p999", "max")),
+        qa = ev.qacc_meas[k] if ev is not None and k < ev.qacc_meas.shape[0] else None
+        run.append(float(rec.t_s[i]), _outputs_of(rec, i), gt.theta, gt.p_W_base, gt.f_W_hand, rec.holding[i], qa)
+    return run, missing_gt
+
+
+def timing_summary(rec: ControllerRecord, ev: PlantEvalRecord | None) -> dict:
+    """The controller loop's timing (its record, period 0 left out) and the plant's (its evaluation
+    record; empty figures without one): see the module docstring for the fields."""
+    tm = rec.timing
+    running = tm.running
+    tip_age = tm.tip_age_ms[running]
+    no_steps = np.zeros(0)
+    return {
+        "mode": rec.mode,
+        "controller_ticks": int(tm.tick.size),
+        "deadline_misses": rec.overruns,
+        "skipped_periods": rec.skipped,
+        "lateness_us": _stats(tm.lateness_us[running], ("p50", "p99", "p999", "max")),
+        "compute_us": _stats(tm.compute_us[running], ("p50", "p99", "p999", "max")),
         "tip_age_ms": _stats(tip_age[tip_age >= 0.0], ("p50", "p99")),
-        "joint_to_torque_rtt_us": _stats(rtt_us, ("p50", "p99", "p999", "max")),
-        **loop,
-        "plant_step_lateness_us": _stats(step_lateness_us, ("p50", "p99", "max")),
-        "plant_step_work_us": _stats(step_work_us, ("p50", "p99", "max")),
-        "scheduling": meta["realtime"],
-        "fault": meta["fault"],
-        "safe_state_events": meta["safe_state_events"],
-        "last_fault": meta["last_fault"],
+        "joint_to_torque_rtt_us": _stats(_finite(ev.rtt_us) if ev is not None else no_steps,
+                                         ("p50", "p99", "p999", "max")),
+        **(loop_summary(ev, tm.tick, tm.lateness_us) if ev is not None else {}),
+        "plant_step_lateness_us": _stats(ev.step_lateness_us if ev is not None else no_steps, ("p50", "p99", "max")),
+        "plant_step_work_us": _stats(ev.step_work_us if ev is not None else no_steps, ("p50", "p99", "max")),
+        "scheduling": rec.scheduling,
+    }
+
+
+def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, fallen: bool) -> tuple[dict, dict]:
+    """Join the controller's record with the ground truth into the simulate summary
+    (:func:`handover.summary.run_summary`) plus the timing (:func:`timing_summary`); returns (summary,
+    the RunRecord's arrays). See the module doc for the fields."""
+    rec = ControllerRecord.load(record_path)
+    ev = PlantEvalRecord.load(eval_path) if eval_path is not None and eval_path.exists() else None
+    run, missing_gt = join_ground_truth(rec, ev, harness)
+    arrays = run.arrays()
+    last_phase = str(rec.phase[-1]) if rec.n else ""
+    grip_end = (bool(rec.holding[-1][0]), bool(rec.holding[-1][1])) if rec.n else (True, False)
+    summary = run_summary(arrays, rec.run, rec.facts, fallen, last_phase, grip_end)
+    summary.update(timing_summary(rec, ev))
+    summary.update({
+        "fault": rec.facts.fault,
         "missing_ground_truth": missing_gt,
-        "joint_acc_from_plant": qacc is not None,
+        "joint_acc_from_plant": ev is not None,
         "timing_batches_received": harness.timing_batches,
     })
     return summary, arrays

@@ -39,10 +39,13 @@ from typing import Callable
 
 import numpy as np
 
-from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise, two_hand_internal_force_N
-from services.controller.controller import DONE, ControllerConfig, ControllerInputs
-from services.controller.guard import InputGuard, Transition, counts_for_resume
+from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
+from handover.summary import run_summary
+from services.controller.controller import DONE, ControllerConfig, ControllerOutputs
+from services.controller.guard import InputGuard
 from services.controller.setup import build_controller, controller_config
+from services.controller.supervised import SupervisedController
+from services.controller.tips import DueTips, TipSchedule
 from services.plant.plant import Plant, PlantConfig, Watchdog
 from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
@@ -110,124 +113,137 @@ def _arms_view(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return a[lo:lo + idx.size].reshape(idx.shape)
 
 
+def _plant_of(run_cfg: RunConfig) -> tuple[Plant, list]:
+    """The run's plant and its first readings (both arms' states after the reset)."""
+    sc = run_cfg.scenario_spec
+    plant = Plant(
+        PlantConfig(
+            rig_params=rig.DEFAULT_PARAMS,
+            seed=run_cfg.seed,
+            p_W_base_offset_m=sc.p_W_offset_start_m,
+            initial_theta_rad=run_cfg.initial_theta_rad,
+        )
+    )
+    return plant, plant.reset(run_cfg.seed)
+
+
+class InProcessRig:
+    """The plant, the camera and the supervised controller of one in-process run, and the steps of
+    one period (the module docstring's order): :meth:`control` (the camera's frame of ``t_k`` and the
+    tip estimates due, :class:`~services.controller.tips.TipSchedule`; the period of the
+    :class:`~services.controller.supervised.SupervisedController` on sim-time ages, joint age 0; its
+    grip request executed), then :meth:`advance` (the torque path, the watchdog, the physics)."""
+
+    def __init__(self, config: SimConfig) -> None:
+        run_cfg = config.run
+        self.plant, states = _plant_of(run_cfg)
+        self.t_s = states[0].t_s
+        """Sim time (s) of the plant's newest readings: the period to compute."""
+        self.watchdog = Watchdog(self.plant, run_cfg.watchdog_s)
+        controller = build_controller(rig.DEFAULT_PARAMS, run_cfg.scenario_spec,
+                                      controller_config(run_cfg, config.controller), np.array([s.q for s in states]))
+        self.sup = SupervisedController(InputGuard.from_run(run_cfg), controller)
+        self.sup.start()
+        self.period_s = run_cfg.period_s
+        self.vision = VisionPipeline(rig.DEFAULT_PARAMS, config.camera or camera_config(run_cfg))
+        self.schedule = TipSchedule.from_run(run_cfg)
+        self.estimates: deque = deque()  # p_W_tip_xy (None: not found) of each expected capture, in order
+        self.gap = config.tip_gap_s
+        self.t_cmd = 0.0  # sim time of the newest torques computed (the service's newest TorqueCommand)
+        self.torque_line = TorqueDelayLine(config.torque_delay_periods) if config.torque_delay_periods else None
+        self.qacc_arms = _arms_view(self.plant.data.qacc,
+                                    np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS]))
+
+    def tips(self, k: int, t: float) -> DueTips:
+        """Period ``k``'s frame (a camera period outside the gap) and the tip estimates due at ``t``."""
+        gap = self.gap
+        if self.schedule.is_camera_period(k) and not (gap is not None and gap[0] <= t < gap[1]):
+            meas = self.vision.step(self.plant.data.qpos).tip
+            self.schedule.expect(t)
+            self.estimates.append(meas.p_W_tip_xy if meas.found else None)
+        return self.schedule.take(t, lambda _t_capture_s: self.estimates.popleft())
+
+    def control(self, k: int, t: float) -> ControllerOutputs:
+        """The controller's side of period ``k`` at ``t`` (s); returns the outputs in force (held in
+        the safe state, where the service computes nothing)."""
+        plant = self.plant
+        _, new = self.sup.period(t, 0.0, self.tips(k, t), plant.last_q, plant.last_qd, plant.grip_status())
+        if new is not None:
+            self.t_cmd = t
+            if new.grip_request is not None:
+                arm_index, close = new.grip_request
+                result = plant.grip(arm_index + 1, close)
+                log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
+        return self.sup.out
+
+    def advance(self, k: int, t: float, tau_cmd: np.ndarray) -> None:
+        """The plant's side: the torque path (delayed by whole periods if so configured), the
+        watchdog on the applied command's age, one period of physics."""
+        # the service's watchdog path: the newest torques are of this period (age 0) unless the
+        # controller is in its safe state, when they age until the watchdog holds
+        tau_applied, t_applied = tau_cmd, self.t_cmd
+        if self.torque_line is not None:
+            t_applied, tau_applied = self.torque_line.push(self.t_cmd, tau_cmd)
+        self.watchdog.update(t - t_applied, t - t_applied, k)
+        tau = self.watchdog.torques() if self.watchdog.engaged else tau_applied
+        self.t_s = self.plant.step(tau[0], tau[1], self.period_s)[0].t_s
+
+
+class _PhaseProgress:
+    """Calls ``progress(t_s, phase, rho1, worst_f_int_N)`` at the first tick and at every phase
+    change, with the worst internal force so far of the record (None before the two-hand phase)."""
+
+    def __init__(self, progress: Callable[[float, str, float, float | None], None] | None) -> None:
+        self.progress = progress
+        self.phase: str | None = None
+        self.worst: float | None = None
+        self.i_checked = 0  # record ticks already in worst
+
+    def update(self, t: float, out: ControllerOutputs, record: RunRecord) -> None:
+        if self.progress is None or out.phase == self.phase:
+            return
+        self.phase = out.phase
+        i, n = self.i_checked, record.n
+        f_int = two_hand_internal_force_N(record.f_meas_N[i:n], record.rho[i:n], record.holding[i:n])
+        self.i_checked = n
+        if f_int.size:
+            self.worst = max(float(f_int.max()), self.worst or 0.0)
+        self.progress(t, out.phase, float(out.rho[0]), self.worst)
+
+
 def run(config: SimConfig, progress: Callable[[float, str, float, float | None], None] | None = None) -> SimResult:
     """Run the hand-over in one process; the caller writes the files (:func:`handover.tools.record.write_run`).
 
     ``progress(t_s, phase, rho1, worst_f_int_N)`` is called at the first tick and at every phase
     change, with the worst internal force so far of the record
     (:func:`~handover.metrics.two_hand_internal_force_N`; None before the two-hand phase)."""
-    params = rig.DEFAULT_PARAMS
-    run_cfg = config.run
-    sc = run_cfg.scenario_spec
-    plant = Plant(
-        PlantConfig(
-            rig_params=params,
-            seed=run_cfg.seed,
-            p_W_base_offset_m=sc.p_W_offset_start_m,
-            initial_theta_rad=run_cfg.initial_theta_rad,
-        )
-    )
-    states = plant.reset(run_cfg.seed)
-    watchdog = Watchdog(plant, run_cfg.watchdog_s)
-    home_q = np.array([s.q for s in states])
-    ctrl_cfg = controller_config(run_cfg, config.controller)
-    controller = build_controller(params, sc, ctrl_cfg, home_q)
-    T = run_cfg.period_s
-    cam_every = run_cfg.camera_every_periods
-    vision = VisionPipeline(params, config.camera or camera_config(run_cfg))
-    qacc_arms = _arms_view(plant.data.qacc, np.array([rig.arm_dof_adr(plant.model, arm) for arm in rig.ARMS]))
-    in_flight: deque = deque()  # (t due at the controller, t_capture, p_W_tip_xy or None if not found)
-    guard = InputGuard.from_run(run_cfg)
-    gap = config.tip_gap_s
-    t_cmd = 0.0  # sim time of the newest torques computed (the service's newest TorqueCommand)
-    torque_line = TorqueDelayLine(config.torque_delay_periods) if config.torque_delay_periods else None
-    t_tip_delivered = None  # capture time of the newest estimate delivered
-    n_max = int(sc.max_duration_s / T) + 1
+    rig_ = InProcessRig(config)
+    plant = rig_.plant
+    n_max = int(config.run.scenario_spec.max_duration_s / config.run.period_s) + 1
     record = RunRecord(n_max)
+    phases = _PhaseProgress(progress)
     fallen = False
     out = None
-    phase = None
-    worst_f_int = None
-    i_checked = 0  # record ticks already in worst_f_int
     t_loop = time.perf_counter()
     try:
         for k in range(n_max):
-            t = states[0].t_s
-            if k % cam_every == 0 and not (gap is not None and gap[0] <= t < gap[1]):
-                meas = vision.step(plant.data.qpos).tip
-                in_flight.append((t + run_cfg.tip_latency_s, t, meas.p_W_tip_xy if meas.found else None))
-            tip_t = tip_xy = None
-            while in_flight and in_flight[0][0] <= t + 1e-9:
-                _, t_tip_delivered, xy = in_flight.popleft()
-                if xy is not None:
-                    tip_t, tip_xy = t_tip_delivered, xy
-            grip = plant.grip_status()
-            judge_resume = guard.fault and tip_xy is not None and counts_for_resume(t - tip_t)
-            tip_theta = float(np.abs(controller.tip_theta(tip_xy)).max()) if judge_resume else None
-            decision = guard.check(0.0, None if t_tip_delivered is None else t - t_tip_delivered, True,
-                                   grip_fault=controller.grip_fault(grip), theta_std_rad=controller.theta_std(),
-                                   tip_theta_rad=tip_theta, tip_t_capture_s=tip_t if judge_resume else None,
-                                   resume_theta_std_rad=controller.resumed_theta_std(t, tip_t) if judge_resume else None)
-            if decision.transition is Transition.ENTERED:
-                log.warning("t=%.3f s the controller service would enter its safe state: %s", t, decision.fault)
-            elif decision.transition is Transition.LEFT:
-                log.warning("t=%.3f s the controller service would leave its safe state", t)
-                controller.resume(tip_t, tip_xy)
-            elif decision.transition is Transition.CHANGED:
-                log.warning("t=%.3f s the controller service's safe state: %s", t, decision.fault)
-            if out is None or not decision.safe_state:  # the service computes nothing in its safe state
-                # the readings of ``states`` as (2, 6) arrays (read-only, new each plant step)
-                out = controller.step(ControllerInputs(t, plant.last_q, plant.last_qd, grip, tip_t, tip_xy))
-                t_cmd = t
-                if out.grip_request is not None:
-                    arm_index, close = out.grip_request
-                    result = plant.grip(arm_index + 1, close)
-                    log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
+            t = rig_.t_s
+            out = rig_.control(k, t)
             gt = plant.ground_truth()
             record.append(t, out, gt.theta_rad, gt.p_W_base, gt.f_W_hand_on_base_N, plant.grip_status(),
-                          qacc_arms)
-            if progress is not None and out.phase != phase:
-                phase = out.phase
-                f_int = two_hand_internal_force_N(record.f_meas_N[i_checked:record.n], record.rho[i_checked:record.n],
-                                                  record.holding[i_checked:record.n])
-                i_checked = record.n
-                if f_int.size:
-                    worst_f_int = max(float(f_int.max()), worst_f_int or 0.0)
-                progress(t, phase, float(out.rho[0]), worst_f_int)
+                          rig_.qacc_arms)
+            phases.update(t, out, record)
             theta_x, theta_y = gt.theta_rad.tolist()
             if abs(theta_x) > THETA_FALLEN_RAD or abs(theta_y) > THETA_FALLEN_RAD:
                 fallen = True
                 break
             if out.phase == DONE:
                 break
-            # the service's watchdog path: the newest torques are of this period (age 0) unless the
-            # controller is in its safe state, when they age until the watchdog holds
-            tau_applied, t_applied = out.tau, t_cmd
-            if torque_line is not None:
-                t_applied, tau_applied = torque_line.push(t_cmd, out.tau)
-            watchdog.update(t - t_applied, t - t_applied, k)
-            tau = watchdog.torques() if watchdog.engaged else tau_applied
-            states = plant.step(tau[0], tau[1], T)
+            rig_.advance(k, t, out.tau)
     finally:
-        vision.close()
+        rig_.vision.close()
     loop_wall_s = time.perf_counter() - t_loop
-    grip = plant.grip_status()
-    completed = (not fallen) and out is not None and out.phase == DONE and grip == (False, True)
     arrays = record.arrays()
-    summary = summarise(arrays, controller.phase_times, completed)
-    summary.update(
-        {
-            "scenario": run_cfg.scenario,
-            "switching": run_cfg.switching,
-            "design": run_cfg.design,
-            "seed": run_cfg.seed,
-            "fallen": fallen,
-            "tip_updates": controller.estimator.tip_updates,
-            "tip_outliers": controller.estimator.tip_outliers,
-            "max_innovation_sigmas": round(controller.estimator.max_innovation_sigmas, 2),
-            "tip_rejected_stale": controller.estimator.tip_rejected_stale,
-            "safe_state_events": guard.safe_state_events,
-            "last_fault": guard.last_fault,
-        }
-    )
+    summary = run_summary(arrays, config.run, rig_.sup.facts(), fallen, out.phase if out is not None else "",
+                          plant.grip_status())
     return SimResult(summary, arrays, loop_wall_s)

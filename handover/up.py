@@ -75,7 +75,6 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from handover import cpu, netns
@@ -88,6 +87,7 @@ from handover.supervisor import ChildExited, Supervisor
 from shared import keys, security
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
+from shared.records import ControllerRecord, asdict_shallow
 from shared.service import AliveWatcher, query_status, stop_on_signals
 from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config
 
@@ -327,8 +327,7 @@ def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | No
                 if cfg.out_dir is not None and arrays is not None:
                     from handover.tools.record import write_run
 
-                    with np.load(record_path) as f:
-                        timing = {name[len("timing_"):]: f[name] for name in f.files if name.startswith("timing_")}
+                    timing = asdict_shallow(ControllerRecord.load(record_path).timing)
                     write_run(Path(cfg.out_dir), arrays, summary, timing)
             finally:
                 watcher.undeclare()

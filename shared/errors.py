@@ -16,3 +16,8 @@ class MessageError(ValueError):
 class SimulationDiverged(RuntimeError):
     """MuJoCo found the physics unstable (NaN, Inf or huge positions, velocities or accelerations)
     and reset it: the run cannot go on. The message says when and where."""
+
+
+class RecordError(ValueError):
+    """A record file (:mod:`shared.records`) that is missing, of another kind or version, or lacks or
+    mangles a field. The message names the file and the field."""

@@ -16,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from handover.harness import loop_summary  # noqa: E402
+from shared.records import PlantEvalRecord  # noqa: E402
 from services.controller.service import _RealtimeLoop  # noqa: E402
 from services.plant.looptiming import LoopTiming  # noqa: E402
 from shared.clocksync import ClockOffset, round_trip  # noqa: E402
@@ -117,7 +118,9 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
     assert arrays["applied_at"][10] == 11 and arrays["applied_at"][11] == 11 and arrays["applied_at"][0] == -1
     # the harness's summary of that record, with the controller's ticks (lateness 50 us each)
     ticks = np.arange(0, 62)
-    got = loop_summary(arrays, ticks, np.full(62, 50.0))
+    record = PlantEvalRecord(qacc_meas=np.zeros((62, 2, 6)), **arrays, step_tick=np.zeros(0, dtype=np.int64),
+                             step_lateness_us=np.zeros(0), step_work_us=np.zeros(0))
+    got = loop_summary(record, ticks, np.full(62, 50.0))
     assert (got["torque_pairs_late"], got["torque_pairs_timed"], got["torque_pairs_overtaken"]) == (5, 60, 1)
     assert got["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)
     assert got["joint_age_ms"]["p50"] == pytest.approx(0.45, abs=1e-3)  # uplink 400 us + lateness 50 us

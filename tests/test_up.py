@@ -199,6 +199,9 @@ def test_lockstep_reproduces_simulate(name, tmp_path):
     assert got["tip_rejected_stale"] == expected["tip_rejected_stale"] == 0
     assert got["safe_state_events"] == expected["safe_state_events"] == 0
     assert got["last_fault"] == expected["last_fault"] == ""
+    # one summary builder (handover.summary.run_summary): every in-process field is in the distributed summary
+    assert set(expected) <= set(got), f"missing from handover up's summary: {sorted(set(expected) - set(got))}"
+    assert got["max_innovation_sigmas"] == expected["max_innovation_sigmas"] > 0.0
     for field in COMPARED:
         np.testing.assert_allclose(got[field], expected[field], rtol=0, atol=LOCKSTEP_TOL, err_msg=field)
     assert got["missing_ground_truth"] == 0

@@ -1,14 +1,15 @@
-"""The controller's per-tick record, written as npz when the hand-over is done."""
+"""The controller's per-tick record while it runs; at the end it becomes a
+:class:`~shared.records.ControllerRecord` (the file the harness reads)."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import fields
-from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from services.controller.controller import ControllerOutputs
+from shared.records import TIMING_FIELDS, ControllerRecord, ControllerTimingRecord
 from shared.rt import TimingLog
 
 RECORDED_OUTPUTS = tuple(f.name for f in fields(ControllerOutputs) if f.name not in ("grip_request", "phase"))
@@ -49,15 +50,14 @@ class TickRecord:
         self.phase.append(out.phase)
         self.n = i + 1
 
-    def save(self, path: Path, meta: dict, timing: TimingLog) -> None:
-        """Write the ticks so far, the timing log and ``meta`` (as JSON) to ``path`` (npz), atomically."""
+    def to_record(self, timing: TimingLog, **facts: Any) -> ControllerRecord:
+        """The ticks so far and the timing log as the typed record; ``facts``: its other fields
+        (:class:`~shared.records.ControllerRecord`: ``facts``, ``mode``, ``ticks`` ...)."""
         n = self.n
-        arrays = {"k": self.k[:n], "t_s": self.t_s[:n], "holding": self.holding[:n], "phase": np.array(self.phase)}
-        arrays.update({f"out_{name}": a[:n] for name, a in self.outputs.items()})
-        for name in ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun"):
-            arrays[f"timing_{name}"] = timing.values(name)
-        arrays["meta_json"] = np.array(json.dumps(meta))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".part.npz")
-        np.savez(tmp, **arrays)
-        tmp.replace(path)
+        outputs = self.outputs or {name: np.zeros((0, *shape)) for name, shape in _EMPTY_SHAPES.items()}
+        return ControllerRecord(k=self.k[:n].copy(), t_s=self.t_s[:n].copy(), holding=self.holding[:n].copy(),
+                                phase=np.array(self.phase, dtype=str), **{m: a[:n].copy() for m, a in outputs.items()},
+                                timing=ControllerTimingRecord(**{m: timing.values(m) for m in TIMING_FIELDS}), **facts)
+
+
+_EMPTY_SHAPES = {name: shape[1:] for name, shape in ControllerRecord.SHAPES.items() if name in RECORDED_OUTPUTS}

@@ -35,9 +35,12 @@ the loop never used. Now it decodes one message (both arms) per period.
   the status), gc frozen after start-up. Per tick the
   :class:`~shared.rt.TimingLog` records lateness (wake-up minus release: the
   scheduling delay of the loop thread), compute time (wake-up to last publication),
-  the time since the newest period message and tip estimate arrived (the ages the guard
-  judges), and overruns, all on this clock. **Stale inputs**, judged every wake-up by the pure
-  :class:`~services.controller.guard.InputGuard` on ages measured here: a newest period
+  the time since the newest period message arrived (the joint age the guard judges) and since the
+  newest tip estimate arrived (transport; the guard judges the tip's age from its capture), and
+  overruns, all on this clock. **Stale inputs**, judged every wake-up by the pure
+  :class:`~services.controller.guard.InputGuard` through the
+  :class:`~services.controller.supervised.SupervisedController` (its tip age: the newest period's
+  time minus the newest tip estimate's capture time, sim s, as in-process): a newest period
   message that arrived longer than the run's ``joint_stale_s`` (50 ms, ~17 periods) ago or,
   once one has been seen, tip estimates missing for longer than the estimator's prediction
   can be trusted (predicted theta std beyond the guard's bound, ~600 ms; ``tip_stale_s``, 800 ms,
@@ -58,9 +61,11 @@ the loop never used. Now it decodes one message (both arms) per period.
 * lockstep (``--lockstep``): period ``k`` is computed when its period message ``JointState(k)``
   is in (they come in order, one per period) and every tip estimate due by ``t_k`` (captured at a camera period
   ``t_j``, ``k - j`` a multiple of ``cam_every``, with ``t_j + tip_latency_s <= t_k``)
-  has arrived; a grip request is sent and its GripStatus reply (same request id)
-  awaited, then ``TorqueCommand(k)`` of both arms is published. This is the order of
-  :func:`handover.sim.run`, so the run is the same, number for number.
+  has arrived (:class:`~services.controller.tips.TipSchedule`); the period is that of
+  :meth:`~services.controller.supervised.SupervisedController.period` on sim-time ages (joint
+  age 0), as in :func:`handover.sim.run`; a grip request is sent and its GripStatus reply (same
+  request id) awaited, then ``TorqueCommand(k)`` of both arms is published (in the safe state the
+  held torques: the lockstep plant waits for every period's). So the run is the same, number for number.
 
 **Start-up**: the first torques (and with them the plant's physics, which waits for them)
 are sent only when every input the first tick needs is in (:func:`~services.controller.guard.missing_start_inputs`):
@@ -73,8 +78,8 @@ with :data:`EXIT_START_FAULT`. In real time a tip estimate has thus been seen at
 first tick, and the tip staleness limit covers the whole run.
 
 At phase ``done`` the controller writes its per-tick record
-(:class:`~services.controller.record.TickRecord` at ``record_path``, npz:
-outputs, grip status after the tick, phase times, timing log) *before* publishing the
+(:class:`~shared.records.ControllerRecord` at ``record_path``, npz:
+outputs, grip status after the tick, phase times, tip counts, timing log) *before* publishing the
 ``done`` state, so a harness that sees ``done`` can read a complete file.
 """
 
@@ -84,7 +89,6 @@ import logging
 import queue
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,11 +97,12 @@ import numpy as np
 import zenoh
 
 from services.controller.controller import DONE, ControllerInputs, ControllerOutputs
-from services.controller.guard import GuardDecision, InputGuard, Transition, counts_for_resume, missing_start_inputs
+from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
 from services.controller.record import TickRecord
 from services.controller.release import PeriodRelease
-from services.controller.tips import TipGate
 from services.controller.setup import build_controller, controller_config
+from services.controller.supervised import START_FAILED, SupervisedController
+from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
 from shared import keys, rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
@@ -126,8 +131,6 @@ RECORD_CAPACITY_S = 120.0
 """Per-tick record capacity (s of run); the scenarios' budget is 40 s."""
 EXIT_START_FAULT = 1
 """Exit code when an input of the first tick did not arrive within ``start_timeout_s``."""
-START_PHASE_FAILED = "failed"
-"""Controller phase (status, ControllerState) after a start-up fault."""
 
 
 @dataclass(frozen=True)
@@ -220,13 +223,15 @@ class _ControllerNode:
         self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in keys.ARMS]
         self.pub_state = ports.publisher("controller_state", block=True)
         self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
-        self.phase = "starting"
-        self.guard = InputGuard.from_run(cfg.run)
+        self.sup = SupervisedController(InputGuard.from_run(cfg.run))
+        """The controller (once built), its input guard and the status phase."""
         self.waiting_for: list[str] = []
         """Start-up: what the first tick still lacks (:func:`~services.controller.guard.missing_start_inputs`)."""
         self.start_fault_text = ""
         """Set (for good) when an input of the first tick did not come within ``start_timeout_s``."""
         self.k = 0
+        self.t_s = 0.0
+        """Period index and time (s, sim) of the newest computed tick."""
         self.ticks = 0
         self.request_id = 0
         self.grip_closed = [False, False]
@@ -239,7 +244,6 @@ class _ControllerNode:
         """Real time: ticks that ended after their deadline (the next period's readings due)."""
         self.skipped = 0
         """Real time: released periods not computed because the loop was behind."""
-        self.controller = None
         self.q2 = np.zeros((2, rig.N_ARM_JOINTS))
         self.qd2 = np.zeros((2, rig.N_ARM_JOINTS))
         self.seq = {"tau": 0, "state": 0, "timing": 0, "grip": 0}
@@ -250,8 +254,8 @@ class _ControllerNode:
     def build(self, home_q: np.ndarray) -> None:
         """Load the controller's arm models (start-up only)."""
         run = self.cfg.run
-        self.controller = build_controller(rig.DEFAULT_PARAMS, named_scenario(run.scenario), controller_config(run),
-                                           home_q)
+        self.sup.attach(build_controller(rig.DEFAULT_PARAMS, named_scenario(run.scenario), controller_config(run),
+                                         home_q))
 
     def wait_start(self, stop: threading.Event) -> JointState | None:
         """Block until every input of the first tick is in (:func:`~services.controller.guard.missing_start_inputs`; a found tip
@@ -276,37 +280,51 @@ class _ControllerNode:
 
     # ----- one tick ---------------------------------------------------------------------------------
 
+    def readings(self, js: JointState) -> tuple[np.ndarray, np.ndarray]:
+        """Both arms' readings ``js`` copied into the preallocated, writable ``q2``/``qd2`` (2, 6)."""
+        self.q2[...] = js.q
+        self.qd2[...] = js.qd
+        return self.q2, self.qd2
+
+    def grip(self) -> tuple[bool, bool]:
+        return self.grip_closed[0], self.grip_closed[1]
+
     def step(self, t_s: float, js: JointState, tip_t: float | None,
              tip_xy: np.ndarray | None) -> ControllerOutputs:
-        """:meth:`Controller.step` on both arms' readings ``js`` (copied into the preallocated, writable
-        ``q2``/``qd2``), the grip status ``grip_closed`` and the tip estimate to use this tick (None:
-        none new)."""
-        q2, qd2 = self.q2, self.qd2
-        q2[...] = js.q
-        qd2[...] = js.qd
-        return self.controller.step(ControllerInputs(t_s, q2, qd2, (self.grip_closed[0], self.grip_closed[1]),
-                                                     tip_t, tip_xy))
+        """:meth:`SupervisedController.step` on both arms' readings ``js``, the grip status
+        ``grip_closed`` and the tip estimate to use this tick (None: none new)."""
+        q2, qd2 = self.readings(js)
+        return self.sup.step(ControllerInputs(t_s, q2, qd2, self.grip(), tip_t, tip_xy))
 
     def count_tick(self, k: int, t_s: float, out: ControllerOutputs) -> None:
         """Book a computed tick: the per-tick record (grip status after the tick), ``k`` and ``ticks``."""
-        self.record.append(k, t_s, out, (self.grip_closed[0], self.grip_closed[1]))
-        self.k = k
+        self.record.append(k, t_s, out, self.grip())
+        self.k, self.t_s = k, t_s
         self.ticks += 1
 
     def finish(self, k: int, t_s: float, out: ControllerOutputs, mode: str) -> None:
         """Phase ``done``: the record is written before the ``done`` state is published (a harness that
         sees ``done`` reads a complete file)."""
-        self.phase = DONE
         self.write_record()
         self.publish_state(k, t_s, out)
         log.info("%s: hand-over done at t=%.3f s (k=%d)", mode, t_s, k)
+    def on_transition(self, decision: GuardDecision) -> None:
+        """A guard transition (the status phase and the log are the SupervisedController's): a fault
+        for good ends the run, so its record is written now; the state says so (not on leaving)."""
+        if decision.transition is Transition.LEFT:
+            return
+        if self.sup.guard.for_good:
+            self.write_record()  # the run is over: its record must not wait for a clean shutdown
+        if self.sup.out is not None:
+            self.publish_state(self.k, self.t_s, self.sup.out)
+
     def start_fault(self, missing: list[str]) -> None:
         """Report inputs that never came: log, status, and a ControllerState carrying the fault."""
         self.start_fault_text = (f"start-up fault: after {self.cfg.start_timeout_s:g} s still missing "
                                  f"{'; '.join(missing)}")
-        self.phase = START_PHASE_FAILED
+        self.sup.fail_start()
         log.error("%s; no torques were sent (the plant has not started)", self.start_fault_text)
-        self.pub_state.put(ControllerState(seq=self.seq["state"], t_sim_s=0.0, k=0, phase=self.phase,
+        self.pub_state.put(ControllerState(seq=self.seq["state"], t_sim_s=0.0, k=0, phase=START_FAILED,
                                            rho=np.zeros(2), f_W_hand=np.zeros((2, 3)), theta_hat=np.zeros(2),
                                            p_W_base_hat=np.zeros(3), fault=self.start_fault_text).encode())
         self.seq["state"] += 1
@@ -329,10 +347,11 @@ class _ControllerNode:
         return self.request_id
 
     def publish_state(self, k: int, t_s: float, out) -> None:
-        phase = ABORTED_PHASE if self.guard.for_good else out.phase
+        guard = self.sup.guard
+        phase = ABORTED_PHASE if guard.for_good else out.phase
         self.pub_state.put(self.state_packer.pack(seq=self.seq["state"], t_sim_s=t_s, k=k, phase=phase, rho=out.rho,
                                                   f_W_hand=out.f_W_hand, theta_hat=out.theta_hat,
-                                                  p_W_base_hat=out.p_W_base_hat, fault=self.guard.fault))
+                                                  p_W_base_hat=out.p_W_base_hat, fault=guard.fault))
         self.seq["state"] += 1
 
     def publish_timing(self, t_s: float, force: bool = False) -> None:
@@ -356,37 +375,31 @@ class _ControllerNode:
     def tip_counts(self) -> dict[str, int]:
         """What became of the tip estimates: applied, refused by the estimator (outliers, older than
         its buffer) and by the gate (:meth:`TipGate.counts`); for the status and the record."""
-        est = self.controller.estimator if self.controller is not None else None
+        est = self.sup.controller.estimator if self.sup.attached else None
         return {"tip_updates": est.tip_updates if est else 0, "tip_outliers": est.tip_outliers if est else 0,
                 "tip_rejected_stale": est.tip_rejected_stale if est else 0, **self.tip_gate.counts()}
 
     def write_record(self) -> None:
+        """Write the :class:`~shared.records.ControllerRecord` (once; not without ``record_path``)."""
         if self.cfg.record_path is None or self.record_written:
             return
-        c = self.controller
-        meta = {
-            "phase_times": c.phase_times, "fault": self.guard.fault, **self.tip_counts(),
-            "last_fault": self.guard.last_fault, "safe_state_events": self.guard.safe_state_events,
-            "mode": "lockstep" if self.cfg.run.lockstep else "realtime", "ticks": self.ticks,
-            "overruns": self.overruns,
-            "skipped": self.skipped,
-            "realtime": self.rt_report.summary() if self.rt_report else "not requested",
-            "run": self.cfg.run.as_dict(),
-        }
-        self.record.save(Path(self.cfg.record_path), meta, self.timing)
+        run = self.cfg.run
+        self.record.to_record(self.timing, facts=self.sup.facts(), mode="lockstep" if run.lockstep else "realtime",
+                              ticks=self.ticks, overruns=self.overruns, skipped=self.skipped,
+                              scheduling=self.rt_report.summary() if self.rt_report else "not requested",
+                              tip_gate=self.tip_gate.counts(), run=run).save(Path(self.cfg.record_path))
         self.record_written = True
         log.info("record of %d ticks written to %s", self.record.n, self.cfg.record_path)
 
     def status(self) -> dict:
-        c = self.controller
-        run = self.cfg.run
+        run, guard = self.cfg.run, self.sup.guard
         return {
             "mode": "lockstep" if run.lockstep else "realtime",
-            "phase": self.phase,
+            "phase": self.sup.status_phase,
             "waiting_for": self.waiting_for,
-            "fault": self.guard.fault or self.start_fault_text,
-            "last_fault": self.guard.last_fault or self.start_fault_text,
-            "safe_state_events": self.guard.safe_state_events,
+            "fault": guard.fault or self.start_fault_text,
+            "last_fault": guard.last_fault or self.start_fault_text,
+            "safe_state_events": guard.safe_state_events,
             "k": self.k,
             "ticks": self.ticks,
             "run": run.as_dict(),
@@ -433,17 +446,14 @@ def _get(q: queue.SimpleQueue, stop: threading.Event):
 
 class _LockstepInputs:
     """The inputs of period ``k`` in the order of :func:`handover.sim.run`: the period message (both
-    arms' readings of ``t_k``) and every tip estimate due by ``t_k`` (captured at a camera period ``t_j`` with
-    ``t_j + tip_latency_s <= t_k``), waiting for each. Estimates that arrive early are kept until
-    their period."""
+    arms' readings of ``t_k``) and every tip estimate due by ``t_k``
+    (:class:`~services.controller.tips.TipSchedule`), waiting for each. Estimates that arrive early
+    are kept until their period."""
 
     def __init__(self, node: _ControllerNode, stop: threading.Event) -> None:
-        run = node.cfg.run
         self.js_q, self.tip_q, self.stop = node.js_q, node.tip_q, stop
-        self.cam_every = run.camera_every_periods
-        self.tip_latency_s = run.tip_latency_s
+        self.schedule = TipSchedule.from_run(node.cfg.run)
         self.tips: dict[float, TipEstimate] = {}
-        self.captures: deque = deque()  # sim times of camera periods whose estimate is still to be used
 
     def joints(self, k: int) -> JointState:
         """Both arms' readings of ``t_k``: the period messages come in order (the plant publishes
@@ -455,31 +465,35 @@ class _LockstepInputs:
             if msg.k > k:
                 log.error("lockstep: period message %d while at period %d; ignored", msg.k, k)
 
-    def tip(self, k: int, t_s: float) -> tuple[float | None, np.ndarray | None]:
-        """``(t_capture_s, p_W_tip_xy)`` of the newest found estimate due by ``t_k``, or ``(None, None)``."""
-        if k % self.cam_every == 0:
-            self.captures.append(t_s)
-        tip_t = tip_xy = None
-        while self.captures and self.captures[0] + self.tip_latency_s <= t_s + 1e-9:
-            t_c = self.captures.popleft()
-            while t_c not in self.tips:
-                est = _get(self.tip_q, self.stop)
-                self.tips[est.t_capture_s] = est
-            est = self.tips.pop(t_c)
-            if est.found:
-                tip_t, tip_xy = t_c, est.p_W_tip_xy
-        return tip_t, tip_xy
+    def tip(self, k: int, t_s: float) -> DueTips:
+        """The tip estimates due at period ``k`` (time ``t_s``): every camera period's is awaited."""
+        if self.schedule.is_camera_period(k):
+            self.schedule.expect(t_s)
+        return self.schedule.take(t_s, self._estimate_of)
+
+    def _estimate_of(self, t_capture_s: float) -> np.ndarray | None:
+        while t_capture_s not in self.tips:
+            est = _get(self.tip_q, self.stop)
+            self.tips[est.t_capture_s] = est
+        est = self.tips.pop(t_capture_s)
+        return est.p_W_tip_xy if est.found else None
 
 
-def _lockstep_tick(node: _ControllerNode, k: int, t_s: float, js: JointState, tip_t: float | None,
-                   tip_xy: np.ndarray | None, stop: threading.Event) -> ControllerOutputs:
-    """Step, execute a grip request (await its GripStatus reply), publish ``TorqueCommand(k)``."""
+def _lockstep_tick(node: _ControllerNode, k: int, js: JointState, tips: DueTips,
+                   stop: threading.Event) -> ControllerOutputs:
+    """:meth:`SupervisedController.period` on sim-time ages (as :func:`handover.sim.run`), execute a
+    grip request (await its GripStatus reply), publish ``TorqueCommand(k)``: the new torques, or in
+    the safe state the held ones (the plant waits for every period's)."""
     t0_ns = time.monotonic_ns()  # inputs complete: compute time excludes the waits
-    out = node.step(t_s, js, tip_t, tip_xy)
+    t_s = js.t_sim_s
+    q2, qd2 = node.readings(js)
+    decision, new = node.sup.period(t_s, 0.0, tips, q2, qd2, node.grip())
+    if decision.transition is not Transition.NONE:
+        node.on_transition(decision)
     wait_ns = 0
-    if out.grip_request is not None:
+    if new is not None and new.grip_request is not None:
         t_w = time.monotonic_ns()
-        arm_index, close = out.grip_request
+        arm_index, close = new.grip_request
         rid = node.publish_grip(arm_index, close, t_s)
         while True:
             st = _get(node.grip_q, stop)
@@ -487,6 +501,7 @@ def _lockstep_tick(node: _ControllerNode, k: int, t_s: float, js: JointState, ti
                 node.grip_closed[arm_index] = st.closed
                 break
         wait_ns = time.monotonic_ns() - t_w
+    out = node.sup.out
     node.publish_torques(k, t_s, out.tau, node.js_inbox.latest()[1])
     compute_us = (time.monotonic_ns() - t0_ns - wait_ns) * 1e-3
     now_ns = time.monotonic_ns()
@@ -499,21 +514,19 @@ def _lockstep_tick(node: _ControllerNode, k: int, t_s: float, js: JointState, ti
 def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
     """Compute period after period as its inputs come in, until ``stop``; stay up after ``done``."""
     inputs = _LockstepInputs(node, stop)
-    node.phase = "running"
+    node.sup.start()
     k = 0
     try:
         while not stop.is_set():
             js = inputs.joints(k)
-            t = js.t_sim_s
-            tip_t, tip_xy = inputs.tip(k, t)
-            out = _lockstep_tick(node, k, t, js, tip_t, tip_xy, stop)
-            if out.phase == DONE:
-                node.finish(k, t, out, "lockstep")
-                node.publish_timing(t, force=True)
+            out = _lockstep_tick(node, k, js, inputs.tip(k, js.t_sim_s), stop)
+            if node.sup.just_done:
+                node.finish(k, js.t_sim_s, out, "lockstep")
+                node.publish_timing(js.t_sim_s, force=True)
                 while not stop.wait(WAIT_POLL_S):
                     pass
                 return 0
-            node.telemetry(k, t, out)
+            node.telemetry(k, js.t_sim_s, out)
             k += 1
     except _Stopped:
         pass
@@ -524,9 +537,9 @@ def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
 
 
 class _RealtimeLoop:
-    """The real-time loop (see the module docstring): wake on a period release, judge the inputs'
-    ages with the node's :class:`~services.controller.guard.InputGuard`, and, unless in the safe
-    state, compute the newest released period. State lives in attributes set up once, so a tick
+    """The real-time loop (see the module docstring): wake on a period release, judge the inputs
+    with the node's :class:`~services.controller.supervised.SupervisedController`, and, unless in the
+    safe state, compute the newest released period. State lives in attributes set up once, so a tick
     allocates only what the controller step and the messages need."""
 
     def __init__(self, node: _ControllerNode) -> None:
@@ -538,8 +551,6 @@ class _RealtimeLoop:
         self.last_k = -1
         self.last_tip_seq = -1
         self.guard_tip_seq = -1  # the newest tip estimate the guard has judged
-        self.t_s = 0.0
-        self.out: ControllerOutputs | None = None
         self.wake_ns = 0
         self.joint_age_ns = 0  # at wake-up: since the newest period message arrived (the guard's figure)
 
@@ -547,14 +558,13 @@ class _RealtimeLoop:
         node = self.node
         if node.cfg.run.realtime:
             node.gc_report = freeze_gc()
-        node.phase = "running"
+        node.sup.start()
         while not stop.is_set():
             item = self.next_release()
             tip, r_tip = node.tip_inbox.latest()
-            tip_age_ns = self.wake_ns - r_tip if tip is not None else -1
-            if self.guard_inputs(tip, tip_age_ns).fault or item is None:
+            if self.guard_inputs(tip).fault or item is None:
                 continue
-            self.tick(item, tip, tip_age_ns)
+            self.tick(item, tip, self.wake_ns - r_tip if tip is not None else -1)
         return 0
 
     def next_release(self) -> tuple | None:
@@ -569,50 +579,26 @@ class _RealtimeLoop:
             item = self.release_q.get_nowait()
         return item
 
-    def guard_inputs(self, tip: TipEstimate | None, tip_age_ns: int) -> GuardDecision:
-        """The guard's decision on this wake-up's input ages, the estimator's predicted theta std and,
-        in the safe state, the tilt of a new tip estimate ``tip``; logs and publishes its transitions,
-        and on leaving the safe state has the controller re-initialise its estimator from ``tip``."""
+    def guard_inputs(self, tip: TipEstimate | None) -> GuardDecision:
+        """:meth:`SupervisedController.judge` at the newest period message's time on this wake-up's
+        joint age (since that message arrived, this clock), the tip estimate ``tip`` if new since the
+        last judgement and the newest grip status; tells the node of a transition."""
         node = self.node
-        tip_theta = resume_std = None
         js, r_js = node.js_inbox.latest()
+        tips = NO_TIPS
         if tip is not None and tip.seq != self.guard_tip_seq:
             self.guard_tip_seq = tip.seq
-            if node.guard.fault and tip.found and counts_for_resume(js.t_sim_s - tip.t_capture_s):
-                tip_theta = float(np.abs(node.controller.tip_theta(tip.p_W_tip_xy)).max())
-                resume_std = node.controller.resumed_theta_std(js.t_sim_s, tip.t_capture_s)
+            tips = DueTips(tip.t_capture_s, tip.t_capture_s, tip.p_W_tip_xy) if tip.found else \
+                DueTips(tip.t_capture_s, None, None)
         self.plant_running = self.plant_running or js.k > 0
-        self.joint_age_ns = joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
+        self.joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
             node.grip_closed[i] = ib.latest()[0].closed
-        grip_fault = node.controller.grip_fault((node.grip_closed[0], node.grip_closed[1]))
-        decision = node.guard.check(joint_age_ns * 1e-9, tip_age_ns * 1e-9 if tip_age_ns >= 0 else None,
-                                    self.plant_running, node.release.restarted, grip_fault,
-                                    node.controller.theta_std(), tip_theta,
-                                    tip.t_capture_s if tip_theta is not None else None, resume_std)
-        if decision.transition is Transition.LEFT:
-            node.controller.resume(tip.t_capture_s, tip.p_W_tip_xy)  # LEFT comes with a new found estimate
+        decision = node.sup.judge(js.t_sim_s, self.joint_age_ns * 1e-9, tips, node.grip(), self.plant_running,
+                                  node.release.restarted)
         if decision.transition is not Transition.NONE:
-            self.on_transition(decision)
+            node.on_transition(decision)
         return decision
-
-    def on_transition(self, decision: GuardDecision) -> None:
-        node, out = self.node, self.out
-        if decision.transition is Transition.LEFT:
-            log.warning("inputs fresh again, leaving the safe state (was: %s)", node.guard.last_fault)
-            node.phase = DONE if out is not None and out.phase == DONE else "running"
-            return
-        if decision.transition is Transition.ENTERED:
-            node.phase = "safe_state"
-            log.error("safe state: %s; torques no longer published (the plant's watchdog holds)", decision.fault)
-        else:  # changed, e.g. stale while the plant restarted
-            log.error("safe state: %s", decision.fault)
-        if node.guard.for_good:
-            node.phase = ABORTED_PHASE
-            log.error("run aborted: %s", node.guard.for_good)
-            node.write_record()  # the run is over: its record must not wait for a clean shutdown
-        if out is not None:
-            node.publish_state(node.k, self.t_s, out)
 
     def tick(self, item: tuple, tip: TipEstimate | None, tip_age_ns: int) -> None:
         """Compute the released period: step, publish the torques at once, then the bookkeeping."""
@@ -621,19 +607,19 @@ class _RealtimeLoop:
         if self.last_k >= 0:
             node.skipped += js.k - self.last_k - 1
         k, t = js.k, js.t_sim_s
-        self.last_k, self.t_s = k, t
+        self.last_k = k
         tip_t = tip_xy = None
         if tip is not None and tip.seq != self.last_tip_seq:
             self.last_tip_seq = tip.seq
             if tip.found:
                 tip_t, tip_xy = tip.t_capture_s, tip.p_W_tip_xy
-        self.out = out = node.step(t, js, tip_t, tip_xy)
+        out = node.step(t, js, tip_t, tip_xy)
         if out.grip_request is not None:
             node.publish_grip(out.grip_request[0], out.grip_request[1], t)
         node.publish_torques(k, t, out.tau, r_ns)
         self.book(k, r_ns, time.monotonic_ns(), tip_age_ns)
         node.count_tick(k, t, out)
-        if out.phase == DONE and node.phase != DONE:
+        if node.sup.just_done:
             node.finish(k, t, out, "real time")
         node.telemetry(k, t, out)
 
@@ -666,10 +652,10 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
                 if cfg.run.realtime:
                     node.rt_report = enter_realtime(cfg.rt_priority, log)
                 code = _run_lockstep(node, stop) if cfg.run.lockstep else _RealtimeLoop(node).run(stop)
-            elif node.phase == START_PHASE_FAILED:
+            elif node.sup.status_phase == START_FAILED:
                 code = EXIT_START_FAULT
         finally:
-            if node.controller is not None and node.phase != DONE:
+            if node.sup.attached and node.sup.status_phase != DONE:
                 node.write_record()
             presence.undeclare()
             node.undeclare()

@@ -1,17 +1,81 @@
-"""Which tip estimates the controller takes: the vision run it is bound to, in order, in time.
+"""Which tip estimates the controller takes: the vision run it is bound to, in order, in time, and
+(in-process and lockstep) which are due at a period.
 
 Pure (no I/O; the caller passes its clock): :class:`TipGate` is the ``check`` of the controller's
 ``tip_estimate`` inbox, so a refused estimate is counted and logged like a payload that did not
 decode, and is never kept. Whether an accepted estimate's *value* is plausible is the estimator's
 innovation gate (:meth:`~services.controller.estimator.TipDelayEstimator.tip_update`).
+:class:`TipSchedule` is the modelled camera latency of :func:`handover.sim.run` and of the lockstep
+controller: which captures' estimates are due at ``t_k``, and which of them the period uses.
 """
 
 from __future__ import annotations
 
 import threading
+from collections import deque
+from typing import Callable, NamedTuple
 
+import numpy as np
+
+from shared.config import RunConfig
 from shared.errors import MessageError
 from shared.messages import TipEstimate
+
+DUE_TOL_S = 1e-9
+"""Slack (s) of the due rule ``t_j + tip_latency_s <= t_k``: sim times are sums of periods."""
+
+
+class DueTips(NamedTuple):
+    """What the tip estimates due at one period give it: ``t_delivered_s``, the capture time (s, sim)
+    of the newest estimate delivered at this period, found or not (None: none delivered), and
+    ``t_capture_s``/``p_W_tip_xy`` (m, world, (2,)) of the newest *found* one (None, None: none)."""
+
+    t_delivered_s: float | None
+    t_capture_s: float | None
+    p_W_tip_xy: np.ndarray | None
+
+
+NO_TIPS = DueTips(None, None, None)
+
+
+class TipSchedule:
+    """The camera's modelled latency: an estimate captured at a camera period ``t_j`` (every
+    ``camera_every_periods`` periods, from period 0) is due at the first period ``t_k`` with
+    ``t_j + tip_latency_s <= t_k`` (:data:`DUE_TOL_S`); of those due at ``t_k`` the newest found one is
+    the one the period uses. The caller says which captures will yield an estimate (:meth:`expect`)
+    and hands each one's estimate over when it is due (:meth:`take`)."""
+
+    def __init__(self, camera_every_periods: int, tip_latency_s: float) -> None:
+        if camera_every_periods < 1 or not tip_latency_s >= 0.0:
+            raise ValueError(f"camera_every_periods must be >= 1 and tip_latency_s >= 0, got "
+                             f"{camera_every_periods}, {tip_latency_s}")
+        self.camera_every_periods = camera_every_periods
+        self.tip_latency_s = tip_latency_s
+        self._captures: deque[float] = deque()  # capture times (s) whose estimate is not yet due
+
+    @classmethod
+    def from_run(cls, run: RunConfig) -> TipSchedule:
+        return cls(run.camera_every_periods, run.tip_latency_s)
+
+    def is_camera_period(self, k: int) -> bool:
+        """Whether period ``k`` captures a frame."""
+        return k % self.camera_every_periods == 0
+
+    def expect(self, t_capture_s: float) -> None:
+        """A frame captured at ``t_capture_s`` (s, sim, increasing) will yield an estimate."""
+        self._captures.append(t_capture_s)
+
+    def take(self, t_s: float, estimate_of: Callable[[float], np.ndarray | None]) -> DueTips:
+        """The estimates due at ``t_s`` (s, sim), oldest first: ``estimate_of(t_capture_s)`` gives
+        each one's ``p_W_tip_xy`` (None: the tip was not found) and may block until it has it."""
+        delivered = t_found = xy_found = None
+        captures = self._captures
+        while captures and captures[0] + self.tip_latency_s <= t_s + DUE_TOL_S:
+            delivered = captures.popleft()
+            xy = estimate_of(delivered)
+            if xy is not None:
+                t_found, xy_found = delivered, xy
+        return DueTips(delivered, t_found, xy_found)
 
 SEQ_WINDOW = 120
 """Largest step of ``seq`` accepted within one vision run (2 s of estimates at 60 Hz): a forged

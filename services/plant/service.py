@@ -126,6 +126,7 @@ from shared.messages import (
     SceneState,
     TorqueCommand,
 )
+from shared.records import PlantEvalRecord
 from shared.rt import DeadlineClock, TimingLog, enter_realtime, freeze_gc
 from shared.scenario import scenario as named_scenario
 from shared.service import Inbox, Ports, Presence, RejectCounter
@@ -540,9 +541,9 @@ class _PlantNode:
         if self.cfg.eval_record_path is None:
             return
         n = min(self.k + 1, self.eval_qacc.shape[0])
-        np.savez(self.cfg.eval_record_path, qacc_meas=self.eval_qacc[:n], **self.loop.arrays(n),
-                 step_tick=self.step_timing.values("tick"), step_lateness_us=self.step_timing.values("lateness_us"),
-                 step_work_us=self.step_timing.values("compute_us"))
+        PlantEvalRecord(qacc_meas=self.eval_qacc[:n], **self.loop.arrays(n), step_tick=self.step_timing.values("tick"),
+                        step_lateness_us=self.step_timing.values("lateness_us"),
+                        step_work_us=self.step_timing.values("compute_us")).save(self.cfg.eval_record_path)
         log.info("evaluation record of %d periods written to %s", n, self.cfg.eval_record_path)
 
     def undeclare(self) -> None:

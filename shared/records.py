@@ -1,0 +1,266 @@
+"""Typed records between the services and the ``handover up`` harness, like the messages of
+:mod:`shared.messages`: one frozen dataclass per file, one writer (``save``) and one reader
+(``load``), a version, and validation that names the file and the field on a bad one
+(:class:`~shared.errors.RecordError`).
+
+* :class:`ControllerRecord`: the controller service's per-tick record (``--record FILE.npz``),
+  written when the hand-over is done (or the run aborted, or on exit): per computed tick its
+  outputs, the grip status after it and its hand-over phase, the loop's timing log
+  (:class:`ControllerTimingRecord`), and what the controller knows of the run at its end
+  (:class:`ControllerFacts`, the fields of the summary that only the controller has).
+* :class:`PlantEvalRecord`: the plant service's evaluation record (``--eval-record FILE.npz``),
+  written on exit: per period the arms' true joint accelerations and the plant's view of the loop
+  (:class:`~services.plant.looptiming.LoopTiming`), and the timing of its 1 ms steps.
+
+On disk an npz: every array under its field name (nested records' as ``<record>_<field>``) and the
+scalar fields as JSON under ``meta_json``, with ``record`` (the class name) and ``version``.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from shared.config import DEFAULTS, RunConfig, override
+from shared.errors import ConfigError, RecordError
+
+RECORD_VERSION = 1
+"""Version of both record files; bump on any incompatible field change."""
+
+
+def _check_shapes(where: str, arrays: dict[str, np.ndarray], shapes: dict[str, tuple[int | None, ...]]) -> int | None:
+    """Check each array's shape against ``shapes`` (None: the common length ``n`` of axis 0); returns
+    ``n`` (None if no array has a free axis). Raises RecordError naming the field."""
+    n = None
+    for name, shape in shapes.items():
+        a = arrays[name]
+        if a.ndim != len(shape):
+            raise RecordError(f"{where}.{name}: expected {len(shape)} dimensions, got shape {a.shape}")
+        for axis, (want, got) in enumerate(zip(shape, a.shape)):
+            if want is None:
+                n = got if n is None else n
+                if got != n:
+                    raise RecordError(f"{where}.{name}: expected {n} rows like the other fields, got {got}")
+            elif got != want:
+                raise RecordError(f"{where}.{name}: expected size {want} on axis {axis}, got shape {a.shape}")
+    return n
+
+
+def _write(path: str | Path, record: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    """Write ``arrays`` and ``meta`` (JSON) to ``path`` (npz) atomically (a harness may read it any time)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part.npz")
+    np.savez(tmp, **arrays, meta_json=np.array(json.dumps({"record": record, "version": RECORD_VERSION, **meta})))
+    tmp.replace(path)
+
+
+def _read(path: str | Path, record: str, names: list[str]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays ``names`` and the meta of the ``record`` file at ``path``; RecordError when it is
+    missing, not an npz, of another record or version, or lacks a field."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            files = set(f.files)
+            if "meta_json" not in files:
+                raise RecordError(f"{path}: not a {record} file (no meta_json)")
+            meta = json.loads(str(f["meta_json"]))
+            if meta.get("record") != record or meta.get("version") != RECORD_VERSION:
+                raise RecordError(f"{path}: expected a {record} file of version {RECORD_VERSION}, got "
+                                  f"{meta.get('record')!r} version {meta.get('version')!r}")
+            missing = [n for n in names if n not in files]
+            if missing:
+                raise RecordError(f"{path}: {record} lacks {', '.join(missing)}")
+            return {n: f[n] for n in names}, meta
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        if isinstance(exc, RecordError):
+            raise
+        raise RecordError(f"{path}: cannot read a {record} file: {exc}") from exc
+
+
+def _meta(meta: dict[str, Any], where: str, name: str, kind: type) -> Any:
+    if name not in meta:
+        raise RecordError(f"{where}: meta lacks {name}")
+    v = meta[name]
+    if kind is float and type(v) is int:
+        v = float(v)
+    if type(v) is not kind:
+        raise RecordError(f"{where}.{name}: expected {kind.__name__}, got {type(v).__name__}")
+    return v
+
+
+@dataclass(frozen=True)
+class ControllerFacts:
+    """What the controller knows of its run at the end, for the summary (the same fields in-process,
+    :func:`handover.summary.run_summary`): ``phase_times`` (hand-over phase -> start, s, sim), the
+    estimator's tip counts (applied, refused as outliers, dropped as older than its buffer) and its
+    largest tip innovation (sigmas, rounded to 0.01), the guard's safe-state episodes, its latest
+    fault ("" if none) and its current fault (the run's end)."""
+
+    phase_times: dict[str, float]
+    tip_updates: int
+    tip_outliers: int
+    tip_rejected_stale: int
+    max_innovation_sigmas: float
+    safe_state_events: int
+    last_fault: str
+    fault: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str) -> ControllerFacts:
+        kinds = {"phase_times": dict, "max_innovation_sigmas": float, "last_fault": str, "fault": str}
+        return cls(**{f.name: _meta(d, where, f.name, kinds.get(f.name, int)) for f in fields(cls)})
+
+
+TIMING_FIELDS = ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun")
+
+
+@dataclass(frozen=True)
+class ControllerTimingRecord:
+    """The controller loop's timing log (:class:`~shared.rt.TimingLog`), per computed tick (m,):
+    ``tick`` (period index), ``lateness_us``, ``compute_us``, ``joint_age_ms``, ``tip_age_ms`` (-1: no
+    sample), ``overrun``; all on the controller's clock."""
+
+    tick: np.ndarray
+    lateness_us: np.ndarray
+    compute_us: np.ndarray
+    joint_age_ms: np.ndarray
+    tip_age_ms: np.ndarray
+    overrun: np.ndarray
+
+    def __post_init__(self) -> None:
+        _check_shapes("ControllerTimingRecord", asdict_shallow(self), {n: (None,) for n in TIMING_FIELDS})
+
+    @property
+    def running(self) -> np.ndarray:
+        """Ticks of the loop proper: period 0 is released while the plant waits for it (start-up)."""
+        return self.tick > 0
+
+
+def asdict_shallow(obj: Any) -> dict[str, Any]:
+    """``obj``'s dataclass fields by name, not copied (:func:`dataclasses.asdict` deep-copies arrays)."""
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
+
+
+@dataclass(frozen=True)
+class ControllerRecord:
+    """The controller's record (see the module docstring). Per computed tick (n,): ``k``, ``t_s`` (s,
+    sim), ``holding`` (n, 2) grip status after the tick, ``phase`` (n,) hand-over phase, and the
+    array outputs of :class:`~services.controller.controller.ControllerOutputs`: ``tau`` (n, 2, 6),
+    ``rho`` (n, 2), ``u_N`` (n, 2), ``f_W_hand`` (n, 2, 3), ``theta_hat`` (n, 2), ``p_W_base_hat``
+    (n, 3), ``qdd_cmd`` (n, 2, 6). ``mode``: "lockstep" | "realtime"; ``ticks`` computed,
+    ``overruns`` (ticks late for their deadline) and ``skipped`` (released periods not computed) in
+    real time; ``scheduling``: the real-time report; ``tip_gate``: the TipGate's counts;
+    ``run``: the run configuration."""
+
+    k: np.ndarray
+    t_s: np.ndarray
+    holding: np.ndarray
+    phase: np.ndarray
+    tau: np.ndarray
+    rho: np.ndarray
+    u_N: np.ndarray
+    f_W_hand: np.ndarray
+    theta_hat: np.ndarray
+    p_W_base_hat: np.ndarray
+    qdd_cmd: np.ndarray
+    timing: ControllerTimingRecord
+    facts: ControllerFacts
+    mode: str
+    ticks: int
+    overruns: int
+    skipped: int
+    scheduling: str
+    tip_gate: dict[str, int] = field(default_factory=dict)
+    run: RunConfig = DEFAULTS
+
+    SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
+        "k": (None,), "t_s": (None,), "holding": (None, 2), "phase": (None,), "tau": (None, 2, 6),
+        "rho": (None, 2), "u_N": (None, 2), "f_W_hand": (None, 2, 3), "theta_hat": (None, 2),
+        "p_W_base_hat": (None, 3), "qdd_cmd": (None, 2, 6)}
+
+    def __post_init__(self) -> None:
+        _check_shapes("ControllerRecord", {n: getattr(self, n) for n in self.SHAPES}, self.SHAPES)
+
+    @property
+    def n(self) -> int:
+        return int(self.t_s.size)
+
+    def save(self, path: str | Path) -> None:
+        """The one writer (atomically: see :func:`_write`)."""
+        arrays = {n: getattr(self, n) for n in self.SHAPES}
+        arrays.update({f"timing_{n}": getattr(self.timing, n) for n in TIMING_FIELDS})
+        meta = {"facts": self.facts.as_dict(), "mode": self.mode, "ticks": self.ticks, "overruns": self.overruns,
+                "skipped": self.skipped, "scheduling": self.scheduling, "tip_gate": self.tip_gate,
+                "run": self.run.as_dict()}
+        _write(path, "ControllerRecord", arrays, meta)
+
+    @classmethod
+    def load(cls, path: str | Path) -> ControllerRecord:
+        """The one reader; RecordError (naming the file and the field) on a bad file."""
+        where = f"{path}: ControllerRecord"
+        arrays, meta = _read(path, "ControllerRecord", [*cls.SHAPES, *(f"timing_{n}" for n in TIMING_FIELDS)])
+        timing = ControllerTimingRecord(**{n: arrays.pop(f"timing_{n}") for n in TIMING_FIELDS})
+        try:
+            run = override(DEFAULTS, _meta(meta, where, "run", dict), f"{path} (ControllerRecord.run)")
+        except ConfigError as exc:
+            raise RecordError(f"{where}.run: {exc}") from exc
+        return cls(**arrays, timing=timing, facts=ControllerFacts.from_dict(_meta(meta, where, "facts", dict), where),
+                   mode=_meta(meta, where, "mode", str), ticks=_meta(meta, where, "ticks", int),
+                   overruns=_meta(meta, where, "overruns", int), skipped=_meta(meta, where, "skipped", int),
+                   scheduling=_meta(meta, where, "scheduling", str), tip_gate=_meta(meta, where, "tip_gate", dict),
+                   run=run)
+
+
+@dataclass(frozen=True)
+class PlantEvalRecord:
+    """The plant's evaluation record (see the module docstring). Per period (n,): ``qacc_meas``
+    (n, 2, 6) the arms' true joint accelerations (rad/s^2); the loop as the plant sees it, on its
+    clock (:meth:`~services.plant.looptiming.LoopTiming.arrays`): ``rtt_us``, ``residence_us``,
+    ``uplink_us``, ``downlink_us`` (NaN: not measured), ``applied_at`` (the period whose step switched
+    the pair in, -1: never); ``clock_offset_ms`` and ``clock_offset_bound_us`` (controller minus
+    plant, NaN before a round trip). Per 1 ms step (m,): ``step_tick``, ``step_lateness_us``,
+    ``step_work_us``."""
+
+    qacc_meas: np.ndarray
+    rtt_us: np.ndarray
+    residence_us: np.ndarray
+    uplink_us: np.ndarray
+    downlink_us: np.ndarray
+    applied_at: np.ndarray
+    clock_offset_ms: float
+    clock_offset_bound_us: float
+    step_tick: np.ndarray
+    step_lateness_us: np.ndarray
+    step_work_us: np.ndarray
+
+    PERIOD_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
+        "qacc_meas": (None, 2, 6), "rtt_us": (None,), "residence_us": (None,), "uplink_us": (None,),
+        "downlink_us": (None,), "applied_at": (None,)}
+    STEP_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
+        "step_tick": (None,), "step_lateness_us": (None,), "step_work_us": (None,)}
+    SCALARS: ClassVar[tuple[str, ...]] = ("clock_offset_ms", "clock_offset_bound_us")
+
+    def __post_init__(self) -> None:
+        for shapes in (self.PERIOD_SHAPES, self.STEP_SHAPES):
+            _check_shapes("PlantEvalRecord", {n: np.asarray(getattr(self, n)) for n in shapes}, shapes)
+
+    def save(self, path: str | Path) -> None:
+        """The one writer (atomically)."""
+        arrays = {n: np.asarray(getattr(self, n)) for n in (*self.PERIOD_SHAPES, *self.STEP_SHAPES)}
+        _write(path, "PlantEvalRecord", arrays, {n: float(getattr(self, n)) for n in self.SCALARS})
+
+    @classmethod
+    def load(cls, path: str | Path) -> PlantEvalRecord:
+        """The one reader; RecordError (naming the file and the field) on a bad file."""
+        arrays, meta = _read(path, "PlantEvalRecord", [*cls.PERIOD_SHAPES, *cls.STEP_SHAPES])
+        where = f"{path}: PlantEvalRecord"
+        # JSON has no NaN by the standard, but Python's json writes and reads it
+        return cls(**arrays, **{n: _meta(meta, where, n, float) for n in cls.SCALARS})
