@@ -1,0 +1,119 @@
+"""The typed record files between the services and the harness (shared/records.py): one writer and
+one reader each, a round trip that keeps every field, and a clear error on a bad file."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services.controller.record import TickRecord  # noqa: E402
+from shared.config import DEFAULTS, RunConfig  # noqa: E402
+from shared.errors import RecordError  # noqa: E402
+from shared.records import ControllerFacts, ControllerRecord, PlantEvalRecord  # noqa: E402
+from shared.rt import TimingLog  # noqa: E402
+
+FACTS = ControllerFacts({"stabilise_1": 0.0, "done": 14.214}, 789, 2, 1, 2.11, 1, "tip estimate stale: x", "")
+
+
+def _outputs(i: int) -> SimpleNamespace:
+    return SimpleNamespace(tau=np.full((2, 6), i), rho=np.array([1.0 - i / 10, i / 10]), u_N=np.full(2, i),
+                           f_W_hand=np.full((2, 3), -i), theta_hat=np.full(2, 0.01 * i), p_W_base_hat=np.full(3, i),
+                           qdd_cmd=np.full((2, 6), 2 * i), phase="switch" if i else "stabilise_1", grip_request=None)
+
+
+def _controller_record(n: int = 4) -> ControllerRecord:
+    ticks, timing = TickRecord(10), TimingLog(10)
+    for i in range(n):
+        ticks.append(i, i * 0.003, _outputs(i), (True, i > 1))
+        timing.record(i, 5.0 * i, 100.0 + i, 0.2, -1.0 if i == 0 else 20.0, i == 3)
+    return ticks.to_record(timing, facts=FACTS, mode="realtime", ticks=n, overruns=1, skipped=2,
+                           scheduling="SCHED_FIFO 80", tip_gate={"rejected_tip_epoch": 3},
+                           run=RunConfig(scenario="moving", seed=2))
+
+
+def _plant_record(n: int = 5) -> PlantEvalRecord:
+    return PlantEvalRecord(qacc_meas=np.arange(n * 12, dtype=float).reshape(n, 2, 6), rtt_us=np.full(n, np.nan),
+                           residence_us=np.arange(n, dtype=float), uplink_us=np.ones(n), downlink_us=np.ones(n),
+                           applied_at=np.arange(n) - 1, clock_offset_ms=float("nan"), clock_offset_bound_us=12.5,
+                           step_tick=np.arange(3), step_lateness_us=np.ones(3), step_work_us=np.full(3, 40.0))
+
+
+def test_the_controller_record_keeps_every_field(tmp_path):
+    rec = _controller_record()
+    rec.save(tmp_path / "c.npz")
+    got = ControllerRecord.load(tmp_path / "c.npz")
+    assert got.n == 4 and got.facts == FACTS and got.run == RunConfig(scenario="moving", seed=2)
+    assert (got.mode, got.ticks, got.overruns, got.skipped, got.scheduling) == ("realtime", 4, 1, 2, "SCHED_FIFO 80")
+    assert got.tip_gate == {"rejected_tip_epoch": 3}
+    for name in ControllerRecord.SHAPES:
+        np.testing.assert_array_equal(getattr(got, name), getattr(rec, name), err_msg=name)
+    assert got.phase.tolist() == ["stabilise_1", "switch", "switch", "switch"]
+    assert got.holding[:, 1].tolist() == [False, False, True, True]
+    assert got.timing.tick.tolist() == [0, 1, 2, 3] and got.timing.overrun.tolist() == [False, False, False, True]
+    assert got.timing.running.tolist() == [False, True, True, True]
+    assert not list(tmp_path.glob("*.part.npz"))  # written atomically
+
+
+def test_an_empty_controller_record_round_trips(tmp_path):
+    rec = _controller_record(0)
+    rec.save(tmp_path / "c.npz")
+    got = ControllerRecord.load(tmp_path / "c.npz")
+    assert got.n == 0 and got.tau.shape == (0, 2, 6) and got.timing.tick.size == 0
+
+
+def test_the_plant_record_keeps_every_field_and_its_nans(tmp_path):
+    rec = _plant_record()
+    rec.save(tmp_path / "p.npz")
+    got = PlantEvalRecord.load(tmp_path / "p.npz")
+    for name in (*PlantEvalRecord.PERIOD_SHAPES, *PlantEvalRecord.STEP_SHAPES):
+        np.testing.assert_array_equal(getattr(got, name), getattr(rec, name), err_msg=name)
+    assert np.isnan(got.clock_offset_ms) and got.clock_offset_bound_us == 12.5
+
+
+def test_a_bad_file_says_what_is_wrong_with_it(tmp_path):
+    not_npz = tmp_path / "text.npz"
+    not_npz.write_text("hello")
+    with pytest.raises(RecordError, match=r"text\.npz: cannot read a ControllerRecord file"):
+        ControllerRecord.load(not_npz)
+    with pytest.raises(RecordError, match="cannot read"):
+        ControllerRecord.load(tmp_path / "absent.npz")
+    _plant_record().save(tmp_path / "p.npz")
+    with pytest.raises(RecordError, match="expected a ControllerRecord file of version 1, got 'PlantEvalRecord'"):
+        ControllerRecord.load(tmp_path / "p.npz")
+    arrays = dict(np.load(tmp_path / "p.npz"))
+    meta = json.loads(str(arrays["meta_json"]))
+    np.savez(tmp_path / "v2.npz", **{**arrays, "meta_json": np.array(json.dumps({**meta, "version": 2}))})
+    with pytest.raises(RecordError, match="version 2"):
+        PlantEvalRecord.load(tmp_path / "v2.npz")
+    np.savez(tmp_path / "short.npz", **{n: a for n, a in arrays.items() if n != "uplink_us"})
+    with pytest.raises(RecordError, match="PlantEvalRecord lacks uplink_us"):
+        PlantEvalRecord.load(tmp_path / "short.npz")
+    np.savez(tmp_path / "rows.npz", **{**arrays, "rtt_us": np.zeros(4)})
+    with pytest.raises(RecordError, match=r"PlantEvalRecord\.rtt_us: expected 5 rows"):
+        PlantEvalRecord.load(tmp_path / "rows.npz")
+
+
+def test_a_controller_record_with_a_bad_field_names_it(tmp_path):
+    _controller_record().save(tmp_path / "c.npz")
+    arrays = dict(np.load(tmp_path / "c.npz"))
+    meta = json.loads(str(arrays["meta_json"]))
+    np.savez(tmp_path / "shape.npz", **{**arrays, "tau": np.zeros((4, 2, 7))})
+    with pytest.raises(RecordError, match=r"ControllerRecord\.tau: expected size 6 on axis 2"):
+        ControllerRecord.load(tmp_path / "shape.npz")
+    bad_facts = {**meta, "facts": {**meta["facts"], "tip_updates": "789"}}
+    np.savez(tmp_path / "facts.npz", **{**arrays, "meta_json": np.array(json.dumps(bad_facts))})
+    with pytest.raises(RecordError, match=r"tip_updates: expected int, got str"):
+        ControllerRecord.load(tmp_path / "facts.npz")
+    bad_run = {**meta, "run": {**meta["run"], "period_ms": 3}}
+    np.savez(tmp_path / "run.npz", **{**arrays, "meta_json": np.array(json.dumps(bad_run))})
+    with pytest.raises(RecordError, match=r"ControllerRecord\.run: .*unknown setting\(s\) period_ms"):
+        ControllerRecord.load(tmp_path / "run.npz")
+    assert ControllerRecord.load(tmp_path / "c.npz").run.period_s == DEFAULTS.period_s
