@@ -245,14 +245,14 @@ def print_pingpong(res: dict[str, Any]) -> None:
 def _rig_run(cfg, out: Path) -> tuple[dict, dict[str, np.ndarray]]:
     """One ``handover up`` run and the per-tick arrays the benchmark reads from its records."""
     from handover.up import run_up
+    from shared.records import ControllerRecord, PlantEvalRecord
 
     summary = run_up(cfg)
-    with np.load(out / "controller_record.npz") as f:
-        run = f["timing_tick"] > 0  # period 0 is released while the plant waits for it (start-up)
-        arrays = {"tick": f["timing_tick"][run], "lateness_us": f["timing_lateness_us"][run],
-                  "compute_us": f["timing_compute_us"][run], "tip_age_ms": f["timing_tip_age_ms"][run]}
-    with np.load(out / "plant_eval.npz") as f:
-        rtt_k = f["rtt_us"]
+    timing = ControllerRecord.load(out / "controller_record.npz").timing
+    run = timing.running  # period 0 is released while the plant waits for it (start-up)
+    arrays = {"tick": timing.tick[run], "lateness_us": timing.lateness_us[run],
+              "compute_us": timing.compute_us[run], "tip_age_ms": timing.tip_age_ms[run]}
+    rtt_k = PlantEvalRecord.load(out / "plant_eval.npz").rtt_us
     arrays["rtt_us"] = rtt_k[np.isfinite(rtt_k)]
     # the round trip without the controller's own compute of that period: transport + wake-ups
     inside = arrays["tick"] < rtt_k.size

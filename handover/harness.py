@@ -260,7 +260,7 @@ def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event,
             check()
             continue
         if isinstance(ev, ControllerState):
-            if watch is not None:
+            if watch is not None and on_phase is not None:
                 watch.add(ev)
                 if ev.phase != phase:
                     phase = ev.phase

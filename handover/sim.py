@@ -6,19 +6,21 @@ calls them within one control period ``k`` (period ``T`` = 3 ms):
 1. the plant's encoder readings at ``t_k`` and, every camera period, a frame
    rendered from the plant state at ``t_k``; the tracker's estimate of that frame
    reaches the controller ``tip_latency_s`` later (exposure, read-out, tracking and
-   transport of a real camera);
-2. the controller step on the readings of ``t_k``, the newest tip estimate and the
-   grip status;
+   transport of a real camera: :class:`~services.controller.tips.TipSchedule`);
+2. the controller's period (:meth:`~services.controller.supervised.SupervisedController.period`,
+   the same object the controller service runs): its input guard, then the controller step on the
+   readings of ``t_k``, the newest tip estimate due and the grip status;
 3. a grip or release request executed by the plant;
 4. the plant advances ``T`` under the new torques (zero-order hold).
 
-``handover up --lockstep`` runs the same sequence over Zenoh and must agree with
-this loop.
+:class:`InProcessRig` holds these steps (:meth:`InProcessRig.control`, :meth:`InProcessRig.advance`);
+:func:`run` records each period and ends the run. ``handover up --lockstep`` runs the same sequence
+over Zenoh and must agree with this loop.
 
 The controller service's input guard (:class:`services.controller.guard.InputGuard`)
-judges every period on sim-time ages: the joint readings are those of ``t_k`` (age 0),
-the tip estimate's age is ``t_k`` minus the capture time of the newest estimate delivered
-(found or not, as the service sees them), the estimator's predicted theta std and, in the safe
+judges every period on sim-time ages: the joint readings are those of ``t_k`` (age 0), the tip
+estimate's age is the supervised controller's (``t_k`` minus the capture time of the newest estimate
+delivered, found or not), the estimator's predicted theta std and, in the safe
 state, the tilt of each new tip estimate. In the safe state the loop does what the service does:
 it computes nothing (the last torques stay applied, zero-order hold) and the plant's watchdog holds
 the arms once they are older than ``watchdog_s``; on leaving it the controller re-initialises its
@@ -46,7 +48,7 @@ from services.controller.guard import InputGuard
 from services.controller.setup import build_controller, controller_config
 from services.controller.supervised import SupervisedController
 from services.controller.tips import DueTips, TipSchedule
-from services.plant.plant import Plant, PlantConfig, Watchdog
+from services.plant.plant import EncoderReading, Plant, PlantConfig, Watchdog
 from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
 from shared import rig
@@ -113,7 +115,7 @@ def _arms_view(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return a[lo:lo + idx.size].reshape(idx.shape)
 
 
-def _plant_of(run_cfg: RunConfig) -> tuple[Plant, list]:
+def _plant_of(run_cfg: RunConfig) -> tuple[Plant, tuple[EncoderReading, EncoderReading]]:
     """The run's plant and its first readings (both arms' states after the reset)."""
     sc = run_cfg.scenario_spec
     plant = Plant(
@@ -167,14 +169,14 @@ class InProcessRig:
         """The controller's side of period ``k`` at ``t`` (s); returns the outputs in force (held in
         the safe state, where the service computes nothing)."""
         plant = self.plant
-        _, new = self.sup.period(t, 0.0, self.tips(k, t), plant.last_q, plant.last_qd, plant.grip_status())
-        if new is not None:
+        _, out, computed = self.sup.period(t, 0.0, self.tips(k, t), plant.last_q, plant.last_qd, plant.grip_status())
+        if computed:
             self.t_cmd = t
-            if new.grip_request is not None:
-                arm_index, close = new.grip_request
+            if out.grip_request is not None:
+                arm_index, close = out.grip_request
                 result = plant.grip(arm_index + 1, close)
                 log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
-        return self.sup.out
+        return out
 
     def advance(self, k: int, t: float, tau_cmd: np.ndarray) -> None:
         """The plant's side: the torque path (delayed by whole periods if so configured), the

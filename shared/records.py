@@ -51,7 +51,7 @@ def _check_shapes(where: str, arrays: dict[str, np.ndarray], shapes: dict[str, t
     return n
 
 
-def _write(path: str | Path, record: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+def _write(path: str | Path, record: str, arrays: dict[str, Any], meta: dict[str, Any]) -> None:
     """Write ``arrays`` and ``meta`` (JSON) to ``path`` (npz) atomically (a harness may read it any time)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -60,7 +60,7 @@ def _write(path: str | Path, record: str, arrays: dict[str, np.ndarray], meta: d
     tmp.replace(path)
 
 
-def _read(path: str | Path, record: str, names: list[str]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def _read(path: str | Path, record: str, names: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
     """The arrays ``names`` and the meta of the ``record`` file at ``path``; RecordError when it is
     missing, not an npz, of another record or version, or lacks a field."""
     try:

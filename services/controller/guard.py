@@ -2,9 +2,11 @@
 
 A pure policy, no I/O, no clock: the caller measures the ages of its inputs on its own (the
 receiver's) clock and passes them in; the guard says whether the controller may act on them and
-what changed. The real-time service (:mod:`services.controller.service`) stops publishing torques
-while the guard reports a fault (the plant's watchdog then holds the arms); the in-process run
-(:func:`handover.sim.run`) applies the same guard on sim-time ages and reports its episodes.
+what changed. Every runner drives it through
+:class:`~services.controller.supervised.SupervisedController` (which also states the one definition
+of the tip age given here): the real-time service (:mod:`services.controller.service`) stops
+publishing torques while the guard reports a fault (the plant's watchdog then holds the arms); the
+in-process run (:func:`handover.sim.run`) and the lockstep service apply it on sim-time ages.
 
 The rule, in order of precedence:
 

@@ -372,12 +372,14 @@ class _ControllerNode:
         js = self.js_inbox.latest()[0]
         self.tip_gate.check(msg, time.monotonic_ns(), js.t_sim_s if js is not None else float("inf"))
 
-    def tip_counts(self) -> dict[str, int]:
-        """What became of the tip estimates: applied, refused by the estimator (outliers, older than
-        its buffer) and by the gate (:meth:`TipGate.counts`); for the status and the record."""
-        est = self.sup.controller.estimator if self.sup.attached else None
-        return {"tip_updates": est.tip_updates if est else 0, "tip_outliers": est.tip_outliers if est else 0,
-                "tip_rejected_stale": est.tip_rejected_stale if est else 0, **self.tip_gate.counts()}
+    def tip_counts(self) -> dict[str, int | float]:
+        """What became of the tip estimates, for the status: applied, refused by the estimator (outliers,
+        older than its buffer) and its largest innovation (sigmas), as in the record's
+        :class:`~shared.records.ControllerFacts`, and refused by the gate (:meth:`TipGate.counts`)."""
+        f = self.sup.facts() if self.sup.attached else None
+        return {"tip_updates": f.tip_updates if f else 0, "tip_outliers": f.tip_outliers if f else 0,
+                "tip_rejected_stale": f.tip_rejected_stale if f else 0,
+                "max_innovation_sigmas": f.max_innovation_sigmas if f else 0.0, **self.tip_gate.counts()}
 
     def write_record(self) -> None:
         """Write the :class:`~shared.records.ControllerRecord` (once; not without ``record_path``)."""
@@ -487,13 +489,13 @@ def _lockstep_tick(node: _ControllerNode, k: int, js: JointState, tips: DueTips,
     t0_ns = time.monotonic_ns()  # inputs complete: compute time excludes the waits
     t_s = js.t_sim_s
     q2, qd2 = node.readings(js)
-    decision, new = node.sup.period(t_s, 0.0, tips, q2, qd2, node.grip())
+    decision, out, computed = node.sup.period(t_s, 0.0, tips, q2, qd2, node.grip())
     if decision.transition is not Transition.NONE:
         node.on_transition(decision)
     wait_ns = 0
-    if new is not None and new.grip_request is not None:
+    if computed and out.grip_request is not None:
         t_w = time.monotonic_ns()
-        arm_index, close = new.grip_request
+        arm_index, close = out.grip_request
         rid = node.publish_grip(arm_index, close, t_s)
         while True:
             st = _get(node.grip_q, stop)
@@ -501,7 +503,6 @@ def _lockstep_tick(node: _ControllerNode, k: int, js: JointState, tips: DueTips,
                 node.grip_closed[arm_index] = st.closed
                 break
         wait_ns = time.monotonic_ns() - t_w
-    out = node.sup.out
     node.publish_torques(k, t_s, out.tau, node.js_inbox.latest()[1])
     compute_us = (time.monotonic_ns() - t0_ns - wait_ns) * 1e-3
     now_ns = time.monotonic_ns()

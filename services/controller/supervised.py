@@ -109,19 +109,20 @@ class SupervisedController:
             self.t_tip_delivered_s = tips.t_delivered_s
         guard, c = self.guard, self.controller
         tip_t, tip_xy = tips.t_capture_s, tips.p_W_tip_xy
-        judge_resume = bool(guard.fault) and tip_xy is not None and counts_for_resume(t_s - tip_t)
-        decision = guard.check(
-            joint_age_s, self.tip_age_s(t_s), plant_running, restarted, c.grip_fault(grip_closed), c.theta_std(),
-            float(np.abs(c.tip_theta(tip_xy)).max()) if judge_resume else None,
-            tip_t if judge_resume else None, c.resumed_theta_std(t_s, tip_t) if judge_resume else None)
+        tip_theta = resume_std = resume_t = None  # judged only in the safe state, on a new, fresh, found estimate
+        if guard.fault and tip_t is not None and tip_xy is not None and counts_for_resume(t_s - tip_t):
+            tip_theta = float(np.abs(c.tip_theta(tip_xy)).max())
+            resume_t, resume_std = tip_t, c.resumed_theta_std(t_s, tip_t)
+        decision = guard.check(joint_age_s, self.tip_age_s(t_s), plant_running, restarted, c.grip_fault(grip_closed),
+                               c.theta_std(), tip_theta, resume_t, resume_std)
         if decision.transition is not Transition.NONE:
             self._on_transition(t_s, decision, tip_t, tip_xy)
         return decision
 
     def _on_transition(self, t_s: float, decision: GuardDecision, tip_t: float | None,
                        tip_xy: np.ndarray | None) -> None:
-        if decision.transition is Transition.LEFT:  # LEFT comes with a new found estimate
-            self.controller.resume(tip_t, tip_xy)
+        if decision.transition is Transition.LEFT and tip_t is not None and tip_xy is not None:
+            self.controller.resume(tip_t, tip_xy)  # LEFT comes with a new found estimate
             self.status_phase = DONE if self.out is not None and self.out.phase == DONE else RUNNING
             log.warning("t=%.3f s inputs fresh again, leaving the safe state (was: %s)", t_s, self.guard.last_fault)
             return
@@ -145,12 +146,12 @@ class SupervisedController:
 
     def period(self, t_s: float, joint_age_s: float, tips: DueTips, q: np.ndarray, qd: np.ndarray,
                grip_closed: tuple[bool, bool], plant_running: bool = True,
-               restarted: str = "") -> tuple[GuardDecision, ControllerOutputs | None]:
+               restarted: str = "") -> tuple[GuardDecision, ControllerOutputs, bool]:
         """One period (the module docstring's order): :meth:`judge`, then :meth:`step` on the
         readings ``q``, ``qd`` ((2, 6) rad, rad/s, of ``t_s``) unless in the safe state with outputs
-        to hold. Returns the guard's decision and the new outputs (None when nothing was computed:
-        :attr:`out` holds)."""
+        to hold. Returns the guard's decision, the outputs in force (held in the safe state) and
+        whether they were computed at this period."""
         decision = self.judge(t_s, joint_age_s, tips, grip_closed, plant_running, restarted)
         if decision.safe_state and self.out is not None:
-            return decision, None
-        return decision, self.step(ControllerInputs(t_s, q, qd, grip_closed, tips.t_capture_s, tips.p_W_tip_xy))
+            return decision, self.out, False
+        return decision, self.step(ControllerInputs(t_s, q, qd, grip_closed, tips.t_capture_s, tips.p_W_tip_xy)), True
