@@ -169,7 +169,8 @@ class InProcessRig:
         """The controller's side of period ``k`` at ``t`` (s); returns the outputs in force (held in
         the safe state, where the service computes nothing)."""
         plant = self.plant
-        _, out, computed = self.sup.period(t, 0.0, self.tips(k, t), plant.last_q, plant.last_qd, plant.grip_status())
+        _, computed = self.sup.period(t, 0.0, self.tips(k, t), plant.last_q, plant.last_qd, plant.grip_status())
+        out = self.sup.outputs
         if computed:
             self.t_cmd = t
             if out.grip_request is not None:

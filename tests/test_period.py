@@ -138,14 +138,14 @@ def test_a_period_judges_then_steps_and_holds_in_the_safe_state_until_fresh_tips
     sup, stub = _supervised()
     assert sup.status_phase == RUNNING
     stale = DEFAULTS.joint_stale_s * 2
-    decision, out, computed = sup.period(0.0, stale, NO_TIPS, Q, Q, GRIP)
+    decision, computed = sup.period(0.0, stale, NO_TIPS, Q, Q, GRIP)
     assert decision.transition is Transition.ENTERED and sup.status_phase == SAFE_STATE
     assert computed and len(stub.inputs) == 1  # the first period always computes: torques to hold
-    decision, out, computed = sup.period(T, stale, NO_TIPS, Q, Q, GRIP)
-    assert not computed and out is sup.out and out.tau[0, 0] == 1.0 and len(stub.inputs) == 1  # held
+    decision, computed = sup.period(T, stale, NO_TIPS, Q, Q, GRIP)
+    assert not computed and sup.outputs.tau[0, 0] == 1.0 and len(stub.inputs) == 1  # held
     # fresh joints; new found estimates over the dwell: the third resumes, and that period computes on it
     for i, t in enumerate((0.05, 0.0667, 0.0833)):
-        decision, out, computed = sup.period(t, 0.0, _found(t - 0.02), Q, Q, GRIP)
+        decision, computed = sup.period(t, 0.0, _found(t - 0.02), Q, Q, GRIP)
         if i < RESUME_TIPS - 1:
             assert not computed and sup.status_phase == SAFE_STATE
     assert decision.transition is Transition.LEFT and sup.status_phase == RUNNING
@@ -154,12 +154,34 @@ def test_a_period_judges_then_steps_and_holds_in_the_safe_state_until_fresh_tips
     assert sup.guard.safe_state_events == 1
 
 
+def test_a_tip_judged_without_a_period_is_used_by_the_next_step_once():
+    sup, stub = _supervised()
+    sup.period(0.0, 0.0, NO_TIPS, Q, Q, GRIP)
+    _, computed = sup.period(0.0, 0.0, _found(0.001), Q, Q, GRIP, compute=False)  # a real-time wake-up, no release
+    assert not computed and len(stub.inputs) == 1
+    sup.period(T, 0.0, DueTips(0.002, None, None), Q, Q, GRIP)  # a newer one, not found: the found one is used
+    assert stub.inputs[-1].tip_t_capture_s == 0.001
+    sup.period(2 * T, 0.0, NO_TIPS, Q, Q, GRIP)
+    assert stub.inputs[-1].tip_t_capture_s is None and stub.inputs[-1].p_W_tip_xy is None
+
+
+def test_without_first_step_always_a_safe_state_computes_nothing_at_all():
+    stub = _StubController()
+    sup = SupervisedController(InputGuard.from_run(DEFAULTS), stub, first_step_always=False)  # type: ignore[arg-type]
+    sup.start()
+    stub.fault = "grip of arm2 closed without a grasp request"
+    _, computed = sup.period(0.0, 0.0, NO_TIPS, Q, Q, GRIP)
+    assert not computed and stub.inputs == [] and sup.out is None
+    with pytest.raises(RuntimeError, match="no period computed"):
+        _ = sup.outputs
+
+
 def test_the_tip_age_is_counted_from_the_capture_of_the_newest_estimate_delivered_found_or_not():
     sup, _ = _supervised()
     sup.period(0.0, 0.0, _found(0.0), Q, Q, GRIP)
     sup.period(0.1, 0.0, DueTips(0.1, None, None), Q, Q, GRIP)  # delivered, tip not found
     assert sup.tip_age_s(0.5) == pytest.approx(0.4)
-    decision, _, _ = sup.period(0.1 + DEFAULTS.tip_stale_s + 0.01, 0.0, NO_TIPS, Q, Q, GRIP)
+    decision, _ = sup.period(0.1 + DEFAULTS.tip_stale_s + 0.01, 0.0, NO_TIPS, Q, Q, GRIP)
     assert decision.fault == f"tip estimate stale: {(DEFAULTS.tip_stale_s + 0.01) * 1e3:.1f} ms old " \
                              f"(limit {DEFAULTS.tip_stale_s * 1e3:g} ms)"
 
@@ -183,7 +205,7 @@ def test_the_status_phase_is_done_from_the_first_done_step_and_again_after_a_saf
 def test_a_fault_for_good_aborts_and_a_missing_input_fails_the_start():
     sup, stub = _supervised()
     stub.fault = "grip of arm1 opened without a release request"
-    decision, _, _ = sup.period(0.0, 0.0, NO_TIPS, Q, Q, GRIP)
+    decision, _ = sup.period(0.0, 0.0, NO_TIPS, Q, Q, GRIP)
     assert decision.fault == stub.fault and sup.status_phase == ABORTED and sup.guard.for_good == stub.fault
     sup, _ = _supervised()
     sup.fail_start()

@@ -96,7 +96,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from services.controller.controller import DONE, ControllerInputs, ControllerOutputs
+from services.controller.controller import DONE, ControllerOutputs
 from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
 from services.controller.record import TickRecord
 from services.controller.release import PeriodRelease
@@ -223,7 +223,7 @@ class _ControllerNode:
         self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in keys.ARMS]
         self.pub_state = ports.publisher("controller_state", block=True)
         self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
-        self.sup = SupervisedController(InputGuard.from_run(cfg.run))
+        self.sup = SupervisedController(InputGuard.from_run(cfg.run), first_step_always=cfg.run.lockstep)
         """The controller (once built), its input guard and the status phase."""
         self.waiting_for: list[str] = []
         """Start-up: what the first tick still lacks (:func:`~services.controller.guard.missing_start_inputs`)."""
@@ -288,13 +288,6 @@ class _ControllerNode:
 
     def grip(self) -> tuple[bool, bool]:
         return self.grip_closed[0], self.grip_closed[1]
-
-    def step(self, t_s: float, js: JointState, tip_t: float | None,
-             tip_xy: np.ndarray | None) -> ControllerOutputs:
-        """:meth:`SupervisedController.step` on both arms' readings ``js``, the grip status
-        ``grip_closed`` and the tip estimate to use this tick (None: none new)."""
-        q2, qd2 = self.readings(js)
-        return self.sup.step(ControllerInputs(t_s, q2, qd2, self.grip(), tip_t, tip_xy))
 
     def count_tick(self, k: int, t_s: float, out: ControllerOutputs) -> None:
         """Book a computed tick: the per-tick record (grip status after the tick), ``k`` and ``ticks``."""
@@ -489,7 +482,8 @@ def _lockstep_tick(node: _ControllerNode, k: int, js: JointState, tips: DueTips,
     t0_ns = time.monotonic_ns()  # inputs complete: compute time excludes the waits
     t_s = js.t_sim_s
     q2, qd2 = node.readings(js)
-    decision, out, computed = node.sup.period(t_s, 0.0, tips, q2, qd2, node.grip())
+    decision, computed = node.sup.period(t_s, 0.0, tips, q2, qd2, node.grip())
+    out = node.sup.outputs
     if decision.transition is not Transition.NONE:
         node.on_transition(decision)
     wait_ns = 0
@@ -550,8 +544,7 @@ class _RealtimeLoop:
         self.period_ns = int(round(node.cfg.run.period_s * 1e9))
         self.plant_running = False  # the plant re-publishes t_0 slowly until our first torques arrive
         self.last_k = -1
-        self.last_tip_seq = -1
-        self.guard_tip_seq = -1  # the newest tip estimate the guard has judged
+        self.guard_tip_seq = -1  # the newest tip estimate judged
         self.wake_ns = 0
         self.joint_age_ns = 0  # at wake-up: since the newest period message arrived (the guard's figure)
 
@@ -563,9 +556,8 @@ class _RealtimeLoop:
         while not stop.is_set():
             item = self.next_release()
             tip, r_tip = node.tip_inbox.latest()
-            if self.guard_inputs(tip).fault or item is None:
-                continue
-            self.tick(item, tip, self.wake_ns - r_tip if tip is not None else -1)
+            if self.period(item, tip):
+                self.publish(item, self.wake_ns - r_tip if tip is not None else -1)
         return 0
 
     def next_release(self) -> tuple | None:
@@ -580,41 +572,40 @@ class _RealtimeLoop:
             item = self.release_q.get_nowait()
         return item
 
-    def guard_inputs(self, tip: TipEstimate | None) -> GuardDecision:
-        """:meth:`SupervisedController.judge` at the newest period message's time on this wake-up's
-        joint age (since that message arrived, this clock), the tip estimate ``tip`` if new since the
-        last judgement and the newest grip status; tells the node of a transition."""
+    def period(self, item: tuple | None, tip: TipEstimate | None) -> bool:
+        """:meth:`SupervisedController.period` on this wake-up: judged at the released period's time
+        (else the newest period message's) on the joint age (since the newest period message arrived,
+        this clock), the tip estimate ``tip`` if new since the last judgement and the newest grip
+        status; computed if a period was released. Tells the node of a transition; returns whether
+        the period was computed."""
         node = self.node
-        js, r_js = node.js_inbox.latest()
+        js_new, r_js = node.js_inbox.latest()
+        js = item[0] if item is not None else js_new
         tips = NO_TIPS
         if tip is not None and tip.seq != self.guard_tip_seq:
             self.guard_tip_seq = tip.seq
             tips = DueTips(tip.t_capture_s, tip.t_capture_s, tip.p_W_tip_xy) if tip.found else \
                 DueTips(tip.t_capture_s, None, None)
-        self.plant_running = self.plant_running or js.k > 0
+        self.plant_running = self.plant_running or js_new.k > 0
         self.joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
             node.grip_closed[i] = ib.latest()[0].closed
-        decision = node.sup.judge(js.t_sim_s, self.joint_age_ns * 1e-9, tips, node.grip(), self.plant_running,
-                                  node.release.restarted)
+        q2, qd2 = node.readings(js)
+        decision, computed = node.sup.period(js.t_sim_s, self.joint_age_ns * 1e-9, tips, q2, qd2, node.grip(),
+                                             self.plant_running, node.release.restarted, compute=item is not None)
         if decision.transition is not Transition.NONE:
             node.on_transition(decision)
-        return decision
+        return computed
 
-    def tick(self, item: tuple, tip: TipEstimate | None, tip_age_ns: int) -> None:
-        """Compute the released period: step, publish the torques at once, then the bookkeeping."""
+    def publish(self, item: tuple, tip_age_ns: int) -> None:
+        """The computed period's torques at once (and its grip request), then the bookkeeping."""
         node = self.node
         js, r_ns = item  # PeriodRelease releases each period once, in increasing order
         if self.last_k >= 0:
             node.skipped += js.k - self.last_k - 1
         k, t = js.k, js.t_sim_s
         self.last_k = k
-        tip_t = tip_xy = None
-        if tip is not None and tip.seq != self.last_tip_seq:
-            self.last_tip_seq = tip.seq
-            if tip.found:
-                tip_t, tip_xy = tip.t_capture_s, tip.p_W_tip_xy
-        out = node.step(t, js, tip_t, tip_xy)
+        out = node.sup.outputs
         if out.grip_request is not None:
             node.publish_grip(out.grip_request[0], out.grip_request[1], t)
         node.publish_torques(k, t, out.tau, r_ns)

@@ -11,14 +11,14 @@ of the newest tip estimate delivered so far, found or not, in sim seconds, ``t_k
 judged (in real time: the newest period message's). It counts the camera's latency and the
 transport in, as the estimator does (it applies an estimate at its capture time).
 
-**The order of one period** (:meth:`SupervisedController.period`): judge the inputs
-(:meth:`~SupervisedController.judge`: a new, found, fresh tip estimate's tilt while in the safe state,
-the guard's check, and on leaving the safe state the estimator re-initialised from that estimate),
-then, unless in the safe state, the controller step on the readings of ``t_k`` and the newest found
-tip estimate. In the safe state nothing is computed: the newest outputs stay (zero-order hold),
-except before the first step, which always runs (a runner needs torques to hold). The real-time loop
-judges on every wake-up, also one without a new period, and steps on a released one: it calls
-:meth:`~SupervisedController.judge` and :meth:`~SupervisedController.step` itself, in that order.
+**The order of one period**, written here only (:meth:`SupervisedController.period`): judge the
+inputs (:meth:`~SupervisedController.judge`: a new, found, fresh tip estimate's tilt while in the
+safe state, the guard's check, and on leaving the safe state the estimator re-initialised from that
+estimate), then, unless in the safe state, the controller step on the readings of ``t_k`` and the
+newest found tip estimate no step has used yet. In the safe state nothing is computed: the newest
+outputs stay (zero-order hold), except, for runners that need torques every period, before the
+first step. The real-time loop judges on every wake-up, also one without a new period
+(``compute=False``: a tip estimate judged then is used by the next step).
 
 **The status phase** (:attr:`SupervisedController.status_phase`, the service's ``phase`` in its
 status): :data:`STARTING` until :meth:`~SupervisedController.start` (:data:`START_FAILED` after
@@ -55,14 +55,18 @@ class SupervisedController:
     """A :class:`~services.controller.controller.Controller` (given by :meth:`attach`, once built)
     and its :class:`~services.controller.guard.InputGuard`; see the module docstring for the period
     and the status phase. ``out``: the newest outputs computed (None before the first step);
-    ``just_done``: the latest step is the first whose hand-over phase is ``done``."""
+    ``just_done``: the latest step is the first whose hand-over phase is ``done``.
+    ``first_step_always``: compute the first period even in the safe state (runners whose plant
+    needs torques every period: in-process, lockstep); the real-time service publishes none then."""
 
-    def __init__(self, guard: InputGuard, controller: Controller | None = None) -> None:
+    def __init__(self, guard: InputGuard, controller: Controller | None = None, first_step_always: bool = True) -> None:
         self.guard = guard
         self._controller = controller
+        self.first_step_always = first_step_always
         self.status_phase = STARTING
         self.out: ControllerOutputs | None = None
         self.just_done = False
+        self._tip: tuple[float, np.ndarray] | None = None  # the newest found tip estimate no step has used yet
         self.t_tip_delivered_s: float | None = None
         """Capture time (s, sim) of the newest tip estimate delivered, found or not (None: none yet)."""
 
@@ -109,6 +113,8 @@ class SupervisedController:
             self.t_tip_delivered_s = tips.t_delivered_s
         guard, c = self.guard, self.controller
         tip_t, tip_xy = tips.t_capture_s, tips.p_W_tip_xy
+        if tip_t is not None and tip_xy is not None:
+            self._tip = (tip_t, tip_xy)
         tip_theta = resume_std = resume_t = None  # judged only in the safe state, on a new, fresh, found estimate
         if guard.fault and tip_t is not None and tip_xy is not None and counts_for_resume(t_s - tip_t):
             tip_theta = float(np.abs(c.tip_theta(tip_xy)).max())
@@ -136,22 +142,33 @@ class SupervisedController:
             self.status_phase = ABORTED
             log.error("run aborted: %s", self.guard.for_good)
 
-    def step(self, inputs: ControllerInputs) -> ControllerOutputs:
-        """The controller step; the status phase becomes ``done`` with the first ``done`` output."""
-        self.out = out = self.controller.step(inputs)
+    @property
+    def outputs(self) -> ControllerOutputs:
+        """The outputs in force: the newest computed (held in the safe state)."""
+        if self.out is None:
+            raise RuntimeError("SupervisedController: no period computed yet")
+        return self.out
+
+    def _step(self, t_s: float, q: np.ndarray, qd: np.ndarray, grip_closed: tuple[bool, bool]) -> None:
+        """The controller step on the newest found tip estimate not used yet; the status phase
+        becomes ``done`` with the first ``done`` output."""
+        tip_t, tip_xy = self._tip if self._tip is not None else (None, None)
+        self._tip = None
+        self.out = out = self.controller.step(ControllerInputs(t_s, q, qd, grip_closed, tip_t, tip_xy))
         self.just_done = out.phase == DONE and self.status_phase == RUNNING
         if self.just_done:
             self.status_phase = DONE
-        return out
 
     def period(self, t_s: float, joint_age_s: float, tips: DueTips, q: np.ndarray, qd: np.ndarray,
-               grip_closed: tuple[bool, bool], plant_running: bool = True,
-               restarted: str = "") -> tuple[GuardDecision, ControllerOutputs, bool]:
-        """One period (the module docstring's order): :meth:`judge`, then :meth:`step` on the
-        readings ``q``, ``qd`` ((2, 6) rad, rad/s, of ``t_s``) unless in the safe state with outputs
-        to hold. Returns the guard's decision, the outputs in force (held in the safe state) and
-        whether they were computed at this period."""
+               grip_closed: tuple[bool, bool], plant_running: bool = True, restarted: str = "",
+               compute: bool = True) -> tuple[GuardDecision, bool]:
+        """One period (the module docstring's order): :meth:`judge`, then, if ``compute`` (the
+        real-time loop judges on wake-ups without a new period too), the controller step on the
+        readings ``q``, ``qd`` ((2, 6) rad, rad/s, of ``t_s``) and the newest found tip estimate not
+        used yet, unless in the safe state (:attr:`first_step_always`). Returns the guard's decision
+        and whether the outputs were computed (:attr:`outputs`: those in force)."""
         decision = self.judge(t_s, joint_age_s, tips, grip_closed, plant_running, restarted)
-        if decision.safe_state and self.out is not None:
-            return decision, self.out, False
-        return decision, self.step(ControllerInputs(t_s, q, qd, grip_closed, tips.t_capture_s, tips.p_W_tip_xy)), True
+        if not compute or (decision.safe_state and (self.out is not None or not self.first_step_always)):
+            return decision, False
+        self._step(t_s, q, qd, grip_closed)
+        return decision, True
