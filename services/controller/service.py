@@ -301,6 +301,7 @@ class _ControllerNode:
         self.write_record()
         self.publish_state(k, t_s, out)
         log.info("%s: hand-over done at t=%.3f s (k=%d)", mode, t_s, k)
+
     def on_transition(self, decision: GuardDecision) -> None:
         """A guard transition (the status phase and the log are the SupervisedController's): a fault
         for good ends the run, so its record is written now; the state says so (not on leaving)."""

@@ -169,6 +169,7 @@ class SupervisedController:
         and whether the outputs were computed (:attr:`outputs`: those in force)."""
         decision = self.judge(t_s, joint_age_s, tips, grip_closed, plant_running, restarted)
         if not compute or (decision.safe_state and (self.out is not None or not self.first_step_always)):
+            self.just_done = False
             return decision, False
         self._step(t_s, q, qd, grip_closed)
         return decision, True
