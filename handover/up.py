@@ -37,6 +37,10 @@ wall second of ``plant``, ``vision``, ``controller``, ``router`` (secured runs o
 ``harness`` (this process) and their ``total``, from all services alive to the end of the
 hand-over (:mod:`handover.cpu`), before anything is stopped.
 
+What differs between the topologies below (the extra children, each service's session flags and
+command prefix, the tools' session, the summary facts) is said by a topology object of
+:mod:`handover.topology`; :func:`run_up` runs one shared path for all three.
+
 Secured (``--secure``): the run's certificates are made in the work dir (or taken from
 ``--certs DIR``), ``handover router`` (:mod:`handover.router`: mutual TLS, the wiring table's
 ACL) is started first, on ``tls/localhost:<port base>``, under the same supervisor (stopped
@@ -67,39 +71,33 @@ import argparse
 import json
 import logging
 import os
-import signal
 import sys
 import tempfile
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from handover import cpu, netns
+from handover import cpu, netns, topology
 from handover.faults import Fault, FaultInjector
 from handover.harness import BaseEnvelope, Harness, build_summary, wait_end
+from handover.link import LinkSpec
 from handover.metrics import THETA_FALLEN_RAD
 from handover.progress import Progress
-from handover.link import LinkSpec
 from handover.supervisor import ChildExited, Supervisor
+from handover.topology import ALIVE_TIMEOUT_S, CLI
 from shared import keys, security
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 from shared.service import AliveWatcher, query_status, stop_on_signals
-from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config
 
 __all__ = ["THETA_FALLEN_RAD", "UpConfig", "add_arguments", "run", "run_up", "service_commands"]
 
 log = logging.getLogger("handover.up")
 
-ALIVE_TIMEOUT_S = 60.0
-"""How long the services may take to declare their liveliness (model building, EGL start-up)."""
-SERVICES = keys.SERVICES
-ROUTER_ATTEMPT_MS = 500
-"""A secured harness retries its connection to the router this often, checking the router still lives."""
 STOP_ORDER = ("controller", "vision", "plant")
 """The controller first (the plant's watchdog or lockstep then holds), vision, the plant last."""
 
@@ -132,14 +130,11 @@ class UpConfig:
     """``netns`` only: sim time (s) at which the partition of ``link.partition_for_s`` starts; None: none."""
 
 
-CLI = [sys.executable, "-m", "handover.cli"]
-
-
 def service_commands(run_config_path: Path, port_base: int, rig: str, record_path: Path,
                      eval_path: Path, session_args: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
     """The command line of each service for this run: every run setting comes from the one file
     ``run_config_path`` (:meth:`RunConfig.write`), so none is re-listed here. ``session_args``:
-    extra session flags per service (the TLS client flags of a secured run)."""
+    extra session flags per service (the topology's, :meth:`handover.topology.Topology.service_session_args`)."""
     common = ["--port-base", str(port_base), "--rig", rig, "--run-config", str(run_config_path)]
     extra = session_args or {}
     return {
@@ -150,193 +145,153 @@ def service_commands(run_config_path: Path, port_base: int, rig: str, record_pat
     }
 
 
-def router_command(certs: security.CertPaths, port: int, rig: str) -> list[str]:
-    """The command line of ``handover router`` for a secured run on ``tls/localhost:<port>``."""
-    return CLI + ["router", "--certs", str(certs.dir), "--port-base", str(port), "--rig", rig]
+@dataclass(frozen=True)
+class RunFiles:
+    """Where one run's files go: ``work`` (the service logs too), the controller's record, the plant's
+    evaluation record, the run configuration every service reads."""
+
+    work: Path
+    record: Path
+    eval: Path
+    run_config: Path
+
+    @classmethod
+    def prepare(cls, work: Path, run: RunConfig) -> RunFiles:
+        """Make ``work``, remove an earlier run's records, write ``run``'s configuration."""
+        work.mkdir(parents=True, exist_ok=True)
+        files = cls(work, work / "controller_record.npz", work / "plant_eval.npz", work / "run_config.json")
+        for p in (files.record, files.eval):
+            if p.exists():
+                p.unlink()
+        run.write(files.run_config)
+        return files
 
 
-def split_session_args(topo: netns.Topology) -> dict[str, list[str]]:
-    """Each service's session flags on its host: its namespace address, the relays it dials (the plant
-    none: an explicit empty list, not the embedded default's loopback peers), no shared memory."""
-    return {s: ["--listen", h.listen(), "--cfg", f"connect/endpoints:{json.dumps(topo.service_connect(s))}",
-                "--cfg", SHARED_MEMORY_OFF] for s, h in topo.hosts.items()}
+@dataclass(frozen=True)
+class RunEnd:
+    """How the hand-over ended: ``fallen``, ``reason`` (the summary's ``end``), the CPU samples
+    (start, end) from all services alive to the end of the hand-over (None when a service exited)."""
 
-
-class PartitionTrigger:
-    """Starts the relays' partition (SIGUSR1 to ``handover link``) once the harness's ground truth
-    reaches sim time ``at_s``; polls every :data:`POLL_S` on a thread of its own."""
-
-    POLL_S = 0.001
-
-    def __init__(self, harness: Harness, at_s: float, pid: int) -> None:
-        self.at_s, self.pid = at_s, pid
-        self.stop = threading.Event()
-        self.harness = harness
-        self.started_sim_s: float | None = None
-        self.started_wall_s: float | None = None
-        self._t0 = time.monotonic()
-        self.thread = threading.Thread(target=self._run, name="partition trigger", daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        while not self.stop.wait(self.POLL_S):
-            gt = self.harness.gt_inbox.latest()[0]
-            if gt is not None and gt.t_sim_s >= self.at_s:
-                try:
-                    os.kill(self.pid, signal.SIGUSR1)
-                except ProcessLookupError:  # the relays died: the supervisor's check ends the run
-                    return
-                self.started_sim_s = round(gt.t_sim_s, 4)
-                self.started_wall_s = round(time.monotonic() - self._t0, 3)
-                return
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join(10 * self.POLL_S + 1.0)  # bounded: the stopping path never waits without end
-
-    def facts(self) -> dict:
-        return {"at_sim_s": self.at_s, "started_at_sim_s": self.started_sim_s,
-                "started_wall_s_after_alive": self.started_wall_s}
+    fallen: bool
+    reason: str
+    cpu: tuple[cpu.CpuSample, cpu.CpuSample] | None = None
 
 
 def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progress | None = None) -> dict:
     """Start the services, run the hand-over, stop everything; return the summary (see module doc).
-    ``progress`` None: no progress lines."""
-    if cfg.hosts == "netns":
-        offsets = cfg.clock_offsets_s if cfg.clock_offsets_s is not None else netns.DEFAULT_OFFSETS_S
-        reason = netns.unavailable_reason(clock_offsets=any(offsets.values()))
-        if reason:
-            raise netns.NetnsUnavailable(f"--hosts netns {reason}")
-        netns.remove_stale()
-        port_base = cfg.port_base if cfg.port_base is not None else free_port_block()
-        topo = netns.plan(port_base, cfg.netns_subnet, offsets)
-        with netns.SplitHosts(topo):
-            return _run_up(cfg, stop, progress, port_base, topo)
-    return _run_up(cfg, stop, progress, cfg.port_base if cfg.port_base is not None else free_port_block())
+    ``progress`` None: no progress lines. The topology (:mod:`handover.topology`) is made before
+    anything starts and removed after everything stopped, on every path."""
+    topo = topology.for_config(cfg)
+    with topo.made():
+        return _run_up(cfg, topo, stop or threading.Event(), progress or Progress("handover up", enabled=False))
 
 
-def _run_up(cfg: UpConfig, stop: threading.Event | None, progress: Progress | None, port_base: int,
-            topo: netns.Topology | None = None) -> dict:
-    stop = stop or threading.Event()
-    progress = progress or Progress("handover up", enabled=False)
+def _run_up(cfg: UpConfig, topo: topology.Topology, stop: threading.Event, progress: Progress) -> dict:
+    """The shared path of every topology: files, the supervisor (which stops every child on every
+    path), the topology's children and the tools' session, then :func:`_run_in_session`."""
     rig = cfg.rig or f"up{os.getpid()}x{time.monotonic_ns() % 10**9}"
-    sc = cfg.run.scenario_spec
     tmp = tempfile.TemporaryDirectory(prefix="handover-up-")
-    work = Path(cfg.out_dir) if cfg.out_dir is not None else Path(tmp.name)
-    work.mkdir(parents=True, exist_ok=True)
-    record_path = work / "controller_record.npz"
-    eval_path = work / "plant_eval.npz"
-    for p in (record_path, eval_path):
-        if p.exists():
-            p.unlink()
-    run_config_path = cfg.run.write(work / "run_config.json")
-    procs = Supervisor(work, STOP_ORDER)
-    summary: dict = {}
-    trigger: PartitionTrigger | None = None
-    session_args: dict[str, list[str]] | None = None
-    prefixes: dict[str, list[str]] = {}
-    link_stats_path = work / "link_stats.json"
+    files = RunFiles.prepare(Path(cfg.out_dir) if cfg.out_dir is not None else Path(tmp.name), cfg.run)
+    procs = Supervisor(files.work, STOP_ORDER)
     try:
-        if topo is not None:
-            spec = {"link": asdict(cfg.link), "relays": topo.relays(), "stats": str(link_stats_path)}
-            spec_path = work / "link_spec.json"
-            spec_path.write_text(json.dumps(spec, indent=1))
-            procs.start("links", CLI + ["link", "--spec", str(spec_path)])
-            session_args = split_session_args(topo)
-            clock_offsets = any(h.clock_offset_s for h in topo.hosts.values())
-            prefixes = {s: topo.command_prefix(s, clock_offsets) for s in SERVICES}
-            opened = zenoh.open(make_config(None, listen=["tcp/127.0.0.1:0"], connect=topo.tool_connect(),
-                                            cfg=[SHARED_MEMORY_OFF], await_peers=False))
-        elif cfg.secure:
-            certs = security.CertPaths(cfg.certs_dir).check() if cfg.certs_dir is not None \
-                else security.make_certs(work / "certs", force=True)
-            endpoint = security.router_endpoint(port_base)
-            procs.start("router", router_command(certs, port_base, rig))
-            session_args = {name: security.client_args(certs, name, endpoint) for name in SERVICES}
-            opened = open_behind_router(security.client_config(certs, "tool", endpoint, ROUTER_ATTEMPT_MS), procs)
-            progress.say(f"router up on {endpoint}")
-        else:
-            opened = zenoh.open(make_config(None, port_base=port_base, await_peers=False))
-        with opened as session:
-            harness = Harness(session, rig, cfg.run.period_s, BaseEnvelope.for_scenario(sc))
-            watcher = AliveWatcher(session, rig)
-            try:
-                for name, cmd in service_commands(run_config_path, port_base, rig, record_path, eval_path,
-                                                  session_args).items():
-                    procs.start(name, prefixes.get(name, []) + cmd)
-                where = f"behind {endpoint}" if cfg.secure else f"ports {port_base}..{port_base + 2}"
-                if topo is not None:
-                    where = f"hosts {netns.NAME_PREFIX}{topo.run_id}-* on {topo.subnet}, {where}"
-                progress.say(f"started {', '.join(SERVICES)} (rig {rig}, {where})")
-                if topo is not None:
-                    progress.say(f"tools from the root namespace: --rig {rig} {topo.tool_flags()}")
-                t_start = time.monotonic()
-                injector = FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s)  # started once all are alive
-
-                def check() -> None:
-                    procs.check(harness.published_fault)
-
-                try:
-                    while not watcher.wait_alive(SERVICES, 0.2):
-                        check()
-                        if stop.is_set():
-                            raise KeyboardInterrupt
-                        if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
-                            raise RuntimeError(f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
-                                               f"missing {sorted(set(SERVICES) - watcher.alive())}")
-                    progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
-                    pids = {name: c.proc.pid for name, c in procs.children.items()} | {"harness": None}
-                    cpu_start = cpu.sample(pids)
-                    if topo is not None and cfg.partition_at_s is not None:
-                        trigger = PartitionTrigger(harness, cfg.partition_at_s, procs.children["links"].proc.pid)
-                    with injector:
-                        fallen, reason = wait_end(harness, check, stop, sc.max_duration_s, cfg.run.lockstep,
-                                                  lambda st, worst: progress.phase(st.t_sim_s, st.phase,
-                                                                                   float(st.rho[0]), worst))
-                    cpu_end = cpu.sample(pids)
-                except ChildExited as exc:  # the run ends with the why, in the summary and on stderr
-                    log.error("%s", exc)
-                    fallen, reason = False, exc.reason
-                    cpu_start = cpu_end = None
-                if trigger is not None:
-                    trigger.close()
-                progress.say(f"run ended ({reason}); stopping the services")
-                router = query_statuses(session, rig, ("router",))["router"] if cfg.secure else {}
-                statuses = query_statuses(session, rig, SERVICES)
-                watcher.undeclare()  # nothing of ours decodes (takes the GIL) while the children are stopped
-                harness.undeclare()
-                procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
-                if record_path.exists():
-                    summary, arrays = build_summary(record_path, eval_path, harness, fallen)
-                else:  # no controller record (a killed controller): what the harness saw itself
-                    summary, arrays = {"completed": False, "fallen": fallen or harness.max_theta > THETA_FALLEN_RAD,
-                                       "max_abs_theta_rad": harness.max_theta}, None
-                summary["end"] = reason
-                summary.update(status_fields(statuses))
-                summary["host"] = host_verdict(summary, cfg.run)
-                summary["cpu_cores"] = cpu.cpu_cores(cpu_start, cpu_end) if cpu_start is not None else None
-                # wall time of the hand-over itself (all services alive to its end): lockstep's speed
-                summary["handover_wall_s"] = round(cpu_end.t_s - cpu_start.t_s, 3) if cpu_start is not None else None
-                if cfg.secure:  # a dead router has no status: the error instead
-                    summary["security"] = router if "error" in router else security_facts(router)
-                if cfg.faults:
-                    summary["faults"] = injector.done
-                    summary["controller_fault"] = statuses.get("controller", {}).get("last_fault")
-                if topo is not None:
-                    summary["hosts"] = hosts_facts(topo, cfg, trigger, link_stats_path)
-                if cfg.out_dir is not None and arrays is not None:
-                    from handover.tools.record import write_run
-
-                    with np.load(record_path) as f:
-                        timing = {name[len("timing_"):]: f[name] for name in f.files if name.startswith("timing_")}
-                    write_run(Path(cfg.out_dir), arrays, summary, timing)
-            finally:
-                watcher.undeclare()
-                harness.undeclare()
+        topo.start(procs, files.work, rig, progress.say)
+        with topo.open_session(procs, progress.say) as session:
+            return _run_in_session(cfg, topo, session, procs, files, rig, stop, progress)
     finally:
+        topo.close()
         procs.stop_all()
         tmp.cleanup()
-    return summary
+
+
+def _run_in_session(cfg: UpConfig, topo: topology.Topology, session: zenoh.Session, procs: Supervisor,
+                    files: RunFiles, rig: str, stop: threading.Event, progress: Progress) -> dict:
+    """Declare the harness, start the services, run the hand-over, stop the services, build the summary."""
+    harness = Harness(session, rig, cfg.run.period_s, BaseEnvelope.for_scenario(cfg.run.scenario_spec))
+    watcher = AliveWatcher(session, rig)
+    try:
+        sessions = {name: topo.service_session_args(name) for name in keys.SERVICES}
+        for name, cmd in service_commands(files.run_config, topo.port_base, rig, files.record, files.eval,
+                                          sessions).items():
+            procs.start(name, topo.command_prefix(name) + cmd)
+        progress.say(f"started {', '.join(keys.SERVICES)} (rig {rig}, {topo.where()})")
+        for note in topo.notes(rig):
+            progress.say(note)
+        injector = FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s)  # started once all are alive
+        end = _run_handover(cfg, topo, harness, watcher, procs, injector, stop, progress)
+        topo.close()
+        progress.say(f"run ended ({end.reason}); stopping the services")
+        extra = query_statuses(session, rig, topo.status_of)
+        statuses = query_statuses(session, rig, keys.SERVICES)
+        watcher.undeclare()  # nothing of ours decodes (takes the GIL) while the children are stopped
+        harness.undeclare()
+        procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
+        summary, arrays = _summary(cfg, files, harness, end, statuses)
+        if cfg.faults:
+            summary["faults"] = injector.done
+            summary["controller_fault"] = statuses.get("controller", {}).get("last_fault")
+        summary.update(topo.facts(extra))
+        if cfg.out_dir is not None and arrays is not None:
+            _write_run_files(cfg.out_dir, files, arrays, summary)
+        return summary
+    finally:
+        watcher.undeclare()
+        harness.undeclare()
+
+
+def _run_handover(cfg: UpConfig, topo: topology.Topology, harness: Harness, watcher: AliveWatcher,
+                  procs: Supervisor, injector: FaultInjector, stop: threading.Event, progress: Progress) -> RunEnd:
+    """Wait for every service's liveliness, then run the hand-over to its end (:func:`handover.harness.wait_end`);
+    a service that exits ends it with its reason (:class:`ChildExited`, also logged)."""
+    t_start = time.monotonic()
+
+    def check() -> None:
+        procs.check(harness.published_fault)
+
+    try:
+        while not watcher.wait_alive(keys.SERVICES, 0.2):
+            check()
+            if stop.is_set():
+                raise KeyboardInterrupt
+            if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
+                raise RuntimeError(f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
+                                   f"missing {sorted(set(keys.SERVICES) - watcher.alive())}")
+        progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
+        pids = {name: c.proc.pid for name, c in procs.children.items()} | {"harness": None}
+        cpu_start = cpu.sample(pids)
+        topo.run_started(harness, procs)
+        with injector:
+            fallen, reason = wait_end(harness, check, stop, cfg.run.scenario_spec.max_duration_s, cfg.run.lockstep,
+                                      lambda st, worst: progress.phase(st.t_sim_s, st.phase, float(st.rho[0]), worst))
+        return RunEnd(fallen, reason, (cpu_start, cpu.sample(pids)))
+    except ChildExited as exc:  # the run ends with the why, in the summary and on stderr
+        log.error("%s", exc)
+        return RunEnd(False, exc.reason)
+
+
+def _summary(cfg: UpConfig, files: RunFiles, harness: Harness, end: RunEnd,
+             statuses: dict[str, dict]) -> tuple[dict, dict | None]:
+    """The summary's fields every topology has, and the per-tick arrays (None without a controller record)."""
+    if files.record.exists():
+        summary, arrays = build_summary(files.record, files.eval, harness, end.fallen)
+    else:  # no controller record (a killed controller): what the harness saw itself
+        summary, arrays = {"completed": False, "fallen": end.fallen or harness.max_theta > THETA_FALLEN_RAD,
+                           "max_abs_theta_rad": harness.max_theta}, None
+    summary["end"] = end.reason
+    summary.update(status_fields(statuses))
+    summary["host"] = host_verdict(summary, cfg.run)
+    summary["cpu_cores"] = cpu.cpu_cores(*end.cpu) if end.cpu is not None else None
+    # wall time of the hand-over itself (all services alive to its end): lockstep's speed
+    summary["handover_wall_s"] = round(end.cpu[1].t_s - end.cpu[0].t_s, 3) if end.cpu is not None else None
+    return summary, arrays
+
+
+def _write_run_files(out_dir: Path, files: RunFiles, arrays: dict, summary: dict) -> None:
+    """``--out DIR``: run.npz, run.mcap (with the controller's timing) and summary.json (:func:`write_run`)."""
+    from handover.tools.record import write_run
+
+    with np.load(files.record) as f:
+        timing = {name[len("timing_"):]: f[name] for name in f.files if name.startswith("timing_")}
+    write_run(Path(out_dir), arrays, summary, timing)
 
 
 STATUS_DEADLINE_S = 6.0
@@ -419,40 +374,6 @@ def host_verdict(summary: dict, run: RunConfig) -> str:
     elif misses > HOST_MISSES_MAX * max(ticks, 1):
         short.append(f"{misses} deadline misses")
     return ", ".join(short) or "ok"
-
-
-def hosts_facts(topo: netns.Topology, cfg: UpConfig, trigger: PartitionTrigger | None, stats_path: Path) -> dict:
-    """The summary's ``hosts`` field of a split rig (see the module doc)."""
-    try:
-        stats = json.loads(stats_path.read_text())
-    except (OSError, ValueError) as exc:
-        stats = {"error": f"no relay figures: {exc}"}
-    link = {"delay_ms": cfg.link.delay_ms, "jitter_ms": cfg.link.jitter_ms}
-    if cfg.partition_at_s is not None:
-        link["partition"] = {"for_s": cfg.link.partition_for_s, "mode": cfg.link.partition_mode,
-                             **(trigger.facts() if trigger is not None else {"at_sim_s": cfg.partition_at_s})}
-    return {"kind": "netns", **topo.as_dict(), "shared_memory": False, "link": link,
-            "relays": stats.get("relays", stats)}
-
-
-def open_behind_router(conf: zenoh.Config, procs: Supervisor) -> zenoh.Session:
-    """Open a client session to the router that ``procs`` started, retrying while the router
-    lives, for up to :data:`ALIVE_TIMEOUT_S`; :class:`ChildExited` if the router dies first,
-    RuntimeError if it is alive but never accepts."""
-    t_end = time.monotonic() + ALIVE_TIMEOUT_S
-    while True:
-        try:
-            return zenoh.open(conf)
-        except zenoh.ZError as exc:
-            procs.check()
-            if time.monotonic() > t_end:
-                raise RuntimeError(f"the router did not accept the harness within {ALIVE_TIMEOUT_S:.0f} s: "
-                                   f"{exc}") from None
-
-
-def security_facts(router_status: dict) -> dict:
-    """The summary's ``security`` field from the router's status answer (:mod:`handover.router`)."""
-    return {k: router_status.get(k) for k in ("mtls", "acl", "default_permission", "acl_rules", "router")}
 
 
 def camera_fps(statuses: dict[str, dict]) -> float | None:
