@@ -231,7 +231,7 @@ def _run_in_session(cfg: UpConfig, topo: topology.Topology, session: zenoh.Sessi
             summary["controller_fault"] = statuses.get("controller", {}).get("last_fault")
         summary.update(topo.facts(extra))
         if cfg.out_dir is not None and arrays is not None:
-            _write_run_files(cfg.out_dir, files, arrays, summary)
+            _write_run_files(cfg.out_dir, cfg.run, files, arrays, summary)
         return summary
     finally:
         watcher.undeclare()
@@ -285,13 +285,14 @@ def _summary(cfg: UpConfig, files: RunFiles, harness: Harness, end: RunEnd,
     return summary, arrays
 
 
-def _write_run_files(out_dir: Path, files: RunFiles, arrays: dict, summary: dict) -> None:
-    """``--out DIR``: run.npz, run.mcap (with the controller's timing) and summary.json (:func:`write_run`)."""
+def _write_run_files(out_dir: Path, run: RunConfig, files: RunFiles, arrays: dict, summary: dict) -> None:
+    """``--out DIR``: run.npz, run.mcap (with the run configuration and the controller's timing) and
+    summary.json (:func:`handover.tools.record.write_run`)."""
     from handover.tools.record import write_run
 
     with np.load(files.record) as f:
         timing = {name[len("timing_"):]: f[name] for name in f.files if name.startswith("timing_")}
-    write_run(Path(out_dir), arrays, summary, timing)
+    write_run(Path(out_dir), arrays, summary, run, timing)
 
 
 STATUS_DEADLINE_S = 6.0

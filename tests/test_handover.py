@@ -22,8 +22,9 @@ THETA_BOUND_RAD = 0.1
 
 def _run(tmp_path_factory, scenario_name: str, switching: str) -> tuple[dict, dict]:
     out = tmp_path_factory.mktemp(f"{scenario_name}-{switching}")
-    result = run(SimConfig(RunConfig(scenario=scenario_name, switching=switching)))
-    write_run(out, result.arrays, result.summary)
+    config = RunConfig(scenario=scenario_name, switching=switching)
+    result = run(SimConfig(config))
+    write_run(out, result.arrays, result.summary, config)
     summary = result.summary
     arrays = dict(np.load(out / "run.npz"))
     return summary, arrays

@@ -1,7 +1,9 @@
 """Reports from MCAP recordings: timing jitter, the paper's Figures 4/5, camera video.
 
 Recordings are synthesised with known contents, so every number a report prints can be
-recomputed here from the data.
+recomputed here from the data. Each carries its run configuration, as every recording of the rig
+does; the reports take the period from it (a 6 ms run is reported at 6 ms without a flag), and
+an old recording without one needs ``--period-ms``.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ from numpy.testing import assert_allclose
 
 from handover.cli import main
 from handover.metrics import summarise
-from handover.tools.record import McapRecorder, write_sim_mcap
-from handover.tools.reports import TimingThresholds, load_run, load_timing, timing_summary
+from handover.tools.record import McapRecorder, iter_recorded, write_sim_mcap
+from handover.tools.reports import TimingThresholds, load_run, load_timing, timing_summary, timing_thresholds
+from shared.config import DEFAULTS, RunConfig
 from shared.messages import CameraFrame, ControllerTiming, TipEstimate
 from shared.paper import CONTROL_PERIOD_S
 
@@ -42,11 +45,17 @@ def _timing_data(n: int = 3000, seed: int = 1) -> dict[str, np.ndarray]:
             "joint_age_ms": joint_age[keep], "tip_age_ms": tip_age[keep], "overrun": overrun[keep]}
 
 
-def _write_timing(path, d, batch: int = 30) -> None:
-    with McapRecorder(path, "r0") as rec:
+SIX_MS = RunConfig(period_s=0.006, design="redesign", camera_rate_hz=50.0, seed=3)
+"""A run at twice the paper's period (the printed K is 3 ms only: the redesigned one)."""
+
+
+def _write_timing(path, d, batch: int = 30, run: RunConfig | None = DEFAULTS) -> None:
+    """``d`` as ControllerTiming batches; ``run``: the recording's run configuration (None: an old file)."""
+    period_s = run.period_s if run is not None else CONTROL_PERIOD_S
+    with McapRecorder(path, "r0", run=run) as rec:
         for j, i in enumerate(range(0, d["tick"].size, batch)):
             sl = slice(i, i + batch)
-            msg = ControllerTiming(seq=j, t_sim_s=float(d["tick"][i]) * CONTROL_PERIOD_S, tick=d["tick"][sl],
+            msg = ControllerTiming(seq=j, t_sim_s=float(d["tick"][i]) * period_s, tick=d["tick"][sl],
                                    lateness_us=d["lateness_us"][sl], compute_us=d["compute_us"][sl],
                                    joint_age_ms=d["joint_age_ms"][sl], tip_age_ms=d["tip_age_ms"][sl],
                                    overrun=d["overrun"][sl])
@@ -86,6 +95,46 @@ def test_timing_report_numbers_equal_the_data(tmp_path, capsys):
     assert s["verdict"] == "WARN"
     assert code == 0
     assert "**Verdict: WARN**" in printed and "deadline misses (fraction)" in printed
+
+
+def test_a_six_ms_recording_is_reported_at_six_ms_without_a_flag(tmp_path):
+    """The period comes from the recording's run configuration: at 6 ms the three late wake-ups of
+    the data (2.8-4 ms late, ~0.4 ms compute) are in time, only the flagged overrun is a miss, and
+    the miss is dated at tick x 6 ms; the same data recorded at 3 ms has 4 misses."""
+    d = _timing_data()
+    for run, misses in ((SIX_MS, 1), (DEFAULTS, 4)):
+        path = tmp_path / f"t{run.period_s * 1e3:g}.mcap"
+        _write_timing(path, d, run=run)
+        out = tmp_path / f"rep{run.period_s * 1e3:g}"
+        assert main(["report", "timing", str(path), "--out", str(out)]) == 0
+        s = json.loads((out / "timing_summary.json").read_text())
+        assert s["period_us"] == pytest.approx(run.period_s * 1e6, abs=1e-6)
+        assert s["thresholds"]["period_s"] == run.period_s
+        assert s["run_config"] == run.as_dict()
+        miss = d["overrun"] | (d["lateness_us"] + d["compute_us"] > run.period_s * 1e6)
+        assert s["deadline_misses"] == int(miss.sum()) == misses
+        assert_allclose(s["miss_times_s"], d["tick"][miss] * run.period_s, atol=1e-6)
+        assert f"period {run.period_s * 1e6:.0f} us from the recording" in (out / "timing.md").read_text()
+
+
+def test_a_recording_without_a_run_configuration_needs_the_period_flag(tmp_path, capsys):
+    """An old file (no run configuration): a clear error naming --period-ms, then the flag gives the
+    period; a flag that contradicts a recorded run configuration is refused."""
+    d = _timing_data()
+    old = tmp_path / "old.mcap"
+    _write_timing(old, d, run=None)
+    assert main(["report", "timing", str(old), "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "carries no run configuration" in err and "--period-ms" in err
+    assert main(["report", "timing", str(old), "--out", str(tmp_path / "b"), "--period-ms", "6"]) == 0
+    s = json.loads((tmp_path / "b" / "timing_summary.json").read_text())
+    assert s["period_us"] == pytest.approx(6000.0) and s["run_config"] is None and s["deadline_misses"] == 1
+    assert "period 6000 us as given" in (tmp_path / "b" / "timing.md").read_text()
+    recorded = tmp_path / "six.mcap"
+    _write_timing(recorded, d, run=SIX_MS)
+    assert main(["report", "timing", str(recorded), "--out", str(tmp_path / "c"), "--period-ms", "3"]) == 2
+    assert "recorded with period_s = 0.006 s" in capsys.readouterr().err
+    assert main(["report", "timing", str(recorded), "--out", str(tmp_path / "c"), "--period-ms", "6"]) == 0
 
 
 def test_timing_verdict_error_above_error_threshold():
@@ -144,7 +193,7 @@ def test_handover_report_matches_run_summary(tmp_path, capsys):
     for name, amp in (("dbf", 2.0), ("reliable", 6.0)):
         arr = _handover_arrays(f_int_amp=amp)
         summary = summarise(arr, {"stabilise_1": 0.0}, True)
-        write_sim_mcap(tmp_path / f"{name}.mcap", arr, summary)
+        write_sim_mcap(tmp_path / f"{name}.mcap", arr, summary, RunConfig(switching=name))
         runs[name] = (arr, summary)
     out = tmp_path / "rep"
     assert main(["report", "handover", str(tmp_path / "dbf.mcap"), "--out", str(out),
@@ -166,12 +215,15 @@ def test_handover_report_matches_run_summary(tmp_path, capsys):
     assert_allclose(got[0]["max_internal_force_N"], 2.0 * np.hypot(1.0, 0.5), rtol=1e-4)
     assert got[1]["max_internal_force_N"] > 2.9 * got[0]["max_internal_force_N"]
     assert "dbf.mcap" in printed and "reliable.mcap" in printed
+    assert [run["run_config"] for run in got] == [RunConfig(switching=n).as_dict() for n in ("dbf", "reliable")]
+    assert "| switching | dbf | reliable |" in printed
 
 
 def test_load_run_aligns_controller_state_with_truth(tmp_path):
     arr = _handover_arrays(n=300)
-    write_sim_mcap(tmp_path / "r.mcap", arr, summarise(arr, {}, True))
+    write_sim_mcap(tmp_path / "r.mcap", arr, summarise(arr, {}, True), SIX_MS)
     run = load_run(tmp_path / "r.mcap")
+    assert run["run_config"] == SIX_MS.as_dict()
     assert_allclose(run["rho"], arr["rho"], atol=0.0)
     assert (run["phase"] == arr["phase"]).all()
     assert_allclose(run["f_meas_N"], arr["f_meas_N"], atol=0.0)
@@ -217,7 +269,7 @@ def test_video_report_draws_tip_on_frames_with_an_estimate(tmp_path, capsys):
 def test_report_refuses_bad_arguments(tmp_path, capsys):
     assert main(["report", "video", str(tmp_path / "missing.mcap")]) == 2
     arr = _handover_arrays(n=30)
-    write_sim_mcap(tmp_path / "r.mcap", arr, {})
+    write_sim_mcap(tmp_path / "r.mcap", arr, {}, DEFAULTS)
     assert main(["report", "video", str(tmp_path / "r.mcap"), "--out", str(tmp_path / "x.avi")]) == 2
     assert main(["report", "timing", str(tmp_path / "r.mcap"), "--out", str(tmp_path / "t")]) == 2
     err = capsys.readouterr().err
@@ -249,11 +301,14 @@ def test_run_mcap_with_controller_timing_feeds_the_timing_report(tmp_path):
         "tip_age_ms": rng.uniform(10.0, 40.0, n),
         "overrun": rng.uniform(size=n) < 0.05,
     }
-    counts = write_sim_mcap(tmp_path / "run.mcap", arr, summarise(arr, {}, True), timing=timing)
+    counts = write_sim_mcap(tmp_path / "run.mcap", arr, summarise(arr, {}, True), SIX_MS, timing=timing)
     assert counts["/controller/timing"] == 4  # 30 + 30 + 30 + 5 ticks
     back = load_timing(tmp_path / "run.mcap")
     for name in ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun"):
         assert_allclose(back[name], timing[name], rtol=1e-12)
+    batches = [r for r in iter_recorded(tmp_path / "run.mcap") if r.message_type == "ControllerTiming"]
+    assert [b.log_time_ns for b in batches] == [round(t * 0.006 * 1e9) for t in (29, 59, 89, 94)]  # last tick x 6 ms
+    assert timing_thresholds(tmp_path / "run.mcap").period_s == 0.006
     summary = timing_summary(back)
     assert_allclose(summary["lateness_us"]["p99"], np.percentile(timing["lateness_us"], 99), rtol=1e-12)
     assert summary["ticks"] == n

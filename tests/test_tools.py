@@ -29,9 +29,11 @@ from helpers_zenoh import ProcessGroup, free_port_block, peer_config, tool_confi
 from handover.cli import main  # noqa: E402
 from handover.tools.record import (  # noqa: E402
     COMPRESSED_IMAGE, RAW_IMAGE, McapRecorder, frame_to_image_json, image_json_to_frame, iter_recorded,
-    message_schema, message_to_json, topic_counts, write_sim_mcap,
+    message_schema, message_to_json, read_run_config, topic_counts, write_sim_mcap,
 )
 from shared import keys  # noqa: E402
+from shared.config import DEFAULTS, RunConfig  # noqa: E402
+from shared.errors import ConfigError  # noqa: E402
 from shared.messages import (  # noqa: E402
     MESSAGE_TYPES, CameraFrame, ControllerState, ControllerTiming, GripStatus, JointState, TipEstimate,
 )
@@ -94,13 +96,43 @@ def _summary_of(path):
 def sim_run(tmp_path_factory):
     """A short in-process run (0.4 s of sim time) and its MCAP."""
     from handover.sim import SimConfig, run
-    from shared.config import DEFAULTS
 
     out = tmp_path_factory.mktemp("sim")
-    result = run(SimConfig(replace(DEFAULTS, max_duration_s=0.4)))
+    config = SimConfig(replace(DEFAULTS, max_duration_s=0.4))
+    result = run(config)
     arrays, summary = result.arrays, result.summary
-    counts = write_sim_mcap(out / "run.mcap", arrays, summary)
+    counts = write_sim_mcap(out / "run.mcap", arrays, summary, config.run)
     return out / "run.mcap", arrays, summary, counts
+
+
+def test_a_recording_carries_its_run_configuration(sim_run, tmp_path):
+    """The ``run_config`` metadata record holds every RunConfig field as JSON text and loads back equal;
+    a recorder stores one run configuration; a file without one reads as None."""
+    path = sim_run[0]
+    assert read_run_config(path) == replace(DEFAULTS, max_duration_s=0.4)
+    with open(path, "rb") as f:
+        (meta,) = [m.metadata for m in make_reader(f).iter_metadata() if m.name == "run_config"]
+    assert meta["period_s"] == "0.003" and meta["initial_theta_rad"] == "[0.02, 0.0]"
+    six = RunConfig(period_s=0.006, design="redesign", seed=7, initial_theta_rad=(0.01, -0.03))
+    with McapRecorder(tmp_path / "late.mcap", "r") as rec:
+        rec.write(keys.topic("joint_state"), _samples()[0], 1)
+        rec.write_run_config(six)  # at any time before the close (a live recorder learns it late)
+        with pytest.raises(ConfigError, match="stored already"):
+            rec.write_run_config(DEFAULTS)
+    assert read_run_config(tmp_path / "late.mcap") == six
+    with McapRecorder(tmp_path / "none.mcap", "r"):
+        pass
+    assert read_run_config(tmp_path / "none.mcap") is None
+
+
+def test_simulate_out_records_the_run_configuration_it_ran(tmp_path, capsys):
+    """``handover simulate --out``: run.mcap carries the run's configuration, a 6 ms one included."""
+    out = tmp_path / "six"
+    main(["simulate", "--out", str(out), "--json", "--quiet", "--period-s", "0.006", "--design", "redesign",
+          "--max-duration-s", "0.3", "--seed", "2"])
+    capsys.readouterr()
+    assert read_run_config(out / "run.mcap") == RunConfig(period_s=0.006, design="redesign", max_duration_s=0.3,
+                                                          seed=2)
 
 
 def test_sim_mcap_channels_schemas_and_counts(sim_run):
@@ -383,7 +415,10 @@ def test_status_shows_every_service_side_by_side(live, capsys):
 def test_record_a_live_rig(live, capsys):
     out = live["tmp"] / "rec.mcap"
     assert main(["record", str(out), "plant/**", "--count", "60", *live["args"]]) == 0
-    assert "recorded 60 messages" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "recorded 60 messages" in printed
+    # a replayed rig has no service to say its run configuration: the recording says so
+    assert "no run configuration stored" in printed and read_run_config(out) is None
     rig = live["rig"]
     assert topic_counts(out) == {"/plant/joint_state": 60}
     s = _summary_of(out)
@@ -398,12 +433,16 @@ def test_record_a_live_rig(live, capsys):
 
 
 def test_tools_against_the_real_plant_service(tmp_path, capsys):
-    """``handover plant`` waiting for its controller: status answers, joint states of both arms."""
+    """``handover plant`` waiting for its controller: status answers, joint states of both arms; a
+    recording of it carries the run configuration the plant runs with (a 6 ms one, asked of its status)."""
     base = free_port_block(3)
     rig = unique_rig("plant")
     args = ["--port-base", str(base), "--rig", rig]
+    six = RunConfig(period_s=0.006, design="redesign", seed=5)
+    run_config = six.write(tmp_path / "six.json")
     with ProcessGroup(tmp_path) as procs:
-        procs.start("plant", [sys.executable, "-m", "handover.cli", "plant", *args], env={"MUJOCO_GL": "egl"})
+        procs.start("plant", [sys.executable, "-m", "handover.cli", "plant", *args, "--run-config", str(run_config)],
+                    env={"MUJOCO_GL": "egl"})
         with zenoh.open(tool_config(base)) as session, AliveWatcher(session, rig) as watcher:
             assert watcher.wait_alive(["plant"], 60.0), procs.procs["plant"].log()
         assert main(["status", "--json", "--timeout", "1", *args]) == 1  # vision and controller are not up
@@ -422,6 +461,10 @@ def test_tools_against_the_real_plant_service(tmp_path, capsys):
             k = by_key[keys.key(name, rig)]
             assert (k["message_type"], k["publisher"]) == ("JointState", "plant")
         assert out["alive"] == ["plant"]
+        rec = tmp_path / "plant.mcap"
+        assert main(["record", str(rec), "plant/joint_state", "--count", "3", *args]) == 0
+        assert "no run configuration" not in capsys.readouterr().out
+        assert read_run_config(rec) == six and topic_counts(rec) == {"/plant/joint_state": 3}
 
 
 def test_echo_and_traffic_go_by_the_declared_encoding():

@@ -29,6 +29,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from handover import cli, sim  # noqa: E402
 from handover import up  # noqa: E402
+from handover.tools.record import read_run_config  # noqa: E402
 from handover.harness import (BASE_DROP_LIMIT_M, BASE_HORIZONTAL_LIMIT_M, BaseEnvelope, Harness,  # noqa: E402
                               InternalForceWatch, wait_end)
 from handover.progress import Progress, phase_line  # noqa: E402
@@ -209,6 +210,7 @@ def test_lockstep_reproduces_simulate(name, tmp_path):
     assert got["compute_us"]["p50"] > 0.0
     assert (tmp_path / "run" / "summary.json").is_file()
     assert (tmp_path / "run" / "run.npz").is_file()
+    assert read_run_config(tmp_path / "run" / "run.mcap") == RunConfig(scenario=name, lockstep=True)
     assert_run_figures(got)
     assert_progress(progress.getvalue(), got)
 

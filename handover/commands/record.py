@@ -1,4 +1,12 @@
-"""``handover record FILE.mcap``: record a live rig to MCAP (JSON channels with JSON Schemas)."""
+"""``handover record FILE.mcap``: record a live rig to MCAP (JSON channels with JSON Schemas).
+
+The recording carries the rig's run configuration (the ``run_config`` metadata record of
+:mod:`handover.tools.record`), so ``handover report`` needs no setting given again: ``--run-config
+FILE`` gives it, or else it is asked of the rig's services (their status holds the run configuration
+they run with; controller, plant, vision in that order), at the start and each second until one
+answers, and once more before the file is closed. A rig that never answers leaves the recording
+without one, and the command says so (``handover report timing`` then needs ``--period-ms``).
+"""
 
 from __future__ import annotations
 
@@ -7,10 +15,17 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from shared.config import DEFAULTS, RunConfig, load, override
 from shared.errors import ConfigError
-from shared.session import add_session_arguments, config_from_args
 from shared.service import stop_on_signals
+from shared.session import add_session_arguments, config_from_args
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from handover.tools.record import McapRecorder
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,6 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="camera frames as foxglove.RawImage (raw) or foxglove.CompressedImage (png, jpeg)")
     p.add_argument("--flush-interval", type=float, default=1.0,
                    help="flush the current chunk every S seconds: the most a crash can lose (default 1)")
+    p.add_argument("--run-config", type=Path, default=None, metavar="FILE",
+                   help="the run configuration to store in the recording (default: asked of the rig's services)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,11 +50,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--count must be >= 1, got {args.count}")
     if args.file.suffix != ".mcap":
         raise ConfigError(f"{args.file}: the recording's name must end in .mcap")
+    run = load(args.run_config) if args.run_config is not None else None
     with stop_on_signals() as done:
-        return _record(args, done)
+        return _record(args, done, run)
 
 
-def _record(args: argparse.Namespace, done: threading.Event) -> int:
+def _record(args: argparse.Namespace, done: threading.Event, run: RunConfig | None) -> int:
     import zenoh
 
     from handover.commands.echo import absolute_key
@@ -51,7 +69,8 @@ def _record(args: argparse.Namespace, done: threading.Event) -> int:
     counters = {"recorded": 0, "rejected": 0}
     skipped_by_encoding: dict[str, int] = {}
     lock = threading.Lock()
-    rec = McapRecorder(args.file, args.rig, image_format=args.image_format, flush_interval_s=args.flush_interval)
+    rec = McapRecorder(args.file, args.rig, image_format=args.image_format, flush_interval_s=args.flush_interval,
+                       run=run)
 
     def on_sample(sample: zenoh.Sample) -> None:
         t_ns = time.time_ns()
@@ -80,6 +99,7 @@ def _record(args: argparse.Namespace, done: threading.Event) -> int:
             sub = session.declare_subscriber(key_expr, on_sample)
             try:
                 while not done.is_set():
+                    _store_rig_run_config(session, args.rig, rec)
                     left = None if args.duration is None else args.duration - (time.monotonic() - t_start)
                     if left is not None and left <= 0.0:
                         break
@@ -90,14 +110,46 @@ def _record(args: argparse.Namespace, done: threading.Event) -> int:
                 pass
             done.set()
             sub.undeclare()
+            _store_rig_run_config(session, args.rig, rec)
             presence.undeclare()
     finally:
         with lock:
             rec.close()
+    _print_outcome(args, counters, skipped_by_encoding, rec)
+    return 0
+
+
+def _print_outcome(args: argparse.Namespace, counters: dict[str, int], skipped_by_encoding: dict[str, int],
+                   rec: McapRecorder) -> None:
+    """What was recorded (per topic), what was skipped, whether the run configuration was stored."""
     print(f"recorded {counters['recorded']} messages on {len(rec.counts)} topics to {args.file} "
           f"({counters['rejected']} undecodable payloads skipped)")
+    if rec.run is None:
+        print(f"  no run configuration stored: no service of rig {args.rig} answered its status (give "
+              "--run-config FILE; 'handover report timing' of this file needs --period-ms)")
     for enc, n in sorted(skipped_by_encoding.items()):
         print(f"  skipped {n} with encoding {enc!r}")
     for topic, n in sorted(rec.counts.items()):
         print(f"  {topic}: {n}")
-    return 0
+
+
+RUN_CONFIG_FROM = ("controller", "plant", "vision")
+"""The services whose status the recorder asks for the run configuration, in this order."""
+RUN_CONFIG_QUERY_S = 0.5
+
+
+def _store_rig_run_config(session: zenoh.Session, rig: str, rec: McapRecorder) -> None:
+    """Store in ``rec`` the run configuration the first answering service of :data:`RUN_CONFIG_FROM`
+    reports in its status (``run``); nothing when ``rec`` holds one already or none answers."""
+    from shared.errors import MessageError
+    from shared.service import query_status
+
+    for name in RUN_CONFIG_FROM:
+        if rec.run is not None:
+            return
+        try:
+            values = query_status(session, name, rig, timeout_s=RUN_CONFIG_QUERY_S).get("run")
+        except MessageError:
+            continue
+        if isinstance(values, dict):
+            rec.write_run_config(override(DEFAULTS, values, f"the status of {name}"))

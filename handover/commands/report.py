@@ -1,4 +1,8 @@
-"""``handover report timing|handover|video FILE.mcap``: reports from a recording."""
+"""``handover report timing|handover|video FILE.mcap``: reports from a recording.
+
+The settings of the run (the timing report's period among them) come from the recording's run
+configuration (:mod:`handover.tools.reports`); ``--period-ms`` only for a recording without one.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t = sub.add_parser("timing", help="controller timing jitter: histograms, percentiles, misses, verdict")
     t.add_argument("file", type=Path, metavar="FILE.mcap")
     t.add_argument("--out", type=Path, default=Path("report_timing"), help="output directory")
-    t.add_argument("--period-ms", type=float, default=None, help="control period (default: the paper's 3 ms)")
+    t.add_argument("--period-ms", type=float, default=None, metavar="MS",
+                   help="control period of a recording without a run configuration (an old file); a recording "
+                        "that carries one (every recording of simulate, up and record now) gives its own")
     h = sub.add_parser("handover", help="the paper's Figures 4/5 for the run (optionally vs. another run)")
     h.add_argument("file", type=Path, metavar="FILE.mcap")
     h.add_argument("--out", type=Path, default=Path("report_handover"), help="output directory")
@@ -31,19 +37,13 @@ def _progress(text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
     from handover.tools import reports
 
     for f in (args.file, getattr(args, "compare", None)):
         if f is not None and not f.is_file():
             raise ConfigError(f"{f}: no such recording")
     if args.report == "timing":
-        th = reports.TimingThresholds()
-        if args.period_ms is not None:
-            if not args.period_ms > 0.0:
-                raise ConfigError(f"--period-ms must be > 0, got {args.period_ms}")
-            th = replace(th, period_s=args.period_ms * 1e-3)
+        th = reports.timing_thresholds(args.file, args.period_ms * 1e-3 if args.period_ms is not None else None)
         s = reports.timing_report(args.file, args.out, th, _progress)
         print((args.out / "timing.md").read_text())
         return 0 if s["verdict"] != reports.ERROR else 1

@@ -2,6 +2,8 @@
 
 Prints the summary of :func:`handover.sim.run` plus ``wall_s`` (wall time of the control loop,
 model building excluded) and ``realtime_factor`` (sim seconds per wall second of that loop);
+``--out DIR`` writes run.npz, summary.json and run.mcap, which carries the run configuration
+(:func:`handover.tools.record.read_run_config`, for ``handover report``);
 progress lines (one per phase change, :mod:`handover.progress`) go to stderr unless ``--quiet``.
 """
 
@@ -41,6 +43,6 @@ def run(args: argparse.Namespace) -> int:
     summary = {**result.summary, "wall_s": round(wall_s, 3),
                "realtime_factor": round(result.summary["duration_s"] / wall_s, 3) if wall_s > 0 else None}
     if args.out is not None:
-        write_run(args.out, result.arrays, summary)
+        write_run(args.out, result.arrays, summary, config.run)
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))
     return 0 if summary["completed"] else 1

@@ -12,7 +12,15 @@ Layout of a recording:
 * camera frames as ``foxglove.RawImage`` (``data`` base64, rgb8/bgr8/mono8) or
   ``foxglove.CompressedImage`` (png/jpeg via ``cv2.imencode``), so Foxglove shows them,
   with the rig header (``seq``, ``t_sim_s``, ``t_capture_s``, ``t_mono_ns``) as extra fields;
-* a metadata record ``handover`` with the rig name and the source (``record`` or ``simulate``).
+* a metadata record ``handover`` with the rig name and the source (``record`` or ``simulate``);
+* a metadata record ``run_config``: the run configuration the recorded run ran with, one entry per
+  :class:`~shared.config.RunConfig` field, the value as JSON text (``period_s`` -> ``"0.003"``,
+  ``initial_theta_rad`` -> ``"[0.02, 0.0]"``); :func:`read_run_config` loads it back (through
+  :func:`shared.config.override`, so it is validated like a run configuration file). ``handover
+  simulate --out`` and ``handover up --out`` always write it; ``handover record`` writes what the
+  rig's services say in their status (or ``--run-config FILE``). The reports take the period and
+  every other setting from it (:mod:`handover.tools.reports`). A recording made before it existed
+  has none (:func:`read_run_config` gives None).
 
 ``log_time`` is the receive time (``time.time_ns()``) for live recordings and the sim time
 for recordings of ``handover simulate``; ``publish_time`` is the message's sim time.
@@ -42,7 +50,7 @@ from mcap.records import Message as McapMessage
 from mcap.writer import CompressionType, Writer
 
 from shared import keys
-from shared.config import DEFAULTS
+from shared.config import DEFAULTS, RunConfig, override
 from shared.errors import ConfigError, MessageError
 from shared.messages import MESSAGE_TYPES, CameraFrame, Message
 
@@ -58,6 +66,9 @@ DEFAULT_FLUSH_INTERVAL_S = 1.0
 """Longest time between chunk flushes of a live recording (the most a crash can lose)."""
 
 DEFAULT_CHUNK_BYTES = 1 << 20
+
+RUN_CONFIG_METADATA = "run_config"
+"""Name of the metadata record that holds the recorded run's configuration (see the module doc)."""
 
 _JSON = "json"
 _JSONSCHEMA = "jsonschema"
@@ -232,12 +243,13 @@ class McapRecorder:
 
     ``write(topic, msg, log_time_ns)`` records a rig message, ``write_json(topic, schema_name,
     schema, obj, log_time_ns, publish_time_ns)`` any JSON object. Schemas and channels are
-    registered on first use. ``close()`` (or the context manager) writes the summary section.
+    registered on first use. ``run`` (or :meth:`write_run_config`, once, at any time before the
+    close) stores the run configuration. ``close()`` (or the context manager) writes the summary section.
     """
 
     def __init__(self, path: str | Path, rig: str, *, source: str = "record", image_format: str = "raw",
                  flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-                 clock_s=time.monotonic) -> None:
+                 clock_s=time.monotonic, run: RunConfig | None = None) -> None:
         if image_format not in IMAGE_FORMATS:
             raise ConfigError(f"--image-format {image_format!r}: expected one of {IMAGE_FORMATS}")
         if flush_interval_s <= 0.0:
@@ -259,6 +271,21 @@ class McapRecorder:
         self.counts: dict[str, int] = {}
         """Messages written per topic."""
         self.closed = False
+        self.run: RunConfig | None = None
+        """The run configuration stored (None: none yet)."""
+        if run is not None:
+            self.write_run_config(run)
+
+    def write_run_config(self, run: RunConfig) -> None:
+        """Store ``run`` as the recording's ``run_config`` metadata record; ConfigError if one was already
+        stored (a recording holds one run configuration)."""
+        with self._lock:
+            if self.run is not None:
+                raise ConfigError(f"{self.path}: the run configuration is stored already")
+            if self.closed:
+                return
+            self._writer.add_metadata(RUN_CONFIG_METADATA, {k: json.dumps(v) for k, v in run.as_dict().items()})
+            self.run = run
 
     def _schema_id(self, name: str, schema: dict[str, Any]) -> int:
         sid = self._schemas.get(name)
@@ -363,9 +390,11 @@ SIM_TOPICS = {"state": keys.topic("controller_state"), "ground_truth": keys.topi
 channel, no key of the rig)."""
 
 
-def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dict, rig: str = keys.DEFAULT_RIG_NAME,
-                   progress=None, timing: dict[str, np.ndarray] | None = None) -> dict[str, int]:
-    """Write the per-tick record of an in-process run (``RunRecord.arrays()``) and its summary as MCAP.
+def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig,
+                   rig: str = keys.DEFAULT_RIG_NAME, progress=None,
+                   timing: dict[str, np.ndarray] | None = None) -> dict[str, int]:
+    """Write the per-tick record of a run (``RunRecord.arrays()``), its summary and its run
+    configuration ``run`` (the ``run_config`` metadata record) as MCAP.
 
     Channels (:data:`SIM_TOPICS`): the controller state topic (ControllerState per tick: phase,
     rho, commanded hand forces, estimates), the ground-truth topic (SimGroundTruth per tick, see its schema; the
@@ -375,7 +404,8 @@ def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dic
     ``timing`` (a distributed run's per-tick controller figures: ``tick``, ``lateness_us``,
     ``compute_us``, ``joint_age_ms``, ``tip_age_ms``, ``overrun``) adds the controller timing topic
     in ControllerTiming batches, as the live controller publishes them, so ``handover report
-    timing`` reads the file. Returns the message count per topic.
+    timing`` reads the file (a batch's time: its last tick x ``run.period_s``). Returns the message
+    count per topic.
     """
     from handover.metrics import internal_force
     from shared.messages import ControllerState
@@ -387,7 +417,7 @@ def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dic
     n = t.size
     extra = [name for name, v in arrays.items() if name not in _SIM_REQUIRED and np.ndim(v) >= 1 and len(v) == n]
     f_int = internal_force(arrays["f_meas_N"], arrays["rho"])
-    with McapRecorder(path, rig, source="simulate", flush_interval_s=1e9) as rec:
+    with McapRecorder(path, rig, source="simulate", flush_interval_s=1e9, run=run) as rec:
         for i in range(n):
             t_ns = int(round(t[i] * 1e9))
             state = ControllerState(
@@ -408,25 +438,31 @@ def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dic
             if progress is not None and i % 2000 == 0:
                 progress(i, n)
         if timing is not None:
-            from shared.messages import ControllerTiming
-
-            ticks = np.asarray(timing["tick"], dtype=np.int64)
-            for b, i0 in enumerate(range(0, ticks.size, keys.TIMING_BATCH_TICKS)):
-                sl = slice(i0, i0 + keys.TIMING_BATCH_TICKS)
-                t_ns = int(round(float(ticks[sl][-1]) * DEFAULTS.period_s * 1e9))
-                batch = ControllerTiming(
-                    seq=b, t_sim_s=t_ns * 1e-9, t_mono_ns=t_ns, tick=ticks[sl],
-                    lateness_us=np.asarray(timing["lateness_us"][sl], dtype=float),
-                    compute_us=np.asarray(timing["compute_us"][sl], dtype=float),
-                    joint_age_ms=np.asarray(timing["joint_age_ms"][sl], dtype=float),
-                    tip_age_ms=np.asarray(timing["tip_age_ms"][sl], dtype=float),
-                    overrun=np.asarray(timing["overrun"][sl], dtype=bool),
-                )
-                rec.write(SIM_TOPICS["timing"], batch, t_ns)
+            _write_timing_batches(rec, timing, run.period_s)
         end_ns = int(round(t[-1] * 1e9)) if n else 0
         rec.write_json(SIM_TOPICS["summary"], SUMMARY_SCHEMA["title"], SUMMARY_SCHEMA,
                        json.loads(json.dumps(summary, default=_jsonable)), end_ns)
         return dict(rec.counts)
+
+
+def _write_timing_batches(rec: McapRecorder, timing: dict[str, np.ndarray], period_s: float) -> None:
+    """A run's per-tick controller ``timing`` as ControllerTiming batches of :data:`shared.keys.TIMING_BATCH_TICKS`
+    ticks, each at its last tick x ``period_s`` (s)."""
+    from shared.messages import ControllerTiming
+
+    ticks = np.asarray(timing["tick"], dtype=np.int64)
+    for b, i0 in enumerate(range(0, ticks.size, keys.TIMING_BATCH_TICKS)):
+        sl = slice(i0, i0 + keys.TIMING_BATCH_TICKS)
+        t_ns = int(round(float(ticks[sl][-1]) * period_s * 1e9))
+        batch = ControllerTiming(
+            seq=b, t_sim_s=t_ns * 1e-9, t_mono_ns=t_ns, tick=ticks[sl],
+            lateness_us=np.asarray(timing["lateness_us"][sl], dtype=float),
+            compute_us=np.asarray(timing["compute_us"][sl], dtype=float),
+            joint_age_ms=np.asarray(timing["joint_age_ms"][sl], dtype=float),
+            tip_age_ms=np.asarray(timing["tip_age_ms"][sl], dtype=float),
+            overrun=np.asarray(timing["overrun"][sl], dtype=bool),
+        )
+        rec.write(SIM_TOPICS["timing"], batch, t_ns)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -463,6 +499,22 @@ def read_metadata(path: str | Path) -> dict[str, str]:
             if m.name == "handover":
                 return dict(m.metadata)
     return {}
+
+
+def read_run_config(path: str | Path) -> RunConfig | None:
+    """The run configuration a recording carries (its ``run_config`` metadata record, see the module
+    doc); None for a recording without one (made before recordings carried it, or by ``handover record``
+    of a rig whose services never answered); ConfigError if the record is not a valid run configuration."""
+    with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == RUN_CONFIG_METADATA:
+                origin = f"{path}: metadata {RUN_CONFIG_METADATA!r}"
+                try:
+                    values = {k: json.loads(v) for k, v in m.metadata.items()}
+                except ValueError as exc:
+                    raise ConfigError(f"{origin}: not JSON values ({exc})") from None
+                return override(DEFAULTS, values, origin)
+    return None
 
 
 def iter_recorded(path: str | Path, topics: list[str] | None = None,
@@ -510,12 +562,13 @@ def topic_counts(path: str | Path) -> dict[str, int]:
     return {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
 
 
-def write_run(out_dir: Path, arrays: dict[str, np.ndarray], summary: dict, timing: dict | None = None) -> None:
+def write_run(out_dir: Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig,
+              timing: dict | None = None) -> None:
     """``DIR/run.npz`` (per-tick arrays, see the README), ``DIR/run.mcap`` (the same as MCAP
-    channels, for Foxglove, PlotJuggler and ``handover report``; with a distributed run's
-    controller ``timing`` too) and ``DIR/summary.json``."""
+    channels, for Foxglove, PlotJuggler and ``handover report``, with the run configuration ``run``;
+    with a distributed run's controller ``timing`` too) and ``DIR/summary.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out_dir / "run.npz", **arrays)
-    write_sim_mcap(out_dir / "run.mcap", arrays, summary, timing=timing)
+    write_sim_mcap(out_dir / "run.mcap", arrays, summary, run, timing=timing)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -9,20 +9,30 @@
   rho) with the controller phases marked; with a second recording, both side by side.
 * :func:`video_report`: the camera frames with the tracked tip drawn, as MP4 (mp4v).
 
+Every report takes the run's settings from the recording itself: its run configuration (the
+``run_config`` metadata record, :func:`handover.tools.record.read_run_config`), which ``handover
+simulate --out``, ``handover up --out`` and ``handover record`` write. The timing report's period is
+the recorded ``period_s`` (:func:`timing_thresholds`); only a recording without a run configuration
+(made before recordings carried one) needs it given (``handover report timing --period-ms``), and a
+period given for a recording that has one must agree with it. The hand-over report lists each run's
+configuration beside its figures.
+
 Plots use matplotlib's Agg backend (no display).
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 from handover.metrics import internal_force
-from handover.tools.record import COMPRESSED_IMAGE, RAW_IMAGE, Recorded, iter_recorded, read_metadata
+from handover.tools.record import (
+    COMPRESSED_IMAGE, RAW_IMAGE, Recorded, iter_recorded, read_metadata, read_run_config,
+)
 from shared import keys
 from shared.errors import ConfigError
 from shared.config import DEFAULTS
@@ -83,6 +93,32 @@ class TimingThresholds:
     joint_age_p99_error_ms: float = 6.0
     tip_age_p99_warn_ms: float = 40.0
     tip_age_p99_error_ms: float = 80.0
+
+
+PERIOD_FLAG = "--period-ms"
+"""The flag of ``handover report timing`` that gives the period of a recording without a run configuration."""
+
+
+def timing_thresholds(path: str | Path, period_s: float | None = None,
+                      base: TimingThresholds = TimingThresholds()) -> TimingThresholds:
+    """``base`` at the control period of recording ``path``: its run configuration's ``period_s``.
+    ``period_s`` (s, from :data:`PERIOD_FLAG`) is for a recording without a run configuration;
+    ConfigError when such a recording gets none (the message names the flag), when ``period_s`` is
+    not > 0, or when it disagrees with the period the recording carries."""
+    if period_s is not None and not period_s > 0.0:
+        raise ConfigError(f"{PERIOD_FLAG} must be > 0, got {period_s * 1e3:g}")
+    run = read_run_config(path)
+    if run is None:
+        if period_s is None:
+            raise ConfigError(f"{path} carries no run configuration (recorded before recordings held one): "
+                              f"give its control period with {PERIOD_FLAG} MS, e.g. {PERIOD_FLAG} "
+                              f"{DEFAULTS.period_s * 1e3:g}")
+        return replace(base, period_s=period_s)
+    if period_s is not None and abs(period_s - run.period_s) > 1e-12:
+        raise ConfigError(f"{path} was recorded with period_s = {run.period_s:g} s (its run configuration); "
+                          f"{PERIOD_FLAG} {period_s * 1e3:g} disagrees ({PERIOD_FLAG} is for recordings "
+                          f"without a run configuration)")
+    return replace(base, period_s=run.period_s)
 
 
 def load_timing(path: str | Path) -> dict[str, np.ndarray]:
@@ -155,15 +191,19 @@ def timing_summary(t: dict[str, np.ndarray], th: TimingThresholds = TimingThresh
     }
 
 
-def timing_report(path: str | Path, out_dir: str | Path, th: TimingThresholds = TimingThresholds(),
+def timing_report(path: str | Path, out_dir: str | Path, th: TimingThresholds | None = None,
                   progress: Progress | None = None) -> dict[str, Any]:
-    """Write ``timing_hist.png``, ``timing_series.png``, ``timing_summary.json``, ``timing.md`` to ``out_dir``."""
+    """Write ``timing_hist.png``, ``timing_series.png``, ``timing_summary.json``, ``timing.md`` to ``out_dir``.
+    ``th`` None: the default thresholds at the recording's own period (:func:`timing_thresholds`). The
+    summary gains ``run_config``: the recording's run configuration (None if it carries none)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda s: None)
     say(f"reading {path}")
+    th = timing_thresholds(path) if th is None else th
     t = load_timing(path)
-    s = timing_summary(t, th)
+    run = read_run_config(path)
+    s = {**timing_summary(t, th), "run_config": run.as_dict() if run is not None else None}
     say(f"{s['ticks']} ticks; plotting")
     plt = _plt()
     period_us = th.period_s * 1e6
@@ -214,7 +254,8 @@ def timing_report(path: str | Path, out_dir: str | Path, th: TimingThresholds = 
 
 def _timing_markdown(path: str | Path, s: dict[str, Any]) -> str:
     lines = [f"# Controller timing: {Path(path).name}", "",
-             f"**Verdict: {s['verdict']}** ({s['ticks']} ticks, period {s['period_us']:.0f} us, "
+             f"**Verdict: {s['verdict']}** ({s['ticks']} ticks, period {s['period_us']:.0f} us "
+             f"{'from the recording' if s.get('run_config') else 'as given'}, "
              f"{s['ticks_missing']} ticks missing from the record)", "",
              "| figure | n | p50 | p99 | p99.9 | max | mean |", "|---|---|---|---|---|---|---|"]
     for name in ("lateness_us", "compute_us", "joint_age_ms", "tip_age_ms"):
@@ -242,7 +283,8 @@ def _timing_markdown(path: str | Path, s: dict[str, Any]) -> str:
 
 
 def load_run(path: str | Path) -> dict[str, Any]:
-    """Per-tick arrays of a recorded hand-over on the ground-truth time base.
+    """Per-tick arrays of a recorded hand-over on the ground-truth time base, with the recording's
+    ``metadata`` and ``run_config`` (its run configuration as a dict; None if it carries none).
 
     ``t_s`` (n,), ``p_base_m`` (n, 3), ``theta_rad`` (n, 2), ``f_meas_N`` (n, 2, 3) (hand
     forces on the base, truth), ``rho`` (n, 2) and ``phase`` (n,) (the newest controller
@@ -283,7 +325,13 @@ def load_run(path: str | Path) -> dict[str, Any]:
         "holding": holding,
         "f_int_N": internal_force(f_meas, rho),
         "metadata": read_metadata(path),
+        "run_config": _run_config_dict(path),
     }
+
+
+def _run_config_dict(path: Path) -> dict[str, Any] | None:
+    run = read_run_config(path)
+    return run.as_dict() if run is not None else None
 
 
 def phase_spans(t: np.ndarray, phase: np.ndarray) -> list[tuple[str, float, float]]:
@@ -387,11 +435,20 @@ def handover_report(path: str | Path, out_dir: str | Path, compare: str | Path |
         fig.tight_layout()
         fig.savefig(out_dir / "handover_compare.png", dpi=110)
         plt.close(fig)
-    summary = {"runs": [{"file": str(p), "metadata": r["metadata"], **n} for p, r, n in zip(paths, runs, numbers)]}
+    summary = {"runs": [{"file": str(p), "metadata": r["metadata"], "run_config": r["run_config"], **n}
+                        for p, r, n in zip(paths, runs, numbers)]}
     (out_dir / "handover_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out_dir / "handover.md").write_text(_handover_markdown(summary, compare is not None))
     say(f"wrote {out_dir}")
     return summary
+
+
+_LISTED_SETTINGS = ("scenario", "switching", "design", "period_s", "seed")
+"""The run settings the hand-over report's table lists per run."""
+
+
+def _setting(run_config: dict[str, Any] | None, name: str) -> str:
+    return "n/a (no run configuration)" if run_config is None else f"{run_config.get(name, 'n/a')}"
 
 
 def _handover_markdown(summary: dict[str, Any], compared: bool) -> str:
@@ -404,6 +461,8 @@ def _handover_markdown(summary: dict[str, Any], compared: bool) -> str:
             ("base travel in xy [m]", "base_travel_m", 3))
     for label, name, digits in rows:
         lines.append(f"| {label} | " + " | ".join(_fmt(r[name], digits) for r in runs) + " |")
+    for name in _LISTED_SETTINGS:  # from each recording's run configuration
+        lines.append(f"| {name} | " + " | ".join(_setting(r["run_config"], name) for r in runs) + " |")
     lines += ["", "Phase start times [s]:", ""]
     for r in runs:
         lines.append(f"- {Path(r['file']).name}: " + ", ".join(f"{p} {t:.3f}" for p, t in r["phase_start_s"].items()))
