@@ -43,7 +43,7 @@ from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise, two_hand_in
 from services.controller.controller import DONE, ControllerConfig, ControllerInputs
 from services.controller.guard import InputGuard, Transition, counts_for_resume
 from services.controller.setup import build_controller, controller_config
-from services.plant.plant import Plant, PlantConfig, Watchdog
+from services.plant.plant import Watchdog, plant_from_run
 from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
 from shared import rig
@@ -119,15 +119,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
     params = rig.DEFAULT_PARAMS
     run_cfg = config.run
     sc = run_cfg.scenario_spec
-    plant = Plant(
-        PlantConfig(
-            rig_params=params,
-            seed=run_cfg.seed,
-            p_W_base_offset_m=sc.p_W_offset_start_m,
-            initial_theta_rad=run_cfg.initial_theta_rad,
-        )
-    )
-    states = plant.reset(run_cfg.seed)
+    plant, states = plant_from_run(run_cfg)
     watchdog = Watchdog(plant, run_cfg.watchdog_s)
     home_q = np.array([s.q for s in states])
     ctrl_cfg = controller_config(run_cfg, config.controller)

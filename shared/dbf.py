@@ -180,7 +180,7 @@ def t_rho1_below(
     N: np.ndarray | None = None,
     Omega: np.ndarray | None = None,
     t_end_s: float = 60.0,
-    dt_s: float = 0.003,
+    dt_s: float = paper.CONTROL_PERIOD_S,
 ) -> dict[float, float]:
     """First time (s) at which ``rho1`` falls below each threshold, linearly interpolated between steps.
 

@@ -36,6 +36,7 @@ import mujoco
 import numpy as np
 import scipy.optimize
 
+from shared.config import PHYSICS_STEP_S
 from shared.errors import ConfigError
 from shared.paper import G_MPS2, PendulumParams
 from shared.pendulum import SIGMA_PENDULUM
@@ -112,7 +113,7 @@ class RigParams:
     tip_marker_radius_m: float = 0.025
     camera_height_m: float = 2.8
     camera_fovy_deg: float = 45.0
-    timestep_s: float = 0.001
+    timestep_s: float = PHYSICS_STEP_S
     integrator: int = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
     weld_solref: tuple[float, float] = (0.004, 1.0)
     weld_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)

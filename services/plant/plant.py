@@ -26,6 +26,7 @@ import mujoco
 import numpy as np
 
 from shared import rig
+from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
 _DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -56,9 +57,9 @@ class PlantConfig:
     quantise_encoders: bool = True
     velocity_mode: str = "difference"
     velocity_noise_std_radps: float = 0.0
-    velocity_window_s: float = 0.003
+    velocity_window_s: float = DEFAULTS.period_s
     """Difference velocity: ``qd = (q(t) - q(t - window)) / window`` over the readings returned so
-    far (the oldest one until the window is filled). 3 ms, the control period: a plant stepped
+    far (the oldest one until the window is filled). The default control period (3 ms): a plant stepped
     1 ms at a time (the service's 1 kHz readings) reports at each period start exactly what a
     plant stepped 3 ms at a time (the in-process loop) reports, and quantisation noise stays
     ``resolution / window`` instead of tripling at 1 ms."""
@@ -502,6 +503,21 @@ class Plant:
             "f_W_hand_on_base_N": buf[14:20].reshape(2, 3),
             "tau_W_hand_on_base_Nm": buf[20:26].reshape(2, 3),
         })
+
+
+def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, EncoderReading]]:
+    """The plant of run ``run`` and its first readings (at ``t = 0``), as every runner builds it.
+
+    The rig's default parameters (:data:`shared.rig.DEFAULT_PARAMS`, physics step
+    :data:`shared.config.PHYSICS_STEP_S`), the scenario's base start offset, the run's initial
+    tilt and seed; reset once more after construction, so the readings are :meth:`Plant.reset`'s.
+    Used by :func:`handover.sim.run` and the plant service, so a lockstep run starts where
+    ``handover simulate`` does.
+    """
+    plant = Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run.seed,
+                              p_W_base_offset_m=run.scenario_spec.p_W_offset_start_m,
+                              initial_theta_rad=run.initial_theta_rad))
+    return plant, plant.reset(run.seed)
 
 
 def _single_step_integrator(model: mujoco.MjModel):

@@ -113,7 +113,7 @@ import zenoh
 
 from services.plant.commands import Arrivals, CommandGate, TorquePair, lag_periods
 from services.plant.looptiming import LoopTiming
-from services.plant.plant import Plant, PlantConfig, Watchdog, WatchdogEvent
+from services.plant.plant import Watchdog, WatchdogEvent, plant_from_run
 from shared import keys, rig
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, MessageError, SimulationDiverged
@@ -127,13 +127,9 @@ from shared.messages import (
     TorqueCommand,
 )
 from shared.rt import DeadlineClock, TimingLog, enter_realtime, freeze_gc
-from shared.scenario import scenario as named_scenario
 from shared.service import Inbox, Ports, Presence, RejectCounter
 
 log = logging.getLogger("handover.plant")
-
-STEP_S = PHYSICS_STEP_S
-"""Physics step (s): the real-time loop's period and the joint states' sample period."""
 
 SCENE_PERIOD_S = keys.row("scene_state").period_s()
 """Real-time scene publication period (s), 8 ms (wiring table)."""
@@ -147,7 +143,8 @@ EXIT_DIVERGED = 3
 WAIT_REPUBLISH_S = 0.05
 """While waiting to start (real time), the readings of t_0 are re-published at this interval."""
 
-STEP_NS = round(STEP_S * 1e9)
+STEP_NS = round(PHYSICS_STEP_S * 1e9)
+"""The physics step (ns): the real-time loop's steps' deadlines are this far apart."""
 
 STATUS_SNAPSHOT_S = 0.1
 """The status a query receives is the loop's snapshot, refreshed at this interval (and at every phase
@@ -179,17 +176,6 @@ class PlantServiceConfig:
             raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
 
 
-def _build_plant(run: RunConfig) -> Plant:
-    """The run's plant, reset once more as the in-process loop does; refuses a timestep other than 1 ms."""
-    sc = named_scenario(run.scenario)
-    plant = Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run.seed, p_W_base_offset_m=sc.p_W_offset_start_m,
-                              initial_theta_rad=run.initial_theta_rad))
-    if abs(plant.model.opt.timestep - STEP_S) > 1e-12:
-        raise ConfigError(f"the rig's physics timestep is {plant.model.opt.timestep} s; the plant service "
-                          f"publishes a reading per step and needs {STEP_S} s (shared.config.PHYSICS_STEP_S)")
-    return plant
-
-
 class _PlantNode:
     """State shared by the loop and the status callback (the loop writes, the callback reads)."""
 
@@ -197,8 +183,7 @@ class _PlantNode:
         self.session = session
         self.cfg = cfg
         run = cfg.run
-        self.plant = _build_plant(run)
-        self.states = self.plant.reset(run.seed)  # the in-process loop resets once more, so do we
+        self.plant, self.states = plant_from_run(run)  # as the in-process loop builds it
         self.watchdog = Watchdog(self.plant, run.watchdog_s)
         """Real time: the hold when torque commands stop (pure; this shell feeds it the commands' ages)."""
         self.fault = ""
@@ -232,12 +217,12 @@ class _PlantNode:
         """Real time: each arm's newest command (and its receive time) as of the physics step being computed."""
         self._samples: list = []
         """Real time: the readings (t, k, q (2, 6), qd (2, 6)) of the period being stepped, published at its end."""
-        self._hold = None
+        self._hold_tau = None
         """Real time: the watchdog's hold torques of the period being stepped (None: not computed)."""
         self._js_matched = False
         """Whether ``joint_state`` has a subscriber (its messages are encoded only then)."""
         self._declare_ports()
-        self._allocate_eval_record(int(named_scenario(run.scenario).max_duration_s * 1.5 / run.period_s) + 1)
+        self._allocate_eval_record(int(run.scenario_spec.max_duration_s * 1.5 / run.period_s) + 1)
         self._status_fixed = {"mode": "lockstep" if run.lockstep else "realtime", "run": run.as_dict(),
                               "declared": self.ports.declared(), "rates_hz": self._rates_hz(),
                               "command_window_lag": self.gate.lag}
@@ -312,8 +297,9 @@ class _PlantNode:
         return self.clock.skipped * self.steps if self.clock is not None else 0
 
     @property
-    def holding(self) -> tuple[bool, str]:
-        """(engaged, reason) as PlantStatus reports it: a divergence fault, else the watchdog's state."""
+    def hold_state(self) -> tuple[bool, str]:
+        """Whether the arms are held, and why, as PlantStatus reports it (``watchdog_engaged``,
+        ``reason``): a divergence fault, else the watchdog's hold."""
         if self.fault:
             return True, self.fault
         return self.watchdog.engaged, self.watchdog.reason
@@ -324,15 +310,12 @@ class _PlantNode:
         command pair received by then; the last step: by the wake-up), then the period's readings out
         (:meth:`publish_period`), the scene when due and the ground truth of ``t_{k+1}``."""
         steps = self.steps
-        self._hold = None
+        self._hold_tau = None
         for j in range(steps):
             cut = wake_ns if j == steps - 1 else min(wake_ns, deadline_ns - (steps - 1 - j) * STEP_NS)
             for _, cmd in self.grip_arrivals.until(cut):
                 self.execute_grip(cmd)
-            tau1, tau2 = self.realtime_torques(pair, cut)
-            self.states = self.plant.step(tau1, tau2, STEP_S)
-            self.n += 1
-            self.k = self.n // steps
+            self.physics_step(*self.realtime_torques(pair, cut))
             self._samples.append((self.states[0].t_s, self.k, self.plant.last_q, self.plant.last_qd))
         self.publish_period()
         if self.plant.data.time >= self._t_next_scene - 1e-9:
@@ -340,6 +323,14 @@ class _PlantNode:
             self._t_next_scene += SCENE_PERIOD_S
         # evaluation after the control path: the ground truth's forward pass must not delay the readings
         self.publish_ground_truth()
+
+    def physics_step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray) -> None:
+        """One physics step (:data:`~shared.config.PHYSICS_STEP_S`) under torques (6,), (6,) N m held
+        over it, both modes' only one: the readings after it in ``states``, the step count ``n`` and
+        the period ``k = n // steps`` advanced (at a period's last step ``k`` becomes the next one's)."""
+        self.states = self.plant.step(tau_arm1, tau_arm2, PHYSICS_STEP_S)
+        self.n += 1
+        self.k = self.n // self.steps
 
     def publish_period(self) -> None:
         """Real time: the reading of ``t_k`` (the period's last step) on ``period_state`` first, then,
@@ -400,7 +391,7 @@ class _PlantNode:
         self.counts["ground_truth"] += 1
 
     def publish_status(self) -> None:
-        engaged, reason = self.holding
+        engaged, reason = self.hold_state
         msg = PlantStatus(seq=self.seq["status"], t_sim_s=float(self.plant.data.time),
                           watchdog_engaged=engaged, lockstep=self.cfg.run.lockstep, reason=reason)
         self.pub_status.put(msg.encode())
@@ -465,9 +456,9 @@ class _PlantNode:
             self.loop.applied(pair.k, self.k, c1 if r1 >= r2 else c2, max(r1, r2))
         if not self.watchdog.engaged:
             return pair.tau
-        if self._hold is None:  # computed once per period and held over its remaining steps
-            self._hold = self.watchdog.torques()
-        return self._hold
+        if self._hold_tau is None:  # computed once per period and held over its remaining steps
+            self._hold_tau = self.watchdog.torques()
+        return self._hold_tau
 
     def report_watchdog(self, event: WatchdogEvent) -> None:
         """Log a watchdog transition and publish the PlantStatus that says so."""
@@ -532,7 +523,7 @@ class _PlantNode:
 
     def _watchdog_status(self) -> dict:
         wd = self.watchdog
-        engaged, reason = self.holding
+        engaged, reason = self.hold_state
         return {"watchdog_s": wd.limit_s, "watchdog_engaged": engaged, "watchdog_events": wd.events,
                 "watchdog_k_engaged": wd.k_engaged, "hold_drift_rad": wd.hold_drift_rad.tolist(), "fault": reason}
 
@@ -570,7 +561,8 @@ def _start_deadline(cfg: PlantServiceConfig) -> float | None:
 
 
 def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
-    """Lockstep: execute grip commands until TorqueCommand(k) of both arms is in ``tau``; False when stopped."""
+    """Lockstep: execute grip commands until TorqueCommand(k) of both arms is in ``tau`` (then the
+    pair is switched in: counted in ``pairs_applied``); False when stopped."""
     tau[0] = tau[1] = None
     while tau[0] is None or tau[1] is None:
         try:
@@ -587,39 +579,51 @@ def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
             node.gate.bind(msg.epoch)  # the first pair's controller (the gate admits no other once bound)
         elif msg.k > node.k:
             log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
+    node.pairs_applied += 1
     return True
 
 
-def _step_period(node: _PlantNode, tau: list) -> None:
-    """Lockstep: the pair over all steps of period k, the readings in between out."""
+def _lockstep_period(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
+    """Lockstep, period ``k`` in the order of the module docstring: the readings of ``t_k`` out (and
+    the scene in a camera period), the grips and the pair of ``k`` in (:func:`_collect_pair`), the
+    ground truth of ``t_k``, then the pair over the period's physics steps with the readings in
+    between out (the last one is the next period's first). False when stopped while waiting."""
+    node.publish_joint_states()
+    if node.k % node.cam_every == 0:
+        node.publish_scene()
+    if not _collect_pair(node, stop, tau):
+        return False
+    node.publish_ground_truth()
     for sub in range(node.steps):
-        node.states = node.plant.step(tau[0], tau[1], STEP_S)
-        node.n += 1
-        node.k = node.n // node.steps
-        if sub < node.steps - 1:  # the period's last reading is the next period's first: published by the loop
+        node.physics_step(tau[0], tau[1])
+        if sub < node.steps - 1:
             node.publish_joint_states()
+    return True
+
+
+def _await_lockstep_start(node: _PlantNode, stop: threading.Event) -> int | None:
+    """Lockstep: wait for the subscribers of period 0 (the controller's, vision's and, if asked, the
+    harness's); None when the run may start, else the exit code."""
+    cfg = node.cfg
+    pubs = [node.pub_period, node.pub_scene] + ([node.pub_gt] if cfg.await_harness else [])
+    if _wait_matching(node, pubs, stop, _start_deadline(cfg)):
+        return None
+    if stop.is_set():
+        return 0
+    log.error("lockstep: subscribers of the period state / scene not matched within %.1f s", cfg.start_timeout_s)
+    return 1
 
 
 def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
-    cfg = node.cfg
-    pubs = [node.pub_period, node.pub_scene] + ([node.pub_gt] if cfg.await_harness else [])
-    if not _wait_matching(node, pubs, stop, _start_deadline(cfg)):
-        if stop.is_set():
-            return 0
-        log.error("lockstep: subscribers of the period state / scene not matched within %.1f s", cfg.start_timeout_s)
-        return 1
+    code = _await_lockstep_start(node, stop)
+    if code is not None:
+        return code
     node.set_phase("running")
     log.info("lockstep: subscribers matched, period 0 starts")
-    tau = [None, None]
+    tau: list = [None, None]
     while not stop.is_set():
-        node.publish_joint_states()
-        if node.k % node.cam_every == 0:
-            node.publish_scene()
-        if not _collect_pair(node, stop, tau):
+        if not _lockstep_period(node, stop, tau):
             return 0
-        node.pairs_applied += 1
-        node.publish_ground_truth()
-        _step_period(node, tau)
         node.heartbeats(time.monotonic())
     return 0
 
@@ -654,7 +658,7 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     log.info("real time: torque commands of both arms in, physics starts")
     # one wake-up per control period, at its end; a wake-up up to 1 ms late runs late; further behind,
     # no catch-up burst: whole periods are skipped and sim time slips (counted)
-    clock = node.clock = DeadlineClock(node.cfg.run.period_s, late_ok_s=STEP_S)
+    clock = node.clock = DeadlineClock(node.cfg.run.period_s, late_ok_s=PHYSICS_STEP_S)
     node.start_commands()
     clock.start()
     pair = TorquePair(node.latest_cmd[0][0], node.latest_cmd[1][0])
