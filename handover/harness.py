@@ -133,7 +133,7 @@ class Harness:
             self.gt_inbox.subscribe(session, keys.key("ground_truth", rig)),
             self.state_inbox.subscribe(session, keys.key("controller_state", rig)),
             self.timing_inbox.subscribe(session, keys.key("controller_timing", rig)),
-            self.plant_inbox.subscribe(session, keys.key("plant_status", rig)),
+            self.plant_inbox.subscribe(session, keys.key("plant_fault", rig)),
         ]
 
     def _on_gt(self, msg: GroundTruth) -> None:

@@ -48,8 +48,6 @@ CONSUMERS = ("simulate", "plant", "vision", "controller")
 """Who reads run settings: the in-process runner and the three services (``handover up`` passes
 every field on, so it offers them all)."""
 
-_ALL = CONSUMERS
-
 
 def check_design_period(design: str, period_s: float) -> None:
     """Raise ConfigError for an unknown ``design`` or a period the design cannot run at: the
@@ -77,15 +75,15 @@ class RunConfig:
                               ("simulate", "controller"))
     design: str = _setting("paper", "paper (the printed K, 3 ms only) | redesign (K from §4.2 at period_s)",
                            ("simulate", "controller"))
-    seed: int = _setting(0, "seed of every noise source (encoders, camera)", _ALL)
+    seed: int = _setting(0, "seed of every noise source (encoders, camera)", CONSUMERS)
     max_duration_s: float = _setting(0.0, "sim-time budget of the run (s); 0: the scenario's (40 s)",
                                      ("simulate", "plant", "controller"))
     initial_theta_rad: tuple[float, float] = _setting(
         (0.02, 0.0), "initial tilt of the pendulum about x and y (rad): the disturbance arm 1 rejects",
         ("simulate", "plant"))
     period_s: float = _setting(paper.CONTROL_PERIOD_S, "control period (s); the paper's loop ran every 3 ms",
-                               _ALL)
-    camera_rate_hz: float = _setting(60.0, "overhead camera frame rate (Hz), a 60 Hz video camera", _ALL)
+                               CONSUMERS)
+    camera_rate_hz: float = _setting(60.0, "overhead camera frame rate (Hz), a 60 Hz video camera", CONSUMERS)
     tip_latency_s: float = _setting(0.020, "modelled frame capture to tip estimate at the controller (s); "
                                            "in-process and lockstep runs", ("simulate", "controller"))
     lockstep: bool = _setting(False, "deterministic: period k advances when its inputs are in "

@@ -59,7 +59,7 @@ STATE_EVERY_TICKS = 3
 SCENE_EVERY_STEPS = 8
 """Physics steps per real-time :class:`~shared.messages.SceneState` (125 Hz at 1 ms)."""
 GRIP_HEARTBEAT_HZ = 10.0
-PLANT_STATUS_HEARTBEAT_HZ = 1.0
+PLANT_FAULT_HEARTBEAT_HZ = 1.0
 
 _T = DEFAULTS.period_s
 
@@ -148,9 +148,9 @@ WIRING: tuple[KeyRow, ...] = (
         f"delaying physics (lockstep: one per camera period)",
     ),
     KeyRow(
-        "plant_status", "handover/{rig}/plant/fault", "PlantStatus",
-        "plant", ("controller", "harness", "recorder"), lambda c: PLANT_STATUS_HEARTBEAT_HZ,
-        f"on change + {_hz(PLANT_STATUS_HEARTBEAT_HZ)} heartbeat",
+        "plant_fault", "handover/{rig}/plant/fault", "PlantStatus",
+        "plant", ("controller", "harness", "recorder"), lambda c: PLANT_FAULT_HEARTBEAT_HZ,
+        f"on change + {_hz(PLANT_FAULT_HEARTBEAT_HZ)} heartbeat",
     ),
     KeyRow(
         "camera_frame", "handover/{rig}/vision/camera/frame", "CameraFrame",
@@ -266,12 +266,66 @@ def status_key(service: str, rig: str = DEFAULT_RIG_NAME) -> str:
     return key("status", rig, service=service)
 
 
-def arm_from_key(key_expr: str) -> str:
-    """The arm chunk of a per-arm key (``handover/rig0/controller/arm2/torque_cmd`` -> ``arm2``)."""
+def _fields_of(key_expr: str) -> tuple[KeyRow, dict[str, str]] | None:
+    """The wiring row whose pattern concrete ``key_expr`` matches and the chunks it fills
+    (``rig``, and ``arm`` or ``service``); None when no row matches. The one key parser."""
+    got = str(key_expr).split("/")
+    for r in WIRING:
+        parts = r.pattern.split("/")
+        if len(parts) != len(got):
+            continue
+        fields = {p[1:-1]: g for p, g in zip(parts, got) if p.startswith("{")}
+        if all(p == g for p, g in zip(parts, got) if not p.startswith("{")) and fields.get("arm", ARMS[0]) in ARMS:
+            return r, fields
+    return None
+
+
+def row_of(key_expr: str, rig: str | None = None) -> KeyRow | None:
+    """The wiring row of concrete ``key_expr`` (``handover/rig0/plant/fault`` -> the ``plant_fault``
+    row); None when it is no key of the table, or (``rig`` given) of another rig."""
+    found = _fields_of(key_expr)
+    if found is None or (rig is not None and found[1]["rig"] != rig):
+        return None
+    return found[0]
+
+
+def _chunk_of(key_expr: str, chunk: str, what: str) -> str:
+    found = _fields_of(key_expr)
+    if found is None or chunk not in found[1]:
+        raise ConfigError(f"{key_expr!r} is not a {what} key of the wiring table")
+    return found[1][chunk]
+
+
+def arm_of(key_expr: str) -> str:
+    """The arm chunk of a per-arm key (``handover/rig0/controller/arm2/torque_cmd`` -> ``arm2``);
+    ConfigError for any other key."""
+    return _chunk_of(key_expr, "arm", "per-arm")
+
+
+def service_of(key_expr: str) -> str:
+    """The service chunk of a per-service key (``handover/rig0/plant/alive`` -> ``plant``, the
+    ``status`` and ``alive`` rows); ConfigError for any other key."""
+    return _chunk_of(key_expr, "service", "per-service")
+
+
+def admin_transports(zid: str) -> str:
+    """Key expression of a Zenoh session's own transports in its admin space
+    (``@/<zid>/session/transport/unicast/**``): one reply per peer and one per link of each."""
+    return f"@/{zid}/session/transport/unicast/**"
+
+
+def transport_of(key_expr: str) -> tuple[str, bool] | None:
+    """A reply key of :func:`admin_transports` as (peer zid, whether it describes one of the peer's
+    links): ``@/<zid>/session/transport/unicast/<peer>`` -> (peer, False),
+    ``.../<peer>/link/<link id>`` -> (peer, True); None for any other key."""
     parts = str(key_expr).split("/")
-    if len(parts) < 5 or parts[3] not in ARMS:
-        raise ConfigError(f"{key_expr!r} is not a per-arm key")
-    return parts[3]
+    if parts[:1] != ["@"] or parts[2:5] != ["session", "transport", "unicast"]:
+        return None
+    if len(parts) == 6:
+        return parts[5], False
+    if len(parts) == 8 and parts[6] == "link":
+        return parts[5], True
+    return None
 
 
 def is_eval_key(key_expr: str, rig: str = DEFAULT_RIG_NAME) -> bool:

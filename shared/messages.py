@@ -574,7 +574,8 @@ class GroundTruth(Message):
 
 @message
 class PlantStatus(Message):
-    """Plant health: ``watchdog_engaged`` (commands stale, arms holding), ``lockstep`` mode, ``reason``."""
+    """Plant health: ``watchdog_engaged`` (the watchdog's hold: torque commands stale, the arms held in
+    place; also set when the physics diverged), ``lockstep`` mode, ``reason`` (why, "" when neither)."""
 
     watchdog_engaged: bool = codec(_bool_codec())
     lockstep: bool = codec(_bool_codec())

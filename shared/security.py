@@ -34,7 +34,7 @@ from shared import keys
 from shared.errors import ConfigError
 from shared.session import make_config
 
-IDENTITIES: tuple[str, ...] = ("plant", "vision", "controller", "router", "tool")
+IDENTITIES: tuple[str, ...] = (*keys.SERVICES, "router", "tool")
 """Certificate identities (the CN): the three services, the router, and every tool."""
 
 ROUTER_HOST = "localhost"

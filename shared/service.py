@@ -283,7 +283,7 @@ class AliveWatcher:
         self._sub = session.liveliness().declare_subscriber(keys.alive_key_all(rig), self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        service = str(sample.key_expr).split("/")[-2]
+        service = keys.service_of(str(sample.key_expr))
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._alive.add(service)

@@ -15,11 +15,11 @@ from services.controller.estimator import H_Z1, EstimatorConfig, TipDelayEstimat
 from services.controller.guard import THETA_STD_MAX_RAD
 from services.controller.setup import controller_config
 from shared import design, margin
-from shared.config import RunConfig
+from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.pendulum import printed_plant
 
-T_S = 0.003
+T_S = DEFAULTS.period_s
 CAMERA_EVERY = 6
 DESIGNS = {"paper": design.paper_controller, "redesign": design.redesign_controller}
 
@@ -205,8 +205,8 @@ def test_a_tip_latency_beyond_the_guards_age_limit_is_refused():
 
 def test_the_torque_delay_line_applies_the_command_of_d_periods_ago():
     line = sim.TorqueDelayLine(2)
-    applied = [line.push(0.003 * k, np.full((2, 6), float(k))) for k in range(6)]
-    assert [t for t, _ in applied] == pytest.approx([0.0, 0.0, 0.0, 0.003, 0.006, 0.009])
+    applied = [line.push(T_S * k, np.full((2, 6), float(k))) for k in range(6)]
+    assert [t for t, _ in applied] == pytest.approx([0.0, 0.0, 0.0, T_S, 2 * T_S, 3 * T_S])
     assert [float(tau[0, 0]) for _, tau in applied] == [0.0, 0.0, 0.0, 1.0, 2.0, 3.0]
     with pytest.raises(ConfigError, match="torque_delay_periods"):
         sim.SimConfig(torque_delay_periods=-1)

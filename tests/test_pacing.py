@@ -118,8 +118,8 @@ def test_torque_pair_does_not_mix_the_commands_of_two_epochs():
 
 
 def test_the_command_window_is_the_plants_period_back_to_the_watchdog_limit():
-    assert lag_periods(0.1, 0.003) == 34  # 100 ms / 3 ms, rounded up
-    assert lag_periods(0.09, 0.003) == 30  # exact: not 31 by rounding noise
+    assert lag_periods(DEFAULTS.watchdog_s, DEFAULTS.period_s) == 34  # 100 ms / 3 ms, rounded up
+    assert lag_periods(0.09, DEFAULTS.period_s) == 30  # exact: not 31 by rounding noise
     gate = CommandGate(lag=34)
     arm1 = keys.ARMS[0]
     plant_k = 1000

@@ -7,8 +7,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from services.plant.plant import Plant, PlantConfig, PlantTruth, static_holding_torques, weld_wrench_on_base
+from services.plant.plant import Plant, PlantConfig, PlantTruth, plant_from_run, static_torques, weld_wrench_on_base
 from shared import rig
+from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
 G = 9.81
@@ -16,11 +17,11 @@ PEND = rig.DEFAULT_PENDULUM
 WEIGHT_N = (PEND.M_kg + PEND.m_kg) * G
 
 
-def _hold(plant: Plant, n_steps: int, dt: float = 0.001, xfrc_base=None) -> None:
+def _hold(plant: Plant, n_steps: int, dt: float = PHYSICS_STEP_S, xfrc_base=None) -> None:
     m, d = plant.model, plant.data
     bid = m.body("base").id
     for _ in range(n_steps):
-        t1, t2 = static_holding_torques(m, d)
+        t1, t2 = static_torques(m, d)
         if xfrc_base is not None:
             d.xfrc_applied[bid] = xfrc_base
         plant.step(t1, t2, dt)
@@ -95,16 +96,16 @@ def test_closing_creates_no_jump(plant):
 def test_torque_clamping(plant):
     limits = rig.PUMA560.drive.tau_max_Nm
     tau = np.array([1e3, -1e3, 50.0, -30.0, 5.0, 1e4])
-    plant.step(tau, -tau, 0.003)
+    plant.step(tau, -tau, DEFAULTS.period_s)
     applied = plant.tau_applied
     np.testing.assert_allclose(applied[0], np.clip(tau, -limits, limits))
     np.testing.assert_allclose(applied[1], np.clip(-tau, -limits, limits))
     ids = [plant.model.actuator(a).id for a in rig.actuator_names(1)]
     np.testing.assert_allclose(plant.data.actuator_force[ids], applied[0])
     with pytest.raises(ConfigError):
-        plant.step(np.full(6, np.nan), np.zeros(6), 0.003)
+        plant.step(np.full(6, np.nan), np.zeros(6), DEFAULTS.period_s)
     with pytest.raises(ConfigError):
-        plant.step(np.zeros(5), np.zeros(6), 0.003)
+        plant.step(np.zeros(5), np.zeros(6), DEFAULTS.period_s)
     with pytest.raises(ConfigError):
         plant.step(np.zeros(6), np.zeros(6), 0.0025)
 
@@ -114,15 +115,15 @@ def test_encoder_quantisation_and_difference_velocity(plant):
     np.testing.assert_allclose(res[:3], [1.0035e-4, 5.828e-5, 1.1699e-4], rtol=1e-3)
     m, d = plant.model, plant.data
     adr = rig.arm_qpos_adr(m, 2)
-    q_prev = plant.step(np.zeros(6), np.zeros(6), 0.003)[1].q  # arm 2 free: it falls under gravity
-    s2 = plant.step(np.zeros(6), np.zeros(6), 0.003)[1]
+    q_prev = plant.step(np.zeros(6), np.zeros(6), DEFAULTS.period_s)[1].q  # arm 2 free: it falls under gravity
+    s2 = plant.step(np.zeros(6), np.zeros(6), DEFAULTS.period_s)[1]
     counts = s2.q / res
     np.testing.assert_allclose(counts, np.round(counts), atol=1e-6)
     assert np.all(np.abs(s2.q - d.qpos[adr]) <= res / 2 + 1e-12)
-    np.testing.assert_allclose(s2.qd, (s2.q - q_prev) / 0.003, rtol=1e-12)
+    np.testing.assert_allclose(s2.qd, (s2.q - q_prev) / DEFAULTS.period_s, rtol=1e-12)
     assert np.max(np.abs(s2.qd)) > 0.01  # it really is moving
     exact = Plant(PlantConfig(quantise_encoders=False, velocity_mode="true_noisy", velocity_noise_std_radps=0.0))
-    e2 = exact.step(np.zeros(6), np.zeros(6), 0.003)[1]
+    e2 = exact.step(np.zeros(6), np.zeros(6), DEFAULTS.period_s)[1]
     np.testing.assert_allclose(e2.q, exact.data.qpos[adr], atol=0)
     np.testing.assert_allclose(e2.qd, exact.data.qvel[rig.arm_dof_adr(m, 2)], atol=0)
     with pytest.raises(ConfigError):
@@ -133,13 +134,13 @@ def test_1ms_steps_report_at_each_period_start_what_3ms_steps_report():
     """The service steps 1 ms at a time (1 kHz readings), the in-process loop 3 ms: with the 3 ms
     velocity window both report the same readings, bit for bit, at every period start."""
     a, b = Plant(PlantConfig()), Plant(PlantConfig())
-    tau1, tau2 = static_holding_torques(a.model, a.data)
+    tau1, tau2 = static_torques(a.model, a.data)
     rng = np.random.default_rng(3)
     for k in range(40):
         u1, u2 = tau1 + rng.normal(0.0, 2.0, 6), tau2 + rng.normal(0.0, 2.0, 6)
-        sa = a.step(u1, u2, 0.003)
-        for _ in range(3):
-            sb = b.step(u1, u2, 0.001)
+        sa = a.step(u1, u2, DEFAULTS.period_s)
+        for _ in range(DEFAULTS.steps_per_period):
+            sb = b.step(u1, u2, PHYSICS_STEP_S)
         for x, y in zip(sa, sb):
             assert x.t_s == y.t_s
             np.testing.assert_array_equal(x.q, y.q)
@@ -147,9 +148,9 @@ def test_1ms_steps_report_at_each_period_start_what_3ms_steps_report():
     # in between, the 1 ms readings' velocity is still the 3 ms difference, not the 1 ms one
     q_hist = []
     for _ in range(4):
-        q_hist.append(b.step(u1, u2, 0.001)[1].q)
-    last = b.step(u1, u2, 0.001)[1]
-    np.testing.assert_allclose(last.qd, (last.q - q_hist[-3]) / 0.003, rtol=1e-12)
+        q_hist.append(b.step(u1, u2, PHYSICS_STEP_S)[1].q)
+    last = b.step(u1, u2, PHYSICS_STEP_S)[1]
+    np.testing.assert_allclose(last.qd, (last.q - q_hist[-DEFAULTS.steps_per_period]) / DEFAULTS.period_s, rtol=1e-12)
     with pytest.raises(ConfigError):
         PlantConfig(velocity_window_s=0.0)
 
@@ -157,16 +158,16 @@ def test_1ms_steps_report_at_each_period_start_what_3ms_steps_report():
 def test_unstable_physics_raises_instead_of_reporting_a_reset_world(plant):
     """MuJoCo resets the data when a step goes unstable; the plant must not pass that world off as
     the next reading (the velocity difference would even divide by a zero time step later)."""
-    tau1, tau2 = static_holding_torques(plant.model, plant.data)
+    tau1, tau2 = static_torques(plant.model, plant.data)
     for _ in range(5):
-        plant.step(tau1, tau2, 0.001)
+        plant.step(tau1, tau2, PHYSICS_STEP_S)
     plant.data.qvel[2] = 1e200  # arm 1's elbow
     with pytest.raises(SimulationDiverged, match=r"by the step from t=0\.0050 s .*arm1/j3"):
-        plant.step(tau1, tau2, 0.001)
+        plant.step(tau1, tau2, PHYSICS_STEP_S)
 
 
 def test_weld_holds_base_one_arm_and_force_balances_weight(plant):
-    """Arm 1 alone, static holding torques: the base stays put and hand 1 carries (M + m) g."""
+    """Arm 1 alone, static torques: the base stays put and hand 1 carries (M + m) g."""
     _hold(plant, 500)
     gt = plant.ground_truth()
     assert isinstance(gt, PlantTruth)
@@ -216,9 +217,9 @@ def test_pendulum_falls_when_not_stabilised(plant):
 
 def test_reset_is_deterministic(plant):
     tau = np.array([0.0, 40.0, 8.0, 0.0, 2.0, 0.0])
-    a = [plant.step(tau, np.zeros(6), 0.003)[0].q for _ in range(20)]
+    a = [plant.step(tau, np.zeros(6), DEFAULTS.period_s)[0].q for _ in range(20)]
     plant.reset()
-    b = [plant.step(tau, np.zeros(6), 0.003)[0].q for _ in range(20)]
+    b = [plant.step(tau, np.zeros(6), DEFAULTS.period_s)[0].q for _ in range(20)]
     np.testing.assert_array_equal(np.array(a), np.array(b))
 
 
@@ -245,8 +246,8 @@ def test_ground_truth_wrenches_equal_the_full_jacobian_formula(plant):
     for i in range(120):
         if i == 80:
             assert plant.grip(1, False).accepted
-        t1, t2 = static_holding_torques(m, d)
-        plant.step(t1 + rng.normal(0, 2.0, 6), t2 + rng.normal(0, 2.0, 6), 0.001)
+        t1, t2 = static_torques(m, d)
+        plant.step(t1 + rng.normal(0, 2.0, 6), t2 + rng.normal(0, 2.0, 6), PHYSICS_STEP_S)
         gt = plant.ground_truth()
         for k, arm in enumerate(rig.ARMS):
             f_ref, tau_ref = _reference_weld_wrench(m, d, arm)
@@ -263,17 +264,17 @@ def test_ground_truth_wrenches_equal_the_full_jacobian_formula(plant):
 
 def test_refused_torques_change_nothing(plant):
     """A wrong shape or a non-finite torque of either arm raises before anything is applied."""
-    t1, t2 = static_holding_torques(plant.model, plant.data)
-    plant.step(t1, t2, 0.001)
+    t1, t2 = static_torques(plant.model, plant.data)
+    plant.step(t1, t2, PHYSICS_STEP_S)
     applied, t = plant.tau_applied, plant.data.time
     bad = t2.copy()
     bad[3] = np.nan
     for args in ((t1, bad), (bad, t2), (t1, np.zeros(5)), ([0.0] * 7, t2), (t1, [np.inf] + [0.0] * 5)):
         with pytest.raises(ConfigError, match="must be 6 finite torques"):
-            plant.step(*args, 0.001)
+            plant.step(*args, PHYSICS_STEP_S)
     np.testing.assert_array_equal(plant.tau_applied, applied)
     assert plant.data.time == t
-    plant.step(list(t1), tuple(t2), 0.001)  # sequences are accepted
+    plant.step(list(t1), tuple(t2), PHYSICS_STEP_S)  # sequences are accepted
 
 
 def test_step_after_ground_truth_equals_step_without_it_bit_for_bit():
@@ -288,9 +289,25 @@ def test_step_after_ground_truth_equals_step_without_it_bit_for_bit():
             assert a.grip(1, False).accepted and b.grip(1, False).accepted
         if k == 42:  # re-close at once: accepted (the hand is still at the handle), then closing
             assert a.grip(1, True).accepted and b.grip(1, True).accepted
-        t1, t2 = static_holding_torques(b.model, b.data)
+        t1, t2 = static_torques(b.model, b.data)
         t1, t2 = t1 + rng.normal(0.0, 0.5, 6), t2 + rng.normal(0.0, 0.5, 6)
-        ra, rb = a.step(t1, t2, 0.003), b.step(t1, t2, 0.003)
+        ra, rb = a.step(t1, t2, DEFAULTS.period_s), b.step(t1, t2, DEFAULTS.period_s)
         assert np.array_equal(a.data.qpos, b.data.qpos) and np.array_equal(a.data.qvel, b.data.qvel), k
         assert np.array_equal(ra[0].q, rb[0].q) and np.array_equal(ra[1].qd, rb[1].qd), k
     np.testing.assert_array_equal(a.ground_truth().f_W_hand_on_base_N, b.ground_truth().f_W_hand_on_base_N)
+
+
+def test_plant_from_run_starts_where_the_run_says():
+    """The moving scenario's base start offset, the run's tilt and seed; the readings are the plant's
+    first ones (t = 0, no velocity) and its newest (``last_q``), as both runners read them."""
+    run = RunConfig(scenario="moving", initial_theta_rad=(0.03, -0.01), seed=4)
+    plant, (s1, s2) = plant_from_run(run)
+    truth = plant.ground_truth()
+    nominal = np.array([0.0, 0.0, rig.DEFAULT_PARAMS.base_height_m])
+    np.testing.assert_allclose(truth.p_W_base, nominal + np.array([0.0, -0.2, 0.0]), atol=1e-12)
+    np.testing.assert_allclose(truth.theta_rad, [0.03, -0.01], atol=1e-12)
+    assert plant.config.seed == 4 and plant.model.opt.timestep == PHYSICS_STEP_S
+    assert plant.config.velocity_window_s == DEFAULTS.period_s
+    assert s1.t_s == s2.t_s == 0.0 and not s1.qd.any() and not s2.qd.any()
+    np.testing.assert_array_equal(np.array([s1.q, s2.q]), plant.last_q)
+    assert plant.grip_status() == (True, False)

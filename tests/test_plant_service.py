@@ -19,6 +19,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import free_port_block, unique_rig  # noqa: E402
 from services.plant.commands import Arrivals, TorquePair  # noqa: E402
 from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode  # noqa: E402
+from shared.config import DEFAULTS  # noqa: E402
 from shared.messages import GripCommand, TorqueCommand  # noqa: E402
 from shared.session import make_config  # noqa: E402
 
@@ -28,7 +29,7 @@ D = 10_000 * MS
 
 
 def _cmd(arm: str, k: int, value: float) -> TorqueCommand:
-    return TorqueCommand(seq=k, t_sim_s=0.003 * k, arm=arm, k=k, tau=np.full(6, value))
+    return TorqueCommand(seq=k, t_sim_s=DEFAULTS.period_s * k, arm=arm, k=k, tau=np.full(6, value))
 
 
 @pytest.fixture()

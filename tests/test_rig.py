@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from shared import rig
+from shared.config import PHYSICS_STEP_S
 from shared.puma560 import PUMA560
 
 
@@ -35,7 +36,7 @@ def test_names_exist(built):
     np.testing.assert_allclose(m.joint("pend_y").axis, [-1, 0, 0])
     m.site("tip"), m.geom("tip_marker"), m.camera("overhead"), m.body("pendulum")
     assert (m.nq, m.nv, m.nu) == (21, 20, 12)
-    assert m.opt.timestep == pytest.approx(0.001)
+    assert m.opt.timestep == PHYSICS_STEP_S
 
 
 def test_masses_inertias_limits(built):

@@ -228,7 +228,7 @@ def test_tool_subscribes_but_its_command_puts_never_reach_the_plant(router, cert
     endpoint, rig = router
     torque, grip = keys.key("torque_cmd", rig, arm="arm1"), keys.key("grip_cmd", rig, arm="arm1")
     tool_marker = keys.key("bench_ping", rig)  # a put the tool may make
-    plant_marker = keys.key("plant_status", rig)  # a put the plant may make
+    plant_marker = keys.key("plant_fault", rig)  # a put the plant may make
     at_plant, at_tool = Received(), Received()
     with _open(certs, "plant", endpoint) as plant, _open(certs, "controller", endpoint) as controller, \
             _open(certs, "tool", endpoint) as tool:

@@ -53,7 +53,7 @@ SUBSCRIBED = {
     "vision": [keys.key("scene_state", "{rig}")],
     "controller": [keys.key("period_state", "{rig}")]
     + [keys.key("grip_status", "{rig}", a) for a in keys.ARMS]
-    + [keys.key("tip_estimate", "{rig}"), keys.key("plant_status", "{rig}")],
+    + [keys.key("tip_estimate", "{rig}"), keys.key("plant_fault", "{rig}")],
 }
 GARBAGE = (
     b"\xc1 not msgpack",
@@ -224,7 +224,7 @@ def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
         subs = [
             Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig)),
-            Inbox(PlantStatus, rejects, plant_status).subscribe(session, keys.key("plant_status", rig)),
+            Inbox(PlantStatus, rejects, plant_status).subscribe(session, keys.key("plant_fault", rig)),
         ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)

@@ -134,7 +134,7 @@ def test_keys_are_built_from_the_table():
     assert keys.key("ground_truth", "rigA") == "handover/rigA/eval/ground_truth"
     assert keys.status_key("vision", "rigA") == "handover/rigA/vision/status"
     assert keys.alive_key_all("rigA") == "handover/rigA/*/alive"
-    assert keys.arm_from_key("handover/rigA/controller/arm2/torque_cmd") == "arm2"
+    assert keys.arm_of("handover/rigA/controller/arm2/torque_cmd") == "arm2"
     assert len({r.pattern for r in keys.WIRING}) == len(keys.WIRING)
 
 

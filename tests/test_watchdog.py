@@ -1,5 +1,5 @@
 """The plant's watchdog (:class:`services.plant.plant.Watchdog`): the engage/release rule on the
-commands' ages, the event count, and the hold law (static holding torques + inertia-scaled PD)."""
+commands' ages, the event count, and the hold law (static torques + inertia-scaled PD)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from services.plant.plant import HOLD_KP_PER_S2, Plant, PlantConfig, Watchdog, static_holding_torques
+from services.plant.plant import HOLD_KP_PER_S2, Plant, PlantConfig, Watchdog, static_torques
 from shared import rig
+from shared.config import PHYSICS_STEP_S
 from shared.errors import ConfigError
 
 LIMIT_S = 0.100
-STEP_S = 0.001
 ZERO = np.zeros(rig.N_ARM_JOINTS)
 
 
@@ -28,7 +28,7 @@ def _arm_q(plant: Plant) -> np.ndarray:
 def _sag(plant: Plant, n_steps: int = 30) -> None:
     """Let the arms fall under zero torques for ``n_steps`` ms: they move (~0.4 rad/s) when the hold takes over."""
     for _ in range(n_steps):
-        plant.step(ZERO, ZERO, STEP_S)
+        plant.step(ZERO, ZERO, PHYSICS_STEP_S)
 
 
 def test_engages_past_the_limit_and_not_before(plant):
@@ -63,12 +63,12 @@ def test_releases_only_when_both_arms_are_fresh_and_counts_events(plant):
     assert wd.reason == "no torque command from arm1 for more than 100 ms"
 
 
-def test_hold_torques_at_the_hold_position_at_rest_are_the_static_holding_torques(plant):
+def test_hold_torques_at_the_hold_position_at_rest_are_the_static_torques(plant):
     wd = Watchdog(plant, LIMIT_S)
     assert np.all(plant.data.qvel == 0.0)
     wd.update(1.0, 1.0, 0)
     hold = wd.torques()
-    static = static_holding_torques(plant.model, plant.data)
+    static = static_torques(plant.model, plant.data)
     for arm in range(2):
         np.testing.assert_allclose(hold[arm], static[arm], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(wd.hold_drift_rad, [0.0, 0.0])
@@ -83,7 +83,7 @@ def test_hold_pd_is_scaled_by_the_joints_own_inertia(plant):
     adr = rig.arm_qpos_adr(m, 2)
     d.qpos[adr[1]] += dq  # arm 2 holds nothing: its second joint alone, no weld to fight
     hold = wd.torques()  # mj_forward inside: static torques and M at the displaced pose
-    static = static_holding_torques(m, d)
+    static = static_torques(m, d)
     M = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, M)
     dof = rig.arm_dof_adr(m, 2)[1]
@@ -102,7 +102,7 @@ def test_hold_keeps_moving_arms_in_place_for_half_a_second(plant):
     wd = Watchdog(plant, LIMIT_S)
     wd.update(LIMIT_S * 2, 0.0, 0)
     for _ in range(500):
-        plant.step(*wd.torques(), STEP_S)
+        plant.step(*wd.torques(), PHYSICS_STEP_S)
     assert wd.hold_drift_rad.max() < 0.01, wd.hold_drift_rad
     assert np.abs(_arm_q(plant) - wd.q_hold).max() < 2e-3
     assert wd.hold_drift_rad.min() > 0.0  # the arms were moving: the bound is not vacuous
@@ -111,7 +111,7 @@ def test_hold_keeps_moving_arms_in_place_for_half_a_second(plant):
     _sag(free)
     q0 = _arm_q(free)
     for _ in range(500):
-        free.step(*static_holding_torques(free.model, free.data), STEP_S)
+        free.step(*static_torques(free.model, free.data), PHYSICS_STEP_S)
     assert np.abs(_arm_q(free) - q0).max() > 0.05
 
 

@@ -90,3 +90,40 @@ def test_ports_refuse_a_key_the_table_does_not_give_the_process(tmp_path):
         ports.subscribe("tip_estimate", lambda sample: None)
         assert ports.declared() == {"publishes": [], "subscribes": ["tip_estimate"]}
         ports.undeclare()
+
+
+def test_every_key_of_the_table_parses_back_to_its_row_and_chunks():
+    """row_of / arm_of / service_of invert key(): every row, both arms, every service, two rigs."""
+    for row in keys.WIRING:
+        for arm in (keys.ARMS if row.per_arm else (None,)):
+            for service in (keys.SERVICES if row.per_service else (None,)):
+                key_expr = keys.key(row.name, "rigA", arm=arm, service=service)
+                assert keys.row_of(key_expr) is row, key_expr
+                assert keys.row_of(key_expr, "rigA") is row and keys.row_of(key_expr, "rigB") is None
+                if arm is not None:
+                    assert keys.arm_of(key_expr) == arm
+                if service is not None:
+                    assert keys.service_of(key_expr) == service
+    assert keys.row_of("handover/rigA/plant/fault").name == "plant_fault"
+    assert keys.row_of("handover/rigA/controller/arm3/torque_cmd") is None  # no such arm
+    assert keys.row_of("handover/rigA/plant/nothing") is None
+
+
+@pytest.mark.parametrize("key_expr, parse", [
+    ("handover/rigA/controller/arm3/torque_cmd", keys.arm_of),  # no such arm
+    ("handover/rigA/plant/joint_state", keys.arm_of),  # not per arm
+    ("handover/rigA/plant/joint_state", keys.service_of),  # not per service
+    ("handover/rigA/plant/alive/extra", keys.service_of),
+    ("elsewhere/rigA/plant/alive", keys.service_of),
+])
+def test_a_key_without_the_chunk_is_refused(key_expr, parse):
+    with pytest.raises(ConfigError, match="wiring table"):
+        parse(key_expr)
+
+
+def test_admin_transport_keys_parse_to_the_peer_and_its_links():
+    assert keys.admin_transports("abc") == "@/abc/session/transport/unicast/**"
+    assert keys.transport_of("@/abc/session/transport/unicast/def") == ("def", False)
+    assert keys.transport_of("@/abc/session/transport/unicast/def/link/7") == ("def", True)
+    assert keys.transport_of("@/abc/session/transport/unicast/def/other/7") is None
+    assert keys.transport_of("handover/rig0/plant/alive") is None

@@ -21,7 +21,8 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from handover.commands.echo import absolute_key
-    from handover.tools.inspect import TrafficMonitor, rate_stats, wiring_row_of
+    from handover.tools.inspect import TrafficMonitor, rate_stats
+    from shared import keys
 
     if not args.window > 0.0:
         raise ConfigError(f"--window must be > 0 s, got {args.window}")
@@ -33,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
         mon.undeclare()
     stats = []
     for k in sorted(snap):
-        r = wiring_row_of(k, args.rig)
+        r = keys.row_of(k, args.rig)
         stats.append(rate_stats(k, snap[k].arrivals_ns, snap[k].seqs, r.rate_hz() if r else None))
     if args.json:
         print(json.dumps({"key_expr": key_expr, "window_s": args.window, "keys": [s.as_dict() for s in stats]},

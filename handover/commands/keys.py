@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         nominal = "" if k.nominal_hz is None else f"{k.nominal_hz:.1f}"
         rows.append((k.key_expr, k.message_type, k.publisher, rate, nominal, str(k.count), f"{k.bytes_per_s / 1e3:.1f}"))
     for q in survey["queryables"]:
-        rows.append((q, "status (queryable)", q.split("/")[-2], "", "", "", ""))
+        rows.append((q, "status (queryable)", keys.service_of(q), "", "", "", ""))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for r in rows:
         print("  ".join(x.ljust(w) for x, w in zip(r, widths)).rstrip())

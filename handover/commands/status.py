@@ -18,6 +18,7 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from handover.tools.inspect import status_all, status_table
+    from shared import keys
 
     with zenoh.open(config_from_args(args)) as session:
         statuses = status_all(session, args.rig, args.timeout)
@@ -25,4 +26,4 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(statuses, indent=2))
     else:
         print(status_table(statuses))
-    return 0 if all("error" not in v for k, v in statuses.items() if k in ("plant", "vision", "controller")) else 1
+    return 0 if all("error" not in v for k, v in statuses.items() if k in keys.SERVICES) else 1

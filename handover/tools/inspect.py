@@ -31,16 +31,6 @@ GAP_FACTOR = 2.0
 """An inter-arrival period longer than this many nominal periods counts as a gap."""
 
 
-def wiring_row_of(key_expr: str, rig: str) -> keys.KeyRow | None:
-    """The wiring-table row whose pattern matches concrete ``key_expr`` of ``rig`` (None if none)."""
-    got = str(key_expr).split("/")
-    for r in keys.WIRING:
-        parts = r.pattern.format(rig=rig, arm="*", service="*").split("/")
-        if len(parts) == len(got) and all(p in ("*", g) for p, g in zip(parts, got)):
-            return r
-    return None
-
-
 def declared_type(encoding: str) -> str:
     """The message type a sample's declared encoding names (:func:`~shared.messages.encoding_of`;
     ``JointState``), or ``?(<encoding>)`` for an encoding that is no rig message's."""
@@ -166,7 +156,7 @@ def alive_tokens(session: zenoh.Session, rig: str, timeout_s: float = 1.0) -> li
     out = set()
     for reply in session.liveliness().get(keys.alive_key_all(rig), timeout=timeout_s):
         if reply.ok is not None:
-            out.add(str(reply.ok.key_expr).split("/")[-2])
+            out.add(keys.service_of(str(reply.ok.key_expr)))
     return sorted(out)
 
 
@@ -178,24 +168,25 @@ def connected_peers(session: zenoh.Session, timeout_s: float = 1.0) -> list[dict
     own = str(session.info.zid())
     peers: dict[str, dict[str, Any]] = {}
     try:
-        replies = list(session.get(f"@/{own}/session/transport/unicast/**", timeout=timeout_s))
+        replies = list(session.get(keys.admin_transports(own), timeout=timeout_s))
     except zenoh.ZError:
         return []
     for reply in replies:
         if reply.ok is None:
             continue
-        parts = str(reply.ok.key_expr).split("/")
+        transport = keys.transport_of(str(reply.ok.key_expr))
         try:
             info = json.loads(reply.ok.payload.to_string())
         except ValueError:
             continue
-        if len(parts) < 6 or not isinstance(info, dict):
+        if transport is None or not isinstance(info, dict):
             continue
-        peer = peers.setdefault(parts[5], {"zid": parts[5], "whatami": "?", "qos": None, "links": []})
-        if len(parts) == 6:
-            peer.update(whatami=info.get("whatami", "?"), qos=info.get("is_qos"))
-        elif len(parts) == 8 and parts[6] == "link":
+        zid, is_link = transport
+        peer = peers.setdefault(zid, {"zid": zid, "whatami": "?", "qos": None, "links": []})
+        if is_link:
             peer["links"].append(f"{info.get('src')} -> {info.get('dst')}")
+        else:
+            peer.update(whatami=info.get("whatami", "?"), qos=info.get("is_qos"))
     return sorted(peers.values(), key=lambda p: p["zid"])
 
 
@@ -233,7 +224,7 @@ def survey_keys(session: zenoh.Session, rig: str, window_s: float,
     live = []
     for k in sorted(snap):
         tr = snap[k]
-        r = wiring_row_of(k, rig)
+        r = keys.row_of(k, rig)
         stats = rate_stats(k, tr.arrivals_ns)
         live.append(LiveKey(k, ",".join(sorted(tr.types)), r.publisher if r else "?",
                             stats.rate_hz, r.rate_hz() if r else None, tr.count, tr.bytes / max(elapsed_s, 1e-9)))

@@ -212,7 +212,7 @@ class _ControllerNode:
         for arm, grip_ib in zip(keys.ARMS, self.grip_inbox):
             ports.subscribe("grip_status", grip_ib, arm)
         ports.subscribe("tip_estimate", self.tip_inbox)
-        ports.subscribe("plant_status", self.plant_inbox)
+        ports.subscribe("plant_fault", self.plant_inbox)
         # congestion control BLOCK on every control key (see the plant service: DROP lost messages for seconds)
         self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in keys.ARMS]
         self.torque_encoder = TorqueEncoder()
@@ -396,7 +396,7 @@ class _ControllerNode:
             "received": {"period_state": self.js_inbox.received,
                          "tip_estimate": self.tip_inbox.received,
                          "grip_status": sum(ib.received for ib in self.grip_inbox),
-                         "plant_status": self.plant_inbox.received},
+                         "plant_fault": self.plant_inbox.received},
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             **self.tip_counts(),

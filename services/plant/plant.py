@@ -214,7 +214,7 @@ class WeldWrenches:
         return qfrc[:, :3], qfrc[:, 3:] @ self._R_T
 
 
-def static_holding_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+def static_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
     """Arm torques (6,), (6,) N m that hold the rig static in its current pose (evaluation/test aid).
 
     Statics with MuJoCo's own constraint Jacobian: the active welds' forces ``f`` must
@@ -606,8 +606,8 @@ class Watchdog:
     the receiver's clock): it engages when any arm's age exceeds ``limit_s``
     (:attr:`shared.config.RunConfig.watchdog_s`) and releases when both are within it. At
     engagement it remembers the arms' joint positions ``q_hold`` (true positions, rad);
-    while engaged, :meth:`torques` holds them with the static holding torques of the
-    plant's own model (:func:`static_holding_torques`) plus a joint-space PD scaled by
+    while engaged, :meth:`torques` holds them with the static torques of the
+    plant's own model (:func:`static_torques`) plus a joint-space PD scaled by
     each joint's own inertia ``M_jj`` (diagonal of the joint-space inertia matrix):
 
     .. math:: \\tau_j = \\tau_{static,j} + M_{jj} (K_p (q_{hold,j} - q_j) - K_d \\dot q_j)
@@ -667,11 +667,11 @@ class Watchdog:
     def torques(self) -> tuple[np.ndarray, np.ndarray]:
         """The hold torques (6,), (6,) N m at the current state; also updates :attr:`hold_drift_rad`.
 
-        Runs ``mj_forward`` (through :func:`static_holding_torques`). Meaningful once engaged
+        Runs ``mj_forward`` (through :func:`static_torques`). Meaningful once engaged
         (before, ``q_hold`` is zero).
         """
         m, d = self._plant.model, self._plant.data
-        tau_static = static_holding_torques(m, d)  # runs mj_forward: qM is current
+        tau_static = static_torques(m, d)  # runs mj_forward: qM is current
         mujoco.mj_fullM(m, d, self._M)
         out = []
         for i in range(2):

@@ -3,7 +3,7 @@
 Hardware-shaped (see :mod:`shared.keys` for every key and rate): it publishes both
 arms' encoder readings (:class:`~shared.messages.JointState`), the grippers' state
 (:class:`~shared.messages.GripStatus`, request id echoed), the scene for the camera
-(:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus`)
+(:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus` on ``plant/fault``)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
 for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
 arms, :class:`~services.plant.commands.TorquePair`) and :class:`~shared.messages.GripCommand`.
@@ -74,7 +74,7 @@ operations is the one of :func:`handover.sim.run`:
   deadline, as above) is older than ``watchdog_s`` (100 ms, ~33 missed periods; host stalls of up to ~50 ms
   occur on the 2-core VM, see docs/baselines), both arms hold their current joint
   positions (:class:`~services.plant.plant.Watchdog`, the pure rule and hold law: joint-space
-  PD about the position at engagement plus the static holding torques of the plant's own
+  PD about the position at engagement plus the static torques of the plant's own
   model; this plant is also the drive electronics). The shell feeds it each arm's newest
   command age on its monotonic clock every step, applies its torques while engaged (computed once
   per period at its first held step, as the in-process loop does, and held over the period), and
@@ -135,7 +135,7 @@ SCENE_PERIOD_S = keys.row("scene_state").period_s()
 """Real-time scene publication period (s), 8 ms (wiring table)."""
 
 GRIP_HEARTBEAT_S = keys.row("grip_status").period_s()
-STATUS_HEARTBEAT_S = keys.row("plant_status").period_s()
+FAULT_HEARTBEAT_S = keys.row("plant_fault").period_s()
 
 EXIT_DIVERGED = 3
 """Exit code of the plant when MuJoCo found the physics unstable (:class:`~shared.errors.SimulationDiverged`)."""
@@ -205,9 +205,9 @@ class _PlantNode:
         """Messages published, per key."""
         self.pairs_applied = 0
         """Torque command pairs (both arms, one period) switched in."""
-        self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "status": 0}
+        self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "fault": 0}
         self._t_grip_beat = 0.0
-        self._t_status_beat = 0.0
+        self._t_fault_beat = 0.0
         self._t_next_scene = 0.0
         self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS])
         self.cmd_arrivals = [Arrivals(), Arrivals()]
@@ -253,7 +253,7 @@ class _PlantNode:
         self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in keys.ARMS]
         self.pub_scene = ports.publisher("scene_state", express=False, block=True)
         self.pub_gt = ports.publisher("ground_truth", block=True)
-        self.pub_status = ports.publisher("plant_status", block=True)
+        self.pub_fault = ports.publisher("plant_fault", block=True)
         for inbox, arm in zip(self.torque_inbox, keys.ARMS):
             ports.subscribe("torque_cmd", inbox, arm)
         ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
@@ -390,15 +390,16 @@ class _PlantNode:
         self.seq["gt"] += 1
         self.counts["ground_truth"] += 1
 
-    def publish_status(self) -> None:
+    def publish_fault(self) -> None:
+        """The :class:`~shared.messages.PlantStatus` of :attr:`hold_state` on ``plant_fault`` (``plant/fault``)."""
         engaged, reason = self.hold_state
-        msg = PlantStatus(seq=self.seq["status"], t_sim_s=float(self.plant.data.time),
+        msg = PlantStatus(seq=self.seq["fault"], t_sim_s=float(self.plant.data.time),
                           watchdog_engaged=engaged, lockstep=self.cfg.run.lockstep, reason=reason)
-        self.pub_status.put(msg.encode())
-        self.seq["status"] += 1
+        self.pub_fault.put(msg.encode())
+        self.seq["fault"] += 1
 
     def heartbeats(self, now_s: float) -> None:
-        """The grip and plant-status heartbeats and the status snapshot, each when its interval passed."""
+        """The grip and ``plant_fault`` heartbeats and the status snapshot, each when its interval passed."""
         if now_s - self._t_snapshot >= STATUS_SNAPSHOT_S:
             if now_s - self._t_loop_summary >= LOOP_SUMMARY_S:
                 self._t_loop_summary = now_s
@@ -408,9 +409,9 @@ class _PlantNode:
             self._t_grip_beat = now_s
             for i in range(2):
                 self.publish_grip_status(i)
-        if now_s - self._t_status_beat >= STATUS_HEARTBEAT_S:
-            self._t_status_beat = now_s
-            self.publish_status()
+        if now_s - self._t_fault_beat >= FAULT_HEARTBEAT_S:
+            self._t_fault_beat = now_s
+            self.publish_fault()
 
     # ----- commands -------------------------------------------------------------------------------
 
@@ -468,7 +469,7 @@ class _PlantNode:
             log.warning("watchdog released at t=%.3f s: torque commands of both arms are back (was: %s)",
                         event.t_s, event.reason)
         self.refresh_status()
-        self.publish_status()
+        self.publish_fault()
 
     # ----- status -------------------------------------------------------------------------------
 
@@ -689,7 +690,7 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
                 # the drive electronics' equivalent of a fault stop: say why, then power down
                 node.fault = f"physics diverged: {exc}"
                 node.set_phase("diverged")
-                node.publish_status()
+                node.publish_fault()
                 log.error("%s; the plant stops (exit %d)", exc, EXIT_DIVERGED)
                 code = EXIT_DIVERGED
         finally:
