@@ -217,7 +217,7 @@ class _PlantNode:
         """Real time: each arm's newest command (and its receive time) as of the physics step being computed."""
         self._samples: list = []
         """Real time: the readings (t, k, q (2, 6), qd (2, 6)) of the period being stepped, published at its end."""
-        self._hold_tau = None
+        self._hold_tau: tuple[np.ndarray, np.ndarray] | None = None
         """Real time: the watchdog's hold torques of the period being stepped (None: not computed)."""
         self._js_matched = False
         """Whether ``joint_state`` has a subscriber (its messages are encoded only then)."""
