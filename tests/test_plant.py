@@ -130,6 +130,26 @@ def test_encoder_quantisation_and_difference_velocity(plant):
         PlantConfig(velocity_mode="magic")
 
 
+@pytest.mark.parametrize("period_s", [0.002, 0.004, 0.006])
+def test_physics_steps_report_at_each_period_start_what_whole_periods_report_at_any_period(period_s):
+    """plant_from_run's window is the run's period: stepped one physics step at a time (the service)
+    and a period at a time (the in-process loop), the plant reports the same readings at each period
+    start, bit for bit, at periods other than the default too."""
+    run = RunConfig(design="redesign", period_s=period_s)
+    (a, _), (b, _) = plant_from_run(run), plant_from_run(run)
+    tau1, tau2 = static_torques(a.model, a.data)
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        u1, u2 = tau1 + rng.normal(0.0, 2.0, 6), tau2 + rng.normal(0.0, 2.0, 6)
+        sa = a.step(u1, u2, period_s)
+        for _ in range(run.steps_per_period):
+            sb = b.step(u1, u2, PHYSICS_STEP_S)
+        for x, y in zip(sa, sb):
+            assert x.t_s == y.t_s
+            np.testing.assert_array_equal(x.q, y.q)
+            np.testing.assert_array_equal(x.qd, y.qd)
+
+
 def test_1ms_steps_report_at_each_period_start_what_3ms_steps_report():
     """The service steps 1 ms at a time (1 kHz readings), the in-process loop 3 ms: with the 3 ms
     velocity window both report the same readings, bit for bit, at every period start."""

@@ -510,13 +510,15 @@ def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, Encoder
 
     The rig's default parameters (:data:`shared.rig.DEFAULT_PARAMS`, physics step
     :data:`shared.config.PHYSICS_STEP_S`), the scenario's base start offset, the run's initial
-    tilt and seed; reset once more after construction, so the readings are :meth:`Plant.reset`'s.
-    Used by :func:`handover.sim.run` and the plant service, so a lockstep run starts where
-    ``handover simulate`` does.
+    tilt and seed, and the run's period as the encoders' velocity window: then a plant stepped one
+    physics step at a time (the service) reports at each period start what a plant stepped a period
+    at a time (the in-process loop) reports, at any period. Reset once more after construction, so
+    the readings are :meth:`Plant.reset`'s. Used by :func:`handover.sim.run` and the plant service,
+    so a lockstep run starts, and steps, as ``handover simulate`` does.
     """
     plant = Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run.seed,
                               p_W_base_offset_m=run.scenario_spec.p_W_offset_start_m,
-                              initial_theta_rad=run.initial_theta_rad))
+                              initial_theta_rad=run.initial_theta_rad, velocity_window_s=run.period_s))
     return plant, plant.reset(run.seed)
 
 
