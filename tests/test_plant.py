@@ -130,41 +130,37 @@ def test_encoder_quantisation_and_difference_velocity(plant):
         PlantConfig(velocity_mode="magic")
 
 
-@pytest.mark.parametrize("period_s", [0.002, 0.004, 0.006])
-def test_physics_steps_report_at_each_period_start_what_whole_periods_report_at_any_period(period_s):
-    """plant_from_run's window is the run's period: stepped one physics step at a time (the service)
-    and a period at a time (the in-process loop), the plant reports the same readings at each period
-    start, bit for bit, at periods other than the default too."""
-    run = RunConfig(design="redesign", period_s=period_s)
-    (a, _), (b, _) = plant_from_run(run), plant_from_run(run)
+def _assert_period_steps_equal_physics_steps(a: Plant, b: Plant, period_s: float, n_periods: int, seed: int):
+    """Step ``a`` a period at a time (the in-process loop) and ``b`` a physics step at a time (the
+    service) under the same torques (static plus noise, held over each period); assert the same
+    readings, bit for bit, at every period start. Returns the last period's torques."""
     tau1, tau2 = static_torques(a.model, a.data)
-    rng = np.random.default_rng(5)
-    for _ in range(30):
+    rng = np.random.default_rng(seed)
+    for _ in range(n_periods):
         u1, u2 = tau1 + rng.normal(0.0, 2.0, 6), tau2 + rng.normal(0.0, 2.0, 6)
         sa = a.step(u1, u2, period_s)
-        for _ in range(run.steps_per_period):
+        for _ in range(round(period_s / PHYSICS_STEP_S)):
             sb = b.step(u1, u2, PHYSICS_STEP_S)
         for x, y in zip(sa, sb):
             assert x.t_s == y.t_s
             np.testing.assert_array_equal(x.q, y.q)
             np.testing.assert_array_equal(x.qd, y.qd)
+    return u1, u2
+
+
+@pytest.mark.parametrize("period_s", [0.002, 0.004, 0.006])
+def test_physics_steps_report_at_each_period_start_what_whole_periods_report_at_any_period(period_s):
+    """plant_from_run's velocity window is the run's period, so the two ways of stepping agree at
+    periods other than the default too."""
+    run = RunConfig(design="redesign", period_s=period_s)
+    _assert_period_steps_equal_physics_steps(plant_from_run(run)[0], plant_from_run(run)[0], period_s, 30, 5)
 
 
 def test_1ms_steps_report_at_each_period_start_what_3ms_steps_report():
     """The service steps 1 ms at a time (1 kHz readings), the in-process loop 3 ms: with the 3 ms
     velocity window both report the same readings, bit for bit, at every period start."""
-    a, b = Plant(PlantConfig()), Plant(PlantConfig())
-    tau1, tau2 = static_torques(a.model, a.data)
-    rng = np.random.default_rng(3)
-    for k in range(40):
-        u1, u2 = tau1 + rng.normal(0.0, 2.0, 6), tau2 + rng.normal(0.0, 2.0, 6)
-        sa = a.step(u1, u2, DEFAULTS.period_s)
-        for _ in range(DEFAULTS.steps_per_period):
-            sb = b.step(u1, u2, PHYSICS_STEP_S)
-        for x, y in zip(sa, sb):
-            assert x.t_s == y.t_s
-            np.testing.assert_array_equal(x.q, y.q)
-            np.testing.assert_array_equal(x.qd, y.qd)
+    b = Plant(PlantConfig())
+    u1, u2 = _assert_period_steps_equal_physics_steps(Plant(PlantConfig()), b, DEFAULTS.period_s, 40, 3)
     # in between, the 1 ms readings' velocity is still the 3 ms difference, not the 1 ms one
     q_hist = []
     for _ in range(4):
