@@ -26,6 +26,7 @@ import mujoco
 import numpy as np
 
 from shared import rig
+from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
 _DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -56,9 +57,9 @@ class PlantConfig:
     quantise_encoders: bool = True
     velocity_mode: str = "difference"
     velocity_noise_std_radps: float = 0.0
-    velocity_window_s: float = 0.003
+    velocity_window_s: float = DEFAULTS.period_s
     """Difference velocity: ``qd = (q(t) - q(t - window)) / window`` over the readings returned so
-    far (the oldest one until the window is filled). 3 ms, the control period: a plant stepped
+    far (the oldest one until the window is filled). The default control period (3 ms): a plant stepped
     1 ms at a time (the service's 1 kHz readings) reports at each period start exactly what a
     plant stepped 3 ms at a time (the in-process loop) reports, and quantisation noise stays
     ``resolution / window`` instead of tripling at 1 ms."""
@@ -213,7 +214,7 @@ class WeldWrenches:
         return qfrc[:, :3], qfrc[:, 3:] @ self._R_T
 
 
-def static_holding_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+def static_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
     """Arm torques (6,), (6,) N m that hold the rig static in its current pose (evaluation/test aid).
 
     Statics with MuJoCo's own constraint Jacobian: the active welds' forces ``f`` must
@@ -504,6 +505,23 @@ class Plant:
         })
 
 
+def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, EncoderReading]]:
+    """The plant of run ``run`` and its first readings (at ``t = 0``), as every runner builds it.
+
+    The rig's default parameters (:data:`shared.rig.DEFAULT_PARAMS`, physics step
+    :data:`shared.config.PHYSICS_STEP_S`), the scenario's base start offset, the run's initial
+    tilt and seed, and the run's period as the encoders' velocity window: then a plant stepped one
+    physics step at a time (the service) reports at each period start what a plant stepped a period
+    at a time (the in-process loop) reports, at any period. Reset once more after construction, so
+    the readings are :meth:`Plant.reset`'s. Used by :func:`handover.sim.run` and the plant service,
+    so a lockstep run starts, and steps, as ``handover simulate`` does.
+    """
+    plant = Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run.seed,
+                              p_W_base_offset_m=run.scenario_spec.p_W_offset_start_m,
+                              initial_theta_rad=run.initial_theta_rad, velocity_window_s=run.period_s))
+    return plant, plant.reset(run.seed)
+
+
 def _single_step_integrator(model: mujoco.MjModel):
     """The function ``mj_step`` integrates with after its forward pass and ``mj_checkAcc``
     (``mj_Euler``; ``mj_implicit`` for implicit and implicitfast); None for the other integrators or
@@ -590,8 +608,8 @@ class Watchdog:
     the receiver's clock): it engages when any arm's age exceeds ``limit_s``
     (:attr:`shared.config.RunConfig.watchdog_s`) and releases when both are within it. At
     engagement it remembers the arms' joint positions ``q_hold`` (true positions, rad);
-    while engaged, :meth:`torques` holds them with the static holding torques of the
-    plant's own model (:func:`static_holding_torques`) plus a joint-space PD scaled by
+    while engaged, :meth:`torques` holds them with the static torques of the
+    plant's own model (:func:`static_torques`) plus a joint-space PD scaled by
     each joint's own inertia ``M_jj`` (diagonal of the joint-space inertia matrix):
 
     .. math:: \\tau_j = \\tau_{static,j} + M_{jj} (K_p (q_{hold,j} - q_j) - K_d \\dot q_j)
@@ -651,11 +669,11 @@ class Watchdog:
     def torques(self) -> tuple[np.ndarray, np.ndarray]:
         """The hold torques (6,), (6,) N m at the current state; also updates :attr:`hold_drift_rad`.
 
-        Runs ``mj_forward`` (through :func:`static_holding_torques`). Meaningful once engaged
+        Runs ``mj_forward`` (through :func:`static_torques`). Meaningful once engaged
         (before, ``q_hold`` is zero).
         """
         m, d = self._plant.model, self._plant.data
-        tau_static = static_holding_torques(m, d)  # runs mj_forward: qM is current
+        tau_static = static_torques(m, d)  # runs mj_forward: qM is current
         mujoco.mj_fullM(m, d, self._M)
         out = []
         for i in range(2):
