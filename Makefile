@@ -1,11 +1,12 @@
 # Two entry points, both self-contained on a fresh machine (Python 3.11+ with venv):
 #   make run   - set up, then run the main job on the embedded default configuration
-#   make test  - set up, then run the test suite (the command .ci/run calls)
+#   make test  - set up, then lint and run the test suite (the command .ci/run calls)
+#   make lint  - ruff (lint and format check) and mypy, configured in pyproject.toml
 PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: run test setup clean
+.PHONY: run test lint setup clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -18,7 +19,12 @@ setup: $(STAMP)
 run: $(STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/handover up
 
-test: $(STAMP)
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
+
+test: lint
 	MUJOCO_GL=egl $(VENV)/bin/pytest -q
 
 clean:
