@@ -41,8 +41,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_REV = "5143262"
@@ -203,7 +204,8 @@ class Timings:
         self.checks: dict[str, dict[str, float]] = {}
 
     def call(self, name: str, f: Callable[[], Any]) -> Any:
-        """``f()`` timed as one call of ``name``; None if ``name`` is (or now becomes) skipped."""
+        """``f()`` timed as one call of ``name``; None if ``name`` is (or now becomes) skipped. ``f`` runs
+        here, at once: the lambdas the replays pass read their loop's variables safely (their noqa: B023)."""
         if name in self.skipped:
             return None
         try:
@@ -242,7 +244,7 @@ def _step_plant(rec, limit: int | None, tm: Timings) -> None:
             plant.grip(int(grips[g][1]), bool(grips[g][2]))
             g += 1
         tm.call("Plant.ground_truth", plant.ground_truth)
-        if tm.call("Plant.step", lambda: plant.step(tau[i, 0], tau[i, 1], float(dur[i]))) is None:
+        if tm.call("Plant.step", lambda: plant.step(tau[i, 0], tau[i, 1], float(dur[i]))) is None:  # noqa: B023
             tm.skip("Plant.ground_truth", "the plant's replay stopped with Plant.step")
             return
     if n:
@@ -274,11 +276,11 @@ def _step_vision(rec, limit: int | None, tm: Timings) -> None:
             clean = tm.call("Camera.render_clean", lambda: cam.render_clean(data))
             if clean is None:
                 tm.skip("Camera.degrade", "no clean frame (Camera.render_clean skipped)")
-            frame = None if clean is None else tm.call("Camera.degrade", lambda: cam.degrade(clean, rng))
+            frame = None if clean is None else tm.call("Camera.degrade", lambda: cam.degrade(clean, rng))  # noqa: B023
             if frame is None:
                 tm.skip("TipTracker.step", "no degraded frame (Camera.degrade skipped)")
             else:
-                found += bool(getattr(tm.call("TipTracker.step", lambda: tracker.step(frame)), "found", False))
+                found += bool(getattr(tm.call("TipTracker.step", lambda: tracker.step(frame)), "found", False))  # noqa: B023
             if clean is None:
                 break
         tm.checks["TipTracker.step"] = {"found_share": found / max(len(qpos), 1)}
@@ -286,8 +288,10 @@ def _step_vision(rec, limit: int | None, tm: Timings) -> None:
         pipe.close()
     pipe = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(DEFAULTS))
     try:
-        found = sum(bool(getattr(getattr(tm.call("VisionPipeline.step", lambda: pipe.step(q)), "tip", None), "found",
-                                 False)) for q in qpos)
+        found = 0
+        for q in qpos:
+            result = tm.call("VisionPipeline.step", lambda: pipe.step(q))  # noqa: B023
+            found += bool(getattr(getattr(result, "tip", None), "found", False))
         tm.checks["VisionPipeline.step"] = {"found_share": found / max(len(qpos), 1)}
     finally:
         pipe.close()
@@ -316,7 +320,7 @@ def _step_controller(rec, limit: int | None, tm: Timings) -> None:
     err = 0.0
     for fields, tau_rec in inputs:
         ins = ControllerInputs(**{k: v for k, v in fields.items() if k in known})  # untimed: the service decodes it
-        out = tm.call("Controller.step", lambda: ctrl.step(ins))
+        out = tm.call("Controller.step", lambda: ctrl.step(ins))  # noqa: B023
         if out is None:
             return
         err = max(err, float(np.abs(np.asarray(out.tau) - tau_rec).max()))
@@ -637,10 +641,7 @@ def _child_main(args: argparse.Namespace) -> int:
     tree = args.child_measure or args.child_record
     sys.path.insert(0, str(tree))  # before the script's own directory (bench/), as PYTHONPATH says
     os.environ.setdefault("MUJOCO_GL", "egl")
-    if args.child_measure:
-        res = child_measure(tree, args.record, args.calls)
-    else:
-        res = child_record(tree, args.record)
+    res = child_measure(tree, args.record, args.calls) if args.child_measure else child_record(tree, args.record)
     args.child_out.write_text(json.dumps(res))
     return 0
 

@@ -52,6 +52,7 @@ print as a table; ``--json FILE`` (or ``-``) writes them all.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import queue
@@ -60,9 +61,10 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -71,9 +73,8 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")  # the speed part renders the camera in process (as handover.cli)
 
-from shared import keys  # noqa: E402
+from shared import keys, rt  # noqa: E402
 from shared import messages as m  # noqa: E402
-from shared import rt  # noqa: E402
 from shared.config import DEFAULTS  # noqa: E402
 
 RT_PRIORITY = 80
@@ -352,11 +353,11 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
     --lockstep`` (all services alive to the end); start-up excluded in both."""
     import tempfile
 
+    from bench_speed import cpu_s
+
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
     from handover.up import UpConfig, run_up
-
-    from bench_speed import cpu_s
 
     loop_start_cpu_s: list[float] = []
 
@@ -520,10 +521,8 @@ def stop_stragglers(seen: set[tuple[int, int]]) -> list[int]:
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for pid, start in alive:
             if _alive(pid, start):
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, sig)
-                except ProcessLookupError:
-                    pass
         t_end = time.monotonic() + STRAGGLER_GRACE_S
         while sig == signal.SIGTERM and any(_alive(p, s) for p, s in alive) and time.monotonic() < t_end:
             time.sleep(0.1)
@@ -640,11 +639,10 @@ def bench_busy2(args: argparse.Namespace) -> dict[str, Any]:
 
     from handover.supervisor import Supervisor
 
-    with tempfile.TemporaryDirectory(prefix="bench-busy-") as tmp:
-        with Supervisor(Path(tmp)) as loops:
-            for i in range(args.busy):
-                loops.start(f"busy{i}", BUSY_LOOP)
-            res = _observed_run(Path(tmp))
+    with tempfile.TemporaryDirectory(prefix="bench-busy-") as tmp, Supervisor(Path(tmp)) as loops:
+        for i in range(args.busy):
+            loops.start(f"busy{i}", BUSY_LOOP)
+        res = _observed_run(Path(tmp))
     return {"busy_loops": args.busy, **res, **up_figures(res.pop("summary"))}
 
 

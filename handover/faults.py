@@ -22,8 +22,8 @@ import re
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from shared import keys
 from shared.errors import ConfigError

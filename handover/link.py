@@ -33,6 +33,7 @@ so the relays are tested on loopback without root (``tests/test_netns.py``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
@@ -250,10 +251,8 @@ class Relay:
         with self._lock:
             socks, self._socks = self._socks, []
         for s in socks:
-            try:
+            with contextlib.suppress(OSError):
                 s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
 
     def close(self) -> None:
         self._closed.set()

@@ -122,7 +122,7 @@ def two_hand_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, holding: np
 def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed: bool) -> dict:
     """The run's JSON summary (see the README for every field)."""
     t = a["t_s"]
-    both = a["holding"].all(axis=1)
+    both = np.all(a["holding"], axis=1)
     f_int_both = two_hand_internal_force_N(a["f_meas_N"], a["rho"], a["holding"])
     switch_start = _switch_start(a["rho"], t)
     below = np.nonzero((a["rho"][:, 0] < 0.1) & (t >= (switch_start if switch_start is not None else np.inf)))[0]

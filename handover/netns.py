@@ -274,13 +274,13 @@ def remove_stale() -> list[str]:
     """Remove the namespaces and veths of split rigs whose ``up`` process is gone; returns their names."""
     removed = []
     for n in existing()[0]:
-        if not _pid_alive(int(_NS_RE.match(n).group(1))):
-            if _ip("netns", "del", n, check=False).returncode == 0:
-                removed.append(n)
+        ns = _NS_RE.match(n)  # existing() keeps only matching names
+        if ns and not _pid_alive(int(ns.group(1))) and _ip("netns", "del", n, check=False).returncode == 0:
+            removed.append(n)
     for link in existing()[1]:
-        if not _pid_alive(int(_VETH_RE.match(link).group(1))):
-            if _ip("link", "del", link, check=False).returncode == 0:
-                removed.append(link)
+        veth = _VETH_RE.match(link)
+        if veth and not _pid_alive(int(veth.group(1))) and _ip("link", "del", link, check=False).returncode == 0:
+            removed.append(link)
     if removed:
         log.warning("removed what killed split rigs left behind: %s", ", ".join(removed))
     return removed

@@ -24,15 +24,16 @@ for it without end.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
-import signal
 import queue
 import select
+import signal
 import subprocess
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from shared.rt import AboveServices, lift_process
 
@@ -64,7 +65,7 @@ class ChildProcess:
         self.name = name
         self.cmd = cmd
         self.log_path = log_path
-        self._log = open(log_path, "ab" if append else "wb")
+        self._log = open(log_path, "ab" if append else "wb")  # noqa: SIM115 - the child's output until stop()
         env = dict(os.environ)
         env.setdefault("MUJOCO_GL", "egl")
         env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
@@ -99,10 +100,8 @@ class ChildProcess:
 
     def _signal(self, signum: int) -> None:
         if self.proc.poll() is None:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 self.proc.send_signal(signum)
-            except ProcessLookupError:
-                pass
 
     def exited_within(self, timeout_s: float) -> bool:
         """Whether the child exited (and was reaped) within ``timeout_s``: one blocking ``poll`` on
@@ -171,7 +170,7 @@ class _Spawner:
             fn, box, done = item
             try:
                 box.append(fn())
-            except BaseException as exc:  # handed back to the caller
+            except BaseException as exc:  # noqa: BLE001 - handed back to the caller, who raises it
                 box.append(exc)
             done.set()
 

@@ -25,9 +25,10 @@ from __future__ import annotations
 import argparse
 import json
 import tomllib
+from collections.abc import Iterable, Mapping
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from shared import paper
 from shared.errors import ConfigError

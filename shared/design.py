@@ -178,7 +178,7 @@ def observer_controller(
 
 
 def closed_loop(
-    plant: LinearPlant, controller: LinearController, rho: Sequence[float] | None = None
+    plant: LinearPlant, controller: LinearController, rho: Sequence[float] | np.ndarray | None = None
 ) -> np.ndarray:
     """Sampled closed loop ``A_cl`` (n + nk square) of the plant (ZOH at ``controller.T_s``) and K.
 

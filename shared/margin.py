@@ -35,20 +35,25 @@ Consequence for the tip age: with no torque delay, the estimation error evolves 
 its own (the input is known, the model is the plant), so the rig loop's eigenvalues do not depend on
 the tip age at all while the buffer covers it (the separation principle, re-filtering being exact in
 the linear model). What limits the age is not the linear loop's stability but the buffer (older
-estimates are dropped; then only ``z1`` corrects the filter, and that loop is unstable) and the guard, which goes safe when the
-filter's predicted theta std (tip estimates ``age`` old) exceeds its bound
+estimates are dropped; then only ``z1`` corrects the filter, and that loop is unstable) and the guard, which goes
+safe when the filter's predicted theta std (tip estimates ``age`` old) exceeds its bound
 (:func:`tip_age_limit_s`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from shared.design import LinearController, discretise, spectral_radius
 from shared.pendulum import LinearPlant, printed_plant
+
+if TYPE_CHECKING:  # imported where used: python-control loads only for the margin searches
+    import control as ct
 
 THETA_COLUMN = 1
 """The state ``x = [r, theta, r_dot, theta_dot]``: theta is the only state ``y`` takes from the estimate."""
@@ -73,7 +78,7 @@ class DelayMargin:
     gain_margins: tuple[float, ...]
 
 
-def _delay_line(d: int, T_s: float):
+def _delay_line(d: int, T_s: float) -> ct.TransferFunction:
     """``z^-d`` as a discrete python-control system (the identity for ``d = 0``)."""
     import control as ct
 
@@ -295,7 +300,7 @@ def rig_spectral_radius(loop: RigLoop, d: int, tip_delay_ticks: int, tips: bool 
     return spectral_radius(M) ** (1.0 / n)
 
 
-def largest_stable(radius_of_d, d_max: int) -> int:
+def largest_stable(radius_of_d: Callable[[int], float], d_max: int) -> int:
     """Largest ``d`` in ``0 .. d_max`` with ``radius_of_d(e) < 1`` for every ``e <= d``; -1 if ``d = 0``
     is unstable. Raises ValueError if ``d_max`` itself is still stable (the search did not bracket)."""
     for d in range(d_max + 1):
@@ -316,7 +321,7 @@ class SearchResult:
     trials: tuple[tuple[int, bool], ...]
 
 
-def largest_passing(passes, start: int, lo: int, hi: int, step: int = 1, resolution: int = 1) -> SearchResult:
+def largest_passing(passes: Callable[[int], bool], start: int, lo: int, hi: int, step: int = 1, resolution: int = 1) -> SearchResult:
     """The largest integer ``n`` in ``[lo, hi]`` with ``passes(n)``, assuming ``passes`` holds up to a
     limit and fails beyond it (a delay margin: a longer delay never helps), in few evaluations.
 

@@ -32,8 +32,9 @@ from __future__ import annotations
 import math
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
-from typing import Any, Callable, ClassVar, Self
+from typing import Any, ClassVar, Self, TypeVar, dataclass_transform
 
 import msgpack
 import numpy as np
@@ -272,7 +273,7 @@ class Message:
         tag = cls._tag
         try:
             d = _unpackb(data)
-        except Exception as exc:  # msgpack raises several unrelated types on garbage
+        except Exception as exc:  # noqa: BLE001 - msgpack raises several unrelated types on garbage
             raise MessageError(f"{tag}: payload is not valid msgpack ({type(exc).__name__}: {exc})") from None
         if type(d) is not dict:
             raise MessageError(f"{tag}: payload is not a msgpack map (got {type(d).__name__})")
@@ -297,8 +298,17 @@ class Message:
         return msg
 
 
-def message(cls: type) -> type:
-    """Class decorator: make ``cls`` a frozen message dataclass and build its codec table."""
+_M = TypeVar("_M", bound=Message)
+
+
+@dataclass_transform(frozen_default=True, kw_only_default=True, eq_default=False, field_specifiers=(codec, field))
+def message(cls: type[_M]) -> type[_M]:
+    """Class decorator: make ``cls`` a frozen message dataclass and build its codec table.
+
+    ``dataclass_transform`` tells type checkers what the decorator makes of the class: keyword-only,
+    frozen dataclass fields, with :func:`codec` (like ``dataclasses.field``) marking each field and
+    its default, so ``JointState(k=..., q=..., qd=...)`` is checked against the declared fields.
+    """
     cls = dataclass(frozen=True, slots=True, kw_only=True, eq=False)(cls)
     table = []
     for f in fields(cls):
@@ -364,7 +374,7 @@ def decode_any(data: bytes) -> Message:
     """Decode a message of any registered type (recorders, debugging); MessageError if unknown."""
     try:
         d = _unpackb(data)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - as in Message.decode: msgpack's errors have no common base
         raise MessageError(f"payload is not valid msgpack ({type(exc).__name__}: {exc})") from None
     tag = d.get("type") if type(d) is dict else None
     cls = MESSAGE_TYPES.get(tag) if type(tag) is str else None
@@ -538,9 +548,9 @@ torques, the plant's watchdog holds, and ``handover up`` ends the run."""
 
 @message
 class ControllerState(Message):
-    """Controller telemetry: ``phase`` (the hand-over phase, or :data:`ABORTED_PHASE`), DBF weights ``rho`` (2,), hand forces ``f_W_hand`` (2, 3) N
-    (row i: arm i+1, world frame), pendulum angle estimate ``theta_hat`` (2,) rad (about x, y),
-    base position estimate ``p_W_base_hat`` (3,) m, ``fault`` ("" when none), tick ``k``."""
+    """Controller telemetry: ``phase`` (the hand-over phase, or :data:`ABORTED_PHASE`), DBF weights ``rho`` (2,),
+    hand forces ``f_W_hand`` (2, 3) N (row i: arm i+1, world frame), pendulum angle estimate ``theta_hat`` (2,) rad
+    (about x, y), base position estimate ``p_W_base_hat`` (3,) m, ``fault`` ("" when none), tick ``k``."""
 
     k: int = codec(_int_codec(minimum=0))
     phase: str = codec(_str_codec(max_len=64))

@@ -24,9 +24,10 @@ from dataclasses import dataclass, field
 from math import pi
 
 import numpy as np
+import numpy.typing as npt
 
 
-def _frozen(values, shape) -> np.ndarray:
+def _frozen(values: npt.ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
     array = np.array(values, dtype=float).reshape(shape)
     array.setflags(write=False)
     return array

@@ -34,6 +34,7 @@ from math import pi
 
 import mujoco
 import numpy as np
+import numpy.typing as npt
 import scipy.optimize
 
 from shared.errors import ConfigError
@@ -158,7 +159,9 @@ def mount_pose(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray
     return p, R
 
 
-def _set_inertial(body: mujoco.MjsBody, mass: float, ipos, R_body_principal: np.ndarray, inertia) -> None:
+def _set_inertial(
+    body: mujoco.MjsBody, mass: float, ipos: npt.ArrayLike, R_body_principal: np.ndarray, inertia: npt.ArrayLike
+) -> None:
     body.explicitinertial = True
     body.mass = float(mass)
     body.ipos = np.asarray(ipos, dtype=float)
@@ -183,7 +186,7 @@ def _make_physical(inertia: np.ndarray) -> np.ndarray:
     return inertia
 
 
-def _visual(geom: mujoco.MjsGeom, rgba) -> None:
+def _visual(geom: mujoco.MjsGeom, rgba: npt.ArrayLike) -> None:
     # Contacts are off for everything the arms touch: only the welds couple the bodies.
     geom.contype = 0
     geom.conaffinity = 0

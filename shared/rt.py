@@ -19,12 +19,13 @@ CPU every period; on a 2-core machine that CPU belongs to the other services. Se
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -123,15 +124,11 @@ def enter_realtime(priority: int, log: logging.Logger) -> RealtimeReport:
 
 def reset_scheduling(cpus: tuple[int, ...] | None = None) -> None:
     """Back to SCHED_OTHER (and to ``cpus`` if given); errors are ignored like in try_realtime."""
-    try:
+    with contextlib.suppress(AttributeError, OSError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (AttributeError, OSError):
-        pass
     if cpus:
-        try:
+        with contextlib.suppress(AttributeError, OSError):
             os.sched_setaffinity(0, set(cpus))
-        except (AttributeError, OSError):
-            pass
 
 
 @dataclass(frozen=True)
@@ -180,8 +177,8 @@ class DeadlineClock:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         if not late_ok_s >= 0:
             raise ValueError(f"late_ok_s must be >= 0, got {late_ok_s}")
-        self.period_ns = int(round(period_s * 1e9))
-        self.late_ok_ns = int(round(late_ok_s * 1e9))
+        self.period_ns = round(period_s * 1e9)
+        self.late_ok_ns = round(late_ok_s * 1e9)
         self.spin_ns = int(spin_us * 1e3)
         self._clock_ns = clock_ns
         self._sleep = sleep
@@ -384,10 +381,8 @@ class AboveServices:
 
     def __exit__(self, *exc: object) -> None:
         if self._previous is not None:
-            try:
+            with contextlib.suppress(AttributeError, OSError, ValueError, OverflowError):
                 os.sched_setscheduler(0, self._previous[0], os.sched_param(self._previous[1]))
-            except (AttributeError, OSError, ValueError, OverflowError):
-                pass
             self._previous = None
 
 

@@ -126,7 +126,7 @@ def make_certs(directory: Path | str, force: bool = False, valid_days: int = CER
         raise ConfigError(f"{paths.dir} already holds {', '.join(existing)}; use --force to replace them")
     paths.dir.mkdir(parents=True, exist_ok=True, mode=0o700)
 
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     not_before, not_after = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=valid_days)
 
     def name(cn: str) -> x509.Name:

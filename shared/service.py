@@ -22,8 +22,9 @@ import queue
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterable, Iterator
 from importlib import metadata
-from typing import Any, Callable, Generic, Iterable, Iterator, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 import zenoh
@@ -280,7 +281,7 @@ class AliveWatcher:
         self._lock = threading.Condition()
         self._alive: set[str] = set()
         self.rig = rig
-        self._sub = session.liveliness().declare_subscriber(keys.alive_key_all(rig), self._on_sample, history=True)
+        self._sub: zenoh.Subscriber[None] | None = session.liveliness().declare_subscriber(keys.alive_key_all(rig), self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         service = str(sample.key_expr).split("/")[-2]
@@ -322,10 +323,11 @@ class AliveWatcher:
 def query_status(session: zenoh.Session, service: str, rig: str, timeout_s: float = 2.0) -> dict[str, Any]:
     """Ask ``service``'s status queryable; raises MessageError if there is no (valid) answer."""
     for reply in session.get(keys.status_key(service, rig), timeout=timeout_s):
-        if reply.ok is None:
-            raise MessageError(f"status of {service}: error reply {reply.err.payload.to_string()}")
+        result = reply.result
+        if isinstance(result, zenoh.ReplyError):
+            raise MessageError(f"status of {service}: error reply {result.payload.to_string()}")
         try:
-            return json.loads(reply.ok.payload.to_string())
+            return json.loads(result.payload.to_string())
         except ValueError as exc:
             raise MessageError(f"status of {service}: reply is not JSON ({exc})") from None
     raise MessageError(f"status of {service}: no reply within {timeout_s} s")
@@ -348,6 +350,12 @@ def declare_publisher(session: zenoh.Session, key_expr: str, *, express: bool = 
     ``encoding`` is declared on every put (what a generic subscriber reads in ``sample.encoding``)."""
     cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DEFAULT
     return session.declare_publisher(key_expr, express=express, congestion_control=cc, encoding=encoding)
+
+
+def has_subscribers(publisher: zenoh.Publisher) -> bool:
+    """Whether any subscriber matches ``publisher``'s key expression now (its matching status)."""
+    # eclipse-zenoh's stub (1.x) types matching_status as bool; at run time it is a MatchingStatus
+    return bool(publisher.matching_status.matching)  # type: ignore[attr-defined]
 
 
 class Ports:

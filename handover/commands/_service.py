@@ -6,7 +6,8 @@ import argparse
 import faulthandler
 import signal
 import threading
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import zenoh
 

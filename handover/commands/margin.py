@@ -31,6 +31,7 @@ import math
 import sys
 import time
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -91,8 +92,8 @@ def predict(run, design: str) -> dict:
     dm = margin.delay_margin(one_axis, K)
     ctl = controller_config(replace(run, design=design))
     pd_loops = {"free_arm_pd": (ctl.free_kp_lin, ctl.free_kd_lin), "base_pd": (ctl.base_kp_lin, ctl.base_kd_lin)}
-    d_pd = {name: margin.largest_stable(lambda d, g=g: margin.pd_loop_radius(g[0], g[1], T, d), MAX_TORQUE_DELAY_PERIODS)
-            for name, g in pd_loops.items()}
+    d_pd = {name: margin.largest_stable(partial(margin.pd_loop_radius, kp, kd, T), MAX_TORQUE_DELAY_PERIODS)
+            for name, (kp, kd) in pd_loops.items()}
     age_s = margin.tip_age_limit_s(est.theta_std_rad, THETA_STD_MAX_RAD, run.tip_stale_s, T, N)
     m_limit = round(age_s / T)
     buffer_ms = (est_cfg.buffer_len - 1) * T * 1e3
@@ -261,8 +262,9 @@ def write_figure(path: Path, result: dict) -> None:
         axes[2].axvline(d["tip_age_ms"]["predicted"], color=c, ls=":", lw=1, label=f"{name}: predicted (guard)")
     first = next(iter(result["designs"].values()))
     pd = first["prediction"]["free_arm_pd_radius_by_torque_delay"]
+    pd_stable = first["prediction"]["torque_delay_pd_loops_periods"]["free_arm_pd"]
     axes[0].plot(range(len(pd)), pd, "s-", ms=3, color="tab:gray",
-                 label=f"free arm's PD through eq. 12: stable to {first['prediction']['torque_delay_pd_loops_periods']['free_arm_pd']}")
+                 label=f"free arm's PD through eq. 12: stable to {pd_stable}")
     axes[0].axhline(1.0, color="k", lw=0.8)
     axes[0].set(xlabel="torque-path delay (periods of 3 ms)", ylabel="spectral radius per tick",
                 ylim=(0.975, 1.005), title="predicted: rig loop (K, Kalman filter, eq. 12 = I)")

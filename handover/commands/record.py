@@ -9,8 +9,8 @@ import time
 from pathlib import Path
 
 from shared.errors import ConfigError
-from shared.session import add_session_arguments, config_from_args
 from shared.service import stop_on_signals
+from shared.session import add_session_arguments, config_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import threading
 from pathlib import Path
 
 from shared.errors import ConfigError
-from shared.session import add_session_arguments, config_from_args
 from shared.service import stop_on_signals
+from shared.session import add_session_arguments, config_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,11 +41,9 @@ def _replay(args: argparse.Namespace, stop: threading.Event) -> int:
 
     with zenoh.open(config_from_args(args)) as session:
         presence = Presence(session, "replay", args.rig, lambda: {"file": str(args.file), **stats.as_dict()})
-        try:
+        with contextlib.suppress(KeyboardInterrupt):
             replay(session, args.file, args.rig, rate=args.rate, loop=args.loop, topics=args.topic, stop=stop,
                    stats=stats, progress=progress)
-        except KeyboardInterrupt:
-            pass
         presence.undeclare()
     print(f"replayed {stats.total} messages on {len(stats.published)} keys in {stats.loops} loop(s); "
           f"skipped (not rig messages): {stats.skipped_topics or 'none'}; rejected {stats.rejected}")

@@ -11,8 +11,9 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -89,7 +90,7 @@ class TrafficMonitor:
             try:
                 d = msgpack.unpackb(payload)
                 seq = d.get("seq") if isinstance(d, dict) and type(d.get("seq")) is int else None
-            except Exception:  # msgpack raises several unrelated types on garbage: no seq, still counted
+            except Exception:  # noqa: BLE001 - msgpack raises several unrelated types on garbage: no seq, still counted
                 pass
         k = str(sample.key_expr)
         with self._lock:
@@ -315,6 +316,6 @@ def status_table(statuses: dict[str, dict[str, Any]]) -> str:
         return text if len(text) <= 40 else text[:37] + "..."
 
     cols = list(flat)
-    rows = [["field"] + cols] + [[f] + [cell(flat[c].get(f)) for c in cols] for f in fields_]
+    rows = [["field", *cols]] + [[f] + [cell(flat[c].get(f)) for c in cols] for f in fields_]
     widths = [max(len(r[i]) for r in rows) for i in range(len(cols) + 1)]
     return "\n".join("  ".join(x.ljust(w) for x, w in zip(r, widths)).rstrip() for r in rows)

@@ -29,16 +29,17 @@ import base64
 import json
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
 from mcap.reader import make_reader
-from mcap.stream_reader import StreamReader
 from mcap.records import Channel, Schema
 from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from shared import keys
@@ -183,7 +184,7 @@ def message_from_json(cls: type[Message], obj: dict[str, Any]) -> Message:
 
 
 def _stamp(t_s: float) -> dict[str, int]:
-    ns = max(0, int(round(t_s * 1e9)))
+    ns = max(0, round(t_s * 1e9))
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
 
@@ -248,7 +249,7 @@ class McapRecorder:
         self._flush_interval_s = flush_interval_s
         self._clock_s = clock_s
         self._lock = threading.Lock()
-        self._file = open(self.path, "wb")
+        self._file = open(self.path, "wb")  # noqa: SIM115 - the recording's file until close()
         self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="handover-record")
         self._writer.add_metadata("handover", {"rig": rig, "source": source, "image_format": image_format})
@@ -298,7 +299,7 @@ class McapRecorder:
 
     def write(self, topic: str, msg: Message, log_time_ns: int) -> None:
         """Record rig message ``msg`` on ``topic`` (camera frames as foxglove images)."""
-        publish_ns = max(0, int(round(msg.t_sim_s * 1e9)))
+        publish_ns = max(0, round(msg.t_sim_s * 1e9))
         name = type(msg).__name__
         if isinstance(msg, CameraFrame):
             schema_name, obj = frame_to_image_json(msg, self.image_format)
@@ -389,7 +390,7 @@ def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dic
     f_int = internal_force(arrays["f_meas_N"], arrays["rho"])
     with McapRecorder(path, rig, source="simulate", flush_interval_s=1e9) as rec:
         for i in range(n):
-            t_ns = int(round(t[i] * 1e9))
+            t_ns = round(t[i] * 1e9)
             state = ControllerState(
                 seq=i, t_sim_s=float(t[i]), t_mono_ns=t_ns, k=i, phase=str(arrays["phase"][i]),
                 rho=arrays["rho"][i], f_W_hand=arrays["f_cmd_N"][i], theta_hat=arrays["theta_hat_rad"][i],
@@ -413,7 +414,7 @@ def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dic
             ticks = np.asarray(timing["tick"], dtype=np.int64)
             for b, i0 in enumerate(range(0, ticks.size, keys.TIMING_BATCH_TICKS)):
                 sl = slice(i0, i0 + keys.TIMING_BATCH_TICKS)
-                t_ns = int(round(float(ticks[sl][-1]) * DEFAULTS.period_s * 1e9))
+                t_ns = round(float(ticks[sl][-1]) * DEFAULTS.period_s * 1e9)
                 batch = ControllerTiming(
                     seq=b, t_sim_s=t_ns * 1e-9, t_mono_ns=t_ns, tick=ticks[sl],
                     lateness_us=np.asarray(timing["lateness_us"][sl], dtype=float),
@@ -423,7 +424,7 @@ def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dic
                     overrun=np.asarray(timing["overrun"][sl], dtype=bool),
                 )
                 rec.write(SIM_TOPICS["timing"], batch, t_ns)
-        end_ns = int(round(t[-1] * 1e9)) if n else 0
+        end_ns = round(t[-1] * 1e9) if n else 0
         rec.write_json(SIM_TOPICS["summary"], SUMMARY_SCHEMA["title"], SUMMARY_SCHEMA,
                        json.loads(json.dumps(summary, default=_jsonable)), end_ns)
         return dict(rec.counts)

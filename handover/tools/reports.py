@@ -15,17 +15,18 @@ Plots use matplotlib's Agg backend (no display).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from handover.metrics import internal_force
 from handover.tools.record import COMPRESSED_IMAGE, RAW_IMAGE, Recorded, iter_recorded, read_metadata
 from shared import keys
-from shared.errors import ConfigError
 from shared.config import DEFAULTS
+from shared.errors import ConfigError
 from shared.rt import percentiles
 
 Progress = Callable[[str], None]
@@ -470,7 +471,7 @@ def video_report(path: str | Path, out_file: str | Path, fps: float | None = Non
             tip = tips.get(round(frame.t_capture_s * 1e6))
             if tip is not None:
                 with_tip += 1
-                u, v = int(round(tip[0])), int(round(tip[1]))
+                u, v = round(tip[0]), round(tip[1])
                 cv2.circle(img, (u, v), max(3, size[0] // 60), (0, 0, 255), 2)
                 cv2.drawMarker(img, (u, v), (0, 255, 255), cv2.MARKER_CROSS, max(6, size[0] // 30), 1)
             cv2.putText(img, f"t={frame.t_capture_s:.3f}s", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,

@@ -24,6 +24,7 @@ import logging
 import math
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import mujoco
@@ -109,7 +110,7 @@ class CameraConfig:
             raise ConfigError(f"renderer_threads must be >= 0 or None, got {self.renderer_threads}")
 
 
-def camera_config(run: RunConfig, **overrides) -> CameraConfig:
+def camera_config(run: RunConfig, **overrides: Any) -> CameraConfig:
     """The camera of run ``run``: the CameraConfig defaults, seeded with the run's seed."""
     return CameraConfig(**{"seed": run.seed, **overrides})
 
@@ -292,7 +293,7 @@ class Camera:
 
     def _check_window(self, window: Box) -> Box:
         x0, y0, w, h = window
-        if not (0 <= x0 and 0 <= y0 and w > 0 and h > 0 and x0 + w <= self._config.width_px
+        if not (x0 >= 0 and y0 >= 0 and w > 0 and h > 0 and x0 + w <= self._config.width_px
                 and y0 + h <= self._config.height_px):
             raise ConfigError(f"window {window} is not inside the {self._config.width_px}x{self._config.height_px} image")
         return window
@@ -305,8 +306,8 @@ class Camera:
             bottom, top = cam.frustum_bottom, cam.frustum_top
             half_w = cam.frustum_width if cam.frustum_width > 0.0 else 0.5 * (top - bottom) * width / height
             left = cam.frustum_center - half_w
-            l, r = left + 2.0 * half_w * x0 / width, left + 2.0 * half_w * (x0 + w) / width
-            cam.frustum_center, cam.frustum_width = 0.5 * (l + r), 0.5 * (r - l)
+            x_l, x_r = left + 2.0 * half_w * x0 / width, left + 2.0 * half_w * (x0 + w) / width
+            cam.frustum_center, cam.frustum_width = 0.5 * (x_l + x_r), 0.5 * (x_r - x_l)
             cam.frustum_bottom = bottom + (top - bottom) * (height - y0 - h) / height
             cam.frustum_top = bottom + (top - bottom) * (height - y0) / height
 

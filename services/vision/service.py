@@ -9,8 +9,8 @@ at 0.24x the CPU).
 
 MuJoCo picks its GL backend when it is first imported, so EGL is chosen by the entry point
 (:func:`handover.cli.main` sets ``MUJOCO_GL=egl`` unless the caller set it, and ``handover up``
-passes it to the services it starts), not here. The pipeline (and with it the EGL context) is created in the rendering thread and
-used only there; Zenoh callbacks only store the newest scene (real time) or queue
+passes it to the services it starts), not here. The pipeline (and with it the EGL context) is created in
+the rendering thread and used only there; Zenoh callbacks only store the newest scene (real time) or queue
 every scene (lockstep), so the plant is never blocked by rendering.
 
 * real time (default): the rendering thread runs on a 60 Hz :class:`~shared.rt.DeadlineClock`
@@ -62,6 +62,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
@@ -71,8 +72,11 @@ from shared import keys, rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import CameraFrame, SceneState, TipEstimate
-from shared.rt import DeadlineClock, enter_realtime
-from shared.service import Inbox, Ports, Presence, RejectCounter
+from shared.rt import DeadlineClock, RealtimeReport, enter_realtime
+from shared.service import Inbox, Ports, Presence, RejectCounter, has_subscribers
+
+if TYPE_CHECKING:  # imported in the rendering thread, which picks the GL backend (module doc)
+    from services.vision.pipeline import VisionPipeline
 
 log = logging.getLogger("handover.vision")
 
@@ -120,7 +124,7 @@ class _VisionNode:
         self.cfg = cfg
         self.rejects = RejectCounter(log)
         self.scenes: queue.SimpleQueue = queue.SimpleQueue()
-        self.rt_report = None
+        self.rt_report: RealtimeReport | None = None
         self.scene_check = SceneCheck.of_rig(rig.DEFAULT_PARAMS)
         """The rig's sizes every scene must match (the model the pipeline renders is built from the same params)."""
         self.scene_inbox = Inbox(SceneState, self.rejects, self.scenes if cfg.run.lockstep else None,
@@ -176,12 +180,12 @@ class _VisionNode:
             "render_ms_max": self.render_ms_max,
         }
 
-    def render(self, pipeline, scene: SceneState) -> None:
+    def render(self, pipeline: VisionPipeline, scene: SceneState) -> None:
         t0 = time.perf_counter()
         if self.cfg.render_delay_s > 0.0:
             time.sleep(self.cfg.render_delay_s)
         # whole frames only while a subscriber takes them (a window costs 0.24x, module doc)
-        publish_frame = self.cfg.publish_frames and self.pub_frame.matching_status.matching
+        publish_frame = self.cfg.publish_frames and has_subscribers(self.pub_frame)
         result = pipeline.step(scene.qpos, full_frame=publish_frame)
         tip = result.tip
         if tip.found:
@@ -192,7 +196,7 @@ class _VisionNode:
         msg = TipEstimate(seq=self.frames, t_sim_s=scene.t_sim_s, p_W_tip_xy=self._last_xy,
                           t_capture_s=scene.t_sim_s, pixel=self._last_px, found=bool(tip.found), quality=quality)
         self.pub_tip.put(msg.encode())
-        if publish_frame:
+        if publish_frame and result.frame is not None:  # publish_frame asked the pipeline for the whole frame
             frame = CameraFrame.from_image(result.frame, seq=self.frames, t_sim_s=scene.t_sim_s,
                                            t_capture_s=scene.t_sim_s)
             self.pub_frame.put(frame.encode())
@@ -246,11 +250,11 @@ class _VisionNode:
         if n is not None and self.frames >= n:
             raise RuntimeError(f"fault injection: fail_after_frames={n} reached")
 
-    def _run_lockstep(self, pipeline, stop: threading.Event) -> None:
+    def _run_lockstep(self, pipeline: VisionPipeline, stop: threading.Event) -> None:
         self.phase = "waiting"
         self.snapshot()
         self.ready.set()  # the first scene comes only when period 0 starts: see the module doc
-        while not stop.is_set() and not self.pub_tip.matching_status.matching:
+        while not stop.is_set() and not has_subscribers(self.pub_tip):
             stop.wait(0.01)
         self.phase = "running"
         while not stop.is_set():
@@ -262,7 +266,7 @@ class _VisionNode:
                 continue
             self.render(pipeline, scene)
 
-    def _run_realtime(self, pipeline, stop: threading.Event) -> None:
+    def _run_realtime(self, pipeline: VisionPipeline, stop: threading.Event) -> None:
         self.phase = "waiting"  # for a first scene: the plant re-publishes that of t_0 while it waits
         if self.cfg.run.realtime:
             self.rt_report = enter_realtime(self.cfg.rt_priority, log)

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal, overload
 
 import cv2
 import numpy as np
@@ -204,10 +205,10 @@ class TipTracker:
         """Binary marker mask (H, W) uint8 in {0, 255} of an RGB frame (H, W, 3) uint8."""
         cfg = self._config
         hsv = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2HSV)
-        mask = None
-        for h_lo, h_hi in self._hue_bands:
-            band = cv2.inRange(hsv, (h_lo, cfg.sat_min, cfg.val_min), (h_hi, 255, 255))
-            mask = band if mask is None else cv2.bitwise_or(mask, band)
+        (h_lo, h_hi), *more_bands = self._hue_bands
+        mask = cv2.inRange(hsv, (h_lo, cfg.sat_min, cfg.val_min), (h_hi, 255, 255))
+        for h_lo, h_hi in more_bands:
+            mask = cv2.bitwise_or(mask, cv2.inRange(hsv, (h_lo, cfg.sat_min, cfg.val_min), (h_hi, 255, 255)))
         if self._kernel is not None:
             mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
         return mask
@@ -272,21 +273,25 @@ class TipTracker:
         if self._track is None or margin == 0:
             return None
         (x0, y0, w, h), du, dv = self._track
-        left, top = max(int(round(x0 + du)) - margin, 0), max(int(round(y0 + dv)) - margin, 0)
-        right = min(int(round(x0 + du)) + w + margin, shape[1])
-        bottom = min(int(round(y0 + dv)) + h + margin, shape[0])
+        left, top = max(round(x0 + du) - margin, 0), max(round(y0 + dv) - margin, 0)
+        right = min(round(x0 + du) + w + margin, shape[1])
+        bottom = min(round(y0 + dv) + h + margin, shape[0])
         if right - left <= 2 * self._edge_guard_px or bottom - top <= 2 * self._edge_guard_px:
             return None
         return left, top, right - left, bottom - top
 
     def _remember(self, measurement: TipMeasurement, box: Box | None) -> None:
-        if not measurement.found:
+        if not measurement.found or box is None:  # a found tip always has its box
             self.reset()
             return
         du, dv = (0.0, 0.0) if self._last_pixel is None else measurement.pixel - self._last_pixel
         self._track = (box, float(du), float(dv))
         self._last_pixel = measurement.pixel
 
+    @overload
+    def _measure(self, frame_rgb: np.ndarray, window: Box, guard_px: Literal[0]) -> tuple[TipMeasurement, Box | None]: ...
+    @overload
+    def _measure(self, frame_rgb: np.ndarray, window: Box, guard_px: int) -> tuple[TipMeasurement, Box | None] | None: ...
     def _measure(self, frame_rgb: np.ndarray, window: Box, guard_px: int) -> tuple[TipMeasurement, Box | None] | None:
         """Measure the tip in ``window`` of the frame: (measurement, blob box in the frame or None).
 
