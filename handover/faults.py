@@ -24,9 +24,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from shared import keys
 from shared.errors import ConfigError
+
+if TYPE_CHECKING:
+    from handover.supervisor import Supervisor
 
 log = logging.getLogger("handover.faults")
 
@@ -76,7 +80,7 @@ class FaultInjector:
     """Runs ``faults`` against the children of ``procs`` (a :class:`~handover.supervisor.Supervisor`)
     when ``sim_time()`` reaches each one's time; ``done`` lists what was done, for the summary."""
 
-    def __init__(self, faults: tuple[Fault, ...], procs, sim_time: Callable[[], float]) -> None:
+    def __init__(self, faults: tuple[Fault, ...], procs: Supervisor, sim_time: Callable[[], float]) -> None:
         self.pending = sorted(faults, key=lambda f: f.at_s)
         self.procs = procs
         self.sim_time = sim_time

@@ -43,6 +43,7 @@ import socket
 import threading
 import time
 from array import array
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -116,7 +117,7 @@ class Pipe:
     """
 
     def __init__(self, name: str, src: socket.socket, dst: socket.socket, link: LinkSpec,
-                 partition: Partition, rng: random.Random, on_close) -> None:
+                 partition: Partition, rng: random.Random, on_close: Callable[[], None]) -> None:
         self.name = name
         self.src, self.dst = src, dst
         self.delay_s = link.delay_ms * 1e-3

@@ -34,6 +34,7 @@ import subprocess
 import threading
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from shared.rt import AboveServices, lift_process
 
@@ -157,6 +158,9 @@ def _die_with_parent() -> None:
         pass
 
 
+_T = TypeVar("_T")
+
+
 class _Spawner:
     """A thread that runs the calls given to :meth:`call` (starting children) until :meth:`close`."""
 
@@ -174,7 +178,7 @@ class _Spawner:
                 box.append(exc)
             done.set()
 
-    def call(self, fn: Callable[[], object]):
+    def call(self, fn: Callable[[], _T]) -> _T:
         box: list = []
         done = threading.Event()
         self._q.put((fn, box, done))

@@ -30,6 +30,7 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
@@ -37,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from shared import margin, paper
-from shared.config import add_run_arguments, run_config_from_args
+from shared.config import RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 
 DESIGN_CHOICES = ("paper", "redesign", "both")
@@ -65,7 +66,7 @@ def _designs(choice: str) -> tuple[str, ...]:
     return ("paper", "redesign") if choice == "both" else (choice,)
 
 
-def predict(run, design: str) -> dict:
+def predict(run: RunConfig, design: str) -> dict:
     """The predicted margins of ``design`` at ``run``'s period, camera rate and tip latency."""
     from services.controller.estimator import H_Z1, TipDelayEstimator
     from services.controller.guard import THETA_STD_MAX_RAD
@@ -116,7 +117,7 @@ def predict(run, design: str) -> dict:
     }
 
 
-def _trial_row(value, summary: dict, wall_s: float) -> dict:
+def _trial_row(value: float, summary: dict, wall_s: float) -> dict:
     f_int = summary.get("max_internal_force_N")
     return {"value": value, "passed": _passes(summary), "completed": summary["completed"],
             "max_internal_force_N": None if f_int is None else round(f_int, 3), "fallen": summary["fallen"],
@@ -130,7 +131,7 @@ def _passes(summary: dict) -> bool:
     return bool(summary["completed"]) and f_int is not None and f_int < paper.INTERNAL_FORCE_BOUND_N
 
 
-def measure(run, design: str, predicted: dict, tip_step_ticks: int, log_line) -> dict:
+def measure(run: RunConfig, design: str, predicted: dict, tip_step_ticks: int, log_line: Callable[[str], None]) -> dict:
     """The measured margins of ``design``: two searches of in-process hand-overs from the prediction."""
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
@@ -139,7 +140,7 @@ def measure(run, design: str, predicted: dict, tip_step_ticks: int, log_line) ->
     base = replace(run, design=design)
     rows: dict[str, list] = {"torque_delay_periods": [], "tip_age_ms": []}
 
-    def hand_over(kind: str, value, config: SimConfig) -> bool:
+    def hand_over(kind: str, value: float, config: SimConfig) -> bool:
         t0 = time.perf_counter()
         summary = run_sim(config).summary
         row = _trial_row(value, summary, time.perf_counter() - t0)
@@ -223,7 +224,7 @@ def table(result: dict) -> str:
     for name, d in result["designs"].items():
         td, ta, dm = d["torque_delay_periods"], d["tip_age_ms"], d["delay_margin"]
 
-        def show(v, unit):
+        def show(v: float | None, unit: str) -> str:
             return "not measured" if v is None else f"{v:g} {unit}"
 
         lines.append(f"| {name} | {td['predicted']} periods | {show(td['measured'], 'periods')} | "
