@@ -33,6 +33,7 @@ so the relays are tested on loopback without root (``tests/test_netns.py``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
@@ -42,6 +43,7 @@ import socket
 import threading
 import time
 from array import array
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -115,7 +117,7 @@ class Pipe:
     """
 
     def __init__(self, name: str, src: socket.socket, dst: socket.socket, link: LinkSpec,
-                 partition: Partition, rng: random.Random, on_close) -> None:
+                 partition: Partition, rng: random.Random, on_close: Callable[[], None]) -> None:
         self.name = name
         self.src, self.dst = src, dst
         self.delay_s = link.delay_ms * 1e-3
@@ -250,10 +252,8 @@ class Relay:
         with self._lock:
             socks, self._socks = self._socks, []
         for s in socks:
-            try:
+            with contextlib.suppress(OSError):
                 s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
 
     def close(self) -> None:
         self._closed.set()
