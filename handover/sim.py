@@ -48,7 +48,7 @@ from services.controller.guard import InputGuard
 from services.controller.setup import build_controller, controller_config
 from services.controller.supervised import SupervisedController
 from services.controller.tips import DueTips, TipSchedule
-from services.plant.plant import EncoderReading, Plant, PlantConfig, Watchdog
+from services.plant.plant import Watchdog, plant_from_run
 from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
 from shared import rig
@@ -115,20 +115,6 @@ def _arms_view(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return a[lo:lo + idx.size].reshape(idx.shape)
 
 
-def _plant_of(run_cfg: RunConfig) -> tuple[Plant, tuple[EncoderReading, EncoderReading]]:
-    """The run's plant and its first readings (both arms' states after the reset)."""
-    sc = run_cfg.scenario_spec
-    plant = Plant(
-        PlantConfig(
-            rig_params=rig.DEFAULT_PARAMS,
-            seed=run_cfg.seed,
-            p_W_base_offset_m=sc.p_W_offset_start_m,
-            initial_theta_rad=run_cfg.initial_theta_rad,
-        )
-    )
-    return plant, plant.reset(run_cfg.seed)
-
-
 class InProcessRig:
     """The plant, the camera and the supervised controller of one in-process run, and the steps of
     one period (the module docstring's order): :meth:`control` (the camera's frame of ``t_k`` and the
@@ -138,7 +124,7 @@ class InProcessRig:
 
     def __init__(self, config: SimConfig) -> None:
         run_cfg = config.run
-        self.plant, states = _plant_of(run_cfg)
+        self.plant, states = plant_from_run(run_cfg)
         self.t_s = states[0].t_s
         """Sim time (s) of the plant's newest readings: the period to compute."""
         self.watchdog = Watchdog(self.plant, run_cfg.watchdog_s)

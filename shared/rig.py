@@ -34,8 +34,10 @@ from math import pi
 
 import mujoco
 import numpy as np
+import numpy.typing as npt
 import scipy.optimize
 
+from shared.config import PHYSICS_STEP_S
 from shared.errors import ConfigError
 from shared.paper import G_MPS2, PendulumParams
 from shared.pendulum import SIGMA_PENDULUM
@@ -112,7 +114,7 @@ class RigParams:
     tip_marker_radius_m: float = 0.025
     camera_height_m: float = 2.8
     camera_fovy_deg: float = 45.0
-    timestep_s: float = 0.001
+    timestep_s: float = PHYSICS_STEP_S
     integrator: int = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
     weld_solref: tuple[float, float] = (0.004, 1.0)
     weld_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
@@ -158,7 +160,9 @@ def mount_pose(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray
     return p, R
 
 
-def _set_inertial(body: mujoco.MjsBody, mass: float, ipos, R_body_principal: np.ndarray, inertia) -> None:
+def _set_inertial(
+    body: mujoco.MjsBody, mass: float, ipos: npt.ArrayLike, R_body_principal: np.ndarray, inertia: npt.ArrayLike
+) -> None:
     body.explicitinertial = True
     body.mass = float(mass)
     body.ipos = np.asarray(ipos, dtype=float)
@@ -183,7 +187,7 @@ def _make_physical(inertia: np.ndarray) -> np.ndarray:
     return inertia
 
 
-def _visual(geom: mujoco.MjsGeom, rgba) -> None:
+def _visual(geom: mujoco.MjsGeom, rgba: npt.ArrayLike) -> None:
     # Contacts are off for everything the arms touch: only the welds couple the bodies.
     geom.contype = 0
     geom.conaffinity = 0

@@ -34,7 +34,7 @@ from shared import keys
 from shared.errors import ConfigError
 from shared.session import make_config
 
-IDENTITIES: tuple[str, ...] = ("plant", "vision", "controller", "router", "tool")
+IDENTITIES: tuple[str, ...] = (*keys.SERVICES, "router", "tool")
 """Certificate identities (the CN): the three services, the router, and every tool."""
 
 ROUTER_HOST = "localhost"
@@ -126,7 +126,7 @@ def make_certs(directory: Path | str, force: bool = False, valid_days: int = CER
         raise ConfigError(f"{paths.dir} already holds {', '.join(existing)}; use --force to replace them")
     paths.dir.mkdir(parents=True, exist_ok=True, mode=0o700)
 
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     not_before, not_after = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=valid_days)
 
     def name(cn: str) -> x509.Name:

@@ -30,13 +30,15 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from shared import margin, paper
-from shared.config import add_run_arguments, run_config_from_args
+from shared.config import RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 
 DESIGN_CHOICES = ("paper", "redesign", "both")
@@ -64,7 +66,7 @@ def _designs(choice: str) -> tuple[str, ...]:
     return ("paper", "redesign") if choice == "both" else (choice,)
 
 
-def predict(run, design: str) -> dict:
+def predict(run: RunConfig, design: str) -> dict:
     """The predicted margins of ``design`` at ``run``'s period, camera rate and tip latency."""
     from services.controller.estimator import H_Z1, TipDelayEstimator
     from services.controller.guard import THETA_STD_MAX_RAD
@@ -91,8 +93,8 @@ def predict(run, design: str) -> dict:
     dm = margin.delay_margin(one_axis, K)
     ctl = controller_config(replace(run, design=design))
     pd_loops = {"free_arm_pd": (ctl.free_kp_lin, ctl.free_kd_lin), "base_pd": (ctl.base_kp_lin, ctl.base_kd_lin)}
-    d_pd = {name: margin.largest_stable(lambda d, g=g: margin.pd_loop_radius(g[0], g[1], T, d), MAX_TORQUE_DELAY_PERIODS)
-            for name, g in pd_loops.items()}
+    d_pd = {name: margin.largest_stable(partial(margin.pd_loop_radius, kp, kd, T), MAX_TORQUE_DELAY_PERIODS)
+            for name, (kp, kd) in pd_loops.items()}
     age_s = margin.tip_age_limit_s(est.theta_std_rad, THETA_STD_MAX_RAD, run.tip_stale_s, T, N)
     m_limit = round(age_s / T)
     buffer_ms = (est_cfg.buffer_len - 1) * T * 1e3
@@ -115,7 +117,7 @@ def predict(run, design: str) -> dict:
     }
 
 
-def _trial_row(value, summary: dict, wall_s: float) -> dict:
+def _trial_row(value: float, summary: dict, wall_s: float) -> dict:
     f_int = summary.get("max_internal_force_N")
     return {"value": value, "passed": _passes(summary), "completed": summary["completed"],
             "max_internal_force_N": None if f_int is None else round(f_int, 3), "fallen": summary["fallen"],
@@ -129,7 +131,7 @@ def _passes(summary: dict) -> bool:
     return bool(summary["completed"]) and f_int is not None and f_int < paper.INTERNAL_FORCE_BOUND_N
 
 
-def measure(run, design: str, predicted: dict, tip_step_ticks: int, log_line) -> dict:
+def measure(run: RunConfig, design: str, predicted: dict, tip_step_ticks: int, log_line: Callable[[str], None]) -> dict:
     """The measured margins of ``design``: two searches of in-process hand-overs from the prediction."""
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
@@ -138,7 +140,7 @@ def measure(run, design: str, predicted: dict, tip_step_ticks: int, log_line) ->
     base = replace(run, design=design)
     rows: dict[str, list] = {"torque_delay_periods": [], "tip_age_ms": []}
 
-    def hand_over(kind: str, value, config: SimConfig) -> bool:
+    def hand_over(kind: str, value: float, config: SimConfig) -> bool:
         t0 = time.perf_counter()
         summary = run_sim(config).summary
         row = _trial_row(value, summary, time.perf_counter() - t0)
@@ -222,7 +224,7 @@ def table(result: dict) -> str:
     for name, d in result["designs"].items():
         td, ta, dm = d["torque_delay_periods"], d["tip_age_ms"], d["delay_margin"]
 
-        def show(v, unit):
+        def show(v: float | None, unit: str) -> str:
             return "not measured" if v is None else f"{v:g} {unit}"
 
         lines.append(f"| {name} | {td['predicted']} periods | {show(td['measured'], 'periods')} | "
@@ -261,8 +263,9 @@ def write_figure(path: Path, result: dict) -> None:
         axes[2].axvline(d["tip_age_ms"]["predicted"], color=c, ls=":", lw=1, label=f"{name}: predicted (guard)")
     first = next(iter(result["designs"].values()))
     pd = first["prediction"]["free_arm_pd_radius_by_torque_delay"]
+    pd_stable = first["prediction"]["torque_delay_pd_loops_periods"]["free_arm_pd"]
     axes[0].plot(range(len(pd)), pd, "s-", ms=3, color="tab:gray",
-                 label=f"free arm's PD through eq. 12: stable to {first['prediction']['torque_delay_pd_loops_periods']['free_arm_pd']}")
+                 label=f"free arm's PD through eq. 12: stable to {pd_stable}")
     axes[0].axhline(1.0, color="k", lw=0.8)
     axes[0].set(xlabel="torque-path delay (periods of 3 ms)", ylabel="spectral radius per tick",
                 ylim=(0.975, 1.005), title="predicted: rig loop (K, Kalman filter, eq. 12 = I)")

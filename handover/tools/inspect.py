@@ -11,8 +11,9 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -29,16 +30,6 @@ MAX_ARRIVALS = 200_000
 
 GAP_FACTOR = 2.0
 """An inter-arrival period longer than this many nominal periods counts as a gap."""
-
-
-def wiring_row_of(key_expr: str, rig: str) -> keys.KeyRow | None:
-    """The wiring-table row whose pattern matches concrete ``key_expr`` of ``rig`` (None if none)."""
-    got = str(key_expr).split("/")
-    for r in keys.WIRING:
-        parts = r.pattern.format(rig=rig, arm="*", service="*").split("/")
-        if len(parts) == len(got) and all(p in ("*", g) for p, g in zip(parts, got)):
-            return r
-    return None
 
 
 def declared_type(encoding: str) -> str:
@@ -89,7 +80,7 @@ class TrafficMonitor:
             try:
                 d = msgpack.unpackb(payload)
                 seq = d.get("seq") if isinstance(d, dict) and type(d.get("seq")) is int else None
-            except Exception:  # msgpack raises several unrelated types on garbage: no seq, still counted
+            except Exception:  # noqa: BLE001 - msgpack raises several unrelated types on garbage: no seq, still counted
                 pass
         k = str(sample.key_expr)
         with self._lock:
@@ -166,7 +157,7 @@ def alive_tokens(session: zenoh.Session, rig: str, timeout_s: float = 1.0) -> li
     out = set()
     for reply in session.liveliness().get(keys.alive_key_all(rig), timeout=timeout_s):
         if reply.ok is not None:
-            out.add(str(reply.ok.key_expr).split("/")[-2])
+            out.add(keys.service_of(str(reply.ok.key_expr)))
     return sorted(out)
 
 
@@ -178,24 +169,25 @@ def connected_peers(session: zenoh.Session, timeout_s: float = 1.0) -> list[dict
     own = str(session.info.zid())
     peers: dict[str, dict[str, Any]] = {}
     try:
-        replies = list(session.get(f"@/{own}/session/transport/unicast/**", timeout=timeout_s))
+        replies = list(session.get(keys.admin_transports(own), timeout=timeout_s))
     except zenoh.ZError:
         return []
     for reply in replies:
         if reply.ok is None:
             continue
-        parts = str(reply.ok.key_expr).split("/")
+        transport = keys.transport_of(str(reply.ok.key_expr))
         try:
             info = json.loads(reply.ok.payload.to_string())
         except ValueError:
             continue
-        if len(parts) < 6 or not isinstance(info, dict):
+        if transport is None or not isinstance(info, dict):
             continue
-        peer = peers.setdefault(parts[5], {"zid": parts[5], "whatami": "?", "qos": None, "links": []})
-        if len(parts) == 6:
-            peer.update(whatami=info.get("whatami", "?"), qos=info.get("is_qos"))
-        elif len(parts) == 8 and parts[6] == "link":
+        zid, is_link = transport
+        peer = peers.setdefault(zid, {"zid": zid, "whatami": "?", "qos": None, "links": []})
+        if is_link:
             peer["links"].append(f"{info.get('src')} -> {info.get('dst')}")
+        else:
+            peer.update(whatami=info.get("whatami", "?"), qos=info.get("is_qos"))
     return sorted(peers.values(), key=lambda p: p["zid"])
 
 
@@ -233,7 +225,7 @@ def survey_keys(session: zenoh.Session, rig: str, window_s: float,
     live = []
     for k in sorted(snap):
         tr = snap[k]
-        r = wiring_row_of(k, rig)
+        r = keys.row_of(k, rig)
         stats = rate_stats(k, tr.arrivals_ns)
         live.append(LiveKey(k, ",".join(sorted(tr.types)), r.publisher if r else "?",
                             stats.rate_hz, r.rate_hz() if r else None, tr.count, tr.bytes / max(elapsed_s, 1e-9)))
@@ -315,6 +307,6 @@ def status_table(statuses: dict[str, dict[str, Any]]) -> str:
         return text if len(text) <= 40 else text[:37] + "..."
 
     cols = list(flat)
-    rows = [["field"] + cols] + [[f] + [cell(flat[c].get(f)) for c in cols] for f in fields_]
+    rows = [["field", *cols]] + [[f] + [cell(flat[c].get(f)) for c in cols] for f in fields_]
     widths = [max(len(r[i]) for r in rows) for i in range(len(cols) + 1)]
     return "\n".join("  ".join(x.ljust(w) for x, w in zip(r, widths)).rstrip() for r in rows)
