@@ -34,10 +34,10 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Callable
 
 import numpy as np
 import zenoh
@@ -47,8 +47,8 @@ from handover.summary import DONE_PHASE, run_summary
 from shared import keys
 from shared.messages import ABORTED_PHASE, ControllerState, ControllerTiming, GroundTruth, PlantStatus
 from shared.records import ControllerRecord, PlantEvalRecord
-from shared.rt import percentiles
 from shared.rig import DEFAULT_PARAMS, RigParams
+from shared.rt import percentiles
 from shared.scenario import Scenario
 from shared.service import Inbox, RejectCounter
 
@@ -140,7 +140,7 @@ class Harness:
         ]
 
     def _on_gt(self, msg: GroundTruth) -> None:
-        k = int(round(msg.t_sim_s / self.period_s))
+        k = round(msg.t_sim_s / self.period_s)
         self.t_sim_s = msg.t_sim_s
         with self._lock:
             self.gt[k] = msg

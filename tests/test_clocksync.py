@@ -16,12 +16,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from handover.harness import loop_summary  # noqa: E402
-from shared.records import PlantEvalRecord  # noqa: E402
 from services.controller.service import _RealtimeLoop  # noqa: E402
 from services.plant.looptiming import LoopTiming  # noqa: E402
 from shared.clocksync import ClockOffset, round_trip  # noqa: E402
 from shared.config import DEFAULTS  # noqa: E402
 from shared.messages import TorqueCommand  # noqa: E402
+from shared.records import PlantEvalRecord  # noqa: E402
 from shared.rt import TimingLog  # noqa: E402
 
 OFFSETS_NS = (100_000_000_000, -100_000_000_000)

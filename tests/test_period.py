@@ -17,8 +17,15 @@ sys.path.insert(0, str(ROOT))
 from handover.summary import DONE_PHASE, completed  # noqa: E402
 from services.controller import controller as ctl  # noqa: E402
 from services.controller.guard import RESUME_TIPS, InputGuard, Transition  # noqa: E402
-from services.controller.supervised import (ABORTED, DONE, RUNNING, SAFE_STATE, START_FAILED, STARTING,  # noqa: E402
-                                            SupervisedController)
+from services.controller.supervised import (  # noqa: E402
+    ABORTED,
+    DONE,
+    RUNNING,
+    SAFE_STATE,
+    START_FAILED,
+    STARTING,
+    SupervisedController,
+)
 from services.controller.tips import NO_TIPS, DueTips, TipSchedule  # noqa: E402
 from shared.config import DEFAULTS  # noqa: E402
 

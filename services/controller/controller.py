@@ -23,9 +23,8 @@ Per tick (:meth:`Controller.step`):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import math
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -34,11 +33,10 @@ from services.controller.arm_model import ArmModel
 from services.controller.estimator import EstimatorConfig, TipDelayEstimator
 from services.controller.guard import unexpected_grip
 from shared import paper
-from shared.dbf import DoubleBracketFlow, omega_matrix
-from shared.design import LinearController
-from shared.design import paper_controller, redesign_controller
 from shared.config import DEFAULTS, check_design_period
 from shared.config import SWITCHING_MODES as SWITCHING_MODES
+from shared.dbf import DoubleBracketFlow, omega_matrix
+from shared.design import LinearController, paper_controller, redesign_controller
 from shared.errors import ConfigError
 from shared.pendulum import printed_plant
 from shared.scenario import Scenario
@@ -598,7 +596,7 @@ class Controller:
         input held), the grip dwell adds ``n`` periods, the velocity filter decays ``n`` periods.
         With no gap (``n = 1``) this is the one-period step, bit for bit.
         """
-        cfg, geom = self.cfg, self.geom
+        cfg = self.cfg
         t = inp.t_s
         n = self._periods_elapsed(t)
         if self._qd_alpha == 0.0:  # filter off: the readings as they are

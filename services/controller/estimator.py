@@ -303,7 +303,7 @@ class TipDelayEstimator:
                 return False
             self.max_innovation_sigmas = max(self.max_innovation_sigmas, sigmas)
         e_x, e_y = innovation
-        x = [[xk[0] + l * e_x, xk[1] + l * e_y] for xk, l in zip(x, self._L2)]
+        x = [[xk[0] + gain * e_x, xk[1] + gain * e_y] for xk, gain in zip(x, self._L2)]
         self._x_post[i] = x
         for _ in range(back):
             u = self._u[i]

@@ -29,7 +29,8 @@ the loop never used. Now it decodes one message (both arms) per period.
   none). Whether the torques were in time *for the plant* (the loop's round trip, the network
   included) the plant measures on its clock, with the receive time this tick carries back
   (``TorqueCommand.t_recv_ns``, :mod:`shared.clocksync`). When the loop falls behind it
-  computes only the newest released period and counts the skipped ones. Waking on the data instead of on a timer of its own saves the
+  computes only the newest released period and counts the skipped ones. Waking on the data instead of on a timer
+  of its own saves the
   phase between the two clocks (up to a period) from every round trip; the
   measurement is in the README. SCHED_FIFO when the kernel grants it (reported in
   the status), gc frozen after start-up. Per tick the
@@ -258,7 +259,8 @@ class _ControllerNode:
                                          home_q))
 
     def wait_start(self, stop: threading.Event) -> JointState | None:
-        """Block until every input of the first tick is in (:func:`~services.controller.guard.missing_start_inputs`; a found tip
+        """Block until every input of the first tick is in
+        (:func:`~services.controller.guard.missing_start_inputs`; a found tip
         estimate in real time only: in lockstep the plant publishes the first scene only when period 0
         starts, and the loop waits for every estimate due). Returns the newest period message;
         None when ``stop`` is set, or after ``start_timeout_s`` (then :meth:`start_fault` has run)."""
@@ -413,7 +415,7 @@ class _ControllerNode:
             "skipped_periods": self.skipped,
             "plant_epoch": self.release.epoch if self.release is not None else None,
             "stale_period_messages": self.release.stale if self.release is not None else 0,
-            "plant_watchdog": bool(self.plant_inbox.latest()[0].watchdog_engaged) if self.plant_inbox.latest()[0] else None,
+            "plant_watchdog": bool(plant.watchdog_engaged) if (plant := self.plant_inbox.latest()[0]) else None,
             "realtime": self.rt_report.summary() if self.rt_report else "not requested",
             "gc_frozen_objects": self.gc_report.frozen_objects if self.gc_report else 0,
             "timing": self.timing.summary() if self.timing.count else None,
@@ -542,7 +544,7 @@ class _RealtimeLoop:
         self.node = node
         self.release_q = node.release_q
         self.poll_s = node.cfg.run.period_s
-        self.period_ns = int(round(node.cfg.run.period_s * 1e9))
+        self.period_ns = round(node.cfg.run.period_s * 1e9)
         self.plant_running = False  # the plant re-publishes t_0 slowly until our first torques arrive
         self.last_k = -1
         self.guard_tip_seq = -1  # the newest tip estimate judged
@@ -557,7 +559,7 @@ class _RealtimeLoop:
         while not stop.is_set():
             item = self.next_release()
             tip, r_tip = node.tip_inbox.latest()
-            if self.period(item, tip):
+            if self.period(item, tip) and item is not None:
                 self.publish(item, self.wake_ns - r_tip if tip is not None else -1)
         return 0
 
@@ -582,18 +584,21 @@ class _RealtimeLoop:
         node = self.node
         js_new, r_js = node.js_inbox.latest()
         js = item[0] if item is not None else js_new
+        if js is None:  # not after wait_start, which waits for a period message
+            return False
         tips = NO_TIPS
         if tip is not None and tip.seq != self.guard_tip_seq:
             self.guard_tip_seq = tip.seq
             tips = DueTips(tip.t_capture_s, tip.t_capture_s, tip.p_W_tip_xy) if tip.found else \
                 DueTips(tip.t_capture_s, None, None)
-        self.plant_running = self.plant_running or js_new.k > 0
+        self.plant_running = self.plant_running or js.k > 0
         self.joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
             node.grip_closed[i] = ib.latest()[0].closed
         q2, qd2 = node.readings(js)
         decision, computed = node.sup.period(js.t_sim_s, self.joint_age_ns * 1e-9, tips, q2, qd2, node.grip(),
-                                             self.plant_running, node.release.restarted, compute=item is not None)
+                                             self.plant_running, node.release.restarted if node.release else "",
+                                             compute=item is not None)
         if decision.transition is not Transition.NONE:
             node.on_transition(decision)
         return computed
