@@ -151,35 +151,49 @@ def asdict_shallow(obj: Any) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class ControllerRecord:
-    """The controller's record (see the module docstring). Per computed tick (n,): ``k``, ``t_s`` (s,
-    sim), ``holding`` (n, 2) grip status after the tick, ``phase`` (n,) hand-over phase, and the
-    array outputs of :class:`~services.controller.controller.ControllerOutputs`: ``tau`` (n, 2, 6),
-    ``rho`` (n, 2), ``u_N`` (n, 2), ``f_W_hand`` (n, 2, 3), ``theta_hat`` (n, 2), ``p_W_base_hat``
-    (n, 3), ``qdd_cmd`` (n, 2, 6). ``mode``: "lockstep" | "realtime"; ``ticks`` computed,
-    ``overruns`` (ticks late for their deadline) and ``skipped`` (released periods not computed) in
-    real time; ``scheduling``: the real-time report; ``tip_gate``: the TipGate's counts;
-    ``run``: the run configuration."""
+    """The controller's record (see the module docstring): per computed tick (n rows) its period,
+    time, grip status after it, hand-over phase and the array outputs of
+    :class:`~services.controller.controller.ControllerOutputs`; then its timing log, what it knows
+    of the run, and how it ran."""
 
     k: np.ndarray
+    """(n,) int: the period index of each computed tick."""
     t_s: np.ndarray
+    """(n,) s, sim: the period's time ``t_k``."""
     holding: np.ndarray
+    """(n, 2) bool: the grip status (arm 1, arm 2) after the tick."""
     phase: np.ndarray
+    """(n,) str: the hand-over phase of the tick."""
     tau: np.ndarray
+    """(n, 2, 6) N m: the joint torques commanded for the next period."""
     rho: np.ndarray
+    """(n, 2): the sharing of the stabilising force."""
     u_N: np.ndarray
+    """(n, 2) N: the controller output per horizontal axis."""
     f_W_hand: np.ndarray
+    """(n, 2, 3) N, world: each hand's commanded force on the base."""
     theta_hat: np.ndarray
+    """(n, 2) rad: the estimated tilts."""
     p_W_base_hat: np.ndarray
+    """(n, 3) m, world: the estimated base position."""
     qdd_cmd: np.ndarray
+    """(n, 2, 6) rad/s^2: the commanded joint accelerations."""
     timing: ControllerTimingRecord
     facts: ControllerFacts
     mode: str
+    """"lockstep" | "realtime"."""
     ticks: int
+    """Ticks computed."""
     overruns: int
+    """Real time: ticks whose torques left more than a period after their release."""
     skipped: int
+    """Real time: released periods not computed because the loop was behind."""
     scheduling: str
+    """The real-time scheduling report ("not requested" without)."""
     tip_gate: dict[str, int] = field(default_factory=dict)
+    """The TipGate's counts (:meth:`~services.controller.tips.TipGate.counts`)."""
     run: RunConfig = DEFAULTS
+    """The run configuration the controller ran."""
 
     SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
         "k": (None,), "t_s": (None,), "holding": (None, 2), "phase": (None,), "tau": (None, 2, 6),
