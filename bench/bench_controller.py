@@ -94,7 +94,7 @@ def _inputs(path: Path) -> list:
 def _controller(first):
     """A fresh controller of the default run (the arms' home configuration: the first tick's q)."""
     from handover.sim import SimConfig
-    from services.controller.setup import build_controller, controller_config
+    from services.controller.build import build_controller, controller_config
     from shared import rig
 
     cfg = SimConfig()

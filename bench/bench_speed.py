@@ -306,7 +306,7 @@ def _step_controller(rec, limit: int | None, tm: Timings) -> None:
     import numpy as np
 
     from services.controller.controller import ControllerConfig, ControllerInputs
-    from services.controller.setup import build_controller, controller_config
+    from services.controller.build import build_controller, controller_config
     from shared import rig
     from shared.config import DEFAULTS
 

@@ -245,7 +245,7 @@ def print_pingpong(res: dict[str, Any]) -> None:
 
 def _rig_run(cfg, out: Path) -> tuple[dict, dict[str, np.ndarray]]:
     """One ``handover up`` run and the per-tick arrays the benchmark reads from its records."""
-    from handover.up import run_up
+    from handover.live.up import run_up
     from shared.records import ControllerRecord, PlantEvalRecord
 
     summary = run_up(cfg)
@@ -298,7 +298,7 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
     torque round trip measured by the plant, tip-estimate age, CPU cores per process, camera rate."""
     import tempfile
 
-    from handover.up import UpConfig
+    from handover.live.up import UpConfig
 
     need = int(args.duration_s / DEFAULTS.period_s)
     runs: list[tuple[dict, dict[str, np.ndarray]]] = []
@@ -321,8 +321,8 @@ second subscriber on ``handover/<rig>/**`` (``handover hz``), both tools on the 
 def _observed_run(tmp: Path) -> dict[str, Any]:
     """One real-time hand-over (this process its harness) with the :data:`OBSERVERS` alongside: the
     rig figures (:func:`_rig_figures`), ``recorded_bytes`` and the hand-over's ``summary``."""
-    from handover.supervisor import Supervisor
-    from handover.up import UpConfig
+    from handover.live.supervisor import Supervisor
+    from handover.live.up import UpConfig
     from shared.session import free_port_block
 
     out, base, rig = tmp / "run", free_port_block(), f"observed{os.getpid()}"
@@ -357,7 +357,7 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
 
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
-    from handover.up import UpConfig, run_up
+    from handover.live.up import UpConfig, run_up
 
     loop_start_cpu_s: list[float] = []
 
@@ -548,7 +548,7 @@ def up_child(prefix: list[str], tmp: Path, timeout_s: float) -> dict[str, Any]:
     tree still alive. Returns ``summary`` (None if none was printed), ``returned`` (within the
     timeout), ``wall_s``, ``stragglers`` (pids left alive after ``handover up`` ended) and
     ``affinities`` (the CPU lists the tree's processes were allowed, sampled while it ran)."""
-    from handover.supervisor import Supervisor
+    from handover.live.supervisor import Supervisor
 
     out = tmp / "up"
     cmd = [*prefix, sys.executable, "-m", "handover.cli", "up", "--json", "--quiet", "--out", str(out)]
@@ -637,7 +637,7 @@ def bench_busy2(args: argparse.Namespace) -> dict[str, Any]:
     the observed part (``handover record`` of every key, ``handover hz '**'``)."""
     import tempfile
 
-    from handover.supervisor import Supervisor
+    from handover.live.supervisor import Supervisor
 
     with tempfile.TemporaryDirectory(prefix="bench-busy-") as tmp, Supervisor(Path(tmp)) as loops:
         for i in range(args.busy):

@@ -45,7 +45,7 @@ from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_forc
 from handover.summary import run_summary
 from services.controller.controller import DONE, ControllerConfig, ControllerOutputs
 from services.controller.guard import InputGuard
-from services.controller.setup import build_controller, controller_config
+from services.controller.build import build_controller, controller_config
 from services.controller.supervised import SupervisedController
 from services.controller.tips import DueTips, TipSchedule
 from services.plant.plant import Watchdog, plant_from_run
@@ -201,7 +201,7 @@ class _PhaseProgress:
 
 
 def run(config: SimConfig, progress: Callable[[float, str, float, float | None], None] | None = None) -> SimResult:
-    """Run the hand-over in one process; the caller writes the files (:func:`handover.tools.record.write_run`).
+    """Run the hand-over in one process; the caller writes the files (:func:`handover.tools.mcap_io.write_run`).
 
     ``progress(t_s, phase, rho1, worst_f_int_N)`` is called at the first tick and at every phase
     change, with the worst internal force so far of the record

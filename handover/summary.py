@@ -1,5 +1,5 @@
 """The summary of a hand-over run, written once for ``handover simulate`` (:func:`handover.sim.run`)
-and ``handover up`` (:func:`handover.harness.build_summary`): the completed rule and every field the
+and ``handover up`` (:func:`handover.live.harness.build_summary`): the completed rule and every field the
 two share. The distributed summary adds its timing and the services' figures on top.
 """
 

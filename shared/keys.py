@@ -78,7 +78,7 @@ class KeyRow:
     ``kind`` is ``"pub"`` (put/subscribe of a typed message), ``"raw"`` (put/subscribe of
     untyped bytes: the benchmark's baseline), ``"queryable"`` (get/reply) or ``"liveliness"`` (token). ``subscribers`` lists every process that subscribes,
     the tools included: the services declare their subscriptions from this tuple
-    (:class:`shared.service.Ports` refuses any other).
+    (:class:`shared.service_io.Ports` refuses any other).
     """
 
     name: str

@@ -40,7 +40,7 @@ if str(ROOT) not in sys.path:
 
 from shared import keys  # noqa: E402
 from shared.messages import JointState  # noqa: E402
-from shared.service import Presence  # noqa: E402
+from shared.service_io import Presence  # noqa: E402
 from shared.session import add_session_arguments, config_from_args, free_port_block, make_config  # noqa: E402,F401
 
 PROCESS_STOP_TIMEOUT_S = 10.0

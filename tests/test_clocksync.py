@@ -15,7 +15,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from handover.harness import loop_summary  # noqa: E402
+from handover.live.harness import loop_summary  # noqa: E402
 from services.controller.service import _RealtimeLoop  # noqa: E402
 from services.plant.looptiming import LoopTiming  # noqa: E402
 from shared.clocksync import ClockOffset, round_trip  # noqa: E402

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from services.controller.arm_model import ArmModel
-from services.controller.setup import build_arm_models
+from services.controller.build import build_arm_models
 from shared import rig
 
 N_STATES = 5

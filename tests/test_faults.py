@@ -25,13 +25,13 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from handover import up  # noqa: E402
-from handover.faults import Fault, FaultInjector  # noqa: E402
+from handover.live import up  # noqa: E402
+from handover.live.faults import Fault, FaultInjector  # noqa: E402
 from handover.progress import Progress  # noqa: E402
-from handover.supervisor import ChildExited, Supervisor  # noqa: E402
+from handover.live.supervisor import ChildExited, Supervisor  # noqa: E402
 from helpers_zenoh import free_port_block, unique_rig  # noqa: E402
 from services.controller.guard import InputGuard  # noqa: E402
-from services.controller.setup import build_controller, controller_config  # noqa: E402
+from services.controller.build import build_controller, controller_config  # noqa: E402
 from services.controller.tips import SEQ_WINDOW, TipGate  # noqa: E402
 from shared.config import RunConfig  # noqa: E402
 from shared.errors import ConfigError, MessageError  # noqa: E402
@@ -239,7 +239,7 @@ def test_a_service_dying_before_the_faults_start_ends_the_run_with_its_reason(tm
 def test_a_child_that_ignores_sigterm_leaves_its_stacks_then_is_killed(tmp_path, monkeypatch):
     """A hung shutdown is diagnosable: after the grace the supervisor sends SIGQUIT (the services dump
     every thread's stack on it, handover/commands/_service.py), then SIGKILL."""
-    import handover.supervisor as supervisor
+    import handover.live.supervisor as supervisor
 
     monkeypatch.setattr(supervisor, "STOP_TIMEOUT_S", 0.5)
     script = ("import faulthandler, signal, sys, time\n"

@@ -11,7 +11,7 @@ import numpy as np
 from services.controller import controller as ctl
 from services.controller.guard import (RESUME_DWELL_S, RESUME_INNOVATION_MAX_RAD, RESUME_TIPS, THETA_RESUME_MAX_RAD,
                                        THETA_STD_MAX_RAD, InputGuard, Transition, unexpected_grip)
-from services.controller.setup import build_controller, controller_config
+from services.controller.build import build_controller, controller_config
 from shared import rig
 from shared.config import DEFAULTS, RunConfig
 

@@ -12,7 +12,7 @@ import pytest
 
 from handover.metrics import internal_force
 from handover.sim import SimConfig, run
-from handover.tools.record import write_run
+from handover.tools.mcap_io import write_run
 from shared import paper
 from shared.config import DEFAULTS, RunConfig
 

@@ -13,7 +13,7 @@ from handover import sim
 from services.controller.controller import ControllerConfig, _LinearK
 from services.controller.estimator import H_Z1, EstimatorConfig, TipDelayEstimator, buffer_len_covering
 from services.controller.guard import THETA_STD_MAX_RAD
-from services.controller.setup import controller_config
+from services.controller.build import controller_config
 from shared import design, margin
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError

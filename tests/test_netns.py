@@ -1,5 +1,5 @@
-"""The rig split across hosts: ``handover up --hosts netns`` (:mod:`handover.netns`) and the link
-emulator between them (:mod:`handover.link`).
+"""The rig split across hosts: ``handover up --hosts netns`` (:mod:`handover.hosts.netns`) and the link
+emulator between them (:mod:`handover.hosts.link`).
 
 The relay tests run anywhere: loopback sockets, no root. Their timing assertions are lower bounds
 the relay guarantees (it never writes a chunk before its release time) plus upper bounds loose
@@ -29,8 +29,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from handover import netns, up  # noqa: E402
-from handover.link import LinkSpec, Partition, Relay, RelaySpec  # noqa: E402
+from handover.hosts import netns  # noqa: E402
+from handover.live import up  # noqa: E402
+from handover.hosts.link import LinkSpec, Partition, Relay, RelaySpec  # noqa: E402
 from handover.progress import Progress  # noqa: E402
 from shared.config import RunConfig  # noqa: E402
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from services.controller.release import PeriodRelease
-from services.plant.commands import CommandGate, TorquePair, lag_periods
+from services.plant.command_gate import CommandGate, TorquePair, lag_periods
 from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared import keys
 from shared.errors import MessageError

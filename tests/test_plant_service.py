@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from helpers_zenoh import free_port_block, unique_rig  # noqa: E402
-from services.plant.commands import Arrivals, TorquePair  # noqa: E402
+from services.plant.command_gate import Arrivals, TorquePair  # noqa: E402
 from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode  # noqa: E402
 from shared.config import DEFAULTS  # noqa: E402
 from shared.messages import GripCommand, TorqueCommand  # noqa: E402

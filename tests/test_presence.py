@@ -1,6 +1,6 @@
 """A status query never times out because the service is busy (issue 16: ``error reply Timeout`` from
 starved services left the summary's ``camera_fps`` and ``plant_slipped_steps`` None): the status
-queryable answers from a snapshot (shared/service.py's Presence)."""
+queryable answers from a snapshot (shared/service_io.py's Presence)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import threading
 import zenoh
 
 from helpers_zenoh import free_port_block, peer_config, unique_rig
-from shared.service import STATUS_FRESH_WAIT_S, AliveWatcher, Presence, query_status
+from shared.service_io import STATUS_FRESH_WAIT_S, AliveWatcher, Presence, query_status
 
 WAIT_S = 30.0
 

@@ -14,7 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.controller.record import TickRecord  # noqa: E402
+from services.controller.tick_record import TickRecord  # noqa: E402
 from shared.config import DEFAULTS, RunConfig  # noqa: E402
 from shared.errors import RecordError  # noqa: E402
 from shared.records import ControllerFacts, ControllerRecord, PlantEvalRecord  # noqa: E402

@@ -18,7 +18,7 @@ from numpy.testing import assert_allclose
 
 from handover.cli import main
 from handover.metrics import summarise
-from handover.tools.record import McapRecorder, iter_recorded, write_sim_mcap
+from handover.tools.mcap_io import McapRecorder, iter_recorded, write_sim_mcap
 from handover.tools.reports import TimingThresholds, load_run, load_timing, timing_summary, timing_thresholds
 from shared.config import DEFAULTS, RunConfig
 from shared.messages import CameraFrame, ControllerTiming, TipEstimate

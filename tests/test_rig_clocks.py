@@ -41,7 +41,7 @@ from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_conf
 from shared import keys  # noqa: E402
 from shared.errors import MessageError  # noqa: E402
 from shared.messages import SCHEMA_VERSION, CameraFrame, ControllerTiming  # noqa: E402
-from shared.service import AliveWatcher, query_status  # noqa: E402
+from shared.service_io import AliveWatcher, query_status  # noqa: E402
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 START_TIMEOUT_S = 90.0

@@ -35,7 +35,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: E402
 from handover import cli  # noqa: E402
 from shared import keys, security  # noqa: E402
 from shared.errors import ConfigError  # noqa: E402
-from shared.service import query_status  # noqa: E402
+from shared.service_io import query_status  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import ProcessGroup, free_port_block, unique_rig  # noqa: E402

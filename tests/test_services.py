@@ -38,7 +38,7 @@ from shared.messages import (PROCESS_EPOCH, ControllerState, GripCommand, Ground
 from shared.rig import DEFAULT_PARAMS  # noqa: E402
 from services.vision.scene import SceneCheck  # noqa: E402
 from shared.errors import MessageError  # noqa: E402
-from shared.service import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
+from shared.service_io import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
 from services.controller.service import EXIT_START_FAULT  # noqa: E402
 import logging  # noqa: E402
 

@@ -16,7 +16,7 @@ from helpers_zenoh import ProcessGroup, free_port_block, tool_config, unique_rig
 from shared import keys
 from shared.errors import ConfigError
 from shared.messages import SCHEMA_VERSION, JointState
-from shared.service import AliveWatcher, Inbox, Presence, RejectCounter, query_status
+from shared.service_io import AliveWatcher, Inbox, Presence, RejectCounter, query_status
 from shared.session import (
     DEFAULT_PORT_BASE,
     add_session_arguments,

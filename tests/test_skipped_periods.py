@@ -16,7 +16,7 @@ import pytest
 
 from handover import sim
 from services.controller import controller as ctl
-from services.controller.setup import build_controller, controller_config
+from services.controller.build import build_controller, controller_config
 from shared import rig
 from shared.config import RunConfig
 

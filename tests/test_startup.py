@@ -15,13 +15,13 @@ import pytest
 import zenoh
 
 from helpers_zenoh import free_port_block, tool_config, unique_rig
-from handover.harness import BaseEnvelope, Harness
-from handover.supervisor import ChildExited, Supervisor
+from handover.live.harness import BaseEnvelope, Harness
+from handover.live.supervisor import ChildExited, Supervisor
 from services.controller.guard import missing_start_inputs
 from shared import keys
 from shared.config import DEFAULTS
 from shared.messages import GripStatus, JointState, TipEstimate
-from shared.service import AliveWatcher, Presence, query_status
+from shared.service_io import AliveWatcher, Presence, query_status
 from shared.session import make_config
 
 WAIT_S = 30.0
@@ -91,7 +91,7 @@ def test_up_names_the_reason_a_service_exited(tmp_path):
     fault = "start-up fault: after 3 s still missing tip estimate (vision)"
     script = textwrap.dedent(f"""
         import sys
-        from shared.service import setup_logging
+        from shared.service_io import setup_logging
         setup_logging("controller").error({fault!r})
         print("2026-01-01T00:00:00Z \\x1b[31mERROR\\x1b[0m net-0 zenoh_transport: link closed", file=sys.stderr)
         sys.exit(1)

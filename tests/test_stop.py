@@ -7,7 +7,7 @@ harness's decoding does, ended first as ``handover up`` undeclares its subscribe
 anything) and two children that ignore SIGTERM and SIGQUIT, stopped in this order: ``fifo60`` (vision's
 priority, sleeping in a loop) and ``fifo70`` (the plant's priority, spinning), so the first cannot run
 while the second spins, not even to exit once SIGKILLed. Every child must be gone, and ``stop_all``
-must have returned within :func:`handover.supervisor.stop_bound_s` (the supervisor's own contract:
+must have returned within :func:`handover.live.supervisor.stop_bound_s` (the supervisor's own contract:
 the sum of its deadlines). The old supervisor waited for the killed ``fifo60`` until the spinner
 ended itself (:data:`SPIN_FOR_S`). Needs SCHED_FIFO (root or CAP_SYS_NICE): skipped, saying so, without.
 
@@ -56,7 +56,7 @@ import json, sys, threading, time
 from pathlib import Path
 root, out, grace = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])
 sys.path.insert(0, root)
-from handover import supervisor
+from handover.live import supervisor
 supervisor.STOP_TIMEOUT_S = grace
 spinner = sys.argv[4]
 
@@ -131,7 +131,7 @@ def _fifo_refused() -> str:
 @pytest.mark.skipif(not sys.platform.startswith("linux") or bool(_fifo_refused()),
                     reason=_fifo_refused() if sys.platform.startswith("linux") else "Linux scheduling and /proc")
 def test_every_child_is_stopped_within_the_bound_on_one_starved_cpu(tmp_path):
-    from handover import supervisor
+    from handover.live import supervisor
 
     bound_s = 2 * (GRACE_S + supervisor.STACK_DUMP_S + 2 * supervisor.KILL_WAIT_S) + supervisor.JOIN_S
     facts = starved_stop(ROOT, tmp_path / "facts.json", timeout_s=SPIN_FOR_S - 10.0)

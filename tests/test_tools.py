@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from helpers_zenoh import ProcessGroup, free_port_block, peer_config, tool_config, unique_rig  # noqa: E402
 
 from handover.cli import main  # noqa: E402
-from handover.tools.record import (  # noqa: E402
+from handover.tools.mcap_io import (  # noqa: E402
     COMPRESSED_IMAGE, RAW_IMAGE, McapRecorder, frame_to_image_json, image_json_to_frame, iter_recorded,
     message_schema, message_to_json, read_run_config, topic_counts, write_sim_mcap,
 )
@@ -37,7 +37,7 @@ from shared.errors import ConfigError  # noqa: E402
 from shared.messages import (  # noqa: E402
     MESSAGE_TYPES, CameraFrame, ControllerState, ControllerTiming, GripStatus, JointState, TipEstimate,
 )
-from shared.service import AliveWatcher, query_status  # noqa: E402
+from shared.service_io import AliveWatcher, query_status  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
 # a small JSON Schema checker (the subset the generated schemas use), so a test can fail on it

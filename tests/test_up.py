@@ -28,9 +28,9 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from handover import cli, sim  # noqa: E402
-from handover import up  # noqa: E402
-from handover.tools.record import read_run_config  # noqa: E402
-from handover.harness import (BASE_DROP_LIMIT_M, BASE_HORIZONTAL_LIMIT_M, BaseEnvelope, Harness,  # noqa: E402
+from handover.live import up  # noqa: E402
+from handover.tools.mcap_io import read_run_config  # noqa: E402
+from handover.live.harness import (BASE_DROP_LIMIT_M, BASE_HORIZONTAL_LIMIT_M, BaseEnvelope, Harness,  # noqa: E402
                               InternalForceWatch, wait_end)
 from handover.progress import Progress, phase_line  # noqa: E402
 from handover.sim import SimConfig  # noqa: E402

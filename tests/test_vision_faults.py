@@ -20,7 +20,7 @@ from services.vision.service import VisionServiceConfig, main
 from shared import keys, rig
 from shared.errors import MessageError
 from shared.messages import SceneState, TipEstimate
-from shared.service import AliveWatcher, query_status
+from shared.service_io import AliveWatcher, query_status
 from shared.session import make_config
 
 WAIT_S = 30.0

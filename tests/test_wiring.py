@@ -2,7 +2,7 @@
 
 Two independent checks on the three services running as processes (real time, loopback,
 scouting off): each service's own report of the keys it declared (its status answer, filled by
-:class:`shared.service.Ports`) equals its rows of the table; and, through Zenoh itself, a tool's
+:class:`shared.service_io.Ports`) equals its rows of the table; and, through Zenoh itself, a tool's
 publisher on each key of the table matches a subscriber exactly when the table names a running
 service among its subscribers. The second check sees a subscription declared behind the table's
 back (``session.declare_subscriber`` on the ground truth in the controller would fail it).
@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
 from shared import keys  # noqa: E402
 from shared.errors import ConfigError  # noqa: E402
-from shared.service import AliveWatcher, Ports, query_status  # noqa: E402
+from shared.service_io import AliveWatcher, Ports, query_status  # noqa: E402
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 START_TIMEOUT_S = 90.0

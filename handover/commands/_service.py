@@ -11,7 +11,7 @@ from typing import Any
 
 import zenoh
 
-from shared.service import setup_logging, stop_on_signals
+from shared.service_io import setup_logging, stop_on_signals
 from shared.session import config_from_args
 
 

@@ -1,11 +1,11 @@
-"""``handover link --spec FILE``: the relays of a split rig's inter-host paths (see :mod:`handover.link`)."""
+"""``handover link --spec FILE``: the relays of a split rig's inter-host paths (see :mod:`handover.hosts.link`)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from handover.link import serve
+from handover.hosts.link import serve
 from shared.errors import ConfigError
 
 __all__ = ["add_arguments", "run"]

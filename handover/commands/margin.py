@@ -70,7 +70,7 @@ def predict(run: RunConfig, design: str) -> dict:
     """The predicted margins of ``design`` at ``run``'s period, camera rate and tip latency."""
     from services.controller.estimator import H_Z1, TipDelayEstimator
     from services.controller.guard import THETA_STD_MAX_RAD
-    from services.controller.setup import controller_config
+    from services.controller.build import controller_config
     from shared.design import paper_controller, redesign_controller
     from shared.pendulum import printed_plant
 

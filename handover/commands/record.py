@@ -1,7 +1,7 @@
 """``handover record FILE.mcap``: record a live rig to MCAP (JSON channels with JSON Schemas).
 
 The recording carries the rig's run configuration (the ``run_config`` metadata record of
-:mod:`handover.tools.record`), so ``handover report`` needs no setting given again: ``--run-config
+:mod:`handover.tools.mcap_io`), so ``handover report`` needs no setting given again: ``--run-config
 FILE`` gives it, or else it is asked of the rig's services (their status holds the run configuration
 they run with; controller, plant, vision in that order), at the start and each second until one
 answers, and once more before the file is closed. A rig that never answers leaves the recording
@@ -19,13 +19,13 @@ from typing import TYPE_CHECKING
 
 from shared.config import DEFAULTS, RunConfig, load, override
 from shared.errors import ConfigError
-from shared.service import stop_on_signals
+from shared.service_io import stop_on_signals
 from shared.session import add_session_arguments, config_from_args
 
 if TYPE_CHECKING:
     import zenoh
 
-    from handover.tools.record import McapRecorder
+    from handover.tools.mcap_io import McapRecorder
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -59,11 +59,11 @@ def _record(args: argparse.Namespace, done: threading.Event, run: RunConfig | No
     import zenoh
 
     from handover.commands.echo import absolute_key
-    from handover.tools.record import McapRecorder
+    from handover.tools.mcap_io import McapRecorder
     from shared import keys
     from shared.errors import MessageError
     from shared.messages import decode_declared
-    from shared.service import Presence
+    from shared.service_io import Presence
 
     key_expr = absolute_key(args.key_expr, args.rig)
     counters = {"recorded": 0, "rejected": 0}
@@ -142,7 +142,7 @@ def _store_rig_run_config(session: zenoh.Session, rig: str, rec: McapRecorder) -
     """Store in ``rec`` the run configuration the first answering service of :data:`RUN_CONFIG_FROM`
     reports in its status (``run``); nothing when ``rec`` holds one already or none answers."""
     from shared.errors import MessageError
-    from shared.service import query_status
+    from shared.service_io import query_status
 
     for name in RUN_CONFIG_FROM:
         if rec.run is not None:

@@ -9,7 +9,7 @@ import threading
 from pathlib import Path
 
 from shared.errors import ConfigError
-from shared.service import stop_on_signals
+from shared.service_io import stop_on_signals
 from shared.session import add_session_arguments, config_from_args
 
 
@@ -32,7 +32,7 @@ def _replay(args: argparse.Namespace, stop: threading.Event) -> int:
     import zenoh
 
     from handover.tools.replay import ReplayStats, replay
-    from shared.service import Presence
+    from shared.service_io import Presence
 
     stats = ReplayStats()
 

@@ -1,10 +1,10 @@
 """``handover router``: the rig's Zenoh router, mutual TLS and the wiring table's ACL.
 
-See :mod:`handover.router`.
+See :mod:`handover.hosts.router`.
 """
 
 from __future__ import annotations
 
-from handover.router import add_arguments, run
+from handover.hosts.router import add_arguments, run
 
 __all__ = ["add_arguments", "run"]

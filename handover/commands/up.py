@@ -1,10 +1,10 @@
 """``handover up``: plant, vision and controller as separate processes on loopback, run to ``done``.
 
-See :mod:`handover.up` for the orchestration and the summary.
+See :mod:`handover.live.up` for the orchestration and the summary.
 """
 
 from __future__ import annotations
 
-from handover.up import add_arguments, run
+from handover.live.up import add_arguments, run
 
 __all__ = ["add_arguments", "run"]

@@ -23,7 +23,7 @@ from shared import keys
 from shared.errors import MessageError
 from shared.messages import CameraFrame, Message, decode_declared, parse_encoding
 from shared.rt import percentiles
-from shared.service import query_status
+from shared.service_io import query_status
 
 MAX_ARRIVALS = 200_000
 """Arrival times kept per key (a 1 kHz key fills this in 200 s)."""

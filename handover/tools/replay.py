@@ -19,7 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from handover.tools.record import COMPRESSED_IMAGE, RAW_IMAGE, iter_recorded
+from handover.tools.mcap_io import COMPRESSED_IMAGE, RAW_IMAGE, iter_recorded
 from shared import keys
 from shared.errors import ConfigError, MessageError
 from shared.messages import MESSAGE_TYPES, encoding_of

@@ -10,7 +10,7 @@
 * :func:`video_report`: the camera frames with the tracked tip drawn, as MP4 (mp4v).
 
 Every report takes the run's settings from the recording itself: its run configuration (the
-``run_config`` metadata record, :func:`handover.tools.record.read_run_config`), which ``handover
+``run_config`` metadata record, :func:`handover.tools.mcap_io.read_run_config`), which ``handover
 simulate --out``, ``handover up --out`` and ``handover record`` write. The timing report's period is
 the recorded ``period_s`` (:func:`timing_thresholds`); only a recording without a run configuration
 (made before recordings carried one) needs it given (``handover report timing --period-ms``), and a
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from handover.metrics import internal_force
-from handover.tools.record import (
+from handover.tools.mcap_io import (
     COMPRESSED_IMAGE, RAW_IMAGE, Recorded, iter_recorded, read_metadata, read_run_config,
 )
 from shared import keys

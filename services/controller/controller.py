@@ -60,7 +60,7 @@ class ControllerConfig:
 
     ``period_s``, ``switching`` and ``design`` are run settings: their defaults are the run
     configuration's (:data:`shared.config.DEFAULTS`), and a run builds this from its
-    :class:`~shared.config.RunConfig` (:func:`services.controller.setup.controller_config`).
+    :class:`~shared.config.RunConfig` (:func:`services.controller.build.controller_config`).
     """
 
     period_s: float = DEFAULTS.period_s

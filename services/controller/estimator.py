@@ -59,7 +59,7 @@ class EstimatorConfig:
     """Unmodelled pendulum acceleration (process noise on theta_dot)."""
     buffer_len: int = buffer_len_covering(DEFAULTS.tip_stale_s, DEFAULTS.period_s)
     """Ticks kept for re-filtering (269 at the defaults: 0.8 s at 3 ms). The controller sizes it from the
-    run (:func:`services.controller.setup.controller_config`) to cover ``tip_stale_s``, the oldest tip
+    run (:func:`services.controller.build.controller_config`) to cover ``tip_stale_s``, the oldest tip
     estimate its guard accepts, so an estimate is dropped here only when the guard would call it stale
     anyway; the drops are counted (:attr:`TipDelayEstimator.tip_rejected_stale`) and reported."""
     camera_period_s: float = DEFAULTS.camera_period_s

@@ -99,9 +99,9 @@ import zenoh
 
 from services.controller.controller import DONE, ControllerOutputs
 from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
-from services.controller.record import TickRecord
+from services.controller.tick_record import TickRecord
 from services.controller.release import PeriodRelease
-from services.controller.setup import build_controller, controller_config
+from services.controller.build import build_controller, controller_config
 from services.controller.supervised import START_FAILED, SupervisedController
 from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
 from shared import keys, rig
@@ -122,7 +122,7 @@ from shared.messages import (
 )
 from shared.rt import TimingLog, enter_realtime, freeze_gc
 from shared.scenario import scenario as named_scenario
-from shared.service import Inbox, Ports, Presence, RejectCounter
+from shared.service_io import Inbox, Ports, Presence, RejectCounter
 
 log = logging.getLogger("handover.controller")
 

@@ -6,9 +6,9 @@ arms' encoder readings (:class:`~shared.messages.JointState`), the grippers' sta
 (:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus` on ``plant/fault``)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
 for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
-arms, :class:`~services.plant.commands.TorquePair`) and :class:`~shared.messages.GripCommand`.
+arms, :class:`~services.plant.command_gate.TorquePair`) and :class:`~shared.messages.GripCommand`.
 
-**Whom it obeys** (:class:`~services.plant.commands.CommandGate`, checked on arrival against the
+**Whom it obeys** (:class:`~services.plant.command_gate.CommandGate`, checked on arrival against the
 plant's own period index ``k``): a torque command is accepted only for a period in
 ``[k - lag, k]`` (``lag``: the watchdog limit in periods, 34) and, once the first pair is
 accepted, only of that pair's controller epoch; anything else is refused and counted
@@ -45,7 +45,7 @@ operations is the one of :func:`handover.sim.run`:
   three 1 ms steps in one go, each under what a plant waking every 1 ms would have applied at
   that step's own deadline: the grips and the newest complete command pair received by
   ``t_k + 1 ms``, ``t_k + 2 ms`` and (the last step) the wake-up, by their receive times
-  (:class:`~services.plant.commands.Arrivals`). So the pair of period ``k`` still takes effect
+  (:class:`~services.plant.command_gate.Arrivals`). So the pair of period ``k`` still takes effect
   from the first step after it arrives (~1.5 ms after the readings of ``t_k`` left, see
   ``joint_to_torque_rtt_us`` of ``handover up``): in real time the readings reach the
   torques with a transport and compute delay, as on hardware. Why one wake-up per period:
@@ -111,7 +111,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from services.plant.commands import Arrivals, CommandGate, TorquePair, lag_periods
+from services.plant.command_gate import Arrivals, CommandGate, TorquePair, lag_periods
 from services.plant.looptiming import LoopTiming
 from services.plant.plant import Watchdog, WatchdogEvent, plant_from_run
 from shared import keys, rig
@@ -128,7 +128,7 @@ from shared.messages import (
 )
 from shared.records import PlantEvalRecord
 from shared.rt import DeadlineClock, TimingLog, enter_realtime, freeze_gc
-from shared.service import Inbox, Ports, Presence, RejectCounter
+from shared.service_io import Inbox, Ports, Presence, RejectCounter
 
 log = logging.getLogger("handover.plant")
 

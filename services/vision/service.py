@@ -73,7 +73,7 @@ from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import CameraFrame, SceneState, TipEstimate
 from shared.rt import DeadlineClock, RealtimeReport, enter_realtime
-from shared.service import Inbox, Ports, Presence, RejectCounter, has_subscribers
+from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
 if TYPE_CHECKING:  # imported in the rendering thread, which picks the GL backend (module doc)
     from services.vision.pipeline import VisionPipeline

@@ -38,7 +38,7 @@ from typing import TypeVar
 
 from shared.rt import AboveServices, lift_process
 
-log = logging.getLogger("handover.supervisor")
+log = logging.getLogger("handover.live.supervisor")
 
 STOP_TIMEOUT_S = 10.0
 """SIGTERM grace before SIGKILL."""

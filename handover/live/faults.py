@@ -30,9 +30,9 @@ from shared import keys
 from shared.errors import ConfigError
 
 if TYPE_CHECKING:
-    from handover.supervisor import Supervisor
+    from handover.live.supervisor import Supervisor
 
-log = logging.getLogger("handover.faults")
+log = logging.getLogger("handover.live.faults")
 
 ACTIONS = ("pause", "kill", "restart")
 POLL_S = 0.002
@@ -77,7 +77,7 @@ class Fault:
 
 
 class FaultInjector:
-    """Runs ``faults`` against the children of ``procs`` (a :class:`~handover.supervisor.Supervisor`)
+    """Runs ``faults`` against the children of ``procs`` (a :class:`~handover.live.supervisor.Supervisor`)
     when ``sim_time()`` reaches each one's time; ``done`` lists what was done, for the summary."""
 
     def __init__(self, faults: tuple[Fault, ...], procs: Supervisor, sim_time: Callable[[], float]) -> None:

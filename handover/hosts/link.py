@@ -1,7 +1,7 @@
 """A userspace link emulator: TCP relays with one-way delay, jitter and a partition.
 
 The kernel here has no netem (``tc`` knows no ``netem`` qdisc), so the inter-host paths of the
-split rig (:mod:`handover.netns`) run through these relays instead. A :class:`Relay` listens on
+split rig (:mod:`handover.hosts.netns`) run through these relays instead. A :class:`Relay` listens on
 one address; each connection it accepts is joined to a new connection to its target, and the
 bytes of each direction go through a :class:`Pipe`:
 
@@ -47,7 +47,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-log = logging.getLogger("handover.link")
+log = logging.getLogger("handover.hosts.link")
 
 CHUNK_BYTES = 65536
 """Largest read of one chunk."""
@@ -288,7 +288,7 @@ def serve(spec_path: Path) -> int:
     The spec: ``{"link": LinkSpec fields, "relays": [{"name", "listen": [host, port], "target": [host,
     port]}], "stats": path}``."""
     from shared.rt import enter_realtime
-    from shared.service import setup_logging, stop_on_signals
+    from shared.service_io import setup_logging, stop_on_signals
 
     spec = json.loads(Path(spec_path).read_text())
     link = LinkSpec(**spec["link"])

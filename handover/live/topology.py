@@ -1,6 +1,6 @@
 """The topologies of ``handover up``: loopback, secured behind a router, split across hosts.
 
-:mod:`handover.up` runs one shared path (files, supervisor, harness, services, the hand-over, the
+:mod:`handover.live.up` runs one shared path (files, supervisor, harness, services, the hand-over, the
 summary); what differs between topologies is said by a :class:`Topology`:
 
 * :class:`Loopback` (the default): one host, the services as loopback peers (the embedded default
@@ -9,12 +9,12 @@ summary); what differs between topologies is said by a :class:`Topology`:
   the services and the tools its TLS clients, one certificate each (the tools' session retried while the
   router lives); the summary gains ``security``.
 * :class:`Netns` (``--hosts netns``): the namespaces and veths made before anything starts
-  (:class:`handover.netns.SplitHosts`) and removed after everything stopped; ``links`` (the relays of
-  :mod:`handover.link`) started first; each service on its namespace address, dialling relays, no shared
+  (:class:`handover.hosts.netns.SplitHosts`) and removed after everything stopped; ``links`` (the relays of
+  :mod:`handover.hosts.link`) started first; each service on its namespace address, dialling relays, no shared
   memory, under ``ip netns exec ...`` and ``unshare --time ...``; the tools in the root namespace reach
   every service directly; the partition started on time; the summary gains ``hosts``.
 
-The lifecycle, driven by :func:`handover.up.run_up` (every step always paired with its cleanup):
+The lifecycle, driven by :func:`handover.live.up.run_up` (every step always paired with its cleanup):
 :func:`for_config` (checks and plans: nothing is made yet), :meth:`Topology.made` (a context that
 makes what the run needs and always removes it), :meth:`Topology.start` (extra children, under the
 run's supervisor, which stops them on every path), :meth:`Topology.open_session`,
@@ -39,14 +39,14 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from handover import netns
-from handover.supervisor import Supervisor
+from handover.hosts import netns
+from handover.live.supervisor import Supervisor
 from shared import security
 from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config
 
 if TYPE_CHECKING:
-    from handover.harness import Harness
-    from handover.up import UpConfig
+    from handover.live.harness import Harness
+    from handover.live.up import UpConfig
 
 CLI = [sys.executable, "-m", "handover.cli"]
 """How a child of ``handover up`` runs a ``handover`` command: this interpreter, this checkout."""
@@ -156,7 +156,7 @@ class Secure(Topology):
 
 class Netns(Topology):
     """Each service in a network and a time namespace of its own, every inter-host path through the
-    relays of ``handover link`` (:mod:`handover.netns`, :mod:`handover.link`); the harness stays in the
+    relays of ``handover link`` (:mod:`handover.hosts.netns`, :mod:`handover.hosts.link`); the harness stays in the
     root namespace and reaches every service directly. ``hosts``: the planned namespaces."""
 
     kind = "netns"
@@ -237,7 +237,7 @@ def router_command(certs: security.CertPaths, port: int, rig: str) -> list[str]:
 
 def open_behind_router(conf: zenoh.Config, procs: Supervisor) -> zenoh.Session:
     """Open a client session to the router that ``procs`` started, retrying while the router
-    lives, for up to :data:`ALIVE_TIMEOUT_S`; :class:`~handover.supervisor.ChildExited` if the router
+    lives, for up to :data:`ALIVE_TIMEOUT_S`; :class:`~handover.live.supervisor.ChildExited` if the router
     dies first, RuntimeError if it is alive but never accepts."""
     t_end = time.monotonic() + ALIVE_TIMEOUT_S
     while True:
@@ -251,7 +251,7 @@ def open_behind_router(conf: zenoh.Config, procs: Supervisor) -> zenoh.Session:
 
 
 def security_facts(router_status: dict) -> dict:
-    """The summary's ``security`` field from the router's status answer (:mod:`handover.router`)."""
+    """The summary's ``security`` field from the router's status answer (:mod:`handover.hosts.router`)."""
     return {k: router_status.get(k) for k in ("mtls", "acl", "default_permission", "acl_rules", "router")}
 
 

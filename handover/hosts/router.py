@@ -29,7 +29,7 @@ import zenoh
 from shared import security
 from shared.errors import ConfigError
 from shared.rt import enter_realtime
-from shared.service import Presence, setup_logging, stop_on_signals
+from shared.service_io import Presence, setup_logging, stop_on_signals
 from shared.session import add_session_arguments, config_summary, make_config
 
 NAME = "router"

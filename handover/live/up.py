@@ -1,30 +1,30 @@
 """``handover up``: the three services as separate processes on loopback, and the evaluation harness.
 
 This process, a Zenoh *tool*, picks a free block of loopback ports (or takes
-``--port-base``), declares the :class:`~handover.harness.Harness` subscribers (ground
+``--port-base``), declares the :class:`~handover.live.harness.Harness` subscribers (ground
 truth, controller state and timing, plant status) *before* it starts anything, then
 starts ``handover plant``, ``handover vision`` and ``handover controller`` under a
-:class:`~handover.supervisor.Supervisor` with the embedded default topology (peers, no
+:class:`~handover.live.supervisor.Supervisor` with the embedded default topology (peers, no
 router, multicast scouting off, a unique rig name) and waits for their liveliness
 tokens. The plant is started with ``--await-harness``, so the run begins only once the
 harness hears the ground truth.
 
 The run ends at the controller's phase ``done`` (success if the pendulum never
 fell), when the pendulum falls (``|theta| > THETA_FALLEN_RAD``, as in
-:func:`handover.sim.run`) or the base leaves its envelope (:class:`~handover.harness.BaseEnvelope`:
+:func:`handover.sim.run`) or the base leaves its envelope (:class:`~handover.live.harness.BaseEnvelope`:
 ``end`` = "base left its envelope at t=... s (z=... m ...)", ``fallen`` true), when a service
 dies, or at the scenario's time budget
-(:func:`handover.harness.wait_end`). A service that exits, before or during the run (e.g.
+(:func:`handover.live.harness.wait_end`). A service that exits, before or during the run (e.g.
 the controller's start-up fault when an input never came), ends the run with ``end`` =
 "<service> exited with code <n>: <reason>", the reason being the controller's published
-fault or else the last error line of the service's log (:class:`~handover.supervisor.ChildExited`);
+fault or else the last error line of the service's log (:class:`~handover.live.supervisor.ChildExited`);
 the reason and the log's tail also go to stderr. Every started process is stopped on every path,
-Ctrl-C included, within a bound on any host (:mod:`handover.supervisor`: a deadline on every wait,
+Ctrl-C included, within a bound on any host (:mod:`handover.live.supervisor`: a deadline on every wait,
 the stopping thread above the services' priority), the harness's subscribers undeclared first so
 that nothing of this process decodes meanwhile.
 
 Summary: the controller writes its per-tick outputs to a record file before it
-publishes ``done``; :func:`handover.harness.build_summary` joins it with the ground
+publishes ``done``; :func:`handover.live.harness.build_summary` joins it with the ground
 truth (the fields are listed there), and this module adds the services' status
 figures: ``end`` (why the run ended), ``rejected`` (per service),
 ``plant_watchdog_events`` and ``plant_slipped_steps``, ``camera_fps`` (frames vision rendered
@@ -39,10 +39,10 @@ hand-over (:mod:`handover.cpu`), before anything is stopped.
 
 What differs between the topologies below (the extra children, each service's session flags and
 command prefix, the tools' session, the summary facts) is said by a topology object of
-:mod:`handover.topology`; :func:`run_up` runs one shared path for all three.
+:mod:`handover.live.topology`; :func:`run_up` runs one shared path for all three.
 
 Secured (``--secure``): the run's certificates are made in the work dir (or taken from
-``--certs DIR``), ``handover router`` (:mod:`handover.router`: mutual TLS, the wiring table's
+``--certs DIR``), ``handover router`` (:mod:`handover.hosts.router`: mutual TLS, the wiring table's
 ACL) is started first, on ``tls/localhost:<port base>``, under the same supervisor (stopped
 last); the harness opens its session as a TLS client with the ``tool`` certificate (which
 waits for the router), then the services start as TLS clients with their own certificates
@@ -50,9 +50,9 @@ waits for the router), then the services start as TLS clients with their own cer
 read-back of its config (``mtls``, ``acl``, ``default_permission``, ``acl_rules``, ``router``).
 Without ``--secure`` nothing of this happens and the summary has no ``security`` field.
 
-Split across hosts (``--hosts netns``, :mod:`handover.netns`): the three services run each in a
+Split across hosts (``--hosts netns``, :mod:`handover.hosts.netns`): the three services run each in a
 network namespace and a time namespace of its own, joined through the relays of
-:mod:`handover.link` (``handover link``, a child like the services, stopped after them), which
+:mod:`handover.hosts.link` (``handover link``, a child like the services, stopped after them), which
 emulate the link: ``--link-delay-ms`` and ``--link-jitter-ms`` one way on every inter-host path and
 direction, and a partition of ``--partition-for`` s (``--partition-mode hold|drop``) started when the
 harness first sees sim time ``--partition-at`` in the ground truth (the harness reaches the
@@ -80,23 +80,25 @@ from pathlib import Path
 
 import zenoh
 
-from handover import cpu, netns, topology
-from handover.faults import Fault, FaultInjector
-from handover.harness import BaseEnvelope, Harness, build_summary, wait_end
-from handover.link import LinkSpec
+from handover import cpu
+from handover.hosts import netns
+from handover.live import topology
+from handover.live.faults import Fault, FaultInjector
+from handover.live.harness import BaseEnvelope, Harness, build_summary, wait_end
+from handover.hosts.link import LinkSpec
 from handover.metrics import THETA_FALLEN_RAD
 from handover.progress import Progress
-from handover.supervisor import ChildExited, Supervisor
-from handover.topology import ALIVE_TIMEOUT_S, CLI
+from handover.live.supervisor import ChildExited, Supervisor
+from handover.live.topology import ALIVE_TIMEOUT_S, CLI
 from shared import keys, security
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 from shared.records import ControllerRecord, asdict_shallow
-from shared.service import AliveWatcher, query_status, stop_on_signals
+from shared.service_io import AliveWatcher, query_status, stop_on_signals
 
 __all__ = ["THETA_FALLEN_RAD", "UpConfig", "add_arguments", "run", "run_up", "service_commands"]
 
-log = logging.getLogger("handover.up")
+log = logging.getLogger("handover.live.up")
 
 STOP_ORDER = ("controller", "vision", "plant")
 """The controller first (the plant's watchdog or lockstep then holds), vision, the plant last."""
@@ -117,12 +119,12 @@ class UpConfig:
     certs_dir: Path | None = None
     """``secure`` only: certificates made by ``handover certs``; None: made in the work dir."""
     faults: tuple[Fault, ...] = ()
-    """Faults injected at stated sim times (:mod:`handover.faults`); the summary's ``faults`` says what was done."""
+    """Faults injected at stated sim times (:mod:`handover.live.faults`); the summary's ``faults`` says what was done."""
     hosts: str = "loopback"
     """``loopback``: one host; ``netns``: one network and time namespace per service (module doc)."""
     netns_subnet: str = netns.DEFAULT_SUBNET
     clock_offsets_s: dict[str, int] | None = None
-    """``netns`` only: CLOCK_MONOTONIC offset per service (s); None: :data:`handover.netns.DEFAULT_OFFSETS_S`;
+    """``netns`` only: CLOCK_MONOTONIC offset per service (s); None: :data:`handover.hosts.netns.DEFAULT_OFFSETS_S`;
     all zero: no time namespaces."""
     link: LinkSpec = LinkSpec()
     """``netns`` only: the emulated link of every inter-host path."""
@@ -134,7 +136,7 @@ def service_commands(run_config_path: Path, port_base: int, rig: str, record_pat
                      eval_path: Path, session_args: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
     """The command line of each service for this run: every run setting comes from the one file
     ``run_config_path`` (:meth:`RunConfig.write`), so none is re-listed here. ``session_args``:
-    extra session flags per service (the topology's, :meth:`handover.topology.Topology.service_session_args`)."""
+    extra session flags per service (the topology's, :meth:`handover.live.topology.Topology.service_session_args`)."""
     common = ["--port-base", str(port_base), "--rig", rig, "--run-config", str(run_config_path)]
     extra = session_args or {}
     return {
@@ -179,7 +181,7 @@ class RunEnd:
 
 def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progress | None = None) -> dict:
     """Start the services, run the hand-over, stop everything; return the summary (see module doc).
-    ``progress`` None: no progress lines. The topology (:mod:`handover.topology`) is made before
+    ``progress`` None: no progress lines. The topology (:mod:`handover.live.topology`) is made before
     anything starts and removed after everything stopped, on every path."""
     topo = topology.for_config(cfg)
     with topo.made():
@@ -240,7 +242,7 @@ def _run_in_session(cfg: UpConfig, topo: topology.Topology, session: zenoh.Sessi
 
 def _run_handover(cfg: UpConfig, topo: topology.Topology, harness: Harness, watcher: AliveWatcher,
                   procs: Supervisor, injector: FaultInjector, stop: threading.Event, progress: Progress) -> RunEnd:
-    """Wait for every service's liveliness, then run the hand-over to its end (:func:`handover.harness.wait_end`);
+    """Wait for every service's liveliness, then run the hand-over to its end (:func:`handover.live.harness.wait_end`);
     a service that exits ends it with its reason (:class:`ChildExited`, also logged)."""
     t_start = time.monotonic()
 
@@ -287,8 +289,8 @@ def _summary(cfg: UpConfig, files: RunFiles, harness: Harness, end: RunEnd,
 
 def _write_run_files(out_dir: Path, run: RunConfig, files: RunFiles, arrays: dict, summary: dict) -> None:
     """``--out DIR``: run.npz, run.mcap (with the run configuration and the controller's timing) and
-    summary.json (:func:`handover.tools.record.write_run`)."""
-    from handover.tools.record import write_run
+    summary.json (:func:`handover.tools.mcap_io.write_run`)."""
+    from handover.tools.mcap_io import write_run
 
     timing = asdict_shallow(ControllerRecord.load(files.record).timing)
     write_run(Path(out_dir), arrays, summary, run, timing)
@@ -418,7 +420,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --secure: certificates made by 'handover certs DIR' (default: made in the work dir)")
     p.add_argument("--fault", action="append", default=[], metavar="ACTION:SERVICE@T[+D]",
                    help="inject a fault at sim time T s: pause:vision@6+0.15 (SIGSTOP for D s), kill:controller@6, "
-                        "restart:plant@6 (repeatable; see handover/faults.py)")
+                        "restart:plant@6 (repeatable; see handover/live/faults.py)")
     g = p.add_argument_group("split across hosts (--hosts netns: root and iproute2 needed)")
     g.add_argument("--hosts", choices=("loopback", "netns"), default="loopback",
                    help="loopback: one host; netns: each service in a network and time namespace of its own, "

@@ -50,9 +50,9 @@ from shared.records import ControllerRecord, PlantEvalRecord
 from shared.rig import DEFAULT_PARAMS, RigParams
 from shared.rt import percentiles
 from shared.scenario import Scenario
-from shared.service import Inbox, RejectCounter
+from shared.service_io import Inbox, RejectCounter
 
-log = logging.getLogger("handover.harness")
+log = logging.getLogger("handover.live.harness")
 
 WALL_BUDGET_FACTOR = 20.0
 """A lockstep run is abandoned after this many times the scenario's sim-time budget of wall time."""

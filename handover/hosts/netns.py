@@ -10,7 +10,7 @@ root namespace uses):
 
 A namespace has its loopback and its /30 and no other route, so nothing in it can reach another
 namespace's address (a connect fails at once with "network unreachable", whatever zenoh's
-gossip tells it): every inter-host byte goes through the relays of :mod:`handover.link`, which
+gossip tells it): every inter-host byte goes through the relays of :mod:`handover.hosts.link`, which
 run in the root namespace. The relay for target ``j`` as seen from host ``i`` listens on host
 ``i``'s root-side address at ``j``'s port and forwards to ``j``'s namespace address. Each service
 listens on its namespace address (``port_base + offset``, as on loopback) and dials the relays of
@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 
 from shared.session import SERVICE_PORT_OFFSET, SHARED_MEMORY_OFF
 
-log = logging.getLogger("handover.netns")
+log = logging.getLogger("handover.hosts.netns")
 
 DEFAULT_SUBNET = "10.231.0.0/16"
 """The /16 a split rig takes its /24 from; ``--netns-subnet`` changes it."""
@@ -137,7 +137,7 @@ class Topology:
         return [self.hosts[namespace_of].listen(), *self.peer_connect(namespace_of)]
 
     def relays(self) -> list[dict]:
-        """The relay specs of :func:`handover.link.serve`: one per ordered pair of hosts."""
+        """The relay specs of :func:`handover.hosts.link.serve`: one per ordered pair of hosts."""
         out = []
         for a, b in itertools.permutations(self.hosts, 2):
             ha, hb = self.hosts[a], self.hosts[b]
