@@ -137,8 +137,9 @@ def _module_at(rev: str, path: str, name: str):
     import importlib.util
     import tempfile
 
-    source = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{path}"], check=True,
-                            capture_output=True, text=True).stdout
+    source = subprocess.run(
+        ["git", "-C", str(ROOT), "show", f"{rev}:{path}"], check=True, capture_output=True, text=True
+    ).stdout
     file = Path(tempfile.mkdtemp(prefix="bench_camera_")) / f"{name}.py"
     file.write_text(source)
     spec = importlib.util.spec_from_file_location(name, file)
@@ -172,8 +173,11 @@ def _ab_worker(rev: str, frames: int, span_m: float, only: tuple[str, ...] = AB_
     mujoco.mj_camlight(model, data)
     z_tip = float(data.site("tip").xpos[2])
     sides = {}
-    for label, cam_mod, trk_mod in (("old", old_camera, old_tracker), ("new", new_camera, new_tracker),
-                                    ("window", new_camera, new_tracker)):
+    for label, cam_mod, trk_mod in (
+        ("old", old_camera, old_tracker),
+        ("new", new_camera, new_tracker),
+        ("window", new_camera, new_tracker),
+    ):
         if label not in only:
             continue
         camera = cam_mod.Camera(model, cam_mod.CameraConfig())
@@ -215,8 +219,11 @@ def _ab_worker(rev: str, frames: int, span_m: float, only: tuple[str, ...] = AB_
                 err_mm[side][k] = np.linalg.norm(measurement.p_W_tip_xy - tip.xpos[:2]) * 1e3
     for camera, _, _ in sides.values():
         camera.close()
-    return {"cpu_ms": {k: v.tolist() for k, v in cpu_ms.items()}, "err_mm": {k: v.tolist() for k, v in err_mm.items()},
-            "overruns": clock.overruns}
+    return {
+        "cpu_ms": {k: v.tolist() for k, v in cpu_ms.items()},
+        "err_mm": {k: v.tolist() for k, v in err_mm.items()},
+        "overruns": clock.overruns,
+    }
 
 
 def _ab_summary(rev: str, raw: dict) -> dict:
@@ -241,8 +248,18 @@ def _ab_alone(rev: str, frames: int, span_m: float) -> dict:
     old, new, window, window, new, old; the raw figures of both runs of a side pooled."""
     raw: dict = {"cpu_ms": {}, "err_mm": {}, "overruns": 0}
     for side in (*AB_SIDES, *AB_SIDES[::-1]):
-        cmd = [sys.executable, __file__, "--against", rev, "--ab-side", side, "--frames", str(frames),
-               "--span-m", str(span_m)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--against",
+            rev,
+            "--ab-side",
+            side,
+            "--frames",
+            str(frames),
+            "--span-m",
+            str(span_m),
+        ]
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         part = json.loads(out.strip().splitlines()[-1])
         for group in ("cpu_ms", "err_mm"):
@@ -286,18 +303,25 @@ def _window_frame(camera, tracker, rng, data, frame: np.ndarray, c0: float):
 
 
 def _ab_table(r: dict) -> str:
-    lines = [f"A/B against {r['rev']}: {r['frames']} frames paced at {CAMERA_RATE_HZ:.0f} Hz "
-             f"({r['overruns']} overruns), process CPU ms per frame",
-             "| stage | old p50/p90 | new p50/p90 | new/old p50 | window p50/p90 | window/old p50 |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        f"A/B against {r['rev']}: {r['frames']} frames paced at {CAMERA_RATE_HZ:.0f} Hz "
+        f"({r['overruns']} overruns), process CPU ms per frame",
+        "| stage | old p50/p90 | new p50/p90 | new/old p50 | window p50/p90 | window/old p50 |",
+        "|---|---|---|---|---|---|",
+    ]
     for stage in (*STAGES, "total"):
-        o50, o90, n50, n90, w50, w90 = (r[f"{side}_{stage}_{q}"] for side in ("old", "new", "window")
-                                        for q in ("p50", "p90"))
-        lines.append(f"| {stage} | {o50:.3f}/{o90:.3f} | {n50:.3f}/{n90:.3f} | {n50 / o50:.2f} "
-                     f"| {w50:.3f}/{w90:.3f} | {w50 / o50:.2f} |")
+        o50, o90, n50, n90, w50, w90 = (
+            r[f"{side}_{stage}_{q}"] for side in ("old", "new", "window") for q in ("p50", "p90")
+        )
+        lines.append(
+            f"| {stage} | {o50:.3f}/{o90:.3f} | {n50:.3f}/{n90:.3f} | {n50 / o50:.2f} "
+            f"| {w50:.3f}/{w90:.3f} | {w50 / o50:.2f} |"
+        )
     for side in ("old", "new", "window"):
-        lines.append(f"tip error {side}: rms {r[side + '_err_rms_mm']:.3f} mm, max {r[side + '_err_max_mm']:.3f} mm, "
-                     f"found {r[side + '_found']}/{r['frames']}")
+        lines.append(
+            f"tip error {side}: rms {r[side + '_err_rms_mm']:.3f} mm, max {r[side + '_err_max_mm']:.3f} mm, "
+            f"found {r[side + '_found']}/{r['frames']}"
+        )
     return "\n".join(lines)
 
 
@@ -307,22 +331,32 @@ def _run_setting(detail: str, threads: str, frames: int, span_m: float) -> dict:
     env.pop("LP_NUM_THREADS", None)
     if threads != "unset":
         env["LP_NUM_THREADS"] = threads
-    cmd = [sys.executable, __file__, "--worker", f"{slices}/{stacks}",
-           "--frames", str(frames), "--span-m", str(span_m)]
+    cmd = [sys.executable, __file__, "--worker", f"{slices}/{stacks}", "--frames", str(frames), "--span-m", str(span_m)]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
     return {"detail": detail, "lp_num_threads": threads, **json.loads(out.strip().splitlines()[-1])}
 
 
 def _table(rows: list[dict]) -> str:
     ref = rows[0]
-    head = ["detail", "LP_NUM_THREADS", *(f"{n} p50/p90" for n in TIMED),
-            "cpu/frame", "x wall", "x cpu", "err rms/max mm", "found"]
+    head = [
+        "detail",
+        "LP_NUM_THREADS",
+        *(f"{n} p50/p90" for n in TIMED),
+        "cpu/frame",
+        "x wall",
+        "x cpu",
+        "err rms/max mm",
+        "found",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["detail"], r["lp_num_threads"]]
         cells += [f"{r[n + '_p50']:.2f}/{r[n + '_p90']:.2f}" for n in TIMED]
-        cells += [f"{r['cpu_per_frame']:.2f}", f"{r['wall_p50'] / ref['wall_p50']:.2f}",
-                  f"{r['cpu_p50'] / ref['cpu_p50']:.2f}"]
+        cells += [
+            f"{r['cpu_per_frame']:.2f}",
+            f"{r['wall_p50'] / ref['wall_p50']:.2f}",
+            f"{r['cpu_p50'] / ref['cpu_p50']:.2f}",
+        ]
         cells += [f"{r['err_rms_mm']:.3f}/{r['err_max_mm']:.3f}", f"{r['found']}/{r['frames']}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -332,14 +366,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--details", nargs="+", default=list(DETAILS), help="numslices/numstacks, reference first")
     parser.add_argument("--threads", nargs="+", default=list(THREADS), help="LP_NUM_THREADS values or 'unset'")
-    parser.add_argument("--frames", type=int, default=300,
-                        help=f"measured frames per setting (after {WARMUP_FRAMES} warm-up)")
+    parser.add_argument(
+        "--frames", type=int, default=300, help=f"measured frames per setting (after {WARMUP_FRAMES} warm-up)"
+    )
     parser.add_argument("--span-m", type=float, default=0.2, help="half-range of the base's path in x and y (m)")
     parser.add_argument("--json", metavar="FILE", help="write the rows as JSON ('-' for stdout)")
-    parser.add_argument("--against", metavar="REV",
-                        help="A/B in one process: REV's camera and tracker against this tree's")
-    parser.add_argument("--alone", action="store_true",
-                        help="with --against: each side in a process of its own (twice, pooled) instead of all in one")
+    parser.add_argument(
+        "--against", metavar="REV", help="A/B in one process: REV's camera and tracker against this tree's"
+    )
+    parser.add_argument(
+        "--alone",
+        action="store_true",
+        help="with --against: each side in a process of its own (twice, pooled) instead of all in one",
+    )
     parser.add_argument("--ab-side", choices=AB_SIDES, help=argparse.SUPPRESS)
     parser.add_argument("--worker", metavar="S/T", help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -42,6 +42,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
+
 def _import_root(code_root: Path) -> None:
     """Import the controller from ``code_root`` (this checkout or an exported revision)."""
     sys.path.insert(0, str(code_root))
@@ -56,8 +57,16 @@ def record_inputs(path: Path) -> None:
     step = ctl.Controller.step
 
     def recording_step(self, inp):
-        rows.append((inp.t_s, inp.q.copy(), inp.qd.copy(), inp.grip_closed, inp.tip_t_capture_s,
-                     None if inp.p_W_tip_xy is None else np.array(inp.p_W_tip_xy)))
+        rows.append(
+            (
+                inp.t_s,
+                inp.q.copy(),
+                inp.qd.copy(),
+                inp.grip_closed,
+                inp.tip_t_capture_s,
+                None if inp.p_W_tip_xy is None else np.array(inp.p_W_tip_xy),
+            )
+        )
         return step(self, inp)
 
     ctl.Controller.step = recording_step
@@ -85,8 +94,14 @@ def _inputs(path: Path) -> list:
     with np.load(path) as npz:  # every access of an NpzFile item reads the whole array again: once each
         d = {name: npz[name] for name in npz.files}
     return [
-        ControllerInputs(float(d["t_s"][k]), d["q"][k], d["qd"][k], (bool(d["grip"][k, 0]), bool(d["grip"][k, 1])),
-                         float(d["tip_t"][k]) if d["has_tip"][k] else None, d["tip_xy"][k] if d["has_tip"][k] else None)
+        ControllerInputs(
+            float(d["t_s"][k]),
+            d["q"][k],
+            d["qd"][k],
+            (bool(d["grip"][k, 0]), bool(d["grip"][k, 1])),
+            float(d["tip_t"][k]) if d["has_tip"][k] else None,
+            d["tip_xy"][k] if d["has_tip"][k] else None,
+        )
         for k in range(len(d["t_s"]))
     ]
 
@@ -98,7 +113,9 @@ def _controller(first):
     from shared import rig
 
     cfg = SimConfig()
-    return build_controller(rig.DEFAULT_PARAMS, cfg.run.scenario_spec, controller_config(cfg.run, cfg.controller), first.q)
+    return build_controller(
+        rig.DEFAULT_PARAMS, cfg.run.scenario_spec, controller_config(cfg.run, cfg.controller), first.q
+    )
 
 
 def _pass(inputs: list, pace_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -139,8 +156,11 @@ def _allocations(inputs: list) -> dict[str, float]:
         now, top = tracemalloc.get_traced_memory()
         peak[k], kept[k] = top - before, now - before
     tracemalloc.stop()
-    return {"peak_bytes_p50": float(np.median(peak)), "peak_bytes_max": float(peak.max()),
-            "kept_bytes_mean": float(kept[len(kept) // 2:].mean())}
+    return {
+        "peak_bytes_p50": float(np.median(peak)),
+        "peak_bytes_max": float(peak.max()),
+        "kept_bytes_mean": float(kept[len(kept) // 2 :].mean()),
+    }
 
 
 def _loop_plumbing(inputs: list) -> dict[str, dict[str, float]]:
@@ -161,7 +181,9 @@ def _loop_plumbing(inputs: list) -> dict[str, dict[str, float]]:
     for inp in inputs[:2000]:
         out = ctrl.step(inp)
         outs.append((out, out.tau.copy()))
-    payloads = [JointState(seq=k, t_sim_s=inp.t_s, k=k, q=inp.q, qd=inp.qd).encode() for k, inp in enumerate(inputs[:2000])]
+    payloads = [
+        JointState(seq=k, t_sim_s=inp.t_s, k=k, q=inp.q, qd=inp.qd).encode() for k, inp in enumerate(inputs[:2000])
+    ]
     cpu = time.thread_time_ns
     figures = {name: np.empty(len(outs)) for name in ("decode", "publish", "book")}
     with zenoh.open(conf) as session:
@@ -178,11 +200,17 @@ def _loop_plumbing(inputs: list) -> dict[str, dict[str, float]]:
             node.count_tick(k, js.t_sim_s, out)
             node.telemetry(k, js.t_sim_s, out)
             c3 = cpu()
-            figures["decode"][k], figures["publish"][k], figures["book"][k] = (c1 - c0) * 1e-3, (c2 - c1) * 1e-3, (c3 - c2) * 1e-3
+            figures["decode"][k], figures["publish"][k], figures["book"][k] = (
+                (c1 - c0) * 1e-3,
+                (c2 - c1) * 1e-3,
+                (c3 - c2) * 1e-3,
+            )
         gc.unfreeze()
         node.undeclare()
     total = figures["decode"] + figures["publish"] + figures["book"]
-    return {name: {"p50": float(np.median(v)), "mean": float(v.mean())} for name, v in [*figures.items(), ("total", total)]}
+    return {
+        name: {"p50": float(np.median(v)), "mean": float(v.mean())} for name, v in [*figures.items(), ("total", total)]
+    }
 
 
 def _stats(dt_us: np.ndarray) -> dict[str, float]:
@@ -216,9 +244,23 @@ def _export(ref: str, into: Path) -> None:
 
 
 def _child(code_root: Path, args: argparse.Namespace, tau_out: Path) -> dict[str, Any]:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--code-root", str(code_root), "--inputs", str(args.inputs),
-           "--hot-repeats", str(args.hot_repeats), "--paced-steps", str(args.paced_steps),
-           "--pace-ms", str(args.pace_ms), "--tau-out", str(tau_out), "--child"]
+    cmd = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--code-root",
+        str(code_root),
+        "--inputs",
+        str(args.inputs),
+        "--hot-repeats",
+        str(args.hot_repeats),
+        "--paced-steps",
+        str(args.paced_steps),
+        "--pace-ms",
+        str(args.pace_ms),
+        "--tau-out",
+        str(tau_out),
+        "--child",
+    ]
     env = dict(os.environ, PYTHONPATH=str(code_root))
     return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout)
 
@@ -228,8 +270,10 @@ def _over_rounds(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {"rounds": rounds}
     for part in ("hot", "hot_cpu", "paced", "paced_cpu", "alloc"):
         out[part] = {key: float(np.median([r[part][key] for r in rounds])) for key in rounds[0][part]}
-    out["loop"] = {name: {key: float(np.median([r["loop"][name][key] for r in rounds])) for key in ("p50", "mean")}
-                   for name in rounds[0]["loop"]}
+    out["loop"] = {
+        name: {key: float(np.median([r["loop"][name][key] for r in rounds])) for key in ("p50", "mean")}
+        for name in rounds[0]["loop"]
+    }
     for part in ("hot", "hot_cpu", "paced", "paced_cpu"):
         out[part]["p50_range"] = [min(r[part]["p50"] for r in rounds), max(r[part]["p50"] for r in rounds)]
     return out
@@ -240,18 +284,27 @@ def _row(name: str, r: dict[str, Any]) -> str:
     parts = []
     for part in ("hot_cpu", "paced_cpu", "hot", "paced"):
         p = r[part]
-        parts.append(f"{part:9s} p50/p90/p99 {p['p50']:6.1f} {p['p90']:6.1f} {p['p99']:7.1f} us "
-                     f"(p50 {p['p50_range'][0]:.0f}-{p['p50_range'][1]:.0f})")
+        parts.append(
+            f"{part:9s} p50/p90/p99 {p['p50']:6.1f} {p['p90']:6.1f} {p['p99']:7.1f} us "
+            f"(p50 {p['p50_range'][0]:.0f}-{p['p50_range'][1]:.0f})"
+        )
     loop = ", ".join(f"{k} {v['mean']:.1f}" for k, v in r["loop"].items())
-    return (f"{name:5s} " + "\n      ".join(parts) +
-            f"\n      alloc peak p50 {a['peak_bytes_p50']:5.0f} B, kept {a['kept_bytes_mean']:4.1f} B/step"
-            f"\n      service plumbing per tick, CPU us (mean): {loop}")
+    return (
+        f"{name:5s} "
+        + "\n      ".join(parts)
+        + f"\n      alloc peak p50 {a['peak_bytes_p50']:5.0f} B, kept {a['kept_bytes_mean']:4.1f} B/step"
+        f"\n      service plumbing per tick, CPU us (mean): {loop}"
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--inputs", type=Path, default=Path(tempfile.gettempdir()) / "bench_controller_inputs.npz",
-                    help="recorded inputs (recorded by a default in-process run when the file is absent)")
+    ap.add_argument(
+        "--inputs",
+        type=Path,
+        default=Path(tempfile.gettempdir()) / "bench_controller_inputs.npz",
+        help="recorded inputs (recorded by a default in-process run when the file is absent)",
+    )
     ap.add_argument("--against", metavar="REF", help="also measure the controller of git revision REF")
     ap.add_argument("--rounds", type=int, default=2, help="runs of each version (alternating with --against)")
     ap.add_argument("--hot-repeats", type=int, default=3, help="hot passes per run")
@@ -285,27 +338,38 @@ def main() -> None:
             tau_old, tau_new = np.load(Path(tmp) / "tau_old.npy"), np.load(Path(tmp) / "tau_new.npy")
             results["max_abs_tau_diff_Nm"] = float(np.abs(tau_new - tau_old).max())
             results["ratio_new_over_old"] = {
-                m: results["new"][m]["p50"] / results["old"][m]["p50"] for m in ("hot_cpu", "paced_cpu", "hot", "paced")}
+                m: results["new"][m]["p50"] / results["old"][m]["p50"] for m in ("hot_cpu", "paced_cpu", "hot", "paced")
+            }
             # rounds alternate old and new: the ratio within each round is the least loaded by the
             # changing load of a shared host
-            results["round_ratios"] = {m: [n[m]["p50"] / o[m]["p50"] for o, n in zip(runs["old"], runs["new"])]
-                                       for m in ("hot_cpu", "paced_cpu")}
+            results["round_ratios"] = {
+                m: [n[m]["p50"] / o[m]["p50"] for o, n in zip(runs["old"], runs["new"])]
+                for m in ("hot_cpu", "paced_cpu")
+            }
             results["max_rel_tau_diff"] = float(np.abs(tau_new - tau_old).max() / np.abs(tau_old).max())
-    print(f"load average at the start {results['uptime']}; per run {results['new']['hot']['n']:.0f} hot steps, "
-          f"{results['new']['paced']['n']:.0f} paced steps ({args.pace_ms} ms sleep); {args.rounds} rounds")
+    print(
+        f"load average at the start {results['uptime']}; per run {results['new']['hot']['n']:.0f} hot steps, "
+        f"{results['new']['paced']['n']:.0f} paced steps ({args.pace_ms} ms sleep); {args.rounds} rounds"
+    )
     for name in ("old", "new"):
         if name in results:
             print(_row(name, results[name]))
     if args.against:
         r = results["ratio_new_over_old"]
-        print(f"new/old p50: CPU time hot {r['hot_cpu']:.2f} (old/new {1 / r['hot_cpu']:.1f}x), paced "
-              f"{r['paced_cpu']:.2f} (old/new {1 / r['paced_cpu']:.1f}x); wall time hot {r['hot']:.2f}, paced "
-              f"{r['paced']:.2f}; max |tau_new - tau_old| {results['max_abs_tau_diff_Nm']:.2e} N m "
-              f"({results['max_rel_tau_diff']:.1e} of max |tau_old|)")
+        print(
+            f"new/old p50: CPU time hot {r['hot_cpu']:.2f} (old/new {1 / r['hot_cpu']:.1f}x), paced "
+            f"{r['paced_cpu']:.2f} (old/new {1 / r['paced_cpu']:.1f}x); wall time hot {r['hot']:.2f}, paced "
+            f"{r['paced']:.2f}; max |tau_new - tau_old| {results['max_abs_tau_diff_Nm']:.2e} N m "
+            f"({results['max_rel_tau_diff']:.1e} of max |tau_old|)"
+        )
         rr = results["round_ratios"]
-        print("new/old per round (CPU p50): hot " + " ".join(f"{x:.2f}" for x in rr["hot_cpu"]) +
-              f" (median {np.median(rr['hot_cpu']):.2f}); paced " + " ".join(f"{x:.2f}" for x in rr["paced_cpu"]) +
-              f" (median {np.median(rr['paced_cpu']):.2f})")
+        print(
+            "new/old per round (CPU p50): hot "
+            + " ".join(f"{x:.2f}" for x in rr["hot_cpu"])
+            + f" (median {np.median(rr['hot_cpu']):.2f}); paced "
+            + " ".join(f"{x:.2f}" for x in rr["paced_cpu"])
+            + f" (median {np.median(rr['paced_cpu']):.2f})"
+        )
     if args.json:
         text = json.dumps(results, indent=2)
         if args.json == "-":

@@ -50,8 +50,15 @@ DEFAULT_REV = "5143262"
 PACKAGES = ("handover", "services", "shared")
 """The project's top-level packages; each must import from the tree a child is given."""
 
-STEPS = ("Plant.step", "Plant.ground_truth", "Camera.render_clean", "Camera.degrade", "TipTracker.step",
-         "VisionPipeline.step", "Controller.step")
+STEPS = (
+    "Plant.step",
+    "Plant.ground_truth",
+    "Camera.render_clean",
+    "Camera.degrade",
+    "TipTracker.step",
+    "VisionPipeline.step",
+    "Controller.step",
+)
 """The steps measured, in the order of the table."""
 
 AGREEMENT_TOL: dict[str, tuple[float, float]] = {
@@ -105,8 +112,12 @@ def agreement(old: dict[str, Any], new: dict[str, Any]) -> dict[str, dict[str, A
     Returns figure -> {old, new, agree}; ``completed`` must be equal; a figure missing on either
     side does not agree (None)."""
     rows: dict[str, dict[str, Any]] = {
-        "completed": {"old": old.get("completed"), "new": new.get("completed"),
-                      "agree": old.get("completed") is not None and old.get("completed") == new.get("completed")}}
+        "completed": {
+            "old": old.get("completed"),
+            "new": new.get("completed"),
+            "agree": old.get("completed") is not None and old.get("completed") == new.get("completed"),
+        }
+    }
     for name, (rel, abs_) in AGREEMENT_TOL.items():
         a, b = old.get(name), new.get(name)
         ok = None if a is None or b is None else abs(b - a) <= rel * abs(a) + abs_
@@ -165,8 +176,14 @@ def _make_plant(run_cfg):
     from shared import rig
 
     sc = run_cfg.scenario_spec
-    return Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run_cfg.seed, p_W_base_offset_m=sc.p_W_offset_start_m,
-                             initial_theta_rad=run_cfg.initial_theta_rad))
+    return Plant(
+        PlantConfig(
+            rig_params=rig.DEFAULT_PARAMS,
+            seed=run_cfg.seed,
+            p_W_base_offset_m=sc.p_W_offset_start_m,
+            initial_theta_rad=run_cfg.initial_theta_rad,
+        )
+    )
 
 
 def _run_simulate() -> dict[str, Any]:
@@ -190,8 +207,14 @@ def _run_simulate() -> dict[str, Any]:
     sim_s = float(res.summary["duration_s"])
     loop_cpu = cpu1 - first[0][0] if first else None
     loop_wall = getattr(res, "loop_wall_s", None) or (wall1 - first[0][1] if first else None)
-    return {"sim_s": sim_s, "run_cpu_s": cpu1 - cpu0, "loop_cpu_s": loop_cpu, "process_cpu_s": cpu1,
-            "loop_wall_s": loop_wall, "summary": res.summary}
+    return {
+        "sim_s": sim_s,
+        "run_cpu_s": cpu1 - cpu0,
+        "loop_cpu_s": loop_cpu,
+        "process_cpu_s": cpu1,
+        "loop_wall_s": loop_wall,
+        "summary": res.summary,
+    }
 
 
 class Timings:
@@ -223,8 +246,14 @@ class Timings:
 
     def result(self, names: tuple[str, ...]) -> dict[str, Any]:
         """name -> {cpu_ns, checks...} or {skipped: reason} for each of ``names``."""
-        return {n: ({"skipped": self.skipped[n]} if n in self.skipped else
-                    {"cpu_ns": self.cpu_ns.get(n, []), **self.checks.get(n, {})}) for n in names}
+        return {
+            n: (
+                {"skipped": self.skipped[n]}
+                if n in self.skipped
+                else {"cpu_ns": self.cpu_ns.get(n, []), **self.checks.get(n, {})}
+            )
+            for n in names
+        }
 
 
 def _step_plant(rec, limit: int | None, tm: Timings) -> None:
@@ -263,7 +292,7 @@ def _step_vision(rec, limit: int | None, tm: Timings) -> None:
 
     qpos = rec["vision_qpos"]
     if not len(qpos):  # that tree's simulate did not call VisionPipeline.step: the plant's states at the captures
-        qpos = rec["qpos_after"][DEFAULTS.camera_every_periods - 1::DEFAULTS.camera_every_periods]
+        qpos = rec["qpos_after"][DEFAULTS.camera_every_periods - 1 :: DEFAULTS.camera_every_periods]
     qpos = qpos if limit is None else qpos[:limit]
     pipe = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(DEFAULTS))
     try:
@@ -305,15 +334,16 @@ def _step_controller(rec, limit: int | None, tm: Timings) -> None:
 
     import numpy as np
 
-    from services.controller.controller import ControllerConfig, ControllerInputs
     from services.controller.build import build_controller, controller_config
+    from services.controller.controller import ControllerConfig, ControllerInputs
     from shared import rig
     from shared.config import DEFAULTS
 
     plant = _make_plant(DEFAULTS)
     home_q = np.array([s.q for s in plant.reset(DEFAULTS.seed)])
-    ctrl = build_controller(rig.DEFAULT_PARAMS, DEFAULTS.scenario_spec, controller_config(DEFAULTS, ControllerConfig()),
-                            home_q)
+    ctrl = build_controller(
+        rig.DEFAULT_PARAMS, DEFAULTS.scenario_spec, controller_config(DEFAULTS, ControllerConfig()), home_q
+    )
     inputs = rec["controller_inputs"] if limit is None else rec["controller_inputs"][:limit]
     known = {f.name for f in dataclasses.fields(ControllerInputs)}
     dropped = sorted(set(inputs[0][0]) - known) if inputs else []  # recorded by a tree with more inputs
@@ -327,9 +357,11 @@ def _step_controller(rec, limit: int | None, tm: Timings) -> None:
     tm.checks["Controller.step"] = {"replay_tau_error_Nm": err, "inputs_dropped": len(dropped)}
 
 
-STEP_GROUPS = ((("Plant.step", "Plant.ground_truth"), _step_plant),
-               (("Camera.render_clean", "Camera.degrade", "TipTracker.step", "VisionPipeline.step"), _step_vision),
-               (("Controller.step",), _step_controller))
+STEP_GROUPS = (
+    (("Plant.step", "Plant.ground_truth"), _step_plant),
+    (("Camera.render_clean", "Camera.degrade", "TipTracker.step", "VisionPipeline.step"), _step_vision),
+    (("Controller.step",), _step_controller),
+)
 """The steps of :data:`STEPS` by the replay that measures them."""
 
 
@@ -402,8 +434,14 @@ def child_record(tree: Path, record_file: Path) -> dict[str, Any]:
     from shared.config import DEFAULTS
 
     files = _check_imports(tree)
-    rec: dict[str, Any] = {"step_tau": [], "step_dur": [], "grips": [], "qpos_after": [], "vision_qpos": [],
-                           "controller_inputs": []}
+    rec: dict[str, Any] = {
+        "step_tau": [],
+        "step_dur": [],
+        "grips": [],
+        "qpos_after": [],
+        "vision_qpos": [],
+        "controller_inputs": [],
+    }
     orig = {"step": Plant.step, "grip": Plant.grip, "vstep": VisionPipeline.step, "cstep": Controller.step}
 
     def step(self, tau1, tau2, duration_s):
@@ -423,8 +461,10 @@ def child_record(tree: Path, record_file: Path) -> dict[str, Any]:
 
     def cstep(self, inputs):
         out = orig["cstep"](self, inputs)
-        fields = {f.name: (v.copy() if isinstance(v := getattr(inputs, f.name), np.ndarray) else v)
-                  for f in dataclasses.fields(inputs)}
+        fields = {
+            f.name: (v.copy() if isinstance(v := getattr(inputs, f.name), np.ndarray) else v)
+            for f in dataclasses.fields(inputs)
+        }
         rec["controller_inputs"].append((fields, np.array(out.tau, dtype=float)))
         return out
 
@@ -432,13 +472,22 @@ def child_record(tree: Path, record_file: Path) -> dict[str, Any]:
     try:
         summary = run_sim(SimConfig(DEFAULTS)).summary
     finally:
-        Plant.step, Plant.grip, VisionPipeline.step, Controller.step = (orig["step"], orig["grip"], orig["vstep"],
-                                                                        orig["cstep"])
+        Plant.step, Plant.grip, VisionPipeline.step, Controller.step = (
+            orig["step"],
+            orig["grip"],
+            orig["vstep"],
+            orig["cstep"],
+        )
     rec["step_tau"] = np.array(rec["step_tau"])
     rec["qpos_after"] = np.array(rec["qpos_after"])
     record_file.write_bytes(pickle.dumps(rec))
-    return {"files": files, "steps": len(rec["step_dur"]), "frames": len(rec["vision_qpos"]),
-            "ticks": len(rec["controller_inputs"]), "completed": summary.get("completed")}
+    return {
+        "files": files,
+        "steps": len(rec["step_dur"]),
+        "frames": len(rec["vision_qpos"]),
+        "ticks": len(rec["controller_inputs"]),
+        "completed": summary.get("completed"),
+    }
 
 
 # ------------------------------------------------------------------------------ the parent
@@ -446,8 +495,9 @@ def child_record(tree: Path, record_file: Path) -> dict[str, Any]:
 
 def export_rev(rev: str, dest: Path) -> str:
     """``git archive`` of ``rev`` (of this tree's repository) into ``dest``; the full commit id."""
-    sha = subprocess.run(["git", "rev-parse", "--verify", f"{rev}^{{commit}}"], cwd=ROOT, check=True,
-                         capture_output=True, text=True).stdout.strip()
+    sha = subprocess.run(
+        ["git", "rev-parse", "--verify", f"{rev}^{{commit}}"], cwd=ROOT, check=True, capture_output=True, text=True
+    ).stdout.strip()
     dest.mkdir(parents=True)
     archive = subprocess.Popen(["git", "archive", sha], cwd=ROOT, stdout=subprocess.PIPE)
     subprocess.run(["tar", "-x", "-C", str(dest)], stdin=archive.stdout, check=True)
@@ -459,8 +509,15 @@ def export_rev(rev: str, dest: Path) -> str:
 def run_child(mode: str, tree: Path, out_file: Path, extra: list[str]) -> dict[str, Any]:
     """This script as a child on ``tree`` (PYTHONPATH at it, cwd in it); its JSON result."""
     env = {**os.environ, "PYTHONPATH": str(tree), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    cmd = [sys.executable, str(Path(__file__).resolve()), f"--child-{mode}", str(tree), "--child-out", str(out_file),
-           *extra]
+    cmd = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        f"--child-{mode}",
+        str(tree),
+        "--child-out",
+        str(out_file),
+        *extra,
+    ]
     p = subprocess.run(cmd, cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if p.returncode != 0:
         raise RuntimeError(f"{mode} child on {tree} failed ({p.returncode}):\n{p.stderr[-3000:]}")
@@ -468,10 +525,12 @@ def run_child(mode: str, tree: Path, out_file: Path, extra: list[str]) -> dict[s
 
 
 def _head() -> str:
-    sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                         text=True).stdout.strip()
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
-                           text=True).stdout.strip()
+    sha = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
     return sha + (" + uncommitted changes" if dirty else "")
 
 
@@ -485,8 +544,10 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         recorded = None
         for side in ("new", "old"):
             try:
-                recorded = {"side": side, **run_child("record", trees[side], tmp_p / "record.json",
-                                                      ["--record", str(record)])}
+                recorded = {
+                    "side": side,
+                    **run_child("record", trees[side], tmp_p / "record.json", ["--record", str(record)]),
+                }
                 break
             except RuntimeError as e:
                 print(f"recording the states on the {side} tree failed: {e}", file=sys.stderr)
@@ -533,34 +594,65 @@ def figures(children: list[dict[str, Any]], trees: dict[str, str], recorded: dic
         for side in ("old", "new"):
             samples, reason = pooled(children, side, step)
             row[side] = stats_us(samples) if samples else {"skipped": reason}
-            checks = {k: v for c in children if c["side"] == side for k, v in c["steps"].get(step, {}).items()
-                      if k not in ("cpu_ns", "skipped")}
+            checks = {
+                k: v
+                for c in children
+                if c["side"] == side
+                for k, v in c["steps"].get(step, {}).items()
+                if k not in ("cpu_ns", "skipped")
+            }
             row[side].update(checks)
         row["ratio"] = {k: ratio(row["new"].get(k), row["old"].get(k)) for k in ("median", "p90", "p99")}
         steps[step] = row
     old, new = sides["old"], sides["new"]
-    sim = {k: {"old": old[k], "new": new[k], "ratio": ratio(new[k], old[k])}
-           for k in ("loop_cpu_per_sim_s", "total_cpu_per_sim_s", "setup_cpu_s", "import_cpu_s", "process_cpu_s",
-                     "wall_realtime_x", "cpu_realtime_x")}
+    sim = {
+        k: {"old": old[k], "new": new[k], "ratio": ratio(new[k], old[k])}
+        for k in (
+            "loop_cpu_per_sim_s",
+            "total_cpu_per_sim_s",
+            "setup_cpu_s",
+            "import_cpu_s",
+            "process_cpu_s",
+            "wall_realtime_x",
+            "cpu_realtime_x",
+        )
+    }
     targets = {
         "simulate CPU cut, loop (old/new CPU per sim s)": {
-            "value": ratio(old["loop_cpu_per_sim_s"], new["loop_cpu_per_sim_s"]), "target": 4.0, "rule": ">="},
+            "value": ratio(old["loop_cpu_per_sim_s"], new["loop_cpu_per_sim_s"]),
+            "target": 4.0,
+            "rule": ">=",
+        },
         "simulate CPU cut, whole process (old/new)": {
-            "value": ratio(old["total_cpu_per_sim_s"], new["total_cpu_per_sim_s"]), "target": 4.0, "rule": ">="},
+            "value": ratio(old["total_cpu_per_sim_s"], new["total_cpu_per_sim_s"]),
+            "target": 4.0,
+            "rule": ">=",
+        },
         "simulate x real time, wall (new)": {"value": new["wall_realtime_x"], "target": 8.0, "rule": ">="},
-        "simulate x real time, CPU (new, sim s / loop CPU s)": {"value": new["cpu_realtime_x"], "target": 8.0,
-                                                                 "rule": ">="},
+        "simulate x real time, CPU (new, sim s / loop CPU s)": {
+            "value": new["cpu_realtime_x"],
+            "target": 8.0,
+            "rule": ">=",
+        },
     }
     for t in targets.values():
         t["met"] = None if t["value"] is None else t["value"] >= t["target"]
-    return {"trees": {s: {"tree": sides[s]["tree"], "files": sides[s]["files"]} for s in sides},
-            "repeats": len(children) // 2, "recorded_from": recorded,
-            "host": {"mj_step_us": {"old": old["mj_step_us"], "new": new["mj_step_us"]},
-                     "old_simulate_cpu_per_sim_s": old["loop_cpu_per_sim_s"]},
-            "simulate": sim, "simulate_skipped": {s: sides[s]["simulate_skipped"] for s in sides}, "steps": steps,
-            "agreement": agreement(old["summary"], new["summary"]),
-            "deterministic": {s: sides[s]["summaries_identical_across_repeats"] for s in sides},
-            "summaries": {s: sides[s]["summary"] for s in sides}, "targets": targets}
+    return {
+        "trees": {s: {"tree": sides[s]["tree"], "files": sides[s]["files"]} for s in sides},
+        "repeats": len(children) // 2,
+        "recorded_from": recorded,
+        "host": {
+            "mj_step_us": {"old": old["mj_step_us"], "new": new["mj_step_us"]},
+            "old_simulate_cpu_per_sim_s": old["loop_cpu_per_sim_s"],
+        },
+        "simulate": sim,
+        "simulate_skipped": {s: sides[s]["simulate_skipped"] for s in sides},
+        "steps": steps,
+        "agreement": agreement(old["summary"], new["summary"]),
+        "deterministic": {s: sides[s]["summaries_identical_across_repeats"] for s in sides},
+        "summaries": {s: sides[s]["summary"] for s in sides},
+        "targets": targets,
+    }
 
 
 def _f(x: float | None, spec: str = "8.2f") -> str:
@@ -570,8 +662,10 @@ def _f(x: float | None, spec: str = "8.2f") -> str:
 def host_line(res: dict[str, Any]) -> str:
     """The host-speed figure printed beside every result."""
     h = res["host"]
-    return (f"[host: mj_step {_f(h['mj_step_us']['old'], '.1f')} us (old tree) / {_f(h['mj_step_us']['new'], '.1f')} us"
-            f" (new); old simulate {_f(h['old_simulate_cpu_per_sim_s'], '.3f')} CPU s per sim s]")
+    return (
+        f"[host: mj_step {_f(h['mj_step_us']['old'], '.1f')} us (old tree) / {_f(h['mj_step_us']['new'], '.1f')} us"
+        f" (new); old simulate {_f(h['old_simulate_cpu_per_sim_s'], '.3f')} CPU s per sim s]"
+    )
 
 
 def print_report(res: dict[str, Any]) -> None:
@@ -581,9 +675,15 @@ def print_report(res: dict[str, Any]) -> None:
         t = res["trees"][side]
         print(f"{side}: {t['tree']}\n     imports: {', '.join(t['files'].values())}")
     rec = res["recorded_from"]
-    print("states: " + ("none recorded (steps not measured)" if rec is None else
-                        f"recorded on the {rec['side']} tree: {rec['steps']} plant steps, {rec['frames']} frames, "
-                        f"{rec['ticks']} controller ticks"))
+    print(
+        "states: "
+        + (
+            "none recorded (steps not measured)"
+            if rec is None
+            else f"recorded on the {rec['side']} tree: {rec['steps']} plant steps, {rec['frames']} frames, "
+            f"{rec['ticks']} controller ticks"
+        )
+    )
     print(f"\n## simulate (default run, stopped, seed 0)  {hl}")
     print(f"{'figure':24} {'old':>9} {'new':>9} {'new/old':>8}")
     for name, r in res["simulate"].items():
@@ -592,8 +692,10 @@ def print_report(res: dict[str, Any]) -> None:
         if reason:
             print(f"  simulate ({side}) skipped: {reason}")
     print(f"\n## steps: CPU us per call (median p90 p99; n calls pooled over repeats)  {hl}")
-    print(f"{'step':20} {'old med':>8} {'p90':>8} {'p99':>8} {'n':>6} | {'new med':>8} {'p90':>8} {'p99':>8} {'n':>6}"
-          f" | {'ratio med':>9} {'p90':>6} {'p99':>6}")
+    print(
+        f"{'step':20} {'old med':>8} {'p90':>8} {'p99':>8} {'n':>6} | {'new med':>8} {'p90':>8} {'p99':>8} {'n':>6}"
+        f" | {'ratio med':>9} {'p90':>6} {'p99':>6}"
+    )
     notes = []
     for step, row in res["steps"].items():
         cells = []
@@ -608,15 +710,19 @@ def print_report(res: dict[str, Any]) -> None:
             if extra:
                 notes.append(f"{step} ({side}) replay check: " + ", ".join(f"{k}={v:.3g}" for k, v in extra.items()))
         rt = row["ratio"]
-        print(f"{step:20} {cells[0]} | {cells[1]} | {_f(rt['median'], '9.3f')} {_f(rt['p90'], '6.2f')} "
-              f"{_f(rt['p99'], '6.2f')}")
+        print(
+            f"{step:20} {cells[0]} | {cells[1]} | {_f(rt['median'], '9.3f')} {_f(rt['p90'], '6.2f')} "
+            f"{_f(rt['p99'], '6.2f')}"
+        )
     for n in notes:
         print("  " + n)
     print(f"\n## agreement of the two simulate summaries (tolerance: |new-old| <= rel*|old| + abs)  {hl}")
     for name, r in res["agreement"].items():
         tol = AGREEMENT_TOL.get(name)
-        print(f"{name:24} old {r['old']!s:>22} new {r['new']!s:>22}  {'agree' if r['agree'] else 'DIFFER'}"
-              + (f"  (rel {tol[0]}, abs {tol[1]})" if tol else ""))
+        print(
+            f"{name:24} old {r['old']!s:>22} new {r['new']!s:>22}  {'agree' if r['agree'] else 'DIFFER'}"
+            + (f"  (rel {tol[0]}, abs {tol[1]})" if tol else "")
+        )
     print(f"summaries identical across repeats: {res['deterministic']}")
     print(f"\n## targets (issue 16)  {hl}")
     for name, t in res["targets"].items():

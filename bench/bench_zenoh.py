@@ -175,8 +175,9 @@ def _pingpong_once(duration_s: float, lowlatency: bool) -> dict[str, Any]:
     from shared.session import free_port_block
 
     port = free_port_block(1)  # below the ephemeral range: see free_port_block
-    proc = subprocess.Popen([sys.executable, __file__, "--pong-port", str(port)]
-                            + (["--pong-lowlatency"] if lowlatency else []), cwd=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, __file__, "--pong-port", str(port)] + (["--pong-lowlatency"] if lowlatency else []), cwd=ROOT
+    )
     try:
         conf = _bench_config(["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{port}"], lowlatency)
         with zenoh.open(conf) as session:
@@ -221,14 +222,12 @@ def _pingpong_once(duration_s: float, lowlatency: bool) -> dict[str, Any]:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-    return {"n": n, "payload_bytes": len(payload), "lost": lost,
-            "rtt_us": rt.percentiles(rtt_us).as_dict()}
+    return {"n": n, "payload_bytes": len(payload), "lost": lost, "rtt_us": rt.percentiles(rtt_us).as_dict()}
 
 
 def bench_pingpong(args: argparse.Namespace) -> dict[str, Any]:
     """Round trip of a JointState payload paced at 3 ms, tcp loopback, normal vs low-latency transport."""
-    return {"variants": {("lowlatency" if ll else "tcp"): _pingpong_once(args.duration_s, ll)
-                         for ll in (False, True)}}
+    return {"variants": {("lowlatency" if ll else "tcp"): _pingpong_once(args.duration_s, ll) for ll in (False, True)}}
 
 
 def print_pingpong(res: dict[str, Any]) -> None:
@@ -236,8 +235,10 @@ def print_pingpong(res: dict[str, Any]) -> None:
     print(f"{'variant':14} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  lost  (rtt, us)")
     for name, v in res["variants"].items():
         r = v["rtt_us"]
-        print(f"{name:14} {r['p50']:8.1f} {r['p99']:8.1f} {r['p99.9']:8.1f} {r['max']:8.1f}  {v['lost']:4d}"
-              f"  ({v['n']} x {v['payload_bytes']} B)")
+        print(
+            f"{name:14} {r['p50']:8.1f} {r['p99']:8.1f} {r['p99.9']:8.1f} {r['max']:8.1f}  {v['lost']:4d}"
+            f"  ({v['n']} x {v['payload_bytes']} B)"
+        )
 
 
 # -------------------------------------------------------------------------------- rig
@@ -251,8 +252,12 @@ def _rig_run(cfg, out: Path) -> tuple[dict, dict[str, np.ndarray]]:
     summary = run_up(cfg)
     timing = ControllerRecord.load(out / "controller_record.npz").timing
     run = timing.running  # period 0 is released while the plant waits for it (start-up)
-    arrays = {"tick": timing.tick[run], "lateness_us": timing.lateness_us[run],
-              "compute_us": timing.compute_us[run], "tip_age_ms": timing.tip_age_ms[run]}
+    arrays = {
+        "tick": timing.tick[run],
+        "lateness_us": timing.lateness_us[run],
+        "compute_us": timing.compute_us[run],
+        "tip_age_ms": timing.tip_age_ms[run],
+    }
     rtt_k = PlantEvalRecord.load(out / "plant_eval.npz").rtt_us
     arrays["rtt_us"] = rtt_k[np.isfinite(rtt_k)]
     # the round trip without the controller's own compute of that period: transport + wake-ups
@@ -307,9 +312,11 @@ def bench_rig(args: argparse.Namespace) -> dict[str, Any]:
             out = Path(tmp) / f"run{len(runs)}"
             runs.append(_rig_run(UpConfig(replace(DEFAULTS, seed=len(runs)), out_dir=out), out))
             s = runs[-1][0]
-            print(f"  rig run {len(runs)}: completed={s.get('completed')} ticks={runs[-1][1]['lateness_us'].size} "
-                  f"misses={s.get('deadline_misses')} cores={s.get('cpu_cores')} fps={s.get('camera_fps')}",
-                  file=sys.stderr)
+            print(
+                f"  rig run {len(runs)}: completed={s.get('completed')} ticks={runs[-1][1]['lateness_us'].size} "
+                f"misses={s.get('deadline_misses')} cores={s.get('cpu_cores')} fps={s.get('camera_fps')}",
+                file=sys.stderr,
+            )
     return _rig_figures(runs)
 
 
@@ -329,8 +336,16 @@ def _observed_run(tmp: Path) -> dict[str, Any]:
     out.mkdir()
     with Supervisor(tmp) as tools:
         for name, argv in OBSERVERS:
-            cmd = [sys.executable, "-m", "handover.cli", *[a.format(out=tmp) for a in argv],
-                   "--port-base", str(base), "--rig", rig]
+            cmd = [
+                sys.executable,
+                "-m",
+                "handover.cli",
+                *[a.format(out=tmp) for a in argv],
+                "--port-base",
+                str(base),
+                "--rig",
+                rig,
+            ]
             tools.start(name, cmd)
         run = _rig_run(UpConfig(DEFAULTS, port_base=base, rig=rig, out_dir=out), out)
         tools.check()  # both observers were still running at the end of the hand-over
@@ -355,9 +370,9 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
 
     from bench_speed import cpu_s
 
+    from handover.live.up import UpConfig, run_up
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
-    from handover.live.up import UpConfig, run_up
 
     loop_start_cpu_s: list[float] = []
 
@@ -378,22 +393,28 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
         "lockstep_completed": bool(lock.get("completed")),
         "lockstep_wall_s": lock.get("handover_wall_s"),
         "lockstep_speed": lock["duration_s"] / lock["handover_wall_s"] if lock.get("handover_wall_s") else None,
-        "lockstep_equals_simulate": abs(lock.get("max_internal_force_N", np.nan)
-                                        - sim.summary["max_internal_force_N"]) < 1e-9,
+        "lockstep_equals_simulate": abs(lock.get("max_internal_force_N", np.nan) - sim.summary["max_internal_force_N"])
+        < 1e-9,
     }
 
 
 def print_rig(res: dict[str, Any], title: str = "rig: handover up (real time)") -> None:
-    print(f"\n## {title}, {res['runs']} hand-overs ({res['completed']} completed), {res['ticks']} ticks  "
-          f"{res.get('host', '')}")
+    print(
+        f"\n## {title}, {res['runs']} hand-overs ({res['completed']} completed), {res['ticks']} ticks  "
+        f"{res.get('host', '')}"
+    )
     print(f"{'figure':22} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}")
     for name in ("lateness_us", "compute_us", "rtt_us", "rtt_minus_compute_us", "tip_age_ms"):
         r = res[name]
         print(f"{name:22} {r['p50']:8.1f} {r['p99']:8.1f} {r['p99.9']:8.1f} {r['max']:8.1f}")
-    print(f"deadline misses: {res['deadline_misses']} ({res['misses_per_10k_ticks']:.2f} per 10,000 ticks); "
-          f"safe-state episodes: {res['safe_state_events']}")
-    print(f"plant steps slipped behind the wall clock: {res['plant_slipped_steps']} "
-          f"({100 * res['plant_slipped_fraction']:.1f} % of its 1 ms steps)")
+    print(
+        f"deadline misses: {res['deadline_misses']} ({res['misses_per_10k_ticks']:.2f} per 10,000 ticks); "
+        f"safe-state episodes: {res['safe_state_events']}"
+    )
+    print(
+        f"plant steps slipped behind the wall clock: {res['plant_slipped_steps']} "
+        f"({100 * res['plant_slipped_fraction']:.1f} % of its 1 ms steps)"
+    )
     for i, (cores, fps, tips) in enumerate(zip(res["cpu_cores"], res["camera_fps"], res["tip_updates"])):
         print(f"run {i + 1}: cores {cores}, camera {fps} fps, {tips} tip updates")
 
@@ -405,12 +426,16 @@ def print_observed(res: dict[str, Any]) -> None:
 
 def print_speed(res: dict[str, Any]) -> None:
     print(f"\n## speed: {res['sim_s']:.2f} s of hand-over (start-up excluded)  {res.get('host', '')}")
-    print(f"simulate: {res['simulate_wall_s']:.2f} s wall, {res['simulate_speed']:.2f}x real time, "
-          f"{res['simulate_cpu_per_sim_s']:.3f} CPU s per sim s (the loop, every thread)")
+    print(
+        f"simulate: {res['simulate_wall_s']:.2f} s wall, {res['simulate_speed']:.2f}x real time, "
+        f"{res['simulate_cpu_per_sim_s']:.3f} CPU s per sim s (the loop, every thread)"
+    )
     wall = "-" if res["lockstep_wall_s"] is None else f"{res['lockstep_wall_s']:.2f}"
     speed = "-" if res["lockstep_speed"] is None else f"{res['lockstep_speed']:.2f}"
-    print(f"up --lockstep: {wall} s wall, {speed}x real time, completed {res['lockstep_completed']}, "
-          f"equals simulate {res['lockstep_equals_simulate']}")
+    print(
+        f"up --lockstep: {wall} s wall, {speed}x real time, completed {res['lockstep_completed']}, "
+        f"equals simulate {res['lockstep_equals_simulate']}"
+    )
 
 
 TIP_AGE_TARGET_MS = 20.0 + 1e3 / DEFAULTS.camera_rate_hz + 10.0
@@ -442,7 +467,10 @@ def compare(results: dict[str, Any]) -> dict[str, Any]:
         rows["tip_age_p99_ms"] = (rig["tip_age_ms"]["p99"], TIP_AGE_TARGET_MS, "<=")
         if speed is not None:
             rows["tip_updates_share_of_simulate_min"] = (
-                min(t or 0 for t in rig["tip_updates"]) / speed["simulate_tip_updates"], 0.95, ">=")
+                min(t or 0 for t in rig["tip_updates"]) / speed["simulate_tip_updates"],
+                0.95,
+                ">=",
+            )
     if obs is not None:
         rows["observed_safe_state_events"] = (float(obs["safe_state_events"]), 0.0, "<=")
         if bare_misses is not None:
@@ -450,9 +478,10 @@ def compare(results: dict[str, Any]) -> dict[str, Any]:
     if speed is not None:
         rows["lockstep_speed_x_realtime"] = (speed["lockstep_speed"] or 0.0, 3.0, ">=")
         rows["simulate_speed_x_realtime"] = (speed["simulate_speed"], 4.0, ">=")
-    return {name: {"value": v, "target": t, "rule": r,
-                   "met": None if not r else bool(v <= t if r == "<=" else v >= t)}
-            for name, (v, t, r) in rows.items()}
+    return {
+        name: {"value": v, "target": t, "rule": r, "met": None if not r else bool(v <= t if r == "<=" else v >= t)}
+        for name, (v, t, r) in rows.items()
+    }
 
 
 def print_compare(res: dict[str, Any]) -> None:
@@ -490,7 +519,7 @@ def proc_table() -> dict[int, tuple[int, int]]:
 
 def parse_stat(text: str) -> tuple[int, int]:
     """(ppid, starttime) from the text of ``/proc/<pid>/stat`` (the command may hold spaces and ')')."""
-    fields = text[text.rindex(")") + 2:].split()
+    fields = text[text.rindex(")") + 2 :].split()
     return int(fields[1]), int(fields[19])
 
 
@@ -571,9 +600,14 @@ def up_child(prefix: list[str], tmp: Path, timeout_s: float) -> dict[str, Any]:
             log_path = child.log_path
     finally:
         stragglers = stop_stragglers(seen)
-    return {"summary": last_json_line(log_path.read_text(errors="replace")), "returned": returned,
-            "wall_s": wall_s, "stragglers": stragglers, "affinities": sorted(affinities),
-            "cmd": " ".join(cmd)}
+    return {
+        "summary": last_json_line(log_path.read_text(errors="replace")),
+        "returned": returned,
+        "wall_s": wall_s,
+        "stragglers": stragglers,
+        "affinities": sorted(affinities),
+        "cmd": " ".join(cmd),
+    }
 
 
 def _cpus_allowed(pid: int) -> str:
@@ -592,13 +626,20 @@ def up_figures(summary: dict | None) -> dict[str, Any]:
     ticks = s.get("controller_ticks")
     misses = s.get("deadline_misses")
     tip_age = s.get("tip_age_ms") or {}
-    return {"completed": bool(s.get("completed")), "camera_fps": s.get("camera_fps"),
-            "safe_state_events": s.get("safe_state_events"), "watchdog_events": s.get("plant_watchdog_events"),
-            "deadline_misses": misses, "controller_ticks": ticks,
-            "misses_per_1k_ticks": None if not ticks or misses is None else 1e3 * misses / ticks,
-            "tip_age_p99_ms": tip_age.get("p99"), "plant_slipped_steps": s.get("plant_slipped_steps"),
-            "cpu_cores": s.get("cpu_cores"), "end": s.get("end"),
-            "max_internal_force_N": s.get("max_internal_force_N")}
+    return {
+        "completed": bool(s.get("completed")),
+        "camera_fps": s.get("camera_fps"),
+        "safe_state_events": s.get("safe_state_events"),
+        "watchdog_events": s.get("plant_watchdog_events"),
+        "deadline_misses": misses,
+        "controller_ticks": ticks,
+        "misses_per_1k_ticks": None if not ticks or misses is None else 1e3 * misses / ticks,
+        "tip_age_p99_ms": tip_age.get("p99"),
+        "plant_slipped_steps": s.get("plant_slipped_steps"),
+        "cpu_cores": s.get("cpu_cores"),
+        "end": s.get("end"),
+        "max_internal_force_N": s.get("max_internal_force_N"),
+    }
 
 
 def bench_cpus0(args: argparse.Namespace) -> dict[str, Any]:
@@ -612,9 +653,20 @@ def bench_cpus0(args: argparse.Namespace) -> dict[str, Any]:
 
 def print_up(res: dict[str, Any], title: str) -> None:
     print(f"\n## {title}  {res.get('host', '')}")
-    for name in ("completed", "camera_fps", "safe_state_events", "watchdog_events", "deadline_misses",
-                 "controller_ticks", "misses_per_1k_ticks", "tip_age_p99_ms", "plant_slipped_steps",
-                 "max_internal_force_N", "cpu_cores", "end"):
+    for name in (
+        "completed",
+        "camera_fps",
+        "safe_state_events",
+        "watchdog_events",
+        "deadline_misses",
+        "controller_ticks",
+        "misses_per_1k_ticks",
+        "tip_age_p99_ms",
+        "plant_slipped_steps",
+        "max_internal_force_N",
+        "cpu_cores",
+        "end",
+    ):
         if name in res:
             v = res[name]
             print(f"{name:22} {v:.2f}" if isinstance(v, float) else f"{name:22} {v}")
@@ -624,8 +676,10 @@ def print_up(res: dict[str, Any], title: str) -> None:
 
 
 def print_cpus0(res: dict[str, Any]) -> None:
-    print_up(res, f"cpus0: the whole rig on CPU {res['cpus']} (taskset -c {res['cpus']} handover up --json, harness "
-                  f"included)")
+    print_up(
+        res,
+        f"cpus0: the whole rig on CPU {res['cpus']} (taskset -c {res['cpus']} handover up --json, harness included)",
+    )
 
 
 BUSY_LOOP = ["sh", "-c", "exec yes > /dev/null"]
@@ -647,8 +701,11 @@ def bench_busy2(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def print_busy2(res: dict[str, Any]) -> None:
-    print_up(res, f"busy2: handover up beside {res['busy_loops']} busy loops (yes > /dev/null), handover record "
-                  f"of every key and handover hz '**'")
+    print_up(
+        res,
+        f"busy2: handover up beside {res['busy_loops']} busy loops (yes > /dev/null), handover record "
+        f"of every key and handover hz '**'",
+    )
 
 
 TARGETS_16: tuple[tuple[str, str, str, float | bool, str], ...] = (
@@ -688,16 +745,25 @@ def targets_16(results: dict[str, Any]) -> dict[str, dict[str, Any]]:
             continue
         value = max(res["services_cores"], default=None) if name == "services_cores_max" else res.get(name)
         met = judge(value, target, rule)
-        rows[label] = {"part": part, "value": value, "target": target, "rule": rule, "met": bool(met),
-                       "missing": met is None}
+        rows[label] = {
+            "part": part,
+            "value": value,
+            "target": target,
+            "rule": rule,
+            "met": bool(met),
+            "missing": met is None,
+        }
     return rows
 
 
 def host_line(host: dict[str, Any]) -> str:
     """The host-speed figure printed beside every result (see :func:`bench_speed.host_speed`)."""
     sim = host.get("simulate_cpu_per_sim_s")
-    return (f"[host: mj_step {host['mj_step_us']:.1f} us" +
-            (f", simulate {sim:.3f} CPU s per sim s" if sim is not None else "") + "]")
+    return (
+        f"[host: mj_step {host['mj_step_us']:.1f} us"
+        + (f", simulate {sim:.3f} CPU s per sim s" if sim is not None else "")
+        + "]"
+    )
 
 
 def print_targets_16(rows: dict[str, dict[str, Any]], host: str) -> None:
@@ -725,19 +791,41 @@ def sample_messages() -> dict[str, m.Message]:
         "GripCommand": m.GripCommand(**h, arm="arm1", close=True, request_id=1),
         "GripStatus": m.GripStatus(**h, arm="arm1", closed=True, accepted=True, reason="", request_id=1),
         "SceneState": m.SceneState(**h, qpos=rng.normal(size=23), qvel=rng.normal(size=20)),
-        "CameraFrame": m.CameraFrame.from_image(rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), **h,
-                                                t_capture_s=1.0),
-        "TipEstimate": m.TipEstimate(**h, p_W_tip_xy=rng.normal(size=2), t_capture_s=1.0, pixel=np.ones(2),
-                                     found=True, quality=0.9),
-        "ControllerTiming": m.ControllerTiming(**h, tick=np.arange(30), lateness_us=rng.random(30),
-                                               compute_us=rng.random(30), joint_age_ms=rng.random(30),
-                                               tip_age_ms=rng.random(30), overrun=np.zeros(30, bool)),
-        "ControllerState": m.ControllerState(**h, k=1, phase="handover", rho=np.ones(2) / 2,
-                                             f_W_hand=rng.normal(size=(2, 3)), theta_hat=np.zeros(2),
-                                             p_W_base_hat=np.zeros(3), fault=""),
-        "GroundTruth": m.GroundTruth(**h, p_W_base=np.zeros(3), quat_W_base=q / np.linalg.norm(q),
-                                     theta=np.zeros(2), theta_dot=np.zeros(2), p_W_tip=np.zeros(3),
-                                     f_W_hand=np.zeros((2, 3)), tau_W_hand=np.zeros((2, 3))),
+        "CameraFrame": m.CameraFrame.from_image(
+            rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), **h, t_capture_s=1.0
+        ),
+        "TipEstimate": m.TipEstimate(
+            **h, p_W_tip_xy=rng.normal(size=2), t_capture_s=1.0, pixel=np.ones(2), found=True, quality=0.9
+        ),
+        "ControllerTiming": m.ControllerTiming(
+            **h,
+            tick=np.arange(30),
+            lateness_us=rng.random(30),
+            compute_us=rng.random(30),
+            joint_age_ms=rng.random(30),
+            tip_age_ms=rng.random(30),
+            overrun=np.zeros(30, bool),
+        ),
+        "ControllerState": m.ControllerState(
+            **h,
+            k=1,
+            phase="handover",
+            rho=np.ones(2) / 2,
+            f_W_hand=rng.normal(size=(2, 3)),
+            theta_hat=np.zeros(2),
+            p_W_base_hat=np.zeros(3),
+            fault="",
+        ),
+        "GroundTruth": m.GroundTruth(
+            **h,
+            p_W_base=np.zeros(3),
+            quat_W_base=q / np.linalg.norm(q),
+            theta=np.zeros(2),
+            theta_dot=np.zeros(2),
+            p_W_tip=np.zeros(3),
+            f_W_hand=np.zeros((2, 3)),
+            tau_W_hand=np.zeros((2, 3)),
+        ),
         "PlantStatus": m.PlantStatus(**h, watchdog_engaged=False, lockstep=False, reason=""),
     }
 
@@ -777,9 +865,14 @@ def _array_codec_choice() -> dict[str, float]:
             best = min(best, (time.perf_counter_ns() - t) / n * 1e-3)
         return best
 
-    return {"vec6_list_us": per_call_us(list_rt, 20000), "vec6_bytes_us": per_call_us(bytes_rt, 20000),
-            "vec6_list_bytes": len(as_list), "vec6_bytes_bytes": len(as_bytes),
-            "frame_bytes_us": per_call_us(frame_bytes_rt, 50), "frame_list_us": per_call_us(frame_list_rt, 2)}
+    return {
+        "vec6_list_us": per_call_us(list_rt, 20000),
+        "vec6_bytes_us": per_call_us(bytes_rt, 20000),
+        "vec6_list_bytes": len(as_list),
+        "vec6_bytes_bytes": len(as_bytes),
+        "frame_bytes_us": per_call_us(frame_bytes_rt, 50),
+        "frame_list_us": per_call_us(frame_list_rt, 2),
+    }
 
 
 def bench_messages(args: argparse.Namespace) -> dict[str, Any]:
@@ -809,23 +902,33 @@ def bench_messages(args: argparse.Namespace) -> dict[str, Any]:
             cls.decode(msg.encode())
             paced[i] = (time.perf_counter_ns() - t) * 1e-3
         p = rt.percentiles(paced)
-        out["types"][name] = {"bytes": len(data), "encode_hot_us": best_enc, "decode_hot_us": best_dec,
-                              "roundtrip_paced_us": p.as_dict()}
+        out["types"][name] = {
+            "bytes": len(data),
+            "encode_hot_us": best_enc,
+            "decode_hot_us": best_dec,
+            "roundtrip_paced_us": p.as_dict(),
+        }
     return out
 
 
 def print_messages(res: dict[str, Any]) -> None:
-    print(f"\n## messages: encode / decode cost (us); paced = encode+decode once per 3 ms (cold caches)  "
-          f"{res.get('host', '')}")
+    print(
+        f"\n## messages: encode / decode cost (us); paced = encode+decode once per 3 ms (cold caches)  "
+        f"{res.get('host', '')}"
+    )
     print(f"{'type':18} {'bytes':>7} {'enc hot':>8} {'dec hot':>8} {'paced p50':>10} {'paced p99':>10}")
     for name, v in res["types"].items():
         p = v["roundtrip_paced_us"]
-        print(f"{name:18} {v['bytes']:7d} {v['encode_hot_us']:8.1f} {v['decode_hot_us']:8.1f} "
-              f"{p['p50']:10.1f} {p['p99']:10.1f}")
+        print(
+            f"{name:18} {v['bytes']:7d} {v['encode_hot_us']:8.1f} {v['decode_hot_us']:8.1f} "
+            f"{p['p50']:10.1f} {p['p99']:10.1f}"
+        )
     a = res["array_codec"]
-    print(f"array codec choice (pack+unpack+check, us): 6-vector list {a['vec6_list_us']:.2f} vs bytes "
-          f"{a['vec6_bytes_us']:.2f}; 320x240x3 frame bytes {a['frame_bytes_us']:.1f} vs list "
-          f"{a['frame_list_us']:.0f}")
+    print(
+        f"array codec choice (pack+unpack+check, us): 6-vector list {a['vec6_list_us']:.2f} vs bytes "
+        f"{a['vec6_bytes_us']:.2f}; 320x240x3 frame bytes {a['frame_bytes_us']:.1f} vs list "
+        f"{a['frame_list_us']:.0f}"
+    )
 
 
 PARTS: dict[str, tuple[Callable[[argparse.Namespace], dict[str, Any]], Callable[[dict[str, Any]], None]]] = {
@@ -843,19 +946,37 @@ PARTS: dict[str, tuple[Callable[[argparse.Namespace], dict[str, Any]], Callable[
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--parts", nargs="+", choices=list(PARTS), default=None,
-                   help="default: all, or only those of --cpus / --busy when either is given")
+    p.add_argument(
+        "--parts",
+        nargs="+",
+        choices=list(PARTS),
+        default=None,
+        help="default: all, or only those of --cpus / --busy when either is given",
+    )
     p.add_argument("--messages", action="store_true", help="shorthand for --parts messages")
     p.add_argument("--duration-s", type=float, default=10.0, help="duration of the loop and of each ping-pong run")
     p.add_argument("--paced-s", type=float, default=6.0, help="total duration of the paced codec runs")
     p.add_argument("--spin-us", type=float, nargs="+", default=[0.0, 200.0], help="loop variants (0: pure sleep)")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU (default: no pinning)")
-    p.add_argument("--cpus", default=None, metavar="LIST",
-                   help="run the cpus0 part with the whole rig on these CPUs (taskset -c LIST; part default 0)")
-    p.add_argument("--busy", type=int, default=None, metavar="N",
-                   help="run the busy2 part with N busy loops beside the rig (part default 2)")
-    p.add_argument("--up-timeout-s", type=float, default=UP_TIMEOUT_S,
-                   help=f"stop a handover up child after this long (default {UP_TIMEOUT_S:.0f} s)")
+    p.add_argument(
+        "--cpus",
+        default=None,
+        metavar="LIST",
+        help="run the cpus0 part with the whole rig on these CPUs (taskset -c LIST; part default 0)",
+    )
+    p.add_argument(
+        "--busy",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the busy2 part with N busy loops beside the rig (part default 2)",
+    )
+    p.add_argument(
+        "--up-timeout-s",
+        type=float,
+        default=UP_TIMEOUT_S,
+        help=f"stop a handover up child after this long (default {UP_TIMEOUT_S:.0f} s)",
+    )
     p.add_argument("--json", metavar="FILE", help="write all figures as JSON ('-' for stdout)")
     p.add_argument("--pong-port", type=int, help=argparse.SUPPRESS)
     p.add_argument("--pong-lowlatency", action="store_true", help=argparse.SUPPRESS)
@@ -867,8 +988,11 @@ def select_parts(args: argparse.Namespace) -> list[str]:
     ``--cpus`` and ``busy2`` for ``--busy``; else, with neither, all."""
     if args.messages:
         return ["messages"]
-    asked = set(args.parts or ()) | ({"cpus0"} if args.cpus is not None else set()) | \
-        ({"busy2"} if args.busy is not None else set())
+    asked = (
+        set(args.parts or ())
+        | ({"cpus0"} if args.cpus is not None else set())
+        | ({"busy2"} if args.busy is not None else set())
+    )
     return [p for p in PARTS if p in asked] if asked else list(PARTS)
 
 

@@ -20,7 +20,7 @@ def process_cpu_s(pid: int) -> float:
     """CPU seconds process ``pid`` has used so far; OSError if it is gone."""
     with open(f"/proc/{pid}/stat", "rb") as f:
         stat = f.read()
-    fields = stat[stat.rindex(b")") + 2:].split()  # after the command name, which may hold spaces
+    fields = stat[stat.rindex(b")") + 2 :].split()  # after the command name, which may hold spaces
     return (int(fields[11]) + int(fields[12])) * _TICK_S  # fields 14, 15 of proc(5): utime, stime
 
 

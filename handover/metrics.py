@@ -137,7 +137,7 @@ def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed
         "completed": bool(completed),
         "max_abs_theta_rad": float(np.abs(a["theta_rad"]).max()),
         "max_internal_force_N": float(f_int_both.max()) if both.any() else None,
-        "rms_internal_force_N": float(np.sqrt(np.mean(f_int_both ** 2))) if both.any() else None,
+        "rms_internal_force_N": float(np.sqrt(np.mean(f_int_both**2))) if both.any() else None,
         "max_commanded_excess_N": float(excess[both].max()) if both.any() else None,
         "max_force_jump_N": float(df[window].max()) if window.any() else None,
         "max_torque_jump_Nm": float(dtau[window].max()) if window.any() else None,

@@ -43,9 +43,9 @@ import numpy as np
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
 from handover.summary import run_summary
+from services.controller.build import build_controller, controller_config
 from services.controller.controller import DONE, ControllerConfig, ControllerOutputs
 from services.controller.guard import InputGuard
-from services.controller.build import build_controller, controller_config
 from services.controller.supervised import SupervisedController
 from services.controller.tips import DueTips, TipSchedule
 from services.plant.plant import Watchdog, plant_from_run
@@ -56,6 +56,7 @@ from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 
 log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -112,7 +113,7 @@ def _arms_view(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     lo = int(idx.flat[0])
     if not np.array_equal(idx.ravel(), np.arange(lo, lo + idx.size)):
         raise ConfigError(f"the arms' dofs must be consecutive, got {idx.tolist()}")
-    return a[lo:lo + idx.size].reshape(idx.shape)
+    return a[lo : lo + idx.size].reshape(idx.shape)
 
 
 class InProcessRig:
@@ -128,8 +129,12 @@ class InProcessRig:
         self.t_s = states[0].t_s
         """Sim time (s) of the plant's newest readings: the period to compute."""
         self.watchdog = Watchdog(self.plant, run_cfg.watchdog_s)
-        controller = build_controller(rig.DEFAULT_PARAMS, run_cfg.scenario_spec,
-                                      controller_config(run_cfg, config.controller), np.array([s.q for s in states]))
+        controller = build_controller(
+            rig.DEFAULT_PARAMS,
+            run_cfg.scenario_spec,
+            controller_config(run_cfg, config.controller),
+            np.array([s.q for s in states]),
+        )
         self.sup = SupervisedController(InputGuard.from_run(run_cfg), controller)
         self.sup.start()
         self.period_s = run_cfg.period_s
@@ -139,8 +144,9 @@ class InProcessRig:
         self.gap = config.tip_gap_s
         self.t_cmd = 0.0  # sim time of the newest torques computed (the service's newest TorqueCommand)
         self.torque_line = TorqueDelayLine(config.torque_delay_periods) if config.torque_delay_periods else None
-        self.qacc_arms = _arms_view(self.plant.data.qacc,
-                                    np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS]))
+        self.qacc_arms = _arms_view(
+            self.plant.data.qacc, np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS])
+        )
 
     def tips(self, k: int, t: float) -> DueTips:
         """Period ``k``'s frame (a camera period outside the gap) and the tip estimates due at ``t``."""
@@ -219,8 +225,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
             t = rig_.t_s
             out = rig_.control(k, t)
             gt = plant.ground_truth()
-            record.append(t, out, gt.theta_rad, gt.p_W_base, gt.f_W_hand_on_base_N, plant.grip_status(),
-                          rig_.qacc_arms)
+            record.append(t, out, gt.theta_rad, gt.p_W_base, gt.f_W_hand_on_base_N, plant.grip_status(), rig_.qacc_arms)
             phases.update(t, out, record)
             theta_x, theta_y = gt.theta_rad.tolist()
             if abs(theta_x) > THETA_FALLEN_RAD or abs(theta_y) > THETA_FALLEN_RAD:
@@ -233,6 +238,7 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
         rig_.vision.close()
     loop_wall_s = time.perf_counter() - t_loop
     arrays = record.arrays()
-    summary = run_summary(arrays, config.run, rig_.sup.facts(), fallen, out.phase if out is not None else "",
-                          plant.grip_status())
+    summary = run_summary(
+        arrays, config.run, rig_.sup.facts(), fallen, out.phase if out is not None else "", plant.grip_status()
+    )
     return SimResult(summary, arrays, loop_wall_s)

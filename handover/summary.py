@@ -25,8 +25,14 @@ def completed(fallen: bool, last_phase: str, grip_closed: tuple[bool, bool]) -> 
     return (not fallen) and last_phase == DONE_PHASE and tuple(grip_closed) == GRIPS_AT_END
 
 
-def run_summary(arrays: dict[str, np.ndarray], run: RunConfig, facts: ControllerFacts, fallen: bool,
-                last_phase: str, grip_closed: tuple[bool, bool]) -> dict[str, Any]:
+def run_summary(
+    arrays: dict[str, np.ndarray],
+    run: RunConfig,
+    facts: ControllerFacts,
+    fallen: bool,
+    last_phase: str,
+    grip_closed: tuple[bool, bool],
+) -> dict[str, Any]:
     """The summary both runners print: :func:`~handover.metrics.summarise` of the per-tick
     ``arrays`` (:meth:`~handover.metrics.RunRecord.arrays`; with no tick only ``completed``), the
     run's scenario, switching, design and seed, ``fallen``, and the controller's ``facts`` (its tip
@@ -35,17 +41,19 @@ def run_summary(arrays: dict[str, np.ndarray], run: RunConfig, facts: Controller
     after it (:func:`completed`)."""
     done = completed(fallen, last_phase, grip_closed)
     summary = summarise(arrays, facts.phase_times, done) if arrays["t_s"].size else {"completed": False}
-    summary.update({
-        "scenario": run.scenario,
-        "switching": run.switching,
-        "design": run.design,
-        "seed": run.seed,
-        "fallen": fallen,
-        "tip_updates": facts.tip_updates,
-        "tip_outliers": facts.tip_outliers,
-        "max_innovation_sigmas": facts.max_innovation_sigmas,
-        "tip_rejected_stale": facts.tip_rejected_stale,
-        "safe_state_events": facts.safe_state_events,
-        "last_fault": facts.last_fault,
-    })
+    summary.update(
+        {
+            "scenario": run.scenario,
+            "switching": run.switching,
+            "design": run.design,
+            "seed": run.seed,
+            "fallen": fallen,
+            "tip_updates": facts.tip_updates,
+            "tip_outliers": facts.tip_outliers,
+            "max_innovation_sigmas": facts.max_innovation_sigmas,
+            "tip_rejected_stale": facts.tip_rejected_stale,
+            "safe_state_events": facts.safe_state_events,
+            "last_fault": facts.last_fault,
+        }
+    )
     return summary

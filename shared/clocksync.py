@@ -45,8 +45,7 @@ class RoundTrip:
 
 def round_trip(t1: int, t2: int, t3: int, t4: int) -> RoundTrip:
     """The NTP sample of timestamps ``t1``/``t4`` (local clock) and ``t2``/``t3`` (remote clock), ns."""
-    return RoundTrip(offset=((t2 - t1) + (t3 - t4)) / 2.0, delay=(t4 - t1) - (t3 - t2),
-                     residence=t3 - t2, rtt=t4 - t1)
+    return RoundTrip(offset=((t2 - t1) + (t3 - t4)) / 2.0, delay=(t4 - t1) - (t3 - t2), residence=t3 - t2, rtt=t4 - t1)
 
 
 class ClockOffset:

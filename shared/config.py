@@ -58,8 +58,10 @@ def check_design_period(design: str, period_s: float) -> None:
     if not period_s > 0.0:
         raise ConfigError(f"period_s must be > 0, got {period_s}")
     if design == "paper" and abs(period_s - paper.CONTROL_PERIOD_S) > 1e-12:
-        raise ConfigError(f"design 'paper' is the printed K, discrete-time at T = {paper.CONTROL_PERIOD_S * 1e3:g} ms; "
-                          f"for period_s = {period_s} use design 'redesign'")
+        raise ConfigError(
+            f"design 'paper' is the printed K, discrete-time at T = {paper.CONTROL_PERIOD_S * 1e3:g} ms; "
+            f"for period_s = {period_s} use design 'redesign'"
+        )
 
 
 def _setting(default: Any, help: str, used_by: tuple[str, ...]) -> Any:
@@ -70,33 +72,46 @@ def _setting(default: Any, help: str, used_by: tuple[str, ...]) -> Any:
 class RunConfig:
     """Every setting of one run; defaults reproduce the paper's stopped experiment (§4.3)."""
 
-    scenario: str = _setting("stopped", "stopped | moving (the base at 3 cm/s, paper Fig. 5)",
-                             ("simulate", "plant", "controller"))
-    switching: str = _setting("dbf", "dbf (the paper) | hard | reliable (the baselines)",
-                              ("simulate", "controller"))
-    design: str = _setting("paper", "paper (the printed K, 3 ms only) | redesign (K from §4.2 at period_s)",
-                           ("simulate", "controller"))
+    scenario: str = _setting(
+        "stopped", "stopped | moving (the base at 3 cm/s, paper Fig. 5)", ("simulate", "plant", "controller")
+    )
+    switching: str = _setting("dbf", "dbf (the paper) | hard | reliable (the baselines)", ("simulate", "controller"))
+    design: str = _setting(
+        "paper", "paper (the printed K, 3 ms only) | redesign (K from §4.2 at period_s)", ("simulate", "controller")
+    )
     seed: int = _setting(0, "seed of every noise source (encoders, camera)", CONSUMERS)
-    max_duration_s: float = _setting(0.0, "sim-time budget of the run (s); 0: the scenario's (40 s)",
-                                     ("simulate", "plant", "controller"))
+    max_duration_s: float = _setting(
+        0.0, "sim-time budget of the run (s); 0: the scenario's (40 s)", ("simulate", "plant", "controller")
+    )
     initial_theta_rad: tuple[float, float] = _setting(
-        (0.02, 0.0), "initial tilt of the pendulum about x and y (rad): the disturbance arm 1 rejects",
-        ("simulate", "plant"))
-    period_s: float = _setting(paper.CONTROL_PERIOD_S, "control period (s); the paper's loop ran every 3 ms",
-                               CONSUMERS)
+        (0.02, 0.0),
+        "initial tilt of the pendulum about x and y (rad): the disturbance arm 1 rejects",
+        ("simulate", "plant"),
+    )
+    period_s: float = _setting(paper.CONTROL_PERIOD_S, "control period (s); the paper's loop ran every 3 ms", CONSUMERS)
     camera_rate_hz: float = _setting(60.0, "overhead camera frame rate (Hz), a 60 Hz video camera", CONSUMERS)
-    tip_latency_s: float = _setting(0.020, "modelled frame capture to tip estimate at the controller (s); "
-                                           "in-process and lockstep runs", ("simulate", "controller"))
-    lockstep: bool = _setting(False, "deterministic: period k advances when its inputs are in "
-                                     "(same result as `handover simulate`)", ("plant", "vision", "controller"))
-    realtime: bool = _setting(True, "ask for SCHED_FIFO and freeze the gc (degrades gracefully when refused)",
-                              ("plant", "controller"))
-    watchdog_s: float = _setting(0.100, "the plant holds the arms when torque commands are older than this (s); "
-                                        "real time", ("plant",))
-    joint_stale_s: float = _setting(0.050, "the controller goes safe beyond this joint-state age (s)",
-                                    ("controller",))
-    tip_stale_s: float = _setting(0.800, "the controller goes safe beyond this tip-estimate age (s), a cap on the guard's covariance bound",
-                                  ("controller",))
+    tip_latency_s: float = _setting(
+        0.020,
+        "modelled frame capture to tip estimate at the controller (s); in-process and lockstep runs",
+        ("simulate", "controller"),
+    )
+    lockstep: bool = _setting(
+        False,
+        "deterministic: period k advances when its inputs are in (same result as `handover simulate`)",
+        ("plant", "vision", "controller"),
+    )
+    realtime: bool = _setting(
+        True, "ask for SCHED_FIFO and freeze the gc (degrades gracefully when refused)", ("plant", "controller")
+    )
+    watchdog_s: float = _setting(
+        0.100, "the plant holds the arms when torque commands are older than this (s); real time", ("plant",)
+    )
+    joint_stale_s: float = _setting(0.050, "the controller goes safe beyond this joint-state age (s)", ("controller",))
+    tip_stale_s: float = _setting(
+        0.800,
+        "the controller goes safe beyond this tip-estimate age (s), a cap on the guard's covariance bound",
+        ("controller",),
+    )
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -107,12 +122,16 @@ class RunConfig:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
         steps = self.period_s / PHYSICS_STEP_S
         if not (abs(steps - round(steps)) < 1e-9 and round(steps) >= 1):
-            raise ConfigError(f"period_s must be a positive whole number of {PHYSICS_STEP_S * 1e3:g} ms physics "
-                              f"steps, got {self.period_s}")
+            raise ConfigError(
+                f"period_s must be a positive whole number of {PHYSICS_STEP_S * 1e3:g} ms physics "
+                f"steps, got {self.period_s}"
+            )
         check_design_period(self.design, self.period_s)
         if not 0.0 < self.camera_rate_hz <= 1.0 / self.period_s:
-            raise ConfigError(f"camera_rate_hz must be in (0, {1.0 / self.period_s:g}] (one frame per control "
-                              f"period at most), got {self.camera_rate_hz}")
+            raise ConfigError(
+                f"camera_rate_hz must be in (0, {1.0 / self.period_s:g}] (one frame per control "
+                f"period at most), got {self.camera_rate_hz}"
+            )
         if not self.tip_latency_s >= 0.0:
             raise ConfigError(f"tip_latency_s must be >= 0, got {self.tip_latency_s}")
         if not 0.0 < self.watchdog_s < 10.0:
@@ -121,9 +140,11 @@ class RunConfig:
             raise ConfigError("joint_stale_s and tip_stale_s must be > 0")
         if not self.tip_latency_s < self.tip_stale_s:
             # every tip estimate would arrive stale: the guard would go safe at the first one
-            raise ConfigError(f"tip_latency_s ({self.tip_latency_s:g} s) must be below tip_stale_s "
-                              f"({self.tip_stale_s:g} s): every tip estimate would arrive stale; lower "
-                              f"tip_latency_s or raise tip_stale_s")
+            raise ConfigError(
+                f"tip_latency_s ({self.tip_latency_s:g} s) must be below tip_stale_s "
+                f"({self.tip_stale_s:g} s): every tip estimate would arrive stale; lower "
+                f"tip_latency_s or raise tip_stale_s"
+            )
         if not self.max_duration_s >= 0.0:
             raise ConfigError(f"max_duration_s must be >= 0 (0: the scenario's budget), got {self.max_duration_s}")
         if len(self.initial_theta_rad) != 2:
@@ -224,8 +245,7 @@ def load_file(path: str | Path) -> dict[str, Any]:
     try:
         data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"run configuration {path} is not valid {path.suffix.lstrip('.') or 'json'}: "
-                          f"{exc}") from None
+        raise ConfigError(f"run configuration {path} is not valid {path.suffix.lstrip('.') or 'json'}: {exc}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"run configuration {path} must hold a table of settings, got {type(data).__name__}")
     return data
@@ -242,8 +262,9 @@ def parse_assignments(items: Iterable[str]) -> dict[str, str]:
     return out
 
 
-def load(path: str | Path | None = None, scenario: str | None = None,
-         overrides: Mapping[str, Any] | None = None) -> RunConfig:
+def load(
+    path: str | Path | None = None, scenario: str | None = None, overrides: Mapping[str, Any] | None = None
+) -> RunConfig:
     """The run configuration from its layers: defaults, ``path``, ``scenario``, ``overrides``."""
     cfg = DEFAULTS
     if path is not None:
@@ -263,29 +284,49 @@ def add_run_arguments(parser: argparse.ArgumentParser, consumer: str | None = No
     """``--run-config FILE``, ``--set FIELD=VALUE`` and one flag per field ``consumer`` reads
     (every field for None), each with the field's help and default."""
     g = parser.add_argument_group("run configuration (defaults < --run-config FILE < flags and --set)")
-    g.add_argument("--run-config", metavar="FILE", default=None,
-                   help="a .toml or .json file of settings (field names as keys)")
-    g.add_argument("--set", dest="run_set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override one setting, e.g. --set tip_latency_s=0.03 (repeatable)")
+    g.add_argument(
+        "--run-config", metavar="FILE", default=None, help="a .toml or .json file of settings (field names as keys)"
+    )
+    g.add_argument(
+        "--set",
+        dest="run_set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override one setting, e.g. --set tip_latency_s=0.03 (repeatable)",
+    )
     for name in field_names(consumer):
         f = _FIELDS[name]
         default = f.default
         text = f"{f.metadata['help']} (default {default})"
         if isinstance(default, bool):
-            g.add_argument(_flag(name), dest=f"run_{name}", action=argparse.BooleanOptionalAction,
-                           default=None, help=text)
+            g.add_argument(
+                _flag(name), dest=f"run_{name}", action=argparse.BooleanOptionalAction, default=None, help=text
+            )
         elif isinstance(default, tuple):
-            g.add_argument(_flag(name), dest=f"run_{name}", type=float, nargs=len(default), default=None,
-                           metavar=("X", "Y"), help=text)
+            g.add_argument(
+                _flag(name),
+                dest=f"run_{name}",
+                type=float,
+                nargs=len(default),
+                default=None,
+                metavar=("X", "Y"),
+                help=text,
+            )
         else:
-            g.add_argument(_flag(name), dest=f"run_{name}", type=type(default), default=None,
-                           metavar=name.rsplit("_", 1)[-1].upper(), help=text)
+            g.add_argument(
+                _flag(name),
+                dest=f"run_{name}",
+                type=type(default),
+                default=None,
+                metavar=name.rsplit("_", 1)[-1].upper(),
+                help=text,
+            )
 
 
 def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     """The layered run configuration of a command line built by :func:`add_run_arguments`."""
-    flags = {name: getattr(args, f"run_{name}") for name in _FIELDS
-             if getattr(args, f"run_{name}", None) is not None}
+    flags = {name: getattr(args, f"run_{name}") for name in _FIELDS if getattr(args, f"run_{name}", None) is not None}
     scenario = flags.pop("scenario", None)
     inline = parse_assignments(args.run_set)
     inline.update(flags)
@@ -297,5 +338,7 @@ def markdown_table() -> str:
     lines = ["| field | default | read by | meaning |", "|---|---|---|---|"]
     for name, f in _FIELDS.items():
         default = list(f.default) if isinstance(f.default, tuple) else f.default
-        lines.append(f"| `{name}` | `{json.dumps(default)}` | {', '.join(f.metadata['used_by'])} | {f.metadata['help']} |")
+        lines.append(
+            f"| `{name}` | `{json.dumps(default)}` | {', '.join(f.metadata['used_by'])} | {f.metadata['help']} |"
+        )
     return "\n".join(lines)

@@ -122,7 +122,6 @@ class DoubleBracketFlow:
         self.t_s += dt
         return self._rho
 
-
     def _step_2(self, dt: float) -> np.ndarray:
         """:meth:`step` for n = 2 on floats: ``X``'s one free entry ``X_01`` gives the rotation
         ``U = [[c, s], [-s, c]]`` (``c, s = cos, sin(X_01 h)``) and ``H <- U^T H U``."""

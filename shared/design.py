@@ -124,7 +124,9 @@ def lqr_gain(
             sysd = discretise(LinearPlant(plant.A, b, plant.C), T_s)
             K, _, _ = ct.dlqr(sysd.A, sysd.B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
-        raise DesignError(f"LQR design failed (is the plant stabilisable from hand {input_column + 1}?): {exc}") from exc
+        raise DesignError(
+            f"LQR design failed (is the plant stabilisable from hand {input_column + 1}?): {exc}"
+        ) from exc
     return np.asarray(K, dtype=float)
 
 
@@ -337,16 +339,12 @@ def comparison_table(T_s: float = paper.CONTROL_PERIOD_S) -> list[ComparisonRow]
     plant = printed_plant()
     k_paper = paper_controller(T_s)
     k_re = redesign_controller(T_s)
-    rows = [
-        ComparisonRow(f"DK[{j}]", float(k_paper.DK[0, j]), float(k_re.DK[0, j])) for j in range(2)
-    ]
+    rows = [ComparisonRow(f"DK[{j}]", float(k_paper.DK[0, j]), float(k_re.DK[0, j])) for j in range(2)]
     eig_p, eig_r = _sorted_eigs(k_paper.AK), _sorted_eigs(k_re.AK)
     rows += [ComparisonRow(f"|eig AK|[{i}]", float(abs(eig_p[i])), float(abs(eig_r[i]))) for i in range(2)]
     dc_p = k_paper.as_statespace().dcgain()
     dc_r = k_re.as_statespace().dcgain()
-    rows += [
-        ComparisonRow(f"DC gain[{j}]", float(np.ravel(dc_p)[j]), float(np.ravel(dc_r)[j])) for j in range(2)
-    ]
+    rows += [ComparisonRow(f"DC gain[{j}]", float(np.ravel(dc_p)[j]), float(np.ravel(dc_r)[j])) for j in range(2)]
     fr = frequency_response_difference(k_re, k_paper)
     rows += [ComparisonRow(f"max rel |K(e^jwT)| diff[{j}]", float("nan"), float(fr[0, j])) for j in range(2)]
     rows.append(

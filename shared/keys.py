@@ -30,8 +30,8 @@ and the controller runs on its own 3 ms deadline clock.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError
@@ -76,9 +76,9 @@ class KeyRow:
     nominal publication rate of a run (:meth:`rate_hz`), ``None`` for purely
     event-driven keys; ``rate_text`` says how the rate comes about (at the defaults).
     ``kind`` is ``"pub"`` (put/subscribe of a typed message), ``"raw"`` (put/subscribe of
-    untyped bytes: the benchmark's baseline), ``"queryable"`` (get/reply) or ``"liveliness"`` (token). ``subscribers`` lists every process that subscribes,
-    the tools included: the services declare their subscriptions from this tuple
-    (:class:`shared.service_io.Ports` refuses any other).
+    untyped bytes: the benchmark's baseline), ``"queryable"`` (get/reply) or ``"liveliness"`` (token).
+    ``subscribers`` lists every process that subscribes, the tools included: the services declare
+    their subscriptions from this tuple (:class:`shared.service_io.Ports` refuses any other).
     """
 
     name: str
@@ -108,96 +108,170 @@ class KeyRow:
     @property
     def topic(self) -> str:
         """The key below ``handover/<rig>``, as recordings name their channels (``/controller/{arm}/torque_cmd``)."""
-        return self.pattern[len(ROOT + "/{rig}"):]
+        return self.pattern[len(ROOT + "/{rig}") :]
 
 
 WIRING: tuple[KeyRow, ...] = (
     KeyRow(
-        "joint_state", "handover/{rig}/plant/joint_state", "JointState",
-        "plant", ("recorder",), lambda c: 1.0 / PHYSICS_STEP_S,
+        "joint_state",
+        "handover/{rig}/plant/joint_state",
+        "JointState",
+        "plant",
+        ("recorder",),
+        lambda c: 1.0 / PHYSICS_STEP_S,
         f"{_hz(1.0 / PHYSICS_STEP_S)} of sim time: both arms' encoders every {PHYSICS_STEP_S * 1e3:g} ms physics step "
         f"(the full stream; the controller reads period_state); carries period index k "
         f"({DEFAULTS.steps_per_period} samples per period, the first at t_k); real time: a period's samples "
         f"put together at its end, only while subscribed",
     ),
     KeyRow(
-        "period_state", "handover/{rig}/plant/period_state", "JointState",
-        "plant", ("controller", "recorder"), lambda c: 1.0 / c.period_s,
+        "period_state",
+        "handover/{rig}/plant/period_state",
+        "JointState",
+        "plant",
+        ("controller", "recorder"),
+        lambda c: 1.0 / c.period_s,
         f"{_hz(1.0 / _T)}: the joint_state message of the first step of each {_T * 1e3:g} ms control period "
         f"(the reading of t_k, same bytes); releases the controller's period",
     ),
     KeyRow(
-        "torque_cmd", "handover/{rig}/controller/{arm}/torque_cmd", "TorqueCommand",
-        "controller", ("plant", "recorder"), lambda c: 1.0 / c.period_s,
-        f"{_hz(1.0 / _T)}: once per {_T * 1e3:g} ms tick, tagged with period index k", per_arm=True,
+        "torque_cmd",
+        "handover/{rig}/controller/{arm}/torque_cmd",
+        "TorqueCommand",
+        "controller",
+        ("plant", "recorder"),
+        lambda c: 1.0 / c.period_s,
+        f"{_hz(1.0 / _T)}: once per {_T * 1e3:g} ms tick, tagged with period index k",
+        per_arm=True,
     ),
     KeyRow(
-        "grip_cmd", "handover/{rig}/controller/{arm}/grip_cmd", "GripCommand",
-        "controller", ("plant", "recorder"), None, "on event (grasp / release)", per_arm=True,
+        "grip_cmd",
+        "handover/{rig}/controller/{arm}/grip_cmd",
+        "GripCommand",
+        "controller",
+        ("plant", "recorder"),
+        None,
+        "on event (grasp / release)",
+        per_arm=True,
     ),
     KeyRow(
-        "grip_status", "handover/{rig}/plant/{arm}/grip_status", "GripStatus",
-        "plant", ("controller", "recorder"), lambda c: GRIP_HEARTBEAT_HZ,
-        f"on change + {_hz(GRIP_HEARTBEAT_HZ)} heartbeat", per_arm=True,
+        "grip_status",
+        "handover/{rig}/plant/{arm}/grip_status",
+        "GripStatus",
+        "plant",
+        ("controller", "recorder"),
+        lambda c: GRIP_HEARTBEAT_HZ,
+        f"on change + {_hz(GRIP_HEARTBEAT_HZ)} heartbeat",
+        per_arm=True,
     ),
     KeyRow(
-        "scene_state", "handover/{rig}/plant/scene_state", "SceneState",
-        "plant", ("vision", "recorder"), lambda c: 1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S),
-        f"{_hz(1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S))}: every {SCENE_EVERY_STEPS * PHYSICS_STEP_S * 1e3:g} ms of sim time (real time: at "
+        "scene_state",
+        "handover/{rig}/plant/scene_state",
+        "SceneState",
+        "plant",
+        ("vision", "recorder"),
+        lambda c: 1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S),
+        f"{_hz(1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S))}: every "
+        f"{SCENE_EVERY_STEPS * PHYSICS_STEP_S * 1e3:g} ms of sim time (real time: at "
         f"the first period end after it is due, that end's state), so vision renders from a copy without "
         f"delaying physics (lockstep: one per camera period)",
     ),
     KeyRow(
-        "plant_fault", "handover/{rig}/plant/fault", "PlantStatus",
-        "plant", ("controller", "harness", "recorder"), lambda c: PLANT_FAULT_HEARTBEAT_HZ,
+        "plant_fault",
+        "handover/{rig}/plant/fault",
+        "PlantStatus",
+        "plant",
+        ("controller", "harness", "recorder"),
+        lambda c: PLANT_FAULT_HEARTBEAT_HZ,
         f"on change + {_hz(PLANT_FAULT_HEARTBEAT_HZ)} heartbeat",
     ),
     KeyRow(
-        "camera_frame", "handover/{rig}/vision/camera/frame", "CameraFrame",
-        "vision", ("recorder",), lambda c: c.camera_rate_hz,
+        "camera_frame",
+        "handover/{rig}/vision/camera/frame",
+        "CameraFrame",
+        "vision",
+        ("recorder",),
+        lambda c: c.camera_rate_hz,
         f"{_hz(DEFAULTS.camera_rate_hz)} overhead camera, raw rgb8",
     ),
     KeyRow(
-        "tip_estimate", "handover/{rig}/vision/tip_estimate", "TipEstimate",
-        "vision", ("controller", "recorder"), lambda c: c.camera_rate_hz,
+        "tip_estimate",
+        "handover/{rig}/vision/tip_estimate",
+        "TipEstimate",
+        "vision",
+        ("controller", "recorder"),
+        lambda c: c.camera_rate_hz,
         f"{_hz(DEFAULTS.camera_rate_hz)}, one per camera frame, stamped with capture sim time",
     ),
     KeyRow(
-        "controller_timing", "handover/{rig}/controller/timing", "ControllerTiming",
-        "controller", ("harness", "bench", "recorder"), lambda c: 1.0 / (c.period_s * TIMING_BATCH_TICKS),
+        "controller_timing",
+        "handover/{rig}/controller/timing",
+        "ControllerTiming",
+        "controller",
+        ("harness", "bench", "recorder"),
+        lambda c: 1.0 / (c.period_s * TIMING_BATCH_TICKS),
         f"{_hz(1.0 / (_T * TIMING_BATCH_TICKS))}: per-tick records batched every {TIMING_BATCH_TICKS} ticks",
     ),
     KeyRow(
-        "controller_state", "handover/{rig}/controller/state", "ControllerState",
-        "controller", ("harness", "recorder"), lambda c: 1.0 / (STATE_EVERY_TICKS * c.period_s),
+        "controller_state",
+        "handover/{rig}/controller/state",
+        "ControllerState",
+        "controller",
+        ("harness", "recorder"),
+        lambda c: 1.0 / (STATE_EVERY_TICKS * c.period_s),
         f"{_hz(1.0 / (STATE_EVERY_TICKS * _T))}: every {STATE_EVERY_TICKS}rd tick and on every phase change "
         f"(phase, rho, forces, estimates, fault)",
     ),
     KeyRow(
-        "ground_truth", "handover/{rig}/eval/ground_truth", "GroundTruth",
-        "plant", ("harness", "recorder"), lambda c: 1.0 / c.period_s,
+        "ground_truth",
+        "handover/{rig}/eval/ground_truth",
+        "GroundTruth",
+        "plant",
+        ("harness", "recorder"),
+        lambda c: 1.0 / c.period_s,
         f"{_hz(1.0 / _T)}: once per control period; evaluation only, the controller never subscribes",
     ),
     KeyRow(
-        "bench_ping", "handover/{rig}/bench/ping", "raw bytes",
-        "bench", ("bench",), None, "benchmark only: raw Zenoh ping-pong baseline (bench/bench_zenoh.py)",
+        "bench_ping",
+        "handover/{rig}/bench/ping",
+        "raw bytes",
+        "bench",
+        ("bench",),
+        None,
+        "benchmark only: raw Zenoh ping-pong baseline (bench/bench_zenoh.py)",
         kind="raw",
     ),
     KeyRow(
-        "bench_pong", "handover/{rig}/bench/pong", "raw bytes",
-        "bench", ("bench",), None, "benchmark only: the echo of bench_ping", kind="raw",
+        "bench_pong",
+        "handover/{rig}/bench/pong",
+        "raw bytes",
+        "bench",
+        ("bench",),
+        None,
+        "benchmark only: the echo of bench_ping",
+        kind="raw",
     ),
     KeyRow(
-        "status", "handover/{rig}/{service}/status", "status dict (JSON)",
-        "each service", ("harness", "handover CLI"), None,
+        "status",
+        "handover/{rig}/{service}/status",
+        "status dict (JSON)",
+        "each service",
+        ("harness", "handover CLI"),
+        None,
         "queryable: answers get() with version, rig, rates, counters, declared keys, phase/fault",
-        kind="queryable", per_service=True,
+        kind="queryable",
+        per_service=True,
     ),
     KeyRow(
-        "alive", "handover/{rig}/{service}/alive", "liveliness token",
-        "each service", ("harness", "handover CLI"), None,
+        "alive",
+        "handover/{rig}/{service}/alive",
+        "liveliness token",
+        "each service",
+        ("harness", "handover CLI"),
+        None,
         "declared last, once the service is ready; DELETE when it dies",
-        kind="liveliness", per_service=True,
+        kind="liveliness",
+        per_service=True,
     ),
 )
 """The whole system in one tuple: every key, its message, publisher, subscribers and rate."""
@@ -371,7 +445,7 @@ def under_rig(key_expr: str, rig: str = DEFAULT_RIG_NAME) -> str:
 
 def topic(name: str, arm: str | None = None, service: str | None = None) -> str:
     """The recording channel of row ``name``: its key below ``handover/<rig>`` (``/eval/ground_truth``)."""
-    return key(name, "RIG", arm=arm, service=service)[len(f"{ROOT}/RIG"):]
+    return key(name, "RIG", arm=arm, service=service)[len(f"{ROOT}/RIG") :]
 
 
 def topic_for_key(key_expr: str, rig: str) -> str:
@@ -380,7 +454,7 @@ def topic_for_key(key_expr: str, rig: str) -> str:
     key_expr = str(key_expr)
     if not key_expr.startswith(p) or len(key_expr) == len(p):
         raise ConfigError(f"key {key_expr!r} is not under {p}")
-    return "/" + key_expr[len(p):]
+    return "/" + key_expr[len(p) :]
 
 
 def key_for_topic(topic_: str, rig: str) -> str:

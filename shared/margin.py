@@ -179,8 +179,14 @@ class RigLoop:
         return self.K.T_s
 
 
-def rig_loop(controller: LinearController, L1: np.ndarray, H1: np.ndarray, L2: np.ndarray, camera_every: int,
-             plant: LinearPlant | None = None) -> RigLoop:
+def rig_loop(
+    controller: LinearController,
+    L1: np.ndarray,
+    H1: np.ndarray,
+    L2: np.ndarray,
+    camera_every: int,
+    plant: LinearPlant | None = None,
+) -> RigLoop:
     """The rig's loop around ``plant`` (default: the printed Sigma, hand 1) at ``controller.T_s``.
 
     ``L1``, ``H1``, ``L2`` are the estimator's (``TipDelayEstimator.L1``, ``H_Z1``, ``L2``): the
@@ -190,8 +196,16 @@ def rig_loop(controller: LinearController, L1: np.ndarray, H1: np.ndarray, L2: n
         raise ValueError(f"camera_every must be >= 1 tick, got {camera_every}")
     plant = one_input(printed_plant()) if plant is None else plant
     G = discretise(plant, controller.T_s)
-    return RigLoop(np.asarray(G.A), np.asarray(G.B), np.asarray(plant.C), controller, np.asarray(L1),
-                   np.asarray(H1), np.asarray(L2).reshape(4, 1), int(camera_every))
+    return RigLoop(
+        np.asarray(G.A),
+        np.asarray(G.B),
+        np.asarray(plant.C),
+        controller,
+        np.asarray(L1),
+        np.asarray(H1),
+        np.asarray(L2).reshape(4, 1),
+        int(camera_every),
+    )
 
 
 @dataclass(frozen=True)
@@ -213,8 +227,14 @@ class _Layout:
         return 4 + self.nk + 4 + 4 * self.slots + 1 + self.d
 
     def sl(self, name: str, j: int = 0) -> slice:
-        starts = {"x": 0, "xk": 4, "xot": 4 + self.nk, "w": 8 + self.nk, "up": 8 + self.nk + 4 * self.slots,
-                  "q": 9 + self.nk + 4 * self.slots}
+        starts = {
+            "x": 0,
+            "xk": 4,
+            "xot": 4 + self.nk,
+            "w": 8 + self.nk,
+            "up": 8 + self.nk + 4 * self.slots,
+            "q": 9 + self.nk + 4 * self.slots,
+        }
         width = {"x": 4, "xk": self.nk, "xot": 4, "w": 4, "up": 1, "q": self.d}[name]
         s = starts[name] + (4 * j if name == "w" else 0)
         return slice(s, s + width)
@@ -245,8 +265,9 @@ def rig_tick(loop: RigLoop, s: np.ndarray, k: int, d: int, tip_delay_ticks: int,
     out = np.zeros_like(s2)
     Phi = (np.eye(4) - loop.L1 @ loop.H1) @ loop.Ad  # predict, then correct with z1: the error's tick
     # (1) predict with the last output, correct with z1 = H1 x
-    xot = Phi @ s2[lay.sl("xot")] + (np.eye(4) - loop.L1 @ loop.H1) @ loop.Bd @ s2[lay.sl("up")] \
-        + loop.L1 @ (loop.H1 @ x)
+    xot = (
+        Phi @ s2[lay.sl("xot")] + (np.eye(4) - loop.L1 @ loop.H1) @ loop.Bd @ s2[lay.sl("up")] + loop.L1 @ (loop.H1 @ x)
+    )
     w = [Phi @ s2[lay.sl("w", j)] for j in range(lay.slots)]
     if tips and k % N == 0:  # (2) a frame captured now: the on-time filter's correction ...
         correction = loop.L2 @ (loop.C[1:2] @ x - loop.C[1:2] @ xot)
@@ -256,13 +277,13 @@ def rig_tick(loop: RigLoop, s: np.ndarray, k: int, d: int, tip_delay_ticks: int,
         w[((k - m) // N) % lay.slots] = np.zeros_like(xot)
     x_hat = xot + sum(w)
     # (3) K on y = [r, r + 2 l theta_hat]
-    y = loop.C[:, :1] @ x[:1] + loop.C[:, THETA_COLUMN:THETA_COLUMN + 1] @ x_hat[THETA_COLUMN:THETA_COLUMN + 1]
+    y = loop.C[:, :1] @ x[:1] + loop.C[:, THETA_COLUMN : THETA_COLUMN + 1] @ x_hat[THETA_COLUMN : THETA_COLUMN + 1]
     K = loop.K
     xk = s2[lay.sl("xk")]
     u = K.CK @ xk + K.DK @ y
     # (4) the torque path: the plant gets K's output of d ticks ago
     q = s2[lay.sl("q")]
-    applied = u if d == 0 else q[d - 1:d]
+    applied = u if d == 0 else q[d - 1 : d]
     out[lay.sl("x")] = loop.Ad @ x + loop.Bd @ applied
     out[lay.sl("xk")] = K.AK @ xk + K.BK @ y
     out[lay.sl("xot")] = xot
@@ -321,7 +342,9 @@ class SearchResult:
     trials: tuple[tuple[int, bool], ...]
 
 
-def largest_passing(passes: Callable[[int], bool], start: int, lo: int, hi: int, step: int = 1, resolution: int = 1) -> SearchResult:
+def largest_passing(
+    passes: Callable[[int], bool], start: int, lo: int, hi: int, step: int = 1, resolution: int = 1
+) -> SearchResult:
     """The largest integer ``n`` in ``[lo, hi]`` with ``passes(n)``, assuming ``passes`` holds up to a
     limit and fails beyond it (a delay margin: a longer delay never helps), in few evaluations.
 
@@ -330,7 +353,9 @@ def largest_passing(passes: Callable[[int], bool], start: int, lo: int, hi: int,
     evaluations. ``passes`` is called at most once per value. Deterministic.
     """
     if not lo <= start <= hi or step < 1 or resolution < 1:
-        raise ValueError(f"need lo <= start <= hi, step >= 1, resolution >= 1; got {lo}, {start}, {hi}, {step}, {resolution}")
+        raise ValueError(
+            f"need lo <= start <= hi, step >= 1, resolution >= 1; got {lo}, {start}, {hi}, {step}, {resolution}"
+        )
     trials: dict[int, bool] = {}
 
     def ok(n: int) -> bool:
@@ -369,8 +394,9 @@ def tip_delay_ticks(latency_s: float, T_s: float) -> int:
     return max(0, math.ceil(latency_s / T_s - 1e-9 / T_s))
 
 
-def tip_age_limit_s(theta_std_rad: np.ndarray, theta_std_max_rad: float, tip_stale_s: float, T_s: float,
-                    camera_every: int) -> float:
+def tip_age_limit_s(
+    theta_std_rad: np.ndarray, theta_std_max_rad: float, tip_stale_s: float, T_s: float, camera_every: int
+) -> float:
     """The largest tip latency (s) at which the controller's guard never goes safe, in steady state.
 
     ``theta_std_rad[j]`` is the filter's predicted theta std ``j`` ticks after the newest capture
@@ -383,7 +409,7 @@ def tip_age_limit_s(theta_std_rad: np.ndarray, theta_std_max_rad: float, tip_sta
     m = 0
     while True:
         j_last = m + camera_every - 1
-        if j_last >= std.size or not ok[m:j_last + 1].all() or j_last * T_s > tip_stale_s:
+        if j_last >= std.size or not ok[m : j_last + 1].all() or j_last * T_s > tip_stale_s:
             break
         m += 1
     if m == 0:

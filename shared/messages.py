@@ -350,7 +350,7 @@ def parse_encoding(encoding: str) -> tuple[str, int] | None:
     prefix = ENCODING_NAMESPACE + "."
     if not name.startswith(prefix) or not slash or not version.isdigit():
         return None
-    return name[len(prefix):], int(version)
+    return name[len(prefix) :], int(version)
 
 
 def decode_declared(data: bytes, encoding: str) -> Message:
@@ -359,8 +359,10 @@ def decode_declared(data: bytes, encoding: str) -> Message:
     does not match it."""
     parsed = parse_encoding(encoding)
     if parsed is None:
-        raise MessageError(f"encoding {str(encoding)!r}: not a rig message encoding "
-                           f"({MSGPACK_MIME};{ENCODING_NAMESPACE}.<Type>/<schema>)")
+        raise MessageError(
+            f"encoding {str(encoding)!r}: not a rig message encoding "
+            f"({MSGPACK_MIME};{ENCODING_NAMESPACE}.<Type>/<schema>)"
+        )
     name, version = parsed
     cls = MESSAGE_TYPES.get(name)
     if cls is None:

@@ -59,9 +59,7 @@ class LinearPlant:
             object.__setattr__(self, name, arr)
         n = self.A.shape[0]
         if self.A.shape != (n, n) or self.B.shape[0] != n or self.C.shape[1] != n:
-            raise ValueError(
-                f"inconsistent plant shapes A{self.A.shape} B{self.B.shape} C{self.C.shape}"
-            )
+            raise ValueError(f"inconsistent plant shapes A{self.A.shape} B{self.B.shape} C{self.C.shape}")
 
     def as_statespace(self) -> ct.StateSpace:
         """The plant as a continuous-time python-control ``StateSpace`` (D = 0)."""
@@ -175,9 +173,7 @@ def fit_printed_sigma(g_mps2: float = G_MPS2) -> SigmaFit:
     the large ``a42`` does not dominate.
     """
     l_m = paper.C_PRINTED[1, 1] / 2.0
-    target = np.array(
-        [paper.A_PRINTED[2, 1], paper.A_PRINTED[3, 1], paper.B_PRINTED[2, 0], paper.B_PRINTED[3, 0]]
-    )
+    target = np.array([paper.A_PRINTED[2, 1], paper.A_PRINTED[3, 1], paper.B_PRINTED[2, 0], paper.B_PRINTED[3, 0]])
     start = paper.PRINTED_PENDULUM
 
     def residual(p: np.ndarray) -> np.ndarray:

@@ -70,8 +70,10 @@ def _read(path: str | Path, record: str, names: list[str]) -> tuple[dict[str, An
                 raise RecordError(f"{path}: not a {record} file (no meta_json)")
             meta = json.loads(str(f["meta_json"]))
             if meta.get("record") != record or meta.get("version") != RECORD_VERSION:
-                raise RecordError(f"{path}: expected a {record} file of version {RECORD_VERSION}, got "
-                                  f"{meta.get('record')!r} version {meta.get('version')!r}")
+                raise RecordError(
+                    f"{path}: expected a {record} file of version {RECORD_VERSION}, got "
+                    f"{meta.get('record')!r} version {meta.get('version')!r}"
+                )
             missing = [n for n in names if n not in files]
             if missing:
                 raise RecordError(f"{path}: {record} lacks {', '.join(missing)}")
@@ -196,9 +198,18 @@ class ControllerRecord:
     """The run configuration the controller ran."""
 
     SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
-        "k": (None,), "t_s": (None,), "holding": (None, 2), "phase": (None,), "tau": (None, 2, 6),
-        "rho": (None, 2), "u_N": (None, 2), "f_W_hand": (None, 2, 3), "theta_hat": (None, 2),
-        "p_W_base_hat": (None, 3), "qdd_cmd": (None, 2, 6)}
+        "k": (None,),
+        "t_s": (None,),
+        "holding": (None, 2),
+        "phase": (None,),
+        "tau": (None, 2, 6),
+        "rho": (None, 2),
+        "u_N": (None, 2),
+        "f_W_hand": (None, 2, 3),
+        "theta_hat": (None, 2),
+        "p_W_base_hat": (None, 3),
+        "qdd_cmd": (None, 2, 6),
+    }
 
     def __post_init__(self) -> None:
         _check_shapes("ControllerRecord", {n: getattr(self, n) for n in self.SHAPES}, self.SHAPES)
@@ -211,9 +222,16 @@ class ControllerRecord:
         """The one writer (atomically: see :func:`_write`)."""
         arrays = {n: getattr(self, n) for n in self.SHAPES}
         arrays.update({f"timing_{n}": getattr(self.timing, n) for n in TIMING_FIELDS})
-        meta = {"facts": self.facts.as_dict(), "mode": self.mode, "ticks": self.ticks, "overruns": self.overruns,
-                "skipped": self.skipped, "scheduling": self.scheduling, "tip_gate": self.tip_gate,
-                "run": self.run.as_dict()}
+        meta = {
+            "facts": self.facts.as_dict(),
+            "mode": self.mode,
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "skipped": self.skipped,
+            "scheduling": self.scheduling,
+            "tip_gate": self.tip_gate,
+            "run": self.run.as_dict(),
+        }
         _write(path, "ControllerRecord", arrays, meta)
 
     @classmethod
@@ -226,11 +244,18 @@ class ControllerRecord:
             run = override(DEFAULTS, _meta(meta, where, "run", dict), f"{path} (ControllerRecord.run)")
         except ConfigError as exc:
             raise RecordError(f"{where}.run: {exc}") from exc
-        return cls(**arrays, timing=timing, facts=ControllerFacts.from_dict(_meta(meta, where, "facts", dict), where),
-                   mode=_meta(meta, where, "mode", str), ticks=_meta(meta, where, "ticks", int),
-                   overruns=_meta(meta, where, "overruns", int), skipped=_meta(meta, where, "skipped", int),
-                   scheduling=_meta(meta, where, "scheduling", str), tip_gate=_meta(meta, where, "tip_gate", dict),
-                   run=run)
+        return cls(
+            **arrays,
+            timing=timing,
+            facts=ControllerFacts.from_dict(_meta(meta, where, "facts", dict), where),
+            mode=_meta(meta, where, "mode", str),
+            ticks=_meta(meta, where, "ticks", int),
+            overruns=_meta(meta, where, "overruns", int),
+            skipped=_meta(meta, where, "skipped", int),
+            scheduling=_meta(meta, where, "scheduling", str),
+            tip_gate=_meta(meta, where, "tip_gate", dict),
+            run=run,
+        )
 
 
 @dataclass(frozen=True)
@@ -256,10 +281,18 @@ class PlantEvalRecord:
     step_work_us: np.ndarray
 
     PERIOD_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
-        "qacc_meas": (None, 2, 6), "rtt_us": (None,), "residence_us": (None,), "uplink_us": (None,),
-        "downlink_us": (None,), "applied_at": (None,)}
+        "qacc_meas": (None, 2, 6),
+        "rtt_us": (None,),
+        "residence_us": (None,),
+        "uplink_us": (None,),
+        "downlink_us": (None,),
+        "applied_at": (None,),
+    }
     STEP_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
-        "step_tick": (None,), "step_lateness_us": (None,), "step_work_us": (None,)}
+        "step_tick": (None,),
+        "step_lateness_us": (None,),
+        "step_work_us": (None,),
+    }
     SCALARS: ClassVar[tuple[str, ...]] = ("clock_offset_ms", "clock_offset_bound_us")
 
     def __post_init__(self) -> None:

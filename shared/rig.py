@@ -250,14 +250,20 @@ def build_arm_spec(params: RigParams = DEFAULT_PARAMS) -> mujoco.MjSpec:
         _set_inertial(body, mass, p_link + R_link @ puma.links.r_L_com_m[i], R_link, inertia)
         colour = colours[i % 2]
         if abs(d) > 1e-6:
-            _visual(body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.045, 0, 0], fromto=[0, 0, 0, 0, 0, d]), colour)
+            _visual(
+                body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.045, 0, 0], fromto=[0, 0, 0, 0, 0, d]), colour
+            )
         if abs(a) > 1e-6:
-            _visual(body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.05, 0, 0], fromto=[0, 0, d, a, 0, d]), colour)
+            _visual(
+                body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.05, 0, 0], fromto=[0, 0, d, a, 0, d]), colour
+            )
         _visual(body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.05 if i < 3 else 0.035, 0, 0]), colour)
         T_pos, T_rot = p_link, R_link
         parent = body
 
-    hand = parent.add_body(name="hand", pos=T_pos + T_rot @ np.array([0.0, 0.0, params.tool_length_m]), quat=_rot_quat(T_rot))
+    hand = parent.add_body(
+        name="hand", pos=T_pos + T_rot @ np.array([0.0, 0.0, params.tool_length_m]), quat=_rot_quat(T_rot)
+    )
     _visual(
         hand.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.015, 0.03], pos=[0, 0, -0.035]),
         (0.15, 0.15, 0.15, 1),
@@ -359,12 +365,17 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
     axial = 0.5 * pend.m_kg * r**2  # a thin rod's axial moment; irrelevant near upright
     _set_inertial(pendulum, pend.m_kg, [0, 0, pend.l_m], np.eye(3), [pend.J_kgm2, pend.J_kgm2, axial])
     _visual(
-        pendulum.add_geom(name="rod", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0], fromto=[0, 0, 0, 0, 0, 2 * pend.l_m]),
+        pendulum.add_geom(
+            name="rod", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0], fromto=[0, 0, 0, 0, 0, 2 * pend.l_m]
+        ),
         (0.85, 0.85, 0.85, 1),
     )
     _visual(
         pendulum.add_geom(
-            name="tip_marker", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[params.tip_marker_radius_m, 0, 0], pos=[0, 0, 2 * pend.l_m]
+            name="tip_marker",
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[params.tip_marker_radius_m, 0, 0],
+            pos=[0, 0, 2 * pend.l_m],
         ),
         ORANGE_RED_RGBA,
     )
@@ -444,7 +455,9 @@ def rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
     return v
 
 
-def site_pose_error(data: mujoco.MjData, site: str, p_W_target: np.ndarray, R_W_target: np.ndarray) -> tuple[float, float]:
+def site_pose_error(
+    data: mujoco.MjData, site: str, p_W_target: np.ndarray, R_W_target: np.ndarray
+) -> tuple[float, float]:
     """Position (m) and orientation (rad) distance of site ``site`` from a target pose (after kinematics)."""
     s = data.site(site)
     dp = float(np.linalg.norm(s.xpos - p_W_target))

@@ -170,9 +170,14 @@ class DeadlineClock:
     step's deadline costs lateness, not a step of sim time.
     """
 
-    def __init__(self, period_s: float, spin_us: float = 0.0,
-                 clock_ns: Callable[[], int] = time.monotonic_ns,
-                 sleep: Callable[[float], None] = time.sleep, late_ok_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        spin_us: float = 0.0,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        sleep: Callable[[float], None] = time.sleep,
+        late_ok_s: float = 0.0,
+    ) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         if not late_ok_s >= 0:
@@ -234,8 +239,7 @@ class Percentiles:
     mean: float
 
     def as_dict(self) -> dict[str, float]:
-        return {"n": self.n, "p50": self.p50, "p99": self.p99, "p99.9": self.p999, "max": self.max,
-                "mean": self.mean}
+        return {"n": self.n, "p50": self.p50, "p99": self.p99, "p99.9": self.p999, "max": self.max, "mean": self.mean}
 
 
 def percentiles(values: np.ndarray) -> Percentiles:
@@ -278,8 +282,15 @@ class TimingLog:
             setattr(self, name, np.zeros(self.capacity, dtype=np.float64))
         self.overrun = np.zeros(self.capacity, dtype=np.bool_)
 
-    def record(self, tick: int, lateness_us: float, compute_us: float,
-               joint_age_ms: float = -1.0, tip_age_ms: float = -1.0, overrun: bool = False) -> None:
+    def record(
+        self,
+        tick: int,
+        lateness_us: float,
+        compute_us: float,
+        joint_age_ms: float = -1.0,
+        tip_age_ms: float = -1.0,
+        overrun: bool = False,
+    ) -> None:
         i = self.count % self.capacity
         self.tick[i] = tick
         self.lateness_us[i] = lateness_us

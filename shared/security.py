@@ -48,8 +48,13 @@ KEY_MODE = 0o600
 CERT_MODE = 0o644
 
 EVERYONE_MESSAGES: tuple[str, ...] = (
-    "declare_subscriber", "declare_queryable", "query", "reply",
-    "liveliness_token", "liveliness_query", "declare_liveliness_subscriber",
+    "declare_subscriber",
+    "declare_queryable",
+    "query",
+    "reply",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
 )
 """What every identity may do on every key, in both directions (subscribe, query, liveliness)."""
 PUT_MESSAGES: tuple[str, ...] = ("put", "delete")
@@ -96,8 +101,9 @@ class CertPaths:
         need not be: nothing at run time signs); ConfigError naming the missing ones and how to make them."""
         missing = [p.name for p in self.all_files() if p != self.ca_key and not p.is_file()]
         if missing:
-            raise ConfigError(f"--certs {self.dir}: missing {', '.join(missing)}; make them with "
-                              f"'handover certs {self.dir}'")
+            raise ConfigError(
+                f"--certs {self.dir}: missing {', '.join(missing)}; make them with 'handover certs {self.dir}'"
+            )
         return self
 
 
@@ -130,12 +136,14 @@ def make_certs(directory: Path | str, force: bool = False, valid_days: int = CER
     not_before, not_after = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=valid_days)
 
     def name(cn: str) -> x509.Name:
-        return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "handover rig"),
-                          x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+        return x509.Name(
+            [x509.NameAttribute(NameOID.ORGANIZATION_NAME, "handover rig"), x509.NameAttribute(NameOID.COMMON_NAME, cn)]
+        )
 
     def write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
-        pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                serialization.NoEncryption())
+        pem = key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+        )
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, KEY_MODE)
         with os.fdopen(fd, "wb") as f:
             f.write(pem)
@@ -147,13 +155,28 @@ def make_certs(directory: Path | str, force: bool = False, valid_days: int = CER
 
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_cert = (
-        x509.CertificateBuilder().subject_name(name("handover rig CA")).issuer_name(name("handover rig CA"))
-        .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-        .not_valid_before(not_before).not_valid_after(not_after)
+        x509.CertificateBuilder()
+        .subject_name(name("handover rig CA"))
+        .issuer_name(name("handover rig CA"))
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(not_before)
+        .not_valid_after(not_after)
         .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                     content_commitment=False, key_encipherment=False, data_encipherment=False,
-                                     key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
         .sign(ca_key, hashes.SHA256())
     )
@@ -162,12 +185,18 @@ def make_certs(directory: Path | str, force: bool = False, valid_days: int = CER
     for identity in IDENTITIES:
         key = ec.generate_private_key(ec.SECP256R1())
         builder = (
-            x509.CertificateBuilder().subject_name(name(identity)).issuer_name(ca_cert.subject)
-            .public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(not_before).not_valid_after(not_after)
+            x509.CertificateBuilder()
+            .subject_name(name(identity))
+            .issuer_name(ca_cert.subject)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(not_before)
+            .not_valid_after(not_after)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH, ExtendedKeyUsageOID.SERVER_AUTH]),
-                           critical=False)
+            .add_extension(
+                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH, ExtendedKeyUsageOID.SERVER_AUTH]),
+                critical=False,
+            )
             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
         )
         if identity == "router":
@@ -208,13 +237,31 @@ def acl_json(rig: str = keys.DEFAULT_RIG_NAME) -> dict:
     everything = keys.everything(rig)
     rights = put_rights(rig)
     rules = [
-        {"id": "everyone", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": list(EVERYONE_MESSAGES), "key_exprs": [everything]},
-        {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": list(PUT_MESSAGES),
-         "key_exprs": [everything]},
+        {
+            "id": "everyone",
+            "permission": "allow",
+            "flows": ["ingress", "egress"],
+            "messages": list(EVERYONE_MESSAGES),
+            "key_exprs": [everything],
+        },
+        {
+            "id": "deliver",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": list(PUT_MESSAGES),
+            "key_exprs": [everything],
+        },
     ]
-    rules += [{"id": f"put-{identity}", "permission": "allow", "flows": ["ingress"], "messages": list(PUT_MESSAGES),
-               "key_exprs": list(kes)} for identity, kes in rights.items()]
+    rules += [
+        {
+            "id": f"put-{identity}",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": list(PUT_MESSAGES),
+            "key_exprs": list(kes),
+        }
+        for identity, kes in rights.items()
+    ]
     subjects = [{"id": "anyone"}] + [{"id": identity, "cert_common_names": [identity]} for identity in rights]
     policies = [{"rules": ["everyone", "deliver"], "subjects": ["anyone"]}]
     policies += [{"rules": [f"put-{identity}"], "subjects": [identity]} for identity in rights]
@@ -236,23 +283,26 @@ def router_cfg_items(certs: CertPaths, rig: str = keys.DEFAULT_RIG_NAME) -> list
     """``--cfg KEY:JSON`` items of the router: TLS only, mutual TLS with the router's certificate,
     no outgoing connections, the ACL of ``rig``. Use with ``mode="router"`` and the listen endpoint."""
     certs.check()
-    return _items({
-        "connect/endpoints": [],
-        "transport/link/protocols": ["tls"],
-        "transport/link/tls/root_ca_certificate": str(certs.ca),
-        "transport/link/tls/listen_private_key": str(certs.key("router")),
-        "transport/link/tls/listen_certificate": str(certs.cert("router")),
-        "transport/link/tls/enable_mtls": True,
-        "access_control": acl_json(rig),
-    })
+    return _items(
+        {
+            "connect/endpoints": [],
+            "transport/link/protocols": ["tls"],
+            "transport/link/tls/root_ca_certificate": str(certs.ca),
+            "transport/link/tls/listen_private_key": str(certs.key("router")),
+            "transport/link/tls/listen_certificate": str(certs.cert("router")),
+            "transport/link/tls/enable_mtls": True,
+            "access_control": acl_json(rig),
+        }
+    )
 
 
 CLIENT_CONNECT_TIMEOUT_MS = 10_000
 """How long a client's ``zenoh.open`` keeps trying to reach the router before it raises."""
 
 
-def client_cfg_items(certs: CertPaths | None, identity: str | None,
-                     connect_timeout_ms: int = CLIENT_CONNECT_TIMEOUT_MS) -> list[str]:
+def client_cfg_items(
+    certs: CertPaths | None, identity: str | None, connect_timeout_ms: int = CLIENT_CONNECT_TIMEOUT_MS
+) -> list[str]:
     """``--cfg KEY:JSON`` items of a client behind the router: no listener, TLS to the CA,
     ``identity``'s certificate (None: none, so the router refuses it), ``zenoh.open`` waits up to
     ``connect_timeout_ms`` for the router and then raises. Use with ``mode="client"``, low latency
@@ -280,8 +330,15 @@ def client_args(certs: CertPaths, identity: str, endpoint: str) -> list[str]:
     return out
 
 
-def client_config(certs: CertPaths | None, identity: str | None, endpoint: str,
-                  connect_timeout_ms: int = CLIENT_CONNECT_TIMEOUT_MS) -> zenoh.Config:
+def client_config(
+    certs: CertPaths | None, identity: str | None, endpoint: str, connect_timeout_ms: int = CLIENT_CONNECT_TIMEOUT_MS
+) -> zenoh.Config:
     """The zenoh.Config of an in-process client (a tool, a test) behind the router as ``identity``."""
-    return make_config(None, mode="client", connect=[endpoint], lowlatency=False, await_peers=False,
-                       cfg=client_cfg_items(certs, identity, connect_timeout_ms))
+    return make_config(
+        None,
+        mode="client",
+        connect=[endpoint],
+        lowlatency=False,
+        await_peers=False,
+        cfg=client_cfg_items(certs, identity, connect_timeout_ms),
+    )

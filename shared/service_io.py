@@ -57,8 +57,12 @@ def setup_logging(service: str, level: str | int = "INFO") -> logging.Logger:
 class RejectCounter:
     """Counts rejected payloads per key and logs rate-limited (one line per key per ``interval_s``)."""
 
-    def __init__(self, logger: logging.Logger, interval_s: float = REJECT_LOG_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        logger: logging.Logger,
+        interval_s: float = REJECT_LOG_INTERVAL_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self._logger = logger
         self._interval_s = interval_s
         self._clock = clock
@@ -81,8 +85,13 @@ class RejectCounter:
             suppressed = self._suppressed.pop(key_expr, 0)
             self._last_log[key_expr] = now
             self.log_lines += 1
-        self._logger.warning("rejected message on %s (%d rejected in total, %d not logged): %s",
-                             key_expr, self._counts[key_expr], suppressed, exc)
+        self._logger.warning(
+            "rejected message on %s (%d rejected in total, %d not logged): %s",
+            key_expr,
+            self._counts[key_expr],
+            suppressed,
+            exc,
+        )
 
     def counts(self) -> dict[str, int]:
         """Rejected payloads per key so far (a copy)."""
@@ -107,10 +116,14 @@ class Inbox(Generic[M]):
     that did not decode; a refused message is never kept, queued or passed on.
     """
 
-    def __init__(self, msg_cls: type[M], rejects: RejectCounter,
-                 queue_: queue.SimpleQueue | None = None,
-                 on_message: Callable[[M], None] | None = None,
-                 check: Callable[[M], None] | None = None) -> None:
+    def __init__(
+        self,
+        msg_cls: type[M],
+        rejects: RejectCounter,
+        queue_: queue.SimpleQueue | None = None,
+        on_message: Callable[[M], None] | None = None,
+        check: Callable[[M], None] | None = None,
+    ) -> None:
         self.msg_cls = msg_cls
         self.rejects = rejects
         self.queue = queue_
@@ -181,15 +194,26 @@ class Presence:
     any snapshot was computed waits for the first (at most :data:`FIRST_STATUS_WAIT_S`).
     """
 
-    def __init__(self, session: zenoh.Session, service: str, rig: str,
-                 status_fn: Callable[[], dict[str, Any]], logger: logging.Logger | None = None,
-                 announce: bool = True) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        service: str,
+        rig: str,
+        status_fn: Callable[[], dict[str, Any]],
+        logger: logging.Logger | None = None,
+        announce: bool = True,
+    ) -> None:
         self.service = service
         self.rig = rig
         self._status_fn = status_fn
         self._logger = logger or logging.getLogger(f"handover.{service}")
-        self._base = {"service": service, "rig": rig, "version": package_version(),
-                      "schema": SCHEMA_VERSION, "pid": os.getpid()}
+        self._base = {
+            "service": service,
+            "rig": rig,
+            "version": package_version(),
+            "schema": SCHEMA_VERSION,
+            "pid": os.getpid(),
+        }
         self.status_key = keys.status_key(service, rig)
         self.queries = 0
         self.late_answers = 0
@@ -241,8 +265,9 @@ class Presence:
         t_query = time.monotonic()
         with self._computed:
             self._wanted.set()
-            fresh = self._computed.wait_for(lambda: self._snapshot is not None and self._snapshot[2] >= t_query,
-                                            STATUS_FRESH_WAIT_S)
+            fresh = self._computed.wait_for(
+                lambda: self._snapshot is not None and self._snapshot[2] >= t_query, STATUS_FRESH_WAIT_S
+            )
             if self._snapshot is None:  # the first one: nothing older to answer with
                 self._computed.wait_for(lambda: self._snapshot is not None, FIRST_STATUS_WAIT_S)
             snapshot = self._snapshot
@@ -281,7 +306,9 @@ class AliveWatcher:
         self._lock = threading.Condition()
         self._alive: set[str] = set()
         self.rig = rig
-        self._sub: zenoh.Subscriber[None] | None = session.liveliness().declare_subscriber(keys.alive_key_all(rig), self._on_sample, history=True)
+        self._sub: zenoh.Subscriber[None] | None = session.liveliness().declare_subscriber(
+            keys.alive_key_all(rig), self._on_sample, history=True
+        )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         service = keys.service_of(str(sample.key_expr))
@@ -343,8 +370,14 @@ def row_encoding(row: keys.KeyRow) -> zenoh.Encoding:
     return zenoh.Encoding(encoding_of(row.message))
 
 
-def declare_publisher(session: zenoh.Session, key_expr: str, *, express: bool = True,
-                      block: bool = False, encoding: zenoh.Encoding | None = None) -> zenoh.Publisher:
+def declare_publisher(
+    session: zenoh.Session,
+    key_expr: str,
+    *,
+    express: bool = True,
+    block: bool = False,
+    encoding: zenoh.Encoding | None = None,
+) -> zenoh.Publisher:
     """A reliable publisher; ``express`` sends each put at once instead of batching (control keys);
     ``block`` waits for queue space instead of dropping when the link is congested (lockstep, events);
     ``encoding`` is declared on every put (what a generic subscriber reads in ``sample.encoding``)."""
@@ -381,12 +414,15 @@ class Ports:
         row = keys.row(name)
         ok = row.publisher == self.process if role == "publisher" else self.process in row.subscribers
         if not ok:
-            raise ConfigError(f"{self.process} is not a {role} of {name!r} in the wiring table (shared/keys.py): "
-                              f"publisher {row.publisher}, subscribers {row.subscriber_text}")
+            raise ConfigError(
+                f"{self.process} is not a {role} of {name!r} in the wiring table (shared/keys.py): "
+                f"publisher {row.publisher}, subscribers {row.subscriber_text}"
+            )
         return row
 
-    def publisher(self, name: str, arm: str | None = None, *, express: bool = True,
-                  block: bool = False) -> zenoh.Publisher:
+    def publisher(
+        self, name: str, arm: str | None = None, *, express: bool = True, block: bool = False
+    ) -> zenoh.Publisher:
         """Declare the publisher of row ``name`` with the row's encoding (:func:`row_encoding`; see
         :func:`declare_publisher` for the QoS flags)."""
         row = self._row(name, "publisher")
@@ -395,8 +431,9 @@ class Ports:
         self._pubs.append((name, key_expr, pub))
         return pub
 
-    def subscribe(self, name: str, callback: Callable[[zenoh.Sample], None], arm: str | None = None,
-                  all_arms: bool = False) -> zenoh.Subscriber:
+    def subscribe(
+        self, name: str, callback: Callable[[zenoh.Sample], None], arm: str | None = None, all_arms: bool = False
+    ) -> zenoh.Subscriber:
         """Subscribe ``callback`` (e.g. an :class:`Inbox`) to row ``name`` (one arm, or both with
         ``all_arms``)."""
         self._row(name, "subscriber")
@@ -407,8 +444,7 @@ class Ports:
 
     def declared(self) -> dict[str, list[str]]:
         """``{"publishes": [row names], "subscribes": [row names]}``, each sorted, without repeats."""
-        return {"publishes": sorted({n for n, _, _ in self._pubs}),
-                "subscribes": sorted({n for n, _, _ in self._subs})}
+        return {"publishes": sorted({n for n, _, _ in self._pubs}), "subscribes": sorted({n for n, _, _ in self._subs})}
 
     def undeclare(self) -> None:
         for _, _, s in self._subs:

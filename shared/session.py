@@ -87,8 +87,7 @@ def service_endpoint(service: str, port_base: int = DEFAULT_PORT_BASE, host: str
     return f"tcp/{host}:{port_base + SERVICE_PORT_OFFSET[service]}"
 
 
-def default_endpoints(service: str | None, port_base: int = DEFAULT_PORT_BASE,
-                      host: str = LOOPBACK_HOST) -> Endpoints:
+def default_endpoints(service: str | None, port_base: int = DEFAULT_PORT_BASE, host: str = LOOPBACK_HOST) -> Endpoints:
     """Embedded default endpoints for ``service`` (None: a tool on an ephemeral port)."""
     if not 1 <= port_base <= 65535 - max(SERVICE_PORT_OFFSET.values()):
         raise ConfigError(f"--port-base {port_base} out of range")
@@ -102,23 +101,55 @@ def add_session_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the standard Zenoh session flags to ``parser`` (one argument group)."""
     g = parser.add_argument_group("zenoh session")
     g.add_argument("--mode", "-m", choices=MODES, help="zenoh session mode (default: peer)")
-    g.add_argument("--connect", "-e", action="append", metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the default list)")
-    g.add_argument("--listen", "-l", action="append", metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable; replaces the default list)")
-    g.add_argument("--config", "-c", metavar="FILE", help="zenoh JSON5 config file, used instead of the embedded default")
-    g.add_argument("--cfg", action="append", metavar="KEY:JSON5", default=[],
-                   help="insert one config value, e.g. 'transport/unicast/lowlatency:true' (repeatable)")
-    g.add_argument("--multicast-scouting", action=argparse.BooleanOptionalAction, default=False,
-                   help="multicast scouting (default: off; the embedded default uses explicit loopback endpoints)")
-    g.add_argument("--lowlatency", action=argparse.BooleanOptionalAction, default=None,
-                   help="low-latency unicast transport, QoS off, no fragmentation (default: on for plant "
-                        "and controller, off otherwise)")
-    g.add_argument("--rig", default=DEFAULT_RIG_NAME,
-                   help=f"rig name, the second key chunk handover/<rig>/... (default {DEFAULT_RIG_NAME})")
-    g.add_argument("--port-base", type=int, default=DEFAULT_PORT_BASE,
-                   help=f"loopback port of the plant in the embedded default; vision +1, controller +2 "
-                        f"(default {DEFAULT_PORT_BASE})")
+    g.add_argument(
+        "--connect",
+        "-e",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the default list)",
+    )
+    g.add_argument(
+        "--listen",
+        "-l",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable; replaces the default list)",
+    )
+    g.add_argument(
+        "--config", "-c", metavar="FILE", help="zenoh JSON5 config file, used instead of the embedded default"
+    )
+    g.add_argument(
+        "--cfg",
+        action="append",
+        metavar="KEY:JSON5",
+        default=[],
+        help="insert one config value, e.g. 'transport/unicast/lowlatency:true' (repeatable)",
+    )
+    g.add_argument(
+        "--multicast-scouting",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="multicast scouting (default: off; the embedded default uses explicit loopback endpoints)",
+    )
+    g.add_argument(
+        "--lowlatency",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="low-latency unicast transport, QoS off, no fragmentation (default: on for plant "
+        "and controller, off otherwise)",
+    )
+    g.add_argument(
+        "--rig",
+        default=DEFAULT_RIG_NAME,
+        help=f"rig name, the second key chunk handover/<rig>/... (default {DEFAULT_RIG_NAME})",
+    )
+    g.add_argument(
+        "--port-base",
+        type=int,
+        default=DEFAULT_PORT_BASE,
+        help=f"loopback port of the plant in the embedded default; vision +1, controller +2 "
+        f"(default {DEFAULT_PORT_BASE})",
+    )
 
 
 def _insert(conf: zenoh.Config, key: str, value_json5: str, origin: str) -> None:
@@ -153,8 +184,11 @@ def lowlatency_requested(conf: zenoh.Config) -> bool:
 
 def frame_rows_of(process: str) -> list[str]:
     """The wiring rows carrying camera frames that ``process`` publishes or subscribes."""
-    return [r.name for r in _keys.WIRING
-            if r.message == FRAME_MESSAGE and (r.publisher == process or process in r.subscribers)]
+    return [
+        r.name
+        for r in _keys.WIRING
+        if r.message == FRAME_MESSAGE and (r.publisher == process or process in r.subscribers)
+    ]
 
 
 def check_frame_transport(conf: zenoh.Config, process: str | None, key_exprs: tuple[str, ...] | list[str] = ()) -> None:
@@ -174,7 +208,8 @@ def check_frame_transport(conf: zenoh.Config, process: str | None, key_exprs: tu
             f"transport/unicast/lowlatency in --config/--cfg), but its traffic includes camera frames "
             f"({', '.join(dict.fromkeys(carried))}): low-latency links do not fragment and silently drop every "
             f"message above one 64 KiB batch, and a 320x240 rgb8 frame is 230 kB. Use --no-lowlatency "
-            f"(the default for every process but the plant and the controller).")
+            f"(the default for every process but the plant and the controller)."
+        )
 
 
 def make_config(
@@ -237,8 +272,9 @@ def make_config(
     return conf
 
 
-def config_from_args(args: argparse.Namespace, service: str | None = None,
-                     key_exprs: tuple[str, ...] | list[str] = ()) -> zenoh.Config:
+def config_from_args(
+    args: argparse.Namespace, service: str | None = None, key_exprs: tuple[str, ...] | list[str] = ()
+) -> zenoh.Config:
     """The zenoh.Config for parsed ``args`` (from :func:`add_session_arguments`) of ``service`` (a
     tool: None, with the ``key_exprs`` it subscribes to)."""
     return make_config(

@@ -58,7 +58,9 @@ class LyapunovCertificate:
     solver_status: str
 
 
-def blended_closed_loop(plant: LinearPlant, controllers: Sequence[LinearController], rho: Sequence[float]) -> np.ndarray:
+def blended_closed_loop(
+    plant: LinearPlant, controllers: Sequence[LinearController], rho: Sequence[float]
+) -> np.ndarray:
     """``A_cl(rho)`` (module docstring) for ``n`` controllers with separate states, shape (nx + sum nk,)*2."""
     rho_v = np.asarray(rho, dtype=float)
     n = len(controllers)

@@ -28,8 +28,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import zenoh
@@ -38,10 +38,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from shared import keys  # noqa: E402
-from shared.messages import JointState  # noqa: E402
-from shared.service_io import Presence  # noqa: E402
-from shared.session import add_session_arguments, config_from_args, free_port_block, make_config  # noqa: E402,F401
+from shared import keys
+from shared.messages import JointState
+from shared.service_io import Presence
+from shared.session import add_session_arguments, config_from_args, free_port_block, make_config  # noqa: F401
 
 PROCESS_STOP_TIMEOUT_S = 10.0
 """SIGTERM grace before SIGKILL when a test stops a process."""
@@ -142,8 +142,9 @@ def publish_main(conf: zenoh.Config, service: str, rig: str, n: int, garbage: in
         pub = session.declare_publisher(key_expr, congestion_control=zenoh.CongestionControl.BLOCK)
         matched = threading.Event()
         listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
-        presence = Presence(session, service, rig, lambda: {"published": published["good"],
-                                                            "garbage": published["garbage"]})
+        presence = Presence(
+            session, service, rig, lambda: {"published": published["good"], "garbage": published["garbage"]}
+        )
         if pub.matching_status.matching:
             matched.set()
         matched.wait()

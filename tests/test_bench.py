@@ -56,8 +56,13 @@ def test_abab_order_alternates_old_first():
 
 
 def test_agreement_within_and_beyond_the_tolerance():
-    old = {"completed": True, "max_internal_force_N": 1.57, "rms_internal_force_N": 0.17, "max_abs_theta_rad": 0.038,
-           "tip_updates": 785}
+    old = {
+        "completed": True,
+        "max_internal_force_N": 1.57,
+        "rms_internal_force_N": 0.17,
+        "max_abs_theta_rad": 0.038,
+        "tip_updates": 785,
+    }
     assert all(r["agree"] for r in bs.agreement(old, dict(old)).values())
     rel, abs_ = bs.AGREEMENT_TOL["max_internal_force_N"]
     limit = rel * 1.57 + abs_
@@ -72,8 +77,10 @@ def test_agreement_within_and_beyond_the_tolerance():
 
 def test_pooled_takes_one_side_and_says_why_it_is_missing():
     children = [
-        {"side": "old", "steps": {"Plant.step": {"cpu_ns": [1, 2]},
-                                  "Camera.degrade": {"skipped": "AttributeError: x"}}},
+        {
+            "side": "old",
+            "steps": {"Plant.step": {"cpu_ns": [1, 2]}, "Camera.degrade": {"skipped": "AttributeError: x"}},
+        },
         {"side": "new", "steps": {"Plant.step": {"cpu_ns": [7]}}},
         {"side": "old", "steps": {"Plant.step": {"cpu_ns": [3]}, "Camera.degrade": {"skipped": "AttributeError: x"}}},
     ]
@@ -104,13 +111,28 @@ def test_timings_skip_a_step_whose_api_raises_and_keep_the_rest():
 
 def test_figures_ratios_and_targets_from_children():
     def child(side, loop_cpu, step_ns):
-        summary = {"completed": True, "max_internal_force_N": 1.5, "rms_internal_force_N": 0.2,
-                   "max_abs_theta_rad": 0.04, "tip_updates": 780}
-        return {"side": side, "files": {"handover": f"/{side}/handover/__init__.py"}, "import_cpu_s": 1.0,
-                "host": {"mj_step_us": 10.0},
-                "simulate": {"sim_s": 10.0, "run_cpu_s": loop_cpu + 0.5, "loop_cpu_s": loop_cpu,
-                             "process_cpu_s": loop_cpu + 2.0, "loop_wall_s": 2.0, "summary": summary},
-                "steps": {"Plant.step": {"cpu_ns": step_ns}}}
+        summary = {
+            "completed": True,
+            "max_internal_force_N": 1.5,
+            "rms_internal_force_N": 0.2,
+            "max_abs_theta_rad": 0.04,
+            "tip_updates": 780,
+        }
+        return {
+            "side": side,
+            "files": {"handover": f"/{side}/handover/__init__.py"},
+            "import_cpu_s": 1.0,
+            "host": {"mj_step_us": 10.0},
+            "simulate": {
+                "sim_s": 10.0,
+                "run_cpu_s": loop_cpu + 0.5,
+                "loop_cpu_s": loop_cpu,
+                "process_cpu_s": loop_cpu + 2.0,
+                "loop_wall_s": 2.0,
+                "summary": summary,
+            },
+            "steps": {"Plant.step": {"cpu_ns": step_ns}},
+        }
 
     children = [child("old", 8.0, [100_000] * 10), child("new", 2.0, [20_000] * 10)]
     res = bs.figures(children, {"old": "rev", "new": "here"}, None)
@@ -140,9 +162,15 @@ def test_descendants_walks_the_whole_tree_below_the_root():
 
 
 def test_descendants_of_this_process_in_the_real_proc_table():
-    child = subprocess.Popen([sys.executable, "-c",
-                              "import subprocess, sys; p = subprocess.Popen(['sleep', '30']); print(p.pid, flush=True);"
-                              " p.wait()"], stdout=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import subprocess, sys; p = subprocess.Popen(['sleep', '30']); print(p.pid, flush=True); p.wait()",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         grandchild = int(child.stdout.readline())
         pids = {p for p, _ in bz.descendants(bz.proc_table(), child.pid)}
@@ -156,8 +184,16 @@ def test_descendants_of_this_process_in_the_real_proc_table():
 
 def test_stop_stragglers_kills_one_that_ignores_sigterm(monkeypatch):
     monkeypatch.setattr(bz, "STRAGGLER_GRACE_S", 0.5)
-    p = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN);"
-                          " print('ready', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN);"
+            " print('ready', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert p.stdout.readline().strip() == "ready"
     start = bz.parse_stat(Path(f"/proc/{p.pid}/stat").read_text())[1]
     assert bz.stop_stragglers({(p.pid, start)}) == [p.pid]
@@ -172,8 +208,15 @@ def test_last_json_line_skips_log_lines():
 
 
 def test_up_figures_misses_per_1000_ticks_and_missing_fields():
-    s = {"completed": True, "camera_fps": 58.0, "safe_state_events": 0, "plant_watchdog_events": 1,
-         "deadline_misses": 3, "controller_ticks": 4000, "tip_age_ms": {"p50": 30.0, "p99": 45.5}}
+    s = {
+        "completed": True,
+        "camera_fps": 58.0,
+        "safe_state_events": 0,
+        "plant_watchdog_events": 1,
+        "deadline_misses": 3,
+        "controller_ticks": 4000,
+        "tip_age_ms": {"p50": 30.0, "p99": 45.5},
+    }
     f = bz.up_figures(s)
     assert f["misses_per_1k_ticks"] == pytest.approx(0.75)
     assert (f["tip_age_p99_ms"], f["watchdog_events"], f["completed"]) == (45.5, 1, True)
@@ -182,9 +225,18 @@ def test_up_figures_misses_per_1000_ticks_and_missing_fields():
 
 
 def test_targets_16_judge_each_figure_of_the_parts_that_ran():
-    results = {"cpus0": {"completed": True, "returned": True, "camera_fps": 40.0, "safe_state_events": 0,
-                         "watchdog_events": 0, "misses_per_1k_ticks": 2.0, "tip_age_p99_ms": None},
-               "rig": {"services_cores": [0.4, 0.6]}}
+    results = {
+        "cpus0": {
+            "completed": True,
+            "returned": True,
+            "camera_fps": 40.0,
+            "safe_state_events": 0,
+            "watchdog_events": 0,
+            "misses_per_1k_ticks": 2.0,
+            "tip_age_p99_ms": None,
+        },
+        "rig": {"services_cores": [0.4, 0.6]},
+    }
     rows = bz.targets_16(results)
     assert {r["part"] for r in rows.values()} == {"cpus0", "rig"}
     assert rows["one CPU: completes"]["met"] is True

@@ -15,14 +15,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from handover.live.harness import loop_summary  # noqa: E402
-from services.controller.service import _RealtimeLoop  # noqa: E402
-from services.plant.looptiming import LoopTiming  # noqa: E402
-from shared.clocksync import ClockOffset, round_trip  # noqa: E402
-from shared.config import DEFAULTS  # noqa: E402
-from shared.messages import TorqueCommand  # noqa: E402
-from shared.records import PlantEvalRecord  # noqa: E402
-from shared.rt import TimingLog  # noqa: E402
+from handover.live.harness import loop_summary
+from services.controller.service import _RealtimeLoop
+from services.plant.looptiming import LoopTiming
+from shared.clocksync import ClockOffset, round_trip
+from shared.config import DEFAULTS
+from shared.messages import TorqueCommand
+from shared.records import PlantEvalRecord
+from shared.rt import TimingLog
 
 OFFSETS_NS = (100_000_000_000, -100_000_000_000)
 """The issue's experiment: the controller's CLOCK_MONOTONIC 100 s ahead of, or behind, the plant's."""
@@ -124,14 +124,19 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
         t1 = plant_ns + k * 3_000_000
         loop.sent(k, t1)
         t2 = t1 + 400_000 + offset_ns
-        cmd = TorqueCommand(seq=k, t_sim_s=k * 0.003, arm="arm1", k=k, tau=np.zeros(6), t_recv_ns=t2,
-                            t_mono_ns=t2 + 600_000)
+        cmd = TorqueCommand(
+            seq=k, t_sim_s=k * 0.003, arm="arm1", k=k, tau=np.zeros(6), t_recv_ns=t2, t_mono_ns=t2 + 600_000
+        )
         t4 = t1 + 1_400_000 + (2_500_000 if k % 10 == 0 else 0)  # every tenth pair late for its period
         loop.applied(k, k + 1 if k % 10 == 0 else k, cmd, t4)
     loop.sent(60, plant_ns + 60 * 3_000_000)  # period 60's pair overtaken by 61's
     loop.sent(61, plant_ns + 61 * 3_000_000)
-    loop.applied(61, 61, TorqueCommand(seq=61, t_sim_s=0.183, arm="arm2", k=61, tau=np.zeros(6), t_recv_ns=0),
-                 plant_ns + 61 * 3_000_000 + 1_400_000)  # no receive time given: timed, no NTP sample
+    loop.applied(
+        61,
+        61,
+        TorqueCommand(seq=61, t_sim_s=0.183, arm="arm2", k=61, tau=np.zeros(6), t_recv_ns=0),
+        plant_ns + 61 * 3_000_000 + 1_400_000,
+    )  # no receive time given: timed, no NTP sample
     s = loop.summary()
     assert (s["pairs_in_time"], s["pairs_late"], s["pairs_overtaken"]) == (55, 5, 1)
     assert s["round_trips"] == 59 and s["rtt_us"]["n"] == 60
@@ -144,8 +149,13 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
     assert arrays["applied_at"][10] == 11 and arrays["applied_at"][11] == 11 and arrays["applied_at"][0] == -1
     # the harness's summary of that record, with the controller's ticks (lateness 50 us each)
     ticks = np.arange(0, 62)
-    record = PlantEvalRecord(qacc_meas=np.zeros((62, 2, 6)), **arrays, step_tick=np.zeros(0, dtype=np.int64),
-                             step_lateness_us=np.zeros(0), step_work_us=np.zeros(0))
+    record = PlantEvalRecord(
+        qacc_meas=np.zeros((62, 2, 6)),
+        **arrays,
+        step_tick=np.zeros(0, dtype=np.int64),
+        step_lateness_us=np.zeros(0),
+        step_work_us=np.zeros(0),
+    )
     got = loop_summary(record, ticks, np.full(62, 50.0))
     assert (got["torque_pairs_late"], got["torque_pairs_timed"], got["torque_pairs_overtaken"]) == (5, 60, 1)
     assert got["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)
@@ -157,7 +167,7 @@ def test_controller_deadline_is_one_period_after_the_release_on_its_clock():
     """The controller's tick bookkeeping reads only its own times (release, wake-up, end): a tick
     whose torques leave within one period of the release is in time, one later is an overrun.
     (With a real +-100 s clock offset: tests/test_rig_clocks.py.)"""
-    period_ns = int(round(DEFAULTS.period_s * 1e9))
+    period_ns = round(DEFAULTS.period_s * 1e9)
     node = SimpleNamespace(release_q=None, cfg=SimpleNamespace(run=DEFAULTS), overruns=0, timing=TimingLog(100))
     loop = _RealtimeLoop(node)
     here = 8_000_000_000_000  # the controller's clock

@@ -55,18 +55,21 @@ def test_written_file_reads_back_equal(tmp_path: Path):
     assert config.load(path) == cfg
 
 
-@pytest.mark.parametrize(("argv", "match"), [
-    (["--set", "foo=1"], "unknown setting"),
-    (["--set", "seed"], "FIELD=VALUE"),
-    (["--set", "lockstep=maybe"], "true or false"),
-    (["--seed", "-1"], "seed must be >= 0"),
-    (["--scenario", "nowhere"], "unknown scenario"),
-    (["--switching", "x"], "switching must be one of"),
-    (["--period-s", "0.0025"], "whole number of 1 ms"),
-    (["--period-s", "0.004"], "printed K, discrete-time at T = 3 ms"),
-    (["--camera-rate-hz", "1000"], "one frame per control period"),
-    (["--watchdog-s", "0"], "watchdog_s"),
-])
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["--set", "foo=1"], "unknown setting"),
+        (["--set", "seed"], "FIELD=VALUE"),
+        (["--set", "lockstep=maybe"], "true or false"),
+        (["--seed", "-1"], "seed must be >= 0"),
+        (["--scenario", "nowhere"], "unknown scenario"),
+        (["--switching", "x"], "switching must be one of"),
+        (["--period-s", "0.0025"], "whole number of 1 ms"),
+        (["--period-s", "0.004"], "printed K, discrete-time at T = 3 ms"),
+        (["--camera-rate-hz", "1000"], "one frame per control period"),
+        (["--watchdog-s", "0"], "watchdog_s"),
+    ],
+)
 def test_bad_settings_raise_config_error_saying_what_to_fix(argv, match):
     with pytest.raises(ConfigError, match=match):
         _parse(argv)

@@ -72,7 +72,9 @@ def test_delay_compensation_beats_treating_the_tip_as_current(latency_ticks):
 
 def test_tip_older_than_the_buffer_is_rejected_and_counted():
     plant = printed_plant()
-    est = TipDelayEstimator(np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S, EstimatorConfig(buffer_len=16))
+    est = TipDelayEstimator(
+        np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S, EstimatorConfig(buffer_len=16)
+    )
     est.reset(0.0, np.zeros(2), np.zeros(2))
     for k in range(1, 40):
         est.step(k * T_S, np.zeros(2), np.zeros(2))
@@ -81,13 +83,14 @@ def test_tip_older_than_the_buffer_is_rejected_and_counted():
     assert est.tip_rejected_stale == 1
 
 
-
 def _theta_rms_with_gaps(honour_gaps: bool) -> float:
     """RMS theta error (rad) of the filter when one period in four is skipped, half of the tips
     captured in a skipped period; ``honour_gaps``: told the periods that elapsed, else one."""
     skipped = lambda k: k % 4 == 2  # noqa: E731
     plant, xs, us = _simulate_axis(900, seed=3, skipped=skipped)
-    est = TipDelayEstimator(np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S, EstimatorConfig())
+    est = TipDelayEstimator(
+        np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S, EstimatorConfig()
+    )
     latency_ticks, captured, err, k_prev = 8, [], [], 0
     for k, (x, u) in enumerate(zip(xs, us)):
         if k % 6 == 0:
@@ -132,8 +135,9 @@ def test_torque_encoder_gives_the_generic_encode_bytes():
             i = ARMS.index(arm)
             assert (msg.arm, msg.seq, msg.k, msg.t_recv_ns) == (arm, seq, k, t_recv)
             np.testing.assert_array_equal(msg.tau, tau[i])
-            same = TorqueCommand(seq=seq, t_sim_s=t_s, t_mono_ns=msg.t_mono_ns, arm=arm, k=k, tau=tau[i],
-                                 t_recv_ns=t_recv)
+            same = TorqueCommand(
+                seq=seq, t_sim_s=t_s, t_mono_ns=msg.t_mono_ns, arm=arm, k=k, tau=tau[i], t_recv_ns=t_recv
+            )
             assert same.encode() == payload
 
 
@@ -142,9 +146,17 @@ def test_message_packer_gives_the_generic_encode_bytes_of_a_controller_state():
     from shared.messages import ControllerState
 
     rng = np.random.default_rng(3)
-    fields = dict(seq=5, t_sim_s=0.123, k=41, phase="switch", rho=np.array([0.25, 0.75]),
-                  f_W_hand=rng.normal(size=(2, 3)), theta_hat=rng.normal(size=2) * 1e-2,
-                  p_W_base_hat=rng.normal(size=3), fault="")
+    fields = dict(
+        seq=5,
+        t_sim_s=0.123,
+        k=41,
+        phase="switch",
+        rho=np.array([0.25, 0.75]),
+        f_W_hand=rng.normal(size=(2, 3)),
+        theta_hat=rng.normal(size=2) * 1e-2,
+        p_W_base_hat=rng.normal(size=3),
+        fault="",
+    )
     packer = MessagePacker(ControllerState)
     for fault in ("", "tip estimate stale"):
         payload = packer.pack(**{**fields, "fault": fault})
@@ -166,8 +178,13 @@ def test_float_K_and_estimator_steps_are_the_state_space_equations(nk):
     if nk == 2:
         K = design.paper_controller()
     else:
-        K = design.LinearController(AK=0.3 * rng.normal(size=(nk, nk)), BK=rng.normal(size=(nk, 2)),
-                                    CK=rng.normal(size=(1, nk)), DK=rng.normal(size=(1, 2)), T_s=T_S)
+        K = design.LinearController(
+            AK=0.3 * rng.normal(size=(nk, nk)),
+            BK=rng.normal(size=(nk, 2)),
+            CK=rng.normal(size=(1, nk)),
+            DK=rng.normal(size=(1, 2)),
+            T_s=T_S,
+        )
     k_float = _LinearK(K)
     assert (k_float._G_flat is None) == (nk != 2)
     xc = np.zeros((nk, 2))
@@ -184,8 +201,9 @@ def test_float_K_and_estimator_steps_are_the_state_space_equations(nk):
     np.testing.assert_allclose(k_float.xc, xc, rtol=1e-12, atol=1e-15)
 
     plant = printed_plant()
-    est = TipDelayEstimator(np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S,
-                            EstimatorConfig())
+    est = TipDelayEstimator(
+        np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S, EstimatorConfig()
+    )
     x = np.zeros((4, 2))
     est.reset(0.0, x[0], x[2])
     for j in range(1, 50):

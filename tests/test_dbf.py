@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import scipy.integrate
@@ -105,7 +107,7 @@ def test_paper_settings_switch_in_about_5_seconds():
 
 def test_larger_omega_switches_faster():
     t = [t_rho1_below(Omega=omega_matrix(w))[0.1] for w in (0.005, 0.02, 0.08, 0.3)]
-    assert all(a > b for a, b in zip(t, t[1:]))
+    assert all(a > b for a, b in itertools.pairwise(t))
     assert t_rho1_below(Omega=omega_matrix(-0.02))[0.1] == pytest.approx(t_rho1_below()[0.1], abs=1e-9)
 
 

@@ -82,7 +82,9 @@ def _hand_twist(m: mujoco.MjModel, d: mujoco.MjData, arm_id: int, q: np.ndarray,
     return np.concatenate([rot_lin[3:], rot_lin[:3]])
 
 
-def _put_reaction_on_hand_body(m: mujoco.MjModel, d: mujoco.MjData, arm_id: int, q: np.ndarray, w_hand: np.ndarray) -> None:
+def _put_reaction_on_hand_body(
+    m: mujoco.MjModel, d: mujoco.MjData, arm_id: int, q: np.ndarray, w_hand: np.ndarray
+) -> None:
     """Sets ``xfrc_applied`` to the object's reaction ``-w_hand`` at the hand point, moved to the
     hand body's centre of mass: [force (N); torque about ``xipos`` (N m)], world frame."""
     site = m.site(rig.hand_name(arm_id))

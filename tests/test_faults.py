@@ -25,17 +25,18 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from handover.live import up  # noqa: E402
-from handover.live.faults import Fault, FaultInjector  # noqa: E402
-from handover.progress import Progress  # noqa: E402
-from handover.live.supervisor import ChildExited, Supervisor  # noqa: E402
-from helpers_zenoh import free_port_block, unique_rig  # noqa: E402
-from services.controller.guard import InputGuard  # noqa: E402
-from services.controller.build import build_controller, controller_config  # noqa: E402
-from services.controller.tips import SEQ_WINDOW, TipGate  # noqa: E402
-from shared.config import RunConfig  # noqa: E402
-from shared.errors import ConfigError, MessageError  # noqa: E402
-from shared.messages import TipEstimate  # noqa: E402
+from helpers_zenoh import free_port_block, unique_rig
+
+from handover.live import up
+from handover.live.faults import Fault, FaultInjector
+from handover.live.supervisor import ChildExited, Supervisor
+from handover.progress import Progress
+from services.controller.build import build_controller, controller_config
+from services.controller.guard import InputGuard
+from services.controller.tips import SEQ_WINDOW, TipGate
+from shared.config import RunConfig
+from shared.errors import ConfigError, MessageError
+from shared.messages import TipEstimate
 
 INTERNAL_FORCE_BOUND_N = 4.0
 """The paper's bound, held through every fault below."""
@@ -49,9 +50,13 @@ def test_fault_specs_parse_and_bad_ones_say_what_to_fix():
     assert Fault.parse("pause:vision@6+0.15") == Fault("pause", "vision", 6.0, 0.15)
     assert Fault.parse("kill:controller@5").spec == "kill:controller@5"
     assert Fault.parse("restart:plant@5.5") == Fault("restart", "plant", 5.5)
-    for bad, says in (("pause:vision@6", "needs its length"), ("kill:controller@5+1", "only a pause"),
-                      ("stop:vision@1+1", "unknown action"), ("kill:camera@1", "unknown service"),
-                      ("vision@1", "expected ACTION:SERVICE@T")):
+    for bad, says in (
+        ("pause:vision@6", "needs its length"),
+        ("kill:controller@5+1", "only a pause"),
+        ("stop:vision@1+1", "unknown action"),
+        ("kill:camera@1", "unknown service"),
+        ("vision@1", "expected ACTION:SERVICE@T"),
+    ):
         with pytest.raises(ConfigError, match=says):
             Fault.parse(bad)
 
@@ -96,8 +101,16 @@ def test_injector_runs_each_fault_once_at_its_sim_time_and_resumes_what_it_pause
 
 
 def _tip(seq: int, t: float, epoch: int = 7) -> TipEstimate:
-    return TipEstimate(seq=seq, t_sim_s=t, epoch=epoch, p_W_tip_xy=np.zeros(2), t_capture_s=t, pixel=np.zeros(2),
-                       found=True, quality=1.0)
+    return TipEstimate(
+        seq=seq,
+        t_sim_s=t,
+        epoch=epoch,
+        p_W_tip_xy=np.zeros(2),
+        t_capture_s=t,
+        pixel=np.zeros(2),
+        found=True,
+        quality=1.0,
+    )
 
 
 def test_tip_gate_binds_a_vision_run_and_refuses_intruders_replays_and_the_future():
@@ -105,14 +118,20 @@ def test_tip_gate_binds_a_vision_run_and_refuses_intruders_replays_and_the_futur
     ms = 1_000_000
     gate.check(_tip(0, 0.0), 0, 0.0)
     gate.check(_tip(1, 0.017), 17 * ms, 0.02)
-    for msg, now, says in ((_tip(5, 0.02, epoch=9), 20 * ms, "while run"),  # a second vision / a forger
-                           (_tip(1, 0.017), 21 * ms, "out of order"),  # a replay
-                           (_tip(1 + SEQ_WINDOW + 1, 0.03), 22 * ms, "out of order"),  # seq = 2**62 style
-                           (_tip(2, 0.5), 23 * ms, "ahead of the controller")):
+    for msg, now, says in (
+        (_tip(5, 0.02, epoch=9), 20 * ms, "while run"),  # a second vision / a forger
+        (_tip(1, 0.017), 21 * ms, "out of order"),  # a replay
+        (_tip(1 + SEQ_WINDOW + 1, 0.03), 22 * ms, "out of order"),  # seq = 2**62 style
+        (_tip(2, 0.5), 23 * ms, "ahead of the controller"),
+    ):
         with pytest.raises(MessageError, match=says):
             gate.check(msg, now, 0.03)
-    assert gate.counts() == {"rejected_tip_epoch": 1, "rejected_tip_order": 2, "rejected_tip_time": 1,
-                             "vision_restarts": 0}
+    assert gate.counts() == {
+        "rejected_tip_epoch": 1,
+        "rejected_tip_order": 2,
+        "rejected_tip_time": 1,
+        "vision_restarts": 0,
+    }
     gate.check(_tip(2, 0.034), 34 * ms, 0.036)  # the real vision carries on
     # vision silent for 0.8 s, then a new run: taken as a restart, re-bound
     gate.check(_tip(0, 1.0, epoch=9), 900 * ms, 1.0)
@@ -175,11 +194,32 @@ def test_guard_faults_for_good_are_a_restart_a_grip_or_a_failed_recovery():
 
 
 def _run(tmp_path, fault: str, max_duration_s: float) -> dict:
-    got = up.run_up(up.UpConfig(RunConfig(max_duration_s=max_duration_s), port_base=free_port_block(3),
-                                rig=unique_rig(), out_dir=tmp_path, faults=(Fault.parse(fault),)),
-                    progress=Progress("handover up", stream=io.StringIO()))
-    print({k: got.get(k) for k in ("end", "completed", "fallen", "max_internal_force_N", "max_abs_theta_rad",
-                                   "safe_state_events", "last_fault", "plant_watchdog_events", "faults")})
+    got = up.run_up(
+        up.UpConfig(
+            RunConfig(max_duration_s=max_duration_s),
+            port_base=free_port_block(3),
+            rig=unique_rig(),
+            out_dir=tmp_path,
+            faults=(Fault.parse(fault),),
+        ),
+        progress=Progress("handover up", stream=io.StringIO()),
+    )
+    print(
+        {
+            k: got.get(k)
+            for k in (
+                "end",
+                "completed",
+                "fallen",
+                "max_internal_force_N",
+                "max_abs_theta_rad",
+                "safe_state_events",
+                "last_fault",
+                "plant_watchdog_events",
+                "faults",
+            )
+        }
+    )
     assert [d["fault"] for d in got["faults"] if d["done"]] == [fault], got["faults"]
     return got
 
@@ -217,7 +257,6 @@ def test_plant_restarted_is_a_new_epoch_and_the_controller_aborts(tmp_path):
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
 
 
-
 def test_a_service_dying_before_the_faults_start_ends_the_run_with_its_reason(tmp_path, monkeypatch):
     """The injector starts once every service is alive; a controller that exits during start-up ends
     the run with its exit, and the summary lists no fault done (it once raised UnboundLocalError instead)."""
@@ -229,9 +268,16 @@ def test_a_service_dying_before_the_faults_start_ends_the_run_with_its_reason(tm
         return cmds
 
     monkeypatch.setattr(up, "service_commands", commands)
-    got = up.run_up(up.UpConfig(RunConfig(max_duration_s=2.0), port_base=free_port_block(3), rig=unique_rig(),
-                                out_dir=tmp_path, faults=(Fault.parse("kill:controller@1"),)),
-                    progress=Progress("handover up", stream=io.StringIO()))
+    got = up.run_up(
+        up.UpConfig(
+            RunConfig(max_duration_s=2.0),
+            port_base=free_port_block(3),
+            rig=unique_rig(),
+            out_dir=tmp_path,
+            faults=(Fault.parse("kill:controller@1"),),
+        ),
+        progress=Progress("handover up", stream=io.StringIO()),
+    )
     assert got["end"].startswith("controller exited with code 4"), got["end"]
     assert got["faults"] == [] and got["completed"] is False
 
@@ -242,12 +288,14 @@ def test_a_child_that_ignores_sigterm_leaves_its_stacks_then_is_killed(tmp_path,
     import handover.live.supervisor as supervisor
 
     monkeypatch.setattr(supervisor, "STOP_TIMEOUT_S", 0.5)
-    script = ("import faulthandler, signal, sys, time\n"
-              "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
-              "faulthandler.register(signal.SIGQUIT, all_threads=True)\n"
-              "print('ready', flush=True)\n"
-              "def stuck_in_shutdown():\n    time.sleep(60)\n"
-              "stuck_in_shutdown()\n")
+    script = (
+        "import faulthandler, signal, sys, time\n"
+        "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+        "faulthandler.register(signal.SIGQUIT, all_threads=True)\n"
+        "print('ready', flush=True)\n"
+        "def stuck_in_shutdown():\n    time.sleep(60)\n"
+        "stuck_in_shutdown()\n"
+    )
     with Supervisor(tmp_path) as procs:
         child = procs.start("stubborn", [sys.executable, "-c", script])
         deadline = time.monotonic() + 10.0

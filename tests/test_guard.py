@@ -4,14 +4,21 @@ precedence and the limits."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
-import numpy as np
-
 from services.controller import controller as ctl
-from services.controller.guard import (RESUME_DWELL_S, RESUME_INNOVATION_MAX_RAD, RESUME_TIPS, THETA_RESUME_MAX_RAD,
-                                       THETA_STD_MAX_RAD, InputGuard, Transition, unexpected_grip)
 from services.controller.build import build_controller, controller_config
+from services.controller.guard import (
+    RESUME_DWELL_S,
+    RESUME_INNOVATION_MAX_RAD,
+    RESUME_TIPS,
+    THETA_RESUME_MAX_RAD,
+    THETA_STD_MAX_RAD,
+    InputGuard,
+    Transition,
+    unexpected_grip,
+)
 from shared import rig
 from shared.config import DEFAULTS, RunConfig
 
@@ -171,8 +178,9 @@ CAMERA_S = 1.0 / 60.0
 TICK_S = 0.003
 
 
-def _after_a_pause(guard: InputGuard, tilts, t0: float = 7.0, frozen_std: float = 0.03,
-                   resume_std: float = 0.004) -> list[Transition]:
+def _after_a_pause(
+    guard: InputGuard, tilts, t0: float = 7.0, frozen_std: float = 0.03, resume_std: float = 0.004
+) -> list[Transition]:
     """The service's checks after a camera pause that ended the ride-through: one check per 3 ms tick,
     a new tip estimate (tilt from ``tilts``) every camera period; the std given is the frozen
     estimate's (``frozen_std``) in the safe state and until the tick after a resume, then the resumed
@@ -182,8 +190,15 @@ def _after_a_pause(guard: InputGuard, tilts, t0: float = 7.0, frozen_std: float 
     next_tip = t0
     while i < len(tilts):
         new = t >= next_tip - 1e-9
-        d = guard.check(0.0, 0.002, True, theta_std_rad=std, tip_theta_rad=tilts[i] if new else None,
-                        tip_t_capture_s=next_tip if new else None, resume_theta_std_rad=resume_std if new else None)
+        d = guard.check(
+            0.0,
+            0.002,
+            True,
+            theta_std_rad=std,
+            tip_theta_rad=tilts[i] if new else None,
+            tip_t_capture_s=next_tip if new else None,
+            resume_theta_std_rad=resume_std if new else None,
+        )
         if new:
             i, next_tip = i + 1, next_tip + CAMERA_S
         if d.transition is not Transition.NONE:
@@ -234,8 +249,9 @@ def test_resuming_into_a_tilt_beyond_the_limit_aborts_for_good():
     guard.check(0.0, 0.02, True, tip_theta_rad=0.05)
     d = guard.check(0.0, 0.02, True, tip_theta_rad=0.177)
     assert d.transition is Transition.CHANGED
-    assert d.fault == ("cannot recover: theta 0.18 rad > 0.10 rad "
-                       "(after: tip estimate stale: 1500.0 ms old (limit 200 ms))")
+    assert d.fault == (
+        "cannot recover: theta 0.18 rad > 0.10 rad (after: tip estimate stale: 1500.0 ms old (limit 200 ms))"
+    )
     for theta in (0.0, 0.0, 0.0, 0.0):  # fresh, upright estimates do not leave
         d = guard.check(0.0, 0.01, True, tip_theta_rad=theta)
         assert d.safe_state and d.transition is Transition.NONE
@@ -258,18 +274,21 @@ def test_non_positive_limits_are_refused(joint_stale_s, tip_stale_s):
 # ----- a grip change the controller did not ask for --------------------------------------------
 
 
-@pytest.mark.parametrize("closed, holding, pending, fault", [
-    ((True, False), (True, False), (False, False), ""),  # the start: arm 1 holds
-    ((False, False), (True, False), (False, False), OPENED),  # the forged release
-    ((True, True), (True, False), (False, False), "grip of arm2 closed without a grasp request"),
-    ((True, True), (True, False), (False, True), ""),  # arm 2's grasp requested: closing is expected
-    ((True, False), (True, False), (False, True), ""),  # ... and not yet closed too
-    ((False, True), (True, True), (True, False), ""),  # arm 1's release requested
-    ((False, True), (True, True), (False, False), OPENED),  # the switch, no release asked for
-    ((True, False), (True, True), (False, False), "grip of arm2 opened without a release request"),
-    ((False, True), (False, True), (False, False), ""),  # after the hand-over
-    ((False, False), (True, True), (False, False), OPENED),  # arm 1 is judged first
-])
+@pytest.mark.parametrize(
+    "closed, holding, pending, fault",
+    [
+        ((True, False), (True, False), (False, False), ""),  # the start: arm 1 holds
+        ((False, False), (True, False), (False, False), OPENED),  # the forged release
+        ((True, True), (True, False), (False, False), "grip of arm2 closed without a grasp request"),
+        ((True, True), (True, False), (False, True), ""),  # arm 2's grasp requested: closing is expected
+        ((True, False), (True, False), (False, True), ""),  # ... and not yet closed too
+        ((False, True), (True, True), (True, False), ""),  # arm 1's release requested
+        ((False, True), (True, True), (False, False), OPENED),  # the switch, no release asked for
+        ((True, False), (True, True), (False, False), "grip of arm2 opened without a release request"),
+        ((False, True), (False, True), (False, False), ""),  # after the hand-over
+        ((False, False), (True, True), (False, False), OPENED),  # arm 1 is judged first
+    ],
+)
 def test_a_grip_is_expected_only_where_the_controller_holds_or_asked(closed, holding, pending, fault):
     assert unexpected_grip(closed, holding, pending) == fault
 

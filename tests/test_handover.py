@@ -58,7 +58,17 @@ def test_dbf_hand_over_completes_with_the_papers_internal_force(which, request):
     # §4.3: "The internal force that occurred during hand over operation is less than 4 [N]"
     assert summary["max_internal_force_N"] < paper.INTERNAL_FORCE_BOUND_N
     # the phases ran in the paper's order: (i) one arm, (ii) both, (iii) the other arm
-    order = ["stabilise_1", "approach_2", "track_2", "grip_2", "switch", "release_1", "retreat_1", "stabilise_2", "done"]
+    order = [
+        "stabilise_1",
+        "approach_2",
+        "track_2",
+        "grip_2",
+        "switch",
+        "release_1",
+        "retreat_1",
+        "stabilise_2",
+        "done",
+    ]
     times = [summary["phase_times"][p] for p in order]
     assert times == sorted(times)
     # arm 1 let go only once the switch was complete, and arm 2 held alone at the end
@@ -80,7 +90,7 @@ def test_dbf_sharing_is_continuous_and_sums_to_one(dbf_stopped):
 
 
 def test_moving_base_travels_at_3_cm_per_s(dbf_moving):
-    summary, a = dbf_moving
+    _summary, a = dbf_moving
     t, y = a["t_s"], a["p_base_m"][:, 1]
     slope = np.polyfit(t[t > 2.0], y[t > 2.0], 1)[0]
     assert slope == pytest.approx(paper.BASE_SPEED_MOVING_MPS, rel=0.05)

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from handover import sim
+from services.controller.build import controller_config
 from services.controller.controller import ControllerConfig, _LinearK
 from services.controller.estimator import H_Z1, EstimatorConfig, TipDelayEstimator, buffer_len_covering
 from services.controller.guard import THETA_STD_MAX_RAD
-from services.controller.build import controller_config
 from shared import design, margin
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
@@ -27,8 +27,9 @@ DESIGNS = {"paper": design.paper_controller, "redesign": design.redesign_control
 @pytest.fixture(scope="module")
 def estimator() -> TipDelayEstimator:
     plant = printed_plant()
-    return TipDelayEstimator(np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S,
-                             EstimatorConfig())
+    return TipDelayEstimator(
+        np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S, EstimatorConfig()
+    )
 
 
 @pytest.fixture(scope="module", params=sorted(DESIGNS))
@@ -43,8 +44,9 @@ def test_rig_tick_is_the_controllers_estimator_and_K(estimator, d, m):
     K = design.paper_controller()
     loop = margin.rig_loop(K, estimator.L1, H_Z1, estimator.L2, CAMERA_EVERY)
     plant = printed_plant()
-    est = TipDelayEstimator(np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S,
-                            EstimatorConfig())
+    est = TipDelayEstimator(
+        np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T_S, EstimatorConfig()
+    )
     k_ctl = _LinearK(K)
     Ad, Bd = loop.Ad, loop.Bd[:, 0]
     x = np.array([[0.01, -0.02], [0.02, 0.01], [0.0, 0.05], [-0.1, 0.0]])  # (4, 2): the axes as columns
@@ -177,13 +179,18 @@ def test_largest_passing_stops_at_the_resolution():
 def test_the_tip_buffer_covers_the_guards_oldest_tip_estimate():
     """The controller's buffer keeps every estimate up to tip_stale_s old (the oldest the guard accepts):
     one tip_stale_s old is applied, one a period older than the buffer is dropped and counted."""
-    for run in (RunConfig(), RunConfig(tip_stale_s=1.5, tip_latency_s=1.2), RunConfig(design="redesign", period_s=0.004)):
+    for run in (
+        RunConfig(),
+        RunConfig(tip_stale_s=1.5, tip_latency_s=1.2),
+        RunConfig(design="redesign", period_s=0.004),
+    ):
         cfg = controller_config(run)
         n = cfg.estimator.buffer_len
         assert n >= buffer_len_covering(run.tip_stale_s, run.period_s) >= run.tip_stale_s / run.period_s + 1
         plant = printed_plant()
-        est = TipDelayEstimator(np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), run.period_s,
-                                cfg.estimator)
+        est = TipDelayEstimator(
+            np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), run.period_s, cfg.estimator
+        )
         est.reset(0.0, np.zeros(2), np.zeros(2))
         k_now = 2 * n
         for k in range(1, k_now + 1):
@@ -244,8 +251,14 @@ def test_handover_margin_json_predicts_and_measures_with_a_stand_in_hand_over(mo
         calls.append(config)
         ok = config.torque_delay_periods <= 7 and config.run.tip_latency_s <= 0.300 + 1e-9
         assert config.run.max_duration_s == 20.0 and config.run.design == "paper"
-        summary = {"completed": ok, "max_internal_force_N": 1.0 if ok else 5.0, "fallen": False,
-                   "phase_times": {"done": 14.0}, "last_fault": "", "tip_rejected_stale": 0}
+        summary = {
+            "completed": ok,
+            "max_internal_force_N": 1.0 if ok else 5.0,
+            "fallen": False,
+            "phase_times": {"done": 14.0},
+            "last_fault": "",
+            "tip_rejected_stale": 0,
+        }
         return sim.SimResult(summary, {}, 0.0)
 
     monkeypatch.setattr(sim, "run", stand_in)
@@ -257,8 +270,11 @@ def test_handover_margin_json_predicts_and_measures_with_a_stand_in_hand_over(mo
     assert 270.0 <= out["tip_age_ms"]["measured"] <= 300.0
     assert out["delay_margin"]["delay_periods"] == pytest.approx(15.81, abs=0.01)
     assert out["prediction"]["torque_delay_pd_loops_periods"]["free_arm_pd"] == 10
-    assert len(calls) == len(out["measurement"]["trials"]["torque_delay_periods"]) + len(
-        out["measurement"]["trials"]["tip_age_ms"]) <= 14
+    assert (
+        len(calls)
+        == len(out["measurement"]["trials"]["torque_delay_periods"]) + len(out["measurement"]["trials"]["tip_age_ms"])
+        <= 14
+    )
 
 
 def test_handover_margin_refuses_an_unknown_design(capsys):

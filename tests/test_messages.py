@@ -25,19 +25,43 @@ def samples() -> dict[str, m.Message]:
         "JointState": m.JointState(**h, k=411, q=_v(2, 6), qd=_v(2, 6)),
         "TorqueCommand": m.TorqueCommand(**h, arm="arm2", k=411, tau=_v(6), t_recv_ns=987000000),
         "GripCommand": m.GripCommand(**h, arm="arm2", close=True, request_id=3),
-        "GripStatus": m.GripStatus(**h, arm="arm1", closed=False, accepted=False, reason="base not in reach",
-                                   request_id=-1),
+        "GripStatus": m.GripStatus(
+            **h, arm="arm1", closed=False, accepted=False, reason="base not in reach", request_id=-1
+        ),
         "SceneState": m.SceneState(**h, qpos=_v(23), qvel=_v(20)),
         "CameraFrame": m.CameraFrame.from_image(img, **h, t_capture_s=1.230),
-        "TipEstimate": m.TipEstimate(**h, p_W_tip_xy=_v(2), t_capture_s=1.2, pixel=np.array([160.5, 99.25]),
-                                     found=True, quality=0.75),
+        "TipEstimate": m.TipEstimate(
+            **h, p_W_tip_xy=_v(2), t_capture_s=1.2, pixel=np.array([160.5, 99.25]), found=True, quality=0.75
+        ),
         "ControllerTiming": m.ControllerTiming(
-            **h, tick=np.arange(100, 130), lateness_us=_v(30), compute_us=_v(30), joint_age_ms=_v(30),
-            tip_age_ms=np.full(30, -1.0), overrun=RNG.random(30) > 0.9),
-        "ControllerState": m.ControllerState(**h, k=411, phase="handover", rho=np.array([0.3, 0.7]),
-                                             f_W_hand=_v(2, 3), theta_hat=_v(2), p_W_base_hat=_v(3), fault=""),
-        "GroundTruth": m.GroundTruth(**h, p_W_base=_v(3), quat_W_base=quat / np.linalg.norm(quat), theta=_v(2),
-                                     theta_dot=_v(2), p_W_tip=_v(3), f_W_hand=_v(2, 3), tau_W_hand=_v(2, 3)),
+            **h,
+            tick=np.arange(100, 130),
+            lateness_us=_v(30),
+            compute_us=_v(30),
+            joint_age_ms=_v(30),
+            tip_age_ms=np.full(30, -1.0),
+            overrun=RNG.random(30) > 0.9,
+        ),
+        "ControllerState": m.ControllerState(
+            **h,
+            k=411,
+            phase="handover",
+            rho=np.array([0.3, 0.7]),
+            f_W_hand=_v(2, 3),
+            theta_hat=_v(2),
+            p_W_base_hat=_v(3),
+            fault="",
+        ),
+        "GroundTruth": m.GroundTruth(
+            **h,
+            p_W_base=_v(3),
+            quat_W_base=quat / np.linalg.norm(quat),
+            theta=_v(2),
+            theta_dot=_v(2),
+            p_W_tip=_v(3),
+            f_W_hand=_v(2, 3),
+            tau_W_hand=_v(2, 3),
+        ),
         "PlantStatus": m.PlantStatus(**h, watchdog_engaged=True, lockstep=False, reason="torque_cmd arm1 stale"),
     }
 
@@ -162,8 +186,10 @@ def test_wrong_schema_version_rejected():
     _reject(m.JointState, _pack(d), "JointState.schema", str(m.SCHEMA_VERSION + 1))
 
 
-@pytest.mark.parametrize("name, field", [("JointState", "q"), ("TipEstimate", "pixel"),
-                                          ("GroundTruth", "f_W_hand"), ("TorqueCommand", "tau")])
+@pytest.mark.parametrize(
+    "name, field",
+    [("JointState", "q"), ("TipEstimate", "pixel"), ("GroundTruth", "f_W_hand"), ("TorqueCommand", "tau")],
+)
 def test_wrong_shape_rejected(name, field):
     d = _raw(name)
     d[field] = d[field][:-1]
@@ -204,16 +230,19 @@ def test_unexpected_field_rejected():
     _reject(m.GripCommand, _pack(d), "unexpected", "force_N")
 
 
-@pytest.mark.parametrize("field, value, fragment", [
-    ("seq", -1, ">= 0"),
-    ("seq", 1.5, "expected int"),
-    ("epoch", -1, ">= 0"),
-    ("epoch", 0.5, "expected int"),
-    ("k", True, "expected int"),
-    ("q", "abcdef", "expected a list"),
-    ("q", ["a"] + [1] * 11, "non-numeric"),
-    ("qd", b"\x00" * 96, "expected a list"),
-])
+@pytest.mark.parametrize(
+    "field, value, fragment",
+    [
+        ("seq", -1, ">= 0"),
+        ("seq", 1.5, "expected int"),
+        ("epoch", -1, ">= 0"),
+        ("epoch", 0.5, "expected int"),
+        ("k", True, "expected int"),
+        ("q", "abcdef", "expected a list"),
+        ("q", ["a"] + [1] * 11, "non-numeric"),
+        ("qd", b"\x00" * 96, "expected a list"),
+    ],
+)
 def test_wrong_field_types_rejected(field, value, fragment):
     d = _raw("JointState")
     d[field] = value
@@ -298,14 +327,17 @@ def test_declared_encoding_names_type_and_schema_and_decodes(name):
     assert_same(m.decode_declared(msg.encode(), enc), msg)
 
 
-@pytest.mark.parametrize("encoding, fragment", [
-    ("zenoh/bytes", "not a rig message encoding"),
-    ("application/json", "not a rig message encoding"),
-    ("application/msgpack", "not a rig message encoding"),
-    ("application/msgpack;other.JointState/4", "not a rig message encoding"),
-    ("application/msgpack;handover.Foo/4", "unknown message type 'Foo'"),
-    (f"application/msgpack;handover.JointState/{m.SCHEMA_VERSION - 1}", "this build reads"),
-])
+@pytest.mark.parametrize(
+    "encoding, fragment",
+    [
+        ("zenoh/bytes", "not a rig message encoding"),
+        ("application/json", "not a rig message encoding"),
+        ("application/msgpack", "not a rig message encoding"),
+        ("application/msgpack;other.JointState/4", "not a rig message encoding"),
+        ("application/msgpack;handover.Foo/4", "unknown message type 'Foo'"),
+        (f"application/msgpack;handover.JointState/{m.SCHEMA_VERSION - 1}", "this build reads"),
+    ],
+)
 def test_unknown_or_foreign_encodings_are_reported(encoding, fragment):
     payload = samples()["JointState"].encode()
     with pytest.raises(MessageError, match=fragment):

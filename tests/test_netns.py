@@ -29,14 +29,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from handover.hosts import netns  # noqa: E402
-from handover.live import up  # noqa: E402
-from handover.hosts.link import LinkSpec, Partition, Relay, RelaySpec  # noqa: E402
-from handover.progress import Progress  # noqa: E402
-from shared.config import RunConfig  # noqa: E402
+from handover.hosts import netns
+from handover.hosts.link import LinkSpec, Partition, Relay, RelaySpec
+from handover.live import up
+from handover.progress import Progress
+from shared.config import RunConfig
 
 sys.path.insert(0, str(ROOT / "tests"))
-from helpers_zenoh import free_port_block, unique_rig  # noqa: E402
+import contextlib
+
+from helpers_zenoh import free_port_block, unique_rig
 
 INTERNAL_FORCE_BOUND_N = 4.0
 LOOSE_S = 0.05
@@ -47,6 +49,7 @@ needs_netns = pytest.mark.skipif(bool(NO_NETNS), reason=f"split rig unavailable:
 
 
 # ---- the relay, on loopback (no root) ----
+
 
 class Echo:
     """A loopback TCP echo server (one connection at a time), stopped by :meth:`close`."""
@@ -141,13 +144,11 @@ def test_jitter_varies_the_delay_but_never_reorders_bytes(echo):
         with connect(relay) as c:
             got = bytearray()
             for i in range(0, len(sent), 40):  # 200 chunks, 0.5 ms apart: closer than the jitter
-                c.sendall(sent[i:i + 40])
+                c.sendall(sent[i : i + 40])
                 time.sleep(0.0005)
                 c.setblocking(False)
-                try:
+                with contextlib.suppress(BlockingIOError):
                     got += c.recv(65536)
-                except BlockingIOError:
-                    pass
                 c.setblocking(True)
             while len(got) < len(sent):
                 got += c.recv(65536)
@@ -212,12 +213,23 @@ def test_the_link_process_partitions_on_sigusr1_and_writes_its_figures_on_sigter
     port = free_port_block(1)
     stats = tmp_path / "stats.json"
     spec = tmp_path / "spec.json"
-    spec.write_text(json.dumps({"link": {"delay_ms": 1.0, "partition_for_s": 1.0}, "stats": str(stats),
-                                "relays": [{"name": "a->b", "listen": ["127.0.0.1", port],
-                                            "target": list(echo.address)}]}))
+    spec.write_text(
+        json.dumps(
+            {
+                "link": {"delay_ms": 1.0, "partition_for_s": 1.0},
+                "stats": str(stats),
+                "relays": [{"name": "a->b", "listen": ["127.0.0.1", port], "target": list(echo.address)}],
+            }
+        )
+    )
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "handover.cli", "link", "--spec", str(spec)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "handover.cli", "link", "--spec", str(spec)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         while "relays up" not in (line := proc.stdout.readline()):
             assert line, "handover link ended before its relays were up"
@@ -266,6 +278,7 @@ def test_without_root_the_split_rig_says_what_it_needs(monkeypatch, capsys):
 
 # ---- namespaces (root) ----
 
+
 def leftovers(topo: netns.Topology) -> list[str]:
     names, links = netns.existing()
     ours = {h.namespace for h in topo.hosts.values()} | {h.veth_root for h in topo.hosts.values()}
@@ -275,20 +288,25 @@ def leftovers(topo: netns.Topology) -> list[str]:
 @needs_netns
 def test_split_hosts_are_removed_after_an_exception():
     topo = netns.plan(free_port_block(3))
-    with pytest.raises(RuntimeError, match="inside"):
-        with netns.SplitHosts(topo):
-            assert len(leftovers(topo)) == 6
-            probe = ("import socket, sys\n"
-                     "try:\n"
-                     "    socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=2)\n"
-                     "except OSError as exc:\n"
-                     "    print(exc.strerror)\n")
-            for target in (topo.hosts["controller"].ns_addr, topo.hosts["controller"].root_addr):
-                done = subprocess.run(["ip", "netns", "exec", topo.hosts["plant"].namespace, sys.executable, "-c",
-                                       probe, target, "80"], capture_output=True, text=True, timeout=20)
-                # no route between namespaces, whatever address a peer gossips: only through the relays
-                assert done.stdout.strip() == "Network is unreachable", (target, done.stdout, done.stderr)
-            raise RuntimeError("inside")
+    with pytest.raises(RuntimeError, match="inside"), netns.SplitHosts(topo):
+        assert len(leftovers(topo)) == 6
+        probe = (
+            "import socket, sys\n"
+            "try:\n"
+            "    socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=2)\n"
+            "except OSError as exc:\n"
+            "    print(exc.strerror)\n"
+        )
+        for target in (topo.hosts["controller"].ns_addr, topo.hosts["controller"].root_addr):
+            done = subprocess.run(
+                ["ip", "netns", "exec", topo.hosts["plant"].namespace, sys.executable, "-c", probe, target, "80"],
+                capture_output=True,
+                text=True,
+                timeout=20,
+            )
+            # no route between namespaces, whatever address a peer gossips: only through the relays
+            assert done.stdout.strip() == "Network is unreachable", (target, done.stdout, done.stderr)
+        raise RuntimeError("inside")
     assert leftovers(topo) == []
 
 
@@ -323,11 +341,26 @@ def test_ctrl_c_during_start_up_stops_everything_and_removes_the_hosts(tmp_path)
 def split_run(tmp_path: Path, **kw) -> tuple[dict, str]:
     progress = io.StringIO()
     before = netns.existing()
-    got = up.run_up(up.UpConfig(RunConfig(), rig=unique_rig(), out_dir=tmp_path, hosts="netns", **kw),
-                    progress=Progress("handover up", stream=progress))
+    got = up.run_up(
+        up.UpConfig(RunConfig(), rig=unique_rig(), out_dir=tmp_path, hosts="netns", **kw),
+        progress=Progress("handover up", stream=progress),
+    )
     assert netns.existing() == before  # every namespace and veth of the run is gone
-    print({k: got.get(k) for k in ("end", "completed", "max_internal_force_N", "safe_state_events", "last_fault",
-                                   "deadline_misses", "joint_to_torque_rtt_us", "plant_watchdog_events")})
+    print(
+        {
+            k: got.get(k)
+            for k in (
+                "end",
+                "completed",
+                "max_internal_force_N",
+                "safe_state_events",
+                "last_fault",
+                "deadline_misses",
+                "joint_to_torque_rtt_us",
+                "plant_watchdog_events",
+            )
+        }
+    )
     return got, progress.getvalue()
 
 

@@ -12,8 +12,8 @@ import pytest
 
 from services.controller.release import PeriodRelease
 from services.plant.command_gate import CommandGate, TorquePair, lag_periods
-from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared import keys
+from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared.errors import MessageError
 from shared.messages import PROCESS_EPOCH, GripCommand, JointState, TorqueCommand
 
@@ -21,8 +21,9 @@ from shared.messages import PROCESS_EPOCH, GripCommand, JointState, TorqueComman
 def _period(k: int, epoch: int = PROCESS_EPOCH) -> JointState:
     """The period message of period ``k`` (the reading of its first step, both arms) of plant run ``epoch``."""
     step = k * DEFAULTS.steps_per_period
-    return JointState(seq=step, t_sim_s=step * PHYSICS_STEP_S, k=k, q=np.full((2, 6), float(step)),
-                      qd=np.zeros((2, 6)), epoch=epoch)
+    return JointState(
+        seq=step, t_sim_s=step * PHYSICS_STEP_S, k=k, q=np.full((2, 6), float(step)), qd=np.zeros((2, 6)), epoch=epoch
+    )
 
 
 def _drain(q: queue.SimpleQueue) -> list:
@@ -83,8 +84,9 @@ def test_a_new_plant_epoch_is_reported_as_a_plant_restart():
         release(_period(k, PLANT_EPOCH))
     assert release.restarted == "" and len(_drain(q)) == 10
     release(_period(0, NEW_PLANT_EPOCH))  # a new plant re-publishing its t_0 while it waits for torques
-    assert release.restarted == ("plant restarted: new epoch 0x5555666677778888 (was 0x1111222233334444, "
-                                 "period 9); restart the controller")
+    assert release.restarted == (
+        "plant restarted: new epoch 0x5555666677778888 (was 0x1111222233334444, period 9); restart the controller"
+    )
     for k in range(1, 20):
         release(_period(k, NEW_PLANT_EPOCH))
     assert _drain(q) == []  # nothing of the new run is released to the old controller, not even newer periods
@@ -177,6 +179,7 @@ def test_the_plant_obeys_grips_only_of_the_bound_controller_epoch():
     assert gate.grip_verdict(_grip(False, epoch=7)) == ""  # the controller's release
     assert gate.grip_verdict(_grip(False, epoch=8)) == (  # the hostile tester's release
         "GripCommand.epoch: 0x0000000000000008 is not the controller the plant obeys "
-        "(0x0000000000000007; arm1 open, request 1)")
+        "(0x0000000000000007; arm1 open, request 1)"
+    )
     assert gate.grip_verdict(_grip(True, epoch=9, arm=keys.ARMS[1])).startswith("GripCommand.epoch: 0x0000000000000009")
     assert (gate.rejected_grip_epoch, gate.rejected_epoch, gate.rejected_window) == (2, 0, 0)

@@ -64,10 +64,16 @@ def test_nonlinear_jacobian_equals_linearisation(params):
     f0 = np.zeros(2)
     h = 1e-6
     A_fd = np.column_stack(
-        [(state_derivative(x0 + h * e, f0, params) - state_derivative(x0 - h * e, f0, params)) / (2 * h) for e in np.eye(4)]
+        [
+            (state_derivative(x0 + h * e, f0, params) - state_derivative(x0 - h * e, f0, params)) / (2 * h)
+            for e in np.eye(4)
+        ]
     )
     B_fd = np.column_stack(
-        [(state_derivative(x0, f0 + h * e, params) - state_derivative(x0, f0 - h * e, params)) / (2 * h) for e in np.eye(2)]
+        [
+            (state_derivative(x0, f0 + h * e, params) - state_derivative(x0, f0 - h * e, params)) / (2 * h)
+            for e in np.eye(2)
+        ]
     )
     lin = linearise(params)
     assert_allclose(A_fd, lin.A, rtol=1e-6, atol=1e-7)

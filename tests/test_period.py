@@ -14,10 +14,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from handover.summary import DONE_PHASE, completed  # noqa: E402
-from services.controller import controller as ctl  # noqa: E402
-from services.controller.guard import RESUME_TIPS, InputGuard, Transition  # noqa: E402
-from services.controller.supervised import (  # noqa: E402
+from handover.summary import DONE_PHASE, completed
+from services.controller import controller as ctl
+from services.controller.guard import RESUME_TIPS, InputGuard, Transition
+from services.controller.supervised import (
     ABORTED,
     DONE,
     RUNNING,
@@ -26,8 +26,8 @@ from services.controller.supervised import (  # noqa: E402
     STARTING,
     SupervisedController,
 )
-from services.controller.tips import NO_TIPS, DueTips, TipSchedule  # noqa: E402
-from shared.config import DEFAULTS  # noqa: E402
+from services.controller.tips import NO_TIPS, DueTips, TipSchedule
+from shared.config import DEFAULTS
 
 T = DEFAULTS.period_s
 
@@ -189,8 +189,10 @@ def test_the_tip_age_is_counted_from_the_capture_of_the_newest_estimate_delivere
     sup.period(0.1, 0.0, DueTips(0.1, None, None), Q, Q, GRIP)  # delivered, tip not found
     assert sup.tip_age_s(0.5) == pytest.approx(0.4)
     decision, _ = sup.period(0.1 + DEFAULTS.tip_stale_s + 0.01, 0.0, NO_TIPS, Q, Q, GRIP)
-    assert decision.fault == f"tip estimate stale: {(DEFAULTS.tip_stale_s + 0.01) * 1e3:.1f} ms old " \
-                             f"(limit {DEFAULTS.tip_stale_s * 1e3:g} ms)"
+    assert (
+        decision.fault == f"tip estimate stale: {(DEFAULTS.tip_stale_s + 0.01) * 1e3:.1f} ms old "
+        f"(limit {DEFAULTS.tip_stale_s * 1e3:g} ms)"
+    )
 
 
 def test_the_status_phase_is_done_from_the_first_done_step_and_again_after_a_safe_state():
@@ -224,12 +226,15 @@ def test_a_fault_for_good_aborts_and_a_missing_input_fails_the_start():
 # ----- the completed rule --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("fallen, phase, grips, done", [
-    (False, DONE_PHASE, (False, True), True),
-    (True, DONE_PHASE, (False, True), False),
-    (False, ctl.STABILISE_2, (False, True), False),
-    (False, DONE_PHASE, (True, True), False),
-])
+@pytest.mark.parametrize(
+    "fallen, phase, grips, done",
+    [
+        (False, DONE_PHASE, (False, True), True),
+        (True, DONE_PHASE, (False, True), False),
+        (False, ctl.STABILISE_2, (False, True), False),
+        (False, DONE_PHASE, (True, True), False),
+    ],
+)
 def test_a_run_completed_when_done_with_arm_2_alone_holding_and_not_fallen(fallen, phase, grips, done):
     assert completed(fallen, phase, grips) is done
     assert DONE_PHASE == ctl.DONE

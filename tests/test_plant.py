@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import mujoco
 import numpy as np
 import pytest
@@ -47,7 +46,9 @@ def test_reset_starts_with_arm1_gripping(plant):
     assert plant.grip_status() == (True, False)
     s1, s2 = plant.reset(3)
     assert s1.t_s == 0.0 and s1.q.shape == (6,) and s2.qd.shape == (6,)
-    np.testing.assert_allclose(s1.q, rig.initial_state(model=plant.model)[rig.arm_qpos_adr(plant.model, 1)], atol=1.2e-4 / 2)
+    np.testing.assert_allclose(
+        s1.q, rig.initial_state(model=plant.model)[rig.arm_qpos_adr(plant.model, 1)], atol=1.2e-4 / 2
+    )
     free = Plant(PlantConfig(initial_grip=(False, False)))
     assert free.grip_status() == (False, False)
 

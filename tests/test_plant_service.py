@@ -16,12 +16,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from helpers_zenoh import free_port_block, unique_rig  # noqa: E402
-from services.plant.command_gate import Arrivals, TorquePair  # noqa: E402
-from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode  # noqa: E402
-from shared.config import DEFAULTS  # noqa: E402
-from shared.messages import GripCommand, TorqueCommand  # noqa: E402
-from shared.session import make_config  # noqa: E402
+from helpers_zenoh import free_port_block, unique_rig
+
+from services.plant.command_gate import Arrivals, TorquePair
+from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode
+from shared.config import DEFAULTS
+from shared.messages import GripCommand, TorqueCommand
+from shared.session import make_config
 
 MS = 1_000_000
 D = 10_000 * MS
@@ -111,8 +112,21 @@ def test_the_watchdog_engages_at_the_step_whose_deadline_finds_the_commands_stal
 def test_the_status_is_the_loops_snapshot_and_a_query_computes_nothing(node):
     st = node.status()
     assert st is node.status()
-    for field in ("phase", "k", "t_sim_s", "published", "received", "torque_pairs_applied", "loop_timing",
-                  "slipped_steps", "overruns", "watchdog_engaged", "rejected", "declared", "run"):
+    for field in (
+        "phase",
+        "k",
+        "t_sim_s",
+        "published",
+        "received",
+        "torque_pairs_applied",
+        "loop_timing",
+        "slipped_steps",
+        "overruns",
+        "watchdog_engaged",
+        "rejected",
+        "declared",
+        "run",
+    ):
         assert field in st, field
 
     def no_summary(*_):

@@ -7,8 +7,8 @@ from __future__ import annotations
 import threading
 
 import zenoh
-
 from helpers_zenoh import free_port_block, peer_config, unique_rig
+
 from shared.service_io import STATUS_FRESH_WAIT_S, AliveWatcher, Presence, query_status
 
 WAIT_S = 30.0

@@ -14,19 +14,27 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.controller.tick_record import TickRecord  # noqa: E402
-from shared.config import DEFAULTS, RunConfig  # noqa: E402
-from shared.errors import RecordError  # noqa: E402
-from shared.records import ControllerFacts, ControllerRecord, PlantEvalRecord  # noqa: E402
-from shared.rt import TimingLog  # noqa: E402
+from services.controller.tick_record import TickRecord
+from shared.config import DEFAULTS, RunConfig
+from shared.errors import RecordError
+from shared.records import ControllerFacts, ControllerRecord, PlantEvalRecord
+from shared.rt import TimingLog
 
 FACTS = ControllerFacts({"stabilise_1": 0.0, "done": 14.214}, 789, 2, 1, 2.11, 1, "tip estimate stale: x", "")
 
 
 def _outputs(i: int) -> SimpleNamespace:
-    return SimpleNamespace(tau=np.full((2, 6), i), rho=np.array([1.0 - i / 10, i / 10]), u_N=np.full(2, i),
-                           f_W_hand=np.full((2, 3), -i), theta_hat=np.full(2, 0.01 * i), p_W_base_hat=np.full(3, i),
-                           qdd_cmd=np.full((2, 6), 2 * i), phase="switch" if i else "stabilise_1", grip_request=None)
+    return SimpleNamespace(
+        tau=np.full((2, 6), i),
+        rho=np.array([1.0 - i / 10, i / 10]),
+        u_N=np.full(2, i),
+        f_W_hand=np.full((2, 3), -i),
+        theta_hat=np.full(2, 0.01 * i),
+        p_W_base_hat=np.full(3, i),
+        qdd_cmd=np.full((2, 6), 2 * i),
+        phase="switch" if i else "stabilise_1",
+        grip_request=None,
+    )
 
 
 def _controller_record(n: int = 4) -> ControllerRecord:
@@ -34,16 +42,33 @@ def _controller_record(n: int = 4) -> ControllerRecord:
     for i in range(n):
         ticks.append(i, i * 0.003, _outputs(i), (True, i > 1))
         timing.record(i, 5.0 * i, 100.0 + i, 0.2, -1.0 if i == 0 else 20.0, i == 3)
-    return ticks.to_record(timing, facts=FACTS, mode="realtime", ticks=n, overruns=1, skipped=2,
-                           scheduling="SCHED_FIFO 80", tip_gate={"rejected_tip_epoch": 3},
-                           run=RunConfig(scenario="moving", seed=2))
+    return ticks.to_record(
+        timing,
+        facts=FACTS,
+        mode="realtime",
+        ticks=n,
+        overruns=1,
+        skipped=2,
+        scheduling="SCHED_FIFO 80",
+        tip_gate={"rejected_tip_epoch": 3},
+        run=RunConfig(scenario="moving", seed=2),
+    )
 
 
 def _plant_record(n: int = 5) -> PlantEvalRecord:
-    return PlantEvalRecord(qacc_meas=np.arange(n * 12, dtype=float).reshape(n, 2, 6), rtt_us=np.full(n, np.nan),
-                           residence_us=np.arange(n, dtype=float), uplink_us=np.ones(n), downlink_us=np.ones(n),
-                           applied_at=np.arange(n) - 1, clock_offset_ms=float("nan"), clock_offset_bound_us=12.5,
-                           step_tick=np.arange(3), step_lateness_us=np.ones(3), step_work_us=np.full(3, 40.0))
+    return PlantEvalRecord(
+        qacc_meas=np.arange(n * 12, dtype=float).reshape(n, 2, 6),
+        rtt_us=np.full(n, np.nan),
+        residence_us=np.arange(n, dtype=float),
+        uplink_us=np.ones(n),
+        downlink_us=np.ones(n),
+        applied_at=np.arange(n) - 1,
+        clock_offset_ms=float("nan"),
+        clock_offset_bound_us=12.5,
+        step_tick=np.arange(3),
+        step_lateness_us=np.ones(3),
+        step_work_us=np.full(3, 40.0),
+    )
 
 
 def test_the_controller_record_keeps_every_field(tmp_path):

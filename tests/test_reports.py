@@ -41,8 +41,14 @@ def _timing_data(n: int = 3000, seed: int = 1) -> dict[str, np.ndarray]:
     tick = np.delete(tick, [100, 101])  # two ticks skipped by the deadline clock
     keep = np.ones(n, dtype=bool)
     keep[[100, 101]] = False
-    return {"tick": tick, "lateness_us": lateness[keep], "compute_us": compute[keep],
-            "joint_age_ms": joint_age[keep], "tip_age_ms": tip_age[keep], "overrun": overrun[keep]}
+    return {
+        "tick": tick,
+        "lateness_us": lateness[keep],
+        "compute_us": compute[keep],
+        "joint_age_ms": joint_age[keep],
+        "tip_age_ms": tip_age[keep],
+        "overrun": overrun[keep],
+    }
 
 
 SIX_MS = RunConfig(period_s=0.006, design="redesign", camera_rate_hz=50.0, seed=3)
@@ -55,10 +61,16 @@ def _write_timing(path, d, batch: int = 30, run: RunConfig | None = DEFAULTS) ->
     with McapRecorder(path, "r0", run=run) as rec:
         for j, i in enumerate(range(0, d["tick"].size, batch)):
             sl = slice(i, i + batch)
-            msg = ControllerTiming(seq=j, t_sim_s=float(d["tick"][i]) * period_s, tick=d["tick"][sl],
-                                   lateness_us=d["lateness_us"][sl], compute_us=d["compute_us"][sl],
-                                   joint_age_ms=d["joint_age_ms"][sl], tip_age_ms=d["tip_age_ms"][sl],
-                                   overrun=d["overrun"][sl])
+            msg = ControllerTiming(
+                seq=j,
+                t_sim_s=float(d["tick"][i]) * period_s,
+                tick=d["tick"][sl],
+                lateness_us=d["lateness_us"][sl],
+                compute_us=d["compute_us"][sl],
+                joint_age_ms=d["joint_age_ms"][sl],
+                tip_age_ms=d["tip_age_ms"][sl],
+                overrun=d["overrun"][sl],
+            )
             rec.write("/controller/timing", msg, time.time_ns())
 
 
@@ -76,8 +88,11 @@ def test_timing_report_numbers_equal_the_data(tmp_path, capsys):
     assert s["ticks_missing"] == 2
     for name in ("lateness_us", "compute_us"):
         p50, p99, p999 = np.percentile(d[name], [50, 99, 99.9])
-        assert_allclose([s[name]["p50"], s[name]["p99"], s[name]["p99.9"], s[name]["max"]],
-                        [p50, p99, p999, d[name].max()], rtol=1e-12)
+        assert_allclose(
+            [s[name]["p50"], s[name]["p99"], s[name]["p99.9"], s[name]["max"]],
+            [p50, p99, p999, d[name].max()],
+            rtol=1e-12,
+        )
     tip = d["tip_age_ms"][d["tip_age_ms"] >= 0.0]
     assert s["tip_age_ms"]["n"] == tip.size
     assert_allclose(s["tip_age_ms"]["p99"], np.percentile(tip, 99), rtol=1e-12)
@@ -181,11 +196,22 @@ def _handover_arrays(n: int = 1500, f_int_amp: float = 2.0) -> dict[str, np.ndar
     f[:, 1, :2] = (1.0 - rho1)[:, None] * u - bump
     f[:, :, 2] = holding * 5.0
     phase = np.array(["stabilise_1"] * a + ["switch"] * (b - a) + ["stabilise_2"] * (n - b))
-    return {"t_s": t, "rho": rho, "f_cmd_N": f.copy(), "f_meas_N": f, "theta_rad": 0.01 * np.stack([np.sin(t), np.cos(t)], 1),
-            "theta_hat_rad": np.zeros((n, 2)), "p_base_m": np.stack([0.03 * t, np.zeros(n), 0.5 * np.ones(n)], 1),
-            "p_base_hat_m": np.zeros((n, 3)), "u_N": u, "qdd_cmd": np.zeros((n, 2, 6)),
-            "tau_cmd_Nm": np.zeros((n, 2, 6)), "qacc_meas": np.zeros((n, 2, 6)), "holding": holding,
-            "phase": phase}
+    return {
+        "t_s": t,
+        "rho": rho,
+        "f_cmd_N": f.copy(),
+        "f_meas_N": f,
+        "theta_rad": 0.01 * np.stack([np.sin(t), np.cos(t)], 1),
+        "theta_hat_rad": np.zeros((n, 2)),
+        "p_base_m": np.stack([0.03 * t, np.zeros(n), 0.5 * np.ones(n)], 1),
+        "p_base_hat_m": np.zeros((n, 3)),
+        "u_N": u,
+        "qdd_cmd": np.zeros((n, 2, 6)),
+        "tau_cmd_Nm": np.zeros((n, 2, 6)),
+        "qacc_meas": np.zeros((n, 2, 6)),
+        "holding": holding,
+        "phase": phase,
+    }
 
 
 def test_handover_report_matches_run_summary(tmp_path, capsys):
@@ -196,8 +222,20 @@ def test_handover_report_matches_run_summary(tmp_path, capsys):
         write_sim_mcap(tmp_path / f"{name}.mcap", arr, summary, RunConfig(switching=name))
         runs[name] = (arr, summary)
     out = tmp_path / "rep"
-    assert main(["report", "handover", str(tmp_path / "dbf.mcap"), "--out", str(out),
-                 "--compare", str(tmp_path / "reliable.mcap")]) == 0
+    assert (
+        main(
+            [
+                "report",
+                "handover",
+                str(tmp_path / "dbf.mcap"),
+                "--out",
+                str(out),
+                "--compare",
+                str(tmp_path / "reliable.mcap"),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     for name in ("handover.png", "handover_compare.png"):
         assert (out / name).stat().st_size > 10_000, name
@@ -240,11 +278,24 @@ def test_video_report_draws_tip_on_frames_with_an_estimate(tmp_path, capsys):
     with McapRecorder(tmp_path / "cam.mcap", "r0", image_format="png") as rec:
         for i in range(n):
             t = i / 30.0
-            rec.write("/vision/camera/frame",
-                      CameraFrame.from_image(_dot_image(w, h), seq=i, t_sim_s=t, t_capture_s=t), time.time_ns())
-            rec.write("/vision/tip_estimate",
-                      TipEstimate(seq=i, t_sim_s=t + 0.01, p_W_tip_xy=[0.0, 0.0], t_capture_s=t, pixel=tip_px,
-                                  found=(i % 2 == 0), quality=1.0), time.time_ns())
+            rec.write(
+                "/vision/camera/frame",
+                CameraFrame.from_image(_dot_image(w, h), seq=i, t_sim_s=t, t_capture_s=t),
+                time.time_ns(),
+            )
+            rec.write(
+                "/vision/tip_estimate",
+                TipEstimate(
+                    seq=i,
+                    t_sim_s=t + 0.01,
+                    p_W_tip_xy=[0.0, 0.0],
+                    t_capture_s=t,
+                    pixel=tip_px,
+                    found=(i % 2 == 0),
+                    quality=1.0,
+                ),
+                time.time_ns(),
+            )
     out = tmp_path / "cam.mp4"
     assert main(["report", "video", str(tmp_path / "cam.mcap"), "--out", str(out)]) == 0
     info = json.loads(capsys.readouterr().out)
@@ -282,8 +333,11 @@ def test_video_report_reads_every_image_format(tmp_path, fmt):
 
     with McapRecorder(tmp_path / "c.mcap", "r0", image_format=fmt) as rec:
         for i in range(3):
-            rec.write("/vision/camera/frame", CameraFrame.from_image(_dot_image(32, 24), seq=i, t_sim_s=i * 0.1,
-                                                                     t_capture_s=i * 0.1), time.time_ns())
+            rec.write(
+                "/vision/camera/frame",
+                CameraFrame.from_image(_dot_image(32, 24), seq=i, t_sim_s=i * 0.1, t_capture_s=i * 0.1),
+                time.time_ns(),
+            )
     info = video_report(tmp_path / "c.mcap", tmp_path / "c.mp4")
     assert info["frames"] == 3 and info["size"] == [32, 24]
 

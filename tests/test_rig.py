@@ -160,5 +160,7 @@ def test_overhead_camera_sees_tip(built):
     cam = d.camera("overhead")
     np.testing.assert_allclose(cam.xmat.reshape(3, 3)[:, 2], [0, 0, 1], atol=1e-12)  # looks along -z
     tip_z = d.site("tip").xpos[2]
-    half_width = (rig.DEFAULT_PARAMS.camera_height_m - tip_z) * np.tan(np.deg2rad(rig.DEFAULT_PARAMS.camera_fovy_deg) / 2)
+    half_width = (rig.DEFAULT_PARAMS.camera_height_m - tip_z) * np.tan(
+        np.deg2rad(rig.DEFAULT_PARAMS.camera_fovy_deg) / 2
+    )
     assert half_width > 0.35  # +-0.3 m workspace plus the marker stays in view

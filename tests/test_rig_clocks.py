@@ -36,12 +36,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from handover.tools.reports import timing_summary  # noqa: E402
-from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
-from shared import keys  # noqa: E402
-from shared.errors import MessageError  # noqa: E402
-from shared.messages import SCHEMA_VERSION, CameraFrame, ControllerTiming  # noqa: E402
-from shared.service_io import AliveWatcher, query_status  # noqa: E402
+from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig
+
+from handover.tools.reports import timing_summary
+from shared import keys
+from shared.errors import MessageError
+from shared.messages import SCHEMA_VERSION, CameraFrame, ControllerTiming
+from shared.service_io import AliveWatcher, query_status
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 START_TIMEOUT_S = 90.0
@@ -115,7 +116,7 @@ def _periodic_keys(rig: str) -> dict[str, str]:
     for row in keys.WIRING:
         if row.kind != "pub" or row.publisher not in keys.SERVICES or row.rate is None:
             continue
-        for arm in (keys.ARMS if row.per_arm else (None,)):
+        for arm in keys.ARMS if row.per_arm else (None,):
             out[keys.key(row.name, rig, arm=arm)] = f"application/msgpack;handover.{row.message}/{SCHEMA_VERSION}"
     return out
 
@@ -161,14 +162,16 @@ def rig_run(request, tmp_path_factory):
 def test_timing_is_sane_with_the_controller_clock_100_s_off(rig_run):
     if rig_run["offset_s"] is None:
         pytest.skip(NO_TIME_NS)
-    ctl, plant, gen = rig_run["controller"], rig_run["plant"], rig_run["generic"]
+    ctl, plant = rig_run["controller"], rig_run["plant"]
     timing = ctl["timing"]
     assert timing["ticks"] >= TIMING_BATCHES * keys.TIMING_BATCH_TICKS
     # +100 s made every tick a miss: the controller's own deadline is missed rarely if at all
     assert ctl["overruns"] < 0.05 * timing["ticks"], ctl["overruns"]
     # -100 s gave negative joint ages (dropped: NaN): ages since arrival are never negative
-    t = {n: np.concatenate([getattr(b, n) for b in rig_run["timing"]]) for n in
-         ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun")}
+    t = {
+        n: np.concatenate([getattr(b, n) for b in rig_run["timing"]])
+        for n in ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun")
+    }
     assert (t["joint_age_ms"] >= 0.0).all() and np.percentile(t["joint_age_ms"], 99) < 50.0
     assert 0.0 <= timing["joint_age_ms"]["p50"] <= timing["joint_age_ms"]["p99"] < 50.0
     # the timing report of what the controller published: every check has data, misses are rare
@@ -195,7 +198,10 @@ def test_every_key_declares_its_encoding_and_a_generic_subscriber_never_raises(r
     assert not missing, missing
     for k, encs in gen.encodings.items():
         row_enc = expected.get(k)
-        assert encs == {row_enc} if row_enc else all(e.startswith("application/msgpack;handover.") for e in encs), (k, encs)
+        assert encs == {row_enc} if row_enc else all(e.startswith("application/msgpack;handover.") for e in encs), (
+            k,
+            encs,
+        )
 
 
 def test_camera_frames_arrive_with_the_default_transport(rig_run):

@@ -24,7 +24,7 @@ class FakeTime:
         return self.now
 
     def sleep(self, s: float) -> None:
-        self.now += int(round(s * 1e9)) + self.wake_cost_ns
+        self.now += round(s * 1e9) + self.wake_cost_ns
 
 
 def test_deadlines_are_absolute_with_fake_clock():
@@ -114,8 +114,14 @@ def test_timing_log_percentiles_and_ring():
     log = rt.TimingLog(capacity=1000)
     values = np.arange(1500, dtype=np.float64)
     for i, v in enumerate(values):
-        log.record(i, lateness_us=v, compute_us=2 * v, joint_age_ms=0.5, tip_age_ms=-1.0 if i < 1200 else 10.0,
-                   overrun=(i % 100 == 0))
+        log.record(
+            i,
+            lateness_us=v,
+            compute_us=2 * v,
+            joint_age_ms=0.5,
+            tip_age_ms=-1.0 if i < 1200 else 10.0,
+            overrun=(i % 100 == 0),
+        )
     kept = values[-1000:]
     s = log.stats("lateness_us")
     assert s.n == 1000
@@ -166,6 +172,7 @@ def test_threads_to_fifo_reaches_threads_started_before(tmp_path):
     too; refusals are counted, never raised. In a child process: the test runner stays as it is."""
     import subprocess
     import sys
+
     code = (
         "import os, threading, time\n"
         "from shared import rt\n"
@@ -178,8 +185,14 @@ def test_threads_to_fifo_reaches_threads_started_before(tmp_path):
         "ev.set(); t.join()\n"
     )
     root = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root,
-                         env={**os.environ, "PYTHONPATH": str(root)}, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     bad, ok = out.stdout.splitlines()
     assert bad.split()[0] == "0" and int(bad.split()[1]) >= 2  # an invalid priority: every thread refused

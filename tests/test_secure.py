@@ -29,16 +29,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from cryptography import x509  # noqa: E402
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: E402
+from cryptography import x509
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from handover import cli  # noqa: E402
-from shared import keys, security  # noqa: E402
-from shared.errors import ConfigError  # noqa: E402
-from shared.service_io import query_status  # noqa: E402
+from handover import cli
+from shared import keys, security
+from shared.errors import ConfigError
+from shared.service_io import query_status
 
 sys.path.insert(0, str(ROOT / "tests"))
-from helpers_zenoh import ProcessGroup, free_port_block, unique_rig  # noqa: E402
+from helpers_zenoh import ProcessGroup, free_port_block, unique_rig
 
 WAIT_S = 10.0
 """Longest wait for a message that must arrive (the router's start-up included)."""
@@ -157,8 +157,11 @@ def _may_put(acl: dict, identity: str, key_expr: str) -> bool:
             continue
         for r in (rules[i] for i in policy["rules"]):
             assert r["permission"] == "allow"  # no deny rule, so the first match decides
-            if "ingress" in r["flows"] and "put" in r["messages"] and any(
-                    zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key_expr)) for ke in r["key_exprs"]):
+            if (
+                "ingress" in r["flows"]
+                and "put" in r["messages"]
+                and any(zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key_expr)) for ke in r["key_exprs"])
+            ):
                 return True
     return acl["default_permission"] == "allow"
 
@@ -183,8 +186,13 @@ def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_pu
     assert all(r.publisher in keys.SERVICES + keys.TOOLS for r in puts)
     publisher = {r.name: r.publisher if r.publisher in keys.SERVICES else "tool" for r in puts}  # tools share one
     table = _concrete_keys(rig)
-    strangers = ["handover/r0/controller/arm1/anything", "handover/r0/vision/tip_estimate/x", "handover/r0/x",
-                 keys.key("torque_cmd", "r1", arm="arm1"), keys.key("tip_estimate", "r1")]
+    strangers = [
+        "handover/r0/controller/arm1/anything",
+        "handover/r0/vision/tip_estimate/x",
+        "handover/r0/x",
+        keys.key("torque_cmd", "r1", arm="arm1"),
+        keys.key("tip_estimate", "r1"),
+    ]
     for identity in ("plant", "vision", "controller", "tool", "router", "nobody"):
         got = {k for k in list(table) + strangers if _may_put(acl, identity, k)}
         want = {k for k, name in table.items() if publisher.get(name) == identity}
@@ -220,8 +228,21 @@ def router(certs, tmp_path_factory):
     """``handover router`` on a free loopback port for one rig: (endpoint, rig); stopped after the module."""
     port, rig = free_port_block(1), unique_rig("sec")
     with ProcessGroup(tmp_path_factory.mktemp("router")) as procs:
-        procs.start("router", [sys.executable, "-m", "handover.cli", "router", "--certs", str(certs.dir),
-                               "--port-base", str(port), "--rig", rig])
+        procs.start(
+            "router",
+            [
+                sys.executable,
+                "-m",
+                "handover.cli",
+                "router",
+                "--certs",
+                str(certs.dir),
+                "--port-base",
+                str(port),
+                "--rig",
+                rig,
+            ],
+        )
         yield security.router_endpoint(port), rig
 
 
@@ -285,8 +306,11 @@ def test_tool_subscribes_but_its_command_puts_never_reach_the_plant(router, cert
     tool_marker = keys.key("bench_ping", rig)  # a put the tool may make
     plant_marker = keys.key("plant_fault", rig)  # a put the plant may make
     at_plant, at_tool = Received(), Received()
-    with _open(certs, "plant", endpoint) as plant, _open(certs, "controller", endpoint) as controller, \
-            _open(certs, "tool", endpoint) as tool:
+    with (
+        _open(certs, "plant", endpoint) as plant,
+        _open(certs, "controller", endpoint) as controller,
+        _open(certs, "tool", endpoint) as tool,
+    ):
         for k in (torque, grip, tool_marker):
             plant.declare_subscriber(k, at_plant)
         for k in (torque, plant_marker):
@@ -321,12 +345,34 @@ def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
     with redirect_stdout(out):
         code = cli.main(["up", "--secure", "--json", "--quiet", "--out", str(tmp_path / "run")])
     got = json.loads(out.getvalue())
-    print({k: got.get(k) for k in ("end", "completed", "max_internal_force_N", "deadline_misses",
-                                   "joint_to_torque_rtt_us", "cpu_cores", "security")})
+    print(
+        {
+            k: got.get(k)
+            for k in (
+                "end",
+                "completed",
+                "max_internal_force_N",
+                "deadline_misses",
+                "joint_to_torque_rtt_us",
+                "cpu_cores",
+                "security",
+            )
+        }
+    )
     assert code == 0 and got["completed"] is True, got
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
-    for field in ("end", "rejected", "deadline_misses", "joint_to_torque_rtt_us", "lateness_us", "camera_fps",
-                  "cpu_cores", "handover_wall_s", "phase_times", "max_abs_theta_rad"):
+    for field in (
+        "end",
+        "rejected",
+        "deadline_misses",
+        "joint_to_torque_rtt_us",
+        "lateness_us",
+        "camera_fps",
+        "cpu_cores",
+        "handover_wall_s",
+        "phase_times",
+        "max_abs_theta_rad",
+    ):
         assert field in got, field
     assert got["rejected"] == {"plant": 0, "vision": 0, "controller": 0}
     assert set(got["cpu_cores"]) == {*keys.SERVICES, "router", "harness", "total"}

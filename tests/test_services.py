@@ -17,9 +17,9 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Iterator
 
 import msgpack
 import numpy as np
@@ -30,17 +30,28 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
-from shared import keys  # noqa: E402
-from shared.config import DEFAULTS, PHYSICS_STEP_S  # noqa: E402
-from shared.messages import (PROCESS_EPOCH, ControllerState, GripCommand, GroundTruth, JointState,  # noqa: E402
-                             PlantStatus, SceneState, TipEstimate, TorqueCommand)
-from shared.rig import DEFAULT_PARAMS  # noqa: E402
-from services.vision.scene import SceneCheck  # noqa: E402
-from shared.errors import MessageError  # noqa: E402
-from shared.service_io import AliveWatcher, Inbox, RejectCounter, query_status  # noqa: E402
-from services.controller.service import EXIT_START_FAULT  # noqa: E402
-import logging  # noqa: E402
+import logging
+
+from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig
+
+from services.controller.service import EXIT_START_FAULT
+from services.vision.scene import SceneCheck
+from shared import keys
+from shared.config import DEFAULTS, PHYSICS_STEP_S
+from shared.errors import MessageError
+from shared.messages import (
+    PROCESS_EPOCH,
+    ControllerState,
+    GripCommand,
+    GroundTruth,
+    JointState,
+    PlantStatus,
+    SceneState,
+    TipEstimate,
+    TorqueCommand,
+)
+from shared.rig import DEFAULT_PARAMS
+from shared.service_io import AliveWatcher, Inbox, RejectCounter, query_status
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 START_TIMEOUT_S = 90.0
@@ -49,7 +60,8 @@ EVENT_TIMEOUT_S = 30.0
 
 # every key each service subscribes to (wiring table), per service
 SUBSCRIBED = {
-    "plant": [keys.key("torque_cmd", "{rig}", a) for a in keys.ARMS] + [keys.key("grip_cmd", "{rig}", a) for a in keys.ARMS],
+    "plant": [keys.key("torque_cmd", "{rig}", a) for a in keys.ARMS]
+    + [keys.key("grip_cmd", "{rig}", a) for a in keys.ARMS],
     "vision": [keys.key("scene_state", "{rig}")],
     "controller": [keys.key("period_state", "{rig}")]
     + [keys.key("grip_status", "{rig}", a) for a in keys.ARMS]
@@ -102,22 +114,29 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
         state_sub = Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig))
         sniffed = _Sniffed(rejects)
-        sniffers = [sniffed.tip.subscribe(session, keys.key("tip_estimate", rig)),
-                    session.declare_subscriber(keys.key("period_state", rig), sniffed.on_period)]
+        sniffers = [
+            sniffed.tip.subscribe(session, keys.key("tip_estimate", rig)),
+            session.declare_subscriber(keys.key("period_state", rig), sniffed.on_period),
+        ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
         assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
         before = _wait(states, lambda m: m.k > 30, START_TIMEOUT_S, "the controller controlling")
-        for service, key_list in SUBSCRIBED.items():
+        for key_list in SUBSCRIBED.values():
             for key_expr in key_list:
                 k = key_expr.replace("{rig}", rig)
                 for payload in GARBAGE:
                     session.put(k, payload)
         for service, key_list in SUBSCRIBED.items():
             expected = {k.replace("{rig}", rig): len(GARBAGE) for k in key_list}
-            st = _wait_status(session, service, rig,
-                              lambda s: all(s["rejected"].get(k, 0) >= n for k, n in expected.items()),
-                              EVENT_TIMEOUT_S, f"{service} to count the rejects")
+            st = _wait_status(
+                session,
+                service,
+                rig,
+                lambda s, expected=expected: all(s["rejected"].get(k, 0) >= n for k, n in expected.items()),
+                EVENT_TIMEOUT_S,
+                f"{service} to count the rejects",
+            )
             for k, n in expected.items():
                 assert st["rejected"][k] == n, (service, k, st["rejected"])
             assert st["rejected_total"] == sum(expected.values())
@@ -126,28 +145,56 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         plant_before = query_status(session, "plant", rig)["received"]["torque_cmd"]
         after = _wait(states, lambda m: m.k > before.k + 100, EVENT_TIMEOUT_S, "the controller to go on")
         assert after.k > before.k + 100
-        plant_after = _wait_status(session, "plant", rig, lambda s: s["received"]["torque_cmd"] > plant_before + 20,
-                                   EVENT_TIMEOUT_S, "the plant to keep receiving torques")
+        plant_after = _wait_status(
+            session,
+            "plant",
+            rig,
+            lambda s: s["received"]["torque_cmd"] > plant_before + 20,
+            EVENT_TIMEOUT_S,
+            "the plant to keep receiving torques",
+        )
         assert plant_after["rejected_total"] == 4 * len(GARBAGE)
         # a forged pair of the hostile tester (1e6 N m for period 2**62), and one far in the past:
         # refused and counted by the plant's window, never held; the real controller keeps control
         for forged_k in (2**62, 0):
             for arm in keys.ARMS:
-                session.put(keys.key("torque_cmd", rig, arm),
-                            TorqueCommand(seq=0, t_sim_s=0.0, arm=arm, k=forged_k, tau=np.full(6, 1e6)).encode())
+                session.put(
+                    keys.key("torque_cmd", rig, arm),
+                    TorqueCommand(seq=0, t_sim_s=0.0, arm=arm, k=forged_k, tau=np.full(6, 1e6)).encode(),
+                )
         pairs_before = plant_after["torque_pairs_applied"]
-        forged = _wait_status(session, "plant", rig, lambda s: s["rejected_window"] >= 4, EVENT_TIMEOUT_S,
-                              "the plant to refuse the forged commands")
+        forged = _wait_status(
+            session,
+            "plant",
+            rig,
+            lambda s: s["rejected_window"] >= 4,
+            EVENT_TIMEOUT_S,
+            "the plant to refuse the forged commands",
+        )
         assert forged["rejected_window"] == 4 and forged["rejected_epoch"] == 0
-        _wait_status(session, "plant", rig, lambda s: s["torque_pairs_applied"] > pairs_before + 50,
-                     EVENT_TIMEOUT_S, "the real controller's pairs to go on switching in")
+        _wait_status(
+            session,
+            "plant",
+            rig,
+            lambda s: s["torque_pairs_applied"] > pairs_before + 50,
+            EVENT_TIMEOUT_S,
+            "the real controller's pairs to go on switching in",
+        )
         assert not query_status(session, "plant", rig)["watchdog_engaged"]
         # the hostile tester's release of arm 1, the hand that holds the base (issue 10): not of the
         # controller epoch the plant is bound to, so refused and counted, never executed
-        session.put(keys.key("grip_cmd", rig, keys.ARMS[0]),
-                    GripCommand(seq=0, t_sim_s=0.0, arm=keys.ARMS[0], close=False, request_id=1).encode())
-        refused = _wait_status(session, "plant", rig, lambda s: s["rejected_grip_epoch"] >= 1, EVENT_TIMEOUT_S,
-                               "the plant to refuse the forged release")
+        session.put(
+            keys.key("grip_cmd", rig, keys.ARMS[0]),
+            GripCommand(seq=0, t_sim_s=0.0, arm=keys.ARMS[0], close=False, request_id=1).encode(),
+        )
+        refused = _wait_status(
+            session,
+            "plant",
+            rig,
+            lambda s: s["rejected_grip_epoch"] >= 1,
+            EVENT_TIMEOUT_S,
+            "the plant to refuse the forged release",
+        )
         assert refused["rejected_grip_epoch"] == 1 and refused["grip_closed"][0] is True
         assert query_status(session, "controller", rig)["fault"] == ""
         _forge_tips_replay_a_period_and_send_a_short_scene(session, rig, sniffed)
@@ -197,8 +244,10 @@ class _TiltError:
     def __init__(self, session, rig: str) -> None:
         self.hat: dict[int, np.ndarray] = {}
         self.truth: dict[int, np.ndarray] = {}
-        self._subs = [session.declare_subscriber(keys.key("controller_state", rig), self._on_state),
-                      session.declare_subscriber(keys.key("ground_truth", rig), self._on_truth)]
+        self._subs = [
+            session.declare_subscriber(keys.key("controller_state", rig), self._on_state),
+            session.declare_subscriber(keys.key("ground_truth", rig), self._on_truth),
+        ]
 
     @staticmethod
     def _k(t_sim_s: float) -> int:
@@ -244,11 +293,19 @@ def _forge_outliers(session, rig: str, sniffed: _Sniffed, n: int) -> None:
     for _ in range(n):
         real = _next_real_tip(sniffed, seq)
         seq = real.seq + 3
-        session.put(keys.key("tip_estimate", rig),
-                    TipEstimate(seq=seq, t_sim_s=real.t_sim_s, epoch=real.epoch,
-                                p_W_tip_xy=real.p_W_tip_xy + np.array([0.05, 0.0]),
-                                t_capture_s=real.t_capture_s + 0.045, pixel=real.pixel, found=True,
-                                quality=1.0).encode())
+        session.put(
+            keys.key("tip_estimate", rig),
+            TipEstimate(
+                seq=seq,
+                t_sim_s=real.t_sim_s,
+                epoch=real.epoch,
+                p_W_tip_xy=real.p_W_tip_xy + np.array([0.05, 0.0]),
+                t_capture_s=real.t_capture_s + 0.045,
+                pixel=real.pixel,
+                found=True,
+                quality=1.0,
+            ).encode(),
+        )
     _next_real_tip(sniffed, seq)  # the last forgery has been the controller's newest for 4 camera periods
 
 
@@ -262,15 +319,29 @@ def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffe
     real, _ = sniffed.tip.latest()
     assert real is not None and real.found
     for i in range(20):
-        session.put(keys.key("tip_estimate", rig),
-                    TipEstimate(seq=real.seq + i, t_sim_s=real.t_sim_s, p_W_tip_xy=real.p_W_tip_xy,
-                                t_capture_s=real.t_capture_s, pixel=real.pixel, found=True, quality=1.0).encode())
+        session.put(
+            keys.key("tip_estimate", rig),
+            TipEstimate(
+                seq=real.seq + i,
+                t_sim_s=real.t_sim_s,
+                p_W_tip_xy=real.p_W_tip_xy,
+                t_capture_s=real.t_capture_s,
+                pixel=real.pixel,
+                found=True,
+                quality=1.0,
+            ).encode(),
+        )
     tilt = _TiltError(session, rig)
     _forge_outliers(session, rig, sniffed, FORGED_OUTLIERS)
     session.put(keys.key("period_state", rig), sniffed.period_sent_before(0.4))
-    st = _wait_status(session, "controller", rig,
-                      lambda s: s["rejected_tip_epoch"] >= 20 and s["stale_period_messages"] > ctl0["stale_period_messages"],
-                      EVENT_TIMEOUT_S, "the controller to refuse the forged tips and the replayed period")
+    st = _wait_status(
+        session,
+        "controller",
+        rig,
+        lambda s: s["rejected_tip_epoch"] >= 20 and s["stale_period_messages"] > ctl0["stale_period_messages"],
+        EVENT_TIMEOUT_S,
+        "the controller to refuse the forged tips and the replayed period",
+    )
     assert st["rejected_tip_epoch"] == 20 and st["vision_restarts"] == 0, st
     # the innovation gate refused every forgery the TipGate took (all but at most one that lost its
     # race), and no real estimate; each one taken displaced at least the real one of its seq; the real
@@ -278,17 +349,25 @@ def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffe
     outliers = st["tip_outliers"] - ctl0["tip_outliers"]
     tips = {k: st[k] - ctl0[k] for k in ("tip_updates", "tip_outliers", "tip_rejected_stale", "rejected_tip_order")}
     matched, err_rad = tilt.close()
-    assert FORGED_OUTLIERS - 1 <= outliers <= FORGED_OUTLIERS, \
+    assert FORGED_OUTLIERS - 1 <= outliers <= FORGED_OUTLIERS, (
         f"the innovation gate refused {outliers} of {FORGED_OUTLIERS} forged outliers; tip counts {tips}"
+    )
     assert tips["rejected_tip_order"] >= outliers and tips["tip_updates"] > 0, tips
-    assert matched > 20 and err_rad < TILT_ERROR_BOUND_RAD, \
+    assert matched > 20 and err_rad < TILT_ERROR_BOUND_RAD, (
         f"tilt estimate off by {err_rad:.3g} rad over {matched} periods"
+    )
     assert st["fault"] == "" and st["safe_state_events"] == 0 and st["plant_epoch"] == ctl0["plant_epoch"], st
     vis0 = query_status(session, "vision", rig)
     nq = SceneCheck.of_rig(DEFAULT_PARAMS).nq
     session.put(keys.key("scene_state", rig), SceneState(seq=0, t_sim_s=0.0, qpos=np.zeros(nq - 1), qvel=None).encode())
-    vis = _wait_status(session, "vision", rig, lambda s: s["rejected_total"] > vis0["rejected_total"]
-                       and s["frames"] > vis0["frames"] + 30, EVENT_TIMEOUT_S, "vision to refuse the short scene")
+    vis = _wait_status(
+        session,
+        "vision",
+        rig,
+        lambda s: s["rejected_total"] > vis0["rejected_total"] and s["frames"] > vis0["frames"] + 30,
+        EVENT_TIMEOUT_S,
+        "vision to refuse the short scene",
+    )
     assert vis["rejected_total"] == vis0["rejected_total"] + 1 and vis["phase"] == "running", vis
 
 
@@ -309,8 +388,12 @@ def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
         procs.procs["controller"].proc.kill()
         assert watcher.wait_gone("controller", EVENT_TIMEOUT_S)
         t_gone = time.monotonic_ns()
-        engaged = _wait(plant_status, lambda m: m.watchdog_engaged and m.t_mono_ns > t_gone, EVENT_TIMEOUT_S,
-                        "PlantStatus with the watchdog engaged")
+        engaged = _wait(
+            plant_status,
+            lambda m: m.watchdog_engaged and m.t_mono_ns > t_gone,
+            EVENT_TIMEOUT_S,
+            "PlantStatus with the watchdog engaged",
+        )
         assert "no torque command" in engaged.reason
         st = query_status(session, "plant", rig)
         assert st["watchdog_engaged"] is True
@@ -355,9 +438,11 @@ def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_
         periods.append((JointState.decode(data), data))
 
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
-        subs = [Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig)),
-                session.declare_subscriber(keys.key("joint_state", rig), keep),
-                session.declare_subscriber(keys.key("period_state", rig), keep_period)]
+        subs = [
+            Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig)),
+            session.declare_subscriber(keys.key("joint_state", rig), keep),
+            session.declare_subscriber(keys.key("period_state", rig), keep_period),
+        ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
         assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
@@ -394,7 +479,7 @@ def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_
     # services start, may take a backlog late): the readings that left closest to their sim time
     offset = a[:, 2] * 1e-9 - a[:, 0]
     quarter = a.shape[0] // 4
-    i, j = int(np.argmin(offset[:quarter])), 3 * quarter + int(np.argmin(offset[3 * quarter:]))
+    i, j = int(np.argmin(offset[:quarter])), 3 * quarter + int(np.argmin(offset[3 * quarter :]))
     rtf = (a[j, 0] - a[i, 0]) / ((a[j, 2] - a[i, 2]) * 1e-9)
     assert 0.1 < rtf < 1.02, rtf
     # and every millisecond of wall time is accounted for: stepped, or counted as slipped (full-suite
@@ -423,8 +508,10 @@ def _timed_status(session, rig: str) -> tuple[dict, tuple[float, float]]:
             return st, (t0, time.monotonic())
 
 
-@pytest.mark.parametrize("service,bad", [("plant", ["--scenario", "nowhere"]), ("controller", ["--switching", "x"]),
-                                         ("vision", ["--seed", "-1"])])
+@pytest.mark.parametrize(
+    "service,bad",
+    [("plant", ["--scenario", "nowhere"]), ("controller", ["--switching", "x"]), ("vision", ["--seed", "-1"])],
+)
 def test_bad_options_exit_2(service, bad, tmp_path):
     with ProcessGroup(tmp_path) as procs:
         p = procs.start(service, _cmd(service, free_port_block(3), unique_rig(), *bad), ENV)
@@ -472,7 +559,8 @@ def _rig(tmp_path) -> Iterator[SimpleNamespace]:
     states: queue.SimpleQueue = queue.SimpleQueue()
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
         sub = Inbox(ControllerState, RejectCounter(logging.getLogger("test")), states).subscribe(
-            session, keys.key("controller_state", rig))
+            session, keys.key("controller_state", rig)
+        )
         watcher = AliveWatcher(session, rig)
         try:
             yield SimpleNamespace(base=base, rig=rig, procs=procs, session=session, states=states, watcher=watcher)
@@ -490,8 +578,14 @@ def test_slow_vision_holds_the_start_until_its_first_frame(tmp_path):
         r.procs.start("controller", _cmd("controller", r.base, r.rig, "--start-timeout", str(START_TIMEOUT_S)), ENV)
         assert r.watcher.wait_alive(["plant", "controller"], START_TIMEOUT_S), r.watcher.alive()
         # everything but the tip estimate is in: the controller holds its first torques back
-        _wait_status(r.session, "controller", r.rig, lambda s: s["waiting_for"] == [TIP_MISSING], START_TIMEOUT_S,
-                     "the controller waiting for the tip estimate only")
+        _wait_status(
+            r.session,
+            "controller",
+            r.rig,
+            lambda s: s["waiting_for"] == [TIP_MISSING],
+            START_TIMEOUT_S,
+            "the controller waiting for the tip estimate only",
+        )
         _assert_plant_not_started(r.session, r.rig)
         r.procs.start("vision", _cmd("vision", r.base, r.rig, "--start-delay-s", "2"), ENV)
         st = _vision_status_before_alive(r.session, r.rig, START_TIMEOUT_S)

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
-
 from helpers_zenoh import ProcessGroup, free_port_block, tool_config, unique_rig
+
 from shared import keys
 from shared.errors import ConfigError
 from shared.messages import SCHEMA_VERSION, JointState
@@ -39,12 +39,15 @@ def _parse(argv: list[str]) -> argparse.Namespace:
 # ------------------------------------------------------------------ session options
 
 
-@pytest.mark.parametrize("service, argv, key_exprs", [
-    ("vision", ["--lowlatency"], ()),
-    ("vision", ["--cfg", "transport/unicast/lowlatency:true", "--cfg", "transport/unicast/qos/enabled:false"], ()),
-    (None, ["--lowlatency"], ("handover/rig0/**",)),
-    (None, ["--lowlatency"], ("handover/*/vision/camera/frame",)),
-])
+@pytest.mark.parametrize(
+    "service, argv, key_exprs",
+    [
+        ("vision", ["--lowlatency"], ()),
+        ("vision", ["--cfg", "transport/unicast/lowlatency:true", "--cfg", "transport/unicast/qos/enabled:false"], ()),
+        (None, ["--lowlatency"], ("handover/rig0/**",)),
+        (None, ["--lowlatency"], ("handover/*/vision/camera/frame",)),
+    ],
+)
 def test_lowlatency_is_refused_where_camera_frames_travel(service, argv, key_exprs):
     """The low-latency transport drops messages above one batch (a frame is 230 kB): a process
     that publishes or subscribes frames may not ask for it, by any route."""
@@ -52,12 +55,17 @@ def test_lowlatency_is_refused_where_camera_frames_travel(service, argv, key_exp
         config_from_args(_parse(argv), service, key_exprs)
 
 
-@pytest.mark.parametrize("service, argv, key_exprs", [
-    ("plant", [], ()), ("controller", [], ()), ("vision", [], ()),  # the embedded defaults
-    ("plant", ["--lowlatency"], ()),
-    (None, ["--lowlatency"], ("handover/rig0/plant/**", "handover/rig0/controller/*/torque_cmd")),
-    (None, [], ("handover/rig0/**",)),
-])
+@pytest.mark.parametrize(
+    "service, argv, key_exprs",
+    [
+        ("plant", [], ()),
+        ("controller", [], ()),
+        ("vision", [], ()),  # the embedded defaults
+        ("plant", ["--lowlatency"], ()),
+        (None, ["--lowlatency"], ("handover/rig0/plant/**", "handover/rig0/controller/*/torque_cmd")),
+        (None, [], ("handover/rig0/**",)),
+    ],
+)
 def test_lowlatency_is_allowed_where_no_frame_travels(service, argv, key_exprs):
     conf = config_from_args(_parse(argv), service, key_exprs)
     assert config_summary(conf)["lowlatency"] == (service in ("plant", "controller") or "--lowlatency" in argv)
@@ -82,9 +90,22 @@ def test_tool_listens_on_ephemeral_port_and_connects_to_all_services():
 
 
 def test_explicit_flags_override_defaults():
-    args = _parse(["--mode", "client", "--connect", "tcp/127.0.0.1:9000", "--connect", "tcp/127.0.0.1:9001",
-                   "--listen", "tcp/127.0.0.1:9100", "--multicast-scouting", "--no-lowlatency",
-                   "--cfg", "transport/unicast/max_links:2"])
+    args = _parse(
+        [
+            "--mode",
+            "client",
+            "--connect",
+            "tcp/127.0.0.1:9000",
+            "--connect",
+            "tcp/127.0.0.1:9001",
+            "--listen",
+            "tcp/127.0.0.1:9100",
+            "--multicast-scouting",
+            "--no-lowlatency",
+            "--cfg",
+            "transport/unicast/max_links:2",
+        ]
+    )
     conf = config_from_args(args, "plant")
     s = config_summary(conf)
     assert s["mode"] == "client"
@@ -103,14 +124,17 @@ def test_config_file_is_used(tmp_path):
     assert s["multicast_scouting"] is False
 
 
-@pytest.mark.parametrize("argv, fragment", [
-    (["--config", "/nonexistent/z.json5"], "no such file"),
-    (["--cfg", "no-colon-here"], "expected KEY:JSON5"),
-    (["--cfg", "mode:"], "expected KEY:JSON5"),
-    (["--cfg", "no/such/key:1"], "cannot set 'no/such/key'"),
-    (["--cfg", "mode:{bad"], "cannot set 'mode'"),
-    (["--port-base", "70000"], "out of range"),
-])
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["--config", "/nonexistent/z.json5"], "no such file"),
+        (["--cfg", "no-colon-here"], "expected KEY:JSON5"),
+        (["--cfg", "mode:"], "expected KEY:JSON5"),
+        (["--cfg", "no/such/key:1"], "cannot set 'no/such/key'"),
+        (["--cfg", "mode:{bad"], "cannot set 'mode'"),
+        (["--port-base", "70000"], "out of range"),
+    ],
+)
 def test_bad_options_raise_config_error(argv, fragment):
     with pytest.raises(ConfigError, match=fragment):
         config_from_args(_parse(argv), "plant")
@@ -138,15 +162,18 @@ def test_keys_are_built_from_the_table():
     assert len({r.pattern for r in keys.WIRING}) == len(keys.WIRING)
 
 
-@pytest.mark.parametrize("call", [
-    lambda: keys.key("torque_cmd", "rig0"),
-    lambda: keys.key("torque_cmd", "rig0", arm="arm3"),
-    lambda: keys.key("joint_state", "rig0", arm="arm1"),
-    lambda: keys.key("scene_state", "rig0", arm="arm1"),
-    lambda: keys.key("scene_state", "bad/rig"),
-    lambda: keys.key("no_such_key"),
-    lambda: keys.key("status", "rig0"),
-])
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: keys.key("torque_cmd", "rig0"),
+        lambda: keys.key("torque_cmd", "rig0", arm="arm3"),
+        lambda: keys.key("joint_state", "rig0", arm="arm1"),
+        lambda: keys.key("scene_state", "rig0", arm="arm1"),
+        lambda: keys.key("scene_state", "bad/rig"),
+        lambda: keys.key("no_such_key"),
+        lambda: keys.key("status", "rig0"),
+    ],
+)
 def test_bad_key_requests_raise(call):
     with pytest.raises(ConfigError):
         call()
@@ -203,8 +230,21 @@ def test_two_processes_exchange_exactly_n_messages(tmp_path):
     rejects = RejectCounter(logging.getLogger("test.two_process"))
     received: queue.SimpleQueue = queue.SimpleQueue()
     inbox = Inbox(JointState, rejects, received)
-    cmd = [sys.executable, str(HELPER), "publish", "--service", "plant", "--port-base", str(base),
-           "--rig", rig, "--n", str(n), "--garbage", str(n_garbage)]
+    cmd = [
+        sys.executable,
+        str(HELPER),
+        "publish",
+        "--service",
+        "plant",
+        "--port-base",
+        str(base),
+        "--rig",
+        rig,
+        "--n",
+        str(n),
+        "--garbage",
+        str(n_garbage),
+    ]
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
         sub = inbox.subscribe(session, key_expr)
         with AliveWatcher(session, rig) as watcher:
@@ -229,9 +269,10 @@ def test_status_queryable_answers_in_process():
     base = free_port_block(3)
     rig = unique_rig()
     counter = {"ticks": 0}
-    with zenoh.open(tool_config(base)) as a, zenoh.open(
-        config_from_args(_parse(["--port-base", str(base)]), "controller")
-    ) as b:
+    with (
+        zenoh.open(tool_config(base)) as a,
+        zenoh.open(config_from_args(_parse(["--port-base", str(base)]), "controller")) as b,
+    ):
         with AliveWatcher(a, rig) as watcher:
             with Presence(b, "controller", rig, lambda: {"phase": "hold", "ticks": counter["ticks"]}):
                 assert watcher.wait_alive(["controller"], WAIT_S)
@@ -256,4 +297,4 @@ def test_free_port_blocks_lie_below_the_ephemeral_range():
     low = _ephemeral_low()
     for _ in range(50):
         base = free_port_block(3)
-        assert LOWEST_CHOSEN_PORT <= base and base + 2 < low, (base, low)
+        assert base >= LOWEST_CHOSEN_PORT and base + 2 < low, (base, low)

@@ -43,18 +43,23 @@ def recorded():
 
 
 def _controller(first_inputs):
-    return build_controller(rig.DEFAULT_PARAMS, RUN.run.scenario_spec, controller_config(RUN.run, RUN.controller), first_inputs.q)
+    return build_controller(
+        rig.DEFAULT_PARAMS, RUN.run.scenario_spec, controller_config(RUN.run, RUN.controller), first_inputs.q
+    )
 
 
 def test_a_skipped_period_advances_rho_estimator_and_K_by_the_elapsed_time(recorded):
     rho = np.array([r[2] for r in recorded])
     # The gap: a camera capture tick with no estimate delivered at it (its own estimate arrives a few
     # ticks later and is applied in the skipped slot), where the flow moves rho fastest.
-    candidates = [k for k in range(1, len(recorded) - 300) if k % RUN.run.camera_every_periods == 0
-                  and recorded[k][0].tip_t_capture_s is None]
+    candidates = [
+        k
+        for k in range(1, len(recorded) - 300)
+        if k % RUN.run.camera_every_periods == 0 and recorded[k][0].tip_t_capture_s is None
+    ]
     k_gap = max(candidates, key=lambda k: abs(rho[k + 1, 0] - rho[k, 0]))
     t_gap = recorded[k_gap][0].t_s
-    assert any(r[0].tip_t_capture_s == t_gap for r in recorded[k_gap + 1:])
+    assert any(r[0].tip_t_capture_s == t_gap for r in recorded[k_gap + 1 :])
     every, gap, naive = (_controller(recorded[0][0]) for _ in range(3))
     naive._periods_elapsed = lambda t: 1  # what step did before: one period per computed tick
     missed = None  # the z1 correction the every-period estimator applies at the gap (4, 2)

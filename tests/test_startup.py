@@ -13,8 +13,8 @@ import textwrap
 import numpy as np
 import pytest
 import zenoh
-
 from helpers_zenoh import free_port_block, tool_config, unique_rig
+
 from handover.live.harness import BaseEnvelope, Harness
 from handover.live.supervisor import ChildExited, Supervisor
 from services.controller.guard import missing_start_inputs
@@ -34,13 +34,19 @@ def _js(k: int) -> JointState:
 
 
 def _gs(arm: str) -> GripStatus:
-    return GripStatus(seq=0, t_sim_s=0.0, arm=arm, closed=arm == keys.ARMS[0], accepted=True, reason="",
-                      request_id=-1)
+    return GripStatus(seq=0, t_sim_s=0.0, arm=arm, closed=arm == keys.ARMS[0], accepted=True, reason="", request_id=-1)
 
 
 def _tip(found: bool) -> TipEstimate:
-    return TipEstimate(seq=0, t_sim_s=0.0, p_W_tip_xy=np.zeros(2), t_capture_s=0.0, pixel=np.zeros(2),
-                       found=found, quality=1.0 if found else 0.0)
+    return TipEstimate(
+        seq=0,
+        t_sim_s=0.0,
+        p_W_tip_xy=np.zeros(2),
+        t_capture_s=0.0,
+        pixel=np.zeros(2),
+        found=found,
+        quality=1.0 if found else 0.0,
+    )
 
 
 JS = _js(0)
@@ -61,10 +67,15 @@ def test_first_tick_in_lockstep_does_not_wait_for_the_camera():
 
 def test_every_missing_plant_input_is_named():
     assert missing_start_inputs(None, [None, None], None, False, need_tip=True) == [
-        "joint states of both arms (plant, period_state)", "grip status of arm1 (plant)",
-        "grip status of arm2 (plant)", "a subscriber of the torque commands (plant)", "tip estimate (vision)"]
+        "joint states of both arms (plant, period_state)",
+        "grip status of arm1 (plant)",
+        "grip status of arm2 (plant)",
+        "a subscriber of the torque commands (plant)",
+        "tip estimate (vision)",
+    ]
     assert missing_start_inputs(None, GS, _tip(True), TAU_OK, need_tip=True) == [
-        "joint states of both arms (plant, period_state)"]
+        "joint states of both arms (plant, period_state)"
+    ]
 
 
 def test_presence_answers_its_status_before_it_announces_itself():
@@ -101,8 +112,9 @@ def test_up_names_the_reason_a_service_exited(tmp_path):
         proc = procs.start("controller", [sys.executable, "-c", script])
         assert proc.proc.wait(WAIT_S) == 1
         with zenoh.open(tool_config(free_port_block(3))) as session:
-            harness = Harness(session, unique_rig(), DEFAULTS.period_s,
-                              BaseEnvelope.for_scenario(DEFAULTS.scenario_spec))
+            harness = Harness(
+                session, unique_rig(), DEFAULTS.period_s, BaseEnvelope.for_scenario(DEFAULTS.scenario_spec)
+            )
             try:
                 with pytest.raises(ChildExited) as exc:
                     procs.check(harness.published_fault)

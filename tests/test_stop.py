@@ -103,7 +103,7 @@ def starved_stop(root: Path, out: Path, timeout_s: float) -> dict:
     the FIFO child got SCHED_FIFO, ``stop_s``). Any child still alive afterwards is SIGKILLed."""
     cmd = [sys.executable, "-c", SUPERVISING, str(root), str(out), str(GRACE_S), SPINNER]
     if shutil.which("taskset"):
-        cmd = ["taskset", "-c", "0"] + cmd
+        cmd = ["taskset", "-c", "0", *cmd]
     facts: dict = {}
     try:
         subprocess.run(cmd, timeout=timeout_s, check=True, cwd=root)
@@ -128,8 +128,10 @@ def _fifo_refused() -> str:
         return f"SCHED_FIFO refused: {exc}"
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux") or bool(_fifo_refused()),
-                    reason=_fifo_refused() if sys.platform.startswith("linux") else "Linux scheduling and /proc")
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or bool(_fifo_refused()),
+    reason=_fifo_refused() if sys.platform.startswith("linux") else "Linux scheduling and /proc",
+)
 def test_every_child_is_stopped_within_the_bound_on_one_starved_cpu(tmp_path):
     from handover.live import supervisor
 

@@ -6,7 +6,6 @@ internal force or in the guard's clean abort, never in a push into an unrecovera
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from handover import sim

@@ -24,20 +24,35 @@ from numpy.testing import assert_allclose
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from helpers_zenoh import ProcessGroup, free_port_block, peer_config, tool_config, unique_rig  # noqa: E402
+from helpers_zenoh import ProcessGroup, free_port_block, peer_config, tool_config, unique_rig
 
-from handover.cli import main  # noqa: E402
-from handover.tools.mcap_io import (  # noqa: E402
-    COMPRESSED_IMAGE, RAW_IMAGE, McapRecorder, frame_to_image_json, image_json_to_frame, iter_recorded,
-    message_schema, message_to_json, read_run_config, topic_counts, write_sim_mcap,
+from handover.cli import main
+from handover.tools.mcap_io import (
+    COMPRESSED_IMAGE,
+    RAW_IMAGE,
+    McapRecorder,
+    frame_to_image_json,
+    image_json_to_frame,
+    iter_recorded,
+    message_schema,
+    message_to_json,
+    read_run_config,
+    topic_counts,
+    write_sim_mcap,
 )
-from shared import keys  # noqa: E402
-from shared.config import DEFAULTS, RunConfig  # noqa: E402
-from shared.errors import ConfigError  # noqa: E402
-from shared.messages import (  # noqa: E402
-    MESSAGE_TYPES, CameraFrame, ControllerState, ControllerTiming, GripStatus, JointState, TipEstimate,
+from shared import keys
+from shared.config import DEFAULTS, RunConfig
+from shared.errors import ConfigError
+from shared.messages import (
+    MESSAGE_TYPES,
+    CameraFrame,
+    ControllerState,
+    ControllerTiming,
+    GripStatus,
+    JointState,
+    TipEstimate,
 )
-from shared.service_io import AliveWatcher, query_status  # noqa: E402
+from shared.service_io import AliveWatcher, query_status
 
 # ---------------------------------------------------------------------------------------------
 # a small JSON Schema checker (the subset the generated schemas use), so a test can fail on it
@@ -128,11 +143,25 @@ def test_a_recording_carries_its_run_configuration(sim_run, tmp_path):
 def test_simulate_out_records_the_run_configuration_it_ran(tmp_path, capsys):
     """``handover simulate --out``: run.mcap carries the run's configuration, a 6 ms one included."""
     out = tmp_path / "six"
-    main(["simulate", "--out", str(out), "--json", "--quiet", "--period-s", "0.006", "--design", "redesign",
-          "--max-duration-s", "0.3", "--seed", "2"])
+    main(
+        [
+            "simulate",
+            "--out",
+            str(out),
+            "--json",
+            "--quiet",
+            "--period-s",
+            "0.006",
+            "--design",
+            "redesign",
+            "--max-duration-s",
+            "0.3",
+            "--seed",
+            "2",
+        ]
+    )
     capsys.readouterr()
-    assert read_run_config(out / "run.mcap") == RunConfig(period_s=0.006, design="redesign", max_duration_s=0.3,
-                                                          seed=2)
+    assert read_run_config(out / "run.mcap") == RunConfig(period_s=0.006, design="redesign", max_duration_s=0.3, seed=2)
 
 
 def test_sim_mcap_channels_schemas_and_counts(sim_run):
@@ -146,8 +175,10 @@ def test_sim_mcap_channels_schemas_and_counts(sim_run):
     assert {sc.encoding for sc in s.schemas.values()} == {"jsonschema"}
     by_topic = {c.topic: c for c in s.channels.values()}
     assert s.schemas[by_topic["/controller/state"].schema_id].name == "handover.ControllerState"
-    assert by_topic["/controller/state"].metadata == {"key_expr": "handover/rig0/controller/state",
-                                                      "message_type": "ControllerState"}
+    assert by_topic["/controller/state"].metadata == {
+        "key_expr": "handover/rig0/controller/state",
+        "message_type": "ControllerState",
+    }
     schemas = {sc.id: json.loads(sc.data) for sc in s.schemas.values()}
     recs = list(iter_recorded(path))
     assert len(recs) == 2 * n + 1
@@ -157,7 +188,7 @@ def test_sim_mcap_channels_schemas_and_counts(sim_run):
     states = [r for r in recs if r.topic == "/controller/state"]
     assert_allclose([st.obj["rho"] for st in states], arrays["rho"], atol=0.0)
     assert [st.obj["phase"] for st in states] == list(arrays["phase"])
-    assert [st.log_time_ns for st in states] == [int(round(t * 1e9)) for t in arrays["t_s"]]
+    assert [st.log_time_ns for st in states] == [round(t * 1e9) for t in arrays["t_s"]]
     gt = [r.obj for r in recs if r.topic == "/eval/ground_truth"]
     assert_allclose([g["f_W_hand"] for g in gt], arrays["f_meas_N"], atol=0.0)
     assert_allclose([g["tau_cmd_Nm"] for g in gt], arrays["tau_cmd_Nm"], atol=0.0)
@@ -170,12 +201,30 @@ def test_sim_mcap_channels_schemas_and_counts(sim_run):
 def _samples() -> list:
     return [
         JointState(seq=3, t_sim_s=0.01, k=3, q=np.arange(12.0).reshape(2, 6), qd=-np.arange(12.0).reshape(2, 6)),
-        ControllerTiming(seq=0, t_sim_s=0.1, tick=[1, 2], lateness_us=[1.0, 2.0], compute_us=[3.0, 4.0],
-                         joint_age_ms=[0.5, -1.0], tip_age_ms=[-1.0, 20.0], overrun=[False, True]),
-        ControllerState(seq=1, t_sim_s=0.2, k=5, phase="switch", rho=[0.3, 0.7], f_W_hand=np.ones((2, 3)),
-                        theta_hat=[0.01, -0.02], p_W_base_hat=[0.0, 0.1, 0.5], fault=""),
-        TipEstimate(seq=2, t_sim_s=0.3, p_W_tip_xy=[0.1, 0.2], t_capture_s=0.28, pixel=[10.0, 20.0], found=True,
-                    quality=0.9),
+        ControllerTiming(
+            seq=0,
+            t_sim_s=0.1,
+            tick=[1, 2],
+            lateness_us=[1.0, 2.0],
+            compute_us=[3.0, 4.0],
+            joint_age_ms=[0.5, -1.0],
+            tip_age_ms=[-1.0, 20.0],
+            overrun=[False, True],
+        ),
+        ControllerState(
+            seq=1,
+            t_sim_s=0.2,
+            k=5,
+            phase="switch",
+            rho=[0.3, 0.7],
+            f_W_hand=np.ones((2, 3)),
+            theta_hat=[0.01, -0.02],
+            p_W_base_hat=[0.0, 0.1, 0.5],
+            fault="",
+        ),
+        TipEstimate(
+            seq=2, t_sim_s=0.3, p_W_tip_xy=[0.1, 0.2], t_capture_s=0.28, pixel=[10.0, 20.0], found=True, quality=0.9
+        ),
         GripStatus(seq=0, t_sim_s=0.0, arm="arm1", closed=True, accepted=True, reason="", request_id=-1),
     ]
 
@@ -214,8 +263,9 @@ def test_messages_survive_the_json_round_trip(tmp_path):
         assert a.encode() == b.encode()
 
 
-@pytest.mark.parametrize("fmt,schema,tol", [("raw", RAW_IMAGE, 0), ("png", COMPRESSED_IMAGE, 0),
-                                            ("jpeg", COMPRESSED_IMAGE, 6)])
+@pytest.mark.parametrize(
+    "fmt,schema,tol", [("raw", RAW_IMAGE, 0), ("png", COMPRESSED_IMAGE, 0), ("jpeg", COMPRESSED_IMAGE, 6)]
+)
 def test_camera_frames_as_foxglove_images(fmt, schema, tol):
     rng = np.random.default_rng(0)
     img = (np.add.outer(np.arange(48), np.arange(64))[:, :, None] * np.array([1, 2, 3]) % 256).astype(np.uint8)
@@ -240,8 +290,11 @@ def test_a_crash_loses_at_most_the_unflushed_chunk(tmp_path):
     for i in range(80):
         if i == 49:
             now[0] = 1.0  # the 50th write is the first one a full interval after the start: flush
-        rec.write("/plant/joint_state",
-                  JointState(seq=i, t_sim_s=i * 1e-3, k=i // 3, q=np.zeros((2, 6)), qd=np.zeros((2, 6))), i)
+        rec.write(
+            "/plant/joint_state",
+            JointState(seq=i, t_sim_s=i * 1e-3, k=i // 3, q=np.zeros((2, 6)), qd=np.zeros((2, 6))),
+            i,
+        )
     crashed = tmp_path / "crashed.mcap"
     shutil.copy(path, crashed)  # the file as a killed recorder leaves it: no summary, no footer
     got = [r.obj["seq"] for r in iter_recorded(crashed, tolerate_truncation=True)]
@@ -290,18 +343,31 @@ def _source_recording(path: Path) -> dict[int, JointState]:
     with McapRecorder(path, "src") as rec:
         for i in range(int(DURATION_S * JS_HZ)):
             t = i / JS_HZ
-            js = JointState(seq=i, t_sim_s=t, k=i, q=np.linspace(0, 1, 12).reshape(2, 6) + i * 1e-3,
-                            qd=np.full((2, 6), i))
+            js = JointState(
+                seq=i, t_sim_s=t, k=i, q=np.linspace(0, 1, 12).reshape(2, 6) + i * 1e-3, qd=np.full((2, 6), i)
+            )
             joints[i] = js
             rec.write("/plant/joint_state", js, int(t * 1e9))
             if i % int(JS_HZ / CAM_HZ) == 0:
                 img = np.full((CAM_H, CAM_W, 3), CAM_VALUE, dtype=np.uint8)
-                rec.write("/vision/camera/frame", CameraFrame.from_image(img, seq=i, t_sim_s=t, t_capture_s=t),
-                          int(t * 1e9))
+                rec.write(
+                    "/vision/camera/frame", CameraFrame.from_image(img, seq=i, t_sim_s=t, t_capture_s=t), int(t * 1e9)
+                )
             if i % 20 == 0:
-                rec.write("/controller/timing",
-                          ControllerTiming(seq=i // 20, t_sim_s=t, tick=[i], lateness_us=[10.0], compute_us=[50.0],
-                                           joint_age_ms=[0.2], tip_age_ms=[-1.0], overrun=[False]), int(t * 1e9))
+                rec.write(
+                    "/controller/timing",
+                    ControllerTiming(
+                        seq=i // 20,
+                        t_sim_s=t,
+                        tick=[i],
+                        lateness_us=[10.0],
+                        compute_us=[50.0],
+                        joint_age_ms=[0.2],
+                        tip_age_ms=[-1.0],
+                        overrun=[False],
+                    ),
+                    int(t * 1e9),
+                )
         rec.write_json("/summary", "handover.RunSummary", {"type": "object"}, {"ticks": 1}, int(DURATION_S * 1e9))
     return joints
 
@@ -315,14 +381,36 @@ def live(tmp_path_factory):
     rig = unique_rig("tools")
     endpoint = f"tcp/127.0.0.1:{port}"
     with ProcessGroup(tmp) as procs:
-        procs.start("replay", [sys.executable, "-m", "handover.cli", "replay", str(src), "--loop", "--rig", rig,
-                               "--listen", endpoint, "--cfg", "connect/endpoints:[]"])
+        procs.start(
+            "replay",
+            [
+                sys.executable,
+                "-m",
+                "handover.cli",
+                "replay",
+                str(src),
+                "--loop",
+                "--rig",
+                rig,
+                "--listen",
+                endpoint,
+                "--cfg",
+                "connect/endpoints:[]",
+            ],
+        )
         with zenoh.open(peer_config(["tcp/127.0.0.1:0"], [endpoint])) as session:
             with AliveWatcher(session, rig) as watcher:
                 assert watcher.wait_alive(["replay"], 60.0), procs.procs["replay"].log()
             cli_args = ["--rig", rig, "--listen", "tcp/127.0.0.1:0", "--connect", endpoint]
-            yield {"session": session, "rig": rig, "joints": joints, "args": cli_args, "src": src, "tmp": tmp,
-                   "endpoint": endpoint}
+            yield {
+                "session": session,
+                "rig": rig,
+                "joints": joints,
+                "args": cli_args,
+                "src": src,
+                "tmp": tmp,
+                "endpoint": endpoint,
+            }
 
 
 def test_replay_republishes_on_the_original_keys(live):
@@ -338,8 +426,9 @@ def test_replay_republishes_on_the_original_keys(live):
             all_seen.set()
 
     sub_j = session.declare_subscriber(keys.key("joint_state", rig), on_joint)
-    sub_c = session.declare_subscriber(keys.key("camera_frame", rig),
-                                       lambda s: frames.append(CameraFrame.decode(s.payload.to_bytes())))
+    sub_c = session.declare_subscriber(
+        keys.key("camera_frame", rig), lambda s: frames.append(CameraFrame.decode(s.payload.to_bytes()))
+    )
     try:
         assert all_seen.wait(60.0), f"{len(got)} of {len(joints)} joint states, {len(frames)} frames"
     finally:
@@ -360,7 +449,11 @@ def test_keys_lists_live_keys_with_type_publisher_and_rate(live, capsys):
     out = json.loads(capsys.readouterr().out)
     by_key = {k["key_expr"]: k for k in out["keys"]}
     js = by_key[keys.key("joint_state", rig)]
-    assert (js["message_type"], js["publisher"], js["nominal_hz"]) == ("JointState", "plant", keys.row("joint_state").rate_hz())
+    assert (js["message_type"], js["publisher"], js["nominal_hz"]) == (
+        "JointState",
+        "plant",
+        keys.row("joint_state").rate_hz(),
+    )
     assert_allclose(js["rate_hz"], JS_HZ, rtol=0.3)
     cam = by_key[keys.key("camera_frame", rig)]
     assert (cam["message_type"], cam["publisher"]) == ("CameraFrame", "vision")
@@ -428,7 +521,7 @@ def test_record_a_live_rig(live, capsys):
     for r in iter_recorded(out):
         msg = r.message()
         assert msg.encode() == live["joints"][msg.seq].encode()
-        assert r.publish_time_ns == int(round(msg.t_sim_s * 1e9))
+        assert r.publish_time_ns == round(msg.t_sim_s * 1e9)
         assert abs(r.log_time_ns - time.time_ns()) < 600e9  # receive wall clock, not sim time
 
 
@@ -441,8 +534,11 @@ def test_tools_against_the_real_plant_service(tmp_path, capsys):
     six = RunConfig(period_s=0.006, design="redesign", seed=5)
     run_config = six.write(tmp_path / "six.json")
     with ProcessGroup(tmp_path) as procs:
-        procs.start("plant", [sys.executable, "-m", "handover.cli", "plant", *args, "--run-config", str(run_config)],
-                    env={"MUJOCO_GL": "egl"})
+        procs.start(
+            "plant",
+            [sys.executable, "-m", "handover.cli", "plant", *args, "--run-config", str(run_config)],
+            env={"MUJOCO_GL": "egl"},
+        )
         with zenoh.open(tool_config(base)) as session, AliveWatcher(session, rig) as watcher:
             assert watcher.wait_alive(["plant"], 60.0), procs.procs["plant"].log()
         assert main(["status", "--json", "--timeout", "1", *args]) == 1  # vision and controller are not up

@@ -20,20 +20,22 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import cv2  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import itertools
 
-from services.vision.camera import Camera, CameraConfig, camera_matrix_from_fovy  # noqa: E402
-from services.vision.tracker import (  # noqa: E402
+import cv2
+import mujoco
+import numpy as np
+import pytest
+
+from services.vision.camera import Camera, CameraConfig, camera_matrix_from_fovy
+from services.vision.tracker import (
     TipMeasurement,
     TipTracker,
     TrackerConfig,
     height_assumption_error_xy,
     tip_drop_m,
 )
-from shared.errors import ConfigError  # noqa: E402
+from shared.errors import ConfigError
 
 ROD_LENGTH_M = 0.8
 """Pendulum length 2 l of the paper (l = 0.40 m, §4.1); the tip is this far above the hinge."""
@@ -49,12 +51,15 @@ def build_scene(camera_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0,
     """Test scene; qpos = [base_x, base_y, tilt_y, tilt_x] (m, m, rad, rad)."""
     spec = mujoco.MjSpec()
     world = spec.worldbody
-    world.add_light(pos=[0.3, -0.2, 3.0], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.6] * 3)
+    world.add_light(
+        pos=[0.3, -0.2, 3.0], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.6] * 3
+    )
     world.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1], rgba=[0.45, 0.45, 0.45, 1])
     world.add_camera(name="overhead", pos=[0, 0, CAMERA_Z_M], quat=list(camera_quat), fovy=45.0)
     occluder = world.add_body(name="occluder", mocap=True, pos=[5.0, 5.0, 1.6])
-    occluder.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.05, 0.05, 0.005], rgba=[0.3, 0.3, 0.35, 1],
-                      contype=0, conaffinity=0)
+    occluder.add_geom(
+        type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.05, 0.05, 0.005], rgba=[0.3, 0.3, 0.35, 1], contype=0, conaffinity=0
+    )
     base = world.add_body(name="base", pos=[0, 0, BASE_Z_M])
     base.add_joint(name="base_x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0])
     base.add_joint(name="base_y", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0])
@@ -62,10 +67,19 @@ def build_scene(camera_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0,
     pendulum = base.add_body(name="pendulum", pos=[0, 0, HINGE_Z_M - BASE_Z_M])
     pendulum.add_joint(name="tilt_y", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0])
     pendulum.add_joint(name="tilt_x", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[1, 0, 0])
-    pendulum.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, ROD_LENGTH_M], size=[0.008, 0, 0],
-                      rgba=[0.8, 0.8, 0.75, 1])
-    pendulum.add_geom(name="tip_marker", type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=[0, 0, ROD_LENGTH_M],
-                      size=[MARKER_RADIUS_M, 0, 0], rgba=[1.0, 0.25, 0.05, 1])
+    pendulum.add_geom(
+        type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+        fromto=[0, 0, 0, 0, 0, ROD_LENGTH_M],
+        size=[0.008, 0, 0],
+        rgba=[0.8, 0.8, 0.75, 1],
+    )
+    pendulum.add_geom(
+        name="tip_marker",
+        type=mujoco.mjtGeom.mjGEOM_SPHERE,
+        pos=[0, 0, ROD_LENGTH_M],
+        size=[MARKER_RADIUS_M, 0, 0],
+        rgba=[1.0, 0.25, 0.05, 1],
+    )
     pendulum.add_site(name="tip", pos=[0, 0, ROD_LENGTH_M])
     return spec.compile()
 
@@ -79,8 +93,14 @@ class Scene:
         self._tip = model.site("tip").id
         mujoco.mj_forward(model, self.data)
 
-    def set(self, x_m: float, y_m: float, tilt_y_rad: float = 0.0, tilt_x_rad: float = 0.0,
-            occluder_W: tuple[float, float, float] = (5.0, 5.0, 1.6)) -> np.ndarray:
+    def set(
+        self,
+        x_m: float,
+        y_m: float,
+        tilt_y_rad: float = 0.0,
+        tilt_x_rad: float = 0.0,
+        occluder_W: tuple[float, float, float] = (5.0, 5.0, 1.6),
+    ) -> np.ndarray:
         """Pose the scene and return the true tip position (3,) m in world."""
         self.data.qpos[:] = [x_m, y_m, tilt_y_rad, tilt_x_rad]
         self.data.mocap_pos[0] = occluder_W
@@ -211,7 +231,7 @@ def test_noise_is_fresh_every_frame_and_deterministic_for_the_seed(scene: Scene)
         unclipped = (clean > 20) & (clean < 235)
         rng = camera.make_rng()
         noise = [_noise_of(camera, clean, rng)[unclipped] for _ in range(11)]
-        for a, b in zip(noise, noise[1:]):
+        for a, b in itertools.pairwise(noise):
             assert abs(np.corrcoef(a, b)[0, 1]) < 0.05
         for n in noise:
             assert n.std() == pytest.approx(math.sqrt(2.5**2 + 1.0 / 12.0), rel=0.02)
@@ -233,8 +253,13 @@ def test_camera_leaves_model_quality_alone(scene: Scene) -> None:
     quality, offscreen = scene.model.vis.quality, scene.model.vis.global_
 
     def settings() -> tuple[int, ...]:
-        return (int(quality.offsamples), int(quality.numslices), int(quality.numstacks),
-                int(offscreen.offwidth), int(offscreen.offheight))
+        return (
+            int(quality.offsamples),
+            int(quality.numslices),
+            int(quality.numstacks),
+            int(offscreen.offwidth),
+            int(offscreen.offheight),
+        )
 
     before = settings()
     with Camera(scene.model, CameraConfig(msaa_samples=0, mesh_slices=5, mesh_stacks=3, width_px=64, height_px=48)):
@@ -247,8 +272,9 @@ def test_mesh_detail_reaches_the_renderer(scene: Scene) -> None:
     scene.set(0.1, 0.1)
     frames = []
     for slices, stacks in [(12, 8), (3, 2)]:
-        with Camera(scene.model, CameraConfig(noise_sigma_grey=0.0, blur_sigma_px=0.0,
-                                              mesh_slices=slices, mesh_stacks=stacks)) as camera:
+        with Camera(
+            scene.model, CameraConfig(noise_sigma_grey=0.0, blur_sigma_px=0.0, mesh_slices=slices, mesh_stacks=stacks)
+        ) as camera:
             frames.append(camera.render_clean(scene.data).astype(np.int16))
     assert np.count_nonzero(np.abs(frames[0] - frames[1]).max(axis=2) > 30) > 20
 
@@ -316,7 +342,7 @@ def test_partial_occlusion_lowers_quality(scene: Scene, noisy_camera: Camera) ->
     p_W_tip = scene.set(0.1, 0.1)
     full = tracker.step(noisy_camera.capture(scene.data, rng))
     # the occluder's -x edge (half-width 0.05 m) on the ray through the marker centre hides half of it
-    scene.set(0.1, 0.1, occluder_W=tuple(on_view_ray(p_W_tip, 1.6) + [0.05, 0.0, 0.0]))
+    scene.set(0.1, 0.1, occluder_W=tuple([*on_view_ray(p_W_tip, 1.6), 0.05, 0.0, 0.0]))
     half = tracker.step(noisy_camera.capture(scene.data, rng))
     assert full.quality > 0.85
     assert half.quality < 0.7
@@ -472,8 +498,10 @@ def test_timing_report(scene: Scene, noisy_camera: Camera) -> None:
         measurement = tracker.step(frame)
     t3 = time.perf_counter()
     render_ms, capture_ms, track_ms = ((t1 - t0) / n * 1e3, (t2 - t1) / n * 1e3, (t3 - t2) / n * 1e3)
-    print(f"\n320x240, default camera: render {render_ms:.2f} ms, capture (render+blur+noise) {capture_ms:.2f} ms, "
-          f"track {track_ms:.2f} ms per frame")
+    print(
+        f"\n320x240, default camera: render {render_ms:.2f} ms, capture (render+blur+noise) {capture_ms:.2f} ms, "
+        f"track {track_ms:.2f} ms per frame"
+    )
     assert measurement.found
     assert all(math.isfinite(v) and v > 0.0 for v in (render_ms, capture_ms, track_ms))
 
@@ -508,7 +536,7 @@ def _rig_tracker(rig) -> tuple[TipTracker, float]:
 
 def test_real_rig_camera_and_single_blob(rig) -> None:
     """Rig camera: straight down, image x = world +x, image up = world +y; only the marker segments."""
-    params, model, data, qpos0, camera = rig
+    params, _model, data, _qpos0, camera = rig
     tracker, _ = _rig_tracker(rig)
     R_W_cam, p_W_cam = camera.extrinsics(data)
     np.testing.assert_allclose(R_W_cam, np.diag([1.0, -1.0, -1.0]), atol=1e-12)

@@ -27,28 +27,43 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from handover import cli, sim  # noqa: E402
-from handover.live import up  # noqa: E402
-from handover.tools.mcap_io import read_run_config  # noqa: E402
-from handover.live.harness import (BASE_DROP_LIMIT_M, BASE_HORIZONTAL_LIMIT_M, BaseEnvelope, Harness,  # noqa: E402
-                              InternalForceWatch, wait_end)
-from handover.progress import Progress, phase_line  # noqa: E402
-from handover.sim import SimConfig  # noqa: E402
-from shared.config import DEFAULTS, RunConfig  # noqa: E402
-from shared.messages import GroundTruth  # noqa: E402
-from shared.scenario import scenario as named_scenario  # noqa: E402
-from shared.keys import SERVICES  # noqa: E402
+from handover import cli, sim
+from handover.live import up
+from handover.live.harness import (
+    BASE_DROP_LIMIT_M,
+    BASE_HORIZONTAL_LIMIT_M,
+    BaseEnvelope,
+    Harness,
+    InternalForceWatch,
+    wait_end,
+)
+from handover.progress import Progress, phase_line
+from handover.sim import SimConfig
+from handover.tools.mcap_io import read_run_config
+from shared.config import DEFAULTS, RunConfig
+from shared.keys import SERVICES
+from shared.messages import GroundTruth
+from shared.scenario import scenario as named_scenario
 
 sys.path.insert(0, str(ROOT / "tests"))
-from helpers_zenoh import free_port_block, tool_config, unique_rig  # noqa: E402
+from helpers_zenoh import free_port_block, tool_config, unique_rig
 
 INTERNAL_FORCE_BOUND_N = 4.0
 LOCKSTEP_TOL = 1e-9
 CPU_CORES_MAX = 2.5
 """No process of a run can use more than the machine's cores (2 here), with a margin for tick rounding."""
-COMPARED = ("max_abs_theta_rad", "max_internal_force_N", "rms_internal_force_N", "max_force_jump_N",
-            "max_torque_jump_Nm", "max_joint_acc_jump_radps2", "two_hand_duration_s", "switch_start_s",
-            "t_rho1_below_0.1_s", "duration_s")
+COMPARED = (
+    "max_abs_theta_rad",
+    "max_internal_force_N",
+    "rms_internal_force_N",
+    "max_force_jump_N",
+    "max_torque_jump_Nm",
+    "max_joint_acc_jump_radps2",
+    "two_hand_duration_s",
+    "switch_start_s",
+    "t_rho1_below_0.1_s",
+    "duration_s",
+)
 
 
 def test_fallen_threshold_is_the_simulations():
@@ -70,38 +85,55 @@ def assert_progress(text: str, got: dict) -> None:
     of the published states: positive and never above the summary's (taken over every tick)."""
     assert "all services alive after" in text
     phases = re.findall(r"t=\s*[\d.]+ s  (\S+)\s+rho1=([\d.]+)  worst \|f_int\|=(\S+)", text)
-    assert [p[0] for p in phases][0] == "stabilise_1" and phases[-1][0] == "done", text
+    assert next(p[0] for p in phases) == "stabilise_1" and phases[-1][0] == "done", text
     assert float(phases[0][1]) == 1.0 and float(phases[-1][1]) == 0.0
     assert 0.0 < float(phases[-1][2]) <= got["max_internal_force_N"] + 0.005, text  # printed to 0.01 N
 
 
 def test_a_status_that_never_came_is_unavailable_with_its_reason_not_none_silently():
-    statuses = {"plant": {"error": "status of plant: error reply Timeout (tried for 6 s)"},
-                "vision": {"frames": 600, "rejected_total": 0}, "controller": {"rejected_total": 2}}
+    statuses = {
+        "plant": {"error": "status of plant: error reply Timeout (tried for 6 s)"},
+        "vision": {"frames": 600, "rejected_total": 0},
+        "controller": {"rejected_total": 2},
+    }
     f = up.status_fields(statuses)
     assert f["plant_slipped_steps"] is None and f["camera_fps"] is None and f["rejected"]["controller"] == 2
     assert set(f["unavailable"]) == {"plant_watchdog_events", "plant_slipped_steps", "camera_fps", "rejected.plant"}
     assert all("error reply Timeout" in why for why in f["unavailable"].values())
     # vision did not answer: the camera's rate from the tip estimates the controller received, saying so
-    f = up.status_fields({"vision": {"error": "status of vision: error reply Timeout (tried for 6 s)"},
-                          "plant": {"watchdog_events": 0, "slipped_steps": 3, "t_sim_s": 10.0, "rejected_total": 0},
-                          "controller": {"received": {"tip_estimate": 250}, "k": 3000, "run": {"period_s": 0.003}}})
+    f = up.status_fields(
+        {
+            "vision": {"error": "status of vision: error reply Timeout (tried for 6 s)"},
+            "plant": {"watchdog_events": 0, "slipped_steps": 3, "t_sim_s": 10.0, "rejected_total": 0},
+            "controller": {"received": {"tip_estimate": 250}, "k": 3000, "run": {"period_s": 0.003}},
+        }
+    )
     assert f["camera_fps"] == 25.0 and f["camera_fps_source"] == "controller"
     assert "error reply Timeout" in f["unavailable"]["camera_fps.vision"] and "camera_fps" not in f["unavailable"]
-    ok = up.status_fields({"plant": {"watchdog_events": 0, "slipped_steps": 3, "t_sim_s": 10.0, "rejected_total": 0},
-                           "vision": {"frames": 600, "rejected_total": 0}})
+    ok = up.status_fields(
+        {
+            "plant": {"watchdog_events": 0, "slipped_steps": 3, "t_sim_s": 10.0, "rejected_total": 0},
+            "vision": {"frames": 600, "rejected_total": 0},
+        }
+    )
     assert ok["unavailable"] == {} and ok["camera_fps"] == 60.0 and ok["camera_fps_source"] == "vision"
 
 
 def test_the_host_verdict_says_plainly_what_the_host_could_not_keep_up_with():
     """The slow host of issue 16 against the thresholds (57 of 60 fps, 0.1 % of steps and of deadlines)."""
-    slow = {"camera_fps": 17.2, "plant_slipped_steps": 943, "deadline_misses": 30, "controller_ticks": 6000,
-            "skipped_periods": 0}
+    slow = {
+        "camera_fps": 17.2,
+        "plant_slipped_steps": 943,
+        "deadline_misses": 30,
+        "controller_ticks": 6000,
+        "skipped_periods": 0,
+    }
     assert up.host_verdict(slow, DEFAULTS) == "camera 17 fps of 60, plant slipped 943 steps, 30 deadline misses"
     kept_up = {"camera_fps": 57.0, "plant_slipped_steps": 18, "deadline_misses": 6, "controller_ticks": 6000}
     assert up.host_verdict(kept_up, DEFAULTS) == "ok"  # 18 of 18,000 steps, 6 of 6,000 ticks: at the limits
-    assert up.host_verdict({"controller_ticks": 10}, DEFAULTS) == ("camera fps unavailable, plant slipped steps "
-                                                                   "unavailable, deadline misses unavailable")
+    assert up.host_verdict({"controller_ticks": 10}, DEFAULTS) == (
+        "camera fps unavailable, plant slipped steps unavailable, deadline misses unavailable"
+    )
     assert up.host_verdict(slow, RunConfig(lockstep=True)) == "lockstep: not judged"
 
 
@@ -139,12 +171,15 @@ def test_base_envelope_is_a_drop_below_nominal_or_a_distance_from_the_reference(
     assert z0 == 0.5 and (BASE_DROP_LIMIT_M, BASE_HORIZONTAL_LIMIT_M) == (0.15, 0.25)
     assert stopped.breach(3.0, np.array([0.03, -0.03, z0 - 0.149])) == ""
     assert stopped.breach(39.0, np.array([0.0, 0.0, -6700.0])) == (
-        "base left its envelope at t=39.000 s (z=-6700.000 m, more than 0.15 m below its nominal 0.5 m)")
+        "base left its envelope at t=39.000 s (z=-6700.000 m, more than 0.15 m below its nominal 0.5 m)"
+    )
     assert stopped.breach(2.0, np.array([0.0, 0.0, z0 - 0.151])).startswith(
-        "base left its envelope at t=2.000 s (z=0.349 m")
+        "base left its envelope at t=2.000 s (z=0.349 m"
+    )
     assert stopped.breach(2.0, np.array([0.2, 0.0, z0 + 0.3])) == ""  # lifted is not fallen
     assert stopped.breach(2.0, np.array([0.2, 0.16, z0])) == (
-        "base left its envelope at t=2.000 s (z=0.500 m, 0.256 m from its reference horizontally, limit 0.25 m)")
+        "base left its envelope at t=2.000 s (z=0.500 m, 0.256 m from its reference horizontally, limit 0.25 m)"
+    )
     # moving: the reference starts 0.2 m to -y and moves at 3 cm/s along +y
     moving = BaseEnvelope.for_scenario(named_scenario("moving"))
     assert moving.breach(0.0, np.array([0.0, -0.2, z0])) == ""
@@ -154,10 +189,17 @@ def test_base_envelope_is_a_drop_below_nominal_or_a_distance_from_the_reference(
 
 def test_the_harness_ends_the_run_fallen_when_the_base_leaves_its_envelope():
     def gt(t_s: float, z_m: float) -> GroundTruth:  # pendulum upright: only the base says it fell
-        return GroundTruth(seq=0, t_sim_s=t_s, p_W_base=np.array([0.0, 0.0, z_m]),
-                           quat_W_base=np.array([1.0, 0.0, 0.0, 0.0]), theta=np.zeros(2), theta_dot=np.zeros(2),
-                           p_W_tip=np.array([0.0, 0.0, z_m + 0.5]), f_W_hand=np.zeros((2, 3)),
-                           tau_W_hand=np.zeros((2, 3)))
+        return GroundTruth(
+            seq=0,
+            t_sim_s=t_s,
+            p_W_base=np.array([0.0, 0.0, z_m]),
+            quat_W_base=np.array([1.0, 0.0, 0.0, 0.0]),
+            theta=np.zeros(2),
+            theta_dot=np.zeros(2),
+            p_W_tip=np.array([0.0, 0.0, z_m + 0.5]),
+            f_W_hand=np.zeros((2, 3)),
+            tau_W_hand=np.zeros((2, 3)),
+        )
 
     with zenoh.open(tool_config(free_port_block(3))) as session:
         harness = Harness(session, unique_rig(), DEFAULTS.period_s, BaseEnvelope.for_scenario(DEFAULTS.scenario_spec))
@@ -181,7 +223,7 @@ def test_simulate_prints_progress_and_loop_speed_unless_quiet(capsys):
     assert summary["wall_s"] > 0.0 and summary["realtime_factor"] > 0.0
     assert summary["realtime_factor"] == pytest.approx(summary["duration_s"] / summary["wall_s"], rel=1e-2)
     assert "handover simulate: " + phase_line(0.0, "stabilise_1", 1.0, None) in err
-    assert cli.main(args + ["--quiet"]) == 1
+    assert cli.main([*args, "--quiet"]) == 1
     assert capsys.readouterr().err == ""
 
 
@@ -189,8 +231,15 @@ def test_simulate_prints_progress_and_loop_speed_unless_quiet(capsys):
 def test_lockstep_reproduces_simulate(name, tmp_path):
     expected = sim.run(SimConfig(RunConfig(scenario=name))).summary
     progress = io.StringIO()
-    got = up.run_up(up.UpConfig(RunConfig(scenario=name, lockstep=True), port_base=free_port_block(3), rig=unique_rig(),
-                                out_dir=tmp_path / "run"), progress=Progress("handover up", stream=progress))
+    got = up.run_up(
+        up.UpConfig(
+            RunConfig(scenario=name, lockstep=True),
+            port_base=free_port_block(3),
+            rig=unique_rig(),
+            out_dir=tmp_path / "run",
+        ),
+        progress=Progress("handover up", stream=progress),
+    )
     assert got["end"] == "done", got
     assert got["completed"] is True and expected["completed"] is True
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
@@ -224,13 +273,36 @@ REALTIME_THETA_BOUND_RAD = 0.1
 @pytest.fixture(scope="module", params=["stopped", "moving"])
 def realtime_run(request, tmp_path_factory):
     progress = io.StringIO()
-    got = up.run_up(up.UpConfig(RunConfig(scenario=request.param), port_base=free_port_block(3),
-                                rig=unique_rig(), out_dir=tmp_path_factory.mktemp(f"rt-{request.param}")),
-                    progress=Progress("handover up", stream=progress))
-    print({k: got.get(k) for k in ("end", "completed", "max_internal_force_N", "max_abs_theta_rad",
-                                   "deadline_misses", "lateness_us", "compute_us", "tip_age_ms",
-                                   "joint_to_torque_rtt_us", "safe_state_events", "plant_watchdog_events",
-                                   "missing_ground_truth", "cpu_cores", "camera_fps")})
+    got = up.run_up(
+        up.UpConfig(
+            RunConfig(scenario=request.param),
+            port_base=free_port_block(3),
+            rig=unique_rig(),
+            out_dir=tmp_path_factory.mktemp(f"rt-{request.param}"),
+        ),
+        progress=Progress("handover up", stream=progress),
+    )
+    print(
+        {
+            k: got.get(k)
+            for k in (
+                "end",
+                "completed",
+                "max_internal_force_N",
+                "max_abs_theta_rad",
+                "deadline_misses",
+                "lateness_us",
+                "compute_us",
+                "tip_age_ms",
+                "joint_to_torque_rtt_us",
+                "safe_state_events",
+                "plant_watchdog_events",
+                "missing_ground_truth",
+                "cpu_cores",
+                "camera_fps",
+            )
+        }
+    )
     return got, progress.getvalue()
 
 

@@ -6,6 +6,7 @@ frames (counted), not honest capture times."""
 
 from __future__ import annotations
 
+import itertools
 import logging
 import threading
 import time
@@ -13,8 +14,8 @@ import time
 import numpy as np
 import pytest
 import zenoh
-
 from helpers_zenoh import free_port_block, tool_config, unique_rig
+
 from services.vision.scene import SceneCheck
 from services.vision.service import VisionServiceConfig, main
 from shared import keys, rig
@@ -61,8 +62,9 @@ def test_short_scene_is_rejected_vision_renders_on_and_a_dead_render_thread_ends
     cfg = VisionServiceConfig(rig=rig_name, publish_frames=False, fail_after_frames=fail_after)
     stop, result = threading.Event(), {}
     caplog.set_level(logging.INFO, logger="handover.vision")
-    vision = threading.Thread(target=lambda: result.setdefault("code", main(make_config("vision", port_base=base),
-                                                                           cfg, stop)))
+    vision = threading.Thread(
+        target=lambda: result.setdefault("code", main(make_config("vision", port_base=base), cfg, stop))
+    )
     with zenoh.open(tool_config(base)) as session, AliveWatcher(session, rig_name) as watcher:
         pub = session.declare_publisher(keys.key("scene_state", rig_name))
         seq = [0]
@@ -96,8 +98,9 @@ def test_short_scene_is_rejected_vision_renders_on_and_a_dead_render_thread_ends
             vision.join(WAIT_S)
     assert result["code"] == 1
     errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
-    assert any("rendering thread failed: RuntimeError: fault injection: fail_after_frames=40" in e
-               for e in errors), errors
+    assert any("rendering thread failed: RuntimeError: fault injection: fail_after_frames=40" in e for e in errors), (
+        errors
+    )
     rejected = [r.getMessage() for r in caplog.records if "rejected message" in r.getMessage()]
     assert len(rejected) == 1 and f"the rig has nq = {nq}" in rejected[0]
 
@@ -111,14 +114,17 @@ def test_a_host_too_slow_for_the_camera_rate_drops_frames_with_honest_capture_ti
     base, rig_name = free_port_block(3), unique_rig()
     cfg = VisionServiceConfig(rig=rig_name, publish_frames=False, render_delay_s=0.05)
     stop, result = threading.Event(), {}
-    vision = threading.Thread(target=lambda: result.setdefault("code", main(make_config("vision", port_base=base),
-                                                                           cfg, stop)))
+    vision = threading.Thread(
+        target=lambda: result.setdefault("code", main(make_config("vision", port_base=base), cfg, stop))
+    )
     sent_t: set[float] = set()
     captured: list[float] = []
     with zenoh.open(tool_config(base)) as session:
         pub = session.declare_publisher(keys.key("scene_state", rig_name))
-        sub = session.declare_subscriber(keys.key("tip_estimate", rig_name), lambda sample: captured.append(
-            TipEstimate.decode(sample.payload.to_bytes()).t_capture_s))
+        sub = session.declare_subscriber(
+            keys.key("tip_estimate", rig_name),
+            lambda sample: captured.append(TipEstimate.decode(sample.payload.to_bytes()).t_capture_s),
+        )
         seq = [0]
 
         def put_and_check() -> bool:
@@ -141,4 +147,4 @@ def test_a_host_too_slow_for_the_camera_rate_drops_frames_with_honest_capture_ti
     assert status["phase"] == "running" and status["frames"] >= 12
     assert status["frames_dropped"] >= status["frames"], status
     assert set(captured) <= sent_t
-    assert all(a < b for a, b in zip(captured, captured[1:])), captured
+    assert all(a < b for a, b in itertools.pairwise(captured)), captured

@@ -14,13 +14,13 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import mujoco
+import numpy as np
+import pytest
 
-from services.vision.camera import CameraConfig  # noqa: E402
-from services.vision.pipeline import VisionPipeline  # noqa: E402
-from shared import rig  # noqa: E402
+from services.vision.camera import CameraConfig
+from services.vision.pipeline import VisionPipeline
+from shared import rig
 
 FRAMES = 240
 
@@ -64,8 +64,9 @@ def test_window_degrade_is_the_whole_frames_away_from_the_blur_band(pipelines) -
     whole = camera.degrade_window(whole_clean, offset, (0, 0, 320, 240))
     x0, y0, w, h = 130, 90, 60, 50
     part = camera.degrade_window(whole_clean[y0 : y0 + h, x0 : x0 + w].copy(), offset, (x0, y0, w, h))
-    np.testing.assert_array_equal(part[reach:-reach, reach:-reach], whole[y0 + reach : y0 + h - reach,
-                                                                          x0 + reach : x0 + w - reach])
+    np.testing.assert_array_equal(
+        part[reach:-reach, reach:-reach], whole[y0 + reach : y0 + h - reach, x0 + reach : x0 + w - reach]
+    )
     assert np.any(part != whole[y0 : y0 + h, x0 : x0 + w])  # the band does differ: the guard is needed
 
 

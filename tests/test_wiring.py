@@ -22,10 +22,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
-from shared import keys  # noqa: E402
-from shared.errors import ConfigError  # noqa: E402
-from shared.service_io import AliveWatcher, Ports, query_status  # noqa: E402
+from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig
+
+from shared import keys
+from shared.errors import ConfigError
+from shared.service_io import AliveWatcher, Ports, query_status
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 START_TIMEOUT_S = 90.0
@@ -68,8 +69,10 @@ def test_running_services_declare_exactly_their_rows(tmp_path):
             for key_expr in _keys_of(row, rig):
                 pub = session.declare_publisher(key_expr)
                 try:
-                    assert _has_subscriber(pub) == want, (f"{key_expr}: expected {'a' if want else 'no'} subscriber among "
-                                                  f"the services (table: {row.subscriber_text})")
+                    assert _has_subscriber(pub) == want, (
+                        f"{key_expr}: expected {'a' if want else 'no'} subscriber among "
+                        f"the services (table: {row.subscriber_text})"
+                    )
                 finally:
                     pub.undeclare()
         watcher.undeclare()
@@ -95,8 +98,8 @@ def test_ports_refuse_a_key_the_table_does_not_give_the_process(tmp_path):
 def test_every_key_of_the_table_parses_back_to_its_row_and_chunks():
     """row_of / arm_of / service_of invert key(): every row, both arms, every service, two rigs."""
     for row in keys.WIRING:
-        for arm in (keys.ARMS if row.per_arm else (None,)):
-            for service in (keys.SERVICES if row.per_service else (None,)):
+        for arm in keys.ARMS if row.per_arm else (None,):
+            for service in keys.SERVICES if row.per_service else (None,):
                 key_expr = keys.key(row.name, "rigA", arm=arm, service=service)
                 assert keys.row_of(key_expr) is row, key_expr
                 assert keys.row_of(key_expr, "rigA") is row and keys.row_of(key_expr, "rigB") is None
@@ -109,13 +112,16 @@ def test_every_key_of_the_table_parses_back_to_its_row_and_chunks():
     assert keys.row_of("handover/rigA/plant/nothing") is None
 
 
-@pytest.mark.parametrize("key_expr, parse", [
-    ("handover/rigA/controller/arm3/torque_cmd", keys.arm_of),  # no such arm
-    ("handover/rigA/plant/joint_state", keys.arm_of),  # not per arm
-    ("handover/rigA/plant/joint_state", keys.service_of),  # not per service
-    ("handover/rigA/plant/alive/extra", keys.service_of),
-    ("elsewhere/rigA/plant/alive", keys.service_of),
-])
+@pytest.mark.parametrize(
+    "key_expr, parse",
+    [
+        ("handover/rigA/controller/arm3/torque_cmd", keys.arm_of),  # no such arm
+        ("handover/rigA/plant/joint_state", keys.arm_of),  # not per arm
+        ("handover/rigA/plant/joint_state", keys.service_of),  # not per service
+        ("handover/rigA/plant/alive/extra", keys.service_of),
+        ("elsewhere/rigA/plant/alive", keys.service_of),
+    ],
+)
 def test_a_key_without_the_chunk_is_refused(key_expr, parse):
     with pytest.raises(ConfigError, match="wiring table"):
         parse(key_expr)

@@ -15,8 +15,9 @@ from shared.service_io import setup_logging, stop_on_signals
 from shared.session import config_from_args
 
 
-def run_service(service: str, args: argparse.Namespace, cfg: Any,
-                main: Callable[[zenoh.Config, Any, threading.Event], int]) -> int:
+def run_service(
+    service: str, args: argparse.Namespace, cfg: Any, main: Callable[[zenoh.Config, Any, threading.Event], int]
+) -> int:
     """Entry of ``handover plant|vision|controller``: session config from ``args``, logging, and
     ``main(conf, cfg, stop)`` with ``stop`` set by SIGTERM/SIGINT. Raises ConfigError for bad flags."""
     conf = config_from_args(args, service)

@@ -12,16 +12,26 @@ from shared.session import add_session_arguments
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p)
     add_run_arguments(p, "controller")
-    p.add_argument("--start-timeout", type=float, default=30.0, metavar="S",
-                   help="start-up fault (exit 1) if an input of the first tick (joint states, grip status, the "
-                        "plant's torque subscriber; real time: a found tip estimate) is missing after S s (default 30)")
-    p.add_argument("--record", default=None, metavar="FILE.npz",
-                   help="write the per-tick record here when the hand-over is done (and on exit)")
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="start-up fault (exit 1) if an input of the first tick (joint states, grip status, the "
+        "plant's torque subscriber; real time: a found tip estimate) is missing after S s (default 30)",
+    )
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="FILE.npz",
+        help="write the per-tick record here when the hand-over is done (and on exit)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from services.controller.service import ControllerServiceConfig, main
 
-    cfg = ControllerServiceConfig(run=run_config_from_args(args), rig=args.rig, record_path=args.record,
-                                  start_timeout_s=args.start_timeout)
+    cfg = ControllerServiceConfig(
+        run=run_config_from_args(args), rig=args.rig, record_path=args.record, start_timeout_s=args.start_timeout
+    )
     return run_service("controller", args, cfg, main)

@@ -25,11 +25,17 @@ from shared.pendulum import compare_with_printed, fit_printed_sigma, printed_pla
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument(
-        "--T", type=float, default=paper.CONTROL_PERIOD_S, metavar="SECONDS",
+        "--T",
+        type=float,
+        default=paper.CONTROL_PERIOD_S,
+        metavar="SECONDS",
         help=f"sample period of the controllers (default {paper.CONTROL_PERIOD_S} s, §4.3)",
     )
     parser.add_argument(
-        "--omega", type=float, default=float(paper.DBF_OMEGA[0, 1]), metavar="W",
+        "--omega",
+        type=float,
+        default=float(paper.DBF_OMEGA[0, 1]),
+        metavar="W",
         help=f"anti-diagonal of Omega in eq. 2 (default {paper.DBF_OMEGA[0, 1]}, §4.2)",
     )
 
@@ -69,7 +75,12 @@ def build_report(T_s: float, omega: float) -> dict:
         "linearisation": {
             "printed_params": vars(paper.PRINTED_PENDULUM),
             "vs_printed": [
-                {"element": r.name, "derived": r.derived, "printed": r.printed, "relative_difference": r.relative_difference}
+                {
+                    "element": r.name,
+                    "derived": r.derived,
+                    "printed": r.printed,
+                    "relative_difference": r.relative_difference,
+                }
                 for r in compare_with_printed(paper.PRINTED_PENDULUM)
             ],
             "fitted_params": vars(fit.params),
@@ -92,20 +103,35 @@ def _text(report: dict) -> str:
         lines.append(f"{row['quantity']:34s} {_fmt(row['paper']):>12s} {_fmt(row['redesign']):>12s}")
     for name in ("paper", "redesign"):
         k = report[name]
-        lines += ["", f"{name} K:", f"  AK = {np.round(k['AK'], 4).tolist()}", f"  BK = {np.round(k['BK'], 4).tolist()}",
-                  f"  CK = {np.round(k['CK'], 4).tolist()}", f"  DK = {np.round(k['DK'], 4).tolist()}"]
+        lines += [
+            "",
+            f"{name} K:",
+            f"  AK = {np.round(k['AK'], 4).tolist()}",
+            f"  BK = {np.round(k['BK'], 4).tolist()}",
+            f"  CK = {np.round(k['CK'], 4).tolist()}",
+            f"  DK = {np.round(k['DK'], 4).tolist()}",
+        ]
     lin = report["linearisation"]
-    lines += ["", "Sigma: derived from printed parameters (M=0.70) vs printed",
-              f"{'element':8s} {'derived':>10s} {'printed':>10s} {'rel diff':>10s}"]
+    lines += [
+        "",
+        "Sigma: derived from printed parameters (M=0.70) vs printed",
+        f"{'element':8s} {'derived':>10s} {'printed':>10s} {'rel diff':>10s}",
+    ]
     for r in lin["vs_printed"]:
         lines.append(f"{r['element']:8s} {r['derived']:10.4f} {r['printed']:10.4f} {r['relative_difference']:10.3%}")
     p = lin["fitted_params"]
-    lines += ["", f"Parameters reproducing the printed Sigma: M = {p['M_kg']:.4f} kg, m = {p['m_kg']:.4f} kg, "
-              f"l = {p['l_m']:.3f} m, J = {p['J_kgm2']:.5f} kg m^2 (max abs residual {lin['fit_max_abs_residual']:.4f})"]
+    lines += [
+        "",
+        f"Parameters reproducing the printed Sigma: M = {p['M_kg']:.4f} kg, m = {p['m_kg']:.4f} kg, "
+        f"l = {p['l_m']:.3f} m, J = {p['J_kgm2']:.5f} kg m^2 (max abs residual {lin['fit_max_abs_residual']:.4f})",
+    ]
     dbf = report["dbf"]
-    lines += ["", f"DBF (omega = {dbf['omega']}): rho1 falls below "
-              + ", ".join(f"{k} at {v:.3f} s" for k, v in dbf["t_rho1_below"].items())
-              + f"; 0.9 -> 0.1 takes {dbf['switch_time_0.9_to_0.1']:.3f} s"]
+    lines += [
+        "",
+        f"DBF (omega = {dbf['omega']}): rho1 falls below "
+        + ", ".join(f"{k} at {v:.3f} s" for k, v in dbf["t_rho1_below"].items())
+        + f"; 0.9 -> 0.1 takes {dbf['switch_time_0.9_to_0.1']:.3f} s",
+    ]
     return "\n".join(lines)
 
 

@@ -12,8 +12,11 @@ from shared.session import add_session_arguments, config_from_args
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p)
-    p.add_argument("key_expr", metavar="KEY_EXPR",
-                   help="key expression; a relative one (controller/*/torque_cmd) is put under handover/<rig>/")
+    p.add_argument(
+        "key_expr",
+        metavar="KEY_EXPR",
+        help="key expression; a relative one (controller/*/torque_cmd) is put under handover/<rig>/",
+    )
     p.add_argument("--count", "-n", type=int, default=None, help="stop after N messages (default: until Ctrl-C)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
 
@@ -38,8 +41,9 @@ def run(args: argparse.Namespace) -> int:
     key_expr = absolute_key(args.key_expr, args.rig)
     q: queue.SimpleQueue = queue.SimpleQueue()
     with zenoh.open(config_from_args(args, key_exprs=[key_expr])) as session:
-        sub = session.declare_subscriber(key_expr, lambda s: q.put((str(s.key_expr), s.payload.to_bytes(),
-                                                                     str(s.encoding))))
+        sub = session.declare_subscriber(
+            key_expr, lambda s: q.put((str(s.key_expr), s.payload.to_bytes(), str(s.encoding)))
+        )
         n = 0
         while args.count is None or n < args.count:
             k, payload, encoding = q.get()

@@ -37,16 +37,19 @@ def run(args: argparse.Namespace) -> int:
         r = keys.row_of(k, args.rig)
         stats.append(rate_stats(k, snap[k].arrivals_ns, snap[k].seqs, r.rate_hz() if r else None))
     if args.json:
-        print(json.dumps({"key_expr": key_expr, "window_s": args.window, "keys": [s.as_dict() for s in stats]},
-                         indent=2))
+        print(
+            json.dumps({"key_expr": key_expr, "window_s": args.window, "keys": [s.as_dict() for s in stats]}, indent=2)
+        )
         return 0 if stats else 1
     if not stats:
         print(f"no messages on {key_expr} within {args.window:g} s")
         return 1
     for s in stats:
         nominal = f" (nominal {s.nominal_hz:.1f})" if s.nominal_hz else ""
-        print(f"{s.key_expr}: {s.rate_hz:.2f} Hz{nominal} over {s.n} msgs; period p50 {s.period_p50_ms:.3f} ms "
-              f"max {s.period_max_ms:.3f} ms; jitter p50 {s.jitter_p50_ms:.3f} / p99 {s.jitter_p99_ms:.3f} / "
-              f"max {s.jitter_max_ms:.3f} ms; gaps {s.gaps} (longest {s.longest_gap_ms:.1f} ms); "
-              f"seq lost {s.seq_lost}")
+        print(
+            f"{s.key_expr}: {s.rate_hz:.2f} Hz{nominal} over {s.n} msgs; period p50 {s.period_p50_ms:.3f} ms "
+            f"max {s.period_max_ms:.3f} ms; jitter p50 {s.jitter_p50_ms:.3f} / p99 {s.jitter_p99_ms:.3f} / "
+            f"max {s.jitter_max_ms:.3f} ms; gaps {s.gaps} (longest {s.longest_gap_ms:.1f} ms); "
+            f"seq lost {s.seq_lost}"
+        )
     return 0

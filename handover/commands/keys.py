@@ -37,7 +37,9 @@ def run(args: argparse.Namespace) -> int:
     for k in survey["keys"]:
         rate = "" if math.isnan(k.rate_hz) else f"{k.rate_hz:.1f}"
         nominal = "" if k.nominal_hz is None else f"{k.nominal_hz:.1f}"
-        rows.append((k.key_expr, k.message_type, k.publisher, rate, nominal, str(k.count), f"{k.bytes_per_s / 1e3:.1f}"))
+        rows.append(
+            (k.key_expr, k.message_type, k.publisher, rate, nominal, str(k.count), f"{k.bytes_per_s / 1e3:.1f}")
+        )
     for q in survey["queryables"]:
         rows.append((q, "status (queryable)", keys.service_of(q), "", "", "", ""))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]

@@ -12,8 +12,9 @@ __all__ = ["add_arguments", "run"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--spec", type=Path, required=True,
-                   help="JSON: link settings, relays (listen and target addresses), stats file")
+    p.add_argument(
+        "--spec", type=Path, required=True, help="JSON: link settings, relays (listen and target addresses), stats file"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

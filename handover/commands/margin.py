@@ -52,12 +52,26 @@ MAX_TORQUE_DELAY_PERIODS = 40
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     p.add_argument("--quiet", action="store_true", help="no line per measured hand-over on stderr")
-    p.add_argument("--measure", action=argparse.BooleanOptionalAction, default=True,
-                   help="run the hand-overs for the measured margins (default on; about 10 s of CPU per run)")
-    p.add_argument("--tip-step-ms", type=float, default=15.0, metavar="MS",
-                   help="resolution of the measured tip age (default 15 ms, 5 periods at 3 ms)")
-    p.add_argument("--figure", type=Path, default=None, metavar="PNG",
-                   help="also draw the spectral radius against the torque delay, with the limits, to PNG")
+    p.add_argument(
+        "--measure",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="run the hand-overs for the measured margins (default on; about 10 s of CPU per run)",
+    )
+    p.add_argument(
+        "--tip-step-ms",
+        type=float,
+        default=15.0,
+        metavar="MS",
+        help="resolution of the measured tip age (default 15 ms, 5 periods at 3 ms)",
+    )
+    p.add_argument(
+        "--figure",
+        type=Path,
+        default=None,
+        metavar="PNG",
+        help="also draw the spectral radius against the torque delay, with the limits, to PNG",
+    )
     # the run settings of `handover simulate`; its --design takes "both" here too (the default)
     add_run_arguments(p, "simulate")
 
@@ -68,9 +82,9 @@ def _designs(choice: str) -> tuple[str, ...]:
 
 def predict(run: RunConfig, design: str) -> dict:
     """The predicted margins of ``design`` at ``run``'s period, camera rate and tip latency."""
+    from services.controller.build import controller_config
     from services.controller.estimator import H_Z1, TipDelayEstimator
     from services.controller.guard import THETA_STD_MAX_RAD
-    from services.controller.build import controller_config
     from shared.design import paper_controller, redesign_controller
     from shared.pendulum import printed_plant
 
@@ -93,8 +107,10 @@ def predict(run: RunConfig, design: str) -> dict:
     dm = margin.delay_margin(one_axis, K)
     ctl = controller_config(replace(run, design=design))
     pd_loops = {"free_arm_pd": (ctl.free_kp_lin, ctl.free_kd_lin), "base_pd": (ctl.base_kp_lin, ctl.base_kd_lin)}
-    d_pd = {name: margin.largest_stable(partial(margin.pd_loop_radius, kp, kd, T), MAX_TORQUE_DELAY_PERIODS)
-            for name, (kp, kd) in pd_loops.items()}
+    d_pd = {
+        name: margin.largest_stable(partial(margin.pd_loop_radius, kp, kd, T), MAX_TORQUE_DELAY_PERIODS)
+        for name, (kp, kd) in pd_loops.items()
+    }
     age_s = margin.tip_age_limit_s(est.theta_std_rad, THETA_STD_MAX_RAD, run.tip_stale_s, T, N)
     m_limit = round(age_s / T)
     buffer_ms = (est_cfg.buffer_len - 1) * T * 1e3
@@ -102,28 +118,41 @@ def predict(run: RunConfig, design: str) -> dict:
         "torque_delay_periods": d_rig,
         "torque_delay_paper_loop_periods": d_paper,
         "torque_delay_pd_loops_periods": d_pd,
-        "free_arm_pd_radius_by_torque_delay": [round(margin.pd_loop_radius(*pd_loops["free_arm_pd"], T, d), 6)
-                                               for d in range(len(radii))],
+        "free_arm_pd_radius_by_torque_delay": [
+            round(margin.pd_loop_radius(*pd_loops["free_arm_pd"], T, d), 6) for d in range(len(radii))
+        ],
         "spectral_radius_by_torque_delay": [round(r, 6) for r in radii],
-        "delay_margin": {"phase_margin_deg": round(dm.phase_margin_deg, 3), "crossover_rad_s": round(dm.crossover_rad_s, 4),
-                         "delay_ms": round(dm.delay_s * 1e3, 3), "delay_periods": round(dm.delay_periods, 3),
-                         "gain_margins": [round(g, 4) for g in dm.gain_margins if g > 1e-2]},
+        "delay_margin": {
+            "phase_margin_deg": round(dm.phase_margin_deg, 3),
+            "crossover_rad_s": round(dm.crossover_rad_s, 4),
+            "delay_ms": round(dm.delay_s * 1e3, 3),
+            "delay_periods": round(dm.delay_periods, 3),
+            "gain_margins": [round(g, 4) for g in dm.gain_margins if g > 1e-2],
+        },
         "tip_age_ms": round(age_s * 1e3, 3),
         "tip_age_bound": f"guard: theta std <= {THETA_STD_MAX_RAD} rad and age <= tip_stale_s {run.tip_stale_s:g} s",
-        "separation": {"spectral_radius_nominal_tip_age": round(radii[0], 9),
-                       "spectral_radius_at_tip_age_limit": round(margin.rig_spectral_radius(loop, 0, m_limit), 9),
-                       "spectral_radius_without_tips": round(margin.rig_spectral_radius(loop, 0, m_nominal, tips=False), 6)},
+        "separation": {
+            "spectral_radius_nominal_tip_age": round(radii[0], 9),
+            "spectral_radius_at_tip_age_limit": round(margin.rig_spectral_radius(loop, 0, m_limit), 9),
+            "spectral_radius_without_tips": round(margin.rig_spectral_radius(loop, 0, m_nominal, tips=False), 6),
+        },
         "tip_buffer_ms": round(buffer_ms, 3),
     }
 
 
 def _trial_row(value: float, summary: dict, wall_s: float) -> dict:
     f_int = summary.get("max_internal_force_N")
-    return {"value": value, "passed": _passes(summary), "completed": summary["completed"],
-            "max_internal_force_N": None if f_int is None else round(f_int, 3), "fallen": summary["fallen"],
-            "last_phase": max(summary["phase_times"], key=summary["phase_times"].get) if summary["phase_times"] else "",
-            "last_fault": summary["last_fault"], "tip_rejected_stale": summary["tip_rejected_stale"],
-            "wall_s": round(wall_s, 2)}
+    return {
+        "value": value,
+        "passed": _passes(summary),
+        "completed": summary["completed"],
+        "max_internal_force_N": None if f_int is None else round(f_int, 3),
+        "fallen": summary["fallen"],
+        "last_phase": max(summary["phase_times"], key=summary["phase_times"].get) if summary["phase_times"] else "",
+        "last_fault": summary["last_fault"],
+        "tip_rejected_stale": summary["tip_rejected_stale"],
+        "wall_s": round(wall_s, 2),
+    }
 
 
 def _passes(summary: dict) -> bool:
@@ -145,20 +174,29 @@ def measure(run: RunConfig, design: str, predicted: dict, tip_step_ticks: int, l
         summary = run_sim(config).summary
         row = _trial_row(value, summary, time.perf_counter() - t0)
         rows[kind].append(row)
-        log_line(f"{design}: {kind} {value}: {'pass' if row['passed'] else 'FAIL'} "
-                 f"(completed {row['completed']}, max internal force {row['max_internal_force_N']} N, "
-                 f"{row['wall_s']} s)")
+        log_line(
+            f"{design}: {kind} {value}: {'pass' if row['passed'] else 'FAIL'} "
+            f"(completed {row['completed']}, max internal force {row['max_internal_force_N']} N, "
+            f"{row['wall_s']} s)"
+        )
         return row["passed"]
 
     d_search = margin.largest_passing(
         lambda d: hand_over("torque_delay_periods", d, SimConfig(run=base, torque_delay_periods=d)),
         start=max(0, min(predicted["torque_delay_periods"], *predicted["torque_delay_pd_loops_periods"].values())),
-        lo=0, hi=MAX_TORQUE_DELAY_PERIODS)
+        lo=0,
+        hi=MAX_TORQUE_DELAY_PERIODS,
+    )
     m_hi = math.ceil(run.tip_stale_s / T - 1e-9) - 1  # RunConfig refuses a latency at or beyond tip_stale_s
     m_start = max(0, min(round(predicted["tip_age_ms"] * 1e-3 / T), m_hi))
     m_search = margin.largest_passing(
         lambda m: hand_over("tip_age_ms", round(m * T * 1e3, 3), SimConfig(run=replace(base, tip_latency_s=m * T))),
-        start=m_start, lo=0, hi=m_hi, step=tip_step_ticks, resolution=tip_step_ticks)
+        start=m_start,
+        lo=0,
+        hi=m_hi,
+        step=tip_step_ticks,
+        resolution=tip_step_ticks,
+    )
     return {
         "torque_delay_periods": d_search.largest,
         "torque_delay_bracketed": d_search.bracketed,
@@ -190,22 +228,32 @@ def run(args: argparse.Namespace) -> int:
             print(f"handover margin: {text}", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
-    result: dict = {"period_s": run_cfg.period_s, "camera_every_periods": run_cfg.camera_every_periods,
-                    "tip_latency_s": run_cfg.tip_latency_s, "scenario": run_cfg.scenario, "seed": run_cfg.seed,
-                    "criterion": f"completed within {budget_s:g} s of sim time with max internal force "
-                                 f"< {paper.INTERNAL_FORCE_BOUND_N:g} N",
-                    "designs": {}}
+    result: dict = {
+        "period_s": run_cfg.period_s,
+        "camera_every_periods": run_cfg.camera_every_periods,
+        "tip_latency_s": run_cfg.tip_latency_s,
+        "scenario": run_cfg.scenario,
+        "seed": run_cfg.seed,
+        "criterion": f"completed within {budget_s:g} s of sim time with max internal force "
+        f"< {paper.INTERNAL_FORCE_BOUND_N:g} N",
+        "designs": {},
+    }
     for design in designs:
         pred = predict(run_cfg, design)
         meas = measure(measured_run, design, pred, tip_step_ticks, log_line) if args.measure else None
         result["designs"][design] = {
-            "torque_delay_periods": {"predicted": pred["torque_delay_periods"],
-                                     "measured": None if meas is None else meas["torque_delay_periods"]},
+            "torque_delay_periods": {
+                "predicted": pred["torque_delay_periods"],
+                "measured": None if meas is None else meas["torque_delay_periods"],
+            },
             "tip_age_ms": {"predicted": pred["tip_age_ms"], "measured": None if meas is None else meas["tip_age_ms"]},
             "delay_margin": pred["delay_margin"],
-            "prediction": {k: v for k, v in pred.items() if k not in ("torque_delay_periods", "tip_age_ms", "delay_margin")},
-            "measurement": None if meas is None else {k: v for k, v in meas.items()
-                                                      if k not in ("torque_delay_periods", "tip_age_ms")},
+            "prediction": {
+                k: v for k, v in pred.items() if k not in ("torque_delay_periods", "tip_age_ms", "delay_margin")
+            },
+            "measurement": None
+            if meas is None
+            else {k: v for k, v in meas.items() if k not in ("torque_delay_periods", "tip_age_ms")},
         }
     result["wall_s"] = round(time.perf_counter() - t0, 1)
     if args.figure is not None:
@@ -216,20 +264,23 @@ def run(args: argparse.Namespace) -> int:
 
 def table(result: dict) -> str:
     """The human form: one row per design, predicted beside measured."""
-    lines = [f"latency margins at T = {result['period_s'] * 1e3:g} ms (measured: {result['criterion']}; "
-             f"{result['wall_s']} s)",
-             "| design | torque delay, predicted | measured | delay margin (paper's loop) | "
-             "tip age, predicted | measured |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        f"latency margins at T = {result['period_s'] * 1e3:g} ms (measured: {result['criterion']}; "
+        f"{result['wall_s']} s)",
+        "| design | torque delay, predicted | measured | delay margin (paper's loop) | tip age, predicted | measured |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, d in result["designs"].items():
         td, ta, dm = d["torque_delay_periods"], d["tip_age_ms"], d["delay_margin"]
 
         def show(v: float | None, unit: str) -> str:
             return "not measured" if v is None else f"{v:g} {unit}"
 
-        lines.append(f"| {name} | {td['predicted']} periods | {show(td['measured'], 'periods')} | "
-                     f"{dm['delay_ms']:.1f} ms = {dm['delay_periods']:.2f} periods (PM {dm['phase_margin_deg']:.1f} deg "
-                     f"at {dm['crossover_rad_s']:.2f} rad/s) | {ta['predicted']:g} ms | {show(ta['measured'], 'ms')} |")
+        lines.append(
+            f"| {name} | {td['predicted']} periods | {show(td['measured'], 'periods')} | "
+            f"{dm['delay_ms']:.1f} ms = {dm['delay_periods']:.2f} periods (PM {dm['phase_margin_deg']:.1f} deg "
+            f"at {dm['crossover_rad_s']:.2f} rad/s) | {ta['predicted']:g} ms | {show(ta['measured'], 'ms')} |"
+        )
     return "\n".join(lines)
 
 
@@ -244,12 +295,28 @@ def write_figure(path: Path, result: dict) -> None:
     for name, d in result["designs"].items():
         c = colours[name]
         radii = d["prediction"]["spectral_radius_by_torque_delay"]
-        axes[0].plot(range(len(radii)), radii, "o-", ms=3, color=c, label=f"{name}: predicted {d['torque_delay_periods']['predicted']}")
+        axes[0].plot(
+            range(len(radii)),
+            radii,
+            "o-",
+            ms=3,
+            color=c,
+            label=f"{name}: predicted {d['torque_delay_periods']['predicted']}",
+        )
         if d["torque_delay_periods"]["measured"] is not None:
-            axes[0].axvline(d["torque_delay_periods"]["measured"], color=c, ls="--",
-                            label=f"{name}: measured {d['torque_delay_periods']['measured']}")
-        axes[0].axvline(d["delay_margin"]["delay_periods"], color=c, ls=":", lw=1,
-                        label=f"{name}: delay margin {d['delay_margin']['delay_periods']:.2f}")
+            axes[0].axvline(
+                d["torque_delay_periods"]["measured"],
+                color=c,
+                ls="--",
+                label=f"{name}: measured {d['torque_delay_periods']['measured']}",
+            )
+        axes[0].axvline(
+            d["delay_margin"]["delay_periods"],
+            color=c,
+            ls=":",
+            lw=1,
+            label=f"{name}: delay margin {d['delay_margin']['delay_periods']:.2f}",
+        )
         if d["measurement"] is None:
             continue
         for ax, kind in ((axes[1], "torque_delay_periods"), (axes[2], "tip_age_ms")):
@@ -264,11 +331,16 @@ def write_figure(path: Path, result: dict) -> None:
     first = next(iter(result["designs"].values()))
     pd = first["prediction"]["free_arm_pd_radius_by_torque_delay"]
     pd_stable = first["prediction"]["torque_delay_pd_loops_periods"]["free_arm_pd"]
-    axes[0].plot(range(len(pd)), pd, "s-", ms=3, color="tab:gray",
-                 label=f"free arm's PD through eq. 12: stable to {pd_stable}")
+    axes[0].plot(
+        range(len(pd)), pd, "s-", ms=3, color="tab:gray", label=f"free arm's PD through eq. 12: stable to {pd_stable}"
+    )
     axes[0].axhline(1.0, color="k", lw=0.8)
-    axes[0].set(xlabel="torque-path delay (periods of 3 ms)", ylabel="spectral radius per tick",
-                ylim=(0.975, 1.005), title="predicted: rig loop (K, Kalman filter, eq. 12 = I)")
+    axes[0].set(
+        xlabel="torque-path delay (periods of 3 ms)",
+        ylabel="spectral radius per tick",
+        ylim=(0.975, 1.005),
+        title="predicted: rig loop (K, Kalman filter, eq. 12 = I)",
+    )
     for ax, label in ((axes[1], "torque-path delay (periods)"), (axes[2], "tip latency (ms)")):
         ax.axhline(paper.INTERNAL_FORCE_BOUND_N, color="r", lw=0.8)
         ax.set(xlabel=label, ylabel="max internal force (N)", ylim=(0, 10), title="measured hand-overs")

@@ -31,16 +31,34 @@ if TYPE_CHECKING:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p)
     p.add_argument("file", type=Path, metavar="FILE.mcap", help="output recording")
-    p.add_argument("key_expr", nargs="?", default="**", metavar="KEY_EXPR",
-                   help="what to record, relative to handover/<rig>/ unless absolute (default: everything)")
+    p.add_argument(
+        "key_expr",
+        nargs="?",
+        default="**",
+        metavar="KEY_EXPR",
+        help="what to record, relative to handover/<rig>/ unless absolute (default: everything)",
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--count", type=int, default=None, help="stop after N recorded messages")
-    p.add_argument("--image-format", default="raw", choices=("raw", "png", "jpeg"),
-                   help="camera frames as foxglove.RawImage (raw) or foxglove.CompressedImage (png, jpeg)")
-    p.add_argument("--flush-interval", type=float, default=1.0,
-                   help="flush the current chunk every S seconds: the most a crash can lose (default 1)")
-    p.add_argument("--run-config", type=Path, default=None, metavar="FILE",
-                   help="the run configuration to store in the recording (default: asked of the rig's services)")
+    p.add_argument(
+        "--image-format",
+        default="raw",
+        choices=("raw", "png", "jpeg"),
+        help="camera frames as foxglove.RawImage (raw) or foxglove.CompressedImage (png, jpeg)",
+    )
+    p.add_argument(
+        "--flush-interval",
+        type=float,
+        default=1.0,
+        help="flush the current chunk every S seconds: the most a crash can lose (default 1)",
+    )
+    p.add_argument(
+        "--run-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the run configuration to store in the recording (default: asked of the rig's services)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -69,8 +87,9 @@ def _record(args: argparse.Namespace, done: threading.Event, run: RunConfig | No
     counters = {"recorded": 0, "rejected": 0}
     skipped_by_encoding: dict[str, int] = {}
     lock = threading.Lock()
-    rec = McapRecorder(args.file, args.rig, image_format=args.image_format, flush_interval_s=args.flush_interval,
-                       run=run)
+    rec = McapRecorder(
+        args.file, args.rig, image_format=args.image_format, flush_interval_s=args.flush_interval, run=run
+    )
 
     def on_sample(sample: zenoh.Sample) -> None:
         t_ns = time.time_ns()
@@ -94,8 +113,9 @@ def _record(args: argparse.Namespace, done: threading.Event, run: RunConfig | No
     t_start = time.monotonic()
     try:
         with zenoh.open(config_from_args(args, key_exprs=[key_expr])) as session:
-            presence = Presence(session, "recorder", args.rig,
-                                lambda: {"file": str(args.file), **counters, "topics": dict(rec.counts)})
+            presence = Presence(
+                session, "recorder", args.rig, lambda: {"file": str(args.file), **counters, "topics": dict(rec.counts)}
+            )
             sub = session.declare_subscriber(key_expr, on_sample)
             try:
                 while not done.is_set():
@@ -104,8 +124,11 @@ def _record(args: argparse.Namespace, done: threading.Event, run: RunConfig | No
                     if left is not None and left <= 0.0:
                         break
                     done.wait(1.0 if left is None else min(1.0, left))
-                    print(f"  {time.monotonic() - t_start:6.1f} s  {counters['recorded']} messages, "
-                          f"{len(rec.counts)} topics", file=sys.stderr)
+                    print(
+                        f"  {time.monotonic() - t_start:6.1f} s  {counters['recorded']} messages, "
+                        f"{len(rec.counts)} topics",
+                        file=sys.stderr,
+                    )
             except KeyboardInterrupt:
                 pass
             done.set()
@@ -119,14 +142,19 @@ def _record(args: argparse.Namespace, done: threading.Event, run: RunConfig | No
     return 0
 
 
-def _print_outcome(args: argparse.Namespace, counters: dict[str, int], skipped_by_encoding: dict[str, int],
-                   rec: McapRecorder) -> None:
+def _print_outcome(
+    args: argparse.Namespace, counters: dict[str, int], skipped_by_encoding: dict[str, int], rec: McapRecorder
+) -> None:
     """What was recorded (per topic), what was skipped, whether the run configuration was stored."""
-    print(f"recorded {counters['recorded']} messages on {len(rec.counts)} topics to {args.file} "
-          f"({counters['rejected']} undecodable payloads skipped)")
+    print(
+        f"recorded {counters['recorded']} messages on {len(rec.counts)} topics to {args.file} "
+        f"({counters['rejected']} undecodable payloads skipped)"
+    )
     if rec.run is None:
-        print(f"  no run configuration stored: no service of rig {args.rig} answered its status (give "
-              "--run-config FILE; 'handover report timing' of this file needs --period-ms)")
+        print(
+            f"  no run configuration stored: no service of rig {args.rig} answered its status (give "
+            "--run-config FILE; 'handover report timing' of this file needs --period-ms)"
+        )
     for enc, n in sorted(skipped_by_encoding.items()):
         print(f"  skipped {n} with encoding {enc!r}")
     for topic, n in sorted(rec.counts.items()):

@@ -42,9 +42,20 @@ def _replay(args: argparse.Namespace, stop: threading.Event) -> int:
     with zenoh.open(config_from_args(args)) as session:
         presence = Presence(session, "replay", args.rig, lambda: {"file": str(args.file), **stats.as_dict()})
         with contextlib.suppress(KeyboardInterrupt):
-            replay(session, args.file, args.rig, rate=args.rate, loop=args.loop, topics=args.topic, stop=stop,
-                   stats=stats, progress=progress)
+            replay(
+                session,
+                args.file,
+                args.rig,
+                rate=args.rate,
+                loop=args.loop,
+                topics=args.topic,
+                stop=stop,
+                stats=stats,
+                progress=progress,
+            )
         presence.undeclare()
-    print(f"replayed {stats.total} messages on {len(stats.published)} keys in {stats.loops} loop(s); "
-          f"skipped (not rig messages): {stats.skipped_topics or 'none'}; rejected {stats.rejected}")
+    print(
+        f"replayed {stats.total} messages on {len(stats.published)} keys in {stats.loops} loop(s); "
+        f"skipped (not rig messages): {stats.skipped_topics or 'none'}; rejected {stats.rejected}"
+    )
     return 0

@@ -19,9 +19,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t = sub.add_parser("timing", help="controller timing jitter: histograms, percentiles, misses, verdict")
     t.add_argument("file", type=Path, metavar="FILE.mcap")
     t.add_argument("--out", type=Path, default=Path("report_timing"), help="output directory")
-    t.add_argument("--period-ms", type=float, default=None, metavar="MS",
-                   help="control period of a recording without a run configuration (an old file); a recording "
-                        "that carries one (every recording of simulate, up and record now) gives its own")
+    t.add_argument(
+        "--period-ms",
+        type=float,
+        default=None,
+        metavar="MS",
+        help="control period of a recording without a run configuration (an old file); a recording "
+        "that carries one (every recording of simulate, up and record now) gives its own",
+    )
     h = sub.add_parser("handover", help="the paper's Figures 4/5 for the run (optionally vs. another run)")
     h.add_argument("file", type=Path, metavar="FILE.mcap")
     h.add_argument("--out", type=Path, default=Path("report_handover"), help="output directory")

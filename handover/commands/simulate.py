@@ -35,13 +35,17 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} exists and is not a directory")
     config = SimConfig(run=run_config_from_args(args))
-    logging.basicConfig(level=logging.WARNING if args.json or args.quiet else logging.INFO, format="%(message)s",
-                        stream=sys.stderr)
+    logging.basicConfig(
+        level=logging.WARNING if args.json or args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr
+    )
     progress = Progress("handover simulate", enabled=not args.quiet)
     result = run_sim(config, progress.phase if progress.enabled else None)
     wall_s = result.loop_wall_s
-    summary = {**result.summary, "wall_s": round(wall_s, 3),
-               "realtime_factor": round(result.summary["duration_s"] / wall_s, 3) if wall_s > 0 else None}
+    summary = {
+        **result.summary,
+        "wall_s": round(wall_s, 3),
+        "realtime_factor": round(result.summary["duration_s"] / wall_s, 3) if wall_s > 0 else None,
+    }
     if args.out is not None:
         write_run(args.out, result.arrays, summary, config.run)
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))

@@ -116,8 +116,16 @@ class Pipe:
     passed on as a write shutdown after the last chunk; an error closes both sockets.
     """
 
-    def __init__(self, name: str, src: socket.socket, dst: socket.socket, link: LinkSpec,
-                 partition: Partition, rng: random.Random, on_close: Callable[[], None]) -> None:
+    def __init__(
+        self,
+        name: str,
+        src: socket.socket,
+        dst: socket.socket,
+        link: LinkSpec,
+        partition: Partition,
+        rng: random.Random,
+        on_close: Callable[[], None],
+    ) -> None:
         self.name = name
         self.src, self.dst = src, dst
         self.delay_s = link.delay_ms * 1e-3
@@ -130,8 +138,10 @@ class Pipe:
         self.delays_s = array("d")
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._last_release = 0.0
-        self.threads = [threading.Thread(target=self._read, name=f"{name} read", daemon=True),
-                        threading.Thread(target=self._write, name=f"{name} write", daemon=True)]
+        self.threads = [
+            threading.Thread(target=self._read, name=f"{name} read", daemon=True),
+            threading.Thread(target=self._write, name=f"{name} write", daemon=True),
+        ]
 
     def start(self) -> None:
         for t in self.threads:
@@ -174,6 +184,7 @@ class Pipe:
         except OSError:
             pass
         self.on_close()
+
 
 @dataclass(frozen=True)
 class RelaySpec:
@@ -277,9 +288,13 @@ def pipe_stats(pipes: list[Pipe]) -> dict:
 
     delays_ms = 1e3 * np.concatenate([np.frombuffer(p.delays_s, dtype="d") for p in pipes] or [np.zeros(0)])
     d = percentiles(delays_ms)
-    return {"chunks": sum(p.chunks for p in pipes), "bytes": sum(p.bytes for p in pipes),
-            "delay_ms": {"p50": round(d.p50, 3), "p99": round(d.p99, 3), "max": round(d.max, 3)}
-            if delays_ms.size else None}
+    return {
+        "chunks": sum(p.chunks for p in pipes),
+        "bytes": sum(p.bytes for p in pipes),
+        "delay_ms": {"p50": round(d.p50, 3), "p99": round(d.p99, 3), "max": round(d.max, 3)}
+        if delays_ms.size
+        else None,
+    }
 
 
 def serve(spec_path: Path) -> int:
@@ -295,8 +310,9 @@ def serve(spec_path: Path) -> int:
     setup_logging("link")
     enter_realtime(RT_PRIORITY, log)  # before the threads: they inherit the policy
     partition = Partition(link.partition_mode)
-    relays = [Relay(RelaySpec(r["name"], tuple(r["listen"]), tuple(r["target"])), link, partition)
-              for r in spec["relays"]]
+    relays = [
+        Relay(RelaySpec(r["name"], tuple(r["listen"]), tuple(r["target"])), link, partition) for r in spec["relays"]
+    ]
     log.info("%d relays up, link %s", len(relays), asdict(link))
     started = []
 

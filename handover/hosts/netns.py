@@ -123,7 +123,7 @@ class Topology:
         handshakes cross and zenoh can refuse both, again at every retry (seen at 5 ms one way: the
         plant and the controller never connected in 30 s, 59 attempts each)."""
         order = list(self.hosts)
-        return [self.relay_endpoint(service, other) for other in order[:order.index(service)]]
+        return [self.relay_endpoint(service, other) for other in order[: order.index(service)]]
 
     def peer_connect(self, service: str) -> list[str]:
         """Every other service, through ``service``'s host's relays (a tool in its namespace)."""
@@ -156,15 +156,25 @@ class Topology:
     def tool_flags(self, namespace_of: str | None = None) -> str:
         """The session flags of a tool (``handover keys|echo|hz|record|status``) run from the root
         namespace (None) or, under ``ip netns exec``, from ``namespace_of``'s."""
-        return " ".join([*(f"--connect {e}" for e in self.tool_connect(namespace_of)),
-                         f"--cfg {SHARED_MEMORY_OFF}"])
+        return " ".join([*(f"--connect {e}" for e in self.tool_connect(namespace_of)), f"--cfg {SHARED_MEMORY_OFF}"])
 
     def as_dict(self) -> dict:
-        return {"run_id": self.run_id, "subnet": self.subnet,
-                "tool_flags": {"root": self.tool_flags(), **{s: self.tool_flags(s) for s in self.hosts}},
-                "hosts": {s: {"namespace": h.namespace, "address": h.ns_addr, "root_side": h.root_addr,
-                              "listen": h.listen(), "connect": self.service_connect(s),
-                              "clock_offset_s": h.clock_offset_s} for s, h in self.hosts.items()}}
+        return {
+            "run_id": self.run_id,
+            "subnet": self.subnet,
+            "tool_flags": {"root": self.tool_flags(), **{s: self.tool_flags(s) for s in self.hosts}},
+            "hosts": {
+                s: {
+                    "namespace": h.namespace,
+                    "address": h.ns_addr,
+                    "root_side": h.root_addr,
+                    "listen": h.listen(),
+                    "connect": self.service_connect(s),
+                    "clock_offset_s": h.clock_offset_s,
+                }
+                for s, h in self.hosts.items()
+            },
+        }
 
 
 def _used_root_addresses() -> set[ipaddress.IPv4Address]:
@@ -177,8 +187,12 @@ def _used_root_addresses() -> set[ipaddress.IPv4Address]:
     return out
 
 
-def plan(port_base: int, subnet: str = DEFAULT_SUBNET, offsets_s: dict[str, int] | None = None,
-         rng: random.Random | None = None) -> Topology:
+def plan(
+    port_base: int,
+    subnet: str = DEFAULT_SUBNET,
+    offsets_s: dict[str, int] | None = None,
+    rng: random.Random | None = None,
+) -> Topology:
     """A topology on a /24 of ``subnet`` that no root-namespace address uses (needs ``ip``)."""
     try:
         net = ipaddress.IPv4Network(subnet)
@@ -197,9 +211,15 @@ def plan(port_base: int, subnet: str = DEFAULT_SUBNET, offsets_s: dict[str, int]
     hosts = {}
     for i, service in enumerate(SERVICE_PORT_OFFSET):
         base = int(block.network_address) + 4 * i
-        hosts[service] = Host(service, f"{NAME_PREFIX}{run_id}-{service}", f"h{run_id}{service[0]}",
-                              str(ipaddress.IPv4Address(base + 1)), str(ipaddress.IPv4Address(base + 2)),
-                              port_base + SERVICE_PORT_OFFSET[service], int(offsets_s[service]))
+        hosts[service] = Host(
+            service,
+            f"{NAME_PREFIX}{run_id}-{service}",
+            f"h{run_id}{service[0]}",
+            str(ipaddress.IPv4Address(base + 1)),
+            str(ipaddress.IPv4Address(base + 2)),
+            port_base + SERVICE_PORT_OFFSET[service],
+            int(offsets_s[service]),
+        )
     return Topology(run_id, str(block), hosts)
 
 
@@ -222,16 +242,19 @@ class SplitHosts:
             _ip("-n", h.namespace, "addr", "add", f"{h.ns_addr}/30", "dev", "eth0")
             _ip("-n", h.namespace, "link", "set", "eth0", "up")
             _ip("-n", h.namespace, "link", "set", "lo", "up")
-        log.info("split rig %s on %s: %s", self.topology.run_id, self.topology.subnet,
-                 ", ".join(f"{h.service} {h.ns_addr}" for h in self.topology.hosts.values()))
+        log.info(
+            "split rig %s on %s: %s",
+            self.topology.run_id,
+            self.topology.subnet,
+            ", ".join(f"{h.service} {h.ns_addr}" for h in self.topology.hosts.values()),
+        )
 
     def remove(self) -> list[str]:
         """Delete what was made (latest first); returns what could not be deleted (logged)."""
         failed = []
         while self.made:
             kind, name = self.made.pop().split(":", 1)
-            done = _ip("netns", "del", name, check=False) if kind == "netns" else \
-                _ip("link", "del", name, check=False)
+            done = _ip("netns", "del", name, check=False) if kind == "netns" else _ip("link", "del", name, check=False)
             if done.returncode != 0 and not (kind == "link" and "Cannot find device" in done.stderr):
                 failed.append(f"{kind} {name}: {done.stderr.strip()}")  # a veth goes with its namespace
         for f in failed:

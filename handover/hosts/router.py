@@ -67,8 +67,13 @@ def main(conf: zenoh.Config, cfg: RouterConfig, stop: threading.Event) -> int:
         if cfg.rt_priority is not None:
             enter_realtime(cfg.rt_priority, log)  # after open: the Zenoh threads exist now
         with Presence(session, NAME, cfg.rig, lambda: facts, log):
-            log.info("router of rig %s listening on %s (mTLS %s, ACL %s)", cfg.rig, facts["listen"],
-                     facts["mtls"], facts["acl"])
+            log.info(
+                "router of rig %s listening on %s (mTLS %s, ACL %s)",
+                cfg.rig,
+                facts["listen"],
+                facts["mtls"],
+                facts["acl"],
+            )
             stop.wait()
     return 0
 
@@ -76,8 +81,13 @@ def main(conf: zenoh.Config, cfg: RouterConfig, stop: threading.Event) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p)
     p.add_argument("--certs", required=True, metavar="DIR", help="directory made by 'handover certs DIR'")
-    p.add_argument("--rt-priority", type=int, default=RT_PRIORITY, metavar="N",
-                   help=f"SCHED_FIFO priority of the router's threads, 0: normal scheduling (default {RT_PRIORITY})")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=RT_PRIORITY,
+        metavar="N",
+        help=f"SCHED_FIFO priority of the router's threads, 0: normal scheduling (default {RT_PRIORITY})",
+    )
 
 
 def router_config_from_args(args: argparse.Namespace) -> zenoh.Config:
@@ -94,9 +104,17 @@ def router_config_from_args(args: argparse.Namespace) -> zenoh.Config:
     if bad:
         raise ConfigError(f"--listen {', '.join(bad)}: the router listens on tls/ endpoints only")
     certs = security.CertPaths(args.certs)
-    return make_config(None, port_base=args.port_base, mode="router", listen=listen, connect=args.connect,
-                       config_file=args.config, cfg=[*security.router_cfg_items(certs, args.rig), *args.cfg],
-                       multicast_scouting=args.multicast_scouting, await_peers=False)
+    return make_config(
+        None,
+        port_base=args.port_base,
+        mode="router",
+        listen=listen,
+        connect=args.connect,
+        config_file=args.config,
+        cfg=[*security.router_cfg_items(certs, args.rig), *args.cfg],
+        multicast_scouting=args.multicast_scouting,
+        await_peers=False,
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -124,8 +124,7 @@ class FaultInjector:
             child.proc.kill()
         else:
             self.procs.restart(f.service)
-        self.done.append({"fault": f.spec, "t_sim_s": round(t_sim_s, 4), "done": True,
-                          "t_wall": round(time.time(), 3)})
+        self.done.append({"fault": f.spec, "t_sim_s": round(t_sim_s, 4), "done": True, "t_wall": round(time.time(), 3)})
 
     def _resume(self, name: str) -> None:
         self._paused.pop(name, None)

@@ -94,13 +94,17 @@ class BaseEnvelope:
         """Why the base at ``p_W_base`` (3,) (m, world) at sim time ``t_s`` is outside ("" when inside)."""
         z = float(p_W_base[2])
         if z < self.p_W_nominal[2] - self.drop_limit_m:
-            return (f"base left its envelope at t={t_s:.3f} s (z={z:.3f} m, more than {self.drop_limit_m:g} m "
-                    f"below its nominal {self.p_W_nominal[2]:g} m)")
+            return (
+                f"base left its envelope at t={t_s:.3f} s (z={z:.3f} m, more than {self.drop_limit_m:g} m "
+                f"below its nominal {self.p_W_nominal[2]:g} m)"
+            )
         p_ref, _ = self.scenario.reference(t_s, np.asarray(self.p_W_nominal))
         d = float(np.hypot(p_W_base[0] - p_ref[0], p_W_base[1] - p_ref[1]))
         if d > self.horizontal_limit_m:
-            return (f"base left its envelope at t={t_s:.3f} s (z={z:.3f} m, {d:.3f} m from its reference "
-                    f"horizontally, limit {self.horizontal_limit_m:g} m)")
+            return (
+                f"base left its envelope at t={t_s:.3f} s (z={z:.3f} m, {d:.3f} m from its reference "
+                f"horizontally, limit {self.horizontal_limit_m:g} m)"
+            )
         return ""
 
 
@@ -230,9 +234,14 @@ class InternalForceWatch:
         return self.worst
 
 
-def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event, max_sim_s: float,
-             lockstep: bool,
-             on_phase: Callable[[ControllerState, float | None], None] | None = None) -> tuple[bool, str]:
+def wait_end(
+    harness: Harness,
+    check: Callable[[], None],
+    stop: threading.Event,
+    max_sim_s: float,
+    lockstep: bool,
+    on_phase: Callable[[ControllerState, float | None], None] | None = None,
+) -> tuple[bool, str]:
     """Block until done / fallen (tilt or base envelope) / the controller aborted / timeout; returns
     (fallen, reason).
 
@@ -244,8 +253,7 @@ def wait_end(harness: Harness, check: Callable[[], None], stop: threading.Event,
     """
     watch = InternalForceWatch(harness) if on_phase is not None else None
     phase = None
-    wall_limit = time.monotonic() + (max(60.0, WALL_BUDGET_FACTOR * max_sim_s) if lockstep else
-                                     max_sim_s * 1.5 + 30.0)
+    wall_limit = time.monotonic() + (max(60.0, WALL_BUDGET_FACTOR * max_sim_s) if lockstep else max_sim_s * 1.5 + 30.0)
     done_k = None
     while True:
         if stop.is_set():
@@ -303,7 +311,7 @@ def loop_summary(f: PlantEvalRecord, ticks: np.ndarray, lateness_us: np.ndarray)
         "torque_pairs_late": int((applied[timed] > np.nonzero(timed)[0] + 1).sum()),
         "torque_pairs_timed": int(timed.sum()),
         # readings out, but their own pair never switched in (a newer one came first), up to the last timed one
-        "torque_pairs_overtaken": int((~timed[:np.nonzero(timed)[0][-1] + 1]).sum()) if timed.any() else 0,
+        "torque_pairs_overtaken": int((~timed[: np.nonzero(timed)[0][-1] + 1]).sum()) if timed.any() else 0,
         "controller_residence_us": _stats(_finite(f.residence_us), ("p50", "p99", "max")),
         "uplink_us": _stats(_finite(uplink), ("p50", "p99", "max")),
         "downlink_us": _stats(_finite(f.downlink_us), ("p50", "p99", "max")),
@@ -319,9 +327,16 @@ def _finite(a: np.ndarray) -> np.ndarray:
 
 def _outputs_of(rec: ControllerRecord, i: int) -> SimpleNamespace:
     """Tick ``i``'s recorded controller outputs, as :meth:`~handover.metrics.RunRecord.append` reads them."""
-    return SimpleNamespace(phase=str(rec.phase[i]), tau=rec.tau[i], rho=rec.rho[i], u_N=rec.u_N[i],
-                           f_W_hand=rec.f_W_hand[i], theta_hat=rec.theta_hat[i],
-                           p_W_base_hat=rec.p_W_base_hat[i], qdd_cmd=rec.qdd_cmd[i])
+    return SimpleNamespace(
+        phase=str(rec.phase[i]),
+        tau=rec.tau[i],
+        rho=rec.rho[i],
+        u_N=rec.u_N[i],
+        f_W_hand=rec.f_W_hand[i],
+        theta_hat=rec.theta_hat[i],
+        p_W_base_hat=rec.p_W_base_hat[i],
+        qdd_cmd=rec.qdd_cmd[i],
+    )
 
 
 def join_ground_truth(rec: ControllerRecord, ev: PlantEvalRecord | None, harness: Harness) -> tuple[RunRecord, int]:
@@ -356,8 +371,9 @@ def timing_summary(rec: ControllerRecord, ev: PlantEvalRecord | None) -> dict:
         "lateness_us": _stats(tm.lateness_us[running], ("p50", "p99", "p999", "max")),
         "compute_us": _stats(tm.compute_us[running], ("p50", "p99", "p999", "max")),
         "tip_age_ms": _stats(tip_age[tip_age >= 0.0], ("p50", "p99")),
-        "joint_to_torque_rtt_us": _stats(_finite(ev.rtt_us) if ev is not None else no_steps,
-                                         ("p50", "p99", "p999", "max")),
+        "joint_to_torque_rtt_us": _stats(
+            _finite(ev.rtt_us) if ev is not None else no_steps, ("p50", "p99", "p999", "max")
+        ),
         **(loop_summary(ev, tm.tick, tm.lateness_us) if ev is not None else {}),
         "plant_step_lateness_us": _stats(ev.step_lateness_us if ev is not None else no_steps, ("p50", "p99", "max")),
         "plant_step_work_us": _stats(ev.step_work_us if ev is not None else no_steps, ("p50", "p99", "max")),
@@ -377,10 +393,12 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, f
     grip_end = (bool(rec.holding[-1][0]), bool(rec.holding[-1][1])) if rec.n else (True, False)
     summary = run_summary(arrays, rec.run, rec.facts, fallen, last_phase, grip_end)
     summary.update(timing_summary(rec, ev))
-    summary.update({
-        "fault": rec.facts.fault,
-        "missing_ground_truth": missing_gt,
-        "joint_acc_from_plant": ev is not None,
-        "timing_batches_received": harness.timing_batches,
-    })
+    summary.update(
+        {
+            "fault": rec.facts.fault,
+            "missing_ground_truth": missing_gt,
+            "joint_acc_from_plant": ev is not None,
+            "timing_batches_received": harness.timing_batches,
+        }
+    )
     return summary, arrays

@@ -55,6 +55,7 @@ def stop_bound_s(n_children: int) -> float:
     whole grace and a SIGKILL: the sum of each one's deadlines."""
     return n_children * (STOP_TIMEOUT_S + STACK_DUMP_S + 2 * KILL_WAIT_S) + JOIN_S
 
+
 _ROOT = Path(__file__).resolve().parents[1]
 """The checkout: the children's working directory and first entry of their PYTHONPATH."""
 
@@ -71,8 +72,15 @@ class ChildProcess:
         env.setdefault("MUJOCO_GL", "egl")
         env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         self._killed = False
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=_ROOT,
-                                     start_new_session=True, preexec_fn=_die_with_parent)
+        self.proc = subprocess.Popen(
+            cmd,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=_ROOT,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
 
     def running(self) -> bool:
         return self.proc.poll() is None
@@ -86,16 +94,24 @@ class ChildProcess:
             self._signal(signal.SIGTERM)
             self._signal(signal.SIGCONT)  # a child paused by a fault acts on its SIGTERM only once continued
             if not self.exited_within(STOP_TIMEOUT_S):
-                log.warning("%s did not stop within %.0f s; its stacks (SIGQUIT) are in %s; killing it",
-                            self.name, STOP_TIMEOUT_S, self.log_path)
+                log.warning(
+                    "%s did not stop within %.0f s; its stacks (SIGQUIT) are in %s; killing it",
+                    self.name,
+                    STOP_TIMEOUT_S,
+                    self.log_path,
+                )
                 self._signal(signal.SIGQUIT)  # the services dump every thread's stack on it
                 self.exited_within(STACK_DUMP_S)
                 self._signal(signal.SIGKILL)
                 lift_process(self.proc.pid)  # to exit it must run: above any service that would starve it
                 self._killed = True
                 if not self.exited_within(KILL_WAIT_S):
-                    log.error("%s (pid %d) still there %.0f s after SIGKILL; left to the kernel",
-                              self.name, self.proc.pid, KILL_WAIT_S)
+                    log.error(
+                        "%s (pid %d) still there %.0f s after SIGKILL; left to the kernel",
+                        self.name,
+                        self.proc.pid,
+                        KILL_WAIT_S,
+                    )
         self._log.close()
         return self.proc.returncode
 
@@ -196,8 +212,11 @@ class ChildExited(RuntimeError):
     """A child ended before the run did; ``reason`` is the one-line why, the message adds the log's tail."""
 
     def __init__(self, name: str, code: int, reason: str, tail: str) -> None:
-        how = f"killed by {signal.Signals(-code).name}" if code < 0 and -code in signal.valid_signals() else \
-            f"exited with code {code}"
+        how = (
+            f"killed by {signal.Signals(-code).name}"
+            if code < 0 and -code in signal.valid_signals()
+            else f"exited with code {code}"
+        )
         self.reason = f"{name} {how}: {reason}"
         super().__init__(f"{self.reason}\n{tail}")
 
@@ -246,8 +265,9 @@ class Supervisor:
         with self._lock:
             exited = [c for c in self.children.values() if not c.running()]
         for c in exited[:1]:
-            reason = (published(c.name) if published else "") or c.last_error() or \
-                "no error logged (see the log's tail)"
+            reason = (
+                (published(c.name) if published else "") or c.last_error() or "no error logged (see the log's tail)"
+            )
             raise ChildExited(c.name, c.proc.returncode, reason, c.tail())
 
     def stop_all(self) -> None:

@@ -126,13 +126,17 @@ class Secure(Topology):
         self.certs: security.CertPaths | None = None
 
     def start(self, procs: Supervisor, work: Path, rig: str, say: Say) -> None:
-        self.certs = security.CertPaths(self.certs_dir).check() if self.certs_dir is not None \
+        self.certs = (
+            security.CertPaths(self.certs_dir).check()
+            if self.certs_dir is not None
             else security.make_certs(work / "certs", force=True)
+        )
         procs.start("router", router_command(self.certs, self.port_base, rig))
 
     def open_session(self, procs: Supervisor, say: Say) -> zenoh.Session:
-        session = open_behind_router(security.client_config(self._certs(), "tool", self.endpoint,
-                                                            ROUTER_ATTEMPT_MS), procs)
+        session = open_behind_router(
+            security.client_config(self._certs(), "tool", self.endpoint, ROUTER_ATTEMPT_MS), procs
+        )
         say(f"router up on {self.endpoint}")
         return session
 
@@ -181,18 +185,31 @@ class Netns(Topology):
         spec = {"link": asdict(self.cfg.link), "relays": self.hosts.relays(), "stats": str(self.stats_path)}
         spec_path = work / "link_spec.json"
         spec_path.write_text(json.dumps(spec, indent=1))
-        procs.start("links", CLI + ["link", "--spec", str(spec_path)])
+        procs.start("links", [*CLI, "link", "--spec", str(spec_path)])
 
     def open_session(self, procs: Supervisor, say: Say) -> zenoh.Session:
-        return zenoh.open(make_config(None, listen=["tcp/127.0.0.1:0"], connect=self.hosts.tool_connect(),
-                                      cfg=[SHARED_MEMORY_OFF], await_peers=False))
+        return zenoh.open(
+            make_config(
+                None,
+                listen=["tcp/127.0.0.1:0"],
+                connect=self.hosts.tool_connect(),
+                cfg=[SHARED_MEMORY_OFF],
+                await_peers=False,
+            )
+        )
 
     def service_session_args(self, service: str) -> list[str]:
         """The service's namespace address, the relays it dials (the plant none: an explicit empty list,
         not the embedded default's loopback peers), no shared memory."""
         h = self.hosts.hosts[service]
-        return ["--listen", h.listen(), "--cfg",
-                f"connect/endpoints:{json.dumps(self.hosts.service_connect(service))}", "--cfg", SHARED_MEMORY_OFF]
+        return [
+            "--listen",
+            h.listen(),
+            "--cfg",
+            f"connect/endpoints:{json.dumps(self.hosts.service_connect(service))}",
+            "--cfg",
+            SHARED_MEMORY_OFF,
+        ]
 
     def command_prefix(self, service: str) -> list[str]:
         return self.hosts.command_prefix(service, self.clock_offsets)
@@ -232,7 +249,7 @@ def for_config(cfg: UpConfig) -> Topology:
 
 def router_command(certs: security.CertPaths, port: int, rig: str) -> list[str]:
     """The command line of ``handover router`` for a secured run on ``tls/localhost:<port>``."""
-    return CLI + ["router", "--certs", str(certs.dir), "--port-base", str(port), "--rig", rig]
+    return [*CLI, "router", "--certs", str(certs.dir), "--port-base", str(port), "--rig", rig]
 
 
 def open_behind_router(conf: zenoh.Config, procs: Supervisor) -> zenoh.Session:
@@ -246,8 +263,9 @@ def open_behind_router(conf: zenoh.Config, procs: Supervisor) -> zenoh.Session:
         except zenoh.ZError as exc:
             procs.check()
             if time.monotonic() > t_end:
-                raise RuntimeError(f"the router did not accept the harness within {ALIVE_TIMEOUT_S:.0f} s: "
-                                   f"{exc}") from None
+                raise RuntimeError(
+                    f"the router did not accept the harness within {ALIVE_TIMEOUT_S:.0f} s: {exc}"
+                ) from None
 
 
 def security_facts(router_status: dict) -> dict:
@@ -289,12 +307,16 @@ class PartitionTrigger:
         self.thread.join(10 * self.POLL_S + 1.0)
 
     def facts(self) -> dict:
-        return {"at_sim_s": self.at_s, "started_at_sim_s": self.started_sim_s,
-                "started_wall_s_after_alive": self.started_wall_s}
+        return {
+            "at_sim_s": self.at_s,
+            "started_at_sim_s": self.started_sim_s,
+            "started_wall_s_after_alive": self.started_wall_s,
+        }
 
 
-def hosts_facts(hosts: netns.Topology, cfg: UpConfig, trigger: PartitionTrigger | None,
-                stats_path: Path | None) -> dict:
+def hosts_facts(
+    hosts: netns.Topology, cfg: UpConfig, trigger: PartitionTrigger | None, stats_path: Path | None
+) -> dict:
     """The summary's ``hosts`` field of a split rig: the topology (namespaces, addresses, endpoints, clock
     offsets), the link settings, the partition as it happened and each relay's measured figures."""
     try:
@@ -305,10 +327,18 @@ def hosts_facts(hosts: netns.Topology, cfg: UpConfig, trigger: PartitionTrigger 
         stats = {"error": f"no relay figures: {exc}"}
     link: dict[str, Any] = {"delay_ms": cfg.link.delay_ms, "jitter_ms": cfg.link.jitter_ms}
     if cfg.partition_at_s is not None:
-        link["partition"] = {"for_s": cfg.link.partition_for_s, "mode": cfg.link.partition_mode,
-                             **(trigger.facts() if trigger is not None else {"at_sim_s": cfg.partition_at_s})}
-    return {"kind": "netns", **hosts.as_dict(), "shared_memory": False, "link": link,
-            "relays": stats.get("relays", stats)}
+        link["partition"] = {
+            "for_s": cfg.link.partition_for_s,
+            "mode": cfg.link.partition_mode,
+            **(trigger.facts() if trigger is not None else {"at_sim_s": cfg.partition_at_s}),
+        }
+    return {
+        "kind": "netns",
+        **hosts.as_dict(),
+        "shared_memory": False,
+        "link": link,
+        "relays": stats.get("relays", stats),
+    }
 
 
 __all__ = ["ALIVE_TIMEOUT_S", "CLI", "Loopback", "Netns", "PartitionTrigger", "Secure", "Topology", "for_config"]

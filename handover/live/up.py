@@ -68,6 +68,7 @@ started, all alive after X s, one line per controller phase change, the end.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -82,14 +83,14 @@ import zenoh
 
 from handover import cpu
 from handover.hosts import netns
+from handover.hosts.link import LinkSpec
 from handover.live import topology
 from handover.live.faults import Fault, FaultInjector
 from handover.live.harness import BaseEnvelope, Harness, build_summary, wait_end
-from handover.hosts.link import LinkSpec
-from handover.metrics import THETA_FALLEN_RAD
-from handover.progress import Progress
 from handover.live.supervisor import ChildExited, Supervisor
 from handover.live.topology import ALIVE_TIMEOUT_S, CLI
+from handover.metrics import THETA_FALLEN_RAD
+from handover.progress import Progress
 from shared import keys, security
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
@@ -119,31 +120,37 @@ class UpConfig:
     certs_dir: Path | None = None
     """``secure`` only: certificates made by ``handover certs``; None: made in the work dir."""
     faults: tuple[Fault, ...] = ()
-    """Faults injected at stated sim times (:mod:`handover.live.faults`); the summary's ``faults`` says what was done."""
+    """Faults injected at stated sim times (:mod:`handover.live.faults`); the summary's ``faults`` says
+    what was done."""
     hosts: str = "loopback"
     """``loopback``: one host; ``netns``: one network and time namespace per service (module doc)."""
     netns_subnet: str = netns.DEFAULT_SUBNET
     clock_offsets_s: dict[str, int] | None = None
-    """``netns`` only: CLOCK_MONOTONIC offset per service (s); None: :data:`handover.hosts.netns.DEFAULT_OFFSETS_S`;
-    all zero: no time namespaces."""
-    link: LinkSpec = LinkSpec()
+    """``netns`` only: CLOCK_MONOTONIC offset per service (s); None:
+    :data:`handover.hosts.netns.DEFAULT_OFFSETS_S`; all zero: no time namespaces."""
+    link: LinkSpec = dataclasses.field(default_factory=LinkSpec)
     """``netns`` only: the emulated link of every inter-host path."""
     partition_at_s: float | None = None
     """``netns`` only: sim time (s) at which the partition of ``link.partition_for_s`` starts; None: none."""
 
 
-def service_commands(run_config_path: Path, port_base: int, rig: str, record_path: Path,
-                     eval_path: Path, session_args: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
+def service_commands(
+    run_config_path: Path,
+    port_base: int,
+    rig: str,
+    record_path: Path,
+    eval_path: Path,
+    session_args: dict[str, list[str]] | None = None,
+) -> dict[str, list[str]]:
     """The command line of each service for this run: every run setting comes from the one file
     ``run_config_path`` (:meth:`RunConfig.write`), so none is re-listed here. ``session_args``:
     extra session flags per service (the topology's, :meth:`handover.live.topology.Topology.service_session_args`)."""
     common = ["--port-base", str(port_base), "--rig", rig, "--run-config", str(run_config_path)]
     extra = session_args or {}
     return {
-        "plant": CLI + ["plant", *common, "--await-harness", "--eval-record", str(eval_path),
-                        *extra.get("plant", [])],
-        "vision": CLI + ["vision", *common, *extra.get("vision", [])],
-        "controller": CLI + ["controller", *common, "--record", str(record_path), *extra.get("controller", [])],
+        "plant": [*CLI, "plant", *common, "--await-harness", "--eval-record", str(eval_path), *extra.get("plant", [])],
+        "vision": [*CLI, "vision", *common, *extra.get("vision", [])],
+        "controller": [*CLI, "controller", *common, "--record", str(record_path), *extra.get("controller", [])],
     }
 
 
@@ -205,15 +212,24 @@ def _run_up(cfg: UpConfig, topo: topology.Topology, stop: threading.Event, progr
         tmp.cleanup()
 
 
-def _run_in_session(cfg: UpConfig, topo: topology.Topology, session: zenoh.Session, procs: Supervisor,
-                    files: RunFiles, rig: str, stop: threading.Event, progress: Progress) -> dict:
+def _run_in_session(
+    cfg: UpConfig,
+    topo: topology.Topology,
+    session: zenoh.Session,
+    procs: Supervisor,
+    files: RunFiles,
+    rig: str,
+    stop: threading.Event,
+    progress: Progress,
+) -> dict:
     """Declare the harness, start the services, run the hand-over, stop the services, build the summary."""
     harness = Harness(session, rig, cfg.run.period_s, BaseEnvelope.for_scenario(cfg.run.scenario_spec))
     watcher = AliveWatcher(session, rig)
     try:
         sessions = {name: topo.service_session_args(name) for name in keys.SERVICES}
-        for name, cmd in service_commands(files.run_config, topo.port_base, rig, files.record, files.eval,
-                                          sessions).items():
+        for name, cmd in service_commands(
+            files.run_config, topo.port_base, rig, files.record, files.eval, sessions
+        ).items():
             procs.start(name, topo.command_prefix(name) + cmd)
         progress.say(f"started {', '.join(keys.SERVICES)} (rig {rig}, {topo.where()})")
         for note in topo.notes(rig):
@@ -240,8 +256,16 @@ def _run_in_session(cfg: UpConfig, topo: topology.Topology, session: zenoh.Sessi
         harness.undeclare()
 
 
-def _run_handover(cfg: UpConfig, topo: topology.Topology, harness: Harness, watcher: AliveWatcher,
-                  procs: Supervisor, injector: FaultInjector, stop: threading.Event, progress: Progress) -> RunEnd:
+def _run_handover(
+    cfg: UpConfig,
+    topo: topology.Topology,
+    harness: Harness,
+    watcher: AliveWatcher,
+    procs: Supervisor,
+    injector: FaultInjector,
+    stop: threading.Event,
+    progress: Progress,
+) -> RunEnd:
     """Wait for every service's liveliness, then run the hand-over to its end (:func:`handover.live.harness.wait_end`);
     a service that exits ends it with its reason (:class:`ChildExited`, also logged)."""
     t_start = time.monotonic()
@@ -255,29 +279,44 @@ def _run_handover(cfg: UpConfig, topo: topology.Topology, harness: Harness, watc
             if stop.is_set():
                 raise KeyboardInterrupt
             if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
-                raise RuntimeError(f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
-                                   f"missing {sorted(set(keys.SERVICES) - watcher.alive())}")
+                raise RuntimeError(
+                    f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
+                    f"missing {sorted(set(keys.SERVICES) - watcher.alive())}"
+                )
         progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
         pids = {name: c.proc.pid for name, c in procs.children.items()} | {"harness": None}
         cpu_start = cpu.sample(pids)
         topo.run_started(harness, procs)
         with injector:
-            fallen, reason = wait_end(harness, check, stop, cfg.run.scenario_spec.max_duration_s, cfg.run.lockstep,
-                                      lambda st, worst: progress.phase(st.t_sim_s, st.phase, float(st.rho[0]), worst))
+            fallen, reason = wait_end(
+                harness,
+                check,
+                stop,
+                cfg.run.scenario_spec.max_duration_s,
+                cfg.run.lockstep,
+                lambda st, worst: progress.phase(st.t_sim_s, st.phase, float(st.rho[0]), worst),
+            )
         return RunEnd(fallen, reason, (cpu_start, cpu.sample(pids)))
     except ChildExited as exc:  # the run ends with the why, in the summary and on stderr
         log.error("%s", exc)
         return RunEnd(False, exc.reason)
 
 
-def _summary(cfg: UpConfig, files: RunFiles, harness: Harness, end: RunEnd,
-             statuses: dict[str, dict]) -> tuple[dict, dict | None]:
+def _summary(
+    cfg: UpConfig, files: RunFiles, harness: Harness, end: RunEnd, statuses: dict[str, dict]
+) -> tuple[dict, dict | None]:
     """The summary's fields every topology has, and the per-tick arrays (None without a controller record)."""
     if files.record.exists():
         summary, arrays = build_summary(files.record, files.eval, harness, end.fallen)
     else:  # no controller record (a killed controller): what the harness saw itself
-        summary, arrays = {"completed": False, "fallen": end.fallen or harness.max_theta > THETA_FALLEN_RAD,
-                           "max_abs_theta_rad": harness.max_theta}, None
+        summary, arrays = (
+            {
+                "completed": False,
+                "fallen": end.fallen or harness.max_theta > THETA_FALLEN_RAD,
+                "max_abs_theta_rad": harness.max_theta,
+            },
+            None,
+        )
     summary["end"] = end.reason
     summary.update(status_fields(statuses))
     summary["host"] = host_verdict(summary, cfg.run)
@@ -307,8 +346,9 @@ HOST_MISSES_MAX = 0.001
 """... and the controller missed at most this share of its deadlines (1 per 1,000 ticks)."""
 
 
-def query_statuses(session: zenoh.Session, rig: str, names: tuple[str, ...],
-                   deadline_s: float = STATUS_DEADLINE_S) -> dict[str, dict]:
+def query_statuses(
+    session: zenoh.Session, rig: str, names: tuple[str, ...], deadline_s: float = STATUS_DEADLINE_S
+) -> dict[str, dict]:
     """Each process's status answer, each tried again until ``deadline_s``; ``{"error": ...}`` for one
     that never answered (a dead process has no status: the summary says so)."""
     statuses = {}
@@ -318,15 +358,18 @@ def query_statuses(session: zenoh.Session, rig: str, names: tuple[str, ...],
             try:
                 statuses[name] = query_status(session, name, rig, timeout_s=STATUS_TRY_S)
                 break
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - any failure to answer is the status's verdict
                 if time.monotonic() + STATUS_TRY_S > t_end:
                     statuses[name] = {"error": f"{exc} (tried for {deadline_s:g} s)"}
                     break
     return statuses
 
 
-STATUS_SOURCES = {"plant_watchdog_events": ("plant",), "plant_slipped_steps": ("plant",),
-                  "camera_fps": ("vision", "plant", "controller")}
+STATUS_SOURCES = {
+    "plant_watchdog_events": ("plant",),
+    "plant_slipped_steps": ("plant",),
+    "camera_fps": ("vision", "plant", "controller"),
+}
 """The summary's status fields and the services whose statuses each is read from."""
 
 
@@ -334,14 +377,20 @@ def status_fields(statuses: dict[str, dict]) -> dict:
     """The summary's fields read from the services' statuses; every field is there, and one that no
     status gave is None with the why in ``unavailable`` (field -> the failed queries' errors)."""
     plant = statuses.get("plant", {})
-    fields = {"rejected": {n: s.get("rejected_total") for n, s in statuses.items()},
-              "plant_watchdog_events": plant.get("watchdog_events"), "plant_slipped_steps": plant.get("slipped_steps"),
-              "camera_fps": camera_fps(statuses), "camera_fps_source": camera_fps_source(statuses)}
+    fields = {
+        "rejected": {n: s.get("rejected_total") for n, s in statuses.items()},
+        "plant_watchdog_events": plant.get("watchdog_events"),
+        "plant_slipped_steps": plant.get("slipped_steps"),
+        "camera_fps": camera_fps(statuses),
+        "camera_fps_source": camera_fps_source(statuses),
+    }
     unavailable = {}
     for field, names in STATUS_SOURCES.items():
         if fields[field] is None:
-            unavailable[field] = "; ".join(statuses[n]["error"] for n in names if "error" in statuses.get(n, {})) \
+            unavailable[field] = (
+                "; ".join(statuses[n]["error"] for n in names if "error" in statuses.get(n, {}))
                 or f"not in the status of {' and '.join(names)}"
+            )
     for name, s in statuses.items():
         if "error" in s:
             unavailable[f"rejected.{name}"] = s["error"]
@@ -413,42 +462,91 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--port-base", type=int, default=None, help="loopback port of the plant (default: a free block)")
     p.add_argument("--rig", default=None, help="rig name (default: unique per run)")
-    p.add_argument("--secure", action="store_true",
-                   help="run behind 'handover router': mutual TLS, one certificate per process, the wiring "
-                        "table's ACL (only a key's publisher may put on it)")
-    p.add_argument("--certs", type=Path, default=None, metavar="DIR",
-                   help="with --secure: certificates made by 'handover certs DIR' (default: made in the work dir)")
-    p.add_argument("--fault", action="append", default=[], metavar="ACTION:SERVICE@T[+D]",
-                   help="inject a fault at sim time T s: pause:vision@6+0.15 (SIGSTOP for D s), kill:controller@6, "
-                        "restart:plant@6 (repeatable; see handover/live/faults.py)")
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="run behind 'handover router': mutual TLS, one certificate per process, the wiring "
+        "table's ACL (only a key's publisher may put on it)",
+    )
+    p.add_argument(
+        "--certs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --secure: certificates made by 'handover certs DIR' (default: made in the work dir)",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="ACTION:SERVICE@T[+D]",
+        help="inject a fault at sim time T s: pause:vision@6+0.15 (SIGSTOP for D s), kill:controller@6, "
+        "restart:plant@6 (repeatable; see handover/live/faults.py)",
+    )
     g = p.add_argument_group("split across hosts (--hosts netns: root and iproute2 needed)")
-    g.add_argument("--hosts", choices=("loopback", "netns"), default="loopback",
-                   help="loopback: one host; netns: each service in a network and time namespace of its own, "
-                        "every inter-host path through a relay that emulates the link (default loopback)")
-    g.add_argument("--netns-subnet", default=netns.DEFAULT_SUBNET, metavar="CIDR",
-                   help=f"the split rig takes a free /24 of it (default {netns.DEFAULT_SUBNET})")
-    g.add_argument("--clock-offsets", default=None, metavar="P,V,C",
-                   help="CLOCK_MONOTONIC offsets (s) of the plant's, vision's and controller's hosts "
-                        f"(default {','.join(str(v) for v in netns.DEFAULT_OFFSETS_S.values())}; 0,0,0: "
-                        "no time namespaces)")
-    g.add_argument("--link-delay-ms", type=float, default=0.0, metavar="MS",
-                   help="one-way delay of every inter-host path, each direction (default 0)")
-    g.add_argument("--link-jitter-ms", type=float, default=0.0, metavar="MS",
-                   help="each chunk's delay is drawn from delay +- jitter, never reordering (default 0)")
-    g.add_argument("--partition-at", type=float, default=None, metavar="S",
-                   help="start a partition of every inter-host path at this sim time (s)")
-    g.add_argument("--partition-for", type=float, default=0.2, metavar="S",
-                   help="with --partition-at: its length (s, default 0.2)")
-    g.add_argument("--partition-mode", choices=("hold", "drop"), default="hold",
-                   help="hold: bytes wait for the partition's end (TCP over a short partition); drop: "
-                        "connections reset, new ones refused until its end (default hold)")
+    g.add_argument(
+        "--hosts",
+        choices=("loopback", "netns"),
+        default="loopback",
+        help="loopback: one host; netns: each service in a network and time namespace of its own, "
+        "every inter-host path through a relay that emulates the link (default loopback)",
+    )
+    g.add_argument(
+        "--netns-subnet",
+        default=netns.DEFAULT_SUBNET,
+        metavar="CIDR",
+        help=f"the split rig takes a free /24 of it (default {netns.DEFAULT_SUBNET})",
+    )
+    g.add_argument(
+        "--clock-offsets",
+        default=None,
+        metavar="P,V,C",
+        help="CLOCK_MONOTONIC offsets (s) of the plant's, vision's and controller's hosts "
+        f"(default {','.join(str(v) for v in netns.DEFAULT_OFFSETS_S.values())}; 0,0,0: "
+        "no time namespaces)",
+    )
+    g.add_argument(
+        "--link-delay-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="one-way delay of every inter-host path, each direction (default 0)",
+    )
+    g.add_argument(
+        "--link-jitter-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="each chunk's delay is drawn from delay +- jitter, never reordering (default 0)",
+    )
+    g.add_argument(
+        "--partition-at",
+        type=float,
+        default=None,
+        metavar="S",
+        help="start a partition of every inter-host path at this sim time (s)",
+    )
+    g.add_argument(
+        "--partition-for", type=float, default=0.2, metavar="S", help="with --partition-at: its length (s, default 0.2)"
+    )
+    g.add_argument(
+        "--partition-mode",
+        choices=("hold", "drop"),
+        default="hold",
+        help="hold: bytes wait for the partition's end (TCP over a short partition); drop: "
+        "connections reset, new ones refused until its end (default hold)",
+    )
 
 
 def split_settings(args: argparse.Namespace, seed: int) -> dict:
     """The ``UpConfig`` fields of ``--hosts netns`` and its flags; ConfigError for a flag without it or a bad value."""
-    link_flags = {"--clock-offsets": args.clock_offsets is not None, "--link-delay-ms": args.link_delay_ms != 0.0,
-                  "--link-jitter-ms": args.link_jitter_ms != 0.0, "--partition-at": args.partition_at is not None,
-                  "--netns-subnet": args.netns_subnet != netns.DEFAULT_SUBNET}
+    link_flags = {
+        "--clock-offsets": args.clock_offsets is not None,
+        "--link-delay-ms": args.link_delay_ms != 0.0,
+        "--link-jitter-ms": args.link_jitter_ms != 0.0,
+        "--partition-at": args.partition_at is not None,
+        "--netns-subnet": args.netns_subnet != netns.DEFAULT_SUBNET,
+    }
     if args.hosts != "netns":
         given = [f for f, on in link_flags.items() if on]
         if given:
@@ -468,13 +566,22 @@ def split_settings(args: argparse.Namespace, seed: int) -> dict:
     if args.partition_at is not None and (args.partition_at < 0 or args.partition_for <= 0):
         raise ConfigError("--partition-at must be >= 0 and --partition-for > 0")
     try:
-        link = LinkSpec(delay_ms=args.link_delay_ms, jitter_ms=args.link_jitter_ms,
-                        partition_for_s=args.partition_for if args.partition_at is not None else 0.0,
-                        partition_mode=args.partition_mode, seed=seed)
+        link = LinkSpec(
+            delay_ms=args.link_delay_ms,
+            jitter_ms=args.link_jitter_ms,
+            partition_for_s=args.partition_for if args.partition_at is not None else 0.0,
+            partition_mode=args.partition_mode,
+            seed=seed,
+        )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    return {"hosts": "netns", "netns_subnet": args.netns_subnet, "clock_offsets_s": offsets, "link": link,
-            "partition_at_s": args.partition_at}
+    return {
+        "hosts": "netns",
+        "netns_subnet": args.netns_subnet,
+        "clock_offsets_s": offsets,
+        "link": link,
+        "partition_at_s": args.partition_at,
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -487,11 +594,21 @@ def run(args: argparse.Namespace) -> int:
     if args.certs is not None:
         security.CertPaths(args.certs).check()
     run_config = run_config_from_args(args)
-    cfg = UpConfig(run=run_config, port_base=args.port_base, rig=args.rig, out_dir=args.out,
-                   secure=args.secure, certs_dir=args.certs, faults=tuple(Fault.parse(f) for f in args.fault),
-                   **split_settings(args, run_config.seed))
-    logging.basicConfig(level=logging.WARNING if args.json else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    cfg = UpConfig(
+        run=run_config,
+        port_base=args.port_base,
+        rig=args.rig,
+        out_dir=args.out,
+        secure=args.secure,
+        certs_dir=args.certs,
+        faults=tuple(Fault.parse(f) for f in args.fault),
+        **split_settings(args, run_config.seed),
+    )
+    logging.basicConfig(
+        level=logging.WARNING if args.json else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
     with stop_on_signals() as stop:
         try:
             summary = run_up(cfg, stop, Progress("handover up", enabled=not args.quiet))

@@ -95,8 +95,10 @@ class TrafficMonitor:
 
     def snapshot(self) -> dict[str, KeyTraffic]:
         with self._lock:
-            return {k: KeyTraffic(v.key_expr, v.count, v.bytes, set(v.types), list(v.arrivals_ns), list(v.seqs))
-                    for k, v in self.traffic.items()}
+            return {
+                k: KeyTraffic(v.key_expr, v.count, v.bytes, set(v.types), list(v.arrivals_ns), list(v.seqs))
+                for k, v in self.traffic.items()
+            }
 
     def undeclare(self) -> None:
         self._sub.undeclare()
@@ -130,8 +132,12 @@ class RateStats:
         return dict(self.__dict__)
 
 
-def rate_stats(key_expr: str, arrivals_ns: list[int] | np.ndarray, seqs: list[int] | np.ndarray = (),
-               nominal_hz: float | None = None) -> RateStats:
+def rate_stats(
+    key_expr: str,
+    arrivals_ns: list[int] | np.ndarray,
+    seqs: list[int] | np.ndarray = (),
+    nominal_hz: float | None = None,
+) -> RateStats:
     """:class:`RateStats` of arrival times ``arrivals_ns`` (monotonic ns, increasing)."""
     t = np.asarray(arrivals_ns, dtype=np.float64) * 1e-9
     nan = float("nan")
@@ -147,9 +153,20 @@ def rate_stats(key_expr: str, arrivals_ns: list[int] | np.ndarray, seqs: list[in
     s = np.asarray(seqs, dtype=np.int64)
     d = np.diff(s) if s.size >= 2 else np.zeros(0, dtype=np.int64)
     lost = int((d[d > 1] - 1).sum())
-    return RateStats(key_expr, int(t.size), float(rate), nominal_hz, med * 1e3, float(period_s.max()) * 1e3,
-                     jit.p50 * 1e3, jit.p99 * 1e3, jit.max * 1e3, int(gaps.sum()),
-                     float(period_s[gaps].max()) * 1e3 if gaps.any() else 0.0, lost)
+    return RateStats(
+        key_expr,
+        int(t.size),
+        float(rate),
+        nominal_hz,
+        med * 1e3,
+        float(period_s.max()) * 1e3,
+        jit.p50 * 1e3,
+        jit.p99 * 1e3,
+        jit.max * 1e3,
+        int(gaps.sum()),
+        float(period_s[gaps].max()) * 1e3 if gaps.any() else 0.0,
+        lost,
+    )
 
 
 def alive_tokens(session: zenoh.Session, rig: str, timeout_s: float = 1.0) -> list[str]:
@@ -207,8 +224,9 @@ class LiveKey:
         return dict(self.__dict__)
 
 
-def survey_keys(session: zenoh.Session, rig: str, window_s: float,
-                wait: Callable[[float], None] = time.sleep) -> dict[str, Any]:
+def survey_keys(
+    session: zenoh.Session, rig: str, window_s: float, wait: Callable[[float], None] = time.sleep
+) -> dict[str, Any]:
     """Listen to ``handover/<rig>/**`` for ``window_s`` and combine with liveliness and admin space.
 
     Returns ``{"rig", "window_s", "alive": [...], "peers": [...], "keys": [LiveKey...],
@@ -227,10 +245,25 @@ def survey_keys(session: zenoh.Session, rig: str, window_s: float,
         tr = snap[k]
         r = keys.row_of(k, rig)
         stats = rate_stats(k, tr.arrivals_ns)
-        live.append(LiveKey(k, ",".join(sorted(tr.types)), r.publisher if r else "?",
-                            stats.rate_hz, r.rate_hz() if r else None, tr.count, tr.bytes / max(elapsed_s, 1e-9)))
-    return {"rig": rig, "window_s": window_s, "alive": alive, "peers": connected_peers(session),
-            "queryables": [keys.status_key(s, rig) for s in alive], "keys": live}
+        live.append(
+            LiveKey(
+                k,
+                ",".join(sorted(tr.types)),
+                r.publisher if r else "?",
+                stats.rate_hz,
+                r.rate_hz() if r else None,
+                tr.count,
+                tr.bytes / max(elapsed_s, 1e-9),
+            )
+        )
+    return {
+        "rig": rig,
+        "window_s": window_s,
+        "alive": alive,
+        "peers": connected_peers(session),
+        "queryables": [keys.status_key(s, rig) for s in alive],
+        "keys": live,
+    }
 
 
 def summarise_message(msg: Message) -> dict[str, Any]:
@@ -240,8 +273,12 @@ def summarise_message(msg: Message) -> dict[str, Any]:
         v = getattr(msg, name)
         if isinstance(msg, CameraFrame) and name == "data":
             img = msg.image()
-            out["data"] = {"bytes": len(v), "mean": round(float(img.mean()), 2),
-                           "min": int(img.min()), "max": int(img.max())}
+            out["data"] = {
+                "bytes": len(v),
+                "mean": round(float(img.mean()), 2),
+                "min": int(img.min()),
+                "max": int(img.max()),
+            }
         elif isinstance(v, np.ndarray):
             out[name] = np.round(v, 6).tolist() if v.dtype.kind == "f" else v.tolist()
         else:

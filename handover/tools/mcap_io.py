@@ -145,17 +145,29 @@ def message_schema(cls: type[Message]) -> dict[str, Any]:
 
 def _image_schema(name: str) -> dict[str, Any]:
     time_schema = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
-    props: dict[str, Any] = {"timestamp": time_schema, "frame_id": {"type": "string"},
-                             "data": {"type": "string", "contentEncoding": "base64"}}
+    props: dict[str, Any] = {
+        "timestamp": time_schema,
+        "frame_id": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+    }
     if name == RAW_IMAGE:
-        props.update(width={"type": "integer"}, height={"type": "integer"},
-                     encoding={"type": "string"}, step={"type": "integer"})
+        props.update(
+            width={"type": "integer"}, height={"type": "integer"}, encoding={"type": "string"}, step={"type": "integer"}
+        )
     else:
         props["format"] = {"type": "string"}
-    props.update(seq={"type": "integer"}, t_sim_s={"type": "number"},
-                 t_capture_s={"type": "number"}, t_mono_ns={"type": "integer"})
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name, "type": "object",
-            "properties": props}
+    props.update(
+        seq={"type": "integer"},
+        t_sim_s={"type": "number"},
+        t_capture_s={"type": "number"},
+        t_mono_ns={"type": "integer"},
+    )
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": name,
+        "type": "object",
+        "properties": props,
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -201,12 +213,24 @@ def _stamp(t_s: float) -> dict[str, int]:
 
 def frame_to_image_json(frame: CameraFrame, image_format: str = "raw", frame_id: str = "camera") -> tuple[str, dict]:
     """A camera frame as ``(schema name, foxglove image JSON)``; ``image_format`` raw | png | jpeg."""
-    header = {"seq": frame.seq, "t_sim_s": frame.t_sim_s, "t_capture_s": frame.t_capture_s,
-              "t_mono_ns": frame.t_mono_ns, "timestamp": _stamp(frame.t_capture_s), "frame_id": frame_id}
+    header = {
+        "seq": frame.seq,
+        "t_sim_s": frame.t_sim_s,
+        "t_capture_s": frame.t_capture_s,
+        "t_mono_ns": frame.t_mono_ns,
+        "timestamp": _stamp(frame.t_capture_s),
+        "frame_id": frame_id,
+    }
     if image_format == "raw":
         channels = {"rgb8": 3, "bgr8": 3, "mono8": 1}[frame.encoding]
-        return RAW_IMAGE, {**header, "width": frame.width, "height": frame.height, "encoding": frame.encoding,
-                           "step": frame.width * channels, "data": base64.b64encode(frame.data).decode("ascii")}
+        return RAW_IMAGE, {
+            **header,
+            "width": frame.width,
+            "height": frame.height,
+            "encoding": frame.encoding,
+            "step": frame.width * channels,
+            "data": base64.b64encode(frame.data).decode("ascii"),
+        }
     if image_format not in IMAGE_FORMATS:
         raise ConfigError(f"image format {image_format!r}: expected one of {IMAGE_FORMATS}")
     img = frame.image()
@@ -220,12 +244,19 @@ def frame_to_image_json(frame: CameraFrame, image_format: str = "raw", frame_id:
 
 def image_json_to_frame(schema_name: str, obj: dict[str, Any]) -> CameraFrame:
     """Inverse of :func:`frame_to_image_json` (compressed images come back as rgb8)."""
-    head = {"seq": int(obj.get("seq", 0)), "t_sim_s": float(obj.get("t_sim_s", 0.0)),
-            "t_mono_ns": int(obj.get("t_mono_ns", 0)), "t_capture_s": float(obj.get("t_capture_s", 0.0))}
+    head = {
+        "seq": int(obj.get("seq", 0)),
+        "t_sim_s": float(obj.get("t_sim_s", 0.0)),
+        "t_mono_ns": int(obj.get("t_mono_ns", 0)),
+        "t_capture_s": float(obj.get("t_capture_s", 0.0)),
+    }
     data = base64.b64decode(obj["data"])
     if schema_name == RAW_IMAGE:
-        return CameraFrame.decode(CameraFrame(width=int(obj["width"]), height=int(obj["height"]),
-                                              encoding=obj["encoding"], data=data, **head).encode())
+        return CameraFrame.decode(
+            CameraFrame(
+                width=int(obj["width"]), height=int(obj["height"]), encoding=obj["encoding"], data=data, **head
+            ).encode()
+        )
     if schema_name == COMPRESSED_IMAGE:
         img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
         if img is None:
@@ -248,9 +279,18 @@ class McapRecorder:
     close) stores the run configuration. ``close()`` (or the context manager) writes the summary section.
     """
 
-    def __init__(self, path: str | Path, rig: str, *, source: str = "record", image_format: str = "raw",
-                 flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-                 clock_s=time.monotonic, run: RunConfig | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        rig: str,
+        *,
+        source: str = "record",
+        image_format: str = "raw",
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+        chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+        clock_s=time.monotonic,
+        run: RunConfig | None = None,
+    ) -> None:
         if image_format not in IMAGE_FORMATS:
             raise ConfigError(f"--image-format {image_format!r}: expected one of {IMAGE_FORMATS}")
         if flush_interval_s <= 0.0:
@@ -305,8 +345,16 @@ class McapRecorder:
             self.counts[topic] = 0
         return cid
 
-    def write_json(self, topic: str, schema_name: str, schema: dict[str, Any], obj: dict[str, Any],
-                   log_time_ns: int, publish_time_ns: int | None = None, message_type: str = "") -> None:
+    def write_json(
+        self,
+        topic: str,
+        schema_name: str,
+        schema: dict[str, Any],
+        obj: dict[str, Any],
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        message_type: str = "",
+    ) -> None:
         """Record one JSON object on ``topic`` (schema registered on first use)."""
         data = json.dumps(obj, separators=(",", ":")).encode()
         with self._lock:
@@ -314,9 +362,13 @@ class McapRecorder:
                 return
             cid = self._channel_id(topic, schema_name, schema, message_type)
             seq = self._sequence[topic]
-            self._writer.add_message(cid, log_time=int(log_time_ns), data=data,
-                                     publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
-                                     sequence=seq)
+            self._writer.add_message(
+                cid,
+                log_time=int(log_time_ns),
+                data=data,
+                publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+                sequence=seq,
+            )
             self._sequence[topic] = seq + 1
             self.counts[topic] += 1
             now = self._clock_s()
@@ -332,8 +384,15 @@ class McapRecorder:
             schema_name, obj = frame_to_image_json(msg, self.image_format)
             self.write_json(topic, schema_name, _image_schema(schema_name), obj, log_time_ns, publish_ns, name)
         else:
-            self.write_json(topic, SCHEMA_PREFIX + name, message_schema(type(msg)), message_to_json(msg),
-                            log_time_ns, publish_ns, name)
+            self.write_json(
+                topic,
+                SCHEMA_PREFIX + name,
+                message_schema(type(msg)),
+                message_to_json(msg),
+                log_time_ns,
+                publish_ns,
+                name,
+            )
 
     def close(self) -> None:
         with self._lock:
@@ -358,10 +417,10 @@ SIM_GROUND_TRUTH_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": SCHEMA_PREFIX + "SimGroundTruth",
     "description": "Per-tick truth of an in-process run (handover/metrics.py RunRecord): base position "
-                   "p_W_base (3,) m, pendulum angles theta (2,) rad, hand forces on the base f_W_hand "
-                   "(2, 3) N (row i: arm i+1), internal force f_int_xy (2,) N, holding (2,), "
-                   "and every further per-tick array of the record under its RunRecord name (u_N (2,) N, "
-                   "qdd_cmd (2, 6) rad/s^2, tau_cmd_Nm (2, 6) N m, ...).",
+    "p_W_base (3,) m, pendulum angles theta (2,) rad, hand forces on the base f_W_hand "
+    "(2, 3) N (row i: arm i+1), internal force f_int_xy (2,) N, holding (2,), "
+    "and every further per-tick array of the record under its RunRecord name (u_N (2,) N, "
+    "qdd_cmd (2, 6) rad/s^2, tau_cmd_Nm (2, 6) N m, ...).",
     "type": "object",
     "properties": {
         "t_sim_s": {"type": "number"},
@@ -381,19 +440,39 @@ SUMMARY_SCHEMA: dict[str, Any] = {
     "description": "The JSON summary of a run (handover/metrics.py summarise).",
     "type": "object",
 }
-_SIM_REQUIRED = ("t_s", "rho", "f_cmd_N", "f_meas_N", "theta_rad", "theta_hat_rad", "p_base_m", "p_base_hat_m",
-                 "holding", "phase")
+_SIM_REQUIRED = (
+    "t_s",
+    "rho",
+    "f_cmd_N",
+    "f_meas_N",
+    "theta_rad",
+    "theta_hat_rad",
+    "p_base_m",
+    "p_base_hat_m",
+    "holding",
+    "phase",
+)
 """Arrays of ``RunRecord.arrays()`` that write_sim_mcap maps to named fields; any other per-tick
 array (``u_N``, ``qdd_cmd``, ``tau_cmd_Nm``, ...) goes into the ground-truth channel under its own name."""
-SIM_TOPICS = {"state": keys.topic("controller_state"), "ground_truth": keys.topic("ground_truth"),
-              "summary": "/summary", "timing": keys.topic("controller_timing")}
+SIM_TOPICS = {
+    "state": keys.topic("controller_state"),
+    "ground_truth": keys.topic("ground_truth"),
+    "summary": "/summary",
+    "timing": keys.topic("controller_timing"),
+}
 """Channels of :func:`write_sim_mcap`: the wiring table's topics, and ``/summary`` (a recording-only
 channel, no key of the rig)."""
 
 
-def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig,
-                   rig: str = keys.DEFAULT_RIG_NAME, progress=None,
-                   timing: dict[str, np.ndarray] | None = None) -> dict[str, int]:
+def write_sim_mcap(
+    path: str | Path,
+    arrays: dict[str, np.ndarray],
+    summary: dict,
+    run: RunConfig,
+    rig: str = keys.DEFAULT_RIG_NAME,
+    progress=None,
+    timing: dict[str, np.ndarray] | None = None,
+) -> dict[str, int]:
     """Write the per-tick record of a run (``RunRecord.arrays()``), its summary and its run
     configuration ``run`` (the ``run_config`` metadata record) as MCAP.
 
@@ -422,27 +501,44 @@ def write_sim_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dic
         for i in range(n):
             t_ns = round(t[i] * 1e9)
             state = ControllerState(
-                seq=i, t_sim_s=float(t[i]), t_mono_ns=t_ns, k=i, phase=str(arrays["phase"][i]),
-                rho=arrays["rho"][i], f_W_hand=arrays["f_cmd_N"][i], theta_hat=arrays["theta_hat_rad"][i],
-                p_W_base_hat=arrays["p_base_hat_m"][i], fault="",
+                seq=i,
+                t_sim_s=float(t[i]),
+                t_mono_ns=t_ns,
+                k=i,
+                phase=str(arrays["phase"][i]),
+                rho=arrays["rho"][i],
+                f_W_hand=arrays["f_cmd_N"][i],
+                theta_hat=arrays["theta_hat_rad"][i],
+                p_W_base_hat=arrays["p_base_hat_m"][i],
+                fault="",
             )
             rec.write(SIM_TOPICS["state"], state, t_ns)
             gt = {
-                "t_sim_s": float(t[i]), "k": i, "p_W_base": arrays["p_base_m"][i].tolist(),
-                "theta": arrays["theta_rad"][i].tolist(), "f_W_hand": arrays["f_meas_N"][i].tolist(),
-                "f_int_xy": f_int[i].tolist(), "holding": [bool(x) for x in arrays["holding"][i]],
+                "t_sim_s": float(t[i]),
+                "k": i,
+                "p_W_base": arrays["p_base_m"][i].tolist(),
+                "theta": arrays["theta_rad"][i].tolist(),
+                "f_W_hand": arrays["f_meas_N"][i].tolist(),
+                "f_int_xy": f_int[i].tolist(),
+                "holding": [bool(x) for x in arrays["holding"][i]],
             }
             for name in extra:
                 gt[name] = arrays[name][i].tolist()
-            rec.write_json(SIM_TOPICS["ground_truth"], SIM_GROUND_TRUTH_SCHEMA["title"], SIM_GROUND_TRUTH_SCHEMA,
-                           gt, t_ns)
+            rec.write_json(
+                SIM_TOPICS["ground_truth"], SIM_GROUND_TRUTH_SCHEMA["title"], SIM_GROUND_TRUTH_SCHEMA, gt, t_ns
+            )
             if progress is not None and i % 2000 == 0:
                 progress(i, n)
         if timing is not None:
             _write_timing_batches(rec, timing, run.period_s)
         end_ns = round(t[-1] * 1e9) if n else 0
-        rec.write_json(SIM_TOPICS["summary"], SUMMARY_SCHEMA["title"], SUMMARY_SCHEMA,
-                       json.loads(json.dumps(summary, default=_jsonable)), end_ns)
+        rec.write_json(
+            SIM_TOPICS["summary"],
+            SUMMARY_SCHEMA["title"],
+            SUMMARY_SCHEMA,
+            json.loads(json.dumps(summary, default=_jsonable)),
+            end_ns,
+        )
         return dict(rec.counts)
 
 
@@ -456,7 +552,10 @@ def _write_timing_batches(rec: McapRecorder, timing: dict[str, np.ndarray], peri
         sl = slice(i0, i0 + keys.TIMING_BATCH_TICKS)
         t_ns = round(float(ticks[sl][-1]) * period_s * 1e9)
         batch = ControllerTiming(
-            seq=b, t_sim_s=t_ns * 1e-9, t_mono_ns=t_ns, tick=ticks[sl],
+            seq=b,
+            t_sim_s=t_ns * 1e-9,
+            t_mono_ns=t_ns,
+            tick=ticks[sl],
             lateness_us=np.asarray(timing["lateness_us"][sl], dtype=float),
             compute_us=np.asarray(timing["compute_us"][sl], dtype=float),
             joint_age_ms=np.asarray(timing["joint_age_ms"][sl], dtype=float),
@@ -518,8 +617,9 @@ def read_run_config(path: str | Path) -> RunConfig | None:
     return None
 
 
-def iter_recorded(path: str | Path, topics: list[str] | None = None,
-                  tolerate_truncation: bool = False) -> Iterator[Recorded]:
+def iter_recorded(
+    path: str | Path, topics: list[str] | None = None, tolerate_truncation: bool = False
+) -> Iterator[Recorded]:
     """Messages of a recording in log-time order (``topics``: only these).
 
     With ``tolerate_truncation`` the file is read sequentially (file order, no summary
@@ -550,8 +650,15 @@ def iter_recorded(path: str | Path, topics: list[str] | None = None,
 
 
 def _recorded(schema_name: str, channel: Any, m: McapMessage) -> Recorded:
-    return Recorded(channel.topic, schema_name, channel.metadata.get("message_type", ""), m.log_time,
-                    m.publish_time, m.sequence, json.loads(m.data))
+    return Recorded(
+        channel.topic,
+        schema_name,
+        channel.metadata.get("message_type", ""),
+        m.log_time,
+        m.publish_time,
+        m.sequence,
+        json.loads(m.data),
+    )
 
 
 def topic_counts(path: str | Path) -> dict[str, int]:
@@ -563,8 +670,9 @@ def topic_counts(path: str | Path) -> dict[str, int]:
     return {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
 
 
-def write_run(out_dir: Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig,
-              timing: dict | None = None) -> None:
+def write_run(
+    out_dir: Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig, timing: dict | None = None
+) -> None:
     """``DIR/run.npz`` (per-tick arrays, see the README), ``DIR/run.mcap`` (the same as MCAP
     channels, for Foxglove, PlotJuggler and ``handover report``, with the run configuration ``run``;
     with a distributed run's controller ``timing`` too) and ``DIR/summary.json``."""

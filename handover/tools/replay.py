@@ -39,13 +39,27 @@ class ReplayStats:
         return sum(self.published.values())
 
     def as_dict(self) -> dict[str, object]:
-        return {"published": dict(self.published), "skipped_topics": dict(self.skipped_topics),
-                "rejected": self.rejected, "loops": self.loops, "total": self.total}
+        return {
+            "published": dict(self.published),
+            "skipped_topics": dict(self.skipped_topics),
+            "rejected": self.rejected,
+            "loops": self.loops,
+            "total": self.total,
+        }
 
 
-def replay(session: zenoh.Session, path: str | Path, rig: str, *, rate: float = 1.0, loop: bool = False,
-           topics: list[str] | None = None, stop: threading.Event | None = None,
-           stats: ReplayStats | None = None, progress: Callable[[ReplayStats], None] | None = None) -> ReplayStats:
+def replay(
+    session: zenoh.Session,
+    path: str | Path,
+    rig: str,
+    *,
+    rate: float = 1.0,
+    loop: bool = False,
+    topics: list[str] | None = None,
+    stop: threading.Event | None = None,
+    stats: ReplayStats | None = None,
+    progress: Callable[[ReplayStats], None] | None = None,
+) -> ReplayStats:
     """Publish the recording at ``path`` on ``rig``; ``rate`` 2.0 = twice as fast, 0 = as fast as possible.
 
     Pacing sleeps to absolute monotonic deadlines ``t0 + (log_time - log_time0) / rate``.
@@ -86,7 +100,8 @@ def replay(session: zenoh.Session, path: str | Path, rig: str, *, rate: float = 
                 if pub is None:
                     # the encoding the rig's own publisher declares (type and schema version)
                     pub = pubs[key_expr] = session.declare_publisher(
-                        key_expr, encoding=zenoh.Encoding(encoding_of(type(msg).__name__)))
+                        key_expr, encoding=zenoh.Encoding(encoding_of(type(msg).__name__))
+                    )
                 pub.put(payload)
                 stats.published[key_expr] = stats.published.get(key_expr, 0) + 1
                 n_this_loop += 1

@@ -32,7 +32,12 @@ import numpy as np
 
 from handover.metrics import internal_force
 from handover.tools.mcap_io import (
-    COMPRESSED_IMAGE, RAW_IMAGE, Recorded, iter_recorded, read_metadata, read_run_config,
+    COMPRESSED_IMAGE,
+    RAW_IMAGE,
+    Recorded,
+    iter_recorded,
+    read_metadata,
+    read_run_config,
 )
 from shared import keys
 from shared.config import DEFAULTS
@@ -100,8 +105,9 @@ PERIOD_FLAG = "--period-ms"
 """The flag of ``handover report timing`` that gives the period of a recording without a run configuration."""
 
 
-def timing_thresholds(path: str | Path, period_s: float | None = None,
-                      base: TimingThresholds = TimingThresholds()) -> TimingThresholds:
+def timing_thresholds(
+    path: str | Path, period_s: float | None = None, base: TimingThresholds = TimingThresholds()
+) -> TimingThresholds:
     """``base`` at the control period of recording ``path``: its run configuration's ``period_s``.
     ``period_s`` (s, from :data:`PERIOD_FLAG`) is for a recording without a run configuration;
     ConfigError when such a recording gets none (the message names the flag), when ``period_s`` is
@@ -111,14 +117,18 @@ def timing_thresholds(path: str | Path, period_s: float | None = None,
     run = read_run_config(path)
     if run is None:
         if period_s is None:
-            raise ConfigError(f"{path} carries no run configuration (recorded before recordings held one): "
-                              f"give its control period with {PERIOD_FLAG} MS, e.g. {PERIOD_FLAG} "
-                              f"{DEFAULTS.period_s * 1e3:g}")
+            raise ConfigError(
+                f"{path} carries no run configuration (recorded before recordings held one): "
+                f"give its control period with {PERIOD_FLAG} MS, e.g. {PERIOD_FLAG} "
+                f"{DEFAULTS.period_s * 1e3:g}"
+            )
         return replace(base, period_s=period_s)
     if period_s is not None and abs(period_s - run.period_s) > 1e-12:
-        raise ConfigError(f"{path} was recorded with period_s = {run.period_s:g} s (its run configuration); "
-                          f"{PERIOD_FLAG} {period_s * 1e3:g} disagrees ({PERIOD_FLAG} is for recordings "
-                          f"without a run configuration)")
+        raise ConfigError(
+            f"{path} was recorded with period_s = {run.period_s:g} s (its run configuration); "
+            f"{PERIOD_FLAG} {period_s * 1e3:g} disagrees ({PERIOD_FLAG} is for recordings "
+            f"without a run configuration)"
+        )
     return replace(base, period_s=run.period_s)
 
 
@@ -164,16 +174,31 @@ def timing_summary(t: dict[str, np.ndarray], th: TimingThresholds = TimingThresh
     ticks = int(t["tick"].size)
     span = int(t["tick"][-1] - t["tick"][0] + 1) if ticks else 0
     checks = [
-        _check("periodicity (lateness p99)", stats["lateness_us"]["p99"], th.lateness_p99_warn_us,
-               th.lateness_p99_error_us, "us"),
-        _check("execution time (compute p99)", stats["compute_us"]["p99"], th.compute_p99_warn_us,
-               th.compute_p99_error_us, "us"),
-        _check("deadline misses (fraction)", float(miss.mean()) if ticks else float("nan"),
-               th.miss_fraction_warn, th.miss_fraction_error, ""),
-        _check("joint state age", stats["joint_age_ms"]["p99"], th.joint_age_p99_warn_ms,
-               th.joint_age_p99_error_ms, "ms"),
-        _check("tip estimate age", stats["tip_age_ms"]["p99"], th.tip_age_p99_warn_ms,
-               th.tip_age_p99_error_ms, "ms"),
+        _check(
+            "periodicity (lateness p99)",
+            stats["lateness_us"]["p99"],
+            th.lateness_p99_warn_us,
+            th.lateness_p99_error_us,
+            "us",
+        ),
+        _check(
+            "execution time (compute p99)",
+            stats["compute_us"]["p99"],
+            th.compute_p99_warn_us,
+            th.compute_p99_error_us,
+            "us",
+        ),
+        _check(
+            "deadline misses (fraction)",
+            float(miss.mean()) if ticks else float("nan"),
+            th.miss_fraction_warn,
+            th.miss_fraction_error,
+            "",
+        ),
+        _check(
+            "joint state age", stats["joint_age_ms"]["p99"], th.joint_age_p99_warn_ms, th.joint_age_p99_error_ms, "ms"
+        ),
+        _check("tip estimate age", stats["tip_age_ms"]["p99"], th.tip_age_p99_warn_ms, th.tip_age_p99_error_ms, "ms"),
     ]
     verdict = max((c["level"] for c in checks), key=_LEVEL.__getitem__)
     return {
@@ -192,8 +217,9 @@ def timing_summary(t: dict[str, np.ndarray], th: TimingThresholds = TimingThresh
     }
 
 
-def timing_report(path: str | Path, out_dir: str | Path, th: TimingThresholds | None = None,
-                  progress: Progress | None = None) -> dict[str, Any]:
+def timing_report(
+    path: str | Path, out_dir: str | Path, th: TimingThresholds | None = None, progress: Progress | None = None
+) -> dict[str, Any]:
     """Write ``timing_hist.png``, ``timing_series.png``, ``timing_summary.json``, ``timing.md`` to ``out_dir``.
     ``th`` None: the default thresholds at the recording's own period (:func:`timing_thresholds`). The
     summary gains ``run_config``: the recording's run configuration (None if it carries none)."""
@@ -212,8 +238,10 @@ def timing_report(path: str | Path, out_dir: str | Path, th: TimingThresholds | 
     miss = t["overrun"] | (t["lateness_us"] + t["compute_us"] > period_us)
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for ax, name, warn, err in ((axes[0], "lateness_us", th.lateness_p99_warn_us, th.lateness_p99_error_us),
-                                (axes[1], "compute_us", th.compute_p99_warn_us, th.compute_p99_error_us)):
+    for ax, name, warn, err in (
+        (axes[0], "lateness_us", th.lateness_p99_warn_us, th.lateness_p99_error_us),
+        (axes[1], "compute_us", th.compute_p99_warn_us, th.compute_p99_error_us),
+    ):
         v = t[name]
         ax.hist(v, bins=100, log=True, color="tab:blue")
         for q, style in (("p50", ":"), ("p99", "--"), ("p99.9", "-.")):
@@ -254,22 +282,34 @@ def timing_report(path: str | Path, out_dir: str | Path, th: TimingThresholds | 
 
 
 def _timing_markdown(path: str | Path, s: dict[str, Any]) -> str:
-    lines = [f"# Controller timing: {Path(path).name}", "",
-             f"**Verdict: {s['verdict']}** ({s['ticks']} ticks, period {s['period_us']:.0f} us "
-             f"{'from the recording' if s.get('run_config') else 'as given'}, "
-             f"{s['ticks_missing']} ticks missing from the record)", "",
-             "| figure | n | p50 | p99 | p99.9 | max | mean |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Controller timing: {Path(path).name}",
+        "",
+        f"**Verdict: {s['verdict']}** ({s['ticks']} ticks, period {s['period_us']:.0f} us "
+        f"{'from the recording' if s.get('run_config') else 'as given'}, "
+        f"{s['ticks_missing']} ticks missing from the record)",
+        "",
+        "| figure | n | p50 | p99 | p99.9 | max | mean |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name in ("lateness_us", "compute_us", "joint_age_ms", "tip_age_ms"):
         p = s[name]
-        lines.append(f"| {name} | {p['n']} | " + " | ".join(_fmt(p[q]) for q in ("p50", "p99", "p99.9", "max", "mean"))
-                     + " |")
-    lines += ["", f"Loop period between consecutive ticks: mean {_fmt(s['period_mean_us'])} us, "
-              f"std {_fmt(s['period_std_us'])} us.", "",
-              "| check | value | warn | error | level |", "|---|---|---|---|---|"]
+        lines.append(
+            f"| {name} | {p['n']} | " + " | ".join(_fmt(p[q]) for q in ("p50", "p99", "p99.9", "max", "mean")) + " |"
+        )
+    lines += [
+        "",
+        f"Loop period between consecutive ticks: mean {_fmt(s['period_mean_us'])} us, "
+        f"std {_fmt(s['period_std_us'])} us.",
+        "",
+        "| check | value | warn | error | level |",
+        "|---|---|---|---|---|",
+    ]
     for c in s["checks"]:
         digits = 5 if c["unit"] == "" else 1
-        lines.append(f"| {c['check']} | {_fmt(c['value'], digits)} {c['unit']} | {c['warn']} | {c['error']} "
-                     f"| {c['level']} |")
+        lines.append(
+            f"| {c['check']} | {_fmt(c['value'], digits)} {c['unit']} | {c['warn']} | {c['error']} | {c['level']} |"
+        )
     lines += ["", f"Deadline misses: {s['deadline_misses']} (flagged overruns {s['overruns_flagged']}).", ""]
     if s["miss_times_s"]:
         lines.append("Times of the first misses [s]: " + ", ".join(f"{x:.3f}" for x in s["miss_times_s"]))
@@ -301,8 +341,10 @@ def load_run(path: str | Path) -> dict[str, Any]:
         elif r.message_type == "ControllerState":
             st.append(r.obj)
     if not gt or not st:
-        raise ConfigError(f"{path}: needs {keys.topic('ground_truth')} and {keys.topic('controller_state')} channels "
-                          f"(found {len(gt)} and {len(st)} messages)")
+        raise ConfigError(
+            f"{path}: needs {keys.topic('ground_truth')} and {keys.topic('controller_state')} channels "
+            f"(found {len(gt)} and {len(st)} messages)"
+        )
     t = np.array([g["t_sim_s"] for g in gt])
     f_meas = np.array([g["f_W_hand"] for g in gt], dtype=np.float64)
     if "holding" in gt[0]:
@@ -362,8 +404,13 @@ def handover_numbers(run: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-_PANELS = ("(a) base position [m]", "(b) pendulum angle [deg]", "(c) force of each arm [N]",
-           "(d) internal force [N]", "(e) switching parameters rho")
+_PANELS = (
+    "(a) base position [m]",
+    "(b) pendulum angle [deg]",
+    "(c) force of each arm [N]",
+    "(d) internal force [N]",
+    "(e) switching parameters rho",
+)
 
 
 def _plot_run(axes, run: dict[str, Any], title: str) -> None:
@@ -398,8 +445,9 @@ def _plot_run(axes, run: dict[str, Any], title: str) -> None:
         if a - last < min_gap:  # phases a few ticks long (grip -> switch): one label is enough
             continue
         last = a
-        axes[0].annotate(p, xy=(a, 1.0), xycoords=("data", "axes fraction"), fontsize=6, rotation=45,
-                         ha="left", va="bottom")
+        axes[0].annotate(
+            p, xy=(a, 1.0), xycoords=("data", "axes fraction"), fontsize=6, rotation=45, ha="left", va="bottom"
+        )
     axes[0].set_title(title, pad=28, fontsize=9)
     axes[-1].set_xlabel("t [s]")
 
@@ -409,8 +457,9 @@ def _run_title(path: Path, run: dict[str, Any], numbers: dict[str, Any]) -> str:
     return f"{path.name}: max |f_int| {_fmt(m, 2)} N, max |theta| {np.degrees(numbers['max_abs_theta_rad']):.2f} deg"
 
 
-def handover_report(path: str | Path, out_dir: str | Path, compare: str | Path | None = None,
-                    progress: Progress | None = None) -> dict[str, Any]:
+def handover_report(
+    path: str | Path, out_dir: str | Path, compare: str | Path | None = None, progress: Progress | None = None
+) -> dict[str, Any]:
     """Write ``handover.png`` (Figures 4/5 panels a-e), ``handover_summary.json``, ``handover.md``;
     with ``compare``, also ``handover_compare.png`` (the two runs side by side)."""
     out_dir = Path(out_dir)
@@ -436,8 +485,12 @@ def handover_report(path: str | Path, out_dir: str | Path, compare: str | Path |
         fig.tight_layout()
         fig.savefig(out_dir / "handover_compare.png", dpi=110)
         plt.close(fig)
-    summary = {"runs": [{"file": str(p), "metadata": r["metadata"], "run_config": r["run_config"], **n}
-                        for p, r, n in zip(paths, runs, numbers)]}
+    summary = {
+        "runs": [
+            {"file": str(p), "metadata": r["metadata"], "run_config": r["run_config"], **n}
+            for p, r, n in zip(paths, runs, numbers)
+        ]
+    }
     (out_dir / "handover_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out_dir / "handover.md").write_text(_handover_markdown(summary, compare is not None))
     say(f"wrote {out_dir}")
@@ -454,12 +507,19 @@ def _setting(run_config: dict[str, Any] | None, name: str) -> str:
 
 def _handover_markdown(summary: dict[str, Any], compared: bool) -> str:
     runs = summary["runs"]
-    lines = ["# Hand-over (paper Figures 4/5)", "", "| | " + " | ".join(Path(r["file"]).name for r in runs) + " |",
-             "|---|" + "---|" * len(runs)]
-    rows = (("duration [s]", "duration_s", 2), ("max abs theta [rad]", "max_abs_theta_rad", 4),
-            ("max internal force, both holding [N]", "max_internal_force_N", 3),
-            ("rms internal force, both holding [N]", "rms_internal_force_N", 3),
-            ("base travel in xy [m]", "base_travel_m", 3))
+    lines = [
+        "# Hand-over (paper Figures 4/5)",
+        "",
+        "| | " + " | ".join(Path(r["file"]).name for r in runs) + " |",
+        "|---|" + "---|" * len(runs),
+    ]
+    rows = (
+        ("duration [s]", "duration_s", 2),
+        ("max abs theta [rad]", "max_abs_theta_rad", 4),
+        ("max internal force, both holding [N]", "max_internal_force_N", 3),
+        ("rms internal force, both holding [N]", "rms_internal_force_N", 3),
+        ("base travel in xy [m]", "base_travel_m", 3),
+    )
     for label, name, digits in rows:
         lines.append(f"| {label} | " + " | ".join(_fmt(r[name], digits) for r in runs) + " |")
     for name in _LISTED_SETTINGS:  # from each recording's run configuration
@@ -478,8 +538,9 @@ def _handover_markdown(summary: dict[str, Any], compared: bool) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
-def video_report(path: str | Path, out_file: str | Path, fps: float | None = None,
-                 progress: Progress | None = None) -> dict[str, Any]:
+def video_report(
+    path: str | Path, out_file: str | Path, fps: float | None = None, progress: Progress | None = None
+) -> dict[str, Any]:
     """Camera frames of a recording with the tracked tip (TipEstimate.pixel) drawn, as MP4 (mp4v).
 
     A frame's tip is the estimate with the same capture time (``t_capture_s``); frames
@@ -533,13 +594,26 @@ def video_report(path: str | Path, out_file: str | Path, fps: float | None = Non
                 u, v = round(tip[0]), round(tip[1])
                 cv2.circle(img, (u, v), max(3, size[0] // 60), (0, 0, 255), 2)
                 cv2.drawMarker(img, (u, v), (0, 255, 255), cv2.MARKER_CROSS, max(6, size[0] // 30), 1)
-            cv2.putText(img, f"t={frame.t_capture_s:.3f}s", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                        (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                f"t={frame.t_capture_s:.3f}s",
+                (4, 14),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                (255, 255, 255),
+                1,
+                cv2.LINE_AA,
+            )
             writer.write(img)
             if i % 200 == 0:
                 say(f"frame {i + 1}/{len(t_capture)}")
     finally:
         writer.release()
     say(f"wrote {out_file}")
-    return {"frames": len(t_capture), "frames_with_tip": with_tip, "fps": fps, "file": str(out_file),
-            "size": list(size)}
+    return {
+        "frames": len(t_capture),
+        "frames_with_tip": with_tip,
+        "fps": fps,
+        "file": str(out_file),
+        "size": list(size),
+    }

@@ -21,8 +21,13 @@ def controller_config(run: RunConfig, base: ControllerConfig | None = None) -> C
     ``tip_latency_s`` beyond it), or ``base``'s if that is longer."""
     base = base or ControllerConfig()
     buffer_len = max(base.estimator.buffer_len, buffer_len_covering(run.tip_stale_s, run.period_s))
-    return replace(base, period_s=run.period_s, switching=run.switching, design=run.design,
-                   estimator=replace(base.estimator, camera_period_s=run.camera_period_s, buffer_len=buffer_len))
+    return replace(
+        base,
+        period_s=run.period_s,
+        switching=run.switching,
+        design=run.design,
+        estimator=replace(base.estimator, camera_period_s=run.camera_period_s, buffer_len=buffer_len),
+    )
 
 
 def rig_geometry(params: rig.RigParams) -> RigGeometry:
@@ -51,6 +56,8 @@ def build_arm_models(params: rig.RigParams) -> tuple[ArmModel, ...]:
     return tuple(ArmModel(rig.build_single_arm_model(arm, params), rig.hand_name(arm)) for arm in rig.ARMS)
 
 
-def build_controller(params: rig.RigParams, scenario: Scenario, config: ControllerConfig, home_q: np.ndarray) -> Controller:
+def build_controller(
+    params: rig.RigParams, scenario: Scenario, config: ControllerConfig, home_q: np.ndarray
+) -> Controller:
     """The controller with its own arm models; ``home_q`` (2, 6) are the arms' park configurations."""
     return Controller(build_arm_models(params), rig_geometry(params), scenario, home_q, config)

@@ -300,8 +300,10 @@ class _LinearK:
         # _rows_times for G (3, 4), the same products summed in the same order
         c0, c1, d0, d1, a00, a01, b00, b01, a10, a11, b10, b11 = self._G_flat
         (s0x, s0y), (s1x, s1y) = self._xc
-        self._xc = [[a00 * s0x + a01 * s1x + b00 * y0x + b01 * y1x, a00 * s0y + a01 * s1y + b00 * y0y + b01 * y1y],
-                    [a10 * s0x + a11 * s1x + b10 * y0x + b11 * y1x, a10 * s0y + a11 * s1y + b10 * y0y + b11 * y1y]]
+        self._xc = [
+            [a00 * s0x + a01 * s1x + b00 * y0x + b01 * y1x, a00 * s0y + a01 * s1y + b00 * y0y + b01 * y1y],
+            [a10 * s0x + a11 * s1x + b10 * y0x + b11 * y1x, a10 * s0y + a11 * s1y + b10 * y0y + b11 * y1y],
+        ]
         return c0 * s0x + c1 * s1x + d0 * y0x + d1 * y1x, c0 * s0y + c1 * s1y + d0 * y0y + d1 * y1y
 
     def step(self, y, n_periods: int = 1) -> np.ndarray:
@@ -416,8 +418,11 @@ class Controller:
         mujoco.mju_mulMatMat(R_out, arm.R_W_hand, self._R_B_handle_T[i])
         (r0, r1, r2), (b0, b1, b2) = R_out.tolist(), self._p_B_handle_f[i]
         (h0, h1, h2), (v0, v1, v2, w0, w1, w2) = arm.p_W_hand.tolist(), arm.V_W_hand.tolist()
-        p = [h0 - (r0[0] * b0 + r0[1] * b1 + r0[2] * b2), h1 - (r1[0] * b0 + r1[1] * b1 + r1[2] * b2),
-             h2 - (r2[0] * b0 + r2[1] * b1 + r2[2] * b2)]
+        p = [
+            h0 - (r0[0] * b0 + r0[1] * b1 + r0[2] * b2),
+            h1 - (r1[0] * b0 + r1[1] * b1 + r1[2] * b2),
+            h2 - (r2[0] * b0 + r2[1] * b1 + r2[2] * b2),
+        ]
         d0, d1, d2 = p[0] - h0, p[1] - h1, p[2] - h2  # hand to base (w x d: cross3 written out)
         v = [v0 + (w1 * d2 - w2 * d1), v1 + (w2 * d0 - w0 * d2), v2 + (w0 * d1 - w1 * d0)]
         return p, R_out, v, [w0, w1, w2]
@@ -443,8 +448,10 @@ class Controller:
         if w1 == 0.0 or w0 == 0.0:  # one hand: its estimate as it is
             p, _, v, om = self._base_from_arm(0 if w1 == 0.0 else 1, self.R_W_base)
         else:
-            (p0, R0, v0, om0), (p1, R1, v1, om1) = (self._base_from_arm(0, self._R_arm[0]),
-                                                    self._base_from_arm(1, self._R_arm[1]))
+            (p0, R0, v0, om0), (p1, R1, v1, om1) = (
+                self._base_from_arm(0, self._R_arm[0]),
+                self._base_from_arm(1, self._R_arm[1]),
+            )
             p = [w0 * p0[0] + w1 * p1[0], w0 * p0[1] + w1 * p1[1], w0 * p0[2] + w1 * p1[2]]
             v = [w0 * v0[0] + w1 * v1[0], w0 * v0[1] + w1 * v1[1], w0 * v0[2] + w1 * v1[2]]
             om = [w0 * om0[0] + w1 * om1[0], w0 * om0[1] + w1 * om1[1], w0 * om0[2] + w1 * om1[2]]
@@ -580,8 +587,9 @@ class Controller:
         holds with must be closed and the others open, except arm 2 while its grasp is requested
         (:data:`GRIP_2`) and arm 1 while its release is (:data:`RELEASE_1`). Judged on the state of the
         last tick, before the next one reads the status."""
-        return unexpected_grip(grip_closed, (self._holding[0], self._holding[1]),
-                               (self.phase == RELEASE_1, self.phase == GRIP_2))
+        return unexpected_grip(
+            grip_closed, (self._holding[0], self._holding[1]), (self.phase == RELEASE_1, self.phase == GRIP_2)
+        )
 
     # ----- the step ------------------------------------------------------------------------------
 
@@ -641,7 +649,11 @@ class Controller:
         th_x, th_y = xf[1]
         two_l = self._two_l
         r_x, r_y = pb[0] - p_ref[0], pb[1] - p_ref[1]
-        u = self._K.step_floats(((r_x, r_y), (r_x + two_l * th_x, r_y + two_l * th_y)), n) if self.tip_seen else (0.0, 0.0)
+        u = (
+            self._K.step_floats(((r_x, r_y), (r_x + two_l * th_x, r_y + two_l * th_y)), n)
+            if self.tip_seen
+            else (0.0, 0.0)
+        )
         if self._t_resumed is not None:  # ramp the stabilising force back in after a safe state
             s_r = (t - self._t_resumed) / cfg.resume_ramp_s if cfg.resume_ramp_s > 0.0 else 1.0
             if s_r >= 1.0:
@@ -697,8 +709,9 @@ class Controller:
         self.skipped_periods += n - 1
         return n
 
-    def _base_wrench(self, xf: list, u, p_b: list, R_base: np.ndarray, v_b: list, w_b: list,
-                     p_ref_z: float) -> tuple[list, list, list, list]:
+    def _base_wrench(
+        self, xf: list, u, p_b: list, R_base: np.ndarray, v_b: list, w_b: list, p_ref_z: float
+    ) -> tuple[list, list, list, list]:
         """The base's acceleration and the wrench that produces it, world frame, 3 floats each:
         ``(a_lin, alpha, F_base, T_base)``; shared by the hands by :meth:`_hold_torque`.
 
@@ -718,15 +731,22 @@ class Controller:
         kp, kd = cfg.base_kp_rot, cfg.base_kd_rot
         al0, al1, al2 = kp * e0 - kd * w_b[0], kp * e1 - kd * w_b[1], kp * e2 - kd * w_b[2]
         F_base = [-u_x, -u_y, self._m_total * (paper.G_MPS2 + a_z)]
-        Fp_x, Fp_y = geom.base_mass_kg * a_x + u_x, geom.base_mass_kg * a_y + u_y  # force the pendulum exerts on the base
+        Fp_x, Fp_y = (
+            geom.base_mass_kg * a_x + u_x,
+            geom.base_mass_kg * a_y + u_y,
+        )  # force the pendulum exerts on the base
         h = geom.pivot_height_m
         (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = self._I_B_base
-        T_base = [(i00 * al0 + i01 * al1 + i02 * al2) - h * Fp_y, (i10 * al0 + i11 * al1 + i12 * al2) + h * Fp_x,
-                  i20 * al0 + i21 * al1 + i22 * al2]
+        T_base = [
+            (i00 * al0 + i01 * al1 + i02 * al2) - h * Fp_y,
+            (i10 * al0 + i11 * al1 + i12 * al2) + h * Fp_x,
+            i20 * al0 + i21 * al1 + i22 * al2,
+        ]
         return [a_x, a_y, a_z], [al0, al1, al2], F_base, T_base
 
-    def _hold_torque(self, i: int, share: float, base: tuple, p_b: list, R_base: np.ndarray, v_b: list,
-                     w_b: list) -> None:
+    def _hold_torque(
+        self, i: int, share: float, base: tuple, p_b: list, R_base: np.ndarray, v_b: list, w_b: list
+    ) -> None:
         """Eq. 12 for hand ``i`` applying ``share`` of the base's wrench ``base`` (:meth:`_base_wrench`)
         at the base pose and twist ``p_b``, ``R_base``, ``v_b``, ``w_b``: fills ``tau[i]``,
         ``qdd_cmd[i]`` and ``f_W_hand[i]``."""
@@ -739,14 +759,19 @@ class Controller:
         T_i = [share * T0 - (r1 * f2 - r2 * f1), share * T1 - (r2 * f0 - r0 * f2), share * T2 - (r0 * f1 - r1 * f0)]
         (al0, al1, al2), (w0, w1, w2) = alpha, w_b
         c0, c1, c2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0  # w x r, then w x (w x r)
-        a_lin = [a0 + (al1 * r2 - al2 * r1) + (w1 * c2 - w2 * c1), a1 + (al2 * r0 - al0 * r2) + (w2 * c0 - w0 * c2),
-                 a2 + (al0 * r1 - al1 * r0) + (w0 * c1 - w1 * c0)]
+        a_lin = [
+            a0 + (al1 * r2 - al2 * r1) + (w1 * c2 - w2 * c1),
+            a1 + (al2 * r0 - al0 * r2) + (w2 * c0 - w0 * c2),
+            a2 + (al0 * r1 - al1 * r0) + (w0 * c1 - w1 * c0),
+        ]
         F_i = [f0, f1, f2]
         if i == 1 and self.phase in (GRIP_2, SWITCH):
             # While the fingers close, hold arm 2's hand still relative to the base at the pose the
             # weld locks: it damps the small hand-to-base velocity left from tracking, so the
             # stiffening weld has nothing to squeeze out. Fades out over the settling time.
-            fade = 1.0 - min(1.0, (self._t_rel - self._t_phase) / cfg.settle_after_grip_s) if self.phase == SWITCH else 1.0
+            fade = (
+                1.0 - min(1.0, (self._t_rel - self._t_phase) / cfg.settle_after_grip_s) if self.phase == SWITCH else 1.0
+            )
             b0, b1, b2 = self._p_B_hand2.tolist()
             r_lock = [R_k[0] * b0 + R_k[1] * b1 + R_k[2] * b2 for R_k in R_base.tolist()]
             w_x_r_lock = cross3(w_b, r_lock)
@@ -782,14 +807,21 @@ class Controller:
         else:
             # parked: joint-space PD to the home configuration (floats: 6 values)
             kp, kd = cfg.free_kp_lin * 0.25, cfg.free_kd_lin * 0.5
-            qdd = [kp * (h - q) - kd * qd for h, q, qd in zip(self._home_q_f[i], arm._qpos.tolist(), arm._qvel.tolist())]
+            qdd = [
+                kp * (h - q) - kd * qd for h, q, qd in zip(self._home_q_f[i], arm._qpos.tolist(), arm._qvel.tolist())
+            ]
             self._qdd_rows[i][:] = qdd
             arm.joint_space_torque(qdd, out=self._tau_rows[i])
             return
         (h0, h1, h2), (V0, V1, V2, V3, V4, V5) = arm.p_W_hand.tolist(), arm.V_W_hand.tolist()
         e0, e1, e2 = self._rotation_error(R_t, arm.R_W_hand)
         kp, kd, kp_r, kd_r = cfg.free_kp_lin, cfg.free_kd_lin, cfg.free_kp_rot, cfg.free_kd_rot
-        a_hand = [kp * (p_t[0] - h0) + kd * (v_t[0] - V0), kp * (p_t[1] - h1) + kd * (v_t[1] - V1),
-                  kp * (p_t[2] - h2) + kd * (v_t[2] - V2), kp_r * e0 - kd_r * V3, kp_r * e1 - kd_r * V4,
-                  kp_r * e2 - kd_r * V5]
+        a_hand = [
+            kp * (p_t[0] - h0) + kd * (v_t[0] - V0),
+            kp * (p_t[1] - h1) + kd * (v_t[1] - V1),
+            kp * (p_t[2] - h2) + kd * (v_t[2] - V2),
+            kp_r * e0 - kd_r * V3,
+            kp_r * e1 - kd_r * V4,
+            kp_r * e2 - kd_r * V5,
+        ]
         arm.torque(a_hand, qdd_out=self._qdd_rows[i], tau_out=self._tau_rows[i])

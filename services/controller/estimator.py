@@ -109,7 +109,9 @@ class TipDelayEstimator:
         self.H_tip = np.asarray(C[1:2])  # r + 2 l theta
         self.T_s = T_s
         self.config = config
-        G = np.column_stack([self.Bd[:, 0] * config.sigma_force_N, np.array([0.0, 0.0, 0.0, T_s]) * config.sigma_theta_ddot_radps2])
+        G = np.column_stack(
+            [self.Bd[:, 0] * config.sigma_force_N, np.array([0.0, 0.0, 0.0, T_s]) * config.sigma_theta_ddot_radps2]
+        )
         Qn = G @ G.T + 1e-12 * np.eye(4)
         R1 = np.diag([config.sigma_r_m**2, config.sigma_rdot_mps**2])
         R2 = np.array([[config.sigma_tip_m**2]])
@@ -190,8 +192,14 @@ class TipDelayEstimator:
             return float(self.theta_std_rad[-1]) if np.isfinite(j) else float("inf")
         return float(self.theta_std_rad[max(0, round(j))])
 
-    def reset(self, t_s: float, r: np.ndarray, r_dot: np.ndarray, theta: np.ndarray | None = None,
-              t_tip_capture_s: float = -np.inf) -> None:
+    def reset(
+        self,
+        t_s: float,
+        r: np.ndarray,
+        r_dot: np.ndarray,
+        theta: np.ndarray | None = None,
+        t_tip_capture_s: float = -np.inf,
+    ) -> None:
         """Start at base position ``r`` (2,) and velocity ``r_dot`` (2,), upright at rest, or at the
         tilt ``theta`` (2,, rad; at rest) measured from a tip estimate captured at ``t_tip_capture_s``
         (its covariance then counts from that capture: :meth:`theta_std`). The buffer is emptied."""
@@ -248,10 +256,12 @@ class TipDelayEstimator:
         ux, uy = u
         a00, a01, a02, a03, b0, a10, a11, a12, a13, b1, a20, a21, a22, a23, b2, a30, a31, a32, a33, b3 = self._AdBd_flat
         # written out row by row (a list comprehension over the rows costs twice as much)
-        return [[a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * ux, a00 * y0 + a01 * y1 + a02 * y2 + a03 * y3 + b0 * uy],
-                [a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * ux, a10 * y0 + a11 * y1 + a12 * y2 + a13 * y3 + b1 * uy],
-                [a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * ux, a20 * y0 + a21 * y1 + a22 * y2 + a23 * y3 + b2 * uy],
-                [a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * ux, a30 * y0 + a31 * y1 + a32 * y2 + a33 * y3 + b3 * uy]]
+        return [
+            [a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * ux, a00 * y0 + a01 * y1 + a02 * y2 + a03 * y3 + b0 * uy],
+            [a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * ux, a10 * y0 + a11 * y1 + a12 * y2 + a13 * y3 + b1 * uy],
+            [a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * ux, a20 * y0 + a21 * y1 + a22 * y2 + a23 * y3 + b2 * uy],
+            [a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * ux, a30 * y0 + a31 * y1 + a32 * y2 + a33 * y3 + b3 * uy],
+        ]
 
     def _correct(self, x: list, z1) -> list:
         """Posterior of the prior ``x`` (rows of 2 floats) after ``z1 = ((r_x, r_y), (rd_x, rd_y))``:
@@ -260,10 +270,12 @@ class TipDelayEstimator:
         (x0, y0), (x1, y1), (x2, y2), (x3, y3) = x
         ex, ey, edx, edy = rx - x0, ry - y0, rdx - x2, rdy - y2
         l00, l01, l10, l11, l20, l21, l30, l31 = self._L1_flat
-        return [[x0 + (l00 * ex + l01 * edx), y0 + (l00 * ey + l01 * edy)],
-                [x1 + (l10 * ex + l11 * edx), y1 + (l10 * ey + l11 * edy)],
-                [x2 + (l20 * ex + l21 * edx), y2 + (l20 * ey + l21 * edy)],
-                [x3 + (l30 * ex + l31 * edx), y3 + (l30 * ey + l31 * edy)]]
+        return [
+            [x0 + (l00 * ex + l01 * edx), y0 + (l00 * ey + l01 * edy)],
+            [x1 + (l10 * ex + l11 * edx), y1 + (l10 * ey + l11 * edy)],
+            [x2 + (l20 * ex + l21 * edx), y2 + (l20 * ey + l21 * edy)],
+            [x3 + (l30 * ex + l31 * edx), y3 + (l30 * ey + l31 * edy)],
+        ]
 
     def set_input(self, u) -> None:
         """Record the hand force ``u`` (2 floats: N, per axis) applied from this tick to the next."""

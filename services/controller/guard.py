@@ -155,13 +155,21 @@ class InputGuard:
     returns the previous decision object: the per-tick path allocates nothing.
     """
 
-    def __init__(self, joint_stale_s: float, tip_stale_s: float, theta_std_max_rad: float = THETA_STD_MAX_RAD,
-                 resume_tips: int = RESUME_TIPS, theta_resume_max_rad: float = THETA_RESUME_MAX_RAD) -> None:
+    def __init__(
+        self,
+        joint_stale_s: float,
+        tip_stale_s: float,
+        theta_std_max_rad: float = THETA_STD_MAX_RAD,
+        resume_tips: int = RESUME_TIPS,
+        theta_resume_max_rad: float = THETA_RESUME_MAX_RAD,
+    ) -> None:
         if not (joint_stale_s > 0.0 and tip_stale_s > 0.0):
             raise ValueError(f"age limits must be > 0 s, got joint {joint_stale_s}, tip {tip_stale_s}")
         if not (theta_std_max_rad > 0.0 and theta_resume_max_rad > 0.0 and resume_tips >= 1):
-            raise ValueError(f"theta limits must be > 0 rad and resume_tips >= 1, got {theta_std_max_rad}, "
-                             f"{theta_resume_max_rad}, {resume_tips}")
+            raise ValueError(
+                f"theta limits must be > 0 rad and resume_tips >= 1, got {theta_std_max_rad}, "
+                f"{theta_resume_max_rad}, {resume_tips}"
+            )
         self.joint_stale_s = joint_stale_s
         self.tip_stale_s = tip_stale_s
         self.theta_std_max_rad = theta_std_max_rad
@@ -198,8 +206,7 @@ class InputGuard:
         """In the safe state with fresh inputs, counting new tip estimates before resuming."""
         return self.fresh_tips > 0
 
-    def _fault_of(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool,
-                  theta_std_rad: float) -> str:
+    def _fault_of(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool, theta_std_rad: float) -> str:
         if self.restart_fault:
             return self.restart_fault
         if self.grip_fault:
@@ -215,14 +222,24 @@ class InputGuard:
         if self._resumed and theta_std_rad <= self.theta_std_max_rad:
             self._resumed = False
         if tip_age_s is not None and theta_std_rad > self.theta_std_max_rad and not self.fault and not self._resumed:
-            return (f"tip estimate stale: predicted theta std {theta_std_rad:.3f} rad "
-                    f"(limit {self.theta_std_max_rad:g} rad) after {tip_age_s * 1e3:.1f} ms")
+            return (
+                f"tip estimate stale: predicted theta std {theta_std_rad:.3f} rad "
+                f"(limit {self.theta_std_max_rad:g} rad) after {tip_age_s * 1e3:.1f} ms"
+            )
         return ""
 
-    def check(self, joint_age_s: float, tip_age_s: float | None, plant_running: bool,
-              restarted: str = "", grip_fault: str = "", theta_std_rad: float = 0.0,
-              tip_theta_rad: float | None = None, tip_t_capture_s: float | None = None,
-              resume_theta_std_rad: float | None = None) -> GuardDecision:
+    def check(
+        self,
+        joint_age_s: float,
+        tip_age_s: float | None,
+        plant_running: bool,
+        restarted: str = "",
+        grip_fault: str = "",
+        theta_std_rad: float = 0.0,
+        tip_theta_rad: float | None = None,
+        tip_t_capture_s: float | None = None,
+        resume_theta_std_rad: float | None = None,
+    ) -> GuardDecision:
         """Judge one tick's inputs.
 
         ``joint_age_s``: age (s) of the staler arm's newest joint state; ``tip_age_s``: age (s) of
@@ -266,16 +283,17 @@ class InputGuard:
         self._counted = [first] if first is not None else []
         self.fresh_tips = len(self._counted)
 
-    def _recover(self, tip_theta_rad: float | None, t_capture_s: float | None,
-                 resume_std_rad: float | None) -> str:
+    def _recover(self, tip_theta_rad: float | None, t_capture_s: float | None, resume_std_rad: float | None) -> str:
         """The fault while recovering (the module doc's rule): the current one until ``resume_tips``
         consistent new tip estimates came over the dwell within the ride-through bound, "" then; a
         failed recovery (kept for good) if one of them is tilted beyond the limit."""
         if tip_theta_rad is None:
             return self.fault
         if tip_theta_rad > self.theta_resume_max_rad:
-            self.recover_fault = (f"cannot recover: theta {tip_theta_rad:.2f} rad > {self.theta_resume_max_rad:.2f} rad "
-                                  f"(after: {self.fault})")
+            self.recover_fault = (
+                f"cannot recover: theta {tip_theta_rad:.2f} rad > {self.theta_resume_max_rad:.2f} rad "
+                f"(after: {self.fault})"
+            )
             self._count_again()
             return self.recover_fault
         t = t_capture_s if t_capture_s is not None else float(len(self._counted))  # evenly spaced
@@ -303,8 +321,9 @@ class InputGuard:
         return abs(theta - predicted) <= RESUME_INNOVATION_MAX_RAD
 
 
-def missing_start_inputs(js: JointState | None, gs: list[GripStatus | None], tip: TipEstimate | None,
-                         tau_matched: bool, need_tip: bool) -> list[str]:
+def missing_start_inputs(
+    js: JointState | None, gs: list[GripStatus | None], tip: TipEstimate | None, tau_matched: bool, need_tip: bool
+) -> list[str]:
     """What the first tick still lacks ([] when it can run), each naming its source.
 
     ``js``: the newest period message (both arms' joint states, None before the first);
@@ -319,6 +338,7 @@ def missing_start_inputs(js: JointState | None, gs: list[GripStatus | None], tip
     if need_tip and tip is None:
         missing.append("tip estimate (vision)")
     elif need_tip and not tip.found:
-        missing.append(f"tip estimate with the tip found (vision: the newest, of t={tip.t_capture_s:.3f} s, "
-                       "did not find it)")
+        missing.append(
+            f"tip estimate with the tip found (vision: the newest, of t={tip.t_capture_s:.3f} s, did not find it)"
+        )
     return missing

@@ -43,8 +43,10 @@ class PeriodRelease:
                 self.epoch = msg.epoch
             elif msg.epoch != self.epoch:
                 if not self.restarted:
-                    self.restarted = (f"plant restarted: new epoch {msg.epoch:#018x} (was {self.epoch:#018x}, "
-                                      f"period {self._released}); restart the controller")
+                    self.restarted = (
+                        f"plant restarted: new epoch {msg.epoch:#018x} (was {self.epoch:#018x}, "
+                        f"period {self._released}); restart the controller"
+                    )
                 return
             released = self._released
             if msg.k <= released:

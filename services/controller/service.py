@@ -97,12 +97,12 @@ import msgpack
 import numpy as np
 import zenoh
 
+from services.controller.build import build_controller, controller_config
 from services.controller.controller import DONE, ControllerOutputs
 from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
-from services.controller.tick_record import TickRecord
 from services.controller.release import PeriodRelease
-from services.controller.build import build_controller, controller_config
 from services.controller.supervised import START_FAILED, SupervisedController
+from services.controller.tick_record import TickRecord
 from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
 from shared import keys, rig
 from shared.config import DEFAULTS, RunConfig
@@ -155,7 +155,6 @@ class ControllerServiceConfig:
             raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
 
 
-
 class MessagePacker:
     """Payloads of one message type, byte for byte what ``msg_cls(...).encode()`` gives
     (``tests/test_controller_parts.py``), packed from a map kept for the purpose: the generic encode
@@ -191,8 +190,10 @@ class TorqueEncoder:
     def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int) -> list[bytes]:
         """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns)`` for both arms, in
         the order of ``keys.ARMS``; ``tau`` (2, 6) float64."""
-        return [p.pack(seq=seq, t_sim_s=t_s, k=k, tau=row, t_recv_ns=t_recv_ns)
-                for p, row in zip(self._packers, tau.tolist())]
+        return [
+            p.pack(seq=seq, t_sim_s=t_s, k=k, tau=row, t_recv_ns=t_recv_ns)
+            for p, row in zip(self._packers, tau.tolist())
+        ]
 
 
 class _ControllerNode:
@@ -255,8 +256,9 @@ class _ControllerNode:
     def build(self, home_q: np.ndarray) -> None:
         """Load the controller's arm models (start-up only)."""
         run = self.cfg.run
-        self.sup.attach(build_controller(rig.DEFAULT_PARAMS, named_scenario(run.scenario), controller_config(run),
-                                         home_q))
+        self.sup.attach(
+            build_controller(rig.DEFAULT_PARAMS, named_scenario(run.scenario), controller_config(run), home_q)
+        )
 
     def wait_start(self, stop: threading.Event) -> JointState | None:
         """Block until every input of the first tick is in
@@ -269,8 +271,9 @@ class _ControllerNode:
             js = self.js_inbox.latest()[0]
             gs = [ib.latest()[0] for ib in self.grip_inbox]
             pubs_ok = all(p.matching_status.matching for p in self.pub_tau)
-            self.waiting_for = missing_start_inputs(js, gs, self.tip_inbox.latest()[0], pubs_ok,
-                                                    need_tip=not self.cfg.run.lockstep)
+            self.waiting_for = missing_start_inputs(
+                js, gs, self.tip_inbox.latest()[0], pubs_ok, need_tip=not self.cfg.run.lockstep
+            )
             if not self.waiting_for:
                 self.grip_closed = [g.closed for g in gs]
                 return js
@@ -316,13 +319,24 @@ class _ControllerNode:
 
     def start_fault(self, missing: list[str]) -> None:
         """Report inputs that never came: log, status, and a ControllerState carrying the fault."""
-        self.start_fault_text = (f"start-up fault: after {self.cfg.start_timeout_s:g} s still missing "
-                                 f"{'; '.join(missing)}")
+        self.start_fault_text = (
+            f"start-up fault: after {self.cfg.start_timeout_s:g} s still missing {'; '.join(missing)}"
+        )
         self.sup.fail_start()
         log.error("%s; no torques were sent (the plant has not started)", self.start_fault_text)
-        self.pub_state.put(ControllerState(seq=self.seq["state"], t_sim_s=0.0, k=0, phase=START_FAILED,
-                                           rho=np.zeros(2), f_W_hand=np.zeros((2, 3)), theta_hat=np.zeros(2),
-                                           p_W_base_hat=np.zeros(3), fault=self.start_fault_text).encode())
+        self.pub_state.put(
+            ControllerState(
+                seq=self.seq["state"],
+                t_sim_s=0.0,
+                k=0,
+                phase=START_FAILED,
+                rho=np.zeros(2),
+                f_W_hand=np.zeros((2, 3)),
+                theta_hat=np.zeros(2),
+                p_W_base_hat=np.zeros(3),
+                fault=self.start_fault_text,
+            ).encode()
+        )
         self.seq["state"] += 1
 
     # ----- publication ------------------------------------------------------------------------------
@@ -336,8 +350,9 @@ class _ControllerNode:
 
     def publish_grip(self, arm_index: int, close: bool, t_s: float) -> int:
         self.request_id += 1
-        cmd = GripCommand(seq=self.seq["grip"], t_sim_s=t_s, arm=keys.ARMS[arm_index], close=close,
-                          request_id=self.request_id)
+        cmd = GripCommand(
+            seq=self.seq["grip"], t_sim_s=t_s, arm=keys.ARMS[arm_index], close=close, request_id=self.request_id
+        )
         self.seq["grip"] += 1
         self.pub_grip[arm_index].put(cmd.encode())
         return self.request_id
@@ -345,9 +360,19 @@ class _ControllerNode:
     def publish_state(self, k: int, t_s: float, out) -> None:
         guard = self.sup.guard
         phase = ABORTED_PHASE if guard.for_good else out.phase
-        self.pub_state.put(self.state_packer.pack(seq=self.seq["state"], t_sim_s=t_s, k=k, phase=phase, rho=out.rho,
-                                                  f_W_hand=out.f_W_hand, theta_hat=out.theta_hat,
-                                                  p_W_base_hat=out.p_W_base_hat, fault=guard.fault))
+        self.pub_state.put(
+            self.state_packer.pack(
+                seq=self.seq["state"],
+                t_sim_s=t_s,
+                k=k,
+                phase=phase,
+                rho=out.rho,
+                f_W_hand=out.f_W_hand,
+                theta_hat=out.theta_hat,
+                p_W_base_hat=out.p_W_base_hat,
+                fault=guard.fault,
+            )
+        )
         self.seq["state"] += 1
 
     def publish_timing(self, t_s: float, force: bool = False) -> None:
@@ -373,19 +398,30 @@ class _ControllerNode:
         older than its buffer) and its largest innovation (sigmas), as in the record's
         :class:`~shared.records.ControllerFacts`, and refused by the gate (:meth:`TipGate.counts`)."""
         f = self.sup.facts() if self.sup.attached else None
-        return {"tip_updates": f.tip_updates if f else 0, "tip_outliers": f.tip_outliers if f else 0,
-                "tip_rejected_stale": f.tip_rejected_stale if f else 0,
-                "max_innovation_sigmas": f.max_innovation_sigmas if f else 0.0, **self.tip_gate.counts()}
+        return {
+            "tip_updates": f.tip_updates if f else 0,
+            "tip_outliers": f.tip_outliers if f else 0,
+            "tip_rejected_stale": f.tip_rejected_stale if f else 0,
+            "max_innovation_sigmas": f.max_innovation_sigmas if f else 0.0,
+            **self.tip_gate.counts(),
+        }
 
     def write_record(self) -> None:
         """Write the :class:`~shared.records.ControllerRecord` (once; not without ``record_path``)."""
         if self.cfg.record_path is None or self.record_written:
             return
         run = self.cfg.run
-        self.record.to_record(self.timing, facts=self.sup.facts(), mode="lockstep" if run.lockstep else "realtime",
-                              ticks=self.ticks, overruns=self.overruns, skipped=self.skipped,
-                              scheduling=self.rt_report.summary() if self.rt_report else "not requested",
-                              tip_gate=self.tip_gate.counts(), run=run).save(Path(self.cfg.record_path))
+        self.record.to_record(
+            self.timing,
+            facts=self.sup.facts(),
+            mode="lockstep" if run.lockstep else "realtime",
+            ticks=self.ticks,
+            overruns=self.overruns,
+            skipped=self.skipped,
+            scheduling=self.rt_report.summary() if self.rt_report else "not requested",
+            tip_gate=self.tip_gate.counts(),
+            run=run,
+        ).save(Path(self.cfg.record_path))
         self.record_written = True
         log.info("record of %d ticks written to %s", self.record.n, self.cfg.record_path)
 
@@ -402,12 +438,16 @@ class _ControllerNode:
             "ticks": self.ticks,
             "run": run.as_dict(),
             "declared": self.ports.declared(),
-            "rates_hz": {"torque_cmd": keys.row("torque_cmd").rate_hz(run),
-                         "controller_state": keys.row("controller_state").rate_hz(run)},
-            "received": {"period_state": self.js_inbox.received,
-                         "tip_estimate": self.tip_inbox.received,
-                         "grip_status": sum(ib.received for ib in self.grip_inbox),
-                         "plant_fault": self.plant_inbox.received},
+            "rates_hz": {
+                "torque_cmd": keys.row("torque_cmd").rate_hz(run),
+                "controller_state": keys.row("controller_state").rate_hz(run),
+            },
+            "received": {
+                "period_state": self.js_inbox.received,
+                "tip_estimate": self.tip_inbox.received,
+                "grip_status": sum(ib.received for ib in self.grip_inbox),
+                "plant_fault": self.plant_inbox.received,
+            },
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             **self.tip_counts(),
@@ -477,8 +517,9 @@ class _LockstepInputs:
         return est.p_W_tip_xy if est.found else None
 
 
-def _lockstep_tick(node: _ControllerNode, k: int, js: JointState, tips: DueTips,
-                   stop: threading.Event) -> ControllerOutputs:
+def _lockstep_tick(
+    node: _ControllerNode, k: int, js: JointState, tips: DueTips, stop: threading.Event
+) -> ControllerOutputs:
     """:meth:`SupervisedController.period` on sim-time ages (as :func:`handover.sim.run`), execute a
     grip request (await its GripStatus reply), publish ``TorqueCommand(k)``: the new torques, or in
     the safe state the held ones (the plant waits for every period's)."""
@@ -503,8 +544,14 @@ def _lockstep_tick(node: _ControllerNode, k: int, js: JointState, tips: DueTips,
     node.publish_torques(k, t_s, out.tau, node.js_inbox.latest()[1])
     compute_us = (time.monotonic_ns() - t0_ns - wait_ns) * 1e-3
     now_ns = time.monotonic_ns()
-    node.timing.record(k, 0.0, compute_us, (now_ns - node.js_inbox.latest()[1]) * 1e-6,
-                       (now_ns - node.tip_inbox.latest()[1]) * 1e-6 if node.tip_inbox.received else -1.0, False)
+    node.timing.record(
+        k,
+        0.0,
+        compute_us,
+        (now_ns - node.js_inbox.latest()[1]) * 1e-6,
+        (now_ns - node.tip_inbox.latest()[1]) * 1e-6 if node.tip_inbox.received else -1.0,
+        False,
+    )
     node.count_tick(k, t_s, out)
     return out
 
@@ -589,16 +636,27 @@ class _RealtimeLoop:
         tips = NO_TIPS
         if tip is not None and tip.seq != self.guard_tip_seq:
             self.guard_tip_seq = tip.seq
-            tips = DueTips(tip.t_capture_s, tip.t_capture_s, tip.p_W_tip_xy) if tip.found else \
-                DueTips(tip.t_capture_s, None, None)
+            tips = (
+                DueTips(tip.t_capture_s, tip.t_capture_s, tip.p_W_tip_xy)
+                if tip.found
+                else DueTips(tip.t_capture_s, None, None)
+            )
         self.plant_running = self.plant_running or js.k > 0
         self.joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
             node.grip_closed[i] = ib.latest()[0].closed
         q2, qd2 = node.readings(js)
-        decision, computed = node.sup.period(js.t_sim_s, self.joint_age_ns * 1e-9, tips, q2, qd2, node.grip(),
-                                             self.plant_running, node.release.restarted if node.release else "",
-                                             compute=item is not None)
+        decision, computed = node.sup.period(
+            js.t_sim_s,
+            self.joint_age_ns * 1e-9,
+            tips,
+            q2,
+            qd2,
+            node.grip(),
+            self.plant_running,
+            node.release.restarted if node.release else "",
+            compute=item is not None,
+        )
         if decision.transition is not Transition.NONE:
             node.on_transition(decision)
         return computed
@@ -628,10 +686,16 @@ class _RealtimeLoop:
         node, wake_ns = self.node, self.wake_ns
         overran = end_ns - r_ns > self.period_ns
         node.overruns += overran
-        node.timing.record(k, (wake_ns - r_ns) * 1e-3, (end_ns - wake_ns) * 1e-3,
-                           max(self.joint_age_ns, 0) * 1e-6,
-                           tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0, overran)
+        node.timing.record(
+            k,
+            (wake_ns - r_ns) * 1e-3,
+            (end_ns - wake_ns) * 1e-3,
+            max(self.joint_age_ns, 0) * 1e-6,
+            tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0,
+            overran,
+        )
         return overran
+
 
 def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event | None = None) -> int:
     """Run the controller service until ``stop`` is set; returns the exit code."""
@@ -641,9 +705,14 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
         presence = Presence(session, "controller", cfg.rig, node.status, log)
         code = 0
         try:
-            log.info("controller up (%s, scenario %s, switching %s, rig %s); waiting up to %g s for the first "
-                     "inputs", "lockstep" if cfg.run.lockstep else "real time", cfg.run.scenario, cfg.run.switching,
-                     cfg.rig, cfg.start_timeout_s)
+            log.info(
+                "controller up (%s, scenario %s, switching %s, rig %s); waiting up to %g s for the first inputs",
+                "lockstep" if cfg.run.lockstep else "real time",
+                cfg.run.scenario,
+                cfg.run.switching,
+                cfg.rig,
+                cfg.start_timeout_s,
+            )
             first = node.wait_start(stop)
             if first is not None:
                 node.build(np.array(first.q))

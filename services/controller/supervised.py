@@ -87,8 +87,16 @@ class SupervisedController:
         """What the controller and its guard know of the run so far (for the summary and the record)."""
         c, g = self.controller, self.guard
         est = c.estimator
-        return ControllerFacts(dict(c.phase_times), est.tip_updates, est.tip_outliers, est.tip_rejected_stale,
-                               round(est.max_innovation_sigmas, 2), g.safe_state_events, g.last_fault, g.fault)
+        return ControllerFacts(
+            dict(c.phase_times),
+            est.tip_updates,
+            est.tip_outliers,
+            est.tip_rejected_stale,
+            round(est.max_innovation_sigmas, 2),
+            g.safe_state_events,
+            g.last_fault,
+            g.fault,
+        )
 
     def start(self) -> None:
         """The first tick's inputs are in: the run starts."""
@@ -102,8 +110,15 @@ class SupervisedController:
         """The guard's tip age at period time ``t_s`` (the module docstring's definition)."""
         return None if self.t_tip_delivered_s is None else t_s - self.t_tip_delivered_s
 
-    def judge(self, t_s: float, joint_age_s: float, tips: DueTips, grip_closed: tuple[bool, bool],
-              plant_running: bool = True, restarted: str = "") -> GuardDecision:
+    def judge(
+        self,
+        t_s: float,
+        joint_age_s: float,
+        tips: DueTips,
+        grip_closed: tuple[bool, bool],
+        plant_running: bool = True,
+        restarted: str = "",
+    ) -> GuardDecision:
         """The guard's decision at period time ``t_s`` (s, sim) on the joint readings' age
         ``joint_age_s`` (s, the runner's clock), the tip estimates ``tips`` new at this check, the
         newest grip status ``grip_closed`` (arm 1, arm 2), whether the plant has left its initial
@@ -119,14 +134,24 @@ class SupervisedController:
         if guard.fault and tip_t is not None and tip_xy is not None and counts_for_resume(t_s - tip_t):
             tip_theta = float(np.abs(c.tip_theta(tip_xy)).max())
             resume_t, resume_std = tip_t, c.resumed_theta_std(t_s, tip_t)
-        decision = guard.check(joint_age_s, self.tip_age_s(t_s), plant_running, restarted, c.grip_fault(grip_closed),
-                               c.theta_std(), tip_theta, resume_t, resume_std)
+        decision = guard.check(
+            joint_age_s,
+            self.tip_age_s(t_s),
+            plant_running,
+            restarted,
+            c.grip_fault(grip_closed),
+            c.theta_std(),
+            tip_theta,
+            resume_t,
+            resume_std,
+        )
         if decision.transition is not Transition.NONE:
             self._on_transition(t_s, decision, tip_t, tip_xy)
         return decision
 
-    def _on_transition(self, t_s: float, decision: GuardDecision, tip_t: float | None,
-                       tip_xy: np.ndarray | None) -> None:
+    def _on_transition(
+        self, t_s: float, decision: GuardDecision, tip_t: float | None, tip_xy: np.ndarray | None
+    ) -> None:
         if decision.transition is Transition.LEFT and tip_t is not None and tip_xy is not None:
             self.controller.resume(tip_t, tip_xy)  # LEFT comes with a new found estimate
             self.status_phase = DONE if self.out is not None and self.out.phase == DONE else RUNNING
@@ -134,8 +159,11 @@ class SupervisedController:
             return
         if decision.transition is Transition.ENTERED:
             self.status_phase = SAFE_STATE
-            log.error("t=%.3f s safe state: %s; nothing computed, the last torques stay until the plant's "
-                      "watchdog holds", t_s, decision.fault)
+            log.error(
+                "t=%.3f s safe state: %s; nothing computed, the last torques stay until the plant's watchdog holds",
+                t_s,
+                decision.fault,
+            )
         else:  # changed, e.g. stale while the plant restarted
             log.error("t=%.3f s safe state: %s", t_s, decision.fault)
         if self.guard.for_good:
@@ -159,9 +187,18 @@ class SupervisedController:
         if self.just_done:
             self.status_phase = DONE
 
-    def period(self, t_s: float, joint_age_s: float, tips: DueTips, q: np.ndarray, qd: np.ndarray,
-               grip_closed: tuple[bool, bool], plant_running: bool = True, restarted: str = "",
-               compute: bool = True) -> tuple[GuardDecision, bool]:
+    def period(
+        self,
+        t_s: float,
+        joint_age_s: float,
+        tips: DueTips,
+        q: np.ndarray,
+        qd: np.ndarray,
+        grip_closed: tuple[bool, bool],
+        plant_running: bool = True,
+        restarted: str = "",
+        compute: bool = True,
+    ) -> tuple[GuardDecision, bool]:
         """One period (the module docstring's order): :meth:`judge`, then, if ``compute`` (the
         real-time loop judges on wake-ups without a new period too), the controller step on the
         readings ``q``, ``qd`` ((2, 6) rad, rad/s, of ``t_s``) and the newest found tip estimate not

@@ -39,8 +39,7 @@ class TickRecord:
         if i >= self.capacity:
             return
         if not self.outputs:
-            self.outputs = {name: np.zeros((self.capacity, *np.shape(getattr(out, name))))
-                            for name in RECORDED_OUTPUTS}
+            self.outputs = {name: np.zeros((self.capacity, *np.shape(getattr(out, name)))) for name in RECORDED_OUTPUTS}
         self.k[i] = k
         self.t_s[i] = t_s
         o = self.outputs
@@ -55,14 +54,26 @@ class TickRecord:
         (:class:`~shared.records.ControllerRecord`: ``facts``, ``mode``, ``ticks`` ...)."""
         n = self.n
         o = self.outputs or {name: np.zeros((0, *shape)) for name, shape in _EMPTY_SHAPES.items()}
-        return ControllerRecord(k=self.k[:n].copy(), t_s=self.t_s[:n].copy(), holding=self.holding[:n].copy(),
-                                phase=np.array(self.phase, dtype=str), tau=o["tau"][:n].copy(), rho=o["rho"][:n].copy(),
-                                u_N=o["u_N"][:n].copy(), f_W_hand=o["f_W_hand"][:n].copy(),
-                                theta_hat=o["theta_hat"][:n].copy(), p_W_base_hat=o["p_W_base_hat"][:n].copy(),
-                                qdd_cmd=o["qdd_cmd"][:n].copy(),
-                                timing=ControllerTimingRecord(**{m: timing.values(m) for m in TIMING_FIELDS}), **facts)
+        return ControllerRecord(
+            k=self.k[:n].copy(),
+            t_s=self.t_s[:n].copy(),
+            holding=self.holding[:n].copy(),
+            phase=np.array(self.phase, dtype=str),
+            tau=o["tau"][:n].copy(),
+            rho=o["rho"][:n].copy(),
+            u_N=o["u_N"][:n].copy(),
+            f_W_hand=o["f_W_hand"][:n].copy(),
+            theta_hat=o["theta_hat"][:n].copy(),
+            p_W_base_hat=o["p_W_base_hat"][:n].copy(),
+            qdd_cmd=o["qdd_cmd"][:n].copy(),
+            timing=ControllerTimingRecord(**{m: timing.values(m) for m in TIMING_FIELDS}),
+            **facts,
+        )
 
 
-_EMPTY_SHAPES = {name: tuple(d for d in shape[1:] if d is not None) for name, shape in ControllerRecord.SHAPES.items()
-                 if name in RECORDED_OUTPUTS}
+_EMPTY_SHAPES = {
+    name: tuple(d for d in shape[1:] if d is not None)
+    for name, shape in ControllerRecord.SHAPES.items()
+    if name in RECORDED_OUTPUTS
+}
 """The per-tick shape of each recorded output, for a record of no tick."""

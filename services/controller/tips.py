@@ -48,8 +48,9 @@ class TipSchedule:
 
     def __init__(self, camera_every_periods: int, tip_latency_s: float) -> None:
         if camera_every_periods < 1 or not tip_latency_s >= 0.0:
-            raise ValueError(f"camera_every_periods must be >= 1 and tip_latency_s >= 0, got "
-                             f"{camera_every_periods}, {tip_latency_s}")
+            raise ValueError(
+                f"camera_every_periods must be >= 1 and tip_latency_s >= 0, got {camera_every_periods}, {tip_latency_s}"
+            )
         self.camera_every_periods = camera_every_periods
         self.tip_latency_s = tip_latency_s
         self._captures: deque[float] = deque()  # capture times (s) whose estimate is not yet due
@@ -77,6 +78,7 @@ class TipSchedule:
             if xy is not None:
                 t_found, xy_found = delivered, xy
         return DueTips(delivered, t_found, xy_found)
+
 
 SEQ_WINDOW = 120
 """Largest step of ``seq`` accepted within one vision run (2 s of estimates at 60 Hz): a forged
@@ -128,25 +130,35 @@ class TipGate:
                 silent_ns = now_ns - self._last_ns
                 if silent_ns < self.restart_silence_ns:
                     self.rejected_epoch += 1
-                    raise MessageError(f"tip estimate of vision run {msg.epoch:#018x} while run {self.epoch:#018x} "
-                                       f"is live (heard {silent_ns * 1e-6:.0f} ms ago)")
+                    raise MessageError(
+                        f"tip estimate of vision run {msg.epoch:#018x} while run {self.epoch:#018x} "
+                        f"is live (heard {silent_ns * 1e-6:.0f} ms ago)"
+                    )
                 self.vision_restarts += 1
                 self.epoch = None
             if msg.t_capture_s > t_sim_s + AHEAD_S:
                 self.rejected_time += 1
-                raise MessageError(f"tip estimate captured at t={msg.t_capture_s:.3f} s, ahead of the "
-                                   f"controller's t={t_sim_s:.3f} s")
+                raise MessageError(
+                    f"tip estimate captured at t={msg.t_capture_s:.3f} s, ahead of the controller's t={t_sim_s:.3f} s"
+                )
             if self.epoch is not None:
                 if not self.seq < msg.seq <= self.seq + SEQ_WINDOW:
                     self.rejected_order += 1
-                    raise MessageError(f"tip estimate seq {msg.seq} out of order (newest {self.seq}, "
-                                       f"window {SEQ_WINDOW})")
+                    raise MessageError(
+                        f"tip estimate seq {msg.seq} out of order (newest {self.seq}, window {SEQ_WINDOW})"
+                    )
                 if msg.t_capture_s < self.t_capture_s:
                     self.rejected_order += 1
-                    raise MessageError(f"tip estimate captured at t={msg.t_capture_s:.3f} s, before the "
-                                       f"newest one's t={self.t_capture_s:.3f} s")
+                    raise MessageError(
+                        f"tip estimate captured at t={msg.t_capture_s:.3f} s, before the "
+                        f"newest one's t={self.t_capture_s:.3f} s"
+                    )
             self.epoch, self.seq, self.t_capture_s, self._last_ns = msg.epoch, msg.seq, msg.t_capture_s, now_ns
 
     def counts(self) -> dict[str, int]:
-        return {"rejected_tip_epoch": self.rejected_epoch, "rejected_tip_order": self.rejected_order,
-                "rejected_tip_time": self.rejected_time, "vision_restarts": self.vision_restarts}
+        return {
+            "rejected_tip_epoch": self.rejected_epoch,
+            "rejected_tip_order": self.rejected_order,
+            "rejected_tip_time": self.rejected_time,
+            "vision_restarts": self.vision_restarts,
+        }

@@ -71,13 +71,17 @@ class CommandGate:
         if not plant_k - self.lag <= cmd.k <= plant_k:
             with self._lock:
                 self.rejected_window += 1
-            return (f"TorqueCommand.k: period {cmd.k} outside the plant's window [{plant_k - self.lag}, {plant_k}] "
-                    f"({cmd.arm})")
+            return (
+                f"TorqueCommand.k: period {cmd.k} outside the plant's window [{plant_k - self.lag}, {plant_k}] "
+                f"({cmd.arm})"
+            )
         if not self.obeys(cmd.epoch):
             with self._lock:
                 self.rejected_epoch += 1
-            return (f"TorqueCommand.epoch: {cmd.epoch:#018x} is not the controller the plant obeys "
-                    f"({self.epoch:#018x}; {cmd.arm})")
+            return (
+                f"TorqueCommand.epoch: {cmd.epoch:#018x} is not the controller the plant obeys "
+                f"({self.epoch:#018x}; {cmd.arm})"
+            )
         return ""
 
     def grip_verdict(self, cmd: GripCommand) -> str:
@@ -85,8 +89,10 @@ class CommandGate:
         if not self.obeys(cmd.epoch):
             with self._lock:
                 self.rejected_grip_epoch += 1
-            return (f"GripCommand.epoch: {cmd.epoch:#018x} is not the controller the plant obeys "
-                    f"({self.epoch:#018x}; {cmd.arm} {'close' if cmd.close else 'open'}, request {cmd.request_id})")
+            return (
+                f"GripCommand.epoch: {cmd.epoch:#018x} is not the controller the plant obeys "
+                f"({self.epoch:#018x}; {cmd.arm} {'close' if cmd.close else 'open'}, request {cmd.request_id})"
+            )
         return ""
 
     def check(self, cmd: TorqueCommand, plant_k: int) -> None:

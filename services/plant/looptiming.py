@@ -81,20 +81,25 @@ class LoopTiming:
         """Periods up to the newest applied pair whose readings went out but whose own pair was never
         switched in (a newer one came first): late too, never counted by :meth:`applied`."""
         n = min(self.last_k, self.sent_ns.shape[0] - 1)
-        return int(((self.sent_ns[1:n + 1] > 0) & (self.applied_at[1:n + 1] < 0)).sum())
+        return int(((self.sent_ns[1 : n + 1] > 0) & (self.applied_at[1 : n + 1] < 0)).sum())
 
     def summary(self, last_periods: int | None = None) -> dict:
         """JSON-ready: pairs in time, late and overtaken, percentiles of each figure (over the whole
         run, or of the newest ``last_periods`` periods up to the newest applied pair), the clock
         offset and its bound."""
         off, bound = self.clock.offset_ns, self.clock.bound_ns
-        out: dict = {"pairs_in_time": self.in_time, "pairs_late": self.late, "pairs_overtaken": self.overtaken(),
-                     "clock_offset_ms": None if off is None else round(off * 1e-6, 6),
-                     "clock_offset_bound_us": None if bound is None else round(bound * 1e-3, 3),
-                     "round_trips": self.clock.samples, "round_trips_refused": self.clock.rejected}
+        out: dict = {
+            "pairs_in_time": self.in_time,
+            "pairs_late": self.late,
+            "pairs_overtaken": self.overtaken(),
+            "clock_offset_ms": None if off is None else round(off * 1e-6, 6),
+            "clock_offset_bound_us": None if bound is None else round(bound * 1e-3, 3),
+            "round_trips": self.clock.samples,
+            "round_trips_refused": self.clock.rejected,
+        }
         for name in ("rtt_us", "residence_us", "uplink_us", "downlink_us"):
             lo = 0 if last_periods is None else max(0, self.last_k + 1 - last_periods)
-            v = getattr(self, name)[lo:self.last_k + 1]  # the filled part only
+            v = getattr(self, name)[lo : self.last_k + 1]  # the filled part only
             out[name] = percentiles(v[np.isfinite(v)]).as_dict()
         return out
 
@@ -102,7 +107,12 @@ class LoopTiming:
         """The first ``n`` periods of every per-period figure and the final clock offset and its bound
         (NaN before a round trip): the plant's evaluation record, read by the ``handover up`` harness."""
         off, bound = self.clock.offset_ns, self.clock.bound_ns
-        return {"rtt_us": self.rtt_us[:n], "residence_us": self.residence_us[:n], "uplink_us": self.uplink_us[:n],
-                "downlink_us": self.downlink_us[:n], "applied_at": self.applied_at[:n],
-                "clock_offset_ms": np.nan if off is None else off * 1e-6,
-                "clock_offset_bound_us": np.nan if bound is None else bound * 1e-3}
+        return {
+            "rtt_us": self.rtt_us[:n],
+            "residence_us": self.residence_us[:n],
+            "uplink_us": self.uplink_us[:n],
+            "downlink_us": self.downlink_us[:n],
+            "applied_at": self.applied_at[:n],
+            "clock_offset_ms": np.nan if off is None else off * 1e-6,
+            "clock_offset_bound_us": np.nan if bound is None else bound * 1e-3,
+        }

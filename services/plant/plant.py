@@ -29,8 +29,11 @@ from shared import rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
-_DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-                        mujoco.mjtWarning.mjWARN_BADQACC)
+_DIVERGENCE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
 """MuJoCo's instability checks; each one resets the simulation data (auto-reset) when it fires."""
 _W_QPOS, _W_QVEL, _W_QACC = (int(w) for w in _DIVERGENCE_WARNINGS)
 """Their indices in ``data.warning.number`` (the counters, read as three numbers per step)."""
@@ -83,7 +86,9 @@ class PlantConfig:
         if self.encoder_resolution_rad is not None:
             res = np.asarray(self.encoder_resolution_rad, dtype=float)
             if res.shape != (rig.N_ARM_JOINTS,) or not np.all(np.isfinite(res)) or np.any(res <= 0):
-                raise ConfigError(f"encoder_resolution_rad must be 6 positive numbers, got {self.encoder_resolution_rad!r}")
+                raise ConfigError(
+                    f"encoder_resolution_rad must be 6 positive numbers, got {self.encoder_resolution_rad!r}"
+                )
         if not (self.velocity_window_s > 0.0):
             raise ConfigError(f"velocity_window_s must be > 0, got {self.velocity_window_s!r}")
         if not (self.velocity_noise_std_radps >= 0.0):
@@ -208,7 +213,7 @@ class WeldWrenches:
             if mask is None:
                 mask = masks[key] = (ids[:ne] == self._eq).astype(float)
         weights = mask * data.efc_force[:ne]  # (2, ne)
-        qfrc = weights @ data.efc_J[:ne * self._nv].reshape(ne, self._nv)[:, self._cols]  # (2, 6)
+        qfrc = weights @ data.efc_J[: ne * self._nv].reshape(ne, self._nv)[:, self._cols]  # (2, 6)
         if data is not self._data:
             self._data, self._R_T = data, data.xmat[self._base].reshape(3, 3).T  # a view: xmat is updated in place
         return qfrc[:, :3], qfrc[:, 3:] @ self._R_T
@@ -320,9 +325,13 @@ class Plant:
         self.last_qd = np.zeros((2, rig.N_ARM_JOINTS))
         """Their velocities (2, 6), rad/s."""
         self.last_qd.setflags(write=False)
-        return tuple(EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2))
+        return tuple(
+            EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2)
+        )
 
-    def step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float) -> tuple[EncoderReading, EncoderReading]:
+    def step(
+        self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float
+    ) -> tuple[EncoderReading, EncoderReading]:
         """Apply joint torques (6,), (6,) N m for ``duration_s`` s (a whole number of physics steps).
 
         Torques are clamped to the motors' ``ctrlrange`` (Puma 560 peak torques) and held
@@ -380,8 +389,10 @@ class Plant:
         qd_meas.setflags(write=False)
         hist.append((t, q_meas))
         self.last_q, self.last_qd = q_meas, qd_meas
-        return (_frozen(EncoderReading, {"t_s": t, "q": q_meas[0], "qd": qd_meas[0]}),
-                _frozen(EncoderReading, {"t_s": t, "q": q_meas[1], "qd": qd_meas[1]}))
+        return (
+            _frozen(EncoderReading, {"t_s": t, "q": q_meas[0], "qd": qd_meas[0]}),
+            _frozen(EncoderReading, {"t_s": t, "q": q_meas[1], "qd": qd_meas[1]}),
+        )
 
     def _step_after_forward(self) -> None:
         """One ``mj_step`` whose forward pass starts at the actuation stage: MuJoCo's own sequence
@@ -416,7 +427,8 @@ class Plant:
         raise SimulationDiverged(
             f"the physics diverged by the step from t={t_before:.4f} s ({', '.join(fired)} at DOF {dof}, "
             f"joint {m.joint(int(m.dof_jntid[dof])).name if 0 <= dof < m.nv else '?'}); MuJoCo reset the "
-            f"simulation, so this run cannot go on")
+            f"simulation, so this run cannot go on"
+        )
 
     def _divergence_warnings(self) -> int:
         w = self._warn
@@ -493,16 +505,19 @@ class Plant:
         f, tau = self._welds.compute(d)
         buf = np.concatenate((*ix.truth, f, tau), axis=None)  # one copy; the fields are read-only views of it
         buf.setflags(write=False)
-        return _frozen(PlantTruth, {
-            "t_s": float(d.time),
-            "p_W_base": buf[0:3],
-            "quat_W_base": buf[3:7],
-            "theta_rad": buf[7:9],
-            "theta_dot_radps": buf[9:11],
-            "p_W_tip": buf[11:14],
-            "f_W_hand_on_base_N": buf[14:20].reshape(2, 3),
-            "tau_W_hand_on_base_Nm": buf[20:26].reshape(2, 3),
-        })
+        return _frozen(
+            PlantTruth,
+            {
+                "t_s": float(d.time),
+                "p_W_base": buf[0:3],
+                "quat_W_base": buf[3:7],
+                "theta_rad": buf[7:9],
+                "theta_dot_radps": buf[9:11],
+                "p_W_tip": buf[11:14],
+                "f_W_hand_on_base_N": buf[14:20].reshape(2, 3),
+                "tau_W_hand_on_base_Nm": buf[20:26].reshape(2, 3),
+            },
+        )
 
 
 def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, EncoderReading]]:
@@ -516,9 +531,15 @@ def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, Encoder
     the readings are :meth:`Plant.reset`'s. Used by :func:`handover.sim.run` and the plant service,
     so a lockstep run starts, and steps, as ``handover simulate`` does.
     """
-    plant = Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run.seed,
-                              p_W_base_offset_m=run.scenario_spec.p_W_offset_start_m,
-                              initial_theta_rad=run.initial_theta_rad, velocity_window_s=run.period_s))
+    plant = Plant(
+        PlantConfig(
+            rig_params=rig.DEFAULT_PARAMS,
+            seed=run.seed,
+            p_W_base_offset_m=run.scenario_spec.p_W_offset_start_m,
+            initial_theta_rad=run.initial_theta_rad,
+            velocity_window_s=run.period_s,
+        )
+    )
     return plant, plant.reset(run.seed)
 
 
@@ -550,10 +571,20 @@ class _StepIndex:
     actuator indices (12,), the torque limits and encoder quanta (2, 6), the physics steps of each
     duration asked so far, and views of the ground truth's state fields (base, pendulum, tip)."""
 
-    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, qadr: list, dadr: list, act: list,
-                 tau_max: list, res: np.ndarray) -> None:
-        if not model.actuator_ctrllimited[np.concatenate(act)].all() or \
-                model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL:
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        qadr: list,
+        dadr: list,
+        act: list,
+        tau_max: list,
+        res: np.ndarray,
+    ) -> None:
+        if (
+            not model.actuator_ctrllimited[np.concatenate(act)].all()
+            or model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL
+        ):
             raise ConfigError("the plant relies on MuJoCo clamping every arm actuator to its ctrlrange")
         shape = (2, rig.N_ARM_JOINTS)
         self.qpos = data.qpos[_as_slice(np.concatenate(qadr))].reshape(shape)
@@ -569,14 +600,19 @@ class _StepIndex:
         self.n_sub: dict[float, int] = {}
         jx, jy = model.joint("pend_x").id, model.joint("pend_y").id
         base, tip = model.body("base").id, model.site("tip").id
-        self.truth = (data.xpos[base], data.xquat[base], data.qpos[_as_slice(np.array([model.jnt_qposadr[jx], model.jnt_qposadr[jy]]))],
-                      data.qvel[_as_slice(np.array([model.jnt_dofadr[jx], model.jnt_dofadr[jy]]))], data.site_xpos[tip])
+        self.truth = (
+            data.xpos[base],
+            data.xquat[base],
+            data.qpos[_as_slice(np.array([model.jnt_qposadr[jx], model.jnt_qposadr[jy]]))],
+            data.qvel[_as_slice(np.array([model.jnt_dofadr[jx], model.jnt_dofadr[jy]]))],
+            data.site_xpos[tip],
+        )
         """Views of ``data``: the base's position (3,) and quaternion (4,), [theta_x, theta_y] (2,), their
         rates (2,) and the tip site's position (3,): :class:`PlantTruth`'s fields in its order."""
 
     def steps_of(self, duration_s: float) -> int:
         """Physics steps in ``duration_s`` (remembered); ConfigError unless a positive whole number."""
-        n_sub = int(round(duration_s / self.timestep))
+        n_sub = round(duration_s / self.timestep)
         if n_sub < 1 or abs(n_sub * self.timestep - duration_s) > 1e-9:
             raise ConfigError(f"duration_s={duration_s!r} is not a positive multiple of the timestep {self.timestep} s")
         self.n_sub[duration_s] = n_sub
@@ -643,8 +679,9 @@ class Watchdog:
         stale1, stale2 = age_arm1_s > self.limit_s, age_arm2_s > self.limit_s
         if (stale1 or stale2) and not self.engaged:
             arms = [rig.arm_prefix(arm).rstrip("/") for arm, s in zip(rig.ARMS, (stale1, stale2)) if s]
-            return self._engage(f"no torque command from {', '.join(arms)} for more than "
-                                f"{self.limit_s * 1e3:.0f} ms", k)
+            return self._engage(
+                f"no torque command from {', '.join(arms)} for more than {self.limit_s * 1e3:.0f} ms", k
+            )
         if not (stale1 or stale2) and self.engaged:
             return self._release(k)
         return None

@@ -155,6 +155,7 @@ LOOP_SUMMARY_S = 1.0
 LOOP_SUMMARY_PERIODS = 1000
 """... over the newest this many periods (3 s at 3 ms; the whole run is in the evaluation record)."""
 
+
 @dataclass(frozen=True)
 class PlantServiceConfig:
     """Typed configuration of the plant service: the run (:class:`~shared.config.RunConfig`: the
@@ -224,9 +225,13 @@ class _PlantNode:
         """Whether ``joint_state`` has a subscriber (its messages are encoded only then)."""
         self._declare_ports()
         self._allocate_eval_record(int(run.scenario_spec.max_duration_s * 1.5 / run.period_s) + 1)
-        self._status_fixed = {"mode": "lockstep" if run.lockstep else "realtime", "run": run.as_dict(),
-                              "declared": self.ports.declared(), "rates_hz": self._rates_hz(),
-                              "command_window_lag": self.gate.lag}
+        self._status_fixed = {
+            "mode": "lockstep" if run.lockstep else "realtime",
+            "run": run.as_dict(),
+            "declared": self.ports.declared(),
+            "rates_hz": self._rates_hz(),
+            "command_window_lag": self.gate.lag,
+        }
         self._loop_summary = self.loop.summary(LOOP_SUMMARY_PERIODS)
         self._t_snapshot = self._t_loop_summary = 0.0
         self.refresh_status()
@@ -240,10 +245,17 @@ class _PlantNode:
         self.gate = CommandGate(lag_periods(run.watchdog_s, run.period_s))
         """Which torque commands are obeyed (window about ``self.k``, controller epoch), checked on arrival."""
         realtime = lockstep_q is None
-        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q, check=self._check_torque,
-                                   on_message=self._on_torque(i) if realtime else None) for i in range(2)]
-        self.grip_inbox = Inbox(GripCommand, self.rejects, lockstep_q,
-                                on_message=self._on_grip if realtime else None)
+        self.torque_inbox = [
+            Inbox(
+                TorqueCommand,
+                self.rejects,
+                lockstep_q,
+                check=self._check_torque,
+                on_message=self._on_torque(i) if realtime else None,
+            )
+            for i in range(2)
+        ]
+        self.grip_inbox = Inbox(GripCommand, self.rejects, lockstep_q, on_message=self._on_grip if realtime else None)
         self.ports = ports = Ports(self.session, "plant", self.cfg.rig)
         # congestion control BLOCK on every control key: measured here, DROP publishers to a normal (not
         # low-latency) link stopped delivering for seconds under load (tip estimates 13 s old, lost ground truth)
@@ -354,8 +366,9 @@ class _PlantNode:
     def publish_joint_states(self) -> None:
         """Waiting and lockstep: this step's readings of both arms, encoded once: on ``joint_state``,
         and at a period's first step the same bytes on ``period_state`` (the controller's key)."""
-        payload = JointState(seq=self.seq["js"], t_sim_s=self.states[0].t_s, k=self.k, q=self.plant.last_q,
-                             qd=self.plant.last_qd).encode()
+        payload = JointState(
+            seq=self.seq["js"], t_sim_s=self.states[0].t_s, k=self.k, q=self.plant.last_q, qd=self.plant.last_qd
+        ).encode()
         if self.n % self.steps == 0:
             self.loop.sent(self.k, time.monotonic_ns())
             self.pub_period.put(payload)
@@ -374,17 +387,31 @@ class _PlantNode:
     def publish_grip_status(self, arm_index: int) -> None:
         closed = self.plant.grip_status()[arm_index]
         accepted, reason = self.last_grip[arm_index]
-        msg = GripStatus(seq=self.seq["grip"], t_sim_s=float(self.plant.data.time), arm=keys.ARMS[arm_index],
-                         closed=closed, accepted=accepted, reason=reason,
-                         request_id=self.last_request_id[arm_index])
+        msg = GripStatus(
+            seq=self.seq["grip"],
+            t_sim_s=float(self.plant.data.time),
+            arm=keys.ARMS[arm_index],
+            closed=closed,
+            accepted=accepted,
+            reason=reason,
+            request_id=self.last_request_id[arm_index],
+        )
         self.pub_grip[arm_index].put(msg.encode())
         self.seq["grip"] += 1
 
     def publish_ground_truth(self) -> None:
         gt = self.plant.ground_truth()
-        msg = GroundTruth(seq=self.seq["gt"], t_sim_s=gt.t_s, p_W_base=gt.p_W_base, quat_W_base=gt.quat_W_base,
-                          theta=gt.theta_rad, theta_dot=gt.theta_dot_radps, p_W_tip=gt.p_W_tip,
-                          f_W_hand=gt.f_W_hand_on_base_N, tau_W_hand=gt.tau_W_hand_on_base_Nm)
+        msg = GroundTruth(
+            seq=self.seq["gt"],
+            t_sim_s=gt.t_s,
+            p_W_base=gt.p_W_base,
+            quat_W_base=gt.quat_W_base,
+            theta=gt.theta_rad,
+            theta_dot=gt.theta_dot_radps,
+            p_W_tip=gt.p_W_tip,
+            f_W_hand=gt.f_W_hand_on_base_N,
+            tau_W_hand=gt.tau_W_hand_on_base_Nm,
+        )
         self.pub_gt.put(msg.encode())
         if self.k < self.eval_qacc.shape[0]:
             self.eval_qacc[self.k] = self.plant.data.qacc[self._arm_dofs]  # after ground_truth's mj_forward
@@ -394,8 +421,13 @@ class _PlantNode:
     def publish_fault(self) -> None:
         """The :class:`~shared.messages.PlantStatus` of :attr:`hold_state` on ``plant_fault`` (``plant/fault``)."""
         engaged, reason = self.hold_state
-        msg = PlantStatus(seq=self.seq["fault"], t_sim_s=float(self.plant.data.time),
-                          watchdog_engaged=engaged, lockstep=self.cfg.run.lockstep, reason=reason)
+        msg = PlantStatus(
+            seq=self.seq["fault"],
+            t_sim_s=float(self.plant.data.time),
+            watchdog_engaged=engaged,
+            lockstep=self.cfg.run.lockstep,
+            reason=reason,
+        )
         self.pub_fault.put(msg.encode())
         self.seq["fault"] += 1
 
@@ -429,8 +461,14 @@ class _PlantNode:
         self.grip_requests += 1
         self.last_request_id[i] = cmd.request_id
         self.last_grip[i] = (result.accepted, result.reason)
-        log.info("t=%.3f s grip %s %s (request %d): %s", self.plant.data.time, cmd.arm,
-                 "close" if cmd.close else "open", cmd.request_id, result.reason)
+        log.info(
+            "t=%.3f s grip %s %s (request %d): %s",
+            self.plant.data.time,
+            cmd.arm,
+            "close" if cmd.close else "open",
+            cmd.request_id,
+            result.reason,
+        )
         self.publish_grip_status(i)
 
     def start_commands(self) -> None:
@@ -467,8 +505,11 @@ class _PlantNode:
         if event.engaged:
             log.warning("watchdog engaged at t=%.3f s: %s; arms hold position", event.t_s, event.reason)
         else:
-            log.warning("watchdog released at t=%.3f s: torque commands of both arms are back (was: %s)",
-                        event.t_s, event.reason)
+            log.warning(
+                "watchdog released at t=%.3f s: torque commands of both arms are back (was: %s)",
+                event.t_s,
+                event.reason,
+            )
         self.refresh_status()
         self.publish_fault()
 
@@ -495,10 +536,14 @@ class _PlantNode:
             "k": self.k,
             "t_sim_s": float(self.plant.data.time),
             "status_interval_s": STATUS_SNAPSHOT_S,
-            "t_deadline_mono_s": self.clock.deadline_ns * 1e-9 if self.clock is not None and self.clock.k >= 0 else None,
+            "t_deadline_mono_s": self.clock.deadline_ns * 1e-9
+            if self.clock is not None and self.clock.k >= 0
+            else None,
             "published": dict(self.counts),
-            "received": {"torque_cmd": sum(i.received for i in self.torque_inbox),
-                         "grip_cmd": self.grip_inbox.received},
+            "received": {
+                "torque_cmd": sum(i.received for i in self.torque_inbox),
+                "grip_cmd": self.grip_inbox.received,
+            },
             "torque_pairs_applied": self.pairs_applied,
             "rejected_window": self.gate.rejected_window,
             "rejected_epoch": self.gate.rejected_epoch,
@@ -517,25 +562,38 @@ class _PlantNode:
     def _rates_hz(self) -> dict:
         """The publication rates (Hz): the wiring table's, the lockstep scene's per camera period."""
         run = self.cfg.run
-        return {"joint_state": keys.row("joint_state").rate_hz(run),
-                "period_state": keys.row("period_state").rate_hz(run),
-                "scene_state": (1.0 / (self.cam_every * run.period_s) if run.lockstep
-                                else keys.row("scene_state").rate_hz(run)),
-                "ground_truth": keys.row("ground_truth").rate_hz(run)}
+        return {
+            "joint_state": keys.row("joint_state").rate_hz(run),
+            "period_state": keys.row("period_state").rate_hz(run),
+            "scene_state": (
+                1.0 / (self.cam_every * run.period_s) if run.lockstep else keys.row("scene_state").rate_hz(run)
+            ),
+            "ground_truth": keys.row("ground_truth").rate_hz(run),
+        }
 
     def _watchdog_status(self) -> dict:
         wd = self.watchdog
         engaged, reason = self.hold_state
-        return {"watchdog_s": wd.limit_s, "watchdog_engaged": engaged, "watchdog_events": wd.events,
-                "watchdog_k_engaged": wd.k_engaged, "hold_drift_rad": wd.hold_drift_rad.tolist(), "fault": reason}
+        return {
+            "watchdog_s": wd.limit_s,
+            "watchdog_engaged": engaged,
+            "watchdog_events": wd.events,
+            "watchdog_k_engaged": wd.k_engaged,
+            "hold_drift_rad": wd.hold_drift_rad.tolist(),
+            "fault": reason,
+        }
 
     def write_eval_record(self) -> None:
         if self.cfg.eval_record_path is None:
             return
         n = min(self.k + 1, self.eval_qacc.shape[0])
-        PlantEvalRecord(qacc_meas=self.eval_qacc[:n], **self.loop.arrays(n), step_tick=self.step_timing.values("tick"),
-                        step_lateness_us=self.step_timing.values("lateness_us"),
-                        step_work_us=self.step_timing.values("compute_us")).save(self.cfg.eval_record_path)
+        PlantEvalRecord(
+            qacc_meas=self.eval_qacc[:n],
+            **self.loop.arrays(n),
+            step_tick=self.step_timing.values("tick"),
+            step_lateness_us=self.step_timing.values("lateness_us"),
+            step_work_us=self.step_timing.values("compute_us"),
+        ).save(self.cfg.eval_record_path)
         log.info("evaluation record of %d periods written to %s", n, self.cfg.eval_record_path)
 
     def undeclare(self) -> None:
@@ -547,7 +605,9 @@ def _matched(publishers: list[zenoh.Publisher]) -> bool:
     return all(p.matching_status.matching for p in publishers)
 
 
-def _wait_matching(node: _PlantNode, pubs: list[zenoh.Publisher], stop: threading.Event, deadline: float | None) -> bool:
+def _wait_matching(
+    node: _PlantNode, pubs: list[zenoh.Publisher], stop: threading.Event, deadline: float | None
+) -> bool:
     while not stop.is_set():
         if _matched(pubs):
             return True
@@ -683,8 +743,13 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
             if cfg.run.realtime:
                 node.rt_report = enter_realtime(cfg.rt_priority, log)
                 freeze_gc()
-            log.info("plant up (%s, scenario %s, seed %d, rig %s)", "lockstep" if cfg.run.lockstep else "real time",
-                     cfg.run.scenario, cfg.run.seed, cfg.rig)
+            log.info(
+                "plant up (%s, scenario %s, seed %d, rig %s)",
+                "lockstep" if cfg.run.lockstep else "real time",
+                cfg.run.scenario,
+                cfg.run.seed,
+                cfg.rig,
+            )
             try:
                 code = _run_lockstep(node, stop) if cfg.run.lockstep else _run_realtime(node, stop)
             except SimulationDiverged as exc:
@@ -698,6 +763,10 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
             presence.undeclare()
             node.undeclare()
             node.write_eval_record()
-    log.info("plant stopped at k=%d, t=%.3f s (%d steps slipped behind the wall clock)", node.k,
-             node.plant.data.time, node.slipped_steps)
+    log.info(
+        "plant stopped at k=%d, t=%.3f s (%d steps slipped behind the wall clock)",
+        node.k,
+        node.plant.data.time,
+        node.slipped_steps,
+    )
     return code

@@ -204,8 +204,13 @@ class Camera:
         # frame's size, not the model's (the rig's is 1280x960): the same pixels for 0.90x
         # the render CPU (bench/bench_camera.py --against).
         quality, offscreen = model.vis.quality, model.vis.global_
-        saved = (int(quality.offsamples), int(quality.numslices), int(quality.numstacks),
-                 int(offscreen.offwidth), int(offscreen.offheight))
+        saved = (
+            int(quality.offsamples),
+            int(quality.numslices),
+            int(quality.numstacks),
+            int(offscreen.offwidth),
+            int(offscreen.offheight),
+        )
         quality.offsamples = config.msaa_samples
         quality.numslices = config.mesh_slices
         quality.numstacks = config.mesh_stacks
@@ -213,8 +218,7 @@ class Camera:
         try:
             self._renderer = mujoco.Renderer(model, height=config.height_px, width=config.width_px)
         finally:
-            (quality.offsamples, quality.numslices, quality.numstacks,
-             offscreen.offwidth, offscreen.offheight) = saved
+            (quality.offsamples, quality.numslices, quality.numstacks, offscreen.offwidth, offscreen.offheight) = saved
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
@@ -293,9 +297,17 @@ class Camera:
 
     def _check_window(self, window: Box) -> Box:
         x0, y0, w, h = window
-        if not (x0 >= 0 and y0 >= 0 and w > 0 and h > 0 and x0 + w <= self._config.width_px
-                and y0 + h <= self._config.height_px):
-            raise ConfigError(f"window {window} is not inside the {self._config.width_px}x{self._config.height_px} image")
+        if not (
+            x0 >= 0
+            and y0 >= 0
+            and w > 0
+            and h > 0
+            and x0 + w <= self._config.width_px
+            and y0 + h <= self._config.height_px
+        ):
+            raise ConfigError(
+                f"window {window} is not inside the {self._config.width_px}x{self._config.height_px} image"
+            )
         return window
 
     def _cut_frustum(self, window: Box) -> None:
@@ -336,8 +348,9 @@ class Camera:
         if clean.shape != self._clean.shape or clean.dtype != np.uint8:
             raise ConfigError(f"expected a {self._clean.shape} uint8 frame, got {clean.shape} {clean.dtype}")
         if cfg.blur_sigma_px > 0.0:
-            clean = cv2.GaussianBlur(clean, (0, 0), sigmaX=cfg.blur_sigma_px, dst=self._blurred,
-                                     borderType=cv2.BORDER_REPLICATE)
+            clean = cv2.GaussianBlur(
+                clean, (0, 0), sigmaX=cfg.blur_sigma_px, dst=self._blurred, borderType=cv2.BORDER_REPLICATE
+            )
         if cfg.noise_sigma_grey == 0.0:
             return clean.copy()
         return self._add_noise(clean, self.noise_offset(rng), (0, 0, clean.shape[1], clean.shape[0]))

@@ -116,8 +116,10 @@ class VisionServiceConfig:
         if not self.render_delay_s >= 0.0:
             raise ConfigError(f"render_delay_s must be >= 0, got {self.render_delay_s}")
 
+
 LATE_OK_PERIODS = 0.5
 """A due frame less than this many camera periods late is rendered late; one further behind is dropped."""
+
 
 class _VisionNode:
     def __init__(self, session: zenoh.Session, cfg: VisionServiceConfig) -> None:
@@ -127,8 +129,9 @@ class _VisionNode:
         self.rt_report: RealtimeReport | None = None
         self.scene_check = SceneCheck.of_rig(rig.DEFAULT_PARAMS)
         """The rig's sizes every scene must match (the model the pipeline renders is built from the same params)."""
-        self.scene_inbox = Inbox(SceneState, self.rejects, self.scenes if cfg.run.lockstep else None,
-                                 check=self.scene_check)
+        self.scene_inbox = Inbox(
+            SceneState, self.rejects, self.scenes if cfg.run.lockstep else None, check=self.scene_check
+        )
         self.ports = Ports(session, "vision", cfg.rig)
         self.ports.subscribe("scene_state", self.scene_inbox)
         self.pub_tip = self.ports.publisher("tip_estimate", block=True)
@@ -150,8 +153,10 @@ class _VisionNode:
             "mode": "lockstep" if cfg.run.lockstep else "realtime",
             "run": cfg.run.as_dict(),
             "declared": self.ports.declared(),
-            "rates_hz": {"camera_frame": keys.row("camera_frame").rate_hz(cfg.run),
-                         "tip_estimate": keys.row("tip_estimate").rate_hz(cfg.run)},
+            "rates_hz": {
+                "camera_frame": keys.row("camera_frame").rate_hz(cfg.run),
+                "tip_estimate": keys.row("tip_estimate").rate_hz(cfg.run),
+            },
         }
         self._snapshot: dict = {}
         self.snapshot()
@@ -193,12 +198,20 @@ class _VisionNode:
             self._last_px = np.asarray(tip.pixel, dtype=float)
             self.found += 1
         quality = float(min(max(tip.quality, 0.0), 1.0)) if tip.found else 0.0
-        msg = TipEstimate(seq=self.frames, t_sim_s=scene.t_sim_s, p_W_tip_xy=self._last_xy,
-                          t_capture_s=scene.t_sim_s, pixel=self._last_px, found=bool(tip.found), quality=quality)
+        msg = TipEstimate(
+            seq=self.frames,
+            t_sim_s=scene.t_sim_s,
+            p_W_tip_xy=self._last_xy,
+            t_capture_s=scene.t_sim_s,
+            pixel=self._last_px,
+            found=bool(tip.found),
+            quality=quality,
+        )
         self.pub_tip.put(msg.encode())
         if publish_frame and result.frame is not None:  # publish_frame asked the pipeline for the whole frame
-            frame = CameraFrame.from_image(result.frame, seq=self.frames, t_sim_s=scene.t_sim_s,
-                                           t_capture_s=scene.t_sim_s)
+            frame = CameraFrame.from_image(
+                result.frame, seq=self.frames, t_sim_s=scene.t_sim_s, t_capture_s=scene.t_sim_s
+            )
             self.pub_frame.put(frame.encode())
         self.frames += 1
         self.acquisitions = pipeline.tracker.acquisitions
@@ -312,8 +325,12 @@ def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | N
         presence = Presence(session, "vision", cfg.rig, node.status, log, announce=False)
         renderer = threading.Thread(target=node.run, args=(stop,), name="vision-render", daemon=True)
         try:
-            log.info("vision starting (%s, seed %d, rig %s)", "lockstep" if cfg.run.lockstep else "real time",
-                     cfg.run.seed, cfg.rig)
+            log.info(
+                "vision starting (%s, seed %d, rig %s)",
+                "lockstep" if cfg.run.lockstep else "real time",
+                cfg.run.seed,
+                cfg.rig,
+            )
             t0 = time.monotonic()
             renderer.start()
             while not stop.is_set():
@@ -321,8 +338,12 @@ def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | N
                     stop.wait(0.2)
                 elif node.ready.wait(0.02):
                     presence.announce()
-                    log.info("vision alive after %.2f s (%d frames rendered, %d with the tip found)",
-                             time.monotonic() - t0, node.frames, node.found)
+                    log.info(
+                        "vision alive after %.2f s (%d frames rendered, %d with the tip found)",
+                        time.monotonic() - t0,
+                        node.frames,
+                        node.found,
+                    )
         finally:
             stop.set()
             renderer.join(5.0)

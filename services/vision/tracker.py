@@ -289,9 +289,13 @@ class TipTracker:
         self._last_pixel = measurement.pixel
 
     @overload
-    def _measure(self, frame_rgb: np.ndarray, window: Box, guard_px: Literal[0]) -> tuple[TipMeasurement, Box | None]: ...
+    def _measure(
+        self, frame_rgb: np.ndarray, window: Box, guard_px: Literal[0]
+    ) -> tuple[TipMeasurement, Box | None]: ...
     @overload
-    def _measure(self, frame_rgb: np.ndarray, window: Box, guard_px: int) -> tuple[TipMeasurement, Box | None] | None: ...
+    def _measure(
+        self, frame_rgb: np.ndarray, window: Box, guard_px: int
+    ) -> tuple[TipMeasurement, Box | None] | None: ...
     def _measure(self, frame_rgb: np.ndarray, window: Box, guard_px: int) -> tuple[TipMeasurement, Box | None] | None:
         """Measure the tip in ``window`` of the frame: (measurement, blob box in the frame or None).
 
