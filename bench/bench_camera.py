@@ -50,6 +50,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_speed import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -403,12 +404,7 @@ def main() -> None:
     rows = [_run_setting(d, t, args.frames, args.span_m) for d in args.details for t in args.threads]
     print(f"load average after: {os.getloadavg()}", file=sys.stderr)
     print(_table(rows))
-    if args.json:
-        text = json.dumps(rows, indent=1)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text)
+    write_json(rows, args.json)
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_speed import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -370,12 +371,7 @@ def main() -> None:
             + " ".join(f"{x:.2f}" for x in rr["paced_cpu"])
             + f" (median {np.median(rr['paced_cpu']):.2f})"
         )
-    if args.json:
-        text = json.dumps(results, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text)
+    write_json(results, args.json)
 
 
 if __name__ == "__main__":

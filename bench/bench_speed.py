@@ -752,7 +752,7 @@ def _child_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def write_json(res: dict, dest: str | None) -> None:
+def write_json(res: object, dest: str | None) -> None:
     """Write a benchmark's results as JSON to ``dest``: a file, ``-`` for stdout, None or "" for nowhere."""
     if dest == "-":
         json.dump(res, sys.stdout, indent=2)

@@ -53,6 +53,11 @@ def unique_rig(prefix: str = "t") -> str:
     return f"{prefix}{os.getpid()}x{time.monotonic_ns() % 10**9}"
 
 
+def show_summary(got: dict, *fields: str) -> None:
+    """Print ``fields`` of a run's summary ``got`` (pytest shows them with a failure, or with ``-s``)."""
+    print({k: got.get(k) for k in fields})
+
+
 def tool_config(port_base: int) -> zenoh.Config:
     """Loopback peer config of a test harness for the services at ``port_base`` (scouting off)."""
     return make_config(None, port_base=port_base)

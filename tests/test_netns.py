@@ -38,7 +38,7 @@ from shared.config import RunConfig
 sys.path.insert(0, str(ROOT / "tests"))
 import contextlib
 
-from helpers_zenoh import free_port_block, unique_rig
+from helpers_zenoh import free_port_block, show_summary, unique_rig
 
 INTERNAL_FORCE_BOUND_N = 4.0
 LOOSE_S = 0.05
@@ -346,20 +346,16 @@ def split_run(tmp_path: Path, **kw) -> tuple[dict, str]:
         progress=Progress("handover up", stream=progress),
     )
     assert netns.existing() == before  # every namespace and veth of the run is gone
-    print(
-        {
-            k: got.get(k)
-            for k in (
-                "end",
-                "completed",
-                "max_internal_force_N",
-                "safe_state_events",
-                "last_fault",
-                "deadline_misses",
-                "joint_to_torque_rtt_us",
-                "plant_watchdog_events",
-            )
-        }
+    show_summary(
+        got,
+        "end",
+        "completed",
+        "max_internal_force_N",
+        "safe_state_events",
+        "last_fault",
+        "deadline_misses",
+        "joint_to_torque_rtt_us",
+        "plant_watchdog_events",
     )
     return got, progress.getvalue()
 

@@ -38,7 +38,7 @@ from shared.errors import ConfigError
 from shared.service_io import query_status
 
 sys.path.insert(0, str(ROOT / "tests"))
-from helpers_zenoh import ProcessGroup, free_port_block, unique_rig
+from helpers_zenoh import ProcessGroup, free_port_block, show_summary, unique_rig
 
 WAIT_S = 10.0
 """Longest wait for a message that must arrive (the router's start-up included)."""
@@ -345,19 +345,15 @@ def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
     with redirect_stdout(out):
         code = cli.main(["up", "--secure", "--json", "--quiet", "--out", str(tmp_path / "run")])
     got = json.loads(out.getvalue())
-    print(
-        {
-            k: got.get(k)
-            for k in (
-                "end",
-                "completed",
-                "max_internal_force_N",
-                "deadline_misses",
-                "joint_to_torque_rtt_us",
-                "cpu_cores",
-                "security",
-            )
-        }
+    show_summary(
+        got,
+        "end",
+        "completed",
+        "max_internal_force_N",
+        "deadline_misses",
+        "joint_to_torque_rtt_us",
+        "cpu_cores",
+        "security",
     )
     assert code == 0 and got["completed"] is True, got
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N

@@ -46,7 +46,7 @@ from shared.messages import GroundTruth
 from shared.scenario import scenario as named_scenario
 
 sys.path.insert(0, str(ROOT / "tests"))
-from helpers_zenoh import free_port_block, tool_config, unique_rig
+from helpers_zenoh import free_port_block, show_summary, tool_config, unique_rig
 
 INTERNAL_FORCE_BOUND_N = 4.0
 LOCKSTEP_TOL = 1e-9
@@ -282,26 +282,22 @@ def realtime_run(request, tmp_path_factory):
         ),
         progress=Progress("handover up", stream=progress),
     )
-    print(
-        {
-            k: got.get(k)
-            for k in (
-                "end",
-                "completed",
-                "max_internal_force_N",
-                "max_abs_theta_rad",
-                "deadline_misses",
-                "lateness_us",
-                "compute_us",
-                "tip_age_ms",
-                "joint_to_torque_rtt_us",
-                "safe_state_events",
-                "plant_watchdog_events",
-                "missing_ground_truth",
-                "cpu_cores",
-                "camera_fps",
-            )
-        }
+    show_summary(
+        got,
+        "end",
+        "completed",
+        "max_internal_force_N",
+        "max_abs_theta_rad",
+        "deadline_misses",
+        "lateness_us",
+        "compute_us",
+        "tip_age_ms",
+        "joint_to_torque_rtt_us",
+        "safe_state_events",
+        "plant_watchdog_events",
+        "missing_ground_truth",
+        "cpu_cores",
+        "camera_fps",
     )
     return got, progress.getvalue()
 
