@@ -342,7 +342,7 @@ def test_partial_occlusion_lowers_quality(scene: Scene, noisy_camera: Camera) ->
     p_W_tip = scene.set(0.1, 0.1)
     full = tracker.step(noisy_camera.capture(scene.data, rng))
     # the occluder's -x edge (half-width 0.05 m) on the ray through the marker centre hides half of it
-    scene.set(0.1, 0.1, occluder_W=tuple([*on_view_ray(p_W_tip, 1.6), 0.05, 0.0, 0.0]))
+    scene.set(0.1, 0.1, occluder_W=tuple(on_view_ray(p_W_tip, 1.6) + np.array([0.05, 0.0, 0.0])))
     half = tracker.step(noisy_camera.capture(scene.data, rng))
     assert full.quality > 0.85
     assert half.quality < 0.7
