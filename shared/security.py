@@ -9,10 +9,14 @@ Zenoh's own mechanisms, nothing on top:
 * **Mutual TLS**: the router listens on ``tls/localhost:PORT`` only and demands a client
   certificate signed by the CA; a process without one cannot open a client session.
 * **Access control** (:func:`acl_json`), on the router, default deny: every identity may declare
-  subscribers, queryables, liveliness tokens and liveliness subscribers, query and reply, and
-  receive every put; a put (or delete) reaches the router only from the identity that the
-  wiring table (:data:`shared.keys.WIRING`, its publisher column) names as the publisher of that
-  key. The tools of :data:`shared.keys.TOOLS` share the ``tool`` identity.
+  subscribers and liveliness subscribers, query and ask for liveliness, and receive every put,
+  reply, queryable and token; what an identity *sends in* is limited by the wiring table
+  (:data:`shared.keys.WIRING`): a put (or delete) reaches the router only from the identity that
+  the publisher column names as the publisher of that key (:func:`put_rights`), and a status
+  queryable, a reply to a status query and a liveliness token only from the identity whose own
+  ``<process>/status`` or ``<process>/alive`` key it is (:func:`presence_rights`), so no
+  certificate can fake another process's ``alive`` or answer for its ``status``. The tools of
+  :data:`shared.keys.TOOLS` share the ``tool`` identity.
 
 The ACL acts only on the node that holds it: peers connect to each other directly and would
 bypass it, so behind the router every process runs in ``mode: "client"``
@@ -49,16 +53,19 @@ CERT_MODE = 0o644
 
 EVERYONE_MESSAGES: tuple[str, ...] = (
     "declare_subscriber",
-    "declare_queryable",
     "query",
-    "reply",
-    "liveliness_token",
     "liveliness_query",
     "declare_liveliness_subscriber",
 )
-"""What every identity may do on every key, in both directions (subscribe, query, liveliness)."""
+"""What every identity may do on every key, in both directions (subscribe, query, ask liveliness)."""
 PUT_MESSAGES: tuple[str, ...] = ("put", "delete")
 """What only the wiring table's publisher of a key may send to the router."""
+QUERYABLE_MESSAGES: tuple[str, ...] = ("declare_queryable", "reply")
+"""What only the owner of a ``status`` key may send to the router (its queryable, its answers)."""
+TOKEN_MESSAGES: tuple[str, ...] = ("liveliness_token",)
+"""What only the owner of an ``alive`` key may send to the router."""
+DELIVERED_MESSAGES: tuple[str, ...] = (*PUT_MESSAGES, *QUERYABLE_MESSAGES, *TOKEN_MESSAGES)
+"""What the router passes on to every identity (egress) once it has let it in."""
 
 
 def identity_of(process: str) -> str:
@@ -230,41 +237,63 @@ def put_rights(rig: str = keys.DEFAULT_RIG_NAME) -> dict[str, tuple[str, ...]]:
     return {identity: tuple(sorted(kes)) for identity, kes in sorted(rights.items())}
 
 
+PRESENCE_KINDS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "queryable": ("status", QUERYABLE_MESSAGES),
+    "liveliness": ("token", TOKEN_MESSAGES),
+}
+"""Wiring row kind of a per-service row -> (the right's name in :func:`presence_rights`, its messages)."""
+
+
+def presence_rights(rig: str = keys.DEFAULT_RIG_NAME) -> dict[str, dict[str, tuple[str, ...]]]:
+    """Identity -> ``{"status": keys, "token": keys}``: the concrete key of each per-service row of
+    the wiring table (``<process>/status``, ``<process>/alive``) for each process it speaks for (a
+    service its own, the ``tool`` identity every tool of :data:`shared.keys.TOOLS`). An identity may
+    declare a queryable and reply only on its ``status`` keys, a liveliness token only on its
+    ``token`` keys. Sorted, without duplicates."""
+    rights: dict[str, dict[str, set[str]]] = {}
+    for r in keys.WIRING:
+        if not r.per_service:
+            continue
+        right = PRESENCE_KINDS[r.kind][0]
+        for process in (*keys.SERVICES, *keys.TOOLS):
+            mine = rights.setdefault(identity_of(process), {}).setdefault(right, set())
+            mine.add(keys.key(r.name, rig, service=process))
+    return {
+        identity: {right: tuple(sorted(kes)) for right, kes in sorted(by.items())}
+        for identity, by in sorted(rights.items())
+    }
+
+
+def _rule(rule_id: str, flows: list[str], messages: tuple[str, ...], key_exprs: list[str]) -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": flows, "messages": list(messages), "key_exprs": key_exprs}
+
+
 def acl_json(rig: str = keys.DEFAULT_RIG_NAME) -> dict:
     """The router's ``access_control`` section for ``rig`` (see the module docstring): default deny;
-    :data:`EVERYONE_MESSAGES` on the rig's keys for everyone; egress of puts to everyone; ingress of
-    puts on each key only from the identity :func:`put_rights` gives it."""
+    :data:`EVERYONE_MESSAGES` on the rig's keys for everyone; egress of :data:`DELIVERED_MESSAGES`
+    to everyone; ingress of puts on each key only from the identity :func:`put_rights` gives it, of
+    status queryables and replies and of liveliness tokens only from the identity
+    :func:`presence_rights` gives each key."""
     everything = keys.everything(rig)
-    rights = put_rights(rig)
+    rights, presence = put_rights(rig), presence_rights(rig)
+    messages = {right: msgs for right, msgs in PRESENCE_KINDS.values()}
     rules = [
-        {
-            "id": "everyone",
-            "permission": "allow",
-            "flows": ["ingress", "egress"],
-            "messages": list(EVERYONE_MESSAGES),
-            "key_exprs": [everything],
-        },
-        {
-            "id": "deliver",
-            "permission": "allow",
-            "flows": ["egress"],
-            "messages": list(PUT_MESSAGES),
-            "key_exprs": [everything],
-        },
+        _rule("everyone", ["ingress", "egress"], EVERYONE_MESSAGES, [everything]),
+        _rule("deliver", ["egress"], DELIVERED_MESSAGES, [everything]),
     ]
+    rules += [_rule(f"put-{identity}", ["ingress"], PUT_MESSAGES, list(kes)) for identity, kes in rights.items()]
     rules += [
-        {
-            "id": f"put-{identity}",
-            "permission": "allow",
-            "flows": ["ingress"],
-            "messages": list(PUT_MESSAGES),
-            "key_exprs": list(kes),
-        }
-        for identity, kes in rights.items()
+        _rule(f"{right}-{identity}", ["ingress"], messages[right], list(kes))
+        for identity, by in presence.items()
+        for right, kes in by.items()
     ]
-    subjects = [{"id": "anyone"}] + [{"id": identity, "cert_common_names": [identity]} for identity in rights]
+    identities = sorted(set(rights) | set(presence))
+    subjects = [{"id": "anyone"}] + [{"id": identity, "cert_common_names": [identity]} for identity in identities]
     policies = [{"rules": ["everyone", "deliver"], "subjects": ["anyone"]}]
     policies += [{"rules": [f"put-{identity}"], "subjects": [identity]} for identity in rights]
+    policies += [
+        {"rules": [f"{right}-{identity}" for right in by], "subjects": [identity]} for identity, by in presence.items()
+    ]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

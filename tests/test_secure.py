@@ -22,6 +22,7 @@ import time
 from contextlib import redirect_stdout
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -33,9 +34,13 @@ from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from handover import cli
+from handover.hosts.router import refusals_in_log
+from services.controller.tips import TipGate
+from services.plant.command_gate import CommandGate
 from shared import keys, security
 from shared.errors import ConfigError
-from shared.service_io import query_status
+from shared.messages import GripCommand, TipEstimate
+from shared.service_io import AliveWatcher, Presence, query_status
 
 sys.path.insert(0, str(ROOT / "tests"))
 from helpers_zenoh import ProcessGroup, free_port_block, unique_rig
@@ -147,9 +152,16 @@ def test_acl_denies_by_default_and_grants_puts_only_by_certificate():
 
 def _may_put(acl: dict, identity: str, key_expr: str) -> bool:
     """Whether the router holding ``acl`` takes a put on the concrete key ``key_expr`` from a client
-    whose certificate's CN is ``identity``: some allow rule of a policy whose subject is that client
-    (the ``anyone`` subject, no certificate constraint, or one naming the CN) lets ``put`` in on a
-    key expression that includes the key; otherwise the default."""
+    whose certificate's CN is ``identity`` (:func:`_may`)."""
+    return _may(acl, identity, "put", key_expr)
+
+
+def _may(acl: dict, identity: str, message: str, key_expr: str) -> bool:
+    """Whether the router holding ``acl`` lets ``message`` (``put``, ``liveliness_token``, ...) in on
+    the concrete key ``key_expr`` from a client whose certificate's CN is ``identity``: some allow
+    rule of a policy whose subject is that client (the ``anyone`` subject, no certificate constraint,
+    or one naming the CN) lets ``message`` in on a key expression that includes the key; otherwise
+    the default."""
     subjects = {s["id"] for s in acl["subjects"] if identity in s.get("cert_common_names", [identity])}
     rules = {r["id"]: r for r in acl["rules"]}
     for policy in acl["policies"]:
@@ -159,7 +171,7 @@ def _may_put(acl: dict, identity: str, key_expr: str) -> bool:
             assert r["permission"] == "allow"  # no deny rule, so the first match decides
             if (
                 "ingress" in r["flows"]
-                and "put" in r["messages"]
+                and message in r["messages"]
                 and any(zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key_expr)) for ke in r["key_exprs"])
             ):
                 return True
@@ -208,6 +220,42 @@ def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_pu
     assert _may_put(acl, "tool", keys.key("bench_ping", rig))
 
 
+def test_acl_lets_each_identity_declare_only_its_own_token_and_status_queryable():
+    """The same evaluation for what a process sends in besides puts: a liveliness token only on its
+    own ``<process>/alive``, a queryable and a reply only on its own ``<process>/status`` (the tools'
+    under the ``tool`` identity), read from the wiring table's per-service rows; subscribing and
+    querying stay open to every identity on every key of the rig."""
+    rig = "r0"
+    acl = security.acl_json(rig)
+    table = _concrete_keys(rig)
+    tools = {keys.key(n, rig, service=t) for n in ("alive", "status") for t in keys.TOOLS}
+    strangers = ["handover/r0/plant/alive/x", "handover/r0/x/alive", keys.alive_key("plant", "r1")]
+    every = sorted(set(table) | tools | set(strangers))
+    row_of = {k: keys.row_of(k, rig) for k in every}
+
+    def speaks_for(identity: str, k: str) -> bool:
+        process = keys.service_of(k)
+        return process in keys.SERVICES + keys.TOOLS and security.identity_of(process) == identity
+
+    def own(identity: str, row_name: str) -> set[str]:
+        return {k for k in every if (r := row_of[k]) is not None and r.name == row_name and speaks_for(identity, k)}
+
+    for identity in ("plant", "vision", "controller", "tool", "router", "nobody"):
+        for message, row_name in (("liveliness_token", "alive"), ("declare_queryable", "status"), ("reply", "status")):
+            got = {k for k in every if _may(acl, identity, message, k)}
+            assert got == own(identity, row_name), (identity, message, sorted(got ^ own(identity, row_name)))
+        for message in ("declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"):
+            assert all(_may(acl, identity, message, k) for k in table), (identity, message)
+    # the cases the rule exists for, spelled out
+    for service in keys.SERVICES:
+        assert not _may(acl, "tool", "liveliness_token", keys.alive_key(service, rig))
+        assert not _may(acl, "tool", "reply", keys.status_key(service, rig))
+        others = [i for i in keys.SERVICES if i != service]
+        assert not any(_may(acl, i, "declare_queryable", keys.status_key(service, rig)) for i in others)
+        assert _may(acl, service, "liveliness_token", keys.alive_key(service, rig))
+    assert _may(acl, "tool", "liveliness_token", keys.alive_key("recorder", rig))
+
+
 def test_identity_of_refuses_an_unknown_process():
     assert security.identity_of("recorder") == "tool"
     with pytest.raises(ConfigError, match="neither"):
@@ -225,9 +273,11 @@ def test_router_refuses_a_plain_tcp_listener(capsys, certs):
 
 @pytest.fixture(scope="module")
 def router(certs, tmp_path_factory):
-    """``handover router`` on a free loopback port for one rig: (endpoint, rig); stopped after the module."""
+    """``handover router`` on a free loopback port for one rig: (endpoint, rig, its log file); stopped
+    after the module."""
     port, rig = free_port_block(1), unique_rig("sec")
-    with ProcessGroup(tmp_path_factory.mktemp("router")) as procs:
+    log_dir = tmp_path_factory.mktemp("router")
+    with ProcessGroup(log_dir) as procs:
         procs.start(
             "router",
             [
@@ -243,7 +293,7 @@ def router(certs, tmp_path_factory):
                 rig,
             ],
         )
-        yield security.router_endpoint(port), rig
+        yield security.router_endpoint(port), rig, log_dir / "router.log"
 
 
 def _open(certs, identity, endpoint) -> zenoh.Session:
@@ -275,7 +325,7 @@ class Received:
 
 
 def test_router_reports_mtls_and_acl(router, certs):
-    endpoint, rig = router
+    endpoint, rig, _ = router
     with _open(certs, "tool", endpoint) as s:
         t_end = time.monotonic() + WAIT_S
         while True:  # the router declares its status queryable just after it listens
@@ -291,7 +341,7 @@ def test_router_reports_mtls_and_acl(router, certs):
 
 
 def test_client_without_certificate_cannot_open_a_session(router, certs):
-    endpoint, _ = router
+    endpoint, _, _ = router
     with _open(certs, "plant", endpoint):  # the router is up and accepts a certified client ...
         pass
     t0 = time.monotonic()
@@ -301,7 +351,7 @@ def test_client_without_certificate_cannot_open_a_session(router, certs):
 
 
 def test_tool_subscribes_but_its_command_puts_never_reach_the_plant(router, certs):
-    endpoint, rig = router
+    endpoint, rig, _ = router
     torque, grip = keys.key("torque_cmd", rig, arm="arm1"), keys.key("grip_cmd", rig, arm="arm1")
     tool_marker = keys.key("bench_ping", rig)  # a put the tool may make
     plant_marker = keys.key("plant_fault", rig)  # a put the plant may make
@@ -334,6 +384,127 @@ def test_tool_subscribes_but_its_command_puts_never_reach_the_plant(router, cert
         assert set(at_plant.payloads[torque]) - {b"plant"} == {b"controller"}
         assert set(at_plant.payloads[grip]) == {b"controller"}
         assert set(at_tool.payloads[torque]) - {b"tool"} == {b"controller"}
+
+
+def _refusals(log: Path, at_least: int) -> int:
+    """The router's count of refused messages (:func:`handover.hosts.router.refusals_in_log`), once it
+    has reached ``at_least`` or after WAIT_S: the log line is written on the router's thread."""
+    t_end = time.monotonic() + WAIT_S
+    while True:
+        n = refusals_in_log(log)
+        assert n is not None, f"no router log at {log}"
+        if n >= at_least or time.monotonic() > t_end:
+            return n
+        time.sleep(0.01)
+
+
+def _replies(session: zenoh.Session, key_expr: str) -> list[str]:
+    return [r.result.payload.to_string() for r in session.get(key_expr, timeout=1.0)]
+
+
+def test_a_tool_can_neither_fake_a_services_token_nor_answer_its_status(router, certs):
+    """A tool certificate declares vision's and the controller's ``alive`` tokens and queryables on
+    the plant's and vision's ``status``: the router refuses the four declarations (counted in its log),
+    so another client sees neither token and the plant's status has one answer, the plant's own.
+    Then the tool declares its own presence (``harness``) on the same link, which gets through: once
+    it is seen, the fakes would have been seen before it."""
+    endpoint, rig, log = router
+    before = refusals_in_log(log) or 0
+    fake = json.dumps({"who": "tool"})
+    with (
+        _open(certs, "plant", endpoint) as plant,
+        _open(certs, "controller", endpoint) as controller,
+        _open(certs, "tool", endpoint) as tool,
+        Presence(plant, "plant", rig, lambda: {"who": "plant"}),
+        AliveWatcher(controller, rig) as alive,
+    ):
+        assert alive.wait_alive({"plant", "router"}, WAIT_S)
+        fakes = [tool.liveliness().declare_token(keys.alive_key(s, rig)) for s in ("vision", "controller")]
+        for service in ("plant", "vision"):
+            status_key = keys.status_key(service, rig)
+            fakes.append(tool.declare_queryable(status_key, lambda q, k=status_key: q.reply(k, fake)))
+        with Presence(tool, "harness", rig, lambda: {"who": "harness"}):
+            assert alive.wait_alive({"harness"}, WAIT_S)
+            assert query_status(controller, "harness", rig)["who"] == "harness"
+            assert alive.alive() == {"router", "plant", "harness"}
+            plant_answers = [json.loads(r)["who"] for r in _replies(controller, keys.status_key("plant", rig))]
+            assert plant_answers == ["plant"]
+            assert query_status(controller, "plant", rig)["who"] == "plant"
+            assert _replies(controller, keys.status_key("vision", rig)) == []
+            assert _refusals(log, before + 4) - before == 4, log.read_text()[-2000:]
+        for f in fakes:
+            f.undeclare()
+
+
+def test_the_open_rigs_forgeries_with_a_sniffed_epoch_are_refused_by_the_router(router, certs):
+    """The two forgeries the open rig obeys, on the secured one: a tool sniffs the controller's grip
+    command and vision's tip estimate, copies their epochs (and the next ``seq``) and puts a grip
+    release and a tip estimate of its own. The plant's and the controller's own epoch rules would take
+    both (checked here on the forged messages: only the router can stop them); the router refuses both
+    puts (the tool's identity publishes neither key), so the plant and the controller receive the
+    genuine messages only."""
+    endpoint, rig, log = router
+    grip_key, tip_key, marker = (
+        keys.key("grip_cmd", rig, arm="arm1"),
+        keys.key("tip_estimate", rig),
+        keys.key("bench_ping", rig),
+    )
+    grasp = GripCommand(seq=0, t_sim_s=5.0, arm="arm1", close=True, request_id=1).encode()
+    seen = TipEstimate(
+        seq=0, t_sim_s=5.0, p_W_tip_xy=np.zeros(2), t_capture_s=5.0, pixel=np.zeros(2), found=True, quality=1.0
+    ).encode()
+    at_plant, at_controller, sniffed = Received(), Received(), Received()
+    before = refusals_in_log(log) or 0
+    with (
+        _open(certs, "plant", endpoint) as plant,
+        _open(certs, "controller", endpoint) as controller,
+        _open(certs, "vision", endpoint) as vision,
+        _open(certs, "tool", endpoint) as tool,
+    ):
+        for k in (grip_key, marker):
+            plant.declare_subscriber(k, at_plant)
+        for k in (tip_key, marker):
+            controller.declare_subscriber(k, at_controller)
+        for k in (grip_key, tip_key):
+            tool.declare_subscriber(k, sniffed)
+        t_end = time.monotonic() + WAIT_S  # the genuine ones, until every subscription has reached the router
+        while not all(
+            r.wait_for(k, p, 0.05)
+            for r, k, p in [
+                (at_plant, grip_key, grasp),
+                (at_controller, tip_key, seen),
+                (sniffed, grip_key, grasp),
+                (sniffed, tip_key, seen),
+            ]
+        ):
+            assert time.monotonic() < t_end, (at_plant.payloads, at_controller.payloads, sniffed.payloads)
+            controller.put(grip_key, grasp)
+            vision.put(tip_key, seen)
+        grip, tip = GripCommand.decode(sniffed.payloads[grip_key][0]), TipEstimate.decode(sniffed.payloads[tip_key][0])
+        release = GripCommand(seq=grip.seq + 1, t_sim_s=5.1, arm="arm1", close=False, request_id=2, epoch=grip.epoch)
+        forged_tip = TipEstimate(
+            seq=tip.seq + 1,
+            t_sim_s=5.1,
+            p_W_tip_xy=np.full(2, 0.3),
+            t_capture_s=5.1,
+            pixel=np.zeros(2),
+            found=True,
+            quality=1.0,
+            epoch=tip.epoch,
+        )
+        gate = CommandGate(lag=34)
+        gate.bind(grip.epoch)
+        assert gate.grip_verdict(release) == ""  # the plant's epoch rule would obey it
+        tips = TipGate(restart_silence_s=1.0)
+        tips.check(tip, time.monotonic_ns(), 5.0)
+        tips.check(forged_tip, time.monotonic_ns(), 5.1)  # and the controller's would take it (no raise)
+        tool.put(grip_key, release.encode())
+        tool.put(tip_key, forged_tip.encode())
+        tool.put(marker, b"tool")  # a put the tool may make, after the forgeries on the same link
+        assert at_plant.wait_for(marker, b"tool") and at_controller.wait_for(marker, b"tool")
+        assert {GripCommand.decode(p).close for p in at_plant.payloads[grip_key]} == {True}
+        assert {TipEstimate.decode(p).seq for p in at_controller.payloads[tip_key]} == {0}
+        assert _refusals(log, before + 2) - before == 2
 
 
 # ------------------------------------------------------------------------------------------------
@@ -379,6 +550,7 @@ def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
     sec = got["security"]
     assert sec["mtls"] is True and sec["acl"] is True and sec["default_permission"] == "deny"
     assert sec["router"].startswith("tls/localhost:")
+    assert sec["refused"] == 0  # measured in the router's log: the ACL let the whole run through
     assert (tmp_path / "run" / "router.log").is_file()
     assert (tmp_path / "run" / "certs" / "tool.pem").is_file()
 

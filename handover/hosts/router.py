@@ -10,6 +10,12 @@ It answers ``handover/<rig>/router/status`` with its mode, endpoints and whether
 ACL are on (read back from the config the session was opened with) and declares
 ``handover/<rig>/router/alive`` once listening; it runs until SIGTERM/SIGINT.
 
+What the ACL refused is measured, not read back: Zenoh's interceptor chain logs one line
+(:data:`REFUSAL_LINE`) for every message an interceptor drops, and the only interceptor of this
+router is the ACL, so the router logs at :data:`LOG_FILTER` (those lines and errors, nothing per
+message that passes) and :func:`refusals_in_log` counts them in its log file (``handover up
+--secure`` puts the count in the summary's ``security.refused``).
+
 Every message of the control loop (joint states one way, torques the other) now passes through
 this process, so its Zenoh threads ask for SCHED_FIFO like the services' (:func:`shared.rt.enter_realtime`,
 ``RouterConfig.rt_priority``): at normal priority, on a busy 2-core machine, the relay waited
@@ -20,9 +26,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import signal
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -35,6 +43,14 @@ from shared.session import add_session_arguments, config_summary, make_config
 NAME = "router"
 RT_PRIORITY = 75
 """Between the plant's (70) and the controller's (80): the router relays both ways."""
+REFUSAL_LINE = "zenoh::net::routing::interceptor: Msg intercepted!"
+"""What Zenoh (1.x, ``zenoh::net::routing::interceptor`` at trace level) logs for each message an
+interceptor dropped: here, each message the ACL refused (a put, a declaration, a query or reply)."""
+_ANSI_COLOUR = re.compile(rb"\x1b\[[0-9;]*m")
+"""Zenoh's log colours its fields even into a file."""
+LOG_FILTER = "error,zenoh::net::routing::interceptor=trace,zenoh::net::routing::interceptor::access_control=off"
+"""The router's Zenoh log filter (``RUST_LOG`` overrides it): errors, and one :data:`REFUSAL_LINE` per
+refused message; the ACL's own per-decision trace (several lines per message that passes) off."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +73,17 @@ def security_summary(conf: zenoh.Config) -> dict[str, object]:
         "acl_rules": len(acl.get("rules") or []),
         "router": listen[0] if len(listen) == 1 else listen,
     }
+
+
+def refusals_in_log(path: Path) -> int | None:
+    """How many messages the router's ACL refused, counted in its log file ``path``
+    (:data:`REFUSAL_LINE`); None when there is no such file."""
+    wanted = REFUSAL_LINE.encode()
+    try:
+        with open(path, "rb") as f:
+            return sum(wanted in _ANSI_COLOUR.sub(b"", line) for line in f)
+    except FileNotFoundError:
+        return None
 
 
 def main(conf: zenoh.Config, cfg: RouterConfig, stop: threading.Event) -> int:
@@ -119,6 +146,6 @@ def router_config_from_args(args: argparse.Namespace) -> zenoh.Config:
 
 def run(args: argparse.Namespace) -> int:
     conf = router_config_from_args(args)
-    zenoh.init_log_from_env_or("error")
+    zenoh.init_log_from_env_or(LOG_FILTER)
     with stop_on_signals(signal.SIGTERM, signal.SIGINT) as stop:
         return main(conf, RouterConfig(rig=args.rig, rt_priority=args.rt_priority or None), stop)

@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from handover.hosts import netns
+from handover.hosts.router import refusals_in_log
 from handover.live.supervisor import Supervisor
 from shared import security
 from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config
@@ -124,6 +125,7 @@ class Secure(Topology):
         self.certs_dir = certs_dir
         self.endpoint = security.router_endpoint(port_base)
         self.certs: security.CertPaths | None = None
+        self.router_log: Path | None = None
 
     def start(self, procs: Supervisor, work: Path, rig: str, say: Say) -> None:
         self.certs = (
@@ -132,6 +134,7 @@ class Secure(Topology):
             else security.make_certs(work / "certs", force=True)
         )
         procs.start("router", router_command(self.certs, self.port_base, rig))
+        self.router_log = work / "router.log"
 
     def open_session(self, procs: Supervisor, say: Say) -> zenoh.Session:
         session = open_behind_router(
@@ -147,10 +150,12 @@ class Secure(Topology):
         return f"behind {self.endpoint}"
 
     def facts(self, statuses: dict[str, dict]) -> dict[str, Any]:
-        """``security``: the router's read-back of its config, or the error of its status query (a dead
-        router has no status)."""
+        """``security``: the router's read-back of its config (or the error of its status query: a dead
+        router has no status) and ``refused``, the messages its ACL refused, counted in its log."""
         router = statuses.get("router", {"error": "router status not asked"})
-        return {"security": router if "error" in router else security_facts(router)}
+        facts = router if "error" in router else security_facts(router)
+        refused = None if self.router_log is None else refusals_in_log(self.router_log)
+        return {"security": {**facts, "refused": refused, "refused_counted_in": str(self.router_log)}}
 
     def _certs(self) -> security.CertPaths:
         if self.certs is None:

@@ -47,7 +47,9 @@ ACL) is started first, on ``tls/localhost:<port base>``, under the same supervis
 last); the harness opens its session as a TLS client with the ``tool`` certificate (which
 waits for the router), then the services start as TLS clients with their own certificates
 (:func:`shared.security.client_args`). The summary gains ``security``: the router's own
-read-back of its config (``mtls``, ``acl``, ``default_permission``, ``acl_rules``, ``router``).
+read-back of its config (``mtls``, ``acl``, ``default_permission``, ``acl_rules``, ``router``) and,
+measured, ``refused``: the messages its ACL dropped during the run, counted in its log
+(:func:`handover.hosts.router.refusals_in_log`, the file in ``refused_counted_in``; 0 on a clean run).
 Without ``--secure`` nothing of this happens and the summary has no ``security`` field.
 
 Split across hosts (``--hosts netns``, :mod:`handover.hosts.netns`): the three services run each in a
