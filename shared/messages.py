@@ -19,9 +19,12 @@ order, which decodes faster than raw bytes for small sizes (a numpy call costs
 more than checking six floats in Python); camera frames travel as raw bytes
 (a 320x240x3 frame as a list costs ~12 ms to pack, as bytes ~25 us).
 
-``decode`` validates the type tag, schema version, presence and type of every
-field, array lengths and finiteness, and raises :class:`~shared.errors.MessageError`
-whose message names the message type and the field. Decoded arrays are read-only
+``decode`` validates the type tag, schema version (an ``int`` equal to :data:`SCHEMA_VERSION`: not
+``4.0``, not ``True``), presence and type of every field, ranges (the nanosecond clocks within
+``[0,`` :data:`MONO_NS_MAX` ``]``), array lengths and finiteness, and raises
+:class:`~shared.errors.MessageError` whose message names the message type and the field; a message
+with an ``arm`` field is also checked against the key it came on (:func:`check_key`, which the
+inboxes of :mod:`shared.service_io` call). Decoded arrays are read-only
 numpy arrays. ``encode`` checks shapes (a programming error on the sender side
 raises MessageError too) but leaves finiteness to the receiver, which is the one
 that must refuse to act on a NaN.
@@ -29,6 +32,7 @@ that must refuse to act on a NaN.
 
 from __future__ import annotations
 
+import functools
 import math
 import secrets
 import time
@@ -39,14 +43,17 @@ from typing import Any, ClassVar, Self, TypeVar, dataclass_transform
 import msgpack
 import numpy as np
 
-from shared.errors import MessageError
-from shared.keys import ARMS
+from shared.errors import ConfigError, MessageError
+from shared.keys import ARMS, arm_of
 
 SCHEMA_VERSION = 4
 """Wire schema version; bump on any incompatible field change (2: JointState carries both arms;
 3: the header carries the sender's ``epoch``; 4: TorqueCommand carries ``t_recv_ns``)."""
 
 EPOCH_MAX = 2**64 - 1
+MONO_NS_MAX = 2**63 - 1
+"""Largest accepted ``t_mono_ns`` / ``t_recv_ns`` (ns of a monotonic clock): the int64 range of
+``time.monotonic_ns()`` and of the records that store it (292 years of uptime)."""
 PROCESS_EPOCH = secrets.randbits(64)
 """This process's epoch: a random 64-bit id chosen at start (import), the default ``epoch`` of every
 message it builds. A sender restarted is a new epoch; a receiver binds to the epoch it starts with."""
@@ -234,7 +241,7 @@ def codec(kind: tuple[Encoder, Decoder], default: Any = _NO_DEFAULT) -> Any:
 _HEADER_CODECS = {
     "seq": _int_codec(minimum=0),
     "t_sim_s": _float_codec(),
-    "t_mono_ns": _int_codec(minimum=0),
+    "t_mono_ns": _int_codec(minimum=0, maximum=MONO_NS_MAX),
     "epoch": _int_codec(minimum=0, maximum=EPOCH_MAX),
 }
 
@@ -281,7 +288,7 @@ class Message:
         if got_tag != tag:
             raise MessageError(f"{tag}.type: expected message type {tag!r}, got {got_tag!r}")
         schema = d.get("schema")
-        if schema != SCHEMA_VERSION:
+        if type(schema) is not int or schema != SCHEMA_VERSION:  # 4.0 == 4 and True == 1 in Python
             raise MessageError(f"{tag}.schema: expected schema version {SCHEMA_VERSION}, got {schema!r}")
         kwargs = {}
         for name, where, _enc, dec in cls._codecs:
@@ -385,6 +392,28 @@ def decode_any(data: bytes) -> Message:
     return cls.decode(data)
 
 
+@functools.lru_cache(maxsize=64)  # a subscriber hears a handful of keys: parse each once, not per message
+def _arm_of_key(key_expr: str) -> str | None:
+    try:
+        return arm_of(key_expr)
+    except ConfigError:
+        return None
+
+
+def check_key(msg: Message, key_expr: str) -> None:
+    """Refuse (MessageError) a message whose ``arm`` field contradicts the key it came on: the
+    key's arm chunk (:func:`shared.keys.arm_of`) must be the message's ``arm``, and a message with an
+    ``arm`` must come on a per-arm key. Messages without an ``arm`` field pass."""
+    arm = getattr(msg, "arm", None)
+    if arm is None:
+        return
+    on = _arm_of_key(str(key_expr))
+    if on is None:
+        raise MessageError(f"{msg._tag}.arm: {arm!r} came on {str(key_expr)!r}, no per-arm key")
+    if on != arm:
+        raise MessageError(f"{msg._tag}.arm: {arm!r} contradicts the key it came on ({key_expr}: {on})")
+
+
 _ARM = _str_codec(ARMS)
 _V6 = _f64_codec((6,))
 _V2 = _f64_codec((2,))
@@ -428,7 +457,7 @@ class TorqueCommand(Message):
     arm: str = codec(_ARM)
     k: int = codec(_int_codec(minimum=0))
     tau: np.ndarray = codec(_V6)
-    t_recv_ns: int = codec(_int_codec(minimum=0), default=0)
+    t_recv_ns: int = codec(_int_codec(minimum=0, maximum=MONO_NS_MAX), default=0)
 
 
 @message

@@ -31,7 +31,7 @@ import zenoh
 
 from shared import keys
 from shared.errors import ConfigError, MessageError
-from shared.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, encoding_of
+from shared.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, check_key, encoding_of
 
 M = TypeVar("M", bound=Message)
 
@@ -110,10 +110,11 @@ class Inbox(Generic[M]):
     ``latest()`` returns ``(message, t_recv_ns)`` (``(None, 0)`` before the first), read
     atomically. With ``queue`` given, every good message is also ``put`` there; with
     ``on_message`` given, it is called on the Zenoh thread after the update (keep it short).
-    With ``check`` given, a decoded message is also checked against the rig (the receiver's
-    own knowledge: its model's sizes, its period, the sender run it is bound to): ``check``
-    raises MessageError to refuse it, and the refusal is counted and logged like a payload
-    that did not decode; a refused message is never kept, queued or passed on.
+    A decoded message with an ``arm`` field must name the arm of the key it came on
+    (:func:`~shared.messages.check_key`). With ``check`` given, a decoded message is also checked
+    against the rig (the receiver's own knowledge: its model's sizes, its period, the sender run
+    it is bound to): ``check`` raises MessageError to refuse it, and the refusal is counted and
+    logged like a payload that did not decode; a refused message is never kept, queued or passed on.
     """
 
     def __init__(
@@ -136,6 +137,7 @@ class Inbox(Generic[M]):
     def __call__(self, sample: zenoh.Sample) -> None:
         try:
             msg = self.msg_cls.decode(sample.payload.to_bytes())
+            check_key(msg, str(sample.key_expr))
             if self.check is not None:
                 self.check(msg)
         except MessageError as exc:

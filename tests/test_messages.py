@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import logging
+import queue
+
 import msgpack
 import numpy as np
 import pytest
 
+from shared import keys
 from shared import messages as m
 from shared.errors import MessageError
+from shared.service_io import Inbox, RejectCounter
 
 RNG = np.random.default_rng(7)
 
@@ -353,3 +358,81 @@ def test_torque_command_receive_time_defaults_to_not_given():
     """``t_recv_ns`` (the controller's receive time of the readings, its clock) is 0 when not given."""
     msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm="arm1", k=0, tau=np.zeros(6))
     assert msg.t_recv_ns == 0 and m.TorqueCommand.decode(msg.encode()).t_recv_ns == 0
+
+
+# ------------------------------------------------------------------------------------------------
+# the holes a forgery run found: a float or bool schema, an arm that contradicts its key, clocks
+# without bounds; each refused with MessageError and counted as a reject by a service's inbox
+
+
+@pytest.mark.parametrize("schema", [float(m.SCHEMA_VERSION), True, str(m.SCHEMA_VERSION), None])
+def test_schema_must_be_the_int_version(schema):
+    d = _raw("TorqueCommand")
+    d["schema"] = schema
+    _reject(m.TorqueCommand, _pack(d), "TorqueCommand.schema", f"expected schema version {m.SCHEMA_VERSION}")
+    d["schema"] = m.SCHEMA_VERSION
+    assert m.TorqueCommand.decode(_pack(d)).k == 411  # the same payload with the int version passes
+
+
+@pytest.mark.parametrize(
+    "field, value, fragment",
+    [
+        ("t_mono_ns", -1, ">= 0"),
+        ("t_mono_ns", m.MONO_NS_MAX + 1, f"<= {m.MONO_NS_MAX}"),
+        ("t_mono_ns", 2**64 - 1, f"<= {m.MONO_NS_MAX}"),
+        ("t_mono_ns", 1e18, "expected int"),
+        ("t_recv_ns", -1, ">= 0"),
+        ("t_recv_ns", m.MONO_NS_MAX + 1, f"<= {m.MONO_NS_MAX}"),
+        ("t_recv_ns", True, "expected int"),
+    ],
+)
+def test_nanosecond_clocks_are_bounded(field, value, fragment):
+    d = _raw("TorqueCommand")
+    d[field] = value
+    _reject(m.TorqueCommand, _pack(d), f"TorqueCommand.{field}", fragment)
+    d[field] = m.MONO_NS_MAX  # the bound itself is a clock reading
+    assert getattr(m.TorqueCommand.decode(_pack(d)), field) == m.MONO_NS_MAX
+
+
+def test_an_arm_field_must_be_the_arm_of_its_key():
+    rig = "r0"
+    for name in ("TorqueCommand", "GripCommand", "GripStatus"):
+        msg = samples()[name]  # arm2 or arm1
+        row = {"TorqueCommand": "torque_cmd", "GripCommand": "grip_cmd", "GripStatus": "grip_status"}[name]
+        m.check_key(msg, keys.key(row, rig, arm=msg.arm))
+        other = next(a for a in keys.ARMS if a != msg.arm)
+        with pytest.raises(MessageError, match=rf"{name}\.arm: '{msg.arm}' contradicts the key it came on"):
+            m.check_key(msg, keys.key(row, rig, arm=other))
+        with pytest.raises(MessageError, match="no per-arm key"):
+            m.check_key(msg, keys.key("plant_fault", rig))
+    m.check_key(samples()["JointState"], keys.key("period_state", rig))  # no arm field: nothing to check
+
+
+class _Sample:
+    """What an inbox reads of a zenoh.Sample: ``key_expr`` and ``payload.to_bytes()``."""
+
+    def __init__(self, key_expr: str, data: bytes) -> None:
+        self.key_expr = key_expr
+        self.payload = self
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+def test_a_service_inbox_counts_each_forgery_as_a_reject_and_keeps_the_genuine():
+    rig = "r0"
+    rejects = RejectCounter(logging.getLogger("test"))
+    got: queue.SimpleQueue = queue.SimpleQueue()
+    inbox = Inbox(m.TorqueCommand, rejects, got)
+    arm1, arm2 = keys.key("torque_cmd", rig, arm="arm1"), keys.key("torque_cmd", rig, arm="arm2")
+    genuine = samples()["TorqueCommand"]  # arm2
+    float_schema, huge_clock = _raw("TorqueCommand"), _raw("TorqueCommand")
+    float_schema["schema"] = float(m.SCHEMA_VERSION)
+    huge_clock["t_mono_ns"] = 2**64 - 1
+    inbox(_Sample(arm2, genuine.encode()))
+    inbox(_Sample(arm1, genuine.encode()))  # arm2's command on arm1's key
+    inbox(_Sample(arm2, _pack(float_schema)))
+    inbox(_Sample(arm2, _pack(huge_clock)))
+    assert rejects.counts() == {arm1: 1, arm2: 2}
+    assert inbox.received == 1 and got.qsize() == 1 and inbox.latest()[0].arm == "arm2"
