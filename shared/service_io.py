@@ -115,6 +115,11 @@ class Inbox(Generic[M]):
     against the rig (the receiver's own knowledge: its model's sizes, its period, the sender run
     it is bound to): ``check`` raises MessageError to refuse it, and the refusal is counted and
     logged like a payload that did not decode; a refused message is never kept, queued or passed on.
+    With ``admit`` given, a message that passed is then put to the receiver's own rule of what it
+    takes (the controller's period release: no period older than the last released one, no other
+    plant run): ``admit`` returns False to drop it, which the receiver counts itself (not a reject);
+    a message not admitted is never kept, queued or passed on either, so ``latest()`` is only ever a
+    message the receiver took.
     """
 
     def __init__(
@@ -124,12 +129,14 @@ class Inbox(Generic[M]):
         queue_: queue.SimpleQueue | None = None,
         on_message: Callable[[M], None] | None = None,
         check: Callable[[M], None] | None = None,
+        admit: Callable[[M], bool] | None = None,
     ) -> None:
         self.msg_cls = msg_cls
         self.rejects = rejects
         self.queue = queue_
         self.on_message = on_message
         self.check = check
+        self.admit = admit
         self.received = 0
         self._latest: tuple[M | None, int] = (None, 0)
         self._first = threading.Event()
@@ -142,6 +149,8 @@ class Inbox(Generic[M]):
                 self.check(msg)
         except MessageError as exc:
             self.rejects.reject(str(sample.key_expr), exc)
+            return
+        if self.admit is not None and not self.admit(msg):
             return
         self._latest = (msg, time.monotonic_ns())
         self.received += 1

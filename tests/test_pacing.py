@@ -5,17 +5,20 @@ commands of one period switched in together)."""
 
 from __future__ import annotations
 
+import logging
 import queue
 
 import numpy as np
 import pytest
 
-from services.controller.release import PeriodRelease
+from services.controller.release import PeriodRelease, period_inbox
+from services.controller.tips import TipGate
 from services.plant.command_gate import CommandGate, TorquePair, lag_periods
 from shared import keys
 from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared.errors import MessageError
-from shared.messages import PROCESS_EPOCH, GripCommand, JointState, TorqueCommand
+from shared.messages import PROCESS_EPOCH, GripCommand, JointState, TipEstimate, TorqueCommand
+from shared.service_io import RejectCounter
 
 
 def _period(k: int, epoch: int = PROCESS_EPOCH) -> JointState:
@@ -183,3 +186,53 @@ def test_the_plant_obeys_grips_only_of_the_bound_controller_epoch():
     )
     assert gate.grip_verdict(_grip(True, epoch=9, arm=keys.ARMS[1])).startswith("GripCommand.epoch: 0x0000000000000009")
     assert (gate.rejected_grip_epoch, gate.rejected_epoch, gate.rejected_window) == (2, 0, 0)
+
+
+class _Sample:
+    """What an inbox reads of a zenoh.Sample: ``key_expr`` and ``payload.to_bytes()``."""
+
+    def __init__(self, msg: JointState) -> None:
+        self.key_expr = keys.key("period_state", "r0")
+        self.payload = self
+        self._data = msg.encode()
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+def test_a_replayed_older_period_changes_neither_the_joint_age_nor_the_tip_gates_reference():
+    """The controller's real-time ``period_state`` inbox (:func:`period_inbox`): a replay of an older
+    period of the bound plant run, and a message of another run, are dropped before the inbox keeps
+    them, so its ``latest()`` (the newest period message and its arrival: the guard's joint age is
+    ``wake - arrival``; the tip gate's time reference is its ``t_sim_s``) stays the genuine newest."""
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    release = PeriodRelease(q)
+    rejects = RejectCounter(logging.getLogger("test"))
+    inbox = period_inbox(release, rejects)
+    for k in range(100):
+        inbox(_Sample(_period(k, PLANT_EPOCH)))
+    newest, arrived_ns = inbox.latest()
+    assert newest.k == 99 and len(_drain(q)) == 100
+    inbox(_Sample(_period(3, PLANT_EPOCH)))  # a replay, sniffed 96 periods ago
+    inbox(_Sample(_period(0, NEW_PLANT_EPOCH)))  # another plant run: a restart, reported, not kept
+    assert inbox.latest() == (newest, arrived_ns)  # the joint age runs on from the genuine newest
+    assert _drain(q) == [] and release.stale == 1 and release.restarted.startswith("plant restarted")
+    assert inbox.received == 100 and rejects.total == 0  # dropped by the release's rule, not rejects
+    # the tip gate, referenced to the latest period's time, takes vision's estimate of the newest scene;
+    # referenced to the replay's (0.29 s older) it would refuse it as ahead of the controller
+    tip = TipEstimate(
+        seq=0,
+        t_sim_s=0.0,
+        p_W_tip_xy=np.zeros(2),
+        t_capture_s=newest.t_sim_s,
+        pixel=np.zeros(2),
+        found=True,
+        quality=1.0,
+    )
+    TipGate(restart_silence_s=1.0).check(tip, 0, inbox.latest()[0].t_sim_s)
+    with pytest.raises(MessageError, match="ahead of the controller"):
+        TipGate(restart_silence_s=1.0).check(tip, 0, _period(3).t_sim_s)
+    inbox(_Sample(_period(99, PLANT_EPOCH)))  # the plant's own re-publish of its newest period: kept, not released
+    assert inbox.latest()[0].k == 99 and inbox.latest()[1] >= arrived_ns and _drain(q) == []
+    inbox(_Sample(_period(100, PLANT_EPOCH)))
+    assert inbox.latest()[0].k == 100 and [item[0].k for item in _drain(q)] == [100]

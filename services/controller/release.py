@@ -7,12 +7,18 @@ import threading
 import time
 
 from shared.messages import JointState
+from shared.service_io import Inbox, RejectCounter
 
 
 class PeriodRelease:
-    """``on_message`` of the ``period_state`` inbox (a Zenoh thread): each period message (both arms'
-    readings of ``t_k``, one per control period) newer than the last released one puts
+    """``admit`` and ``on_message`` of the ``period_state`` inbox (a Zenoh thread): each period message
+    (both arms' readings of ``t_k``, one per control period) newer than the last released one puts
     ``(js, t_release_ns)`` on ``queue``: one wake-up of the loop per period.
+
+    :meth:`admit` runs before the inbox keeps a message as its latest, :meth:`release` after, so the
+    inbox's ``latest()`` (what the guard's joint age and the tip gate's time reference read) is only a
+    message of the bound epoch whose period did not go back: a replayed older period, or one of
+    another plant run, never becomes the latest. Called directly (``release(js)``) it does both.
 
     The rule, by the message's plant epoch (:attr:`~shared.messages.Message.epoch`, the plant run):
 
@@ -37,7 +43,10 @@ class PeriodRelease:
         self.restarted: str = ""
         """Set (for good) when a period message of a new plant epoch arrives: the plant was restarted under us."""
 
-    def __call__(self, msg: JointState) -> None:
+    def admit(self, msg: JointState) -> bool:
+        """Whether ``msg`` may be the inbox's latest: of the bound epoch (binding the first) and of a
+        period no older than the last released one (the same period again is admitted: the plant's
+        re-published ``t_0`` keeps the joint age fresh while it waits). Counts what it drops."""
         with self._lock:
             if self.epoch is None:
                 self.epoch = msg.epoch
@@ -47,10 +56,33 @@ class PeriodRelease:
                         f"plant restarted: new epoch {msg.epoch:#018x} (was {self.epoch:#018x}, "
                         f"period {self._released}); restart the controller"
                     )
-                return
-            released = self._released
-            if msg.k <= released:
-                self.stale += msg.k < released
+                return False
+            if msg.k < self._released:
+                self.stale += 1
+                return False
+            return True
+
+    def release(self, msg: JointState) -> None:
+        """Release an admitted ``msg`` if its period is newer than the last released one."""
+        with self._lock:
+            if msg.k <= self._released:
                 return
             self._released = msg.k
             self.queue.put((msg, time.monotonic_ns()))
+
+    def __call__(self, msg: JointState) -> None:
+        """:meth:`admit`, then :meth:`release` if admitted."""
+        if self.admit(msg):
+            self.release(msg)
+
+
+def period_inbox(
+    release: PeriodRelease | None, rejects: RejectCounter, queue_: queue.SimpleQueue | None = None
+) -> Inbox[JointState]:
+    """The controller's ``period_state`` inbox. Real time (``release`` given): the release admits
+    (:meth:`PeriodRelease.admit`) before the inbox keeps a message and releases after, so ``latest()``,
+    which the guard's joint age and the tip gate's time reference read, is only a message the release
+    took. Lockstep (``release`` None): every good message is kept and put on ``queue_``."""
+    if release is None:
+        return Inbox(JointState, rejects, queue_)
+    return Inbox(JointState, rejects, queue_, on_message=release.release, admit=release.admit)

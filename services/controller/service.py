@@ -100,7 +100,7 @@ import zenoh
 from services.controller.build import build_controller, controller_config
 from services.controller.controller import DONE, ControllerOutputs
 from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
-from services.controller.release import PeriodRelease
+from services.controller.release import PeriodRelease, period_inbox
 from services.controller.supervised import START_FAILED, SupervisedController
 from services.controller.tick_record import TickRecord
 from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
@@ -206,8 +206,7 @@ class _ControllerNode:
         lock = cfg.run.lockstep
         self.release_q: queue.SimpleQueue = queue.SimpleQueue()
         self.release = None if lock else PeriodRelease(self.release_q)
-        release = self.release
-        self.js_inbox = Inbox(JointState, self.rejects, self.js_q if lock else None, on_message=release)
+        self.js_inbox = period_inbox(self.release, self.rejects, self.js_q if lock else None)
         self.tip_gate = TipGate(cfg.run.tip_stale_s)
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None, check=self._check_tip)
         self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in keys.ARMS]
