@@ -262,6 +262,20 @@ def test_identity_of_refuses_an_unknown_process():
         security.identity_of("intruder")
 
 
+def test_refusals_are_counted_from_the_routers_log_colours_and_all(tmp_path):
+    """Zenoh colours its log fields even into a file; a refusal is the interceptor's drop line."""
+    log = tmp_path / "router.log"
+    assert refusals_in_log(log) is None  # no log: not measured, not 0
+    drop = "\x1b[2mzenoh::net::routing::interceptor\x1b[0m\x1b[2m:\x1b[0m Msg intercepted!"
+    log.write_text(
+        "2026-12-17 17:12:03,970 INFO handover.router: router of rig r0 listening\n"
+        f"\x1b[2m2026-12-17T17:12:05.284785Z\x1b[0m \x1b[35mTRACE\x1b[0m rx-0 ThreadId(09) {drop}\n"
+        "2026-12-17T17:12:05.285332Z TRACE rx-0 ThreadId(09) zenoh::net::routing::interceptor: Msg intercepted!\n"
+        "2026-12-17T17:12:05.285400Z ERROR zenoh: something else\n"
+    )
+    assert refusals_in_log(log) == 2
+
+
 def test_router_refuses_a_plain_tcp_listener(capsys, certs):
     assert cli.main(["router", "--certs", str(certs.dir), "--listen", "tcp/127.0.0.1:7999"]) == 2
     assert "tls/" in capsys.readouterr().err
