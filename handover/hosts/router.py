@@ -3,7 +3,8 @@
 A zenoh-python session in ``mode: "router"`` (``zenohd`` is not installable here) listening on
 ``tls/localhost:<port>`` only (default port: ``--port-base``), demanding a client certificate
 signed by the rig's CA, enforcing :func:`shared.security.acl_json` for ``--rig`` (default deny;
-a put on a key reaches the rig only from the identity the wiring table names as its publisher).
+a put on a key reaches the rig only from the identity the wiring table names as its publisher,
+a liveliness token or a status queryable and its replies only from the process whose key it is).
 The services and tools connect to it in ``mode: "client"`` (:func:`shared.security.client_cfg_items`).
 
 It answers ``handover/<rig>/router/status`` with its mode, endpoints and whether mTLS and the
