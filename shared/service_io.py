@@ -31,7 +31,7 @@ import zenoh
 
 from shared import keys
 from shared.errors import ConfigError, MessageError
-from shared.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, encoding_of
+from shared.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, check_key, encoding_of
 
 M = TypeVar("M", bound=Message)
 
@@ -110,10 +110,16 @@ class Inbox(Generic[M]):
     ``latest()`` returns ``(message, t_recv_ns)`` (``(None, 0)`` before the first), read
     atomically. With ``queue`` given, every good message is also ``put`` there; with
     ``on_message`` given, it is called on the Zenoh thread after the update (keep it short).
-    With ``check`` given, a decoded message is also checked against the rig (the receiver's
-    own knowledge: its model's sizes, its period, the sender run it is bound to): ``check``
-    raises MessageError to refuse it, and the refusal is counted and logged like a payload
-    that did not decode; a refused message is never kept, queued or passed on.
+    A decoded message with an ``arm`` field must name the arm of the key it came on
+    (:func:`~shared.messages.check_key`). With ``check`` given, a decoded message is also checked
+    against the rig (the receiver's own knowledge: its model's sizes, its period, the sender run
+    it is bound to): ``check`` raises MessageError to refuse it, and the refusal is counted and
+    logged like a payload that did not decode; a refused message is never kept, queued or passed on.
+    With ``admit`` given, a message that passed is then put to the receiver's own rule of what it
+    takes (the controller's period release: no period older than the last released one, no other
+    plant run): ``admit`` returns False to drop it, which the receiver counts itself (not a reject);
+    a message not admitted is never kept, queued or passed on either, so ``latest()`` is only ever a
+    message the receiver took.
     """
 
     def __init__(
@@ -123,12 +129,14 @@ class Inbox(Generic[M]):
         queue_: queue.SimpleQueue | None = None,
         on_message: Callable[[M], None] | None = None,
         check: Callable[[M], None] | None = None,
+        admit: Callable[[M], bool] | None = None,
     ) -> None:
         self.msg_cls = msg_cls
         self.rejects = rejects
         self.queue = queue_
         self.on_message = on_message
         self.check = check
+        self.admit = admit
         self.received = 0
         self._latest: tuple[M | None, int] = (None, 0)
         self._first = threading.Event()
@@ -136,10 +144,13 @@ class Inbox(Generic[M]):
     def __call__(self, sample: zenoh.Sample) -> None:
         try:
             msg = self.msg_cls.decode(sample.payload.to_bytes())
+            check_key(msg, str(sample.key_expr))
             if self.check is not None:
                 self.check(msg)
         except MessageError as exc:
             self.rejects.reject(str(sample.key_expr), exc)
+            return
+        if self.admit is not None and not self.admit(msg):
             return
         self._latest = (msg, time.monotonic_ns())
         self.received += 1
