@@ -458,6 +458,8 @@ def _camera_figures(statuses: dict[str, dict]) -> tuple[int | None, float | None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``handover up``: the run configuration's, the run's files and output, the
+    topology (``--secure``, ``--hosts netns`` and its link), the faults."""
     add_run_arguments(p)
     p.add_argument("--out", type=Path, default=None, help="write run.npz, summary.json and the service logs to DIR")
     p.add_argument("--json", action="store_true", help="print the summary as one line of JSON")
@@ -485,7 +487,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="inject a fault at sim time T s: pause:vision@6+0.15 (SIGSTOP for D s), kill:controller@6, "
         "restart:plant@6 (repeatable; see handover/live/faults.py)",
     )
-    g = p.add_argument_group("split across hosts (--hosts netns: root and iproute2 needed)")
+    _add_hosts_arguments(p.add_argument_group("split across hosts (--hosts netns: root and iproute2 needed)"))
+
+
+def _add_hosts_arguments(g: argparse._ArgumentGroup) -> None:
+    """The flags of ``--hosts netns`` (:func:`split_settings` reads them)."""
     g.add_argument(
         "--hosts",
         choices=("loopback", "netns"),
