@@ -338,9 +338,14 @@ def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffe
         session,
         "controller",
         rig,
-        lambda s: s["rejected_tip_epoch"] >= 20 and s["stale_period_messages"] > ctl0["stale_period_messages"],
+        # the outliers too: on a loaded host the status snapshot may come before the last forgery is judged
+        lambda s: (
+            s["rejected_tip_epoch"] >= 20
+            and s["stale_period_messages"] > ctl0["stale_period_messages"]
+            and s["tip_outliers"] - ctl0["tip_outliers"] >= FORGED_OUTLIERS - 1
+        ),
         EVENT_TIMEOUT_S,
-        "the controller to refuse the forged tips and the replayed period",
+        "the controller to refuse the forged tips (epoch, innovation gate) and the replayed period",
     )
     assert st["rejected_tip_epoch"] == 20 and st["vision_restarts"] == 0, st
     # the innovation gate refused every forgery the TipGate took (all but at most one that lost its
