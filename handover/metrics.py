@@ -10,11 +10,26 @@ Its maximum norm over the two-hand phase is ``max_internal_force_N``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 THETA_FALLEN_RAD = 0.5
 """A tilt beyond which the pendulum is counted as fallen and the run stops (in-process and ``handover up``)."""
+
+
+class TickOutputs(Protocol):
+    """What :meth:`RunRecord.append` reads of a tick's controller outputs
+    (:class:`~services.controller.controller.ControllerOutputs`, or the harness's recorded tick)."""
+
+    phase: str
+    rho: np.ndarray
+    f_W_hand: np.ndarray
+    theta_hat: np.ndarray
+    p_W_base_hat: np.ndarray
+    u_N: np.ndarray
+    qdd_cmd: np.ndarray
+    tau: np.ndarray
 
 
 @dataclass
@@ -55,7 +70,16 @@ class RunRecord:
         self.holding = np.zeros((c, 2), dtype=bool)
         self.phase = []
 
-    def append(self, t_s, out, theta_rad, p_W_base, f_W_hand_on_base_N, holding, qacc_meas=None) -> None:
+    def append(
+        self,
+        t_s: float,
+        out: TickOutputs,
+        theta_rad: np.ndarray,
+        p_W_base: np.ndarray,
+        f_W_hand_on_base_N: np.ndarray,
+        holding: np.ndarray | tuple[bool, bool],
+        qacc_meas: np.ndarray | None = None,
+    ) -> None:
         """Store one tick at sim time ``t_s`` (s).
 
         ``out``: the controller's outputs (``rho``, ``f_W_hand``, ``theta_hat``, ``p_W_base_hat``,

@@ -262,7 +262,7 @@ class ControllerRecord:
 class PlantEvalRecord:
     """The plant's evaluation record (see the module docstring). Per period (n,): ``qacc_meas``
     (n, 2, 6) the arms' true joint accelerations (rad/s^2); the loop as the plant sees it, on its
-    clock (:meth:`~services.plant.looptiming.LoopTiming.arrays`): ``rtt_us``, ``residence_us``,
+    clock (:meth:`~services.plant.looptiming.LoopTiming.eval_record`): ``rtt_us``, ``residence_us``,
     ``uplink_us``, ``downlink_us`` (NaN: not measured), ``applied_at`` (the period whose step switched
     the pair in, -1: never); ``clock_offset_ms`` and ``clock_offset_bound_us`` (controller minus
     plant, NaN before a round trip). Per 1 ms step (m,): ``step_tick``, ``step_lateness_us``,

@@ -26,6 +26,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 import numpy as np
 
@@ -255,6 +256,18 @@ def percentiles(values: np.ndarray) -> Percentiles:
 FIGURES = ("lateness_us", "compute_us", "joint_age_ms", "tip_age_ms")
 
 
+class TimingBatch(TypedDict):
+    """The records of :meth:`TimingLog.drain`, one entry per tick (n,): the fields of a
+    :class:`~shared.messages.ControllerTiming` but its header."""
+
+    tick: np.ndarray
+    overrun: np.ndarray
+    lateness_us: np.ndarray
+    compute_us: np.ndarray
+    joint_age_ms: np.ndarray
+    tip_age_ms: np.ndarray
+
+
 @dataclass
 class TimingLog:
     """Preallocated ring buffer of per-tick figures; ``record`` allocates nothing.
@@ -322,14 +335,18 @@ class TimingLog:
         """Records not yet returned by :meth:`drain`."""
         return self.count - self._drained
 
-    def drain(self) -> dict[str, np.ndarray]:
+    def drain(self) -> TimingBatch:
         """Copies of the records since the last drain (for a ControllerTiming batch)."""
         idx = self._window(self._drained)
         self._drained = self.count
-        out = {"tick": self.tick[idx], "overrun": self.overrun[idx]}
-        for name in FIGURES:
-            out[name] = getattr(self, name)[idx]
-        return out
+        return TimingBatch(
+            tick=self.tick[idx],
+            overrun=self.overrun[idx],
+            lateness_us=self.lateness_us[idx],
+            compute_us=self.compute_us[idx],
+            joint_age_ms=self.joint_age_ms[idx],
+            tip_age_ms=self.tip_age_ms[idx],
+        )
 
     def summary(self) -> dict[str, object]:
         """Percentiles of every figure and the overrun count (JSON-ready)."""

@@ -21,7 +21,6 @@ from services.plant.looptiming import LoopTiming
 from shared.clocksync import ClockOffset, round_trip
 from shared.config import DEFAULTS
 from shared.messages import TorqueCommand
-from shared.records import PlantEvalRecord
 from shared.rt import TimingLog
 
 OFFSETS_NS = (100_000_000_000, -100_000_000_000)
@@ -145,17 +144,10 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
     assert s["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)
     assert s["uplink_us"]["p50"] == pytest.approx(400.0, abs=1.0)
     assert s["downlink_us"]["p50"] == pytest.approx(400.0, abs=1.0)
-    arrays = loop.arrays(62)
-    assert arrays["applied_at"][10] == 11 and arrays["applied_at"][11] == 11 and arrays["applied_at"][0] == -1
+    record = loop.eval_record(np.zeros((62, 2, 6)), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0))
+    assert record.applied_at[10] == 11 and record.applied_at[11] == 11 and record.applied_at[0] == -1
     # the harness's summary of that record, with the controller's ticks (lateness 50 us each)
     ticks = np.arange(0, 62)
-    record = PlantEvalRecord(
-        qacc_meas=np.zeros((62, 2, 6)),
-        **arrays,
-        step_tick=np.zeros(0, dtype=np.int64),
-        step_lateness_us=np.zeros(0),
-        step_work_us=np.zeros(0),
-    )
     got = loop_summary(record, ticks, np.full(62, 50.0))
     assert (got["torque_pairs_late"], got["torque_pairs_timed"], got["torque_pairs_overtaken"]) == (5, 60, 1)
     assert got["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)

@@ -8,10 +8,11 @@ so they include the transport and this process's scheduling, as a subscriber see
 
 from __future__ import annotations
 
+import builtins
 import json
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -50,7 +51,7 @@ class KeyTraffic:
     arrivals_ns: list[int] = field(default_factory=list)
     seqs: list[int] = field(default_factory=list)
 
-    def add(self, t_ns: int, payload: bytes, tag: str, seq: int | None) -> None:
+    def add(self, t_ns: int, payload: builtins.bytes, tag: str, seq: int | None) -> None:
         self.count += 1
         self.bytes += len(payload)
         self.types.add(tag)
@@ -134,8 +135,8 @@ class RateStats:
 
 def rate_stats(
     key_expr: str,
-    arrivals_ns: list[int] | np.ndarray,
-    seqs: list[int] | np.ndarray = (),
+    arrivals_ns: Sequence[int] | np.ndarray,
+    seqs: Sequence[int] | np.ndarray = (),
     nominal_hz: float | None = None,
 ) -> RateStats:
     """:class:`RateStats` of arrival times ``arrivals_ns`` (monotonic ns, increasing)."""

@@ -37,7 +37,7 @@ import base64
 import json
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -244,24 +244,30 @@ def frame_to_image_json(frame: CameraFrame, image_format: str = "raw", frame_id:
 
 def image_json_to_frame(schema_name: str, obj: dict[str, Any]) -> CameraFrame:
     """Inverse of :func:`frame_to_image_json` (compressed images come back as rgb8)."""
-    head = {
-        "seq": int(obj.get("seq", 0)),
-        "t_sim_s": float(obj.get("t_sim_s", 0.0)),
-        "t_mono_ns": int(obj.get("t_mono_ns", 0)),
-        "t_capture_s": float(obj.get("t_capture_s", 0.0)),
-    }
+    seq, t_sim_s = int(obj.get("seq", 0)), float(obj.get("t_sim_s", 0.0))
+    t_mono_ns, t_capture_s = int(obj.get("t_mono_ns", 0)), float(obj.get("t_capture_s", 0.0))
     data = base64.b64decode(obj["data"])
     if schema_name == RAW_IMAGE:
         return CameraFrame.decode(
             CameraFrame(
-                width=int(obj["width"]), height=int(obj["height"]), encoding=obj["encoding"], data=data, **head
+                seq=seq,
+                t_sim_s=t_sim_s,
+                t_mono_ns=t_mono_ns,
+                t_capture_s=t_capture_s,
+                width=int(obj["width"]),
+                height=int(obj["height"]),
+                encoding=obj["encoding"],
+                data=data,
             ).encode()
         )
     if schema_name == COMPRESSED_IMAGE:
         img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise MessageError(f"cannot decode a recorded {obj.get('format')!r} image")
-        return CameraFrame.from_image(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), encoding="rgb8", **head)
+        rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return CameraFrame.from_image(
+            rgb, encoding="rgb8", seq=seq, t_sim_s=t_sim_s, t_mono_ns=t_mono_ns, t_capture_s=t_capture_s
+        )
     raise MessageError(f"schema {schema_name!r} is not an image schema")
 
 
@@ -288,7 +294,7 @@ class McapRecorder:
         image_format: str = "raw",
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-        clock_s=time.monotonic,
+        clock_s: Callable[[], float] = time.monotonic,
         run: RunConfig | None = None,
     ) -> None:
         if image_format not in IMAGE_FORMATS:
@@ -470,7 +476,7 @@ def write_sim_mcap(
     summary: dict,
     run: RunConfig,
     rig: str = keys.DEFAULT_RIG_NAME,
-    progress=None,
+    progress: Callable[[int, int], None] | None = None,
     timing: dict[str, np.ndarray] | None = None,
 ) -> dict[str, int]:
     """Write the per-tick record of a run (``RunRecord.arrays()``), its summary and its run
@@ -591,6 +597,13 @@ class Recorded:
             raise MessageError(f"topic {self.topic}: channel is not a rig message ({self.schema_name})")
         return message_from_json(cls, self.obj)
 
+    def frame(self) -> CameraFrame:
+        """The camera frame of an image channel (compressed ones come back as rgb8); MessageError
+        for any other channel."""
+        if self.schema_name not in (RAW_IMAGE, COMPRESSED_IMAGE):
+            raise MessageError(f"topic {self.topic}: not an image channel ({self.schema_name})")
+        return image_json_to_frame(self.schema_name, self.obj)
+
 
 def read_metadata(path: str | Path) -> dict[str, str]:
     """The ``handover`` metadata record of a recording (rig, source, image_format); {} if absent."""
@@ -678,6 +691,7 @@ def write_run(
     with a distributed run's controller ``timing`` too) and ``DIR/summary.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out_dir / "run.npz", **arrays)
+    # numpy's stub types **kwds beside its allow_pickle: bool, so a dict of arrays reads as a bool
+    np.savez_compressed(out_dir / "run.npz", **arrays)  # type: ignore[arg-type]
     write_sim_mcap(out_dir / "run.mcap", arrays, summary, run, timing=timing)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -23,10 +23,11 @@ Plots use matplotlib's Agg backend (no display).
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -44,6 +45,9 @@ from shared.config import DEFAULTS
 from shared.errors import ConfigError
 from shared.rt import percentiles
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
 Progress = Callable[[str], None]
 
 OK, NO_DATA, WARN, ERROR = "OK", "NO DATA", "WARN", "ERROR"
@@ -52,7 +56,7 @@ _LEVEL = {OK: 0, NO_DATA: 1, WARN: 2, ERROR: 3}
 MAX_LISTED_MISSES = 50
 
 
-def _plt():
+def _plt() -> ModuleType:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -413,7 +417,7 @@ _PANELS = (
 )
 
 
-def _plot_run(axes, run: dict[str, Any], title: str) -> None:
+def _plot_run(axes: Sequence[Axes], run: dict[str, Any], title: str) -> None:
     t = run["t_s"]
     axes[0].plot(t, run["p_base_m"][:, 0], label="x")
     axes[0].plot(t, run["p_base_m"][:, 1], label="y")
@@ -561,7 +565,7 @@ def video_report(
         elif r.schema_name in (RAW_IMAGE, COMPRESSED_IMAGE):
             t_capture.append(r.obj["t_capture_s"])
             if size is None:
-                first = r.message()
+                first = r.frame()
                 size = (first.width, first.height)
     if size is None:
         raise ConfigError(f"{path}: no camera frames (record {keys.topic('camera_frame')})")
@@ -571,14 +575,14 @@ def video_report(
         fps = float(1.0 / np.median(d)) if d.size else 30.0
     out_file = Path(out_file)
     out_file.parent.mkdir(parents=True, exist_ok=True)
-    writer = cv2.VideoWriter(str(out_file), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    writer = cv2.VideoWriter(str(out_file), cv2.VideoWriter.fourcc(*"mp4v"), fps, size)
     if not writer.isOpened():
         raise ConfigError(f"cannot open {out_file} for writing with the mp4v codec")
     with_tip = 0
     try:
         frames = (r for r in iter_recorded(path) if r.schema_name in (RAW_IMAGE, COMPRESSED_IMAGE))
         for i, rec in enumerate(frames):
-            frame = rec.message()
+            frame = rec.frame()
             img = frame.image()
             if frame.encoding == "rgb8":
                 img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)

@@ -23,6 +23,8 @@ side and inside LAPACK's ``dgesv`` wrapper (the factor, pivots and solution of t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import mujoco
 import numpy as np
 from scipy.linalg.lapack import dgesv
@@ -97,8 +99,8 @@ class ArmModel:
 
     def torque(
         self,
-        a_hand: np.ndarray,
-        w_hand: np.ndarray | None = None,
+        a_hand: np.ndarray | Sequence[float],
+        w_hand: np.ndarray | Sequence[float] | None = None,
         qdd_out: np.ndarray | None = None,
         tau_out: np.ndarray | None = None,
     ) -> np.ndarray:
@@ -127,7 +129,10 @@ class ArmModel:
         return self.joint_space_torque(qdd, w_hand, tau_out)
 
     def joint_space_torque(
-        self, qdd: np.ndarray, w_hand: np.ndarray | None = None, out: np.ndarray | None = None
+        self,
+        qdd: np.ndarray | Sequence[float],
+        w_hand: np.ndarray | Sequence[float] | None = None,
+        out: np.ndarray | None = None,
     ) -> np.ndarray:
         """Eq. 12 at a given joint acceleration: ``tau = M qdd + F + J^T w`` (N m, (6,)).
 

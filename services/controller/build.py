@@ -51,9 +51,10 @@ def rig_geometry(params: rig.RigParams) -> RigGeometry:
     )
 
 
-def build_arm_models(params: rig.RigParams) -> tuple[ArmModel, ...]:
+def build_arm_models(params: rig.RigParams) -> tuple[ArmModel, ArmModel]:
     """The controller's own models of the arms, in the order of ``rig.ARMS``: each arm alone on its mount."""
-    return tuple(ArmModel(rig.build_single_arm_model(arm, params), rig.hand_name(arm)) for arm in rig.ARMS)
+    arm1, arm2 = (ArmModel(rig.build_single_arm_model(arm, params), rig.hand_name(arm)) for arm in rig.ARMS)
+    return arm1, arm2
 
 
 def build_controller(

@@ -24,6 +24,7 @@ Per tick (:meth:`Controller.step`):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import mujoco
@@ -189,7 +190,7 @@ def min_jerk(s: float) -> float:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
-def cross3(a, b) -> list[float]:
+def cross3(a: Sequence[float], b: Sequence[float]) -> list[float]:
     """``a x b`` for 3-vectors given as sequences of floats, as a list of floats.
 
     The eq. 12 wrench is built from 3-vectors in Python floats: at this size numpy's
@@ -280,7 +281,7 @@ class _LinearK:
         other.u = self.u.copy()
         return other
 
-    def step_floats(self, y, n_periods: int = 1) -> tuple[float, float]:
+    def step_floats(self, y: np.ndarray | Sequence[Sequence[float]], n_periods: int = 1) -> tuple[float, float]:
         """``y`` (2 outputs, 2 axes: rows ``[y_1 per axis], [y_2 per axis]`` of floats) -> ``u`` per
         axis (2 floats), and advance the state, ``n_periods`` (>= 1) periods after the last step.
 
@@ -306,7 +307,7 @@ class _LinearK:
         ]
         return c0 * s0x + c1 * s1x + d0 * y0x + d1 * y1x, c0 * s0y + c1 * s1y + d0 * y0y + d1 * y1y
 
-    def step(self, y, n_periods: int = 1) -> np.ndarray:
+    def step(self, y: np.ndarray | Sequence[Sequence[float]], n_periods: int = 1) -> np.ndarray:
         """:meth:`step_floats` with ``y`` (2, 2) (outputs as rows, axes as columns); returns ``u``
         (2,) in an internal buffer, overwritten by the next step."""
         self.u[:] = self.step_floats(y, n_periods)
@@ -543,10 +544,12 @@ class Controller:
             # Lie midpoint rule freezes the generator over a step, so a longer step is a different
             # (less accurate) approximation of eq. 2, and the result would depend on the gaps.
             T = self.cfg.period_s
-            rho = self.rho
+            rho, dbf = self.rho, self._dbf
+            if dbf is None:
+                raise RuntimeError("the flow is made on entering the switch phase")
             for j in range(n_periods - 1, -1, -1):  # the elapsed periods' ticks, oldest first
                 if tp - j * T >= self.cfg.settle_after_grip_s:
-                    rho = self._dbf.step(T)
+                    rho = dbf.step(T)
             rho_0, rho_1 = rho.tolist()  # clipped to [0, 1] (floats: np.clip costs ~7 us at (2,))
             self.rho[:] = (min(max(rho_0, 0.0), 1.0), min(max(rho_1, 0.0), 1.0))
         elif mode == "hard":
@@ -710,8 +713,15 @@ class Controller:
         return n
 
     def _base_wrench(
-        self, xf: list, u, p_b: list, R_base: np.ndarray, v_b: list, w_b: list, p_ref_z: float
-    ) -> tuple[list, list, list, list]:
+        self,
+        xf: list[list[float]],
+        u: Sequence[float],
+        p_b: list[float],
+        R_base: np.ndarray,
+        v_b: list[float],
+        w_b: list[float],
+        p_ref_z: float,
+    ) -> tuple[list[float], list[float], list[float], list[float]]:
         """The base's acceleration and the wrench that produces it, world frame, 3 floats each:
         ``(a_lin, alpha, F_base, T_base)``; shared by the hands by :meth:`_hold_torque`.
 
@@ -786,8 +796,10 @@ class Controller:
     def _free_arm_torque(self, i: int, t: float) -> None:
         """Computed-torque motion control (eq. 12 without a wrench) of a hand that holds nothing:
         fills ``tau[i]`` and ``qdd_cmd[i]``."""
-        cfg, arm = self.cfg, self.arms[i]
-        tp = t - (self._t_phase - self._t0)
+        cfg, arm, t0 = self.cfg, self.arms[i], self._t0
+        if t0 is None:
+            raise RuntimeError("a hand is moved only after the first tick set t0")
+        tp = t - (self._t_phase - t0)
         v_t = [0.0, 0.0, 0.0]
         if i == 1 and self.phase == APPROACH_2:
             p_pre, R_t, v_pre = self._handle_target(1, cfg.standoff_m)
@@ -801,7 +813,8 @@ class Controller:
         elif i == 0 and self.phase in (RETREAT_1, STABILISE_2, DONE):
             s = min_jerk(tp / cfg.retreat_duration_s) if self.phase == RETREAT_1 else 1.0
             R_t = self._R_start[0]
-            (p0, p1, p2), (_, _, z0), (_, _, z1), (_, _, z2) = self._p_start[0].tolist(), *R_t.tolist()
+            p0, p1, p2 = self._p_start[0].tolist()
+            (_, _, z0), (_, _, z1), (_, _, z2) = R_t.tolist()
             d = s * cfg.retreat_m
             p_t = [p0 - d * z0, p1 - d * z1, p2 - d * z2]
         else:

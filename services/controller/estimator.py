@@ -24,12 +24,16 @@ cost at this size).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 
 from shared.config import DEFAULTS
+
+_Z1 = tuple[tuple[float, float], tuple[float, float]]
+"""One tick's ``z1 = ((r_x, r_y), (rd_x, rd_y))`` (m, m/s), as floats."""
 
 H_Z1 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 
@@ -150,12 +154,14 @@ class TipDelayEstimator:
         self.t_tip_capture_s = -np.inf
         """Capture time (s) of the newest tip estimate applied (-inf: none since the last reset)."""
 
-    def _periodic_gains(self, Qn, R1, R2, n_cam: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _periodic_gains(
+        self, Qn: np.ndarray, R1: np.ndarray, R2: np.ndarray, n_cam: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Gains of the periodic steady state: ``z1`` every tick, a tip estimate every ``n_cam`` ticks;
         and the posterior covariance (4, 4) of one axis right after a tip update in that steady state."""
         Ad = self.Ad
         P = scipy.linalg.solve_discrete_are(Ad.T, H_Z1.T, Qn, R1)  # prior covariance, z1 only
-        L1 = L2 = P_tip = None
+        L1 = L2 = P_tip = np.empty((0, 0))  # each set on the first pass (k = 0)
         for k in range(200 * n_cam):
             L1 = _posterior_gain(P, H_Z1, R1)
             P = (np.eye(4) - L1 @ H_Z1) @ P
@@ -166,7 +172,9 @@ class TipDelayEstimator:
             P = Ad @ P @ Ad.T + Qn
         return L1, L2, P_tip
 
-    def _std_without_tips(self, P_tip: np.ndarray, Qn, R1, R2, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def _std_without_tips(
+        self, P_tip: np.ndarray, Qn: np.ndarray, R1: np.ndarray, R2: np.ndarray, n: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``sqrt(P_j[1, 1])`` and the tip innovation's ``sqrt(H_tip P_j H_tip' + R2)`` for
         ``j = 0 .. n - 1`` ticks after a tip update without further tips: ``P_0 = P_tip``, then per
         tick the prediction ``Ad P Ad' + Qn`` and the ``z1`` correction with the filter's own (fixed)
@@ -195,8 +203,8 @@ class TipDelayEstimator:
     def reset(
         self,
         t_s: float,
-        r: np.ndarray,
-        r_dot: np.ndarray,
+        r: np.ndarray | Sequence[float],
+        r_dot: np.ndarray | Sequence[float],
         theta: np.ndarray | None = None,
         t_tip_capture_s: float = -np.inf,
     ) -> None:
@@ -207,12 +215,12 @@ class TipDelayEstimator:
         self._k = -1
         self._tips_since_reset = 0
         self.t_tip_capture_s = t_tip_capture_s
-        r, r_dot = (float(r[0]), float(r[1])), (float(r_dot[0]), float(r_dot[1]))
+        r_f, r_dot_f = (float(r[0]), float(r[1])), (float(r_dot[0]), float(r_dot[1]))
         th = (0.0, 0.0) if theta is None else (float(theta[0]), float(theta[1]))
-        self.xf = [list(r), list(th), list(r_dot), [0.0, 0.0]]
-        self._store(t_s, (r, r_dot), advance=True)
+        self.xf = [list(r_f), list(th), list(r_dot_f), [0.0, 0.0]]
+        self._store(t_s, (r_f, r_dot_f), advance=True)
 
-    def _store(self, t_s: float, z1, advance: bool) -> int:
+    def _store(self, t_s: float, z1: _Z1 | None, advance: bool) -> int:
         """Write the posterior of tick ``t_s`` and its ``z1 = (r, r_dot)`` (``None``: a skipped period)."""
         if advance:
             self._k += 1
@@ -222,7 +230,9 @@ class TipDelayEstimator:
         self._t[i] = t_s
         return i
 
-    def step(self, t_s: float, r, r_dot, n_periods: int = 1) -> None:
+    def step(
+        self, t_s: float, r: np.ndarray | Sequence[float], r_dot: np.ndarray | Sequence[float], n_periods: int = 1
+    ) -> None:
         """Advance to the tick at ``t_s``, ``n_periods`` (>= 1) control periods after the last one:
         predict with the input of the last tick, held over all ``n_periods`` (zero-order hold: the
         plant held the torques), then correct with this tick's ``z1 = [r, r_dot]`` (m, m/s; (2,)
@@ -249,7 +259,7 @@ class TipDelayEstimator:
         """Time of the newest tick the state ``x`` is for (s); ``-inf`` before :meth:`reset`."""
         return float(self._t[self._k % self.config.buffer_len]) if self._k >= 0 else -np.inf
 
-    def _predict(self, x: list, u) -> list:
+    def _predict(self, x: list[list[float]], u: tuple[float, float]) -> list[list[float]]:
         """State one period after ``x`` (rows of 2 floats) under the input ``u`` (2 floats) held over
         the period: ``Ad x + Bd u``."""
         (x0, y0), (x1, y1), (x2, y2), (x3, y3) = x
@@ -263,7 +273,7 @@ class TipDelayEstimator:
             [a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * ux, a30 * y0 + a31 * y1 + a32 * y2 + a33 * y3 + b3 * uy],
         ]
 
-    def _correct(self, x: list, z1) -> list:
+    def _correct(self, x: list[list[float]], z1: _Z1) -> list[list[float]]:
         """Posterior of the prior ``x`` (rows of 2 floats) after ``z1 = ((r_x, r_y), (rd_x, rd_y))``:
         ``x + L1 (z1 - H_Z1 x)``."""
         (rx, ry), (rdx, rdy) = z1
@@ -277,7 +287,7 @@ class TipDelayEstimator:
             [x3 + (l30 * ex + l31 * edx), y3 + (l30 * ey + l31 * edy)],
         ]
 
-    def set_input(self, u) -> None:
+    def set_input(self, u: np.ndarray | Sequence[float]) -> None:
         """Record the hand force ``u`` (2 floats: N, per axis) applied from this tick to the next."""
         self._u[self._k % self._n] = (float(u[0]), float(u[1]))
 

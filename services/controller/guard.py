@@ -337,7 +337,7 @@ def missing_start_inputs(
         missing.append("a subscriber of the torque commands (plant)")
     if need_tip and tip is None:
         missing.append("tip estimate (vision)")
-    elif need_tip and not tip.found:
+    elif need_tip and tip is not None and not tip.found:
         missing.append(
             f"tip estimate with the tip found (vision: the newest, of t={tip.t_capture_s:.3f} s, did not find it)"
         )

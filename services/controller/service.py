@@ -92,6 +92,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import msgpack
 import numpy as np
@@ -116,13 +117,14 @@ from shared.messages import (
     GripCommand,
     GripStatus,
     JointState,
+    Message,
     PlantStatus,
     TipEstimate,
     TorqueCommand,
 )
-from shared.rt import TimingLog, enter_realtime, freeze_gc
+from shared.rt import GcReport, RealtimeReport, TimingLog, enter_realtime, freeze_gc
 from shared.scenario import scenario as named_scenario
-from shared.service_io import Inbox, Ports, Presence, RejectCounter
+from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
 log = logging.getLogger("handover.controller")
 
@@ -164,13 +166,13 @@ class MessagePacker:
     as arrays or as flat lists of floats, sent as flat lists, as the generic encode does). ``constant``
     fields are set once."""
 
-    def __init__(self, msg_cls: type, **constant) -> None:
+    def __init__(self, msg_cls: type[Message], **constant: object) -> None:
         self._pack = msgpack.Packer(use_bin_type=True, autoreset=True).pack
         self._map: dict = {"type": msg_cls._tag, "schema": SCHEMA_VERSION}
         self._map.update({c[0]: None for c in msg_cls._codecs})  # the wire order of the generic encode
         self._map.update(epoch=PROCESS_EPOCH, **constant)
 
-    def pack(self, **fields) -> bytes:
+    def pack(self, **fields: object) -> bytes:
         """The payload with ``fields`` (every field not constant; ``t_mono_ns`` is taken now)."""
         m = self._map
         m.update(fields)
@@ -237,8 +239,8 @@ class _ControllerNode:
         self.ticks = 0
         self.request_id = 0
         self.grip_closed = [False, False]
-        self.rt_report = None
-        self.gc_report = None
+        self.rt_report: RealtimeReport | None = None
+        self.gc_report: GcReport | None = None
         self.timing = TimingLog(capacity=int(RECORD_CAPACITY_S / cfg.run.period_s))
         self.record = TickRecord(int(RECORD_CAPACITY_S / cfg.run.period_s))
         self.record_written = False
@@ -270,12 +272,12 @@ class _ControllerNode:
         while not stop.is_set():
             js = self.js_inbox.latest()[0]
             gs = [ib.latest()[0] for ib in self.grip_inbox]
-            pubs_ok = all(p.matching_status.matching for p in self.pub_tau)
+            pubs_ok = all(has_subscribers(p) for p in self.pub_tau)
             self.waiting_for = missing_start_inputs(
                 js, gs, self.tip_inbox.latest()[0], pubs_ok, need_tip=not self.cfg.run.lockstep
             )
             if not self.waiting_for:
-                self.grip_closed = [g.closed for g in gs]
+                self.grip_closed = [g.closed for g in gs if g is not None]  # all there: nothing is missing
                 return js
             if time.monotonic() > deadline:
                 self.start_fault(self.waiting_for)
@@ -357,7 +359,7 @@ class _ControllerNode:
         self.pub_grip[arm_index].put(cmd.encode())
         return self.request_id
 
-    def publish_state(self, k: int, t_s: float, out) -> None:
+    def publish_state(self, k: int, t_s: float, out: ControllerOutputs) -> None:
         guard = self.sup.guard
         phase = ABORTED_PHASE if guard.for_good else out.phase
         self.pub_state.put(
@@ -382,7 +384,7 @@ class _ControllerNode:
             self.pub_timing.put(msg.encode())
             self.seq["timing"] += 1
 
-    def telemetry(self, k: int, t_s: float, out) -> None:
+    def telemetry(self, k: int, t_s: float, out: ControllerOutputs) -> None:
         if out.phase != self._last_phase or self.ticks % keys.STATE_EVERY_TICKS == 0:
             self._last_phase = out.phase
             self.publish_state(k, t_s, out)
@@ -472,7 +474,10 @@ class _Stopped(Exception):
     """The stop flag was set while a lockstep wait was blocked."""
 
 
-def _get(q: queue.SimpleQueue, stop: threading.Event):
+_Item = TypeVar("_Item")
+
+
+def _get(q: queue.SimpleQueue[_Item], stop: threading.Event) -> _Item:
     """Next item of ``q``; raises :class:`_Stopped` once ``stop`` is set."""
     while not stop.is_set():
         try:
@@ -644,7 +649,9 @@ class _RealtimeLoop:
         self.plant_running = self.plant_running or js.k > 0
         self.joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
-            node.grip_closed[i] = ib.latest()[0].closed
+            st = ib.latest()[0]
+            if st is not None:  # always, once started (wait_start saw every arm's)
+                node.grip_closed[i] = st.closed
         q2, qd2 = node.readings(js)
         decision, computed = node.sup.period(
             js.t_sim_s,

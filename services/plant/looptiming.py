@@ -27,6 +27,7 @@ import numpy as np
 
 from shared.clocksync import ClockOffset
 from shared.messages import TorqueCommand
+from shared.records import PlantEvalRecord
 from shared.rt import percentiles
 
 
@@ -70,10 +71,10 @@ class LoopTiming:
         if cmd.t_recv_ns == 0:  # a command that does not say when its readings arrived: no NTP sample
             return
         rt = self.clock.add(t1, cmd.t_recv_ns, cmd.t_mono_ns, r_ns)
-        if rt is None:
+        off = self.clock.offset_ns  # not None once a round trip is booked
+        if rt is None or off is None:
             return
         self.residence_us[k] = rt.residence * 1e-3
-        off = self.clock.offset_ns
         self.uplink_us[k] = (cmd.t_recv_ns - t1 - off) * 1e-3
         self.downlink_us[k] = (r_ns - cmd.t_mono_ns + off) * 1e-3
 
@@ -103,16 +104,24 @@ class LoopTiming:
             out[name] = percentiles(v[np.isfinite(v)]).as_dict()
         return out
 
-    def arrays(self, n: int) -> dict[str, np.ndarray | float]:
-        """The first ``n`` periods of every per-period figure and the final clock offset and its bound
-        (NaN before a round trip): the plant's evaluation record, read by the ``handover up`` harness."""
+    def eval_record(
+        self, qacc_meas: np.ndarray, step_tick: np.ndarray, step_lateness_us: np.ndarray, step_work_us: np.ndarray
+    ) -> PlantEvalRecord:
+        """The plant's evaluation record, read by the ``handover up`` harness: of the first
+        ``n = len(qacc_meas)`` periods, ``qacc_meas`` (n, 2, 6) and every per-period figure here, the
+        final clock offset and its bound (NaN before a round trip); the per-step ``step_*`` (m,)."""
+        n = qacc_meas.shape[0]
         off, bound = self.clock.offset_ns, self.clock.bound_ns
-        return {
-            "rtt_us": self.rtt_us[:n],
-            "residence_us": self.residence_us[:n],
-            "uplink_us": self.uplink_us[:n],
-            "downlink_us": self.downlink_us[:n],
-            "applied_at": self.applied_at[:n],
-            "clock_offset_ms": np.nan if off is None else off * 1e-6,
-            "clock_offset_bound_us": np.nan if bound is None else bound * 1e-3,
-        }
+        return PlantEvalRecord(
+            qacc_meas=qacc_meas,
+            rtt_us=self.rtt_us[:n],
+            residence_us=self.residence_us[:n],
+            uplink_us=self.uplink_us[:n],
+            downlink_us=self.downlink_us[:n],
+            applied_at=self.applied_at[:n],
+            clock_offset_ms=np.nan if off is None else off * 1e-6,
+            clock_offset_bound_us=np.nan if bound is None else bound * 1e-3,
+            step_tick=step_tick,
+            step_lateness_us=step_lateness_us,
+            step_work_us=step_work_us,
+        )

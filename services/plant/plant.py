@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import mujoco
 import numpy as np
@@ -28,6 +30,8 @@ import numpy as np
 from shared import rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
+
+_T = TypeVar("_T")
 
 _DIVERGENCE_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
@@ -151,11 +155,11 @@ class PlantTruth:
     tau_W_hand_on_base_Nm: np.ndarray
 
 
-def _frozen(cls: type, fields: dict):
+def _frozen(cls: type[_T], fields: dict[str, Any]) -> _T:
     """An instance of the frozen dataclass ``cls`` with ``fields`` (every field, by name), made
     without its generated ``__init__`` (whose ``object.__setattr__`` per field costs more than the
     rest of building a reading); for the plant's per-step results, which need no checks."""
-    obj = object.__new__(cls)
+    obj: _T = object.__new__(cls)
     obj.__dict__.update(fields)
     return obj
 
@@ -325,9 +329,10 @@ class Plant:
         self.last_qd = np.zeros((2, rig.N_ARM_JOINTS))
         """Their velocities (2, 6), rad/s."""
         self.last_qd.setflags(write=False)
-        return tuple(
+        r1, r2 = (
             EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2)
         )
+        return r1, r2
 
     def step(
         self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float
@@ -362,8 +367,9 @@ class Plant:
                 self._advance_closing(m.opt.timestep)
                 mujoco.mj_step(m, d)
         else:
-            if self._forward_done and self._integrate is not None:
-                self._step_after_forward()
+            integrate = self._integrate
+            if self._forward_done and integrate is not None:
+                self._step_after_forward(integrate)
                 n_sub -= 1
             if n_sub:
                 mujoco.mj_step(m, d, nstep=n_sub)
@@ -394,17 +400,18 @@ class Plant:
             _frozen(EncoderReading, {"t_s": t, "q": q_meas[1], "qd": qd_meas[1]}),
         )
 
-    def _step_after_forward(self) -> None:
+    def _step_after_forward(self, integrate: Callable[[mujoco.MjModel, mujoco.MjData], None]) -> None:
         """One ``mj_step`` whose forward pass starts at the actuation stage: MuJoCo's own sequence
         (check position and velocity, forward, check acceleration, integrate) with the position and
         velocity stages, computed by :meth:`ground_truth`'s ``mj_forward`` at this very state, not
-        recomputed (same inputs, so the same numbers, bit for bit). The new torques enter there."""
+        recomputed (same inputs, so the same numbers, bit for bit). The new torques enter there;
+        ``integrate`` is the model's single-step integrator (:func:`_single_step_integrator`)."""
         m, d = self._model, self._data
         mujoco.mj_checkPos(m, d)
         mujoco.mj_checkVel(m, d)
         mujoco.mj_forwardSkip(m, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
         mujoco.mj_checkAcc(m, d)
-        self._integrate(m, d)
+        integrate(m, d)
 
     @staticmethod
     def _refuse_torques(k: int, t: np.ndarray) -> None:
@@ -543,7 +550,7 @@ def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, Encoder
     return plant, plant.reset(run.seed)
 
 
-def _single_step_integrator(model: mujoco.MjModel):
+def _single_step_integrator(model: mujoco.MjModel) -> Callable[[mujoco.MjModel, mujoco.MjData], None] | None:
     """The function ``mj_step`` integrates with after its forward pass and ``mj_checkAcc``
     (``mj_Euler``; ``mj_implicit`` for implicit and implicitfast); None for the other integrators or
     with ``mjENBL_FWDINV`` (``mj_step`` does more there), when :meth:`Plant.step` always calls ``mj_step``."""

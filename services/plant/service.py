@@ -106,6 +106,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -126,17 +127,25 @@ from shared.messages import (
     SceneState,
     TorqueCommand,
 )
-from shared.records import PlantEvalRecord
-from shared.rt import DeadlineClock, TimingLog, enter_realtime, freeze_gc
-from shared.service_io import Inbox, Ports, Presence, RejectCounter
+from shared.rt import DeadlineClock, RealtimeReport, TimingLog, enter_realtime, freeze_gc
+from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
 log = logging.getLogger("handover.plant")
 
-SCENE_PERIOD_S = keys.row("scene_state").period_s()
+
+def _row_period_s(name: str) -> float:
+    """The nominal period (s) of wiring row ``name``, one with a rate."""
+    period_s = keys.row(name).period_s()
+    if period_s is None:
+        raise ConfigError(f"wiring row {name!r} has no rate, so no period")
+    return period_s
+
+
+SCENE_PERIOD_S = _row_period_s("scene_state")
 """Real-time scene publication period (s), 8 ms (wiring table)."""
 
-GRIP_HEARTBEAT_S = keys.row("grip_status").period_s()
-FAULT_HEARTBEAT_S = keys.row("plant_fault").period_s()
+GRIP_HEARTBEAT_S = _row_period_s("grip_status")
+FAULT_HEARTBEAT_S = _row_period_s("plant_fault")
 
 EXIT_DIVERGED = 3
 """Exit code of the plant when MuJoCo found the physics unstable (:class:`~shared.errors.SimulationDiverged`)."""
@@ -197,7 +206,7 @@ class _PlantNode:
         """Physics steps taken; the current sample's period is ``k = n // steps``."""
         self.k = 0
         self.phase = "waiting"
-        self.rt_report = None
+        self.rt_report: RealtimeReport | None = None
         self.clock: DeadlineClock | None = None
         """Real time: the 1 ms step clock; its overruns and skipped deadlines are the status's figures."""
         self.grip_requests = 0
@@ -261,7 +270,7 @@ class _PlantNode:
         # low-latency) link stopped delivering for seconds under load (tip estimates 13 s old, lost ground truth)
         self.pub_js = ports.publisher("joint_state", block=True)
         self._js_listener = self.pub_js.declare_matching_listener(self._on_js_matching)
-        self._js_matched = self.pub_js.matching_status.matching
+        self._js_matched = has_subscribers(self.pub_js)
         self.pub_period = ports.publisher("period_state", block=True)
         self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in keys.ARMS]
         self.pub_scene = ports.publisher("scene_state", express=False, block=True)
@@ -271,7 +280,7 @@ class _PlantNode:
             ports.subscribe("torque_cmd", inbox, arm)
         ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
 
-    def _on_torque(self, i: int):
+    def _on_torque(self, i: int) -> Callable[[TorqueCommand], None]:
         """Real time, Zenoh thread: arm ``i``'s accepted command into its arrival log, with its receive time."""
         log_ = self.cmd_arrivals[i]
         return lambda cmd: log_.add(self.torque_inbox[i].latest()[1], cmd)
@@ -587,9 +596,8 @@ class _PlantNode:
         if self.cfg.eval_record_path is None:
             return
         n = min(self.k + 1, self.eval_qacc.shape[0])
-        PlantEvalRecord(
-            qacc_meas=self.eval_qacc[:n],
-            **self.loop.arrays(n),
+        self.loop.eval_record(
+            self.eval_qacc[:n],
             step_tick=self.step_timing.values("tick"),
             step_lateness_us=self.step_timing.values("lateness_us"),
             step_work_us=self.step_timing.values("compute_us"),
@@ -602,7 +610,7 @@ class _PlantNode:
 
 
 def _matched(publishers: list[zenoh.Publisher]) -> bool:
-    return all(p.matching_status.matching for p in publishers)
+    return all(has_subscribers(p) for p in publishers)
 
 
 def _wait_matching(
