@@ -261,6 +261,7 @@ def _step_plant(rec, limit: int | None, tm: Timings) -> None:
     at their ticks, ground truth before each step, as handover.sim.run calls them)."""
     import numpy as np
 
+    from shared.arms import Arm
     from shared.config import DEFAULTS
 
     plant = _make_plant(DEFAULTS)
@@ -270,7 +271,7 @@ def _step_plant(rec, limit: int | None, tm: Timings) -> None:
     g = 0
     for i in range(n):
         while g < len(grips) and grips[g][0] <= i:
-            plant.grip(int(grips[g][1]), bool(grips[g][2]))
+            plant.grip(Arm(int(grips[g][1])), bool(grips[g][2]))
             g += 1
         tm.call("Plant.ground_truth", plant.ground_truth)
         if tm.call("Plant.step", lambda: plant.step(tau[i, 0], tau[i, 1], float(dur[i]))) is None:  # noqa: B023

@@ -75,7 +75,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # the speed part renders the camera i
 
 from shared import keys, rt  # noqa: E402
 from shared import messages as m  # noqa: E402
+from shared.arms import Arm  # noqa: E402
 from shared.config import DEFAULTS  # noqa: E402
+from shared.processes import SERVICES  # noqa: E402
 
 RT_PRIORITY = 80
 """SCHED_FIFO priority of the controller loop (baselines: 80, pinned)."""
@@ -274,7 +276,7 @@ def _rig_figures(runs: list[tuple[dict, dict[str, np.ndarray]]]) -> dict[str, An
     misses = sum(int(s.get("deadline_misses", 0)) for s, _ in runs)
     slipped = sum(int(s.get("plant_slipped_steps") or 0) for s, _ in runs)
     cores = [s.get("cpu_cores") or {} for s, _ in runs]
-    services = [sum(c.get(n) or 0.0 for n in keys.SERVICES) for c in cores]
+    services = [sum(c.get(n) or 0.0 for n in SERVICES) for c in cores]
     tip_age = cat["tip_age_ms"][cat["tip_age_ms"] >= 0.0]
     return {
         "runs": len(runs),
@@ -787,9 +789,9 @@ def sample_messages() -> dict[str, m.Message]:
     q = rng.normal(size=4)
     return {
         "JointState": m.JointState(**h, k=333, q=rng.normal(size=(2, 6)), qd=rng.normal(size=(2, 6))),
-        "TorqueCommand": m.TorqueCommand(**h, arm="arm1", k=333, tau=rng.normal(size=6)),
-        "GripCommand": m.GripCommand(**h, arm="arm1", close=True, request_id=1),
-        "GripStatus": m.GripStatus(**h, arm="arm1", closed=True, accepted=True, reason="", request_id=1),
+        "TorqueCommand": m.TorqueCommand(**h, arm=Arm.ARM1, k=333, tau=rng.normal(size=6)),
+        "GripCommand": m.GripCommand(**h, arm=Arm.ARM1, close=True, request_id=1),
+        "GripStatus": m.GripStatus(**h, arm=Arm.ARM1, closed=True, accepted=True, reason="", request_id=1),
         "SceneState": m.SceneState(**h, qpos=rng.normal(size=23), qvel=rng.normal(size=20)),
         "CameraFrame": m.CameraFrame.from_image(
             rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), **h, t_capture_s=1.0

@@ -52,6 +52,7 @@ from services.plant.plant import Watchdog, plant_from_run
 from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
 from shared import rig
+from shared.arms import ARMS
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 
@@ -145,7 +146,7 @@ class InProcessRig:
         self.t_cmd = 0.0  # sim time of the newest torques computed (the service's newest TorqueCommand)
         self.torque_line = TorqueDelayLine(config.torque_delay_periods) if config.torque_delay_periods else None
         self.qacc_arms = _arms_view(
-            self.plant.data.qacc, np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS])
+            self.plant.data.qacc, np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in ARMS])
         )
 
     def tips(self, k: int, t: float) -> DueTips:
@@ -166,9 +167,9 @@ class InProcessRig:
         if computed:
             self.t_cmd = t
             if out.grip_request is not None:
-                arm_index, close = out.grip_request
-                result = plant.grip(arm_index + 1, close)
-                log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
+                arm, close = out.grip_request
+                result = plant.grip(arm, close)
+                log.info("t=%.3f s grip %s %s: %s", t, arm.key, "close" if close else "open", result.reason)
         return out
 
     def advance(self, k: int, t: float, tau_cmd: np.ndarray) -> None:

@@ -32,6 +32,7 @@ from typing import Any
 
 from shared import paper
 from shared.errors import ConfigError
+from shared.processes import SERVICES
 from shared.scenario import SCENARIOS, Scenario
 
 PHYSICS_STEP_S = 0.001
@@ -45,7 +46,7 @@ independent controllers, each applying its full output (§1)."""
 DESIGNS = ("paper", "redesign")
 """``paper``: the printed K (discrete, 3 ms); ``redesign``: K from the recipe of §4.2 at ``period_s``."""
 
-CONSUMERS = ("simulate", "plant", "vision", "controller")
+CONSUMERS = ("simulate", *SERVICES)
 """Who reads run settings: the in-process runner and the three services (``handover up`` passes
 every field on, so it offers them all)."""
 

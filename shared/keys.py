@@ -1,15 +1,15 @@
 """The wiring table: every Zenoh key expression of the rig, its message, publisher, subscribers and rate.
 
 This module is the only place a key string is spelled. Services build keys with
-:func:`key` (``key("torque_cmd", rig, arm="arm1")``) and subscribe to both arms
+:func:`key` (``key("torque_cmd", rig, arm=Arm.ARM1)``) and subscribe to both arms
 with :func:`key_all_arms`. The README shows :func:`wiring_markdown`.
 
 All keys live under ``handover/<rig>/`` so that several rigs (or several test
 runs) can share one Zenoh network without hearing each other. Per-arm keys carry
-the arm name (``arm1``, ``arm2``, as in the paper's ``f1``, ``f2``).
+the arm's :attr:`~shared.arms.Arm.key` (``arm1``, ``arm2``, as in the paper's ``f1``, ``f2``).
 
 Encoder readings: one :class:`~shared.messages.JointState` per physics step carries
-both arms (rows in the order of :data:`ARMS`). The plant puts every step's message on
+both arms (rows in the order of :data:`shared.arms.ARMS`). The plant puts every step's message on
 ``plant/joint_state`` (1 kHz, the full encoder stream, for recorders and tools) and
 the *same bytes* of the first step of each control period (the reading of ``t_k``)
 on ``plant/period_state`` too (333 Hz at 3 ms): the controller subscribes to that one
@@ -33,6 +33,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from shared.arms import ARM_KEYS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError
 
@@ -41,16 +42,6 @@ ROOT = "handover"
 
 DEFAULT_RIG_NAME = "rig0"
 """Rig name (the key chunk after ``handover/``) used when none is configured."""
-
-ARMS: tuple[str, ...] = ("arm1", "arm2")
-"""Arm names, in the order of the paper's hand forces ``f1, f2``."""
-
-SERVICES: tuple[str, ...] = ("plant", "vision", "controller")
-"""The three processes of the rig; each declares ``<service>/alive`` and ``<service>/status``."""
-
-TOOLS: tuple[str, ...] = ("harness", "recorder", "bench")
-"""Processes outside the control loop (the ``handover up`` harness, recordings, benchmarks);
-they may read ``eval/``."""
 
 TIMING_BATCH_TICKS = 30
 """Controller ticks per :class:`~shared.messages.ControllerTiming` batch (one message per 90 ms)."""
@@ -296,16 +287,16 @@ def _check_chunk(what: str, value: str) -> str:
     return value
 
 
-def key(name: str, rig: str = DEFAULT_RIG_NAME, arm: str | None = None, service: str | None = None) -> str:
+def key(name: str, rig: str = DEFAULT_RIG_NAME, arm: Arm | None = None, service: str | None = None) -> str:
     """The key expression of row ``name`` for ``rig`` (and ``arm`` for per-arm rows, ``service`` for
     per-service rows). Raises ConfigError for a missing or unexpected arm/service."""
     r = row(name)
     _check_chunk("rig", rig)
     fields = {"rig": rig}
     if r.per_arm:
-        if arm not in ARMS:
-            raise ConfigError(f"key {name!r} is per arm: arm must be one of {ARMS}, got {arm!r}")
-        fields["arm"] = arm
+        if not isinstance(arm, Arm):
+            raise ConfigError(f"key {name!r} is per arm: arm must be an Arm, got {arm!r}")
+        fields["arm"] = arm.key
     elif arm is not None:
         raise ConfigError(f"key {name!r} is not per arm, got arm={arm!r}")
     if r.per_service:
@@ -349,7 +340,10 @@ def _fields_of(key_expr: str) -> tuple[KeyRow, dict[str, str]] | None:
         if len(parts) != len(got):
             continue
         fields = {p[1:-1]: g for p, g in zip(parts, got) if p.startswith("{")}
-        if all(p == g for p, g in zip(parts, got) if not p.startswith("{")) and fields.get("arm", ARMS[0]) in ARMS:
+        if (
+            all(p == g for p, g in zip(parts, got) if not p.startswith("{"))
+            and fields.get("arm", ARM_KEYS[0]) in ARM_KEYS
+        ):
             return r, fields
     return None
 
@@ -370,10 +364,10 @@ def _chunk_of(key_expr: str, chunk: str, what: str) -> str:
     return found[1][chunk]
 
 
-def arm_of(key_expr: str) -> str:
-    """The arm chunk of a per-arm key (``handover/rig0/controller/arm2/torque_cmd`` -> ``arm2``);
+def arm_of(key_expr: str) -> Arm:
+    """The arm of a per-arm key (``handover/rig0/controller/arm2/torque_cmd`` -> ``Arm.ARM2``);
     ConfigError for any other key."""
-    return _chunk_of(key_expr, "arm", "per-arm")
+    return Arm.from_key(_chunk_of(key_expr, "arm", "per-arm"))
 
 
 def service_of(key_expr: str) -> str:
@@ -443,7 +437,7 @@ def under_rig(key_expr: str, rig: str = DEFAULT_RIG_NAME) -> str:
     return prefix(rig) + key_expr.lstrip("/")
 
 
-def topic(name: str, arm: str | None = None, service: str | None = None) -> str:
+def topic(name: str, arm: Arm | None = None, service: str | None = None) -> str:
     """The recording channel of row ``name``: its key below ``handover/<rig>`` (``/eval/ground_truth``)."""
     return key(name, "RIG", arm=arm, service=service)[len(f"{ROOT}/RIG") :]
 

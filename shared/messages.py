@@ -39,8 +39,8 @@ from typing import Any, ClassVar, Self, TypeVar, dataclass_transform
 import msgpack
 import numpy as np
 
+from shared.arms import ARM_KEYS, Arm
 from shared.errors import MessageError
-from shared.keys import ARMS
 
 SCHEMA_VERSION = 4
 """Wire schema version; bump on any incompatible field change (2: JointState carries both arms;
@@ -133,6 +133,24 @@ def _str_codec(choices: tuple[str, ...] | None = None, max_len: int = 256) -> tu
 
     def enc(v: Any, where: str) -> str:
         return dec(v, where)
+
+    return enc, dec
+
+
+def _arm_codec() -> tuple[Encoder, Decoder]:
+    """An :class:`~shared.arms.Arm`, on the wire as its key (``"arm1"``)."""
+
+    def dec(v: Any, where: str) -> Arm:
+        if type(v) is not str:
+            raise _fail(where, f"expected str, got {type(v).__name__}")
+        if v not in ARM_KEYS:
+            raise _fail(where, f"expected one of {ARM_KEYS}, got {v!r}")
+        return Arm.from_key(v)
+
+    def enc(v: Any, where: str) -> str:
+        if not isinstance(v, Arm):
+            raise _fail(where, f"expected an Arm, got {v!r}")
+        return v.key
 
     return enc, dec
 
@@ -385,7 +403,7 @@ def decode_any(data: bytes) -> Message:
     return cls.decode(data)
 
 
-_ARM = _str_codec(ARMS)
+_ARM = _arm_codec()
 _V6 = _f64_codec((6,))
 _V2 = _f64_codec((2,))
 _V3 = _f64_codec((3,))
@@ -400,7 +418,7 @@ MAX_FRAME_BYTES = 1920 * 1080 * 3
 @message
 class JointState(Message):
     """Encoder readings of both arms at one physics step: ``q`` (2, 6) rad, ``qd`` (2, 6) rad/s,
-    row i the arm ``keys.ARMS[i]`` (arm1, arm2).
+    row ``i`` the arm ``Arm(i)`` (arm1, arm2).
 
     ``k`` is the control period index the sample belongs to (``floor(t_sim_s / 3 ms)``);
     in lockstep the plant waits at the start of period ``k`` for ``TorqueCommand(k)``.
@@ -425,7 +443,7 @@ class TorqueCommand(Message):
     round trip, the controller's residence and the clock offset without comparing two clocks.
     """
 
-    arm: str = codec(_ARM)
+    arm: Arm = codec(_ARM)
     k: int = codec(_int_codec(minimum=0))
     tau: np.ndarray = codec(_V6)
     t_recv_ns: int = codec(_int_codec(minimum=0), default=0)
@@ -435,7 +453,7 @@ class TorqueCommand(Message):
 class GripCommand(Message):
     """Close (grasp the pendulum base) or open one arm's gripper; ``request_id`` is echoed in GripStatus."""
 
-    arm: str = codec(_ARM)
+    arm: Arm = codec(_ARM)
     close: bool = codec(_bool_codec())
     request_id: int = codec(_int_codec(minimum=0))
 
@@ -447,7 +465,7 @@ class GripStatus(Message):
     ``request_id`` is the last handled GripCommand's id, -1 before any.
     """
 
-    arm: str = codec(_ARM)
+    arm: Arm = codec(_ARM)
     closed: bool = codec(_bool_codec())
     accepted: bool = codec(_bool_codec())
     reason: str = codec(_str_codec())

@@ -37,13 +37,13 @@ import numpy as np
 import numpy.typing as npt
 import scipy.optimize
 
+from shared.arms import ARMS, Arm
 from shared.config import PHYSICS_STEP_S
 from shared.errors import ConfigError
 from shared.paper import G_MPS2, PendulumParams
 from shared.pendulum import SIGMA_PENDULUM
 from shared.puma560 import PUMA560, Puma560
 
-ARMS = (1, 2)
 N_ARM_JOINTS = 6
 
 DEFAULT_PENDULUM: PendulumParams = SIGMA_PENDULUM
@@ -53,40 +53,40 @@ ORANGE_RED_RGBA = (1.0, 0.27, 0.0, 1.0)
 """Tip marker colour: saturated orange-red, easy to segment in HSV (hue ~ 8 deg)."""
 
 
-def arm_prefix(arm: int) -> str:
-    """Name prefix of arm ``arm`` (1 or 2), e.g. ``"arm1/"``."""
-    if arm not in ARMS:
-        raise ConfigError(f"arm must be 1 or 2, got {arm!r}")
-    return f"arm{arm}/"
+def arm_prefix(arm: Arm) -> str:
+    """Name prefix of arm ``arm``, e.g. ``"arm1/"``; ConfigError for anything but an :class:`Arm`."""
+    if not isinstance(arm, Arm):
+        raise ConfigError(f"arm must be an Arm, got {arm!r}")
+    return f"{arm.key}/"
 
 
-def joint_names(arm: int) -> tuple[str, ...]:
+def joint_names(arm: Arm) -> tuple[str, ...]:
     """Joint names ``armK/j1`` .. ``armK/j6`` of arm ``arm``."""
     p = arm_prefix(arm)
     return tuple(f"{p}j{i}" for i in range(1, N_ARM_JOINTS + 1))
 
 
-def actuator_names(arm: int) -> tuple[str, ...]:
+def actuator_names(arm: Arm) -> tuple[str, ...]:
     """Torque motor names ``armK/m1`` .. ``armK/m6`` of arm ``arm``."""
     p = arm_prefix(arm)
     return tuple(f"{p}m{i}" for i in range(1, N_ARM_JOINTS + 1))
 
 
-def hand_name(arm: int) -> str:
+def hand_name(arm: Arm) -> str:
     """Name of the hand body and of the hand site of arm ``arm`` (``armK/hand``)."""
     return f"{arm_prefix(arm)}hand"
 
 
-def handle_name(arm: int) -> str:
+def handle_name(arm: Arm) -> str:
     """Name of the handle site on the base that arm ``arm`` grasps (``handleK``)."""
     arm_prefix(arm)
-    return f"handle{arm}"
+    return f"handle{arm.number}"
 
 
-def grasp_name(arm: int) -> str:
+def grasp_name(arm: Arm) -> str:
     """Name of the weld equality of arm ``arm`` (``graspK``)."""
     arm_prefix(arm)
-    return f"grasp{arm}"
+    return f"grasp{arm.number}"
 
 
 @dataclass(frozen=True)
@@ -151,12 +151,12 @@ def _rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def mount_pose(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
+def mount_pose(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """World pose ``(p_W_mount (3,), R_W_mount (3, 3))`` of arm ``arm``'s DH frame 0."""
     arm_prefix(arm)
-    sign = -1.0 if arm == 1 else 1.0
+    sign = -1.0 if arm is Arm.ARM1 else 1.0
     p = np.array([sign * params.mount_offset_x_m, 0.0, params.shoulder_height_m])
-    R = _rot_z(0.0 if arm == 1 else pi)
+    R = _rot_z(0.0 if arm is Arm.ARM1 else pi)
     return p, R
 
 
@@ -295,16 +295,16 @@ def _new_world_spec(params: RigParams) -> mujoco.MjSpec:
     return spec
 
 
-def _attach_arm(spec: mujoco.MjSpec, arm_spec: mujoco.MjSpec, arm: int, params: RigParams) -> None:
+def _attach_arm(spec: mujoco.MjSpec, arm_spec: mujoco.MjSpec, arm: Arm, params: RigParams) -> None:
     p, R = mount_pose(arm, params)
     frame = spec.worldbody.add_frame(pos=p, quat=_rot_quat(R))
     spec.attach(arm_spec, prefix=arm_prefix(arm), frame=frame)
 
 
-def handle_pose_B(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
+def handle_pose_B(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """Pose ``(p_B_handle (3,), R_B_handle (3, 3))`` of handle ``arm`` in the base frame ``B``."""
     _, R_W_mount = mount_pose(arm, params)
-    sign = -1.0 if arm == 1 else 1.0
+    sign = -1.0 if arm is Arm.ARM1 else 1.0
     return np.array([sign * params.handle_offset_m, 0.0, 0.0]), R_W_mount @ _R_MOUNT_GRASP
 
 
@@ -348,7 +348,7 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
         sign = np.sign(p_B[0])
         _visual(
             base.add_geom(
-                name=f"handle{arm}",
+                name=f"handle{arm.number}",
                 type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                 size=[0.012, 0.5 * (params.handle_offset_m - hx), 0],
                 pos=[sign * 0.5 * (params.handle_offset_m + hx), 0, 0],
@@ -420,7 +420,7 @@ def set_weld_relpose(
     row[10] = 1.0
 
 
-def build_single_arm_model(arm: int, params: RigParams = DEFAULT_PARAMS) -> mujoco.MjModel:
+def build_single_arm_model(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> mujoco.MjModel:
     """The controller's model of arm ``arm`` alone: fixed mount at the rig's mount pose.
 
     Same joints, inertias, armature, damping, motors and hand site as in the rig, with
@@ -432,12 +432,12 @@ def build_single_arm_model(arm: int, params: RigParams = DEFAULT_PARAMS) -> mujo
     return spec.compile()
 
 
-def arm_qpos_adr(model: mujoco.MjModel, arm: int) -> np.ndarray:
+def arm_qpos_adr(model: mujoco.MjModel, arm: Arm) -> np.ndarray:
     """qpos addresses (6,) of arm ``arm``'s joints in ``model``."""
     return np.array([model.jnt_qposadr[model.joint(n).id] for n in joint_names(arm)])
 
 
-def arm_dof_adr(model: mujoco.MjModel, arm: int) -> np.ndarray:
+def arm_dof_adr(model: mujoco.MjModel, arm: Arm) -> np.ndarray:
     """dof (qvel) addresses (6,) of arm ``arm``'s joints in ``model``."""
     return np.array([model.jnt_dofadr[model.joint(n).id] for n in joint_names(arm)])
 
@@ -468,7 +468,7 @@ def site_pose_error(
 def solve_arm_ik(
     model: mujoco.MjModel,
     data: mujoco.MjData,
-    arm: int,
+    arm: Arm,
     p_W_target: np.ndarray,
     R_W_target: np.ndarray,
     q0: np.ndarray,
@@ -505,11 +505,11 @@ def solve_arm_ik(
     residual(sol.x)
     dp, dr = site_pose_error(scratch, hand_name(arm), p_t, R_t)
     if dp > tol_m or dr > tol_rad:
-        raise ConfigError(f"IK for arm {arm} did not reach the target: {dp * 1e3:.3f} mm, {dr:.2e} rad off")
+        raise ConfigError(f"IK for {arm.key} did not reach the target: {dp * 1e3:.3f} mm, {dr:.2e} rad off")
     return sol.x
 
 
-def nominal_handle_pose_W(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
+def nominal_handle_pose_W(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """World pose of handle ``arm`` with the base at its nominal pose (identity orientation)."""
     p_B, R_B = handle_pose_B(arm, params)
     return p_B + np.array([0.0, 0.0, params.base_height_m]), R_B
@@ -542,7 +542,7 @@ def initial_state(
     for arm in ARMS:
         p_W, R_W = nominal_handle_pose_W(arm, params)
         p_W = p_W + offset
-        if arm == 2:
+        if arm is Arm.ARM2:
             p_W = p_W - params.home_retract_m * R_W[:, 2]
         q = solve_arm_ik(model, data, arm, p_W, R_W, _Q_GUESS_RAD)
         qpos[arm_qpos_adr(model, arm)] = q

@@ -12,7 +12,7 @@ Zenoh's own mechanisms, nothing on top:
   subscribers, queryables, liveliness tokens and liveliness subscribers, query and reply, and
   receive every put; a put (or delete) reaches the router only from the identity that the
   wiring table (:data:`shared.keys.WIRING`, its publisher column) names as the publisher of that
-  key. The tools of :data:`shared.keys.TOOLS` share the ``tool`` identity.
+  key. The tools of :data:`shared.TOOLS` share the ``tool`` identity.
 
 The ACL acts only on the node that holds it: peers connect to each other directly and would
 bypass it, so behind the router every process runs in ``mode: "client"``
@@ -32,9 +32,10 @@ import zenoh
 
 from shared import keys
 from shared.errors import ConfigError
+from shared.processes import SERVICES, TOOLS
 from shared.session import make_config
 
-IDENTITIES: tuple[str, ...] = (*keys.SERVICES, "router", "tool")
+IDENTITIES: tuple[str, ...] = (*SERVICES, "router", "tool")
 """Certificate identities (the CN): the three services, the router, and every tool."""
 
 ROUTER_HOST = "localhost"
@@ -63,11 +64,11 @@ PUT_MESSAGES: tuple[str, ...] = ("put", "delete")
 
 def identity_of(process: str) -> str:
     """The certificate identity of a wiring table process: a service is its own, a tool is ``tool``."""
-    if process in keys.SERVICES:
+    if process in SERVICES:
         return process
-    if process in keys.TOOLS:
+    if process in TOOLS:
         return "tool"
-    raise ConfigError(f"process {process!r} is neither a service {keys.SERVICES} nor a tool {keys.TOOLS}")
+    raise ConfigError(f"process {process!r} is neither a service {SERVICES} nor a tool {TOOLS}")
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ import numpy as np
 import zenoh
 
 from shared import keys
+from shared.arms import Arm
 from shared.errors import ConfigError, MessageError
 from shared.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, encoding_of
 
@@ -421,7 +422,7 @@ class Ports:
         return row
 
     def publisher(
-        self, name: str, arm: str | None = None, *, express: bool = True, block: bool = False
+        self, name: str, arm: Arm | None = None, *, express: bool = True, block: bool = False
     ) -> zenoh.Publisher:
         """Declare the publisher of row ``name`` with the row's encoding (:func:`row_encoding`; see
         :func:`declare_publisher` for the QoS flags)."""
@@ -432,7 +433,7 @@ class Ports:
         return pub
 
     def subscribe(
-        self, name: str, callback: Callable[[zenoh.Sample], None], arm: str | None = None, all_arms: bool = False
+        self, name: str, callback: Callable[[zenoh.Sample], None], arm: Arm | None = None, all_arms: bool = False
     ) -> zenoh.Subscriber:
         """Subscribe ``callback`` (e.g. an :class:`Inbox`) to row ``name`` (one arm, or both with
         ``all_arms``)."""

@@ -18,6 +18,7 @@ sys.path.insert(0, str(ROOT))
 from handover.live.harness import loop_summary
 from services.controller.service import _RealtimeLoop
 from services.plant.looptiming import LoopTiming
+from shared.arms import Arm
 from shared.clocksync import ClockOffset, round_trip
 from shared.config import DEFAULTS
 from shared.messages import TorqueCommand
@@ -124,7 +125,7 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
         loop.sent(k, t1)
         t2 = t1 + 400_000 + offset_ns
         cmd = TorqueCommand(
-            seq=k, t_sim_s=k * 0.003, arm="arm1", k=k, tau=np.zeros(6), t_recv_ns=t2, t_mono_ns=t2 + 600_000
+            seq=k, t_sim_s=k * 0.003, arm=Arm.ARM1, k=k, tau=np.zeros(6), t_recv_ns=t2, t_mono_ns=t2 + 600_000
         )
         t4 = t1 + 1_400_000 + (2_500_000 if k % 10 == 0 else 0)  # every tenth pair late for its period
         loop.applied(k, k + 1 if k % 10 == 0 else k, cmd, t4)
@@ -133,7 +134,7 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
     loop.applied(
         61,
         61,
-        TorqueCommand(seq=61, t_sim_s=0.183, arm="arm2", k=61, tau=np.zeros(6), t_recv_ns=0),
+        TorqueCommand(seq=61, t_sim_s=0.183, arm=Arm.ARM2, k=61, tau=np.zeros(6), t_recv_ns=0),
         plant_ns + 61 * 3_000_000 + 1_400_000,
     )  # no receive time given: timed, no NTP sample
     s = loop.summary()

@@ -125,7 +125,7 @@ def test_estimator_predicts_over_skipped_periods():
 def test_torque_encoder_gives_the_generic_encode_bytes():
     """The service's TorqueEncoder packs what TorqueCommand(...).encode() packs, byte for byte."""
     from services.controller.service import TorqueEncoder
-    from shared.keys import ARMS
+    from shared.arms import ARMS
     from shared.messages import TorqueCommand
 
     tau = np.random.default_rng(1).normal(size=(2, 6)) * 30.0

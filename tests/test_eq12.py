@@ -24,6 +24,7 @@ import pytest
 from services.controller.arm_model import ArmModel
 from services.controller.build import build_arm_models
 from shared import rig
+from shared.arms import ARMS, Arm
 
 N_STATES = 5
 H_S = 1e-5
@@ -38,16 +39,16 @@ differs (measured below 1e-14)."""
 
 
 @pytest.fixture(scope="module")
-def arms() -> dict[int, ArmModel]:
-    return dict(zip(rig.ARMS, build_arm_models(rig.DEFAULT_PARAMS)))
+def arms() -> dict[Arm, ArmModel]:
+    return dict(zip(ARMS, build_arm_models(rig.DEFAULT_PARAMS)))
 
 
 @pytest.fixture(scope="module")
-def q_initial() -> dict[int, np.ndarray]:
+def q_initial() -> dict[Arm, np.ndarray]:
     """The rig's initial joint positions (rad) per arm: arm 1 on its handle, arm 2 at home."""
     _, model = rig.build_rig()
     qpos = rig.initial_state(rig.DEFAULT_PARAMS, model)
-    return {arm: qpos[rig.arm_qpos_adr(model, arm)] for arm in rig.ARMS}
+    return {arm: qpos[rig.arm_qpos_adr(model, arm)] for arm in ARMS}
 
 
 def _eq12_at_states(arm: ArmModel, q0: np.ndarray, seed: int):
@@ -69,7 +70,7 @@ def _eq12_at_states(arm: ArmModel, q0: np.ndarray, seed: int):
         yield q, qd, a_hand, w_hand, qdd, tau
 
 
-def _hand_twist(m: mujoco.MjModel, d: mujoco.MjData, arm_id: int, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+def _hand_twist(m: mujoco.MjModel, d: mujoco.MjData, arm_id: Arm, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
     """World-frame twist (6,) [v of the hand point (m/s); omega (rad/s)] at (q, qd), from MuJoCo's
     body velocities."""
     d.qpos[:] = q
@@ -83,7 +84,7 @@ def _hand_twist(m: mujoco.MjModel, d: mujoco.MjData, arm_id: int, q: np.ndarray,
 
 
 def _put_reaction_on_hand_body(
-    m: mujoco.MjModel, d: mujoco.MjData, arm_id: int, q: np.ndarray, w_hand: np.ndarray
+    m: mujoco.MjModel, d: mujoco.MjData, arm_id: Arm, q: np.ndarray, w_hand: np.ndarray
 ) -> None:
     """Sets ``xfrc_applied`` to the object's reaction ``-w_hand`` at the hand point, moved to the
     hand body's centre of mass: [force (N); torque about ``xipos`` (N m)], world frame."""
@@ -97,12 +98,12 @@ def _put_reaction_on_hand_body(
     d.xfrc_applied[body] = np.concatenate([f, t + np.cross(lever, f)])
 
 
-@pytest.mark.parametrize("arm_id", rig.ARMS)
+@pytest.mark.parametrize("arm_id", ARMS)
 def test_jdot_qd_is_the_time_derivative_of_the_hand_twist_at_constant_joint_velocity(arms, q_initial, arm_id):
     """Jdot qd = d/dt (J(q(t)) qd) at t = 0 along q(t) = q + qd t: central difference, step H_S."""
     arm = arms[arm_id]
     d = mujoco.MjData(arm.model)
-    for q, qd, *_ in _eq12_at_states(arm, q_initial[arm_id], seed=10 + arm_id):
+    for q, qd, *_ in _eq12_at_states(arm, q_initial[arm_id], seed=10 + arm_id.number):
         V_plus = _hand_twist(arm.model, d, arm_id, q + qd * H_S, qd)
         V_minus = _hand_twist(arm.model, d, arm_id, q - qd * H_S, qd)
         dV_dt = (V_plus - V_minus) / (2.0 * H_S)
@@ -110,26 +111,26 @@ def test_jdot_qd_is_the_time_derivative_of_the_hand_twist_at_constant_joint_velo
         np.testing.assert_allclose(arm.Jdot_qd, dV_dt, rtol=0.0, atol=FD_ATOL)
 
 
-@pytest.mark.parametrize("arm_id", rig.ARMS)
+@pytest.mark.parametrize("arm_id", ARMS)
 def test_eq12_joint_acceleration_gives_the_commanded_hand_acceleration(arms, q_initial, arm_id):
     """The qdd eq. 12 returns makes the hand twist change at a_hand: central difference of
     V(q(t), qd(t)) along q(t) = q + qd t + qdd t^2 / 2, qd(t) = qd + qdd t."""
     arm = arms[arm_id]
     d = mujoco.MjData(arm.model)
-    for q, qd, a_hand, _, qdd, _ in _eq12_at_states(arm, q_initial[arm_id], seed=20 + arm_id):
+    for q, qd, a_hand, _, qdd, _ in _eq12_at_states(arm, q_initial[arm_id], seed=20 + arm_id.number):
         V_plus = _hand_twist(arm.model, d, arm_id, q + qd * H_S + 0.5 * qdd * H_S**2, qd + qdd * H_S)
         V_minus = _hand_twist(arm.model, d, arm_id, q - qd * H_S + 0.5 * qdd * H_S**2, qd - qdd * H_S)
         np.testing.assert_allclose((V_plus - V_minus) / (2.0 * H_S), a_hand, rtol=0.0, atol=FD_ATOL)
 
 
-@pytest.mark.parametrize("arm_id", rig.ARMS)
+@pytest.mark.parametrize("arm_id", ARMS)
 def test_eq12_torque_is_mujoco_inverse_dynamics_with_the_object_reaction_on_the_hand(arms, q_initial, arm_id):
     """At qacc = qdd of eq. 12, mj_inverse's total joint force is the motors' tau plus what the
     object's reaction -w on the hand body (xfrc_applied) contributes, as MuJoCo maps it."""
     arm = arms[arm_id]
     m = arm.model
     d = mujoco.MjData(m)
-    for q, qd, _, w_hand, qdd, tau in _eq12_at_states(arm, q_initial[arm_id], seed=30 + arm_id):
+    for q, qd, _, w_hand, qdd, tau in _eq12_at_states(arm, q_initial[arm_id], seed=30 + arm_id.number):
         # The reaction's joint force: MuJoCo's forward pass with the motors off adds J_body^T
         # xfrc_applied to qfrc_smooth = qfrc_passive - qfrc_bias + (that).
         _put_reaction_on_hand_body(m, d, arm_id, q, w_hand)
@@ -144,14 +145,14 @@ def test_eq12_torque_is_mujoco_inverse_dynamics_with_the_object_reaction_on_the_
         np.testing.assert_allclose(tau + qfrc_reaction, d.qfrc_inverse, rtol=DYN_RTOL, atol=DYN_ATOL)
 
 
-@pytest.mark.parametrize("arm_id", rig.ARMS)
+@pytest.mark.parametrize("arm_id", ARMS)
 def test_eq12_torque_on_the_motors_with_the_reaction_on_the_hand_gives_qdd_in_mujoco(arms, q_initial, arm_id):
     """Forward dynamics, as the plant does it: tau on the motors (gear 1) and -w on the hand body
     make MuJoCo's qacc the qdd of eq. 12."""
     arm = arms[arm_id]
     m = arm.model
     d = mujoco.MjData(m)
-    for q, qd, _, w_hand, qdd, tau in _eq12_at_states(arm, q_initial[arm_id], seed=40 + arm_id):
+    for q, qd, _, w_hand, qdd, tau in _eq12_at_states(arm, q_initial[arm_id], seed=40 + arm_id.number):
         lo, hi = m.actuator_ctrlrange.T
         assert np.all((lo < tau) & (tau < hi)), "the motors would clamp this tau"
         _put_reaction_on_hand_body(m, d, arm_id, q, w_hand)
@@ -160,12 +161,12 @@ def test_eq12_torque_on_the_motors_with_the_reaction_on_the_hand_gives_qdd_in_mu
         np.testing.assert_allclose(d.qacc, qdd, rtol=DYN_RTOL, atol=DYN_ATOL)
 
 
-@pytest.mark.parametrize("arm_id", rig.ARMS)
+@pytest.mark.parametrize("arm_id", ARMS)
 def test_joint_space_torque_without_a_wrench_is_mujoco_inverse_dynamics(arms, q_initial, arm_id):
     """The free arm's law, M qdd + F (w = None), equals mj_inverse at qacc = qdd."""
     arm = arms[arm_id]
     d = mujoco.MjData(arm.model)
-    for q, qd, a_hand, *_ in _eq12_at_states(arm, q_initial[arm_id], seed=50 + arm_id):
+    for q, qd, a_hand, *_ in _eq12_at_states(arm, q_initial[arm_id], seed=50 + arm_id.number):
         qdd = np.zeros(6)
         tau = arm.torque(a_hand, qdd_out=qdd)
         d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, qdd

@@ -20,6 +20,7 @@ from services.controller.guard import (
     unexpected_grip,
 )
 from shared import rig
+from shared.arms import ARMS
 from shared.config import DEFAULTS, RunConfig
 
 RESTARTED = "plant restarted: arm1's period index went back from 40 to 0; restart the controller"
@@ -326,7 +327,7 @@ def controller() -> ctl.Controller:
     """A controller at the start of the hand-over (arm 1 holds, nothing requested)."""
     _, model = rig.build_rig()
     qpos = rig.initial_state(model=model)
-    home_q = np.array([qpos[rig.arm_qpos_adr(model, arm)] for arm in rig.ARMS])
+    home_q = np.array([qpos[rig.arm_qpos_adr(model, arm)] for arm in ARMS])
     return build_controller(rig.DEFAULT_PARAMS, DEFAULTS.scenario_spec, controller_config(DEFAULTS), home_q)
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from shared import messages as m
+from shared.arms import Arm
 from shared.errors import MessageError
 
 RNG = np.random.default_rng(7)
@@ -23,10 +24,10 @@ def samples() -> dict[str, m.Message]:
     quat = _v(4)
     return {
         "JointState": m.JointState(**h, k=411, q=_v(2, 6), qd=_v(2, 6)),
-        "TorqueCommand": m.TorqueCommand(**h, arm="arm2", k=411, tau=_v(6), t_recv_ns=987000000),
-        "GripCommand": m.GripCommand(**h, arm="arm2", close=True, request_id=3),
+        "TorqueCommand": m.TorqueCommand(**h, arm=Arm.ARM2, k=411, tau=_v(6), t_recv_ns=987000000),
+        "GripCommand": m.GripCommand(**h, arm=Arm.ARM2, close=True, request_id=3),
         "GripStatus": m.GripStatus(
-            **h, arm="arm1", closed=False, accepted=False, reason="base not in reach", request_id=-1
+            **h, arm=Arm.ARM1, closed=False, accepted=False, reason="base not in reach", request_id=-1
         ),
         "SceneState": m.SceneState(**h, qpos=_v(23), qvel=_v(20)),
         "CameraFrame": m.CameraFrame.from_image(img, **h, t_capture_s=1.230),
@@ -102,7 +103,7 @@ def test_decoded_arrays_are_read_only_float64():
 def test_joint_state_rows_are_the_arms_in_order():
     q = np.arange(12.0).reshape(2, 6)
     back = m.JointState.decode(m.JointState(seq=0, t_sim_s=0.0, k=0, q=q, qd=-q).encode())
-    np.testing.assert_array_equal(back.q[0], q[0])  # row 0: keys.ARMS[0] (arm1)
+    np.testing.assert_array_equal(back.q[0], q[0])  # row 0: ARMS[0] (arm1)
     np.testing.assert_array_equal(back.qd[1], -q[1])
 
 
@@ -290,7 +291,7 @@ def test_ground_truth_non_unit_quaternion_rejected():
 
 
 def test_encode_rejects_wrong_shape():
-    bad = m.TorqueCommand(seq=0, t_sim_s=0.0, arm="arm1", k=0, tau=np.zeros(5))
+    bad = m.TorqueCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM1, k=0, tau=np.zeros(5))
     with pytest.raises(MessageError, match="TorqueCommand.tau"):
         bad.encode()
 
@@ -299,14 +300,14 @@ def test_header_defaults_to_sender_monotonic_clock():
     import time
 
     before = time.monotonic_ns()
-    msg = m.GripCommand(seq=0, t_sim_s=0.0, arm="arm1", close=False, request_id=0)
+    msg = m.GripCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM1, close=False, request_id=0)
     after = time.monotonic_ns()
     assert before <= msg.t_mono_ns <= after
 
 
 def test_the_epoch_is_the_senders_run_by_default_and_round_trips():
     """Every message carries its sender's epoch (a random 64-bit id per process) unless given."""
-    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm="arm1", k=0, tau=np.zeros(6))
+    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM1, k=0, tau=np.zeros(6))
     assert msg.epoch == m.PROCESS_EPOCH and 0 <= m.PROCESS_EPOCH <= m.EPOCH_MAX
     for epoch in (0, m.EPOCH_MAX):
         js = m.JointState(seq=1, t_sim_s=0.0, k=0, q=np.zeros((2, 6)), qd=np.zeros((2, 6)), epoch=epoch)
@@ -351,5 +352,5 @@ def test_a_payload_that_is_not_its_declared_type_is_refused():
 
 def test_torque_command_receive_time_defaults_to_not_given():
     """``t_recv_ns`` (the controller's receive time of the readings, its clock) is 0 when not given."""
-    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm="arm1", k=0, tau=np.zeros(6))
+    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM1, k=0, tau=np.zeros(6))
     assert msg.t_recv_ns == 0 and m.TorqueCommand.decode(msg.encode()).t_recv_ns == 0

@@ -12,7 +12,7 @@ import pytest
 
 from services.controller.release import PeriodRelease
 from services.plant.command_gate import CommandGate, TorquePair, lag_periods
-from shared import keys
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared.errors import MessageError
 from shared.messages import PROCESS_EPOCH, GripCommand, JointState, TorqueCommand
@@ -93,12 +93,12 @@ def test_a_new_plant_epoch_is_reported_as_a_plant_restart():
     assert "was 0x1111222233334444" in release.restarted and release.stale == 0  # the first report stays
 
 
-def _cmd(arm: str, k: int, value: float, epoch: int = PROCESS_EPOCH) -> TorqueCommand:
+def _cmd(arm: Arm, k: int, value: float, epoch: int = PROCESS_EPOCH) -> TorqueCommand:
     return TorqueCommand(seq=k, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, tau=np.full(6, value), epoch=epoch)
 
 
 def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():
-    arm1, arm2 = keys.ARMS
+    arm1, arm2 = ARMS
     pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
     assert pair.k == -1 and pair.tau[0][0] == 1.0 and pair.tau[1][0] == 2.0
     assert pair.offer(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is True and pair.k == 0
@@ -114,7 +114,7 @@ def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():
 
 
 def test_torque_pair_does_not_mix_the_commands_of_two_epochs():
-    arm1, arm2 = keys.ARMS
+    arm1, arm2 = ARMS
     pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
     assert pair.offer(_cmd(arm1, 1, 1.0, epoch=1), _cmd(arm2, 1, 2.0, epoch=2)) is False and pair.k == -1
 
@@ -123,7 +123,7 @@ def test_the_command_window_is_the_plants_period_back_to_the_watchdog_limit():
     assert lag_periods(DEFAULTS.watchdog_s, DEFAULTS.period_s) == 34  # 100 ms / 3 ms, rounded up
     assert lag_periods(0.09, DEFAULTS.period_s) == 30  # exact: not 31 by rounding noise
     gate = CommandGate(lag=34)
-    arm1 = keys.ARMS[0]
+    arm1 = ARMS[0]
     plant_k = 1000
     for k in (plant_k, plant_k - 1, plant_k - 34):  # on time, late by a stall, late up to the watchdog limit
         assert gate.verdict(_cmd(arm1, k, 0.0), plant_k) == ""
@@ -136,7 +136,7 @@ def test_the_command_window_is_the_plants_period_back_to_the_watchdog_limit():
 def test_a_forged_command_pair_is_refused_counted_and_never_held():
     """The hostile tester's pair: 1e6 N m for period 2**62 (once held, it locked out the real
     controller), and one far in the past; the real controller's next pair still switches in."""
-    arm1, arm2 = keys.ARMS
+    arm1, arm2 = ARMS
     gate = CommandGate(lag=lag_periods(DEFAULTS.watchdog_s, DEFAULTS.period_s))
     pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
     plant_k = 500
@@ -156,7 +156,7 @@ def test_a_forged_command_pair_is_refused_counted_and_never_held():
 
 
 def test_the_plant_obeys_only_the_controller_epoch_of_the_first_pair():
-    arm1 = keys.ARMS[0]
+    arm1 = ARMS[0]
     gate = CommandGate(lag=34)
     assert gate.verdict(_cmd(arm1, 0, 0.0, epoch=7), 0) == ""  # before the binding: any epoch
     gate.bind(7)
@@ -168,7 +168,7 @@ def test_the_plant_obeys_only_the_controller_epoch_of_the_first_pair():
     assert (gate.rejected_epoch, gate.rejected_window) == (1, 0)
 
 
-def _grip(close: bool, epoch: int, arm: str = keys.ARMS[0]) -> GripCommand:
+def _grip(close: bool, epoch: int, arm: Arm = Arm.ARM1) -> GripCommand:
     return GripCommand(seq=0, t_sim_s=0.0, arm=arm, close=close, request_id=1, epoch=epoch)
 
 
@@ -181,5 +181,5 @@ def test_the_plant_obeys_grips_only_of_the_bound_controller_epoch():
         "GripCommand.epoch: 0x0000000000000008 is not the controller the plant obeys "
         "(0x0000000000000007; arm1 open, request 1)"
     )
-    assert gate.grip_verdict(_grip(True, epoch=9, arm=keys.ARMS[1])).startswith("GripCommand.epoch: 0x0000000000000009")
+    assert gate.grip_verdict(_grip(True, epoch=9, arm=ARMS[1])).startswith("GripCommand.epoch: 0x0000000000000009")
     assert (gate.rejected_grip_epoch, gate.rejected_epoch, gate.rejected_window) == (2, 0, 0)

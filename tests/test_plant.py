@@ -8,6 +8,7 @@ import pytest
 
 from services.plant.plant import Plant, PlantConfig, PlantTruth, plant_from_run, static_torques, weld_wrench_on_base
 from shared import rig
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
@@ -30,10 +31,10 @@ def _hold(plant: Plant, n_steps: int, dt: float = PHYSICS_STEP_S, xfrc_base=None
 def _move_arm2_to_handle(plant: Plant) -> None:
     m, d = plant.model, plant.data
     h = d.site("handle2")
-    adr = rig.arm_qpos_adr(m, 2)
-    q = rig.solve_arm_ik(m, d, 2, h.xpos.copy(), h.xmat.reshape(3, 3).copy(), d.qpos[adr].copy())
+    adr = rig.arm_qpos_adr(m, Arm.ARM2)
+    q = rig.solve_arm_ik(m, d, Arm.ARM2, h.xpos.copy(), h.xmat.reshape(3, 3).copy(), d.qpos[adr].copy())
     d.qpos[adr] = q
-    d.qvel[rig.arm_dof_adr(m, 2)] = 0.0
+    d.qvel[rig.arm_dof_adr(m, Arm.ARM2)] = 0.0
     mujoco.mj_forward(m, d)
 
 
@@ -47,21 +48,21 @@ def test_reset_starts_with_arm1_gripping(plant):
     s1, s2 = plant.reset(3)
     assert s1.t_s == 0.0 and s1.q.shape == (6,) and s2.qd.shape == (6,)
     np.testing.assert_allclose(
-        s1.q, rig.initial_state(model=plant.model)[rig.arm_qpos_adr(plant.model, 1)], atol=1.2e-4 / 2
+        s1.q, rig.initial_state(model=plant.model)[rig.arm_qpos_adr(plant.model, Arm.ARM1)], atol=1.2e-4 / 2
     )
     free = Plant(PlantConfig(initial_grip=(False, False)))
     assert free.grip_status() == (False, False)
 
 
 def test_grip_refused_far_accepted_near(plant):
-    r = plant.grip(2, True)  # arm 2 starts retracted 0.20 m
+    r = plant.grip(Arm.ARM2, True)  # arm 2 starts retracted 0.20 m
     assert not r.accepted and "mm" in r.reason
     assert plant.grip_status() == (True, False)
     _move_arm2_to_handle(plant)
-    r = plant.grip(2, True)
+    r = plant.grip(Arm.ARM2, True)
     assert r.accepted, r.reason
     assert plant.grip_status() == (True, True)
-    assert plant.grip(1, False).accepted
+    assert plant.grip(Arm.ARM1, False).accepted
     assert plant.grip_status() == (False, True)
     # Just outside the position tolerance: refused; just inside: accepted.
     m, d = plant.model, plant.data
@@ -72,22 +73,22 @@ def test_grip_refused_far_accepted_near(plant):
         mujoco.mj_forward(m, d)
         h = d.site("handle1")
         R = h.xmat.reshape(3, 3).copy()
-        adr = rig.arm_qpos_adr(m, 1)
-        d.qpos[adr] = rig.solve_arm_ik(m, d, 1, h.xpos - offset_m * R[:, 2], R, d.qpos[adr].copy())
+        adr = rig.arm_qpos_adr(m, Arm.ARM1)
+        d.qpos[adr] = rig.solve_arm_ik(m, d, Arm.ARM1, h.xpos - offset_m * R[:, 2], R, d.qpos[adr].copy())
         mujoco.mj_forward(m, d)
-        assert plant.grip(1, True).accepted is ok
+        assert plant.grip(Arm.ARM1, True).accepted is ok
 
 
 def test_closing_creates_no_jump(plant):
     """A grasp closed 5 mm off the handle holds that offset: the weld's first residual is zero."""
     m, d = plant.model, plant.data
-    plant.grip(1, False)
+    plant.grip(Arm.ARM1, False)
     h = d.site("handle1")
     R = h.xmat.reshape(3, 3).copy()
-    adr = rig.arm_qpos_adr(m, 1)
-    d.qpos[adr] = rig.solve_arm_ik(m, d, 1, h.xpos - 0.005 * R[:, 2], R, d.qpos[adr].copy())
+    adr = rig.arm_qpos_adr(m, Arm.ARM1)
+    d.qpos[adr] = rig.solve_arm_ik(m, d, Arm.ARM1, h.xpos - 0.005 * R[:, 2], R, d.qpos[adr].copy())
     mujoco.mj_forward(m, d)
-    assert plant.grip(1, True).accepted
+    assert plant.grip(Arm.ARM1, True).accepted
     mujoco.mj_forward(m, d)
     rows = d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY
     assert rows.sum() == 6
@@ -101,7 +102,7 @@ def test_torque_clamping(plant):
     applied = plant.tau_applied
     np.testing.assert_allclose(applied[0], np.clip(tau, -limits, limits))
     np.testing.assert_allclose(applied[1], np.clip(-tau, -limits, limits))
-    ids = [plant.model.actuator(a).id for a in rig.actuator_names(1)]
+    ids = [plant.model.actuator(a).id for a in rig.actuator_names(Arm.ARM1)]
     np.testing.assert_allclose(plant.data.actuator_force[ids], applied[0])
     with pytest.raises(ConfigError):
         plant.step(np.full(6, np.nan), np.zeros(6), DEFAULTS.period_s)
@@ -115,7 +116,7 @@ def test_encoder_quantisation_and_difference_velocity(plant):
     res = plant.config.resolution_rad()
     np.testing.assert_allclose(res[:3], [1.0035e-4, 5.828e-5, 1.1699e-4], rtol=1e-3)
     m, d = plant.model, plant.data
-    adr = rig.arm_qpos_adr(m, 2)
+    adr = rig.arm_qpos_adr(m, Arm.ARM2)
     q_prev = plant.step(np.zeros(6), np.zeros(6), DEFAULTS.period_s)[1].q  # arm 2 free: it falls under gravity
     s2 = plant.step(np.zeros(6), np.zeros(6), DEFAULTS.period_s)[1]
     counts = s2.q / res
@@ -126,7 +127,7 @@ def test_encoder_quantisation_and_difference_velocity(plant):
     exact = Plant(PlantConfig(quantise_encoders=False, velocity_mode="true_noisy", velocity_noise_std_radps=0.0))
     e2 = exact.step(np.zeros(6), np.zeros(6), DEFAULTS.period_s)[1]
     np.testing.assert_allclose(e2.q, exact.data.qpos[adr], atol=0)
-    np.testing.assert_allclose(e2.qd, exact.data.qvel[rig.arm_dof_adr(m, 2)], atol=0)
+    np.testing.assert_allclose(e2.qd, exact.data.qvel[rig.arm_dof_adr(m, Arm.ARM2)], atol=0)
     with pytest.raises(ConfigError):
         PlantConfig(velocity_mode="magic")
 
@@ -193,12 +194,12 @@ def test_weld_holds_base_one_arm_and_force_balances_weight(plant):
     np.testing.assert_allclose(gt.f_W_hand_on_base_N[1], 0.0, atol=0)
     # Torque about the base COM balances the pendulum's (near-zero) moment: small.
     assert np.linalg.norm(gt.tau_W_hand_on_base_Nm[0]) < 0.02
-    assert plant.grasp_pose_error(1)[0] < 1e-4
+    assert plant.grasp_pose_error(Arm.ARM1)[0] < 1e-4
 
 
 def test_both_arms_hold_sum_balances_weight(plant):
     _move_arm2_to_handle(plant)
-    assert plant.grip(2, True).accepted
+    assert plant.grip(Arm.ARM2, True).accepted
     _hold(plant, 300)
     gt = plant.ground_truth()
     total = gt.f_W_hand_on_base_N.sum(axis=0)
@@ -212,7 +213,7 @@ def test_weld_slip_under_20N_below_1mm(plant):
     errors = []
     for direction in np.eye(3):
         _hold(plant, 100, xfrc_base=np.concatenate([20.0 * direction, np.zeros(3)]))
-        errors.append(plant.grasp_pose_error(1)[0])
+        errors.append(plant.grasp_pose_error(Arm.ARM1)[0])
     assert max(errors) < 1e-3
 
 
@@ -256,17 +257,17 @@ def test_ground_truth_wrenches_equal_the_full_jacobian_formula(plant):
     wrenches (base columns of the weld rows only) equal J_eq^T f_eq over all dofs to 1e-9, and
     weld_wrench_on_base does too; an open hand's wrench is exactly zero."""
     _move_arm2_to_handle(plant)
-    assert plant.grip(2, True).accepted
+    assert plant.grip(Arm.ARM2, True).accepted
     rng = np.random.default_rng(3)
     m, d = plant.model, plant.data
     seen = np.zeros(2)
     for i in range(120):
         if i == 80:
-            assert plant.grip(1, False).accepted
+            assert plant.grip(Arm.ARM1, False).accepted
         t1, t2 = static_torques(m, d)
         plant.step(t1 + rng.normal(0, 2.0, 6), t2 + rng.normal(0, 2.0, 6), PHYSICS_STEP_S)
         gt = plant.ground_truth()
-        for k, arm in enumerate(rig.ARMS):
+        for k, arm in enumerate(ARMS):
             f_ref, tau_ref = _reference_weld_wrench(m, d, arm)
             np.testing.assert_allclose(gt.f_W_hand_on_base_N[k], f_ref, rtol=0, atol=1e-9)
             np.testing.assert_allclose(gt.tau_W_hand_on_base_Nm[k], tau_ref, rtol=0, atol=1e-9)
@@ -303,9 +304,9 @@ def test_step_after_ground_truth_equals_step_without_it_bit_for_bit():
     for k in range(120):
         a.ground_truth()  # before the grips: their changes must not be skipped
         if k == 40:
-            assert a.grip(1, False).accepted and b.grip(1, False).accepted
+            assert a.grip(Arm.ARM1, False).accepted and b.grip(Arm.ARM1, False).accepted
         if k == 42:  # re-close at once: accepted (the hand is still at the handle), then closing
-            assert a.grip(1, True).accepted and b.grip(1, True).accepted
+            assert a.grip(Arm.ARM1, True).accepted and b.grip(Arm.ARM1, True).accepted
         t1, t2 = static_torques(b.model, b.data)
         t1, t2 = t1 + rng.normal(0.0, 0.5, 6), t2 + rng.normal(0.0, 0.5, 6)
         ra, rb = a.step(t1, t2, DEFAULTS.period_s), b.step(t1, t2, DEFAULTS.period_s)

@@ -20,6 +20,7 @@ from helpers_zenoh import free_port_block, unique_rig
 
 from services.plant.command_gate import Arrivals, TorquePair
 from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode
+from shared.arms import Arm
 from shared.config import DEFAULTS
 from shared.messages import GripCommand, TorqueCommand
 from shared.session import make_config
@@ -29,7 +30,7 @@ D = 10_000 * MS
 """The period's deadline (its end) on a made-up monotonic clock, ns."""
 
 
-def _cmd(arm: str, k: int, value: float) -> TorqueCommand:
+def _cmd(arm: Arm, k: int, value: float) -> TorqueCommand:
     return TorqueCommand(seq=k, t_sim_s=DEFAULTS.period_s * k, arm=arm, k=k, tau=np.full(6, value))
 
 
@@ -52,7 +53,7 @@ def node():
 
 def _start(node, received_ns: int) -> TorquePair:
     """The start-up pair (period 0, 1 N m and 2 N m), received at ``received_ns``."""
-    c1, c2 = _cmd("arm1", 0, 1.0), _cmd("arm2", 0, 2.0)
+    c1, c2 = _cmd(Arm.ARM1, 0, 1.0), _cmd(Arm.ARM2, 0, 2.0)
     node.latest_cmd = [(c1, received_ns), (c2, received_ns)]
     return TorquePair(c1, c2)
 
@@ -68,9 +69,9 @@ def test_arrivals_come_out_in_order_up_to_the_cut():
 
 def test_a_pair_received_between_two_step_deadlines_applies_from_the_second_step(node):
     pair = _start(node, D - 5 * MS)
-    node.cmd_arrivals[0].add(D - 3 * STEP_NS // 2, _cmd("arm1", 1, 3.0))  # after step 0's deadline (D - 2 ms)
-    node.cmd_arrivals[1].add(D - 6 * STEP_NS // 5, _cmd("arm2", 1, 4.0))  # before step 1's (D - 1 ms)
-    node.cmd_arrivals[0].add(D + 50_000, _cmd("arm1", 2, 9.0))  # after the wake-up: the next period's
+    node.cmd_arrivals[0].add(D - 3 * STEP_NS // 2, _cmd(Arm.ARM1, 1, 3.0))  # after step 0's deadline (D - 2 ms)
+    node.cmd_arrivals[1].add(D - 6 * STEP_NS // 5, _cmd(Arm.ARM2, 1, 4.0))  # before step 1's (D - 1 ms)
+    node.cmd_arrivals[0].add(D + 50_000, _cmd(Arm.ARM1, 2, 9.0))  # after the wake-up: the next period's
     node.run_period(pair, D, D + 20_000)
     assert node.applied == [(1.0, 2.0), (3.0, 4.0), (3.0, 4.0)]
     assert node.n == 3 and node.k == 1 and pair.k == 1 and node.pairs_applied == 2  # the start-up pair, then k = 1
@@ -81,8 +82,8 @@ def test_a_pair_received_between_two_step_deadlines_applies_from_the_second_step
 
 def test_a_pair_completed_only_after_the_last_deadline_but_before_the_wake_up_applies_to_the_last_step(node):
     pair = _start(node, D - 5 * MS)
-    node.cmd_arrivals[0].add(D - 2 * STEP_NS + 1, _cmd("arm1", 1, 3.0))
-    node.cmd_arrivals[1].add(D + 10_000, _cmd("arm2", 1, 4.0))  # a late wake-up (20 us) saw it
+    node.cmd_arrivals[0].add(D - 2 * STEP_NS + 1, _cmd(Arm.ARM1, 1, 3.0))
+    node.cmd_arrivals[1].add(D + 10_000, _cmd(Arm.ARM2, 1, 4.0))  # a late wake-up (20 us) saw it
     node.run_period(pair, D, D + 20_000)
     assert node.applied == [(1.0, 2.0), (1.0, 2.0), (3.0, 4.0)]
 
@@ -92,7 +93,7 @@ def test_grips_are_executed_before_the_first_step_whose_deadline_saw_them(node):
     order: list = []
     execute = node.execute_grip
     node.execute_grip = lambda cmd: (order.append(("grip", len(node.applied))), execute(cmd))
-    node.grip_arrivals.add(D - STEP_NS - 1, GripCommand(seq=0, t_sim_s=0.0, arm="arm2", close=True, request_id=7))
+    node.grip_arrivals.add(D - STEP_NS - 1, GripCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM2, close=True, request_id=7))
     node.run_period(pair, D, D + 20_000)
     assert order == [("grip", 1)]  # after step 0 (deadline D - 2 ms), before step 1 (D - 1 ms)
     assert node.last_request_id[1] == 7 and node.grip_requests == 1

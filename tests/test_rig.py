@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from shared import rig
+from shared.arms import ARMS, Arm
 from shared.config import PHYSICS_STEP_S
 from shared.puma560 import PUMA560
 
@@ -19,7 +20,7 @@ def built():
 
 def test_names_exist(built):
     _, m, _ = built
-    for arm in rig.ARMS:
+    for arm in ARMS:
         for j, a in zip(rig.joint_names(arm), rig.actuator_names(arm)):
             assert m.joint(j).type == mujoco.mjtJoint.mjJNT_HINGE
             assert m.actuator(a).trnid[0] == m.joint(j).id
@@ -48,7 +49,7 @@ def test_masses_inertias_limits(built):
     np.testing.assert_allclose(pb.ipos, [0, 0, pend.l_m], atol=1e-12)
     np.testing.assert_allclose(pb.inertia[:2], [pend.J_kgm2, pend.J_kgm2], rtol=1e-9)
     assert m.site("tip").pos[2] == pytest.approx(2 * pend.l_m)
-    for arm in rig.ARMS:
+    for arm in ARMS:
         p = rig.arm_prefix(arm)
         masses = [m.body(f"{p}link{i}").mass[0] for i in range(2, 7)]
         np.testing.assert_allclose(masses, PUMA560.links.mass_kg[1:], rtol=1e-12)
@@ -70,7 +71,7 @@ def test_dh_kinematics_at_zero(built):
     _, m, _ = built
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
-    p0, R0 = rig.mount_pose(1)
+    p0, R0 = rig.mount_pose(Arm.ARM1)
     p_wrist = R0.T @ (d.body("arm1/link5").xpos - p0)
     np.testing.assert_allclose(p_wrist, [0.4318 + 0.0203, -0.15005, 0.4318], atol=1e-9)
 
@@ -89,10 +90,10 @@ def test_hand_reaches_handles_and_home(built):
     offset = d.site("arm2/hand").xpos - h2.xpos
     assert np.linalg.norm(offset) == pytest.approx(rig.DEFAULT_PARAMS.home_retract_m, abs=1e-6)
     assert offset[0] > 0.19  # retracted toward arm 2
-    for arm in rig.ARMS:
+    for arm in ARMS:
         q = q0[rig.arm_qpos_adr(m, arm)]
         assert abs(q[4]) > 0.5  # wrist far from the q5 = 0 singularity
-        assert d.body(f"arm{arm}/link3").xpos[2] > rig.DEFAULT_PARAMS.shoulder_height_m + 0.1  # elbow up
+        assert d.body(f"{arm.key}/link3").xpos[2] > rig.DEFAULT_PARAMS.shoulder_height_m + 0.1  # elbow up
         J = np.zeros((6, m.nv))
         mujoco.mj_jacSite(m, d, J[:3], J[3:], m.site(rig.hand_name(arm)).id)
         sv = np.linalg.svd(J[:, rig.arm_dof_adr(m, arm)], compute_uv=False)
@@ -106,7 +107,7 @@ def test_single_arm_model_matches_rig(built):
     mujoco.mj_forward(m, d)
     M_full = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, M_full)
-    for arm in rig.ARMS:
+    for arm in ARMS:
         ms = rig.build_single_arm_model(arm)
         assert (ms.nq, ms.nv, ms.nu) == (6, 6, 6)
         ds = mujoco.MjData(ms)
@@ -125,7 +126,7 @@ def test_ik_rejects_unreachable(built):
     d = mujoco.MjData(m)
     d.qpos[:] = q0
     with pytest.raises(rig.ConfigError):
-        rig.solve_arm_ik(m, d, 1, np.array([1.5, 0.0, 0.5]), np.eye(3), q0[rig.arm_qpos_adr(m, 1)])
+        rig.solve_arm_ik(m, d, Arm.ARM1, np.array([1.5, 0.0, 0.5]), np.eye(3), q0[rig.arm_qpos_adr(m, Arm.ARM1)])
 
 
 def test_pendulum_fixed_base_acceleration():

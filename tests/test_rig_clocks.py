@@ -40,8 +40,10 @@ from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_conf
 
 from handover.tools.reports import timing_summary
 from shared import keys
+from shared.arms import ARMS
 from shared.errors import MessageError
 from shared.messages import SCHEMA_VERSION, CameraFrame, ControllerTiming
+from shared.processes import SERVICES
 from shared.service_io import AliveWatcher, query_status
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -114,9 +116,9 @@ def _periodic_keys(rig: str) -> dict[str, str]:
     commands, may not occur in a short run)."""
     out = {}
     for row in keys.WIRING:
-        if row.kind != "pub" or row.publisher not in keys.SERVICES or row.rate is None:
+        if row.kind != "pub" or row.publisher not in SERVICES or row.rate is None:
             continue
-        for arm in keys.ARMS if row.per_arm else (None,):
+        for arm in ARMS if row.per_arm else (None,):
             out[keys.key(row.name, rig, arm=arm)] = f"application/msgpack;handover.{row.message}/{SCHEMA_VERSION}"
     return out
 
@@ -149,7 +151,7 @@ def rig_run(request, tmp_path_factory):
         procs.start("plant", _cmd("plant", base, rig), ENV)
         procs.start("vision", _cmd("vision", base, rig), ENV)
         procs.start("controller", _cmd("controller", base, rig, offset_s), ENV)
-        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        assert watcher.wait_alive(SERVICES, START_TIMEOUT_S), watcher.alive()
         assert generic.all_seen.wait(START_TIMEOUT_S), (generic.frames, generic.expected - set(generic.encodings))
         sub.undeclare()
         assert enough.wait(START_TIMEOUT_S), f"{len(timing)} timing batches"

@@ -34,7 +34,9 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from handover import cli
 from shared import keys, security
+from shared.arms import ARMS, Arm
 from shared.errors import ConfigError
+from shared.processes import SERVICES, TOOLS
 from shared.service_io import query_status
 
 sys.path.insert(0, str(ROOT / "tests"))
@@ -170,8 +172,8 @@ def _concrete_keys(rig: str) -> dict[str, str]:
     """Every concrete key of the wiring table for ``rig`` (each arm, each service) -> its row's name."""
     out = {}
     for r in keys.WIRING:
-        for arm in keys.ARMS if r.per_arm else (None,):
-            for service in keys.SERVICES if r.per_service else (None,):
+        for arm in ARMS if r.per_arm else (None,):
+            for service in SERVICES if r.per_service else (None,):
                 out[keys.key(r.name, rig, arm=arm, service=service)] = r.name
     return out
 
@@ -183,14 +185,14 @@ def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_pu
     rig = "r0"
     acl = security.acl_json(rig)
     puts = [r for r in keys.WIRING if r.kind in ("pub", "raw")]
-    assert all(r.publisher in keys.SERVICES + keys.TOOLS for r in puts)
-    publisher = {r.name: r.publisher if r.publisher in keys.SERVICES else "tool" for r in puts}  # tools share one
+    assert all(r.publisher in SERVICES + TOOLS for r in puts)
+    publisher = {r.name: r.publisher if r.publisher in SERVICES else "tool" for r in puts}  # tools share one
     table = _concrete_keys(rig)
     strangers = [
         "handover/r0/controller/arm1/anything",
         "handover/r0/vision/tip_estimate/x",
         "handover/r0/x",
-        keys.key("torque_cmd", "r1", arm="arm1"),
+        keys.key("torque_cmd", "r1", arm=Arm.ARM1),
         keys.key("tip_estimate", "r1"),
     ]
     for identity in ("plant", "vision", "controller", "tool", "router", "nobody"):
@@ -198,7 +200,7 @@ def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_pu
         want = {k for k, name in table.items() if publisher.get(name) == identity}
         assert got == want, (identity, sorted(got ^ want))
     # the cases the ACL exists for, spelled out
-    for arm in keys.ARMS:
+    for arm in ARMS:
         for cmd in ("torque_cmd", "grip_cmd"):
             assert _may_put(acl, "controller", keys.key(cmd, rig, arm=arm))
             assert not any(_may_put(acl, who, keys.key(cmd, rig, arm=arm)) for who in ("vision", "plant", "tool"))
@@ -302,7 +304,7 @@ def test_client_without_certificate_cannot_open_a_session(router, certs):
 
 def test_tool_subscribes_but_its_command_puts_never_reach_the_plant(router, certs):
     endpoint, rig = router
-    torque, grip = keys.key("torque_cmd", rig, arm="arm1"), keys.key("grip_cmd", rig, arm="arm1")
+    torque, grip = keys.key("torque_cmd", rig, arm=Arm.ARM1), keys.key("grip_cmd", rig, arm=Arm.ARM1)
     tool_marker = keys.key("bench_ping", rig)  # a put the tool may make
     plant_marker = keys.key("plant_fault", rig)  # a put the plant may make
     at_plant, at_tool = Received(), Received()
@@ -375,7 +377,7 @@ def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
     ):
         assert field in got, field
     assert got["rejected"] == {"plant": 0, "vision": 0, "controller": 0}
-    assert set(got["cpu_cores"]) == {*keys.SERVICES, "router", "harness", "total"}
+    assert set(got["cpu_cores"]) == {*SERVICES, "router", "harness", "total"}
     sec = got["security"]
     assert sec["mtls"] is True and sec["acl"] is True and sec["default_permission"] == "deny"
     assert sec["router"].startswith("tls/localhost:")

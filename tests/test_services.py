@@ -37,6 +37,7 @@ from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_conf
 from services.controller.service import EXIT_START_FAULT
 from services.vision.scene import SceneCheck
 from shared import keys
+from shared.arms import ARMS
 from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared.errors import MessageError
 from shared.messages import (
@@ -50,6 +51,7 @@ from shared.messages import (
     TipEstimate,
     TorqueCommand,
 )
+from shared.processes import SERVICES
 from shared.rig import DEFAULT_PARAMS
 from shared.service_io import AliveWatcher, Inbox, RejectCounter, query_status
 
@@ -60,11 +62,10 @@ EVENT_TIMEOUT_S = 30.0
 
 # every key each service subscribes to (wiring table), per service
 SUBSCRIBED = {
-    "plant": [keys.key("torque_cmd", "{rig}", a) for a in keys.ARMS]
-    + [keys.key("grip_cmd", "{rig}", a) for a in keys.ARMS],
+    "plant": [keys.key("torque_cmd", "{rig}", a) for a in ARMS] + [keys.key("grip_cmd", "{rig}", a) for a in ARMS],
     "vision": [keys.key("scene_state", "{rig}")],
     "controller": [keys.key("period_state", "{rig}")]
-    + [keys.key("grip_status", "{rig}", a) for a in keys.ARMS]
+    + [keys.key("grip_status", "{rig}", a) for a in ARMS]
     + [keys.key("tip_estimate", "{rig}"), keys.key("plant_fault", "{rig}")],
 }
 GARBAGE = (
@@ -120,7 +121,7 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
-        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        assert watcher.wait_alive(SERVICES, START_TIMEOUT_S), watcher.alive()
         before = _wait(states, lambda m: m.k > 30, START_TIMEOUT_S, "the controller controlling")
         for key_list in SUBSCRIBED.values():
             for key_expr in key_list:
@@ -157,7 +158,7 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         # a forged pair of the hostile tester (1e6 N m for period 2**62), and one far in the past:
         # refused and counted by the plant's window, never held; the real controller keeps control
         for forged_k in (2**62, 0):
-            for arm in keys.ARMS:
+            for arm in ARMS:
                 session.put(
                     keys.key("torque_cmd", rig, arm),
                     TorqueCommand(seq=0, t_sim_s=0.0, arm=arm, k=forged_k, tau=np.full(6, 1e6)).encode(),
@@ -184,8 +185,8 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         # the hostile tester's release of arm 1, the hand that holds the base (issue 10): not of the
         # controller epoch the plant is bound to, so refused and counted, never executed
         session.put(
-            keys.key("grip_cmd", rig, keys.ARMS[0]),
-            GripCommand(seq=0, t_sim_s=0.0, arm=keys.ARMS[0], close=False, request_id=1).encode(),
+            keys.key("grip_cmd", rig, ARMS[0]),
+            GripCommand(seq=0, t_sim_s=0.0, arm=ARMS[0], close=False, request_id=1).encode(),
         )
         refused = _wait_status(
             session,
@@ -198,7 +199,7 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         assert refused["rejected_grip_epoch"] == 1 and refused["grip_closed"][0] is True
         assert query_status(session, "controller", rig)["fault"] == ""
         _forge_tips_replay_a_period_and_send_a_short_scene(session, rig, sniffed)
-        for name in keys.SERVICES:
+        for name in SERVICES:
             assert procs.procs[name].running(), name
         state_sub.undeclare()
         watcher.undeclare()
@@ -383,7 +384,7 @@ def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
         ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
-        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        assert watcher.wait_alive(SERVICES, START_TIMEOUT_S), watcher.alive()
         _wait(states, lambda m: m.k > 30, START_TIMEOUT_S, "the controller controlling")
         procs.procs["controller"].proc.kill()
         assert watcher.wait_gone("controller", EVENT_TIMEOUT_S)
@@ -445,7 +446,7 @@ def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_
         ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
-        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        assert watcher.wait_alive(SERVICES, START_TIMEOUT_S), watcher.alive()
         first = _wait(states, lambda m: m.k > 30, START_TIMEOUT_S, "the controller controlling")
         st0, wall0 = _timed_status(session, rig)
         _wait(states, lambda m: m.k > first.k + 700, EVENT_TIMEOUT_S, "2 s of control")

@@ -14,6 +14,7 @@ import zenoh
 from helpers_zenoh import ProcessGroup, free_port_block, tool_config, unique_rig
 
 from shared import keys
+from shared.arms import Arm
 from shared.errors import ConfigError
 from shared.messages import SCHEMA_VERSION, JointState
 from shared.service_io import AliveWatcher, Inbox, Presence, RejectCounter, query_status
@@ -153,12 +154,12 @@ def test_bad_json5_file_raises_config_error(tmp_path):
 def test_keys_are_built_from_the_table():
     assert keys.key("joint_state", "rigA") == "handover/rigA/plant/joint_state"
     assert keys.key("period_state", "rigA") == "handover/rigA/plant/period_state"
-    assert keys.key("torque_cmd", "rigA", arm="arm2") == "handover/rigA/controller/arm2/torque_cmd"
+    assert keys.key("torque_cmd", "rigA", arm=Arm.ARM2) == "handover/rigA/controller/arm2/torque_cmd"
     assert keys.key_all_arms("torque_cmd") == "handover/rig0/controller/*/torque_cmd"
     assert keys.key("ground_truth", "rigA") == "handover/rigA/eval/ground_truth"
     assert keys.status_key("vision", "rigA") == "handover/rigA/vision/status"
     assert keys.alive_key_all("rigA") == "handover/rigA/*/alive"
-    assert keys.arm_of("handover/rigA/controller/arm2/torque_cmd") == "arm2"
+    assert keys.arm_of("handover/rigA/controller/arm2/torque_cmd") is Arm.ARM2
     assert len({r.pattern for r in keys.WIRING}) == len(keys.WIRING)
 
 
@@ -167,8 +168,8 @@ def test_keys_are_built_from_the_table():
     [
         lambda: keys.key("torque_cmd", "rig0"),
         lambda: keys.key("torque_cmd", "rig0", arm="arm3"),
-        lambda: keys.key("joint_state", "rig0", arm="arm1"),
-        lambda: keys.key("scene_state", "rig0", arm="arm1"),
+        lambda: keys.key("joint_state", "rig0", arm=Arm.ARM1),
+        lambda: keys.key("scene_state", "rig0", arm=Arm.ARM1),
         lambda: keys.key("scene_state", "bad/rig"),
         lambda: keys.key("no_such_key"),
         lambda: keys.key("status", "rig0"),

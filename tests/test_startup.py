@@ -18,7 +18,7 @@ from helpers_zenoh import free_port_block, tool_config, unique_rig
 from handover.live.harness import BaseEnvelope, Harness
 from handover.live.supervisor import ChildExited, Supervisor
 from services.controller.guard import missing_start_inputs
-from shared import keys
+from shared.arms import ARMS
 from shared.config import DEFAULTS
 from shared.messages import GripStatus, JointState, TipEstimate
 from shared.service_io import AliveWatcher, Presence, query_status
@@ -34,7 +34,7 @@ def _js(k: int) -> JointState:
 
 
 def _gs(arm: str) -> GripStatus:
-    return GripStatus(seq=0, t_sim_s=0.0, arm=arm, closed=arm == keys.ARMS[0], accepted=True, reason="", request_id=-1)
+    return GripStatus(seq=0, t_sim_s=0.0, arm=arm, closed=arm == ARMS[0], accepted=True, reason="", request_id=-1)
 
 
 def _tip(found: bool) -> TipEstimate:
@@ -50,7 +50,7 @@ def _tip(found: bool) -> TipEstimate:
 
 
 JS = _js(0)
-GS = [_gs(a) for a in keys.ARMS]
+GS = [_gs(a) for a in ARMS]
 
 
 def test_first_tick_in_real_time_needs_a_found_tip_estimate():

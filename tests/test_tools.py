@@ -41,6 +41,7 @@ from handover.tools.mcap_io import (
     write_sim_mcap,
 )
 from shared import keys
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import (
@@ -225,7 +226,7 @@ def _samples() -> list:
         TipEstimate(
             seq=2, t_sim_s=0.3, p_W_tip_xy=[0.1, 0.2], t_capture_s=0.28, pixel=[10.0, 20.0], found=True, quality=0.9
         ),
-        GripStatus(seq=0, t_sim_s=0.0, arm="arm1", closed=True, accepted=True, reason="", request_id=-1),
+        GripStatus(seq=0, t_sim_s=0.0, arm=Arm.ARM1, closed=True, accepted=True, reason="", request_id=-1),
     ]
 
 
@@ -549,7 +550,7 @@ def test_tools_against_the_real_plant_service(tmp_path, capsys):
             assert main(["echo", f"plant/{name}", "--count", "2", "--json", *args]) == 0
             echoed = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
             assert [d["key"] for d in echoed] == [keys.key(name, rig)] * 2
-            assert all(np.shape(d["q"]) == (len(keys.ARMS), 6) and d["k"] == 0 for d in echoed)
+            assert all(np.shape(d["q"]) == (len(ARMS), 6) and d["k"] == 0 for d in echoed)
         assert main(["keys", "--json", "--window", "0.5", *args]) == 0
         out = json.loads(capsys.readouterr().out)
         by_key = {k["key_expr"]: k for k in out["keys"]}

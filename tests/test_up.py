@@ -41,8 +41,8 @@ from handover.progress import Progress, phase_line
 from handover.sim import SimConfig
 from handover.tools.mcap_io import read_run_config
 from shared.config import DEFAULTS, RunConfig
-from shared.keys import SERVICES
 from shared.messages import GroundTruth
+from shared.processes import SERVICES
 from shared.scenario import scenario as named_scenario
 
 sys.path.insert(0, str(ROOT / "tests"))

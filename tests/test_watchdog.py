@@ -9,6 +9,7 @@ import pytest
 
 from services.plant.plant import HOLD_KP_PER_S2, Plant, PlantConfig, Watchdog, static_torques
 from shared import rig
+from shared.arms import ARMS, Arm
 from shared.config import PHYSICS_STEP_S
 from shared.errors import ConfigError
 
@@ -22,7 +23,7 @@ def plant():
 
 
 def _arm_q(plant: Plant) -> np.ndarray:
-    return np.array([plant.data.qpos[rig.arm_qpos_adr(plant.model, arm)] for arm in rig.ARMS])
+    return np.array([plant.data.qpos[rig.arm_qpos_adr(plant.model, arm)] for arm in ARMS])
 
 
 def _sag(plant: Plant, n_steps: int = 30) -> None:
@@ -69,7 +70,7 @@ def test_hold_torques_at_the_hold_position_at_rest_are_the_static_torques(plant)
     wd.update(1.0, 1.0, 0)
     hold = wd.torques()
     static = static_torques(plant.model, plant.data)
-    for arm in range(2):
+    for arm in ARMS:
         np.testing.assert_allclose(hold[arm], static[arm], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(wd.hold_drift_rad, [0.0, 0.0])
 
@@ -80,13 +81,13 @@ def test_hold_pd_is_scaled_by_the_joints_own_inertia(plant):
     wd = Watchdog(plant, LIMIT_S)
     wd.update(1.0, 0.0, 0)
     dq = 0.01
-    adr = rig.arm_qpos_adr(m, 2)
+    adr = rig.arm_qpos_adr(m, Arm.ARM2)
     d.qpos[adr[1]] += dq  # arm 2 holds nothing: its second joint alone, no weld to fight
     hold = wd.torques()  # mj_forward inside: static torques and M at the displaced pose
     static = static_torques(m, d)
     M = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, M)
-    dof = rig.arm_dof_adr(m, 2)[1]
+    dof = rig.arm_dof_adr(m, Arm.ARM2)[1]
     expected = np.zeros(rig.N_ARM_JOINTS)
     expected[1] = -M[dof, dof] * HOLD_KP_PER_S2 * dq  # pulled back towards q_hold
     np.testing.assert_allclose(hold[1] - static[1], expected, rtol=1e-9, atol=1e-12)

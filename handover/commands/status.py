@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from shared.processes import SERVICES
 from shared.session import add_session_arguments, config_from_args
 
 
@@ -18,7 +19,6 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from handover.tools.inspect import status_all, status_table
-    from shared import keys
 
     with zenoh.open(config_from_args(args)) as session:
         statuses = status_all(session, args.rig, args.timeout)
@@ -26,4 +26,4 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(statuses, indent=2))
     else:
         print(status_table(statuses))
-    return 0 if all("error" not in v for k, v in statuses.items() if k in keys.SERVICES) else 1
+    return 0 if all("error" not in v for k, v in statuses.items() if k in SERVICES) else 1

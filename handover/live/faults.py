@@ -26,8 +26,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from shared import keys
 from shared.errors import ConfigError
+from shared.processes import SERVICES
 
 if TYPE_CHECKING:
     from handover.live.supervisor import Supervisor
@@ -63,8 +63,8 @@ class Fault:
         action, service = m["action"], m["service"]
         if action not in ACTIONS:
             raise ConfigError(f"--fault {spec!r}: unknown action {action!r}; known: {', '.join(ACTIONS)}")
-        if service not in keys.SERVICES:
-            raise ConfigError(f"--fault {spec!r}: unknown service {service!r}; known: {', '.join(keys.SERVICES)}")
+        if service not in SERVICES:
+            raise ConfigError(f"--fault {spec!r}: unknown service {service!r}; known: {', '.join(SERVICES)}")
         try:
             at_s, for_s = float(m["at"]), float(m["for"] or 0.0)
         except ValueError:

@@ -91,9 +91,10 @@ from handover.live.supervisor import ChildExited, Supervisor
 from handover.live.topology import ALIVE_TIMEOUT_S, CLI
 from handover.metrics import THETA_FALLEN_RAD
 from handover.progress import Progress
-from shared import keys, security
+from shared import security
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
+from shared.processes import SERVICES
 from shared.records import ControllerRecord, asdict_shallow
 from shared.service_io import AliveWatcher, query_status, stop_on_signals
 
@@ -226,12 +227,12 @@ def _run_in_session(
     harness = Harness(session, rig, cfg.run.period_s, BaseEnvelope.for_scenario(cfg.run.scenario_spec))
     watcher = AliveWatcher(session, rig)
     try:
-        sessions = {name: topo.service_session_args(name) for name in keys.SERVICES}
+        sessions = {name: topo.service_session_args(name) for name in SERVICES}
         for name, cmd in service_commands(
             files.run_config, topo.port_base, rig, files.record, files.eval, sessions
         ).items():
             procs.start(name, topo.command_prefix(name) + cmd)
-        progress.say(f"started {', '.join(keys.SERVICES)} (rig {rig}, {topo.where()})")
+        progress.say(f"started {', '.join(SERVICES)} (rig {rig}, {topo.where()})")
         for note in topo.notes(rig):
             progress.say(note)
         injector = FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s)  # started once all are alive
@@ -239,7 +240,7 @@ def _run_in_session(
         topo.close()
         progress.say(f"run ended ({end.reason}); stopping the services")
         extra = query_statuses(session, rig, topo.status_of)
-        statuses = query_statuses(session, rig, keys.SERVICES)
+        statuses = query_statuses(session, rig, SERVICES)
         watcher.undeclare()  # nothing of ours decodes (takes the GIL) while the children are stopped
         harness.undeclare()
         procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
@@ -274,14 +275,14 @@ def _run_handover(
         procs.check(harness.published_fault)
 
     try:
-        while not watcher.wait_alive(keys.SERVICES, 0.2):
+        while not watcher.wait_alive(SERVICES, 0.2):
             check()
             if stop.is_set():
                 raise KeyboardInterrupt
             if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
                 raise RuntimeError(
                     f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
-                    f"missing {sorted(set(keys.SERVICES) - watcher.alive())}"
+                    f"missing {sorted(set(SERVICES) - watcher.alive())}"
                 )
         progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
         pids = {name: c.proc.pid for name, c in procs.children.items()} | {"harness": None}

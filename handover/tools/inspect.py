@@ -23,6 +23,7 @@ import zenoh
 from shared import keys
 from shared.errors import MessageError
 from shared.messages import CameraFrame, Message, decode_declared, parse_encoding
+from shared.processes import SERVICES
 from shared.rt import percentiles
 from shared.service_io import query_status
 
@@ -308,7 +309,7 @@ def format_echo(key_expr: str, d: dict[str, Any]) -> str:
 
 def status_all(session: zenoh.Session, rig: str, timeout_s: float = 2.0) -> dict[str, dict[str, Any]]:
     """Status answer of every rig service and every other alive tool (``{"error": ...}`` if none)."""
-    names = list(keys.SERVICES) + [s for s in alive_tokens(session, rig) if s not in keys.SERVICES]
+    names = list(SERVICES) + [s for s in alive_tokens(session, rig) if s not in SERVICES]
     out: dict[str, dict[str, Any]] = {}
     for s in names:
         try:

@@ -51,6 +51,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from shared import keys
+from shared.arms import ARM_KEYS, Arm
 from shared.config import DEFAULTS, RunConfig, override
 from shared.errors import ConfigError, MessageError
 from shared.messages import MESSAGE_TYPES, CameraFrame, Message
@@ -105,6 +106,8 @@ def _field_schema(dec: Any) -> dict[str, Any]:
         return out
     if kind == "_bool_codec":
         return {"type": "boolean"}
+    if kind == "_arm_codec":
+        return {"type": "string", "enum": list(ARM_KEYS)}
     if kind == "_str_codec":
         out = {"type": "string", "maxLength": v["max_len"]}
         if v.get("choices"):
@@ -176,6 +179,8 @@ def _image_schema(name: str) -> dict[str, Any]:
 
 
 def _jsonable(v: Any) -> Any:
+    if isinstance(v, Arm):  # before the ints: an Arm is one, and is its key on the wire
+        return v.key
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, (bytes, bytearray)):
@@ -199,11 +204,19 @@ def message_from_json(cls: type[Message], obj: dict[str, Any]) -> Message:
         v = obj[f.name]
         if f.type == "bytes":
             v = base64.b64decode(v)
+        elif f.type == "Arm":
+            v = _arm_from_json(v, f"{cls.__name__}.{f.name}")
         elif isinstance(v, list) and v and isinstance(v[0], list):
             v = np.array(v, dtype=np.float64)
         kwargs[f.name] = v
     # encode + decode: the same validation a live receiver applies
     return cls.decode(cls(**kwargs).encode())
+
+
+def _arm_from_json(v: Any, where: str) -> Arm:
+    if v not in ARM_KEYS:
+        raise MessageError(f"{where}: expected one of {ARM_KEYS} in the recorded JSON, got {v!r}")
+    return Arm.from_key(v)
 
 
 def _stamp(t_s: float) -> dict[str, int]:

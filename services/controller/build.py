@@ -10,6 +10,7 @@ from services.controller.arm_model import ArmModel
 from services.controller.controller import Controller, ControllerConfig, RigGeometry
 from services.controller.estimator import buffer_len_covering
 from shared import rig
+from shared.arms import ARMS
 from shared.config import RunConfig
 from shared.scenario import Scenario
 
@@ -33,7 +34,7 @@ def controller_config(run: RunConfig, base: ControllerConfig | None = None) -> C
 def rig_geometry(params: rig.RigParams) -> RigGeometry:
     """The geometry and inertia the controller assumes: nominal values of the rig's design."""
     pend = params.pendulum
-    p_B, R_B = zip(*(rig.handle_pose_B(arm, params) for arm in rig.ARMS))
+    p_B, R_B = zip(*(rig.handle_pose_B(arm, params) for arm in ARMS))
     hx, hy, hz = params.base_half_size_m
     I_base = pend.M_kg / 3.0 * np.diag([hy**2 + hz**2, hx**2 + hz**2, hx**2 + hy**2])
     d_com = params.pivot_height_m + pend.l_m  # pendulum COM above the base point
@@ -52,8 +53,9 @@ def rig_geometry(params: rig.RigParams) -> RigGeometry:
 
 
 def build_arm_models(params: rig.RigParams) -> tuple[ArmModel, ArmModel]:
-    """The controller's own models of the arms, in the order of ``rig.ARMS``: each arm alone on its mount."""
-    arm1, arm2 = (ArmModel(rig.build_single_arm_model(arm, params), rig.hand_name(arm)) for arm in rig.ARMS)
+    """The controller's own models of the arms, in row order (:data:`~shared.arms.ARMS`): each arm
+    alone on its mount."""
+    arm1, arm2 = (ArmModel(rig.build_single_arm_model(arm, params), rig.hand_name(arm)) for arm in ARMS)
     return arm1, arm2
 
 

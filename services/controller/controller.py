@@ -34,6 +34,7 @@ from services.controller.arm_model import ArmModel
 from services.controller.estimator import EstimatorConfig, TipDelayEstimator
 from services.controller.guard import unexpected_grip
 from shared import paper
+from shared.arms import Arm
 from shared.config import DEFAULTS, check_design_period
 from shared.config import SWITCHING_MODES as SWITCHING_MODES
 from shared.dbf import DoubleBracketFlow, omega_matrix
@@ -167,8 +168,8 @@ class ControllerOutputs:
 
     tau: np.ndarray
     """(2, 6) joint torques (N m)."""
-    grip_request: tuple[int, bool] | None
-    """(arm index 0|1, close) when the sequence asks the plant to grip or release."""
+    grip_request: tuple[Arm, bool] | None
+    """(arm, close) when the sequence asks the plant to grip or release."""
     phase: str
     rho: np.ndarray
     """(2,) the commanded sharing of the stabilising force (sums to 1)."""
@@ -480,7 +481,7 @@ class Controller:
         v = [vb0 + (w1 * r2 - w2 * r1), vb1 + (w2 * r0 - w0 * r2), vb2 + (w0 * r1 - w1 * r0)]  # v + w x r
         return p, R, v
 
-    def _schedule(self, t: float, inp: ControllerInputs, n_periods: int) -> tuple[int, bool] | None:
+    def _schedule(self, t: float, inp: ControllerInputs, n_periods: int) -> tuple[Arm, bool] | None:
         """Advance the hand-over sequence by ``n_periods`` periods; return a grip request when one is due."""
         cfg = self.cfg
         tp = t - self._t_phase
@@ -503,7 +504,7 @@ class Controller:
                 self._enter(GRIP_2, t)
                 # the hand-to-base pose the weld will lock (the plant closes where the hand is)
                 self._p_B_hand2 = self.R_W_base.T @ (self.arms[1].p_W_hand - self.p_W_base)
-                return (1, True)
+                return (Arm.ARM2, True)
         elif self.phase == GRIP_2 and not inp.grip_closed[1] and tp > cfg.grip_timeout_s:
             self._enter(TRACK_2, t - cfg.track_duration_s)  # refused or lost: track again, then retry
             self._dwell = 0.0
@@ -518,7 +519,7 @@ class Controller:
                 release = tp >= cfg.settle_after_grip_s + cfg.two_hand_hold_s
             if release:
                 self._enter(RELEASE_1, t)
-                return (0, False)
+                return (Arm.ARM1, False)
         elif self.phase == RELEASE_1 and not inp.grip_closed[0]:
             self._holding[0] = False
             self.rho[:] = (0.0, 1.0)

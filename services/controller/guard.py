@@ -63,7 +63,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from shared import keys
+from shared.arms import ARMS
 from shared.config import RunConfig
 from shared.messages import GripStatus, JointState, TipEstimate
 
@@ -136,12 +136,12 @@ def unexpected_grip(closed: tuple[bool, bool], holding: tuple[bool, bool], pendi
     pending request must be closed exactly when it is held: held and open is a release nobody asked
     for, free and closed a grasp nobody asked for. Arm 1 is judged first (it holds at the start).
     """
-    for i in range(2):
-        if pending[i] or closed[i] == holding[i]:
+    for arm in ARMS:
+        if pending[arm] or closed[arm] == holding[arm]:
             continue
-        if holding[i]:
-            return f"grip of {keys.ARMS[i]} opened without a release request"
-        return f"grip of {keys.ARMS[i]} closed without a grasp request"
+        if holding[arm]:
+            return f"grip of {arm.key} opened without a release request"
+        return f"grip of {arm.key} closed without a grasp request"
     return ""
 
 
@@ -332,7 +332,7 @@ def missing_start_inputs(
     (the plant); ``need_tip``: a tip estimate with ``found`` is required (real time).
     """
     missing = ["joint states of both arms (plant, period_state)"] if js is None else []
-    missing += [f"grip status of {arm} (plant)" for arm, m in zip(keys.ARMS, gs) if m is None]
+    missing += [f"grip status of {arm.key} (plant)" for arm, m in zip(ARMS, gs) if m is None]
     if not tau_matched:
         missing.append("a subscriber of the torque commands (plant)")
     if need_tip and tip is None:

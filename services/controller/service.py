@@ -106,6 +106,7 @@ from services.controller.supervised import START_FAILED, SupervisedController
 from services.controller.tick_record import TickRecord
 from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
 from shared import keys, rig
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import (
@@ -187,11 +188,11 @@ class TorqueEncoder:
     """Both arms' :class:`~shared.messages.TorqueCommand` payloads of one tick (:class:`MessagePacker`)."""
 
     def __init__(self) -> None:
-        self._packers = [MessagePacker(TorqueCommand, arm=arm) for arm in keys.ARMS]
+        self._packers = [MessagePacker(TorqueCommand, arm=arm.key) for arm in ARMS]  # packed as on the wire
 
     def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int) -> list[bytes]:
         """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns)`` for both arms, in
-        the order of ``keys.ARMS``; ``tau`` (2, 6) float64."""
+        the order of :data:`~shared.arms.ARMS`; ``tau`` (2, 6) float64."""
         return [
             p.pack(seq=seq, t_sim_s=t_s, k=k, tau=row, t_recv_ns=t_recv_ns)
             for p, row in zip(self._packers, tau.tolist())
@@ -212,19 +213,19 @@ class _ControllerNode:
         self.js_inbox = Inbox(JointState, self.rejects, self.js_q if lock else None, on_message=release)
         self.tip_gate = TipGate(cfg.run.tip_stale_s)
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None, check=self._check_tip)
-        self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in keys.ARMS]
+        self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in ARMS]
         self.plant_inbox = Inbox(PlantStatus, self.rejects)
         self.ports = ports = Ports(session, "controller", cfg.rig)
         ports.subscribe("period_state", self.js_inbox)
-        for arm, grip_ib in zip(keys.ARMS, self.grip_inbox):
+        for arm, grip_ib in zip(ARMS, self.grip_inbox):
             ports.subscribe("grip_status", grip_ib, arm)
         ports.subscribe("tip_estimate", self.tip_inbox)
         ports.subscribe("plant_fault", self.plant_inbox)
         # congestion control BLOCK on every control key (see the plant service: DROP lost messages for seconds)
-        self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in keys.ARMS]
+        self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in ARMS]
         self.torque_encoder = TorqueEncoder()
         self.state_packer = MessagePacker(ControllerState)
-        self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in keys.ARMS]
+        self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in ARMS]
         self.pub_state = ports.publisher("controller_state", block=True)
         self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
         self.sup = SupervisedController(InputGuard.from_run(cfg.run), first_step_always=cfg.run.lockstep)
@@ -350,13 +351,11 @@ class _ControllerNode:
             pub.put(payload)
         self.seq["tau"] = s + 1
 
-    def publish_grip(self, arm_index: int, close: bool, t_s: float) -> int:
+    def publish_grip(self, arm: Arm, close: bool, t_s: float) -> int:
         self.request_id += 1
-        cmd = GripCommand(
-            seq=self.seq["grip"], t_sim_s=t_s, arm=keys.ARMS[arm_index], close=close, request_id=self.request_id
-        )
+        cmd = GripCommand(seq=self.seq["grip"], t_sim_s=t_s, arm=arm, close=close, request_id=self.request_id)
         self.seq["grip"] += 1
-        self.pub_grip[arm_index].put(cmd.encode())
+        self.pub_grip[arm].put(cmd.encode())
         return self.request_id
 
     def publish_state(self, k: int, t_s: float, out: ControllerOutputs) -> None:
@@ -538,12 +537,12 @@ def _lockstep_tick(
     wait_ns = 0
     if computed and out.grip_request is not None:
         t_w = time.monotonic_ns()
-        arm_index, close = out.grip_request
-        rid = node.publish_grip(arm_index, close, t_s)
+        arm, close = out.grip_request
+        rid = node.publish_grip(arm, close, t_s)
         while True:
             st = _get(node.grip_q, stop)
-            if st.arm == keys.ARMS[arm_index] and st.request_id == rid:
-                node.grip_closed[arm_index] = st.closed
+            if st.arm is arm and st.request_id == rid:
+                node.grip_closed[arm] = st.closed
                 break
         wait_ns = time.monotonic_ns() - t_w
     node.publish_torques(k, t_s, out.tau, node.js_inbox.latest()[1])

@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from shared import rig
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
@@ -164,7 +165,7 @@ def _frozen(cls: type[_T], fields: dict[str, Any]) -> _T:
     return obj
 
 
-def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: int) -> tuple[np.ndarray, np.ndarray]:
+def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: Arm) -> tuple[np.ndarray, np.ndarray]:
     """Force (3,) N and torque (3,) N m, world frame, that weld ``graspK`` exerts on the base.
 
     From the weld's constraint rows: ``qfrc = J_eq^T f_eq`` (``efc_J``, ``efc_force``),
@@ -174,7 +175,7 @@ def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: int) ->
     One-off form of :class:`WeldWrenches` (which looks the names up once).
     """
     f, tau = WeldWrenches(model).compute(data)
-    return f[arm - 1], tau[arm - 1]
+    return f[arm], tau[arm]
 
 
 class WeldWrenches:
@@ -192,7 +193,7 @@ class WeldWrenches:
         if mujoco.mj_isSparse(model):
             raise ConfigError("WeldWrenches reads a dense efc_J; the model uses a sparse constraint Jacobian")
         self._nv = model.nv
-        self._eq = np.array([[model.equality(rig.grasp_name(arm)).id] for arm in rig.ARMS])  # (2, 1)
+        self._eq = np.array([[model.equality(rig.grasp_name(arm)).id] for arm in ARMS])  # (2, 1)
         b = int(model.jnt_dofadr[model.joint("base").id])
         self._cols = slice(b, b + 6)
         self._base = model.body("base").id
@@ -234,7 +235,7 @@ def static_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarr
     """
     mujoco.mj_forward(model, data)
     rows = np.flatnonzero(data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-    arm_dofs = [rig.arm_dof_adr(model, arm) for arm in rig.ARMS]
+    arm_dofs = [rig.arm_dof_adr(model, arm) for arm in ARMS]
     actuated = np.concatenate(arm_dofs)
     unactuated = np.setdiff1d(np.arange(model.nv), actuated)
     c = data.qfrc_bias.copy()
@@ -263,11 +264,11 @@ class Plant:
         self._qpos0 = rig.initial_state(
             config.rig_params, self._model, config.p_W_base_offset_m, config.initial_theta_rad
         )
-        self._qadr = [rig.arm_qpos_adr(self._model, arm) for arm in rig.ARMS]
-        self._dadr = [rig.arm_dof_adr(self._model, arm) for arm in rig.ARMS]
-        self._act = [np.array([self._model.actuator(n).id for n in rig.actuator_names(arm)]) for arm in rig.ARMS]
+        self._qadr = [rig.arm_qpos_adr(self._model, arm) for arm in ARMS]
+        self._dadr = [rig.arm_dof_adr(self._model, arm) for arm in ARMS]
+        self._act = [np.array([self._model.actuator(n).id for n in rig.actuator_names(arm)]) for arm in ARMS]
         self._tau_max = [self._model.actuator_ctrlrange[ids, 1].copy() for ids in self._act]
-        self._eq = [self._model.equality(rig.grasp_name(arm)).id for arm in rig.ARMS]
+        self._eq = [self._model.equality(rig.grasp_name(arm)).id for arm in ARMS]
         self._solref_tc = float(self._model.eq_solref[self._eq[0], 0])
         self._closing_left_s = np.zeros(2)  # remaining closing time of each hand
         self._res = config.resolution_rad()
@@ -313,11 +314,11 @@ class Plant:
         m.eq_solref[self._eq, 0] = self._solref_tc
         mujoco.mj_forward(m, d)
         self._rng = np.random.default_rng(self._config.seed if seed is None else seed)
-        for arm, close in zip(rig.ARMS, self._config.initial_grip):
+        for arm, close in zip(ARMS, self._config.initial_grip):
             if close:
                 result = self.grip(arm, True)
                 if not result.accepted:
-                    raise ConfigError(f"initial grip of arm {arm} refused: {result.reason}")
+                    raise ConfigError(f"initial grip of arm {arm.number} refused: {result.reason}")
         mujoco.mj_forward(m, d)
         q0 = self._quantise_both(self._fast.qpos)
         q0.setflags(write=False)
@@ -452,14 +453,14 @@ class Plant:
             tc = cfg.grip_soft_timeconst_s * (self._solref_tc / cfg.grip_soft_timeconst_s) ** s
             self._model.eq_solref[self._eq[k], 0] = tc
 
-    def grasp_pose_error(self, arm: int) -> tuple[float, float]:
+    def grasp_pose_error(self, arm: Arm) -> tuple[float, float]:
         """Distance (m) and angle (rad) between hand site ``armK/hand`` and site ``handleK``."""
         m, d = self._model, self._data
         mujoco.mj_kinematics(m, d)
         h = d.site(rig.handle_name(arm))
         return rig.site_pose_error(d, rig.hand_name(arm), h.xpos, h.xmat.reshape(3, 3))
 
-    def grip(self, arm: int, close: bool) -> GripResult:
+    def grip(self, arm: Arm, close: bool) -> GripResult:
         """Close or open arm ``arm``'s grasp weld.
 
         Opening always succeeds. Closing is refused (no change) unless the hand site is
@@ -469,7 +470,7 @@ class Plant:
         rig.arm_prefix(arm)
         m, d = self._model, self._data
         self._forward_done = False  # the welds' rows may change
-        k = arm - 1
+        k = int(arm)
         if not close:
             was = bool(d.eq_active[self._eq[k]])
             d.eq_active[self._eq[k]] = 0
@@ -480,7 +481,7 @@ class Plant:
         if dp > self._config.grip_tolerance_m or dr > self._config.grip_tolerance_rad:
             return GripResult(
                 False,
-                f"hand {arm} is {dp * 1e3:.1f} mm / {dr:.3f} rad from handle {arm} "
+                f"hand {arm.number} is {dp * 1e3:.1f} mm / {dr:.3f} rad from handle {arm.number} "
                 f"(tolerance {self._config.grip_tolerance_m * 1e3:.1f} mm / {self._config.grip_tolerance_rad:.3f} rad)",
             )
         hand = d.body(rig.hand_name(arm))
@@ -678,14 +679,14 @@ class Watchdog:
         m = plant.model
         self.q_hold = np.zeros((2, rig.N_ARM_JOINTS))
         self._M = np.zeros((m.nv, m.nv))
-        self._qadr = [rig.arm_qpos_adr(m, arm) for arm in rig.ARMS]
-        self._dadr = [rig.arm_dof_adr(m, arm) for arm in rig.ARMS]
+        self._qadr = [rig.arm_qpos_adr(m, arm) for arm in ARMS]
+        self._dadr = [rig.arm_dof_adr(m, arm) for arm in ARMS]
 
     def update(self, age_arm1_s: float, age_arm2_s: float, k: int) -> WatchdogEvent | None:
         """Apply the rule to the newest commands' ages (s) at period ``k``; the transition, if any."""
         stale1, stale2 = age_arm1_s > self.limit_s, age_arm2_s > self.limit_s
         if (stale1 or stale2) and not self.engaged:
-            arms = [rig.arm_prefix(arm).rstrip("/") for arm, s in zip(rig.ARMS, (stale1, stale2)) if s]
+            arms = [arm.key for arm, s in zip(ARMS, (stale1, stale2)) if s]
             return self._engage(
                 f"no torque command from {', '.join(arms)} for more than {self.limit_s * 1e3:.0f} ms", k
             )

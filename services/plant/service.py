@@ -116,6 +116,7 @@ from services.plant.command_gate import Arrivals, CommandGate, TorquePair, lag_p
 from services.plant.looptiming import LoopTiming
 from services.plant.plant import Watchdog, WatchdogEvent, plant_from_run
 from shared import keys, rig
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, MessageError, SimulationDiverged
 from shared.messages import (
@@ -220,7 +221,7 @@ class _PlantNode:
         self._t_grip_beat = 0.0
         self._t_fault_beat = 0.0
         self._t_next_scene = 0.0
-        self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS])
+        self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in ARMS])
         self.cmd_arrivals = [Arrivals(), Arrivals()]
         """Real time: each arm's accepted torque commands with their receive times, until the loop replays them."""
         self.grip_arrivals = Arrivals()
@@ -272,11 +273,11 @@ class _PlantNode:
         self._js_listener = self.pub_js.declare_matching_listener(self._on_js_matching)
         self._js_matched = has_subscribers(self.pub_js)
         self.pub_period = ports.publisher("period_state", block=True)
-        self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in keys.ARMS]
+        self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in ARMS]
         self.pub_scene = ports.publisher("scene_state", express=False, block=True)
         self.pub_gt = ports.publisher("ground_truth", block=True)
         self.pub_fault = ports.publisher("plant_fault", block=True)
-        for inbox, arm in zip(self.torque_inbox, keys.ARMS):
+        for inbox, arm in zip(self.torque_inbox, ARMS):
             ports.subscribe("torque_cmd", inbox, arm)
         ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
 
@@ -393,19 +394,19 @@ class _PlantNode:
         self.seq["scene"] += 1
         self.counts["scene_state"] += 1
 
-    def publish_grip_status(self, arm_index: int) -> None:
-        closed = self.plant.grip_status()[arm_index]
-        accepted, reason = self.last_grip[arm_index]
+    def publish_grip_status(self, arm: Arm) -> None:
+        closed = self.plant.grip_status()[arm]
+        accepted, reason = self.last_grip[arm]
         msg = GripStatus(
             seq=self.seq["grip"],
             t_sim_s=float(self.plant.data.time),
-            arm=keys.ARMS[arm_index],
+            arm=arm,
             closed=closed,
             accepted=accepted,
             reason=reason,
-            request_id=self.last_request_id[arm_index],
+            request_id=self.last_request_id[arm],
         )
-        self.pub_grip[arm_index].put(msg.encode())
+        self.pub_grip[arm].put(msg.encode())
         self.seq["grip"] += 1
 
     def publish_ground_truth(self) -> None:
@@ -449,8 +450,8 @@ class _PlantNode:
             self.refresh_status(now_s)
         if now_s - self._t_grip_beat >= GRIP_HEARTBEAT_S:
             self._t_grip_beat = now_s
-            for i in range(2):
-                self.publish_grip_status(i)
+            for arm in ARMS:
+                self.publish_grip_status(arm)
         if now_s - self._t_fault_beat >= FAULT_HEARTBEAT_S:
             self._t_fault_beat = now_s
             self.publish_fault()
@@ -465,11 +466,11 @@ class _PlantNode:
         if reason:
             self.rejects.reject(keys.key("grip_cmd", self.cfg.rig, cmd.arm), MessageError(reason))
             return
-        i = keys.ARMS.index(cmd.arm)
-        result = self.plant.grip(i + 1, cmd.close)
+        arm = cmd.arm
+        result = self.plant.grip(arm, cmd.close)
         self.grip_requests += 1
-        self.last_request_id[i] = cmd.request_id
-        self.last_grip[i] = (result.accepted, result.reason)
+        self.last_request_id[arm] = cmd.request_id
+        self.last_grip[arm] = (result.accepted, result.reason)
         log.info(
             "t=%.3f s grip %s %s (request %d): %s",
             self.plant.data.time,
@@ -478,7 +479,7 @@ class _PlantNode:
             cmd.request_id,
             result.reason,
         )
-        self.publish_grip_status(i)
+        self.publish_grip_status(arm)
 
     def start_commands(self) -> None:
         """Real time, at the start of physics: the newest commands as of now; older arrivals dropped."""
@@ -645,7 +646,7 @@ def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
         if type(msg) is GripCommand:
             node.execute_grip(msg)
         elif msg.k == node.k:
-            tau[keys.ARMS.index(msg.arm)] = msg.tau
+            tau[msg.arm] = msg.tau
             node.gate.bind(msg.epoch)  # the first pair's controller (the gate admits no other once bound)
         elif msg.k > node.k:
             log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)

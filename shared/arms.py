@@ -1,0 +1,52 @@
+"""The rig's two arms, one identity: :class:`Arm`.
+
+An arm's value is its row in every per-arm array ((2, 6) joint readings, (2, 3) hand forces, the
+``rho`` pair), in the order of the paper's hand forces ``f1, f2``; its :attr:`Arm.key` (``"arm1"``)
+names it in the wiring table's keys, in the messages' ``arm`` field on the wire and in the MuJoCo
+model's name prefixes (``arm1/j1``); its :attr:`Arm.number` (1, 2) is the paper's, as in the model's
+``handle1`` and ``grasp1``.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+from shared.errors import ConfigError
+
+
+class Arm(IntEnum):
+    """One arm of the rig; ``int(arm)`` is its row index (0: arm 1, 1: arm 2)."""
+
+    ARM1 = 0
+    ARM2 = 1
+
+    def __str__(self) -> str:
+        """Its key, so that logs and messages name it as the wire does (``int(arm)`` is its row)."""
+        return self.key
+
+    @property
+    def number(self) -> int:
+        """The paper's arm number: 1 or 2."""
+        return self.value + 1
+
+    @property
+    def key(self) -> str:
+        """The arm's name in keys, messages and model prefixes: ``"arm1"``, ``"arm2"``."""
+        return f"arm{self.number}"
+
+    @classmethod
+    def from_key(cls, key: str) -> Arm:
+        """The arm named ``key`` (``"arm1"`` -> :attr:`ARM1`); ConfigError naming the arms otherwise."""
+        try:
+            return _BY_KEY[key]
+        except (KeyError, TypeError):
+            raise ConfigError(f"no arm {key!r}; the arms: {', '.join(ARM_KEYS)}") from None
+
+
+ARMS: tuple[Arm, ...] = tuple(Arm)
+"""Both arms, in row order."""
+
+ARM_KEYS: tuple[str, ...] = tuple(a.key for a in ARMS)
+"""Their names (``"arm1"``, ``"arm2"``), in row order: what a message's ``arm`` field may say."""
+
+_BY_KEY: dict[str, Arm] = {a.key: a for a in ARMS}
