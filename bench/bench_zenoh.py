@@ -828,7 +828,7 @@ def sample_messages() -> dict[str, m.Message]:
             f_W_hand=np.zeros((2, 3)),
             tau_W_hand=np.zeros((2, 3)),
         ),
-        "PlantStatus": m.PlantStatus(**h, watchdog_engaged=False, lockstep=False, reason=""),
+        "PlantFault": m.PlantFault(**h, watchdog_engaged=False, lockstep=False, reason=""),
     }
 
 

@@ -170,7 +170,7 @@ WIRING: tuple[KeyRow, ...] = (
     KeyRow(
         "plant_fault",
         "handover/{rig}/plant/fault",
-        "PlantStatus",
+        "PlantFault",
         "plant",
         ("controller", "harness", "recorder"),
         lambda c: PLANT_FAULT_HEARTBEAT_HZ,
@@ -249,7 +249,7 @@ WIRING: tuple[KeyRow, ...] = (
         "each service",
         ("harness", "handover CLI"),
         None,
-        "queryable: answers get() with version, rig, rates, counters, declared keys, phase/fault",
+        "queryable: answers get() with version, rig, rates, counters, declared keys, status_phase/fault",
         kind="queryable",
         per_service=True,
     ),

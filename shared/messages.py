@@ -42,9 +42,10 @@ import numpy as np
 from shared.arms import ARM_KEYS, Arm
 from shared.errors import MessageError
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """Wire schema version; bump on any incompatible field change (2: JointState carries both arms;
-3: the header carries the sender's ``epoch``; 4: TorqueCommand carries ``t_recv_ns``)."""
+3: the header carries the sender's ``epoch``; 4: TorqueCommand carries ``t_recv_ns``; 5: the plant's
+health message is ``PlantFault``, was ``PlantStatus``: the type name is on the wire)."""
 
 EPOCH_MAX = 2**64 - 1
 PROCESS_EPOCH = secrets.randbits(64)
@@ -603,9 +604,10 @@ class GroundTruth(Message):
 
 
 @message
-class PlantStatus(Message):
-    """Plant health: ``watchdog_engaged`` (the watchdog's hold: torque commands stale, the arms held in
-    place; also set when the physics diverged), ``lockstep`` mode, ``reason`` (why, "" when neither)."""
+class PlantFault(Message):
+    """The plant's faults (row ``plant_fault``, key ``plant/fault``): ``watchdog_engaged`` (the
+    watchdog's hold: torque commands stale, the arms held in place; also set when the physics
+    diverged), ``lockstep`` mode, ``reason`` (why, "" when neither)."""
 
     watchdog_engaged: bool = codec(_bool_codec())
     lockstep: bool = codec(_bool_codec())

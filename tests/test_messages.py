@@ -63,7 +63,7 @@ def samples() -> dict[str, m.Message]:
             f_W_hand=_v(2, 3),
             tau_W_hand=_v(2, 3),
         ),
-        "PlantStatus": m.PlantStatus(**h, watchdog_engaged=True, lockstep=False, reason="torque_cmd arm1 stale"),
+        "PlantFault": m.PlantFault(**h, watchdog_engaged=True, lockstep=False, reason="torque_cmd arm1 stale"),
     }
 
 

@@ -114,7 +114,7 @@ def test_the_status_is_the_loops_snapshot_and_a_query_computes_nothing(node):
     st = node.status()
     assert st is node.status()
     for field in (
-        "phase",
+        "status_phase",
         "k",
         "t_sim_s",
         "published",

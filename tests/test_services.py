@@ -46,7 +46,7 @@ from shared.messages import (
     GripCommand,
     GroundTruth,
     JointState,
-    PlantStatus,
+    PlantFault,
     SceneState,
     TipEstimate,
     TorqueCommand,
@@ -369,18 +369,18 @@ def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffe
         EVENT_TIMEOUT_S,
         "vision to refuse the short scene",
     )
-    assert vis["rejected_total"] == vis0["rejected_total"] + 1 and vis["phase"] == "running", vis
+    assert vis["rejected_total"] == vis0["rejected_total"] + 1 and vis["status_phase"] == "running", vis
 
 
 def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
     base, rig = free_port_block(3), unique_rig()
     rejects = RejectCounter(logging.getLogger("test"))
     states: queue.SimpleQueue = queue.SimpleQueue()
-    plant_status: queue.SimpleQueue = queue.SimpleQueue()
+    plant_faults: queue.SimpleQueue = queue.SimpleQueue()
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
         subs = [
             Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig)),
-            Inbox(PlantStatus, rejects, plant_status).subscribe(session, keys.key("plant_fault", rig)),
+            Inbox(PlantFault, rejects, plant_faults).subscribe(session, keys.key("plant_fault", rig)),
         ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
@@ -390,10 +390,10 @@ def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
         assert watcher.wait_gone("controller", EVENT_TIMEOUT_S)
         t_gone = time.monotonic_ns()
         engaged = _wait(
-            plant_status,
+            plant_faults,
             lambda m: m.watchdog_engaged and m.t_mono_ns > t_gone,
             EVENT_TIMEOUT_S,
-            "PlantStatus with the watchdog engaged",
+            "PlantFault with the watchdog engaged",
         )
         assert "no torque command" in engaged.reason
         st = query_status(session, "plant", rig)
@@ -526,7 +526,7 @@ TIP_MISSING = "tip estimate (vision)"
 
 def _assert_plant_not_started(session, rig: str) -> dict:
     st = query_status(session, "plant", rig)
-    assert st["phase"] == "waiting", st
+    assert st["status_phase"] == "waiting", st
     assert st["t_sim_s"] == 0.0 and st["k"] == 0, st
     assert st["received"]["torque_cmd"] == 0 and st["torque_pairs_applied"] == 0, st
     return st
@@ -590,17 +590,17 @@ def test_slow_vision_holds_the_start_until_its_first_frame(tmp_path):
         _assert_plant_not_started(r.session, r.rig)
         r.procs.start("vision", _cmd("vision", r.base, r.rig, "--start-delay-s", "2"), ENV)
         st = _vision_status_before_alive(r.session, r.rig, START_TIMEOUT_S)
-        assert st["phase"] == "starting" and st["frames"] == 0, st  # answering, not yet alive
+        assert st["status_phase"] == "starting" and st["frames"] == 0, st  # answering, not yet alive
         assert "vision" not in r.watcher.alive()
         _assert_plant_not_started(r.session, r.rig)
-        assert query_status(r.session, "controller", r.rig)["phase"] == "starting"
+        assert query_status(r.session, "controller", r.rig)["status_phase"] == "starting"
         assert r.watcher.wait_alive(["vision"], START_TIMEOUT_S), r.procs.procs["vision"].log()
         first = _wait(r.states, lambda m: True, EVENT_TIMEOUT_S, "the controller's first state")
         assert first.fault == "" and first.k < 30, first
         _wait(r.states, lambda m: m.k > 100, EVENT_TIMEOUT_S, "0.3 s of control")
         ctl = query_status(r.session, "controller", r.rig)
         assert ctl["waiting_for"] == [] and ctl["tip_updates"] > 0 and ctl["tip_rejected_stale"] == 0, ctl
-        assert query_status(r.session, "plant", r.rig)["phase"] == "running"
+        assert query_status(r.session, "plant", r.rig)["status_phase"] == "running"
         for name in ("controller", "vision", "plant"):
             assert r.procs.stop(name) == 0, f"{name} did not exit cleanly on SIGTERM"
 
@@ -619,7 +619,7 @@ def test_vision_later_than_the_start_timeout_is_a_start_up_fault(tmp_path):
         assert controller.proc.wait(EVENT_TIMEOUT_S) == EXIT_START_FAULT
         assert failed.fault in controller.log()
         _assert_plant_not_started(r.session, r.rig)
-        assert query_status(r.session, "vision", r.rig)["phase"] == "starting"
+        assert query_status(r.session, "vision", r.rig)["status_phase"] == "starting"
         assert "vision" not in r.watcher.alive()
         for name in ("vision", "plant"):
             assert r.procs.stop(name) == 0, f"{name} did not exit cleanly on SIGTERM"

@@ -275,11 +275,11 @@ def test_status_queryable_answers_in_process():
         zenoh.open(config_from_args(_parse(["--port-base", str(base)]), "controller")) as b,
     ):
         with AliveWatcher(a, rig) as watcher:
-            with Presence(b, "controller", rig, lambda: {"phase": "hold", "ticks": counter["ticks"]}):
+            with Presence(b, "controller", rig, lambda: {"status_phase": "hold", "ticks": counter["ticks"]}):
                 assert watcher.wait_alive(["controller"], WAIT_S)
                 counter["ticks"] = 17
                 status = query_status(a, "controller", rig)
-                assert status["phase"] == "hold" and status["ticks"] == 17
+                assert status["status_phase"] == "hold" and status["ticks"] == 17
                 assert status["schema"] == SCHEMA_VERSION and status["rig"] == rig
             assert watcher.wait_gone("controller", WAIT_S)
 

@@ -82,12 +82,12 @@ def test_presence_answers_its_status_before_it_announces_itself():
     base, rig = free_port_block(3), unique_rig()
     with zenoh.open(tool_config(base)) as a, zenoh.open(make_config("vision", port_base=base)) as b:
         with AliveWatcher(a, rig) as watcher:
-            presence = Presence(b, "vision", rig, lambda: {"phase": "starting"}, announce=False)
+            presence = Presence(b, "vision", rig, lambda: {"status_phase": "starting"}, announce=False)
             try:
                 # a second, announced presence on b: once it is alive, the two sessions are connected
                 with Presence(b, "plant", rig, dict):
                     assert watcher.wait_alive(["plant"], WAIT_S)
-                assert query_status(a, "vision", rig)["phase"] == "starting"
+                assert query_status(a, "vision", rig)["status_phase"] == "starting"
                 assert not presence.announced and "vision" not in watcher.alive()
                 presence.announce()
                 presence.announce()  # idempotent: one token

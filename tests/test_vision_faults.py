@@ -89,7 +89,7 @@ def test_short_scene_is_rejected_vision_renders_on_and_a_dead_render_thread_ends
                 return status["frames"] >= frames_then + 5 and status["rejected_total"] == 1
 
             assert _wait(rendered_on), status
-            assert status["rejected"] == {keys.key("scene_state", rig_name): 1} and status["phase"] == "running"
+            assert status["rejected"] == {keys.key("scene_state", rig_name): 1} and status["status_phase"] == "running"
             # the injected fault: the rendering thread raises after fail_after frames
             assert _wait(lambda: (put(qpos), not vision.is_alive())[1])
             assert watcher.wait_gone("vision", WAIT_S)
@@ -144,7 +144,7 @@ def test_a_host_too_slow_for_the_camera_rate_drops_frames_with_honest_capture_ti
             vision.join(WAIT_S)
             sub.undeclare()
     assert result["code"] == 0
-    assert status["phase"] == "running" and status["frames"] >= 12
+    assert status["status_phase"] == "running" and status["frames"] >= 12
     assert status["frames_dropped"] >= status["frames"], status
     assert set(captured) <= sent_t
     assert all(a < b for a, b in itertools.pairwise(captured)), captured

@@ -45,7 +45,7 @@ import zenoh
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
 from handover.summary import DONE_PHASE, run_summary
 from shared import keys
-from shared.messages import ABORTED_PHASE, ControllerState, ControllerTiming, GroundTruth, PlantStatus
+from shared.messages import ABORTED_PHASE, ControllerState, ControllerTiming, GroundTruth, PlantFault
 from shared.records import ControllerRecord, PlantEvalRecord
 from shared.rig import DEFAULT_PARAMS, RigParams
 from shared.rt import percentiles
@@ -135,7 +135,7 @@ class Harness:
         self.gt_inbox = Inbox(GroundTruth, self.rejects, on_message=self._on_gt)
         self.state_inbox = Inbox(ControllerState, self.rejects, self.events)
         self.timing_inbox = Inbox(ControllerTiming, self.rejects, on_message=self._on_timing)
-        self.plant_inbox = Inbox(PlantStatus, self.rejects, on_message=self._on_plant)
+        self.plant_inbox = Inbox(PlantFault, self.rejects, on_message=self._on_plant)
         self.subs = [
             self.gt_inbox.subscribe(session, keys.key("ground_truth", rig)),
             self.state_inbox.subscribe(session, keys.key("controller_state", rig)),
@@ -161,7 +161,7 @@ class Harness:
     def _on_timing(self, msg: ControllerTiming) -> None:
         self.timing_batches += 1
 
-    def _on_plant(self, msg: PlantStatus) -> None:
+    def _on_plant(self, msg: PlantFault) -> None:
         if msg.watchdog_engaged:
             self.plant_faults.append(msg.reason)
             self.events.put(("plant_fault", msg.reason))

@@ -3,7 +3,7 @@
 Inputs: both arms' :class:`~shared.messages.JointState` of each period's start ``t_k``
 (``plant/period_state``, 333 Hz; not the 1 kHz ``plant/joint_state``), the camera's
 :class:`~shared.messages.TipEstimate`, both grippers' :class:`~shared.messages.GripStatus`
-(and :class:`~shared.messages.PlantStatus`, reported). Outputs: per arm
+(and :class:`~shared.messages.PlantFault`, reported). Outputs: per arm
 :class:`~shared.messages.TorqueCommand` (tagged with the period index ``k``) and, on
 events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.messages.ControllerState`
 (every 3rd tick and on every phase change) and :class:`~shared.messages.ControllerTiming`
@@ -119,7 +119,7 @@ from shared.messages import (
     GripStatus,
     JointState,
     Message,
-    PlantStatus,
+    PlantFault,
     TipEstimate,
     TorqueCommand,
 )
@@ -214,7 +214,7 @@ class _ControllerNode:
         self.tip_gate = TipGate(cfg.run.tip_stale_s)
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None, check=self._check_tip)
         self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in ARMS]
-        self.plant_inbox = Inbox(PlantStatus, self.rejects)
+        self.plant_inbox = Inbox(PlantFault, self.rejects)
         self.ports = ports = Ports(session, "controller", cfg.rig)
         ports.subscribe("period_state", self.js_inbox)
         for arm, grip_ib in zip(ARMS, self.grip_inbox):
@@ -430,7 +430,7 @@ class _ControllerNode:
         run, guard = self.cfg.run, self.sup.guard
         return {
             "mode": "lockstep" if run.lockstep else "realtime",
-            "phase": self.sup.status_phase,
+            "status_phase": self.sup.status_phase,
             "waiting_for": self.waiting_for,
             "fault": guard.fault or self.start_fault_text,
             "last_fault": guard.last_fault or self.start_fault_text,

@@ -20,7 +20,7 @@ outputs stay (zero-order hold), except, for runners that need torques every peri
 first step. The real-time loop judges on every wake-up, also one without a new period
 (``compute=False``: a tip estimate judged then is used by the next step).
 
-**The status phase** (:attr:`SupervisedController.status_phase`, the service's ``phase`` in its
+**The status phase** (:attr:`SupervisedController.status_phase`, the service's ``status_phase`` in its
 status): :data:`STARTING` until :meth:`~SupervisedController.start` (:data:`START_FAILED` after
 :meth:`~SupervisedController.fail_start`), then :data:`RUNNING`; :data:`SAFE_STATE` while the guard
 reports a fault; :data:`ABORTED` once the fault is for good; :data:`DONE` from the step whose

@@ -3,7 +3,7 @@
 Hardware-shaped (see :mod:`shared.keys` for every key and rate): it publishes both
 arms' encoder readings (:class:`~shared.messages.JointState`), the grippers' state
 (:class:`~shared.messages.GripStatus`, request id echoed), the scene for the camera
-(:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus` on ``plant/fault``)
+(:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantFault` on ``plant/fault``)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
 for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
 arms, :class:`~services.plant.command_gate.TorquePair`) and :class:`~shared.messages.GripCommand`.
@@ -78,7 +78,7 @@ operations is the one of :func:`handover.sim.run`:
   model; this plant is also the drive electronics). The shell feeds it each arm's newest
   command age on its monotonic clock every step, applies its torques while engaged (computed once
   per period at its first held step, as the in-process loop does, and held over the period), and
-  logs and publishes ``PlantStatus`` (``watchdog_engaged``) on each transition; when fresh
+  logs and publishes ``PlantFault`` (``watchdog_engaged``) on each transition; when fresh
   commands of both arms return, the hold ends.
   **Divergence**: when MuJoCo finds a step unstable it resets the world
   (:class:`~shared.errors.SimulationDiverged`); the plant publishes the fault on
@@ -94,7 +94,7 @@ operations is the one of :func:`handover.sim.run`:
   of period 0 is lost. No watchdog: without commands the physics does not advance.
 
 **Status**: a status query is answered from a snapshot the loop takes every
-:data:`STATUS_SNAPSHOT_S` and at every phase change and watchdog transition (its
+:data:`STATUS_SNAPSHOT_S` and at every status-phase change and watchdog transition (its
 ``loop_timing`` percentiles every :data:`LOOP_SUMMARY_S` over the newest
 :data:`LOOP_SUMMARY_PERIODS` periods), so a query never waits for the plant to compute and
 never holds the plant's GIL for more than the reply's JSON.
@@ -124,7 +124,7 @@ from shared.messages import (
     GripStatus,
     GroundTruth,
     JointState,
-    PlantStatus,
+    PlantFault,
     SceneState,
     TorqueCommand,
 )
@@ -158,7 +158,7 @@ STEP_NS = round(PHYSICS_STEP_S * 1e9)
 """The physics step (ns): the real-time loop's steps' deadlines are this far apart."""
 
 STATUS_SNAPSHOT_S = 0.1
-"""The status a query receives is the loop's snapshot, refreshed at this interval (and at every phase
+"""The status a query receives is the loop's snapshot, refreshed at this interval (and at every status-phase
 change, watchdog transition and fault): a query never waits for the plant to compute."""
 LOOP_SUMMARY_S = 1.0
 """The snapshot's ``loop_timing`` percentiles are recomputed at this interval ..."""
@@ -206,7 +206,7 @@ class _PlantNode:
         self.n = 0
         """Physics steps taken; the current sample's period is ``k = n // steps``."""
         self.k = 0
-        self.phase = "waiting"
+        self.status_phase = "waiting"
         self.rt_report: RealtimeReport | None = None
         self.clock: DeadlineClock | None = None
         """Real time: the 1 ms step clock; its overruns and skipped deadlines are the status's figures."""
@@ -321,7 +321,7 @@ class _PlantNode:
 
     @property
     def hold_state(self) -> tuple[bool, str]:
-        """Whether the arms are held, and why, as PlantStatus reports it (``watchdog_engaged``,
+        """Whether the arms are held, and why, as PlantFault reports it (``watchdog_engaged``,
         ``reason``): a divergence fault, else the watchdog's hold."""
         if self.fault:
             return True, self.fault
@@ -429,9 +429,9 @@ class _PlantNode:
         self.counts["ground_truth"] += 1
 
     def publish_fault(self) -> None:
-        """The :class:`~shared.messages.PlantStatus` of :attr:`hold_state` on ``plant_fault`` (``plant/fault``)."""
+        """The :class:`~shared.messages.PlantFault` of :attr:`hold_state` on ``plant_fault`` (``plant/fault``)."""
         engaged, reason = self.hold_state
-        msg = PlantStatus(
+        msg = PlantFault(
             seq=self.seq["fault"],
             t_sim_s=float(self.plant.data.time),
             watchdog_engaged=engaged,
@@ -511,7 +511,7 @@ class _PlantNode:
         return self._hold_tau
 
     def report_watchdog(self, event: WatchdogEvent) -> None:
-        """Log a watchdog transition and publish the PlantStatus that says so."""
+        """Log a watchdog transition and publish the PlantFault that says so."""
         if event.engaged:
             log.warning("watchdog engaged at t=%.3f s: %s; arms hold position", event.t_s, event.reason)
         else:
@@ -529,8 +529,9 @@ class _PlantNode:
         """The status a query receives (Zenoh thread): the loop's newest snapshot, computed nothing."""
         return self._status
 
-    def set_phase(self, phase: str) -> None:
-        self.phase = phase
+    def set_status_phase(self, phase: str) -> None:
+        """The status phase: waiting (for the first pair), running, diverged."""
+        self.status_phase = phase
         self.refresh_status()
 
     def refresh_status(self, now_s: float | None = None) -> None:
@@ -542,7 +543,7 @@ class _PlantNode:
     def _snapshot(self) -> dict:
         return {
             **self._status_fixed,
-            "phase": self.phase,
+            "status_phase": self.status_phase,
             "k": self.k,
             "t_sim_s": float(self.plant.data.time),
             "status_interval_s": STATUS_SNAPSHOT_S,
@@ -689,7 +690,7 @@ def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
     code = _await_lockstep_start(node, stop)
     if code is not None:
         return code
-    node.set_phase("running")
+    node.set_status_phase("running")
     log.info("lockstep: subscribers matched, period 0 starts")
     tau: list = [None, None]
     while not stop.is_set():
@@ -725,7 +726,7 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     code = _await_realtime_start(node, stop)
     if code is not None:
         return code
-    node.set_phase("running")
+    node.set_status_phase("running")
     log.info("real time: torque commands of both arms in, physics starts")
     # one wake-up per control period, at its end; a wake-up up to 1 ms late runs late; further behind,
     # no catch-up burst: whole periods are skipped and sim time slips (counted)
@@ -764,7 +765,7 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
             except SimulationDiverged as exc:
                 # the drive electronics' equivalent of a fault stop: say why, then power down
                 node.fault = f"physics diverged: {exc}"
-                node.set_phase("diverged")
+                node.set_status_phase("diverged")
                 node.publish_fault()
                 log.error("%s; the plant stops (exit %d)", exc, EXIT_DIVERGED)
                 code = EXIT_DIVERGED

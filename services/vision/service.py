@@ -28,7 +28,7 @@ every scene (lockstep), so the plant is never blocked by rendering.
   frames are those of :func:`handover.sim.run`. Publication starts once the
   controller's tip-estimate subscriber is matched (scenes are queued meanwhile).
 
-**Alive means producing.** The status queryable answers from the start (phase
+**Alive means producing.** The status queryable answers from the start (``status_phase``
 ``starting``, then ``waiting``), but the liveliness token is declared only once vision
 can do its job: real time, when the pipeline is built and a first frame has been
 rendered and tracked (the plant re-publishes the scene of ``t_0`` while it waits for the
@@ -42,7 +42,7 @@ vision). A camera that cannot be created is the service's fault (exit 1, never a
 ``SceneState`` whose ``qpos``/``qvel`` lengths are not the model's ``nq``/``nv`` is rejected,
 counted and logged like one that did not decode, and vision carries on with the next.
 **A rendering thread that dies takes the service down, loudly**: an exception escaping the
-loop sets phase ``failed`` with the reason (status ``fault``), logs it as an error (the reason
+loop sets ``status_phase`` ``failed`` with the reason (status ``fault``), logs it as an error (the reason
 ``handover up`` gives), withdraws the liveliness token and the process exits 1; a camera that
 keeps its token but stopped producing is what it replaces. ``fail_after_frames`` is the
 fault-injection knob for tests: the loop raises once that many frames are rendered.
@@ -143,7 +143,7 @@ class _VisionNode:
         self.acquisitions = 0
         self.render_ms_last = float("nan")
         self.render_ms_max = 0.0
-        self.phase = "starting"
+        self.status_phase = "starting"
         self.error = ""
         self.ready = threading.Event()
         """Set by the rendering thread once vision can do its job (see the module doc)."""
@@ -170,7 +170,7 @@ class _VisionNode:
         """Publish the status as of now (called by the rendering thread; replacing the reference is atomic)."""
         self._snapshot = {
             **self._fixed,
-            "phase": self.phase,
+            "status_phase": self.status_phase,
             "fault": self.error,
             "frames": self.frames,
             "tips_found": self.found,
@@ -232,7 +232,7 @@ class _VisionNode:
             pipeline = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(self.cfg.run))
         except Exception as exc:  # no GL: report it as the service's fault instead of dying silently
             self.error = f"cannot create the camera: {type(exc).__name__}: {exc}"
-            self.phase = "failed"
+            self.status_phase = "failed"
             self.snapshot()
             log.exception("cannot create the camera")
             stop.set()
@@ -248,11 +248,11 @@ class _VisionNode:
             pipeline.close()
 
     def fail(self, reason: str, stop: threading.Event) -> None:
-        """The rendering thread died: phase ``failed`` with ``reason`` (status), an error log line
+        """The rendering thread died: ``status_phase`` ``failed`` with ``reason`` (status), an error log line
         (the reason ``handover up`` reports), and ``stop`` so that the main thread withdraws the
         token and the process exits 1."""
         self.error = reason
-        self.phase = "failed"
+        self.status_phase = "failed"
         self.snapshot()
         log.exception("%s; vision stops", reason)
         stop.set()
@@ -264,12 +264,12 @@ class _VisionNode:
             raise RuntimeError(f"fault injection: fail_after_frames={n} reached")
 
     def _run_lockstep(self, pipeline: VisionPipeline, stop: threading.Event) -> None:
-        self.phase = "waiting"
+        self.status_phase = "waiting"
         self.snapshot()
         self.ready.set()  # the first scene comes only when period 0 starts: see the module doc
         while not stop.is_set() and not has_subscribers(self.pub_tip):
             stop.wait(0.01)
-        self.phase = "running"
+        self.status_phase = "running"
         while not stop.is_set():
             self.snapshot()
             self._inject_fault()
@@ -280,7 +280,7 @@ class _VisionNode:
             self.render(pipeline, scene)
 
     def _run_realtime(self, pipeline: VisionPipeline, stop: threading.Event) -> None:
-        self.phase = "waiting"  # for a first scene: the plant re-publishes that of t_0 while it waits
+        self.status_phase = "waiting"  # for a first scene: the plant re-publishes that of t_0 while it waits
         if self.cfg.run.realtime:
             self.rt_report = enter_realtime(self.cfg.rt_priority, log)
         period_s = self.cfg.run.camera_period_s
@@ -299,7 +299,7 @@ class _VisionNode:
             if not self.ready.is_set():
                 if not self.found:
                     log.warning("first frame (t=%.3f s): the tracker did not find the tip", scene.t_sim_s)
-                self.phase = "running"
+                self.status_phase = "running"
                 self.ready.set()
 
     def _wait_due(self, clock: DeadlineClock) -> None:
@@ -350,4 +350,4 @@ def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | N
             presence.undeclare()
             node.undeclare()
     log.info("vision stopped after %d frames", node.frames)
-    return 1 if node.phase == "failed" else 0
+    return 1 if node.status_phase == "failed" else 0
