@@ -52,6 +52,7 @@ from shared.messages import (
     GripStatus,
     JointState,
     TipEstimate,
+    TorqueCommand,
 )
 from shared.service_io import AliveWatcher, query_status
 
@@ -578,3 +579,7 @@ def test_echo_and_traffic_go_by_the_declared_encoding():
         assert d["type"] == "?" and d["encoding"] == enc and d["bytes"] == len(msg.encode()), d
     assert declared_type(encoding_of("CameraFrame")) == "CameraFrame"
     assert declared_type("zenoh/bytes") == "?(zenoh/bytes)"
+    # an arm is echoed by its wire name (it is an int too: json would print 0)
+    cmd = TorqueCommand(seq=1, t_sim_s=0.0, arm=Arm.ARM2, k=0, tau=np.zeros(6))
+    d = decode_for_echo(cmd.encode(), encoding_of("TorqueCommand"))
+    assert d["arm"] == "arm2" and json.loads(json.dumps(d))["arm"] == "arm2", d

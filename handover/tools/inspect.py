@@ -21,6 +21,7 @@ import numpy as np
 import zenoh
 
 from shared import keys
+from shared.arms import Arm
 from shared.errors import MessageError
 from shared.messages import CameraFrame, Message, decode_declared, parse_encoding
 from shared.processes import SERVICES
@@ -283,6 +284,8 @@ def summarise_message(msg: Message) -> dict[str, Any]:
             }
         elif isinstance(v, np.ndarray):
             out[name] = np.round(v, 6).tolist() if v.dtype.kind == "f" else v.tolist()
+        elif isinstance(v, Arm):  # its wire name, not the int it also is (json would print 0)
+            out[name] = v.key
         else:
             out[name] = v
     return out
