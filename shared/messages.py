@@ -43,12 +43,14 @@ from typing import Any, ClassVar, Self, TypeVar, dataclass_transform
 import msgpack
 import numpy as np
 
+from shared.arms import ARM_KEYS, Arm
 from shared.errors import ConfigError, MessageError
-from shared.keys import ARMS, arm_of
+from shared.keys import arm_of
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """Wire schema version; bump on any incompatible field change (2: JointState carries both arms;
-3: the header carries the sender's ``epoch``; 4: TorqueCommand carries ``t_recv_ns``)."""
+3: the header carries the sender's ``epoch``; 4: TorqueCommand carries ``t_recv_ns``; 5: the plant's
+health message is ``PlantFault``, was ``PlantStatus``: the type name is on the wire)."""
 
 EPOCH_MAX = 2**64 - 1
 MONO_NS_MAX = 2**63 - 1
@@ -140,6 +142,24 @@ def _str_codec(choices: tuple[str, ...] | None = None, max_len: int = 256) -> tu
 
     def enc(v: Any, where: str) -> str:
         return dec(v, where)
+
+    return enc, dec
+
+
+def _arm_codec() -> tuple[Encoder, Decoder]:
+    """An :class:`~shared.arms.Arm`, on the wire as its key (``"arm1"``)."""
+
+    def dec(v: Any, where: str) -> Arm:
+        if type(v) is not str:
+            raise _fail(where, f"expected str, got {type(v).__name__}")
+        if v not in ARM_KEYS:
+            raise _fail(where, f"expected one of {ARM_KEYS}, got {v!r}")
+        return Arm.from_key(v)
+
+    def enc(v: Any, where: str) -> str:
+        if not isinstance(v, Arm):
+            raise _fail(where, f"expected an Arm, got {v!r}")
+        return v.key
 
     return enc, dec
 
@@ -393,7 +413,7 @@ def decode_any(data: bytes) -> Message:
 
 
 @functools.lru_cache(maxsize=64)  # a subscriber hears a handful of keys: parse each once, not per message
-def _arm_of_key(key_expr: str) -> str | None:
+def _arm_of_key(key_expr: str) -> Arm | None:
     try:
         return arm_of(key_expr)
     except ConfigError:
@@ -414,7 +434,7 @@ def check_key(msg: Message, key_expr: str) -> None:
         raise MessageError(f"{msg._tag}.arm: {arm!r} contradicts the key it came on ({key_expr}: {on})")
 
 
-_ARM = _str_codec(ARMS)
+_ARM = _arm_codec()
 _V6 = _f64_codec((6,))
 _V2 = _f64_codec((2,))
 _V3 = _f64_codec((3,))
@@ -429,7 +449,7 @@ MAX_FRAME_BYTES = 1920 * 1080 * 3
 @message
 class JointState(Message):
     """Encoder readings of both arms at one physics step: ``q`` (2, 6) rad, ``qd`` (2, 6) rad/s,
-    row i the arm ``keys.ARMS[i]`` (arm1, arm2).
+    row ``i`` the arm ``Arm(i)`` (arm1, arm2).
 
     ``k`` is the control period index the sample belongs to (``floor(t_sim_s / 3 ms)``);
     in lockstep the plant waits at the start of period ``k`` for ``TorqueCommand(k)``.
@@ -454,7 +474,7 @@ class TorqueCommand(Message):
     round trip, the controller's residence and the clock offset without comparing two clocks.
     """
 
-    arm: str = codec(_ARM)
+    arm: Arm = codec(_ARM)
     k: int = codec(_int_codec(minimum=0))
     tau: np.ndarray = codec(_V6)
     t_recv_ns: int = codec(_int_codec(minimum=0, maximum=MONO_NS_MAX), default=0)
@@ -464,7 +484,7 @@ class TorqueCommand(Message):
 class GripCommand(Message):
     """Close (grasp the pendulum base) or open one arm's gripper; ``request_id`` is echoed in GripStatus."""
 
-    arm: str = codec(_ARM)
+    arm: Arm = codec(_ARM)
     close: bool = codec(_bool_codec())
     request_id: int = codec(_int_codec(minimum=0))
 
@@ -476,7 +496,7 @@ class GripStatus(Message):
     ``request_id`` is the last handled GripCommand's id, -1 before any.
     """
 
-    arm: str = codec(_ARM)
+    arm: Arm = codec(_ARM)
     closed: bool = codec(_bool_codec())
     accepted: bool = codec(_bool_codec())
     reason: str = codec(_str_codec())
@@ -614,9 +634,10 @@ class GroundTruth(Message):
 
 
 @message
-class PlantStatus(Message):
-    """Plant health: ``watchdog_engaged`` (the watchdog's hold: torque commands stale, the arms held in
-    place; also set when the physics diverged), ``lockstep`` mode, ``reason`` (why, "" when neither)."""
+class PlantFault(Message):
+    """The plant's faults (row ``plant_fault``, key ``plant/fault``): ``watchdog_engaged`` (the
+    watchdog's hold: torque commands stale, the arms held in place; also set when the physics
+    diverged), ``lockstep`` mode, ``reason`` (why, "" when neither)."""
 
     watchdog_engaged: bool = codec(_bool_codec())
     lockstep: bool = codec(_bool_codec())

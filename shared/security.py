@@ -16,7 +16,7 @@ Zenoh's own mechanisms, nothing on top:
   queryable, a reply to a status query and a liveliness token only from the identity whose own
   ``<process>/status`` or ``<process>/alive`` key it is (:func:`presence_rights`), so no
   certificate can fake another process's ``alive`` or answer for its ``status``. The tools of
-  :data:`shared.keys.TOOLS` share the ``tool`` identity.
+  :data:`shared.processes.TOOLS` share the ``tool`` identity.
 
 The ACL acts only on the node that holds it: peers connect to each other directly and would
 bypass it, so behind the router every process runs in ``mode: "client"``
@@ -36,9 +36,10 @@ import zenoh
 
 from shared import keys
 from shared.errors import ConfigError
+from shared.processes import SERVICES, TOOLS
 from shared.session import make_config
 
-IDENTITIES: tuple[str, ...] = (*keys.SERVICES, "router", "tool")
+IDENTITIES: tuple[str, ...] = (*SERVICES, "router", "tool")
 """Certificate identities (the CN): the three services, the router, and every tool."""
 
 ROUTER_HOST = "localhost"
@@ -70,11 +71,11 @@ DELIVERED_MESSAGES: tuple[str, ...] = (*PUT_MESSAGES, *QUERYABLE_MESSAGES, *TOKE
 
 def identity_of(process: str) -> str:
     """The certificate identity of a wiring table process: a service is its own, a tool is ``tool``."""
-    if process in keys.SERVICES:
+    if process in SERVICES:
         return process
-    if process in keys.TOOLS:
+    if process in TOOLS:
         return "tool"
-    raise ConfigError(f"process {process!r} is neither a service {keys.SERVICES} nor a tool {keys.TOOLS}")
+    raise ConfigError(f"process {process!r} is neither a service {SERVICES} nor a tool {TOOLS}")
 
 
 @dataclass(frozen=True)
@@ -247,7 +248,7 @@ PRESENCE_KINDS: dict[str, tuple[str, tuple[str, ...]]] = {
 def presence_rights(rig: str = keys.DEFAULT_RIG_NAME) -> dict[str, dict[str, tuple[str, ...]]]:
     """Identity -> ``{"status": keys, "token": keys}``: the concrete key of each per-service row of
     the wiring table (``<process>/status``, ``<process>/alive``) for each process it speaks for (a
-    service its own, the ``tool`` identity every tool of :data:`shared.keys.TOOLS`). An identity may
+    service its own, the ``tool`` identity every tool of :data:`shared.TOOLS`). An identity may
     declare a queryable and reply only on its ``status`` keys, a liveliness token only on its
     ``token`` keys. Sorted, without duplicates."""
     rights: dict[str, dict[str, set[str]]] = {}
@@ -255,7 +256,7 @@ def presence_rights(rig: str = keys.DEFAULT_RIG_NAME) -> dict[str, dict[str, tup
         if not r.per_service:
             continue
         right = PRESENCE_KINDS[r.kind][0]
-        for process in (*keys.SERVICES, *keys.TOOLS):
+        for process in (*SERVICES, *TOOLS):
             mine = rights.setdefault(identity_of(process), {}).setdefault(right, set())
             mine.add(keys.key(r.name, rig, service=process))
     return {

@@ -18,10 +18,10 @@ sys.path.insert(0, str(ROOT))
 from handover.live.harness import loop_summary
 from services.controller.service import _RealtimeLoop
 from services.plant.looptiming import LoopTiming
+from shared.arms import Arm
 from shared.clocksync import ClockOffset, round_trip
 from shared.config import DEFAULTS
 from shared.messages import TorqueCommand
-from shared.records import PlantEvalRecord
 from shared.rt import TimingLog
 
 OFFSETS_NS = (100_000_000_000, -100_000_000_000)
@@ -125,7 +125,7 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
         loop.sent(k, t1)
         t2 = t1 + 400_000 + offset_ns
         cmd = TorqueCommand(
-            seq=k, t_sim_s=k * 0.003, arm="arm1", k=k, tau=np.zeros(6), t_recv_ns=t2, t_mono_ns=t2 + 600_000
+            seq=k, t_sim_s=k * 0.003, arm=Arm.ARM1, k=k, tau=np.zeros(6), t_recv_ns=t2, t_mono_ns=t2 + 600_000
         )
         t4 = t1 + 1_400_000 + (2_500_000 if k % 10 == 0 else 0)  # every tenth pair late for its period
         loop.applied(k, k + 1 if k % 10 == 0 else k, cmd, t4)
@@ -134,7 +134,7 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
     loop.applied(
         61,
         61,
-        TorqueCommand(seq=61, t_sim_s=0.183, arm="arm2", k=61, tau=np.zeros(6), t_recv_ns=0),
+        TorqueCommand(seq=61, t_sim_s=0.183, arm=Arm.ARM2, k=61, tau=np.zeros(6), t_recv_ns=0),
         plant_ns + 61 * 3_000_000 + 1_400_000,
     )  # no receive time given: timed, no NTP sample
     s = loop.summary()
@@ -145,17 +145,10 @@ def test_plant_loop_timing_on_its_own_clock(offset_ns):
     assert s["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)
     assert s["uplink_us"]["p50"] == pytest.approx(400.0, abs=1.0)
     assert s["downlink_us"]["p50"] == pytest.approx(400.0, abs=1.0)
-    arrays = loop.arrays(62)
-    assert arrays["applied_at"][10] == 11 and arrays["applied_at"][11] == 11 and arrays["applied_at"][0] == -1
+    record = loop.eval_record(np.zeros((62, 2, 6)), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0))
+    assert record.applied_at[10] == 11 and record.applied_at[11] == 11 and record.applied_at[0] == -1
     # the harness's summary of that record, with the controller's ticks (lateness 50 us each)
     ticks = np.arange(0, 62)
-    record = PlantEvalRecord(
-        qacc_meas=np.zeros((62, 2, 6)),
-        **arrays,
-        step_tick=np.zeros(0, dtype=np.int64),
-        step_lateness_us=np.zeros(0),
-        step_work_us=np.zeros(0),
-    )
     got = loop_summary(record, ticks, np.full(62, 50.0))
     assert (got["torque_pairs_late"], got["torque_pairs_timed"], got["torque_pairs_overtaken"]) == (5, 60, 1)
     assert got["clock_offset_ms"] == pytest.approx(offset_ns * 1e-6, abs=1e-3)

@@ -38,8 +38,10 @@ from handover.hosts.router import refusals_in_log
 from services.controller.tips import TipGate
 from services.plant.command_gate import CommandGate
 from shared import keys, security
+from shared.arms import ARMS, Arm
 from shared.errors import ConfigError
 from shared.messages import GripCommand, TipEstimate
+from shared.processes import SERVICES, TOOLS
 from shared.service_io import AliveWatcher, Presence, query_status
 
 sys.path.insert(0, str(ROOT / "tests"))
@@ -182,8 +184,8 @@ def _concrete_keys(rig: str) -> dict[str, str]:
     """Every concrete key of the wiring table for ``rig`` (each arm, each service) -> its row's name."""
     out = {}
     for r in keys.WIRING:
-        for arm in keys.ARMS if r.per_arm else (None,):
-            for service in keys.SERVICES if r.per_service else (None,):
+        for arm in ARMS if r.per_arm else (None,):
+            for service in SERVICES if r.per_service else (None,):
                 out[keys.key(r.name, rig, arm=arm, service=service)] = r.name
     return out
 
@@ -195,14 +197,14 @@ def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_pu
     rig = "r0"
     acl = security.acl_json(rig)
     puts = [r for r in keys.WIRING if r.kind in ("pub", "raw")]
-    assert all(r.publisher in keys.SERVICES + keys.TOOLS for r in puts)
-    publisher = {r.name: r.publisher if r.publisher in keys.SERVICES else "tool" for r in puts}  # tools share one
+    assert all(r.publisher in SERVICES + TOOLS for r in puts)
+    publisher = {r.name: r.publisher if r.publisher in SERVICES else "tool" for r in puts}  # tools share one
     table = _concrete_keys(rig)
     strangers = [
         "handover/r0/controller/arm1/anything",
         "handover/r0/vision/tip_estimate/x",
         "handover/r0/x",
-        keys.key("torque_cmd", "r1", arm="arm1"),
+        keys.key("torque_cmd", "r1", arm=Arm.ARM1),
         keys.key("tip_estimate", "r1"),
     ]
     for identity in ("plant", "vision", "controller", "tool", "router", "nobody"):
@@ -210,7 +212,7 @@ def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_pu
         want = {k for k, name in table.items() if publisher.get(name) == identity}
         assert got == want, (identity, sorted(got ^ want))
     # the cases the ACL exists for, spelled out
-    for arm in keys.ARMS:
+    for arm in ARMS:
         for cmd in ("torque_cmd", "grip_cmd"):
             assert _may_put(acl, "controller", keys.key(cmd, rig, arm=arm))
             assert not any(_may_put(acl, who, keys.key(cmd, rig, arm=arm)) for who in ("vision", "plant", "tool"))
@@ -228,14 +230,14 @@ def test_acl_lets_each_identity_declare_only_its_own_token_and_status_queryable(
     rig = "r0"
     acl = security.acl_json(rig)
     table = _concrete_keys(rig)
-    tools = {keys.key(n, rig, service=t) for n in ("alive", "status") for t in keys.TOOLS}
+    tools = {keys.key(n, rig, service=t) for n in ("alive", "status") for t in TOOLS}
     strangers = ["handover/r0/plant/alive/x", "handover/r0/x/alive", keys.alive_key("plant", "r1")]
     every = sorted(set(table) | tools | set(strangers))
     row_of = {k: keys.row_of(k, rig) for k in every}
 
     def speaks_for(identity: str, k: str) -> bool:
         process = keys.service_of(k)
-        return process in keys.SERVICES + keys.TOOLS and security.identity_of(process) == identity
+        return process in SERVICES + TOOLS and security.identity_of(process) == identity
 
     def own(identity: str, row_name: str) -> set[str]:
         return {k for k in every if (r := row_of[k]) is not None and r.name == row_name and speaks_for(identity, k)}
@@ -247,10 +249,10 @@ def test_acl_lets_each_identity_declare_only_its_own_token_and_status_queryable(
         for message in ("declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"):
             assert all(_may(acl, identity, message, k) for k in table), (identity, message)
     # the cases the rule exists for, spelled out
-    for service in keys.SERVICES:
+    for service in SERVICES:
         assert not _may(acl, "tool", "liveliness_token", keys.alive_key(service, rig))
         assert not _may(acl, "tool", "reply", keys.status_key(service, rig))
-        others = [i for i in keys.SERVICES if i != service]
+        others = [i for i in SERVICES if i != service]
         assert not any(_may(acl, i, "declare_queryable", keys.status_key(service, rig)) for i in others)
         assert _may(acl, service, "liveliness_token", keys.alive_key(service, rig))
     assert _may(acl, "tool", "liveliness_token", keys.alive_key("recorder", rig))
@@ -366,7 +368,7 @@ def test_client_without_certificate_cannot_open_a_session(router, certs):
 
 def test_tool_subscribes_but_its_command_puts_never_reach_the_plant(router, certs):
     endpoint, rig, _ = router
-    torque, grip = keys.key("torque_cmd", rig, arm="arm1"), keys.key("grip_cmd", rig, arm="arm1")
+    torque, grip = keys.key("torque_cmd", rig, arm=Arm.ARM1), keys.key("grip_cmd", rig, arm=Arm.ARM1)
     tool_marker = keys.key("bench_ping", rig)  # a put the tool may make
     plant_marker = keys.key("plant_fault", rig)  # a put the plant may make
     at_plant, at_tool = Received(), Received()
@@ -459,11 +461,11 @@ def test_the_open_rigs_forgeries_with_a_sniffed_epoch_are_refused_by_the_router(
     genuine messages only."""
     endpoint, rig, log = router
     grip_key, tip_key, marker = (
-        keys.key("grip_cmd", rig, arm="arm1"),
+        keys.key("grip_cmd", rig, arm=Arm.ARM1),
         keys.key("tip_estimate", rig),
         keys.key("bench_ping", rig),
     )
-    grasp = GripCommand(seq=0, t_sim_s=5.0, arm="arm1", close=True, request_id=1).encode()
+    grasp = GripCommand(seq=0, t_sim_s=5.0, arm=Arm.ARM1, close=True, request_id=1).encode()
     seen = TipEstimate(
         seq=0, t_sim_s=5.0, p_W_tip_xy=np.zeros(2), t_capture_s=5.0, pixel=np.zeros(2), found=True, quality=1.0
     ).encode()
@@ -495,7 +497,7 @@ def test_the_open_rigs_forgeries_with_a_sniffed_epoch_are_refused_by_the_router(
             controller.put(grip_key, grasp)
             vision.put(tip_key, seen)
         grip, tip = GripCommand.decode(sniffed.payloads[grip_key][0]), TipEstimate.decode(sniffed.payloads[tip_key][0])
-        release = GripCommand(seq=grip.seq + 1, t_sim_s=5.1, arm="arm1", close=False, request_id=2, epoch=grip.epoch)
+        release = GripCommand(seq=grip.seq + 1, t_sim_s=5.1, arm=Arm.ARM1, close=False, request_id=2, epoch=grip.epoch)
         forged_tip = TipEstimate(
             seq=tip.seq + 1,
             t_sim_s=5.1,
@@ -556,7 +558,7 @@ def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
     ):
         assert field in got, field
     assert got["rejected"] == {"plant": 0, "vision": 0, "controller": 0}
-    assert set(got["cpu_cores"]) == {*keys.SERVICES, "router", "harness", "total"}
+    assert set(got["cpu_cores"]) == {*SERVICES, "router", "harness", "total"}
     sec = got["security"]
     assert sec["mtls"] is True and sec["acl"] is True and sec["default_permission"] == "deny"
     assert sec["router"].startswith("tls/localhost:")

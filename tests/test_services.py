@@ -37,6 +37,7 @@ from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_conf
 from services.controller.service import EXIT_START_FAULT
 from services.vision.scene import SceneCheck
 from shared import keys
+from shared.arms import ARMS
 from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared.errors import MessageError
 from shared.messages import (
@@ -45,11 +46,12 @@ from shared.messages import (
     GripCommand,
     GroundTruth,
     JointState,
-    PlantStatus,
+    PlantFault,
     SceneState,
     TipEstimate,
     TorqueCommand,
 )
+from shared.processes import SERVICES
 from shared.rig import DEFAULT_PARAMS
 from shared.service_io import AliveWatcher, Inbox, RejectCounter, query_status
 
@@ -60,11 +62,10 @@ EVENT_TIMEOUT_S = 30.0
 
 # every key each service subscribes to (wiring table), per service
 SUBSCRIBED = {
-    "plant": [keys.key("torque_cmd", "{rig}", a) for a in keys.ARMS]
-    + [keys.key("grip_cmd", "{rig}", a) for a in keys.ARMS],
+    "plant": [keys.key("torque_cmd", "{rig}", a) for a in ARMS] + [keys.key("grip_cmd", "{rig}", a) for a in ARMS],
     "vision": [keys.key("scene_state", "{rig}")],
     "controller": [keys.key("period_state", "{rig}")]
-    + [keys.key("grip_status", "{rig}", a) for a in keys.ARMS]
+    + [keys.key("grip_status", "{rig}", a) for a in ARMS]
     + [keys.key("tip_estimate", "{rig}"), keys.key("plant_fault", "{rig}")],
 }
 GARBAGE = (
@@ -120,7 +121,7 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
-        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        assert watcher.wait_alive(SERVICES, START_TIMEOUT_S), watcher.alive()
         before = _wait(states, lambda m: m.k > 30, START_TIMEOUT_S, "the controller controlling")
         for key_list in SUBSCRIBED.values():
             for key_expr in key_list:
@@ -157,7 +158,7 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         # a forged pair of the hostile tester (1e6 N m for period 2**62), and one far in the past:
         # refused and counted by the plant's window, never held; the real controller keeps control
         for forged_k in (2**62, 0):
-            for arm in keys.ARMS:
+            for arm in ARMS:
                 session.put(
                     keys.key("torque_cmd", rig, arm),
                     TorqueCommand(seq=0, t_sim_s=0.0, arm=arm, k=forged_k, tau=np.full(6, 1e6)).encode(),
@@ -184,8 +185,8 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         # the hostile tester's release of arm 1, the hand that holds the base (issue 10): not of the
         # controller epoch the plant is bound to, so refused and counted, never executed
         session.put(
-            keys.key("grip_cmd", rig, keys.ARMS[0]),
-            GripCommand(seq=0, t_sim_s=0.0, arm=keys.ARMS[0], close=False, request_id=1).encode(),
+            keys.key("grip_cmd", rig, ARMS[0]),
+            GripCommand(seq=0, t_sim_s=0.0, arm=ARMS[0], close=False, request_id=1).encode(),
         )
         refused = _wait_status(
             session,
@@ -198,7 +199,7 @@ def test_malformed_payloads_rejected_and_counted_while_controlling(tmp_path):
         assert refused["rejected_grip_epoch"] == 1 and refused["grip_closed"][0] is True
         assert query_status(session, "controller", rig)["fault"] == ""
         _forge_tips_replay_a_period_and_send_a_short_scene(session, rig, sniffed)
-        for name in keys.SERVICES:
+        for name in SERVICES:
             assert procs.procs[name].running(), name
         state_sub.undeclare()
         watcher.undeclare()
@@ -373,31 +374,31 @@ def _forge_tips_replay_a_period_and_send_a_short_scene(session, rig: str, sniffe
         EVENT_TIMEOUT_S,
         "vision to refuse the short scene",
     )
-    assert vis["rejected_total"] == vis0["rejected_total"] + 1 and vis["phase"] == "running", vis
+    assert vis["rejected_total"] == vis0["rejected_total"] + 1 and vis["status_phase"] == "running", vis
 
 
 def test_killing_the_controller_engages_the_plant_watchdog(tmp_path):
     base, rig = free_port_block(3), unique_rig()
     rejects = RejectCounter(logging.getLogger("test"))
     states: queue.SimpleQueue = queue.SimpleQueue()
-    plant_status: queue.SimpleQueue = queue.SimpleQueue()
+    plant_faults: queue.SimpleQueue = queue.SimpleQueue()
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
         subs = [
             Inbox(ControllerState, rejects, states).subscribe(session, keys.key("controller_state", rig)),
-            Inbox(PlantStatus, rejects, plant_status).subscribe(session, keys.key("plant_fault", rig)),
+            Inbox(PlantFault, rejects, plant_faults).subscribe(session, keys.key("plant_fault", rig)),
         ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
-        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        assert watcher.wait_alive(SERVICES, START_TIMEOUT_S), watcher.alive()
         _wait(states, lambda m: m.k > 30, START_TIMEOUT_S, "the controller controlling")
         procs.procs["controller"].proc.kill()
         assert watcher.wait_gone("controller", EVENT_TIMEOUT_S)
         t_gone = time.monotonic_ns()
         engaged = _wait(
-            plant_status,
+            plant_faults,
             lambda m: m.watchdog_engaged and m.t_mono_ns > t_gone,
             EVENT_TIMEOUT_S,
-            "PlantStatus with the watchdog engaged",
+            "PlantFault with the watchdog engaged",
         )
         assert "no torque command" in engaged.reason
         st = query_status(session, "plant", rig)
@@ -450,7 +451,7 @@ def test_plant_publishes_every_step_at_1khz_and_each_period_start_on_the_period_
         ]
         watcher = AliveWatcher(session, rig)
         _start_all(procs, base, rig)
-        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        assert watcher.wait_alive(SERVICES, START_TIMEOUT_S), watcher.alive()
         first = _wait(states, lambda m: m.k > 30, START_TIMEOUT_S, "the controller controlling")
         st0, wall0 = _timed_status(session, rig)
         _wait(states, lambda m: m.k > first.k + 700, EVENT_TIMEOUT_S, "2 s of control")
@@ -530,7 +531,7 @@ TIP_MISSING = "tip estimate (vision)"
 
 def _assert_plant_not_started(session, rig: str) -> dict:
     st = query_status(session, "plant", rig)
-    assert st["phase"] == "waiting", st
+    assert st["status_phase"] == "waiting", st
     assert st["t_sim_s"] == 0.0 and st["k"] == 0, st
     assert st["received"]["torque_cmd"] == 0 and st["torque_pairs_applied"] == 0, st
     return st
@@ -594,17 +595,17 @@ def test_slow_vision_holds_the_start_until_its_first_frame(tmp_path):
         _assert_plant_not_started(r.session, r.rig)
         r.procs.start("vision", _cmd("vision", r.base, r.rig, "--start-delay-s", "2"), ENV)
         st = _vision_status_before_alive(r.session, r.rig, START_TIMEOUT_S)
-        assert st["phase"] == "starting" and st["frames"] == 0, st  # answering, not yet alive
+        assert st["status_phase"] == "starting" and st["frames"] == 0, st  # answering, not yet alive
         assert "vision" not in r.watcher.alive()
         _assert_plant_not_started(r.session, r.rig)
-        assert query_status(r.session, "controller", r.rig)["phase"] == "starting"
+        assert query_status(r.session, "controller", r.rig)["status_phase"] == "starting"
         assert r.watcher.wait_alive(["vision"], START_TIMEOUT_S), r.procs.procs["vision"].log()
         first = _wait(r.states, lambda m: True, EVENT_TIMEOUT_S, "the controller's first state")
         assert first.fault == "" and first.k < 30, first
         _wait(r.states, lambda m: m.k > 100, EVENT_TIMEOUT_S, "0.3 s of control")
         ctl = query_status(r.session, "controller", r.rig)
         assert ctl["waiting_for"] == [] and ctl["tip_updates"] > 0 and ctl["tip_rejected_stale"] == 0, ctl
-        assert query_status(r.session, "plant", r.rig)["phase"] == "running"
+        assert query_status(r.session, "plant", r.rig)["status_phase"] == "running"
         for name in ("controller", "vision", "plant"):
             assert r.procs.stop(name) == 0, f"{name} did not exit cleanly on SIGTERM"
 
@@ -623,7 +624,7 @@ def test_vision_later_than_the_start_timeout_is_a_start_up_fault(tmp_path):
         assert controller.proc.wait(EVENT_TIMEOUT_S) == EXIT_START_FAULT
         assert failed.fault in controller.log()
         _assert_plant_not_started(r.session, r.rig)
-        assert query_status(r.session, "vision", r.rig)["phase"] == "starting"
+        assert query_status(r.session, "vision", r.rig)["status_phase"] == "starting"
         assert "vision" not in r.watcher.alive()
         for name in ("vision", "plant"):
             assert r.procs.stop(name) == 0, f"{name} did not exit cleanly on SIGTERM"

@@ -18,7 +18,7 @@ from helpers_zenoh import free_port_block, tool_config, unique_rig
 from handover.live.harness import BaseEnvelope, Harness
 from handover.live.supervisor import ChildExited, Supervisor
 from services.controller.guard import missing_start_inputs
-from shared import keys
+from shared.arms import ARMS
 from shared.config import DEFAULTS
 from shared.messages import GripStatus, JointState, TipEstimate
 from shared.service_io import AliveWatcher, Presence, query_status
@@ -34,7 +34,7 @@ def _js(k: int) -> JointState:
 
 
 def _gs(arm: str) -> GripStatus:
-    return GripStatus(seq=0, t_sim_s=0.0, arm=arm, closed=arm == keys.ARMS[0], accepted=True, reason="", request_id=-1)
+    return GripStatus(seq=0, t_sim_s=0.0, arm=arm, closed=arm == ARMS[0], accepted=True, reason="", request_id=-1)
 
 
 def _tip(found: bool) -> TipEstimate:
@@ -50,7 +50,7 @@ def _tip(found: bool) -> TipEstimate:
 
 
 JS = _js(0)
-GS = [_gs(a) for a in keys.ARMS]
+GS = [_gs(a) for a in ARMS]
 
 
 def test_first_tick_in_real_time_needs_a_found_tip_estimate():
@@ -82,12 +82,12 @@ def test_presence_answers_its_status_before_it_announces_itself():
     base, rig = free_port_block(3), unique_rig()
     with zenoh.open(tool_config(base)) as a, zenoh.open(make_config("vision", port_base=base)) as b:
         with AliveWatcher(a, rig) as watcher:
-            presence = Presence(b, "vision", rig, lambda: {"phase": "starting"}, announce=False)
+            presence = Presence(b, "vision", rig, lambda: {"status_phase": "starting"}, announce=False)
             try:
                 # a second, announced presence on b: once it is alive, the two sessions are connected
                 with Presence(b, "plant", rig, dict):
                     assert watcher.wait_alive(["plant"], WAIT_S)
-                assert query_status(a, "vision", rig)["phase"] == "starting"
+                assert query_status(a, "vision", rig)["status_phase"] == "starting"
                 assert not presence.announced and "vision" not in watcher.alive()
                 presence.announce()
                 presence.announce()  # idempotent: one token

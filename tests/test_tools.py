@@ -41,6 +41,7 @@ from handover.tools.mcap_io import (
     write_sim_mcap,
 )
 from shared import keys
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import (
@@ -51,6 +52,7 @@ from shared.messages import (
     GripStatus,
     JointState,
     TipEstimate,
+    TorqueCommand,
 )
 from shared.service_io import AliveWatcher, query_status
 
@@ -225,7 +227,7 @@ def _samples() -> list:
         TipEstimate(
             seq=2, t_sim_s=0.3, p_W_tip_xy=[0.1, 0.2], t_capture_s=0.28, pixel=[10.0, 20.0], found=True, quality=0.9
         ),
-        GripStatus(seq=0, t_sim_s=0.0, arm="arm1", closed=True, accepted=True, reason="", request_id=-1),
+        GripStatus(seq=0, t_sim_s=0.0, arm=Arm.ARM1, closed=True, accepted=True, reason="", request_id=-1),
     ]
 
 
@@ -549,7 +551,7 @@ def test_tools_against_the_real_plant_service(tmp_path, capsys):
             assert main(["echo", f"plant/{name}", "--count", "2", "--json", *args]) == 0
             echoed = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
             assert [d["key"] for d in echoed] == [keys.key(name, rig)] * 2
-            assert all(np.shape(d["q"]) == (len(keys.ARMS), 6) and d["k"] == 0 for d in echoed)
+            assert all(np.shape(d["q"]) == (len(ARMS), 6) and d["k"] == 0 for d in echoed)
         assert main(["keys", "--json", "--window", "0.5", *args]) == 0
         out = json.loads(capsys.readouterr().out)
         by_key = {k["key_expr"]: k for k in out["keys"]}
@@ -577,3 +579,7 @@ def test_echo_and_traffic_go_by_the_declared_encoding():
         assert d["type"] == "?" and d["encoding"] == enc and d["bytes"] == len(msg.encode()), d
     assert declared_type(encoding_of("CameraFrame")) == "CameraFrame"
     assert declared_type("zenoh/bytes") == "?(zenoh/bytes)"
+    # an arm is echoed by its wire name (it is an int too: json would print 0)
+    cmd = TorqueCommand(seq=1, t_sim_s=0.0, arm=Arm.ARM2, k=0, tau=np.zeros(6))
+    d = decode_for_echo(cmd.encode(), encoding_of("TorqueCommand"))
+    assert d["arm"] == "arm2" and json.loads(json.dumps(d))["arm"] == "arm2", d

@@ -8,10 +8,11 @@ so they include the transport and this process's scheduling, as a subscriber see
 
 from __future__ import annotations
 
+import builtins
 import json
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,8 +21,10 @@ import numpy as np
 import zenoh
 
 from shared import keys
+from shared.arms import Arm
 from shared.errors import MessageError
 from shared.messages import CameraFrame, Message, decode_declared, parse_encoding
+from shared.processes import SERVICES
 from shared.rt import percentiles
 from shared.service_io import query_status
 
@@ -50,7 +53,7 @@ class KeyTraffic:
     arrivals_ns: list[int] = field(default_factory=list)
     seqs: list[int] = field(default_factory=list)
 
-    def add(self, t_ns: int, payload: bytes, tag: str, seq: int | None) -> None:
+    def add(self, t_ns: int, payload: builtins.bytes, tag: str, seq: int | None) -> None:
         self.count += 1
         self.bytes += len(payload)
         self.types.add(tag)
@@ -134,8 +137,8 @@ class RateStats:
 
 def rate_stats(
     key_expr: str,
-    arrivals_ns: list[int] | np.ndarray,
-    seqs: list[int] | np.ndarray = (),
+    arrivals_ns: Sequence[int] | np.ndarray,
+    seqs: Sequence[int] | np.ndarray = (),
     nominal_hz: float | None = None,
 ) -> RateStats:
     """:class:`RateStats` of arrival times ``arrivals_ns`` (monotonic ns, increasing)."""
@@ -281,6 +284,8 @@ def summarise_message(msg: Message) -> dict[str, Any]:
             }
         elif isinstance(v, np.ndarray):
             out[name] = np.round(v, 6).tolist() if v.dtype.kind == "f" else v.tolist()
+        elif isinstance(v, Arm):  # its wire name, not the int it also is (json would print 0)
+            out[name] = v.key
         else:
             out[name] = v
     return out
@@ -307,7 +312,7 @@ def format_echo(key_expr: str, d: dict[str, Any]) -> str:
 
 def status_all(session: zenoh.Session, rig: str, timeout_s: float = 2.0) -> dict[str, dict[str, Any]]:
     """Status answer of every rig service and every other alive tool (``{"error": ...}`` if none)."""
-    names = list(keys.SERVICES) + [s for s in alive_tokens(session, rig) if s not in keys.SERVICES]
+    names = list(SERVICES) + [s for s in alive_tokens(session, rig) if s not in SERVICES]
     out: dict[str, dict[str, Any]] = {}
     for s in names:
         try:

@@ -3,7 +3,7 @@
 Inputs: both arms' :class:`~shared.messages.JointState` of each period's start ``t_k``
 (``plant/period_state``, 333 Hz; not the 1 kHz ``plant/joint_state``), the camera's
 :class:`~shared.messages.TipEstimate`, both grippers' :class:`~shared.messages.GripStatus`
-(and :class:`~shared.messages.PlantStatus`, reported). Outputs: per arm
+(and :class:`~shared.messages.PlantFault`, reported). Outputs: per arm
 :class:`~shared.messages.TorqueCommand` (tagged with the period index ``k``) and, on
 events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.messages.ControllerState`
 (every 3rd tick and on every phase change) and :class:`~shared.messages.ControllerTiming`
@@ -92,6 +92,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import msgpack
 import numpy as np
@@ -105,6 +106,7 @@ from services.controller.supervised import START_FAILED, SupervisedController
 from services.controller.tick_record import TickRecord
 from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
 from shared import keys, rig
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import (
@@ -116,13 +118,14 @@ from shared.messages import (
     GripCommand,
     GripStatus,
     JointState,
-    PlantStatus,
+    Message,
+    PlantFault,
     TipEstimate,
     TorqueCommand,
 )
-from shared.rt import TimingLog, enter_realtime, freeze_gc
+from shared.rt import GcReport, RealtimeReport, TimingLog, enter_realtime, freeze_gc
 from shared.scenario import scenario as named_scenario
-from shared.service_io import Inbox, Ports, Presence, RejectCounter
+from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
 log = logging.getLogger("handover.controller")
 
@@ -164,13 +167,13 @@ class MessagePacker:
     as arrays or as flat lists of floats, sent as flat lists, as the generic encode does). ``constant``
     fields are set once."""
 
-    def __init__(self, msg_cls: type, **constant) -> None:
+    def __init__(self, msg_cls: type[Message], **constant: object) -> None:
         self._pack = msgpack.Packer(use_bin_type=True, autoreset=True).pack
         self._map: dict = {"type": msg_cls._tag, "schema": SCHEMA_VERSION}
         self._map.update({c[0]: None for c in msg_cls._codecs})  # the wire order of the generic encode
         self._map.update(epoch=PROCESS_EPOCH, **constant)
 
-    def pack(self, **fields) -> bytes:
+    def pack(self, **fields: object) -> bytes:
         """The payload with ``fields`` (every field not constant; ``t_mono_ns`` is taken now)."""
         m = self._map
         m.update(fields)
@@ -185,11 +188,11 @@ class TorqueEncoder:
     """Both arms' :class:`~shared.messages.TorqueCommand` payloads of one tick (:class:`MessagePacker`)."""
 
     def __init__(self) -> None:
-        self._packers = [MessagePacker(TorqueCommand, arm=arm) for arm in keys.ARMS]
+        self._packers = [MessagePacker(TorqueCommand, arm=arm.key) for arm in ARMS]  # packed as on the wire
 
     def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int) -> list[bytes]:
         """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns)`` for both arms, in
-        the order of ``keys.ARMS``; ``tau`` (2, 6) float64."""
+        the order of :data:`~shared.arms.ARMS`; ``tau`` (2, 6) float64."""
         return [
             p.pack(seq=seq, t_sim_s=t_s, k=k, tau=row, t_recv_ns=t_recv_ns)
             for p, row in zip(self._packers, tau.tolist())
@@ -209,19 +212,19 @@ class _ControllerNode:
         self.js_inbox = period_inbox(self.release, self.rejects, self.js_q if lock else None)
         self.tip_gate = TipGate(cfg.run.tip_stale_s)
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None, check=self._check_tip)
-        self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in keys.ARMS]
-        self.plant_inbox = Inbox(PlantStatus, self.rejects)
+        self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in ARMS]
+        self.plant_inbox = Inbox(PlantFault, self.rejects)
         self.ports = ports = Ports(session, "controller", cfg.rig)
         ports.subscribe("period_state", self.js_inbox)
-        for arm, grip_ib in zip(keys.ARMS, self.grip_inbox):
+        for arm, grip_ib in zip(ARMS, self.grip_inbox):
             ports.subscribe("grip_status", grip_ib, arm)
         ports.subscribe("tip_estimate", self.tip_inbox)
         ports.subscribe("plant_fault", self.plant_inbox)
         # congestion control BLOCK on every control key (see the plant service: DROP lost messages for seconds)
-        self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in keys.ARMS]
+        self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in ARMS]
         self.torque_encoder = TorqueEncoder()
         self.state_packer = MessagePacker(ControllerState)
-        self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in keys.ARMS]
+        self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in ARMS]
         self.pub_state = ports.publisher("controller_state", block=True)
         self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
         self.sup = SupervisedController(InputGuard.from_run(cfg.run), first_step_always=cfg.run.lockstep)
@@ -236,8 +239,8 @@ class _ControllerNode:
         self.ticks = 0
         self.request_id = 0
         self.grip_closed = [False, False]
-        self.rt_report = None
-        self.gc_report = None
+        self.rt_report: RealtimeReport | None = None
+        self.gc_report: GcReport | None = None
         self.timing = TimingLog(capacity=int(RECORD_CAPACITY_S / cfg.run.period_s))
         self.record = TickRecord(int(RECORD_CAPACITY_S / cfg.run.period_s))
         self.record_written = False
@@ -269,12 +272,12 @@ class _ControllerNode:
         while not stop.is_set():
             js = self.js_inbox.latest()[0]
             gs = [ib.latest()[0] for ib in self.grip_inbox]
-            pubs_ok = all(p.matching_status.matching for p in self.pub_tau)
+            pubs_ok = all(has_subscribers(p) for p in self.pub_tau)
             self.waiting_for = missing_start_inputs(
                 js, gs, self.tip_inbox.latest()[0], pubs_ok, need_tip=not self.cfg.run.lockstep
             )
             if not self.waiting_for:
-                self.grip_closed = [g.closed for g in gs]
+                self.grip_closed = [g.closed for g in gs if g is not None]  # all there: nothing is missing
                 return js
             if time.monotonic() > deadline:
                 self.start_fault(self.waiting_for)
@@ -347,16 +350,14 @@ class _ControllerNode:
             pub.put(payload)
         self.seq["tau"] = s + 1
 
-    def publish_grip(self, arm_index: int, close: bool, t_s: float) -> int:
+    def publish_grip(self, arm: Arm, close: bool, t_s: float) -> int:
         self.request_id += 1
-        cmd = GripCommand(
-            seq=self.seq["grip"], t_sim_s=t_s, arm=keys.ARMS[arm_index], close=close, request_id=self.request_id
-        )
+        cmd = GripCommand(seq=self.seq["grip"], t_sim_s=t_s, arm=arm, close=close, request_id=self.request_id)
         self.seq["grip"] += 1
-        self.pub_grip[arm_index].put(cmd.encode())
+        self.pub_grip[arm].put(cmd.encode())
         return self.request_id
 
-    def publish_state(self, k: int, t_s: float, out) -> None:
+    def publish_state(self, k: int, t_s: float, out: ControllerOutputs) -> None:
         guard = self.sup.guard
         phase = ABORTED_PHASE if guard.for_good else out.phase
         self.pub_state.put(
@@ -381,7 +382,7 @@ class _ControllerNode:
             self.pub_timing.put(msg.encode())
             self.seq["timing"] += 1
 
-    def telemetry(self, k: int, t_s: float, out) -> None:
+    def telemetry(self, k: int, t_s: float, out: ControllerOutputs) -> None:
         if out.phase != self._last_phase or self.ticks % keys.STATE_EVERY_TICKS == 0:
             self._last_phase = out.phase
             self.publish_state(k, t_s, out)
@@ -428,7 +429,7 @@ class _ControllerNode:
         run, guard = self.cfg.run, self.sup.guard
         return {
             "mode": "lockstep" if run.lockstep else "realtime",
-            "phase": self.sup.status_phase,
+            "status_phase": self.sup.status_phase,
             "waiting_for": self.waiting_for,
             "fault": guard.fault or self.start_fault_text,
             "last_fault": guard.last_fault or self.start_fault_text,
@@ -471,7 +472,10 @@ class _Stopped(Exception):
     """The stop flag was set while a lockstep wait was blocked."""
 
 
-def _get(q: queue.SimpleQueue, stop: threading.Event):
+_Item = TypeVar("_Item")
+
+
+def _get(q: queue.SimpleQueue[_Item], stop: threading.Event) -> _Item:
     """Next item of ``q``; raises :class:`_Stopped` once ``stop`` is set."""
     while not stop.is_set():
         try:
@@ -532,12 +536,12 @@ def _lockstep_tick(
     wait_ns = 0
     if computed and out.grip_request is not None:
         t_w = time.monotonic_ns()
-        arm_index, close = out.grip_request
-        rid = node.publish_grip(arm_index, close, t_s)
+        arm, close = out.grip_request
+        rid = node.publish_grip(arm, close, t_s)
         while True:
             st = _get(node.grip_q, stop)
-            if st.arm == keys.ARMS[arm_index] and st.request_id == rid:
-                node.grip_closed[arm_index] = st.closed
+            if st.arm is arm and st.request_id == rid:
+                node.grip_closed[arm] = st.closed
                 break
         wait_ns = time.monotonic_ns() - t_w
     node.publish_torques(k, t_s, out.tau, node.js_inbox.latest()[1])
@@ -643,7 +647,9 @@ class _RealtimeLoop:
         self.plant_running = self.plant_running or js.k > 0
         self.joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
         for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
-            node.grip_closed[i] = ib.latest()[0].closed
+            st = ib.latest()[0]
+            if st is not None:  # always, once started (wait_start saw every arm's)
+                node.grip_closed[i] = st.closed
         q2, qd2 = node.readings(js)
         decision, computed = node.sup.period(
             js.t_sim_s,

@@ -20,14 +20,19 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import mujoco
 import numpy as np
 
 from shared import rig
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
+
+_T = TypeVar("_T")
 
 _DIVERGENCE_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
@@ -151,16 +156,16 @@ class PlantTruth:
     tau_W_hand_on_base_Nm: np.ndarray
 
 
-def _frozen(cls: type, fields: dict):
+def _frozen(cls: type[_T], fields: dict[str, Any]) -> _T:
     """An instance of the frozen dataclass ``cls`` with ``fields`` (every field, by name), made
     without its generated ``__init__`` (whose ``object.__setattr__`` per field costs more than the
     rest of building a reading); for the plant's per-step results, which need no checks."""
-    obj = object.__new__(cls)
+    obj: _T = object.__new__(cls)
     obj.__dict__.update(fields)
     return obj
 
 
-def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: int) -> tuple[np.ndarray, np.ndarray]:
+def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: Arm) -> tuple[np.ndarray, np.ndarray]:
     """Force (3,) N and torque (3,) N m, world frame, that weld ``graspK`` exerts on the base.
 
     From the weld's constraint rows: ``qfrc = J_eq^T f_eq`` (``efc_J``, ``efc_force``),
@@ -170,7 +175,7 @@ def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: int) ->
     One-off form of :class:`WeldWrenches` (which looks the names up once).
     """
     f, tau = WeldWrenches(model).compute(data)
-    return f[arm - 1], tau[arm - 1]
+    return f[arm], tau[arm]
 
 
 class WeldWrenches:
@@ -188,7 +193,7 @@ class WeldWrenches:
         if mujoco.mj_isSparse(model):
             raise ConfigError("WeldWrenches reads a dense efc_J; the model uses a sparse constraint Jacobian")
         self._nv = model.nv
-        self._eq = np.array([[model.equality(rig.grasp_name(arm)).id] for arm in rig.ARMS])  # (2, 1)
+        self._eq = np.array([[model.equality(rig.grasp_name(arm)).id] for arm in ARMS])  # (2, 1)
         b = int(model.jnt_dofadr[model.joint("base").id])
         self._cols = slice(b, b + 6)
         self._base = model.body("base").id
@@ -230,7 +235,7 @@ def static_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarr
     """
     mujoco.mj_forward(model, data)
     rows = np.flatnonzero(data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-    arm_dofs = [rig.arm_dof_adr(model, arm) for arm in rig.ARMS]
+    arm_dofs = [rig.arm_dof_adr(model, arm) for arm in ARMS]
     actuated = np.concatenate(arm_dofs)
     unactuated = np.setdiff1d(np.arange(model.nv), actuated)
     c = data.qfrc_bias.copy()
@@ -259,11 +264,11 @@ class Plant:
         self._qpos0 = rig.initial_state(
             config.rig_params, self._model, config.p_W_base_offset_m, config.initial_theta_rad
         )
-        self._qadr = [rig.arm_qpos_adr(self._model, arm) for arm in rig.ARMS]
-        self._dadr = [rig.arm_dof_adr(self._model, arm) for arm in rig.ARMS]
-        self._act = [np.array([self._model.actuator(n).id for n in rig.actuator_names(arm)]) for arm in rig.ARMS]
+        self._qadr = [rig.arm_qpos_adr(self._model, arm) for arm in ARMS]
+        self._dadr = [rig.arm_dof_adr(self._model, arm) for arm in ARMS]
+        self._act = [np.array([self._model.actuator(n).id for n in rig.actuator_names(arm)]) for arm in ARMS]
         self._tau_max = [self._model.actuator_ctrlrange[ids, 1].copy() for ids in self._act]
-        self._eq = [self._model.equality(rig.grasp_name(arm)).id for arm in rig.ARMS]
+        self._eq = [self._model.equality(rig.grasp_name(arm)).id for arm in ARMS]
         self._solref_tc = float(self._model.eq_solref[self._eq[0], 0])
         self._closing_left_s = np.zeros(2)  # remaining closing time of each hand
         self._res = config.resolution_rad()
@@ -309,11 +314,11 @@ class Plant:
         m.eq_solref[self._eq, 0] = self._solref_tc
         mujoco.mj_forward(m, d)
         self._rng = np.random.default_rng(self._config.seed if seed is None else seed)
-        for arm, close in zip(rig.ARMS, self._config.initial_grip):
+        for arm, close in zip(ARMS, self._config.initial_grip):
             if close:
                 result = self.grip(arm, True)
                 if not result.accepted:
-                    raise ConfigError(f"initial grip of arm {arm} refused: {result.reason}")
+                    raise ConfigError(f"initial grip of arm {arm.number} refused: {result.reason}")
         mujoco.mj_forward(m, d)
         q0 = self._quantise_both(self._fast.qpos)
         q0.setflags(write=False)
@@ -325,9 +330,10 @@ class Plant:
         self.last_qd = np.zeros((2, rig.N_ARM_JOINTS))
         """Their velocities (2, 6), rad/s."""
         self.last_qd.setflags(write=False)
-        return tuple(
+        r1, r2 = (
             EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2)
         )
+        return r1, r2
 
     def step(
         self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float
@@ -362,8 +368,9 @@ class Plant:
                 self._advance_closing(m.opt.timestep)
                 mujoco.mj_step(m, d)
         else:
-            if self._forward_done and self._integrate is not None:
-                self._step_after_forward()
+            integrate = self._integrate
+            if self._forward_done and integrate is not None:
+                self._step_after_forward(integrate)
                 n_sub -= 1
             if n_sub:
                 mujoco.mj_step(m, d, nstep=n_sub)
@@ -394,17 +401,18 @@ class Plant:
             _frozen(EncoderReading, {"t_s": t, "q": q_meas[1], "qd": qd_meas[1]}),
         )
 
-    def _step_after_forward(self) -> None:
+    def _step_after_forward(self, integrate: Callable[[mujoco.MjModel, mujoco.MjData], None]) -> None:
         """One ``mj_step`` whose forward pass starts at the actuation stage: MuJoCo's own sequence
         (check position and velocity, forward, check acceleration, integrate) with the position and
         velocity stages, computed by :meth:`ground_truth`'s ``mj_forward`` at this very state, not
-        recomputed (same inputs, so the same numbers, bit for bit). The new torques enter there."""
+        recomputed (same inputs, so the same numbers, bit for bit). The new torques enter there;
+        ``integrate`` is the model's single-step integrator (:func:`_single_step_integrator`)."""
         m, d = self._model, self._data
         mujoco.mj_checkPos(m, d)
         mujoco.mj_checkVel(m, d)
         mujoco.mj_forwardSkip(m, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
         mujoco.mj_checkAcc(m, d)
-        self._integrate(m, d)
+        integrate(m, d)
 
     @staticmethod
     def _refuse_torques(k: int, t: np.ndarray) -> None:
@@ -445,14 +453,14 @@ class Plant:
             tc = cfg.grip_soft_timeconst_s * (self._solref_tc / cfg.grip_soft_timeconst_s) ** s
             self._model.eq_solref[self._eq[k], 0] = tc
 
-    def grasp_pose_error(self, arm: int) -> tuple[float, float]:
+    def grasp_pose_error(self, arm: Arm) -> tuple[float, float]:
         """Distance (m) and angle (rad) between hand site ``armK/hand`` and site ``handleK``."""
         m, d = self._model, self._data
         mujoco.mj_kinematics(m, d)
         h = d.site(rig.handle_name(arm))
         return rig.site_pose_error(d, rig.hand_name(arm), h.xpos, h.xmat.reshape(3, 3))
 
-    def grip(self, arm: int, close: bool) -> GripResult:
+    def grip(self, arm: Arm, close: bool) -> GripResult:
         """Close or open arm ``arm``'s grasp weld.
 
         Opening always succeeds. Closing is refused (no change) unless the hand site is
@@ -462,7 +470,7 @@ class Plant:
         rig.arm_prefix(arm)
         m, d = self._model, self._data
         self._forward_done = False  # the welds' rows may change
-        k = arm - 1
+        k = int(arm)
         if not close:
             was = bool(d.eq_active[self._eq[k]])
             d.eq_active[self._eq[k]] = 0
@@ -473,7 +481,7 @@ class Plant:
         if dp > self._config.grip_tolerance_m or dr > self._config.grip_tolerance_rad:
             return GripResult(
                 False,
-                f"hand {arm} is {dp * 1e3:.1f} mm / {dr:.3f} rad from handle {arm} "
+                f"hand {arm.number} is {dp * 1e3:.1f} mm / {dr:.3f} rad from handle {arm.number} "
                 f"(tolerance {self._config.grip_tolerance_m * 1e3:.1f} mm / {self._config.grip_tolerance_rad:.3f} rad)",
             )
         hand = d.body(rig.hand_name(arm))
@@ -543,7 +551,7 @@ def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, Encoder
     return plant, plant.reset(run.seed)
 
 
-def _single_step_integrator(model: mujoco.MjModel):
+def _single_step_integrator(model: mujoco.MjModel) -> Callable[[mujoco.MjModel, mujoco.MjData], None] | None:
     """The function ``mj_step`` integrates with after its forward pass and ``mj_checkAcc``
     (``mj_Euler``; ``mj_implicit`` for implicit and implicitfast); None for the other integrators or
     with ``mjENBL_FWDINV`` (``mj_step`` does more there), when :meth:`Plant.step` always calls ``mj_step``."""
@@ -671,14 +679,14 @@ class Watchdog:
         m = plant.model
         self.q_hold = np.zeros((2, rig.N_ARM_JOINTS))
         self._M = np.zeros((m.nv, m.nv))
-        self._qadr = [rig.arm_qpos_adr(m, arm) for arm in rig.ARMS]
-        self._dadr = [rig.arm_dof_adr(m, arm) for arm in rig.ARMS]
+        self._qadr = [rig.arm_qpos_adr(m, arm) for arm in ARMS]
+        self._dadr = [rig.arm_dof_adr(m, arm) for arm in ARMS]
 
     def update(self, age_arm1_s: float, age_arm2_s: float, k: int) -> WatchdogEvent | None:
         """Apply the rule to the newest commands' ages (s) at period ``k``; the transition, if any."""
         stale1, stale2 = age_arm1_s > self.limit_s, age_arm2_s > self.limit_s
         if (stale1 or stale2) and not self.engaged:
-            arms = [rig.arm_prefix(arm).rstrip("/") for arm, s in zip(rig.ARMS, (stale1, stale2)) if s]
+            arms = [arm.key for arm, s in zip(ARMS, (stale1, stale2)) if s]
             return self._engage(
                 f"no torque command from {', '.join(arms)} for more than {self.limit_s * 1e3:.0f} ms", k
             )

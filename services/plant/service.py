@@ -3,7 +3,7 @@
 Hardware-shaped (see :mod:`shared.keys` for every key and rate): it publishes both
 arms' encoder readings (:class:`~shared.messages.JointState`), the grippers' state
 (:class:`~shared.messages.GripStatus`, request id echoed), the scene for the camera
-(:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus` on ``plant/fault``)
+(:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantFault` on ``plant/fault``)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
 for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
 arms, :class:`~services.plant.command_gate.TorquePair`) and :class:`~shared.messages.GripCommand`.
@@ -78,7 +78,7 @@ operations is the one of :func:`handover.sim.run`:
   model; this plant is also the drive electronics). The shell feeds it each arm's newest
   command age on its monotonic clock every step, applies its torques while engaged (computed once
   per period at its first held step, as the in-process loop does, and held over the period), and
-  logs and publishes ``PlantStatus`` (``watchdog_engaged``) on each transition; when fresh
+  logs and publishes ``PlantFault`` (``watchdog_engaged``) on each transition; when fresh
   commands of both arms return, the hold ends.
   **Divergence**: when MuJoCo finds a step unstable it resets the world
   (:class:`~shared.errors.SimulationDiverged`); the plant publishes the fault on
@@ -94,7 +94,7 @@ operations is the one of :func:`handover.sim.run`:
   of period 0 is lost. No watchdog: without commands the physics does not advance.
 
 **Status**: a status query is answered from a snapshot the loop takes every
-:data:`STATUS_SNAPSHOT_S` and at every phase change and watchdog transition (its
+:data:`STATUS_SNAPSHOT_S` and at every status-phase change and watchdog transition (its
 ``loop_timing`` percentiles every :data:`LOOP_SUMMARY_S` over the newest
 :data:`LOOP_SUMMARY_PERIODS` periods), so a query never waits for the plant to compute and
 never holds the plant's GIL for more than the reply's JSON.
@@ -106,6 +106,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,6 +116,7 @@ from services.plant.command_gate import Arrivals, CommandGate, TorquePair, lag_p
 from services.plant.looptiming import LoopTiming
 from services.plant.plant import Watchdog, WatchdogEvent, plant_from_run
 from shared import keys, rig
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, MessageError, SimulationDiverged
 from shared.messages import (
@@ -122,21 +124,29 @@ from shared.messages import (
     GripStatus,
     GroundTruth,
     JointState,
-    PlantStatus,
+    PlantFault,
     SceneState,
     TorqueCommand,
 )
-from shared.records import PlantEvalRecord
-from shared.rt import DeadlineClock, TimingLog, enter_realtime, freeze_gc
-from shared.service_io import Inbox, Ports, Presence, RejectCounter
+from shared.rt import DeadlineClock, RealtimeReport, TimingLog, enter_realtime, freeze_gc
+from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
 log = logging.getLogger("handover.plant")
 
-SCENE_PERIOD_S = keys.row("scene_state").period_s()
+
+def _row_period_s(name: str) -> float:
+    """The nominal period (s) of wiring row ``name``, one with a rate."""
+    period_s = keys.row(name).period_s()
+    if period_s is None:
+        raise ConfigError(f"wiring row {name!r} has no rate, so no period")
+    return period_s
+
+
+SCENE_PERIOD_S = _row_period_s("scene_state")
 """Real-time scene publication period (s), 8 ms (wiring table)."""
 
-GRIP_HEARTBEAT_S = keys.row("grip_status").period_s()
-FAULT_HEARTBEAT_S = keys.row("plant_fault").period_s()
+GRIP_HEARTBEAT_S = _row_period_s("grip_status")
+FAULT_HEARTBEAT_S = _row_period_s("plant_fault")
 
 EXIT_DIVERGED = 3
 """Exit code of the plant when MuJoCo found the physics unstable (:class:`~shared.errors.SimulationDiverged`)."""
@@ -148,7 +158,7 @@ STEP_NS = round(PHYSICS_STEP_S * 1e9)
 """The physics step (ns): the real-time loop's steps' deadlines are this far apart."""
 
 STATUS_SNAPSHOT_S = 0.1
-"""The status a query receives is the loop's snapshot, refreshed at this interval (and at every phase
+"""The status a query receives is the loop's snapshot, refreshed at this interval (and at every status-phase
 change, watchdog transition and fault): a query never waits for the plant to compute."""
 LOOP_SUMMARY_S = 1.0
 """The snapshot's ``loop_timing`` percentiles are recomputed at this interval ..."""
@@ -196,8 +206,8 @@ class _PlantNode:
         self.n = 0
         """Physics steps taken; the current sample's period is ``k = n // steps``."""
         self.k = 0
-        self.phase = "waiting"
-        self.rt_report = None
+        self.status_phase = "waiting"
+        self.rt_report: RealtimeReport | None = None
         self.clock: DeadlineClock | None = None
         """Real time: the 1 ms step clock; its overruns and skipped deadlines are the status's figures."""
         self.grip_requests = 0
@@ -211,7 +221,7 @@ class _PlantNode:
         self._t_grip_beat = 0.0
         self._t_fault_beat = 0.0
         self._t_next_scene = 0.0
-        self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS])
+        self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in ARMS])
         self.cmd_arrivals = [Arrivals(), Arrivals()]
         """Real time: each arm's accepted torque commands with their receive times, until the loop replays them."""
         self.grip_arrivals = Arrivals()
@@ -261,17 +271,17 @@ class _PlantNode:
         # low-latency) link stopped delivering for seconds under load (tip estimates 13 s old, lost ground truth)
         self.pub_js = ports.publisher("joint_state", block=True)
         self._js_listener = self.pub_js.declare_matching_listener(self._on_js_matching)
-        self._js_matched = self.pub_js.matching_status.matching
+        self._js_matched = has_subscribers(self.pub_js)
         self.pub_period = ports.publisher("period_state", block=True)
-        self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in keys.ARMS]
+        self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in ARMS]
         self.pub_scene = ports.publisher("scene_state", express=False, block=True)
         self.pub_gt = ports.publisher("ground_truth", block=True)
         self.pub_fault = ports.publisher("plant_fault", block=True)
-        for inbox, arm in zip(self.torque_inbox, keys.ARMS):
+        for inbox, arm in zip(self.torque_inbox, ARMS):
             ports.subscribe("torque_cmd", inbox, arm)
         ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
 
-    def _on_torque(self, i: int):
+    def _on_torque(self, i: int) -> Callable[[TorqueCommand], None]:
         """Real time, Zenoh thread: arm ``i``'s accepted command into its arrival log, with its receive time."""
         log_ = self.cmd_arrivals[i]
         return lambda cmd: log_.add(self.torque_inbox[i].latest()[1], cmd)
@@ -311,7 +321,7 @@ class _PlantNode:
 
     @property
     def hold_state(self) -> tuple[bool, str]:
-        """Whether the arms are held, and why, as PlantStatus reports it (``watchdog_engaged``,
+        """Whether the arms are held, and why, as PlantFault reports it (``watchdog_engaged``,
         ``reason``): a divergence fault, else the watchdog's hold."""
         if self.fault:
             return True, self.fault
@@ -384,19 +394,19 @@ class _PlantNode:
         self.seq["scene"] += 1
         self.counts["scene_state"] += 1
 
-    def publish_grip_status(self, arm_index: int) -> None:
-        closed = self.plant.grip_status()[arm_index]
-        accepted, reason = self.last_grip[arm_index]
+    def publish_grip_status(self, arm: Arm) -> None:
+        closed = self.plant.grip_status()[arm]
+        accepted, reason = self.last_grip[arm]
         msg = GripStatus(
             seq=self.seq["grip"],
             t_sim_s=float(self.plant.data.time),
-            arm=keys.ARMS[arm_index],
+            arm=arm,
             closed=closed,
             accepted=accepted,
             reason=reason,
-            request_id=self.last_request_id[arm_index],
+            request_id=self.last_request_id[arm],
         )
-        self.pub_grip[arm_index].put(msg.encode())
+        self.pub_grip[arm].put(msg.encode())
         self.seq["grip"] += 1
 
     def publish_ground_truth(self) -> None:
@@ -419,9 +429,9 @@ class _PlantNode:
         self.counts["ground_truth"] += 1
 
     def publish_fault(self) -> None:
-        """The :class:`~shared.messages.PlantStatus` of :attr:`hold_state` on ``plant_fault`` (``plant/fault``)."""
+        """The :class:`~shared.messages.PlantFault` of :attr:`hold_state` on ``plant_fault`` (``plant/fault``)."""
         engaged, reason = self.hold_state
-        msg = PlantStatus(
+        msg = PlantFault(
             seq=self.seq["fault"],
             t_sim_s=float(self.plant.data.time),
             watchdog_engaged=engaged,
@@ -440,8 +450,8 @@ class _PlantNode:
             self.refresh_status(now_s)
         if now_s - self._t_grip_beat >= GRIP_HEARTBEAT_S:
             self._t_grip_beat = now_s
-            for i in range(2):
-                self.publish_grip_status(i)
+            for arm in ARMS:
+                self.publish_grip_status(arm)
         if now_s - self._t_fault_beat >= FAULT_HEARTBEAT_S:
             self._t_fault_beat = now_s
             self.publish_fault()
@@ -456,11 +466,11 @@ class _PlantNode:
         if reason:
             self.rejects.reject(keys.key("grip_cmd", self.cfg.rig, cmd.arm), MessageError(reason))
             return
-        i = keys.ARMS.index(cmd.arm)
-        result = self.plant.grip(i + 1, cmd.close)
+        arm = cmd.arm
+        result = self.plant.grip(arm, cmd.close)
         self.grip_requests += 1
-        self.last_request_id[i] = cmd.request_id
-        self.last_grip[i] = (result.accepted, result.reason)
+        self.last_request_id[arm] = cmd.request_id
+        self.last_grip[arm] = (result.accepted, result.reason)
         log.info(
             "t=%.3f s grip %s %s (request %d): %s",
             self.plant.data.time,
@@ -469,7 +479,7 @@ class _PlantNode:
             cmd.request_id,
             result.reason,
         )
-        self.publish_grip_status(i)
+        self.publish_grip_status(arm)
 
     def start_commands(self) -> None:
         """Real time, at the start of physics: the newest commands as of now; older arrivals dropped."""
@@ -501,7 +511,7 @@ class _PlantNode:
         return self._hold_tau
 
     def report_watchdog(self, event: WatchdogEvent) -> None:
-        """Log a watchdog transition and publish the PlantStatus that says so."""
+        """Log a watchdog transition and publish the PlantFault that says so."""
         if event.engaged:
             log.warning("watchdog engaged at t=%.3f s: %s; arms hold position", event.t_s, event.reason)
         else:
@@ -519,8 +529,9 @@ class _PlantNode:
         """The status a query receives (Zenoh thread): the loop's newest snapshot, computed nothing."""
         return self._status
 
-    def set_phase(self, phase: str) -> None:
-        self.phase = phase
+    def set_status_phase(self, phase: str) -> None:
+        """The status phase: waiting (for the first pair), running, diverged."""
+        self.status_phase = phase
         self.refresh_status()
 
     def refresh_status(self, now_s: float | None = None) -> None:
@@ -532,7 +543,7 @@ class _PlantNode:
     def _snapshot(self) -> dict:
         return {
             **self._status_fixed,
-            "phase": self.phase,
+            "status_phase": self.status_phase,
             "k": self.k,
             "t_sim_s": float(self.plant.data.time),
             "status_interval_s": STATUS_SNAPSHOT_S,
@@ -587,9 +598,8 @@ class _PlantNode:
         if self.cfg.eval_record_path is None:
             return
         n = min(self.k + 1, self.eval_qacc.shape[0])
-        PlantEvalRecord(
-            qacc_meas=self.eval_qacc[:n],
-            **self.loop.arrays(n),
+        self.loop.eval_record(
+            self.eval_qacc[:n],
             step_tick=self.step_timing.values("tick"),
             step_lateness_us=self.step_timing.values("lateness_us"),
             step_work_us=self.step_timing.values("compute_us"),
@@ -602,7 +612,7 @@ class _PlantNode:
 
 
 def _matched(publishers: list[zenoh.Publisher]) -> bool:
-    return all(p.matching_status.matching for p in publishers)
+    return all(has_subscribers(p) for p in publishers)
 
 
 def _wait_matching(
@@ -637,7 +647,7 @@ def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
         if type(msg) is GripCommand:
             node.execute_grip(msg)
         elif msg.k == node.k:
-            tau[keys.ARMS.index(msg.arm)] = msg.tau
+            tau[msg.arm] = msg.tau
             node.gate.bind(msg.epoch)  # the first pair's controller (the gate admits no other once bound)
         elif msg.k > node.k:
             log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
@@ -680,7 +690,7 @@ def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
     code = _await_lockstep_start(node, stop)
     if code is not None:
         return code
-    node.set_phase("running")
+    node.set_status_phase("running")
     log.info("lockstep: subscribers matched, period 0 starts")
     tau: list = [None, None]
     while not stop.is_set():
@@ -716,7 +726,7 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     code = _await_realtime_start(node, stop)
     if code is not None:
         return code
-    node.set_phase("running")
+    node.set_status_phase("running")
     log.info("real time: torque commands of both arms in, physics starts")
     # one wake-up per control period, at its end; a wake-up up to 1 ms late runs late; further behind,
     # no catch-up burst: whole periods are skipped and sim time slips (counted)
@@ -755,7 +765,7 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
             except SimulationDiverged as exc:
                 # the drive electronics' equivalent of a fault stop: say why, then power down
                 node.fault = f"physics diverged: {exc}"
-                node.set_phase("diverged")
+                node.set_status_phase("diverged")
                 node.publish_fault()
                 log.error("%s; the plant stops (exit %d)", exc, EXIT_DIVERGED)
                 code = EXIT_DIVERGED
