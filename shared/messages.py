@@ -429,9 +429,9 @@ def check_key(msg: Message, key_expr: str) -> None:
         return
     on = _arm_of_key(str(key_expr))
     if on is None:
-        raise MessageError(f"{msg._tag}.arm: {arm!r} came on {str(key_expr)!r}, no per-arm key")
+        raise MessageError(f"{msg._tag}.arm: {str(arm)!r} came on {str(key_expr)!r}, no per-arm key")
     if on != arm:
-        raise MessageError(f"{msg._tag}.arm: {arm!r} contradicts the key it came on ({key_expr}: {on})")
+        raise MessageError(f"{msg._tag}.arm: {str(arm)!r} contradicts the key it came on ({key_expr}: {on})")
 
 
 _ARM = _arm_codec()

@@ -402,7 +402,7 @@ def test_an_arm_field_must_be_the_arm_of_its_key():
         row = {"TorqueCommand": "torque_cmd", "GripCommand": "grip_cmd", "GripStatus": "grip_status"}[name]
         m.check_key(msg, keys.key(row, rig, arm=msg.arm))
         other = next(a for a in ARMS if a != msg.arm)
-        with pytest.raises(MessageError, match=rf"{name}\.arm: '{msg.arm}' contradicts the key it came on"):
+        with pytest.raises(MessageError, match=rf"{name}\.arm: '{msg.arm.key}' contradicts the key it came on"):
             m.check_key(msg, keys.key(row, rig, arm=other))
         with pytest.raises(MessageError, match="no per-arm key"):
             m.check_key(msg, keys.key("plant_fault", rig))
@@ -436,4 +436,4 @@ def test_a_service_inbox_counts_each_forgery_as_a_reject_and_keeps_the_genuine()
     inbox(_Sample(arm2, _pack(float_schema)))
     inbox(_Sample(arm2, _pack(huge_clock)))
     assert rejects.counts() == {arm1: 1, arm2: 2}
-    assert inbox.received == 1 and got.qsize() == 1 and inbox.latest()[0].arm == "arm2"
+    assert inbox.received == 1 and got.qsize() == 1 and inbox.latest()[0].arm is Arm.ARM2
