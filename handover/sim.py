@@ -54,6 +54,7 @@ from services.vision.pipeline import VisionPipeline
 from shared import rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
+from shared.model_error import true_rig_params
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +139,9 @@ class InProcessRig:
         self.sup = SupervisedController(InputGuard.from_run(run_cfg), controller)
         self.sup.start()
         self.period_s = run_cfg.period_s
-        self.vision = VisionPipeline(rig.DEFAULT_PARAMS, config.camera or camera_config(run_cfg))
+        self.vision = VisionPipeline(
+            true_rig_params(run_cfg), config.camera or camera_config(run_cfg), calibration=rig.DEFAULT_PARAMS
+        )
         self.schedule = TipSchedule.from_run(run_cfg)
         self.estimates: deque = deque()  # p_W_tip_xy (None: not found) of each expected capture, in order
         self.gap = config.tip_gap_s

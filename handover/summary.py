@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from handover.metrics import summarise
+from shared import model_error
 from shared.config import RunConfig
 from shared.records import ControllerFacts
 
@@ -36,7 +37,8 @@ def run_summary(
     """The summary both runners print: :func:`~handover.metrics.summarise` of the per-tick
     ``arrays`` (:meth:`~handover.metrics.RunRecord.arrays`; with no tick only ``completed``), the
     run's scenario, switching, design and seed, ``fallen``, and the controller's ``facts`` (its tip
-    counts and largest innovation, the guard's safe-state episodes and latest fault).
+    counts and largest innovation, the guard's safe-state episodes and latest fault), and the run's
+    drawn ``model_error`` (:func:`shared.model_error.summary_of_run`).
     ``last_phase``/``grip_closed``: the last computed tick's hand-over phase and the grip status
     after it (:func:`completed`)."""
     done = completed(fallen, last_phase, grip_closed)
@@ -54,6 +56,7 @@ def run_summary(
             "tip_rejected_stale": facts.tip_rejected_stale,
             "safe_state_events": facts.safe_state_events,
             "last_fault": facts.last_fault,
+            "model_error": model_error.summary_of_run(run),
         }
     )
     return summary

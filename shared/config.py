@@ -45,6 +45,10 @@ independent controllers, each applying its full output (§1)."""
 DESIGNS = ("paper", "redesign")
 """``paper``: the printed K (discrete, 3 ms); ``redesign``: K from the recipe of §4.2 at ``period_s``."""
 
+MODEL_ERROR_PRESETS = ("none", "calibrated", "rough")
+"""Model-error presets (:mod:`shared.model_error`): none; a careful lab's residual error; about three
+times that."""
+
 CONSUMERS = ("simulate", "plant", "vision", "controller")
 """Who reads run settings: the in-process runner and the three services (``handover up`` passes
 every field on, so it offers them all)."""
@@ -66,6 +70,14 @@ def check_design_period(design: str, period_s: float) -> None:
 
 def _setting(default: Any, help: str, used_by: tuple[str, ...]) -> Any:
     return field(default=default, metadata={"help": help, "used_by": used_by})
+
+
+_TRUE_RIG = ("simulate", "plant", "vision")
+"""Who builds the true rig (the plant and the camera's scene); the controller keeps the nominal one."""
+
+
+def _explicit_error(quantity: str) -> Any:
+    return _setting(-1.0, f"model error: half-width of the {quantity}; -1: the preset's", _TRUE_RIG)
 
 
 @dataclass(frozen=True)
@@ -113,7 +125,22 @@ class RunConfig:
         ("controller",),
     )
 
+    model_error: str = _setting(
+        "none",
+        "none | calibrated | rough: the true plant's errors from the controller's nominal rig, drawn from the seed",
+        _TRUE_RIG,
+    )
+    model_error_scale: float = _setting(1.0, "multiplies every half-width of the model_error preset", _TRUE_RIG)
+    model_error_link_mass_rel: float = _explicit_error("link masses and inertias, relative")
+    model_error_link_length_m: float = _explicit_error("the arms' DH lengths (m)")
+    model_error_encoder_rad: float = _explicit_error("the encoders' zero offsets (rad)")
+    model_error_pendulum_rel: float = _explicit_error("base mass, pendulum mass and length, relative")
+    model_error_camera_m: float = _explicit_error("the camera's position (m)")
+    model_error_camera_rad: float = _explicit_error("the camera's orientation (rad)")
+    model_error_grasp_m: float = _explicit_error("the handles' grasp points on the base (m)")
+
     def __post_init__(self) -> None:
+        self._check_model_error()
         if self.scenario not in SCENARIOS:
             raise ConfigError(f"unknown scenario {self.scenario!r}; choose one of {sorted(SCENARIOS)}")
         if self.switching not in SWITCHING_MODES:
@@ -149,6 +176,18 @@ class RunConfig:
             raise ConfigError(f"max_duration_s must be >= 0 (0: the scenario's budget), got {self.max_duration_s}")
         if len(self.initial_theta_rad) != 2:
             raise ConfigError(f"initial_theta_rad takes two angles (x, y), got {self.initial_theta_rad}")
+
+    def _check_model_error(self) -> None:
+        if self.model_error not in MODEL_ERROR_PRESETS:
+            raise ConfigError(f"model_error must be one of {MODEL_ERROR_PRESETS}, got {self.model_error!r}")
+        if not self.model_error_scale >= 0.0:
+            raise ConfigError(f"model_error_scale must be >= 0, got {self.model_error_scale}")
+        for name in (
+            f.name for f in fields(self) if f.name.startswith("model_error_") and f.name != "model_error_scale"
+        ):
+            value = getattr(self, name)
+            if not (value >= 0.0 or value == -1.0):
+                raise ConfigError(f"{name} must be >= 0 (a half-width) or -1 (the preset's), got {value}")
 
     @property
     def scenario_spec(self) -> Scenario:

@@ -99,6 +99,11 @@ class RigParams:
     it along -x / +x; the pendulum pivot is ``pivot_height_m`` above the base centre.
     ``tool_length_m`` is the hand site's distance from the wrist centre along z_6.
     ``weld_solref``/``weld_solimp``: MuJoCo soft-constraint parameters of the grasp welds.
+
+    Model error (:mod:`shared.model_error`; the defaults: none, the nominal rig): ``puma_by_arm``, each
+    arm's own Puma 560 (None: both are ``arm``); ``camera_pos_offset_m`` (3,) m and
+    ``camera_rotvec_rad`` (3,) rad, the overhead camera's pose error (world); ``handle_offsets_m``
+    (2, 3) m, each handle's grasp point error in the base frame.
     """
 
     pendulum: PendulumParams = DEFAULT_PENDULUM
@@ -119,6 +124,15 @@ class RigParams:
     weld_solref: tuple[float, float] = (0.004, 1.0)
     weld_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
     home_retract_m: float = 0.20
+    puma_by_arm: tuple[Puma560, Puma560] | None = None
+    camera_pos_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    camera_rotvec_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    handle_offsets_m: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+    def puma(self, arm: int) -> Puma560:
+        """Arm ``arm``'s Puma 560 parameters (``arm`` unless ``puma_by_arm`` gives each its own)."""
+        arm_prefix(arm)
+        return self.arm if self.puma_by_arm is None else self.puma_by_arm[arm - 1]
 
 
 DEFAULT_PARAMS = RigParams()
@@ -149,6 +163,19 @@ def _rot_x(angle: float) -> np.ndarray:
 def _rot_z(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rotvec_matrix(rotvec: npt.ArrayLike) -> np.ndarray:
+    """The rotation (3, 3) of rotation vector ``rotvec`` (3,) rad (the identity for zero)."""
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, np.array([1.0, 0.0, 0.0]), 0.0)
+    v = np.asarray(rotvec, dtype=float)
+    angle = float(np.linalg.norm(v))
+    if angle > 0.0:
+        mujoco.mju_axisAngle2Quat(quat, v / angle, angle)
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, quat)
+    return R.reshape(3, 3)
 
 
 def mount_pose(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
@@ -194,16 +221,17 @@ def _visual(geom: mujoco.MjsGeom, rgba: npt.ArrayLike) -> None:
     geom.rgba = np.asarray(rgba, dtype=float)
 
 
-def build_arm_spec(params: RigParams = DEFAULT_PARAMS) -> mujoco.MjSpec:
+def build_arm_spec(params: RigParams = DEFAULT_PARAMS, puma: Puma560 | None = None) -> mujoco.MjSpec:
     """One Puma 560 arm in its own spec, DH frame 0 at the spec's world origin.
 
     Body ``link{i}`` has the frame ``i-1`` of the standard DH convention rotated by
     ``q_i`` about its z axis (joint ``j{i}``); its inertial frame is link frame ``i``
     (``Tz(d_i) Tx(a_i) Rx(alpha_i)`` from the body frame). Motor ``m{i}`` drives ``j{i}``
     with unit gear. Body and site ``hand`` sit ``tool_length_m`` along z_6 from the wrist
-    centre. Names carry no prefix; :func:`build_rig` attaches with ``armK/``.
+    centre. Names carry no prefix; :func:`build_rig` attaches with ``armK/``. ``puma``: the arm's
+    parameters (None: ``params.arm``).
     """
-    puma = params.arm
+    puma = params.arm if puma is None else puma
     spec = mujoco.MjSpec()
     spec.compiler.degree = False
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
@@ -305,7 +333,8 @@ def handle_pose_B(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndar
     """Pose ``(p_B_handle (3,), R_B_handle (3, 3))`` of handle ``arm`` in the base frame ``B``."""
     _, R_W_mount = mount_pose(arm, params)
     sign = -1.0 if arm == 1 else 1.0
-    return np.array([sign * params.handle_offset_m, 0.0, 0.0]), R_W_mount @ _R_MOUNT_GRASP
+    p_B = np.array([sign * params.handle_offset_m, 0.0, 0.0]) + params.handle_offsets_m[arm - 1]
+    return p_B, R_W_mount @ _R_MOUNT_GRASP
 
 
 def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
@@ -325,11 +354,16 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
     floor.rgba = [0.55, 0.6, 0.55, 1.0]
     spec.worldbody.add_light(pos=[0, 0, 3.0], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
     # Overhead camera: identity orientation looks along -z_W; image right = +x_W, image up = +y_W.
-    spec.worldbody.add_camera(name="overhead", pos=[0, 0, params.camera_height_m], fovy=params.camera_fovy_deg)
+    spec.worldbody.add_camera(
+        name="overhead",
+        pos=np.array([0, 0, params.camera_height_m]) + params.camera_pos_offset_m,
+        quat=_rot_quat(_rotvec_matrix(params.camera_rotvec_rad)),
+        fovy=params.camera_fovy_deg,
+    )
 
-    arm_spec = build_arm_spec(params)
+    arm_spec = build_arm_spec(params) if params.puma_by_arm is None else None
     for arm in ARMS:
-        _attach_arm(spec, arm_spec, arm, params)
+        _attach_arm(spec, arm_spec or build_arm_spec(params, params.puma(arm)), arm, params)
 
     hx, hy, hz = params.base_half_size_m
     base = spec.worldbody.add_body(name="base", pos=[0, 0, params.base_height_m])
@@ -428,7 +462,7 @@ def build_single_arm_model(arm: int, params: RigParams = DEFAULT_PARAMS) -> mujo
     ``M_i(q)``, bias forces and the hand Jacobian match the rig's arm exactly. nq = nv = 6.
     """
     spec = _new_world_spec(params)
-    _attach_arm(spec, build_arm_spec(params), arm, params)
+    _attach_arm(spec, build_arm_spec(params, params.puma(arm)), arm, params)
     return spec.compile()
 
 

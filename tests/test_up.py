@@ -39,7 +39,7 @@ from handover.live.harness import (
 )
 from handover.progress import Progress, phase_line
 from handover.sim import SimConfig
-from handover.tools.mcap_io import read_run_config
+from handover.tools.mcap_io import read_model_error, read_run_config
 from shared.config import DEFAULTS, RunConfig
 from shared.keys import SERVICES
 from shared.messages import GroundTruth
@@ -227,13 +227,15 @@ def test_simulate_prints_progress_and_loop_speed_unless_quiet(capsys):
     assert capsys.readouterr().err == ""
 
 
-@pytest.mark.parametrize("name", ["stopped", "moving"])
-def test_lockstep_reproduces_simulate(name, tmp_path):
-    expected = sim.run(SimConfig(RunConfig(scenario=name))).summary
+@pytest.mark.parametrize(("name", "model_error"), [("stopped", "none"), ("moving", "none"), ("stopped", "rough")])
+def test_lockstep_reproduces_simulate(name, model_error, tmp_path):
+    """Also with model error (issue 19): the plant and the camera's scene on the true rig, the
+    controller and the tracker's calibration on the nominal one, in both runners alike."""
+    expected = sim.run(SimConfig(RunConfig(scenario=name, model_error=model_error))).summary
     progress = io.StringIO()
     got = up.run_up(
         up.UpConfig(
-            RunConfig(scenario=name, lockstep=True),
+            RunConfig(scenario=name, lockstep=True, model_error=model_error),
             port_base=free_port_block(3),
             rig=unique_rig(),
             out_dir=tmp_path / "run",
@@ -262,7 +264,12 @@ def test_lockstep_reproduces_simulate(name, tmp_path):
     assert got["compute_us"]["p50"] > 0.0
     assert (tmp_path / "run" / "summary.json").is_file()
     assert (tmp_path / "run" / "run.npz").is_file()
-    assert read_run_config(tmp_path / "run" / "run.mcap") == RunConfig(scenario=name, lockstep=True)
+    assert read_run_config(tmp_path / "run" / "run.mcap") == RunConfig(
+        scenario=name, lockstep=True, model_error=model_error
+    )
+    assert got["model_error"] == expected["model_error"]
+    assert read_model_error(tmp_path / "run" / "run.mcap") == got["model_error"]
+    assert (got["model_error"]["error_scale"] > 0.0) == (model_error != "none")
     assert_run_figures(got)
     assert_progress(progress.getvalue(), got)
 

@@ -20,7 +20,9 @@ Layout of a recording:
   simulate --out`` and ``handover up --out`` always write it; ``handover record`` writes what the
   rig's services say in their status (or ``--run-config FILE``). The reports take the period and
   every other setting from it (:mod:`handover.tools.reports`). A recording made before it existed
-  has none (:func:`read_run_config` gives None).
+  has none (:func:`read_run_config` gives None);
+* a metadata record ``model_error``, written with ``run_config``: the run's drawn model error
+  (:func:`shared.model_error.summary_of_run`: preset, scale, half-widths, drawn values; JSON text per key).
 
 ``log_time`` is the receive time (``time.time_ns()``) for live recordings and the sim time
 for recordings of ``handover simulate``; ``publish_time`` is the message's sim time.
@@ -50,7 +52,7 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from shared import keys
+from shared import keys, model_error
 from shared.config import DEFAULTS, RunConfig, override
 from shared.errors import ConfigError, MessageError
 from shared.messages import MESSAGE_TYPES, CameraFrame, Message
@@ -70,6 +72,9 @@ DEFAULT_CHUNK_BYTES = 1 << 20
 
 RUN_CONFIG_METADATA = "run_config"
 """Name of the metadata record that holds the recorded run's configuration (see the module doc)."""
+MODEL_ERROR_METADATA = "model_error"
+"""Name of the metadata record that holds the recorded run's drawn model error (they follow from the
+run configuration and its seed, :func:`shared.model_error.summary_of_run`; written out for the reader)."""
 
 _JSON = "json"
 _JSONSCHEMA = "jsonschema"
@@ -326,6 +331,8 @@ class McapRecorder:
             if self.closed:
                 return
             self._writer.add_metadata(RUN_CONFIG_METADATA, {k: json.dumps(v) for k, v in run.as_dict().items()})
+            drawn = model_error.summary_of_run(run)
+            self._writer.add_metadata(MODEL_ERROR_METADATA, {k: json.dumps(v) for k, v in drawn.items()})
             self.run = run
 
     def _schema_id(self, name: str, schema: dict[str, Any]) -> int:
@@ -599,6 +606,16 @@ def read_metadata(path: str | Path) -> dict[str, str]:
             if m.name == "handover":
                 return dict(m.metadata)
     return {}
+
+
+def read_model_error(path: str | Path) -> dict[str, Any] | None:
+    """The drawn model error a recording carries (its ``model_error`` metadata record, the values
+    decoded from JSON); None if it has none."""
+    with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == MODEL_ERROR_METADATA:
+                return {k: json.loads(v) for k, v in m.metadata.items()}
+    return None
 
 
 def read_run_config(path: str | Path) -> RunConfig | None:

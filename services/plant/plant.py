@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from shared import rig
+from shared import model_error, rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
@@ -53,6 +53,8 @@ class PlantConfig:
     computes it) or
     ``"true_noisy"`` (simulator velocity plus white noise of ``velocity_noise_std_radps``).
     ``initial_grip``: which arms hold the base after :meth:`Plant.reset`.
+    ``encoder_offset_rad``: each encoder's zero error (2, 6) rad (model error,
+    :mod:`shared.model_error`): the reported angles are those of ``q_true + offset``; None: none.
     """
 
     rig_params: rig.RigParams = rig.DEFAULT_PARAMS
@@ -79,8 +81,11 @@ class PlantConfig:
     small hand-to-handle velocity at closing is taken up smoothly, not as an impulse."""
     grip_soft_timeconst_s: float = 0.25
     seed: int = 0
+    encoder_offset_rad: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.encoder_offset_rad is not None and np.shape(self.encoder_offset_rad) != (2, rig.N_ARM_JOINTS):
+            raise ConfigError(f"encoder_offset_rad must be (2, 6) angles, got {self.encoder_offset_rad!r}")
         if self.velocity_mode not in VELOCITY_MODES:
             raise ConfigError(f"velocity_mode must be one of {VELOCITY_MODES}, got {self.velocity_mode!r}")
         if self.encoder_resolution_rad is not None:
@@ -267,6 +272,8 @@ class Plant:
         self._solref_tc = float(self._model.eq_solref[self._eq[0], 0])
         self._closing_left_s = np.zeros(2)  # remaining closing time of each hand
         self._res = config.resolution_rad()
+        offset = config.encoder_offset_rad
+        self._encoder_offset = None if offset is None else np.array(offset, dtype=float)
         self._rng = np.random.default_rng(config.seed)
         self._history: deque = deque()  # (t_s, (q_arm1, q_arm2)) of the readings within the velocity window
         self._fast = _StepIndex(self._model, self._data, self._qadr, self._dadr, self._act, self._tau_max, self._res)
@@ -411,7 +418,10 @@ class Plant:
         raise ConfigError(f"tau_arm{k + 1} must be 6 finite torques (N m), got {t!r}")
 
     def _quantise_both(self, q: np.ndarray) -> np.ndarray:
-        """Both arms' quantised angles (2, 6), a new array, from ``q`` (2, 6)."""
+        """Both arms' quantised angles (2, 6), a new array, from ``q`` (2, 6) (plus the encoders' zero
+        errors, if any)."""
+        if self._encoder_offset is not None:
+            q = q + self._encoder_offset
         if not self._config.quantise_encoders:
             return q.copy()
         r = self._fast.res2
@@ -523,8 +533,9 @@ class Plant:
 def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, EncoderReading]]:
     """The plant of run ``run`` and its first readings (at ``t = 0``), as every runner builds it.
 
-    The rig's default parameters (:data:`shared.rig.DEFAULT_PARAMS`, physics step
-    :data:`shared.config.PHYSICS_STEP_S`), the scenario's base start offset, the run's initial
+    The run's TRUE rig (:func:`shared.model_error.true_rig_params`: the default parameters
+    :data:`shared.rig.DEFAULT_PARAMS` with the run's drawn model error, and its encoders' zero errors;
+    physics step :data:`shared.config.PHYSICS_STEP_S`), the scenario's base start offset, the run's initial
     tilt and seed, and the run's period as the encoders' velocity window: then a plant stepped one
     physics step at a time (the service) reports at each period start what a plant stepped a period
     at a time (the in-process loop) reports, at any period. Reset once more after construction, so
@@ -533,7 +544,8 @@ def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, Encoder
     """
     plant = Plant(
         PlantConfig(
-            rig_params=rig.DEFAULT_PARAMS,
+            rig_params=model_error.true_rig_params(run),
+            encoder_offset_rad=model_error.encoder_offsets(run),
             seed=run.seed,
             p_W_base_offset_m=run.scenario_spec.p_W_offset_start_m,
             initial_theta_rad=run.initial_theta_rad,

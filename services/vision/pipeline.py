@@ -36,17 +36,36 @@ class VisionResult:
     tip: TipMeasurement
 
 
+def _posed(params: rig.RigParams) -> mujoco.MjData:
+    """The data of rig ``params`` at its initial state, kinematics and camera poses computed (a
+    calibration's rig)."""
+    _, model = rig.build_rig(params)
+    data = mujoco.MjData(model)
+    data.qpos[:] = rig.initial_state(params, model)
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_camlight(model, data)
+    return data
+
+
 class VisionPipeline:
     """Camera + tracker on a private copy of the rig model. Create it in the thread that renders.
 
     Args:
-        params: the rig's parameters (the scene to render).
+        params: the rig's parameters (the scene to render: the true rig of a run with model error).
         camera: camera configuration (resolution, rate, imperfections, seed).
         full_frames: render the whole frame every time (a caller that publishes frames); False:
             only the tracker's window while the tip is tracked (module doc).
+        calibration: the rig the tracker's calibration assumes (camera extrinsics, upright tip
+            height): the nominal one (:data:`shared.rig.DEFAULT_PARAMS`); None: ``params``.
     """
 
-    def __init__(self, params: rig.RigParams, camera: CameraConfig, full_frames: bool = False):
+    def __init__(
+        self,
+        params: rig.RigParams,
+        camera: CameraConfig,
+        full_frames: bool = False,
+        calibration: rig.RigParams | None = None,
+    ):
         _, self.model = rig.build_rig(params)
         self.data = mujoco.MjData(self.model)
         self.data.qpos[:] = rig.initial_state(params, self.model)
@@ -54,9 +73,10 @@ class VisionPipeline:
         mujoco.mj_camlight(self.model, self.data)
         self.camera = Camera(self.model, camera)
         self._rng = self.camera.make_rng()
+        cal = self.data if calibration is None or calibration is params else _posed(calibration)
         # The paper's assumption (§4.3): the tip stays at the height it has when upright.
-        z_tip = float(self.data.site("tip").xpos[2])
-        R_W_cam, p_W_cam = self.camera.extrinsics(self.data)
+        z_tip = float(cal.site("tip").xpos[2])
+        R_W_cam, p_W_cam = self.camera.extrinsics(cal)
         self.tracker = TipTracker(self.camera.camera_matrix, R_W_cam, p_W_cam, TrackerConfig(z_tip_m=z_tip))
         self.full_frames = full_frames
         self._frame = np.zeros((camera.height_px, camera.width_px, 3), dtype=np.uint8)

@@ -223,13 +223,16 @@ class _VisionNode:
         sets ``ready`` once vision can do its job (lockstep: pipeline built; real time: first frame)."""
         from services.vision.camera import camera_config
         from services.vision.pipeline import VisionPipeline
+        from shared.model_error import true_rig_params
 
         if self.cfg.start_delay_s > 0.0:
             log.warning("fault injection: camera start-up delayed by %.2f s (start_delay_s)", self.cfg.start_delay_s)
             if stop.wait(self.cfg.start_delay_s):
                 return
         try:
-            pipeline = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(self.cfg.run))
+            pipeline = VisionPipeline(
+                true_rig_params(self.cfg.run), camera_config(self.cfg.run), calibration=rig.DEFAULT_PARAMS
+            )
         except Exception as exc:  # no GL: report it as the service's fault instead of dying silently
             self.error = f"cannot create the camera: {type(exc).__name__}: {exc}"
             self.phase = "failed"

@@ -1,0 +1,95 @@
+"""Model error (issue 19): the true plant's rig, drawn from the run's seed, and the nominal rig the
+controller keeps."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from services.plant.plant import plant_from_run
+from shared import model_error, rig
+from shared.config import RunConfig
+from shared.errors import ConfigError
+
+
+def test_no_model_error_builds_the_nominal_rig_itself():
+    run = RunConfig()
+    assert model_error.true_rig_params(run) is rig.DEFAULT_PARAMS
+    assert model_error.encoder_offsets(run) is None
+    assert model_error.summary_of_run(run)["error_scale"] == 0.0
+
+
+def test_draws_follow_from_the_seed_and_stay_within_their_half_widths():
+    a = model_error.model_error_of_run(RunConfig(model_error="calibrated", seed=3))
+    b = model_error.draw(model_error.CALIBRATED, 3)
+    c = model_error.draw(model_error.CALIBRATED, 4)
+    assert a.as_dict() == b.as_dict()
+    assert not np.array_equal(a.link_mass_rel, c.link_mass_rel)
+    assert np.abs(a.link_mass_rel).max() <= 0.05 and np.abs(a.link_mass_rel).max() > 0.01
+    assert np.abs(a.encoder_offset_rad).max() <= 0.5e-3
+    assert np.abs(a.camera_rotvec_rad).max() <= 2e-3
+    assert not a.grasp_offset_m.any()  # calibrated: the grasp offsets as today's
+    rough = model_error.model_error_of_run(RunConfig(model_error="rough", seed=3))
+    np.testing.assert_allclose(rough.link_length_m, 3.0 * a.link_length_m, rtol=1e-12)
+
+
+def test_an_explicit_half_width_replaces_the_presets_and_moves_no_other_draw():
+    base = model_error.model_error_of_run(RunConfig(model_error="calibrated", seed=1))
+    own = model_error.model_error_of_run(RunConfig(model_error="calibrated", seed=1, model_error_grasp_m=0.002))
+    assert own.spread.grasp_m == 0.002 and 0.0 < np.abs(own.grasp_offset_m).max() <= 0.002
+    np.testing.assert_array_equal(own.link_mass_rel, base.link_mass_rel)
+    only = model_error.spread_of_run(RunConfig(model_error_pendulum_rel=0.1))
+    assert only == model_error.ModelErrorSpread(pendulum_rel=0.1)
+
+
+@pytest.mark.parametrize("bad", [{"model_error": "huge"}, {"model_error_scale": -1.0}, {"model_error_camera_m": -0.5}])
+def test_bad_settings_are_refused(bad):
+    with pytest.raises(ConfigError, match=next(iter(bad))):
+        RunConfig(**bad)
+
+
+def test_the_plant_is_the_true_rig_and_reports_through_offset_encoders():
+    run = RunConfig(model_error="rough", seed=2)
+    err = model_error.model_error_of_run(run)
+    plant, states = plant_from_run(run)
+    nominal, _ = plant_from_run(RunConfig(seed=2))
+    m, m0 = plant.model, nominal.model
+    for k, arm in enumerate(rig.ARMS):
+        body = m.body(f"arm{arm}/link2").id
+        assert m.body_mass[body] == pytest.approx(m0.body_mass[body] * (1.0 + err.link_mass_rel[k, 1]), rel=1e-12)
+    pend = m.body("pendulum").id
+    assert m.body_mass[pend] == pytest.approx(m0.body_mass[pend] * (1.0 + err.pendulum_rel[1]), rel=1e-12)
+    cam = m.camera("overhead").id
+    np.testing.assert_allclose(m.cam_pos[cam] - m0.cam_pos[cam], err.camera_pos_m, atol=1e-12)
+    # the encoders read the true angles plus their zero errors, within one quantum
+    q_true = np.array([plant.data.qpos[rig.arm_qpos_adr(m, arm)] for arm in rig.ARMS])
+    q_read = np.array([s.q for s in states])
+    quantum = plant.config.resolution_rad()
+    assert np.all(np.abs(q_read - (q_true + err.encoder_offset_rad)) <= 0.5 * quantum + 1e-15)
+    assert np.abs(q_read - q_true).max() > 2.0 * quantum.max()  # the offsets (up to 1.5 mrad) show
+
+
+def test_the_camera_renders_the_true_scene_with_the_nominal_calibration():
+    from services.vision.camera import CameraConfig
+    from services.vision.pipeline import VisionPipeline
+
+    true_params = model_error.true_rig_params(RunConfig(model_error="rough", seed=0))
+    nominal = VisionPipeline(rig.DEFAULT_PARAMS, CameraConfig())
+    perturbed = VisionPipeline(true_params, CameraConfig(), calibration=rig.DEFAULT_PARAMS)
+    try:
+        cam = perturbed.model.camera("overhead").id
+        assert not np.allclose(perturbed.model.cam_pos[cam], nominal.model.cam_pos[cam])
+        np.testing.assert_array_equal(perturbed.tracker._p_W_cam, nominal.tracker._p_W_cam)
+        np.testing.assert_array_equal(perturbed.tracker._R_W_cam, nominal.tracker._R_W_cam)
+        assert perturbed.tracker._config.z_tip_m == nominal.tracker._config.z_tip_m
+    finally:
+        nominal.close()
+        perturbed.close()
