@@ -19,6 +19,7 @@ from shared.errors import ConfigError, SimulationDiverged
 COMMANDS: dict[str, tuple[str, str]] = {
     "design": ("design", "controller design report: paper's K vs. re-design, DBF switch times"),
     "simulate": ("simulate", "run the whole hand-over in one process (deterministic)"),
+    "sweep": ("sweep", "run the in-process hand-over over a grid (model error x seeds x switching ...)"),
     "margin": ("margin", "latency margins: torque delay and tip age, predicted (linear loop) and measured"),
     "plant": ("plant", "plant service: the MuJoCo rig behind the Zenoh keys"),
     "vision": ("vision", "vision service: overhead camera and tip tracker"),
