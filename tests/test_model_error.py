@@ -3,6 +3,7 @@ controller keeps."""
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -93,3 +94,15 @@ def test_the_camera_renders_the_true_scene_with_the_nominal_calibration():
     finally:
         nominal.close()
         perturbed.close()
+
+
+def test_simulate_with_calibrated_error_completes_and_reports_the_drawn_errors(capsys):
+    from handover import cli
+
+    assert cli.main(["simulate", "--model-error", "calibrated", "--json", "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["completed"] is True
+    drawn = summary["model_error"]
+    assert drawn == json.loads(json.dumps(model_error.summary_of_run(RunConfig(model_error="calibrated"))))
+    assert drawn["preset"] == "calibrated" and drawn["error_scale"] == 1.0
+    assert 0.0 < np.abs(drawn["link_mass_rel"]).max() <= 0.05

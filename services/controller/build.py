@@ -59,5 +59,7 @@ def build_arm_models(params: rig.RigParams) -> tuple[ArmModel, ...]:
 def build_controller(
     params: rig.RigParams, scenario: Scenario, config: ControllerConfig, home_q: np.ndarray
 ) -> Controller:
-    """The controller with its own arm models; ``home_q`` (2, 6) are the arms' park configurations."""
+    """The controller with its own arm models; ``home_q`` (2, 6) are the arms' park configurations.
+    ``params``: the NOMINAL rig (:data:`shared.rig.DEFAULT_PARAMS`) in every runner; a run's model error
+    is the plant's and the camera scene's alone (:mod:`shared.model_error`)."""
     return Controller(build_arm_models(params), rig_geometry(params), scenario, home_q, config)
