@@ -86,8 +86,9 @@ def grid_points(base: RunConfig, axes: Sequence[tuple[str, Sequence[str]]]) -> l
 def run_point(config: dict[str, Any]) -> dict[str, Any]:
     """Run one point (``config``: :meth:`RunConfig.as_dict`) in this process; its row (:data:`ROW_FIELDS`).
 
-    A run the physics or the configuration stops (:class:`SimulationDiverged`, :class:`ConfigError`) is
-    a row too, not completed, with ``error`` saying why: a sweep goes on past a point that breaks."""
+    A run the physics, the configuration or the model builder stops (:class:`SimulationDiverged`,
+    :class:`ConfigError`, MuJoCo's ``ValueError``) is a row too, not completed, with ``error`` saying
+    why: a sweep goes on past a point that breaks."""
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
 
@@ -97,7 +98,7 @@ def run_point(config: dict[str, Any]) -> dict[str, Any]:
     try:
         summary = run_sim(SimConfig(run)).summary
         row.update({f: summary.get(f) for f in SUMMARY_FIELDS}, error="")
-    except (SimulationDiverged, ConfigError) as exc:  # the point's own failure, recorded in its row
+    except (SimulationDiverged, ValueError) as exc:  # the point's own failure (ConfigError too), in its row
         row.update({f: None for f in SUMMARY_FIELDS}, completed=False, error=f"{type(exc).__name__}: {exc}")
     row["wall_s"] = round(time.perf_counter() - t0, 3)
     return row

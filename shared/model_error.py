@@ -166,7 +166,9 @@ def _true_arm(nominal: Puma560, err: ModelError, k: int) -> Puma560:
     true_links = LinkInertia(
         mass_kg=_frozen(links.mass_kg * (1.0 + err.link_mass_rel[k])),
         r_L_com_m=links.r_L_com_m,
-        I_principal_kgm2=_frozen(links.I_principal_kgm2 * (1.0 + err.link_inertia_rel[k])[:, None]),
+        I_principal_kgm2=_frozen(
+            [_physical(moments) for moments in links.I_principal_kgm2 * (1.0 + err.link_inertia_rel[k])[:, None]]
+        ),
     )
     dh = nominal.dh
     lengths = np.concatenate([dh.a_m, dh.d_m])
@@ -177,6 +179,20 @@ def _true_arm(nominal: Puma560, err: ModelError, k: int) -> Puma560:
     lengths[idx] += err.link_length_m[k]
     true_dh = DHParams(d_m=_frozen(lengths[6:]), a_m=_frozen(lengths[:6]), alpha_rad=dh.alpha_rad)
     return replace(nominal, dh=true_dh, links=true_links)
+
+
+def _physical(inertia: np.ndarray) -> np.ndarray:
+    """Principal moments (3,) as the rig makes them physical (:func:`shared.rig._make_physical`), then
+    the raised one moved up by ulps until MuJoCo's test ``A + B >= C`` holds in floating point (a scaled
+    tabulated link 3 lands on the boundary, and rounding may put it a hair outside); moments that pass
+    are returned unchanged, so the rig's own adjustment leaves them alone."""
+    out = rig._make_physical(inertia)
+    for k in range(3):
+        i, j = (n for n in range(3) if n != k)
+        while out[i] + out[j] < out[k]:
+            small = i if out[i] <= out[j] else j
+            out[small] = np.nextafter(out[small], np.inf)
+    return out
 
 
 def _true_pendulum(nominal: PendulumParams, rel: np.ndarray) -> PendulumParams:

@@ -106,3 +106,13 @@ def test_simulate_with_calibrated_error_completes_and_reports_the_drawn_errors(c
     assert drawn == json.loads(json.dumps(model_error.summary_of_run(RunConfig(model_error="calibrated"))))
     assert drawn["preset"] == "calibrated" and drawn["error_scale"] == 1.0
     assert 0.0 < np.abs(drawn["link_mass_rel"]).max() <= 0.05
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_a_scaled_link_inertia_on_the_triangle_boundary_still_compiles(seed):
+    """Rough seeds 3 and 4 scale arm 2's tabulated link 3 (made physical on the boundary A + B = C) so
+    that rounding put it a hair outside, and MuJoCo refused the rig; moved up by ulps it compiles."""
+    params = model_error.true_rig_params(RunConfig(model_error="rough", seed=seed))
+    _, model = rig.build_rig(params)
+    a, b, c = sorted(model.body_inertia[model.body("arm2/link3").id])
+    assert a + b >= c and a + b - c < 1e-12
