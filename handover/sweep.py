@@ -297,8 +297,18 @@ def figure(groups: Sequence[dict[str, Any]], path: Path, title: str = "") -> Pat
         for i, (label, members) in enumerate(curves.items()):
             members = sorted(members, key=lambda g: g["error_scale"])
             x = [g["error_scale"] for g in members]
-            colour = f"C{i}"
-            ax.plot(x, [_nan(g[field]) for g in members], "o-", color=colour, label=label)
+            colour, marker = f"C{i}", "os^vDP"[i % 6]
+            # later curves thinner with bigger hollow markers: curves that coincide stay visible
+            ax.plot(
+                x,
+                [_nan(g[field]) for g in members],
+                marker=marker,
+                color=colour,
+                lw=2.5 - 0.7 * min(i, 2),
+                ms=5 + 2 * i,
+                mfc="none" if i else colour,
+                label=label,
+            )
             if worst is not None:
                 ax.plot(x, [_nan(g[worst]) for g in members], "--", color=colour, alpha=0.6)
         if field == "f_int_max_mean_N":
