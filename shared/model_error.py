@@ -31,6 +31,7 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from shared import rig
 from shared.config import MODEL_ERROR_PRESETS, RunConfig
@@ -154,7 +155,7 @@ def model_error_of_run(run: RunConfig) -> ModelError:
     return draw(spread_of_run(run), run.seed)
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
+def _frozen(a: npt.ArrayLike) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
     return a
