@@ -31,6 +31,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
+# Offscreen rendering through EGL unless the environment chose a backend, as `handover` itself does: a
+# Dask worker that unpickles run_point imports MuJoCo (which picks its GL backend then) through here.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from shared import model_error, paper
 from shared.config import RunConfig, override
 from shared.errors import ConfigError, SimulationDiverged
