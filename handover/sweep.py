@@ -46,6 +46,7 @@ SUMMARY_FIELDS = (
     "max_internal_force_N",
     "rms_internal_force_N",
     "max_abs_theta_rad",
+    "max_force_jump_N",
     "safe_state_events",
     "tip_updates",
     "duration_s",
@@ -227,13 +228,15 @@ def table(points: Sequence[Point], rows: Sequence[dict[str, Any]]) -> list[dict[
     """The rows grouped over the seeds (every axis but ``seed`` fixed), in the points' order: per group
     its axes' values, ``error_scale``, ``runs``, ``completion_rate``, ``below_4N_rate`` (runs completed
     with a largest internal force under the paper's 4 N), the largest internal force's mean and worst
-    (N), the rms internal force's mean (N) and the largest tilt's mean and worst (rad)."""
+    (N), the rms internal force's mean (N), the largest tilt's mean and worst (rad) and the mean of the
+    largest tick-to-tick jump of a hand's commanded force in the two-hand phase (N: where a hard
+    switch shows)."""
     groups: dict[tuple[tuple[str, Any], ...], list[dict[str, Any]]] = {}
     for point, row in zip(points, rows):
         groups.setdefault(_group_key(point), []).append(row)
     out = []
     for key, members in groups.items():
-        f_max, f_rms, tilt = (_values(members, f) for f in SUMMARY_FIELDS[2:5])
+        f_max, f_rms, tilt, jump = (_values(members, f) for f in SUMMARY_FIELDS[2:6])
         n = len(members)
         below = sum(1 for r in members if r["completed"] and (r["max_internal_force_N"] or 0.0) < BOUND_N)
         out.append(
@@ -248,6 +251,7 @@ def table(points: Sequence[Point], rows: Sequence[dict[str, Any]]) -> list[dict[
                 "f_int_rms_mean_N": _stat(f_rms, lambda v: sum(v) / len(v)),
                 "tilt_max_mean_rad": _stat(tilt, lambda v: sum(v) / len(v)),
                 "tilt_max_worst_rad": _stat(tilt, max),
+                "force_jump_mean_N": _stat(jump, lambda v: sum(v) / len(v)),
             }
         )
     return out
