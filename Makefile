@@ -1,22 +1,23 @@
 # Two entry points, both self-contained on a fresh machine (Python 3.11+ with venv):
 #   make run   - set up, then run the main job on the embedded default configuration
-#   make test  - set up, then run the test suite (the command .ci/run calls)
+#   make test  - set up, then lint and run the test suite (the command .ci/run calls)
+#   make lint  - ruff (lint and format check) and mypy, configured in pyproject.toml
 PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 VIEW_STAMP := $(VENV)/.installed-view
 
-.PHONY: run test setup clean
+.PHONY: run test lint setup clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --upgrade pip
-	$(VENV)/bin/pip install --quiet -e '.[test]'
+	$(VENV)/bin/pip install --quiet -e '.[test,sweep]'
 	touch $(STAMP)
 
 # make test also installs the [view] extra (Rerun's viewer) for the browser tests; make run never needs it
 $(VIEW_STAMP): $(STAMP)
-	$(VENV)/bin/pip install --quiet -e '.[test,view]'
+	$(VENV)/bin/pip install --quiet -e '.[test,sweep,view]'
 	touch $(VIEW_STAMP)
 
 setup: $(STAMP)
@@ -24,7 +25,12 @@ setup: $(STAMP)
 run: $(STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/handover up
 
-test: $(VIEW_STAMP)
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
+
+test: lint $(VIEW_STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/pytest -q
 
 clean:

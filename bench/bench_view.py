@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 from bench_speed import host_speed  # noqa: E402
+
 from handover.view.browser import Page, find_chromium  # noqa: E402
 from handover.view.launch import free_port  # noqa: E402
 
@@ -43,13 +44,20 @@ RUN_TIMEOUT_S = 600.0
 RULER_X0, RULER_X1, RULER_Y = 232, 1575, 894
 """Where the time ruler of the view's layout is on a 1600 x 1000 page (px)."""
 FIGURES: tuple[tuple[str, str], ...] = (
-    ("safe_state_events", "safe-state episodes"), ("deadline_misses", "deadline misses"),
-    ("skipped_periods", "skipped periods"), ("lateness_us.p50", "lateness p50 (us)"),
-    ("lateness_us.p99", "lateness p99 (us)"), ("lateness_us.max", "lateness max (us)"),
-    ("compute_us.p50", "compute p50 (us)"), ("compute_us.p99", "compute p99 (us)"),
-    ("tip_age_ms.p99", "tip age p99 (ms)"), ("plant_slipped_steps", "plant slipped steps"),
-    ("plant_watchdog_events", "plant watchdog events"), ("camera_fps", "camera fps"),
-    ("cpu_cores.total", "rig CPU (cores)"), ("max_internal_force_N", "max internal force (N)"),
+    ("safe_state_events", "safe-state episodes"),
+    ("deadline_misses", "deadline misses"),
+    ("skipped_periods", "skipped periods"),
+    ("lateness_us.p50", "lateness p50 (us)"),
+    ("lateness_us.p99", "lateness p99 (us)"),
+    ("lateness_us.max", "lateness max (us)"),
+    ("compute_us.p50", "compute p50 (us)"),
+    ("compute_us.p99", "compute p99 (us)"),
+    ("tip_age_ms.p99", "tip age p99 (ms)"),
+    ("plant_slipped_steps", "plant slipped steps"),
+    ("plant_watchdog_events", "plant watchdog events"),
+    ("camera_fps", "camera fps"),
+    ("cpu_cores.total", "rig CPU (cores)"),
+    ("max_internal_force_N", "max internal force (N)"),
 )
 
 
@@ -93,17 +101,39 @@ def _lines(stream, q: queue.Queue) -> None:
 
 def run_without(work: Path) -> dict:
     """One hand-over, no view: its summary."""
-    out = subprocess.run(CLI + ["up", "--json", "--quiet", "--out", str(work)], cwd=ROOT, env=ENV,
-                         capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    out = subprocess.run(
+        [*CLI, "up", "--json", "--quiet", "--out", str(work)],
+        cwd=ROOT,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=RUN_TIMEOUT_S,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def run_with(work: Path, chromium: str, screenshot: Path | None) -> dict:
     """One hand-over with ``--view`` and Chromium on the page from the start: its summary, the view's
     counts, the CPU of the view and of the browser (s)."""
-    proc = subprocess.Popen(CLI + ["up", "--view", str(free_port()), "--view-hold", str(RUN_TIMEOUT_S), "--json",
-                                   "--quiet", "--out", str(work)], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            *CLI,
+            "up",
+            "--view",
+            str(free_port()),
+            "--view-hold",
+            str(RUN_TIMEOUT_S),
+            "--json",
+            "--quiet",
+            "--out",
+            str(work),
+        ],
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     q: queue.Queue = queue.Queue()
     threading.Thread(target=_lines, args=(proc.stderr, q), daemon=True).start()
     t_end = time.monotonic() + RUN_TIMEOUT_S
@@ -127,8 +157,13 @@ def run_with(work: Path, chromium: str, screenshot: Path | None) -> dict:
         proc.send_signal(signal.SIGTERM)
         stdout, _ = proc.communicate(timeout=120)
     summary = json.loads(stdout.strip().splitlines()[-1])
-    return {"summary": summary, "view": stats, "view_cpu_s": view_cpu, "browser_cpu_s": browser_cpu,
-            "page_bytes": page_bytes}
+    return {
+        "summary": summary,
+        "view": stats,
+        "view_cpu_s": view_cpu,
+        "browser_cpu_s": browser_cpu,
+        "page_bytes": page_bytes,
+    }
 
 
 _SEEN: list[str] = []
@@ -175,11 +210,17 @@ def record_run(path: Path) -> None:
 
     rig, port_base = f"bv{os.getpid()}", str(free_port_block())
     session = ["--rig", rig, "--port-base", port_base]
-    rec = subprocess.Popen(CLI + ["record", str(path), "--image-format", "jpeg", *session], cwd=ROOT, env=ENV,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    rec = subprocess.Popen(
+        [*CLI, "record", str(path), "--image-format", "jpeg", *session],
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
-        subprocess.run(CLI + ["up", "--json", "--quiet", *session], cwd=ROOT, env=ENV, capture_output=True,
-                       timeout=RUN_TIMEOUT_S)
+        subprocess.run(
+            [*CLI, "up", "--json", "--quiet", *session], cwd=ROOT, env=ENV, capture_output=True, timeout=RUN_TIMEOUT_S
+        )
     finally:
         rec.send_signal(signal.SIGTERM)
         rec.wait(120)
@@ -189,9 +230,14 @@ def replay_screenshot(chromium: str, path: Path) -> None:
     """A recorded hand-over (:func:`record_run`) replayed into the view, screenshot to ``path``."""
     with tempfile.TemporaryDirectory(prefix="bench-view-") as tmp:
         record_run(Path(tmp) / "run.mcap")
-        proc = subprocess.Popen(CLI + ["view", f"{tmp}/run.mcap", "--web-port", str(free_port()), "--grpc-port",
-                                       str(free_port())], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
-                                stderr=subprocess.DEVNULL, text=True)
+        proc = subprocess.Popen(
+            [*CLI, "view", f"{tmp}/run.mcap", "--web-port", str(free_port()), "--grpc-port", str(free_port())],
+            cwd=ROOT,
+            env=ENV,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
         try:
             url = proc.stdout.readline().split("handover view: ", 1)[1].strip()
             with Page(chromium, free_port()) as page:
@@ -215,32 +261,54 @@ def report(without: list[dict], with_: list[dict], host: dict) -> dict:
     for path, label in FIGURES:
         a = _median([_get(s, path) for s in without])
         b = _median([_get(r["summary"], path) for r in with_])
-        rows[label] = {"without": a, "with": b, "ratio": (b / a) if a not in (None, 0) and b is not None else None,
-                       "runs_without": [_get(s, path) for s in without],
-                       "runs_with": [_get(r["summary"], path) for r in with_]}
-    extra = {"view CPU (s per run)": _median([r["view_cpu_s"] for r in with_]),
-             "browser CPU (s per run)": _median([r["browser_cpu_s"] for r in with_]),
-             "page bytes received": _median([r["page_bytes"] for r in with_])}
+        rows[label] = {
+            "without": a,
+            "with": b,
+            "ratio": (b / a) if a not in (None, 0) and b is not None else None,
+            "runs_without": [_get(s, path) for s in without],
+            "runs_with": [_get(r["summary"], path) for r in with_],
+        }
+    extra = {
+        "view CPU (s per run)": _median([r["view_cpu_s"] for r in with_]),
+        "browser CPU (s per run)": _median([r["browser_cpu_s"] for r in with_]),
+        "page bytes received": _median([r["page_bytes"] for r in with_]),
+    }
     counts = with_[-1]["view"]["streams"]
-    return {"rows": rows, "extra": extra, "view_streams": counts, "host": host, "repeats": len(without),
-            "hosts_ok": {"without": [s.get("host") for s in without],
-                         "with": [r["summary"].get("host") for r in with_]}}
+    return {
+        "rows": rows,
+        "extra": extra,
+        "view_streams": counts,
+        "host": host,
+        "repeats": len(without),
+        "hosts_ok": {"without": [s.get("host") for s in without], "with": [r["summary"].get("host") for r in with_]},
+    }
 
 
 def print_report(res: dict) -> None:
-    print(f"\n## bench_view: {res['repeats']} repeat(s) per side, ABAB (medians)  "
-          f"[host: mj_step {res['host']['mj_step_us']:.1f} us]")
+    print(
+        f"\n## bench_view: {res['repeats']} repeat(s) per side, ABAB (medians)  "
+        f"[host: mj_step {res['host']['mj_step_us']:.1f} us]"
+    )
     print(f"{'figure':28s} {'without view':>13s} {'with view+browser':>18s} {'with/without':>13s}")
     for label, r in res["rows"].items():
-        def f(x):  # noqa: ANN001, ANN202
+
+        def f(x):
             return f"{'-':>13s}" if x is None else f"{x:13.3f}" if isinstance(x, float) else f"{x:13d}"
-        print(f"{label:28s} {f(r['without'])} {f(r['with']):>18s} {f(r['ratio'])}   "
-              f"runs: {r['runs_without']} / {r['runs_with']}")
+
+        print(
+            f"{label:28s} {f(r['without'])} {f(r['with']):>18s} {f(r['ratio'])}   "
+            f"runs: {r['runs_without']} / {r['runs_with']}"
+        )
     for label, v in res["extra"].items():
         print(f"{label:28s} {'':13s} {v if v is None else round(v, 2)!s:>18s}")
-    print("view streams (last run): " + ", ".join(
-        f"{k} {v['drawn']} drawn / {v['received']} received ({v['decimated']} decimated, {v['overflowed']} overflowed)"
-        for k, v in res["view_streams"].items()))
+    print(
+        "view streams (last run): "
+        + ", ".join(
+            f"{k} {v['drawn']} drawn / {v['received']} received "
+            f"({v['decimated']} decimated, {v['overflowed']} overflowed)"
+            for k, v in res["view_streams"].items()
+        )
+    )
     print(f"host verdicts: without {res['hosts_ok']['without']}, with {res['hosts_ok']['with']}")
 
 
@@ -262,8 +330,11 @@ def main() -> int:
             last = i == args.repeats - 1
             shot = args.screenshots / "view_live.png" if args.screenshots is not None and last else None
             with_.append(run_with(Path(tmp) / f"b{i}", chromium, shot))
-            print(f"repeat {i + 1}: without {without[-1].get('end')}, with {with_[-1]['summary'].get('end')}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"repeat {i + 1}: without {without[-1].get('end')}, with {with_[-1]['summary'].get('end')}",
+                file=sys.stderr,
+                flush=True,
+            )
     res = report(without, with_, host)
     print(json.dumps(res, indent=1) if args.json else "", end="")
     print_report(res)

@@ -10,11 +10,26 @@ Its maximum norm over the two-hand phase is ``max_internal_force_N``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 THETA_FALLEN_RAD = 0.5
 """A tilt beyond which the pendulum is counted as fallen and the run stops (in-process and ``handover up``)."""
+
+
+class TickOutputs(Protocol):
+    """What :meth:`RunRecord.append` reads of a tick's controller outputs
+    (:class:`~services.controller.controller.ControllerOutputs`, or the harness's recorded tick)."""
+
+    phase: str
+    rho: np.ndarray
+    f_W_hand: np.ndarray
+    theta_hat: np.ndarray
+    p_W_base_hat: np.ndarray
+    u_N: np.ndarray
+    qdd_cmd: np.ndarray
+    tau: np.ndarray
 
 
 @dataclass
@@ -59,7 +74,17 @@ class RunRecord:
         self.phase = []
         self.qpos = []
 
-    def append(self, t_s, out, theta_rad, p_W_base, f_W_hand_on_base_N, holding, qacc_meas=None, qpos=None) -> None:
+    def append(
+        self,
+        t_s: float,
+        out: TickOutputs,
+        theta_rad: np.ndarray,
+        p_W_base: np.ndarray,
+        f_W_hand_on_base_N: np.ndarray,
+        holding: np.ndarray | tuple[bool, bool],
+        qacc_meas: np.ndarray | None = None,
+        qpos: np.ndarray | None = None,
+    ) -> None:
         """Store one tick at sim time ``t_s`` (s).
 
         ``out``: the controller's outputs (``rho``, ``f_W_hand``, ``theta_hat``, ``p_W_base_hat``,
@@ -129,7 +154,7 @@ def two_hand_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, holding: np
 def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed: bool) -> dict:
     """The run's JSON summary (see the README for every field)."""
     t = a["t_s"]
-    both = a["holding"].all(axis=1)
+    both = np.all(a["holding"], axis=1)
     f_int_both = two_hand_internal_force_N(a["f_meas_N"], a["rho"], a["holding"])
     switch_start = _switch_start(a["rho"], t)
     below = np.nonzero((a["rho"][:, 0] < 0.1) & (t >= (switch_start if switch_start is not None else np.inf)))[0]
@@ -144,7 +169,7 @@ def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed
         "completed": bool(completed),
         "max_abs_theta_rad": float(np.abs(a["theta_rad"]).max()),
         "max_internal_force_N": float(f_int_both.max()) if both.any() else None,
-        "rms_internal_force_N": float(np.sqrt(np.mean(f_int_both ** 2))) if both.any() else None,
+        "rms_internal_force_N": float(np.sqrt(np.mean(f_int_both**2))) if both.any() else None,
         "max_commanded_excess_N": float(excess[both].max()) if both.any() else None,
         "max_force_jump_N": float(df[window].max()) if window.any() else None,
         "max_torque_jump_Nm": float(dtau[window].max()) if window.any() else None,

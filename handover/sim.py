@@ -6,19 +6,21 @@ calls them within one control period ``k`` (period ``T`` = 3 ms):
 1. the plant's encoder readings at ``t_k`` and, every camera period, a frame
    rendered from the plant state at ``t_k``; the tracker's estimate of that frame
    reaches the controller ``tip_latency_s`` later (exposure, read-out, tracking and
-   transport of a real camera);
-2. the controller step on the readings of ``t_k``, the newest tip estimate and the
-   grip status;
+   transport of a real camera: :class:`~services.controller.tips.TipSchedule`);
+2. the controller's period (:meth:`~services.controller.supervised.SupervisedController.period`,
+   the same object the controller service runs): its input guard, then the controller step on the
+   readings of ``t_k``, the newest tip estimate due and the grip status;
 3. a grip or release request executed by the plant;
 4. the plant advances ``T`` under the new torques (zero-order hold).
 
-``handover up --lockstep`` runs the same sequence over Zenoh and must agree with
-this loop.
+:class:`InProcessRig` holds these steps (:meth:`InProcessRig.control`, :meth:`InProcessRig.advance`);
+:func:`run` records each period and ends the run. ``handover up --lockstep`` runs the same sequence
+over Zenoh and must agree with this loop.
 
 The controller service's input guard (:class:`services.controller.guard.InputGuard`)
-judges every period on sim-time ages: the joint readings are those of ``t_k`` (age 0),
-the tip estimate's age is ``t_k`` minus the capture time of the newest estimate delivered
-(found or not, as the service sees them), the estimator's predicted theta std and, in the safe
+judges every period on sim-time ages: the joint readings are those of ``t_k`` (age 0), the tip
+estimate's age is the supervised controller's (``t_k`` minus the capture time of the newest estimate
+delivered, found or not), the estimator's predicted theta std and, in the safe
 state, the tilt of each new tip estimate. In the safe state the loop does what the service does:
 it computes nothing (the last torques stay applied, zero-order hold) and the plant's watchdog holds
 the arms once they are older than ``watchdog_s``; on leaving it the controller re-initialises its
@@ -34,23 +36,29 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
-from handover.metrics import THETA_FALLEN_RAD, RunRecord, summarise, two_hand_internal_force_N
-from services.controller.controller import DONE, ControllerConfig, ControllerInputs
-from services.controller.guard import InputGuard, Transition, counts_for_resume
-from services.controller.setup import build_controller, controller_config
-from services.plant.plant import Plant, PlantConfig, Watchdog
+from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
+from handover.summary import run_summary
+from services.controller.build import build_controller, controller_config
+from services.controller.controller import DONE, ControllerConfig, ControllerOutputs
+from services.controller.guard import InputGuard
+from services.controller.supervised import SupervisedController
+from services.controller.tips import DueTips, TipSchedule
+from services.plant.plant import Watchdog, plant_from_run
 from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
 from shared import rig
+from shared.arms import ARMS
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
+from shared.model_error import true_rig_params
 
 log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -107,127 +115,143 @@ def _arms_view(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     lo = int(idx.flat[0])
     if not np.array_equal(idx.ravel(), np.arange(lo, lo + idx.size)):
         raise ConfigError(f"the arms' dofs must be consecutive, got {idx.tolist()}")
-    return a[lo:lo + idx.size].reshape(idx.shape)
+    return a[lo : lo + idx.size].reshape(idx.shape)
+
+
+class InProcessRig:
+    """The plant, the camera and the supervised controller of one in-process run, and the steps of
+    one period (the module docstring's order): :meth:`control` (the camera's frame of ``t_k`` and the
+    tip estimates due, :class:`~services.controller.tips.TipSchedule`; the period of the
+    :class:`~services.controller.supervised.SupervisedController` on sim-time ages, joint age 0; its
+    grip request executed), then :meth:`advance` (the torque path, the watchdog, the physics)."""
+
+    def __init__(self, config: SimConfig) -> None:
+        run_cfg = config.run
+        self.plant, states = plant_from_run(run_cfg)
+        self.t_s = states[0].t_s
+        """Sim time (s) of the plant's newest readings: the period to compute."""
+        self.watchdog = Watchdog(self.plant, run_cfg.watchdog_s)
+        controller = build_controller(
+            rig.DEFAULT_PARAMS,
+            run_cfg.scenario_spec,
+            controller_config(run_cfg, config.controller),
+            np.array([s.q for s in states]),
+        )
+        self.sup = SupervisedController(InputGuard.from_run(run_cfg), controller)
+        self.sup.start()
+        self.period_s = run_cfg.period_s
+        self.vision = VisionPipeline(
+            true_rig_params(run_cfg), config.camera or camera_config(run_cfg), calibration=rig.DEFAULT_PARAMS
+        )
+        self.schedule = TipSchedule.from_run(run_cfg)
+        self.estimates: deque = deque()  # p_W_tip_xy (None: not found) of each expected capture, in order
+        self.gap = config.tip_gap_s
+        self.t_cmd = 0.0  # sim time of the newest torques computed (the service's newest TorqueCommand)
+        self.torque_line = TorqueDelayLine(config.torque_delay_periods) if config.torque_delay_periods else None
+        self.qacc_arms = _arms_view(
+            self.plant.data.qacc, np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in ARMS])
+        )
+
+    def tips(self, k: int, t: float) -> DueTips:
+        """Period ``k``'s frame (a camera period outside the gap) and the tip estimates due at ``t``."""
+        gap = self.gap
+        if self.schedule.is_camera_period(k) and not (gap is not None and gap[0] <= t < gap[1]):
+            meas = self.vision.step(self.plant.data.qpos).tip
+            self.schedule.expect(t)
+            self.estimates.append(meas.p_W_tip_xy if meas.found else None)
+        return self.schedule.take(t, lambda _t_capture_s: self.estimates.popleft())
+
+    def control(self, k: int, t: float) -> ControllerOutputs:
+        """The controller's side of period ``k`` at ``t`` (s); returns the outputs in force (held in
+        the safe state, where the service computes nothing)."""
+        plant = self.plant
+        _, computed = self.sup.period(t, 0.0, self.tips(k, t), plant.last_q, plant.last_qd, plant.grip_status())
+        out = self.sup.outputs
+        if computed:
+            self.t_cmd = t
+            if out.grip_request is not None:
+                arm, close = out.grip_request
+                result = plant.grip(arm, close)
+                log.info("t=%.3f s grip %s %s: %s", t, arm.key, "close" if close else "open", result.reason)
+        return out
+
+    def advance(self, k: int, t: float, tau_cmd: np.ndarray) -> None:
+        """The plant's side: the torque path (delayed by whole periods if so configured), the
+        watchdog on the applied command's age, one period of physics."""
+        # the service's watchdog path: the newest torques are of this period (age 0) unless the
+        # controller is in its safe state, when they age until the watchdog holds
+        tau_applied, t_applied = tau_cmd, self.t_cmd
+        if self.torque_line is not None:
+            t_applied, tau_applied = self.torque_line.push(self.t_cmd, tau_cmd)
+        self.watchdog.update(t - t_applied, t - t_applied, k)
+        tau = self.watchdog.torques() if self.watchdog.engaged else tau_applied
+        self.t_s = self.plant.step(tau[0], tau[1], self.period_s)[0].t_s
+
+
+class _PhaseProgress:
+    """Calls ``progress(t_s, phase, rho1, worst_f_int_N)`` at the first tick and at every phase
+    change, with the worst internal force so far of the record (None before the two-hand phase)."""
+
+    def __init__(self, progress: Callable[[float, str, float, float | None], None] | None) -> None:
+        self.progress = progress
+        self.phase: str | None = None
+        self.worst: float | None = None
+        self.i_checked = 0  # record ticks already in worst
+
+    def update(self, t: float, out: ControllerOutputs, record: RunRecord) -> None:
+        if self.progress is None or out.phase == self.phase:
+            return
+        self.phase = out.phase
+        i, n = self.i_checked, record.n
+        f_int = two_hand_internal_force_N(record.f_meas_N[i:n], record.rho[i:n], record.holding[i:n])
+        self.i_checked = n
+        if f_int.size:
+            self.worst = max(float(f_int.max()), self.worst or 0.0)
+        self.progress(t, out.phase, float(out.rho[0]), self.worst)
 
 
 def run(config: SimConfig, progress: Callable[[float, str, float, float | None], None] | None = None) -> SimResult:
-    """Run the hand-over in one process; the caller writes the files (:func:`handover.tools.record.write_run`).
+    """Run the hand-over in one process; the caller writes the files (:func:`handover.tools.mcap_io.write_run`).
 
     ``progress(t_s, phase, rho1, worst_f_int_N)`` is called at the first tick and at every phase
     change, with the worst internal force so far of the record
     (:func:`~handover.metrics.two_hand_internal_force_N`; None before the two-hand phase)."""
-    params = rig.DEFAULT_PARAMS
-    run_cfg = config.run
-    sc = run_cfg.scenario_spec
-    plant = Plant(
-        PlantConfig(
-            rig_params=params,
-            seed=run_cfg.seed,
-            p_W_base_offset_m=sc.p_W_offset_start_m,
-            initial_theta_rad=run_cfg.initial_theta_rad,
-        )
-    )
-    states = plant.reset(run_cfg.seed)
-    watchdog = Watchdog(plant, run_cfg.watchdog_s)
-    home_q = np.array([s.q for s in states])
-    ctrl_cfg = controller_config(run_cfg, config.controller)
-    controller = build_controller(params, sc, ctrl_cfg, home_q)
-    T = run_cfg.period_s
-    cam_every = run_cfg.camera_every_periods
-    vision = VisionPipeline(params, config.camera or camera_config(run_cfg))
-    qacc_arms = _arms_view(plant.data.qacc, np.array([rig.arm_dof_adr(plant.model, arm) for arm in rig.ARMS]))
-    in_flight: deque = deque()  # (t due at the controller, t_capture, p_W_tip_xy or None if not found)
-    guard = InputGuard.from_run(run_cfg)
-    gap = config.tip_gap_s
-    t_cmd = 0.0  # sim time of the newest torques computed (the service's newest TorqueCommand)
-    torque_line = TorqueDelayLine(config.torque_delay_periods) if config.torque_delay_periods else None
-    t_tip_delivered = None  # capture time of the newest estimate delivered
-    n_max = int(sc.max_duration_s / T) + 1
+    rig_ = InProcessRig(config)
+    plant = rig_.plant
+    n_max = int(config.run.scenario_spec.max_duration_s / config.run.period_s) + 1
     record = RunRecord(n_max)
+    phases = _PhaseProgress(progress)
     fallen = False
     out = None
-    phase = None
-    worst_f_int = None
-    i_checked = 0  # record ticks already in worst_f_int
     t_loop = time.perf_counter()
     try:
         for k in range(n_max):
-            t = states[0].t_s
-            if k % cam_every == 0 and not (gap is not None and gap[0] <= t < gap[1]):
-                meas = vision.step(plant.data.qpos).tip
-                in_flight.append((t + run_cfg.tip_latency_s, t, meas.p_W_tip_xy if meas.found else None))
-            tip_t = tip_xy = None
-            while in_flight and in_flight[0][0] <= t + 1e-9:
-                _, t_tip_delivered, xy = in_flight.popleft()
-                if xy is not None:
-                    tip_t, tip_xy = t_tip_delivered, xy
-            grip = plant.grip_status()
-            judge_resume = guard.fault and tip_xy is not None and counts_for_resume(t - tip_t)
-            tip_theta = float(np.abs(controller.tip_theta(tip_xy)).max()) if judge_resume else None
-            decision = guard.check(0.0, None if t_tip_delivered is None else t - t_tip_delivered, True,
-                                   grip_fault=controller.grip_fault(grip), theta_std_rad=controller.theta_std(),
-                                   tip_theta_rad=tip_theta, tip_t_capture_s=tip_t if judge_resume else None,
-                                   resume_theta_std_rad=controller.resumed_theta_std(t, tip_t) if judge_resume else None)
-            if decision.transition is Transition.ENTERED:
-                log.warning("t=%.3f s the controller service would enter its safe state: %s", t, decision.fault)
-            elif decision.transition is Transition.LEFT:
-                log.warning("t=%.3f s the controller service would leave its safe state", t)
-                controller.resume(tip_t, tip_xy)
-            elif decision.transition is Transition.CHANGED:
-                log.warning("t=%.3f s the controller service's safe state: %s", t, decision.fault)
-            if out is None or not decision.safe_state:  # the service computes nothing in its safe state
-                # the readings of ``states`` as (2, 6) arrays (read-only, new each plant step)
-                out = controller.step(ControllerInputs(t, plant.last_q, plant.last_qd, grip, tip_t, tip_xy))
-                t_cmd = t
-                if out.grip_request is not None:
-                    arm_index, close = out.grip_request
-                    result = plant.grip(arm_index + 1, close)
-                    log.info("t=%.3f s grip arm %d %s: %s", t, arm_index + 1, "close" if close else "open", result.reason)
+            t = rig_.t_s
+            out = rig_.control(k, t)
             gt = plant.ground_truth()
-            record.append(t, out, gt.theta_rad, gt.p_W_base, gt.f_W_hand_on_base_N, plant.grip_status(),
-                          qacc_arms, plant.data.qpos)
-            if progress is not None and out.phase != phase:
-                phase = out.phase
-                f_int = two_hand_internal_force_N(record.f_meas_N[i_checked:record.n], record.rho[i_checked:record.n],
-                                                  record.holding[i_checked:record.n])
-                i_checked = record.n
-                if f_int.size:
-                    worst_f_int = max(float(f_int.max()), worst_f_int or 0.0)
-                progress(t, phase, float(out.rho[0]), worst_f_int)
+            record.append(
+                t,
+                out,
+                gt.theta_rad,
+                gt.p_W_base,
+                gt.f_W_hand_on_base_N,
+                plant.grip_status(),
+                rig_.qacc_arms,
+                plant.data.qpos,
+            )
+            phases.update(t, out, record)
             theta_x, theta_y = gt.theta_rad.tolist()
             if abs(theta_x) > THETA_FALLEN_RAD or abs(theta_y) > THETA_FALLEN_RAD:
                 fallen = True
                 break
             if out.phase == DONE:
                 break
-            # the service's watchdog path: the newest torques are of this period (age 0) unless the
-            # controller is in its safe state, when they age until the watchdog holds
-            tau_applied, t_applied = out.tau, t_cmd
-            if torque_line is not None:
-                t_applied, tau_applied = torque_line.push(t_cmd, out.tau)
-            watchdog.update(t - t_applied, t - t_applied, k)
-            tau = watchdog.torques() if watchdog.engaged else tau_applied
-            states = plant.step(tau[0], tau[1], T)
+            rig_.advance(k, t, out.tau)
     finally:
-        vision.close()
+        rig_.vision.close()
     loop_wall_s = time.perf_counter() - t_loop
-    grip = plant.grip_status()
-    completed = (not fallen) and out is not None and out.phase == DONE and grip == (False, True)
     arrays = record.arrays()
-    summary = summarise(arrays, controller.phase_times, completed)
-    summary.update(
-        {
-            "scenario": run_cfg.scenario,
-            "switching": run_cfg.switching,
-            "design": run_cfg.design,
-            "seed": run_cfg.seed,
-            "fallen": fallen,
-            "tip_updates": controller.estimator.tip_updates,
-            "tip_outliers": controller.estimator.tip_outliers,
-            "max_innovation_sigmas": round(controller.estimator.max_innovation_sigmas, 2),
-            "tip_rejected_stale": controller.estimator.tip_rejected_stale,
-            "safe_state_events": guard.safe_state_events,
-            "last_fault": guard.last_fault,
-        }
+    summary = run_summary(
+        arrays, config.run, rig_.sup.facts(), fallen, out.phase if out is not None else "", plant.grip_status()
     )
     return SimResult(summary, arrays, loop_wall_s)

@@ -122,7 +122,6 @@ class DoubleBracketFlow:
         self.t_s += dt
         return self._rho
 
-
     def _step_2(self, dt: float) -> np.ndarray:
         """:meth:`step` for n = 2 on floats: ``X``'s one free entry ``X_01`` gives the rotation
         ``U = [[c, s], [-s, c]]`` (``c, s = cos, sin(X_01 h)``) and ``H <- U^T H U``."""
@@ -180,7 +179,7 @@ def t_rho1_below(
     N: np.ndarray | None = None,
     Omega: np.ndarray | None = None,
     t_end_s: float = 60.0,
-    dt_s: float = 0.003,
+    dt_s: float = paper.CONTROL_PERIOD_S,
 ) -> dict[float, float]:
     """First time (s) at which ``rho1`` falls below each threshold, linearly interpolated between steps.
 

@@ -1,15 +1,15 @@
 """The wiring table: every Zenoh key expression of the rig, its message, publisher, subscribers and rate.
 
 This module is the only place a key string is spelled. Services build keys with
-:func:`key` (``key("torque_cmd", rig, arm="arm1")``) and subscribe to both arms
+:func:`key` (``key("torque_cmd", rig, arm=Arm.ARM1)``) and subscribe to both arms
 with :func:`key_all_arms`. The README shows :func:`wiring_markdown`.
 
 All keys live under ``handover/<rig>/`` so that several rigs (or several test
 runs) can share one Zenoh network without hearing each other. Per-arm keys carry
-the arm name (``arm1``, ``arm2``, as in the paper's ``f1``, ``f2``).
+the arm's :attr:`~shared.arms.Arm.key` (``arm1``, ``arm2``, as in the paper's ``f1``, ``f2``).
 
 Encoder readings: one :class:`~shared.messages.JointState` per physics step carries
-both arms (rows in the order of :data:`ARMS`). The plant puts every step's message on
+both arms (rows in the order of :data:`shared.arms.ARMS`). The plant puts every step's message on
 ``plant/joint_state`` (1 kHz, the full encoder stream, for recorders and tools) and
 the *same bytes* of the first step of each control period (the reading of ``t_k``)
 on ``plant/period_state`` too (333 Hz at 3 ms): the controller subscribes to that one
@@ -30,9 +30,10 @@ and the controller runs on its own 3 ms deadline clock.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
+from shared.arms import ARM_KEYS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError
 
@@ -42,16 +43,6 @@ ROOT = "handover"
 DEFAULT_RIG_NAME = "rig0"
 """Rig name (the key chunk after ``handover/``) used when none is configured."""
 
-ARMS: tuple[str, ...] = ("arm1", "arm2")
-"""Arm names, in the order of the paper's hand forces ``f1, f2``."""
-
-SERVICES: tuple[str, ...] = ("plant", "vision", "controller")
-"""The three processes of the rig; each declares ``<service>/alive`` and ``<service>/status``."""
-
-TOOLS: tuple[str, ...] = ("harness", "recorder", "bench")
-"""Processes outside the control loop (the ``handover up`` harness, recordings, benchmarks);
-they may read ``eval/``."""
-
 TIMING_BATCH_TICKS = 30
 """Controller ticks per :class:`~shared.messages.ControllerTiming` batch (one message per 90 ms)."""
 STATE_EVERY_TICKS = 3
@@ -59,7 +50,7 @@ STATE_EVERY_TICKS = 3
 SCENE_EVERY_STEPS = 8
 """Physics steps per real-time :class:`~shared.messages.SceneState` (125 Hz at 1 ms)."""
 GRIP_HEARTBEAT_HZ = 10.0
-PLANT_STATUS_HEARTBEAT_HZ = 1.0
+PLANT_FAULT_HEARTBEAT_HZ = 1.0
 
 _T = DEFAULTS.period_s
 
@@ -76,9 +67,9 @@ class KeyRow:
     nominal publication rate of a run (:meth:`rate_hz`), ``None`` for purely
     event-driven keys; ``rate_text`` says how the rate comes about (at the defaults).
     ``kind`` is ``"pub"`` (put/subscribe of a typed message), ``"raw"`` (put/subscribe of
-    untyped bytes: the benchmark's baseline), ``"queryable"`` (get/reply) or ``"liveliness"`` (token). ``subscribers`` lists every process that subscribes,
-    the tools included: the services declare their subscriptions from this tuple
-    (:class:`shared.service.Ports` refuses any other).
+    untyped bytes: the benchmark's baseline), ``"queryable"`` (get/reply) or ``"liveliness"`` (token).
+    ``subscribers`` lists every process that subscribes, the tools included: the services declare
+    their subscriptions from this tuple (:class:`shared.service_io.Ports` refuses any other).
     """
 
     name: str
@@ -108,96 +99,170 @@ class KeyRow:
     @property
     def topic(self) -> str:
         """The key below ``handover/<rig>``, as recordings name their channels (``/controller/{arm}/torque_cmd``)."""
-        return self.pattern[len(ROOT + "/{rig}"):]
+        return self.pattern[len(ROOT + "/{rig}") :]
 
 
 WIRING: tuple[KeyRow, ...] = (
     KeyRow(
-        "joint_state", "handover/{rig}/plant/joint_state", "JointState",
-        "plant", ("recorder",), lambda c: 1.0 / PHYSICS_STEP_S,
+        "joint_state",
+        "handover/{rig}/plant/joint_state",
+        "JointState",
+        "plant",
+        ("recorder",),
+        lambda c: 1.0 / PHYSICS_STEP_S,
         f"{_hz(1.0 / PHYSICS_STEP_S)} of sim time: both arms' encoders every {PHYSICS_STEP_S * 1e3:g} ms physics step "
         f"(the full stream; the controller reads period_state); carries period index k "
         f"({DEFAULTS.steps_per_period} samples per period, the first at t_k); real time: a period's samples "
         f"put together at its end, only while subscribed",
     ),
     KeyRow(
-        "period_state", "handover/{rig}/plant/period_state", "JointState",
-        "plant", ("controller", "recorder"), lambda c: 1.0 / c.period_s,
+        "period_state",
+        "handover/{rig}/plant/period_state",
+        "JointState",
+        "plant",
+        ("controller", "recorder"),
+        lambda c: 1.0 / c.period_s,
         f"{_hz(1.0 / _T)}: the joint_state message of the first step of each {_T * 1e3:g} ms control period "
         f"(the reading of t_k, same bytes); releases the controller's period",
     ),
     KeyRow(
-        "torque_cmd", "handover/{rig}/controller/{arm}/torque_cmd", "TorqueCommand",
-        "controller", ("plant", "recorder"), lambda c: 1.0 / c.period_s,
-        f"{_hz(1.0 / _T)}: once per {_T * 1e3:g} ms tick, tagged with period index k", per_arm=True,
+        "torque_cmd",
+        "handover/{rig}/controller/{arm}/torque_cmd",
+        "TorqueCommand",
+        "controller",
+        ("plant", "recorder"),
+        lambda c: 1.0 / c.period_s,
+        f"{_hz(1.0 / _T)}: once per {_T * 1e3:g} ms tick, tagged with period index k",
+        per_arm=True,
     ),
     KeyRow(
-        "grip_cmd", "handover/{rig}/controller/{arm}/grip_cmd", "GripCommand",
-        "controller", ("plant", "recorder"), None, "on event (grasp / release)", per_arm=True,
+        "grip_cmd",
+        "handover/{rig}/controller/{arm}/grip_cmd",
+        "GripCommand",
+        "controller",
+        ("plant", "recorder"),
+        None,
+        "on event (grasp / release)",
+        per_arm=True,
     ),
     KeyRow(
-        "grip_status", "handover/{rig}/plant/{arm}/grip_status", "GripStatus",
-        "plant", ("controller", "recorder"), lambda c: GRIP_HEARTBEAT_HZ,
-        f"on change + {_hz(GRIP_HEARTBEAT_HZ)} heartbeat", per_arm=True,
+        "grip_status",
+        "handover/{rig}/plant/{arm}/grip_status",
+        "GripStatus",
+        "plant",
+        ("controller", "recorder", "viewer"),
+        lambda c: GRIP_HEARTBEAT_HZ,
+        f"on change + {_hz(GRIP_HEARTBEAT_HZ)} heartbeat",
+        per_arm=True,
     ),
     KeyRow(
-        "scene_state", "handover/{rig}/plant/scene_state", "SceneState",
-        "plant", ("vision", "recorder"), lambda c: 1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S),
-        f"{_hz(1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S))}: every {SCENE_EVERY_STEPS * PHYSICS_STEP_S * 1e3:g} ms of sim time (real time: at "
+        "scene_state",
+        "handover/{rig}/plant/scene_state",
+        "SceneState",
+        "plant",
+        ("vision", "recorder", "viewer"),
+        lambda c: 1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S),
+        f"{_hz(1.0 / (SCENE_EVERY_STEPS * PHYSICS_STEP_S))}: every "
+        f"{SCENE_EVERY_STEPS * PHYSICS_STEP_S * 1e3:g} ms of sim time (real time: at "
         f"the first period end after it is due, that end's state), so vision renders from a copy without "
         f"delaying physics (lockstep: one per camera period)",
     ),
     KeyRow(
-        "plant_status", "handover/{rig}/plant/fault", "PlantStatus",
-        "plant", ("controller", "harness", "recorder"), lambda c: PLANT_STATUS_HEARTBEAT_HZ,
-        f"on change + {_hz(PLANT_STATUS_HEARTBEAT_HZ)} heartbeat",
+        "plant_fault",
+        "handover/{rig}/plant/fault",
+        "PlantFault",
+        "plant",
+        ("controller", "harness", "recorder", "viewer"),
+        lambda c: PLANT_FAULT_HEARTBEAT_HZ,
+        f"on change + {_hz(PLANT_FAULT_HEARTBEAT_HZ)} heartbeat",
     ),
     KeyRow(
-        "camera_frame", "handover/{rig}/vision/camera/frame", "CameraFrame",
-        "vision", ("recorder",), lambda c: c.camera_rate_hz,
+        "camera_frame",
+        "handover/{rig}/vision/camera/frame",
+        "CameraFrame",
+        "vision",
+        ("recorder", "viewer"),
+        lambda c: c.camera_rate_hz,
         f"{_hz(DEFAULTS.camera_rate_hz)} overhead camera, raw rgb8",
     ),
     KeyRow(
-        "tip_estimate", "handover/{rig}/vision/tip_estimate", "TipEstimate",
-        "vision", ("controller", "recorder"), lambda c: c.camera_rate_hz,
+        "tip_estimate",
+        "handover/{rig}/vision/tip_estimate",
+        "TipEstimate",
+        "vision",
+        ("controller", "recorder", "viewer"),
+        lambda c: c.camera_rate_hz,
         f"{_hz(DEFAULTS.camera_rate_hz)}, one per camera frame, stamped with capture sim time",
     ),
     KeyRow(
-        "controller_timing", "handover/{rig}/controller/timing", "ControllerTiming",
-        "controller", ("harness", "bench", "recorder"), lambda c: 1.0 / (c.period_s * TIMING_BATCH_TICKS),
+        "controller_timing",
+        "handover/{rig}/controller/timing",
+        "ControllerTiming",
+        "controller",
+        ("harness", "bench", "recorder", "viewer"),
+        lambda c: 1.0 / (c.period_s * TIMING_BATCH_TICKS),
         f"{_hz(1.0 / (_T * TIMING_BATCH_TICKS))}: per-tick records batched every {TIMING_BATCH_TICKS} ticks",
     ),
     KeyRow(
-        "controller_state", "handover/{rig}/controller/state", "ControllerState",
-        "controller", ("harness", "recorder"), lambda c: 1.0 / (STATE_EVERY_TICKS * c.period_s),
+        "controller_state",
+        "handover/{rig}/controller/state",
+        "ControllerState",
+        "controller",
+        ("harness", "recorder", "viewer"),
+        lambda c: 1.0 / (STATE_EVERY_TICKS * c.period_s),
         f"{_hz(1.0 / (STATE_EVERY_TICKS * _T))}: every {STATE_EVERY_TICKS}rd tick and on every phase change "
         f"(phase, rho, forces, estimates, fault)",
     ),
     KeyRow(
-        "ground_truth", "handover/{rig}/eval/ground_truth", "GroundTruth",
-        "plant", ("harness", "recorder"), lambda c: 1.0 / c.period_s,
+        "ground_truth",
+        "handover/{rig}/eval/ground_truth",
+        "GroundTruth",
+        "plant",
+        ("harness", "recorder", "viewer"),
+        lambda c: 1.0 / c.period_s,
         f"{_hz(1.0 / _T)}: once per control period; evaluation only, the controller never subscribes",
     ),
     KeyRow(
-        "bench_ping", "handover/{rig}/bench/ping", "raw bytes",
-        "bench", ("bench",), None, "benchmark only: raw Zenoh ping-pong baseline (bench/bench_zenoh.py)",
+        "bench_ping",
+        "handover/{rig}/bench/ping",
+        "raw bytes",
+        "bench",
+        ("bench",),
+        None,
+        "benchmark only: raw Zenoh ping-pong baseline (bench/bench_zenoh.py)",
         kind="raw",
     ),
     KeyRow(
-        "bench_pong", "handover/{rig}/bench/pong", "raw bytes",
-        "bench", ("bench",), None, "benchmark only: the echo of bench_ping", kind="raw",
+        "bench_pong",
+        "handover/{rig}/bench/pong",
+        "raw bytes",
+        "bench",
+        ("bench",),
+        None,
+        "benchmark only: the echo of bench_ping",
+        kind="raw",
     ),
     KeyRow(
-        "status", "handover/{rig}/{service}/status", "status dict (JSON)",
-        "each service", ("harness", "handover CLI"), None,
-        "queryable: answers get() with version, rig, rates, counters, declared keys, phase/fault",
-        kind="queryable", per_service=True,
+        "status",
+        "handover/{rig}/{service}/status",
+        "status dict (JSON)",
+        "each service",
+        ("harness", "handover CLI"),
+        None,
+        "queryable: answers get() with version, rig, rates, counters, declared keys, status_phase/fault",
+        kind="queryable",
+        per_service=True,
     ),
     KeyRow(
-        "alive", "handover/{rig}/{service}/alive", "liveliness token",
-        "each service", ("harness", "handover CLI"), None,
+        "alive",
+        "handover/{rig}/{service}/alive",
+        "liveliness token",
+        "each service",
+        ("harness", "handover CLI"),
+        None,
         "declared last, once the service is ready; DELETE when it dies",
-        kind="liveliness", per_service=True,
+        kind="liveliness",
+        per_service=True,
     ),
 )
 """The whole system in one tuple: every key, its message, publisher, subscribers and rate."""
@@ -222,16 +287,16 @@ def _check_chunk(what: str, value: str) -> str:
     return value
 
 
-def key(name: str, rig: str = DEFAULT_RIG_NAME, arm: str | None = None, service: str | None = None) -> str:
+def key(name: str, rig: str = DEFAULT_RIG_NAME, arm: Arm | None = None, service: str | None = None) -> str:
     """The key expression of row ``name`` for ``rig`` (and ``arm`` for per-arm rows, ``service`` for
     per-service rows). Raises ConfigError for a missing or unexpected arm/service."""
     r = row(name)
     _check_chunk("rig", rig)
     fields = {"rig": rig}
     if r.per_arm:
-        if arm not in ARMS:
-            raise ConfigError(f"key {name!r} is per arm: arm must be one of {ARMS}, got {arm!r}")
-        fields["arm"] = arm
+        if not isinstance(arm, Arm):
+            raise ConfigError(f"key {name!r} is per arm: arm must be an Arm, got {arm!r}")
+        fields["arm"] = arm.key
     elif arm is not None:
         raise ConfigError(f"key {name!r} is not per arm, got arm={arm!r}")
     if r.per_service:
@@ -266,12 +331,69 @@ def status_key(service: str, rig: str = DEFAULT_RIG_NAME) -> str:
     return key("status", rig, service=service)
 
 
-def arm_from_key(key_expr: str) -> str:
-    """The arm chunk of a per-arm key (``handover/rig0/controller/arm2/torque_cmd`` -> ``arm2``)."""
+def _fields_of(key_expr: str) -> tuple[KeyRow, dict[str, str]] | None:
+    """The wiring row whose pattern concrete ``key_expr`` matches and the chunks it fills
+    (``rig``, and ``arm`` or ``service``); None when no row matches. The one key parser."""
+    got = str(key_expr).split("/")
+    for r in WIRING:
+        parts = r.pattern.split("/")
+        if len(parts) != len(got):
+            continue
+        fields = {p[1:-1]: g for p, g in zip(parts, got) if p.startswith("{")}
+        if (
+            all(p == g for p, g in zip(parts, got) if not p.startswith("{"))
+            and fields.get("arm", ARM_KEYS[0]) in ARM_KEYS
+        ):
+            return r, fields
+    return None
+
+
+def row_of(key_expr: str, rig: str | None = None) -> KeyRow | None:
+    """The wiring row of concrete ``key_expr`` (``handover/rig0/plant/fault`` -> the ``plant_fault``
+    row); None when it is no key of the table, or (``rig`` given) of another rig."""
+    found = _fields_of(key_expr)
+    if found is None or (rig is not None and found[1]["rig"] != rig):
+        return None
+    return found[0]
+
+
+def _chunk_of(key_expr: str, chunk: str, what: str) -> str:
+    found = _fields_of(key_expr)
+    if found is None or chunk not in found[1]:
+        raise ConfigError(f"{key_expr!r} is not a {what} key of the wiring table")
+    return found[1][chunk]
+
+
+def arm_of(key_expr: str) -> Arm:
+    """The arm of a per-arm key (``handover/rig0/controller/arm2/torque_cmd`` -> ``Arm.ARM2``);
+    ConfigError for any other key."""
+    return Arm.from_key(_chunk_of(key_expr, "arm", "per-arm"))
+
+
+def service_of(key_expr: str) -> str:
+    """The service chunk of a per-service key (``handover/rig0/plant/alive`` -> ``plant``, the
+    ``status`` and ``alive`` rows); ConfigError for any other key."""
+    return _chunk_of(key_expr, "service", "per-service")
+
+
+def admin_transports(zid: str) -> str:
+    """Key expression of a Zenoh session's own transports in its admin space
+    (``@/<zid>/session/transport/unicast/**``): one reply per peer and one per link of each."""
+    return f"@/{zid}/session/transport/unicast/**"
+
+
+def transport_of(key_expr: str) -> tuple[str, bool] | None:
+    """A reply key of :func:`admin_transports` as (peer zid, whether it describes one of the peer's
+    links): ``@/<zid>/session/transport/unicast/<peer>`` -> (peer, False),
+    ``.../<peer>/link/<link id>`` -> (peer, True); None for any other key."""
     parts = str(key_expr).split("/")
-    if len(parts) < 5 or parts[3] not in ARMS:
-        raise ConfigError(f"{key_expr!r} is not a per-arm key")
-    return parts[3]
+    if parts[:1] != ["@"] or parts[2:5] != ["session", "transport", "unicast"]:
+        return None
+    if len(parts) == 6:
+        return parts[5], False
+    if len(parts) == 8 and parts[6] == "link":
+        return parts[5], True
+    return None
 
 
 def is_eval_key(key_expr: str, rig: str = DEFAULT_RIG_NAME) -> bool:
@@ -315,9 +437,9 @@ def under_rig(key_expr: str, rig: str = DEFAULT_RIG_NAME) -> str:
     return prefix(rig) + key_expr.lstrip("/")
 
 
-def topic(name: str, arm: str | None = None, service: str | None = None) -> str:
+def topic(name: str, arm: Arm | None = None, service: str | None = None) -> str:
     """The recording channel of row ``name``: its key below ``handover/<rig>`` (``/eval/ground_truth``)."""
-    return key(name, "RIG", arm=arm, service=service)[len(f"{ROOT}/RIG"):]
+    return key(name, "RIG", arm=arm, service=service)[len(f"{ROOT}/RIG") :]
 
 
 def topic_for_key(key_expr: str, rig: str) -> str:
@@ -326,7 +448,7 @@ def topic_for_key(key_expr: str, rig: str) -> str:
     key_expr = str(key_expr)
     if not key_expr.startswith(p) or len(key_expr) == len(p):
         raise ConfigError(f"key {key_expr!r} is not under {p}")
-    return "/" + key_expr[len(p):]
+    return "/" + key_expr[len(p) :]
 
 
 def key_for_topic(topic_: str, rig: str) -> str:

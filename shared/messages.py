@@ -19,9 +19,12 @@ order, which decodes faster than raw bytes for small sizes (a numpy call costs
 more than checking six floats in Python); camera frames travel as raw bytes
 (a 320x240x3 frame as a list costs ~12 ms to pack, as bytes ~25 us).
 
-``decode`` validates the type tag, schema version, presence and type of every
-field, array lengths and finiteness, and raises :class:`~shared.errors.MessageError`
-whose message names the message type and the field. Decoded arrays are read-only
+``decode`` validates the type tag, schema version (an ``int`` equal to :data:`SCHEMA_VERSION`: not
+``4.0``, not ``True``), presence and type of every field, ranges (the nanosecond clocks within
+``[0,`` :data:`MONO_NS_MAX` ``]``), array lengths and finiteness, and raises
+:class:`~shared.errors.MessageError` whose message names the message type and the field; a message
+with an ``arm`` field is also checked against the key it came on (:func:`check_key`, which the
+inboxes of :mod:`shared.service_io` call). Decoded arrays are read-only
 numpy arrays. ``encode`` checks shapes (a programming error on the sender side
 raises MessageError too) but leaves finiteness to the receiver, which is the one
 that must refuse to act on a NaN.
@@ -29,23 +32,30 @@ that must refuse to act on a NaN.
 
 from __future__ import annotations
 
+import functools
 import math
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
-from typing import Any, Callable, ClassVar, Self
+from typing import Any, ClassVar, Self, TypeVar, dataclass_transform
 
 import msgpack
 import numpy as np
 
-from shared.errors import MessageError
-from shared.keys import ARMS
+from shared.arms import ARM_KEYS, Arm
+from shared.errors import ConfigError, MessageError
+from shared.keys import arm_of
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """Wire schema version; bump on any incompatible field change (2: JointState carries both arms;
-3: the header carries the sender's ``epoch``; 4: TorqueCommand carries ``t_recv_ns``)."""
+3: the header carries the sender's ``epoch``; 4: TorqueCommand carries ``t_recv_ns``; 5: the plant's
+health message is ``PlantFault``, was ``PlantStatus``: the type name is on the wire)."""
 
 EPOCH_MAX = 2**64 - 1
+MONO_NS_MAX = 2**63 - 1
+"""Largest accepted ``t_mono_ns`` / ``t_recv_ns`` (ns of a monotonic clock): the int64 range of
+``time.monotonic_ns()`` and of the records that store it (292 years of uptime)."""
 PROCESS_EPOCH = secrets.randbits(64)
 """This process's epoch: a random 64-bit id chosen at start (import), the default ``epoch`` of every
 message it builds. A sender restarted is a new epoch; a receiver binds to the epoch it starts with."""
@@ -132,6 +142,24 @@ def _str_codec(choices: tuple[str, ...] | None = None, max_len: int = 256) -> tu
 
     def enc(v: Any, where: str) -> str:
         return dec(v, where)
+
+    return enc, dec
+
+
+def _arm_codec() -> tuple[Encoder, Decoder]:
+    """An :class:`~shared.arms.Arm`, on the wire as its key (``"arm1"``)."""
+
+    def dec(v: Any, where: str) -> Arm:
+        if type(v) is not str:
+            raise _fail(where, f"expected str, got {type(v).__name__}")
+        if v not in ARM_KEYS:
+            raise _fail(where, f"expected one of {ARM_KEYS}, got {v!r}")
+        return Arm.from_key(v)
+
+    def enc(v: Any, where: str) -> str:
+        if not isinstance(v, Arm):
+            raise _fail(where, f"expected an Arm, got {v!r}")
+        return v.key
 
     return enc, dec
 
@@ -233,7 +261,7 @@ def codec(kind: tuple[Encoder, Decoder], default: Any = _NO_DEFAULT) -> Any:
 _HEADER_CODECS = {
     "seq": _int_codec(minimum=0),
     "t_sim_s": _float_codec(),
-    "t_mono_ns": _int_codec(minimum=0),
+    "t_mono_ns": _int_codec(minimum=0, maximum=MONO_NS_MAX),
     "epoch": _int_codec(minimum=0, maximum=EPOCH_MAX),
 }
 
@@ -272,7 +300,7 @@ class Message:
         tag = cls._tag
         try:
             d = _unpackb(data)
-        except Exception as exc:  # msgpack raises several unrelated types on garbage
+        except Exception as exc:  # noqa: BLE001 - msgpack raises several unrelated types on garbage
             raise MessageError(f"{tag}: payload is not valid msgpack ({type(exc).__name__}: {exc})") from None
         if type(d) is not dict:
             raise MessageError(f"{tag}: payload is not a msgpack map (got {type(d).__name__})")
@@ -280,7 +308,7 @@ class Message:
         if got_tag != tag:
             raise MessageError(f"{tag}.type: expected message type {tag!r}, got {got_tag!r}")
         schema = d.get("schema")
-        if schema != SCHEMA_VERSION:
+        if type(schema) is not int or schema != SCHEMA_VERSION:  # 4.0 == 4 and True == 1 in Python
             raise MessageError(f"{tag}.schema: expected schema version {SCHEMA_VERSION}, got {schema!r}")
         kwargs = {}
         for name, where, _enc, dec in cls._codecs:
@@ -297,8 +325,17 @@ class Message:
         return msg
 
 
-def message(cls: type) -> type:
-    """Class decorator: make ``cls`` a frozen message dataclass and build its codec table."""
+_M = TypeVar("_M", bound=Message)
+
+
+@dataclass_transform(frozen_default=True, kw_only_default=True, eq_default=False, field_specifiers=(codec, field))
+def message(cls: type[_M]) -> type[_M]:
+    """Class decorator: make ``cls`` a frozen message dataclass and build its codec table.
+
+    ``dataclass_transform`` tells type checkers what the decorator makes of the class: keyword-only,
+    frozen dataclass fields, with :func:`codec` (like ``dataclasses.field``) marking each field and
+    its default, so ``JointState(k=..., q=..., qd=...)`` is checked against the declared fields.
+    """
     cls = dataclass(frozen=True, slots=True, kw_only=True, eq=False)(cls)
     table = []
     for f in fields(cls):
@@ -340,7 +377,7 @@ def parse_encoding(encoding: str) -> tuple[str, int] | None:
     prefix = ENCODING_NAMESPACE + "."
     if not name.startswith(prefix) or not slash or not version.isdigit():
         return None
-    return name[len(prefix):], int(version)
+    return name[len(prefix) :], int(version)
 
 
 def decode_declared(data: bytes, encoding: str) -> Message:
@@ -349,8 +386,10 @@ def decode_declared(data: bytes, encoding: str) -> Message:
     does not match it."""
     parsed = parse_encoding(encoding)
     if parsed is None:
-        raise MessageError(f"encoding {str(encoding)!r}: not a rig message encoding "
-                           f"({MSGPACK_MIME};{ENCODING_NAMESPACE}.<Type>/<schema>)")
+        raise MessageError(
+            f"encoding {str(encoding)!r}: not a rig message encoding "
+            f"({MSGPACK_MIME};{ENCODING_NAMESPACE}.<Type>/<schema>)"
+        )
     name, version = parsed
     cls = MESSAGE_TYPES.get(name)
     if cls is None:
@@ -364,7 +403,7 @@ def decode_any(data: bytes) -> Message:
     """Decode a message of any registered type (recorders, debugging); MessageError if unknown."""
     try:
         d = _unpackb(data)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - as in Message.decode: msgpack's errors have no common base
         raise MessageError(f"payload is not valid msgpack ({type(exc).__name__}: {exc})") from None
     tag = d.get("type") if type(d) is dict else None
     cls = MESSAGE_TYPES.get(tag) if type(tag) is str else None
@@ -373,7 +412,29 @@ def decode_any(data: bytes) -> Message:
     return cls.decode(data)
 
 
-_ARM = _str_codec(ARMS)
+@functools.lru_cache(maxsize=64)  # a subscriber hears a handful of keys: parse each once, not per message
+def _arm_of_key(key_expr: str) -> Arm | None:
+    try:
+        return arm_of(key_expr)
+    except ConfigError:
+        return None
+
+
+def check_key(msg: Message, key_expr: str) -> None:
+    """Refuse (MessageError) a message whose ``arm`` field contradicts the key it came on: the
+    key's arm chunk (:func:`shared.keys.arm_of`) must be the message's ``arm``, and a message with an
+    ``arm`` must come on a per-arm key. Messages without an ``arm`` field pass."""
+    arm = getattr(msg, "arm", None)
+    if arm is None:
+        return
+    on = _arm_of_key(str(key_expr))
+    if on is None:
+        raise MessageError(f"{msg._tag}.arm: {str(arm)!r} came on {str(key_expr)!r}, no per-arm key")
+    if on != arm:
+        raise MessageError(f"{msg._tag}.arm: {str(arm)!r} contradicts the key it came on ({key_expr}: {on})")
+
+
+_ARM = _arm_codec()
 _V6 = _f64_codec((6,))
 _V2 = _f64_codec((2,))
 _V3 = _f64_codec((3,))
@@ -388,7 +449,7 @@ MAX_FRAME_BYTES = 1920 * 1080 * 3
 @message
 class JointState(Message):
     """Encoder readings of both arms at one physics step: ``q`` (2, 6) rad, ``qd`` (2, 6) rad/s,
-    row i the arm ``keys.ARMS[i]`` (arm1, arm2).
+    row ``i`` the arm ``Arm(i)`` (arm1, arm2).
 
     ``k`` is the control period index the sample belongs to (``floor(t_sim_s / 3 ms)``);
     in lockstep the plant waits at the start of period ``k`` for ``TorqueCommand(k)``.
@@ -413,17 +474,17 @@ class TorqueCommand(Message):
     round trip, the controller's residence and the clock offset without comparing two clocks.
     """
 
-    arm: str = codec(_ARM)
+    arm: Arm = codec(_ARM)
     k: int = codec(_int_codec(minimum=0))
     tau: np.ndarray = codec(_V6)
-    t_recv_ns: int = codec(_int_codec(minimum=0), default=0)
+    t_recv_ns: int = codec(_int_codec(minimum=0, maximum=MONO_NS_MAX), default=0)
 
 
 @message
 class GripCommand(Message):
     """Close (grasp the pendulum base) or open one arm's gripper; ``request_id`` is echoed in GripStatus."""
 
-    arm: str = codec(_ARM)
+    arm: Arm = codec(_ARM)
     close: bool = codec(_bool_codec())
     request_id: int = codec(_int_codec(minimum=0))
 
@@ -435,7 +496,7 @@ class GripStatus(Message):
     ``request_id`` is the last handled GripCommand's id, -1 before any.
     """
 
-    arm: str = codec(_ARM)
+    arm: Arm = codec(_ARM)
     closed: bool = codec(_bool_codec())
     accepted: bool = codec(_bool_codec())
     reason: str = codec(_str_codec())
@@ -538,9 +599,9 @@ torques, the plant's watchdog holds, and ``handover up`` ends the run."""
 
 @message
 class ControllerState(Message):
-    """Controller telemetry: ``phase`` (the hand-over phase, or :data:`ABORTED_PHASE`), DBF weights ``rho`` (2,), hand forces ``f_W_hand`` (2, 3) N
-    (row i: arm i+1, world frame), pendulum angle estimate ``theta_hat`` (2,) rad (about x, y),
-    base position estimate ``p_W_base_hat`` (3,) m, ``fault`` ("" when none), tick ``k``."""
+    """Controller telemetry: ``phase`` (the hand-over phase, or :data:`ABORTED_PHASE`), DBF weights ``rho`` (2,),
+    hand forces ``f_W_hand`` (2, 3) N (row i: arm i+1, world frame), pendulum angle estimate ``theta_hat`` (2,) rad
+    (about x, y), base position estimate ``p_W_base_hat`` (3,) m, ``fault`` ("" when none), tick ``k``."""
 
     k: int = codec(_int_codec(minimum=0))
     phase: str = codec(_str_codec(max_len=64))
@@ -573,8 +634,10 @@ class GroundTruth(Message):
 
 
 @message
-class PlantStatus(Message):
-    """Plant health: ``watchdog_engaged`` (commands stale, arms holding), ``lockstep`` mode, ``reason``."""
+class PlantFault(Message):
+    """The plant's faults (row ``plant_fault``, key ``plant/fault``): ``watchdog_engaged`` (the
+    watchdog's hold: torque commands stale, the arms held in place; also set when the physics
+    diverged), ``lockstep`` mode, ``reason`` (why, "" when neither)."""
 
     watchdog_engaged: bool = codec(_bool_codec())
     lockstep: bool = codec(_bool_codec())

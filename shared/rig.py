@@ -34,14 +34,16 @@ from math import pi
 
 import mujoco
 import numpy as np
+import numpy.typing as npt
 import scipy.optimize
 
+from shared.arms import ARMS, Arm
+from shared.config import PHYSICS_STEP_S
 from shared.errors import ConfigError
 from shared.paper import G_MPS2, PendulumParams
 from shared.pendulum import SIGMA_PENDULUM
 from shared.puma560 import PUMA560, Puma560
 
-ARMS = (1, 2)
 N_ARM_JOINTS = 6
 
 DEFAULT_PENDULUM: PendulumParams = SIGMA_PENDULUM
@@ -51,40 +53,40 @@ ORANGE_RED_RGBA = (1.0, 0.27, 0.0, 1.0)
 """Tip marker colour: saturated orange-red, easy to segment in HSV (hue ~ 8 deg)."""
 
 
-def arm_prefix(arm: int) -> str:
-    """Name prefix of arm ``arm`` (1 or 2), e.g. ``"arm1/"``."""
-    if arm not in ARMS:
-        raise ConfigError(f"arm must be 1 or 2, got {arm!r}")
-    return f"arm{arm}/"
+def arm_prefix(arm: Arm) -> str:
+    """Name prefix of arm ``arm``, e.g. ``"arm1/"``; ConfigError for anything but an :class:`Arm`."""
+    if not isinstance(arm, Arm):
+        raise ConfigError(f"arm must be an Arm, got {arm!r}")
+    return f"{arm.key}/"
 
 
-def joint_names(arm: int) -> tuple[str, ...]:
+def joint_names(arm: Arm) -> tuple[str, ...]:
     """Joint names ``armK/j1`` .. ``armK/j6`` of arm ``arm``."""
     p = arm_prefix(arm)
     return tuple(f"{p}j{i}" for i in range(1, N_ARM_JOINTS + 1))
 
 
-def actuator_names(arm: int) -> tuple[str, ...]:
+def actuator_names(arm: Arm) -> tuple[str, ...]:
     """Torque motor names ``armK/m1`` .. ``armK/m6`` of arm ``arm``."""
     p = arm_prefix(arm)
     return tuple(f"{p}m{i}" for i in range(1, N_ARM_JOINTS + 1))
 
 
-def hand_name(arm: int) -> str:
+def hand_name(arm: Arm) -> str:
     """Name of the hand body and of the hand site of arm ``arm`` (``armK/hand``)."""
     return f"{arm_prefix(arm)}hand"
 
 
-def handle_name(arm: int) -> str:
+def handle_name(arm: Arm) -> str:
     """Name of the handle site on the base that arm ``arm`` grasps (``handleK``)."""
     arm_prefix(arm)
-    return f"handle{arm}"
+    return f"handle{arm.number}"
 
 
-def grasp_name(arm: int) -> str:
+def grasp_name(arm: Arm) -> str:
     """Name of the weld equality of arm ``arm`` (``graspK``)."""
     arm_prefix(arm)
-    return f"grasp{arm}"
+    return f"grasp{arm.number}"
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,11 @@ class RigParams:
     it along -x / +x; the pendulum pivot is ``pivot_height_m`` above the base centre.
     ``tool_length_m`` is the hand site's distance from the wrist centre along z_6.
     ``weld_solref``/``weld_solimp``: MuJoCo soft-constraint parameters of the grasp welds.
+
+    Model error (:mod:`shared.model_error`; the defaults: none, the nominal rig): ``puma_by_arm``, each
+    arm's own Puma 560 (None: both are ``arm``); ``camera_pos_offset_m`` (3,) m and
+    ``camera_rotvec_rad`` (3,) rad, the overhead camera's pose error (world); ``handle_offsets_m``
+    (2, 3) m, each handle's grasp point error in the base frame.
     """
 
     pendulum: PendulumParams = DEFAULT_PENDULUM
@@ -112,11 +119,20 @@ class RigParams:
     tip_marker_radius_m: float = 0.025
     camera_height_m: float = 2.8
     camera_fovy_deg: float = 45.0
-    timestep_s: float = 0.001
+    timestep_s: float = PHYSICS_STEP_S
     integrator: int = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
     weld_solref: tuple[float, float] = (0.004, 1.0)
     weld_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
     home_retract_m: float = 0.20
+    puma_by_arm: tuple[Puma560, Puma560] | None = None
+    camera_pos_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    camera_rotvec_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    handle_offsets_m: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+    def puma(self, arm: Arm) -> Puma560:
+        """Arm ``arm``'s Puma 560 parameters (``arm`` unless ``puma_by_arm`` gives each its own)."""
+        arm_prefix(arm)
+        return self.arm if self.puma_by_arm is None else self.puma_by_arm[arm]
 
 
 DEFAULT_PARAMS = RigParams()
@@ -149,16 +165,31 @@ def _rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def mount_pose(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
+def _rotvec_matrix(rotvec: npt.ArrayLike) -> np.ndarray:
+    """The rotation (3, 3) of rotation vector ``rotvec`` (3,) rad (the identity for zero)."""
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, np.array([1.0, 0.0, 0.0]), 0.0)
+    v = np.asarray(rotvec, dtype=float)
+    angle = float(np.linalg.norm(v))
+    if angle > 0.0:
+        mujoco.mju_axisAngle2Quat(quat, v / angle, angle)
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, quat)
+    return R.reshape(3, 3)
+
+
+def mount_pose(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """World pose ``(p_W_mount (3,), R_W_mount (3, 3))`` of arm ``arm``'s DH frame 0."""
     arm_prefix(arm)
-    sign = -1.0 if arm == 1 else 1.0
+    sign = -1.0 if arm is Arm.ARM1 else 1.0
     p = np.array([sign * params.mount_offset_x_m, 0.0, params.shoulder_height_m])
-    R = _rot_z(0.0 if arm == 1 else pi)
+    R = _rot_z(0.0 if arm is Arm.ARM1 else pi)
     return p, R
 
 
-def _set_inertial(body: mujoco.MjsBody, mass: float, ipos, R_body_principal: np.ndarray, inertia) -> None:
+def _set_inertial(
+    body: mujoco.MjsBody, mass: float, ipos: npt.ArrayLike, R_body_principal: np.ndarray, inertia: npt.ArrayLike
+) -> None:
     body.explicitinertial = True
     body.mass = float(mass)
     body.ipos = np.asarray(ipos, dtype=float)
@@ -183,23 +214,24 @@ def _make_physical(inertia: np.ndarray) -> np.ndarray:
     return inertia
 
 
-def _visual(geom: mujoco.MjsGeom, rgba) -> None:
+def _visual(geom: mujoco.MjsGeom, rgba: npt.ArrayLike) -> None:
     # Contacts are off for everything the arms touch: only the welds couple the bodies.
     geom.contype = 0
     geom.conaffinity = 0
     geom.rgba = np.asarray(rgba, dtype=float)
 
 
-def build_arm_spec(params: RigParams = DEFAULT_PARAMS) -> mujoco.MjSpec:
+def build_arm_spec(params: RigParams = DEFAULT_PARAMS, puma: Puma560 | None = None) -> mujoco.MjSpec:
     """One Puma 560 arm in its own spec, DH frame 0 at the spec's world origin.
 
     Body ``link{i}`` has the frame ``i-1`` of the standard DH convention rotated by
     ``q_i`` about its z axis (joint ``j{i}``); its inertial frame is link frame ``i``
     (``Tz(d_i) Tx(a_i) Rx(alpha_i)`` from the body frame). Motor ``m{i}`` drives ``j{i}``
     with unit gear. Body and site ``hand`` sit ``tool_length_m`` along z_6 from the wrist
-    centre. Names carry no prefix; :func:`build_rig` attaches with ``armK/``.
+    centre. Names carry no prefix; :func:`build_rig` attaches with ``armK/``. ``puma``: the arm's
+    parameters (None: ``params.arm``).
     """
-    puma = params.arm
+    puma = params.arm if puma is None else puma
     spec = mujoco.MjSpec()
     spec.compiler.degree = False
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
@@ -246,14 +278,20 @@ def build_arm_spec(params: RigParams = DEFAULT_PARAMS) -> mujoco.MjSpec:
         _set_inertial(body, mass, p_link + R_link @ puma.links.r_L_com_m[i], R_link, inertia)
         colour = colours[i % 2]
         if abs(d) > 1e-6:
-            _visual(body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.045, 0, 0], fromto=[0, 0, 0, 0, 0, d]), colour)
+            _visual(
+                body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.045, 0, 0], fromto=[0, 0, 0, 0, 0, d]), colour
+            )
         if abs(a) > 1e-6:
-            _visual(body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.05, 0, 0], fromto=[0, 0, d, a, 0, d]), colour)
+            _visual(
+                body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.05, 0, 0], fromto=[0, 0, d, a, 0, d]), colour
+            )
         _visual(body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.05 if i < 3 else 0.035, 0, 0]), colour)
         T_pos, T_rot = p_link, R_link
         parent = body
 
-    hand = parent.add_body(name="hand", pos=T_pos + T_rot @ np.array([0.0, 0.0, params.tool_length_m]), quat=_rot_quat(T_rot))
+    hand = parent.add_body(
+        name="hand", pos=T_pos + T_rot @ np.array([0.0, 0.0, params.tool_length_m]), quat=_rot_quat(T_rot)
+    )
     _visual(
         hand.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.015, 0.03], pos=[0, 0, -0.035]),
         (0.15, 0.15, 0.15, 1),
@@ -285,17 +323,18 @@ def _new_world_spec(params: RigParams) -> mujoco.MjSpec:
     return spec
 
 
-def _attach_arm(spec: mujoco.MjSpec, arm_spec: mujoco.MjSpec, arm: int, params: RigParams) -> None:
+def _attach_arm(spec: mujoco.MjSpec, arm_spec: mujoco.MjSpec, arm: Arm, params: RigParams) -> None:
     p, R = mount_pose(arm, params)
     frame = spec.worldbody.add_frame(pos=p, quat=_rot_quat(R))
     spec.attach(arm_spec, prefix=arm_prefix(arm), frame=frame)
 
 
-def handle_pose_B(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
+def handle_pose_B(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """Pose ``(p_B_handle (3,), R_B_handle (3, 3))`` of handle ``arm`` in the base frame ``B``."""
     _, R_W_mount = mount_pose(arm, params)
-    sign = -1.0 if arm == 1 else 1.0
-    return np.array([sign * params.handle_offset_m, 0.0, 0.0]), R_W_mount @ _R_MOUNT_GRASP
+    sign = -1.0 if arm is Arm.ARM1 else 1.0
+    p_B = np.array([sign * params.handle_offset_m, 0.0, 0.0]) + params.handle_offsets_m[arm]
+    return p_B, R_W_mount @ _R_MOUNT_GRASP
 
 
 def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
@@ -315,11 +354,16 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
     floor.rgba = [0.55, 0.6, 0.55, 1.0]
     spec.worldbody.add_light(pos=[0, 0, 3.0], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
     # Overhead camera: identity orientation looks along -z_W; image right = +x_W, image up = +y_W.
-    spec.worldbody.add_camera(name="overhead", pos=[0, 0, params.camera_height_m], fovy=params.camera_fovy_deg)
+    spec.worldbody.add_camera(
+        name="overhead",
+        pos=np.array([0, 0, params.camera_height_m]) + params.camera_pos_offset_m,
+        quat=_rot_quat(_rotvec_matrix(params.camera_rotvec_rad)),
+        fovy=params.camera_fovy_deg,
+    )
 
-    arm_spec = build_arm_spec(params)
+    arm_spec = build_arm_spec(params) if params.puma_by_arm is None else None
     for arm in ARMS:
-        _attach_arm(spec, arm_spec, arm, params)
+        _attach_arm(spec, arm_spec or build_arm_spec(params, params.puma(arm)), arm, params)
 
     hx, hy, hz = params.base_half_size_m
     base = spec.worldbody.add_body(name="base", pos=[0, 0, params.base_height_m])
@@ -338,7 +382,7 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
         sign = np.sign(p_B[0])
         _visual(
             base.add_geom(
-                name=f"handle{arm}",
+                name=f"handle{arm.number}",
                 type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                 size=[0.012, 0.5 * (params.handle_offset_m - hx), 0],
                 pos=[sign * 0.5 * (params.handle_offset_m + hx), 0, 0],
@@ -355,12 +399,17 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
     axial = 0.5 * pend.m_kg * r**2  # a thin rod's axial moment; irrelevant near upright
     _set_inertial(pendulum, pend.m_kg, [0, 0, pend.l_m], np.eye(3), [pend.J_kgm2, pend.J_kgm2, axial])
     _visual(
-        pendulum.add_geom(name="rod", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0], fromto=[0, 0, 0, 0, 0, 2 * pend.l_m]),
+        pendulum.add_geom(
+            name="rod", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0], fromto=[0, 0, 0, 0, 0, 2 * pend.l_m]
+        ),
         (0.85, 0.85, 0.85, 1),
     )
     _visual(
         pendulum.add_geom(
-            name="tip_marker", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[params.tip_marker_radius_m, 0, 0], pos=[0, 0, 2 * pend.l_m]
+            name="tip_marker",
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[params.tip_marker_radius_m, 0, 0],
+            pos=[0, 0, 2 * pend.l_m],
         ),
         ORANGE_RED_RGBA,
     )
@@ -405,7 +454,7 @@ def set_weld_relpose(
     row[10] = 1.0
 
 
-def build_single_arm_model(arm: int, params: RigParams = DEFAULT_PARAMS) -> mujoco.MjModel:
+def build_single_arm_model(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> mujoco.MjModel:
     """The controller's model of arm ``arm`` alone: fixed mount at the rig's mount pose.
 
     Same joints, inertias, armature, damping, motors and hand site as in the rig, with
@@ -413,16 +462,16 @@ def build_single_arm_model(arm: int, params: RigParams = DEFAULT_PARAMS) -> mujo
     ``M_i(q)``, bias forces and the hand Jacobian match the rig's arm exactly. nq = nv = 6.
     """
     spec = _new_world_spec(params)
-    _attach_arm(spec, build_arm_spec(params), arm, params)
+    _attach_arm(spec, build_arm_spec(params, params.puma(arm)), arm, params)
     return spec.compile()
 
 
-def arm_qpos_adr(model: mujoco.MjModel, arm: int) -> np.ndarray:
+def arm_qpos_adr(model: mujoco.MjModel, arm: Arm) -> np.ndarray:
     """qpos addresses (6,) of arm ``arm``'s joints in ``model``."""
     return np.array([model.jnt_qposadr[model.joint(n).id] for n in joint_names(arm)])
 
 
-def arm_dof_adr(model: mujoco.MjModel, arm: int) -> np.ndarray:
+def arm_dof_adr(model: mujoco.MjModel, arm: Arm) -> np.ndarray:
     """dof (qvel) addresses (6,) of arm ``arm``'s joints in ``model``."""
     return np.array([model.jnt_dofadr[model.joint(n).id] for n in joint_names(arm)])
 
@@ -440,7 +489,9 @@ def rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
     return v
 
 
-def site_pose_error(data: mujoco.MjData, site: str, p_W_target: np.ndarray, R_W_target: np.ndarray) -> tuple[float, float]:
+def site_pose_error(
+    data: mujoco.MjData, site: str, p_W_target: np.ndarray, R_W_target: np.ndarray
+) -> tuple[float, float]:
     """Position (m) and orientation (rad) distance of site ``site`` from a target pose (after kinematics)."""
     s = data.site(site)
     dp = float(np.linalg.norm(s.xpos - p_W_target))
@@ -451,7 +502,7 @@ def site_pose_error(data: mujoco.MjData, site: str, p_W_target: np.ndarray, R_W_
 def solve_arm_ik(
     model: mujoco.MjModel,
     data: mujoco.MjData,
-    arm: int,
+    arm: Arm,
     p_W_target: np.ndarray,
     R_W_target: np.ndarray,
     q0: np.ndarray,
@@ -488,11 +539,11 @@ def solve_arm_ik(
     residual(sol.x)
     dp, dr = site_pose_error(scratch, hand_name(arm), p_t, R_t)
     if dp > tol_m or dr > tol_rad:
-        raise ConfigError(f"IK for arm {arm} did not reach the target: {dp * 1e3:.3f} mm, {dr:.2e} rad off")
+        raise ConfigError(f"IK for {arm.key} did not reach the target: {dp * 1e3:.3f} mm, {dr:.2e} rad off")
     return sol.x
 
 
-def nominal_handle_pose_W(arm: int, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
+def nominal_handle_pose_W(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """World pose of handle ``arm`` with the base at its nominal pose (identity orientation)."""
     p_B, R_B = handle_pose_B(arm, params)
     return p_B + np.array([0.0, 0.0, params.base_height_m]), R_B
@@ -525,7 +576,7 @@ def initial_state(
     for arm in ARMS:
         p_W, R_W = nominal_handle_pose_W(arm, params)
         p_W = p_W + offset
-        if arm == 2:
+        if arm is Arm.ARM2:
             p_W = p_W - params.home_retract_m * R_W[:, 2]
         q = solve_arm_ik(model, data, arm, p_W, R_W, _Q_GUESS_RAD)
         qpos[arm_qpos_adr(model, arm)] = q

@@ -19,12 +19,14 @@ CPU every period; on a 2-core machine that CPU belongs to the other services. Se
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TypedDict
 
 import numpy as np
 
@@ -123,15 +125,11 @@ def enter_realtime(priority: int, log: logging.Logger) -> RealtimeReport:
 
 def reset_scheduling(cpus: tuple[int, ...] | None = None) -> None:
     """Back to SCHED_OTHER (and to ``cpus`` if given); errors are ignored like in try_realtime."""
-    try:
+    with contextlib.suppress(AttributeError, OSError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (AttributeError, OSError):
-        pass
     if cpus:
-        try:
+        with contextlib.suppress(AttributeError, OSError):
             os.sched_setaffinity(0, set(cpus))
-        except (AttributeError, OSError):
-            pass
 
 
 @dataclass(frozen=True)
@@ -173,15 +171,20 @@ class DeadlineClock:
     step's deadline costs lateness, not a step of sim time.
     """
 
-    def __init__(self, period_s: float, spin_us: float = 0.0,
-                 clock_ns: Callable[[], int] = time.monotonic_ns,
-                 sleep: Callable[[float], None] = time.sleep, late_ok_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        spin_us: float = 0.0,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        sleep: Callable[[float], None] = time.sleep,
+        late_ok_s: float = 0.0,
+    ) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         if not late_ok_s >= 0:
             raise ValueError(f"late_ok_s must be >= 0, got {late_ok_s}")
-        self.period_ns = int(round(period_s * 1e9))
-        self.late_ok_ns = int(round(late_ok_s * 1e9))
+        self.period_ns = round(period_s * 1e9)
+        self.late_ok_ns = round(late_ok_s * 1e9)
         self.spin_ns = int(spin_us * 1e3)
         self._clock_ns = clock_ns
         self._sleep = sleep
@@ -237,8 +240,7 @@ class Percentiles:
     mean: float
 
     def as_dict(self) -> dict[str, float]:
-        return {"n": self.n, "p50": self.p50, "p99": self.p99, "p99.9": self.p999, "max": self.max,
-                "mean": self.mean}
+        return {"n": self.n, "p50": self.p50, "p99": self.p99, "p99.9": self.p999, "max": self.max, "mean": self.mean}
 
 
 def percentiles(values: np.ndarray) -> Percentiles:
@@ -252,6 +254,18 @@ def percentiles(values: np.ndarray) -> Percentiles:
 
 
 FIGURES = ("lateness_us", "compute_us", "joint_age_ms", "tip_age_ms")
+
+
+class TimingBatch(TypedDict):
+    """The records of :meth:`TimingLog.drain`, one entry per tick (n,): the fields of a
+    :class:`~shared.messages.ControllerTiming` but its header."""
+
+    tick: np.ndarray
+    overrun: np.ndarray
+    lateness_us: np.ndarray
+    compute_us: np.ndarray
+    joint_age_ms: np.ndarray
+    tip_age_ms: np.ndarray
 
 
 @dataclass
@@ -281,8 +295,15 @@ class TimingLog:
             setattr(self, name, np.zeros(self.capacity, dtype=np.float64))
         self.overrun = np.zeros(self.capacity, dtype=np.bool_)
 
-    def record(self, tick: int, lateness_us: float, compute_us: float,
-               joint_age_ms: float = -1.0, tip_age_ms: float = -1.0, overrun: bool = False) -> None:
+    def record(
+        self,
+        tick: int,
+        lateness_us: float,
+        compute_us: float,
+        joint_age_ms: float = -1.0,
+        tip_age_ms: float = -1.0,
+        overrun: bool = False,
+    ) -> None:
         i = self.count % self.capacity
         self.tick[i] = tick
         self.lateness_us[i] = lateness_us
@@ -314,14 +335,18 @@ class TimingLog:
         """Records not yet returned by :meth:`drain`."""
         return self.count - self._drained
 
-    def drain(self) -> dict[str, np.ndarray]:
+    def drain(self) -> TimingBatch:
         """Copies of the records since the last drain (for a ControllerTiming batch)."""
         idx = self._window(self._drained)
         self._drained = self.count
-        out = {"tick": self.tick[idx], "overrun": self.overrun[idx]}
-        for name in FIGURES:
-            out[name] = getattr(self, name)[idx]
-        return out
+        return TimingBatch(
+            tick=self.tick[idx],
+            overrun=self.overrun[idx],
+            lateness_us=self.lateness_us[idx],
+            compute_us=self.compute_us[idx],
+            joint_age_ms=self.joint_age_ms[idx],
+            tip_age_ms=self.tip_age_ms[idx],
+        )
 
     def summary(self) -> dict[str, object]:
         """Percentiles of every figure and the overrun count (JSON-ready)."""
@@ -384,10 +409,8 @@ class AboveServices:
 
     def __exit__(self, *exc: object) -> None:
         if self._previous is not None:
-            try:
+            with contextlib.suppress(AttributeError, OSError, ValueError, OverflowError):
                 os.sched_setscheduler(0, self._previous[0], os.sched_param(self._previous[1]))
-            except (AttributeError, OSError, ValueError, OverflowError):
-                pass
             self._previous = None
 
 

@@ -9,10 +9,14 @@ Zenoh's own mechanisms, nothing on top:
 * **Mutual TLS**: the router listens on ``tls/localhost:PORT`` only and demands a client
   certificate signed by the CA; a process without one cannot open a client session.
 * **Access control** (:func:`acl_json`), on the router, default deny: every identity may declare
-  subscribers, queryables, liveliness tokens and liveliness subscribers, query and reply, and
-  receive every put; a put (or delete) reaches the router only from the identity that the
-  wiring table (:data:`shared.keys.WIRING`, its publisher column) names as the publisher of that
-  key. The tools of :data:`shared.keys.TOOLS` share the ``tool`` identity.
+  subscribers and liveliness subscribers, query and ask for liveliness, and receive every put,
+  reply, queryable and token; what an identity *sends in* is limited by the wiring table
+  (:data:`shared.keys.WIRING`): a put (or delete) reaches the router only from the identity that
+  the publisher column names as the publisher of that key (:func:`put_rights`), and a status
+  queryable, a reply to a status query and a liveliness token only from the identity whose own
+  ``<process>/status`` or ``<process>/alive`` key it is (:func:`presence_rights`), so no
+  certificate can fake another process's ``alive`` or answer for its ``status``. The tools of
+  :data:`shared.processes.TOOLS` share the ``tool`` identity.
 
 The ACL acts only on the node that holds it: peers connect to each other directly and would
 bypass it, so behind the router every process runs in ``mode: "client"``
@@ -32,9 +36,10 @@ import zenoh
 
 from shared import keys
 from shared.errors import ConfigError
+from shared.processes import SERVICES, TOOLS
 from shared.session import make_config
 
-IDENTITIES: tuple[str, ...] = ("plant", "vision", "controller", "router", "tool")
+IDENTITIES: tuple[str, ...] = (*SERVICES, "router", "tool")
 """Certificate identities (the CN): the three services, the router, and every tool."""
 
 ROUTER_HOST = "localhost"
@@ -48,21 +53,29 @@ KEY_MODE = 0o600
 CERT_MODE = 0o644
 
 EVERYONE_MESSAGES: tuple[str, ...] = (
-    "declare_subscriber", "declare_queryable", "query", "reply",
-    "liveliness_token", "liveliness_query", "declare_liveliness_subscriber",
+    "declare_subscriber",
+    "query",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
 )
-"""What every identity may do on every key, in both directions (subscribe, query, liveliness)."""
+"""What every identity may do on every key, in both directions (subscribe, query, ask liveliness)."""
 PUT_MESSAGES: tuple[str, ...] = ("put", "delete")
 """What only the wiring table's publisher of a key may send to the router."""
+QUERYABLE_MESSAGES: tuple[str, ...] = ("declare_queryable", "reply")
+"""What only the owner of a ``status`` key may send to the router (its queryable, its answers)."""
+TOKEN_MESSAGES: tuple[str, ...] = ("liveliness_token",)
+"""What only the owner of an ``alive`` key may send to the router."""
+DELIVERED_MESSAGES: tuple[str, ...] = (*PUT_MESSAGES, *QUERYABLE_MESSAGES, *TOKEN_MESSAGES)
+"""What the router passes on to every identity (egress) once it has let it in."""
 
 
 def identity_of(process: str) -> str:
     """The certificate identity of a wiring table process: a service is its own, a tool is ``tool``."""
-    if process in keys.SERVICES:
+    if process in SERVICES:
         return process
-    if process in keys.TOOLS:
+    if process in TOOLS:
         return "tool"
-    raise ConfigError(f"process {process!r} is neither a service {keys.SERVICES} nor a tool {keys.TOOLS}")
+    raise ConfigError(f"process {process!r} is neither a service {SERVICES} nor a tool {TOOLS}")
 
 
 @dataclass(frozen=True)
@@ -96,8 +109,9 @@ class CertPaths:
         need not be: nothing at run time signs); ConfigError naming the missing ones and how to make them."""
         missing = [p.name for p in self.all_files() if p != self.ca_key and not p.is_file()]
         if missing:
-            raise ConfigError(f"--certs {self.dir}: missing {', '.join(missing)}; make them with "
-                              f"'handover certs {self.dir}'")
+            raise ConfigError(
+                f"--certs {self.dir}: missing {', '.join(missing)}; make them with 'handover certs {self.dir}'"
+            )
         return self
 
 
@@ -126,16 +140,18 @@ def make_certs(directory: Path | str, force: bool = False, valid_days: int = CER
         raise ConfigError(f"{paths.dir} already holds {', '.join(existing)}; use --force to replace them")
     paths.dir.mkdir(parents=True, exist_ok=True, mode=0o700)
 
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     not_before, not_after = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=valid_days)
 
     def name(cn: str) -> x509.Name:
-        return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "handover rig"),
-                          x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+        return x509.Name(
+            [x509.NameAttribute(NameOID.ORGANIZATION_NAME, "handover rig"), x509.NameAttribute(NameOID.COMMON_NAME, cn)]
+        )
 
     def write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
-        pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                serialization.NoEncryption())
+        pem = key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+        )
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, KEY_MODE)
         with os.fdopen(fd, "wb") as f:
             f.write(pem)
@@ -147,13 +163,28 @@ def make_certs(directory: Path | str, force: bool = False, valid_days: int = CER
 
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_cert = (
-        x509.CertificateBuilder().subject_name(name("handover rig CA")).issuer_name(name("handover rig CA"))
-        .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-        .not_valid_before(not_before).not_valid_after(not_after)
+        x509.CertificateBuilder()
+        .subject_name(name("handover rig CA"))
+        .issuer_name(name("handover rig CA"))
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(not_before)
+        .not_valid_after(not_after)
         .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                     content_commitment=False, key_encipherment=False, data_encipherment=False,
-                                     key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
         .sign(ca_key, hashes.SHA256())
     )
@@ -162,12 +193,18 @@ def make_certs(directory: Path | str, force: bool = False, valid_days: int = CER
     for identity in IDENTITIES:
         key = ec.generate_private_key(ec.SECP256R1())
         builder = (
-            x509.CertificateBuilder().subject_name(name(identity)).issuer_name(ca_cert.subject)
-            .public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(not_before).not_valid_after(not_after)
+            x509.CertificateBuilder()
+            .subject_name(name(identity))
+            .issuer_name(ca_cert.subject)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(not_before)
+            .not_valid_after(not_after)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH, ExtendedKeyUsageOID.SERVER_AUTH]),
-                           critical=False)
+            .add_extension(
+                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH, ExtendedKeyUsageOID.SERVER_AUTH]),
+                critical=False,
+            )
             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
         )
         if identity == "router":
@@ -201,23 +238,63 @@ def put_rights(rig: str = keys.DEFAULT_RIG_NAME) -> dict[str, tuple[str, ...]]:
     return {identity: tuple(sorted(kes)) for identity, kes in sorted(rights.items())}
 
 
+PRESENCE_KINDS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "queryable": ("status", QUERYABLE_MESSAGES),
+    "liveliness": ("token", TOKEN_MESSAGES),
+}
+"""Wiring row kind of a per-service row -> (the right's name in :func:`presence_rights`, its messages)."""
+
+
+def presence_rights(rig: str = keys.DEFAULT_RIG_NAME) -> dict[str, dict[str, tuple[str, ...]]]:
+    """Identity -> ``{"status": keys, "token": keys}``: the concrete key of each per-service row of
+    the wiring table (``<process>/status``, ``<process>/alive``) for each process it speaks for (a
+    service its own, the ``tool`` identity every tool of :data:`shared.TOOLS`). An identity may
+    declare a queryable and reply only on its ``status`` keys, a liveliness token only on its
+    ``token`` keys. Sorted, without duplicates."""
+    rights: dict[str, dict[str, set[str]]] = {}
+    for r in keys.WIRING:
+        if not r.per_service:
+            continue
+        right = PRESENCE_KINDS[r.kind][0]
+        for process in (*SERVICES, *TOOLS):
+            mine = rights.setdefault(identity_of(process), {}).setdefault(right, set())
+            mine.add(keys.key(r.name, rig, service=process))
+    return {
+        identity: {right: tuple(sorted(kes)) for right, kes in sorted(by.items())}
+        for identity, by in sorted(rights.items())
+    }
+
+
+def _rule(rule_id: str, flows: list[str], messages: tuple[str, ...], key_exprs: list[str]) -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": flows, "messages": list(messages), "key_exprs": key_exprs}
+
+
 def acl_json(rig: str = keys.DEFAULT_RIG_NAME) -> dict:
     """The router's ``access_control`` section for ``rig`` (see the module docstring): default deny;
-    :data:`EVERYONE_MESSAGES` on the rig's keys for everyone; egress of puts to everyone; ingress of
-    puts on each key only from the identity :func:`put_rights` gives it."""
+    :data:`EVERYONE_MESSAGES` on the rig's keys for everyone; egress of :data:`DELIVERED_MESSAGES`
+    to everyone; ingress of puts on each key only from the identity :func:`put_rights` gives it, of
+    status queryables and replies and of liveliness tokens only from the identity
+    :func:`presence_rights` gives each key."""
     everything = keys.everything(rig)
-    rights = put_rights(rig)
+    rights, presence = put_rights(rig), presence_rights(rig)
+    messages = {right: msgs for right, msgs in PRESENCE_KINDS.values()}
     rules = [
-        {"id": "everyone", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": list(EVERYONE_MESSAGES), "key_exprs": [everything]},
-        {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": list(PUT_MESSAGES),
-         "key_exprs": [everything]},
+        _rule("everyone", ["ingress", "egress"], EVERYONE_MESSAGES, [everything]),
+        _rule("deliver", ["egress"], DELIVERED_MESSAGES, [everything]),
     ]
-    rules += [{"id": f"put-{identity}", "permission": "allow", "flows": ["ingress"], "messages": list(PUT_MESSAGES),
-               "key_exprs": list(kes)} for identity, kes in rights.items()]
-    subjects = [{"id": "anyone"}] + [{"id": identity, "cert_common_names": [identity]} for identity in rights]
+    rules += [_rule(f"put-{identity}", ["ingress"], PUT_MESSAGES, list(kes)) for identity, kes in rights.items()]
+    rules += [
+        _rule(f"{right}-{identity}", ["ingress"], messages[right], list(kes))
+        for identity, by in presence.items()
+        for right, kes in by.items()
+    ]
+    identities = sorted(set(rights) | set(presence))
+    subjects = [{"id": "anyone"}] + [{"id": identity, "cert_common_names": [identity]} for identity in identities]
     policies = [{"rules": ["everyone", "deliver"], "subjects": ["anyone"]}]
     policies += [{"rules": [f"put-{identity}"], "subjects": [identity]} for identity in rights]
+    policies += [
+        {"rules": [f"{right}-{identity}" for right in by], "subjects": [identity]} for identity, by in presence.items()
+    ]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -236,23 +313,26 @@ def router_cfg_items(certs: CertPaths, rig: str = keys.DEFAULT_RIG_NAME) -> list
     """``--cfg KEY:JSON`` items of the router: TLS only, mutual TLS with the router's certificate,
     no outgoing connections, the ACL of ``rig``. Use with ``mode="router"`` and the listen endpoint."""
     certs.check()
-    return _items({
-        "connect/endpoints": [],
-        "transport/link/protocols": ["tls"],
-        "transport/link/tls/root_ca_certificate": str(certs.ca),
-        "transport/link/tls/listen_private_key": str(certs.key("router")),
-        "transport/link/tls/listen_certificate": str(certs.cert("router")),
-        "transport/link/tls/enable_mtls": True,
-        "access_control": acl_json(rig),
-    })
+    return _items(
+        {
+            "connect/endpoints": [],
+            "transport/link/protocols": ["tls"],
+            "transport/link/tls/root_ca_certificate": str(certs.ca),
+            "transport/link/tls/listen_private_key": str(certs.key("router")),
+            "transport/link/tls/listen_certificate": str(certs.cert("router")),
+            "transport/link/tls/enable_mtls": True,
+            "access_control": acl_json(rig),
+        }
+    )
 
 
 CLIENT_CONNECT_TIMEOUT_MS = 10_000
 """How long a client's ``zenoh.open`` keeps trying to reach the router before it raises."""
 
 
-def client_cfg_items(certs: CertPaths | None, identity: str | None,
-                     connect_timeout_ms: int = CLIENT_CONNECT_TIMEOUT_MS) -> list[str]:
+def client_cfg_items(
+    certs: CertPaths | None, identity: str | None, connect_timeout_ms: int = CLIENT_CONNECT_TIMEOUT_MS
+) -> list[str]:
     """``--cfg KEY:JSON`` items of a client behind the router: no listener, TLS to the CA,
     ``identity``'s certificate (None: none, so the router refuses it), ``zenoh.open`` waits up to
     ``connect_timeout_ms`` for the router and then raises. Use with ``mode="client"``, low latency
@@ -280,8 +360,15 @@ def client_args(certs: CertPaths, identity: str, endpoint: str) -> list[str]:
     return out
 
 
-def client_config(certs: CertPaths | None, identity: str | None, endpoint: str,
-                  connect_timeout_ms: int = CLIENT_CONNECT_TIMEOUT_MS) -> zenoh.Config:
+def client_config(
+    certs: CertPaths | None, identity: str | None, endpoint: str, connect_timeout_ms: int = CLIENT_CONNECT_TIMEOUT_MS
+) -> zenoh.Config:
     """The zenoh.Config of an in-process client (a tool, a test) behind the router as ``identity``."""
-    return make_config(None, mode="client", connect=[endpoint], lowlatency=False, await_peers=False,
-                       cfg=client_cfg_items(certs, identity, connect_timeout_ms))
+    return make_config(
+        None,
+        mode="client",
+        connect=[endpoint],
+        lowlatency=False,
+        await_peers=False,
+        cfg=client_cfg_items(certs, identity, connect_timeout_ms),
+    )

@@ -28,8 +28,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import zenoh
@@ -38,10 +38,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from shared import keys  # noqa: E402
-from shared.messages import JointState  # noqa: E402
-from shared.service import Presence  # noqa: E402
-from shared.session import add_session_arguments, config_from_args, free_port_block, make_config  # noqa: E402,F401
+from shared import keys
+from shared.messages import JointState
+from shared.service_io import Presence
+from shared.session import add_session_arguments, config_from_args, free_port_block, make_config  # noqa: F401
 
 PROCESS_STOP_TIMEOUT_S = 10.0
 """SIGTERM grace before SIGKILL when a test stops a process."""
@@ -51,6 +51,11 @@ PROCESS_STOP_TIMEOUT_S = 10.0
 def unique_rig(prefix: str = "t") -> str:
     """A rig name no other test run uses, so concurrent runs never hear each other."""
     return f"{prefix}{os.getpid()}x{time.monotonic_ns() % 10**9}"
+
+
+def show_summary(got: dict, *fields: str) -> None:
+    """Print ``fields`` of a run's summary ``got`` (pytest shows them with a failure, or with ``-s``)."""
+    print({k: got.get(k) for k in fields})
 
 
 def tool_config(port_base: int) -> zenoh.Config:
@@ -142,8 +147,9 @@ def publish_main(conf: zenoh.Config, service: str, rig: str, n: int, garbage: in
         pub = session.declare_publisher(key_expr, congestion_control=zenoh.CongestionControl.BLOCK)
         matched = threading.Event()
         listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
-        presence = Presence(session, service, rig, lambda: {"published": published["good"],
-                                                            "garbage": published["garbage"]})
+        presence = Presence(
+            session, service, rig, lambda: {"published": published["good"], "garbage": published["garbage"]}
+        )
         if pub.matching_status.matching:
             matched.set()
         matched.wait()

@@ -12,7 +12,7 @@ import pytest
 
 from handover.metrics import internal_force
 from handover.sim import SimConfig, run
-from handover.tools.record import write_run
+from handover.tools.mcap_io import write_run
 from shared import paper
 from shared.config import DEFAULTS, RunConfig
 
@@ -22,8 +22,9 @@ THETA_BOUND_RAD = 0.1
 
 def _run(tmp_path_factory, scenario_name: str, switching: str) -> tuple[dict, dict]:
     out = tmp_path_factory.mktemp(f"{scenario_name}-{switching}")
-    result = run(SimConfig(RunConfig(scenario=scenario_name, switching=switching)))
-    write_run(out, result.arrays, result.summary)
+    config = RunConfig(scenario=scenario_name, switching=switching)
+    result = run(SimConfig(config))
+    write_run(out, result.arrays, result.summary, config)
     summary = result.summary
     arrays = dict(np.load(out / "run.npz"))
     return summary, arrays
@@ -57,7 +58,17 @@ def test_dbf_hand_over_completes_with_the_papers_internal_force(which, request):
     # §4.3: "The internal force that occurred during hand over operation is less than 4 [N]"
     assert summary["max_internal_force_N"] < paper.INTERNAL_FORCE_BOUND_N
     # the phases ran in the paper's order: (i) one arm, (ii) both, (iii) the other arm
-    order = ["stabilise_1", "approach_2", "track_2", "grip_2", "switch", "release_1", "retreat_1", "stabilise_2", "done"]
+    order = [
+        "stabilise_1",
+        "approach_2",
+        "track_2",
+        "grip_2",
+        "switch",
+        "release_1",
+        "retreat_1",
+        "stabilise_2",
+        "done",
+    ]
     times = [summary["phase_times"][p] for p in order]
     assert times == sorted(times)
     # arm 1 let go only once the switch was complete, and arm 2 held alone at the end
@@ -79,7 +90,7 @@ def test_dbf_sharing_is_continuous_and_sums_to_one(dbf_stopped):
 
 
 def test_moving_base_travels_at_3_cm_per_s(dbf_moving):
-    summary, a = dbf_moving
+    _summary, a = dbf_moving
     t, y = a["t_s"], a["p_base_m"][:, 1]
     slope = np.polyfit(t[t > 2.0], y[t > 2.0], 1)[0]
     assert slope == pytest.approx(paper.BASE_SPEED_MOVING_MPS, rel=0.05)

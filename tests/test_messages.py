@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import logging
+import queue
+
 import msgpack
 import numpy as np
 import pytest
 
+from shared import keys
 from shared import messages as m
+from shared.arms import ARMS, Arm
 from shared.errors import MessageError
+from shared.service_io import Inbox, RejectCounter
 
 RNG = np.random.default_rng(7)
 
@@ -23,22 +29,46 @@ def samples() -> dict[str, m.Message]:
     quat = _v(4)
     return {
         "JointState": m.JointState(**h, k=411, q=_v(2, 6), qd=_v(2, 6)),
-        "TorqueCommand": m.TorqueCommand(**h, arm="arm2", k=411, tau=_v(6), t_recv_ns=987000000),
-        "GripCommand": m.GripCommand(**h, arm="arm2", close=True, request_id=3),
-        "GripStatus": m.GripStatus(**h, arm="arm1", closed=False, accepted=False, reason="base not in reach",
-                                   request_id=-1),
+        "TorqueCommand": m.TorqueCommand(**h, arm=Arm.ARM2, k=411, tau=_v(6), t_recv_ns=987000000),
+        "GripCommand": m.GripCommand(**h, arm=Arm.ARM2, close=True, request_id=3),
+        "GripStatus": m.GripStatus(
+            **h, arm=Arm.ARM1, closed=False, accepted=False, reason="base not in reach", request_id=-1
+        ),
         "SceneState": m.SceneState(**h, qpos=_v(23), qvel=_v(20)),
         "CameraFrame": m.CameraFrame.from_image(img, **h, t_capture_s=1.230),
-        "TipEstimate": m.TipEstimate(**h, p_W_tip_xy=_v(2), t_capture_s=1.2, pixel=np.array([160.5, 99.25]),
-                                     found=True, quality=0.75),
+        "TipEstimate": m.TipEstimate(
+            **h, p_W_tip_xy=_v(2), t_capture_s=1.2, pixel=np.array([160.5, 99.25]), found=True, quality=0.75
+        ),
         "ControllerTiming": m.ControllerTiming(
-            **h, tick=np.arange(100, 130), lateness_us=_v(30), compute_us=_v(30), joint_age_ms=_v(30),
-            tip_age_ms=np.full(30, -1.0), overrun=RNG.random(30) > 0.9),
-        "ControllerState": m.ControllerState(**h, k=411, phase="handover", rho=np.array([0.3, 0.7]),
-                                             f_W_hand=_v(2, 3), theta_hat=_v(2), p_W_base_hat=_v(3), fault=""),
-        "GroundTruth": m.GroundTruth(**h, p_W_base=_v(3), quat_W_base=quat / np.linalg.norm(quat), theta=_v(2),
-                                     theta_dot=_v(2), p_W_tip=_v(3), f_W_hand=_v(2, 3), tau_W_hand=_v(2, 3)),
-        "PlantStatus": m.PlantStatus(**h, watchdog_engaged=True, lockstep=False, reason="torque_cmd arm1 stale"),
+            **h,
+            tick=np.arange(100, 130),
+            lateness_us=_v(30),
+            compute_us=_v(30),
+            joint_age_ms=_v(30),
+            tip_age_ms=np.full(30, -1.0),
+            overrun=RNG.random(30) > 0.9,
+        ),
+        "ControllerState": m.ControllerState(
+            **h,
+            k=411,
+            phase="handover",
+            rho=np.array([0.3, 0.7]),
+            f_W_hand=_v(2, 3),
+            theta_hat=_v(2),
+            p_W_base_hat=_v(3),
+            fault="",
+        ),
+        "GroundTruth": m.GroundTruth(
+            **h,
+            p_W_base=_v(3),
+            quat_W_base=quat / np.linalg.norm(quat),
+            theta=_v(2),
+            theta_dot=_v(2),
+            p_W_tip=_v(3),
+            f_W_hand=_v(2, 3),
+            tau_W_hand=_v(2, 3),
+        ),
+        "PlantFault": m.PlantFault(**h, watchdog_engaged=True, lockstep=False, reason="torque_cmd arm1 stale"),
     }
 
 
@@ -78,7 +108,7 @@ def test_decoded_arrays_are_read_only_float64():
 def test_joint_state_rows_are_the_arms_in_order():
     q = np.arange(12.0).reshape(2, 6)
     back = m.JointState.decode(m.JointState(seq=0, t_sim_s=0.0, k=0, q=q, qd=-q).encode())
-    np.testing.assert_array_equal(back.q[0], q[0])  # row 0: keys.ARMS[0] (arm1)
+    np.testing.assert_array_equal(back.q[0], q[0])  # row 0: ARMS[0] (arm1)
     np.testing.assert_array_equal(back.qd[1], -q[1])
 
 
@@ -162,8 +192,10 @@ def test_wrong_schema_version_rejected():
     _reject(m.JointState, _pack(d), "JointState.schema", str(m.SCHEMA_VERSION + 1))
 
 
-@pytest.mark.parametrize("name, field", [("JointState", "q"), ("TipEstimate", "pixel"),
-                                          ("GroundTruth", "f_W_hand"), ("TorqueCommand", "tau")])
+@pytest.mark.parametrize(
+    "name, field",
+    [("JointState", "q"), ("TipEstimate", "pixel"), ("GroundTruth", "f_W_hand"), ("TorqueCommand", "tau")],
+)
 def test_wrong_shape_rejected(name, field):
     d = _raw(name)
     d[field] = d[field][:-1]
@@ -204,16 +236,19 @@ def test_unexpected_field_rejected():
     _reject(m.GripCommand, _pack(d), "unexpected", "force_N")
 
 
-@pytest.mark.parametrize("field, value, fragment", [
-    ("seq", -1, ">= 0"),
-    ("seq", 1.5, "expected int"),
-    ("epoch", -1, ">= 0"),
-    ("epoch", 0.5, "expected int"),
-    ("k", True, "expected int"),
-    ("q", "abcdef", "expected a list"),
-    ("q", ["a"] + [1] * 11, "non-numeric"),
-    ("qd", b"\x00" * 96, "expected a list"),
-])
+@pytest.mark.parametrize(
+    "field, value, fragment",
+    [
+        ("seq", -1, ">= 0"),
+        ("seq", 1.5, "expected int"),
+        ("epoch", -1, ">= 0"),
+        ("epoch", 0.5, "expected int"),
+        ("k", True, "expected int"),
+        ("q", "abcdef", "expected a list"),
+        ("q", ["a"] + [1] * 11, "non-numeric"),
+        ("qd", b"\x00" * 96, "expected a list"),
+    ],
+)
 def test_wrong_field_types_rejected(field, value, fragment):
     d = _raw("JointState")
     d[field] = value
@@ -261,7 +296,7 @@ def test_ground_truth_non_unit_quaternion_rejected():
 
 
 def test_encode_rejects_wrong_shape():
-    bad = m.TorqueCommand(seq=0, t_sim_s=0.0, arm="arm1", k=0, tau=np.zeros(5))
+    bad = m.TorqueCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM1, k=0, tau=np.zeros(5))
     with pytest.raises(MessageError, match="TorqueCommand.tau"):
         bad.encode()
 
@@ -270,14 +305,14 @@ def test_header_defaults_to_sender_monotonic_clock():
     import time
 
     before = time.monotonic_ns()
-    msg = m.GripCommand(seq=0, t_sim_s=0.0, arm="arm1", close=False, request_id=0)
+    msg = m.GripCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM1, close=False, request_id=0)
     after = time.monotonic_ns()
     assert before <= msg.t_mono_ns <= after
 
 
 def test_the_epoch_is_the_senders_run_by_default_and_round_trips():
     """Every message carries its sender's epoch (a random 64-bit id per process) unless given."""
-    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm="arm1", k=0, tau=np.zeros(6))
+    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM1, k=0, tau=np.zeros(6))
     assert msg.epoch == m.PROCESS_EPOCH and 0 <= m.PROCESS_EPOCH <= m.EPOCH_MAX
     for epoch in (0, m.EPOCH_MAX):
         js = m.JointState(seq=1, t_sim_s=0.0, k=0, q=np.zeros((2, 6)), qd=np.zeros((2, 6)), epoch=epoch)
@@ -298,14 +333,17 @@ def test_declared_encoding_names_type_and_schema_and_decodes(name):
     assert_same(m.decode_declared(msg.encode(), enc), msg)
 
 
-@pytest.mark.parametrize("encoding, fragment", [
-    ("zenoh/bytes", "not a rig message encoding"),
-    ("application/json", "not a rig message encoding"),
-    ("application/msgpack", "not a rig message encoding"),
-    ("application/msgpack;other.JointState/4", "not a rig message encoding"),
-    ("application/msgpack;handover.Foo/4", "unknown message type 'Foo'"),
-    (f"application/msgpack;handover.JointState/{m.SCHEMA_VERSION - 1}", "this build reads"),
-])
+@pytest.mark.parametrize(
+    "encoding, fragment",
+    [
+        ("zenoh/bytes", "not a rig message encoding"),
+        ("application/json", "not a rig message encoding"),
+        ("application/msgpack", "not a rig message encoding"),
+        ("application/msgpack;other.JointState/4", "not a rig message encoding"),
+        ("application/msgpack;handover.Foo/4", "unknown message type 'Foo'"),
+        (f"application/msgpack;handover.JointState/{m.SCHEMA_VERSION - 1}", "this build reads"),
+    ],
+)
 def test_unknown_or_foreign_encodings_are_reported(encoding, fragment):
     payload = samples()["JointState"].encode()
     with pytest.raises(MessageError, match=fragment):
@@ -319,5 +357,83 @@ def test_a_payload_that_is_not_its_declared_type_is_refused():
 
 def test_torque_command_receive_time_defaults_to_not_given():
     """``t_recv_ns`` (the controller's receive time of the readings, its clock) is 0 when not given."""
-    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm="arm1", k=0, tau=np.zeros(6))
+    msg = m.TorqueCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM1, k=0, tau=np.zeros(6))
     assert msg.t_recv_ns == 0 and m.TorqueCommand.decode(msg.encode()).t_recv_ns == 0
+
+
+# ------------------------------------------------------------------------------------------------
+# the holes a forgery run found: a float or bool schema, an arm that contradicts its key, clocks
+# without bounds; each refused with MessageError and counted as a reject by a service's inbox
+
+
+@pytest.mark.parametrize("schema", [float(m.SCHEMA_VERSION), True, str(m.SCHEMA_VERSION), None])
+def test_schema_must_be_the_int_version(schema):
+    d = _raw("TorqueCommand")
+    d["schema"] = schema
+    _reject(m.TorqueCommand, _pack(d), "TorqueCommand.schema", f"expected schema version {m.SCHEMA_VERSION}")
+    d["schema"] = m.SCHEMA_VERSION
+    assert m.TorqueCommand.decode(_pack(d)).k == 411  # the same payload with the int version passes
+
+
+@pytest.mark.parametrize(
+    "field, value, fragment",
+    [
+        ("t_mono_ns", -1, ">= 0"),
+        ("t_mono_ns", m.MONO_NS_MAX + 1, f"<= {m.MONO_NS_MAX}"),
+        ("t_mono_ns", 2**64 - 1, f"<= {m.MONO_NS_MAX}"),
+        ("t_mono_ns", 1e18, "expected int"),
+        ("t_recv_ns", -1, ">= 0"),
+        ("t_recv_ns", m.MONO_NS_MAX + 1, f"<= {m.MONO_NS_MAX}"),
+        ("t_recv_ns", True, "expected int"),
+    ],
+)
+def test_nanosecond_clocks_are_bounded(field, value, fragment):
+    d = _raw("TorqueCommand")
+    d[field] = value
+    _reject(m.TorqueCommand, _pack(d), f"TorqueCommand.{field}", fragment)
+    d[field] = m.MONO_NS_MAX  # the bound itself is a clock reading
+    assert getattr(m.TorqueCommand.decode(_pack(d)), field) == m.MONO_NS_MAX
+
+
+def test_an_arm_field_must_be_the_arm_of_its_key():
+    rig = "r0"
+    for name in ("TorqueCommand", "GripCommand", "GripStatus"):
+        msg = samples()[name]  # arm2 or arm1
+        row = {"TorqueCommand": "torque_cmd", "GripCommand": "grip_cmd", "GripStatus": "grip_status"}[name]
+        m.check_key(msg, keys.key(row, rig, arm=msg.arm))
+        other = next(a for a in ARMS if a != msg.arm)
+        with pytest.raises(MessageError, match=rf"{name}\.arm: '{msg.arm.key}' contradicts the key it came on"):
+            m.check_key(msg, keys.key(row, rig, arm=other))
+        with pytest.raises(MessageError, match="no per-arm key"):
+            m.check_key(msg, keys.key("plant_fault", rig))
+    m.check_key(samples()["JointState"], keys.key("period_state", rig))  # no arm field: nothing to check
+
+
+class _Sample:
+    """What an inbox reads of a zenoh.Sample: ``key_expr`` and ``payload.to_bytes()``."""
+
+    def __init__(self, key_expr: str, data: bytes) -> None:
+        self.key_expr = key_expr
+        self.payload = self
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+def test_a_service_inbox_counts_each_forgery_as_a_reject_and_keeps_the_genuine():
+    rig = "r0"
+    rejects = RejectCounter(logging.getLogger("test"))
+    got: queue.SimpleQueue = queue.SimpleQueue()
+    inbox = Inbox(m.TorqueCommand, rejects, got)
+    arm1, arm2 = keys.key("torque_cmd", rig, arm=Arm.ARM1), keys.key("torque_cmd", rig, arm=Arm.ARM2)
+    genuine = samples()["TorqueCommand"]  # arm2
+    float_schema, huge_clock = _raw("TorqueCommand"), _raw("TorqueCommand")
+    float_schema["schema"] = float(m.SCHEMA_VERSION)
+    huge_clock["t_mono_ns"] = 2**64 - 1
+    inbox(_Sample(arm2, genuine.encode()))
+    inbox(_Sample(arm1, genuine.encode()))  # arm2's command on arm1's key
+    inbox(_Sample(arm2, _pack(float_schema)))
+    inbox(_Sample(arm2, _pack(huge_clock)))
+    assert rejects.counts() == {arm1: 1, arm2: 2}
+    assert inbox.received == 1 and got.qsize() == 1 and inbox.latest()[0].arm is Arm.ARM2

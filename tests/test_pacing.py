@@ -5,24 +5,29 @@ commands of one period switched in together)."""
 
 from __future__ import annotations
 
+import logging
 import queue
 
 import numpy as np
 import pytest
 
-from services.controller.release import PeriodRelease
-from services.plant.commands import CommandGate, TorquePair, lag_periods
-from shared.config import DEFAULTS, PHYSICS_STEP_S
+from services.controller.release import PeriodRelease, period_inbox
+from services.controller.tips import TipGate
+from services.plant.command_gate import CommandGate, TorquePair, lag_periods
 from shared import keys
+from shared.arms import ARMS, Arm
+from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared.errors import MessageError
-from shared.messages import PROCESS_EPOCH, GripCommand, JointState, TorqueCommand
+from shared.messages import PROCESS_EPOCH, GripCommand, JointState, TipEstimate, TorqueCommand
+from shared.service_io import RejectCounter
 
 
 def _period(k: int, epoch: int = PROCESS_EPOCH) -> JointState:
     """The period message of period ``k`` (the reading of its first step, both arms) of plant run ``epoch``."""
     step = k * DEFAULTS.steps_per_period
-    return JointState(seq=step, t_sim_s=step * PHYSICS_STEP_S, k=k, q=np.full((2, 6), float(step)),
-                      qd=np.zeros((2, 6)), epoch=epoch)
+    return JointState(
+        seq=step, t_sim_s=step * PHYSICS_STEP_S, k=k, q=np.full((2, 6), float(step)), qd=np.zeros((2, 6)), epoch=epoch
+    )
 
 
 def _drain(q: queue.SimpleQueue) -> list:
@@ -83,20 +88,21 @@ def test_a_new_plant_epoch_is_reported_as_a_plant_restart():
         release(_period(k, PLANT_EPOCH))
     assert release.restarted == "" and len(_drain(q)) == 10
     release(_period(0, NEW_PLANT_EPOCH))  # a new plant re-publishing its t_0 while it waits for torques
-    assert release.restarted == ("plant restarted: new epoch 0x5555666677778888 (was 0x1111222233334444, "
-                                 "period 9); restart the controller")
+    assert release.restarted == (
+        "plant restarted: new epoch 0x5555666677778888 (was 0x1111222233334444, period 9); restart the controller"
+    )
     for k in range(1, 20):
         release(_period(k, NEW_PLANT_EPOCH))
     assert _drain(q) == []  # nothing of the new run is released to the old controller, not even newer periods
     assert "was 0x1111222233334444" in release.restarted and release.stale == 0  # the first report stays
 
 
-def _cmd(arm: str, k: int, value: float, epoch: int = PROCESS_EPOCH) -> TorqueCommand:
+def _cmd(arm: Arm, k: int, value: float, epoch: int = PROCESS_EPOCH) -> TorqueCommand:
     return TorqueCommand(seq=k, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, tau=np.full(6, value), epoch=epoch)
 
 
 def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():
-    arm1, arm2 = keys.ARMS
+    arm1, arm2 = ARMS
     pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
     assert pair.k == -1 and pair.tau[0][0] == 1.0 and pair.tau[1][0] == 2.0
     assert pair.offer(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is True and pair.k == 0
@@ -112,16 +118,16 @@ def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():
 
 
 def test_torque_pair_does_not_mix_the_commands_of_two_epochs():
-    arm1, arm2 = keys.ARMS
+    arm1, arm2 = ARMS
     pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
     assert pair.offer(_cmd(arm1, 1, 1.0, epoch=1), _cmd(arm2, 1, 2.0, epoch=2)) is False and pair.k == -1
 
 
 def test_the_command_window_is_the_plants_period_back_to_the_watchdog_limit():
-    assert lag_periods(0.1, 0.003) == 34  # 100 ms / 3 ms, rounded up
-    assert lag_periods(0.09, 0.003) == 30  # exact: not 31 by rounding noise
+    assert lag_periods(DEFAULTS.watchdog_s, DEFAULTS.period_s) == 34  # 100 ms / 3 ms, rounded up
+    assert lag_periods(0.09, DEFAULTS.period_s) == 30  # exact: not 31 by rounding noise
     gate = CommandGate(lag=34)
-    arm1 = keys.ARMS[0]
+    arm1 = ARMS[0]
     plant_k = 1000
     for k in (plant_k, plant_k - 1, plant_k - 34):  # on time, late by a stall, late up to the watchdog limit
         assert gate.verdict(_cmd(arm1, k, 0.0), plant_k) == ""
@@ -134,7 +140,7 @@ def test_the_command_window_is_the_plants_period_back_to_the_watchdog_limit():
 def test_a_forged_command_pair_is_refused_counted_and_never_held():
     """The hostile tester's pair: 1e6 N m for period 2**62 (once held, it locked out the real
     controller), and one far in the past; the real controller's next pair still switches in."""
-    arm1, arm2 = keys.ARMS
+    arm1, arm2 = ARMS
     gate = CommandGate(lag=lag_periods(DEFAULTS.watchdog_s, DEFAULTS.period_s))
     pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
     plant_k = 500
@@ -154,7 +160,7 @@ def test_a_forged_command_pair_is_refused_counted_and_never_held():
 
 
 def test_the_plant_obeys_only_the_controller_epoch_of_the_first_pair():
-    arm1 = keys.ARMS[0]
+    arm1 = ARMS[0]
     gate = CommandGate(lag=34)
     assert gate.verdict(_cmd(arm1, 0, 0.0, epoch=7), 0) == ""  # before the binding: any epoch
     gate.bind(7)
@@ -166,7 +172,7 @@ def test_the_plant_obeys_only_the_controller_epoch_of_the_first_pair():
     assert (gate.rejected_epoch, gate.rejected_window) == (1, 0)
 
 
-def _grip(close: bool, epoch: int, arm: str = keys.ARMS[0]) -> GripCommand:
+def _grip(close: bool, epoch: int, arm: Arm = Arm.ARM1) -> GripCommand:
     return GripCommand(seq=0, t_sim_s=0.0, arm=arm, close=close, request_id=1, epoch=epoch)
 
 
@@ -177,6 +183,57 @@ def test_the_plant_obeys_grips_only_of_the_bound_controller_epoch():
     assert gate.grip_verdict(_grip(False, epoch=7)) == ""  # the controller's release
     assert gate.grip_verdict(_grip(False, epoch=8)) == (  # the hostile tester's release
         "GripCommand.epoch: 0x0000000000000008 is not the controller the plant obeys "
-        "(0x0000000000000007; arm1 open, request 1)")
-    assert gate.grip_verdict(_grip(True, epoch=9, arm=keys.ARMS[1])).startswith("GripCommand.epoch: 0x0000000000000009")
+        "(0x0000000000000007; arm1 open, request 1)"
+    )
+    assert gate.grip_verdict(_grip(True, epoch=9, arm=ARMS[1])).startswith("GripCommand.epoch: 0x0000000000000009")
     assert (gate.rejected_grip_epoch, gate.rejected_epoch, gate.rejected_window) == (2, 0, 0)
+
+
+class _Sample:
+    """What an inbox reads of a zenoh.Sample: ``key_expr`` and ``payload.to_bytes()``."""
+
+    def __init__(self, msg: JointState) -> None:
+        self.key_expr = keys.key("period_state", "r0")
+        self.payload = self
+        self._data = msg.encode()
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+def test_a_replayed_older_period_changes_neither_the_joint_age_nor_the_tip_gates_reference():
+    """The controller's real-time ``period_state`` inbox (:func:`period_inbox`): a replay of an older
+    period of the bound plant run, and a message of another run, are dropped before the inbox keeps
+    them, so its ``latest()`` (the newest period message and its arrival: the guard's joint age is
+    ``wake - arrival``; the tip gate's time reference is its ``t_sim_s``) stays the genuine newest."""
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    release = PeriodRelease(q)
+    rejects = RejectCounter(logging.getLogger("test"))
+    inbox = period_inbox(release, rejects)
+    for k in range(100):
+        inbox(_Sample(_period(k, PLANT_EPOCH)))
+    newest, arrived_ns = inbox.latest()
+    assert newest.k == 99 and len(_drain(q)) == 100
+    inbox(_Sample(_period(3, PLANT_EPOCH)))  # a replay, sniffed 96 periods ago
+    inbox(_Sample(_period(0, NEW_PLANT_EPOCH)))  # another plant run: a restart, reported, not kept
+    assert inbox.latest() == (newest, arrived_ns)  # the joint age runs on from the genuine newest
+    assert _drain(q) == [] and release.stale == 1 and release.restarted.startswith("plant restarted")
+    assert inbox.received == 100 and rejects.total == 0  # dropped by the release's rule, not rejects
+    # the tip gate, referenced to the latest period's time, takes vision's estimate of the newest scene;
+    # referenced to the replay's (0.29 s older) it would refuse it as ahead of the controller
+    tip = TipEstimate(
+        seq=0,
+        t_sim_s=0.0,
+        p_W_tip_xy=np.zeros(2),
+        t_capture_s=newest.t_sim_s,
+        pixel=np.zeros(2),
+        found=True,
+        quality=1.0,
+    )
+    TipGate(restart_silence_s=1.0).check(tip, 0, inbox.latest()[0].t_sim_s)
+    with pytest.raises(MessageError, match="ahead of the controller"):
+        TipGate(restart_silence_s=1.0).check(tip, 0, _period(3).t_sim_s)
+    inbox(_Sample(_period(99, PLANT_EPOCH)))  # the plant's own re-publish of its newest period: kept, not released
+    assert inbox.latest()[0].k == 99 and inbox.latest()[1] >= arrived_ns and _drain(q) == []
+    inbox(_Sample(_period(100, PLANT_EPOCH)))
+    assert inbox.latest()[0].k == 100 and [item[0].k for item in _drain(q)] == [100]

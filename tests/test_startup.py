@@ -13,15 +13,15 @@ import textwrap
 import numpy as np
 import pytest
 import zenoh
-
 from helpers_zenoh import free_port_block, tool_config, unique_rig
-from handover.harness import BaseEnvelope, Harness
-from handover.supervisor import ChildExited, Supervisor
+
+from handover.live.harness import BaseEnvelope, Harness
+from handover.live.supervisor import ChildExited, Supervisor
 from services.controller.guard import missing_start_inputs
-from shared import keys
+from shared.arms import ARMS
 from shared.config import DEFAULTS
 from shared.messages import GripStatus, JointState, TipEstimate
-from shared.service import AliveWatcher, Presence, query_status
+from shared.service_io import AliveWatcher, Presence, query_status
 from shared.session import make_config
 
 WAIT_S = 30.0
@@ -34,17 +34,23 @@ def _js(k: int) -> JointState:
 
 
 def _gs(arm: str) -> GripStatus:
-    return GripStatus(seq=0, t_sim_s=0.0, arm=arm, closed=arm == keys.ARMS[0], accepted=True, reason="",
-                      request_id=-1)
+    return GripStatus(seq=0, t_sim_s=0.0, arm=arm, closed=arm == ARMS[0], accepted=True, reason="", request_id=-1)
 
 
 def _tip(found: bool) -> TipEstimate:
-    return TipEstimate(seq=0, t_sim_s=0.0, p_W_tip_xy=np.zeros(2), t_capture_s=0.0, pixel=np.zeros(2),
-                       found=found, quality=1.0 if found else 0.0)
+    return TipEstimate(
+        seq=0,
+        t_sim_s=0.0,
+        p_W_tip_xy=np.zeros(2),
+        t_capture_s=0.0,
+        pixel=np.zeros(2),
+        found=found,
+        quality=1.0 if found else 0.0,
+    )
 
 
 JS = _js(0)
-GS = [_gs(a) for a in keys.ARMS]
+GS = [_gs(a) for a in ARMS]
 
 
 def test_first_tick_in_real_time_needs_a_found_tip_estimate():
@@ -61,22 +67,27 @@ def test_first_tick_in_lockstep_does_not_wait_for_the_camera():
 
 def test_every_missing_plant_input_is_named():
     assert missing_start_inputs(None, [None, None], None, False, need_tip=True) == [
-        "joint states of both arms (plant, period_state)", "grip status of arm1 (plant)",
-        "grip status of arm2 (plant)", "a subscriber of the torque commands (plant)", "tip estimate (vision)"]
+        "joint states of both arms (plant, period_state)",
+        "grip status of arm1 (plant)",
+        "grip status of arm2 (plant)",
+        "a subscriber of the torque commands (plant)",
+        "tip estimate (vision)",
+    ]
     assert missing_start_inputs(None, GS, _tip(True), TAU_OK, need_tip=True) == [
-        "joint states of both arms (plant, period_state)"]
+        "joint states of both arms (plant, period_state)"
+    ]
 
 
 def test_presence_answers_its_status_before_it_announces_itself():
     base, rig = free_port_block(3), unique_rig()
     with zenoh.open(tool_config(base)) as a, zenoh.open(make_config("vision", port_base=base)) as b:
         with AliveWatcher(a, rig) as watcher:
-            presence = Presence(b, "vision", rig, lambda: {"phase": "starting"}, announce=False)
+            presence = Presence(b, "vision", rig, lambda: {"status_phase": "starting"}, announce=False)
             try:
                 # a second, announced presence on b: once it is alive, the two sessions are connected
                 with Presence(b, "plant", rig, dict):
                     assert watcher.wait_alive(["plant"], WAIT_S)
-                assert query_status(a, "vision", rig)["phase"] == "starting"
+                assert query_status(a, "vision", rig)["status_phase"] == "starting"
                 assert not presence.announced and "vision" not in watcher.alive()
                 presence.announce()
                 presence.announce()  # idempotent: one token
@@ -91,7 +102,7 @@ def test_up_names_the_reason_a_service_exited(tmp_path):
     fault = "start-up fault: after 3 s still missing tip estimate (vision)"
     script = textwrap.dedent(f"""
         import sys
-        from shared.service import setup_logging
+        from shared.service_io import setup_logging
         setup_logging("controller").error({fault!r})
         print("2026-01-01T00:00:00Z \\x1b[31mERROR\\x1b[0m net-0 zenoh_transport: link closed", file=sys.stderr)
         sys.exit(1)
@@ -101,8 +112,9 @@ def test_up_names_the_reason_a_service_exited(tmp_path):
         proc = procs.start("controller", [sys.executable, "-c", script])
         assert proc.proc.wait(WAIT_S) == 1
         with zenoh.open(tool_config(free_port_block(3))) as session:
-            harness = Harness(session, unique_rig(), DEFAULTS.period_s,
-                              BaseEnvelope.for_scenario(DEFAULTS.scenario_spec))
+            harness = Harness(
+                session, unique_rig(), DEFAULTS.period_s, BaseEnvelope.for_scenario(DEFAULTS.scenario_spec)
+            )
             try:
                 with pytest.raises(ChildExited) as exc:
                     procs.check(harness.published_fault)

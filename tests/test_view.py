@@ -27,11 +27,12 @@ from mcap.reader import make_reader
 from numpy.testing import assert_allclose
 
 from handover.tools.foxglove import SCENE_TOPIC, TF_TOPIC
-from handover.tools.record import McapRecorder, iter_recorded
+from handover.tools.mcap_io import McapRecorder, iter_recorded
 from handover.view.geoms import BodyPoser, frame_name, geom_shapes, posed_bodies, rig_model
-from handover.view.live import Stream, _Mailbox
-from shared import keys
-from shared.messages import CameraFrame, ControllerState, ControllerTiming, SceneState, TipEstimate
+from handover.view.live import STREAMS, Stream, _Mailbox
+from shared import keys, security
+from shared.messages import CameraFrame, ControllerState, ControllerTiming, SceneState, TipEstimate, encoding_of
+from shared.processes import TOOLS
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "handover.cli"]
@@ -157,21 +158,33 @@ def test_mailbox_decimates_and_drops_the_oldest():
     now = [0.0]
     box = _Mailbox(Stream("scene_state", 0.1, 2), clock_s=lambda: now[0])
     scene = SceneState(seq=0, t_sim_s=0.0, qpos=np.zeros(3), qvel=None)
-    sample = SimpleNamespace(payload=SimpleNamespace(to_bytes=scene.encode),
-                             encoding="application/msgpack;handover.SceneState/4")
+    sample = SimpleNamespace(payload=SimpleNamespace(to_bytes=scene.encode), encoding=encoding_of("SceneState"))
     for i in range(10):  # 10 samples in 0.45 s: kept at 0, 0.1, 0.2, 0.3, 0.4 (every other one)
         now[0] = 0.05 * i
         box.offer(sample)
     assert box.counts["received"] == 10 and box.counts["decimated"] == 5
     assert box.counts["overflowed"] == 3 and len(box.items) == 2
-    box.items.append((b"garbage", "application/msgpack;handover.SceneState/4"))
+    box.items.append((b"garbage", encoding_of("SceneState")))
     got = box.take()
     assert len(got) == 1 and box.counts["rejected"] == 1  # maxlen 2: one good one left, the garbage refused
+
+
+def test_view_subscribes_to_its_rows_of_the_wiring_table():
+    """The view's streams are the rows the wiring table lists ``viewer`` among the subscribers of (so
+    the table, the README and the secured rig's ACL know it), one stream per row; it never reads the
+    1 kHz joint_state; and ``viewer`` is a tool (the ``tool`` identity: its presence keys allowed)."""
+    rows = [s.row for s in STREAMS]
+    assert len(rows) == len(set(rows))
+    assert set(rows) == {r.name for r in keys.subscriptions_of("viewer")}
+    assert "joint_state" not in rows
+    assert "viewer" in TOOLS and security.identity_of("viewer") == "tool"
+    assert keys.alive_key("viewer", "rig0") in security.presence_rights("rig0")["tool"]["token"]
 
 
 # --------------------------------------------------------------------------------------------------
 # with the viewer and a browser
 # --------------------------------------------------------------------------------------------------
+
 
 def _need_view_and_browser() -> str:
     try:
@@ -222,8 +235,8 @@ def _has_content(path: Path) -> bool:
     img = cv2.imread(str(path))
     assert img is not None and img.shape[:2] == (1000, 1600)
     h, w = img.shape[:2]
-    camera = img[int(0.62 * h):int(0.95 * h), int(0.05 * w):int(0.55 * w)]
-    scene = img[int(0.1 * h):int(0.55 * h), int(0.05 * w):int(0.55 * w)]
+    camera = img[int(0.62 * h) : int(0.95 * h), int(0.05 * w) : int(0.55 * w)]
+    scene = img[int(0.1 * h) : int(0.55 * h), int(0.05 * w) : int(0.55 * w)]
     return bool(camera.std() > 20.0 and scene.std() > 20.0)
 
 
@@ -249,9 +262,27 @@ def test_up_view_in_headless_chromium(tmp_path):
     chromium = _need_view_and_browser()
     out = tmp_path / "run"
     web = free_port()
-    proc = subprocess.Popen(CLI + ["up", "--view", str(web), "--port-base", str(free_port_block()), "--out", str(out),
-                                   "--view-hold", "600", "--json", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "MUJOCO_GL": "egl"})
+    proc = subprocess.Popen(
+        [
+            *CLI,
+            "up",
+            "--view",
+            str(web),
+            "--port-base",
+            str(free_port_block()),
+            "--out",
+            str(out),
+            "--view-hold",
+            "600",
+            "--json",
+            "--quiet",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
     try:
         url = _read_until(proc.stderr, "view at ", proc)
         assert url.startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp")
@@ -261,9 +292,14 @@ def test_up_view_in_headless_chromium(tmp_path):
 
             def shown() -> bool:
                 logged = _stats(stats_path).get("logged", {})
-                return (page.bytes_from("MessageProxyService/ReadMessages") > 200_000 and logged.get("frame", 0) >= 5
-                        and logged.get("scene", 0) >= 30 and logged.get("state", 0) >= 100
-                        and logged.get("timing", 0) >= 5 and logged.get("event", 0) >= 1)
+                return (
+                    page.bytes_from("MessageProxyService/ReadMessages") > 200_000
+                    and logged.get("frame", 0) >= 5
+                    and logged.get("scene", 0) >= 30
+                    and logged.get("state", 0) >= 100
+                    and logged.get("timing", 0) >= 5
+                    and logged.get("event", 0) >= 1
+                )
 
             _wait_for(page, shown, "the rig's data")
             _screenshot_when_drawn(page, tmp_path / "view_live.png")
@@ -289,25 +325,60 @@ def _small_recording(path: Path) -> None:
             q[:12] += 0.3 * np.sin(2 * t)
             rec.write(keys.topic("scene_state"), SceneState(seq=k, t_sim_s=t, qpos=q, qvel=None), int(t * 1e9))
             rho = np.array([1 - t / 2, t / 2])
-            rec.write(keys.topic("controller_state"), ControllerState(
-                seq=k, t_sim_s=t, k=k, phase="switch" if t > 1 else "track_2", rho=rho,
-                f_W_hand=np.ones((2, 3)), theta_hat=np.array([0.01, -0.01]), p_W_base_hat=np.zeros(3), fault=""),
-                int(t * 1e9))
+            rec.write(
+                keys.topic("controller_state"),
+                ControllerState(
+                    seq=k,
+                    t_sim_s=t,
+                    k=k,
+                    phase="switch" if t > 1 else "track_2",
+                    rho=rho,
+                    f_W_hand=np.ones((2, 3)),
+                    theta_hat=np.array([0.01, -0.01]),
+                    p_W_base_hat=np.zeros(3),
+                    fault="",
+                ),
+                int(t * 1e9),
+            )
             if k % 6 == 0:
                 img = np.zeros((240, 320, 3), dtype=np.uint8)
                 img[:, :, 0] = np.arange(320) * 255 // 320  # a gradient, moving right frame by frame
                 img[:, :, 1] = (np.arange(240) * 255 // 240)[:, None]
                 img[:, :, 2] = (k * 3) % 255
-                rec.write(keys.topic("camera_frame"), CameraFrame.from_image(img, seq=k, t_sim_s=t, t_capture_s=t),
-                          int(t * 1e9))
-                rec.write(keys.topic("tip_estimate"), TipEstimate(
-                    seq=k, t_sim_s=t, p_W_tip_xy=np.zeros(2), t_capture_s=t, pixel=np.array([160.0 + k / 10, 120.0]),
-                    found=True, quality=1.0), int(t * 1e9))
+                rec.write(
+                    keys.topic("camera_frame"),
+                    CameraFrame.from_image(img, seq=k, t_sim_s=t, t_capture_s=t),
+                    int(t * 1e9),
+                )
+                rec.write(
+                    keys.topic("tip_estimate"),
+                    TipEstimate(
+                        seq=k,
+                        t_sim_s=t,
+                        p_W_tip_xy=np.zeros(2),
+                        t_capture_s=t,
+                        pixel=np.array([160.0 + k / 10, 120.0]),
+                        found=True,
+                        quality=1.0,
+                    ),
+                    int(t * 1e9),
+                )
             if k % 90 == 0:
                 ticks = np.arange(k, k + 30)
-                rec.write(keys.topic("controller_timing"), ControllerTiming(
-                    seq=k, t_sim_s=t, tick=ticks, lateness_us=np.full(30, 50.0), compute_us=np.full(30, 300.0),
-                    joint_age_ms=np.zeros(30), tip_age_ms=np.full(30, 8.0), overrun=np.zeros(30, bool)), int(t * 1e9))
+                rec.write(
+                    keys.topic("controller_timing"),
+                    ControllerTiming(
+                        seq=k,
+                        t_sim_s=t,
+                        tick=ticks,
+                        lateness_us=np.full(30, 50.0),
+                        compute_us=np.full(30, 300.0),
+                        joint_age_ms=np.zeros(30),
+                        tip_age_ms=np.full(30, 8.0),
+                        overrun=np.zeros(30, bool),
+                    ),
+                    int(t * 1e9),
+                )
 
 
 def test_replay_into_the_view_in_headless_chromium(tmp_path):
@@ -320,15 +391,31 @@ def test_replay_into_the_view_in_headless_chromium(tmp_path):
     rec = tmp_path / "small.mcap"
     _small_recording(rec)
     stats_path = tmp_path / "stats.json"
-    proc = subprocess.Popen(CLI + ["view", str(rec), "--web-port", str(free_port()), "--grpc-port", str(free_port()),
-                                   "--stats", str(stats_path)], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True, env={**os.environ, "MUJOCO_GL": "egl"})
+    proc = subprocess.Popen(
+        [
+            *CLI,
+            "view",
+            str(rec),
+            "--web-port",
+            str(free_port()),
+            "--grpc-port",
+            str(free_port()),
+            "--stats",
+            str(stats_path),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
     try:
         url = _read_until(proc.stdout, "handover view: ", proc)
         with Page(chromium, free_port()) as page:
             page.call("Page.navigate", url=url + "&renderer=webgl")
-            _wait_for(page, lambda: stats_path.exists() and page.bytes_from("ReadMessages") > 100_000,
-                      "the recording's data")
+            _wait_for(
+                page, lambda: stats_path.exists() and page.bytes_from("ReadMessages") > 100_000, "the recording's data"
+            )
             _screenshot_when_drawn(page, tmp_path / "view_replay.png")
         drawn = _stats(stats_path)["drawn_by_topic"]
         # decimated as live: scenes at <= 30 Hz of sim time, frames at <= 10 Hz; the rest whole

@@ -2,7 +2,7 @@
 
 Two independent checks on the three services running as processes (real time, loopback,
 scouting off): each service's own report of the keys it declared (its status answer, filled by
-:class:`shared.service.Ports`) equals its rows of the table; and, through Zenoh itself, a tool's
+:class:`shared.service_io.Ports`) equals its rows of the table; and, through Zenoh itself, a tool's
 publisher on each key of the table matches a subscriber exactly when the table names a running
 service among its subscribers. The second check sees a subscription declared behind the table's
 back (``session.declare_subscriber`` on the ground truth in the controller would fail it).
@@ -22,10 +22,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig  # noqa: E402
-from shared import keys  # noqa: E402
-from shared.errors import ConfigError  # noqa: E402
-from shared.service import AliveWatcher, Ports, query_status  # noqa: E402
+from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig
+
+from shared import keys
+from shared.arms import ARMS
+from shared.errors import ConfigError
+from shared.processes import SERVICES
+from shared.service_io import AliveWatcher, Ports, query_status
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 START_TIMEOUT_S = 90.0
@@ -34,7 +37,7 @@ SETTLE_S = 1.0
 
 
 def _keys_of(row: keys.KeyRow, rig: str) -> list[str]:
-    return [keys.key(row.name, rig, arm=a) for a in keys.ARMS] if row.per_arm else [keys.key(row.name, rig)]
+    return [keys.key(row.name, rig, arm=a) for a in ARMS] if row.per_arm else [keys.key(row.name, rig)]
 
 
 def _has_subscriber(pub: zenoh.Publisher) -> bool:
@@ -52,11 +55,11 @@ def test_running_services_declare_exactly_their_rows(tmp_path):
     base, rig = free_port_block(3), unique_rig()
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
         watcher = AliveWatcher(session, rig)
-        for service in keys.SERVICES:
+        for service in SERVICES:
             procs.start(service, [sys.executable, "-m", "handover.cli", service, *session_args(base, rig)], ENV)
-        assert watcher.wait_alive(keys.SERVICES, START_TIMEOUT_S), watcher.alive()
+        assert watcher.wait_alive(SERVICES, START_TIMEOUT_S), watcher.alive()
         # 1. each service's own account of what it declared
-        for service in keys.SERVICES:
+        for service in SERVICES:
             declared = query_status(session, service, rig)["declared"]
             assert declared["subscribes"] == sorted(r.name for r in keys.subscriptions_of(service)), service
             assert declared["publishes"] == sorted(r.name for r in keys.publications_of(service)), service
@@ -64,12 +67,14 @@ def test_running_services_declare_exactly_their_rows(tmp_path):
         for row in keys.WIRING:
             if row.kind != "pub":
                 continue
-            want = any(s in keys.SERVICES for s in row.subscribers)
+            want = any(s in SERVICES for s in row.subscribers)
             for key_expr in _keys_of(row, rig):
                 pub = session.declare_publisher(key_expr)
                 try:
-                    assert _has_subscriber(pub) == want, (f"{key_expr}: expected {'a' if want else 'no'} subscriber among "
-                                                  f"the services (table: {row.subscriber_text})")
+                    assert _has_subscriber(pub) == want, (
+                        f"{key_expr}: expected {'a' if want else 'no'} subscriber among "
+                        f"the services (table: {row.subscriber_text})"
+                    )
                 finally:
                     pub.undeclare()
         watcher.undeclare()
@@ -90,3 +95,43 @@ def test_ports_refuse_a_key_the_table_does_not_give_the_process(tmp_path):
         ports.subscribe("tip_estimate", lambda sample: None)
         assert ports.declared() == {"publishes": [], "subscribes": ["tip_estimate"]}
         ports.undeclare()
+
+
+def test_every_key_of_the_table_parses_back_to_its_row_and_chunks():
+    """row_of / arm_of / service_of invert key(): every row, both arms, every service, two rigs."""
+    for row in keys.WIRING:
+        for arm in ARMS if row.per_arm else (None,):
+            for service in SERVICES if row.per_service else (None,):
+                key_expr = keys.key(row.name, "rigA", arm=arm, service=service)
+                assert keys.row_of(key_expr) is row, key_expr
+                assert keys.row_of(key_expr, "rigA") is row and keys.row_of(key_expr, "rigB") is None
+                if arm is not None:
+                    assert keys.arm_of(key_expr) == arm
+                if service is not None:
+                    assert keys.service_of(key_expr) == service
+    assert keys.row_of("handover/rigA/plant/fault").name == "plant_fault"
+    assert keys.row_of("handover/rigA/controller/arm3/torque_cmd") is None  # no such arm
+    assert keys.row_of("handover/rigA/plant/nothing") is None
+
+
+@pytest.mark.parametrize(
+    "key_expr, parse",
+    [
+        ("handover/rigA/controller/arm3/torque_cmd", keys.arm_of),  # no such arm
+        ("handover/rigA/plant/joint_state", keys.arm_of),  # not per arm
+        ("handover/rigA/plant/joint_state", keys.service_of),  # not per service
+        ("handover/rigA/plant/alive/extra", keys.service_of),
+        ("elsewhere/rigA/plant/alive", keys.service_of),
+    ],
+)
+def test_a_key_without_the_chunk_is_refused(key_expr, parse):
+    with pytest.raises(ConfigError, match="wiring table"):
+        parse(key_expr)
+
+
+def test_admin_transport_keys_parse_to_the_peer_and_its_links():
+    assert keys.admin_transports("abc") == "@/abc/session/transport/unicast/**"
+    assert keys.transport_of("@/abc/session/transport/unicast/def") == ("def", False)
+    assert keys.transport_of("@/abc/session/transport/unicast/def/link/7") == ("def", True)
+    assert keys.transport_of("@/abc/session/transport/unicast/def/other/7") is None
+    assert keys.transport_of("handover/rig0/plant/alive") is None

@@ -6,16 +6,18 @@ import argparse
 import faulthandler
 import signal
 import threading
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
-from shared.service import setup_logging, stop_on_signals
+from shared.service_io import setup_logging, stop_on_signals
 from shared.session import config_from_args
 
 
-def run_service(service: str, args: argparse.Namespace, cfg: Any,
-                main: Callable[[zenoh.Config, Any, threading.Event], int]) -> int:
+def run_service(
+    service: str, args: argparse.Namespace, cfg: Any, main: Callable[[zenoh.Config, Any, threading.Event], int]
+) -> int:
     """Entry of ``handover plant|vision|controller``: session config from ``args``, logging, and
     ``main(conf, cfg, stop)`` with ``stop`` set by SIGTERM/SIGINT. Raises ConfigError for bad flags."""
     conf = config_from_args(args, service)

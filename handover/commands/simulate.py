@@ -2,6 +2,8 @@
 
 Prints the summary of :func:`handover.sim.run` plus ``wall_s`` (wall time of the control loop,
 model building excluded) and ``realtime_factor`` (sim seconds per wall second of that loop);
+``--out DIR`` writes run.npz, summary.json and run.mcap, which carries the run configuration
+(:func:`handover.tools.mcap_io.read_run_config`, for ``handover report``);
 progress lines (one per phase change, :mod:`handover.progress`) go to stderr unless ``--quiet``.
 """
 
@@ -28,19 +30,23 @@ def run(args: argparse.Namespace) -> int:
     from handover.progress import Progress
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
-    from handover.tools.record import write_run
+    from handover.tools.mcap_io import write_run
 
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} exists and is not a directory")
     config = SimConfig(run=run_config_from_args(args))
-    logging.basicConfig(level=logging.WARNING if args.json or args.quiet else logging.INFO, format="%(message)s",
-                        stream=sys.stderr)
+    logging.basicConfig(
+        level=logging.WARNING if args.json or args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr
+    )
     progress = Progress("handover simulate", enabled=not args.quiet)
     result = run_sim(config, progress.phase if progress.enabled else None)
     wall_s = result.loop_wall_s
-    summary = {**result.summary, "wall_s": round(wall_s, 3),
-               "realtime_factor": round(result.summary["duration_s"] / wall_s, 3) if wall_s > 0 else None}
+    summary = {
+        **result.summary,
+        "wall_s": round(wall_s, 3),
+        "realtime_factor": round(result.summary["duration_s"] / wall_s, 3) if wall_s > 0 else None,
+    }
     if args.out is not None:
-        write_run(args.out, result.arrays, summary)
+        write_run(args.out, result.arrays, summary, config.run)
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))
     return 0 if summary["completed"] else 1

@@ -1,6 +1,6 @@
 """``handover up``: plant, vision and controller as separate processes on loopback, run to ``done``.
 
-See :mod:`handover.up` for the orchestration and the summary; ``--view [PORT]``: the browser view
+See :mod:`handover.live.up` for the orchestration and the summary; ``--view [PORT]``: the browser view
 beside the rig (:mod:`handover.view.launch`).
 """
 
@@ -8,19 +8,30 @@ from __future__ import annotations
 
 import argparse
 
-from handover import up
-from shared.errors import ConfigError
+from handover.live import up
 from handover.view.launch import DEFAULT_WEB_PORT
+from shared.errors import ConfigError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     up.add_arguments(p)
-    p.add_argument("--view", nargs="?", type=int, const=DEFAULT_WEB_PORT, default=None, metavar="PORT",
-                   help="also start 'handover view' on the rig and print its URL (page on PORT, default %(const)s; "
-                        "needs the [view] extra)")
-    p.add_argument("--view-hold", type=float, default=None, metavar="S",
-                   help="with --view: keep the view up S s after the run (default: until Ctrl-C in a terminal, "
-                        "else not)")
+    p.add_argument(
+        "--view",
+        nargs="?",
+        type=int,
+        const=DEFAULT_WEB_PORT,
+        default=None,
+        metavar="PORT",
+        help="also start 'handover view' on the rig and print its URL (page on PORT, default %(const)s; "
+        "needs the [view] extra)",
+    )
+    p.add_argument(
+        "--view-hold",
+        type=float,
+        default=None,
+        metavar="S",
+        help="with --view: keep the view up S s after the run (default: until Ctrl-C in a terminal, else not)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -14,12 +14,13 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 from shared.config import DEFAULTS
 from shared.errors import ConfigError
-from shared.service import stop_on_signals
+from shared.service_io import stop_on_signals
 from shared.session import add_session_arguments, config_from_args
 
 if TYPE_CHECKING:
@@ -31,14 +32,26 @@ STATS_EVERY_S = 1.0
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p)
-    p.add_argument("file", type=Path, nargs="?", default=None, metavar="FILE.mcap",
-                   help="replay this recording instead of attaching to a running rig")
+    p.add_argument(
+        "file",
+        type=Path,
+        nargs="?",
+        default=None,
+        metavar="FILE.mcap",
+        help="replay this recording instead of attaching to a running rig",
+    )
     p.add_argument("--web-port", type=int, default=None, help="the page's port (default 9090)")
     p.add_argument("--grpc-port", type=int, default=None, help="the viewer's data port (default 9876)")
-    p.add_argument("--duration", type=float, default=None,
-                   help="stop after S seconds (default: until Ctrl-C or SIGTERM)")
-    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
-                   help="write what arrived, was dropped and was drawn per stream to FILE (JSON), every second")
+    p.add_argument(
+        "--duration", type=float, default=None, help="stop after S seconds (default: until Ctrl-C or SIGTERM)"
+    )
+    p.add_argument(
+        "--stats",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write what arrived, was dropped and was drawn per stream to FILE (JSON), every second",
+    )
 
 
 def _import_view() -> tuple[Any, Any]:
@@ -72,8 +85,11 @@ def _replay(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> 
     drawn = replay(args.file, drawer)
     stats = {"source": str(args.file), "drawn_by_topic": drawn, "logged": dict(drawer.counts)}
     _write_stats(args.stats, stats)
-    print(f"handover view: replayed {sum(drawn.values())} messages of {args.file}; serving until Ctrl-C",
-          file=sys.stderr, flush=True)
+    print(
+        f"handover view: replayed {sum(drawn.values())} messages of {args.file}; serving until Ctrl-C",
+        file=sys.stderr,
+        flush=True,
+    )
     _wait(args.duration, done, lambda: None)
     return 0
 
@@ -82,11 +98,12 @@ def _live(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> in
     import zenoh
 
     from handover.view.live import STREAMS, LiveFeed, stream_key
-    from shared.service import Presence
+    from shared.service_io import Presence
 
     key_exprs = [stream_key(s.row, args.rig) for s in STREAMS]
     with zenoh.open(config_from_args(args, key_exprs=key_exprs)) as session:
         with LiveFeed(session, args.rig, drawer.draw, drawer.flush) as feed:
+
             def stats() -> dict:
                 return {"rig": args.rig, "pid": os.getpid(), "streams": feed.counts(), "logged": dict(drawer.counts)}
 

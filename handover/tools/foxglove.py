@@ -6,10 +6,10 @@ compiled descriptors), so a recording dropped into Foxglove shows the arms and t
 Frames: ``world`` (MuJoCo's world frame, z up) and one per moving body (:func:`handover.view.geoms.frame_name`,
 ``arm1_link2``, ``base``, ``pendulum``); each body's geoms are one frame-locked entity in its frame.
 Times: ``timestamp`` is the sim time. The camera is already a Foxglove ``RawImage`` /
-``CompressedImage`` JSON channel of :mod:`handover.tools.record`.
+``CompressedImage`` JSON channel of :mod:`handover.tools.mcap_io`.
 
 :class:`FoxgloveScene` turns a ``qpos`` into these messages; :func:`write_scene` puts them in a
-:class:`~handover.tools.record.McapRecorder` (``handover record`` for each ``SceneState``, ``handover
+:class:`~handover.tools.mcap_io.McapRecorder` (``handover record`` for each ``SceneState``, ``handover
 simulate --out`` for the run's per-tick ``qpos``).
 """
 
@@ -29,7 +29,7 @@ from google.protobuf.descriptor_pb2 import FileDescriptorSet
 from handover.view.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
 
 if TYPE_CHECKING:
-    from handover.tools.record import McapRecorder
+    from handover.tools.mcap_io import McapRecorder
 
 SCENE_TOPIC = "/foxglove/scene"
 """Recording-only channel (no key of the rig): ``foxglove.SceneUpdate``."""
@@ -107,8 +107,9 @@ def add_primitives(entity: SceneEntity, s: GeomShape) -> None:
     else:  # mesh: one triangle list, three points per face
         tri = entity.triangles.add()
         _pose(tri.pose, s.pos_B, s.quat_B)
-        for face in s.faces:
-            for v in s.vertices[face]:
+        vertices, faces = s.mesh()
+        for face in faces:
+            for v in vertices[face]:
                 pt = tri.points.add()
                 pt.x, pt.y, pt.z = (float(c) for c in v)
         _color(tri.color, s.rgba)
@@ -135,7 +136,7 @@ class FoxgloveScene:
             frame = frame_name(s.body)
             if frame not in entities:
                 e = update.entities.add()
-                e.timestamp.FromNanoseconds(int(round(t_s * 1e9)))
+                e.timestamp.FromNanoseconds(round(t_s * 1e9))
                 e.frame_id = e.id = frame
                 e.frame_locked = True
                 entities[frame] = e
@@ -146,7 +147,7 @@ class FoxgloveScene:
         """``world`` -> body for every moving body at ``qpos`` (nq,), stamped ``t_s``."""
         p_W, q_W = self.poser(qpos)
         out = FrameTransforms()
-        ns = int(round(t_s * 1e9))
+        ns = round(t_s * 1e9)
         for body, p, q in zip(self.poser.bodies, p_W, q_W):
             tf = out.transforms.add()
             tf.timestamp.FromNanoseconds(ns)
@@ -169,5 +170,13 @@ def write_scene(rec: McapRecorder, scene: FoxgloveScene, t_s: float, qpos: np.nd
     """Write the scene messages of ``qpos`` at sim time ``t_s`` to ``rec`` (protobuf channels)."""
     for topic, msg in scene.messages(t_s, qpos):
         desc = msg.DESCRIPTOR
-        rec.write_encoded(topic, desc.full_name, PROTOBUF, file_descriptor_set(desc), PROTOBUF,
-                          msg.SerializeToString(), log_time_ns, int(round(t_s * 1e9)))
+        rec.write_encoded(
+            topic,
+            desc.full_name,
+            PROTOBUF,
+            file_descriptor_set(desc),
+            PROTOBUF,
+            msg.SerializeToString(),
+            log_time_ns,
+            round(t_s * 1e9),
+        )

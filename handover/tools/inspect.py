@@ -8,37 +8,31 @@ so they include the transport and this process's scheduling, as a subscriber see
 
 from __future__ import annotations
 
+import builtins
 import json
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import msgpack
 import numpy as np
 import zenoh
 
 from shared import keys
+from shared.arms import Arm
 from shared.errors import MessageError
 from shared.messages import CameraFrame, Message, decode_declared, parse_encoding
+from shared.processes import SERVICES
 from shared.rt import percentiles
-from shared.service import query_status
+from shared.service_io import query_status
 
 MAX_ARRIVALS = 200_000
 """Arrival times kept per key (a 1 kHz key fills this in 200 s)."""
 
 GAP_FACTOR = 2.0
 """An inter-arrival period longer than this many nominal periods counts as a gap."""
-
-
-def wiring_row_of(key_expr: str, rig: str) -> keys.KeyRow | None:
-    """The wiring-table row whose pattern matches concrete ``key_expr`` of ``rig`` (None if none)."""
-    got = str(key_expr).split("/")
-    for r in keys.WIRING:
-        parts = r.pattern.format(rig=rig, arm="*", service="*").split("/")
-        if len(parts) == len(got) and all(p in ("*", g) for p, g in zip(parts, got)):
-            return r
-    return None
 
 
 def declared_type(encoding: str) -> str:
@@ -59,7 +53,7 @@ class KeyTraffic:
     arrivals_ns: list[int] = field(default_factory=list)
     seqs: list[int] = field(default_factory=list)
 
-    def add(self, t_ns: int, payload: bytes, tag: str, seq: int | None) -> None:
+    def add(self, t_ns: int, payload: builtins.bytes, tag: str, seq: int | None) -> None:
         self.count += 1
         self.bytes += len(payload)
         self.types.add(tag)
@@ -89,7 +83,7 @@ class TrafficMonitor:
             try:
                 d = msgpack.unpackb(payload)
                 seq = d.get("seq") if isinstance(d, dict) and type(d.get("seq")) is int else None
-            except Exception:  # msgpack raises several unrelated types on garbage: no seq, still counted
+            except Exception:  # noqa: BLE001 - msgpack raises several unrelated types on garbage: no seq, still counted
                 pass
         k = str(sample.key_expr)
         with self._lock:
@@ -104,8 +98,10 @@ class TrafficMonitor:
 
     def snapshot(self) -> dict[str, KeyTraffic]:
         with self._lock:
-            return {k: KeyTraffic(v.key_expr, v.count, v.bytes, set(v.types), list(v.arrivals_ns), list(v.seqs))
-                    for k, v in self.traffic.items()}
+            return {
+                k: KeyTraffic(v.key_expr, v.count, v.bytes, set(v.types), list(v.arrivals_ns), list(v.seqs))
+                for k, v in self.traffic.items()
+            }
 
     def undeclare(self) -> None:
         self._sub.undeclare()
@@ -139,8 +135,12 @@ class RateStats:
         return dict(self.__dict__)
 
 
-def rate_stats(key_expr: str, arrivals_ns: list[int] | np.ndarray, seqs: list[int] | np.ndarray = (),
-               nominal_hz: float | None = None) -> RateStats:
+def rate_stats(
+    key_expr: str,
+    arrivals_ns: Sequence[int] | np.ndarray,
+    seqs: Sequence[int] | np.ndarray = (),
+    nominal_hz: float | None = None,
+) -> RateStats:
     """:class:`RateStats` of arrival times ``arrivals_ns`` (monotonic ns, increasing)."""
     t = np.asarray(arrivals_ns, dtype=np.float64) * 1e-9
     nan = float("nan")
@@ -156,9 +156,20 @@ def rate_stats(key_expr: str, arrivals_ns: list[int] | np.ndarray, seqs: list[in
     s = np.asarray(seqs, dtype=np.int64)
     d = np.diff(s) if s.size >= 2 else np.zeros(0, dtype=np.int64)
     lost = int((d[d > 1] - 1).sum())
-    return RateStats(key_expr, int(t.size), float(rate), nominal_hz, med * 1e3, float(period_s.max()) * 1e3,
-                     jit.p50 * 1e3, jit.p99 * 1e3, jit.max * 1e3, int(gaps.sum()),
-                     float(period_s[gaps].max()) * 1e3 if gaps.any() else 0.0, lost)
+    return RateStats(
+        key_expr,
+        int(t.size),
+        float(rate),
+        nominal_hz,
+        med * 1e3,
+        float(period_s.max()) * 1e3,
+        jit.p50 * 1e3,
+        jit.p99 * 1e3,
+        jit.max * 1e3,
+        int(gaps.sum()),
+        float(period_s[gaps].max()) * 1e3 if gaps.any() else 0.0,
+        lost,
+    )
 
 
 def alive_tokens(session: zenoh.Session, rig: str, timeout_s: float = 1.0) -> list[str]:
@@ -166,7 +177,7 @@ def alive_tokens(session: zenoh.Session, rig: str, timeout_s: float = 1.0) -> li
     out = set()
     for reply in session.liveliness().get(keys.alive_key_all(rig), timeout=timeout_s):
         if reply.ok is not None:
-            out.add(str(reply.ok.key_expr).split("/")[-2])
+            out.add(keys.service_of(str(reply.ok.key_expr)))
     return sorted(out)
 
 
@@ -178,24 +189,25 @@ def connected_peers(session: zenoh.Session, timeout_s: float = 1.0) -> list[dict
     own = str(session.info.zid())
     peers: dict[str, dict[str, Any]] = {}
     try:
-        replies = list(session.get(f"@/{own}/session/transport/unicast/**", timeout=timeout_s))
+        replies = list(session.get(keys.admin_transports(own), timeout=timeout_s))
     except zenoh.ZError:
         return []
     for reply in replies:
         if reply.ok is None:
             continue
-        parts = str(reply.ok.key_expr).split("/")
+        transport = keys.transport_of(str(reply.ok.key_expr))
         try:
             info = json.loads(reply.ok.payload.to_string())
         except ValueError:
             continue
-        if len(parts) < 6 or not isinstance(info, dict):
+        if transport is None or not isinstance(info, dict):
             continue
-        peer = peers.setdefault(parts[5], {"zid": parts[5], "whatami": "?", "qos": None, "links": []})
-        if len(parts) == 6:
-            peer.update(whatami=info.get("whatami", "?"), qos=info.get("is_qos"))
-        elif len(parts) == 8 and parts[6] == "link":
+        zid, is_link = transport
+        peer = peers.setdefault(zid, {"zid": zid, "whatami": "?", "qos": None, "links": []})
+        if is_link:
             peer["links"].append(f"{info.get('src')} -> {info.get('dst')}")
+        else:
+            peer.update(whatami=info.get("whatami", "?"), qos=info.get("is_qos"))
     return sorted(peers.values(), key=lambda p: p["zid"])
 
 
@@ -215,8 +227,9 @@ class LiveKey:
         return dict(self.__dict__)
 
 
-def survey_keys(session: zenoh.Session, rig: str, window_s: float,
-                wait: Callable[[float], None] = time.sleep) -> dict[str, Any]:
+def survey_keys(
+    session: zenoh.Session, rig: str, window_s: float, wait: Callable[[float], None] = time.sleep
+) -> dict[str, Any]:
     """Listen to ``handover/<rig>/**`` for ``window_s`` and combine with liveliness and admin space.
 
     Returns ``{"rig", "window_s", "alive": [...], "peers": [...], "keys": [LiveKey...],
@@ -233,12 +246,27 @@ def survey_keys(session: zenoh.Session, rig: str, window_s: float,
     live = []
     for k in sorted(snap):
         tr = snap[k]
-        r = wiring_row_of(k, rig)
+        r = keys.row_of(k, rig)
         stats = rate_stats(k, tr.arrivals_ns)
-        live.append(LiveKey(k, ",".join(sorted(tr.types)), r.publisher if r else "?",
-                            stats.rate_hz, r.rate_hz() if r else None, tr.count, tr.bytes / max(elapsed_s, 1e-9)))
-    return {"rig": rig, "window_s": window_s, "alive": alive, "peers": connected_peers(session),
-            "queryables": [keys.status_key(s, rig) for s in alive], "keys": live}
+        live.append(
+            LiveKey(
+                k,
+                ",".join(sorted(tr.types)),
+                r.publisher if r else "?",
+                stats.rate_hz,
+                r.rate_hz() if r else None,
+                tr.count,
+                tr.bytes / max(elapsed_s, 1e-9),
+            )
+        )
+    return {
+        "rig": rig,
+        "window_s": window_s,
+        "alive": alive,
+        "peers": connected_peers(session),
+        "queryables": [keys.status_key(s, rig) for s in alive],
+        "keys": live,
+    }
 
 
 def summarise_message(msg: Message) -> dict[str, Any]:
@@ -248,10 +276,16 @@ def summarise_message(msg: Message) -> dict[str, Any]:
         v = getattr(msg, name)
         if isinstance(msg, CameraFrame) and name == "data":
             img = msg.image()
-            out["data"] = {"bytes": len(v), "mean": round(float(img.mean()), 2),
-                           "min": int(img.min()), "max": int(img.max())}
+            out["data"] = {
+                "bytes": len(v),
+                "mean": round(float(img.mean()), 2),
+                "min": int(img.min()),
+                "max": int(img.max()),
+            }
         elif isinstance(v, np.ndarray):
             out[name] = np.round(v, 6).tolist() if v.dtype.kind == "f" else v.tolist()
+        elif isinstance(v, Arm):  # its wire name, not the int it also is (json would print 0)
+            out[name] = v.key
         else:
             out[name] = v
     return out
@@ -278,7 +312,7 @@ def format_echo(key_expr: str, d: dict[str, Any]) -> str:
 
 def status_all(session: zenoh.Session, rig: str, timeout_s: float = 2.0) -> dict[str, dict[str, Any]]:
     """Status answer of every rig service and every other alive tool (``{"error": ...}`` if none)."""
-    names = list(keys.SERVICES) + [s for s in alive_tokens(session, rig) if s not in keys.SERVICES]
+    names = list(SERVICES) + [s for s in alive_tokens(session, rig) if s not in SERVICES]
     out: dict[str, dict[str, Any]] = {}
     for s in names:
         try:
@@ -315,6 +349,6 @@ def status_table(statuses: dict[str, dict[str, Any]]) -> str:
         return text if len(text) <= 40 else text[:37] + "..."
 
     cols = list(flat)
-    rows = [["field"] + cols] + [[f] + [cell(flat[c].get(f)) for c in cols] for f in fields_]
+    rows = [["field", *cols]] + [[f] + [cell(flat[c].get(f)) for c in cols] for f in fields_]
     widths = [max(len(r[i]) for r in rows) for i in range(len(cols) + 1)]
     return "\n".join("  ".join(x.ljust(w) for x, w in zip(r, widths)).rstrip() for r in rows)

@@ -20,8 +20,15 @@ from pathlib import Path
 from typing import Any
 
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome")
-CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                  "--disable-gpu-sandbox", "--no-first-run", "--mute-audio")
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-gpu-sandbox",
+    "--no-first-run",
+    "--mute-audio",
+)
 """Software WebGL (SwiftShader): the machine has no GPU; ``--no-sandbox``: CI runs as root."""
 DEVTOOLS_WAIT_S = 20.0
 CALL_TIMEOUT_S = 120.0
@@ -49,12 +56,22 @@ class Page:
         import websocket
 
         self._profile = tempfile.TemporaryDirectory(prefix="handover-chromium-", ignore_cleanup_errors=True)
-        self.proc = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--remote-debugging-port={port}",
-                                      f"--user-data-dir={self._profile.name}", f"--window-size={width},{height}",
-                                      "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(
+            [
+                chromium,
+                *CHROMIUM_FLAGS,
+                f"--remote-debugging-port={port}",
+                f"--user-data-dir={self._profile.name}",
+                f"--window-size={width},{height}",
+                "about:blank",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         target = self._page_target(port)
-        self._ws = websocket.create_connection(target["webSocketDebuggerUrl"], suppress_origin=True,
-                                                 timeout=CALL_TIMEOUT_S)
+        self._ws = websocket.create_connection(
+            target["webSocketDebuggerUrl"], suppress_origin=True, timeout=CALL_TIMEOUT_S
+        )
         self._id = 0
         self._requests: dict[str, str] = {}
         self.bytes_by_url: dict[str, int] = {}

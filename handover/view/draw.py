@@ -28,18 +28,36 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from handover.view.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
-from shared.messages import (CameraFrame, ControllerState, ControllerTiming, GripStatus, GroundTruth, Message,
-                             PlantStatus, SceneState, TipEstimate)
-from shared.keys import ARMS
+from shared.arms import ARMS, Arm
+from shared.messages import (
+    CameraFrame,
+    ControllerState,
+    ControllerTiming,
+    GripStatus,
+    GroundTruth,
+    Message,
+    PlantFault,
+    SceneState,
+    TipEstimate,
+)
 from shared.paper import INTERNAL_FORCE_BOUND_N
 
 TIMELINE = "sim_time"
 PATHS: dict[str, str] = {
-    "world": "world", "image": "camera/image", "tip": "camera/image/tip", "predicted": "camera/image/predicted",
-    "rho1": "plots/rho/rho1", "rho2": "plots/rho/rho2", "f_int": "plots/force/f_int_N",
+    "world": "world",
+    "image": "camera/image",
+    "tip": "camera/image/tip",
+    "predicted": "camera/image/predicted",
+    "rho1": "plots/rho/rho1",
+    "rho2": "plots/rho/rho2",
+    "f_int": "plots/force/f_int_N",
     "f_int_cmd": "plots/force/f_int_commanded_N",
-    "f_bound": "plots/force/paper_bound_4N", "theta_x": "plots/theta/x_deg", "theta_y": "plots/theta/y_deg",
-    "lateness": "plots/timing/lateness_us", "compute": "plots/timing/compute_us", "tip_age": "plots/tip_age/ms",
+    "f_bound": "plots/force/paper_bound_4N",
+    "theta_x": "plots/theta/x_deg",
+    "theta_y": "plots/theta/y_deg",
+    "lateness": "plots/timing/lateness_us",
+    "compute": "plots/timing/compute_us",
+    "tip_age": "plots/tip_age/ms",
     "events": "events",
 }
 """Every entity the view logs (see the module docstring)."""
@@ -55,8 +73,11 @@ def blueprint() -> rrb.Blueprint:
     """The layout: the 3D scene and the camera on the left, the plots and the event log on the right."""
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial3DView(origin="world", name="rig"),
-                         rrb.Spatial2DView(origin="camera", name="camera"), row_shares=[3, 2]),
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", name="rig"),
+                rrb.Spatial2DView(origin="camera", name="camera"),
+                row_shares=[3, 2],
+            ),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="plots/rho", name="rho1, rho2"),
                 rrb.TimeSeriesView(origin="plots/force", name="internal force (N)"),
@@ -93,7 +114,8 @@ def shape_archetype(s: GeomShape) -> rr.AsComponents:
         return rr.Capsules3D(lengths=[2 * sy], radii=[sx], translations=[[0.0, 0.0, -sy]], colors=color)
     if s.kind == "cylinder":
         return rr.Cylinders3D(lengths=[2 * sy], radii=[sx], colors=color, fill_mode="solid")
-    return rr.Mesh3D(vertex_positions=s.vertices, triangle_indices=s.faces, albedo_factor=color[0])
+    vertices, faces = s.mesh()
+    return rr.Mesh3D(vertex_positions=vertices, triangle_indices=faces, albedo_factor=color[0])
 
 
 def internal_force_N(f_W_hand: np.ndarray, rho: np.ndarray) -> float:
@@ -122,7 +144,7 @@ class Drawer:
         self._phase: str | None = None
         self._fault = ""
         self._watchdog: bool | None = None
-        self._grips: dict[str, bool] = {}
+        self._grips: dict[Arm, bool] = {}
         self._pixels: list[np.ndarray] = []
         self._rho: np.ndarray | None = None
         self._series: dict[str, tuple[list[float], list[float]]] = {}
@@ -144,15 +166,21 @@ class Drawer:
         the viewer to take in than one row per sample); the feed calls it once per drawing step."""
         for path, (times, values) in self._series.items():
             if times:
-                self.rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(times))],
-                                      columns=rr.Scalars.columns(scalars=np.asarray(values)))
+                self.rec.send_columns(
+                    path,
+                    indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(times))],
+                    columns=rr.Scalars.columns(scalars=np.asarray(values)),
+                )
         self._series = {}
         if self._scene_t:
-            times = [rr.TimeColumn(TIMELINE, duration=np.asarray(self._scene_t))]
+            scene_times = [rr.TimeColumn(TIMELINE, duration=np.asarray(self._scene_t))]
             p, q = np.stack(self._scene_p), np.stack(self._scene_q)  # (n, bodies, 3), (n, bodies, 4)
             for i, body in enumerate(self.poser.bodies):
-                self.rec.send_columns(f"{PATHS['world']}/{frame_name(body)}", indexes=times,
-                                      columns=rr.Transform3D.columns(translation=p[:, i], quaternion=q[:, i]))
+                self.rec.send_columns(
+                    f"{PATHS['world']}/{frame_name(body)}",
+                    indexes=scene_times,
+                    columns=rr.Transform3D.columns(translation=p[:, i], quaternion=q[:, i]),
+                )
             self._scene_t, self._scene_p, self._scene_q = [], [], []
 
     def _at(self, t_s: float) -> None:
@@ -166,12 +194,18 @@ class Drawer:
             path = f"{PATHS['world']}/{frame_name(s.body)}/{i:02d}_{frame_name(s.name)}"
             rec.log(path, rr.Transform3D(translation=s.pos_B, quaternion=_xyzw(s.quat_B)), static=True)
             rec.log(path, shape_archetype(s), static=True)
-        styles = {"rho1": ([0, 114, 178], "rho1"), "rho2": ([213, 94, 0], "rho2"),
-                  "f_int": ([0, 158, 115], "|f_int| measured"), "f_int_cmd": ([150, 150, 150], "|f_int| commanded"),
-                  "f_bound": ([200, 0, 0], "paper bound 4 N"),
-                  "theta_x": ([0, 114, 178], "theta x"), "theta_y": ([213, 94, 0], "theta y"),
-                  "lateness": ([204, 121, 167], "lateness"), "compute": ([86, 180, 233], "compute"),
-                  "tip_age": ([230, 159, 0], "tip age")}
+        styles = {
+            "rho1": ([0, 114, 178], "rho1"),
+            "rho2": ([213, 94, 0], "rho2"),
+            "f_int": ([0, 158, 115], "|f_int| measured"),
+            "f_int_cmd": ([150, 150, 150], "|f_int| commanded"),
+            "f_bound": ([200, 0, 0], "paper bound 4 N"),
+            "theta_x": ([0, 114, 178], "theta x"),
+            "theta_y": ([213, 94, 0], "theta y"),
+            "lateness": ([204, 121, 167], "lateness"),
+            "compute": ([86, 180, 233], "compute"),
+            "tip_age": ([230, 159, 0], "tip age"),
+        }
         for name, (color, label) in styles.items():
             rec.log(PATHS[name], rr.SeriesLines(colors=[color], names=[label]), static=True)
 
@@ -197,7 +231,7 @@ class Drawer:
         """The estimate (green) and the position predicted from the two before it (yellow), at capture
         time; drawn at most every :data:`TIP_DRAW_INTERVAL_S` (the prediction follows every estimate)."""
         predicted = 2.0 * self._pixels[1] - self._pixels[0] if len(self._pixels) == 2 else None
-        self._pixels = (self._pixels + [np.array(msg.pixel)])[-2:] if msg.found else []
+        self._pixels = ([*self._pixels, np.array(msg.pixel)])[-2:] if msg.found else []
         if msg.t_capture_s - self._last_tip_drawn_s < TIP_DRAW_INTERVAL_S and msg.t_capture_s >= self._last_tip_drawn_s:
             return
         self._last_tip_drawn_s = msg.t_capture_s
@@ -255,22 +289,27 @@ class Drawer:
             self.event(f"{overruns} deadline overrun(s) in ticks {int(msg.tick[0])}..{int(msg.tick[-1])}", "WARN")
         self._count("timing")
 
-    def plant_status(self, msg: PlantStatus) -> None:
+    def plant_fault(self, msg: PlantFault) -> None:
         """The plant's watchdog engaging or releasing, as an event."""
         if msg.watchdog_engaged != self._watchdog:
             if self._watchdog is not None or msg.watchdog_engaged:
                 self._at(msg.t_sim_s)
-                self.event(f"plant watchdog {'engaged' if msg.watchdog_engaged else 'released'}: {msg.reason}",
-                           "WARN" if msg.watchdog_engaged else "INFO")
+                self.event(
+                    f"plant watchdog {'engaged' if msg.watchdog_engaged else 'released'}: {msg.reason}",
+                    "WARN" if msg.watchdog_engaged else "INFO",
+                )
             self._watchdog = msg.watchdog_engaged
-        self._count("plant_status")
+        self._count("plant_fault")
 
     def grip(self, msg: GripStatus) -> None:
         """A gripper closing or opening (the swap of hands), or a refused request, as an event."""
         if self._grips.get(msg.arm) != msg.closed:
             self._at(msg.t_sim_s)
-            self.event(f"{msg.arm} gripper {'closed' if msg.closed else 'open'}"
-                       + ("" if msg.accepted else f" (refused: {msg.reason})"), "INFO")
+            self.event(
+                f"{msg.arm} gripper {'closed' if msg.closed else 'open'}"
+                + ("" if msg.accepted else f" (refused: {msg.reason})"),
+                "INFO",
+            )
             self._grips[msg.arm] = msg.closed
         self._count("grip")
 
@@ -293,8 +332,8 @@ class Drawer:
             self.timing(msg)
         elif isinstance(msg, GroundTruth):
             self.ground_truth(msg)
-        elif isinstance(msg, PlantStatus):
-            self.plant_status(msg)
+        elif isinstance(msg, PlantFault):
+            self.plant_fault(msg)
         elif isinstance(msg, GripStatus):
             self.grip(msg)
         else:

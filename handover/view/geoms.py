@@ -48,6 +48,12 @@ class GeomShape:
     vertices: np.ndarray | None = None
     faces: np.ndarray | None = None
 
+    def mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(vertices (n, 3) m, faces (m, 3))`` of a mesh geom; ValueError for a geom without them."""
+        if self.vertices is None or self.faces is None:
+            raise ValueError(f"geom {self.name!r} ({self.kind}) has no mesh")
+        return self.vertices, self.faces
+
 
 def frame_name(body: str) -> str:
     """A body's name as a flat frame / entity name (``arm1/link2`` -> ``arm1_link2``; world -> ``world``)."""
@@ -70,7 +76,7 @@ def _mesh(model: mujoco.MjModel, g: int) -> tuple[np.ndarray | None, np.ndarray 
         return None, None
     v0, nv = int(model.mesh_vertadr[m]), int(model.mesh_vertnum[m])
     f0, nf = int(model.mesh_faceadr[m]), int(model.mesh_facenum[m])
-    return model.mesh_vert[v0:v0 + nv].astype(np.float64), model.mesh_face[f0:f0 + nf].astype(np.int64)
+    return model.mesh_vert[v0 : v0 + nv].astype(np.float64), model.mesh_face[f0 : f0 + nf].astype(np.int64)
 
 
 def geom_shapes(model: mujoco.MjModel) -> tuple[GeomShape, ...]:
@@ -86,10 +92,19 @@ def geom_shapes(model: mujoco.MjModel) -> tuple[GeomShape, ...]:
         if kind == "plane":
             size[:2] = np.where(size[:2] > 0.0, size[:2], PLANE_HALF_EXTENT_M)
         vertices, faces = _mesh(model, g)
-        out.append(GeomShape(name=model.geom(g).name or f"geom{g}", body=model.body(int(model.geom_bodyid[g])).name,
-                             kind=kind, size=size, pos_B=np.array(model.geom_pos[g], dtype=np.float64),
-                             quat_B=np.array(model.geom_quat[g], dtype=np.float64), rgba=rgba,
-                             vertices=vertices, faces=faces))
+        out.append(
+            GeomShape(
+                name=model.geom(g).name or f"geom{g}",
+                body=model.body(int(model.geom_bodyid[g])).name,
+                kind=kind,
+                size=size,
+                pos_B=np.array(model.geom_pos[g], dtype=np.float64),
+                quat_B=np.array(model.geom_quat[g], dtype=np.float64),
+                rgba=rgba,
+                vertices=vertices,
+                faces=faces,
+            )
+        )
     return tuple(out)
 
 

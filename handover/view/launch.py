@@ -2,7 +2,7 @@
 
 The view is ``handover view`` attached to the run's rig (its port base and rig name, chosen here when
 the command line left them open, then handed to ``handover up`` unchanged), started under
-:class:`handover.supervisor.ChildProcess` (own process group, ended with its parent, at normal
+:class:`handover.live.supervisor.ChildProcess` (own process group, ended with its parent, at normal
 priority: it does not ask for a real-time class) before the services, so it sees the run from its
 first message, and stopped after the run. Its URL is printed on stderr once it serves; its log and
 its counts (:data:`STATS_NAME`) go to ``--out DIR``. A terminal
@@ -18,13 +18,13 @@ import socket
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
-from handover.supervisor import ChildProcess
+from handover.live.supervisor import ChildProcess
 from shared import security
 from shared.errors import ConfigError
-from shared.service import stop_on_signals
+from shared.service_io import stop_on_signals
 from shared.session import free_port_block
 
 DEFAULT_WEB_PORT = 9090
@@ -47,11 +47,24 @@ def free_port(host: str = "127.0.0.1") -> int:
 def view_command(args: argparse.Namespace, grpc_port: int, stats: Path) -> list[str]:
     """``handover view`` for the rig of ``args`` (``--rig`` and ``--port-base`` set; a secured run's
     ``tool`` identity from ``--certs``), its counts to ``stats``."""
-    cmd = CLI + ["view", "--rig", args.rig, "--port-base", str(args.port_base),
-                 "--web-port", str(args.view), "--grpc-port", str(grpc_port), "--stats", str(stats)]
+    cmd = [
+        *CLI,
+        "view",
+        "--rig",
+        args.rig,
+        "--port-base",
+        str(args.port_base),
+        "--web-port",
+        str(args.view),
+        "--grpc-port",
+        str(grpc_port),
+        "--stats",
+        str(stats),
+    ]
     if args.secure:
-        cmd += security.client_args(security.CertPaths(args.certs).check(), "tool",
-                                    security.router_endpoint(args.port_base))
+        cmd += security.client_args(
+            security.CertPaths(args.certs).check(), "tool", security.router_endpoint(args.port_base)
+        )
     return cmd
 
 
@@ -61,7 +74,7 @@ def wait_url(child: ChildProcess, timeout_s: float = URL_WAIT_S) -> str:
     while time.monotonic() < t_end:
         for line in child.log_path.read_text(errors="replace").splitlines():
             if line.startswith(URL_PREFIX + "http"):
-                return line[len(URL_PREFIX):].strip()
+                return line[len(URL_PREFIX) :].strip()
         if not child.running():
             break
         time.sleep(0.1)
@@ -75,8 +88,12 @@ def hold_view(child: ChildProcess, url: str, hold_s: float | None) -> None:
         hold_s = float("inf") if sys.stdin.isatty() and sys.stderr.isatty() else 0.0
     if hold_s <= 0.0 or not child.running():
         return
-    print(f"handover up: the view stays up at {url}" + (" until Ctrl-C" if hold_s == float("inf") else
-                                                         f" for {hold_s:g} s"), file=sys.stderr, flush=True)
+    print(
+        f"handover up: the view stays up at {url}"
+        + (" until Ctrl-C" if hold_s == float("inf") else f" for {hold_s:g} s"),
+        file=sys.stderr,
+        flush=True,
+    )
     t_end = time.monotonic() + hold_s
     with stop_on_signals() as stop:
         try:
@@ -89,8 +106,9 @@ def hold_view(child: ChildProcess, url: str, hold_s: float | None) -> None:
 def run_with_view(args: argparse.Namespace, run_up: Callable[[argparse.Namespace], int]) -> int:
     """Start the view, run ``run_up(args)``, stop the view (after Ctrl-C in a terminal)."""
     if args.hosts != "loopback":
-        raise ConfigError("--view with --hosts netns is not supported "
-                          "(attach 'handover view' with the tool flags it prints)")
+        raise ConfigError(
+            "--view with --hosts netns is not supported (attach 'handover view' with the tool flags it prints)"
+        )
     if args.secure and args.certs is None:
         raise ConfigError("--view with --secure needs --certs DIR (the view connects with its 'tool' certificate)")
     if not 1024 <= args.view <= 65535:

@@ -19,8 +19,9 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 
@@ -43,13 +44,13 @@ class Stream:
 
 
 STREAMS: tuple[Stream, ...] = (
-    Stream("scene_state", 1.0 / 30.0, 1),       # 125 Hz published, 30 Hz drawn
-    Stream("camera_frame", 1.0 / 10.0, 1),      # 60 Hz published, 10 Hz drawn
-    Stream("tip_estimate", 0.0, 64),            # 60 Hz, small: all kept (the prediction needs consecutive ones)
-    Stream("controller_state", 0.0, 256),       # 111 Hz, small: all kept (no phase change missed)
-    Stream("controller_timing", 0.0, 64),       # 11 Hz batches of 30 ticks
-    Stream("ground_truth", 0.0, 512),           # 333 Hz, small: the measured hand forces (internal force)
-    Stream("plant_status", 0.0, 16),
+    Stream("scene_state", 1.0 / 30.0, 1),  # 125 Hz published, 30 Hz drawn
+    Stream("camera_frame", 1.0 / 10.0, 1),  # 60 Hz published, 10 Hz drawn
+    Stream("tip_estimate", 0.0, 64),  # 60 Hz, small: all kept (the prediction needs consecutive ones)
+    Stream("controller_state", 0.0, 256),  # 111 Hz, small: all kept (no phase change missed)
+    Stream("controller_timing", 0.0, 64),  # 11 Hz batches of 30 ticks
+    Stream("ground_truth", 0.0, 512),  # 333 Hz, small: the measured hand forces (internal force)
+    Stream("plant_fault", 0.0, 16),
     Stream("grip_status", 0.0, 16),
 )
 
@@ -99,8 +100,13 @@ class LiveFeed:
     Use as a context manager; :meth:`close` undeclares the subscribers first, then stops the thread.
     """
 
-    def __init__(self, session: zenoh.Session, rig: str, draw: Callable[[str, Message], None],
-                 flush: Callable[[], None] = lambda: None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        rig: str,
+        draw: Callable[[str, Message], None],
+        flush: Callable[[], None] = lambda: None,
+    ) -> None:
         self._draw = draw
         self._flush = flush
         self._boxes = {s.row: _Mailbox(s) for s in STREAMS}

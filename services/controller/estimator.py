@@ -24,12 +24,16 @@ cost at this size).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 
 from shared.config import DEFAULTS
+
+_Z1 = tuple[tuple[float, float], tuple[float, float]]
+"""One tick's ``z1 = ((r_x, r_y), (rd_x, rd_y))`` (m, m/s), as floats."""
 
 H_Z1 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 
@@ -59,7 +63,7 @@ class EstimatorConfig:
     """Unmodelled pendulum acceleration (process noise on theta_dot)."""
     buffer_len: int = buffer_len_covering(DEFAULTS.tip_stale_s, DEFAULTS.period_s)
     """Ticks kept for re-filtering (269 at the defaults: 0.8 s at 3 ms). The controller sizes it from the
-    run (:func:`services.controller.setup.controller_config`) to cover ``tip_stale_s``, the oldest tip
+    run (:func:`services.controller.build.controller_config`) to cover ``tip_stale_s``, the oldest tip
     estimate its guard accepts, so an estimate is dropped here only when the guard would call it stale
     anyway; the drops are counted (:attr:`TipDelayEstimator.tip_rejected_stale`) and reported."""
     camera_period_s: float = DEFAULTS.camera_period_s
@@ -109,7 +113,9 @@ class TipDelayEstimator:
         self.H_tip = np.asarray(C[1:2])  # r + 2 l theta
         self.T_s = T_s
         self.config = config
-        G = np.column_stack([self.Bd[:, 0] * config.sigma_force_N, np.array([0.0, 0.0, 0.0, T_s]) * config.sigma_theta_ddot_radps2])
+        G = np.column_stack(
+            [self.Bd[:, 0] * config.sigma_force_N, np.array([0.0, 0.0, 0.0, T_s]) * config.sigma_theta_ddot_radps2]
+        )
         Qn = G @ G.T + 1e-12 * np.eye(4)
         R1 = np.diag([config.sigma_r_m**2, config.sigma_rdot_mps**2])
         R2 = np.array([[config.sigma_tip_m**2]])
@@ -148,12 +154,14 @@ class TipDelayEstimator:
         self.t_tip_capture_s = -np.inf
         """Capture time (s) of the newest tip estimate applied (-inf: none since the last reset)."""
 
-    def _periodic_gains(self, Qn, R1, R2, n_cam: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _periodic_gains(
+        self, Qn: np.ndarray, R1: np.ndarray, R2: np.ndarray, n_cam: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Gains of the periodic steady state: ``z1`` every tick, a tip estimate every ``n_cam`` ticks;
         and the posterior covariance (4, 4) of one axis right after a tip update in that steady state."""
         Ad = self.Ad
         P = scipy.linalg.solve_discrete_are(Ad.T, H_Z1.T, Qn, R1)  # prior covariance, z1 only
-        L1 = L2 = P_tip = None
+        L1 = L2 = P_tip = np.empty((0, 0))  # each set on the first pass (k = 0)
         for k in range(200 * n_cam):
             L1 = _posterior_gain(P, H_Z1, R1)
             P = (np.eye(4) - L1 @ H_Z1) @ P
@@ -164,7 +172,9 @@ class TipDelayEstimator:
             P = Ad @ P @ Ad.T + Qn
         return L1, L2, P_tip
 
-    def _std_without_tips(self, P_tip: np.ndarray, Qn, R1, R2, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def _std_without_tips(
+        self, P_tip: np.ndarray, Qn: np.ndarray, R1: np.ndarray, R2: np.ndarray, n: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``sqrt(P_j[1, 1])`` and the tip innovation's ``sqrt(H_tip P_j H_tip' + R2)`` for
         ``j = 0 .. n - 1`` ticks after a tip update without further tips: ``P_0 = P_tip``, then per
         tick the prediction ``Ad P Ad' + Qn`` and the ``z1`` correction with the filter's own (fixed)
@@ -190,8 +200,14 @@ class TipDelayEstimator:
             return float(self.theta_std_rad[-1]) if np.isfinite(j) else float("inf")
         return float(self.theta_std_rad[max(0, round(j))])
 
-    def reset(self, t_s: float, r: np.ndarray, r_dot: np.ndarray, theta: np.ndarray | None = None,
-              t_tip_capture_s: float = -np.inf) -> None:
+    def reset(
+        self,
+        t_s: float,
+        r: np.ndarray | Sequence[float],
+        r_dot: np.ndarray | Sequence[float],
+        theta: np.ndarray | None = None,
+        t_tip_capture_s: float = -np.inf,
+    ) -> None:
         """Start at base position ``r`` (2,) and velocity ``r_dot`` (2,), upright at rest, or at the
         tilt ``theta`` (2,, rad; at rest) measured from a tip estimate captured at ``t_tip_capture_s``
         (its covariance then counts from that capture: :meth:`theta_std`). The buffer is emptied."""
@@ -199,12 +215,12 @@ class TipDelayEstimator:
         self._k = -1
         self._tips_since_reset = 0
         self.t_tip_capture_s = t_tip_capture_s
-        r, r_dot = (float(r[0]), float(r[1])), (float(r_dot[0]), float(r_dot[1]))
+        r_f, r_dot_f = (float(r[0]), float(r[1])), (float(r_dot[0]), float(r_dot[1]))
         th = (0.0, 0.0) if theta is None else (float(theta[0]), float(theta[1]))
-        self.xf = [list(r), list(th), list(r_dot), [0.0, 0.0]]
-        self._store(t_s, (r, r_dot), advance=True)
+        self.xf = [list(r_f), list(th), list(r_dot_f), [0.0, 0.0]]
+        self._store(t_s, (r_f, r_dot_f), advance=True)
 
-    def _store(self, t_s: float, z1, advance: bool) -> int:
+    def _store(self, t_s: float, z1: _Z1 | None, advance: bool) -> int:
         """Write the posterior of tick ``t_s`` and its ``z1 = (r, r_dot)`` (``None``: a skipped period)."""
         if advance:
             self._k += 1
@@ -214,7 +230,9 @@ class TipDelayEstimator:
         self._t[i] = t_s
         return i
 
-    def step(self, t_s: float, r, r_dot, n_periods: int = 1) -> None:
+    def step(
+        self, t_s: float, r: np.ndarray | Sequence[float], r_dot: np.ndarray | Sequence[float], n_periods: int = 1
+    ) -> None:
         """Advance to the tick at ``t_s``, ``n_periods`` (>= 1) control periods after the last one:
         predict with the input of the last tick, held over all ``n_periods`` (zero-order hold: the
         plant held the torques), then correct with this tick's ``z1 = [r, r_dot]`` (m, m/s; (2,)
@@ -241,31 +259,35 @@ class TipDelayEstimator:
         """Time of the newest tick the state ``x`` is for (s); ``-inf`` before :meth:`reset`."""
         return float(self._t[self._k % self.config.buffer_len]) if self._k >= 0 else -np.inf
 
-    def _predict(self, x: list, u) -> list:
+    def _predict(self, x: list[list[float]], u: tuple[float, float]) -> list[list[float]]:
         """State one period after ``x`` (rows of 2 floats) under the input ``u`` (2 floats) held over
         the period: ``Ad x + Bd u``."""
         (x0, y0), (x1, y1), (x2, y2), (x3, y3) = x
         ux, uy = u
         a00, a01, a02, a03, b0, a10, a11, a12, a13, b1, a20, a21, a22, a23, b2, a30, a31, a32, a33, b3 = self._AdBd_flat
         # written out row by row (a list comprehension over the rows costs twice as much)
-        return [[a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * ux, a00 * y0 + a01 * y1 + a02 * y2 + a03 * y3 + b0 * uy],
-                [a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * ux, a10 * y0 + a11 * y1 + a12 * y2 + a13 * y3 + b1 * uy],
-                [a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * ux, a20 * y0 + a21 * y1 + a22 * y2 + a23 * y3 + b2 * uy],
-                [a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * ux, a30 * y0 + a31 * y1 + a32 * y2 + a33 * y3 + b3 * uy]]
+        return [
+            [a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * ux, a00 * y0 + a01 * y1 + a02 * y2 + a03 * y3 + b0 * uy],
+            [a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * ux, a10 * y0 + a11 * y1 + a12 * y2 + a13 * y3 + b1 * uy],
+            [a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * ux, a20 * y0 + a21 * y1 + a22 * y2 + a23 * y3 + b2 * uy],
+            [a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * ux, a30 * y0 + a31 * y1 + a32 * y2 + a33 * y3 + b3 * uy],
+        ]
 
-    def _correct(self, x: list, z1) -> list:
+    def _correct(self, x: list[list[float]], z1: _Z1) -> list[list[float]]:
         """Posterior of the prior ``x`` (rows of 2 floats) after ``z1 = ((r_x, r_y), (rd_x, rd_y))``:
         ``x + L1 (z1 - H_Z1 x)``."""
         (rx, ry), (rdx, rdy) = z1
         (x0, y0), (x1, y1), (x2, y2), (x3, y3) = x
         ex, ey, edx, edy = rx - x0, ry - y0, rdx - x2, rdy - y2
         l00, l01, l10, l11, l20, l21, l30, l31 = self._L1_flat
-        return [[x0 + (l00 * ex + l01 * edx), y0 + (l00 * ey + l01 * edy)],
-                [x1 + (l10 * ex + l11 * edx), y1 + (l10 * ey + l11 * edy)],
-                [x2 + (l20 * ex + l21 * edx), y2 + (l20 * ey + l21 * edy)],
-                [x3 + (l30 * ex + l31 * edx), y3 + (l30 * ey + l31 * edy)]]
+        return [
+            [x0 + (l00 * ex + l01 * edx), y0 + (l00 * ey + l01 * edy)],
+            [x1 + (l10 * ex + l11 * edx), y1 + (l10 * ey + l11 * edy)],
+            [x2 + (l20 * ex + l21 * edx), y2 + (l20 * ey + l21 * edy)],
+            [x3 + (l30 * ex + l31 * edx), y3 + (l30 * ey + l31 * edy)],
+        ]
 
-    def set_input(self, u) -> None:
+    def set_input(self, u: np.ndarray | Sequence[float]) -> None:
         """Record the hand force ``u`` (2 floats: N, per axis) applied from this tick to the next."""
         self._u[self._k % self._n] = (float(u[0]), float(u[1]))
 
@@ -303,7 +325,7 @@ class TipDelayEstimator:
                 return False
             self.max_innovation_sigmas = max(self.max_innovation_sigmas, sigmas)
         e_x, e_y = innovation
-        x = [[xk[0] + l * e_x, xk[1] + l * e_y] for xk, l in zip(x, self._L2)]
+        x = [[xk[0] + gain * e_x, xk[1] + gain * e_y] for xk, gain in zip(x, self._L2)]
         self._x_post[i] = x
         for _ in range(back):
             u = self._u[i]

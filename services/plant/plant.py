@@ -20,16 +20,25 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import mujoco
 import numpy as np
 
-from shared import rig
+from shared import model_error, rig
+from shared.arms import ARMS, Arm
+from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
-_DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-                        mujoco.mjtWarning.mjWARN_BADQACC)
+_T = TypeVar("_T")
+
+_DIVERGENCE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
 """MuJoCo's instability checks; each one resets the simulation data (auto-reset) when it fires."""
 _W_QPOS, _W_QVEL, _W_QACC = (int(w) for w in _DIVERGENCE_WARNINGS)
 """Their indices in ``data.warning.number`` (the counters, read as three numbers per step)."""
@@ -49,6 +58,8 @@ class PlantConfig:
     computes it) or
     ``"true_noisy"`` (simulator velocity plus white noise of ``velocity_noise_std_radps``).
     ``initial_grip``: which arms hold the base after :meth:`Plant.reset`.
+    ``encoder_offset_rad``: each encoder's zero error (2, 6) rad (model error,
+    :mod:`shared.model_error`): the reported angles are those of ``q_true + offset``; None: none.
     """
 
     rig_params: rig.RigParams = rig.DEFAULT_PARAMS
@@ -56,9 +67,9 @@ class PlantConfig:
     quantise_encoders: bool = True
     velocity_mode: str = "difference"
     velocity_noise_std_radps: float = 0.0
-    velocity_window_s: float = 0.003
+    velocity_window_s: float = DEFAULTS.period_s
     """Difference velocity: ``qd = (q(t) - q(t - window)) / window`` over the readings returned so
-    far (the oldest one until the window is filled). 3 ms, the control period: a plant stepped
+    far (the oldest one until the window is filled). The default control period (3 ms): a plant stepped
     1 ms at a time (the service's 1 kHz readings) reports at each period start exactly what a
     plant stepped 3 ms at a time (the in-process loop) reports, and quantisation noise stays
     ``resolution / window`` instead of tripling at 1 ms."""
@@ -75,14 +86,19 @@ class PlantConfig:
     small hand-to-handle velocity at closing is taken up smoothly, not as an impulse."""
     grip_soft_timeconst_s: float = 0.25
     seed: int = 0
+    encoder_offset_rad: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.encoder_offset_rad is not None and np.shape(self.encoder_offset_rad) != (2, rig.N_ARM_JOINTS):
+            raise ConfigError(f"encoder_offset_rad must be (2, 6) angles, got {self.encoder_offset_rad!r}")
         if self.velocity_mode not in VELOCITY_MODES:
             raise ConfigError(f"velocity_mode must be one of {VELOCITY_MODES}, got {self.velocity_mode!r}")
         if self.encoder_resolution_rad is not None:
             res = np.asarray(self.encoder_resolution_rad, dtype=float)
             if res.shape != (rig.N_ARM_JOINTS,) or not np.all(np.isfinite(res)) or np.any(res <= 0):
-                raise ConfigError(f"encoder_resolution_rad must be 6 positive numbers, got {self.encoder_resolution_rad!r}")
+                raise ConfigError(
+                    f"encoder_resolution_rad must be 6 positive numbers, got {self.encoder_resolution_rad!r}"
+                )
         if not (self.velocity_window_s > 0.0):
             raise ConfigError(f"velocity_window_s must be > 0, got {self.velocity_window_s!r}")
         if not (self.velocity_noise_std_radps >= 0.0):
@@ -145,16 +161,16 @@ class PlantTruth:
     tau_W_hand_on_base_Nm: np.ndarray
 
 
-def _frozen(cls: type, fields: dict):
+def _frozen(cls: type[_T], fields: dict[str, Any]) -> _T:
     """An instance of the frozen dataclass ``cls`` with ``fields`` (every field, by name), made
     without its generated ``__init__`` (whose ``object.__setattr__`` per field costs more than the
     rest of building a reading); for the plant's per-step results, which need no checks."""
-    obj = object.__new__(cls)
+    obj: _T = object.__new__(cls)
     obj.__dict__.update(fields)
     return obj
 
 
-def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: int) -> tuple[np.ndarray, np.ndarray]:
+def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: Arm) -> tuple[np.ndarray, np.ndarray]:
     """Force (3,) N and torque (3,) N m, world frame, that weld ``graspK`` exerts on the base.
 
     From the weld's constraint rows: ``qfrc = J_eq^T f_eq`` (``efc_J``, ``efc_force``),
@@ -164,7 +180,7 @@ def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: int) ->
     One-off form of :class:`WeldWrenches` (which looks the names up once).
     """
     f, tau = WeldWrenches(model).compute(data)
-    return f[arm - 1], tau[arm - 1]
+    return f[arm], tau[arm]
 
 
 class WeldWrenches:
@@ -182,7 +198,7 @@ class WeldWrenches:
         if mujoco.mj_isSparse(model):
             raise ConfigError("WeldWrenches reads a dense efc_J; the model uses a sparse constraint Jacobian")
         self._nv = model.nv
-        self._eq = np.array([[model.equality(rig.grasp_name(arm)).id] for arm in rig.ARMS])  # (2, 1)
+        self._eq = np.array([[model.equality(rig.grasp_name(arm)).id] for arm in ARMS])  # (2, 1)
         b = int(model.jnt_dofadr[model.joint("base").id])
         self._cols = slice(b, b + 6)
         self._base = model.body("base").id
@@ -207,13 +223,13 @@ class WeldWrenches:
             if mask is None:
                 mask = masks[key] = (ids[:ne] == self._eq).astype(float)
         weights = mask * data.efc_force[:ne]  # (2, ne)
-        qfrc = weights @ data.efc_J[:ne * self._nv].reshape(ne, self._nv)[:, self._cols]  # (2, 6)
+        qfrc = weights @ data.efc_J[: ne * self._nv].reshape(ne, self._nv)[:, self._cols]  # (2, 6)
         if data is not self._data:
             self._data, self._R_T = data, data.xmat[self._base].reshape(3, 3).T  # a view: xmat is updated in place
         return qfrc[:, :3], qfrc[:, 3:] @ self._R_T
 
 
-def static_holding_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+def static_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
     """Arm torques (6,), (6,) N m that hold the rig static in its current pose (evaluation/test aid).
 
     Statics with MuJoCo's own constraint Jacobian: the active welds' forces ``f`` must
@@ -224,7 +240,7 @@ def static_holding_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[
     """
     mujoco.mj_forward(model, data)
     rows = np.flatnonzero(data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-    arm_dofs = [rig.arm_dof_adr(model, arm) for arm in rig.ARMS]
+    arm_dofs = [rig.arm_dof_adr(model, arm) for arm in ARMS]
     actuated = np.concatenate(arm_dofs)
     unactuated = np.setdiff1d(np.arange(model.nv), actuated)
     c = data.qfrc_bias.copy()
@@ -253,14 +269,16 @@ class Plant:
         self._qpos0 = rig.initial_state(
             config.rig_params, self._model, config.p_W_base_offset_m, config.initial_theta_rad
         )
-        self._qadr = [rig.arm_qpos_adr(self._model, arm) for arm in rig.ARMS]
-        self._dadr = [rig.arm_dof_adr(self._model, arm) for arm in rig.ARMS]
-        self._act = [np.array([self._model.actuator(n).id for n in rig.actuator_names(arm)]) for arm in rig.ARMS]
+        self._qadr = [rig.arm_qpos_adr(self._model, arm) for arm in ARMS]
+        self._dadr = [rig.arm_dof_adr(self._model, arm) for arm in ARMS]
+        self._act = [np.array([self._model.actuator(n).id for n in rig.actuator_names(arm)]) for arm in ARMS]
         self._tau_max = [self._model.actuator_ctrlrange[ids, 1].copy() for ids in self._act]
-        self._eq = [self._model.equality(rig.grasp_name(arm)).id for arm in rig.ARMS]
+        self._eq = [self._model.equality(rig.grasp_name(arm)).id for arm in ARMS]
         self._solref_tc = float(self._model.eq_solref[self._eq[0], 0])
         self._closing_left_s = np.zeros(2)  # remaining closing time of each hand
         self._res = config.resolution_rad()
+        offset = config.encoder_offset_rad
+        self._encoder_offset = None if offset is None else np.array(offset, dtype=float)
         self._rng = np.random.default_rng(config.seed)
         self._history: deque = deque()  # (t_s, (q_arm1, q_arm2)) of the readings within the velocity window
         self._fast = _StepIndex(self._model, self._data, self._qadr, self._dadr, self._act, self._tau_max, self._res)
@@ -303,11 +321,11 @@ class Plant:
         m.eq_solref[self._eq, 0] = self._solref_tc
         mujoco.mj_forward(m, d)
         self._rng = np.random.default_rng(self._config.seed if seed is None else seed)
-        for arm, close in zip(rig.ARMS, self._config.initial_grip):
+        for arm, close in zip(ARMS, self._config.initial_grip):
             if close:
                 result = self.grip(arm, True)
                 if not result.accepted:
-                    raise ConfigError(f"initial grip of arm {arm} refused: {result.reason}")
+                    raise ConfigError(f"initial grip of arm {arm.number} refused: {result.reason}")
         mujoco.mj_forward(m, d)
         q0 = self._quantise_both(self._fast.qpos)
         q0.setflags(write=False)
@@ -319,9 +337,14 @@ class Plant:
         self.last_qd = np.zeros((2, rig.N_ARM_JOINTS))
         """Their velocities (2, 6), rad/s."""
         self.last_qd.setflags(write=False)
-        return tuple(EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2))
+        r1, r2 = (
+            EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2)
+        )
+        return r1, r2
 
-    def step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float) -> tuple[EncoderReading, EncoderReading]:
+    def step(
+        self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float
+    ) -> tuple[EncoderReading, EncoderReading]:
         """Apply joint torques (6,), (6,) N m for ``duration_s`` s (a whole number of physics steps).
 
         Torques are clamped to the motors' ``ctrlrange`` (Puma 560 peak torques) and held
@@ -352,8 +375,9 @@ class Plant:
                 self._advance_closing(m.opt.timestep)
                 mujoco.mj_step(m, d)
         else:
-            if self._forward_done and self._integrate is not None:
-                self._step_after_forward()
+            integrate = self._integrate
+            if self._forward_done and integrate is not None:
+                self._step_after_forward(integrate)
                 n_sub -= 1
             if n_sub:
                 mujoco.mj_step(m, d, nstep=n_sub)
@@ -379,27 +403,33 @@ class Plant:
         qd_meas.setflags(write=False)
         hist.append((t, q_meas))
         self.last_q, self.last_qd = q_meas, qd_meas
-        return (_frozen(EncoderReading, {"t_s": t, "q": q_meas[0], "qd": qd_meas[0]}),
-                _frozen(EncoderReading, {"t_s": t, "q": q_meas[1], "qd": qd_meas[1]}))
+        return (
+            _frozen(EncoderReading, {"t_s": t, "q": q_meas[0], "qd": qd_meas[0]}),
+            _frozen(EncoderReading, {"t_s": t, "q": q_meas[1], "qd": qd_meas[1]}),
+        )
 
-    def _step_after_forward(self) -> None:
+    def _step_after_forward(self, integrate: Callable[[mujoco.MjModel, mujoco.MjData], None]) -> None:
         """One ``mj_step`` whose forward pass starts at the actuation stage: MuJoCo's own sequence
         (check position and velocity, forward, check acceleration, integrate) with the position and
         velocity stages, computed by :meth:`ground_truth`'s ``mj_forward`` at this very state, not
-        recomputed (same inputs, so the same numbers, bit for bit). The new torques enter there."""
+        recomputed (same inputs, so the same numbers, bit for bit). The new torques enter there;
+        ``integrate`` is the model's single-step integrator (:func:`_single_step_integrator`)."""
         m, d = self._model, self._data
         mujoco.mj_checkPos(m, d)
         mujoco.mj_checkVel(m, d)
         mujoco.mj_forwardSkip(m, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
         mujoco.mj_checkAcc(m, d)
-        self._integrate(m, d)
+        integrate(m, d)
 
     @staticmethod
     def _refuse_torques(k: int, t: np.ndarray) -> None:
         raise ConfigError(f"tau_arm{k + 1} must be 6 finite torques (N m), got {t!r}")
 
     def _quantise_both(self, q: np.ndarray) -> np.ndarray:
-        """Both arms' quantised angles (2, 6), a new array, from ``q`` (2, 6)."""
+        """Both arms' quantised angles (2, 6), a new array, from ``q`` (2, 6) (plus the encoders' zero
+        errors, if any)."""
+        if self._encoder_offset is not None:
+            q = q + self._encoder_offset
         if not self._config.quantise_encoders:
             return q.copy()
         r = self._fast.res2
@@ -415,7 +445,8 @@ class Plant:
         raise SimulationDiverged(
             f"the physics diverged by the step from t={t_before:.4f} s ({', '.join(fired)} at DOF {dof}, "
             f"joint {m.joint(int(m.dof_jntid[dof])).name if 0 <= dof < m.nv else '?'}); MuJoCo reset the "
-            f"simulation, so this run cannot go on")
+            f"simulation, so this run cannot go on"
+        )
 
     def _divergence_warnings(self) -> int:
         w = self._warn
@@ -432,14 +463,14 @@ class Plant:
             tc = cfg.grip_soft_timeconst_s * (self._solref_tc / cfg.grip_soft_timeconst_s) ** s
             self._model.eq_solref[self._eq[k], 0] = tc
 
-    def grasp_pose_error(self, arm: int) -> tuple[float, float]:
+    def grasp_pose_error(self, arm: Arm) -> tuple[float, float]:
         """Distance (m) and angle (rad) between hand site ``armK/hand`` and site ``handleK``."""
         m, d = self._model, self._data
         mujoco.mj_kinematics(m, d)
         h = d.site(rig.handle_name(arm))
         return rig.site_pose_error(d, rig.hand_name(arm), h.xpos, h.xmat.reshape(3, 3))
 
-    def grip(self, arm: int, close: bool) -> GripResult:
+    def grip(self, arm: Arm, close: bool) -> GripResult:
         """Close or open arm ``arm``'s grasp weld.
 
         Opening always succeeds. Closing is refused (no change) unless the hand site is
@@ -449,7 +480,7 @@ class Plant:
         rig.arm_prefix(arm)
         m, d = self._model, self._data
         self._forward_done = False  # the welds' rows may change
-        k = arm - 1
+        k = int(arm)
         if not close:
             was = bool(d.eq_active[self._eq[k]])
             d.eq_active[self._eq[k]] = 0
@@ -460,7 +491,7 @@ class Plant:
         if dp > self._config.grip_tolerance_m or dr > self._config.grip_tolerance_rad:
             return GripResult(
                 False,
-                f"hand {arm} is {dp * 1e3:.1f} mm / {dr:.3f} rad from handle {arm} "
+                f"hand {arm.number} is {dp * 1e3:.1f} mm / {dr:.3f} rad from handle {arm.number} "
                 f"(tolerance {self._config.grip_tolerance_m * 1e3:.1f} mm / {self._config.grip_tolerance_rad:.3f} rad)",
             )
         hand = d.body(rig.hand_name(arm))
@@ -492,19 +523,47 @@ class Plant:
         f, tau = self._welds.compute(d)
         buf = np.concatenate((*ix.truth, f, tau), axis=None)  # one copy; the fields are read-only views of it
         buf.setflags(write=False)
-        return _frozen(PlantTruth, {
-            "t_s": float(d.time),
-            "p_W_base": buf[0:3],
-            "quat_W_base": buf[3:7],
-            "theta_rad": buf[7:9],
-            "theta_dot_radps": buf[9:11],
-            "p_W_tip": buf[11:14],
-            "f_W_hand_on_base_N": buf[14:20].reshape(2, 3),
-            "tau_W_hand_on_base_Nm": buf[20:26].reshape(2, 3),
-        })
+        return _frozen(
+            PlantTruth,
+            {
+                "t_s": float(d.time),
+                "p_W_base": buf[0:3],
+                "quat_W_base": buf[3:7],
+                "theta_rad": buf[7:9],
+                "theta_dot_radps": buf[9:11],
+                "p_W_tip": buf[11:14],
+                "f_W_hand_on_base_N": buf[14:20].reshape(2, 3),
+                "tau_W_hand_on_base_Nm": buf[20:26].reshape(2, 3),
+            },
+        )
 
 
-def _single_step_integrator(model: mujoco.MjModel):
+def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, EncoderReading]]:
+    """The plant of run ``run`` and its first readings (at ``t = 0``), as every runner builds it.
+
+    The run's TRUE rig (:func:`shared.model_error.true_rig_params`: the default parameters
+    :data:`shared.rig.DEFAULT_PARAMS` with the run's drawn model error, and its encoders' zero errors;
+    physics step :data:`shared.config.PHYSICS_STEP_S`), the scenario's base start offset, the run's initial
+    tilt and seed, and the run's period as the encoders' velocity window: then a plant stepped one
+    physics step at a time (the service) reports at each period start what a plant stepped a period
+    at a time (the in-process loop) reports, at any period. Reset once more after construction, so
+    the readings are :meth:`Plant.reset`'s. Used by :func:`handover.sim.run` and the plant service,
+    so a lockstep run starts, and steps, as ``handover simulate`` does.
+    """
+    plant = Plant(
+        PlantConfig(
+            rig_params=model_error.true_rig_params(run),
+            encoder_offset_rad=model_error.encoder_offsets(run),
+            seed=run.seed,
+            p_W_base_offset_m=run.scenario_spec.p_W_offset_start_m,
+            initial_theta_rad=run.initial_theta_rad,
+            velocity_window_s=run.period_s,
+        )
+    )
+    return plant, plant.reset(run.seed)
+
+
+def _single_step_integrator(model: mujoco.MjModel) -> Callable[[mujoco.MjModel, mujoco.MjData], None] | None:
     """The function ``mj_step`` integrates with after its forward pass and ``mj_checkAcc``
     (``mj_Euler``; ``mj_implicit`` for implicit and implicitfast); None for the other integrators or
     with ``mjENBL_FWDINV`` (``mj_step`` does more there), when :meth:`Plant.step` always calls ``mj_step``."""
@@ -532,10 +591,20 @@ class _StepIndex:
     actuator indices (12,), the torque limits and encoder quanta (2, 6), the physics steps of each
     duration asked so far, and views of the ground truth's state fields (base, pendulum, tip)."""
 
-    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, qadr: list, dadr: list, act: list,
-                 tau_max: list, res: np.ndarray) -> None:
-        if not model.actuator_ctrllimited[np.concatenate(act)].all() or \
-                model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL:
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        qadr: list,
+        dadr: list,
+        act: list,
+        tau_max: list,
+        res: np.ndarray,
+    ) -> None:
+        if (
+            not model.actuator_ctrllimited[np.concatenate(act)].all()
+            or model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL
+        ):
             raise ConfigError("the plant relies on MuJoCo clamping every arm actuator to its ctrlrange")
         shape = (2, rig.N_ARM_JOINTS)
         self.qpos = data.qpos[_as_slice(np.concatenate(qadr))].reshape(shape)
@@ -551,14 +620,19 @@ class _StepIndex:
         self.n_sub: dict[float, int] = {}
         jx, jy = model.joint("pend_x").id, model.joint("pend_y").id
         base, tip = model.body("base").id, model.site("tip").id
-        self.truth = (data.xpos[base], data.xquat[base], data.qpos[_as_slice(np.array([model.jnt_qposadr[jx], model.jnt_qposadr[jy]]))],
-                      data.qvel[_as_slice(np.array([model.jnt_dofadr[jx], model.jnt_dofadr[jy]]))], data.site_xpos[tip])
+        self.truth = (
+            data.xpos[base],
+            data.xquat[base],
+            data.qpos[_as_slice(np.array([model.jnt_qposadr[jx], model.jnt_qposadr[jy]]))],
+            data.qvel[_as_slice(np.array([model.jnt_dofadr[jx], model.jnt_dofadr[jy]]))],
+            data.site_xpos[tip],
+        )
         """Views of ``data``: the base's position (3,) and quaternion (4,), [theta_x, theta_y] (2,), their
         rates (2,) and the tip site's position (3,): :class:`PlantTruth`'s fields in its order."""
 
     def steps_of(self, duration_s: float) -> int:
         """Physics steps in ``duration_s`` (remembered); ConfigError unless a positive whole number."""
-        n_sub = int(round(duration_s / self.timestep))
+        n_sub = round(duration_s / self.timestep)
         if n_sub < 1 or abs(n_sub * self.timestep - duration_s) > 1e-9:
             raise ConfigError(f"duration_s={duration_s!r} is not a positive multiple of the timestep {self.timestep} s")
         self.n_sub[duration_s] = n_sub
@@ -590,8 +664,8 @@ class Watchdog:
     the receiver's clock): it engages when any arm's age exceeds ``limit_s``
     (:attr:`shared.config.RunConfig.watchdog_s`) and releases when both are within it. At
     engagement it remembers the arms' joint positions ``q_hold`` (true positions, rad);
-    while engaged, :meth:`torques` holds them with the static holding torques of the
-    plant's own model (:func:`static_holding_torques`) plus a joint-space PD scaled by
+    while engaged, :meth:`torques` holds them with the static torques of the
+    plant's own model (:func:`static_torques`) plus a joint-space PD scaled by
     each joint's own inertia ``M_jj`` (diagonal of the joint-space inertia matrix):
 
     .. math:: \\tau_j = \\tau_{static,j} + M_{jj} (K_p (q_{hold,j} - q_j) - K_d \\dot q_j)
@@ -617,16 +691,17 @@ class Watchdog:
         m = plant.model
         self.q_hold = np.zeros((2, rig.N_ARM_JOINTS))
         self._M = np.zeros((m.nv, m.nv))
-        self._qadr = [rig.arm_qpos_adr(m, arm) for arm in rig.ARMS]
-        self._dadr = [rig.arm_dof_adr(m, arm) for arm in rig.ARMS]
+        self._qadr = [rig.arm_qpos_adr(m, arm) for arm in ARMS]
+        self._dadr = [rig.arm_dof_adr(m, arm) for arm in ARMS]
 
     def update(self, age_arm1_s: float, age_arm2_s: float, k: int) -> WatchdogEvent | None:
         """Apply the rule to the newest commands' ages (s) at period ``k``; the transition, if any."""
         stale1, stale2 = age_arm1_s > self.limit_s, age_arm2_s > self.limit_s
         if (stale1 or stale2) and not self.engaged:
-            arms = [rig.arm_prefix(arm).rstrip("/") for arm, s in zip(rig.ARMS, (stale1, stale2)) if s]
-            return self._engage(f"no torque command from {', '.join(arms)} for more than "
-                                f"{self.limit_s * 1e3:.0f} ms", k)
+            arms = [arm.key for arm, s in zip(ARMS, (stale1, stale2)) if s]
+            return self._engage(
+                f"no torque command from {', '.join(arms)} for more than {self.limit_s * 1e3:.0f} ms", k
+            )
         if not (stale1 or stale2) and self.engaged:
             return self._release(k)
         return None
@@ -651,11 +726,11 @@ class Watchdog:
     def torques(self) -> tuple[np.ndarray, np.ndarray]:
         """The hold torques (6,), (6,) N m at the current state; also updates :attr:`hold_drift_rad`.
 
-        Runs ``mj_forward`` (through :func:`static_holding_torques`). Meaningful once engaged
+        Runs ``mj_forward`` (through :func:`static_torques`). Meaningful once engaged
         (before, ``q_hold`` is zero).
         """
         m, d = self._plant.model, self._plant.data
-        tau_static = static_holding_torques(m, d)  # runs mj_forward: qM is current
+        tau_static = static_torques(m, d)  # runs mj_forward: qM is current
         mujoco.mj_fullM(m, d, self._M)
         out = []
         for i in range(2):

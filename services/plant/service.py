@@ -3,12 +3,12 @@
 Hardware-shaped (see :mod:`shared.keys` for every key and rate): it publishes both
 arms' encoder readings (:class:`~shared.messages.JointState`), the grippers' state
 (:class:`~shared.messages.GripStatus`, request id echoed), the scene for the camera
-(:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantStatus`)
+(:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantFault` on ``plant/fault``)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
 for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
-arms, :class:`~services.plant.commands.TorquePair`) and :class:`~shared.messages.GripCommand`.
+arms, :class:`~services.plant.command_gate.TorquePair`) and :class:`~shared.messages.GripCommand`.
 
-**Whom it obeys** (:class:`~services.plant.commands.CommandGate`, checked on arrival against the
+**Whom it obeys** (:class:`~services.plant.command_gate.CommandGate`, checked on arrival against the
 plant's own period index ``k``): a torque command is accepted only for a period in
 ``[k - lag, k]`` (``lag``: the watchdog limit in periods, 34) and, once the first pair is
 accepted, only of that pair's controller epoch; anything else is refused and counted
@@ -45,7 +45,7 @@ operations is the one of :func:`handover.sim.run`:
   three 1 ms steps in one go, each under what a plant waking every 1 ms would have applied at
   that step's own deadline: the grips and the newest complete command pair received by
   ``t_k + 1 ms``, ``t_k + 2 ms`` and (the last step) the wake-up, by their receive times
-  (:class:`~services.plant.commands.Arrivals`). So the pair of period ``k`` still takes effect
+  (:class:`~services.plant.command_gate.Arrivals`). So the pair of period ``k`` still takes effect
   from the first step after it arrives (~1.5 ms after the readings of ``t_k`` left, see
   ``joint_to_torque_rtt_us`` of ``handover up``): in real time the readings reach the
   torques with a transport and compute delay, as on hardware. Why one wake-up per period:
@@ -74,11 +74,11 @@ operations is the one of :func:`handover.sim.run`:
   deadline, as above) is older than ``watchdog_s`` (100 ms, ~33 missed periods; host stalls of up to ~50 ms
   occur on the 2-core VM, see docs/baselines), both arms hold their current joint
   positions (:class:`~services.plant.plant.Watchdog`, the pure rule and hold law: joint-space
-  PD about the position at engagement plus the static holding torques of the plant's own
+  PD about the position at engagement plus the static torques of the plant's own
   model; this plant is also the drive electronics). The shell feeds it each arm's newest
   command age on its monotonic clock every step, applies its torques while engaged (computed once
   per period at its first held step, as the in-process loop does, and held over the period), and
-  logs and publishes ``PlantStatus`` (``watchdog_engaged``) on each transition; when fresh
+  logs and publishes ``PlantFault`` (``watchdog_engaged``) on each transition; when fresh
   commands of both arms return, the hold ends.
   **Divergence**: when MuJoCo finds a step unstable it resets the world
   (:class:`~shared.errors.SimulationDiverged`); the plant publishes the fault on
@@ -94,7 +94,7 @@ operations is the one of :func:`handover.sim.run`:
   of period 0 is lost. No watchdog: without commands the physics does not advance.
 
 **Status**: a status query is answered from a snapshot the loop takes every
-:data:`STATUS_SNAPSHOT_S` and at every phase change and watchdog transition (its
+:data:`STATUS_SNAPSHOT_S` and at every status-phase change and watchdog transition (its
 ``loop_timing`` percentiles every :data:`LOOP_SUMMARY_S` over the newest
 :data:`LOOP_SUMMARY_PERIODS` periods), so a query never waits for the plant to compute and
 never holds the plant's GIL for more than the reply's JSON.
@@ -106,15 +106,17 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
-from services.plant.commands import Arrivals, CommandGate, TorquePair, lag_periods
+from services.plant.command_gate import Arrivals, CommandGate, TorquePair, lag_periods
 from services.plant.looptiming import LoopTiming
-from services.plant.plant import Plant, PlantConfig, Watchdog, WatchdogEvent
+from services.plant.plant import Watchdog, WatchdogEvent, plant_from_run
 from shared import keys, rig
+from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, MessageError, SimulationDiverged
 from shared.messages import (
@@ -122,24 +124,29 @@ from shared.messages import (
     GripStatus,
     GroundTruth,
     JointState,
-    PlantStatus,
+    PlantFault,
     SceneState,
     TorqueCommand,
 )
-from shared.rt import DeadlineClock, TimingLog, enter_realtime, freeze_gc
-from shared.scenario import scenario as named_scenario
-from shared.service import Inbox, Ports, Presence, RejectCounter
+from shared.rt import DeadlineClock, RealtimeReport, TimingLog, enter_realtime, freeze_gc
+from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
 log = logging.getLogger("handover.plant")
 
-STEP_S = PHYSICS_STEP_S
-"""Physics step (s): the real-time loop's period and the joint states' sample period."""
 
-SCENE_PERIOD_S = keys.row("scene_state").period_s()
+def _row_period_s(name: str) -> float:
+    """The nominal period (s) of wiring row ``name``, one with a rate."""
+    period_s = keys.row(name).period_s()
+    if period_s is None:
+        raise ConfigError(f"wiring row {name!r} has no rate, so no period")
+    return period_s
+
+
+SCENE_PERIOD_S = _row_period_s("scene_state")
 """Real-time scene publication period (s), 8 ms (wiring table)."""
 
-GRIP_HEARTBEAT_S = keys.row("grip_status").period_s()
-STATUS_HEARTBEAT_S = keys.row("plant_status").period_s()
+GRIP_HEARTBEAT_S = _row_period_s("grip_status")
+FAULT_HEARTBEAT_S = _row_period_s("plant_fault")
 
 EXIT_DIVERGED = 3
 """Exit code of the plant when MuJoCo found the physics unstable (:class:`~shared.errors.SimulationDiverged`)."""
@@ -147,15 +154,17 @@ EXIT_DIVERGED = 3
 WAIT_REPUBLISH_S = 0.05
 """While waiting to start (real time), the readings of t_0 are re-published at this interval."""
 
-STEP_NS = round(STEP_S * 1e9)
+STEP_NS = round(PHYSICS_STEP_S * 1e9)
+"""The physics step (ns): the real-time loop's steps' deadlines are this far apart."""
 
 STATUS_SNAPSHOT_S = 0.1
-"""The status a query receives is the loop's snapshot, refreshed at this interval (and at every phase
+"""The status a query receives is the loop's snapshot, refreshed at this interval (and at every status-phase
 change, watchdog transition and fault): a query never waits for the plant to compute."""
 LOOP_SUMMARY_S = 1.0
 """The snapshot's ``loop_timing`` percentiles are recomputed at this interval ..."""
 LOOP_SUMMARY_PERIODS = 1000
 """... over the newest this many periods (3 s at 3 ms; the whole run is in the evaluation record)."""
+
 
 @dataclass(frozen=True)
 class PlantServiceConfig:
@@ -179,17 +188,6 @@ class PlantServiceConfig:
             raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
 
 
-def _build_plant(run: RunConfig) -> Plant:
-    """The run's plant, reset once more as the in-process loop does; refuses a timestep other than 1 ms."""
-    sc = named_scenario(run.scenario)
-    plant = Plant(PlantConfig(rig_params=rig.DEFAULT_PARAMS, seed=run.seed, p_W_base_offset_m=sc.p_W_offset_start_m,
-                              initial_theta_rad=run.initial_theta_rad))
-    if abs(plant.model.opt.timestep - STEP_S) > 1e-12:
-        raise ConfigError(f"the rig's physics timestep is {plant.model.opt.timestep} s; the plant service "
-                          f"publishes a reading per step and needs {STEP_S} s (shared.config.PHYSICS_STEP_S)")
-    return plant
-
-
 class _PlantNode:
     """State shared by the loop and the status callback (the loop writes, the callback reads)."""
 
@@ -197,8 +195,7 @@ class _PlantNode:
         self.session = session
         self.cfg = cfg
         run = cfg.run
-        self.plant = _build_plant(run)
-        self.states = self.plant.reset(run.seed)  # the in-process loop resets once more, so do we
+        self.plant, self.states = plant_from_run(run)  # as the in-process loop builds it
         self.watchdog = Watchdog(self.plant, run.watchdog_s)
         """Real time: the hold when torque commands stop (pure; this shell feeds it the commands' ages)."""
         self.fault = ""
@@ -209,8 +206,8 @@ class _PlantNode:
         self.n = 0
         """Physics steps taken; the current sample's period is ``k = n // steps``."""
         self.k = 0
-        self.phase = "waiting"
-        self.rt_report = None
+        self.status_phase = "waiting"
+        self.rt_report: RealtimeReport | None = None
         self.clock: DeadlineClock | None = None
         """Real time: the 1 ms step clock; its overruns and skipped deadlines are the status's figures."""
         self.grip_requests = 0
@@ -220,11 +217,11 @@ class _PlantNode:
         """Messages published, per key."""
         self.pairs_applied = 0
         """Torque command pairs (both arms, one period) switched in."""
-        self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "status": 0}
+        self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "fault": 0}
         self._t_grip_beat = 0.0
-        self._t_status_beat = 0.0
+        self._t_fault_beat = 0.0
         self._t_next_scene = 0.0
-        self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in rig.ARMS])
+        self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in ARMS])
         self.cmd_arrivals = [Arrivals(), Arrivals()]
         """Real time: each arm's accepted torque commands with their receive times, until the loop replays them."""
         self.grip_arrivals = Arrivals()
@@ -232,15 +229,19 @@ class _PlantNode:
         """Real time: each arm's newest command (and its receive time) as of the physics step being computed."""
         self._samples: list = []
         """Real time: the readings (t, k, q (2, 6), qd (2, 6)) of the period being stepped, published at its end."""
-        self._hold = None
+        self._hold_tau: tuple[np.ndarray, np.ndarray] | None = None
         """Real time: the watchdog's hold torques of the period being stepped (None: not computed)."""
         self._js_matched = False
         """Whether ``joint_state`` has a subscriber (its messages are encoded only then)."""
         self._declare_ports()
-        self._allocate_eval_record(int(named_scenario(run.scenario).max_duration_s * 1.5 / run.period_s) + 1)
-        self._status_fixed = {"mode": "lockstep" if run.lockstep else "realtime", "run": run.as_dict(),
-                              "declared": self.ports.declared(), "rates_hz": self._rates_hz(),
-                              "command_window_lag": self.gate.lag}
+        self._allocate_eval_record(int(run.scenario_spec.max_duration_s * 1.5 / run.period_s) + 1)
+        self._status_fixed = {
+            "mode": "lockstep" if run.lockstep else "realtime",
+            "run": run.as_dict(),
+            "declared": self.ports.declared(),
+            "rates_hz": self._rates_hz(),
+            "command_window_lag": self.gate.lag,
+        }
         self._loop_summary = self.loop.summary(LOOP_SUMMARY_PERIODS)
         self._t_snapshot = self._t_loop_summary = 0.0
         self.refresh_status()
@@ -254,26 +255,33 @@ class _PlantNode:
         self.gate = CommandGate(lag_periods(run.watchdog_s, run.period_s))
         """Which torque commands are obeyed (window about ``self.k``, controller epoch), checked on arrival."""
         realtime = lockstep_q is None
-        self.torque_inbox = [Inbox(TorqueCommand, self.rejects, lockstep_q, check=self._check_torque,
-                                   on_message=self._on_torque(i) if realtime else None) for i in range(2)]
-        self.grip_inbox = Inbox(GripCommand, self.rejects, lockstep_q,
-                                on_message=self._on_grip if realtime else None)
+        self.torque_inbox = [
+            Inbox(
+                TorqueCommand,
+                self.rejects,
+                lockstep_q,
+                check=self._check_torque,
+                on_message=self._on_torque(i) if realtime else None,
+            )
+            for i in range(2)
+        ]
+        self.grip_inbox = Inbox(GripCommand, self.rejects, lockstep_q, on_message=self._on_grip if realtime else None)
         self.ports = ports = Ports(self.session, "plant", self.cfg.rig)
         # congestion control BLOCK on every control key: measured here, DROP publishers to a normal (not
         # low-latency) link stopped delivering for seconds under load (tip estimates 13 s old, lost ground truth)
         self.pub_js = ports.publisher("joint_state", block=True)
         self._js_listener = self.pub_js.declare_matching_listener(self._on_js_matching)
-        self._js_matched = self.pub_js.matching_status.matching
+        self._js_matched = has_subscribers(self.pub_js)
         self.pub_period = ports.publisher("period_state", block=True)
-        self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in keys.ARMS]
+        self.pub_grip = [ports.publisher("grip_status", arm, block=True) for arm in ARMS]
         self.pub_scene = ports.publisher("scene_state", express=False, block=True)
         self.pub_gt = ports.publisher("ground_truth", block=True)
-        self.pub_status = ports.publisher("plant_status", block=True)
-        for inbox, arm in zip(self.torque_inbox, keys.ARMS):
+        self.pub_fault = ports.publisher("plant_fault", block=True)
+        for inbox, arm in zip(self.torque_inbox, ARMS):
             ports.subscribe("torque_cmd", inbox, arm)
         ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
 
-    def _on_torque(self, i: int):
+    def _on_torque(self, i: int) -> Callable[[TorqueCommand], None]:
         """Real time, Zenoh thread: arm ``i``'s accepted command into its arrival log, with its receive time."""
         log_ = self.cmd_arrivals[i]
         return lambda cmd: log_.add(self.torque_inbox[i].latest()[1], cmd)
@@ -312,8 +320,9 @@ class _PlantNode:
         return self.clock.skipped * self.steps if self.clock is not None else 0
 
     @property
-    def holding(self) -> tuple[bool, str]:
-        """(engaged, reason) as PlantStatus reports it: a divergence fault, else the watchdog's state."""
+    def hold_state(self) -> tuple[bool, str]:
+        """Whether the arms are held, and why, as PlantFault reports it (``watchdog_engaged``,
+        ``reason``): a divergence fault, else the watchdog's hold."""
         if self.fault:
             return True, self.fault
         return self.watchdog.engaged, self.watchdog.reason
@@ -324,15 +333,12 @@ class _PlantNode:
         command pair received by then; the last step: by the wake-up), then the period's readings out
         (:meth:`publish_period`), the scene when due and the ground truth of ``t_{k+1}``."""
         steps = self.steps
-        self._hold = None
+        self._hold_tau = None
         for j in range(steps):
             cut = wake_ns if j == steps - 1 else min(wake_ns, deadline_ns - (steps - 1 - j) * STEP_NS)
             for _, cmd in self.grip_arrivals.until(cut):
                 self.execute_grip(cmd)
-            tau1, tau2 = self.realtime_torques(pair, cut)
-            self.states = self.plant.step(tau1, tau2, STEP_S)
-            self.n += 1
-            self.k = self.n // steps
+            self.physics_step(*self.realtime_torques(pair, cut))
             self._samples.append((self.states[0].t_s, self.k, self.plant.last_q, self.plant.last_qd))
         self.publish_period()
         if self.plant.data.time >= self._t_next_scene - 1e-9:
@@ -340,6 +346,14 @@ class _PlantNode:
             self._t_next_scene += SCENE_PERIOD_S
         # evaluation after the control path: the ground truth's forward pass must not delay the readings
         self.publish_ground_truth()
+
+    def physics_step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray) -> None:
+        """One physics step (:data:`~shared.config.PHYSICS_STEP_S`) under torques (6,), (6,) N m held
+        over it, both modes' only one: the readings after it in ``states``, the step count ``n`` and
+        the period ``k = n // steps`` advanced (at a period's last step ``k`` becomes the next one's)."""
+        self.states = self.plant.step(tau_arm1, tau_arm2, PHYSICS_STEP_S)
+        self.n += 1
+        self.k = self.n // self.steps
 
     def publish_period(self) -> None:
         """Real time: the reading of ``t_k`` (the period's last step) on ``period_state`` first, then,
@@ -362,8 +376,9 @@ class _PlantNode:
     def publish_joint_states(self) -> None:
         """Waiting and lockstep: this step's readings of both arms, encoded once: on ``joint_state``,
         and at a period's first step the same bytes on ``period_state`` (the controller's key)."""
-        payload = JointState(seq=self.seq["js"], t_sim_s=self.states[0].t_s, k=self.k, q=self.plant.last_q,
-                             qd=self.plant.last_qd).encode()
+        payload = JointState(
+            seq=self.seq["js"], t_sim_s=self.states[0].t_s, k=self.k, q=self.plant.last_q, qd=self.plant.last_qd
+        ).encode()
         if self.n % self.steps == 0:
             self.loop.sent(self.k, time.monotonic_ns())
             self.pub_period.put(payload)
@@ -379,35 +394,55 @@ class _PlantNode:
         self.seq["scene"] += 1
         self.counts["scene_state"] += 1
 
-    def publish_grip_status(self, arm_index: int) -> None:
-        closed = self.plant.grip_status()[arm_index]
-        accepted, reason = self.last_grip[arm_index]
-        msg = GripStatus(seq=self.seq["grip"], t_sim_s=float(self.plant.data.time), arm=keys.ARMS[arm_index],
-                         closed=closed, accepted=accepted, reason=reason,
-                         request_id=self.last_request_id[arm_index])
-        self.pub_grip[arm_index].put(msg.encode())
+    def publish_grip_status(self, arm: Arm) -> None:
+        closed = self.plant.grip_status()[arm]
+        accepted, reason = self.last_grip[arm]
+        msg = GripStatus(
+            seq=self.seq["grip"],
+            t_sim_s=float(self.plant.data.time),
+            arm=arm,
+            closed=closed,
+            accepted=accepted,
+            reason=reason,
+            request_id=self.last_request_id[arm],
+        )
+        self.pub_grip[arm].put(msg.encode())
         self.seq["grip"] += 1
 
     def publish_ground_truth(self) -> None:
         gt = self.plant.ground_truth()
-        msg = GroundTruth(seq=self.seq["gt"], t_sim_s=gt.t_s, p_W_base=gt.p_W_base, quat_W_base=gt.quat_W_base,
-                          theta=gt.theta_rad, theta_dot=gt.theta_dot_radps, p_W_tip=gt.p_W_tip,
-                          f_W_hand=gt.f_W_hand_on_base_N, tau_W_hand=gt.tau_W_hand_on_base_Nm)
+        msg = GroundTruth(
+            seq=self.seq["gt"],
+            t_sim_s=gt.t_s,
+            p_W_base=gt.p_W_base,
+            quat_W_base=gt.quat_W_base,
+            theta=gt.theta_rad,
+            theta_dot=gt.theta_dot_radps,
+            p_W_tip=gt.p_W_tip,
+            f_W_hand=gt.f_W_hand_on_base_N,
+            tau_W_hand=gt.tau_W_hand_on_base_Nm,
+        )
         self.pub_gt.put(msg.encode())
         if self.k < self.eval_qacc.shape[0]:
             self.eval_qacc[self.k] = self.plant.data.qacc[self._arm_dofs]  # after ground_truth's mj_forward
         self.seq["gt"] += 1
         self.counts["ground_truth"] += 1
 
-    def publish_status(self) -> None:
-        engaged, reason = self.holding
-        msg = PlantStatus(seq=self.seq["status"], t_sim_s=float(self.plant.data.time),
-                          watchdog_engaged=engaged, lockstep=self.cfg.run.lockstep, reason=reason)
-        self.pub_status.put(msg.encode())
-        self.seq["status"] += 1
+    def publish_fault(self) -> None:
+        """The :class:`~shared.messages.PlantFault` of :attr:`hold_state` on ``plant_fault`` (``plant/fault``)."""
+        engaged, reason = self.hold_state
+        msg = PlantFault(
+            seq=self.seq["fault"],
+            t_sim_s=float(self.plant.data.time),
+            watchdog_engaged=engaged,
+            lockstep=self.cfg.run.lockstep,
+            reason=reason,
+        )
+        self.pub_fault.put(msg.encode())
+        self.seq["fault"] += 1
 
     def heartbeats(self, now_s: float) -> None:
-        """The grip and plant-status heartbeats and the status snapshot, each when its interval passed."""
+        """The grip and ``plant_fault`` heartbeats and the status snapshot, each when its interval passed."""
         if now_s - self._t_snapshot >= STATUS_SNAPSHOT_S:
             if now_s - self._t_loop_summary >= LOOP_SUMMARY_S:
                 self._t_loop_summary = now_s
@@ -415,11 +450,11 @@ class _PlantNode:
             self.refresh_status(now_s)
         if now_s - self._t_grip_beat >= GRIP_HEARTBEAT_S:
             self._t_grip_beat = now_s
-            for i in range(2):
-                self.publish_grip_status(i)
-        if now_s - self._t_status_beat >= STATUS_HEARTBEAT_S:
-            self._t_status_beat = now_s
-            self.publish_status()
+            for arm in ARMS:
+                self.publish_grip_status(arm)
+        if now_s - self._t_fault_beat >= FAULT_HEARTBEAT_S:
+            self._t_fault_beat = now_s
+            self.publish_fault()
 
     # ----- commands -------------------------------------------------------------------------------
 
@@ -431,14 +466,20 @@ class _PlantNode:
         if reason:
             self.rejects.reject(keys.key("grip_cmd", self.cfg.rig, cmd.arm), MessageError(reason))
             return
-        i = keys.ARMS.index(cmd.arm)
-        result = self.plant.grip(i + 1, cmd.close)
+        arm = cmd.arm
+        result = self.plant.grip(arm, cmd.close)
         self.grip_requests += 1
-        self.last_request_id[i] = cmd.request_id
-        self.last_grip[i] = (result.accepted, result.reason)
-        log.info("t=%.3f s grip %s %s (request %d): %s", self.plant.data.time, cmd.arm,
-                 "close" if cmd.close else "open", cmd.request_id, result.reason)
-        self.publish_grip_status(i)
+        self.last_request_id[arm] = cmd.request_id
+        self.last_grip[arm] = (result.accepted, result.reason)
+        log.info(
+            "t=%.3f s grip %s %s (request %d): %s",
+            self.plant.data.time,
+            cmd.arm,
+            "close" if cmd.close else "open",
+            cmd.request_id,
+            result.reason,
+        )
+        self.publish_grip_status(arm)
 
     def start_commands(self) -> None:
         """Real time, at the start of physics: the newest commands as of now; older arrivals dropped."""
@@ -465,19 +506,22 @@ class _PlantNode:
             self.loop.applied(pair.k, self.k, c1 if r1 >= r2 else c2, max(r1, r2))
         if not self.watchdog.engaged:
             return pair.tau
-        if self._hold is None:  # computed once per period and held over its remaining steps
-            self._hold = self.watchdog.torques()
-        return self._hold
+        if self._hold_tau is None:  # computed once per period and held over its remaining steps
+            self._hold_tau = self.watchdog.torques()
+        return self._hold_tau
 
     def report_watchdog(self, event: WatchdogEvent) -> None:
-        """Log a watchdog transition and publish the PlantStatus that says so."""
+        """Log a watchdog transition and publish the PlantFault that says so."""
         if event.engaged:
             log.warning("watchdog engaged at t=%.3f s: %s; arms hold position", event.t_s, event.reason)
         else:
-            log.warning("watchdog released at t=%.3f s: torque commands of both arms are back (was: %s)",
-                        event.t_s, event.reason)
+            log.warning(
+                "watchdog released at t=%.3f s: torque commands of both arms are back (was: %s)",
+                event.t_s,
+                event.reason,
+            )
         self.refresh_status()
-        self.publish_status()
+        self.publish_fault()
 
     # ----- status -------------------------------------------------------------------------------
 
@@ -485,8 +529,9 @@ class _PlantNode:
         """The status a query receives (Zenoh thread): the loop's newest snapshot, computed nothing."""
         return self._status
 
-    def set_phase(self, phase: str) -> None:
-        self.phase = phase
+    def set_status_phase(self, phase: str) -> None:
+        """The status phase: waiting (for the first pair), running, diverged."""
+        self.status_phase = phase
         self.refresh_status()
 
     def refresh_status(self, now_s: float | None = None) -> None:
@@ -498,14 +543,18 @@ class _PlantNode:
     def _snapshot(self) -> dict:
         return {
             **self._status_fixed,
-            "phase": self.phase,
+            "status_phase": self.status_phase,
             "k": self.k,
             "t_sim_s": float(self.plant.data.time),
             "status_interval_s": STATUS_SNAPSHOT_S,
-            "t_deadline_mono_s": self.clock.deadline_ns * 1e-9 if self.clock is not None and self.clock.k >= 0 else None,
+            "t_deadline_mono_s": self.clock.deadline_ns * 1e-9
+            if self.clock is not None and self.clock.k >= 0
+            else None,
             "published": dict(self.counts),
-            "received": {"torque_cmd": sum(i.received for i in self.torque_inbox),
-                         "grip_cmd": self.grip_inbox.received},
+            "received": {
+                "torque_cmd": sum(i.received for i in self.torque_inbox),
+                "grip_cmd": self.grip_inbox.received,
+            },
             "torque_pairs_applied": self.pairs_applied,
             "rejected_window": self.gate.rejected_window,
             "rejected_epoch": self.gate.rejected_epoch,
@@ -524,25 +573,37 @@ class _PlantNode:
     def _rates_hz(self) -> dict:
         """The publication rates (Hz): the wiring table's, the lockstep scene's per camera period."""
         run = self.cfg.run
-        return {"joint_state": keys.row("joint_state").rate_hz(run),
-                "period_state": keys.row("period_state").rate_hz(run),
-                "scene_state": (1.0 / (self.cam_every * run.period_s) if run.lockstep
-                                else keys.row("scene_state").rate_hz(run)),
-                "ground_truth": keys.row("ground_truth").rate_hz(run)}
+        return {
+            "joint_state": keys.row("joint_state").rate_hz(run),
+            "period_state": keys.row("period_state").rate_hz(run),
+            "scene_state": (
+                1.0 / (self.cam_every * run.period_s) if run.lockstep else keys.row("scene_state").rate_hz(run)
+            ),
+            "ground_truth": keys.row("ground_truth").rate_hz(run),
+        }
 
     def _watchdog_status(self) -> dict:
         wd = self.watchdog
-        engaged, reason = self.holding
-        return {"watchdog_s": wd.limit_s, "watchdog_engaged": engaged, "watchdog_events": wd.events,
-                "watchdog_k_engaged": wd.k_engaged, "hold_drift_rad": wd.hold_drift_rad.tolist(), "fault": reason}
+        engaged, reason = self.hold_state
+        return {
+            "watchdog_s": wd.limit_s,
+            "watchdog_engaged": engaged,
+            "watchdog_events": wd.events,
+            "watchdog_k_engaged": wd.k_engaged,
+            "hold_drift_rad": wd.hold_drift_rad.tolist(),
+            "fault": reason,
+        }
 
     def write_eval_record(self) -> None:
         if self.cfg.eval_record_path is None:
             return
         n = min(self.k + 1, self.eval_qacc.shape[0])
-        np.savez(self.cfg.eval_record_path, qacc_meas=self.eval_qacc[:n], **self.loop.arrays(n),
-                 step_tick=self.step_timing.values("tick"), step_lateness_us=self.step_timing.values("lateness_us"),
-                 step_work_us=self.step_timing.values("compute_us"))
+        self.loop.eval_record(
+            self.eval_qacc[:n],
+            step_tick=self.step_timing.values("tick"),
+            step_lateness_us=self.step_timing.values("lateness_us"),
+            step_work_us=self.step_timing.values("compute_us"),
+        ).save(self.cfg.eval_record_path)
         log.info("evaluation record of %d periods written to %s", n, self.cfg.eval_record_path)
 
     def undeclare(self) -> None:
@@ -551,10 +612,12 @@ class _PlantNode:
 
 
 def _matched(publishers: list[zenoh.Publisher]) -> bool:
-    return all(p.matching_status.matching for p in publishers)
+    return all(has_subscribers(p) for p in publishers)
 
 
-def _wait_matching(node: _PlantNode, pubs: list[zenoh.Publisher], stop: threading.Event, deadline: float | None) -> bool:
+def _wait_matching(
+    node: _PlantNode, pubs: list[zenoh.Publisher], stop: threading.Event, deadline: float | None
+) -> bool:
     while not stop.is_set():
         if _matched(pubs):
             return True
@@ -570,7 +633,8 @@ def _start_deadline(cfg: PlantServiceConfig) -> float | None:
 
 
 def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
-    """Lockstep: execute grip commands until TorqueCommand(k) of both arms is in ``tau``; False when stopped."""
+    """Lockstep: execute grip commands until TorqueCommand(k) of both arms is in ``tau`` (then the
+    pair is switched in: counted in ``pairs_applied``); False when stopped."""
     tau[0] = tau[1] = None
     while tau[0] is None or tau[1] is None:
         try:
@@ -583,43 +647,55 @@ def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
         if type(msg) is GripCommand:
             node.execute_grip(msg)
         elif msg.k == node.k:
-            tau[keys.ARMS.index(msg.arm)] = msg.tau
+            tau[msg.arm] = msg.tau
             node.gate.bind(msg.epoch)  # the first pair's controller (the gate admits no other once bound)
         elif msg.k > node.k:
             log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
+    node.pairs_applied += 1
     return True
 
 
-def _step_period(node: _PlantNode, tau: list) -> None:
-    """Lockstep: the pair over all steps of period k, the readings in between out."""
+def _lockstep_period(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
+    """Lockstep, period ``k`` in the order of the module docstring: the readings of ``t_k`` out (and
+    the scene in a camera period), the grips and the pair of ``k`` in (:func:`_collect_pair`), the
+    ground truth of ``t_k``, then the pair over the period's physics steps with the readings in
+    between out (the last one is the next period's first). False when stopped while waiting."""
+    node.publish_joint_states()
+    if node.k % node.cam_every == 0:
+        node.publish_scene()
+    if not _collect_pair(node, stop, tau):
+        return False
+    node.publish_ground_truth()
     for sub in range(node.steps):
-        node.states = node.plant.step(tau[0], tau[1], STEP_S)
-        node.n += 1
-        node.k = node.n // node.steps
-        if sub < node.steps - 1:  # the period's last reading is the next period's first: published by the loop
+        node.physics_step(tau[0], tau[1])
+        if sub < node.steps - 1:
             node.publish_joint_states()
+    return True
+
+
+def _await_lockstep_start(node: _PlantNode, stop: threading.Event) -> int | None:
+    """Lockstep: wait for the subscribers of period 0 (the controller's, vision's and, if asked, the
+    harness's); None when the run may start, else the exit code."""
+    cfg = node.cfg
+    pubs = [node.pub_period, node.pub_scene] + ([node.pub_gt] if cfg.await_harness else [])
+    if _wait_matching(node, pubs, stop, _start_deadline(cfg)):
+        return None
+    if stop.is_set():
+        return 0
+    log.error("lockstep: subscribers of the period state / scene not matched within %.1f s", cfg.start_timeout_s)
+    return 1
 
 
 def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
-    cfg = node.cfg
-    pubs = [node.pub_period, node.pub_scene] + ([node.pub_gt] if cfg.await_harness else [])
-    if not _wait_matching(node, pubs, stop, _start_deadline(cfg)):
-        if stop.is_set():
-            return 0
-        log.error("lockstep: subscribers of the period state / scene not matched within %.1f s", cfg.start_timeout_s)
-        return 1
-    node.set_phase("running")
+    code = _await_lockstep_start(node, stop)
+    if code is not None:
+        return code
+    node.set_status_phase("running")
     log.info("lockstep: subscribers matched, period 0 starts")
-    tau = [None, None]
+    tau: list = [None, None]
     while not stop.is_set():
-        node.publish_joint_states()
-        if node.k % node.cam_every == 0:
-            node.publish_scene()
-        if not _collect_pair(node, stop, tau):
+        if not _lockstep_period(node, stop, tau):
             return 0
-        node.pairs_applied += 1
-        node.publish_ground_truth()
-        _step_period(node, tau)
         node.heartbeats(time.monotonic())
     return 0
 
@@ -650,11 +726,11 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     code = _await_realtime_start(node, stop)
     if code is not None:
         return code
-    node.set_phase("running")
+    node.set_status_phase("running")
     log.info("real time: torque commands of both arms in, physics starts")
     # one wake-up per control period, at its end; a wake-up up to 1 ms late runs late; further behind,
     # no catch-up burst: whole periods are skipped and sim time slips (counted)
-    clock = node.clock = DeadlineClock(node.cfg.run.period_s, late_ok_s=STEP_S)
+    clock = node.clock = DeadlineClock(node.cfg.run.period_s, late_ok_s=PHYSICS_STEP_S)
     node.start_commands()
     clock.start()
     pair = TorquePair(node.latest_cmd[0][0], node.latest_cmd[1][0])
@@ -677,21 +753,30 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
             if cfg.run.realtime:
                 node.rt_report = enter_realtime(cfg.rt_priority, log)
                 freeze_gc()
-            log.info("plant up (%s, scenario %s, seed %d, rig %s)", "lockstep" if cfg.run.lockstep else "real time",
-                     cfg.run.scenario, cfg.run.seed, cfg.rig)
+            log.info(
+                "plant up (%s, scenario %s, seed %d, rig %s)",
+                "lockstep" if cfg.run.lockstep else "real time",
+                cfg.run.scenario,
+                cfg.run.seed,
+                cfg.rig,
+            )
             try:
                 code = _run_lockstep(node, stop) if cfg.run.lockstep else _run_realtime(node, stop)
             except SimulationDiverged as exc:
                 # the drive electronics' equivalent of a fault stop: say why, then power down
                 node.fault = f"physics diverged: {exc}"
-                node.set_phase("diverged")
-                node.publish_status()
+                node.set_status_phase("diverged")
+                node.publish_fault()
                 log.error("%s; the plant stops (exit %d)", exc, EXIT_DIVERGED)
                 code = EXIT_DIVERGED
         finally:
             presence.undeclare()
             node.undeclare()
             node.write_eval_record()
-    log.info("plant stopped at k=%d, t=%.3f s (%d steps slipped behind the wall clock)", node.k,
-             node.plant.data.time, node.slipped_steps)
+    log.info(
+        "plant stopped at k=%d, t=%.3f s (%d steps slipped behind the wall clock)",
+        node.k,
+        node.plant.data.time,
+        node.slipped_steps,
+    )
     return code

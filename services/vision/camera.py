@@ -24,6 +24,7 @@ import logging
 import math
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import mujoco
@@ -109,7 +110,7 @@ class CameraConfig:
             raise ConfigError(f"renderer_threads must be >= 0 or None, got {self.renderer_threads}")
 
 
-def camera_config(run: RunConfig, **overrides) -> CameraConfig:
+def camera_config(run: RunConfig, **overrides: Any) -> CameraConfig:
     """The camera of run ``run``: the CameraConfig defaults, seeded with the run's seed."""
     return CameraConfig(**{"seed": run.seed, **overrides})
 
@@ -203,8 +204,13 @@ class Camera:
         # frame's size, not the model's (the rig's is 1280x960): the same pixels for 0.90x
         # the render CPU (bench/bench_camera.py --against).
         quality, offscreen = model.vis.quality, model.vis.global_
-        saved = (int(quality.offsamples), int(quality.numslices), int(quality.numstacks),
-                 int(offscreen.offwidth), int(offscreen.offheight))
+        saved = (
+            int(quality.offsamples),
+            int(quality.numslices),
+            int(quality.numstacks),
+            int(offscreen.offwidth),
+            int(offscreen.offheight),
+        )
         quality.offsamples = config.msaa_samples
         quality.numslices = config.mesh_slices
         quality.numstacks = config.mesh_stacks
@@ -212,8 +218,7 @@ class Camera:
         try:
             self._renderer = mujoco.Renderer(model, height=config.height_px, width=config.width_px)
         finally:
-            (quality.offsamples, quality.numslices, quality.numstacks,
-             offscreen.offwidth, offscreen.offheight) = saved
+            (quality.offsamples, quality.numslices, quality.numstacks, offscreen.offwidth, offscreen.offheight) = saved
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
@@ -292,9 +297,17 @@ class Camera:
 
     def _check_window(self, window: Box) -> Box:
         x0, y0, w, h = window
-        if not (0 <= x0 and 0 <= y0 and w > 0 and h > 0 and x0 + w <= self._config.width_px
-                and y0 + h <= self._config.height_px):
-            raise ConfigError(f"window {window} is not inside the {self._config.width_px}x{self._config.height_px} image")
+        if not (
+            x0 >= 0
+            and y0 >= 0
+            and w > 0
+            and h > 0
+            and x0 + w <= self._config.width_px
+            and y0 + h <= self._config.height_px
+        ):
+            raise ConfigError(
+                f"window {window} is not inside the {self._config.width_px}x{self._config.height_px} image"
+            )
         return window
 
     def _cut_frustum(self, window: Box) -> None:
@@ -305,8 +318,8 @@ class Camera:
             bottom, top = cam.frustum_bottom, cam.frustum_top
             half_w = cam.frustum_width if cam.frustum_width > 0.0 else 0.5 * (top - bottom) * width / height
             left = cam.frustum_center - half_w
-            l, r = left + 2.0 * half_w * x0 / width, left + 2.0 * half_w * (x0 + w) / width
-            cam.frustum_center, cam.frustum_width = 0.5 * (l + r), 0.5 * (r - l)
+            x_l, x_r = left + 2.0 * half_w * x0 / width, left + 2.0 * half_w * (x0 + w) / width
+            cam.frustum_center, cam.frustum_width = 0.5 * (x_l + x_r), 0.5 * (x_r - x_l)
             cam.frustum_bottom = bottom + (top - bottom) * (height - y0 - h) / height
             cam.frustum_top = bottom + (top - bottom) * (height - y0) / height
 
@@ -335,8 +348,9 @@ class Camera:
         if clean.shape != self._clean.shape or clean.dtype != np.uint8:
             raise ConfigError(f"expected a {self._clean.shape} uint8 frame, got {clean.shape} {clean.dtype}")
         if cfg.blur_sigma_px > 0.0:
-            clean = cv2.GaussianBlur(clean, (0, 0), sigmaX=cfg.blur_sigma_px, dst=self._blurred,
-                                     borderType=cv2.BORDER_REPLICATE)
+            clean = cv2.GaussianBlur(
+                clean, (0, 0), sigmaX=cfg.blur_sigma_px, dst=self._blurred, borderType=cv2.BORDER_REPLICATE
+            )
         if cfg.noise_sigma_grey == 0.0:
             return clean.copy()
         return self._add_noise(clean, self.noise_offset(rng), (0, 0, clean.shape[1], clean.shape[0]))

@@ -9,8 +9,8 @@ at 0.24x the CPU).
 
 MuJoCo picks its GL backend when it is first imported, so EGL is chosen by the entry point
 (:func:`handover.cli.main` sets ``MUJOCO_GL=egl`` unless the caller set it, and ``handover up``
-passes it to the services it starts), not here. The pipeline (and with it the EGL context) is created in the rendering thread and
-used only there; Zenoh callbacks only store the newest scene (real time) or queue
+passes it to the services it starts), not here. The pipeline (and with it the EGL context) is created in
+the rendering thread and used only there; Zenoh callbacks only store the newest scene (real time) or queue
 every scene (lockstep), so the plant is never blocked by rendering.
 
 * real time (default): the rendering thread runs on a 60 Hz :class:`~shared.rt.DeadlineClock`
@@ -28,7 +28,7 @@ every scene (lockstep), so the plant is never blocked by rendering.
   frames are those of :func:`handover.sim.run`. Publication starts once the
   controller's tip-estimate subscriber is matched (scenes are queued meanwhile).
 
-**Alive means producing.** The status queryable answers from the start (phase
+**Alive means producing.** The status queryable answers from the start (``status_phase``
 ``starting``, then ``waiting``), but the liveliness token is declared only once vision
 can do its job: real time, when the pipeline is built and a first frame has been
 rendered and tracked (the plant re-publishes the scene of ``t_0`` while it waits for the
@@ -42,7 +42,7 @@ vision). A camera that cannot be created is the service's fault (exit 1, never a
 ``SceneState`` whose ``qpos``/``qvel`` lengths are not the model's ``nq``/``nv`` is rejected,
 counted and logged like one that did not decode, and vision carries on with the next.
 **A rendering thread that dies takes the service down, loudly**: an exception escaping the
-loop sets phase ``failed`` with the reason (status ``fault``), logs it as an error (the reason
+loop sets ``status_phase`` ``failed`` with the reason (status ``fault``), logs it as an error (the reason
 ``handover up`` gives), withdraws the liveliness token and the process exits 1; a camera that
 keeps its token but stopped producing is what it replaces. ``fail_after_frames`` is the
 fault-injection knob for tests: the loop raises once that many frames are rendered.
@@ -62,6 +62,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
@@ -71,8 +72,11 @@ from shared import keys, rig
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import CameraFrame, SceneState, TipEstimate
-from shared.rt import DeadlineClock, enter_realtime
-from shared.service import Inbox, Ports, Presence, RejectCounter
+from shared.rt import DeadlineClock, RealtimeReport, enter_realtime
+from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
+
+if TYPE_CHECKING:  # imported in the rendering thread, which picks the GL backend (module doc)
+    from services.vision.pipeline import VisionPipeline
 
 log = logging.getLogger("handover.vision")
 
@@ -112,19 +116,22 @@ class VisionServiceConfig:
         if not self.render_delay_s >= 0.0:
             raise ConfigError(f"render_delay_s must be >= 0, got {self.render_delay_s}")
 
+
 LATE_OK_PERIODS = 0.5
 """A due frame less than this many camera periods late is rendered late; one further behind is dropped."""
+
 
 class _VisionNode:
     def __init__(self, session: zenoh.Session, cfg: VisionServiceConfig) -> None:
         self.cfg = cfg
         self.rejects = RejectCounter(log)
         self.scenes: queue.SimpleQueue = queue.SimpleQueue()
-        self.rt_report = None
+        self.rt_report: RealtimeReport | None = None
         self.scene_check = SceneCheck.of_rig(rig.DEFAULT_PARAMS)
         """The rig's sizes every scene must match (the model the pipeline renders is built from the same params)."""
-        self.scene_inbox = Inbox(SceneState, self.rejects, self.scenes if cfg.run.lockstep else None,
-                                 check=self.scene_check)
+        self.scene_inbox = Inbox(
+            SceneState, self.rejects, self.scenes if cfg.run.lockstep else None, check=self.scene_check
+        )
         self.ports = Ports(session, "vision", cfg.rig)
         self.ports.subscribe("scene_state", self.scene_inbox)
         self.pub_tip = self.ports.publisher("tip_estimate", block=True)
@@ -136,7 +143,7 @@ class _VisionNode:
         self.acquisitions = 0
         self.render_ms_last = float("nan")
         self.render_ms_max = 0.0
-        self.phase = "starting"
+        self.status_phase = "starting"
         self.error = ""
         self.ready = threading.Event()
         """Set by the rendering thread once vision can do its job (see the module doc)."""
@@ -146,8 +153,10 @@ class _VisionNode:
             "mode": "lockstep" if cfg.run.lockstep else "realtime",
             "run": cfg.run.as_dict(),
             "declared": self.ports.declared(),
-            "rates_hz": {"camera_frame": keys.row("camera_frame").rate_hz(cfg.run),
-                         "tip_estimate": keys.row("tip_estimate").rate_hz(cfg.run)},
+            "rates_hz": {
+                "camera_frame": keys.row("camera_frame").rate_hz(cfg.run),
+                "tip_estimate": keys.row("tip_estimate").rate_hz(cfg.run),
+            },
         }
         self._snapshot: dict = {}
         self.snapshot()
@@ -161,7 +170,7 @@ class _VisionNode:
         """Publish the status as of now (called by the rendering thread; replacing the reference is atomic)."""
         self._snapshot = {
             **self._fixed,
-            "phase": self.phase,
+            "status_phase": self.status_phase,
             "fault": self.error,
             "frames": self.frames,
             "tips_found": self.found,
@@ -176,12 +185,12 @@ class _VisionNode:
             "render_ms_max": self.render_ms_max,
         }
 
-    def render(self, pipeline, scene: SceneState) -> None:
+    def render(self, pipeline: VisionPipeline, scene: SceneState) -> None:
         t0 = time.perf_counter()
         if self.cfg.render_delay_s > 0.0:
             time.sleep(self.cfg.render_delay_s)
         # whole frames only while a subscriber takes them (a window costs 0.24x, module doc)
-        publish_frame = self.cfg.publish_frames and self.pub_frame.matching_status.matching
+        publish_frame = self.cfg.publish_frames and has_subscribers(self.pub_frame)
         result = pipeline.step(scene.qpos, full_frame=publish_frame)
         tip = result.tip
         if tip.found:
@@ -189,12 +198,20 @@ class _VisionNode:
             self._last_px = np.asarray(tip.pixel, dtype=float)
             self.found += 1
         quality = float(min(max(tip.quality, 0.0), 1.0)) if tip.found else 0.0
-        msg = TipEstimate(seq=self.frames, t_sim_s=scene.t_sim_s, p_W_tip_xy=self._last_xy,
-                          t_capture_s=scene.t_sim_s, pixel=self._last_px, found=bool(tip.found), quality=quality)
+        msg = TipEstimate(
+            seq=self.frames,
+            t_sim_s=scene.t_sim_s,
+            p_W_tip_xy=self._last_xy,
+            t_capture_s=scene.t_sim_s,
+            pixel=self._last_px,
+            found=bool(tip.found),
+            quality=quality,
+        )
         self.pub_tip.put(msg.encode())
-        if publish_frame:
-            frame = CameraFrame.from_image(result.frame, seq=self.frames, t_sim_s=scene.t_sim_s,
-                                           t_capture_s=scene.t_sim_s)
+        if publish_frame and result.frame is not None:  # publish_frame asked the pipeline for the whole frame
+            frame = CameraFrame.from_image(
+                result.frame, seq=self.frames, t_sim_s=scene.t_sim_s, t_capture_s=scene.t_sim_s
+            )
             self.pub_frame.put(frame.encode())
         self.frames += 1
         self.acquisitions = pipeline.tracker.acquisitions
@@ -206,16 +223,19 @@ class _VisionNode:
         sets ``ready`` once vision can do its job (lockstep: pipeline built; real time: first frame)."""
         from services.vision.camera import camera_config
         from services.vision.pipeline import VisionPipeline
+        from shared.model_error import true_rig_params
 
         if self.cfg.start_delay_s > 0.0:
             log.warning("fault injection: camera start-up delayed by %.2f s (start_delay_s)", self.cfg.start_delay_s)
             if stop.wait(self.cfg.start_delay_s):
                 return
         try:
-            pipeline = VisionPipeline(rig.DEFAULT_PARAMS, camera_config(self.cfg.run))
+            pipeline = VisionPipeline(
+                true_rig_params(self.cfg.run), camera_config(self.cfg.run), calibration=rig.DEFAULT_PARAMS
+            )
         except Exception as exc:  # no GL: report it as the service's fault instead of dying silently
             self.error = f"cannot create the camera: {type(exc).__name__}: {exc}"
-            self.phase = "failed"
+            self.status_phase = "failed"
             self.snapshot()
             log.exception("cannot create the camera")
             stop.set()
@@ -231,11 +251,11 @@ class _VisionNode:
             pipeline.close()
 
     def fail(self, reason: str, stop: threading.Event) -> None:
-        """The rendering thread died: phase ``failed`` with ``reason`` (status), an error log line
+        """The rendering thread died: ``status_phase`` ``failed`` with ``reason`` (status), an error log line
         (the reason ``handover up`` reports), and ``stop`` so that the main thread withdraws the
         token and the process exits 1."""
         self.error = reason
-        self.phase = "failed"
+        self.status_phase = "failed"
         self.snapshot()
         log.exception("%s; vision stops", reason)
         stop.set()
@@ -246,13 +266,13 @@ class _VisionNode:
         if n is not None and self.frames >= n:
             raise RuntimeError(f"fault injection: fail_after_frames={n} reached")
 
-    def _run_lockstep(self, pipeline, stop: threading.Event) -> None:
-        self.phase = "waiting"
+    def _run_lockstep(self, pipeline: VisionPipeline, stop: threading.Event) -> None:
+        self.status_phase = "waiting"
         self.snapshot()
         self.ready.set()  # the first scene comes only when period 0 starts: see the module doc
-        while not stop.is_set() and not self.pub_tip.matching_status.matching:
+        while not stop.is_set() and not has_subscribers(self.pub_tip):
             stop.wait(0.01)
-        self.phase = "running"
+        self.status_phase = "running"
         while not stop.is_set():
             self.snapshot()
             self._inject_fault()
@@ -262,8 +282,8 @@ class _VisionNode:
                 continue
             self.render(pipeline, scene)
 
-    def _run_realtime(self, pipeline, stop: threading.Event) -> None:
-        self.phase = "waiting"  # for a first scene: the plant re-publishes that of t_0 while it waits
+    def _run_realtime(self, pipeline: VisionPipeline, stop: threading.Event) -> None:
+        self.status_phase = "waiting"  # for a first scene: the plant re-publishes that of t_0 while it waits
         if self.cfg.run.realtime:
             self.rt_report = enter_realtime(self.cfg.rt_priority, log)
         period_s = self.cfg.run.camera_period_s
@@ -282,7 +302,7 @@ class _VisionNode:
             if not self.ready.is_set():
                 if not self.found:
                     log.warning("first frame (t=%.3f s): the tracker did not find the tip", scene.t_sim_s)
-                self.phase = "running"
+                self.status_phase = "running"
                 self.ready.set()
 
     def _wait_due(self, clock: DeadlineClock) -> None:
@@ -308,8 +328,12 @@ def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | N
         presence = Presence(session, "vision", cfg.rig, node.status, log, announce=False)
         renderer = threading.Thread(target=node.run, args=(stop,), name="vision-render", daemon=True)
         try:
-            log.info("vision starting (%s, seed %d, rig %s)", "lockstep" if cfg.run.lockstep else "real time",
-                     cfg.run.seed, cfg.rig)
+            log.info(
+                "vision starting (%s, seed %d, rig %s)",
+                "lockstep" if cfg.run.lockstep else "real time",
+                cfg.run.seed,
+                cfg.rig,
+            )
             t0 = time.monotonic()
             renderer.start()
             while not stop.is_set():
@@ -317,12 +341,16 @@ def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | N
                     stop.wait(0.2)
                 elif node.ready.wait(0.02):
                     presence.announce()
-                    log.info("vision alive after %.2f s (%d frames rendered, %d with the tip found)",
-                             time.monotonic() - t0, node.frames, node.found)
+                    log.info(
+                        "vision alive after %.2f s (%d frames rendered, %d with the tip found)",
+                        time.monotonic() - t0,
+                        node.frames,
+                        node.found,
+                    )
         finally:
             stop.set()
             renderer.join(5.0)
             presence.undeclare()
             node.undeclare()
     log.info("vision stopped after %d frames", node.frames)
-    return 1 if node.phase == "failed" else 0
+    return 1 if node.status_phase == "failed" else 0

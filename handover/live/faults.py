@@ -22,13 +22,17 @@ import re
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING
 
-from shared import keys
 from shared.errors import ConfigError
+from shared.processes import SERVICES
 
-log = logging.getLogger("handover.faults")
+if TYPE_CHECKING:
+    from handover.live.supervisor import Supervisor
+
+log = logging.getLogger("handover.live.faults")
 
 ACTIONS = ("pause", "kill", "restart")
 POLL_S = 0.002
@@ -59,8 +63,8 @@ class Fault:
         action, service = m["action"], m["service"]
         if action not in ACTIONS:
             raise ConfigError(f"--fault {spec!r}: unknown action {action!r}; known: {', '.join(ACTIONS)}")
-        if service not in keys.SERVICES:
-            raise ConfigError(f"--fault {spec!r}: unknown service {service!r}; known: {', '.join(keys.SERVICES)}")
+        if service not in SERVICES:
+            raise ConfigError(f"--fault {spec!r}: unknown service {service!r}; known: {', '.join(SERVICES)}")
         try:
             at_s, for_s = float(m["at"]), float(m["for"] or 0.0)
         except ValueError:
@@ -73,10 +77,10 @@ class Fault:
 
 
 class FaultInjector:
-    """Runs ``faults`` against the children of ``procs`` (a :class:`~handover.supervisor.Supervisor`)
+    """Runs ``faults`` against the children of ``procs`` (a :class:`~handover.live.supervisor.Supervisor`)
     when ``sim_time()`` reaches each one's time; ``done`` lists what was done, for the summary."""
 
-    def __init__(self, faults: tuple[Fault, ...], procs, sim_time: Callable[[], float]) -> None:
+    def __init__(self, faults: tuple[Fault, ...], procs: Supervisor, sim_time: Callable[[], float]) -> None:
         self.pending = sorted(faults, key=lambda f: f.at_s)
         self.procs = procs
         self.sim_time = sim_time
@@ -120,8 +124,7 @@ class FaultInjector:
             child.proc.kill()
         else:
             self.procs.restart(f.service)
-        self.done.append({"fault": f.spec, "t_sim_s": round(t_sim_s, 4), "done": True,
-                          "t_wall": round(time.time(), 3)})
+        self.done.append({"fault": f.spec, "t_sim_s": round(t_sim_s, 4), "done": True, "t_wall": round(time.time(), 3)})
 
     def _resume(self, name: str) -> None:
         self._paused.pop(name, None)

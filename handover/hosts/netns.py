@@ -10,7 +10,7 @@ root namespace uses):
 
 A namespace has its loopback and its /30 and no other route, so nothing in it can reach another
 namespace's address (a connect fails at once with "network unreachable", whatever zenoh's
-gossip tells it): every inter-host byte goes through the relays of :mod:`handover.link`, which
+gossip tells it): every inter-host byte goes through the relays of :mod:`handover.hosts.link`, which
 run in the root namespace. The relay for target ``j`` as seen from host ``i`` listens on host
 ``i``'s root-side address at ``j``'s port and forwards to ``j``'s namespace address. Each service
 listens on its namespace address (``port_base + offset``, as on loopback) and dials the relays of
@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 
 from shared.session import SERVICE_PORT_OFFSET, SHARED_MEMORY_OFF
 
-log = logging.getLogger("handover.netns")
+log = logging.getLogger("handover.hosts.netns")
 
 DEFAULT_SUBNET = "10.231.0.0/16"
 """The /16 a split rig takes its /24 from; ``--netns-subnet`` changes it."""
@@ -123,7 +123,7 @@ class Topology:
         handshakes cross and zenoh can refuse both, again at every retry (seen at 5 ms one way: the
         plant and the controller never connected in 30 s, 59 attempts each)."""
         order = list(self.hosts)
-        return [self.relay_endpoint(service, other) for other in order[:order.index(service)]]
+        return [self.relay_endpoint(service, other) for other in order[: order.index(service)]]
 
     def peer_connect(self, service: str) -> list[str]:
         """Every other service, through ``service``'s host's relays (a tool in its namespace)."""
@@ -137,7 +137,7 @@ class Topology:
         return [self.hosts[namespace_of].listen(), *self.peer_connect(namespace_of)]
 
     def relays(self) -> list[dict]:
-        """The relay specs of :func:`handover.link.serve`: one per ordered pair of hosts."""
+        """The relay specs of :func:`handover.hosts.link.serve`: one per ordered pair of hosts."""
         out = []
         for a, b in itertools.permutations(self.hosts, 2):
             ha, hb = self.hosts[a], self.hosts[b]
@@ -156,15 +156,25 @@ class Topology:
     def tool_flags(self, namespace_of: str | None = None) -> str:
         """The session flags of a tool (``handover keys|echo|hz|record|status``) run from the root
         namespace (None) or, under ``ip netns exec``, from ``namespace_of``'s."""
-        return " ".join([*(f"--connect {e}" for e in self.tool_connect(namespace_of)),
-                         f"--cfg {SHARED_MEMORY_OFF}"])
+        return " ".join([*(f"--connect {e}" for e in self.tool_connect(namespace_of)), f"--cfg {SHARED_MEMORY_OFF}"])
 
     def as_dict(self) -> dict:
-        return {"run_id": self.run_id, "subnet": self.subnet,
-                "tool_flags": {"root": self.tool_flags(), **{s: self.tool_flags(s) for s in self.hosts}},
-                "hosts": {s: {"namespace": h.namespace, "address": h.ns_addr, "root_side": h.root_addr,
-                              "listen": h.listen(), "connect": self.service_connect(s),
-                              "clock_offset_s": h.clock_offset_s} for s, h in self.hosts.items()}}
+        return {
+            "run_id": self.run_id,
+            "subnet": self.subnet,
+            "tool_flags": {"root": self.tool_flags(), **{s: self.tool_flags(s) for s in self.hosts}},
+            "hosts": {
+                s: {
+                    "namespace": h.namespace,
+                    "address": h.ns_addr,
+                    "root_side": h.root_addr,
+                    "listen": h.listen(),
+                    "connect": self.service_connect(s),
+                    "clock_offset_s": h.clock_offset_s,
+                }
+                for s, h in self.hosts.items()
+            },
+        }
 
 
 def _used_root_addresses() -> set[ipaddress.IPv4Address]:
@@ -177,8 +187,12 @@ def _used_root_addresses() -> set[ipaddress.IPv4Address]:
     return out
 
 
-def plan(port_base: int, subnet: str = DEFAULT_SUBNET, offsets_s: dict[str, int] | None = None,
-         rng: random.Random | None = None) -> Topology:
+def plan(
+    port_base: int,
+    subnet: str = DEFAULT_SUBNET,
+    offsets_s: dict[str, int] | None = None,
+    rng: random.Random | None = None,
+) -> Topology:
     """A topology on a /24 of ``subnet`` that no root-namespace address uses (needs ``ip``)."""
     try:
         net = ipaddress.IPv4Network(subnet)
@@ -197,9 +211,15 @@ def plan(port_base: int, subnet: str = DEFAULT_SUBNET, offsets_s: dict[str, int]
     hosts = {}
     for i, service in enumerate(SERVICE_PORT_OFFSET):
         base = int(block.network_address) + 4 * i
-        hosts[service] = Host(service, f"{NAME_PREFIX}{run_id}-{service}", f"h{run_id}{service[0]}",
-                              str(ipaddress.IPv4Address(base + 1)), str(ipaddress.IPv4Address(base + 2)),
-                              port_base + SERVICE_PORT_OFFSET[service], int(offsets_s[service]))
+        hosts[service] = Host(
+            service,
+            f"{NAME_PREFIX}{run_id}-{service}",
+            f"h{run_id}{service[0]}",
+            str(ipaddress.IPv4Address(base + 1)),
+            str(ipaddress.IPv4Address(base + 2)),
+            port_base + SERVICE_PORT_OFFSET[service],
+            int(offsets_s[service]),
+        )
     return Topology(run_id, str(block), hosts)
 
 
@@ -222,16 +242,19 @@ class SplitHosts:
             _ip("-n", h.namespace, "addr", "add", f"{h.ns_addr}/30", "dev", "eth0")
             _ip("-n", h.namespace, "link", "set", "eth0", "up")
             _ip("-n", h.namespace, "link", "set", "lo", "up")
-        log.info("split rig %s on %s: %s", self.topology.run_id, self.topology.subnet,
-                 ", ".join(f"{h.service} {h.ns_addr}" for h in self.topology.hosts.values()))
+        log.info(
+            "split rig %s on %s: %s",
+            self.topology.run_id,
+            self.topology.subnet,
+            ", ".join(f"{h.service} {h.ns_addr}" for h in self.topology.hosts.values()),
+        )
 
     def remove(self) -> list[str]:
         """Delete what was made (latest first); returns what could not be deleted (logged)."""
         failed = []
         while self.made:
             kind, name = self.made.pop().split(":", 1)
-            done = _ip("netns", "del", name, check=False) if kind == "netns" else \
-                _ip("link", "del", name, check=False)
+            done = _ip("netns", "del", name, check=False) if kind == "netns" else _ip("link", "del", name, check=False)
             if done.returncode != 0 and not (kind == "link" and "Cannot find device" in done.stderr):
                 failed.append(f"{kind} {name}: {done.stderr.strip()}")  # a veth goes with its namespace
         for f in failed:
@@ -274,13 +297,13 @@ def remove_stale() -> list[str]:
     """Remove the namespaces and veths of split rigs whose ``up`` process is gone; returns their names."""
     removed = []
     for n in existing()[0]:
-        if not _pid_alive(int(_NS_RE.match(n).group(1))):
-            if _ip("netns", "del", n, check=False).returncode == 0:
-                removed.append(n)
+        ns = _NS_RE.match(n)  # existing() keeps only matching names
+        if ns and not _pid_alive(int(ns.group(1))) and _ip("netns", "del", n, check=False).returncode == 0:
+            removed.append(n)
     for link in existing()[1]:
-        if not _pid_alive(int(_VETH_RE.match(link).group(1))):
-            if _ip("link", "del", link, check=False).returncode == 0:
-                removed.append(link)
+        veth = _VETH_RE.match(link)
+        if veth and not _pid_alive(int(veth.group(1))) and _ip("link", "del", link, check=False).returncode == 0:
+            removed.append(link)
     if removed:
         log.warning("removed what killed split rigs left behind: %s", ", ".join(removed))
     return removed

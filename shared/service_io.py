@@ -22,15 +22,17 @@ import queue
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterable, Iterator
 from importlib import metadata
-from typing import Any, Callable, Generic, Iterable, Iterator, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 import zenoh
 
 from shared import keys
+from shared.arms import Arm
 from shared.errors import ConfigError, MessageError
-from shared.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, encoding_of
+from shared.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message, check_key, encoding_of
 
 M = TypeVar("M", bound=Message)
 
@@ -56,8 +58,12 @@ def setup_logging(service: str, level: str | int = "INFO") -> logging.Logger:
 class RejectCounter:
     """Counts rejected payloads per key and logs rate-limited (one line per key per ``interval_s``)."""
 
-    def __init__(self, logger: logging.Logger, interval_s: float = REJECT_LOG_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        logger: logging.Logger,
+        interval_s: float = REJECT_LOG_INTERVAL_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self._logger = logger
         self._interval_s = interval_s
         self._clock = clock
@@ -80,8 +86,13 @@ class RejectCounter:
             suppressed = self._suppressed.pop(key_expr, 0)
             self._last_log[key_expr] = now
             self.log_lines += 1
-        self._logger.warning("rejected message on %s (%d rejected in total, %d not logged): %s",
-                             key_expr, self._counts[key_expr], suppressed, exc)
+        self._logger.warning(
+            "rejected message on %s (%d rejected in total, %d not logged): %s",
+            key_expr,
+            self._counts[key_expr],
+            suppressed,
+            exc,
+        )
 
     def counts(self) -> dict[str, int]:
         """Rejected payloads per key so far (a copy)."""
@@ -100,21 +111,33 @@ class Inbox(Generic[M]):
     ``latest()`` returns ``(message, t_recv_ns)`` (``(None, 0)`` before the first), read
     atomically. With ``queue`` given, every good message is also ``put`` there; with
     ``on_message`` given, it is called on the Zenoh thread after the update (keep it short).
-    With ``check`` given, a decoded message is also checked against the rig (the receiver's
-    own knowledge: its model's sizes, its period, the sender run it is bound to): ``check``
-    raises MessageError to refuse it, and the refusal is counted and logged like a payload
-    that did not decode; a refused message is never kept, queued or passed on.
+    A decoded message with an ``arm`` field must name the arm of the key it came on
+    (:func:`~shared.messages.check_key`). With ``check`` given, a decoded message is also checked
+    against the rig (the receiver's own knowledge: its model's sizes, its period, the sender run
+    it is bound to): ``check`` raises MessageError to refuse it, and the refusal is counted and
+    logged like a payload that did not decode; a refused message is never kept, queued or passed on.
+    With ``admit`` given, a message that passed is then put to the receiver's own rule of what it
+    takes (the controller's period release: no period older than the last released one, no other
+    plant run): ``admit`` returns False to drop it, which the receiver counts itself (not a reject);
+    a message not admitted is never kept, queued or passed on either, so ``latest()`` is only ever a
+    message the receiver took.
     """
 
-    def __init__(self, msg_cls: type[M], rejects: RejectCounter,
-                 queue_: queue.SimpleQueue | None = None,
-                 on_message: Callable[[M], None] | None = None,
-                 check: Callable[[M], None] | None = None) -> None:
+    def __init__(
+        self,
+        msg_cls: type[M],
+        rejects: RejectCounter,
+        queue_: queue.SimpleQueue | None = None,
+        on_message: Callable[[M], None] | None = None,
+        check: Callable[[M], None] | None = None,
+        admit: Callable[[M], bool] | None = None,
+    ) -> None:
         self.msg_cls = msg_cls
         self.rejects = rejects
         self.queue = queue_
         self.on_message = on_message
         self.check = check
+        self.admit = admit
         self.received = 0
         self._latest: tuple[M | None, int] = (None, 0)
         self._first = threading.Event()
@@ -122,10 +145,13 @@ class Inbox(Generic[M]):
     def __call__(self, sample: zenoh.Sample) -> None:
         try:
             msg = self.msg_cls.decode(sample.payload.to_bytes())
+            check_key(msg, str(sample.key_expr))
             if self.check is not None:
                 self.check(msg)
         except MessageError as exc:
             self.rejects.reject(str(sample.key_expr), exc)
+            return
+        if self.admit is not None and not self.admit(msg):
             return
         self._latest = (msg, time.monotonic_ns())
         self.received += 1
@@ -180,15 +206,26 @@ class Presence:
     any snapshot was computed waits for the first (at most :data:`FIRST_STATUS_WAIT_S`).
     """
 
-    def __init__(self, session: zenoh.Session, service: str, rig: str,
-                 status_fn: Callable[[], dict[str, Any]], logger: logging.Logger | None = None,
-                 announce: bool = True) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        service: str,
+        rig: str,
+        status_fn: Callable[[], dict[str, Any]],
+        logger: logging.Logger | None = None,
+        announce: bool = True,
+    ) -> None:
         self.service = service
         self.rig = rig
         self._status_fn = status_fn
         self._logger = logger or logging.getLogger(f"handover.{service}")
-        self._base = {"service": service, "rig": rig, "version": package_version(),
-                      "schema": SCHEMA_VERSION, "pid": os.getpid()}
+        self._base = {
+            "service": service,
+            "rig": rig,
+            "version": package_version(),
+            "schema": SCHEMA_VERSION,
+            "pid": os.getpid(),
+        }
         self.status_key = keys.status_key(service, rig)
         self.queries = 0
         self.late_answers = 0
@@ -240,8 +277,9 @@ class Presence:
         t_query = time.monotonic()
         with self._computed:
             self._wanted.set()
-            fresh = self._computed.wait_for(lambda: self._snapshot is not None and self._snapshot[2] >= t_query,
-                                            STATUS_FRESH_WAIT_S)
+            fresh = self._computed.wait_for(
+                lambda: self._snapshot is not None and self._snapshot[2] >= t_query, STATUS_FRESH_WAIT_S
+            )
             if self._snapshot is None:  # the first one: nothing older to answer with
                 self._computed.wait_for(lambda: self._snapshot is not None, FIRST_STATUS_WAIT_S)
             snapshot = self._snapshot
@@ -280,10 +318,12 @@ class AliveWatcher:
         self._lock = threading.Condition()
         self._alive: set[str] = set()
         self.rig = rig
-        self._sub = session.liveliness().declare_subscriber(keys.alive_key_all(rig), self._on_sample, history=True)
+        self._sub: zenoh.Subscriber[None] | None = session.liveliness().declare_subscriber(
+            keys.alive_key_all(rig), self._on_sample, history=True
+        )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        service = str(sample.key_expr).split("/")[-2]
+        service = keys.service_of(str(sample.key_expr))
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._alive.add(service)
@@ -322,10 +362,11 @@ class AliveWatcher:
 def query_status(session: zenoh.Session, service: str, rig: str, timeout_s: float = 2.0) -> dict[str, Any]:
     """Ask ``service``'s status queryable; raises MessageError if there is no (valid) answer."""
     for reply in session.get(keys.status_key(service, rig), timeout=timeout_s):
-        if reply.ok is None:
-            raise MessageError(f"status of {service}: error reply {reply.err.payload.to_string()}")
+        result = reply.result
+        if isinstance(result, zenoh.ReplyError):
+            raise MessageError(f"status of {service}: error reply {result.payload.to_string()}")
         try:
-            return json.loads(reply.ok.payload.to_string())
+            return json.loads(result.payload.to_string())
         except ValueError as exc:
             raise MessageError(f"status of {service}: reply is not JSON ({exc})") from None
     raise MessageError(f"status of {service}: no reply within {timeout_s} s")
@@ -341,13 +382,25 @@ def row_encoding(row: keys.KeyRow) -> zenoh.Encoding:
     return zenoh.Encoding(encoding_of(row.message))
 
 
-def declare_publisher(session: zenoh.Session, key_expr: str, *, express: bool = True,
-                      block: bool = False, encoding: zenoh.Encoding | None = None) -> zenoh.Publisher:
+def declare_publisher(
+    session: zenoh.Session,
+    key_expr: str,
+    *,
+    express: bool = True,
+    block: bool = False,
+    encoding: zenoh.Encoding | None = None,
+) -> zenoh.Publisher:
     """A reliable publisher; ``express`` sends each put at once instead of batching (control keys);
     ``block`` waits for queue space instead of dropping when the link is congested (lockstep, events);
     ``encoding`` is declared on every put (what a generic subscriber reads in ``sample.encoding``)."""
     cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DEFAULT
     return session.declare_publisher(key_expr, express=express, congestion_control=cc, encoding=encoding)
+
+
+def has_subscribers(publisher: zenoh.Publisher) -> bool:
+    """Whether any subscriber matches ``publisher``'s key expression now (its matching status)."""
+    # eclipse-zenoh's stub (1.x) types matching_status as bool; at run time it is a MatchingStatus
+    return bool(publisher.matching_status.matching)  # type: ignore[attr-defined]
 
 
 class Ports:
@@ -373,12 +426,15 @@ class Ports:
         row = keys.row(name)
         ok = row.publisher == self.process if role == "publisher" else self.process in row.subscribers
         if not ok:
-            raise ConfigError(f"{self.process} is not a {role} of {name!r} in the wiring table (shared/keys.py): "
-                              f"publisher {row.publisher}, subscribers {row.subscriber_text}")
+            raise ConfigError(
+                f"{self.process} is not a {role} of {name!r} in the wiring table (shared/keys.py): "
+                f"publisher {row.publisher}, subscribers {row.subscriber_text}"
+            )
         return row
 
-    def publisher(self, name: str, arm: str | None = None, *, express: bool = True,
-                  block: bool = False) -> zenoh.Publisher:
+    def publisher(
+        self, name: str, arm: Arm | None = None, *, express: bool = True, block: bool = False
+    ) -> zenoh.Publisher:
         """Declare the publisher of row ``name`` with the row's encoding (:func:`row_encoding`; see
         :func:`declare_publisher` for the QoS flags)."""
         row = self._row(name, "publisher")
@@ -387,8 +443,9 @@ class Ports:
         self._pubs.append((name, key_expr, pub))
         return pub
 
-    def subscribe(self, name: str, callback: Callable[[zenoh.Sample], None], arm: str | None = None,
-                  all_arms: bool = False) -> zenoh.Subscriber:
+    def subscribe(
+        self, name: str, callback: Callable[[zenoh.Sample], None], arm: Arm | None = None, all_arms: bool = False
+    ) -> zenoh.Subscriber:
         """Subscribe ``callback`` (e.g. an :class:`Inbox`) to row ``name`` (one arm, or both with
         ``all_arms``)."""
         self._row(name, "subscriber")
@@ -399,8 +456,7 @@ class Ports:
 
     def declared(self) -> dict[str, list[str]]:
         """``{"publishes": [row names], "subscribes": [row names]}``, each sorted, without repeats."""
-        return {"publishes": sorted({n for n, _, _ in self._pubs}),
-                "subscribes": sorted({n for n, _, _ in self._subs})}
+        return {"publishes": sorted({n for n, _, _ in self._pubs}), "subscribes": sorted({n for n, _, _ in self._subs})}
 
     def undeclare(self) -> None:
         for _, _, s in self._subs:

@@ -1,7 +1,7 @@
 """A userspace link emulator: TCP relays with one-way delay, jitter and a partition.
 
 The kernel here has no netem (``tc`` knows no ``netem`` qdisc), so the inter-host paths of the
-split rig (:mod:`handover.netns`) run through these relays instead. A :class:`Relay` listens on
+split rig (:mod:`handover.hosts.netns`) run through these relays instead. A :class:`Relay` listens on
 one address; each connection it accepts is joined to a new connection to its target, and the
 bytes of each direction go through a :class:`Pipe`:
 
@@ -33,6 +33,7 @@ so the relays are tested on loopback without root (``tests/test_netns.py``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
@@ -42,10 +43,11 @@ import socket
 import threading
 import time
 from array import array
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-log = logging.getLogger("handover.link")
+log = logging.getLogger("handover.hosts.link")
 
 CHUNK_BYTES = 65536
 """Largest read of one chunk."""
@@ -114,8 +116,16 @@ class Pipe:
     passed on as a write shutdown after the last chunk; an error closes both sockets.
     """
 
-    def __init__(self, name: str, src: socket.socket, dst: socket.socket, link: LinkSpec,
-                 partition: Partition, rng: random.Random, on_close) -> None:
+    def __init__(
+        self,
+        name: str,
+        src: socket.socket,
+        dst: socket.socket,
+        link: LinkSpec,
+        partition: Partition,
+        rng: random.Random,
+        on_close: Callable[[], None],
+    ) -> None:
         self.name = name
         self.src, self.dst = src, dst
         self.delay_s = link.delay_ms * 1e-3
@@ -128,8 +138,10 @@ class Pipe:
         self.delays_s = array("d")
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._last_release = 0.0
-        self.threads = [threading.Thread(target=self._read, name=f"{name} read", daemon=True),
-                        threading.Thread(target=self._write, name=f"{name} write", daemon=True)]
+        self.threads = [
+            threading.Thread(target=self._read, name=f"{name} read", daemon=True),
+            threading.Thread(target=self._write, name=f"{name} write", daemon=True),
+        ]
 
     def start(self) -> None:
         for t in self.threads:
@@ -172,6 +184,7 @@ class Pipe:
         except OSError:
             pass
         self.on_close()
+
 
 @dataclass(frozen=True)
 class RelaySpec:
@@ -250,10 +263,8 @@ class Relay:
         with self._lock:
             socks, self._socks = self._socks, []
         for s in socks:
-            try:
+            with contextlib.suppress(OSError):
                 s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
 
     def close(self) -> None:
         self._closed.set()
@@ -277,9 +288,13 @@ def pipe_stats(pipes: list[Pipe]) -> dict:
 
     delays_ms = 1e3 * np.concatenate([np.frombuffer(p.delays_s, dtype="d") for p in pipes] or [np.zeros(0)])
     d = percentiles(delays_ms)
-    return {"chunks": sum(p.chunks for p in pipes), "bytes": sum(p.bytes for p in pipes),
-            "delay_ms": {"p50": round(d.p50, 3), "p99": round(d.p99, 3), "max": round(d.max, 3)}
-            if delays_ms.size else None}
+    return {
+        "chunks": sum(p.chunks for p in pipes),
+        "bytes": sum(p.bytes for p in pipes),
+        "delay_ms": {"p50": round(d.p50, 3), "p99": round(d.p99, 3), "max": round(d.max, 3)}
+        if delays_ms.size
+        else None,
+    }
 
 
 def serve(spec_path: Path) -> int:
@@ -288,15 +303,16 @@ def serve(spec_path: Path) -> int:
     The spec: ``{"link": LinkSpec fields, "relays": [{"name", "listen": [host, port], "target": [host,
     port]}], "stats": path}``."""
     from shared.rt import enter_realtime
-    from shared.service import setup_logging, stop_on_signals
+    from shared.service_io import setup_logging, stop_on_signals
 
     spec = json.loads(Path(spec_path).read_text())
     link = LinkSpec(**spec["link"])
     setup_logging("link")
     enter_realtime(RT_PRIORITY, log)  # before the threads: they inherit the policy
     partition = Partition(link.partition_mode)
-    relays = [Relay(RelaySpec(r["name"], tuple(r["listen"]), tuple(r["target"])), link, partition)
-              for r in spec["relays"]]
+    relays = [
+        Relay(RelaySpec(r["name"], tuple(r["listen"]), tuple(r["target"])), link, partition) for r in spec["relays"]
+    ]
     log.info("%d relays up, link %s", len(relays), asdict(link))
     started = []
 

@@ -1,0 +1,630 @@
+"""``handover up``: the three services as separate processes on loopback, and the evaluation harness.
+
+This process, a Zenoh *tool*, picks a free block of loopback ports (or takes
+``--port-base``), declares the :class:`~handover.live.harness.Harness` subscribers (ground
+truth, controller state and timing, plant status) *before* it starts anything, then
+starts ``handover plant``, ``handover vision`` and ``handover controller`` under a
+:class:`~handover.live.supervisor.Supervisor` with the embedded default topology (peers, no
+router, multicast scouting off, a unique rig name) and waits for their liveliness
+tokens. The plant is started with ``--await-harness``, so the run begins only once the
+harness hears the ground truth.
+
+The run ends at the controller's phase ``done`` (success if the pendulum never
+fell), when the pendulum falls (``|theta| > THETA_FALLEN_RAD``, as in
+:func:`handover.sim.run`) or the base leaves its envelope (:class:`~handover.live.harness.BaseEnvelope`:
+``end`` = "base left its envelope at t=... s (z=... m ...)", ``fallen`` true), when a service
+dies, or at the scenario's time budget
+(:func:`handover.live.harness.wait_end`). A service that exits, before or during the run (e.g.
+the controller's start-up fault when an input never came), ends the run with ``end`` =
+"<service> exited with code <n>: <reason>", the reason being the controller's published
+fault or else the last error line of the service's log (:class:`~handover.live.supervisor.ChildExited`);
+the reason and the log's tail also go to stderr. Every started process is stopped on every path,
+Ctrl-C included, within a bound on any host (:mod:`handover.live.supervisor`: a deadline on every wait,
+the stopping thread above the services' priority), the harness's subscribers undeclared first so
+that nothing of this process decodes meanwhile.
+
+Summary: the controller writes its per-tick outputs to a record file before it
+publishes ``done``; :func:`handover.live.harness.build_summary` joins it with the ground
+truth (the fields are listed there), and this module adds the services' status
+figures: ``end`` (why the run ended), ``rejected`` (per service),
+``plant_watchdog_events`` and ``plant_slipped_steps``, ``camera_fps`` (frames vision rendered
+per second of sim time, from the vision and plant statuses; each status query tried again for
+:data:`STATUS_DEADLINE_S`, the services answering from a snapshot, so a busy one still answers;
+a field no status gave is None with the why in ``unavailable``; ``camera_fps_source`` says whose
+status the camera's rate came from), ``host`` (``"ok"``, or plainly
+what the host could not keep up with, also on stderr: :func:`host_verdict`) and ``cpu_cores``: CPU seconds per
+wall second of ``plant``, ``vision``, ``controller``, ``router`` (secured runs only),
+``harness`` (this process) and their ``total``, from all services alive to the end of the
+hand-over (:mod:`handover.cpu`), before anything is stopped.
+
+What differs between the topologies below (the extra children, each service's session flags and
+command prefix, the tools' session, the summary facts) is said by a topology object of
+:mod:`handover.live.topology`; :func:`run_up` runs one shared path for all three.
+
+Secured (``--secure``): the run's certificates are made in the work dir (or taken from
+``--certs DIR``), ``handover router`` (:mod:`handover.hosts.router`: mutual TLS, the wiring table's
+ACL) is started first, on ``tls/localhost:<port base>``, under the same supervisor (stopped
+last); the harness opens its session as a TLS client with the ``tool`` certificate (which
+waits for the router), then the services start as TLS clients with their own certificates
+(:func:`shared.security.client_args`). The summary gains ``security``: the router's own
+read-back of its config (``mtls``, ``acl``, ``default_permission``, ``acl_rules``, ``router``) and,
+measured, ``refused``: the messages its ACL dropped during the run, counted in its log
+(:func:`handover.hosts.router.refusals_in_log`, the file in ``refused_counted_in``; 0 on a clean run).
+Without ``--secure`` nothing of this happens and the summary has no ``security`` field.
+
+Split across hosts (``--hosts netns``, :mod:`handover.hosts.netns`): the three services run each in a
+network namespace and a time namespace of its own, joined through the relays of
+:mod:`handover.hosts.link` (``handover link``, a child like the services, stopped after them), which
+emulate the link: ``--link-delay-ms`` and ``--link-jitter-ms`` one way on every inter-host path and
+direction, and a partition of ``--partition-for`` s (``--partition-mode hold|drop``) started when the
+harness first sees sim time ``--partition-at`` in the ground truth (the harness reaches the
+services directly, so its view is not delayed). The namespaces and links are made before anything
+starts and removed after everything stopped, on every path. The summary gains ``hosts``: the
+topology (namespaces, addresses, endpoints, clock offsets), the link settings, the partition as
+it happened (sim and wall time it started) and each relay's measured figures.
+
+Progress (:class:`~handover.progress.Progress`, on stderr unless ``--quiet``): the services
+started, all alive after X s, one line per controller phase change, the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from handover import cpu
+from handover.hosts import netns
+from handover.hosts.link import LinkSpec
+from handover.live import topology
+from handover.live.faults import Fault, FaultInjector
+from handover.live.harness import BaseEnvelope, Harness, build_summary, wait_end
+from handover.live.supervisor import ChildExited, Supervisor
+from handover.live.topology import ALIVE_TIMEOUT_S, CLI
+from handover.metrics import THETA_FALLEN_RAD
+from handover.progress import Progress
+from shared import security
+from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
+from shared.errors import ConfigError
+from shared.processes import SERVICES
+from shared.records import ControllerRecord, asdict_shallow
+from shared.service_io import AliveWatcher, query_status, stop_on_signals
+
+__all__ = ["THETA_FALLEN_RAD", "UpConfig", "add_arguments", "run", "run_up", "service_commands"]
+
+log = logging.getLogger("handover.live.up")
+
+STOP_ORDER = ("controller", "vision", "plant")
+"""The controller first (the plant's watchdog or lockstep then holds), vision, the plant last."""
+
+
+@dataclass(frozen=True)
+class UpConfig:
+    """One distributed run: the run settings (handed to every service), ports, where to write the run."""
+
+    run: RunConfig = DEFAULTS
+    port_base: int | None = None
+    """None: a free block of loopback ports."""
+    rig: str | None = None
+    """None: a unique rig name, so parallel runs never hear each other."""
+    out_dir: Path | None = None
+    secure: bool = False
+    """Behind ``handover router``: mutual TLS and the ACL (see the module docstring)."""
+    certs_dir: Path | None = None
+    """``secure`` only: certificates made by ``handover certs``; None: made in the work dir."""
+    faults: tuple[Fault, ...] = ()
+    """Faults injected at stated sim times (:mod:`handover.live.faults`); the summary's ``faults`` says
+    what was done."""
+    hosts: str = "loopback"
+    """``loopback``: one host; ``netns``: one network and time namespace per service (module doc)."""
+    netns_subnet: str = netns.DEFAULT_SUBNET
+    clock_offsets_s: dict[str, int] | None = None
+    """``netns`` only: CLOCK_MONOTONIC offset per service (s); None:
+    :data:`handover.hosts.netns.DEFAULT_OFFSETS_S`; all zero: no time namespaces."""
+    link: LinkSpec = dataclasses.field(default_factory=LinkSpec)
+    """``netns`` only: the emulated link of every inter-host path."""
+    partition_at_s: float | None = None
+    """``netns`` only: sim time (s) at which the partition of ``link.partition_for_s`` starts; None: none."""
+
+
+def service_commands(
+    run_config_path: Path,
+    port_base: int,
+    rig: str,
+    record_path: Path,
+    eval_path: Path,
+    session_args: dict[str, list[str]] | None = None,
+) -> dict[str, list[str]]:
+    """The command line of each service for this run: every run setting comes from the one file
+    ``run_config_path`` (:meth:`RunConfig.write`), so none is re-listed here. ``session_args``:
+    extra session flags per service (the topology's, :meth:`handover.live.topology.Topology.service_session_args`)."""
+    common = ["--port-base", str(port_base), "--rig", rig, "--run-config", str(run_config_path)]
+    extra = session_args or {}
+    return {
+        "plant": [*CLI, "plant", *common, "--await-harness", "--eval-record", str(eval_path), *extra.get("plant", [])],
+        "vision": [*CLI, "vision", *common, *extra.get("vision", [])],
+        "controller": [*CLI, "controller", *common, "--record", str(record_path), *extra.get("controller", [])],
+    }
+
+
+@dataclass(frozen=True)
+class RunFiles:
+    """Where one run's files go: ``work`` (the service logs too), the controller's record, the plant's
+    evaluation record, the run configuration every service reads."""
+
+    work: Path
+    record: Path
+    eval: Path
+    run_config: Path
+
+    @classmethod
+    def prepare(cls, work: Path, run: RunConfig) -> RunFiles:
+        """Make ``work``, remove an earlier run's records, write ``run``'s configuration."""
+        work.mkdir(parents=True, exist_ok=True)
+        files = cls(work, work / "controller_record.npz", work / "plant_eval.npz", work / "run_config.json")
+        for p in (files.record, files.eval):
+            if p.exists():
+                p.unlink()
+        run.write(files.run_config)
+        return files
+
+
+@dataclass(frozen=True)
+class RunEnd:
+    """How the hand-over ended: ``fallen``, ``reason`` (the summary's ``end``), the CPU samples
+    (start, end) from all services alive to the end of the hand-over (None when a service exited)."""
+
+    fallen: bool
+    reason: str
+    cpu: tuple[cpu.CpuSample, cpu.CpuSample] | None = None
+
+
+def run_up(cfg: UpConfig, stop: threading.Event | None = None, progress: Progress | None = None) -> dict:
+    """Start the services, run the hand-over, stop everything; return the summary (see module doc).
+    ``progress`` None: no progress lines. The topology (:mod:`handover.live.topology`) is made before
+    anything starts and removed after everything stopped, on every path."""
+    topo = topology.for_config(cfg)
+    with topo.made():
+        return _run_up(cfg, topo, stop or threading.Event(), progress or Progress("handover up", enabled=False))
+
+
+def _run_up(cfg: UpConfig, topo: topology.Topology, stop: threading.Event, progress: Progress) -> dict:
+    """The shared path of every topology: files, the supervisor (which stops every child on every
+    path), the topology's children and the tools' session, then :func:`_run_in_session`."""
+    rig = cfg.rig or f"up{os.getpid()}x{time.monotonic_ns() % 10**9}"
+    tmp = tempfile.TemporaryDirectory(prefix="handover-up-")
+    files = RunFiles.prepare(Path(cfg.out_dir) if cfg.out_dir is not None else Path(tmp.name), cfg.run)
+    procs = Supervisor(files.work, STOP_ORDER)
+    try:
+        topo.start(procs, files.work, rig, progress.say)
+        with topo.open_session(procs, progress.say) as session:
+            return _run_in_session(cfg, topo, session, procs, files, rig, stop, progress)
+    finally:
+        topo.close()
+        procs.stop_all()
+        tmp.cleanup()
+
+
+def _run_in_session(
+    cfg: UpConfig,
+    topo: topology.Topology,
+    session: zenoh.Session,
+    procs: Supervisor,
+    files: RunFiles,
+    rig: str,
+    stop: threading.Event,
+    progress: Progress,
+) -> dict:
+    """Declare the harness, start the services, run the hand-over, stop the services, build the summary."""
+    harness = Harness(session, rig, cfg.run.period_s, BaseEnvelope.for_scenario(cfg.run.scenario_spec))
+    watcher = AliveWatcher(session, rig)
+    try:
+        sessions = {name: topo.service_session_args(name) for name in SERVICES}
+        for name, cmd in service_commands(
+            files.run_config, topo.port_base, rig, files.record, files.eval, sessions
+        ).items():
+            procs.start(name, topo.command_prefix(name) + cmd)
+        progress.say(f"started {', '.join(SERVICES)} (rig {rig}, {topo.where()})")
+        for note in topo.notes(rig):
+            progress.say(note)
+        injector = FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s)  # started once all are alive
+        end = _run_handover(cfg, topo, harness, watcher, procs, injector, stop, progress)
+        topo.close()
+        progress.say(f"run ended ({end.reason}); stopping the services")
+        extra = query_statuses(session, rig, topo.status_of)
+        statuses = query_statuses(session, rig, SERVICES)
+        watcher.undeclare()  # nothing of ours decodes (takes the GIL) while the children are stopped
+        harness.undeclare()
+        procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
+        summary, arrays = _summary(cfg, files, harness, end, statuses)
+        if cfg.faults:
+            summary["faults"] = injector.done
+            summary["controller_fault"] = statuses.get("controller", {}).get("last_fault")
+        summary.update(topo.facts(extra))
+        if cfg.out_dir is not None and arrays is not None:
+            _write_run_files(cfg.out_dir, cfg.run, files, arrays, summary)
+        return summary
+    finally:
+        watcher.undeclare()
+        harness.undeclare()
+
+
+def _run_handover(
+    cfg: UpConfig,
+    topo: topology.Topology,
+    harness: Harness,
+    watcher: AliveWatcher,
+    procs: Supervisor,
+    injector: FaultInjector,
+    stop: threading.Event,
+    progress: Progress,
+) -> RunEnd:
+    """Wait for every service's liveliness, then run the hand-over to its end (:func:`handover.live.harness.wait_end`);
+    a service that exits ends it with its reason (:class:`ChildExited`, also logged)."""
+    t_start = time.monotonic()
+
+    def check() -> None:
+        procs.check(harness.published_fault)
+
+    try:
+        while not watcher.wait_alive(SERVICES, 0.2):
+            check()
+            if stop.is_set():
+                raise KeyboardInterrupt
+            if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
+                raise RuntimeError(
+                    f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
+                    f"missing {sorted(set(SERVICES) - watcher.alive())}"
+                )
+        progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
+        pids = {name: c.proc.pid for name, c in procs.children.items()} | {"harness": None}
+        cpu_start = cpu.sample(pids)
+        topo.run_started(harness, procs)
+        with injector:
+            fallen, reason = wait_end(
+                harness,
+                check,
+                stop,
+                cfg.run.scenario_spec.max_duration_s,
+                cfg.run.lockstep,
+                lambda st, worst: progress.phase(st.t_sim_s, st.phase, float(st.rho[0]), worst),
+            )
+        return RunEnd(fallen, reason, (cpu_start, cpu.sample(pids)))
+    except ChildExited as exc:  # the run ends with the why, in the summary and on stderr
+        log.error("%s", exc)
+        return RunEnd(False, exc.reason)
+
+
+def _summary(
+    cfg: UpConfig, files: RunFiles, harness: Harness, end: RunEnd, statuses: dict[str, dict]
+) -> tuple[dict, dict | None]:
+    """The summary's fields every topology has, and the per-tick arrays (None without a controller record)."""
+    if files.record.exists():
+        summary, arrays = build_summary(files.record, files.eval, harness, end.fallen)
+    else:  # no controller record (a killed controller): what the harness saw itself
+        summary, arrays = (
+            {
+                "completed": False,
+                "fallen": end.fallen or harness.max_theta > THETA_FALLEN_RAD,
+                "max_abs_theta_rad": harness.max_theta,
+            },
+            None,
+        )
+    summary["end"] = end.reason
+    summary.update(status_fields(statuses))
+    summary["host"] = host_verdict(summary, cfg.run)
+    summary["cpu_cores"] = cpu.cpu_cores(*end.cpu) if end.cpu is not None else None
+    # wall time of the hand-over itself (all services alive to its end): lockstep's speed
+    summary["handover_wall_s"] = round(end.cpu[1].t_s - end.cpu[0].t_s, 3) if end.cpu is not None else None
+    return summary, arrays
+
+
+def _write_run_files(out_dir: Path, run: RunConfig, files: RunFiles, arrays: dict, summary: dict) -> None:
+    """``--out DIR``: run.npz, run.mcap (with the run configuration and the controller's timing) and
+    summary.json (:func:`handover.tools.mcap_io.write_run`)."""
+    from handover.tools.mcap_io import write_run
+
+    timing = asdict_shallow(ControllerRecord.load(files.record).timing)
+    write_run(Path(out_dir), arrays, summary, run, timing)
+
+
+STATUS_DEADLINE_S = 6.0
+"""The summary's status query of each service is tried again (2 s a try) for up to this long."""
+STATUS_TRY_S = 2.0
+HOST_CAMERA_FPS_MIN = 0.95
+"""The host kept up when the camera rendered at least this share of its rate (57 of 60 fps) ..."""
+HOST_SLIPPED_MAX = 0.001
+"""... the plant slipped at most this share of its 1 ms steps behind the wall clock ..."""
+HOST_MISSES_MAX = 0.001
+"""... and the controller missed at most this share of its deadlines (1 per 1,000 ticks)."""
+
+
+def query_statuses(
+    session: zenoh.Session, rig: str, names: tuple[str, ...], deadline_s: float = STATUS_DEADLINE_S
+) -> dict[str, dict]:
+    """Each process's status answer, each tried again until ``deadline_s``; ``{"error": ...}`` for one
+    that never answered (a dead process has no status: the summary says so)."""
+    statuses = {}
+    for name in names:
+        t_end = time.monotonic() + deadline_s
+        while True:
+            try:
+                statuses[name] = query_status(session, name, rig, timeout_s=STATUS_TRY_S)
+                break
+            except Exception as exc:  # noqa: BLE001 - any failure to answer is the status's verdict
+                if time.monotonic() + STATUS_TRY_S > t_end:
+                    statuses[name] = {"error": f"{exc} (tried for {deadline_s:g} s)"}
+                    break
+    return statuses
+
+
+STATUS_SOURCES = {
+    "plant_watchdog_events": ("plant",),
+    "plant_slipped_steps": ("plant",),
+    "camera_fps": ("vision", "plant", "controller"),
+}
+"""The summary's status fields and the services whose statuses each is read from."""
+
+
+def status_fields(statuses: dict[str, dict]) -> dict:
+    """The summary's fields read from the services' statuses; every field is there, and one that no
+    status gave is None with the why in ``unavailable`` (field -> the failed queries' errors)."""
+    plant = statuses.get("plant", {})
+    fields = {
+        "rejected": {n: s.get("rejected_total") for n, s in statuses.items()},
+        "plant_watchdog_events": plant.get("watchdog_events"),
+        "plant_slipped_steps": plant.get("slipped_steps"),
+        "camera_fps": camera_fps(statuses),
+        "camera_fps_source": camera_fps_source(statuses),
+    }
+    unavailable = {}
+    for field, names in STATUS_SOURCES.items():
+        if fields[field] is None:
+            unavailable[field] = (
+                "; ".join(statuses[n]["error"] for n in names if "error" in statuses.get(n, {}))
+                or f"not in the status of {' and '.join(names)}"
+            )
+    for name, s in statuses.items():
+        if "error" in s:
+            unavailable[f"rejected.{name}"] = s["error"]
+    if fields["camera_fps_source"] == "controller":
+        unavailable["camera_fps.vision"] = statuses["vision"].get("error", "no frames in vision's status")
+    fields["unavailable"] = unavailable
+    return fields
+
+
+def host_verdict(summary: dict, run: RunConfig) -> str:
+    """``"ok"`` when the host kept up with the rig, else what fell short, e.g. ``"camera 17 fps of 60,
+    plant slipped 943 steps, 30 deadline misses"`` (the thresholds: :data:`HOST_CAMERA_FPS_MIN`,
+    :data:`HOST_SLIPPED_MAX`, :data:`HOST_MISSES_MAX`); a figure the summary lacks is named as such.
+    Lockstep has no deadlines: ``"lockstep: not judged"``."""
+    if run.lockstep:
+        return "lockstep: not judged"
+    rate = 1.0 / run.camera_period_s
+    fps, slipped = summary.get("camera_fps"), summary.get("plant_slipped_steps")
+    misses, ticks = summary.get("deadline_misses"), summary.get("controller_ticks") or 0
+    t_s = (ticks + (summary.get("skipped_periods") or 0)) * run.period_s  # the periods run, computed or not
+    short = []
+    if fps is None:
+        short.append("camera fps unavailable")
+    elif fps < HOST_CAMERA_FPS_MIN * rate:
+        short.append(f"camera {fps:.0f} fps of {rate:.0f}")
+    if slipped is None:
+        short.append("plant slipped steps unavailable")
+    elif slipped > HOST_SLIPPED_MAX * max(t_s / PHYSICS_STEP_S, 1.0):
+        short.append(f"plant slipped {slipped} steps")
+    if misses is None:
+        short.append("deadline misses unavailable")
+    elif misses > HOST_MISSES_MAX * max(ticks, 1):
+        short.append(f"{misses} deadline misses")
+    return ", ".join(short) or "ok"
+
+
+def camera_fps(statuses: dict[str, dict]) -> float | None:
+    """Frames vision rendered per second of sim time: vision's ``frames`` over the plant's ``t_sim_s``;
+    when vision did not answer, the tip estimates (one a frame) the controller received over its
+    sim time instead (:func:`camera_fps_source` says which); None when neither can be had."""
+    frames, t_sim_s = _camera_figures(statuses)
+    return round(frames / t_sim_s, 2) if frames is not None and t_sim_s else None
+
+
+def camera_fps_source(statuses: dict[str, dict]) -> str:
+    """Where :func:`camera_fps` came from: ``"vision"``, ``"controller"`` (its received tip
+    estimates, vision having not answered) or ``""`` (nowhere)."""
+    if statuses.get("vision", {}).get("frames") is not None:
+        return "vision"
+    return "controller" if _camera_figures(statuses)[0] is not None else ""
+
+
+def _camera_figures(statuses: dict[str, dict]) -> tuple[int | None, float | None]:
+    """(frames, sim time s) from the statuses, each from the best status that has it."""
+    vision, plant, ctl = (statuses.get(n, {}) for n in ("vision", "plant", "controller"))
+    frames = vision.get("frames")
+    if frames is None:
+        frames = ctl.get("received", {}).get("tip_estimate")
+    t_sim_s = plant.get("t_sim_s")
+    if not t_sim_s and "k" in ctl and "period_s" in ctl.get("run", {}):
+        t_sim_s = ctl["k"] * ctl["run"]["period_s"]
+    return frames, t_sim_s
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``handover up``: the run configuration's, the run's files and output, the
+    topology (``--secure``, ``--hosts netns`` and its link), the faults."""
+    add_run_arguments(p)
+    p.add_argument("--out", type=Path, default=None, help="write run.npz, summary.json and the service logs to DIR")
+    p.add_argument("--json", action="store_true", help="print the summary as one line of JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--port-base", type=int, default=None, help="loopback port of the plant (default: a free block)")
+    p.add_argument("--rig", default=None, help="rig name (default: unique per run)")
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="run behind 'handover router': mutual TLS, one certificate per process, the wiring "
+        "table's ACL (only a key's publisher may put on it)",
+    )
+    p.add_argument(
+        "--certs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --secure: certificates made by 'handover certs DIR' (default: made in the work dir)",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="ACTION:SERVICE@T[+D]",
+        help="inject a fault at sim time T s: pause:vision@6+0.15 (SIGSTOP for D s), kill:controller@6, "
+        "restart:plant@6 (repeatable; see handover/live/faults.py)",
+    )
+    _add_hosts_arguments(p.add_argument_group("split across hosts (--hosts netns: root and iproute2 needed)"))
+
+
+def _add_hosts_arguments(g: argparse._ArgumentGroup) -> None:
+    """The flags of ``--hosts netns`` (:func:`split_settings` reads them)."""
+    g.add_argument(
+        "--hosts",
+        choices=("loopback", "netns"),
+        default="loopback",
+        help="loopback: one host; netns: each service in a network and time namespace of its own, "
+        "every inter-host path through a relay that emulates the link (default loopback)",
+    )
+    g.add_argument(
+        "--netns-subnet",
+        default=netns.DEFAULT_SUBNET,
+        metavar="CIDR",
+        help=f"the split rig takes a free /24 of it (default {netns.DEFAULT_SUBNET})",
+    )
+    g.add_argument(
+        "--clock-offsets",
+        default=None,
+        metavar="P,V,C",
+        help="CLOCK_MONOTONIC offsets (s) of the plant's, vision's and controller's hosts "
+        f"(default {','.join(str(v) for v in netns.DEFAULT_OFFSETS_S.values())}; 0,0,0: "
+        "no time namespaces)",
+    )
+    g.add_argument(
+        "--link-delay-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="one-way delay of every inter-host path, each direction (default 0)",
+    )
+    g.add_argument(
+        "--link-jitter-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="each chunk's delay is drawn from delay +- jitter, never reordering (default 0)",
+    )
+    g.add_argument(
+        "--partition-at",
+        type=float,
+        default=None,
+        metavar="S",
+        help="start a partition of every inter-host path at this sim time (s)",
+    )
+    g.add_argument(
+        "--partition-for", type=float, default=0.2, metavar="S", help="with --partition-at: its length (s, default 0.2)"
+    )
+    g.add_argument(
+        "--partition-mode",
+        choices=("hold", "drop"),
+        default="hold",
+        help="hold: bytes wait for the partition's end (TCP over a short partition); drop: "
+        "connections reset, new ones refused until its end (default hold)",
+    )
+
+
+def split_settings(args: argparse.Namespace, seed: int) -> dict:
+    """The ``UpConfig`` fields of ``--hosts netns`` and its flags; ConfigError for a flag without it or a bad value."""
+    link_flags = {
+        "--clock-offsets": args.clock_offsets is not None,
+        "--link-delay-ms": args.link_delay_ms != 0.0,
+        "--link-jitter-ms": args.link_jitter_ms != 0.0,
+        "--partition-at": args.partition_at is not None,
+        "--netns-subnet": args.netns_subnet != netns.DEFAULT_SUBNET,
+    }
+    if args.hosts != "netns":
+        given = [f for f, on in link_flags.items() if on]
+        if given:
+            raise ConfigError(f"{', '.join(given)} need --hosts netns")
+        return {}
+    if args.secure:
+        raise ConfigError("--secure with --hosts netns is not supported (the router would need a host of its own)")
+    offsets = None
+    if args.clock_offsets is not None:
+        try:
+            values = [int(v) for v in args.clock_offsets.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != 3 or min(values) < 0:
+            raise ConfigError(f"--clock-offsets {args.clock_offsets!r}: give three whole seconds >= 0, P,V,C")
+        offsets = dict(zip(netns.DEFAULT_OFFSETS_S, values))
+    if args.partition_at is not None and (args.partition_at < 0 or args.partition_for <= 0):
+        raise ConfigError("--partition-at must be >= 0 and --partition-for > 0")
+    try:
+        link = LinkSpec(
+            delay_ms=args.link_delay_ms,
+            jitter_ms=args.link_jitter_ms,
+            partition_for_s=args.partition_for if args.partition_at is not None else 0.0,
+            partition_mode=args.partition_mode,
+            seed=seed,
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return {
+        "hosts": "netns",
+        "netns_subnet": args.netns_subnet,
+        "clock_offsets_s": offsets,
+        "link": link,
+        "partition_at_s": args.partition_at,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out} exists and is not a directory")
+    if args.port_base is not None and not 1024 <= args.port_base <= 65533:
+        raise ConfigError(f"--port-base {args.port_base} out of range 1024..65533")
+    if args.certs is not None and not args.secure:
+        raise ConfigError("--certs DIR needs --secure")
+    if args.certs is not None:
+        security.CertPaths(args.certs).check()
+    run_config = run_config_from_args(args)
+    cfg = UpConfig(
+        run=run_config,
+        port_base=args.port_base,
+        rig=args.rig,
+        out_dir=args.out,
+        secure=args.secure,
+        certs_dir=args.certs,
+        faults=tuple(Fault.parse(f) for f in args.fault),
+        **split_settings(args, run_config.seed),
+    )
+    logging.basicConfig(
+        level=logging.WARNING if args.json else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    with stop_on_signals() as stop:
+        try:
+            summary = run_up(cfg, stop, Progress("handover up", enabled=not args.quiet))
+        except RuntimeError as exc:  # NetnsUnavailable included: it says what is needed
+            print(f"handover up: {exc}", file=sys.stderr)
+            return 1
+    if "host" in summary:
+        print(f"handover up: host: {summary['host']}", file=sys.stderr)
+    print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))
+    return 0 if summary.get("completed") else 1
