@@ -213,6 +213,18 @@ def _read_until(stream, prefix: str, proc: subprocess.Popen, timeout_s: float = 
     raise AssertionError(f"no {prefix!r} line; got:\n{''.join(seen)}")
 
 
+def _start(cli_args: list[str], stderr: int) -> subprocess.Popen:
+    """``handover CLI_ARGS`` from the repository, stdout piped (text), MuJoCo rendering headless."""
+    return subprocess.Popen(
+        [*CLI, *cli_args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=stderr,
+        text=True,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
+
+
 def _stats(path: Path) -> dict:
     try:
         return json.loads(path.read_text())
@@ -262,27 +274,8 @@ def test_up_view_in_headless_chromium(tmp_path):
     chromium = _need_view_and_browser()
     out = tmp_path / "run"
     web = free_port()
-    proc = subprocess.Popen(
-        [
-            *CLI,
-            "up",
-            "--view",
-            str(web),
-            "--port-base",
-            str(free_port_block()),
-            "--out",
-            str(out),
-            "--view-hold",
-            "600",
-            "--json",
-            "--quiet",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "MUJOCO_GL": "egl"},
-    )
+    up_args = ["--view", str(web), "--port-base", str(free_port_block()), "--out", str(out), "--view-hold", "600"]
+    proc = _start(["up", *up_args, "--json", "--quiet"], stderr=subprocess.PIPE)
     try:
         url = _read_until(proc.stderr, "view at ", proc)
         assert url.startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp")
@@ -391,24 +384,8 @@ def test_replay_into_the_view_in_headless_chromium(tmp_path):
     rec = tmp_path / "small.mcap"
     _small_recording(rec)
     stats_path = tmp_path / "stats.json"
-    proc = subprocess.Popen(
-        [
-            *CLI,
-            "view",
-            str(rec),
-            "--web-port",
-            str(free_port()),
-            "--grpc-port",
-            str(free_port()),
-            "--stats",
-            str(stats_path),
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        env={**os.environ, "MUJOCO_GL": "egl"},
-    )
+    ports = ["--web-port", str(free_port()), "--grpc-port", str(free_port())]
+    proc = _start(["view", str(rec), *ports, "--stats", str(stats_path)], stderr=subprocess.DEVNULL)
     try:
         url = _read_until(proc.stdout, "handover view: ", proc)
         with Page(chromium, free_port()) as page:
