@@ -29,7 +29,7 @@ from numpy.testing import assert_allclose
 from handover.tools.foxglove import SCENE_TOPIC, TF_TOPIC
 from handover.tools.mcap_io import McapRecorder, iter_recorded
 from handover.view.geoms import BodyPoser, frame_name, geom_shapes, posed_bodies, rig_model
-from handover.view.live import STREAMS, Stream, _Mailbox
+from handover.view.live import PROCESS, STREAMS, Stream, _Mailbox
 from shared import keys, security
 from shared.messages import CameraFrame, ControllerState, ControllerTiming, SceneState, TipEstimate, encoding_of
 from shared.processes import TOOLS
@@ -175,10 +175,11 @@ def test_view_subscribes_to_its_rows_of_the_wiring_table():
     1 kHz joint_state; and ``viewer`` is a tool (the ``tool`` identity: its presence keys allowed)."""
     rows = [s.row for s in STREAMS]
     assert len(rows) == len(set(rows))
-    assert set(rows) == {r.name for r in keys.subscriptions_of("viewer")}
+    assert set(rows) == {r.name for r in keys.subscriptions_of(PROCESS)}
     assert "joint_state" not in rows
-    assert "viewer" in TOOLS and security.identity_of("viewer") == "tool"
-    assert keys.alive_key("viewer", "rig0") in security.presence_rights("rig0")["tool"]["token"]
+    assert PROCESS in TOOLS and security.identity_of(PROCESS) == "tool"
+    rights = security.presence_rights("rig0")["tool"]
+    assert keys.alive_key(PROCESS, "rig0") in rights["token"] and keys.status_key(PROCESS, "rig0") in rights["status"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -298,6 +299,8 @@ def test_up_view_in_headless_chromium(tmp_path):
             _screenshot_when_drawn(page, tmp_path / "view_live.png")
         stats = _stats(stats_path)
         assert os.sched_getscheduler(stats["pid"]) == os.SCHED_OTHER  # normal priority
+        # declared through the wiring table (Ports): exactly the rows that list the viewer
+        assert stats["declared"]["subscribes"] == sorted(r.name for r in keys.subscriptions_of(PROCESS))
         assert all(s["rejected"] == 0 for s in stats["streams"].values())
         assert stats["streams"]["camera_frame"]["decimated"] > 0  # decimated, not every frame drawn
     finally:

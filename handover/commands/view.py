@@ -97,7 +97,7 @@ def _replay(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> 
 def _live(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> int:
     import zenoh
 
-    from handover.view.live import STREAMS, LiveFeed, stream_key
+    from handover.view.live import PROCESS, STREAMS, LiveFeed, stream_key
     from shared.service_io import Presence
 
     key_exprs = [stream_key(s.row, args.rig) for s in STREAMS]
@@ -105,9 +105,10 @@ def _live(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> in
         with LiveFeed(session, args.rig, drawer.draw, drawer.flush) as feed:
 
             def stats() -> dict:
-                return {"rig": args.rig, "pid": os.getpid(), "streams": feed.counts(), "logged": dict(drawer.counts)}
+                counts = {"streams": feed.counts(), "logged": dict(drawer.counts)}
+                return {"rig": args.rig, "pid": os.getpid(), "declared": feed.declared(), **counts}
 
-            presence = Presence(session, "viewer", args.rig, stats)
+            presence = Presence(session, PROCESS, args.rig, stats)
             try:
                 _wait(args.duration, done, lambda: _write_stats(args.stats, stats()))
             finally:

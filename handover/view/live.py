@@ -21,13 +21,17 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import zenoh
 
 from shared import keys
 from shared.errors import MessageError
 from shared.messages import Message, decode_declared
+from shared.service_io import Ports
+
+PROCESS = "viewer"
+"""The view's name in the wiring table (a tool of :data:`shared.processes.TOOLS`): its subscriptions
+are declared through :class:`shared.service_io.Ports`, which refuses a row that does not list it."""
 
 DRAW_INTERVAL_S = 1.0 / 30.0
 """The drawing thread's period: the view's frame rate."""
@@ -110,14 +114,13 @@ class LiveFeed:
         self._draw = draw
         self._flush = flush
         self._boxes = {s.row: _Mailbox(s) for s in STREAMS}
-        self._subs = [self._subscribe(session, rig, s.row) for s in STREAMS]
+        self._ports = Ports(session, PROCESS, rig)
+        for s in STREAMS:
+            self._ports.subscribe(s.row, self._boxes[s.row].offer, all_arms=keys.row(s.row).per_arm)
         self._stop = threading.Event()
         self.draw_errors = 0
         self._thread = threading.Thread(target=self._run, name="view draw", daemon=True)
         self._thread.start()
-
-    def _subscribe(self, session: zenoh.Session, rig: str, row: str) -> Any:
-        return session.declare_subscriber(stream_key(row, rig), self._boxes[row].offer)
 
     def _run(self) -> None:
         while not self._stop.wait(DRAW_INTERVAL_S):
@@ -131,14 +134,16 @@ class LiveFeed:
                 box.counts["drawn"] += 1
         self._flush()
 
+    def declared(self) -> dict[str, list[str]]:
+        """The rows subscribed (``{"publishes": [], "subscribes": [row names]}``, as a service reports)."""
+        return self._ports.declared()
+
     def counts(self) -> dict[str, dict[str, int]]:
         """Per stream: received, decimated, overflowed, rejected, drawn (see the module docstring)."""
         return {row: dict(box.counts) for row, box in self._boxes.items()}
 
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        self._subs = []
+        self._ports.undeclare()
         self._stop.set()
         self._thread.join(5.0)
 
