@@ -492,7 +492,13 @@ def test_hz_measures_rate_and_jitter(live, capsys):
     assert_allclose(s["period_p50_ms"], 1e3 / JS_HZ, rtol=0.3)
     assert 0.0 <= s["jitter_p50_ms"] <= s["jitter_p99_ms"] <= s["jitter_max_ms"]
     assert s["seq_lost"] == 0  # reliable transport: the only seq jump is the loop's reset to 0
-    assert s["gaps"] < 0.1 * s["n"]  # periods > 2 x 5 ms: only scheduling hiccups of a loaded machine
+    # how many periods are gaps depends on the host's load (the gap rule itself is checked on known
+    # arrivals in test_rate_stats_of_known_arrivals); what holds on any host: the figures agree
+    assert 0 <= s["gaps"] < s["n"]
+    assert (s["gaps"] > 0) == (s["longest_gap_ms"] > 0.0)
+    assert s["longest_gap_ms"] <= s["period_max_ms"] + 1e-9
+    if s["gaps"]:
+        assert s["longest_gap_ms"] > 2.0 * s["period_p50_ms"]
     assert s["n"] > 0.5 * 1.5 * JS_HZ
 
 
