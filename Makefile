@@ -25,12 +25,13 @@ setup: $(STAMP)
 run: $(STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/handover up
 
-lint: $(STAMP)
+# mypy reads the view's modules too, so lint needs the [view] extra installed
+lint: $(VIEW_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
 
-test: lint $(VIEW_STAMP)
+test: lint
 	MUJOCO_GL=egl $(VENV)/bin/pytest -q
 
 clean:
