@@ -121,7 +121,7 @@ class ModelError:
         out: dict[str, Any] = {"spread": asdict(self.spread)}
         for f in fields(self):
             if f.name != "spread":
-                out[f.name] = np.asarray(getattr(self, f.name)).tolist()
+                out[f.name] = (np.asarray(getattr(self, f.name)) + 0.0).tolist()  # + 0.0: no "-0.0" of a zero draw
         return out
 
 
