@@ -212,9 +212,10 @@ def true_params(nominal: rig.RigParams, err: ModelError) -> rig.RigParams:
         nominal,
         puma_by_arm=(_true_arm(nominal.puma(Arm.ARM1), err, 0), _true_arm(nominal.puma(Arm.ARM2), err, 1)),
         pendulum=_true_pendulum(nominal.pendulum, err.pendulum_rel),
-        camera_pos_offset_m=_vec3(err.camera_pos_m),
-        camera_rotvec_rad=_vec3(err.camera_rotvec_rad),
-        handle_offsets_m=tuple(_vec3(row) for row in err.grasp_offset_m),
+        # added to the nominal's own offsets (zero for the default rig), not put in their place
+        camera_pos_offset_m=_vec3(np.add(nominal.camera_pos_offset_m, err.camera_pos_m)),
+        camera_rotvec_rad=_vec3(np.add(nominal.camera_rotvec_rad, err.camera_rotvec_rad)),
+        handle_offsets_m=tuple(_vec3(np.add(n, row)) for n, row in zip(nominal.handle_offsets_m, err.grasp_offset_m)),
     )
 
 

@@ -47,7 +47,7 @@ from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config
 
 if TYPE_CHECKING:
     from handover.live.harness import Harness
-    from handover.live.up import UpConfig
+    from handover.live.up_config import UpConfig
 
 CLI = [sys.executable, "-m", "handover.cli"]
 """How a child of ``handover up`` runs a ``handover`` command: this interpreter, this checkout."""

@@ -70,7 +70,6 @@ started, all alive after X s, one line per controller phase change, the end.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import os
@@ -91,10 +90,11 @@ from handover.live.faults import Fault, FaultInjector
 from handover.live.harness import BaseEnvelope, Harness, build_summary, wait_end
 from handover.live.supervisor import ChildExited, Supervisor
 from handover.live.topology import ALIVE_TIMEOUT_S, CLI
+from handover.live.up_config import UpConfig
 from handover.metrics import THETA_FALLEN_RAD
 from handover.progress import Progress
 from shared import security
-from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
+from shared.config import PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 from shared.processes import SERVICES
 from shared.records import ControllerRecord, asdict_shallow
@@ -106,35 +106,6 @@ log = logging.getLogger("handover.live.up")
 
 STOP_ORDER = ("controller", "vision", "plant")
 """The controller first (the plant's watchdog or lockstep then holds), vision, the plant last."""
-
-
-@dataclass(frozen=True)
-class UpConfig:
-    """One distributed run: the run settings (handed to every service), ports, where to write the run."""
-
-    run: RunConfig = DEFAULTS
-    port_base: int | None = None
-    """None: a free block of loopback ports."""
-    rig: str | None = None
-    """None: a unique rig name, so parallel runs never hear each other."""
-    out_dir: Path | None = None
-    secure: bool = False
-    """Behind ``handover router``: mutual TLS and the ACL (see the module docstring)."""
-    certs_dir: Path | None = None
-    """``secure`` only: certificates made by ``handover certs``; None: made in the work dir."""
-    faults: tuple[Fault, ...] = ()
-    """Faults injected at stated sim times (:mod:`handover.live.faults`); the summary's ``faults`` says
-    what was done."""
-    hosts: str = "loopback"
-    """``loopback``: one host; ``netns``: one network and time namespace per service (module doc)."""
-    netns_subnet: str = netns.DEFAULT_SUBNET
-    clock_offsets_s: dict[str, int] | None = None
-    """``netns`` only: CLOCK_MONOTONIC offset per service (s); None:
-    :data:`handover.hosts.netns.DEFAULT_OFFSETS_S`; all zero: no time namespaces."""
-    link: LinkSpec = dataclasses.field(default_factory=LinkSpec)
-    """``netns`` only: the emulated link of every inter-host path."""
-    partition_at_s: float | None = None
-    """``netns`` only: sim time (s) at which the partition of ``link.partition_for_s`` starts; None: none."""
 
 
 def service_commands(

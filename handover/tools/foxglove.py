@@ -15,7 +15,7 @@ simulate --out`` for the run's per-tick ``qpos``).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -28,8 +28,23 @@ from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
 from handover.view.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
 
-if TYPE_CHECKING:
-    from handover.tools.mcap_io import McapRecorder
+
+class EncodedWriter(Protocol):
+    """What :func:`write_scene` writes to: :class:`handover.tools.mcap_io.McapRecorder` (named here
+    by its shape, so this module does not import the recorder that imports it)."""
+
+    def write_encoded(
+        self,
+        topic: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes,
+        message_encoding: str,
+        data: bytes,
+        log_time_ns: int,
+        publish_time_ns: int,
+    ) -> None: ...
+
 
 SCENE_TOPIC = "/foxglove/scene"
 """Recording-only channel (no key of the rig): ``foxglove.SceneUpdate``."""
@@ -166,7 +181,7 @@ class FoxgloveScene:
         return out
 
 
-def write_scene(rec: McapRecorder, scene: FoxgloveScene, t_s: float, qpos: np.ndarray, log_time_ns: int) -> None:
+def write_scene(rec: EncodedWriter, scene: FoxgloveScene, t_s: float, qpos: np.ndarray, log_time_ns: int) -> None:
     """Write the scene messages of ``qpos`` at sim time ``t_s`` to ``rec`` (protobuf channels)."""
     for topic, msg in scene.messages(t_s, qpos):
         desc = msg.DESCRIPTOR
