@@ -30,8 +30,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 GRACE_S = 1.0
 """SIGTERM grace of this run (the supervisor's is 10 s): the children ignore it anyway."""
-SPIN_FOR_S = 40.0
-"""A spinning child ends itself after this long, whatever happens to the run (never left hogging CPU 0)."""
+SPIN_FOR_S = 80.0
+"""A spinning child ends itself after this long, whatever happens to the run (never left hogging CPU 0).
+The run must end 10 s before that (a supervisor that only waits for the spinners fails), and the
+set-up before the stop runs at the 5 % of CPU 0 the kernel leaves a normal process beside FIFO
+spinners: at 40 s a CI run once ran out of time before its stop began."""
 
 SPINNER = f"""
 import os, signal, sys, time
