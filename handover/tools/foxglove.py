@@ -8,14 +8,14 @@ Frames: ``world`` (MuJoCo's world frame, z up) and one per moving body (:func:`h
 Times: ``timestamp`` is the sim time. The camera is already a Foxglove ``RawImage`` /
 ``CompressedImage`` JSON channel of :mod:`handover.tools.mcap_io`.
 
-:class:`FoxgloveScene` turns a ``qpos`` into these messages; :func:`write_scene` puts them in a
-:class:`~handover.tools.mcap_io.McapRecorder` (``handover record`` for each ``SceneState``, ``handover
+:class:`FoxgloveScene` turns a ``qpos`` into these messages; :meth:`~handover.tools.mcap_io.McapRecorder.write_scene`
+puts them in a recording (``handover record`` for each ``SceneState``, ``handover
 simulate --out`` for the run's per-tick ``qpos``).
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -27,24 +27,6 @@ from google.protobuf.descriptor import Descriptor, FileDescriptor
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
 from handover.view.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
-
-
-class EncodedWriter(Protocol):
-    """What :func:`write_scene` writes to: :class:`handover.tools.mcap_io.McapRecorder` (named here
-    by its shape, so this module does not import the recorder that imports it)."""
-
-    def write_encoded(
-        self,
-        topic: str,
-        schema_name: str,
-        schema_encoding: str,
-        schema_data: bytes,
-        message_encoding: str,
-        data: bytes,
-        log_time_ns: int,
-        publish_time_ns: int,
-    ) -> None: ...
-
 
 SCENE_TOPIC = "/foxglove/scene"
 """Recording-only channel (no key of the rig): ``foxglove.SceneUpdate``."""
@@ -179,19 +161,3 @@ class FoxgloveScene:
             self._last_update_s = t_s
         out.append((TF_TOPIC, self.transforms(t_s, qpos)))
         return out
-
-
-def write_scene(rec: EncodedWriter, scene: FoxgloveScene, t_s: float, qpos: np.ndarray, log_time_ns: int) -> None:
-    """Write the scene messages of ``qpos`` at sim time ``t_s`` to ``rec`` (protobuf channels)."""
-    for topic, msg in scene.messages(t_s, qpos):
-        desc = msg.DESCRIPTOR
-        rec.write_encoded(
-            topic,
-            desc.full_name,
-            PROTOBUF,
-            file_descriptor_set(desc),
-            PROTOBUF,
-            msg.SerializeToString(),
-            log_time_ns,
-            round(t_s * 1e9),
-        )

@@ -424,12 +424,24 @@ class McapRecorder:
     def write_scene(self, t_s: float, qpos: np.ndarray, log_time_ns: int) -> None:
         """The Foxglove scene channels of MuJoCo state ``qpos`` at sim time ``t_s``
         (:mod:`handover.tools.foxglove`); a ``qpos`` that does not fit the rig writes nothing."""
-        from handover.tools.foxglove import FoxgloveScene, write_scene
+        from handover.tools.foxglove import PROTOBUF, FoxgloveScene, file_descriptor_set
 
         if self._scene is None:
             self._scene = FoxgloveScene()
-        if np.shape(qpos) == (self._scene.poser.model.nq,):
-            write_scene(self, self._scene, t_s, qpos, log_time_ns)
+        if np.shape(qpos) != (self._scene.poser.model.nq,):
+            return
+        for topic, msg in self._scene.messages(t_s, qpos):
+            desc = msg.DESCRIPTOR
+            self.write_encoded(
+                topic,
+                desc.full_name,
+                PROTOBUF,
+                file_descriptor_set(desc),
+                PROTOBUF,
+                msg.SerializeToString(),
+                log_time_ns,
+                round(t_s * 1e9),
+            )
 
     def _add(self, topic: str, cid: int, data: bytes, log_time_ns: int, publish_time_ns: int | None) -> None:
         """Append one message to channel ``cid`` (the caller holds the lock); flush when due."""
