@@ -32,7 +32,7 @@ from typing import Any
 
 from shared import paper
 from shared.errors import ConfigError
-from shared.processes import SERVICES
+from shared.processes import CORE_SERVICES
 from shared.scenario import SCENARIOS, Scenario
 
 PHYSICS_STEP_S = 0.001
@@ -43,14 +43,17 @@ SWITCHING_MODES = ("dbf", "hard", "reliable")
 """``dbf``: the paper's Double Bracket Flow; ``hard``: one-tick switch; ``reliable``: two
 independent controllers, each applying its full output (§1)."""
 
-DESIGNS = ("paper", "redesign")
-"""``paper``: the printed K (discrete, 3 ms); ``redesign``: K from the recipe of §4.2 at ``period_s``."""
+DESIGNS = ("paper", "redesign", "slow")
+"""``paper``: the printed K (discrete, 3 ms); ``redesign``: K from the recipe of §4.2 at ``period_s``;
+``slow``: the same recipe with weights that leave a very slow base-position mode, stable alone but not
+in every blend with ``paper`` (the pair :mod:`shared.stability` refuses to certify; a standby for the
+refused swap)."""
 
 MODEL_ERROR_PRESETS = ("none", "calibrated", "rough")
 """Model-error presets (:mod:`shared.model_error`): none; a careful lab's residual error; about three
 times that."""
 
-CONSUMERS = ("simulate", *SERVICES)
+CONSUMERS = ("simulate", *CORE_SERVICES)
 """Who reads run settings: the in-process runner and the three services (``handover up`` passes
 every field on, so it offers them all)."""
 
@@ -91,6 +94,22 @@ class RunConfig:
     switching: str = _setting("dbf", "dbf (the paper) | hard | reliable (the baselines)", ("simulate", "controller"))
     design: str = _setting(
         "paper", "paper (the printed K, 3 ms only) | redesign (K from §4.2 at period_s)", ("simulate", "controller")
+    )
+    standby: bool = _setting(
+        False,
+        "a second controller process, `standby`, runs in shadow beside `controller` (real time only)",
+        ("plant", "controller"),
+    )
+    standby_design: str = _setting(
+        "", "the standby's design: paper | redesign | slow; \"\": the same as design", ("plant", "controller")
+    )
+    swap_at_s: float = _setting(
+        -1.0, "the plant begins a planned swap to the other controller at this sim time (s); -1: none", ("plant",)
+    )
+    swap_omega: float = _setting(
+        float(paper.DBF_OMEGA[0, 1]),
+        "Omega_12 of a swap's Double Bracket Flow (1/s): the paper's 0.02 moves authority in ~7 s",
+        ("plant",),
     )
     seed: int = _setting(0, "seed of every noise source (encoders, camera)", CONSUMERS)
     max_duration_s: float = _setting(
@@ -155,6 +174,7 @@ class RunConfig:
                 f"steps, got {self.period_s}"
             )
         check_design_period(self.design, self.period_s)
+        self._check_standby()
         if not 0.0 < self.camera_rate_hz <= 1.0 / self.period_s:
             raise ConfigError(
                 f"camera_rate_hz must be in (0, {1.0 / self.period_s:g}] (one frame per control "
@@ -177,6 +197,26 @@ class RunConfig:
             raise ConfigError(f"max_duration_s must be >= 0 (0: the scenario's budget), got {self.max_duration_s}")
         if len(self.initial_theta_rad) != 2:
             raise ConfigError(f"initial_theta_rad takes two angles (x, y), got {self.initial_theta_rad}")
+
+    def design_of(self, controller: str) -> str:
+        """The design controller process ``controller`` runs: ``design``, or for ``standby`` its own
+        ``standby_design`` when one is given."""
+        return self.standby_design if controller == "standby" and self.standby_design else self.design
+
+    def _check_standby(self) -> None:
+        if self.standby_design:
+            check_design_period(self.standby_design, self.period_s)
+        if self.standby and self.lockstep:
+            raise ConfigError(
+                "standby: a standby controller runs in real time only (lockstep advances on one controller's "
+                "commands); drop --lockstep or --standby"
+            )
+        if self.swap_at_s != -1.0 and not (self.standby and self.swap_at_s >= 0.0):
+            raise ConfigError(
+                f"swap_at_s must be -1 (no swap) or a sim time >= 0 with a standby (--standby), got {self.swap_at_s}"
+            )
+        if not 1e-4 <= self.swap_omega <= 10.0:
+            raise ConfigError(f"swap_omega must be in [1e-4, 10] 1/s, got {self.swap_omega}")
 
     def _check_model_error(self) -> None:
         if self.model_error not in MODEL_ERROR_PRESETS:

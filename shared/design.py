@@ -246,6 +246,25 @@ def redesign_controller(
     return controller
 
 
+SLOW_WEIGHTS: tuple[tuple[float, float, float, float], float, float] = ((0.01, 1.0, 0.01, 1000.0), 0.1, 0.75)
+"""The ``slow`` design's LQR state weights, input weight and observer pole: a very slow base-position
+mode (spectral radius 0.9995), found by a search for a design stable alone whose blend with another is
+not (a 91 % ``slow`` / 9 % ``paper`` blend has spectral radius 1.0002)."""
+
+
+def linear_controller(design: str, T_s: float = paper.CONTROL_PERIOD_S) -> LinearController:
+    """The controller of design ``design`` (:data:`shared.config.DESIGNS`) at ``T_s``: ``paper`` (the printed
+    K), ``redesign`` (the §4.2 recipe at ``T_s``) or ``slow`` (:data:`SLOW_WEIGHTS`). DesignError otherwise."""
+    if design == "paper":
+        return paper_controller(T_s)
+    if design == "redesign":
+        return redesign_controller(T_s)
+    if design == "slow":
+        weights, input_weight, pole = SLOW_WEIGHTS
+        return redesign_controller(T_s, state_weights=weights, input_weight=input_weight, observer_pole=pole)
+    raise DesignError(f"unknown design {design!r}; the designs: paper, redesign, slow")
+
+
 def frequency_grid(T_s: float, n_points: int = 200, w_min_rad_s: float = 0.01) -> np.ndarray:
     """Log-spaced angular frequencies (rad/s) from ``w_min_rad_s`` to just below Nyquist ``pi / T_s``."""
     return np.logspace(np.log10(w_min_rad_s), np.log10(0.999 * np.pi / T_s), n_points)

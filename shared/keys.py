@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from shared.arms import ARM_KEYS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError
+from shared.processes import CONTROLLERS, OPERATOR
 
 ROOT = "handover"
 """First chunk of every key expression."""
@@ -51,6 +52,11 @@ SCENE_EVERY_STEPS = 8
 """Physics steps per real-time :class:`~shared.messages.SceneState` (125 Hz at 1 ms)."""
 GRIP_HEARTBEAT_HZ = 10.0
 PLANT_FAULT_HEARTBEAT_HZ = 1.0
+AUTHORITY_HEARTBEAT_HZ = 10.0
+"""The plant re-publishes its :class:`~shared.messages.Authority` this often (and on every change), so a
+controller that was stopped learns who leads within 0.1 s of continuing."""
+PRIMARY_CONTROLLER = CONTROLLERS[0]
+"""The controller of a per-controller key when none is named (the one that starts with authority)."""
 
 _T = DEFAULTS.period_s
 
@@ -70,6 +76,9 @@ class KeyRow:
     untyped bytes: the benchmark's baseline), ``"queryable"`` (get/reply) or ``"liveliness"`` (token).
     ``subscribers`` lists every process that subscribes, the tools included: the services declare
     their subscriptions from this tuple (:class:`shared.service_io.Ports` refuses any other).
+    ``per_controller`` rows hold ``{controller}``: each controller of :data:`~shared.processes.CONTROLLERS`
+    publishes on its own key (``controller/arm1/torque_cmd``, ``standby/arm1/torque_cmd``), and
+    ``publisher`` names the program (``controller``), :attr:`publishers` every process that puts.
     """
 
     name: str
@@ -82,6 +91,12 @@ class KeyRow:
     kind: str = "pub"
     per_arm: bool = False
     per_service: bool = False
+    per_controller: bool = False
+
+    @property
+    def publishers(self) -> tuple[str, ...]:
+        """Every process that puts on this row: each controller for a per-controller row, else the publisher."""
+        return CONTROLLERS if self.per_controller else (self.publisher,)
 
     def rate_hz(self, cfg: RunConfig = DEFAULTS) -> float | None:
         """Nominal rate of this key in run ``cfg`` (Hz); None for event-driven keys."""
@@ -120,37 +135,40 @@ WIRING: tuple[KeyRow, ...] = (
         "handover/{rig}/plant/period_state",
         "JointState",
         "plant",
-        ("controller", "recorder"),
+        ("controller", "standby", "recorder"),
         lambda c: 1.0 / c.period_s,
         f"{_hz(1.0 / _T)}: the joint_state message of the first step of each {_T * 1e3:g} ms control period "
         f"(the reading of t_k, same bytes); releases the controller's period",
     ),
     KeyRow(
         "torque_cmd",
-        "handover/{rig}/controller/{arm}/torque_cmd",
+        "handover/{rig}/{controller}/{arm}/torque_cmd",
         "TorqueCommand",
         "controller",
         ("plant", "recorder"),
         lambda c: 1.0 / c.period_s,
-        f"{_hz(1.0 / _T)}: once per {_T * 1e3:g} ms tick, tagged with period index k",
+        f"{_hz(1.0 / _T)}: once per {_T * 1e3:g} ms tick, tagged with period index k and the share the "
+        f"controller holds (the standby's: share 0, zero torques, its heartbeat)",
         per_arm=True,
+        per_controller=True,
     ),
     KeyRow(
         "grip_cmd",
-        "handover/{rig}/controller/{arm}/grip_cmd",
+        "handover/{rig}/{controller}/{arm}/grip_cmd",
         "GripCommand",
         "controller",
         ("plant", "recorder"),
         None,
-        "on event (grasp / release)",
+        "on event (grasp / release), from the controller that leads only",
         per_arm=True,
+        per_controller=True,
     ),
     KeyRow(
         "grip_status",
         "handover/{rig}/plant/{arm}/grip_status",
         "GripStatus",
         "plant",
-        ("controller", "recorder", "viewer"),
+        ("controller", "standby", "recorder", "viewer"),
         lambda c: GRIP_HEARTBEAT_HZ,
         f"on change + {_hz(GRIP_HEARTBEAT_HZ)} heartbeat",
         per_arm=True,
@@ -172,9 +190,28 @@ WIRING: tuple[KeyRow, ...] = (
         "handover/{rig}/plant/fault",
         "PlantFault",
         "plant",
-        ("controller", "harness", "recorder", "viewer"),
+        ("controller", "standby", "harness", "recorder", "viewer"),
         lambda c: PLANT_FAULT_HEARTBEAT_HZ,
         f"on change + {_hz(PLANT_FAULT_HEARTBEAT_HZ)} heartbeat",
+    ),
+    KeyRow(
+        "authority",
+        "handover/{rig}/plant/authority",
+        "Authority",
+        "plant",
+        ("controller", "standby", "harness", "recorder", "viewer", OPERATOR),
+        lambda c: AUTHORITY_HEARTBEAT_HZ,
+        f"on change + {_hz(AUTHORITY_HEARTBEAT_HZ)} heartbeat: which controller leads, the swap under way "
+        f"(its first period, Omega, to whom) and the last authority event (start, swap, failover, ...)",
+    ),
+    KeyRow(
+        "swap_request",
+        "handover/{rig}/operator/swap_request",
+        "SwapRequest",
+        OPERATOR,
+        ("plant", "recorder"),
+        None,
+        "on event (`handover swap`): a planned swap by DBF to the named controller; answered on authority",
     ),
     KeyRow(
         "camera_frame",
@@ -190,28 +227,30 @@ WIRING: tuple[KeyRow, ...] = (
         "handover/{rig}/vision/tip_estimate",
         "TipEstimate",
         "vision",
-        ("controller", "recorder", "viewer"),
+        ("controller", "standby", "recorder", "viewer"),
         lambda c: c.camera_rate_hz,
         f"{_hz(DEFAULTS.camera_rate_hz)}, one per camera frame, stamped with capture sim time",
     ),
     KeyRow(
         "controller_timing",
-        "handover/{rig}/controller/timing",
+        "handover/{rig}/{controller}/timing",
         "ControllerTiming",
         "controller",
         ("harness", "bench", "recorder", "viewer"),
         lambda c: 1.0 / (c.period_s * TIMING_BATCH_TICKS),
         f"{_hz(1.0 / (_T * TIMING_BATCH_TICKS))}: per-tick records batched every {TIMING_BATCH_TICKS} ticks",
+        per_controller=True,
     ),
     KeyRow(
         "controller_state",
-        "handover/{rig}/controller/state",
+        "handover/{rig}/{controller}/state",
         "ControllerState",
         "controller",
         ("harness", "recorder", "viewer"),
         lambda c: 1.0 / (STATE_EVERY_TICKS * c.period_s),
         f"{_hz(1.0 / (STATE_EVERY_TICKS * _T))}: every {STATE_EVERY_TICKS}rd tick and on every phase change "
         f"(phase, rho, forces, estimates, fault)",
+        per_controller=True,
     ),
     KeyRow(
         "ground_truth",
@@ -287,9 +326,16 @@ def _check_chunk(what: str, value: str) -> str:
     return value
 
 
-def key(name: str, rig: str = DEFAULT_RIG_NAME, arm: Arm | None = None, service: str | None = None) -> str:
+def key(
+    name: str,
+    rig: str = DEFAULT_RIG_NAME,
+    arm: Arm | None = None,
+    service: str | None = None,
+    controller: str | None = None,
+) -> str:
     """The key expression of row ``name`` for ``rig`` (and ``arm`` for per-arm rows, ``service`` for
-    per-service rows). Raises ConfigError for a missing or unexpected arm/service."""
+    per-service rows, ``controller`` for per-controller rows: :data:`PRIMARY_CONTROLLER` when not
+    given). Raises ConfigError for a missing or unexpected arm/service/controller."""
     r = row(name)
     _check_chunk("rig", rig)
     fields = {"rig": rig}
@@ -305,15 +351,29 @@ def key(name: str, rig: str = DEFAULT_RIG_NAME, arm: Arm | None = None, service:
         fields["service"] = _check_chunk("service", service)
     elif service is not None:
         raise ConfigError(f"key {name!r} is not per service, got service={service!r}")
+    if r.per_controller:
+        fields["controller"] = _controller(PRIMARY_CONTROLLER if controller is None else controller)
+    elif controller is not None:
+        raise ConfigError(f"key {name!r} is not per controller, got controller={controller!r}")
     return r.pattern.format(**fields)
 
 
-def key_all_arms(name: str, rig: str = DEFAULT_RIG_NAME) -> str:
-    """Wildcard key expression matching row ``name`` of both arms (``.../*/torque_cmd``)."""
+def _controller(name: str) -> str:
+    if name not in CONTROLLERS:
+        raise ConfigError(f"no controller {name!r}; the controllers: {', '.join(CONTROLLERS)}")
+    return name
+
+
+def key_all_arms(name: str, rig: str = DEFAULT_RIG_NAME, controller: str | None = None) -> str:
+    """Wildcard key expression matching row ``name`` of both arms (``.../*/torque_cmd``), of
+    ``controller`` for a per-controller row (:data:`PRIMARY_CONTROLLER` when not given)."""
     r = row(name)
     if not r.per_arm:
         raise ConfigError(f"key {name!r} is not per arm")
-    return r.pattern.format(rig=_check_chunk("rig", rig), arm="*")
+    fields = {"rig": _check_chunk("rig", rig), "arm": "*"}
+    if r.per_controller:
+        fields["controller"] = _controller(PRIMARY_CONTROLLER if controller is None else controller)
+    return r.pattern.format(**fields)
 
 
 def alive_key(service: str, rig: str = DEFAULT_RIG_NAME) -> str:
@@ -343,6 +403,7 @@ def _fields_of(key_expr: str) -> tuple[KeyRow, dict[str, str]] | None:
         if (
             all(p == g for p, g in zip(parts, got) if not p.startswith("{"))
             and fields.get("arm", ARM_KEYS[0]) in ARM_KEYS
+            and fields.get("controller", PRIMARY_CONTROLLER) in CONTROLLERS
         ):
             return r, fields
     return None
@@ -368,6 +429,12 @@ def arm_of(key_expr: str) -> Arm:
     """The arm of a per-arm key (``handover/rig0/controller/arm2/torque_cmd`` -> ``Arm.ARM2``);
     ConfigError for any other key."""
     return Arm.from_key(_chunk_of(key_expr, "arm", "per-arm"))
+
+
+def controller_of(key_expr: str) -> str:
+    """The controller of a per-controller key (``handover/rig0/standby/arm1/torque_cmd`` -> ``standby``);
+    ConfigError for any other key."""
+    return _chunk_of(key_expr, "controller", "per-controller")
 
 
 def service_of(key_expr: str) -> str:
@@ -413,7 +480,12 @@ def wiring_markdown(rig: str = "<rig>") -> str:
         "|---|---|---|---|---|",
     ]
     for r in WIRING:
-        pattern = r.pattern.replace("{rig}", rig).replace("{arm}", "<arm>").replace("{service}", "<service>")
+        pattern = (
+            r.pattern.replace("{rig}", rig)
+            .replace("{arm}", "<arm>")
+            .replace("{service}", "<service>")
+            .replace("{controller}", "<controller>")
+        )
         lines.append(f"| `{pattern}` | {r.message} | {r.publisher} | {r.subscriber_text} | {r.rate_text} |")
     return "\n".join(lines)
 
@@ -437,9 +509,9 @@ def under_rig(key_expr: str, rig: str = DEFAULT_RIG_NAME) -> str:
     return prefix(rig) + key_expr.lstrip("/")
 
 
-def topic(name: str, arm: Arm | None = None, service: str | None = None) -> str:
+def topic(name: str, arm: Arm | None = None, service: str | None = None, controller: str | None = None) -> str:
     """The recording channel of row ``name``: its key below ``handover/<rig>`` (``/eval/ground_truth``)."""
-    return key(name, "RIG", arm=arm, service=service)[len(f"{ROOT}/RIG") :]
+    return key(name, "RIG", arm=arm, service=service, controller=controller)[len(f"{ROOT}/RIG") :]
 
 
 def topic_for_key(key_expr: str, rig: str) -> str:
@@ -460,4 +532,4 @@ def key_for_topic(topic_: str, rig: str) -> str:
 
 def publications_of(process: str) -> tuple[KeyRow, ...]:
     """Rows that ``process`` publishes (puts) on."""
-    return tuple(r for r in WIRING if r.kind in ("pub", "raw") and r.publisher == process)
+    return tuple(r for r in WIRING if r.kind in ("pub", "raw") and process in r.publishers)

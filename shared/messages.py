@@ -46,11 +46,13 @@ import numpy as np
 from shared.arms import ARM_KEYS, Arm
 from shared.errors import ConfigError, MessageError
 from shared.keys import arm_of
+from shared.processes import CONTROLLERS
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 """Wire schema version; bump on any incompatible field change (2: JointState carries both arms;
 3: the header carries the sender's ``epoch``; 4: TorqueCommand carries ``t_recv_ns``; 5: the plant's
-health message is ``PlantFault``, was ``PlantStatus``: the type name is on the wire)."""
+health message is ``PlantFault``, was ``PlantStatus``: the type name is on the wire; 6: TorqueCommand
+carries its ``share``, and the plant's ``Authority`` and the operator's ``SwapRequest`` are new)."""
 
 EPOCH_MAX = 2**64 - 1
 MONO_NS_MAX = 2**63 - 1
@@ -467,6 +469,11 @@ class JointState(Message):
 class TorqueCommand(Message):
     """Joint torques ``tau`` (6,) N m for one arm, computed for control period ``k``.
 
+    ``share``: the part of the authority the sending controller holds at period ``k`` (1: it alone
+    commands; 0: a standby's heartbeat; in between: a swap under way). ``tau`` is what this controller
+    applies, its own output already scaled by ``share``: the plant sums the commands of period ``k`` of
+    the controllers it obeys (:class:`Authority`) and checks that their shares sum to 1.
+
     ``t_recv_ns``: when the controller received period ``k``'s readings, on the controller's
     monotonic clock (0: not given). With the header's ``t_mono_ns`` (built, same clock) these are
     T2 and T3 of an NTP-style round trip whose T1 (readings sent) and T4 (command received) the
@@ -478,6 +485,7 @@ class TorqueCommand(Message):
     k: int = codec(_int_codec(minimum=0))
     tau: np.ndarray = codec(_V6)
     t_recv_ns: int = codec(_int_codec(minimum=0, maximum=MONO_NS_MAX), default=0)
+    share: float = codec(_float_codec(0.0, 1.0), default=1.0)
 
 
 @message
@@ -642,3 +650,56 @@ class PlantFault(Message):
     watchdog_engaged: bool = codec(_bool_codec())
     lockstep: bool = codec(_bool_codec())
     reason: str = codec(_str_codec())
+
+
+AUTHORITY_EVENTS = ("start", "swap", "swap_done", "swap_refused", "failover", "rejoin", "restart")
+"""What changed authority (:attr:`Authority.event`): the start-up binding, a planned swap begun or
+completed, a swap refused (the reason says why), a failover (the leader's commands stopped), a
+demoted controller back as standby, a restarted controller process accepted as standby."""
+
+_CONTROLLER_OR_NONE = _str_codec((*CONTROLLERS, ""))
+_EPOCH = _int_codec(minimum=0, maximum=EPOCH_MAX)
+
+
+@message
+class Authority(Message):
+    """The plant's word on who commands (row ``authority``, on change and at 10 Hz).
+
+    ``active`` (epoch ``active_epoch``) leads: it alone commands with share 1 when no swap is under
+    way, and only its grip commands are executed; ``standby`` (epoch ``standby_epoch``; "" and 0 while
+    none is known) runs in shadow, sending share-0 commands as its heartbeat. A swap under way began
+    at period ``swap_k0`` (-1: none) and moves the shares from ``active`` to ``swap_to`` by the 2x2
+    Double Bracket Flow with ``Omega = [[0, omega], [-omega, 0]]`` (:class:`shared.authority.SwapSchedule`),
+    which every controller and the plant compute alike from these three numbers. ``k``: the period
+    from which this holds. ``event`` (:data:`AUTHORITY_EVENTS`) and ``reason`` describe the newest
+    change, ``events`` counts them (a receiver tells a new event from a heartbeat by it), and
+    ``request_id`` is the :class:`SwapRequest` it answers (-1: none).
+    """
+
+    k: int = codec(_int_codec(minimum=0))
+    active: str = codec(_str_codec(CONTROLLERS))
+    active_epoch: int = codec(_EPOCH)
+    standby: str = codec(_CONTROLLER_OR_NONE)
+    standby_epoch: int = codec(_EPOCH)
+    swap_k0: int = codec(_int_codec(minimum=-1))
+    swap_to: str = codec(_CONTROLLER_OR_NONE)
+    omega: float = codec(_float_codec(0.0, 10.0))
+    event: str = codec(_str_codec(AUTHORITY_EVENTS))
+    reason: str = codec(_str_codec())
+    events: int = codec(_int_codec(minimum=0))
+    request_id: int = codec(_int_codec(minimum=-1))
+
+    def _validate(self) -> None:
+        if self.swap_k0 >= 0 and self.swap_to in ("", self.active):
+            raise MessageError(f"Authority.swap_to: a swap from {self.active} needs another controller, got {self.swap_to!r}")
+
+
+@message
+class SwapRequest(Message):
+    """The operator's request (``handover swap``): move authority to controller ``to`` by the Double
+    Bracket Flow with ``Omega_12 = omega`` (1/s). The plant answers on ``authority`` with the same
+    ``request_id``: ``event`` ``swap`` (begun) or ``swap_refused`` (and why)."""
+
+    to: str = codec(_str_codec(CONTROLLERS))
+    omega: float = codec(_float_codec(1e-4, 10.0))
+    request_id: int = codec(_int_codec(minimum=0))

@@ -70,8 +70,9 @@ DELIVERED_MESSAGES: tuple[str, ...] = (*PUT_MESSAGES, *QUERYABLE_MESSAGES, *TOKE
 
 
 def identity_of(process: str) -> str:
-    """The certificate identity of a wiring table process: a service is its own, a tool is ``tool``."""
-    if process in SERVICES:
+    """The certificate identity of a wiring table process: a service and the operator are their own,
+    a tool is ``tool``."""
+    if process in SERVICES or process == OPERATOR:
         return process
     if process in TOOLS:
         return "tool"
@@ -228,13 +229,16 @@ def _san(hosts: tuple[str, ...]) -> list:
 
 def put_rights(rig: str = keys.DEFAULT_RIG_NAME) -> dict[str, tuple[str, ...]]:
     """Identity -> the key expressions it alone may put on, from the wiring table's publisher column
-    (every typed or raw row; ``{arm}`` becomes ``*``). Sorted, without duplicates."""
+    (every typed or raw row; ``{arm}`` becomes ``*``; a per-controller row gives each controller its own
+    key only, so ``standby`` cannot command as ``controller``). Sorted, without duplicates."""
     rights: dict[str, set[str]] = {}
     for r in keys.WIRING:
         if r.kind not in ("pub", "raw"):
             continue
-        ke = keys.key_all_arms(r.name, rig) if r.per_arm else keys.key(r.name, rig)
-        rights.setdefault(identity_of(r.publisher), set()).add(ke)
+        for process in r.publishers:
+            ctl = process if r.per_controller else None
+            ke = keys.key_all_arms(r.name, rig, ctl) if r.per_arm else keys.key(r.name, rig, controller=ctl)
+            rights.setdefault(identity_of(process), set()).add(ke)
     return {identity: tuple(sorted(kes)) for identity, kes in sorted(rights.items())}
 
 

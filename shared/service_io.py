@@ -424,11 +424,11 @@ class Ports:
 
     def _row(self, name: str, role: str) -> keys.KeyRow:
         row = keys.row(name)
-        ok = row.publisher == self.process if role == "publisher" else self.process in row.subscribers
+        ok = self.process in (row.publishers if role == "publisher" else row.subscribers)
         if not ok:
             raise ConfigError(
                 f"{self.process} is not a {role} of {name!r} in the wiring table (shared/keys.py): "
-                f"publisher {row.publisher}, subscribers {row.subscriber_text}"
+                f"publishers {', '.join(row.publishers)}, subscribers {row.subscriber_text}"
             )
         return row
 
@@ -436,20 +436,30 @@ class Ports:
         self, name: str, arm: Arm | None = None, *, express: bool = True, block: bool = False
     ) -> zenoh.Publisher:
         """Declare the publisher of row ``name`` with the row's encoding (:func:`row_encoding`; see
-        :func:`declare_publisher` for the QoS flags)."""
+        :func:`declare_publisher` for the QoS flags). A per-controller row's key is this process's own
+        (``standby/arm1/torque_cmd`` for ``standby``)."""
         row = self._row(name, "publisher")
-        key_expr = keys.key(name, self.rig, arm=arm)
+        key_expr = keys.key(name, self.rig, arm=arm, controller=self.process if row.per_controller else None)
         pub = declare_publisher(self.session, key_expr, express=express, block=block, encoding=row_encoding(row))
         self._pubs.append((name, key_expr, pub))
         return pub
 
     def subscribe(
-        self, name: str, callback: Callable[[zenoh.Sample], None], arm: Arm | None = None, all_arms: bool = False
+        self,
+        name: str,
+        callback: Callable[[zenoh.Sample], None],
+        arm: Arm | None = None,
+        all_arms: bool = False,
+        controller: str | None = None,
     ) -> zenoh.Subscriber:
         """Subscribe ``callback`` (e.g. an :class:`Inbox`) to row ``name`` (one arm, or both with
-        ``all_arms``)."""
+        ``all_arms``; of ``controller`` for a per-controller row, the primary when not given)."""
         self._row(name, "subscriber")
-        key_expr = keys.key_all_arms(name, self.rig) if all_arms else keys.key(name, self.rig, arm=arm)
+        key_expr = (
+            keys.key_all_arms(name, self.rig, controller=controller)
+            if all_arms
+            else keys.key(name, self.rig, arm=arm, controller=controller)
+        )
         sub = self.session.declare_subscriber(key_expr, callback)
         self._subs.append((name, key_expr, sub))
         return sub

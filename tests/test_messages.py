@@ -29,7 +29,7 @@ def samples() -> dict[str, m.Message]:
     quat = _v(4)
     return {
         "JointState": m.JointState(**h, k=411, q=_v(2, 6), qd=_v(2, 6)),
-        "TorqueCommand": m.TorqueCommand(**h, arm=Arm.ARM2, k=411, tau=_v(6), t_recv_ns=987000000),
+        "TorqueCommand": m.TorqueCommand(**h, arm=Arm.ARM2, k=411, tau=_v(6), t_recv_ns=987000000, share=0.25),
         "GripCommand": m.GripCommand(**h, arm=Arm.ARM2, close=True, request_id=3),
         "GripStatus": m.GripStatus(
             **h, arm=Arm.ARM1, closed=False, accepted=False, reason="base not in reach", request_id=-1
@@ -69,6 +69,22 @@ def samples() -> dict[str, m.Message]:
             tau_W_hand=_v(2, 3),
         ),
         "PlantFault": m.PlantFault(**h, watchdog_engaged=True, lockstep=False, reason="torque_cmd arm1 stale"),
+        "Authority": m.Authority(
+            **h,
+            k=2000,
+            active="controller",
+            active_epoch=2**63 + 5,
+            standby="standby",
+            standby_epoch=17,
+            swap_k0=2002,
+            swap_to="standby",
+            omega=0.02,
+            event="swap",
+            reason="asked by the operator",
+            events=2,
+            request_id=7,
+        ),
+        "SwapRequest": m.SwapRequest(**h, to="standby", omega=0.02, request_id=7),
     }
 
 

@@ -85,11 +85,11 @@ def predict(run: RunConfig, design: str) -> dict:
     from services.controller.build import controller_config
     from services.controller.estimator import H_Z1, TipDelayEstimator
     from services.controller.guard import THETA_STD_MAX_RAD
-    from shared.design import paper_controller, redesign_controller
+    from shared.design import linear_controller
     from shared.pendulum import printed_plant
 
     T = run.period_s
-    K = paper_controller(T) if design == "paper" else redesign_controller(T_s=T)
+    K = linear_controller(design, T)
     plant = printed_plant()
     est_cfg = controller_config(replace(run, design=design)).estimator
     est = TipDelayEstimator(np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), T, est_cfg)

@@ -38,7 +38,7 @@ from shared.arms import Arm
 from shared.config import DEFAULTS, check_design_period
 from shared.config import SWITCHING_MODES as SWITCHING_MODES
 from shared.dbf import DoubleBracketFlow, omega_matrix
-from shared.design import LinearController, paper_controller, redesign_controller
+from shared.design import LinearController, linear_controller
 from shared.errors import ConfigError
 from shared.pendulum import printed_plant
 from shared.scenario import Scenario
@@ -343,7 +343,7 @@ class Controller:
         self._A_row = np.asarray(plant.A)[2]  # r_ddot row of Sigma
         self._B_r = float(np.asarray(plant.B)[2, 0])  # r_ddot per hand-force unit
         self._two_l = 2.0 * geometry.pendulum_half_length_m
-        K = paper_controller(config.period_s) if config.design == "paper" else redesign_controller(T_s=config.period_s)
+        K = linear_controller(config.design, config.period_s)
         self._K = _LinearK(K)
         self.estimator = TipDelayEstimator(
             np.asarray(plant.A), np.asarray(plant.B)[:, :1], np.asarray(plant.C), config.period_s, config.estimator

@@ -190,11 +190,13 @@ class TorqueEncoder:
     def __init__(self) -> None:
         self._packers = [MessagePacker(TorqueCommand, arm=arm.key) for arm in ARMS]  # packed as on the wire
 
-    def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int) -> list[bytes]:
-        """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns)`` for both arms, in
-        the order of :data:`~shared.arms.ARMS`; ``tau`` (2, 6) float64."""
+    def encode(
+        self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int, share: float = 1.0
+    ) -> list[bytes]:
+        """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns, share)`` for both arms, in
+        the order of :data:`~shared.arms.ARMS`; ``tau`` (2, 6) float64, already scaled by ``share``."""
         return [
-            p.pack(seq=seq, t_sim_s=t_s, k=k, tau=row, t_recv_ns=t_recv_ns)
+            p.pack(seq=seq, t_sim_s=t_s, k=k, tau=row, t_recv_ns=t_recv_ns, share=float(share))
             for p, row in zip(self._packers, tau.tolist())
         ]
 
