@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from handover.metrics import summarise
+from handover.metrics import summarise, two_hand_internal_force_N
 from shared import model_error
 from shared.config import RunConfig
 from shared.records import ControllerFacts
@@ -60,3 +60,136 @@ def run_summary(
         }
     )
     return summary
+
+
+FAILOVER_WINDOW_S = 1.0
+"""The internal force and tilt through a failover are taken from its time to this much later (s)."""
+COMMAND_CHANGES = ("start", "swap", "swap_done", "failover")
+"""The authority events that change who commands (the summary's ``authority`` list)."""
+
+
+def authority_summary(events: list[dict[str, Any]], arrays: dict[str, np.ndarray] | None, period_s: float) -> dict:
+    """The summary's record of who commanded when, from the plant's authority events (the
+    PlantEvalRecord's ``authority_events``: dicts with ``t_sim_s``, ``k``, ``event``, ``active``,
+    ``active_epoch``, ``standby``, ``standby_epoch``, ``reason``, and for a failover ``k_missing`` and
+    ``k_takeover``) and the run's per-tick ``arrays`` (:meth:`~handover.metrics.RunRecord.arrays`; None:
+    no figures through the events):
+
+    * ``authority``: ``[{t, controller, epoch, share, event}]``, one entry per change of who commands:
+      the start (the controller, share 1), a swap's begin (the incoming controller, from its first
+      period ``k + 2``, share 0 rising by the flow), its end (the incoming, share 1), a failover (the
+      new leader from period ``k_missing + 1``, share 1);
+    * ``swaps``: ``[{t_request, t_start, t_done, from, to, completed, max_internal_force_N,
+      max_abs_theta_rad}]``, the figures from ``t_start`` to ``t_done`` (the run's end when not done);
+    * ``swaps_refused``: ``[{t, to, reason}]``;
+    * ``failovers``: ``[{t, from, to, k_missing, k_takeover, takeover_periods, max_internal_force_N,
+      max_abs_theta_rad}]``, the figures from ``t`` to ``t +`` :data:`FAILOVER_WINDOW_S`;
+      ``takeover_periods`` = ``k_takeover - k_missing`` (None when the plant never saw the takeover);
+    * ``authority_events``: how many of each event the plant announced.
+    """
+    counts: dict[str, int] = {}
+    for e in events:
+        counts[e["event"]] = counts.get(e["event"], 0) + 1
+    return {
+        "authority": authority_timeline(events, period_s),
+        "swaps": swaps_of(events, arrays, period_s),
+        "swaps_refused": [
+            {"t": e["t_sim_s"], "to": e.get("swap_to") or e.get("standby", ""), "reason": e.get("reason", "")}
+            for e in events
+            if e["event"] == "swap_refused"
+        ],
+        "failovers": failovers_of(events, arrays),
+        "authority_events": counts,
+    }
+
+
+def _swap_k0(e: dict[str, Any]) -> int:
+    """A swap event's first period: the plant decides at ``k`` and the flow begins at ``k + 2``."""
+    return int(e.get("swap_k0", e["k"] + 2))
+
+
+def authority_timeline(events: list[dict[str, Any]], period_s: float) -> list[dict[str, Any]]:
+    """The ``authority`` list of :func:`authority_summary`."""
+    out = []
+    for e in events:
+        ev = e["event"]
+        if ev not in COMMAND_CHANGES:
+            continue
+        if ev == "swap":
+            who, epoch, t, share = e.get("swap_to") or e["standby"], e["standby_epoch"], _swap_k0(e) * period_s, 0.0
+        elif ev == "failover":
+            t = (int(e.get("k_missing", e["k"])) + 1) * period_s
+            who, epoch, share = e["active"], e["active_epoch"], 1.0
+        else:
+            who, epoch, t, share = e["active"], e["active_epoch"], float(e["t_sim_s"]), 1.0
+        out.append({"t": round(t, 6), "controller": who, "epoch": epoch, "share": share, "event": ev})
+    return out
+
+
+def swaps_of(events: list[dict[str, Any]], arrays: dict[str, np.ndarray] | None, period_s: float) -> list[dict]:
+    """The ``swaps`` list of :func:`authority_summary`: each swap begun, to its ``swap_done`` (or the
+    failover that cancelled it: not completed)."""
+    out = []
+    for i, e in enumerate(events):
+        if e["event"] != "swap":
+            continue
+        end = next((f for f in events[i + 1 :] if f["event"] in ("swap_done", "failover")), None)
+        done = end is not None and end["event"] == "swap_done"
+        t_start = _swap_k0(e) * period_s
+        t_done = float(end["t_sim_s"]) if done and end is not None else None
+        out.append(
+            {
+                "t_request": float(e["t_sim_s"]),
+                "t_start": round(t_start, 6),
+                "t_done": t_done,
+                "from": e["active"],
+                "to": e.get("swap_to") or e["standby"],
+                "completed": done,
+                **figures_between(arrays, t_start, t_done),
+            }
+        )
+    return out
+
+
+def failovers_of(events: list[dict[str, Any]], arrays: dict[str, np.ndarray] | None) -> list[dict]:
+    """The ``failovers`` list of :func:`authority_summary`; ``from`` is who led before (the previous
+    event's ``active``)."""
+    out = []
+    for i, e in enumerate(events):
+        if e["event"] != "failover":
+            continue
+        before = next((f["active"] for f in reversed(events[:i])), "")
+        k_missing, k_takeover = e.get("k_missing"), e.get("k_takeover")
+        takeover = (
+            int(k_takeover) - int(k_missing)
+            if k_missing is not None and k_takeover is not None and k_takeover >= 0
+            else None
+        )
+        t = float(e["t_sim_s"])
+        out.append(
+            {
+                "t": t,
+                "from": before,
+                "to": e["active"],
+                "k_missing": k_missing,
+                "k_takeover": k_takeover,
+                "takeover_periods": takeover,
+                **figures_between(arrays, t, t + FAILOVER_WINDOW_S),
+            }
+        )
+    return out
+
+
+def figures_between(arrays: dict[str, np.ndarray] | None, t0: float, t1: float | None) -> dict[str, float | None]:
+    """``max_internal_force_N`` (over the ticks both hands hold, None if none) and
+    ``max_abs_theta_rad`` of the ticks with ``t0 <= t_s <= t1`` (``t1`` None: to the end) of ``arrays``."""
+    if arrays is None or not arrays["t_s"].size:
+        return {"max_internal_force_N": None, "max_abs_theta_rad": None}
+    t = arrays["t_s"]
+    inside = (t >= t0 - 1e-9) & (t <= (np.inf if t1 is None else t1 + 1e-9))
+    f = two_hand_internal_force_N(arrays["f_meas_N"][inside], arrays["rho"][inside], arrays["holding"][inside])
+    theta = np.abs(arrays["theta_rad"][inside])
+    return {
+        "max_internal_force_N": float(f.max()) if f.size else None,
+        "max_abs_theta_rad": float(theta.max()) if theta.size else None,
+    }

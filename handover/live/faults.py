@@ -6,11 +6,14 @@ command line and each run reports what was done when. A spec is ``ACTION:SERVICE
 
 * ``pause:vision@6+0.15``: SIGSTOP the service at sim time 6 s, SIGCONT it 0.15 s (wall) later
   (a stalled process: its sockets stay open, nothing is sent or read);
-* ``kill:controller@6``: SIGKILL (a crash; ``handover up`` then ends the run with the exit);
+* ``kill:controller@6``: SIGKILL (a crash; ``handover up`` then ends the run with the exit, unless
+  the run has the standby, ``--standby``: then a controller's exit ends it only when no other
+  controller runs, and the plant's failover hands authority to the one left);
 * ``restart:plant@6``: SIGKILL and start the same command again (a new epoch of that service).
 
-Sim time is the newest ground truth's (the plant's clock of the physics), so a fault lands in the
-same phase of the hand-over however fast the host is. :class:`FaultInjector` runs the schedule
+The service is one of :data:`shared.processes.SERVICES`; ``standby`` only with ``--standby``
+(:func:`check_faults`). Sim time is the newest ground truth's (the plant's clock of the physics), so
+a fault lands in the same phase of the hand-over however fast the host is. :class:`FaultInjector` runs the schedule
 on a thread of its own and, on leaving, resumes anything it paused (a stopped child could not
 obey the SIGTERM that stops it).
 """
@@ -27,7 +30,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from shared.errors import ConfigError
-from shared.processes import SERVICES
+from shared.processes import SERVICES, rig_services
 
 if TYPE_CHECKING:
     from handover.live.supervisor import Supervisor
@@ -74,6 +77,16 @@ class Fault:
         if action != "pause" and m["for"] is not None:
             raise ConfigError(f"--fault {spec!r}: only a pause has a length (+D)")
         return cls(action, service, at_s, for_s)
+
+
+def check_faults(faults: tuple[Fault, ...], standby: bool) -> tuple[Fault, ...]:
+    """``faults`` when each names a service the run starts (:func:`shared.processes.rig_services`);
+    ConfigError for one on ``standby`` without ``--standby``."""
+    started = rig_services(standby)
+    for f in faults:
+        if f.service not in started:
+            raise ConfigError(f"--fault {f.spec!r}: {f.service} runs only with --standby")
+    return faults
 
 
 class FaultInjector:

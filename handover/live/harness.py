@@ -30,6 +30,7 @@ Only wire messages and the typed record files of :mod:`shared.records` (the plan
 
 from __future__ import annotations
 
+import functools
 import logging
 import queue
 import threading
@@ -43,9 +44,9 @@ import numpy as np
 import zenoh
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
-from handover.summary import DONE_PHASE, run_summary
+from handover.summary import DONE_PHASE, authority_summary, run_summary
 from shared import keys
-from shared.messages import ABORTED_PHASE, ControllerState, ControllerTiming, GroundTruth, PlantFault
+from shared.messages import ABORTED_PHASE, Authority, ControllerState, ControllerTiming, GroundTruth, PlantFault
 from shared.records import ControllerRecord, PlantEvalRecord
 from shared.rig import DEFAULT_PARAMS, RigParams
 from shared.rt import percentiles
@@ -108,18 +109,38 @@ class BaseEnvelope:
         return ""
 
 
-class Harness:
-    """Subscribers of the harness: ground truth by period, controller state, timing batches, plant status.
+@dataclass(frozen=True)
+class StateEvent:
+    """A ControllerState received from ``controller`` (an item of :attr:`Harness.events`)."""
 
-    ``events`` receives every ControllerState, ``("fallen", t_sim_s)`` once the tilt exceeds
+    controller: str
+    state: ControllerState
+
+
+class Harness:
+    """Subscribers of the harness: ground truth by period, each controller's state and timing batches,
+    the plant's fault and authority messages.
+
+    ``events`` receives every ControllerState (a :class:`StateEvent`, naming its controller),
+    ``("fallen", t_sim_s)`` once the tilt exceeds
     :data:`~handover.metrics.THETA_FALLEN_RAD`, ``("left_envelope", reason)`` once the base leaves
     ``envelope`` (:meth:`BaseEnvelope.breach`) and ``("plant_fault", reason)`` when the plant's
-    watchdog engages. Declare it before the services start; :meth:`undeclare` when done.
+    watchdog engages. ``authority_changes`` keeps each new :class:`~shared.messages.Authority` (who
+    leads: :meth:`leader`). Declare it before the services start; :meth:`undeclare` when done.
     """
 
-    def __init__(self, session: zenoh.Session, rig: str, period_s: float, envelope: BaseEnvelope) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        rig: str,
+        period_s: float,
+        envelope: BaseEnvelope,
+        controllers: tuple[str, ...] = (keys.PRIMARY_CONTROLLER,),
+    ) -> None:
         self.period_s = period_s
         self.envelope = envelope
+        self.controllers = controllers
+        """The controller processes of the run (``controller``, and ``standby`` with ``--standby``)."""
         self.left_envelope = ""
         """The first :meth:`BaseEnvelope.breach` seen in the ground truth ("" while inside)."""
         self.rejects = RejectCounter(log)
@@ -128,20 +149,59 @@ class Harness:
         self.max_theta = 0.0
         self.t_sim_s = 0.0
         """Sim time of the newest ground truth."""
-        self.timing_batches = 0
+        self.timing_batches: dict[str, int] = dict.fromkeys(controllers, 0)
+        """ControllerTiming batches received, per controller."""
         self.plant_faults: list[str] = []
         self.controller_faults: list[str] = []
+        self.authority_changes: list[Authority] = []
+        """Every :class:`~shared.messages.Authority` that announced a new event (its ``events`` counter
+        moved), in order of arrival; the heartbeats in between are not kept."""
         self._lock = threading.Lock()
         self.gt_inbox = Inbox(GroundTruth, self.rejects, on_message=self._on_gt)
-        self.state_inbox = Inbox(ControllerState, self.rejects, self.events)
-        self.timing_inbox = Inbox(ControllerTiming, self.rejects, on_message=self._on_timing)
+        self.state_inboxes = {
+            c: Inbox(ControllerState, self.rejects, on_message=functools.partial(self._on_state, c))
+            for c in controllers
+        }
+        self.timing_inboxes = {
+            c: Inbox(ControllerTiming, self.rejects, on_message=functools.partial(self._on_timing, c))
+            for c in controllers
+        }
         self.plant_inbox = Inbox(PlantFault, self.rejects, on_message=self._on_plant)
+        self.authority_inbox = Inbox(Authority, self.rejects, on_message=self._on_authority)
         self.subs = [
             self.gt_inbox.subscribe(session, keys.key("ground_truth", rig)),
-            self.state_inbox.subscribe(session, keys.key("controller_state", rig)),
-            self.timing_inbox.subscribe(session, keys.key("controller_timing", rig)),
+            *(
+                i.subscribe(session, keys.key("controller_state", rig, controller=c))
+                for c, i in self.state_inboxes.items()
+            ),
+            *(
+                i.subscribe(session, keys.key("controller_timing", rig, controller=c))
+                for c, i in self.timing_inboxes.items()
+            ),
             self.plant_inbox.subscribe(session, keys.key("plant_fault", rig)),
+            self.authority_inbox.subscribe(session, keys.key("authority", rig)),
         ]
+
+    @property
+    def state_inbox(self) -> Inbox[ControllerState]:
+        """The ControllerState inbox of the primary controller."""
+        return self.state_inboxes[self.controllers[0]]
+
+    def _on_state(self, controller: str, msg: ControllerState) -> None:
+        self.events.put(StateEvent(controller, msg))
+
+    def _on_authority(self, msg: Authority) -> None:
+        with self._lock:
+            if not self.authority_changes or msg.events != self.authority_changes[-1].events:
+                self.authority_changes.append(msg)
+
+    def leader(self) -> str:
+        """The controller that leads now: the newest Authority's ``active`` (the primary controller
+        before any arrived, and always in a run without a standby)."""
+        with self._lock:
+            if len(self.controllers) < 2 or not self.authority_changes:
+                return self.controllers[0]
+            return self.authority_changes[-1].active
 
     def _on_gt(self, msg: GroundTruth) -> None:
         k = round(msg.t_sim_s / self.period_s)
@@ -158,8 +218,8 @@ class Harness:
             if self.left_envelope:
                 self.events.put(("left_envelope", self.left_envelope))
 
-    def _on_timing(self, msg: ControllerTiming) -> None:
-        self.timing_batches += 1
+    def _on_timing(self, controller: str, msg: ControllerTiming) -> None:
+        self.timing_batches[controller] += 1
 
     def _on_plant(self, msg: PlantFault) -> None:
         if msg.watchdog_engaged:
@@ -179,10 +239,11 @@ class Harness:
         return None
 
     def published_fault(self, service: str) -> str:
-        """The fault ``service`` published before it exited ("" if none): the controller's
+        """The fault ``service`` published before it exited ("" if none): a controller's
         ControllerState carries it (e.g. a start-up fault); the other services only log theirs."""
-        state = self.state_inbox.latest()[0]
-        return state.fault if service == "controller" and state is not None else ""
+        inbox = self.state_inboxes.get(service)
+        state = inbox.latest()[0] if inbox is not None else None
+        return state.fault if state is not None else ""
 
     def undeclare(self) -> None:
         """Undeclare the subscribers (again: a no-op); what they received stays."""
@@ -248,17 +309,18 @@ def wait_end(
     ``check`` is called whenever no event came for 0.2 s and raises if the run cannot go on (a
     dead service); ``stop`` set raises KeyboardInterrupt. The wall-clock budget is
     ``max(60, WALL_BUDGET_FACTOR * max_sim_s)`` s in lockstep, ``1.5 max_sim_s + 30`` s in real time.
-    ``on_phase(state, worst_f_int_N)`` is called with the first ControllerState and with each one
-    whose phase differs from the previous one's (:class:`InternalForceWatch` gives the force).
+    Only the controller that leads (:meth:`Harness.leader`, when its state arrives) ends the run by
+    its phase ``done`` or ``aborted`` and gives the progress lines: ``on_phase(state, worst_f_int_N)``
+    is called with its first ControllerState and with each one whose phase differs from the previous
+    one's (:class:`InternalForceWatch` gives the force). Another controller's fault is kept, not an end.
     """
     watch = InternalForceWatch(harness) if on_phase is not None else None
-    phase = None
+    ends = _StateEnds(harness, max_sim_s, watch, on_phase)
     wall_limit = time.monotonic() + (max(60.0, WALL_BUDGET_FACTOR * max_sim_s) if lockstep else max_sim_s * 1.5 + 30.0)
-    done_k = None
     while True:
         if stop.is_set():
             raise KeyboardInterrupt
-        if done_k is not None and harness.has_gt(done_k):
+        if ends.done_k is not None and harness.has_gt(ends.done_k):
             return False, "done"
         if time.monotonic() > wall_limit:
             return False, "wall-clock budget exceeded"
@@ -267,26 +329,49 @@ def wait_end(
         except queue.Empty:
             check()
             continue
-        if isinstance(ev, ControllerState):
-            if watch is not None and on_phase is not None:
-                watch.add(ev)
-                if ev.phase != phase:
-                    phase = ev.phase
-                    on_phase(ev, watch.worst_N())
-            if ev.fault:
-                harness.controller_faults.append(ev.fault)
-            if ev.phase == ABORTED_PHASE:
-                return False, f"controller aborted the run: {ev.fault}"
-            if ev.phase == DONE_PHASE and done_k is None:
-                done_k = ev.k
-            if ev.t_sim_s > max_sim_s:
-                return False, "scenario time budget exceeded"
+        if isinstance(ev, StateEvent):
+            reason = ends.take(ev)
+            if reason:
+                return False, reason
         elif ev[0] == "fallen":
             return True, f"pendulum fell at t={ev[1]:.3f} s"
         elif ev[0] == "left_envelope":
             return True, ev[1]
         elif ev[0] == "plant_fault":
             log.warning("plant watchdog engaged: %s", ev[1])
+
+
+class _StateEnds:
+    """What the controllers' states say of the run's end (:func:`wait_end`): ``done_k``, the period at
+    which the leader reached ``done`` (None before), and :meth:`take`'s reason to end now."""
+
+    def __init__(
+        self,
+        harness: Harness,
+        max_sim_s: float,
+        watch: InternalForceWatch | None,
+        on_phase: Callable[[ControllerState, float | None], None] | None,
+    ) -> None:
+        self.harness, self.max_sim_s, self.watch, self.on_phase = harness, max_sim_s, watch, on_phase
+        self.phase: str | None = None
+        self.done_k: int | None = None
+
+    def take(self, ev: StateEvent) -> str:
+        """Account one state; the reason the run ends with it ("" when it goes on)."""
+        st, primary = ev.state, ev.controller == keys.PRIMARY_CONTROLLER
+        if st.fault:
+            self.harness.controller_faults.append(st.fault if primary else f"{ev.controller}: {st.fault}")
+        if ev.controller == self.harness.leader():
+            if self.watch is not None and self.on_phase is not None:
+                self.watch.add(st)
+                if st.phase != self.phase:
+                    self.phase = st.phase
+                    self.on_phase(st, self.watch.worst_N())
+            if st.phase == ABORTED_PHASE:
+                return f"{'controller' if primary else ev.controller} aborted the run: {st.fault}"
+            if st.phase == DONE_PHASE and self.done_k is None:
+                self.done_k = st.k
+        return "scenario time budget exceeded" if st.t_sim_s > self.max_sim_s else ""
 
 
 def _stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float | None]:
@@ -381,10 +466,12 @@ def timing_summary(rec: ControllerRecord, ev: PlantEvalRecord | None) -> dict:
     }
 
 
-def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, fallen: bool) -> tuple[dict, dict]:
-    """Join the controller's record with the ground truth into the simulate summary
-    (:func:`handover.summary.run_summary`) plus the timing (:func:`timing_summary`); returns (summary,
-    the RunRecord's arrays). See the module doc for the fields."""
+def build_summary(
+    record_path: Path, eval_path: Path | None, harness: Harness, fallen: bool, controller: str = keys.PRIMARY_CONTROLLER
+) -> tuple[dict, dict]:
+    """Join the record of ``controller`` (the one that led at the end) with the ground truth into the
+    simulate summary (:func:`handover.summary.run_summary`) plus the timing (:func:`timing_summary`);
+    returns (summary, the RunRecord's arrays). See the module doc for the fields."""
     rec = ControllerRecord.load(record_path)
     ev = PlantEvalRecord.load(eval_path) if eval_path is not None and eval_path.exists() else None
     run, missing_gt = join_ground_truth(rec, ev, harness)
@@ -398,7 +485,51 @@ def build_summary(record_path: Path, eval_path: Path | None, harness: Harness, f
             "fault": rec.facts.fault,
             "missing_ground_truth": missing_gt,
             "joint_acc_from_plant": ev is not None,
-            "timing_batches_received": harness.timing_batches,
+            "timing_batches_received": harness.timing_batches.get(controller, 0),
         }
     )
     return summary, arrays
+
+
+def authority_events_of(ev: PlantEvalRecord | None, harness: Harness) -> list[dict]:
+    """The plant's authority events: its evaluation record's ``authority_events`` (meta), else the
+    events the harness heard announced (:attr:`Harness.authority_changes`; their time is their
+    period's, ``k_missing``/``k_takeover`` unknown)."""
+    recorded = getattr(ev, "authority_events", None)
+    if recorded is not None:
+        return list(recorded)
+    return [
+        {
+            "t_sim_s": round(a.k * harness.period_s, 6),
+            "k": a.k,
+            "event": a.event,
+            "active": a.active,
+            "active_epoch": a.active_epoch,
+            "standby": a.standby,
+            "standby_epoch": a.standby_epoch,
+            "reason": a.reason,
+            **({"swap_to": a.swap_to, "swap_k0": a.swap_k0} if a.event == "swap" else {}),
+        }
+        for a in harness.authority_changes
+    ]
+
+
+def standby_summary(
+    eval_path: Path | None, harness: Harness, arrays: dict | None, plant_status: dict, controller: str
+) -> dict:
+    """The summary's fields of a run with the standby (``--standby``): :func:`handover.summary.authority_summary`
+    of the plant's authority events (:func:`authority_events_of`) through the run's ``arrays``,
+    ``plant_refusals`` (the plant status's refusal counters, by reason; None when it gave none) and
+    ``summary_from`` (``controller``, whose record the per-tick figures are from). With the plant's
+    applied shares in its record, ``arrays`` gains ``sigma`` (n, 2): the shares of controller and
+    standby applied at each tick's period."""
+    ev = PlantEvalRecord.load(eval_path) if eval_path is not None and eval_path.exists() else None
+    shares = getattr(ev, "shares", None)
+    if arrays is not None and shares is not None and len(shares):
+        k = np.clip(np.rint(arrays["t_s"] / harness.period_s).astype(int), 0, len(shares) - 1)
+        arrays["sigma"] = np.asarray(shares, dtype=np.float64)[k]
+    return {
+        **authority_summary(authority_events_of(ev, harness), arrays, harness.period_s),
+        "plant_refusals": plant_status.get("refusals", plant_status.get("refused")),
+        "summary_from": controller,
+    }

@@ -258,12 +258,14 @@ class Supervisor:
             self.children[name] = child
             return child
 
-    def check(self, published: Callable[[str], str] | None = None) -> None:
+    def check(self, published: Callable[[str], str] | None = None, spare: Callable[[str], bool] | None = None) -> None:
         """Raise :class:`ChildExited` for the first child that has exited: the reason is what
         ``published(name)`` returns (e.g. a fault the child published before it exited), else its
-        log's last error line."""
+        log's last error line. A child for which ``spare(name)`` is true is not counted (``handover up
+        --standby``: a controller whose exit the other controller covers)."""
         with self._lock:
             exited = [c for c in self.children.values() if not c.running()]
+        exited = [c for c in exited if spare is None or not spare(c.name)]
         for c in exited[:1]:
             reason = (
                 (published(c.name) if published else "") or c.last_error() or "no error logged (see the log's tail)"

@@ -43,7 +43,7 @@ from handover.hosts import netns
 from handover.hosts.router import refusals_in_log
 from handover.live.supervisor import Supervisor
 from shared import security
-from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config
+from shared.session import LOOPBACK_HOST, SHARED_MEMORY_OFF, default_endpoints, free_port_block, make_config
 
 if TYPE_CHECKING:
     from handover.live.harness import Harness
@@ -55,6 +55,11 @@ ALIVE_TIMEOUT_S = 60.0
 """How long the services (and a secured run's router) may take to come up (model building, EGL start-up)."""
 ROUTER_ATTEMPT_MS = 500
 """A secured harness retries its connection to the router this often, checking the router still lives."""
+STANDBY_PORT_OFFSET = 3
+"""The standby controller (``--standby``) listens on ``port_base + 3`` (loopback; on a split rig in the
+controller's namespace): the embedded default knows the three core services' ports only, so the standby
+gets its endpoints on its command line and the tools' session dials it explicitly."""
+STANDBY = "standby"
 
 Say = Callable[[str], None]
 """A progress line (:meth:`handover.progress.Progress.say`)."""
@@ -67,6 +72,8 @@ class Topology:
     kind = "loopback"
     status_of: tuple[str, ...] = ()
     """Processes besides the services whose status the summary reads (:meth:`facts`)."""
+    standby = False
+    """Whether the run has the standby controller (:func:`for_config` sets it from ``run.standby``)."""
 
     def __init__(self, port_base: int) -> None:
         self.port_base = port_base
@@ -79,12 +86,26 @@ class Topology:
         """Start the extra children under ``procs`` (which stops them on every path); files go to ``work``."""
 
     def open_session(self, procs: Supervisor, say: Say) -> zenoh.Session:
-        """The tools' session (the harness, the status queries); ``procs`` checks the children meanwhile."""
-        return zenoh.open(make_config(None, port_base=self.port_base, await_peers=False))
+        """The tools' session (the harness, the status queries); ``procs`` checks the children meanwhile.
+        With the standby, it dials the standby's port too."""
+        connect = None
+        if self.standby:
+            connect = [*default_endpoints(None, self.port_base).connect, standby_endpoint(self.port_base)]
+        return zenoh.open(make_config(None, port_base=self.port_base, connect=connect, await_peers=False))
 
     def service_session_args(self, service: str) -> list[str]:
-        """Extra session flags of ``service`` on its command line."""
-        return []
+        """Extra session flags of ``service`` on its command line: none for the core services (the
+        embedded default); the standby listens on :data:`STANDBY_PORT_OFFSET` and dials the three core
+        services, low-latency like the controller (its link to the plant is the controller's kind)."""
+        if service != STANDBY:
+            return []
+        connect = default_endpoints(None, self.port_base).connect
+        return [
+            "--listen",
+            standby_endpoint(self.port_base),
+            *(a for e in connect for a in ("--connect", e)),
+            "--lowlatency",
+        ]
 
     def command_prefix(self, service: str) -> list[str]:
         """What ``service``'s command line runs under (e.g. ``ip netns exec ...``)."""
@@ -197,7 +218,7 @@ class Netns(Topology):
             make_config(
                 None,
                 listen=["tcp/127.0.0.1:0"],
-                connect=self.hosts.tool_connect(),
+                connect=[*self.hosts.tool_connect(), *([self._standby_listen()] if self.standby else [])],
                 cfg=[SHARED_MEMORY_OFF],
                 await_peers=False,
             )
@@ -205,19 +226,22 @@ class Netns(Topology):
 
     def service_session_args(self, service: str) -> list[str]:
         """The service's namespace address, the relays it dials (the plant none: an explicit empty list,
-        not the embedded default's loopback peers), no shared memory."""
-        h = self.hosts.hosts[service]
-        return [
-            "--listen",
-            h.listen(),
-            "--cfg",
-            f"connect/endpoints:{json.dumps(self.hosts.service_connect(service))}",
-            "--cfg",
-            SHARED_MEMORY_OFF,
-        ]
+        not the embedded default's loopback peers), no shared memory. The standby runs on the
+        controller's host: its own port there, the controller's relays and the controller directly."""
+        if service == STANDBY:
+            h = self.hosts.hosts["controller"]
+            listen = self._standby_listen()
+            connect = [*self.hosts.service_connect("controller"), h.listen()]
+        else:
+            listen, connect = self.hosts.hosts[service].listen(), self.hosts.service_connect(service)
+        return ["--listen", listen, "--cfg", f"connect/endpoints:{json.dumps(connect)}", "--cfg", SHARED_MEMORY_OFF]
+
+    def _standby_listen(self) -> str:
+        return standby_endpoint(self.port_base, self.hosts.hosts["controller"].ns_addr)
 
     def command_prefix(self, service: str) -> list[str]:
-        return self.hosts.command_prefix(service, self.clock_offsets)
+        """The service's host (the standby: the controller's)."""
+        return self.hosts.command_prefix("controller" if service == STANDBY else service, self.clock_offsets)
 
     def where(self) -> str:
         return f"hosts {netns.NAME_PREFIX}{self.hosts.run_id}-* on {self.hosts.subnet}, {super().where()}"
@@ -240,16 +264,30 @@ class Netns(Topology):
 def for_config(cfg: UpConfig) -> Topology:
     """The topology of ``cfg``, planned but nothing made yet; for ``netns``, :class:`netns.NetnsUnavailable`
     (what is needed) before anything happens, and what killed split rigs left behind removed first."""
+    topo = _planned(cfg)
+    topo.standby = cfg.run.standby
+    return topo
+
+
+def _planned(cfg: UpConfig) -> Topology:
+    """The topology of ``cfg`` (see :func:`for_config`); the port block holds the standby's port too."""
+    n_ports = STANDBY_PORT_OFFSET + 1 if cfg.run.standby else STANDBY_PORT_OFFSET
+    port_base = cfg.port_base
     if cfg.hosts == "netns":
         offsets = cfg.clock_offsets_s if cfg.clock_offsets_s is not None else netns.DEFAULT_OFFSETS_S
         reason = netns.unavailable_reason(clock_offsets=any(offsets.values()))
         if reason:
             raise netns.NetnsUnavailable(f"--hosts netns {reason}")
         netns.remove_stale()
-        port_base = cfg.port_base if cfg.port_base is not None else free_port_block()
+        port_base = port_base if port_base is not None else free_port_block(n_ports)
         return Netns(cfg, netns.plan(port_base, cfg.netns_subnet, offsets), port_base)
-    port_base = cfg.port_base if cfg.port_base is not None else free_port_block()
+    port_base = port_base if port_base is not None else free_port_block(n_ports)
     return Secure(port_base, cfg.certs_dir) if cfg.secure else Loopback(port_base)
+
+
+def standby_endpoint(port_base: int, host: str = LOOPBACK_HOST) -> str:
+    """Where the standby controller listens: ``tcp/<host>:<port_base + STANDBY_PORT_OFFSET>``."""
+    return f"tcp/{host}:{port_base + STANDBY_PORT_OFFSET}"
 
 
 def router_command(certs: security.CertPaths, port: int, rig: str) -> list[str]:

@@ -77,6 +77,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,8 +87,8 @@ from handover import cpu
 from handover.hosts import netns
 from handover.hosts.link import LinkSpec
 from handover.live import topology
-from handover.live.faults import Fault, FaultInjector
-from handover.live.harness import BaseEnvelope, Harness, build_summary, wait_end
+from handover.live.faults import Fault, FaultInjector, check_faults
+from handover.live.harness import BaseEnvelope, Harness, build_summary, standby_summary, wait_end
 from handover.live.supervisor import ChildExited, Supervisor
 from handover.live.topology import ALIVE_TIMEOUT_S, CLI
 from handover.live.up_config import UpConfig
@@ -96,7 +97,8 @@ from handover.progress import Progress
 from shared import security
 from shared.config import PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
-from shared.processes import SERVICES
+from shared.messages import Authority
+from shared.processes import CONTROLLERS, rig_services
 from shared.records import ControllerRecord, asdict_shallow
 from shared.service_io import AliveWatcher, query_status, stop_on_signals
 
@@ -104,8 +106,8 @@ __all__ = ["THETA_FALLEN_RAD", "UpConfig", "add_arguments", "run", "run_up", "se
 
 log = logging.getLogger("handover.live.up")
 
-STOP_ORDER = ("controller", "vision", "plant")
-"""The controller first (the plant's watchdog or lockstep then holds), vision, the plant last."""
+STOP_ORDER = ("controller", "standby", "vision", "plant")
+"""The controllers first (the plant's watchdog or lockstep then holds), vision, the plant last."""
 
 
 def service_commands(
@@ -115,35 +117,49 @@ def service_commands(
     record_path: Path,
     eval_path: Path,
     session_args: dict[str, list[str]] | None = None,
+    standby_record_path: Path | None = None,
 ) -> dict[str, list[str]]:
     """The command line of each service for this run: every run setting comes from the one file
     ``run_config_path`` (:meth:`RunConfig.write`), so none is re-listed here. ``session_args``:
-    extra session flags per service (the topology's, :meth:`handover.live.topology.Topology.service_session_args`)."""
+    extra session flags per service (the topology's, :meth:`handover.live.topology.Topology.service_session_args`).
+    ``standby_record_path`` given (``--standby``): the standby too, ``handover controller --as standby``
+    writing its own record there."""
     common = ["--port-base", str(port_base), "--rig", rig, "--run-config", str(run_config_path)]
     extra = session_args or {}
-    return {
+    cmds = {
         "plant": [*CLI, "plant", *common, "--await-harness", "--eval-record", str(eval_path), *extra.get("plant", [])],
         "vision": [*CLI, "vision", *common, *extra.get("vision", [])],
         "controller": [*CLI, "controller", *common, "--record", str(record_path), *extra.get("controller", [])],
     }
+    if standby_record_path is not None:
+        standby = ["--as", "standby", *common, "--record", str(standby_record_path), *extra.get("standby", [])]
+        cmds["standby"] = [*CLI, "controller", *standby]
+    return cmds
 
 
 @dataclass(frozen=True)
 class RunFiles:
     """Where one run's files go: ``work`` (the service logs too), the controller's record, the plant's
-    evaluation record, the run configuration every service reads."""
+    evaluation record, the run configuration every service reads, the standby's record (``--standby``)."""
 
     work: Path
     record: Path
     eval: Path
     run_config: Path
+    standby_record: Path
 
     @classmethod
     def prepare(cls, work: Path, run: RunConfig) -> RunFiles:
         """Make ``work``, remove an earlier run's records, write ``run``'s configuration."""
         work.mkdir(parents=True, exist_ok=True)
-        files = cls(work, work / "controller_record.npz", work / "plant_eval.npz", work / "run_config.json")
-        for p in (files.record, files.eval):
+        files = cls(
+            work,
+            work / "controller_record.npz",
+            work / "plant_eval.npz",
+            work / "run_config.json",
+            work / "standby_record.npz",
+        )
+        for p in (files.record, files.eval, files.standby_record):
             if p.exists():
                 p.unlink()
         run.write(files.run_config)
@@ -197,15 +213,18 @@ def _run_in_session(
     progress: Progress,
 ) -> dict:
     """Declare the harness, start the services, run the hand-over, stop the services, build the summary."""
-    harness = Harness(session, rig, cfg.run.period_s, BaseEnvelope.for_scenario(cfg.run.scenario_spec))
+    names = rig_services(cfg.run.standby)
+    controllers = tuple(n for n in CONTROLLERS if n in names)
+    harness = Harness(session, rig, cfg.run.period_s, BaseEnvelope.for_scenario(cfg.run.scenario_spec), controllers)
     watcher = AliveWatcher(session, rig)
     try:
-        sessions = {name: topo.service_session_args(name) for name in SERVICES}
+        sessions = {name: topo.service_session_args(name) for name in names}
+        standby_record = files.standby_record if cfg.run.standby else None
         for name, cmd in service_commands(
-            files.run_config, topo.port_base, rig, files.record, files.eval, sessions
+            files.run_config, topo.port_base, rig, files.record, files.eval, sessions, standby_record
         ).items():
             procs.start(name, topo.command_prefix(name) + cmd)
-        progress.say(f"started {', '.join(SERVICES)} (rig {rig}, {topo.where()})")
+        progress.say(f"started {', '.join(names)} (rig {rig}, {topo.where()})")
         for note in topo.notes(rig):
             progress.say(note)
         injector = FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s)  # started once all are alive
@@ -213,17 +232,18 @@ def _run_in_session(
         topo.close()
         progress.say(f"run ended ({end.reason}); stopping the services")
         extra = query_statuses(session, rig, topo.status_of)
-        statuses = query_statuses(session, rig, SERVICES)
+        statuses = query_statuses(session, rig, names)
         watcher.undeclare()  # nothing of ours decodes (takes the GIL) while the children are stopped
         harness.undeclare()
         procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
         summary, arrays = _summary(cfg, files, harness, end, statuses)
         if cfg.faults:
             summary["faults"] = injector.done
-            summary["controller_fault"] = statuses.get("controller", {}).get("last_fault")
+            for c in controllers:
+                summary[f"{c}_fault"] = statuses.get(c, {}).get("last_fault")
         summary.update(topo.facts(extra))
         if cfg.out_dir is not None and arrays is not None:
-            _write_run_files(cfg.out_dir, cfg.run, files, arrays, summary)
+            _write_run_files(cfg.out_dir, cfg.run, files, arrays, summary, harness.authority_changes)
         return summary
     finally:
         watcher.undeclare()
@@ -241,21 +261,23 @@ def _run_handover(
     progress: Progress,
 ) -> RunEnd:
     """Wait for every service's liveliness, then run the hand-over to its end (:func:`handover.live.harness.wait_end`);
-    a service that exits ends it with its reason (:class:`ChildExited`, also logged)."""
+    a service that exits ends it with its reason (:class:`ChildExited`, also logged), but for a
+    controller the other one covers once the run is under way (:func:`spare_controller`)."""
     t_start = time.monotonic()
+    names = rig_services(cfg.run.standby)
+    spare = spare_controller(procs) if cfg.run.standby else None
 
-    def check() -> None:
-        procs.check(harness.published_fault)
+    def check() -> None:  # once all are alive: a controller the other covers may exit (--standby)
+        procs.check(harness.published_fault, spare)
 
     try:
-        while not watcher.wait_alive(SERVICES, 0.2):
-            check()
+        while not watcher.wait_alive(names, 0.2):
+            procs.check(harness.published_fault)
             if stop.is_set():
                 raise KeyboardInterrupt
             if time.monotonic() - t_start > ALIVE_TIMEOUT_S:
                 raise RuntimeError(
-                    f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: "
-                    f"missing {sorted(set(SERVICES) - watcher.alive())}"
+                    f"services not alive within {ALIVE_TIMEOUT_S:.0f} s: missing {sorted(set(names) - watcher.alive())}"
                 )
         progress.say(f"all services alive after {time.monotonic() - t_start:.2f} s")
         pids = {name: c.proc.pid for name, c in procs.children.items()} | {"harness": None}
@@ -276,12 +298,26 @@ def _run_handover(
         return RunEnd(False, exc.reason)
 
 
+def spare_controller(procs: Supervisor) -> Callable[[str], bool]:
+    """With a standby: whether child ``name``'s exit leaves the run going (:meth:`Supervisor.check`):
+    a controller's, while another controller still runs (a failover gives it all authority; the
+    plant's watchdog is the last line). The plant's, vision's or the last controller's exit ends it."""
+
+    def spare(name: str) -> bool:
+        others = [procs.children[c] for c in CONTROLLERS if c != name and c in procs.children]
+        return name in CONTROLLERS and any(c.running() for c in others)
+
+    return spare
+
+
 def _summary(
     cfg: UpConfig, files: RunFiles, harness: Harness, end: RunEnd, statuses: dict[str, dict]
 ) -> tuple[dict, dict | None]:
-    """The summary's fields every topology has, and the per-tick arrays (None without a controller record)."""
-    if files.record.exists():
-        summary, arrays = build_summary(files.record, files.eval, harness, end.fallen)
+    """The summary's fields every topology has, and the per-tick arrays (None without a controller
+    record); with the standby, who commanded when (:func:`handover.live.harness.standby_summary`)."""
+    controller, record = summary_record(files, harness)
+    if record.exists():
+        summary, arrays = build_summary(record, files.eval, harness, end.fallen, controller)
     else:  # no controller record (a killed controller): what the harness saw itself
         summary, arrays = (
             {
@@ -292,6 +328,8 @@ def _summary(
             None,
         )
     summary["end"] = end.reason
+    if cfg.run.standby:
+        summary.update(standby_summary(files.eval, harness, arrays, statuses.get("plant", {}), controller))
     summary.update(status_fields(statuses))
     summary["host"] = host_verdict(summary, cfg.run)
     summary["cpu_cores"] = cpu.cpu_cores(*end.cpu) if end.cpu is not None else None
@@ -300,13 +338,32 @@ def _summary(
     return summary, arrays
 
 
-def _write_run_files(out_dir: Path, run: RunConfig, files: RunFiles, arrays: dict, summary: dict) -> None:
-    """``--out DIR``: run.npz, run.mcap (with the run configuration and the controller's timing) and
-    summary.json (:func:`handover.tools.mcap_io.write_run`)."""
+def summary_record(files: RunFiles, harness: Harness) -> tuple[str, Path]:
+    """Whose record the summary is built from: the controller that led at the end
+    (:meth:`Harness.leader`) when its record is there, else the first controller's that is (a
+    killed controller writes none), else the primary's (missing)."""
+    paths = {"controller": files.record, "standby": files.standby_record}
+    order = [harness.leader(), *(c for c in harness.controllers if c != harness.leader())]
+    for c in order:
+        if c in paths and paths[c].exists():
+            return c, paths[c]
+    return harness.controllers[0], files.record
+
+
+def _write_run_files(
+    out_dir: Path, run: RunConfig, files: RunFiles, arrays: dict, summary: dict, authority: list[Authority]
+) -> None:
+    """``--out DIR``: run.npz, run.mcap (with the run configuration, the controllers' timing and, with
+    the standby, the Authority changes the harness heard) and summary.json
+    (:func:`handover.tools.mcap_io.write_run`)."""
     from handover.tools.mcap_io import write_run
 
-    timing = asdict_shallow(ControllerRecord.load(files.record).timing)
-    write_run(Path(out_dir), arrays, summary, run, timing)
+    timings = {
+        c: asdict_shallow(ControllerRecord.load(p).timing)
+        for c, p in (("controller", files.record), ("standby", files.standby_record))
+        if p.exists()
+    }
+    write_run(Path(out_dir), arrays, summary, run, timings.get("controller"), timings.get("standby"), authority)
 
 
 STATUS_DEADLINE_S = 6.0
@@ -433,6 +490,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The flags of ``handover up``: the run configuration's, the run's files and output, the
     topology (``--secure``, ``--hosts netns`` and its link), the faults."""
     add_run_arguments(p)
+    p.add_argument(
+        "--swap-at",
+        dest="run_swap_at_s",
+        type=float,
+        default=None,
+        metavar="T",
+        help="with --standby: the plant begins a planned swap to the other controller at sim time T s "
+        "(the same as --swap-at-s)",
+    )
     p.add_argument("--out", type=Path, default=None, help="write run.npz, summary.json and the service logs to DIR")
     p.add_argument("--json", action="store_true", help="print the summary as one line of JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -457,7 +523,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="ACTION:SERVICE@T[+D]",
         help="inject a fault at sim time T s: pause:vision@6+0.15 (SIGSTOP for D s), kill:controller@6, "
-        "restart:plant@6 (repeatable; see handover/live/faults.py)",
+        "restart:plant@6; with --standby also on standby, and a controller's kill or pause does not end "
+        "the run (repeatable; see handover/live/faults.py)",
     )
     _add_hosts_arguments(p.add_argument_group("split across hosts (--hosts netns: root and iproute2 needed)"))
 
@@ -581,7 +648,7 @@ def run(args: argparse.Namespace) -> int:
         out_dir=args.out,
         secure=args.secure,
         certs_dir=args.certs,
-        faults=tuple(Fault.parse(f) for f in args.fault),
+        faults=check_faults(tuple(Fault.parse(f) for f in args.fault), run_config.standby),
         **split_settings(args, run_config.seed),
     )
     logging.basicConfig(

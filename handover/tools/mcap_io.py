@@ -39,7 +39,7 @@ import base64
 import json
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -560,6 +560,8 @@ def write_sim_mcap(
     rig: str = keys.DEFAULT_RIG_NAME,
     progress: Callable[[int, int], None] | None = None,
     timing: dict[str, np.ndarray] | None = None,
+    standby_timing: dict[str, np.ndarray] | None = None,
+    authority: Sequence[Message] = (),
 ) -> dict[str, int]:
     """Write the per-tick record of a run (``RunRecord.arrays()``), its summary and its run
     configuration ``run`` (the ``run_config`` metadata record) as MCAP.
@@ -572,8 +574,10 @@ def write_sim_mcap(
     ``timing`` (a distributed run's per-tick controller figures: ``tick``, ``lateness_us``,
     ``compute_us``, ``joint_age_ms``, ``tip_age_ms``, ``overrun``) adds the controller timing topic
     in ControllerTiming batches, as the live controller publishes them, so ``handover report
-    timing`` reads the file (a batch's time: its last tick x ``run.period_s``). Returns the message
-    count per topic.
+    timing`` reads the file (a batch's time: its last tick x ``run.period_s``); ``standby_timing``
+    the same on the standby's timing topic. ``authority``: the plant's
+    :class:`~shared.messages.Authority` messages, each on the authority topic at its period's time.
+    Returns the message count per topic.
     """
     from handover.metrics import internal_force
     from shared.messages import ControllerState
@@ -619,8 +623,7 @@ def write_sim_mcap(
                 rec.write_scene(float(t[i]), arrays["qpos"][i], t_ns)
             if progress is not None and i % 2000 == 0:
                 progress(i, n)
-        if timing is not None:
-            _write_timing_batches(rec, timing, run.period_s)
+        _write_live_channels(rec, run.period_s, timing, standby_timing, authority)
         end_ns = round(t[-1] * 1e9) if n else 0
         rec.write_json(
             SIM_TOPICS["summary"],
@@ -632,9 +635,28 @@ def write_sim_mcap(
         return dict(rec.counts)
 
 
-def _write_timing_batches(rec: McapRecorder, timing: dict[str, np.ndarray], period_s: float) -> None:
+def _write_live_channels(
+    rec: McapRecorder,
+    period_s: float,
+    timing: dict[str, np.ndarray] | None,
+    standby_timing: dict[str, np.ndarray] | None,
+    authority: Sequence[Message],
+) -> None:
+    """A distributed run's channels of :func:`write_sim_mcap`: each controller's timing batches on
+    its own topic, the Authority messages at their period's time."""
+    if timing is not None:
+        _write_timing_batches(rec, timing, period_s)
+    if standby_timing is not None:
+        _write_timing_batches(rec, standby_timing, period_s, keys.topic("controller_timing", controller="standby"))
+    for a in authority:
+        rec.write(keys.topic("authority"), a, round(getattr(a, "k", 0) * period_s * 1e9))
+
+
+def _write_timing_batches(
+    rec: McapRecorder, timing: dict[str, np.ndarray], period_s: float, topic: str = SIM_TOPICS["timing"]
+) -> None:
     """A run's per-tick controller ``timing`` as ControllerTiming batches of :data:`shared.keys.TIMING_BATCH_TICKS`
-    ticks, each at its last tick x ``period_s`` (s)."""
+    ticks, each at its last tick x ``period_s`` (s), on ``topic`` (the controller's timing topic)."""
     from shared.messages import ControllerTiming
 
     ticks = np.asarray(timing["tick"], dtype=np.int64)
@@ -652,7 +674,7 @@ def _write_timing_batches(rec: McapRecorder, timing: dict[str, np.ndarray], peri
             tip_age_ms=np.asarray(timing["tip_age_ms"][sl], dtype=float),
             overrun=np.asarray(timing["overrun"][sl], dtype=bool),
         )
-        rec.write(SIM_TOPICS["timing"], batch, t_ns)
+        rec.write(topic, batch, t_ns)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -778,14 +800,23 @@ def topic_counts(path: str | Path) -> dict[str, int]:
 
 
 def write_run(
-    out_dir: Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig, timing: dict | None = None
+    out_dir: Path,
+    arrays: dict[str, np.ndarray],
+    summary: dict,
+    run: RunConfig,
+    timing: dict | None = None,
+    standby_timing: dict | None = None,
+    authority: Sequence[Message] = (),
 ) -> None:
     """``DIR/run.npz`` (per-tick arrays, see the README), ``DIR/run.mcap`` (the same as MCAP
     channels, for Foxglove, PlotJuggler and ``handover report``, with the run configuration ``run``;
-    with a distributed run's controller ``timing`` too) and ``DIR/summary.json``."""
+    with a distributed run's controller ``timing`` too, and with the standby its ``standby_timing``
+    and the plant's ``authority`` messages) and ``DIR/summary.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # numpy's stub types **kwds beside its allow_pickle: bool, so a dict of arrays reads as a bool
     np.savez_compressed(out_dir / "run.npz", **arrays)  # type: ignore[arg-type]
-    write_sim_mcap(out_dir / "run.mcap", arrays, summary, run, timing=timing)
+    write_sim_mcap(
+        out_dir / "run.mcap", arrays, summary, run, timing=timing, standby_timing=standby_timing, authority=authority
+    )
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
