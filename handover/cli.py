@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "echo": ("echo", "print the decoded messages on a key expression"),
     "hz": ("hz", "rate, period jitter and gaps of the keys matching a key expression"),
     "status": ("status", "every service's status queryable, side by side"),
+    "swap": ("swap", "ask the plant for a planned swap of controllers by DBF (handover up --standby)"),
     "record": ("record", "record a live rig to MCAP (Foxglove, PlotJuggler, mcap CLI)"),
     "replay": ("replay", "republish an MCAP recording on Zenoh on the original keys"),
     "view": ("view", "the rig in the browser, live or from a recording (needs the [view] extra)"),

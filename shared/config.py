@@ -101,7 +101,7 @@ class RunConfig:
         ("plant", "controller"),
     )
     standby_design: str = _setting(
-        "", "the standby's design: paper | redesign | slow; \"\": the same as design", ("plant", "controller")
+        "", 'the standby\'s design: paper | redesign | slow; "": the same as design', ("plant", "controller")
     )
     swap_at_s: float = _setting(
         -1.0, "the plant begins a planned swap to the other controller at this sim time (s); -1: none", ("plant",)

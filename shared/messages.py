@@ -691,7 +691,9 @@ class Authority(Message):
 
     def _validate(self) -> None:
         if self.swap_k0 >= 0 and self.swap_to in ("", self.active):
-            raise MessageError(f"Authority.swap_to: a swap from {self.active} needs another controller, got {self.swap_to!r}")
+            raise MessageError(
+                f"Authority.swap_to: a swap from {self.active} needs another controller, got {self.swap_to!r}"
+            )
 
 
 @message

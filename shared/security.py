@@ -3,8 +3,8 @@
 Zenoh's own mechanisms, nothing on top:
 
 * **Certificates** (:func:`make_certs`): one CA and one key + certificate per identity of
-  :data:`IDENTITIES` (``plant``, ``vision``, ``controller``, ``router``, ``tool``), ECDSA P-256,
-  CN = the identity; the router's certificate names the hosts it listens on
+  :data:`IDENTITIES` (``plant``, ``vision``, ``controller``, ``standby``, ``operator``, ``router``,
+  ``tool``), ECDSA P-256, CN = the identity; the router's certificate names the hosts it listens on
   (:data:`ROUTER_HOSTS`) in its SAN, which the clients check (``verify_name_on_connect``).
 * **Mutual TLS**: the router listens on ``tls/localhost:PORT`` only and demands a client
   certificate signed by the CA; a process without one cannot open a client session.
@@ -36,11 +36,12 @@ import zenoh
 
 from shared import keys
 from shared.errors import ConfigError
-from shared.processes import SERVICES, TOOLS
+from shared.processes import OPERATOR, SERVICES, TOOLS
 from shared.session import make_config
 
-IDENTITIES: tuple[str, ...] = (*SERVICES, "router", "tool")
-"""Certificate identities (the CN): the three services, the router, and every tool."""
+IDENTITIES: tuple[str, ...] = (*SERVICES, OPERATOR, "router", "tool")
+"""Certificate identities (the CN): the services (the two controllers among them), the operator
+(``handover swap``), the router, and every tool."""
 
 ROUTER_HOST = "localhost"
 """Host of the router's ``tls/`` endpoint; the clients check it against the router's SAN."""

@@ -1,4 +1,6 @@
-"""``handover status``: each service's status queryable, side by side."""
+"""``handover status``: each service's status queryable, side by side: plant, vision and controller
+always, the standby (``handover up --standby``) and the tools when they hold their liveliness token.
+Exit 1 when a service listed gave no answer."""
 
 from __future__ import annotations
 

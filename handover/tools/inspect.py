@@ -24,7 +24,7 @@ from shared import keys
 from shared.arms import Arm
 from shared.errors import MessageError
 from shared.messages import CameraFrame, Message, decode_declared, parse_encoding
-from shared.processes import SERVICES
+from shared.processes import CORE_SERVICES
 from shared.rt import percentiles
 from shared.service_io import query_status
 
@@ -252,7 +252,7 @@ def survey_keys(
             LiveKey(
                 k,
                 ",".join(sorted(tr.types)),
-                r.publisher if r else "?",
+                _publisher(k, r),
                 stats.rate_hz,
                 r.rate_hz() if r else None,
                 tr.count,
@@ -267,6 +267,14 @@ def survey_keys(
         "queryables": [keys.status_key(s, rig) for s in alive],
         "keys": live,
     }
+
+
+def _publisher(key_expr: str, r: keys.KeyRow | None) -> str:
+    """Who puts on ``key_expr``: its row's publisher, for a per-controller row the controller of the key
+    (``standby/arm1/torque_cmd`` -> ``standby``); ``?`` for a key of no row."""
+    if r is None:
+        return "?"
+    return keys.controller_of(key_expr) if r.per_controller else r.publisher
 
 
 def summarise_message(msg: Message) -> dict[str, Any]:
@@ -311,8 +319,9 @@ def format_echo(key_expr: str, d: dict[str, Any]) -> str:
 
 
 def status_all(session: zenoh.Session, rig: str, timeout_s: float = 2.0) -> dict[str, dict[str, Any]]:
-    """Status answer of every rig service and every other alive tool (``{"error": ...}`` if none)."""
-    names = list(SERVICES) + [s for s in alive_tokens(session, rig) if s not in SERVICES]
+    """Status answer of every core service (:data:`~shared.processes.CORE_SERVICES`) and of every other
+    alive process, the standby (``handover up --standby``) and the tools (``{"error": ...}`` if none)."""
+    names = list(CORE_SERVICES) + [s for s in alive_tokens(session, rig) if s not in CORE_SERVICES]
     out: dict[str, dict[str, Any]] = {}
     for s in names:
         try:

@@ -43,6 +43,7 @@ from handover.tools.mcap_io import (
 from shared import keys
 from shared.config import DEFAULTS
 from shared.errors import ConfigError
+from shared.processes import CONTROLLERS
 from shared.rt import percentiles
 
 if TYPE_CHECKING:
@@ -136,11 +137,33 @@ def timing_thresholds(
     return replace(base, period_s=run.period_s)
 
 
-def load_timing(path: str | Path) -> dict[str, np.ndarray]:
-    """All ControllerTiming batches of a recording concatenated in tick order: (n,) arrays."""
+def controller_of_topic(topic: str) -> str:
+    """The controller whose per-controller topic this is (``/standby/timing`` -> ``standby``; the first
+    controller for a topic of no per-controller row)."""
+    try:
+        return keys.controller_of(keys.key_for_topic(topic, "RIG"))
+    except ConfigError:
+        return CONTROLLERS[0]
+
+
+def load_timings(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
+    """Each controller's ControllerTiming batches of a recording, concatenated in tick order: controller
+    -> (n,) arrays, in :data:`shared.processes.CONTROLLERS` order; ConfigError when there are none."""
     batches = _topics_of_type(Path(path), "ControllerTiming")
     if not batches:
         raise ConfigError(f"{path}: no ControllerTiming channel (record {keys.topic('controller_timing')})")
+    by: dict[str, list[Recorded]] = {}
+    for b in batches:
+        by.setdefault(controller_of_topic(b.topic), []).append(b)
+    return {c: _concat_timing(by[c]) for c in CONTROLLERS if c in by}
+
+
+def load_timing(path: str | Path) -> dict[str, np.ndarray]:
+    """The ControllerTiming batches of the recording's first controller (:func:`load_timings`)."""
+    return next(iter(load_timings(path).values()))
+
+
+def _concat_timing(batches: list[Recorded]) -> dict[str, np.ndarray]:
     names = ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun")
     out = {n: np.concatenate([np.asarray(b.obj[n]) for b in batches]) for n in names}
     out["tick"] = out["tick"].astype(np.int64)
@@ -226,16 +249,34 @@ def timing_report(
 ) -> dict[str, Any]:
     """Write ``timing_hist.png``, ``timing_series.png``, ``timing_summary.json``, ``timing.md`` to ``out_dir``.
     ``th`` None: the default thresholds at the recording's own period (:func:`timing_thresholds`). The
-    summary gains ``run_config``: the recording's run configuration (None if it carries none)."""
+    figures and plots are of the recording's first controller (``controller``); ``controllers`` gives
+    every controller found (the standby's too, ``handover up --standby``) in one line each: ticks,
+    lateness and compute p99, deadline misses, verdict. The summary gains ``run_config``: the
+    recording's run configuration (None if it carries none)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda s: None)
     say(f"reading {path}")
     th = timing_thresholds(path) if th is None else th
-    t = load_timing(path)
+    timings = load_timings(path)
+    name, t = next(iter(timings.items()))
     run = read_run_config(path)
-    s = {**timing_summary(t, th), "run_config": run.as_dict() if run is not None else None}
+    s = {
+        **timing_summary(t, th),
+        "controller": name,
+        "controllers": {c: _controller_line(timing_summary(tc, th)) for c, tc in timings.items()},
+        "run_config": run.as_dict() if run is not None else None,
+    }
     say(f"{s['ticks']} ticks; plotting")
+    _plot_timing(out_dir, t, s, th)
+    (out_dir / "timing_summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    (out_dir / "timing.md").write_text(_timing_markdown(path, s))
+    say(f"wrote {out_dir}")
+    return s
+
+
+def _plot_timing(out_dir: Path, t: dict[str, np.ndarray], s: dict[str, Any], th: TimingThresholds) -> None:
+    """``timing_hist.png`` and ``timing_series.png`` of one controller's timing ``t`` (its summary ``s``)."""
     plt = _plt()
     period_us = th.period_s * 1e6
     t_s = t["tick"] * th.period_s
@@ -279,10 +320,32 @@ def timing_report(
     fig.savefig(out_dir / "timing_series.png", dpi=110)
     plt.close(fig)
 
-    (out_dir / "timing_summary.json").write_text(json.dumps(s, indent=2) + "\n")
-    (out_dir / "timing.md").write_text(_timing_markdown(path, s))
-    say(f"wrote {out_dir}")
-    return s
+
+def _controller_line(s: dict[str, Any]) -> dict[str, Any]:
+    """One controller's line of the timing report (:func:`timing_summary` ``s``)."""
+    return {
+        "ticks": s["ticks"],
+        "lateness_p99_us": s["lateness_us"]["p99"],
+        "compute_p99_us": s["compute_us"]["p99"],
+        "deadline_misses": s["deadline_misses"],
+        "verdict": s["verdict"],
+    }
+
+
+def _controllers_markdown(s: dict[str, Any]) -> list[str]:
+    """The per-controller table of the timing report (every controller the recording holds)."""
+    lines = [
+        f"Controllers in the recording (the figures above: {s.get('controller', 'controller')}):",
+        "",
+        "| controller | ticks | lateness p99 [us] | compute p99 [us] | deadline misses | verdict |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c, x in s.get("controllers", {}).items():
+        lines.append(
+            f"| {c} | {x['ticks']} | {_fmt(x['lateness_p99_us'])} | {_fmt(x['compute_p99_us'])} | "
+            f"{x['deadline_misses']} | {x['verdict']} |"
+        )
+    return [*lines, ""]
 
 
 def _timing_markdown(path: str | Path, s: dict[str, Any]) -> str:
@@ -315,6 +378,7 @@ def _timing_markdown(path: str | Path, s: dict[str, Any]) -> str:
             f"| {c['check']} | {_fmt(c['value'], digits)} {c['unit']} | {c['warn']} | {c['error']} | {c['level']} |"
         )
     lines += ["", f"Deadline misses: {s['deadline_misses']} (flagged overruns {s['overruns_flagged']}).", ""]
+    lines += _controllers_markdown(s)
     if s["miss_times_s"]:
         lines.append("Times of the first misses [s]: " + ", ".join(f"{x:.3f}" for x in s["miss_times_s"]))
         lines.append("")
@@ -332,22 +396,25 @@ def load_run(path: str | Path) -> dict[str, Any]:
     ``metadata`` and ``run_config`` (its run configuration as a dict; None if it carries none).
 
     ``t_s`` (n,), ``p_base_m`` (n, 3), ``theta_rad`` (n, 2), ``f_meas_N`` (n, 2, 3) (hand
-    forces on the base, truth), ``rho`` (n, 2) and ``phase`` (n,) (the newest controller
-    state at or before each truth sample), ``holding`` (n, 2), ``f_int_N`` (n, 2)
-    (:func:`handover.metrics.internal_force`). Needs the ground-truth channel (GroundTruth or
-    the in-process SimGroundTruth) and the controller state channel.
+    forces on the base, truth), ``rho`` (n, 2) and ``phase`` (n,) (the newest state, at or before each
+    truth sample, of the controller that led then: :func:`leader_states`), ``holding`` (n, 2),
+    ``f_int_N`` (n, 2) (:func:`handover.metrics.internal_force`), ``sigma`` (n, 2) or None: the shares
+    of controller and standby the plant applied (:func:`sigma_of`). Needs the ground-truth channel
+    (GroundTruth or the in-process SimGroundTruth) and a controller state channel.
     """
     path = Path(path)
-    gt, st = [], []
+    gt, states, auths = [], {}, []
     for r in iter_recorded(path):
         if r.topic.endswith(keys.topic("ground_truth")):
             gt.append(r.obj)
         elif r.message_type == "ControllerState":
-            st.append(r.obj)
-    if not gt or not st:
+            states.setdefault(controller_of_topic(r.topic), []).append(r.obj)
+        elif r.message_type == "Authority":
+            auths.append(r.obj)
+    if not gt or not states:
         raise ConfigError(
             f"{path}: needs {keys.topic('ground_truth')} and {keys.topic('controller_state')} channels "
-            f"(found {len(gt)} and {len(st)} messages)"
+            f"(found {len(gt)} and {sum(len(v) for v in states.values())} messages)"
         )
     t = np.array([g["t_sim_s"] for g in gt])
     f_meas = np.array([g["f_W_hand"] for g in gt], dtype=np.float64)
@@ -355,25 +422,84 @@ def load_run(path: str | Path) -> dict[str, Any]:
         holding = np.array([g["holding"] for g in gt], dtype=bool)
     else:  # live GroundTruth: a hand's weld force is exactly zero while it is open
         holding = np.linalg.norm(f_meas, axis=2) > 0.0
-    t_state = np.array([s["t_sim_s"] for s in st])
-    order = np.argsort(t_state, kind="stable")
-    t_state = t_state[order]
-    idx = np.clip(np.searchsorted(t_state, t + 1e-9, side="right") - 1, 0, len(st) - 1)
-    rho_all = np.array([st[i]["rho"] for i in order], dtype=np.float64)
-    phase_all = np.array([st[i]["phase"] for i in order])
-    rho = rho_all[idx]
+    run_config = _run_config_dict(path)
+    period_s = float((run_config or {}).get("period_s", DEFAULTS.period_s))
+    rho, phase = leader_states(t, states, auths, period_s)
     return {
         "t_s": t,
         "p_base_m": np.array([g["p_W_base"] for g in gt], dtype=np.float64),
         "theta_rad": np.array([g["theta"] for g in gt], dtype=np.float64),
         "f_meas_N": f_meas,
         "rho": rho,
-        "phase": phase_all[idx],
+        "phase": phase,
         "holding": holding,
         "f_int_N": internal_force(f_meas, rho),
+        "sigma": sigma_of(t, gt, auths, period_s),
         "metadata": read_metadata(path),
-        "run_config": _run_config_dict(path),
+        "run_config": run_config,
     }
+
+
+def _newest_at(t_samples: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Per time of ``t``, the index of the newest of the sorted ``t_samples`` at or before it (-1: none)."""
+    return np.searchsorted(t_samples, t + 1e-9, side="right") - 1
+
+
+def leaders_at(t: np.ndarray, auths: list[dict[str, Any]], period_s: float) -> np.ndarray:
+    """(n,) the controller that led at each time of ``t`` by the recorded Authority messages (JSON,
+    from period ``k`` on); the first controller before any and in a recording without any."""
+    out = np.full(t.size, CONTROLLERS[0], dtype=object)
+    if auths:
+        a = sorted(auths, key=lambda x: x["k"])
+        j = _newest_at(np.array([x["k"] * period_s for x in a]), t)
+        out[j >= 0] = np.array([x["active"] for x in a], dtype=object)[j[j >= 0]]
+    return out
+
+
+def leader_states(
+    t: np.ndarray, states: dict[str, list[dict[str, Any]]], auths: list[dict[str, Any]], period_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``rho`` (n, 2) and ``phase`` (n,) at each time of ``t``: the newest ControllerState (JSON, per
+    controller) at or before it of the controller that led then (:func:`leaders_at`), of the first
+    controller with states when the leader has none."""
+    rho, phase = np.zeros((t.size, 2)), np.full(t.size, "", dtype=object)
+    who = leaders_at(t, auths, period_s)
+    who[~np.isin(who, list(states))] = next(iter(states))
+    for c, st in states.items():
+        order = sorted(range(len(st)), key=lambda i: st[i]["t_sim_s"])
+        t_state = np.array([st[i]["t_sim_s"] for i in order])
+        mine = who == c
+        idx = np.clip(_newest_at(t_state, t[mine]), 0, len(st) - 1)
+        rho[mine] = np.array([st[i]["rho"] for i in order], dtype=np.float64)[idx]
+        phase[mine] = np.array([st[i]["phase"] for i in order], dtype=object)[idx]
+    return rho, phase.astype(str)
+
+
+def sigma_of(
+    t: np.ndarray, gt: list[dict[str, Any]], auths: list[dict[str, Any]], period_s: float
+) -> np.ndarray | None:
+    """(n, 2) the shares of :data:`~shared.processes.CONTROLLERS` applied at each time of ``t``: the
+    plant's own record (the ground truth's ``sigma``, written by ``handover up --standby --out``), else
+    as the recorded Authority messages say (:func:`shared.authority.swap_schedule` of a swap under way);
+    None when the recording has neither (a run without the standby)."""
+    if "sigma" in gt[0]:
+        return np.array([g["sigma"] for g in gt], dtype=np.float64)
+    if not auths:
+        return None
+    from shared.authority import swap_schedule
+
+    a = sorted(auths, key=lambda x: x["k"])
+    j = _newest_at(np.array([x["k"] * period_s for x in a]), t)
+    out = np.zeros((t.size, len(CONTROLLERS)))
+    out[:, 0] = 1.0  # before the plant's first word the controller holds all
+    for i in np.nonzero(j >= 0)[0]:
+        x = a[j[i]]
+        shares = {x["active"]: 1.0}
+        if x["swap_k0"] >= 0:
+            s_from, s_to = swap_schedule(x["swap_k0"], x["omega"], period_s).shares(round(t[i] / period_s))
+            shares = {x["active"]: s_from, x["swap_to"]: s_to}
+        out[i] = [shares.get(c, 0.0) for c in CONTROLLERS]
+    return out
 
 
 def _run_config_dict(path: Path) -> dict[str, Any] | None:
@@ -392,7 +518,8 @@ def phase_spans(t: np.ndarray, phase: np.ndarray) -> list[tuple[str, float, floa
 
 
 def handover_numbers(run: dict[str, Any]) -> dict[str, Any]:
-    """The run's figures: max |theta|, internal force over the two-hand phase, phase start times."""
+    """The run's figures: max |theta|, internal force over the two-hand phase, phase start times, and
+    ``sigma_end`` (the controllers' shares at the end; None without them)."""
     both = run["holding"].all(axis=1)
     f_int = np.linalg.norm(run["f_int_N"], axis=1)
     t = run["t_s"]
@@ -405,6 +532,7 @@ def handover_numbers(run: dict[str, Any]) -> dict[str, Any]:
         "two_hand_samples": int(both.sum()),
         "base_travel_m": float(np.linalg.norm(run["p_base_m"][-1, :2] - run["p_base_m"][0, :2])),
         "phase_start_s": {p: round(a, 4) for p, a, _ in phase_spans(t, run["phase"])},
+        "sigma_end": None if run.get("sigma") is None else [round(float(x), 6) for x in run["sigma"][-1]],
     }
 
 
@@ -414,7 +542,9 @@ _PANELS = (
     "(c) force of each arm [N]",
     "(d) internal force [N]",
     "(e) switching parameters rho",
+    "(f) controller shares sigma",
 )
+"""The panels: a-e the paper's, f the shares of the two controller processes (a run with the standby)."""
 
 
 def _plot_run(axes: Sequence[Axes], run: dict[str, Any], title: str) -> None:
@@ -432,6 +562,11 @@ def _plot_run(axes: Sequence[Axes], run: dict[str, Any], title: str) -> None:
     axes[4].plot(t, run["rho"][:, 0], label="rho1 (arm 1)")
     axes[4].plot(t, run["rho"][:, 1], label="rho2 (arm 2)")
     axes[4].set_ylim(-0.05, 1.05)
+    if len(axes) > 5 and run.get("sigma") is not None:
+        for i, c in enumerate(CONTROLLERS):
+            axes[5].plot(t, run["sigma"][:, i], label=f"sigma {c}")
+    if len(axes) > 5:
+        axes[5].set_ylim(-0.05, 1.05)
     spans = phase_spans(t, run["phase"])
     for ax, label in zip(axes, _PANELS):
         ax.set_ylabel(label, fontsize=7)
@@ -477,13 +612,14 @@ def handover_report(
         numbers.append(handover_numbers(runs[-1]))
     plt = _plt()
     say("plotting")
-    fig, axes = plt.subplots(5, 1, figsize=(8, 11), sharex=True)
+    rows = 6 if any(r["sigma"] is not None for r in runs) else 5  # sigma beside rho: panel f
+    fig, axes = plt.subplots(rows, 1, figsize=(8, 11 + 2 * (rows - 5)), sharex=True)
     _plot_run(axes, runs[0], _run_title(paths[0], runs[0], numbers[0]))
     fig.tight_layout()
     fig.savefig(out_dir / "handover.png", dpi=110)
     plt.close(fig)
     if compare is not None:
-        fig, axes = plt.subplots(5, 2, figsize=(14, 11), sharex="col", sharey="row")
+        fig, axes = plt.subplots(rows, 2, figsize=(14, 11 + 2 * (rows - 5)), sharex="col", sharey="row")
         for j in range(2):
             _plot_run(axes[:, j], runs[j], _run_title(paths[j], runs[j], numbers[j]))
         fig.tight_layout()
