@@ -41,7 +41,7 @@ from shared import keys, security
 from shared.arms import ARMS, Arm
 from shared.errors import ConfigError
 from shared.messages import GripCommand, TipEstimate
-from shared.processes import SERVICES, TOOLS
+from shared.processes import CONTROLLERS, CORE_SERVICES, OPERATOR, SERVICES, TOOLS
 from shared.service_io import AliveWatcher, Presence, query_status
 
 sys.path.insert(0, str(ROOT / "tests"))
@@ -118,23 +118,27 @@ def test_certs_command_exits_2_on_a_second_run(tmp_path, capsys):
 def test_put_rights_follow_the_wiring_tables_publisher_column():
     rig = "r0"
     rights = security.put_rights(rig)
-    assert set(rights) == {"plant", "vision", "controller", "tool"}
+    assert set(rights) == {"plant", "vision", "controller", "standby", OPERATOR, "tool"}
     p = keys.prefix(rig)
-    assert all(k.startswith(p + "controller/") for k in rights["controller"])
+    for controller in CONTROLLERS:  # each controller commands on its own keys only
+        assert all(k.startswith(p + controller + "/") for k in rights[controller])
+        assert keys.key_all_arms("torque_cmd", rig, controller) in rights[controller]
+        assert keys.key_all_arms("grip_cmd", rig, controller) in rights[controller]
     assert all(k.startswith((p + "plant/", p + "eval/")) for k in rights["plant"])
     assert all(k.startswith(p + "vision/") for k in rights["vision"])
-    assert keys.key_all_arms("torque_cmd", rig) in rights["controller"]
-    assert keys.key_all_arms("grip_cmd", rig) in rights["controller"]
     assert keys.key("ground_truth", rig) in rights["plant"]
+    assert rights[OPERATOR] == (keys.key("swap_request", rig),)  # the operator asks for swaps, nothing else
     # the tools put only the benchmark's raw keys, never a command
     assert set(rights["tool"]) == {keys.key("bench_ping", rig), keys.key("bench_pong", rig)}
     every_put = {k for kes in rights.values() for k in kes}
     for r in keys.WIRING:
         if r.kind in ("pub", "raw"):
-            ke = keys.key_all_arms(r.name, rig) if r.per_arm else keys.key(r.name, rig)
-            owners = [i for i, kes in rights.items() if ke in kes]
-            assert owners == [security.identity_of(r.publisher)], (r.name, owners)
-    assert len(every_put) == sum(1 for r in keys.WIRING if r.kind in ("pub", "raw"))
+            for process in r.publishers:
+                ctl = process if r.per_controller else None
+                ke = keys.key_all_arms(r.name, rig, ctl) if r.per_arm else keys.key(r.name, rig, controller=ctl)
+                owners = [i for i, kes in rights.items() if ke in kes]
+                assert owners == [security.identity_of(process)], (r.name, owners)
+    assert len(every_put) == sum(len(r.publishers) for r in keys.WIRING if r.kind in ("pub", "raw"))
 
 
 def test_acl_denies_by_default_and_grants_puts_only_by_certificate():
@@ -181,12 +185,14 @@ def _may(acl: dict, identity: str, message: str, key_expr: str) -> bool:
 
 
 def _concrete_keys(rig: str) -> dict[str, str]:
-    """Every concrete key of the wiring table for ``rig`` (each arm, each service) -> its row's name."""
+    """Every concrete key of the wiring table for ``rig`` (each arm, each service, each controller) ->
+    its row's name."""
     out = {}
     for r in keys.WIRING:
         for arm in ARMS if r.per_arm else (None,):
             for service in SERVICES if r.per_service else (None,):
-                out[keys.key(r.name, rig, arm=arm, service=service)] = r.name
+                for ctl in CONTROLLERS if r.per_controller else (None,):
+                    out[keys.key(r.name, rig, arm=arm, service=service, controller=ctl)] = r.name
     return out
 
 
@@ -196,10 +202,15 @@ def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_pu
     or naming another process's key fails here, with no router."""
     rig = "r0"
     acl = security.acl_json(rig)
-    puts = [r for r in keys.WIRING if r.kind in ("pub", "raw")]
-    assert all(r.publisher in SERVICES + TOOLS for r in puts)
-    publisher = {r.name: r.publisher if r.publisher in SERVICES else "tool" for r in puts}  # tools share one
+    puts = {r.name for r in keys.WIRING if r.kind in ("pub", "raw")}
+    assert all(p in (*SERVICES, *TOOLS, OPERATOR) for r in keys.WIRING if r.name in puts for p in r.publishers)
     table = _concrete_keys(rig)
+    # who puts on each concrete key: its row's publisher, a per-controller key's own controller; tools share one
+    publisher = {
+        k: security.identity_of(keys.controller_of(k) if keys.row(name).per_controller else keys.row(name).publisher)
+        for k, name in table.items()
+        if name in puts
+    }
     strangers = [
         "handover/r0/controller/arm1/anything",
         "handover/r0/vision/tip_estimate/x",
@@ -207,9 +218,9 @@ def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_pu
         keys.key("torque_cmd", "r1", arm=Arm.ARM1),
         keys.key("tip_estimate", "r1"),
     ]
-    for identity in ("plant", "vision", "controller", "tool", "router", "nobody"):
+    for identity in ("plant", "vision", "controller", "standby", OPERATOR, "tool", "router", "nobody"):
         got = {k for k in list(table) + strangers if _may_put(acl, identity, k)}
-        want = {k for k, name in table.items() if publisher.get(name) == identity}
+        want = {k for k in table if publisher.get(k) == identity}
         assert got == want, (identity, sorted(got ^ want))
     # the cases the ACL exists for, spelled out
     for arm in ARMS:
@@ -558,7 +569,7 @@ def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
     ):
         assert field in got, field
     assert got["rejected"] == {"plant": 0, "vision": 0, "controller": 0}
-    assert set(got["cpu_cores"]) == {*SERVICES, "router", "harness", "total"}
+    assert set(got["cpu_cores"]) == {*CORE_SERVICES, "router", "harness", "total"}
     sec = got["security"]
     assert sec["mtls"] is True and sec["acl"] is True and sec["default_permission"] == "deny"
     assert sec["router"].startswith("tls/localhost:")

@@ -42,7 +42,7 @@ from handover.sim import SimConfig
 from handover.tools.mcap_io import read_model_error, read_run_config
 from shared.config import DEFAULTS, RunConfig
 from shared.messages import GroundTruth
-from shared.processes import SERVICES
+from shared.processes import CORE_SERVICES
 from shared.scenario import scenario as named_scenario
 
 sys.path.insert(0, str(ROOT / "tests"))
@@ -73,7 +73,7 @@ def test_fallen_threshold_is_the_simulations():
 def assert_run_figures(got: dict) -> None:
     """cpu_cores of every process and their total, and the camera's frame rate, in a summary."""
     cores = got["cpu_cores"]
-    assert set(cores) == {*SERVICES, "harness", "total"}, cores
+    assert set(cores) == {*CORE_SERVICES, "harness", "total"}, cores
     for name, value in cores.items():
         assert 0.0 < value < CPU_CORES_MAX, (name, cores)
     assert cores["total"] == pytest.approx(sum(v for n, v in cores.items() if n != "total"), abs=2e-3)

@@ -27,7 +27,7 @@ from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_conf
 from shared import keys
 from shared.arms import ARMS
 from shared.errors import ConfigError
-from shared.processes import SERVICES
+from shared.processes import CONTROLLERS, CORE_SERVICES, SERVICES
 from shared.service_io import AliveWatcher, Ports, query_status
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -55,11 +55,11 @@ def test_running_services_declare_exactly_their_rows(tmp_path):
     base, rig = free_port_block(3), unique_rig()
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
         watcher = AliveWatcher(session, rig)
-        for service in SERVICES:
+        for service in CORE_SERVICES:
             procs.start(service, [sys.executable, "-m", "handover.cli", service, *session_args(base, rig)], ENV)
-        assert watcher.wait_alive(SERVICES, START_TIMEOUT_S), watcher.alive()
+        assert watcher.wait_alive(CORE_SERVICES, START_TIMEOUT_S), watcher.alive()
         # 1. each service's own account of what it declared
-        for service in SERVICES:
+        for service in CORE_SERVICES:
             declared = query_status(session, service, rig)["declared"]
             assert declared["subscribes"] == sorted(r.name for r in keys.subscriptions_of(service)), service
             assert declared["publishes"] == sorted(r.name for r in keys.publications_of(service)), service
@@ -67,7 +67,7 @@ def test_running_services_declare_exactly_their_rows(tmp_path):
         for row in keys.WIRING:
             if row.kind != "pub":
                 continue
-            want = any(s in SERVICES for s in row.subscribers)
+            want = any(s in CORE_SERVICES for s in row.subscribers)
             for key_expr in _keys_of(row, rig):
                 pub = session.declare_publisher(key_expr)
                 try:
@@ -98,17 +98,21 @@ def test_ports_refuse_a_key_the_table_does_not_give_the_process(tmp_path):
 
 
 def test_every_key_of_the_table_parses_back_to_its_row_and_chunks():
-    """row_of / arm_of / service_of invert key(): every row, both arms, every service, two rigs."""
+    """row_of / arm_of / service_of / controller_of invert key(): every row, both arms, every service,
+    both controllers, two rigs."""
     for row in keys.WIRING:
         for arm in ARMS if row.per_arm else (None,):
             for service in SERVICES if row.per_service else (None,):
-                key_expr = keys.key(row.name, "rigA", arm=arm, service=service)
-                assert keys.row_of(key_expr) is row, key_expr
-                assert keys.row_of(key_expr, "rigA") is row and keys.row_of(key_expr, "rigB") is None
-                if arm is not None:
-                    assert keys.arm_of(key_expr) == arm
-                if service is not None:
-                    assert keys.service_of(key_expr) == service
+                for controller in CONTROLLERS if row.per_controller else (None,):
+                    key_expr = keys.key(row.name, "rigA", arm=arm, service=service, controller=controller)
+                    assert keys.row_of(key_expr) is row, key_expr
+                    assert keys.row_of(key_expr, "rigA") is row and keys.row_of(key_expr, "rigB") is None
+                    if arm is not None:
+                        assert keys.arm_of(key_expr) == arm
+                    if service is not None:
+                        assert keys.service_of(key_expr) == service
+                    if controller is not None:
+                        assert keys.controller_of(key_expr) == controller
     assert keys.row_of("handover/rigA/plant/fault").name == "plant_fault"
     assert keys.row_of("handover/rigA/controller/arm3/torque_cmd") is None  # no such arm
     assert keys.row_of("handover/rigA/plant/nothing") is None

@@ -48,13 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="the controller to hand authority to (default: the one not leading)",
     )
-    p.add_argument(
-        "--omega",
-        type=float,
-        default=DEFAULTS.swap_omega,
-        metavar="W",
-        help=f"Omega_12 of the swap's Double Bracket Flow, 1/s (default {DEFAULTS.swap_omega:g}: the paper's)",
-    )
+    omega_help = f"Omega_12 of the swap's Double Bracket Flow, 1/s (default {DEFAULTS.swap_omega:g}: the paper's)"
+    p.add_argument("--omega", type=float, default=DEFAULTS.swap_omega, metavar="W", help=omega_help)
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="seconds to wait for the plant (default 5)")
     p.add_argument(
         "--certs",

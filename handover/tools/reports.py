@@ -403,7 +403,9 @@ def load_run(path: str | Path) -> dict[str, Any]:
     (GroundTruth or the in-process SimGroundTruth) and a controller state channel.
     """
     path = Path(path)
-    gt, states, auths = [], {}, []
+    gt: list[dict[str, Any]] = []
+    states: dict[str, list[dict[str, Any]]] = {}
+    auths: list[dict[str, Any]] = []
     for r in iter_recorded(path):
         if r.topic.endswith(keys.topic("ground_truth")):
             gt.append(r.obj)
@@ -414,7 +416,7 @@ def load_run(path: str | Path) -> dict[str, Any]:
     if not gt or not states:
         raise ConfigError(
             f"{path}: needs {keys.topic('ground_truth')} and {keys.topic('controller_state')} channels "
-            f"(found {len(gt)} and {sum(len(v) for v in states.values())} messages)"
+            f"(found {len(gt)} and {sum(map(len, states.values()))} messages)"
         )
     t = np.array([g["t_sim_s"] for g in gt])
     f_meas = np.array([g["f_W_hand"] for g in gt], dtype=np.float64)
