@@ -363,7 +363,10 @@ def _write_run_files(
         for c, p in (("controller", files.record), ("standby", files.standby_record))
         if p.exists()
     }
-    write_run(Path(out_dir), arrays, summary, run, timings.get("controller"), timings.get("standby"), authority)
+    controller = summary.get("summary_from", "controller")  # whose record the arrays are
+    write_run(
+        Path(out_dir), arrays, summary, run, timings.get("controller"), timings.get("standby"), authority, controller
+    )
 
 
 STATUS_DEADLINE_S = 6.0

@@ -562,6 +562,7 @@ def write_sim_mcap(
     timing: dict[str, np.ndarray] | None = None,
     standby_timing: dict[str, np.ndarray] | None = None,
     authority: Sequence[Message] = (),
+    controller: str = keys.PRIMARY_CONTROLLER,
 ) -> dict[str, int]:
     """Write the per-tick record of a run (``RunRecord.arrays()``), its summary and its run
     configuration ``run`` (the ``run_config`` metadata record) as MCAP.
@@ -577,10 +578,10 @@ def write_sim_mcap(
     timing`` reads the file (a batch's time: its last tick x ``run.period_s``); ``standby_timing``
     the same on the standby's timing topic. ``authority``: the plant's
     :class:`~shared.messages.Authority` messages, each on the authority topic at its period's time.
-    Returns the message count per topic.
+    ``controller``: whose outputs ``arrays`` are (a run with the standby: the one that led at the end),
+    the state channel being its topic. Returns the message count per topic.
     """
     from handover.metrics import internal_force
-    from shared.messages import ControllerState
 
     missing = [name for name in _SIM_REQUIRED if name not in arrays]
     if missing:
@@ -589,36 +590,13 @@ def write_sim_mcap(
     n = t.size
     extra = [name for name, v in arrays.items() if name not in _SIM_REQUIRED and np.ndim(v) >= 1 and len(v) == n]
     f_int = internal_force(arrays["f_meas_N"], arrays["rho"])
+    state_topic = keys.topic("controller_state", controller=controller)
     with McapRecorder(path, rig, source="simulate", flush_interval_s=1e9, run=run) as rec:
         for i in range(n):
             t_ns = round(t[i] * 1e9)
-            state = ControllerState(
-                seq=i,
-                t_sim_s=float(t[i]),
-                t_mono_ns=t_ns,
-                k=i,
-                phase=str(arrays["phase"][i]),
-                rho=arrays["rho"][i],
-                f_W_hand=arrays["f_cmd_N"][i],
-                theta_hat=arrays["theta_hat_rad"][i],
-                p_W_base_hat=arrays["p_base_hat_m"][i],
-                fault="",
-            )
-            rec.write(SIM_TOPICS["state"], state, t_ns)
-            gt = {
-                "t_sim_s": float(t[i]),
-                "k": i,
-                "p_W_base": arrays["p_base_m"][i].tolist(),
-                "theta": arrays["theta_rad"][i].tolist(),
-                "f_W_hand": arrays["f_meas_N"][i].tolist(),
-                "f_int_xy": f_int[i].tolist(),
-                "holding": [bool(x) for x in arrays["holding"][i]],
-            }
-            for name in extra:
-                gt[name] = arrays[name][i].tolist()
-            rec.write_json(
-                SIM_TOPICS["ground_truth"], SIM_GROUND_TRUTH_SCHEMA["title"], SIM_GROUND_TRUTH_SCHEMA, gt, t_ns
-            )
+            rec.write(state_topic, _sim_state(arrays, i, t_ns), t_ns)
+            gt, schema = _sim_ground_truth(arrays, i, f_int, extra), SIM_GROUND_TRUTH_SCHEMA
+            rec.write_json(SIM_TOPICS["ground_truth"], schema["title"], schema, gt, t_ns)
             if "qpos" in arrays and i % SIM_SCENE_EVERY_TICKS == 0:
                 rec.write_scene(float(t[i]), arrays["qpos"][i], t_ns)
             if progress is not None and i % 2000 == 0:
@@ -633,6 +611,40 @@ def write_sim_mcap(
             end_ns,
         )
         return dict(rec.counts)
+
+
+def _sim_state(arrays: dict[str, np.ndarray], i: int, t_ns: int) -> Message:
+    """Tick ``i`` of ``arrays`` as a ControllerState (``t_mono_ns``: the sim time, ``t_ns``)."""
+    from shared.messages import ControllerState
+
+    return ControllerState(
+        seq=i,
+        t_sim_s=float(arrays["t_s"][i]),
+        t_mono_ns=t_ns,
+        k=i,
+        phase=str(arrays["phase"][i]),
+        rho=arrays["rho"][i],
+        f_W_hand=arrays["f_cmd_N"][i],
+        theta_hat=arrays["theta_hat_rad"][i],
+        p_W_base_hat=arrays["p_base_hat_m"][i],
+        fault="",
+    )
+
+
+def _sim_ground_truth(arrays: dict[str, np.ndarray], i: int, f_int: np.ndarray, extra: list[str]) -> dict[str, Any]:
+    """Tick ``i`` of ``arrays`` as a SimGroundTruth object, the ``extra`` arrays passed through."""
+    gt = {
+        "t_sim_s": float(arrays["t_s"][i]),
+        "k": i,
+        "p_W_base": arrays["p_base_m"][i].tolist(),
+        "theta": arrays["theta_rad"][i].tolist(),
+        "f_W_hand": arrays["f_meas_N"][i].tolist(),
+        "f_int_xy": f_int[i].tolist(),
+        "holding": [bool(x) for x in arrays["holding"][i]],
+    }
+    for name in extra:
+        gt[name] = arrays[name][i].tolist()
+    return gt
 
 
 def _write_live_channels(
@@ -807,16 +819,25 @@ def write_run(
     timing: dict | None = None,
     standby_timing: dict | None = None,
     authority: Sequence[Message] = (),
+    controller: str = keys.PRIMARY_CONTROLLER,
 ) -> None:
     """``DIR/run.npz`` (per-tick arrays, see the README), ``DIR/run.mcap`` (the same as MCAP
     channels, for Foxglove, PlotJuggler and ``handover report``, with the run configuration ``run``;
-    with a distributed run's controller ``timing`` too, and with the standby its ``standby_timing``
-    and the plant's ``authority`` messages) and ``DIR/summary.json``."""
+    with a distributed run's controller ``timing`` too, and with the standby its ``standby_timing``,
+    the plant's ``authority`` messages and the states on the topic of ``controller``, whose outputs
+    ``arrays`` are) and ``DIR/summary.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # numpy's stub types **kwds beside its allow_pickle: bool, so a dict of arrays reads as a bool
     np.savez_compressed(out_dir / "run.npz", **arrays)  # type: ignore[arg-type]
     write_sim_mcap(
-        out_dir / "run.mcap", arrays, summary, run, timing=timing, standby_timing=standby_timing, authority=authority
+        out_dir / "run.mcap",
+        arrays,
+        summary,
+        run,
+        timing=timing,
+        standby_timing=standby_timing,
+        authority=authority,
+        controller=controller,
     )
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
