@@ -101,6 +101,30 @@ def test_loopback_gives_the_standby_its_own_port_and_the_tools_dial_it():
     assert topo.service_session_args("plant") == []  # the core services keep the embedded default
 
 
+def test_a_process_on_the_standbys_session_flags_is_seen_and_answers_the_tools_session():
+    """What ``handover controller --as standby`` opens with the flags of :class:`topology.Loopback`
+    reaches the harness's session: its liveliness token and its status."""
+    import argparse
+
+    from shared.service_io import AliveWatcher, Presence, query_status
+    from shared.session import add_session_arguments, config_from_args
+
+    topo = topology.for_config(UpConfig(run=RunConfig(standby=True)))
+    rig = unique_rig()
+    p = argparse.ArgumentParser()
+    add_session_arguments(p)
+    args = p.parse_args(["--port-base", str(topo.port_base), *topo.service_session_args("standby")])
+    with zenoh.open(config_from_args(args)) as standby, topo.open_session(None, lambda s: None) as tools:  # type: ignore[arg-type]
+        watcher = AliveWatcher(tools, rig)
+        presence = Presence(standby, "standby", rig, lambda: {"role": "standby"})
+        try:
+            assert watcher.wait_alive(["standby"], 30.0), watcher.alive()
+            assert query_status(tools, "standby", rig, timeout_s=10.0)["role"] == "standby"
+        finally:
+            presence.undeclare()
+            watcher.undeclare()
+
+
 def test_secure_gives_the_standby_and_the_operator_certificates_of_their_own(tmp_path):
     from shared import security
 

@@ -63,6 +63,16 @@ starts and removed after everything stopped, on every path. The summary gains ``
 topology (namespaces, addresses, endpoints, clock offsets), the link settings, the partition as
 it happened (sim and wall time it started) and each relay's measured figures.
 
+With the standby (``--standby``, issue 20): ``handover controller --as standby`` is started beside the
+controller (its own record, ``standby_record.npz``; its own port, certificate or the controller's
+namespace: :mod:`handover.live.topology`), its liveliness awaited and its status queried like the
+others'. Once all are alive a controller's exit no longer ends the run while the other controller runs
+(:func:`spare_controller`); the run ends when the controller that leads (the plant's Authority, heard
+by the harness) reaches ``done``, and the summary is built from that controller's record
+(``summary_from``) and gains who commanded when: ``authority``, ``swaps``, ``swaps_refused``,
+``failovers``, ``authority_events`` (:func:`handover.summary.authority_summary`) and
+``plant_refusals``; with faults, ``standby_fault`` beside ``controller_fault``.
+
 Progress (:class:`~handover.progress.Progress`, on stderr unless ``--quiet``): the services
 started, all alive after X s, one line per controller phase change, the end.
 """
