@@ -389,6 +389,7 @@ def test_handover_report_draws_sigma_from_a_recording_with_both_controllers(tmp_
     s = handover_report(path, tmp_path / "rep")
     assert s["runs"][0]["sigma_end"] == [0.0, 1.0]
     assert (tmp_path / "rep" / "handover.png").stat().st_size > 1000
+    assert "| controller shares sigma at the end | [0.0, 1.0] |" in (tmp_path / "rep" / "handover.md").read_text()
     assert [r.obj["event"] for r in iter_recorded(path) if r.topic == keys.topic("authority")] == ["start", "swap_done"]
     assert load_run(path)["sigma"] is not None and "sigma_end" in s["runs"][0]
     plain = tmp_path / "plain.mcap"  # a run without the standby: no sigma, five panels as before

@@ -253,7 +253,8 @@ def _run_in_session(
                 summary[f"{c}_fault"] = statuses.get(c, {}).get("last_fault")
         summary.update(topo.facts(extra))
         if cfg.out_dir is not None and arrays is not None:
-            _write_run_files(cfg.out_dir, cfg.run, files, arrays, summary, harness.authority_changes)
+            authority = harness.authority_changes if cfg.run.standby else []
+            _write_run_files(cfg.out_dir, cfg.run, files, arrays, summary, authority)
         return summary
     finally:
         watcher.undeclare()

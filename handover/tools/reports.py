@@ -666,6 +666,10 @@ def _handover_markdown(summary: dict[str, Any], compared: bool) -> str:
         lines.append(f"| {label} | " + " | ".join(_fmt(r[name], digits) for r in runs) + " |")
     for name in _LISTED_SETTINGS:  # from each recording's run configuration
         lines.append(f"| {name} | " + " | ".join(_setting(r["run_config"], name) for r in runs) + " |")
+    if any(r.get("sigma_end") is not None for r in runs):  # a run with the standby: panel f
+        lines.append(
+            "| controller shares sigma at the end | " + " | ".join(str(r.get("sigma_end")) for r in runs) + " |"
+        )
     lines += ["", "Phase start times [s]:", ""]
     for r in runs:
         lines.append(f"- {Path(r['file']).name}: " + ", ".join(f"{p} {t:.3f}" for p, t in r["phase_start_s"].items()))
