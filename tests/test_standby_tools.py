@@ -125,6 +125,25 @@ def test_a_process_on_the_standbys_session_flags_is_seen_and_answers_the_tools_s
             watcher.undeclare()
 
 
+def test_a_split_rig_runs_the_standby_on_the_controllers_host():
+    from handover.hosts import netns
+
+    hosts = {
+        name: netns.Host(
+            name, f"ho-1n0-{name}", f"h1n0{name[0]}", f"10.9.0.{4 * i + 1}", f"10.9.0.{4 * i + 2}", 20000 + i, 50 * i
+        )
+        for i, name in enumerate(("plant", "vision", "controller"))
+    }
+    topo = topology.Netns(UpConfig(run=RunConfig(standby=True)), netns.Topology("1n0", "10.9.0.0/24", hosts), 20000)
+    topo.standby = True
+    args = topo.service_session_args("standby")
+    assert args[args.index("--listen") + 1] == "tcp/10.9.0.10:20003"  # the controller's address, its own port
+    connect = json.loads(args[args.index("--cfg") + 1].split(":", 1)[1])
+    assert connect == [*topo.hosts.service_connect("controller"), hosts["controller"].listen()]
+    assert topo.command_prefix("standby") == topo.command_prefix("controller")
+    assert "--listen" in topo.service_session_args("plant")  # the core services as before
+
+
 def test_secure_gives_the_standby_and_the_operator_certificates_of_their_own(tmp_path):
     from shared import security
 
