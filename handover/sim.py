@@ -37,12 +37,13 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
 from handover.summary import run_summary
+from handover.swap import SwapPlan, SwapRun
 from services.controller.build import build_controller, controller_config
 from services.controller.controller import DONE, ControllerConfig, ControllerOutputs
 from services.controller.guard import InputGuard
@@ -56,6 +57,7 @@ from shared.arms import ARMS
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.model_error import true_rig_params
+from shared.processes import CONTROLLERS
 
 log = logging.getLogger(__name__)
 
@@ -131,14 +133,13 @@ class InProcessRig:
         self.t_s = states[0].t_s
         """Sim time (s) of the plant's newest readings: the period to compute."""
         self.watchdog = Watchdog(self.plant, run_cfg.watchdog_s)
-        controller = build_controller(
-            rig.DEFAULT_PARAMS,
-            run_cfg.scenario_spec,
-            controller_config(run_cfg, config.controller),
-            np.array([s.q for s in states]),
-        )
-        self.sup = SupervisedController(InputGuard.from_run(run_cfg), controller)
-        self.sup.start()
+        home_q = np.array([s.q for s in states])
+        names = CONTROLLERS if run_cfg.standby else CONTROLLERS[:1]
+        self.sups = [_supervised(config, run_cfg.design_of(name), home_q) for name in names]
+        """The supervised controllers in :data:`~shared.processes.CONTROLLERS` order (the standby's only
+        with ``run.standby``)."""
+        self.swap = SwapRun(SwapPlan.from_run(run_cfg, self.t_s)) if run_cfg.standby else None
+        """The swap's plan and per-period record (with a standby)."""
         self.period_s = run_cfg.period_s
         self.vision = VisionPipeline(
             true_rig_params(run_cfg), config.camera or camera_config(run_cfg), calibration=rig.DEFAULT_PARAMS
@@ -161,19 +162,37 @@ class InProcessRig:
             self.estimates.append(meas.p_W_tip_xy if meas.found else None)
         return self.schedule.take(t, lambda _t_capture_s: self.estimates.popleft())
 
+    @property
+    def sup(self) -> SupervisedController:
+        """The supervised controller whose grips the plant executes now (``controller`` until a swap is
+        done): the one whose facts the summary gives."""
+        return self.sups[self.swap.leader if self.swap is not None else 0]
+
     def control(self, k: int, t: float) -> ControllerOutputs:
-        """The controller's side of period ``k`` at ``t`` (s); returns the outputs in force (held in
-        the safe state, where the service computes nothing)."""
+        """The controllers' side of period ``k`` at ``t`` (s): every controller's period on the same
+        readings, tip estimates and grip status (a controller that does not lead follows the grip
+        status first, :meth:`~services.controller.controller.Controller.follow_grips`), then the
+        leader's grip request executed; returns the outputs in force (held in the safe state, where
+        the service computes nothing; with a standby the two blended, :meth:`~handover.swap.SwapRun.apply`).
+        The commands count as new (:attr:`t_cmd`) when every controller with a share computed."""
         plant = self.plant
-        _, computed = self.sup.period(t, 0.0, self.tips(k, t), plant.last_q, plant.last_qd, plant.grip_status())
-        out = self.sup.outputs
-        if computed:
+        tips, grips = self.tips(k, t), plant.grip_status()
+        leader = self.swap.begin(k) if self.swap is not None else 0
+        computed = []
+        for i, sup in enumerate(self.sups):
+            if i != leader:
+                sup.controller.follow_grips(grips)
+            computed.append(sup.period(t, 0.0, tips, plant.last_q, plant.last_qd, grips)[1])
+        outs = [sup.outputs for sup in self.sups]
+        shares = self.swap.shares[-1] if self.swap is not None else (1.0,)
+        if all(c for c, share in zip(computed, shares) if share > 0.0):
             self.t_cmd = t
-            if out.grip_request is not None:
-                arm, close = out.grip_request
-                result = plant.grip(arm, close)
-                log.info("t=%.3f s grip %s %s: %s", t, arm.key, "close" if close else "open", result.reason)
-        return out
+        request = outs[leader].grip_request
+        if computed[leader] and request is not None:
+            arm, close = request
+            result = plant.grip(arm, close)
+            log.info("t=%.3f s grip %s %s: %s", t, arm.key, "close" if close else "open", result.reason)
+        return outs[0] if self.swap is None else self.swap.apply(outs)
 
     def advance(self, k: int, t: float, tau_cmd: np.ndarray) -> None:
         """The plant's side: the torque path (delayed by whole periods if so configured), the
@@ -186,6 +205,17 @@ class InProcessRig:
         self.watchdog.update(t - t_applied, t - t_applied, k)
         tau = self.watchdog.torques() if self.watchdog.engaged else tau_applied
         self.t_s = self.plant.step(tau[0], tau[1], self.period_s)[0].t_s
+
+
+def _supervised(config: SimConfig, design: str, home_q: np.ndarray) -> SupervisedController:
+    """A started supervised controller of design ``design`` for ``config``'s run (arms parked at
+    ``home_q`` (2, 6) rad)."""
+    run_cfg = config.run
+    controller_cfg = replace(controller_config(run_cfg, config.controller), design=design)
+    controller = build_controller(rig.DEFAULT_PARAMS, run_cfg.scenario_spec, controller_cfg, home_q)
+    sup = SupervisedController(InputGuard.from_run(run_cfg), controller)
+    sup.start()
+    return sup
 
 
 class _PhaseProgress:
@@ -251,7 +281,10 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
         rig_.vision.close()
     loop_wall_s = time.perf_counter() - t_loop
     arrays = record.arrays()
-    summary = run_summary(
-        arrays, config.run, rig_.sup.facts(), fallen, out.phase if out is not None else "", plant.grip_status()
-    )
+    swap = None
+    if rig_.swap is not None:
+        arrays.update(rig_.swap.arrays())
+        swap = (rig_.swap.plan.k0, rig_.swap.plan.done_k)
+    last_phase = out.phase if out is not None else ""
+    summary = run_summary(arrays, config.run, rig_.sup.facts(), fallen, last_phase, plant.grip_status(), swap)
     return SimResult(summary, arrays, loop_wall_s)

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from handover.metrics import summarise
+from handover.metrics import summarise, two_hand_internal_force_N
 from shared import model_error
 from shared.config import RunConfig
 from shared.records import ControllerFacts
@@ -33,6 +33,7 @@ def run_summary(
     fallen: bool,
     last_phase: str,
     grip_closed: tuple[bool, bool],
+    swap: tuple[int | None, int | None] | None = None,
 ) -> dict[str, Any]:
     """The summary both runners print: :func:`~handover.metrics.summarise` of the per-tick
     ``arrays`` (:meth:`~handover.metrics.RunRecord.arrays`; with no tick only ``completed``), the
@@ -40,7 +41,9 @@ def run_summary(
     counts and largest innovation, the guard's safe-state episodes and latest fault), and the run's
     drawn ``model_error`` (:func:`shared.model_error.summary_of_run`).
     ``last_phase``/``grip_closed``: the last computed tick's hand-over phase and the grip status
-    after it (:func:`completed`)."""
+    after it (:func:`completed`). ``swap``: with a standby (in-process), the swap's ``(k0, done_k)``
+    (:class:`~handover.swap.SwapPlan`; None each when none / never done): adds ``swap``
+    (:func:`swap_facts`)."""
     done = completed(fallen, last_phase, grip_closed)
     summary = summarise(arrays, facts.phase_times, done) if arrays["t_s"].size else {"completed": False}
     summary.update(
@@ -59,4 +62,59 @@ def run_summary(
             "model_error": model_error.summary_of_run(run),
         }
     )
+    if swap is not None:
+        summary["swap"] = swap_facts(arrays, run, *swap)
     return summary
+
+
+SWAP_AFTER_S = 1.0
+""":func:`swap_facts` judges the internal force and the tilt from a swap's start to this long after it is done."""
+
+
+def swap_facts(arrays: dict[str, np.ndarray], run: RunConfig, k0: int | None, done_k: int | None) -> dict[str, Any]:
+    """The facts of a swap between ``controller`` and ``standby`` in a run whose record holds one tick
+    per period from period 0 (``handover simulate``; ``arrays["shares"]`` (n, 2): the shares applied,
+    :data:`~shared.processes.CONTROLLERS` order): ``mode``, the pair's designs and certificate
+    (:func:`shared.authority.certify_pair`'s reason, "" when certified), ``k0``/``t_start_s`` and
+    ``done_k``/``t_done_s`` (None: no swap / not done within the run), the ``shares_at_end``, the largest
+    ``|sigma_a + sigma_b - 1|`` (``max_share_sum_error``; 1 for ``both``) and, from the start to
+    :data:`SWAP_AFTER_S` after the swap is done (to the run's end if never), the max internal force (N,
+    two-hand ticks; None if none), the max tilt (rad), the largest commanded-torque jump (N m) and the
+    largest part of one that is the shares' change (``max_blend_step_Nm``, ``arrays["blend_step_Nm"]``,
+    :class:`~handover.swap.SwapRun`)."""
+    from shared.authority import certify_pair
+
+    t, shares = arrays["t_s"], arrays["shares"]
+    n = t.size
+
+    def time_of(k: int | None) -> float | None:
+        return float(t[k]) if k is not None and k < n else None
+
+    facts: dict[str, Any] = {
+        "mode": run.swap_mode,
+        "from_design": run.design_of("controller"),
+        "to_design": run.design_of("standby"),
+        "certificate": certify_pair(run.design_of("controller"), run.design_of("standby"), run.period_s),
+        "k0": k0,
+        "t_start_s": time_of(k0),
+        "done_k": done_k,
+        "t_done_s": time_of(done_k),
+        "shares_at_end": [float(x) for x in shares[-1]] if n else None,
+        "max_share_sum_error": float(np.abs(shares.sum(axis=1) - 1.0).max()) if n else None,
+    }
+    if k0 is None or k0 >= n:
+        return facts
+    t_end = t[done_k] + SWAP_AFTER_S if done_k is not None and done_k < n else np.inf
+    window = (t >= t[k0]) & (t <= t_end)
+    held = window & arrays["holding"].all(axis=1)
+    f_int = two_hand_internal_force_N(arrays["f_meas_N"][window], arrays["rho"][window], arrays["holding"][window])
+    dtau = np.abs(np.diff(arrays["tau_cmd_Nm"][window], axis=0)).max(axis=(1, 2), initial=0.0)
+    facts.update(
+        {
+            "max_internal_force_N": float(f_int.max()) if held.any() else None,
+            "max_abs_theta_rad": float(np.abs(arrays["theta_rad"][window]).max()),
+            "max_torque_jump_Nm": float(dtau.max(initial=0.0)),
+            "max_blend_step_Nm": float(arrays["blend_step_Nm"][window].max()),
+        }
+    )
+    return facts

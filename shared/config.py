@@ -43,6 +43,11 @@ SWITCHING_MODES = ("dbf", "hard", "reliable")
 """``dbf``: the paper's Double Bracket Flow; ``hard``: one-tick switch; ``reliable``: two
 independent controllers, each applying its full output (§1)."""
 
+SWAP_MODES = ("dbf", "hard", "both")
+"""How a swap between controller processes moves authority: ``dbf``: the shares of
+:func:`shared.authority.swap_schedule`; ``hard``: one-period jump; ``both``: both at full output, summed
+(the baselines, ``handover simulate`` only)."""
+
 DESIGNS = ("paper", "redesign", "slow")
 """``paper``: the printed K (discrete, 3 ms); ``redesign``: K from the recipe of §4.2 at ``period_s``;
 ``slow``: the same recipe with weights that leave a very slow base-position mode, stable alone but not
@@ -97,19 +102,33 @@ class RunConfig:
     )
     standby: bool = _setting(
         False,
-        "a second controller process, `standby`, runs in shadow beside `controller` (real time only)",
-        ("plant", "controller"),
+        "a second controller, `standby`, runs in shadow beside `controller` (a process of its own in real "
+        "time; in `handover simulate` a second controller in the loop; not with lockstep)",
+        ("simulate", "plant", "controller"),
     )
     standby_design: str = _setting(
-        "", "the standby's design: paper | redesign | slow; \"\": the same as design", ("plant", "controller")
+        "",
+        'the standby\'s design: paper | redesign | slow; "": the same as design',
+        ("simulate", "plant", "controller"),
     )
     swap_at_s: float = _setting(
-        -1.0, "the plant begins a planned swap to the other controller at this sim time (s); -1: none", ("plant",)
+        -1.0,
+        "a planned swap to the other controller begins at this sim time (s; the plant's, or simulate's first "
+        "period at or after it); -1: none",
+        ("simulate", "plant"),
     )
     swap_omega: float = _setting(
         float(paper.DBF_OMEGA[0, 1]),
         "Omega_12 of a swap's Double Bracket Flow (1/s): the paper's 0.02 moves authority in ~7 s",
-        ("plant",),
+        ("simulate", "plant"),
+    )
+    swap_mode: str = _setting(
+        "dbf",
+        "how a swap moves authority: dbf (the paper's flow) | hard (the shares jump 1->0 / 0->1 at swap_at_s) | "
+        "both (both controllers at full output from swap_at_s on, their torques summed: the reliable design "
+        "of §1); the baselines are `handover simulate` only (needs a standby and a swap): the live plant "
+        "refuses anything but dbf",
+        ("simulate", "plant"),
     )
     seed: int = _setting(0, "seed of every noise source (encoders, camera)", CONSUMERS)
     max_duration_s: float = _setting(
@@ -217,6 +236,13 @@ class RunConfig:
             )
         if not 1e-4 <= self.swap_omega <= 10.0:
             raise ConfigError(f"swap_omega must be in [1e-4, 10] 1/s, got {self.swap_omega}")
+        if self.swap_mode not in SWAP_MODES:
+            raise ConfigError(f"swap_mode must be one of {SWAP_MODES}, got {self.swap_mode!r}")
+        if self.swap_mode != "dbf" and self.swap_at_s < 0.0:
+            raise ConfigError(
+                f"swap_mode {self.swap_mode!r} is a baseline of a swap: it needs a standby and a swap "
+                "(--standby --swap-at-s T)"
+            )
 
     def _check_model_error(self) -> None:
         if self.model_error not in MODEL_ERROR_PRESETS:

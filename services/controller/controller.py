@@ -501,9 +501,7 @@ class Controller:
             )
             self._dwell = self._dwell + n_periods * cfg.period_s if ok else 0.0
             if self._dwell >= cfg.grip_dwell_s:
-                self._enter(GRIP_2, t)
-                # the hand-to-base pose the weld will lock (the plant closes where the hand is)
-                self._p_B_hand2 = self.R_W_base.T @ (self.arms[1].p_W_hand - self.p_W_base)
+                self._enter_grip_2(t)
                 return (Arm.ARM2, True)
         elif self.phase == GRIP_2 and not inp.grip_closed[1] and tp > cfg.grip_timeout_s:
             self._enter(TRACK_2, t - cfg.track_duration_s)  # refused or lost: track again, then retry
@@ -531,6 +529,23 @@ class Controller:
         elif self.phase == STABILISE_2 and tp >= cfg.hold_after_retreat_s:
             self._enter(DONE, t)
         return None
+
+    def _enter_grip_2(self, t: float) -> None:
+        self._enter(GRIP_2, t)
+        # the hand-to-base pose the weld will lock (the plant closes where the hand is)
+        self._p_B_hand2 = self.R_W_base.T @ (self.arms[1].p_W_hand - self.p_W_base)
+
+    def follow_grips(self, grip_closed: tuple[bool, bool]) -> None:
+        """Take a grip change this controller did not request as its own, for a controller whose grip
+        requests the plant does not execute (a shadow beside the leader, which alone grips): arm 2
+        closed while it still approaches or tracks -> its grasp is taken as requested at the last tick
+        (:data:`GRIP_2`; the next step enters the two-hand phase); arm 1 opened while it still shares ->
+        its release is (:data:`RELEASE_1`; the next step retreats). Any other change stays a grip fault
+        (:meth:`grip_fault`). Call before the period's guard check, on the grip status it reads."""
+        if grip_closed[1] and self.phase in (APPROACH_2, TRACK_2):
+            self._enter_grip_2(self._t_rel)
+        if not grip_closed[0] and self.phase == SWITCH:
+            self._enter(RELEASE_1, self._t_rel)
 
     def _update_rho(self, t: float, n_periods: int) -> None:
         """The sharing schedule during the two-hand phase, ``n_periods`` periods after the last tick."""
