@@ -2,7 +2,7 @@
 against a hard switch and against both controllers at full output ("reliable control").
 
 Runs ``handover simulate`` (:func:`handover.sim.run`, seed 0, stopped) without a swap (the printed K,
-and the re-designed K alone for its own noise level), then with a standby and a swap at ``--swap-at``
+and the re-designed and the slow K alone, for their own noise levels), then with a standby and a swap at ``--swap-at``
 (6 s: in the two-hand phase) in each ``swap_mode`` (dbf, hard, both) for the pairs paper -> paper and
 paper -> redesign, and a forced dbf and hard swap paper -> slow (a pair whose blend is not certified:
 the live plant refuses it, simulate runs it and reports the certificate). Prints one table row per run:
@@ -31,6 +31,7 @@ FIGURE = ROOT / "docs" / "figures" / "swap_sigma_rho.png"
 RUNS: tuple[tuple[str, str, str], ...] = (
     ("paper", "", ""),
     ("redesign", "", ""),
+    ("slow", "", ""),
     *(("paper", to, mode) for to in ("paper", "redesign") for mode in ("dbf", "hard", "both")),
     ("paper", "slow", "dbf"),
     ("paper", "slow", "hard"),

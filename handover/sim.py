@@ -29,6 +29,14 @@ The run does not stop on a fault; the summary reports the episodes (``safe_state
 ``last_fault``). ``SimConfig.tip_gap_s`` drops the tip estimates of a window (a paused vision service);
 ``SimConfig.torque_delay_periods`` delays the torque path by whole periods (fault injection for the
 latency margin, :mod:`handover.commands.margin`).
+
+With ``run.standby`` a second supervised controller (``standby``, design ``run.design_of("standby")``,
+its own estimator) runs beside the first every period, on the same readings, tip estimates and grip
+status; the plant applies the two outputs blended by the shares of a planned swap at ``run.swap_at_s``
+(``run.swap_mode``: dbf, or the hard and both baselines) and executes the leader's grips
+(:mod:`handover.swap`; the record gains ``shares`` and ``blend_step_Nm``, the summary ``swap``). Unlike
+the live plant, this run does not refuse a pair whose blend is not certified: the summary's
+``swap.certificate`` says why it is not. Without a standby the loop is the one controller's, bit for bit.
 """
 
 from __future__ import annotations
