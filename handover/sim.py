@@ -51,7 +51,7 @@ import numpy as np
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
 from handover.summary import run_summary
-from handover.swap import SwapPlan, SwapRun
+from handover.swap import SwapPlan, SwapRun, pair_certificate
 from services.controller.build import build_controller, controller_config
 from services.controller.controller import DONE, ControllerConfig, ControllerOutputs
 from services.controller.guard import InputGuard
@@ -148,6 +148,8 @@ class InProcessRig:
         with ``run.standby``)."""
         self.swap = SwapRun(SwapPlan.from_run(run_cfg, self.t_s)) if run_cfg.standby else None
         """The swap's plan and per-period record (with a standby)."""
+        if self.swap is not None and self.swap.plan.k0 is not None and (reason := pair_certificate(run_cfg)):
+            log.warning("swap simulated although the live plant would refuse it: %s", reason)
         self.period_s = run_cfg.period_s
         self.vision = VisionPipeline(
             true_rig_params(run_cfg), config.camera or camera_config(run_cfg), calibration=rig.DEFAULT_PARAMS

@@ -75,14 +75,14 @@ def swap_facts(arrays: dict[str, np.ndarray], run: RunConfig, k0: int | None, do
     """The facts of a swap between ``controller`` and ``standby`` in a run whose record holds one tick
     per period from period 0 (``handover simulate``; ``arrays["shares"]`` (n, 2): the shares applied,
     :data:`~shared.processes.CONTROLLERS` order): ``mode``, the pair's designs and certificate
-    (:func:`shared.authority.certify_pair`'s reason, "" when certified), ``k0``/``t_start_s`` and
+    (:func:`handover.swap.pair_certificate`, "" when certified), ``k0``/``t_start_s`` and
     ``done_k``/``t_done_s`` (None: no swap / not done within the run), the ``shares_at_end``, the largest
     ``|sigma_a + sigma_b - 1|`` (``max_share_sum_error``; 1 for ``both``) and, from the start to
     :data:`SWAP_AFTER_S` after the swap is done (to the run's end if never), the max internal force (N,
     two-hand ticks; None if none), the max tilt (rad), the largest commanded-torque jump (N m) and the
     largest part of one that is the shares' change (``max_blend_step_Nm``, ``arrays["blend_step_Nm"]``,
     :class:`~handover.swap.SwapRun`)."""
-    from shared.authority import certify_pair
+    from handover.swap import pair_certificate
 
     t, shares = arrays["t_s"], arrays["shares"]
     n = t.size
@@ -94,7 +94,7 @@ def swap_facts(arrays: dict[str, np.ndarray], run: RunConfig, k0: int | None, do
         "mode": run.swap_mode,
         "from_design": run.design_of("controller"),
         "to_design": run.design_of("standby"),
-        "certificate": certify_pair(run.design_of("controller"), run.design_of("standby"), run.period_s),
+        "certificate": pair_certificate(run),
         "k0": k0,
         "t_start_s": time_of(k0),
         "done_k": done_k,
