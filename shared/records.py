@@ -60,9 +60,11 @@ def _write(path: str | Path, record: str, arrays: dict[str, Any], meta: dict[str
     tmp.replace(path)
 
 
-def _read(path: str | Path, record: str, names: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The arrays ``names`` and the meta of the ``record`` file at ``path``; RecordError when it is
-    missing, not an npz, of another record or version, or lacks a field."""
+def _read(
+    path: str | Path, record: str, names: list[str], optional: tuple[str, ...] = ()
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The arrays ``names`` (and those of ``optional`` the file has) and the meta of the ``record`` file at
+    ``path``; RecordError when it is missing, not an npz, of another record or version, or lacks a field."""
     try:
         with np.load(path, allow_pickle=False) as f:
             files = set(f.files)
@@ -77,7 +79,7 @@ def _read(path: str | Path, record: str, names: list[str]) -> tuple[dict[str, An
             missing = [n for n in names if n not in files]
             if missing:
                 raise RecordError(f"{path}: {record} lacks {', '.join(missing)}")
-            return {n: f[n] for n in names}, meta
+            return {n: f[n] for n in (*names, *(o for o in optional if o in files))}, meta
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         if isinstance(exc, RecordError):
             raise
@@ -266,7 +268,12 @@ class PlantEvalRecord:
     ``uplink_us``, ``downlink_us`` (NaN: not measured), ``applied_at`` (the period whose step switched
     the pair in, -1: never); ``clock_offset_ms`` and ``clock_offset_bound_us`` (controller minus
     plant, NaN before a round trip). Per 1 ms step (m,): ``step_tick``, ``step_lateness_us``,
-    ``step_work_us``."""
+    ``step_work_us``. Per period (n, 2): ``shares``, the applied shares of the pair of period k per
+    controller of :data:`~shared.processes.CONTROLLERS` in order (controller, standby; NaN: the pair of k
+    was never applied); ``authority_events``: the plant's authority events
+    (:attr:`services.plant.arbiter.Arbiter.events`: t_sim_s, k, event, active, active_epoch, standby,
+    standby_epoch, reason, and for a failover k_missing and k_takeover). A file written before these
+    two existed loads with ``shares`` all NaN and no events."""
 
     qacc_meas: np.ndarray
     rtt_us: np.ndarray
@@ -279,6 +286,8 @@ class PlantEvalRecord:
     step_tick: np.ndarray
     step_lateness_us: np.ndarray
     step_work_us: np.ndarray
+    shares: np.ndarray
+    authority_events: tuple[dict[str, Any], ...] = ()
 
     PERIOD_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
         "qacc_meas": (None, 2, 6),
@@ -287,6 +296,7 @@ class PlantEvalRecord:
         "uplink_us": (None,),
         "downlink_us": (None,),
         "applied_at": (None,),
+        "shares": (None, 2),
     }
     STEP_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
         "step_tick": (None,),
@@ -302,12 +312,20 @@ class PlantEvalRecord:
     def save(self, path: str | Path) -> None:
         """The one writer (atomically)."""
         arrays = {n: np.asarray(getattr(self, n)) for n in (*self.PERIOD_SHAPES, *self.STEP_SHAPES)}
-        _write(path, "PlantEvalRecord", arrays, {n: float(getattr(self, n)) for n in self.SCALARS})
+        meta = {n: float(getattr(self, n)) for n in self.SCALARS}
+        _write(path, "PlantEvalRecord", arrays, {**meta, "authority_events": list(self.authority_events)})
 
     @classmethod
     def load(cls, path: str | Path) -> PlantEvalRecord:
         """The one reader; RecordError (naming the file and the field) on a bad file."""
-        arrays, meta = _read(path, "PlantEvalRecord", [*cls.PERIOD_SHAPES, *cls.STEP_SHAPES])
+        required = [n for n in (*cls.PERIOD_SHAPES, *cls.STEP_SHAPES) if n != "shares"]
+        arrays, meta = _read(path, "PlantEvalRecord", required, optional=("shares",))
         where = f"{path}: PlantEvalRecord"
+        if "shares" not in arrays:  # a file of before issue 20
+            arrays["shares"] = np.full((arrays["qacc_meas"].shape[0], 2), np.nan)
+        events = meta.get("authority_events", [])
+        if type(events) is not list or not all(type(e) is dict for e in events):
+            raise RecordError(f"{where}.authority_events: expected a list of objects, got {events!r:.80}")
         # JSON has no NaN by the standard, but Python's json writes and reads it
-        return cls(**arrays, **{n: _meta(meta, where, n, float) for n in cls.SCALARS})
+        scalars = {n: _meta(meta, where, n, float) for n in cls.SCALARS}
+        return cls(**arrays, **scalars, authority_events=tuple(events))

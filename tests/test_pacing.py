@@ -1,6 +1,6 @@
 """How the real-time services pace each other, without processes: the controller's period release
 (one wake-up per period, on the period message: both arms' readings of t_k; bound to the plant's
-epoch), the plant's command gate (period window, controller epoch) and its torque pair (both arms'
+epoch), the plant's command gate (period window), its arbiter's epoch rule and its torque pair (both arms'
 commands of one period switched in together)."""
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import pytest
 
 from services.controller.release import PeriodRelease, period_inbox
 from services.controller.tips import TipGate
+from services.plant.arbiter import Arbiter
 from services.plant.command_gate import CommandGate, TorquePair, lag_periods
 from shared import keys
 from shared.arms import ARMS, Arm
@@ -101,26 +102,46 @@ def _cmd(arm: Arm, k: int, value: float, epoch: int = PROCESS_EPOCH) -> TorqueCo
     return TorqueCommand(seq=k, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, tau=np.full(6, value), epoch=epoch)
 
 
+def _arbiter(epoch: int = PROCESS_EPOCH) -> Arbiter:
+    """The plant's arbiter with one controller, bound to ``epoch`` (the start-up pair's)."""
+    arb = Arbiter(DEFAULTS.period_s, 100_000_000, 34, lambda a, b: "")
+    arb.start(epoch, 0, 0.0)
+    return arb
+
+
+def _offer(arb: Arbiter, pair: TorquePair, *cmds: TorqueCommand) -> bool:
+    """The plant's loop: the accepted commands to the arbiter, its blend (if any) taken; True when it switched."""
+    for c in cmds:
+        arb.admit("controller", c, max(c.k, 0), 0)
+    blend = arb.blend(pair.k)
+    if blend is not None:
+        pair.take(blend)
+    return blend is not None
+
+
 def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():
     arm1, arm2 = ARMS
+    arb = _arbiter()
     pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
     assert pair.k == -1 and pair.tau[0][0] == 1.0 and pair.tau[1][0] == 2.0
-    assert pair.offer(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is True and pair.k == 0
+    assert _offer(arb, pair, _cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is True and pair.k == 0
     # arm 1's command of period 1 is in, arm 2's is not: keep period 0 for both hands
-    assert pair.offer(_cmd(arm1, 1, 10.0), _cmd(arm2, 0, 2.0)) is False
+    assert _offer(arb, pair, _cmd(arm1, 1, 10.0)) is False
     assert (pair.k, pair.tau[0][0], pair.tau[1][0]) == (0, 1.0, 2.0)
-    assert pair.offer(_cmd(arm1, 1, 10.0), _cmd(arm2, 1, 20.0)) is True
+    assert _offer(arb, pair, _cmd(arm2, 1, 20.0)) is True
     assert (pair.k, pair.tau[0][0], pair.tau[1][0]) == (1, 10.0, 20.0)
     # the same pair again (the plant looks every 1 ms step) and an older one: no switch
-    assert pair.offer(_cmd(arm1, 1, 10.0), _cmd(arm2, 1, 20.0)) is False
-    assert pair.offer(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is False
+    assert _offer(arb, pair, _cmd(arm1, 1, 10.0), _cmd(arm2, 1, 20.0)) is False
+    assert _offer(arb, pair, _cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is False
     assert pair.k == 1
 
 
 def test_torque_pair_does_not_mix_the_commands_of_two_epochs():
     arm1, arm2 = ARMS
+    arb = _arbiter(epoch=1)
     pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
-    assert pair.offer(_cmd(arm1, 1, 1.0, epoch=1), _cmd(arm2, 1, 2.0, epoch=2)) is False and pair.k == -1
+    assert _offer(arb, pair, _cmd(arm1, 1, 1.0, epoch=1), _cmd(arm2, 1, 2.0, epoch=2)) is False and pair.k == -1
+    assert arb.refused["epoch"] == 1
 
 
 def test_the_command_window_is_the_plants_period_back_to_the_watchdog_limit():
@@ -142,6 +163,7 @@ def test_a_forged_command_pair_is_refused_counted_and_never_held():
     controller), and one far in the past; the real controller's next pair still switches in."""
     arm1, arm2 = ARMS
     gate = CommandGate(lag=lag_periods(DEFAULTS.watchdog_s, DEFAULTS.period_s))
+    arb = _arbiter()
     pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
     plant_k = 500
     held = []
@@ -149,27 +171,26 @@ def test_a_forged_command_pair_is_refused_counted_and_never_held():
         for arm in (arm1, arm2):
             with pytest.raises(MessageError, match="outside the plant's window"):
                 gate.check(_cmd(arm, forged_k, 1e6, epoch=0xBAD), plant_k)
-    assert gate.rejected_window == 4 and gate.rejected_epoch == 0
+    assert gate.rejected_window == 4 and arb.refused["epoch"] == 0
     # only accepted commands are offered: the real controller's pair of the current period switches in
     real = (_cmd(arm1, plant_k, 3.0), _cmd(arm2, plant_k, 4.0))
     for c in real:
         gate.check(c, plant_k)
         held.append(c)
-    assert pair.offer(*held) is True and pair.k == plant_k and pair.tau[0][0] == 3.0
-    assert pair.offer(_cmd(arm1, plant_k + 1, 5.0), _cmd(arm2, plant_k + 1, 6.0)) is True  # and keeps control
+    assert _offer(arb, pair, *held) is True and pair.k == plant_k and pair.tau[0][0] == 3.0
+    assert _offer(arb, pair, _cmd(arm1, plant_k + 1, 5.0), _cmd(arm2, plant_k + 1, 6.0)) is True  # and keeps control
 
 
 def test_the_plant_obeys_only_the_controller_epoch_of_the_first_pair():
     arm1 = ARMS[0]
-    gate = CommandGate(lag=34)
-    assert gate.verdict(_cmd(arm1, 0, 0.0, epoch=7), 0) == ""  # before the binding: any epoch
-    gate.bind(7)
-    gate.bind(8)  # bound once, for good
-    assert gate.epoch == 7
-    assert gate.verdict(_cmd(arm1, 1, 0.0, epoch=7), 1) == ""
-    with pytest.raises(MessageError, match="TorqueCommand.epoch: 0x0000000000000008 is not the controller"):
-        gate.check(_cmd(arm1, 1, 0.0, epoch=8), 1)
-    assert (gate.rejected_epoch, gate.rejected_window) == (1, 0)
+    arb = _arbiter(epoch=7)
+    arb.start(8, 0, 0.0)  # bound once, for good
+    assert arb.slots["controller"].epoch == 7
+    assert arb.admit("controller", _cmd(arm1, 1, 0.0, epoch=7), 1, 0) == ""
+    assert arb.admit("controller", _cmd(arm1, 1, 0.0, epoch=8), 1, 0).startswith(
+        "TorqueCommand.epoch: 0x0000000000000008 is not controller's"
+    )
+    assert arb.refused["epoch"] == 1
 
 
 def _grip(close: bool, epoch: int, arm: Arm = Arm.ARM1) -> GripCommand:
@@ -177,16 +198,18 @@ def _grip(close: bool, epoch: int, arm: Arm = Arm.ARM1) -> GripCommand:
 
 
 def test_the_plant_obeys_grips_only_of_the_bound_controller_epoch():
-    gate = CommandGate(lag=34)
-    assert gate.grip_verdict(_grip(True, epoch=9)) == ""  # lockstep, period 0, before the first pair: admitted
-    gate.bind(7)
-    assert gate.grip_verdict(_grip(False, epoch=7)) == ""  # the controller's release
-    assert gate.grip_verdict(_grip(False, epoch=8)) == (  # the hostile tester's release
-        "GripCommand.epoch: 0x0000000000000008 is not the controller the plant obeys "
-        "(0x0000000000000007; arm1 open, request 1)"
+    arb = Arbiter(DEFAULTS.period_s, 100_000_000, 34, lambda a, b: "")
+    assert arb.grip_verdict("controller", _grip(True, epoch=9)) == ""  # lockstep, period 0, before the first pair
+    arb.start(7, 0, 0.0)
+    assert arb.grip_verdict("controller", _grip(False, epoch=7)) == ""  # the controller's release
+    assert arb.grip_verdict("controller", _grip(False, epoch=8)) == (  # the hostile tester's release
+        "GripCommand.epoch: controller 0x0000000000000008 is not the active controller the plant obeys "
+        "(controller 0x0000000000000007; arm1 open, request 1)"
     )
-    assert gate.grip_verdict(_grip(True, epoch=9, arm=ARMS[1])).startswith("GripCommand.epoch: 0x0000000000000009")
-    assert (gate.rejected_grip_epoch, gate.rejected_epoch, gate.rejected_window) == (2, 0, 0)
+    assert arb.grip_verdict("controller", _grip(True, epoch=9, arm=ARMS[1])).startswith(
+        "GripCommand.epoch: controller 0x0000000000000009"
+    )
+    assert (arb.refused["grip_epoch"], arb.refused["epoch"]) == (2, 0)
 
 
 class _Sample:

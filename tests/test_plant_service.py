@@ -54,8 +54,7 @@ def node():
 def _start(node, received_ns: int) -> TorquePair:
     """The start-up pair (period 0, 1 N m and 2 N m), received at ``received_ns``."""
     c1, c2 = _cmd(Arm.ARM1, 0, 1.0), _cmd(Arm.ARM2, 0, 2.0)
-    node.latest_cmd = [(c1, received_ns), (c2, received_ns)]
-    return TorquePair(c1, c2)
+    return node.start_pair((c1, received_ns), (c2, received_ns))
 
 
 def test_arrivals_come_out_in_order_up_to_the_cut():
@@ -69,21 +68,22 @@ def test_arrivals_come_out_in_order_up_to_the_cut():
 
 def test_a_pair_received_between_two_step_deadlines_applies_from_the_second_step(node):
     pair = _start(node, D - 5 * MS)
-    node.cmd_arrivals[0].add(D - 3 * STEP_NS // 2, _cmd(Arm.ARM1, 1, 3.0))  # after step 0's deadline (D - 2 ms)
-    node.cmd_arrivals[1].add(D - 6 * STEP_NS // 5, _cmd(Arm.ARM2, 1, 4.0))  # before step 1's (D - 1 ms)
-    node.cmd_arrivals[0].add(D + 50_000, _cmd(Arm.ARM1, 2, 9.0))  # after the wake-up: the next period's
+    arrivals = node.cmd_arrivals["controller"]
+    arrivals[0].add(D - 3 * STEP_NS // 2, _cmd(Arm.ARM1, 1, 3.0))  # after step 0's deadline (D - 2 ms)
+    arrivals[1].add(D - 6 * STEP_NS // 5, _cmd(Arm.ARM2, 1, 4.0))  # before step 1's (D - 1 ms)
+    arrivals[0].add(D + 50_000, _cmd(Arm.ARM1, 2, 9.0))  # after the wake-up: the next period's
     node.run_period(pair, D, D + 20_000)
     assert node.applied == [(1.0, 2.0), (3.0, 4.0), (3.0, 4.0)]
     assert node.n == 3 and node.k == 1 and pair.k == 1 and node.pairs_applied == 2  # the start-up pair, then k = 1
-    assert len(node.cmd_arrivals[0]) == 1  # the command received after the wake-up waits for its period
+    assert len(node.cmd_arrivals["controller"][0]) == 1  # the command received after the wake-up waits for its period
     assert node.seq["js"] == 3 and node.counts["period_state"] == 1 and node.counts["ground_truth"] == 1
     assert not node.watchdog.engaged
 
 
 def test_a_pair_completed_only_after_the_last_deadline_but_before_the_wake_up_applies_to_the_last_step(node):
     pair = _start(node, D - 5 * MS)
-    node.cmd_arrivals[0].add(D - 2 * STEP_NS + 1, _cmd(Arm.ARM1, 1, 3.0))
-    node.cmd_arrivals[1].add(D + 10_000, _cmd(Arm.ARM2, 1, 4.0))  # a late wake-up (20 us) saw it
+    node.cmd_arrivals["controller"][0].add(D - 2 * STEP_NS + 1, _cmd(Arm.ARM1, 1, 3.0))
+    node.cmd_arrivals["controller"][1].add(D + 10_000, _cmd(Arm.ARM2, 1, 4.0))  # a late wake-up (20 us) saw it
     node.run_period(pair, D, D + 20_000)
     assert node.applied == [(1.0, 2.0), (1.0, 2.0), (3.0, 4.0)]
 
@@ -92,8 +92,9 @@ def test_grips_are_executed_before_the_first_step_whose_deadline_saw_them(node):
     pair = _start(node, D - 5 * MS)
     order: list = []
     execute = node.execute_grip
-    node.execute_grip = lambda cmd: (order.append(("grip", len(node.applied))), execute(cmd))
-    node.grip_arrivals.add(D - STEP_NS - 1, GripCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM2, close=True, request_id=7))
+    node.execute_grip = lambda name, cmd: (order.append(("grip", len(node.applied))), execute(name, cmd))
+    grip = GripCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM2, close=True, request_id=7)
+    node.grip_arrivals.add(D - STEP_NS - 1, ("controller", grip))
     node.run_period(pair, D, D + 20_000)
     assert order == [("grip", 1)]  # after step 0 (deadline D - 2 ms), before step 1 (D - 1 ms)
     assert node.last_request_id[1] == 7 and node.grip_requests == 1

@@ -68,6 +68,8 @@ def _plant_record(n: int = 5) -> PlantEvalRecord:
         step_tick=np.arange(3),
         step_lateness_us=np.ones(3),
         step_work_us=np.full(3, 40.0),
+        shares=np.stack([np.ones(n), np.zeros(n)], axis=1),
+        authority_events=({"t_sim_s": 0.0, "k": 0, "event": "start", "active": "controller"},),
     )
 
 
@@ -101,6 +103,23 @@ def test_the_plant_record_keeps_every_field_and_its_nans(tmp_path):
     for name in (*PlantEvalRecord.PERIOD_SHAPES, *PlantEvalRecord.STEP_SHAPES):
         np.testing.assert_array_equal(getattr(got, name), getattr(rec, name), err_msg=name)
     assert np.isnan(got.clock_offset_ms) and got.clock_offset_bound_us == 12.5
+    assert got.authority_events == rec.authority_events and got.shares.shape == (5, 2)
+
+
+def test_a_plant_record_of_before_the_authority_fields_loads_with_nan_shares_and_no_events(tmp_path):
+    _plant_record().save(tmp_path / "p.npz")
+    arrays = dict(np.load(tmp_path / "p.npz"))
+    meta = json.loads(str(arrays.pop("meta_json")))
+    del arrays["shares"], meta["authority_events"]
+    np.savez(tmp_path / "old.npz", **arrays, meta_json=np.array(json.dumps(meta)))
+    got = PlantEvalRecord.load(tmp_path / "old.npz")
+    assert got.shares.shape == (5, 2) and np.isnan(got.shares).all() and got.authority_events == ()
+    np.savez(tmp_path / "bad.npz", **arrays, meta_json=np.array(json.dumps({**meta, "authority_events": 3})))
+    with pytest.raises(RecordError, match=r"PlantEvalRecord\.authority_events: expected a list of objects, got 3"):
+        PlantEvalRecord.load(tmp_path / "bad.npz")
+    np.savez(tmp_path / "cols.npz", **arrays, shares=np.zeros((5, 3)), meta_json=np.array(json.dumps(meta)))
+    with pytest.raises(RecordError, match=r"PlantEvalRecord\.shares: expected size 2 on axis 1"):
+        PlantEvalRecord.load(tmp_path / "cols.npz")
 
 
 def test_a_bad_file_says_what_is_wrong_with_it(tmp_path):

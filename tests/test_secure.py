@@ -36,7 +36,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from handover import cli
 from handover.hosts.router import refusals_in_log
 from services.controller.tips import TipGate
-from services.plant.command_gate import CommandGate
+from services.plant.arbiter import Arbiter
 from shared import keys, security
 from shared.arms import ARMS, Arm
 from shared.errors import ConfigError
@@ -508,9 +508,9 @@ def test_the_open_rigs_forgeries_with_a_sniffed_epoch_are_refused_by_the_router(
             quality=1.0,
             epoch=tip.epoch,
         )
-        gate = CommandGate(lag=34)
-        gate.bind(grip.epoch)
-        assert gate.grip_verdict(release) == ""  # the plant's epoch rule would obey it
+        arbiter = Arbiter(0.003, 100_000_000, 34, lambda a, b: "")
+        arbiter.start(grip.epoch, 0, 0.0)
+        assert arbiter.grip_verdict("controller", release) == ""  # the plant's epoch rule would obey it
         tips = TipGate(restart_silence_s=1.0)
         tips.check(tip, time.monotonic_ns(), 5.0)
         tips.check(forged_tip, time.monotonic_ns(), 5.1)  # and the controller's would take it (no raise)

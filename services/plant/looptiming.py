@@ -105,11 +105,18 @@ class LoopTiming:
         return out
 
     def eval_record(
-        self, qacc_meas: np.ndarray, step_tick: np.ndarray, step_lateness_us: np.ndarray, step_work_us: np.ndarray
+        self,
+        qacc_meas: np.ndarray,
+        step_tick: np.ndarray,
+        step_lateness_us: np.ndarray,
+        step_work_us: np.ndarray,
+        shares: np.ndarray | None = None,
+        authority_events: tuple[dict, ...] = (),
     ) -> PlantEvalRecord:
         """The plant's evaluation record, read by the ``handover up`` harness: of the first
         ``n = len(qacc_meas)`` periods, ``qacc_meas`` (n, 2, 6) and every per-period figure here, the
-        final clock offset and its bound (NaN before a round trip); the per-step ``step_*`` (m,)."""
+        final clock offset and its bound (NaN before a round trip); the per-step ``step_*`` (m,); the
+        arbiter's ``shares`` (n, 2) of each period's applied pair (None: all NaN) and ``authority_events``."""
         n = qacc_meas.shape[0]
         off, bound = self.clock.offset_ns, self.clock.bound_ns
         return PlantEvalRecord(
@@ -124,4 +131,6 @@ class LoopTiming:
             step_tick=step_tick,
             step_lateness_us=step_lateness_us,
             step_work_us=step_work_us,
+            shares=np.full((n, 2), np.nan) if shares is None else shares,
+            authority_events=authority_events,
         )

@@ -5,16 +5,42 @@ arms' encoder readings (:class:`~shared.messages.JointState`), the grippers' sta
 (:class:`~shared.messages.GripStatus`, request id echoed), the scene for the camera
 (:class:`~shared.messages.SceneState`), its health (:class:`~shared.messages.PlantFault` on ``plant/fault``)
 and, on the evaluation-only key, :class:`~shared.messages.GroundTruth`. It listens
-for :class:`~shared.messages.TorqueCommand` (zero-order hold of the newest pair of both
-arms, :class:`~services.plant.command_gate.TorquePair`) and :class:`~shared.messages.GripCommand`.
+for :class:`~shared.messages.TorqueCommand` of each controller process (zero-order hold of the
+newest blend of both arms, :class:`~services.plant.command_gate.TorquePair`) and
+:class:`~shared.messages.GripCommand`.
 
-**Whom it obeys** (:class:`~services.plant.command_gate.CommandGate`, checked on arrival against the
-plant's own period index ``k``): a torque command is accepted only for a period in
-``[k - lag, k]`` (``lag``: the watchdog limit in periods, 34) and, once the first pair is
-accepted, only of that pair's controller epoch; anything else is refused and counted
-(``rejected_window``, ``rejected_epoch`` and ``rejected`` in the status), never held, and
-does not count as an arrival for the watchdog. A grip command is executed only of that epoch
-too (judged when it is executed; ``rejected_grip_epoch``), so a forged release is not obeyed.
+**Whom it obeys**: a torque command is first put to the period window
+(:class:`~services.plant.command_gate.CommandGate`, on arrival, against the plant's own period
+index ``k``: only a period in ``[k - lag, k]``, ``lag`` the watchdog limit in periods, 34;
+``rejected_window``), then, in the loop, to the :class:`~services.plant.arbiter.Arbiter`: each
+controller name (``controller``, and ``standby`` with ``run.standby``, each on its own keys) has a
+slot bound to one process epoch (``controller``: the start-up pair's, event ``start``; ``standby``:
+its first share-0 command), and every command's ``share`` must be the one the plant's own copy of
+the authority gives for its period (:func:`shared.authority.share_of`). Refused, counted by reason
+(``rejected_epoch``, ``rejected_share``, ``rejected_demoted``; all also in ``rejected``) and never
+held: another epoch on a slot (a forger, a second process), a wrong share, a share > 0 from a
+controller a failover demoted. A refused command does not count as an arrival for the watchdog.
+The torques applied are the **blend** of one period: the sum of the commands of period ``k`` of
+every controller whose share at ``k`` is > 0, once all of them are in for both arms, and only
+when their shares sum to 1 (no split brain); with one controller, its pair as before. A grip
+command is executed only from the active controller's epoch (judged when it is executed;
+``rejected_grip_epoch``), so a forged release is not obeyed.
+
+**Authority** (``plant/authority``, :class:`~shared.messages.Authority`, on every change and at
+:data:`AUTHORITY_HEARTBEAT_S`, also with one controller): who leads, the standby, a swap under way.
+At each end-of-period wake-up (real time) the plant decides, and publishes the result *before*
+that wake-up's ``period_state``, so the controllers compute the next period under it: a
+**failover** when the leader's (during a swap: either party's) command of the period ended is
+missing while the other controller's is in (the other holds everything from the next period; the
+lost one is demoted until its share-0 commands show it rejoins as standby); the end of a swap
+(``swap_done``); a **planned swap** by the paper's Double Bracket Flow, asked by a
+:class:`~shared.messages.SwapRequest` (``operator/swap_request``, queued by the Zenoh thread,
+executed here) or by ``run.swap_at_s`` (the plant's sim time), begun two periods on only with a
+bound standby in step and the pair's stability certificate (:func:`shared.authority.certify_pair`,
+computed in a thread at start-up, so a request never waits for the solver), else refused with the
+reason. The watchdog stays the last line (the ages of each arm's newest command with share > 0).
+The status's ``authority`` and ``authority_events`` (and the evaluation record's ``shares`` and
+``authority_events``) say who commanded when.
 
 The physics runs in 1 ms steps (:data:`~shared.config.PHYSICS_STEP_S`) and every step's
 encoder readings of both arms are one message on ``plant/joint_state`` (1 kHz of sim time,
@@ -112,22 +138,27 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from services.plant.arbiter import PRIMARY, Arbiter
 from services.plant.command_gate import Arrivals, CommandGate, TorquePair, lag_periods
 from services.plant.looptiming import LoopTiming
 from services.plant.plant import Watchdog, WatchdogEvent, plant_from_run
 from shared import keys, rig
 from shared.arms import ARMS, Arm
+from shared.authority import certify_pair
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, MessageError, SimulationDiverged
 from shared.messages import (
+    Authority,
     GripCommand,
     GripStatus,
     GroundTruth,
     JointState,
     PlantFault,
     SceneState,
+    SwapRequest,
     TorqueCommand,
 )
+from shared.processes import CONTROLLERS
 from shared.rt import DeadlineClock, RealtimeReport, TimingLog, enter_realtime, freeze_gc
 from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
@@ -147,6 +178,8 @@ SCENE_PERIOD_S = _row_period_s("scene_state")
 
 GRIP_HEARTBEAT_S = _row_period_s("grip_status")
 FAULT_HEARTBEAT_S = _row_period_s("plant_fault")
+AUTHORITY_HEARTBEAT_S = _row_period_s("authority")
+"""The Authority is re-published this often (0.1 s), and on every change."""
 
 EXIT_DIVERGED = 3
 """Exit code of the plant when MuJoCo found the physics unstable (:class:`~shared.errors.SimulationDiverged`)."""
@@ -217,16 +250,19 @@ class _PlantNode:
         """Messages published, per key."""
         self.pairs_applied = 0
         """Torque command pairs (both arms, one period) switched in."""
-        self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "fault": 0}
+        self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "fault": 0, "authority": 0}
         self._t_grip_beat = 0.0
         self._t_fault_beat = 0.0
         self._t_next_scene = 0.0
         self._arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in ARMS])
-        self.cmd_arrivals = [Arrivals(), Arrivals()]
-        """Real time: each arm's accepted torque commands with their receive times, until the loop replays them."""
+        self.controllers = CONTROLLERS if run.standby else (PRIMARY,)
+        """The controllers the plant listens to: ``controller``, and ``standby`` with ``run.standby``."""
+        self.cmd_arrivals = {name: [Arrivals(), Arrivals()] for name in self.controllers}
+        """Real time: each controller's and arm's torque commands in the window with their receive times, until
+        the loop replays them to the arbiter."""
         self.grip_arrivals = Arrivals()
-        self.latest_cmd: list = [(None, 0), (None, 0)]
-        """Real time: each arm's newest command (and its receive time) as of the physics step being computed."""
+        """Real time: ``(controller, GripCommand)`` with their receive times."""
+        self._init_authority()
         self._samples: list = []
         """Real time: the readings (t, k, q (2, 6), qd (2, 6)) of the period being stepped, published at its end."""
         self._hold_tau: tuple[np.ndarray, np.ndarray] | None = None
@@ -241,6 +277,7 @@ class _PlantNode:
             "declared": self.ports.declared(),
             "rates_hz": self._rates_hz(),
             "command_window_lag": self.gate.lag,
+            "controllers": list(self.controllers),
         }
         self._loop_summary = self.loop.summary(LOOP_SUMMARY_PERIODS)
         self._t_snapshot = self._t_loop_summary = 0.0
@@ -255,17 +292,24 @@ class _PlantNode:
         self.gate = CommandGate(lag_periods(run.watchdog_s, run.period_s))
         """Which torque commands are obeyed (window about ``self.k``, controller epoch), checked on arrival."""
         realtime = lockstep_q is None
-        self.torque_inbox = [
-            Inbox(
-                TorqueCommand,
-                self.rejects,
-                lockstep_q,
-                check=self._check_torque,
-                on_message=self._on_torque(i) if realtime else None,
-            )
-            for i in range(2)
-        ]
-        self.grip_inbox = Inbox(GripCommand, self.rejects, lockstep_q, on_message=self._on_grip if realtime else None)
+        self.torque_inbox = {
+            name: [
+                Inbox(
+                    TorqueCommand,
+                    self.rejects,
+                    lockstep_q,
+                    check=self._check_torque,
+                    on_message=self._on_torque(name, i) if realtime else None,
+                )
+                for i in range(2)
+            ]
+            for name in self.controllers
+        }
+        self.grip_inbox = {
+            name: Inbox(GripCommand, self.rejects, lockstep_q, on_message=self._on_grip(name) if realtime else None)
+            for name in self.controllers
+        }
+        self.swap_inbox = Inbox(SwapRequest, self.rejects, self.swap_requests)
         self.ports = ports = Ports(self.session, "plant", self.cfg.rig)
         # congestion control BLOCK on every control key: measured here, DROP publishers to a normal (not
         # low-latency) link stopped delivering for seconds under load (tip estimates 13 s old, lost ground truth)
@@ -277,17 +321,54 @@ class _PlantNode:
         self.pub_scene = ports.publisher("scene_state", express=False, block=True)
         self.pub_gt = ports.publisher("ground_truth", block=True)
         self.pub_fault = ports.publisher("plant_fault", block=True)
-        for inbox, arm in zip(self.torque_inbox, ARMS):
-            ports.subscribe("torque_cmd", inbox, arm)
-        ports.subscribe("grip_cmd", self.grip_inbox, all_arms=True)
+        self.pub_authority = ports.publisher("authority", block=True)
+        for name in self.controllers:
+            for inbox, arm in zip(self.torque_inbox[name], ARMS):
+                ports.subscribe("torque_cmd", inbox, arm, controller=name)
+            ports.subscribe("grip_cmd", self.grip_inbox[name], all_arms=True, controller=name)
+        ports.subscribe("swap_request", self.swap_inbox)
 
-    def _on_torque(self, i: int) -> Callable[[TorqueCommand], None]:
-        """Real time, Zenoh thread: arm ``i``'s accepted command into its arrival log, with its receive time."""
-        log_ = self.cmd_arrivals[i]
-        return lambda cmd: log_.add(self.torque_inbox[i].latest()[1], cmd)
+    def _on_torque(self, name: str, i: int) -> Callable[[TorqueCommand], None]:
+        """Real time, Zenoh thread: controller ``name``'s command of arm ``i`` (in the window) into its arrival
+        log, with its receive time."""
+        log_ = self.cmd_arrivals[name][i]
+        return lambda cmd: log_.add(self.torque_inbox[name][i].latest()[1], cmd)
 
-    def _on_grip(self, cmd: GripCommand) -> None:
-        self.grip_arrivals.add(self.grip_inbox.latest()[1], cmd)
+    def _on_grip(self, name: str) -> Callable[[GripCommand], None]:
+        return lambda cmd: self.grip_arrivals.add(self.grip_inbox[name].latest()[1], (name, cmd))
+
+    def _init_authority(self) -> None:
+        """The arbiter (whom the plant obeys), the swap requests' queue (drained by the loop) and, with a
+        standby, the pair's certificate, computed in a thread at once so a swap request never waits for it."""
+        run = self.cfg.run
+        self.arbiter = Arbiter(
+            run.period_s, round(run.watchdog_s * 1e9), lag_periods(run.watchdog_s, run.period_s), self._certificate
+        )
+        self.swap_requests: queue.SimpleQueue = queue.SimpleQueue()
+        """SwapRequest messages (Zenoh thread), executed at the loop's next end-of-period wake-up."""
+        self._swap_at_pending = run.swap_at_s >= 0.0
+        self._authority_published = -1
+        """The arbiter's change count when the Authority was last published (-1: never)."""
+        self._t_authority_beat = 0.0
+        self.certificate: str | None = None
+        """Why the blend of the two controllers' designs is not certified ("" when it is; None: not known)."""
+        if run.standby:
+            threading.Thread(target=self._compute_certificate, name="plant-certificate", daemon=True).start()
+
+    def _compute_certificate(self) -> None:
+        run = self.cfg.run
+        designs = [run.design_of(name) for name in CONTROLLERS]
+        try:
+            self.certificate = certify_pair(designs[0], designs[1], run.period_s)
+        except Exception as exc:  # noqa: BLE001 - the solver's errors vary; a swap is refused with the reason
+            self.certificate = f"certificate of {designs[0]} and {designs[1]} failed: {type(exc).__name__}: {exc}"
+        log.info("certificate of the pair %s + %s: %s", *designs, self.certificate or "certified")
+
+    def _certificate(self, active: str, to: str) -> str:
+        """The arbiter's certificate question: the pair's (symmetric) answer, or why there is none yet."""
+        if self.certificate is None:
+            return f"the certificate of {active} and {to} is not computed yet"
+        return self.certificate
 
     def _on_js_matching(self, status: zenoh.MatchingStatus) -> None:
         self._js_matched = status.matching
@@ -304,6 +385,9 @@ class _PlantNode:
         """Real time, by k, on this clock: JointState(k) published to TorqueCommand(k) of both arms
         received (the loop's round trip), the controller's residence, the clock offset from those
         round trips and the one-way legs, and whether each pair came in time for its period."""
+        self.eval_shares = np.full((n_eval, len(CONTROLLERS)), np.nan)
+        """The shares (per :data:`~shared.processes.CONTROLLERS`) of the pair of period k, by k, when it was
+        applied (NaN: never)."""
         self.step_timing = TimingLog(capacity=n_eval)
         """Real time, per period (one wake-up): wake-up lateness and the work of its steps and puts (us)."""
 
@@ -330,16 +414,18 @@ class _PlantNode:
     def run_period(self, pair: TorquePair, deadline_ns: int, wake_ns: int) -> None:
         """Real time, one wake-up at the end of period ``k`` (``deadline_ns``): its physics steps, each
         under what it would have had computed at its own 1 ms deadline (the grips and the newest
-        command pair received by then; the last step: by the wake-up), then the period's readings out
+        blend received by then; the last step: by the wake-up), the authority decisions of the period's end
+        (:meth:`decide_authority`, an Authority out on a change), then the period's readings out
         (:meth:`publish_period`), the scene when due and the ground truth of ``t_{k+1}``."""
         steps = self.steps
         self._hold_tau = None
         for j in range(steps):
             cut = wake_ns if j == steps - 1 else min(wake_ns, deadline_ns - (steps - 1 - j) * STEP_NS)
-            for _, cmd in self.grip_arrivals.until(cut):
-                self.execute_grip(cmd)
+            for _, (name, cmd) in self.grip_arrivals.until(cut):
+                self.execute_grip(name, cmd)
             self.physics_step(*self.realtime_torques(pair, cut))
             self._samples.append((self.states[0].t_s, self.k, self.plant.last_q, self.plant.last_qd))
+        self.decide_authority(self.k - 1)  # the controllers learn of a change before the readings of t_{k+1}
         self.publish_period()
         if self.plant.data.time >= self._t_next_scene - 1e-9:
             self.publish_scene()
@@ -455,16 +541,55 @@ class _PlantNode:
         if now_s - self._t_fault_beat >= FAULT_HEARTBEAT_S:
             self._t_fault_beat = now_s
             self.publish_fault()
+        if self.arbiter.started and now_s - self._t_authority_beat >= AUTHORITY_HEARTBEAT_S:
+            self.publish_authority(now_s)
+
+    # ----- authority ------------------------------------------------------------------------------
+
+    def decide_authority(self, k: int) -> None:
+        """At the wake-up that ends period ``k``: the arbiter's failover and swap-done decisions, then the swap
+        requests that came (the operator's, answered with their id, and ``run.swap_at_s`` once its sim time
+        is reached and the certificate known); the Authority published at once when anything changed."""
+        t_sim_s = float(self.plant.data.time)
+        self.arbiter.end_of_period(k, t_sim_s)
+        while not self.swap_requests.empty():
+            req: SwapRequest = self.swap_requests.get_nowait()
+            self._log_swap(req.request_id, self.arbiter.request_swap(k, t_sim_s, req.to, req.omega, req.request_id))
+        run = self.cfg.run
+        if self._swap_at_pending and t_sim_s >= run.swap_at_s - 1e-9 and self.certificate is not None:
+            self._swap_at_pending = False
+            to = next(n for n in CONTROLLERS if n != self.arbiter.now.active)
+            self._log_swap(-1, self.arbiter.request_swap(k, t_sim_s, to, run.swap_omega))
+        if self.arbiter.changes != self._authority_published:
+            a = self.arbiter.now
+            log.info("authority at k=%d: %s (active %s, standby %s) %s", a.k, a.event, a.active, a.standby, a.reason)
+            self.publish_authority(time.monotonic())
+            self.refresh_status()
+
+    def _log_swap(self, request_id: int, refusal: str) -> None:
+        if refusal:
+            log.warning("swap (request %d) refused: %s", request_id, refusal)
+
+    def publish_authority(self, now_s: float) -> None:
+        """The arbiter's newest :class:`~shared.messages.Authority` on ``authority`` (``plant/authority``)."""
+        msg = Authority(
+            seq=self.seq["authority"], t_sim_s=float(self.plant.data.time), **self.arbiter.authority_fields()
+        )
+        self.pub_authority.put(msg.encode())
+        self.seq["authority"] += 1
+        self._authority_published = self.arbiter.changes
+        self._t_authority_beat = now_s
 
     # ----- commands -------------------------------------------------------------------------------
 
-    def execute_grip(self, cmd: GripCommand) -> None:
-        """Execute one grip command and answer with the arm's GripStatus (request id echoed), if the
-        gate obeys its sender (:meth:`CommandGate.grip_verdict`); a refused one is counted and logged
-        (``rejected_grip_epoch``, ``rejected``), never executed nor answered: the forger gets no reply."""
-        reason = self.gate.grip_verdict(cmd)
+    def execute_grip(self, name: str, cmd: GripCommand) -> None:
+        """Execute one grip command of controller ``name`` and answer with the arm's GripStatus (request id
+        echoed), if the arbiter obeys its sender (:meth:`Arbiter.grip_verdict`: the active's epoch only); a
+        refused one is counted and logged (``rejected_grip_epoch``, ``rejected``), never executed nor
+        answered: the forger gets no reply."""
+        reason = self.arbiter.grip_verdict(name, cmd)
         if reason:
-            self.rejects.reject(keys.key("grip_cmd", self.cfg.rig, cmd.arm), MessageError(reason))
+            self.rejects.reject(keys.key("grip_cmd", self.cfg.rig, cmd.arm, controller=name), MessageError(reason))
             return
         arm = cmd.arm
         result = self.plant.grip(arm, cmd.close)
@@ -481,29 +606,53 @@ class _PlantNode:
         )
         self.publish_grip_status(arm)
 
-    def start_commands(self) -> None:
-        """Real time, at the start of physics: the newest commands as of now; older arrivals dropped."""
+    def start_commands(self) -> TorquePair:
+        """Real time, at the start of physics: the start-up pair (the controller's newest commands as of
+        now) binds the arbiter and is the held pair; older arrivals are dropped."""
         now_ns = time.monotonic_ns()
-        for i in range(2):
-            self.cmd_arrivals[i].until(now_ns)
-            self.latest_cmd[i] = self.torque_inbox[i].latest()
+        for arrivals in self.cmd_arrivals.values():
+            for a in arrivals:
+                a.until(now_ns)
+        (c1, r1), (c2, r2) = (inbox.latest() for inbox in self.torque_inbox[PRIMARY])
+        return self.start_pair((c1, r1), (c2, r2))
+
+    def start_pair(self, arm1: tuple, arm2: tuple) -> TorquePair:
+        """The start-up pair ``(TorqueCommand, receive time ns)`` of both arms: event ``start`` (the controller
+        bound to its epoch), both admitted, and the pair the plant holds until the first blend."""
+        self.arbiter.start(arm1[0].epoch, self.k, float(self.plant.data.time))
+        for cmd, r in (arm1, arm2):
+            self.admit_torque(PRIMARY, cmd, r)
+        return TorquePair(arm1[0], arm2[0])
+
+    def admit_torque(self, name: str, cmd: TorqueCommand, r_ns: int) -> bool:
+        """The arbiter's verdict on controller ``name``'s command received at ``r_ns``; a refusal is counted
+        and logged on the command's key (``rejected``) as well as by reason (:attr:`Arbiter.refused`)."""
+        reason = self.arbiter.admit(name, cmd, self.k, r_ns)
+        if reason:
+            self.rejects.reject(keys.key("torque_cmd", self.cfg.rig, cmd.arm, controller=name), MessageError(reason))
+        return not reason
 
     def realtime_torques(self, pair: TorquePair, cut_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """Real time, per step: the commands received by ``cut_ns`` (the step's deadline, or the wake-up)
-        taken in, the watchdog fed their ages at ``cut_ns``, the newest pair offered; the torques to hold
+        judged by the arbiter in the order they came, the watchdog fed the ages at ``cut_ns`` of each arm's
+        newest command with share > 0, the newest complete blend taken; the torques to hold
         (while the watchdog holds: its torques, computed at the first held step of the period and held
         over the period's remaining steps, as the in-process loop holds them over a period)."""
-        for i in range(2):
-            for r, cmd in self.cmd_arrivals[i].until(cut_ns):
-                self.latest_cmd[i] = (cmd, r)
-        (c1, r1), (c2, r2) = self.latest_cmd
-        event = self.watchdog.update((cut_ns - r1) * 1e-9, (cut_ns - r2) * 1e-9, self.k)
+        came = [(r, name, cmd) for name, arms in self.cmd_arrivals.items() for a in arms for r, cmd in a.until(cut_ns)]
+        for r, name, cmd in sorted(came, key=lambda c: c[0]):
+            self.admit_torque(name, cmd, r)
+        ages = [(cut_ns - self.arbiter.fresh_ns(arm)) * 1e-9 for arm in ARMS]
+        event = self.watchdog.update(ages[0], ages[1], self.k)
         if event is not None:
             self.report_watchdog(event)
-        if pair.offer(c1, c2):
+        blend = self.arbiter.blend(pair.k)
+        if blend is not None:
+            pair.take(blend)
             self.pairs_applied += 1
+            if 0 <= blend.k < self.eval_shares.shape[0]:
+                self.eval_shares[blend.k] = blend.shares
             # the pair's period against the plant's: the steps of period self.k use it from now on
-            self.loop.applied(pair.k, self.k, c1 if r1 >= r2 else c2, max(r1, r2))
+            self.loop.applied(blend.k, self.k, *blend.timing)
         if not self.watchdog.engaged:
             return pair.tau
         if self._hold_tau is None:  # computed once per period and held over its remaining steps
@@ -552,14 +701,15 @@ class _PlantNode:
             else None,
             "published": dict(self.counts),
             "received": {
-                "torque_cmd": sum(i.received for i in self.torque_inbox),
-                "grip_cmd": self.grip_inbox.received,
+                "torque_cmd": sum(i.received for arms in self.torque_inbox.values() for i in arms),
+                "grip_cmd": sum(i.received for i in self.grip_inbox.values()),
+                "swap_request": self.swap_inbox.received,
             },
             "torque_pairs_applied": self.pairs_applied,
             "rejected_window": self.gate.rejected_window,
-            "rejected_epoch": self.gate.rejected_epoch,
-            "rejected_grip_epoch": self.gate.rejected_grip_epoch,
-            "controller_epoch": self.gate.epoch,
+            **{f"rejected_{reason}": n for reason, n in self.arbiter.refused.items()},
+            "controller_epoch": self.arbiter.slots[PRIMARY].epoch,
+            **self._authority_status(),
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
             "grip_closed": list(self.plant.grip_status()),
@@ -569,6 +719,12 @@ class _PlantNode:
             "loop_timing": self._loop_summary,
             "realtime": self.rt_report.summary() if self.rt_report is not None else "not requested",
         }
+
+    def _authority_status(self) -> dict:
+        """``authority``: who leads now (the fields of the newest Authority, the certificate's reason, "" when
+        certified, None while not known) and ``authority_events``: every event so far."""
+        auth = {**self.arbiter.authority_fields(), "certificate": self.certificate} if self.arbiter.started else None
+        return {"authority": auth, "authority_events": [dict(e) for e in self.arbiter.events]}
 
     def _rates_hz(self) -> dict:
         """The publication rates (Hz): the wiring table's, the lockstep scene's per camera period."""
@@ -600,6 +756,8 @@ class _PlantNode:
         n = min(self.k + 1, self.eval_qacc.shape[0])
         self.loop.eval_record(
             self.eval_qacc[:n],
+            shares=self.eval_shares[:n],
+            authority_events=tuple(dict(e) for e in self.arbiter.events),
             step_tick=self.step_timing.values("tick"),
             step_lateness_us=self.step_timing.values("lateness_us"),
             step_work_us=self.step_timing.values("compute_us"),
@@ -645,13 +803,18 @@ def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
             node.heartbeats(time.monotonic())
             continue
         if type(msg) is GripCommand:
-            node.execute_grip(msg)
-        elif msg.k == node.k:
+            node.execute_grip(PRIMARY, msg)
+            continue
+        node.arbiter.start(msg.epoch, node.k, float(node.plant.data.time))  # the first command's controller
+        if not node.admit_torque(PRIMARY, msg, time.monotonic_ns()):
+            continue
+        if msg.k == node.k:
             tau[msg.arm] = msg.tau
-            node.gate.bind(msg.epoch)  # the first pair's controller (the gate admits no other once bound)
         elif msg.k > node.k:
             log.error("lockstep: TorqueCommand for period %d while at period %d; ignored", msg.k, node.k)
     node.pairs_applied += 1
+    if node.k < node.eval_shares.shape[0]:
+        node.eval_shares[node.k] = (1.0, 0.0)
     return True
 
 
@@ -670,6 +833,7 @@ def _lockstep_period(node: _PlantNode, stop: threading.Event, tau: list) -> bool
         node.physics_step(tau[0], tau[1])
         if sub < node.steps - 1:
             node.publish_joint_states()
+    node.decide_authority(node.k - 1)
     return True
 
 
@@ -708,10 +872,9 @@ def _await_realtime_start(node: _PlantNode, stop: threading.Event) -> int | None
     if cfg.await_harness and not _wait_matching(node, [node.pub_gt], stop, deadline):
         return 0 if stop.is_set() else 1
     while not stop.is_set():
-        c1, c2 = node.torque_inbox[0].latest()[0], node.torque_inbox[1].latest()[0]
+        c1, c2 = (inbox.latest()[0] for inbox in node.torque_inbox[PRIMARY])
         if c1 is not None and c2 is not None and c1.epoch == c2.epoch:
-            node.gate.bind(c1.epoch)  # the start-up pair's controller is the one the plant obeys
-            return None
+            return None  # the start-up pair's controller is the one the plant obeys (start_commands)
         if deadline is not None and time.monotonic() > deadline:
             log.error("real time: no torque commands of both arms within %.1f s", cfg.start_timeout_s)
             return 1
@@ -731,9 +894,9 @@ def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     # one wake-up per control period, at its end; a wake-up up to 1 ms late runs late; further behind,
     # no catch-up burst: whole periods are skipped and sim time slips (counted)
     clock = node.clock = DeadlineClock(node.cfg.run.period_s, late_ok_s=PHYSICS_STEP_S)
-    node.start_commands()
+    pair = node.start_commands()
+    node.publish_authority(time.monotonic())  # event start
     clock.start()
-    pair = TorquePair(node.latest_cmd[0][0], node.latest_cmd[1][0])
     while not stop.is_set():
         lateness_ns = clock.wait()
         wake_ns = time.monotonic_ns()

@@ -1,0 +1,409 @@
+"""Whom the plant obeys between controller processes: slots, epochs, shares, the blend and the events.
+
+Pure (no I/O, no clock): the plant service's loop hands :class:`Arbiter` every torque command that
+passed the period window (:class:`~services.plant.command_gate.CommandGate`, on the Zenoh thread)
+with its sender's name (the key it came on) and its receive time, asks it at every physics step
+for the blend to apply and at every end-of-period wake-up for the authority decisions, and
+publishes :meth:`Arbiter.authority_fields` as the :class:`~shared.messages.Authority` message.
+
+**Slots** (one per name of :data:`~shared.processes.CONTROLLERS`): each is bound to one process
+epoch, ``controller`` by the start-up pair (:meth:`Arbiter.start`), ``standby`` by its first
+share-0 command. **Shares**: every command carries the share its sender holds at its period
+``k``; the plant keeps its own copy of who holds what from which period (the authority history:
+one :class:`~shared.messages.Authority` per change, each valid from its ``k``) and refuses a
+command whose share differs from :func:`shared.authority.share_of` of the authority in force at
+``k`` by more than :data:`~shared.authority.SHARE_TOLERANCE`. Refusals are counted by reason in
+:attr:`Arbiter.refused`: ``epoch`` (another process on a slot), ``share``, ``demoted`` (a
+controller that lost authority by a failover commands with share > 0), ``grip_epoch`` (a grip
+not from the active's epoch), ``sum`` (a complete blend whose shares do not sum to 1).
+
+**The blend** (:meth:`Arbiter.blend`): the pair of period ``K`` is applied when every controller
+with an expected share > 0 at ``K`` has both arms' commands of ``K`` in, ``K`` being the newest
+period of any command that counts (expected share > 0) and newer than the held pair; the
+torques are the sum of those commands' (each already its share of its own output), and a blend
+whose shares do not sum to 1 is never applied (no split brain). With one controller this is the
+old :class:`~services.plant.command_gate.TorquePair` rule exactly: both arms' newest commands of
+one newer period.
+
+**Events** (:data:`~shared.messages.AUTHORITY_EVENTS`, each appended to :attr:`Arbiter.events`
+and counted in the Authority's ``events``): ``start``, ``swap`` / ``swap_refused``
+(:meth:`Arbiter.request_swap`), ``swap_done`` and ``failover`` (:meth:`Arbiter.end_of_period`),
+``rejoin`` and ``restart`` (:meth:`Arbiter.admit`). The standby's first binding changes the
+Authority (its ``standby`` fields) without being an event.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from shared.arms import Arm
+from shared.authority import SHARE_TOLERANCE, share_of, swap_schedule
+from shared.errors import ConfigError
+from shared.messages import Authority, GripCommand, TorqueCommand
+from shared.processes import CONTROLLERS
+
+Received = tuple[TorqueCommand, int]
+"""A command with its receive time (ns, the plant's monotonic clock)."""
+
+PRIMARY = CONTROLLERS[0]
+"""The controller the start-up pair binds as active."""
+
+REFUSALS = ("epoch", "share", "demoted", "grip_epoch", "sum")
+"""The reasons :attr:`Arbiter.refused` counts."""
+
+
+@dataclass
+class Slot:
+    """One controller name's state at the plant: its bound epoch (None: unbound), its newest accepted
+    command per arm with the receive time (ns, plant clock), when its bound process was last heard
+    (any command of its epoch, accepted or not) and whether a failover demoted it."""
+
+    name: str
+    epoch: int | None = None
+    newest: list[Received | None] = field(default_factory=lambda: [None, None])
+    t_heard_ns: int = 0
+    demoted: bool = False
+
+    def has(self, k: int) -> bool:
+        """Whether both arms' commands of period ``k`` (or newer) are in."""
+        return all(c is not None and c[0].k >= k for c in self.newest)
+
+    def rebind(self, epoch: int, t_ns: int) -> None:
+        self.epoch, self.newest, self.t_heard_ns, self.demoted = epoch, [None, None], t_ns, False
+
+
+@dataclass(frozen=True)
+class Blend:
+    """The torque pair of period ``k`` to apply: ``tau`` (arm 1 (6,), arm 2 (6,)) N m, the sum of the
+    obeyed commands of ``k``; ``shares`` per :data:`~shared.processes.CONTROLLERS` (0 for a controller
+    not in it); ``timing``: the command (and its receive time) of the largest share that arrived
+    last, for the plant's round-trip figures."""
+
+    k: int
+    tau: tuple[np.ndarray, np.ndarray]
+    shares: tuple[float, ...]
+    timing: Received
+
+
+def _authority(**fields: Any) -> Authority:
+    """An Authority as the arbiter's state (header zeroed: the service stamps the message it sends)."""
+    return Authority(seq=0, t_sim_s=0.0, t_mono_ns=0, epoch=0, **fields)
+
+
+class Arbiter:
+    """The plant's authority rules (see the module docstring).
+
+    ``period_s``: the control period (s), for the swap schedule; ``watchdog_ns``: the silence (ns) after
+    which another epoch on a slot that is not active is a *restart*; ``lag``: the command window in
+    periods (how far back the authority history must reach); ``certify(from, to)``: why the blend of the
+    two controllers is not certified ("" when it is), answered at once (the service computes it at
+    start-up). Call :meth:`start` before anything else.
+    """
+
+    def __init__(self, period_s: float, watchdog_ns: int, lag: int, certify: Callable[[str, str], str]) -> None:
+        self.period_s, self.watchdog_ns, self.lag, self._certify = period_s, watchdog_ns, lag, certify
+        self.slots = {name: Slot(name) for name in CONTROLLERS}
+        self.refused = dict.fromkeys(REFUSALS, 0)
+        self.events: list[dict[str, Any]] = []
+        """Every event: t_sim_s, k, event, active, active_epoch, standby, standby_epoch, reason (failover:
+        k_missing, k_takeover; swap: swap_k0, swap_to, omega, done_k; swap and swap_refused: request_id)."""
+        self.history: list[Authority] = []
+        """The authority in force from each one's ``k`` on, oldest first (pruned to the command window)."""
+        self.changes = 0
+        """Counts every change of the authority (events and the standby's binding): publish when it moves."""
+
+    # ----- state ----------------------------------------------------------------------------------
+
+    @property
+    def started(self) -> bool:
+        return bool(self.history)
+
+    @property
+    def now(self) -> Authority:
+        """The newest authority (what the plant announces)."""
+        return self.history[-1]
+
+    def authority_fields(self) -> dict[str, Any]:
+        """The fields of the next :class:`~shared.messages.Authority` message (all but the header)."""
+        a = self.now
+        names = ("k", "active", "active_epoch", "standby", "standby_epoch", "swap_k0", "swap_to", "omega")
+        return {n: getattr(a, n) for n in (*names, "event", "reason", "events", "request_id")}
+
+    def in_force(self, k: int) -> Authority:
+        """The authority in force at period ``k`` (the oldest kept one for a period before all)."""
+        for a in reversed(self.history):
+            if a.k <= k:
+                return a
+        return self.history[0]
+
+    def expected_share(self, name: str, epoch: int, k: int) -> float:
+        """The share controller ``name`` of ``epoch`` holds at period ``k`` by the authority in force then."""
+        return share_of(self.in_force(k), name, epoch, k, self.period_s)
+
+    def _change(self, k: int, t_sim_s: float, event: str = "", **fields: Any) -> Authority:
+        """Append the authority ``fields`` change to the history, valid from ``k`` (never before the newest),
+        as ``event`` (counted and listed) or, with no event, as a change that keeps the last event."""
+        prev = self.now
+        if event:
+            fields = {"event": event, "events": prev.events + 1, "request_id": -1, "reason": "", **fields}
+        extra: dict[str, Any] = {n: fields.pop(n) for n in ("k_missing", "k_takeover", "done_k") if n in fields}
+        a = replace(prev, k=max(prev.k, k), **fields)
+        a._validate()
+        self.history.append(a)
+        self.changes += 1
+        if event:
+            self.events.append(self._event_entry(a, t_sim_s, extra))
+        return a
+
+    def _event_entry(self, a: Authority, t_sim_s: float, extra: dict[str, Any]) -> dict[str, Any]:
+        names = ("k", "event", "active", "active_epoch", "standby", "standby_epoch", "reason")
+        entry = {"t_sim_s": t_sim_s, **{n: getattr(a, n) for n in names}, **extra}
+        if a.event == "swap":
+            entry.update(swap_k0=a.swap_k0, swap_to=a.swap_to, omega=a.omega)
+        if a.event in ("swap", "swap_refused"):
+            entry["request_id"] = a.request_id
+        return entry
+
+    def start(self, epoch: int, k: int, t_sim_s: float) -> None:
+        """Bind ``controller`` to ``epoch`` (the start-up pair's) as the active, from period ``k``: event
+        ``start``. A no-op once started."""
+        if self.started:
+            return
+        self.slots[PRIMARY].epoch = epoch
+        a = _authority(
+            k=k,
+            active=PRIMARY,
+            active_epoch=epoch,
+            standby="",
+            standby_epoch=0,
+            swap_k0=-1,
+            swap_to="",
+            omega=0.0,
+            event="start",
+            reason=f"the start-up pair of {PRIMARY} {epoch:#018x}",
+            events=1,
+            request_id=-1,
+        )
+        self.history.append(a)
+        self.changes += 1
+        self.events.append(self._event_entry(a, t_sim_s, {}))
+
+    # ----- commands -------------------------------------------------------------------------------
+
+    def admit(self, name: str, cmd: TorqueCommand, plant_k: int, t_ns: int) -> str:
+        """Judge the torque command ``cmd`` of controller ``name`` received at ``t_ns`` (ns) while the plant
+        is at period ``plant_k``: "" when accepted (it becomes the slot's newest for its arm), else the
+        refusal's reason (counted). May bind the standby or be a ``rejoin`` or ``restart``."""
+        slot = self.slots[name]
+        t_sim_s = plant_k * self.period_s
+        if slot.epoch is None:
+            if abs(cmd.share) > SHARE_TOLERANCE:
+                return self._refuse("share", f"{name}'s first command holds share {cmd.share:g}, not 0 ({cmd.arm})")
+            slot.rebind(cmd.epoch, t_ns)
+            self._change(plant_k, t_sim_s, standby=name, standby_epoch=cmd.epoch)
+        elif cmd.epoch != slot.epoch:
+            reason = self._restart(slot, cmd, plant_k, t_ns)
+            if reason:
+                return self._refuse("epoch", reason)
+        slot.t_heard_ns = t_ns
+        if slot.demoted:
+            if cmd.share > SHARE_TOLERANCE:
+                return self._refuse("demoted", f"{name} was demoted by a failover; its share {cmd.share:g} refused")
+            slot.demoted = False
+            self._change(
+                plant_k, t_sim_s, "rejoin", standby=name, standby_epoch=slot.epoch, reason=f"{name} back as standby"
+            )
+        expected = self.expected_share(name, cmd.epoch, cmd.k)
+        if abs(cmd.share - expected) > SHARE_TOLERANCE:
+            return self._refuse(
+                "share",
+                f"{name}'s command of period {cmd.k} holds share {cmd.share!r}, expected {expected!r} ({cmd.arm})",
+            )
+        held = slot.newest[cmd.arm]
+        if held is None or cmd.k >= held[0].k:
+            slot.newest[cmd.arm] = (cmd, t_ns)
+        return ""
+
+    def _restart(self, slot: Slot, cmd: TorqueCommand, plant_k: int, t_ns: int) -> str:
+        """Why another epoch on ``slot`` is not a restart ("" when it is: the slot is rebound as standby)."""
+        name = slot.name
+        if name == self.now.active:
+            why = "the active controller"
+        elif t_ns - slot.t_heard_ns <= self.watchdog_ns:
+            why = f"its process {slot.epoch:#018x} was heard {(t_ns - slot.t_heard_ns) * 1e-6:.1f} ms ago"
+        elif abs(cmd.share) > SHARE_TOLERANCE:
+            why = f"a restart begins with share 0, got {cmd.share:g}"
+        else:
+            old = slot.epoch
+            slot.rebind(cmd.epoch, t_ns)
+            self._change(
+                plant_k,
+                plant_k * self.period_s,
+                "restart",
+                standby=name,
+                standby_epoch=cmd.epoch,
+                reason=f"{name} restarted: {old:#018x} -> {cmd.epoch:#018x}",
+            )
+            return ""
+        return f"TorqueCommand.epoch: {cmd.epoch:#018x} is not {name}'s ({slot.epoch:#018x}; {why}; {cmd.arm})"
+
+    def _refuse(self, reason: str, text: str) -> str:
+        self.refused[reason] += 1
+        return text
+
+    def grip_verdict(self, name: str, cmd: GripCommand) -> str:
+        """Why the grip command ``cmd`` of controller ``name`` is refused ("" when obeyed): only the active's
+        epoch is; before :meth:`start` every grip is (lockstep: a grip of period 0 precedes the first pair)."""
+        if not self.started or (name == self.now.active and cmd.epoch == self.now.active_epoch):
+            return ""
+        self.refused["grip_epoch"] += 1
+        return (
+            f"GripCommand.epoch: {name} {cmd.epoch:#018x} is not the active controller the plant obeys "
+            f"({self.now.active} {self.now.active_epoch:#018x}; {cmd.arm} {'close' if cmd.close else 'open'}, "
+            f"request {cmd.request_id})"
+        )
+
+    def fresh_ns(self, arm: Arm) -> int:
+        """When the newest command with share > 0 of ``arm`` came (ns; 0: none): the watchdog's input."""
+        return max(
+            (c[1] for s in self.slots.values() if (c := s.newest[arm]) is not None and c[0].share > 0), default=0
+        )
+
+    # ----- the blend ------------------------------------------------------------------------------
+
+    def _counts(self, slot: Slot, k: int) -> bool:
+        return slot.epoch is not None and self.expected_share(slot.name, slot.epoch, k) > 0.0
+
+    def blend(self, after_k: int) -> Blend | None:
+        """The pair to apply if there is a complete blend of a period newer than ``after_k`` (see the module
+        docstring), else None. Books a failover's ``k_takeover`` when it holds the new leader's share 1."""
+        ks = [c[0].k for s in self.slots.values() for c in s.newest if c is not None and self._counts(s, c[0].k)]
+        k = max(ks, default=-1)
+        if k <= after_k:
+            return None
+        parts: dict[str, tuple[Received, Received]] = {}
+        for s in self.slots.values():
+            if self._counts(s, k):
+                c1, c2 = s.newest
+                if c1 is None or c2 is None or c1[0].k != k or c2[0].k != k:
+                    return None
+                parts[s.name] = (c1, c2)
+        shares = tuple(parts[n][0][0].share if n in parts else 0.0 for n in CONTROLLERS)
+        if abs(sum(shares) - 1.0) > SHARE_TOLERANCE:
+            self.refused["sum"] += 1
+            return None
+        tau = (_sum_tau([p[0][0].tau for p in parts.values()]), _sum_tau([p[1][0].tau for p in parts.values()]))
+        lead = max(parts.values(), key=lambda p: p[0][0].share)
+        self._book_takeover(k, parts)
+        return Blend(k=k, tau=tau, shares=shares, timing=max(lead, key=lambda c: c[1]))
+
+    def _book_takeover(self, k: int, parts: dict[str, tuple[Received, Received]]) -> None:
+        last = next((e for e in reversed(self.events) if e["event"] == "failover"), None)
+        if last is None or last["k_takeover"] >= 0 or k <= last["k_missing"]:
+            return
+        lead = parts.get(last["active"])
+        if lead is not None and abs(lead[0][0].share - 1.0) <= SHARE_TOLERANCE:
+            last["k_takeover"] = k
+
+    # ----- end of period ----------------------------------------------------------------------------
+
+    def end_of_period(self, k: int, t_sim_s: float) -> None:
+        """The decisions at the plant's wake-up that ends period ``k`` (sim time ``t_sim_s``): a
+        ``failover`` (the leader's, or during a swap either party's, command of ``k`` missing while the
+        other's is in: the other holds everything from ``k + 1``), else a ``swap_done`` when the swap's
+        ``done_k`` is ``k + 1``; then the history is pruned to the command window."""
+        a = self.now
+        if a.swap_k0 >= 0:
+            self._failover(k, t_sim_s, a.active, a.swap_to) or self._failover(k, t_sim_s, a.swap_to, a.active)
+            a = self.now
+            if a.swap_k0 >= 0 and k + 1 >= swap_schedule(a.swap_k0, a.omega, self.period_s).done_k:
+                self._change(
+                    k + 1,
+                    t_sim_s,
+                    "swap_done",
+                    active=a.swap_to,
+                    active_epoch=a.standby_epoch,
+                    standby=a.active,
+                    standby_epoch=a.active_epoch,
+                    swap_k0=-1,
+                    swap_to="",
+                    omega=0.0,
+                    reason=f"{a.swap_to} holds all authority",
+                )
+        elif a.standby:
+            self._failover(k, t_sim_s, a.active, a.standby)
+        while len(self.history) > 1 and self.history[1].k <= k - self.lag:
+            del self.history[0]
+
+    def _failover(self, k: int, t_sim_s: float, lost: str, other: str) -> bool:
+        """Fail over from ``lost`` to ``other`` if ``lost``'s command of ``k`` is missing and ``other``'s in."""
+        s_lost, s_other = self.slots[lost], self.slots[other]
+        if s_lost.has(k) or not s_other.has(k) or s_other.epoch is None:
+            return False
+        s_lost.demoted = True
+        self._change(
+            k + 1,
+            t_sim_s,
+            "failover",
+            active=other,
+            active_epoch=s_other.epoch,
+            standby="",
+            standby_epoch=0,
+            swap_k0=-1,
+            swap_to="",
+            omega=0.0,
+            k_missing=k,
+            k_takeover=-1,
+            reason=f"no command of period {k} from {lost} while {other}'s came; {other} takes over",
+        )
+        return True
+
+    def request_swap(self, k: int, t_sim_s: float, to: str, omega: float, request_id: int = -1) -> str:
+        """A planned swap to ``to`` asked at the wake-up that ends period ``k``: begun from ``k + 2``
+        (event ``swap``, "" returned) or refused (event ``swap_refused``, its reason returned)."""
+        a = self.now
+        reason = self._swap_refusal(k, to)
+        if not reason:
+            try:
+                done_k = swap_schedule(k + 2, omega, self.period_s).done_k
+            except ConfigError as exc:
+                reason = str(exc)
+        if reason:
+            self._change(k + 1, t_sim_s, "swap_refused", reason=reason, request_id=request_id)
+            return reason
+        self._change(
+            k + 1,
+            t_sim_s,
+            "swap",
+            swap_k0=k + 2,
+            swap_to=to,
+            omega=omega,
+            request_id=request_id,
+            done_k=done_k,
+            reason=f"{a.active} -> {to} by DBF, omega {omega:g} 1/s",
+        )
+        return ""
+
+    def _swap_refusal(self, k: int, to: str) -> str:
+        a = self.now
+        if a.swap_k0 >= 0:
+            return f"a swap to {a.swap_to} is under way (from period {a.swap_k0})"
+        if to == a.active:
+            return f"{to} is already the active controller"
+        if a.standby != to:
+            return f"{to} is not a bound standby (standby: {a.standby or 'none'})"
+        if not self.slots[to].has(k):
+            return f"{to} is not in step: its commands of period {k} are not in"
+        return self._certify(a.active, to)
+
+
+def _sum_tau(taus: list[np.ndarray]) -> np.ndarray:
+    """The sum of the controllers' torques (N m, (6,)); one controller's own array unchanged (bit for bit)."""
+    out = taus[0]
+    for t in taus[1:]:
+        out = out + t
+    return out
