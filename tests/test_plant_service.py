@@ -6,6 +6,7 @@ the status is the loop's snapshot, which a query only reads."""
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from services.plant.command_gate import Arrivals, TorquePair
 from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode
 from shared.arms import Arm
 from shared.config import DEFAULTS
-from shared.messages import GripCommand, TorqueCommand
+from shared.messages import PROCESS_EPOCH, GripCommand, SwapRequest, TorqueCommand
 from shared.session import make_config
 
 MS = 1_000_000
@@ -139,3 +140,80 @@ def test_the_status_is_the_loops_snapshot_and_a_query_computes_nothing(node):
     assert node.status()["published"]["joint_state"] == st["published"]["joint_state"]
     node.refresh_status()
     assert node.status()["published"]["joint_state"] == st["published"]["joint_state"] + 5
+
+
+B = 0xB5
+"""The standby process's epoch (the controller's is this process's PROCESS_EPOCH)."""
+
+
+@pytest.fixture()
+def standby_node():
+    """A plant node with a standby (real time), its applied torques (arm 1, joint 1) recorded and the order
+    of its Authority and period_state puts."""
+    run = replace(DEFAULTS, standby=True)
+    with zenoh.open(make_config("plant", port_base=free_port_block(3))) as session:
+        n = _PlantNode(session, PlantServiceConfig(run=run, rig=unique_rig()))
+        applied: list = []
+        step = n.plant.step
+        n.plant.step = lambda t1, t2, dt: (applied.append(float(t1[0])), step(t1, t2, dt))[1]
+        n.applied = applied
+        n.order = []
+        for name in ("publish_authority", "publish_period"):
+            orig = getattr(n, name)
+            setattr(n, name, lambda *a, _o=orig, _n=name: (n.order.append(_n), _o(*a))[1])
+        yield n
+        n.undeclare()
+
+
+def _send(node, name: str, epoch: int, k: int, value: float, t_ns: int) -> None:
+    """Both arms' commands of period ``k`` of controller ``name``, with the share the plant expects."""
+    share = node.arbiter.expected_share(name, epoch, k)
+    for arm in (Arm.ARM1, Arm.ARM2):
+        cmd = TorqueCommand(
+            seq=k, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, tau=np.full(6, share * value), share=share, epoch=epoch
+        )
+        node.cmd_arrivals[name][arm].add(t_ns, cmd)
+
+
+def _period(node, senders: dict[str, tuple[int, float]]) -> None:
+    """One real-time period of ``node``: each sender's commands of it received 0.5 ms after its start."""
+    k = node.k
+    deadline = D + k * 3 * MS
+    for name, (epoch, value) in senders.items():
+        _send(node, name, epoch, k, value, deadline - 5 * MS // 2)
+    node.run_period(node.pair, deadline, deadline + 20_000)
+
+
+def test_with_a_standby_the_plant_applies_the_blend_and_fails_over_before_the_next_period_state(standby_node):
+    node = standby_node
+    node.certificate = ""  # as if the start-up thread had certified the pair
+    c = (PROCESS_EPOCH, 0.1)
+    s = (B, 0.3)
+    node.pair = node.start_pair((_cmd(Arm.ARM1, 0, 0.1), D - 5 * MS), (_cmd(Arm.ARM2, 0, 0.1), D - 5 * MS))
+    _period(node, {"controller": c, "standby": s})
+    assert node.arbiter.now.standby_epoch == B and node.status()["authority"]["standby"] == "standby"
+    node.swap_requests.put(SwapRequest(seq=0, t_sim_s=0.0, to="standby", omega=10.0, request_id=5))
+    _period(node, {"controller": c, "standby": s})
+    auth = node.arbiter.now
+    assert (auth.event, auth.swap_to, auth.swap_k0, auth.request_id) == ("swap", "standby", 3, 5)
+    shares = []
+    while node.arbiter.expected_share("standby", B, node.k) < 0.7:
+        k = node.k
+        _period(node, {"controller": c, "standby": s})
+        want = [node.arbiter.expected_share(n, e, k) for n, e in (("controller", PROCESS_EPOCH), ("standby", B))]
+        shares.append(want)
+        assert node.applied[-1] == pytest.approx(want[0] * 0.1 + want[1] * 0.3, rel=1e-12)  # the sum of both
+        assert node.eval_shares[k] == pytest.approx(want, abs=1e-15) and abs(sum(want) - 1.0) <= 1e-9
+    assert any(0.25 < s_ < 0.35 for _, s_ in shares)  # through a 0.7 / 0.3 blend, among others
+    k_missing = node.k
+    node.order.clear()
+    _period(node, {"standby": s})  # the controller's commands stop mid-swap
+    assert node.order == ["publish_authority", "publish_period"]  # the Authority before the readings of t_{k+1}
+    auth = node.arbiter.now
+    assert (auth.event, auth.active, auth.swap_k0, auth.k) == ("failover", "standby", -1, k_missing + 1)
+    _period(node, {"standby": s})
+    assert node.applied[-1] == pytest.approx(0.3, rel=1e-12)  # the standby's full output
+    node.refresh_status()  # (the loop's snapshot, taken every 0.1 s)
+    ev = node.status()["authority_events"][-1]
+    assert ev["event"] == "failover" and ev["k_missing"] == k_missing and ev["k_takeover"] == k_missing + 1
+    assert not node.watchdog.engaged and node.status()["rejected_share"] == 0

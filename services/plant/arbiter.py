@@ -115,6 +115,9 @@ class Arbiter:
         """The authority in force from each one's ``k`` on, oldest first (pruned to the command window)."""
         self.changes = 0
         """Counts every change of the authority (events and the standby's binding): publish when it moves."""
+        self._fresh_ns = [0, 0]
+        self._dirty = False
+        """Whether a command was accepted or the authority changed since the last :meth:`blend`."""
 
     # ----- state ----------------------------------------------------------------------------------
 
@@ -155,6 +158,7 @@ class Arbiter:
         a._validate()
         self.history.append(a)
         self.changes += 1
+        self._dirty = True
         if event:
             self.events.append(self._event_entry(a, t_sim_s, extra))
         return a
@@ -226,6 +230,9 @@ class Arbiter:
         held = slot.newest[cmd.arm]
         if held is None or cmd.k >= held[0].k:
             slot.newest[cmd.arm] = (cmd, t_ns)
+            self._dirty = True
+        if cmd.share > 0.0:
+            self._fresh_ns[cmd.arm] = max(self._fresh_ns[cmd.arm], t_ns)
         return ""
 
     def _restart(self, slot: Slot, cmd: TorqueCommand, plant_k: int, t_ns: int) -> str:
@@ -268,10 +275,8 @@ class Arbiter:
         )
 
     def fresh_ns(self, arm: Arm) -> int:
-        """When the newest command with share > 0 of ``arm`` came (ns; 0: none): the watchdog's input."""
-        return max(
-            (c[1] for s in self.slots.values() if (c := s.newest[arm]) is not None and c[0].share > 0), default=0
-        )
+        """When the newest accepted command with share > 0 of ``arm`` came (ns; 0: none): the watchdog's input."""
+        return self._fresh_ns[arm]
 
     # ----- the blend ------------------------------------------------------------------------------
 
@@ -280,7 +285,12 @@ class Arbiter:
 
     def blend(self, after_k: int) -> Blend | None:
         """The pair to apply if there is a complete blend of a period newer than ``after_k`` (see the module
-        docstring), else None. Books a failover's ``k_takeover`` when it holds the new leader's share 1."""
+        docstring), else None; None at once when nothing was accepted and nothing changed since the last
+        call (the caller's ``after_k`` is its held pair's, which only this moves). Books a failover's
+        ``k_takeover`` when the blend holds the new leader's share 1."""
+        if not self._dirty:
+            return None
+        self._dirty = False
         ks = [c[0].k for s in self.slots.values() for c in s.newest if c is not None and self._counts(s, c[0].k)]
         k = max(ks, default=-1)
         if k <= after_k:
