@@ -6,6 +6,7 @@ the status is the loop's snapshot, which a query only reads."""
 from __future__ import annotations
 
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,13 +18,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from helpers_zenoh import free_port_block, unique_rig
+from helpers_zenoh import free_port_block, tool_config, unique_rig
 
 from services.plant.command_gate import Arrivals, TorquePair
 from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode
+from shared import keys
 from shared.arms import Arm
 from shared.config import DEFAULTS
-from shared.messages import PROCESS_EPOCH, GripCommand, SwapRequest, TorqueCommand
+from shared.messages import PROCESS_EPOCH, Authority, GripCommand, SwapRequest, TorqueCommand
 from shared.session import make_config
 
 MS = 1_000_000
@@ -217,3 +219,54 @@ def test_with_a_standby_the_plant_applies_the_blend_and_fails_over_before_the_ne
     ev = node.status()["authority_events"][-1]
     assert ev["event"] == "failover" and ev["k_missing"] == k_missing and ev["k_takeover"] == k_missing + 1
     assert not node.watchdog.engaged and node.status()["rejected_share"] == 0
+
+
+def _until(what: str, done) -> None:
+    """Poll ``done()`` until it holds (a bound on a loaded host, not a timing assertion)."""
+    t_end = time.monotonic() + 20.0
+    while not done():
+        assert time.monotonic() < t_end, f"waiting for {what}"
+        time.sleep(0.01)
+
+
+def test_the_standby_keys_the_swap_requests_and_the_authority_are_wired():
+    """Over Zenoh (loopback, two sessions): the standby's torque commands on its own keys reach the plant's
+    standby arrivals, a SwapRequest its queue, and the plant's Authority a subscriber."""
+    base, rig = free_port_block(3), unique_rig()
+    with zenoh.open(make_config("plant", port_base=base)) as s_plant, zenoh.open(tool_config(base)) as tool:
+        node = _PlantNode(s_plant, PlantServiceConfig(run=replace(DEFAULTS, standby=True), rig=rig))
+        try:
+            heard: list = []
+            sub = tool.declare_subscriber(
+                keys.key("authority", rig), lambda smp: heard.append(Authority.decode(smp.payload.to_bytes()))
+            )
+            cmd = TorqueCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM2, k=0, tau=np.zeros(6), share=0.0, epoch=B)
+            swap = SwapRequest(seq=0, t_sim_s=0.0, to="standby", omega=0.02, request_id=3)
+            key_cmd = keys.key("torque_cmd", rig, Arm.ARM2, controller="standby")
+
+            def put_both() -> bool:
+                tool.put(key_cmd, cmd.encode())
+                tool.put(keys.key("swap_request", rig), swap.encode())
+                return len(node.cmd_arrivals["standby"][1]) > 0 and not node.swap_requests.empty()
+
+            _until("the standby's command and the swap request at the plant", put_both)
+            assert len(node.cmd_arrivals["controller"][1]) == 0  # the standby's keys are its own
+            assert node.swap_requests.get_nowait().request_id == 3
+            node.start_pair((_cmd(Arm.ARM1, 0, 0.1), 1), (_cmd(Arm.ARM2, 0, 0.1), 1))
+
+            def publish() -> bool:
+                node.publish_authority(time.monotonic())
+                return bool(heard)
+
+            _until("the Authority at a subscriber", publish)
+            a = heard[0]
+            assert (a.active, a.active_epoch, a.event, a.events, a.swap_k0) == (
+                "controller",
+                PROCESS_EPOCH,
+                "start",
+                1,
+                -1,
+            )
+            sub.undeclare()
+        finally:
+            node.undeclare()
