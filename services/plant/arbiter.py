@@ -328,7 +328,8 @@ class Arbiter:
         ``done_k`` is ``k + 1``; then the history is pruned to the command window."""
         a = self.now
         if a.swap_k0 >= 0:
-            self._failover(k, t_sim_s, a.active, a.swap_to) or self._failover(k, t_sim_s, a.swap_to, a.active)
+            if not self._failover(k, t_sim_s, a.active, a.swap_to):
+                self._failover(k, t_sim_s, a.swap_to, a.active)
             a = self.now
             if a.swap_k0 >= 0 and k + 1 >= swap_schedule(a.swap_k0, a.omega, self.period_s).done_k:
                 self._change(
