@@ -36,7 +36,7 @@ import zenoh
 
 from shared import keys
 from shared.errors import ConfigError
-from shared.processes import SERVICES, TOOLS
+from shared.processes import OPERATOR, SERVICES, TOOLS
 from shared.session import make_config
 
 IDENTITIES: tuple[str, ...] = (*SERVICES, "router", "tool")
