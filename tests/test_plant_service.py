@@ -6,6 +6,8 @@ the status is the loop's snapshot, which a query only reads."""
 from __future__ import annotations
 
 import sys
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,13 +18,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from helpers_zenoh import free_port_block, unique_rig
+from helpers_zenoh import free_port_block, tool_config, unique_rig
 
 from services.plant.command_gate import Arrivals, TorquePair
 from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode
+from shared import keys
 from shared.arms import Arm
 from shared.config import DEFAULTS
-from shared.messages import GripCommand, TorqueCommand
+from shared.messages import PROCESS_EPOCH, Authority, GripCommand, SwapRequest, TorqueCommand
 from shared.session import make_config
 
 MS = 1_000_000
@@ -54,8 +57,7 @@ def node():
 def _start(node, received_ns: int) -> TorquePair:
     """The start-up pair (period 0, 1 N m and 2 N m), received at ``received_ns``."""
     c1, c2 = _cmd(Arm.ARM1, 0, 1.0), _cmd(Arm.ARM2, 0, 2.0)
-    node.latest_cmd = [(c1, received_ns), (c2, received_ns)]
-    return TorquePair(c1, c2)
+    return node.start_pair((c1, received_ns), (c2, received_ns))
 
 
 def test_arrivals_come_out_in_order_up_to_the_cut():
@@ -69,21 +71,22 @@ def test_arrivals_come_out_in_order_up_to_the_cut():
 
 def test_a_pair_received_between_two_step_deadlines_applies_from_the_second_step(node):
     pair = _start(node, D - 5 * MS)
-    node.cmd_arrivals[0].add(D - 3 * STEP_NS // 2, _cmd(Arm.ARM1, 1, 3.0))  # after step 0's deadline (D - 2 ms)
-    node.cmd_arrivals[1].add(D - 6 * STEP_NS // 5, _cmd(Arm.ARM2, 1, 4.0))  # before step 1's (D - 1 ms)
-    node.cmd_arrivals[0].add(D + 50_000, _cmd(Arm.ARM1, 2, 9.0))  # after the wake-up: the next period's
+    arrivals = node.cmd_arrivals["controller"]
+    arrivals[0].add(D - 3 * STEP_NS // 2, _cmd(Arm.ARM1, 1, 3.0))  # after step 0's deadline (D - 2 ms)
+    arrivals[1].add(D - 6 * STEP_NS // 5, _cmd(Arm.ARM2, 1, 4.0))  # before step 1's (D - 1 ms)
+    arrivals[0].add(D + 50_000, _cmd(Arm.ARM1, 2, 9.0))  # after the wake-up: the next period's
     node.run_period(pair, D, D + 20_000)
     assert node.applied == [(1.0, 2.0), (3.0, 4.0), (3.0, 4.0)]
     assert node.n == 3 and node.k == 1 and pair.k == 1 and node.pairs_applied == 2  # the start-up pair, then k = 1
-    assert len(node.cmd_arrivals[0]) == 1  # the command received after the wake-up waits for its period
+    assert len(node.cmd_arrivals["controller"][0]) == 1  # the command received after the wake-up waits for its period
     assert node.seq["js"] == 3 and node.counts["period_state"] == 1 and node.counts["ground_truth"] == 1
     assert not node.watchdog.engaged
 
 
 def test_a_pair_completed_only_after_the_last_deadline_but_before_the_wake_up_applies_to_the_last_step(node):
     pair = _start(node, D - 5 * MS)
-    node.cmd_arrivals[0].add(D - 2 * STEP_NS + 1, _cmd(Arm.ARM1, 1, 3.0))
-    node.cmd_arrivals[1].add(D + 10_000, _cmd(Arm.ARM2, 1, 4.0))  # a late wake-up (20 us) saw it
+    node.cmd_arrivals["controller"][0].add(D - 2 * STEP_NS + 1, _cmd(Arm.ARM1, 1, 3.0))
+    node.cmd_arrivals["controller"][1].add(D + 10_000, _cmd(Arm.ARM2, 1, 4.0))  # a late wake-up (20 us) saw it
     node.run_period(pair, D, D + 20_000)
     assert node.applied == [(1.0, 2.0), (1.0, 2.0), (3.0, 4.0)]
 
@@ -92,8 +95,9 @@ def test_grips_are_executed_before_the_first_step_whose_deadline_saw_them(node):
     pair = _start(node, D - 5 * MS)
     order: list = []
     execute = node.execute_grip
-    node.execute_grip = lambda cmd: (order.append(("grip", len(node.applied))), execute(cmd))
-    node.grip_arrivals.add(D - STEP_NS - 1, GripCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM2, close=True, request_id=7))
+    node.execute_grip = lambda name, cmd: (order.append(("grip", len(node.applied))), execute(name, cmd))
+    grip = GripCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM2, close=True, request_id=7)
+    node.grip_arrivals.add(D - STEP_NS - 1, ("controller", grip))
     node.run_period(pair, D, D + 20_000)
     assert order == [("grip", 1)]  # after step 0 (deadline D - 2 ms), before step 1 (D - 1 ms)
     assert node.last_request_id[1] == 7 and node.grip_requests == 1
@@ -138,3 +142,131 @@ def test_the_status_is_the_loops_snapshot_and_a_query_computes_nothing(node):
     assert node.status()["published"]["joint_state"] == st["published"]["joint_state"]
     node.refresh_status()
     assert node.status()["published"]["joint_state"] == st["published"]["joint_state"] + 5
+
+
+B = 0xB5
+"""The standby process's epoch (the controller's is this process's PROCESS_EPOCH)."""
+
+
+@pytest.fixture()
+def standby_node():
+    """A plant node with a standby (real time), its applied torques (arm 1, joint 1) recorded and the order
+    of its Authority and period_state puts."""
+    run = replace(DEFAULTS, standby=True)
+    with zenoh.open(make_config("plant", port_base=free_port_block(3))) as session:
+        n = _PlantNode(session, PlantServiceConfig(run=run, rig=unique_rig()))
+        applied: list = []
+        step = n.plant.step
+        n.plant.step = lambda t1, t2, dt: (applied.append(float(t1[0])), step(t1, t2, dt))[1]
+        n.applied = applied
+        n.order = []
+        for name in ("publish_authority", "publish_period"):
+            orig = getattr(n, name)
+            setattr(n, name, lambda *a, _o=orig, _n=name: (n.order.append(_n), _o(*a))[1])
+        yield n
+        n.undeclare()
+
+
+def _send(node, name: str, epoch: int, k: int, value: float, t_ns: int) -> None:
+    """Both arms' commands of period ``k`` of controller ``name``, with the share the plant expects."""
+    share = node.arbiter.expected_share(name, epoch, k)
+    for arm in (Arm.ARM1, Arm.ARM2):
+        cmd = TorqueCommand(
+            seq=k, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, tau=np.full(6, share * value), share=share, epoch=epoch
+        )
+        node.cmd_arrivals[name][arm].add(t_ns, cmd)
+
+
+def _period(node, senders: dict[str, tuple[int, float]]) -> None:
+    """One real-time period of ``node``: each sender's commands of it received 0.5 ms after its start."""
+    k = node.k
+    deadline = D + k * 3 * MS
+    for name, (epoch, value) in senders.items():
+        _send(node, name, epoch, k, value, deadline - 5 * MS // 2)
+    node.run_period(node.pair, deadline, deadline + 20_000)
+
+
+def test_with_a_standby_the_plant_applies_the_blend_and_fails_over_before_the_next_period_state(standby_node):
+    node = standby_node
+    node.certificate = ""  # as if the start-up thread had certified the pair
+    c = (PROCESS_EPOCH, 0.1)
+    s = (B, 0.3)
+    node.pair = node.start_pair((_cmd(Arm.ARM1, 0, 0.1), D - 5 * MS), (_cmd(Arm.ARM2, 0, 0.1), D - 5 * MS))
+    _period(node, {"controller": c, "standby": s})
+    assert node.arbiter.now.standby_epoch == B and node.status()["authority"]["standby"] == "standby"
+    node.swap_requests.put(SwapRequest(seq=0, t_sim_s=0.0, to="standby", omega=10.0, request_id=5))
+    _period(node, {"controller": c, "standby": s})
+    auth = node.arbiter.now
+    assert (auth.event, auth.swap_to, auth.swap_k0, auth.request_id) == ("swap", "standby", 3, 5)
+    shares = []
+    while node.arbiter.expected_share("standby", B, node.k) < 0.7:
+        k = node.k
+        _period(node, {"controller": c, "standby": s})
+        want = [node.arbiter.expected_share(n, e, k) for n, e in (("controller", PROCESS_EPOCH), ("standby", B))]
+        shares.append(want)
+        assert node.applied[-1] == pytest.approx(want[0] * 0.1 + want[1] * 0.3, rel=1e-12)  # the sum of both
+        assert node.eval_shares[k] == pytest.approx(want, abs=1e-15) and abs(sum(want) - 1.0) <= 1e-9
+    assert any(0.25 < s_ < 0.35 for _, s_ in shares)  # through a 0.7 / 0.3 blend, among others
+    k_missing = node.k
+    node.order.clear()
+    _period(node, {"standby": s})  # the controller's commands stop mid-swap
+    assert node.order == ["publish_authority", "publish_period"]  # the Authority before the readings of t_{k+1}
+    auth = node.arbiter.now
+    assert (auth.event, auth.active, auth.swap_k0, auth.k) == ("failover", "standby", -1, k_missing + 1)
+    _period(node, {"standby": s})
+    assert node.applied[-1] == pytest.approx(0.3, rel=1e-12)  # the standby's full output
+    node.refresh_status()  # (the loop's snapshot, taken every 0.1 s)
+    ev = node.status()["authority_events"][-1]
+    assert ev["event"] == "failover" and ev["k_missing"] == k_missing and ev["k_takeover"] == k_missing + 1
+    assert not node.watchdog.engaged and node.status()["rejected_share"] == 0
+
+
+def _until(what: str, done) -> None:
+    """Poll ``done()`` until it holds (a bound on a loaded host, not a timing assertion)."""
+    t_end = time.monotonic() + 20.0
+    while not done():
+        assert time.monotonic() < t_end, f"waiting for {what}"
+        time.sleep(0.01)
+
+
+def test_the_standby_keys_the_swap_requests_and_the_authority_are_wired():
+    """Over Zenoh (loopback, two sessions): the standby's torque commands on its own keys reach the plant's
+    standby arrivals, a SwapRequest its queue, and the plant's Authority a subscriber."""
+    base, rig = free_port_block(3), unique_rig()
+    with zenoh.open(make_config("plant", port_base=base)) as s_plant, zenoh.open(tool_config(base)) as tool:
+        node = _PlantNode(s_plant, PlantServiceConfig(run=replace(DEFAULTS, standby=True), rig=rig))
+        try:
+            heard: list = []
+            sub = tool.declare_subscriber(
+                keys.key("authority", rig), lambda smp: heard.append(Authority.decode(smp.payload.to_bytes()))
+            )
+            cmd = TorqueCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM2, k=0, tau=np.zeros(6), share=0.0, epoch=B)
+            swap = SwapRequest(seq=0, t_sim_s=0.0, to="standby", omega=0.02, request_id=3)
+            key_cmd = keys.key("torque_cmd", rig, Arm.ARM2, controller="standby")
+
+            def put_both() -> bool:
+                tool.put(key_cmd, cmd.encode())
+                tool.put(keys.key("swap_request", rig), swap.encode())
+                return len(node.cmd_arrivals["standby"][1]) > 0 and not node.swap_requests.empty()
+
+            _until("the standby's command and the swap request at the plant", put_both)
+            assert len(node.cmd_arrivals["controller"][1]) == 0  # the standby's keys are its own
+            assert node.swap_requests.get_nowait().request_id == 3
+            node.start_pair((_cmd(Arm.ARM1, 0, 0.1), 1), (_cmd(Arm.ARM2, 0, 0.1), 1))
+
+            def publish() -> bool:
+                node.publish_authority(time.monotonic())
+                return bool(heard)
+
+            _until("the Authority at a subscriber", publish)
+            a = heard[0]
+            assert (a.active, a.active_epoch, a.event, a.events, a.swap_k0) == (
+                "controller",
+                PROCESS_EPOCH,
+                "start",
+                1,
+                -1,
+            )
+            sub.undeclare()
+        finally:
+            node.undeclare()
