@@ -708,6 +708,7 @@ class _PlantNode:
             "torque_pairs_applied": self.pairs_applied,
             "rejected_window": self.gate.rejected_window,
             **{f"rejected_{reason}": n for reason, n in self.arbiter.refused.items()},
+            "refusals": {"window": self.gate.rejected_window, **self.arbiter.refused},
             "controller_epoch": self.arbiter.slots[PRIMARY].epoch,
             **self._authority_status(),
             "rejected": self.rejects.counts(),
