@@ -180,6 +180,9 @@ class ControllerRecord:
     """(n, 3) m, world: the estimated base position."""
     qdd_cmd: np.ndarray
     """(n, 2, 6) rad/s^2: the commanded joint accelerations."""
+    share: np.ndarray
+    """(n,): the share of authority the tick's TorqueCommand held (:mod:`shared.authority`); the
+    torques published were ``share * tau`` (``tau`` is the controller's own output)."""
     timing: ControllerTimingRecord
     facts: ControllerFacts
     mode: str
@@ -209,6 +212,7 @@ class ControllerRecord:
         "theta_hat": (None, 2),
         "p_W_base_hat": (None, 3),
         "qdd_cmd": (None, 2, 6),
+        "share": (None,),
     }
 
     def __post_init__(self) -> None:

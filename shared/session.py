@@ -11,7 +11,8 @@ Layering, later wins: embedded default (or ``--config`` file instead of it), the
 
 Embedded default topology, no router, loopback only, multicast scouting off:
 every service listens on a well-known loopback port ``port_base + offset``
-(plant +0, vision +1, controller +2) and connects to the ports of the others; a
+(plant +0, vision +1, controller +2; a standby controller +3, dialled by nobody:
+:data:`STANDBY_PORT_OFFSET`) and connects to the ports of the others; a
 tool (test harness, recorder, bench) listens on an ephemeral port and connects to
 all three. Connections to a service that is not up yet are retried in the
 background (every 0.1 s, backing off to 0.5 s), so the services can start in any
@@ -57,7 +58,12 @@ LOOPBACK_HOST = "127.0.0.1"
 SERVICE_PORT_OFFSET: dict[str, int] = {"plant": 0, "vision": 1, "controller": 2}
 """Offset of each service's listening port from the port base."""
 
-LOWLATENCY_SERVICES: frozenset[str] = frozenset({"plant", "controller"})
+STANDBY_PORT_OFFSET = 3
+"""Offset of the standby controller's listening port (``handover controller --as standby``, with
+``handover up --standby``): it connects to the three services' ports; they do not dial it (most runs
+have no standby), the link it opens serves both ways, and the others learn its port by gossip."""
+
+LOWLATENCY_SERVICES: frozenset[str] = frozenset({"plant", "controller", "standby"})
 """Services whose embedded default asks for the low-latency transport (see module docstring)."""
 
 SHARED_MEMORY_OFF = "transport/shared_memory/enabled:false"
@@ -81,10 +87,12 @@ class Endpoints:
 
 
 def service_endpoint(service: str, port_base: int = DEFAULT_PORT_BASE, host: str = LOOPBACK_HOST) -> str:
-    """The well-known ``tcp/<host>:<port>`` endpoint ``service`` listens on."""
-    if service not in SERVICE_PORT_OFFSET:
-        raise ConfigError(f"unknown service {service!r}; known: {', '.join(SERVICE_PORT_OFFSET)}")
-    return f"tcp/{host}:{port_base + SERVICE_PORT_OFFSET[service]}"
+    """The well-known ``tcp/<host>:<port>`` endpoint ``service`` listens on (the standby's:
+    :data:`STANDBY_PORT_OFFSET`)."""
+    offset = STANDBY_PORT_OFFSET if service == "standby" else SERVICE_PORT_OFFSET.get(service)
+    if offset is None:
+        raise ConfigError(f"unknown service {service!r}; known: {', '.join(SERVICE_PORT_OFFSET)}, standby")
+    return f"tcp/{host}:{port_base + offset}"
 
 
 def default_endpoints(service: str | None, port_base: int = DEFAULT_PORT_BASE, host: str = LOOPBACK_HOST) -> Endpoints:

@@ -51,7 +51,7 @@ from shared.messages import (
     TipEstimate,
     TorqueCommand,
 )
-from shared.processes import SERVICES
+from shared.processes import CORE_SERVICES as SERVICES  # the services a run without --standby starts
 from shared.rig import DEFAULT_PARAMS
 from shared.service_io import AliveWatcher, Inbox, RejectCounter, query_status
 

@@ -15,9 +15,13 @@ from shared.config import RunConfig
 from shared.scenario import Scenario
 
 
-def controller_config(run: RunConfig, base: ControllerConfig | None = None) -> ControllerConfig:
+def controller_config(
+    run: RunConfig, base: ControllerConfig | None = None, controller: str = "controller"
+) -> ControllerConfig:
     """The controller of run ``run``: ``base`` (default: the ControllerConfig defaults) with the run's
-    period, switching, design and camera period, and an estimator buffer that keeps every tip estimate
+    period, switching, the design of controller process ``controller``
+    (:meth:`~shared.config.RunConfig.design_of`: the standby may run its own) and camera period, and
+    an estimator buffer that keeps every tip estimate
     the guard accepts (``tip_stale_s`` old at most; :class:`~shared.config.RunConfig` refuses a
     ``tip_latency_s`` beyond it), or ``base``'s if that is longer."""
     base = base or ControllerConfig()
@@ -26,7 +30,7 @@ def controller_config(run: RunConfig, base: ControllerConfig | None = None) -> C
         base,
         period_s=run.period_s,
         switching=run.switching,
-        design=run.design,
+        design=run.design_of(controller),
         estimator=replace(base.estimator, camera_period_s=run.camera_period_s, buffer_len=buffer_len),
     )
 

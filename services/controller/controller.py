@@ -160,6 +160,9 @@ class ControllerInputs:
     tip_t_capture_s: float | None = None
     """Capture time of a tip estimate that arrived since the last tick (None: none arrived)."""
     p_W_tip_xy: np.ndarray | None = None
+    lead: bool = True
+    """Whether this controller leads. A shadow (False: a standby controller process) follows the grip
+    changes the leader causes when they are its own sequence's next steps (:meth:`Controller.step`)."""
 
 
 @dataclass
@@ -484,6 +487,8 @@ class Controller:
     def _schedule(self, t: float, inp: ControllerInputs, n_periods: int) -> tuple[Arm, bool] | None:
         """Advance the hand-over sequence by ``n_periods`` periods; return a grip request when one is due."""
         cfg = self.cfg
+        if not inp.lead:
+            self._follow_grips(t, inp.grip_closed)
         tp = t - self._t_phase
         if self.phase == STABILISE_1 and t >= cfg.t_approach_start_s:
             self._p_start[1] = self.arms[1].p_W_hand
@@ -530,6 +535,27 @@ class Controller:
             self._enter(STABILISE_2, t)
         elif self.phase == STABILISE_2 and tp >= cfg.hold_after_retreat_s:
             self._enter(DONE, t)
+        return None
+
+    def _follow_grips(self, t: float, grip_closed: tuple[bool, bool]) -> None:
+        """A shadow's sequence takes the leader's grasp of arm 2 (before its two-hand phase) and
+        release of arm 1 (in it) as its own request made now: the chain of :meth:`_schedule` then
+        sees it answered, as the leader's does, in the same tick. The weld's hand-to-base pose is
+        where the hand is (the plant closes there). Any other grip change is not a step of this
+        sequence: :meth:`grip_fault` names it (a fault only when this controller leads)."""
+        if grip_closed[1] and not self._holding[1] and self.phase in (STABILISE_1, APPROACH_2, TRACK_2):
+            self._enter(GRIP_2, t)
+            self._p_B_hand2 = self.R_W_base.T @ (self.arms[1].p_W_hand - self.p_W_base)
+        elif not grip_closed[0] and self.phase == SWITCH:
+            self._enter(RELEASE_1, t)
+
+    def awaited_grip(self) -> tuple[Arm, bool] | None:
+        """The grip request ``(arm, close)`` the sequence waits to see answered by the plant's GripStatus
+        (arm 2's grasp in :data:`GRIP_2`, arm 1's release in :data:`RELEASE_1`), None in other phases."""
+        if self.phase == GRIP_2:
+            return (Arm.ARM2, True)
+        if self.phase == RELEASE_1:
+            return (Arm.ARM1, False)
         return None
 
     def _update_rho(self, t: float, n_periods: int) -> None:

@@ -98,6 +98,7 @@ import msgpack
 import numpy as np
 import zenoh
 
+from services.controller.authority import AuthorityFollower, GripGate
 from services.controller.build import build_controller, controller_config
 from services.controller.controller import DONE, ControllerOutputs
 from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
@@ -108,11 +109,12 @@ from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
 from shared import keys, rig
 from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, RunConfig
-from shared.errors import ConfigError
+from shared.errors import ConfigError, MessageError
 from shared.messages import (
     ABORTED_PHASE,
     PROCESS_EPOCH,
     SCHEMA_VERSION,
+    Authority,
     ControllerState,
     ControllerTiming,
     GripCommand,
@@ -123,6 +125,7 @@ from shared.messages import (
     TipEstimate,
     TorqueCommand,
 )
+from shared.processes import CONTROLLERS
 from shared.rt import GcReport, RealtimeReport, TimingLog, enter_realtime, freeze_gc
 from shared.scenario import scenario as named_scenario
 from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
@@ -144,7 +147,9 @@ class ControllerServiceConfig:
     input age limits ``joint_stale_s``/``tip_stale_s``, lockstep, real time) and what only the
     controller needs. ``start_timeout_s``: every input of the first tick must be in within this
     long of start-up, else a start-up fault (exit :data:`EXIT_START_FAULT`). ``record_path``: where
-    to write the per-tick record at ``done`` (None: not written).
+    to write the per-tick record at ``done`` (None: not written). ``name``: which controller process
+    this is (:data:`~shared.processes.CONTROLLERS`): its keys, status, liveliness token and
+    design (:meth:`~shared.config.RunConfig.design_of`); ``standby`` runs in real time only.
     """
 
     run: RunConfig = DEFAULTS
@@ -152,10 +157,18 @@ class ControllerServiceConfig:
     rt_priority: int = 80
     record_path: str | None = None
     start_timeout_s: float = 30.0
+    name: str = "controller"
 
     def __post_init__(self) -> None:
         if not self.start_timeout_s > 0.0:
             raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
+        if self.name not in CONTROLLERS:
+            raise ConfigError(f"controller name must be one of {', '.join(CONTROLLERS)}, got {self.name!r}")
+        if self.name != "controller" and self.run.lockstep:
+            raise ConfigError(
+                f"{self.name}: a standby controller runs in real time only (lockstep advances on one "
+                f"controller's commands); drop --lockstep"
+            )
 
 
 class MessagePacker:
@@ -190,9 +203,7 @@ class TorqueEncoder:
     def __init__(self) -> None:
         self._packers = [MessagePacker(TorqueCommand, arm=arm.key) for arm in ARMS]  # packed as on the wire
 
-    def encode(
-        self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int, share: float = 1.0
-    ) -> list[bytes]:
+    def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int, share: float = 1.0) -> list[bytes]:
         """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns, share)`` for both arms, in
         the order of :data:`~shared.arms.ARMS`; ``tau`` (2, 6) float64, already scaled by ``share``."""
         return [
@@ -216,12 +227,18 @@ class _ControllerNode:
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None, check=self._check_tip)
         self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in ARMS]
         self.plant_inbox = Inbox(PlantFault, self.rejects)
-        self.ports = ports = Ports(session, "controller", cfg.rig)
+        self.authority = AuthorityFollower(cfg.name, PROCESS_EPOCH, cfg.run.period_s)
+        self.authority_rejected = 0  # Authority messages refused: not of the plant epoch bound to
+        self.authority_inbox = Inbox(Authority, self.rejects, check=self._check_authority)
+        self.grip_gate = GripGate()
+        self.share = self.authority.share(0)  # the share of the newest computed period's TorqueCommand
+        self.ports = ports = Ports(session, cfg.name, cfg.rig)
         ports.subscribe("period_state", self.js_inbox)
         for arm, grip_ib in zip(ARMS, self.grip_inbox):
             ports.subscribe("grip_status", grip_ib, arm)
         ports.subscribe("tip_estimate", self.tip_inbox)
         ports.subscribe("plant_fault", self.plant_inbox)
+        ports.subscribe("authority", self.authority_inbox)
         # congestion control BLOCK on every control key (see the plant service: DROP lost messages for seconds)
         self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in ARMS]
         self.torque_encoder = TorqueEncoder()
@@ -250,6 +267,7 @@ class _ControllerNode:
         """Real time: ticks that ended after their deadline (the next period's readings due)."""
         self.skipped = 0
         """Real time: released periods not computed because the loop was behind."""
+        self.tau_shared = np.zeros((2, rig.N_ARM_JOINTS))  # share * tau, the published torques
         self.q2 = np.zeros((2, rig.N_ARM_JOINTS))
         self.qd2 = np.zeros((2, rig.N_ARM_JOINTS))
         self.seq = {"tau": 0, "state": 0, "timing": 0, "grip": 0}
@@ -261,7 +279,12 @@ class _ControllerNode:
         """Load the controller's arm models (start-up only)."""
         run = self.cfg.run
         self.sup.attach(
-            build_controller(rig.DEFAULT_PARAMS, named_scenario(run.scenario), controller_config(run), home_q)
+            build_controller(
+                rig.DEFAULT_PARAMS,
+                named_scenario(run.scenario),
+                controller_config(run, controller=self.cfg.name),
+                home_q,
+            )
         )
 
     def wait_start(self, stop: threading.Event) -> JointState | None:
@@ -300,7 +323,7 @@ class _ControllerNode:
 
     def count_tick(self, k: int, t_s: float, out: ControllerOutputs) -> None:
         """Book a computed tick: the per-tick record (grip status after the tick), ``k`` and ``ticks``."""
-        self.record.append(k, t_s, out, self.grip())
+        self.record.append(k, t_s, out, self.grip(), self.share)
         self.k, self.t_s = k, t_s
         self.ticks += 1
 
@@ -343,12 +366,59 @@ class _ControllerNode:
         )
         self.seq["state"] += 1
 
+    # ----- authority --------------------------------------------------------------------------------
+
+    def take_authority(self, first_k: int | None = None) -> bool:
+        """Take the plant's newest Authority (:class:`~services.controller.authority.AuthorityFollower`;
+        one of another plant epoch than the bound one is not taken) before judging and computing a
+        period; ``first_k``: the period about to be computed when it is this process's first. Logs a
+        change of role (a demotion once, as a warning). Returns whether this process leads."""
+        follower = self.authority
+        if first_k is not None and self.ticks == 0:
+            follower.joined(first_k)
+        auth = self.authority_inbox.latest()[0]
+        bound = self.release.epoch if self.release is not None else None
+        role = follower.take(auth if auth is None or bound is None or auth.epoch == bound else None)
+        if role == "demoted" and follower.auth is not None:
+            a = follower.auth
+            log.warning(
+                "%s demoted: the plant names %s (epoch %#018x) the leader from period %d (%s%s); share 0 from now, "
+                "standing by",
+                self.cfg.name,
+                a.active,
+                a.active_epoch,
+                a.k,
+                a.event,
+                f": {a.reason}" if a.reason else "",
+            )
+        elif role:
+            log.info("%s is now %s (authority event %d)", self.cfg.name, role, follower.events)
+        return follower.leads
+
+    def _check_authority(self, msg: Authority) -> None:
+        """The authority inbox's check (a Zenoh thread): once bound to a plant epoch (the first period
+        message's), an Authority of another is refused and counted."""
+        bound = self.release.epoch if self.release is not None else None
+        if bound is not None and msg.epoch != bound:
+            self.authority_rejected += 1
+            raise MessageError(f"authority of plant epoch {msg.epoch:#018x}; bound to plant epoch {bound:#018x}")
+
+    def grip_to_send(self, out: ControllerOutputs) -> tuple[Arm, bool] | None:
+        """The grip request to publish this computed period (:class:`~services.controller.authority.GripGate`:
+        only a leader's; one made in shadow once this process leads while its sequence awaits it)."""
+        return self.grip_gate.to_send(out.grip_request, self.sup.controller.awaited_grip(), self.authority.leads)
+
     # ----- publication ------------------------------------------------------------------------------
 
     def publish_torques(self, k: int, t_s: float, tau: np.ndarray, t_recv_ns: int) -> None:
-        """Both arms' TorqueCommand(k); ``t_recv_ns``: when period ``k``'s readings arrived (this clock)."""
+        """Both arms' TorqueCommand(k) with this process's share of period ``k`` (``share * tau``);
+        ``t_recv_ns``: when period ``k``'s readings arrived (this clock)."""
+        self.share = share = self.authority.share(k)
+        if share != 1.0:
+            np.multiply(tau, share, out=self.tau_shared)
+            tau = self.tau_shared
         s = self.seq["tau"]
-        for pub, payload in zip(self.pub_tau, self.torque_encoder.encode(s, t_s, k, tau, t_recv_ns)):
+        for pub, payload in zip(self.pub_tau, self.torque_encoder.encode(s, t_s, k, tau, t_recv_ns, share)):
             pub.put(payload)
         self.seq["tau"] = s + 1
 
@@ -429,7 +499,16 @@ class _ControllerNode:
 
     def status(self) -> dict:
         run, guard = self.cfg.run, self.sup.guard
+        follower = self.authority
         return {
+            "name": self.cfg.name,
+            "design": run.design_of(self.cfg.name),
+            "role": follower.role,
+            "share": self.share,
+            "authority_events": follower.events,
+            "authority_rejected": self.authority_rejected,
+            "authority_stale": follower.stale,
+            "grip_disagreement": self.sup.controller.grip_fault(self.grip()) if self.sup.attached else "",
             "mode": "lockstep" if run.lockstep else "realtime",
             "status_phase": self.sup.status_phase,
             "waiting_for": self.waiting_for,
@@ -449,6 +528,7 @@ class _ControllerNode:
                 "tip_estimate": self.tip_inbox.received,
                 "grip_status": sum(ib.received for ib in self.grip_inbox),
                 "plant_fault": self.plant_inbox.received,
+                "authority": self.authority_inbox.received,
             },
             "rejected": self.rejects.counts(),
             "rejected_total": self.rejects.total,
@@ -531,14 +611,16 @@ def _lockstep_tick(
     t0_ns = time.monotonic_ns()  # inputs complete: compute time excludes the waits
     t_s = js.t_sim_s
     q2, qd2 = node.readings(js)
-    decision, computed = node.sup.period(t_s, 0.0, tips, q2, qd2, node.grip())
+    lead = node.take_authority(k)
+    decision, computed = node.sup.period(t_s, 0.0, tips, q2, qd2, node.grip(), lead=lead)
     out = node.sup.outputs
     if decision.transition is not Transition.NONE:
         node.on_transition(decision)
     wait_ns = 0
-    if computed and out.grip_request is not None:
+    request = node.grip_to_send(out) if computed else None
+    if request is not None:
         t_w = time.monotonic_ns()
-        arm, close = out.grip_request
+        arm, close = request
         rid = node.publish_grip(arm, close, t_s)
         while True:
             st = _get(node.grip_q, stop)
@@ -653,6 +735,7 @@ class _RealtimeLoop:
             if st is not None:  # always, once started (wait_start saw every arm's)
                 node.grip_closed[i] = st.closed
         q2, qd2 = node.readings(js)
+        lead = node.take_authority(js.k if item is not None else None)
         decision, computed = node.sup.period(
             js.t_sim_s,
             self.joint_age_ns * 1e-9,
@@ -663,6 +746,7 @@ class _RealtimeLoop:
             self.plant_running,
             node.release.restarted if node.release else "",
             compute=item is not None,
+            lead=lead,
         )
         if decision.transition is not Transition.NONE:
             node.on_transition(decision)
@@ -677,8 +761,9 @@ class _RealtimeLoop:
         k, t = js.k, js.t_sim_s
         self.last_k = k
         out = node.sup.outputs
-        if out.grip_request is not None:
-            node.publish_grip(out.grip_request[0], out.grip_request[1], t)
+        request = node.grip_to_send(out)
+        if request is not None:
+            node.publish_grip(request[0], request[1], t)
         node.publish_torques(k, t, out.tau, r_ns)
         self.book(k, r_ns, time.monotonic_ns(), tip_age_ns)
         node.count_tick(k, t, out)
@@ -709,11 +794,13 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
     stop = stop or threading.Event()
     with zenoh.open(conf) as session:
         node = _ControllerNode(session, cfg)
-        presence = Presence(session, "controller", cfg.rig, node.status, log)
+        presence = Presence(session, cfg.name, cfg.rig, node.status, log)
         code = 0
         try:
             log.info(
-                "controller up (%s, scenario %s, switching %s, rig %s); waiting up to %g s for the first inputs",
+                "%s up (design %s, %s, scenario %s, switching %s, rig %s); waiting up to %g s for the first inputs",
+                cfg.name,
+                cfg.run.design_of(cfg.name),
                 "lockstep" if cfg.run.lockstep else "real time",
                 cfg.run.scenario,
                 cfg.run.switching,
@@ -733,5 +820,5 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
                 node.write_record()
             presence.undeclare()
             node.undeclare()
-    log.info("controller stopped at k=%d after %d ticks", node.k, node.ticks)
+    log.info("%s stopped at k=%d after %d ticks", cfg.name, node.k, node.ticks)
     return code

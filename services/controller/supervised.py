@@ -67,6 +67,7 @@ class SupervisedController:
         self.out: ControllerOutputs | None = None
         self.just_done = False
         self._tip: tuple[float, np.ndarray] | None = None  # the newest found tip estimate no step has used yet
+        self._led = True  # whether the newest step was a leader's
         self.t_tip_delivered_s: float | None = None
         """Capture time (s, sim) of the newest tip estimate delivered, found or not (None: none yet)."""
 
@@ -118,12 +119,15 @@ class SupervisedController:
         grip_closed: tuple[bool, bool],
         plant_running: bool = True,
         restarted: str = "",
+        lead: bool = True,
     ) -> GuardDecision:
         """The guard's decision at period time ``t_s`` (s, sim) on the joint readings' age
         ``joint_age_s`` (s, the runner's clock), the tip estimates ``tips`` new at this check, the
         newest grip status ``grip_closed`` (arm 1, arm 2), whether the plant has left its initial
         period and a plant restart's fault text (""); updates the status phase, and on leaving the
-        safe state has the controller re-initialise its estimator from the new found estimate."""
+        safe state has the controller re-initialise its estimator from the new found estimate. A grip
+        change the controller did not ask for is a fault only when it leads (``lead``; a shadow follows
+        the leader's: :class:`~services.controller.controller.ControllerInputs` ``lead``)."""
         if tips.t_delivered_s is not None:
             self.t_tip_delivered_s = tips.t_delivered_s
         guard, c = self.guard, self.controller
@@ -139,7 +143,7 @@ class SupervisedController:
             self.tip_age_s(t_s),
             plant_running,
             restarted,
-            c.grip_fault(grip_closed),
+            c.grip_fault(grip_closed) if lead else "",
             c.theta_std(),
             tip_theta,
             resume_t,
@@ -177,12 +181,14 @@ class SupervisedController:
             raise RuntimeError("SupervisedController: no period computed yet")
         return self.out
 
-    def _step(self, t_s: float, q: np.ndarray, qd: np.ndarray, grip_closed: tuple[bool, bool]) -> None:
+    def _step(
+        self, t_s: float, q: np.ndarray, qd: np.ndarray, grip_closed: tuple[bool, bool], lead: bool = True
+    ) -> None:
         """The controller step on the newest found tip estimate not used yet; the status phase
         becomes ``done`` with the first ``done`` output."""
         tip_t, tip_xy = self._tip if self._tip is not None else (None, None)
         self._tip = None
-        self.out = out = self.controller.step(ControllerInputs(t_s, q, qd, grip_closed, tip_t, tip_xy))
+        self.out = out = self.controller.step(ControllerInputs(t_s, q, qd, grip_closed, tip_t, tip_xy, lead))
         self.just_done = out.phase == DONE and self.status_phase == RUNNING
         if self.just_done:
             self.status_phase = DONE
@@ -198,15 +204,21 @@ class SupervisedController:
         plant_running: bool = True,
         restarted: str = "",
         compute: bool = True,
+        lead: bool = True,
     ) -> tuple[GuardDecision, bool]:
         """One period (the module docstring's order): :meth:`judge`, then, if ``compute`` (the
         real-time loop judges on wake-ups without a new period too), the controller step on the
         readings ``q``, ``qd`` ((2, 6) rad, rad/s, of ``t_s``) and the newest found tip estimate not
-        used yet, unless in the safe state (:attr:`first_step_always`). Returns the guard's decision
-        and whether the outputs were computed (:attr:`outputs`: those in force)."""
-        decision = self.judge(t_s, joint_age_s, tips, grip_closed, plant_running, restarted)
+        used yet, unless in the safe state (:attr:`first_step_always`). ``lead``: whether this controller
+        leads now; the grip status is judged, and followed, as a leader's only when the newest step was
+        a leader's too (the step that takes over from a shadow's state follows the old leader's grips
+        once more: :class:`~services.controller.controller.ControllerInputs` ``lead``). Returns the
+        guard's decision and whether the outputs were computed (:attr:`outputs`: those in force)."""
+        as_leader = lead and self._led  # the state judged, and stepped from, is a leader's
+        decision = self.judge(t_s, joint_age_s, tips, grip_closed, plant_running, restarted, as_leader)
         if not compute or (decision.safe_state and (self.out is not None or not self.first_step_always)):
             self.just_done = False
             return decision, False
-        self._step(t_s, q, qd, grip_closed)
+        self._step(t_s, q, qd, grip_closed, as_leader)
+        self._led = lead
         return decision, True

@@ -21,9 +21,9 @@ if set(RECORDED_OUTPUTS) != {"tau", "rho", "u_N", "f_W_hand", "theta_hat", "p_W_
 
 class TickRecord:
     """Per-tick controller outputs (every array field of ControllerOutputs), ``k``, ``t_s``, the grip
-    status after the tick (``holding``) and the phase: what :class:`handover.metrics.RunRecord`
-    needs besides ground truth. ``capacity`` ticks, preallocated on the first append (appends beyond
-    it are dropped)."""
+    status after the tick (``holding``), the share of authority it held and the phase: what
+    :class:`handover.metrics.RunRecord` needs besides ground truth. ``capacity`` ticks, preallocated
+    on the first append (appends beyond it are dropped)."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = capacity
@@ -31,10 +31,14 @@ class TickRecord:
         self.k = np.zeros(capacity, dtype=np.int64)
         self.t_s = np.zeros(capacity)
         self.holding = np.zeros((capacity, 2), dtype=bool)
+        self.share = np.zeros(capacity)
         self.outputs: dict[str, np.ndarray] = {}
         self.phase: list[str] = []
 
-    def append(self, k: int, t_s: float, out: ControllerOutputs, holding: tuple[bool, bool]) -> None:
+    def append(
+        self, k: int, t_s: float, out: ControllerOutputs, holding: tuple[bool, bool], share: float = 1.0
+    ) -> None:
+        """Book tick ``k`` (time ``t_s``): its outputs, the grip status after it, its share of authority."""
         i = self.n
         if i >= self.capacity:
             return
@@ -46,6 +50,7 @@ class TickRecord:
         o["tau"][i], o["rho"][i], o["u_N"][i], o["f_W_hand"][i] = out.tau, out.rho, out.u_N, out.f_W_hand
         o["theta_hat"][i], o["p_W_base_hat"][i], o["qdd_cmd"][i] = out.theta_hat, out.p_W_base_hat, out.qdd_cmd
         self.holding[i] = holding
+        self.share[i] = share
         self.phase.append(out.phase)
         self.n = i + 1
 
@@ -66,6 +71,7 @@ class TickRecord:
             theta_hat=o["theta_hat"][:n].copy(),
             p_W_base_hat=o["p_W_base_hat"][:n].copy(),
             qdd_cmd=o["qdd_cmd"][:n].copy(),
+            share=self.share[:n].copy(),
             timing=ControllerTimingRecord(**{m: timing.values(m) for m in TIMING_FIELDS}),
             **facts,
         )
