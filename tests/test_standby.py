@@ -335,3 +335,79 @@ def _wait(cond, timeout_s: float = 10.0) -> None:
             return
         ev.wait(0.01)
     raise AssertionError("condition not reached")
+
+
+# ----- live: the real rig with a standby beside the controller --------------------------------------
+
+
+def test_live_a_standby_runs_in_shadow_beside_the_controller(tmp_path):
+    """The real services (plant, vision, controller) and ``handover controller --as standby`` on the
+    same inputs, before the plant arbitrates (it runs the controller alone): the standby, heard on
+    its own keys and status, sends share-0 zero torques every period it computes (its heartbeat),
+    never a grip command, and its shadow sequence runs the hand-over through to ``done`` with the
+    leader's grasp and release, without a fault; the controller's run is today's (share 1)."""
+    from helpers_zenoh import ProcessGroup, session_args, tool_config
+
+    from shared.messages import ControllerState
+    from shared.records import ControllerRecord
+    from shared.service_io import AliveWatcher, query_status
+
+    base, rig_name = free_port_block(4), unique_rig("sb")
+    env = {"MUJOCO_GL": "egl"}
+    torques: dict[str, list[TorqueCommand]] = {"controller": [], "standby": []}
+    grips: dict[str, int] = {"controller": 0, "standby": 0}
+    states: list[ControllerState] = []
+
+    def on_torque(name):
+        return lambda s: torques[name].append(TorqueCommand.decode(s.payload.to_bytes()))
+
+    def on_grip(name):
+        def count(_s) -> None:
+            grips[name] += 1
+
+        return count
+
+    def cmd(service: str, *extra: str) -> list[str]:
+        return [sys.executable, "-m", "handover.cli", service, *session_args(base, rig_name), *extra]
+
+    with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
+        subs = [
+            session.declare_subscriber(keys.key_all_arms("torque_cmd", rig_name, controller=n), on_torque(n))
+            for n in torques
+        ]
+        subs += [
+            session.declare_subscriber(keys.key_all_arms("grip_cmd", rig_name, controller=n), on_grip(n)) for n in grips
+        ]
+        subs.append(
+            session.declare_subscriber(
+                keys.key("controller_state", rig_name),
+                lambda s: states.append(ControllerState.decode(s.payload.to_bytes())),
+            )
+        )
+        watcher = AliveWatcher(session, rig_name)
+        procs.start("standby", cmd("controller", "--as", "standby", "--record", str(tmp_path / "standby.npz")), env)
+        procs.start("plant", cmd("plant"), env)
+        procs.start("vision", cmd("vision"), env)
+        procs.start("controller", cmd("controller"), env)
+        assert watcher.wait_alive(("plant", "vision", "controller", "standby"), 90.0), watcher.alive()
+        _wait(lambda: any(m.phase == DONE for m in states) or not procs.procs["controller"].running(), 120.0)
+        _wait(lambda: (tmp_path / "standby.npz").exists(), 30.0)
+        status = query_status(session, "standby", rig_name, timeout_s=5.0)
+        for sub in subs:
+            sub.undeclare()
+        watcher.undeclare()
+        for name in ("standby", "controller", "vision", "plant"):
+            assert procs.stop(name) == 0, name
+    assert any(m.phase == DONE for m in states)
+    assert (status["name"], status["role"], status["share"], status["fault"]) == ("standby", "standby", 0.0, "")
+    assert status["status_phase"] == DONE and status["design"] == "paper"
+    sb, ctl = torques["standby"], torques["controller"]
+    assert all(m.share == 0.0 and not m.tau.any() for m in sb)
+    assert len(ctl) > 4000 and all(m.share == 1.0 for m in ctl)
+    assert grips == {"controller": 2, "standby": 0}
+    rec = ControllerRecord.load(tmp_path / "standby.npz")
+    assert rec.n > 4000 and not rec.share.any() and rec.facts.fault == ""
+    heard = {(m.k, m.arm) for m in sb}
+    assert all((int(k), arm) in heard for k in rec.k for arm in ARMS)  # a heartbeat of every period it computed
+    phases = list(dict.fromkeys(rec.phase.tolist()))
+    assert phases[-4:] == ["release_1", "retreat_1", "stabilise_2", "done"] and "switch" in phases
