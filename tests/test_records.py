@@ -40,7 +40,7 @@ def _outputs(i: int) -> SimpleNamespace:
 def _controller_record(n: int = 4) -> ControllerRecord:
     ticks, timing = TickRecord(10), TimingLog(10)
     for i in range(n):
-        ticks.append(i, i * 0.003, _outputs(i), (True, i > 1))
+        ticks.append(i, i * 0.003, _outputs(i), (True, i > 1), 1.0 - i / 4)
         timing.record(i, 5.0 * i, 100.0 + i, 0.2, -1.0 if i == 0 else 20.0, i == 3)
     return ticks.to_record(
         timing,
@@ -82,6 +82,7 @@ def test_the_controller_record_keeps_every_field(tmp_path):
         np.testing.assert_array_equal(getattr(got, name), getattr(rec, name), err_msg=name)
     assert got.phase.tolist() == ["stabilise_1", "switch", "switch", "switch"]
     assert got.holding[:, 1].tolist() == [False, False, True, True]
+    assert got.share.tolist() == [1.0, 0.75, 0.5, 0.25]
     assert got.timing.tick.tolist() == [0, 1, 2, 3] and got.timing.overrun.tolist() == [False, False, False, True]
     assert got.timing.running.tolist() == [False, True, True, True]
     assert not list(tmp_path.glob("*.part.npz"))  # written atomically
