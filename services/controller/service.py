@@ -68,6 +68,17 @@ the loop never used. Now it decodes one message (both arms) per period.
   request id) awaited, then ``TorqueCommand(k)`` of both arms is published (in the safe state the
   held torques: the lockstep plant waits for every period's). So the run is the same, number for number.
 
+**Authority** (issue 20): the program runs as ``controller`` or, beside it, as ``standby``
+(``handover controller --as standby``: its own keys, status, liveliness token, identity and design,
+:meth:`~shared.config.RunConfig.design_of`; real time only). Every computed period ``k`` it publishes
+``TorqueCommand(k)`` with its share of the plant's newest :class:`~shared.messages.Authority` (of the
+bound plant epoch; another epoch's is refused and counted) and ``share * tau``; the standby's share-0
+zero torques are its heartbeat. Only the leader sends grip commands; a standby steps its estimator
+and sequence every period in shadow and follows the leader's grips
+(:mod:`services.controller.authority`, :class:`~services.controller.controller.ControllerInputs`
+``lead``). The status says ``name``, ``design``, ``role``, ``share``, ``authority_events`` and
+``authority_rejected``; the record has the ``share`` of every tick.
+
 **Start-up**: the first torques (and with them the plant's physics, which waits for them)
 are sent only when every input the first tick needs is in (:func:`~services.controller.guard.missing_start_inputs`):
 a period message (both arms' joint states), both grip statuses, the plant's torque
