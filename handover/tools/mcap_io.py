@@ -39,7 +39,7 @@ import base64
 import json
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -560,6 +560,9 @@ def write_sim_mcap(
     rig: str = keys.DEFAULT_RIG_NAME,
     progress: Callable[[int, int], None] | None = None,
     timing: dict[str, np.ndarray] | None = None,
+    standby_timing: dict[str, np.ndarray] | None = None,
+    authority: Sequence[Message] = (),
+    controller: str = keys.PRIMARY_CONTROLLER,
 ) -> dict[str, int]:
     """Write the per-tick record of a run (``RunRecord.arrays()``), its summary and its run
     configuration ``run`` (the ``run_config`` metadata record) as MCAP.
@@ -572,11 +575,13 @@ def write_sim_mcap(
     ``timing`` (a distributed run's per-tick controller figures: ``tick``, ``lateness_us``,
     ``compute_us``, ``joint_age_ms``, ``tip_age_ms``, ``overrun``) adds the controller timing topic
     in ControllerTiming batches, as the live controller publishes them, so ``handover report
-    timing`` reads the file (a batch's time: its last tick x ``run.period_s``). Returns the message
-    count per topic.
+    timing`` reads the file (a batch's time: its last tick x ``run.period_s``); ``standby_timing``
+    the same on the standby's timing topic. ``authority``: the plant's
+    :class:`~shared.messages.Authority` messages, each on the authority topic at its period's time.
+    ``controller``: whose outputs ``arrays`` are (a run with the standby: the one that led at the end),
+    the state channel being its topic. Returns the message count per topic.
     """
     from handover.metrics import internal_force
-    from shared.messages import ControllerState
 
     missing = [name for name in _SIM_REQUIRED if name not in arrays]
     if missing:
@@ -585,42 +590,18 @@ def write_sim_mcap(
     n = t.size
     extra = [name for name, v in arrays.items() if name not in _SIM_REQUIRED and np.ndim(v) >= 1 and len(v) == n]
     f_int = internal_force(arrays["f_meas_N"], arrays["rho"])
+    state_topic = keys.topic("controller_state", controller=controller)
     with McapRecorder(path, rig, source="simulate", flush_interval_s=1e9, run=run) as rec:
         for i in range(n):
             t_ns = round(t[i] * 1e9)
-            state = ControllerState(
-                seq=i,
-                t_sim_s=float(t[i]),
-                t_mono_ns=t_ns,
-                k=i,
-                phase=str(arrays["phase"][i]),
-                rho=arrays["rho"][i],
-                f_W_hand=arrays["f_cmd_N"][i],
-                theta_hat=arrays["theta_hat_rad"][i],
-                p_W_base_hat=arrays["p_base_hat_m"][i],
-                fault="",
-            )
-            rec.write(SIM_TOPICS["state"], state, t_ns)
-            gt = {
-                "t_sim_s": float(t[i]),
-                "k": i,
-                "p_W_base": arrays["p_base_m"][i].tolist(),
-                "theta": arrays["theta_rad"][i].tolist(),
-                "f_W_hand": arrays["f_meas_N"][i].tolist(),
-                "f_int_xy": f_int[i].tolist(),
-                "holding": [bool(x) for x in arrays["holding"][i]],
-            }
-            for name in extra:
-                gt[name] = arrays[name][i].tolist()
-            rec.write_json(
-                SIM_TOPICS["ground_truth"], SIM_GROUND_TRUTH_SCHEMA["title"], SIM_GROUND_TRUTH_SCHEMA, gt, t_ns
-            )
+            rec.write(state_topic, _sim_state(arrays, i, t_ns), t_ns)
+            gt, schema = _sim_ground_truth(arrays, i, f_int, extra), SIM_GROUND_TRUTH_SCHEMA
+            rec.write_json(SIM_TOPICS["ground_truth"], schema["title"], schema, gt, t_ns)
             if "qpos" in arrays and i % SIM_SCENE_EVERY_TICKS == 0:
                 rec.write_scene(float(t[i]), arrays["qpos"][i], t_ns)
             if progress is not None and i % 2000 == 0:
                 progress(i, n)
-        if timing is not None:
-            _write_timing_batches(rec, timing, run.period_s)
+        _write_live_channels(rec, run.period_s, timing, standby_timing, authority)
         end_ns = round(t[-1] * 1e9) if n else 0
         rec.write_json(
             SIM_TOPICS["summary"],
@@ -632,9 +613,62 @@ def write_sim_mcap(
         return dict(rec.counts)
 
 
-def _write_timing_batches(rec: McapRecorder, timing: dict[str, np.ndarray], period_s: float) -> None:
+def _sim_state(arrays: dict[str, np.ndarray], i: int, t_ns: int) -> Message:
+    """Tick ``i`` of ``arrays`` as a ControllerState (``t_mono_ns``: the sim time, ``t_ns``)."""
+    from shared.messages import ControllerState
+
+    return ControllerState(
+        seq=i,
+        t_sim_s=float(arrays["t_s"][i]),
+        t_mono_ns=t_ns,
+        k=i,
+        phase=str(arrays["phase"][i]),
+        rho=arrays["rho"][i],
+        f_W_hand=arrays["f_cmd_N"][i],
+        theta_hat=arrays["theta_hat_rad"][i],
+        p_W_base_hat=arrays["p_base_hat_m"][i],
+        fault="",
+    )
+
+
+def _sim_ground_truth(arrays: dict[str, np.ndarray], i: int, f_int: np.ndarray, extra: list[str]) -> dict[str, Any]:
+    """Tick ``i`` of ``arrays`` as a SimGroundTruth object, the ``extra`` arrays passed through."""
+    gt = {
+        "t_sim_s": float(arrays["t_s"][i]),
+        "k": i,
+        "p_W_base": arrays["p_base_m"][i].tolist(),
+        "theta": arrays["theta_rad"][i].tolist(),
+        "f_W_hand": arrays["f_meas_N"][i].tolist(),
+        "f_int_xy": f_int[i].tolist(),
+        "holding": [bool(x) for x in arrays["holding"][i]],
+    }
+    for name in extra:
+        gt[name] = arrays[name][i].tolist()
+    return gt
+
+
+def _write_live_channels(
+    rec: McapRecorder,
+    period_s: float,
+    timing: dict[str, np.ndarray] | None,
+    standby_timing: dict[str, np.ndarray] | None,
+    authority: Sequence[Message],
+) -> None:
+    """A distributed run's channels of :func:`write_sim_mcap`: each controller's timing batches on
+    its own topic, the Authority messages at their period's time."""
+    if timing is not None:
+        _write_timing_batches(rec, timing, period_s)
+    if standby_timing is not None:
+        _write_timing_batches(rec, standby_timing, period_s, keys.topic("controller_timing", controller="standby"))
+    for a in authority:
+        rec.write(keys.topic("authority"), a, round(getattr(a, "k", 0) * period_s * 1e9))
+
+
+def _write_timing_batches(
+    rec: McapRecorder, timing: dict[str, np.ndarray], period_s: float, topic: str = SIM_TOPICS["timing"]
+) -> None:
     """A run's per-tick controller ``timing`` as ControllerTiming batches of :data:`shared.keys.TIMING_BATCH_TICKS`
-    ticks, each at its last tick x ``period_s`` (s)."""
+    ticks, each at its last tick x ``period_s`` (s), on ``topic`` (the controller's timing topic)."""
     from shared.messages import ControllerTiming
 
     ticks = np.asarray(timing["tick"], dtype=np.int64)
@@ -652,7 +686,7 @@ def _write_timing_batches(rec: McapRecorder, timing: dict[str, np.ndarray], peri
             tip_age_ms=np.asarray(timing["tip_age_ms"][sl], dtype=float),
             overrun=np.asarray(timing["overrun"][sl], dtype=bool),
         )
-        rec.write(SIM_TOPICS["timing"], batch, t_ns)
+        rec.write(topic, batch, t_ns)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -778,14 +812,32 @@ def topic_counts(path: str | Path) -> dict[str, int]:
 
 
 def write_run(
-    out_dir: Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig, timing: dict | None = None
+    out_dir: Path,
+    arrays: dict[str, np.ndarray],
+    summary: dict,
+    run: RunConfig,
+    timing: dict | None = None,
+    standby_timing: dict | None = None,
+    authority: Sequence[Message] = (),
+    controller: str = keys.PRIMARY_CONTROLLER,
 ) -> None:
     """``DIR/run.npz`` (per-tick arrays, see the README), ``DIR/run.mcap`` (the same as MCAP
     channels, for Foxglove, PlotJuggler and ``handover report``, with the run configuration ``run``;
-    with a distributed run's controller ``timing`` too) and ``DIR/summary.json``."""
+    with a distributed run's controller ``timing`` too, and with the standby its ``standby_timing``,
+    the plant's ``authority`` messages and the states on the topic of ``controller``, whose outputs
+    ``arrays`` are) and ``DIR/summary.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # numpy's stub types **kwds beside its allow_pickle: bool, so a dict of arrays reads as a bool
     np.savez_compressed(out_dir / "run.npz", **arrays)  # type: ignore[arg-type]
-    write_sim_mcap(out_dir / "run.mcap", arrays, summary, run, timing=timing)
+    write_sim_mcap(
+        out_dir / "run.mcap",
+        arrays,
+        summary,
+        run,
+        timing=timing,
+        standby_timing=standby_timing,
+        authority=authority,
+        controller=controller,
+    )
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

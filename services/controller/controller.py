@@ -160,9 +160,6 @@ class ControllerInputs:
     tip_t_capture_s: float | None = None
     """Capture time of a tip estimate that arrived since the last tick (None: none arrived)."""
     p_W_tip_xy: np.ndarray | None = None
-    lead: bool = True
-    """Whether this controller leads. A shadow (False: a standby controller process) follows the grip
-    changes the leader causes when they are its own sequence's next steps (:meth:`Controller.step`)."""
 
 
 @dataclass
@@ -487,8 +484,6 @@ class Controller:
     def _schedule(self, t: float, inp: ControllerInputs, n_periods: int) -> tuple[Arm, bool] | None:
         """Advance the hand-over sequence by ``n_periods`` periods; return a grip request when one is due."""
         cfg = self.cfg
-        if not inp.lead:
-            self._follow_grips(t, inp.grip_closed)
         tp = t - self._t_phase
         if self.phase == STABILISE_1 and t >= cfg.t_approach_start_s:
             self._p_start[1] = self.arms[1].p_W_hand
@@ -506,9 +501,7 @@ class Controller:
             )
             self._dwell = self._dwell + n_periods * cfg.period_s if ok else 0.0
             if self._dwell >= cfg.grip_dwell_s:
-                self._enter(GRIP_2, t)
-                # the hand-to-base pose the weld will lock (the plant closes where the hand is)
-                self._p_B_hand2 = self.R_W_base.T @ (self.arms[1].p_W_hand - self.p_W_base)
+                self._enter_grip_2(t)
                 return (Arm.ARM2, True)
         elif self.phase == GRIP_2 and not inp.grip_closed[1] and tp > cfg.grip_timeout_s:
             self._enter(TRACK_2, t - cfg.track_duration_s)  # refused or lost: track again, then retry
@@ -537,17 +530,22 @@ class Controller:
             self._enter(DONE, t)
         return None
 
-    def _follow_grips(self, t: float, grip_closed: tuple[bool, bool]) -> None:
-        """A shadow's sequence takes the leader's grasp of arm 2 (before its two-hand phase) and
-        release of arm 1 (in it) as its own request made now: the chain of :meth:`_schedule` then
-        sees it answered, as the leader's does, in the same tick. The weld's hand-to-base pose is
-        where the hand is (the plant closes there). Any other grip change is not a step of this
-        sequence: :meth:`grip_fault` names it (a fault only when this controller leads)."""
-        if grip_closed[1] and not self._holding[1] and self.phase in (STABILISE_1, APPROACH_2, TRACK_2):
-            self._enter(GRIP_2, t)
-            self._p_B_hand2 = self.R_W_base.T @ (self.arms[1].p_W_hand - self.p_W_base)
-        elif not grip_closed[0] and self.phase == SWITCH:
-            self._enter(RELEASE_1, t)
+    def _enter_grip_2(self, t: float) -> None:
+        self._enter(GRIP_2, t)
+        # the hand-to-base pose the weld will lock (the plant closes where the hand is)
+        self._p_B_hand2 = self.R_W_base.T @ (self.arms[1].p_W_hand - self.p_W_base)
+
+    def follow_grips(self, grip_closed: tuple[bool, bool]) -> None:
+        """Take a grip change this controller did not request as its own, for a controller whose grip
+        requests the plant does not execute (a shadow beside the leader, which alone grips): arm 2
+        closed while it still approaches or tracks -> its grasp is taken as requested at the last tick
+        (:data:`GRIP_2`; the next step enters the two-hand phase); arm 1 opened while it still shares ->
+        its release is (:data:`RELEASE_1`; the next step retreats). Any other change stays a grip fault
+        (:meth:`grip_fault`). Call before the period's guard check, on the grip status it reads."""
+        if grip_closed[1] and self.phase in (APPROACH_2, TRACK_2):
+            self._enter_grip_2(self._t_rel)
+        if not grip_closed[0] and self.phase == SWITCH:
+            self._enter(RELEASE_1, self._t_rel)
 
     def awaited_grip(self) -> tuple[Arm, bool] | None:
         """The grip request ``(arm, close)`` the sequence waits to see answered by the plant's GripStatus

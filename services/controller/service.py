@@ -75,8 +75,8 @@ the loop never used. Now it decodes one message (both arms) per period.
 bound plant epoch; another epoch's is refused and counted) and ``share * tau``; the standby's share-0
 zero torques are its heartbeat. Only the leader sends grip commands; a standby steps its estimator
 and sequence every period in shadow and follows the leader's grips
-(:mod:`services.controller.authority`, :class:`~services.controller.controller.ControllerInputs`
-``lead``). The status says ``name``, ``design``, ``role``, ``share``, ``authority_events`` and
+(:mod:`services.controller.authority`, :meth:`~services.controller.controller.Controller.follow_grips`).
+The status says ``name``, ``design``, ``role``, ``share``, ``authority_events`` and
 ``authority_rejected``; the record has the ``share`` of every tick.
 
 **Start-up**: the first torques (and with them the plant's physics, which waits for them)

@@ -127,7 +127,7 @@ class SupervisedController:
         period and a plant restart's fault text (""); updates the status phase, and on leaving the
         safe state has the controller re-initialise its estimator from the new found estimate. A grip
         change the controller did not ask for is a fault only when it leads (``lead``; a shadow follows
-        the leader's: :class:`~services.controller.controller.ControllerInputs` ``lead``)."""
+        the leader's: :meth:`period`)."""
         if tips.t_delivered_s is not None:
             self.t_tip_delivered_s = tips.t_delivered_s
         guard, c = self.guard, self.controller
@@ -181,14 +181,12 @@ class SupervisedController:
             raise RuntimeError("SupervisedController: no period computed yet")
         return self.out
 
-    def _step(
-        self, t_s: float, q: np.ndarray, qd: np.ndarray, grip_closed: tuple[bool, bool], lead: bool = True
-    ) -> None:
+    def _step(self, t_s: float, q: np.ndarray, qd: np.ndarray, grip_closed: tuple[bool, bool]) -> None:
         """The controller step on the newest found tip estimate not used yet; the status phase
         becomes ``done`` with the first ``done`` output."""
         tip_t, tip_xy = self._tip if self._tip is not None else (None, None)
         self._tip = None
-        self.out = out = self.controller.step(ControllerInputs(t_s, q, qd, grip_closed, tip_t, tip_xy, lead))
+        self.out = out = self.controller.step(ControllerInputs(t_s, q, qd, grip_closed, tip_t, tip_xy))
         self.just_done = out.phase == DONE and self.status_phase == RUNNING
         if self.just_done:
             self.status_phase = DONE
@@ -210,15 +208,18 @@ class SupervisedController:
         real-time loop judges on wake-ups without a new period too), the controller step on the
         readings ``q``, ``qd`` ((2, 6) rad, rad/s, of ``t_s``) and the newest found tip estimate not
         used yet, unless in the safe state (:attr:`first_step_always`). ``lead``: whether this controller
-        leads now; the grip status is judged, and followed, as a leader's only when the newest step was
-        a leader's too (the step that takes over from a shadow's state follows the old leader's grips
-        once more: :class:`~services.controller.controller.ControllerInputs` ``lead``). Returns the
-        guard's decision and whether the outputs were computed (:attr:`outputs`: those in force)."""
+        leads now; unless the newest step was a leader's too, the grip status is first followed
+        (:meth:`~services.controller.controller.Controller.follow_grips`: the leader's grasp and
+        release taken as this sequence's own) and a grip change it did not expect is no fault (the
+        step that takes over from a shadow's state follows the old leader's grips once more). Returns
+        the guard's decision and whether the outputs were computed (:attr:`outputs`: those in force)."""
         as_leader = lead and self._led  # the state judged, and stepped from, is a leader's
+        if not as_leader:
+            self.controller.follow_grips(grip_closed)
         decision = self.judge(t_s, joint_age_s, tips, grip_closed, plant_running, restarted, as_leader)
         if not compute or (decision.safe_state and (self.out is not None or not self.first_step_always)):
             self.just_done = False
             return decision, False
-        self._step(t_s, q, qd, grip_closed, as_leader)
+        self._step(t_s, q, qd, grip_closed)
         self._led = lead
         return decision, True
