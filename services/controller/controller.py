@@ -547,6 +547,15 @@ class Controller:
         if not grip_closed[0] and self.phase == SWITCH:
             self._enter(RELEASE_1, self._t_rel)
 
+    def awaited_grip(self) -> tuple[Arm, bool] | None:
+        """The grip request ``(arm, close)`` the sequence waits to see answered by the plant's GripStatus
+        (arm 2's grasp in :data:`GRIP_2`, arm 1's release in :data:`RELEASE_1`), None in other phases."""
+        if self.phase == GRIP_2:
+            return (Arm.ARM2, True)
+        if self.phase == RELEASE_1:
+            return (Arm.ARM1, False)
+        return None
+
     def _update_rho(self, t: float, n_periods: int) -> None:
         """The sharing schedule during the two-hand phase, ``n_periods`` periods after the last tick."""
         if self.phase != SWITCH:
