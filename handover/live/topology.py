@@ -43,7 +43,14 @@ from handover.hosts import netns
 from handover.hosts.router import refusals_in_log
 from handover.live.supervisor import Supervisor
 from shared import security
-from shared.session import LOOPBACK_HOST, SHARED_MEMORY_OFF, default_endpoints, free_port_block, make_config
+from shared.session import (
+    LOOPBACK_HOST,
+    SHARED_MEMORY_OFF,
+    STANDBY_PORT_OFFSET,
+    default_endpoints,
+    free_port_block,
+    make_config,
+)
 
 if TYPE_CHECKING:
     from handover.live.harness import Harness
@@ -55,10 +62,6 @@ ALIVE_TIMEOUT_S = 60.0
 """How long the services (and a secured run's router) may take to come up (model building, EGL start-up)."""
 ROUTER_ATTEMPT_MS = 500
 """A secured harness retries its connection to the router this often, checking the router still lives."""
-STANDBY_PORT_OFFSET = 3
-"""The standby controller (``--standby``) listens on ``port_base + 3`` (loopback; on a split rig in the
-controller's namespace): the embedded default knows the three core services' ports only, so the standby
-gets its endpoints on its command line and the tools' session dials it explicitly."""
 STANDBY = "standby"
 
 Say = Callable[[str], None]
