@@ -225,31 +225,36 @@ def test_failover_when_the_leaders_command_is_missing_and_takeover_within_2_peri
         rig.period({"controller": A, "standby": B})
     k_missing = rig.k
     assert rig.period({"standby": B}) is None  # the controller died: its command of k is missing
+    assert rig.arb.now.event == "start"  # one missing period is a late tick, not yet a failover
+    assert rig.period({"standby": B}) is None  # and of k + 1: it is gone
     a = rig.arb.now
-    assert (a.event, a.k, a.active, a.active_epoch, a.standby) == ("failover", k_missing + 1, "standby", B, "")
+    assert (a.event, a.k, a.active, a.active_epoch, a.standby) == ("failover", k_missing + 2, "standby", B, "")
     ev = rig.arb.events[-1]
     assert ev["k_missing"] == k_missing and ev["k_takeover"] == -1
-    # the new leader computes k + 1 with share 1 (it learnt before the readings of t_{k+1})
-    assert rig.share("standby", B, k_missing + 1) == 1.0 and rig.share("standby", B, k_missing) == 0.0
+    # the new leader computes k + 2 with share 1 (it learnt before the readings of t_{k+2})
+    assert rig.share("standby", B, k_missing + 2) == 1.0 and rig.share("standby", B, k_missing + 1) == 0.0
     b = rig.period({"standby": B}, {"standby": 7.0})
-    assert b is not None and b.k == k_missing + 1 and b.shares == (0.0, 1.0) and b.tau[0][0] == 7.0
-    assert ev["k_takeover"] == k_missing + 1 <= k_missing + 2
+    assert b is not None and b.k == k_missing + 2 and b.shares == (0.0, 1.0) and b.tau[0][0] == 7.0
+    assert ev["k_takeover"] == k_missing + 2
 
 
 def test_failover_during_a_swap_gives_all_authority_to_the_party_that_is_in():
     rig = _mid_swap(10)
     k = rig.k
     rig.period({"controller": A})  # the incoming one stalls mid-swap
+    assert rig.arb.now.event == "swap"
+    rig.period({"controller": A})
     a = rig.arb.now
     assert (a.event, a.active, a.swap_k0, a.standby) == ("failover", "controller", -1, "")
     b = rig.period({"controller": A})
-    assert b is not None and b.shares == (1.0, 0.0) and rig.arb.events[-1]["k_takeover"] == k + 1
+    assert b is not None and b.shares == (1.0, 0.0) and rig.arb.events[-1]["k_takeover"] == k + 2
 
 
 def test_a_demoted_controller_is_refused_with_share_1_then_rejoins_with_share_0():
     rig = _started()
     rig.period({"controller": A, "standby": B})
-    rig.period({"standby": B})  # the controller stopped (SIGSTOP): failover
+    rig.period({"standby": B})  # the controller stopped (SIGSTOP): two periods missing, failover
+    rig.period({"standby": B})
     rig.period({"standby": B})
     k = rig.k
     # continued, it still thinks it leads: its share-1 commands are refused and never applied
@@ -289,8 +294,9 @@ def test_restart_only_of_a_slot_that_is_not_active_and_silent_for_the_watchdog_l
 def test_share_of_the_history_judges_late_commands_by_the_authority_of_their_period():
     rig = _started()
     rig.period({"controller": A, "standby": B})
+    rig.period({"standby": B})
     k = rig.k
-    rig.period({"standby": B})  # failover at k: from k + 1 the standby leads
+    rig.period({"standby": B})  # failover at the end of k (missing since k - 1): from k + 1 the standby leads
     auth = rig.arb.in_force(k)
     assert share_of(auth, "controller", A, k, T) == 1.0 and rig.share("controller", A, k + 1) == 0.0
     assert rig.share("standby", B, k) == 0.0 and rig.share("standby", B, k + 1) == 1.0

@@ -55,6 +55,14 @@ PRIMARY = CONTROLLERS[0]
 REFUSALS = ("epoch", "share", "demoted", "grip_epoch", "sum")
 """The reasons :attr:`Arbiter.refused` counts."""
 
+FAILOVER_MISSED_PERIODS = 2
+"""A leader fails over when its commands of this many consecutive periods are missing at the ends of
+those periods while the other controller's are in. Why 2, not 1: with 1, a single late tick of the
+leader (one overrun, ~1 in 5,000 on a loaded 2-core host) handed authority over, and under load a
+swap run measured two spurious failovers back and forth in 6 ms (``handover up --standby --swap-at
+6``); with 2 the new leader's first command is applied in the second period after the first missing
+one (``k_takeover - k_missing = 2``), the issue's bound."""
+
 
 @dataclass
 class Slot:
@@ -116,6 +124,8 @@ class Arbiter:
         self.changes = 0
         """Counts every change of the authority (events and the standby's binding): publish when it moves."""
         self._fresh_ns = [0, 0]
+        self._missed = dict.fromkeys(CONTROLLERS, 0)
+        """Consecutive ends of period at which each controller's commands of that period were missing."""
         self._dirty = False
         """Whether a command was accepted or the authority changed since the last :meth:`blend`."""
 
@@ -351,10 +361,17 @@ class Arbiter:
             del self.history[0]
 
     def _failover(self, k: int, t_sim_s: float, lost: str, other: str) -> bool:
-        """Fail over from ``lost`` to ``other`` if ``lost``'s command of ``k`` is missing and ``other``'s in."""
+        """Fail over from ``lost`` to ``other`` when ``lost``'s commands of the last
+        :data:`FAILOVER_MISSED_PERIODS` periods (up to ``k``) are missing and ``other``'s of ``k`` is in."""
         s_lost, s_other = self.slots[lost], self.slots[other]
-        if s_lost.has(k) or not s_other.has(k) or s_other.epoch is None:
+        if s_lost.has(k):
+            self._missed[lost] = 0
             return False
+        self._missed[lost] += 1
+        missed = self._missed[lost]
+        if missed < FAILOVER_MISSED_PERIODS or not s_other.has(k) or s_other.epoch is None:
+            return False
+        self._missed[lost] = 0
         s_lost.demoted = True
         self._change(
             k + 1,
@@ -367,9 +384,9 @@ class Arbiter:
             swap_k0=-1,
             swap_to="",
             omega=0.0,
-            k_missing=k,
+            k_missing=k - missed + 1,
             k_takeover=-1,
-            reason=f"no command of period {k} from {lost} while {other}'s came; {other} takes over",
+            reason=f"no command of periods {k - missed + 1}..{k} from {lost} while {other}'s came; {other} takes over",
         )
         return True
 
