@@ -361,6 +361,13 @@ class Controller:
         self.phase_times: dict[str, float] = {}
         self._t_phase = 0.0
         self._t0: float | None = None
+        self._t_origin = 0.0
+        """The hand-over's time origin (s): the rig's sim time 0, not this controller's first tick, so a
+        controller that joins a running rig (a standby started after the plant, ~0.5-0.8 s later) runs its
+        sequence and the base reference on the same clock as the one that started it (measured: a standby
+        timed from its own first tick was 0.8 s behind the leader, entered the two-hand phase from its
+        approach with a 124 N m torque step and led its retreat with a 218 N m one). The rig starts at 0,
+        so for the controller that starts it this is its first tick, bit for bit."""
         self._t_prev: float | None = None  # time of the last computed tick (s)
         self.skipped_periods = 0
         """Control periods the caller did not compute (gaps in ``ControllerInputs.t_s``), in total."""
@@ -648,7 +655,7 @@ class Controller:
         for i, arm in enumerate(self.arms):
             arm.update(inp.q[i], qd[i])
         self._estimate_base()
-        t_ref = t if self._t0 is None else t - self._t0
+        t_ref = t - self._t_origin
         (p0, p1, p2), (v0, v1, v2) = self._p_ref_0, self._v_ref
         p_ref = [p0 + v0 * t_ref, p1 + v1 * t_ref, p2 + v2 * t_ref]  # Scenario.reference
         pb, vb = self._pb, self._vb
@@ -668,9 +675,9 @@ class Controller:
             pass  # the estimate the estimator was just re-initialised from
         elif inp.tip_t_capture_s is not None and inp.p_W_tip_xy is not None:
             self.tip_seen = self.estimator.tip_update(inp.tip_t_capture_s, inp.p_W_tip_xy) or self.tip_seen
-        self._t_rel = t - self._t0
+        self._t_rel = t - self._t_origin
         grip_request = self._schedule(self._t_rel, inp, n)
-        self._update_rho(t - self._t0, n)
+        self._update_rho(self._t_rel, n)
 
         # (3) the paper's K on each horizontal axis, in coordinates relative to the reference
         xf = self.estimator.xf
@@ -717,7 +724,7 @@ class Controller:
                     self._hold_torque(i, shares[i], base, pb, self.R_W_base, vb, self._wb)
                 else:
                     self._f_rows[i][:] = 0.0  # a free hand applies no force
-                    self._free_arm_torque(i, t - self._t0)
+                    self._free_arm_torque(i, t - self._t_origin)
         return ControllerOutputs(
             tau=self.tau,
             grip_request=grip_request,
@@ -821,10 +828,10 @@ class Controller:
     def _free_arm_torque(self, i: int, t: float) -> None:
         """Computed-torque motion control (eq. 12 without a wrench) of a hand that holds nothing:
         fills ``tau[i]`` and ``qdd_cmd[i]``."""
-        cfg, arm, t0 = self.cfg, self.arms[i], self._t0
-        if t0 is None:
+        cfg, arm = self.cfg, self.arms[i]
+        if self._t0 is None:
             raise RuntimeError("a hand is moved only after the first tick set t0")
-        tp = t - (self._t_phase - t0)
+        tp = t - (self._t_phase - self._t_origin)
         v_t = [0.0, 0.0, 0.0]
         if i == 1 and self.phase == APPROACH_2:
             p_pre, R_t, v_pre = self._handle_target(1, cfg.standoff_m)

@@ -125,6 +125,8 @@ class Arbiter:
         """Counts every change of the authority (events and the standby's binding): publish when it moves."""
         self._fresh_ns = [0, 0]
         self._missed = dict.fromkeys(CONTROLLERS, 0)
+        self._judged_k = -1
+        """The newest period whose commands the failover rule has judged."""
         """Consecutive ends of period at which each controller's commands of that period were missing."""
         self._dirty = False
         """Whether a command was accepted or the authority changed since the last :meth:`blend`."""
@@ -331,45 +333,57 @@ class Arbiter:
 
     # ----- end of period ----------------------------------------------------------------------------
 
-    def end_of_period(self, k: int, t_sim_s: float) -> None:
+    def end_of_period(self, k: int, t_sim_s: float, due_k: int | None = None) -> None:
         """The decisions at the plant's wake-up that ends period ``k`` (sim time ``t_sim_s``): a
-        ``failover`` (the leader's, or during a swap either party's, command of ``k`` missing while the
-        other's is in: the other holds everything from ``k + 1``), else a ``swap_done`` when the swap's
-        ``done_k`` is ``k + 1``; then the history is pruned to the command window."""
+        ``failover`` (the leader's, or during a swap either party's, commands missing while the other's
+        are in: the other holds everything from ``k + 1``), judged for every period up to ``due_k`` not
+        judged yet (default ``k``; the service passes the newest period whose readings left a whole
+        period ago, so a period the plant ran late and short is not judged before its commands could
+        come), else a ``swap_done`` when the swap's ``done_k`` is ``k + 1``; then the history is pruned
+        to the command window."""
+        due_k = k if due_k is None else due_k
+        for j in range(max(self._judged_k + 1, due_k - self.lag), due_k + 1):
+            self._judged_k = j
+            if self._judge(j, k, t_sim_s):
+                break
         a = self.now
-        if a.swap_k0 >= 0:
-            if not self._failover(k, t_sim_s, a.active, a.swap_to):
-                self._failover(k, t_sim_s, a.swap_to, a.active)
-            a = self.now
-            if a.swap_k0 >= 0 and k + 1 >= swap_schedule(a.swap_k0, a.omega, self.period_s).done_k:
-                self._change(
-                    k + 1,
-                    t_sim_s,
-                    "swap_done",
-                    active=a.swap_to,
-                    active_epoch=a.standby_epoch,
-                    standby=a.active,
-                    standby_epoch=a.active_epoch,
-                    swap_k0=-1,
-                    swap_to="",
-                    omega=0.0,
-                    reason=f"{a.swap_to} holds all authority",
-                )
-        elif a.standby:
-            self._failover(k, t_sim_s, a.active, a.standby)
+        if a.swap_k0 >= 0 and k + 1 >= swap_schedule(a.swap_k0, a.omega, self.period_s).done_k:
+            self._change(
+                k + 1,
+                t_sim_s,
+                "swap_done",
+                active=a.swap_to,
+                active_epoch=a.standby_epoch,
+                standby=a.active,
+                standby_epoch=a.active_epoch,
+                swap_k0=-1,
+                swap_to="",
+                omega=0.0,
+                reason=f"{a.swap_to} holds all authority",
+            )
         while len(self.history) > 1 and self.history[1].k <= k - self.lag:
             del self.history[0]
 
-    def _failover(self, k: int, t_sim_s: float, lost: str, other: str) -> bool:
+    def _judge(self, j: int, k: int, t_sim_s: float) -> bool:
+        """Whether period ``j``'s commands make a failover (decided at the end of period ``k``)."""
+        a = self.now
+        if a.swap_k0 >= 0:
+            return self._failover(j, k, t_sim_s, a.active, a.swap_to) or self._failover(
+                j, k, t_sim_s, a.swap_to, a.active
+            )
+        return bool(a.standby) and self._failover(j, k, t_sim_s, a.active, a.standby)
+
+    def _failover(self, j: int, k: int, t_sim_s: float, lost: str, other: str) -> bool:
         """Fail over from ``lost`` to ``other`` when ``lost``'s commands of the last
-        :data:`FAILOVER_MISSED_PERIODS` periods (up to ``k``) are missing and ``other``'s of ``k`` is in."""
+        :data:`FAILOVER_MISSED_PERIODS` periods (up to ``j``) are missing and ``other``'s of ``j`` is in; the
+        new authority holds from ``k + 1``."""
         s_lost, s_other = self.slots[lost], self.slots[other]
-        if s_lost.has(k):
+        if s_lost.has(j):
             self._missed[lost] = 0
             return False
         self._missed[lost] += 1
         missed = self._missed[lost]
-        if missed < FAILOVER_MISSED_PERIODS or not s_other.has(k) or s_other.epoch is None:
+        if missed < FAILOVER_MISSED_PERIODS or not s_other.has(j) or s_other.epoch is None:
             return False
         self._missed[lost] = 0
         s_lost.demoted = True
@@ -384,9 +398,9 @@ class Arbiter:
             swap_k0=-1,
             swap_to="",
             omega=0.0,
-            k_missing=k - missed + 1,
+            k_missing=j - missed + 1,
             k_takeover=-1,
-            reason=f"no command of periods {k - missed + 1}..{k} from {lost} while {other}'s came; {other} takes over",
+            reason=f"no command of periods {j - missed + 1}..{j} from {lost} while {other}'s came; {other} takes over",
         )
         return True
 

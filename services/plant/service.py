@@ -132,6 +132,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -251,6 +252,10 @@ class _PlantNode:
         self.pairs_applied = 0
         """Torque command pairs (both arms, one period) switched in."""
         self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "fault": 0, "authority": 0}
+        self._sent: deque[tuple[int, int]] = deque()
+        """Real time: (period, the wake-up that published its readings, ns) not yet due (:meth:`due_period`)."""
+        self._due_k = -1
+        self._period_ns = round(run.period_s * 1e9)
         self._t_grip_beat = 0.0
         self._t_fault_beat = 0.0
         self._t_next_scene = 0.0
@@ -425,7 +430,8 @@ class _PlantNode:
                 self.execute_grip(name, cmd)
             self.physics_step(*self.realtime_torques(pair, cut))
             self._samples.append((self.states[0].t_s, self.k, self.plant.last_q, self.plant.last_qd))
-        self.decide_authority(self.k - 1)  # the controllers learn of a change before the readings of t_{k+1}
+        self.decide_authority(self.k - 1, wake_ns)  # the controllers learn of a change before the readings of t_{k+1}
+        self._sent.append((self.k, wake_ns))  # this wake-up publishes the readings of period k (see due_period)
         self.publish_period()
         if self.plant.data.time >= self._t_next_scene - 1e-9:
             self.publish_scene()
@@ -546,12 +552,14 @@ class _PlantNode:
 
     # ----- authority ------------------------------------------------------------------------------
 
-    def decide_authority(self, k: int) -> None:
-        """At the wake-up that ends period ``k``: the arbiter's failover and swap-done decisions, then the swap
-        requests that came (the operator's, answered with their id, and ``run.swap_at_s`` once its sim time
-        is reached and the certificate known); the Authority published at once when anything changed."""
+    def decide_authority(self, k: int, now_ns: int | None = None) -> None:
+        """At the wake-up that ends period ``k`` (at ``now_ns``, real time): the arbiter's failover and
+        swap-done decisions, then the swap requests that came (the operator's, answered with their id, and
+        ``run.swap_at_s`` once its sim time is reached and the certificate known); the Authority published
+        at once when anything changed. The failover rule judges the periods whose readings left at least a
+        period before ``now_ns`` (:meth:`due_period`): a period run late and short is judged a wake-up later."""
         t_sim_s = float(self.plant.data.time)
-        self.arbiter.end_of_period(k, t_sim_s)
+        self.arbiter.end_of_period(k, t_sim_s, None if now_ns is None else self.due_period(now_ns))
         while not self.swap_requests.empty():
             req: SwapRequest = self.swap_requests.get_nowait()
             self._log_swap(req.request_id, self.arbiter.request_swap(k, t_sim_s, req.to, req.omega, req.request_id))
@@ -565,6 +573,15 @@ class _PlantNode:
             log.info("authority at k=%d: %s (active %s, standby %s) %s", a.k, a.event, a.active, a.standby, a.reason)
             self.publish_authority(time.monotonic())
             self.refresh_status()
+
+    def due_period(self, now_ns: int) -> int:
+        """The newest period whose readings were published at least one period before ``now_ns`` (-1: none;
+        a period's publication is stamped with the wake-up that published it): its commands have had their
+        whole period to come."""
+        sent = self._sent
+        while sent and sent[0][1] + self._period_ns <= now_ns:
+            self._due_k = sent.popleft()[0]
+        return self._due_k
 
     def _log_swap(self, request_id: int, refusal: str) -> None:
         if refusal:
