@@ -207,10 +207,11 @@ def test_a_swap_is_refused_without_a_standby_in_step_under_way_or_certified():
     assert rig.arb.now.event == "swap_refused" and rig.arb.now.request_id == 1 and rig.arb.now.swap_k0 == -1
     assert rig.arb.request_swap(rig.k - 1, 0.0, "controller", OMEGA) == "controller is already the active controller"
     rig = _started(certificate="blend of paper and slow not certified: no common Lyapunov matrix")
-    rig.period({"controller": A})
-    rig.period({"controller": A})  # the standby's heartbeat of this period is missing
+    for _ in range(4):  # the standby's heartbeats of the last IN_STEP_PERIODS + 2 periods are missing
+        rig.period({"controller": A})
     assert rig.arb.request_swap(rig.k - 1, 0.0, "standby", OMEGA).startswith("standby is not in step")
-    rig.period({"controller": A, "standby": B})
+    for _ in range(3):
+        rig.period({"controller": A, "standby": B})
     assert rig.arb.request_swap(rig.k - 1, 0.0, "standby", OMEGA).startswith("blend of paper and slow not certified")
     assert rig.arb.now.swap_k0 == -1 and rig.arb.events[-1]["event"] == "swap_refused"
     rig.certificate = ""

@@ -137,7 +137,7 @@ from shared.messages import (
     TorqueCommand,
 )
 from shared.processes import CONTROLLERS
-from shared.rt import GcReport, RealtimeReport, TimingLog, enter_realtime, freeze_gc
+from shared.rt import GcReport, RealtimeReport, TimingLog, enter_realtime, freeze_gc, threads_to_fifo
 from shared.scenario import scenario as named_scenario
 from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
@@ -147,6 +147,13 @@ WAIT_POLL_S = 0.1
 """Blocking waits wake up this often to look at the stop flag."""
 RECORD_CAPACITY_S = 120.0
 """Per-tick record capacity (s of run); the scenarios' budget is 40 s."""
+STANDBY_PRIORITY_DROP = 15
+"""A controller process that holds no share runs this much below ``rt_priority`` (SCHED_FIFO 65 at the
+default 80: below the plant's 70, above vision's 60), and returns to ``rt_priority`` when a share
+reaches it. Why: both controllers wake on the same period message; at one priority, the shadow's
+~0.5 ms of compute took a core from the plant and the leader every period on a 2-core host (measured,
+``handover up --standby``: the plant slipped 2,121 steps, 20 deadline misses and seven failovers back
+and forth, each a late leader tick while the standby's came)."""
 EXIT_START_FAULT = 1
 """Exit code when an input of the first tick did not arrive within ``start_timeout_s``."""
 
@@ -270,6 +277,8 @@ class _ControllerNode:
         self.request_id = 0
         self.grip_closed = [False, False]
         self.rt_report: RealtimeReport | None = None
+        self._rt_holds_share: bool | None = None
+        """Real time: whether the threads are at the priority of a process that holds a share (None: not set)."""
         self.gc_report: GcReport | None = None
         self.timing = TimingLog(capacity=int(RECORD_CAPACITY_S / cfg.run.period_s))
         self.record = TickRecord(int(RECORD_CAPACITY_S / cfg.run.period_s))
@@ -404,7 +413,26 @@ class _ControllerNode:
             )
         elif role:
             log.info("%s is now %s (authority event %d)", self.cfg.name, role, follower.events)
+        self.prioritise(follower.role in ("active", "incoming"))
         return follower.leads
+
+    def prioritise(self, holds_share: bool) -> None:
+        """Real time: every thread at ``rt_priority`` while this process holds a share, else
+        :data:`STANDBY_PRIORITY_DROP` below it; only on a change, and only when SCHED_FIFO was granted."""
+        report = self.rt_report
+        if report is None or not report.fifo_granted or holds_share is self._rt_holds_share:
+            return
+        self._rt_holds_share = holds_share
+        prio = self.cfg.rt_priority if holds_share else self.cfg.rt_priority - STANDBY_PRIORITY_DROP
+        changed, refused = threads_to_fifo(prio)
+        log.info(
+            "%s: SCHED_FIFO %d for %d threads (%d refused): %s",
+            self.cfg.name,
+            prio,
+            changed,
+            refused,
+            "it holds a share" if holds_share else "it stands by",
+        )
 
     def _check_authority(self, msg: Authority) -> None:
         """The authority inbox's check (a Zenoh thread): once bound to a plant epoch (the first period

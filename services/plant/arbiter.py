@@ -55,6 +55,10 @@ PRIMARY = CONTROLLERS[0]
 REFUSALS = ("epoch", "share", "demoted", "grip_epoch", "sum")
 """The reasons :attr:`Arbiter.refused` counts."""
 
+IN_STEP_PERIODS = 2
+"""A standby is in step for a swap when its commands of this many periods before the decision are in
+(at the decision its newest may still be on the way: a swap at 6 s was once refused for that)."""
+
 FAILOVER_MISSED_PERIODS = 2
 """A leader fails over when its commands of this many consecutive periods are missing at the ends of
 those periods while the other controller's are in. Why 2, not 1: with 1, a single late tick of the
@@ -156,8 +160,13 @@ class Arbiter:
         return self.history[0]
 
     def expected_share(self, name: str, epoch: int, k: int) -> float:
-        """The share controller ``name`` of ``epoch`` holds at period ``k`` by the authority in force then."""
-        return share_of(self.in_force(k), name, epoch, k, self.period_s)
+        """The share controller ``name`` of ``epoch`` holds at period ``k`` by the authority in force then
+        (without a swap the leader's 1, read without the schedule: this runs for every command and step)."""
+        h = self.history
+        a = h[-1] if len(h) == 1 else self.in_force(k)
+        if a.swap_k0 < 0:
+            return 1.0 if name == a.active and epoch == a.active_epoch else 0.0
+        return share_of(a, name, epoch, k, self.period_s)
 
     def _change(self, k: int, t_sim_s: float, event: str = "", **fields: Any) -> Authority:
         """Append the authority ``fields`` change to the history, valid from ``k`` (never before the newest),
@@ -438,8 +447,8 @@ class Arbiter:
             return f"{to} is already the active controller"
         if a.standby != to:
             return f"{to} is not a bound standby (standby: {a.standby or 'none'})"
-        if not self.slots[to].has(k):
-            return f"{to} is not in step: its commands of period {k} are not in"
+        if not self.slots[to].has(k - IN_STEP_PERIODS):
+            return f"{to} is not in step: its commands of period {k - IN_STEP_PERIODS} are not in"
         return self._certify(a.active, to)
 
 

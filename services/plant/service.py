@@ -344,7 +344,9 @@ class _PlantNode:
 
     def _init_authority(self) -> None:
         """The arbiter (whom the plant obeys), the swap requests' queue (drained by the loop) and, with a
-        standby, the pair's certificate, computed in a thread at once so a swap request never waits for it."""
+        standby, the pair's certificate, computed at start-up so a swap request never waits for it. Not in a
+        thread: importing scipy, control and cvxpy on a thread beside the main one aborted the interpreter
+        once (``Fatal Python error: Aborted`` in a test process running two plant nodes)."""
         run = self.cfg.run
         self.arbiter = Arbiter(
             run.period_s, round(run.watchdog_s * 1e9), lag_periods(run.watchdog_s, run.period_s), self._certificate
@@ -357,8 +359,8 @@ class _PlantNode:
         self._t_authority_beat = 0.0
         self.certificate: str | None = None
         """Why the blend of the two controllers' designs is not certified ("" when it is; None: not known)."""
-        if run.standby:
-            threading.Thread(target=self._compute_certificate, name="plant-certificate", daemon=True).start()
+        if run.standby:  # at start-up, before any loop: ~1.5 s (cvxpy's import, then the LMI), once
+            self._compute_certificate()
 
     def _compute_certificate(self) -> None:
         run = self.cfg.run
