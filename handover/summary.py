@@ -251,3 +251,45 @@ def swap_facts(arrays: dict[str, np.ndarray], run: RunConfig, k0: int | None, do
         }
     )
     return facts
+
+
+def applied_torque_jumps(tau_applied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The plant's applied torque steps: for each applied pair after the first (rows of ``tau_applied``
+    (n, 2, 6) N m that are finite; the plant's record, the sum of the obeyed controllers' commands), its
+    period and the largest joint-torque change from the applied pair before it (N m). Returns
+    ``(k, jump_Nm)``, both (m,)."""
+    k = np.flatnonzero(np.isfinite(tau_applied).all(axis=(1, 2)))
+    if k.size < 2:
+        return np.zeros(0, dtype=int), np.zeros(0)
+    jumps = np.abs(np.diff(tau_applied[k], axis=0)).max(axis=(1, 2))
+    return k[1:], jumps
+
+
+def with_torque_jumps(facts: dict[str, Any], tau_applied: np.ndarray | None, period_s: float) -> dict[str, Any]:
+    """``facts`` (:func:`authority_summary`'s) with the applied torque steps of the plant's record: the
+    run's largest (``max_applied_torque_jump_Nm``), the largest outside every swap
+    (``max_applied_torque_jump_outside_swaps_Nm``), each swap's largest from its start to its end
+    (``max_applied_torque_jump_Nm``) and each failover's from its first missing period to 1 s after
+    (the same name). Unchanged without the record's torques."""
+    if tau_applied is None or not np.isfinite(tau_applied).any():
+        return facts
+    k, jump = applied_torque_jumps(tau_applied)
+    t = k * period_s
+    inside = np.zeros(k.shape, dtype=bool)
+
+    def largest(mask: np.ndarray) -> float | None:
+        return float(jump[mask].max()) if mask.any() else None
+
+    for swap in facts["swaps"]:
+        t1 = swap["t_done"] if swap["t_done"] is not None else np.inf
+        window = (t >= swap["t_start"] - 1e-9) & (t <= t1 + 1e-9)
+        inside |= window
+        swap["max_applied_torque_jump_Nm"] = largest(window)
+    for fo in facts["failovers"]:
+        t0 = (fo["k_missing"] if fo["k_missing"] is not None else fo["t"] / period_s) * period_s
+        fo["max_applied_torque_jump_Nm"] = largest((t >= t0 - 1e-9) & (t <= t0 + FAILOVER_WINDOW_S))
+    return {
+        **facts,
+        "max_applied_torque_jump_Nm": largest(np.ones(k.shape, dtype=bool)),
+        "max_applied_torque_jump_outside_swaps_Nm": largest(~inside),
+    }

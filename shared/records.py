@@ -274,10 +274,11 @@ class PlantEvalRecord:
     plant, NaN before a round trip). Per 1 ms step (m,): ``step_tick``, ``step_lateness_us``,
     ``step_work_us``. Per period (n, 2): ``shares``, the applied shares of the pair of period k per
     controller of :data:`~shared.processes.CONTROLLERS` in order (controller, standby; NaN: the pair of k
-    was never applied); ``authority_events``: the plant's authority events
+    was never applied); per period (n, 2, 6): ``tau_applied``, the torques of that pair (N m, the sum of
+    the obeyed controllers' commands; NaN: never applied); ``authority_events``: the plant's authority events
     (:attr:`services.plant.arbiter.Arbiter.events`: t_sim_s, k, event, active, active_epoch, standby,
     standby_epoch, reason, and for a failover k_missing and k_takeover). A file written before these
-    two existed loads with ``shares`` all NaN and no events."""
+    existed loads with ``shares`` and ``tau_applied`` all NaN and no events."""
 
     qacc_meas: np.ndarray
     rtt_us: np.ndarray
@@ -291,6 +292,7 @@ class PlantEvalRecord:
     step_lateness_us: np.ndarray
     step_work_us: np.ndarray
     shares: np.ndarray
+    tau_applied: np.ndarray
     authority_events: tuple[dict[str, Any], ...] = ()
 
     PERIOD_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
@@ -301,6 +303,7 @@ class PlantEvalRecord:
         "downlink_us": (None,),
         "applied_at": (None,),
         "shares": (None, 2),
+        "tau_applied": (None, 2, 6),
     }
     STEP_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
         "step_tick": (None,),
@@ -322,11 +325,13 @@ class PlantEvalRecord:
     @classmethod
     def load(cls, path: str | Path) -> PlantEvalRecord:
         """The one reader; RecordError (naming the file and the field) on a bad file."""
-        required = [n for n in (*cls.PERIOD_SHAPES, *cls.STEP_SHAPES) if n != "shares"]
-        arrays, meta = _read(path, "PlantEvalRecord", required, optional=("shares",))
+        optional = ("shares", "tau_applied")
+        required = [n for n in (*cls.PERIOD_SHAPES, *cls.STEP_SHAPES) if n not in optional]
+        arrays, meta = _read(path, "PlantEvalRecord", required, optional=optional)
         where = f"{path}: PlantEvalRecord"
-        if "shares" not in arrays:  # a file of before issue 20
-            arrays["shares"] = np.full((arrays["qacc_meas"].shape[0], 2), np.nan)
+        for name in optional:  # a file of before issue 20
+            if name not in arrays:
+                arrays[name] = np.full((arrays["qacc_meas"].shape[0], *cls.PERIOD_SHAPES[name][1:]), np.nan)
         events = meta.get("authority_events", [])
         if type(events) is not list or not all(type(e) is dict for e in events):
             raise RecordError(f"{where}.authority_events: expected a list of objects, got {events!r:.80}")

@@ -69,6 +69,7 @@ def _plant_record(n: int = 5) -> PlantEvalRecord:
         step_lateness_us=np.ones(3),
         step_work_us=np.full(3, 40.0),
         shares=np.stack([np.ones(n), np.zeros(n)], axis=1),
+        tau_applied=np.arange(n * 12, dtype=float).reshape(n, 2, 6) * 0.5,
         authority_events=({"t_sim_s": 0.0, "k": 0, "event": "start", "active": "controller"},),
     )
 
@@ -111,10 +112,11 @@ def test_a_plant_record_of_before_the_authority_fields_loads_with_nan_shares_and
     _plant_record().save(tmp_path / "p.npz")
     arrays = dict(np.load(tmp_path / "p.npz"))
     meta = json.loads(str(arrays.pop("meta_json")))
-    del arrays["shares"], meta["authority_events"]
+    del arrays["shares"], arrays["tau_applied"], meta["authority_events"]
     np.savez(tmp_path / "old.npz", **arrays, meta_json=np.array(json.dumps(meta)))
     got = PlantEvalRecord.load(tmp_path / "old.npz")
     assert got.shares.shape == (5, 2) and np.isnan(got.shares).all() and got.authority_events == ()
+    assert got.tau_applied.shape == (5, 2, 6) and np.isnan(got.tau_applied).all()
     np.savez(tmp_path / "bad.npz", **arrays, meta_json=np.array(json.dumps({**meta, "authority_events": 3})))
     with pytest.raises(RecordError, match=r"PlantEvalRecord\.authority_events: expected a list of objects, got 3"):
         PlantEvalRecord.load(tmp_path / "bad.npz")

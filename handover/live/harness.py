@@ -44,7 +44,7 @@ import numpy as np
 import zenoh
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
-from handover.summary import DONE_PHASE, authority_summary, run_summary
+from handover.summary import DONE_PHASE, authority_summary, run_summary, with_torque_jumps
 from shared import keys
 from shared.messages import ABORTED_PHASE, Authority, ControllerState, ControllerTiming, GroundTruth, PlantFault
 from shared.records import ControllerRecord, PlantEvalRecord
@@ -522,14 +522,16 @@ def standby_summary(
     ``plant_refusals`` (the plant status's refusal counters, by reason; None when it gave none) and
     ``summary_from`` (``controller``, whose record the per-tick figures are from). With the plant's
     applied shares in its record, ``arrays`` gains ``sigma`` (n, 2): the shares of controller and
-    standby applied at each tick's period."""
+    standby applied at each tick's period; with its applied torques, the torque steps through each swap
+    and failover and outside them (:func:`handover.summary.with_torque_jumps`)."""
     ev = PlantEvalRecord.load(eval_path) if eval_path is not None and eval_path.exists() else None
     shares = getattr(ev, "shares", None)
     if arrays is not None and shares is not None and len(shares):
         k = np.clip(np.rint(arrays["t_s"] / harness.period_s).astype(int), 0, len(shares) - 1)
         arrays["sigma"] = np.asarray(shares, dtype=np.float64)[k]
+    facts = authority_summary(authority_events_of(ev, harness), arrays, harness.period_s)
     return {
-        **authority_summary(authority_events_of(ev, harness), arrays, harness.period_s),
+        **with_torque_jumps(facts, getattr(ev, "tau_applied", None), harness.period_s),
         "plant_refusals": plant_status.get("refusals", plant_status.get("refused")),
         "summary_from": controller,
     }

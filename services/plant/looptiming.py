@@ -112,11 +112,13 @@ class LoopTiming:
         step_work_us: np.ndarray,
         shares: np.ndarray | None = None,
         authority_events: tuple[dict, ...] = (),
+        tau_applied: np.ndarray | None = None,
     ) -> PlantEvalRecord:
         """The plant's evaluation record, read by the ``handover up`` harness: of the first
         ``n = len(qacc_meas)`` periods, ``qacc_meas`` (n, 2, 6) and every per-period figure here, the
         final clock offset and its bound (NaN before a round trip); the per-step ``step_*`` (m,); the
-        arbiter's ``shares`` (n, 2) of each period's applied pair (None: all NaN) and ``authority_events``."""
+        arbiter's ``shares`` (n, 2) and ``tau_applied`` (n, 2, 6) of each period's applied pair (None: all
+        NaN) and ``authority_events``."""
         n = qacc_meas.shape[0]
         off, bound = self.clock.offset_ns, self.clock.bound_ns
         return PlantEvalRecord(
@@ -132,5 +134,6 @@ class LoopTiming:
             step_lateness_us=step_lateness_us,
             step_work_us=step_work_us,
             shares=np.full((n, 2), np.nan) if shares is None else shares,
+            tau_applied=np.full((n, 2, 6), np.nan) if tau_applied is None else tau_applied,
             authority_events=authority_events,
         )

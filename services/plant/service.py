@@ -395,6 +395,8 @@ class _PlantNode:
         self.eval_shares = np.full((n_eval, len(CONTROLLERS)), np.nan)
         """The shares (per :data:`~shared.processes.CONTROLLERS`) of the pair of period k, by k, when it was
         applied (NaN: never)."""
+        self.eval_tau = np.full((n_eval, 2, rig.N_ARM_JOINTS), np.nan)
+        """The torques (N m) of the pair of period k, by k, when it was applied (NaN: never)."""
         self.step_timing = TimingLog(capacity=n_eval)
         """Real time, per period (one wake-up): wake-up lateness and the work of its steps and puts (us)."""
 
@@ -670,6 +672,7 @@ class _PlantNode:
             self.pairs_applied += 1
             if 0 <= blend.k < self.eval_shares.shape[0]:
                 self.eval_shares[blend.k] = blend.shares
+                self.eval_tau[blend.k] = blend.tau
             # the pair's period against the plant's: the steps of period self.k use it from now on
             self.loop.applied(blend.k, self.k, *blend.timing)
         if not self.watchdog.engaged:
@@ -777,6 +780,7 @@ class _PlantNode:
         self.loop.eval_record(
             self.eval_qacc[:n],
             shares=self.eval_shares[:n],
+            tau_applied=self.eval_tau[:n],
             authority_events=tuple(dict(e) for e in self.arbiter.events),
             step_tick=self.step_timing.values("tick"),
             step_lateness_us=self.step_timing.values("lateness_us"),
@@ -835,6 +839,7 @@ def _collect_pair(node: _PlantNode, stop: threading.Event, tau: list) -> bool:
     node.pairs_applied += 1
     if node.k < node.eval_shares.shape[0]:
         node.eval_shares[node.k] = (1.0, 0.0)
+        node.eval_tau[node.k] = tau
     return True
 
 

@@ -1,0 +1,233 @@
+"""Switching controllers live (issue 20): a planned swap by Double Bracket Flow between two controller
+processes, a failover when the leader dies or stalls, a swap the certificate refuses, and a forged
+takeover on the open rig.
+
+Each scenario is one real-time ``handover up --standby`` run (four processes on loopback Zenoh, its
+own ports, multicast scouting off), cut short where the behaviour is shown before the hand-over ends.
+The fault or the swap lands at sim time 6 s, in the two-hand phase (both hands hold from 4.2 s, the
+arm-to-arm flow runs to 10.7 s), during the arm-to-arm flow, where a change of controller costs most.
+What each asserts is the README's "Faults and security" table, rows "Switching controllers".
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from helpers_zenoh import free_port_block, show_summary, unique_rig
+
+from handover.live import up
+from handover.live.faults import Fault
+from handover.progress import Progress
+from shared import keys
+from shared.arms import ARMS
+from shared.config import RunConfig
+from shared.messages import TorqueCommand
+from shared.session import make_config
+
+INTERNAL_FORCE_BOUND_N = 4.0
+TILT_BOUND_RAD = 0.05
+T_EVENT_S = 6.0
+TAKEOVER_PERIODS_MAX = 2
+"""The standby takes all authority within this many control periods of the first missing command."""
+
+SHOWN = (
+    "end",
+    "completed",
+    "fallen",
+    "max_internal_force_N",
+    "max_abs_theta_rad",
+    "max_torque_jump_Nm",
+    "max_applied_torque_jump_Nm",
+    "max_applied_torque_jump_outside_swaps_Nm",
+    "authority",
+    "swaps",
+    "swaps_refused",
+    "failovers",
+    "authority_events",
+    "plant_refusals",
+    "faults",
+)
+
+
+def _up(tmp_path: Path, run: RunConfig, faults: tuple[str, ...] = (), during=None) -> dict:
+    """One ``handover up`` run of ``run`` with ``faults``; ``during(rig, port_base)`` runs on a thread
+    beside it (a forger), joined before the summary is returned."""
+    port_base, rig = free_port_block(4), unique_rig("sw")
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    worker = None
+    if during is not None:
+        worker = threading.Thread(target=during, args=(rig, port_base), daemon=True)
+        worker.start()
+    try:
+        got = up.run_up(
+            up.UpConfig(
+                run,
+                port_base=port_base,
+                rig=rig,
+                out_dir=tmp_path,
+                faults=tuple(Fault.parse(f) for f in faults),
+            ),
+            progress=Progress("handover up", stream=io.StringIO()),
+        )
+    finally:
+        if worker is not None:
+            worker.join(timeout=30.0)
+    show_summary(got, *SHOWN)
+    return got
+
+
+def _standby(**kw) -> RunConfig:
+    return RunConfig(standby=True, **kw)
+
+
+def _sigma(tmp_path: Path) -> np.ndarray:
+    """The plant's applied shares per period (n, 2: controller, standby), NaN where no pair was applied."""
+    from shared.records import PlantEvalRecord
+
+    return PlantEvalRecord.load(next(tmp_path.rglob("plant_eval.npz"))).shares
+
+
+JUMP_NOISE = 1.25
+"""The applied torque's largest step differs from run to run by the encoders' noise through the
+feedback and the real-time jitter (the same seed, another schedule): a swap run may step up to this
+factor above the run without the swap (in-process, deterministic: 13.44 against 12.50 N m, 1.075x)."""
+
+
+def test_planned_swap_paper_to_redesign_in_the_two_hand_phase(tmp_path):
+    """``--standby --standby-design redesign --swap-at 6``: authority moves by the DBF from the paper's K
+    to the re-designed K while both hands hold; the hand-over completes on the re-designed K, the
+    internal force stays below 4 N, and the plant's applied torque steps no more than in the same run
+    without the swap (within :data:`JUMP_NOISE`)."""
+    base = _up(tmp_path / "no_swap", _standby(standby_design="redesign"))
+    assert base["completed"] is True and base["swaps"] == [] and base["failovers"] == [], base["end"]
+    got = _up(tmp_path / "swap", _standby(standby_design="redesign", swap_at_s=T_EVENT_S))
+    assert got["completed"] is True, got["end"]
+    assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
+    (swap,) = got["swaps"]
+    assert swap["completed"] and (swap["from"], swap["to"]) == ("controller", "standby"), swap
+    assert abs(swap["t_start"] - T_EVENT_S) < 0.05, swap
+    assert [a["controller"] for a in got["authority"]] == ["controller", "standby", "standby"], got["authority"]
+    assert got["failovers"] == []
+    sigma = _sigma(tmp_path / "swap")
+    applied = ~np.isnan(sigma).any(axis=1)
+    np.testing.assert_allclose(sigma[applied].sum(axis=1), 1.0, atol=1e-9)
+    blended = applied & (sigma[:, 0] > 0.0) & (sigma[:, 1] > 0.0)
+    assert blended.sum() > 1000, "the flow moved authority over more than 3 s of periods"
+    assert sigma[applied][-1].tolist() == [0.0, 1.0]
+    assert got["max_applied_torque_jump_Nm"] <= JUMP_NOISE * base["max_applied_torque_jump_Nm"], (
+        got["max_applied_torque_jump_Nm"],
+        base["max_applied_torque_jump_Nm"],
+    )
+
+
+def test_the_leader_killed_fails_over_within_two_periods_and_the_handover_completes(tmp_path):
+    """``--standby --fault kill:controller@6``: the standby's warm estimator and sequence take all
+    authority within 2 periods of the leader's first missing command, long before the watchdog's
+    100 ms; the hand-over completes inside the paper's bounds."""
+    got = _up(tmp_path, _standby(), (f"kill:controller@{T_EVENT_S:g}",))
+    assert got["completed"] is True, got["end"]
+    assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
+    assert got["max_abs_theta_rad"] < TILT_BOUND_RAD
+    (fo,) = got["failovers"]
+    assert (fo["from"], fo["to"]) == ("controller", "standby"), fo
+    assert 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
+    assert got["plant_watchdog_events"] == 0
+
+
+def test_the_leader_paused_fails_over_and_when_continued_never_commands_again(tmp_path):
+    """``pause:controller@6+1.5`` (SIGSTOP, SIGCONT 1.5 s later): failover as for a kill; the continued
+    controller learns from the plant's Authority that it no longer leads, and no share of it is
+    applied again (what it sent before it learnt is refused and counted)."""
+    got = _up(tmp_path, _standby(), (f"pause:controller@{T_EVENT_S:g}+1.5",))
+    assert got["completed"] is True, got["end"]
+    assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
+    assert got["max_abs_theta_rad"] < TILT_BOUND_RAD
+    (fo,) = got["failovers"]
+    assert fo["to"] == "standby" and 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
+    sigma = _sigma(tmp_path)
+    k_fail = fo["k_missing"] + 1
+    after = sigma[k_fail:]
+    after = after[~np.isnan(after).any(axis=1)]
+    assert after.size and np.all(after[:, 0] == 0.0) and np.all(after[:, 1] == 1.0)
+    assert got["plant_watchdog_events"] == 0
+
+
+def test_a_swap_whose_blend_is_not_certified_is_refused_and_the_run_goes_on(tmp_path):
+    """``--standby-design slow --swap-at 6``: the paper's K and the slow K are each stable alone but a
+    91 % slow blend is not (spectral radius 1.0002): the plant refuses the swap with the certificate's
+    reason and the paper's K keeps all authority. Cut short at 7 s."""
+    got = _up(tmp_path, _standby(standby_design="slow", swap_at_s=T_EVENT_S, max_duration_s=7.0))
+    assert got["end"] == "scenario time budget exceeded", got["end"]
+    (refused,) = got["swaps_refused"]
+    assert "not certified" in refused["reason"] and "blend is unstable" in refused["reason"], refused
+    assert got["swaps"] == [] and got["failovers"] == []
+    assert [a["controller"] for a in got["authority"]] == ["controller"]
+    sigma = _sigma(tmp_path)
+    applied = sigma[~np.isnan(sigma).any(axis=1)]
+    assert np.all(applied == [1.0, 0.0])
+    assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
+
+
+def _forger(rig: str, port_base: int, out: dict) -> None:
+    """A third process on the open rig announcing itself as a controller: it sniffs the standby's
+    heartbeat and sends, on the standby's keys, share-1 commands with the sniffed epoch and with an
+    epoch of its own, and on the controller's keys commands of its own epoch, once a second after the
+    plant's physics started."""
+    conf = make_config(None, port_base=port_base)  # a tool's loopback session (connects with retry)
+    with zenoh.open(conf) as s:
+        sniffed: list[TorqueCommand] = []
+        got_one = threading.Event()
+
+        def on_cmd(sample: zenoh.Sample) -> None:
+            cmd = TorqueCommand.decode(sample.payload.to_bytes())
+            if cmd.t_sim_s > 1.0 and not sniffed:
+                sniffed.append(cmd)
+                got_one.set()
+
+        sub = s.declare_subscriber(keys.key("torque_cmd", rig, arm=ARMS[0], controller="standby"), on_cmd)
+        if not got_one.wait(60.0):
+            out["error"] = "no standby heartbeat sniffed"
+            return
+        sub.undeclare()
+        real = sniffed[0]
+        sent = 0
+        for epoch, controller in ((real.epoch, "standby"), (12345, "standby"), (12345, "controller")):
+            for i, arm in enumerate(ARMS):
+                forged = TorqueCommand(
+                    seq=real.seq + 1 + i,
+                    t_sim_s=real.t_sim_s,
+                    arm=arm,
+                    k=real.k,  # inside the plant's window: refused by the arbiter, not the window
+                    tau=np.full(6, 5.0),
+                    share=1.0,
+                    epoch=epoch,
+                )
+                s.put(keys.key("torque_cmd", rig, arm=arm, controller=controller), forged.encode())
+                sent += 1
+        out["sent"] = sent
+
+
+def test_a_forged_takeover_on_the_open_rig_is_refused_and_counted(tmp_path):
+    """A forger claiming authority as ``standby`` (its sniffed epoch, share 1; then an epoch of its own)
+    and as ``controller`` (its own epoch): the plant's arbiter refuses each command (a share the
+    schedule does not give the standby; an epoch not bound to the slot) and counts it; the genuine
+    controller keeps authority. Cut short at 4 s."""
+    out: dict = {}
+    got = _up(tmp_path, _standby(max_duration_s=4.0), during=lambda rig, port: _forger(rig, port, out))
+    assert out.get("sent") == 6, out
+    refusals = got["plant_refusals"]
+    assert refusals["share"] >= 2 and refusals["epoch"] >= 4, refusals
+    assert [a["controller"] for a in got["authority"]] == ["controller"]
+    assert got["failovers"] == [] and got["plant_watchdog_events"] == 0
