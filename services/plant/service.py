@@ -191,6 +191,12 @@ WAIT_REPUBLISH_S = 0.05
 STEP_NS = round(PHYSICS_STEP_S * 1e9)
 """The physics step (ns): the real-time loop's steps' deadlines are this far apart."""
 
+DUE_SLACK_NS = 500_000
+"""The failover rule judges a period's commands once its readings left a period less this long ago
+(:meth:`_PlantNode.due_period`): wake-ups are on absolute deadlines, so after a wake-up a few us late
+the next comes a few us short of a period, and judging only at a full period deferred every second
+judgement by a period (a kill's takeover measured 3 periods); a period run more than 0.5 ms late (and
+so short) is still judged a wake-up later."""
 STATUS_SNAPSHOT_S = 0.1
 """The status a query receives is the loop's snapshot, refreshed at this interval (and at every status-phase
 change, watchdog transition and fault): a query never waits for the plant to compute."""
@@ -579,11 +585,12 @@ class _PlantNode:
             self.refresh_status()
 
     def due_period(self, now_ns: int) -> int:
-        """The newest period whose readings were published at least one period before ``now_ns`` (-1: none;
+        """The newest period whose readings were published at least one period less :data:`DUE_SLACK_NS`
+        before ``now_ns`` (-1: none;
         a period's publication is stamped with the wake-up that published it): its commands have had their
         whole period to come."""
-        sent = self._sent
-        while sent and sent[0][1] + self._period_ns <= now_ns:
+        sent, due_ns = self._sent, self._period_ns - DUE_SLACK_NS
+        while sent and sent[0][1] + due_ns <= now_ns:
             self._due_k = sent.popleft()[0]
         return self._due_k
 
