@@ -183,36 +183,35 @@ def test_a_swap_whose_blend_is_not_certified_is_refused_and_the_run_goes_on(tmp_
 def _forger(rig: str, port_base: int, out: dict) -> None:
     """A third process on the open rig announcing itself as a controller: it sniffs the standby's
     heartbeat and sends, on the standby's keys, share-1 commands with the sniffed epoch and with an
-    epoch of its own, and on the controller's keys commands of its own epoch, once a second after the
-    plant's physics started."""
+    epoch of its own, and on the controller's keys commands of its own epoch, each of the newest
+    sniffed period (inside the plant's command window), once a second of the plant's physics has run."""
     conf = make_config(None, port_base=port_base)  # a tool's loopback session (connects with retry)
     with zenoh.open(conf) as s:
-        sniffed: list[TorqueCommand] = []
-        got_one = threading.Event()
+        newest: list[TorqueCommand] = []
+        ready = threading.Event()
 
         def on_cmd(sample: zenoh.Sample) -> None:
             cmd = TorqueCommand.decode(sample.payload.to_bytes())
-            if cmd.t_sim_s > 1.0 and not sniffed:
-                sniffed.append(cmd)
-                got_one.set()
+            newest[:] = [cmd]
+            if cmd.t_sim_s > 1.0:
+                ready.set()
 
-        sub = s.declare_subscriber(keys.key("torque_cmd", rig, arm=ARMS[0], controller="standby"), on_cmd)
-        if not got_one.wait(60.0):
+        s.declare_subscriber(keys.key("torque_cmd", rig, arm=ARMS[0], controller="standby"), on_cmd)
+        if not ready.wait(60.0):
             out["error"] = "no standby heartbeat sniffed"
             return
-        sub.undeclare()
-        real = sniffed[0]
         sent = 0
-        for epoch, controller in ((real.epoch, "standby"), (12345, "standby"), (12345, "controller")):
-            for i, arm in enumerate(ARMS):
+        for epoch, controller in (("sniffed", "standby"), (12345, "standby"), (12345, "controller")):
+            real = newest[0]
+            for arm in ARMS:
                 forged = TorqueCommand(
-                    seq=real.seq + 1 + i,
+                    seq=real.seq + 1,
                     t_sim_s=real.t_sim_s,
                     arm=arm,
-                    k=real.k,  # inside the plant's window: refused by the arbiter, not the window
+                    k=real.k,  # the newest period: inside the plant's window, judged by the arbiter
                     tau=np.full(6, 5.0),
                     share=1.0,
-                    epoch=epoch,
+                    epoch=real.epoch if epoch == "sniffed" else int(epoch),
                 )
                 s.put(keys.key("torque_cmd", rig, arm=arm, controller=controller), forged.encode())
                 sent += 1

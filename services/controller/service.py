@@ -119,6 +119,7 @@ from services.controller.tick_record import TickRecord
 from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
 from shared import keys, rig
 from shared.arms import ARMS, Arm
+from shared.authority import share_of
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, MessageError
 from shared.messages import (
@@ -247,7 +248,15 @@ class _ControllerNode:
         self.plant_inbox = Inbox(PlantFault, self.rejects)
         self.authority = AuthorityFollower(cfg.name, PROCESS_EPOCH, cfg.run.period_s)
         self.authority_rejected = 0  # Authority messages refused: not of the plant epoch bound to
-        self.authority_inbox = Inbox(Authority, self.rejects, check=self._check_authority)
+        self.authority_inbox = Inbox(
+            Authority, self.rejects, check=self._check_authority, on_message=self._on_authority
+        )
+        self._last_sent: tuple | None = None
+        """With a standby: the newest period published (k, t_s, own output (2, 6), t_recv_ns, share, seq)."""
+        self._resend_lock = threading.Lock()
+        self._resend_encoder = TorqueEncoder()
+        self.resent = 0
+        """Periods re-sent at a share that an Authority raised after they were computed."""
         self.grip_gate = GripGate()
         self.share = self.authority.share(0)  # the share of the newest computed period's TorqueCommand
         self.ports = ports = Ports(session, cfg.name, cfg.rig)
@@ -453,6 +462,7 @@ class _ControllerNode:
         """Both arms' TorqueCommand(k) with this process's share of period ``k`` (``share * tau``);
         ``t_recv_ns``: when period ``k``'s readings arrived (this clock)."""
         self.share = share = self.authority.share(k)
+        own = tau
         if share != 1.0:
             np.multiply(tau, share, out=self.tau_shared)
             tau = self.tau_shared
@@ -460,6 +470,32 @@ class _ControllerNode:
         for pub, payload in zip(self.pub_tau, self.torque_encoder.encode(s, t_s, k, tau, t_recv_ns, share)):
             pub.put(payload)
         self.seq["tau"] = s + 1
+        if self.cfg.run.standby:
+            self._last_sent = (k, t_s, np.array(own), t_recv_ns, share, s)
+            newest = self.authority_inbox.latest()[0]
+            if newest is not None and newest is not self.authority.auth:
+                self._on_authority(newest)  # it came while this period was computed
+
+    def _on_authority(self, auth: Authority) -> None:
+        """An Authority arrived (a Zenoh thread; also the loop after a publication): when it raises this
+        process's share of the newest period already published (a failover names it the leader from that
+        period, which it computed at share 0 a moment before the word came), that period is sent again at
+        the new share, so the takeover is not a period later. A share that falls is not re-sent: the plant
+        refuses the old one itself."""
+        last = self._last_sent
+        if last is None or auth.events < self.authority.events:
+            return
+        k, t_s, own, t_recv_ns, sent, seq = last
+        if k < auth.k:
+            return
+        new = share_of(auth, self.cfg.name, PROCESS_EPOCH, k, self.cfg.run.period_s)
+        if not new > sent:
+            return
+        with self._resend_lock:
+            for pub, payload in zip(self.pub_tau, self._resend_encoder.encode(seq, t_s, k, own * new, t_recv_ns, new)):
+                pub.put(payload)
+            self._last_sent = (k, t_s, own, t_recv_ns, new, seq)
+            self.resent += 1
 
     def publish_grip(self, arm: Arm, close: bool, t_s: float) -> int:
         self.request_id += 1
@@ -546,6 +582,7 @@ class _ControllerNode:
             "share": self.share,
             "authority_events": follower.events,
             "authority_rejected": self.authority_rejected,
+            "resent_on_authority": self.resent,
             "authority_stale": follower.stale,
             "grip_disagreement": self.sup.controller.grip_fault(self.grip()) if self.sup.attached else "",
             "mode": "lockstep" if run.lockstep else "realtime",
