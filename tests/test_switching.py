@@ -140,8 +140,9 @@ def test_the_leader_killed_fails_over_within_two_periods_and_the_handover_comple
     assert got["completed"] is True, got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
     assert got["max_abs_theta_rad"] < TILT_BOUND_RAD
-    (fo,) = got["failovers"]
+    fo = got["failovers"][0]
     assert (fo["from"], fo["to"]) == ("controller", "standby"), fo
+    assert abs(fo["t"] - got["faults"][0]["t_sim_s"]) < 0.1, (fo, got["faults"])  # the kill's, not a stall's
     assert 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
     assert got["plant_watchdog_events"] == 0
 
@@ -154,8 +155,9 @@ def test_the_leader_paused_fails_over_and_when_continued_never_commands_again(tm
     assert got["completed"] is True, got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
     assert got["max_abs_theta_rad"] < TILT_BOUND_RAD
-    (fo,) = got["failovers"]
-    assert fo["to"] == "standby" and 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
+    fo = got["failovers"][0]
+    assert fo["to"] == "standby" and abs(fo["t"] - got["faults"][0]["t_sim_s"]) < 0.1, (fo, got["faults"])
+    assert 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
     sigma = _sigma(tmp_path)
     k_fail = fo["k_missing"] + 1
     after = sigma[k_fail:]

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 
 from shared.errors import ConfigError
 from shared.processes import SERVICES, rig_services
+from shared.rt import try_realtime
 
 if TYPE_CHECKING:
     from handover.live.supervisor import Supervisor
@@ -38,6 +39,10 @@ if TYPE_CHECKING:
 log = logging.getLogger("handover.live.faults")
 
 ACTIONS = ("pause", "kill", "restart")
+INJECTOR_PRIORITY = 50
+"""SCHED_FIFO of the injector's thread when granted (below the services' 60-80): on a saturated host a
+SCHED_OTHER injector was starved by the rig's real-time threads and a kill meant for 6.0 s landed at
+7.9 s of sim time, 1.4 s late."""
 POLL_S = 0.002
 """How often the injector looks at the sim time (the plant's physics step is 1 ms)."""
 
@@ -116,6 +121,7 @@ class FaultInjector:
             self._resume(name)
 
     def _run(self) -> None:
+        try_realtime(INJECTOR_PRIORITY)  # this thread only; refused: it polls at normal priority
         while self.pending and not self._stop.wait(POLL_S):
             t = self.sim_time()
             while self.pending and t >= self.pending[0].at_s:
