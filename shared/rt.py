@@ -89,13 +89,18 @@ def try_realtime(priority: int | None = 80, cpu: int | None = None) -> RealtimeR
     return RealtimeReport(priority, cpu, fifo, granted_priority, affinity, _current_cpus(), tuple(errors))
 
 
-def threads_to_fifo(priority: int) -> tuple[int, int]:
+ZENOH_THREAD_PREFIXES: tuple[str, ...] = ("acc-", "app-", "net-", "rx-", "tx-")
+"""The names (``/proc/<tid>/comm``) of Zenoh's runtime threads, where subscriber callbacks run."""
+
+
+def threads_to_fifo(priority: int, prefixes: tuple[str, ...] | None = None) -> tuple[int, int]:
     """Put every thread of this process (``/proc/self/task``) under SCHED_FIFO ``priority``.
 
     For a service whose Zenoh threads (where the subscriber callbacks run) were started
     before the main thread asked for SCHED_FIFO: without this they stay SCHED_OTHER and a
-    busy core delays every message the loop is waiting for. Returns ``(changed, refused)``;
-    never raises (Linux only: elsewhere ``(0, 0)``).
+    busy core delays every message the loop is waiting for. With ``prefixes``, only the threads whose
+    name starts with one (:data:`ZENOH_THREAD_PREFIXES`: a tool's callbacks, not its main thread).
+    Returns ``(changed, refused)``; never raises (Linux only: elsewhere ``(0, 0)``).
     """
     changed = refused = 0
     try:
@@ -103,12 +108,22 @@ def threads_to_fifo(priority: int) -> tuple[int, int]:
     except OSError:
         return 0, 0
     for tid in tids:
+        if prefixes is not None and not _thread_name(tid).startswith(prefixes):
+            continue
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(priority)))
             changed += 1
         except (AttributeError, OSError, ValueError, OverflowError):
             refused += 1
     return changed, refused
+
+
+def _thread_name(tid: int) -> str:
+    try:
+        with open(f"/proc/self/task/{tid}/comm") as f:
+            return f.read().strip()
+    except OSError:
+        return ""
 
 
 def enter_realtime(priority: int, log: logging.Logger) -> RealtimeReport:

@@ -110,6 +110,7 @@ from shared.errors import ConfigError
 from shared.messages import Authority
 from shared.processes import CONTROLLERS, rig_services
 from shared.records import ControllerRecord, asdict_shallow
+from shared.rt import ZENOH_THREAD_PREFIXES, threads_to_fifo
 from shared.service_io import AliveWatcher, query_status, stop_on_signals
 
 __all__ = ["THETA_FALLEN_RAD", "UpConfig", "add_arguments", "run", "run_up", "service_commands"]
@@ -117,6 +118,10 @@ __all__ = ["THETA_FALLEN_RAD", "UpConfig", "add_arguments", "run", "run_up", "se
 log = logging.getLogger("handover.live.up")
 
 STOP_ORDER = ("controller", "standby", "vision", "plant")
+HARNESS_PRIORITY = 50
+"""SCHED_FIFO of the tools' session's Zenoh threads in a real-time run, when granted (below the
+services' 60-80): at normal priority, on a saturated host, the harness's ground truth ran 1.4 s behind
+the plant, and with it the sim time faults are timed by (a kill meant for 6.0 s landed at 7.4 s)."""
 """The controllers first (the plant's watchdog or lockstep then holds), vision, the plant last."""
 
 
@@ -205,6 +210,8 @@ def _run_up(cfg: UpConfig, topo: topology.Topology, stop: threading.Event, progr
     try:
         topo.start(procs, files.work, rig, progress.say)
         with topo.open_session(procs, progress.say) as session:
+            if cfg.run.realtime and not cfg.run.lockstep:
+                threads_to_fifo(HARNESS_PRIORITY, ZENOH_THREAD_PREFIXES)  # refused: stays as it is
             return _run_in_session(cfg, topo, session, procs, files, rig, stop, progress)
     finally:
         topo.close()

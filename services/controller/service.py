@@ -138,6 +138,7 @@ from shared.messages import (
     TorqueCommand,
 )
 from shared.processes import CONTROLLERS
+from shared.records import ControllerRecord
 from shared.rt import GcReport, RealtimeReport, TimingLog, enter_realtime, freeze_gc, threads_to_fifo
 from shared.scenario import scenario as named_scenario
 from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
@@ -246,19 +247,7 @@ class _ControllerNode:
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None, check=self._check_tip)
         self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in ARMS]
         self.plant_inbox = Inbox(PlantFault, self.rejects)
-        self.authority = AuthorityFollower(cfg.name, PROCESS_EPOCH, cfg.run.period_s)
-        self.authority_rejected = 0  # Authority messages refused: not of the plant epoch bound to
-        self.authority_inbox = Inbox(
-            Authority, self.rejects, check=self._check_authority, on_message=self._on_authority
-        )
-        self._last_sent: tuple | None = None
-        """With a standby: the newest period published (k, t_s, own output (2, 6), t_recv_ns, share, seq)."""
-        self._resend_lock = threading.Lock()
-        self._resend_encoder = TorqueEncoder()
-        self.resent = 0
-        """Periods re-sent at a share that an Authority raised after they were computed."""
-        self.grip_gate = GripGate()
-        self.share = self.authority.share(0)  # the share of the newest computed period's TorqueCommand
+        self._init_authority()
         self.ports = ports = Ports(session, cfg.name, cfg.rig)
         ports.subscribe("period_state", self.js_inbox)
         for arm, grip_ib in zip(ARMS, self.grip_inbox):
@@ -292,6 +281,9 @@ class _ControllerNode:
         self.timing = TimingLog(capacity=int(RECORD_CAPACITY_S / cfg.run.period_s))
         self.record = TickRecord(int(RECORD_CAPACITY_S / cfg.run.period_s))
         self.record_written = False
+        self._record_lock = threading.Lock()
+        self._holding_states = False
+        """Set while the done record is saved on its own thread (:meth:`finish`): no state goes out."""
         self.overruns = 0
         """Real time: ticks that ended after their deadline (the next period's readings due)."""
         self.skipped = 0
@@ -301,6 +293,23 @@ class _ControllerNode:
         self.qd2 = np.zeros((2, rig.N_ARM_JOINTS))
         self.seq = {"tau": 0, "state": 0, "timing": 0, "grip": 0}
         self._last_phase = ""
+
+    def _init_authority(self) -> None:
+        """Who leads (the plant's Authority, followed), the grip gate and the re-send of a raised share."""
+        cfg = self.cfg
+        self.authority = AuthorityFollower(cfg.name, PROCESS_EPOCH, cfg.run.period_s)
+        self.authority_rejected = 0  # Authority messages refused: not of the plant epoch bound to
+        self.authority_inbox = Inbox(
+            Authority, self.rejects, check=self._check_authority, on_message=self._on_authority
+        )
+        self._last_sent: tuple | None = None
+        """With a standby: the newest period published (k, t_s, own output (2, 6), t_recv_ns, share, seq)."""
+        self._resend_lock = threading.Lock()
+        self._resend_encoder = TorqueEncoder()
+        self.resent = 0
+        """Periods re-sent at a share that an Authority raised after they were computed."""
+        self.grip_gate = GripGate()
+        self.share = self.authority.share(0)  # the share of the newest computed period's TorqueCommand
 
     # ----- start-up ---------------------------------------------------------------------------------
 
@@ -358,10 +367,23 @@ class _ControllerNode:
 
     def finish(self, k: int, t_s: float, out: ControllerOutputs, mode: str) -> None:
         """Phase ``done``: the record is written before the ``done`` state is published (a harness that
-        sees ``done`` reads a complete file)."""
-        self.write_record()
-        self.publish_state(k, t_s, out)
+        sees ``done`` reads a complete file). With a standby (real time) the file is written on a thread
+        of its own, the ``done`` state published after it, and the loop's states wait till then: writing
+        it took the loop 2 periods and more, a silence the plant's failover rule took for a stalled
+        leader (measured: a failover at the end of every swap-free run)."""
+        if self.cfg.run.standby and self.cfg.record_path is not None and not self.record_written:
+            record, state = self.build_record(), self.state_payload(k, t_s, out)
+            self._holding_states = True
+            threading.Thread(target=self._finish_after_saving, args=(record, state), daemon=True).start()
+        else:
+            self.write_record()
+            self.publish_state(k, t_s, out)
         log.info("%s: hand-over done at t=%.3f s (k=%d)", mode, t_s, k)
+
+    def _finish_after_saving(self, record: ControllerRecord, state: bytes) -> None:
+        self.save_record(record)
+        self.pub_state.put(state)
+        self._holding_states = False
 
     def on_transition(self, decision: GuardDecision) -> None:
         """A guard transition (the status phase and the log are the SupervisedController's): a fault
@@ -505,22 +527,25 @@ class _ControllerNode:
         return self.request_id
 
     def publish_state(self, k: int, t_s: float, out: ControllerOutputs) -> None:
+        self.pub_state.put(self.state_payload(k, t_s, out))
+
+    def state_payload(self, k: int, t_s: float, out: ControllerOutputs) -> bytes:
+        """The next ControllerState's payload (its ``seq`` taken): the phase, or ``aborted`` for good."""
         guard = self.sup.guard
         phase = ABORTED_PHASE if guard.for_good else out.phase
-        self.pub_state.put(
-            self.state_packer.pack(
-                seq=self.seq["state"],
-                t_sim_s=t_s,
-                k=k,
-                phase=phase,
-                rho=out.rho,
-                f_W_hand=out.f_W_hand,
-                theta_hat=out.theta_hat,
-                p_W_base_hat=out.p_W_base_hat,
-                fault=guard.fault,
-            )
+        payload = self.state_packer.pack(
+            seq=self.seq["state"],
+            t_sim_s=t_s,
+            k=k,
+            phase=phase,
+            rho=out.rho,
+            f_W_hand=out.f_W_hand,
+            theta_hat=out.theta_hat,
+            p_W_base_hat=out.p_W_base_hat,
+            fault=guard.fault,
         )
         self.seq["state"] += 1
+        return payload
 
     def publish_timing(self, t_s: float, force: bool = False) -> None:
         if self.timing.pending() >= keys.TIMING_BATCH_TICKS or (force and self.timing.pending()):
@@ -530,6 +555,9 @@ class _ControllerNode:
             self.seq["timing"] += 1
 
     def telemetry(self, k: int, t_s: float, out: ControllerOutputs) -> None:
+        if self._holding_states:  # the done state goes out after the record (finish)
+            self.publish_timing(t_s)
+            return
         if out.phase != self._last_phase or self.ticks % keys.STATE_EVERY_TICKS == 0:
             self._last_phase = out.phase
             self.publish_state(k, t_s, out)
@@ -557,8 +585,21 @@ class _ControllerNode:
         """Write the :class:`~shared.records.ControllerRecord` (once; not without ``record_path``)."""
         if self.cfg.record_path is None or self.record_written:
             return
+        self.save_record(self.build_record())
+
+    def save_record(self, record: ControllerRecord) -> None:
+        """Save ``record`` to ``record_path`` (once: a second call, from another thread too, does nothing)."""
+        with self._record_lock:
+            if self.record_written or self.cfg.record_path is None:
+                return
+            record.save(Path(self.cfg.record_path))
+            self.record_written = True
+        log.info("record of %d ticks written to %s", record.n, self.cfg.record_path)
+
+    def build_record(self) -> ControllerRecord:
+        """The record of the ticks so far (views of the buffers the loop appends beyond)."""
         run = self.cfg.run
-        self.record.to_record(
+        return self.record.to_record(
             self.timing,
             facts=self.sup.facts(),
             mode="lockstep" if run.lockstep else "realtime",
@@ -568,9 +609,7 @@ class _ControllerNode:
             scheduling=self.rt_report.summary() if self.rt_report else "not requested",
             tip_gate=self.tip_gate.counts(),
             run=run,
-        ).save(Path(self.cfg.record_path))
-        self.record_written = True
-        log.info("record of %d ticks written to %s", self.record.n, self.cfg.record_path)
+        )
 
     def status(self) -> dict:
         run, guard = self.cfg.run, self.sup.guard

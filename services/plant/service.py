@@ -258,10 +258,6 @@ class _PlantNode:
         self.pairs_applied = 0
         """Torque command pairs (both arms, one period) switched in."""
         self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "fault": 0, "authority": 0}
-        self._sent: deque[tuple[int, int]] = deque()
-        """Real time: (period, the wake-up that published its readings, ns) not yet due (:meth:`due_period`)."""
-        self._due_k = -1
-        self._period_ns = round(run.period_s * 1e9)
         self._t_grip_beat = 0.0
         self._t_fault_beat = 0.0
         self._t_next_scene = 0.0
@@ -349,6 +345,14 @@ class _PlantNode:
         return lambda cmd: self.grip_arrivals.add(self.grip_inbox[name].latest()[1], (name, cmd))
 
     def _init_authority(self) -> None:
+        """The failover rule's clock of published periods, then the arbiter (:meth:`_init_arbiter`)."""
+        self._sent: deque[tuple[int, int]] = deque()
+        """Real time: (period, the wake-up that published its readings, ns) not yet due (:meth:`due_period`)."""
+        self._due_k = -1
+        self._period_ns = round(self.cfg.run.period_s * 1e9)
+        self._init_arbiter()
+
+    def _init_arbiter(self) -> None:
         """The arbiter (whom the plant obeys), the swap requests' queue (drained by the loop) and, with a
         standby, the pair's certificate, computed at start-up so a swap request never waits for it. Not in a
         thread: importing scipy, control and cvxpy on a thread beside the main one aborted the interpreter
