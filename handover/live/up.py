@@ -251,6 +251,9 @@ def _run_in_session(
         extra = query_statuses(session, rig, topo.status_of)
         statuses = query_statuses(session, rig, names)
         watcher.undeclare()  # nothing of ours decodes (takes the GIL) while the children are stopped
+        if cfg.run.standby:  # the one that stands by first: stopping the leader first made a failover to it
+            leader = harness.leader()
+            procs.stop_order = (*(c for c in controllers if c != leader), leader, *STOP_ORDER[2:])
         harness.undeclare()
         procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
         summary, arrays = _summary(cfg, files, harness, end, statuses)

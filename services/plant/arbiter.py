@@ -376,11 +376,12 @@ class Arbiter:
     def _judge(self, j: int, k: int, t_sim_s: float) -> bool:
         """Whether period ``j``'s commands make a failover (decided at the end of period ``k``)."""
         a = self.now
-        if a.swap_k0 >= 0:
+        if a.swap_k0 >= 0 and j >= a.swap_k0:  # the incoming one is judged from the swap's first period on
             return self._failover(j, k, t_sim_s, a.active, a.swap_to) or self._failover(
                 j, k, t_sim_s, a.swap_to, a.active
             )
-        return bool(a.standby) and self._failover(j, k, t_sim_s, a.active, a.standby)
+        standby = a.swap_to if a.swap_k0 >= 0 else a.standby
+        return bool(standby) and self._failover(j, k, t_sim_s, a.active, standby)
 
     def _failover(self, j: int, k: int, t_sim_s: float, lost: str, other: str) -> bool:
         """Fail over from ``lost`` to ``other`` when ``lost``'s commands of the last
@@ -439,7 +440,10 @@ class Arbiter:
         )
         return ""
 
-    def _swap_refusal(self, k: int, to: str) -> str:
+    def swap_blocker(self, k: int, to: str) -> str:
+        """Why a swap to ``to`` cannot begin at the end of period ``k`` for now ("" when it may be asked):
+        a swap under way, no bound standby ``to`` (after a failover, until it rejoins), not in step. Not
+        the certificate, which is for good."""
         a = self.now
         if a.swap_k0 >= 0:
             return f"a swap to {a.swap_to} is under way (from period {a.swap_k0})"
@@ -449,7 +453,10 @@ class Arbiter:
             return f"{to} is not a bound standby (standby: {a.standby or 'none'})"
         if not self.slots[to].has(k - IN_STEP_PERIODS):
             return f"{to} is not in step: its commands of period {k - IN_STEP_PERIODS} are not in"
-        return self._certify(a.active, to)
+        return ""
+
+    def _swap_refusal(self, k: int, to: str) -> str:
+        return self.swap_blocker(k, to) or self._certify(self.now.active, to)
 
 
 def _sum_tau(taus: list[np.ndarray]) -> np.ndarray:

@@ -191,6 +191,11 @@ WAIT_REPUBLISH_S = 0.05
 STEP_NS = round(PHYSICS_STEP_S * 1e9)
 """The physics step (ns): the real-time loop's steps' deadlines are this far apart."""
 
+SWAP_AT_WAIT_S = 1.0
+"""``run.swap_at_s``: a swap that cannot begin yet (a standby not in step, none bound after a failover
+until it rejoins, a swap under way) is asked again every period for this long (sim s), then asked once
+more and refused with the reason; a refusal by the certificate is at once (measured: a swap at 6.0 s
+refused because a stalled leader had failed over 0.4 s before)."""
 DUE_SLACK_NS = 500_000
 """The failover rule judges a period's commands once its readings left a period less this long ago
 (:meth:`_PlantNode.due_period`): wake-ups are on absolute deadlines, so after a wake-up a few us late
@@ -579,9 +584,10 @@ class _PlantNode:
             self._log_swap(req.request_id, self.arbiter.request_swap(k, t_sim_s, req.to, req.omega, req.request_id))
         run = self.cfg.run
         if self._swap_at_pending and t_sim_s >= run.swap_at_s - 1e-9 and self.certificate is not None:
-            self._swap_at_pending = False
             to = next(n for n in CONTROLLERS if n != self.arbiter.now.active)
-            self._log_swap(-1, self.arbiter.request_swap(k, t_sim_s, to, run.swap_omega))
+            if not self.arbiter.swap_blocker(k, to) or t_sim_s >= run.swap_at_s + SWAP_AT_WAIT_S:
+                self._swap_at_pending = False
+                self._log_swap(-1, self.arbiter.request_swap(k, t_sim_s, to, run.swap_omega))
         if self.arbiter.changes != self._authority_published:
             a = self.arbiter.now
             log.info("authority at k=%d: %s (active %s, standby %s) %s", a.k, a.event, a.active, a.standby, a.reason)
