@@ -652,7 +652,13 @@ class _PlantNode:
             for a in arrivals:
                 a.until(now_ns)
         (c1, r1), (c2, r2) = (inbox.latest() for inbox in self.torque_inbox[PRIMARY])
-        return self.start_pair((c1, r1), (c2, r2))
+        pair = self.start_pair((c1, r1), (c2, r2))
+        for name in self.controllers[1:]:  # the standby's heartbeat of t_0 binds it from the start
+            for inbox in self.torque_inbox[name]:
+                cmd, r = inbox.latest()
+                if cmd is not None:
+                    self.admit_torque(name, cmd, r)
+        return pair
 
     def start_pair(self, arm1: tuple, arm2: tuple) -> TorquePair:
         """The start-up pair ``(TorqueCommand, receive time ns)`` of both arms: event ``start`` (the controller
@@ -907,24 +913,32 @@ def _run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
 
 
 def _await_realtime_start(node: _PlantNode, stop: threading.Event) -> int | None:
-    """Real time: wait for the harness (if asked) and the first torque commands of both arms,
+    """Real time: wait for the harness (if asked) and the first torque commands of both arms (of both
+    controllers with a standby: the standby's shadow then starts at t_0 with the leader, warm from the
+    first period; joining later, it once began 6 s into the run and missed the swap at 6 s),
     re-publishing the readings of t_0; None when the run may start, else the exit code."""
     cfg = node.cfg
     deadline = _start_deadline(cfg)
     if cfg.await_harness and not _wait_matching(node, [node.pub_gt], stop, deadline):
         return 0 if stop.is_set() else 1
     while not stop.is_set():
-        c1, c2 = (inbox.latest()[0] for inbox in node.torque_inbox[PRIMARY])
-        if c1 is not None and c2 is not None and c1.epoch == c2.epoch:
+        if all(_first_pair_in(node, name) for name in node.controllers):
             return None  # the start-up pair's controller is the one the plant obeys (start_commands)
         if deadline is not None and time.monotonic() > deadline:
-            log.error("real time: no torque commands of both arms within %.1f s", cfg.start_timeout_s)
+            waiting = [name for name in node.controllers if not _first_pair_in(node, name)]
+            log.error("real time: no torque commands of both arms of %s within %.1f s", waiting, cfg.start_timeout_s)
             return 1
         node.publish_joint_states()
         node.publish_scene()
         node.heartbeats(time.monotonic())
         stop.wait(WAIT_REPUBLISH_S)
     return 0
+
+
+def _first_pair_in(node: _PlantNode, name: str) -> bool:
+    """Whether both arms' commands of controller ``name``, of one epoch, have come."""
+    c1, c2 = (inbox.latest()[0] for inbox in node.torque_inbox[name])
+    return c1 is not None and c2 is not None and c1.epoch == c2.epoch
 
 
 def _run_realtime(node: _PlantNode, stop: threading.Event) -> int:
