@@ -45,28 +45,17 @@ MAX_SWAP_S = 120.0
 
 class SwapSchedule:
     """The shares of a swap begun at period ``k0`` with ``Omega_12 = omega`` (1/s), stepped every
-    ``period_s``: :meth:`shares` ``(k) -> (sigma_from, sigma_to)``. Precomputed once (a few thousand
-    2x2 steps, ~ms), so a lookup per period costs nothing. ``done_k``: the first period at which the
-    incoming controller holds exactly 1. Raises ConfigError for a flow that would not end within
-    :data:`MAX_SWAP_S`."""
+    ``period_s``: :meth:`shares` ``(k) -> (sigma_from, sigma_to)``. The flow is stepped once per
+    ``(omega, period_s)`` (:func:`_incoming_shares`), so a lookup per period costs nothing.
+    ``done_k``: the first period at which the incoming controller holds exactly 1. Raises ConfigError
+    for a flow that would not end within :data:`MAX_SWAP_S`."""
 
     def __init__(self, k0: int, omega: float, period_s: float) -> None:
-        if k0 < 0 or not omega > 0.0 or not period_s > 0.0:
-            raise ConfigError(f"a swap needs k0 >= 0, omega > 0 and period_s > 0, got {k0}, {omega}, {period_s}")
+        if k0 < 0:
+            raise ConfigError(f"a swap needs k0 >= 0, got {k0}")
         self.k0, self.omega, self.period_s = k0, omega, period_s
-        flow = DoubleBracketFlow(np.diag([1.0, 0.0]), np.diag([0.0, 1.0]), np.array([[0.0, omega], [-omega, 0.0]]))
-        to: list[float] = [0.0]  # sigma_to at k0: the flow starts at H0
-        n_max = int(MAX_SWAP_S / period_s)
-        while 1.0 - to[-1] >= SWAP_DONE_SHARE:
-            if len(to) > n_max:
-                raise ConfigError(
-                    f"a swap with omega = {omega:g} 1/s would take longer than {MAX_SWAP_S:g} s; raise omega"
-                )
-            rho = flow.step(period_s)
-            to.append(float(rho[1]))
-        to[-1] = 1.0
-        self._to = to
-        self.done_k = k0 + len(to) - 1
+        self._to = _incoming_shares(omega, period_s)
+        self.done_k = k0 + len(self._to) - 1
         """The first period at which the incoming controller holds exactly 1."""
 
     @property
@@ -83,6 +72,26 @@ class SwapSchedule:
             return 0.0, 1.0
         s = self._to[i]
         return 1.0 - s, s
+
+
+@functools.lru_cache(maxsize=8)
+def _incoming_shares(omega: float, period_s: float) -> tuple[float, ...]:
+    """The incoming share period by period from a swap's first period (0.0) to its completion (1.0):
+    the flow does not depend on ``k0``, so it is stepped once per ``(omega, period_s)`` (~2,300 steps at
+    the paper's Omega, ~10 ms of a loop's time: every process warms it at start-up, and a controller on
+    the Zenoh thread that receives a swap of another omega). ConfigError for a flow slower than
+    :data:`MAX_SWAP_S`."""
+    if not omega > 0.0 or not period_s > 0.0:
+        raise ConfigError(f"a swap needs omega > 0 and period_s > 0, got {omega}, {period_s}")
+    flow = DoubleBracketFlow(np.diag([1.0, 0.0]), np.diag([0.0, 1.0]), np.array([[0.0, omega], [-omega, 0.0]]))
+    to: list[float] = [0.0]  # at k0 the flow starts at H0
+    n_max = int(MAX_SWAP_S / period_s)
+    while 1.0 - to[-1] >= SWAP_DONE_SHARE:
+        if len(to) > n_max:
+            raise ConfigError(f"a swap with omega = {omega:g} 1/s would take longer than {MAX_SWAP_S:g} s; raise omega")
+        to.append(float(flow.step(period_s)[1]))
+    to[-1] = 1.0
+    return tuple(to)
 
 
 @functools.lru_cache(maxsize=8)

@@ -119,7 +119,7 @@ from services.controller.tick_record import TickRecord
 from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
 from shared import keys, rig
 from shared.arms import ARMS, Arm
-from shared.authority import share_of
+from shared.authority import share_of, swap_schedule
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, MessageError
 from shared.messages import (
@@ -309,6 +309,8 @@ class _ControllerNode:
         self.resent = 0
         """Periods re-sent at a share that an Authority raised after they were computed."""
         self.grip_gate = GripGate()
+        if cfg.run.standby:  # the flow's shares (~10 ms) before the loop, not in its first swap period
+            swap_schedule(0, cfg.run.swap_omega, cfg.run.period_s)
         self.share = self.authority.share(0)  # the share of the newest computed period's TorqueCommand
 
     # ----- start-up ---------------------------------------------------------------------------------
@@ -472,6 +474,11 @@ class _ControllerNode:
         if bound is not None and msg.epoch != bound:
             self.authority_rejected += 1
             raise MessageError(f"authority of plant epoch {msg.epoch:#018x}; bound to plant epoch {bound:#018x}")
+        if msg.swap_k0 >= 0:  # a swap of another omega: its shares built here, not in the loop's period
+            try:
+                swap_schedule(msg.swap_k0, msg.omega, self.cfg.run.period_s)
+            except ConfigError as exc:
+                raise MessageError(f"Authority.omega: {exc}") from None
 
     def grip_to_send(self, out: ControllerOutputs) -> tuple[Arm, bool] | None:
         """The grip request to publish this computed period (:class:`~services.controller.authority.GripGate`:
@@ -518,6 +525,7 @@ class _ControllerNode:
                 pub.put(payload)
             self._last_sent = (k, t_s, own, t_recv_ns, new, seq)
             self.resent += 1
+        log.info("%s: period %d sent again at share %g (%s came after it was computed)", self.cfg.name, k, new, auth.event)
 
     def publish_grip(self, arm: Arm, close: bool, t_s: float) -> int:
         self.request_id += 1

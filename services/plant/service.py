@@ -145,7 +145,7 @@ from services.plant.looptiming import LoopTiming
 from services.plant.plant import Watchdog, WatchdogEvent, plant_from_run
 from shared import keys, rig
 from shared.arms import ARMS, Arm
-from shared.authority import certify_pair
+from shared.authority import certify_pair, swap_schedule
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, MessageError, SimulationDiverged
 from shared.messages import (
@@ -376,6 +376,7 @@ class _PlantNode:
         """Why the blend of the two controllers' designs is not certified ("" when it is; None: not known)."""
         if run.standby:  # at start-up, before any loop: ~1.5 s (cvxpy's import, then the LMI), once
             self._compute_certificate()
+            swap_schedule(0, run.swap_omega, run.period_s)  # the flow's shares, ~10 ms, not in the loop
 
     def _compute_certificate(self) -> None:
         run = self.cfg.run
