@@ -525,7 +525,9 @@ class _ControllerNode:
                 pub.put(payload)
             self._last_sent = (k, t_s, own, t_recv_ns, new, seq)
             self.resent += 1
-        log.info("%s: period %d sent again at share %g (%s came after it was computed)", self.cfg.name, k, new, auth.event)
+        log.info(
+            "%s: period %d sent again at share %g (%s came after it was computed)", self.cfg.name, k, new, auth.event
+        )
 
     def publish_grip(self, arm: Arm, close: bool, t_s: float) -> int:
         self.request_id += 1
