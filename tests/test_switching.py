@@ -142,7 +142,7 @@ def test_the_leader_killed_fails_over_within_two_periods_and_the_handover_comple
     assert got["max_abs_theta_rad"] < TILT_BOUND_RAD
     fo = got["failovers"][-1]  # the kill's: a stalled leader may have failed over before, then rejoined
     assert (fo["from"], fo["to"]) == ("controller", "standby"), fo
-    assert got["authority"][-1]["controller"] == "standby" and got["standby_fault"] is None, got["authority"]
+    assert got["authority"][-1]["controller"] == "standby" and not got["standby_fault"], got["authority"]
     assert 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
     assert got["plant_watchdog_events"] == 0
 
