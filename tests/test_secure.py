@@ -581,3 +581,55 @@ def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
 def test_up_certs_needs_secure(capsys, tmp_path):
     assert cli.main(["up", "--certs", str(tmp_path)]) == 2
     assert "--secure" in capsys.readouterr().err
+
+
+def test_a_forged_takeover_is_refused_by_the_router(router, certs):
+    """Issue 20 on the secured rig: a third process announcing itself as a controller cannot command.
+    A tool's certificate puts share-1 torque commands on the standby's and the controller's keys, a
+    forged Authority naming the standby the leader, and a swap request; the standby's certificate puts
+    on the controller's keys (each controller may command only as what it is). The router refuses all
+    five puts and counts them; the plant's session receives only the genuine ones (and the operator's
+    swap request), each identity's own puts on the same links arriving after the forged ones."""
+    endpoint, rig, log = router
+    forged = {
+        "standby_torque": keys.key("torque_cmd", rig, arm=Arm.ARM1, controller="standby"),
+        "controller_torque": keys.key("torque_cmd", rig, arm=Arm.ARM1, controller="controller"),
+        "authority": keys.key("authority", rig),
+        "swap": keys.key("swap_request", rig),
+    }
+    at_plant, at_controller = Received(), Received()
+    before = refusals_in_log(log) or 0
+    with (
+        _open(certs, "plant", endpoint) as plant,
+        _open(certs, "controller", endpoint) as controller,
+        _open(certs, "standby", endpoint) as standby,
+        _open(certs, "tool", endpoint) as tool,
+        _open(certs, OPERATOR, endpoint) as operator,
+    ):
+        for k in (forged["standby_torque"], forged["controller_torque"], forged["swap"]):
+            plant.declare_subscriber(k, at_plant)
+        controller.declare_subscriber(forged["authority"], at_controller)
+        t_end = time.monotonic() + WAIT_S  # the genuine ones, until every subscription has reached the router
+        while not all(
+            r.wait_for(k, p, 0.05)
+            for r, k, p in [
+                (at_plant, forged["standby_torque"], b"standby"),
+                (at_plant, forged["controller_torque"], b"controller"),
+                (at_plant, forged["swap"], b"operator"),
+                (at_controller, forged["authority"], b"plant"),
+            ]
+        ):
+            assert time.monotonic() < t_end, (at_plant.payloads, at_controller.payloads)
+            standby.put(forged["standby_torque"], b"standby")
+            controller.put(forged["controller_torque"], b"controller")
+            operator.put(forged["swap"], b"operator")
+            plant.put(forged["authority"], b"plant")
+        for k in forged.values():
+            tool.put(k, b"tool")
+        standby.put(forged["controller_torque"], b"standby as controller")
+        tool.put(keys.key("bench_ping", rig), b"marker")  # a put the tool may make, after its forgeries
+        standby.put(forged["standby_torque"], b"standby marker")
+        assert at_plant.wait_for(forged["standby_torque"], b"standby marker")
+        assert _refusals(log, before + 5) - before == 5, log.read_text()[-2000:]
+        seen = {p for r in (at_plant, at_controller) for ps in r.payloads.values() for p in ps}
+        assert not seen & {b"tool", b"standby as controller"}, seen
