@@ -309,6 +309,8 @@ class _ControllerNode:
         self.resent = 0
         """Periods re-sent at a share that an Authority raised after they were computed."""
         self.grip_gate = GripGate()
+        self._role_change = ""
+        """A change of role taken before a period, logged after its publication (:meth:`after_role_change`)."""
         if cfg.run.standby:  # the flow's shares (~10 ms) before the loop, not in its first swap period
             swap_schedule(0, cfg.run.swap_omega, cfg.run.period_s)
         self.share = self.authority.share(0)  # the share of the newest computed period's TorqueCommand
@@ -432,7 +434,19 @@ class _ControllerNode:
         auth = self.authority_inbox.latest()[0]
         bound = self.release.epoch if self.release is not None else None
         role = follower.take(auth if auth is None or bound is None or auth.epoch == bound else None)
-        if role == "demoted" and follower.auth is not None:
+        if role:
+            self._role_change = role  # logged, and the priority set, once the period's torques are out
+        return follower.leads
+
+    def after_role_change(self) -> None:
+        """After a period's publication: log a change of role (a demotion as a warning) and set the threads'
+        priority for it (:meth:`prioritise`). Not before the period is computed: at a takeover the log line and
+        the priority change of every thread delayed the new leader's first command."""
+        role, self._role_change = self._role_change, ""
+        follower = self.authority
+        if not role:
+            pass
+        elif role == "demoted" and follower.auth is not None:
             a = follower.auth
             log.warning(
                 "%s demoted: the plant names %s (epoch %#018x) the leader from period %d (%s%s); share 0 from now, "
@@ -444,10 +458,9 @@ class _ControllerNode:
                 a.event,
                 f": {a.reason}" if a.reason else "",
             )
-        elif role:
+        else:
             log.info("%s is now %s (authority event %d)", self.cfg.name, role, follower.events)
-        self.prioritise(follower.role in ("active", "incoming"))
-        return follower.leads
+        self.prioritise(follower.role in ("active", "incoming"))  # a no-op unless it changes
 
     def prioritise(self, holds_share: bool) -> None:
         """Real time: every thread at ``rt_priority`` while this process holds a share, else
@@ -501,6 +514,8 @@ class _ControllerNode:
         self.seq["tau"] = s + 1
         if self.cfg.run.standby:
             self._last_sent = (k, t_s, np.array(own), t_recv_ns, share, s)
+        if self._role_change or self._rt_holds_share is None:
+            self.after_role_change()
             newest = self.authority_inbox.latest()[0]
             if newest is not None and newest is not self.authority.auth:
                 self._on_authority(newest)  # it came while this period was computed
