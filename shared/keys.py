@@ -199,7 +199,7 @@ WIRING: tuple[KeyRow, ...] = (
         "handover/{rig}/plant/authority",
         "Authority",
         "plant",
-        ("controller", "standby", "harness", "recorder", "viewer", OPERATOR),
+        ("controller", "standby", "harness", "recorder", OPERATOR),
         lambda c: AUTHORITY_HEARTBEAT_HZ,
         f"on change + {_hz(AUTHORITY_HEARTBEAT_HZ)} heartbeat: which controller leads, the swap under way "
         f"(its first period, Omega, to whom) and the last authority event (start, swap, failover, ...)",

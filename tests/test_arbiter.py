@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.plant.arbiter import Arbiter
+from services.plant.arbiter import MINOR_MISSED_PERIODS, Arbiter
 from shared.arms import ARMS, Arm
 from shared.authority import SHARE_TOLERANCE, share_of, swap_schedule
 from shared.config import DEFAULTS
@@ -242,13 +242,16 @@ def test_failover_when_the_leaders_command_is_missing_and_takeover_within_2_peri
 def test_failover_during_a_swap_gives_all_authority_to_the_party_that_is_in():
     rig = _mid_swap(10)
     k = rig.k
-    rig.period({"controller": A})  # the incoming one stalls mid-swap
-    assert rig.arb.now.event == "swap"
+    assert rig.arb.expected_share("standby", B, k) < 0.5  # the incoming one is the smaller party yet
+    for _ in range(MINOR_MISSED_PERIODS - 1):  # it stalls mid-swap: the leader's blend is held meanwhile
+        rig.period({"controller": A})
+        assert rig.arb.now.event == "swap"
     rig.period({"controller": A})
     a = rig.arb.now
     assert (a.event, a.active, a.swap_k0, a.standby) == ("failover", "controller", -1, "")
     b = rig.period({"controller": A})
-    assert b is not None and b.shares == (1.0, 0.0) and rig.arb.events[-1]["k_takeover"] == k + 2
+    assert b is not None and b.shares == (1.0, 0.0)
+    assert rig.arb.events[-1]["k_takeover"] == k + MINOR_MISSED_PERIODS
 
 
 def test_a_demoted_controller_is_refused_with_share_1_then_rejoins_with_share_0():

@@ -20,6 +20,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from helpers_zenoh import free_port_block, tool_config, unique_rig
 
+from services.plant.arbiter import MINOR_MISSED_PERIODS
 from services.plant.command_gate import Arrivals, TorquePair
 from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode
 from shared import keys
@@ -208,18 +209,25 @@ def test_with_a_standby_the_plant_applies_the_blend_and_fails_over_before_the_ne
         assert node.eval_shares[k] == pytest.approx(want, abs=1e-15) and abs(sum(want) - 1.0) <= 1e-9
     assert any(0.25 < s_ < 0.35 for _, s_ in shares)  # through a 0.7 / 0.3 blend, among others
     k_missing = node.k
-    _period(node, {"standby": s})  # the controller's commands stop mid-swap: one period is a late tick
-    assert node.arbiter.now.event == "swap"
+    for _ in range(MINOR_MISSED_PERIODS - 1):  # the controller (the smaller party now) stops mid-swap
+        _period(node, {"standby": s})
+        assert node.arbiter.now.event == "swap"
     node.order.clear()
-    _period(node, {"standby": s})  # two: the controller is gone
+    _period(node, {"standby": s})  # it is gone
     assert node.order == ["publish_authority", "publish_period"]  # the Authority before the readings of t_{k+1}
     auth = node.arbiter.now
-    assert (auth.event, auth.active, auth.swap_k0, auth.k) == ("failover", "standby", -1, k_missing + 2)
+    assert (auth.event, auth.active, auth.swap_k0, auth.k) == (
+        "failover",
+        "standby",
+        -1,
+        k_missing + MINOR_MISSED_PERIODS,
+    )
     _period(node, {"standby": s})
     assert node.applied[-1] == pytest.approx(0.3, rel=1e-12)  # the standby's full output
     node.refresh_status()  # (the loop's snapshot, taken every 0.1 s)
     ev = node.status()["authority_events"][-1]
-    assert ev["event"] == "failover" and ev["k_missing"] == k_missing and ev["k_takeover"] == k_missing + 2
+    assert ev["event"] == "failover" and ev["k_missing"] == k_missing
+    assert ev["k_takeover"] == k_missing + MINOR_MISSED_PERIODS
     assert not node.watchdog.engaged and node.status()["rejected_share"] == 0
 
 

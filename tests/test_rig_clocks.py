@@ -43,7 +43,7 @@ from shared import keys
 from shared.arms import ARMS
 from shared.errors import MessageError
 from shared.messages import SCHEMA_VERSION, CameraFrame, ControllerTiming
-from shared.processes import SERVICES
+from shared.processes import CORE_SERVICES as SERVICES
 from shared.service_io import AliveWatcher, query_status
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}

@@ -199,7 +199,7 @@ def test_wiring_markdown_has_one_line_per_row():
     lines = md.splitlines()
     assert len(lines) == 2 + len(keys.WIRING)
     assert "`handover/<rig>/plant/joint_state` | JointState | plant | recorder |" in md
-    assert "`handover/<rig>/plant/period_state` | JointState | plant | controller, recorder |" in md
+    assert "`handover/<rig>/plant/period_state` | JointState | plant | controller, standby, recorder |" in md
 
 
 # ------------------------------------------------------------------ reject counter

@@ -136,35 +136,37 @@ def test_planned_swap_paper_to_redesign_in_the_two_hand_phase(tmp_path):
 
 
 def test_the_leader_killed_fails_over_within_two_periods_and_the_handover_completes(tmp_path):
-    """``--standby --fault kill:controller@6``: the standby's warm estimator and sequence take all
-    authority within 2 periods of the leader's first missing command, long before the watchdog's
+    """``--standby --fault kill:leader@6`` (the controller that leads at 6 s, ``controller`` unless a stall
+    failed it over before): the other's warm estimator and sequence take all authority within
+    :data:`TAKEOVER_PERIODS_MAX` periods of the first missing command, long before the watchdog's
     100 ms; the hand-over completes inside the paper's bounds."""
-    got = _up(tmp_path, _standby(), (f"kill:controller@{T_EVENT_S:g}",))
+    got = _up(tmp_path, _standby(), (f"kill:leader@{T_EVENT_S:g}",))
     assert got["completed"] is True, got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
     assert got["max_abs_theta_rad"] < TILT_BOUND_RAD
-    fo = got["failovers"][-1]  # the kill's: a stalled leader may have failed over before, then rejoined
-    assert (fo["from"], fo["to"]) == ("controller", "standby"), fo
-    assert got["authority"][-1]["controller"] == "standby" and not got["standby_fault"], got["authority"]
+    killed = got["faults"][0]["service"]  # the leader at 6 s: a stalled one may have failed over before
+    fo = got["failovers"][-1]
+    assert fo["from"] == killed and fo["to"] != killed and got["authority"][-1]["controller"] != killed, fo
     assert 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
     assert got["plant_watchdog_events"] == 0
 
 
 def test_the_leader_paused_fails_over_and_when_continued_never_commands_again(tmp_path):
-    """``pause:controller@6+1.5`` (SIGSTOP, SIGCONT 1.5 s later): failover as for a kill; the continued
+    """``pause:leader@6+1.5`` (SIGSTOP, SIGCONT 1.5 s later): failover as for a kill; the continued
     controller learns from the plant's Authority that it no longer leads, and no share of it is
     applied again (what it sent before it learnt is refused and counted)."""
-    got = _up(tmp_path, _standby(), (f"pause:controller@{T_EVENT_S:g}+1.5",))
+    got = _up(tmp_path, _standby(), (f"pause:leader@{T_EVENT_S:g}+1.5",))
     assert got["completed"] is True, got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
     assert got["max_abs_theta_rad"] < TILT_BOUND_RAD
+    paused = got["faults"][0]["service"]
     fo = next(f for f in got["failovers"] if f["t"] >= got["faults"][0]["t_sim_s"] - 0.01)
-    assert fo["to"] == "standby" and 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
+    assert fo["from"] == paused and 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
     sigma = _sigma(tmp_path)
-    k_fail = fo["k_missing"] + 1
-    after = sigma[k_fail:]
+    col = 0 if paused == "controller" else 1
+    after = sigma[fo["k_missing"] + 1 :]
     after = after[~np.isnan(after).any(axis=1)]
-    assert after.size and np.all(after[:, 0] == 0.0) and np.all(after[:, 1] == 1.0)
+    assert after.size and np.all(after[:, col] == 0.0) and np.all(after[:, 1 - col] == 1.0)
     assert got["plant_watchdog_events"] == 0
 
 

@@ -39,6 +39,10 @@ if TYPE_CHECKING:
 log = logging.getLogger("handover.live.faults")
 
 ACTIONS = ("pause", "kill", "restart")
+LEADER = "leader"
+"""A fault's target that is whichever controller leads when it lands (the plant's newest Authority as the
+harness heard it): ``kill:leader@6``. With ``--standby`` a stalled leader may have failed over before,
+so ``kill:controller@6`` could hit a process that no longer leads."""
 INJECTOR_PRIORITY = 50
 """SCHED_FIFO of the injector's thread when granted (below the services' 60-80): on a saturated host a
 SCHED_OTHER injector was starved by the rig's real-time threads and a kill meant for 6.0 s landed at
@@ -71,8 +75,8 @@ class Fault:
         action, service = m["action"], m["service"]
         if action not in ACTIONS:
             raise ConfigError(f"--fault {spec!r}: unknown action {action!r}; known: {', '.join(ACTIONS)}")
-        if service not in SERVICES:
-            raise ConfigError(f"--fault {spec!r}: unknown service {service!r}; known: {', '.join(SERVICES)}")
+        if service not in (*SERVICES, LEADER):
+            raise ConfigError(f"--fault {spec!r}: unknown service {service!r}; known: {', '.join(SERVICES)}, {LEADER}")
         try:
             at_s, for_s = float(m["at"]), float(m["for"] or 0.0)
         except ValueError:
@@ -89,7 +93,7 @@ def check_faults(faults: tuple[Fault, ...], standby: bool) -> tuple[Fault, ...]:
     ConfigError for one on ``standby`` without ``--standby``."""
     started = rig_services(standby)
     for f in faults:
-        if f.service not in started:
+        if f.service not in (*started, LEADER):
             raise ConfigError(f"--fault {f.spec!r}: {f.service} runs only with --standby")
     return faults
 
@@ -98,9 +102,17 @@ class FaultInjector:
     """Runs ``faults`` against the children of ``procs`` (a :class:`~handover.live.supervisor.Supervisor`)
     when ``sim_time()`` reaches each one's time; ``done`` lists what was done, for the summary."""
 
-    def __init__(self, faults: tuple[Fault, ...], procs: Supervisor, sim_time: Callable[[], float]) -> None:
+    def __init__(
+        self,
+        faults: tuple[Fault, ...],
+        procs: Supervisor,
+        sim_time: Callable[[], float],
+        leader: Callable[[], str] = lambda: "controller",
+    ) -> None:
         self.pending = sorted(faults, key=lambda f: f.at_s)
         self.procs = procs
+        self.leader = leader
+        """Who :data:`LEADER` names when a fault lands."""
         self.sim_time = sim_time
         self.done: list[dict] = []
         self._paused: dict[str, threading.Timer] = {}
@@ -128,10 +140,13 @@ class FaultInjector:
                 self._inject(self.pending.pop(0), t)
 
     def _inject(self, f: Fault, t_sim_s: float) -> None:
+        asked = f.spec
+        if f.service == LEADER:
+            f = Fault(f.action, self.leader(), f.at_s, f.for_s)
         child = self.procs.children.get(f.service)
         if child is None or not child.running():
             log.warning("fault %s: %s is not running; skipped", f.spec, f.service)
-            self.done.append({"fault": f.spec, "t_sim_s": round(t_sim_s, 4), "done": False})
+            self.done.append({"fault": asked, "service": f.service, "t_sim_s": round(t_sim_s, 4), "done": False})
             return
         log.warning("fault %s at t=%.3f s", f.spec, t_sim_s)
         if f.action == "pause":
@@ -143,7 +158,8 @@ class FaultInjector:
             child.proc.kill()
         else:
             self.procs.restart(f.service)
-        self.done.append({"fault": f.spec, "t_sim_s": round(t_sim_s, 4), "done": True, "t_wall": round(time.time(), 3)})
+        done = {"fault": asked, "service": f.service, "t_sim_s": round(t_sim_s, 4), "done": True}
+        self.done.append({**done, "t_wall": round(time.time(), 3)})
 
     def _resume(self, name: str) -> None:
         self._paused.pop(name, None)

@@ -244,7 +244,7 @@ def _run_in_session(
         progress.say(f"started {', '.join(names)} (rig {rig}, {topo.where()})")
         for note in topo.notes(rig):
             progress.say(note)
-        injector = FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s)  # started once all are alive
+        injector = FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s, harness.leader)  # once all are alive
         end = _run_handover(cfg, topo, harness, watcher, procs, injector, stop, progress)
         topo.close()
         progress.say(f"run ended ({end.reason}); stopping the services")

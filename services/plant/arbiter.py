@@ -55,6 +55,11 @@ PRIMARY = CONTROLLERS[0]
 REFUSALS = ("epoch", "share", "demoted", "grip_epoch", "sum")
 """The reasons :attr:`Arbiter.refused` counts."""
 
+MINOR_MISSED_PERIODS = 5
+"""During a swap, the party with the smaller share fails over (out of the swap) only after this many
+missed periods: while it is missing the plant holds the last complete blend, of which it is the smaller
+part, and a CI run's swap was cancelled by a 2-period stall of the incoming controller at 1.8 s into it."""
+
 IN_STEP_PERIODS = 2
 """A standby is in step for a swap when its commands of this many periods before the decision are in
 (at the decision its newest may still be on the way: a swap at 6 s was once refused for that)."""
@@ -377,13 +382,17 @@ class Arbiter:
         """Whether period ``j``'s commands make a failover (decided at the end of period ``k``)."""
         a = self.now
         if a.swap_k0 >= 0 and j >= a.swap_k0:  # the incoming one is judged from the swap's first period on
-            return self._failover(j, k, t_sim_s, a.active, a.swap_to) or self._failover(
-                j, k, t_sim_s, a.swap_to, a.active
+            s_from, s_to = swap_schedule(a.swap_k0, a.omega, self.period_s).shares(j)
+            lead, minor = (a.active, a.swap_to) if s_from >= s_to else (a.swap_to, a.active)
+            return self._failover(j, k, t_sim_s, lead, minor) or self._failover(
+                j, k, t_sim_s, minor, lead, MINOR_MISSED_PERIODS
             )
         standby = a.swap_to if a.swap_k0 >= 0 else a.standby
         return bool(standby) and self._failover(j, k, t_sim_s, a.active, standby)
 
-    def _failover(self, j: int, k: int, t_sim_s: float, lost: str, other: str) -> bool:
+    def _failover(
+        self, j: int, k: int, t_sim_s: float, lost: str, other: str, needed: int = FAILOVER_MISSED_PERIODS
+    ) -> bool:
         """Fail over from ``lost`` to ``other`` when ``lost``'s commands of the last
         :data:`FAILOVER_MISSED_PERIODS` periods (up to ``j``) are missing and ``other``'s of ``j`` is in; the
         new authority holds from ``k + 1``."""
@@ -393,7 +402,7 @@ class Arbiter:
             return False
         self._missed[lost] += 1
         missed = self._missed[lost]
-        if missed < FAILOVER_MISSED_PERIODS or not s_other.has(j) or s_other.epoch is None:
+        if missed < needed or not s_other.has(j) or s_other.epoch is None:
             return False
         self._missed[lost] = 0
         s_lost.demoted = True
