@@ -9,7 +9,8 @@ command line and each run reports what was done when. A spec is ``ACTION:SERVICE
 * ``kill:controller@6``: SIGKILL (a crash; ``handover up`` then ends the run with the exit, unless
   the run has the standby, ``--standby``: then a controller's exit ends it only when no other
   controller runs, and the plant's failover hands authority to the one left);
-* ``restart:plant@6``: SIGKILL and start the same command again (a new epoch of that service).
+* ``restart:plant@6``: SIGKILL and start the same command again (a new epoch of that service);
+* ``kill:leader@6``: the same on whichever controller leads when the fault lands (:data:`LEADER`).
 
 The service is one of :data:`shared.processes.SERVICES`; ``standby`` only with ``--standby``
 (:func:`check_faults`). Sim time is the newest ground truth's (the plant's clock of the physics), so
