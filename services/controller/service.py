@@ -385,9 +385,13 @@ class _ControllerNode:
         log.info("%s: hand-over done at t=%.3f s (k=%d)", mode, t_s, k)
 
     def _finish_after_saving(self, record: ControllerRecord, state: bytes) -> None:
-        self.save_record(record)
-        self.pub_state.put(state)
-        self._holding_states = False
+        try:
+            self.save_record(record)
+        except Exception:  # a record that cannot be written must not hold the done state back (logged)
+            log.exception("the record could not be written to %s", self.cfg.record_path)
+        finally:
+            self.pub_state.put(state)
+            self._holding_states = False
 
     def on_transition(self, decision: GuardDecision) -> None:
         """A guard transition (the status phase and the log are the SupervisedController's): a fault
