@@ -166,12 +166,9 @@ class Arbiter:
 
     def expected_share(self, name: str, epoch: int, k: int) -> float:
         """The share controller ``name`` of ``epoch`` holds at period ``k`` by the authority in force then
-        (without a swap the leader's 1, read without the schedule: this runs for every command and step)."""
+        (with one authority in the history, it without the search: this runs for every command and step)."""
         h = self.history
-        a = h[-1] if len(h) == 1 else self.in_force(k)
-        if a.swap_k0 < 0:
-            return 1.0 if name == a.active and epoch == a.active_epoch else 0.0
-        return share_of(a, name, epoch, k, self.period_s)
+        return share_of(h[-1] if len(h) == 1 else self.in_force(k), name, epoch, k, self.period_s)
 
     def _change(self, k: int, t_sim_s: float, event: str = "", **fields: Any) -> Authority:
         """Append the authority ``fields`` change to the history, valid from ``k`` (never before the newest),
