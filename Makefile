@@ -1,38 +1,60 @@
-# Two entry points, both self-contained on a fresh machine (Python 3.11+ with venv):
-#   make run   - set up, then run the main job on the embedded default configuration
-#   make test  - set up, then lint and run the test suite (the command .ci/run calls)
-#   make lint  - ruff (lint and format check) and mypy, configured in pyproject.toml
+# Two entry points, both self-contained on a fresh machine (Python 3.11+ with venv and pip):
+#   make run       - install from uv.lock, then run the main job on the embedded default configuration
+#   make test      - install from uv.lock (test extras too), check the lock, lint, and run the whole suite
+#   make test-fast - the same, but only the unit and in-process tiers (no service processes)
+#   make lint      - ruff (lint and format check) and mypy, configured in pyproject.toml
+#   make lock      - move the pins in uv.lock to the newest versions pyproject.toml allows
+# Every package, the lint and type tools included, is pinned in uv.lock: what you install is what CI was green
+# with. uv itself is pinned below and installed from the registry into .uv/ (any uv already on PATH is not used).
 PY ?= python3
+UV_VERSION := 0.13.15
 VENV := .venv
-STAMP := $(VENV)/.installed
-VIEW_STAMP := $(VENV)/.installed-view
+UV := .uv/bin/uv
+# the machine's Python, never one downloaded by uv; the project's venv in .venv
+export UV_PYTHON_DOWNLOADS := never
+export UV_PROJECT_ENVIRONMENT := $(VENV)
+RUN_STAMP := $(VENV)/.synced-run
+TEST_STAMP := $(VENV)/.synced-test
 
-.PHONY: run test lint setup clean
+.PHONY: run test test-fast lint lock check-lock setup clean
 
-$(STAMP): pyproject.toml
-	$(PY) -m venv $(VENV)
-	$(VENV)/bin/pip install --quiet --upgrade pip
-	$(VENV)/bin/pip install --quiet -e '.[test,sweep]'
-	touch $(STAMP)
+$(UV):
+	$(PY) -m venv .uv
+	.uv/bin/pip install --quiet 'uv==$(UV_VERSION)'
 
-# make test also installs the [view] extra (Rerun's viewer) for the browser tests; make run never needs it
-$(VIEW_STAMP): $(STAMP)
-	$(VENV)/bin/pip install --quiet -e '.[test,sweep,view]'
-	touch $(VIEW_STAMP)
+# make run needs the base dependencies only; --inexact keeps the test extras if make test installed them
+$(RUN_STAMP): uv.lock pyproject.toml | $(UV)
+	$(UV) sync --locked --inexact --python $(PY)
+	touch $@
 
-setup: $(STAMP)
+# the test extras: pytest, ruff, mypy, the sweep's Dask and the view's Rerun (mypy reads the view's modules)
+$(TEST_STAMP): uv.lock pyproject.toml | $(UV)
+	$(UV) sync --locked --all-extras --python $(PY)
+	touch $@ $(RUN_STAMP)
 
-run: $(STAMP)
+setup: $(TEST_STAMP)
+
+run: $(RUN_STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/handover up
 
-# mypy reads the view's modules too, so lint needs the [view] extra installed
-lint: $(VIEW_STAMP)
+# fails when uv.lock no longer matches pyproject.toml (run make lock, then commit both)
+check-lock: | $(UV)
+	$(UV) lock --check
+
+lint: $(TEST_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
 
-test: lint
+test: check-lock lint
 	MUJOCO_GL=egl $(VENV)/bin/pytest -q
 
+test-fast: check-lock $(TEST_STAMP)
+	MUJOCO_GL=egl $(VENV)/bin/pytest -q -m 'unit or inprocess'
+
+lock: | $(UV)
+	$(UV) lock --upgrade
+	@echo "uv.lock moved; run make test, then commit pyproject.toml and uv.lock together"
+
 clean:
-	rm -rf $(VENV)
+	rm -rf $(VENV) .uv

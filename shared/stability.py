@@ -201,7 +201,7 @@ def certify_blend(
     # T^{-T} T^{-1} the mean of the vertices' Lyapunov solutions, the LMI is well scaled.
     ns = vertices[0].shape[0]
     eye = np.eye(ns)
-    P0 = sum(scipy.linalg.solve_discrete_lyapunov(A.T, eye) for A in vertices) / n
+    P0 = np.mean([scipy.linalg.solve_discrete_lyapunov(A.T, eye) for A in vertices], axis=0)
     L0 = np.linalg.cholesky(0.5 * (P0 + P0.T))  # P0 = L0 L0^T, T = L0^{-T}
     T = np.linalg.inv(L0.T)
     vertices_z = [L0.T @ A @ T for A in vertices]
