@@ -51,7 +51,7 @@ import numpy as np
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
 from handover.summary import run_summary
-from handover.swap import SwapPlan, SwapRun, pair_certificate
+from handover.swap import SwapPlan, SwapRun
 from services.controller.build import build_controller, controller_config
 from services.controller.controller import DONE, ControllerConfig, ControllerOutputs
 from services.controller.guard import InputGuard
@@ -62,6 +62,7 @@ from services.vision.camera import CameraConfig, camera_config
 from services.vision.pipeline import VisionPipeline
 from shared import rig
 from shared.arms import ARMS
+from shared.authority import pair_certificate
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.model_error import true_rig_params

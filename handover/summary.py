@@ -11,6 +11,7 @@ import numpy as np
 
 from handover.metrics import summarise, two_hand_internal_force_N
 from shared import model_error
+from shared.authority import pair_certificate
 from shared.config import RunConfig
 from shared.records import ControllerFacts
 
@@ -208,15 +209,13 @@ def swap_facts(arrays: dict[str, np.ndarray], run: RunConfig, k0: int | None, do
     """The facts of a swap between ``controller`` and ``standby`` in a run whose record holds one tick
     per period from period 0 (``handover simulate``; ``arrays["shares"]`` (n, 2): the shares applied,
     :data:`~shared.processes.CONTROLLERS` order): ``mode``, the pair's designs and certificate
-    (:func:`handover.swap.pair_certificate`, "" when certified), ``k0``/``t_start_s`` and
+    (:func:`shared.authority.pair_certificate`, "" when certified), ``k0``/``t_start_s`` and
     ``done_k``/``t_done_s`` (None: no swap / not done within the run), the ``shares_at_end``, the largest
     ``|sigma_a + sigma_b - 1|`` (``max_share_sum_error``; 1 for ``both``) and, from the start to
     :data:`SWAP_AFTER_S` after the swap is done (to the run's end if never), the max internal force (N,
     two-hand ticks; None if none), the max tilt (rad), the largest commanded-torque jump (N m) and the
     largest part of one that is the shares' change (``max_blend_step_Nm``, ``arrays["blend_step_Nm"]``,
     :class:`~handover.swap.SwapRun`)."""
-    from handover.swap import pair_certificate
-
     t, shares = arrays["t_s"], arrays["shares"]
     n = t.size
 

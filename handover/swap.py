@@ -25,17 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.controller.controller import ControllerOutputs
-from shared.authority import certify_pair, swap_schedule
+from shared.authority import swap_schedule
 from shared.config import RunConfig
 
 DUE_TOL_S = 1e-9
 """A period at ``t_k`` counts as at or after ``swap_at_s`` when ``t_k >= swap_at_s - DUE_TOL_S``."""
-
-
-def pair_certificate(run: RunConfig) -> str:
-    """Why the blend of ``controller``'s and ``standby``'s designs is not certified, "" when it is
-    (:func:`shared.authority.certify_pair`; the live plant refuses a swap unless ""; cached)."""
-    return certify_pair(run.design_of("controller"), run.design_of("standby"), run.period_s)
 
 
 @dataclass(frozen=True)

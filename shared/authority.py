@@ -26,12 +26,17 @@ level up, between two controller processes (``controller`` and ``standby``):
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from shared.dbf import DoubleBracketFlow
 from shared.errors import ConfigError, DesignError
 from shared.messages import Authority
+from shared.processes import CONTROLLERS
+
+if TYPE_CHECKING:
+    from shared.config import RunConfig
 
 SWAP_DONE_SHARE = 1e-3
 """A swap is complete at the first period whose outgoing share is below this; the incoming then holds
@@ -130,3 +135,9 @@ def certify_pair(design_a: str, design_b: str, period_s: float) -> str:
     except DesignError as exc:
         return f"blend of {design_a} and {design_b} not certified: {exc}"
     return ""
+
+
+def pair_certificate(run: RunConfig) -> str:
+    """Why the blend of a run's leader and standby designs is not certified, "" when it is
+    (:func:`certify_pair` of ``run.design_of`` each; the live plant refuses a swap unless ""; cached)."""
+    return certify_pair(run.design_of(CONTROLLERS[0]), run.design_of(CONTROLLERS[1]), run.period_s)

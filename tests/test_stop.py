@@ -59,8 +59,9 @@ import json, sys, threading, time
 from pathlib import Path
 root, out, grace = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])
 sys.path.insert(0, root)
+from handover import process
 from handover.live import supervisor
-supervisor.STOP_TIMEOUT_S = grace
+process.STOP_TIMEOUT_S = grace
 spinner = sys.argv[4]
 
 decoding = threading.Event()
@@ -136,9 +137,10 @@ def _fifo_refused() -> str:
     reason=_fifo_refused() if sys.platform.startswith("linux") else "Linux scheduling and /proc",
 )
 def test_every_child_is_stopped_within_the_bound_on_one_starved_cpu(tmp_path):
+    from handover import process
     from handover.live import supervisor
 
-    bound_s = 2 * (GRACE_S + supervisor.STACK_DUMP_S + 2 * supervisor.KILL_WAIT_S) + supervisor.JOIN_S
+    bound_s = 2 * (GRACE_S + process.STACK_DUMP_S + 2 * process.KILL_WAIT_S) + supervisor.JOIN_S
     facts = starved_stop(ROOT, tmp_path / "facts.json", timeout_s=SPIN_FOR_S - 10.0)
     print(facts)
     assert facts["fifo"] == {"fifo60": True, "fifo70": True}, facts

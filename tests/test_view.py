@@ -28,7 +28,7 @@ from numpy.testing import assert_allclose
 
 from handover.tools.foxglove import SCENE_TOPIC, TF_TOPIC
 from handover.tools.mcap_io import McapRecorder, iter_recorded
-from handover.view.geoms import BodyPoser, frame_name, geom_shapes, posed_bodies, rig_model
+from shared.geoms import BodyPoser, frame_name, geom_shapes, posed_bodies, rig_model
 from handover.view.live import PROCESS, STREAMS, Stream, _Mailbox
 from shared import keys, security
 from shared.messages import CameraFrame, ControllerState, ControllerTiming, SceneState, TipEstimate, encoding_of

@@ -3,7 +3,7 @@ MuJoCo model's geoms, once a second) and ``foxglove.FrameTransforms`` (every bod
 encoded with the schemas of ``foxglove-schemas-protobuf`` (Foxglove's own definitions, shipped as
 compiled descriptors), so a recording dropped into Foxglove shows the arms and the pendulum without setup.
 
-Frames: ``world`` (MuJoCo's world frame, z up) and one per moving body (:func:`handover.view.geoms.frame_name`,
+Frames: ``world`` (MuJoCo's world frame, z up) and one per moving body (:func:`shared.geoms.frame_name`,
 ``arm1_link2``, ``base``, ``pendulum``); each body's geoms are one frame-locked entity in its frame.
 Times: ``timestamp`` is the sim time. The camera is already a Foxglove ``RawImage`` /
 ``CompressedImage`` JSON channel of :mod:`handover.tools.mcap_io`.
@@ -26,7 +26,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.descriptor import Descriptor, FileDescriptor
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
-from handover.view.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
+from shared.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
 
 SCENE_TOPIC = "/foxglove/scene"
 """Recording-only channel (no key of the rig): ``foxglove.SceneUpdate``."""
@@ -77,7 +77,7 @@ def _rotate(quat_wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def add_primitives(entity: SceneEntity, s: GeomShape) -> None:
-    """The primitives of one geom, posed in its body's frame (MuJoCo sizes: see :mod:`handover.view.geoms`)."""
+    """The primitives of one geom, posed in its body's frame (MuJoCo sizes: see :mod:`shared.geoms`)."""
     sx, sy, sz = (float(v) for v in s.size)
     if s.kind in ("box", "plane"):
         cube = entity.cubes.add()
@@ -113,7 +113,7 @@ def add_primitives(entity: SceneEntity, s: GeomShape) -> None:
 
 
 class FoxgloveScene:
-    """Builds the scene messages of the rig model (:func:`handover.view.geoms.rig_model`).
+    """Builds the scene messages of the rig model (:func:`shared.geoms.rig_model`).
 
     :meth:`messages` ``(t_s, qpos)`` -> ``[(topic, protobuf message), ...]``: a ``SceneUpdate`` when none
     was given for :data:`SCENE_REPEAT_S`, and the ``FrameTransforms`` of every moving body.

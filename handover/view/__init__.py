@@ -1,6 +1,6 @@
 """``handover view``: a live picture of the rig in the browser (Rerun's web viewer), and MCAP replays.
 
-* :mod:`handover.view.geoms`: the MuJoCo model's own geoms and the bodies' poses from a ``qpos``
+* :mod:`shared.geoms`: the MuJoCo model's own geoms and the bodies' poses from a ``qpos``
   (no viewer import; :mod:`handover.tools.foxglove` uses it too);
 * :mod:`handover.view.draw`: what each rig message becomes in the viewer (entity paths, blueprint);
 * :mod:`handover.view.live`: the Zenoh subscriber that feeds it, decimated, dropping what it cannot draw;

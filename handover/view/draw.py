@@ -5,7 +5,7 @@ replayed recording look the same. Entity paths (:data:`PATHS`):
 
 * ``world/<body>``: each body's pose (``Transform3D`` from the plant's ``SceneState.qpos``, or a
   simulate recording's per-tick ``qpos``), its geoms below it as static shapes built from the MuJoCo
-  model (:mod:`handover.view.geoms`);
+  model (:mod:`shared.geoms`);
 * ``camera/image``: vision's frames (JPEG-compressed for the browser); ``camera/image/tip``: the
   tracker's estimate (``TipEstimate.pixel``); ``camera/image/predicted``: where the tracker expected
   it, the constant-velocity step its window follows (:meth:`services.vision.tracker.TipTracker.predicted_window`),
@@ -27,8 +27,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from handover.view.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
 from shared.arms import ARMS, Arm
+from shared.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
 from shared.messages import (
     CameraFrame,
     ControllerState,

@@ -2,7 +2,7 @@
 
 The view is ``handover view`` attached to the run's rig (its port base and rig name, chosen here when
 the command line left them open, then handed to ``handover up`` unchanged), started under
-:class:`handover.live.supervisor.ChildProcess` (own process group, ended with its parent, at normal
+:class:`handover.process.ChildProcess` (own process group, ended with its parent, at normal
 priority: it does not ask for a real-time class) before the services, so it sees the run from its
 first message, and stopped after the run. Its URL is printed on stderr once it serves; its log and
 its counts (:data:`STATS_NAME`) go to ``--out DIR``. A terminal
@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from handover.live.supervisor import ChildProcess
+from handover.process import ChildProcess
 from shared import security
 from shared.errors import ConfigError
 from shared.service_io import stop_on_signals
