@@ -2,7 +2,7 @@
 against a hard switch and against both controllers at full output ("reliable control").
 
 Runs ``handover simulate`` (:func:`handover.sim.run`, seed 0, stopped) without a swap (the printed K,
-and the re-designed and the slow K alone, for their own noise levels), then with a standby and a swap at ``--swap-at``
+and the re-designed and the slow K alone, for their own noise levels), then with a standby and a swap at ``--swap-at-s``
 (6 s: in the two-hand phase) in each ``swap_mode`` (dbf, hard, both) for the pairs paper -> paper and
 paper -> redesign, and a forced dbf and hard swap paper -> slow (a pair whose blend is not certified:
 the live plant refuses it, simulate runs it and reports the certificate). Prints one table row per run:
@@ -118,14 +118,14 @@ def plot_sigma_rho(arrays: dict, summary: dict[str, Any], path: Path) -> Path:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--swap-at", type=float, default=6.0, help="sim time of the swap (s)")
+    p.add_argument("--swap-at-s", type=float, default=6.0, help="sim time of the swap (s)")
     p.add_argument("--json", type=Path, default=None, help="also write the rows (summaries) as JSON")
     p.add_argument("--figure", type=Path, default=FIGURE, help="where to write the sigma/rho plot")
     args = p.parse_args()
     rows = []
     for design, to, mode in RUNS:
         label = f"{design} -> {to} {mode}" if to else f"{design}, no swap"
-        summary, arrays = run_one(design, to, mode, args.swap_at)
+        summary, arrays = run_one(design, to, mode, args.swap_at_s)
         rows.append({"label": label, "summary": summary})
         if (to, mode) == ("redesign", "dbf"):
             print("figure:", plot_sigma_rho(arrays, summary, args.figure))

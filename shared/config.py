@@ -98,7 +98,10 @@ class RunConfig:
     )
     switching: str = _setting("dbf", "dbf (the paper) | hard | reliable (the baselines)", ("simulate", "controller"))
     design: str = _setting(
-        "paper", "paper (the printed K, 3 ms only) | redesign (K from §4.2 at period_s)", ("simulate", "controller")
+        "paper",
+        "paper (the printed K, 3 ms only) | redesign (K from §4.2 at period_s) | slow (stable alone, not certified "
+        "with paper: the refused swap's example)",
+        ("simulate", "controller"),
     )
     standby: bool = _setting(
         False,
@@ -130,7 +133,9 @@ class RunConfig:
         "refuses anything but dbf",
         ("simulate", "plant"),
     )
-    seed: int = _setting(0, "seed of every noise source (encoders, camera)", CONSUMERS)
+    seed: int = _setting(
+        0, "seed of every random draw: the noise (encoders, camera), the model error and the link jitter", CONSUMERS
+    )
     max_duration_s: float = _setting(
         0.0, "sim-time budget of the run (s); 0: the scenario's (40 s)", ("simulate", "plant", "controller")
     )
@@ -216,6 +221,11 @@ class RunConfig:
             raise ConfigError(f"max_duration_s must be >= 0 (0: the scenario's budget), got {self.max_duration_s}")
         if len(self.initial_theta_rad) != 2:
             raise ConfigError(f"initial_theta_rad takes two angles (x, y), got {self.initial_theta_rad}")
+
+    @property
+    def clock(self) -> str:
+        """How periods advance: "lockstep" (when their inputs are in) or "real time" (on the clock)."""
+        return "lockstep" if self.lockstep else "real time"
 
     def design_of(self, controller: str) -> str:
         """The design controller process ``controller`` runs: ``design``, or for ``standby`` its own

@@ -188,7 +188,7 @@ class ControllerRecord:
     timing: ControllerTimingRecord
     facts: ControllerFacts
     mode: str
-    """"lockstep" | "realtime"."""
+    """:attr:`shared.config.RunConfig.clock`: "lockstep" | "real time"."""
     ticks: int
     """Ticks computed."""
     overruns: int

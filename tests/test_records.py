@@ -45,7 +45,7 @@ def _controller_record(n: int = 4) -> ControllerRecord:
     return ticks.to_record(
         timing,
         facts=FACTS,
-        mode="realtime",
+        mode="real time",
         ticks=n,
         overruns=1,
         skipped=2,
@@ -79,7 +79,7 @@ def test_the_controller_record_keeps_every_field(tmp_path):
     rec.save(tmp_path / "c.npz")
     got = ControllerRecord.load(tmp_path / "c.npz")
     assert got.n == 4 and got.facts == FACTS and got.run == RunConfig(scenario="moving", seed=2)
-    assert (got.mode, got.ticks, got.overruns, got.skipped, got.scheduling) == ("realtime", 4, 1, 2, "SCHED_FIFO 80")
+    assert (got.mode, got.ticks, got.overruns, got.skipped, got.scheduling) == ("real time", 4, 1, 2, "SCHED_FIFO 80")
     assert got.tip_gate == {"rejected_tip_epoch": 3}
     for name in ControllerRecord.SHAPES:
         np.testing.assert_array_equal(getattr(got, name), getattr(rec, name), err_msg=name)

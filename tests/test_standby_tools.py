@@ -61,12 +61,12 @@ def _up_args(*argv: str):
 
 
 def test_up_takes_standby_standby_design_and_swap_at():
-    run = run_config_from_args(_up_args("--standby", "--standby-design", "redesign", "--swap-at", "6"))
+    run = run_config_from_args(_up_args("--standby", "--standby-design", "redesign", "--swap-at-s", "6"))
     assert (run.standby, run.standby_design, run.swap_at_s) == (True, "redesign", 6.0)
     assert run_config_from_args(_up_args("--standby", "--swap-at-s", "4.5")).swap_at_s == 4.5
     assert run_config_from_args(_up_args()).standby is False
     with pytest.raises(ConfigError, match="swap_at_s"):
-        run_config_from_args(_up_args("--swap-at", "6"))  # a swap needs the standby
+        run_config_from_args(_up_args("--swap-at-s", "6"))  # a swap needs the standby
 
 
 def test_the_standby_runs_as_a_second_controller_process_with_its_own_record(tmp_path):

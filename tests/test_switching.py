@@ -109,7 +109,7 @@ factor above the run without the swap (in-process, deterministic: 13.44 against 
 
 
 def test_planned_swap_paper_to_redesign_in_the_two_hand_phase(tmp_path):
-    """``--standby --standby-design redesign --swap-at 6``: authority moves by the DBF from the paper's K
+    """``--standby --standby-design redesign --swap-at-s 6``: authority moves by the DBF from the paper's K
     to the re-designed K while both hands hold (to its end, or until a stall of either on the loaded
     host fails it over to the other); the hand-over completes, the internal force stays
     below 4 N, and the plant's applied torque steps no more than in the same run without the swap
@@ -176,7 +176,7 @@ def test_the_leader_paused_fails_over_and_when_continued_never_commands_again(tm
 
 
 def test_a_swap_whose_blend_is_not_certified_is_refused_and_the_run_goes_on(tmp_path):
-    """``--standby-design slow --swap-at 6``: the paper's K and the slow K are each stable alone but a
+    """``--standby-design slow --swap-at-s 6``: the paper's K and the slow K are each stable alone but a
     91 % slow blend is not (spectral radius 1.0002): the plant refuses the swap with the certificate's
     reason and the paper's K keeps all authority. Cut short at 7 s."""
     got = _up(tmp_path, _standby(standby_design="slow", swap_at_s=T_EVENT_S, max_duration_s=7.0))

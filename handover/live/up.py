@@ -514,15 +514,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The flags of ``handover up``: the run configuration's, the run's files and output, the
     topology (``--secure``, ``--hosts netns`` and its link), the faults."""
     add_run_arguments(p)
-    p.add_argument(
-        "--swap-at",
-        dest="run_swap_at_s",
-        type=float,
-        default=None,
-        metavar="T",
-        help="with --standby: the plant begins a planned swap to the other controller at sim time T s "
-        "(the same as --swap-at-s)",
-    )
     p.add_argument("--out", type=Path, default=None, help="write run.npz, summary.json and the service logs to DIR")
     p.add_argument("--json", action="store_true", help="print the summary as one line of JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

@@ -284,7 +284,7 @@ class _PlantNode:
         self._declare_ports()
         self._allocate_eval_record(int(run.scenario_spec.max_duration_s * 1.5 / run.period_s) + 1)
         self._status_fixed = {
-            "mode": "lockstep" if run.lockstep else "realtime",
+            "mode": run.clock,
             "run": run.as_dict(),
             "declared": self.ports.declared(),
             "rates_hz": self._rates_hz(),
@@ -975,7 +975,7 @@ def main(conf: zenoh.Config, cfg: PlantServiceConfig, stop: threading.Event | No
                 freeze_gc()
             log.info(
                 "plant up (%s, scenario %s, seed %d, rig %s)",
-                "lockstep" if cfg.run.lockstep else "real time",
+                cfg.run.clock,
                 cfg.run.scenario,
                 cfg.run.seed,
                 cfg.rig,

@@ -150,7 +150,7 @@ class _VisionNode:
         self._last_xy = np.zeros(2)
         self._last_px = np.zeros(2)
         self._fixed = {
-            "mode": "lockstep" if cfg.run.lockstep else "realtime",
+            "mode": cfg.run.clock,
             "run": cfg.run.as_dict(),
             "declared": self.ports.declared(),
             "rates_hz": {
@@ -330,7 +330,7 @@ def main(conf: zenoh.Config, cfg: VisionServiceConfig, stop: threading.Event | N
         try:
             log.info(
                 "vision starting (%s, seed %d, rig %s)",
-                "lockstep" if cfg.run.lockstep else "real time",
+                cfg.run.clock,
                 cfg.run.seed,
                 cfg.rig,
             )
