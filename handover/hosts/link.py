@@ -47,6 +47,8 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from shared.errors import ConfigError
+
 log = logging.getLogger("handover.hosts.link")
 
 CHUNK_BYTES = 65536
@@ -71,9 +73,9 @@ class LinkSpec:
 
     def __post_init__(self) -> None:
         if not (self.delay_ms >= 0 and self.jitter_ms >= 0 and self.partition_for_s >= 0):
-            raise ValueError(f"link delay, jitter and partition must be >= 0: {self}")
+            raise ConfigError(f"link delay, jitter and partition must be >= 0: {self}")
         if self.partition_mode not in PARTITION_MODES:
-            raise ValueError(f"partition mode {self.partition_mode!r}: expected one of {PARTITION_MODES}")
+            raise ConfigError(f"partition mode {self.partition_mode!r}: expected one of {PARTITION_MODES}")
 
 
 class Partition:
@@ -81,7 +83,7 @@ class Partition:
 
     def __init__(self, mode: str = "hold") -> None:
         if mode not in PARTITION_MODES:
-            raise ValueError(f"partition mode {mode!r}: expected one of {PARTITION_MODES}")
+            raise ConfigError(f"partition mode {mode!r}: expected one of {PARTITION_MODES}")
         self.mode = mode
         self.start_s = float("inf")
         self.end_s = float("-inf")
