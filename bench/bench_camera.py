@@ -7,33 +7,12 @@ For every mesh detail (``--details``, MuJoCo ``numslices/numstacks``, applied th
 setting needs a process of its own) builds the rig's :class:`VisionPipeline` and runs
 ``--frames`` frames paced by a 60 Hz :class:`~shared.rt.DeadlineClock`, the camera
 rate of the rig. Paced, not hot: the VM halts idle vCPUs, so work after a sleep runs
-slower than in a tight loop, and the camera's work always follows a sleep.
-
-Per frame it times, in ms: ``render`` (kinematics, camera lights, scene update and
-offscreen render), ``noise`` (blur + pixel noise), ``track`` (tip tracker), ``wall``
-(the three) and ``cpu``, the process CPU time (all threads, llvmpipe's included)
-over the same interval; ``cpu/frame`` is the process CPU time of the whole paced run
-(sleeps included, i.e. anything llvmpipe's threads burn while the camera waits)
-divided by the frames. Medians and p90 are printed, and the ratio of each median to
-the first setting of the run (put the reference first).
-
-Accuracy: the base (free joint) follows a Lissajous path over +-``--span-m`` with the
-pendulum upright, the tracker's world xy is compared with the ``tip`` site's (ground
-truth); rms and max in mm over all frames, with the default camera imperfections.
+slower than in a tight loop, and the camera's work always follows a sleep. ``--against REV``
+compares the camera and tracker of git revision REV with this tree's, frame by frame, in one
+process. The figures it prints: docs/benchmarks.md, "What bench_camera.py times".
 
     MUJOCO_GL=egl .venv/bin/python bench/bench_camera.py
     MUJOCO_GL=egl .venv/bin/python bench/bench_camera.py --details 12/8 4/2 --threads 1 --json -
-
-``--against REV`` is an A/B run in one process instead: the camera and tracker modules of git
-revision REV (``git show REV:services/vision/...``) and of this tree, each with its own camera
-(GL context) on the same rig state, frame after frame along the same path, alternating which
-goes first. Per frame it takes the process CPU time (``time.process_time``) of ``render``
-(kinematics, camera lights, scene update, render), ``degrade`` (blur + noise) and ``track``
-(:meth:`TipTracker.step`) of each, and prints medians, p90 and the ratio new/old, and the tip
-error of each against ground truth. A third side, ``window``, is this tree's pipeline without
-whole frames (:class:`VisionPipeline` with ``full_frames=False``: only the tracker's window is
-rendered and degraded while the tip is tracked), stage by stage:
-
     MUJOCO_GL=egl .venv/bin/python bench/bench_camera.py --against 5143262 --frames 600
 """
 

@@ -188,17 +188,24 @@ def _loop_plumbing(inputs: list) -> dict[str, dict[str, float]]:
     cpu = time.thread_time_ns
     figures = {name: np.empty(len(outs)) for name in ("decode", "publish", "book")}
     with zenoh.open(conf) as session:
-        node = svc._ControllerNode(session, svc.ControllerServiceConfig())
+        node: Any = svc._ControllerNode(session, svc.ControllerServiceConfig())
+        new_api = hasattr(node, "end_tick")  # a revision of before the authority shell and the tick log: the old calls
         gc.collect()
         gc.freeze()
         for k, ((out, tau), payload) in enumerate(zip(outs, payloads)):
             c0 = cpu()
             js = JointState.decode(payload)
             c1 = cpu()
-            node.publish_torques(k, js.t_sim_s, tau, 1)
+            if new_api:
+                node.authority.publish(k, js.t_sim_s, tau, 1)
+            else:
+                node.publish_torques(k, js.t_sim_s, tau, 1)
             c2 = cpu()
-            node.timing.record(k, 1.0, 2.0, 3.0, 4.0, False)
-            node.count_tick(k, js.t_sim_s, out)
+            if new_api:
+                node.end_tick(k, js.t_sim_s, out, (1.0, 2.0, 3.0, 4.0, False), "real time")
+            else:
+                node.timing.record(k, 1.0, 2.0, 3.0, 4.0, False)
+                node.count_tick(k, js.t_sim_s, out)
             node.telemetry(k, js.t_sim_s, out)
             c3 = cpu()
             figures["decode"][k], figures["publish"][k], figures["book"][k] = (

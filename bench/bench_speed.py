@@ -13,7 +13,7 @@ the host's load falls on both. Each child, in this order:
    ``getrusage`` (every thread: llvmpipe renders in worker threads): the control loop alone (from
    the first progress call, at tick 0, to the end of the run; model building excluded), the whole
    process (interpreter, imports, building, loop, summary), and the loop's wall realtime factor.
-   Per simulated second: ``cpu_per_sim_s``; the target of issue 16 is old/new >= 4.
+   Per simulated second: ``cpu_per_sim_s``; the headroom target is old/new >= 4.
 2. ``steps``: each step's public API called on the states of one real in-process run, the same
    states for both trees (recorded once, by a first child running this tree's ``handover.sim.run``
    with the steps wrapped; the old tree's if that fails): ``Plant.step`` and ``Plant.ground_truth``
@@ -725,7 +725,7 @@ def print_report(res: dict[str, Any]) -> None:
             + (f"  (rel {tol[0]}, abs {tol[1]})" if tol else "")
         )
     print(f"summaries identical across repeats: {res['deterministic']}")
-    print(f"\n## targets (issue 16)  {hl}")
+    print(f"\n## headroom targets  {hl}")
     for name, t in res["targets"].items():
         verdict = "-" if t["met"] is None else ("met" if t["met"] else "NOT met")
         print(f"{name:52} {_f(t['value'], '8.2f')}   target {t['rule']} {t['target']:.1f}   {verdict}")

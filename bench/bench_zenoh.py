@@ -2,47 +2,20 @@
 
 Parts (``--parts``, default all, in this order):
 
-* ``loop``: the bare absolute-deadline 3 ms loop with the controller's scheduling
-  (:func:`shared.rt.try_realtime`, :func:`shared.rt.freeze_gc`), for each ``--spin-us``
-  value (0 = pure sleep; >0 = hybrid sleep then spin). Lateness = wake - deadline.
-* ``pingpong``: two processes on loopback, the ping side paced by a DeadlineClock at
-  3 ms, a JointState payload (both arms, as on ``period_state``) echoed by the pong process; round-trip percentiles, for
-  the normal and the low-latency transport.
-* ``messages``: encode + decode of every message type, hot (tight loop) and paced
-  (one round trip every 3 ms, as in the services: "cold" caches).
-* ``rig``: the rig in ``handover up`` (real time), hand-over after hand-over until
-  ``--duration-s`` of ticks: lateness, compute, deadline misses, the period-state -> torque
-  round trip through the controller as the plant measures it (from the put of period ``k``'s
-  JointState on ``period_state`` to the arrival of both TorqueCommand(k)), tip-estimate age,
-  CPU cores per process (``cpu_cores``) and the camera's rate.
-* ``observed``: one such hand-over with ``handover record`` of every key (camera frames
-  included) and ``handover hz '**'`` running alongside.
-* ``speed``: ``handover simulate`` and ``handover up --lockstep`` wall time against the
-  hand-over's sim time (start-up excluded), and simulate's loop CPU per simulated second.
-* ``cpus0`` (``--cpus LIST``, default 0): the whole rig, harness included, on those CPUs
-  (``taskset -c LIST handover up --json`` as a child): completion, camera fps, safe-state episodes,
-  watchdog events, deadline misses per 1,000 ticks, tip age p99, whether ``handover up`` returned
-  within ``--up-timeout-s`` and whether any of its processes outlived it (they are stopped then).
-* ``busy2`` (``--busy N``, default 2): ``handover up`` beside N normal-priority busy loops
-  (``yes > /dev/null``) and the observers of ``observed``: completion, safe-state episodes, camera fps.
+* ``loop``: the bare absolute-deadline 3 ms loop with the controller's scheduling, for each
+  ``--spin-us`` value (0 = pure sleep; >0 = hybrid sleep then spin). Lateness = wake - deadline.
+* ``pingpong``: a JointState payload echoed between two processes on loopback, paced at 3 ms;
+  round-trip percentiles, normal and low-latency transport.
+* ``messages``: encode + decode of every message type, hot and paced (one round trip every 3 ms).
+* ``rig``: ``handover up`` (real time), hand-over after hand-over for ``--duration-s`` of ticks.
+* ``observed``: one hand-over with ``handover record`` of every key and ``handover hz '**'``.
+* ``speed``: ``handover simulate`` and ``handover up --lockstep`` wall time against sim time.
+* ``cpus0`` (``--cpus LIST``): the whole rig under ``taskset -c LIST``.
+* ``busy2`` (``--busy N``): ``handover up`` beside N busy loops and the observers of ``observed``.
 
-The targets of issues 4 and 12 are printed at the end, each against the baseline measured in
-the same run (bare loop, raw ping-pong, simulate's tip updates): the rig's three services within
-one core, the camera at >= 57 fps with >= 95 % of simulate's tip updates, tip age p99 within the
-modelled latency + a camera period + 10 ms, compute p50 <= 0.8x and round trip p50 <= 2.0x the raw
-ping-pong, deadline misses within the bare loop's + 1 per 10,000, no safe-state episode while
-observed, lockstep >= 3x and simulate >= 4x real time. Then the targets of issue 16, each beside its
-figure (:data:`TARGETS_16`: simulate >= 8x and lockstep >= 3x real time; on one CPU camera >= 57 fps,
-0 safe-state episodes, 0 watchdog events, <= 1 deadline miss per 1,000 ticks, tip age p99 <= 47 ms;
-services <= 0.5 core on two CPUs (the ``rig`` part); a busy host: completes, 0 safe-state, camera >=
-57 fps). A host-speed figure (the hot ``mj_step`` of the rig model, and simulate's CPU per simulated
-second when ``speed`` ran; :func:`bench_speed.host_speed`) is printed beside every result.
-
-Every child a part starts is stopped on every path (an exception, Ctrl-C or SIGTERM included).
-
-Each part is a function ``(args) -> dict`` registered in ``PARTS``; a new part (e.g.
-the controller-vs-bare comparison) is one more function and one more row. Results
-print as a table; ``--json FILE`` (or ``-``) writes them all.
+It prints every target beside its figure, each against the baseline measured in the same run (the
+targets: docs/benchmarks.md, "What bench_zenoh.py checks"). Every child a part starts is stopped on
+every path. Results print as a table; ``--json FILE`` (or ``-``) writes them all.
 
     .venv/bin/python bench/bench_zenoh.py --duration-s 10
     .venv/bin/python bench/bench_zenoh.py --parts messages --json -
@@ -441,7 +414,7 @@ def print_speed(res: dict[str, Any]) -> None:
 
 
 TIP_AGE_TARGET_MS = 20.0 + 1e3 / DEFAULTS.camera_rate_hz + 10.0
-"""Tip-estimate age p99 target: the modelled latency (20 ms) + one camera period + 10 ms (issue 12)."""
+"""Tip-estimate age p99 target: the modelled latency (20 ms) + one camera period + 10 ms."""
 
 
 def compare(results: dict[str, Any]) -> dict[str, Any]:
@@ -496,12 +469,12 @@ def print_compare(res: dict[str, Any]) -> None:
         print(f"{name:42} {row['value']:9.2f}   {target:16} {verdict}")
 
 
-# ------------------------------------------------------------------------ cpus0, busy2 (issue 16)
+# ------------------------------------------------------------------------ cpus0, busy2
 
 
 UP_TIMEOUT_S = 240.0
-"""How long a ``handover up`` child may run before it is stopped (a starved one never returned,
-issue 16); the hand-over itself is ~15 s of real time after a start-up of a few seconds."""
+"""How long a ``handover up`` child may run before it is stopped (a starved one may never return);
+the hand-over itself is ~15 s of real time after a start-up of a few seconds."""
 
 STRAGGLER_GRACE_S = 10.0
 """After ``handover up`` is stopped, how long its own children get to end before SIGKILL."""
@@ -685,7 +658,7 @@ def print_cpus0(res: dict[str, Any]) -> None:
 
 
 BUSY_LOOP = ["sh", "-c", "exec yes > /dev/null"]
-"""One normal-priority busy loop (issue 16's busy host: ``yes > /dev/null``)."""
+"""One normal-priority busy loop (the busy host of the headroom targets: ``yes > /dev/null``)."""
 
 
 def bench_busy2(args: argparse.Namespace) -> dict[str, Any]:
@@ -725,7 +698,7 @@ TARGETS_16: tuple[tuple[str, str, str, float | bool, str], ...] = (
     ("busy host: 0 safe-state episodes", "busy2", "safe_state_events", 0.0, "<="),
     ("busy host: camera >= 57 fps", "busy2", "camera_fps", 57.0, ">="),
 )
-"""Issue 16's targets: (label, part, figure of that part's results, target, rule)."""
+"""The headroom targets: (label, part, figure of that part's results, target, rule)."""
 
 
 def judge(value: Any, target: Any, rule: str) -> bool | None:
@@ -736,10 +709,10 @@ def judge(value: Any, target: Any, rule: str) -> bool | None:
 
 
 def targets_16(results: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """Each target of issue 16 whose part ran, with its figure and verdict (see :data:`TARGETS_16`).
+    """Each headroom target whose part ran, with its figure and verdict (see :data:`TARGETS_16`).
 
     A figure the part's run did not produce (e.g. ``camera_fps`` None: a status query timed out, or
-    no lockstep time: it failed) is not met: issue 16 asks for every figure on every run."""
+    no lockstep time: it failed) is not met: the targets ask for every figure on every run."""
     rows = {}
     for label, part, name, target, rule in TARGETS_16:
         res = results.get(part)
@@ -771,7 +744,7 @@ def host_line(host: dict[str, Any]) -> str:
 def print_targets_16(rows: dict[str, dict[str, Any]], host: str) -> None:
     if not rows:
         return
-    print(f"\n## targets of issue 16  {host}")
+    print(f"\n## headroom targets  {host}")
     for label, r in rows.items():
         verdict = "NOT met (no figure)" if r["missing"] else ("met" if r["met"] else "NOT met")
         v = r["value"]

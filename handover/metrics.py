@@ -10,44 +10,32 @@ Its maximum norm over the two-hand phase is ``max_internal_force_N``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from operator import attrgetter
+from typing import Any
 
 import numpy as np
+
+from shared.records import OUTPUT_NAMES, TICK_OUTPUTS
 
 THETA_FALLEN_RAD = 0.5
 """A tilt beyond which the pendulum is counted as fallen and the run stops (in-process and ``handover up``)."""
 
-
-class TickOutputs(Protocol):
-    """What :meth:`RunRecord.append` reads of a tick's controller outputs
-    (:class:`~services.controller.controller.ControllerOutputs`, or the harness's recorded tick)."""
-
-    phase: str
-    rho: np.ndarray
-    f_W_hand: np.ndarray
-    theta_hat: np.ndarray
-    p_W_base_hat: np.ndarray
-    u_N: np.ndarray
-    qdd_cmd: np.ndarray
-    tau: np.ndarray
+_read_outputs = attrgetter(*OUTPUT_NAMES)
 
 
 @dataclass
 class RunRecord:
-    """Per-tick arrays of one run, appended by the simulation loop (preallocated by capacity)."""
+    """Per-tick arrays of one run, appended by the simulation loop (preallocated by capacity): the
+    controller's outputs (the tick table, :data:`~shared.records.TICK_OUTPUTS`, under its names) and
+    the ground truth beside them."""
 
     capacity: int
     t_s: np.ndarray = field(init=False)
-    rho: np.ndarray = field(init=False)
-    f_cmd_N: np.ndarray = field(init=False)
+    outputs: dict[str, np.ndarray] = field(init=False)
+    """Every column of :data:`~shared.records.TICK_OUTPUTS` by its name, (capacity, *shape)."""
     f_meas_N: np.ndarray = field(init=False)
     theta_rad: np.ndarray = field(init=False)
-    theta_hat_rad: np.ndarray = field(init=False)
     p_base_m: np.ndarray = field(init=False)
-    p_base_hat_m: np.ndarray = field(init=False)
-    u_N: np.ndarray = field(init=False)
-    qdd_cmd: np.ndarray = field(init=False)
-    tau_cmd_Nm: np.ndarray = field(init=False)
     qacc_meas: np.ndarray = field(init=False)
     holding: np.ndarray = field(init=False)
     phase: list = field(init=False)
@@ -59,25 +47,24 @@ class RunRecord:
     def __post_init__(self) -> None:
         c = self.capacity
         self.t_s = np.zeros(c)
-        self.rho = np.zeros((c, 2))
-        self.f_cmd_N = np.zeros((c, 2, 3))
+        self.outputs = {col.name: np.zeros((c, *col.shape)) for col in TICK_OUTPUTS}
         self.f_meas_N = np.zeros((c, 2, 3))
         self.theta_rad = np.zeros((c, 2))
-        self.theta_hat_rad = np.zeros((c, 2))
         self.p_base_m = np.zeros((c, 3))
-        self.p_base_hat_m = np.zeros((c, 3))
-        self.u_N = np.zeros((c, 2))
-        self.qdd_cmd = np.zeros((c, 2, 6))
-        self.tau_cmd_Nm = np.zeros((c, 2, 6))
         self.qacc_meas = np.zeros((c, 2, 6))
         self.holding = np.zeros((c, 2), dtype=bool)
         self.phase = []
         self.qpos = []
 
+    @property
+    def rho(self) -> np.ndarray:
+        """The ``rho`` column (capacity, 2): the commanded sharing."""
+        return self.outputs["rho"]
+
     def append(
         self,
         t_s: float,
-        out: TickOutputs,
+        out: Any,
         theta_rad: np.ndarray,
         p_W_base: np.ndarray,
         f_W_hand_on_base_N: np.ndarray,
@@ -87,8 +74,9 @@ class RunRecord:
     ) -> None:
         """Store one tick at sim time ``t_s`` (s).
 
-        ``out``: the controller's outputs (``rho``, ``f_W_hand``, ``theta_hat``, ``p_W_base_hat``,
-        ``u_N``, ``qdd_cmd``, ``tau``, ``phase``). Ground truth, world frame: ``theta_rad`` (2,),
+        ``out``: the controller's outputs, every column of :data:`~shared.records.TICK_OUTPUTS` and
+        ``phase`` as attributes (a :class:`~services.controller.controller.ControllerOutputs`, or
+        :meth:`~shared.records.ControllerRecord.row` of a recorded tick). Ground truth, world frame: ``theta_rad`` (2,),
         ``p_W_base`` (3,) m, ``f_W_hand_on_base_N`` (2, 3) (the force each hand exerts on the base);
         plain arrays, so the in-process run (the plant's truth) and the harness (the wire message)
         fill it alike. ``holding`` (2,) grip status; ``qacc_meas`` (2, 6) the arms' true joint
@@ -98,16 +86,11 @@ class RunRecord:
         if i >= self.capacity:
             raise IndexError("RunRecord is full")
         self.t_s[i] = t_s
-        self.rho[i] = out.rho
-        self.f_cmd_N[i] = out.f_W_hand
+        for name, value in zip(OUTPUT_NAMES, _read_outputs(out)):
+            self.outputs[name][i] = value
         self.f_meas_N[i] = f_W_hand_on_base_N
         self.theta_rad[i] = theta_rad
-        self.theta_hat_rad[i] = out.theta_hat
         self.p_base_m[i] = p_W_base
-        self.p_base_hat_m[i] = out.p_W_base_hat
-        self.u_N[i] = out.u_N
-        self.qdd_cmd[i] = out.qdd_cmd
-        self.tau_cmd_Nm[i] = out.tau
         if qacc_meas is not None:
             self.qacc_meas[i] = qacc_meas
         self.holding[i] = holding
@@ -117,20 +100,16 @@ class RunRecord:
         self.n = i + 1
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The filled part of every array, by name (the run's data file)."""
+        """The filled part of every array, by name (the run's data file): ``t_s``, the outputs under
+        their column names, the ground truth ``f_meas_N``, ``theta_rad``, ``p_base_m``, ``qacc_meas``,
+        ``holding``, ``phase`` (and ``qpos``)."""
         n = self.n
         return {
             "t_s": self.t_s[:n],
-            "rho": self.rho[:n],
-            "f_cmd_N": self.f_cmd_N[:n],
+            **{name: column[:n] for name, column in self.outputs.items()},
             "f_meas_N": self.f_meas_N[:n],
             "theta_rad": self.theta_rad[:n],
-            "theta_hat_rad": self.theta_hat_rad[:n],
             "p_base_m": self.p_base_m[:n],
-            "p_base_hat_m": self.p_base_hat_m[:n],
-            "u_N": self.u_N[:n],
-            "qdd_cmd": self.qdd_cmd[:n],
-            "tau_cmd_Nm": self.tau_cmd_Nm[:n],
             "qacc_meas": self.qacc_meas[:n],
             "holding": self.holding[:n],
             "phase": np.array(self.phase),
@@ -159,12 +138,12 @@ def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed
     switch_start = _switch_start(a["rho"], t)
     below = np.nonzero((a["rho"][:, 0] < 0.1) & (t >= (switch_start if switch_start is not None else np.inf)))[0]
     # jumps from one control tick to the next, over the two-hand phase and its edges
-    df = np.linalg.norm(np.diff(a["f_cmd_N"], axis=0), axis=2).max(axis=1)
-    dtau = np.abs(np.diff(a["tau_cmd_Nm"], axis=0)).max(axis=(1, 2))
+    df = np.linalg.norm(np.diff(a["f_W_hand"], axis=0), axis=2).max(axis=1)
+    dtau = np.abs(np.diff(a["tau"], axis=0)).max(axis=(1, 2))
     dqacc = np.abs(np.diff(a["qacc_meas"], axis=0)).max(axis=(1, 2))
     window = both[1:] & both[:-1]  # tick pairs inside the two-hand phase
     # horizontal input the hands were told to apply beyond what the stabilising controller asks for
-    excess = np.linalg.norm(a["f_cmd_N"][:, :, :2].sum(axis=1) + a["u_N"], axis=1)
+    excess = np.linalg.norm(a["f_W_hand"][:, :, :2].sum(axis=1) + a["u_N"], axis=1)
     return {
         "completed": bool(completed),
         "max_abs_theta_rad": float(np.abs(a["theta_rad"]).max()),

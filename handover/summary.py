@@ -5,15 +5,17 @@ two share. The distributed summary adds its timing and the services' figures on 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from handover.metrics import summarise, two_hand_internal_force_N
 from shared import model_error
-from shared.authority import pair_certificate
+from shared.authority import CHANGE_KINDS, FAILOVER_KINDS, SWAP_LEAD_PERIODS, pair_certificate
 from shared.config import RunConfig
-from shared.records import ControllerFacts
+from shared.processes import PRIMARY_CONTROLLER, STANDBY_CONTROLLER
+from shared.records import AuthorityEvent, ControllerFacts
 
 DONE_PHASE = "done"
 """The controller's hand-over phase at the end of a completed run."""
@@ -43,8 +45,8 @@ def run_summary(
     drawn ``model_error`` (:func:`shared.model_error.summary_of_run`).
     ``last_phase``/``grip_closed``: the last computed tick's hand-over phase and the grip status
     after it (:func:`completed`). ``swap``: with a standby (in-process), the swap's ``(k0, done_k)``
-    (:class:`~handover.swap.SwapPlan`; None each when none / never done): adds ``swap``
-    (:func:`swap_facts`)."""
+    (the arbiter's ``swap`` event, :meth:`handover.sim.InProcessRig.swap_span`; None each when none /
+    never done): adds ``swap`` (:func:`swap_facts`)."""
     done = completed(fallen, last_phase, grip_closed)
     summary = summarise(arrays, facts.phase_times, done) if arrays["t_s"].size else {"completed": False}
     summary.update(
@@ -74,82 +76,115 @@ COMMAND_CHANGES = ("start", "swap", "swap_done", "failover")
 """The authority events that change who commands (the summary's ``authority`` list)."""
 
 
-def authority_summary(events: list[dict[str, Any]], arrays: dict[str, np.ndarray] | None, period_s: float) -> dict:
-    """The summary's record of who commanded when, from the plant's authority events (the
-    PlantEvalRecord's ``authority_events``: dicts with ``t_sim_s``, ``k``, ``event``, ``active``,
-    ``active_epoch``, ``standby``, ``standby_epoch``, ``reason``, and for a failover ``k_missing`` and
-    ``k_takeover``) and the run's per-tick ``arrays`` (:meth:`~handover.metrics.RunRecord.arrays`; None:
-    no figures through the events):
+def authority_summary(
+    events: Sequence[AuthorityEvent | dict[str, Any]], arrays: dict[str, np.ndarray] | None, period_s: float
+) -> dict:
+    """The summary's record of who commanded when, from the plant's authority events
+    (:class:`~shared.records.AuthorityEvent`, the PlantEvalRecord's ``authority_events``; or their fields,
+    :meth:`~shared.records.AuthorityEvent.from_dict`) and the run's per-tick ``arrays``
+    (:meth:`~handover.metrics.RunRecord.arrays`; None: no figures through the events):
 
     * ``authority``: ``[{t, controller, epoch, share, event}]``, one entry per change of who commands:
       the start (the controller, share 1), a swap's begin (the incoming controller, from its first
-      period ``k + 2``, share 0 rising by the flow), its end (the incoming, share 1), a failover (the
-      new leader from period ``k_missing + 1``, share 1);
+      period, :data:`~shared.authority.SWAP_LEAD_PERIODS` after the decision, share 0 rising by the
+      flow), its end (the incoming, share 1), a failover (the new leader from period ``k_missing + 1``,
+      share 1);
     * ``swaps``: ``[{t_request, t_start, t_done, from, to, completed, max_internal_force_N,
       max_abs_theta_rad}]``, the figures from ``t_start`` to ``t_done`` (the run's end when not done);
     * ``swaps_refused``: ``[{t, to, reason}]``;
-    * ``failovers``: ``[{t, from, to, k_missing, k_takeover, takeover_periods, max_internal_force_N,
-      max_abs_theta_rad}]``, the figures from ``t`` to ``t +`` :data:`FAILOVER_WINDOW_S`;
-      ``takeover_periods`` = ``k_takeover - k_missing`` (None when the plant never saw the takeover);
-    * ``authority_events``: how many of each event the plant announced.
+    * ``failovers``: ``[{t, from, to, kind, k_missing, k_takeover, takeover_periods, decided_periods,
+      applied_periods, max_internal_force_N, max_abs_theta_rad}]``, the figures from ``t`` to ``t +``
+      :data:`FAILOVER_WINDOW_S`; ``takeover_periods`` = ``k_takeover - k_missing`` (None when the plant
+      never saw the takeover), the sum of ``decided_periods`` (from the first missing period to the new
+      authority's first, the event's ``k``: for a crash, how long the process's death took to reach the
+      plant) and ``applied_periods`` (from there to the new leader's first applied command);
+      ``kind`` (:func:`change_kind`) ``crash`` (the process gone) or ``stall`` (late past the ride-through);
+    * ``authority_events``: how many of each event the plant announced;
+    * ``authority_changes``: how many changes of who commands of each kind
+      (:data:`~shared.authority.CHANGE_KINDS`: ``crash``, ``stall``, ``swap``; a swap, begun and done,
+      is one change), and ``failovers_by_kind`` the failovers' (``crash``, ``stall``).
     """
+    events = [AuthorityEvent.of(e, f"authority event {i}") for i, e in enumerate(events)]
     counts: dict[str, int] = {}
     for e in events:
-        counts[e["event"]] = counts.get(e["event"], 0) + 1
+        counts[e.event] = counts.get(e.event, 0) + 1
+    changes = dict.fromkeys(CHANGE_KINDS, 0)
+    for e in events:
+        if e.event in ("swap", "failover"):
+            kind = change_kind(e)
+            changes[kind] = changes.get(kind, 0) + 1
     return {
         "authority": authority_timeline(events, period_s),
         "swaps": swaps_of(events, arrays, period_s),
         "swaps_refused": [
-            {"t": e["t_sim_s"], "to": e.get("swap_to") or e.get("standby", ""), "reason": e.get("reason", "")}
+            {"t": e.t_sim_s, "to": e.swap_to or e.standby, "reason": e.reason}
             for e in events
-            if e["event"] == "swap_refused"
+            if e.event == "swap_refused"
         ],
         "failovers": failovers_of(events, arrays),
         "authority_events": counts,
+        "authority_changes": changes,
+        "failovers_by_kind": {kind: n for kind, n in changes.items() if kind != "swap"},
     }
 
 
-def _swap_k0(e: dict[str, Any]) -> int:
-    """A swap event's first period: the plant decides at ``k`` and the flow begins at ``k + 2``."""
-    return int(e.get("swap_k0", e["k"] + 2))
+def change_kind(e: AuthorityEvent) -> str:
+    """The kind of authority event ``e`` (:data:`~shared.authority.CHANGE_KINDS`): its ``kind`` as the
+    plant recorded it, else (an event the harness heard announced) ``swap`` for a swap's begin and end and,
+    for a failover, the kind its reason begins with (``crash: ...``, ``stall: ...``; ``unknown`` if none);
+    "" for an event that changes nobody."""
+    if e.kind:
+        return e.kind
+    if e.event in ("swap", "swap_done"):
+        return "swap"
+    if e.event == "failover":
+        head = e.reason.split(":", 1)[0]
+        return head if head in FAILOVER_KINDS else "unknown"
+    return ""
 
 
-def authority_timeline(events: list[dict[str, Any]], period_s: float) -> list[dict[str, Any]]:
+def _swap_k0(e: AuthorityEvent) -> int:
+    """A swap event's first period: its ``swap_k0`` (the plant's events carry it), else the event's ``k``
+    taken as the decision's period, plus :data:`~shared.authority.SWAP_LEAD_PERIODS`."""
+    return e.swap_k0 if e.swap_k0 is not None else e.k + SWAP_LEAD_PERIODS
+
+
+def authority_timeline(events: list[AuthorityEvent], period_s: float) -> list[dict[str, Any]]:
     """The ``authority`` list of :func:`authority_summary`."""
     out = []
     for e in events:
-        ev = e["event"]
+        ev = e.event
         if ev not in COMMAND_CHANGES:
             continue
         if ev == "swap":
-            who, epoch, t, share = e.get("swap_to") or e["standby"], e["standby_epoch"], _swap_k0(e) * period_s, 0.0
+            who, epoch, t, share = e.swap_to or e.standby, e.standby_epoch, _swap_k0(e) * period_s, 0.0
         elif ev == "failover":
-            t = (int(e.get("k_missing", e["k"])) + 1) * period_s
-            who, epoch, share = e["active"], e["active_epoch"], 1.0
+            t = ((e.k_missing if e.k_missing is not None else e.k) + 1) * period_s
+            who, epoch, share = e.active, e.active_epoch, 1.0
         else:
-            who, epoch, t, share = e["active"], e["active_epoch"], float(e["t_sim_s"]), 1.0
+            who, epoch, t, share = e.active, e.active_epoch, e.t_sim_s, 1.0
         out.append({"t": round(t, 6), "controller": who, "epoch": epoch, "share": share, "event": ev})
     return out
 
 
-def swaps_of(events: list[dict[str, Any]], arrays: dict[str, np.ndarray] | None, period_s: float) -> list[dict]:
+def swaps_of(events: list[AuthorityEvent], arrays: dict[str, np.ndarray] | None, period_s: float) -> list[dict]:
     """The ``swaps`` list of :func:`authority_summary`: each swap begun, to its ``swap_done`` (or the
     failover that cancelled it: not completed)."""
     out = []
     for i, e in enumerate(events):
-        if e["event"] != "swap":
+        if e.event != "swap":
             continue
-        end = next((f for f in events[i + 1 :] if f["event"] in ("swap_done", "failover")), None)
-        done = end is not None and end["event"] == "swap_done"
+        end = next((f for f in events[i + 1 :] if f.event in ("swap_done", "failover")), None)
+        done = end is not None and end.event == "swap_done"
         t_start = _swap_k0(e) * period_s
-        t_done = float(end["t_sim_s"]) if done and end is not None else None
+        t_done = end.t_sim_s if done and end is not None else None
         out.append(
             {
-                "t_request": float(e["t_sim_s"]),
+                "t_request": e.t_sim_s,
                 "t_start": round(t_start, 6),
                 "t_done": t_done,
-                "from": e["active"],
-                "to": e.get("swap_to") or e["standby"],
+                "from": e.active,
+                "to": e.swap_to or e.standby,
                 "completed": done,
                 **figures_between(arrays, t_start, t_done),
             }
@@ -157,29 +192,30 @@ def swaps_of(events: list[dict[str, Any]], arrays: dict[str, np.ndarray] | None,
     return out
 
 
-def failovers_of(events: list[dict[str, Any]], arrays: dict[str, np.ndarray] | None) -> list[dict]:
+def failovers_of(events: list[AuthorityEvent], arrays: dict[str, np.ndarray] | None) -> list[dict]:
     """The ``failovers`` list of :func:`authority_summary`; ``from`` is who led before (the previous
     event's ``active``)."""
     out = []
     for i, e in enumerate(events):
-        if e["event"] != "failover":
+        if e.event != "failover":
             continue
-        before = next((f["active"] for f in reversed(events[:i])), "")
-        k_missing, k_takeover = e.get("k_missing"), e.get("k_takeover")
-        takeover = (
-            int(k_takeover) - int(k_missing)
-            if k_missing is not None and k_takeover is not None and k_takeover >= 0
-            else None
-        )
-        t = float(e["t_sim_s"])
+        before = next((f.active for f in reversed(events[:i])), "")
+        k_missing, k_takeover = e.k_missing, e.k_takeover
+        applied = k_takeover - e.k if k_takeover is not None and k_takeover >= 0 else None
+        decided = e.k - k_missing if k_missing is not None else None
+        takeover = decided + applied if decided is not None and applied is not None else None
+        t = e.t_sim_s
         out.append(
             {
                 "t": t,
                 "from": before,
-                "to": e["active"],
+                "to": e.active,
+                "kind": change_kind(e),
                 "k_missing": k_missing,
                 "k_takeover": k_takeover,
                 "takeover_periods": takeover,
+                "decided_periods": decided,
+                "applied_periods": applied,
                 **figures_between(arrays, t, t + FAILOVER_WINDOW_S),
             }
         )
@@ -215,7 +251,7 @@ def swap_facts(arrays: dict[str, np.ndarray], run: RunConfig, k0: int | None, do
     :data:`SWAP_AFTER_S` after the swap is done (to the run's end if never), the max internal force (N,
     two-hand ticks; None if none), the max tilt (rad), the largest commanded-torque jump (N m) and the
     largest part of one that is the shares' change (``max_blend_step_Nm``, ``arrays["blend_step_Nm"]``,
-    :class:`~handover.swap.SwapRun`)."""
+    :class:`~handover.sim.InProcessRig`)."""
     t, shares = arrays["t_s"], arrays["shares"]
     n = t.size
 
@@ -224,8 +260,8 @@ def swap_facts(arrays: dict[str, np.ndarray], run: RunConfig, k0: int | None, do
 
     facts: dict[str, Any] = {
         "mode": run.swap_mode,
-        "from_design": run.design_of("controller"),
-        "to_design": run.design_of("standby"),
+        "from_design": run.design_of(PRIMARY_CONTROLLER),
+        "to_design": run.design_of(STANDBY_CONTROLLER),
         "certificate": pair_certificate(run),
         "k0": k0,
         "t_start_s": time_of(k0),
@@ -240,7 +276,7 @@ def swap_facts(arrays: dict[str, np.ndarray], run: RunConfig, k0: int | None, do
     window = (t >= t[k0]) & (t <= t_end)
     held = window & arrays["holding"].all(axis=1)
     f_int = two_hand_internal_force_N(arrays["f_meas_N"][window], arrays["rho"][window], arrays["holding"][window])
-    dtau = np.abs(np.diff(arrays["tau_cmd_Nm"][window], axis=0)).max(axis=(1, 2), initial=0.0)
+    dtau = np.abs(np.diff(arrays["tau"][window], axis=0)).max(axis=(1, 2), initial=0.0)
     facts.update(
         {
             "max_internal_force_N": float(f_int.max()) if held.any() else None,

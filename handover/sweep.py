@@ -1,4 +1,4 @@
-"""Sweeps of the in-process hand-over over a grid of run settings (``handover sweep``, issue 19).
+"""Sweeps of the in-process hand-over over a grid of run settings (``handover sweep``).
 
 * **Grid** (:func:`grid_points`): a base :class:`~shared.config.RunConfig` and axes, each a
   ``RunConfig`` field with a list of values (strings, coerced as ``--set`` coerces them); the points
@@ -125,6 +125,23 @@ def read_rows(path: Path) -> dict[str, dict[str, Any]]:
     return rows
 
 
+def _drop_torn_tail(path: Path) -> None:
+    """Cut a torn last line (an interrupted write: no newline at the end) off ``path``, so the next row
+    appended starts a line of its own instead of continuing the fragment (which made both unreadable)."""
+    if not path.exists():
+        return
+    with path.open("rb+") as f:
+        size = f.seek(0, os.SEEK_END)
+        if size == 0:
+            return
+        f.seek(size - 1)
+        if f.read(1) == b"\n":
+            return
+        f.seek(0)
+        keep = f.read().rfind(b"\n") + 1  # 0: the whole file is one torn line
+        f.truncate(keep)
+
+
 def _local(configs: list[dict[str, Any]], jobs: int) -> Iterator[dict[str, Any]]:
     """The rows of ``configs`` as they finish, on ``jobs`` local processes (spawned: no GL state or
     threads of this process are inherited)."""
@@ -170,6 +187,7 @@ def execute(
     before, with ``row`` None)."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / ROWS_FILE
+    _drop_torn_tail(path)
     done = read_rows(path)
     todo = [p.run.as_dict() for p in points if p.key not in done]
     total, n_done = len(points), len(points) - len(todo)

@@ -26,6 +26,7 @@ level up, between two controller processes (``controller`` and ``standby``):
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -41,6 +42,18 @@ if TYPE_CHECKING:
 SWAP_DONE_SHARE = 1e-3
 """A swap is complete at the first period whose outgoing share is below this; the incoming then holds
 exactly 1 (the last step of the shares is at most this fraction of the two outputs' difference)."""
+SWAP_LEAD_PERIODS = 2
+"""A swap decided at the wake-up that ends period ``k`` begins at period ``k + SWAP_LEAD_PERIODS``: its
+Authority is published before the readings of ``t_{k+1}`` (valid from ``k + 1``), so every controller
+computes period ``k + 1`` knowing of it, and the first period with a share moved is the one after."""
+
+CHANGE_KINDS = ("crash", "stall", "swap")
+"""The kinds of a change of who commands: a failover of a gone process, a failover of a late one past
+the ride-through, a planned swap (its begin and its end)."""
+
+FAILOVER_KINDS = CHANGE_KINDS[:2]
+"""The kinds of a failover (the reason of a ``failover`` event begins with its kind)."""
+
 SHARE_TOLERANCE = 1e-9
 """How far the shares of one period may sum from 1, and a command's share from the plant's own
 schedule, before the plant refuses them (the schedule is computed alike everywhere: rounding only)."""
@@ -105,10 +118,62 @@ def swap_schedule(k0: int, omega: float, period_s: float) -> SwapSchedule:
     return SwapSchedule(k0, omega, period_s)
 
 
-def share_of(auth: Authority, name: str, epoch: int, k: int, period_s: float) -> float:
+class HardSchedule:
+    """The ``hard`` baseline of a swap (in-process only): ``(1, 0)`` before ``k0``, ``(0, 1)`` from it,
+    done at ``k0``. ``omega`` is not used (the signature of :func:`swap_schedule`)."""
+
+    def __init__(self, k0: int, omega: float, period_s: float) -> None:
+        if k0 < 0:
+            raise ConfigError(f"a swap needs k0 >= 0, got {k0}")
+        self.k0, self.omega, self.period_s = k0, omega, period_s
+        self.done_k: int | None = k0
+
+    def shares(self, k: int) -> tuple[float, float]:
+        return (1.0, 0.0) if k < self.k0 else (0.0, 1.0)
+
+
+class BothSchedule(HardSchedule):
+    """The ``both`` baseline (§1's "reliable control", in-process only): both controllers at full output
+    from ``k0`` on, ``(1, 1)``, their torques summed; never done (the outgoing keeps the grips)."""
+
+    def __init__(self, k0: int, omega: float, period_s: float) -> None:
+        super().__init__(k0, omega, period_s)
+        self.done_k = None
+
+    def shares(self, k: int) -> tuple[float, float]:
+        return (1.0, 0.0) if k < self.k0 else (1.0, 1.0)
+
+
+Schedule = SwapSchedule | HardSchedule
+"""A share schedule: ``shares(k) -> (sigma_from, sigma_to)`` and ``done_k`` (None: never done)."""
+
+
+def schedule_of(mode: str) -> Callable[[int, float, float], Schedule]:
+    """The share schedule of ``run.swap_mode`` ``mode`` as a function of ``(k0, omega, period_s)``: the DBF's
+    :func:`swap_schedule` (the live rig's only one), or the :class:`HardSchedule` and :class:`BothSchedule`
+    baselines."""
+    schedules: dict[str, Callable[[int, float, float], Schedule]] = {
+        "dbf": swap_schedule,
+        "hard": HardSchedule,
+        "both": BothSchedule,
+    }
+    if mode not in schedules:
+        raise ConfigError(f"swap mode must be one of {', '.join(schedules)}, got {mode!r}")
+    return schedules[mode]
+
+
+def share_of(
+    auth: Authority,
+    name: str,
+    epoch: int,
+    k: int,
+    period_s: float,
+    schedule: Callable[[int, float, float], Schedule] = swap_schedule,
+) -> float:
     """The share controller ``name`` (of epoch ``epoch``) holds at period ``k`` by ``auth``: the
     leader's 1 (or the outgoing share of a swap under way), the incoming controller's share of the
-    swap, 0 for a standby, for another epoch of the same name (a restarted process) and for anyone else."""
+    swap, 0 for a standby, for another epoch of the same name (a restarted process) and for anyone else.
+    ``schedule``: the swap's share schedule (:func:`schedule_of`; the live rig's is the DBF's)."""
     if name == auth.active and epoch == auth.active_epoch:
         lead = True
     elif name == auth.swap_to and auth.swap_k0 >= 0 and epoch == auth.standby_epoch:
@@ -117,7 +182,7 @@ def share_of(auth: Authority, name: str, epoch: int, k: int, period_s: float) ->
         return 0.0
     if auth.swap_k0 < 0:
         return 1.0 if lead else 0.0
-    s_from, s_to = swap_schedule(auth.swap_k0, auth.omega, period_s).shares(k)
+    s_from, s_to = schedule(auth.swap_k0, auth.omega, period_s).shares(k)
     return s_from if lead else s_to
 
 

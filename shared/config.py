@@ -32,7 +32,7 @@ from typing import Any
 
 from shared import paper
 from shared.errors import ConfigError
-from shared.processes import CORE_SERVICES
+from shared.processes import CORE_SERVICES, STANDBY_CONTROLLER
 from shared.scenario import SCENARIOS, Scenario
 
 PHYSICS_STEP_S = 0.001
@@ -86,7 +86,7 @@ _TRUE_RIG = ("simulate", "plant", "vision")
 
 
 def _explicit_error(quantity: str) -> Any:
-    return _setting(-1.0, f"model error: half-width of the {quantity}; -1: the preset's", _TRUE_RIG)
+    return _setting(-1.0, f"model error: half-width of {quantity}; -1: the preset's", _TRUE_RIG)
 
 
 @dataclass(frozen=True)
@@ -106,7 +106,8 @@ class RunConfig:
     standby: bool = _setting(
         False,
         "a second controller, `standby`, runs in shadow beside `controller` (a process of its own in real "
-        "time; in `handover simulate` a second controller in the loop; not with lockstep)",
+        "time, also in lockstep, where the plant advances on both controllers' commands; in `handover simulate` a "
+        "second controller in the loop)",
         ("simulate", "plant", "controller"),
     )
     standby_design: str = _setting(
@@ -116,8 +117,8 @@ class RunConfig:
     )
     swap_at_s: float = _setting(
         -1.0,
-        "a planned swap to the other controller begins at this sim time (s; the plant's, or simulate's first "
-        "period at or after it); -1: none",
+        "a planned swap to the other controller at this sim time (s): decided at the end of the first period "
+        "whose end reaches it, begun two periods on (the plant's arbiter, in every runner); -1: none",
         ("simulate", "plant"),
     )
     swap_omega: float = _setting(
@@ -175,10 +176,10 @@ class RunConfig:
         _TRUE_RIG,
     )
     model_error_scale: float = _setting(1.0, "multiplies every half-width of the model_error preset", _TRUE_RIG)
-    model_error_link_mass_rel: float = _explicit_error("link masses and inertias, relative")
+    model_error_link_mass_rel: float = _explicit_error("the link masses and inertias, relative")
     model_error_link_length_m: float = _explicit_error("the arms' DH lengths (m)")
     model_error_encoder_rad: float = _explicit_error("the encoders' zero offsets (rad)")
-    model_error_pendulum_rel: float = _explicit_error("base mass, pendulum mass and length, relative")
+    model_error_pendulum_rel: float = _explicit_error("the base mass, pendulum mass and length, relative")
     model_error_camera_m: float = _explicit_error("the camera's position (m)")
     model_error_camera_rad: float = _explicit_error("the camera's orientation (rad)")
     model_error_grasp_m: float = _explicit_error("the handles' grasp points on the base (m)")
@@ -230,16 +231,11 @@ class RunConfig:
     def design_of(self, controller: str) -> str:
         """The design controller process ``controller`` runs: ``design``, or for ``standby`` its own
         ``standby_design`` when one is given."""
-        return self.standby_design if controller == "standby" and self.standby_design else self.design
+        return self.standby_design if controller == STANDBY_CONTROLLER and self.standby_design else self.design
 
     def _check_standby(self) -> None:
         if self.standby_design:
             check_design_period(self.standby_design, self.period_s)
-        if self.standby and self.lockstep:
-            raise ConfigError(
-                "standby: a standby controller runs in real time only (lockstep advances on one controller's "
-                "commands); drop --lockstep or --standby"
-            )
         if self.swap_at_s != -1.0 and not (self.standby and self.swap_at_s >= 0.0):
             raise ConfigError(
                 f"swap_at_s must be -1 (no swap) or a sim time >= 0 with a standby (--standby), got {self.swap_at_s}"

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from shared.arms import ARM_KEYS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError
-from shared.processes import CONTROLLERS, OPERATOR
+from shared.processes import CONTROLLERS, OPERATOR, PRIMARY_CONTROLLER
 
 ROOT = "handover"
 """First chunk of every key expression."""
@@ -55,14 +55,69 @@ PLANT_FAULT_HEARTBEAT_HZ = 1.0
 AUTHORITY_HEARTBEAT_HZ = 10.0
 """The plant re-publishes its :class:`~shared.messages.Authority` this often (and on every change), so a
 controller that was stopped learns who leads within 0.1 s of continuing."""
-PRIMARY_CONTROLLER = CONTROLLERS[0]
-"""The controller of a per-controller key when none is named (the one that starts with authority)."""
 
 _T = DEFAULTS.period_s
 
 
 def _hz(x: float) -> str:
     return f"{x:.0f} Hz"
+
+
+PRIORITIES = ("REAL_TIME", "INTERACTIVE_HIGH", "INTERACTIVE_LOW", "DATA_HIGH", "DATA", "DATA_LOW", "BACKGROUND")
+"""Zenoh's priorities, highest first (the names of ``zenoh.Priority``)."""
+
+
+@dataclass(frozen=True)
+class Qos:
+    """How a row's publisher puts (``declare_publisher(congestion_control=, priority=, express=)``).
+
+    ``drop``: when the transmit queue of a link is full, the put is dropped for that link (after at
+    most zenoh's ``wait_before_drop``, 1 ms; at once while the queue stays congested) instead of
+    waiting for the subscriber at its other end (``BLOCK``: up to 5 s, then the link is closed).
+    A slow subscriber (a recorder, a stuck script) fills the queue of its own link; with ``drop`` that
+    costs its samples, with block it stalls the publisher and so every other subscriber. ``priority``
+    (one of :data:`PRIORITIES`) picks the queue: each priority of a link has a queue and a congestion
+    state of its own, so the control path never waits behind camera frames. ``express``: each put is
+    sent at once, never held back to be batched with the next. A lockstep run puts every row with
+    block (:meth:`congestion`): it is not real time, a wait costs only wall time and a lost
+    message would stall the run.
+    """
+
+    drop: bool
+    priority: str
+    express: bool
+
+    def __post_init__(self) -> None:
+        if self.priority not in PRIORITIES:
+            raise ConfigError(f"priority {self.priority!r}: one of {', '.join(PRIORITIES)}")
+
+    def congestion(self, lockstep: bool = False) -> str:
+        """``"DROP"`` or ``"BLOCK"``: the ``zenoh.CongestionControl`` of a put in real time or ``lockstep``."""
+        return "DROP" if self.drop and not lockstep else "BLOCK"
+
+    @property
+    def text(self) -> str:
+        """``drop, REAL_TIME, express`` (the README's column)."""
+        return ", ".join(("drop" if self.drop else "block", self.priority, "express" if self.express else "batched"))
+
+
+CONTROL_3MS = Qos(drop=True, priority="REAL_TIME", express=True)
+"""The 3 ms path (period state, torque and grip commands, grip status): dropped for a congested link, first in
+every queue."""
+CONTROL = Qos(drop=True, priority="INTERACTIVE_HIGH", express=True)
+"""The rest of the control path (tip estimates, the scene vision renders, faults, authority)."""
+TOOLS = Qos(drop=True, priority="DATA", express=True)
+"""Evaluation and tools (ground truth, controller state): after the control path, never waited for."""
+BULK = Qos(drop=True, priority="DATA_LOW", express=False)
+"""Streams only recorders and tools read (every physics step, camera frames, timing batches): last,
+batched when the link is busy."""
+OPERATOR_EVENT = Qos(drop=False, priority="INTERACTIVE_LOW", express=True)
+"""An operator's one-off request: its own put waits rather than lose it (no service puts it)."""
+QUERY = Qos(drop=False, priority="INTERACTIVE_LOW", express=True)
+"""A status query and its answer: waited for, never dropped, on a queue above every data stream, so a
+link whose data queues are full (a slow tool, a loaded host) still carries the answer at once."""
+UNTYPED = Qos(drop=True, priority="DATA", express=True)
+"""Rows of no publisher of this table's services (the benchmark's raw keys, queryables, tokens)."""
 
 
 @dataclass(frozen=True)
@@ -74,6 +129,7 @@ class KeyRow:
     event-driven keys; ``rate_text`` says how the rate comes about (at the defaults).
     ``kind`` is ``"pub"`` (put/subscribe of a typed message), ``"raw"`` (put/subscribe of
     untyped bytes: the benchmark's baseline), ``"queryable"`` (get/reply) or ``"liveliness"`` (token).
+    ``qos`` is how its publisher puts (:class:`Qos`; every publisher declares it from here).
     ``subscribers`` lists every process that subscribes, the tools included: the services declare
     their subscriptions from this tuple (:class:`shared.service_io.Ports` refuses any other).
     ``per_controller`` rows hold ``{controller}``: each controller of :data:`~shared.processes.CONTROLLERS`
@@ -89,6 +145,7 @@ class KeyRow:
     rate: Callable[[RunConfig], float] | None
     rate_text: str
     kind: str = "pub"
+    qos: Qos = UNTYPED
     per_arm: bool = False
     per_service: bool = False
     per_controller: bool = False
@@ -129,6 +186,7 @@ WIRING: tuple[KeyRow, ...] = (
         f"(the full stream; the controller reads period_state); carries period index k "
         f"({DEFAULTS.steps_per_period} samples per period, the first at t_k); real time: a period's samples "
         f"put together at its end, only while subscribed",
+        qos=BULK,
     ),
     KeyRow(
         "period_state",
@@ -139,6 +197,7 @@ WIRING: tuple[KeyRow, ...] = (
         lambda c: 1.0 / c.period_s,
         f"{_hz(1.0 / _T)}: the joint_state message of the first step of each {_T * 1e3:g} ms control period "
         f"(the reading of t_k, same bytes); releases the controller's period",
+        qos=CONTROL_3MS,
     ),
     KeyRow(
         "torque_cmd",
@@ -151,6 +210,7 @@ WIRING: tuple[KeyRow, ...] = (
         f"controller holds (the standby's: share 0, zero torques, its heartbeat)",
         per_arm=True,
         per_controller=True,
+        qos=CONTROL_3MS,
     ),
     KeyRow(
         "grip_cmd",
@@ -162,6 +222,7 @@ WIRING: tuple[KeyRow, ...] = (
         "on event (grasp / release), from the controller that leads only",
         per_arm=True,
         per_controller=True,
+        qos=CONTROL_3MS,
     ),
     KeyRow(
         "grip_status",
@@ -172,6 +233,9 @@ WIRING: tuple[KeyRow, ...] = (
         lambda c: GRIP_HEARTBEAT_HZ,
         f"on change + {_hz(GRIP_HEARTBEAT_HZ)} heartbeat",
         per_arm=True,
+        # the period state's queue: a reply is never overtaken by the next period's readings (FIFO per
+        # priority on a link), so a lockstep shadow has every grip of the periods before one when it computes it
+        qos=CONTROL_3MS,
     ),
     KeyRow(
         "scene_state",
@@ -184,6 +248,7 @@ WIRING: tuple[KeyRow, ...] = (
         f"{SCENE_EVERY_STEPS * PHYSICS_STEP_S * 1e3:g} ms of sim time (real time: at "
         f"the first period end after it is due, that end's state), so vision renders from a copy without "
         f"delaying physics (lockstep: one per camera period)",
+        qos=CONTROL,
     ),
     KeyRow(
         "plant_fault",
@@ -193,6 +258,7 @@ WIRING: tuple[KeyRow, ...] = (
         ("controller", "standby", "harness", "recorder", "viewer"),
         lambda c: PLANT_FAULT_HEARTBEAT_HZ,
         f"on change + {_hz(PLANT_FAULT_HEARTBEAT_HZ)} heartbeat",
+        qos=CONTROL,
     ),
     KeyRow(
         "authority",
@@ -203,6 +269,7 @@ WIRING: tuple[KeyRow, ...] = (
         lambda c: AUTHORITY_HEARTBEAT_HZ,
         f"on change + {_hz(AUTHORITY_HEARTBEAT_HZ)} heartbeat: which controller leads, the swap under way "
         f"(its first period, Omega, to whom) and the last authority event (start, swap, failover, ...)",
+        qos=CONTROL_3MS,
     ),
     KeyRow(
         "swap_request",
@@ -212,6 +279,7 @@ WIRING: tuple[KeyRow, ...] = (
         ("plant", "recorder"),
         None,
         "on event (`handover swap`): a planned swap by DBF to the named controller; answered on authority",
+        qos=OPERATOR_EVENT,
     ),
     KeyRow(
         "camera_frame",
@@ -221,6 +289,7 @@ WIRING: tuple[KeyRow, ...] = (
         ("recorder", "viewer"),
         lambda c: c.camera_rate_hz,
         f"{_hz(DEFAULTS.camera_rate_hz)} overhead camera, raw rgb8",
+        qos=BULK,
     ),
     KeyRow(
         "tip_estimate",
@@ -230,6 +299,7 @@ WIRING: tuple[KeyRow, ...] = (
         ("controller", "standby", "recorder", "viewer"),
         lambda c: c.camera_rate_hz,
         f"{_hz(DEFAULTS.camera_rate_hz)}, one per camera frame, stamped with capture sim time",
+        qos=CONTROL,
     ),
     KeyRow(
         "controller_timing",
@@ -240,6 +310,7 @@ WIRING: tuple[KeyRow, ...] = (
         lambda c: 1.0 / (c.period_s * TIMING_BATCH_TICKS),
         f"{_hz(1.0 / (_T * TIMING_BATCH_TICKS))}: per-tick records batched every {TIMING_BATCH_TICKS} ticks",
         per_controller=True,
+        qos=BULK,
     ),
     KeyRow(
         "controller_state",
@@ -251,6 +322,7 @@ WIRING: tuple[KeyRow, ...] = (
         f"{_hz(1.0 / (STATE_EVERY_TICKS * _T))}: every {STATE_EVERY_TICKS}rd tick and on every phase change "
         f"(phase, rho, forces, estimates, fault)",
         per_controller=True,
+        qos=TOOLS,
     ),
     KeyRow(
         "ground_truth",
@@ -260,6 +332,7 @@ WIRING: tuple[KeyRow, ...] = (
         ("harness", "recorder", "viewer"),
         lambda c: 1.0 / c.period_s,
         f"{_hz(1.0 / _T)}: once per control period; evaluation only, the controller never subscribes",
+        qos=TOOLS,
     ),
     KeyRow(
         "bench_ping",
@@ -290,6 +363,7 @@ WIRING: tuple[KeyRow, ...] = (
         None,
         "queryable: answers get() with version, rig, rates, counters, declared keys, status_phase/fault",
         kind="queryable",
+        qos=QUERY,
         per_service=True,
     ),
     KeyRow(
@@ -297,9 +371,9 @@ WIRING: tuple[KeyRow, ...] = (
         "handover/{rig}/{service}/alive",
         "liveliness token",
         "each service",
-        ("harness", "handover CLI"),
+        ("harness", "plant", "handover CLI"),
         None,
-        "declared last, once the service is ready; DELETE when it dies",
+        "declared last, once the service is ready; DELETE when it dies (the plant: a controller's is a crash)",
         kind="liveliness",
         per_service=True,
     ),
@@ -476,8 +550,8 @@ def subscriptions_of(service: str) -> tuple[KeyRow, ...]:
 def wiring_markdown(rig: str = "<rig>") -> str:
     """The wiring table as a markdown table for the README (keys shown for ``rig``)."""
     lines = [
-        "| key expression | message | publisher | subscribers | rate |",
-        "|---|---|---|---|---|",
+        "| key expression | message | publisher | subscribers | rate | QoS |",
+        "|---|---|---|---|---|---|",
     ]
     for r in WIRING:
         pattern = (
@@ -486,7 +560,8 @@ def wiring_markdown(rig: str = "<rig>") -> str:
             .replace("{service}", "<service>")
             .replace("{controller}", "<controller>")
         )
-        lines.append(f"| `{pattern}` | {r.message} | {r.publisher} | {r.subscriber_text} | {r.rate_text} |")
+        qos = r.qos.text if r.kind in ("pub", "raw") else "-"
+        lines.append(f"| `{pattern}` | {r.message} | {r.publisher} | {r.subscriber_text} | {r.rate_text} | {qos} |")
     return "\n".join(lines)
 
 

@@ -1,43 +1,20 @@
-"""Latency margins of the sampled loop: torque-path delay and tip-estimate age (issue 11).
+"""Latency margins of the sampled loop: torque-path delay and tip-estimate age.
 
 Two linear models of one horizontal axis, both on the printed ``Sigma`` discretised at the control
-period (ZOH, ``control.c2d``), with eq. 12 taken as the identity (the commanded hand force is the
-force on the base) and ``d`` whole periods of delay in the torque path (a ``d``-step shift register
-between the controller's output and the plant's input, ``u_applied[k] = u[k - d]``):
+period (ZOH, ``control.c2d``), with eq. 12 taken as the identity and ``d`` whole periods of delay in
+the torque path (``u_applied[k] = u[k - d]``):
 
-* **the paper's loop**: ``K`` on the true ``y = C x`` (the loop §4.2 designs). LTI, so besides its
-  eigenvalues it has a frequency-domain delay margin: the loop broken at the plant input,
-  ``L(z) = -K(z) G(z)`` (``u = K y`` is positive feedback), ``control.stability_margins`` with
-  ``returnall`` (frd method), and the delay margin ``min_i PM_i / w_i`` over the gain crossovers (a pure delay
-  ``tau`` turns the Nyquist plot by ``w tau`` at ``w``; it first reaches -1 at the smallest such
-  ratio). In whole periods the loop with ``d`` periods of delay is stable for ``d T < tau``.
-* **the rig's loop** (:class:`RigLoop`): what the controller runs (``services/controller``):
-  ``y = [r, r + 2 l theta_hat]`` with ``r`` measured and ``theta_hat`` from the delay-compensating
-  Kalman filter (``z1 = [r, r_dot]`` every tick; the tip ``z2 = r + 2 l theta`` of a frame captured
-  every ``camera_every`` ticks, arriving ``tip_delay_ticks`` later and applied at its capture tick
-  and re-propagated to the present through the buffered inputs and ``z1`` readings). The filter
-  predicts with the input it *commanded*, so a torque-path delay is a model error inside it too.
-  The loop is periodic (camera), so its stability is that of the monodromy matrix over one period
-  of the pattern; :func:`rig_spectral_radius` gives ``rho(M)^(1/n)``, per tick.
+* **the paper's loop**: ``K`` on the true ``y = C x``; LTI, so it also has a frequency-domain delay
+  margin (``min_i PM_i / w_i`` over the gain crossovers of ``L(z) = -K(z) G(z)``, frd method);
+* **the rig's loop** (:class:`RigLoop`): what the controller runs, ``y = [r, r + 2 l theta_hat]``
+  with ``theta_hat`` from the delay-compensating Kalman filter; periodic (the camera), so its
+  stability is that of the monodromy matrix over one pattern, per tick
+  (:func:`rig_spectral_radius`: ``rho(M)^(1/n)``); :func:`rig_tick` is tested against the
+  estimator's own code to 1e-9.
 
-Re-filtering of a late measurement reproduces, for any input and ``z1`` sequence, the filter that
-had every tip estimate at its capture tick (the "on-time" filter ``x_ot``), except for the tip
-estimates still in flight: ``x_hat = x_ot + sum_pending w_c``, each ``w_c = -Phi^j L2 nu_c`` (the
-on-time correction of capture ``c`` not yet applied, ``Phi = (I - L1 H1) Ad`` per tick since). That
-is the state used here; :func:`rig_tick` is tested against the estimator's own code to 1e-9.
-
-The torque path carries the arms' own loops too: eq. 12 also executes the free arm's task-space PD
-(approach, tracking before the grasp) and the base's height and attitude PD, each a double
-integrator under a PD gain once eq. 12 cancels the arm (:func:`pd_loop_radius`). A delay that
-leaves the pendulum's loop stable can leave one of these too lightly damped to settle.
-
-Consequence for the tip age: with no torque delay, the estimation error evolves on
-its own (the input is known, the model is the plant), so the rig loop's eigenvalues do not depend on
-the tip age at all while the buffer covers it (the separation principle, re-filtering being exact in
-the linear model). What limits the age is not the linear loop's stability but the buffer (older
-estimates are dropped; then only ``z1`` corrects the filter, and that loop is unstable) and the guard, which goes
-safe when the filter's predicted theta std (tip estimates ``age`` old) exceeds its bound
-(:func:`tip_age_limit_s`).
+The arms' own loops in the torque path (:func:`pd_loop_radius`) and the tip-age limit the guard
+sets (:func:`tip_age_limit_s`) come with them. The derivations (re-filtering, the separation of
+the tip age) and the measured margins: docs/timing.md, "Latency margin: predicted and measured".
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Model error: the plant's true rig differs from the nominal one the controller, the estimator and the
-tracker's calibration assume (issue 19).
+tracker's calibration assume.
 
 A run's model error is its :class:`~shared.config.RunConfig` setting ``model_error`` (a preset of
 :data:`PRESETS`: the half-widths of uniform draws), times ``model_error_scale``, with any of the
@@ -64,7 +64,7 @@ class ModelErrorSpread:
 CALIBRATED = ModelErrorSpread(
     link_mass_rel=0.05, link_length_m=0.001, encoder_rad=0.5e-3, pendulum_rel=0.03, camera_m=0.001, camera_rad=0.002
 )
-"""A careful lab's residual error (issue 19); the grasp offsets stay as today's (the closing hand's own
+"""A careful lab's residual error; the grasp offsets stay as today's (the closing hand's own
 error, no drawn offset)."""
 
 PRESET_SCALES = {"none": 0.0, "calibrated": 1.0, "rough": 3.0}

@@ -13,6 +13,8 @@ CONTROLLERS: tuple[str, ...] = ("controller", "standby")
 all authority, ``standby`` (``handover up --standby``) runs in shadow beside it on the same inputs. The
 names are identities, not roles: after a swap or a failover ``standby`` commands and ``controller``
 waits (the plant's :class:`~shared.messages.Authority` says who leads)."""
+PRIMARY_CONTROLLER, STANDBY_CONTROLLER = CONTROLLERS
+"""The two controller processes by name: the one that starts with authority, and the one beside it."""
 
 SERVICES: tuple[str, ...] = ("plant", "vision", *CONTROLLERS)
 """Every service process; each declares ``<service>/alive`` and ``<service>/status``."""

@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import json
 import zipfile
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -123,6 +124,34 @@ class ControllerFacts:
         return cls(**{f.name: _meta(d, where, f.name, kinds.get(f.name, int)) for f in fields(cls)})
 
 
+@dataclass(frozen=True)
+class Column:
+    """One per-tick array of the tick table: its ``name`` (the same everywhere: the controller's outputs,
+    its record, the file, the run's arrays), its ``shape`` per tick and its ``unit``."""
+
+    name: str
+    shape: tuple[int, ...]
+    unit: str
+    doc: str
+
+
+TICK_OUTPUTS: tuple[Column, ...] = (
+    Column("tau", (2, 6), "N m", "the joint torques commanded for the next period"),
+    Column("rho", (2,), "1", "the commanded sharing of the stabilising force (sums to 1)"),
+    Column("u_N", (2,), "N", "the controller output per horizontal axis (hand-force convention of eq. 11)"),
+    Column("f_W_hand", (2, 3), "N, world", "each hand's commanded force on the base"),
+    Column("theta_hat", (2,), "rad", "the estimated pendulum tilts [theta_x, theta_y]"),
+    Column("p_W_base_hat", (3,), "m, world", "the estimated base position"),
+    Column("qdd_cmd", (2, 6), "rad/s^2", "the commanded joint accelerations"),
+)
+"""The tick table: the array outputs of one controller tick
+(:class:`~services.controller.controller.ControllerOutputs`), in this order, under these names, in
+every producer and reader (the controller's :class:`~services.controller.tick_record.TickRecord`,
+:class:`ControllerRecord` and its file, :class:`handover.metrics.RunRecord` and its arrays)."""
+OUTPUT_NAMES: tuple[str, ...] = tuple(c.name for c in TICK_OUTPUTS)
+"""The names of :data:`TICK_OUTPUTS`, in order."""
+
+
 TIMING_FIELDS = ("tick", "lateness_us", "compute_us", "joint_age_ms", "tip_age_ms", "overrun")
 
 
@@ -156,9 +185,8 @@ def asdict_shallow(obj: Any) -> dict[str, Any]:
 @dataclass(frozen=True)
 class ControllerRecord:
     """The controller's record (see the module docstring): per computed tick (n rows) its period,
-    time, grip status after it, hand-over phase and the array outputs of
-    :class:`~services.controller.controller.ControllerOutputs`; then its timing log, what it knows
-    of the run, and how it ran."""
+    time, grip status after it, hand-over phase, its outputs (the tick table, :data:`TICK_OUTPUTS`)
+    and its share; then its timing log, what it knows of the run, and how it ran."""
 
     k: np.ndarray
     """(n,) int: the period index of each computed tick."""
@@ -168,20 +196,8 @@ class ControllerRecord:
     """(n, 2) bool: the grip status (arm 1, arm 2) after the tick."""
     phase: np.ndarray
     """(n,) str: the hand-over phase of the tick."""
-    tau: np.ndarray
-    """(n, 2, 6) N m: the joint torques commanded for the next period."""
-    rho: np.ndarray
-    """(n, 2): the sharing of the stabilising force."""
-    u_N: np.ndarray
-    """(n, 2) N: the controller output per horizontal axis."""
-    f_W_hand: np.ndarray
-    """(n, 2, 3) N, world: each hand's commanded force on the base."""
-    theta_hat: np.ndarray
-    """(n, 2) rad: the estimated tilts."""
-    p_W_base_hat: np.ndarray
-    """(n, 3) m, world: the estimated base position."""
-    qdd_cmd: np.ndarray
-    """(n, 2, 6) rad/s^2: the commanded joint accelerations."""
+    outputs: dict[str, np.ndarray]
+    """The tick table: every column of :data:`TICK_OUTPUTS` by its name, (n, *shape)."""
     share: np.ndarray
     """(n,): the share of authority the tick's TorqueCommand held (:mod:`shared.authority`); the
     torques published were ``share * tau`` (``tau`` is the controller's own output)."""
@@ -207,26 +223,34 @@ class ControllerRecord:
         "t_s": (None,),
         "holding": (None, 2),
         "phase": (None,),
-        "tau": (None, 2, 6),
-        "rho": (None, 2),
-        "u_N": (None, 2),
-        "f_W_hand": (None, 2, 3),
-        "theta_hat": (None, 2),
-        "p_W_base_hat": (None, 3),
-        "qdd_cmd": (None, 2, 6),
+        **{c.name: (None, *c.shape) for c in TICK_OUTPUTS},
         "share": (None,),
     }
+    """Every per-tick array of the file, by name: the outputs' under their column names."""
 
     def __post_init__(self) -> None:
-        _check_shapes("ControllerRecord", {n: getattr(self, n) for n in self.SHAPES}, self.SHAPES)
+        if set(self.outputs) != set(OUTPUT_NAMES):
+            raise RecordError(
+                f"ControllerRecord.outputs: expected the columns {OUTPUT_NAMES}, got {tuple(self.outputs)}"
+            )
+        _check_shapes("ControllerRecord", self.arrays(), self.SHAPES)
 
     @property
     def n(self) -> int:
         return int(self.t_s.size)
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every per-tick array by its name in :attr:`SHAPES` (the outputs' under their column names)."""
+        return {n: self.outputs[n] if n in self.outputs else getattr(self, n) for n in self.SHAPES}
+
+    def row(self, i: int) -> SimpleNamespace:
+        """Tick ``i``'s ``phase`` and outputs as attributes (what :meth:`handover.metrics.RunRecord.append`
+        reads of a tick, as of a :class:`~services.controller.controller.ControllerOutputs`)."""
+        return SimpleNamespace(phase=str(self.phase[i]), **{n: self.outputs[n][i] for n in OUTPUT_NAMES})
+
     def save(self, path: str | Path) -> None:
         """The one writer (atomically: see :func:`_write`)."""
-        arrays = {n: getattr(self, n) for n in self.SHAPES}
+        arrays = self.arrays()
         arrays.update({f"timing_{n}": getattr(self.timing, n) for n in TIMING_FIELDS})
         meta = {
             "facts": self.facts.as_dict(),
@@ -251,7 +275,8 @@ class ControllerRecord:
         except ConfigError as exc:
             raise RecordError(f"{where}.run: {exc}") from exc
         return cls(
-            **arrays,
+            **{n: a for n, a in arrays.items() if n not in OUTPUT_NAMES},
+            outputs={n: arrays[n] for n in OUTPUT_NAMES},
             timing=timing,
             facts=ControllerFacts.from_dict(_meta(meta, where, "facts", dict), where),
             mode=_meta(meta, where, "mode", str),
@@ -262,6 +287,77 @@ class ControllerRecord:
             tip_gate=_meta(meta, where, "tip_gate", dict),
             run=run,
         )
+
+
+@dataclass(frozen=True)
+class AuthorityEvent:
+    """One change of authority as the plant's arbiter recorded it (``services/plant/arbiter.py``), carried
+    by its evaluation record (:class:`PlantEvalRecord`) and its status to the summary
+    (:func:`handover.summary.authority_summary`). ``t_sim_s`` (s, sim) and ``k`` when it was decided,
+    ``event`` (:data:`~shared.messages.AUTHORITY_EVENTS`), who leads (``active``, ``active_epoch``) and
+    stands by (``standby``, ``standby_epoch``) from then on and ``reason``; ``kind``
+    (:data:`~shared.authority.CHANGE_KINDS`: ``crash``/``stall`` for a failover, ``swap`` for a swap's
+    begin and end; "" for the others or not recorded). A failover's ``k_missing`` (its first period
+    missing) and ``k_takeover`` (the first the new leader's share 1 was applied, -1: not seen); a swap's
+    ``swap_k0``, ``swap_to``, ``omega`` and ``done_k``; a swap's or a refused swap's ``request_id``.
+    None: not part of this event, or not known (an event a tool heard announced)."""
+
+    t_sim_s: float
+    k: int
+    event: str
+    active: str
+    active_epoch: int
+    standby: str
+    standby_epoch: int
+    reason: str = ""
+    kind: str = ""
+    k_missing: int | None = None
+    k_takeover: int | None = None
+    swap_k0: int | None = None
+    swap_to: str | None = None
+    omega: float | None = None
+    done_k: int | None = None
+    request_id: int | None = None
+
+    _KINDS: ClassVar[dict[str, type]] = {
+        "t_sim_s": float,
+        "k": int,
+        "event": str,
+        "active": str,
+        "active_epoch": int,
+        "standby": str,
+        "standby_epoch": int,
+        "reason": str,
+        "kind": str,
+        "k_missing": int,
+        "k_takeover": int,
+        "swap_k0": int,
+        "swap_to": str,
+        "omega": float,
+        "done_k": int,
+        "request_id": int,
+    }
+
+    def as_dict(self) -> dict[str, Any]:
+        """The event as JSON-able fields, those that are None (and an empty ``kind``) left out: the layout
+        of the plant's status and of the record's ``authority_events``."""
+        d = {n: getattr(self, n) for n in self._KINDS}
+        return {n: v for n, v in d.items() if v is not None and not (n == "kind" and v == "")}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "AuthorityEvent") -> AuthorityEvent:
+        """The event of fields ``d`` (:meth:`as_dict`'s layout); RecordError naming ``where`` and the field
+        when one is missing, unknown or of the wrong type."""
+        unknown = sorted(set(d) - set(cls._KINDS))
+        if unknown:
+            raise RecordError(f"{where}: unknown field(s) {', '.join(unknown)}")
+        names = [f.name for f in fields(cls) if f.default is MISSING or d.get(f.name) is not None]
+        return cls(**{n: _meta(d, where, n, cls._KINDS[n]) for n in names})
+
+    @classmethod
+    def of(cls, e: AuthorityEvent | dict[str, Any], where: str = "AuthorityEvent") -> AuthorityEvent:
+        """``e`` itself, or the event of its fields (:meth:`from_dict`)."""
+        return e if isinstance(e, AuthorityEvent) else cls.from_dict(e, where)
 
 
 @dataclass(frozen=True)
@@ -276,8 +372,8 @@ class PlantEvalRecord:
     controller of :data:`~shared.processes.CONTROLLERS` in order (controller, standby; NaN: the pair of k
     was never applied); per period (n, 2, 6): ``tau_applied``, the torques of that pair (N m, the sum of
     the obeyed controllers' commands; NaN: never applied); ``authority_events``: the plant's authority events
-    (:attr:`services.plant.arbiter.Arbiter.events`: t_sim_s, k, event, active, active_epoch, standby,
-    standby_epoch, reason, and for a failover k_missing and k_takeover). A file written before these
+    (:class:`AuthorityEvent`; given as the arbiter's entries, :attr:`services.plant.arbiter.Arbiter.events`,
+    or as events). A file written before these
     existed loads with ``shares`` and ``tau_applied`` all NaN and no events."""
 
     qacc_meas: np.ndarray
@@ -293,7 +389,7 @@ class PlantEvalRecord:
     step_work_us: np.ndarray
     shares: np.ndarray
     tau_applied: np.ndarray
-    authority_events: tuple[dict[str, Any], ...] = ()
+    authority_events: tuple[AuthorityEvent, ...] = ()
 
     PERIOD_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
         "qacc_meas": (None, 2, 6),
@@ -315,12 +411,17 @@ class PlantEvalRecord:
     def __post_init__(self) -> None:
         for shapes in (self.PERIOD_SHAPES, self.STEP_SHAPES):
             _check_shapes("PlantEvalRecord", {n: np.asarray(getattr(self, n)) for n in shapes}, shapes)
+        events = tuple(
+            AuthorityEvent.of(e, f"PlantEvalRecord.authority_events[{i}]") for i, e in enumerate(self.authority_events)
+        )
+        object.__setattr__(self, "authority_events", events)  # the arbiter's entries, typed
 
     def save(self, path: str | Path) -> None:
         """The one writer (atomically)."""
         arrays = {n: np.asarray(getattr(self, n)) for n in (*self.PERIOD_SHAPES, *self.STEP_SHAPES)}
         meta = {n: float(getattr(self, n)) for n in self.SCALARS}
-        _write(path, "PlantEvalRecord", arrays, {**meta, "authority_events": list(self.authority_events)})
+        events = [e.as_dict() for e in self.authority_events]
+        _write(path, "PlantEvalRecord", arrays, {**meta, "authority_events": events})
 
     @classmethod
     def load(cls, path: str | Path) -> PlantEvalRecord:
@@ -329,7 +430,7 @@ class PlantEvalRecord:
         required = [n for n in (*cls.PERIOD_SHAPES, *cls.STEP_SHAPES) if n not in optional]
         arrays, meta = _read(path, "PlantEvalRecord", required, optional=optional)
         where = f"{path}: PlantEvalRecord"
-        for name in optional:  # a file of before issue 20
+        for name in optional:  # a file of before the standby
             if name not in arrays:
                 arrays[name] = np.full((arrays["qacc_meas"].shape[0], *cls.PERIOD_SHAPES[name][1:]), np.nan)
         events = meta.get("authority_events", [])
@@ -337,4 +438,5 @@ class PlantEvalRecord:
             raise RecordError(f"{where}.authority_events: expected a list of objects, got {events!r:.80}")
         # JSON has no NaN by the standard, but Python's json writes and reads it
         scalars = {n: _meta(meta, where, n, float) for n in cls.SCALARS}
-        return cls(**arrays, **scalars, authority_events=tuple(events))
+        typed = tuple(AuthorityEvent.from_dict(e, f"{where}.authority_events[{i}]") for i, e in enumerate(events))
+        return cls(**arrays, **scalars, authority_events=typed)

@@ -258,6 +258,21 @@ class Percentiles:
         return {"n": self.n, "p50": self.p50, "p99": self.p99, "p99.9": self.p999, "max": self.max, "mean": self.mean}
 
 
+def deadline_misses(
+    lateness_us: np.ndarray, compute_us: np.ndarray, overrun: np.ndarray, period_s: float, lockstep: bool = False
+) -> np.ndarray:
+    """Which ticks of a controller's timing record (:class:`TimingLog`, (n,) each) missed their deadline,
+    (n,) bool: in real time, a tick whose torques went out more than one period ``period_s`` after its
+    release (``lateness_us + compute_us``: release to wake-up to torques out, on the controller's clock)
+    or that the controller flagged as an ``overrun`` (the same test on its ns clock); in ``lockstep``
+    none (the plant waits for every period's torques: there is no deadline). The one definition of the
+    ``handover up`` summary and the timing report."""
+    flagged = np.asarray(overrun, dtype=bool)
+    if lockstep:
+        return np.zeros(flagged.shape, dtype=bool)
+    return flagged | (np.asarray(lateness_us, dtype=np.float64) + np.asarray(compute_us) > period_s * 1e6)
+
+
 def percentiles(values: np.ndarray) -> Percentiles:
     """Percentiles of a 1-D array (NaN figures when empty)."""
     v = np.asarray(values, dtype=np.float64)
@@ -389,7 +404,7 @@ def shorten_gil_switch_interval(interval_s: float = GIL_SWITCH_INTERVAL_S) -> fl
 STOP_PRIORITY = 90
 """SCHED_FIFO priority of a supervisor's stopping path: above every service (vision 60, plant 70,
 controller 80), so a busy real-time child on a starved CPU can never keep its supervisor from
-stopping it (issue 16: ``handover up`` under ``taskset -c 0`` never returned)."""
+stopping it (on one CPU, ``taskset -c 0``, a supervisor at normal priority never got to)."""
 
 
 class AboveServices:

@@ -200,7 +200,7 @@ class Presence:
 
     Answered from a snapshot: the query callback never computes the status itself (on a starved
     host the computation, under the GIL the service's busy loop holds, outlasted the querier's
-    timeout: ``error reply Timeout``, issue 16). A thread of its own computes a snapshot when a
+    timeout: ``error reply Timeout``). A thread of its own computes a snapshot when a
     query asks for one; the query waits at most :data:`STATUS_FRESH_WAIT_S` for it and is answered
     with it, or with the last snapshot (``status_age_s`` says how old) when it is late. A query before
     any snapshot was computed waits for the first (at most :data:`FIRST_STATUS_WAIT_S`).
@@ -292,7 +292,12 @@ class Presence:
             return
         self.late_answers += not fresh
         age = f', "status_age_s": {time.monotonic() - t_s:.3f}}}'
-        query.reply(self.status_key, payload[:-1] + age, encoding=zenoh.Encoding.APPLICATION_JSON)
+        query.reply(
+            self.status_key,
+            payload[:-1] + age,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            **qos_options(keys.row("status")),
+        )
 
     def undeclare(self) -> None:
         """Withdraw the token first (peers see the service gone), then the queryable; the snapshot
@@ -361,7 +366,7 @@ class AliveWatcher:
 
 def query_status(session: zenoh.Session, service: str, rig: str, timeout_s: float = 2.0) -> dict[str, Any]:
     """Ask ``service``'s status queryable; raises MessageError if there is no (valid) answer."""
-    for reply in session.get(keys.status_key(service, rig), timeout=timeout_s):
+    for reply in session.get(keys.status_key(service, rig), timeout=timeout_s, **qos_options(keys.row("status"))):
         result = reply.result
         if isinstance(result, zenoh.ReplyError):
             raise MessageError(f"status of {service}: error reply {result.payload.to_string()}")
@@ -383,18 +388,22 @@ def row_encoding(row: keys.KeyRow) -> zenoh.Encoding:
 
 
 def declare_publisher(
-    session: zenoh.Session,
-    key_expr: str,
-    *,
-    express: bool = True,
-    block: bool = False,
-    encoding: zenoh.Encoding | None = None,
+    session: zenoh.Session, key_expr: str, row: keys.KeyRow, *, lockstep: bool = False
 ) -> zenoh.Publisher:
-    """A reliable publisher; ``express`` sends each put at once instead of batching (control keys);
-    ``block`` waits for queue space instead of dropping when the link is congested (lockstep, events);
-    ``encoding`` is declared on every put (what a generic subscriber reads in ``sample.encoding``)."""
-    cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DEFAULT
-    return session.declare_publisher(key_expr, express=express, congestion_control=cc, encoding=encoding)
+    """A reliable publisher on ``key_expr`` with the QoS of wiring row ``row`` (:class:`shared.keys.Qos`:
+    congestion control, priority, express; every row's congestion control is block in ``lockstep``)
+    and its encoding (:func:`row_encoding`, what a generic subscriber reads in ``sample.encoding``)."""
+    return session.declare_publisher(key_expr, encoding=row_encoding(row), **qos_options(row, lockstep))
+
+
+def qos_options(row: keys.KeyRow, lockstep: bool = False) -> dict[str, Any]:
+    """The ``congestion_control``, ``priority`` and ``express`` arguments of a put, get or reply on
+    ``row`` (:class:`shared.keys.Qos`; block for every row in ``lockstep``)."""
+    return {
+        "congestion_control": getattr(zenoh.CongestionControl, row.qos.congestion(lockstep)),
+        "priority": getattr(zenoh.Priority, row.qos.priority),
+        "express": row.qos.express,
+    }
 
 
 def has_subscribers(publisher: zenoh.Publisher) -> bool:
@@ -409,16 +418,18 @@ class Ports:
     ``publisher(name, arm=)`` and ``subscribe(name, inbox, arm=)`` refuse (ConfigError) a key
     whose row does not name ``process`` as its publisher or among its subscribers, so the table
     in :mod:`shared.keys` is what the code does, not a description of it. Every publisher declares
-    its row's encoding (:func:`row_encoding`: ``application/msgpack;handover.<Type>/<schema>``), so a
-    generic subscriber can tell what each key carries. ``declared()`` lists
+    its row's QoS (:class:`shared.keys.Qos`; block for every row with ``lockstep``) and encoding
+    (:func:`row_encoding`: ``application/msgpack;handover.<Type>/<schema>``), so a generic subscriber
+    can tell what each key carries. ``declared()`` lists
     what was declared (the services report it in their status, and a test holds it against the
     table). ``undeclare()`` withdraws everything.
     """
 
-    def __init__(self, session: zenoh.Session, process: str, rig: str) -> None:
+    def __init__(self, session: zenoh.Session, process: str, rig: str, *, lockstep: bool = False) -> None:
         self.session = session
         self.process = process
         self.rig = rig
+        self.lockstep = lockstep
         self._pubs: list[tuple[str, str, zenoh.Publisher]] = []
         self._subs: list[tuple[str, str, zenoh.Subscriber]] = []
 
@@ -432,15 +443,13 @@ class Ports:
             )
         return row
 
-    def publisher(
-        self, name: str, arm: Arm | None = None, *, express: bool = True, block: bool = False
-    ) -> zenoh.Publisher:
-        """Declare the publisher of row ``name`` with the row's encoding (:func:`row_encoding`; see
-        :func:`declare_publisher` for the QoS flags). A per-controller row's key is this process's own
+    def publisher(self, name: str, arm: Arm | None = None) -> zenoh.Publisher:
+        """Declare the publisher of row ``name`` with the row's QoS and encoding (:func:`declare_publisher`;
+        block in a ``lockstep`` run). A per-controller row's key is this process's own
         (``standby/arm1/torque_cmd`` for ``standby``)."""
         row = self._row(name, "publisher")
         key_expr = keys.key(name, self.rig, arm=arm, controller=self.process if row.per_controller else None)
-        pub = declare_publisher(self.session, key_expr, express=express, block=block, encoding=row_encoding(row))
+        pub = declare_publisher(self.session, key_expr, row, lockstep=self.lockstep)
         self._pubs.append((name, key_expr, pub))
         return pub
 
@@ -462,6 +471,15 @@ class Ports:
         )
         sub = self.session.declare_subscriber(key_expr, callback)
         self._subs.append((name, key_expr, sub))
+        return sub
+
+    def watch_alive(self, service: str, callback: Callable[[zenoh.Sample], None]) -> zenoh.Subscriber:
+        """Subscribe ``callback`` to ``service``'s liveliness token (row ``alive``): a PUT for a token
+        there (also one declared before this call: ``history``), a DELETE when it is withdrawn."""
+        self._row("alive", "subscriber")
+        key_expr = keys.alive_key(service, self.rig)
+        sub = self.session.liveliness().declare_subscriber(key_expr, callback, history=True)
+        self._subs.append(("alive", key_expr, sub))
         return sub
 
     def declared(self) -> dict[str, list[str]]:

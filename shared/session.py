@@ -9,28 +9,13 @@ Layering, later wins: embedded default (or ``--config`` file instead of it), the
 ``--mode``/``--connect``/``--listen`` (each replaces the corresponding list), then
 ``--lowlatency``, then every ``--cfg`` in order, then the multicast scouting switch.
 
-Embedded default topology, no router, loopback only, multicast scouting off:
-every service listens on a well-known loopback port ``port_base + offset``
-(plant +0, vision +1, controller +2; a standby controller +3, dialled by nobody:
-:data:`STANDBY_PORT_OFFSET`) and connects to the ports of the others; a
-tool (test harness, recorder, bench) listens on an ephemeral port and connects to
-all three. Connections to a service that is not up yet are retried in the
-background (every 0.1 s, backing off to 0.5 s), so the services can start in any
-order; a service's session opens without waiting for them (``await_peers``), a
-tool's waits up to 500 ms. Tests pick a free block of ports and pass ``--port-base``.
-
-Low-latency transport (``transport/unicast/lowlatency``) needs QoS off and does
-not fragment: a message larger than one batch (64 KiB) is dropped silently, so a
-320x240 camera frame never arrives over a low-latency link. Zenoh negotiates it
-per link (both ends must ask), so the embedded default enables it for the plant
-and the controller only: their link (joint states, torques) is low-latency, every
-link to vision or a tool stays a normal transport. Measured by
-``bench/bench_zenoh.py --parts pingpong`` (see the README). A process whose keys carry
-camera frames (vision publishes them, a recorder or any tool may subscribe to them) is
-refused at start-up when it asks for low-latency, by any route (``--lowlatency``,
-``--config``, ``--cfg``): :func:`check_frame_transport`. With both ends of every frame link
-refused, no frame link can be low-latency (a peer brokering frames for a tool connected only
-to it has that tool at the link's other end).
+Embedded default topology, no router, loopback only, multicast scouting off: every service
+listens on ``port_base + offset`` (plant +0, vision +1, controller +2, a standby controller +3:
+:data:`STANDBY_PORT_OFFSET`) and connects to the others, retried in the background; a tool listens
+on an ephemeral port and connects to all. Low-latency transport is on for the plant-controller link
+only, and refused for a process whose keys carry camera frames (:func:`check_frame_transport`: a
+low-latency link drops every message above one 64 KiB batch). The reasons and the measurements:
+docs/configuration.md.
 """
 
 from __future__ import annotations
@@ -49,13 +34,14 @@ import zenoh
 from shared import keys as _keys
 from shared.errors import ConfigError
 from shared.keys import DEFAULT_RIG_NAME
+from shared.processes import PRIMARY_CONTROLLER, STANDBY_CONTROLLER
 
 DEFAULT_PORT_BASE = 7447
 """Loopback port of the plant; vision and controller use the next two."""
 
 LOOPBACK_HOST = "127.0.0.1"
 
-SERVICE_PORT_OFFSET: dict[str, int] = {"plant": 0, "vision": 1, "controller": 2}
+SERVICE_PORT_OFFSET: dict[str, int] = {"plant": 0, "vision": 1, PRIMARY_CONTROLLER: 2}
 """Offset of each service's listening port from the port base."""
 
 STANDBY_PORT_OFFSET = 3
@@ -63,7 +49,7 @@ STANDBY_PORT_OFFSET = 3
 ``handover up --standby``): it connects to the three services' ports; they do not dial it (most runs
 have no standby), the link it opens serves both ways, and the others learn its port by gossip."""
 
-LOWLATENCY_SERVICES: frozenset[str] = frozenset({"plant", "controller", "standby"})
+LOWLATENCY_SERVICES: frozenset[str] = frozenset({"plant", PRIMARY_CONTROLLER, STANDBY_CONTROLLER})
 """Services whose embedded default asks for the low-latency transport (see module docstring)."""
 
 SHARED_MEMORY_OFF = "transport/shared_memory/enabled:false"
@@ -89,7 +75,7 @@ class Endpoints:
 def service_endpoint(service: str, port_base: int = DEFAULT_PORT_BASE, host: str = LOOPBACK_HOST) -> str:
     """The well-known ``tcp/<host>:<port>`` endpoint ``service`` listens on (the standby's:
     :data:`STANDBY_PORT_OFFSET`)."""
-    offset = STANDBY_PORT_OFFSET if service == "standby" else SERVICE_PORT_OFFSET.get(service)
+    offset = STANDBY_PORT_OFFSET if service == STANDBY_CONTROLLER else SERVICE_PORT_OFFSET.get(service)
     if offset is None:
         raise ConfigError(f"unknown service {service!r}; known: {', '.join(SERVICE_PORT_OFFSET)}, standby")
     return f"tcp/{host}:{port_base + offset}"

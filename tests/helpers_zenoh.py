@@ -34,14 +34,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
 from shared import keys
 from shared.messages import JointState
 from shared.service_io import Presence
 from shared.session import add_session_arguments, config_from_args, free_port_block, make_config  # noqa: F401
+
+ROOT = Path(__file__).resolve().parents[1]
 
 PROCESS_STOP_TIMEOUT_S = 10.0
 """SIGTERM grace before SIGKILL when a test stops a process."""

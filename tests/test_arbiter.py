@@ -5,14 +5,18 @@ missing leader command, a demoted controller's rejoin, a restart, and a forger's
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
-from services.plant.arbiter import MINOR_MISSED_PERIODS, Arbiter
+from services.plant.arbiter import Arbiter
 from shared.arms import ARMS, Arm
-from shared.authority import SHARE_TOLERANCE, share_of, swap_schedule
+from shared.authority import SHARE_TOLERANCE, share_of
 from shared.config import DEFAULTS
 from shared.messages import Authority, GripCommand, TorqueCommand
+
+pytestmark = pytest.mark.unit
 
 T = DEFAULTS.period_s
 MS = 1_000_000
@@ -154,22 +158,48 @@ def _swap(rig: Rig, to: str = "standby") -> None:
     assert rig.arb.request_swap(rig.k - 1, rig.k * T, to, OMEGA, request_id=4) == ""
 
 
+def _dbf_shares(i: int) -> tuple[float, float]:
+    """``(sigma_from, sigma_to)`` of the 2x2 flow ``H0 = diag(1, 0)``, ``N = diag(0, 1)``, ``Omega_12 =
+    OMEGA`` after ``i`` periods of 3 ms, in closed form (not the stepped flow under test): ``H = v v^T``
+    with ``v = (cos phi, sin phi)`` gives ``phi' = OMEGA + sin(2 phi) / 2``, ``phi(0) = 0``, so
+    ``tan phi = (r tan(r t / 2 + atan(1 / r)) - 1) / a`` (``a = 2 OMEGA``, ``r = sqrt(a^2 - 1)``) and
+    ``sigma_to = sin^2 phi``, until ``phi = pi / 2``."""
+    a = 2.0 * OMEGA
+    r = math.sqrt(a * a - 1.0)
+    x = r * (i * 0.003) / 2.0 + math.atan(1.0 / r)
+    if x >= math.pi / 2.0:
+        return 0.0, 1.0
+    tan_phi = (r * math.tan(x) - 1.0) / a
+    to = tan_phi**2 / (1.0 + tan_phi**2)
+    return 1.0 - to, to
+
+
 def test_a_swap_follows_the_schedule_with_complete_blends_summing_to_1_until_swap_done():
+    """The shares against the flow's closed form (to 1e-5: the Lie midpoint step's error is 2e-6 at 3 ms),
+    the swap done at the 97th period (the first whose outgoing share is below 1e-3), then (0, 1)."""
+    assert T == 0.003 and OMEGA == 5.0
+    assert _dbf_shares(96)[0] > 1.1e-3 and _dbf_shares(97)[0] < 0.9e-3
+    assert _dbf_shares(50) == pytest.approx((0.4879, 0.5121), abs=1e-4)  # mid-swap: both hold about half
     rig = _started()
     _swap(rig)
     a = rig.arb.now
-    k0, done_k = rig.k + 1, swap_schedule(rig.k + 1, OMEGA, T).done_k
+    k0 = rig.k + 1
+    done_k = k0 + 97
     assert (a.event, a.swap_k0, a.swap_to, a.omega, a.request_id) == ("swap", k0, "standby", OMEGA, 4)
     assert rig.arb.events[-1]["done_k"] == done_k and rig.asked == [("controller", "standby")]
-    sched = swap_schedule(k0, OMEGA, T)
+    mid = 0
     while rig.k < done_k + 3:
         k = rig.k
         b = rig.period({"controller": A, "standby": B}, {"controller": 1.0, "standby": 3.0})
         assert b is not None and b.k == k
-        want = sched.shares(k)
-        assert b.shares == pytest.approx(want, abs=1e-15) and abs(sum(b.shares) - 1.0) <= SHARE_TOLERANCE
-        np.testing.assert_allclose(b.tau[0], np.full(6, want[0] * 1.0 + want[1] * 3.0), rtol=1e-12)
-    assert sched.shares(k0 + 1)[1] > 0.0  # the standby took a part from k0 + 1
+        want = (1.0, 0.0) if k <= k0 else (0.0, 1.0) if k >= done_k else _dbf_shares(k - k0)
+        assert b.shares == pytest.approx(want, abs=1e-5) and abs(sum(b.shares) - 1.0) <= SHARE_TOLERANCE
+        if k >= done_k or k <= k0:
+            assert b.shares == want  # exactly: one controller alone
+        np.testing.assert_allclose(b.tau[0], np.full(6, b.shares[0] * 1.0 + b.shares[1] * 3.0), rtol=1e-12)
+        np.testing.assert_allclose(b.tau[0], np.full(6, want[0] * 1.0 + want[1] * 3.0), atol=1e-4)
+        mid += 0.1 < b.shares[1] < 0.9
+    assert mid > 40  # a blend, not a switch: ~half the swap's 97 periods with both above 10 %
     a = rig.arb.now
     assert (a.active, a.active_epoch, a.standby, a.standby_epoch, a.swap_k0) == ("standby", B, "controller", A, -1)
     assert [e["event"] for e in rig.arb.events] == ["start", "swap", "swap_done"]
@@ -220,46 +250,50 @@ def test_a_swap_is_refused_without_a_standby_in_step_under_way_or_certified():
     assert [e["event"] for e in rig.arb.events].count("swap_refused") == 3
 
 
-def test_failover_when_the_leaders_command_is_missing_and_takeover_within_2_periods():
+def test_a_gone_leader_fails_over_at_its_first_missing_period_and_the_standby_takes_over_in_1():
+    """The crash path: the controller's liveliness token is lost (its process exited); its first missing
+    period fails it over (kind crash), though a stall would be ridden through for 10 periods (30 ms)."""
     rig = _started()
     for _ in range(3):
         rig.period({"controller": A, "standby": B})
     k_missing = rig.k
-    assert rig.period({"standby": B}) is None  # the controller died: its command of k is missing
-    assert rig.arb.now.event == "start"  # one missing period is a late tick, not yet a failover
-    assert rig.period({"standby": B}) is None  # and of k + 1: it is gone
+    assert rig.arb.gone("controller")  # the service heard its token's DELETE
+    assert rig.period({"standby": B}) is None  # its command of k is missing: at the end of k, the failover
     a = rig.arb.now
-    assert (a.event, a.k, a.active, a.active_epoch, a.standby) == ("failover", k_missing + 2, "standby", B, "")
+    assert (a.event, a.k, a.active, a.active_epoch, a.standby) == ("failover", k_missing + 1, "standby", B, "")
+    assert a.reason.startswith("crash: controller's process is gone")
     ev = rig.arb.events[-1]
-    assert ev["k_missing"] == k_missing and ev["k_takeover"] == -1
-    # the new leader computes k + 2 with share 1 (it learnt before the readings of t_{k+2})
-    assert rig.share("standby", B, k_missing + 2) == 1.0 and rig.share("standby", B, k_missing + 1) == 0.0
+    assert (ev["kind"], ev["k_missing"], ev["k_takeover"]) == ("crash", k_missing, -1)
+    # the new leader computes k + 1 with share 1 (it learnt before the readings of t_{k+1})
+    assert rig.share("standby", B, k_missing + 1) == 1.0 and rig.share("standby", B, k_missing) == 0.0
     b = rig.period({"standby": B}, {"standby": 7.0})
-    assert b is not None and b.k == k_missing + 2 and b.shares == (0.0, 1.0) and b.tau[0][0] == 7.0
-    assert ev["k_takeover"] == k_missing + 2
+    assert b is not None and b.k == k_missing + 1 and b.shares == (0.0, 1.0) and b.tau[0][0] == 7.0
+    assert ev["k_takeover"] - ev["k_missing"] == 1  # within the 3 periods asked of a crash
 
 
 def test_failover_during_a_swap_gives_all_authority_to_the_party_that_is_in():
     rig = _mid_swap(10)
     k = rig.k
     assert rig.arb.expected_share("standby", B, k) < 0.5  # the incoming one is the smaller party yet
-    for _ in range(MINOR_MISSED_PERIODS - 1):  # it stalls mid-swap: the leader's blend is held meanwhile
-        rig.period({"controller": A})
-        assert rig.arb.now.event == "swap"
-    rig.period({"controller": A})
+    held = rig.held
+    for _ in range(9):  # it stalls mid-swap 9 periods (27 ms): ridden through, the last complete blend held
+        assert rig.period({"controller": A}) is None
+        assert rig.arb.now.event == "swap" and rig.held == held
+    rig.period({"controller": A})  # the 10th missing period (30 ms): the same ride-through as a leader's
     a = rig.arb.now
     assert (a.event, a.active, a.swap_k0, a.standby) == ("failover", "controller", -1, "")
+    assert rig.arb.events[-1]["kind"] == "stall" and a.reason.startswith("stall: standby late 30 ms")
     b = rig.period({"controller": A})
     assert b is not None and b.shares == (1.0, 0.0)
-    assert rig.arb.events[-1]["k_takeover"] == k + MINOR_MISSED_PERIODS
+    assert rig.arb.events[-1]["k_takeover"] == k + 10
 
 
 def test_a_demoted_controller_is_refused_with_share_1_then_rejoins_with_share_0():
     rig = _started()
     rig.period({"controller": A, "standby": B})
-    rig.period({"standby": B})  # the controller stopped (SIGSTOP): two periods missing, failover
-    rig.period({"standby": B})
-    rig.period({"standby": B})
+    for _ in range(11):  # the controller stopped (SIGSTOP): 10 periods missing (30 ms), failover
+        rig.period({"standby": B})
+    assert rig.arb.now.event == "failover"
     k = rig.k
     # continued, it still thinks it leads: its share-1 commands are refused and never applied
     assert all(r.startswith("controller was demoted by a failover") for r in rig.send("controller", A, k, 9.0, 1.0))
@@ -300,7 +334,198 @@ def test_share_of_the_history_judges_late_commands_by_the_authority_of_their_per
     rig.period({"controller": A, "standby": B})
     rig.period({"standby": B})
     k = rig.k
-    rig.period({"standby": B})  # failover at the end of k (missing since k - 1): from k + 1 the standby leads
+    rig.arb.gone("controller")
+    rig.period({"standby": B})  # failover at the end of k (gone, missing since k - 1): from k + 1 the standby leads
     auth = rig.arb.in_force(k)
     assert share_of(auth, "controller", A, k, T) == 1.0 and rig.share("controller", A, k + 1) == 0.0
     assert rig.share("standby", B, k) == 0.0 and rig.share("standby", B, k + 1) == 1.0
+
+
+# --- gone or late: the ride-through, the crash path, hysteresis ------------------------------------------
+
+
+def _failovers(rig: Rig) -> list[dict]:
+    return [e for e in rig.arb.events if e["event"] == "failover"]
+
+
+def _stall(rig: Rig, senders: dict[str, int], periods: int) -> int:
+    """``periods`` periods in which only ``senders`` send (the other is stalled); the failovers they made."""
+    before = len(_failovers(rig))
+    for _ in range(periods):
+        rig.period(senders)
+    return len(_failovers(rig)) - before
+
+
+def test_a_late_leader_is_ridden_through_for_30_ms_then_fails_over_once_as_a_stall():
+    """A stall of 27 ms (9 periods of 3 ms) is ridden through: no failover, the plant holds the last
+    complete blend and applies the leader's pairs again when they come. One of 33 ms (11 periods) fails
+    over exactly once, at the 10th missing period (30 ms), kind stall."""
+    rig = _started()
+    both = {"controller": A, "standby": B}
+    rig.period(both)
+    held = rig.held
+    for _ in range(9):
+        assert rig.period({"standby": B}) is None  # nothing newer to apply: the held pair stays
+    assert rig.held == held and rig.arb.now.event == "start" and not _failovers(rig)
+    b = rig.period(both)  # back after 27 ms
+    assert b is not None and b.shares == (1.0, 0.0) and rig.arb.now.active == "controller"
+    k_missing = rig.k
+    assert _stall(rig, {"standby": B}, 9) == 0  # 27 ms of the second stall: still ridden through
+    assert _stall(rig, {"standby": B}, 1) == 1  # the 10th missing period: 30 ms
+    assert _stall(rig, {"standby": B}, 1) == 0  # the 11th: the standby leads, nothing more changes
+    (fo,) = _failovers(rig)
+    assert (fo["kind"], fo["k_missing"], fo["k"], fo["active"]) == ("stall", k_missing, k_missing + 10, "standby")
+    assert fo["reason"].startswith("stall: controller late 30 ms")
+    assert fo["k_takeover"] - fo["k_missing"] == 10  # the standby's first share-1 pair, of period k_missing + 10
+
+
+def test_a_crash_is_failed_over_within_3_periods_even_in_the_middle_of_a_ride_through():
+    """A leader late 5 periods (15 ms, ridden through) whose liveliness token is then lost fails over at
+    the next period's end, kind crash, not 5 periods later; and a gone standby is never failed over to."""
+    rig = _started()
+    rig.period({"controller": A, "standby": B})
+    k_missing = rig.k
+    assert _stall(rig, {"standby": B}, 5) == 0
+    rig.arb.gone("controller")
+    assert _stall(rig, {"standby": B}, 1) == 1
+    (fo,) = _failovers(rig)
+    assert (fo["kind"], fo["k_missing"], fo["k"]) == ("crash", k_missing, k_missing + 6)
+    rig.period({"standby": B})
+    assert fo["k_takeover"] == k_missing + 6  # 1 period after the decision
+    # the other way: the standby's commands are in but its process is gone: a stalled leader stays
+    rig = _started()
+    rig.period({"controller": A, "standby": B})
+    rig.arb.gone("standby")
+    assert _stall(rig, {"standby": B}, 14) == 0  # (its last heartbeats, still arriving after the DELETE)
+    assert rig.arb.now.active == "controller" and rig.arb.now.event == "start"
+
+
+def test_no_failover_to_a_standby_that_is_itself_silent():
+    """The leader stalls 45 ms while the standby is silent too for the first 36 ms: no failover while
+    neither is in (the plant holds the last blend); the standby's first heartbeat after makes one."""
+    rig = _started()
+    rig.period({"controller": A, "standby": B})
+    assert _stall(rig, {}, 12) == 0  # 12 periods (36 ms) of neither: past the 30 ms ride-through
+    assert rig.arb.now.event == "start" and rig.arb.now.active == "controller"
+    assert _stall(rig, {"standby": B}, 1) == 1  # the standby's heartbeat of the 13th period is in
+    assert rig.arb.now.active == "standby" and _failovers(rig)[0]["kind"] == "stall"
+
+
+def test_a_complete_blend_whose_shares_do_not_sum_to_1_is_never_applied_and_counted():
+    """Mid-swap, each party's share 0.9e-9 above the plant's own: each is within the 1e-9 a command may
+    be off (admitted), but the blend sums to 1 + 1.8e-9, more than 1e-9 from 1: not applied (no split
+    brain), counted as ``sum``; the next period's correct pair is applied."""
+    rig = _mid_swap(20)
+    k = rig.k
+    s_from, s_to = rig.share("controller", A, k), rig.share("standby", B, k)
+    assert 0.0 < s_to < s_from < 1.0 and abs(s_from + s_to - 1.0) <= 1e-12
+    assert rig.send("controller", A, k, share=s_from + 0.9e-9) == ["", ""]
+    assert rig.send("standby", B, k, share=s_to + 0.9e-9) == ["", ""]
+    held = rig.held
+    assert rig.apply() is None and rig.held == held  # complete, but 1.8e-9 over: refused
+    assert rig.arb.refused["sum"] == 1 and sum(rig.arb.refused.values()) == 1
+    rig.arb.end_of_period(k, (k + 1) * T)
+    rig.k += 1
+    b = rig.period({"controller": A, "standby": B})
+    assert b is not None and b.k == k + 1 and abs(sum(b.shares) - 1.0) <= 1e-9
+    assert rig.arb.refused["sum"] == 1
+
+
+def _leaders(rig: Rig) -> list[tuple[int, str]]:
+    """``(k, active)`` at every change of who leads."""
+    return [(e["k"], e["active"]) for e in rig.arb.events if e["event"] in ("start", "failover", "swap_done")]
+
+
+def test_alternating_stalls_of_both_never_flap_authority_within_the_2_s_hysteresis_window():
+    """The controller stalls 36 ms (12 periods, past the 30 ms ride-through): one failover to the
+    standby. Then, within 2 s (667 periods), the two stall in turn for 36, 45 and 54 ms (12, 15 and 18
+    periods): the new leader's stalls are ridden through up to 2 x 30 = 60 ms, so authority never goes
+    back (no controller -> standby -> controller) and no stall makes more than one change. After the
+    window, an ordinary 36 ms stall fails the standby over again."""
+    rig = _started()
+    both = {"controller": A, "standby": B}
+    rig.period(both)
+    assert _stall(rig, {"standby": B}, 12) == 1
+    k_failover = _failovers(rig)[0]["k"]
+    rig.period(both)  # the controller is back: share 0, it rejoins as the standby
+    assert rig.arb.now.event == "rejoin" and rig.arb.now.standby == "controller"
+    for periods in (12, 15, 18, 12, 18):
+        assert _stall(rig, {"controller": A}, periods) <= 1  # the new leader (standby) stalls
+        rig.period(both)
+        assert _stall(rig, {"standby": B}, periods) <= 1  # the old one (now the standby) stalls
+        rig.period(both)
+    assert rig.k < k_failover + 667  # all of it inside the window
+    assert len(_failovers(rig)) == 1 and rig.arb.now.active == "standby"
+    assert [name for _, name in _leaders(rig)] == ["controller", "standby"]  # never back
+    while rig.k < k_failover + 667:
+        rig.period(both)
+    assert _stall(rig, {"controller": A}, 12) == 1  # outside the window: 30 ms again
+    assert _failovers(rig)[-1]["active"] == "controller" and _failovers(rig)[-1]["kind"] == "stall"
+
+
+def test_hysteresis_holds_the_new_leaders_stall_only_to_60_ms_and_never_a_crash():
+    """Within the window the new leader is failed over for a stall of 63 ms (21 periods) at its 20th
+    missing period (60 ms: twice the ride-through), and for a crash at once."""
+    rig = _started()
+    both = {"controller": A, "standby": B}
+    rig.period(both)
+    assert _stall(rig, {"standby": B}, 10) == 1
+    rig.period(both)  # the controller rejoins
+    k_missing = rig.k
+    assert _stall(rig, {"controller": A}, 19) == 0  # 57 ms: held
+    assert _stall(rig, {"controller": A}, 1) == 1  # 60 ms
+    fo = _failovers(rig)[-1]
+    assert (fo["kind"], fo["k_missing"], fo["active"]) == ("stall", k_missing, "controller")
+    assert fo["reason"].startswith("stall: standby late 60 ms")
+    rig.period(both)  # the standby rejoins; the controller leads by a failover now
+    rig.arb.gone("controller")
+    k_missing = rig.k
+    assert _stall(rig, {"standby": B}, 1) == 1  # gone: at its first missing period, window or not
+    fo = _failovers(rig)[-1]
+    assert (fo["kind"], fo["k_missing"], fo["active"]) == ("crash", k_missing, "standby")
+
+
+def test_a_standby_marked_gone_is_failed_over_to_again_once_its_token_is_back_or_it_restarted():
+    """A standby whose token was lost (a partition past the lease) is never failed over to; its token back
+    (same process), a stall of the leader of 10 periods (30 ms) fails over to it. A standby marked gone that
+    restarts (another epoch after 120 ms of silence, share 0) is rebound unmarked: failed over to likewise."""
+    rig = _started()
+    both = {"controller": A, "standby": B}
+    rig.period(both)
+    assert rig.arb.gone("standby")
+    assert _stall(rig, {"standby": B}, 14) == 0  # its commands come, but its token is gone: not failed over to
+    rig.period(both)
+    assert rig.arb.alive("standby") and not rig.arb.alive("standby")  # cleared once
+    assert _stall(rig, {"standby": B}, 10) == 1 and rig.arb.now.active == "standby"
+    # the restart: gone, then 40 periods (120 ms) of silence, then a new epoch with share 0
+    rig = _started()
+    rig.period(both)
+    assert rig.arb.gone("standby")
+    for _ in range(40):
+        rig.period({"controller": A})
+    assert rig.arb.now.active == "controller" and not _failovers(rig)
+    c = 0xC
+    rig.period({"controller": A, "standby": c})
+    assert rig.arb.now.event == "restart" and rig.arb.slots["standby"].epoch == c
+    assert _stall(rig, {"standby": c}, 10) == 1
+    (fo,) = _failovers(rig)
+    assert (fo["kind"], fo["active"], fo["active_epoch"]) == ("stall", "standby", c)
+
+
+def test_an_outgoing_controllers_misses_at_the_swaps_end_are_not_counted_against_it_later():
+    """The controller (outgoing) misses the swap's last 8 periods, then stands by; later it takes over by
+    a failover and stalls at once: it is held the full 2 x 30 ms (20 periods) of the hysteresis, not 20 - 8."""
+    rig = _mid_swap(90)  # the swap of 97 periods is done at the end of its 96th
+    both = {"controller": A, "standby": B}
+    missed = 0
+    while rig.arb.now.event != "swap_done":
+        rig.period({"standby": B})
+        missed += 1
+    assert missed == 8 and not _failovers(rig) and rig.arb.now.active == "standby"
+    for _ in range(5):
+        rig.period(both)
+    assert _stall(rig, {"controller": A}, 10) == 1  # the standby stalls 30 ms: the controller takes over
+    # and stalls from its first period as the leader; the standby's share-0 commands rejoin meanwhile
+    assert _stall(rig, {"standby": B}, 19) == 0  # 57 ms: held (a stale count of 8 would fail it at 36 ms)
+    assert rig.arb.now.event == "rejoin"
+    assert _stall(rig, {"standby": B}, 1) == 1  # 60 ms

@@ -4,33 +4,19 @@ figures; nothing here times anything."""
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
+import bench_speed as bs  # bench/ is on pythonpath (pyproject.toml), as the scripts see each other
+import bench_zenoh as bz
 import numpy as np
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-
-
-def _load(name: str):
-    if str(BENCH) not in sys.path:
-        sys.path.insert(0, str(BENCH))  # bench_zenoh imports bench_speed as the script would
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-bs = _load("bench_speed")
-bz = _load("bench_zenoh")
-
 
 # ------------------------------------------------------------------------------ bench_speed
 
 
+@pytest.mark.unit
 def test_stats_us_are_numpy_percentiles_in_us():
     rng = np.random.default_rng(3)
     ns = rng.integers(1_000, 900_000, size=1001).tolist()
@@ -42,6 +28,7 @@ def test_stats_us_are_numpy_percentiles_in_us():
     assert bs.stats_us([5000]) == {"median": 5.0, "p90": 5.0, "p99": 5.0, "n": 1}
 
 
+@pytest.mark.unit
 def test_ratio_and_median():
     assert bs.ratio(3.0, 2.0) == 1.5
     assert bs.ratio(None, 2.0) is None and bs.ratio(1.0, None) is None and bs.ratio(1.0, 0.0) is None
@@ -50,11 +37,13 @@ def test_ratio_and_median():
     assert bs.median([None]) is None
 
 
+@pytest.mark.unit
 def test_abab_order_alternates_old_first():
     assert bs.abab_order(2) == ["old", "new", "old", "new"]
     assert bs.abab_order(1) == ["old", "new"]
 
 
+@pytest.mark.unit
 def test_agreement_within_and_beyond_the_tolerance():
     old = {
         "completed": True,
@@ -75,6 +64,7 @@ def test_agreement_within_and_beyond_the_tolerance():
     assert missing["tip_updates"]["agree"] is None
 
 
+@pytest.mark.unit
 def test_pooled_takes_one_side_and_says_why_it_is_missing():
     children = [
         {
@@ -90,6 +80,7 @@ def test_pooled_takes_one_side_and_says_why_it_is_missing():
     assert bs.pooled(children, "new", "Camera.degrade") == ([], "not measured")
 
 
+@pytest.mark.unit
 def test_timings_skip_a_step_whose_api_raises_and_keep_the_rest():
     tm = bs.Timings()
     calls = []
@@ -109,6 +100,7 @@ def test_timings_skip_a_step_whose_api_raises_and_keep_the_rest():
     assert res["C"] == {"cpu_ns": []}
 
 
+@pytest.mark.unit
 def test_figures_ratios_and_targets_from_children():
     def child(side, loop_cpu, step_ns):
         summary = {
@@ -149,18 +141,21 @@ def test_figures_ratios_and_targets_from_children():
 # ------------------------------------------------------------------------------ bench_zenoh
 
 
+@pytest.mark.unit
 def test_parse_stat_with_spaces_and_parentheses_in_the_command():
     # fields 3.. after the command: state, ppid (4), ..., starttime (22)
     text = "4242 (a (weird) name) S 17 4242 4242 0 -1 4194560 " + " ".join(["0"] * 12) + " 987654 123 456"
     assert bz.parse_stat(text) == (17, 987654)
 
 
+@pytest.mark.unit
 def test_descendants_walks_the_whole_tree_below_the_root():
     table = {1: (0, 1), 10: (1, 5), 11: (10, 6), 12: (11, 7), 13: (10, 8), 20: (1, 9)}
     assert bz.descendants(table, 10) == {(11, 6), (12, 7), (13, 8)}
     assert bz.descendants(table, 12) == set()
 
 
+@pytest.mark.live
 def test_descendants_of_this_process_in_the_real_proc_table():
     child = subprocess.Popen(
         [
@@ -182,6 +177,7 @@ def test_descendants_of_this_process_in_the_real_proc_table():
     assert not Path(f"/proc/{grandchild}").exists()  # killed, and reaped by the child
 
 
+@pytest.mark.live
 def test_stop_stragglers_kills_one_that_ignores_sigterm(monkeypatch):
     monkeypatch.setattr(bz, "STRAGGLER_GRACE_S", 0.5)
     p = subprocess.Popen(
@@ -201,12 +197,14 @@ def test_stop_stragglers_kills_one_that_ignores_sigterm(monkeypatch):
     assert bz.stop_stragglers({(p.pid, start)}) == []  # gone (or the pid reused: another start time)
 
 
+@pytest.mark.unit
 def test_last_json_line_skips_log_lines():
     text = 'WARNING something\n{"completed": true, "camera_fps": 59.8}\nnot json {\n{broken\n'
     assert bz.last_json_line(text) == {"completed": True, "camera_fps": 59.8}
     assert bz.last_json_line("no summary\n") is None
 
 
+@pytest.mark.unit
 def test_up_figures_misses_per_1000_ticks_and_missing_fields():
     s = {
         "completed": True,
@@ -224,6 +222,7 @@ def test_up_figures_misses_per_1000_ticks_and_missing_fields():
     assert empty["completed"] is False and empty["misses_per_1k_ticks"] is None and empty["camera_fps"] is None
 
 
+@pytest.mark.unit
 def test_targets_16_judge_each_figure_of_the_parts_that_ran():
     results = {
         "cpus0": {
@@ -250,6 +249,7 @@ def test_targets_16_judge_each_figure_of_the_parts_that_ran():
     assert bz.judge(False, True, "==") is False and bz.judge(8.0, 8.0, ">=") is True
 
 
+@pytest.mark.unit
 def test_select_parts_from_the_issue_flags():
     parse = bz.build_parser().parse_args
     assert bz.select_parts(parse(["--cpus", "0", "--busy", "2"])) == ["cpus0", "busy2"]

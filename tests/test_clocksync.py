@@ -5,24 +5,20 @@ namespace, would have it), and the controller's own deadline, which never reads 
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
 from handover.live.harness import loop_summary
-from services.controller.service import _RealtimeLoop
+from services.controller.realtime import RealtimeLoop
 from services.plant.looptiming import LoopTiming
 from shared.arms import Arm
 from shared.clocksync import ClockOffset, round_trip
 from shared.config import DEFAULTS
 from shared.messages import TorqueCommand
-from shared.rt import TimingLog
+
+pytestmark = pytest.mark.unit
 
 OFFSETS_NS = (100_000_000_000, -100_000_000_000)
 """The issue's experiment: the controller's CLOCK_MONOTONIC 100 s ahead of, or behind, the plant's."""
@@ -161,14 +157,17 @@ def test_controller_deadline_is_one_period_after_the_release_on_its_clock():
     whose torques leave within one period of the release is in time, one later is an overrun.
     (With a real +-100 s clock offset: tests/test_rig_clocks.py.)"""
     period_ns = round(DEFAULTS.period_s * 1e9)
-    node = SimpleNamespace(release_q=None, cfg=SimpleNamespace(run=DEFAULTS), overruns=0, timing=TimingLog(100))
-    loop = _RealtimeLoop(node)
+    node = SimpleNamespace(release_q=None, cfg=SimpleNamespace(run=DEFAULTS))
+    loop = RealtimeLoop(node)
     here = 8_000_000_000_000  # the controller's clock
+    got = []
     for k, (lateness, compute) in enumerate([(20_000, 600_000), (15_000, 2_900_000), (200_000, 2_900_000)]):
         r_ns = here + k * period_ns
         loop.wake_ns = r_ns + lateness
         loop.joint_age_ns = lateness
-        loop.book(k, r_ns, loop.wake_ns + compute, -1)
-    assert node.overruns == 1 and node.timing.overrun[:3].tolist() == [False, False, True]
-    assert node.timing.joint_age_ms[:3].tolist() == pytest.approx([0.02, 0.015, 0.2])
-    assert node.timing.lateness_us[:3].tolist() == pytest.approx([20.0, 15.0, 200.0])
+        got.append(loop.timing(r_ns, loop.wake_ns + compute, -1))
+    lateness_us, compute_us, joint_age_ms, tip_age_ms, overran = (list(c) for c in zip(*got))
+    assert overran == [False, False, True] and tip_age_ms == [-1.0] * 3
+    assert joint_age_ms == pytest.approx([0.02, 0.015, 0.2])
+    assert lateness_us == pytest.approx([20.0, 15.0, 200.0])
+    assert compute_us == pytest.approx([600.0, 2900.0, 2900.0])

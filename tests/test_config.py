@@ -13,6 +13,8 @@ from shared import config, keys
 from shared.config import DEFAULTS, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 
+pytestmark = pytest.mark.unit
+
 
 def _parse(argv: list[str], consumer: str | None = None) -> RunConfig:
     p = argparse.ArgumentParser()
@@ -107,7 +109,8 @@ def test_derived_quantities_follow_the_period():
     assert DEFAULTS.scenario_spec.max_duration_s == 40.0
 
 
-def test_readme_shows_the_settings_of_the_code():
-    """The README's settings table is ``config.markdown_table()`` verbatim (regenerate it when a field changes)."""
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert config.markdown_table() in readme
+def test_the_docs_show_the_settings_of_the_code():
+    """docs/configuration.md's settings table is ``config.markdown_table()`` verbatim (when a field changes,
+    paste ``python -c 'from shared import config; print(config.markdown_table())'`` over it)."""
+    page = (Path(__file__).resolve().parents[1] / "docs" / "configuration.md").read_text()
+    assert config.markdown_table() in page

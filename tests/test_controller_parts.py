@@ -9,6 +9,8 @@ import pytest
 from services.controller.estimator import EstimatorConfig, TipDelayEstimator, zoh
 from shared.pendulum import printed_plant
 
+pytestmark = pytest.mark.unit
+
 T_S = 0.003
 
 
@@ -123,10 +125,10 @@ def test_estimator_predicts_over_skipped_periods():
 
 
 def test_torque_encoder_gives_the_generic_encode_bytes():
-    """The service's TorqueEncoder packs what TorqueCommand(...).encode() packs, byte for byte."""
-    from services.controller.service import TorqueEncoder
+    """The TorqueEncoder (shared/packers.py) packs what TorqueCommand(...).encode() packs, byte for byte."""
     from shared.arms import ARMS
     from shared.messages import TorqueCommand
+    from shared.packers import TorqueEncoder
 
     tau = np.random.default_rng(1).normal(size=(2, 6)) * 30.0
     for seq, t_s, k, t_recv in ((0, 0.0, 0, 0), (17, 0.051, 17, 123456789012)):
@@ -142,8 +144,8 @@ def test_torque_encoder_gives_the_generic_encode_bytes():
 
 
 def test_message_packer_gives_the_generic_encode_bytes_of_a_controller_state():
-    from services.controller.service import MessagePacker
     from shared.messages import ControllerState
+    from shared.packers import MessagePacker
 
     rng = np.random.default_rng(3)
     fields = dict(

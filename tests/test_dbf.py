@@ -20,6 +20,8 @@ from shared.dbf import (
 )
 from shared.errors import ConfigError
 
+pytestmark = pytest.mark.unit
+
 DT = paper.CONTROL_PERIOD_S
 
 

@@ -25,6 +25,8 @@ from shared.design import (
 from shared.errors import DesignError
 from shared.pendulum import LinearPlant, printed_plant
 
+pytestmark = pytest.mark.unit
+
 T = paper.CONTROL_PERIOD_S
 
 

@@ -12,7 +12,8 @@ Each term is checked by a route the code under test does not take:
 
 The hand twist is read from MuJoCo's ``mj_objectVelocity`` rather than from a Jacobian.
 The arm models are the controller's (``setup.build_arm_models``), at seeded random states
-around the rig's initial configuration.
+around the rig's initial configuration, inside every joint's range by :data:`LIMIT_MARGIN_RAD` so that
+MuJoCo adds no joint-limit force (no constraint row: eq. 12 models none).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from services.controller.build import build_arm_models
 from shared import rig
 from shared.arms import ARMS, Arm
 
+pytestmark = pytest.mark.unit
+
 N_STATES = 5
 H_S = 1e-5
 """Central-difference step (s): truncation ~ H^2 |d3V/dt3|, rounding ~ 1e-16 |V| / H ~ 1e-11."""
@@ -36,6 +39,10 @@ DYN_RTOL = 1e-9
 DYN_ATOL = 1e-9
 """Eq. 12 against MuJoCo's dynamics (N m, rad/s^2): the same rigid-body model, so only rounding
 differs (measured below 1e-14)."""
+LIMIT_MARGIN_RAD = 0.05
+"""How far inside its range (rad) every sampled joint stays: arm 2's wrist (joint 5, 1.49 rad at the start,
+limit 1.745 rad) is within the +-0.3 rad of the samples, and beyond the limit MuJoCo's joint-limit
+constraint adds a force that eq. 12 does not model."""
 
 
 @pytest.fixture(scope="module")
@@ -52,15 +59,19 @@ def q_initial() -> dict[Arm, np.ndarray]:
 
 
 def _eq12_at_states(arm: ArmModel, q0: np.ndarray, seed: int):
-    """Eq. 12 of ``arm`` at N_STATES seeded states around ``q0`` (6,): joints +-0.3 rad and
-    +-1 rad/s, hand acceleration +-2 m/s^2 and rad/s^2, wrench +-10 N and +-1 N m (world frame).
+    """Eq. 12 of ``arm`` at N_STATES seeded states around ``q0`` (6,): joints +-0.3 rad (within their
+    ranges less :data:`LIMIT_MARGIN_RAD`) and +-1 rad/s, hand acceleration +-2 m/s^2 and rad/s^2, wrench
+    +-10 N and +-1 N m (world frame).
 
     Yields ``(q, qd, a_hand, w_hand, qdd, tau)`` after ``arm.update(q, qd)``, with ``qdd`` and
     ``tau`` the outputs :meth:`ArmModel.torque` filled.
     """
     rng = np.random.default_rng(seed)
+    lo, hi = arm.model.jnt_range.T
+    assert arm.model.jnt_limited.all() and np.all(hi - lo > 1.5)  # every joint limited, ranges of 3.5-9.3 rad
     for _ in range(N_STATES):
-        q = q0 + rng.uniform(-0.3, 0.3, 6)
+        q = rng.uniform(np.maximum(q0 - 0.3, lo + LIMIT_MARGIN_RAD), np.minimum(q0 + 0.3, hi - LIMIT_MARGIN_RAD))
+        assert np.all((lo + 0.049 < q) & (q < hi - 0.049)), "a joint sampled within 0.05 rad of its limit"
         qd = rng.uniform(-1.0, 1.0, 6)
         a_hand = rng.uniform(-2.0, 2.0, 6)
         w_hand = np.concatenate([rng.uniform(-10.0, 10.0, 3), rng.uniform(-1.0, 1.0, 3)])
@@ -136,12 +147,14 @@ def test_eq12_torque_is_mujoco_inverse_dynamics_with_the_object_reaction_on_the_
         _put_reaction_on_hand_body(m, d, arm_id, q, w_hand)
         d.qpos[:], d.qvel[:], d.ctrl[:], d.qfrc_applied[:] = q, qd, 0.0, 0.0
         mujoco.mj_forward(m, d)
+        assert d.nefc == 0  # no joint limit (nor contact) adds a constraint force
         qfrc_reaction = d.qfrc_smooth - d.qfrc_passive + d.qfrc_bias
         assert np.linalg.norm(qfrc_reaction) > 0.1  # the wrench term is not trivially zero
 
         # mj_inverse: M qacc + qfrc_bias - qfrc_passive, the joint force all sources must supply.
         d.qacc[:] = qdd
         mujoco.mj_inverse(m, d)
+        assert d.nefc == 0
         np.testing.assert_allclose(tau + qfrc_reaction, d.qfrc_inverse, rtol=DYN_RTOL, atol=DYN_ATOL)
 
 
@@ -158,6 +171,7 @@ def test_eq12_torque_on_the_motors_with_the_reaction_on_the_hand_gives_qdd_in_mu
         _put_reaction_on_hand_body(m, d, arm_id, q, w_hand)
         d.qpos[:], d.qvel[:], d.ctrl[:], d.qfrc_applied[:] = q, qd, tau, 0.0
         mujoco.mj_forward(m, d)
+        assert d.nefc == 0 and not d.qfrc_constraint.any()  # no joint-limit row: MuJoCo adds no force
         np.testing.assert_allclose(d.qacc, qdd, rtol=DYN_RTOL, atol=DYN_ATOL)
 
 
@@ -171,5 +185,6 @@ def test_joint_space_torque_without_a_wrench_is_mujoco_inverse_dynamics(arms, q_
         tau = arm.torque(a_hand, qdd_out=qdd)
         d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, qdd
         mujoco.mj_inverse(arm.model, d)
+        assert d.nefc == 0
         np.testing.assert_allclose(tau, d.qfrc_inverse, rtol=DYN_RTOL, atol=DYN_ATOL)
         np.testing.assert_allclose(arm.joint_space_torque(qdd), d.qfrc_inverse, rtol=DYN_RTOL, atol=DYN_ATOL)

@@ -11,26 +11,16 @@ innovation gate, the guard's for-good faults) come first: they need no processes
 
 from __future__ import annotations
 
-import io
-import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from helpers_zenoh import free_port_block, unique_rig
+from builders import INTERNAL_FORCE_BOUND_N, run_up
 
 from handover.live import up
 from handover.live.faults import Fault, FaultInjector
 from handover.live.supervisor import ChildExited, Supervisor
-from handover.progress import Progress
 from services.controller.build import build_controller, controller_config
 from services.controller.guard import InputGuard
 from services.controller.tips import SEQ_WINDOW, TipGate
@@ -38,14 +28,25 @@ from shared.config import RunConfig
 from shared.errors import ConfigError, MessageError
 from shared.messages import TipEstimate
 
-INTERNAL_FORCE_BOUND_N = 4.0
-"""The paper's bound, held through every fault below."""
 T_FAULT_S = 5.0
+SHOWN = (
+    "end",
+    "completed",
+    "fallen",
+    "max_internal_force_N",
+    "max_abs_theta_rad",
+    "safe_state_events",
+    "last_fault",
+    "plant_watchdog_events",
+    "faults",
+)
+"""The summary's fields a failing run shows."""
 
 
 # ----- unit tests ---------------------------------------------------------------------------------
 
 
+@pytest.mark.unit
 def test_fault_specs_parse_and_bad_ones_say_what_to_fix():
     assert Fault.parse("pause:vision@6+0.15") == Fault("pause", "vision", 6.0, 0.15)
     assert Fault.parse("kill:controller@5").spec == "kill:controller@5"
@@ -61,6 +62,7 @@ def test_fault_specs_parse_and_bad_ones_say_what_to_fix():
             Fault.parse(bad)
 
 
+@pytest.mark.live
 def test_restart_is_a_new_process_and_never_seen_as_an_exit(tmp_path):
     """A child restarted from a thread that then ends lives on (the death signal follows the
     thread that started a child; the supervisor's spawner thread lives until stop_all)."""
@@ -83,6 +85,7 @@ def test_restart_is_a_new_process_and_never_seen_as_an_exit(tmp_path):
             procs.check()
 
 
+@pytest.mark.live
 def test_injector_runs_each_fault_once_at_its_sim_time_and_resumes_what_it_paused(tmp_path):
     t_sim = [0.0]
     with Supervisor(tmp_path) as procs:
@@ -113,6 +116,7 @@ def _tip(seq: int, t: float, epoch: int = 7) -> TipEstimate:
     )
 
 
+@pytest.mark.unit
 def test_tip_gate_binds_a_vision_run_and_refuses_intruders_replays_and_the_future():
     gate = TipGate(restart_silence_s=0.8)
     ms = 1_000_000
@@ -140,6 +144,7 @@ def test_tip_gate_binds_a_vision_run_and_refuses_intruders_replays_and_the_futur
         gate.check(_tip(3, 1.01, epoch=7), 910 * ms, 1.01)
 
 
+@pytest.mark.unit
 def test_tip_gate_refuses_a_capture_time_that_went_back_and_takes_an_equal_one():
     """Of the bound run, a next ``seq`` whose capture time is before the newest one's is a replay
     (refused, counted in ``rejected_tip_order``, and the newest kept); one captured at the same time is
@@ -155,6 +160,7 @@ def test_tip_gate_refuses_a_capture_time_that_went_back_and_takes_an_equal_one()
     assert gate.counts()["rejected_tip_order"] == 1 and (gate.seq, gate.t_capture_s) == (2, 0.117)
 
 
+@pytest.mark.unit
 def test_estimator_gate_refuses_a_tip_far_from_its_prediction_once_converged():
     from shared.rig import DEFAULT_PARAMS
     from shared.scenario import scenario
@@ -178,6 +184,7 @@ def test_estimator_gate_refuses_a_tip_far_from_its_prediction_once_converged():
     assert est.max_innovation_sigmas < est.config.tip_gate_sigmas
 
 
+@pytest.mark.unit
 def test_guard_faults_for_good_are_a_restart_a_grip_or_a_failed_recovery():
     g = InputGuard(0.05, 0.8)
     g.check(0.0, 0.0, True)
@@ -194,36 +201,12 @@ def test_guard_faults_for_good_are_a_restart_a_grip_or_a_failed_recovery():
 
 
 def _run(tmp_path, fault: str, max_duration_s: float) -> dict:
-    got = up.run_up(
-        up.UpConfig(
-            RunConfig(max_duration_s=max_duration_s),
-            port_base=free_port_block(3),
-            rig=unique_rig(),
-            out_dir=tmp_path,
-            faults=(Fault.parse(fault),),
-        ),
-        progress=Progress("handover up", stream=io.StringIO()),
-    )
-    print(
-        {
-            k: got.get(k)
-            for k in (
-                "end",
-                "completed",
-                "fallen",
-                "max_internal_force_N",
-                "max_abs_theta_rad",
-                "safe_state_events",
-                "last_fault",
-                "plant_watchdog_events",
-                "faults",
-            )
-        }
-    )
+    got = run_up(tmp_path, RunConfig(max_duration_s=max_duration_s), (fault,), shown=SHOWN)
     assert [d["fault"] for d in got["faults"] if d["done"]] == [fault], got["faults"]
     return got
 
 
+@pytest.mark.live
 def test_vision_paused_150_ms_is_ridden_through(tmp_path):
     got = _run(tmp_path, f"pause:vision@{T_FAULT_S:g}+0.15", 6.5)
     assert got["end"] == "scenario time budget exceeded"
@@ -231,6 +214,7 @@ def test_vision_paused_150_ms_is_ridden_through(tmp_path):
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N and not got["fallen"]
 
 
+@pytest.mark.live
 def test_vision_paused_1500_ms_goes_safe_and_aborts_without_a_push(tmp_path):
     """Blind for 1.5 s, the held pendulum falls: either before vision is back (the run ends fallen
     under the watchdog's hold) or, when vision's first estimates show the tilt, the controller
@@ -244,6 +228,7 @@ def test_vision_paused_1500_ms_goes_safe_and_aborts_without_a_push(tmp_path):
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
 
 
+@pytest.mark.live
 def test_controller_killed_ends_the_run_saying_so_with_the_arms_held(tmp_path):
     got = _run(tmp_path, f"kill:controller@{T_FAULT_S:g}", 8.0)
     assert got["end"].startswith("controller killed by SIGKILL"), got["end"]
@@ -251,12 +236,14 @@ def test_controller_killed_ends_the_run_saying_so_with_the_arms_held(tmp_path):
     assert got["completed"] is False
 
 
+@pytest.mark.live
 def test_plant_restarted_is_a_new_epoch_and_the_controller_aborts(tmp_path):
     got = _run(tmp_path, f"restart:plant@{T_FAULT_S:g}", 8.0)
     assert got["end"].startswith("controller aborted the run: plant restarted: new epoch"), got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
 
 
+@pytest.mark.live
 def test_a_service_dying_before_the_faults_start_ends_the_run_with_its_reason(tmp_path, monkeypatch):
     """The injector starts once every service is alive; a controller that exits during start-up ends
     the run with its exit, and the summary lists no fault done (it once raised UnboundLocalError instead)."""
@@ -268,26 +255,18 @@ def test_a_service_dying_before_the_faults_start_ends_the_run_with_its_reason(tm
         return cmds
 
     monkeypatch.setattr(up, "service_commands", commands)
-    got = up.run_up(
-        up.UpConfig(
-            RunConfig(max_duration_s=2.0),
-            port_base=free_port_block(3),
-            rig=unique_rig(),
-            out_dir=tmp_path,
-            faults=(Fault.parse("kill:controller@1"),),
-        ),
-        progress=Progress("handover up", stream=io.StringIO()),
-    )
+    got = run_up(tmp_path, RunConfig(max_duration_s=2.0), ("kill:controller@1",))
     assert got["end"].startswith("controller exited with code 4"), got["end"]
     assert got["faults"] == [] and got["completed"] is False
 
 
+@pytest.mark.live
 def test_a_child_that_ignores_sigterm_leaves_its_stacks_then_is_killed(tmp_path, monkeypatch):
     """A hung shutdown is diagnosable: after the grace the supervisor sends SIGQUIT (the services dump
     every thread's stack on it, handover/commands/_service.py), then SIGKILL."""
-    import handover.live.supervisor as supervisor
+    import handover.process
 
-    monkeypatch.setattr(supervisor, "STOP_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(handover.process, "STOP_TIMEOUT_S", 0.5)
     script = (
         "import faulthandler, signal, sys, time\n"
         "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"

@@ -23,6 +23,8 @@ from shared import rig
 from shared.arms import ARMS
 from shared.config import DEFAULTS, RunConfig
 
+pytestmark = pytest.mark.unit
+
 RESTARTED = "plant restarted: arm1's period index went back from 40 to 0; restart the controller"
 
 

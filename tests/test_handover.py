@@ -1,6 +1,7 @@
 """The whole hand-over in one process (issue: two-arm rig), stopped and moving, and the baselines.
 
-Each full run takes 15-40 s on this machine; every scenario runs once per session (module fixtures).
+Each full run takes 5-15 s on this machine; every scenario runs once per session (the stopped and moving
+runs are tests/conftest.py's ``default_run`` and ``moving_run``, the baselines module fixtures).
 """
 
 from __future__ import annotations
@@ -9,35 +10,46 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from builders import INTERNAL_FORCE_BOUND_N
 
 from handover.metrics import internal_force
-from handover.sim import SimConfig, run
-from handover.tools.mcap_io import write_run
+from handover.sim import SimConfig, SimResult, run
+from handover.tools.mcap.writer import write_run
 from shared import paper
 from shared.config import DEFAULTS, RunConfig
+
+# on one xdist worker with tests/test_swap_sim.py: both read the session's default_run (tests/conftest.py)
+pytestmark = [pytest.mark.inprocess, pytest.mark.xdist_group("default_run")]
 
 THETA_BOUND_RAD = 0.1
 """The pendulum never leaves +-0.1 rad (5.7 deg); the initial disturbance is 0.02 rad."""
 
 
-def _run(tmp_path_factory, scenario_name: str, switching: str) -> tuple[dict, dict]:
+def _written(tmp_path_factory, result: SimResult, scenario_name: str, switching: str) -> tuple[dict, dict]:
+    """The run's summary and its arrays as ``handover simulate --out`` writes them (run.npz)."""
     out = tmp_path_factory.mktemp(f"{scenario_name}-{switching}")
     config = RunConfig(scenario=scenario_name, switching=switching)
-    result = run(SimConfig(config))
     write_run(out, result.arrays, result.summary, config)
-    summary = result.summary
-    arrays = dict(np.load(out / "run.npz"))
-    return summary, arrays
+    return result.summary, dict(np.load(out / "run.npz"))
+
+
+def _run(tmp_path_factory, scenario_name: str, switching: str) -> tuple[dict, dict]:
+    return _written(
+        tmp_path_factory,
+        run(SimConfig(RunConfig(scenario=scenario_name, switching=switching))),
+        scenario_name,
+        switching,
+    )
 
 
 @pytest.fixture(scope="module")
-def dbf_stopped(tmp_path_factory):
-    return _run(tmp_path_factory, "stopped", "dbf")
+def dbf_stopped(tmp_path_factory, default_run):
+    return _written(tmp_path_factory, default_run, "stopped", "dbf")  # the session's run (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")
-def dbf_moving(tmp_path_factory):
-    return _run(tmp_path_factory, "moving", "dbf")
+def dbf_moving(tmp_path_factory, moving_run):
+    return _written(tmp_path_factory, moving_run, "moving", "dbf")
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +68,7 @@ def test_dbf_hand_over_completes_with_the_papers_internal_force(which, request):
     assert summary["completed"], summary
     assert summary["max_abs_theta_rad"] < THETA_BOUND_RAD
     # §4.3: "The internal force that occurred during hand over operation is less than 4 [N]"
-    assert summary["max_internal_force_N"] < paper.INTERNAL_FORCE_BOUND_N
+    assert summary["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
     # the phases ran in the paper's order: (i) one arm, (ii) both, (iii) the other arm
     order = [
         "stabilise_1",
@@ -120,7 +132,7 @@ def test_reliable_design_applies_twice_the_input_and_squeezes_the_base(dbf_stopp
     assert rel["completed"]
     both = a["holding"].all(axis=1)
     # §1: each independent controller applies its full output: about twice the required input
-    commanded = np.linalg.norm(a["f_cmd_N"][both, :, :2].sum(axis=1), axis=1)
+    commanded = np.linalg.norm(a["f_W_hand"][both, :, :2].sum(axis=1), axis=1)
     required = np.linalg.norm(a["u_N"][both], axis=1)
     active = required > 0.05
     assert np.median(commanded[active] / required[active]) == pytest.approx(2.0, rel=0.1)

@@ -37,6 +37,7 @@ def loop(request, estimator) -> margin.RigLoop:
     return margin.rig_loop(DESIGNS[request.param](), estimator.L1, H_Z1, estimator.L2, CAMERA_EVERY)
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("d, m", [(0, 0), (3, 7), (1, 13)])
 def test_rig_tick_is_the_controllers_estimator_and_K(estimator, d, m):
     """The model's tick reproduces the controller's own TipDelayEstimator (re-filtering at the capture
@@ -93,6 +94,7 @@ def margin_xk_after_first(K, x0, est_reset_theta, C):
     return K.BK @ y  # xk starts at 0
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("name", sorted(DESIGNS))
 def test_delay_margin_agrees_with_the_eigenvalue_count(name):
     """The frequency-domain delay margin of the paper's loop, in periods, bounds the delays whose sampled
@@ -110,6 +112,7 @@ def test_delay_margin_agrees_with_the_eigenvalue_count(name):
     assert abs(L(np.exp(1j * dm.crossover_rad_s * T_S))) == pytest.approx(1.0, abs=1e-3)
 
 
+@pytest.mark.unit
 def test_paper_loop_without_delay_is_the_design_modules_closed_loop():
     for make in DESIGNS.values():
         K = make()
@@ -117,11 +120,13 @@ def test_paper_loop_without_delay_is_the_design_modules_closed_loop():
         assert margin.paper_loop_radius(margin.one_input(printed_plant()), K, 0) == pytest.approx(r0, abs=1e-9)
 
 
+@pytest.mark.unit
 def test_rig_loop_is_stable_without_delay_and_unstable_with_a_long_one(loop):
     assert margin.rig_spectral_radius(loop, 0, 7) < 1.0
     assert margin.rig_spectral_radius(loop, 25, 7) > 1.0
 
 
+@pytest.mark.unit
 def test_the_tip_age_does_not_move_the_rig_loops_eigenvalues(loop):
     """Separation: re-filtering is exact in the linear model, so the loop's spectral radius is the same
     for any tip age the buffer covers (the on-time loop's); without any tip estimate the z1-only filter
@@ -132,6 +137,7 @@ def test_the_tip_age_does_not_move_the_rig_loops_eigenvalues(loop):
     assert margin.rig_spectral_radius(loop, 0, 7, tips=False) > 1.0
 
 
+@pytest.mark.unit
 def test_tip_age_limit_from_a_synthetic_table():
     std = np.array([0.01, 0.01, 0.02, 0.02, 0.03, 0.04])
     # camera every 2 ticks: latency m ticks sees ages m and m + 1; ok up to age 3 (0.02)
@@ -141,6 +147,7 @@ def test_tip_age_limit_from_a_synthetic_table():
         margin.tip_age_limit_s(std, 0.005, 10.0, 1.0, 2)
 
 
+@pytest.mark.unit
 def test_tip_age_limit_of_the_controllers_guard(estimator):
     limit = margin.tip_age_limit_s(estimator.theta_std_rad, THETA_STD_MAX_RAD, 0.8, T_S, CAMERA_EVERY)
     m = round(limit / T_S)
@@ -149,6 +156,7 @@ def test_tip_age_limit_of_the_controllers_guard(estimator):
     assert 0.5 < limit < 0.7  # the guard's docstring: ~600 ms of ride-through
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("limit", [-3, 0, 4, 15, 16, 39, 40, 60])
 @pytest.mark.parametrize("start", [0, 15, 40])
 def test_largest_passing_finds_the_limit_and_calls_each_value_once(limit, start):
@@ -164,11 +172,13 @@ def test_largest_passing_finds_the_limit_and_calls_each_value_once(limit, start)
     assert len(calls) == len(set(calls)) == len(r.trials) <= 12
 
 
+@pytest.mark.unit
 def test_largest_passing_costs_two_runs_when_the_prediction_is_right():
     r = margin.largest_passing(lambda n: n <= 15, 15, 0, 40)
     assert r.largest == 15 and [n for n, _ in r.trials] == [15, 16]
 
 
+@pytest.mark.unit
 def test_largest_passing_stops_at_the_resolution():
     r = margin.largest_passing(lambda n: n <= 100, 15, 0, 200, step=10, resolution=5)
     passed = [n for n, ok in r.trials if ok]
@@ -176,6 +186,7 @@ def test_largest_passing_stops_at_the_resolution():
     assert r.largest == max(passed) and 0 <= min(failed) - r.largest <= 5 and r.largest <= 100
 
 
+@pytest.mark.unit
 def test_the_tip_buffer_covers_the_guards_oldest_tip_estimate():
     """The controller's buffer keeps every estimate up to tip_stale_s old (the oldest the guard accepts):
     one tip_stale_s old is applied, one a period older than the buffer is dropped and counted."""
@@ -204,12 +215,14 @@ def test_the_tip_buffer_covers_the_guards_oldest_tip_estimate():
     assert controller_config(RunConfig(), longer).estimator.buffer_len == 1000
 
 
+@pytest.mark.unit
 def test_a_tip_latency_beyond_the_guards_age_limit_is_refused():
     with pytest.raises(ConfigError, match="tip_latency_s .* must be below tip_stale_s .*raise tip_stale_s"):
         RunConfig(tip_latency_s=0.8)
     assert RunConfig(tip_latency_s=0.79).tip_latency_s == 0.79
 
 
+@pytest.mark.unit
 def test_the_torque_delay_line_applies_the_command_of_d_periods_ago():
     line = sim.TorqueDelayLine(2)
     applied = [line.push(T_S * k, np.full((2, 6), float(k))) for k in range(6)]
@@ -219,6 +232,7 @@ def test_the_torque_delay_line_applies_the_command_of_d_periods_ago():
         sim.SimConfig(torque_delay_periods=-1)
 
 
+@pytest.mark.inprocess
 def test_the_issues_190_ms_tip_latency_is_applied_not_dropped():
     """The issue's case: tip estimates 190 ms old were older than the 192 ms buffer (63 ticks back) and
     all dropped, silently, and the pendulum fell within a second. Now they are applied, none dropped,
@@ -228,6 +242,7 @@ def test_the_issues_190_ms_tip_latency_is_applied_not_dropped():
     assert summary["fallen"] is False and summary["max_abs_theta_rad"] < 0.1
 
 
+@pytest.mark.unit
 def test_the_free_arms_pd_loop_has_the_continuous_delay_margin_roughly():
     """The free arm's task-space PD (400 1/s^2, 40 1/s) through eq. 12 = I: a double integrator whose
     continuous delay margin is PM / w_c = 76.4 deg / 41.2 rad/s = 32.4 ms = 10.8 periods; sampled with
@@ -237,6 +252,7 @@ def test_the_free_arms_pd_loop_has_the_continuous_delay_margin_roughly():
     assert radii[0] < radii[5] < radii[10] < 1.0 < radii[11]
 
 
+@pytest.mark.unit
 def test_handover_margin_json_predicts_and_measures_with_a_stand_in_hand_over(monkeypatch, capsys):
     """The command's wiring, cheaply: the prediction as computed above, and the measured searches
     driven by a stand-in for handover.sim.run that passes up to 7 periods of torque delay and 300 ms
@@ -277,6 +293,7 @@ def test_handover_margin_json_predicts_and_measures_with_a_stand_in_hand_over(mo
     )
 
 
+@pytest.mark.unit
 def test_handover_margin_refuses_an_unknown_design(capsys):
     from handover import cli
 
@@ -284,6 +301,7 @@ def test_handover_margin_refuses_an_unknown_design(capsys):
     assert "--design must be one of" in capsys.readouterr().err
 
 
+@pytest.mark.unit
 def test_handover_margin_predicts_the_redesign_at_another_period_and_refuses_the_paper_there(capsys):
     import json
 

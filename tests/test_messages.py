@@ -15,6 +15,8 @@ from shared.arms import ARMS, Arm
 from shared.errors import MessageError
 from shared.service_io import Inbox, RejectCounter
 
+pytestmark = pytest.mark.unit
+
 RNG = np.random.default_rng(7)
 
 

@@ -11,6 +11,7 @@ least 10 ms on the plant-measured round trip); their timing figures are the READ
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -24,23 +25,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-os.environ.setdefault("MUJOCO_GL", "egl")
+from builders import INTERNAL_FORCE_BOUND_N, run_up
+from helpers_zenoh import free_port_block
 
 from handover.hosts import netns
 from handover.hosts.link import LinkSpec, Partition, Relay, RelaySpec
-from handover.live import up
-from handover.progress import Progress
-from shared.config import RunConfig
 
-sys.path.insert(0, str(ROOT / "tests"))
-import contextlib
-
-from helpers_zenoh import free_port_block, show_summary, unique_rig
-
-INTERNAL_FORCE_BOUND_N = 4.0
+ROOT = Path(__file__).resolve().parents[1]
 LOOSE_S = 0.05
 """Slack allowed above a relay's configured delay or hold on this loaded 2-core host (s)."""
 NO_NETNS = netns.unavailable_reason()
@@ -121,6 +112,7 @@ def round_trips_s(relay: Relay, n: int = 20, size: int = 200) -> np.ndarray:
     return np.array(out)
 
 
+@pytest.mark.live
 def test_a_relay_delays_each_direction_by_its_one_way_delay(echo):
     fast, slow = relay_to(echo.address, LinkSpec()), relay_to(echo.address, LinkSpec(delay_ms=5.0))
     try:
@@ -137,6 +129,7 @@ def test_a_relay_delays_each_direction_by_its_one_way_delay(echo):
     assert 5.0 <= st["forward"]["delay_ms"]["p50"] < 5.0 + 1e3 * LOOSE_S
 
 
+@pytest.mark.live
 def test_jitter_varies_the_delay_but_never_reorders_bytes(echo):
     relay = relay_to(echo.address, LinkSpec(delay_ms=4.0, jitter_ms=3.0, seed=1))
     sent = b"".join(i.to_bytes(4, "big") for i in range(2000))
@@ -161,6 +154,7 @@ def test_jitter_varies_the_delay_but_never_reorders_bytes(echo):
     assert delays.max() - delays.min() > 2e-3  # the jitter is there
 
 
+@pytest.mark.live
 def test_a_hold_partition_holds_every_byte_for_its_duration_and_loses_none(echo):
     partition = Partition("hold")
     relay = relay_to(echo.address, LinkSpec(), partition)
@@ -184,6 +178,7 @@ def test_a_hold_partition_holds_every_byte_for_its_duration_and_loses_none(echo)
     assert relay.stats()["connections"] == 1
 
 
+@pytest.mark.live
 def test_a_drop_partition_resets_connections_and_refuses_new_ones_until_its_end(echo):
     partition = Partition("drop")
     relay = relay_to(echo.address, LinkSpec(), partition)
@@ -209,6 +204,7 @@ def test_a_drop_partition_resets_connections_and_refuses_new_ones_until_its_end(
     assert relay.stats()["connections"] == 2
 
 
+@pytest.mark.live
 def test_the_link_process_partitions_on_sigusr1_and_writes_its_figures_on_sigterm(echo, tmp_path):
     port = free_port_block(1)
     stats = tmp_path / "stats.json"
@@ -254,6 +250,7 @@ def test_the_link_process_partitions_on_sigusr1_and_writes_its_figures_on_sigter
     assert fwd["delay_ms"]["max"] >= 500.0  # "b" waited in the relay, not in the test
 
 
+@pytest.mark.unit
 def test_link_flags_need_hosts_netns_and_valid_values():
     from handover import cli
 
@@ -264,6 +261,7 @@ def test_link_flags_need_hosts_netns_and_valid_values():
     assert cli.main(["up", "--hosts", "netns", "--secure"]) == 2
 
 
+@pytest.mark.unit
 def test_without_root_the_split_rig_says_what_it_needs(monkeypatch, capsys):
     from handover import cli
 
@@ -285,6 +283,7 @@ def leftovers(topo: netns.Topology) -> list[str]:
     return sorted(ours & (set(names) | set(links)))
 
 
+@pytest.mark.live
 @needs_netns
 def test_split_hosts_are_removed_after_an_exception():
     topo = netns.plan(free_port_block(3))
@@ -310,6 +309,7 @@ def test_split_hosts_are_removed_after_an_exception():
     assert leftovers(topo) == []
 
 
+@pytest.mark.live
 @needs_netns
 def test_what_a_killed_run_left_behind_is_removed():
     dead = subprocess.Popen(["true"])
@@ -327,13 +327,14 @@ def test_what_a_killed_run_left_behind_is_removed():
     assert stale not in names and veth not in links
 
 
+@pytest.mark.live
 @needs_netns
 def test_ctrl_c_during_start_up_stops_everything_and_removes_the_hosts(tmp_path):
     stop = threading.Event()
     stop.set()  # as the signal handler of `handover up` does on SIGTERM
     before = netns.existing()
     with pytest.raises(KeyboardInterrupt):
-        up.run_up(up.UpConfig(RunConfig(), rig=unique_rig(), out_dir=tmp_path, hosts="netns"), stop)
+        run_up(tmp_path, stop=stop, hosts="netns")
     assert netns.existing() == before
     assert (tmp_path / "plant.log").is_file() and (tmp_path / "links.log").is_file()
 
@@ -341,13 +342,7 @@ def test_ctrl_c_during_start_up_stops_everything_and_removes_the_hosts(tmp_path)
 def split_run(tmp_path: Path, **kw) -> tuple[dict, str]:
     progress = io.StringIO()
     before = netns.existing()
-    got = up.run_up(
-        up.UpConfig(RunConfig(), rig=unique_rig(), out_dir=tmp_path, hosts="netns", **kw),
-        progress=Progress("handover up", stream=progress),
-    )
-    assert netns.existing() == before  # every namespace and veth of the run is gone
-    show_summary(
-        got,
+    shown = (
         "end",
         "completed",
         "max_internal_force_N",
@@ -357,6 +352,8 @@ def split_run(tmp_path: Path, **kw) -> tuple[dict, str]:
         "joint_to_torque_rtt_us",
         "plant_watchdog_events",
     )
+    got = run_up(tmp_path, progress=progress, shown=shown, hosts="netns", **kw)
+    assert netns.existing() == before  # every namespace and veth of the run is gone
     return got, progress.getvalue()
 
 
@@ -376,6 +373,7 @@ def assert_split_topology(got: dict) -> None:
     assert relays["controller->plant"]["back"]["bytes"] > 100_000
 
 
+@pytest.mark.live
 @needs_netns
 def test_the_handover_completes_across_three_namespaces(tmp_path):
     got, progress = split_run(tmp_path)
@@ -388,6 +386,7 @@ def test_the_handover_completes_across_three_namespaces(tmp_path):
     assert "hosts ho-" in progress
 
 
+@pytest.mark.live
 @needs_netns
 def test_five_ms_one_way_and_a_200_ms_partition(tmp_path):
     got, _ = split_run(tmp_path, link=LinkSpec(delay_ms=5.0, partition_for_s=0.2), partition_at_s=8.0)

@@ -10,6 +10,7 @@ import queue
 
 import numpy as np
 import pytest
+from builders import torque_command
 
 from services.controller.release import PeriodRelease, period_inbox
 from services.controller.tips import TipGate
@@ -21,6 +22,8 @@ from shared.config import DEFAULTS, PHYSICS_STEP_S
 from shared.errors import MessageError
 from shared.messages import PROCESS_EPOCH, GripCommand, JointState, TipEstimate, TorqueCommand
 from shared.service_io import RejectCounter
+
+pytestmark = pytest.mark.unit
 
 
 def _period(k: int, epoch: int = PROCESS_EPOCH) -> JointState:
@@ -98,10 +101,6 @@ def test_a_new_plant_epoch_is_reported_as_a_plant_restart():
     assert "was 0x1111222233334444" in release.restarted and release.stale == 0  # the first report stays
 
 
-def _cmd(arm: Arm, k: int, value: float, epoch: int = PROCESS_EPOCH) -> TorqueCommand:
-    return TorqueCommand(seq=k, t_sim_s=k * DEFAULTS.period_s, arm=arm, k=k, tau=np.full(6, value), epoch=epoch)
-
-
 def _arbiter(epoch: int = PROCESS_EPOCH) -> Arbiter:
     """The plant's arbiter with one controller, bound to ``epoch`` (the start-up pair's)."""
     arb = Arbiter(DEFAULTS.period_s, 100_000_000, 34, lambda a, b: "")
@@ -122,25 +121,28 @@ def _offer(arb: Arbiter, pair: TorquePair, *cmds: TorqueCommand) -> bool:
 def test_torque_pair_switches_only_to_both_arms_of_one_newer_period():
     arm1, arm2 = ARMS
     arb = _arbiter()
-    pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
+    pair = TorquePair(torque_command(arm1, 0, 1.0), torque_command(arm2, 0, 2.0))
     assert pair.k == -1 and pair.tau[0][0] == 1.0 and pair.tau[1][0] == 2.0
-    assert _offer(arb, pair, _cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is True and pair.k == 0
+    assert _offer(arb, pair, torque_command(arm1, 0, 1.0), torque_command(arm2, 0, 2.0)) is True and pair.k == 0
     # arm 1's command of period 1 is in, arm 2's is not: keep period 0 for both hands
-    assert _offer(arb, pair, _cmd(arm1, 1, 10.0)) is False
+    assert _offer(arb, pair, torque_command(arm1, 1, 10.0)) is False
     assert (pair.k, pair.tau[0][0], pair.tau[1][0]) == (0, 1.0, 2.0)
-    assert _offer(arb, pair, _cmd(arm2, 1, 20.0)) is True
+    assert _offer(arb, pair, torque_command(arm2, 1, 20.0)) is True
     assert (pair.k, pair.tau[0][0], pair.tau[1][0]) == (1, 10.0, 20.0)
     # the same pair again (the plant looks every 1 ms step) and an older one: no switch
-    assert _offer(arb, pair, _cmd(arm1, 1, 10.0), _cmd(arm2, 1, 20.0)) is False
-    assert _offer(arb, pair, _cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0)) is False
+    assert _offer(arb, pair, torque_command(arm1, 1, 10.0), torque_command(arm2, 1, 20.0)) is False
+    assert _offer(arb, pair, torque_command(arm1, 0, 1.0), torque_command(arm2, 0, 2.0)) is False
     assert pair.k == 1
 
 
 def test_torque_pair_does_not_mix_the_commands_of_two_epochs():
     arm1, arm2 = ARMS
     arb = _arbiter(epoch=1)
-    pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
-    assert _offer(arb, pair, _cmd(arm1, 1, 1.0, epoch=1), _cmd(arm2, 1, 2.0, epoch=2)) is False and pair.k == -1
+    pair = TorquePair(torque_command(arm1, 0, 1.0), torque_command(arm2, 0, 2.0))
+    assert (
+        _offer(arb, pair, torque_command(arm1, 1, 1.0, epoch=1), torque_command(arm2, 1, 2.0, epoch=2)) is False
+        and pair.k == -1
+    )
     assert arb.refused["epoch"] == 1
 
 
@@ -151,10 +153,10 @@ def test_the_command_window_is_the_plants_period_back_to_the_watchdog_limit():
     arm1 = ARMS[0]
     plant_k = 1000
     for k in (plant_k, plant_k - 1, plant_k - 34):  # on time, late by a stall, late up to the watchdog limit
-        assert gate.verdict(_cmd(arm1, k, 0.0), plant_k) == ""
+        assert gate.verdict(torque_command(arm1, k, 0.0), plant_k) == ""
     assert gate.rejected_window == 0
-    assert "outside the plant's window [966, 1000]" in gate.verdict(_cmd(arm1, plant_k + 1, 0.0), plant_k)
-    assert gate.verdict(_cmd(arm1, plant_k - 35, 0.0), plant_k) != ""
+    assert "outside the plant's window [966, 1000]" in gate.verdict(torque_command(arm1, plant_k + 1, 0.0), plant_k)
+    assert gate.verdict(torque_command(arm1, plant_k - 35, 0.0), plant_k) != ""
     assert gate.rejected_window == 2
 
 
@@ -164,21 +166,23 @@ def test_a_forged_command_pair_is_refused_counted_and_never_held():
     arm1, arm2 = ARMS
     gate = CommandGate(lag=lag_periods(DEFAULTS.watchdog_s, DEFAULTS.period_s))
     arb = _arbiter()
-    pair = TorquePair(_cmd(arm1, 0, 1.0), _cmd(arm2, 0, 2.0))
+    pair = TorquePair(torque_command(arm1, 0, 1.0), torque_command(arm2, 0, 2.0))
     plant_k = 500
     held = []
     for forged_k in (2**62, 3):
         for arm in (arm1, arm2):
             with pytest.raises(MessageError, match="outside the plant's window"):
-                gate.check(_cmd(arm, forged_k, 1e6, epoch=0xBAD), plant_k)
+                gate.check(torque_command(arm, forged_k, 1e6, epoch=0xBAD), plant_k)
     assert gate.rejected_window == 4 and arb.refused["epoch"] == 0
     # only accepted commands are offered: the real controller's pair of the current period switches in
-    real = (_cmd(arm1, plant_k, 3.0), _cmd(arm2, plant_k, 4.0))
+    real = (torque_command(arm1, plant_k, 3.0), torque_command(arm2, plant_k, 4.0))
     for c in real:
         gate.check(c, plant_k)
         held.append(c)
     assert _offer(arb, pair, *held) is True and pair.k == plant_k and pair.tau[0][0] == 3.0
-    assert _offer(arb, pair, _cmd(arm1, plant_k + 1, 5.0), _cmd(arm2, plant_k + 1, 6.0)) is True  # and keeps control
+    assert (
+        _offer(arb, pair, torque_command(arm1, plant_k + 1, 5.0), torque_command(arm2, plant_k + 1, 6.0)) is True
+    )  # and keeps control
 
 
 def test_the_plant_obeys_only_the_controller_epoch_of_the_first_pair():
@@ -186,8 +190,8 @@ def test_the_plant_obeys_only_the_controller_epoch_of_the_first_pair():
     arb = _arbiter(epoch=7)
     arb.start(8, 0, 0.0)  # bound once, for good
     assert arb.slots["controller"].epoch == 7
-    assert arb.admit("controller", _cmd(arm1, 1, 0.0, epoch=7), 1, 0) == ""
-    assert arb.admit("controller", _cmd(arm1, 1, 0.0, epoch=8), 1, 0).startswith(
+    assert arb.admit("controller", torque_command(arm1, 1, 0.0, epoch=7), 1, 0) == ""
+    assert arb.admit("controller", torque_command(arm1, 1, 0.0, epoch=8), 1, 0).startswith(
         "TorqueCommand.epoch: 0x0000000000000008 is not controller's"
     )
     assert arb.refused["epoch"] == 1

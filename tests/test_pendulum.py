@@ -18,6 +18,8 @@ from shared.pendulum import (
     state_derivative,
 )
 
+pytestmark = pytest.mark.unit
+
 
 def test_printed_parameters_do_not_give_printed_sigma():
     rows = {r.name: r for r in compare_with_printed(paper.PRINTED_PENDULUM)}

@@ -4,15 +4,10 @@ completed rule. The runners' agreement is tests/test_up.py's lockstep-equals-sim
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from handover.summary import DONE_PHASE, completed
 from services.controller import controller as ctl
@@ -28,6 +23,8 @@ from services.controller.supervised import (
 )
 from services.controller.tips import NO_TIPS, DueTips, TipSchedule
 from shared.config import DEFAULTS
+
+pytestmark = pytest.mark.unit
 
 T = DEFAULTS.period_s
 
@@ -184,15 +181,18 @@ def test_without_first_step_always_a_safe_state_computes_nothing_at_all():
 
 
 def test_the_tip_age_is_counted_from_the_capture_of_the_newest_estimate_delivered_found_or_not():
+    """Each estimate arrives 30 ms after its capture: the age runs from the capture, so the 800 ms
+    limit is passed 770 ms after the delivery (a clock started at the delivery would wait 800 ms)."""
+    assert DEFAULTS.tip_stale_s == 0.8
     sup, _ = _supervised()
-    sup.period(0.0, 0.0, _found(0.0), Q, Q, GRIP)
-    sup.period(0.1, 0.0, DueTips(0.1, None, None), Q, Q, GRIP)  # delivered, tip not found
-    assert sup.tip_age_s(0.5) == pytest.approx(0.4)
-    decision, _ = sup.period(0.1 + DEFAULTS.tip_stale_s + 0.01, 0.0, NO_TIPS, Q, Q, GRIP)
-    assert (
-        decision.fault == f"tip estimate stale: {(DEFAULTS.tip_stale_s + 0.01) * 1e3:.1f} ms old "
-        f"(limit {DEFAULTS.tip_stale_s * 1e3:g} ms)"
-    )
+    sup.period(0.03, 0.0, _found(0.0), Q, Q, GRIP)  # captured at 0, delivered at 30 ms
+    assert sup.tip_age_s(0.03) == pytest.approx(0.03)
+    sup.period(0.13, 0.0, DueTips(0.1, None, None), Q, Q, GRIP)  # captured at 100 ms, delivered at 130, not found
+    assert sup.tip_age_s(0.5) == pytest.approx(0.4)  # 0.37 s after the delivery
+    decision, _ = sup.period(0.89, 0.0, NO_TIPS, Q, Q, GRIP)  # 790 ms after the capture
+    assert decision.fault == ""
+    decision, _ = sup.period(0.91, 0.0, NO_TIPS, Q, Q, GRIP)  # 810 ms after the capture, 780 after the delivery
+    assert decision.fault == "tip estimate stale: 810.0 ms old (limit 800 ms)"
 
 
 def test_the_status_phase_is_done_from_the_first_done_step_and_again_after_a_safe_state():

@@ -12,6 +12,8 @@ from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
+pytestmark = pytest.mark.unit
+
 G = 9.81
 PEND = rig.DEFAULT_PENDULUM
 WEIGHT_N = (PEND.M_kg + PEND.m_kg) * G
@@ -36,11 +38,6 @@ def _move_arm2_to_handle(plant: Plant) -> None:
     d.qpos[adr] = q
     d.qvel[rig.arm_dof_adr(m, Arm.ARM2)] = 0.0
     mujoco.mj_forward(m, d)
-
-
-@pytest.fixture()
-def plant():
-    return Plant(PlantConfig())
 
 
 def test_reset_starts_with_arm1_gripping(plant):

@@ -5,37 +5,28 @@ the status is the loop's snapshot, which a query only reads."""
 
 from __future__ import annotations
 
-import sys
+import threading
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-
+from builders import torque_command
 from helpers_zenoh import free_port_block, tool_config, unique_rig
 
-from services.plant.arbiter import MINOR_MISSED_PERIODS
 from services.plant.command_gate import Arrivals, TorquePair
 from services.plant.service import STEP_NS, PlantServiceConfig, _PlantNode
 from shared import keys
 from shared.arms import Arm
 from shared.config import DEFAULTS
 from shared.messages import PROCESS_EPOCH, Authority, GripCommand, SwapRequest, TorqueCommand
+from shared.service_io import Presence
 from shared.session import make_config
 
 MS = 1_000_000
 D = 10_000 * MS
 """The period's deadline (its end) on a made-up monotonic clock, ns."""
-
-
-def _cmd(arm: Arm, k: int, value: float) -> TorqueCommand:
-    return TorqueCommand(seq=k, t_sim_s=DEFAULTS.period_s * k, arm=arm, k=k, tau=np.full(6, value))
 
 
 @pytest.fixture()
@@ -57,10 +48,11 @@ def node():
 
 def _start(node, received_ns: int) -> TorquePair:
     """The start-up pair (period 0, 1 N m and 2 N m), received at ``received_ns``."""
-    c1, c2 = _cmd(Arm.ARM1, 0, 1.0), _cmd(Arm.ARM2, 0, 2.0)
+    c1, c2 = torque_command(Arm.ARM1, 0, 1.0), torque_command(Arm.ARM2, 0, 2.0)
     return node.start_pair((c1, received_ns), (c2, received_ns))
 
 
+@pytest.mark.unit
 def test_arrivals_come_out_in_order_up_to_the_cut():
     a = Arrivals()
     for t in (5, 7, 7, 9):
@@ -70,12 +62,13 @@ def test_arrivals_come_out_in_order_up_to_the_cut():
     assert a.until(8) == [] and [t for t, _ in a.until(100)] == [9] and len(a) == 0
 
 
+@pytest.mark.live
 def test_a_pair_received_between_two_step_deadlines_applies_from_the_second_step(node):
     pair = _start(node, D - 5 * MS)
     arrivals = node.cmd_arrivals["controller"]
-    arrivals[0].add(D - 3 * STEP_NS // 2, _cmd(Arm.ARM1, 1, 3.0))  # after step 0's deadline (D - 2 ms)
-    arrivals[1].add(D - 6 * STEP_NS // 5, _cmd(Arm.ARM2, 1, 4.0))  # before step 1's (D - 1 ms)
-    arrivals[0].add(D + 50_000, _cmd(Arm.ARM1, 2, 9.0))  # after the wake-up: the next period's
+    arrivals[0].add(D - 3 * STEP_NS // 2, torque_command(Arm.ARM1, 1, 3.0))  # after step 0's deadline (D - 2 ms)
+    arrivals[1].add(D - 6 * STEP_NS // 5, torque_command(Arm.ARM2, 1, 4.0))  # before step 1's (D - 1 ms)
+    arrivals[0].add(D + 50_000, torque_command(Arm.ARM1, 2, 9.0))  # after the wake-up: the next period's
     node.run_period(pair, D, D + 20_000)
     assert node.applied == [(1.0, 2.0), (3.0, 4.0), (3.0, 4.0)]
     assert node.n == 3 and node.k == 1 and pair.k == 1 and node.pairs_applied == 2  # the start-up pair, then k = 1
@@ -84,14 +77,18 @@ def test_a_pair_received_between_two_step_deadlines_applies_from_the_second_step
     assert not node.watchdog.engaged
 
 
+@pytest.mark.live
 def test_a_pair_completed_only_after_the_last_deadline_but_before_the_wake_up_applies_to_the_last_step(node):
     pair = _start(node, D - 5 * MS)
-    node.cmd_arrivals["controller"][0].add(D - 2 * STEP_NS + 1, _cmd(Arm.ARM1, 1, 3.0))
-    node.cmd_arrivals["controller"][1].add(D + 10_000, _cmd(Arm.ARM2, 1, 4.0))  # a late wake-up (20 us) saw it
+    node.cmd_arrivals["controller"][0].add(D - 2 * STEP_NS + 1, torque_command(Arm.ARM1, 1, 3.0))
+    node.cmd_arrivals["controller"][1].add(
+        D + 10_000, torque_command(Arm.ARM2, 1, 4.0)
+    )  # a late wake-up (20 us) saw it
     node.run_period(pair, D, D + 20_000)
     assert node.applied == [(1.0, 2.0), (1.0, 2.0), (3.0, 4.0)]
 
 
+@pytest.mark.live
 def test_grips_are_executed_before_the_first_step_whose_deadline_saw_them(node):
     pair = _start(node, D - 5 * MS)
     order: list = []
@@ -104,6 +101,7 @@ def test_grips_are_executed_before_the_first_step_whose_deadline_saw_them(node):
     assert node.last_request_id[1] == 7 and node.grip_requests == 1
 
 
+@pytest.mark.live
 def test_the_watchdog_engages_at_the_step_whose_deadline_finds_the_commands_stale(node):
     limit_ns = round(node.watchdog.limit_s * 1e9)
     pair = _start(node, D - 2 * STEP_NS - limit_ns + STEP_NS // 2)  # fresh at D - 2 ms, stale at D - 1 ms
@@ -115,6 +113,7 @@ def test_the_watchdog_engages_at_the_step_whose_deadline_finds_the_commands_stal
     assert node.status()["watchdog_engaged"] is True  # the snapshot was taken at the transition
 
 
+@pytest.mark.live
 def test_the_status_is_the_loops_snapshot_and_a_query_computes_nothing(node):
     st = node.status()
     assert st is node.status()
@@ -187,12 +186,15 @@ def _period(node, senders: dict[str, tuple[int, float]]) -> None:
     node.run_period(node.pair, deadline, deadline + 20_000)
 
 
+@pytest.mark.live
 def test_with_a_standby_the_plant_applies_the_blend_and_fails_over_before_the_next_period_state(standby_node):
     node = standby_node
     node.certificate = ""  # as if the start-up thread had certified the pair
     c = (PROCESS_EPOCH, 0.1)
     s = (B, 0.3)
-    node.pair = node.start_pair((_cmd(Arm.ARM1, 0, 0.1), D - 5 * MS), (_cmd(Arm.ARM2, 0, 0.1), D - 5 * MS))
+    node.pair = node.start_pair(
+        (torque_command(Arm.ARM1, 0, 0.1), D - 5 * MS), (torque_command(Arm.ARM2, 0, 0.1), D - 5 * MS)
+    )
     _period(node, {"controller": c, "standby": s})
     assert node.arbiter.now.standby_epoch == B and node.status()["authority"]["standby"] == "standby"
     node.swap_requests.put(SwapRequest(seq=0, t_sim_s=0.0, to="standby", omega=10.0, request_id=5))
@@ -209,25 +211,25 @@ def test_with_a_standby_the_plant_applies_the_blend_and_fails_over_before_the_ne
         assert node.eval_shares[k] == pytest.approx(want, abs=1e-15) and abs(sum(want) - 1.0) <= 1e-9
     assert any(0.25 < s_ < 0.35 for _, s_ in shares)  # through a 0.7 / 0.3 blend, among others
     k_missing = node.k
-    for _ in range(MINOR_MISSED_PERIODS - 1):  # the controller (the smaller party now) stops mid-swap
+    for _ in range(9):  # the controller (the smaller party now) stalls mid-swap: 9 periods (27) ridden through
         _period(node, {"standby": s})
         assert node.arbiter.now.event == "swap"
     node.order.clear()
-    _period(node, {"standby": s})  # it is gone
+    _period(node, {"standby": s})  # the 10th missing period (30 ms): failed over
     assert node.order == ["publish_authority", "publish_period"]  # the Authority before the readings of t_{k+1}
     auth = node.arbiter.now
     assert (auth.event, auth.active, auth.swap_k0, auth.k) == (
         "failover",
         "standby",
         -1,
-        k_missing + MINOR_MISSED_PERIODS,
+        k_missing + 10,
     )
     _period(node, {"standby": s})
     assert node.applied[-1] == pytest.approx(0.3, rel=1e-12)  # the standby's full output
     node.refresh_status()  # (the loop's snapshot, taken every 0.1 s)
     ev = node.status()["authority_events"][-1]
     assert ev["event"] == "failover" and ev["k_missing"] == k_missing
-    assert ev["k_takeover"] == k_missing + MINOR_MISSED_PERIODS
+    assert ev["k_takeover"] == k_missing + 10 and ev["kind"] == "stall"
     assert not node.watchdog.engaged and node.status()["rejected_share"] == 0
 
 
@@ -239,6 +241,7 @@ def _until(what: str, done) -> None:
         time.sleep(0.01)
 
 
+@pytest.mark.live
 def test_the_standby_keys_the_swap_requests_and_the_authority_are_wired():
     """Over Zenoh (loopback, two sessions): the standby's torque commands on its own keys reach the plant's
     standby arrivals, a SwapRequest its queue, and the plant's Authority a subscriber."""
@@ -262,7 +265,7 @@ def test_the_standby_keys_the_swap_requests_and_the_authority_are_wired():
             _until("the standby's command and the swap request at the plant", put_both)
             assert len(node.cmd_arrivals["controller"][1]) == 0  # the standby's keys are its own
             assert node.swap_requests.get_nowait().request_id == 3
-            node.start_pair((_cmd(Arm.ARM1, 0, 0.1), 1), (_cmd(Arm.ARM2, 0, 0.1), 1))
+            node.start_pair((torque_command(Arm.ARM1, 0, 0.1), 1), (torque_command(Arm.ARM2, 0, 0.1), 1))
 
             def publish() -> bool:
                 node.publish_authority(time.monotonic())
@@ -279,4 +282,102 @@ def test_the_standby_keys_the_swap_requests_and_the_authority_are_wired():
             )
             sub.undeclare()
         finally:
+            node.undeclare()
+
+
+@pytest.mark.live
+def test_a_controllers_presence_token_lost_and_back_marks_its_slot_gone_then_alive():
+    """Over Zenoh (loopback, two sessions): the token a controller's :class:`Presence` declares (the
+    standby's, as ``handover controller --as standby`` does) is the one the plant watches. Its DELETE when
+    the process's session closes marks the bound standby gone at the next end of period (a crash, failed
+    over without ride-through); a token declared again (PUT) clears the mark."""
+    base, rig = free_port_block(4), unique_rig()
+    with zenoh.open(make_config("plant", port_base=base)) as s_plant:
+        node = _PlantNode(s_plant, PlantServiceConfig(run=replace(DEFAULTS, standby=True), rig=rig))
+        try:
+            node.certificate = ""
+            node.pair = node.start_pair(
+                (torque_command(Arm.ARM1, 0, 0.1), D - 5 * MS), (torque_command(Arm.ARM2, 0, 0.1), D - 5 * MS)
+            )
+            _period(node, {"controller": (PROCESS_EPOCH, 0.1), "standby": (B, 0.3)})
+            slot = node.arbiter.slots["standby"]
+            assert slot.epoch == B and not slot.gone
+            with zenoh.open(make_config("standby", port_base=base)) as s_standby:
+                presence = Presence(s_standby, "standby", rig, lambda: {})
+                _until("the standby's token at the plant", lambda: not node.liveliness.empty())
+                assert node.liveliness.get_nowait() == ("standby", True)
+                presence.undeclare()
+                _until("the token's DELETE at the plant", lambda: not node.liveliness.empty())
+                _period(node, {"controller": (PROCESS_EPOCH, 0.1), "standby": (B, 0.3)})
+                assert slot.gone and node.liveliness.empty()
+                presence = Presence(s_standby, "standby", rig, lambda: {})
+                _until("the token again at the plant", lambda: not node.liveliness.empty())
+                _period(node, {"controller": (PROCESS_EPOCH, 0.1), "standby": (B, 0.3)})
+                assert not slot.gone
+                presence.undeclare()
+        finally:
+            node.undeclare()
+
+
+@pytest.mark.live
+def test_a_start_up_pair_that_waited_150_ms_for_physics_to_start_does_not_engage_the_watchdog():
+    """Over Zenoh (loopback): the controller's first pair comes, the plant starts physics 150 ms later
+    (it waited for the standby's first pair; a loaded host): the pair is fresh from the start of physics,
+    so the first step's watchdog (100 ms) does not engage; 120 ms later with nothing newer it does."""
+    base, rig = free_port_block(3), unique_rig()
+    with zenoh.open(make_config("plant", port_base=base)) as s_plant, zenoh.open(tool_config(base)) as tool:
+        node = _PlantNode(s_plant, PlantServiceConfig(rig=rig))
+        try:
+            cmds = [TorqueCommand(seq=0, t_sim_s=0.0, arm=arm, k=0, tau=np.zeros(6)) for arm in (Arm.ARM1, Arm.ARM2)]
+
+            def put_pair() -> bool:
+                for c in cmds:
+                    tool.put(keys.key("torque_cmd", rig, c.arm), c.encode())
+                return all(inbox.latest()[0] is not None for inbox in node.torque_inbox["controller"])
+
+            _until("the start-up pair at the plant", put_pair)
+            time.sleep(0.15)
+            pair = node.start_commands()
+            t0 = time.monotonic_ns()
+            node.realtime_torques(pair, t0)
+            assert not node.watchdog.engaged and node.watchdog.events == 0
+            node.realtime_torques(pair, t0 + 120 * MS)
+            assert node.watchdog.engaged and node.watchdog.events == 1
+        finally:
+            node.undeclare()
+
+
+@pytest.mark.live
+def test_lockstep_with_a_standby_waits_for_both_controllers_and_binds_the_controller_first():
+    """Lockstep with ``run.standby`` (one session, no peers): period 0 advances only once both
+    controllers' commands of both arms are in; the standby's share-0 commands that came before the
+    controller's first are admitted once the controller bound the arbiter (not refused, not lost); the
+    blend is the controller's alone, its shares (1, 0) in the eval row."""
+    from services.plant.loops import _collect_commands
+
+    run = replace(DEFAULTS, lockstep=True, standby=True)
+    with zenoh.open(make_config("plant", port_base=free_port_block(3))) as session:
+        node = _PlantNode(session, PlantServiceConfig(run=run, rig=unique_rig()))
+        stop = threading.Event()
+        try:
+            early: list = []
+            node.q.put(("standby", torque_command(Arm.ARM1, 0, 0.0, epoch=B, share=0.0)))
+            for arm in (Arm.ARM1, Arm.ARM2):
+                node.q.put(("controller", torque_command(arm, 0, 0.5)))
+            done = threading.Event()
+            worker = threading.Thread(target=lambda: (_collect_commands(node, stop, early), done.set()), daemon=True)
+            worker.start()
+            assert not done.wait(0.3)  # the standby's arm 2 is missing: period 0 waits
+            node.q.put(("standby", torque_command(Arm.ARM2, 0, 0.0, epoch=B, share=0.0)))
+            assert done.wait(10.0)
+            worker.join(1.0)
+            assert node.arbiter.now.active == "controller" and node.arbiter.now.standby == "standby"
+            assert node.arbiter.slots["standby"].epoch == B and sum(node.arbiter.refused.values()) == 0
+            node.period.new_period()
+            tau, blend, _ = node.period.torques(time.monotonic_ns())
+            assert blend is not None and blend.k == 0 and blend.shares == (1.0, 0.0)
+            assert float(tau[0][0]) == 0.5 and float(tau[1][5]) == 0.5
+            np.testing.assert_array_equal(node.eval_shares[0], [1.0, 0.0])
+        finally:
+            stop.set()
             node.undeclare()

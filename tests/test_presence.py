@@ -6,10 +6,13 @@ from __future__ import annotations
 
 import threading
 
+import pytest
 import zenoh
 from helpers_zenoh import free_port_block, peer_config, unique_rig
 
 from shared.service_io import STATUS_FRESH_WAIT_S, AliveWatcher, Presence, query_status
+
+pytestmark = pytest.mark.live
 
 WAIT_S = 30.0
 

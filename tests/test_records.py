@@ -4,21 +4,24 @@ one reader each, a round trip that keeps every field, and a clear error on a bad
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from services.controller.tick_record import TickRecord
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import RecordError
 from shared.records import ControllerFacts, ControllerRecord, PlantEvalRecord
 from shared.rt import TimingLog
+
+pytestmark = pytest.mark.unit
+
+START = {"t_sim_s": 0.0, "k": 0, "event": "start", "active": "controller", "active_epoch": 5, "standby": ""}
+START = {**START, "standby_epoch": 0, "reason": "the start-up pair"}
+FAILOVER = {**START, "t_sim_s": 3.0, "k": 1000, "event": "failover", "active": "standby", "active_epoch": 7}
+FAILOVER = {**FAILOVER, "kind": "stall", "k_missing": 998, "k_takeover": -1, "reason": "stall: late"}
+"""Two of the arbiter's event entries (its layout: :meth:`AuthorityEvent.as_dict`)."""
 
 FACTS = ControllerFacts({"stabilise_1": 0.0, "done": 14.214}, 789, 2, 1, 2.11, 1, "tip estimate stale: x", "")
 
@@ -70,7 +73,7 @@ def _plant_record(n: int = 5) -> PlantEvalRecord:
         step_work_us=np.full(3, 40.0),
         shares=np.stack([np.ones(n), np.zeros(n)], axis=1),
         tau_applied=np.arange(n * 12, dtype=float).reshape(n, 2, 6) * 0.5,
-        authority_events=({"t_sim_s": 0.0, "k": 0, "event": "start", "active": "controller"},),
+        authority_events=(START, FAILOVER),
     )
 
 
@@ -81,8 +84,10 @@ def test_the_controller_record_keeps_every_field(tmp_path):
     assert got.n == 4 and got.facts == FACTS and got.run == RunConfig(scenario="moving", seed=2)
     assert (got.mode, got.ticks, got.overruns, got.skipped, got.scheduling) == ("real time", 4, 1, 2, "SCHED_FIFO 80")
     assert got.tip_gate == {"rejected_tip_epoch": 3}
-    for name in ControllerRecord.SHAPES:
-        np.testing.assert_array_equal(getattr(got, name), getattr(rec, name), err_msg=name)
+    assert set(got.arrays()) == set(ControllerRecord.SHAPES) and len(ControllerRecord.SHAPES) == 12
+    for name, a in rec.arrays().items():
+        np.testing.assert_array_equal(got.arrays()[name], a, err_msg=name)
+    assert got.outputs["f_W_hand"][2].tolist() == [[-2.0, -2.0, -2.0]] * 2 and got.outputs["tau"].shape == (4, 2, 6)
     assert got.phase.tolist() == ["stabilise_1", "switch", "switch", "switch"]
     assert got.holding[:, 1].tolist() == [False, False, True, True]
     assert got.share.tolist() == [1.0, 0.75, 0.5, 0.25]
@@ -95,7 +100,7 @@ def test_an_empty_controller_record_round_trips(tmp_path):
     rec = _controller_record(0)
     rec.save(tmp_path / "c.npz")
     got = ControllerRecord.load(tmp_path / "c.npz")
-    assert got.n == 0 and got.tau.shape == (0, 2, 6) and got.timing.tick.size == 0
+    assert got.n == 0 and got.outputs["tau"].shape == (0, 2, 6) and got.timing.tick.size == 0
 
 
 def test_the_plant_record_keeps_every_field_and_its_nans(tmp_path):
@@ -106,6 +111,10 @@ def test_the_plant_record_keeps_every_field_and_its_nans(tmp_path):
         np.testing.assert_array_equal(getattr(got, name), getattr(rec, name), err_msg=name)
     assert np.isnan(got.clock_offset_ms) and got.clock_offset_bound_us == 12.5
     assert got.authority_events == rec.authority_events and got.shares.shape == (5, 2)
+    start, failover = got.authority_events
+    assert (failover.kind, failover.k_missing, failover.k_takeover, failover.swap_k0) == ("stall", 998, -1, None)
+    assert [e.as_dict() for e in got.authority_events] == [START, FAILOVER]  # the arbiter's layout, kept
+    assert (start.event, start.active_epoch, start.kind) == ("start", 5, "")
 
 
 def test_a_plant_record_of_before_the_authority_fields_loads_with_nan_shares_and_no_events(tmp_path):
@@ -164,3 +173,56 @@ def test_a_controller_record_with_a_bad_field_names_it(tmp_path):
     with pytest.raises(RecordError, match=r"ControllerRecord\.run: .*unknown setting\(s\) period_ms"):
         ControllerRecord.load(tmp_path / "run.npz")
     assert ControllerRecord.load(tmp_path / "c.npz").run.period_s == DEFAULTS.period_s
+
+
+def test_every_producer_and_reader_of_the_tick_table_uses_its_names():
+    """One column spec: the controller's outputs, its record, the file and the run's arrays name the
+    same columns with the same per-tick shapes (no renamed copy anywhere)."""
+    from dataclasses import fields
+
+    from handover.metrics import RunRecord
+    from services.controller.controller import ControllerOutputs
+    from shared.records import OUTPUT_NAMES, TICK_OUTPUTS
+
+    assert OUTPUT_NAMES == ("tau", "rho", "u_N", "f_W_hand", "theta_hat", "p_W_base_hat", "qdd_cmd")
+    assert [c.shape for c in TICK_OUTPUTS] == [(2, 6), (2,), (2,), (2, 3), (2,), (3,), (2, 6)]
+    assert {f.name for f in fields(ControllerOutputs)} - {"grip_request", "phase"} == set(OUTPUT_NAMES)
+    rec = _controller_record(3)
+    for i in range(rec.n):  # the record keeps what each tick output, column by column
+        for name in OUTPUT_NAMES:
+            np.testing.assert_array_equal(rec.outputs[name][i], getattr(_outputs(i), name), err_msg=f"{name}[{i}]")
+    run = RunRecord(3)
+    for i in range(rec.n):
+        run.append(float(rec.t_s[i]), rec.row(i), np.zeros(2), np.zeros(3), np.zeros((2, 3)), rec.holding[i])
+    arrays = run.arrays()
+    for name in OUTPUT_NAMES:
+        np.testing.assert_array_equal(arrays[name], rec.outputs[name], err_msg=name)
+    assert arrays["f_W_hand"][2].tolist() == [[-2.0, -2.0, -2.0]] * 2 and arrays["tau"][1, 0, 0] == 1.0
+    assert arrays["phase"].tolist() == ["stabilise_1", "switch", "switch"]
+
+
+def test_an_authority_event_of_a_bad_field_names_it(tmp_path):
+    """The plant record's events are typed on load: a missing, unknown or mistyped field is a RecordError
+    naming the file, the event and the field."""
+    from shared.records import AuthorityEvent
+
+    _plant_record().save(tmp_path / "p.npz")
+    arrays = dict(np.load(tmp_path / "p.npz"))
+    meta = json.loads(str(arrays.pop("meta_json")))
+    bad = {
+        "lacks": (
+            {k: v for k, v in FAILOVER.items() if k != "active_epoch"},
+            r"authority_events\[1\]: meta lacks active_epoch",
+        ),
+        "unknown": ({**FAILOVER, "k_misssing": 3}, r"authority_events\[1\]: unknown field\(s\) k_misssing"),
+        "type": ({**FAILOVER, "k_takeover": "1002"}, r"authority_events\[1\]\.k_takeover: expected int, got str"),
+    }
+    for name, (event, match) in bad.items():
+        np.savez(
+            tmp_path / f"{name}.npz",
+            **arrays,
+            meta_json=np.array(json.dumps({**meta, "authority_events": [START, event]})),
+        )
+        with pytest.raises(RecordError, match=match):
+            PlantEvalRecord.load(tmp_path / f"{name}.npz")
+    assert AuthorityEvent.from_dict(FAILOVER).k_missing == 998 and AuthorityEvent.from_dict(START).k_missing is None

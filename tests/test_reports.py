@@ -18,11 +18,15 @@ from numpy.testing import assert_allclose
 
 from handover.cli import main
 from handover.metrics import summarise
-from handover.tools.mcap_io import McapRecorder, iter_recorded, write_sim_mcap
+from handover.tools.mcap.reader import iter_recorded
+from handover.tools.mcap.recorder import McapRecorder
+from handover.tools.mcap.writer import write_sim_mcap
 from handover.tools.reports import TimingThresholds, load_run, load_timing, timing_summary, timing_thresholds
 from shared.config import DEFAULTS, RunConfig
 from shared.messages import CameraFrame, ControllerTiming, TipEstimate
 from shared.paper import CONTROL_PERIOD_S
+
+pytestmark = pytest.mark.unit
 
 PERIOD_US = CONTROL_PERIOD_S * 1e6
 
@@ -178,6 +182,35 @@ def test_a_check_without_data_is_no_data_never_ok():
     assert timing_summary(d)["verdict"] in ("WARN", "ERROR")
 
 
+def test_the_report_and_the_up_summary_count_the_same_deadline_misses():
+    """One definition (shared.rt.deadline_misses): in real time a tick is a miss when its torques left
+    more than a period after the release (lateness + compute) or the controller flagged it; in lockstep
+    there is no deadline. The timing report and the ``handover up`` summary count alike."""
+    from handover.live.harness import run_timing
+    from shared.records import TICK_OUTPUTS, ControllerFacts, ControllerRecord, ControllerTimingRecord
+
+    d = _timing_data()
+    for run, misses in ((DEFAULTS, 4), (SIX_MS, 1), (RunConfig(lockstep=True), 0)):
+        rec = ControllerRecord(
+            k=np.zeros(0, dtype=np.int64),
+            t_s=np.zeros(0),
+            holding=np.zeros((0, 2), dtype=bool),
+            phase=np.zeros(0, dtype=str),
+            outputs={c.name: np.zeros((0, *c.shape)) for c in TICK_OUTPUTS},
+            share=np.zeros(0),
+            timing=ControllerTimingRecord(**d),
+            facts=ControllerFacts({}, 0, 0, 0, 0.0, 0, ""),
+            mode=run.clock,
+            ticks=d["tick"].size,
+            overruns=int(d["overrun"].sum()),
+            skipped=0,
+            scheduling="not requested",
+            run=run,
+        )
+        th = TimingThresholds(period_s=run.period_s, lockstep=run.lockstep)
+        assert timing_summary(d, th)["deadline_misses"] == run_timing(rec, None)["deadline_misses"] == misses
+
+
 def _handover_arrays(n: int = 1500, f_int_amp: float = 2.0) -> dict[str, np.ndarray]:
     """A synthetic run: arm 1 alone, both hold while rho moves 1 -> 0, then arm 2 alone."""
     t = np.arange(n) * CONTROL_PERIOD_S
@@ -199,15 +232,15 @@ def _handover_arrays(n: int = 1500, f_int_amp: float = 2.0) -> dict[str, np.ndar
     return {
         "t_s": t,
         "rho": rho,
-        "f_cmd_N": f.copy(),
+        "f_W_hand": f.copy(),
         "f_meas_N": f,
         "theta_rad": 0.01 * np.stack([np.sin(t), np.cos(t)], 1),
-        "theta_hat_rad": np.zeros((n, 2)),
+        "theta_hat": np.zeros((n, 2)),
         "p_base_m": np.stack([0.03 * t, np.zeros(n), 0.5 * np.ones(n)], 1),
-        "p_base_hat_m": np.zeros((n, 3)),
+        "p_W_base_hat": np.zeros((n, 3)),
         "u_N": u,
         "qdd_cmd": np.zeros((n, 2, 6)),
-        "tau_cmd_Nm": np.zeros((n, 2, 6)),
+        "tau": np.zeros((n, 2, 6)),
         "qacc_meas": np.zeros((n, 2, 6)),
         "holding": holding,
         "phase": phase,

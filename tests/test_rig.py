@@ -11,6 +11,8 @@ from shared.arms import ARMS, Arm
 from shared.config import PHYSICS_STEP_S
 from shared.puma560 import PUMA560
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.fixture(scope="module")
 def built():

@@ -25,17 +25,11 @@ import shutil
 import subprocess
 import sys
 import threading
-from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 import zenoh
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig
 
 from handover.tools.reports import timing_summary
@@ -45,6 +39,8 @@ from shared.errors import MessageError
 from shared.messages import SCHEMA_VERSION, CameraFrame, ControllerTiming
 from shared.processes import CORE_SERVICES as SERVICES
 from shared.service_io import AliveWatcher, query_status
+
+pytestmark = pytest.mark.live
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 START_TIMEOUT_S = 90.0

@@ -27,6 +27,7 @@ class FakeTime:
         self.now += round(s * 1e9) + self.wake_cost_ns
 
 
+@pytest.mark.unit
 def test_deadlines_are_absolute_with_fake_clock():
     ft = FakeTime(wake_cost_ns=70_000)
     clock = rt.DeadlineClock(0.003, clock_ns=ft.clock_ns, sleep=ft.sleep)
@@ -41,6 +42,7 @@ def test_deadlines_are_absolute_with_fake_clock():
     assert clock.overruns == 0 and clock.skipped == 0
 
 
+@pytest.mark.unit
 def test_overrun_skips_to_next_future_deadline_and_counts():
     ft = FakeTime()
     clock = rt.DeadlineClock(0.003, clock_ns=ft.clock_ns, sleep=ft.sleep)
@@ -55,6 +57,7 @@ def test_overrun_skips_to_next_future_deadline_and_counts():
     assert clock.k == 4 and clock.overruns == 1
 
 
+@pytest.mark.unit
 def test_late_ok_serves_a_deadline_passed_less_than_that_ago():
     ft = FakeTime()
     clock = rt.DeadlineClock(0.001, clock_ns=ft.clock_ns, sleep=ft.sleep, late_ok_s=0.001)
@@ -74,6 +77,7 @@ def test_late_ok_serves_a_deadline_passed_less_than_that_ago():
         rt.DeadlineClock(0.001, late_ok_s=-1.0)
 
 
+@pytest.mark.unit
 def test_spin_wait_wakes_at_the_deadline_with_fake_clock():
     ft = FakeTime()
     calls = []
@@ -90,6 +94,7 @@ def test_spin_wait_wakes_at_the_deadline_with_fake_clock():
     assert len(calls) > 100  # it did spin for ~200 us
 
 
+@pytest.mark.unit
 def test_real_clock_has_no_drift():
     """Mean period over N ticks equals the period: wake_N - wake_0 = N P + (lateness_N - lateness_0)."""
     period_s, n = 0.003, 400
@@ -110,6 +115,7 @@ def test_real_clock_has_no_drift():
     assert clock.k == n - 1 + clock.skipped
 
 
+@pytest.mark.unit
 def test_timing_log_percentiles_and_ring():
     log = rt.TimingLog(capacity=1000)
     values = np.arange(1500, dtype=np.float64)
@@ -132,6 +138,7 @@ def test_timing_log_percentiles_and_ring():
     np.testing.assert_array_equal(log.values("lateness_us"), kept)
 
 
+@pytest.mark.unit
 def test_timing_log_drain_returns_each_record_once():
     log = rt.TimingLog(capacity=64)
     for i in range(30):
@@ -145,6 +152,7 @@ def test_timing_log_drain_returns_each_record_once():
     assert len(log.drain()["tick"]) == 0
 
 
+@pytest.mark.unit
 def test_try_realtime_reports_refusal_without_raising():
     before = (os.sched_getscheduler(0), tuple(sorted(os.sched_getaffinity(0))))
     report = rt.try_realtime(priority=1000, cpu=4095)
@@ -156,6 +164,7 @@ def test_try_realtime_reports_refusal_without_raising():
     assert "refused" in report.summary()
 
 
+@pytest.mark.unit
 def test_try_realtime_affinity_granted_and_restored():
     cpus = tuple(sorted(os.sched_getaffinity(0)))
     try:
@@ -167,6 +176,7 @@ def test_try_realtime_affinity_granted_and_restored():
     assert tuple(sorted(os.sched_getaffinity(0))) == cpus
 
 
+@pytest.mark.live
 def test_threads_to_fifo_reaches_threads_started_before(tmp_path):
     """Threads that exist before the call (Zenoh's, where callbacks run) are put under SCHED_FIFO
     too; refusals are counted, never raised. In a child process: the test runner stays as it is."""
@@ -203,6 +213,7 @@ def test_threads_to_fifo_reaches_threads_started_before(tmp_path):
     assert helper_fifo == "True"
 
 
+@pytest.mark.unit
 def test_freeze_gc_moves_objects_to_permanent_generation():
     try:
         report = rt.freeze_gc(disable=True)
@@ -212,6 +223,7 @@ def test_freeze_gc_moves_objects_to_permanent_generation():
     assert gc.isenabled() and gc.get_freeze_count() == 0
 
 
+@pytest.mark.unit
 def test_percentiles_of_empty_is_nan():
     p = rt.percentiles(np.array([]))
     assert p.n == 0 and np.isnan(p.p50)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import stat
 import sys
 import threading
@@ -25,13 +24,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-os.environ.setdefault("MUJOCO_GL", "egl")
-
+from builders import INTERNAL_FORCE_BOUND_N
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from helpers_zenoh import ProcessGroup, free_port_block, show_summary, unique_rig
 
 from handover import cli
 from handover.hosts.router import refusals_in_log
@@ -44,14 +40,10 @@ from shared.messages import GripCommand, TipEstimate
 from shared.processes import CONTROLLERS, CORE_SERVICES, OPERATOR, SERVICES, TOOLS
 from shared.service_io import AliveWatcher, Presence, query_status
 
-sys.path.insert(0, str(ROOT / "tests"))
-from helpers_zenoh import ProcessGroup, free_port_block, show_summary, unique_rig
-
 WAIT_S = 10.0
 """Longest wait for a message that must arrive (the router's start-up included)."""
 REFUSED_TIMEOUT_MS = 1000
 """How long a client without a certificate tries before its ``zenoh.open`` raises."""
-INTERNAL_FORCE_BOUND_N = 4.0
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +59,7 @@ def _load(path: Path) -> x509.Certificate:
 # certificates
 
 
+@pytest.mark.unit
 def test_every_certificate_chains_to_the_ca_with_its_identity_as_cn(certs):
     ca = _load(certs.ca)
     assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca is True
@@ -79,6 +72,7 @@ def test_every_certificate_chains_to_the_ca_with_its_identity_as_cn(certs):
         assert ExtendedKeyUsageOID.CLIENT_AUTH in eku and ExtendedKeyUsageOID.SERVER_AUTH in eku
 
 
+@pytest.mark.unit
 def test_router_certificate_names_the_hosts_it_listens_on(certs):
     san = _load(certs.cert("router")).extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert san.get_values_for_type(x509.DNSName) == ["localhost"]
@@ -87,6 +81,7 @@ def test_router_certificate_names_the_hosts_it_listens_on(certs):
     assert security.router_endpoint(7480) == "tls/localhost:7480"
 
 
+@pytest.mark.unit
 def test_keys_are_private_and_certificates_readable(certs):
     for identity in security.IDENTITIES:
         assert stat.S_IMODE(certs.key(identity).stat().st_mode) == 0o600
@@ -94,6 +89,7 @@ def test_keys_are_private_and_certificates_readable(certs):
     assert stat.S_IMODE(certs.ca_key.stat().st_mode) == 0o600
 
 
+@pytest.mark.unit
 def test_make_certs_refuses_to_overwrite_unless_forced(tmp_path):
     first = security.make_certs(tmp_path / "pki")
     ca_before = first.ca.read_bytes()
@@ -105,6 +101,7 @@ def test_make_certs_refuses_to_overwrite_unless_forced(tmp_path):
         security.CertPaths(tmp_path / "nothing").check()
 
 
+@pytest.mark.unit
 def test_certs_command_exits_2_on_a_second_run(tmp_path, capsys):
     assert cli.main(["certs", str(tmp_path / "pki")]) == 0
     assert cli.main(["certs", str(tmp_path / "pki")]) == 2
@@ -115,6 +112,7 @@ def test_certs_command_exits_2_on_a_second_run(tmp_path, capsys):
 # the ACL from the wiring table
 
 
+@pytest.mark.unit
 def test_put_rights_follow_the_wiring_tables_publisher_column():
     rig = "r0"
     rights = security.put_rights(rig)
@@ -141,6 +139,7 @@ def test_put_rights_follow_the_wiring_tables_publisher_column():
     assert len(every_put) == sum(len(r.publishers) for r in keys.WIRING if r.kind in ("pub", "raw"))
 
 
+@pytest.mark.unit
 def test_acl_denies_by_default_and_grants_puts_only_by_certificate():
     acl = security.acl_json("r0")
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
@@ -196,6 +195,7 @@ def _concrete_keys(rig: str) -> dict[str, str]:
     return out
 
 
+@pytest.mark.unit
 def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_publishes():
     """The generated ACL evaluated for every identity on every key of the table (and keys outside
     it), against the table read directly: a put rule wider than its publisher's rows (``handover/<rig>/**``)
@@ -233,6 +233,7 @@ def test_acl_lets_each_identity_put_exactly_the_keys_the_wiring_table_says_it_pu
     assert _may_put(acl, "tool", keys.key("bench_ping", rig))
 
 
+@pytest.mark.unit
 def test_acl_lets_each_identity_declare_only_its_own_token_and_status_queryable():
     """The same evaluation for what a process sends in besides puts: a liveliness token only on its
     own ``<process>/alive``, a queryable and a reply only on its own ``<process>/status`` (the tools'
@@ -269,12 +270,14 @@ def test_acl_lets_each_identity_declare_only_its_own_token_and_status_queryable(
     assert _may(acl, "tool", "liveliness_token", keys.alive_key("recorder", rig))
 
 
+@pytest.mark.unit
 def test_identity_of_refuses_an_unknown_process():
     assert security.identity_of("recorder") == "tool"
     with pytest.raises(ConfigError, match="neither"):
         security.identity_of("intruder")
 
 
+@pytest.mark.unit
 def test_refusals_are_counted_from_the_routers_log_colours_and_all(tmp_path):
     """Zenoh colours its log fields even into a file; a refusal is the interceptor's drop line."""
     log = tmp_path / "router.log"
@@ -289,6 +292,7 @@ def test_refusals_are_counted_from_the_routers_log_colours_and_all(tmp_path):
     assert refusals_in_log(log) == 2
 
 
+@pytest.mark.unit
 def test_router_refuses_a_plain_tcp_listener(capsys, certs):
     assert cli.main(["router", "--certs", str(certs.dir), "--listen", "tcp/127.0.0.1:7999"]) == 2
     assert "tls/" in capsys.readouterr().err
@@ -351,6 +355,7 @@ class Received:
             return self._cv.wait_for(lambda: payload in self.payloads.get(key, []), timeout_s)
 
 
+@pytest.mark.live
 def test_router_reports_mtls_and_acl(router, certs):
     endpoint, rig, _ = router
     with _open(certs, "tool", endpoint) as s:
@@ -367,6 +372,7 @@ def test_router_reports_mtls_and_acl(router, certs):
     assert status["mode"] == "router"
 
 
+@pytest.mark.live
 def test_client_without_certificate_cannot_open_a_session(router, certs):
     endpoint, _, _ = router
     with _open(certs, "plant", endpoint):  # the router is up and accepts a certified client ...
@@ -377,6 +383,7 @@ def test_client_without_certificate_cannot_open_a_session(router, certs):
     assert time.monotonic() - t0 < 5.0
 
 
+@pytest.mark.live
 def test_tool_subscribes_but_its_command_puts_never_reach_the_plant(router, certs):
     endpoint, rig, _ = router
     torque, grip = keys.key("torque_cmd", rig, arm=Arm.ARM1), keys.key("grip_cmd", rig, arm=Arm.ARM1)
@@ -429,6 +436,7 @@ def _replies(session: zenoh.Session, key_expr: str) -> list[str]:
     return [r.result.payload.to_string() for r in session.get(key_expr, timeout=1.0)]
 
 
+@pytest.mark.live
 def test_a_tool_can_neither_fake_a_services_token_nor_answer_its_status(router, certs):
     """A tool certificate declares vision's and the controller's ``alive`` tokens and queryables on
     the plant's and vision's ``status``: the router refuses the four declarations (counted in its log),
@@ -463,6 +471,7 @@ def test_a_tool_can_neither_fake_a_services_token_nor_answer_its_status(router, 
             f.undeclare()
 
 
+@pytest.mark.live
 def test_the_open_rigs_forgeries_with_a_sniffed_epoch_are_refused_by_the_router(router, certs):
     """The two forgeries the open rig obeys, on the secured one: a tool sniffs the controller's grip
     command and vision's tip estimate, copies their epochs (and the next ``seq``) and puts a grip
@@ -538,6 +547,7 @@ def test_the_open_rigs_forgeries_with_a_sniffed_epoch_are_refused_by_the_router(
 # the whole rig behind the router
 
 
+@pytest.mark.live
 def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
     out = io.StringIO()
     with redirect_stdout(out):
@@ -578,11 +588,13 @@ def test_up_secure_completes_the_handover_with_acl_and_mtls(tmp_path):
     assert (tmp_path / "run" / "certs" / "tool.pem").is_file()
 
 
+@pytest.mark.unit
 def test_up_certs_needs_secure(capsys, tmp_path):
     assert cli.main(["up", "--certs", str(tmp_path)]) == 2
     assert "--secure" in capsys.readouterr().err
 
 
+@pytest.mark.live
 def test_a_forged_takeover_is_refused_by_the_router(router, certs):
     """Issue 20 on the secured rig: a third process announcing itself as a controller cannot command.
     A tool's certificate puts share-1 torque commands on the standby's and the controller's keys, a

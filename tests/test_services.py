@@ -12,26 +12,19 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import logging
 import os
 import queue
 import sys
 import threading
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from types import SimpleNamespace
 
 import msgpack
 import numpy as np
 import pytest
 import zenoh
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-
-import logging
-
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig
 
 from services.controller.service import EXIT_START_FAULT
@@ -54,6 +47,8 @@ from shared.messages import (
 from shared.processes import CORE_SERVICES as SERVICES  # the services a run without --standby starts
 from shared.rig import DEFAULT_PARAMS
 from shared.service_io import AliveWatcher, Inbox, RejectCounter, query_status
+
+pytestmark = pytest.mark.live
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 START_TIMEOUT_S = 90.0

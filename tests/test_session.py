@@ -40,6 +40,7 @@ def _parse(argv: list[str]) -> argparse.Namespace:
 # ------------------------------------------------------------------ session options
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize(
     "service, argv, key_exprs",
     [
@@ -56,6 +57,7 @@ def test_lowlatency_is_refused_where_camera_frames_travel(service, argv, key_exp
         config_from_args(_parse(argv), service, key_exprs)
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize(
     "service, argv, key_exprs",
     [
@@ -72,6 +74,7 @@ def test_lowlatency_is_allowed_where_no_frame_travels(service, argv, key_exprs):
     assert config_summary(conf)["lowlatency"] == (service in ("plant", "controller") or "--lowlatency" in argv)
 
 
+@pytest.mark.unit
 def test_embedded_default_is_loopback_without_multicast():
     conf = config_from_args(_parse([]), "controller")
     s = config_summary(conf)
@@ -84,12 +87,14 @@ def test_embedded_default_is_loopback_without_multicast():
     assert config_summary(config_from_args(_parse([]), "vision"))["lowlatency"] is False
 
 
+@pytest.mark.unit
 def test_tool_listens_on_ephemeral_port_and_connects_to_all_services():
     ends = default_endpoints(None, 30000)
     assert ends.listen == ("tcp/127.0.0.1:0",)
     assert set(ends.connect) == {"tcp/127.0.0.1:30000", "tcp/127.0.0.1:30001", "tcp/127.0.0.1:30002"}
 
 
+@pytest.mark.unit
 def test_explicit_flags_override_defaults():
     args = _parse(
         [
@@ -117,6 +122,7 @@ def test_explicit_flags_override_defaults():
     assert json.loads(conf.get_json("transport/unicast/max_links")) == 2
 
 
+@pytest.mark.unit
 def test_config_file_is_used(tmp_path):
     f = tmp_path / "z.json5"
     f.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:9200"] }, // comment\n }')
@@ -125,6 +131,7 @@ def test_config_file_is_used(tmp_path):
     assert s["multicast_scouting"] is False
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize(
     "argv, fragment",
     [
@@ -141,6 +148,7 @@ def test_bad_options_raise_config_error(argv, fragment):
         config_from_args(_parse(argv), "plant")
 
 
+@pytest.mark.unit
 def test_bad_json5_file_raises_config_error(tmp_path):
     f = tmp_path / "bad.json5"
     f.write_text("{ mode: ")
@@ -151,6 +159,7 @@ def test_bad_json5_file_raises_config_error(tmp_path):
 # ------------------------------------------------------------------ wiring table
 
 
+@pytest.mark.unit
 def test_keys_are_built_from_the_table():
     assert keys.key("joint_state", "rigA") == "handover/rigA/plant/joint_state"
     assert keys.key("period_state", "rigA") == "handover/rigA/plant/period_state"
@@ -163,6 +172,7 @@ def test_keys_are_built_from_the_table():
     assert len({r.pattern for r in keys.WIRING}) == len(keys.WIRING)
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize(
     "call",
     [
@@ -180,12 +190,14 @@ def test_bad_key_requests_raise(call):
         call()
 
 
+@pytest.mark.unit
 def test_controller_never_reads_evaluation_keys():
     for r in keys.subscriptions_of("controller"):
         assert not keys.is_eval_key(r.pattern.format(rig="rig0", arm="arm1", service="x"))
     assert "controller" not in keys.row("ground_truth").subscribers
 
 
+@pytest.mark.unit
 def test_every_pub_row_names_a_message_class():
     from shared.messages import MESSAGE_TYPES
 
@@ -194,6 +206,7 @@ def test_every_pub_row_names_a_message_class():
             assert r.message in MESSAGE_TYPES, r.name
 
 
+@pytest.mark.unit
 def test_wiring_markdown_has_one_line_per_row():
     md = keys.wiring_markdown()
     lines = md.splitlines()
@@ -205,6 +218,7 @@ def test_wiring_markdown_has_one_line_per_row():
 # ------------------------------------------------------------------ reject counter
 
 
+@pytest.mark.unit
 def test_reject_counter_rate_limits_logging(caplog):
     now = [100.0]
     rc = RejectCounter(logging.getLogger("test.rejects"), interval_s=5.0, clock=lambda: now[0])
@@ -223,6 +237,7 @@ def test_reject_counter_rate_limits_logging(caplog):
 # ------------------------------------------------------------------ two processes on loopback
 
 
+@pytest.mark.live
 def test_two_processes_exchange_exactly_n_messages(tmp_path):
     n, n_garbage = 300, 3
     base = free_port_block(3)
@@ -266,6 +281,7 @@ def test_two_processes_exchange_exactly_n_messages(tmp_path):
         sub.undeclare()
 
 
+@pytest.mark.live
 def test_status_queryable_answers_in_process():
     base = free_port_block(3)
     rig = unique_rig()
@@ -284,12 +300,15 @@ def test_status_queryable_answers_in_process():
             assert watcher.wait_gone("controller", WAIT_S)
 
 
-def test_readme_shows_the_wiring_table_of_the_code():
-    """The README's wiring table is ``keys.wiring_markdown()`` verbatim (regenerate it when a row changes)."""
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert keys.wiring_markdown().strip() in readme
+@pytest.mark.unit
+def test_the_docs_show_the_wiring_table_of_the_code():
+    """docs/architecture.md's wiring table is ``keys.wiring_markdown()`` verbatim (when a row changes, paste
+    ``python -c 'from shared import keys; print(keys.wiring_markdown())'`` over it)."""
+    page = (Path(__file__).resolve().parents[1] / "docs" / "architecture.md").read_text()
+    assert keys.wiring_markdown().strip() in page
 
 
+@pytest.mark.unit
 def test_free_port_blocks_lie_below_the_ephemeral_range():
     """A listening port inside the ephemeral range can be taken by a TCP self-connection of a peer that
     dials it first (seen in CI): blocks are chosen below the kernel's ephemeral range."""

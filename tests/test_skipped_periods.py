@@ -20,6 +20,8 @@ from services.controller.build import build_controller, controller_config
 from shared import rig
 from shared.config import RunConfig
 
+pytestmark = pytest.mark.inprocess
+
 RUN = sim.SimConfig(RunConfig(max_duration_s=9.6))
 """Far enough into the switch: two hands from 4.11 s, the flow from 4.61 s, rho_1 from 0.9 to 0.1
 in the 5 s after (arm 1 lets go at 10.65 s)."""

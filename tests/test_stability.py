@@ -7,7 +7,8 @@ import pytest
 from numpy.testing import assert_allclose
 
 from shared import paper
-from shared.design import closed_loop, paper_controller, redesign_controller, spectral_radius
+from shared.authority import certify_pair
+from shared.design import closed_loop, linear_controller, paper_controller, redesign_controller, spectral_radius
 from shared.errors import DesignError
 from shared.pendulum import LinearPlant, printed_plant
 from shared.stability import (
@@ -16,6 +17,8 @@ from shared.stability import (
     certify_identical,
     simplex_grid,
 )
+
+pytestmark = pytest.mark.unit
 
 T = paper.CONTROL_PERIOD_S
 
@@ -116,3 +119,17 @@ def test_simplex_grid_rows_sum_to_one():
     assert_allclose(g.sum(axis=1), 1.0)
     assert np.all(g >= 0.0)
     assert len(g) == 3 + 3 * 4 + 1
+
+
+def test_certify_pair_refuses_the_slow_design_beside_the_paper_and_accepts_the_redesign():
+    """``slow`` stabilises alone (spectral radius 0.9995 at 3 ms) but a 91 % slow / 9 % paper blend does
+    not (1.0002): the pair a swap must not begin with. ``paper`` and ``redesign`` share a certificate."""
+    plant = printed_plant()
+    slow, printed = linear_controller("slow", 0.003), linear_controller("paper", 0.003)
+    assert spectral_radius(blended_closed_loop(plant, [slow, printed], [1.0, 0.0])) == pytest.approx(0.9995, abs=1e-4)
+    assert spectral_radius(blended_closed_loop(plant, [slow, printed], [0.91, 0.09])) == pytest.approx(1.0002, abs=1e-4)
+    for a, b in (("paper", "slow"), ("slow", "paper")):
+        reason = certify_pair(a, b, 0.003)
+        assert reason.startswith(f"blend of {a} and {b} not certified: the blend is unstable at rho")
+    assert certify_pair("paper", "redesign", 0.003) == ""
+    assert certify_pair("redesign", "paper", 0.003) == ""

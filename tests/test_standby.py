@@ -12,15 +12,10 @@ import logging
 import sys
 import threading
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
 from helpers_zenoh import unique_rig
 
 from handover.sim import InProcessRig, SimConfig
@@ -65,6 +60,7 @@ def _period0() -> JointState:
 # ----- the follower: share and role ------------------------------------------------------------------
 
 
+@pytest.mark.unit
 def test_default_shares_before_the_plant_has_spoken():
     """Before any Authority (or one that bound nobody, events 0): controller 1, standby 0; a controller
     that joins a running rig (its first period is not 0) does not take the lead by default."""
@@ -77,6 +73,7 @@ def test_default_shares_before_the_plant_has_spoken():
     assert (late.share(4000), late.role, late.leads) == (0.0, "standby", False)
 
 
+@pytest.mark.unit
 def test_a_swap_moves_the_shares_by_the_schedule_and_the_roles_follow():
     """During a swap the outgoing leader holds sigma_from and still leads; the incoming standby
     holds sigma_to ('incoming'); the shares sum to 1; after swap_done the roles are exchanged."""
@@ -98,6 +95,7 @@ def test_a_swap_moves_the_shares_by_the_schedule_and_the_roles_follow():
     assert (ctl.share(sched.done_k + 1), sb.share(sched.done_k + 1)) == (0.0, 1.0)
 
 
+@pytest.mark.unit
 def test_demotion_is_kept_against_older_authority_until_the_plant_lists_it_as_standby():
     """A failover names the standby active: the former leader is 'demoted', share 0; an older word
     that named it the leader (events counter below the newest: a late duplicate after SIGCONT) is not
@@ -116,6 +114,7 @@ def test_demotion_is_kept_against_older_authority_until_the_plant_lists_it_as_st
     assert share_of(_auth(3, "controller", 1), "controller", 9, 10, T) == 0.0
 
 
+@pytest.mark.unit
 def test_the_grip_gate_sends_only_the_leaders_requests_and_a_shadows_on_takeover():
     gate = GripGate()
     grasp = (Arm.ARM2, True)
@@ -179,22 +178,30 @@ def _run_pair(
         out = shadow.outputs if takeover_k is not None and k >= takeover_k else leader.outputs
         if out.phase == DONE:
             break
-        rig_.t_cmd = t
-        rig_.advance(k, t, out.tau)
+        rig_.send(t, [rig_.command(0, k, t, out.tau, 1.0)])  # applied as the plant's one controller's
+        rig_.advance(k, t)
     rig_.vision.close()
     return got
 
 
-def test_a_shadow_of_the_same_design_computes_the_leaders_torques_bit_for_bit():
+@pytest.fixture(scope="module")
+def same_design_pair() -> dict:
+    """:func:`_run_pair` of a shadow of the leader's own design, no takeover (read by two tests)."""
+    return _run_pair(ControllerConfig())
+
+
+@pytest.mark.inprocess
+def test_a_shadow_of_the_same_design_computes_the_leaders_torques_bit_for_bit(same_design_pair):
     """Same design, same inputs: the shadow's sequence makes its own requests at the leader's
     periods (taken as made, answered by the leader's grips), so its outputs are the leader's exactly,
     it never faults, and it sends no grip command."""
-    got = _run_pair(ControllerConfig())
+    got = same_design_pair
     assert got["phase"][-1] == DONE and all(got["same_tau"]) and len(got["same_tau"]) > 4000
     assert not any(got["fault"])
     assert [name for _, name, _ in got["sent"]] == ["controller", "controller"]
 
 
+@pytest.mark.inprocess
 def test_a_lagging_shadow_follows_the_leaders_grasp_and_release_without_a_fault():
     """A shadow whose sequence lags (its approach starts 0.3 s later, it releases at a smaller rho)
     takes the leader's grasp and release as its own (enters the two-hand phase and the retreat in
@@ -210,6 +217,7 @@ def test_a_lagging_shadow_follows_the_leaders_grasp_and_release_without_a_fault(
     assert phases[k_release + 1] == RETREAT_1
 
 
+@pytest.mark.inprocess
 @pytest.mark.parametrize("t_takeover_s", [4.17, 6.0])
 def test_a_takeover_continues_the_shadows_own_sequence_and_completes(t_takeover_s):
     """The leader is gone from a period (its grip request of the period before lost with it): the
@@ -225,12 +233,13 @@ def test_a_takeover_continues_the_shadows_own_sequence_and_completes(t_takeover_
         assert after[0] == (k0, "standby", (Arm.ARM2, True))
 
 
-def test_a_lagging_shadow_that_takes_over_just_after_the_leaders_grasp_follows_it_first():
+@pytest.mark.inprocess
+def test_a_lagging_shadow_that_takes_over_just_after_the_leaders_grasp_follows_it_first(same_design_pair):
     """Authority reaches a lagging shadow in the period its grip status first shows the leader's
     grasp: that period is still judged and stepped as the shadow's (it follows the grasp), so the new
     leader is not in a grip fault, and it completes the hand-over with its own release."""
     lag = replace(ControllerConfig(), t_approach_start_s=1.3, release_rho=0.004)
-    k_grasp = _run_pair(ControllerConfig())["sent"][0][0]
+    k_grasp = same_design_pair["sent"][0][0]
     got = _run_pair(lag, takeover_k=k_grasp + 1, lose_last_request=False)
     assert not any(got["fault"]) and got["phase"][k_grasp + 1] == SWITCH
     assert got["phase"][-1] == DONE and got["max_theta"] < 0.05
@@ -252,6 +261,7 @@ def standby_node():
         node.undeclare()
 
 
+@pytest.mark.live
 def test_the_standby_publishes_its_share_times_its_output_on_its_own_keys(standby_node):
     session, node = standby_node
     rig_name = node.cfg.rig
@@ -264,15 +274,15 @@ def test_the_standby_publishes_its_share_times_its_output_on_its_own_keys(standb
         for arm in ARMS
     ]
     tau = np.random.default_rng(3).normal(size=(2, 6)) * 20.0
-    node.take_authority(0)
-    node.publish_torques(0, 0.0, tau, 5)  # before any Authority: the standby's heartbeat
+    node.authority.take(0)
+    node.authority.publish(0, 0.0, tau, 5)  # before any Authority: the standby's heartbeat
     swap = _auth(2, "controller", OTHER_EPOCH, "standby", PROCESS_EPOCH, k=900, swap_k0=902, swap_to="standby")
     swap = replace(swap, omega=0.5, event="swap", epoch=OTHER_EPOCH)
     node.release.admit(_period0())
     session.put(keys.key("authority", rig_name), swap.encode())
-    _wait(lambda: node.authority_inbox.received == 1)
-    assert node.take_authority() is False and node.authority.role == "incoming"
-    node.publish_torques(1500, 4.5, tau, 6)
+    _wait(lambda: node.authority.inbox.received == 1)
+    assert node.authority.take() is False and node.authority.follower.role == "incoming"
+    node.authority.publish(1500, 4.5, tau, 6)
     _wait(lambda: len(got) == 4)
     for sub in subs:
         sub.undeclare()
@@ -288,16 +298,18 @@ def test_the_standby_publishes_its_share_times_its_output_on_its_own_keys(standb
     assert (status["share"], status["authority_events"], status["authority_rejected"]) == (s_to, 2, 0)
 
 
+@pytest.mark.live
 def test_an_authority_of_another_plant_run_is_refused_and_counted(standby_node):
     session, node = standby_node
     node.release.admit(_period0())
     forged = replace(_auth(1, "standby", PROCESS_EPOCH), epoch=OTHER_EPOCH ^ 1)
     session.put(keys.key("authority", node.cfg.rig), forged.encode())
-    _wait(lambda: node.authority_rejected == 1)
-    assert node.authority_inbox.received == 0
-    assert node.take_authority() is False and node.authority.share(10) == 0.0
+    _wait(lambda: node.authority.rejected == 1)
+    assert node.authority.inbox.received == 0
+    assert node.authority.take() is False and node.authority.follower.share(10) == 0.0
 
 
+@pytest.mark.live
 def test_a_demoted_controller_logs_once_and_publishes_share_zero(caplog):
     from services.controller.service import ControllerServiceConfig, _ControllerNode
 
@@ -305,26 +317,27 @@ def test_a_demoted_controller_logs_once_and_publishes_share_zero(caplog):
     with zenoh.open(make_config("controller", port_base=free_port_block(4))) as session:
         node = _ControllerNode(session, cfg)
         node.release.admit(_period0())
-        assert node.take_authority(0) is True and node.authority.share(0) == 1.0
+        assert node.authority.take(0) is True and node.authority.follower.share(0) == 1.0
         failover = replace(_auth(2, "standby", 77, "", 0, k=2000, event="failover"), epoch=OTHER_EPOCH)
         caplog.set_level(logging.WARNING, logger="handover.controller")
         for seq in range(3):  # the event and two heartbeats
             session.put(keys.key("authority", cfg.rig), replace(failover, seq=seq).encode())
-            _wait(lambda seq=seq: node.authority_inbox.received == seq + 1)
-            assert node.take_authority() is False
-        node.publish_torques(2001, 6.003, np.ones((2, 6)), 1)
-        assert node.share == 0.0 and node.status()["role"] == "demoted"
+            _wait(lambda seq=seq: node.authority.inbox.received == seq + 1)
+            assert node.authority.take() is False
+        node.authority.publish(2001, 6.003, np.ones((2, 6)), 1)
+        assert node.authority.share == 0.0 and node.status()["role"] == "demoted"
         assert sum("demoted" in r.getMessage() for r in caplog.records) == 1
         node.undeclare()
 
 
+@pytest.mark.unit
 def test_the_name_is_checked():
     from services.controller.service import ControllerServiceConfig
 
     with pytest.raises(ConfigError, match="controller name must be one of controller, standby"):
         ControllerServiceConfig(name="third")
-    with pytest.raises(ConfigError, match="real time only"):
-        ControllerServiceConfig(run=RunConfig(lockstep=True), name="standby")
+    # a standby in lockstep too (the plant then advances on both controllers' commands)
+    assert ControllerServiceConfig(run=RunConfig(lockstep=True, standby=True), name="standby").name == "standby"
 
 
 def _wait(cond, timeout_s: float = 10.0) -> None:
@@ -340,6 +353,7 @@ def _wait(cond, timeout_s: float = 10.0) -> None:
 # ----- live: the real rig with a standby beside the controller --------------------------------------
 
 
+@pytest.mark.live
 def test_live_a_standby_runs_in_shadow_beside_the_controller(tmp_path):
     """The real services (plant, vision, controller) and ``handover controller --as standby`` on the
     same inputs, before the plant arbitrates (it runs the controller alone): the standby, heard on

@@ -27,7 +27,8 @@ from handover.live.up_config import UpConfig
 from handover.metrics import two_hand_internal_force_N
 from handover.summary import FAILOVER_WINDOW_S, authority_summary
 from handover.tools.inspect import _publisher
-from handover.tools.mcap_io import iter_recorded, write_sim_mcap
+from handover.tools.mcap.reader import iter_recorded
+from handover.tools.mcap.writer import write_sim_mcap
 from handover.tools.reports import handover_report, leader_states, load_run, sigma_of, timing_report
 from shared import keys
 from shared.arms import Arm
@@ -35,7 +36,7 @@ from shared.authority import swap_schedule
 from shared.config import DEFAULTS, RunConfig, run_config_from_args
 from shared.errors import ConfigError
 from shared.messages import Authority, ControllerState, GroundTruth, SwapRequest
-from shared.service_io import Inbox, RejectCounter, declare_publisher, row_encoding
+from shared.service_io import Inbox, RejectCounter, declare_publisher
 from shared.session import free_port_block
 
 T = DEFAULTS.period_s
@@ -60,6 +61,7 @@ def _up_args(*argv: str):
     return p.parse_args(list(argv))
 
 
+@pytest.mark.unit
 def test_up_takes_standby_standby_design_and_swap_at():
     run = run_config_from_args(_up_args("--standby", "--standby-design", "redesign", "--swap-at-s", "6"))
     assert (run.standby, run.standby_design, run.swap_at_s) == (True, "redesign", 6.0)
@@ -69,6 +71,7 @@ def test_up_takes_standby_standby_design_and_swap_at():
         run_config_from_args(_up_args("--swap-at-s", "6"))  # a swap needs the standby
 
 
+@pytest.mark.unit
 def test_the_standby_runs_as_a_second_controller_process_with_its_own_record(tmp_path):
     cmds = up.service_commands(tmp_path / "run.json", 20000, "r0", tmp_path / "c.npz", tmp_path / "e.npz")
     assert sorted(cmds) == ["controller", "plant", "vision"]  # without --standby: as before
@@ -88,6 +91,7 @@ def test_the_standby_runs_as_a_second_controller_process_with_its_own_record(tmp
     assert files.standby_record != files.record and files.standby_record.parent == files.work
 
 
+@pytest.mark.unit
 def test_loopback_gives_the_standby_its_own_port_and_the_tools_dial_it():
     plain = topology.for_config(UpConfig())
     assert plain.standby is False and plain.service_session_args("controller") == []
@@ -101,6 +105,7 @@ def test_loopback_gives_the_standby_its_own_port_and_the_tools_dial_it():
     assert topo.service_session_args("plant") == []  # the core services keep the embedded default
 
 
+@pytest.mark.live
 def test_a_process_on_the_standbys_session_flags_is_seen_and_answers_the_tools_session():
     """What ``handover controller --as standby`` opens with the flags of :class:`topology.Loopback`
     reaches the harness's session: its liveliness token and its status."""
@@ -125,6 +130,7 @@ def test_a_process_on_the_standbys_session_flags_is_seen_and_answers_the_tools_s
             watcher.undeclare()
 
 
+@pytest.mark.unit
 def test_a_split_rig_runs_the_standby_on_the_controllers_host():
     from handover.hosts import netns
 
@@ -144,6 +150,7 @@ def test_a_split_rig_runs_the_standby_on_the_controllers_host():
     assert "--listen" in topo.service_session_args("plant")  # the core services as before
 
 
+@pytest.mark.unit
 def test_secure_gives_the_standby_and_the_operator_certificates_of_their_own(tmp_path):
     from shared import security
 
@@ -159,6 +166,7 @@ def test_secure_gives_the_standby_and_the_operator_certificates_of_their_own(tmp
     assert "handover/r0/standby/*/torque_cmd" not in rights["controller"]
 
 
+@pytest.mark.unit
 def test_faults_may_name_the_standby_only_with_it():
     kill = Fault.parse("kill:standby@6")
     assert (kill.action, kill.service, kill.at_s) == ("kill", "standby", 6.0)
@@ -168,6 +176,7 @@ def test_faults_may_name_the_standby_only_with_it():
     assert main(["up", "--fault", "kill:standby@6", "--quiet"]) == 2  # refused before anything starts
 
 
+@pytest.mark.live
 def test_a_controller_exit_ends_the_run_only_when_no_other_controller_runs(tmp_path):
     procs = Supervisor(tmp_path)
     try:
@@ -217,6 +226,7 @@ def _gt(k: int) -> GroundTruth:
     )
 
 
+@pytest.mark.live
 def test_only_the_leading_controller_ends_the_run_and_the_authority_changes_are_kept():
     with zenoh.open(tool_config(free_port_block(3))) as session:
         envelope = BaseEnvelope.for_scenario(DEFAULTS.scenario_spec)
@@ -237,7 +247,7 @@ def test_only_the_leading_controller_ends_the_run_and_the_authority_changes_are_
             harness.undeclare()
     assert (fallen, reason) == (False, "done")
     events = authority_events_of(None, harness)  # no plant record: what the harness heard
-    assert [(e["event"], e["active"], e["k"]) for e in events] == [
+    assert [(e.event, e.active, e.k) for e in events] == [
         ("start", "controller", 1),
         ("failover", "standby", 9),
     ]
@@ -276,6 +286,7 @@ def _events() -> list[dict]:
     ]
 
 
+@pytest.mark.unit
 def test_the_summary_says_who_commanded_when_and_the_figures_through_each_event():
     arrays = _handover_arrays(n=1500)  # 4.5 s; both hold from 1.5 s to 3 s
     s = authority_summary(_events(), arrays, T)
@@ -300,6 +311,7 @@ def test_the_summary_says_who_commanded_when_and_the_figures_through_each_event(
     assert s["authority_events"] == {"start": 1, "swap_refused": 1, "swap": 1, "swap_done": 1, "failover": 1}
 
 
+@pytest.mark.unit
 def test_a_swap_cut_by_a_failover_is_not_completed_and_a_takeover_never_seen_is_none():
     ev = _events()
     del ev[3]  # no swap_done: the failover cancels the swap
@@ -309,9 +321,28 @@ def test_a_swap_cut_by_a_failover_is_not_completed_and_a_takeover_never_seen_is_
     assert s["failovers"][0]["takeover_periods"] is None and s["failovers"][0]["from"] == "controller"
 
 
+@pytest.mark.unit
+def test_the_summary_counts_each_kind_of_change_as_recorded_or_as_its_reason_says():
+    """A recorded crash failover (its ``kind``), a swap begun and done (one change), and as the harness
+    heard them (no ``kind``: from the reason's head) a stall failover and one of an unknown reason."""
+    ev = _events()
+    del ev[-1]  # the old failover without a kind
+    ev += [
+        {**_events()[-1], "k": 1100, "t_sim_s": 3.3, "kind": "crash", "reason": "crash: gone"},
+        {**_events()[-1], "k": 1200, "t_sim_s": 3.6, "active": "standby", "reason": "stall: late 30 ms"},
+        {**_events()[-1], "k": 1300, "t_sim_s": 3.9, "reason": "no command of periods 1..2"},
+    ]
+    s = authority_summary(ev, None, T)
+    assert s["authority_changes"] == {"crash": 1, "stall": 1, "swap": 1, "unknown": 1}
+    assert s["failovers_by_kind"] == {"crash": 1, "stall": 1, "unknown": 1}
+    assert [f["kind"] for f in s["failovers"]] == ["crash", "stall", "unknown"]
+    assert s["authority_events"]["failover"] == 3 and s["authority_events"]["swap_done"] == 1
+
+
 # --- handover swap -----------------------------------------------------------------------------------------
 
 
+@pytest.mark.unit
 def test_swap_refuses_bad_arguments_before_it_opens_a_session(capsys):
     assert main(["swap", "--omega", "0"]) == 2
     assert "--omega must be in [0.0001, 10]" in capsys.readouterr().err
@@ -326,7 +357,7 @@ class _FakePlant:
 
     def __init__(self, session: zenoh.Session, rig: str, refuse: str = "") -> None:
         self.refuse, self.requests, self.stop = refuse, [], threading.Event()
-        self.pub = declare_publisher(session, keys.key("authority", rig), encoding=row_encoding(keys.row("authority")))
+        self.pub = declare_publisher(session, keys.key("authority", rig), keys.row("authority"))
         self.auth = _authority(10, "start")
         self.sub = session.declare_subscriber(
             keys.key("swap_request", rig),
@@ -353,6 +384,7 @@ class _FakePlant:
         self.pub.undeclare()
 
 
+@pytest.mark.live
 @pytest.mark.parametrize("refuse", ["", "blend of paper and slow not certified: no common P"])
 def test_swap_puts_one_request_and_reports_the_plants_answer(refuse):
     port = free_port_block(3)
@@ -373,6 +405,7 @@ def test_swap_puts_one_request_and_reports_the_plants_answer(refuse):
 # --- reports: sigma beside rho, each controller's timing; keys and recordings --------------------------------
 
 
+@pytest.mark.unit
 def test_sigma_follows_the_recorded_authority_and_rho_the_leader():
     t = np.arange(0, 2000) * T
     auths = [
@@ -397,6 +430,7 @@ def test_sigma_follows_the_recorded_authority_and_rho_the_leader():
     assert phase[done - 1] == "a" and phase[done] == "b" and rho[done].tolist() == [0.0, 1.0]
 
 
+@pytest.mark.unit
 def test_handover_report_draws_sigma_from_a_recording_with_both_controllers(tmp_path):
     arr = _handover_arrays(n=600)
     arr["sigma"] = np.stack([np.linspace(1.0, 0.0, 600), np.linspace(0.0, 1.0, 600)], axis=1)
@@ -416,6 +450,7 @@ def test_handover_report_draws_sigma_from_a_recording_with_both_controllers(tmp_
     assert load_run(plain)["sigma"] is None
 
 
+@pytest.mark.unit
 def test_timing_report_reports_each_controller_of_a_recording(tmp_path):
     d, e = _timing_data(n=3000), _timing_data(n=3000, seed=2)
     e = {n: v[:1500] for n, v in e.items()}
@@ -430,6 +465,7 @@ def test_timing_report_reports_each_controller_of_a_recording(tmp_path):
     assert timing_report(path, tmp_path / "rep1")["controllers"].keys() == {"controller"}
 
 
+@pytest.mark.unit
 def test_keys_and_recordings_name_each_controller():
     standby_torque = keys.key("torque_cmd", "r0", arm=Arm.from_key("arm1"), controller="standby")
     assert _publisher(standby_torque, keys.row_of(standby_torque, "r0")) == "standby"

@@ -53,6 +53,7 @@ JS = _js(0)
 GS = [_gs(a) for a in ARMS]
 
 
+@pytest.mark.unit
 def test_first_tick_in_real_time_needs_a_found_tip_estimate():
     assert missing_start_inputs(JS, GS, _tip(True), TAU_OK, need_tip=True) == []
     assert missing_start_inputs(JS, GS, None, TAU_OK, need_tip=True) == ["tip estimate (vision)"]
@@ -60,11 +61,13 @@ def test_first_tick_in_real_time_needs_a_found_tip_estimate():
     assert missing.startswith("tip estimate with the tip found (vision:"), missing
 
 
+@pytest.mark.unit
 def test_first_tick_in_lockstep_does_not_wait_for_the_camera():
     # the lockstep plant publishes the first scene only when period 0 starts: waiting would deadlock
     assert missing_start_inputs(JS, GS, None, TAU_OK, need_tip=False) == []
 
 
+@pytest.mark.unit
 def test_every_missing_plant_input_is_named():
     assert missing_start_inputs(None, [None, None], None, False, need_tip=True) == [
         "joint states of both arms (plant, period_state)",
@@ -78,6 +81,7 @@ def test_every_missing_plant_input_is_named():
     ]
 
 
+@pytest.mark.live
 def test_presence_answers_its_status_before_it_announces_itself():
     base, rig = free_port_block(3), unique_rig()
     with zenoh.open(tool_config(base)) as a, zenoh.open(make_config("vision", port_base=base)) as b:
@@ -97,6 +101,7 @@ def test_presence_answers_its_status_before_it_announces_itself():
             assert watcher.wait_gone("vision", WAIT_S)
 
 
+@pytest.mark.live
 def test_up_names_the_reason_a_service_exited(tmp_path):
     """The reason is the service's last error line (Zenoh's own error lines skipped), then the log's tail."""
     fault = "start-up fault: after 3 s still missing tip estimate (vision)"

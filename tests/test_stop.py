@@ -27,6 +27,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.live
+
 ROOT = Path(__file__).resolve().parents[1]
 GRACE_S = 1.0
 """SIGTERM grace of this run (the supervisor's is 10 s): the children ignore it anyway."""

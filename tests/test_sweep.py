@@ -4,15 +4,8 @@ same table from a Dask cluster as from the local processes (the runs are determi
 from __future__ import annotations
 
 import json
-import os
-import sys
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from handover import cli, sweep
 from shared.config import RunConfig
@@ -29,6 +22,7 @@ def _wall_free(rows):
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
 
 
+@pytest.mark.unit
 def test_the_grid_is_the_product_of_its_axes_in_order():
     points = sweep.grid_points(SHORT, [("model_error", ["none", "rough"]), *SMALL_GRID])
     assert len(points) == 8
@@ -44,6 +38,7 @@ def test_the_grid_is_the_product_of_its_axes_in_order():
         sweep.grid_points(SHORT, [("switching", ["dbf", "soft"])])
 
 
+@pytest.mark.live
 def test_an_interrupted_sweep_resumes_from_the_rows_written(tmp_path):
     points = sweep.grid_points(SHORT, [("seed", ["0", "1"])])
     calls = []
@@ -58,8 +53,95 @@ def test_an_interrupted_sweep_resumes_from_the_rows_written(tmp_path):
     again = sweep.execute(points, tmp_path, jobs=1, progress=lambda done, total, row: calls.append((done, total)))
     assert calls == [(1, 2), (2, 2)]  # only the torn run ran again
     assert _wall_free(again) == _wall_free(rows)
+    # the file itself: the rerun's row on a line of its own (not appended onto the fragment), every line a row
+    text = path.read_text()
+    assert text.endswith("\n") and len(text.splitlines()) == 2
+    assert _wall_free([json.loads(line) for line in text.splitlines()]) == _wall_free(rows)
+    assert set(sweep.read_rows(path)) == {p.key for p in points}
+    calls.clear()
+    third = sweep.execute(points, tmp_path, jobs=1, progress=lambda done, total, row: calls.append((done, total)))
+    assert calls == [(2, 2)]  # a second resume runs nothing
+    assert path.read_text() == text and _wall_free(third) == _wall_free(rows)
 
 
+def _row(point, error_scale, completed, f_max=None, f_rms=None, tilt=None, jump=None, error=""):
+    """A hand-made row of ``point`` (the fields the table reads; None: the run gave none)."""
+    return {
+        "config": point.run.as_dict(),
+        "error_scale": error_scale,
+        "completed": completed,
+        "max_internal_force_N": f_max,
+        "rms_internal_force_N": f_rms,
+        "max_abs_theta_rad": tilt,
+        "max_force_jump_N": jump,
+        "error": error,
+    }
+
+
+@pytest.mark.unit
+def test_the_table_groups_over_the_seeds_with_rates_means_and_worsts_of_known_rows():
+    """Two groups of three seeds. ``none``: 1 N and 5 N completed, 2 N not completed (it fell), so one run
+    of three is completed under 4 N; ``rough``: a run that broke (no values), 3.9 N and 4.0 N completed
+    (4.0 is not under 4 N)."""
+    points = sweep.grid_points(SHORT, [("model_error", ["none", "rough"]), ("seed", ["0", "1", "2"])])
+    rows = [
+        _row(points[0], 0.0, True, 1.0, 0.5, 0.01, 0.2),
+        _row(points[1], 0.0, True, 5.0, 1.5, 0.03, 0.4),
+        _row(points[2], 0.0, False, 2.0, 1.0, 0.50, 0.6),
+        _row(points[3], 3.0, False, error="SimulationDiverged: the base left the workspace"),
+        _row(points[4], 3.0, True, 3.9, 2.0, 0.02, 1.0),
+        _row(points[5], 3.0, True, 4.0, 3.0, 0.04, 2.0),
+    ]
+    groups = sweep.table(points, rows)
+    assert [(g["model_error"], g["error_scale"], g["runs"]) for g in groups] == [("none", 0.0, 3), ("rough", 3.0, 3)]
+    assert all("seed" not in g for g in groups)
+    none, rough = groups
+    assert none["completion_rate"] == pytest.approx(2 / 3) and rough["completion_rate"] == pytest.approx(2 / 3)
+    assert none["below_4N_rate"] == pytest.approx(1 / 3) and rough["below_4N_rate"] == pytest.approx(1 / 3)
+    assert none["f_int_max_mean_N"] == pytest.approx(8 / 3) and none["f_int_max_worst_N"] == 5.0
+    assert rough["f_int_max_mean_N"] == pytest.approx(3.95) and rough["f_int_max_worst_N"] == 4.0
+    assert none["f_int_rms_mean_N"] == pytest.approx(1.0) and rough["f_int_rms_mean_N"] == pytest.approx(2.5)
+    assert none["tilt_max_mean_rad"] == pytest.approx(0.18) and none["tilt_max_worst_rad"] == 0.5
+    assert rough["tilt_max_mean_rad"] == pytest.approx(0.03) and rough["tilt_max_worst_rad"] == 0.04
+    assert none["force_jump_mean_N"] == pytest.approx(0.4) and rough["force_jump_mean_N"] == pytest.approx(1.5)
+    md = sweep.markdown(groups).splitlines()
+    assert md[0].startswith("| model_error | error_scale | runs | completion_rate | below_4N_rate |")
+    assert md[2] == "| none | 0 | 3 | 0.667 | 0.333 | 2.67 | 5 | 1 | 0.18 | 0.5 | 0.4 |"
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("kept", [1, 0])
+def test_a_resume_after_a_torn_last_line_writes_each_rerun_on_a_line_of_its_own(tmp_path, monkeypatch, kept):
+    """The runner replaced by hand-made rows (seed s: ``s + 1`` N; no process, no run), the file's own
+    handling is real: ``runs.jsonl`` holds ``kept`` whole rows of three seeds, then half of the next row (a
+    killed sweep). The resume runs the torn point and the rest once, each row on its own line, every line
+    a row; a second resume runs nothing and leaves the file as it was."""
+    points = sweep.grid_points(SHORT, [("seed", ["0", "1", "2"])])
+    ran = []
+
+    def fake_local(configs, jobs):
+        for config in configs:
+            ran.append(config["seed"])
+            yield _row(points[config["seed"]], 0.0, True, 1.0 + config["seed"], 0.5, 0.01, 0.1)
+
+    monkeypatch.setattr(sweep, "_local", fake_local)
+    path = tmp_path / sweep.ROWS_FILE
+    whole = [json.dumps(_row(points[s], 0.0, True, 1.0 + s, 0.5, 0.01, 0.1)) for s in range(kept)]
+    torn = json.dumps(_row(points[kept], 0.0, True, 1.0 + kept, 0.5, 0.01, 0.1))
+    path.write_text("".join(line + "\n" for line in whole) + torn[: len(torn) // 2])
+    rows = sweep.execute(points, tmp_path, jobs=1)
+    assert ran == list(range(kept, 3))
+    assert [r["max_internal_force_N"] for r in rows] == [1.0, 2.0, 3.0]
+    text = path.read_text()
+    lines = text.splitlines()
+    assert text.endswith("\n") and len(lines) == 3
+    assert [json.loads(line)["config"]["seed"] for line in lines] == [0, 1, 2]
+    ran.clear()
+    assert sweep.execute(points, tmp_path, jobs=1) == rows and ran == []
+    assert path.read_text() == text
+
+
+@pytest.mark.live
 def test_the_command_writes_the_table_and_the_figure(tmp_path, capsys):
     out = tmp_path / "sweep"
     args = ["sweep", "--model-error", "none,calibrated", "--seeds", "1", "--set", "max_duration_s=0.3"]
@@ -75,6 +157,7 @@ def test_the_command_writes_the_table_and_the_figure(tmp_path, capsys):
     assert (out / "sweep.png").stat().st_size > 10_000
 
 
+@pytest.mark.live
 def test_a_dask_cluster_gives_the_local_table(tmp_path):
     distributed = pytest.importorskip(
         "dask.distributed", reason="the optional extra [sweep] (dask[distributed]) is not installed"

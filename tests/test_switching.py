@@ -11,39 +11,37 @@ What each asserts is the README's "Faults and security" table, rows "Switching c
 
 from __future__ import annotations
 
-import io
-import os
-import sys
 import threading
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
+from builders import INTERNAL_FORCE_BOUND_N, run_up
+from helpers_zenoh import free_port_block, unique_rig
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from helpers_zenoh import free_port_block, show_summary, unique_rig
-
-from handover.live import up
-from handover.live.faults import Fault
-from handover.progress import Progress
 from shared import keys
 from shared.arms import ARMS
 from shared.config import RunConfig
 from shared.messages import TorqueCommand
 from shared.session import make_config
 
-INTERNAL_FORCE_BOUND_N = 4.0
+pytestmark = pytest.mark.live
+
 TILT_BOUND_RAD = 0.05
 T_EVENT_S = 6.0
-TAKEOVER_PERIODS_MAX = 3
-"""The standby takes all authority within this many control periods of the first missing command. The
-issue asks for 2; the rule gives 2 (two missed periods, then the new leader's first period), measured
-2, 3, 2 in three kill runs on this 2-core host (the third period when the new leader's first command
-came after the plant's wake-up): asserted as measured, reported as a shortfall in the README."""
+CRASH_APPLIED_PERIODS_MAX = 1
+"""Once the plant has heard that a leader's process is gone it fails it over at that end of period, and the
+new leader's command is applied from the new authority's first period, or the next (when the Authority
+reached it after it had computed that period, it sends that period again at share 1)."""
+WATCHDOG_PERIODS = 33
+"""The plant's torque watchdog holds the arms after 100 ms (33 periods) without a command: a takeover
+must land before it. How long a process's death takes to reach the plant (its liveliness token's DELETE)
+is the host's: 2.4 ms median on an idle 2-core host, 18 ms median and 36 ms max beside two busy loops
+(bench/bench_kill_latency.py, 10 kill -9s each; docs/faults.md); the rule cannot fail a process over before it knows."""
+STALL_TAKEOVER_PERIODS = (10, 13)
+"""A stalled (SIGSTOPped) leader is ridden through 10 periods (30 ms) and then failed over: its standby's
+first command is applied 10 periods after the first missing one, up to 3 more when it came late."""
 
 SHOWN = (
     "end",
@@ -58,7 +56,10 @@ SHOWN = (
     "swaps",
     "swaps_refused",
     "failovers",
+    "authority_changes",
+    "failovers_by_kind",
     "authority_events",
+    "plant_watchdog_events",
     "plant_refusals",
     "faults",
 )
@@ -74,21 +75,10 @@ def _up(tmp_path: Path, run: RunConfig, faults: tuple[str, ...] = (), during=Non
         worker = threading.Thread(target=during, args=(rig, port_base), daemon=True)
         worker.start()
     try:
-        got = up.run_up(
-            up.UpConfig(
-                run,
-                port_base=port_base,
-                rig=rig,
-                out_dir=tmp_path,
-                faults=tuple(Fault.parse(f) for f in faults),
-            ),
-            progress=Progress("handover up", stream=io.StringIO()),
-        )
+        return run_up(tmp_path, run, faults, shown=SHOWN, port_base=port_base, rig=rig)
     finally:
         if worker is not None:
             worker.join(timeout=30.0)
-    show_summary(got, *SHOWN)
-    return got
 
 
 def _standby(**kw) -> RunConfig:
@@ -110,63 +100,67 @@ factor above the run without the swap (in-process, deterministic: 13.44 against 
 
 def test_planned_swap_paper_to_redesign_in_the_two_hand_phase(tmp_path):
     """``--standby --standby-design redesign --swap-at-s 6``: authority moves by the DBF from the paper's K
-    to the re-designed K while both hands hold (to its end, or until a stall of either on the loaded
-    host fails it over to the other); the hand-over completes, the internal force stays
-    below 4 N, and the plant's applied torque steps no more than in the same run without the swap
-    (within :data:`JUMP_NOISE`)."""
+    to the re-designed K while both hands hold, to its end: exactly one change of who commands (the swap)
+    and no failover (a stall of either on a loaded host is ridden through, not failed over); the
+    hand-over completes, the internal force stays below 4 N, and the plant's applied torque steps no more
+    than in the same run without the swap (within :data:`JUMP_NOISE`)."""
     base = _up(tmp_path / "no_swap", _standby(standby_design="redesign"))
     assert base["completed"] is True and base["swaps"] == [], base["end"]
+    assert base["failovers"] == [], base["failovers"]
     got = _up(tmp_path / "swap", _standby(standby_design="redesign", swap_at_s=T_EVENT_S))
     assert got["completed"] is True, got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
     (swap,) = got["swaps"]
     assert (swap["from"], swap["to"]) == ("controller", "standby") and abs(swap["t_start"] - T_EVENT_S) < 0.05, swap
-    # the flow ends at swap_done with the re-designed K holding all or, when a party stalled two periods on
-    # the loaded host (a vCPU stall; seen in 2 of 3 CI runs), by a failover to the other, which then holds all
+    assert swap["completed"] is True, swap
+    assert got["failovers"] == [] and got["authority_changes"] == {"crash": 0, "stall": 0, "swap": 1}, got["failovers"]
     events = [(a["event"], a["controller"]) for a in got["authority"]]
-    assert events[:2] == [("start", "controller"), ("swap", "standby")], events
-    assert events[2] == ("swap_done", "standby") or events[2][0] == "failover", events
+    assert events[:3] == [("start", "controller"), ("swap", "standby"), ("swap_done", "standby")], events
     sigma = _sigma(tmp_path / "swap")
     applied = ~np.isnan(sigma).any(axis=1)
     np.testing.assert_allclose(sigma[applied].sum(axis=1), 1.0, atol=1e-9)
     blended = applied & (sigma[:, 0] > 0.0) & (sigma[:, 1] > 0.0)
     assert blended.sum() > 300, "the flow moved authority over more than a second of periods"
     k_end = round(got["authority"][2]["t"] / _standby().period_s)
-    holder = [0.0, 1.0] if events[2][1] == "standby" else [1.0, 0.0]
-    assert sigma[k_end:][applied[k_end:]][0].tolist() == holder  # then one holds all, never a split
+    assert sigma[k_end:][applied[k_end:]][0].tolist() == [0.0, 1.0]  # then the standby holds all, never a split
     assert got["max_applied_torque_jump_Nm"] <= JUMP_NOISE * base["max_applied_torque_jump_Nm"], (
         got["max_applied_torque_jump_Nm"],
         base["max_applied_torque_jump_Nm"],
     )
 
 
-def test_the_leader_killed_fails_over_within_two_periods_and_the_handover_completes(tmp_path):
-    """``--standby --fault kill:leader@6`` (the controller that leads at 6 s, ``controller`` unless a stall
-    failed it over before): the other's warm estimator and sequence take all authority within
-    :data:`TAKEOVER_PERIODS_MAX` periods of the first missing command, long before the watchdog's
-    100 ms; the hand-over completes inside the paper's bounds."""
+def test_the_leader_killed_fails_over_once_as_a_crash_when_the_plant_hears_it_and_the_handover_completes(tmp_path):
+    """``--standby --fault kill:leader@6`` (the controller that leads at 6 s: ``controller``, since no stall
+    fails a leader over before): exactly one failover, a crash (the killed process's liveliness token is
+    gone), decided as soon as the plant hears it, the other's warm estimator and sequence applied within
+    :data:`CRASH_APPLIED_PERIODS_MAX` period of the new authority, before the watchdog's 100 ms; the
+    hand-over completes inside the paper's bounds."""
     got = _up(tmp_path, _standby(), (f"kill:leader@{T_EVENT_S:g}",))
     assert got["completed"] is True, got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
     assert got["max_abs_theta_rad"] < TILT_BOUND_RAD
-    killed = got["faults"][0]["service"]  # the leader at 6 s: a stalled one may have failed over before
-    fo = got["failovers"][-1]
+    killed = got["faults"][0]["service"]
+    (fo,) = got["failovers"]
+    assert killed == "controller" and fo["kind"] == "crash" and got["failovers_by_kind"] == {"crash": 1, "stall": 0}
     assert fo["from"] == killed and fo["to"] != killed and got["authority"][-1]["controller"] != killed, fo
-    assert 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
+    assert 0 <= fo["applied_periods"] <= CRASH_APPLIED_PERIODS_MAX, fo
+    assert fo["decided_periods"] >= 1 and fo["takeover_periods"] < WATCHDOG_PERIODS, fo
     assert got["plant_watchdog_events"] == 0
 
 
 def test_the_leader_paused_fails_over_and_when_continued_never_commands_again(tmp_path):
-    """``pause:leader@6+1.5`` (SIGSTOP, SIGCONT 1.5 s later): failover as for a kill; the continued
-    controller learns from the plant's Authority that it no longer leads, and no share of it is
-    applied again (what it sent before it learnt is refused and counted)."""
+    """``pause:leader@6+1.5`` (SIGSTOP, SIGCONT 1.5 s later): a stall, not a crash (its process keeps its
+    liveliness token): ridden through 30 ms, then exactly one failover (:data:`STALL_TAKEOVER_PERIODS`);
+    the continued controller learns from the plant's Authority that it no longer leads, and no share of
+    it is applied again (what it sent before it learnt is refused and counted)."""
     got = _up(tmp_path, _standby(), (f"pause:leader@{T_EVENT_S:g}+1.5",))
     assert got["completed"] is True, got["end"]
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
     assert got["max_abs_theta_rad"] < TILT_BOUND_RAD
     paused = got["faults"][0]["service"]
-    fo = next(f for f in got["failovers"] if f["t"] >= got["faults"][0]["t_sim_s"] - 0.01)
-    assert fo["from"] == paused and 1 <= fo["takeover_periods"] <= TAKEOVER_PERIODS_MAX, fo
+    (fo,) = got["failovers"]
+    low, high = STALL_TAKEOVER_PERIODS
+    assert fo["from"] == paused and fo["kind"] == "stall" and low <= fo["takeover_periods"] <= high, fo
     sigma = _sigma(tmp_path)
     col = 0 if paused == "controller" else 1
     after = sigma[fo["k_missing"] + 1 :]

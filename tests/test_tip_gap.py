@@ -7,15 +7,18 @@ internal force or in the guard's clean abort, never in a push into an unrecovera
 from __future__ import annotations
 
 import pytest
+from builders import INTERNAL_FORCE_BOUND_N
 
 from handover import sim
 from handover.metrics import two_hand_internal_force_N
 from shared.config import RunConfig
 
+pytestmark = pytest.mark.inprocess
+
 T_GAP_S = 6.0
 """Start of the gap: both hands hold from 4.10 s, arm 1 lets go at 10.64 s."""
-RIDE_THROUGH_F_MAX_N = 4.0
-RECOVERED_F_MAX_N = 4.0
+RIDE_THROUGH_F_MAX_N = INTERNAL_FORCE_BOUND_N
+RECOVERED_F_MAX_N = INTERNAL_FORCE_BOUND_N
 """A resumed run's bound, the paper's: 0.99 N measured after a 1.0 s gap with the 50 ms force ramp
 (``ControllerConfig.resume_ramp_s``; 17.8 N without it)."""
 

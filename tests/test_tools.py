@@ -19,27 +19,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from helpers_zenoh import ProcessGroup, free_port_block, peer_config, tool_config, unique_rig
 from mcap.reader import make_reader
 from numpy.testing import assert_allclose
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from helpers_zenoh import ProcessGroup, free_port_block, peer_config, tool_config, unique_rig
-
 from handover.cli import main
-from handover.tools.mcap_io import (
+from handover.tools.mcap.reader import iter_recorded, read_run_config, topic_counts
+from handover.tools.mcap.recorder import McapRecorder
+from handover.tools.mcap.schemas import (
     COMPRESSED_IMAGE,
     RAW_IMAGE,
-    McapRecorder,
     frame_to_image_json,
     image_json_to_frame,
-    iter_recorded,
     message_schema,
     message_to_json,
-    read_run_config,
-    topic_counts,
-    write_sim_mcap,
 )
+from handover.tools.mcap.writer import write_sim_mcap
 from shared import keys
 from shared.arms import ARMS, Arm
 from shared.config import DEFAULTS, RunConfig
@@ -122,6 +117,7 @@ def sim_run(tmp_path_factory):
     return out / "run.mcap", arrays, summary, counts
 
 
+@pytest.mark.inprocess
 def test_a_recording_carries_its_run_configuration(sim_run, tmp_path):
     """The ``run_config`` metadata record holds every RunConfig field as JSON text and loads back equal;
     a recorder stores one run configuration; a file without one reads as None."""
@@ -142,6 +138,7 @@ def test_a_recording_carries_its_run_configuration(sim_run, tmp_path):
     assert read_run_config(tmp_path / "none.mcap") is None
 
 
+@pytest.mark.inprocess
 def test_simulate_out_records_the_run_configuration_it_ran(tmp_path, capsys):
     """``handover simulate --out``: run.mcap carries the run's configuration, a 6 ms one included."""
     out = tmp_path / "six"
@@ -166,6 +163,7 @@ def test_simulate_out_records_the_run_configuration_it_ran(tmp_path, capsys):
     assert read_run_config(out / "run.mcap") == RunConfig(period_s=0.006, design="redesign", max_duration_s=0.3, seed=2)
 
 
+@pytest.mark.inprocess
 def test_sim_mcap_channels_schemas_and_counts(sim_run):
     path, arrays, summary, counts = sim_run
     n = arrays["t_s"].size
@@ -202,7 +200,7 @@ def test_sim_mcap_channels_schemas_and_counts(sim_run):
     assert [st.log_time_ns for st in states] == [round(t * 1e9) for t in arrays["t_s"]]
     gt = [r.obj for r in recs if r.topic == "/eval/ground_truth"]
     assert_allclose([g["f_W_hand"] for g in gt], arrays["f_meas_N"], atol=0.0)
-    assert_allclose([g["tau_cmd_Nm"] for g in gt], arrays["tau_cmd_Nm"], atol=0.0)
+    assert_allclose([g["tau"] for g in gt], arrays["tau"], atol=0.0)
     msg = states[-1].message()
     assert isinstance(msg, ControllerState) and msg.k == n - 1
     (summ,) = [r.obj for r in recs if r.topic == "/summary"]
@@ -240,6 +238,7 @@ def _samples() -> list:
     ]
 
 
+@pytest.mark.unit
 def test_schemas_are_generated_from_the_dataclasses():
     for name, cls in MESSAGE_TYPES.items():
         sch = message_schema(cls)
@@ -261,6 +260,7 @@ def test_schemas_are_generated_from_the_dataclasses():
     assert schema_errors(bad, message_schema(JointState)) == ["$.q: 1 items"]
 
 
+@pytest.mark.unit
 def test_messages_survive_the_json_round_trip(tmp_path):
     path = tmp_path / "m.mcap"
     sent = _samples()
@@ -274,6 +274,7 @@ def test_messages_survive_the_json_round_trip(tmp_path):
         assert a.encode() == b.encode()
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize(
     "fmt,schema,tol", [("raw", RAW_IMAGE, 0), ("png", COMPRESSED_IMAGE, 0), ("jpeg", COMPRESSED_IMAGE, 6)]
 )
@@ -294,6 +295,7 @@ def test_camera_frames_as_foxglove_images(fmt, schema, tol):
     assert np.abs(back.image().astype(int) - img.astype(int)).mean() <= tol
 
 
+@pytest.mark.unit
 def test_a_crash_loses_at_most_the_unflushed_chunk(tmp_path):
     now = [0.0]
     path = tmp_path / "crash.mcap"
@@ -314,6 +316,7 @@ def test_a_crash_loses_at_most_the_unflushed_chunk(tmp_path):
     assert [r.obj["seq"] for r in iter_recorded(path)] == list(range(80))
 
 
+@pytest.mark.unit
 def test_rate_stats_of_known_arrivals():
     from handover.tools.inspect import rate_stats
 
@@ -330,6 +333,7 @@ def test_rate_stats_of_known_arrivals():
     assert s.jitter_p99_ms > 1.0 - 1e-9
 
 
+@pytest.mark.unit
 def test_topics_and_keys():
     assert keys.topic_for_key("handover/rx/plant/joint_state", "rx") == "/plant/joint_state"
     from shared.errors import ConfigError
@@ -424,6 +428,7 @@ def live(tmp_path_factory):
             }
 
 
+@pytest.mark.live
 def test_replay_republishes_on_the_original_keys(live):
     session, rig, joints = live["session"], live["rig"], live["joints"]
     got: dict[int, JointState] = {}
@@ -454,6 +459,7 @@ def test_replay_republishes_on_the_original_keys(live):
     assert status["published"][keys.key("joint_state", rig)] >= len(joints)
 
 
+@pytest.mark.live
 def test_keys_lists_live_keys_with_type_publisher_and_rate(live, capsys):
     rig = live["rig"]
     assert main(["keys", "--json", "--window", "1.5", *live["args"]]) == 0
@@ -481,6 +487,7 @@ def test_keys_lists_live_keys_with_type_publisher_and_rate(live, capsys):
     assert "alive replay" in text and keys.key("joint_state", rig) in text
 
 
+@pytest.mark.live
 def test_echo_prints_decoded_messages(live, capsys):
     assert main(["echo", "plant/joint_state", "--count", "3", "--json", *live["args"]]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
@@ -494,6 +501,7 @@ def test_echo_prints_decoded_messages(live, capsys):
     assert len(text) < 2000  # summarised, not dumped
 
 
+@pytest.mark.live
 def test_hz_measures_rate_and_jitter(live, capsys):
     assert main(["hz", "plant/joint_state", "--window", "1.5", "--json", *live["args"]]) == 0
     (s,) = json.loads(capsys.readouterr().out)["keys"]
@@ -511,6 +519,7 @@ def test_hz_measures_rate_and_jitter(live, capsys):
     assert s["n"] > 0.5 * 1.5 * JS_HZ
 
 
+@pytest.mark.live
 def test_status_shows_every_service_side_by_side(live, capsys):
     assert main(["status", "--json", "--timeout", "0.5", *live["args"]]) == 1  # no plant/vision/controller
     st = json.loads(capsys.readouterr().out)
@@ -522,6 +531,7 @@ def test_status_shows_every_service_side_by_side(live, capsys):
     assert header == ["field", "plant", "vision", "controller", "replay"]
 
 
+@pytest.mark.live
 def test_record_a_live_rig(live, capsys):
     out = live["tmp"] / "rec.mcap"
     assert main(["record", str(out), "plant/**", "--count", "60", *live["args"]]) == 0
@@ -542,6 +552,7 @@ def test_record_a_live_rig(live, capsys):
         assert abs(r.log_time_ns - time.time_ns()) < 600e9  # receive wall clock, not sim time
 
 
+@pytest.mark.live
 def test_tools_against_the_real_plant_service(tmp_path, capsys):
     """``handover plant`` waiting for its controller: status answers, joint states of both arms; a
     recording of it carries the run configuration the plant runs with (a 6 ms one, asked of its status)."""
@@ -580,6 +591,7 @@ def test_tools_against_the_real_plant_service(tmp_path, capsys):
         assert read_run_config(rec) == six and topic_counts(rec) == {"/plant/joint_state": 3}
 
 
+@pytest.mark.unit
 def test_echo_and_traffic_go_by_the_declared_encoding():
     """The tools decode by the publisher's declared encoding and name an unknown one, instead of
     guessing from the payload: a rig payload under a foreign encoding is reported, not decoded."""

@@ -14,13 +14,9 @@ Run ``pytest -q -s -k timing tests/test_tracker.py`` to print render/track times
 
 from __future__ import annotations
 
-import math
-import os
-import time
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import itertools
+import math
+import time
 
 import cv2
 import mujoco
@@ -163,12 +159,14 @@ def project(camera: Camera, scene: Scene, p_W: np.ndarray) -> np.ndarray:
 # --- camera -------------------------------------------------------------------------------------
 
 
+@pytest.mark.unit
 def test_camera_matrix_from_fovy() -> None:
     K = camera_matrix_from_fovy(45.0, 320, 240)
     f_px = 120.0 / math.tan(math.radians(22.5))
     np.testing.assert_allclose(K, [[f_px, 0, 159.5], [0, f_px, 119.5], [0, 0, 1]], rtol=0, atol=1e-12)
 
 
+@pytest.mark.inprocess
 def test_downward_camera_extrinsics_follow_opencv_convention(scene: Scene, clean_camera: Camera) -> None:
     R_W_cam, p_W_cam = clean_camera.extrinsics(scene.data)
     np.testing.assert_allclose(p_W_cam, [0, 0, CAMERA_Z_M], atol=1e-12)
@@ -176,6 +174,7 @@ def test_downward_camera_extrinsics_follow_opencv_convention(scene: Scene, clean
     np.testing.assert_allclose(R_W_cam, np.diag([1.0, -1.0, -1.0]), atol=1e-12)
 
 
+@pytest.mark.inprocess
 def test_frame_shape_and_marker_on_optical_axis(scene: Scene, clean_camera: Camera) -> None:
     scene.set(0.0, 0.0)
     frame = clean_camera.capture(scene.data, clean_camera.make_rng())
@@ -185,6 +184,7 @@ def test_frame_shape_and_marker_on_optical_axis(scene: Scene, clean_camera: Came
     np.testing.assert_allclose(measurement.pixel, [159.5, 119.5], atol=0.05)
 
 
+@pytest.mark.inprocess
 @pytest.mark.parametrize(
     "camera_quat",
     [(1.0, 0.0, 0.0, 0.0), yaw_pitch_quat(30.0, 12.0)],
@@ -203,6 +203,7 @@ def test_rendered_centroid_matches_opencv_projection(camera_quat) -> None:
             np.testing.assert_allclose(measurement.p_W_tip_xy, p_W_tip[:2], atol=1.5e-3)
 
 
+@pytest.mark.inprocess
 def test_pixel_noise_has_configured_sigma(scene: Scene) -> None:
     scene.set(0.0, 0.0)
     config = CameraConfig(noise_sigma_grey=2.5, blur_sigma_px=0.0)
@@ -221,6 +222,7 @@ def _noise_of(camera: Camera, clean: np.ndarray, rng: np.random.Generator) -> np
     return camera.degrade(clean, rng).astype(np.float64) - clean
 
 
+@pytest.mark.inprocess
 def test_noise_is_fresh_every_frame_and_deterministic_for_the_seed(scene: Scene) -> None:
     """The noise bank's windows: consecutive frames uncorrelated (|r| < 0.05 over 10 pairs), each with
     the configured sigma and zero mean; the same seed gives the same frames, another seed others."""
@@ -242,11 +244,13 @@ def test_noise_is_fresh_every_frame_and_deterministic_for_the_seed(scene: Scene)
         assert np.any(_noise_of(other, clean, other.make_rng())[unclipped] != noise[0])
 
 
+@pytest.mark.unit
 def test_camera_rejects_unknown_camera(scene: Scene) -> None:
     with pytest.raises(ConfigError, match="no camera named"):
         Camera(scene.model, CameraConfig(camera_name="nope"))
 
 
+@pytest.mark.inprocess
 def test_camera_leaves_model_quality_alone(scene: Scene) -> None:
     """Offscreen buffer size, multisampling and mesh detail are the camera's; the model (which the plant
     may share) keeps its own."""
@@ -267,6 +271,7 @@ def test_camera_leaves_model_quality_alone(scene: Scene) -> None:
     assert settings() == before
 
 
+@pytest.mark.inprocess
 def test_mesh_detail_reaches_the_renderer(scene: Scene) -> None:
     """A 3-slice marker renders as a visibly different silhouette from the default detail's."""
     scene.set(0.1, 0.1)
@@ -279,6 +284,7 @@ def test_mesh_detail_reaches_the_renderer(scene: Scene) -> None:
     assert np.count_nonzero(np.abs(frames[0] - frames[1]).max(axis=2) > 30) > 20
 
 
+@pytest.mark.unit
 def test_camera_config_rejects_degenerate_mesh_and_threads() -> None:
     with pytest.raises(ConfigError, match="mesh detail"):
         CameraConfig(mesh_slices=2)
@@ -289,6 +295,7 @@ def test_camera_config_rejects_degenerate_mesh_and_threads() -> None:
 # --- tracker ------------------------------------------------------------------------------------
 
 
+@pytest.mark.inprocess
 @pytest.mark.parametrize(
     ("msaa_samples", "mesh_detail", "max_mm", "rms_mm"),
     [
@@ -320,6 +327,7 @@ def test_tracker_error_over_workspace_grid(
     assert math.sqrt(np.mean(errors_mm**2)) < rms_mm
 
 
+@pytest.mark.inprocess
 def test_not_found_when_out_of_view(scene: Scene, noisy_camera: Camera) -> None:
     scene.set(2.0, 0.0)  # the view is +-0.72 m wide at the tip plane
     measurement = make_tracker(noisy_camera, scene).step(noisy_camera.capture(scene.data, noisy_camera.make_rng()))
@@ -328,6 +336,7 @@ def test_not_found_when_out_of_view(scene: Scene, noisy_camera: Camera) -> None:
     assert np.all(np.isnan(measurement.pixel)) and np.all(np.isnan(measurement.p_W_tip_xy))
 
 
+@pytest.mark.inprocess
 def test_not_found_when_occluded(scene: Scene, noisy_camera: Camera) -> None:
     p_W_tip = scene.set(0.1, 0.1)
     scene.set(0.1, 0.1, occluder_W=tuple(on_view_ray(p_W_tip, 1.6)))
@@ -336,6 +345,7 @@ def test_not_found_when_occluded(scene: Scene, noisy_camera: Camera) -> None:
     assert np.all(np.isnan(measurement.p_W_tip_xy))
 
 
+@pytest.mark.inprocess
 def test_partial_occlusion_lowers_quality(scene: Scene, noisy_camera: Camera) -> None:
     tracker = make_tracker(noisy_camera, scene)
     rng = noisy_camera.make_rng()
@@ -349,6 +359,7 @@ def test_partial_occlusion_lowers_quality(scene: Scene, noisy_camera: Camera) ->
     assert half.area_px < 0.7 * full.area_px
 
 
+@pytest.mark.inprocess
 def test_not_found_when_cut_by_image_border(scene: Scene, noisy_camera: Camera) -> None:
     # image half-width at the tip plane: 1.27 m * tan(22.5 deg) * 320/240 = 0.70 m
     scene.set(0.70, 0.0)
@@ -357,6 +368,7 @@ def test_not_found_when_cut_by_image_border(scene: Scene, noisy_camera: Camera) 
     assert measurement.area_px > 0.0
 
 
+@pytest.mark.inprocess
 def test_noise_gives_small_nonzero_jitter(scene: Scene, noisy_camera: Camera, clean_camera: Camera) -> None:
     """Static marker, 40 frames: per-axis std between 0.005 and 0.3 mm with noise, exactly 0 without."""
     p_W_tip = scene.set(0.15, -0.10)
@@ -372,6 +384,7 @@ def test_noise_gives_small_nonzero_jitter(scene: Scene, noisy_camera: Camera, cl
     assert np.all(clean_mm == clean_mm[0])  # identical, not merely a std that rounds to 0
 
 
+@pytest.mark.inprocess
 def test_windowed_tracking_equals_the_full_frame(scene: Scene, noisy_camera: Camera) -> None:
     """Along a path of 1-3 mm per frame, every step answers from the window (after the first, which
     acquires) and equals the full frame's answer on the same frame bit for bit."""
@@ -388,6 +401,7 @@ def test_windowed_tracking_equals_the_full_frame(scene: Scene, noisy_camera: Cam
     assert (tracker.acquisitions, tracker.windowed) == (1, 39)
 
 
+@pytest.mark.inprocess
 def test_windowed_tracking_reacquires_a_lost_or_jumping_tip(scene: Scene, noisy_camera: Camera) -> None:
     """A tip that jumps out of the window, leaves the view or is occluded is searched in the whole
     frame: found again at once where it is, and the answer is the full frame's."""
@@ -417,6 +431,7 @@ def test_windowed_tracking_reacquires_a_lost_or_jumping_tip(scene: Scene, noisy_
     assert step(0.05, -0.1)[0].found and tracker.windowed == 2
 
 
+@pytest.mark.inprocess
 @pytest.mark.parametrize(
     ("x_m", "y_m", "tilt_y_deg", "tilt_x_deg"),
     [(0.15, 0.05, 10.0, 0.0), (0.10, -0.05, 15.0, 0.0), (-0.10, 0.0, -15.0, 0.0), (0.0, 0.05, 0.0, -20.0)],
@@ -444,6 +459,7 @@ def test_tilt_error_matches_height_assumption_formula(
     np.testing.assert_allclose(measured_mm, predicted_mm, atol=1.5)
 
 
+@pytest.mark.unit
 def test_height_assumption_error_closed_form() -> None:
     """Straight-down camera: error = -(p_xy - c_xy) dz / (c_z - z_tip + dz), towards the nadir."""
     dz = tip_drop_m(math.radians(10.0), 0.4)
@@ -454,6 +470,7 @@ def test_height_assumption_error_closed_form() -> None:
     np.testing.assert_allclose(height_assumption_error_xy(p, c, 1.13), expected, rtol=1e-12)
 
 
+@pytest.mark.unit
 def test_pixel_to_world_inverts_projection_for_tilted_camera() -> None:
     K = camera_matrix_from_fovy(50.0, 320, 240)
     R_W_cam = cv2.Rodrigues(np.array([2.9, 0.3, -0.4]))[0]
@@ -467,6 +484,7 @@ def test_pixel_to_world_inverts_projection_for_tilted_camera() -> None:
         np.testing.assert_allclose(tracker.pixel_to_world_xy(uv.reshape(2)), p_xy, atol=1e-9)
 
 
+@pytest.mark.unit
 def test_tracker_rejects_bad_inputs() -> None:
     K = camera_matrix_from_fovy(45.0, 320, 240)
     with pytest.raises(ConfigError, match="rotation"):
@@ -480,6 +498,7 @@ def test_tracker_rejects_bad_inputs() -> None:
         tracker.step(np.zeros((240, 320, 3), dtype=np.float32))
 
 
+@pytest.mark.inprocess
 def test_timing_report(scene: Scene, noisy_camera: Camera) -> None:
     """Prints render, capture and track times per frame (ms); asserts only that they were measured."""
     tracker = make_tracker(noisy_camera, scene)
@@ -534,6 +553,7 @@ def _rig_tracker(rig) -> tuple[TipTracker, float]:
     return TipTracker(camera.camera_matrix, R_W_cam, p_W_cam, config), z_tip_m
 
 
+@pytest.mark.inprocess
 def test_real_rig_camera_and_single_blob(rig) -> None:
     """Rig camera: straight down, image x = world +x, image up = world +y; only the marker segments."""
     params, _model, data, _qpos0, camera = rig
@@ -577,6 +597,7 @@ RIG_MAX_MM = 2.0
 1.79-2.36 mm at 4/2. The test uses seed 0 (1.76 mm at 20/10 and at 28/16)."""
 
 
+@pytest.mark.inprocess
 def test_real_rig_tracker_error_against_ground_truth(rig) -> None:
     """At the camera's default mesh detail: below RIG_RMS_MM rms and RIG_MAX_MM max over RIG_GRID_M."""
     errors_mm = rig_tip_errors_mm(rig, rig[4])
@@ -584,6 +605,7 @@ def test_real_rig_tracker_error_against_ground_truth(rig) -> None:
     assert errors_mm.max() < RIG_MAX_MM, errors_mm
 
 
+@pytest.mark.inprocess
 def test_real_rig_accuracy_bound_rejects_coarse_mesh(rig) -> None:
     """The bounds above are tight enough to catch a mesh detail that breaks accuracy: 4/2 exceeds them."""
     with Camera(rig[1], CameraConfig(mesh_slices=4, mesh_stacks=2)) as coarse:
@@ -591,6 +613,7 @@ def test_real_rig_accuracy_bound_rejects_coarse_mesh(rig) -> None:
     assert math.sqrt(np.mean(errors_mm**2)) > RIG_RMS_MM, errors_mm
 
 
+@pytest.mark.inprocess
 @pytest.mark.parametrize(("joint", "angle_deg"), [("pend_x", 15.0), ("pend_x", -20.0), ("pend_y", 20.0)])
 def test_real_rig_tilt_error_matches_formula(rig, joint: str, angle_deg: float) -> None:
     params, model, data, qpos0, camera = rig

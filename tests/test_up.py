@@ -12,20 +12,16 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import re
-import sys
 import threading
-from pathlib import Path
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import zenoh
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-os.environ.setdefault("MUJOCO_GL", "egl")
+from builders import INTERNAL_FORCE_BOUND_N, run_up
+from helpers_zenoh import free_port_block, show_summary, tool_config, unique_rig
 
 from handover import cli, sim
 from handover.live import up
@@ -39,16 +35,12 @@ from handover.live.harness import (
 )
 from handover.progress import Progress, phase_line
 from handover.sim import SimConfig
-from handover.tools.mcap_io import read_model_error, read_run_config
+from handover.tools.mcap.reader import read_model_error, read_run_config
 from shared.config import DEFAULTS, RunConfig
 from shared.messages import GroundTruth
 from shared.processes import CORE_SERVICES
 from shared.scenario import scenario as named_scenario
 
-sys.path.insert(0, str(ROOT / "tests"))
-from helpers_zenoh import free_port_block, show_summary, tool_config, unique_rig
-
-INTERNAL_FORCE_BOUND_N = 4.0
 LOCKSTEP_TOL = 1e-9
 CPU_CORES_MAX = 2.5
 """No process of a run can use more than the machine's cores (2 here), with a margin for tick rounding."""
@@ -66,6 +58,7 @@ COMPARED = (
 )
 
 
+@pytest.mark.unit
 def test_fallen_threshold_is_the_simulations():
     assert up.THETA_FALLEN_RAD == sim.THETA_FALLEN_RAD
 
@@ -90,6 +83,7 @@ def assert_progress(text: str, got: dict) -> None:
     assert 0.0 < float(phases[-1][2]) <= got["max_internal_force_N"] + 0.005, text  # printed to 0.01 N
 
 
+@pytest.mark.unit
 def test_a_status_that_never_came_is_unavailable_with_its_reason_not_none_silently():
     statuses = {
         "plant": {"error": "status of plant: error reply Timeout (tried for 6 s)"},
@@ -119,6 +113,7 @@ def test_a_status_that_never_came_is_unavailable_with_its_reason_not_none_silent
     assert ok["unavailable"] == {} and ok["camera_fps"] == 60.0 and ok["camera_fps_source"] == "vision"
 
 
+@pytest.mark.unit
 def test_the_host_verdict_says_plainly_what_the_host_could_not_keep_up_with():
     """The slow host of issue 16 against the thresholds (57 of 60 fps, 0.1 % of steps and of deadlines)."""
     slow = {
@@ -137,11 +132,13 @@ def test_the_host_verdict_says_plainly_what_the_host_could_not_keep_up_with():
     assert up.host_verdict(slow, RunConfig(lockstep=True)) == "lockstep: not judged"
 
 
+@pytest.mark.unit
 def test_phase_line_says_time_phase_rho_and_worst_force():
     assert phase_line(4.113, "switch", 0.5, 1.234) == "t=  4.113 s  switch        rho1=0.500  worst |f_int|=1.23 N"
     assert phase_line(0.0, "stabilise_1", 1.0, None).endswith("worst |f_int|=-")
 
 
+@pytest.mark.unit
 def test_quiet_progress_writes_nothing():
     loud, quiet = io.StringIO(), io.StringIO()
     Progress("x", stream=loud).phase(1.0, "track_2", 1.0, None)
@@ -150,6 +147,7 @@ def test_quiet_progress_writes_nothing():
     assert quiet.getvalue() == ""
 
 
+@pytest.mark.unit
 def test_internal_force_watch_waits_for_the_ground_truth_of_a_period():
     """f_int = f_1 - rho_1 (f_1 + f_2) of the period's own ground truth, both hands pushing only."""
     gt = {}
@@ -165,6 +163,7 @@ def test_internal_force_watch_waits_for_the_ground_truth_of_a_period():
     assert watch.worst_N() == pytest.approx(2.0, abs=1e-12)
 
 
+@pytest.mark.unit
 def test_base_envelope_is_a_drop_below_nominal_or_a_distance_from_the_reference():
     stopped = BaseEnvelope.for_scenario(named_scenario("stopped"))
     z0 = stopped.p_W_nominal[2]
@@ -187,6 +186,7 @@ def test_base_envelope_is_a_drop_below_nominal_or_a_distance_from_the_reference(
     assert moving.breach(10.0, np.array([0.0, -0.2, z0])) != ""  # left behind at the start: 0.3 m off
 
 
+@pytest.mark.live
 def test_the_harness_ends_the_run_fallen_when_the_base_leaves_its_envelope():
     def gt(t_s: float, z_m: float) -> GroundTruth:  # pendulum upright: only the base says it fell
         return GroundTruth(
@@ -215,6 +215,7 @@ def test_the_harness_ends_the_run_fallen_when_the_base_leaves_its_envelope():
     assert harness.left_envelope == reason and harness.events.empty()
 
 
+@pytest.mark.inprocess
 def test_simulate_prints_progress_and_loop_speed_unless_quiet(capsys):
     args = ["simulate", "--json", "--set", "max_duration_s=0.3"]
     assert cli.main(args) == 1  # 0.3 s of sim time: not completed
@@ -227,21 +228,14 @@ def test_simulate_prints_progress_and_loop_speed_unless_quiet(capsys):
     assert capsys.readouterr().err == ""
 
 
+@pytest.mark.live
 @pytest.mark.parametrize(("name", "model_error"), [("stopped", "none"), ("moving", "none"), ("stopped", "rough")])
 def test_lockstep_reproduces_simulate(name, model_error, tmp_path):
     """Also with model error (issue 19): the plant and the camera's scene on the true rig, the
     controller and the tracker's calibration on the nominal one, in both runners alike."""
     expected = sim.run(SimConfig(RunConfig(scenario=name, model_error=model_error))).summary
     progress = io.StringIO()
-    got = up.run_up(
-        up.UpConfig(
-            RunConfig(scenario=name, lockstep=True, model_error=model_error),
-            port_base=free_port_block(3),
-            rig=unique_rig(),
-            out_dir=tmp_path / "run",
-        ),
-        progress=Progress("handover up", stream=progress),
-    )
+    got = run_up(tmp_path / "run", RunConfig(scenario=name, lockstep=True, model_error=model_error), progress=progress)
     assert got["end"] == "done", got
     assert got["completed"] is True and expected["completed"] is True
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
@@ -274,23 +268,51 @@ def test_lockstep_reproduces_simulate(name, model_error, tmp_path):
     assert_progress(progress.getvalue(), got)
 
 
+SWAP_TOL = 1e-6
+"""The lockstep swap run against simulate's: the same rule decides the swap (the plant's arbiter, in both),
+so the force and the swap's start agree to rounding."""
+
+
+@pytest.mark.live
+def test_lockstep_with_a_standby_reproduces_simulates_swap():
+    """``handover up --lockstep --standby --standby-design redesign --swap-at-s 6`` (the plant advancing on
+    both controllers' commands, the swap decided by the arbiter's rule at a period's end) equals
+    ``handover simulate`` with the same flags: the internal force (the run's and the swap's), the tilt,
+    the swap's start (6.003 s: decided at the end of the period whose end reaches 6 s, begun two periods
+    on) and end, and the hand-over's phase times. Not the rms force: ``handover up``'s ticks are the record
+    of the controller that leads at the end (its own ``rho``), simulate's the share-weighted blend of both
+    (measured: 0.16480 N against 0.16513 N)."""
+    run = RunConfig(standby=True, standby_design="redesign", swap_at_s=6.0)
+    expected = sim.run(SimConfig(run)).summary
+    got = up.run_up(
+        up.UpConfig(replace(run, lockstep=True), port_base=free_port_block(4), rig=unique_rig()),
+        progress=Progress("handover up", stream=io.StringIO()),
+    )
+    show_summary(got, "end", "swaps", "failovers", "plant_refusals")
+    assert got["end"] == "done", got
+    assert got["completed"] is True and expected["completed"] is True
+    assert expected["swap"]["t_start_s"] == pytest.approx(6.003, abs=1e-9)
+    (swap,) = got["swaps"]
+    assert swap["completed"] is True and (swap["from"], swap["to"]) == ("controller", "standby")
+    assert swap["t_start"] == pytest.approx(expected["swap"]["t_start_s"], abs=SWAP_TOL)
+    assert swap["t_done"] == pytest.approx(expected["swap"]["t_done_s"], abs=SWAP_TOL)
+    assert swap["max_internal_force_N"] == pytest.approx(expected["swap"]["max_internal_force_N"], abs=SWAP_TOL)
+    for field in ("max_internal_force_N", "max_abs_theta_rad"):
+        np.testing.assert_allclose(got[field], expected[field], rtol=0, atol=SWAP_TOL, err_msg=field)
+    assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N
+    assert got["phase_times"] == expected["phase_times"]
+    assert got["failovers"] == [] and got["swaps_refused"] == []
+    assert got["plant_refusals"]["share"] == 0 and got["plant_refusals"]["sum"] == 0
+
+
 REALTIME_THETA_BOUND_RAD = 0.1
 
 
 @pytest.fixture(scope="module", params=["stopped", "moving"])
 def realtime_run(request, tmp_path_factory):
     progress = io.StringIO()
-    got = up.run_up(
-        up.UpConfig(
-            RunConfig(scenario=request.param),
-            port_base=free_port_block(3),
-            rig=unique_rig(),
-            out_dir=tmp_path_factory.mktemp(f"rt-{request.param}"),
-        ),
-        progress=Progress("handover up", stream=progress),
-    )
-    show_summary(
-        got,
+    out_dir = tmp_path_factory.mktemp(f"rt-{request.param}")
+    shown = (
         "end",
         "completed",
         "max_internal_force_N",
@@ -306,9 +328,11 @@ def realtime_run(request, tmp_path_factory):
         "cpu_cores",
         "camera_fps",
     )
+    got = run_up(out_dir, RunConfig(scenario=request.param), progress=progress, shown=shown)
     return got, progress.getvalue()
 
 
+@pytest.mark.live
 def test_realtime_handover_completes(realtime_run):
     got, _ = realtime_run
     assert got["controller_ticks"] > 0
@@ -323,12 +347,14 @@ def test_realtime_handover_completes(realtime_run):
     assert got["host"] == up.host_verdict(got, DEFAULTS) and isinstance(got["host"], str) and got["host"]
 
 
+@pytest.mark.live
 def test_realtime_run_figures_and_progress(realtime_run):
     got, progress = realtime_run
     assert_run_figures(got)
     assert_progress(progress, got)
 
 
+@pytest.mark.live
 def test_realtime_internal_force_within_the_papers_bound(realtime_run):
     got, _ = realtime_run
     assert got["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N

@@ -21,16 +21,19 @@ from types import SimpleNamespace
 import mujoco
 import numpy as np
 import pytest
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from google.protobuf import descriptor_pool, json_format, message_factory
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 from mcap.reader import make_reader
 from numpy.testing import assert_allclose
+from scipy.spatial.transform import Rotation
 
-from handover.tools.foxglove import SCENE_TOPIC, TF_TOPIC
-from handover.tools.mcap_io import McapRecorder, iter_recorded
-from shared.geoms import BodyPoser, frame_name, geom_shapes, posed_bodies, rig_model
+from handover.tools.foxglove import SCENE_TOPIC, TF_TOPIC, add_primitives
+from handover.tools.mcap.reader import iter_recorded
+from handover.tools.mcap.recorder import McapRecorder
 from handover.view.live import PROCESS, STREAMS, Stream, _Mailbox
 from shared import keys, security
+from shared.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
 from shared.messages import CameraFrame, ControllerState, ControllerTiming, SceneState, TipEstimate, encoding_of
 from shared.processes import TOOLS
 
@@ -56,6 +59,7 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+@pytest.mark.unit
 def test_shapes_posed_by_bodies_match_mujoco():
     """Each geom placed as a viewer places it (body pose, then the geom's pose in the body) lands where
     MuJoCo's own forward kinematics puts it, position and orientation, at a random state."""
@@ -94,6 +98,7 @@ def _decode_with_file_schema(path: Path, topic: str) -> list:
     return out
 
 
+@pytest.mark.unit
 def test_recorded_scene_is_foxglove_scene_update_and_transforms(tmp_path):
     """A recorded SceneState adds foxglove.SceneUpdate (every geom, frame-locked to its body) and
     foxglove.FrameTransforms (world -> every moving body, at the plant's qpos), readable with the
@@ -130,6 +135,57 @@ def test_recorded_scene_is_foxglove_scene_update_and_transforms(tmp_path):
     assert topics.count(keys.topic("scene_state")) == 3 and topics.count(TF_TOPIC) == 3
 
 
+def _primitives(kind: str, size, pos=(1.0, 2.0, 3.0), quat=(1.0, 0.0, 0.0, 0.0)) -> SceneEntity:
+    """The SceneEntity primitives of one hand-made geom (MuJoCo sizes, pose in its body, quat w x y z)."""
+    entity = SceneEntity()
+    shape = GeomShape(kind, "b", kind, np.array(size), np.array(pos), np.array(quat), np.array([0.1, 0.2, 0.3, 1.0]))
+    add_primitives(entity, shape)
+    return entity
+
+
+def _xyz(v) -> list[float]:
+    return [v.x, v.y, v.z]
+
+
+@pytest.mark.unit
+def test_scene_primitives_have_foxglove_sizes_orientations_and_capsule_caps():
+    """Foxglove sizes are full extents where MuJoCo's are half sizes and radii; its quaternions are
+    x, y, z, w where MuJoCo's are w, x, y, z; a capsule is a cylinder of its half length plus a sphere of
+    its radius at each end of its own z axis."""
+    # 60 deg about (1, 2, 2) / 3: w = cos 30 deg, (x, y, z) = sin 30 deg (1, 2, 2) / 3
+    quat = (np.cos(np.pi / 6), 1 / 6, 1 / 3, 1 / 3)
+    box = _primitives("box", (0.1, 0.2, 0.3), quat=quat).cubes[0]
+    assert_allclose(_xyz(box.size), [0.2, 0.4, 0.6], atol=1e-15)
+    assert_allclose(_xyz(box.pose.position), [1.0, 2.0, 3.0], atol=1e-15)
+    o = box.pose.orientation
+    assert_allclose([o.x, o.y, o.z, o.w], [1 / 6, 1 / 3, 1 / 3, 0.8660254037844386], atol=1e-15)
+    assert_allclose([box.color.r, box.color.g, box.color.b, box.color.a], [0.1, 0.2, 0.3, 1.0], atol=1e-7)
+    assert_allclose(_xyz(_primitives("plane", (0.5, 0.7, 0.0)).cubes[0].size), [1.0, 1.4, 0.002], atol=1e-15)
+    assert_allclose(_xyz(_primitives("sphere", (0.03, 0.0, 0.0)).spheres[0].size), [0.06] * 3, atol=1e-15)
+    ellipsoid = _primitives("ellipsoid", (0.01, 0.02, 0.03)).spheres[0]
+    assert_allclose(_xyz(ellipsoid.size), [0.02, 0.04, 0.06], atol=1e-15)
+    cylinder = _primitives("cylinder", (0.05, 0.2, 0.0))
+    assert len(cylinder.cylinders) == 1 and len(cylinder.spheres) == 0
+    assert_allclose(_xyz(cylinder.cylinders[0].size), [0.1, 0.1, 0.4], atol=1e-15)
+    # a capsule of radius 5 cm and half length 20 cm at (0, 0, 1), turned 90 deg about x: its z along -y
+    c = np.sqrt(0.5)
+    capsule = _primitives("capsule", (0.05, 0.2, 0.0), pos=(0.0, 0.0, 1.0), quat=(c, c, 0.0, 0.0))
+    assert len(capsule.cylinders) == 1 and len(capsule.spheres) == 2
+    assert_allclose(_xyz(capsule.cylinders[0].size), [0.1, 0.1, 0.4], atol=1e-15)
+    caps = sorted(_xyz(s.pose.position) for s in capsule.spheres)
+    assert_allclose(caps, [[0.0, -0.2, 1.0], [0.0, 0.2, 1.0]], atol=1e-15)
+    for cap in capsule.spheres:
+        assert_allclose(_xyz(cap.size), [0.1] * 3, atol=1e-15)
+    # turned the box's 60 deg about (1, 2, 2) / 3 instead: its z is (0.6885, -0.0664, 0.7222) (scipy's
+    # rotation, not the code's), so the caps sit 0.2 m either way along it, and not along the inverse turn
+    z = Rotation.from_rotvec(np.pi / 3 * np.array([1.0, 2.0, 2.0]) / 3).apply([0.0, 0.0, 1.0])
+    assert_allclose(z, [0.68846, -0.06645, 0.72222], atol=1e-5)
+    tilted = _primitives("capsule", (0.05, 0.2, 0.0), pos=(0.0, 0.0, 1.0), quat=quat)
+    caps = sorted(_xyz(s.pose.position) for s in tilted.spheres)
+    assert_allclose(caps, [[-0.137692, 0.013291, 0.855556], [0.137692, -0.013291, 1.144444]], atol=1e-6)
+
+
+@pytest.mark.unit
 def test_camera_channel_is_foxglove_raw_image(tmp_path):
     """The camera's JSON channel parses as Foxglove's own RawImage (its field names and types, ``data``
     base64 bytes of height x step), the rig's header fields being the only extras."""
@@ -152,6 +208,7 @@ def test_camera_channel_is_foxglove_raw_image(tmp_path):
     assert extras["seq"] == 4
 
 
+@pytest.mark.unit
 def test_mailbox_decimates_and_drops_the_oldest():
     """A decimated stream keeps one sample per interval (by receive time) and a full mailbox drops its
     oldest; both counted. Undecodable payloads are counted as rejected, never drawn."""
@@ -169,6 +226,7 @@ def test_mailbox_decimates_and_drops_the_oldest():
     assert len(got) == 1 and box.counts["rejected"] == 1  # maxlen 2: one good one left, the garbage refused
 
 
+@pytest.mark.unit
 def test_view_subscribes_to_its_rows_of_the_wiring_table():
     """The view's streams are the rows the wiring table lists ``viewer`` among the subscribers of (so
     the table, the README and the secured rig's ACL know it), one stream per row; it never reads the
@@ -263,6 +321,7 @@ def _screenshot_when_drawn(page, path: Path, timeout_s: float = 240.0) -> Path:
     return path
 
 
+@pytest.mark.live
 def test_up_view_in_headless_chromium(tmp_path):
     """``handover up --view PORT`` prints the page's URL; headless Chromium opens it and the page's own
     connection to the viewer's gRPC server streams data while the view draws the scene, the camera,
@@ -377,6 +436,7 @@ def _small_recording(path: Path) -> None:
                 )
 
 
+@pytest.mark.live
 def test_replay_into_the_view_in_headless_chromium(tmp_path):
     """``handover view FILE.mcap`` draws a recording's scene, frames, tips, states and timing; the page
     receives them on its gRPC connection."""

@@ -34,6 +34,7 @@ def _rig_sizes() -> tuple[np.ndarray, int, int]:
     return rig.initial_state(rig.DEFAULT_PARAMS, model), model.nq, model.nv
 
 
+@pytest.mark.unit
 def test_scene_check_refuses_a_scene_that_does_not_fit_the_rig():
     qpos, nq, nv = _rig_sizes()
     check = SceneCheck.of_rig(rig.DEFAULT_PARAMS)
@@ -55,6 +56,7 @@ def _wait(pred, timeout_s: float = WAIT_S) -> bool:
     return False
 
 
+@pytest.mark.live
 def test_short_scene_is_rejected_vision_renders_on_and_a_dead_render_thread_ends_the_service(caplog):
     qpos, nq, nv = _rig_sizes()
     base, rig_name = free_port_block(3), unique_rig()
@@ -105,6 +107,7 @@ def test_short_scene_is_rejected_vision_renders_on_and_a_dead_render_thread_ends
     assert len(rejected) == 1 and f"the rig has nq = {nq}" in rejected[0]
 
 
+@pytest.mark.live
 def test_a_host_too_slow_for_the_camera_rate_drops_frames_with_honest_capture_times():
     """Every frame 50 ms slower (3 camera periods at 60 Hz): vision drops the due frames it cannot
     render instead of falling behind (``frames_dropped`` >= one per frame rendered), every tip

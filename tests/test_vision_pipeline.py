@@ -10,9 +10,6 @@ both pipelines give identical measurements on every frame.
 from __future__ import annotations
 
 import math
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
 import numpy as np
@@ -21,6 +18,8 @@ import pytest
 from services.vision.camera import CameraConfig
 from services.vision.pipeline import VisionPipeline
 from shared import rig
+
+pytestmark = pytest.mark.inprocess
 
 FRAMES = 240
 

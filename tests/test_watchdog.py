@@ -13,13 +13,10 @@ from shared.arms import ARMS, Arm
 from shared.config import PHYSICS_STEP_S
 from shared.errors import ConfigError
 
+pytestmark = pytest.mark.unit
+
 LIMIT_S = 0.100
 ZERO = np.zeros(rig.N_ARM_JOINTS)
-
-
-@pytest.fixture()
-def plant():
-    return Plant(PlantConfig())
 
 
 def _arm_q(plant: Plant) -> np.ndarray:

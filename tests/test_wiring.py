@@ -13,15 +13,9 @@ from __future__ import annotations
 import os
 import sys
 import time
-from pathlib import Path
 
 import pytest
 import zenoh
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-
 from helpers_zenoh import ProcessGroup, free_port_block, session_args, tool_config, unique_rig
 
 from shared import keys
@@ -51,6 +45,7 @@ def _has_subscriber(pub: zenoh.Publisher) -> bool:
     return False
 
 
+@pytest.mark.live
 def test_running_services_declare_exactly_their_rows(tmp_path):
     base, rig = free_port_block(3), unique_rig()
     with ProcessGroup(tmp_path) as procs, zenoh.open(tool_config(base)) as session:
@@ -80,6 +75,7 @@ def test_running_services_declare_exactly_their_rows(tmp_path):
         watcher.undeclare()
 
 
+@pytest.mark.live
 def test_ports_refuse_a_key_the_table_does_not_give_the_process(tmp_path):
     base, rig = free_port_block(3), unique_rig()
     with zenoh.open(tool_config(base)) as session:
@@ -97,6 +93,7 @@ def test_ports_refuse_a_key_the_table_does_not_give_the_process(tmp_path):
         ports.undeclare()
 
 
+@pytest.mark.unit
 def test_every_key_of_the_table_parses_back_to_its_row_and_chunks():
     """row_of / arm_of / service_of / controller_of invert key(): every row, both arms, every service,
     both controllers, two rigs."""
@@ -118,6 +115,7 @@ def test_every_key_of_the_table_parses_back_to_its_row_and_chunks():
     assert keys.row_of("handover/rigA/plant/nothing") is None
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize(
     "key_expr, parse",
     [
@@ -133,6 +131,7 @@ def test_a_key_without_the_chunk_is_refused(key_expr, parse):
         parse(key_expr)
 
 
+@pytest.mark.unit
 def test_admin_transport_keys_parse_to_the_peer_and_its_links():
     assert keys.admin_transports("abc") == "@/abc/session/transport/unicast/**"
     assert keys.transport_of("@/abc/session/transport/unicast/def") == ("def", False)

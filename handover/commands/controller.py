@@ -8,7 +8,7 @@ import argparse
 
 from handover.commands._service import run_service
 from shared.config import add_run_arguments, run_config_from_args
-from shared.processes import CONTROLLERS
+from shared.processes import CONTROLLERS, PRIMARY_CONTROLLER
 from shared.session import add_session_arguments
 
 
@@ -18,10 +18,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--as",
         dest="name",
-        default="controller",
+        default=PRIMARY_CONTROLLER,
         choices=CONTROLLERS,
         help="which controller process this is (default controller: it starts with authority; standby: "
-        "runs in shadow, real time only, with the run's standby_design); its keys, status and identity",
+        "runs in shadow, with the run's standby_design); its keys, status and identity",
     )
     p.add_argument(
         "--start-timeout",

@@ -1,7 +1,7 @@
 """``handover record FILE.mcap``: record a live rig to MCAP (JSON channels with JSON Schemas).
 
 The recording carries the rig's run configuration (the ``run_config`` metadata record of
-:mod:`handover.tools.mcap_io`), so ``handover report`` needs no setting given again: ``--run-config
+:mod:`handover.tools.mcap`), so ``handover report`` needs no setting given again: ``--run-config
 FILE`` gives it, or else it is asked of the rig's services (their status holds the run configuration
 they run with; controller, plant, vision in that order), at the start and each second until one
 answers, and once more before the file is closed. A rig that never answers leaves the recording
@@ -19,13 +19,14 @@ from typing import TYPE_CHECKING
 
 from shared.config import DEFAULTS, RunConfig, load, override
 from shared.errors import ConfigError
+from shared.processes import PRIMARY_CONTROLLER
 from shared.service_io import stop_on_signals
 from shared.session import add_session_arguments, config_from_args
 
 if TYPE_CHECKING:
     import zenoh
 
-    from handover.tools.mcap_io import McapRecorder
+    from handover.tools.mcap.recorder import McapRecorder
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -77,7 +78,7 @@ def _record(args: argparse.Namespace, done: threading.Event, run: RunConfig | No
     import zenoh
 
     from handover.commands.echo import absolute_key
-    from handover.tools.mcap_io import McapRecorder
+    from handover.tools.mcap.recorder import McapRecorder
     from shared import keys
     from shared.errors import MessageError
     from shared.messages import decode_declared
@@ -161,7 +162,7 @@ def _print_outcome(
         print(f"  {topic}: {n}")
 
 
-RUN_CONFIG_FROM = ("controller", "plant", "vision")
+RUN_CONFIG_FROM = (PRIMARY_CONTROLLER, "plant", "vision")
 """The services whose status the recorder asks for the run configuration, in this order."""
 RUN_CONFIG_QUERY_S = 0.5
 

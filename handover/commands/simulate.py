@@ -3,7 +3,7 @@
 Prints the summary of :func:`handover.sim.run` plus ``wall_s`` (wall time of the control loop,
 model building excluded) and ``realtime_factor`` (sim seconds per wall second of that loop);
 ``--out DIR`` writes run.npz, summary.json and run.mcap, which carries the run configuration
-(:func:`handover.tools.mcap_io.read_run_config`, for ``handover report``);
+(:func:`handover.tools.mcap.reader.read_run_config`, for ``handover report``);
 progress lines (one per phase change, :mod:`handover.progress`) go to stderr unless ``--quiet``.
 """
 
@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from handover.progress import Progress
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
-    from handover.tools.mcap_io import write_run
+    from handover.tools.mcap.writer import write_run
 
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} exists and is not a directory")

@@ -119,14 +119,12 @@ def request_swap(session: zenoh.Session, rig: str, to: str | None, omega: float,
     answer, everything within ``timeout_s`` (see the module doc)."""
     from shared import keys
     from shared.messages import Authority, SwapRequest
-    from shared.service_io import Inbox, RejectCounter, declare_publisher, has_subscribers, row_encoding
+    from shared.service_io import Inbox, RejectCounter, declare_publisher, has_subscribers
 
     t_end = time.monotonic() + timeout_s
     q: queue.SimpleQueue = queue.SimpleQueue()
     sub = session.declare_subscriber(keys.key("authority", rig), Inbox(Authority, RejectCounter(log), q))
-    pub = declare_publisher(
-        session, keys.key("swap_request", rig), block=True, encoding=row_encoding(keys.row("swap_request"))
-    )
+    pub = declare_publisher(session, keys.key("swap_request", rig), keys.row("swap_request"))  # block: never lost
     request_id = secrets.randbelow(2**31)
     try:
         first = _next(q, t_end)

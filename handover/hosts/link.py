@@ -1,34 +1,22 @@
 """A userspace link emulator: TCP relays with one-way delay, jitter and a partition.
 
-The kernel here has no netem (``tc`` knows no ``netem`` qdisc), so the inter-host paths of the
-split rig (:mod:`handover.hosts.netns`) run through these relays instead. A :class:`Relay` listens on
-one address; each connection it accepts is joined to a new connection to its target, and the
-bytes of each direction go through a :class:`Pipe`:
+The kernel here has no netem, so the inter-host paths of the split rig (:mod:`handover.hosts.netns`)
+run through these relays. A :class:`Relay` listens on one address; each connection it accepts is
+joined to a new connection to its target, and each direction goes through a :class:`Pipe`:
 
 * **one-way delay** ``delay_ms``: a chunk read at ``t`` is written at ``t + delay``;
-* **jitter** ``jitter_ms``: each chunk's delay is drawn uniformly from ``delay ± jitter``
-  (clipped at 0), but a chunk is never written before the one read before it (its release time
-  is at least the previous one's): TCP delivers bytes in order, so jitter on a TCP path can
-  only bunch chunks up, never reorder them;
-* **partition** (:class:`Partition`), for ``duration`` from the moment it is started:
-  ``hold`` (the default: a stall) writes nothing whose release time falls inside the window and
-  writes it all at the window's end, in order; nothing is lost. This is what a TCP
-  connection does over a short partition, at best: its retransmissions deliver the held
-  bytes once the path is back (a real stack adds its retransmission back-off, 200 ms
-  and more, on top). ``drop`` resets every connection at the window's start and refuses new
-  ones until its end: what a longer partition turns into once TCP or the peers' lease gives up.
+* **jitter** ``jitter_ms``: each chunk's delay drawn uniformly from ``delay ± jitter`` (clipped at
+  0), never written before the chunk read before it (TCP keeps byte order: jitter bunches, never
+  reorders);
+* **partition** (:class:`Partition`): ``hold`` (default) writes nothing whose release falls in the
+  window and all of it, in order, at its end; ``drop`` resets every connection at its start and
+  refuses new ones until its end.
 
-Chunks are what one ``recv`` returns (up to :data:`CHUNK_BYTES`); ``TCP_NODELAY`` is set on
-both sides, so the relay adds no Nagle delay of its own. Each direction counts its chunks
-and bytes and records every chunk's delay as measured (read to written), so a run can show
-the delay it really got (:meth:`Relay.stats`).
-
-``handover link --spec FILE`` (:func:`serve`) runs a set of relays as a process of its own,
-at SCHED_FIFO 75 like ``handover router`` (at normal priority the router, another relay of the
-rig's traffic, starved behind the SCHED_FIFO services on this 2-core host: see the README).
-SIGUSR1 starts the partition given in the spec, SIGTERM stops it and writes the figures to the
-spec's ``stats`` file. Only sockets, threads and the clock are used,
-so the relays are tested on loopback without root (``tests/test_netns.py``).
+Chunks are what one ``recv`` returns (up to :data:`CHUNK_BYTES`), ``TCP_NODELAY`` on both sides;
+each direction records every chunk's measured delay (:meth:`Relay.stats`). ``handover link --spec
+FILE`` (:func:`serve`) runs a set of relays as a process of its own at SCHED_FIFO 75; SIGUSR1 starts
+the spec's partition, SIGTERM stops the relays and writes the figures to the spec's ``stats`` file.
+Only sockets, threads and the clock: tested on loopback without root. Why each rule: docs/hosts.md.
 """
 
 from __future__ import annotations

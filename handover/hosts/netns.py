@@ -1,34 +1,22 @@
 """A multi-host rig on one machine: one network namespace (and time namespace) per service.
 
 ``handover up --hosts netns`` runs plant, vision and controller each in a network namespace of
-its own, ``ho-<id>-<service>`` (``<id>`` = ``<pid>n<counter>`` of the ``up`` process, unique per
-run). Each is joined to the root namespace by its own veth pair on its own /30 of one /24 taken
-from ``subnet`` (default :data:`DEFAULT_SUBNET`; the /24 is chosen among those no address of the
-root namespace uses):
+its own, ``ho-<id>-<service>`` (``<id>`` = ``<pid>n<counter>`` of the ``up`` process), joined to the
+root namespace by its own veth pair on its own /30 of one free /24 of ``subnet``
+(:data:`DEFAULT_SUBNET`):
 
     host i (plant 0, vision 1, controller 2):  root side  a.b.c.(4i+1)/30   namespace side  a.b.c.(4i+2)/30
 
-A namespace has its loopback and its /30 and no other route, so nothing in it can reach another
-namespace's address (a connect fails at once with "network unreachable", whatever zenoh's
-gossip tells it): every inter-host byte goes through the relays of :mod:`handover.hosts.link`, which
-run in the root namespace. The relay for target ``j`` as seen from host ``i`` listens on host
-``i``'s root-side address at ``j``'s port and forwards to ``j``'s namespace address. Each service
-listens on its namespace address (``port_base + offset``, as on loopback) and dials the relays of
-the services before it (vision the plant's, the controller the plant's and vision's: one dialler
-per pair, see :meth:`Topology.service_connect`). The harness of ``handover up`` stays in the root
-namespace and connects to the three namespace addresses directly (evaluation only: its traffic is
-not delayed). A tool reaches the rig from any namespace (:meth:`Topology.tool_flags`).
+A namespace has its loopback and its /30 and no other route, so every inter-host byte goes through
+the relays of :mod:`handover.hosts.link` in the root namespace; each service dials the relays of the
+services before it (:meth:`Topology.service_connect`), the harness connects directly (not delayed),
+a tool from anywhere (:meth:`Topology.tool_flags`). Every session has shared memory and multicast
+scouting off, and each service runs in a time namespace with its own CLOCK_MONOTONIC offset
+(:data:`DEFAULT_OFFSETS_S`).
 
-Every session of the split rig has shared memory off (``/dev/shm`` is shared across network
-namespaces, so Zenoh would otherwise pass large messages through it and past the relays) and
-multicast scouting off. Each service also runs in a time namespace of its own with its own
-CLOCK_MONOTONIC offset (``unshare --time --monotonic S``; default :data:`DEFAULT_OFFSETS_S`),
-so a figure that compares two hosts' monotonic clocks shows it.
-
-:class:`SplitHosts` creates all this (root, ``ip`` and ``unshare`` needed: :func:`unavailable_reason`
-says what is missing) and always removes what it made, on exceptions and Ctrl-C too (use it as a
-context manager); :func:`remove_stale` removes what a killed run left behind (namespaces and
-veths whose ``up`` process is gone), and every new split rig calls it first.
+:class:`SplitHosts` creates all this (root, ``ip`` and ``unshare``: :func:`unavailable_reason` says
+what is missing) and always removes what it made (a context manager); :func:`remove_stale` removes
+what a killed run left behind. The design and its reasons: docs/hosts.md.
 """
 
 from __future__ import annotations
@@ -44,13 +32,14 @@ import shutil
 import subprocess
 from dataclasses import dataclass, field
 
+from shared.processes import PRIMARY_CONTROLLER
 from shared.session import SERVICE_PORT_OFFSET, SHARED_MEMORY_OFF
 
 log = logging.getLogger("handover.hosts.netns")
 
 DEFAULT_SUBNET = "10.231.0.0/16"
 """The /16 a split rig takes its /24 from; ``--netns-subnet`` changes it."""
-DEFAULT_OFFSETS_S: dict[str, int] = {"plant": 0, "vision": 50, "controller": 100}
+DEFAULT_OFFSETS_S: dict[str, int] = {"plant": 0, "vision": 50, PRIMARY_CONTROLLER: 100}
 """CLOCK_MONOTONIC offset (s) of each host's time namespace: three clocks that disagree by far more
 than any latency, so a cross-host clock comparison cannot pass unnoticed."""
 NAME_PREFIX = "ho-"

@@ -1,7 +1,7 @@
 """Faults injected into a running rig at a stated sim time: ``handover up --fault SPEC``.
 
 A hardware-in-the-loop rig is where people find out what a stalled camera or a crashed
-controller does before the hardware meets it, so the faults of issue 10 can be asked for on the
+controller does before the hardware meets it, so those faults can be asked for on the
 command line and each run reports what was done when. A spec is ``ACTION:SERVICE@T[+D]``:
 
 * ``pause:vision@6+0.15``: SIGSTOP the service at sim time 6 s, SIGCONT it 0.15 s (wall) later
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from shared.errors import ConfigError
-from shared.processes import SERVICES, rig_services
+from shared.processes import PRIMARY_CONTROLLER, SERVICES, rig_services
 from shared.rt import try_realtime
 
 if TYPE_CHECKING:
@@ -108,7 +108,7 @@ class FaultInjector:
         faults: tuple[Fault, ...],
         procs: Supervisor,
         sim_time: Callable[[], float],
-        leader: Callable[[], str] = lambda: "controller",
+        leader: Callable[[], str] = lambda: PRIMARY_CONTROLLER,
     ) -> None:
         self.pending = sorted(faults, key=lambda f: f.at_s)
         self.procs = procs

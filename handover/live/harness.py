@@ -12,7 +12,7 @@ internal force so far (:class:`InternalForceWatch`). :func:`build_summary` joins
 accelerations the summary needs) with the ground truth of each tick's period into a
 :class:`~handover.metrics.RunRecord` and calls :func:`~handover.summary.run_summary`, the builder
 of ``handover simulate``'s summary (so it has every field of it), plus
-the timing figures of the controller's loop: ``deadline_misses`` (overruns),
+the timing figures of the controller's loop: ``deadline_misses`` (:func:`shared.rt.deadline_misses`),
 ``lateness_us`` and ``compute_us`` ({p50, p99, p999, max}, period 0 left out: it is
 released while the plant waits for it), ``tip_age_ms`` ({p50, p99}), the plant's
 ``plant_step_lateness_us`` and ``plant_step_work_us`` ({p50, p99, max} over its 1 ms
@@ -22,7 +22,7 @@ steps) and the plant's view of the loop, on its clock alone (``joint_to_torque_r
 state's age at the controller's wake-up ``joint_age_ms`` (uplink + the controller's lateness) and
 ``clock_offset_ms`` (controller minus plant) within ``clock_offset_bound_us``, NTP-style,
 :mod:`shared.clocksync`). In lockstep there are no deadlines: lateness is recorded as 0 and
-``deadline_misses`` is 0; ``compute_us`` there includes the wait for the grip reply.
+``deadline_misses`` is 0; ``compute_us`` there excludes the wait for the grip reply.
 
 Only wire messages and the typed record files of :mod:`shared.records` (the plant's is
 :class:`~shared.records.PlantEvalRecord`) are read here: nothing of ``services/`` is imported.
@@ -38,7 +38,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import zenoh
@@ -47,9 +46,10 @@ from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_forc
 from handover.summary import DONE_PHASE, authority_summary, run_summary, with_torque_jumps
 from shared import keys
 from shared.messages import ABORTED_PHASE, Authority, ControllerState, ControllerTiming, GroundTruth, PlantFault
-from shared.records import ControllerRecord, PlantEvalRecord
+from shared.processes import PRIMARY_CONTROLLER
+from shared.records import AuthorityEvent, ControllerRecord, PlantEvalRecord
 from shared.rig import DEFAULT_PARAMS, RigParams
-from shared.rt import percentiles
+from shared.rt import deadline_misses, percentiles
 from shared.scenario import Scenario
 from shared.service_io import Inbox, RejectCounter
 
@@ -368,7 +368,7 @@ class _StateEnds:
                     self.phase = st.phase
                     self.on_phase(st, self.watch.worst_N())
             if st.phase == ABORTED_PHASE:
-                return f"{'controller' if primary else ev.controller} aborted the run: {st.fault}"
+                return f"{PRIMARY_CONTROLLER if primary else ev.controller} aborted the run: {st.fault}"
             if st.phase == DONE_PHASE and self.done_k is None:
                 self.done_k = st.k
         return "scenario time budget exceeded" if st.t_sim_s > self.max_sim_s else ""
@@ -410,20 +410,6 @@ def _finite(a: np.ndarray) -> np.ndarray:
     return a[np.isfinite(a)]
 
 
-def _outputs_of(rec: ControllerRecord, i: int) -> SimpleNamespace:
-    """Tick ``i``'s recorded controller outputs, as :meth:`~handover.metrics.RunRecord.append` reads them."""
-    return SimpleNamespace(
-        phase=str(rec.phase[i]),
-        tau=rec.tau[i],
-        rho=rec.rho[i],
-        u_N=rec.u_N[i],
-        f_W_hand=rec.f_W_hand[i],
-        theta_hat=rec.theta_hat[i],
-        p_W_base_hat=rec.p_W_base_hat[i],
-        qdd_cmd=rec.qdd_cmd[i],
-    )
-
-
 def join_ground_truth(rec: ControllerRecord, ev: PlantEvalRecord | None, harness: Harness) -> tuple[RunRecord, int]:
     """The controller's ticks joined with the ground truth of their periods (and the plant's joint
     accelerations, when its evaluation record ``ev`` is there) into a RunRecord; returns it and the
@@ -437,21 +423,23 @@ def join_ground_truth(rec: ControllerRecord, ev: PlantEvalRecord | None, harness
             missing_gt += 1
             continue
         qa = ev.qacc_meas[k] if ev is not None and k < ev.qacc_meas.shape[0] else None
-        run.append(float(rec.t_s[i]), _outputs_of(rec, i), gt.theta, gt.p_W_base, gt.f_W_hand, rec.holding[i], qa)
+        run.append(float(rec.t_s[i]), rec.row(i), gt.theta, gt.p_W_base, gt.f_W_hand, rec.holding[i], qa)
     return run, missing_gt
 
 
-def timing_summary(rec: ControllerRecord, ev: PlantEvalRecord | None) -> dict:
-    """The controller loop's timing (its record, period 0 left out) and the plant's (its evaluation
-    record; empty figures without one): see the module docstring for the fields."""
+def run_timing(rec: ControllerRecord, ev: PlantEvalRecord | None) -> dict:
+    """The controller loop's timing (its record, period 0 left out; ``deadline_misses`` over every
+    tick, :func:`shared.rt.deadline_misses`, as the timing report counts them) and the plant's (its
+    evaluation record; empty figures without one): see the module docstring for the fields."""
     tm = rec.timing
+    misses = deadline_misses(tm.lateness_us, tm.compute_us, tm.overrun, rec.run.period_s, rec.run.lockstep)
     running = tm.running
     tip_age = tm.tip_age_ms[running]
     no_steps = np.zeros(0)
     return {
         "mode": rec.mode,
         "controller_ticks": int(tm.tick.size),
-        "deadline_misses": rec.overruns,
+        "deadline_misses": int(misses.sum()),
         "skipped_periods": rec.skipped,
         "lateness_us": _stats(tm.lateness_us[running], ("p50", "p99", "p999", "max")),
         "compute_us": _stats(tm.compute_us[running], ("p50", "p99", "p999", "max")),
@@ -470,7 +458,7 @@ def build_summary(
     record_path: Path, eval_path: Path | None, harness: Harness, fallen: bool, controller: str = keys.PRIMARY_CONTROLLER
 ) -> tuple[dict, dict]:
     """Join the record of ``controller`` (the one that led at the end) with the ground truth into the
-    simulate summary (:func:`handover.summary.run_summary`) plus the timing (:func:`timing_summary`);
+    simulate summary (:func:`handover.summary.run_summary`) plus the timing (:func:`run_timing`);
     returns (summary, the RunRecord's arrays). See the module doc for the fields."""
     rec = ControllerRecord.load(record_path)
     ev = PlantEvalRecord.load(eval_path) if eval_path is not None and eval_path.exists() else None
@@ -479,7 +467,7 @@ def build_summary(
     last_phase = str(rec.phase[-1]) if rec.n else ""
     grip_end = (bool(rec.holding[-1][0]), bool(rec.holding[-1][1])) if rec.n else (True, False)
     summary = run_summary(arrays, rec.run, rec.facts, fallen, last_phase, grip_end)
-    summary.update(timing_summary(rec, ev))
+    summary.update(run_timing(rec, ev))
     summary.update(
         {
             "fault": rec.facts.fault,
@@ -491,25 +479,25 @@ def build_summary(
     return summary, arrays
 
 
-def authority_events_of(ev: PlantEvalRecord | None, harness: Harness) -> list[dict]:
-    """The plant's authority events: its evaluation record's ``authority_events`` (meta), else the
-    events the harness heard announced (:attr:`Harness.authority_changes`; their time is their
-    period's, ``k_missing``/``k_takeover`` unknown)."""
-    recorded = getattr(ev, "authority_events", None)
-    if recorded is not None:
-        return list(recorded)
+def authority_events_of(ev: PlantEvalRecord | None, harness: Harness) -> list[AuthorityEvent]:
+    """The plant's authority events: its evaluation record's ``authority_events``, else the events the
+    harness heard announced (:attr:`Harness.authority_changes`; their time is their period's, their
+    ``kind``, ``k_missing`` and ``k_takeover`` unknown)."""
+    if ev is not None:
+        return list(ev.authority_events)
     return [
-        {
-            "t_sim_s": round(a.k * harness.period_s, 6),
-            "k": a.k,
-            "event": a.event,
-            "active": a.active,
-            "active_epoch": a.active_epoch,
-            "standby": a.standby,
-            "standby_epoch": a.standby_epoch,
-            "reason": a.reason,
-            **({"swap_to": a.swap_to, "swap_k0": a.swap_k0} if a.event == "swap" else {}),
-        }
+        AuthorityEvent(
+            t_sim_s=round(a.k * harness.period_s, 6),
+            k=a.k,
+            event=a.event,
+            active=a.active,
+            active_epoch=a.active_epoch,
+            standby=a.standby,
+            standby_epoch=a.standby_epoch,
+            reason=a.reason,
+            swap_to=a.swap_to if a.event == "swap" else None,
+            swap_k0=a.swap_k0 if a.event == "swap" else None,
+        )
         for a in harness.authority_changes
     ]
 

@@ -43,6 +43,8 @@ from handover.hosts import netns
 from handover.hosts.router import refusals_in_log
 from handover.live.supervisor import Supervisor
 from shared import security
+from shared.processes import PRIMARY_CONTROLLER
+from shared.processes import STANDBY_CONTROLLER as STANDBY
 from shared.session import (
     LOOPBACK_HOST,
     SHARED_MEMORY_OFF,
@@ -62,7 +64,6 @@ ALIVE_TIMEOUT_S = 60.0
 """How long the services (and a secured run's router) may take to come up (model building, EGL start-up)."""
 ROUTER_ATTEMPT_MS = 500
 """A secured harness retries its connection to the router this often, checking the router still lives."""
-STANDBY = "standby"
 
 Say = Callable[[str], None]
 """A progress line (:meth:`handover.progress.Progress.say`)."""
@@ -232,19 +233,19 @@ class Netns(Topology):
         not the embedded default's loopback peers), no shared memory. The standby runs on the
         controller's host: its own port there, the controller's relays and the controller directly."""
         if service == STANDBY:
-            h = self.hosts.hosts["controller"]
+            h = self.hosts.hosts[PRIMARY_CONTROLLER]
             listen = self._standby_listen()
-            connect = [*self.hosts.service_connect("controller"), h.listen()]
+            connect = [*self.hosts.service_connect(PRIMARY_CONTROLLER), h.listen()]
         else:
             listen, connect = self.hosts.hosts[service].listen(), self.hosts.service_connect(service)
         return ["--listen", listen, "--cfg", f"connect/endpoints:{json.dumps(connect)}", "--cfg", SHARED_MEMORY_OFF]
 
     def _standby_listen(self) -> str:
-        return standby_endpoint(self.port_base, self.hosts.hosts["controller"].ns_addr)
+        return standby_endpoint(self.port_base, self.hosts.hosts[PRIMARY_CONTROLLER].ns_addr)
 
     def command_prefix(self, service: str) -> list[str]:
         """The service's host (the standby: the controller's)."""
-        return self.hosts.command_prefix("controller" if service == STANDBY else service, self.clock_offsets)
+        return self.hosts.command_prefix(PRIMARY_CONTROLLER if service == STANDBY else service, self.clock_offsets)
 
     def where(self) -> str:
         return f"hosts {netns.NAME_PREFIX}{self.hosts.run_id}-* on {self.hosts.subnet}, {super().where()}"

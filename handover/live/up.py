@@ -1,80 +1,25 @@
 """``handover up``: the three services as separate processes on loopback, and the evaluation harness.
 
-This process, a Zenoh *tool*, picks a free block of loopback ports (or takes
-``--port-base``), declares the :class:`~handover.live.harness.Harness` subscribers (ground
-truth, controller state and timing, plant status) *before* it starts anything, then
+This process, a Zenoh *tool*, picks a free block of loopback ports (or takes ``--port-base``),
+declares the :class:`~handover.live.harness.Harness` subscribers *before* it starts anything, then
 starts ``handover plant``, ``handover vision`` and ``handover controller`` under a
-:class:`~handover.live.supervisor.Supervisor` with the embedded default topology (peers, no
-router, multicast scouting off, a unique rig name) and waits for their liveliness
-tokens. The plant is started with ``--await-harness``, so the run begins only once the
-harness hears the ground truth.
+:class:`~handover.live.supervisor.Supervisor` and waits for their liveliness tokens; the plant is
+started with ``--await-harness``, so the run begins only once the harness hears the ground truth.
 
-The run ends at the controller's phase ``done`` (success if the pendulum never
-fell), when the pendulum falls (``|theta| > THETA_FALLEN_RAD``, as in
-:func:`handover.sim.run`) or the base leaves its envelope (:class:`~handover.live.harness.BaseEnvelope`:
-``end`` = "base left its envelope at t=... s (z=... m ...)", ``fallen`` true), when a service
-dies, or at the scenario's time budget
-(:func:`handover.live.harness.wait_end`). A service that exits, before or during the run (e.g.
-the controller's start-up fault when an input never came), ends the run with ``end`` =
-"<service> exited with code <n>: <reason>", the reason being the controller's published
-fault or else the last error line of the service's log (:class:`~handover.live.supervisor.ChildExited`);
-the reason and the log's tail also go to stderr. Every started process is stopped on every path,
-Ctrl-C included, within a bound on any host (:mod:`handover.live.supervisor`: a deadline on every wait,
-the stopping thread above the services' priority), the harness's subscribers undeclared first so
-that nothing of this process decodes meanwhile.
+The run ends at the controller's phase ``done``, a fall or the base leaving its envelope, a service's
+exit (``end`` = "<service> exited with code <n>: <reason>"), or the scenario's time budget
+(:func:`handover.live.harness.wait_end`). Every started process is stopped on every path, Ctrl-C
+included, within a bound (:mod:`handover.live.supervisor`).
 
-Summary: the controller writes its per-tick outputs to a record file before it
-publishes ``done``; :func:`handover.live.harness.build_summary` joins it with the ground
-truth (the fields are listed there), and this module adds the services' status
-figures: ``end`` (why the run ended), ``rejected`` (per service),
-``plant_watchdog_events`` and ``plant_slipped_steps``, ``camera_fps`` (frames vision rendered
-per second of sim time, from the vision and plant statuses; each status query tried again for
-:data:`STATUS_DEADLINE_S`, the services answering from a snapshot, so a busy one still answers;
-a field no status gave is None with the why in ``unavailable``; ``camera_fps_source`` says whose
-status the camera's rate came from), ``host`` (``"ok"``, or plainly
-what the host could not keep up with, also on stderr: :func:`host_verdict`) and ``cpu_cores``: CPU seconds per
-wall second of ``plant``, ``vision``, ``controller``, ``router`` (secured runs only),
-``harness`` (this process) and their ``total``, from all services alive to the end of the
-hand-over (:mod:`handover.cpu`), before anything is stopped.
-
-What differs between the topologies below (the extra children, each service's session flags and
-command prefix, the tools' session, the summary facts) is said by a topology object of
-:mod:`handover.live.topology`; :func:`run_up` runs one shared path for all three.
-
-Secured (``--secure``): the run's certificates are made in the work dir (or taken from
-``--certs DIR``), ``handover router`` (:mod:`handover.hosts.router`: mutual TLS, the wiring table's
-ACL) is started first, on ``tls/localhost:<port base>``, under the same supervisor (stopped
-last); the harness opens its session as a TLS client with the ``tool`` certificate (which
-waits for the router), then the services start as TLS clients with their own certificates
-(:func:`shared.security.client_args`). The summary gains ``security``: the router's own
-read-back of its config (``mtls``, ``acl``, ``default_permission``, ``acl_rules``, ``router``) and,
-measured, ``refused``: the messages its ACL dropped during the run, counted in its log
-(:func:`handover.hosts.router.refusals_in_log`, the file in ``refused_counted_in``; 0 on a clean run).
-Without ``--secure`` nothing of this happens and the summary has no ``security`` field.
-
-Split across hosts (``--hosts netns``, :mod:`handover.hosts.netns`): the three services run each in a
-network namespace and a time namespace of its own, joined through the relays of
-:mod:`handover.hosts.link` (``handover link``, a child like the services, stopped after them), which
-emulate the link: ``--link-delay-ms`` and ``--link-jitter-ms`` one way on every inter-host path and
-direction, and a partition of ``--partition-for`` s (``--partition-mode hold|drop``) started when the
-harness first sees sim time ``--partition-at`` in the ground truth (the harness reaches the
-services directly, so its view is not delayed). The namespaces and links are made before anything
-starts and removed after everything stopped, on every path. The summary gains ``hosts``: the
-topology (namespaces, addresses, endpoints, clock offsets), the link settings, the partition as
-it happened (sim and wall time it started) and each relay's measured figures.
-
-With the standby (``--standby``, issue 20): ``handover controller --as standby`` is started beside the
-controller (its own record, ``standby_record.npz``; its own port, certificate or the controller's
-namespace: :mod:`handover.live.topology`), its liveliness awaited and its status queried like the
-others'. Once all are alive a controller's exit no longer ends the run while the other controller runs
-(:func:`spare_controller`); the run ends when the controller that leads (the plant's Authority, heard
-by the harness) reaches ``done``, and the summary is built from that controller's record
-(``summary_from``) and gains who commanded when: ``authority``, ``swaps``, ``swaps_refused``,
-``failovers``, ``authority_events`` (:func:`handover.summary.authority_summary`) and
-``plant_refusals``; with faults, ``standby_fault`` beside ``controller_fault``.
-
-Progress (:class:`~handover.progress.Progress`, on stderr unless ``--quiet``): the services
-started, all alive after X s, one line per controller phase change, the end.
+Summary: :func:`handover.live.harness.build_summary` joins the controller's record with the ground
+truth, and this module adds the services' status figures (``end``, ``rejected``,
+``plant_watchdog_events``, ``plant_slipped_steps``, ``camera_fps``, ``host``: :func:`host_verdict`,
+``cpu_cores``: :mod:`handover.cpu`). What differs between the topologies (``--secure``, ``--hosts
+netns``, ``--standby``: the extra children, the session flags, the summary's extra fields) is said by
+a topology object of :mod:`handover.live.topology`; :func:`run_up` runs one shared path for all.
+Each topology and the fields it adds: docs/architecture.md, "`handover up` by topology".
+Progress (:class:`~handover.progress.Progress`, on stderr unless ``--quiet``): the services started,
+all alive, one line per controller phase change, the end.
 """
 
 from __future__ import annotations
@@ -108,7 +53,7 @@ from shared import security
 from shared.config import PHYSICS_STEP_S, RunConfig, add_run_arguments, run_config_from_args
 from shared.errors import ConfigError
 from shared.messages import Authority
-from shared.processes import CONTROLLERS, rig_services
+from shared.processes import CONTROLLERS, PRIMARY_CONTROLLER, STANDBY_CONTROLLER, rig_services
 from shared.records import ControllerRecord, asdict_shallow
 from shared.rt import ZENOH_THREAD_PREFIXES, threads_to_fifo
 from shared.service_io import AliveWatcher, query_status, stop_on_signals
@@ -117,12 +62,12 @@ __all__ = ["THETA_FALLEN_RAD", "UpConfig", "add_arguments", "run", "run_up", "se
 
 log = logging.getLogger("handover.live.up")
 
-STOP_ORDER = ("controller", "standby", "vision", "plant")
+STOP_ORDER = (*CONTROLLERS, "vision", "plant")
+"""The controllers first (the plant's watchdog or lockstep then holds), vision, the plant last."""
 HARNESS_PRIORITY = 50
 """SCHED_FIFO of the tools' session's Zenoh threads in a real-time run, when granted (below the
-services' 60-80): at normal priority, on a saturated host, the harness's ground truth ran 1.4 s behind
-the plant, and with it the sim time faults are timed by (a kill meant for 6.0 s landed at 7.4 s)."""
-"""The controllers first (the plant's watchdog or lockstep then holds), vision, the plant last."""
+services' 60-80): at normal priority, on a saturated host, the harness's ground truth fell behind the
+plant, and with it the sim time faults are timed by."""
 
 
 def service_commands(
@@ -144,11 +89,18 @@ def service_commands(
     cmds = {
         "plant": [*CLI, "plant", *common, "--await-harness", "--eval-record", str(eval_path), *extra.get("plant", [])],
         "vision": [*CLI, "vision", *common, *extra.get("vision", [])],
-        "controller": [*CLI, "controller", *common, "--record", str(record_path), *extra.get("controller", [])],
+        PRIMARY_CONTROLLER: [
+            *CLI,
+            "controller",
+            *common,
+            "--record",
+            str(record_path),
+            *extra.get(PRIMARY_CONTROLLER, []),
+        ],
     }
     if standby_record_path is not None:
-        standby = ["--as", "standby", *common, "--record", str(standby_record_path), *extra.get("standby", [])]
-        cmds["standby"] = [*CLI, "controller", *standby]
+        standby = ["--as", STANDBY_CONTROLLER, *common, "--record", str(standby_record_path)]
+        cmds[STANDBY_CONTROLLER] = [*CLI, "controller", *standby, *extra.get(STANDBY_CONTROLLER, [])]
     return cmds
 
 
@@ -363,7 +315,7 @@ def summary_record(files: RunFiles, harness: Harness) -> tuple[str, Path]:
     """Whose record the summary is built from: the controller that led at the end
     (:meth:`Harness.leader`) when its record is there, else the first controller's that is (a
     killed controller writes none), else the primary's (missing)."""
-    paths = {"controller": files.record, "standby": files.standby_record}
+    paths = {PRIMARY_CONTROLLER: files.record, STANDBY_CONTROLLER: files.standby_record}
     order = [harness.leader(), *(c for c in harness.controllers if c != harness.leader())]
     for c in order:
         if c in paths and paths[c].exists():
@@ -376,17 +328,24 @@ def _write_run_files(
 ) -> None:
     """``--out DIR``: run.npz, run.mcap (with the run configuration, the controllers' timing and, with
     the standby, the Authority changes the harness heard) and summary.json
-    (:func:`handover.tools.mcap_io.write_run`)."""
-    from handover.tools.mcap_io import write_run
+    (:func:`handover.tools.mcap.writer.write_run`)."""
+    from handover.tools.mcap.writer import write_run
 
     timings = {
         c: asdict_shallow(ControllerRecord.load(p).timing)
-        for c, p in (("controller", files.record), ("standby", files.standby_record))
+        for c, p in ((PRIMARY_CONTROLLER, files.record), (STANDBY_CONTROLLER, files.standby_record))
         if p.exists()
     }
-    controller = summary.get("summary_from", "controller")  # whose record the arrays are
+    controller = summary.get("summary_from", PRIMARY_CONTROLLER)  # whose record the arrays are
     write_run(
-        Path(out_dir), arrays, summary, run, timings.get("controller"), timings.get("standby"), authority, controller
+        Path(out_dir),
+        arrays,
+        summary,
+        run,
+        timings.get(PRIMARY_CONTROLLER),
+        timings.get(STANDBY_CONTROLLER),
+        authority,
+        controller,
     )
 
 
@@ -423,7 +382,7 @@ def query_statuses(
 STATUS_SOURCES = {
     "plant_watchdog_events": ("plant",),
     "plant_slipped_steps": ("plant",),
-    "camera_fps": ("vision", "plant", "controller"),
+    "camera_fps": ("vision", "plant", PRIMARY_CONTROLLER),
 }
 """The summary's status fields and the services whose statuses each is read from."""
 
@@ -449,7 +408,7 @@ def status_fields(statuses: dict[str, dict]) -> dict:
     for name, s in statuses.items():
         if "error" in s:
             unavailable[f"rejected.{name}"] = s["error"]
-    if fields["camera_fps_source"] == "controller":
+    if fields["camera_fps_source"] == PRIMARY_CONTROLLER:
         unavailable["camera_fps.vision"] = statuses["vision"].get("error", "no frames in vision's status")
     fields["unavailable"] = unavailable
     return fields
@@ -495,12 +454,12 @@ def camera_fps_source(statuses: dict[str, dict]) -> str:
     estimates, vision having not answered) or ``""`` (nowhere)."""
     if statuses.get("vision", {}).get("frames") is not None:
         return "vision"
-    return "controller" if _camera_figures(statuses)[0] is not None else ""
+    return PRIMARY_CONTROLLER if _camera_figures(statuses)[0] is not None else ""
 
 
 def _camera_figures(statuses: dict[str, dict]) -> tuple[int | None, float | None]:
     """(frames, sim time s) from the statuses, each from the best status that has it."""
-    vision, plant, ctl = (statuses.get(n, {}) for n in ("vision", "plant", "controller"))
+    vision, plant, ctl = (statuses.get(n, {}) for n in ("vision", "plant", PRIMARY_CONTROLLER))
     frames = vision.get("frames")
     if frames is None:
         frames = ctl.get("received", {}).get("tip_estimate")

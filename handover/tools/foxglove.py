@@ -6,9 +6,10 @@ compiled descriptors), so a recording dropped into Foxglove shows the arms and t
 Frames: ``world`` (MuJoCo's world frame, z up) and one per moving body (:func:`shared.geoms.frame_name`,
 ``arm1_link2``, ``base``, ``pendulum``); each body's geoms are one frame-locked entity in its frame.
 Times: ``timestamp`` is the sim time. The camera is already a Foxglove ``RawImage`` /
-``CompressedImage`` JSON channel of :mod:`handover.tools.mcap_io`.
+``CompressedImage`` JSON channel of :mod:`handover.tools.mcap.schemas`.
 
-:class:`FoxgloveScene` turns a ``qpos`` into these messages; :meth:`~handover.tools.mcap_io.McapRecorder.write_scene`
+:class:`FoxgloveScene` turns a ``qpos`` into these messages; :meth:`McapRecorder.write_scene
+<handover.tools.mcap.recorder.McapRecorder.write_scene>`
 puts them in a recording (``handover record`` for each ``SceneState``, ``handover
 simulate --out`` for the run's per-tick ``qpos``).
 """

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import zenoh
 
-from handover.tools.mcap_io import COMPRESSED_IMAGE, RAW_IMAGE, iter_recorded
+from handover.tools.mcap.reader import iter_recorded
+from handover.tools.mcap.schemas import COMPRESSED_IMAGE, RAW_IMAGE
 from shared import keys
 from shared.errors import ConfigError, MessageError
 from shared.messages import MESSAGE_TYPES, encoding_of
@@ -46,6 +47,17 @@ class ReplayStats:
             "loops": self.loops,
             "total": self.total,
         }
+
+
+def _publisher(session: zenoh.Session, key_expr: str, type_name: str) -> zenoh.Publisher:
+    """The publisher of recorded key ``key_expr``: the QoS and encoding the rig's own publisher of its
+    wiring row declares (:func:`shared.service_io.declare_publisher`), the message's encoding otherwise."""
+    from shared.service_io import declare_publisher
+
+    row = keys.row_of(key_expr)
+    if row is not None and row.kind == "pub":
+        return declare_publisher(session, key_expr, row)
+    return session.declare_publisher(key_expr, encoding=zenoh.Encoding(encoding_of(type_name)))
 
 
 def replay(
@@ -98,10 +110,7 @@ def replay(
                 key_expr = keys.key_for_topic(rec.topic, rig)
                 pub = pubs.get(key_expr)
                 if pub is None:
-                    # the encoding the rig's own publisher declares (type and schema version)
-                    pub = pubs[key_expr] = session.declare_publisher(
-                        key_expr, encoding=zenoh.Encoding(encoding_of(type(msg).__name__))
-                    )
+                    pub = pubs[key_expr] = _publisher(session, key_expr, type(msg).__name__)
                 pub.put(payload)
                 stats.published[key_expr] = stats.published.get(key_expr, 0) + 1
                 n_this_loop += 1

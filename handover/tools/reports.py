@@ -10,7 +10,7 @@
 * :func:`video_report`: the camera frames with the tracked tip drawn, as MP4 (mp4v).
 
 Every report takes the run's settings from the recording itself: its run configuration (the
-``run_config`` metadata record, :func:`handover.tools.mcap_io.read_run_config`), which ``handover
+``run_config`` metadata record, :func:`handover.tools.mcap.reader.read_run_config`), which ``handover
 simulate --out``, ``handover up --out`` and ``handover record`` write. The timing report's period is
 the recorded ``period_s`` (:func:`timing_thresholds`); only a recording without a run configuration
 (made before recordings carried one) needs it given (``handover report timing --period-ms``), and a
@@ -32,19 +32,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from handover.metrics import internal_force
-from handover.tools.mcap_io import (
-    COMPRESSED_IMAGE,
-    RAW_IMAGE,
-    Recorded,
-    iter_recorded,
-    read_metadata,
-    read_run_config,
-)
+from handover.tools.mcap.reader import Recorded, iter_recorded, read_metadata, read_run_config
+from handover.tools.mcap.schemas import COMPRESSED_IMAGE, RAW_IMAGE
 from shared import keys
 from shared.config import DEFAULTS
 from shared.errors import ConfigError
 from shared.processes import CONTROLLERS
-from shared.rt import percentiles
+from shared.rt import deadline_misses, percentiles
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -87,13 +81,15 @@ class TimingThresholds:
     the checks mean the same whichever host the plant runs on. Periodicity (ros2_control:
     ``periodicity.mean_error`` / ``standard_deviation``): p99 of the lateness (wake-up minus
     release). Execution time (``execution_time.mean_error``): p99 of the compute time. Deadline
-    misses: fraction of ticks whose command went out more than one period after the release
-    (``lateness + compute > period``) or that the controller flagged as overrun. Input ages: p99
+    misses: fraction of ticks that missed their deadline (:func:`shared.rt.deadline_misses`: torques
+    out more than one period after the release, or flagged as overrun; none in ``lockstep``). Input ages: p99
     of the time since the freshest joint state / tip estimate arrived, at the tick. A check whose
     figure has no data (no ticks, no input seen) is ``NO DATA``, never OK.
     """
 
     period_s: float = DEFAULTS.period_s
+    lockstep: bool = False
+    """Whether the recording is of a lockstep run (its run configuration's; no deadlines)."""
     lateness_p99_warn_us: float = 750.0
     lateness_p99_error_us: float = 1500.0
     compute_p99_warn_us: float = 1500.0
@@ -134,7 +130,7 @@ def timing_thresholds(
             f"{PERIOD_FLAG} {period_s * 1e3:g} disagrees ({PERIOD_FLAG} is for recordings "
             f"without a run configuration)"
         )
-    return replace(base, period_s=run.period_s)
+    return replace(base, period_s=run.period_s, lockstep=run.lockstep)
 
 
 def controller_of_topic(topic: str) -> str:
@@ -185,7 +181,7 @@ def _check(name: str, value: float, warn: float, error: float, unit: str) -> dic
 def timing_summary(t: dict[str, np.ndarray], th: TimingThresholds = TimingThresholds()) -> dict[str, Any]:
     """Percentiles, misses, periodicity and verdict of concatenated timing records ``t``."""
     period_us = th.period_s * 1e6
-    miss = t["overrun"] | (t["lateness_us"] + t["compute_us"] > period_us)
+    miss = deadline_misses(t["lateness_us"], t["compute_us"], t["overrun"], th.period_s, th.lockstep)
     t_s = t["tick"] * th.period_s
     # actual loop period between consecutive ticks (ros2_control's periodicity figure)
     wake_us = t["tick"] * period_us + t["lateness_us"]
@@ -280,7 +276,7 @@ def _plot_timing(out_dir: Path, t: dict[str, np.ndarray], s: dict[str, Any], th:
     plt = _plt()
     period_us = th.period_s * 1e6
     t_s = t["tick"] * th.period_s
-    miss = t["overrun"] | (t["lateness_us"] + t["compute_us"] > period_us)
+    miss = deadline_misses(t["lateness_us"], t["compute_us"], t["overrun"], th.period_s, th.lockstep)
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, name, warn, err in (
@@ -335,7 +331,7 @@ def _controller_line(s: dict[str, Any]) -> dict[str, Any]:
 def _controllers_markdown(s: dict[str, Any]) -> list[str]:
     """The per-controller table of the timing report (every controller the recording holds)."""
     lines = [
-        f"Controllers in the recording (the figures above: {s.get('controller', 'controller')}):",
+        f"Controllers in the recording (the figures above: {s.get('controller', CONTROLLERS[0])}):",
         "",
         "| controller | ticks | lateness p99 [us] | compute p99 [us] | deadline misses | verdict |",
         "|---|---|---|---|---|---|",

@@ -1,6 +1,6 @@
 """A recording into the view: ``handover view FILE.mcap``.
 
-Reads the recording with :func:`handover.tools.mcap_io.iter_recorded` (log-time order) and draws every
+Reads the recording with :func:`handover.tools.mcap.reader.iter_recorded` (log-time order) and draws every
 rig message as the live view would, on the same ``sim_time`` timeline, as fast as it reads: the viewer's
 timeline then plays it. Decimated as the live view is (:data:`handover.view.live.STREAMS`), on sim time:
 a recording of ``handover record`` has every scene state and camera frame. A recording of ``handover
@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from handover.tools.mcap_io import COMPRESSED_IMAGE, RAW_IMAGE, SIM_TOPICS, iter_recorded
+from handover.tools.mcap.reader import iter_recorded
+from handover.tools.mcap.schemas import COMPRESSED_IMAGE, RAW_IMAGE
+from handover.tools.mcap.writer import SIM_TOPICS
 from handover.view.draw import Drawer
 from handover.view.live import STREAMS
 from shared import keys

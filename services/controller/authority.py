@@ -1,35 +1,20 @@
 """What a controller process makes of the plant's :class:`~shared.messages.Authority`: its share and
 its role every period, and which grip requests it may send (pure: no I/O, no clock).
 
-Two processes of one program run beside each other, ``controller`` and ``standby``
-(:data:`~shared.processes.CONTROLLERS`); the plant is the arbiter and says who leads (row
-``authority``, on change and at 10 Hz). Every computed period ``k`` a controller publishes both arms'
-``TorqueCommand(k)`` with ``share = sigma`` (:func:`shared.authority.share_of` on the newest
-Authority, its own name and process epoch) and ``tau = sigma * its own output``; before any Authority
-arrived ``controller`` holds 1 (unless it joins a running rig: :meth:`AuthorityFollower.joined`),
-``standby`` 0 (the standby's share-0 zero torques are its per-period
-heartbeat). Only the leader (``auth.active`` is this name with this epoch) sends grip commands.
+Every computed period ``k`` a controller publishes both arms' ``TorqueCommand(k)`` with
+``share = sigma`` (:func:`shared.authority.share_of` on the newest Authority, its own name and
+process epoch) and ``tau = sigma * its own output``; before any Authority arrived
+:data:`DEFAULT_LEADER` holds 1 (unless it joins a running rig: :meth:`AuthorityFollower.joined`) and
+any other 0. Only the leader sends grip commands.
 
 :class:`AuthorityFollower` keeps the newest Authority it takes (the shell's inbox checks the plant
-epoch first) and derives the role:
-
-* ``active``: the Authority (or, before any, the default) names this process the leader;
-* ``incoming``: a swap to this process is under way (it holds the swap's incoming share);
-* ``standby``: it runs in shadow (share 0);
-* ``demoted``: it led (by an Authority or by default) and an Authority now names another leader
-  (a failover took its authority; or another epoch of its name: it was restarted); share 0 until the
-  plant lists it as the standby again (``rejoin``). Logged once by the shell.
-
-An Authority whose ``events`` counter is below the newest taken is older than it (a late duplicate,
-a replay) and is not taken (:attr:`AuthorityFollower.stale`): a controller that has seen its
-demotion never goes back to an earlier word that named it the leader, also when it is stopped
-(SIGSTOP) and continued with old messages still in flight. One with ``events == 0`` (the plant has
-bound no controller yet) says nothing and leaves the default.
-
-:class:`GripGate` decides which grip request of the hand-over sequence goes out: a leader's at once;
-a shadow's is *taken as made* (its sequence waits for the plant's GripStatus, which the leader's
-request causes) and kept, and when authority reaches the process while its sequence still awaits
-that request (a takeover mid-grasp or mid-release), it is sent then, once.
+epoch first) and derives the role (:data:`ROLES`): ``active`` (named the leader), ``incoming`` (a
+swap to it under way), ``standby`` (in shadow, share 0), ``demoted`` (it led and another is named
+now; share 0 until the plant lists it as the standby again). An Authority whose ``events`` counter
+is below the newest taken is not taken (:attr:`AuthorityFollower.stale`); one with ``events == 0``
+says nothing. :class:`GripGate` decides which grip request goes out: a leader's at once, a shadow's
+kept and sent once if authority reaches it while its sequence still awaits that request. The rules
+and their reasons: docs/switching.md, "Roles, as a controller reads the Authority".
 """
 
 from __future__ import annotations
@@ -37,8 +22,9 @@ from __future__ import annotations
 from shared.arms import Arm
 from shared.authority import share_of
 from shared.messages import Authority
+from shared.processes import PRIMARY_CONTROLLER
 
-DEFAULT_LEADER = "controller"
+DEFAULT_LEADER = PRIMARY_CONTROLLER
 """Who leads before the plant's first Authority: the controller process that starts with authority."""
 
 ROLES = ("active", "incoming", "standby", "demoted")

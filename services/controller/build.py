@@ -12,11 +12,12 @@ from services.controller.estimator import buffer_len_covering
 from shared import rig
 from shared.arms import ARMS
 from shared.config import RunConfig
+from shared.processes import PRIMARY_CONTROLLER
 from shared.scenario import Scenario
 
 
 def controller_config(
-    run: RunConfig, base: ControllerConfig | None = None, controller: str = "controller"
+    run: RunConfig, base: ControllerConfig | None = None, controller: str = PRIMARY_CONTROLLER
 ) -> ControllerConfig:
     """The controller of run ``run``: ``base`` (default: the ControllerConfig defaults) with the run's
     period, switching, the design of controller process ``controller``

@@ -612,7 +612,7 @@ class Controller:
     def resume(self, t_capture_s: float, p_W_tip_xy: np.ndarray) -> None:
         """Leave a safe state: the next :meth:`step` re-initialises the estimator from the encoders
         and this tip estimate (tilt :meth:`tip_theta`, at rest) instead of predicting over the periods
-        it did not compute (a stale estimate a second old let the pendulum fall, issue 10), and ramps
+        it did not compute (a stale estimate a second old lets the pendulum fall), and ramps
         the stabilising force back in over ``resume_ramp_s``."""
         self._resume_tip = (t_capture_s, np.array(p_W_tip_xy, dtype=float))
 

@@ -4,58 +4,21 @@ A pure policy, no I/O, no clock: the caller measures the ages of its inputs on i
 receiver's) clock and passes them in; the guard says whether the controller may act on them and
 what changed. Every runner drives it through
 :class:`~services.controller.supervised.SupervisedController` (which also states the one definition
-of the tip age given here): the real-time service (:mod:`services.controller.service`) stops
-publishing torques while the guard reports a fault (the plant's watchdog then holds the arms); the
-in-process run (:func:`handover.sim.run`) and the lockstep service apply it on sim-time ages.
+of the tip age given here).
 
-The rule, in order of precedence:
+The rule, in order of precedence: (1) the plant was restarted under the controller (a period message
+of a new plant epoch) and (2) a grip changed that the controller did not ask for
+(:func:`unexpected_grip`) are faults for good; (3) once the plant runs, joint states older than
+``joint_stale_s``; (4) once a tip estimate has been seen, the estimator's predicted theta std beyond
+``theta_std_max_rad`` (:data:`THETA_STD_MAX_RAD`, a ride-through of ~600 ms) or a tip estimate older
+than ``tip_stale_s``. Entering the safe state counts an episode (``safe_state_events``); the fault
+text stays that of the entry while the inputs stay stale.
 
-1. the plant was restarted under the controller (a period message of a new plant epoch): a fault for good,
-   since the estimator and the hand-over sequence belong to the old run;
-2. a grip changed that the controller did not ask for (:func:`unexpected_grip`: a hand it holds with
-   opened without a release request, or a free hand closed without a grasp request): a fault for good,
-   since the controller's laws assume the holds it knows (a forged release once let the base fall
-   freely while the controller went on); only a restart replaces it;
-3. once the plant runs, the joint states are older than ``joint_stale_s``;
-4. once a tip estimate has been seen, the estimator's predicted standard deviation of theta exceeds
-   ``theta_std_max_rad`` (it rides through a gap of tip estimates on its prediction while that holds),
-   or the tip estimate is older than ``tip_stale_s``, a cap that does not trust the model's
-   covariance without limit.
-
-The degrade bound, measured in-process (:func:`handover.sim.run` with the tip estimates of
-``[6.0 s, 6.0 s + gap)`` dropped in the two-hand phase, no safe state): gaps of 0.25, 0.4, 0.6, 0.8,
-1.0 s ended with a worst internal force of 0.34, 0.37, 0.35, 0.86, 2.0 N (true |theta| up to 0.005,
-0.008, 0.019, 0.044, 0.10 rad); a 1.5 s gap let the pendulum fall (854 N). The filter's predicted
-theta std (:meth:`~services.controller.estimator.TipDelayEstimator.theta_std`) is 0.025 rad 600 ms
-after the newest capture: :data:`THETA_STD_MAX_RAD` = 0.025 rad, a ride-through of ~600 ms, about
-half the longest gap survived under 4 N. The cap ``tip_stale_s`` (default 0.8 s, the longest gap
-measured under 1 N) rarely acts first.
-
-Entering the safe state counts an episode (``safe_state_events``); the fault text stays that of
-the entry while the inputs stay stale (only a restart, a grip fault or a failed recovery replaces it).
-
-Leaving it (never resume into a state the controller cannot stabilise, and never flap): while in the
-safe state the controller computes nothing, so its estimate is stale. Once the inputs are fresh again
-the guard stays in the safe state until ``resume_tips`` consecutive new tip estimates have come (each
-check given ``tip_theta_rad``, the tilt measured from a new estimate captured at most
-:data:`RESUME_CAPTURE_AGE_MAX_S` before the newest period, and its capture time) that are
-
-- *upright enough*: one showing ``|theta| > theta_resume_max_rad`` makes the fault for good
-  ("cannot recover: ...");
-- *consistent*: each tilt within :data:`RESUME_INNOVATION_MAX_RAD` of the straight line through the
-  two before it (of the one before it, for the second), else the count starts again with it;
-- *over a dwell*: the counted estimates' captures span at least :data:`RESUME_DWELL_S`;
-- *within the ride-through bound*: the estimate the controller resumes on (re-initialised from the
-  newest of them) has a predicted theta std ``resume_theta_std_rad`` at most ``theta_std_max_rad``,
-  the bound that ended the ride-through (not judged when the caller gives none).
-
-Then it leaves (``LEFT``) and the caller re-initialises the estimator from the newest tip estimate
-(:meth:`~services.controller.controller.Controller.resume`). A stale input during the recovery
-starts the count again. After leaving, the ride-through rule judges the re-initialised estimate:
-until a check gives a predicted std within the bound (the caller's first tick on the resumed
-estimate), the std it gives is that of the frozen pre-resume estimate and is not judged (issue 16:
-judging it re-entered the safe state 2.7 ms after each resume, five episodes in 0.4 s, then a
-resume into a 446 N squeeze); the age limits still are.
+Leaving it takes ``resume_tips`` consecutive new tip estimates that are upright enough (else "cannot
+recover: ...", for good), consistent (:data:`RESUME_INNOVATION_MAX_RAD`), over a dwell
+(:data:`RESUME_DWELL_S`) and within the ride-through bound; then the caller re-initialises the
+estimator (:meth:`~services.controller.controller.Controller.resume`). The measurements behind the
+bounds and the reasons of each rule: docs/faults.md, "The input guard".
 """
 
 from __future__ import annotations
@@ -96,20 +59,19 @@ class GuardDecision:
 _FINE = GuardDecision("", Transition.NONE)
 
 THETA_STD_MAX_RAD = 0.025
-"""Ride-through bound on the predicted theta std (rad); see the module docstring for the measurement."""
+"""Ride-through bound on the predicted theta std (rad); the measurement behind it: docs/faults.md."""
 RESUME_TIPS = 3
 """Consecutive new tip estimates before resuming (50 ms at 60 Hz): one re-initialises, the others confirm."""
 THETA_RESUME_MAX_RAD = 0.10
-"""Largest tilt (rad) the controller resumes into; the 1.0 s ride-through above reached 0.10 rad at 2 N,
-the paused-vision runs of issue 10 resumed into 0.177 rad and the pendulum fell (1,057 N, 1,471 N)."""
+"""Largest tilt (rad) the controller resumes into: the 1.0 s ride-through reached 0.10 rad at 2 N, and
+a resume into 0.177 rad lets the pendulum fall."""
 
 
 RESUME_CAPTURE_AGE_MAX_S = 0.1
 """Oldest capture (s before the controller's newest period) of a tip estimate that counts towards
 resuming. Why: a camera paused with SIGSTOP sends, when it continues, the scene it had before (its
-inbox was paused too); three such estimates of the tilt before the gap once let the controller
-resume into the fallen state (3 safe-state episodes in a 1.5 s pause). The nominal age is the
-camera's latency, 20-40 ms."""
+inbox was paused too), so estimates of the tilt before the gap must not count. The nominal age is
+the camera's latency, 20-40 ms."""
 
 
 RESUME_INNOVATION_MAX_RAD = 0.01

@@ -1,98 +1,23 @@
 """The controller service: :meth:`Controller.step` every 3 ms on the rig's keys.
 
 Inputs: both arms' :class:`~shared.messages.JointState` of each period's start ``t_k``
-(``plant/period_state``, 333 Hz; not the 1 kHz ``plant/joint_state``), the camera's
-:class:`~shared.messages.TipEstimate`, both grippers' :class:`~shared.messages.GripStatus`
-(and :class:`~shared.messages.PlantFault`, reported). Outputs: per arm
-:class:`~shared.messages.TorqueCommand` (tagged with the period index ``k``) and, on
-events, :class:`~shared.messages.GripCommand`; telemetry :class:`~shared.messages.ControllerState`
-(every 3rd tick and on every phase change) and :class:`~shared.messages.ControllerTiming`
-(batches of :data:`~shared.keys.TIMING_BATCH_TICKS` ticks). Never ground truth.
+(``plant/period_state``, 333 Hz), the camera's :class:`~shared.messages.TipEstimate`, both grippers'
+:class:`~shared.messages.GripStatus`, the plant's :class:`~shared.messages.Authority` (and
+:class:`~shared.messages.PlantFault`, reported). Outputs: per arm :class:`~shared.messages.TorqueCommand`
+(tagged with the period index ``k``, at this process's share) and, on events,
+:class:`~shared.messages.GripCommand`; telemetry :class:`~shared.messages.ControllerState` (every 3rd
+tick and on every phase change) and :class:`~shared.messages.ControllerTiming` (batches of
+:data:`~shared.keys.TIMING_BATCH_TICKS` ticks). Never ground truth.
 
-Why the period key: the loop uses one reading per period, that of ``t_k``. Subscribed to the
-per-arm 1 kHz readings, the controller used 62-74 % of a core, of which the 3 ms loop was only
-~26 %: the rest was the Zenoh callbacks decoding 2,000 messages a second, two thirds of which
-the loop never used. Now it decodes one message (both arms) per period.
-
-* real time (default): the plant's period messages set the pace. Period ``k`` is
-  *released* (:class:`~services.controller.release.PeriodRelease`) when its period message
-  (both arms' readings of ``t_k``) arrives, as a fieldbus sync releases a
-  drive controller: the loop thread wakes on
-  that release, takes the tip estimate if a new one arrived and the newest grip
-  status, steps the controller and publishes the torques at once. The plant paces
-  its steps on absolute deadlines, so the ticks cannot drift. **The controller's deadline
-  is its own, on its own clock**: a tick must have published its torques within one period
-  of the release (the arrival of period ``k``'s readings, ``end - release <= 3 ms``); later,
-  the next period's readings arrive before this one's torques left and the loop falls behind
-  (an overrun). Nothing here compares the plant's clock with this one: the plant may be on
-  another host or in another time namespace (a +-100 s offset once made every tick a miss, or
-  none). Whether the torques were in time *for the plant* (the loop's round trip, the network
-  included) the plant measures on its clock, with the receive time this tick carries back
-  (``TorqueCommand.t_recv_ns``, :mod:`shared.clocksync`). When the loop falls behind it
-  computes only the newest released period and counts the skipped ones. Waking on the data instead of on a timer
-  of its own saves the
-  phase between the two clocks (up to a period) from every round trip; the
-  measurement is in the README. SCHED_FIFO when the kernel grants it (reported in
-  the status), gc frozen after start-up. Per tick the
-  :class:`~shared.rt.TimingLog` records lateness (wake-up minus release: the
-  scheduling delay of the loop thread), compute time (wake-up to last publication),
-  the time since the newest period message arrived (the joint age the guard judges) and since the
-  newest tip estimate arrived (transport; the guard judges the tip's age from its capture), and
-  overruns, all on this clock. **Stale inputs**, judged every wake-up by the pure
-  :class:`~services.controller.guard.InputGuard` through the
-  :class:`~services.controller.supervised.SupervisedController` (its tip age: the newest period's
-  time minus the newest tip estimate's capture time, sim s, as in-process): a newest period
-  message that arrived longer than the run's ``joint_stale_s`` (50 ms, ~17 periods) ago or,
-  once one has been seen, tip estimates missing for longer than the estimator's prediction
-  can be trusted (predicted theta std beyond the guard's bound, ~600 ms; ``tip_stale_s``, 800 ms,
-  caps it) put the controller in its safe state:
-  torques are no longer published (the plant's watchdog then holds the arms) and
-  ``ControllerState.fault`` and the status say why; when fresh inputs return, the
-  controller resumes after the guard's recovery rule (a few new tip estimates, none tilted beyond
-  its limit; the estimator re-initialised from the newest), or aborts for good ("cannot recover:
-  ...") (``safe_state_events`` counts the episodes). A plant restarted
-  under a running controller (a period message of a new plant epoch) is a safe state for good,
-  with a fault that says to restart the controller: its estimator and hand-over
-  sequence belong to the old run. A **grip change it did not ask for** (the newest GripStatus says a
-  hand it holds with is open and no release was requested, or a free hand closed without a grasp
-  request: :meth:`~services.controller.controller.Controller.grip_fault`) is a safe state for good
-  too, e.g. "grip of arm1 opened without a release request". A period message of the plant's own
-  epoch whose index goes back (a replay, a late duplicate) is dropped and counted (``stale_period_messages``), never a
-  fault. The shell logs and publishes on the guard's transitions only.
-* lockstep (``--lockstep``): period ``k`` is computed when its period message ``JointState(k)``
-  is in (they come in order, one per period) and every tip estimate due by ``t_k`` (captured at a camera period
-  ``t_j``, ``k - j`` a multiple of ``cam_every``, with ``t_j + tip_latency_s <= t_k``)
-  has arrived (:class:`~services.controller.tips.TipSchedule`); the period is that of
-  :meth:`~services.controller.supervised.SupervisedController.period` on sim-time ages (joint
-  age 0), as in :func:`handover.sim.run`; a grip request is sent and its GripStatus reply (same
-  request id) awaited, then ``TorqueCommand(k)`` of both arms is published (in the safe state the
-  held torques: the lockstep plant waits for every period's). So the run is the same, number for number.
-
-**Authority** (issue 20): the program runs as ``controller`` or, beside it, as ``standby``
-(``handover controller --as standby``: its own keys, status, liveliness token, identity and design,
-:meth:`~shared.config.RunConfig.design_of`; real time only). Every computed period ``k`` it publishes
-``TorqueCommand(k)`` with its share of the plant's newest :class:`~shared.messages.Authority` (of the
-bound plant epoch; another epoch's is refused and counted) and ``share * tau``; the standby's share-0
-zero torques are its heartbeat. Only the leader sends grip commands; a standby steps its estimator
-and sequence every period in shadow and follows the leader's grips
-(:mod:`services.controller.authority`, :meth:`~services.controller.controller.Controller.follow_grips`).
-The status says ``name``, ``design``, ``role``, ``share``, ``authority_events`` and
-``authority_rejected``; the record has the ``share`` of every tick.
-
-**Start-up**: the first torques (and with them the plant's physics, which waits for them)
-are sent only when every input the first tick needs is in (:func:`~services.controller.guard.missing_start_inputs`):
-a period message (both arms' joint states), both grip statuses, the plant's torque
-subscribers and, in real time, a tip estimate with ``found`` (vision declares itself
-alive only after its first frame, but the controller does not rely on that). An input
-still missing after ``start_timeout_s`` is a start-up fault: logged, published as
-``ControllerState.fault`` (phase ``failed``) and in the status, and the controller exits
-with :data:`EXIT_START_FAULT`. In real time a tip estimate has thus been seen at the
-first tick, and the tip staleness limit covers the whole run.
-
-At phase ``done`` the controller writes its per-tick record
-(:class:`~shared.records.ControllerRecord` at ``record_path``, npz:
-outputs, grip status after the tick, phase times, tip counts, timing log) *before* publishing the
-``done`` state, so a harness that sees ``done`` can read a complete file.
+Its rooms: the loops (:mod:`~services.controller.realtime`, :mod:`~services.controller.lockstep`) drive
+the node below through one publication (:meth:`_ControllerNode.publish_period`) and one booking
+(:meth:`_ControllerNode.end_tick`); its authority is :class:`~services.controller.takeover.AuthorityShell`,
+its record :class:`~services.controller.tick_record.ControllerLog`, its status
+:func:`~services.controller.status.status_snapshot`. Start-up waits up to ``start_timeout_s`` for every
+input of the first tick (:func:`~services.controller.guard.missing_start_inputs`), else exits with
+:data:`EXIT_START_FAULT`. At phase ``done`` the per-tick record (:class:`~shared.records.ControllerRecord`)
+is written before the ``done`` state is published. The design (the period key, the deadline, stale
+inputs, lockstep, authority, start-up): docs/architecture.md.
 """
 
 from __future__ import annotations
@@ -101,61 +26,49 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TypeVar
 
-import msgpack
 import numpy as np
 import zenoh
 
-from services.controller.authority import AuthorityFollower, GripGate
 from services.controller.build import build_controller, controller_config
 from services.controller.controller import DONE, ControllerOutputs
 from services.controller.guard import GuardDecision, InputGuard, Transition, missing_start_inputs
+from services.controller.lockstep import run_lockstep
+from services.controller.realtime import RealtimeLoop
 from services.controller.release import PeriodRelease, period_inbox
+from services.controller.status import status_snapshot
 from services.controller.supervised import START_FAILED, SupervisedController
-from services.controller.tick_record import TickRecord
-from services.controller.tips import NO_TIPS, DueTips, TipGate, TipSchedule
+from services.controller.takeover import AuthorityShell
+from services.controller.tick_record import ControllerLog
+from services.controller.tips import TipGate
 from shared import keys, rig
 from shared.arms import ARMS, Arm
-from shared.authority import share_of, swap_schedule
 from shared.config import DEFAULTS, RunConfig
-from shared.errors import ConfigError, MessageError
+from shared.errors import ConfigError
 from shared.messages import (
     ABORTED_PHASE,
-    PROCESS_EPOCH,
-    SCHEMA_VERSION,
-    Authority,
     ControllerState,
     ControllerTiming,
     GripCommand,
     GripStatus,
     JointState,
-    Message,
     PlantFault,
     TipEstimate,
-    TorqueCommand,
 )
-from shared.processes import CONTROLLERS
+from shared.packers import MessagePacker
+from shared.processes import CONTROLLERS, PRIMARY_CONTROLLER
 from shared.records import ControllerRecord
-from shared.rt import GcReport, RealtimeReport, TimingLog, enter_realtime, freeze_gc, threads_to_fifo
+from shared.rt import GcReport, RealtimeReport, enter_realtime
 from shared.scenario import scenario as named_scenario
 from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
 log = logging.getLogger("handover.controller")
 
-WAIT_POLL_S = 0.1
-"""Blocking waits wake up this often to look at the stop flag."""
 RECORD_CAPACITY_S = 120.0
 """Per-tick record capacity (s of run); the scenarios' budget is 40 s."""
-STANDBY_PRIORITY_DROP = 15
-"""A controller process that holds no share runs this much below ``rt_priority`` (SCHED_FIFO 65 at the
-default 80: below the plant's 70, above vision's 60), and returns to ``rt_priority`` when a share
-reaches it. Why: both controllers wake on the same period message; at one priority, the shadow's
-~0.5 ms of compute took a core from the plant and the leader every period on a 2-core host (measured,
-``handover up --standby``: the plant slipped 2,121 steps, 20 deadline misses and seven failovers back
-and forth, each a late leader tick while the standby's came)."""
 EXIT_START_FAULT = 1
 """Exit code when an input of the first tick did not arrive within ``start_timeout_s``."""
 
@@ -169,7 +82,7 @@ class ControllerServiceConfig:
     long of start-up, else a start-up fault (exit :data:`EXIT_START_FAULT`). ``record_path``: where
     to write the per-tick record at ``done`` (None: not written). ``name``: which controller process
     this is (:data:`~shared.processes.CONTROLLERS`): its keys, status, liveliness token and
-    design (:meth:`~shared.config.RunConfig.design_of`); ``standby`` runs in real time only.
+    design (:meth:`~shared.config.RunConfig.design_of`).
     """
 
     run: RunConfig = DEFAULTS
@@ -177,62 +90,20 @@ class ControllerServiceConfig:
     rt_priority: int = 80
     record_path: str | None = None
     start_timeout_s: float = 30.0
-    name: str = "controller"
+    name: str = PRIMARY_CONTROLLER
 
     def __post_init__(self) -> None:
         if not self.start_timeout_s > 0.0:
             raise ConfigError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
         if self.name not in CONTROLLERS:
             raise ConfigError(f"controller name must be one of {', '.join(CONTROLLERS)}, got {self.name!r}")
-        if self.name != "controller" and self.run.lockstep:
-            raise ConfigError(
-                f"{self.name}: a standby controller runs in real time only (lockstep advances on one "
-                f"controller's commands); drop --lockstep"
-            )
-
-
-class MessagePacker:
-    """Payloads of one message type, byte for byte what ``msg_cls(...).encode()`` gives
-    (``tests/test_controller_parts.py``), packed from a map kept for the purpose: the generic encode
-    builds a frozen dataclass and converts and checks every field (a TorqueCommand 11 us, a
-    ControllerState 13 us, measured; 1.7 and ~4 us so). For the controller's own messages of every
-    tick, whose fields are of known type: Python ints, floats and strings, and float64 arrays (passed
-    as arrays or as flat lists of floats, sent as flat lists, as the generic encode does). ``constant``
-    fields are set once."""
-
-    def __init__(self, msg_cls: type[Message], **constant: object) -> None:
-        self._pack = msgpack.Packer(use_bin_type=True, autoreset=True).pack
-        self._map: dict = {"type": msg_cls._tag, "schema": SCHEMA_VERSION}
-        self._map.update({c[0]: None for c in msg_cls._codecs})  # the wire order of the generic encode
-        self._map.update(epoch=PROCESS_EPOCH, **constant)
-
-    def pack(self, **fields: object) -> bytes:
-        """The payload with ``fields`` (every field not constant; ``t_mono_ns`` is taken now)."""
-        m = self._map
-        m.update(fields)
-        m["t_mono_ns"] = time.monotonic_ns()
-        for name, v in fields.items():
-            if type(v) is np.ndarray:
-                m[name] = v.ravel().tolist()
-        return self._pack(m)
-
-
-class TorqueEncoder:
-    """Both arms' :class:`~shared.messages.TorqueCommand` payloads of one tick (:class:`MessagePacker`)."""
-
-    def __init__(self) -> None:
-        self._packers = [MessagePacker(TorqueCommand, arm=arm.key) for arm in ARMS]  # packed as on the wire
-
-    def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int, share: float = 1.0) -> list[bytes]:
-        """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns, share)`` for both arms, in
-        the order of :data:`~shared.arms.ARMS`; ``tau`` (2, 6) float64, already scaled by ``share``."""
-        return [
-            p.pack(seq=seq, t_sim_s=t_s, k=k, tau=row, t_recv_ns=t_recv_ns, share=float(share))
-            for p, row in zip(self._packers, tau.tolist())
-        ]
 
 
 class _ControllerNode:
+    """The controller service's inputs, state and publications; the loops
+    (:func:`~services.controller.lockstep.run_lockstep`, :class:`~services.controller.realtime.RealtimeLoop`)
+    drive it period by period."""
+
     def __init__(self, session: zenoh.Session, cfg: ControllerServiceConfig) -> None:
         self.cfg = cfg
         self.rejects = RejectCounter(log)
@@ -247,73 +118,41 @@ class _ControllerNode:
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None, check=self._check_tip)
         self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in ARMS]
         self.plant_inbox = Inbox(PlantFault, self.rejects)
-        self._init_authority()
-        self.ports = ports = Ports(session, cfg.name, cfg.rig)
+        self.ports = ports = Ports(session, cfg.name, cfg.rig, lockstep=lock)
+        # every publisher with its wiring row's QoS (shared.keys.Qos; block for every row in lockstep)
+        pub_tau = [ports.publisher("torque_cmd", arm) for arm in ARMS]
+        self.authority = AuthorityShell(cfg.name, cfg.run, cfg.rt_priority, pub_tau, self.release, self.rejects)
+        """Who leads, the torques at this process's share, the grip gate: all a takeover touches."""
         ports.subscribe("period_state", self.js_inbox)
         for arm, grip_ib in zip(ARMS, self.grip_inbox):
             ports.subscribe("grip_status", grip_ib, arm)
         ports.subscribe("tip_estimate", self.tip_inbox)
         ports.subscribe("plant_fault", self.plant_inbox)
-        ports.subscribe("authority", self.authority_inbox)
-        # congestion control BLOCK on every control key (see the plant service: DROP lost messages for seconds)
-        self.pub_tau = [ports.publisher("torque_cmd", arm, block=True) for arm in ARMS]
-        self.torque_encoder = TorqueEncoder()
+        ports.subscribe("authority", self.authority.inbox)
         self.state_packer = MessagePacker(ControllerState)
-        self.pub_grip = [ports.publisher("grip_cmd", arm, block=True) for arm in ARMS]
-        self.pub_state = ports.publisher("controller_state", block=True)
-        self.pub_timing = ports.publisher("controller_timing", express=False, block=True)
+        self.pub_grip = [ports.publisher("grip_cmd", arm) for arm in ARMS]
+        self.pub_state = ports.publisher("controller_state")
+        self.pub_timing = ports.publisher("controller_timing")
         self.sup = SupervisedController(InputGuard.from_run(cfg.run), first_step_always=cfg.run.lockstep)
         """The controller (once built), its input guard and the status phase."""
         self.waiting_for: list[str] = []
         """Start-up: what the first tick still lacks (:func:`~services.controller.guard.missing_start_inputs`)."""
         self.start_fault_text = ""
         """Set (for good) when an input of the first tick did not come within ``start_timeout_s``."""
-        self.k = 0
-        self.t_s = 0.0
-        """Period index and time (s, sim) of the newest computed tick."""
-        self.ticks = 0
         self.request_id = 0
         self.grip_closed = [False, False]
         self.rt_report: RealtimeReport | None = None
-        self._rt_holds_share: bool | None = None
-        """Real time: whether the threads are at the priority of a process that holds a share (None: not set)."""
         self.gc_report: GcReport | None = None
-        self.timing = TimingLog(capacity=int(RECORD_CAPACITY_S / cfg.run.period_s))
-        self.record = TickRecord(int(RECORD_CAPACITY_S / cfg.run.period_s))
+        self.tick_log = ControllerLog(int(RECORD_CAPACITY_S / cfg.run.period_s))
+        """The computed ticks: outputs, timing, counts (the record's arrays are filled there only)."""
         self.record_written = False
         self._record_lock = threading.Lock()
         self._holding_states = False
         """Set while the done record is saved on its own thread (:meth:`finish`): no state goes out."""
-        self.overruns = 0
-        """Real time: ticks that ended after their deadline (the next period's readings due)."""
-        self.skipped = 0
-        """Real time: released periods not computed because the loop was behind."""
-        self.tau_shared = np.zeros((2, rig.N_ARM_JOINTS))  # share * tau, the published torques
         self.q2 = np.zeros((2, rig.N_ARM_JOINTS))
         self.qd2 = np.zeros((2, rig.N_ARM_JOINTS))
-        self.seq = {"tau": 0, "state": 0, "timing": 0, "grip": 0}
+        self.seq = {"state": 0, "timing": 0, "grip": 0}
         self._last_phase = ""
-
-    def _init_authority(self) -> None:
-        """Who leads (the plant's Authority, followed), the grip gate and the re-send of a raised share."""
-        cfg = self.cfg
-        self.authority = AuthorityFollower(cfg.name, PROCESS_EPOCH, cfg.run.period_s)
-        self.authority_rejected = 0  # Authority messages refused: not of the plant epoch bound to
-        self.authority_inbox = Inbox(
-            Authority, self.rejects, check=self._check_authority, on_message=self._on_authority
-        )
-        self._last_sent: tuple | None = None
-        """With a standby: the newest period published (k, t_s, own output (2, 6), t_recv_ns, share, seq)."""
-        self._resend_lock = threading.Lock()
-        self._resend_encoder = TorqueEncoder()
-        self.resent = 0
-        """Periods re-sent at a share that an Authority raised after they were computed."""
-        self.grip_gate = GripGate()
-        self._role_change = ""
-        """A change of role taken before a period, logged after its publication (:meth:`after_role_change`)."""
-        if cfg.run.standby:  # the flow's shares (~10 ms) before the loop, not in its first swap period
-            swap_schedule(0, cfg.run.swap_omega, cfg.run.period_s)
-        self.share = self.authority.share(0)  # the share of the newest computed period's TorqueCommand
 
     # ----- start-up ---------------------------------------------------------------------------------
 
@@ -339,7 +178,7 @@ class _ControllerNode:
         while not stop.is_set():
             js = self.js_inbox.latest()[0]
             gs = [ib.latest()[0] for ib in self.grip_inbox]
-            pubs_ok = all(has_subscribers(p) for p in self.pub_tau)
+            pubs_ok = all(has_subscribers(p) for p in self.authority.pub_tau)
             self.waiting_for = missing_start_inputs(
                 js, gs, self.tip_inbox.latest()[0], pubs_ok, need_tip=not self.cfg.run.lockstep
             )
@@ -363,11 +202,39 @@ class _ControllerNode:
     def grip(self) -> tuple[bool, bool]:
         return self.grip_closed[0], self.grip_closed[1]
 
-    def count_tick(self, k: int, t_s: float, out: ControllerOutputs) -> None:
-        """Book a computed tick: the per-tick record (grip status after the tick), ``k`` and ``ticks``."""
-        self.record.append(k, t_s, out, self.grip(), self.share)
-        self.k, self.t_s = k, t_s
-        self.ticks += 1
+    def publish_period(
+        self,
+        k: int,
+        t_s: float,
+        out: ControllerOutputs,
+        t_recv_ns: int,
+        computed: bool = True,
+        await_reply: Callable[[Arm, int], None] | None = None,
+    ) -> int:
+        """Period ``k``'s publication, in lockstep and in real time: the grip request a computed period may
+        send (:meth:`~services.controller.takeover.AuthorityShell.grip_to_send`; in lockstep its GripStatus
+        reply awaited by ``await_reply(arm, request_id)``), then both arms' ``TorqueCommand(k)`` at this
+        process's share (``t_recv_ns``: when period ``k``'s readings arrived). Returns the ns the grip
+        request and its reply took (0 without)."""
+        request = self.authority.grip_to_send(out, self.sup.controller.awaited_grip()) if computed else None
+        wait_ns = 0
+        if request is not None:
+            t_w = time.monotonic_ns()
+            rid = self.publish_grip(request[0], request[1], t_s)
+            if await_reply is not None:
+                await_reply(request[0], rid)
+                wait_ns = time.monotonic_ns() - t_w
+        self.authority.publish(k, t_s, out.tau, t_recv_ns)
+        return wait_ns
+
+    def end_tick(
+        self, k: int, t_s: float, out: ControllerOutputs, timing: tuple[float, float, float, float, bool], mode: str
+    ) -> None:
+        """Book period ``k`` (:meth:`~services.controller.tick_record.ControllerLog.book`: its outputs, the
+        grip status after it, its share and ``timing``); at phase ``done``, :meth:`finish`."""
+        self.tick_log.book(k, t_s, out, self.grip(), self.authority.share, timing)
+        if self.sup.just_done:
+            self.finish(k, t_s, out, mode)
 
     def finish(self, k: int, t_s: float, out: ControllerOutputs, mode: str) -> None:
         """Phase ``done``: the record is written before the ``done`` state is published (a harness that
@@ -401,7 +268,7 @@ class _ControllerNode:
         if self.sup.guard.for_good:
             self.write_record()  # the run is over: its record must not wait for a clean shutdown
         if self.sup.out is not None:
-            self.publish_state(self.k, self.t_s, self.sup.out)
+            self.publish_state(self.tick_log.k, self.tick_log.t_s, self.sup.out)
 
     def start_fault(self, missing: list[str]) -> None:
         """Report inputs that never came: log, status, and a ControllerState carrying the fault."""
@@ -425,128 +292,7 @@ class _ControllerNode:
         )
         self.seq["state"] += 1
 
-    # ----- authority --------------------------------------------------------------------------------
-
-    def take_authority(self, first_k: int | None = None) -> bool:
-        """Take the plant's newest Authority (:class:`~services.controller.authority.AuthorityFollower`;
-        one of another plant epoch than the bound one is not taken) before judging and computing a
-        period; ``first_k``: the period about to be computed when it is this process's first. Logs a
-        change of role (a demotion once, as a warning). Returns whether this process leads."""
-        follower = self.authority
-        if first_k is not None and self.ticks == 0:
-            follower.joined(first_k)
-        auth = self.authority_inbox.latest()[0]
-        bound = self.release.epoch if self.release is not None else None
-        role = follower.take(auth if auth is None or bound is None or auth.epoch == bound else None)
-        if role:
-            self._role_change = role  # logged, and the priority set, once the period's torques are out
-        return follower.leads
-
-    def after_role_change(self) -> None:
-        """After a period's publication: log a change of role (a demotion as a warning) and set the threads'
-        priority for it (:meth:`prioritise`). Not before the period is computed: at a takeover the log line and
-        the priority change of every thread delayed the new leader's first command."""
-        role, self._role_change = self._role_change, ""
-        follower = self.authority
-        if not role:
-            pass
-        elif role == "demoted" and follower.auth is not None:
-            a = follower.auth
-            log.warning(
-                "%s demoted: the plant names %s (epoch %#018x) the leader from period %d (%s%s); share 0 from now, "
-                "standing by",
-                self.cfg.name,
-                a.active,
-                a.active_epoch,
-                a.k,
-                a.event,
-                f": {a.reason}" if a.reason else "",
-            )
-        else:
-            log.info("%s is now %s (authority event %d)", self.cfg.name, role, follower.events)
-        self.prioritise(follower.role in ("active", "incoming"))  # a no-op unless it changes
-
-    def prioritise(self, holds_share: bool) -> None:
-        """Real time: every thread at ``rt_priority`` while this process holds a share, else
-        :data:`STANDBY_PRIORITY_DROP` below it; only on a change, and only when SCHED_FIFO was granted."""
-        report = self.rt_report
-        if report is None or not report.fifo_granted or holds_share is self._rt_holds_share:
-            return
-        self._rt_holds_share = holds_share
-        prio = self.cfg.rt_priority if holds_share else self.cfg.rt_priority - STANDBY_PRIORITY_DROP
-        changed, refused = threads_to_fifo(prio)
-        log.info(
-            "%s: SCHED_FIFO %d for %d threads (%d refused): %s",
-            self.cfg.name,
-            prio,
-            changed,
-            refused,
-            "it holds a share" if holds_share else "it stands by",
-        )
-
-    def _check_authority(self, msg: Authority) -> None:
-        """The authority inbox's check (a Zenoh thread): once bound to a plant epoch (the first period
-        message's), an Authority of another is refused and counted."""
-        bound = self.release.epoch if self.release is not None else None
-        if bound is not None and msg.epoch != bound:
-            self.authority_rejected += 1
-            raise MessageError(f"authority of plant epoch {msg.epoch:#018x}; bound to plant epoch {bound:#018x}")
-        if msg.swap_k0 >= 0:  # a swap of another omega: its shares built here, not in the loop's period
-            try:
-                swap_schedule(msg.swap_k0, msg.omega, self.cfg.run.period_s)
-            except ConfigError as exc:
-                raise MessageError(f"Authority.omega: {exc}") from None
-
-    def grip_to_send(self, out: ControllerOutputs) -> tuple[Arm, bool] | None:
-        """The grip request to publish this computed period (:class:`~services.controller.authority.GripGate`:
-        only a leader's; one made in shadow once this process leads while its sequence awaits it)."""
-        return self.grip_gate.to_send(out.grip_request, self.sup.controller.awaited_grip(), self.authority.leads)
-
     # ----- publication ------------------------------------------------------------------------------
-
-    def publish_torques(self, k: int, t_s: float, tau: np.ndarray, t_recv_ns: int) -> None:
-        """Both arms' TorqueCommand(k) with this process's share of period ``k`` (``share * tau``);
-        ``t_recv_ns``: when period ``k``'s readings arrived (this clock)."""
-        self.share = share = self.authority.share(k)
-        own = tau
-        if share != 1.0:
-            np.multiply(tau, share, out=self.tau_shared)
-            tau = self.tau_shared
-        s = self.seq["tau"]
-        for pub, payload in zip(self.pub_tau, self.torque_encoder.encode(s, t_s, k, tau, t_recv_ns, share)):
-            pub.put(payload)
-        self.seq["tau"] = s + 1
-        if self.cfg.run.standby:
-            self._last_sent = (k, t_s, np.array(own), t_recv_ns, share, s)
-        if self._role_change or self._rt_holds_share is None:
-            self.after_role_change()
-            newest = self.authority_inbox.latest()[0]
-            if newest is not None and newest is not self.authority.auth:
-                self._on_authority(newest)  # it came while this period was computed
-
-    def _on_authority(self, auth: Authority) -> None:
-        """An Authority arrived (a Zenoh thread; also the loop after a publication): when it raises this
-        process's share of the newest period already published (a failover names it the leader from that
-        period, which it computed at share 0 a moment before the word came), that period is sent again at
-        the new share, so the takeover is not a period later. A share that falls is not re-sent: the plant
-        refuses the old one itself."""
-        last = self._last_sent
-        if last is None or auth.events < self.authority.events:
-            return
-        k, t_s, own, t_recv_ns, sent, seq = last
-        if k < auth.k:
-            return
-        new = share_of(auth, self.cfg.name, PROCESS_EPOCH, k, self.cfg.run.period_s)
-        if not new > sent:
-            return
-        with self._resend_lock:
-            for pub, payload in zip(self.pub_tau, self._resend_encoder.encode(seq, t_s, k, own * new, t_recv_ns, new)):
-                pub.put(payload)
-            self._last_sent = (k, t_s, own, t_recv_ns, new, seq)
-            self.resent += 1
-        log.info(
-            "%s: period %d sent again at share %g (%s came after it was computed)", self.cfg.name, k, new, auth.event
-        )
 
     def publish_grip(self, arm: Arm, close: bool, t_s: float) -> int:
         self.request_id += 1
@@ -577,8 +323,9 @@ class _ControllerNode:
         return payload
 
     def publish_timing(self, t_s: float, force: bool = False) -> None:
-        if self.timing.pending() >= keys.TIMING_BATCH_TICKS or (force and self.timing.pending()):
-            b = self.timing.drain()
+        timing = self.tick_log.timing
+        if timing.pending() >= keys.TIMING_BATCH_TICKS or (force and timing.pending()):
+            b = timing.drain()
             msg = ControllerTiming(seq=self.seq["timing"], t_sim_s=t_s, **b)
             self.pub_timing.put(msg.encode())
             self.seq["timing"] += 1
@@ -587,7 +334,7 @@ class _ControllerNode:
         if self._holding_states:  # the done state goes out after the record (finish)
             self.publish_timing(t_s)
             return
-        if out.phase != self._last_phase or self.ticks % keys.STATE_EVERY_TICKS == 0:
+        if out.phase != self._last_phase or self.tick_log.ticks % keys.STATE_EVERY_TICKS == 0:
             self._last_phase = out.phase
             self.publish_state(k, t_s, out)
         self.publish_timing(t_s)
@@ -596,19 +343,6 @@ class _ControllerNode:
         """The tip inbox's check (a Zenoh thread): :class:`TipGate` against the newest period's time."""
         js = self.js_inbox.latest()[0]
         self.tip_gate.check(msg, time.monotonic_ns(), js.t_sim_s if js is not None else float("inf"))
-
-    def tip_counts(self) -> dict[str, int | float]:
-        """What became of the tip estimates, for the status: applied, refused by the estimator (outliers,
-        older than its buffer) and its largest innovation (sigmas), as in the record's
-        :class:`~shared.records.ControllerFacts`, and refused by the gate (:meth:`TipGate.counts`)."""
-        f = self.sup.facts() if self.sup.attached else None
-        return {
-            "tip_updates": f.tip_updates if f else 0,
-            "tip_outliers": f.tip_outliers if f else 0,
-            "tip_rejected_stale": f.tip_rejected_stale if f else 0,
-            "max_innovation_sigmas": f.max_innovation_sigmas if f else 0.0,
-            **self.tip_gate.counts(),
-        }
 
     def write_record(self) -> None:
         """Write the :class:`~shared.records.ControllerRecord` (once; not without ``record_path``)."""
@@ -626,311 +360,21 @@ class _ControllerNode:
         log.info("record of %d ticks written to %s", record.n, self.cfg.record_path)
 
     def build_record(self) -> ControllerRecord:
-        """The record of the ticks so far (views of the buffers the loop appends beyond)."""
+        """The record of the ticks so far (copies of the buffers the loop appends beyond)."""
         run = self.cfg.run
-        return self.record.to_record(
-            self.timing,
+        return self.tick_log.to_record(
             facts=self.sup.facts(),
             mode=run.clock,
-            ticks=self.ticks,
-            overruns=self.overruns,
-            skipped=self.skipped,
             scheduling=self.rt_report.summary() if self.rt_report else "not requested",
             tip_gate=self.tip_gate.counts(),
             run=run,
         )
 
     def status(self) -> dict:
-        run, guard = self.cfg.run, self.sup.guard
-        follower = self.authority
-        return {
-            "name": self.cfg.name,
-            "design": run.design_of(self.cfg.name),
-            "role": follower.role,
-            "share": self.share,
-            "authority_events": follower.events,
-            "authority_rejected": self.authority_rejected,
-            "resent_on_authority": self.resent,
-            "authority_stale": follower.stale,
-            "grip_disagreement": self.sup.controller.grip_fault(self.grip()) if self.sup.attached else "",
-            "mode": run.clock,
-            "status_phase": self.sup.status_phase,
-            "waiting_for": self.waiting_for,
-            "fault": guard.fault or self.start_fault_text,
-            "last_fault": guard.last_fault or self.start_fault_text,
-            "safe_state_events": guard.safe_state_events,
-            "k": self.k,
-            "ticks": self.ticks,
-            "run": run.as_dict(),
-            "declared": self.ports.declared(),
-            "rates_hz": {
-                "torque_cmd": keys.row("torque_cmd").rate_hz(run),
-                "controller_state": keys.row("controller_state").rate_hz(run),
-            },
-            "received": {
-                "period_state": self.js_inbox.received,
-                "tip_estimate": self.tip_inbox.received,
-                "grip_status": sum(ib.received for ib in self.grip_inbox),
-                "plant_fault": self.plant_inbox.received,
-                "authority": self.authority_inbox.received,
-            },
-            "rejected": self.rejects.counts(),
-            "rejected_total": self.rejects.total,
-            **self.tip_counts(),
-            "overruns": self.overruns,
-            "skipped_periods": self.skipped,
-            "plant_epoch": self.release.epoch if self.release is not None else None,
-            "stale_period_messages": self.release.stale if self.release is not None else 0,
-            "plant_watchdog": bool(plant.watchdog_engaged) if (plant := self.plant_inbox.latest()[0]) else None,
-            "realtime": self.rt_report.summary() if self.rt_report else "not requested",
-            "gc_frozen_objects": self.gc_report.frozen_objects if self.gc_report else 0,
-            "timing": self.timing.summary() if self.timing.count else None,
-        }
+        return status_snapshot(self)
 
     def undeclare(self) -> None:
         self.ports.undeclare()
-
-
-# ----- lockstep -----------------------------------------------------------------------------------
-
-
-class _Stopped(Exception):
-    """The stop flag was set while a lockstep wait was blocked."""
-
-
-_Item = TypeVar("_Item")
-
-
-def _get(q: queue.SimpleQueue[_Item], stop: threading.Event) -> _Item:
-    """Next item of ``q``; raises :class:`_Stopped` once ``stop`` is set."""
-    while not stop.is_set():
-        try:
-            return q.get(timeout=WAIT_POLL_S)
-        except queue.Empty:
-            continue
-    raise _Stopped
-
-
-class _LockstepInputs:
-    """The inputs of period ``k`` in the order of :func:`handover.sim.run`: the period message (both
-    arms' readings of ``t_k``) and every tip estimate due by ``t_k``
-    (:class:`~services.controller.tips.TipSchedule`), waiting for each. Estimates that arrive early
-    are kept until their period."""
-
-    def __init__(self, node: _ControllerNode, stop: threading.Event) -> None:
-        self.js_q, self.tip_q, self.stop = node.js_q, node.tip_q, stop
-        self.schedule = TipSchedule.from_run(node.cfg.run)
-        self.tips: dict[float, TipEstimate] = {}
-
-    def joints(self, k: int) -> JointState:
-        """Both arms' readings of ``t_k``: the period messages come in order (the plant publishes
-        period ``k + 1``'s only after ``TorqueCommand(k)``); an older one is skipped."""
-        while True:
-            msg = _get(self.js_q, self.stop)
-            if msg.k == k:
-                return msg
-            if msg.k > k:
-                log.error("lockstep: period message %d while at period %d; ignored", msg.k, k)
-
-    def tip(self, k: int, t_s: float) -> DueTips:
-        """The tip estimates due at period ``k`` (time ``t_s``): every camera period's is awaited."""
-        if self.schedule.is_camera_period(k):
-            self.schedule.expect(t_s)
-        return self.schedule.take(t_s, self._estimate_of)
-
-    def _estimate_of(self, t_capture_s: float) -> np.ndarray | None:
-        while t_capture_s not in self.tips:
-            est = _get(self.tip_q, self.stop)
-            self.tips[est.t_capture_s] = est
-        est = self.tips.pop(t_capture_s)
-        return est.p_W_tip_xy if est.found else None
-
-
-def _lockstep_tick(
-    node: _ControllerNode, k: int, js: JointState, tips: DueTips, stop: threading.Event
-) -> ControllerOutputs:
-    """:meth:`SupervisedController.period` on sim-time ages (as :func:`handover.sim.run`), execute a
-    grip request (await its GripStatus reply), publish ``TorqueCommand(k)``: the new torques, or in
-    the safe state the held ones (the plant waits for every period's)."""
-    t0_ns = time.monotonic_ns()  # inputs complete: compute time excludes the waits
-    t_s = js.t_sim_s
-    q2, qd2 = node.readings(js)
-    lead = node.take_authority(k)
-    decision, computed = node.sup.period(t_s, 0.0, tips, q2, qd2, node.grip(), lead=lead)
-    out = node.sup.outputs
-    if decision.transition is not Transition.NONE:
-        node.on_transition(decision)
-    wait_ns = 0
-    request = node.grip_to_send(out) if computed else None
-    if request is not None:
-        t_w = time.monotonic_ns()
-        arm, close = request
-        rid = node.publish_grip(arm, close, t_s)
-        while True:
-            st = _get(node.grip_q, stop)
-            if st.arm is arm and st.request_id == rid:
-                node.grip_closed[arm] = st.closed
-                break
-        wait_ns = time.monotonic_ns() - t_w
-    node.publish_torques(k, t_s, out.tau, node.js_inbox.latest()[1])
-    compute_us = (time.monotonic_ns() - t0_ns - wait_ns) * 1e-3
-    now_ns = time.monotonic_ns()
-    node.timing.record(
-        k,
-        0.0,
-        compute_us,
-        (now_ns - node.js_inbox.latest()[1]) * 1e-6,
-        (now_ns - node.tip_inbox.latest()[1]) * 1e-6 if node.tip_inbox.received else -1.0,
-        False,
-    )
-    node.count_tick(k, t_s, out)
-    return out
-
-
-def _run_lockstep(node: _ControllerNode, stop: threading.Event) -> int:
-    """Compute period after period as its inputs come in, until ``stop``; stay up after ``done``."""
-    inputs = _LockstepInputs(node, stop)
-    node.sup.start()
-    k = 0
-    try:
-        while not stop.is_set():
-            js = inputs.joints(k)
-            out = _lockstep_tick(node, k, js, inputs.tip(k, js.t_sim_s), stop)
-            if node.sup.just_done:
-                node.finish(k, js.t_sim_s, out, "lockstep")
-                node.publish_timing(js.t_sim_s, force=True)
-                while not stop.wait(WAIT_POLL_S):
-                    pass
-                return 0
-            node.telemetry(k, js.t_sim_s, out)
-            k += 1
-    except _Stopped:
-        pass
-    return 0
-
-
-# ----- real time ----------------------------------------------------------------------------------
-
-
-class _RealtimeLoop:
-    """The real-time loop (see the module docstring): wake on a period release, judge the inputs
-    with the node's :class:`~services.controller.supervised.SupervisedController`, and, unless in the
-    safe state, compute the newest released period. State lives in attributes set up once, so a tick
-    allocates only what the controller step and the messages need."""
-
-    def __init__(self, node: _ControllerNode) -> None:
-        self.node = node
-        self.release_q = node.release_q
-        self.poll_s = node.cfg.run.period_s
-        self.period_ns = round(node.cfg.run.period_s * 1e9)
-        self.plant_running = False  # the plant re-publishes t_0 slowly until our first torques arrive
-        self.last_k = -1
-        self.guard_tip_seq = -1  # the newest tip estimate judged
-        self.wake_ns = 0
-        self.joint_age_ns = 0  # at wake-up: since the newest period message arrived (the guard's figure)
-
-    def run(self, stop: threading.Event) -> int:
-        node = self.node
-        if node.cfg.run.realtime:
-            node.gc_report = freeze_gc()
-        node.sup.start()
-        while not stop.is_set():
-            item = self.next_release()
-            tip, r_tip = node.tip_inbox.latest()
-            if self.period(item, tip) and item is not None:
-                self.publish(item, self.wake_ns - r_tip if tip is not None else -1)
-        return 0
-
-    def next_release(self) -> tuple | None:
-        """The newest released period's ``(js, t_release_ns)`` (None after a poll period without
-        one); sets ``wake_ns``. Behind, the older releases are dropped (counted as skipped by the tick)."""
-        try:
-            item = self.release_q.get(timeout=self.poll_s)
-        except queue.Empty:
-            item = None
-        self.wake_ns = time.monotonic_ns()
-        while item is not None and not self.release_q.empty():  # no Empty raised and caught every tick
-            item = self.release_q.get_nowait()
-        return item
-
-    def period(self, item: tuple | None, tip: TipEstimate | None) -> bool:
-        """:meth:`SupervisedController.period` on this wake-up: judged at the released period's time
-        (else the newest period message's) on the joint age (since the newest period message arrived,
-        this clock), the tip estimate ``tip`` if new since the last judgement and the newest grip
-        status; computed if a period was released. Tells the node of a transition; returns whether
-        the period was computed."""
-        node = self.node
-        js_new, r_js = node.js_inbox.latest()
-        js = item[0] if item is not None else js_new
-        if js is None:  # not after wait_start, which waits for a period message
-            return False
-        tips = NO_TIPS
-        if tip is not None and tip.seq != self.guard_tip_seq:
-            self.guard_tip_seq = tip.seq
-            tips = (
-                DueTips(tip.t_capture_s, tip.t_capture_s, tip.p_W_tip_xy)
-                if tip.found
-                else DueTips(tip.t_capture_s, None, None)
-            )
-        self.plant_running = self.plant_running or js.k > 0
-        self.joint_age_ns = self.wake_ns - r_js  # arrival of the newest period message (one per 3 ms)
-        for i, ib in enumerate(node.grip_inbox):  # the status this wake-up judges is the one the tick uses
-            st = ib.latest()[0]
-            if st is not None:  # always, once started (wait_start saw every arm's)
-                node.grip_closed[i] = st.closed
-        q2, qd2 = node.readings(js)
-        lead = node.take_authority(js.k if item is not None else None)
-        decision, computed = node.sup.period(
-            js.t_sim_s,
-            self.joint_age_ns * 1e-9,
-            tips,
-            q2,
-            qd2,
-            node.grip(),
-            self.plant_running,
-            node.release.restarted if node.release else "",
-            compute=item is not None,
-            lead=lead,
-        )
-        if decision.transition is not Transition.NONE:
-            node.on_transition(decision)
-        return computed
-
-    def publish(self, item: tuple, tip_age_ns: int) -> None:
-        """The computed period's torques at once (and its grip request), then the bookkeeping."""
-        node = self.node
-        js, r_ns = item  # PeriodRelease releases each period once, in increasing order
-        if self.last_k >= 0:
-            node.skipped += js.k - self.last_k - 1
-        k, t = js.k, js.t_sim_s
-        self.last_k = k
-        out = node.sup.outputs
-        request = node.grip_to_send(out)
-        if request is not None:
-            node.publish_grip(request[0], request[1], t)
-        node.publish_torques(k, t, out.tau, r_ns)
-        self.book(k, r_ns, time.monotonic_ns(), tip_age_ns)
-        node.count_tick(k, t, out)
-        if node.sup.just_done:
-            node.finish(k, t, out, "real time")
-        node.telemetry(k, t, out)
-
-    def book(self, k: int, r_ns: int, end_ns: int, tip_age_ns: int) -> bool:
-        """The tick's timing, all on this process's clock: released (readings arrived) at ``r_ns``,
-        woken at ``wake_ns``, torques out at ``end_ns``; an overrun when they went out more than one
-        period after the release. Returns whether it overran."""
-        node, wake_ns = self.node, self.wake_ns
-        overran = end_ns - r_ns > self.period_ns
-        node.overruns += overran
-        node.timing.record(
-            k,
-            (wake_ns - r_ns) * 1e-3,
-            (end_ns - wake_ns) * 1e-3,
-            max(self.joint_age_ns, 0) * 1e-6,
-            tip_age_ns * 1e-6 if tip_age_ns >= 0 else -1.0,
-            overran,
-        )
-        return overran
 
 
 def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event | None = None) -> int:
@@ -955,8 +399,8 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
             if first is not None:
                 node.build(np.array(first.q))
                 if cfg.run.realtime:
-                    node.rt_report = enter_realtime(cfg.rt_priority, log)
-                code = _run_lockstep(node, stop) if cfg.run.lockstep else _RealtimeLoop(node).run(stop)
+                    node.rt_report = node.authority.rt_report = enter_realtime(cfg.rt_priority, log)
+                code = run_lockstep(node, stop) if cfg.run.lockstep else RealtimeLoop(node).run(stop)
             elif node.sup.status_phase == START_FAILED:
                 code = EXIT_START_FAULT
         finally:
@@ -964,5 +408,5 @@ def main(conf: zenoh.Config, cfg: ControllerServiceConfig, stop: threading.Event
                 node.write_record()
             presence.undeclare()
             node.undeclare()
-    log.info("%s stopped at k=%d after %d ticks", cfg.name, node.k, node.ticks)
+    log.info("%s stopped at k=%d after %d ticks", cfg.name, node.tick_log.k, node.tick_log.ticks)
     return code

@@ -1,29 +1,24 @@
-"""The controller's per-tick record while it runs; at the end it becomes a
-:class:`~shared.records.ControllerRecord` (the file the harness reads)."""
+"""The controller's per-tick record while it runs: :class:`ControllerLog`, the one place its record
+arrays are filled (the tick table of :data:`~shared.records.TICK_OUTPUTS` and the timing log); at the
+end it becomes a :class:`~shared.records.ControllerRecord` (the file the harness reads)."""
 
 from __future__ import annotations
 
-from dataclasses import fields
+from operator import attrgetter
 from typing import Any
 
 import numpy as np
 
 from services.controller.controller import ControllerOutputs
-from shared.records import TIMING_FIELDS, ControllerRecord, ControllerTimingRecord
+from shared.records import OUTPUT_NAMES, TICK_OUTPUTS, TIMING_FIELDS, ControllerRecord, ControllerTimingRecord
 from shared.rt import TimingLog
-
-RECORDED_OUTPUTS = tuple(f.name for f in fields(ControllerOutputs) if f.name not in ("grip_request", "phase"))
-"""Array fields of ControllerOutputs kept per tick (all of them: the harness rebuilds the outputs);
-:meth:`TickRecord.append` names them one by one (a loop over ``getattr`` cost twice as much)."""
-if set(RECORDED_OUTPUTS) != {"tau", "rho", "u_N", "f_W_hand", "theta_hat", "p_W_base_hat", "qdd_cmd"}:
-    raise RuntimeError(f"TickRecord.append does not record the outputs {RECORDED_OUTPUTS}: update it")
 
 
 class TickRecord:
-    """Per-tick controller outputs (every array field of ControllerOutputs), ``k``, ``t_s``, the grip
-    status after the tick (``holding``), the share of authority it held and the phase: what
-    :class:`handover.metrics.RunRecord` needs besides ground truth. ``capacity`` ticks, preallocated
-    on the first append (appends beyond it are dropped)."""
+    """Per-tick controller outputs (every column of :data:`~shared.records.TICK_OUTPUTS`, under its
+    name), ``k``, ``t_s``, the grip status after the tick (``holding``), the share of authority it
+    held and the phase: what :class:`handover.metrics.RunRecord` needs besides ground truth.
+    ``capacity`` ticks, preallocated (appends beyond it are dropped)."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = capacity
@@ -32,7 +27,9 @@ class TickRecord:
         self.t_s = np.zeros(capacity)
         self.holding = np.zeros((capacity, 2), dtype=bool)
         self.share = np.zeros(capacity)
-        self.outputs: dict[str, np.ndarray] = {}
+        self.outputs = {c.name: np.zeros((capacity, *c.shape)) for c in TICK_OUTPUTS}
+        self._columns = list(self.outputs.values())
+        self._read = attrgetter(*OUTPUT_NAMES)  # the outputs in column order, in one call
         self.phase: list[str] = []
 
     def append(
@@ -42,13 +39,10 @@ class TickRecord:
         i = self.n
         if i >= self.capacity:
             return
-        if not self.outputs:
-            self.outputs = {name: np.zeros((self.capacity, *np.shape(getattr(out, name)))) for name in RECORDED_OUTPUTS}
         self.k[i] = k
         self.t_s[i] = t_s
-        o = self.outputs
-        o["tau"][i], o["rho"][i], o["u_N"][i], o["f_W_hand"][i] = out.tau, out.rho, out.u_N, out.f_W_hand
-        o["theta_hat"][i], o["p_W_base_hat"][i], o["qdd_cmd"][i] = out.theta_hat, out.p_W_base_hat, out.qdd_cmd
+        for column, value in zip(self._columns, self._read(out)):
+            column[i] = value
         self.holding[i] = holding
         self.share[i] = share
         self.phase.append(out.phase)
@@ -58,28 +52,54 @@ class TickRecord:
         """The ticks so far and the timing log as the typed record; ``facts``: its other fields
         (:class:`~shared.records.ControllerRecord`: ``facts``, ``mode``, ``ticks`` ...)."""
         n = self.n
-        o = self.outputs or {name: np.zeros((0, *shape)) for name, shape in _EMPTY_SHAPES.items()}
         return ControllerRecord(
             k=self.k[:n].copy(),
             t_s=self.t_s[:n].copy(),
             holding=self.holding[:n].copy(),
             phase=np.array(self.phase, dtype=str),
-            tau=o["tau"][:n].copy(),
-            rho=o["rho"][:n].copy(),
-            u_N=o["u_N"][:n].copy(),
-            f_W_hand=o["f_W_hand"][:n].copy(),
-            theta_hat=o["theta_hat"][:n].copy(),
-            p_W_base_hat=o["p_W_base_hat"][:n].copy(),
-            qdd_cmd=o["qdd_cmd"][:n].copy(),
+            outputs={name: column[:n].copy() for name, column in self.outputs.items()},
             share=self.share[:n].copy(),
             timing=ControllerTimingRecord(**{m: timing.values(m) for m in TIMING_FIELDS}),
             **facts,
         )
 
 
-_EMPTY_SHAPES = {
-    name: tuple(d for d in shape[1:] if d is not None)
-    for name, shape in ControllerRecord.SHAPES.items()
-    if name in RECORDED_OUTPUTS
-}
-"""The per-tick shape of each recorded output, for a record of no tick."""
+class ControllerLog:
+    """Where the controller service books its computed ticks, in lockstep and in real time alike:
+    the tick table (:class:`TickRecord`), the timing log (:class:`~shared.rt.TimingLog`) and the
+    counts (ticks, overruns, skipped periods); ``capacity`` ticks."""
+
+    def __init__(self, capacity: int) -> None:
+        self.record = TickRecord(capacity)
+        self.timing = TimingLog(capacity=capacity)
+        self.ticks = 0
+        self.overruns = 0
+        """Real time: ticks whose torques left more than a period after their release."""
+        self.skipped = 0
+        """Real time: released periods not computed because the loop was behind."""
+        self.k = 0
+        self.t_s = 0.0
+        """Period index and time (s, sim) of the newest computed tick."""
+
+    def book(
+        self,
+        k: int,
+        t_s: float,
+        out: ControllerOutputs,
+        holding: tuple[bool, bool],
+        share: float,
+        timing: tuple[float, float, float, float, bool],
+    ) -> None:
+        """Book computed tick ``k`` (time ``t_s``): its outputs, the grip status after it, its share,
+        and ``timing`` = (lateness_us, compute_us, joint_age_ms, tip_age_ms (-1: none), overran)."""
+        self.timing.record(k, *timing)
+        self.record.append(k, t_s, out, holding, share)
+        self.overruns += timing[4]
+        self.k, self.t_s = k, t_s
+        self.ticks += 1
+
+    def to_record(self, **facts: Any) -> ControllerRecord:
+        """The ticks so far as the typed record; ``facts``: its fields besides the ticks and counts."""
+        return self.record.to_record(
+            self.timing, ticks=self.ticks, overruns=self.overruns, skipped=self.skipped, **facts
+        )

@@ -1,35 +1,29 @@
 """Whom the plant obeys between controller processes: slots, epochs, shares, the blend and the events.
 
-Pure (no I/O, no clock): the plant service's loop hands :class:`Arbiter` every torque command that
-passed the period window (:class:`~services.plant.command_gate.CommandGate`, on the Zenoh thread)
-with its sender's name (the key it came on) and its receive time, asks it at every physics step
-for the blend to apply and at every end-of-period wake-up for the authority decisions, and
-publishes :meth:`Arbiter.authority_fields` as the :class:`~shared.messages.Authority` message.
+Pure (no I/O, no clock): the plant's loop hands :class:`Arbiter` every torque command that passed the
+period window (:class:`~services.plant.command_gate.CommandGate`) with its sender's name and receive
+time, asks it at every physics step for the blend to apply and at every end of period for the authority
+decisions, and publishes :meth:`Arbiter.authority_fields` as the :class:`~shared.messages.Authority`.
 
-**Slots** (one per name of :data:`~shared.processes.CONTROLLERS`): each is bound to one process
-epoch, ``controller`` by the start-up pair (:meth:`Arbiter.start`), ``standby`` by its first
-share-0 command. **Shares**: every command carries the share its sender holds at its period
-``k``; the plant keeps its own copy of who holds what from which period (the authority history:
-one :class:`~shared.messages.Authority` per change, each valid from its ``k``) and refuses a
-command whose share differs from :func:`shared.authority.share_of` of the authority in force at
-``k`` by more than :data:`~shared.authority.SHARE_TOLERANCE`. Refusals are counted by reason in
-:attr:`Arbiter.refused`: ``epoch`` (another process on a slot), ``share``, ``demoted`` (a
-controller that lost authority by a failover commands with share > 0), ``grip_epoch`` (a grip
-not from the active's epoch), ``sum`` (a complete blend whose shares do not sum to 1).
+Promises:
 
-**The blend** (:meth:`Arbiter.blend`): the pair of period ``K`` is applied when every controller
-with an expected share > 0 at ``K`` has both arms' commands of ``K`` in, ``K`` being the newest
-period of any command that counts (expected share > 0) and newer than the held pair; the
-torques are the sum of those commands' (each already its share of its own output), and a blend
-whose shares do not sum to 1 is never applied (no split brain). With one controller this is the
-old :class:`~services.plant.command_gate.TorquePair` rule exactly: both arms' newest commands of
-one newer period.
+* **Slots**: one per name of :data:`~shared.processes.CONTROLLERS`, each bound to one process epoch
+  (the start-up pair, :meth:`Arbiter.start`; the standby's first share-0 command).
+* **Shares**: a command whose share differs from :func:`shared.authority.share_of` of the authority
+  in force at its period is refused; :attr:`Arbiter.refused` counts each refusal by reason
+  (:data:`REFUSALS`).
+* **The blend** (:meth:`Arbiter.blend`): a period's commands are applied once every controller with a
+  share > 0 has both arms' commands in, summed; a blend whose shares do not sum to the schedule's total
+  is never applied (no split brain). With one controller: both arms' newest commands of one newer period.
+* **Events** (:data:`~shared.messages.AUTHORITY_EVENTS`, in :attr:`Arbiter.events`): ``start``,
+  ``swap`` / ``swap_refused``, ``swap_done``, ``failover``, ``rejoin``, ``restart``; a change of who
+  commands carries its kind (:data:`~shared.authority.CHANGE_KINDS`: crash, stall, swap).
+* **Gone or late** (:meth:`Arbiter._needed`): a gone process (:meth:`Arbiter.gone`, its liveliness
+  token lost) fails over at its first missing period; a late one is ridden through for
+  :data:`STALL_RIDE_THROUGH_S`, longer after a failover (:data:`HYSTERESIS_FACTOR`), so stalls never
+  flap authority.
 
-**Events** (:data:`~shared.messages.AUTHORITY_EVENTS`, each appended to :attr:`Arbiter.events`
-and counted in the Authority's ``events``): ``start``, ``swap`` / ``swap_refused``
-(:meth:`Arbiter.request_swap`), ``swap_done`` and ``failover`` (:meth:`Arbiter.end_of_period`),
-``rejoin`` and ``restart`` (:meth:`Arbiter.admit`). The standby's first binding changes the
-Authority (its ``standby`` fields) without being an event.
+The rules with their figures: docs/switching.md and docs/faults.md.
 """
 
 from __future__ import annotations
@@ -41,10 +35,11 @@ from typing import Any
 import numpy as np
 
 from shared.arms import Arm
-from shared.authority import SHARE_TOLERANCE, share_of, swap_schedule
+from shared.authority import SHARE_TOLERANCE, SWAP_LEAD_PERIODS, Schedule, share_of, swap_schedule
 from shared.errors import ConfigError
 from shared.messages import Authority, GripCommand, TorqueCommand
 from shared.processes import CONTROLLERS
+from shared.records import AuthorityEvent
 
 Received = tuple[TorqueCommand, int]
 """A command with its receive time (ns, the plant's monotonic clock)."""
@@ -55,42 +50,66 @@ PRIMARY = CONTROLLERS[0]
 REFUSALS = ("epoch", "share", "demoted", "grip_epoch", "sum")
 """The reasons :attr:`Arbiter.refused` counts."""
 
-MINOR_MISSED_PERIODS = 5
-"""During a swap, the party with the smaller share fails over (out of the swap) only after this many
-missed periods: while it is missing the plant holds the last complete blend, of which it is the smaller
-part, and a CI run's swap was cancelled by a 2-period stall of the incoming controller at 1.8 s into it."""
-
 IN_STEP_PERIODS = 2
 """A standby is in step for a swap when its commands of this many periods before the decision are in
 (at the decision its newest may still be on the way: a swap at 6 s was once refused for that)."""
 
-FAILOVER_MISSED_PERIODS = 2
-"""A leader fails over when its commands of this many consecutive periods are missing at the ends of
-those periods while the other controller's are in. Why 2, not 1: with 1, a single late tick of the
-leader (one overrun, ~1 in 5,000 on a loaded 2-core host) handed authority over, and under load a
-swap run measured two spurious failovers back and forth in 6 ms (``handover up --standby --swap-at
-6``); with 2 the new leader's first command is applied in the second period after the first missing
-one (``k_takeover - k_missing = 2``), the issue's bound."""
+STALL_RIDE_THROUGH_S = 0.030
+"""A controller that is only late (its process still holds its liveliness token) fails over once its
+commands of this long of consecutive periods (10 at 3 ms) are missing while the other's are in: the
+leader, and during a swap either party; meanwhile the plant holds the last complete blend (zero-order
+hold, as it does with one controller). Why 30 ms: this guest's own hiccups are 3-7 ms (3 ms loop
+p99.9 3.4 ms with both cores burnt, a paced round trip's max 7.0 ms, a GC 4.6 ms, the GIL switch
+5 ms; a 6 ms stall flapped the former 2-period rule 9 times), and the host's preemption stalls of a
+vCPU run 2-50 ms (/work/shared/notes/baselines.md), so 30 ms rides through 4x the former and most of
+the latter; a true stall is failed over at 30 ms and its takeover applied a period later (33 ms), a
+third of the plant's torque watchdog (:attr:`~shared.config.RunConfig.watchdog_s`, 100 ms), which
+leaves the new leader 67 ms to land its first command before the arms are held (measured beside two
+busy loops: docs/faults.md). Counted in the plant's periods, not wall time: a stall of the whole VM
+stops the plant's clock too and is no lateness."""
+
+HYSTERESIS_FACTOR = 2
+"""During :data:`HYSTERESIS_WINDOW_S` after a failover, the new leader is failed over for lateness only
+past this many times :data:`STALL_RIDE_THROUGH_S` (60 ms, 20 periods): the stall that just failed the
+other over says the host is loaded, and the one that stalled now rejoins as the standby, so a second
+30 ms stall handing authority back would flap. Why 2, not more: a true stall of the new leader then
+takes over at 63 ms, still 37 ms short of the 100 ms watchdog; 3 (93 ms) would race it."""
+
+HYSTERESIS_WINDOW_S = 2.0
+"""How long after a failover (sim s, 667 periods at 3 ms) :data:`HYSTERESIS_FACTOR` holds for the new
+leader. The load that stalls one controller comes in bursts that stall the other (the issue's run
+flapped 9 times from 0.95 s); the window's cost is small, a true stall of the new leader in it held
+30 ms longer, still under the watchdog. A crash (:meth:`Arbiter.gone`) is never held by it."""
+
+CRASH_MISSED_PERIODS = 1
+"""A leader whose process is gone fails over at the end of its first missing period: nothing of it can
+come any more. Its liveliness token's DELETE arrives 1.6 ms after a ``kill -9`` on an idle host
+(/work/shared/notes/baselines.md), median 8.4 ms, max 12.3 ms beside five other busy processes (load
+5.7, 15 kills); the new leader's first command is applied one period after the decision, so
+``k_takeover - k_missing`` is 1, or 2-3 when the DELETE came a period or two after the first missing
+command's judgement: within the 3 periods asked."""
 
 
 @dataclass
 class Slot:
     """One controller name's state at the plant: its bound epoch (None: unbound), its newest accepted
     command per arm with the receive time (ns, plant clock), when its bound process was last heard
-    (any command of its epoch, accepted or not) and whether a failover demoted it."""
+    (any command of its epoch, accepted or not), whether a failover demoted it and whether its process
+    is gone (:meth:`Arbiter.gone`)."""
 
     name: str
     epoch: int | None = None
     newest: list[Received | None] = field(default_factory=lambda: [None, None])
     t_heard_ns: int = 0
     demoted: bool = False
+    gone: bool = False
 
     def has(self, k: int) -> bool:
         """Whether both arms' commands of period ``k`` (or newer) are in."""
         return all(c is not None and c[0].k >= k for c in self.newest)
 
     def rebind(self, epoch: int, t_ns: int) -> None:
-        self.epoch, self.newest, self.t_heard_ns, self.demoted = epoch, [None, None], t_ns, False
+        self.epoch, self.newest, self.t_heard_ns, self.demoted, self.gone = epoch, [None, None], t_ns, False, False
 
 
 @dataclass(frozen=True)
@@ -121,8 +140,18 @@ class Arbiter:
     start-up). Call :meth:`start` before anything else.
     """
 
-    def __init__(self, period_s: float, watchdog_ns: int, lag: int, certify: Callable[[str, str], str]) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        watchdog_ns: int,
+        lag: int,
+        certify: Callable[[str, str], str],
+        schedule: Callable[[int, float, float], Schedule] = swap_schedule,
+    ) -> None:
         self.period_s, self.watchdog_ns, self.lag, self._certify = period_s, watchdog_ns, lag, certify
+        self.schedule = schedule
+        """A swap's share schedule of ``(k0, omega, period_s)``: the DBF's (the in-process run's baselines:
+        :func:`shared.authority.schedule_of`)."""
         self.slots = {name: Slot(name) for name in CONTROLLERS}
         self.refused = dict.fromkeys(REFUSALS, 0)
         self.events: list[dict[str, Any]] = []
@@ -134,9 +163,14 @@ class Arbiter:
         """Counts every change of the authority (events and the standby's binding): publish when it moves."""
         self._fresh_ns = [0, 0]
         self._missed = dict.fromkeys(CONTROLLERS, 0)
+        """Consecutive ends of period at which each controller's commands of that period were missing."""
         self._judged_k = -1
         """The newest period whose commands the failover rule has judged."""
-        """Consecutive ends of period at which each controller's commands of that period were missing."""
+        self.ride_periods = max(1, round(STALL_RIDE_THROUGH_S / period_s))
+        """:data:`STALL_RIDE_THROUGH_S` in periods (10 at 3 ms)."""
+        self._window_periods = round(HYSTERESIS_WINDOW_S / period_s)
+        self._took_over: tuple[str, int] = ("", -1)
+        """The controller the newest failover gave authority to and the period from which it holds."""
         self._dirty = False
         """Whether a command was accepted or the authority changed since the last :meth:`blend`."""
 
@@ -168,7 +202,7 @@ class Arbiter:
         """The share controller ``name`` of ``epoch`` holds at period ``k`` by the authority in force then
         (with one authority in the history, it without the search: this runs for every command and step)."""
         h = self.history
-        return share_of(h[-1] if len(h) == 1 else self.in_force(k), name, epoch, k, self.period_s)
+        return share_of(h[-1] if len(h) == 1 else self.in_force(k), name, epoch, k, self.period_s, self.schedule)
 
     def _change(self, k: int, t_sim_s: float, event: str = "", **fields: Any) -> Authority:
         """Append the authority ``fields`` change to the history, valid from ``k`` (never before the newest),
@@ -176,7 +210,7 @@ class Arbiter:
         prev = self.now
         if event:
             fields = {"event": event, "events": prev.events + 1, "request_id": -1, "reason": "", **fields}
-        extra: dict[str, Any] = {n: fields.pop(n) for n in ("k_missing", "k_takeover", "done_k") if n in fields}
+        extra: dict[str, Any] = {n: fields.pop(n) for n in ("kind", "k_missing", "k_takeover", "done_k") if n in fields}
         a = replace(prev, k=max(prev.k, k), **fields)
         a._validate()
         self.history.append(a)
@@ -191,9 +225,11 @@ class Arbiter:
         entry = {"t_sim_s": t_sim_s, **{n: getattr(a, n) for n in names}, **extra}
         if a.event == "swap":
             entry.update(swap_k0=a.swap_k0, swap_to=a.swap_to, omega=a.omega)
+        if a.event in ("swap", "swap_done"):
+            entry["kind"] = "swap"
         if a.event in ("swap", "swap_refused"):
             entry["request_id"] = a.request_id
-        return entry
+        return AuthorityEvent(**entry).as_dict()  # the one layout (shared.records.AuthorityEvent)
 
     def start(self, epoch: int, k: int, t_sim_s: float) -> None:
         """Bind ``controller`` to ``epoch`` (the start-up pair's) as the active, from period ``k``: event
@@ -297,6 +333,25 @@ class Arbiter:
             f"request {cmd.request_id})"
         )
 
+    def gone(self, name: str) -> bool:
+        """Controller ``name``'s process is gone (the service heard its liveliness token's DELETE): its
+        slot's bound epoch fails over at its first missing period (:data:`CRASH_MISSED_PERIODS`) instead of
+        being ridden through, and is never failed over to. Whether a bound process was marked (an unbound
+        slot has none; a restart's new epoch clears the mark)."""
+        slot = self.slots[name]
+        if slot.epoch is None:
+            return False
+        slot.gone = True
+        return True
+
+    def alive(self, name: str) -> bool:
+        """Controller ``name``'s liveliness token is (back) there: a process that was marked :meth:`gone`
+        while it lived on (its session lost for a partition longer than the lease, then reconnected) may be
+        failed over to again. Whether a mark was cleared (a new epoch's commands rebind the slot anyway)."""
+        slot = self.slots[name]
+        was, slot.gone = slot.gone, False
+        return was
+
     def fresh_ns(self, arm: Arm) -> int:
         """When the newest accepted command with share > 0 of ``arm`` came (ns; 0: none): the watchdog's input."""
         return self._fresh_ns[arm]
@@ -305,6 +360,13 @@ class Arbiter:
 
     def _counts(self, slot: Slot, k: int) -> bool:
         return slot.epoch is not None and self.expected_share(slot.name, slot.epoch, k) > 0.0
+
+    def _total(self, k: int) -> float:
+        """What the shares of period ``k`` sum to by the authority in force: 1 (the ``both`` baseline's 2)."""
+        a = self.history[-1] if len(self.history) == 1 else self.in_force(k)
+        if a.swap_k0 < 0 or k < a.swap_k0:
+            return 1.0
+        return sum(self.schedule(a.swap_k0, a.omega, self.period_s).shares(k))
 
     def blend(self, after_k: int) -> Blend | None:
         """The pair to apply if there is a complete blend of a period newer than ``after_k`` (see the module
@@ -326,7 +388,7 @@ class Arbiter:
                     return None
                 parts[s.name] = (c1, c2)
         shares = tuple(parts[n][0][0].share if n in parts else 0.0 for n in CONTROLLERS)
-        if abs(sum(shares) - 1.0) > SHARE_TOLERANCE:
+        if abs(sum(shares) - self._total(k)) > SHARE_TOLERANCE:
             self.refused["sum"] += 1
             return None
         tau = (_sum_tau([p[0][0].tau for p in parts.values()]), _sum_tau([p[1][0].tau for p in parts.values()]))
@@ -358,7 +420,8 @@ class Arbiter:
             if self._judge(j, k, t_sim_s):
                 break
         a = self.now
-        if a.swap_k0 >= 0 and k + 1 >= swap_schedule(a.swap_k0, a.omega, self.period_s).done_k:
+        done_k = self.schedule(a.swap_k0, a.omega, self.period_s).done_k if a.swap_k0 >= 0 else None
+        if done_k is not None and k + 1 >= done_k:
             self._change(
                 k + 1,
                 t_sim_s,
@@ -379,19 +442,30 @@ class Arbiter:
         """Whether period ``j``'s commands make a failover (decided at the end of period ``k``)."""
         a = self.now
         if a.swap_k0 >= 0 and j >= a.swap_k0:  # the incoming one is judged from the swap's first period on
-            s_from, s_to = swap_schedule(a.swap_k0, a.omega, self.period_s).shares(j)
+            s_from, s_to = self.schedule(a.swap_k0, a.omega, self.period_s).shares(j)
             lead, minor = (a.active, a.swap_to) if s_from >= s_to else (a.swap_to, a.active)
-            return self._failover(j, k, t_sim_s, lead, minor) or self._failover(
-                j, k, t_sim_s, minor, lead, MINOR_MISSED_PERIODS
-            )
+            return self._failover(j, k, t_sim_s, lead, minor) or self._failover(j, k, t_sim_s, minor, lead)
         standby = a.swap_to if a.swap_k0 >= 0 else a.standby
+        for name in self._missed:  # only the leader is judged: a count of another's starts afresh
+            if name != a.active:
+                self._missed[name] = 0
         return bool(standby) and self._failover(j, k, t_sim_s, a.active, standby)
 
-    def _failover(
-        self, j: int, k: int, t_sim_s: float, lost: str, other: str, needed: int = FAILOVER_MISSED_PERIODS
-    ) -> bool:
-        """Fail over from ``lost`` to ``other`` when ``lost``'s commands of the last
-        :data:`FAILOVER_MISSED_PERIODS` periods (up to ``j``) are missing and ``other``'s of ``j`` is in; the
+    def _needed(self, lost: Slot, j: int) -> tuple[int, str]:
+        """How many consecutive missing periods up to ``j`` fail ``lost`` over, and the failover's kind: a
+        gone process :data:`CRASH_MISSED_PERIODS` (``crash``); a late one (``stall``)
+        :data:`STALL_RIDE_THROUGH_S` in periods, times :data:`HYSTERESIS_FACTOR` for the one the newest
+        failover gave authority to, within :data:`HYSTERESIS_WINDOW_S` of it."""
+        if lost.gone:
+            return CRASH_MISSED_PERIODS, "crash"
+        name, k_from = self._took_over
+        if name == lost.name and j < k_from + self._window_periods:
+            return HYSTERESIS_FACTOR * self.ride_periods, "stall"
+        return self.ride_periods, "stall"
+
+    def _failover(self, j: int, k: int, t_sim_s: float, lost: str, other: str) -> bool:
+        """Fail over from ``lost`` to ``other`` when ``lost``'s commands of the last :meth:`_needed`
+        periods (up to ``j``) are missing and ``other``'s of ``j`` is in (and its process not gone); the
         new authority holds from ``k + 1``."""
         s_lost, s_other = self.slots[lost], self.slots[other]
         if s_lost.has(j):
@@ -399,10 +473,17 @@ class Arbiter:
             return False
         self._missed[lost] += 1
         missed = self._missed[lost]
-        if missed < needed or not s_other.has(j) or s_other.epoch is None:
+        needed, kind = self._needed(s_lost, j)
+        if missed < needed or not s_other.has(j) or s_other.epoch is None or s_other.gone:
             return False
         self._missed[lost] = 0
         s_lost.demoted = True
+        self._took_over = (other, k + 1)
+        k_missing = j - missed + 1
+        if kind == "crash":
+            why = f"crash: {lost}'s process is gone (liveliness token lost) and its commands of periods"
+        else:
+            why = f"stall: {lost} late {missed * self.period_s * 1e3:.0f} ms, no command of periods"
         self._change(
             k + 1,
             t_sim_s,
@@ -414,20 +495,22 @@ class Arbiter:
             swap_k0=-1,
             swap_to="",
             omega=0.0,
-            k_missing=j - missed + 1,
+            kind=kind,
+            k_missing=k_missing,
             k_takeover=-1,
-            reason=f"no command of periods {j - missed + 1}..{j} from {lost} while {other}'s came; {other} takes over",
+            reason=f"{why} {k_missing}..{j} missing while {other}'s came; {other} takes over",
         )
         return True
 
     def request_swap(self, k: int, t_sim_s: float, to: str, omega: float, request_id: int = -1) -> str:
         """A planned swap to ``to`` asked at the wake-up that ends period ``k``: begun from ``k + 2``
-        (event ``swap``, "" returned) or refused (event ``swap_refused``, its reason returned)."""
+        (:data:`SWAP_LEAD_PERIODS`; event ``swap``, "" returned) or refused (event ``swap_refused``, its
+        reason returned)."""
         a = self.now
         reason = self._swap_refusal(k, to)
         if not reason:
             try:
-                done_k = swap_schedule(k + 2, omega, self.period_s).done_k
+                done_k = self.schedule(k + SWAP_LEAD_PERIODS, omega, self.period_s).done_k
             except ConfigError as exc:
                 reason = str(exc)
         if reason:
@@ -437,7 +520,7 @@ class Arbiter:
             k + 1,
             t_sim_s,
             "swap",
-            swap_k0=k + 2,
+            swap_k0=k + SWAP_LEAD_PERIODS,
             swap_to=to,
             omega=omega,
             request_id=request_id,

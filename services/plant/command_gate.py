@@ -88,6 +88,13 @@ class TorquePair:
         self.shares: tuple[float, ...] = (1.0,) + (0.0,) * (len(CONTROLLERS) - 1)
         """The held pair's shares per controller (:data:`~shared.processes.CONTROLLERS`)."""
 
+    @classmethod
+    def of_blend(cls, blend: Blend) -> TorquePair:
+        """The pair held from a first blend (no start-up pair: lockstep and the in-process run)."""
+        pair = cls.__new__(cls)
+        pair.take(blend)
+        return pair
+
     def take(self, blend: Blend) -> None:
         self.tau, self.k, self.shares = blend.tau, blend.k, blend.shares
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from shared.clocksync import ClockOffset
 from shared.messages import TorqueCommand
-from shared.records import PlantEvalRecord
+from shared.records import AuthorityEvent, PlantEvalRecord
 from shared.rt import percentiles
 
 
@@ -118,7 +118,7 @@ class LoopTiming:
         ``n = len(qacc_meas)`` periods, ``qacc_meas`` (n, 2, 6) and every per-period figure here, the
         final clock offset and its bound (NaN before a round trip); the per-step ``step_*`` (m,); the
         arbiter's ``shares`` (n, 2) and ``tau_applied`` (n, 2, 6) of each period's applied pair (None: all
-        NaN) and ``authority_events``."""
+        NaN) and ``authority_events`` (the arbiter's entries, as :class:`~shared.records.AuthorityEvent`)."""
         n = qacc_meas.shape[0]
         off, bound = self.clock.offset_ns, self.clock.bound_ns
         return PlantEvalRecord(
@@ -135,5 +135,5 @@ class LoopTiming:
             step_work_us=step_work_us,
             shares=np.full((n, 2), np.nan) if shares is None else shares,
             tau_applied=np.full((n, 2, 6), np.nan) if tau_applied is None else tau_applied,
-            authority_events=authority_events,
+            authority_events=tuple(AuthorityEvent.from_dict(e) for e in authority_events),
         )

@@ -22,9 +22,11 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from services.vision.camera import Camera, CameraConfig
+from services.vision.camera import Camera, CameraConfig, camera_config
 from services.vision.tracker import TipMeasurement, TipTracker, TrackerConfig
 from shared import rig
+from shared.config import RunConfig
+from shared.model_error import true_rig_params
 
 
 @dataclass(frozen=True)
@@ -82,6 +84,14 @@ class VisionPipeline:
         self._frame = np.zeros((camera.height_px, camera.width_px, 3), dtype=np.uint8)
         """The windows rendered (full_frames False): the tracker reads only the newest one's pixels."""
         self.frames = 0
+
+    @classmethod
+    def of_run(cls, run: RunConfig, camera: CameraConfig | None = None) -> VisionPipeline:
+        """The camera of run ``run`` as every runner builds it: the scene of the run's true rig
+        (:func:`shared.model_error.true_rig_params`) seen through the nominal rig's calibration
+        (:data:`shared.rig.DEFAULT_PARAMS`: a lab calibrates against its drawings, not the truth);
+        ``camera`` (None: :func:`~services.vision.camera.camera_config` of the run)."""
+        return cls(true_rig_params(run), camera or camera_config(run), calibration=rig.DEFAULT_PARAMS)
 
     def step(self, qpos: np.ndarray, full_frame: bool | None = None) -> VisionResult:
         """Render the scene at joint positions ``qpos`` (nq,) and measure the tip; ``full_frame``

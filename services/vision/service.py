@@ -4,55 +4,21 @@ It subscribes to the plant's :class:`~shared.messages.SceneState` and publishes 
 :class:`~shared.messages.CameraFrame` and one :class:`~shared.messages.TipEstimate`
 per rendered frame, both stamped ``t_capture_s`` = the scene state's sim time. A frame is
 rendered whole and published only while a subscriber matches the frame key (a recorder, a viewer);
-otherwise only the tracker's window is rendered (:class:`VisionPipeline`, the same tip measurement
-at 0.24x the CPU).
+otherwise only the tracker's window is rendered (the same tip measurement at 0.24x the CPU).
+The pipeline and its EGL context live in the rendering thread alone; the Zenoh callbacks only store
+the newest scene (real time) or queue every scene (lockstep), so the plant never waits on rendering.
 
-MuJoCo picks its GL backend when it is first imported, so EGL is chosen by the entry point
-(:func:`handover.cli.main` sets ``MUJOCO_GL=egl`` unless the caller set it, and ``handover up``
-passes it to the services it starts), not here. The pipeline (and with it the EGL context) is created in
-the rendering thread and used only there; Zenoh callbacks only store the newest scene (real time) or queue
-every scene (lockstep), so the plant is never blocked by rendering.
+* real time (default): a 60 Hz :class:`~shared.rt.DeadlineClock` renders the newest scene state;
+  a host too slow for the camera rate costs frames, not lateness (``frames_dropped``,
+  ``frames_late`` in the status);
+* lockstep (``--lockstep``): every scene state, in order of arrival, so the frames are those of
+  :func:`handover.sim.run`; publication starts once the controller's tip subscriber is matched.
 
-* real time (default): the rendering thread runs on a 60 Hz :class:`~shared.rt.DeadlineClock`
-  (the camera rate of the wiring table) and renders the newest scene state, if one
-  arrived since the last frame (no frame otherwise).
-  **A host too slow for the camera rate costs frames, not lateness**: a frame whose due time
-  passed less than half a period ago is still rendered (late); one further behind is
-  dropped, and the clock skips to the next due frame time on its grid instead of falling
-  behind. ``frames_dropped`` in the status counts the due frames never rendered,
-  ``frames_late`` those rendered late. Every frame is still stamped with the sim time of
-  the scene it rendered, so capture times stay honest. ``render_delay_s`` is the
-  fault-injection knob for tests: a host that renders that much slower.
-* lockstep (``--lockstep``): every scene state is rendered, in order of arrival (the
-  plant publishes one per camera period), so the camera's noise stream and the
-  frames are those of :func:`handover.sim.run`. Publication starts once the
-  controller's tip-estimate subscriber is matched (scenes are queued meanwhile).
-
-**Alive means producing.** The status queryable answers from the start (``status_phase``
-``starting``, then ``waiting``), but the liveliness token is declared only once vision
-can do its job: real time, when the pipeline is built and a first frame has been
-rendered and tracked (the plant re-publishes the scene of ``t_0`` while it waits for the
-controller, so that frame exists before physics starts); lockstep, when the pipeline is
-built (the plant publishes the first scene only when period 0 starts, and lockstep's
-ordering makes the controller wait for every estimate due, so nothing runs ahead of
-vision). A camera that cannot be created is the service's fault (exit 1, never alive).
-``start_delay_s`` is a fault-injection knob for tests: a camera slow to come up.
-
-**Scenes are checked against the rig** (:class:`~services.vision.scene.SceneCheck`): a
-``SceneState`` whose ``qpos``/``qvel`` lengths are not the model's ``nq``/``nv`` is rejected,
-counted and logged like one that did not decode, and vision carries on with the next.
-**A rendering thread that dies takes the service down, loudly**: an exception escaping the
-loop sets ``status_phase`` ``failed`` with the reason (status ``fault``), logs it as an error (the reason
-``handover up`` gives), withdraws the liveliness token and the process exits 1; a camera that
-keeps its token but stopped producing is what it replaces. ``fail_after_frames`` is the
-fault-injection knob for tests: the loop raises once that many frames are rendered.
-
-**The status never waits on the rendering loop**: the queryable answers from a snapshot dict
-that the loop replaces at every wake-up (and at every phase change), never computing
-anything in the rendering thread's stead.
-
-``TipEstimate.found`` is False when the tracker saw no tip; its positions then repeat
-the last good estimate (zeros before the first), as the message contract says.
+Alive means producing: the liveliness token is declared once a first frame is rendered and tracked
+(real time) or the pipeline is built (lockstep). A scene of the wrong size is rejected and counted
+(:class:`~services.vision.scene.SceneCheck`); a rendering thread that dies sets ``failed``, withdraws
+the token and exits 1. The status answers from a snapshot the loop replaces, never waiting on it.
+The reasons: docs/architecture.md, "Notes on the service shells".
 """
 
 from __future__ import annotations
@@ -132,10 +98,10 @@ class _VisionNode:
         self.scene_inbox = Inbox(
             SceneState, self.rejects, self.scenes if cfg.run.lockstep else None, check=self.scene_check
         )
-        self.ports = Ports(session, "vision", cfg.rig)
+        self.ports = Ports(session, "vision", cfg.rig, lockstep=cfg.run.lockstep)
         self.ports.subscribe("scene_state", self.scene_inbox)
-        self.pub_tip = self.ports.publisher("tip_estimate", block=True)
-        self.pub_frame = self.ports.publisher("camera_frame", express=False)
+        self.pub_tip = self.ports.publisher("tip_estimate")
+        self.pub_frame = self.ports.publisher("camera_frame")
         self.frames = 0
         self.found = 0
         self.frames_dropped = 0
@@ -221,18 +187,14 @@ class _VisionNode:
     def run(self, stop: threading.Event) -> None:
         """The rendering thread: create the pipeline (GL context) here, then render until ``stop``;
         sets ``ready`` once vision can do its job (lockstep: pipeline built; real time: first frame)."""
-        from services.vision.camera import camera_config
         from services.vision.pipeline import VisionPipeline
-        from shared.model_error import true_rig_params
 
         if self.cfg.start_delay_s > 0.0:
             log.warning("fault injection: camera start-up delayed by %.2f s (start_delay_s)", self.cfg.start_delay_s)
             if stop.wait(self.cfg.start_delay_s):
                 return
         try:
-            pipeline = VisionPipeline(
-                true_rig_params(self.cfg.run), camera_config(self.cfg.run), calibration=rig.DEFAULT_PARAMS
-            )
+            pipeline = VisionPipeline.of_run(self.cfg.run)
         except Exception as exc:  # no GL: report it as the service's fault instead of dying silently
             self.error = f"cannot create the camera: {type(exc).__name__}: {exc}"
             self.status_phase = "failed"
