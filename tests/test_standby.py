@@ -143,11 +143,14 @@ def _run_pair(
     takeover_k: int | None = None,
     lose_last_request: bool = True,
     run: RunConfig = DEFAULTS,
+    takeover_at_grasp: bool = False,
 ) -> dict:
     """Leader ``controller`` and shadow ``standby`` (``shadow_cfg``) on one in-process rig. From period
     ``takeover_k`` on the leader is gone (with ``lose_last_request``, its grip request of the period
-    before is lost too) and the shadow leads. Returns the shadow's phases and faults per period,
-    whether its tau was the leader's (while both ran), the max tilt and the grip requests sent."""
+    before is lost too) and the shadow leads; with ``takeover_at_grasp`` that period is the one after
+    the leader's grasp request, whichever period it falls in (the request lost). Returns the shadow's
+    phases and faults per period, whether its tau was the leader's (while both ran), the max tilt, the
+    grip requests sent and ``takeover_k``."""
     rig_ = InProcessRig(SimConfig(run=run))
     plant = rig_.plant
     leader = rig_.sup
@@ -165,6 +168,8 @@ def _run_pair(
             _, computed = sup.period(t, 0.0, tips, plant.last_q, plant.last_qd, grip, lead=lead)
             assert computed
             req = gates[name].to_send(sup.outputs.grip_request, sup.controller.awaited_grip(), lead)
+            if takeover_at_grasp and takeover_k is None and name == "controller" and req == (Arm.ARM2, True):
+                takeover_k, gone = k + 1, True  # the leader dies with its grasp request unsent
             if req is not None and not (name == "controller" and gone):
                 requests.append((k, name, req))
         if takeover_k is None or k < takeover_k:
@@ -181,6 +186,7 @@ def _run_pair(
         rig_.send(t, [rig_.command(0, k, t, out.tau, 1.0)])  # applied as the plant's one controller's
         rig_.advance(k, t)
     rig_.vision.close()
+    got["takeover_k"] = takeover_k
     return got
 
 
@@ -218,18 +224,21 @@ def test_a_lagging_shadow_follows_the_leaders_grasp_and_release_without_a_fault(
 
 
 @pytest.mark.inprocess
-@pytest.mark.parametrize("t_takeover_s", [4.17, 6.0])
-def test_a_takeover_continues_the_shadows_own_sequence_and_completes(t_takeover_s):
+@pytest.mark.parametrize("when", ["mid-grasp", "6.0 s"])
+def test_a_takeover_continues_the_shadows_own_sequence_and_completes(when):
     """The leader is gone from a period (its grip request of the period before lost with it): the
-    shadow leads from then (share 1), sends what its sequence awaits (the grasp it made in shadow when
-    taking over mid-grasp) and its own release later, and the hand-over completes upright."""
-    k0 = round(t_takeover_s / T)
-    got = _run_pair(ControllerConfig(), takeover_k=k0)
+    shadow leads from then (share 1), sends what its sequence awaits (mid-grasp: the grasp it made in
+    shadow, in the very period it takes over) and its own release later, and the hand-over completes
+    upright. Mid-grasp is the period after the leader's grasp request, found in the run itself."""
+    mid_grasp = when == "mid-grasp"
+    got = _run_pair(ControllerConfig(), takeover_k=None if mid_grasp else round(6.0 / T), takeover_at_grasp=mid_grasp)
+    k0 = got["takeover_k"]
     assert got["phase"][-1] == DONE and not any(got["fault"]) and got["max_theta"] < 0.05
     after = [(k, n, r) for k, n, r in got["sent"] if k >= k0]
     assert after[-1][1:] == ("standby", (Arm.ARM1, False))
     assert all(n == "standby" for _, n, _ in after)
-    if t_takeover_s < 4.2:  # mid-grasp: the leader's grasp request was lost; the shadow's went out at once
+    if mid_grasp:  # the leader's grasp request was lost; the shadow's went out at once
+        assert [n for _, n, _ in got["sent"]] == ["standby", "standby"]
         assert after[0] == (k0, "standby", (Arm.ARM2, True))
 
 
