@@ -34,9 +34,14 @@ RECORD_VERSION = 1
 """Version of both record files; bump on any incompatible field change."""
 
 
+ANY_SIZE = -1
+"""In a shape of :func:`_check_shapes`: an axis of any size (a model's ``nq``)."""
+
+
 def _check_shapes(where: str, arrays: dict[str, np.ndarray], shapes: dict[str, tuple[int | None, ...]]) -> int | None:
-    """Check each array's shape against ``shapes`` (None: the common length ``n`` of axis 0); returns
-    ``n`` (None if no array has a free axis). Raises RecordError naming the field."""
+    """Check each array's shape against ``shapes`` (None: the common length ``n`` of axis 0;
+    :data:`ANY_SIZE`: any); returns ``n`` (None if no array has a free axis). Raises RecordError
+    naming the field."""
     n = None
     for name, shape in shapes.items():
         a = arrays[name]
@@ -47,7 +52,7 @@ def _check_shapes(where: str, arrays: dict[str, np.ndarray], shapes: dict[str, t
                 n = got if n is None else n
                 if got != n:
                     raise RecordError(f"{where}.{name}: expected {n} rows like the other fields, got {got}")
-            elif got != want:
+            elif got != want and want != ANY_SIZE:
                 raise RecordError(f"{where}.{name}: expected size {want} on axis {axis}, got shape {a.shape}")
     return n
 
@@ -373,8 +378,9 @@ class PlantEvalRecord:
     was never applied); per period (n, 2, 6): ``tau_applied``, the torques of that pair (N m, the sum of
     the obeyed controllers' commands; NaN: never applied); ``authority_events``: the plant's authority events
     (:class:`AuthorityEvent`; given as the arbiter's entries, :attr:`services.plant.arbiter.Arbiter.events`,
-    or as events). A file written before these
-    existed loads with ``shares`` and ``tau_applied`` all NaN and no events."""
+    or as events); per period (n, nq): ``qpos``, the whole MuJoCo state at the period's ground truth
+    (the recording's 3D scene; NaN: not reached; nq 0: not kept). A file written before these
+    existed loads with ``shares`` and ``tau_applied`` all NaN, no ``qpos`` and no events."""
 
     qacc_meas: np.ndarray
     rtt_us: np.ndarray
@@ -389,6 +395,7 @@ class PlantEvalRecord:
     step_work_us: np.ndarray
     shares: np.ndarray
     tau_applied: np.ndarray
+    qpos: np.ndarray
     authority_events: tuple[AuthorityEvent, ...] = ()
 
     PERIOD_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
@@ -400,6 +407,7 @@ class PlantEvalRecord:
         "applied_at": (None,),
         "shares": (None, 2),
         "tau_applied": (None, 2, 6),
+        "qpos": (None, ANY_SIZE),
     }
     STEP_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
         "step_tick": (None,),
@@ -426,13 +434,15 @@ class PlantEvalRecord:
     @classmethod
     def load(cls, path: str | Path) -> PlantEvalRecord:
         """The one reader; RecordError (naming the file and the field) on a bad file."""
-        optional = ("shares", "tau_applied")
+        optional = ("shares", "tau_applied", "qpos")
         required = [n for n in (*cls.PERIOD_SHAPES, *cls.STEP_SHAPES) if n not in optional]
         arrays, meta = _read(path, "PlantEvalRecord", required, optional=optional)
         where = f"{path}: PlantEvalRecord"
-        for name in optional:  # a file of before the standby
+        n = arrays["qacc_meas"].shape[0]
+        for name in ("shares", "tau_applied"):  # a file of before the standby
             if name not in arrays:
-                arrays[name] = np.full((arrays["qacc_meas"].shape[0], *cls.PERIOD_SHAPES[name][1:]), np.nan)
+                arrays[name] = np.full((n, *cls.PERIOD_SHAPES[name][1:]), np.nan)
+        arrays.setdefault("qpos", np.zeros((n, 0)))  # a file of before the recorded scene
         events = meta.get("authority_events", [])
         if type(events) is not list or not all(type(e) is dict for e in events):
             raise RecordError(f"{where}.authority_events: expected a list of objects, got {events!r:.80}")

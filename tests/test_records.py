@@ -73,6 +73,7 @@ def _plant_record(n: int = 5) -> PlantEvalRecord:
         step_work_us=np.full(3, 40.0),
         shares=np.stack([np.ones(n), np.zeros(n)], axis=1),
         tau_applied=np.arange(n * 12, dtype=float).reshape(n, 2, 6) * 0.5,
+        qpos=np.where(np.arange(n)[:, None] < n - 1, np.arange(n * 23, dtype=float).reshape(n, 23), np.nan),
         authority_events=(START, FAILOVER),
     )
 
@@ -121,17 +122,21 @@ def test_a_plant_record_of_before_the_authority_fields_loads_with_nan_shares_and
     _plant_record().save(tmp_path / "p.npz")
     arrays = dict(np.load(tmp_path / "p.npz"))
     meta = json.loads(str(arrays.pop("meta_json")))
-    del arrays["shares"], arrays["tau_applied"], meta["authority_events"]
+    del arrays["shares"], arrays["tau_applied"], arrays["qpos"], meta["authority_events"]
     np.savez(tmp_path / "old.npz", **arrays, meta_json=np.array(json.dumps(meta)))
     got = PlantEvalRecord.load(tmp_path / "old.npz")
     assert got.shares.shape == (5, 2) and np.isnan(got.shares).all() and got.authority_events == ()
     assert got.tau_applied.shape == (5, 2, 6) and np.isnan(got.tau_applied).all()
+    assert got.qpos.shape == (5, 0)  # no scene kept
     np.savez(tmp_path / "bad.npz", **arrays, meta_json=np.array(json.dumps({**meta, "authority_events": 3})))
     with pytest.raises(RecordError, match=r"PlantEvalRecord\.authority_events: expected a list of objects, got 3"):
         PlantEvalRecord.load(tmp_path / "bad.npz")
     np.savez(tmp_path / "cols.npz", **arrays, shares=np.zeros((5, 3)), meta_json=np.array(json.dumps(meta)))
     with pytest.raises(RecordError, match=r"PlantEvalRecord\.shares: expected size 2 on axis 1"):
         PlantEvalRecord.load(tmp_path / "cols.npz")
+    np.savez(tmp_path / "rows.npz", **arrays, qpos=np.zeros((4, 23)), meta_json=np.array(json.dumps(meta)))
+    with pytest.raises(RecordError, match=r"PlantEvalRecord\.qpos: expected 5 rows"):
+        PlantEvalRecord.load(tmp_path / "rows.npz")
 
 
 def test_a_bad_file_says_what_is_wrong_with_it(tmp_path):

@@ -9,7 +9,9 @@ in-process against it.
 from __future__ import annotations
 
 import json
+import re
 import shutil
+import signal
 import sys
 import threading
 import time
@@ -310,7 +312,7 @@ def test_a_crash_loses_at_most_the_unflushed_chunk(tmp_path):
         )
     crashed = tmp_path / "crashed.mcap"
     shutil.copy(path, crashed)  # the file as a killed recorder leaves it: no summary, no footer
-    got = [r.obj["seq"] for r in iter_recorded(crashed, tolerate_truncation=True)]
+    got = [r.obj["seq"] for r in iter_recorded(crashed)]
     assert got == list(range(50))
     rec.close()
     assert [r.obj["seq"] for r in iter_recorded(path)] == list(range(80))
@@ -550,6 +552,28 @@ def test_record_a_live_rig(live, capsys):
         assert msg.encode() == live["joints"][msg.seq].encode()
         assert r.publish_time_ns == round(msg.t_sim_s * 1e9)
         assert abs(r.log_time_ns - time.time_ns()) < 600e9  # receive wall clock, not sim time
+
+
+@pytest.mark.live
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_recorder_stopped_by_a_signal_finishes_its_file(live, sig):
+    """``handover record`` in its own process, stopped by SIGTERM or SIGINT once it has recorded: the file
+    has its summary and footer (read through its index, not recovered) and its statistics count what
+    the recorder says it recorded."""
+    from handover.tools.mcap.reader import check_recording
+
+    out = live["tmp"] / f"signal_{sig}.mcap"
+    with ProcessGroup(live["tmp"]) as procs:
+        rec = procs.start(f"record_{sig}", [sys.executable, "-m", "handover.cli", "record", str(out), *live["args"]])
+        deadline = time.monotonic() + 30.0
+        while not re.search(r"[1-9]\d* messages", rec.log()) and time.monotonic() < deadline:
+            assert rec.running(), rec.log()
+            time.sleep(0.1)
+        rec.proc.send_signal(getattr(signal, sig))
+        assert rec.proc.wait(20.0) == 0, rec.log()
+        said = int(re.search(r"recorded (\d+) messages", rec.log()).group(1))
+    assert check_recording(out) is True
+    assert sum(topic_counts(out).values()) == said > 0
 
 
 @pytest.mark.live

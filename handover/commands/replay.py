@@ -8,7 +8,6 @@ import sys
 import threading
 from pathlib import Path
 
-from shared.errors import ConfigError
 from shared.service_io import stop_on_signals
 from shared.session import add_session_arguments, config_from_args
 
@@ -22,8 +21,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.file.is_file():
-        raise ConfigError(f"{args.file}: no such recording")
+    from handover.tools.mcap.reader import recovery_note
+
+    if note := recovery_note(args.file):
+        print(note, file=sys.stderr)
     with stop_on_signals() as stop:
         return _replay(args, stop)
 

@@ -43,10 +43,11 @@ def _progress(text: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from handover.tools import reports
+    from handover.tools.mcap.reader import recovery_note
 
     for f in (args.file, getattr(args, "compare", None)):
-        if f is not None and not f.is_file():
-            raise ConfigError(f"{f}: no such recording")
+        if f is not None and (note := recovery_note(f)):
+            print(note, file=sys.stderr)
     if args.report == "timing":
         th = reports.timing_thresholds(args.file, args.period_ms * 1e-3 if args.period_ms is not None else None)
         s = reports.timing_report(args.file, args.out, th, _progress)

@@ -66,8 +66,11 @@ def _import_view() -> tuple[Any, Any]:
 def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0.0:
         raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
-    if args.file is not None and not args.file.is_file():
-        raise ConfigError(f"{args.file}: no such recording")
+    if args.file is not None:
+        from handover.tools.mcap.reader import recovery_note
+
+        if note := recovery_note(args.file):
+            print(note, file=sys.stderr)
     draw, server = _import_view()
     served = server.serve(args.web_port or server.DEFAULT_WEB_PORT, args.grpc_port or server.DEFAULT_GRPC_PORT)
     drawer = draw.Drawer(served.rec, DEFAULTS.period_s)

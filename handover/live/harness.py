@@ -412,8 +412,8 @@ def _finite(a: np.ndarray) -> np.ndarray:
 
 def join_ground_truth(rec: ControllerRecord, ev: PlantEvalRecord | None, harness: Harness) -> tuple[RunRecord, int]:
     """The controller's ticks joined with the ground truth of their periods (and the plant's joint
-    accelerations, when its evaluation record ``ev`` is there) into a RunRecord; returns it and the
-    number of ticks left out for want of ground truth."""
+    accelerations and MuJoCo state, when its evaluation record ``ev`` is there and kept them) into a
+    RunRecord; returns it and the number of ticks left out for want of ground truth."""
     run = RunRecord(max(rec.n, 1))
     missing_gt = 0
     for i in range(rec.n):
@@ -422,8 +422,11 @@ def join_ground_truth(rec: ControllerRecord, ev: PlantEvalRecord | None, harness
         if gt is None:
             missing_gt += 1
             continue
-        qa = ev.qacc_meas[k] if ev is not None and k < ev.qacc_meas.shape[0] else None
-        run.append(float(rec.t_s[i]), rec.row(i), gt.theta, gt.p_W_base, gt.f_W_hand, rec.holding[i], qa)
+        qa = qpos = None
+        if ev is not None and k < ev.qacc_meas.shape[0]:
+            qa = ev.qacc_meas[k]
+            qpos = ev.qpos[k] if ev.qpos.shape[1] else None
+        run.append(float(rec.t_s[i]), rec.row(i), gt.theta, gt.p_W_base, gt.f_W_hand, rec.holding[i], qa, qpos)
     return run, missing_gt
 
 

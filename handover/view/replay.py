@@ -32,7 +32,7 @@ def replay(path: Path, drawer: Drawer) -> dict[str, int]:
     """Draw every drawable message of the recording at ``path``; the count per topic drawn."""
     last_s: dict[str, float] = {}
     drawn: dict[str, int] = {}
-    for rec in iter_recorded(path, tolerate_truncation=True):
+    for rec in iter_recorded(path):
         t_s = rec.publish_time_ns * 1e-9
         if t_s - last_s.get(rec.topic, -1e9) < _INTERVAL_S.get(rec.topic, 0.0):
             continue

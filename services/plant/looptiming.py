@@ -113,12 +113,14 @@ class LoopTiming:
         shares: np.ndarray | None = None,
         authority_events: tuple[dict, ...] = (),
         tau_applied: np.ndarray | None = None,
+        qpos: np.ndarray | None = None,
     ) -> PlantEvalRecord:
         """The plant's evaluation record, read by the ``handover up`` harness: of the first
         ``n = len(qacc_meas)`` periods, ``qacc_meas`` (n, 2, 6) and every per-period figure here, the
         final clock offset and its bound (NaN before a round trip); the per-step ``step_*`` (m,); the
         arbiter's ``shares`` (n, 2) and ``tau_applied`` (n, 2, 6) of each period's applied pair (None: all
-        NaN) and ``authority_events`` (the arbiter's entries, as :class:`~shared.records.AuthorityEvent`)."""
+        NaN), ``authority_events`` (the arbiter's entries, as :class:`~shared.records.AuthorityEvent`) and
+        ``qpos`` (n, nq), the MuJoCo state of each period's ground truth (None: none kept, (n, 0))."""
         n = qacc_meas.shape[0]
         off, bound = self.clock.offset_ns, self.clock.bound_ns
         return PlantEvalRecord(
@@ -135,5 +137,6 @@ class LoopTiming:
             step_work_us=step_work_us,
             shares=np.full((n, 2), np.nan) if shares is None else shares,
             tau_applied=np.full((n, 2, 6), np.nan) if tau_applied is None else tau_applied,
+            qpos=np.zeros((n, 0)) if qpos is None else qpos,
             authority_events=tuple(AuthorityEvent.from_dict(e) for e in authority_events),
         )

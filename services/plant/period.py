@@ -50,11 +50,13 @@ SWAP_AT_TOL_S = 1e-9
 class EvalLog:
     """The plant's evaluation rows by period ``k`` for ``n`` periods, the one place they are filled:
     ``qacc`` (n, 2, 6) rad/s^2, the arms' true joint accelerations at each period's ground truth;
-    ``shares`` (n, controllers) and ``tau`` (n, 2, 6) N m of the pair of period ``k`` when it was
-    applied (NaN: never). A period outside the ``n`` is not kept."""
+    ``qpos`` (n, nq) the whole MuJoCo state at that ground truth (the recording's 3D scene; NaN:
+    never reached); ``shares`` (n, controllers) and ``tau`` (n, 2, 6) N m of the pair of period ``k``
+    when it was applied (NaN: never). A period outside the ``n`` is not kept."""
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, nq: int = 0) -> None:
         self.qacc = np.zeros((n, 2, rig.N_ARM_JOINTS))
+        self.qpos = np.full((n, nq), np.nan)
         self.shares = np.full((n, len(CONTROLLERS)), np.nan)
         self.tau = np.full((n, 2, rig.N_ARM_JOINTS), np.nan)
 
@@ -63,9 +65,10 @@ class EvalLog:
             self.shares[blend.k] = blend.shares
             self.tau[blend.k] = blend.tau
 
-    def accel(self, k: int, qacc_arms: np.ndarray) -> None:
+    def truth(self, k: int, qacc_arms: np.ndarray, qpos: np.ndarray) -> None:
         if 0 <= k < self.qacc.shape[0]:
             self.qacc[k] = qacc_arms
+            self.qpos[k] = qpos
 
 
 class PlantPeriod:
@@ -96,7 +99,7 @@ class PlantPeriod:
         """The held torques (None before the first blend or start-up pair)."""
         self.pairs_applied = 0
         """Blends (both arms, one period) switched in."""
-        self.eval = EvalLog(n_eval)
+        self.eval = EvalLog(n_eval, self.plant.model.nq)
         self.arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in ARMS])
         self.last_grip: GripResult | None = None
         """The plant's answer to the newest grip command executed."""
@@ -180,7 +183,7 @@ class PlantPeriod:
         """The ground truth now, and its eval row (the arms' true joint accelerations, after its forward pass)."""
         gt = self.plant.ground_truth()
         if self.eval.qacc.shape[0]:
-            self.eval.accel(self.k, self.plant.data.qacc[self.arm_dofs])
+            self.eval.truth(self.k, self.plant.data.qacc[self.arm_dofs], self.plant.data.qpos)
         return gt
 
     # ----- the period's end ----------------------------------------------------------------------------

@@ -440,6 +440,7 @@ class _PlantNode(AuthorityShell, Publications):
         n = min(self.k + 1, ev.qacc.shape[0])
         self.loop.eval_record(
             ev.qacc[:n],
+            qpos=ev.qpos[:n],
             shares=ev.shares[:n],
             tau_applied=ev.tau[:n],
             authority_events=tuple(dict(e) for e in self.arbiter.events),

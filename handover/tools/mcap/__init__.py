@@ -12,7 +12,8 @@ full: docs/viewing.md, "What a recording holds".
 
 The writer is chunked (zstd) and flushes the current chunk every ``flush_interval_s`` (and whenever a
 chunk is full), so a crash loses at most the messages of the last interval; a file cut short that
-way is still readable message by message (:func:`~.reader.iter_recorded` with ``tolerate_truncation``).
+way is still read, message by message up to its last whole chunk, by every reader
+(:func:`~.reader.check_recording`, :func:`~.reader.recovery_note`).
 
 The modules: :mod:`.schemas` (the JSON Schemas, the message and image JSON codecs, the metadata
 names), :mod:`.recorder` (:class:`~.recorder.McapRecorder`, the thread-safe live writer),

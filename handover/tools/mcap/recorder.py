@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -39,6 +40,12 @@ class McapRecorder:
     schema, obj, log_time_ns, publish_time_ns)`` any JSON object. Schemas and channels are
     registered on first use. ``run`` (or :meth:`write_run_config`, once, at any time before the
     close) stores the run configuration. ``close()`` (or the context manager) writes the summary section.
+
+    What a writer that dies loses (SIGKILL, power loss): the chunk in progress, which holds the
+    messages since the last flush. A flush (the chunk written, the file synced to disk) follows the first
+    message ``flush_interval_s`` after the one before, and a chunk that reaches ``chunk_bytes`` is
+    written at once, so at most ``flush_interval_s`` of data (1 s by default) is lost; everything
+    before it reads back (:func:`~.reader.iter_recorded`, :func:`~.reader.recovery_note`).
     """
 
     def __init__(
@@ -195,7 +202,8 @@ class McapRecorder:
         self.counts[topic] += 1
         now = self._clock_s()
         if now - self._last_flush_s >= self._flush_interval_s:
-            self._writer.flush()
+            self._writer.flush()  # the chunk in progress written out and the file object flushed
+            os.fsync(self._file.fileno())  # on the disk: a power loss loses no more than a SIGKILL
             self._last_flush_s = now
 
     def write(self, topic: str, msg: Message, log_time_ns: int) -> None:

@@ -118,7 +118,7 @@ def write_sim_mcap(
             rec.write(state_topic, _sim_state(arrays, i, t_ns), t_ns)
             gt, schema = _sim_ground_truth(arrays, i, f_int, extra), SIM_GROUND_TRUTH_SCHEMA
             rec.write_json(SIM_TOPICS["ground_truth"], schema["title"], schema, gt, t_ns)
-            if "qpos" in arrays and i % SIM_SCENE_EVERY_TICKS == 0:
+            if "qpos" in arrays and i % SIM_SCENE_EVERY_TICKS == 0 and np.isfinite(arrays["qpos"][i]).all():
                 rec.write_scene(float(t[i]), arrays["qpos"][i], t_ns)
             if progress is not None and i % 2000 == 0:
                 progress(i, n)
