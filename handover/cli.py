@@ -36,6 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("record", "record a live rig to MCAP (Foxglove, PlotJuggler, mcap CLI)"),
     "replay": ("replay", "republish an MCAP recording on Zenoh on the original keys"),
     "view": ("view", "the rig in the browser, live or from a recording (needs the [view] extra)"),
+    "foxglove": ("foxglove", "serve the live rig to Foxglove over its WebSocket protocol (needs the [foxglove] extra)"),
     "report": ("report", "reports from a recording: timing jitter, Figures 4/5, camera video"),
 }
 

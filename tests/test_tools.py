@@ -559,12 +559,16 @@ def test_record_a_live_rig(live, capsys):
 def test_a_recorder_stopped_by_a_signal_finishes_its_file(live, sig):
     """``handover record`` in its own process, stopped by SIGTERM or SIGINT once it has recorded: the file
     has its summary and footer (read through its index, not recovered) and its statistics count what
-    the recorder says it recorded."""
+    the recorder says it recorded. SIGINT also when the recorder inherited it ignored, as a command put
+    in the background of a script does (no KeyboardInterrupt then)."""
     from handover.tools.mcap.reader import check_recording
 
     out = live["tmp"] / f"signal_{sig}.mcap"
+    cmd = [sys.executable, "-m", "handover.cli", "record", str(out), *live["args"]]
+    if sig == "SIGINT":
+        cmd = ["bash", "-c", 'trap "" INT; exec "$@"', "record", *cmd]
     with ProcessGroup(live["tmp"]) as procs:
-        rec = procs.start(f"record_{sig}", [sys.executable, "-m", "handover.cli", "record", str(out), *live["args"]])
+        rec = procs.start(f"record_{sig}", cmd)
         deadline = time.monotonic() + 30.0
         while not re.search(r"[1-9]\d* messages", rec.log()) and time.monotonic() < deadline:
             assert rec.running(), rec.log()

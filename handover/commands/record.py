@@ -11,6 +11,7 @@ without one, and the command says so (``handover report timing`` then needs ``--
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import threading
 import time
@@ -70,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
     if args.file.suffix != ".mcap":
         raise ConfigError(f"{args.file}: the recording's name must end in .mcap")
     run = load(args.run_config) if args.run_config is not None else None
-    with stop_on_signals() as done:
+    # SIGINT too, explicitly: a recorder started in the background of a script inherits SIGINT ignored
+    # (no KeyboardInterrupt), and Ctrl-C or SIGINT must still finish the file
+    with stop_on_signals(signal.SIGTERM, signal.SIGINT) as done:
         return _record(args, done, run)
 
 

@@ -1,7 +1,7 @@
 """``handover up``: plant, vision and controller as separate processes on loopback, run to ``done``.
 
 See :mod:`handover.live.up` for the orchestration and the summary; ``--view [PORT]``: the browser view
-beside the rig (:mod:`handover.view.launch`).
+beside the rig, ``--foxglove [PORT]``: a Foxglove WebSocket server beside it (:mod:`handover.view.launch`).
 """
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 
 from handover.live import up
+from handover.view.foxglove_server import DEFAULT_PORT as FOXGLOVE_PORT
 from handover.view.launch import DEFAULT_WEB_PORT
 from shared.errors import ConfigError
 
@@ -26,6 +27,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "needs the [view] extra)",
     )
     p.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=FOXGLOVE_PORT,
+        default=None,
+        metavar="PORT",
+        help="also serve the live rig to Foxglove (ws://127.0.0.1:PORT, default %(const)s; needs the [foxglove] extra)",
+    )
+    p.add_argument(
         "--view-hold",
         type=float,
         default=None,
@@ -35,9 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.view is None:
-        if args.view_hold is not None:
-            raise ConfigError("--view-hold needs --view")
+    if args.view is None and args.view_hold is not None:
+        raise ConfigError("--view-hold needs --view")
+    if args.view is None and args.foxglove is None:
         return up.run(args)
     from handover.view.launch import run_with_view
 

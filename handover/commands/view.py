@@ -9,7 +9,6 @@ Needs the ``[view]`` extra (``pip install -e '.[view]'``). See :mod:`handover.vi
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import threading
@@ -31,6 +30,8 @@ STATS_EVERY_S = 1.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from handover.view.live import add_viewer_arguments
+
     add_session_arguments(p)
     p.add_argument(
         "file",
@@ -42,16 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--web-port", type=int, default=None, help="the page's port (default 9090)")
     p.add_argument("--grpc-port", type=int, default=None, help="the viewer's data port (default 9876)")
-    p.add_argument(
-        "--duration", type=float, default=None, help="stop after S seconds (default: until Ctrl-C or SIGTERM)"
-    )
-    p.add_argument(
-        "--stats",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="write what arrived, was dropped and was drawn per stream to FILE (JSON), every second",
-    )
+    add_viewer_arguments(p, "write what arrived, was dropped and was drawn per stream to FILE (JSON), every second")
 
 
 def _import_view() -> tuple[Any, Any]:
@@ -83,11 +75,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> int:
+    from handover.view.live import write_counts
     from handover.view.replay import replay
 
     drawn = replay(args.file, drawer)
     stats = {"source": str(args.file), "drawn_by_topic": drawn, "logged": dict(drawer.counts)}
-    _write_stats(args.stats, stats)
+    write_counts(args.stats, stats)
     print(
         f"handover view: replayed {sum(drawn.values())} messages of {args.file}; serving until Ctrl-C",
         file=sys.stderr,
@@ -100,7 +93,7 @@ def _replay(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> 
 def _live(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> int:
     import zenoh
 
-    from handover.view.live import PROCESS, STREAMS, LiveFeed, stream_key
+    from handover.view.live import PROCESS, STREAMS, LiveFeed, stream_key, write_counts
     from shared.service_io import Presence
 
     key_exprs = [stream_key(s.row, args.rig) for s in STREAMS]
@@ -113,10 +106,10 @@ def _live(args: argparse.Namespace, drawer: Drawer, done: threading.Event) -> in
 
             presence = Presence(session, PROCESS, args.rig, stats)
             try:
-                _wait(args.duration, done, lambda: _write_stats(args.stats, stats()))
+                _wait(args.duration, done, lambda: write_counts(args.stats, stats()))
             finally:
                 presence.undeclare()
-        _write_stats(args.stats, stats())
+        write_counts(args.stats, stats())
     return 0
 
 
@@ -129,10 +122,3 @@ def _wait(duration_s: float | None, done: threading.Event, tick: Callable[[], No
             tick()
     except KeyboardInterrupt:
         pass
-
-
-def _write_stats(path: Path | None, stats: dict) -> None:
-    if path is not None:
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(stats, indent=1) + "\n")
-        tmp.replace(path)

@@ -27,7 +27,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from shared.arms import ARMS, Arm
+from handover.view.events import RigEvents, internal_force_N
 from shared.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
 from shared.messages import (
     CameraFrame,
@@ -118,19 +118,13 @@ def shape_archetype(s: GeomShape) -> rr.AsComponents:
     return rr.Mesh3D(vertex_positions=vertices, triangle_indices=faces, albedo_factor=color[0])
 
 
-def internal_force_N(f_W_hand: np.ndarray, rho: np.ndarray) -> float:
-    """|f_int| (N) of hand forces ``f_W_hand`` (2, 3) N with weights ``rho`` (2,): ``f_1 - rho_1 (f_1 + f_2)``,
-    horizontal part (as :func:`handover.metrics.internal_force`)."""
-    f1, f2 = f_W_hand[0, :2], f_W_hand[1, :2]
-    return float(np.linalg.norm(f1 - rho[0] * (f1 + f2)))
-
-
 class Drawer:
     """Logs rig messages to one recording stream ``rec`` (see the module docstring for the paths).
 
     Call :meth:`setup` once (the static geometry and the plot styles), then the message methods in
     any order; each sets the ``sim_time`` of what it logs. ``counts`` says what was logged per kind.
-    Keeps the little state the events need (last phase, fault, watchdog, grips) and the two last tip
+    The events come from :class:`~handover.view.events.RigEvents` (its state: last phase, fault,
+    watchdog, grips, rho); the drawer keeps the two last tip
     pixels for the prediction.
     """
 
@@ -141,12 +135,8 @@ class Drawer:
         self.shapes = geom_shapes(model)
         self.poser = BodyPoser(model, tuple(b for b in posed_bodies(self.shapes) if b != "world"))
         self.counts: dict[str, int] = {}
-        self._phase: str | None = None
-        self._fault = ""
-        self._watchdog: bool | None = None
-        self._grips: dict[Arm, bool] = {}
+        self.rig_events = RigEvents()
         self._pixels: list[np.ndarray] = []
-        self._rho: np.ndarray | None = None
         self._series: dict[str, tuple[list[float], list[float]]] = {}
         self._scene_t: list[float] = []
         self._scene_p: list[np.ndarray] = []
@@ -251,24 +241,18 @@ class Drawer:
         self._scalar("rho1", t, float(msg.rho[0]))
         self._scalar("rho2", t, float(msg.rho[1]))
         self._scalar("f_int_cmd", t, internal_force_N(msg.f_W_hand, msg.rho))
-        self._rho = msg.rho
         self._scalar("f_bound", t, INTERNAL_FORCE_BOUND_N)
         self._scalar("theta_x", t, float(np.degrees(msg.theta_hat[0])))
         self._scalar("theta_y", t, float(np.degrees(msg.theta_hat[1])))
-        self._at(t)
-        if msg.phase != self._phase:
-            self.event(f"phase {msg.phase} (rho1 {msg.rho[0]:.3f})", "INFO")
-            self._phase = msg.phase
-        if msg.fault != self._fault:
-            self.event(f"safe state: {msg.fault}" if msg.fault else "safe state left", "WARN" if msg.fault else "INFO")
-            self._fault = msg.fault
+        self._events(t, msg)
         self._count("state")
 
     def ground_truth(self, msg: GroundTruth) -> None:
         """The measured internal force: the plant's hand forces on the base (evaluation key) with the
         controller's latest rho, while both grippers are closed (as the paper measures it)."""
-        if self._rho is not None and all(self._grips.get(arm) for arm in ARMS):
-            self.internal_force(msg.t_sim_s, internal_force_N(msg.f_W_hand, self._rho))
+        f_int = self.rig_events.internal_force(msg)
+        if f_int is not None:
+            self.internal_force(msg.t_sim_s, f_int)
 
     def internal_force(self, t_s: float, f_int_N: float) -> None:
         """One measured |f_int| (N) at sim time ``t_s`` (buffered, :meth:`flush`)."""
@@ -283,35 +267,26 @@ class Drawer:
             buf_t, buf_v = self._series.setdefault(PATHS[name], ([], []))
             buf_t.extend(times)
             buf_v.extend(np.asarray(values, dtype=np.float64)[keep].tolist())
-        overruns = int(np.count_nonzero(msg.overrun))
-        if overruns:
-            self._at(msg.t_sim_s)
-            self.event(f"{overruns} deadline overrun(s) in ticks {int(msg.tick[0])}..{int(msg.tick[-1])}", "WARN")
+        self._events(msg.t_sim_s, msg)
         self._count("timing")
 
     def plant_fault(self, msg: PlantFault) -> None:
         """The plant's watchdog engaging or releasing, as an event."""
-        if msg.watchdog_engaged != self._watchdog:
-            if self._watchdog is not None or msg.watchdog_engaged:
-                self._at(msg.t_sim_s)
-                self.event(
-                    f"plant watchdog {'engaged' if msg.watchdog_engaged else 'released'}: {msg.reason}",
-                    "WARN" if msg.watchdog_engaged else "INFO",
-                )
-            self._watchdog = msg.watchdog_engaged
+        self._events(msg.t_sim_s, msg)
         self._count("plant_fault")
 
     def grip(self, msg: GripStatus) -> None:
         """A gripper closing or opening (the swap of hands), or a refused request, as an event."""
-        if self._grips.get(msg.arm) != msg.closed:
-            self._at(msg.t_sim_s)
-            self.event(
-                f"{msg.arm} gripper {'closed' if msg.closed else 'open'}"
-                + ("" if msg.accepted else f" (refused: {msg.reason})"),
-                "INFO",
-            )
-            self._grips[msg.arm] = msg.closed
+        self._events(msg.t_sim_s, msg)
         self._count("grip")
+
+    def _events(self, t_s: float, msg: Message) -> None:
+        """The events ``msg`` shows (:class:`~handover.view.events.RigEvents`), each at ``t_s``."""
+        events = self.rig_events.of(msg)
+        if events:
+            self._at(t_s)
+        for text, level in events:
+            self.event(text, level)
 
     def event(self, text: str, level: str) -> None:
         """One line of the event log at the current time."""

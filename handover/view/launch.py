@@ -1,4 +1,5 @@
-"""``handover up --view [PORT]``: the view started beside the rig, as one more child process.
+"""``handover up --view [PORT]`` and ``--foxglove [PORT]``: the view (and the Foxglove server,
+``handover foxglove``) started beside the rig, each as one more child process.
 
 The view is ``handover view`` attached to the run's rig (its port base and rig name, chosen here when
 the command line left them open, then handed to ``handover up`` unchanged), started under
@@ -7,7 +8,8 @@ priority: it does not ask for a real-time class) before the services, so it sees
 first message, and stopped after the run. Its URL is printed on stderr once it serves; its log and
 its counts (:data:`STATS_NAME`) go to ``--out DIR``. A terminal
 session keeps it up after the run, until Ctrl-C, for a look back along the timeline (``--view-hold S``:
-that long, in a terminal or not).
+that long, in a terminal or not). The Foxglove server is started and stopped the same way (its log
+``foxglove.log`` and counts :data:`FOXGLOVE_STATS_NAME` beside the view's); it is not held after the run.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ URL_WAIT_S = 60.0
 URL_PREFIX = "handover view: "
 STATS_NAME = "view_stats.json"
 """The view's counts (``handover view --stats``), in ``--out DIR`` (or a temporary directory)."""
+FOXGLOVE_STATS_NAME = "foxglove_stats.json"
 CLI = [sys.executable, "-m", "handover.cli"]
 
 
@@ -68,17 +71,24 @@ def view_command(args: argparse.Namespace, grpc_port: int, stats: Path) -> list[
     return cmd
 
 
-def wait_url(child: ChildProcess, timeout_s: float = URL_WAIT_S) -> str:
-    """The URL the view prints once it serves; RuntimeError with its log's tail if it dies or is late."""
+def foxglove_command(args: argparse.Namespace, stats: Path) -> list[str]:
+    """``handover foxglove`` for the rig of ``args`` on port ``args.foxglove``, its counts to ``stats``."""
+    rig = ["--rig", args.rig, "--port-base", str(args.port_base)]
+    return [*CLI, "foxglove", *rig, "--port", str(args.foxglove), "--stats", str(stats)]
+
+
+def wait_url(child: ChildProcess, prefix: str = URL_PREFIX, timeout_s: float = URL_WAIT_S) -> str:
+    """The URL a child prints (a line ``prefix`` + URL) once it serves; RuntimeError with its log's tail
+    if it dies or is late."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         for line in child.log_path.read_text(errors="replace").splitlines():
-            if line.startswith(URL_PREFIX + "http"):
-                return line[len(URL_PREFIX) :].strip()
+            if line.startswith(prefix) and "://" in line:
+                return line[len(prefix) :].strip()
         if not child.running():
             break
         time.sleep(0.1)
-    raise RuntimeError(f"the view did not serve within {timeout_s:.0f} s:\n{child.tail()}")
+    raise RuntimeError(f"the {child.name} did not serve within {timeout_s:.0f} s:\n{child.tail()}")
 
 
 def hold_view(child: ChildProcess, url: str, hold_s: float | None) -> None:
@@ -104,29 +114,48 @@ def hold_view(child: ChildProcess, url: str, hold_s: float | None) -> None:
 
 
 def run_with_view(args: argparse.Namespace, run_up: Callable[[argparse.Namespace], int]) -> int:
-    """Start the view, run ``run_up(args)``, stop the view (after Ctrl-C in a terminal)."""
-    if args.hosts != "loopback":
-        raise ConfigError(
-            "--view with --hosts netns is not supported (attach 'handover view' with the tool flags it prints)"
-        )
-    if args.secure and args.certs is None:
+    """Start the view (``args.view``, a port, or None) and the Foxglove server (``args.foxglove``, a port,
+    or None), run ``run_up(args)``, stop them (the view after Ctrl-C in a terminal)."""
+    view, foxglove = args.view, getattr(args, "foxglove", None)
+    for flag, port in (("--view", view), ("--foxglove", foxglove)):
+        if port is None:
+            continue
+        if args.hosts != "loopback":
+            raise ConfigError(f"{flag} with --hosts netns is not supported (attach it with the tool flags it prints)")
+        if not 1024 <= port <= 65535:
+            raise ConfigError(f"{flag} {port}: not a port (1024-65535)")
+    if view is not None and args.secure and args.certs is None:
         raise ConfigError("--view with --secure needs --certs DIR (the view connects with its 'tool' certificate)")
-    if not 1024 <= args.view <= 65535:
-        raise ConfigError(f"--view {args.view}: not a port")
+    if foxglove is not None and args.secure:
+        raise ConfigError("--foxglove with --secure is not supported (the server has no identity on a secured rig)")
+    if view is not None and view == foxglove:
+        raise ConfigError(f"--view and --foxglove need two ports, got {view} for both")
     args.port_base = args.port_base if args.port_base is not None else free_port_block()
     args.rig = args.rig or f"up{os.getpid()}v"
     log_dir = Path(args.out) if args.out is not None else Path(tempfile.mkdtemp(prefix="handover-view-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    child = ChildProcess("view", view_command(args, free_port(), log_dir / STATS_NAME), log_dir / "view.log")
+    children: list[tuple[ChildProcess, str]] = []
     try:
-        try:
-            url = wait_url(child)
-        except RuntimeError as exc:
-            print(f"handover up: {exc}", file=sys.stderr)
-            return 1
-        print(f"handover up: view at {url}", file=sys.stderr, flush=True)
+        if view is not None:
+            cmd = view_command(args, free_port(), log_dir / STATS_NAME)
+            children.append((ChildProcess("view", cmd, log_dir / "view.log"), URL_PREFIX))
+        if foxglove is not None:
+            from handover.view.foxglove_server import URL_PREFIX as FOXGLOVE_PREFIX
+
+            cmd = foxglove_command(args, log_dir / FOXGLOVE_STATS_NAME)
+            children.append((ChildProcess("foxglove", cmd, log_dir / "foxglove.log"), FOXGLOVE_PREFIX))
+        urls = {}
+        for child, prefix in children:
+            try:
+                urls[child.name] = wait_url(child, prefix)
+            except RuntimeError as exc:
+                print(f"handover up: {exc}", file=sys.stderr)
+                return 1
+            print(f"handover up: {child.name} at {urls[child.name]}", file=sys.stderr, flush=True)
         rc = run_up(args)
-        hold_view(child, url, args.view_hold)
+        if view is not None:
+            hold_view(children[0][0], urls["view"], args.view_hold)
         return rc
     finally:
-        child.stop()
+        for child, _ in children:
+            child.stop()

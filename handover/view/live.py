@@ -16,11 +16,14 @@ arrival (decimation), dropped in the mailbox (the drawing fell behind), refused 
 
 from __future__ import annotations
 
+import argparse
+import json
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -152,3 +155,19 @@ class LiveFeed:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def write_counts(path: Path | None, counts: dict) -> None:
+    """A viewer's ``--stats FILE`` (its counts as JSON), replaced atomically (read at any time); None: no file."""
+    if path is not None:
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(counts, indent=1) + "\n")
+        tmp.replace(path)
+
+
+def add_viewer_arguments(p: argparse.ArgumentParser, stats_help: str) -> None:
+    """``--duration S`` and ``--stats FILE``, the flags every viewer of a live rig takes."""
+    p.add_argument(
+        "--duration", type=float, default=None, help="stop after S seconds (default: until Ctrl-C or SIGTERM)"
+    )
+    p.add_argument("--stats", type=Path, default=None, metavar="FILE", help=stats_help)
