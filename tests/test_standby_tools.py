@@ -253,6 +253,22 @@ def test_only_the_leading_controller_ends_the_run_and_the_authority_changes_are_
     ]
 
 
+@pytest.mark.live
+def test_the_run_ends_done_when_the_ground_truth_of_the_done_period_was_dropped():
+    """The ground-truth row drops samples under load: the leader's ``done`` at period 12 ends the run
+    once the ground truth of any period from 12 on came, not only 12's own (which here never comes)."""
+    with zenoh.open(tool_config(free_port_block(3))) as session:
+        harness = Harness(session, unique_rig(), T, BaseEnvelope.for_scenario(DEFAULTS.scenario_spec))
+        try:
+            for k in (*range(12), 13):  # period 12's was dropped
+                harness._on_gt(_gt(k))
+            harness.events.put(StateEvent("controller", _state(12, "done")))
+            fallen, reason = wait_end(harness, lambda: None, threading.Event(), 0.1, lockstep=False)
+        finally:
+            harness.undeclare()
+    assert (fallen, reason) == (False, "done")
+
+
 # --- the summary of who commanded when ---------------------------------------------------------------------
 
 

@@ -146,6 +146,8 @@ class Harness:
         self.rejects = RejectCounter(log)
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.gt: dict[int, GroundTruth] = {}
+        self.gt_newest_k = -1
+        """The newest period whose ground truth arrived (-1: none yet)."""
         self.max_theta = 0.0
         self.t_sim_s = 0.0
         """Sim time of the newest ground truth."""
@@ -208,6 +210,7 @@ class Harness:
         self.t_sim_s = msg.t_sim_s
         with self._lock:
             self.gt[k] = msg
+            self.gt_newest_k = max(self.gt_newest_k, k)
         theta = float(np.abs(msg.theta).max())
         if theta > self.max_theta:
             self.max_theta = theta
@@ -229,6 +232,12 @@ class Harness:
     def has_gt(self, k: int) -> bool:
         with self._lock:
             return k in self.gt
+
+    def gt_reached(self, k: int) -> bool:
+        """Whether ground truth of period ``k`` or of a later one arrived: the plant has passed ``k``
+        (its row drops samples under load, so the one of ``k`` itself may never come)."""
+        with self._lock:
+            return self.gt_newest_k >= k
 
     def gt_for(self, k: int) -> GroundTruth | None:
         """Ground truth of period ``k`` (real time: the nearest earlier period that was received)."""
@@ -320,7 +329,7 @@ def wait_end(
     while True:
         if stop.is_set():
             raise KeyboardInterrupt
-        if ends.done_k is not None and harness.has_gt(ends.done_k):
+        if ends.done_k is not None and harness.gt_reached(ends.done_k):
             return False, "done"
         if time.monotonic() > wall_limit:
             return False, "wall-clock budget exceeded"

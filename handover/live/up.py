@@ -200,13 +200,16 @@ def _run_in_session(
         end = _run_handover(cfg, topo, harness, watcher, procs, injector, stop, progress)
         topo.close()
         progress.say(f"run ended ({end.reason}); stopping the services")
+        # the rig's streams to the harness stop first, so that the status replies do not queue behind
+        # them on the harness's link (a secured run: all of it through the router; under load the
+        # replies timed out); what the harness received stays
+        harness.undeclare()
         extra = query_statuses(session, rig, topo.status_of)
         statuses = query_statuses(session, rig, names)
         watcher.undeclare()  # nothing of ours decodes (takes the GIL) while the children are stopped
         if cfg.run.standby:  # the one that stands by first: stopping the leader first made a failover to it
             leader = harness.leader()
             procs.stop_order = (*(c for c in controllers if c != leader), leader, *STOP_ORDER[2:])
-        harness.undeclare()
         procs.stop_all()  # the plant writes its evaluation record, the controller its record on exit
         summary, arrays = _summary(cfg, files, harness, end, statuses)
         if cfg.faults:
