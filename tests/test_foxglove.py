@@ -169,8 +169,10 @@ def test_a_foxglove_client_on_every_channel_and_one_that_reads_nothing_leave_the
     assert schemas[SCENE_TOPIC] == "foxglove.SceneUpdate" and schemas[TF_TOPIC] == "foxglove.FrameTransforms"
     assert schemas[keys.topic("camera_frame")] == "foxglove.CompressedImage"
     assert schemas[EVENTS] == "foxglove.Log" and schemas[state_topic] == "handover.ControllerState"
-    # a whole run of about 14 s at the feed's rates: the scene at 30 Hz, the camera at 10 Hz, every state
-    assert counts[SCENE_TOPIC] >= 5 and counts[TF_TOPIC] >= 200 and counts[keys.topic("camera_frame")] >= 60
+    # a stream all through the run of about 14 s, of what the feed keeps (the scene at most 30 Hz, the
+    # camera at most 10 Hz, every state) less what the server drops for a client that falls behind:
+    # quiet, 224-307 transforms and 117-130 frames; beside two busy loops 144 and 89 (docs/viewing.md)
+    assert counts[SCENE_TOPIC] >= 5 and counts[TF_TOPIC] >= 5 * 14 and counts[keys.topic("camera_frame")] >= 2 * 14
     assert counts[state_topic] >= 1000
     plots = reader.kept[PLOTS]
     assert any("rho1" in p for p in plots) and any("f_int_N" in p for p in plots)

@@ -291,11 +291,12 @@ def _stats(path: Path) -> dict:
         return {}
 
 
-def _wait_for(page, cond, what: str, timeout_s: float = 180.0) -> None:
+def _wait_for(page, cond, what: str, timeout_s: float = 180.0, last=lambda: "") -> None:
+    """Pump the page until ``cond()``; AssertionError after ``timeout_s``, with ``last()`` (what was seen)."""
     t_end = time.monotonic() + timeout_s  # a bound so a dead page fails instead of hanging
     while not cond():
         if time.monotonic() > t_end:
-            raise AssertionError(f"the page never showed {what}")
+            raise AssertionError(f"the page never showed {what}: {last()}")
         page.pump(1.0)
 
 
@@ -343,8 +344,11 @@ def test_up_view_in_headless_chromium(tmp_path):
         with Page(chromium, free_port()) as page:
             page.call("Page.navigate", url=url + "&renderer=webgl")
 
+            seen: dict = {}
+
             def shown() -> bool:
                 logged = _stats(stats_path).get("logged", {})
+                seen.update(logged, page_bytes=page.bytes_from("MessageProxyService/ReadMessages"))
                 return (
                     page.bytes_from("MessageProxyService/ReadMessages") > 200_000
                     and logged.get("frame", 0) >= 5
@@ -354,7 +358,7 @@ def test_up_view_in_headless_chromium(tmp_path):
                     and logged.get("event", 0) >= 1
                 )
 
-            _wait_for(page, shown, "the rig's data")
+            _wait_for(page, shown, "the rig's data", lambda: f"{seen} (view stats {stats_path})")
             _screenshot_when_drawn(page, tmp_path / "view_live.png")
         stats = _stats(stats_path)
         assert os.sched_getscheduler(stats["pid"]) == os.SCHED_OTHER  # normal priority
