@@ -287,7 +287,7 @@ def table(result: dict) -> str:
 def write_figure(path: Path, result: dict) -> None:
     """Predicted beside measured: the rig loop's per-tick spectral radius against the torque delay, and
     the measured trials' internal force against the torque delay and against the tip age (PNG)."""
-    from handover.tools.reports import _plt
+    from handover.tools.reports.common import pyplot as _plt
 
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
