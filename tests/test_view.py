@@ -358,7 +358,7 @@ def test_up_view_in_headless_chromium(tmp_path):
                     and logged.get("event", 0) >= 1
                 )
 
-            _wait_for(page, shown, "the rig's data", lambda: f"{seen} (view stats {stats_path})")
+            _wait_for(page, shown, "the rig's data", last=lambda: f"{seen} (view stats {stats_path})")
             _screenshot_when_drawn(page, tmp_path / "view_live.png")
         stats = _stats(stats_path)
         assert os.sched_getscheduler(stats["pid"]) == os.SCHED_OTHER  # normal priority
