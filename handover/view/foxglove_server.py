@@ -19,8 +19,8 @@ message to :class:`FoxgloveBridge`, which logs it on the server's channels:
 * :data:`EVENTS` (``/handover/events``, ``foxglove.Log``): the events of
   :class:`handover.view.events.RigEvents`.
 
-A slow client cannot hold anything up: the server keeps at most :data:`CLIENT_BACKLOG` messages per
-client and drops the oldest for one that does not read (foxglove-sdk's ``message_backlog_size``).
+A slow client cannot hold anything up: the server queues at most :data:`CLIENT_BACKLOG` messages per
+client and drops beyond that for one that does not read (foxglove-sdk's ``message_backlog_size``).
 The layout ``docs/foxglove_layout.json`` opens these panels.
 """
 
@@ -58,7 +58,7 @@ DEFAULT_PORT = 8765
 PLOTS = "/handover/plots"
 EVENTS = "/handover/events"
 CLIENT_BACKLOG = 256
-"""Messages kept per client that has not read them; older ones are dropped."""
+"""Messages queued per client that has not read them (foxglove-sdk drops beyond them)."""
 IMAGE_FORMAT = "jpeg"
 URL_PREFIX = "handover foxglove: "
 """The line the command prints once it serves, followed by the ``ws://`` URL."""
