@@ -116,7 +116,7 @@ def hold_view(child: ChildProcess, url: str, hold_s: float | None) -> None:
 def run_with_view(args: argparse.Namespace, run_up: Callable[[argparse.Namespace], int]) -> int:
     """Start the view (``args.view``, a port, or None) and the Foxglove server (``args.foxglove``, a port,
     or None), run ``run_up(args)``, stop them (the view after Ctrl-C in a terminal)."""
-    view, foxglove = args.view, getattr(args, "foxglove", None)
+    view, foxglove = args.view, args.foxglove
     for flag, port in (("--view", view), ("--foxglove", foxglove)):
         if port is None:
             continue

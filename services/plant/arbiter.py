@@ -61,7 +61,7 @@ leader, and during a swap either party; meanwhile the plant holds the last compl
 hold, as it does with one controller). Why 30 ms: this guest's own hiccups are 3-7 ms (3 ms loop
 p99.9 3.4 ms with both cores burnt, a paced round trip's max 7.0 ms, a GC 4.6 ms, the GIL switch
 5 ms; a 6 ms stall flapped the former 2-period rule 9 times), and the host's preemption stalls of a
-vCPU run 2-50 ms (/work/shared/notes/baselines.md), so 30 ms rides through 4x the former and most of
+vCPU run 2-50 ms (the development hosts' baseline notes), so 30 ms rides through 4x the former and most of
 the latter; a true stall is failed over at 30 ms and its takeover applied a period later (33 ms), a
 third of the plant's torque watchdog (:attr:`~shared.config.RunConfig.watchdog_s`, 100 ms), which
 leaves the new leader 67 ms to land its first command before the arms are held (measured beside two
@@ -84,7 +84,7 @@ flapped 9 times from 0.95 s); the window's cost is small, a true stall of the ne
 CRASH_MISSED_PERIODS = 1
 """A leader whose process is gone fails over at the end of its first missing period: nothing of it can
 come any more. Its liveliness token's DELETE arrives 1.6 ms after a ``kill -9`` on an idle host
-(/work/shared/notes/baselines.md), median 8.4 ms, max 12.3 ms beside five other busy processes (load
+(the development hosts' baseline notes), median 8.4 ms, max 12.3 ms beside five other busy processes (load
 5.7, 15 kills); the new leader's first command is applied one period after the decision, so
 ``k_takeover - k_missing`` is 1, or 2-3 when the DELETE came a period or two after the first missing
 command's judgement: within the 3 periods asked."""

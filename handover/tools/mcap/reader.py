@@ -125,13 +125,14 @@ def recovery_note(path: str | Path) -> str:
     )
 
 
-def _stream_records(path: Path) -> Iterator[tuple[Any, int]]:
+def _stream_records(path: Path, emit_chunks: bool = False) -> Iterator[tuple[Any, int]]:
     """The whole records of ``path`` in file order, each with the bytes read through its end; stops
     (without raising) at the first record that is cut off or unreadable, then yields ``(error, bytes)``
-    with the error's text, or ``("", bytes)`` at the footer."""
+    with the error's text, or ``("", bytes)`` at the footer. ``emit_chunks``: chunks as they are, not
+    decompressed (what a reader of the records outside them needs: the metadata)."""
     size = path.stat().st_size
     with open(path, "rb") as f:
-        reader = StreamReader(f, skip_magic=False, record_size_limit=size)
+        reader = StreamReader(f, skip_magic=False, emit_chunks=emit_chunks, record_size_limit=size)
         try:
             for record in reader.records:
                 yield record, f.tell()
@@ -164,7 +165,7 @@ def _metadata(path: str | Path, name: str) -> dict[str, str] | None:
                 if m.name == name:
                     return dict(m.metadata)
         return None
-    for record, _ in _stream_records(Path(path)):
+    for record, _ in _stream_records(Path(path), emit_chunks=True):
         if isinstance(record, Metadata) and record.name == name:
             return dict(record.metadata)
     return None
