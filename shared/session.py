@@ -12,16 +12,19 @@ Layering, later wins: embedded default (or ``--config`` file instead of it), the
 Embedded default topology, no router, loopback only, multicast scouting off: every service
 listens on ``port_base + offset`` (plant +0, vision +1, controller +2, a standby controller +3:
 :data:`STANDBY_PORT_OFFSET`) and connects to the others, retried in the background; a tool listens
-on an ephemeral port and connects to all. Low-latency transport is on for the plant-controller link
-only, and refused for a process whose keys carry camera frames (:func:`check_frame_transport`: a
-low-latency link drops every message above one 64 KiB batch). The reasons and the measurements:
-docs/configuration.md.
+on an ephemeral port and connects to all. Zenoh's QoS is on in every process, so that each link
+has a queue per priority: off (which zenoh's low-latency transport requires, ``--lowlatency``, an
+opt-in), zenoh 1.10 stops a link's droppable samples for good after its first congestion drop
+(:data:`QOS_OFF_HAZARD`). Low latency is refused for a process whose keys carry camera frames
+(:func:`check_frame_transport`: a low-latency link drops every message above one 64 KiB batch). The
+reasons and the measurements: docs/configuration.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import random
 import socket
@@ -36,6 +39,8 @@ from shared.errors import ConfigError
 from shared.keys import DEFAULT_RIG_NAME
 from shared.processes import PRIMARY_CONTROLLER, STANDBY_CONTROLLER
 
+log = logging.getLogger("handover.session")
+
 DEFAULT_PORT_BASE = 7447
 """Loopback port of the plant; vision and controller use the next two."""
 
@@ -49,8 +54,18 @@ STANDBY_PORT_OFFSET = 3
 ``handover up --standby``): it connects to the three services' ports; they do not dial it (most runs
 have no standby), the link it opens serves both ways, and the others learn its port by gossip."""
 
-LOWLATENCY_SERVICES: frozenset[str] = frozenset({"plant", PRIMARY_CONTROLLER, STANDBY_CONTROLLER})
-"""Services whose embedded default asks for the low-latency transport (see module docstring)."""
+QOS_OFF_HAZARD = (
+    "zenoh's QoS is off (the low-latency transport needs it off): with zenoh 1.10 a link without QoS "
+    "stops every droppable sample for good after its first congestion drop (one slow or stopped "
+    "subscriber at its other end is enough), so a stream can go silent for the rest of the run "
+    "(docs/configuration.md)"
+)
+"""Why a session with QoS off is warned about. Measured here (tests/test_session_qos.py): a subscriber
+stopped for 1.5 s never again receives a drop-congestion stream over a link without QoS, and resumes at
+once over one with QoS. Read in zenoh's source (``io/zenoh-transport/src/common/pipeline.rs``): without
+QoS a dropped push marks the congestion flag of ``Priority::DEFAULT``, while the transmit side clears
+the flag of the priority of the queue it pulled from, index 0, so the flag stays set and every later
+droppable push is dropped at once."""
 
 SHARED_MEMORY_OFF = "transport/shared_memory/enabled:false"
 """A ``--cfg`` item: no shared memory. Zenoh passes large messages between processes of one host
@@ -129,8 +144,8 @@ def add_session_arguments(parser: argparse.ArgumentParser) -> None:
         "--lowlatency",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="low-latency unicast transport, QoS off, no fragmentation (default: on for plant "
-        "and controller, off otherwise)",
+        help="low-latency unicast transport, QoS off, no fragmentation (default: off; with QoS off "
+        "a stream can stop for good after one congestion drop, see docs/configuration.md)",
     )
     g.add_argument(
         "--rig",
@@ -245,7 +260,7 @@ def make_config(
         _insert(conf, "connect/endpoints", json.dumps(list(ends.connect)), "embedded default")
         _insert(conf, "connect/retry", CONNECT_RETRY_JSON5, "embedded default")
         if lowlatency is None:
-            lowlatency = service in LOWLATENCY_SERVICES
+            lowlatency = False  # QoS on: see QOS_OFF_HAZARD
         if not (service is None if await_peers is None else await_peers):
             _insert(conf, "scouting/delay", "0", "embedded default")
     if mode is not None:
@@ -263,7 +278,14 @@ def make_config(
         _insert(conf, key, value, f"--cfg {item!r}")
     _insert(conf, "scouting/multicast/enabled", json.dumps(bool(multicast_scouting)), "--multicast-scouting")
     check_frame_transport(conf, service, key_exprs)
+    if not qos_enabled(conf):
+        log.warning("%s: %s", service or "tool", QOS_OFF_HAZARD)
     return conf
+
+
+def qos_enabled(conf: zenoh.Config) -> bool:
+    """Whether ``conf`` keeps zenoh's QoS on (a queue per priority on each link; zenoh's default)."""
+    return bool(json.loads(conf.get_json("transport/unicast/qos/enabled")))
 
 
 def config_from_args(
@@ -293,6 +315,7 @@ def config_summary(conf: zenoh.Config) -> dict[str, object]:
         "connect": "connect/endpoints",
         "multicast_scouting": "scouting/multicast/enabled",
         "lowlatency": "transport/unicast/lowlatency",
+        "qos": "transport/unicast/qos/enabled",
     }
     return {name: json.loads(conf.get_json(path)) for name, path in keys.items()}
 

@@ -8,7 +8,7 @@ and negative joint ages that the report dropped (its joint-age check NaN, read a
 * on the same running rig: every key a generic subscriber hears declares its encoding
   (``application/msgpack;handover.<Type>/<schema>``) and a z_sub-like subscriber that goes by the
   encoding decodes every sample without an exception; camera frames (230 kB) arrive with the
-  default session settings (low-latency only on the plant-controller link).
+  default session settings (QoS on, no low-latency link).
 
 One short run per offset (stopped once ~1,200 ticks are in: no hand-over needed). The generic
 subscriber listens to everything (frames and the 1 kHz stream included) only until it has heard

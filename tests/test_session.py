@@ -24,6 +24,7 @@ from shared.session import (
     config_from_args,
     config_summary,
     default_endpoints,
+    make_config,
 )
 
 HELPER = Path(__file__).with_name("helpers_zenoh.py")
@@ -71,7 +72,29 @@ def test_lowlatency_is_refused_where_camera_frames_travel(service, argv, key_exp
 )
 def test_lowlatency_is_allowed_where_no_frame_travels(service, argv, key_exprs):
     conf = config_from_args(_parse(argv), service, key_exprs)
-    assert config_summary(conf)["lowlatency"] == (service in ("plant", "controller") or "--lowlatency" in argv)
+    assert config_summary(conf)["lowlatency"] == ("--lowlatency" in argv)
+    assert config_summary(conf)["qos"] == ("--lowlatency" not in argv)
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("service", ["plant", "vision", "controller", "standby", None])
+def test_every_embedded_default_keeps_qos_on_and_low_latency_off(service):
+    """Zenoh's QoS on in every process of the rig and every tool: without it a link stops its droppable
+    samples for good after one congestion drop (tests/test_session_qos.py shows the stream coming back)."""
+    s = config_summary(make_config(service, port_base=30000))
+    assert (s["qos"], s["lowlatency"]) == (True, False)
+
+
+@pytest.mark.unit
+def test_a_session_with_qos_off_is_warned_about(caplog):
+    """Asked for (``--lowlatency``, or QoS off by ``--cfg``), it is allowed but logged with the hazard."""
+    with caplog.at_level("WARNING", logger="handover.session"):
+        config_from_args(_parse(["--lowlatency"]), "plant")
+        config_from_args(_parse(["--cfg", "transport/unicast/qos/enabled:false"]), "controller")
+        config_from_args(_parse([]), "controller")
+    warned = [r.getMessage() for r in caplog.records]
+    assert len(warned) == 2 and warned[0].startswith("plant: ") and warned[1].startswith("controller: ")
+    assert all("stops every droppable sample for good after its first congestion drop" in w for w in warned)
 
 
 @pytest.mark.unit
@@ -82,7 +105,7 @@ def test_embedded_default_is_loopback_without_multicast():
     assert s["multicast_scouting"] is False
     assert s["listen"] == [f"tcp/127.0.0.1:{DEFAULT_PORT_BASE + 2}"]
     assert sorted(s["connect"]) == [f"tcp/127.0.0.1:{DEFAULT_PORT_BASE}", f"tcp/127.0.0.1:{DEFAULT_PORT_BASE + 1}"]
-    assert s["lowlatency"] is True
+    assert s["lowlatency"] is False and s["qos"] is True
     assert _parse([]).rig == "rig0" and _parse(["--rig", "r7"]).rig == "r7"
     assert config_summary(config_from_args(_parse([]), "vision"))["lowlatency"] is False
 

@@ -94,16 +94,29 @@ def _sigma(tmp_path: Path) -> np.ndarray:
 
 JUMP_NOISE = 1.25
 """The applied torque's largest step differs from run to run by the encoders' noise through the
-feedback and the real-time jitter (the same seed, another schedule): a swap run may step up to this
-factor above the run without the swap (in-process, deterministic: 13.44 against 12.50 N m, 1.075x)."""
+feedback and the real-time jitter (the same seed, another schedule): over the swap's periods a swap run
+may step up to this factor above the same periods of the run without the swap (in-process,
+deterministic: 13.44 against 12.50 N m, 1.075x; live beside two busy loops 14.24 against 13.10 N m)."""
+
+
+def _largest_jump_Nm(run_dir: Path, t0_s: float, t1_s: float) -> float:
+    """The largest step of the plant's applied torque (N m) from ``t0_s`` to ``t1_s`` of a run's record."""
+    from handover.summary import applied_torque_jumps
+    from shared.records import PlantEvalRecord
+
+    k, jump = applied_torque_jumps(PlantEvalRecord.load(next(run_dir.rglob("plant_eval.npz"))).tau_applied)
+    t = k * _standby().period_s
+    return float(jump[(t >= t0_s - 1e-9) & (t <= t1_s + 1e-9)].max())
 
 
 def test_planned_swap_paper_to_redesign_in_the_two_hand_phase(tmp_path):
     """``--standby --standby-design redesign --swap-at-s 6``: authority moves by the DBF from the paper's K
     to the re-designed K while both hands hold, to its end: exactly one change of who commands (the swap)
     and no failover (a stall of either on a loaded host is ridden through, not failed over); the
-    hand-over completes, the internal force stays below 4 N, and the plant's applied torque steps no more
-    than in the same run without the swap (within :data:`JUMP_NOISE`)."""
+    hand-over completes, the internal force stays below 4 N, and over the swap's periods the plant's
+    applied torque steps no more than over the same periods of the run without the swap (within
+    :data:`JUMP_NOISE`; the largest step of a whole run is its first period's, 25-33 N m beside two busy
+    loops, which says nothing of the swap)."""
     base = _up(tmp_path / "no_swap", _standby(standby_design="redesign"))
     assert base["completed"] is True and base["swaps"] == [], base["end"]
     assert base["failovers"] == [], base["failovers"]
@@ -123,10 +136,8 @@ def test_planned_swap_paper_to_redesign_in_the_two_hand_phase(tmp_path):
     assert blended.sum() > 300, "the flow moved authority over more than a second of periods"
     k_end = round(got["authority"][2]["t"] / _standby().period_s)
     assert sigma[k_end:][applied[k_end:]][0].tolist() == [0.0, 1.0]  # then the standby holds all, never a split
-    assert got["max_applied_torque_jump_Nm"] <= JUMP_NOISE * base["max_applied_torque_jump_Nm"], (
-        got["max_applied_torque_jump_Nm"],
-        base["max_applied_torque_jump_Nm"],
-    )
+    without = _largest_jump_Nm(tmp_path / "no_swap", swap["t_start"], swap["t_done"])
+    assert swap["max_applied_torque_jump_Nm"] <= JUMP_NOISE * without, (swap["max_applied_torque_jump_Nm"], without)
 
 
 def test_the_leader_killed_fails_over_once_as_a_crash_when_the_plant_hears_it_and_the_handover_completes(tmp_path):

@@ -59,6 +59,7 @@ def _serve(args: argparse.Namespace, done: threading.Event) -> int:
     except Exception as exc:  # noqa: BLE001  foxglove-sdk raises its own error for a port in use
         raise ConfigError(f"--port {args.port}: cannot serve on {args.host}:{args.port} ({exc})") from None
     bridge = FoxgloveBridge()
+    bridge.declare(s.row for s in STREAMS)  # before any client: every channel in its first advertisement
     print(f"{URL_PREFIX}ws://{args.host}:{server.port}", flush=True)
     key_exprs = [stream_key(s.row, args.rig) for s in STREAMS]
     try:

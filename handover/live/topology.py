@@ -100,7 +100,7 @@ class Topology:
     def service_session_args(self, service: str) -> list[str]:
         """Extra session flags of ``service`` on its command line: none for the core services (the
         embedded default); the standby listens on :data:`STANDBY_PORT_OFFSET` and dials the three core
-        services, low-latency like the controller (its link to the plant is the controller's kind)."""
+        services."""
         if service != STANDBY:
             return []
         connect = default_endpoints(None, self.port_base).connect
@@ -108,7 +108,6 @@ class Topology:
             "--listen",
             standby_endpoint(self.port_base),
             *(a for e in connect for a in ("--connect", e)),
-            "--lowlatency",
         ]
 
     def command_prefix(self, service: str) -> list[str]:

@@ -28,13 +28,16 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
-from handover.tools.foxglove import PROTOBUF, FoxgloveScene, file_descriptor_set
+from handover.tools.foxglove import PROTOBUF, SCENE_TOPIC, TF_TOPIC, FoxgloveScene, file_descriptor_set
 from handover.tools.mcap.schemas import (
+    COMPRESSED_IMAGE,
     SCHEMA_PREFIX,
     frame_to_image_json,
     image_schema,
@@ -43,7 +46,9 @@ from handover.tools.mcap.schemas import (
 )
 from handover.view.events import RigEvents, internal_force_N
 from shared import keys
+from shared.arms import ARMS
 from shared.messages import (
+    MESSAGE_TYPES,
     CameraFrame,
     ControllerState,
     ControllerTiming,
@@ -60,6 +65,8 @@ EVENTS = "/handover/events"
 CLIENT_BACKLOG = 256
 """Messages queued per client that has not read them (foxglove-sdk drops beyond them)."""
 IMAGE_FORMAT = "jpeg"
+IMAGE_SCHEMA = COMPRESSED_IMAGE
+"""The schema of :data:`IMAGE_FORMAT`'s images (:func:`~handover.tools.mcap.schemas.frame_to_image_json`)."""
 URL_PREFIX = "handover foxglove: "
 """The line the command prints once it serves, followed by the ``ws://`` URL."""
 LOG_LEVEL = {"INFO": 2, "WARN": 3}
@@ -122,6 +129,31 @@ class FoxgloveBridge:
             self._channels[topic] = ch
             self.counts[topic] = 0
         return ch
+
+    def declare(self, rows: Iterable[str]) -> None:
+        """Make now every channel that the messages of wiring rows ``rows`` will be logged on, and the
+        plots' and the events', so that a client that connects before the rig runs is offered them all
+        in the server's first advertisement rather than one by one during the run. Why: foxglove-sdk
+        0.30 sends an advertisement before it records the channel for that client
+        (``connected_client.rs``, ``advertise_channels``), so a client that subscribes at once to a
+        channel made while it is connected can be told "unknown channel" and never gets its messages
+        (seen beside two busy loops: no camera frames, or no controller state, for a whole run)."""
+        for row in rows:
+            cls = MESSAGE_TYPES[keys.row(row).message]
+            if cls is SceneState:
+                for topic, desc in ((SCENE_TOPIC, SceneUpdate.DESCRIPTOR), (TF_TOPIC, FrameTransforms.DESCRIPTOR)):
+                    self._channel(topic, desc.full_name, PROTOBUF, file_descriptor_set(desc), PROTOBUF)
+                continue
+            for arm in ARMS if keys.row(row).per_arm else (None,):
+                topic = keys.topic(row, arm=arm)
+                if cls is CameraFrame:
+                    schema = json.dumps(image_schema(IMAGE_SCHEMA)).encode()
+                    self._channel(topic, IMAGE_SCHEMA, "jsonschema", schema, "json")
+                else:
+                    schema = json.dumps(message_schema(cls)).encode()
+                    self._channel(topic, SCHEMA_PREFIX + cls.__name__, "jsonschema", schema, "json")
+        self._channel(PLOTS, PLOTS_SCHEMA["title"], "jsonschema", json.dumps(PLOTS_SCHEMA).encode(), "json")
+        self._channel(EVENTS, LOG_SCHEMA["title"], "jsonschema", json.dumps(LOG_SCHEMA).encode(), "json")
 
     def _log(self, topic: str, channel: Any, data: bytes) -> None:
         channel.log(data, log_time=time.time_ns())
