@@ -60,17 +60,22 @@ QOS_OFF_HAZARD = (
     "subscriber at its other end is enough), so a stream can go silent for the rest of the run "
     "(docs/configuration.md)"
 )
-"""Why a session with QoS off is warned about. Measured here (tests/test_session_qos.py): a subscriber
-stopped for 1.5 s never again receives a drop-congestion stream over a link without QoS, and resumes at
-once over one with QoS. Read in zenoh's source (``io/zenoh-transport/src/common/pipeline.rs``): without
-QoS a dropped push marks the congestion flag of ``Priority::DEFAULT``, while the transmit side clears
-the flag of the priority of the queue it pulled from, index 0, so the flag stays set and every later
-droppable push is dropped at once."""
+"""Why a session with QoS off is warned about. Measured here (bench/bench_stalled_subscriber.py): a
+subscriber stopped for 1.5 s never again receives a drop-congestion stream over a link without QoS, and
+resumes at once over one with QoS (tests/test_session_qos.py keeps the second). Read in zenoh's
+source (``io/zenoh-transport/src/common/pipeline.rs``): without QoS a dropped push marks the
+congestion flag of ``Priority::DEFAULT``, while the transmit side clears the flag of the priority of
+the queue it pulled from, index 0, so the flag stays set and every later droppable push is dropped
+at once."""
 
 SHARED_MEMORY_OFF = "transport/shared_memory/enabled:false"
 """A ``--cfg`` item: no shared memory. Zenoh passes large messages between processes of one host
 through ``/dev/shm``, which network namespaces share, so a rig split across namespaces
 (``handover up --hosts netns``) turns it off in every session to send every byte over its links."""
+
+DROP_AT_ONCE_JSON5 = "{wait_before_drop: 0, max_wait_before_drop_fragments: 0}"
+"""Embedded default: a droppable put finds its link's queue full and is dropped at once, never waits
+(zenoh's default waits up to 1 ms, and 50 ms for a message of several fragments)."""
 
 MODES = ("peer", "client", "router")
 CONNECT_RETRY_JSON5 = "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}"
@@ -259,6 +264,7 @@ def make_config(
         _insert(conf, "listen/endpoints", json.dumps(list(ends.listen)), "embedded default")
         _insert(conf, "connect/endpoints", json.dumps(list(ends.connect)), "embedded default")
         _insert(conf, "connect/retry", CONNECT_RETRY_JSON5, "embedded default")
+        _insert(conf, "transport/link/tx/queue/congestion_control/drop", DROP_AT_ONCE_JSON5, "embedded default")
         if lowlatency is None:
             lowlatency = False  # QoS on: see QOS_OFF_HAZARD
         if not (service is None if await_peers is None else await_peers):

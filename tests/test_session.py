@@ -86,6 +86,15 @@ def test_every_embedded_default_keeps_qos_on_and_low_latency_off(service):
 
 
 @pytest.mark.unit
+@pytest.mark.parametrize("service", ["plant", "vision", "controller", None])
+def test_a_droppable_put_never_waits_for_a_full_queue_in_the_embedded_default(service):
+    """Zenoh waits up to 1 ms (50 ms for a fragmented message) for a full queue before it drops; the
+    rig's processes wait 0: a slow observer's link costs it samples, never the publisher time."""
+    drop = json.loads(make_config(service, port_base=30000).get_json("transport/link/tx/queue/congestion_control/drop"))
+    assert drop == {"wait_before_drop": 0, "max_wait_before_drop_fragments": 0}
+
+
+@pytest.mark.unit
 def test_a_session_with_qos_off_is_warned_about(caplog):
     """Asked for (``--lowlatency``, or QoS off by ``--cfg``), it is allowed but logged with the hazard."""
     with caplog.at_level("WARNING", logger="handover.session"):

@@ -39,6 +39,8 @@ from shared.errors import ConfigError
 
 log = logging.getLogger("handover.hosts.link")
 
+CLOSE_JOIN_S = 2.0
+"""How long :meth:`Relay.close` waits, in all, for its pipes' threads to end."""
 CHUNK_BYTES = 65536
 """Largest read of one chunk."""
 CONNECT_TIMEOUT_S = 2.0
@@ -257,9 +259,18 @@ class Relay:
                 s.shutdown(socket.SHUT_RDWR)
 
     def close(self) -> None:
+        """Stop accepting, reset every connection and wait for each pipe's threads to end (up to
+        :data:`CLOSE_JOIN_S` in all), so that :meth:`stats` after it counts every chunk written: a
+        writer counts a chunk after its write, which its reader at the far end may already have
+        (a test read 19 of 20 chunks so beside two busy loops)."""
         self._closed.set()
         self.listener.close()
         self.drop_all()
+        t_end = time.monotonic() + CLOSE_JOIN_S
+        with self._lock:
+            threads = [t for p in self.pipes for t in p.threads]
+        for t in threads:
+            t.join(max(0.0, t_end - time.monotonic()))
 
     def stats(self) -> dict:
         """Connections accepted and refused, and per direction (``forward``: towards the target)

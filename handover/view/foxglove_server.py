@@ -137,7 +137,8 @@ class FoxgloveBridge:
         0.30 sends an advertisement before it records the channel for that client
         (``connected_client.rs``, ``advertise_channels``), so a client that subscribes at once to a
         channel made while it is connected can be told "unknown channel" and never gets its messages
-        (seen beside two busy loops: no camera frames, or no controller state, for a whole run)."""
+        (seen: a test client without one camera frame in a whole run, the server logging "attempted
+        to subscribe to unknown channel")."""
         for row in rows:
             cls = MESSAGE_TYPES[keys.row(row).message]
             if cls is SceneState:
