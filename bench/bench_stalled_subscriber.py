@@ -32,9 +32,11 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from shared import keys  # noqa: E402
 from shared.session import SHARED_MEMORY_OFF, free_port_block, make_config  # noqa: E402
 
-KEY = "handover/stall/eval/ground_truth"
+KEY = keys.key("ground_truth", "stall")
+"""A drop row's key (the plant's ground truth) on a rig of this benchmark's own."""
 PAYLOAD_BYTES = 20_000
 PUT_EVERY_S = 0.002
 SUBSCRIBER = """

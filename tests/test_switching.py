@@ -100,13 +100,14 @@ deterministic: 13.44 against 12.50 N m, 1.075x; live beside two busy loops 14.24
 
 
 def _largest_jump_Nm(run_dir: Path, t0_s: float, t1_s: float) -> float:
-    """The largest step of the plant's applied torque (N m) from ``t0_s`` to ``t1_s`` of a run's record."""
-    from handover.summary import applied_torque_jumps
+    """The largest step of the plant's applied torque (N m) from ``t0_s`` to ``t1_s`` of a run's record,
+    windowed as the summary windows a swap's own figure (:func:`handover.summary.with_torque_jumps`)."""
+    from handover.summary import with_torque_jumps
     from shared.records import PlantEvalRecord
 
-    k, jump = applied_torque_jumps(PlantEvalRecord.load(next(run_dir.rglob("plant_eval.npz"))).tau_applied)
-    t = k * _standby().period_s
-    return float(jump[(t >= t0_s - 1e-9) & (t <= t1_s + 1e-9)].max())
+    tau = PlantEvalRecord.load(next(run_dir.rglob("plant_eval.npz"))).tau_applied
+    facts = with_torque_jumps({"swaps": [{"t_start": t0_s, "t_done": t1_s}], "failovers": []}, tau, _standby().period_s)
+    return facts["swaps"][0]["max_applied_torque_jump_Nm"]
 
 
 def test_planned_swap_paper_to_redesign_in_the_two_hand_phase(tmp_path):

@@ -348,9 +348,10 @@ def test_up_view_in_headless_chromium(tmp_path):
 
             def shown() -> bool:
                 logged = _stats(stats_path).get("logged", {})
-                seen.update(logged, page_bytes=page.bytes_from("MessageProxyService/ReadMessages"))
+                page_bytes = page.bytes_from("MessageProxyService/ReadMessages")
+                seen.update(logged, page_bytes=page_bytes)
                 return (
-                    page.bytes_from("MessageProxyService/ReadMessages") > 200_000
+                    page_bytes > 200_000
                     and logged.get("frame", 0) >= 5
                     and logged.get("scene", 0) >= 30
                     and logged.get("state", 0) >= 100

@@ -130,6 +130,22 @@ class FoxgloveBridge:
             self.counts[topic] = 0
         return ch
 
+    def _proto_channel(self, topic: str, desc: Any) -> Any:
+        """The channel of protobuf message ``desc`` (a Descriptor) on ``topic``, made on first use."""
+        return self._channel(topic, desc.full_name, PROTOBUF, file_descriptor_set(desc), PROTOBUF)
+
+    def _json_channel(self, topic: str, name: str, schema: Callable[[], dict[str, Any]]) -> Any:
+        """The JSON channel on ``topic`` with schema ``name``, ``schema()`` (built only when it is made)."""
+        ch = self._channels.get(topic)
+        return ch if ch is not None else self._channel(topic, name, "jsonschema", json.dumps(schema()).encode(), "json")
+
+    @staticmethod
+    def _row_schema(cls: type[Message]) -> tuple[str, Callable[[], dict[str, Any]]]:
+        """The JSON schema name and builder of the channel that messages of ``cls`` are logged on."""
+        if cls is CameraFrame:
+            return IMAGE_SCHEMA, lambda: image_schema(IMAGE_SCHEMA)
+        return SCHEMA_PREFIX + cls.__name__, lambda: message_schema(cls)
+
     def declare(self, rows: Iterable[str]) -> None:
         """Make now every channel that the messages of wiring rows ``rows`` will be logged on, and the
         plots' and the events', so that a client that connects before the rig runs is offered them all
@@ -142,19 +158,13 @@ class FoxgloveBridge:
         for row in rows:
             cls = MESSAGE_TYPES[keys.row(row).message]
             if cls is SceneState:
-                for topic, desc in ((SCENE_TOPIC, SceneUpdate.DESCRIPTOR), (TF_TOPIC, FrameTransforms.DESCRIPTOR)):
-                    self._channel(topic, desc.full_name, PROTOBUF, file_descriptor_set(desc), PROTOBUF)
+                self._proto_channel(SCENE_TOPIC, SceneUpdate.DESCRIPTOR)
+                self._proto_channel(TF_TOPIC, FrameTransforms.DESCRIPTOR)
                 continue
             for arm in ARMS if keys.row(row).per_arm else (None,):
-                topic = keys.topic(row, arm=arm)
-                if cls is CameraFrame:
-                    schema = json.dumps(image_schema(IMAGE_SCHEMA)).encode()
-                    self._channel(topic, IMAGE_SCHEMA, "jsonschema", schema, "json")
-                else:
-                    schema = json.dumps(message_schema(cls)).encode()
-                    self._channel(topic, SCHEMA_PREFIX + cls.__name__, "jsonschema", schema, "json")
-        self._channel(PLOTS, PLOTS_SCHEMA["title"], "jsonschema", json.dumps(PLOTS_SCHEMA).encode(), "json")
-        self._channel(EVENTS, LOG_SCHEMA["title"], "jsonschema", json.dumps(LOG_SCHEMA).encode(), "json")
+                self._json_channel(keys.topic(row, arm=arm), *self._row_schema(cls))
+        self._json_channel(PLOTS, PLOTS_SCHEMA["title"], lambda: PLOTS_SCHEMA)
+        self._json_channel(EVENTS, LOG_SCHEMA["title"], lambda: LOG_SCHEMA)
 
     def _log(self, topic: str, channel: Any, data: bytes) -> None:
         channel.log(data, log_time=time.time_ns())
@@ -162,10 +172,7 @@ class FoxgloveBridge:
 
     def _json(self, topic: str, name: str, schema: Callable[[], dict[str, Any]], obj: dict[str, Any]) -> None:
         """Log JSON ``obj`` on ``topic``; its channel made on first use, with schema ``name``, ``schema()``."""
-        ch = self._channels.get(topic)
-        if ch is None:
-            ch = self._channel(topic, name, "jsonschema", json.dumps(schema()).encode(), "json")
-        self._log(topic, ch, json.dumps(obj, separators=(",", ":")).encode())
+        self._log(topic, self._json_channel(topic, name, schema), json.dumps(obj, separators=(",", ":")).encode())
 
     def _plots(self, t_s: float, **values: float) -> None:
         self._json(PLOTS, PLOTS_SCHEMA["title"], lambda: PLOTS_SCHEMA, {"t_sim_s": t_s, **values})
@@ -174,18 +181,12 @@ class FoxgloveBridge:
         """Log one decoded rig message (``row``: the wiring row it came on)."""
         if isinstance(msg, SceneState):
             for topic, proto in self.scene.messages(msg.t_sim_s, msg.qpos):
-                desc = proto.DESCRIPTOR
-                ch = self._channel(topic, desc.full_name, PROTOBUF, file_descriptor_set(desc), PROTOBUF)
-                self._log(topic, ch, proto.SerializeToString())
+                self._log(topic, self._proto_channel(topic, proto.DESCRIPTOR), proto.SerializeToString())
             return
         arm = getattr(msg, "arm", None) if keys.row(row).per_arm else None
         topic = keys.topic(row, arm=arm)
-        if isinstance(msg, CameraFrame):
-            name, obj = frame_to_image_json(msg, IMAGE_FORMAT)
-            self._json(topic, name, lambda: image_schema(name), obj)
-        else:
-            cls = type(msg)
-            self._json(topic, SCHEMA_PREFIX + cls.__name__, lambda: message_schema(cls), message_to_json(msg))
+        obj = frame_to_image_json(msg, IMAGE_FORMAT)[1] if isinstance(msg, CameraFrame) else message_to_json(msg)
+        self._json(topic, *self._row_schema(type(msg)), obj)
         if isinstance(msg, ControllerState):
             self._plots(
                 msg.t_sim_s,
