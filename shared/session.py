@@ -77,6 +77,18 @@ DROP_AT_ONCE_JSON5 = "{wait_before_drop: 0, max_wait_before_drop_fragments: 0}"
 """Embedded default: a droppable put finds its link's queue full and is dropped at once, never waits
 (zenoh's default waits up to 1 ms, and 50 ms for a message of several fragments)."""
 
+QUEUE_SIZE_JSON5 = (
+    "{control: 16, real_time: 16, interactive_high: 16, interactive_low: 16, data_high: 16, data: 16, "
+    "data_low: 16, background: 16}"
+)
+"""Embedded default: a link's transmit queue holds 16 batches per priority (zenoh's most; its default
+is 2). An express put is a batch of its own, and the rig's publishers put several at once every
+period (the plant its period's readings and both arms' grip statuses, a controller both arms'
+torques), so with 2 batches and no wait (:data:`DROP_AT_ONCE_JSON5`) every put after the second is
+dropped whenever the link's transmit thread has not run in between: on one CPU, always.
+``bench/bench_burst.py``, 4 puts every 3 ms: 50 % arrive with 2 batches (0 whole periods, one CPU and
+two), 100 % with 16. Batches are allocated when first needed (zenoh's ``lazy`` allocation)."""
+
 MODES = ("peer", "client", "router")
 CONNECT_RETRY_JSON5 = "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}"
 """Embedded default: retry a connection to a process that is not up yet every 0.1 s, backing off
@@ -265,6 +277,7 @@ def make_config(
         _insert(conf, "connect/endpoints", json.dumps(list(ends.connect)), "embedded default")
         _insert(conf, "connect/retry", CONNECT_RETRY_JSON5, "embedded default")
         _insert(conf, "transport/link/tx/queue/congestion_control/drop", DROP_AT_ONCE_JSON5, "embedded default")
+        _insert(conf, "transport/link/tx/queue/size", QUEUE_SIZE_JSON5, "embedded default")
         if lowlatency is None:
             lowlatency = False  # QoS on: see QOS_OFF_HAZARD
         if not (service is None if await_peers is None else await_peers):

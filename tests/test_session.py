@@ -95,6 +95,26 @@ def test_a_droppable_put_never_waits_for_a_full_queue_in_the_embedded_default(se
 
 
 @pytest.mark.unit
+@pytest.mark.parametrize("service", ["plant", "vision", "controller", "standby", None])
+def test_a_link_queue_holds_16_batches_per_priority_in_the_embedded_default(service):
+    """With puts that never wait, a burst of express puts (one batch each) beyond the queue's batches is
+    dropped whenever the transmit thread has not run between them: zenoh's 2 per priority cost the
+    rig's third put of a period (arm 2's grip status on one CPU, every time; bench/bench_burst.py)."""
+    size = json.loads(make_config(service, port_base=30000).get_json("transport/link/tx/queue/size"))
+    assert set(size) == {
+        "control",
+        "real_time",
+        "interactive_high",
+        "interactive_low",
+        "data_high",
+        "data",
+        "data_low",
+        "background",
+    }
+    assert set(size.values()) == {16}
+
+
+@pytest.mark.unit
 def test_a_session_with_qos_off_is_warned_about(caplog):
     """Asked for (``--lowlatency``, or QoS off by ``--cfg``), it is allowed but logged with the hazard."""
     with caplog.at_level("WARNING", logger="handover.session"):
