@@ -81,8 +81,15 @@ MUTATIONS: tuple[Mutation, ...] = (
         "arbiter",
         "failover to a standby whose own command of the period is missing",
         ARB,
-        "if missed < needed or not s_other.has(j) or s_other.epoch is None or s_other.gone:",
-        "if missed < needed or s_other.epoch is None or s_other.gone:",
+        "if not s_other.has(j) or s_other.epoch is None or s_other.gone:",
+        "if s_other.epoch is None or s_other.gone:",
+    ),
+    Mutation(
+        "arbiter",
+        "a gap of both counted towards the leader's ride-through",
+        ARB,
+        "        if outrun < needed:\n",
+        "        if missed < needed:\n",
     ),
     Mutation(
         "arbiter",

@@ -401,14 +401,36 @@ def test_a_crash_is_failed_over_within_3_periods_even_in_the_middle_of_a_ride_th
 
 
 def test_no_failover_to_a_standby_that_is_itself_silent():
-    """The leader stalls 45 ms while the standby is silent too for the first 36 ms: no failover while
-    neither is in (the plant holds the last blend); the standby's first heartbeat after makes one."""
+    """The leader stalls while the standby is silent too for the first 36 ms (12 periods): no failover
+    while neither is in (the plant holds the last blend), and those periods do not count towards the
+    ride-through; the standby's 10th period in (30 ms of the standby commanding and the leader not) makes
+    one, whose first missing period is still the first of the whole gap."""
     rig = _started()
     rig.period({"controller": A, "standby": B})
+    k_missing = rig.k
     assert _stall(rig, {}, 12) == 0  # 12 periods (36 ms) of neither: past the 30 ms ride-through
     assert rig.arb.now.event == "start" and rig.arb.now.active == "controller"
-    assert _stall(rig, {"standby": B}, 1) == 1  # the standby's heartbeat of the 13th period is in
-    assert rig.arb.now.active == "standby" and _failovers(rig)[0]["kind"] == "stall"
+    assert _stall(rig, {"standby": B}, 9) == 0  # 27 ms of the standby alone: ridden through
+    assert rig.arb.now.active == "controller"
+    assert _stall(rig, {"standby": B}, 1) == 1  # the 10th: 30 ms
+    (fo,) = _failovers(rig)
+    assert (fo["kind"], fo["active"], fo["k_missing"], fo["k"]) == ("stall", "standby", k_missing, k_missing + 22)
+    assert fo["reason"].startswith("stall: controller late 66 ms (36 ms of it neither's)")
+
+
+def test_a_gap_of_both_then_the_leader_back_9_periods_after_the_standby_is_no_failover():
+    """What a busy host did (docs/faults.md): the plant's period messages reached neither controller for
+    45 ms (15 periods), the standby's commands came back 9 periods (27 ms) before the leader's. The leader
+    was late only 27 ms against the standby: ridden through, no failover; it leads on."""
+    rig = _started()
+    both = {"controller": A, "standby": B}
+    rig.period(both)
+    assert _stall(rig, {}, 15) == 0
+    assert _stall(rig, {"standby": B}, 9) == 0
+    b = rig.period(both)
+    assert b is not None and b.shares == (1.0, 0.0)
+    assert rig.arb.now.active == "controller" and not _failovers(rig)
+    assert _stall(rig, {"standby": B}, 10) == 1  # a stall of its own after it is counted afresh: 30 ms
 
 
 def test_a_complete_blend_whose_shares_do_not_sum_to_1_is_never_applied_and_counted():

@@ -56,17 +56,24 @@ IN_STEP_PERIODS = 2
 
 STALL_RIDE_THROUGH_S = 0.030
 """A controller that is only late (its process still holds its liveliness token) fails over once its
-commands of this long of consecutive periods (10 at 3 ms) are missing while the other's are in: the
-leader, and during a swap either party; meanwhile the plant holds the last complete blend (zero-order
-hold, as it does with one controller). Why 30 ms: this guest's own hiccups are 3-7 ms (3 ms loop
-p99.9 3.4 ms with both cores burnt, a paced round trip's max 7.0 ms, a GC 4.6 ms, the GIL switch
-5 ms; a 6 ms stall flapped the former 2-period rule 9 times), and the host's preemption stalls of a
-vCPU run 2-50 ms (the development hosts' baseline notes), so 30 ms rides through 4x the former and most of
-the latter; a true stall is failed over at 30 ms and its takeover applied a period later (33 ms), a
-third of the plant's torque watchdog (:attr:`~shared.config.RunConfig.watchdog_s`, 100 ms), which
-leaves the new leader 67 ms to land its first command before the arms are held (measured beside two
-busy loops: docs/faults.md). Counted in the plant's periods, not wall time: a stall of the whole VM
-stops the plant's clock too and is no lateness."""
+commands of this long of periods (10 at 3 ms) are missing while the other's are in, within one run of
+its consecutive missing periods: the leader, and during a swap either party; meanwhile the plant holds
+the last complete blend (zero-order hold, as it does with one controller). Why 30 ms: this guest's own
+hiccups are 3-7 ms (3 ms loop p99.9 3.4 ms with both cores burnt, a paced round trip's max 7.0 ms, a GC
+4.6 ms, the GIL switch 5 ms; a 6 ms stall flapped the former 2-period rule 9 times), and the host's
+preemption stalls of a vCPU run 2-50 ms (the development hosts' baseline notes), so 30 ms rides through
+4x the former and most of the latter; a true stall is failed over at 30 ms and its takeover applied a
+period later (33 ms), a third of the plant's torque watchdog (:attr:`~shared.config.RunConfig.watchdog_s`,
+100 ms), which leaves the new leader 67 ms to land its first command before the arms are held (measured
+beside two busy loops: docs/faults.md). Counted in the plant's periods, not wall time: a stall of the
+whole VM stops the plant's clock too and is no lateness.
+
+Why only the periods the other commanded: a gap of both is no lateness of one against the other. Beside
+two busy loops the plant's period messages once reached neither controller for 45 ms (both logged their
+joint state stale, the plant's steps on time); the standby's came back 9 periods before the leader's,
+and a count of every missing period failed the leader over to it then (a failover in a run meant to have
+none). A gap of both costs the ride-through nothing, so its bound is the watchdog's: a stall that begins
+with a gap of both is failed over 30 ms after the other's commands come again."""
 
 HYSTERESIS_FACTOR = 2
 """During :data:`HYSTERESIS_WINDOW_S` after a failover, the new leader is failed over for lateness only
@@ -164,6 +171,9 @@ class Arbiter:
         self._fresh_ns = [0, 0]
         self._missed = dict.fromkeys(CONTROLLERS, 0)
         """Consecutive ends of period at which each controller's commands of that period were missing."""
+        self._outrun = dict.fromkeys(CONTROLLERS, 0)
+        """Of :attr:`_missed`, the periods whose commands of the other controller were in: what fails a
+        controller over (:data:`STALL_RIDE_THROUGH_S`)."""
         self._judged_k = -1
         """The newest period whose commands the failover rule has judged."""
         self.ride_periods = max(1, round(STALL_RIDE_THROUGH_S / period_s))
@@ -448,7 +458,7 @@ class Arbiter:
         standby = a.swap_to if a.swap_k0 >= 0 else a.standby
         for name in self._missed:  # only the leader is judged: a count of another's starts afresh
             if name != a.active:
-                self._missed[name] = 0
+                self._missed[name] = self._outrun[name] = 0
         return bool(standby) and self._failover(j, k, t_sim_s, a.active, standby)
 
     def _needed(self, lost: Slot, j: int) -> tuple[int, str]:
@@ -464,26 +474,31 @@ class Arbiter:
         return self.ride_periods, "stall"
 
     def _failover(self, j: int, k: int, t_sim_s: float, lost: str, other: str) -> bool:
-        """Fail over from ``lost`` to ``other`` when ``lost``'s commands of the last :meth:`_needed`
-        periods (up to ``j``) are missing and ``other``'s of ``j`` is in (and its process not gone); the
-        new authority holds from ``k + 1``."""
+        """Fail over from ``lost`` to ``other`` when, in ``lost``'s run of consecutive missing periods up to
+        ``j``, :meth:`_needed` periods had ``other``'s commands in, ``j``'s among them (and ``other``'s
+        process is not gone); the new authority holds from ``k + 1``. A period neither commanded is counted
+        as missing (``k_missing``) but does not bring the failover nearer."""
         s_lost, s_other = self.slots[lost], self.slots[other]
         if s_lost.has(j):
-            self._missed[lost] = 0
+            self._missed[lost] = self._outrun[lost] = 0
             return False
         self._missed[lost] += 1
-        missed = self._missed[lost]
-        needed, kind = self._needed(s_lost, j)
-        if missed < needed or not s_other.has(j) or s_other.epoch is None or s_other.gone:
+        if not s_other.has(j) or s_other.epoch is None or s_other.gone:
             return False
-        self._missed[lost] = 0
+        self._outrun[lost] += 1
+        missed, outrun = self._missed[lost], self._outrun[lost]
+        needed, kind = self._needed(s_lost, j)
+        if outrun < needed:
+            return False
+        self._missed[lost] = self._outrun[lost] = 0
         s_lost.demoted = True
         self._took_over = (other, k + 1)
         k_missing = j - missed + 1
         if kind == "crash":
             why = f"crash: {lost}'s process is gone (liveliness token lost) and its commands of periods"
         else:
-            why = f"stall: {lost} late {missed * self.period_s * 1e3:.0f} ms, no command of periods"
+            both = "" if outrun == missed else f" ({(missed - outrun) * self.period_s * 1e3:.0f} ms of it neither's)"
+            why = f"stall: {lost} late {missed * self.period_s * 1e3:.0f} ms{both}, no command of periods"
         self._change(
             k + 1,
             t_sim_s,
