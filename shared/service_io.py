@@ -296,7 +296,7 @@ class Presence:
             self.status_key,
             payload[:-1] + age,
             encoding=zenoh.Encoding.APPLICATION_JSON,
-            **qos_options(keys.row("status")),
+            express=keys.row("status").qos.express,  # its congestion control and priority are the query's (zenoh 1.10)
         )
 
     def undeclare(self) -> None:
@@ -397,8 +397,9 @@ def declare_publisher(
 
 
 def qos_options(row: keys.KeyRow, lockstep: bool = False) -> dict[str, Any]:
-    """The ``congestion_control``, ``priority`` and ``express`` arguments of a put, get or reply on
-    ``row`` (:class:`shared.keys.Qos`; block for every row in ``lockstep``)."""
+    """The ``congestion_control``, ``priority`` and ``express`` arguments of a put or get on ``row``
+    (:class:`shared.keys.Qos`; block for every row in ``lockstep``). A reply takes only ``express``: zenoh
+    1.10 sends it with its query's congestion control and priority (and warns that its own are ignored)."""
     return {
         "congestion_control": getattr(zenoh.CongestionControl, row.qos.congestion(lockstep)),
         "priority": getattr(zenoh.Priority, row.qos.priority),
