@@ -85,6 +85,32 @@ def test_restart_is_a_new_process_and_never_seen_as_an_exit(tmp_path):
             procs.check()
 
 
+@pytest.mark.unit
+def test_the_sim_clock_reads_the_plant_past_the_harness_backlog():
+    """Ground truth of sim 1.0 s arrived at 100.0 s (this process's clock), and then, as a loaded host's
+    callbacks fall behind, 2.0 s arrived at 102.5 s (1.5 s late): at 102.5 s the plant is at 3.5 s, not
+    2.0 s; never more than 2 s ahead of the newest read (a stopped plant), never behind it; a restarted
+    plant (another epoch) starts afresh; t = 0 (the plant waiting for first torques) sets no lead;
+    lockstep reads the newest ground truth only."""
+    from handover.live.harness import SimClock
+
+    clock = SimClock()
+    clock.heard(0.0, 7, 90.0)
+    assert clock.now(95.0) == 0.0  # nothing past t = 0 yet
+    clock.heard(1.0, 7, 100.0)
+    assert clock.now(100.5) == pytest.approx(1.5)
+    clock.heard(2.0, 7, 102.5)
+    assert clock.now(102.5) == pytest.approx(3.5)
+    assert clock.now(110.0) == pytest.approx(4.0)  # 2 s ahead of the newest read at most
+    clock.heard(5.0, 7, 104.0)  # a read ahead of the lead so far: never behind it
+    assert clock.now(104.0) == pytest.approx(5.0)
+    clock.heard(0.3, 8, 200.0)  # a new plant run
+    assert clock.now(200.2) == pytest.approx(0.5)
+    lockstep = SimClock(realtime=False)
+    lockstep.heard(1.0, 7, 100.0)
+    assert lockstep.now(150.0) == 1.0
+
+
 @pytest.mark.live
 def test_injector_runs_each_fault_once_at_its_sim_time_and_resumes_what_it_paused(tmp_path):
     t_sim = [0.0]

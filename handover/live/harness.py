@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import queue
 import threading
 import time
@@ -59,6 +60,10 @@ WALL_BUDGET_FACTOR = 20.0
 """A lockstep run is abandoned after this many times the scenario's sim-time budget of wall time."""
 GT_LOOKBACK_PERIODS = 50
 """Real time: how many periods back :meth:`Harness.gt_for` looks for a received ground truth."""
+SIM_LEAD_MAX_S = 2.0
+"""How far :meth:`Harness.sim_time_now` may run ahead of the newest ground truth read: past the
+harness's longest backlog seen (1.4 s beside two busy loops), and the most a fault lands early when the
+plant's own clock stopped (``pause:plant``)."""
 
 
 BASE_DROP_LIMIT_M = 0.15
@@ -117,6 +122,41 @@ class StateEvent:
     state: ControllerState
 
 
+class SimClock:
+    """The plant's sim time now, read from its ground truth as it arrives at this process.
+
+    On a loaded host this process's callbacks fall behind the plant: the ground truth waits in its
+    socket (once 1.4 s beside two busy loops, so a pause asked at 6 s landed at 7.45 s), and the newest
+    one read is that old. In real time the plant paces sim time by the wall clock, so each ground truth
+    of the plant's epoch past t = 0 bounds ``t_sim - t_arrival`` from below, and the least delayed one
+    gives the best reading: :meth:`now` is ``now_s`` plus the largest such lead. It is never behind the
+    newest ground truth read, nor more than :data:`SIM_LEAD_MAX_S` ahead of it (a plant stopped by a
+    fault stops its clock, which arrivals cannot show). A new epoch (a restarted plant) starts afresh;
+    lockstep (``realtime`` False): the newest ground truth's time."""
+
+    def __init__(self, realtime: bool = True) -> None:
+        self.realtime = realtime
+        self.newest_s = 0.0
+        self._lead_s = -math.inf
+        self._epoch: int | None = None
+
+    def heard(self, t_sim_s: float, epoch: int, now_s: float) -> None:
+        """A ground truth of sim time ``t_sim_s`` from plant run ``epoch``, arrived at ``now_s`` (s, this
+        process's monotonic clock)."""
+        if epoch != self._epoch:
+            self._epoch, self._lead_s = epoch, -math.inf
+        if t_sim_s > 0.0:  # at t = 0 the plant waits for the controllers' first torques
+            self._lead_s = max(self._lead_s, t_sim_s - now_s)
+        self.newest_s = t_sim_s
+
+    def now(self, now_s: float) -> float:
+        """The plant's sim time at ``now_s`` (see the class docstring)."""
+        newest = self.newest_s
+        if not self.realtime or self._lead_s == -math.inf:
+            return newest
+        return min(max(newest, now_s + self._lead_s), newest + SIM_LEAD_MAX_S)
+
+
 class Harness:
     """Subscribers of the harness: ground truth by period, each controller's state and timing batches,
     the plant's fault and authority messages.
@@ -136,8 +176,11 @@ class Harness:
         period_s: float,
         envelope: BaseEnvelope,
         controllers: tuple[str, ...] = (keys.PRIMARY_CONTROLLER,),
+        realtime: bool = True,
     ) -> None:
         self.period_s = period_s
+        self.sim_clock = SimClock(realtime)
+        """The plant's sim time now (:meth:`sim_time_now`), from the ground truth as it arrives."""
         self.envelope = envelope
         self.controllers = controllers
         """The controller processes of the run (``controller``, and ``standby`` with ``--standby``)."""
@@ -151,6 +194,7 @@ class Harness:
         self.max_theta = 0.0
         self.t_sim_s = 0.0
         """Sim time of the newest ground truth."""
+
         self.timing_batches: dict[str, int] = dict.fromkeys(controllers, 0)
         """ControllerTiming batches received, per controller."""
         self.plant_faults: list[str] = []
@@ -205,8 +249,13 @@ class Harness:
                 return self.controllers[0]
             return self.authority_changes[-1].active
 
+    def sim_time_now(self) -> float:
+        """The plant's sim time now, as faults and partitions are timed (:class:`SimClock`)."""
+        return self.sim_clock.now(time.monotonic())
+
     def _on_gt(self, msg: GroundTruth) -> None:
         k = round(msg.t_sim_s / self.period_s)
+        self.sim_clock.heard(msg.t_sim_s, msg.epoch, time.monotonic())
         self.t_sim_s = msg.t_sim_s
         with self._lock:
             self.gt[k] = msg

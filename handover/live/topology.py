@@ -320,8 +320,9 @@ def security_facts(router_status: dict) -> dict:
 
 
 class PartitionTrigger:
-    """Starts the relays' partition (SIGUSR1 to ``handover link``, process ``pid``) once the harness's
-    ground truth reaches sim time ``at_s``; polls every :data:`POLL_S` on a thread of its own."""
+    """Starts the relays' partition (SIGUSR1 to ``handover link``, process ``pid``) once the plant's sim
+    time as the harness reads it (:meth:`Harness.sim_time_now`) reaches ``at_s``; polls every
+    :data:`POLL_S` on a thread of its own."""
 
     POLL_S = 0.001
 
@@ -337,13 +338,13 @@ class PartitionTrigger:
 
     def _run(self) -> None:
         while not self.stop.wait(self.POLL_S):
-            gt = self.harness.gt_inbox.latest()[0]
-            if gt is not None and gt.t_sim_s >= self.at_s:
+            t = self.harness.sim_time_now()
+            if t >= self.at_s:
                 try:
                     os.kill(self.pid, signal.SIGUSR1)
                 except ProcessLookupError:  # the relays died: the supervisor's check ends the run
                     return
-                self.started_sim_s = round(gt.t_sim_s, 4)
+                self.started_sim_s = round(t, 4)
                 self.started_wall_s = round(time.monotonic() - self._t0, 3)
                 return
 

@@ -184,7 +184,14 @@ def _run_in_session(
     """Declare the harness, start the services, run the hand-over, stop the services, build the summary."""
     names = rig_services(cfg.run.standby)
     controllers = tuple(n for n in CONTROLLERS if n in names)
-    harness = Harness(session, rig, cfg.run.period_s, BaseEnvelope.for_scenario(cfg.run.scenario_spec), controllers)
+    harness = Harness(
+        session,
+        rig,
+        cfg.run.period_s,
+        BaseEnvelope.for_scenario(cfg.run.scenario_spec),
+        controllers,
+        realtime=cfg.run.realtime and not cfg.run.lockstep,
+    )
     watcher = AliveWatcher(session, rig)
     try:
         sessions = {name: topo.service_session_args(name) for name in names}
@@ -196,7 +203,7 @@ def _run_in_session(
         progress.say(f"started {', '.join(names)} (rig {rig}, {topo.where()})")
         for note in topo.notes(rig):
             progress.say(note)
-        injector = FaultInjector(cfg.faults, procs, lambda: harness.t_sim_s, harness.leader)  # once all are alive
+        injector = FaultInjector(cfg.faults, procs, harness.sim_time_now, harness.leader)  # once all are alive
         end = _run_handover(cfg, topo, harness, watcher, procs, injector, stop, progress)
         topo.close()
         progress.say(f"run ended ({end.reason}); stopping the services")
