@@ -144,11 +144,14 @@ def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed
     window = both[1:] & both[:-1]  # tick pairs inside the two-hand phase
     # horizontal input the hands were told to apply beyond what the stabilising controller asks for
     excess = np.linalg.norm(a["f_W_hand"][:, :, :2].sum(axis=1) + a["u_N"], axis=1)
+    # the sharing itself: from the flow's first moved share on, past the grasp's transient
+    sharing = both[both] & (t[both] >= (switch_start if switch_start is not None else np.inf))
     return {
         "completed": bool(completed),
         "max_abs_theta_rad": float(np.abs(a["theta_rad"]).max()),
         "max_internal_force_N": float(f_int_both.max()) if both.any() else None,
         "rms_internal_force_N": float(np.sqrt(np.mean(f_int_both**2))) if both.any() else None,
+        "max_internal_force_sharing_N": float(f_int_both[sharing].max()) if sharing.any() else None,
         "max_commanded_excess_N": float(excess[both].max()) if both.any() else None,
         "max_force_jump_N": float(df[window].max()) if window.any() else None,
         "max_torque_jump_Nm": float(dtau[window].max()) if window.any() else None,

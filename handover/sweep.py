@@ -23,6 +23,7 @@ import itertools
 import json
 import math
 import os
+import statistics
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -50,6 +51,8 @@ SUMMARY_FIELDS = (
     "safe_state_events",
     "tip_updates",
     "duration_s",
+    "t_rho1_below_0.1_s",
+    "max_internal_force_sharing_N",
 )
 """The summary fields a row keeps (:func:`handover.summary.run_summary`)."""
 ROW_FIELDS = ("config", "error_scale", *SUMMARY_FIELDS, "error", "wall_s")
@@ -75,16 +78,28 @@ def config_key(config: dict[str, Any]) -> str:
     return json.dumps(config, sort_keys=True)
 
 
+CAMERA_AT_PERIOD = "period"
+"""A ``camera_rate_hz`` axis value: one camera frame per control period (``1 / period_s``), the point's own."""
+
+
 def grid_points(base: RunConfig, axes: Sequence[tuple[str, Sequence[str]]]) -> list[Point]:
     """Every point of ``base`` x the cartesian product of ``axes`` (field, values); ConfigError for an
-    unknown field, a bad value or an axis given twice."""
+    unknown field, a bad value or an axis given twice. A ``camera_rate_hz`` of :data:`CAMERA_AT_PERIOD`
+    is the point's ``1 / period_s`` (its axis value stays the word, so the table groups the points by it)."""
     names = [name for name, _ in axes]
     if len(set(names)) != len(names):
         raise ConfigError(f"a sweep axis is given twice: {names}")
     points = []
     for combo in itertools.product(*(values for _, values in axes)):
-        run = override(base, dict(zip(names, combo)), "sweep grid")
-        points.append(Point(run, tuple((n, getattr(run, n)) for n in names)))
+        fields = dict(zip(names, combo))
+        at_period = fields.get("camera_rate_hz") == CAMERA_AT_PERIOD
+        if at_period:
+            del fields["camera_rate_hz"]
+        run = override(base, fields, "sweep grid")
+        if at_period:
+            run = override(run, {"camera_rate_hz": repr(1.0 / run.period_s)}, "sweep grid")
+        values = {n: CAMERA_AT_PERIOD if n == "camera_rate_hz" and at_period else getattr(run, n) for n in names}
+        points.append(Point(run, tuple(values.items())))
     return points
 
 
@@ -238,6 +253,10 @@ def _values(rows: list[dict[str, Any]], name: str) -> list[float]:
     return [float(r[name]) for r in rows if r.get(name) is not None]
 
 
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values)
+
+
 def _stat(values: list[float], how: Callable[[list[float]], float]) -> float | None:
     return how(values) if values else None
 
@@ -246,9 +265,12 @@ def table(points: Sequence[Point], rows: Sequence[dict[str, Any]]) -> list[dict[
     """The rows grouped over the seeds (every axis but ``seed`` fixed), in the points' order: per group
     its axes' values, ``error_scale``, ``runs``, ``completion_rate``, ``below_4N_rate`` (runs completed
     with a largest internal force under the paper's 4 N), the largest internal force's mean and worst
-    (N), the rms internal force's mean (N), the largest tilt's mean and worst (rad) and the mean of the
+    (N) and its standard deviation over the seeds (N, population), the rms internal force's mean (N),
+    the largest tilt's mean and worst (rad) and the mean of the
     largest tick-to-tick jump of a hand's commanded force in the two-hand phase (N: where a hard
-    switch shows)."""
+    switch shows), of the switch time (s, from the flow's start to rho_1 < 0.1), and the largest internal
+    force from the switch's start on (the sharing's own, past the grasp's transient: mean and standard
+    deviation, N)."""
     groups: dict[tuple[tuple[str, Any], ...], list[dict[str, Any]]] = {}
     for point, row in zip(points, rows):
         groups.setdefault(_group_key(point), []).append(row)
@@ -266,10 +288,14 @@ def table(points: Sequence[Point], rows: Sequence[dict[str, Any]]) -> list[dict[
                 "below_4N_rate": below / n,
                 "f_int_max_mean_N": _stat(f_max, lambda v: sum(v) / len(v)),
                 "f_int_max_worst_N": _stat(f_max, max),
+                "f_int_max_std_N": _stat(f_max, statistics.pstdev),
                 "f_int_rms_mean_N": _stat(f_rms, lambda v: sum(v) / len(v)),
                 "tilt_max_mean_rad": _stat(tilt, lambda v: sum(v) / len(v)),
                 "tilt_max_worst_rad": _stat(tilt, max),
                 "force_jump_mean_N": _stat(jump, lambda v: sum(v) / len(v)),
+                "switch_time_mean_s": _stat(_values(members, "t_rho1_below_0.1_s"), lambda v: sum(v) / len(v)),
+                "f_int_sharing_max_mean_N": _stat(_values(members, "max_internal_force_sharing_N"), _mean),
+                "f_int_sharing_max_std_N": _stat(_values(members, "max_internal_force_sharing_N"), statistics.pstdev),
             }
         )
     return out
@@ -304,37 +330,54 @@ _PANELS = (
     ("tilt_max_mean_rad", "max tilt (rad)", "tilt_max_worst_rad"),
 )
 """Each panel: the plotted mean, its axis label and the worst over the seeds drawn as a dashed line."""
+_SWITCH_PANELS = (
+    ("f_int_max_mean_N", "max internal force, grasp included (N)", "f_int_max_worst_N"),
+    ("f_int_sharing_max_mean_N", "max internal force while sharing (N)", None),
+    ("force_jump_mean_N", "largest force jump (N)", None),
+    ("switch_time_mean_s", "switch time to rho1 < 0.1 (s)", None),
+)
+"""The panels against a setting of the switching itself (:data:`X_AXES`)."""
+_STD_OF = {"f_int_max_mean_N": "f_int_max_std_N", "f_int_sharing_max_mean_N": "f_int_sharing_max_std_N"}
+"""The panels drawn with error bars (the seeds' standard deviation) against an axis of :data:`X_AXES`."""
+CURVE_AXES = ("switching", "scenario", "design", "camera_rate_hz")
+"""The axes whose values name a figure's curves (those that vary give each curve its own)."""
+X_AXES = {"period_s": ("control period T (ms)", 1e3), "dbf_h0_offdiag": ("off-diagonal entry of H(0)", 1.0)}
+"""Sweep axes a figure is drawn against instead of the error scale: the first one the sweep has, with its
+label and the factor from the setting's unit to the axis's."""
 
 
 def figure(groups: Sequence[dict[str, Any]], path: Path, title: str = "") -> Path:
-    """Four panels against the error scale (completion rate, max and rms internal force, max tilt),
-    one curve per switching (and scenario, if it varies), the seeds' mean (worst dashed), 4 N drawn."""
+    """Four panels against the error scale (completion rate, max and rms internal force, max tilt), or,
+    when the sweep has an axis of :data:`X_AXES` (the control period, H(0)), against it (max internal
+    force with its standard deviation over the seeds as error bars, the largest force jump, the switch
+    time, max tilt); one curve per switching (and scenario, design, camera rate, if they vary), the
+    seeds' mean (worst dashed), 4 N drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    x_axis = next((a for a in X_AXES if any(a in g for g in groups)), None)
+    x_label, x_scale = X_AXES[x_axis] if x_axis else ("model error scale (x calibrated)", 1.0)
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
     curves: dict[str, list[dict[str, Any]]] = {}
     for g in groups:
-        label = ", ".join(str(v) for k, v in g.items() if k in ("switching", "scenario")) or "runs"
+        label = ", ".join(_curve_value(k, v) for k, v in g.items() if k in CURVE_AXES) or "runs"
         curves.setdefault(label, []).append(g)
-    for ax, (field, ylabel, worst) in zip(axes.flat, _PANELS):
+    for ax, (field, ylabel, worst) in zip(axes.flat, _SWITCH_PANELS if x_axis else _PANELS):
         for i, (label, members) in enumerate(curves.items()):
-            members = sorted(members, key=lambda g: g["error_scale"])
-            x = [g["error_scale"] for g in members]
+            members = sorted(members, key=lambda g: g[x_axis or "error_scale"])
+            x = [g[x_axis or "error_scale"] * x_scale for g in members]
             colour, marker = f"C{i}", "os^vDP"[i % 6]
+            y = [_nan(g[field]) for g in members]
             # later curves thinner with bigger hollow markers: curves that coincide stay visible
-            ax.plot(
-                x,
-                [_nan(g[field]) for g in members],
-                marker=marker,
-                color=colour,
-                lw=2.5 - 0.7 * min(i, 2),
-                ms=5 + 2 * i,
-                mfc="none" if i else colour,
-                label=label,
-            )
+            style = {"marker": marker, "color": colour, "lw": 2.5 - 0.7 * min(i, 2), "ms": 5 + 2 * i}
+            style["mfc"] = "none" if i else colour
+            if x_axis and field in _STD_OF:
+                err = [_nan(g[_STD_OF[field]]) for g in members]
+                ax.errorbar(x, y, yerr=err, capsize=3, label=label, **style)
+            else:
+                ax.plot(x, y, label=label, **style)
             if worst is not None:
                 ax.plot(x, [_nan(g[worst]) for g in members], "--", color=colour, alpha=0.6)
         if field == "f_int_max_mean_N":
@@ -342,13 +385,24 @@ def figure(groups: Sequence[dict[str, Any]], path: Path, title: str = "") -> Pat
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
-        ax.set_xlabel("model error scale (x calibrated)")
-    axes[0, 1].legend(fontsize=8)
-    fig.suptitle(title or "hand-over under model error: seeds' mean (dashed: worst)")
+        ax.set_xlabel(x_label)
+    axes[0, 0].legend(fontsize=8)
+    default_title = (
+        f"the hand-over against the {x_label}: seeds' mean, std bars (dashed: worst)"
+        if x_axis
+        else "hand-over under model error: seeds' mean (dashed: worst)"
+    )
+    fig.suptitle(title or default_title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _curve_value(axis: str, value: Any) -> str:
+    if axis == "camera_rate_hz":
+        return "camera at the period" if value == CAMERA_AT_PERIOD else f"camera {value:g} Hz"
+    return str(value)
 
 
 def _nan(value: float | None) -> float:

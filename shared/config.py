@@ -115,6 +115,12 @@ class RunConfig:
         'the standby\'s design: paper | redesign | slow; "": the same as design',
         ("simulate", "plant", "controller"),
     )
+    dbf_h0_offdiag: float = _setting(
+        0.0,
+        "off-diagonal entry of the hand-over flow's H(0) in [0, 0.5] (its eigenvalues stay 1 and 0); "
+        "0: the paper's diag(1, 0), which only Omega moves off",
+        ("simulate", "controller"),
+    )
     swap_at_s: float = _setting(
         -1.0,
         "a planned swap to the other controller at this sim time (s): decided at the end of the first period "
@@ -240,6 +246,8 @@ class RunConfig:
             raise ConfigError(
                 f"swap_at_s must be -1 (no swap) or a sim time >= 0 with a standby (--standby), got {self.swap_at_s}"
             )
+        if not 0.0 <= self.dbf_h0_offdiag <= 0.5:
+            raise ConfigError(f"dbf_h0_offdiag must be in [0, 0.5], got {self.dbf_h0_offdiag}")
         if not 1e-4 <= self.swap_omega <= 10.0:
             raise ConfigError(f"swap_omega must be in [1e-4, 10] 1/s, got {self.swap_omega}")
         if self.swap_mode not in SWAP_MODES:

@@ -216,6 +216,23 @@ def switch_time_s(times: dict[float, float], start: float = 0.9, end: float = 0.
     return times[end] - times[start]
 
 
+H0_OFFDIAG_MAX = 0.5
+"""The largest off-diagonal entry of a 2 x 2 projector (its eigenvalues 1 and 0): that of ``[[1/2, 1/2],
+[1/2, 1/2]]``, which starts the two shares equal."""
+
+
+def initial_projector(offdiag: float) -> np.ndarray:
+    """``H(0)`` of the two-controller flow with eigenvalues 1 and 0 (so ``rho`` stays a convex blend and
+    ends at ``(0, 1)``) and off-diagonal entry ``offdiag`` in ``[0, 1/2]``: ``[[c^2, h], [h, s^2]]`` with
+    ``2 c s = 2 h``, ``c^2 = (1 + sqrt(1 - 4 h^2)) / 2`` the first controller's starting share. ``offdiag``
+    0 is the paper's ``diag(1, 0)``, a fixed point of ``[H, [H, N]]`` that only ``Omega`` moves off."""
+    h = float(offdiag)
+    if not 0.0 <= h <= H0_OFFDIAG_MAX:
+        raise ConfigError(f"H(0)'s off-diagonal entry must be in [0, {H0_OFFDIAG_MAX:g}], got {offdiag}")
+    c2 = 0.5 * (1.0 + math.sqrt(max(0.0, 1.0 - 4.0 * h * h)))
+    return np.array([[c2, h], [h, 1.0 - c2]])
+
+
 def omega_matrix(omega: float, n: int = 2) -> np.ndarray:
     """Skew ``Omega`` with ``omega`` on the first super-diagonal (``-omega`` below), as in §4.2."""
     if omega == 0.0 or not np.isfinite(omega):

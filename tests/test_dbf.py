@@ -13,6 +13,7 @@ from shared import paper
 from shared.dbf import (
     DoubleBracketFlow,
     dbf_rhs,
+    initial_projector,
     omega_matrix,
     simulate,
     switch_time_s,
@@ -133,3 +134,23 @@ def test_bad_inputs_raise_config_error():
         omega_matrix(0.0)
     with pytest.raises(ConfigError):
         simulate(paper.DBF_H0, paper.DBF_N, paper.DBF_OMEGA, 1.0, 0.0)
+
+
+@pytest.mark.parametrize("h", [0.0, 0.1, 0.3, 0.5])
+def test_the_initial_projector_has_eigenvalues_1_and_0_and_the_asked_off_diagonal(h):
+    """H(0) with off-diagonal h keeps the flow's spectrum {0, 1} (the shares a convex blend, ending at
+    (0, 1)); h = 0 is the paper's diag(1, 0), h = 0.1 starts rho_1 at 0.98990, h = 0.5 at 1/2."""
+    H0 = initial_projector(h)
+    assert_allclose(H0, H0.T, atol=0.0)
+    assert_allclose(np.linalg.eigvalsh(H0), [0.0, 1.0], atol=1e-15)
+    assert H0[0, 1] == h and H0[0, 0] + H0[1, 1] == pytest.approx(1.0, abs=1e-15)
+    expected_rho1 = {0.0: 1.0, 0.1: 0.98989794855663561, 0.3: 0.9, 0.5: 0.5}[h]
+    assert H0[0, 0] == pytest.approx(expected_rho1, abs=1e-12)
+    if h == 0.0:
+        assert_allclose(H0, paper.DBF_H0, atol=0.0)
+
+
+@pytest.mark.parametrize("h", [-0.01, 0.51, float("nan")])
+def test_an_initial_projector_off_diagonal_outside_0_to_half_is_refused(h):
+    with pytest.raises(ConfigError, match=r"off-diagonal entry must be in \[0, 0.5\]"):
+        initial_projector(h)

@@ -64,7 +64,9 @@ def test_an_interrupted_sweep_resumes_from_the_rows_written(tmp_path):
     assert path.read_text() == text and _wall_free(third) == _wall_free(rows)
 
 
-def _row(point, error_scale, completed, f_max=None, f_rms=None, tilt=None, jump=None, error=""):
+def _row(
+    point, error_scale, completed, f_max=None, f_rms=None, tilt=None, jump=None, error="", switch=None, sharing=None
+):
     """A hand-made row of ``point`` (the fields the table reads; None: the run gave none)."""
     return {
         "config": point.run.as_dict(),
@@ -74,6 +76,8 @@ def _row(point, error_scale, completed, f_max=None, f_rms=None, tilt=None, jump=
         "rms_internal_force_N": f_rms,
         "max_abs_theta_rad": tilt,
         "max_force_jump_N": jump,
+        "t_rho1_below_0.1_s": switch,
+        "max_internal_force_sharing_N": sharing,
         "error": error,
     }
 
@@ -85,8 +89,8 @@ def test_the_table_groups_over_the_seeds_with_rates_means_and_worsts_of_known_ro
     (4.0 is not under 4 N)."""
     points = sweep.grid_points(SHORT, [("model_error", ["none", "rough"]), ("seed", ["0", "1", "2"])])
     rows = [
-        _row(points[0], 0.0, True, 1.0, 0.5, 0.01, 0.2),
-        _row(points[1], 0.0, True, 5.0, 1.5, 0.03, 0.4),
+        _row(points[0], 0.0, True, 1.0, 0.5, 0.01, 0.2, switch=4.0, sharing=0.25),
+        _row(points[1], 0.0, True, 5.0, 1.5, 0.03, 0.4, switch=5.0, sharing=0.75),
         _row(points[2], 0.0, False, 2.0, 1.0, 0.50, 0.6),
         _row(points[3], 3.0, False, error="SimulationDiverged: the base left the workspace"),
         _row(points[4], 3.0, True, 3.9, 2.0, 0.02, 1.0),
@@ -100,13 +104,38 @@ def test_the_table_groups_over_the_seeds_with_rates_means_and_worsts_of_known_ro
     assert none["below_4N_rate"] == pytest.approx(1 / 3) and rough["below_4N_rate"] == pytest.approx(1 / 3)
     assert none["f_int_max_mean_N"] == pytest.approx(8 / 3) and none["f_int_max_worst_N"] == 5.0
     assert rough["f_int_max_mean_N"] == pytest.approx(3.95) and rough["f_int_max_worst_N"] == 4.0
+    assert none["f_int_max_std_N"] == pytest.approx(1.699673) and rough["f_int_max_std_N"] == pytest.approx(0.05)
     assert none["f_int_rms_mean_N"] == pytest.approx(1.0) and rough["f_int_rms_mean_N"] == pytest.approx(2.5)
     assert none["tilt_max_mean_rad"] == pytest.approx(0.18) and none["tilt_max_worst_rad"] == 0.5
     assert rough["tilt_max_mean_rad"] == pytest.approx(0.03) and rough["tilt_max_worst_rad"] == 0.04
     assert none["force_jump_mean_N"] == pytest.approx(0.4) and rough["force_jump_mean_N"] == pytest.approx(1.5)
     md = sweep.markdown(groups).splitlines()
     assert md[0].startswith("| model_error | error_scale | runs | completion_rate | below_4N_rate |")
-    assert md[2] == "| none | 0 | 3 | 0.667 | 0.333 | 2.67 | 5 | 1 | 0.18 | 0.5 | 0.4 |"
+    assert none["switch_time_mean_s"] == pytest.approx(4.5) and rough["switch_time_mean_s"] is None
+    assert none["f_int_sharing_max_mean_N"] == pytest.approx(0.5) and none["f_int_sharing_max_std_N"] == 0.25
+    assert md[2] == "| none | 0 | 3 | 0.667 | 0.333 | 2.67 | 5 | 1.7 | 1 | 0.18 | 0.5 | 0.4 | 4.5 | 0.5 | 0.25 |"
+
+
+@pytest.mark.unit
+def test_a_period_axis_in_ms_and_a_camera_at_the_period_make_their_own_points():
+    """``--period-ms 1,8 --camera-rate-hz 60,period``: four points per seed; the camera "at the period"
+    is 1000 Hz at 1 ms and 125 Hz at 8 ms, its axis value the word (one group per camera mode), the K
+    re-designed at each period (the printed one is for 3 ms only); a period
+    that is not a positive number of ms is refused with the flag's name."""
+    import argparse
+
+    from handover.commands import sweep as command
+
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    args = parser.parse_args(["--period-ms", "1,8", "--camera-rate-hz", "60,period", "--out", "x"])
+    points = sweep.grid_points(RunConfig(max_duration_s=0.3, design="redesign"), command.axes_of(args))
+    got = [(p.run.period_s, p.run.camera_rate_hz, dict(p.axes)["camera_rate_hz"]) for p in points]
+    assert got == [(0.001, 60.0, 60.0), (0.001, 1000.0, "period"), (0.008, 60.0, 60.0), (0.008, 125.0, "period")]
+    for bad in ("0", "-3", "fast"):
+        args = parser.parse_args(["--period-ms", bad, "--out", "x"])
+        with pytest.raises(ConfigError, match="--period-ms"):
+            command.axes_of(args)
 
 
 @pytest.mark.unit

@@ -48,6 +48,7 @@ COMPARED = (
     "max_abs_theta_rad",
     "max_internal_force_N",
     "rms_internal_force_N",
+    "max_internal_force_sharing_N",
     "max_force_jump_N",
     "max_torque_jump_Nm",
     "max_joint_acc_jump_radps2",

@@ -9,11 +9,18 @@ import numpy as np
 from services.controller.arm_model import ArmModel
 from services.controller.controller import Controller, ControllerConfig, RigGeometry
 from services.controller.estimator import buffer_len_covering
-from shared import rig
+from shared import paper, rig
 from shared.arms import ARMS
 from shared.config import RunConfig
 from shared.processes import PRIMARY_CONTROLLER
 from shared.scenario import Scenario
+
+VELOCITY_FILTER_S = paper.CONTROL_PERIOD_S
+"""Below the paper's 3 ms period the encoder velocities (quantised angles differenced over one period)
+are low-passed with this time constant unless ``base`` sets its own: their noise grows as 1 / T, and at
+1 ms arm 2's hand never held still enough for the grasp (its velocity check, 0.03 m/s, never passed for
+30 ms: the run ended in ``track_2``); filtered at 3 ms, seed 0 completed at 1.21 N (in-process,
+``--design redesign``). At 3 ms and above no filter (a 10 ms one made the grasp transient worse)."""
 
 
 def controller_config(
@@ -21,17 +28,21 @@ def controller_config(
 ) -> ControllerConfig:
     """The controller of run ``run``: ``base`` (default: the ControllerConfig defaults) with the run's
     period, switching, the design of controller process ``controller``
-    (:meth:`~shared.config.RunConfig.design_of`: the standby may run its own) and camera period, and
+    (:meth:`~shared.config.RunConfig.design_of`: the standby may run its own), the flow's ``H(0)``, the
+    velocity filter below 3 ms (:data:`VELOCITY_FILTER_S`) and camera period, and
     an estimator buffer that keeps every tip estimate
     the guard accepts (``tip_stale_s`` old at most; :class:`~shared.config.RunConfig` refuses a
     ``tip_latency_s`` beyond it), or ``base``'s if that is longer."""
     base = base or ControllerConfig()
     buffer_len = max(base.estimator.buffer_len, buffer_len_covering(run.tip_stale_s, run.period_s))
+    qd_filter_s = base.qd_filter_s or (VELOCITY_FILTER_S if run.period_s < VELOCITY_FILTER_S else 0.0)
     return replace(
         base,
         period_s=run.period_s,
+        qd_filter_s=qd_filter_s,
         switching=run.switching,
         design=run.design_of(controller),
+        dbf_h0_offdiag=run.dbf_h0_offdiag,
         estimator=replace(base.estimator, camera_period_s=run.camera_period_s, buffer_len=buffer_len),
     )
 

@@ -37,7 +37,7 @@ from shared import paper
 from shared.arms import Arm
 from shared.config import DEFAULTS, check_design_period
 from shared.config import SWITCHING_MODES as SWITCHING_MODES
-from shared.dbf import DoubleBracketFlow, omega_matrix
+from shared.dbf import DoubleBracketFlow, initial_projector, omega_matrix
 from shared.design import LinearController, linear_controller
 from shared.errors import ConfigError
 from shared.pendulum import printed_plant
@@ -71,6 +71,8 @@ class ControllerConfig:
     design: str = DEFAULTS.design
     """``paper`` (printed K) or ``redesign`` (K re-designed from the recipe of §4.2)."""
     dbf_omega: float = float(paper.DBF_OMEGA[0, 1])
+    dbf_h0_offdiag: float = DEFAULTS.dbf_h0_offdiag
+    """Off-diagonal entry of the flow's ``H(0)`` (:func:`shared.dbf.initial_projector`; 0: the paper's)."""
     release_rho: float = 0.01
     """Arm 1 lets go when its share rho_1 has fallen below this."""
     hard_switch_delay_s: float = 2.0
@@ -516,7 +518,9 @@ class Controller:
         elif self.phase == GRIP_2 and inp.grip_closed[1]:
             self._holding[1] = True
             self._enter(SWITCH, t)
-            self._dbf = DoubleBracketFlow(paper.DBF_H0, paper.DBF_N, omega_matrix(cfg.dbf_omega))
+            self._dbf = DoubleBracketFlow(
+                initial_projector(cfg.dbf_h0_offdiag), paper.DBF_N, omega_matrix(cfg.dbf_omega)
+            )
         elif self.phase == SWITCH:
             if cfg.switching == "dbf":
                 release = self.rho[0] < cfg.release_rho
