@@ -194,7 +194,6 @@ class Harness:
         self.max_theta = 0.0
         self.t_sim_s = 0.0
         """Sim time of the newest ground truth."""
-
         self.timing_batches: dict[str, int] = dict.fromkeys(controllers, 0)
         """ControllerTiming batches received, per controller."""
         self.plant_faults: list[str] = []
