@@ -167,7 +167,11 @@ def _print_outcome(
 
 RUN_CONFIG_FROM = (PRIMARY_CONTROLLER, "plant", "vision")
 """The services whose status the recorder asks for the run configuration, in this order."""
-RUN_CONFIG_QUERY_S = 0.5
+RUN_CONFIG_QUERY_S = 5.0
+"""How long the recorder waits for one service's status. Its reply comes over the same link as the
+samples the recorder is still writing, behind them: beside two busy loops the recorder fell 3.6 s behind
+the rig, and with 0.5 s no status ever arrived in a 9 s run (no run configuration stored). A service
+that is not up answers nothing at once (no queryable matches), so the wait costs only a slow rig."""
 
 
 def _store_rig_run_config(session: zenoh.Session, rig: str, rec: McapRecorder) -> None:
