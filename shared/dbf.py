@@ -224,7 +224,7 @@ H0_OFFDIAG_MAX = 0.5
 def initial_projector(offdiag: float) -> np.ndarray:
     """``H(0)`` of the two-controller flow with eigenvalues 1 and 0 (so ``rho`` stays a convex blend and
     ends at ``(0, 1)``) and off-diagonal entry ``offdiag`` in ``[0, 1/2]``: ``[[c^2, h], [h, s^2]]`` with
-    ``2 c s = 2 h``, ``c^2 = (1 + sqrt(1 - 4 h^2)) / 2`` the first controller's starting share. ``offdiag``
+    ``c s = h``, ``c^2 = (1 + sqrt(1 - 4 h^2)) / 2`` the first controller's starting share. ``offdiag``
     0 is the paper's ``diag(1, 0)``, a fixed point of ``[H, [H, N]]`` that only ``Omega`` moves off."""
     h = float(offdiag)
     if not 0.0 <= h <= H0_OFFDIAG_MAX:
