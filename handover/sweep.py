@@ -277,6 +277,7 @@ def table(points: Sequence[Point], rows: Sequence[dict[str, Any]]) -> list[dict[
     out = []
     for key, members in groups.items():
         f_max, f_rms, tilt, jump = (_values(members, f) for f in SUMMARY_FIELDS[2:6])
+        switch, sharing = (_values(members, f) for f in ("t_rho1_below_0.1_s", "max_internal_force_sharing_N"))
         n = len(members)
         below = sum(1 for r in members if r["completed"] and (r["max_internal_force_N"] or 0.0) < BOUND_N)
         out.append(
@@ -286,16 +287,16 @@ def table(points: Sequence[Point], rows: Sequence[dict[str, Any]]) -> list[dict[
                 "runs": n,
                 "completion_rate": sum(1 for r in members if r["completed"]) / n,
                 "below_4N_rate": below / n,
-                "f_int_max_mean_N": _stat(f_max, lambda v: sum(v) / len(v)),
+                "f_int_max_mean_N": _stat(f_max, _mean),
                 "f_int_max_worst_N": _stat(f_max, max),
                 "f_int_max_std_N": _stat(f_max, statistics.pstdev),
-                "f_int_rms_mean_N": _stat(f_rms, lambda v: sum(v) / len(v)),
-                "tilt_max_mean_rad": _stat(tilt, lambda v: sum(v) / len(v)),
+                "f_int_rms_mean_N": _stat(f_rms, _mean),
+                "tilt_max_mean_rad": _stat(tilt, _mean),
                 "tilt_max_worst_rad": _stat(tilt, max),
-                "force_jump_mean_N": _stat(jump, lambda v: sum(v) / len(v)),
-                "switch_time_mean_s": _stat(_values(members, "t_rho1_below_0.1_s"), lambda v: sum(v) / len(v)),
-                "f_int_sharing_max_mean_N": _stat(_values(members, "max_internal_force_sharing_N"), _mean),
-                "f_int_sharing_max_std_N": _stat(_values(members, "max_internal_force_sharing_N"), statistics.pstdev),
+                "force_jump_mean_N": _stat(jump, _mean),
+                "switch_time_mean_s": _stat(switch, _mean),
+                "f_int_sharing_max_mean_N": _stat(sharing, _mean),
+                "f_int_sharing_max_std_N": _stat(sharing, statistics.pstdev),
             }
         )
     return out
@@ -349,9 +350,9 @@ label and the factor from the setting's unit to the axis's."""
 def figure(groups: Sequence[dict[str, Any]], path: Path, title: str = "") -> Path:
     """Four panels against the error scale (completion rate, max and rms internal force, max tilt), or,
     when the sweep has an axis of :data:`X_AXES` (the control period, H(0)), against it (max internal
-    force with its standard deviation over the seeds as error bars, the largest force jump, the switch
-    time, max tilt); one curve per switching (and scenario, design, camera rate, if they vary), the
-    seeds' mean (worst dashed), 4 N drawn."""
+    force, grasp included and while sharing, each with its standard deviation over the seeds as error
+    bars, the largest force jump, the switch time); one curve per switching (and scenario, design, camera
+    rate, if they vary), the seeds' mean (worst dashed), 4 N drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -360,6 +361,7 @@ def figure(groups: Sequence[dict[str, Any]], path: Path, title: str = "") -> Pat
     x_axis = next((a for a in X_AXES if any(a in g for g in groups)), None)
     x_label, x_scale = X_AXES[x_axis] if x_axis else ("model error scale (x calibrated)", 1.0)
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    legend_ax = axes[0, 1]  # the max internal force's panel (with the 4 N line) carries the legend
     curves: dict[str, list[dict[str, Any]]] = {}
     for g in groups:
         label = ", ".join(_curve_value(k, v) for k, v in g.items() if k in CURVE_AXES) or "runs"
@@ -381,12 +383,13 @@ def figure(groups: Sequence[dict[str, Any]], path: Path, title: str = "") -> Pat
             if worst is not None:
                 ax.plot(x, [_nan(g[worst]) for g in members], "--", color=colour, alpha=0.6)
         if field == "f_int_max_mean_N":
+            legend_ax = ax
             ax.axhline(BOUND_N, color="k", lw=1, ls=":", label="paper: < 4 N (§4.3)")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel(x_label)
-    axes[0, 0].legend(fontsize=8)
+    legend_ax.legend(fontsize=8)
     default_title = (
         f"the hand-over against the {x_label}: seeds' mean, std bars (dashed: worst)"
         if x_axis
