@@ -68,7 +68,7 @@ class RunRecord:
         theta_rad: np.ndarray,
         p_W_base: np.ndarray,
         f_W_hand_on_base_N: np.ndarray,
-        holding: np.ndarray | tuple[bool, bool],
+        holding: np.ndarray | tuple[bool, ...],
         qacc_meas: np.ndarray | None = None,
         qpos: np.ndarray | None = None,
     ) -> None:

@@ -50,6 +50,7 @@ from shared.authority import pair_certificate
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import GripCommand, TorqueCommand
+from shared.model_error import nominal_rig_params
 from shared.processes import CONTROLLERS
 
 log = logging.getLogger(__name__)
@@ -296,7 +297,7 @@ def _supervised(config: SimConfig, design: str, home_q: np.ndarray) -> Supervise
     ``home_q`` (2, 6) rad)."""
     run_cfg = config.run
     controller_cfg = replace(controller_config(run_cfg, config.controller), design=design)
-    controller = build_controller(rig.DEFAULT_PARAMS, run_cfg.scenario_spec, controller_cfg, home_q)
+    controller = build_controller(nominal_rig_params(run_cfg), run_cfg.scenario_spec, controller_cfg, home_q)
     sup = SupervisedController(InputGuard.from_run(run_cfg), controller)
     sup.start()
     return sup

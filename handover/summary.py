@@ -23,7 +23,7 @@ GRIPS_AT_END = (False, True)
 """Who holds the base at the end of a completed run: arm 2 alone."""
 
 
-def completed(fallen: bool, last_phase: str, grip_closed: tuple[bool, bool]) -> bool:
+def completed(fallen: bool, last_phase: str, grip_closed: tuple[bool, ...]) -> bool:
     """A run completed when the pendulum did not fall, the controller's last computed tick is in
     phase ``done`` and, after it, arm 2 alone holds (``grip_closed``: arm 1, arm 2)."""
     return (not fallen) and last_phase == DONE_PHASE and tuple(grip_closed) == GRIPS_AT_END
@@ -35,7 +35,7 @@ def run_summary(
     facts: ControllerFacts,
     fallen: bool,
     last_phase: str,
-    grip_closed: tuple[bool, bool],
+    grip_closed: tuple[bool, ...],
     swap: tuple[int | None, int | None] | None = None,
 ) -> dict[str, Any]:
     """The summary both runners print: :func:`~handover.metrics.summarise` of the per-tick

@@ -33,7 +33,7 @@ from typing import Any
 from shared import paper
 from shared.errors import ConfigError
 from shared.processes import CORE_SERVICES, STANDBY_CONTROLLER
-from shared.scenario import SCENARIOS, Scenario
+from shared.scenario import RELAY_STATION_SPACING_M, SCENARIO_NAMES, SCENARIOS, Scenario, relay_scenario
 
 PHYSICS_STEP_S = 0.001
 """The plant's physics step and encoder sample period (1 kHz): the rig model's timestep, not a
@@ -94,7 +94,16 @@ class RunConfig:
     """Every setting of one run; defaults reproduce the paper's stopped experiment (§4.3)."""
 
     scenario: str = _setting(
-        "stopped", "stopped | moving (the base at 3 cm/s, paper Fig. 5)", ("simulate", "plant", "controller")
+        "stopped",
+        "stopped | moving (the base at 3 cm/s, paper Fig. 5) | relay (the base carried along `arms` arms, "
+        "handed from each to the next: in-process)",
+        ("simulate", "plant", "controller"),
+    )
+    arms: int = _setting(
+        2,
+        "how many arms: 2 (the paper's rig) to 4; more than 2 stand along the base's path (scenario relay, "
+        "in-process only)",
+        ("simulate",),
     )
     switching: str = _setting("dbf", "dbf (the paper) | hard | reliable (the baselines)", ("simulate", "controller"))
     design: str = _setting(
@@ -192,8 +201,9 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         self._check_model_error()
-        if self.scenario not in SCENARIOS:
-            raise ConfigError(f"unknown scenario {self.scenario!r}; choose one of {sorted(SCENARIOS)}")
+        if self.scenario not in SCENARIO_NAMES:
+            raise ConfigError(f"unknown scenario {self.scenario!r}; choose one of {sorted(SCENARIO_NAMES)}")
+        self._check_relay()
         if self.switching not in SWITCHING_MODES:
             raise ConfigError(f"switching must be one of {SWITCHING_MODES}, got {self.switching!r}")
         if self.seed < 0:
@@ -258,6 +268,26 @@ class RunConfig:
                 "(--standby --swap-at-s T)"
             )
 
+    def _check_relay(self) -> None:
+        if not (isinstance(self.arms, int) and 2 <= self.arms <= 4):
+            raise ConfigError(f"arms must be 2 to 4, got {self.arms!r}")
+        if self.arms > 2 and self.scenario != "relay":
+            raise ConfigError(f"{self.arms} arms stand along the base's path: they need --scenario relay")
+        if self.scenario != "relay":
+            return
+        for what, bad in (
+            ("switching dbf (the flow moves the shares)", self.switching != "dbf"),
+            ("no standby", self.standby),
+            ("no model error (not drawn for the relay's arms yet)", self.model_error != "none"),
+        ):
+            if bad:
+                raise ConfigError(f"the relay needs {what}")
+
+    @property
+    def rig_layout(self) -> str:
+        """The arms' layout (:class:`shared.rig.RigParams`): ``relay`` for the relay, else ``facing``."""
+        return "relay" if self.scenario == "relay" else "facing"
+
     def _check_model_error(self) -> None:
         if self.model_error not in MODEL_ERROR_PRESETS:
             raise ConfigError(f"model_error must be one of {MODEL_ERROR_PRESETS}, got {self.model_error!r}")
@@ -272,8 +302,12 @@ class RunConfig:
 
     @property
     def scenario_spec(self) -> Scenario:
-        """The named scenario (base reference), with this run's time budget."""
-        sc = SCENARIOS[self.scenario]
+        """The named scenario (base reference), with this run's time budget; the relay's along this run's
+        arms (:func:`shared.scenario.relay_scenario`, the rig's default spacing)."""
+        if self.scenario == "relay":
+            sc = relay_scenario(self.arms, RELAY_STATION_SPACING_M)
+        else:
+            sc = SCENARIOS[self.scenario]
         return replace(sc, max_duration_s=self.max_duration_s) if self.max_duration_s > 0.0 else sc
 
     @property

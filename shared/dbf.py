@@ -94,6 +94,28 @@ class DoubleBracketFlow:
         """A copy of the current switching parameters ``rho_i = H_ii`` (n,)."""
         return self._rho.copy()
 
+    def set_terms(self, N: np.ndarray, Omega: np.ndarray) -> None:
+        """Take ``N`` (symmetric) and ``Omega`` (skew), both (n, n), for the steps from now on: a flow whose
+        terms follow the world (the relay's, :mod:`services.controller.relay`). Not re-validated: the
+        caller builds them symmetric and skew."""
+        np.copyto(self._N, N)
+        np.copyto(self._Omega, Omega)
+        self._N_f, self._Omega_01 = self._N.tolist(), float(self._Omega[0, 1])
+
+    def drop(self, i: int) -> np.ndarray:
+        """Take controller ``i`` out of the blend: ``H`` (a rank-one projector ``v v'``) becomes the
+        projector on ``v`` with its entry ``i`` zeroed and renormalised, so ``rho_i = 0`` and the other
+        shares grow in proportion (a jump of the old ``rho_i``, which the caller keeps small). Returns
+        ``rho`` (the internal buffer)."""
+        H = self._H
+        j = int(np.argmax(np.diagonal(H)))
+        v = H[:, j] / math.sqrt(H[j, j])
+        v[i] = 0.0
+        v /= np.linalg.norm(v)
+        np.outer(v, v, out=H)
+        np.copyto(self._rho, np.diagonal(H))
+        return self._rho
+
     def _generator_into(self, H: np.ndarray) -> None:
         # X = [H, N] + Omega, written into self._X without temporaries beyond self._tmp
         np.matmul(H, self._N, out=self._X)

@@ -225,8 +225,15 @@ def _vec3(v: np.ndarray) -> tuple[float, float, float]:
 
 
 def true_rig_params(run: RunConfig) -> rig.RigParams:
-    """The true rig of run ``run`` (:data:`shared.rig.DEFAULT_PARAMS` perturbed by its drawn errors)."""
-    return true_params(rig.DEFAULT_PARAMS, model_error_of_run(run))
+    """The true rig of run ``run`` (its nominal rig, :func:`nominal_rig_params`, perturbed by its drawn
+    errors)."""
+    return true_params(nominal_rig_params(run), model_error_of_run(run))
+
+
+def nominal_rig_params(run: RunConfig) -> rig.RigParams:
+    """The nominal rig of run ``run``: :data:`shared.rig.DEFAULT_PARAMS` with the run's arms and layout
+    (:func:`shared.rig.nominal_params`): what the controller and the camera's calibration assume."""
+    return rig.nominal_params(run.arms, run.rig_layout)
 
 
 def encoder_offsets(run: RunConfig) -> tuple[tuple[float, ...], ...] | None:

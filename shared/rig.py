@@ -29,7 +29,7 @@ SAME prefixed names (``arm1/j1``, ``arm1/hand``, ...), so one name table serves 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from math import pi
 
 import mujoco
@@ -37,12 +37,13 @@ import numpy as np
 import numpy.typing as npt
 import scipy.optimize
 
-from shared.arms import ARMS, Arm
+from shared.arms import Arm, arms_of
 from shared.config import PHYSICS_STEP_S
 from shared.errors import ConfigError
 from shared.paper import G_MPS2, PendulumParams
 from shared.pendulum import SIGMA_PENDULUM
 from shared.puma560 import PUMA560, Puma560
+from shared.scenario import RELAY_STATION_SPACING_M
 
 N_ARM_JOINTS = 6
 
@@ -128,14 +129,64 @@ class RigParams:
     camera_pos_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     camera_rotvec_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     handle_offsets_m: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    n_arms: int = 2
+    """How many arms (2 to :data:`shared.arms.MAX_ARMS`); more than 2 only in the ``relay`` layout."""
+    layout: str = "facing"
+    """``facing``: the paper's two arms face each other across the base, both at ``y = 0``; ``relay``:
+    arm K's mount at ``y =`` :meth:`station_y_m` along the base's path (+y), odd arms on the -x side,
+    even arms on the +x side (neighbours on opposite sides), each at ``x = -/+ d``."""
+    station_spacing_m: float = RELAY_STATION_SPACING_M
+    """``relay``: the distance along y between neighbouring arms' mounts (m)."""
+
+    def __post_init__(self) -> None:
+        arms_of(self.n_arms)
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
+        if self.layout == "facing" and self.n_arms != 2:
+            raise ConfigError(f"the facing layout has 2 arms, got {self.n_arms}; more arms stand in the relay layout")
+        if not 0.05 <= self.station_spacing_m <= 1.0:
+            raise ConfigError(f"station_spacing_m must be in [0.05, 1] m, got {self.station_spacing_m}")
+
+    @property
+    def arms(self) -> tuple[Arm, ...]:
+        """The rig's arms, in row order."""
+        return arms_of(self.n_arms)
+
+    def station_y_m(self, arm: Arm) -> float:
+        """The y of arm ``arm``'s mount (m): 0 in the facing layout; in the relay layout the stations
+        ``station_spacing_m`` apart, centred on ``y = 0`` (under the overhead camera)."""
+        if self.layout == "facing":
+            return 0.0
+        return (int(arm) - 0.5 * (self.n_arms - 1)) * self.station_spacing_m
 
     def puma(self, arm: Arm) -> Puma560:
         """Arm ``arm``'s Puma 560 parameters (``arm`` unless ``puma_by_arm`` gives each its own)."""
         arm_prefix(arm)
-        return self.arm if self.puma_by_arm is None else self.puma_by_arm[arm]
+        if self.puma_by_arm is None or int(arm) >= len(self.puma_by_arm):
+            return self.arm
+        return self.puma_by_arm[arm]
+
+    def handle_error_m(self, arm: Arm) -> np.ndarray:
+        """Handle ``arm``'s grasp point error in the base frame (3,) m (zero for an arm beyond
+        ``handle_offsets_m``)."""
+        rows = self.handle_offsets_m
+        return np.asarray(rows[arm] if int(arm) < len(rows) else (0.0, 0.0, 0.0), dtype=float)
+
+
+LAYOUTS = ("facing", "relay")
+"""The arm layouts of :class:`RigParams`."""
 
 
 DEFAULT_PARAMS = RigParams()
+
+
+def nominal_params(n_arms: int = 2, layout: str = "facing") -> RigParams:
+    """The nominal rig (the drawings: no model error) with ``n_arms`` in ``layout``:
+    :data:`DEFAULT_PARAMS` for the paper's two facing arms."""
+    if n_arms == 2 and layout == "facing":
+        return DEFAULT_PARAMS
+    return replace(DEFAULT_PARAMS, n_arms=n_arms, layout=layout)
+
 
 # Hand frame when grasping handle K, in the arm's mount frame (x forward toward the base,
 # z up): hand z = forward, hand x = down, hand y = z cross x (= mount +y). With x down
@@ -178,12 +229,17 @@ def _rotvec_matrix(rotvec: npt.ArrayLike) -> np.ndarray:
     return R.reshape(3, 3)
 
 
+def side(arm: Arm) -> float:
+    """The side of the base arm ``arm`` stands on: -1 (-x: arms 1, 3) or +1 (+x: arms 2, 4)."""
+    arm_prefix(arm)
+    return -1.0 if int(arm) % 2 == 0 else 1.0
+
+
 def mount_pose(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """World pose ``(p_W_mount (3,), R_W_mount (3, 3))`` of arm ``arm``'s DH frame 0."""
-    arm_prefix(arm)
-    sign = -1.0 if arm is Arm.ARM1 else 1.0
-    p = np.array([sign * params.mount_offset_x_m, 0.0, params.shoulder_height_m])
-    R = _rot_z(0.0 if arm is Arm.ARM1 else pi)
+    sign = side(arm)
+    p = np.array([sign * params.mount_offset_x_m, params.station_y_m(arm), params.shoulder_height_m])
+    R = _rot_z(0.0 if sign < 0.0 else pi)
     return p, R
 
 
@@ -332,16 +388,15 @@ def _attach_arm(spec: mujoco.MjSpec, arm_spec: mujoco.MjSpec, arm: Arm, params: 
 def handle_pose_B(arm: Arm, params: RigParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
     """Pose ``(p_B_handle (3,), R_B_handle (3, 3))`` of handle ``arm`` in the base frame ``B``."""
     _, R_W_mount = mount_pose(arm, params)
-    sign = -1.0 if arm is Arm.ARM1 else 1.0
-    p_B = np.array([sign * params.handle_offset_m, 0.0, 0.0]) + params.handle_offsets_m[arm]
+    p_B = np.array([side(arm) * params.handle_offset_m, 0.0, 0.0]) + params.handle_error_m(arm)
     return p_B, R_W_mount @ _R_MOUNT_GRASP
 
 
 def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
-    """The full rig: floor, light, overhead camera, two arms, floating base and pendulum.
+    """The full rig: floor, light, overhead camera, the arms (``params.arms``), floating base and pendulum.
 
     Returns the spec (kept so callers can inspect or recompile) and the compiled model.
-    Welds ``grasp1``/``grasp2`` are inactive; their ``eq_data`` hold the nominal grasp
+    Welds ``grasp1``, ``grasp2``, ... are inactive; their ``eq_data`` hold the nominal grasp
     (hand site on its handle site), which the plant overwrites with the actual relative
     pose when it closes a grasp.
     """
@@ -362,7 +417,7 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
     )
 
     arm_spec = build_arm_spec(params) if params.puma_by_arm is None else None
-    for arm in ARMS:
+    for arm in params.arms:
         _attach_arm(spec, arm_spec or build_arm_spec(params, params.puma(arm)), arm, params)
 
     hx, hy, hz = params.base_half_size_m
@@ -377,9 +432,12 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
         pend.M_kg / 3.0 * np.array([hy**2 + hz**2, hx**2 + hz**2, hx**2 + hy**2]),
     )
     _visual(base.add_geom(name="base", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, hz]), (0.9, 0.8, 0.2, 1))
-    for arm in ARMS:
+    for arm in params.arms:
         p_B, R_B = handle_pose_B(arm, params)
         sign = np.sign(p_B[0])
+        if int(arm) >= 2:  # the relay's arms 3 and 4 hold the handles of arms 1 and 2: no new geom
+            base.add_site(name=handle_name(arm), pos=p_B, quat=_rot_quat(R_B), size=[0.006, 0, 0])
+            continue
         _visual(
             base.add_geom(
                 name=f"handle{arm.number}",
@@ -415,7 +473,7 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
     )
     pendulum.add_site(name="tip", pos=[0, 0, 2 * pend.l_m], size=[0.005, 0, 0])
 
-    for arm in ARMS:
+    for arm in params.arms:
         p_B, R_B = handle_pose_B(arm, params)
         # Nominal relative pose: hand frame == handle frame, so base-in-hand = inverse(handle-in-base).
         eq = spec.add_equality(
@@ -430,7 +488,7 @@ def build_rig(params: RigParams = DEFAULT_PARAMS) -> tuple[mujoco.MjSpec, mujoco
         )
         eq.data[0:3] = p_B  # anchor (weld point) in the base frame: the handle's grasp point
     model = spec.compile()
-    for arm in ARMS:
+    for arm in params.arms:
         p_B, R_B = handle_pose_B(arm, params)
         # Nominal grasp: hand frame == handle frame, so the anchor sits at the hand origin.
         set_weld_relpose(model, grasp_name(arm), p_B, np.zeros(3), _rot_quat(R_B.T))
@@ -555,10 +613,12 @@ def initial_state(
     p_W_base_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
     theta_rad: tuple[float, float] = (0.0, 0.0),
 ) -> np.ndarray:
-    """Initial ``qpos`` (nq,) of the rig: arm 1's hand on handle 1, arm 2 retracted, pendulum upright.
+    """Initial ``qpos`` (nq,) of the rig: arm 1's hand on handle 1, the others retracted, pendulum upright.
 
     Base at ``(0, 0, base_height_m) + p_W_base_offset_m`` with identity orientation; arm 2's
-    hand on the handle-2 orientation but ``home_retract_m`` back along its approach axis.
+    hand on the handle-2 orientation but ``home_retract_m`` back along its approach axis. In the
+    relay layout every arm but the first parks so in front of its own station (the base's
+    nominal pose moved to the arm's station ``y``), where the base will pass.
     Both arms elbow up with the wrist bent (|q5| well away from 0). ``theta_rad`` tilts the
     pendulum (``pend_x``, ``pend_y``) as an initial disturbance.
     """
@@ -573,10 +633,13 @@ def initial_state(
     qpos[model.jnt_qposadr[model.joint("pend_x").id]] = theta_rad[0]
     qpos[model.jnt_qposadr[model.joint("pend_y").id]] = theta_rad[1]
     data.qpos[:] = qpos
-    for arm in ARMS:
+    for arm in params.arms:
         p_W, R_W = nominal_handle_pose_W(arm, params)
-        p_W = p_W + offset
-        if arm is Arm.ARM2:
+        if arm is Arm.ARM1 or params.layout == "facing":
+            p_W = p_W + offset
+        else:
+            p_W = p_W + np.array([offset[0], params.station_y_m(arm), offset[2]])
+        if arm is not Arm.ARM1:
             p_W = p_W - params.home_retract_m * R_W[:, 2]
         q = solve_arm_ik(model, data, arm, p_W, R_W, _Q_GUESS_RAD)
         qpos[arm_qpos_adr(model, arm)] = q

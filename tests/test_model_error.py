@@ -12,6 +12,7 @@ import pytest
 from services.plant.plant import plant_from_run
 from services.vision.camera import camera_config
 from shared import model_error, rig
+from shared.arms import ARMS
 from shared.config import RunConfig
 from shared.errors import ConfigError
 
@@ -63,7 +64,7 @@ def test_the_plant_is_the_true_rig_and_reports_through_offset_encoders():
     plant, states = plant_from_run(run)
     nominal, _ = plant_from_run(RunConfig(seed=2))
     m, m0 = plant.model, nominal.model
-    for k, arm in enumerate(rig.ARMS):
+    for k, arm in enumerate(ARMS):
         body = m.body(f"{arm.key}/link2").id
         assert m.body_mass[body] == pytest.approx(m0.body_mass[body] * (1.0 + err.link_mass_rel[k, 1]), rel=1e-12)
     pend = m.body("pendulum").id
@@ -71,7 +72,7 @@ def test_the_plant_is_the_true_rig_and_reports_through_offset_encoders():
     cam = m.camera("overhead").id
     np.testing.assert_allclose(m.cam_pos[cam] - m0.cam_pos[cam], err.camera_pos_m, atol=1e-12)
     # the encoders read the true angles plus their zero errors, within one quantum
-    q_true = np.array([plant.data.qpos[rig.arm_qpos_adr(m, arm)] for arm in rig.ARMS])
+    q_true = np.array([plant.data.qpos[rig.arm_qpos_adr(m, arm)] for arm in ARMS])
     q_read = np.array([s.q for s in states])
     quantum = plant.config.resolution_rad()
     assert np.all(np.abs(q_read - (q_true + err.encoder_offset_rad)) <= 0.5 * quantum + 1e-15)
@@ -158,7 +159,7 @@ def test_the_true_rig_adds_each_drawn_error_with_its_sign():
 
     nominal_lengths = np.array([0.4318, 0.0203, 0.15005, 0.4318])
     assert np.abs(err.link_length_m).min() > 1e-4
-    for k, arm in enumerate(rig.ARMS):
+    for k, arm in enumerate(ARMS):
         dh = true.puma(arm).dh
         got = np.array([dh.a_m[1], dh.a_m[2], dh.d_m[2], dh.d_m[3]])
         np.testing.assert_allclose(got, nominal_lengths + err.link_length_m[k], rtol=0.0, atol=1e-15)

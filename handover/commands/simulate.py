@@ -3,7 +3,9 @@
 Prints the summary of :func:`handover.sim.run` plus ``wall_s`` (wall time of the control loop,
 model building excluded) and ``realtime_factor`` (sim seconds per wall second of that loop);
 ``--out DIR`` writes run.npz, summary.json and run.mcap, which carries the run configuration
-(:func:`handover.tools.mcap.reader.read_run_config`, for ``handover report``);
+(:func:`handover.tools.mcap.reader.read_run_config`, for ``handover report``); the relay
+(``--scenario relay``, :mod:`handover.relay`) writes run.npz, summary.json, run_config.json and
+relay.png (every share against the base's position);
 progress lines (one per phase change, :mod:`handover.progress`) go to stderr unless ``--quiet``.
 """
 
@@ -39,6 +41,9 @@ def run(args: argparse.Namespace) -> int:
         level=logging.WARNING if args.json or args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr
     )
     progress = Progress("handover simulate", enabled=not args.quiet)
+    relay = config.run.scenario == "relay"
+    if relay:
+        from handover.relay import run_relay as run_sim
     result = run_sim(config, progress.phase if progress.enabled else None)
     wall_s = result.loop_wall_s
     summary = {
@@ -46,7 +51,11 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": round(wall_s, 3),
         "realtime_factor": round(result.summary["duration_s"] / wall_s, 3) if wall_s > 0 else None,
     }
-    if args.out is not None:
+    if args.out is not None and relay:
+        from handover.relay import write_relay
+
+        write_relay(args.out, result.arrays, summary, config.run)
+    elif args.out is not None:
         write_run(args.out, result.arrays, summary, config.run)
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))
     return 0 if summary["completed"] else 1

@@ -9,8 +9,8 @@ import numpy as np
 from services.controller.arm_model import ArmModel
 from services.controller.controller import Controller, ControllerConfig, RigGeometry
 from services.controller.estimator import buffer_len_covering
+from services.controller.relay import Reach, RelayController
 from shared import paper, rig
-from shared.arms import ARMS
 from shared.config import RunConfig
 from shared.processes import PRIMARY_CONTROLLER
 from shared.scenario import Scenario
@@ -50,7 +50,7 @@ def controller_config(
 def rig_geometry(params: rig.RigParams) -> RigGeometry:
     """The geometry and inertia the controller assumes: nominal values of the rig's design."""
     pend = params.pendulum
-    p_B, R_B = zip(*(rig.handle_pose_B(arm, params) for arm in ARMS))
+    p_B, R_B = zip(*(rig.handle_pose_B(arm, params) for arm in params.arms))
     hx, hy, hz = params.base_half_size_m
     I_base = pend.M_kg / 3.0 * np.diag([hy**2 + hz**2, hx**2 + hz**2, hx**2 + hy**2])
     d_com = params.pivot_height_m + pend.l_m  # pendulum COM above the base point
@@ -68,17 +68,31 @@ def rig_geometry(params: rig.RigParams) -> RigGeometry:
     )
 
 
-def build_arm_models(params: rig.RigParams) -> tuple[ArmModel, ArmModel]:
-    """The controller's own models of the arms, in row order (:data:`~shared.arms.ARMS`): each arm
-    alone on its mount."""
-    arm1, arm2 = (ArmModel(rig.build_single_arm_model(arm, params), rig.hand_name(arm)) for arm in ARMS)
-    return arm1, arm2
+def build_arm_models(params: rig.RigParams) -> tuple[ArmModel, ...]:
+    """The controller's own models of the arms, in row order (``params.arms``): each arm alone on its
+    mount."""
+    return tuple(ArmModel(rig.build_single_arm_model(arm, params), rig.hand_name(arm)) for arm in params.arms)
+
+
+def reach_of(params: rig.RigParams) -> Reach:
+    """Each arm's reach (:class:`~services.controller.relay.Reach`): its shoulder (DH frame 0; the Puma
+    560's ``d1`` is 0) and the farthest its wrist centre gets from it, ``hypot(d3, a2 + hypot(a3, d4))``."""
+    radius = []
+    for arm in params.arms:
+        dh = params.puma(arm).dh
+        radius.append(float(np.hypot(dh.d_m[2], dh.a_m[1] + np.hypot(dh.a_m[2], dh.d_m[3]))))
+    shoulders = np.array([rig.mount_pose(arm, params)[0] for arm in params.arms])
+    return Reach(shoulders, np.array(radius), params.tool_length_m)
 
 
 def build_controller(
     params: rig.RigParams, scenario: Scenario, config: ControllerConfig, home_q: np.ndarray
 ) -> Controller:
-    """The controller with its own arm models; ``home_q`` (2, 6) are the arms' park configurations.
-    ``params``: the NOMINAL rig (:data:`shared.rig.DEFAULT_PARAMS`) in every runner; a run's model error
-    is the plant's and the camera scene's alone (:mod:`shared.model_error`)."""
-    return Controller(build_arm_models(params), rig_geometry(params), scenario, home_q, config)
+    """The controller with its own arm models; ``home_q`` (n, 6) are the arms' park configurations.
+    ``params``: the NOMINAL rig (:func:`shared.rig.nominal_params` of the run) in every runner; a run's
+    model error is the plant's and the camera scene's alone (:mod:`shared.model_error`). The relay
+    layout gets the :class:`~services.controller.relay.RelayController`."""
+    arms, geometry = build_arm_models(params), rig_geometry(params)
+    if params.layout == "relay":
+        return RelayController(arms, geometry, scenario, home_q, config, reach_of(params))
+    return Controller(arms, geometry, scenario, home_q, config)

@@ -153,12 +153,12 @@ class RigGeometry:
 
 @dataclass
 class ControllerInputs:
-    """One tick's inputs. ``q``, ``qd``: (2, 6) encoder readings (rad, rad/s) of arms 1 and 2."""
+    """One tick's inputs. ``q``, ``qd``: (n, 6) encoder readings (rad, rad/s) of arms 1, 2, ..."""
 
     t_s: float
     q: np.ndarray
     qd: np.ndarray
-    grip_closed: tuple[bool, bool]
+    grip_closed: tuple[bool, ...]
     tip_t_capture_s: float | None = None
     """Capture time of a tip estimate that arrived since the last tick (None: none arrived)."""
     p_W_tip_xy: np.ndarray | None = None
@@ -330,7 +330,7 @@ class Controller:
 
     def __init__(
         self,
-        arms: tuple[ArmModel, ArmModel],
+        arms: tuple[ArmModel, ...],
         geometry: RigGeometry,
         scenario: Scenario,
         home_q: np.ndarray,
@@ -352,13 +352,14 @@ class Controller:
         )
         self._m_total = geometry.base_mass_kg + geometry.pendulum_mass_kg
         self._I_B_base = np.asarray(geometry.I_B_base, dtype=float).tolist()  # rows, for float arithmetic
-        self.tau = np.zeros((2, 6))
-        self.qdd_cmd = np.zeros((2, 6))
-        self.rho = np.array([1.0, 0.0])
-        self.f_W_hand = np.zeros((2, 3))
+        n = self._n = len(arms)
+        self.tau = np.zeros((n, 6))
+        self.qdd_cmd = np.zeros((n, 6))
+        self.rho = np.eye(n)[0]
+        self.f_W_hand = np.zeros((n, 3))
         self.p_W_base = np.zeros(3)
         self.R_W_base = np.eye(3)
-        self._holding = [True, False]
+        self._holding = [True] + [False] * (n - 1)
         self.phase = STABILISE_1
         self.phase_times: dict[str, float] = {}
         self._t_phase = 0.0
@@ -378,13 +379,13 @@ class Controller:
         self._p_B_hand2 = np.zeros(3)
         self._t_rel = 0.0
         self._dwell = 0.0
-        self._p_start = np.zeros((2, 3))
-        self._R_start = np.zeros((2, 3, 3))
+        self._p_start = np.zeros((n, 3))
+        self._R_start = np.zeros((n, 3, 3))
         self.tip_seen = False
         self._resume_tip: tuple[float, np.ndarray] | None = None  # set by resume()
         self._t_resumed: float | None = None  # time of the resume whose force ramp is running
         self._qd_alpha = float(np.exp(-config.period_s / config.qd_filter_s)) if config.qd_filter_s > 0.0 else 0.0
-        self._qd_f = np.zeros((2, 6))
+        self._qd_f = np.zeros((n, 6))
         # Per-tick work on Python floats and preallocated buffers (numpy's per-call overhead is most
         # of the cost of a 3-vector operation): the constants as floats, once.
         self._A_row_f = self._A_row.tolist()
@@ -393,7 +394,7 @@ class Controller:
         self._R_B_handle_T = [np.ascontiguousarray(R.T) for R in R_B_handle]
         self._R_W_base_nominal = np.ascontiguousarray(geometry.R_W_base_nominal, dtype=float)
         self._p_B_handle_f = np.asarray(geometry.p_B_handle, dtype=float).tolist()
-        self._R_arm = np.zeros((2, 3, 3))  # each hand's own base orientation (the blend, the reliable baseline)
+        self._R_arm = np.zeros((n, 3, 3))  # each hand's own base orientation (the blend, the reliable baseline)
         self._blend = RotationBlend()
         p_nom = np.asarray(geometry.p_W_base_nominal, dtype=float).tolist()
         # Scenario.reference in floats: (p_nominal + offset) + v t, the same operations in the same order
@@ -455,13 +456,18 @@ class Controller:
         if w0 + w1 <= 0.0:
             w0, w1 = 1.0 if hold_0 else 0.0, 1.0 if hold_1 else 0.0
         w_sum = w0 + w1
-        w0, w1 = w0 / w_sum, w1 / w_sum
+        self._set_base_estimate(0, 1, w0 / w_sum, w1 / w_sum)
+
+    def _set_base_estimate(self, i: int, j: int, w0: float, w1: float) -> None:
+        """The base estimate (:meth:`_estimate_base`'s floats and arrays) from hands ``i`` and ``j`` with
+        the normalised weights ``w0``, ``w1`` (sum 1): one hand's as it is when the other's weight is 0,
+        else the weighted blend (the orientation projected back onto SO(3))."""
         if w1 == 0.0 or w0 == 0.0:  # one hand: its estimate as it is
-            p, _, v, om = self._base_from_arm(0 if w1 == 0.0 else 1, self.R_W_base)
+            p, _, v, om = self._base_from_arm(i if w1 == 0.0 else j, self.R_W_base)
         else:
             (p0, R0, v0, om0), (p1, R1, v1, om1) = (
-                self._base_from_arm(0, self._R_arm[0]),
-                self._base_from_arm(1, self._R_arm[1]),
+                self._base_from_arm(i, self._R_arm[i]),
+                self._base_from_arm(j, self._R_arm[j]),
             )
             p = [w0 * p0[0] + w1 * p1[0], w0 * p0[1] + w1 * p1[1], w0 * p0[2] + w1 * p1[2]]
             v = [w0 * v0[0] + w1 * v1[0], w0 * v0[1] + w1 * v1[1], w0 * v0[2] + w1 * v1[2]]
@@ -546,7 +552,7 @@ class Controller:
         # the hand-to-base pose the weld will lock (the plant closes where the hand is)
         self._p_B_hand2 = self.R_W_base.T @ (self.arms[1].p_W_hand - self.p_W_base)
 
-    def follow_grips(self, grip_closed: tuple[bool, bool]) -> None:
+    def follow_grips(self, grip_closed: tuple[bool, ...]) -> None:
         """Take a grip change this controller did not request as its own, for a controller whose grip
         requests the plant does not execute (a shadow beside the leader, which alone grips): arm 2
         closed while it still approaches or tracks -> its grasp is taken as requested at the last tick
@@ -620,7 +626,7 @@ class Controller:
         the stabilising force back in over ``resume_ramp_s``."""
         self._resume_tip = (t_capture_s, np.array(p_W_tip_xy, dtype=float))
 
-    def grip_fault(self, grip_closed: tuple[bool, bool]) -> str:
+    def grip_fault(self, grip_closed: tuple[bool, ...]) -> str:
         """The fault of a grip change this controller did not ask for, on the plant's grip status
         ``grip_closed`` (:func:`~services.controller.guard.unexpected_grip`; "" when none): the hands it
         holds with must be closed and the others open, except arm 2 while its grasp is requested
@@ -719,10 +725,8 @@ class Controller:
         else:
             base = None
             shares = self.rho.tolist()
-            for i in range(2):
-                # From the grip request on, arm 2 moves with the base (share 0), so that the weld's
-                # closing finds it already doing what a holding arm does.
-                if self._holding[i] or (i == 1 and self.phase == GRIP_2):
+            for i in range(self._n):
+                if self._moves_with_base(i):
                     if base is None:  # the same base wrench for every hand on it
                         base = self._base_wrench(xf, u, pb, self.R_W_base, vb, self._wb, p_ref[2])
                     self._hold_torque(i, shares[i], base, pb, self.R_W_base, vb, self._wb)
@@ -740,6 +744,22 @@ class Controller:
             p_W_base_hat=self.p_W_base,
             qdd_cmd=self.qdd_cmd,
         )
+
+    def _moves_with_base(self, i: int) -> bool:
+        """Whether hand ``i`` is driven as a hand on the base this tick (eq. 12 with its share): a holding
+        hand, and from the grip request on arm 2 (share 0), so that the weld's closing finds it already
+        doing what a holding arm does."""
+        return self._holding[i] or (i == 1 and self.phase == GRIP_2)
+
+    def _closing_lock(self, i: int) -> tuple[np.ndarray, float] | None:
+        """For a hand whose grasp closes: the hand's point in the base frame the weld locks (3,) and the
+        closing PD's weight (1 while the fingers close, fading to 0 over the settling); None for any
+        other hand. Here arm 2 in :data:`GRIP_2` and :data:`SWITCH`."""
+        if i != 1 or self.phase not in (GRIP_2, SWITCH):
+            return None
+        if self.phase == SWITCH:
+            return self._p_B_hand2, 1.0 - min(1.0, (self._t_rel - self._t_phase) / self.cfg.settle_after_grip_s)
+        return self._p_B_hand2, 1.0
 
     def _periods_elapsed(self, t: float) -> int:
         """Control periods from the last computed tick to ``t`` (s): ``round(dt / period_s)``, >= 1."""
@@ -811,14 +831,13 @@ class Controller:
             a2 + (al0 * r1 - al1 * r0) + (w0 * c1 - w1 * c0),
         ]
         F_i = [f0, f1, f2]
-        if i == 1 and self.phase in (GRIP_2, SWITCH):
-            # While the fingers close, hold arm 2's hand still relative to the base at the pose the
+        lock = self._closing_lock(i)
+        if lock is not None:
+            # While the fingers close, hold the hand still relative to the base at the pose the
             # weld locks: it damps the small hand-to-base velocity left from tracking, so the
             # stiffening weld has nothing to squeeze out. Fades out over the settling time.
-            fade = (
-                1.0 - min(1.0, (self._t_rel - self._t_phase) / cfg.settle_after_grip_s) if self.phase == SWITCH else 1.0
-            )
-            b0, b1, b2 = self._p_B_hand2.tolist()
+            p_B_lock, fade = lock
+            b0, b1, b2 = p_B_lock.tolist()
             r_lock = [R_k[0] * b0 + R_k[1] * b1 + R_k[2] * b2 for R_k in R_base.tolist()]
             w_x_r_lock = cross3(w_b, r_lock)
             v_hand = arm.V_W_hand[:3].tolist()
@@ -832,10 +851,18 @@ class Controller:
     def _free_arm_torque(self, i: int, t: float) -> None:
         """Computed-torque motion control (eq. 12 without a wrench) of a hand that holds nothing:
         fills ``tau[i]`` and ``qdd_cmd[i]``."""
-        cfg, arm = self.cfg, self.arms[i]
         if self._t0 is None:
             raise RuntimeError("a hand is moved only after the first tick set t0")
-        tp = t - (self._t_phase - self._t_origin)
+        target = self._free_target(i, t - (self._t_phase - self._t_origin))
+        if target is None:
+            self._park_torque(i)
+        else:
+            self._task_torque(i, *target)
+
+    def _free_target(self, i: int, tp: float) -> tuple[list, np.ndarray, list] | None:
+        """Hand ``i``'s task-space target ``(p (3 floats), R (3, 3), v (3 floats))`` ``tp`` s into the
+        phase, None when it parks (:meth:`_park_torque`): arm 2's approach and tracking, arm 1's retreat."""
+        cfg = self.cfg
         v_t = [0.0, 0.0, 0.0]
         if i == 1 and self.phase == APPROACH_2:
             p_pre, R_t, v_pre = self._handle_target(1, cfg.standoff_m)
@@ -854,14 +881,20 @@ class Controller:
             d = s * cfg.retreat_m
             p_t = [p0 - d * z0, p1 - d * z1, p2 - d * z2]
         else:
-            # parked: joint-space PD to the home configuration (floats: 6 values)
-            kp, kd = cfg.free_kp_lin * 0.25, cfg.free_kd_lin * 0.5
-            qdd = [
-                kp * (h - q) - kd * qd for h, q, qd in zip(self._home_q_f[i], arm._qpos.tolist(), arm._qvel.tolist())
-            ]
-            self._qdd_rows[i][:] = qdd
-            arm.joint_space_torque(qdd, out=self._tau_rows[i])
-            return
+            return None
+        return p_t, R_t, v_t
+
+    def _park_torque(self, i: int) -> None:
+        """Joint-space PD of hand ``i``'s arm to its home configuration (floats: 6 values)."""
+        cfg, arm = self.cfg, self.arms[i]
+        kp, kd = cfg.free_kp_lin * 0.25, cfg.free_kd_lin * 0.5
+        qdd = [kp * (h - q) - kd * qd for h, q, qd in zip(self._home_q_f[i], arm._qpos.tolist(), arm._qvel.tolist())]
+        self._qdd_rows[i][:] = qdd
+        arm.joint_space_torque(qdd, out=self._tau_rows[i])
+
+    def _task_torque(self, i: int, p_t: list, R_t: np.ndarray, v_t: list) -> None:
+        """Computed-torque task-space PD of hand ``i`` to the pose ``p_t``, ``R_t`` moving at ``v_t``."""
+        cfg, arm = self.cfg, self.arms[i]
         (h0, h1, h2), (V0, V1, V2, V3, V4, V5) = arm.p_W_hand.tolist(), arm.V_W_hand.tolist()
         e0, e1, e2 = self._rotation_error(R_t, arm.R_W_hand)
         kp, kd, kp_r, kd_r = cfg.free_kp_lin, cfg.free_kd_lin, cfg.free_kp_rot, cfg.free_kd_rot

@@ -26,7 +26,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from shared.arms import ARMS
+from shared.arms import ARMS, arms_of
 from shared.config import RunConfig
 from shared.messages import GripStatus, JointState, TipEstimate
 
@@ -90,7 +90,7 @@ def counts_for_resume(capture_age_s: float) -> bool:
     return capture_age_s <= RESUME_CAPTURE_AGE_MAX_S
 
 
-def unexpected_grip(closed: tuple[bool, bool], holding: tuple[bool, bool], pending: tuple[bool, bool]) -> str:
+def unexpected_grip(closed: tuple[bool, ...], holding: tuple[bool, ...], pending: tuple[bool, ...]) -> str:
     """The fault of a grip the controller did not ask for ("" when every grip is as expected).
 
     ``closed``: the plant's newest GripStatus per arm; ``holding``: the arms the controller holds the
@@ -98,7 +98,7 @@ def unexpected_grip(closed: tuple[bool, bool], holding: tuple[bool, bool], pendi
     pending request must be closed exactly when it is held: held and open is a release nobody asked
     for, free and closed a grasp nobody asked for. Arm 1 is judged first (it holds at the start).
     """
-    for arm in ARMS:
+    for arm in arms_of(len(closed)):
         if pending[arm] or closed[arm] == holding[arm]:
             continue
         if holding[arm]:

@@ -116,7 +116,7 @@ class SupervisedController:
         t_s: float,
         joint_age_s: float,
         tips: DueTips,
-        grip_closed: tuple[bool, bool],
+        grip_closed: tuple[bool, ...],
         plant_running: bool = True,
         restarted: str = "",
         lead: bool = True,
@@ -181,7 +181,7 @@ class SupervisedController:
             raise RuntimeError("SupervisedController: no period computed yet")
         return self.out
 
-    def _step(self, t_s: float, q: np.ndarray, qd: np.ndarray, grip_closed: tuple[bool, bool]) -> None:
+    def _step(self, t_s: float, q: np.ndarray, qd: np.ndarray, grip_closed: tuple[bool, ...]) -> None:
         """The controller step on the newest found tip estimate not used yet; the status phase
         becomes ``done`` with the first ``done`` output."""
         tip_t, tip_xy = self._tip if self._tip is not None else (None, None)
@@ -198,7 +198,7 @@ class SupervisedController:
         tips: DueTips,
         q: np.ndarray,
         qd: np.ndarray,
-        grip_closed: tuple[bool, bool],
+        grip_closed: tuple[bool, ...],
         plant_running: bool = True,
         restarted: str = "",
         compute: bool = True,

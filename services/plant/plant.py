@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from shared import model_error, rig
-from shared.arms import ARMS, Arm
+from shared.arms import ARMS, Arm, arms_of
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError, SimulationDiverged
 
@@ -58,7 +58,7 @@ class PlantConfig:
     computes it) or
     ``"true_noisy"`` (simulator velocity plus white noise of ``velocity_noise_std_radps``).
     ``initial_grip``: which arms hold the base after :meth:`Plant.reset`.
-    ``encoder_offset_rad``: each encoder's zero error (2, 6) rad (model error,
+    ``encoder_offset_rad``: each encoder's zero error (n, 6) rad (model error,
     :mod:`shared.model_error`): the reported angles are those of ``q_true + offset``; None: none.
     """
 
@@ -89,8 +89,9 @@ class PlantConfig:
     encoder_offset_rad: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self) -> None:
-        if self.encoder_offset_rad is not None and np.shape(self.encoder_offset_rad) != (2, rig.N_ARM_JOINTS):
-            raise ConfigError(f"encoder_offset_rad must be (2, 6) angles, got {self.encoder_offset_rad!r}")
+        n = self.rig_params.n_arms
+        if self.encoder_offset_rad is not None and np.shape(self.encoder_offset_rad) != (n, rig.N_ARM_JOINTS):
+            raise ConfigError(f"encoder_offset_rad must be ({n}, 6) angles, got {self.encoder_offset_rad!r}")
         if self.velocity_mode not in VELOCITY_MODES:
             raise ConfigError(f"velocity_mode must be one of {VELOCITY_MODES}, got {self.velocity_mode!r}")
         if self.encoder_resolution_rad is not None:
@@ -107,8 +108,8 @@ class PlantConfig:
             raise ConfigError("grip_close_time_s must be >= 0 and grip_soft_timeconst_s > 0")
         if not (self.grip_tolerance_m > 0.0 and self.grip_tolerance_rad > 0.0):
             raise ConfigError("grip tolerances must be positive")
-        if len(self.initial_grip) != 2:
-            raise ConfigError(f"initial_grip must be two booleans, got {self.initial_grip!r}")
+        if not 1 <= len(self.initial_grip) <= n:
+            raise ConfigError(f"initial_grip must be 1 to {n} booleans (the rest open), got {self.initial_grip!r}")
 
     def resolution_rad(self) -> np.ndarray:
         """The encoder quantum in use (6,), rad."""
@@ -170,6 +171,11 @@ def _frozen(cls: type[_T], fields: dict[str, Any]) -> _T:
     return obj
 
 
+def _model_arms(model: mujoco.MjModel) -> tuple[Arm, ...]:
+    """The arms of rig model ``model`` (six motors each)."""
+    return arms_of(model.nu // rig.N_ARM_JOINTS)
+
+
 def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: Arm) -> tuple[np.ndarray, np.ndarray]:
     """Force (3,) N and torque (3,) N m, world frame, that weld ``graspK`` exerts on the base.
 
@@ -198,13 +204,15 @@ class WeldWrenches:
         if mujoco.mj_isSparse(model):
             raise ConfigError("WeldWrenches reads a dense efc_J; the model uses a sparse constraint Jacobian")
         self._nv = model.nv
-        self._eq = np.array([[model.equality(rig.grasp_name(arm)).id] for arm in ARMS])  # (2, 1)
+        arms = _model_arms(model)
+        self._n = len(arms)
+        self._eq = np.array([[model.equality(rig.grasp_name(arm)).id] for arm in arms])  # (n, 1)
         b = int(model.jnt_dofadr[model.joint("base").id])
         self._cols = slice(b, b + 6)
         self._base = model.body("base").id
         self._masks: dict[tuple[int, int], np.ndarray] | None = {} if model.neq == 2 else None
         """The row weights (2, ne) by ``(ne, efc_id[0])``, which fixes them when the two welds are the
-        model's only equalities (the rig's); None: computed from ``efc_id`` every call."""
+        model's only equalities (the two-arm rig's); None: computed from ``efc_id`` every call."""
         self._data: mujoco.MjData | None = None
         self._R_T = np.eye(3)
         """The base's rotation matrix, transposed, as a view of ``self._data.xmat`` (the last data computed on)."""
@@ -212,7 +220,7 @@ class WeldWrenches:
     def compute(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         ne = data.ne
         if ne == 0:
-            return np.zeros((2, 3)), np.zeros((2, 3))
+            return np.zeros((self._n, 3)), np.zeros((self._n, 3))
         ids = data.efc_id
         masks = self._masks
         if masks is None:
@@ -222,8 +230,8 @@ class WeldWrenches:
             mask = masks.get(key)
             if mask is None:
                 mask = masks[key] = (ids[:ne] == self._eq).astype(float)
-        weights = mask * data.efc_force[:ne]  # (2, ne)
-        qfrc = weights @ data.efc_J[: ne * self._nv].reshape(ne, self._nv)[:, self._cols]  # (2, 6)
+        weights = mask * data.efc_force[:ne]  # (n, ne)
+        qfrc = weights @ data.efc_J[: ne * self._nv].reshape(ne, self._nv)[:, self._cols]  # (n, 6)
         if data is not self._data:
             self._data, self._R_T = data, data.xmat[self._base].reshape(3, 3).T  # a view: xmat is updated in place
         return qfrc[:, :3], qfrc[:, 3:] @ self._R_T
@@ -269,13 +277,16 @@ class Plant:
         self._qpos0 = rig.initial_state(
             config.rig_params, self._model, config.p_W_base_offset_m, config.initial_theta_rad
         )
-        self._qadr = [rig.arm_qpos_adr(self._model, arm) for arm in ARMS]
-        self._dadr = [rig.arm_dof_adr(self._model, arm) for arm in ARMS]
-        self._act = [np.array([self._model.actuator(n).id for n in rig.actuator_names(arm)]) for arm in ARMS]
+        self.arms = config.rig_params.arms
+        """The rig's arms, in row order (the paper's two, or the relay's)."""
+        arms = self.arms
+        self._qadr = [rig.arm_qpos_adr(self._model, arm) for arm in arms]
+        self._dadr = [rig.arm_dof_adr(self._model, arm) for arm in arms]
+        self._act = [np.array([self._model.actuator(n).id for n in rig.actuator_names(arm)]) for arm in arms]
         self._tau_max = [self._model.actuator_ctrlrange[ids, 1].copy() for ids in self._act]
-        self._eq = [self._model.equality(rig.grasp_name(arm)).id for arm in ARMS]
+        self._eq = [self._model.equality(rig.grasp_name(arm)).id for arm in arms]
         self._solref_tc = float(self._model.eq_solref[self._eq[0], 0])
-        self._closing_left_s = np.zeros(2)  # remaining closing time of each hand
+        self._closing_left_s = np.zeros(len(arms))  # remaining closing time of each hand
         self._res = config.resolution_rad()
         offset = config.encoder_offset_rad
         self._encoder_offset = None if offset is None else np.array(offset, dtype=float)
@@ -307,10 +318,10 @@ class Plant:
 
     @property
     def tau_applied(self) -> np.ndarray:
-        """Torques (2, 6) N m applied during the last step, after clamping (a new array)."""
+        """Torques (n, 6) N m applied during the last step, after clamping (a new array)."""
         return np.clip(self._fast.ctrl, self._fast.tau_min, self._fast.tau_max)
 
-    def reset(self, seed: int | None = None) -> tuple[EncoderReading, EncoderReading]:
+    def reset(self, seed: int | None = None) -> tuple[EncoderReading, ...]:
         """Back to :func:`shared.rig.initial_state`, welds per ``initial_grip``; returns the readings."""
         m, d = self._model, self._data
         mujoco.mj_resetData(m, d)
@@ -321,7 +332,7 @@ class Plant:
         m.eq_solref[self._eq, 0] = self._solref_tc
         mujoco.mj_forward(m, d)
         self._rng = np.random.default_rng(self._config.seed if seed is None else seed)
-        for arm, close in zip(ARMS, self._config.initial_grip):
+        for arm, close in zip(self.arms, self._config.initial_grip):
             if close:
                 result = self.grip(arm, True)
                 if not result.accepted:
@@ -333,19 +344,23 @@ class Plant:
         self._history.clear()
         self._history.append((float(d.time), q0))
         self.last_q = q0
-        """Both arms' newest reading (2, 6), read-only, rad (rows: arm 1, arm 2; the readings' ``q`` are its rows)."""
-        self.last_qd = np.zeros((2, rig.N_ARM_JOINTS))
-        """Their velocities (2, 6), rad/s."""
+        """Every arm's newest reading (n, 6), read-only, rad (rows: arm 1, arm 2, ...; the readings' ``q``
+        are its rows)."""
+        self.last_qd = np.zeros((len(self.arms), rig.N_ARM_JOINTS))
+        """Their velocities (n, 6), rad/s."""
         self.last_qd.setflags(write=False)
-        r1, r2 = (
-            EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS))) for k in range(2)
+        return tuple(
+            EncoderReading(float(d.time), _readonly(q0[k]), _readonly(np.zeros(rig.N_ARM_JOINTS)))
+            for k in range(len(self.arms))
         )
-        return r1, r2
 
-    def step(
-        self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float
-    ) -> tuple[EncoderReading, EncoderReading]:
-        """Apply joint torques (6,), (6,) N m for ``duration_s`` s (a whole number of physics steps).
+    def step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, duration_s: float) -> tuple[EncoderReading, ...]:
+        """:meth:`step_arms` of the two-arm rig: ``tau_arm1``, ``tau_arm2`` (6,) N m each."""
+        return self.step_arms((tau_arm1, tau_arm2), duration_s)
+
+    def step_arms(self, taus: Sequence[np.ndarray] | np.ndarray, duration_s: float) -> tuple[EncoderReading, ...]:
+        """Apply each arm's joint torques (6,) N m (``taus``, one per arm in row order) for ``duration_s``
+        s (a whole number of physics steps).
 
         Torques are clamped to the motors' ``ctrlrange`` (Puma 560 peak torques) and held
         constant (zero-order hold). Returns each arm's encoder reading at the end.
@@ -356,7 +371,9 @@ class Plant:
         """
         m, d, ix = self._model, self._data, self._fast
         tau = ix.tau_in
-        for k, t in enumerate((tau_arm1, tau_arm2)):
+        if len(taus) != len(tau):
+            raise ConfigError(f"the rig has {len(tau)} arms, got torques for {len(taus)}")
+        for k, t in enumerate(taus):
             if type(t) is not np.ndarray or t.shape != (rig.N_ARM_JOINTS,):
                 t = np.asarray(t, dtype=float)
                 if t.shape != (rig.N_ARM_JOINTS,):
@@ -364,13 +381,13 @@ class Plant:
             tau[k] = t
         flat = ix.tau_flat  # a nan or inf makes the sum of squares non-finite (one C call); an overflow of
         if not math.isfinite(flat.dot(flat)) and not np.isfinite(tau).all():  # finite torques goes on to the exact test
-            k = 0 if not np.isfinite(tau[0]).all() else 1
+            k = next(k for k in range(len(tau)) if not np.isfinite(tau[k]).all())
             self._refuse_torques(k, tau[k].copy())
         ix.ctrl[:] = tau  # unclamped: MuJoCo clamps to ctrlrange (every actuator ctrllimited), tau_applied says so
         n_sub = ix.n_sub.get(duration_s) or ix.steps_of(duration_s)
         t_before = d.time
         closing = self._closing_left_s
-        if closing[0] > 0.0 or closing[1] > 0.0:
+        if closing.max() > 0.0:
             for _ in range(n_sub):
                 self._advance_closing(m.opt.timestep)
                 mujoco.mj_step(m, d)
@@ -397,16 +414,13 @@ class Plant:
             np.divide(qd_meas, t - t_then, out=qd_meas)
         else:
             qd_meas = ix.qvel.copy()
-            for k in range(2):
+            for k in range(len(qd_meas)):
                 qd_meas[k] += self._config.velocity_noise_std_radps * self._rng.standard_normal(rig.N_ARM_JOINTS)
         q_meas.setflags(write=False)
         qd_meas.setflags(write=False)
         hist.append((t, q_meas))
         self.last_q, self.last_qd = q_meas, qd_meas
-        return (
-            _frozen(EncoderReading, {"t_s": t, "q": q_meas[0], "qd": qd_meas[0]}),
-            _frozen(EncoderReading, {"t_s": t, "q": q_meas[1], "qd": qd_meas[1]}),
-        )
+        return tuple(_frozen(EncoderReading, {"t_s": t, "q": q_meas[k], "qd": qd_meas[k]}) for k in range(len(tau)))
 
     def _step_after_forward(self, integrate: Callable[[mujoco.MjModel, mujoco.MjData], None]) -> None:
         """One ``mj_step`` whose forward pass starts at the actuation stage: MuJoCo's own sequence
@@ -426,7 +440,7 @@ class Plant:
         raise ConfigError(f"tau_arm{k + 1} must be 6 finite torques (N m), got {t!r}")
 
     def _quantise_both(self, q: np.ndarray) -> np.ndarray:
-        """Both arms' quantised angles (2, 6), a new array, from ``q`` (2, 6) (plus the encoders' zero
+        """Every arm's quantised angles (n, 6), a new array, from ``q`` (n, 6) (plus the encoders' zero
         errors, if any)."""
         if self._encoder_offset is not None:
             q = q + self._encoder_offset
@@ -455,7 +469,7 @@ class Plant:
     def _advance_closing(self, dt: float) -> None:
         """Stiffen the welds of closing hands: time constant geometric from soft to nominal."""
         cfg = self._config
-        for k in range(2):
+        for k in range(len(self._closing_left_s)):
             if self._closing_left_s[k] <= 0.0:
                 continue
             self._closing_left_s[k] = max(0.0, self._closing_left_s[k] - dt)
@@ -511,9 +525,12 @@ class Plant:
             m.eq_solref[self._eq[k], 0] = self._config.grip_soft_timeconst_s
         return GripResult(True, f"closed at {dp * 1e3:.2f} mm / {dr:.4f} rad")
 
-    def grip_status(self) -> tuple[bool, bool]:
-        """Whether weld ``grasp1`` and weld ``grasp2`` are closed."""
-        return bool(self._data.eq_active[self._eq[0]]), bool(self._data.eq_active[self._eq[1]])
+    def grip_status(self) -> tuple[bool, ...]:
+        """Whether each arm's weld (``grasp1``, ``grasp2``, ...) is closed, in row order."""
+        active, eq = self._data.eq_active, self._eq
+        if len(eq) == 2:
+            return bool(active[eq[0]]), bool(active[eq[1]])
+        return tuple(bool(active[e]) for e in eq)
 
     def ground_truth(self) -> PlantTruth:
         """Evaluation-only truth at the current state (runs ``mj_forward``; state unchanged)."""
@@ -523,6 +540,7 @@ class Plant:
         f, tau = self._welds.compute(d)
         buf = np.concatenate((*ix.truth, f, tau), axis=None)  # one copy; the fields are read-only views of it
         buf.setflags(write=False)
+        n = len(self._eq)
         return _frozen(
             PlantTruth,
             {
@@ -532,13 +550,13 @@ class Plant:
                 "theta_rad": buf[7:9],
                 "theta_dot_radps": buf[9:11],
                 "p_W_tip": buf[11:14],
-                "f_W_hand_on_base_N": buf[14:20].reshape(2, 3),
-                "tau_W_hand_on_base_Nm": buf[20:26].reshape(2, 3),
+                "f_W_hand_on_base_N": buf[14 : 14 + 3 * n].reshape(n, 3),
+                "tau_W_hand_on_base_Nm": buf[14 + 3 * n : 14 + 6 * n].reshape(n, 3),
             },
         )
 
 
-def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, EncoderReading]]:
+def plant_from_run(run: RunConfig) -> tuple[Plant, tuple[EncoderReading, ...]]:
     """The plant of run ``run`` and its first readings (at ``t = 0``), as every runner builds it.
 
     The run's TRUE rig (:func:`shared.model_error.true_rig_params`: the default parameters
@@ -606,16 +624,16 @@ class _StepIndex:
             or model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL
         ):
             raise ConfigError("the plant relies on MuJoCo clamping every arm actuator to its ctrlrange")
-        shape = (2, rig.N_ARM_JOINTS)
+        shape = (len(qadr), rig.N_ARM_JOINTS)
         self.qpos = data.qpos[_as_slice(np.concatenate(qadr))].reshape(shape)
         """Views of ``data`` (2, 6): both arms' joint angles, velocities and controls."""
         self.qvel = data.qvel[_as_slice(np.concatenate(dadr))].reshape(shape)
         self.ctrl = data.ctrl[_as_slice(np.concatenate(act))].reshape(shape)
         self.tau_max = np.array(tau_max, dtype=float)
         self.tau_min = -self.tau_max
-        self.tau_in = np.zeros((2, rig.N_ARM_JOINTS))
-        self.tau_flat = self.tau_in.reshape(-1)  # a view (12,)
-        self.res2 = np.broadcast_to(np.asarray(res, dtype=float), (2, rig.N_ARM_JOINTS)).copy()
+        self.tau_in = np.zeros(shape)
+        self.tau_flat = self.tau_in.reshape(-1)  # a view (6 n,)
+        self.res2 = np.broadcast_to(np.asarray(res, dtype=float), shape).copy()
         self.timestep = float(model.opt.timestep)
         self.n_sub: dict[float, int] = {}
         jx, jy = model.joint("pend_x").id, model.joint("pend_y").id

@@ -26,7 +26,7 @@ from services.vision.camera import Camera, CameraConfig, camera_config
 from services.vision.tracker import TipMeasurement, TipTracker, TrackerConfig
 from shared import rig
 from shared.config import RunConfig
-from shared.model_error import true_rig_params
+from shared.model_error import nominal_rig_params, true_rig_params
 
 
 @dataclass(frozen=True)
@@ -89,9 +89,9 @@ class VisionPipeline:
     def of_run(cls, run: RunConfig, camera: CameraConfig | None = None) -> VisionPipeline:
         """The camera of run ``run`` as every runner builds it: the scene of the run's true rig
         (:func:`shared.model_error.true_rig_params`) seen through the nominal rig's calibration
-        (:data:`shared.rig.DEFAULT_PARAMS`: a lab calibrates against its drawings, not the truth);
+        (:func:`shared.model_error.nominal_rig_params`: a lab calibrates against its drawings, not the truth);
         ``camera`` (None: :func:`~services.vision.camera.camera_config` of the run)."""
-        return cls(true_rig_params(run), camera or camera_config(run), calibration=rig.DEFAULT_PARAMS)
+        return cls(true_rig_params(run), camera or camera_config(run), calibration=nominal_rig_params(run))
 
     def step(self, qpos: np.ndarray, full_frame: bool | None = None) -> VisionResult:
         """Render the scene at joint positions ``qpos`` (nq,) and measure the tip; ``full_frame``

@@ -1,0 +1,221 @@
+"""The relay along n arms in one process (``handover simulate --arms N --scenario relay``): the base
+carried past a row of arms, handed from each to the next (:mod:`services.controller.relay`).
+
+The same pieces as :mod:`handover.sim`, in the same order per period ``k``: the plant's readings of
+``t_k`` and, every camera period, a frame rendered from its state and tracked (the estimate due
+``tip_latency_s`` later, :class:`~services.controller.tips.TipSchedule`); the supervised controller's
+period; its grip request executed by the plant; one period of physics under its torques (zero-order
+hold). One controller, no standby, no arbiter: the plant applies the torques as computed (held through
+a safe state, where the controller computes none).
+
+Before the run the blends the flow can reach are certified (:func:`~services.controller.relay.relay_certificate`):
+a run whose certificate fails is refused with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from handover.metrics import THETA_FALLEN_RAD
+from handover.sim import SimConfig, SimResult, _supervised
+from services.controller.controller import DONE
+from services.controller.relay import RelayController, relay_certificate
+from services.controller.tips import DueTips, TipSchedule
+from services.plant.plant import plant_from_run
+from services.vision.pipeline import VisionPipeline
+from shared.config import RunConfig
+from shared.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def pair_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, i: int, j: int) -> np.ndarray:
+    """``|f_int|`` (N) per tick (m,) between hands ``i`` and ``j`` sharing the base: ``f_i - s_i (f_i + f_j)``
+    horizontally with ``s_i = rho_i / (rho_i + rho_j)`` (:func:`handover.metrics.internal_force` for the
+    pair). ``f_meas_N`` (m, n, 3) the welds' forces on the base, ``rho`` (m, n)."""
+    fi, fj = f_meas_N[:, i, :2], f_meas_N[:, j, :2]
+    total = rho[:, i] + rho[:, j]
+    s = np.divide(rho[:, i], total, out=np.ones_like(total), where=total > 0.0)
+    return np.linalg.norm(fi - s[:, None] * (fi + fj), axis=1)
+
+
+def relay_entries(
+    handovers: list[dict], t: np.ndarray, f_meas_N: np.ndarray, rho: np.ndarray, theta: np.ndarray
+) -> list[dict]:
+    """The summary's ``relay``: per hand-over ``from``, ``to`` (arm numbers), ``t_start`` (the new
+    holder's grip closed), ``t_done`` (the old one's opened; None if it never did), ``completed``, and over
+    that two-hand window the largest internal force between the two (:func:`pair_internal_force_N`) and
+    the largest pendulum tilt (true, rad)."""
+    out = []
+    for h in handovers:
+        t0, t1 = h["t_start"], h["t_done"]
+        window = (t >= t0) & (t <= (t1 if t1 is not None else np.inf))
+        i, j = h["from"] - 1, h["to"] - 1
+        f_int = pair_internal_force_N(f_meas_N[window], rho[window], i, j)
+        out.append(
+            {
+                "from": h["from"],
+                "to": h["to"],
+                "t_start": round(float(t0), 4),
+                "t_done": None if t1 is None else round(float(t1), 4),
+                "completed": t1 is not None,
+                "max_internal_force_N": float(f_int.max()) if f_int.size else None,
+                "max_abs_theta_rad": float(np.abs(theta[window]).max()) if window.any() else None,
+            }
+        )
+    return out
+
+
+def run_relay(
+    config: SimConfig, progress: Callable[[float, str, float, float | None], None] | None = None
+) -> SimResult:
+    """Run the relay of ``config.run`` (``scenario`` relay) in one process; ``progress(t_s, phase, rho_1,
+    None)`` at every phase change. ConfigError when the run is not a relay or its blends are not certified."""
+    run = config.run
+    if run.scenario != "relay":
+        raise ConfigError(f"run_relay runs the relay scenario, got {run.scenario!r}")
+    if reason := relay_certificate(run.design, run.period_s, run.arms):
+        raise ConfigError(f"relay refused before the run: {reason}")
+    plant, _ = plant_from_run(run)
+    home_q = np.array(plant.last_q)
+    sup = _supervised(config, run.design, home_q)
+    controller = sup.controller
+    if not isinstance(controller, RelayController):
+        raise ConfigError("the relay layout builds a RelayController")
+    vision = VisionPipeline.of_run(run, config.camera)
+    schedule = TipSchedule.from_run(run)
+    estimates: deque = deque()
+    n_max = int(run.scenario_spec.max_duration_s / run.period_s) + 1
+    n = len(plant.arms)
+    t_rec = np.zeros(n_max)
+    rho_rec = np.zeros((n_max, n))
+    f_rec = np.zeros((n_max, n, 3))
+    theta_rec = np.zeros((n_max, 2))
+    base_rec = np.zeros((n_max, 3))
+    hold_rec = np.zeros((n_max, n), dtype=bool)
+    tau = np.zeros((n, 6))
+    phase, fallen, m = "", False, 0
+    t_loop = time.perf_counter()
+    try:
+        for k in range(n_max):
+            t = plant.data.time
+            if schedule.is_camera_period(k):
+                meas = vision.step(plant.data.qpos).tip
+                schedule.expect(t)
+                estimates.append(meas.p_W_tip_xy if meas.found else None)
+            tips: DueTips = schedule.take(t, lambda _t_capture_s: estimates.popleft())
+            grips = plant.grip_status()
+            _, computed = sup.period(t, 0.0, tips, plant.last_q, plant.last_qd, grips)
+            out = sup.outputs
+            if computed:
+                tau[:] = out.tau
+                if out.grip_request is not None:
+                    arm, close = out.grip_request
+                    result = plant.grip(arm, close)
+                    log.info("t=%.3f s grip %s %s: %s", t, arm.key, "close" if close else "open", result.reason)
+            gt = plant.ground_truth()
+            t_rec[m], rho_rec[m], f_rec[m] = t, out.rho, gt.f_W_hand_on_base_N
+            theta_rec[m], base_rec[m], hold_rec[m] = gt.theta_rad, gt.p_W_base, plant.grip_status()
+            m += 1
+            if out.phase != phase:
+                phase = out.phase
+                if progress is not None:
+                    progress(t, phase, float(out.rho[0]), None)
+            if np.abs(gt.theta_rad).max() > THETA_FALLEN_RAD:
+                fallen = True
+                break
+            if phase == DONE:
+                break
+            plant.step_arms(tau, run.period_s)
+    finally:
+        vision.close()
+    loop_wall_s = time.perf_counter() - t_loop
+    arrays = {
+        "t_s": t_rec[:m],
+        "rho": rho_rec[:m],
+        "f_meas_N": f_rec[:m],
+        "theta_rad": theta_rec[:m],
+        "p_W_base": base_rec[:m],
+        "holding": hold_rec[:m],
+    }
+    relay = relay_entries(controller.handovers, arrays["t_s"], arrays["f_meas_N"], arrays["rho"], arrays["theta_rad"])
+    grips = plant.grip_status()
+    holders = [i + 1 for i, g in enumerate(grips) if g]
+    completed = not fallen and phase == DONE and holders == [n] and all(r["completed"] for r in relay)
+    travel = float(np.linalg.norm(base_rec[m - 1, :2] - base_rec[0, :2])) if m else 0.0
+    facts = sup.facts()
+    summary = {
+        "completed": bool(completed),
+        "scenario": "relay",
+        "arms": n,
+        "design": run.design,
+        "seed": run.seed,
+        "relay": relay,
+        "handovers_completed": sum(r["completed"] for r in relay),
+        "holder": holders[0] if len(holders) == 1 else None,
+        "base_travel_m": round(travel, 4),
+        "max_abs_theta_rad": float(np.abs(arrays["theta_rad"]).max()) if m else None,
+        "max_internal_force_N": max((r["max_internal_force_N"] or 0.0 for r in relay), default=None),
+        "fallen": fallen,
+        "last_phase": phase,
+        "duration_s": round(float(t_rec[m - 1]), 4) if m else 0.0,
+        "phase_times_s": {k: round(v, 4) for k, v in facts.phase_times.items()},
+        "safe_state_events": facts.safe_state_events,
+        "tip_updates": facts.tip_updates,
+        "camera_frames": vision.frames,
+        "certificate": f"vertex LMI over {n} x {run.design}: certified",
+    }
+    return SimResult(summary, arrays, loop_wall_s)
+
+
+def write_relay(out: Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig) -> None:
+    """Write a relay's run.npz (the per-tick arrays), summary.json, run_config.json and relay.png
+    (:func:`relay_figure`) into ``out`` (made if missing)."""
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "run.npz", **arrays)  # type: ignore[arg-type]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    run.write(out / "run_config.json")
+    relay_figure(arrays, summary, out / "relay.png")
+
+
+def relay_figure(arrays: dict[str, np.ndarray], summary: dict, path: Path) -> Path:
+    """Every arm's share ``rho_i`` and each hand-over's internal force against the base's position
+    along the path (y, m), the hand-overs' two-hand windows shaded; written to ``path`` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    y, rho, t = arrays["p_W_base"][:, 1], arrays["rho"], arrays["t_s"]
+    fig, (ax_rho, ax_f) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for i in range(rho.shape[1]):
+        ax_rho.plot(y, rho[:, i], label=f"rho_{i + 1} (arm {i + 1})")
+    for h in summary["relay"]:
+        t1 = h["t_done"] if h["t_done"] is not None else t[-1]
+        window = (t >= h["t_start"]) & (t <= t1)
+        if not window.any():
+            continue
+        f_int = pair_internal_force_N(arrays["f_meas_N"][window], rho[window], h["from"] - 1, h["to"] - 1)
+        ax_f.plot(y[window], f_int, label=f"arm {h['from']} -> {h['to']}")
+        for ax in (ax_rho, ax_f):
+            ax.axvspan(float(y[window][0]), float(y[window][-1]), color="0.9")
+    ax_rho.set_ylabel("share rho_i")
+    ax_rho.legend(loc="center right", fontsize="small")
+    ax_f.set_ylabel("|f_int| (N)")
+    ax_f.set_xlabel("base position along the path, y (m)")
+    ax_f.legend(loc="upper right", fontsize="small")
+    ax_rho.set_title(
+        f"relay along {summary['arms']} arms ({summary['design']}, seed {summary['seed']}): "
+        f"holder {summary['holder']}, base travel {summary['base_travel_m']:.2f} m"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

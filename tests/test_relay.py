@@ -1,0 +1,227 @@
+"""The relay along n arms (the paper's future work, §5; services/controller/relay.py, handover/relay.py):
+the stations, the scenario, the gated n x n flow, the certificate, the n-arm plant, and the in-process
+relays along three and four arms with the issue's targets."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from builders import INTERNAL_FORCE_BOUND_N
+
+from shared import rig
+from shared.arms import Arm
+from shared.config import RunConfig
+from shared.dbf import DoubleBracketFlow
+from shared.errors import ConfigError
+from shared.scenario import relay_scenario
+
+RELEASE_RHO = 0.01  # ControllerConfig.release_rho's default
+
+
+@pytest.mark.unit
+def test_relay_stations_stand_along_the_path_on_alternating_sides():
+    """Four arms: mounts 0.30 m apart along y, centred under the camera, odd arms at x = -d and even at
+    +d, each facing the base; arm 3 holds the handle arm 1 holds (the same grasp point and frame)."""
+    p = rig.RigParams(n_arms=4, layout="relay")
+    mounts = [rig.mount_pose(arm, p)[0] for arm in p.arms]
+    np.testing.assert_allclose([m[1] for m in mounts], [-0.45, -0.15, 0.15, 0.45], atol=1e-12)
+    np.testing.assert_allclose([m[0] for m in mounts], [-0.8, 0.8, -0.8, 0.8], atol=1e-12)
+    for a, b in ((Arm.ARM1, Arm.ARM3), (Arm.ARM2, Arm.ARM4)):
+        for x, y in zip(rig.handle_pose_B(a, p), rig.handle_pose_B(b, p)):
+            np.testing.assert_allclose(x, y, atol=1e-12)
+    _, model = rig.build_rig(p)
+    assert model.nu == 24 and model.neq == 4
+    with pytest.raises(ConfigError, match="facing layout has 2 arms"):
+        rig.RigParams(n_arms=3)
+    with pytest.raises(ConfigError, match="2 to 4 arms"):
+        rig.RigParams(n_arms=5, layout="relay")
+
+
+@pytest.mark.unit
+def test_the_relay_reference_runs_from_the_first_station_to_the_last_and_stops():
+    """3 arms: from y = -0.30 m at the paper's 3 cm/s; at 20 s it is at +0.30 m and stays there at rest."""
+    sc = relay_scenario(3, 0.30)
+    p_nom = np.zeros(3)
+    assert sc.travel_s == pytest.approx(20.0)
+    np.testing.assert_allclose(sc.reference(0.0, p_nom)[0], [0.0, -0.3, 0.0])
+    np.testing.assert_allclose(sc.reference(10.0, p_nom)[1], [0.0, 0.03, 0.0])
+    for t in (20.0, 25.0):
+        p, v = sc.reference(t, p_nom)
+        np.testing.assert_allclose(p, [0.0, 0.3, 0.0], atol=1e-12)
+        np.testing.assert_array_equal(v, np.zeros(3))
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"arms": 3}, "need --scenario relay"),
+        ({"arms": 5, "scenario": "relay"}, "arms must be 2 to 4"),
+        ({"arms": 3, "scenario": "relay", "switching": "hard"}, "switching dbf"),
+        ({"arms": 3, "scenario": "relay", "standby": True}, "no standby"),
+        ({"arms": 3, "scenario": "relay", "model_error": "calibrated"}, "no model error"),
+    ],
+)
+def test_a_relay_the_rig_cannot_run_is_refused_with_the_reason(settings, message):
+    with pytest.raises(ConfigError, match=message):
+        RunConfig(**settings)
+
+
+@pytest.mark.unit
+def test_a_share_that_omega_does_not_reach_stays_exactly_zero_under_any_n():
+    """The gate that makes an arm grip before its share rises: with Omega coupling arms 1 and 2 only,
+    arm 3's share stays exactly 0 for 30 s of flow whatever N says (its N entry the largest); coupled
+    to arm 2, it rises."""
+    N = np.diag([0.0, 1.0, 3.0])
+    Om = np.zeros((3, 3))
+    Om[0, 1], Om[1, 0] = 0.02, -0.02
+    flow = DoubleBracketFlow(np.diag([1.0, 0.0, 0.0]), N, Om)
+    for _ in range(10_000):
+        rho = flow.step(0.003)
+    assert rho[2] == 0.0
+    assert rho[1] > 0.9  # authority went to arm 2, the best-placed arm it could reach
+    Om[1, 2], Om[2, 1] = 0.02, -0.02
+    flow.set_terms(N, Om)
+    for _ in range(3000):
+        rho = flow.step(0.003)
+    assert rho[2] > 0.5
+    assert rho.sum() == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.unit
+def test_n_decides_where_authority_goes():
+    """The environment's N sets the direction: N = diag(1, 0) (arm 1 better placed) keeps arm 1's share
+    above 0.95 for 30 s of the paper's Omega; N = diag(0, 1) hands it to arm 2 (the paper's)."""
+    Om = np.array([[0.0, 0.02], [-0.02, 0.0]])
+    for N, keeps in ((np.diag([1.0, 0.0]), True), (np.diag([0.0, 1.0]), False)):
+        flow = DoubleBracketFlow(np.diag([1.0, 0.0]), N, Om)
+        for _ in range(10_000):
+            rho = flow.step(0.003)
+        assert bool(rho[0] > 0.95) == keeps
+
+
+@pytest.mark.unit
+def test_dropping_an_arm_from_the_flow_zeroes_its_share_and_keeps_a_projector():
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=4)
+    v /= np.linalg.norm(v)
+    flow = DoubleBracketFlow(np.outer(v, v), np.zeros((4, 4)), np.zeros((4, 4)))
+    rho = flow.drop(1).copy()
+    H = flow.H
+    assert rho[1] == 0.0
+    assert rho.sum() == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(H @ H, H, atol=1e-12)
+    w = np.delete(v, 1)
+    np.testing.assert_allclose(np.delete(rho, 1), w**2 / (w @ w), atol=1e-12)
+
+
+@pytest.mark.unit
+def test_the_relay_blends_are_certified_and_an_unstabilising_k_is_refused(monkeypatch):
+    """The vertex LMI over n copies of the printed K holds for 3 and 4 arms; a K that does not stabilise
+    Sigma (its gains zeroed) is refused with the reason."""
+    from services.controller import relay
+    from shared import design
+
+    assert relay.relay_certificate("paper", 0.003, 3) == ""
+    assert relay.relay_certificate("paper", 0.003, 4) == ""
+    real = design.linear_controller
+
+    def zero_gain(name: str, period_s: float) -> design.LinearController:
+        K = real(name, period_s)
+        return replace(K, CK=0.0 * K.CK, DK=0.0 * K.DK)
+
+    monkeypatch.setattr(design, "linear_controller", zero_gain)
+    relay.relay_certificate.cache_clear()
+    try:
+        assert "does not stabilise" in relay.relay_certificate("paper", 0.003, 3)
+    finally:
+        relay.relay_certificate.cache_clear()
+
+
+@pytest.mark.unit
+def test_the_plant_of_a_four_arm_relay_has_a_row_per_arm():
+    from services.plant.plant import Plant, PlantConfig
+
+    plant = Plant(PlantConfig(rig_params=rig.RigParams(n_arms=4, layout="relay"), p_W_base_offset_m=(0, -0.45, 0)))
+    assert plant.grip_status() == (True, False, False, False)
+    assert plant.ground_truth().f_W_hand_on_base_N.shape == (4, 3)
+    readings = plant.step_arms(np.zeros((4, 6)), 0.003)
+    assert len(readings) == 4 and plant.last_q.shape == (4, 6)
+    with pytest.raises(ConfigError, match="has 4 arms"):
+        plant.step(np.zeros(6), np.zeros(6), 0.003)
+
+
+@pytest.fixture(scope="module")
+def relay3():
+    from handover.relay import run_relay
+    from handover.sim import SimConfig
+
+    return run_relay(SimConfig(RunConfig(arms=3, scenario="relay")))
+
+
+@pytest.mark.inprocess
+def test_a_relay_along_three_arms_hands_over_twice_and_arm_3_holds_at_the_end(relay3):
+    """The issue's target: completed, 2 completed hand-overs (1 -> 2, 2 -> 3), each two-hand phase below
+    4 N, arm 3 alone at the end, the base carried at least 0.6 m."""
+    s = relay3.summary
+    assert s["completed"] is True, s["last_phase"]
+    assert [(h["from"], h["to"], h["completed"]) for h in s["relay"]] == [(1, 2, True), (2, 3, True)]
+    assert all(h["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N for h in s["relay"])
+    assert s["holder"] == 3
+    assert s["base_travel_m"] >= 0.6
+    assert s["safe_state_events"] == 0
+
+
+@pytest.mark.inprocess
+def test_in_the_relay_an_arm_grips_before_its_share_rises_and_lets_go_below_the_threshold(relay3):
+    """Each new holder's share is exactly 0 at every tick before its grip closed; no arm has a share above
+    release_rho without its grip closed; each hand-over's old holder had a share below release_rho at
+    the last tick it held (its grip opens on the tick the share fell below it, recorded before the
+    controller saw the grip open)."""
+    a = relay3.arrays
+    rho, held, t = a["rho"], a["holding"], a["t_s"]
+    for j in (1, 2):
+        first_held = np.nonzero(held[:, j])[0][0]
+        assert first_held > 0 and np.all(rho[:first_held, j] == 0.0)
+    assert not np.any((rho > RELEASE_RHO) & ~held)
+    for h in relay3.summary["relay"]:
+        i = h["from"] - 1
+        last_held = np.nonzero(held[:, i] & (t < h["t_done"]))[0][-1]
+        assert rho[last_held, i] < RELEASE_RHO
+
+
+@pytest.mark.inprocess
+def test_a_relay_writes_its_record_and_figure(relay3, tmp_path):
+    import json
+
+    from handover.relay import write_relay
+
+    write_relay(tmp_path, relay3.arrays, relay3.summary, RunConfig(arms=3, scenario="relay"))
+    assert json.loads((tmp_path / "summary.json").read_text())["holder"] == 3
+    assert np.load(tmp_path / "run.npz")["rho"].shape[1] == 3
+    assert (tmp_path / "relay.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.inprocess
+def test_a_relay_along_four_arms_hands_over_three_times():
+    from handover.relay import run_relay
+    from handover.sim import SimConfig
+
+    s = run_relay(SimConfig(RunConfig(arms=4, scenario="relay"))).summary
+    assert s["completed"] is True, s["last_phase"]
+    assert [(h["from"], h["to"]) for h in s["relay"]] == [(1, 2), (2, 3), (3, 4)]
+    assert all(h["completed"] and h["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N for h in s["relay"])
+    assert s["holder"] == 4
+    assert s["base_travel_m"] >= 0.9
+
+
+@pytest.mark.inprocess
+def test_a_relay_that_fails_its_certificate_is_refused_before_the_run(monkeypatch):
+    import handover.relay as relay_run
+    from handover.sim import SimConfig
+
+    monkeypatch.setattr(relay_run, "relay_certificate", lambda *a: "not certified: test")
+    with pytest.raises(ConfigError, match="refused before the run: not certified"):
+        relay_run.run_relay(SimConfig(RunConfig(arms=3, scenario="relay")))
