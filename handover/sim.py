@@ -331,6 +331,8 @@ def run(config: SimConfig, progress: Callable[[float, str, float, float | None],
     ``progress(t_s, phase, rho1, worst_f_int_N)`` is called at the first tick and at every phase
     change, with the worst internal force so far of the record
     (:func:`~handover.metrics.two_hand_internal_force_N`; None before the two-hand phase)."""
+    if config.run.scenario == "relay":
+        raise ConfigError("the relay runs through handover.relay.run_relay (handover simulate --scenario relay)")
     rig_ = InProcessRig(config)
     plant = rig_.plant
     n_max = int(config.run.scenario_spec.max_duration_s / config.run.period_s) + 1

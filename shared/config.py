@@ -478,13 +478,28 @@ def add_run_arguments(parser: argparse.ArgumentParser, consumer: str | None = No
             )
 
 
-def run_config_from_args(args: argparse.Namespace) -> RunConfig:
-    """The layered run configuration of a command line built by :func:`add_run_arguments`."""
+def run_config_from_args(args: argparse.Namespace, live: bool = False) -> RunConfig:
+    """The layered run configuration of a command line built by :func:`add_run_arguments`; ``live``: for
+    the live rig (``handover up`` and the services), which refuses what runs in-process only
+    (:func:`check_live`)."""
     flags = {name: getattr(args, f"run_{name}") for name in _FIELDS if getattr(args, f"run_{name}", None) is not None}
     scenario = flags.pop("scenario", None)
     inline = parse_assignments(args.run_set)
     inline.update(flags)
-    return load(args.run_config, scenario, inline)
+    run = load(args.run_config, scenario, inline)
+    if live:
+        check_live(run)
+    return run
+
+
+def check_live(run: RunConfig) -> None:
+    """ConfigError for a run the live rig cannot run: the relay (more arms than the paper's two, along the
+    path) is in-process only, ``handover simulate --scenario relay``."""
+    if run.scenario == "relay" or run.arms != 2:
+        raise ConfigError(
+            "the relay runs in-process only (handover simulate --arms N --scenario relay): the live rig has the "
+            "paper's two facing arms"
+        )
 
 
 def markdown_table() -> str:

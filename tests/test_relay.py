@@ -225,3 +225,16 @@ def test_a_relay_that_fails_its_certificate_is_refused_before_the_run(monkeypatc
     monkeypatch.setattr(relay_run, "relay_certificate", lambda *a: "not certified: test")
     with pytest.raises(ConfigError, match="refused before the run: not certified"):
         relay_run.run_relay(SimConfig(RunConfig(arms=3, scenario="relay")))
+
+
+@pytest.mark.unit
+def test_the_live_rig_refuses_the_relay_with_the_reason():
+    """``handover up`` and the services read their run with ``live=True``: the relay (in-process only)
+    is refused there, and the paper's runs pass."""
+    from shared.config import check_live
+
+    with pytest.raises(ConfigError, match="in-process only"):
+        check_live(RunConfig(arms=3, scenario="relay"))
+    with pytest.raises(ConfigError, match="in-process only"):
+        check_live(RunConfig(scenario="relay"))
+    check_live(RunConfig(scenario="moving"))
