@@ -73,6 +73,29 @@ def relay_entries(
     return out
 
 
+def tip_tracking(err_m: np.ndarray) -> dict:
+    """The tracker along the path: of every frame (``err_m``, the horizontal distance of its tip estimate
+    from the true tip, m; nan where the tip was not found) the share found and the error's median, 95th
+    percentile and maximum (mm)."""
+    found = err_m[np.isfinite(err_m)]
+    if not found.size:
+        return {
+            "frames": int(err_m.size),
+            "found_rate": 0.0,
+            "error_p50_mm": None,
+            "error_p95_mm": None,
+            "error_max_mm": None,
+        }
+    p50, p95 = np.percentile(found, [50, 95]) * 1e3
+    return {
+        "frames": int(err_m.size),
+        "found_rate": round(found.size / err_m.size, 4),
+        "error_p50_mm": round(float(p50), 3),
+        "error_p95_mm": round(float(p95), 3),
+        "error_max_mm": round(float(found.max()) * 1e3, 3),
+    }
+
+
 def run_relay(
     config: SimConfig, progress: Callable[[float, str, float, float | None], None] | None = None
 ) -> SimResult:
@@ -101,15 +124,18 @@ def run_relay(
     base_rec = np.zeros((n_max, 3))
     hold_rec = np.zeros((n_max, n), dtype=bool)
     tau = np.zeros((n, 6))
+    tip_err: list[float] = []  # per frame: |tip estimate - true tip| horizontally (m); nan: not found
     phase, fallen, m = "", False, 0
     t_loop = time.perf_counter()
     try:
         for k in range(n_max):
             t = plant.data.time
+            gt = plant.ground_truth()
             if schedule.is_camera_period(k):
                 meas = vision.step(plant.data.qpos).tip
                 schedule.expect(t)
                 estimates.append(meas.p_W_tip_xy if meas.found else None)
+                tip_err.append(float(np.linalg.norm(meas.p_W_tip_xy - gt.p_W_tip[:2])) if meas.found else np.nan)
             tips: DueTips = schedule.take(t, lambda _t_capture_s: estimates.popleft())
             grips = plant.grip_status()
             _, computed = sup.period(t, 0.0, tips, plant.last_q, plant.last_qd, grips)
@@ -120,7 +146,6 @@ def run_relay(
                     arm, close = out.grip_request
                     result = plant.grip(arm, close)
                     log.info("t=%.3f s grip %s %s: %s", t, arm.key, "close" if close else "open", result.reason)
-            gt = plant.ground_truth()
             t_rec[m], rho_rec[m], f_rec[m] = t, out.rho, gt.f_W_hand_on_base_N
             theta_rec[m], base_rec[m], hold_rec[m] = gt.theta_rad, gt.p_W_base, plant.grip_status()
             m += 1
@@ -170,6 +195,7 @@ def run_relay(
         "safe_state_events": facts.safe_state_events,
         "tip_updates": facts.tip_updates,
         "camera_frames": vision.frames,
+        "tip_tracking": tip_tracking(np.array(tip_err)),
         "certificate": f"vertex LMI over {n} x {run.design}: certified",
     }
     return SimResult(summary, arrays, loop_wall_s)

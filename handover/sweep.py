@@ -3,7 +3,8 @@
 * **Grid** (:func:`grid_points`): a base :class:`~shared.config.RunConfig` and axes, each a
   ``RunConfig`` field with a list of values (strings, coerced as ``--set`` coerces them); the points
   are the axes' cartesian product, in the axes' order, the last axis varying fastest.
-* **Runner** (:func:`run_point`): one point's :func:`handover.sim.run` as a JSON row (:data:`ROW_FIELDS`).
+* **Runner** (:func:`run_point`): one point's :func:`handover.sim.run` (the relay's
+  :func:`handover.relay.run_relay`) as a JSON row (:data:`ROW_FIELDS`).
   A plain function of a plain dict, so a local process pool or a Dask cluster can ship it.
 * **Execution** (:func:`execute`): the points not yet in ``runs.jsonl`` (one JSON line per finished run,
   appended as each finishes, so an interrupted sweep resumes where it stopped) on the local cores
@@ -109,10 +110,13 @@ def run_point(config: dict[str, Any]) -> dict[str, Any]:
     A run the physics, the configuration or the model builder stops (:class:`SimulationDiverged`,
     :class:`ConfigError`, MuJoCo's ``ValueError``) is a row too, not completed, with ``error`` saying
     why: a sweep goes on past a point that breaks."""
+    from handover.relay import run_relay
     from handover.sim import SimConfig
     from handover.sim import run as run_sim
 
     run = override(RunConfig(), config, "sweep point")
+    if run.scenario == "relay":  # the relay along n arms (handover.relay); its summary has no flow times
+        run_sim = run_relay
     t0 = time.perf_counter()
     row: dict[str, Any] = {"config": config, "error_scale": model_error.error_scale(run)}
     try:

@@ -278,7 +278,6 @@ class RunConfig:
         for what, bad in (
             ("switching dbf (the flow moves the shares)", self.switching != "dbf"),
             ("no standby", self.standby),
-            ("no model error (not drawn for the relay's arms yet)", self.model_error != "none"),
         ):
             if bad:
                 raise ConfigError(f"the relay needs {what}")

@@ -34,7 +34,6 @@ import numpy as np
 import numpy.typing as npt
 
 from shared import rig
-from shared.arms import Arm
 from shared.config import MODEL_ERROR_PRESETS, RunConfig
 from shared.paper import PendulumParams
 from shared.puma560 import DHParams, LinkInertia, Puma560
@@ -97,8 +96,8 @@ def error_scale(run: RunConfig) -> float:
 class ModelError:
     """The drawn errors of one run (module doc for the quantities), true minus nominal.
 
-    ``link_mass_rel``, ``link_inertia_rel``, ``encoder_offset_rad`` (2, 6): per arm (rows) and joint;
-    ``link_length_m`` (2, 4): per arm, the DH lengths ``a2, a3, d3, d4``; ``pendulum_rel`` (3,): ``M, m,
+    ``link_mass_rel``, ``link_inertia_rel``, ``encoder_offset_rad`` (n, 6): per arm (rows) and joint;
+    ``link_length_m`` (n, 4): per arm, the DH lengths ``a2, a3, d3, d4``; ``pendulum_rel`` (3,): ``M, m,
     l``; ``camera_pos_m``, ``camera_rotvec_rad`` (3,), world; ``grasp_offset_m`` (2, 3): per handle, base
     frame."""
 
@@ -138,22 +137,32 @@ _SHAPES = {
 """Each drawn array's shape and the half-width it is drawn with, in the order of the draws."""
 
 
-def draw(spread: ModelErrorSpread, seed: int) -> ModelError:
+_PER_ARM = ("link_mass_rel", "link_inertia_rel", "link_length_m", "encoder_offset_rad")
+"""The quantities with a row per arm (the handles are the base's two, whatever the arms)."""
+
+
+def draw(spread: ModelErrorSpread, seed: int, n_arms: int = 2) -> ModelError:
     """Uniform draws in ``[-w, w]`` for each quantity, ``w`` its half-width in ``spread``, from
     ``seed`` on the model error's own stream. Every quantity is drawn, in a fixed order, whatever the
-    half-widths: a spread of 0 gives exact zeros, and the others' draws do not move."""
+    half-widths: a spread of 0 gives exact zeros, and the others' draws do not move. The rows of arms
+    beyond the first two (the relay's, ``n_arms`` up to 4) are drawn after all of those, so the two
+    arms' draws are the same for any ``n_arms``."""
     rng = np.random.default_rng([seed, _STREAM])
     values = {}
     for name, (shape, width) in _SHAPES.items():
         unit = rng.uniform(-1.0, 1.0, size=shape)
         values[name] = unit * getattr(spread, width)
+    for name in _PER_ARM:
+        shape, width = _SHAPES[name]
+        extra = rng.uniform(-1.0, 1.0, size=(n_arms - 2, *shape[1:])) * getattr(spread, width)
+        values[name] = np.concatenate([values[name], extra])
     return ModelError(spread=spread, **values)
 
 
 @lru_cache(maxsize=64)
 def model_error_of_run(run: RunConfig) -> ModelError:
-    """The drawn errors of run ``run`` (:func:`spread_of_run` drawn from ``run.seed``)."""
-    return draw(spread_of_run(run), run.seed)
+    """The drawn errors of run ``run`` (:func:`spread_of_run` drawn from ``run.seed``, for its arms)."""
+    return draw(spread_of_run(run), run.seed, run.arms)
 
 
 def _frozen(a: npt.ArrayLike) -> np.ndarray:
@@ -210,12 +219,15 @@ def true_params(nominal: rig.RigParams, err: ModelError) -> rig.RigParams:
         return nominal
     return replace(
         nominal,
-        puma_by_arm=(_true_arm(nominal.puma(Arm.ARM1), err, 0), _true_arm(nominal.puma(Arm.ARM2), err, 1)),
+        puma_by_arm=tuple(_true_arm(nominal.puma(arm), err, int(arm)) for arm in nominal.arms),
         pendulum=_true_pendulum(nominal.pendulum, err.pendulum_rel),
         # added to the nominal's own offsets (zero for the default rig), not put in their place
         camera_pos_offset_m=_vec3(np.add(nominal.camera_pos_offset_m, err.camera_pos_m)),
         camera_rotvec_rad=_vec3(np.add(nominal.camera_rotvec_rad, err.camera_rotvec_rad)),
-        handle_offsets_m=tuple(_vec3(np.add(n, row)) for n, row in zip(nominal.handle_offsets_m, err.grasp_offset_m)),
+        # arm K holds handle K; the relay's arms 3 and 4 hold the base's handles 1 and 2 (rows 0 and 1)
+        handle_offsets_m=tuple(
+            _vec3(np.add(nominal.handle_error_m(arm), err.grasp_offset_m[int(arm) % 2])) for arm in nominal.arms
+        ),
     )
 
 
@@ -237,7 +249,7 @@ def nominal_rig_params(run: RunConfig) -> rig.RigParams:
 
 
 def encoder_offsets(run: RunConfig) -> tuple[tuple[float, ...], ...] | None:
-    """The encoders' zero errors (2, 6) rad of run ``run`` as the plant takes them; None without error."""
+    """The encoders' zero errors (n, 6) rad of run ``run`` as the plant takes them; None without error."""
     err = model_error_of_run(run)
     if err.is_zero or not np.any(err.encoder_offset_rad):
         return None

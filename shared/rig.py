@@ -125,7 +125,7 @@ class RigParams:
     weld_solref: tuple[float, float] = (0.004, 1.0)
     weld_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
     home_retract_m: float = 0.20
-    puma_by_arm: tuple[Puma560, Puma560] | None = None
+    puma_by_arm: tuple[Puma560, ...] | None = None
     camera_pos_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     camera_rotvec_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     handle_offsets_m: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))

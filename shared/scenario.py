@@ -51,9 +51,10 @@ SCENARIOS: dict[str, Scenario] = {
 }
 
 
-RELAY_STATION_SPACING_M = 0.30
-"""The relay's distance between neighbouring arms along the path (m): each arm then holds the base over
-about +/- 0.2 m of its own station, inside the +/- 0.28 m the two-arm moving run already covers."""
+RELAY_STATION_SPACING_M = 0.32
+"""The relay's distance between neighbouring arms along the path (m): three arms carry the base 0.64 m,
+each holding it over about +/- 0.2 m of its own station, inside the +/- 0.28 m the two-arm moving run
+already covers."""
 
 RELAY_SETTLE_S = 12.0
 """The relay's time budget beyond its travel (s): the last hand-over's switch, the release, the retreat

@@ -22,11 +22,11 @@ RELEASE_RHO = 0.01  # ControllerConfig.release_rho's default
 
 @pytest.mark.unit
 def test_relay_stations_stand_along_the_path_on_alternating_sides():
-    """Four arms: mounts 0.30 m apart along y, centred under the camera, odd arms at x = -d and even at
+    """Four arms: mounts 0.32 m apart along y, centred under the camera, odd arms at x = -d and even at
     +d, each facing the base; arm 3 holds the handle arm 1 holds (the same grasp point and frame)."""
     p = rig.RigParams(n_arms=4, layout="relay")
     mounts = [rig.mount_pose(arm, p)[0] for arm in p.arms]
-    np.testing.assert_allclose([m[1] for m in mounts], [-0.45, -0.15, 0.15, 0.45], atol=1e-12)
+    np.testing.assert_allclose([m[1] for m in mounts], [-0.48, -0.16, 0.16, 0.48], atol=1e-12)
     np.testing.assert_allclose([m[0] for m in mounts], [-0.8, 0.8, -0.8, 0.8], atol=1e-12)
     for a, b in ((Arm.ARM1, Arm.ARM3), (Arm.ARM2, Arm.ARM4)):
         for x, y in zip(rig.handle_pose_B(a, p), rig.handle_pose_B(b, p)):
@@ -61,7 +61,6 @@ def test_the_relay_reference_runs_from_the_first_station_to_the_last_and_stops()
         ({"arms": 5, "scenario": "relay"}, "arms must be 2 to 4"),
         ({"arms": 3, "scenario": "relay", "switching": "hard"}, "switching dbf"),
         ({"arms": 3, "scenario": "relay", "standby": True}, "no standby"),
-        ({"arms": 3, "scenario": "relay", "model_error": "calibrated"}, "no model error"),
     ],
 )
 def test_a_relay_the_rig_cannot_run_is_refused_with_the_reason(settings, message):
@@ -144,7 +143,7 @@ def test_the_relay_blends_are_certified_and_an_unstabilising_k_is_refused(monkey
 def test_the_plant_of_a_four_arm_relay_has_a_row_per_arm():
     from services.plant.plant import Plant, PlantConfig
 
-    plant = Plant(PlantConfig(rig_params=rig.RigParams(n_arms=4, layout="relay"), p_W_base_offset_m=(0, -0.45, 0)))
+    plant = Plant(PlantConfig(rig_params=rig.RigParams(n_arms=4, layout="relay"), p_W_base_offset_m=(0, -0.48, 0)))
     assert plant.grip_status() == (True, False, False, False)
     assert plant.ground_truth().f_W_hand_on_base_N.shape == (4, 3)
     readings = plant.step_arms(np.zeros((4, 6)), 0.003)
@@ -172,6 +171,9 @@ def test_a_relay_along_three_arms_hands_over_twice_and_arm_3_holds_at_the_end(re
     assert s["holder"] == 3
     assert s["base_travel_m"] >= 0.6
     assert s["safe_state_events"] == 0
+    # the one overhead camera sees the tip along the whole path (0.61 / 1.33 / 2.06 mm measured)
+    tips = s["tip_tracking"]
+    assert tips["found_rate"] >= 0.99 and tips["error_p95_mm"] < 5.0, tips
 
 
 @pytest.mark.inprocess
@@ -238,3 +240,35 @@ def test_the_live_rig_refuses_the_relay_with_the_reason():
     with pytest.raises(ConfigError, match="in-process only"):
         check_live(RunConfig(scenario="relay"))
     check_live(RunConfig(scenario="moving"))
+
+
+@pytest.mark.unit
+def test_the_relays_extra_arms_draw_their_own_model_error_and_leave_the_two_arms_draws_alone():
+    """Arms 3 and 4 get rows of their own (links, encoders), drawn after every two-arm draw, so arms 1
+    and 2 keep theirs; arm 3 holds handle 1, so its grasp error is handle 1's."""
+    from shared import model_error
+
+    spread = model_error.PRESETS["calibrated"]
+    two, four = model_error.draw(spread, 5), model_error.draw(spread, 5, n_arms=4)
+    for name in ("link_mass_rel", "link_length_m", "encoder_offset_rad"):
+        np.testing.assert_array_equal(getattr(four, name)[:2], getattr(two, name))
+        assert getattr(four, name).shape[0] == 4 and not np.array_equal(getattr(four, name)[2], getattr(four, name)[0])
+    for name in ("pendulum_rel", "camera_pos_m", "grasp_offset_m"):
+        np.testing.assert_array_equal(getattr(four, name), getattr(two, name))
+    run = RunConfig(arms=4, scenario="relay", model_error="calibrated", seed=5)
+    true = model_error.true_rig_params(run)
+    assert len(true.puma_by_arm) == 4 and len(true.handle_offsets_m) == 4
+    assert true.handle_offsets_m[2] == true.handle_offsets_m[0]
+    assert model_error.encoder_offsets(run) is not None and len(model_error.encoder_offsets(run)) == 4
+
+
+@pytest.mark.inprocess
+def test_a_relay_along_three_arms_with_calibrated_model_error_completes_below_4_n():
+    """Seed 0 of the 8 measured in docs/switching.md: the controller's nominal arms, the plant's drawn ones."""
+    from handover.relay import run_relay
+    from handover.sim import SimConfig
+
+    s = run_relay(SimConfig(RunConfig(arms=3, scenario="relay", model_error="calibrated"))).summary
+    assert s["completed"] is True, s["last_phase"]
+    assert s["holder"] == 3 and s["handovers_completed"] == 2
+    assert all(h["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N for h in s["relay"])

@@ -70,7 +70,11 @@ def assert_run_figures(got: dict) -> None:
     assert set(cores) == {*CORE_SERVICES, "harness", "total"}, cores
     for name, value in cores.items():
         assert 0.0 < value < CPU_CORES_MAX, (name, cores)
-    assert cores["total"] == pytest.approx(sum(v for n, v in cores.items() if n != "total"), abs=2e-3)
+    # each figure is rounded to 3 decimals (cpu_cores), the total from the unrounded ones: the sum of the
+    # rounded parts is off it by up to half a unit per figure, total included (a busy run: 1.628 against 1.626)
+    assert cores["total"] == pytest.approx(
+        sum(v for n, v in cores.items() if n != "total"), abs=0.5e-3 * len(cores) + 1e-9
+    )
     assert got["camera_fps"] > 0.0
 
 

@@ -400,6 +400,7 @@ class Controller:
         # Scenario.reference in floats: (p_nominal + offset) + v t, the same operations in the same order
         self._p_ref_0 = [p_nom[k] + float(scenario.p_W_offset_start_m[k]) for k in range(3)]
         self._v_ref = [float(v) for v in scenario.v_W_base_mps]
+        self._t_ref_stop = scenario.travel_s  # when the reference stops (inf: never)
         self._pb, self._vb, self._wb = [0.0] * 3, [0.0] * 3, [0.0] * 3  # the base estimate as floats
         self._R_target = np.zeros((3, 3))  # _handle_target's orientation
         self._R_err = np.zeros((3, 3))  # rotation_error's work arrays
@@ -665,7 +666,7 @@ class Controller:
         for i, arm in enumerate(self.arms):
             arm.update(inp.q[i], qd[i])
         self._estimate_base()
-        t_ref = t - self._t_origin
+        t_ref = min(t - self._t_origin, self._t_ref_stop)
         (p0, p1, p2), (v0, v1, v2) = self._p_ref_0, self._v_ref
         p_ref = [p0 + v0 * t_ref, p1 + v1 * t_ref, p2 + v2 * t_ref]  # Scenario.reference
         pb, vb = self._pb, self._vb

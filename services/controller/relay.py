@@ -66,10 +66,10 @@ class RelayConfig:
 
     margin_scale_m: float = 0.05
     """Reach margin per unit of ``N`` (m): neighbours' margins differ by up to ~0.07 m along the path
-    (0.30 m stations), so ``N``'s gaps are of the paper's order (``N = diag(0, 1)``)."""
+    (0.32 m stations), so ``N``'s gaps are of the paper's order (``N = diag(0, 1)``)."""
     approach_margin_m: float = 0.16
-    """The next arm sets off when its reach margin is at least this (m): with the rig's 0.30 m stations,
-    at about 0.3 m from its station, so it grips ~3 s later, before the base is midway."""
+    """The next arm sets off when its reach margin is at least this (m): with the rig's 0.32 m stations,
+    about 0.3 m from its station, so it grips ~3 s later, about when the base is midway."""
     omega: float = float(paper.DBF_OMEGA[0, 1])
     """``Omega``'s entry between two settled holders (1/s): the paper's 0.02."""
 
