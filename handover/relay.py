@@ -245,3 +245,44 @@ def relay_figure(arrays: dict[str, np.ndarray], summary: dict, path: Path) -> Pa
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def relay_report(path: Path, out: Path) -> Path:
+    """``handover report handover`` of a relay's record (``path``: the ``--out`` directory of ``handover
+    simulate --scenario relay`` or its run.npz): relay.png (:func:`relay_figure`) and relay.md (the
+    hand-overs' table) in ``out``; returns relay.md's path. ConfigError naming the file when it is not
+    a relay's record."""
+    run_dir = path if path.is_dir() else path.parent
+    npz, summary_path = run_dir / "run.npz", run_dir / "summary.json"
+    for f in (npz, summary_path):
+        if not f.is_file():
+            raise ConfigError(f"{path}: no {f.name} beside it: not a relay's record (handover simulate --out DIR)")
+    try:
+        summary = json.loads(summary_path.read_text())
+        with np.load(npz) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: unreadable relay record: {exc}") from None
+    if summary.get("scenario") != "relay" or not {"rho", "p_W_base", "f_meas_N", "t_s"} <= set(arrays):
+        raise ConfigError(f"{summary_path}: not a relay's summary (scenario {summary.get('scenario')!r})")
+    out.mkdir(parents=True, exist_ok=True)
+    relay_figure(arrays, summary, out / "relay.png")
+    lines = [
+        f"# Relay along {summary['arms']} arms ({summary['design']}, seed {summary['seed']})",
+        "",
+        f"completed: {summary['completed']}; holder at the end: arm {summary['holder']}; base travel "
+        f"{summary['base_travel_m']:.3f} m; max tilt {summary['max_abs_theta_rad']:.4f} rad",
+        "",
+        "| hand-over | two-hand phase (s) | completed | max internal force (N) | max tilt (rad) |",
+        "|---|---|---|---|---|",
+    ]
+    for h in summary["relay"]:
+        t_done = "-" if h["t_done"] is None else f"{h['t_done']:.3f}"
+        f_max = "-" if h["max_internal_force_N"] is None else f"{h['max_internal_force_N']:.2f}"
+        tilt = "-" if h["max_abs_theta_rad"] is None else f"{h['max_abs_theta_rad']:.4f}"
+        span = f"{h['t_start']:.3f} to {t_done}"
+        lines.append(f"| arm {h['from']} -> arm {h['to']} | {span} | {h['completed']} | {f_max} | {tilt} |")
+    lines += ["", "![every share against the base's position](relay.png)", ""]
+    md = out / "relay.md"
+    md.write_text("\n".join(lines))
+    return md

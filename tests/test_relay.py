@@ -272,3 +272,18 @@ def test_a_relay_along_three_arms_with_calibrated_model_error_completes_below_4_
     assert s["completed"] is True, s["last_phase"]
     assert s["holder"] == 3 and s["handovers_completed"] == 2
     assert all(h["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N for h in s["relay"])
+
+
+@pytest.mark.inprocess
+def test_report_handover_of_a_relays_record_draws_it_and_tables_the_handovers(relay3, tmp_path):
+    """``handover report handover DIR`` of a relay's ``--out`` directory: relay.png and relay.md with a row
+    per hand-over; a directory that is no relay's record gets a one-line error naming it."""
+    from handover.relay import relay_report, write_relay
+
+    write_relay(tmp_path / "run", relay3.arrays, relay3.summary, RunConfig(arms=3, scenario="relay"))
+    md = relay_report(tmp_path / "run" / "run.npz", tmp_path / "report").read_text()
+    assert md.count("| arm ") == 2 and "| arm 2 -> arm 3 |" in md
+    assert (tmp_path / "report" / "relay.png").is_file()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ConfigError, match="empty: no run.npz beside it"):
+        relay_report(tmp_path / "empty", tmp_path / "report2")

@@ -1,4 +1,5 @@
-"""``handover report timing|handover|video FILE.mcap``: reports from a recording.
+"""``handover report timing|handover|video FILE.mcap``: reports from a recording; ``report handover``
+also of a relay's record (``handover simulate --scenario relay --out DIR``: DIR or DIR/run.npz).
 
 The settings of the run (the timing report's period among them) come from the recording's run
 configuration (:mod:`handover.tools.reports`); ``--period-ms`` only for a recording without one.
@@ -27,8 +28,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="control period of a recording without a run configuration (an old file); a recording "
         "that carries one (every recording of simulate, up and record now) gives its own",
     )
-    h = sub.add_parser("handover", help="the paper's Figures 4/5 for the run (optionally vs. another run)")
-    h.add_argument("file", type=Path, metavar="FILE.mcap")
+    h = sub.add_parser(
+        "handover",
+        help="the paper's Figures 4/5 for the run (optionally vs. another run); a relay's --out directory "
+        "(or its run.npz): every share against the base's position and the hand-overs' table",
+    )
+    h.add_argument("file", type=Path, metavar="FILE.mcap|RELAY_DIR")
     h.add_argument("--out", type=Path, default=Path("report_handover"), help="output directory")
     h.add_argument("--compare", type=Path, default=None, metavar="OTHER.mcap", help="second run, side by side")
     v = sub.add_parser("video", help="camera frames with the tracked tip drawn, as MP4")
@@ -45,6 +50,13 @@ def run(args: argparse.Namespace) -> int:
     from handover.tools import reports
     from handover.tools.mcap.reader import recovery_note
 
+    if args.report == "handover" and (args.file.is_dir() or args.file.suffix == ".npz"):
+        from handover.relay import relay_report
+
+        if args.compare is not None:
+            raise ConfigError("--compare takes two recordings (.mcap); a relay's record is reported alone")
+        print(relay_report(args.file, args.out).read_text())
+        return 0
     for f in (args.file, getattr(args, "compare", None)):
         if f is not None and (note := recovery_note(f)):
             print(note, file=sys.stderr)
