@@ -64,6 +64,7 @@ AREA_TESTS: dict[str, tuple[str, ...]] = {
     ),
     "Foxglove scene": ("tests/test_view.py", "-k", "not chromium"),
     "eq. 12": ("tests/test_eq12.py",),
+    "relay": ("tests/test_relay.py",),
 }
 """Each area's pytest arguments (files, a ``-k`` selection): the fast tests that guard it."""
 
@@ -74,6 +75,7 @@ SUP = "services/controller/supervised.py"
 ME = "shared/model_error.py"
 SWEEP = "handover/sweep.py"
 FOX = "handover/tools/foxglove.py"
+RELAY = "services/controller/relay.py"
 
 MUTATIONS: tuple[Mutation, ...] = (
     # ----- arbiter
@@ -413,6 +415,42 @@ MUTATIONS: tuple[Mutation, ...] = (
         "services/controller/arm_model.py",
         "        if w_hand is None:\n            return np.dot(self._1_qdd, self._FM, out=out)",
         "        if True:\n            return np.dot(self._1_qdd, self._FM, out=out)",
+    ),
+    # ----- the relay along n arms
+    Mutation(
+        "relay",
+        "Omega couples neighbours that do not hold yet",
+        RELAY,
+        "        settled = [i for i in range(self._n) if self._settled(i, t)]",
+        "        settled = list(range(self._n))",
+    ),
+    Mutation(
+        "relay",
+        "an arm lets go at half its share, not below release_rho",
+        RELAY,
+        "            and self.rho[i] < self.cfg.release_rho",
+        "            and self.rho[i] < 0.5",
+    ),
+    Mutation(
+        "relay",
+        "N from the reach margins with the wrong sign (authority to the worst-placed arm)",
+        RELAY,
+        "            N[i, i] = self.margins_m[i] / self.relay.margin_scale_m",
+        "            N[i, i] = -self.margins_m[i] / self.relay.margin_scale_m",
+    ),
+    Mutation(
+        "relay",
+        "a dropped arm's share left in the flow",
+        "shared/dbf.py",
+        "        v[i] = 0.0\n",
+        "        v[i] = v[i]\n",
+    ),
+    Mutation(
+        "relay",
+        "the reference never stops",
+        "services/controller/controller.py",
+        "        t_ref = min(t - self._t_origin, self._t_ref_stop)",
+        "        t_ref = t - self._t_origin",
     ),
 )
 

@@ -6,7 +6,8 @@ The same pieces as :mod:`handover.sim`, in the same order per period ``k``: the 
 ``tip_latency_s`` later, :class:`~services.controller.tips.TipSchedule`); the supervised controller's
 period; its grip request executed by the plant; one period of physics under its torques (zero-order
 hold). One controller, no standby, no arbiter: the plant applies the torques as computed (held through
-a safe state, where the controller computes none).
+a safe state, where the controller computes none). ``SimConfig.tip_gap_s`` stalls the camera as in the
+two-arm run (no estimate at all over the window, the controller's guard rides through or goes safe).
 
 Before the run the blends the flow can reach are certified (:func:`~services.controller.relay.relay_certificate`):
 a run whose certificate fails is refused with the reason.
@@ -115,6 +116,7 @@ def run_relay(
     vision = VisionPipeline.of_run(run, config.camera)
     schedule = TipSchedule.from_run(run)
     estimates: deque = deque()
+    gap = config.tip_gap_s  # a paused or dead vision service: no tip estimate at all in [t0, t1)
     n_max = int(run.scenario_spec.max_duration_s / run.period_s) + 1
     n = len(plant.arms)
     t_rec = np.zeros(n_max)
@@ -123,6 +125,7 @@ def run_relay(
     theta_rec = np.zeros((n_max, 2))
     base_rec = np.zeros((n_max, 3))
     hold_rec = np.zeros((n_max, n), dtype=bool)
+    qpos_rec = np.zeros((n_max, plant.model.nq))
     tau = np.zeros((n, 6))
     tip_err: list[float] = []  # per frame: |tip estimate - true tip| horizontally (m); nan: not found
     phase, fallen, m = "", False, 0
@@ -131,7 +134,7 @@ def run_relay(
         for k in range(n_max):
             t = plant.data.time
             gt = plant.ground_truth()
-            if schedule.is_camera_period(k):
+            if schedule.is_camera_period(k) and not (gap is not None and gap[0] <= t < gap[1]):
                 meas = vision.step(plant.data.qpos).tip
                 schedule.expect(t)
                 estimates.append(meas.p_W_tip_xy if meas.found else None)
@@ -148,6 +151,7 @@ def run_relay(
                     log.info("t=%.3f s grip %s %s: %s", t, arm.key, "close" if close else "open", result.reason)
             t_rec[m], rho_rec[m], f_rec[m] = t, out.rho, gt.f_W_hand_on_base_N
             theta_rec[m], base_rec[m], hold_rec[m] = gt.theta_rad, gt.p_W_base, plant.grip_status()
+            qpos_rec[m] = plant.data.qpos
             m += 1
             if out.phase != phase:
                 phase = out.phase
@@ -169,6 +173,7 @@ def run_relay(
         "theta_rad": theta_rec[:m],
         "p_W_base": base_rec[:m],
         "holding": hold_rec[:m],
+        "qpos": qpos_rec[:m],
     }
     relay = relay_entries(controller.handovers, arrays["t_s"], arrays["f_meas_N"], arrays["rho"], arrays["theta_rad"])
     grips = plant.grip_status()
@@ -203,7 +208,8 @@ def run_relay(
 
 def write_relay(out: Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig) -> None:
     """Write a relay's run.npz (the per-tick arrays), summary.json, run_config.json and relay.png
-    (:func:`relay_figure`) into ``out`` (made if missing)."""
+    (:func:`relay_figure`) into ``out`` (made if missing); ``handover simulate`` adds run.mcap
+    (:func:`handover.tools.mcap.writer.write_relay_mcap`)."""
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "run.npz", **arrays)  # type: ignore[arg-type]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -11,7 +11,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from google.protobuf import descriptor_pool, message_factory
+from google.protobuf.descriptor_pb2 import FileDescriptorSet
 from helpers_zenoh import show_summary, unique_rig
+from mcap.reader import make_reader
 
 from handover.live import up
 from handover.live.faults import Fault
@@ -59,3 +62,17 @@ def run_up(
     if shown:
         show_summary(got, *shown)
     return got
+
+
+def decode_with_file_schema(path: Path, topic: str) -> list:
+    """The messages of ``topic`` decoded with the schema stored in the recording (not our classes)."""
+    out = []
+    with open(path, "rb") as f:
+        for schema, channel, m in make_reader(f).iter_messages(topics=[topic]):
+            assert schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
+            pool = descriptor_pool.DescriptorPool()
+            for fd in FileDescriptorSet.FromString(schema.data).file:
+                pool.Add(fd)
+            cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+            out.append((schema.name, cls.FromString(m.data)))
+    return out

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from builders import INTERNAL_FORCE_BOUND_N
+from builders import INTERNAL_FORCE_BOUND_N, decode_with_file_schema
 
 from shared import rig
 from shared.arms import Arm
@@ -171,6 +171,9 @@ def test_a_relay_along_three_arms_hands_over_twice_and_arm_3_holds_at_the_end(re
     assert s["holder"] == 3
     assert s["base_travel_m"] >= 0.6
     assert s["safe_state_events"] == 0
+    # the base came to rest at arm 3's station, where the reference stops (+0.32 m; 0.322 m measured)
+    y_end = relay3.arrays["p_W_base"][-1, 1]
+    assert abs(y_end - rig.RigParams(n_arms=3, layout="relay").station_y_m(Arm.ARM3)) < 0.02, y_end
     # the one overhead camera sees the tip along the whole path (0.61 / 1.33 / 2.06 mm measured)
     tips = s["tip_tracking"]
     assert tips["found_rate"] >= 0.99 and tips["error_p95_mm"] < 5.0, tips
@@ -287,3 +290,38 @@ def test_report_handover_of_a_relays_record_draws_it_and_tables_the_handovers(re
     (tmp_path / "empty").mkdir()
     with pytest.raises(ConfigError, match="empty: no run.npz beside it"):
         relay_report(tmp_path / "empty", tmp_path / "report2")
+
+
+@pytest.mark.inprocess
+def test_a_relays_mcap_carries_its_arms_for_foxglove_and_the_view(relay3, tmp_path):
+    """``handover simulate --scenario relay --out`` also writes run.mcap: its run configuration (three
+    arms, so ``handover view`` builds them), a ground-truth object per tick with the scene's qpos, and
+    the Foxglove scene whose transforms move all three arms."""
+    from handover.tools.foxglove import TF_TOPIC
+    from handover.tools.mcap.reader import iter_recorded, read_run_config
+    from handover.tools.mcap.writer import SIM_TOPICS, write_relay_mcap
+
+    run = RunConfig(arms=3, scenario="relay")
+    counts = write_relay_mcap(tmp_path / "run.mcap", relay3.arrays, relay3.summary, run)
+    assert read_run_config(tmp_path / "run.mcap") == run
+    n = relay3.arrays["t_s"].size
+    assert counts[SIM_TOPICS["ground_truth"]] == n and counts[TF_TOPIC] == (n + 2) // 3
+    gt = next(r for r in iter_recorded(tmp_path / "run.mcap") if r.topic == SIM_TOPICS["ground_truth"]).obj
+    assert len(gt["rho"]) == len(gt["holding"]) == 3 and len(gt["qpos"]) == relay3.arrays["qpos"].shape[1]
+    frames = {t.child_frame_id for t in decode_with_file_schema(tmp_path / "run.mcap", TF_TOPIC)[0][1].transforms}
+    assert {"arm1_link1", "arm2_link1", "arm3_link1"} <= frames and "arm4_link1" not in frames
+
+
+@pytest.mark.inprocess
+def test_a_relay_rides_through_a_camera_stall_in_its_first_handover():
+    """A 0.5 s tip gap at 8 s (the flow moving the force from arm 1 to arm 2): the guard rides it through
+    on the estimator's prediction, no safe state, and the relay completes below 4 N per hand-over."""
+    from handover.relay import run_relay
+    from handover.sim import SimConfig
+
+    s = run_relay(SimConfig(RunConfig(arms=3, scenario="relay"), tip_gap_s=(8.0, 8.5))).summary
+    assert s["completed"] is True, s["last_phase"]
+    assert s["safe_state_events"] == 0
+    assert s["relay"][0]["t_start"] < 8.0 < s["relay"][0]["t_done"]
+    assert all(h["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N for h in s["relay"])
+    assert s["tip_tracking"]["frames"] < 1419  # the stalled frames were never taken

@@ -21,10 +21,9 @@ from types import SimpleNamespace
 import mujoco
 import numpy as np
 import pytest
+from builders import decode_with_file_schema
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
-from google.protobuf import descriptor_pool, json_format, message_factory
-from google.protobuf.descriptor_pb2 import FileDescriptorSet
-from mcap.reader import make_reader
+from google.protobuf import json_format
 from numpy.testing import assert_allclose
 from scipy.spatial.transform import Rotation
 
@@ -84,20 +83,6 @@ def test_shapes_posed_by_bodies_match_mujoco():
         poser(q[:-1])
 
 
-def _decode_with_file_schema(path: Path, topic: str) -> list:
-    """The messages of ``topic`` decoded with the schema stored in the recording (not our classes)."""
-    out = []
-    with open(path, "rb") as f:
-        for schema, channel, m in make_reader(f).iter_messages(topics=[topic]):
-            assert schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
-            pool = descriptor_pool.DescriptorPool()
-            for fd in FileDescriptorSet.FromString(schema.data).file:
-                pool.Add(fd)
-            cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
-            out.append((schema.name, cls.FromString(m.data)))
-    return out
-
-
 @pytest.mark.unit
 def test_recorded_scene_is_foxglove_scene_update_and_transforms(tmp_path):
     """A recorded SceneState adds foxglove.SceneUpdate (every geom, frame-locked to its body) and
@@ -110,8 +95,8 @@ def test_recorded_scene_is_foxglove_scene_update_and_transforms(tmp_path):
     with McapRecorder(path, "rig0") as rec:
         for i in range(3):
             rec.write(keys.topic("scene_state"), SceneState(seq=i, t_sim_s=0.5 * i, qpos=q, qvel=None), 10**9 + i)
-    updates = _decode_with_file_schema(path, SCENE_TOPIC)
-    tfs = _decode_with_file_schema(path, TF_TOPIC)
+    updates = decode_with_file_schema(path, SCENE_TOPIC)
+    tfs = decode_with_file_schema(path, TF_TOPIC)
     assert [name for name, _ in updates] == ["foxglove.SceneUpdate"] * 2  # t = 0 and t = 1 s (once a second)
     assert [name for name, _ in tfs] == ["foxglove.FrameTransforms"] * 3
     shapes = geom_shapes(model)

@@ -4,8 +4,9 @@ Prints the summary of :func:`handover.sim.run` plus ``wall_s`` (wall time of the
 model building excluded) and ``realtime_factor`` (sim seconds per wall second of that loop);
 ``--out DIR`` writes run.npz, summary.json and run.mcap, which carries the run configuration
 (:func:`handover.tools.mcap.reader.read_run_config`, for ``handover report``); the relay
-(``--scenario relay``, :mod:`handover.relay`) writes run.npz, summary.json, run_config.json and
-relay.png (every share against the base's position);
+(``--scenario relay``, :mod:`handover.relay`) writes run.npz, summary.json, run_config.json,
+relay.png (every share against the base's position) and run.mcap (its scene, for Foxglove and
+``handover view``);
 progress lines (one per phase change, :mod:`handover.progress`) go to stderr unless ``--quiet``.
 """
 
@@ -53,8 +54,10 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.out is not None and relay:
         from handover.relay import write_relay
+        from handover.tools.mcap.writer import write_relay_mcap
 
         write_relay(args.out, result.arrays, summary, config.run)
+        write_relay_mcap(args.out / "run.mcap", result.arrays, summary, config.run)
     elif args.out is not None:
         write_run(args.out, result.arrays, summary, config.run)
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=2))

@@ -65,7 +65,16 @@ def run(args: argparse.Namespace) -> int:
             print(note, file=sys.stderr)
     draw, server = _import_view()
     served = server.serve(args.web_port or server.DEFAULT_WEB_PORT, args.grpc_port or server.DEFAULT_GRPC_PORT)
-    drawer = draw.Drawer(served.rec, DEFAULTS.period_s)
+    from shared.model_error import nominal_rig_params
+    from shared.rig import DEFAULT_PARAMS
+
+    params = DEFAULT_PARAMS
+    if args.file is not None:  # a recording's own rig (a relay's arms)
+        from handover.tools.mcap.reader import read_run_config
+
+        if (recorded := read_run_config(args.file)) is not None:
+            params = nominal_rig_params(recorded)
+    drawer = draw.Drawer(served.rec, DEFAULTS.period_s, params)
     drawer.setup()
     print(f"handover view: {served.url}", flush=True)
     with stop_on_signals() as done:

@@ -28,6 +28,7 @@ from google.protobuf.descriptor import Descriptor, FileDescriptor
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
 from shared.geoms import BodyPoser, GeomShape, frame_name, geom_shapes, posed_bodies, rig_model
+from shared.rig import DEFAULT_PARAMS, RigParams
 
 SCENE_TOPIC = "/foxglove/scene"
 """Recording-only channel (no key of the rig): ``foxglove.SceneUpdate``."""
@@ -114,14 +115,15 @@ def add_primitives(entity: SceneEntity, s: GeomShape) -> None:
 
 
 class FoxgloveScene:
-    """Builds the scene messages of the rig model (:func:`shared.geoms.rig_model`).
+    """Builds the scene messages of the rig model (:func:`shared.geoms.rig_model` of ``params``: the paper's
+    two arms, or the relay's).
 
     :meth:`messages` ``(t_s, qpos)`` -> ``[(topic, protobuf message), ...]``: a ``SceneUpdate`` when none
     was given for :data:`SCENE_REPEAT_S`, and the ``FrameTransforms`` of every moving body.
     """
 
-    def __init__(self) -> None:
-        model = rig_model()
+    def __init__(self, params: RigParams = DEFAULT_PARAMS) -> None:
+        model = rig_model(params)
         self.shapes = geom_shapes(model)
         self.poser = BodyPoser(model, tuple(b for b in posed_bodies(self.shapes) if b != WORLD_FRAME))
         self._last_update_s: float | None = None

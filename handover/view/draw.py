@@ -41,6 +41,7 @@ from shared.messages import (
     TipEstimate,
 )
 from shared.paper import INTERNAL_FORCE_BOUND_N
+from shared.rig import DEFAULT_PARAMS, RigParams
 
 TIMELINE = "sim_time"
 PATHS: dict[str, str] = {
@@ -128,10 +129,10 @@ class Drawer:
     pixels for the prediction.
     """
 
-    def __init__(self, rec: rr.RecordingStream, period_s: float) -> None:
+    def __init__(self, rec: rr.RecordingStream, period_s: float, params: RigParams = DEFAULT_PARAMS) -> None:
         self.rec = rec
         self.period_s = period_s
-        model = rig_model()
+        model = rig_model(params)
         self.shapes = geom_shapes(model)
         self.poser = BodyPoser(model, tuple(b for b in posed_bodies(self.shapes) if b != "world"))
         self.counts: dict[str, int] = {}

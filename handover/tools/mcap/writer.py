@@ -246,3 +246,42 @@ def write_run(
         controller=controller,
     )
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+RELAY_GROUND_TRUTH_SCHEMA: dict = {
+    "title": "handover.SimGroundTruth",
+    "description": "One tick of an in-process relay (true state): sim time t_sim_s (s), tick k, base position "
+    "p_W_base (3,) m, pendulum angles theta (2,) rad, each weld's force on the base f_W_hand (n, 3) N, each "
+    "arm's grip holding (n,), its share rho (n,), and the MuJoCo state qpos (nq,) that moves the scene.",
+    "type": "object",
+}
+"""The relay's ground-truth channel: the two-arm run's schema name (so ``handover view`` moves the scene
+from its ``qpos``), the arrays with a row per arm."""
+
+
+def write_relay_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: dict, run: RunConfig) -> dict[str, int]:
+    """A relay as MCAP: the run configuration (metadata, so ``handover view`` builds the relay's arms),
+    the ground truth of every tick (:data:`RELAY_GROUND_TRUTH_SCHEMA`), the Foxglove scene (every
+    :data:`SIM_SCENE_EVERY_TICKS` ticks: all the arms, in Foxglove) and the
+    summary at the last tick. Returns the messages per topic."""
+    t = arrays["t_s"]
+    with McapRecorder(path, keys.DEFAULT_RIG_NAME, source="simulate", flush_interval_s=1e9, run=run) as rec:
+        for i in range(t.size):
+            t_ns = round(float(t[i]) * 1e9)
+            gt = {
+                "t_sim_s": float(t[i]),
+                "k": i,
+                "p_W_base": arrays["p_W_base"][i].tolist(),
+                "theta": arrays["theta_rad"][i].tolist(),
+                "f_W_hand": arrays["f_meas_N"][i].tolist(),
+                "holding": [bool(x) for x in arrays["holding"][i]],
+                "rho": arrays["rho"][i].tolist(),
+                "qpos": arrays["qpos"][i].tolist(),
+            }
+            title = RELAY_GROUND_TRUTH_SCHEMA["title"]
+            rec.write_json(SIM_TOPICS["ground_truth"], title, RELAY_GROUND_TRUTH_SCHEMA, gt, t_ns)
+            if i % SIM_SCENE_EVERY_TICKS == 0:
+                rec.write_scene(float(t[i]), arrays["qpos"][i], t_ns)
+        end_ns = round(float(t[-1]) * 1e9) if t.size else 0
+        rec.write_json(SIM_TOPICS["summary"], SUMMARY_SCHEMA["title"], SUMMARY_SCHEMA, summary, end_ns)
+        return dict(rec.counts)
