@@ -102,8 +102,8 @@ class RunConfig:
     arms: int = _setting(
         2,
         "how many arms: 2 (the paper's rig) to 4; more than 2 stand along the base's path (scenario relay, "
-        "in-process only)",
-        ("simulate",),
+        "in-process only: the live rig refuses it)",
+        CONSUMERS,
     )
     switching: str = _setting("dbf", "dbf (the paper) | hard | reliable (the baselines)", ("simulate", "controller"))
     design: str = _setting(
