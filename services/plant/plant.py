@@ -147,9 +147,9 @@ class PlantTruth:
 
     ``p_W_base`` (3,) m and ``quat_W_base`` (4,) (w, x, y, z); ``theta_rad`` (2,)
     ``[theta_x, theta_y]`` (hinges ``pend_x``, ``pend_y``) and ``theta_dot_radps`` (2,);
-    ``p_W_tip`` (3,) m; ``f_W_hand_on_base_N`` (2, 3) and ``tau_W_hand_on_base_Nm`` (2, 3):
+    ``p_W_tip`` (3,) m; ``f_W_hand_on_base_N`` (n, 3) and ``tau_W_hand_on_base_Nm`` (n, 3):
     the force and the torque (about the base origin = its centre of mass) that hand 1
-    (row 0) and hand 2 (row 1) exert on the base through their welds (zero when open).
+    (row 0), hand 2 (row 1), ... exert on the base through their welds (zero when open).
     """
 
     t_s: float
@@ -190,10 +190,10 @@ def weld_wrench_on_base(model: mujoco.MjModel, data: mujoco.MjData, arm: Arm) ->
 
 
 class WeldWrenches:
-    """Both welds' wrenches on the base, :func:`weld_wrench_on_base` with the lookups done once.
+    """Every weld's wrench on the base, :func:`weld_wrench_on_base` with the lookups done once.
 
-    ``compute(data)`` -> (``f`` (2, 3) N, ``tau`` (2, 3) N m), world frame, row ``k`` = arm
-    ``k + 1``, new arrays. MuJoCo puts the equality rows first (``efc[:ne]``); both welds' wrenches
+    ``compute(data)`` -> (``f`` (n, 3) N, ``tau`` (n, 3) N m), world frame, row ``k`` = arm
+    ``k + 1``, new arrays. MuJoCo puts the equality rows first (``efc[:ne]``); all welds' wrenches
     come from one product over them, ``(w * f_eq) @ J_eq[:, base]`` with ``w`` the 0/1 row weights of
     each weld (a row of another weld adds an exact zero), reading only the base's six columns of
     ``efc_J``. Requires a forward pass at the current state and a dense constraint Jacobian (the
@@ -600,13 +600,13 @@ def _as_slice(idx: np.ndarray) -> slice:
     arm's joints, dofs and actuators consecutively, arm 1 first)."""
     lo = int(idx[0])
     if not np.array_equal(idx, np.arange(lo, lo + len(idx))):
-        raise ConfigError(f"the plant expects both arms' indices consecutive, got {idx.tolist()}")
+        raise ConfigError(f"the plant expects the arms' indices consecutive, got {idx.tolist()}")
     return slice(lo, lo + len(idx))
 
 
 class _StepIndex:
-    """What :meth:`Plant.step` and :meth:`Plant.ground_truth` look up once: both arms' qpos, dof and
-    actuator indices (12,), the torque limits and encoder quanta (2, 6), the physics steps of each
+    """What :meth:`Plant.step` and :meth:`Plant.ground_truth` look up once: the arms' qpos, dof and
+    actuator indices (6 n,), the torque limits and encoder quanta (n, 6), the physics steps of each
     duration asked so far, and views of the ground truth's state fields (base, pendulum, tip)."""
 
     def __init__(
@@ -626,7 +626,7 @@ class _StepIndex:
             raise ConfigError("the plant relies on MuJoCo clamping every arm actuator to its ctrlrange")
         shape = (len(qadr), rig.N_ARM_JOINTS)
         self.qpos = data.qpos[_as_slice(np.concatenate(qadr))].reshape(shape)
-        """Views of ``data`` (2, 6): both arms' joint angles, velocities and controls."""
+        """Views of ``data`` (n, 6): the arms' joint angles, velocities and controls."""
         self.qvel = data.qvel[_as_slice(np.concatenate(dadr))].reshape(shape)
         self.ctrl = data.ctrl[_as_slice(np.concatenate(act))].reshape(shape)
         self.tau_max = np.array(tau_max, dtype=float)
