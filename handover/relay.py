@@ -105,6 +105,8 @@ def run_relay(
     run = config.run
     if run.scenario != "relay":
         raise ConfigError(f"run_relay runs the relay scenario, got {run.scenario!r}")
+    if config.torque_delay_periods:
+        raise ConfigError("the relay's torques go to the plant as computed: no torque_delay_periods")
     if reason := relay_certificate(run.design, run.period_s, run.arms):
         raise ConfigError(f"relay refused before the run: {reason}")
     plant, _ = plant_from_run(run)

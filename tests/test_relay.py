@@ -325,3 +325,12 @@ def test_a_relay_rides_through_a_camera_stall_in_its_first_handover():
     assert s["relay"][0]["t_start"] < 8.0 < s["relay"][0]["t_done"]
     assert all(h["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N for h in s["relay"])
     assert s["tip_tracking"]["frames"] < 1419  # the stalled frames were never taken
+
+
+@pytest.mark.unit
+def test_the_relay_refuses_a_torque_delay_it_does_not_model():
+    from handover.relay import run_relay
+    from handover.sim import SimConfig
+
+    with pytest.raises(ConfigError, match="no torque_delay_periods"):
+        run_relay(SimConfig(RunConfig(arms=3, scenario="relay"), torque_delay_periods=2))
