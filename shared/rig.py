@@ -4,7 +4,10 @@ Two Puma 560 arms (:mod:`shared.puma560`) face each other along the world x axis
 (arm 1 at ``x = -d`` looking toward +x, arm 2 at ``x = +d`` looking toward -x). Between
 them floats the pendulum's base (free joint) carrying a 2-DOF inverted pendulum.
 One arm spec is built once by :func:`build_arm_spec` and attached twice with the
-prefixes ``"arm1/"`` and ``"arm2/"``.
+prefixes ``"arm1/"`` and ``"arm2/"``. The relay (:attr:`RigParams.layout` ``relay``, the paper's future
+work) stands 2 to 4 arms along the base's path (+y), odd ones on the -x side and even ones on the +x
+side, arms 3 and 4 holding the base's handles 1 and 2 (their own sites and welds, ``handle3``,
+``grasp3``).
 
 World frame ``W``: z up, origin on the floor midway between the arm mounts.
 
