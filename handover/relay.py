@@ -18,19 +18,16 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from handover.metrics import THETA_FALLEN_RAD
-from handover.sim import SimConfig, SimResult, _supervised
+from handover.metrics import THETA_FALLEN_RAD, internal_force
+from handover.sim import CameraFeed, SimConfig, SimResult, _supervised
 from services.controller.controller import DONE
 from services.controller.relay import RelayController, relay_certificate
-from services.controller.tips import DueTips, TipSchedule
 from services.plant.plant import plant_from_run
-from services.vision.pipeline import VisionPipeline
 from shared.config import RunConfig
 from shared.errors import ConfigError
 
@@ -41,10 +38,9 @@ def pair_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, i: int, j: int)
     """``|f_int|`` (N) per tick (m,) between hands ``i`` and ``j`` sharing the base: ``f_i - s_i (f_i + f_j)``
     horizontally with ``s_i = rho_i / (rho_i + rho_j)`` (:func:`handover.metrics.internal_force` for the
     pair). ``f_meas_N`` (m, n, 3) the welds' forces on the base, ``rho`` (m, n)."""
-    fi, fj = f_meas_N[:, i, :2], f_meas_N[:, j, :2]
     total = rho[:, i] + rho[:, j]
     s = np.divide(rho[:, i], total, out=np.ones_like(total), where=total > 0.0)
-    return np.linalg.norm(fi - s[:, None] * (fi + fj), axis=1)
+    return np.linalg.norm(internal_force(f_meas_N[:, [i, j]], np.column_stack((s, 1.0 - s))), axis=1)
 
 
 def relay_entries(
@@ -115,10 +111,7 @@ def run_relay(
     controller = sup.controller
     if not isinstance(controller, RelayController):
         raise ConfigError("the relay layout builds a RelayController")
-    vision = VisionPipeline.of_run(run, config.camera)
-    schedule = TipSchedule.from_run(run)
-    estimates: deque = deque()
-    gap = config.tip_gap_s  # a paused or dead vision service: no tip estimate at all in [t0, t1)
+    camera = CameraFeed(config)  # tip_gap_s: a paused or dead vision service, no tip estimate at all
     n_max = int(run.scenario_spec.max_duration_s / run.period_s) + 1
     n = len(plant.arms)
     t_rec = np.zeros(n_max)
@@ -136,12 +129,9 @@ def run_relay(
         for k in range(n_max):
             t = plant.data.time
             gt = plant.ground_truth()
-            if schedule.is_camera_period(k) and not (gap is not None and gap[0] <= t < gap[1]):
-                meas = vision.step(plant.data.qpos).tip
-                schedule.expect(t)
-                estimates.append(meas.p_W_tip_xy if meas.found else None)
+            tips = camera.tips(k, t, plant.data.qpos)
+            if (meas := camera.last) is not None:
                 tip_err.append(float(np.linalg.norm(meas.p_W_tip_xy - gt.p_W_tip[:2])) if meas.found else np.nan)
-            tips: DueTips = schedule.take(t, lambda _t_capture_s: estimates.popleft())
             grips = plant.grip_status()
             _, computed = sup.period(t, 0.0, tips, plant.last_q, plant.last_qd, grips)
             out = sup.outputs
@@ -166,7 +156,7 @@ def run_relay(
                 break
             plant.step_arms(tau, run.period_s)
     finally:
-        vision.close()
+        camera.vision.close()
     loop_wall_s = time.perf_counter() - t_loop
     arrays = {
         "t_s": t_rec[:m],
@@ -201,7 +191,7 @@ def run_relay(
         "phase_times_s": {k: round(v, 4) for k, v in facts.phase_times.items()},
         "safe_state_events": facts.safe_state_events,
         "tip_updates": facts.tip_updates,
-        "camera_frames": vision.frames,
+        "camera_frames": camera.vision.frames,
         "tip_tracking": tip_tracking(np.array(tip_err)),
         "certificate": f"vertex LMI over {n} x {run.design}: certified",
     }

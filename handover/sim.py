@@ -44,6 +44,7 @@ from services.controller.tips import DueTips, TipSchedule
 from services.plant.period import PlantPeriod
 from services.vision.camera import CameraConfig
 from services.vision.pipeline import VisionPipeline
+from services.vision.tracker import TipMeasurement
 from shared import rig
 from shared.arms import ARMS
 from shared.authority import pair_certificate
@@ -120,6 +121,31 @@ SIM_EPOCHS = (1, 2)
 arbiter binds each name's slot to one."""
 
 
+class CameraFeed:
+    """The camera of an in-process run (``config``'s): each camera period's frame rendered and tracked
+    (:class:`~services.vision.pipeline.VisionPipeline`), unless inside ``config.tip_gap_s``, its estimate due
+    ``tip_latency_s`` later (:class:`~services.controller.tips.TipSchedule`). :attr:`last` is this period's
+    measurement (None: no frame this period)."""
+
+    def __init__(self, config: SimConfig) -> None:
+        self.vision = VisionPipeline.of_run(config.run, config.camera)
+        self.schedule = TipSchedule.from_run(config.run)
+        self.estimates: deque = deque()  # p_W_tip_xy (None: not found) of each expected capture, in order
+        self.gap = config.tip_gap_s
+        self.last: TipMeasurement | None = None
+
+    def tips(self, k: int, t: float, qpos: np.ndarray) -> DueTips:
+        """Period ``k``'s frame of the scene at ``qpos`` (a camera period outside the gap) and the tip
+        estimates due at ``t``."""
+        gap = self.gap
+        self.last = None
+        if self.schedule.is_camera_period(k) and not (gap is not None and gap[0] <= t < gap[1]):
+            self.last = meas = self.vision.step(qpos).tip
+            self.schedule.expect(t)
+            self.estimates.append(meas.p_W_tip_xy if meas.found else None)
+        return self.schedule.take(t, lambda _t_capture_s: self.estimates.popleft())
+
+
 class InProcessRig:
     """The plant's period (:class:`~services.plant.period.PlantPeriod`, the object the plant service
     runs), the camera and the supervised controllers of one in-process run, and the steps of one period
@@ -151,10 +177,8 @@ class InProcessRig:
         self.blend_step_Nm: list[float] = []
         """With a standby: each period's part of the commanded-torque jump that is the shares' change,
         ``max |dsigma_a tau_a + dsigma_b tau_b|`` (N m; 0 while they stay)."""
-        self.vision = VisionPipeline.of_run(run_cfg, config.camera)
-        self.schedule = TipSchedule.from_run(run_cfg)
-        self.estimates: deque = deque()  # p_W_tip_xy (None: not found) of each expected capture, in order
-        self.gap = config.tip_gap_s
+        self.camera = CameraFeed(config)
+        self.vision = self.camera.vision
         self.torque_line = TorqueDelayLine(config.torque_delay_periods) if config.torque_delay_periods else None
         self._sent: list[tuple[str, TorqueCommand, TorqueCommand, int]] = []
         """The newest commands sent, per controller: (name, arm 1, arm 2, receive time ns)."""
@@ -165,12 +189,7 @@ class InProcessRig:
 
     def tips(self, k: int, t: float) -> DueTips:
         """Period ``k``'s frame (a camera period outside the gap) and the tip estimates due at ``t``."""
-        gap = self.gap
-        if self.schedule.is_camera_period(k) and not (gap is not None and gap[0] <= t < gap[1]):
-            meas = self.vision.step(self.plant.data.qpos).tip
-            self.schedule.expect(t)
-            self.estimates.append(meas.p_W_tip_xy if meas.found else None)
-        return self.schedule.take(t, lambda _t_capture_s: self.estimates.popleft())
+        return self.camera.tips(k, t, self.plant.data.qpos)
 
     @property
     def leader(self) -> int:

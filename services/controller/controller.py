@@ -502,20 +502,13 @@ class Controller:
         cfg = self.cfg
         tp = t - self._t_phase
         if self.phase == STABILISE_1 and t >= cfg.t_approach_start_s:
-            self._p_start[1] = self.arms[1].p_W_hand
-            self._R_start[1] = self.arms[1].R_W_hand
+            self._mark_start(1)
             self._enter(APPROACH_2, t)
         elif self.phase == APPROACH_2 and tp >= cfg.approach_duration_s:
             self._enter(TRACK_2, t)
             self._dwell = 0.0
         elif self.phase == TRACK_2 and tp >= cfg.track_duration_s:
-            p, _, v = self._handle_target(1, 0.0)
-            arm = self.arms[1]
-            ok = (
-                math.dist(arm.p_W_hand.tolist(), p) < cfg.grip_pos_tol_m
-                and math.dist(arm.V_W_hand[:3].tolist(), v) < cfg.grip_vel_tol_mps
-            )
-            self._dwell = self._dwell + n_periods * cfg.period_s if ok else 0.0
+            self._dwell = self._dwell + n_periods * cfg.period_s if self._on_handle(1) else 0.0
             if self._dwell >= cfg.grip_dwell_s:
                 self._enter_grip_2(t)
                 return (Arm.ARM2, True)
@@ -539,8 +532,7 @@ class Controller:
         elif self.phase == RELEASE_1 and not inp.grip_closed[0]:
             self._holding[0] = False
             self.rho[:] = (0.0, 1.0)
-            self._p_start[0] = self.arms[0].p_W_hand
-            self._R_start[0] = self.arms[0].R_W_hand
+            self._mark_start(0)
             self._enter(RETREAT_1, t)
         elif self.phase == RETREAT_1 and tp >= cfg.retreat_duration_s:
             self._enter(STABILISE_2, t)
@@ -550,8 +542,26 @@ class Controller:
 
     def _enter_grip_2(self, t: float) -> None:
         self._enter(GRIP_2, t)
-        # the hand-to-base pose the weld will lock (the plant closes where the hand is)
-        self._p_B_hand2 = self.R_W_base.T @ (self.arms[1].p_W_hand - self.p_W_base)
+        self._p_B_hand2 = self._lock_point(1)
+
+    def _mark_start(self, i: int) -> None:
+        """Hand ``i``'s pose now, where its next free motion (an approach, a retreat) starts from."""
+        self._p_start[i] = self.arms[i].p_W_hand
+        self._R_start[i] = self.arms[i].R_W_hand
+
+    def _on_handle(self, i: int) -> bool:
+        """Whether hand ``i`` is on its handle's grasp point and moves with it, within the grip tolerances."""
+        cfg, arm = self.cfg, self.arms[i]
+        p, _, v = self._handle_target(i, 0.0)
+        return (
+            math.dist(arm.p_W_hand.tolist(), p) < cfg.grip_pos_tol_m
+            and math.dist(arm.V_W_hand[:3].tolist(), v) < cfg.grip_vel_tol_mps
+        )
+
+    def _lock_point(self, i: int) -> np.ndarray:
+        """Hand ``i``'s point in the base frame now: the hand-to-base pose its weld will lock (the plant
+        closes where the hand is)."""
+        return self.R_W_base.T @ (self.arms[i].p_W_hand - self.p_W_base)
 
     def follow_grips(self, grip_closed: tuple[bool, ...]) -> None:
         """Take a grip change this controller did not request as its own, for a controller whose grip
@@ -863,27 +873,40 @@ class Controller:
     def _free_target(self, i: int, tp: float) -> tuple[list, np.ndarray, list] | None:
         """Hand ``i``'s task-space target ``(p (3 floats), R (3, 3), v (3 floats))`` ``tp`` s into the
         phase, None when it parks (:meth:`_park_torque`): arm 2's approach and tracking, arm 1's retreat."""
-        cfg = self.cfg
-        v_t = [0.0, 0.0, 0.0]
         if i == 1 and self.phase == APPROACH_2:
-            p_pre, R_t, v_pre = self._handle_target(1, cfg.standoff_m)
-            s = min_jerk(tp / cfg.approach_duration_s)
-            p0, p1, p2 = self._p_start[1].tolist()
-            p_t = [(1.0 - s) * p0 + s * p_pre[0], (1.0 - s) * p1 + s * p_pre[1], (1.0 - s) * p2 + s * p_pre[2]]
-            v_t = [s * v_pre[0], s * v_pre[1], s * v_pre[2]]
-        elif i == 1 and self.phase in (TRACK_2, GRIP_2):
-            s = min_jerk(tp / cfg.track_duration_s) if self.phase == TRACK_2 else 1.0
-            p_t, R_t, v_t = self._handle_target(1, (1.0 - s) * cfg.standoff_m)
-        elif i == 0 and self.phase in (RETREAT_1, STABILISE_2, DONE):
-            s = min_jerk(tp / cfg.retreat_duration_s) if self.phase == RETREAT_1 else 1.0
-            R_t = self._R_start[0]
-            p0, p1, p2 = self._p_start[0].tolist()
-            (_, _, z0), (_, _, z1), (_, _, z2) = R_t.tolist()
-            d = s * cfg.retreat_m
-            p_t = [p0 - d * z0, p1 - d * z1, p2 - d * z2]
-        else:
-            return None
-        return p_t, R_t, v_t
+            return self._approach_target(1, tp)
+        if i == 1 and self.phase in (TRACK_2, GRIP_2):
+            return self._track_target(1, tp if self.phase == TRACK_2 else None)
+        if i == 0 and self.phase in (RETREAT_1, STABILISE_2, DONE):
+            return self._retreat_target(0, tp if self.phase == RETREAT_1 else None)
+        return None
+
+    def _approach_target(self, i: int, tp: float) -> tuple[list, np.ndarray, list]:
+        """Hand ``i`` ``tp`` s into its approach: min-jerk from its start pose to the stand-off in front of
+        its handle on the moving base."""
+        cfg = self.cfg
+        p_pre, R_t, v_pre = self._handle_target(i, cfg.standoff_m)
+        s = min_jerk(tp / cfg.approach_duration_s)
+        p0, p1, p2 = self._p_start[i].tolist()
+        p_t = [(1.0 - s) * p0 + s * p_pre[0], (1.0 - s) * p1 + s * p_pre[1], (1.0 - s) * p2 + s * p_pre[2]]
+        return p_t, R_t, [s * v_pre[0], s * v_pre[1], s * v_pre[2]]
+
+    def _track_target(self, i: int, tp: float | None) -> tuple[list, np.ndarray, list]:
+        """Hand ``i`` ``tp`` s into closing in on its handle (the stand-off shrinking, min-jerk); None: on it."""
+        cfg = self.cfg
+        s = min_jerk(tp / cfg.track_duration_s) if tp is not None else 1.0
+        return self._handle_target(i, (1.0 - s) * cfg.standoff_m)
+
+    def _retreat_target(self, i: int, tp: float | None) -> tuple[list, np.ndarray, list]:
+        """Hand ``i`` ``tp`` s into its retreat, back along its approach axis from where it let go
+        (min-jerk over ``retreat_m``); None: retreated."""
+        cfg = self.cfg
+        s = min_jerk(tp / cfg.retreat_duration_s) if tp is not None else 1.0
+        R_t = self._R_start[i]
+        p0, p1, p2 = self._p_start[i].tolist()
+        (_, _, z0), (_, _, z1), (_, _, z2) = R_t.tolist()
+        d = s * cfg.retreat_m
+        return [p0 - d * z0, p1 - d * z1, p2 - d * z2], R_t, [0.0, 0.0, 0.0]
 
     def _park_torque(self, i: int) -> None:
         """Joint-space PD of hand ``i``'s arm to its home configuration (floats: 6 values)."""

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.controller.arm_model import ArmModel
-from services.controller.controller import DONE, Controller, ControllerConfig, ControllerInputs, RigGeometry, min_jerk
+from services.controller.controller import DONE, Controller, ControllerConfig, ControllerInputs, RigGeometry
 from services.controller.guard import unexpected_grip
 from shared import paper
 from shared.arms import Arm
@@ -164,24 +164,18 @@ class RelayController(Controller):
         request: tuple[Arm, bool] | None = None
         holders = [j for j in range(self._n) if self._holding[j]]
         for i in range(self._n):
-            state, tp, arm = self.states[i], t - self.t_state[i], self.arms[i]
+            state, tp = self.states[i], t - self.t_state[i]
             if state == PARKED and self._may_approach(i, t):
-                self._p_start[i] = arm.p_W_hand
-                self._R_start[i] = arm.R_W_hand
+                self._mark_start(i)
                 self._set(i, APPROACH, t)
             elif state == APPROACH and tp >= cfg.approach_duration_s:
                 self._set(i, TRACK, t)
                 self._dwells[i] = 0.0
             elif state == TRACK and tp >= cfg.track_duration_s and request is None:
-                p, _, v = self._handle_target(i, 0.0)
-                ok = (
-                    math.dist(arm.p_W_hand.tolist(), p) < cfg.grip_pos_tol_m
-                    and math.dist(arm.V_W_hand[:3].tolist(), v) < cfg.grip_vel_tol_mps
-                )
-                self._dwells[i] = self._dwells[i] + n_periods * cfg.period_s if ok else 0.0
+                self._dwells[i] = self._dwells[i] + n_periods * cfg.period_s if self._on_handle(i) else 0.0
                 if self._dwells[i] >= cfg.grip_dwell_s:
                     self._set(i, GRIP, t)
-                    self._p_B_lock[i] = self.R_W_base.T @ (arm.p_W_hand - self.p_W_base)
+                    self._p_B_lock[i] = self._lock_point(i)
                     request = (Arm(i), True)
             elif state == GRIP and inp.grip_closed[i]:
                 self._holding[i] = True
@@ -198,8 +192,7 @@ class RelayController(Controller):
             elif state == RELEASE and not inp.grip_closed[i]:
                 self._holding[i] = False
                 self.rho[:] = np.clip(self.flow.drop(i), 0.0, 1.0)
-                self._p_start[i] = arm.p_W_hand
-                self._R_start[i] = arm.R_W_hand
+                self._mark_start(i)
                 self._set(i, RETREAT, t)
                 for h in self.handovers:
                     if h["from"] == i + 1 and h["t_done"] is None:
@@ -280,23 +273,15 @@ class RelayController(Controller):
         return None
 
     def _free_target(self, i: int, tp: float) -> tuple[list, np.ndarray, list] | None:
-        cfg, state = self.cfg, self.states[i]
-        tp = self._t_rel - self.t_state[i]
+        """As :meth:`Controller._free_target`, by arm ``i``'s own state and its time in it (not ``tp``, the
+        global phase's)."""
+        state, tp_i = self.states[i], self._t_rel - self.t_state[i]
         if state == APPROACH:
-            p_pre, R_t, v_pre = self._handle_target(i, cfg.standoff_m)
-            s = min_jerk(tp / cfg.approach_duration_s)
-            p0, p1, p2 = self._p_start[i].tolist()
-            p_t = [(1.0 - s) * p0 + s * p_pre[0], (1.0 - s) * p1 + s * p_pre[1], (1.0 - s) * p2 + s * p_pre[2]]
-            return p_t, R_t, [s * v_pre[0], s * v_pre[1], s * v_pre[2]]
+            return self._approach_target(i, tp_i)
         if state in (TRACK, GRIP):
-            s = min_jerk(tp / cfg.track_duration_s) if state == TRACK else 1.0
-            return self._handle_target(i, (1.0 - s) * cfg.standoff_m)
+            return self._track_target(i, tp_i if state == TRACK else None)
         if state in (RETREAT, AWAY):
-            s = min_jerk(tp / cfg.retreat_duration_s) if state == RETREAT else 1.0
-            R_t = self._R_start[i]
-            (p0, p1, p2), ((_, _, z0), (_, _, z1), (_, _, z2)) = self._p_start[i].tolist(), R_t.tolist()
-            d = s * cfg.retreat_m
-            return [p0 - d * z0, p1 - d * z1, p2 - d * z2], R_t, [0.0, 0.0, 0.0]
+            return self._retreat_target(i, tp_i if state == RETREAT else None)
         return None
 
     # ----- what the guard and the runner ask -------------------------------------------------------

@@ -287,6 +287,7 @@ class Plant:
         self._eq = [self._model.equality(rig.grasp_name(arm)).id for arm in arms]
         self._solref_tc = float(self._model.eq_solref[self._eq[0], 0])
         self._closing_left_s = np.zeros(len(arms))  # remaining closing time of each hand
+        self._closing = False  # whether any hand is closing (a flag, not a reduction, on the step's path)
         self._res = config.resolution_rad()
         offset = config.encoder_offset_rad
         self._encoder_offset = None if offset is None else np.array(offset, dtype=float)
@@ -329,6 +330,7 @@ class Plant:
         d.qpos[:] = self._qpos0
         d.eq_active[:] = 0
         self._closing_left_s[:] = 0.0
+        self._closing = False
         m.eq_solref[self._eq, 0] = self._solref_tc
         mujoco.mj_forward(m, d)
         self._rng = np.random.default_rng(self._config.seed if seed is None else seed)
@@ -386,8 +388,7 @@ class Plant:
         ix.ctrl[:] = tau  # unclamped: MuJoCo clamps to ctrlrange (every actuator ctrllimited), tau_applied says so
         n_sub = ix.n_sub.get(duration_s) or ix.steps_of(duration_s)
         t_before = d.time
-        closing = self._closing_left_s
-        if closing.max() > 0.0:
+        if self._closing:
             for _ in range(n_sub):
                 self._advance_closing(m.opt.timestep)
                 mujoco.mj_step(m, d)
@@ -476,6 +477,7 @@ class Plant:
             s = 1.0 - self._closing_left_s[k] / cfg.grip_close_time_s
             tc = cfg.grip_soft_timeconst_s * (self._solref_tc / cfg.grip_soft_timeconst_s) ** s
             self._model.eq_solref[self._eq[k], 0] = tc
+        self._closing = bool(self._closing_left_s.max() > 0.0)
 
     def grasp_pose_error(self, arm: Arm) -> tuple[float, float]:
         """Distance (m) and angle (rad) between hand site ``armK/hand`` and site ``handleK``."""
@@ -522,6 +524,7 @@ class Plant:
         d.eq_active[self._eq[k]] = 1
         if self._config.grip_close_time_s > 0.0 and d.time > 0.0:
             self._closing_left_s[k] = self._config.grip_close_time_s
+            self._closing = True
             m.eq_solref[self._eq[k], 0] = self._config.grip_soft_timeconst_s
         return GripResult(True, f"closed at {dp * 1e3:.2f} mm / {dr:.4f} rad")
 

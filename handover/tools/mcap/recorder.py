@@ -170,9 +170,10 @@ class McapRecorder:
         """The Foxglove scene channels of MuJoCo state ``qpos`` at sim time ``t_s``
         (:mod:`handover.tools.foxglove`); a ``qpos`` that does not fit the rig writes nothing."""
         from handover.tools.foxglove import PROTOBUF, FoxgloveScene, file_descriptor_set
-        from shared.model_error import nominal_rig_params
 
         if self._scene is None:  # the run's rig (the relay's arms), else the paper's
+            from shared.model_error import nominal_rig_params
+
             self._scene = FoxgloveScene() if self.run is None else FoxgloveScene(nominal_rig_params(self.run))
         if np.shape(qpos) != (self._scene.poser.model.nq,):
             return
