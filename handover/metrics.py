@@ -27,9 +27,10 @@ _read_outputs = attrgetter(*OUTPUT_NAMES)
 class RunRecord:
     """Per-tick arrays of one run, appended by the simulation loop (preallocated by capacity): the
     controller's outputs (the tick table, :data:`~shared.records.TICK_OUTPUTS`, under its names) and
-    the ground truth beside them."""
+    the ground truth beside them, for a rig of ``n_arms``."""
 
     capacity: int
+    n_arms: int = 2
     t_s: np.ndarray = field(init=False)
     outputs: dict[str, np.ndarray] = field(init=False)
     """Every column of :data:`~shared.records.TICK_OUTPUTS` by its name, (capacity, *shape)."""
@@ -47,18 +48,19 @@ class RunRecord:
     def __post_init__(self) -> None:
         c = self.capacity
         self.t_s = np.zeros(c)
-        self.outputs = {col.name: np.zeros((c, *col.shape)) for col in TICK_OUTPUTS}
-        self.f_meas_N = np.zeros((c, 2, 3))
+        a = self.n_arms
+        self.outputs = {col.name: np.zeros((c, *col.shape_for(a))) for col in TICK_OUTPUTS}
+        self.f_meas_N = np.zeros((c, a, 3))
         self.theta_rad = np.zeros((c, 2))
         self.p_base_m = np.zeros((c, 3))
-        self.qacc_meas = np.zeros((c, 2, 6))
-        self.holding = np.zeros((c, 2), dtype=bool)
+        self.qacc_meas = np.zeros((c, a, 6))
+        self.holding = np.zeros((c, a), dtype=bool)
         self.phase = []
         self.qpos = []
 
     @property
     def rho(self) -> np.ndarray:
-        """The ``rho`` column (capacity, 2): the commanded sharing."""
+        """The ``rho`` column (capacity, arms): the commanded sharing."""
         return self.outputs["rho"]
 
     def append(
@@ -124,10 +126,30 @@ def internal_force(f_meas_N: np.ndarray, rho: np.ndarray) -> np.ndarray:
 
 
 def two_hand_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, holding: np.ndarray) -> np.ndarray:
-    """``|f_int|`` (N) of the ticks where both hands hold, (m,): what ``max_internal_force_N`` and
-    ``rms_internal_force_N`` are taken over. ``f_meas_N`` (n, 2, 3), ``rho`` (n, 2), ``holding`` (n, 2) bool."""
-    both = holding.all(axis=1)
-    return np.linalg.norm(internal_force(f_meas_N[both], rho[both]), axis=1)
+    """``|f_int|`` (N) of the ticks where two hands hold, (m,): what ``max_internal_force_N`` and
+    ``rms_internal_force_N`` are taken over. ``f_meas_N`` (n, arms, 3), ``rho`` (n, arms), ``holding``
+    (n, arms) bool; with more than two arms (the relay) between the two that hold
+    (:func:`pair_internal_force_N`), ticks of one or three holders left out."""
+    if holding.shape[1] == 2:
+        both = holding.all(axis=1)
+        return np.linalg.norm(internal_force(f_meas_N[both], rho[both]), axis=1)
+    two = holding.sum(axis=1) == 2
+    out = np.zeros(int(two.sum()))
+    ticks = np.flatnonzero(two)
+    pairs = [tuple(np.flatnonzero(holding[t])) for t in ticks]
+    for pair in set(pairs):
+        sel = np.array([p == pair for p in pairs])
+        out[sel] = pair_internal_force_N(f_meas_N[ticks[sel]], rho[ticks[sel]], *pair)
+    return out
+
+
+def pair_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, i: int, j: int) -> np.ndarray:
+    """``|f_int|`` (N) per tick (m,) between hands ``i`` and ``j`` sharing the base: ``f_i - s_i (f_i + f_j)``
+    horizontally with ``s_i = rho_i / (rho_i + rho_j)`` (:func:`internal_force` for the pair).
+    ``f_meas_N`` (m, n, 3) the welds' forces on the base, ``rho`` (m, n)."""
+    total = rho[:, i] + rho[:, j]
+    s = np.divide(rho[:, i], total, out=np.ones_like(total), where=total > 0.0)
+    return np.linalg.norm(internal_force(f_meas_N[:, [i, j]], np.column_stack((s, 1.0 - s))), axis=1)
 
 
 def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed: bool) -> dict:

@@ -23,74 +23,16 @@ from pathlib import Path
 
 import numpy as np
 
-from handover.metrics import THETA_FALLEN_RAD, internal_force
+from handover.metrics import THETA_FALLEN_RAD, pair_internal_force_N
 from handover.sim import CameraFeed, SimConfig, SimResult, _supervised
+from handover.summary import relay_summary, tip_tracking
 from services.controller.controller import DONE
-from services.controller.relay import RelayController, relay_certificate
+from services.controller.relay import RelayController
 from services.plant.plant import plant_from_run
 from shared.config import RunConfig
 from shared.errors import ConfigError
 
 log = logging.getLogger(__name__)
-
-
-def pair_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, i: int, j: int) -> np.ndarray:
-    """``|f_int|`` (N) per tick (m,) between hands ``i`` and ``j`` sharing the base: ``f_i - s_i (f_i + f_j)``
-    horizontally with ``s_i = rho_i / (rho_i + rho_j)`` (:func:`handover.metrics.internal_force` for the
-    pair). ``f_meas_N`` (m, n, 3) the welds' forces on the base, ``rho`` (m, n)."""
-    total = rho[:, i] + rho[:, j]
-    s = np.divide(rho[:, i], total, out=np.ones_like(total), where=total > 0.0)
-    return np.linalg.norm(internal_force(f_meas_N[:, [i, j]], np.column_stack((s, 1.0 - s))), axis=1)
-
-
-def relay_entries(
-    handovers: list[dict], t: np.ndarray, f_meas_N: np.ndarray, rho: np.ndarray, theta: np.ndarray
-) -> list[dict]:
-    """The summary's ``relay``: per hand-over ``from``, ``to`` (arm numbers), ``t_start`` (the new
-    holder's grip closed), ``t_done`` (the old one's opened; None if it never did), ``completed``, and over
-    that two-hand window the largest internal force between the two (:func:`pair_internal_force_N`) and
-    the largest pendulum tilt (true, rad)."""
-    out = []
-    for h in handovers:
-        t0, t1 = h["t_start"], h["t_done"]
-        window = (t >= t0) & (t <= (t1 if t1 is not None else np.inf))
-        i, j = h["from"] - 1, h["to"] - 1
-        f_int = pair_internal_force_N(f_meas_N[window], rho[window], i, j)
-        out.append(
-            {
-                "from": h["from"],
-                "to": h["to"],
-                "t_start": round(float(t0), 4),
-                "t_done": None if t1 is None else round(float(t1), 4),
-                "completed": t1 is not None,
-                "max_internal_force_N": float(f_int.max()) if f_int.size else None,
-                "max_abs_theta_rad": float(np.abs(theta[window]).max()) if window.any() else None,
-            }
-        )
-    return out
-
-
-def tip_tracking(err_m: np.ndarray) -> dict:
-    """The tracker along the path: of every frame (``err_m``, the horizontal distance of its tip estimate
-    from the true tip, m; nan where the tip was not found) the share found and the error's median, 95th
-    percentile and maximum (mm)."""
-    found = err_m[np.isfinite(err_m)]
-    if not found.size:
-        return {
-            "frames": int(err_m.size),
-            "found_rate": 0.0,
-            "error_p50_mm": None,
-            "error_p95_mm": None,
-            "error_max_mm": None,
-        }
-    p50, p95 = np.percentile(found, [50, 95]) * 1e3
-    return {
-        "frames": int(err_m.size),
-        "found_rate": round(found.size / err_m.size, 4),
-        "error_p50_mm": round(float(p50), 3),
-        "error_p95_mm": round(float(p95), 3),
-        "error_max_mm": round(float(found.max()) * 1e3, 3),
-    }
 
 
 def run_relay(
@@ -101,10 +43,13 @@ def run_relay(
     run = config.run
     if run.scenario != "relay":
         raise ConfigError(f"run_relay runs the relay scenario, got {run.scenario!r}")
+    if run.standby:
+        raise ConfigError(
+            "the in-process relay runs one controller: the standby's relay runs on the live rig "
+            "(handover up --arms N --scenario relay --standby)"
+        )
     if config.torque_delay_periods:
         raise ConfigError("the relay's torques go to the plant as computed: no torque_delay_periods")
-    if reason := relay_certificate(run.design, run.period_s, run.arms):
-        raise ConfigError(f"relay refused before the run: {reason}")
     plant, _ = plant_from_run(run)
     home_q = np.array(plant.last_q)
     sup = _supervised(config, run.design, home_q)
@@ -167,34 +112,19 @@ def run_relay(
         "holding": hold_rec[:m],
         "qpos": qpos_rec[:m],
     }
-    relay = relay_entries(controller.handovers, arrays["t_s"], arrays["f_meas_N"], arrays["rho"], arrays["theta_rad"])
-    grips = plant.grip_status()
-    holders = [i + 1 for i, g in enumerate(grips) if g]
-    completed = not fallen and phase == DONE and holders == [n] and all(r["completed"] for r in relay)
-    travel = float(np.linalg.norm(base_rec[m - 1, :2] - base_rec[0, :2])) if m else 0.0
-    facts = sup.facts()
-    summary = {
-        "completed": bool(completed),
-        "scenario": "relay",
-        "arms": n,
-        "design": run.design,
-        "seed": run.seed,
-        "relay": relay,
-        "handovers_completed": sum(r["completed"] for r in relay),
-        "holder": holders[0] if len(holders) == 1 else None,
-        "base_travel_m": round(travel, 4),
-        "max_abs_theta_rad": float(np.abs(arrays["theta_rad"]).max()) if m else None,
-        "max_internal_force_N": max((r["max_internal_force_N"] or 0.0 for r in relay), default=None),
-        "fallen": fallen,
-        "last_phase": phase,
-        "duration_s": round(float(t_rec[m - 1]), 4) if m else 0.0,
-        "phase_times_s": {k: round(v, 4) for k, v in facts.phase_times.items()},
-        "safe_state_events": facts.safe_state_events,
-        "tip_updates": facts.tip_updates,
-        "camera_frames": camera.vision.frames,
-        "tip_tracking": tip_tracking(np.array(tip_err)),
-        "certificate": f"vertex LMI over {n} x {run.design}: certified",
-    }
+    summary = relay_summary(
+        run,
+        arrays["t_s"],
+        arrays["rho"],
+        arrays["f_meas_N"],
+        arrays["theta_rad"],
+        arrays["p_W_base"],
+        plant.grip_status(),
+        sup.facts(),
+        fallen,
+        phase,
+    )
+    summary.update(camera_frames=camera.vision.frames, tip_tracking=tip_tracking(np.array(tip_err)))
     return SimResult(summary, arrays, loop_wall_s)
 
 

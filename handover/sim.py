@@ -270,7 +270,7 @@ class InProcessRig:
         period = self.period
         period.new_period()
         tau, _, _ = period.torques(round(t * 1e9))
-        period.step(tau[0], tau[1], whole_period=True)
+        period.step(tau, whole_period=True)
         self.t_s = period.states[0].t_s
         for request_id, refusal in period.end(k):
             if refusal:

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from handover.metrics import summarise, two_hand_internal_force_N
+from handover.metrics import pair_internal_force_N, summarise, two_hand_internal_force_N
 from shared import model_error
 from shared.authority import CHANGE_KINDS, FAILOVER_KINDS, SWAP_LEAD_PERIODS, pair_certificate
 from shared.config import RunConfig
@@ -327,4 +327,98 @@ def with_torque_jumps(facts: dict[str, Any], tau_applied: np.ndarray | None, per
         **facts,
         "max_applied_torque_jump_Nm": largest(np.ones(k.shape, dtype=bool)),
         "max_applied_torque_jump_outside_swaps_Nm": largest(~inside),
+    }
+
+
+def relay_entries(
+    handovers: list[dict], t: np.ndarray, f_meas_N: np.ndarray, rho: np.ndarray, theta: np.ndarray
+) -> list[dict]:
+    """The summary's ``relay``: per hand-over ``from``, ``to`` (arm numbers), ``t_start`` (the new
+    holder's grip closed), ``t_done`` (the old one's opened; None if it never did), ``completed``, and over
+    that two-hand window the largest internal force between the two (:func:`pair_internal_force_N`) and
+    the largest pendulum tilt (true, rad)."""
+    out = []
+    for h in handovers:
+        t0, t1 = h["t_start"], h["t_done"]
+        window = (t >= t0) & (t <= (t1 if t1 is not None else np.inf))
+        i, j = h["from"] - 1, h["to"] - 1
+        f_int = pair_internal_force_N(f_meas_N[window], rho[window], i, j)
+        out.append(
+            {
+                "from": h["from"],
+                "to": h["to"],
+                "t_start": round(float(t0), 4),
+                "t_done": None if t1 is None else round(float(t1), 4),
+                "completed": t1 is not None,
+                "max_internal_force_N": float(f_int.max()) if f_int.size else None,
+                "max_abs_theta_rad": float(np.abs(theta[window]).max()) if window.any() else None,
+            }
+        )
+    return out
+
+
+def relay_summary(
+    run: RunConfig,
+    t: np.ndarray,
+    rho: np.ndarray,
+    f_meas_N: np.ndarray,
+    theta: np.ndarray,
+    p_W_base: np.ndarray,
+    grips_end: tuple[bool, ...],
+    facts: ControllerFacts,
+    fallen: bool,
+    phase: str,
+) -> dict:
+    """The relay's summary, in-process and live alike, from its per-tick arrays (``t`` (m,) s, ``rho``
+    (m, n), the welds' forces ``f_meas_N`` (m, n, 3), the true tilt ``theta`` (m, 2), the base
+    ``p_W_base`` (m, 3)), the grips at the end, the controller's ``facts`` (its hand-overs, phase times,
+    safe states), whether the pendulum fell and the last phase. Completed: not fallen, phase done, arm
+    n the only holder and every hand-over completed."""
+    n = run.arms
+    m = t.size
+    relay = relay_entries(facts.handovers, t, f_meas_N, rho, theta)
+    holders = [i + 1 for i, g in enumerate(grips_end) if g]
+    completed = not fallen and phase == DONE_PHASE and holders == [n] and all(r["completed"] for r in relay)
+    return {
+        "completed": bool(completed),
+        "scenario": "relay",
+        "arms": n,
+        "design": run.design,
+        "seed": run.seed,
+        "relay": relay,
+        "handovers_completed": sum(r["completed"] for r in relay),
+        "holder": holders[0] if len(holders) == 1 else None,
+        "base_travel_m": round(float(np.linalg.norm(p_W_base[-1, :2] - p_W_base[0, :2])), 4) if m else 0.0,
+        "max_abs_theta_rad": float(np.abs(theta).max()) if m else None,
+        "max_internal_force_N": max((r["max_internal_force_N"] or 0.0 for r in relay), default=None),
+        "fallen": fallen,
+        "last_phase": phase,
+        "duration_s": round(float(t[-1]), 4) if m else 0.0,
+        "phase_times_s": {k: round(v, 4) for k, v in facts.phase_times.items()},
+        "safe_state_events": facts.safe_state_events,
+        "tip_updates": facts.tip_updates,
+        "certificate": f"vertex LMI over {n} x {run.design}: certified",
+    }
+
+
+def tip_tracking(err_m: np.ndarray) -> dict:
+    """The tracker along the path: of every frame (``err_m``, the horizontal distance of its tip estimate
+    from the true tip, m; nan where the tip was not found) the share found and the error's median, 95th
+    percentile and maximum (mm)."""
+    found = err_m[np.isfinite(err_m)]
+    if not found.size:
+        return {
+            "frames": int(err_m.size),
+            "found_rate": 0.0,
+            "error_p50_mm": None,
+            "error_p95_mm": None,
+            "error_max_mm": None,
+        }
+    p50, p95 = np.percentile(found, [50, 95]) * 1e3
+    return {
+        "frames": int(err_m.size),
+        "found_rate": round(found.size / err_m.size, 4),
+        "error_p50_mm": round(float(p50), 3),
+        "error_p95_mm": round(float(p95), 3),
+        "error_max_mm": round(float(found.max()) * 1e3, 3),
     }

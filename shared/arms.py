@@ -6,9 +6,9 @@ names it in the wiring table's keys, in the messages' ``arm`` field on the wire 
 model's name prefixes (``arm1/j1``); its :attr:`Arm.number` (1, 2, ...) is the paper's, as in the
 model's ``handle1`` and ``grasp1``.
 
-The paper's rig, and the live rig, have two (:data:`ARMS`, the wire's :data:`ARM_KEYS`); the relay
-(``--arms N --scenario relay``, the paper's future work) has up to :data:`MAX_ARMS`
-(:func:`arms_of`).
+The paper's rig has two (:data:`ARMS`, the default of every run); the relay (``--arms N --scenario
+relay``, the paper's future work) has up to :data:`MAX_ARMS` (:func:`arms_of`), in-process and on the
+live rig. The wire may name any of them (:data:`ARM_KEYS`); which are wired is the run's ``arms``.
 """
 
 from __future__ import annotations
@@ -55,11 +55,11 @@ MAX_ARMS = len(Arm)
 ARMS: tuple[Arm, ...] = (Arm.ARM1, Arm.ARM2)
 """The paper's two arms, in row order: the live rig's, and the default of every run."""
 
-ARM_KEYS: tuple[str, ...] = tuple(a.key for a in ARMS)
-"""Their names (``"arm1"``, ``"arm2"``), in row order: what a message's ``arm`` field may say (the
-live rig has two arms)."""
+ARM_KEYS: tuple[str, ...] = tuple(a.key for a in Arm)
+"""Every arm's name (``"arm1"`` to ``"arm4"``), in row order: what a key's arm chunk and a message's
+``arm`` field may say. A rig of ``n`` arms listens to the first ``n`` only (:func:`arms_of`)."""
 
-_BY_KEY: dict[str, Arm] = {a.key: a for a in ARMS}
+_BY_KEY: dict[str, Arm] = {a.key: a for a in Arm}
 
 
 def arms_of(n: int) -> tuple[Arm, ...]:

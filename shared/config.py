@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from shared import paper
+from shared.arms import Arm, arms_of
 from shared.errors import ConfigError
 from shared.processes import CORE_SERVICES, STANDBY_CONTROLLER
 from shared.scenario import RELAY_STATION_SPACING_M, SCENARIO_NAMES, SCENARIOS, Scenario, relay_scenario
@@ -96,13 +97,12 @@ class RunConfig:
     scenario: str = _setting(
         "stopped",
         "stopped | moving (the base at 3 cm/s, paper Fig. 5) | relay (the base carried along `arms` arms, "
-        "handed from each to the next: in-process)",
+        "handed from each to the next)",
         ("simulate", "plant", "controller"),
     )
     arms: int = _setting(
         2,
-        "how many arms: 2 (the paper's rig) to 4; more than 2 stand along the base's path (scenario relay, "
-        "in-process only: the live rig refuses it)",
+        "how many arms: 2 (the paper's rig) to 4; more than 2 stand along the base's path (scenario relay)",
         CONSUMERS,
     )
     switching: str = _setting("dbf", "dbf (the paper) | hard | reliable (the baselines)", ("simulate", "controller"))
@@ -275,12 +275,13 @@ class RunConfig:
             raise ConfigError(f"{self.arms} arms stand along the base's path: they need --scenario relay")
         if self.scenario != "relay":
             return
-        for what, bad in (
-            ("switching dbf (the flow moves the shares)", self.switching != "dbf"),
-            ("no standby", self.standby),
-        ):
-            if bad:
-                raise ConfigError(f"the relay needs {what}")
+        if self.switching != "dbf":
+            raise ConfigError("the relay needs switching dbf (the flow moves the shares)")
+
+    @property
+    def rig_arms(self) -> tuple[Arm, ...]:
+        """The rig's arms, in row order (:func:`shared.arms.arms_of` of ``arms``)."""
+        return arms_of(self.arms)
 
     @property
     def rig_layout(self) -> str:
@@ -477,28 +478,13 @@ def add_run_arguments(parser: argparse.ArgumentParser, consumer: str | None = No
             )
 
 
-def run_config_from_args(args: argparse.Namespace, live: bool = False) -> RunConfig:
-    """The layered run configuration of a command line built by :func:`add_run_arguments`; ``live``: for
-    the live rig (``handover up`` and the services), which refuses what runs in-process only
-    (:func:`check_live`)."""
+def run_config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The layered run configuration of a command line built by :func:`add_run_arguments`."""
     flags = {name: getattr(args, f"run_{name}") for name in _FIELDS if getattr(args, f"run_{name}", None) is not None}
     scenario = flags.pop("scenario", None)
     inline = parse_assignments(args.run_set)
     inline.update(flags)
-    run = load(args.run_config, scenario, inline)
-    if live:
-        check_live(run)
-    return run
-
-
-def check_live(run: RunConfig) -> None:
-    """ConfigError for a run the live rig cannot run: the relay (more arms than the paper's two, along the
-    path) is in-process only, ``handover simulate --scenario relay``."""
-    if run.scenario == "relay" or run.arms != 2:
-        raise ConfigError(
-            "the relay runs in-process only (handover simulate --arms N --scenario relay): the live rig has the "
-            "paper's two facing arms"
-        )
+    return load(args.run_config, scenario, inline)
 
 
 def markdown_table() -> str:

@@ -13,7 +13,7 @@ msgpack map with the field names as keys plus ``type`` (the class name) and
 ``schema`` (:data:`SCHEMA_VERSION`).
 
 Encoding of arrays (measured with ``bench/bench_zenoh.py --messages`` and a
-micro-benchmark; see the README): small float vectors (6-vectors, 2x6 joint readings, 2x3 force
+micro-benchmark; see the README): small float vectors (6-vectors, n x 6 joint readings, n x 3 force
 matrices, timing batches) travel as msgpack lists of float64 in row-major
 order, which decodes faster than raw bytes for small sizes (a numpy call costs
 more than checking six floats in Python); camera frames travel as raw bytes
@@ -43,7 +43,7 @@ from typing import Any, ClassVar, Self, TypeVar, dataclass_transform
 import msgpack
 import numpy as np
 
-from shared.arms import ARM_KEYS, Arm
+from shared.arms import ARM_KEYS, MAX_ARMS, Arm
 from shared.errors import ConfigError, MessageError
 from shared.keys import arm_of
 from shared.processes import CONTROLLERS
@@ -228,6 +228,39 @@ def _f64_codec(shape: tuple[int, ...], optional: bool = False) -> tuple[Encoder,
         return a.ravel().tolist()
 
     return enc, dec
+
+
+def _arm_rows_codec(width: int) -> tuple[Encoder, Decoder]:
+    """Float64 rows, one per arm (2 to :data:`~shared.arms.MAX_ARMS`), of ``width`` values each, as a
+    flat list: shape (n, width), or (n,) for ``width`` 0 (one value per arm). The two-arm rig's bytes
+    are those of a fixed (2, width) array; a receiver checks the rows against its own rig."""
+    shape = "(n,)" if width == 0 else f"(n, {width})"
+    per_row = max(width, 1)
+    _, dec_any = _f64_codec((-1,))
+
+    def dec(v: Any, where: str) -> np.ndarray:
+        if type(v) is list and (len(v) % per_row or not 2 <= len(v) // per_row <= MAX_ARMS):
+            raise _fail(where, f"expected 2 to {MAX_ARMS} arms of shape {shape}, got {len(v)} values")
+        a = dec_any(v, where)
+        if width:
+            a = a.reshape(-1, width)
+        return a
+
+    def enc(v: Any, where: str) -> list[float]:
+        a = np.asarray(v, dtype=np.float64)
+        ok = a.ndim == 1 if width == 0 else (a.ndim == 2 and a.shape[1] == width)
+        if not ok or not 2 <= a.shape[0] <= MAX_ARMS:
+            raise _fail(where, f"expected shape {shape} with n from 2 to {MAX_ARMS}, got {a.shape}")
+        return a.ravel().tolist()
+
+    return enc, dec
+
+
+def _same_arms(msg: Message, *names: str) -> None:
+    """Cross-field check: the per-arm fields ``names`` of ``msg`` have one row per arm each, alike."""
+    rows = {name: getattr(msg, name).shape[0] for name in names}
+    if len(set(rows.values())) > 1:
+        raise MessageError(f"{msg._tag}: per-arm fields of different arm counts {rows}")
 
 
 def _list_codec(elem: type, dtype: type) -> tuple[Encoder, Decoder]:
@@ -440,8 +473,9 @@ _ARM = _arm_codec()
 _V6 = _f64_codec((6,))
 _V2 = _f64_codec((2,))
 _V3 = _f64_codec((3,))
-_M23 = _f64_codec((2, 3))
-_M26 = _f64_codec((2, 6))
+_ROWS = _arm_rows_codec(0)
+_ROWS3 = _arm_rows_codec(3)
+_ROWS6 = _arm_rows_codec(6)
 
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 MAX_FRAME_BYTES = 1920 * 1080 * 3
@@ -450,8 +484,8 @@ MAX_FRAME_BYTES = 1920 * 1080 * 3
 
 @message
 class JointState(Message):
-    """Encoder readings of both arms at one physics step: ``q`` (2, 6) rad, ``qd`` (2, 6) rad/s,
-    row ``i`` the arm ``Arm(i)`` (arm1, arm2).
+    """Encoder readings of the rig's arms at one physics step: ``q`` (n, 6) rad, ``qd`` (n, 6) rad/s,
+    row ``i`` the arm ``Arm(i)`` (arm1, arm2, ...; n = 2 on the paper's rig, up to 4 in the relay).
 
     ``k`` is the control period index the sample belongs to (``floor(t_sim_s / 3 ms)``);
     in lockstep the plant waits at the start of period ``k`` for ``TorqueCommand(k)``.
@@ -461,8 +495,11 @@ class JointState(Message):
     """
 
     k: int = codec(_int_codec(minimum=0))
-    q: np.ndarray = codec(_M26)
-    qd: np.ndarray = codec(_M26)
+    q: np.ndarray = codec(_ROWS6)
+    qd: np.ndarray = codec(_ROWS6)
+
+    def _validate(self) -> None:
+        _same_arms(self, "q", "qd")
 
 
 @message
@@ -607,35 +644,40 @@ torques, the plant's watchdog holds, and ``handover up`` ends the run."""
 
 @message
 class ControllerState(Message):
-    """Controller telemetry: ``phase`` (the hand-over phase, or :data:`ABORTED_PHASE`), DBF weights ``rho`` (2,),
-    hand forces ``f_W_hand`` (2, 3) N (row i: arm i+1, world frame), pendulum angle estimate ``theta_hat`` (2,) rad
-    (about x, y), base position estimate ``p_W_base_hat`` (3,) m, ``fault`` ("" when none), tick ``k``."""
+    """Controller telemetry: ``phase`` (the hand-over phase, or :data:`ABORTED_PHASE`), DBF weights ``rho`` (n,),
+    hand forces ``f_W_hand`` (n, 3) N (row i: arm i+1, world frame; n arms), pendulum angle estimate
+    ``theta_hat`` (2,) rad (about x, y), base position estimate ``p_W_base_hat`` (3,) m, ``fault`` ("" when
+    none), tick ``k``."""
 
     k: int = codec(_int_codec(minimum=0))
     phase: str = codec(_str_codec(max_len=64))
-    rho: np.ndarray = codec(_V2)
-    f_W_hand: np.ndarray = codec(_M23)
+    rho: np.ndarray = codec(_ROWS)
+    f_W_hand: np.ndarray = codec(_ROWS3)
     theta_hat: np.ndarray = codec(_V2)
     p_W_base_hat: np.ndarray = codec(_V3)
     fault: str = codec(_str_codec())
+
+    def _validate(self) -> None:
+        _same_arms(self, "rho", "f_W_hand")
 
 
 @message
 class GroundTruth(Message):
     """Evaluation-only truth from the plant: base pose ``p_W_base`` (3,) m and ``quat_W_base`` (4,)
     (w, x, y, z), pendulum angles ``theta`` (2,) rad and rates ``theta_dot`` (2,) rad/s about the
-    world x, y axes, tip ``p_W_tip`` (3,) m, hand wrench on the base ``f_W_hand`` (2, 3) N and
-    ``tau_W_hand`` (2, 3) N m (row i: arm i+1)."""
+    world x, y axes, tip ``p_W_tip`` (3,) m, hand wrench on the base ``f_W_hand`` (n, 3) N and
+    ``tau_W_hand`` (n, 3) N m (row i: arm i+1; n arms)."""
 
     p_W_base: np.ndarray = codec(_V3)
     quat_W_base: np.ndarray = codec(_f64_codec((4,)))
     theta: np.ndarray = codec(_V2)
     theta_dot: np.ndarray = codec(_V2)
     p_W_tip: np.ndarray = codec(_V3)
-    f_W_hand: np.ndarray = codec(_M23)
-    tau_W_hand: np.ndarray = codec(_M23)
+    f_W_hand: np.ndarray = codec(_ROWS3)
+    tau_W_hand: np.ndarray = codec(_ROWS3)
 
     def _validate(self) -> None:
+        _same_arms(self, "f_W_hand", "tau_W_hand")
         norm = float(np.linalg.norm(self.quat_W_base))
         if abs(norm - 1.0) > 1e-3:
             raise MessageError(f"GroundTruth.quat_W_base: norm {norm:.6f}, expected a unit quaternion")

@@ -11,11 +11,12 @@ of floats, sent as flat lists, as the generic encode does).
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 
 import msgpack
 import numpy as np
 
-from shared.arms import ARMS
+from shared.arms import ARMS, Arm
 from shared.messages import PROCESS_EPOCH, SCHEMA_VERSION, Message, TorqueCommand
 
 
@@ -41,14 +42,15 @@ class MessagePacker:
 
 
 class TorqueEncoder:
-    """Both arms' :class:`~shared.messages.TorqueCommand` payloads of one tick (:class:`MessagePacker`)."""
+    """Every arm's :class:`~shared.messages.TorqueCommand` payload of one tick (:class:`MessagePacker`),
+    for the rig's ``arms`` (the paper's two by default)."""
 
-    def __init__(self) -> None:
-        self._packers = [MessagePacker(TorqueCommand, arm=arm.key) for arm in ARMS]  # packed as on the wire
+    def __init__(self, arms: Sequence[Arm] = ARMS) -> None:
+        self._packers = [MessagePacker(TorqueCommand, arm=arm.key) for arm in arms]  # packed as on the wire
 
     def encode(self, seq: int, t_s: float, k: int, tau: np.ndarray, t_recv_ns: int, share: float = 1.0) -> list[bytes]:
-        """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns, share)`` for both arms, in
-        the order of :data:`~shared.arms.ARMS`; ``tau`` (2, 6) float64, already scaled by ``share``."""
+        """The payloads of ``TorqueCommand(seq, t_s, arm, k, tau[i], t_recv_ns, share)`` for every arm, in
+        row order; ``tau`` (n, 6) float64, already scaled by ``share``."""
         return [
             p.pack(seq=seq, t_sim_s=t_s, k=k, tau=row, t_recv_ns=t_recv_ns, share=float(share))
             for p, row in zip(self._packers, tau.tolist())

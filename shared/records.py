@@ -27,6 +27,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from shared.arms import MAX_ARMS
 from shared.config import DEFAULTS, RunConfig, override
 from shared.errors import ConfigError, RecordError
 
@@ -36,13 +37,15 @@ RECORD_VERSION = 1
 
 ANY_SIZE = -1
 """In a shape of :func:`_check_shapes`: an axis of any size (a model's ``nq``)."""
+ARM_AXIS = -2
+"""In a shape: one row per arm (2 to :data:`~shared.arms.MAX_ARMS`), of one size in every field of a record."""
 
 
 def _check_shapes(where: str, arrays: dict[str, np.ndarray], shapes: dict[str, tuple[int | None, ...]]) -> int | None:
     """Check each array's shape against ``shapes`` (None: the common length ``n`` of axis 0;
-    :data:`ANY_SIZE`: any); returns ``n`` (None if no array has a free axis). Raises RecordError
-    naming the field."""
-    n = None
+    :data:`ANY_SIZE`: any; :data:`ARM_AXIS`: the record's arms, one size in every field); returns ``n``
+    (None if no array has a free axis). Raises RecordError naming the field."""
+    n = arms = None
     for name, shape in shapes.items():
         a = arrays[name]
         if a.ndim != len(shape):
@@ -52,6 +55,12 @@ def _check_shapes(where: str, arrays: dict[str, np.ndarray], shapes: dict[str, t
                 n = got if n is None else n
                 if got != n:
                     raise RecordError(f"{where}.{name}: expected {n} rows like the other fields, got {got}")
+            elif want == ARM_AXIS:
+                arms = got if arms is None else arms
+                if got != arms or not 2 <= got <= MAX_ARMS:
+                    raise RecordError(
+                        f"{where}.{name}: expected one row per arm ({arms}) on axis {axis}, got {a.shape}"
+                    )
             elif got != want and want != ANY_SIZE:
                 raise RecordError(f"{where}.{name}: expected size {want} on axis {axis}, got shape {a.shape}")
     return n
@@ -109,7 +118,9 @@ class ControllerFacts:
     :func:`handover.summary.run_summary`): ``phase_times`` (hand-over phase -> start, s, sim), the
     estimator's tip counts (applied, refused as outliers, dropped as older than its buffer) and its
     largest tip innovation (sigmas, rounded to 0.01), the guard's safe-state episodes, its latest
-    fault ("" if none) and its current fault (the run's end)."""
+    fault ("" if none), its current fault (the run's end) and, of the relay, its hand-overs
+    (:attr:`services.controller.relay.RelayController.handovers`: ``from``, ``to``, ``t_start``,
+    ``t_done``; empty for the paper's two-arm controller)."""
 
     phase_times: dict[str, float]
     tip_updates: int
@@ -119,6 +130,7 @@ class ControllerFacts:
     safe_state_events: int
     last_fault: str
     fault: str = ""
+    handovers: list[dict[str, Any]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -126,7 +138,15 @@ class ControllerFacts:
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str) -> ControllerFacts:
         kinds = {"phase_times": dict, "max_innovation_sigmas": float, "last_fault": str, "fault": str}
-        return cls(**{f.name: _meta(d, where, f.name, kinds.get(f.name, int)) for f in fields(cls)})
+        kinds["handovers"] = list
+        optional = {"handovers"}  # a record of before the relay has none
+        return cls(
+            **{
+                f.name: _meta(d, where, f.name, kinds.get(f.name, int))
+                for f in fields(cls)
+                if f.name not in optional or f.name in d
+            }
+        )
 
 
 @dataclass(frozen=True)
@@ -139,15 +159,19 @@ class Column:
     unit: str
     doc: str
 
+    def shape_for(self, n_arms: int) -> tuple[int, ...]:
+        """Its shape per tick on a rig of ``n_arms`` (:data:`ARM_AXIS` replaced)."""
+        return tuple(n_arms if d == ARM_AXIS else d for d in self.shape)
+
 
 TICK_OUTPUTS: tuple[Column, ...] = (
-    Column("tau", (2, 6), "N m", "the joint torques commanded for the next period"),
-    Column("rho", (2,), "1", "the commanded sharing of the stabilising force (sums to 1)"),
+    Column("tau", (ARM_AXIS, 6), "N m", "the joint torques commanded for the next period"),
+    Column("rho", (ARM_AXIS,), "1", "the commanded sharing of the stabilising force (sums to 1)"),
     Column("u_N", (2,), "N", "the controller output per horizontal axis (hand-force convention of eq. 11)"),
-    Column("f_W_hand", (2, 3), "N, world", "each hand's commanded force on the base"),
+    Column("f_W_hand", (ARM_AXIS, 3), "N, world", "each hand's commanded force on the base"),
     Column("theta_hat", (2,), "rad", "the estimated pendulum tilts [theta_x, theta_y]"),
     Column("p_W_base_hat", (3,), "m, world", "the estimated base position"),
-    Column("qdd_cmd", (2, 6), "rad/s^2", "the commanded joint accelerations"),
+    Column("qdd_cmd", (ARM_AXIS, 6), "rad/s^2", "the commanded joint accelerations"),
 )
 """The tick table: the array outputs of one controller tick
 (:class:`~services.controller.controller.ControllerOutputs`), in this order, under these names, in
@@ -198,7 +222,7 @@ class ControllerRecord:
     t_s: np.ndarray
     """(n,) s, sim: the period's time ``t_k``."""
     holding: np.ndarray
-    """(n, 2) bool: the grip status (arm 1, arm 2) after the tick."""
+    """(n, arms) bool: the grip status (arm 1, arm 2, ...) after the tick."""
     phase: np.ndarray
     """(n,) str: the hand-over phase of the tick."""
     outputs: dict[str, np.ndarray]
@@ -226,7 +250,7 @@ class ControllerRecord:
     SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
         "k": (None,),
         "t_s": (None,),
-        "holding": (None, 2),
+        "holding": (None, ARM_AXIS),
         "phase": (None,),
         **{c.name: (None, *c.shape) for c in TICK_OUTPUTS},
         "share": (None,),
@@ -399,14 +423,14 @@ class PlantEvalRecord:
     authority_events: tuple[AuthorityEvent, ...] = ()
 
     PERIOD_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
-        "qacc_meas": (None, 2, 6),
+        "qacc_meas": (None, ARM_AXIS, 6),
         "rtt_us": (None,),
         "residence_us": (None,),
         "uplink_us": (None,),
         "downlink_us": (None,),
         "applied_at": (None,),
         "shares": (None, 2),
-        "tau_applied": (None, 2, 6),
+        "tau_applied": (None, ARM_AXIS, 6),
         "qpos": (None, ANY_SIZE),
     }
     STEP_SHAPES: ClassVar[dict[str, tuple[int | None, ...]]] = {
@@ -439,9 +463,11 @@ class PlantEvalRecord:
         arrays, meta = _read(path, "PlantEvalRecord", required, optional=optional)
         where = f"{path}: PlantEvalRecord"
         n = arrays["qacc_meas"].shape[0]
+        arms = arrays["qacc_meas"].shape[1] if arrays["qacc_meas"].ndim == 3 else 2
         for name in ("shares", "tau_applied"):  # a file of before the standby
             if name not in arrays:
-                arrays[name] = np.full((n, *cls.PERIOD_SHAPES[name][1:]), np.nan)
+                shape = tuple(arms if d == ARM_AXIS else d for d in cls.PERIOD_SHAPES[name][1:])
+                arrays[name] = np.full((n, *shape), np.nan)
         arrays.setdefault("qpos", np.zeros((n, 0)))  # a file of before the recorded scene
         events = meta.get("authority_events", [])
         if type(events) is not list or not all(type(e) is dict for e in events):

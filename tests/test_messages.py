@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import queue
 
@@ -131,16 +132,42 @@ def test_joint_state_rows_are_the_arms_in_order():
 
 
 @pytest.mark.parametrize("field", ["q", "qd"])
-@pytest.mark.parametrize("shape", [(6,), (2, 5), (1, 6), (3, 6)])
+@pytest.mark.parametrize("shape", [(6,), (2, 5), (1, 6), (5, 6)])
 def test_joint_state_of_one_arm_or_wrong_width_rejected(field, shape):
-    """A per-arm (6,) payload (schema 1's) or a (2, 5) one is refused, on decode and on encode."""
+    """A per-arm (6,) payload (schema 1's), a (2, 5) one or more arms than a rig has (5) is refused, on
+    decode and on encode."""
     d = _raw("JointState")
     d[field] = np.zeros(shape).ravel().tolist()
-    _reject(m.JointState, _pack(d), f"JointState.{field}", "expected 12 values")
+    _reject(m.JointState, _pack(d), f"JointState.{field}", "expected 2 to 4 arms")
     good = samples()["JointState"]
     kwargs = {"q": good.q, "qd": good.qd, field: np.zeros(shape)}
     with pytest.raises(MessageError, match=f"JointState.{field}: expected shape"):
         m.JointState(seq=0, t_sim_s=0.0, k=0, **kwargs).encode()
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_per_arm_rows_of_the_relay_round_trip(n):
+    """The relay's rig (3 or 4 arms): its readings, telemetry and truth carry a row per arm."""
+    q = np.arange(6.0 * n).reshape(n, 6)
+    back = m.JointState.decode(m.JointState(seq=0, t_sim_s=0.0, k=0, q=q, qd=-q).encode())
+    np.testing.assert_array_equal(back.q, q)
+    assert back.qd.shape == (n, 6)
+    st = samples()["ControllerState"]
+    kw = {f.name: getattr(st, f.name) for f in dataclasses.fields(st)}
+    kw.update(rho=np.full(n, 1.0 / n), f_W_hand=np.ones((n, 3)))
+    assert m.ControllerState.decode(m.ControllerState(**kw).encode()).f_W_hand.shape == (n, 3)
+
+
+@pytest.mark.parametrize(
+    "cls, a, b",
+    [("JointState", "q", "qd"), ("ControllerState", "rho", "f_W_hand"), ("GroundTruth", "f_W_hand", "tau_W_hand")],
+)
+def test_per_arm_fields_of_different_arm_counts_rejected(cls, a, b):
+    """Two per-arm fields of one message that disagree on the arms (2 rows and 3) are refused on decode."""
+    d = _raw(cls)
+    width = len(d[a]) // 2
+    d[a] = d[a] + d[a][:width]  # a third arm's row in one field only
+    _reject(getattr(m, cls), _pack(d), f"{cls}: per-arm fields of different arm counts")
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
@@ -153,7 +180,7 @@ def test_joint_state_non_finite_reading_rejected(bad):
 def test_joint_state_nested_rows_and_arm_field_rejected():
     d = _raw("JointState")
     d["q"] = [d["q"][:6], d["q"][6:]]  # rows as nested lists: not the flat row-major wire form
-    _reject(m.JointState, _pack(d), "JointState.q", "expected 12 values")
+    _reject(m.JointState, _pack(d), "JointState.q", "expected 2 to 4 arms")
     d = _raw("JointState")
     d["q"] = [[x] for x in d["q"]]
     _reject(m.JointState, _pack(d), "JointState.q", "non-numeric")
@@ -273,7 +300,7 @@ def test_wrong_field_types_rejected(field, value, fragment):
     _reject(m.JointState, _pack(d), f"JointState.{field}", fragment)
 
 
-@pytest.mark.parametrize("value, fragment", [("arm3", "expected one of"), (1, "expected str")])
+@pytest.mark.parametrize("value, fragment", [("arm5", "expected one of"), (1, "expected str")])
 def test_wrong_arm_rejected(value, fragment):
     d = _raw("TorqueCommand")
     d["arm"] = value

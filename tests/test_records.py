@@ -190,7 +190,8 @@ def test_every_producer_and_reader_of_the_tick_table_uses_its_names():
     from shared.records import OUTPUT_NAMES, TICK_OUTPUTS
 
     assert OUTPUT_NAMES == ("tau", "rho", "u_N", "f_W_hand", "theta_hat", "p_W_base_hat", "qdd_cmd")
-    assert [c.shape for c in TICK_OUTPUTS] == [(2, 6), (2,), (2,), (2, 3), (2,), (3,), (2, 6)]
+    assert [c.shape_for(2) for c in TICK_OUTPUTS] == [(2, 6), (2,), (2,), (2, 3), (2,), (3,), (2, 6)]
+    assert [c.shape_for(3) for c in TICK_OUTPUTS] == [(3, 6), (3,), (2,), (3, 3), (2,), (3,), (3, 6)]
     assert {f.name for f in fields(ControllerOutputs)} - {"grip_request", "phase"} == set(OUTPUT_NAMES)
     rec = _controller_record(3)
     for i in range(rec.n):  # the record keeps what each tick output, column by column

@@ -60,12 +60,22 @@ def test_the_relay_reference_runs_from_the_first_station_to_the_last_and_stops()
         ({"arms": 3}, "need --scenario relay"),
         ({"arms": 5, "scenario": "relay"}, "arms must be 2 to 4"),
         ({"arms": 3, "scenario": "relay", "switching": "hard"}, "switching dbf"),
-        ({"arms": 3, "scenario": "relay", "standby": True}, "no standby"),
     ],
 )
 def test_a_relay_the_rig_cannot_run_is_refused_with_the_reason(settings, message):
     with pytest.raises(ConfigError, match=message):
         RunConfig(**settings)
+
+
+@pytest.mark.unit
+def test_the_in_process_relay_refuses_a_standby_and_names_the_live_rig():
+    """The standby's relay runs live (two controller processes); in one process it is refused, before the
+    run, with where it runs."""
+    from handover.relay import run_relay
+    from handover.sim import SimConfig
+
+    with pytest.raises(ConfigError, match="runs on the live rig"):
+        run_relay(SimConfig(RunConfig(arms=3, scenario="relay", standby=True)))
 
 
 @pytest.mark.unit
@@ -224,25 +234,15 @@ def test_a_relay_along_four_arms_hands_over_three_times():
 
 @pytest.mark.inprocess
 def test_a_relay_that_fails_its_certificate_is_refused_before_the_run(monkeypatch):
-    import handover.relay as relay_run
+    """The controller's builder refuses it, so the in-process relay and the live controller service (which
+    both build through it) never run an uncertified blend."""
+    import services.controller.build as build
+    from handover.relay import run_relay
     from handover.sim import SimConfig
 
-    monkeypatch.setattr(relay_run, "relay_certificate", lambda *a: "not certified: test")
+    monkeypatch.setattr(build, "relay_certificate", lambda *a: "not certified: test")
     with pytest.raises(ConfigError, match="refused before the run: not certified"):
-        relay_run.run_relay(SimConfig(RunConfig(arms=3, scenario="relay")))
-
-
-@pytest.mark.unit
-def test_the_live_rig_refuses_the_relay_with_the_reason():
-    """``handover up`` and the services read their run with ``live=True``: the relay (in-process only)
-    is refused there, and the paper's runs pass."""
-    from shared.config import check_live
-
-    with pytest.raises(ConfigError, match="in-process only"):
-        check_live(RunConfig(arms=3, scenario="relay"))
-    with pytest.raises(ConfigError, match="in-process only"):
-        check_live(RunConfig(scenario="relay"))
-    check_live(RunConfig(scenario="moving"))
+        run_relay(SimConfig(RunConfig(arms=3, scenario="relay")))
 
 
 @pytest.mark.unit

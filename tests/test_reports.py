@@ -196,7 +196,7 @@ def test_the_report_and_the_up_summary_count_the_same_deadline_misses():
             t_s=np.zeros(0),
             holding=np.zeros((0, 2), dtype=bool),
             phase=np.zeros(0, dtype=str),
-            outputs={c.name: np.zeros((0, *c.shape)) for c in TICK_OUTPUTS},
+            outputs={c.name: np.zeros((0, *c.shape_for(2))) for c in TICK_OUTPUTS},
             share=np.zeros(0),
             timing=ControllerTimingRecord(**d),
             facts=ControllerFacts({}, 0, 0, 0, 0.0, 0, ""),

@@ -229,7 +229,7 @@ def test_keys_are_built_from_the_table():
     "call",
     [
         lambda: keys.key("torque_cmd", "rig0"),
-        lambda: keys.key("torque_cmd", "rig0", arm="arm3"),
+        lambda: keys.key("torque_cmd", "rig0", arm="arm5"),
         lambda: keys.key("joint_state", "rig0", arm=Arm.ARM1),
         lambda: keys.key("scene_state", "rig0", arm=Arm.ARM1),
         lambda: keys.key("scene_state", "bad/rig"),

@@ -70,14 +70,14 @@ def test_first_tick_in_lockstep_does_not_wait_for_the_camera():
 @pytest.mark.unit
 def test_every_missing_plant_input_is_named():
     assert missing_start_inputs(None, [None, None], None, False, need_tip=True) == [
-        "joint states of both arms (plant, period_state)",
+        "joint states of every arm (plant, period_state)",
         "grip status of arm1 (plant)",
         "grip status of arm2 (plant)",
         "a subscriber of the torque commands (plant)",
         "tip estimate (vision)",
     ]
     assert missing_start_inputs(None, GS, _tip(True), TAU_OK, need_tip=True) == [
-        "joint states of both arms (plant, period_state)"
+        "joint states of every arm (plant, period_state)"
     ]
 
 

@@ -247,7 +247,7 @@ def test_schemas_are_generated_from_the_dataclasses():
         assert sch["title"] == f"handover.{name}"
         assert sch["required"] == [n for n, *_ in cls._codecs]
     js = message_schema(JointState)["properties"]
-    assert js["q"]["minItems"] == js["q"]["maxItems"] == 2 and js["q"]["items"]["minItems"] == 6
+    assert (js["q"]["minItems"], js["q"]["maxItems"]) == (2, 4) and js["q"]["items"]["minItems"] == 6  # 2-4 arms
     assert "arm" not in js
     fh = message_schema(ControllerState)["properties"]["f_W_hand"]
     assert (fh["minItems"], fh["items"]["minItems"]) == (2, 3)

@@ -31,10 +31,10 @@ def _sag(plant: Plant, n_steps: int = 30) -> None:
 
 def test_engages_past_the_limit_and_not_before(plant):
     wd = Watchdog(plant, LIMIT_S)
-    assert wd.update(0.0, 0.0, 1) is None
-    assert wd.update(LIMIT_S, LIMIT_S, 2) is None  # at the limit: still fresh
+    assert wd.update((0.0, 0.0), 1) is None
+    assert wd.update((LIMIT_S, LIMIT_S), 2) is None  # at the limit: still fresh
     assert not wd.engaged and wd.events == 0 and wd.k_engaged == -1 and wd.reason == ""
-    ev = wd.update(0.0, LIMIT_S + 1e-6, 3)
+    ev = wd.update((0.0, LIMIT_S + 1e-6), 3)
     assert ev is not None and ev.engaged and ev.k == 3 and ev.t_s == plant.data.time
     assert ev.reason == "no torque command from arm2 for more than 100 ms"
     assert wd.engaged and wd.reason == ev.reason and wd.k_engaged == 3 and wd.events == 1
@@ -43,20 +43,20 @@ def test_engages_past_the_limit_and_not_before(plant):
 
 def test_reason_names_every_stale_arm(plant):
     wd = Watchdog(plant, 0.25)
-    ev = wd.update(0.3, 0.3, 0)
+    ev = wd.update((0.3, 0.3), 0)
     assert ev.reason == "no torque command from arm1, arm2 for more than 250 ms"
 
 
 def test_releases_only_when_both_arms_are_fresh_and_counts_events(plant):
     wd = Watchdog(plant, LIMIT_S)
-    first = wd.update(0.5, 0.5, 10)
-    assert wd.update(0.0, 0.5, 11) is None and wd.engaged  # arm 2 still stale: hold on
-    assert wd.update(0.5, 0.0, 12) is None and wd.engaged
-    ev = wd.update(0.01, 0.02, 13)
+    first = wd.update((0.5, 0.5), 10)
+    assert wd.update((0.0, 0.5), 11) is None and wd.engaged  # arm 2 still stale: hold on
+    assert wd.update((0.5, 0.0), 12) is None and wd.engaged
+    ev = wd.update((0.01, 0.02), 13)
     assert ev is not None and not ev.engaged and ev.k == 13 and ev.reason == first.reason
     assert not wd.engaged and wd.reason == "" and wd.events == 1 and wd.k_engaged == 10
-    assert wd.update(0.0, 0.0, 14) is None  # released stays released: no event
-    wd.update(0.2, 0.0, 20)
+    assert wd.update((0.0, 0.0), 14) is None  # released stays released: no event
+    wd.update((0.2, 0.0), 20)
     assert wd.engaged and wd.events == 2 and wd.k_engaged == 20
     assert wd.reason == "no torque command from arm1 for more than 100 ms"
 
@@ -64,7 +64,7 @@ def test_releases_only_when_both_arms_are_fresh_and_counts_events(plant):
 def test_hold_torques_at_the_hold_position_at_rest_are_the_static_torques(plant):
     wd = Watchdog(plant, LIMIT_S)
     assert np.all(plant.data.qvel == 0.0)
-    wd.update(1.0, 1.0, 0)
+    wd.update((1.0, 1.0), 0)
     hold = wd.torques()
     static = static_torques(plant.model, plant.data)
     for arm in ARMS:
@@ -76,7 +76,7 @@ def test_hold_pd_is_scaled_by_the_joints_own_inertia(plant):
     """At rest, displaced by dq from q_hold: tau - tau_static = M_jj Kp dq per joint."""
     m, d = plant.model, plant.data
     wd = Watchdog(plant, LIMIT_S)
-    wd.update(1.0, 0.0, 0)
+    wd.update((1.0, 0.0), 0)
     dq = 0.01
     adr = rig.arm_qpos_adr(m, Arm.ARM2)
     d.qpos[adr[1]] += dq  # arm 2 holds nothing: its second joint alone, no weld to fight
@@ -98,7 +98,7 @@ def test_hold_keeps_moving_arms_in_place_for_half_a_second(plant):
     _sag(plant)
     assert np.abs(plant.data.qvel).max() > 0.2
     wd = Watchdog(plant, LIMIT_S)
-    wd.update(LIMIT_S * 2, 0.0, 0)
+    wd.update((LIMIT_S * 2, 0.0), 0)
     for _ in range(500):
         plant.step(*wd.torques(), PHYSICS_STEP_S)
     assert wd.hold_drift_rad.max() < 0.01, wd.hold_drift_rad

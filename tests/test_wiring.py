@@ -111,7 +111,7 @@ def test_every_key_of_the_table_parses_back_to_its_row_and_chunks():
                     if controller is not None:
                         assert keys.controller_of(key_expr) == controller
     assert keys.row_of("handover/rigA/plant/fault").name == "plant_fault"
-    assert keys.row_of("handover/rigA/controller/arm3/torque_cmd") is None  # no such arm
+    assert keys.row_of("handover/rigA/controller/arm5/torque_cmd") is None  # no such arm
     assert keys.row_of("handover/rigA/plant/nothing") is None
 
 
@@ -119,7 +119,7 @@ def test_every_key_of_the_table_parses_back_to_its_row_and_chunks():
 @pytest.mark.parametrize(
     "key_expr, parse",
     [
-        ("handover/rigA/controller/arm3/torque_cmd", keys.arm_of),  # no such arm
+        ("handover/rigA/controller/arm5/torque_cmd", keys.arm_of),  # no such arm
         ("handover/rigA/plant/joint_state", keys.arm_of),  # not per arm
         ("handover/rigA/plant/joint_state", keys.service_of),  # not per service
         ("handover/rigA/plant/alive/extra", keys.service_of),

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from services.controller.service import ControllerServiceConfig, main
 
     cfg = ControllerServiceConfig(
-        run=run_config_from_args(args, live=True),
+        run=run_config_from_args(args),
         rig=args.rig,
         record_path=args.record,
         start_timeout_s=args.start_timeout,

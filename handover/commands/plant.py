@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from services.plant.service import PlantServiceConfig, main
 
     cfg = PlantServiceConfig(
-        run=run_config_from_args(args, live=True),
+        run=run_config_from_args(args),
         rig=args.rig,
         await_harness=args.await_harness,
         start_timeout_s=args.start_timeout,

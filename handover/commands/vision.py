@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from services.vision.service import VisionServiceConfig, main
 
     cfg = VisionServiceConfig(
-        run=run_config_from_args(args, live=True),
+        run=run_config_from_args(args),
         rig=args.rig,
         publish_frames=args.frames,
         start_delay_s=args.start_delay_s,

@@ -44,7 +44,7 @@ import numpy as np
 import zenoh
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
-from handover.summary import DONE_PHASE, authority_summary, run_summary, with_torque_jumps
+from handover.summary import DONE_PHASE, authority_summary, relay_summary, run_summary, with_torque_jumps
 from shared import keys
 from shared.messages import ABORTED_PHASE, Authority, ControllerState, ControllerTiming, GroundTruth, PlantFault
 from shared.processes import PRIMARY_CONTROLLER
@@ -471,7 +471,7 @@ def join_ground_truth(rec: ControllerRecord, ev: PlantEvalRecord | None, harness
     """The controller's ticks joined with the ground truth of their periods (and the plant's joint
     accelerations and MuJoCo state, when its evaluation record ``ev`` is there and kept them) into a
     RunRecord; returns it and the number of ticks left out for want of ground truth."""
-    run = RunRecord(max(rec.n, 1))
+    run = RunRecord(max(rec.n, 1), rec.run.arms)
     missing_gt = 0
     for i in range(rec.n):
         k = int(rec.k[i])
@@ -525,8 +525,24 @@ def build_summary(
     run, missing_gt = join_ground_truth(rec, ev, harness)
     arrays = run.arrays()
     last_phase = str(rec.phase[-1]) if rec.n else ""
-    grip_end = (bool(rec.holding[-1][0]), bool(rec.holding[-1][1])) if rec.n else (True, False)
-    summary = run_summary(arrays, rec.run, rec.facts, fallen, last_phase, grip_end)
+    n_arms = rec.run.arms
+    grip_end = tuple(bool(g) for g in rec.holding[-1]) if rec.n else (True,) + (False,) * (n_arms - 1)
+    if rec.run.scenario == "relay":
+        a = arrays
+        summary = relay_summary(
+            rec.run,
+            a["t_s"],
+            a["rho"],
+            a["f_meas_N"],
+            a["theta_rad"],
+            a["p_base_m"],
+            grip_end,
+            rec.facts,
+            fallen,
+            last_phase,
+        )
+    else:
+        summary = run_summary(arrays, rec.run, rec.facts, fallen, last_phase, grip_end)
     summary.update(run_timing(rec, ev))
     summary.update(
         {

@@ -624,7 +624,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--certs DIR needs --secure")
     if args.certs is not None:
         security.CertPaths(args.certs).check()
-    run_config = run_config_from_args(args, live=True)
+    run_config = run_config_from_args(args)
     cfg = UpConfig(
         run=run_config,
         port_base=args.port_base,

@@ -9,9 +9,10 @@ import numpy as np
 from services.controller.arm_model import ArmModel
 from services.controller.controller import Controller, ControllerConfig, RigGeometry
 from services.controller.estimator import buffer_len_covering
-from services.controller.relay import Reach, RelayController
+from services.controller.relay import Reach, RelayController, relay_certificate
 from shared import paper, rig
 from shared.config import RunConfig
+from shared.errors import ConfigError
 from shared.processes import PRIMARY_CONTROLLER
 from shared.scenario import Scenario
 
@@ -91,8 +92,12 @@ def build_controller(
     """The controller with its own arm models; ``home_q`` (n, 6) are the arms' park configurations.
     ``params``: the NOMINAL rig (:func:`shared.rig.nominal_params` of the run) in every runner; a run's
     model error is the plant's and the camera scene's alone (:mod:`shared.model_error`). The relay
-    layout gets the :class:`~services.controller.relay.RelayController`."""
+    layout gets the :class:`~services.controller.relay.RelayController`, once the blends its flow can
+    reach are certified (:func:`~services.controller.relay.relay_certificate`): ConfigError with the
+    reason otherwise, before any run (in-process and in the controller service alike)."""
     arms, geometry = build_arm_models(params), rig_geometry(params)
     if params.layout == "relay":
+        if reason := relay_certificate(config.design, config.period_s, params.n_arms):
+            raise ConfigError(f"relay refused before the run: {reason}")
         return RelayController(arms, geometry, scenario, home_q, config, reach_of(params))
     return Controller(arms, geometry, scenario, home_q, config)

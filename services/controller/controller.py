@@ -362,6 +362,8 @@ class Controller:
         self._holding = [True] + [False] * (n - 1)
         self.phase = STABILISE_1
         self.phase_times: dict[str, float] = {}
+        self.handovers: list[dict] = []
+        """The relay's hand-overs (:class:`~services.controller.relay.RelayController`); none here."""
         self._t_phase = 0.0
         self._t0: float | None = None
         self._t_origin = 0.0

@@ -26,7 +26,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from shared.arms import ARMS, arms_of
+from shared.arms import arms_of
 from shared.config import RunConfig
 from shared.messages import GripStatus, JointState, TipEstimate
 
@@ -293,8 +293,8 @@ def missing_start_inputs(
     ``tip``: the newest tip estimate; ``tau_matched``: the torque publishers have subscribers
     (the plant); ``need_tip``: a tip estimate with ``found`` is required (real time).
     """
-    missing = ["joint states of both arms (plant, period_state)"] if js is None else []
-    missing += [f"grip status of {arm.key} (plant)" for arm, m in zip(ARMS, gs) if m is None]
+    missing = ["joint states of every arm (plant, period_state)"] if js is None else []
+    missing += [f"grip status of {arm.key} (plant)" for arm, m in zip(arms_of(len(gs)), gs) if m is None]
     if not tau_matched:
         missing.append("a subscriber of the torque commands (plant)")
     if need_tip and tip is None:

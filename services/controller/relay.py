@@ -127,16 +127,19 @@ class RelayController(Controller):
         grip closed, s) and ``t_done`` (the old one's grip open, s; None while it holds)."""
         self.phase = "stabilise_1"
         self._t_last_away = 0.0
-        self._radius = [float(r) for r in reach.radius_m]
+        g = self.geom
+        self._c_B = np.array(
+            [g.p_B_handle[i] - reach.tool_length_m * g.R_B_handle[i][:, 2] for i in range(n)]
+        )  # each grasp's wrist centre in the base frame (the handle less the tool along the hand's z)
+        self._radius = np.asarray(reach.radius_m, dtype=np.float64)
 
     # ----- the world: each arm's reach margin ---------------------------------------------------
 
     def _update_margins(self) -> None:
-        R, p, tool = self.R_W_base, self.p_W_base, self.reach.tool_length_m
-        for i in range(self._n):
-            R_h = R @ self.geom.R_B_handle[i]
-            wrist = p + R @ self.geom.p_B_handle[i] - tool * R_h[:, 2]
-            self.margins_m[i] = self._radius[i] - float(np.linalg.norm(wrist - self.reach.p_W_shoulder[i]))
+        """Each arm's margin: its sphere's radius less the distance from its shoulder to the wrist centre its
+        grasp needs where the base is now (``p + R c_i``, ``c_i`` the base-frame wrist centre), all arms at once."""
+        wrist = self.p_W_base + self._c_B @ self.R_W_base.T
+        np.subtract(self._radius, np.linalg.norm(wrist - self.reach.p_W_shoulder, axis=1), out=self.margins_m)
 
     # ----- the sequence -------------------------------------------------------------------------
 
@@ -297,7 +300,19 @@ class RelayController(Controller):
         return unexpected_grip(grip_closed, tuple(self._holding), pending)
 
     def follow_grips(self, grip_closed: tuple[bool, ...]) -> None:
-        raise ConfigError("the relay runs one controller: there is no shadow to follow the grips")
+        """As :meth:`Controller.follow_grips` (a standby in shadow beside the leader, which alone grips), arm
+        by arm: a grip that closed while its arm approaches or tracks is taken as this controller's grasp,
+        requested at the last tick (state grip, its lock point where the hand is now; the next step holds);
+        a holder's grip that opened is taken as its release (the next step retreats). Any other change
+        stays a grip fault (:meth:`grip_fault`)."""
+        t = self._t_rel
+        for i, closed in enumerate(grip_closed):
+            state = self.states[i]
+            if closed and state in (APPROACH, TRACK):
+                self._set(i, GRIP, t)
+                self._p_B_lock[i] = self._lock_point(i)
+            elif not closed and state == HOLD:
+                self._set(i, RELEASE, t)
 
 
 @functools.lru_cache(maxsize=8)

@@ -6,6 +6,7 @@ import queue
 import threading
 import time
 
+from shared.errors import MessageError
 from shared.messages import JointState
 from shared.service_io import Inbox, RejectCounter
 
@@ -77,12 +78,18 @@ class PeriodRelease:
 
 
 def period_inbox(
-    release: PeriodRelease | None, rejects: RejectCounter, queue_: queue.SimpleQueue | None = None
+    release: PeriodRelease | None, rejects: RejectCounter, queue_: queue.SimpleQueue | None = None, n_arms: int = 2
 ) -> Inbox[JointState]:
     """The controller's ``period_state`` inbox. Real time (``release`` given): the release admits
     (:meth:`PeriodRelease.admit`) before the inbox keeps a message and releases after, so ``latest()``,
     which the guard's joint age and the tip gate's time reference read, is only a message the release
-    took. Lockstep (``release`` None): every good message is kept and put on ``queue_``."""
+    took. Lockstep (``release`` None): every good message is kept and put on ``queue_``. A reading of
+    another rig's arm count than ``n_arms`` is refused (counted, logged)."""
+
+    def check(js: JointState) -> None:
+        if js.q.shape[0] != n_arms:
+            raise MessageError(f"JointState.q: {js.q.shape[0]} arms' readings, this rig has {n_arms}")
+
     if release is None:
-        return Inbox(JointState, rejects, queue_)
-    return Inbox(JointState, rejects, queue_, on_message=release.release, admit=release.admit)
+        return Inbox(JointState, rejects, queue_, check=check)
+    return Inbox(JointState, rejects, queue_, on_message=release.release, admit=release.admit, check=check)

@@ -45,7 +45,7 @@ from services.controller.takeover import AuthorityShell
 from services.controller.tick_record import ControllerLog
 from services.controller.tips import TipGate
 from shared import keys, rig
-from shared.arms import ARMS, Arm
+from shared.arms import Arm
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import (
@@ -58,11 +58,11 @@ from shared.messages import (
     PlantFault,
     TipEstimate,
 )
+from shared.model_error import nominal_rig_params
 from shared.packers import MessagePacker
 from shared.processes import CONTROLLERS, PRIMARY_CONTROLLER
 from shared.records import ControllerRecord
 from shared.rt import GcReport, RealtimeReport, enter_realtime
-from shared.scenario import scenario as named_scenario
 from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
 log = logging.getLogger("handover.controller")
@@ -113,24 +113,26 @@ class _ControllerNode:
         lock = cfg.run.lockstep
         self.release_q: queue.SimpleQueue = queue.SimpleQueue()
         self.release = None if lock else PeriodRelease(self.release_q)
-        self.js_inbox = period_inbox(self.release, self.rejects, self.js_q if lock else None)
+        self.js_inbox = period_inbox(self.release, self.rejects, self.js_q if lock else None, cfg.run.arms)
         self.tip_gate = TipGate(cfg.run.tip_stale_s)
         self.tip_inbox = Inbox(TipEstimate, self.rejects, self.tip_q if lock else None, check=self._check_tip)
-        self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in ARMS]
+        self.arms = cfg.run.rig_arms
+        """The rig's arms, in row order (the paper's two; up to four in the relay)."""
+        self.grip_inbox = [Inbox(GripStatus, self.rejects, self.grip_q) for _ in self.arms]
         self.plant_inbox = Inbox(PlantFault, self.rejects)
         self.ports = ports = Ports(session, cfg.name, cfg.rig, lockstep=lock)
         # every publisher with its wiring row's QoS (shared.keys.Qos; block for every row in lockstep)
-        pub_tau = [ports.publisher("torque_cmd", arm) for arm in ARMS]
+        pub_tau = [ports.publisher("torque_cmd", arm) for arm in self.arms]
         self.authority = AuthorityShell(cfg.name, cfg.run, cfg.rt_priority, pub_tau, self.release, self.rejects)
         """Who leads, the torques at this process's share, the grip gate: all a takeover touches."""
         ports.subscribe("period_state", self.js_inbox)
-        for arm, grip_ib in zip(ARMS, self.grip_inbox):
+        for arm, grip_ib in zip(self.arms, self.grip_inbox):
             ports.subscribe("grip_status", grip_ib, arm)
         ports.subscribe("tip_estimate", self.tip_inbox)
         ports.subscribe("plant_fault", self.plant_inbox)
         ports.subscribe("authority", self.authority.inbox)
         self.state_packer = MessagePacker(ControllerState)
-        self.pub_grip = [ports.publisher("grip_cmd", arm) for arm in ARMS]
+        self.pub_grip = [ports.publisher("grip_cmd", arm) for arm in self.arms]
         self.pub_state = ports.publisher("controller_state")
         self.pub_timing = ports.publisher("controller_timing")
         self.sup = SupervisedController(InputGuard.from_run(cfg.run), first_step_always=cfg.run.lockstep)
@@ -140,17 +142,17 @@ class _ControllerNode:
         self.start_fault_text = ""
         """Set (for good) when an input of the first tick did not come within ``start_timeout_s``."""
         self.request_id = 0
-        self.grip_closed = [False, False]
+        self.grip_closed = [False] * len(self.arms)
         self.rt_report: RealtimeReport | None = None
         self.gc_report: GcReport | None = None
-        self.tick_log = ControllerLog(int(RECORD_CAPACITY_S / cfg.run.period_s))
+        self.tick_log = ControllerLog(int(RECORD_CAPACITY_S / cfg.run.period_s), len(self.arms))
         """The computed ticks: outputs, timing, counts (the record's arrays are filled there only)."""
         self.record_written = False
         self._record_lock = threading.Lock()
         self._holding_states = False
         """Set while the done record is saved on its own thread (:meth:`finish`): no state goes out."""
-        self.q2 = np.zeros((2, rig.N_ARM_JOINTS))
-        self.qd2 = np.zeros((2, rig.N_ARM_JOINTS))
+        self.q2 = np.zeros((len(self.arms), rig.N_ARM_JOINTS))
+        self.qd2 = np.zeros((len(self.arms), rig.N_ARM_JOINTS))
         self.seq = {"state": 0, "timing": 0, "grip": 0}
         self._last_phase = ""
 
@@ -161,8 +163,8 @@ class _ControllerNode:
         run = self.cfg.run
         self.sup.attach(
             build_controller(
-                rig.DEFAULT_PARAMS,
-                named_scenario(run.scenario),
+                nominal_rig_params(run),
+                run.scenario_spec,
                 controller_config(run, controller=self.cfg.name),
                 home_q,
             )
@@ -194,13 +196,14 @@ class _ControllerNode:
     # ----- one tick ---------------------------------------------------------------------------------
 
     def readings(self, js: JointState) -> tuple[np.ndarray, np.ndarray]:
-        """Both arms' readings ``js`` copied into the preallocated, writable ``q2``/``qd2`` (2, 6)."""
+        """Every arm's readings ``js`` copied into the preallocated, writable ``q2``/``qd2`` (n, 6); a
+        message of another rig's arm count raises MessageError (the caller counts and drops it)."""
         self.q2[...] = js.q
         self.qd2[...] = js.qd
         return self.q2, self.qd2
 
-    def grip(self) -> tuple[bool, bool]:
-        return self.grip_closed[0], self.grip_closed[1]
+    def grip(self) -> tuple[bool, ...]:
+        return tuple(self.grip_closed)
 
     def publish_period(
         self,
@@ -283,8 +286,8 @@ class _ControllerNode:
                 t_sim_s=0.0,
                 k=0,
                 phase=START_FAILED,
-                rho=np.zeros(2),
-                f_W_hand=np.zeros((2, 3)),
+                rho=np.zeros(len(self.arms)),
+                f_W_hand=np.zeros((len(self.arms), 3)),
                 theta_hat=np.zeros(2),
                 p_W_base_hat=np.zeros(3),
                 fault=self.start_fault_text,

@@ -97,6 +97,7 @@ class SupervisedController:
             g.safe_state_events,
             g.last_fault,
             g.fault,
+            [dict(h) for h in c.handovers],
         )
 
     def start(self) -> None:

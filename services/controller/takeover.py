@@ -43,7 +43,7 @@ core from the plant and the leader (docs/switching.md)."""
 
 class AuthorityShell:
     """Controller ``name``'s authority on the rig (see the module docstring): ``pub_tau`` its two torque
-    publishers (in the order of :data:`~shared.arms.ARMS`), ``release`` the period release that binds
+    publishers (one per arm of the run, in row order), ``release`` the period release that binds
     the plant epoch (None in lockstep: no binding), ``rejects`` the inboxes' reject counter."""
 
     def __init__(
@@ -68,14 +68,14 @@ class AuthorityShell:
         """Real time: whether the threads are at the priority of a process that holds a share (None: not set)."""
         self._role_change = ""
         """A change of role taken before a period, logged after its publication (:meth:`after_role_change`)."""
-        self._encoder = TorqueEncoder()
-        self._tau_shared = np.zeros((2, rig.N_ARM_JOINTS))  # share * tau, the published torques
+        self._encoder = TorqueEncoder(run.rig_arms)
+        self._tau_shared = np.zeros((run.arms, rig.N_ARM_JOINTS))  # share * tau, the published torques
         self.seq = 0
         """The next TorqueCommand's ``seq``."""
         self._last_sent: tuple | None = None
-        """With a standby: the newest period published (k, t_s, own output (2, 6), t_recv_ns, share, seq)."""
+        """With a standby: the newest period published (k, t_s, own output (n, 6), t_recv_ns, share, seq)."""
         self._resend_lock = threading.Lock()
-        self._resend_encoder = TorqueEncoder()
+        self._resend_encoder = TorqueEncoder(run.rig_arms)
         self.resent = 0
         """Periods re-sent at a share that an Authority raised after they were computed."""
         if run.standby:  # the flow's shares (~10 ms) before the loop, not in its first swap period

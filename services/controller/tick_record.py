@@ -18,23 +18,21 @@ class TickRecord:
     """Per-tick controller outputs (every column of :data:`~shared.records.TICK_OUTPUTS`, under its
     name), ``k``, ``t_s``, the grip status after the tick (``holding``), the share of authority it
     held and the phase: what :class:`handover.metrics.RunRecord` needs besides ground truth.
-    ``capacity`` ticks, preallocated (appends beyond it are dropped)."""
+    ``capacity`` ticks of a rig of ``n_arms``, preallocated (appends beyond it are dropped)."""
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, n_arms: int = 2) -> None:
         self.capacity = capacity
         self.n = 0
         self.k = np.zeros(capacity, dtype=np.int64)
         self.t_s = np.zeros(capacity)
-        self.holding = np.zeros((capacity, 2), dtype=bool)
+        self.holding = np.zeros((capacity, n_arms), dtype=bool)
         self.share = np.zeros(capacity)
-        self.outputs = {c.name: np.zeros((capacity, *c.shape)) for c in TICK_OUTPUTS}
+        self.outputs = {c.name: np.zeros((capacity, *c.shape_for(n_arms))) for c in TICK_OUTPUTS}
         self._columns = list(self.outputs.values())
         self._read = attrgetter(*OUTPUT_NAMES)  # the outputs in column order, in one call
         self.phase: list[str] = []
 
-    def append(
-        self, k: int, t_s: float, out: ControllerOutputs, holding: tuple[bool, bool], share: float = 1.0
-    ) -> None:
+    def append(self, k: int, t_s: float, out: ControllerOutputs, holding: tuple[bool, ...], share: float = 1.0) -> None:
         """Book tick ``k`` (time ``t_s``): its outputs, the grip status after it, its share of authority."""
         i = self.n
         if i >= self.capacity:
@@ -69,8 +67,8 @@ class ControllerLog:
     the tick table (:class:`TickRecord`), the timing log (:class:`~shared.rt.TimingLog`) and the
     counts (ticks, overruns, skipped periods); ``capacity`` ticks."""
 
-    def __init__(self, capacity: int) -> None:
-        self.record = TickRecord(capacity)
+    def __init__(self, capacity: int, n_arms: int = 2) -> None:
+        self.record = TickRecord(capacity, n_arms)
         self.timing = TimingLog(capacity=capacity)
         self.ticks = 0
         self.overruns = 0

@@ -13,8 +13,8 @@ Promises:
   in force at its period is refused; :attr:`Arbiter.refused` counts each refusal by reason
   (:data:`REFUSALS`).
 * **The blend** (:meth:`Arbiter.blend`): a period's commands are applied once every controller with a
-  share > 0 has both arms' commands in, summed; a blend whose shares do not sum to the schedule's total
-  is never applied (no split brain). With one controller: both arms' newest commands of one newer period.
+  share > 0 has every arm's command in, summed; a blend whose shares do not sum to the schedule's total
+  is never applied (no split brain). With one controller: every arm's newest command of one newer period.
 * **Events** (:data:`~shared.messages.AUTHORITY_EVENTS`, in :attr:`Arbiter.events`): ``start``,
   ``swap`` / ``swap_refused``, ``swap_done``, ``failover``, ``rejoin``, ``restart``; a change of who
   commands carries its kind (:data:`~shared.authority.CHANGE_KINDS`: crash, stall, swap).
@@ -105,29 +105,34 @@ class Slot:
     is gone (:meth:`Arbiter.gone`)."""
 
     name: str
+    n_arms: int = 2
     epoch: int | None = None
-    newest: list[Received | None] = field(default_factory=lambda: [None, None])
+    newest: list[Received | None] = field(default_factory=list)
     t_heard_ns: int = 0
     demoted: bool = False
     gone: bool = False
 
+    def __post_init__(self) -> None:
+        self.newest = [None] * self.n_arms
+
     def has(self, k: int) -> bool:
-        """Whether both arms' commands of period ``k`` (or newer) are in."""
+        """Whether every arm's command of period ``k`` (or newer) is in."""
         return all(c is not None and c[0].k >= k for c in self.newest)
 
     def rebind(self, epoch: int, t_ns: int) -> None:
-        self.epoch, self.newest, self.t_heard_ns, self.demoted, self.gone = epoch, [None, None], t_ns, False, False
+        self.epoch, self.newest, self.t_heard_ns = epoch, [None] * self.n_arms, t_ns
+        self.demoted = self.gone = False
 
 
 @dataclass(frozen=True)
 class Blend:
-    """The torque pair of period ``k`` to apply: ``tau`` (arm 1 (6,), arm 2 (6,)) N m, the sum of the
+    """The torques of period ``k`` to apply: ``tau`` (one (6,) N m per arm, in row order), the sum of the
     obeyed commands of ``k``; ``shares`` per :data:`~shared.processes.CONTROLLERS` (0 for a controller
     not in it); ``timing``: the command (and its receive time) of the largest share that arrived
     last, for the plant's round-trip figures."""
 
     k: int
-    tau: tuple[np.ndarray, np.ndarray]
+    tau: tuple[np.ndarray, ...]
     shares: tuple[float, ...]
     timing: Received
 
@@ -144,7 +149,8 @@ class Arbiter:
     which another epoch on a slot that is not active is a *restart*; ``lag``: the command window in
     periods (how far back the authority history must reach); ``certify(from, to)``: why the blend of the
     two controllers is not certified ("" when it is), answered at once (the service computes it at
-    start-up). Call :meth:`start` before anything else.
+    start-up); ``n_arms``: the rig's arms (a blend holds every arm's command of one period). Call
+    :meth:`start` before anything else.
     """
 
     def __init__(
@@ -154,12 +160,14 @@ class Arbiter:
         lag: int,
         certify: Callable[[str, str], str],
         schedule: Callable[[int, float, float], Schedule] = swap_schedule,
+        n_arms: int = 2,
     ) -> None:
         self.period_s, self.watchdog_ns, self.lag, self._certify = period_s, watchdog_ns, lag, certify
+        self.n_arms = n_arms
         self.schedule = schedule
         """A swap's share schedule of ``(k0, omega, period_s)``: the DBF's (the in-process run's baselines:
         :func:`shared.authority.schedule_of`)."""
-        self.slots = {name: Slot(name) for name in CONTROLLERS}
+        self.slots = {name: Slot(name, n_arms) for name in CONTROLLERS}
         self.refused = dict.fromkeys(REFUSALS, 0)
         self.events: list[dict[str, Any]] = []
         """Every event: t_sim_s, k, event, active, active_epoch, standby, standby_epoch, reason (failover:
@@ -168,7 +176,7 @@ class Arbiter:
         """The authority in force from each one's ``k`` on, oldest first (pruned to the command window)."""
         self.changes = 0
         """Counts every change of the authority (events and the standby's binding): publish when it moves."""
-        self._fresh_ns = [0, 0]
+        self._fresh_ns = [0] * n_arms
         self._missed = dict.fromkeys(CONTROLLERS, 0)
         """Consecutive ends of period at which each controller's commands of that period were missing."""
         self._outrun = dict.fromkeys(CONTROLLERS, 0)
@@ -390,23 +398,22 @@ class Arbiter:
         k = max(ks, default=-1)
         if k <= after_k:
             return None
-        parts: dict[str, tuple[Received, Received]] = {}
+        parts: dict[str, list[Received]] = {}
         for s in self.slots.values():
             if self._counts(s, k):
-                c1, c2 = s.newest
-                if c1 is None or c2 is None or c1[0].k != k or c2[0].k != k:
+                if any(c is None or c[0].k != k for c in s.newest):
                     return None
-                parts[s.name] = (c1, c2)
+                parts[s.name] = s.newest  # type: ignore[assignment]  # every arm's, none None
         shares = tuple(parts[n][0][0].share if n in parts else 0.0 for n in CONTROLLERS)
         if abs(sum(shares) - self._total(k)) > SHARE_TOLERANCE:
             self.refused["sum"] += 1
             return None
-        tau = (_sum_tau([p[0][0].tau for p in parts.values()]), _sum_tau([p[1][0].tau for p in parts.values()]))
+        tau = tuple(_sum_tau([p[i][0].tau for p in parts.values()]) for i in range(self.n_arms))
         lead = max(parts.values(), key=lambda p: p[0][0].share)
         self._book_takeover(k, parts)
         return Blend(k=k, tau=tau, shares=shares, timing=max(lead, key=lambda c: c[1]))
 
-    def _book_takeover(self, k: int, parts: dict[str, tuple[Received, Received]]) -> None:
+    def _book_takeover(self, k: int, parts: dict[str, list[Received]]) -> None:
         last = next((e for e in reversed(self.events) if e["event"] == "failover"), None)
         if last is None or last["k_takeover"] >= 0 or k <= last["k_missing"]:
             return

@@ -76,13 +76,13 @@ class TorquePair:
 
     Starts with the start-up pair's torques (``k = -1``: any period's blend is newer) and takes each
     :class:`~services.plant.arbiter.Blend` the arbiter gives (:meth:`take`), which is complete for
-    both arms of one period newer than the held one, so the hands never act on commands of
+    every arm of one period newer than the held one, so the hands never act on commands of
     different controller ticks, e.g. when arm 1's command of period ``k`` has arrived and arm 2's
-    is still on the way.
+    is still on the way. ``tau``: one (6,) N m per arm, in row order.
     """
 
-    def __init__(self, cmd_arm1: TorqueCommand, cmd_arm2: TorqueCommand) -> None:
-        self.tau = (cmd_arm1.tau, cmd_arm2.tau)
+    def __init__(self, *cmds: TorqueCommand) -> None:
+        self.tau: tuple = tuple(c.tau for c in cmds)
         self.k = -1
         """The held pair's period (-1: the start-up pair, whatever its periods)."""
         self.shares: tuple[float, ...] = (1.0,) + (0.0,) * (len(CONTROLLERS) - 1)

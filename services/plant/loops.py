@@ -65,7 +65,7 @@ def _start_deadline(cfg: PlantServiceConfig) -> float | None:
 
 def _collect_commands(node: _PlantNode, stop: threading.Event, early: list) -> bool:
     """Lockstep: execute the grip commands and admit the torque commands, in the order they came, until
-    every controller the plant listens to has both arms' commands of period ``k`` in; ``early``: a
+    every controller the plant listens to has every arm's command of period ``k`` in; ``early``: a
     standby's commands that came before the controller's first (admitted once it bound the arbiter).
     False when stopped."""
     period, k = node.period, node.k
@@ -125,11 +125,11 @@ def _lockstep_period(node: _PlantNode, stop: threading.Event, early: list) -> bo
         gt = node.ground_truth_payload()  # after the grips of k, before its physics
     if node.js_matched:  # a recorder on joint_state: every step's readings, as they come
         for sub in range(node.steps):
-            node.physics_step(tau[0], tau[1])
+            node.physics_step(tau)
             if sub < node.steps - 1:
                 node.publish_joint_states()
     else:  # the period's steps in one call, as handover simulate steps them (the same readings)
-        node.period.step(tau[0], tau[1], whole_period=True)
+        node.period.step(tau, whole_period=True)
         node.seq["js"] += node.steps - 1  # the sequence numbers count every reading
     node.decide_authority(node.k - 1)  # the Authority before the readings of t_{k+1}
     _publish_period_start(node)
@@ -167,7 +167,7 @@ def run_lockstep(node: _PlantNode, stop: threading.Event) -> int:
 
 
 def _await_realtime_start(node: _PlantNode, stop: threading.Event) -> int | None:
-    """Real time: wait for the harness (if asked) and the first torque commands of both arms (of both
+    """Real time: wait for the harness (if asked) and the first torque commands of every arm (of both
     controllers with a standby: the standby's shadow then starts at t_0 with the leader, warm from the
     first period; joining later, it once began 6 s into the run and missed the swap at 6 s),
     re-publishing the readings of t_0; None when the run may start, else the exit code."""
@@ -180,7 +180,7 @@ def _await_realtime_start(node: _PlantNode, stop: threading.Event) -> int | None
             return None  # the start-up pair's controller is the one the plant obeys (start_commands)
         if deadline is not None and time.monotonic() > deadline:
             waiting = [name for name in node.controllers if not _first_pair_in(node, name)]
-            log.error("real time: no torque commands of both arms of %s within %.1f s", waiting, cfg.start_timeout_s)
+            log.error("real time: no torque commands of every arm of %s within %.1f s", waiting, cfg.start_timeout_s)
             return 1
         node.publish_joint_states()
         node.publish_scene()
@@ -190,9 +190,9 @@ def _await_realtime_start(node: _PlantNode, stop: threading.Event) -> int | None
 
 
 def _first_pair_in(node: _PlantNode, name: str) -> bool:
-    """Whether both arms' commands of controller ``name``, of one epoch, have come."""
-    c1, c2 = (inbox.latest()[0] for inbox in node.torque_inbox[name])
-    return c1 is not None and c2 is not None and c1.epoch == c2.epoch
+    """Whether every arm's command of controller ``name``, of one epoch, has come."""
+    cmds = [inbox.latest()[0] for inbox in node.torque_inbox[name]]
+    return all(c is not None for c in cmds) and len({c.epoch for c in cmds}) == 1
 
 
 def run_realtime(node: _PlantNode, stop: threading.Event) -> int:
@@ -200,7 +200,7 @@ def run_realtime(node: _PlantNode, stop: threading.Event) -> int:
     if code is not None:
         return code
     node.set_status_phase("running")
-    log.info("real time: torque commands of both arms in, physics starts")
+    log.info("real time: torque commands of every arm in, physics starts")
     # one wake-up per control period, at its end; a wake-up up to 1 ms late runs late; further behind,
     # no catch-up burst: whole periods are skipped and sim time slips (counted)
     clock = node.clock = DeadlineClock(node.cfg.run.period_s, late_ok_s=PHYSICS_STEP_S)

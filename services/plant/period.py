@@ -32,7 +32,6 @@ from services.plant.arbiter import PRIMARY, Arbiter, Blend, Received
 from services.plant.command_gate import TorquePair, lag_periods
 from services.plant.plant import GripResult, Plant, PlantTruth, Watchdog, WatchdogEvent, plant_from_run
 from shared import rig
-from shared.arms import ARMS
 from shared.authority import schedule_of
 from shared.config import PHYSICS_STEP_S, RunConfig
 from shared.messages import GripCommand, SwapRequest, TorqueCommand
@@ -49,16 +48,16 @@ SWAP_AT_TOL_S = 1e-9
 
 class EvalLog:
     """The plant's evaluation rows by period ``k`` for ``n`` periods, the one place they are filled:
-    ``qacc`` (n, 2, 6) rad/s^2, the arms' true joint accelerations at each period's ground truth;
+    ``qacc`` (n, arms, 6) rad/s^2, the arms' true joint accelerations at each period's ground truth;
     ``qpos`` (n, nq) the whole MuJoCo state at that ground truth (the recording's 3D scene; NaN:
-    never reached); ``shares`` (n, controllers) and ``tau`` (n, 2, 6) N m of the pair of period ``k``
+    never reached); ``shares`` (n, controllers) and ``tau`` (n, arms, 6) N m of the blend of period ``k``
     when it was applied (NaN: never). A period outside the ``n`` is not kept."""
 
-    def __init__(self, n: int, nq: int = 0) -> None:
-        self.qacc = np.zeros((n, 2, rig.N_ARM_JOINTS))
+    def __init__(self, n: int, nq: int = 0, n_arms: int = 2) -> None:
+        self.qacc = np.zeros((n, n_arms, rig.N_ARM_JOINTS))
         self.qpos = np.full((n, nq), np.nan)
         self.shares = np.full((n, len(CONTROLLERS)), np.nan)
-        self.tau = np.full((n, 2, rig.N_ARM_JOINTS), np.nan)
+        self.tau = np.full((n, n_arms, rig.N_ARM_JOINTS), np.nan)
 
     def pair(self, blend: Blend) -> None:
         if 0 <= blend.k < self.shares.shape[0]:
@@ -88,6 +87,7 @@ class PlantPeriod:
             lag_periods(run.watchdog_s, run.period_s),
             certify,
             schedule_of(run.swap_mode),
+            len(self.plant.arms),
         )
         self.feeds_watchdog = not run.lockstep
         self.steps = run.steps_per_period
@@ -98,23 +98,27 @@ class PlantPeriod:
         self.pair: TorquePair | None = None
         """The held torques (None before the first blend or start-up pair)."""
         self.pairs_applied = 0
-        """Blends (both arms, one period) switched in."""
-        self.eval = EvalLog(n_eval, self.plant.model.nq)
-        self.arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in ARMS])
+        """Blends (every arm, one period) switched in."""
+        self.arms = self.plant.arms
+        """The rig's arms, in row order (the paper's two; up to four in the relay)."""
+        self.eval = EvalLog(n_eval, self.plant.model.nq, len(self.arms))
+        self.arm_dofs = np.array([rig.arm_dof_adr(self.plant.model, arm) for arm in self.arms])
         self.last_grip: GripResult | None = None
         """The plant's answer to the newest grip command executed."""
-        self._hold_tau: tuple[np.ndarray, np.ndarray] | None = None
+        self._hold_tau: tuple[np.ndarray, ...] | None = None
         self._swap_at_pending = run.swap_at_s >= 0.0
 
     # ----- commands ---------------------------------------------------------------------------------
 
-    def start(self, arm1: Received, arm2: Received) -> tuple[TorquePair, list[str]]:
-        """The start-up pair ``(TorqueCommand, receive time ns)`` of both arms of :data:`PRIMARY`: event
-        ``start`` (bound to its epoch), both admitted, and held until the first blend. The held pair and
-        the two refusals ("" each when admitted)."""
-        self.arbiter.start(arm1[0].epoch, self.k, float(self.plant.data.time))
-        refusals = [self.admit(PRIMARY, cmd, r) for cmd, r in (arm1, arm2)]
-        self.pair = TorquePair(arm1[0], arm2[0])
+    def start(self, *received: Received) -> tuple[TorquePair, list[str]]:
+        """The start-up commands ``(TorqueCommand, receive time ns)`` of every arm of :data:`PRIMARY`, in
+        row order: event ``start`` (bound to its epoch), each admitted, and held until the first blend.
+        The held torques and the refusals ("" each when admitted)."""
+        if len(received) != len(self.arms):
+            raise ValueError(f"the start-up pair needs {len(self.arms)} arms' commands, got {len(received)}")
+        self.arbiter.start(received[0][0].epoch, self.k, float(self.plant.data.time))
+        refusals = [self.admit(PRIMARY, cmd, r) for cmd, r in received]
+        self.pair = TorquePair(*(cmd for cmd, _ in received))
         return self.pair, refusals
 
     def admit(self, name: str, cmd: TorqueCommand, r_ns: int) -> str:
@@ -123,14 +127,17 @@ class PlantPeriod:
 
     def grip(self, name: str, cmd: GripCommand) -> str:
         """Controller ``name``'s grip command executed, if the arbiter obeys its sender
-        (:meth:`Arbiter.grip_verdict`): "" then (:attr:`last_grip` the plant's answer), else the refusal."""
+        (:meth:`Arbiter.grip_verdict`): "" then (:attr:`last_grip` the plant's answer), else the refusal.
+        A grip of an arm this rig does not have is refused."""
+        if cmd.arm not in self.arms:
+            return f"GripCommand.arm: {cmd.arm} is not one of this rig's {len(self.arms)} arms"
         verdict = self.arbiter.grip_verdict(name, cmd)
         if not verdict:
             self.last_grip = self.plant.grip(cmd.arm, cmd.close)
         return verdict
 
     def has_all(self, names: Iterable[str], k: int) -> bool:
-        """Lockstep: whether every controller of ``names`` has both arms' commands of period ``k`` in."""
+        """Lockstep: whether every controller of ``names`` has every arm's command of period ``k`` in."""
         slots = self.arbiter.slots
         return all(slots[n].has(k) for n in names)
 
@@ -140,16 +147,14 @@ class PlantPeriod:
         """A period's first step is next: the watchdog's hold torques are computed afresh."""
         self._hold_tau = None
 
-    def torques(self, now_ns: int) -> tuple[tuple[np.ndarray, np.ndarray], Blend | None, WatchdogEvent | None]:
+    def torques(self, now_ns: int) -> tuple[tuple[np.ndarray, ...], Blend | None, WatchdogEvent | None]:
         """The torques to hold over the next step at ``now_ns``: the watchdog fed (unless lockstep), the
         newest complete blend taken (and its eval row); returns the torques, the blend taken (None: the
         held pair stays) and the watchdog's transition (None: none). Needs a held pair or a blend."""
         event = None
         if self.feeds_watchdog:
             arb = self.arbiter
-            event = self.watchdog.update(
-                (now_ns - arb.fresh_ns(ARMS[0])) * 1e-9, (now_ns - arb.fresh_ns(ARMS[1])) * 1e-9, self.k
-            )
+            event = self.watchdog.update([(now_ns - arb.fresh_ns(arm)) * 1e-9 for arm in self.arms], self.k)
         pair = self.pair
         blend = self.arbiter.blend(pair.k if pair is not None else -1)
         if blend is not None:
@@ -167,15 +172,15 @@ class PlantPeriod:
             self._hold_tau = self.watchdog.torques()
         return self._hold_tau, blend, event
 
-    def step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray, whole_period: bool = False) -> None:
-        """Physics under torques (6,), (6,) N m held over it: one step (:data:`~shared.config.PHYSICS_STEP_S`)
+    def step(self, taus: tuple[np.ndarray, ...], whole_period: bool = False) -> None:
+        """Physics under each arm's torques (6,) N m held over it: one step (:data:`~shared.config.PHYSICS_STEP_S`)
         or, ``whole_period``, the period's steps in one call (the in-process run); the readings after it in
         :attr:`states`, the step count ``n`` and the period ``k = n // steps`` advanced."""
         if whole_period:
-            self.states = self.plant.step(tau_arm1, tau_arm2, self.run.period_s)
+            self.states = self.plant.step_arms(taus, self.run.period_s)
             self.n += self.steps
         else:
-            self.states = self.plant.step(tau_arm1, tau_arm2, PHYSICS_STEP_S)
+            self.states = self.plant.step_arms(taus, PHYSICS_STEP_S)
             self.n += 1
         self.k = self.n // self.steps
 

@@ -237,8 +237,9 @@ class WeldWrenches:
         return qfrc[:, :3], qfrc[:, 3:] @ self._R_T
 
 
-def static_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-    """Arm torques (6,), (6,) N m that hold the rig static in its current pose (evaluation/test aid).
+def static_torques(model: mujoco.MjModel, data: mujoco.MjData, arms: Sequence[Arm] = ARMS) -> tuple[np.ndarray, ...]:
+    """Torques (6,) N m of each of ``arms`` (the model's, in row order) that hold the rig static in its
+    current pose (the watchdog's hold, an evaluation and test aid).
 
     Statics with MuJoCo's own constraint Jacobian: the active welds' forces ``f`` must
     carry the base and pendulum, ``J_eq[:, u]^T f = c[u]`` over the unactuated dofs ``u``
@@ -248,16 +249,16 @@ def static_torques(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarr
     """
     mujoco.mj_forward(model, data)
     rows = np.flatnonzero(data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-    arm_dofs = [rig.arm_dof_adr(model, arm) for arm in ARMS]
+    arm_dofs = [rig.arm_dof_adr(model, arm) for arm in arms]
     actuated = np.concatenate(arm_dofs)
     unactuated = np.setdiff1d(np.arange(model.nv), actuated)
     c = data.qfrc_bias.copy()
     if rows.size == 0:
-        return c[arm_dofs[0]], c[arm_dofs[1]]
+        return tuple(c[dofs] for dofs in arm_dofs)
     J = data.efc_J.reshape(data.nefc, model.nv)[rows]
     f, *_ = np.linalg.lstsq(J[:, unactuated].T, c[unactuated], rcond=None)
     tau = c - J.T @ f
-    return tau[arm_dofs[0]], tau[arm_dofs[1]]
+    return tuple(tau[dofs] for dofs in arm_dofs)
 
 
 class Plant:
@@ -679,11 +680,11 @@ class WatchdogEvent:
 
 
 class Watchdog:
-    """The plant's drive-electronics watchdog: hold both arms where they are when commands stop.
+    """The plant's drive-electronics watchdog: hold every arm where it is when commands stop.
 
     The rule, per call of :meth:`update` with each arm's newest torque command's age (s, on
     the receiver's clock): it engages when any arm's age exceeds ``limit_s``
-    (:attr:`shared.config.RunConfig.watchdog_s`) and releases when both are within it. At
+    (:attr:`shared.config.RunConfig.watchdog_s`) and releases when all are within it. At
     engagement it remembers the arms' joint positions ``q_hold`` (true positions, rad);
     while engaged, :meth:`torques` holds them with the static torques of the
     plant's own model (:func:`static_torques`) plus a joint-space PD scaled by
@@ -707,30 +708,34 @@ class Watchdog:
         """Engagements so far."""
         self.k_engaged = -1
         """Period of the latest engagement (-1: never engaged)."""
-        self.hold_drift_rad = np.zeros(2)
+        self.arms = plant.arms
+        n = len(self.arms)
+        self.hold_drift_rad = np.zeros(n)
         """Largest |q - q_hold| per arm (rad) since the watchdog last engaged (updated by :meth:`torques`)."""
         m = plant.model
-        self.q_hold = np.zeros((2, rig.N_ARM_JOINTS))
+        self.q_hold = np.zeros((n, rig.N_ARM_JOINTS))
         self._M = np.zeros((m.nv, m.nv))
-        self._qadr = [rig.arm_qpos_adr(m, arm) for arm in ARMS]
-        self._dadr = [rig.arm_dof_adr(m, arm) for arm in ARMS]
+        self._qadr = [rig.arm_qpos_adr(m, arm) for arm in self.arms]
+        self._dadr = [rig.arm_dof_adr(m, arm) for arm in self.arms]
 
-    def update(self, age_arm1_s: float, age_arm2_s: float, k: int) -> WatchdogEvent | None:
-        """Apply the rule to the newest commands' ages (s) at period ``k``; the transition, if any."""
-        stale1, stale2 = age_arm1_s > self.limit_s, age_arm2_s > self.limit_s
-        if (stale1 or stale2) and not self.engaged:
-            arms = [arm.key for arm, s in zip(ARMS, (stale1, stale2)) if s]
-            return self._engage(
-                f"no torque command from {', '.join(arms)} for more than {self.limit_s * 1e3:.0f} ms", k
-            )
-        if not (stale1 or stale2) and self.engaged:
+    def update(self, ages_s: Sequence[float], k: int) -> WatchdogEvent | None:
+        """Apply the rule to the newest commands' ages (s), one per arm in row order, at period ``k``;
+        the transition, if any."""
+        limit = self.limit_s
+        stale = [age > limit for age in ages_s]
+        if any(stale):
+            if self.engaged:
+                return None
+            arms = [arm.key for arm, s in zip(self.arms, stale) if s]
+            return self._engage(f"no torque command from {', '.join(arms)} for more than {limit * 1e3:.0f} ms", k)
+        if self.engaged:
             return self._release(k)
         return None
 
     def _engage(self, reason: str, k: int) -> WatchdogEvent:
         d = self._plant.data
-        for i in range(2):
-            self.q_hold[i] = d.qpos[self._qadr[i]]
+        for i, adr in enumerate(self._qadr):
+            self.q_hold[i] = d.qpos[adr]
         self.engaged = True
         self.reason = reason
         self.k_engaged = k
@@ -744,21 +749,21 @@ class Watchdog:
         self.reason = ""
         return event
 
-    def torques(self) -> tuple[np.ndarray, np.ndarray]:
-        """The hold torques (6,), (6,) N m at the current state; also updates :attr:`hold_drift_rad`.
+    def torques(self) -> tuple[np.ndarray, ...]:
+        """The hold torques (6,) N m of each arm at the current state; also updates :attr:`hold_drift_rad`.
 
         Runs ``mj_forward`` (through :func:`static_torques`). Meaningful once engaged
         (before, ``q_hold`` is zero).
         """
         m, d = self._plant.model, self._plant.data
-        tau_static = static_torques(m, d)  # runs mj_forward: qM is current
+        tau_static = static_torques(m, d, self.arms)  # runs mj_forward: qM is current
         mujoco.mj_fullM(m, d, self._M)
         out = []
-        for i in range(2):
+        for i in range(len(self.arms)):
             dofs = self._dadr[i]
             m_diag = self._M[dofs, dofs]
             q = d.qpos[self._qadr[i]]
             qd = d.qvel[dofs]
             out.append(tau_static[i] + m_diag * (HOLD_KP_PER_S2 * (self.q_hold[i] - q) - HOLD_KD_PER_S * qd))
             self.hold_drift_rad[i] = max(self.hold_drift_rad[i], float(np.abs(self.q_hold[i] - q).max()))
-        return out[0], out[1]
+        return tuple(out)

@@ -46,7 +46,6 @@ from services.plant.plant import Plant, Watchdog, WatchdogEvent
 from services.plant.publish import Publications
 from services.plant.status import STATUS_SNAPSHOT_S, rates_hz, snapshot
 from shared import keys
-from shared.arms import ARMS
 from shared.config import DEFAULTS, PHYSICS_STEP_S, RunConfig
 from shared.errors import ConfigError, MessageError, SimulationDiverged
 from shared.messages import GripCommand, SwapRequest, TorqueCommand
@@ -120,9 +119,11 @@ class _PlantNode(AuthorityShell, Publications):
         self.rt_report: RealtimeReport | None = None
         self.clock: DeadlineClock | None = None
         """Real time: the 1 ms step clock; its overruns and skipped deadlines are the status's figures."""
+        self.arms = self.period.arms
+        """The rig's arms, in row order (the paper's two; up to four in the relay)."""
         self.grip_requests = 0
-        self.last_request_id = [-1, -1]
-        self.last_grip = [(True, ""), (True, "")]
+        self.last_request_id = [-1] * len(self.arms)
+        self.last_grip = [(True, "")] * len(self.arms)
         self.counts = {"joint_state": 0, "period_state": 0, "scene_state": 0, "ground_truth": 0}
         """Messages published, per key."""
         self.seq = {"js": 0, "grip": 0, "scene": 0, "gt": 0, "fault": 0, "authority": 0}
@@ -131,14 +132,14 @@ class _PlantNode(AuthorityShell, Publications):
         self._t_next_scene = 0.0
         self.controllers = CONTROLLERS if run.standby else (PRIMARY,)
         """The controllers the plant listens to: ``controller``, and ``standby`` with ``run.standby``."""
-        self.cmd_arrivals = {name: [Arrivals(), Arrivals()] for name in self.controllers}
+        self.cmd_arrivals = {name: [Arrivals() for _ in self.arms] for name in self.controllers}
         """Real time: each controller's and arm's torque commands in the window with their receive times, until
         the loop replays them to the arbiter."""
         self.grip_arrivals = Arrivals()
         """Real time: ``(controller, GripCommand)`` with their receive times."""
         self._init_authority()
         self._samples: list = []
-        """Real time: the readings (t, k, q (2, 6), qd (2, 6)) of the period being stepped, published at its end."""
+        """Real time: the readings (t, k, q (n, 6), qd (n, 6)) of the period being stepped, published at its end."""
         self._js_matched = False
         """Whether ``joint_state`` has a subscriber (its messages are encoded only then)."""
         self._declare_ports()
@@ -191,7 +192,7 @@ class _PlantNode(AuthorityShell, Publications):
                     check=self._check_torque,
                     on_message=self._on_torque(name, i) if realtime else self._on_lockstep(name),
                 )
-                for i in range(2)
+                for i in range(len(self.arms))
             ]
             for name in self.controllers
         }
@@ -208,13 +209,13 @@ class _PlantNode(AuthorityShell, Publications):
         self._js_listener = self.pub_js.declare_matching_listener(self._on_js_matching)
         self._js_matched = has_subscribers(self.pub_js)
         self.pub_period = ports.publisher("period_state")
-        self.pub_grip = [ports.publisher("grip_status", arm) for arm in ARMS]
+        self.pub_grip = [ports.publisher("grip_status", arm) for arm in self.arms]
         self.pub_scene = ports.publisher("scene_state")
         self.pub_gt = ports.publisher("ground_truth")
         self.pub_fault = ports.publisher("plant_fault")
         self.pub_authority = ports.publisher("authority")
         for name in self.controllers:
-            for inbox, arm in zip(self.torque_inbox[name], ARMS):
+            for inbox, arm in zip(self.torque_inbox[name], self.arms):
                 ports.subscribe("torque_cmd", inbox, arm, controller=name)
             ports.subscribe("grip_cmd", self.grip_inbox[name], all_arms=True, controller=name)
         ports.subscribe("swap_request", self.swap_inbox)
@@ -291,7 +292,7 @@ class _PlantNode(AuthorityShell, Publications):
             cut = wake_ns if j == steps - 1 else min(wake_ns, deadline_ns - (steps - 1 - j) * STEP_NS)
             for _, (name, cmd) in self.grip_arrivals.until(cut):
                 self.execute_grip(name, cmd)
-            self.physics_step(*self.realtime_torques(pair, cut))
+            self.physics_step(self.realtime_torques(pair, cut))
             self._samples.append((self.states[0].t_s, self.k, self.plant.last_q, self.plant.last_qd))
         self.decide_authority(self.k - 1, wake_ns)  # the controllers learn of a change before the readings of t_{k+1}
         self._sent.append((self.k, wake_ns))  # this wake-up publishes the readings of period k (see due_period)
@@ -302,9 +303,10 @@ class _PlantNode(AuthorityShell, Publications):
         # evaluation after the control path: the ground truth's forward pass must not delay the readings
         self.publish_ground_truth()
 
-    def physics_step(self, tau_arm1: np.ndarray, tau_arm2: np.ndarray) -> None:
-        """One physics step (:meth:`~services.plant.period.PlantPeriod.step`), both modes' only one."""
-        self.period.step(tau_arm1, tau_arm2)
+    def physics_step(self, taus: tuple[np.ndarray, ...]) -> None:
+        """One physics step under each arm's torques (:meth:`~services.plant.period.PlantPeriod.step`),
+        both modes' only one."""
+        self.period.step(taus)
 
     def heartbeats(self, now_s: float) -> None:
         """The grip and ``plant_fault`` heartbeats and the status snapshot, each when its interval passed."""
@@ -315,7 +317,7 @@ class _PlantNode(AuthorityShell, Publications):
             self.refresh_status(now_s)
         if now_s - self._t_grip_beat >= GRIP_HEARTBEAT_S:
             self._t_grip_beat = now_s
-            for arm in ARMS:
+            for arm in self.arms:
                 self.publish_grip_status(arm)
         if now_s - self._t_fault_beat >= FAULT_HEARTBEAT_S:
             self._t_fault_beat = now_s
@@ -359,8 +361,7 @@ class _PlantNode(AuthorityShell, Publications):
         for arrivals in self.cmd_arrivals.values():
             for a in arrivals:
                 a.until(now_ns)
-        c1, c2 = (inbox.latest()[0] for inbox in self.torque_inbox[PRIMARY])
-        pair = self.start_pair((c1, now_ns), (c2, now_ns))
+        pair = self.start_pair(*((inbox.latest()[0], now_ns) for inbox in self.torque_inbox[PRIMARY]))
         for name in self.controllers[1:]:  # the standby's heartbeat of t_0 binds it from the start
             for inbox in self.torque_inbox[name]:
                 cmd, r = inbox.latest()
@@ -368,11 +369,12 @@ class _PlantNode(AuthorityShell, Publications):
                     self.admit_torque(name, cmd, r)
         return pair
 
-    def start_pair(self, arm1: tuple, arm2: tuple) -> TorquePair:
-        """The start-up pair ``(TorqueCommand, receive time ns)`` of both arms: event ``start`` (the controller
-        bound to its epoch), both admitted, and the pair the plant holds until the first blend."""
-        pair, refusals = self.period.start(arm1, arm2)
-        for cmd, reason in zip((arm1[0], arm2[0]), refusals):
+    def start_pair(self, *received: tuple) -> TorquePair:
+        """The start-up commands ``(TorqueCommand, receive time ns)`` of every arm, in row order: event
+        ``start`` (the controller bound to its epoch), each admitted, and the torques the plant holds until
+        the first blend."""
+        pair, refusals = self.period.start(*received)
+        for (cmd, _), reason in zip(received, refusals):
             self._refused(PRIMARY, cmd, reason)
         return pair
 
@@ -387,7 +389,7 @@ class _PlantNode(AuthorityShell, Publications):
             self.rejects.reject(keys.key("torque_cmd", self.cfg.rig, cmd.arm, controller=name), MessageError(reason))
         return not reason
 
-    def realtime_torques(self, pair: TorquePair, cut_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    def realtime_torques(self, pair: TorquePair, cut_ns: int) -> tuple[np.ndarray, ...]:
         """Real time, per step: the commands received by ``cut_ns`` (the step's deadline, or the wake-up)
         judged by the arbiter in the order they came, the watchdog fed the ages at ``cut_ns`` of each arm's
         newest command with share > 0, the newest complete blend taken; the torques to hold
@@ -409,7 +411,7 @@ class _PlantNode(AuthorityShell, Publications):
             log.warning("watchdog engaged at t=%.3f s: %s; arms hold position", event.t_s, event.reason)
         else:
             log.warning(
-                "watchdog released at t=%.3f s: torque commands of both arms are back (was: %s)",
+                "watchdog released at t=%.3f s: torque commands of every arm are back (was: %s)",
                 event.t_s,
                 event.reason,
             )

@@ -34,10 +34,11 @@ import numpy as np
 import zenoh
 
 from services.vision.scene import SceneCheck
-from shared import keys, rig
+from shared import keys
 from shared.config import DEFAULTS, RunConfig
 from shared.errors import ConfigError
 from shared.messages import CameraFrame, SceneState, TipEstimate
+from shared.model_error import nominal_rig_params
 from shared.rt import DeadlineClock, RealtimeReport, enter_realtime
 from shared.service_io import Inbox, Ports, Presence, RejectCounter, has_subscribers
 
@@ -93,7 +94,7 @@ class _VisionNode:
         self.rejects = RejectCounter(log)
         self.scenes: queue.SimpleQueue = queue.SimpleQueue()
         self.rt_report: RealtimeReport | None = None
-        self.scene_check = SceneCheck.of_rig(rig.DEFAULT_PARAMS)
+        self.scene_check = SceneCheck.of_rig(nominal_rig_params(cfg.run))
         """The rig's sizes every scene must match (the model the pipeline renders is built from the same params)."""
         self.scene_inbox = Inbox(
             SceneState, self.rejects, self.scenes if cfg.run.lockstep else None, check=self.scene_check

@@ -10,7 +10,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from shared.arms import ARM_KEYS, Arm
+from shared.arms import ARM_KEYS, MAX_ARMS, Arm
 from shared.errors import ConfigError, MessageError
 from shared.messages import CameraFrame, Message
 
@@ -87,6 +87,14 @@ def _field_schema(dec: Any) -> dict[str, Any]:
         if v.get("optional"):
             out = {"oneOf": [out, {"type": "null"}]}
         return out
+    if kind == "_arm_rows_codec":  # one row per arm: (n,) or (n, width), n from 2 to MAX_ARMS
+        width = v["width"]
+        row: dict[str, Any] = (
+            {"type": "number"}
+            if width == 0
+            else {"type": "array", "items": {"type": "number"}, "minItems": width, "maxItems": width}
+        )
+        return {"type": "array", "items": row, "minItems": 2, "maxItems": MAX_ARMS}
     if kind == "_list_codec":
         elem = {int: "integer", bool: "boolean"}[v["elem"]]
         return {"type": "array", "items": {"type": elem}}
