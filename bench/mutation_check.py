@@ -452,6 +452,20 @@ MUTATIONS: tuple[Mutation, ...] = (
         "        t_ref = min(t - self._t_origin, self._t_ref_stop)",
         "        t_ref = t - self._t_origin",
     ),
+    Mutation(
+        "relay",
+        "the plant's blend of n arms waits for the first two only (a mix of two periods)",
+        ARB,
+        "                if any(c is None or c[0].k != k for c in s.newest):",
+        "                if any(c is None or c[0].k != k for c in s.newest[:2]):",
+    ),
+    Mutation(
+        "relay",
+        "a standby's relay does not take the leader's grasp as its own",
+        RELAY,
+        "            if closed and state in (APPROACH, TRACK):",
+        "            if False:",
+    ),
 )
 
 

@@ -129,27 +129,40 @@ def two_hand_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, holding: np
     """``|f_int|`` (N) of the ticks where two hands hold, (m,): what ``max_internal_force_N`` and
     ``rms_internal_force_N`` are taken over. ``f_meas_N`` (n, arms, 3), ``rho`` (n, arms), ``holding``
     (n, arms) bool; with more than two arms (the relay) between the two that hold
-    (:func:`pair_internal_force_N`), ticks of one or three holders left out."""
+    (:func:`held_pair_internal_force`), ticks of one or three holders left out."""
     if holding.shape[1] == 2:
         both = holding.all(axis=1)
         return np.linalg.norm(internal_force(f_meas_N[both], rho[both]), axis=1)
     two = holding.sum(axis=1) == 2
-    out = np.zeros(int(two.sum()))
-    ticks = np.flatnonzero(two)
-    pairs = [tuple(np.flatnonzero(holding[t])) for t in ticks]
-    for pair in set(pairs):
-        sel = np.array([p == pair for p in pairs])
-        out[sel] = pair_internal_force_N(f_meas_N[ticks[sel]], rho[ticks[sel]], *pair)
-    return out
+    return np.linalg.norm(held_pair_internal_force(f_meas_N[two], rho[two], holding[two]), axis=1)
 
 
-def pair_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, i: int, j: int) -> np.ndarray:
-    """``|f_int|`` (N) per tick (m,) between hands ``i`` and ``j`` sharing the base: ``f_i - s_i (f_i + f_j)``
+def pair_internal_force(f_meas_N: np.ndarray, rho: np.ndarray, i: int, j: int) -> np.ndarray:
+    """``f_int`` (m, 2) N per tick between hands ``i`` and ``j`` sharing the base: ``f_i - s_i (f_i + f_j)``
     horizontally with ``s_i = rho_i / (rho_i + rho_j)`` (:func:`internal_force` for the pair).
     ``f_meas_N`` (m, n, 3) the welds' forces on the base, ``rho`` (m, n)."""
     total = rho[:, i] + rho[:, j]
     s = np.divide(rho[:, i], total, out=np.ones_like(total), where=total > 0.0)
-    return np.linalg.norm(internal_force(f_meas_N[:, [i, j]], np.column_stack((s, 1.0 - s))), axis=1)
+    return internal_force(f_meas_N[:, [i, j]], np.column_stack((s, 1.0 - s)))
+
+
+def pair_internal_force_N(f_meas_N: np.ndarray, rho: np.ndarray, i: int, j: int) -> np.ndarray:
+    """``|f_int|`` (N) per tick (m,) of :func:`pair_internal_force`."""
+    return np.linalg.norm(pair_internal_force(f_meas_N, rho, i, j), axis=1)
+
+
+def held_pair_internal_force(f_meas_N: np.ndarray, rho: np.ndarray, holding: np.ndarray) -> np.ndarray:
+    """``f_int`` (m, 2) N per tick of a rig of n arms: :func:`internal_force` with two arms; with more, between
+    the two hands that hold (:func:`pair_internal_force`), 0 at a tick where one or three hold."""
+    if holding.shape[1] == 2:
+        return internal_force(f_meas_N, rho)
+    out = np.zeros((holding.shape[0], 2))
+    two = np.flatnonzero(holding.sum(axis=1) == 2)
+    pairs = [tuple(np.flatnonzero(holding[t])) for t in two]
+    for pair in set(pairs):
+        ticks = two[[p == pair for p in pairs]]
+        out[ticks] = pair_internal_force(f_meas_N[ticks], rho[ticks], *pair)
+    return out
 
 
 def summarise(a: dict[str, np.ndarray], phase_times: dict[str, float], completed: bool) -> dict:

@@ -4,6 +4,7 @@ relays along three and four arms with the issue's targets."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -334,3 +335,105 @@ def test_the_relay_refuses_a_torque_delay_it_does_not_model():
 
     with pytest.raises(ConfigError, match="no torque_delay_periods"):
         run_relay(SimConfig(RunConfig(arms=3, scenario="relay"), torque_delay_periods=2))
+
+
+@pytest.mark.live
+def test_the_live_relay_hands_along_three_arms_through_a_killed_controller(tmp_path):
+    """``handover up --arms 3 --scenario relay --standby --fault kill:controller@8``: the relay on the live
+    rig (plant, vision, controller and standby as processes over Zenoh), the leader killed inside the first
+    hand-over, while the flow moves the force from arm 1 to arm 2. The standby, which followed the leader's
+    grips in shadow, takes over and relays on: two hand-overs, each below the paper's bound, arm 3 the
+    holder, the base 0.6 m and more along, no command of any arm refused; the run's recording carries the
+    three arms (their grips in the ground truth, their links in the scene)."""
+    from builders import run_up
+    from mcap.reader import make_reader
+
+    from handover.tools.foxglove import TF_TOPIC
+
+    shown = ("end", "relay", "failovers", "camera_fps", "deadline_misses", "cpu_cores", "rejected")
+    got = run_up(tmp_path, RunConfig(arms=3, scenario="relay", standby=True), ("kill:controller@8",), shown=shown)
+    assert got["end"] == "done" and got["completed"] is True
+    assert [(h["from"], h["to"]) for h in got["relay"]] == [(1, 2), (2, 3)]
+    assert all(h["completed"] and h["max_internal_force_N"] < INTERNAL_FORCE_BOUND_N for h in got["relay"])
+    assert got["holder"] == 3 and got["base_travel_m"] >= 0.6
+    (failover,) = got["failovers"]
+    assert (failover["from"], failover["to"], failover["kind"]) == ("controller", "standby", "crash")
+    assert got["relay"][0]["t_start"] < failover["t"] < got["relay"][0]["t_done"]  # inside the first hand-over
+    assert got["summary_from"] == "standby" and got["safe_state_events"] == 0
+    assert got["rejected"]["plant"] == 0 and got["plant_refusals"]["share"] == got["plant_refusals"]["sum"] == 0
+    with open(tmp_path / "run.mcap", "rb") as f:
+        truth = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/eval/ground_truth"])]
+    assert {len(gt["holding"]) for gt in truth} == {3} and truth[-1]["holding"] == [False, False, True]
+    frames = {t.child_frame_id for t in decode_with_file_schema(tmp_path / "run.mcap", TF_TOPIC)[0][1].transforms}
+    assert {"arm1_link1", "arm2_link1", "arm3_link1"} <= frames
+
+
+@pytest.mark.unit
+def test_the_plants_blend_of_three_arms_waits_for_every_arm_of_one_period():
+    """The live relay's arbiter: period k's torques are applied only once all three arms' commands of k are
+    in (arm 3's late: the held torques stay period k-1's for every arm), never a mix of two periods."""
+    from builders import torque_command
+
+    from services.plant.arbiter import Arbiter
+    from services.plant.command_gate import TorquePair
+    from shared.messages import PROCESS_EPOCH
+
+    arms = (Arm.ARM1, Arm.ARM2, Arm.ARM3)
+    arb = Arbiter(0.003, 100_000_000, 34, lambda a, b: "", n_arms=3)
+    arb.start(PROCESS_EPOCH, 0, 0.0)
+    pair = TorquePair(*(torque_command(a, 0, 0.0) for a in arms))
+    for k in (0, 1):
+        for a in arms[:2]:
+            assert arb.admit("controller", torque_command(a, k, 10.0 * k + int(a)), k, 0) == ""
+        if k == 0:
+            assert arb.blend(pair.k) is None  # arm 3's command of period 0 is not in
+        assert arb.admit("controller", torque_command(Arm.ARM3, k, 10.0 * k + 2), k, 0) == ""
+        blend = arb.blend(pair.k)
+        assert blend is not None and blend.k == k
+        pair.take(blend)
+        assert [float(t[0]) for t in pair.tau] == [10.0 * k, 10.0 * k + 1, 10.0 * k + 2]
+
+
+@pytest.mark.unit
+def test_a_grip_of_an_arm_the_rig_lacks_is_refused_and_a_reading_of_another_arm_count_is_dropped():
+    """Bad input on the n-arm wire: the two-arm plant refuses arm 3's grip command (not executed), and the
+    controller's period inbox of a three-arm rig refuses a two-arm reading (counted, the loop not released)."""
+    import logging
+
+    from services.controller.release import period_inbox
+    from services.plant.period import PlantPeriod
+    from shared.messages import GripCommand, JointState
+    from shared.service_io import RejectCounter
+
+    period = PlantPeriod(RunConfig(), lambda a, b: "")
+    why = period.grip("controller", GripCommand(seq=0, t_sim_s=0.0, arm=Arm.ARM3, close=True, request_id=1))
+    assert "arm3 is not one of this rig's 2 arms" in why and period.last_grip is None
+    rejects = RejectCounter(logging.getLogger("test"))
+    inbox = period_inbox(None, rejects, None, n_arms=3)
+    js = JointState(seq=0, t_sim_s=0.0, k=0, q=np.zeros((2, 6)), qd=np.zeros((2, 6)))
+    with pytest.raises(Exception, match="2 arms' readings, this rig has 3"):
+        inbox.check(js)
+
+
+@pytest.mark.unit
+def test_a_relay_standby_in_shadow_takes_the_leaders_grasp_and_release_as_its_own():
+    """The standby's relay controller sees the plant's grips of the leader's requests: arm 2 closed while it
+    tracks is its grasp (state grip, the lock point where the hand is: the next step holds), arm 1 opened
+    while it holds is its release; a grip of an arm that is parked stays a grip fault."""
+    from services.controller.build import build_controller, controller_config
+    from services.controller.relay import GRIP, HOLD, PARKED, RELEASE, TRACK
+    from shared.model_error import nominal_rig_params
+
+    run = RunConfig(arms=3, scenario="relay")
+    params = nominal_rig_params(run)
+    home_q = np.zeros((3, 6))
+    c = build_controller(params, run.scenario_spec, controller_config(run), home_q)
+    c.states[:] = [HOLD, TRACK, PARKED]
+    c._holding[:] = [True, False, False]
+    c.follow_grips((True, True, False))
+    assert c.states == [HOLD, GRIP, PARKED] and c.awaited_grip() == (Arm.ARM2, True)
+    c.states[1] = HOLD
+    c._holding[1] = True
+    c.follow_grips((False, True, False))
+    assert c.states == [RELEASE, HOLD, PARKED]
+    assert c.grip_fault((False, True, True)) != ""  # arm 3 closed while parked: not followed, a fault

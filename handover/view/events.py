@@ -11,18 +11,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.arms import ARMS, Arm
+from shared.arms import Arm
 from shared.messages import ControllerState, ControllerTiming, GripStatus, GroundTruth, Message, PlantFault
 
 Event = tuple[str, str]
 """One line of the event log: ``(text, level)``."""
 
 
-def internal_force_N(f_W_hand: np.ndarray, rho: np.ndarray) -> float:
-    """|f_int| (N) of hand forces ``f_W_hand`` (2, 3) N with weights ``rho`` (2,): ``f_1 - rho_1 (f_1 + f_2)``,
-    horizontal part (as :func:`handover.metrics.internal_force`)."""
-    f1, f2 = f_W_hand[0, :2], f_W_hand[1, :2]
-    return float(np.linalg.norm(f1 - rho[0] * (f1 + f2)))
+def internal_force_N(f_W_hand: np.ndarray, rho: np.ndarray, i: int = 0, j: int = 1) -> float:
+    """|f_int| (N) between hands ``i`` and ``j`` of hand forces ``f_W_hand`` (n, 3) N with weights ``rho``
+    (n,): ``f_i - s (f_i + f_j)``, horizontal part, ``s = rho_i`` of the paper's two arms and
+    ``rho_i / (rho_i + rho_j)`` of a pair of the relay's (as :func:`handover.metrics.pair_internal_force`)."""
+    fi, fj = f_W_hand[i, :2], f_W_hand[j, :2]
+    s = rho[i] if rho.shape[0] == 2 else rho[i] / max(rho[i] + rho[j], 1e-12)
+    return float(np.linalg.norm(fi - s * (fi + fj)))
 
 
 class RigEvents:
@@ -81,7 +83,9 @@ class RigEvents:
 
     def internal_force(self, msg: GroundTruth) -> float | None:
         """The measured |f_int| (N): the plant's hand forces on the base (its evaluation key) with the
-        controller's newest rho, while both grippers are closed (as the paper measures it); None otherwise."""
-        if self.rho is None or not all(self.grips.get(arm) for arm in ARMS):
+        controller's newest rho, while two grippers are closed (as the paper measures it; the relay's pair
+        that shares); None otherwise."""
+        holders = sorted(int(arm) for arm, closed in self.grips.items() if closed)
+        if self.rho is None or len(holders) != 2 or self.rho.shape[0] != msg.f_W_hand.shape[0]:
             return None
-        return internal_force_N(msg.f_W_hand, self.rho)
+        return internal_force_N(msg.f_W_hand, self.rho, *holders)

@@ -15,6 +15,7 @@ from handover.tools.mcap.schemas import (
     jsonable,
 )
 from shared import keys
+from shared.arms import MAX_ARMS
 from shared.config import RunConfig
 from shared.errors import ConfigError
 from shared.messages import Message
@@ -25,9 +26,9 @@ SIM_GROUND_TRUTH_SCHEMA: dict[str, Any] = {
     "title": SCHEMA_PREFIX + "SimGroundTruth",
     "description": "Per-tick truth of an in-process run (handover/metrics.py RunRecord): base position "
     "p_W_base (3,) m, pendulum angles theta (2,) rad, hand forces on the base f_W_hand "
-    "(2, 3) N (row i: arm i+1), internal force f_int_xy (2,) N, holding (2,), "
-    "and every further per-tick array of the record under its RunRecord name (u_N (2,) N, "
-    "qdd_cmd (2, 6) rad/s^2, tau (2, 6) N m, ...).",
+    "(n, 3) N (row i: arm i+1; n arms, 2 to 4), internal force f_int_xy (2,) N (with more than two arms: "
+    "between the two that hold), holding (n,), and every further per-tick array of the record under its "
+    "RunRecord name (u_N (2,) N, qdd_cmd (n, 6) rad/s^2, tau (n, 6) N m, ...).",
     "type": "object",
     "properties": {
         "t_sim_s": {"type": "number"},
@@ -36,7 +37,7 @@ SIM_GROUND_TRUTH_SCHEMA: dict[str, Any] = {
         "theta": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2},
         "f_W_hand": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
         "f_int_xy": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2},
-        "holding": {"type": "array", "items": {"type": "boolean"}, "minItems": 2, "maxItems": 2},
+        "holding": {"type": "array", "items": {"type": "boolean"}, "minItems": 2, "maxItems": MAX_ARMS},
     },
     "required": ["t_sim_s", "k", "p_W_base", "theta", "f_W_hand", "f_int_xy", "holding"],
     "additionalProperties": {"type": "array"},
@@ -102,7 +103,7 @@ def write_sim_mcap(
     ``controller``: whose outputs ``arrays`` are (a run with the standby: the one that led at the end),
     the state channel being its topic. Returns the message count per topic.
     """
-    from handover.metrics import internal_force
+    from handover.metrics import held_pair_internal_force
 
     missing = [name for name in _SIM_REQUIRED if name not in arrays]
     if missing:
@@ -110,7 +111,7 @@ def write_sim_mcap(
     t = np.asarray(arrays["t_s"], dtype=np.float64)
     n = t.size
     extra = [name for name, v in arrays.items() if name not in _SIM_REQUIRED and np.ndim(v) >= 1 and len(v) == n]
-    f_int = internal_force(arrays["f_meas_N"], arrays["rho"])
+    f_int = held_pair_internal_force(arrays["f_meas_N"], arrays["rho"], arrays["holding"])
     state_topic = keys.topic("controller_state", controller=controller)
     with McapRecorder(path, rig, source="simulate", flush_interval_s=1e9, run=run) as rec:
         for i in range(n):
