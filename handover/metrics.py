@@ -158,10 +158,10 @@ def held_pair_internal_force(f_meas_N: np.ndarray, rho: np.ndarray, holding: np.
         return internal_force(f_meas_N, rho)
     out = np.zeros((holding.shape[0], 2))
     two = np.flatnonzero(holding.sum(axis=1) == 2)
-    pairs = [tuple(np.flatnonzero(holding[t])) for t in two]
-    for pair in set(pairs):
-        ticks = two[[p == pair for p in pairs]]
-        out[ticks] = pair_internal_force(f_meas_N[ticks], rho[ticks], *pair)
+    pairs = [(int(i), int(j)) for i, j in (np.flatnonzero(holding[t]) for t in two)]
+    for i, j in set(pairs):
+        ticks = two[[p == (i, j) for p in pairs]]
+        out[ticks] = pair_internal_force(f_meas_N[ticks], rho[ticks], i, j)
     return out
 
 

@@ -1,15 +1,16 @@
 """The wiring table: every Zenoh key expression of the rig, its message, publisher, subscribers and rate.
 
 This module is the only place a key string is spelled. Services build keys with
-:func:`key` (``key("torque_cmd", rig, arm=Arm.ARM1)``) and subscribe to both arms
+:func:`key` (``key("torque_cmd", rig, arm=Arm.ARM1)``) and subscribe to every arm
 with :func:`key_all_arms`. The README shows :func:`wiring_markdown`.
 
 All keys live under ``handover/<rig>/`` so that several rigs (or several test
 runs) can share one Zenoh network without hearing each other. Per-arm keys carry
-the arm's :attr:`~shared.arms.Arm.key` (``arm1``, ``arm2``, as in the paper's ``f1``, ``f2``).
+the arm's :attr:`~shared.arms.Arm.key` (``arm1``, ``arm2``, as in the paper's ``f1``, ``f2``; ``arm3``,
+``arm4`` in the relay: a rig has its run's arms, :attr:`shared.config.RunConfig.rig_arms`).
 
 Encoder readings: one :class:`~shared.messages.JointState` per physics step carries
-both arms (rows in the order of :data:`shared.arms.ARMS`). The plant puts every step's message on
+every arm (rows in row order, :class:`shared.arms.Arm`). The plant puts every step's message on
 ``plant/joint_state`` (1 kHz, the full encoder stream, for recorders and tools) and
 the *same bytes* of the first step of each control period (the reading of ``t_k``)
 on ``plant/period_state`` too (333 Hz at 3 ms): the controller subscribes to that one
@@ -23,7 +24,7 @@ Lockstep (deterministic runs): every :class:`~shared.messages.JointState` carrie
 the control period index ``k`` it belongs to and every
 :class:`~shared.messages.TorqueCommand` carries the ``k`` it was computed for. In
 lockstep the plant publishes the joint state opening period ``k`` (on both keys) and
-advances the physics over period ``k`` only when the torque commands of both arms
+advances the physics over period ``k`` only when the torque commands of every arm
 tagged ``k`` have arrived; in free-running mode the plant applies the latest command
 and the controller runs on its own 3 ms deadline clock.
 """
@@ -182,7 +183,7 @@ WIRING: tuple[KeyRow, ...] = (
         "plant",
         ("recorder",),
         lambda c: 1.0 / PHYSICS_STEP_S,
-        f"{_hz(1.0 / PHYSICS_STEP_S)} of sim time: both arms' encoders every {PHYSICS_STEP_S * 1e3:g} ms physics step "
+        f"{_hz(1.0 / PHYSICS_STEP_S)} of sim time: every arm's encoders every {PHYSICS_STEP_S * 1e3:g} ms physics step "
         f"(the full stream; the controller reads period_state); carries period index k "
         f"({DEFAULTS.steps_per_period} samples per period, the first at t_k); real time: a period's samples "
         f"put together at its end, only while subscribed",
@@ -439,7 +440,7 @@ def _controller(name: str) -> str:
 
 
 def key_all_arms(name: str, rig: str = DEFAULT_RIG_NAME, controller: str | None = None) -> str:
-    """Wildcard key expression matching row ``name`` of both arms (``.../*/torque_cmd``), of
+    """Wildcard key expression matching row ``name`` of every arm (``.../*/torque_cmd``), of
     ``controller`` for a per-controller row (:data:`PRIMARY_CONTROLLER` when not given)."""
     r = row(name)
     if not r.per_arm:

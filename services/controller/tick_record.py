@@ -84,7 +84,7 @@ class ControllerLog:
         k: int,
         t_s: float,
         out: ControllerOutputs,
-        holding: tuple[bool, bool],
+        holding: tuple[bool, ...],
         share: float,
         timing: tuple[float, float, float, float, bool],
     ) -> None:

@@ -191,8 +191,8 @@ def _await_realtime_start(node: _PlantNode, stop: threading.Event) -> int | None
 
 def _first_pair_in(node: _PlantNode, name: str) -> bool:
     """Whether every arm's command of controller ``name``, of one epoch, has come."""
-    cmds = [inbox.latest()[0] for inbox in node.torque_inbox[name]]
-    return all(c is not None for c in cmds) and len({c.epoch for c in cmds}) == 1
+    epochs = [None if c is None else c.epoch for c, _ in (inbox.latest() for inbox in node.torque_inbox[name])]
+    return None not in epochs and len(set(epochs)) == 1
 
 
 def run_realtime(node: _PlantNode, stop: threading.Event) -> int:
