@@ -34,13 +34,13 @@ def node():
     with zenoh.open(make_config("plant", port_base=free_port_block(3))) as session:
         n = _PlantNode(session, PlantServiceConfig(rig=unique_rig()))
         applied: list = []
-        step = n.plant.step
+        step = n.plant.step_arms
 
-        def recording_step(t1, t2, dt):
-            applied.append((float(t1[0]), float(t2[0])))
-            return step(t1, t2, dt)
+        def recording_step(taus, dt):
+            applied.append((float(taus[0][0]), float(taus[1][0])))
+            return step(taus, dt)
 
-        n.plant.step = recording_step
+        n.plant.step_arms = recording_step
         n.applied = applied
         yield n
         n.undeclare()
@@ -156,8 +156,8 @@ def standby_node():
     with zenoh.open(make_config("plant", port_base=free_port_block(3))) as session:
         n = _PlantNode(session, PlantServiceConfig(run=run, rig=unique_rig()))
         applied: list = []
-        step = n.plant.step
-        n.plant.step = lambda t1, t2, dt: (applied.append(float(t1[0])), step(t1, t2, dt))[1]
+        step = n.plant.step_arms
+        n.plant.step_arms = lambda taus, dt: (applied.append(float(taus[0][0])), step(taus, dt))[1]
         n.applied = applied
         n.order = []
         for name in ("publish_authority", "publish_period"):

@@ -44,9 +44,17 @@ import numpy as np
 import zenoh
 
 from handover.metrics import THETA_FALLEN_RAD, RunRecord, two_hand_internal_force_N
-from handover.summary import DONE_PHASE, authority_summary, relay_summary, run_summary, with_torque_jumps
+from handover.summary import DONE_PHASE, authority_summary, relay_summary, run_summary, tip_tracking, with_torque_jumps
 from shared import keys
-from shared.messages import ABORTED_PHASE, Authority, ControllerState, ControllerTiming, GroundTruth, PlantFault
+from shared.messages import (
+    ABORTED_PHASE,
+    Authority,
+    ControllerState,
+    ControllerTiming,
+    GroundTruth,
+    PlantFault,
+    TipEstimate,
+)
 from shared.processes import PRIMARY_CONTROLLER
 from shared.records import AuthorityEvent, ControllerRecord, PlantEvalRecord
 from shared.rig import DEFAULT_PARAMS, RigParams
@@ -213,6 +221,9 @@ class Harness:
         }
         self.plant_inbox = Inbox(PlantFault, self.rejects, on_message=self._on_plant)
         self.authority_inbox = Inbox(Authority, self.rejects, on_message=self._on_authority)
+        self.tips: list[TipEstimate] = []
+        """Every tip estimate the vision service published, in order of arrival (the tracker's accuracy)."""
+        self.tip_inbox = Inbox(TipEstimate, self.rejects, on_message=self.tips.append)
         self.subs = [
             self.gt_inbox.subscribe(session, keys.key("ground_truth", rig)),
             *(
@@ -225,6 +236,7 @@ class Harness:
             ),
             self.plant_inbox.subscribe(session, keys.key("plant_fault", rig)),
             self.authority_inbox.subscribe(session, keys.key("authority", rig)),
+            self.tip_inbox.subscribe(session, keys.key("tip_estimate", rig)),
         ]
 
     @property
@@ -294,6 +306,18 @@ class Harness:
                 if j in self.gt:
                     return self.gt[j]
         return None
+
+    def tip_errors_m(self) -> np.ndarray:
+        """Per tip estimate heard, the horizontal distance (m) of its tip from the true tip of its capture's
+        period (the ground truth of ``t_k``, the nearest earlier one received; its time within half a
+        period of the capture: at the base's 3 cm/s, 0.05 mm); nan where the tip was not found or no
+        ground truth is near."""
+        out = np.full(len(self.tips), np.nan)
+        for i, tip in enumerate(list(self.tips)):
+            gt = self.gt_for(round(tip.t_capture_s / self.period_s))
+            if tip.found and gt is not None:
+                out[i] = float(np.linalg.norm(np.asarray(tip.p_W_tip_xy) - gt.p_W_tip[:2]))
+        return out
 
     def published_fault(self, service: str) -> str:
         """The fault ``service`` published before it exited ("" if none): a controller's
@@ -541,6 +565,7 @@ def build_summary(
             fallen,
             last_phase,
         )
+        summary["tip_tracking"] = tip_tracking(harness.tip_errors_m())
     else:
         summary = run_summary(arrays, rec.run, rec.facts, fallen, last_phase, grip_end)
     summary.update(run_timing(rec, ev))
