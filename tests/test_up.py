@@ -92,7 +92,7 @@ def assert_progress(text: str, got: dict) -> None:
 def test_a_status_that_never_came_is_unavailable_with_its_reason_not_none_silently():
     statuses = {
         "plant": {"error": "status of plant: error reply Timeout (tried for 6 s)"},
-        "vision": {"frames": 600, "rejected_total": 0},
+        "vision": {"frames": 700, "frames_running": 600, "rejected_total": 0},
         "controller": {"rejected_total": 2},
     }
     f = up.status_fields(statuses)
@@ -112,9 +112,10 @@ def test_a_status_that_never_came_is_unavailable_with_its_reason_not_none_silent
     ok = up.status_fields(
         {
             "plant": {"watchdog_events": 0, "slipped_steps": 3, "t_sim_s": 10.0, "rejected_total": 0},
-            "vision": {"frames": 600, "rejected_total": 0},
+            "vision": {"frames": 700, "frames_running": 600, "rejected_total": 0},
         }
     )
+    # the frames of a scene after t_0 over the sim time: not the 100 of t_0 rendered while the plant waited
     assert ok["unavailable"] == {} and ok["camera_fps"] == 60.0 and ok["camera_fps_source"] == "vision"
 
 

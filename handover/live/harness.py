@@ -308,16 +308,17 @@ class Harness:
         return None
 
     def tip_errors_m(self) -> np.ndarray:
-        """Per tip estimate heard, the horizontal distance (m) of its tip from the true tip of its capture's
-        period (the ground truth of ``t_k``, the nearest earlier one received; its time within half a
-        period of the capture: at the base's 3 cm/s, 0.05 mm); nan where the tip was not found or no
-        ground truth is near."""
-        out = np.full(len(self.tips), np.nan)
-        for i, tip in enumerate(list(self.tips)):
-            gt = self.gt_for(round(tip.t_capture_s / self.period_s))
-            if tip.found and gt is not None:
-                out[i] = float(np.linalg.norm(np.asarray(tip.p_W_tip_xy) - gt.p_W_tip[:2]))
-        return out
+        """Per tip estimate heard of a frame captured while the plant stepped, the horizontal distance (m)
+        of its tip from the true tip of its capture's period (the ground truth of ``t_k``, the nearest
+        earlier one received; its time within half a period of the capture: at the base's 3 cm/s,
+        0.05 mm); nan where the tip was not found. Frames of the scene of ``t_0``, rendered while the
+        plant waits, and frames with no ground truth near are left out."""
+        out = []
+        for tip in list(self.tips):
+            gt = self.gt_for(round(tip.t_capture_s / self.period_s)) if tip.t_capture_s > 0.0 else None
+            if gt is not None:
+                out.append(float(np.linalg.norm(np.asarray(tip.p_W_tip_xy) - gt.p_W_tip[:2])) if tip.found else np.nan)
+        return np.array(out)
 
     def published_fault(self, service: str) -> str:
         """The fault ``service`` published before it exited ("" if none): a controller's

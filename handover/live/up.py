@@ -452,9 +452,11 @@ def host_verdict(summary: dict, run: RunConfig) -> str:
 
 
 def camera_fps(statuses: dict[str, dict]) -> float | None:
-    """Frames vision rendered per second of sim time: vision's ``frames`` over the plant's ``t_sim_s``;
-    when vision did not answer, the tip estimates (one a frame) the controller received over its
-    sim time instead (:func:`camera_fps_source` says which); None when neither can be had."""
+    """Frames vision rendered per second of sim time: vision's ``frames_running`` (of a scene after
+    ``t_0``: not those of the scene of ``t_0`` it renders while the plant waits to start, ~100 when the
+    relay's certificate takes the controller 4 s) over the plant's ``t_sim_s``; when vision did not
+    answer, the tip estimates (one a frame, the waiting ones among them) the controller received over
+    its sim time instead (:func:`camera_fps_source` says which); None when neither can be had."""
     frames, t_sim_s = _camera_figures(statuses)
     return round(frames / t_sim_s, 2) if frames is not None and t_sim_s else None
 
@@ -462,7 +464,7 @@ def camera_fps(statuses: dict[str, dict]) -> float | None:
 def camera_fps_source(statuses: dict[str, dict]) -> str:
     """Where :func:`camera_fps` came from: ``"vision"``, ``"controller"`` (its received tip
     estimates, vision having not answered) or ``""`` (nowhere)."""
-    if statuses.get("vision", {}).get("frames") is not None:
+    if statuses.get("vision", {}).get("frames_running") is not None:
         return "vision"
     return PRIMARY_CONTROLLER if _camera_figures(statuses)[0] is not None else ""
 
@@ -470,7 +472,7 @@ def camera_fps_source(statuses: dict[str, dict]) -> str:
 def _camera_figures(statuses: dict[str, dict]) -> tuple[int | None, float | None]:
     """(frames, sim time s) from the statuses, each from the best status that has it."""
     vision, plant, ctl = (statuses.get(n, {}) for n in ("vision", "plant", PRIMARY_CONTROLLER))
-    frames = vision.get("frames")
+    frames = vision.get("frames_running")
     if frames is None:
         frames = ctl.get("received", {}).get("tip_estimate")
     t_sim_s = plant.get("t_sim_s")

@@ -104,6 +104,9 @@ class _VisionNode:
         self.pub_tip = self.ports.publisher("tip_estimate")
         self.pub_frame = self.ports.publisher("camera_frame")
         self.frames = 0
+        self.frames_running = 0
+        """Frames of a scene after ``t_0``: the plant stepping (while it waits, the scene of ``t_0`` is
+        rendered at the camera's rate too: the camera's rate over the run counts these only)."""
         self.found = 0
         self.frames_dropped = 0
         self.frames_late = 0
@@ -140,6 +143,7 @@ class _VisionNode:
             "status_phase": self.status_phase,
             "fault": self.error,
             "frames": self.frames,
+            "frames_running": self.frames_running,
             "tips_found": self.found,
             "frames_dropped": self.frames_dropped,
             "frames_late": self.frames_late,
@@ -181,6 +185,7 @@ class _VisionNode:
             )
             self.pub_frame.put(frame.encode())
         self.frames += 1
+        self.frames_running += scene.t_sim_s > 0.0
         self.acquisitions = pipeline.tracker.acquisitions
         self.render_ms_last = (time.perf_counter() - t0) * 1e3
         self.render_ms_max = max(self.render_ms_max, self.render_ms_last)
