@@ -54,29 +54,13 @@ def dbf_rhs(H: np.ndarray, N: np.ndarray, Omega: np.ndarray) -> np.ndarray:
     return H @ X - X @ H
 
 
-TAYLOR_MAX_NORM = 0.1
-"""Largest ``||X h||_1`` for which :func:`_expm_skew_into` sums the Taylor series (else scipy's expm)."""
-TAYLOR_ORDER = 10
-"""Terms of that series: the first left out is below ``0.1**11 / 11! = 2.5e-19``, under float64's rounding."""
-
-
 def _expm_skew_into(X: np.ndarray, h: float, out: np.ndarray) -> None:
     """``out <- expm(X h)`` for skew ``X`` (n > 2; n = 2 is :meth:`DoubleBracketFlow._step_2`'s closed form).
 
-    A flow step's ``X h`` is small (the relay's: ``||X|| < 20 /s``, ``h <= 4 ms``): there the Taylor
-    series, summed by Horner's rule to :data:`TAYLOR_ORDER`, is exact to rounding and costs ten 3x3
-    products; scipy's Pade expm (a LAPACK solve and its Python checks) cost the relay's controller
-    ~60 us a tick, and the BLAS call woke a worker thread that then spun (measured on the live rig:
-    0.76 of a core). A larger ``X h`` goes to scipy."""
-    A = X * h
-    if np.abs(A).sum(axis=1).max() > TAYLOR_MAX_NORM:
-        out[...] = scipy.linalg.expm(A)
-        return
-    n = A.shape[0]
-    eye = np.eye(n)
-    out[...] = eye + A / TAYLOR_ORDER
-    for j in range(TAYLOR_ORDER - 1, 0, -1):
-        out[...] = eye + (A @ out) / j
+    scipy's Pade expm: 14 us for a 3x3 on this host (thread CPU), against 44 us for a Taylor series to
+    rounding summed by numpy products (measured, 2026-12-25): numpy's per-call cost at 3x3 outweighs
+    LAPACK's. Its LAPACK call is why the services run one BLAS thread (:mod:`handover.cli`)."""
+    out[...] = scipy.linalg.expm(X * h)
 
 
 class DoubleBracketFlow:
