@@ -5,7 +5,8 @@ the first hand-over, where the n x n flow integrates) and the paper's two-arm mo
 hand-over), timing every :meth:`SupervisedController.period` (the controller's tick: guard, estimator,
 the relay's margins and flow, the torques) in thread CPU time, hot (the steps back to back, as the
 in-process loop calls them). Prints the means (the CPU a second of ticks costs), medians, 90th and 99th
-percentiles (us), the relay/two-arm ratios of the means and the medians and, as the host-speed figure, the hot ``mj_step`` of the rig (:func:`bench_speed.host_speed`).
+percentiles (us), the relay/two-arm ratios of the means and the medians and, as the host-speed figure,
+the hot ``mj_step`` of the rig (:func:`bench_speed.host_speed`).
 The live controller runs paced (a 3 ms sleep between ticks), where the same code takes 2-4x longer on
 this VM: compare ratios, not absolute figures.
 
@@ -18,9 +19,9 @@ import argparse
 import json
 import time
 
+import bench_speed
 import numpy as np
 
-import bench_speed
 import services.controller.supervised as supervised
 from handover import sim
 from handover.relay import run_relay

@@ -437,3 +437,24 @@ def test_a_relay_standby_in_shadow_takes_the_leaders_grasp_and_release_as_its_ow
     c.follow_grips((False, True, False))
     assert c.states == [RELEASE, HOLD, PARKED]
     assert c.grip_fault((False, True, True)) != ""  # arm 3 closed while parked: not followed, a fault
+
+
+@pytest.mark.live
+def test_the_relay_in_lockstep_over_zenoh_equals_the_in_process_relay(tmp_path):
+    """``handover up --lockstep --arms 3 --scenario relay``: the plant, vision and the controller as processes
+    over Zenoh, the plant advancing once every arm's command of a period is in, equals the in-process relay
+    (``handover simulate --arms 3 --scenario relay``) to the last digit: each hand-over's times, internal
+    force and tilt, the phase times, the tip updates. Every per-arm row of the wire (readings, torques,
+    grips, states, truth) carries the third arm as the in-process run holds it."""
+    from builders import run_up
+
+    from handover.relay import run_relay
+    from handover.sim import SimConfig
+
+    run = RunConfig(arms=3, scenario="relay")
+    expected = run_relay(SimConfig(run)).summary
+    got = run_up(tmp_path, replace(run, lockstep=True), shown=("end", "relay", "phase_times_s"))
+    assert got["end"] == "done" and got["completed"] is True and expected["completed"] is True
+    assert got["relay"] == expected["relay"]
+    for field in ("phase_times_s", "holder", "base_travel_m", "max_abs_theta_rad", "tip_updates", "safe_state_events"):
+        assert got[field] == expected[field], field
