@@ -80,10 +80,15 @@ def _drive(pub: zenoh.Publisher, child: subprocess.Popen, stop_s: float, after_s
     stopped_at = resumed_at = None
     t_end = time.monotonic() + 60.0  # a bound: a subscriber that never hears the publisher fails the case
     os.set_blocking(child.stdout.fileno(), False)
+    torn = ""  # a line the child had not finished writing when it was read (a loaded host: seen in a busy run)
     while time.monotonic() < t_end:
         pub.put(payload)
         time.sleep(PUT_EVERY_S)
         for line in iter(child.stdout.readline, ""):
+            line, torn = torn + line, ""
+            if not line.endswith("\n"):
+                torn = line
+                continue
             t, n = line.split()
             counts.append((float(t), int(n)))
         now = time.monotonic()
