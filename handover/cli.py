@@ -14,7 +14,6 @@ import os
 import sys
 
 from shared.errors import ConfigError, SimulationDiverged
-from shared.processes import CORE_SERVICES
 
 # name -> (module under handover.commands, one-line help). Add a subcommand by adding a row.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -57,12 +56,14 @@ def main(argv: list[str] | None = None) -> int:
     # Offscreen rendering (the camera) through EGL unless the caller chose a backend: MuJoCo picks its
     # GL backend when it is first imported, so this must come before any command module is loaded.
     os.environ.setdefault("MUJOCO_GL", "egl")
+    # One BLAS thread unless the caller chose: the rig's matrices are 3x3 to 12x12, and every LAPACK call
+    # (the relay's 3 x 3 flow calls scipy's expm each tick) woke OpenBLAS's worker threads, which then
+    # spun: measured on the live relay, 0.76 of a core burnt beside the controller loop's 0.25; in one
+    # process, `simulate --arms 3 --scenario relay` took 15.7-19.6 s of CPU against 11.0-12.3 s with one.
+    # Read by numpy and scipy when first imported, so before any command module; the services, sweep
+    # workers and `up`'s children inherit it.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     chosen = next((a for a in argv if not a.startswith("-")), None)
-    if chosen in CORE_SERVICES:  # the standby too: `controller --name standby`
-        # One BLAS thread in a service unless the caller chose: its matrices are 3x3 to 12x12, and a
-        # LAPACK call there woke OpenBLAS's worker thread, which then spun (measured on the live relay:
-        # 0.76 of a core burnt beside the loop's 0.25). Read by numpy and scipy when first imported.
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     parser, sub = build_parser()
     # Register every subcommand with its help; only the chosen one's module is imported.
     for name, (module_name, help_text) in COMMANDS.items():

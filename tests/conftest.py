@@ -37,6 +37,7 @@ if TYPE_CHECKING:
     from services.plant.plant import Plant
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before any test module imports mujoco: headless rendering, as make test
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy and scipy load: as every handover command (cli.py)
 
 TIERS = ("unit", "inprocess", "live")
 """The tier markers, fastest first (the order of the summary's lines)."""
