@@ -196,8 +196,8 @@ class _ControllerNode:
     # ----- one tick ---------------------------------------------------------------------------------
 
     def readings(self, js: JointState) -> tuple[np.ndarray, np.ndarray]:
-        """Every arm's readings ``js`` copied into the preallocated, writable ``q2``/``qd2`` (n, 6); a
-        message of another rig's arm count raises MessageError (the caller counts and drops it)."""
+        """Every arm's readings ``js`` copied into the preallocated, writable ``q2``/``qd2`` (n, 6) (a reading of
+        another arm count never reaches here: the period inbox refuses it, :func:`period_inbox`)."""
         self.q2[...] = js.q
         self.qd2[...] = js.qd
         return self.q2, self.qd2
