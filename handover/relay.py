@@ -108,7 +108,7 @@ def run_relay(
         "rho": rho_rec[:m],
         "f_meas_N": f_rec[:m],
         "theta_rad": theta_rec[:m],
-        "p_W_base": base_rec[:m],
+        "p_base_m": base_rec[:m],  # the name of every run's arrays (handover.metrics.RunRecord)
         "holding": hold_rec[:m],
         "qpos": qpos_rec[:m],
     }
@@ -118,7 +118,7 @@ def run_relay(
         arrays["rho"],
         arrays["f_meas_N"],
         arrays["theta_rad"],
-        arrays["p_W_base"],
+        arrays["p_base_m"],
         plant.grip_status(),
         sup.facts(),
         fallen,
@@ -147,7 +147,7 @@ def relay_figure(arrays: dict[str, np.ndarray], summary: dict, path: Path) -> Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    y, rho, t = arrays["p_W_base"][:, 1], arrays["rho"], arrays["t_s"]
+    y, rho, t = arrays["p_base_m"][:, 1], arrays["rho"], arrays["t_s"]
     fig, (ax_rho, ax_f) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for i in range(rho.shape[1]):
         ax_rho.plot(y, rho[:, i], label=f"rho_{i + 1} (arm {i + 1})")
@@ -177,22 +177,24 @@ def relay_figure(arrays: dict[str, np.ndarray], summary: dict, path: Path) -> Pa
 
 def relay_report(path: Path, out: Path) -> Path:
     """``handover report handover`` of a relay's record (``path``: the ``--out`` directory of ``handover
-    simulate --scenario relay`` or its run.npz): relay.png (:func:`relay_figure`) and relay.md (the
-    hand-overs' table) in ``out``; returns relay.md's path. ConfigError naming the file when it is not
-    a relay's record."""
+    simulate --scenario relay`` or of ``handover up --scenario relay``, or its run.npz): relay.png
+    (:func:`relay_figure`) and relay.md (the hand-overs' table) in ``out``; returns relay.md's path.
+    ConfigError naming the file when it is not a relay's record."""
     run_dir = path if path.is_dir() else path.parent
     npz, summary_path = run_dir / "run.npz", run_dir / "summary.json"
     for f in (npz, summary_path):
         if not f.is_file():
-            raise ConfigError(f"{path}: no {f.name} beside it: not a relay's record (handover simulate --out DIR)")
+            raise ConfigError(f"{path}: no {f.name} beside it: not a relay's record (simulate or up --out DIR)")
     try:
         summary = json.loads(summary_path.read_text())
         with np.load(npz) as z:
             arrays = {k: z[k] for k in z.files}
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{path}: unreadable relay record: {exc}") from None
-    if summary.get("scenario") != "relay" or not {"rho", "p_W_base", "f_meas_N", "t_s"} <= set(arrays):
+    if summary.get("scenario") != "relay":
         raise ConfigError(f"{summary_path}: not a relay's summary (scenario {summary.get('scenario')!r})")
+    if missing := sorted({"rho", "p_base_m", "f_meas_N", "t_s"} - set(arrays)):
+        raise ConfigError(f"{npz}: a relay's record lacks the arrays {missing}")
     out.mkdir(parents=True, exist_ok=True)
     relay_figure(arrays, summary, out / "relay.png")
     lines = [

@@ -272,7 +272,7 @@ def write_relay_mcap(path: str | Path, arrays: dict[str, np.ndarray], summary: d
             gt = {
                 "t_sim_s": float(t[i]),
                 "k": i,
-                "p_W_base": arrays["p_W_base"][i].tolist(),
+                "p_W_base": arrays["p_base_m"][i].tolist(),
                 "theta": arrays["theta_rad"][i].tolist(),
                 "f_W_hand": arrays["f_meas_N"][i].tolist(),
                 "holding": [bool(x) for x in arrays["holding"][i]],
