@@ -185,6 +185,7 @@ class Harness:
         envelope: BaseEnvelope,
         controllers: tuple[str, ...] = (keys.PRIMARY_CONTROLLER,),
         realtime: bool = True,
+        track_tips: bool = False,
     ) -> None:
         self.period_s = period_s
         self.sim_clock = SimClock(realtime)
@@ -222,7 +223,8 @@ class Harness:
         self.plant_inbox = Inbox(PlantFault, self.rejects, on_message=self._on_plant)
         self.authority_inbox = Inbox(Authority, self.rejects, on_message=self._on_authority)
         self.tips: list[TipEstimate] = []
-        """Every tip estimate the vision service published, in order of arrival (the tracker's accuracy)."""
+        """With ``track_tips`` (the relay's summary, its tracker along the path), every tip estimate the vision
+        service published, in order of arrival; no subscriber otherwise."""
         self.tip_inbox = Inbox(TipEstimate, self.rejects, on_message=self.tips.append)
         self.subs = [
             self.gt_inbox.subscribe(session, keys.key("ground_truth", rig)),
@@ -236,8 +238,9 @@ class Harness:
             ),
             self.plant_inbox.subscribe(session, keys.key("plant_fault", rig)),
             self.authority_inbox.subscribe(session, keys.key("authority", rig)),
-            self.tip_inbox.subscribe(session, keys.key("tip_estimate", rig)),
         ]
+        if track_tips:
+            self.subs.append(self.tip_inbox.subscribe(session, keys.key("tip_estimate", rig)))
 
     @property
     def state_inbox(self) -> Inbox[ControllerState]:

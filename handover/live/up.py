@@ -191,6 +191,7 @@ def _run_in_session(
         BaseEnvelope.for_scenario(cfg.run.scenario_spec),
         controllers,
         realtime=cfg.run.realtime and not cfg.run.lockstep,
+        track_tips=cfg.run.scenario == "relay",
     )
     watcher = AliveWatcher(session, rig)
     try:
